@@ -1,0 +1,66 @@
+"""Service settings, read once at start-up from ``WAYFINDER_*`` environment variables.
+
+A bad value stops start-up with a message naming the variable (pydantic's
+validation error), rather than failing on the first request.
+"""
+
+from __future__ import annotations
+
+from pydantic import Field, field_validator, model_validator
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+__all__ = ["Settings"]
+
+
+class Settings(BaseSettings):
+    model_config = SettingsConfigDict(env_prefix="WAYFINDER_", extra="ignore", frozen=True)
+
+    database_url: str = "sqlite:///./wayfinder.db"
+    admin_token: str | None = Field(default=None, repr=False)
+    client_token: str | None = Field(default=None, repr=False)
+
+    # Upload bounds, checked before an image is decoded.
+    max_upload_bytes: int = Field(default=25 * 1024 * 1024, gt=0)
+    max_request_bytes: int = Field(default=200 * 1024 * 1024, gt=0)
+    max_files_per_request: int = Field(default=64, gt=0)
+    max_image_pixels: int = Field(default=50_000_000, gt=0)
+
+    # Vision defaults; the chosen values are justified in the README.
+    feature_long_side: int = Field(default=640, ge=64, le=4096)
+    min_training_images: int = Field(default=2, ge=1)
+
+    # Localization thresholds (chosen on ie-tower-dev, see README).
+    top_k: int = Field(default=30, ge=1, le=500)
+    verify_top_n: int = Field(default=20, ge=1, le=200)
+    min_inliers: int = Field(default=15, ge=4)
+    localized_confidence: float = Field(default=0.8, ge=0.0, le=1.0)
+    not_found_confidence: float = Field(default=0.2, ge=0.0, le=1.0)
+
+    # Concurrency: CPU-bound localize work runs in a bounded thread pool.
+    cpu_workers: int = Field(default=2, ge=1, le=64)
+    max_queue_depth: int = Field(default=16, ge=1)
+
+    cors_origins: list[str] = Field(default_factory=list)
+    log_level: str = "info"
+
+    @field_validator("database_url")
+    @classmethod
+    def _known_scheme(cls, value: str) -> str:
+        if not (value.startswith("sqlite") or value.startswith("postgresql")):
+            raise ValueError("WAYFINDER_DATABASE_URL must be a sqlite:// or postgresql:// URL")
+        return value
+
+    @field_validator("log_level")
+    @classmethod
+    def _known_level(cls, value: str) -> str:
+        if value.lower() not in {"critical", "error", "warning", "info", "debug"}:
+            raise ValueError("WAYFINDER_LOG_LEVEL must be one of critical, error, warning, info, debug")
+        return value.lower()
+
+    @model_validator(mode="after")
+    def _consistent_thresholds(self) -> "Settings":
+        if self.not_found_confidence > self.localized_confidence:
+            raise ValueError("WAYFINDER_NOT_FOUND_CONFIDENCE must not exceed WAYFINDER_LOCALIZED_CONFIDENCE")
+        if self.verify_top_n > self.top_k:
+            raise ValueError("WAYFINDER_VERIFY_TOP_N must not exceed WAYFINDER_TOP_K")
+        return self

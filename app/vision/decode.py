@@ -1,0 +1,127 @@
+"""Bytes to a grayscale image of bounded size.
+
+The header is read before any pixel is decoded, so an upload that claims
+50,000 x 50,000 pixels (a decompression bomb) is refused without allocating it.
+Large JPEGs are decoded at 1/2, 1/4 or 1/8 scale directly by libjpeg
+(``IMREAD_REDUCED_*``), so a 12 MP phone photo costs little more than a small one.
+"""
+
+from __future__ import annotations
+
+import struct
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from app.errors import InvalidImage, PayloadTooLarge
+
+__all__ = ["ImageInfo", "probe", "decode_gray", "DecodeConfig"]
+
+_JPEG_SOF_MARKERS = {0xC0, 0xC1, 0xC2, 0xC3, 0xC5, 0xC6, 0xC7, 0xC9, 0xCA, 0xCB, 0xCD, 0xCE, 0xCF}
+_PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+
+
+@dataclass(frozen=True)
+class DecodeConfig:
+    """How large an image may be and how large it is analysed."""
+
+    max_long_side: int = 640
+    max_pixels: int = 50_000_000
+
+
+@dataclass(frozen=True)
+class ImageInfo:
+    format: str  # "jpeg" or "png"
+    width: int
+    height: int
+
+
+def _probe_jpeg(data: bytes) -> tuple[int, int]:
+    pos = 2
+    n = len(data)
+    while pos + 4 <= n:
+        if data[pos] != 0xFF:
+            raise InvalidImage("corrupt JPEG: bad marker segment")
+        marker = data[pos + 1]
+        if marker == 0xFF:  # fill byte
+            pos += 1
+            continue
+        if marker in (0xD8, 0x01) or 0xD0 <= marker <= 0xD7:
+            pos += 2
+            continue
+        (length,) = struct.unpack(">H", data[pos + 2 : pos + 4])
+        if length < 2:
+            raise InvalidImage("corrupt JPEG: bad segment length")
+        if marker in _JPEG_SOF_MARKERS:
+            if pos + 9 > n:
+                break
+            height, width = struct.unpack(">HH", data[pos + 5 : pos + 9])
+            if width == 0 or height == 0:
+                raise InvalidImage("corrupt JPEG: zero width or height")
+            return width, height
+        pos += 2 + length
+    raise InvalidImage("corrupt JPEG: no frame header found")
+
+
+def probe(data: bytes) -> ImageInfo:
+    """Read format and size from the header only.
+
+    Raises ``InvalidImage`` for empty, truncated or non-JPEG/PNG bytes.
+    """
+    if not data:
+        raise InvalidImage("empty file")
+    if data[:3] == b"\xff\xd8\xff":
+        width, height = _probe_jpeg(data)
+        return ImageInfo("jpeg", width, height)
+    if data[:8] == _PNG_SIGNATURE:
+        if len(data) < 24 or data[12:16] != b"IHDR":
+            raise InvalidImage("corrupt PNG: missing IHDR header")
+        width, height = struct.unpack(">II", data[16:24])
+        if width == 0 or height == 0:
+            raise InvalidImage("corrupt PNG: zero width or height")
+        return ImageInfo("png", width, height)
+    raise InvalidImage("not a JPEG or PNG image")
+
+
+def _reduced_flag(info: ImageInfo, long_side: int) -> tuple[int, int]:
+    """The cheapest libjpeg reduction that still leaves at least ``long_side`` pixels."""
+    if info.format != "jpeg":
+        return cv2.IMREAD_GRAYSCALE, 1
+    source_long = max(info.width, info.height)
+    for factor, flag in ((8, cv2.IMREAD_REDUCED_GRAYSCALE_8), (4, cv2.IMREAD_REDUCED_GRAYSCALE_4),
+                         (2, cv2.IMREAD_REDUCED_GRAYSCALE_2)):
+        if source_long // factor >= long_side:
+            return flag, factor
+    return cv2.IMREAD_GRAYSCALE, 1
+
+
+def decode_gray(data: bytes, config: DecodeConfig = DecodeConfig()) -> np.ndarray:
+    """Decode to grayscale with the long side at most ``config.max_long_side``.
+
+    Returns an (H, W) uint8 array. Smaller images are not upscaled here.
+    Raises ``InvalidImage`` for undecodable bytes and ``PayloadTooLarge`` when the
+    header's pixel count exceeds ``config.max_pixels``.
+    """
+    info = probe(data)
+    if info.width * info.height > config.max_pixels:
+        raise PayloadTooLarge(
+            f"image is {info.width}x{info.height} = {info.width * info.height} pixels; "
+            f"the limit is {config.max_pixels}"
+        )
+    flag, _ = _reduced_flag(info, config.max_long_side)
+    buffer = np.frombuffer(data, dtype=np.uint8)
+    image = cv2.imdecode(buffer, flag)
+    if image is None or image.size == 0:
+        raise InvalidImage(f"corrupt {info.format.upper()}: the image data could not be decoded")
+    if image.ndim == 3:  # 16-bit or palette PNGs can come back with channels
+        image = cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
+    if image.dtype != np.uint8:
+        image = cv2.convertScaleAbs(image, alpha=255.0 / max(1, int(image.max())))
+    height, width = image.shape[:2]
+    long_side = max(height, width)
+    if long_side > config.max_long_side:
+        scale = config.max_long_side / long_side
+        size = (max(1, round(width * scale)), max(1, round(height * scale)))
+        image = cv2.resize(image, size, interpolation=cv2.INTER_AREA)
+    return np.ascontiguousarray(image)

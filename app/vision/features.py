@@ -1,0 +1,122 @@
+"""Local features: SIFT keypoints and descriptors, and RootSIFT.
+
+Descriptors are kept as raw SIFT in uint8 (128 bytes a keypoint, what OpenCV
+computes with ``descriptorType=CV_8U``) and turned into RootSIFT (Arandjelovic and
+Zisserman 2012) in float32 whenever they are compared or quantized.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+__all__ = ["FeatureConfig", "Features", "extract", "root_sift", "prepare", "to_blobs", "from_blobs"]
+
+
+@dataclass(frozen=True)
+class FeatureConfig:
+    """SIFT settings.
+
+    ``long_side``: images are analysed with their long side at most this many pixels.
+    ``min_long_side``: smaller images (tiny fisheye frames) are upscaled to this,
+    because SIFT finds very few keypoints in a 160x120 frame.
+    ``max_keypoints``: keep at most this many, strongest first (0 = no limit).
+    """
+
+    long_side: int = 640
+    min_long_side: int = 480
+    max_keypoints: int = 2000
+    contrast_threshold: float = 0.04
+    edge_threshold: float = 10.0
+    sigma: float = 1.6
+
+
+@dataclass
+class Features:
+    """Keypoints of one image.
+
+    ``keypoints``: (N, 2) float32 x, y in the pixel frame of the analysed image,
+    divided by ``scale`` to give coordinates at analysis resolution 1.0.
+    ``descriptors``: (N, 128) uint8 raw SIFT.
+    ``image_size``: (width, height) of the analysed image.
+    """
+
+    keypoints: np.ndarray
+    descriptors: np.ndarray
+    image_size: tuple[int, int]
+
+    def __len__(self) -> int:
+        return int(self.keypoints.shape[0])
+
+
+def prepare(gray: np.ndarray, config: FeatureConfig = FeatureConfig()) -> np.ndarray:
+    """Resize an (H, W) uint8 image so its long side is within the configured band."""
+    height, width = gray.shape[:2]
+    long_side = max(height, width)
+    target = long_side
+    if long_side > config.long_side:
+        target = config.long_side
+    elif long_side < config.min_long_side:
+        target = config.min_long_side
+    if target == long_side:
+        return gray
+    scale = target / long_side
+    size = (max(1, round(width * scale)), max(1, round(height * scale)))
+    interpolation = cv2.INTER_AREA if scale < 1 else cv2.INTER_CUBIC
+    return cv2.resize(gray, size, interpolation=interpolation)
+
+
+def extract(gray: np.ndarray, config: FeatureConfig = FeatureConfig()) -> Features:
+    """SIFT on an (H, W) uint8 grayscale image.
+
+    Returns ``Features`` with (N, 2) float32 keypoints and (N, 128) uint8 descriptors;
+    N may be 0 for a blank image.
+    """
+    if gray.ndim != 2 or gray.dtype != np.uint8:
+        raise ValueError("extract expects an (H, W) uint8 image")
+    image = prepare(gray, config)
+    # Positional: the overload that takes descriptorType has no keyword form.
+    sift = cv2.SIFT_create(
+        config.max_keypoints, 3, config.contrast_threshold, config.edge_threshold, config.sigma, cv2.CV_8U
+    )
+    keypoints, descriptors = sift.detectAndCompute(image, None)
+    height, width = image.shape[:2]
+    if descriptors is None or not keypoints:
+        return Features(np.zeros((0, 2), np.float32), np.zeros((0, 128), np.uint8), (width, height))
+    coords = np.array([kp.pt for kp in keypoints], dtype=np.float32).reshape(-1, 2)
+    descriptors = np.ascontiguousarray(descriptors, dtype=np.uint8)
+    if config.max_keypoints and len(coords) > config.max_keypoints:
+        coords, descriptors = coords[: config.max_keypoints], descriptors[: config.max_keypoints]
+    return Features(coords, descriptors, (width, height))
+
+
+def root_sift(descriptors: np.ndarray) -> np.ndarray:
+    """RootSIFT: L1-normalise, then square-root, giving unit L2 norm.
+
+    (N, 128) uint8 or float -> (N, 128) contiguous float32. Empty in, empty out.
+    """
+    if descriptors.shape[0] == 0:
+        return np.zeros((0, 128), np.float32)
+    x = descriptors.astype(np.float32)
+    x /= np.maximum(x.sum(axis=1, keepdims=True), 1e-7)
+    np.sqrt(x, out=x)
+    return np.ascontiguousarray(x)
+
+
+def to_blobs(feats: Features) -> tuple[bytes, bytes]:
+    """Serialise to (keypoints bytes: float32 N*2, descriptors bytes: uint8 N*128)."""
+    return (
+        np.ascontiguousarray(feats.keypoints, np.float32).tobytes(),
+        np.ascontiguousarray(feats.descriptors, np.uint8).tobytes(),
+    )
+
+
+def from_blobs(keypoints: bytes, descriptors: bytes) -> tuple[np.ndarray, np.ndarray]:
+    """Inverse of ``to_blobs``: (N, 2) float32 keypoints and (N, 128) uint8 descriptors."""
+    kp = np.frombuffer(keypoints, np.float32).reshape(-1, 2)
+    desc = np.frombuffer(descriptors, np.uint8).reshape(-1, 128)
+    if kp.shape[0] != desc.shape[0]:
+        raise ValueError(f"{kp.shape[0]} keypoints but {desc.shape[0]} descriptors")
+    return kp, desc

@@ -1,0 +1,195 @@
+"""The trained map of one building as arrays: vocabulary, inverted file and the
+per-image features that verification needs.
+
+``MapIndex.build`` runs the training stages (k-means, word assignment, tf-idf);
+``to_bytes``/``from_bytes`` keep the trained part as one blob, while keypoints and
+descriptors stay with each image and are handed back in at load time.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+from dataclasses import dataclass, field
+from typing import Callable
+
+import numpy as np
+
+from app.vision import bow, features, vocabulary
+
+__all__ = ["MapIndex", "ImageEntry"]
+
+FORMAT_VERSION = 1
+
+
+@dataclass
+class ImageEntry:
+    """One mapped image: (n, 2) float32 keypoints and (n, 128) uint8 raw SIFT."""
+
+    image_id: int
+    tag: str
+    keypoints: np.ndarray
+    descriptors: np.ndarray
+    walk: str | None = None
+    order: int | None = None
+
+
+@dataclass
+class MapIndex:
+    """Everything localization reads, in memory.
+
+    ``image_ids``: (N,) int64. ``tags``: N place tags. ``words``: N arrays (n_i,) int32,
+    aligned with each image's keypoints. ``descriptors``: N arrays (n_i, 128) float32
+    RootSIFT. ``keypoints``: N arrays (n_i, 2) float32.
+    """
+
+    centroids: np.ndarray
+    quantizer: vocabulary.Quantizer
+    inverted: bow.InvertedIndex
+    image_ids: np.ndarray
+    tags: list[str]
+    walks: list[str | None]
+    orders: list[int | None]
+    words: list[np.ndarray]
+    keypoints: list[np.ndarray]
+    descriptors: list[np.ndarray]
+    config: dict = field(default_factory=dict)
+
+    def centroids_bytes(self) -> bytes:
+        """The vocabulary as raw float32 bytes (k * 128 * 4)."""
+        return np.ascontiguousarray(self.centroids, np.float32).tobytes()
+
+    @staticmethod
+    def centroids_from_bytes(blob: bytes) -> np.ndarray:
+        return np.frombuffer(blob, np.float32).reshape(-1, 128).copy()
+
+    @property
+    def size(self) -> int:
+        return int(self.image_ids.shape[0])
+
+    def row_of(self) -> dict[int, int]:
+        return {int(image_id): row for row, image_id in enumerate(self.image_ids)}
+
+    @classmethod
+    def build(
+        cls,
+        entries: list[ImageEntry],
+        vocabulary_config: vocabulary.VocabularyConfig,
+        bow_config: bow.BowConfig = bow.BowConfig(),
+        progress: Callable[[str, float], None] | None = None,
+        extra_config: dict | None = None,
+    ) -> "MapIndex":
+        """Train a vocabulary on all entries' RootSIFT, assign words, build tf-idf.
+
+        ``progress(stage, fraction)`` is called with stages "kmeans", "assign", "index".
+        """
+        report = progress or (lambda stage, fraction: None)
+        rootsift = [features.root_sift(e.descriptors) for e in entries]
+        all_descriptors = (
+            np.concatenate(rootsift, axis=0) if rootsift else np.zeros((0, 128), np.float32)
+        )
+        centroids = vocabulary.train(all_descriptors, vocabulary_config, lambda f: report("kmeans", f))
+        quantizer = vocabulary.Quantizer(centroids, hnsw=vocabulary_config.hnsw)
+        words: list[np.ndarray] = []
+        for i, descriptors in enumerate(rootsift):
+            words.append(quantizer.assign(descriptors))
+            if i % 50 == 0 or i == len(rootsift) - 1:
+                report("assign", (i + 1) / max(1, len(rootsift)))
+        inverted = bow.InvertedIndex.from_word_lists(words, quantizer.size, bow_config)
+        report("index", 1.0)
+        config = {
+            "format_version": FORMAT_VERSION,
+            "vocabulary": vocabulary_config.to_dict(),
+            "bow": bow_config.to_dict(),
+            "n_images": len(entries),
+            "n_descriptors": int(all_descriptors.shape[0]),
+            "vocabulary_size": int(quantizer.size),
+        }
+        config.update(extra_config or {})
+        return cls(
+            centroids=centroids,
+            quantizer=quantizer,
+            inverted=inverted,
+            image_ids=np.array([e.image_id for e in entries], np.int64),
+            tags=[e.tag for e in entries],
+            walks=[e.walk for e in entries],
+            orders=[e.order for e in entries],
+            words=words,
+            keypoints=[np.ascontiguousarray(e.keypoints, np.float32) for e in entries],
+            descriptors=rootsift,
+            config=config,
+        )
+
+    def to_bytes(self) -> bytes:
+        """The trained part: word ids per image, tf-idf counts, config, tags.
+
+        The centroids are not in it (they are the vocabulary, stored on their own
+        and shared by incremental versions), nor are keypoints and descriptors,
+        which live with the images.
+        """
+        lengths = np.array([w.shape[0] for w in self.words], np.int64)
+        flat_words = np.concatenate(self.words) if self.words else np.zeros(0, np.int32)
+        meta = {
+            "config": self.config,
+            "tags": self.tags,
+            "walks": self.walks,
+            "orders": self.orders,
+        }
+        buffer = io.BytesIO()
+        np.savez(
+            buffer,
+            image_ids=self.image_ids.astype(np.int64),
+            word_lengths=lengths,
+            words=flat_words.astype(np.int32),
+            inverted=np.frombuffer(self.inverted.to_bytes(), np.uint8),
+            meta=np.frombuffer(json.dumps(meta).encode(), np.uint8),
+        )
+        return buffer.getvalue()
+
+    @classmethod
+    def from_bytes(
+        cls, blob: bytes, centroids: np.ndarray, images: dict[int, tuple[np.ndarray, np.ndarray]]
+    ) -> "MapIndex":
+        """Rebuild from ``to_bytes`` output, the (k, 128) float32 vocabulary, and
+        ``images[image_id] = (keypoints, raw SIFT)`` as ``features.from_blobs`` gives.
+
+        Raises ``ValueError`` if the blob is malformed or an image is missing or its
+        keypoint count disagrees with the stored word ids.
+        """
+        try:
+            with np.load(io.BytesIO(blob), allow_pickle=False) as z:
+                image_ids = z["image_ids"].astype(np.int64)
+                lengths = z["word_lengths"]
+                flat_words = z["words"].astype(np.int32)
+                inverted = bow.InvertedIndex.from_bytes(z["inverted"].tobytes())
+                meta = json.loads(z["meta"].tobytes().decode())
+        except Exception as exc:  # any damage to the blob is one failure to the caller
+            raise ValueError(f"index blob is unreadable: {exc}") from exc
+        config = meta["config"]
+        centroids = np.ascontiguousarray(centroids, np.float32)
+        if centroids.shape[0] != inverted.vocabulary_size:
+            raise ValueError(f"vocabulary has {centroids.shape[0]} words but the index expects {inverted.vocabulary_size}")
+        words = np.split(flat_words, np.cumsum(lengths)[:-1]) if len(lengths) else []
+        keypoints, descriptors = [], []
+        for image_id, w in zip(image_ids, words):
+            if int(image_id) not in images:
+                raise ValueError(f"image {int(image_id)} of the index has no stored features")
+            kp, desc = images[int(image_id)]
+            if kp.shape[0] != w.shape[0]:
+                raise ValueError(f"image {int(image_id)}: {kp.shape[0]} keypoints but {w.shape[0]} words")
+            keypoints.append(np.ascontiguousarray(kp, np.float32))
+            descriptors.append(features.root_sift(desc))
+        quantizer = vocabulary.Quantizer(centroids, hnsw=bool(config.get("vocabulary", {}).get("hnsw", False)))
+        return cls(
+            centroids=centroids,
+            quantizer=quantizer,
+            inverted=inverted,
+            image_ids=image_ids,
+            tags=list(meta["tags"]),
+            walks=list(meta["walks"]),
+            orders=list(meta["orders"]),
+            words=list(words),
+            keypoints=keypoints,
+            descriptors=descriptors,
+            config=config,
+        )

@@ -1,0 +1,73 @@
+"""Synthetic, seeded test images: textured "places", perspective views and sequences.
+
+Each place is a random texture of blobs, rectangles and lines with enough corners
+for SIFT. A view of a place is a random mild homography of it, so tests know the
+true geometry. Nothing here reads files.
+"""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+__all__ = ["place_texture", "view", "random_homography", "encode_jpeg", "encode_png", "sequence"]
+
+
+def place_texture(seed: int, size: tuple[int, int] = (640, 480)) -> np.ndarray:
+    """A (H, W) uint8 textured scene unique to ``seed``; ``size`` is (width, height)."""
+    rng = np.random.default_rng(seed)
+    width, height = size
+    image = np.full((height, width), int(rng.integers(60, 200)), np.uint8)
+    for _ in range(60):
+        kind = rng.integers(0, 3)
+        colour = int(rng.integers(0, 256))
+        if kind == 0:
+            centre = (int(rng.integers(0, width)), int(rng.integers(0, height)))
+            cv2.circle(image, centre, int(rng.integers(4, 40)), colour, -1)
+        elif kind == 1:
+            p1 = (int(rng.integers(0, width)), int(rng.integers(0, height)))
+            p2 = (p1[0] + int(rng.integers(8, 90)), p1[1] + int(rng.integers(8, 90)))
+            cv2.rectangle(image, p1, p2, colour, -1)
+        else:
+            p1 = (int(rng.integers(0, width)), int(rng.integers(0, height)))
+            p2 = (int(rng.integers(0, width)), int(rng.integers(0, height)))
+            cv2.line(image, p1, p2, colour, int(rng.integers(1, 5)))
+    noise = rng.normal(0, 6, image.shape)
+    return np.clip(image.astype(np.float32) + noise, 0, 255).astype(np.uint8)
+
+
+def random_homography(seed: int, size: tuple[int, int], strength: float = 0.06) -> np.ndarray:
+    """A (3, 3) float64 homography moving each corner by up to ``strength`` of the size."""
+    rng = np.random.default_rng(seed)
+    width, height = size
+    corners = np.float32([[0, 0], [width, 0], [width, height], [0, height]])
+    jitter = rng.uniform(-strength, strength, (4, 2)) * np.float32([width, height])
+    return cv2.getPerspectiveTransform(corners, (corners + jitter).astype(np.float32))
+
+
+def view(texture: np.ndarray, seed: int, strength: float = 0.06) -> tuple[np.ndarray, np.ndarray]:
+    """A perspective view of ``texture``: returns ((H, W) uint8 image, (3, 3) homography)."""
+    height, width = texture.shape[:2]
+    homography = random_homography(seed, (width, height), strength)
+    warped = cv2.warpPerspective(texture, homography, (width, height), borderMode=cv2.BORDER_REFLECT)
+    rng = np.random.default_rng(seed + 7919)
+    gain = rng.uniform(0.85, 1.15)
+    warped = np.clip(warped.astype(np.float32) * gain + rng.normal(0, 3, warped.shape), 0, 255)
+    return warped.astype(np.uint8), homography
+
+
+def sequence(texture: np.ndarray, seed: int, n: int) -> list[np.ndarray]:
+    """``n`` views of one place, as a short walk of photos."""
+    return [view(texture, seed + i)[0] for i in range(n)]
+
+
+def encode_jpeg(image: np.ndarray, quality: int = 90) -> bytes:
+    ok, buffer = cv2.imencode(".jpg", image, [cv2.IMWRITE_JPEG_QUALITY, quality])
+    assert ok
+    return buffer.tobytes()
+
+
+def encode_png(image: np.ndarray) -> bytes:
+    ok, buffer = cv2.imencode(".png", image)
+    assert ok
+    return buffer.tobytes()
