@@ -1,0 +1,10 @@
+"""Thin routers: parse the request, call a service, shape the answer.
+
+``ROUTERS`` is the list ``app.main.create_app`` mounts, in this order.
+"""
+
+from app.api import buildings, health, images, jobs
+
+ROUTERS = [health.router, buildings.router, images.router, jobs.router]
+
+__all__ = ["ROUTERS"]

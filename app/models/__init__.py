@@ -1,0 +1,25 @@
+"""SQLAlchemy 2 tables. The schema itself is created only by the Alembic migrations."""
+
+from app.models.audit import AuditLog
+from app.models.base import Base, utcnow
+from app.models.building import Building
+from app.models.graph import VIA_VALUES, Edge, Node
+from app.models.image import Image, ImageFeatures
+from app.models.index import MapIndexRecord, Vocabulary
+from app.models.job import JOB_STATES, Job
+
+__all__ = [
+    "Base",
+    "utcnow",
+    "Building",
+    "Node",
+    "Edge",
+    "VIA_VALUES",
+    "Image",
+    "ImageFeatures",
+    "Vocabulary",
+    "MapIndexRecord",
+    "Job",
+    "JOB_STATES",
+    "AuditLog",
+]

@@ -15,7 +15,7 @@ from typing import Callable
 
 import numpy as np
 
-from app.vision import bow, features, vocabulary
+from app.vision import bow, features, verify, vocabulary
 
 __all__ = ["MapIndex", "ImageEntry"]
 
@@ -39,8 +39,10 @@ class MapIndex:
     """Everything localization reads, in memory.
 
     ``image_ids``: (N,) int64. ``tags``: N place tags. ``words``: N arrays (n_i,) int32,
-    aligned with each image's keypoints. ``descriptors``: N arrays (n_i, 128) float32
-    RootSIFT. ``keypoints``: N arrays (n_i, 2) float32.
+    aligned with each image's keypoints. ``descriptors``: N arrays (n_i, d) float32,
+    RootSIFT projected by ``projection`` for matching. ``keypoints``: N arrays
+    (n_i, 2) float32. ``calibration``: the confidence model's parameters (see
+    ``confidence``), fitted after training; empty means the built-in default.
     """
 
     centroids: np.ndarray
@@ -53,7 +55,9 @@ class MapIndex:
     words: list[np.ndarray]
     keypoints: list[np.ndarray]
     descriptors: list[np.ndarray]
+    projection: verify.MatchProjection
     config: dict = field(default_factory=dict)
+    calibration: dict = field(default_factory=dict)
 
     def centroids_bytes(self) -> bytes:
         """The vocabulary as raw float32 bytes (k * 128 * 4)."""
@@ -76,6 +80,7 @@ class MapIndex:
         entries: list[ImageEntry],
         vocabulary_config: vocabulary.VocabularyConfig,
         bow_config: bow.BowConfig = bow.BowConfig(),
+        match_dims: int = 64,
         progress: Callable[[str, float], None] | None = None,
         extra_config: dict | None = None,
     ) -> "MapIndex":
@@ -96,6 +101,7 @@ class MapIndex:
             if i % 50 == 0 or i == len(rootsift) - 1:
                 report("assign", (i + 1) / max(1, len(rootsift)))
         inverted = bow.InvertedIndex.from_word_lists(words, quantizer.size, bow_config)
+        projection = verify.MatchProjection.fit(all_descriptors, match_dims, seed=vocabulary_config.seed)
         report("index", 1.0)
         config = {
             "format_version": FORMAT_VERSION,
@@ -104,6 +110,7 @@ class MapIndex:
             "n_images": len(entries),
             "n_descriptors": int(all_descriptors.shape[0]),
             "vocabulary_size": int(quantizer.size),
+            "match_dims": projection.dims,
         }
         config.update(extra_config or {})
         return cls(
@@ -116,7 +123,8 @@ class MapIndex:
             orders=[e.order for e in entries],
             words=words,
             keypoints=[np.ascontiguousarray(e.keypoints, np.float32) for e in entries],
-            descriptors=rootsift,
+            descriptors=[projection.apply(r) for r in rootsift],
+            projection=projection,
             config=config,
         )
 
@@ -134,6 +142,7 @@ class MapIndex:
             "tags": self.tags,
             "walks": self.walks,
             "orders": self.orders,
+            "calibration": self.calibration,
         }
         buffer = io.BytesIO()
         np.savez(
@@ -142,6 +151,7 @@ class MapIndex:
             word_lengths=lengths,
             words=flat_words.astype(np.int32),
             inverted=np.frombuffer(self.inverted.to_bytes(), np.uint8),
+            projection=np.frombuffer(self.projection.to_bytes(), np.uint8),
             meta=np.frombuffer(json.dumps(meta).encode(), np.uint8),
         )
         return buffer.getvalue()
@@ -162,6 +172,7 @@ class MapIndex:
                 lengths = z["word_lengths"]
                 flat_words = z["words"].astype(np.int32)
                 inverted = bow.InvertedIndex.from_bytes(z["inverted"].tobytes())
+                projection = verify.MatchProjection.from_bytes(z["projection"].tobytes())
                 meta = json.loads(z["meta"].tobytes().decode())
         except Exception as exc:  # any damage to the blob is one failure to the caller
             raise ValueError(f"index blob is unreadable: {exc}") from exc
@@ -178,7 +189,7 @@ class MapIndex:
             if kp.shape[0] != w.shape[0]:
                 raise ValueError(f"image {int(image_id)}: {kp.shape[0]} keypoints but {w.shape[0]} words")
             keypoints.append(np.ascontiguousarray(kp, np.float32))
-            descriptors.append(features.root_sift(desc))
+            descriptors.append(projection.apply(features.root_sift(desc)))
         quantizer = vocabulary.Quantizer(centroids, hnsw=bool(config.get("vocabulary", {}).get("hnsw", False)))
         return cls(
             centroids=centroids,
@@ -191,5 +202,7 @@ class MapIndex:
             words=list(words),
             keypoints=keypoints,
             descriptors=descriptors,
+            projection=projection,
             config=config,
+            calibration=dict(meta.get("calibration") or {}),
         )

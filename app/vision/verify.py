@@ -1,19 +1,33 @@
 """Geometric verification: descriptor matching, then a RANSAC homography.
 
-Correspondences come from Lowe's ratio test on RootSIFT descriptors, computed for
-many candidate images in one matrix product. ``homography_inliers`` then counts the
+Correspondences come from Lowe's ratio test between the query and each candidate
+image, on RootSIFT projected by PCA to ``MatchProjection.dims`` dimensions (64
+matched full 128-d accuracy on ie-tower-dev at half the cost). All candidates are
+matched in one matrix product; a compiled kernel finds each query descriptor's two
+nearest neighbours inside every candidate. ``homography_inliers`` then counts the
 correspondences consistent with one homography (``cv2.USAC_MAGSAC`` by default,
 ``cv2.RANSAC`` as the classic alternative).
 """
 
 from __future__ import annotations
 
+import io
 from dataclasses import asdict, dataclass
 
 import cv2
 import numpy as np
 
-__all__ = ["VerifyConfig", "ratio_matches", "batch_ratio_matches", "homography_inliers", "METHODS"]
+from app.vision._kernels import segment_top2
+
+__all__ = [
+    "VerifyConfig",
+    "MatchProjection",
+    "ratio_matches",
+    "batch_ratio_matches",
+    "homography_inliers",
+    "verify_candidates",
+    "METHODS",
+]
 
 METHODS = {"magsac": cv2.USAC_MAGSAC, "ransac": cv2.RANSAC}
 
@@ -26,69 +40,98 @@ class VerifyConfig:
     ratio: float = 0.85
     method: str = "magsac"
     threshold: float = 4.0
-    max_iterations: int = 2000
+    max_iterations: int = 1000
     confidence: float = 0.999
 
     def to_dict(self) -> dict:
         return asdict(self)
 
 
-def _best_two(similarity: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Per row of an (n, m) similarity matrix: best column, best and second similarity."""
-    n, m = similarity.shape
-    if m == 1:
-        best = np.zeros(n, np.int64)
-        return best, similarity[:, 0], np.full(n, -1.0, np.float32)
-    top2 = np.argpartition(-similarity, 1, axis=1)[:, :2]
-    rows = np.arange(n)
-    s0, s1 = similarity[rows, top2[:, 0]], similarity[rows, top2[:, 1]]
-    swap = s1 > s0
-    best = np.where(swap, top2[:, 1], top2[:, 0])
-    second = np.where(swap, s0, s1)
-    return best, np.maximum(s0, s1), second
+@dataclass
+class MatchProjection:
+    """PCA of RootSIFT for matching: (128,) float32 mean, (128, dims) float32 basis."""
+
+    mean: np.ndarray
+    basis: np.ndarray
+
+    @property
+    def dims(self) -> int:
+        return int(self.basis.shape[1])
+
+    @classmethod
+    def fit(cls, descriptors: np.ndarray, dims: int = 64, max_samples: int = 200_000, seed: int = 0) -> "MatchProjection":
+        """Fit on (N, 128) float32 RootSIFT. With fewer than ``dims`` samples, or
+        ``dims >= 128``, the projection is the identity (no reduction)."""
+        x = np.asarray(descriptors, np.float32)
+        if dims >= x.shape[1] or x.shape[0] < max(dims, 2):
+            return cls(np.zeros(128, np.float32), np.eye(128, dtype=np.float32))
+        if x.shape[0] > max_samples:
+            x = x[np.random.default_rng(seed).choice(x.shape[0], max_samples, replace=False)]
+        mean = x.mean(axis=0)
+        _, _, vt = np.linalg.svd(x - mean, full_matrices=False)
+        return cls(mean.astype(np.float32), np.ascontiguousarray(vt[:dims].T, dtype=np.float32))
+
+    def apply(self, descriptors: np.ndarray) -> np.ndarray:
+        """(N, 128) float32 RootSIFT -> (N, dims) float32, unit rows. Empty in, empty out."""
+        if descriptors.shape[0] == 0:
+            return np.zeros((0, self.dims), np.float32)
+        y = (np.asarray(descriptors, np.float32) - self.mean) @ self.basis
+        y /= np.maximum(np.linalg.norm(y, axis=1, keepdims=True), 1e-7)
+        return np.ascontiguousarray(y, dtype=np.float32)
+
+    def to_bytes(self) -> bytes:
+        buffer = io.BytesIO()
+        np.savez(buffer, mean=self.mean, basis=self.basis)
+        return buffer.getvalue()
+
+    @classmethod
+    def from_bytes(cls, blob: bytes) -> "MatchProjection":
+        with np.load(io.BytesIO(blob), allow_pickle=False) as z:
+            return cls(z["mean"].astype(np.float32), np.ascontiguousarray(z["basis"], np.float32))
 
 
-def _ratio_filter(best: np.ndarray, s_best: np.ndarray, s_second: np.ndarray, ratio: float) -> np.ndarray:
+def _ratio_keep(best: np.ndarray, second: np.ndarray, ratio: float) -> np.ndarray:
     # Unit vectors: squared distance = 2 - 2 * cosine.
-    d_best = np.maximum(2.0 - 2.0 * s_best, 0.0)
-    d_second = np.maximum(2.0 - 2.0 * s_second, 0.0)
-    keep = d_best < (ratio * ratio) * d_second
-    query_rows = np.nonzero(keep)[0]
-    return np.stack([query_rows, best[keep]], axis=1).astype(np.int32)
-
-
-def ratio_matches(query: np.ndarray, reference: np.ndarray, ratio: float = 0.85) -> np.ndarray:
-    """Ratio-test matches between (n, 128) and (m, 128) unit float32 descriptors.
-
-    Returns (k, 2) int32 pairs ``(query_row, reference_row)``; (0, 2) if either is empty.
-    """
-    if query.shape[0] == 0 or reference.shape[0] < 2:
-        return np.zeros((0, 2), np.int32)
-    similarity = query @ reference.T
-    return _ratio_filter(*_best_two(similarity), ratio)
+    d_best = np.maximum(2.0 - 2.0 * best, 0.0)
+    d_second = np.maximum(2.0 - 2.0 * second, 0.0)
+    return d_best < (ratio * ratio) * d_second
 
 
 def batch_ratio_matches(query: np.ndarray, references: list[np.ndarray], ratio: float = 0.85) -> list[np.ndarray]:
-    """``ratio_matches`` of one query against several images, with one matrix product.
+    """Ratio-test matches of one query against several images, one matrix product.
 
-    ``references``: list of (m_i, 128) unit float32. Returns one (k_i, 2) int32 array each.
+    ``query``: (n, d) unit float32; ``references``: list of (m_i, d) unit float32.
+    Returns one (k_i, 2) int32 array of ``(query_row, reference_row)`` per reference;
+    a reference with fewer than 2 descriptors gets no matches.
     """
     if not references:
         return []
+    empty = np.zeros((0, 2), np.int32)
     if query.shape[0] == 0:
-        return [np.zeros((0, 2), np.int32) for _ in references]
+        return [empty for _ in references]
+    lengths = np.array([r.shape[0] for r in references], np.int64)
+    ends = np.cumsum(lengths)
+    starts = ends - lengths
     stacked = np.concatenate(references, axis=0) if len(references) > 1 else references[0]
-    similarity = query @ stacked.T
+    if stacked.shape[0] == 0:
+        return [empty for _ in references]
+    similarity = np.ascontiguousarray(query @ stacked.T, dtype=np.float32)
+    best_index, best, second = segment_top2(similarity, starts, ends)
+    keep = _ratio_keep(best, second, ratio)
     out: list[np.ndarray] = []
-    start = 0
-    for ref in references:
-        end = start + ref.shape[0]
-        if ref.shape[0] < 2:
-            out.append(np.zeros((0, 2), np.int32))
-        else:
-            out.append(_ratio_filter(*_best_two(similarity[:, start:end]), ratio))
-        start = end
+    for s, length in enumerate(lengths):
+        if length < 2:
+            out.append(empty)
+            continue
+        rows = np.nonzero(keep[:, s])[0]
+        out.append(np.stack([rows, best_index[rows, s]], axis=1).astype(np.int32))
     return out
+
+
+def ratio_matches(query: np.ndarray, reference: np.ndarray, ratio: float = 0.85) -> np.ndarray:
+    """Ratio-test matches between (n, d) and (m, d) unit float32 descriptors:
+    (k, 2) int32 ``(query_row, reference_row)``; (0, 2) if either side is too small."""
+    return batch_ratio_matches(query, [reference], ratio)[0]
 
 
 def homography_inliers(
@@ -113,3 +156,23 @@ def homography_inliers(
     if homography is None or mask is None:
         return 0, None
     return int(mask.sum()), homography
+
+
+def verify_candidates(
+    query_keypoints: np.ndarray,
+    query_descriptors: np.ndarray,
+    candidate_keypoints: list[np.ndarray],
+    candidate_descriptors: list[np.ndarray],
+    config: VerifyConfig = VerifyConfig(),
+) -> np.ndarray:
+    """Homography inlier count of the query against each candidate: (C,) int32.
+
+    ``query_keypoints`` (n, 2) float32 and ``query_descriptors`` (n, d) unit float32
+    (already projected); candidates likewise, one array each.
+    """
+    matches = batch_ratio_matches(query_descriptors, candidate_descriptors, config.ratio)
+    inliers = np.zeros(len(candidate_keypoints), np.int32)
+    for c, (pairs, keypoints) in enumerate(zip(matches, candidate_keypoints)):
+        if pairs.shape[0] >= 4:
+            inliers[c] = homography_inliers(query_keypoints[pairs[:, 0]], keypoints[pairs[:, 1]], config)[0]
+    return inliers

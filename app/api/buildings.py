@@ -1,0 +1,96 @@
+"""Buildings, their graph, and training (the mapper's admin routes)."""
+
+from __future__ import annotations
+
+from fastapi import APIRouter, Response, status
+
+from app.db import ON_COMMIT
+from app.deps import AdminDep, JobRunnerDep, RegistryDep, SessionDep, SettingsDep
+from app.errors import Conflict
+from app.schemas.buildings import BuildingCreate, BuildingList, BuildingOut, IndexState
+from app.schemas.common import ErrorBody
+from app.schemas.graph import EdgeIn, GraphIn, GraphOut, NodeIn
+from app.schemas.jobs import JobCreated, TrainRequest
+from app.services import buildings, graph, jobs, training
+
+router = APIRouter(prefix="/v1/buildings", tags=["buildings"],
+                   responses={401: {"model": ErrorBody}, 404: {"model": ErrorBody}})
+
+
+def _out(info: buildings.BuildingInfo) -> BuildingOut:
+    return BuildingOut(
+        id=info.building.id,
+        name=info.building.name,
+        created_at=info.building.created_at,
+        image_count=info.image_count,
+        node_count=info.node_count,
+        index=IndexState(**info.index),
+    )
+
+
+@router.post("", status_code=status.HTTP_201_CREATED, response_model=BuildingOut,
+             responses={409: {"model": ErrorBody}})
+def create_building(body: BuildingCreate, _: AdminDep, session: SessionDep, registry: RegistryDep) -> BuildingOut:
+    building = buildings.create_building(session, body.name)
+    return _out(buildings.describe(session, building, registry))
+
+
+@router.get("", response_model=BuildingList)
+def list_buildings(_: AdminDep, session: SessionDep, registry: RegistryDep) -> BuildingList:
+    return BuildingList(buildings=[_out(buildings.describe(session, b, registry))
+                                   for b in buildings.list_buildings(session)])
+
+
+@router.get("/{building_id}", response_model=BuildingOut)
+def get_building(building_id: int, _: AdminDep, session: SessionDep, registry: RegistryDep) -> BuildingOut:
+    return _out(buildings.describe(session, buildings.get_building(session, building_id), registry))
+
+
+@router.delete("/{building_id}", status_code=status.HTTP_204_NO_CONTENT)
+def delete_building(building_id: int, _: AdminDep, session: SessionDep, registry: RegistryDep) -> Response:
+    buildings.delete_building(session, building_id)
+    session.info.setdefault(ON_COMMIT, []).append(lambda: registry.drop(building_id))
+    return Response(status_code=status.HTTP_204_NO_CONTENT)
+
+
+@router.put("/{building_id}/graph", response_model=GraphOut, responses={422: {"model": ErrorBody}})
+def put_graph(building_id: int, body: GraphIn, _: AdminDep, session: SessionDep) -> GraphOut:
+    buildings.get_building(session, building_id)
+    graph.replace_graph(
+        session,
+        building_id,
+        [graph.NodeSpec(n.tag, n.name, n.floor, n.x, n.y) for n in body.nodes],
+        [graph.EdgeSpec(e.from_, e.to, e.steps, e.via, e.bidirectional) for e in body.edges],
+    )
+    return _graph_out(session, building_id)
+
+
+@router.get("/{building_id}/graph", response_model=GraphOut)
+def get_graph(building_id: int, _: AdminDep, session: SessionDep) -> GraphOut:
+    buildings.get_building(session, building_id)
+    return _graph_out(session, building_id)
+
+
+def _graph_out(session, building_id: int) -> GraphOut:
+    nodes, edges = graph.get_graph(session, building_id)
+    return GraphOut(
+        nodes=[NodeIn(tag=n.tag, name=n.name, floor=n.floor, x=n.x, y=n.y) for n in nodes],
+        edges=[EdgeIn(from_=a, to=b, steps=e.steps, via=e.via, bidirectional=e.bidirectional)
+               for e, a, b in edges],
+    )
+
+
+@router.post("/{building_id}/train", status_code=status.HTTP_202_ACCEPTED, response_model=JobCreated,
+             responses={409: {"model": ErrorBody}})
+def train(building_id: int, _: AdminDep, session: SessionDep, settings: SettingsDep, runner: JobRunnerDep,
+          body: TrainRequest | None = None) -> JobCreated:
+    """Queue training; poll ``GET /v1/jobs/{job_id}``. The previous index serves meanwhile."""
+    buildings.get_building(session, building_id)
+    running = jobs.active_job(session, building_id, training.TRAIN)
+    if running is not None:
+        raise Conflict(f"building {building_id} is already training (job {running.id}, {running.state})",
+                       extra={"job_id": running.id})
+    training.check_trainable(session, settings, building_id)
+    params = {"vocabulary_size": body.vocabulary_size if body else None}
+    job = jobs.create_job(session, training.TRAIN, building_id, params, runner=runner)
+    return JobCreated(job_id=job.id)

@@ -1,0 +1,419 @@
+"""The ``wayfinder`` command: serve, import, train.
+
+Each subcommand is a pair in ``SUBCOMMANDS``: a function that adds its arguments
+to its parser, and a function that runs it and returns the exit code. Add a
+command by adding a pair.
+
+``import`` and ``train`` work on ``WAYFINDER_DATABASE_URL`` directly (local mode)
+or, with ``--url``, against a running server with the admin token.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import os
+import secrets
+import sys
+import time
+from collections.abc import Callable, Iterator
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+__all__ = ["main", "SUBCOMMANDS", "ManifestRow", "read_manifest"]
+
+Configure = Callable[[argparse.ArgumentParser], None]
+Run = Callable[[argparse.Namespace], int]
+
+
+class CliError(Exception):
+    """A problem to report in one line and exit with status 2."""
+
+
+# ---------------------------------------------------------------- manifest
+
+
+@dataclass(frozen=True)
+class ManifestRow:
+    line: int
+    path: Path
+    tag: str
+    walk: str | None
+    order: int | None
+
+
+def read_manifest(manifest: Path, allow_outside: bool = False) -> list[ManifestRow]:
+    """Rows of a ``path,tag[,walk][,frame]`` CSV; paths are relative to its folder.
+
+    Refuses absolute paths, ``..`` and symlinks that lead out of the folder unless
+    ``allow_outside``; refuses missing files. Raises ``CliError``.
+    """
+    root = manifest.resolve().parent
+    with manifest.open(newline="", encoding="utf-8") as handle:
+        reader = csv.DictReader(handle)
+        missing = {"path", "tag"} - set(reader.fieldnames or [])
+        if missing:
+            raise CliError(f"{manifest}: missing column(s) {', '.join(sorted(missing))}")
+        rows: list[ManifestRow] = []
+        for line, record in enumerate(reader, start=2):
+            raw, tag = (record.get("path") or "").strip(), (record.get("tag") or "").strip()
+            if not raw or not tag:
+                raise CliError(f"{manifest}:{line}: path and tag are required")
+            candidate = Path(raw)
+            if candidate.is_absolute() and not allow_outside:
+                raise CliError(f"{manifest}:{line}: absolute path {raw!r} refused (use --allow-outside)")
+            resolved = (root / candidate).resolve()
+            if not allow_outside and not resolved.is_relative_to(root):
+                raise CliError(f"{manifest}:{line}: {raw!r} leads outside {root} (use --allow-outside)")
+            if not resolved.is_file():
+                raise CliError(f"{manifest}:{line}: no such file {raw!r}")
+            frame = (record.get("frame") or "").strip()
+            try:
+                order = int(frame) if frame else None
+            except ValueError:
+                raise CliError(f"{manifest}:{line}: frame {frame!r} is not an integer") from None
+            rows.append(ManifestRow(line, resolved, tag, (record.get("walk") or "").strip() or None, order))
+    return rows
+
+
+def _batches(rows: list[ManifestRow], size: int) -> Iterator[list[ManifestRow]]:
+    """Runs of rows with one tag and walk and consecutive frames (one upload request each)."""
+    batch: list[ManifestRow] = []
+    for row in rows:
+        if batch:
+            last = batch[-1]
+            follows = (row.order is None and last.order is None) or (
+                row.order is not None and last.order is not None and row.order == last.order + 1)
+            if len(batch) >= size or row.tag != last.tag or row.walk != last.walk or not follows:
+                yield batch
+                batch = []
+        batch.append(row)
+    if batch:
+        yield batch
+
+
+def _progress_bar(total: int, unit: str, desc: str):
+    from tqdm import tqdm
+
+    return tqdm(total=total, unit=unit, desc=desc, file=sys.stderr, dynamic_ncols=True)
+
+
+# ---------------------------------------------------------------- local mode
+
+
+class _Local:
+    """The services on ``WAYFINDER_DATABASE_URL``, migrated first."""
+
+    def __init__(self) -> None:
+        from app.config import Settings
+        from app.db import create_engine_from_settings, create_session_factory, migrate_to_head
+
+        self.settings = Settings()
+        migrate_to_head(self.settings.database_url)
+        self.engine = create_engine_from_settings(self.settings)
+        self.session_factory = create_session_factory(self.engine)
+
+    def close(self) -> None:
+        self.engine.dispose()
+
+    def building(self, ref: str, create: bool) -> int:
+        from app.db import session_scope
+        from app.services import buildings
+
+        with session_scope(self.session_factory) as session:
+            if ref.isdigit():
+                return buildings.get_building(session, int(ref)).id
+            found = buildings.find_building(session, ref)
+            if found is not None:
+                return found.id
+            if not create:
+                raise CliError(f"no building named {ref!r}")
+            building = buildings.create_building(session, ref)
+            print(f"created building {building.id} ({ref})", file=sys.stderr)
+            return building.id
+
+    def put_graph(self, building_id: int, document: dict) -> None:
+        from app.db import session_scope
+        from app.schemas.graph import GraphIn
+        from app.services import graph
+
+        body = GraphIn.model_validate(document)
+        with session_scope(self.session_factory) as session:
+            graph.replace_graph(
+                session, building_id,
+                [graph.NodeSpec(n.tag, n.name, n.floor, n.x, n.y) for n in body.nodes],
+                [graph.EdgeSpec(e.from_, e.to, e.steps, e.via, e.bidirectional) for e in body.edges],
+            )
+
+    def tags(self, building_id: int) -> set[str]:
+        from app.services import graph
+
+        with self.session_factory() as session:
+            return set(graph.nodes_by_tag(session, building_id))
+
+    def upload(self, building_id: int, rows: list[ManifestRow], pool: ThreadPoolExecutor) -> list[bool]:
+        """Store one batch; returns ``duplicate`` per row."""
+        from app.db import session_scope
+        from app.services import images
+
+        items = [images.IngestItem(str(r.path), r.path.read_bytes(), r.tag, r.walk, r.order) for r in rows]
+        with session_scope(self.session_factory) as session:
+            return [r.duplicate for r in images.ingest(session, self.settings, building_id, items, map_fn=pool.map)]
+
+    def train(self, building_id: int, vocabulary_size: int | None) -> dict:
+        from app.services.training import train_building
+
+        with _progress_bar(100, "%", "training") as bar:
+            def report(fraction: float, message: str) -> None:
+                bar.set_postfix_str(message[:60])
+                bar.n = round(100 * fraction)
+                bar.refresh()
+
+            result, _ = train_building(self.session_factory, self.settings, building_id, vocabulary_size, report)
+            bar.n = 100
+            bar.refresh()
+        return result.to_dict()
+
+
+# ---------------------------------------------------------------- server mode
+
+
+class _Remote:
+    """The admin HTTP API of a running server."""
+
+    def __init__(self, url: str, token: str | None) -> None:
+        import httpx
+
+        token = token or os.environ.get("WAYFINDER_ADMIN_TOKEN")
+        if not token:
+            raise CliError("--url needs --token or WAYFINDER_ADMIN_TOKEN")
+        self.http = httpx.Client(base_url=url.rstrip("/"), headers={"Authorization": f"Bearer {token}"},
+                                 timeout=httpx.Timeout(300.0, connect=10.0))
+
+    def close(self) -> None:
+        self.http.close()
+
+    def _check(self, response) -> Any:
+        if response.status_code >= 400:
+            try:
+                body = response.json()
+                detail = body.get("detail") or body.get("error")
+            except ValueError:
+                detail = response.text[:200]
+            raise _RemoteError(response.status_code, str(detail))
+        return response.json() if response.content else None
+
+    def building(self, ref: str, create: bool) -> int:
+        if ref.isdigit():
+            return self._check(self.http.get(f"/v1/buildings/{ref}"))["id"]
+        for building in self._check(self.http.get("/v1/buildings"))["buildings"]:
+            if building["name"] == ref:
+                return building["id"]
+        if not create:
+            raise CliError(f"no building named {ref!r}")
+        building = self._check(self.http.post("/v1/buildings", json={"name": ref}))
+        print(f"created building {building['id']} ({ref})", file=sys.stderr)
+        return building["id"]
+
+    def put_graph(self, building_id: int, document: dict) -> None:
+        self._check(self.http.put(f"/v1/buildings/{building_id}/graph", json=document))
+
+    def tags(self, building_id: int) -> set[str]:
+        return {node["tag"] for node in self._check(self.http.get(f"/v1/buildings/{building_id}/graph"))["nodes"]}
+
+    def upload(self, building_id: int, rows: list[ManifestRow], pool: ThreadPoolExecutor) -> list[bool]:
+        first = rows[0]
+        data: dict[str, str] = {"tag": first.tag}
+        if first.walk is not None:
+            data["walk"] = first.walk
+        if first.order is not None:
+            data["order"] = str(first.order)
+        files = [("files", (r.path.name, r.path.read_bytes(), "application/octet-stream")) for r in rows]
+        body = self._check(self.http.post(f"/v1/buildings/{building_id}/images", data=data, files=files))
+        return [image["duplicate"] for image in body["images"]]
+
+    def train(self, building_id: int, vocabulary_size: int | None) -> dict:
+        job_id = self._check(self.http.post(f"/v1/buildings/{building_id}/train",
+                                            json={"vocabulary_size": vocabulary_size}))["job_id"]
+        with _progress_bar(100, "%", f"training (job {job_id})") as bar:
+            while True:
+                job = self._check(self.http.get(f"/v1/jobs/{job_id}"))
+                bar.n = round(100 * job["progress"])
+                bar.set_postfix_str((job["message"] or "")[:60])
+                bar.refresh()
+                if job["state"] == "succeeded":
+                    return job["result"]
+                if job["state"] == "failed":
+                    raise CliError(f"training job {job_id} failed: {job['error']}")
+                time.sleep(1.0)
+
+
+class _RemoteError(Exception):
+    def __init__(self, status: int, detail: str) -> None:
+        super().__init__(f"HTTP {status}: {detail}")
+        self.status = status
+
+
+def _backend(args: argparse.Namespace):
+    return _Remote(args.url, args.token) if args.url else _Local()
+
+
+def _add_remote_options(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--url", help="server base URL (default: work on WAYFINDER_DATABASE_URL directly)")
+    parser.add_argument("--token", help="admin token for --url (default: $WAYFINDER_ADMIN_TOKEN)")
+
+
+# ---------------------------------------------------------------- serve
+
+
+def configure_serve(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--host", default="127.0.0.1")
+    parser.add_argument("--port", type=int, default=8000)
+
+
+def run_serve(args: argparse.Namespace) -> int:
+    import uvicorn
+
+    from app.config import Settings
+    from app.db import migrate_to_head
+    from app.main import create_app
+
+    settings = Settings()
+    if not settings.admin_token:
+        token = secrets.token_urlsafe(32)
+        settings = settings.model_copy(update={"admin_token": token})
+        print(f"WAYFINDER_ADMIN_TOKEN was not set; the admin token for this run is: {token}", flush=True)
+    migrate_to_head(settings.database_url)
+    uvicorn.run(create_app(settings), host=args.host, port=args.port, log_level=settings.log_level)
+    return 0
+
+
+# ---------------------------------------------------------------- import
+
+
+def configure_import(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("building", help="building name (created if missing) or numeric id")
+    parser.add_argument("manifest", type=Path, help="CSV with path,tag and optional walk,frame columns")
+    parser.add_argument("--graph", type=Path, help="graph.json to PUT before importing")
+    parser.add_argument("--train", action="store_true", help="train after importing")
+    parser.add_argument("--vocabulary-size", type=int, default=None)
+    parser.add_argument("--batch", type=int, default=16, help="images per transaction / request (default 16)")
+    parser.add_argument("--allow-outside", action="store_true",
+                        help="accept manifest paths outside the manifest's folder")
+    _add_remote_options(parser)
+
+
+def run_import(args: argparse.Namespace) -> int:
+    if args.batch < 1:
+        raise CliError("--batch must be at least 1")
+    rows = read_manifest(args.manifest, allow_outside=args.allow_outside)
+    backend = _backend(args)
+    try:
+        building_id = backend.building(args.building, create=True)
+        if args.graph:
+            backend.put_graph(building_id, json.loads(args.graph.read_text(encoding="utf-8")))
+        unknown = sorted({row.tag for row in rows} - backend.tags(building_id))
+        if unknown:
+            raise CliError(f"{len(unknown)} manifest tag(s) are not nodes of building {building_id}: "
+                           f"{', '.join(unknown[:5])}{' ...' if len(unknown) > 5 else ''}; pass --graph")
+        stored = duplicates = 0
+        failed: list[str] = []
+        started = time.perf_counter()
+        with ThreadPoolExecutor(max_workers=os.cpu_count() or 1) as pool, \
+                _progress_bar(len(rows), "img", "importing") as bar:
+            for batch in _batches(rows, args.batch):
+                for part, outcome in _upload_batch(backend, building_id, batch, pool):
+                    if isinstance(outcome, Exception):
+                        failed.append(f"{part.path} (line {part.line}): {outcome}")
+                    elif outcome:
+                        duplicates += 1
+                    else:
+                        stored += 1
+                bar.update(len(batch))
+        seconds = time.perf_counter() - started
+        print(f"building {building_id}: {stored} stored, {duplicates} already there, {len(failed)} failed "
+              f"in {seconds:.1f}s ({len(rows) / max(seconds, 1e-9):.1f} images/s)", file=sys.stderr)
+        for line in failed:
+            print(f"  failed: {line}", file=sys.stderr)
+        if args.train:
+            result = backend.train(building_id, args.vocabulary_size)
+            print(json.dumps(result))
+        return 1 if failed else 0
+    finally:
+        backend.close()
+
+
+def _upload_batch(backend, building_id: int, batch: list[ManifestRow], pool) -> list[tuple[ManifestRow, Any]]:
+    """Upload a batch; if it is refused (all or nothing), retry file by file to name the bad ones."""
+    from app.errors import WayfinderError
+
+    try:
+        return list(zip(batch, backend.upload(building_id, batch, pool), strict=True))
+    except (WayfinderError, _RemoteError) as exc:
+        if len(batch) == 1:
+            return [(batch[0], exc)]
+    return [pair for row in batch for pair in _upload_batch(backend, building_id, [row], pool)]
+
+
+# ---------------------------------------------------------------- train
+
+
+def configure_train(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("building", help="building name or numeric id")
+    parser.add_argument("--vocabulary-size", type=int, default=None,
+                        help="words k (default: chosen from the descriptor count)")
+    _add_remote_options(parser)
+
+
+def run_train(args: argparse.Namespace) -> int:
+    backend = _backend(args)
+    try:
+        building_id = backend.building(args.building, create=False)
+        print(json.dumps(backend.train(building_id, args.vocabulary_size)))
+        return 0
+    finally:
+        backend.close()
+
+
+# ---------------------------------------------------------------- entry point
+
+SUBCOMMANDS: dict[str, tuple[str, Configure, Run]] = {
+    "serve": ("migrate the database to head, then serve HTTP", configure_serve, run_serve),
+    "import": ("bulk-load a manifest of images (safe to re-run)", configure_import, run_import),
+    "train": ("train a building's index", configure_train, run_train),
+}
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="wayfinder", description="Wayfinder: visual indoor localization.")
+    sub = parser.add_subparsers(dest="command", required=True)
+    for name, (help_text, configure, run) in SUBCOMMANDS.items():
+        command = sub.add_parser(name, help=help_text, description=help_text)
+        configure(command)
+        command.set_defaults(run=run)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    from pydantic import ValidationError
+
+    from app.errors import WayfinderError
+
+    args = build_parser().parse_args(argv)
+    try:
+        return args.run(args)
+    except ValidationError as exc:  # Settings: a bad WAYFINDER_* value
+        print(f"wayfinder: invalid configuration:\n{exc}", file=sys.stderr)
+    except (CliError, WayfinderError, _RemoteError) as exc:
+        print(f"wayfinder: {exc}", file=sys.stderr)
+    except KeyboardInterrupt:
+        print("wayfinder: interrupted", file=sys.stderr)
+        return 130
+    return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

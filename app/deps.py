@@ -1,0 +1,84 @@
+"""Request dependencies, as ``Annotated`` aliases. Everything comes from ``app.state``,
+which the lifespan in ``app.main`` fills; nothing is created at import time."""
+
+from __future__ import annotations
+
+import hmac
+from collections.abc import Iterator
+from typing import Annotated
+
+from fastapi import Depends, Request
+from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
+from sqlalchemy.orm import Session
+
+from app.config import Settings
+from app.db import run_on_commit
+from app.errors import Unauthorized
+from app.services.jobs import JobRunner
+from app.serving import IndexRegistry
+
+__all__ = ["SessionDep", "SettingsDep", "RegistryDep", "JobRunnerDep", "AdminDep", "ClientDep",
+           "get_session", "token_matches"]
+
+_bearer = HTTPBearer(auto_error=False, description="WAYFINDER_ADMIN_TOKEN (admin routes) or WAYFINDER_CLIENT_TOKEN")
+
+
+def get_session(request: Request) -> Iterator[Session]:
+    """The request's unit of work: commit if the route returns, roll back if it raises.
+    This is the only place a request commits."""
+    session: Session = request.app.state.session_factory()
+    try:
+        yield session
+        session.commit()
+    except BaseException:
+        session.rollback()
+        raise
+    finally:
+        session.close()
+    run_on_commit(session)
+
+
+def get_settings(request: Request) -> Settings:
+    return request.app.state.settings
+
+
+def get_registry(request: Request) -> IndexRegistry:
+    return request.app.state.registry
+
+
+def get_job_runner(request: Request) -> JobRunner:
+    return request.app.state.job_runner
+
+
+def token_matches(presented: str | None, expected: str | None) -> bool:
+    """Constant-time comparison; an unset expected token matches nothing."""
+    if not presented or not expected:
+        return False
+    return hmac.compare_digest(presented.encode(), expected.encode())
+
+
+Credentials = Annotated[HTTPAuthorizationCredentials | None, Depends(_bearer)]
+
+
+def require_admin(request: Request, credentials: Credentials) -> None:
+    presented = credentials.credentials if credentials is not None else None
+    if not token_matches(presented, request.app.state.settings.admin_token):
+        raise Unauthorized("a valid admin bearer token is required (Authorization: Bearer $WAYFINDER_ADMIN_TOKEN)")
+    request.state.actor = "admin"
+
+
+def require_client(request: Request, credentials: Credentials) -> None:
+    expected = request.app.state.settings.client_token
+    if expected is None:
+        return
+    presented = credentials.credentials if credentials is not None else None
+    if not token_matches(presented, expected):
+        raise Unauthorized("a valid client bearer token is required (Authorization: Bearer $WAYFINDER_CLIENT_TOKEN)")
+
+
+SessionDep = Annotated[Session, Depends(get_session, scope="function")]
+SettingsDep = Annotated[Settings, Depends(get_settings)]
+RegistryDep = Annotated[IndexRegistry, Depends(get_registry)]
+JobRunnerDep = Annotated[JobRunner, Depends(get_job_runner)]
+AdminDep = Annotated[None, Depends(require_admin)]
+ClientDep = Annotated[None, Depends(require_client)]

@@ -1,0 +1,156 @@
+"""The FastAPI application: ``create_app(settings)``.
+
+The lifespan opens the engine, checks the schema is migrated, loads the serving
+indexes and starts the job runner; everything lives on ``app.state`` and is
+reached through ``app.deps``. Errors are turned into ``{"error", "detail"}`` here,
+and only here.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import AsyncIterator
+from contextlib import asynccontextmanager
+
+from fastapi import FastAPI, Request
+from fastapi.concurrency import run_in_threadpool
+from fastapi.exceptions import RequestValidationError
+from fastapi.middleware.cors import CORSMiddleware
+from fastapi.responses import JSONResponse
+from starlette.exceptions import HTTPException as StarletteHTTPException
+
+from app.api import ROUTERS
+from app.config import Settings
+from app.db import create_engine_from_settings, create_session_factory, current_revision, head_revision, session_scope
+from app.deps import token_matches
+from app.errors import Overloaded, PayloadTooLarge, Unauthorized, WayfinderError
+from app.models import AuditLog
+from app.services.jobs import JobContext, JobRunner
+from app.services.training import TRAIN, run_train_job
+from app.serving import IndexRegistry
+
+__all__ = ["create_app"]
+
+log = logging.getLogger("app")
+
+_MUTATING = {"POST", "PUT", "PATCH", "DELETE"}
+
+
+@asynccontextmanager
+async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+    settings: Settings = app.state.settings
+    engine = create_engine_from_settings(settings)
+    at, head = current_revision(engine), head_revision()
+    if at != head:
+        engine.dispose()
+        raise RuntimeError(
+            f"the database is at migration {at!r}, not {head!r}; run `wayfinder serve` (it migrates) "
+            "or app.db.migrate_to_head first"
+        )
+    session_factory = create_session_factory(engine)
+    registry = IndexRegistry()
+    await run_in_threadpool(registry.load_all, session_factory)
+    runner = JobRunner(session_factory, JobContext(session_factory, settings, registry), {TRAIN: run_train_job})
+    runner.start()
+    app.state.engine, app.state.session_factory = engine, session_factory
+    app.state.registry, app.state.job_runner = registry, runner
+    try:
+        yield
+    finally:
+        await run_in_threadpool(runner.stop)
+        engine.dispose()
+
+
+def _error_response(exc: WayfinderError) -> JSONResponse:
+    headers: dict[str, str] = {}
+    if isinstance(exc, Overloaded):
+        headers["Retry-After"] = str(exc.retry_after_s)
+    if isinstance(exc, Unauthorized):
+        headers["WWW-Authenticate"] = "Bearer"
+    return JSONResponse(exc.to_body(), status_code=exc.status_code, headers=headers)
+
+
+def _install_error_handlers(app: FastAPI) -> None:
+    @app.exception_handler(WayfinderError)
+    async def wayfinder_error(request: Request, exc: WayfinderError) -> JSONResponse:
+        return _error_response(exc)
+
+    @app.exception_handler(RequestValidationError)
+    async def validation_error(request: Request, exc: RequestValidationError) -> JSONResponse:
+        problems = []
+        for error in exc.errors():
+            where = ".".join(str(part) for part in error.get("loc", ()) if part != "body") or "request"
+            problems.append(f"{where}: {error.get('msg')}")
+        return JSONResponse(
+            {"error": "invalid_request", "detail": "; ".join(problems),
+             "errors": [{"loc": list(e.get("loc", ())), "msg": e.get("msg"), "type": e.get("type")}
+                        for e in exc.errors()]},
+            status_code=422,
+        )
+
+    @app.exception_handler(StarletteHTTPException)
+    async def http_error(request: Request, exc: StarletteHTTPException) -> JSONResponse:
+        code = {404: "not_found", 405: "method_not_allowed"}.get(exc.status_code, "http_error")
+        return JSONResponse({"error": code, "detail": str(exc.detail)}, status_code=exc.status_code,
+                            headers=getattr(exc, "headers", None))
+
+    @app.exception_handler(Exception)
+    async def unexpected(request: Request, exc: Exception) -> JSONResponse:
+        log.error("unhandled error on %s %s", request.method, request.url.path, exc_info=exc)
+        return JSONResponse({"error": "internal_error", "detail": "an unexpected error occurred"}, status_code=500)
+
+
+def _install_middleware(app: FastAPI, settings: Settings) -> None:
+    @app.middleware("http")
+    async def bound_and_audit(request: Request, call_next):
+        length = request.headers.get("content-length")
+        if length is not None and length.isdigit() and int(length) > settings.max_request_bytes:
+            return _error_response(PayloadTooLarge(
+                f"request body is {length} bytes; the limit is {settings.max_request_bytes}"))
+        if length is None and request.method in _MUTATING and request.headers.get("transfer-encoding"):
+            # Without a length the body could not be bounded before it is spooled.
+            return JSONResponse({"error": "length_required",
+                                 "detail": "send a Content-Length header (chunked uploads are not accepted)"},
+                                status_code=411)
+        response = await call_next(request)
+        if request.method in _MUTATING and request.url.path.startswith("/v1/buildings"):
+            await run_in_threadpool(_audit, request, response.status_code)
+        return response
+
+    if settings.cors_origins:
+        app.add_middleware(CORSMiddleware, allow_origins=settings.cors_origins, allow_methods=["*"],
+                           allow_headers=["*"])
+
+
+def _audit(request: Request, status_code: int) -> None:
+    """One row per admin mutation; the token itself is never stored."""
+    header = request.headers.get("authorization", "")
+    presented = header[7:] if header.lower().startswith("bearer ") else None
+    actor = "admin" if token_matches(presented, request.app.state.settings.admin_token) else "anonymous"
+    route = request.scope.get("route")
+    path = getattr(route, "path", request.url.path)
+    try:
+        with session_scope(request.app.state.session_factory) as session:
+            session.add(AuditLog(route=path[:300], method=request.method, actor=actor, outcome_status=status_code))
+    except Exception:  # auditing must never turn a good answer into an error
+        log.exception("could not write the audit log")
+
+
+def create_app(settings: Settings | None = None) -> FastAPI:
+    """The application for ``settings`` (read from the environment when omitted).
+
+    The database must already be migrated (``app.db.migrate_to_head``).
+    """
+    settings = settings or Settings()
+    app = FastAPI(
+        title="Wayfinder",
+        version="0.1.0",
+        description="Visual indoor localization and step-count navigation for blind and visually impaired people.",
+        lifespan=lifespan,
+    )
+    app.state.settings = settings
+    _install_error_handlers(app)
+    _install_middleware(app, settings)
+    for router in ROUTERS:
+        app.include_router(router)
+    return app

@@ -1,0 +1,23 @@
+from __future__ import annotations
+
+from datetime import datetime
+
+from sqlalchemy import ForeignKey, Integer, String
+from sqlalchemy.orm import Mapped, mapped_column
+
+from app.models.base import Base, UTCDateTime, utcnow
+
+__all__ = ["Building"]
+
+
+class Building(Base):
+    """A mapped building. ``serving_index_id`` is the index that localization uses."""
+
+    __tablename__ = "buildings"
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    name: Mapped[str] = mapped_column(String(200), unique=True)
+    created_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow)
+    serving_index_id: Mapped[int | None] = mapped_column(
+        ForeignKey("indexes.id", ondelete="SET NULL", use_alter=True), nullable=True
+    )

@@ -1,0 +1,190 @@
+"""Shortest routes over a ``BuildingGraph``, and finding the place a user asked for.
+
+``shortest_route`` is Dijkstra with steps as weights. Among routes of equal steps it is
+deterministic and independent of the order of the spec: it prefers fewer legs, then the
+lexicographically smallest sequence of tags. That order is a total order that extending
+a route preserves, so Dijkstra over it returns exactly the minimum over all routes.
+
+``resolve_destination`` turns what the user said or typed into a tag; see its docstring
+for the matching rules.
+"""
+
+from __future__ import annotations
+
+import difflib
+import heapq
+import re
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass
+
+from app.errors import InvalidInput, UnknownDestination
+from app.navigation.graph import BuildingGraph, Place
+
+__all__ = ["Leg", "Route", "shortest_route", "resolve_destination"]
+
+#: How many places an ambiguous or unknown destination lists at most.
+MAX_CANDIDATES = 10
+#: How many suggestions an unknown destination lists at most, and how alike they must be.
+MAX_SUGGESTIONS = 5
+SUGGESTION_CUTOFF = 0.7
+
+
+@dataclass(frozen=True, slots=True)
+class Leg:
+    """One link of a route: from ``source`` to ``target``, ``steps`` long, by ``via``."""
+
+    source: str
+    target: str
+    steps: int
+    via: str = "walk"
+
+
+@dataclass(frozen=True, slots=True)
+class Route:
+    """A route from ``source`` to ``target``; ``legs`` is empty when they are the same."""
+
+    source: str
+    target: str
+    total_steps: int
+    legs: tuple[Leg, ...]
+
+    @property
+    def tags(self) -> tuple[str, ...]:
+        """The places passed, ``source`` first and ``target`` last."""
+        return (self.source, *(leg.target for leg in self.legs))
+
+
+def shortest_route(graph: BuildingGraph, source_tag: str, target_tag: str) -> Route:
+    """The route with the fewest steps from ``source_tag`` to ``target_tag``.
+
+    Ties go to fewer legs, then to the smallest sequence of tags. ``NotFound`` for an
+    unknown tag; ``InvalidInput`` when no route exists.
+    """
+    graph.place(source_tag)
+    graph.place(target_tag)
+    if source_tag == target_tag:
+        return Route(source_tag, target_tag, 0, ())
+
+    # Heap entries are (steps, legs, path); the path tuple doubles as the tie-breaker.
+    heap: list[tuple[int, int, tuple[str, ...]]] = [(0, 0, (source_tag,))]
+    done: set[str] = set()
+    best: dict[str, tuple[int, int, tuple[str, ...]]] = {source_tag: heap[0]}
+    while heap:
+        entry = heapq.heappop(heap)
+        steps, n_legs, path = entry
+        tag = path[-1]
+        if tag in done:
+            continue
+        done.add(tag)
+        if tag == target_tag:
+            legs = tuple(
+                Leg(link.source, link.target, link.steps, link.via)
+                for link in (graph.link(a, b) for a, b in zip(path, path[1:]))
+                if link is not None
+            )
+            return Route(source_tag, target_tag, steps, legs)
+        for link in graph.links(tag):
+            if link.target in done:
+                continue
+            candidate = (steps + link.steps, n_legs + 1, (*path, link.target))
+            known = best.get(link.target)
+            if known is None or candidate < known:
+                best[link.target] = candidate
+                heapq.heappush(heap, candidate)
+
+    raise InvalidInput(
+        f"no route from {source_tag!r} to {target_tag!r}: the two places are not connected",
+        extra={"from": source_tag, "to": target_tag},
+    )
+
+
+_WORD = re.compile(r"[^\W_]+")
+
+
+def _normalise(text: str) -> str:
+    return " ".join(text.split()).casefold()
+
+
+def _words(text: str) -> list[str]:
+    return _WORD.findall(text.casefold())
+
+
+def _word_prefix_match(query: list[str], words: list[str]) -> bool:
+    """True when the query words are prefixes of a consecutive run of ``words``."""
+    n = len(query)
+    return any(
+        all(words[start + k].startswith(query[k]) for k in range(n))
+        for start in range(len(words) - n + 1)
+    )
+
+
+def _similarity(query: str, query_words: list[str], place: Place) -> float:
+    """How alike ``query`` is to the place's tag, name, or a run of their words."""
+    texts = [place.tag.casefold(), place.name.casefold()]
+    n = max(len(query_words), 1)
+    joined = " ".join(query_words)
+    for source in (place.tag, place.name):
+        words = _words(source)
+        texts.extend(" ".join(words[i : i + n]) for i in range(max(len(words) - n + 1, 1)))
+    return max(
+        difflib.SequenceMatcher(None, text, q).ratio() for text in texts for q in (query, joined)
+    )
+
+
+def _natural(tag: str) -> list[tuple[int, int | str]]:
+    """Sort key reading digit runs as numbers, so 'floor3/x' comes before 'floor10/x'."""
+    parts = (part for part in re.split(r"(\d+)", tag) if part)
+    return [(0, int(part)) if part.isdigit() else (1, part) for part in parts]
+
+
+def _listing(places: Iterable[Place]) -> list[dict[str, str]]:
+    return [{"tag": place.tag, "name": place.name} for place in places]
+
+
+def resolve_destination(graph: BuildingGraph, query: str) -> str:
+    """The tag of the one place ``query`` names, matched case-insensitively.
+
+    Tried in order, stopping at the first rule that matches anything:
+
+    1. the exact tag, with its case (a tag is an identifier and always wins);
+    2. a tag or a name equal to the query, ignoring case and repeated spaces;
+    3. a tag or a name that starts with the query ("floor10/hall", "Floor 10 cl");
+    4. word prefixes: the query's words start a consecutive run of the words of a tag or
+       name, words being runs of letters and digits ("post off" finds
+       "Basement 4 post office", "10 class" finds "Floor 10 classroom").
+
+    One place found wins. Several raise ``UnknownDestination`` ("'x' matches 3 places")
+    with ``extra={"candidates": [{tag, name}, ...]}`` in tag order (digits as numbers), at most
+    ``MAX_CANDIDATES``. None raise ``UnknownDestination`` ("no place matches 'x'") whose
+    candidates are the places most alike by ``difflib`` (possibly none). Misspellings are
+    only ever suggested, never taken.
+    """
+    if query in graph:
+        return query
+    wanted = _normalise(query)
+    if not wanted:
+        raise UnknownDestination("the destination is empty", extra={"candidates": []})
+    places = graph.places
+    query_words = _words(wanted)
+    rules: tuple[Callable[[str], bool], ...] = (
+        lambda text: _normalise(text) == wanted,
+        lambda text: _normalise(text).startswith(wanted),
+        lambda text: bool(query_words) and _word_prefix_match(query_words, _words(text)),
+    )
+    for rule in rules:
+        found = [place for place in places if rule(place.tag) or rule(place.name)]
+        if len(found) == 1:
+            return found[0].tag
+        if found:
+            found.sort(key=lambda p: _natural(p.tag))
+            raise UnknownDestination(
+                f"{query!r} matches {len(found)} places",
+                extra={"candidates": _listing(found[:MAX_CANDIDATES])},
+            )
+
+    scored = sorted(
+        ((_similarity(wanted, query_words, place), place) for place in places),
+        key=lambda pair: (-pair[0], _natural(pair[1].tag)),
+    )
+    close = [place for score, place in scored if score >= SUGGESTION_CUTOFF][:MAX_SUGGESTIONS]
+    raise UnknownDestination(f"no place matches {query!r}", extra={"candidates": _listing(close)})

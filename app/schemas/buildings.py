@@ -1,0 +1,42 @@
+from __future__ import annotations
+
+from datetime import datetime
+from typing import Literal
+
+from pydantic import BaseModel, ConfigDict, Field
+
+__all__ = ["BuildingCreate", "IndexState", "BuildingOut", "BuildingList"]
+
+
+class BuildingCreate(BaseModel):
+    model_config = ConfigDict(json_schema_extra={"examples": [{"name": "IE Tower"}]})
+
+    name: str = Field(min_length=1, max_length=200)
+
+
+class IndexState(BaseModel):
+    state: Literal["none", "ready", "unavailable"]
+    version: int | None = None
+    trained_at: datetime | None = None
+    vocabulary_size: int | None = None
+    n_images: int | None = None
+    reason: str | None = None
+
+
+class BuildingOut(BaseModel):
+    model_config = ConfigDict(json_schema_extra={"examples": [{
+        "id": 1, "name": "IE Tower", "created_at": "2026-12-14T10:00:00Z", "image_count": 1528,
+        "node_count": 59, "index": {"state": "ready", "version": 1, "trained_at": "2026-12-14T10:30:00Z",
+                                    "vocabulary_size": 10000, "n_images": 1528, "reason": None},
+    }]})
+
+    id: int
+    name: str
+    created_at: datetime
+    image_count: int
+    node_count: int
+    index: IndexState
+
+
+class BuildingList(BaseModel):
+    buildings: list[BuildingOut]

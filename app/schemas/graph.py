@@ -1,0 +1,41 @@
+from __future__ import annotations
+
+from typing import Literal
+
+from pydantic import BaseModel, ConfigDict, Field
+
+__all__ = ["NodeIn", "EdgeIn", "GraphIn", "GraphOut"]
+
+
+class NodeIn(BaseModel):
+    tag: str = Field(min_length=1, max_length=200)
+    name: str = Field(min_length=1, max_length=200)
+    floor: int | None = Field(default=None, ge=-1000, le=1000)
+    x: float | None = Field(default=None, allow_inf_nan=False)
+    y: float | None = Field(default=None, allow_inf_nan=False)
+
+
+class EdgeIn(BaseModel):
+    model_config = ConfigDict(populate_by_name=True)
+
+    from_: str = Field(alias="from", max_length=200)
+    to: str = Field(max_length=200)
+    # Checked by the service, so the 422 names the edge rather than a JSON path.
+    steps: int
+    via: Literal["walk", "stairs", "elevator"] = "walk"
+    bidirectional: bool = True
+
+
+class GraphIn(BaseModel):
+    model_config = ConfigDict(json_schema_extra={"examples": [{
+        "nodes": [{"tag": "floor3/lift", "name": "Floor 3 lift", "floor": 3},
+                  {"tag": "floor3/cafe", "name": "Floor 3 cafe", "floor": 3}],
+        "edges": [{"from": "floor3/lift", "to": "floor3/cafe", "steps": 24, "via": "walk", "bidirectional": True}],
+    }]})
+
+    nodes: list[NodeIn]
+    edges: list[EdgeIn] = Field(default_factory=list)
+
+
+class GraphOut(GraphIn):
+    pass

@@ -1,0 +1,129 @@
+"""The building graph: nodes (places, by tag) and edges (measured in steps).
+
+``replace_graph`` validates the whole document first and names the offending entry;
+nodes whose tag persists keep their id, so their images stay attached.
+"""
+
+from __future__ import annotations
+
+from collections import Counter
+from dataclasses import dataclass
+
+from sqlalchemy import delete, func, select
+from sqlalchemy.orm import Session
+
+from app.errors import InvalidGraph, NotFound
+from app.models import VIA_VALUES, Edge, Image, Node
+
+MAX_STEPS = 1_000_000
+
+__all__ = ["MAX_STEPS", "NodeSpec", "EdgeSpec", "replace_graph", "get_graph", "node_by_tag", "nodes_by_tag"]
+
+
+@dataclass(frozen=True)
+class NodeSpec:
+    tag: str
+    name: str
+    floor: int | None = None
+    x: float | None = None
+    y: float | None = None
+
+
+@dataclass(frozen=True)
+class EdgeSpec:
+    from_tag: str
+    to_tag: str
+    steps: int
+    via: str = "walk"
+    bidirectional: bool = True
+
+
+def _validate(nodes: list[NodeSpec], edges: list[EdgeSpec]) -> None:
+    for i, node in enumerate(nodes):
+        if not node.tag.strip():
+            raise InvalidGraph(f"nodes[{i}]: the tag must not be empty")
+    duplicates = [tag for tag, n in Counter(node.tag for node in nodes).items() if n > 1]
+    if duplicates:
+        raise InvalidGraph(f"duplicate node tag {duplicates[0]!r}", extra={"tag": duplicates[0]})
+    tags = {node.tag for node in nodes}
+    for i, edge in enumerate(edges):
+        label = f"edges[{i}] ({edge.from_tag!r} -> {edge.to_tag!r})"
+        for end in (edge.from_tag, edge.to_tag):
+            if end not in tags:
+                raise InvalidGraph(f"{label}: unknown tag {end!r}", extra={"edge": i, "tag": end})
+        if edge.from_tag == edge.to_tag:
+            raise InvalidGraph(f"{label}: an edge must join two different nodes", extra={"edge": i})
+        if edge.steps <= 0:
+            raise InvalidGraph(f"{label}: steps must be > 0, got {edge.steps}", extra={"edge": i})
+        if edge.steps > MAX_STEPS:
+            raise InvalidGraph(f"{label}: steps must be at most {MAX_STEPS}, got {edge.steps}", extra={"edge": i})
+        if edge.via not in VIA_VALUES:
+            raise InvalidGraph(f"{label}: via must be one of {', '.join(VIA_VALUES)}", extra={"edge": i})
+
+
+def replace_graph(session: Session, building_id: int, nodes: list[NodeSpec], edges: list[EdgeSpec]) -> None:
+    """Replace the building's graph. Raises ``InvalidGraph`` naming the bad entry."""
+    _validate(nodes, edges)
+    existing = {node.tag: node for node in session.scalars(select(Node).where(Node.building_id == building_id))}
+    wanted = {node.tag for node in nodes}
+    removed = [node for tag, node in existing.items() if tag not in wanted]
+    if removed:
+        counts = dict(
+            session.execute(
+                select(Image.node_id, func.count(Image.id))
+                .where(Image.node_id.in_([node.id for node in removed]))
+                .group_by(Image.node_id)
+            ).all()
+        )
+        for node in removed:
+            if counts.get(node.id):
+                raise InvalidGraph(
+                    f"node {node.tag!r} still has {counts[node.id]} images; delete them before removing the node",
+                    extra={"tag": node.tag},
+                )
+    session.execute(delete(Edge).where(Edge.building_id == building_id))
+    for node in removed:
+        session.delete(node)
+    ids: dict[str, Node] = {}
+    for spec in nodes:
+        node = existing.get(spec.tag)
+        if node is None:
+            node = Node(building_id=building_id, tag=spec.tag)
+            session.add(node)
+        node.name, node.floor, node.x, node.y = spec.name, spec.floor, spec.x, spec.y
+        ids[spec.tag] = node
+    session.flush()
+    for spec in edges:
+        session.add(
+            Edge(
+                building_id=building_id,
+                from_node_id=ids[spec.from_tag].id,
+                to_node_id=ids[spec.to_tag].id,
+                steps=spec.steps,
+                via=spec.via,
+                bidirectional=spec.bidirectional,
+            )
+        )
+    session.flush()
+
+
+def get_graph(session: Session, building_id: int) -> tuple[list[Node], list[tuple[Edge, str, str]]]:
+    """(nodes by id, [(edge, from tag, to tag)])."""
+    nodes = list(session.scalars(select(Node).where(Node.building_id == building_id).order_by(Node.id)))
+    tag_of = {node.id: node.tag for node in nodes}
+    edges = [
+        (edge, tag_of[edge.from_node_id], tag_of[edge.to_node_id])
+        for edge in session.scalars(select(Edge).where(Edge.building_id == building_id).order_by(Edge.id))
+    ]
+    return nodes, edges
+
+
+def nodes_by_tag(session: Session, building_id: int) -> dict[str, Node]:
+    return {node.tag: node for node in session.scalars(select(Node).where(Node.building_id == building_id))}
+
+
+def node_by_tag(session: Session, building_id: int, tag: str) -> Node:
+    node = session.scalar(select(Node).where(Node.building_id == building_id, Node.tag == tag))
+    if node is None:
+        raise NotFound(f"tag {tag!r} is not a node of building {building_id}; PUT the graph first")
+    return node

@@ -1,0 +1,243 @@
+"""Image ingest: validate, de-duplicate and extract features, then store all or nothing.
+
+Every file of a batch is checked and analysed before anything is written, so one
+bad file leaves the database untouched. Identical bytes already stored in the
+building come back as the existing image with ``duplicate=True``, which makes
+re-running an import safe.
+"""
+
+from __future__ import annotations
+
+import hashlib
+from collections.abc import Callable, Iterable, Iterator
+from dataclasses import asdict, dataclass
+
+import cv2
+from sqlalchemy import select
+from sqlalchemy.exc import IntegrityError
+from sqlalchemy.orm import Session, defer
+
+from app.config import Settings
+from app.errors import Conflict, InvalidImage, NotFound, PayloadTooLarge, WayfinderError
+from app.models import Image, ImageFeatures, Node
+from app.services.buildings import get_building
+from app.services.graph import node_by_tag
+from app.services.jobs import active_job
+from app.serving import IndexRegistry
+from app.vision import decode, features
+
+__all__ = [
+    "IngestItem",
+    "IngestResult",
+    "Analysed",
+    "feature_config",
+    "analyse",
+    "ingest",
+    "list_images",
+    "get_image",
+    "delete_image",
+    "known_hashes",
+    "sha256_hex",
+]
+
+MapFn = Callable[[Callable, Iterable], Iterator]
+
+
+@dataclass(frozen=True)
+class IngestItem:
+    """One file to store: ``data`` is the encoded JPEG or PNG as uploaded."""
+
+    filename: str
+    data: bytes
+    tag: str
+    walk: str | None = None
+    order: int | None = None
+
+
+@dataclass(frozen=True)
+class Analysed:
+    info: decode.ImageInfo
+    feats: features.Features
+
+
+@dataclass
+class IngestResult:
+    image: Image
+    tag: str
+    keypoints: int
+    duplicate: bool
+
+
+def feature_config(settings: Settings) -> features.FeatureConfig:
+    return features.FeatureConfig(long_side=settings.feature_long_side)
+
+
+def sha256_hex(data: bytes) -> str:
+    return hashlib.sha256(data).hexdigest()
+
+
+def analyse(data: bytes, settings: Settings) -> Analysed:
+    """Header checks, bounded decode and SIFT. Raises ``InvalidImage``/``PayloadTooLarge``."""
+    if len(data) > settings.max_upload_bytes:
+        raise PayloadTooLarge(f"file is {len(data)} bytes; the limit is {settings.max_upload_bytes}")
+    info = decode.probe(data)
+    config = decode.DecodeConfig(max_long_side=settings.feature_long_side, max_pixels=settings.max_image_pixels)
+    gray = decode.decode_gray(data, config)
+    return Analysed(info, features.extract(gray, feature_config(settings)))
+
+
+def _named(filename: str, exc: WayfinderError) -> WayfinderError:
+    """The same error class with the file's name in front of the message."""
+    if type(exc).__init__ is WayfinderError.__init__:
+        return type(exc)(f"{filename}: {exc.detail}", extra=exc.extra)
+    return exc
+
+
+def known_hashes(session: Session, building_id: int, hashes: Iterable[str]) -> dict[str, Image]:
+    hashes = list(set(hashes))
+    found: dict[str, Image] = {}
+    for start in range(0, len(hashes), 500):
+        chunk = hashes[start : start + 500]
+        query = (select(Image).options(defer(Image.content))
+                 .where(Image.building_id == building_id, Image.sha256.in_(chunk)))
+        for image in session.scalars(query):
+            found[image.sha256] = image
+    return found
+
+
+def ingest(
+    session: Session,
+    settings: Settings,
+    building_id: int,
+    items: list[IngestItem],
+    map_fn: MapFn = map,
+) -> list[IngestResult]:
+    """Store ``items`` in one flush, or raise and store nothing.
+
+    ``map_fn`` runs the CPU-bound analysis (e.g. a thread pool's ``map``).
+    Raises ``NotFound`` (building or tag), ``InvalidImage`` (422), ``PayloadTooLarge`` (413).
+    """
+    get_building(session, building_id)
+    nodes: dict[str, Node] = {}
+    for item in items:
+        if item.tag not in nodes:
+            nodes[item.tag] = node_by_tag(session, building_id, item.tag)
+    for item in items:
+        if len(item.data) > settings.max_upload_bytes:
+            raise PayloadTooLarge(
+                f"{item.filename}: file is {len(item.data)} bytes; the limit is {settings.max_upload_bytes}"
+            )
+    hashes = [sha256_hex(item.data) for item in items]
+    stored = known_hashes(session, building_id, hashes)
+    first_of: dict[str, int] = {}
+    to_analyse: list[int] = []
+    for i, digest in enumerate(hashes):
+        if digest not in stored and digest not in first_of:
+            first_of[digest] = i
+            to_analyse.append(i)
+
+    def run(i: int) -> Analysed | WayfinderError:
+        try:
+            return analyse(items[i].data, settings)
+        except WayfinderError as exc:
+            return _named(items[i].filename, exc)
+        except (cv2.error, ValueError) as exc:  # a decoder failure is a bad file, not a server error
+            return InvalidImage(f"{items[i].filename}: the image could not be decoded ({type(exc).__name__})")
+
+    analysed = dict(zip(to_analyse, map_fn(run, to_analyse), strict=True))
+    for i in to_analyse:  # report the first bad file in upload order
+        if isinstance(analysed[i], WayfinderError):
+            raise analysed[i]
+
+    config = asdict(feature_config(settings))
+    results: list[IngestResult] = []
+    created: dict[str, IngestResult] = {}
+    tag_of_node = {node.id: tag for tag, node in nodes.items()}
+    for i, (item, digest) in enumerate(zip(items, hashes, strict=True)):
+        if digest in stored:
+            image = stored[digest]
+            tag = tag_of_node.get(image.node_id) or session.get(Node, image.node_id).tag
+            results.append(IngestResult(image, tag, _keypoint_count(session, image.id), True))
+            continue
+        if digest in created:
+            earlier = created[digest]
+            results.append(IngestResult(earlier.image, earlier.tag, earlier.keypoints, True))
+            continue
+        result = analysed[i]
+        assert isinstance(result, Analysed)
+        image = Image(
+            building_id=building_id,
+            node_id=nodes[item.tag].id,
+            walk=item.walk,
+            order=item.order,
+            content=item.data,
+            content_type=f"image/{result.info.format}",
+            width=result.info.width,
+            height=result.info.height,
+            sha256=digest,
+            byte_size=len(item.data),
+        )
+        session.add(image)
+        kp_blob, desc_blob = features.to_blobs(result.feats)
+        width, height = result.feats.image_size
+        image_features = ImageFeatures(
+            n_keypoints=len(result.feats),
+            keypoints=kp_blob,
+            descriptors=desc_blob,
+            analysed_width=width,
+            analysed_height=height,
+            config=dict(config),
+        )
+        created[digest] = IngestResult(image, item.tag, len(result.feats), False)
+        results.append(created[digest])
+        image.features = image_features
+    try:
+        session.flush()
+    except IntegrityError as exc:
+        raise Conflict("another upload stored the same image at the same time; retry the request") from exc
+    return results
+
+
+def _keypoint_count(session: Session, image_id: int) -> int:
+    return int(session.scalar(select(ImageFeatures.n_keypoints).where(ImageFeatures.image_id == image_id)) or 0)
+
+
+def list_images(session: Session, building_id: int, tag: str | None = None) -> list[tuple[Image, str, int]]:
+    """[(image, tag, keypoints)] ordered by id; ``tag`` filters (``NotFound`` if unknown)."""
+    get_building(session, building_id)
+    query = (
+        select(Image, Node.tag, ImageFeatures.n_keypoints)
+        .options(defer(Image.content))
+        .join(Node, Node.id == Image.node_id)
+        .outerjoin(ImageFeatures, ImageFeatures.image_id == Image.id)
+        .where(Image.building_id == building_id)
+        .order_by(Image.id)
+    )
+    if tag is not None:
+        node_by_tag(session, building_id, tag)
+        query = query.where(Node.tag == tag)
+    return [(image, node_tag, int(n or 0)) for image, node_tag, n in session.execute(query)]
+
+
+def get_image(session: Session, building_id: int, image_id: int) -> Image:
+    image = session.get(Image, image_id)
+    if image is None or image.building_id != building_id:
+        raise NotFound(f"image {image_id} does not exist in building {building_id}")
+    return image
+
+
+def delete_image(session: Session, registry: IndexRegistry, building_id: int, image_id: int) -> None:
+    """Delete one image. Refused (409) while the building trains, and for an image the
+    serving index uses: deleting it would leave the stored index unloadable after a restart."""
+    image = get_image(session, building_id, image_id)
+    training = active_job(session, building_id, "train")
+    if training is not None:
+        raise Conflict(f"building {building_id} is training (job {training.id}); delete images after it finishes")
+    serving, _ = registry.peek(building_id)
+    if serving is not None and image_id in serving.map_index.row_of():
+        raise Conflict(
+            f"image {image_id} is part of the serving index (version {serving.version}); "
+            "it cannot be deleted while that index serves"
+        )
+    session.delete(image)
+    session.flush()

@@ -1,0 +1,202 @@
+"""Background jobs: rows in ``jobs`` and one in-process worker thread that runs them.
+
+A job is created in the caller's transaction (state ``queued``) and the runner is
+woken after that transaction commits; the runner also polls, so a wake-up lost
+to a crash costs at most ``poll_s``. Each state change and progress report is
+its own short transaction. On start, jobs a dead process left ``running`` are
+marked failed and jobs still ``queued`` run.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+from sqlalchemy import select, update
+from sqlalchemy.orm import Session, sessionmaker
+
+from app.config import Settings
+from app.db import ON_COMMIT, session_scope
+from app.errors import NotFound, WayfinderError
+from app.models import Job, utcnow
+from app.serving import IndexRegistry
+
+__all__ = [
+    "JobContext",
+    "JobSpec",
+    "Progress",
+    "Handler",
+    "JobRunner",
+    "create_job",
+    "get_job",
+    "active_job",
+    "INTERRUPTED",
+]
+
+log = logging.getLogger(__name__)
+
+INTERRUPTED = "interrupted: the server restarted during the job"
+
+#: ``progress(fraction 0..1, message)``
+Progress = Callable[[float, str], None]
+
+
+@dataclass(frozen=True)
+class JobContext:
+    """What a job handler may use."""
+
+    session_factory: sessionmaker[Session]
+    settings: Settings
+    registry: IndexRegistry
+
+
+@dataclass(frozen=True)
+class JobSpec:
+    id: int
+    kind: str
+    building_id: int | None
+    params: dict[str, Any] = field(default_factory=dict)
+
+
+#: A handler returns the job's ``result`` (JSON-able) or raises.
+Handler = Callable[[JobContext, JobSpec, Progress], dict[str, Any]]
+
+
+def create_job(session: Session, kind: str, building_id: int | None, params: dict[str, Any],
+               runner: JobRunner | None = None) -> Job:
+    """Queue a job in ``session``'s transaction; ``runner`` is woken once it commits."""
+    job = Job(kind=kind, building_id=building_id, params=params, state="queued", progress=0.0, message="queued")
+    session.add(job)
+    session.flush()
+    if runner is not None:
+        session.info.setdefault(ON_COMMIT, []).append(runner.notify)
+    return job
+
+
+def get_job(session: Session, job_id: int) -> Job:
+    job = session.get(Job, job_id)
+    if job is None:
+        raise NotFound(f"job {job_id} does not exist")
+    return job
+
+
+def active_job(session: Session, building_id: int, kind: str) -> Job | None:
+    """The queued or running job of ``kind`` for the building, if any."""
+    return session.scalar(
+        select(Job).where(Job.building_id == building_id, Job.kind == kind, Job.state.in_(("queued", "running")))
+    )
+
+
+class JobRunner:
+    """One worker thread executing queued jobs in creation order."""
+
+    def __init__(
+        self,
+        session_factory: sessionmaker[Session],
+        context: JobContext,
+        handlers: dict[str, Handler],
+        poll_s: float = 1.0,
+    ) -> None:
+        self._session_factory = session_factory
+        self._context = context
+        self._handlers = dict(handlers)
+        self._poll_s = poll_s
+        self._wake = threading.Event()
+        self._stopping = threading.Event()
+        self._thread: threading.Thread | None = None
+
+    def start(self) -> None:
+        self.recover()
+        self._thread = threading.Thread(target=self._loop, name="wayfinder-jobs", daemon=True)
+        self._thread.start()
+
+    def stop(self, timeout_s: float = 10.0) -> None:
+        """Ask the worker to stop after its current job; a job still running after
+        ``timeout_s`` is left ``running`` and marked interrupted at the next start."""
+        self._stopping.set()
+        self._wake.set()
+        if self._thread is not None:
+            self._thread.join(timeout_s)
+
+    def notify(self) -> None:
+        self._wake.set()
+
+    def recover(self) -> int:
+        """Mark jobs left ``running`` by a dead process as failed; returns how many."""
+        with session_scope(self._session_factory) as session:
+            result = session.execute(
+                update(Job)
+                .where(Job.state == "running")
+                .values(state="failed", error=INTERRUPTED, message=INTERRUPTED, finished_at=utcnow())
+            )
+            return int(result.rowcount or 0)
+
+    def _loop(self) -> None:
+        while not self._stopping.is_set():
+            try:
+                spec = self._claim_next()
+            except Exception:  # database trouble: log, wait, retry
+                log.exception("could not claim the next job")
+                spec = None
+            if spec is None:
+                self._wake.wait(self._poll_s)
+                self._wake.clear()
+                continue
+            self._run(spec)
+
+    def _claim_next(self) -> JobSpec | None:
+        with session_scope(self._session_factory) as session:
+            job = session.scalar(select(Job).where(Job.state == "queued").order_by(Job.id).limit(1))
+            if job is None:
+                return None
+            now = utcnow()
+            job.state, job.started_at, job.heartbeat_at = "running", now, now
+            job.message = "started"
+            return JobSpec(job.id, job.kind, job.building_id, dict(job.params or {}))
+
+    def _update(self, job_id: int, **values: Any) -> None:
+        with session_scope(self._session_factory) as session:
+            session.execute(update(Job).where(Job.id == job_id).values(heartbeat_at=utcnow(), **values))
+
+    def _progress_for(self, job_id: int) -> Progress:
+        last = {"fraction": -1.0, "message": None, "at": 0.0}
+
+        def report(fraction: float, message: str) -> None:
+            fraction = min(1.0, max(0.0, float(fraction)))
+            now = time.monotonic()
+            if (message == last["message"] and fraction - last["fraction"] < 0.01
+                    and now - last["at"] < 1.0):
+                return
+            last.update(fraction=fraction, message=message, at=now)
+            self._update(job_id, progress=fraction, message=message)
+
+        return report
+
+    def _run(self, spec: JobSpec) -> None:
+        handler = self._handlers.get(spec.kind)
+        try:
+            if handler is None:
+                raise WayfinderError(f"unknown job kind {spec.kind!r}")
+            result = handler(self._context, spec, self._progress_for(spec.id))
+        except WayfinderError as exc:
+            log.warning("job %s (%s) failed: %s", spec.id, spec.kind, exc.detail)
+            self._finish(spec.id, "failed", error=exc.detail)
+        except Exception as exc:
+            log.exception("job %s (%s) failed", spec.id, spec.kind)
+            self._finish(spec.id, "failed", error=f"{type(exc).__name__}: {exc}")
+        else:
+            self._finish(spec.id, "succeeded", result=result)
+
+    def _finish(self, job_id: int, state: str, error: str | None = None, result: dict | None = None) -> None:
+        message = "done" if state == "succeeded" else "failed"
+        values: dict[str, Any] = {"state": state, "error": error, "message": message, "finished_at": utcnow()}
+        if state == "succeeded":
+            values.update(progress=1.0, result=result)
+        try:
+            self._update(job_id, **values)
+        except Exception:
+            log.exception("could not record the end of job %s", job_id)

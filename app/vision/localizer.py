@@ -1,0 +1,561 @@
+"""Localization of one photo or a short sequence against a ``MapIndex``.
+
+Stages, each switchable for ablations (``TESTS``):
+
+1. rank: tf-idf cosine over the inverted file (always on);
+2. ``homography``: ratio-test matching and a RANSAC homography for the top
+   ``verify_top_n``; images under ``min_inliers`` are rejected;
+3. ``query_expansion``: ``average`` (Chum et al. 2007: re-query with the mean of the
+   query and its best verified results) or ``recursive`` (the thesis: re-query with
+   each of the top results and keep what recurs);
+4. ``graph``: the physical-graph test, a vote over place tags weighted by inliers
+   and similarity, where adjacent places support each other; minority tags are
+   rejected;
+5. ``sequence``: the views of a short walk are combined with a Viterbi pass over the
+   building graph, so consecutive views sit at the same or adjacent places.
+
+Without ``graph`` the place is the best verified image's tag (or, without
+``homography`` either, the majority tag among the top ranked images: the thesis's
+baseline). Arrays in, dataclasses out: no database, no HTTP.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import asdict, dataclass, field, replace
+from typing import Callable, Iterable
+
+import numpy as np
+
+from app.vision import bow, confidence, features
+from app.vision.map_index import MapIndex
+from app.vision.verify import VerifyConfig, verify_candidates
+
+__all__ = [
+    "TESTS",
+    "LocalizerConfig",
+    "PRESETS",
+    "QueryFeatures",
+    "Match",
+    "ViewResult",
+    "SequenceResult",
+    "encode",
+    "localize_view",
+    "combine_sequence",
+    "decide",
+    "self_calibrate",
+]
+
+TESTS = ("homography", "query_expansion", "graph", "sequence")
+Adjacency = Callable[[str, str], bool]
+
+
+@dataclass(frozen=True)
+class LocalizerConfig:
+    top_k: int = 30
+    verify_top_n: int = 30
+    min_inliers: int = 12
+    expansion: str = "average"
+    expansion_top: int = 5
+    expansion_extra: int = 10
+    vote_top: int = 5
+    inlier_power: float = 2.0
+    neighbour_support: float = 0.25
+    graph_min_share: float = 0.1
+    verify: VerifyConfig = field(default_factory=VerifyConfig)
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+PRESETS: dict[str, LocalizerConfig] = {
+    "default": LocalizerConfig(),
+    "thesis": LocalizerConfig(expansion="recursive", verify=VerifyConfig(method="ransac")),
+    "fast": LocalizerConfig(top_k=20, verify_top_n=15, expansion_extra=5),
+}
+
+
+@dataclass
+class QueryFeatures:
+    """One photo ready to localize: (n, 2) float32 keypoints, (n,) int32 words,
+    (n, d) float32 projected descriptors, and its tf-idf vector."""
+
+    keypoints: np.ndarray
+    words: np.ndarray
+    descriptors: np.ndarray
+    vector: bow.SparseVector
+
+    @property
+    def n_keypoints(self) -> int:
+        return int(self.keypoints.shape[0])
+
+
+@dataclass
+class Match:
+    row: int
+    tag: str
+    similarity: float
+    inliers: int | None
+
+
+@dataclass
+class ViewResult:
+    tag: str | None
+    place_scores: dict[str, float]
+    matches: list[Match]
+    evidence: confidence.Evidence
+    verified: bool
+    tests: dict[str, dict]
+    timings_ms: dict[str, float]
+
+
+@dataclass
+class SequenceResult:
+    tag: str | None
+    view_tags: list[str | None]
+    evidence: confidence.Evidence
+    agreeing_views: int
+
+
+def encode(index: MapIndex, keypoints: np.ndarray, raw_descriptors: np.ndarray) -> QueryFeatures:
+    """Raw SIFT (n, 128) uint8 and (n, 2) keypoints -> ``QueryFeatures`` for ``index``."""
+    rootsift = features.root_sift(raw_descriptors)
+    words = index.quantizer.assign(rootsift)
+    return QueryFeatures(
+        np.ascontiguousarray(keypoints, np.float32),
+        words,
+        index.projection.apply(rootsift),
+        index.inverted.vectorize(words),
+    )
+
+
+def _stored_query(index: MapIndex, row: int) -> QueryFeatures:
+    """A mapped image as a query (self-calibration): its stored words and descriptors."""
+    words = index.words[row]
+    return QueryFeatures(index.keypoints[row], words, index.descriptors[row], index.inverted.vectorize(words))
+
+
+def _top_rows(scores: np.ndarray, k: int, exclude: set[int] | None = None) -> np.ndarray:
+    """Rows of the k best positive scores, best first; rows in ``exclude`` skipped."""
+    valid = scores > 0
+    n_valid = int(valid.sum())
+    if n_valid == 0 or k <= 0:
+        return np.zeros(0, np.int64)
+    take = min(n_valid, k + (len(exclude) if exclude else 0))
+    candidates = np.argpartition(-scores, take - 1)[:take] if take < scores.shape[0] else np.arange(scores.shape[0])
+    candidates = candidates[valid[candidates]]
+    candidates = candidates[np.argsort(-scores[candidates], kind="stable")]
+    if exclude:
+        candidates = np.array([r for r in candidates if int(r) not in exclude], np.int64)
+    return candidates[:k]
+
+
+def _mean_vector(vectors: Iterable[bow.SparseVector]) -> bow.SparseVector:
+    words = np.concatenate([v.words for v in vectors])
+    weights = np.concatenate([v.weights for v in vectors])
+    if words.size == 0:
+        return bow.SparseVector.empty()
+    unique, inverse = np.unique(words, return_inverse=True)
+    summed = np.bincount(inverse, weights=weights).astype(np.float32)
+    norm = float(np.linalg.norm(summed))
+    return bow.SparseVector(unique.astype(np.int32), summed / norm if norm else summed)
+
+
+class _Verifier:
+    """Runs the homography test on demand and remembers every result."""
+
+    def __init__(self, index: MapIndex, query: QueryFeatures, config: VerifyConfig) -> None:
+        self.index, self.query, self.config = index, query, config
+        self.inliers: dict[int, int] = {}
+
+    def check(self, rows: Iterable[int]) -> None:
+        todo = [int(r) for r in rows if int(r) not in self.inliers]
+        if not todo:
+            return
+        counts = verify_candidates(
+            self.query.keypoints,
+            self.query.descriptors,
+            [self.index.keypoints[r] for r in todo],
+            [self.index.descriptors[r] for r in todo],
+            self.config,
+        )
+        self.inliers.update(zip(todo, (int(c) for c in counts)))
+
+
+def localize_view(
+    index: MapIndex,
+    query: QueryFeatures,
+    tests: Iterable[str] = TESTS,
+    config: LocalizerConfig = LocalizerConfig(),
+    adjacent: Adjacency | None = None,
+    exclude: set[int] | None = None,
+) -> ViewResult:
+    """Localize one view. ``exclude``: map rows to ignore (self-calibration)."""
+    tests = set(tests)
+    timings: dict[str, float] = {}
+    report: dict[str, dict] = {}
+    clock = time.perf_counter()
+
+    scores = index.inverted.score(query.vector)
+    ranked = _top_rows(scores, config.top_k, exclude)
+    similarity = {int(r): float(scores[r]) for r in ranked}
+    timings["rank"] = (time.perf_counter() - clock) * 1000
+
+    use_homography = "homography" in tests
+    verifier = _Verifier(index, query, config.verify) if use_homography else None
+    if verifier is not None:
+        clock = time.perf_counter()
+        verifier.check(ranked[: config.verify_top_n])
+        timings["homography"] = (time.perf_counter() - clock) * 1000
+
+    def verified_rows() -> list[int]:
+        assert verifier is not None
+        rows = [r for r, n in verifier.inliers.items() if n >= config.min_inliers]
+        return sorted(rows, key=lambda r: (-verifier.inliers[r], -similarity.get(r, 0.0)))
+
+    candidates: list[int] = verified_rows() if verifier is not None else [int(r) for r in ranked]
+    if verifier is not None:
+        checked = len(verifier.inliers)
+        report["homography"] = {"checked": checked, "kept": len(candidates), "rejected": checked - len(candidates)}
+
+    if "query_expansion" in tests and candidates:
+        clock = time.perf_counter()
+        candidates = _expand(index, query, config, candidates, similarity, scores, verifier, exclude, report)
+        if verifier is not None:
+            candidates = verified_rows()
+        timings["query_expansion"] = (time.perf_counter() - clock) * 1000
+
+    inliers = verifier.inliers if verifier is not None else {}
+    clock = time.perf_counter()
+    place_votes = _votes(index, candidates, similarity, inliers, config, use_homography)
+    if "graph" in tests and place_votes:
+        place_votes, candidates = _graph_test(index, place_votes, candidates, config, adjacent, report)
+        tag = max(place_votes, key=place_votes.get)
+    elif not candidates:
+        tag = None
+    elif use_homography:
+        tag = index.tags[candidates[0]]
+    else:
+        tag = _majority(index, candidates[: config.vote_top], similarity)
+    timings["decide"] = (time.perf_counter() - clock) * 1000
+
+    place_scores = _place_scores(index, candidates, similarity, inliers, use_homography)
+    evidence = _evidence(index, tag, candidates, similarity, inliers, place_votes, use_homography)
+    matches = [
+        Match(r, index.tags[r], similarity.get(r, float(scores[r])), inliers.get(r) if use_homography else None)
+        for r in candidates[: config.verify_top_n]
+    ]
+    return ViewResult(tag, place_scores, matches, evidence, use_homography, report, timings)
+
+
+def _expand(
+    index: MapIndex,
+    query: QueryFeatures,
+    config: LocalizerConfig,
+    candidates: list[int],
+    similarity: dict[int, float],
+    scores: np.ndarray,
+    verifier: _Verifier | None,
+    exclude: set[int] | None,
+    report: dict[str, dict],
+) -> list[int]:
+    seeds = candidates[: config.expansion_top]
+    if config.expansion == "recursive":
+        # The thesis: query again with each top result; keep what recurs.
+        counts: dict[int, int] = {r: 1 for r in candidates[: config.top_k]}
+        for seed in seeds:
+            seed_scores = index.inverted.score(_image_vector(index, seed))
+            for r in _top_rows(seed_scores, config.top_k, exclude):
+                counts[int(r)] = counts.get(int(r), 0) + 1
+                similarity.setdefault(int(r), float(scores[r]))
+        recurring = [r for r, c in counts.items() if c >= 2]
+        new = [r for r in recurring if r not in set(candidates)]
+        if verifier is not None:
+            verifier.check(new[: config.expansion_extra])
+        kept = [r for r in candidates if counts.get(r, 0) >= 2] + [r for r in new[: config.expansion_extra]]
+        report["query_expansion"] = {
+            "mode": "recursive", "seeds": len(seeds), "added": len(new[: config.expansion_extra]),
+            "rejected": len(candidates) - len([r for r in candidates if counts.get(r, 0) >= 2]),
+        }
+        return kept if verifier is not None else sorted(kept, key=lambda r: -similarity.get(r, 0.0))
+    expanded = _mean_vector([query.vector] + [_image_vector(index, r) for r in seeds])
+    expanded_scores = index.inverted.score(expanded)
+    fresh = [int(r) for r in _top_rows(expanded_scores, config.top_k, exclude) if int(r) not in similarity]
+    fresh = fresh[: config.expansion_extra]
+    for r in fresh:
+        similarity[r] = float(scores[r])
+    if verifier is not None:
+        verifier.check(fresh)
+    report["query_expansion"] = {"mode": "average", "seeds": len(seeds), "added": len(fresh), "rejected": 0}
+    if verifier is not None:
+        return candidates + fresh
+    merged = {r: max(similarity.get(r, 0.0), float(expanded_scores[r])) for r in candidates + fresh}
+    return sorted(merged, key=lambda r: -merged[r])
+
+
+def _image_vector(index: MapIndex, row: int) -> bow.SparseVector:
+    return index.inverted.image_vector(row)
+
+
+def _votes(
+    index: MapIndex,
+    rows: list[int],
+    similarity: dict[int, float],
+    inliers: dict[int, int],
+    config: LocalizerConfig,
+    use_homography: bool,
+) -> dict[str, float]:
+    votes: dict[str, float] = {}
+    for r in rows:
+        if use_homography:
+            weight = float(inliers.get(r, 0)) ** config.inlier_power * max(similarity.get(r, 0.0), 1e-3)
+        else:
+            weight = similarity.get(r, 0.0)
+        votes[index.tags[r]] = votes.get(index.tags[r], 0.0) + weight
+    return votes
+
+
+def _graph_test(
+    index: MapIndex,
+    votes: dict[str, float],
+    rows: list[int],
+    config: LocalizerConfig,
+    adjacent: Adjacency | None,
+    report: dict[str, dict],
+) -> tuple[dict[str, float], list[int]]:
+    supported = dict(votes)
+    if adjacent is not None and config.neighbour_support > 0:
+        for tag in votes:
+            supported[tag] += config.neighbour_support * sum(v for t, v in votes.items() if t != tag and adjacent(tag, t))
+    total = sum(supported.values()) or 1.0
+    keep_tags = {t for t, v in supported.items() if v / total >= config.graph_min_share}
+    winner = max(supported, key=supported.get)
+    keep_tags.add(winner)
+    kept_rows = [r for r in rows if index.tags[r] in keep_tags]
+    report["graph"] = {
+        "winner": winner,
+        "kept_tags": sorted(keep_tags),
+        "rejected_tags": sorted(set(votes) - keep_tags),
+        "rejected_images": len(rows) - len(kept_rows),
+    }
+    return {t: v for t, v in supported.items() if t in keep_tags}, kept_rows
+
+
+def _majority(index: MapIndex, rows: list[int], similarity: dict[int, float]) -> str | None:
+    if not rows:
+        return None
+    votes: dict[str, float] = {}
+    for r in rows:
+        # Ties between equally frequent tags go to the more similar images.
+        votes[index.tags[r]] = votes.get(index.tags[r], 0.0) + 1.0 + 1e-3 * similarity.get(r, 0.0)
+    return max(votes, key=votes.get)
+
+
+def _place_scores(
+    index: MapIndex, rows: list[int], similarity: dict[int, float], inliers: dict[int, int], use_homography: bool
+) -> dict[str, float]:
+    """Per place: its best image's inlier count (or similarity without homography)."""
+    scores: dict[str, float] = {}
+    for r in rows:
+        value = float(inliers.get(r, 0)) if use_homography else similarity.get(r, 0.0)
+        scores[index.tags[r]] = max(scores.get(index.tags[r], 0.0), value)
+    return dict(sorted(scores.items(), key=lambda kv: -kv[1]))
+
+
+def _evidence(
+    index: MapIndex,
+    tag: str | None,
+    rows: list[int],
+    similarity: dict[int, float],
+    inliers: dict[int, int],
+    votes: dict[str, float],
+    use_homography: bool,
+) -> confidence.Evidence:
+    if tag is None:
+        best_other = max((similarity.get(r, 0.0) for r in similarity), default=0.0)
+        return confidence.Evidence(second_inliers=max(inliers.values(), default=0), second_similarity=best_other)
+    same_tag = [r for r in similarity if index.tags[r] == tag]
+    other_tag = [r for r in similarity if index.tags[r] != tag]
+    total_votes = sum(votes.values())
+    return confidence.Evidence(
+        best_inliers=float(max((inliers.get(r, 0) for r in same_tag), default=0)) if use_homography else 0.0,
+        second_inliers=float(max((inliers.get(r, 0) for r in other_tag), default=0)) if use_homography else 0.0,
+        vote_share=votes.get(tag, 0.0) / total_votes if total_votes > 0 else 0.0,
+        top_similarity=max((similarity[r] for r in same_tag), default=0.0),
+        second_similarity=max((similarity[r] for r in other_tag), default=0.0),
+        views=1,
+    )
+
+
+def combine_sequence(views: list[ViewResult], adjacent: Adjacency | None) -> SequenceResult:
+    """Combine views (current first, then earlier ones, most recent first).
+
+    Viterbi over place tags: a view's score for a tag is its place score there (0 if
+    unseen); consecutive views must be at the same or adjacent places. The answer is
+    the current view's tag on the best path.
+    """
+    tags = sorted({t for v in views for t in v.place_scores})
+    if not tags:
+        return SequenceResult(None, [None] * len(views), confidence.Evidence(views=len(views)), 0)
+    n_tags = len(tags)
+    allowed = np.eye(n_tags, dtype=bool)
+    if adjacent is not None:
+        for i in range(n_tags):
+            for j in range(i + 1, n_tags):
+                if adjacent(tags[i], tags[j]):
+                    allowed[i, j] = allowed[j, i] = True
+    emission = np.array([[v.place_scores.get(t, 0.0) for t in tags] for v in views], np.float64)
+    # Backward pass from the oldest view: best[i] = best total of views k.. given view k at tag i.
+    best = emission[-1].copy()
+    choices: list[np.ndarray] = []
+    for k in range(len(views) - 2, -1, -1):
+        options = np.where(allowed, best[np.newaxis, :], -np.inf)
+        choice = options.argmax(axis=1)
+        best = emission[k] + options.max(axis=1)
+        choices.append(choice)
+    choices.reverse()
+    start = int(best.argmax())
+    path = [start]
+    for choice in choices:
+        path.append(int(choice[path[-1]]))
+    view_tags = [tags[i] for i in path]
+    total = float(best[start])
+    others = [float(best[i]) for i in range(n_tags) if i != start]
+    second_total = max(others, default=0.0)
+    n = len(views)
+    current = views[0].evidence
+    agreeing = sum(1 for v in views if v.tag is not None and (v.tag == view_tags[0] or (adjacent and adjacent(v.tag, view_tags[0]))))
+    evidence = confidence.Evidence(
+        best_inliers=total / n if views[0].verified else 0.0,
+        second_inliers=second_total / n if views[0].verified else 0.0,
+        vote_share=agreeing / n,
+        top_similarity=current.top_similarity,
+        second_similarity=current.second_similarity,
+        views=n,
+    )
+    if not views[0].verified:
+        evidence.top_similarity = total / n
+        evidence.second_similarity = second_total / n
+    return SequenceResult(view_tags[0], view_tags, evidence, agreeing)
+
+
+def decide(
+    evidence: confidence.Evidence,
+    verified: bool,
+    has_tag: bool,
+    calibration: dict,
+    min_inliers: int,
+    localized_at: float,
+    not_found_below: float,
+) -> tuple[str, float]:
+    """Status and calibrated confidence for an answer.
+
+    ``not_found`` when nothing was verified (or, without the homography test, the
+    confidence is under ``not_found_below``); ``localized`` at ``localized_at`` or
+    more; ``uncertain`` between.
+    """
+    if not has_tag:
+        return "not_found", 0.0
+    kind = "verified" if verified else "unverified"
+    model = (calibration or {}).get(kind) or confidence.DEFAULT_CALIBRATION[kind]
+    p = float(confidence.predict(model, confidence.feature_vector(evidence))[0])
+    if verified and evidence.best_inliers < min_inliers:
+        return "not_found", p
+    if not verified and p < not_found_below:
+        return "not_found", p
+    return ("localized" if p >= localized_at else "uncertain"), p
+
+
+def _neighbourhood(index: MapIndex, row: int, frames: int | None) -> set[int]:
+    """Rows to hide when mapped image ``row`` plays a query: itself and its walk
+    neighbours within ``frames`` positions (the whole walk when ``frames`` is None)."""
+    walk, order = index.walks[row], index.orders[row]
+    if walk is None:
+        return {row}
+    hidden = set()
+    for r, (w, o) in enumerate(zip(index.walks, index.orders)):
+        if w != walk:
+            continue
+        if frames is None or o is None or order is None or abs(o - order) <= frames:
+            hidden.add(r)
+    hidden.add(row)
+    return hidden
+
+
+def self_calibrate(
+    index: MapIndex,
+    adjacent: Adjacency | None,
+    config: LocalizerConfig = LocalizerConfig(),
+    samples: int = 300,
+    sequences: int = 100,
+    seed: int = 0,
+    neighbour_frames: int = 2,
+    progress: Callable[[float], None] | None = None,
+) -> dict:
+    """Fit the confidence models on the map itself.
+
+    Mapped images play queries with their walk neighbours hidden (a new photo of a
+    mapped view), and half of them with their whole walk hidden (a view the map may
+    not contain; right only if another walk filmed the same place). Short walks of
+    three such images, five frames apart, calibrate sequences. Returns
+    ``{"verified": model, "unverified": model, "samples": n}``; a model is left out
+    when there is too little data, and the default is used instead.
+    """
+    rng = np.random.default_rng(seed)
+    n = index.size
+    if n < 4:
+        return {}
+    rows = rng.choice(n, size=min(samples, n), replace=False)
+    by_walk: dict[str, list[tuple[int, int]]] = {}
+    for r, (w, o) in enumerate(zip(index.walks, index.orders)):
+        if w is not None and o is not None:
+            by_walk.setdefault(w, []).append((o, r))
+    order_lookup = {w: dict(items) for w, items in by_walk.items()}
+    full_tests = ("homography", "query_expansion", "graph")
+    x_verified, y_verified, x_plain, y_plain = [], [], [], []
+    total_work = len(rows) + sequences
+    for i, row in enumerate(rows):
+        row = int(row)
+        hide_walk = i % 2 == 1 and index.walks[row] is not None
+        hidden = _neighbourhood(index, row, None if hide_walk else neighbour_frames)
+        query = _stored_query(index, row)
+        truth = index.tags[row]
+        for tests, xs, ys in ((full_tests, x_verified, y_verified), (("graph",), x_plain, y_plain)):
+            result = localize_view(index, query, tests, config, adjacent, hidden)
+            if result.tag is None:
+                continue
+            xs.append(confidence.feature_vector(result.evidence))
+            ys.append(result.tag == truth)
+        if progress and i % 20 == 0:
+            progress(i / total_work)
+    walks_with_room = [w for w, items in by_walk.items() if len(items) >= 11]
+    for j in range(sequences if walks_with_room else 0):
+        walk = walks_with_room[int(rng.integers(len(walks_with_room)))]
+        items = sorted(by_walk[walk])
+        o, row = items[int(rng.integers(10, len(items)))]
+        views = [row] + [order_lookup[walk].get(o - 5 * k) for k in (1, 2)]
+        if any(v is None for v in views):
+            continue
+        hidden: set[int] = set()
+        for v in views:
+            hidden |= _neighbourhood(index, int(v), neighbour_frames)
+        results = [localize_view(index, _stored_query(index, int(v)), full_tests, config, adjacent, hidden) for v in views]
+        combined = combine_sequence(results, adjacent)
+        if combined.tag is not None:
+            x_verified.append(confidence.feature_vector(combined.evidence))
+            y_verified.append(combined.tag == index.tags[row])
+        if progress and j % 20 == 0:
+            progress((len(rows) + j) / total_work)
+    out: dict = {"samples": len(y_verified) + len(y_plain)}
+    verified_model = confidence.fit(np.array(x_verified), np.array(y_verified)) if x_verified else {}
+    plain_model = confidence.fit(np.array(x_plain), np.array(y_plain)) if x_plain else {}
+    if verified_model:
+        out["verified"] = verified_model
+    if plain_model:
+        out["unverified"] = plain_model
+    return out
+
+
+def with_overrides(config: LocalizerConfig, **changes: object) -> LocalizerConfig:
+    """A copy of ``config`` with some fields changed (settings, ablations)."""
+    return replace(config, **changes)

@@ -1,0 +1,95 @@
+import pytest
+
+
+def test_health_needs_no_token(app_client):
+    response = app_client.get("/health")
+    assert response.status_code == 200
+    assert response.json() == {"status": "ok"}
+
+
+@pytest.mark.parametrize("method,path", [
+    ("get", "/v1/buildings"),
+    ("post", "/v1/buildings"),
+    ("get", "/v1/buildings/1"),
+    ("delete", "/v1/buildings/1"),
+    ("put", "/v1/buildings/1/graph"),
+    ("get", "/v1/buildings/1/graph"),
+    ("post", "/v1/buildings/1/images"),
+    ("get", "/v1/buildings/1/images"),
+    ("post", "/v1/buildings/1/train"),
+    ("get", "/v1/jobs/1"),
+])
+@pytest.mark.parametrize("headers", [{}, {"Authorization": "Bearer wrong"}, {"Authorization": "Basic abc"}])
+def test_admin_routes_need_the_token(app_client, method, path, headers):
+    response = getattr(app_client, method)(path, headers=headers)
+    assert response.status_code == 401
+    assert response.json()["error"] == "unauthorized"
+    assert "wrong" not in response.text
+
+
+def test_no_admin_token_configured_means_no_admin_access(settings_factory, make_client):
+    with make_client(settings_factory(admin_token=None)) as client:
+        assert client.get("/v1/buildings", headers={"Authorization": "Bearer "}).status_code == 401
+        assert client.get("/v1/buildings", headers={"Authorization": "Bearer None"}).status_code == 401
+
+
+def test_create_list_get_delete(app_client, admin_headers):
+    response = app_client.post("/v1/buildings", json={"name": "IE Tower"}, headers=admin_headers)
+    assert response.status_code == 201
+    body = response.json()
+    assert body["name"] == "IE Tower"
+    assert body["image_count"] == 0 and body["node_count"] == 0
+    assert body["index"]["state"] == "none"
+    building_id = body["id"]
+
+    listed = app_client.get("/v1/buildings", headers=admin_headers).json()["buildings"]
+    assert [b["id"] for b in listed] == [building_id]
+    got = app_client.get(f"/v1/buildings/{building_id}", headers=admin_headers).json()
+    assert got["created_at"].endswith("Z") or got["created_at"].endswith("+00:00")
+
+    assert app_client.delete(f"/v1/buildings/{building_id}", headers=admin_headers).status_code == 204
+    assert app_client.get(f"/v1/buildings/{building_id}", headers=admin_headers).status_code == 404
+    assert app_client.delete(f"/v1/buildings/{building_id}", headers=admin_headers).status_code == 404
+
+
+def test_duplicate_name_is_409_and_bad_body_is_422(app_client, admin_headers):
+    assert app_client.post("/v1/buildings", json={"name": "A"}, headers=admin_headers).status_code == 201
+    conflict = app_client.post("/v1/buildings", json={"name": "A"}, headers=admin_headers)
+    assert conflict.status_code == 409
+    assert "already exists" in conflict.json()["detail"]
+    missing = app_client.post("/v1/buildings", json={}, headers=admin_headers)
+    assert missing.status_code == 422
+    assert "name" in missing.json()["detail"]
+    not_json = app_client.post("/v1/buildings", content=b"{", headers={**admin_headers,
+                                                                      "Content-Type": "application/json"})
+    assert not_json.status_code == 422
+
+
+def test_unknown_building_and_job_are_404(app_client, admin_headers):
+    assert app_client.get("/v1/buildings/999", headers=admin_headers).json()["error"] == "not_found"
+    assert app_client.get("/v1/jobs/999", headers=admin_headers).status_code == 404
+    assert app_client.get("/v1/buildings/abc", headers=admin_headers).status_code == 422
+
+
+def test_delete_trained_building_removes_everything(trained_building):
+    client, building_id, info = trained_building
+    assert client.delete(f"/v1/buildings/{building_id}", headers=info.headers).status_code == 204
+    assert client.get(f"/v1/buildings/{building_id}", headers=info.headers).status_code == 404
+    assert client.get(f"/v1/jobs/{info.job['id']}", headers=info.headers).status_code == 404
+    # The name is free again.
+    again = client.post("/v1/buildings", json={"name": "Synthetic Tower"}, headers=info.headers)
+    assert again.status_code == 201
+    assert again.json()["index"]["state"] == "none"
+
+
+def test_admin_mutations_are_audited(app_client, admin_headers):
+    from sqlalchemy import select
+
+    from app.models import AuditLog
+
+    app_client.post("/v1/buildings", json={"name": "Audited"}, headers=admin_headers)
+    app_client.post("/v1/buildings", json={"name": "Nope"}, headers={"Authorization": "Bearer wrong"})
+    with app_client.app.state.session_factory() as session:
+        rows = session.execute(select(AuditLog.method, AuditLog.actor, AuditLog.outcome_status)).all()
+    assert ("POST", "admin", 201) in rows
+    assert ("POST", "anonymous", 401) in rows

@@ -1,0 +1,93 @@
+import json
+from pathlib import Path
+
+import pytest
+
+from tests.utils import scenes
+
+DATASET_GRAPH = Path("/work/shared/datasets/ie-tower-dev/graph.json")
+
+
+@pytest.fixture
+def building(app_client, admin_headers):
+    return app_client.post("/v1/buildings", json={"name": "G"}, headers=admin_headers).json()["id"]
+
+
+def graph(*tags, edges=()):
+    return {"nodes": [{"tag": t, "name": t.upper()} for t in tags], "edges": list(edges)}
+
+
+def test_put_and_get_round_trip(app_client, admin_headers, building):
+    body = {
+        "nodes": [{"tag": "a", "name": "A", "floor": 1, "x": 1.5, "y": 2.0}, {"tag": "b", "name": "B"}],
+        "edges": [{"from": "a", "to": "b", "steps": 12, "via": "stairs", "bidirectional": False}],
+    }
+    response = app_client.put(f"/v1/buildings/{building}/graph", json=body, headers=admin_headers)
+    assert response.status_code == 200, response.text
+    got = app_client.get(f"/v1/buildings/{building}/graph", headers=admin_headers).json()
+    assert got == {
+        "nodes": [{"tag": "a", "name": "A", "floor": 1, "x": 1.5, "y": 2.0},
+                  {"tag": "b", "name": "B", "floor": None, "x": None, "y": None}],
+        "edges": [{"from": "a", "to": "b", "steps": 12, "via": "stairs", "bidirectional": False}],
+    }
+    info = app_client.get(f"/v1/buildings/{building}", headers=admin_headers).json()
+    assert info["node_count"] == 2
+
+
+@pytest.mark.skipif(not DATASET_GRAPH.exists(), reason="shared dataset not mounted")
+def test_the_real_example_graph_is_accepted(app_client, admin_headers, building):
+    document = json.loads(DATASET_GRAPH.read_text())
+    response = app_client.put(f"/v1/buildings/{building}/graph", json=document, headers=admin_headers)
+    assert response.status_code == 200, response.text
+    assert len(response.json()["nodes"]) == len(document["nodes"])
+
+
+@pytest.mark.parametrize("document,named", [
+    (graph("a", "a"), "'a'"),
+    (graph("a", "b", edges=[{"from": "a", "to": "zz", "steps": 3}]), "'zz'"),
+    (graph("a", "b", edges=[{"from": "a", "to": "b", "steps": 3}, {"from": "b", "to": "a", "steps": 0}]),
+     "edges[1]"),
+    (graph("a", "b", edges=[{"from": "a", "to": "b", "steps": -4}]), "edges[0]"),
+    (graph("a", edges=[{"from": "a", "to": "a", "steps": 4}]), "edges[0]"),
+])
+def test_invalid_graphs_are_422_naming_the_entry(app_client, admin_headers, building, document, named):
+    response = app_client.put(f"/v1/buildings/{building}/graph", json=document, headers=admin_headers)
+    assert response.status_code == 422
+    body = response.json()
+    assert body["error"] == "invalid_graph"
+    assert named in body["detail"]
+
+
+def test_schema_errors_are_422(app_client, admin_headers, building):
+    bad_via = graph("a", "b", edges=[{"from": "a", "to": "b", "steps": 3, "via": "teleport"}])
+    response = app_client.put(f"/v1/buildings/{building}/graph", json=bad_via, headers=admin_headers)
+    assert response.status_code == 422
+    assert "via" in response.json()["detail"]
+    assert app_client.put(f"/v1/buildings/{building}/graph", json={"nodes": [{"tag": "a"}]},
+                          headers=admin_headers).status_code == 422
+
+
+def test_unknown_building_is_404(app_client, admin_headers):
+    assert app_client.put("/v1/buildings/77/graph", json=graph("a"), headers=admin_headers).status_code == 404
+    assert app_client.get("/v1/buildings/77/graph", headers=admin_headers).status_code == 404
+
+
+def test_replacing_keeps_node_ids_and_refuses_to_orphan_images(app_client, admin_headers, building):
+    url = f"/v1/buildings/{building}/graph"
+    assert app_client.put(url, json=graph("a", "b", "c"), headers=admin_headers).status_code == 200
+    jpeg = scenes.encode_jpeg(scenes.place_texture(1))
+    uploaded = app_client.post(f"/v1/buildings/{building}/images", files=[("files", ("a.jpg", jpeg, "image/jpeg"))],
+                               data={"tag": "b"}, headers=admin_headers)
+    assert uploaded.status_code == 201
+    image_id = uploaded.json()["images"][0]["id"]
+
+    refused = app_client.put(url, json=graph("a", "c"), headers=admin_headers)
+    assert refused.status_code == 422
+    assert "'b'" in refused.json()["detail"] and "images" in refused.json()["detail"]
+    assert len(app_client.get(url, headers=admin_headers).json()["nodes"]) == 3  # nothing changed
+
+    renamed = {"nodes": [{"tag": "b", "name": "Bee"}, {"tag": "d", "name": "D"}],
+               "edges": [{"from": "b", "to": "d", "steps": 5}]}
+    assert app_client.put(url, json=renamed, headers=admin_headers).status_code == 200
+    listed = app_client.get(f"/v1/buildings/{building}/images?tag=b", headers=admin_headers).json()["images"]
+    assert [image["id"] for image in listed] == [image_id]

@@ -1,0 +1,133 @@
+from sqlalchemy import update
+
+from app.models import ImageFeatures, MapIndexRecord
+from app.services import jobs
+from tests.conftest import build_trained, wait_for_job
+from tests.utils import scenes
+
+
+def test_train_then_building_is_ready(trained_building):
+    client, building_id, info = trained_building
+    job = info.job
+    assert job["kind"] == "train" and job["building_id"] == building_id and job["progress"] == 1.0
+    assert job["started_at"] and job["finished_at"] and job["error"] is None
+    assert job["result"]["version"] == 1 and job["result"]["vocabulary_size"] == 50
+    index = client.get(f"/v1/buildings/{building_id}", headers=info.headers).json()["index"]
+    assert index["state"] == "ready" and index["version"] == 1
+    assert index["n_images"] == 6 and index["vocabulary_size"] == 50 and index["trained_at"]
+    serving = client.app.state.registry.get(building_id)
+    assert sorted(serving.map_index.image_ids.tolist()) == sorted(sum(info.images.values(), []))
+
+
+def test_index_survives_a_restart(settings_factory, make_client, admin_headers):
+    settings = settings_factory()
+    with make_client(settings) as client:
+        building_id, info = build_trained(client, admin_headers)
+        before = client.app.state.registry.get(building_id)
+    with make_client(settings) as client:
+        index = client.get(f"/v1/buildings/{building_id}", headers=admin_headers).json()["index"]
+        assert index["state"] == "ready" and index["version"] == 1
+        after = client.app.state.registry.get(building_id)
+        assert after.map_index.image_ids.tolist() == before.map_index.image_ids.tolist()
+        assert [w.tolist() for w in after.map_index.words] == [w.tolist() for w in before.map_index.words]
+
+
+def test_retraining_swaps_to_a_new_version(trained_building):
+    client, building_id, info = trained_building
+    response = client.post(f"/v1/buildings/{building_id}/train", json={"vocabulary_size": 40}, headers=info.headers)
+    job = wait_for_job(client, response.json()["job_id"], info.headers)
+    assert job["state"] == "succeeded" and job["result"]["version"] == 2
+    index = client.get(f"/v1/buildings/{building_id}", headers=info.headers).json()["index"]
+    assert (index["version"], index["vocabulary_size"]) == (2, 40)
+
+
+def test_default_vocabulary_size_is_chosen(app_client, admin_headers):
+    building_id, info = build_trained(app_client, admin_headers, name="Default", n_places=2, views_per_place=1,
+                                      vocabulary_size=None)
+    assert info.job["result"]["vocabulary_size"] > 0
+
+
+def test_too_few_images_is_409(app_client, admin_headers):
+    building_id = app_client.post("/v1/buildings", json={"name": "Empty"}, headers=admin_headers).json()["id"]
+    response = app_client.post(f"/v1/buildings/{building_id}/train", json={}, headers=admin_headers)
+    assert response.status_code == 409 and response.json()["error"] == "too_few_images"
+    assert app_client.post("/v1/buildings/999/train", headers=admin_headers).status_code == 404
+    bad = app_client.post(f"/v1/buildings/{building_id}/train", json={"vocabulary_size": 0}, headers=admin_headers)
+    assert bad.status_code == 422
+
+
+def test_blank_images_have_no_descriptors_409(app_client, admin_headers):
+    building_id = app_client.post("/v1/buildings", json={"name": "Blank"}, headers=admin_headers).json()["id"]
+    app_client.put(f"/v1/buildings/{building_id}/graph", json={"nodes": [{"tag": "w", "name": "Wall"}]},
+                   headers=admin_headers)
+    import numpy as np
+
+    files = [("files", (f"{v}.png", scenes.encode_png(np.full((240, 320), v, np.uint8)), "image/png"))
+             for v in (10, 200)]
+    uploaded = app_client.post(f"/v1/buildings/{building_id}/images", files=files, data={"tag": "w"},
+                               headers=admin_headers)
+    assert [i["keypoints"] for i in uploaded.json()["images"]] == [0, 0]
+    response = app_client.post(f"/v1/buildings/{building_id}/train", headers=admin_headers)
+    assert response.status_code == 409 and "no keypoints" in response.json()["detail"]
+
+
+def test_second_training_while_queued_is_409(trained_building):
+    client, building_id, info = trained_building
+    runner = client.app.state.job_runner
+    runner.stop()  # hold the worker so the first job stays queued
+    first = client.post(f"/v1/buildings/{building_id}/train", json={"vocabulary_size": 30}, headers=info.headers)
+    assert first.status_code == 202
+    second = client.post(f"/v1/buildings/{building_id}/train", json={}, headers=info.headers)
+    assert second.status_code == 409 and second.json()["job_id"] == first.json()["job_id"]
+    queued = client.get(f"/v1/jobs/{first.json()['job_id']}", headers=info.headers).json()
+    assert queued["state"] == "queued" and queued["started_at"] is None
+
+
+def test_failed_training_keeps_the_previous_index_serving(trained_building):
+    client, building_id, info = trained_building
+    # Damage one image's stored features: the next training cannot read them.
+    with client.app.state.session_factory() as session, session.begin():
+        session.execute(update(ImageFeatures).where(ImageFeatures.image_id == info.images[info.tags[0]][0])
+                        .values(descriptors=b"\x01\x02\x03"))
+    response = client.post(f"/v1/buildings/{building_id}/train", json={"vocabulary_size": 30}, headers=info.headers)
+    job = wait_for_job(client, response.json()["job_id"], info.headers)
+    assert job["state"] == "failed" and job["result"] is None
+    assert "keypoints but" in job["error"] or "reshape" in job["error"]
+    index = client.get(f"/v1/buildings/{building_id}", headers=info.headers).json()["index"]
+    assert (index["state"], index["version"]) == ("ready", 1)
+    # A further request works: the failure did not wedge the runner.
+    assert client.post(f"/v1/buildings/{building_id}/train", json={}, headers=info.headers).status_code == 202
+
+
+def test_damaged_stored_index_is_unavailable_after_restart(settings_factory, make_client, admin_headers):
+    settings = settings_factory()
+    with make_client(settings) as client:
+        damaged, _ = build_trained(client, admin_headers, name="Damaged")
+        healthy, _ = build_trained(client, admin_headers, name="Healthy")
+        with client.app.state.session_factory() as session, session.begin():
+            session.execute(update(MapIndexRecord).where(MapIndexRecord.building_id == damaged)
+                            .values(blob=b"not an index"))
+    with make_client(settings) as client:
+        index = client.get(f"/v1/buildings/{damaged}", headers=admin_headers).json()["index"]
+        assert index["state"] == "unavailable" and "could not be loaded" in index["reason"]
+        assert client.get(f"/v1/buildings/{healthy}", headers=admin_headers).json()["index"]["state"] == "ready"
+
+
+def test_queued_jobs_run_and_running_jobs_fail_after_restart(settings_factory, make_client, admin_headers):
+    from app.db import session_scope
+
+    settings = settings_factory()
+    with make_client(settings) as client:
+        building_id, _ = build_trained(client, admin_headers)
+        client.app.state.job_runner.stop()
+        factory = client.app.state.session_factory
+        with session_scope(factory) as session:
+            lost = jobs.create_job(session, "train", building_id, {"vocabulary_size": 20})
+            lost.state = "running"
+            waiting = jobs.create_job(session, "train", building_id, {"vocabulary_size": 20})
+            lost_id, waiting_id = lost.id, waiting.id
+    with make_client(settings) as client:
+        lost = client.get(f"/v1/jobs/{lost_id}", headers=admin_headers).json()
+        assert lost["state"] == "failed" and lost["error"] == jobs.INTERRUPTED
+        done = wait_for_job(client, waiting_id, admin_headers)
+        assert done["state"] == "succeeded" and done["result"]["version"] == 2

@@ -1,0 +1,1 @@
+"""Tests of app.navigation: graph, routing and spoken instructions."""

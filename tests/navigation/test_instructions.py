@@ -1,0 +1,229 @@
+"""Spoken instructions: exact sentences, elevator and stairs merging, turns, arrival."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from app.navigation.graph import BuildingGraph, Place
+from app.navigation.instructions import spoken_instructions, turn_phrase
+from app.navigation.routing import shortest_route
+
+DATASETS = Path(__file__).resolve().parents[2].parent / "shared" / "datasets"
+
+
+def say(g: BuildingGraph, source: str, target: str) -> list[str]:
+    return spoken_instructions(g, shortest_route(g, source, target))
+
+
+def _ie_tower() -> BuildingGraph:
+    path = DATASETS / "ie-tower-dev" / "graph.json"
+    if not path.exists():
+        pytest.skip(f"{path} is not present")
+    spec = json.loads(path.read_text())
+    return BuildingGraph.from_spec(spec["nodes"], spec["edges"])
+
+
+def test_ie_tower_up_by_elevator() -> None:
+    assert say(_ie_tower(), "floor8/hallway", "floor10/classroom") == [
+        "Walk about 9 steps to Floor 8 elevator.",
+        "Take the elevator up 2 floors to Floor 10 elevator.",
+        "Walk about 36 steps to Floor 10 hallway.",
+        "Walk about 15 steps to Floor 10 classroom.",
+        "You have arrived at Floor 10 classroom.",
+    ]
+
+
+def test_ie_tower_down_from_the_top() -> None:
+    assert say(_ie_tower(), "floor11/hallway", "basement3/food_corner") == [
+        "Walk about 24 steps to Floor 11 elevator.",
+        "Take the elevator down 14 floors to Basement 3 floor information.",
+        "Walk about 9 steps to Basement 3 food corner.",
+        "You have arrived at Basement 3 food corner.",
+    ]
+
+
+def test_ie_tower_already_there() -> None:
+    assert say(_ie_tower(), "floor4/central", "floor4/central") == [
+        "You are already at Floor 4 central."
+    ]
+
+
+# -- a hand-made tower: stairs only between 2 and 3, elevator between every floor ---------
+
+TOWER_NODES: list[dict[str, Any]] = [
+    {"tag": "f1/lift", "name": "Floor 1 lift", "floor": 1},
+    {"tag": "f2/lift", "name": "Floor 2 lift", "floor": 2},
+    {"tag": "f3/lift", "name": "Floor 3 lift", "floor": 3},
+    {"tag": "f3/hall", "name": "Floor 3 hall", "floor": 3},
+    {"tag": "f2/stairs", "name": "Floor 2 stairs", "floor": 2},
+    {"tag": "f3/stairs", "name": "Floor 3 stairs", "floor": 3},
+    {"tag": "f4/stairs", "name": "Floor 4 stairs", "floor": 4},
+    {"tag": "roof", "name": "Roof"},
+]
+TOWER_EDGES: list[dict[str, Any]] = [
+    {"from": "f1/lift", "to": "f2/lift", "steps": 4, "via": "elevator"},
+    {"from": "f2/lift", "to": "f3/lift", "steps": 4, "via": "elevator"},
+    {"from": "f3/lift", "to": "f3/hall", "steps": 1},
+    {"from": "f3/hall", "to": "f3/stairs", "steps": 12},
+    {"from": "f3/stairs", "to": "f2/stairs", "steps": 22, "via": "stairs"},
+    {"from": "f3/stairs", "to": "f4/stairs", "steps": 20, "via": "stairs"},
+    {"from": "f4/stairs", "to": "roof", "steps": 30, "via": "elevator"},
+]
+TOWER = BuildingGraph.from_spec(TOWER_NODES, TOWER_EDGES)
+
+
+def test_elevator_legs_merge_into_one_sentence() -> None:
+    assert say(TOWER, "f1/lift", "f3/hall") == [
+        "Take the elevator up 2 floors to Floor 3 lift.",
+        "Walk about 1 step to Floor 3 hall.",
+        "You have arrived at Floor 3 hall.",
+    ]
+    assert say(TOWER, "f3/lift", "f2/lift") == [
+        "Take the elevator down 1 floor to Floor 2 lift.",
+        "You have arrived at Floor 2 lift.",
+    ]
+
+
+def test_stairs_sentences_count_floors_and_steps() -> None:
+    assert say(TOWER, "f3/hall", "f2/stairs") == [
+        "Walk about 12 steps to Floor 3 stairs.",
+        "Take the stairs down 1 floor to Floor 2 stairs, about 22 steps.",
+        "You have arrived at Floor 2 stairs.",
+    ]
+    # two flights, no turn in between: one sentence with the summed steps
+    assert say(TOWER, "f2/stairs", "f4/stairs") == [
+        "Take the stairs up 2 floors to Floor 4 stairs, about 42 steps.",
+        "You have arrived at Floor 4 stairs.",
+    ]
+
+
+def test_unknown_floor_falls_back_to_where() -> None:
+    assert say(TOWER, "f4/stairs", "roof") == [
+        "Take the elevator to Roof.",
+        "You have arrived at Roof.",
+    ]
+
+
+def test_elevator_then_stairs_stay_separate() -> None:
+    g = BuildingGraph.from_spec(
+        TOWER_NODES,
+        [
+            {"from": "f2/lift", "to": "f3/lift", "steps": 4, "via": "elevator"},
+            {"from": "f3/lift", "to": "f4/stairs", "steps": 20, "via": "stairs"},
+        ],
+    )
+    assert say(g, "f2/lift", "f4/stairs") == [
+        "Take the elevator up 1 floor to Floor 3 lift.",
+        "Take the stairs up 1 floor to Floor 4 stairs, about 20 steps.",
+        "You have arrived at Floor 4 stairs.",
+    ]
+
+
+# -- turns on a grid: x to the east, y to the north --------------------------------------
+#
+#   nw(0,10) --- n(5,10)
+#                  |
+#   w(0,5) ---- c(5,5) ---- e(10,5) --- far(15,6)
+#                  |
+#                s(5,0)
+
+GRID_NODES: list[dict[str, Any]] = [
+    {"tag": "c", "name": "Centre", "x": 5, "y": 5},
+    {"tag": "n", "name": "North door", "x": 5, "y": 10},
+    {"tag": "s", "name": "South door", "x": 5, "y": 0},
+    {"tag": "e", "name": "East door", "x": 10, "y": 5},
+    {"tag": "w", "name": "West door", "x": 0, "y": 5},
+    {"tag": "nw", "name": "Cafeteria", "x": 0, "y": 10},
+    {"tag": "far", "name": "Far end", "x": 15, "y": 6},
+    {"tag": "dark", "name": "Dark room"},
+]
+GRID_EDGES: list[dict[str, Any]] = [
+    {"from": "s", "to": "c", "steps": 10},
+    {"from": "c", "to": "n", "steps": 10},
+    {"from": "c", "to": "e", "steps": 9},
+    {"from": "c", "to": "w", "steps": 11},
+    {"from": "n", "to": "nw", "steps": 8},
+    {"from": "e", "to": "far", "steps": 7},
+    {"from": "far", "to": "dark", "steps": 3},
+]
+GRID = BuildingGraph.from_spec(GRID_NODES, GRID_EDGES)
+
+
+def test_turn_left_and_right() -> None:
+    assert say(GRID, "s", "w") == [
+        "Walk about 10 steps to Centre.",
+        "Turn left, then walk about 11 steps to West door.",
+        "You have arrived at West door.",
+    ]
+    assert say(GRID, "s", "e") == [
+        "Walk about 10 steps to Centre.",
+        "Turn right, then walk about 9 steps to East door.",
+        "You have arrived at East door.",
+    ]
+
+
+def test_straight_on_then_turns_at_each_junction() -> None:
+    assert say(GRID, "s", "nw") == [
+        "Walk about 10 steps to Centre.",
+        "Continue straight on, then walk about 10 steps to North door.",
+        "Turn left, then walk about 8 steps to Cafeteria.",
+        "You have arrived at Cafeteria.",
+    ]
+    # a bend of about 11 degrees is still straight on
+    assert say(GRID, "w", "far")[1:3] == [
+        "Continue straight on, then walk about 9 steps to East door.",
+        "Continue straight on, then walk about 7 steps to Far end.",
+    ]
+
+
+def test_no_turn_phrase_without_coordinates() -> None:
+    assert say(GRID, "e", "dark") == [
+        "Walk about 7 steps to Far end.",
+        "Walk about 3 steps to Dark room.",
+        "You have arrived at Dark room.",
+    ]
+
+
+def test_turn_phrase_thresholds() -> None:
+    a, b = Place("a", "A", x=0, y=0), Place("b", "B", x=1, y=0)
+
+    def heading(dx: float, dy: float) -> str | None:
+        return turn_phrase(a, b, Place("c", "C", x=1 + dx, y=dy))
+
+    assert heading(1, 0) == "Continue straight on"
+    assert heading(1, 0.5) == "Continue straight on"  # 26.6 degrees left
+    assert heading(1, 0.6) == "Turn left"  # 31.0 degrees
+    assert heading(1, -0.6) == "Turn right"
+    assert heading(0, 1) == "Turn left"
+    assert heading(0, -1) == "Turn right"
+    assert heading(-1, 0.5) == "Turn around"  # 153.4 degrees
+    assert heading(-1, 0.6) == "Turn left"  # 149.0 degrees
+    assert heading(-1, 0) == "Turn around"
+    assert heading(0, 0) is None  # junction and next place coincide
+    assert turn_phrase(a, b, Place("c", "C")) is None
+
+
+def test_no_turn_phrase_after_an_elevator() -> None:
+    g = BuildingGraph.from_spec(
+        [
+            {"tag": "l1", "name": "Lift 1", "floor": 1, "x": 0, "y": 0},
+            {"tag": "l2", "name": "Lift 2", "floor": 2, "x": 0, "y": 0},
+            {"tag": "h2", "name": "Hall 2", "floor": 2, "x": 0, "y": 5},
+            {"tag": "r2", "name": "Room 2", "floor": 2, "x": 5, "y": 5},
+        ],
+        [
+            {"from": "l1", "to": "l2", "steps": 4, "via": "elevator"},
+            {"from": "l2", "to": "h2", "steps": 5},
+            {"from": "h2", "to": "r2", "steps": 5},
+        ],
+    )
+    assert say(g, "l1", "r2") == [
+        "Take the elevator up 1 floor to Lift 2.",
+        "Walk about 5 steps to Hall 2.",
+        "Turn right, then walk about 5 steps to Room 2.",
+        "You have arrived at Room 2.",
+    ]

@@ -1,0 +1,297 @@
+"""Dijkstra against brute force, tie-breaking, unreachable places, destination names."""
+
+from __future__ import annotations
+
+import json
+import random
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from app.errors import InvalidInput, NotFound, UnknownDestination
+from app.navigation.graph import BuildingGraph
+from app.navigation.routing import Leg, Route, resolve_destination, shortest_route
+
+DATASETS = Path(__file__).resolve().parents[2].parent / "shared" / "datasets"
+
+
+def random_spec(seed: int, n_nodes: int = 8, n_edges: int = 14) -> tuple[list, list]:
+    """A seeded random graph: small steps (many ties), some one-way and parallel edges."""
+    rng = random.Random(seed)
+    nodes = [{"tag": f"n{i}", "name": f"Node {i}"} for i in range(n_nodes)]
+    edges = []
+    for _ in range(n_edges):
+        a, b = rng.sample(range(n_nodes), 2)
+        edges.append(
+            {
+                "from": f"n{a}",
+                "to": f"n{b}",
+                "steps": rng.randint(1, 4),
+                "bidirectional": rng.random() < 0.6,
+            }
+        )
+    return nodes, edges
+
+
+def brute_force(
+    nodes: list, edges: list, source: str, target: str
+) -> tuple[int, tuple[str, ...]] | None:
+    """The best simple path by (steps, legs, tags), enumerating every simple path."""
+    weight: dict[tuple[str, str], int] = {}
+    for e in edges:
+        pairs = [(e["from"], e["to"])]
+        if e.get("bidirectional", True):
+            pairs.append((e["to"], e["from"]))
+        for pair in pairs:
+            weight[pair] = min(weight.get(pair, e["steps"]), e["steps"])
+    best: tuple[int, int, tuple[str, ...]] | None = None
+
+    def walk(path: tuple[str, ...], steps: int) -> None:
+        nonlocal best
+        if path[-1] == target:
+            key = (steps, len(path) - 1, path)
+            if best is None or key < best:
+                best = key
+            return
+        for (a, b), w in weight.items():
+            if a == path[-1] and b not in path:
+                walk((*path, b), steps + w)
+
+    walk((source,), 0)
+    return None if best is None else (best[0], best[2])
+
+
+@pytest.mark.parametrize("seed", range(12))
+def test_dijkstra_matches_brute_force(seed: int) -> None:
+    nodes, edges = random_spec(seed, n_edges=8 + seed)
+    g = BuildingGraph.from_spec(nodes, edges)
+    reached = 0
+    for source in g.tags:
+        for target in g.tags:
+            if source == target:
+                continue
+            truth = brute_force(nodes, edges, source, target)
+            if truth is None:
+                with pytest.raises(InvalidInput, match="not connected"):
+                    shortest_route(g, source, target)
+                continue
+            reached += 1
+            route = shortest_route(g, source, target)
+            assert (route.total_steps, route.tags) == truth
+            assert route.total_steps == sum(leg.steps for leg in route.legs)
+            for leg in route.legs:
+                assert g.link(leg.source, leg.target) is not None
+    assert reached > 0
+
+
+def test_route_does_not_depend_on_spec_order() -> None:
+    nodes, edges = random_spec(99, n_edges=16)
+    g1 = BuildingGraph.from_spec(nodes, edges)
+    g2 = BuildingGraph.from_spec(nodes[::-1], edges[::-1])
+    for source in g1.tags:
+        for target in g1.tags:
+            try:
+                r1 = shortest_route(g1, source, target)
+            except InvalidInput:
+                with pytest.raises(InvalidInput):
+                    shortest_route(g2, source, target)
+                continue
+            assert shortest_route(g2, source, target) == r1
+
+
+def _graph(edges: list[dict[str, Any]], tags: str = "abcde") -> BuildingGraph:
+    return BuildingGraph.from_spec([{"tag": t, "name": t.upper()} for t in tags], edges)
+
+
+def test_ties_prefer_fewer_legs_then_smaller_tags() -> None:
+    g = _graph(
+        [
+            {"from": "a", "to": "c", "steps": 2},
+            {"from": "c", "to": "d", "steps": 2},
+            {"from": "a", "to": "b", "steps": 2},
+            {"from": "b", "to": "d", "steps": 2},
+            {"from": "a", "to": "e", "steps": 1},
+            {"from": "e", "to": "b", "steps": 1},
+        ]
+    )
+    # a-b-d, a-c-d and a-e-b-d all take 4 steps: fewest legs, then 'b' < 'c'.
+    assert shortest_route(g, "a", "d").tags == ("a", "b", "d")
+    g = _graph(
+        [
+            {"from": "a", "to": "b", "steps": 2},
+            {"from": "b", "to": "c", "steps": 2},
+            {"from": "a", "to": "c", "steps": 4},
+        ]
+    )
+    assert shortest_route(g, "a", "c").legs == (Leg("a", "c", 4, "walk"),)
+
+
+def test_one_way_edges_are_honoured() -> None:
+    g = _graph(
+        [
+            {"from": "a", "to": "b", "steps": 1, "bidirectional": False},
+            {"from": "b", "to": "c", "steps": 1, "bidirectional": False},
+            {"from": "a", "to": "c", "steps": 10, "via": "stairs"},
+        ]
+    )
+    assert shortest_route(g, "a", "c") == Route(
+        "a", "c", 2, (Leg("a", "b", 1, "walk"), Leg("b", "c", 1, "walk"))
+    )
+    assert shortest_route(g, "c", "a") == Route("c", "a", 10, (Leg("c", "a", 10, "stairs"),))
+    one_way = _graph([{"from": "a", "to": "b", "steps": 1, "bidirectional": False}])
+    assert shortest_route(one_way, "a", "b").total_steps == 1
+    with pytest.raises(InvalidInput) as caught:
+        shortest_route(one_way, "b", "a")
+    assert caught.value.detail == "no route from 'b' to 'a': the two places are not connected"
+
+
+def test_same_place_is_a_zero_length_route() -> None:
+    g = _graph([{"from": "a", "to": "b", "steps": 3}])
+    assert shortest_route(g, "a", "a") == Route("a", "a", 0, ())
+    assert shortest_route(g, "e", "e").tags == ("e",)  # even when isolated
+
+
+def test_unreachable_is_invalid_input_with_both_ends() -> None:
+    g = _graph([{"from": "a", "to": "b", "steps": 3}, {"from": "c", "to": "d", "steps": 3}])
+    with pytest.raises(InvalidInput) as caught:
+        shortest_route(g, "a", "d")
+    assert type(caught.value) is InvalidInput
+    assert caught.value.status_code == 422
+    assert caught.value.to_body() == {
+        "error": "invalid_input",
+        "detail": "no route from 'a' to 'd': the two places are not connected",
+        "from": "a",
+        "to": "d",
+    }
+
+
+def test_unknown_tag_is_not_found() -> None:
+    g = _graph([{"from": "a", "to": "b", "steps": 3}])
+    with pytest.raises(NotFound, match="unknown tag 'zz'"):
+        shortest_route(g, "a", "zz")
+    with pytest.raises(NotFound, match="unknown tag 'zz'"):
+        shortest_route(g, "zz", "a")
+
+
+# -- destinations ------------------------------------------------------------------------
+
+PLACES = BuildingGraph.from_spec(
+    [
+        {"tag": "floor1/hallway", "name": "Floor 1 hallway"},
+        {"tag": "floor1/elevator", "name": "Floor 1 elevator"},
+        {"tag": "floor1/cafe", "name": "Cafeteria"},
+        {"tag": "floor10/hallway", "name": "Floor 10 hallway"},
+        {"tag": "floor2/post_office", "name": "Post office"},
+        {"tag": "Lab", "name": "Robotics lab"},
+        {"tag": "lab", "name": "Lab annex"},
+    ],
+    [],
+)
+
+
+@pytest.mark.parametrize(
+    ("query", "tag"),
+    [
+        ("floor1/cafe", "floor1/cafe"),  # exact tag
+        ("FLOOR1/CAFE", "floor1/cafe"),  # tag, any case
+        ("cafeteria", "floor1/cafe"),  # name, any case
+        ("  floor 1   HALLWAY ", "floor1/hallway"),  # spaces normalised
+        ("Floor 1 hallway", "floor1/hallway"),  # exact name beats prefix of "Floor 10 hallway"
+        ("floor1/elev", "floor1/elevator"),  # tag prefix
+        ("Caf", "floor1/cafe"),  # name prefix
+        ("post off", "floor2/post_office"),  # word prefixes
+        ("10 hall", "floor10/hallway"),
+        ("office", "floor2/post_office"),  # a whole later word
+        ("Lab", "Lab"),  # exact tag with its case wins
+        ("lab", "lab"),
+        ("robotics", "Lab"),
+    ],
+)
+def test_resolve_destination(query: str, tag: str) -> None:
+    assert resolve_destination(PLACES, query) == tag
+
+
+def test_ambiguous_destination_lists_candidates() -> None:
+    with pytest.raises(UnknownDestination) as caught:
+        resolve_destination(PLACES, "floor1")
+    assert caught.value.status_code == 422
+    assert caught.value.to_body() == {
+        "error": "unknown_destination",
+        "detail": "'floor1' matches 4 places",
+        "candidates": [
+            {"tag": "floor1/cafe", "name": "Cafeteria"},
+            {"tag": "floor1/elevator", "name": "Floor 1 elevator"},
+            {"tag": "floor1/hallway", "name": "Floor 1 hallway"},
+            {"tag": "floor10/hallway", "name": "Floor 10 hallway"},
+        ],
+    }
+
+
+def test_ambiguous_at_the_exact_stage() -> None:
+    with pytest.raises(UnknownDestination) as caught:
+        resolve_destination(PLACES, "LAB")
+    assert caught.value.detail == "'LAB' matches 2 places"
+    assert [c["tag"] for c in caught.value.extra["candidates"]] == ["Lab", "lab"]
+
+
+def test_unknown_destination_suggests_close_names() -> None:
+    with pytest.raises(UnknownDestination) as caught:
+        resolve_destination(PLACES, "cafetria")
+    assert caught.value.detail == "no place matches 'cafetria'"
+    assert caught.value.extra["candidates"] == [{"tag": "floor1/cafe", "name": "Cafeteria"}]
+    with pytest.raises(UnknownDestination) as caught:
+        resolve_destination(PLACES, "elevatr")
+    assert caught.value.extra["candidates"] == [
+        {"tag": "floor1/elevator", "name": "Floor 1 elevator"}
+    ]
+    with pytest.raises(UnknownDestination) as caught:
+        resolve_destination(PLACES, "zzzz")
+    assert caught.value.extra["candidates"] == []
+
+
+def test_empty_destination() -> None:
+    with pytest.raises(UnknownDestination, match="empty"):
+        resolve_destination(PLACES, "   ")
+
+
+def _ie_tower() -> BuildingGraph:
+    path = DATASETS / "ie-tower-dev" / "graph.json"
+    if not path.exists():
+        pytest.skip(f"{path} is not present")
+    spec = json.loads(path.read_text())
+    return BuildingGraph.from_spec(spec["nodes"], spec["edges"])
+
+
+def test_ie_tower_destinations() -> None:
+    g = _ie_tower()
+    assert resolve_destination(g, "Floor 10 classroom") == "floor10/classroom"
+    assert resolve_destination(g, "post off") == "basement4/post_office"
+    with pytest.raises(UnknownDestination) as caught:
+        resolve_destination(g, "hallway")
+    assert caught.value.detail == "'hallway' matches 11 places"
+    assert len(caught.value.extra["candidates"]) == 10
+    assert caught.value.extra["candidates"][:2] == [
+        {"tag": "basement2/hallway_walkpath", "name": "Basement 2 hallway walkpath"},
+        {"tag": "basement4/hallway_bathroom", "name": "Basement 4 hallway bathroom"},
+    ]
+    with pytest.raises(UnknownDestination) as caught:
+        resolve_destination(g, "cafeteria")  # the dataset spells it "cateferia"
+    assert caught.value.extra["candidates"] == [
+        {"tag": "basement4/cateferia_belowview", "name": "Basement 4 cateferia belowview"}
+    ]
+
+
+def test_ie_tower_route_by_elevator() -> None:
+    g = _ie_tower()
+    route = shortest_route(g, "floor8/hallway", "floor10/classroom")
+    assert route.total_steps == 68
+    assert route.tags == (
+        "floor8/hallway",
+        "floor8/elevator",
+        "floor9/hallway",
+        "floor10/elevator",
+        "floor10/hallway",
+        "floor10/classroom",
+    )
+    assert [leg.via for leg in route.legs] == ["walk", "elevator", "elevator", "walk", "walk"]

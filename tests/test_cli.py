@@ -1,0 +1,117 @@
+import csv
+import json
+import socket
+import threading
+import time
+from pathlib import Path
+
+import pytest
+import uvicorn
+from sqlalchemy import func, select
+
+from app.cli import CliError, main, read_manifest
+from app.main import create_app
+from app.models import Image
+from tests.conftest import ADMIN_TOKEN, graph_for
+from tests.utils import scenes
+
+TAGS = ["hall", "lift", "cafe"]
+
+
+def write_dataset(root: Path, views: int = 2) -> tuple[Path, Path]:
+    (root / "images").mkdir(parents=True)
+    rows = []
+    for p, tag in enumerate(TAGS):
+        for i, image in enumerate(scenes.sequence(scenes.place_texture(200 + p), 50 * p, views)):
+            path = root / "images" / f"{tag}_{i + 1}.jpg"
+            path.write_bytes(scenes.encode_jpeg(image))
+            rows.append({"path": f"images/{path.name}", "tag": tag, "walk": f"{tag}-walk", "frame": i + 1})
+    manifest = root / "manifest.csv"
+    with manifest.open("w", newline="") as handle:
+        writer = csv.DictWriter(handle, fieldnames=["path", "tag", "walk", "frame"])
+        writer.writeheader()
+        writer.writerows(rows)
+    graph = root / "graph.json"
+    graph.write_text(json.dumps(graph_for(TAGS)))
+    return manifest, graph
+
+
+def count_images(session_factory) -> int:
+    with session_factory() as session:
+        return session.scalar(select(func.count(Image.id)))
+
+
+def test_local_import_twice_then_train(tmp_path, monkeypatch, capsys):
+    manifest, graph = write_dataset(tmp_path / "data")
+    monkeypatch.setenv("WAYFINDER_DATABASE_URL", f"sqlite:///{tmp_path / 'cli.db'}")
+    assert main(["import", "Tower", str(manifest), "--graph", str(graph), "--batch", "4"]) == 0
+    assert "6 stored, 0 already there" in capsys.readouterr().err
+    assert main(["import", "Tower", str(manifest)]) == 0
+    assert "0 stored, 6 already there" in capsys.readouterr().err
+    assert main(["train", "Tower", "--vocabulary-size", "40"]) == 0
+    result = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert result["n_images"] == 6 and result["vocabulary_size"] == 40 and result["version"] == 1
+
+    from app.config import Settings
+    from app.db import create_engine_from_settings, create_session_factory
+
+    engine = create_engine_from_settings(Settings())
+    assert count_images(create_session_factory(engine)) == 6
+    engine.dispose()
+
+
+def test_manifest_paths_must_stay_inside(tmp_path):
+    manifest, _ = write_dataset(tmp_path / "data", views=1)
+    outside = tmp_path / "secret.jpg"
+    outside.write_bytes(b"x")
+    (tmp_path / "data" / "images" / "link.jpg").symlink_to(outside)
+    for path in [str(outside), "../secret.jpg", "images/link.jpg"]:
+        bad = tmp_path / "data" / "bad.csv"
+        bad.write_text(f"path,tag\n{path},hall\n")
+        with pytest.raises(CliError, match="allow-outside"):
+            read_manifest(bad)
+        assert len(read_manifest(bad, allow_outside=True)) == 1
+    missing = tmp_path / "data" / "missing.csv"
+    missing.write_text("path,tag\nimages/nope.jpg,hall\n")
+    with pytest.raises(CliError, match="no such file"):
+        read_manifest(missing)
+    assert len(read_manifest(manifest)) == 3
+
+
+def test_unknown_tags_without_graph_fail_cleanly(tmp_path, monkeypatch, capsys):
+    manifest, _ = write_dataset(tmp_path / "data", views=1)
+    monkeypatch.setenv("WAYFINDER_DATABASE_URL", f"sqlite:///{tmp_path / 'cli.db'}")
+    assert main(["import", "Tower", str(manifest)]) == 2
+    assert "not nodes" in capsys.readouterr().err
+
+
+def _free_port() -> int:
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return sock.getsockname()[1]
+
+
+def test_import_and_train_against_a_server(tmp_path, settings_factory, capsys):
+    manifest, graph = write_dataset(tmp_path / "data")
+    port = _free_port()
+    server = uvicorn.Server(uvicorn.Config(create_app(settings_factory()), host="127.0.0.1", port=port,
+                                           log_level="warning"))
+    thread = threading.Thread(target=server.run, daemon=True)
+    thread.start()
+    try:
+        deadline = time.monotonic() + 20
+        while not server.started and time.monotonic() < deadline:
+            time.sleep(0.05)
+        url = f"http://127.0.0.1:{port}"
+        args = ["import", "Remote", str(manifest), "--graph", str(graph), "--url", url, "--token", ADMIN_TOKEN]
+        assert main(args + ["--batch", "5"]) == 0
+        assert "6 stored" in capsys.readouterr().err
+        assert main(args + ["--train", "--vocabulary-size", "30"]) == 0
+        captured = capsys.readouterr()
+        assert "0 stored, 6 already there" in captured.err
+        assert json.loads(captured.out.strip().splitlines()[-1])["version"] == 1
+        assert main(["train", "Remote", "--url", url, "--token", "wrong"]) == 2
+        assert "401" in capsys.readouterr().err
+    finally:
+        server.should_exit = True
+        thread.join(20)
