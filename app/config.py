@@ -31,8 +31,8 @@ class Settings(BaseSettings):
 
     # Localization thresholds (chosen on ie-tower-dev, see README).
     top_k: int = Field(default=30, ge=1, le=500)
-    verify_top_n: int = Field(default=20, ge=1, le=200)
-    min_inliers: int = Field(default=15, ge=4)
+    verify_top_n: int = Field(default=30, ge=1, le=200)
+    min_inliers: int = Field(default=12, ge=4)
     localized_confidence: float = Field(default=0.8, ge=0.0, le=1.0)
     not_found_confidence: float = Field(default=0.2, ge=0.0, le=1.0)
 

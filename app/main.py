@@ -28,6 +28,7 @@ from app.models import AuditLog
 from app.services.jobs import JobContext, JobRunner
 from app.services.training import TRAIN, run_train_job
 from app.serving import IndexRegistry
+from app.vision._kernels import warm_up as warm_up_kernels
 
 __all__ = ["create_app"]
 
@@ -50,6 +51,7 @@ async def lifespan(app: FastAPI) -> AsyncIterator[None]:
     session_factory = create_session_factory(engine)
     registry = IndexRegistry()
     await run_in_threadpool(registry.load_all, session_factory)
+    await run_in_threadpool(warm_up_kernels)
     runner = JobRunner(session_factory, JobContext(session_factory, settings, registry), {TRAIN: run_train_job})
     runner.start()
     app.state.engine, app.state.session_factory = engine, session_factory

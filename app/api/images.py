@@ -8,24 +8,13 @@ from fastapi import APIRouter, File, Form, Response, UploadFile, status
 
 from app.deps import AdminDep, RegistryDep, SessionDep, SettingsDep
 from app.errors import InvalidInput, PayloadTooLarge
+from app.api.uploads import read_bounded
 from app.schemas.common import ErrorBody
 from app.schemas.images import ImageList, ImageOut, UploadedImage, UploadResponse
 from app.services import images
 
 router = APIRouter(prefix="/v1/buildings/{building_id}/images", tags=["images"],
                    responses={401: {"model": ErrorBody}, 404: {"model": ErrorBody}})
-
-
-def _read_bounded(upload: UploadFile, limit: int) -> bytes:
-    """At most ``limit`` bytes of the upload, or 413 without reading the rest."""
-    name = upload.filename or "file"
-    if upload.size is not None and upload.size > limit:
-        raise PayloadTooLarge(f"{name}: file is {upload.size} bytes; the limit is {limit}")
-    upload.file.seek(0)
-    data = upload.file.read(limit + 1)
-    if len(data) > limit:
-        raise PayloadTooLarge(f"{name}: file is over the limit of {limit} bytes")
-    return data
 
 
 @router.post("", status_code=status.HTTP_201_CREATED, response_model=UploadResponse,
@@ -49,7 +38,7 @@ def upload_images(
     items = [
         images.IngestItem(
             filename=upload.filename or f"files[{i}]",
-            data=_read_bounded(upload, settings.max_upload_bytes),
+            data=read_bounded(upload, settings.max_upload_bytes),
             tag=tag,
             walk=walk,
             order=None if order is None else order + i,

@@ -23,7 +23,8 @@ from app.models import Image, ImageFeatures, MapIndexRecord, Node, Vocabulary, u
 from app.services.buildings import get_building
 from app.services.jobs import JobContext, JobSpec, Progress
 from app.serving import ServingIndex
-from app.vision import features, vocabulary
+from app.services.localization import adjacency, load_graph, localizer_config
+from app.vision import features, localizer, vocabulary
 from app.vision.map_index import ImageEntry, MapIndex
 
 __all__ = ["TrainResult", "check_trainable", "train_building", "run_train_job", "TRAIN"]
@@ -99,6 +100,7 @@ def train_building(
         get_building(session, building_id)
         check_trainable(session, settings, building_id)
         entries, feature_config = _load_entries(session, building_id)
+        graph = load_graph(session, building_id)
     n_descriptors = sum(int(e.descriptors.shape[0]) for e in entries)
     size = vocabulary_size or vocabulary.choose_size(n_descriptors)
     config = vocabulary.VocabularyConfig(size=size)
@@ -106,13 +108,20 @@ def train_building(
 
     def on_stage(stage: str, fraction: float) -> None:
         if stage == "kmeans":
-            report(round(0.05 + 0.75 * fraction, 4), f"k-means ({size} words)")
+            report(round(0.05 + 0.55 * fraction, 4), f"k-means ({size} words)")
         elif stage == "assign":
-            report(round(0.80 + 0.15 * fraction, 4), "assigning visual words")
+            report(round(0.60 + 0.15 * fraction, 4), "assigning visual words")
         else:
-            report(0.95, "building the inverted index")
+            report(0.75, "building the inverted index")
 
     map_index = MapIndex.build(entries, config, progress=on_stage, extra_config={"features": feature_config})
+    report(0.76, "calibrating confidence on the map's own images")
+    localizer_cfg = localizer_config(settings)
+    map_index.calibration = localizer.self_calibrate(
+        map_index, adjacency(graph), localizer_cfg,
+        progress=lambda fraction: report(round(0.76 + 0.19 * fraction, 4), "calibrating confidence"),
+    )
+    map_index.config["localizer"] = localizer_cfg.to_dict()
     report(0.96, "saving")
     with session_scope(session_factory) as session:
         building = get_building(session, building_id)

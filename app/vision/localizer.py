@@ -209,14 +209,19 @@ def localize_view(
         timings["homography"] = (time.perf_counter() - clock) * 1000
 
     def verified_rows() -> list[int]:
+        """Images that pass the homography test, best first. When none does, the
+        images with any inliers stand in as a guess: the answer then reads
+        ``not_found`` but its candidate ranking is still the best available."""
         assert verifier is not None
-        rows = [r for r, n in verifier.inliers.items() if n >= config.min_inliers]
-        return sorted(rows, key=lambda r: (-verifier.inliers[r], -similarity.get(r, 0.0)))
+        by_inliers = sorted(verifier.inliers, key=lambda r: (-verifier.inliers[r], -similarity.get(r, 0.0)))
+        passed = [r for r in by_inliers if verifier.inliers[r] >= config.min_inliers]
+        return passed or [r for r in by_inliers if verifier.inliers[r] > 0]
 
     candidates: list[int] = verified_rows() if verifier is not None else [int(r) for r in ranked]
     if verifier is not None:
         checked = len(verifier.inliers)
-        report["homography"] = {"checked": checked, "kept": len(candidates), "rejected": checked - len(candidates)}
+        passed = sum(1 for n in verifier.inliers.values() if n >= config.min_inliers)
+        report["homography"] = {"checked": checked, "kept": passed, "rejected": checked - passed}
 
     if "query_expansion" in tests and candidates:
         clock = time.perf_counter()

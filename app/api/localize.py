@@ -1,0 +1,53 @@
+"""The phone app's routes: localize a photo (or a few), and route between places."""
+
+from __future__ import annotations
+
+from typing import Annotated, Any
+
+from fastapi import APIRouter, File, Form, Query, UploadFile
+
+from app.api.uploads import read_bounded
+from app.deps import ClientDep, RegistryDep, SessionDep, SettingsDep
+from app.errors import InvalidInput
+from app.schemas.common import ErrorBody
+from app.services import localization
+
+router = APIRouter(prefix="/v1/buildings/{building_id}", tags=["localization"],
+                   responses={401: {"model": ErrorBody}, 404: {"model": ErrorBody}})
+
+
+@router.post("/localize", responses={409: {"model": ErrorBody}, 413: {"model": ErrorBody}, 422: {"model": ErrorBody}})
+def localize(
+    building_id: int,
+    _: ClientDep,
+    session: SessionDep,
+    settings: SettingsDep,
+    registry: RegistryDep,
+    images: Annotated[list[UploadFile] | None, File(
+        description="1 to 5 photos: the current view first, then the views just before it, most recent first")] = None,
+    image: Annotated[UploadFile | None, File(description="a single photo (alternative to 'images')")] = None,
+    destination: Annotated[str | None, Form(max_length=200, description="a tag or place name to route to")] = None,
+    tests: Annotated[str | None, Form(max_length=200,
+                                      description="comma-separated subset of homography,query_expansion,graph,sequence")] = None,
+    scorer: Annotated[str, Form(max_length=20, description="tfidf")] = "tfidf",
+) -> dict[str, Any]:
+    """Where am I? Answers ``localized``, ``uncertain`` (take another photo) or ``not_found``."""
+    uploads = list(images or []) + ([image] if image is not None else [])
+    if not uploads:
+        raise InvalidInput("no image was sent; send 1 to 5 files as 'images' (or one as 'image')")
+    if len(uploads) > localization.MAX_VIEWS:
+        raise InvalidInput(f"{len(uploads)} images were sent; send at most {localization.MAX_VIEWS}")
+    files = [(u.filename or f"images[{i}]", read_bounded(u, settings.max_upload_bytes)) for i, u in enumerate(uploads)]
+    return localization.localize(session, settings, registry, building_id, files, destination, tests, scorer)
+
+
+@router.get("/route", responses={422: {"model": ErrorBody}})
+def route(
+    building_id: int,
+    _: ClientDep,
+    session: SessionDep,
+    source: Annotated[str, Query(alias="from", min_length=1, max_length=200, description="the tag you are at")],
+    target: Annotated[str, Query(alias="to", min_length=1, max_length=200, description="a tag or place name")],
+) -> dict[str, Any]:
+    """Shortest route by steps, with sentences ready for text-to-speech."""
+    return localization.route(session, building_id, source, target)

@@ -1,0 +1,262 @@
+"""Localizing a photo (or a short sequence) and routing from there.
+
+``localize`` decodes and describes each photo, runs the vision pipeline of
+``app.vision.localizer`` against the building's serving index, combines the views
+when there are several, turns the evidence into a calibrated confidence and a
+status, and adds spoken directions when a destination was asked for.
+"""
+
+from __future__ import annotations
+
+import time
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+from typing import Any
+
+from sqlalchemy.orm import Session
+
+from app.config import Settings
+from app.errors import InvalidInput
+from app.navigation.graph import BuildingGraph
+from app.navigation.instructions import spoken_instructions
+from app.navigation.routing import Route, resolve_destination, shortest_route
+from app.serving import IndexRegistry, ServingIndex
+from app.services.buildings import get_building
+from app.services.graph import get_graph
+from app.vision import decode, features, localizer
+
+__all__ = ["SCORERS", "MAX_VIEWS", "View", "parse_tests", "load_graph", "adjacency", "localizer_config",
+           "localize", "describe", "answer", "route", "route_body"]
+
+SCORERS = ("tfidf",)
+MAX_VIEWS = 5
+
+
+def parse_tests(raw: str | None, n_views: int) -> tuple[str, ...]:
+    """``"homography,graph"`` -> the tests to run. ``None`` or empty: every test that
+    applies (``sequence`` needs two or more photos). Unknown names get a 422."""
+    if raw is None or not raw.strip():
+        chosen = set(localizer.TESTS)
+    elif raw.strip().lower() == "none":
+        chosen = set()
+    else:
+        chosen = {part.strip().lower() for part in raw.split(",") if part.strip()}
+        unknown = sorted(chosen - set(localizer.TESTS))
+        if unknown:
+            raise InvalidInput(
+                f"unknown test(s) {', '.join(unknown)}; choose from {', '.join(localizer.TESTS)} (or 'none')"
+            )
+    if n_views < 2:
+        chosen.discard("sequence")
+    return tuple(t for t in localizer.TESTS if t in chosen)
+
+
+def load_graph(session: Session, building_id: int) -> BuildingGraph:
+    nodes, edges = get_graph(session, building_id)
+    return BuildingGraph.from_spec(
+        [{"tag": n.tag, "name": n.name, "floor": n.floor, "x": n.x, "y": n.y} for n in nodes],
+        [{"from": f, "to": t, "steps": e.steps, "via": e.via, "bidirectional": e.bidirectional} for e, f, t in edges],
+    )
+
+
+def adjacency(graph: BuildingGraph) -> localizer.Adjacency:
+    def adjacent(a: str, b: str) -> bool:
+        return a in graph and b in graph and graph.are_adjacent(a, b)
+
+    return adjacent
+
+
+def localizer_config(settings: Settings) -> localizer.LocalizerConfig:
+    return localizer.with_overrides(
+        localizer.PRESETS["default"],
+        top_k=settings.top_k,
+        verify_top_n=settings.verify_top_n,
+        min_inliers=settings.min_inliers,
+    )
+
+
+@dataclass
+class View:
+    keypoints: int
+    query: localizer.QueryFeatures
+    decode_ms: float
+    features_ms: float
+
+
+def _describe(serving: ServingIndex, settings: Settings, name: str, data: bytes) -> View:
+    feature_cfg = dict(serving.map_index.config.get("features") or {})
+    long_side = int(feature_cfg.get("long_side") or settings.feature_long_side)
+    started = time.perf_counter()
+    try:
+        gray = decode.decode_gray(data, decode.DecodeConfig(max_long_side=long_side, max_pixels=settings.max_image_pixels))
+    except Exception as exc:
+        raise _named(name, exc) from exc
+    decoded = time.perf_counter()
+    known = {k: v for k, v in feature_cfg.items() if k in features.FeatureConfig.__dataclass_fields__}
+    config = features.FeatureConfig(**{**known, "long_side": long_side})
+    feats = features.extract(gray, config)
+    query = localizer.encode(serving.map_index, feats.keypoints, feats.descriptors)
+    done = time.perf_counter()
+    return View(len(feats), query, (decoded - started) * 1000, (done - decoded) * 1000)
+
+
+def _named(name: str, exc: Exception) -> Exception:
+    from app.errors import WayfinderError
+
+    if isinstance(exc, WayfinderError):
+        return type(exc)(f"{name}: {exc.detail}", extra=exc.extra) if type(exc).__init__ is WayfinderError.__init__ else exc
+    return InvalidInput(f"{name}: the image could not be decoded")
+
+
+def _place(graph: BuildingGraph, tag: str | None) -> dict[str, Any]:
+    if tag is None or tag not in graph:
+        return {"tag": tag, "name": tag, "floor": None}
+    place = graph.place(tag)
+    return {"tag": tag, "name": place.name, "floor": place.floor}
+
+
+def route_body(graph: BuildingGraph, found: Route) -> dict[str, Any]:
+    return {
+        "from": found.source,
+        "to": found.target,
+        "total_steps": found.total_steps,
+        "legs": [{"from": leg.source, "to": leg.target, "steps": leg.steps, "via": leg.via} for leg in found.legs],
+        "instructions": spoken_instructions(graph, found),
+    }
+
+
+def route(session: Session, building_id: int, source: str, destination: str) -> dict[str, Any]:
+    """Shortest route by steps from a tag to a tag or place name."""
+    get_building(session, building_id)
+    graph = load_graph(session, building_id)
+    if source not in graph:
+        from app.errors import NotFound
+
+        raise NotFound(f"tag {source!r} is not a place of building {building_id}")
+    target = resolve_destination(graph, destination)
+    return route_body(graph, shortest_route(graph, source, target))
+
+
+def localize(
+    session: Session,
+    settings: Settings,
+    registry: IndexRegistry,
+    building_id: int,
+    images: list[tuple[str, bytes]],
+    destination: str | None = None,
+    tests: str | None = None,
+    scorer: str = "tfidf",
+) -> dict[str, Any]:
+    """The ``POST /localize`` use case. ``images``: (name, bytes), current view first."""
+    started = time.perf_counter()
+    if not images:
+        raise InvalidInput("no image was sent; send 1 to 5 files as 'images' (or one as 'image')")
+    if len(images) > MAX_VIEWS:
+        raise InvalidInput(f"{len(images)} images were sent; send at most {MAX_VIEWS}")
+    if scorer not in SCORERS:
+        raise InvalidInput(f"unknown scorer {scorer!r}; choose from {', '.join(SCORERS)}")
+    chosen = parse_tests(tests, len(images))
+    get_building(session, building_id)
+    graph = load_graph(session, building_id)
+    target = resolve_destination(graph, destination) if destination else None
+    serving = registry.get(building_id)
+    views = describe(serving, settings, images)
+    body = answer(serving, graph, settings, views, chosen, target)
+    body["timings_ms"]["total"] = round((time.perf_counter() - started) * 1000, 2)
+    return body
+
+
+def describe(serving: ServingIndex, settings: Settings, images: list[tuple[str, bytes]]) -> list[View]:
+    """Decode and describe each photo (in parallel when there are several)."""
+    if len(images) == 1:
+        return [_describe(serving, settings, *images[0])]
+    with ThreadPoolExecutor(max_workers=min(len(images), settings.cpu_workers)) as pool:
+        return list(pool.map(lambda item: _describe(serving, settings, *item), images))
+
+
+def answer(
+    serving: ServingIndex,
+    graph: BuildingGraph,
+    settings: Settings,
+    views: list[View],
+    chosen: tuple[str, ...],
+    target: str | None = None,
+) -> dict[str, Any]:
+    """Localize described views (current first) and shape the response body."""
+    started = time.perf_counter()
+    index = serving.map_index
+    config = localizer_config(settings)
+    adjacent = adjacency(graph)
+    view_tests = tuple(t for t in chosen if t != "sequence")
+    results = [localizer.localize_view(index, v.query, view_tests, config, adjacent) for v in views]
+    current = results[0]
+    timings: dict[str, float] = {
+        "decode": sum(v.decode_ms for v in views),
+        "features": sum(v.features_ms for v in views),
+    }
+    for result in results:
+        for stage, ms in result.timings_ms.items():
+            timings[stage] = timings.get(stage, 0.0) + ms
+
+    tag, evidence = current.tag, current.evidence
+    test_report: dict[str, Any] = dict(current.tests)
+    view_tags: list[str | None] = [r.tag for r in results]
+    if "sequence" in chosen and len(results) > 1:
+        clock = time.perf_counter()
+        combined = localizer.combine_sequence(results, adjacent)
+        timings["sequence"] = (time.perf_counter() - clock) * 1000
+        test_report["sequence"] = {
+            "views": len(results),
+            "view_tags": view_tags,
+            "path": combined.view_tags,
+            "agreeing_views": combined.agreeing_views,
+            "changed_answer": combined.tag != current.tag,
+        }
+        tag, evidence = combined.tag, combined.evidence
+
+    status, confidence = localizer.decide(
+        evidence,
+        verified=current.verified,
+        has_tag=tag is not None,
+        calibration=index.calibration,
+        min_inliers=config.min_inliers,
+        localized_at=settings.localized_confidence,
+        not_found_below=settings.not_found_confidence,
+    )
+    body: dict[str, Any] = {
+        "status": status,
+        **(_place(graph, tag) if status != "not_found" else {"tag": None, "name": None, "floor": None}),
+        "confidence": round(confidence, 4),
+        "candidates": _candidates(graph, current, tag),
+        "matches": [
+            {
+                "image_id": int(index.image_ids[m.row]),
+                "tag": m.tag,
+                "similarity": round(m.similarity, 4),
+                "inliers": m.inliers,
+            }
+            for m in current.matches[:10]
+        ],
+        "tests": {"applied": list(chosen), **test_report},
+        "index_version": serving.version,
+        "keypoints": [v.keypoints for v in views],
+    }
+    if target is not None and status == "localized" and tag is not None:
+        body["route"] = route_body(graph, shortest_route(graph, tag, target))
+    timings["answer"] = (time.perf_counter() - started) * 1000
+    body["timings_ms"] = {k: round(v, 2) for k, v in timings.items()}
+    return body
+
+
+def _candidates(graph: BuildingGraph, view: localizer.ViewResult, answer: str | None) -> list[dict[str, Any]]:
+    """Ranked places with a score in 0..1 (their share of the place evidence); the
+    answer first when the sequence test chose it."""
+    scores = dict(view.place_scores)
+    if answer is not None and answer not in scores:
+        scores[answer] = 0.0
+    total = sum(scores.values()) or 1.0
+    ranked = sorted(scores.items(), key=lambda kv: (kv[0] != answer, -kv[1]))
+    return [
+        {"tag": tag, "name": _place(graph, tag)["name"], "score": round(score / total, 4)}
+        for tag, score in ranked[:10]
+    ]

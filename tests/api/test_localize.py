@@ -1,0 +1,143 @@
+"""Localize and route over HTTP against the real app, on synthetic trained buildings."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from tests.utils import scenes
+
+
+def _jpeg(image: np.ndarray) -> tuple[str, bytes, str]:
+    return ("q.jpg", scenes.encode_jpeg(image), "image/jpeg")
+
+
+def test_single_photo_is_localized_at_the_right_place(trained_building):
+    client, building_id, info = trained_building
+    query, _ = scenes.view(info.textures["place-1"], seed=777)
+    response = client.post(f"/v1/buildings/{building_id}/localize", files={"image": _jpeg(query)})
+    assert response.status_code == 200, response.text
+    body = response.json()
+    assert body["status"] == "localized"
+    assert body["tag"] == "place-1"
+    assert body["name"] == "Place 1" or body["name"]
+    assert 0.8 <= body["confidence"] <= 1.0
+    assert body["candidates"][0]["tag"] == "place-1"
+    assert body["matches"][0]["tag"] == "place-1"
+    assert body["matches"][0]["inliers"] >= 12
+    assert body["index_version"] == 1
+    assert set(body["tests"]["applied"]) == {"homography", "query_expansion", "graph"}
+    assert {"decode", "features", "rank", "homography", "total"} <= set(body["timings_ms"])
+
+
+def test_photo_from_elsewhere_is_not_found(trained_building):
+    client, building_id, _ = trained_building
+    elsewhere, _ = scenes.view(scenes.place_texture(99_999), seed=3)
+    body = client.post(f"/v1/buildings/{building_id}/localize", files={"images": _jpeg(elsewhere)}).json()
+    assert body["status"] == "not_found"
+    assert body["tag"] is None and body["floor"] is None
+    assert "route" not in body
+
+
+def test_blank_photo_is_not_found_rather_than_an_error(trained_building):
+    client, building_id, _ = trained_building
+    blank = np.full((480, 640), 128, np.uint8)
+    response = client.post(f"/v1/buildings/{building_id}/localize", files={"image": _jpeg(blank)})
+    assert response.status_code == 200
+    assert response.json()["status"] == "not_found"
+
+
+def test_sequence_of_photos_uses_the_sequence_test(trained_building):
+    client, building_id, info = trained_building
+    views = scenes.sequence(info.textures["place-2"], seed=4242, n=3)
+    files = [("images", _jpeg(v)) for v in views]
+    body = client.post(f"/v1/buildings/{building_id}/localize", files=files).json()
+    assert body["tag"] == "place-2"
+    assert body["tests"]["sequence"]["views"] == 3
+    assert body["tests"]["sequence"]["path"][0] == "place-2"
+    assert len(body["keypoints"]) == 3
+
+
+def test_destination_adds_spoken_route(trained_building):
+    client, building_id, info = trained_building
+    query, _ = scenes.view(info.textures["place-0"], seed=11)
+    body = client.post(f"/v1/buildings/{building_id}/localize", files={"image": _jpeg(query)},
+                       data={"destination": "place-2"}).json()
+    assert body["status"] == "localized", body
+    route = body["route"]
+    assert route["from"] == "place-0" and route["to"] == "place-2"
+    assert route["total_steps"] == sum(leg["steps"] for leg in route["legs"])
+    assert route["instructions"][-1].startswith("You have arrived")
+
+
+def test_requested_subset_of_tests(trained_building):
+    client, building_id, info = trained_building
+    query, _ = scenes.view(info.textures["place-0"], seed=12)
+    body = client.post(f"/v1/buildings/{building_id}/localize", files={"image": _jpeg(query)},
+                       data={"tests": "homography"}).json()
+    assert body["tests"]["applied"] == ["homography"]
+    assert "query_expansion" not in body["tests"]
+    body = client.post(f"/v1/buildings/{building_id}/localize", files={"image": _jpeg(query)},
+                       data={"tests": "none"}).json()
+    assert body["tests"]["applied"] == []
+    assert body["tag"] == "place-0"
+    assert body["matches"][0]["inliers"] is None
+
+
+def test_bad_requests_get_named_4xx(trained_building):
+    client, building_id, info = trained_building
+    query, _ = scenes.view(info.textures["place-0"], seed=13)
+    url = f"/v1/buildings/{building_id}/localize"
+    cases = [
+        ({"files": {"image": ("x.jpg", b"not an image at all", "image/jpeg")}}, 422, "x.jpg"),
+        ({"files": {"image": ("e.jpg", b"", "image/jpeg")}}, 422, "empty"),
+        ({"files": [("images", _jpeg(query))] * 6}, 422, "at most 5"),
+        ({"data": {"tests": "homography"}}, 422, "no image"),
+        ({"files": {"image": _jpeg(query)}, "data": {"tests": "homography,telepathy"}}, 422, "telepathy"),
+        ({"files": {"image": _jpeg(query)}, "data": {"scorer": "magic"}}, 422, "magic"),
+        ({"files": {"image": _jpeg(query)}, "data": {"destination": "nowhere-at-all"}}, 422, "nowhere"),
+        ({"files": {"image": _jpeg(query)}, "data": {"destination": "place"}}, 422, "matches"),
+    ]
+    for kwargs, status, needle in cases:
+        response = client.post(url, **kwargs)
+        assert response.status_code == status, (kwargs.get("data"), response.text)
+        assert needle in response.text, response.text
+    ambiguous = client.post(url, files={"image": _jpeg(query)}, data={"destination": "place"}).json()
+    assert {c["tag"] for c in ambiguous["candidates"]} == set(info.tags)
+    missing = client.post("/v1/buildings/9999/localize", files={"image": _jpeg(query)})
+    assert missing.status_code == 404
+
+
+def test_untrained_building_gets_409(app_client, admin_headers):
+    building_id = app_client.post("/v1/buildings", json={"name": "Empty"}, headers=admin_headers).json()["id"]
+    photo = scenes.encode_jpeg(scenes.place_texture(1))
+    response = app_client.post(f"/v1/buildings/{building_id}/localize", files={"image": ("a.jpg", photo, "image/jpeg")})
+    assert response.status_code == 409
+    assert response.json()["error"] == "not_trained"
+
+
+def test_client_token_is_required_when_configured(settings_factory, make_client, admin_headers):
+    from tests.conftest import build_trained
+
+    settings = settings_factory(client_token="phone-secret")
+    with make_client(settings) as client:
+        building_id, info = build_trained(client, admin_headers)
+        query, _ = scenes.view(info.textures["place-0"], seed=5)
+        url = f"/v1/buildings/{building_id}/localize"
+        assert client.post(url, files={"image": _jpeg(query)}).status_code == 401
+        wrong = client.post(url, files={"image": _jpeg(query)}, headers={"Authorization": "Bearer nope"})
+        assert wrong.status_code == 401 and "nope" not in wrong.text
+        ok = client.post(url, files={"image": _jpeg(query)}, headers={"Authorization": "Bearer phone-secret"})
+        assert ok.status_code == 200
+
+
+def test_route_endpoint(trained_building):
+    client, building_id, info = trained_building
+    response = client.get(f"/v1/buildings/{building_id}/route", params={"from": "place-0", "to": "PLACE-2"})
+    assert response.status_code == 200, response.text
+    body = response.json()
+    assert body["from"] == "place-0" and body["to"] == "place-2"
+    assert [leg["from"] for leg in body["legs"]][0] == "place-0"
+    assert body["instructions"][-1].startswith("You have arrived")
+    assert client.get(f"/v1/buildings/{building_id}/route", params={"from": "attic", "to": "place-1"}).status_code == 404
+    bad = client.get(f"/v1/buildings/{building_id}/route", params={"from": "place-0", "to": "zzz"})
+    assert bad.status_code == 422 and "candidates" in bad.json()
