@@ -378,12 +378,84 @@ def run_train(args: argparse.Namespace) -> int:
         backend.close()
 
 
+# ---------------------------------------------------------------- eval
+
+
+def configure_eval(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("manifest", type=Path, help="CSV with path,tag,split and optional walk,frame,floor,matches")
+    parser.add_argument("--graph", type=Path, help="graph.json (default: one node per manifest tag, no edges)")
+    parser.add_argument("--protocol", default="stride", choices=["stride", "heldout-walk", "retrieval"])
+    parser.add_argument("--tests", default=None,
+                        help="comma-separated tests, 'none', or 'ablation' (every subset); default: all that apply")
+    parser.add_argument("--sequence", type=int, default=1, help="photos per question (current + N-1 earlier)")
+    parser.add_argument("--distractors", type=Path, help="folder of images (or a manifest) from somewhere else")
+    parser.add_argument("--out", type=Path, default=Path("eval-out"), help="report folder (default ./eval-out)")
+    parser.add_argument("--vocabulary-size", type=int, default=None)
+    parser.add_argument("--limit", type=int, default=None, help="ask at most N questions (evenly spaced)")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bars")
+    _add_remote_options(parser)
+
+
+def run_eval(args: argparse.Namespace) -> int:
+    from app.evaluation.runner import EvalOptions
+    from app.evaluation.runner import run_eval as evaluate
+
+    token = args.token or os.environ.get("WAYFINDER_ADMIN_TOKEN")
+    if args.url and not token:
+        raise CliError("--url needs --token or WAYFINDER_ADMIN_TOKEN")
+    try:
+        evaluate(EvalOptions(
+            manifest=args.manifest, graph=args.graph, protocol=args.protocol, tests=args.tests,
+            sequence=args.sequence, distractors=args.distractors, url=args.url, token=token, out=args.out,
+            vocabulary_size=args.vocabulary_size, limit=args.limit, progress=not args.no_progress,
+        ))
+    except (ValueError, FileNotFoundError, RuntimeError) as exc:
+        raise CliError(str(exc)) from exc
+    return 0
+
+
+# ---------------------------------------------------------------- coverage
+
+
+def configure_coverage(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("building", help="building name or numeric id")
+    parser.add_argument("--per-place", type=int, default=None, help="images sampled per place (default 20)")
+    parser.add_argument("--json", action="store_true", help="print the whole report as JSON")
+    _add_remote_options(parser)
+
+
+def run_coverage(args: argparse.Namespace) -> int:
+    from app.services.coverage import format_report
+
+    params = {"per_place": args.per_place} if args.per_place else {}
+    if args.url:
+        remote = _Remote(args.url, args.token)
+        try:
+            building_id = remote.building(args.building, create=False)
+            report = remote._check(remote.http.get(f"/v1/buildings/{building_id}/coverage", params=params))
+        finally:
+            remote.close()
+    else:
+        from app.services.coverage import coverage_report_local
+
+        local = _Local()
+        try:
+            building_id = local.building(args.building, create=False)
+            report = coverage_report_local(local.session_factory, local.settings, building_id, **params)
+        finally:
+            local.close()
+    print(json.dumps(report, indent=2) if args.json else format_report(report))
+    return 0
+
+
 # ---------------------------------------------------------------- entry point
 
 SUBCOMMANDS: dict[str, tuple[str, Configure, Run]] = {
     "serve": ("migrate the database to head, then serve HTTP", configure_serve, run_serve),
     "import": ("bulk-load a manifest of images (safe to re-run)", configure_import, run_import),
     "train": ("train a building's index", configure_train, run_train),
+    "eval": ("evaluate accuracy on a manifest (temporary building, or --url)", configure_eval, run_eval),
+    "coverage": ("per-place coverage and distinctiveness of a trained building", configure_coverage, run_coverage),
 }
 
 

@@ -3,8 +3,8 @@
 ``ROUTERS`` is the list ``app.main.create_app`` mounts, in this order.
 """
 
-from app.api import buildings, health, images, jobs, localize
+from app.api import buildings, coverage, health, images, jobs, localize
 
-ROUTERS = [health.router, buildings.router, images.router, jobs.router, localize.router]
+ROUTERS = [health.router, buildings.router, images.router, jobs.router, localize.router, coverage.router]
 
 __all__ = ["ROUTERS"]

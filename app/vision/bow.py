@@ -76,7 +76,9 @@ class InvertedIndex:
         norms[norms == 0] = 1.0
         self.by_image: sp.csr_matrix = sp.csr_matrix(sp.diags(1.0 / norms) @ weights, dtype=np.float32)
         self.by_image.eliminate_zeros()
+        self.by_image.sort_indices()
         self.by_word: sp.csr_matrix = self.by_image.T.tocsr()
+        self.by_word.sort_indices()
 
     @classmethod
     def from_word_lists(

@@ -225,9 +225,11 @@ def localize_view(
 
     if "query_expansion" in tests and candidates:
         clock = time.perf_counter()
-        candidates = _expand(index, query, config, candidates, similarity, scores, verifier, exclude, report)
-        if verifier is not None:
-            candidates = verified_rows()
+        kept = set(_expand(index, query, config, candidates, similarity, scores, verifier, exclude, report))
+        # Re-read the verified rows (expansion verified new ones), keeping only what
+        # expansion kept: recursive expansion drops rows that do not recur.
+        candidates = [r for r in verified_rows() if r in kept] if verifier is not None else [
+            r for r in candidates if r in kept] + [r for r in kept if r not in set(candidates)]
         timings["query_expansion"] = (time.perf_counter() - clock) * 1000
 
     inliers = verifier.inliers if verifier is not None else {}
@@ -494,14 +496,16 @@ def self_calibrate(
     samples: int = 300,
     sequences: int = 100,
     seed: int = 0,
-    neighbour_frames: int = 2,
+    neighbour_frames: int = 0,
+    unseen_share: float = 0.25,
     progress: Callable[[float], None] | None = None,
 ) -> dict:
     """Fit the confidence models on the map itself.
 
-    Mapped images play queries with their walk neighbours hidden (a new photo of a
-    mapped view), and half of them with their whole walk hidden (a view the map may
-    not contain; right only if another walk filmed the same place). Short walks of
+    Mapped images play queries with themselves (and their walk neighbours within
+    ``neighbour_frames``) hidden: a new photo of a mapped view. A share
+    ``unseen_share`` of them has its whole walk hidden instead: a view the map may
+    not contain, right only if another walk filmed the same place. Short walks of
     three such images, five frames apart, calibrate sequences. Returns
     ``{"verified": model, "unverified": model, "samples": n}``; a model is left out
     when there is too little data, and the default is used instead.
@@ -521,7 +525,7 @@ def self_calibrate(
     total_work = len(rows) + sequences
     for i, row in enumerate(rows):
         row = int(row)
-        hide_walk = i % 2 == 1 and index.walks[row] is not None
+        hide_walk = index.walks[row] is not None and rng.random() < unseen_share
         hidden = _neighbourhood(index, row, None if hide_walk else neighbour_frames)
         query = _stored_query(index, row)
         truth = index.tags[row]

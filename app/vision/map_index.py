@@ -174,9 +174,10 @@ class MapIndex:
                 inverted = bow.InvertedIndex.from_bytes(z["inverted"].tobytes())
                 projection = verify.MatchProjection.from_bytes(z["projection"].tobytes())
                 meta = json.loads(z["meta"].tobytes().decode())
+            config = meta["config"]
+            tags, walks, orders = list(meta["tags"]), list(meta["walks"]), list(meta["orders"])
         except Exception as exc:  # any damage to the blob is one failure to the caller
-            raise ValueError(f"index blob is unreadable: {exc}") from exc
-        config = meta["config"]
+            raise ValueError(f"index blob is unreadable: {exc!r}") from exc
         centroids = np.ascontiguousarray(centroids, np.float32)
         if centroids.shape[0] != inverted.vocabulary_size:
             raise ValueError(f"vocabulary has {centroids.shape[0]} words but the index expects {inverted.vocabulary_size}")
@@ -196,9 +197,9 @@ class MapIndex:
             quantizer=quantizer,
             inverted=inverted,
             image_ids=image_ids,
-            tags=list(meta["tags"]),
-            walks=list(meta["walks"]),
-            orders=list(meta["orders"]),
+            tags=tags,
+            walks=walks,
+            orders=orders,
             words=list(words),
             keypoints=keypoints,
             descriptors=descriptors,

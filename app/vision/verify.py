@@ -67,9 +67,14 @@ class MatchProjection:
             return cls(np.zeros(128, np.float32), np.eye(128, dtype=np.float32))
         if x.shape[0] > max_samples:
             x = x[np.random.default_rng(seed).choice(x.shape[0], max_samples, replace=False)]
-        mean = x.mean(axis=0)
-        _, _, vt = np.linalg.svd(x - mean, full_matrices=False)
-        return cls(mean.astype(np.float32), np.ascontiguousarray(vt[:dims].T, dtype=np.float32))
+        mean = x.mean(axis=0, dtype=np.float64)
+        # Eigenvectors of the 128x128 covariance: the same basis as an SVD of the
+        # samples, at a fraction of the cost.
+        centred = x - mean.astype(np.float32)
+        covariance = (centred.T.astype(np.float64) @ centred.astype(np.float64)) / max(1, x.shape[0] - 1)
+        eigenvalues, eigenvectors = np.linalg.eigh(covariance)
+        basis = eigenvectors[:, np.argsort(eigenvalues)[::-1][:dims]]
+        return cls(mean.astype(np.float32), np.ascontiguousarray(basis, dtype=np.float32))
 
     def apply(self, descriptors: np.ndarray) -> np.ndarray:
         """(N, 128) float32 RootSIFT -> (N, dims) float32, unit rows. Empty in, empty out."""

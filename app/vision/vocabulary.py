@@ -1,7 +1,13 @@
 """Visual vocabulary: flat k-means over RootSIFT descriptors, and quantization.
 
-Training uses faiss k-means. Descriptors are (N, 128) float32 RootSIFT; centroids
-are (k, 128) float32.
+Descriptors are (N, 128) float32 RootSIFT; centroids are (k, 128) float32.
+
+Training is Lloyd's k-means on one seeded subsample of at most
+``size * max_points_per_centroid`` descriptors, drawn once. Each iteration is one
+exact faiss search of the sample against the current centroids (the whole cost:
+a GEMM of sample x k x 128) and a numpy centroid update, so progress can be
+reported after every iteration without faiss re-sampling and re-initialising on
+each call. Empty clusters are split off large ones as faiss does.
 """
 
 from __future__ import annotations
@@ -14,22 +20,40 @@ import numpy as np
 
 __all__ = ["VocabularyConfig", "PRESETS", "choose_size", "train", "Quantizer"]
 
+# Relative perturbation when an empty cluster takes half of a large one (faiss's value).
+_SPLIT_EPS = 1.0 / 1024.0
+
 
 @dataclass(frozen=True)
 class VocabularyConfig:
     """k-means settings.
 
     ``size``: number of words k. ``iterations``: Lloyd iterations.
-    ``max_points_per_centroid``: faiss subsamples the training set to at most
-    k times this many descriptors, which bounds training time.
+    ``max_points_per_centroid``: k-means runs on a seeded random subsample of at
+    most k times this many descriptors; with ``iterations`` it bounds training
+    time (cost ~ size**2 * max_points_per_centroid * iterations * 128).
     ``hnsw``: quantize with an HNSW graph instead of exact search.
+
+    The defaults (8 iterations on at most 16 descriptors per word) cost 8 x 160k
+    x 10k x 128 x 2 = 3.3 TFLOP for k=10000 (about 20 s of GEMM on two idle cores
+    here) against 16 TFLOP for the previous 10 iterations at 64 per word, and
+    measured the same place top-1 on ie-tower-dev (see bench/kmeans.py and the
+    README for the figures).
     """
 
     size: int = 5000
-    iterations: int = 10
-    max_points_per_centroid: int = 64
+    iterations: int = 8
+    max_points_per_centroid: int = 16
     seed: int = 1234
     hnsw: bool = False
+
+    def __post_init__(self) -> None:
+        if self.size < 0:
+            raise ValueError(f"size must be >= 0, got {self.size}")
+        if self.iterations < 0:
+            raise ValueError(f"iterations must be >= 0, got {self.iterations}")
+        if self.max_points_per_centroid < 1:
+            raise ValueError(f"max_points_per_centroid must be >= 1, got {self.max_points_per_centroid}")
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -37,8 +61,9 @@ class VocabularyConfig:
 
 PRESETS: dict[str, VocabularyConfig] = {
     "default": VocabularyConfig(),
+    # The full k-means of the thesis: about 4.6 min for 1M descriptors at k=10000 here.
     "thesis": VocabularyConfig(size=10000, iterations=20, max_points_per_centroid=256),
-    "fast": VocabularyConfig(size=2000, iterations=8, max_points_per_centroid=32),
+    "fast": VocabularyConfig(size=2000, iterations=8, max_points_per_centroid=16),
 }
 
 
@@ -56,6 +81,41 @@ def _as_faiss_input(x: np.ndarray) -> np.ndarray:
     return np.ascontiguousarray(x, dtype=np.float32)
 
 
+def _subsample(x: np.ndarray, n_max: int, rng: np.random.Generator) -> np.ndarray:
+    """At most ``n_max`` rows of ``x``, drawn without replacement, in a new contiguous array."""
+    if x.shape[0] <= n_max:
+        return x
+    rows = np.sort(rng.choice(x.shape[0], n_max, replace=False))
+    return np.ascontiguousarray(x[rows])
+
+
+def _update_centroids(
+    x: np.ndarray, labels: np.ndarray, centroids: np.ndarray, rng: np.random.Generator
+) -> np.ndarray:
+    """Means of the (n, d) rows per label; empty clusters split a large one."""
+    k, dim = centroids.shape
+    counts = np.bincount(labels, minlength=k).astype(np.int64)
+    order = np.argsort(labels, kind="stable")
+    occupied = np.flatnonzero(counts)
+    starts = np.concatenate(([0], np.cumsum(counts[occupied])[:-1]))
+    updated = centroids.copy()
+    updated[occupied] = np.add.reduceat(x[order], starts, axis=0) / counts[occupied, None]
+    empty = np.flatnonzero(counts == 0)
+    if empty.size:
+        sign = np.where(np.arange(dim) % 2 == 0, 1.0, -1.0).astype(np.float32)
+        for j in empty:
+            weights = np.maximum(counts - 1, 0).astype(np.float64)
+            if weights.sum() <= 0:
+                break
+            big = int(rng.choice(k, p=weights / weights.sum()))
+            base = updated[big].copy()
+            updated[j] = base * (1 + _SPLIT_EPS * sign)
+            updated[big] = base * (1 - _SPLIT_EPS * sign)
+            counts[j] = counts[big] // 2
+            counts[big] -= counts[j]
+    return updated
+
+
 def train(
     descriptors: np.ndarray,
     config: VocabularyConfig,
@@ -63,44 +123,48 @@ def train(
 ) -> np.ndarray:
     """k-means over (N, 128) float32 descriptors; returns (k, 128) float32 centroids.
 
-    ``k`` is ``min(config.size, N)``. ``progress`` is called with values in 0..1.
+    ``k`` is ``min(config.size, N)``; N = 0 gives a (0, 128) array. ``progress`` is
+    called after each iteration with values in 0..1, the last call with 1.0.
+    Deterministic for a given ``config.seed``.
     """
     x = _as_faiss_input(descriptors)
-    k = min(config.size, x.shape[0])
+    dim = x.shape[1] if x.ndim == 2 else 128
+    k = min(config.size, x.shape[0]) if x.ndim == 2 else 0
     if k <= 0:
-        return np.zeros((0, x.shape[1] if x.ndim == 2 else 128), np.float32)
-    kmeans = faiss.Kmeans(
-        x.shape[1],
-        k,
-        niter=1,
-        seed=config.seed,
-        max_points_per_centroid=config.max_points_per_centroid,
-        spherical=False,
-        verbose=False,
-    )
-    # One faiss iteration at a time, warm-started, so progress can be reported.
-    centroids = None
+        if progress is not None:
+            progress(1.0)
+        return np.zeros((0, dim), np.float32)
+    rng = np.random.default_rng(config.seed)
+    sample = _subsample(x, k * config.max_points_per_centroid, rng)
+    centroids = np.ascontiguousarray(sample[rng.choice(sample.shape[0], k, replace=False)])
+    index = faiss.IndexFlatL2(dim)
     for iteration in range(config.iterations):
-        if centroids is None:
-            kmeans.train(x)
-        else:
-            kmeans.train(x, init_centroids=centroids)
-        centroids = kmeans.centroids.copy()
+        index.reset()
+        index.add(centroids)
+        _, labels = index.search(sample, 1)
+        centroids = _update_centroids(sample, labels[:, 0], centroids, rng)
         if progress is not None:
             progress((iteration + 1) / config.iterations)
+    if progress is not None and config.iterations == 0:
+        progress(1.0)
     return np.ascontiguousarray(centroids, dtype=np.float32)
 
 
 class Quantizer:
-    """Nearest-centroid assignment of descriptors to visual words."""
+    """Nearest-centroid assignment of descriptors to visual words.
 
-    def __init__(self, centroids: np.ndarray, hnsw: bool = False) -> None:
+    Exact (``IndexFlatL2``) by default. ``hnsw=True`` uses an HNSW graph over the
+    centroids (``m`` neighbours, ``ef_search``); the issue allows it only where it
+    agrees with exact assignment on 99% or more of descriptors.
+    """
+
+    def __init__(self, centroids: np.ndarray, hnsw: bool = False, m: int = 32, ef_search: int = 64) -> None:
         self.centroids = _as_faiss_input(centroids)
         self.size = int(self.centroids.shape[0])
         dim = int(self.centroids.shape[1]) if self.centroids.ndim == 2 else 128
         if hnsw:
-            index = faiss.IndexHNSWFlat(dim, 32)
-            index.hnsw.efSearch = 64
+            index = faiss.IndexHNSWFlat(dim, m)
+            index.hnsw.efSearch = ef_search
         else:
             index = faiss.IndexFlatL2(dim)
         if self.size:
@@ -114,7 +178,7 @@ class Quantizer:
         keeps ``-1``; ``bow`` drops those when it counts words.
         """
         x = _as_faiss_input(descriptors)
-        if x.shape[0] == 0 or self.size == 0:
+        if x.ndim != 2 or x.shape[0] == 0 or self.size == 0:
             return np.zeros((0,), np.int32)
         _, labels = self._index.search(x, 1)
         return labels[:, 0].astype(np.int32)

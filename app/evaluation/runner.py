@@ -1,0 +1,499 @@
+"""``wayfinder eval``: run a manifest's questions through the localizer and write the report.
+
+The pure pieces live beside this module (manifest, protocols, metrics, plots, report); this is
+the glue that builds a map and asks the questions, in one of two places:
+
+- ``InProcess`` (the default): a temporary SQLite building, migrated, mapped through
+  ``services.images.ingest`` and trained with ``services.training.train_building``, thrown
+  away at the end. Every question is described (decode + SIFT) once; each test subset then
+  only re-runs ``services.localization.answer`` on the same features, so ``--tests ablation``
+  costs one feature extraction per photo, not sixteen.
+- ``OverHttp`` (``--url``): the same steps through a running server's admin and client API
+  (create a building, PUT the graph, upload, train, poll the job, localize, delete).
+  Any ``httpx.Client`` can be passed in, so tests drive it with FastAPI's ``TestClient``.
+
+``run_eval(EvalOptions(...))`` returns an ``EvalResult`` (answers per subset, the report's
+metrics and the paths written). ``ablation_subsets`` is the list of test subsets of an
+ablation, the baseline (no tests) first.
+"""
+
+from __future__ import annotations
+
+import itertools
+import json
+import math
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+import uuid
+from collections import OrderedDict
+from collections.abc import Callable, Iterator, Sequence
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from app.evaluation.manifest import ManifestRow, read_manifest
+from app.evaluation.metrics import METRIC_KEYS, Answer, summarize
+from app.evaluation.protocols import PROTOCOLS, Question, Split
+from app.evaluation.report import ablation_rows, markdown_table, write_report
+
+__all__ = ["EvalOptions", "EvalResult", "run_eval", "ablation_subsets", "synthesize_graph", "to_answer",
+           "InProcess", "OverHttp", "IMAGE_SUFFIXES"]
+
+ALL_TESTS = ("homography", "query_expansion", "graph", "sequence")
+IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png")
+DISTRACTOR = "(out of map)"
+Subset = tuple[str, ...]
+
+
+@dataclass
+class EvalOptions:
+    """What ``wayfinder eval`` was asked. ``tests``: ``None`` (every test that applies), a
+    comma-separated list, ``"none"`` or ``"ablation"``. ``client``: an ``httpx.Client`` to use
+    instead of opening one on ``url`` (tests pass a ``TestClient``). ``settings``: the
+    in-process ``Settings`` (default: from the environment, on a temporary database)."""
+
+    manifest: Path
+    graph: Path | None = None
+    protocol: str = "stride"
+    tests: str | None = None
+    sequence: int = 1
+    distractors: Path | None = None
+    url: str | None = None
+    token: str | None = None
+    out: Path = Path("eval-out")
+    vocabulary_size: int | None = None
+    limit: int | None = None
+    batch: int = 16
+    progress: bool = True
+    settings: Any = None
+    client: Any = None
+
+
+@dataclass
+class EvalResult:
+    metrics: dict[str, float]
+    ablation: list[dict[str, Any]] | None
+    answers: dict[Subset, list[Answer]]
+    meta: dict[str, Any]
+    paths: dict[str, Path]
+    table: str
+    extra: dict[str, Any] = field(default_factory=dict)
+
+
+# ---------------------------------------------------------------- pure helpers
+
+
+def ablation_subsets(sequence: int) -> list[Subset]:
+    """Every subset of the tests, in ``ALL_TESTS`` order, by size: 16 with sequences
+    (``sequence >= 2``), else the 8 subsets of the three single-view tests. Baseline first."""
+    tests = ALL_TESTS if sequence >= 2 else tuple(t for t in ALL_TESTS if t != "sequence")
+    return [combo for size in range(len(tests) + 1) for combo in itertools.combinations(tests, size)]
+
+
+def _subset_name(subset: Subset) -> str:
+    return ",".join(subset) if subset else "none"
+
+
+def synthesize_graph(rows: Sequence[ManifestRow]) -> dict[str, Any]:
+    """A graph with one node per manifest tag (floor from the manifest when given), no edges."""
+    floors: dict[str, int | None] = {}
+    for row in rows:
+        if floors.get(row.tag) is None:
+            floors[row.tag] = row.floor
+    return {"nodes": [{"tag": tag, "name": tag, "floor": floor} for tag, floor in sorted(floors.items())],
+            "edges": []}
+
+
+def to_answer(row: ManifestRow | None, body: dict[str, Any], floor_of: dict[str, int],
+              latency_ms: dict[str, float] | None = None) -> Answer:
+    """A localize response body -> ``Answer`` for the question whose current frame is ``row``
+    (``None``: a distractor). The candidate ranking counts even when ``not_found``."""
+    status = body["status"]
+    predicted = body.get("tag") if status != "not_found" else None
+    confidence = float(body.get("confidence") or 0.0)
+    timings = dict(latency_ms if latency_ms is not None else body.get("timings_ms") or {})
+    answer = Answer(
+        question_tag=row.tag if row is not None else DISTRACTOR,
+        accepted=row.accepted if row is not None else frozenset(),
+        status=status,
+        predicted_tag=predicted,
+        confidence=min(max(confidence, 0.0), 1.0) if math.isfinite(confidence) else 0.0,
+        ranked_tags=[c["tag"] for c in body.get("candidates") or [] if c.get("tag")],
+        ranked_image_tags=[m["tag"] for m in body.get("matches") or [] if m.get("tag")],
+        true_floor=(floor_of.get(row.tag, row.floor) if row is not None else None),
+        latency_ms=timings,
+    )
+    return answer.with_floors(floor_of)
+
+
+def _spread(items: list, limit: int | None) -> list:
+    """At most ``limit`` items, evenly spaced (deterministic)."""
+    if limit is None or limit >= len(items):
+        return items
+    if limit <= 0:
+        return []
+    step = len(items) / limit
+    return [items[int(i * step)] for i in range(limit)]
+
+
+def _distractor_rows(source: Path) -> list[ManifestRow]:
+    """A folder of images (recursively, sorted) or a manifest (every row) as distractor rows."""
+    if source.is_dir():
+        paths = sorted(p for p in source.rglob("*") if p.suffix.lower() in IMAGE_SUFFIXES and p.is_file())
+        return [ManifestRow(path=p.resolve(), tag=DISTRACTOR, line=i + 1) for i, p in enumerate(paths)]
+    return read_manifest(source)
+
+
+def _upload_batches(rows: Sequence[ManifestRow], size: int) -> Iterator[list[ManifestRow]]:
+    """Runs of rows with one tag and walk and consecutive frames (one upload each)."""
+    batch: list[ManifestRow] = []
+    for row in rows:
+        if batch:
+            last = batch[-1]
+            follows = (row.frame is None and last.frame is None) or (
+                row.frame is not None and last.frame is not None and row.frame == last.frame + 1)
+            if len(batch) >= size or row.tag != last.tag or row.walk != last.walk or not follows:
+                yield batch
+                batch = []
+        batch.append(row)
+    if batch:
+        yield batch
+
+
+def _bar(total: int, unit: str, desc: str, enabled: bool):
+    from tqdm import tqdm
+
+    return tqdm(total=total, unit=unit, desc=desc, file=sys.stderr, dynamic_ncols=True, disable=not enabled)
+
+
+def _git_commit() -> str | None:
+    try:
+        done = subprocess.run(["git", "rev-parse", "HEAD"], cwd=Path(__file__).resolve().parent,
+                              capture_output=True, text=True, timeout=5, check=False)
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return done.stdout.strip() or None if done.returncode == 0 else None
+
+
+# ---------------------------------------------------------------- backends
+
+
+class InProcess:
+    """A throw-away building in a temporary SQLite file, driven through the services."""
+
+    def __init__(self, settings: Any = None, progress: bool = True, batch: int = 16) -> None:
+        from app.config import Settings
+        from app.db import create_engine_from_url, create_session_factory, migrate_to_head
+
+        self.folder = Path(tempfile.mkdtemp(prefix="wayfinder-eval-"))
+        url = f"sqlite:///{self.folder / 'eval.db'}"
+        base = settings if settings is not None else Settings(database_url=url)
+        self.settings = base.model_copy(update={"database_url": url})
+        migrate_to_head(url)
+        self.engine = create_engine_from_url(url)
+        self.session_factory = create_session_factory(self.engine)
+        self.progress, self.batch = progress, batch
+        self.building_id: int | None = None
+        self.serving = None
+        self.graph = None
+        self.train_result: dict[str, Any] = {}
+        self._views: OrderedDict[Path, Any] = OrderedDict()
+
+    def close(self) -> None:
+        self.engine.dispose()
+        shutil.rmtree(self.folder, ignore_errors=True)
+
+    def build(self, graph_doc: dict[str, Any], gallery: Sequence[ManifestRow], vocabulary_size: int | None) -> None:
+        from app.db import session_scope
+        from app.schemas.graph import GraphIn
+        from app.services import buildings, graph, images
+        from app.services.localization import load_graph
+        from app.services.training import train_building
+
+        body = GraphIn.model_validate(graph_doc)
+        with session_scope(self.session_factory) as session:
+            self.building_id = buildings.create_building(session, f"eval-{uuid.uuid4().hex[:8]}").id
+            graph.replace_graph(
+                session, self.building_id,
+                [graph.NodeSpec(n.tag, n.name, n.floor, n.x, n.y) for n in body.nodes],
+                [graph.EdgeSpec(e.from_, e.to, e.steps, e.via, e.bidirectional) for e in body.edges],
+            )
+        workers = max(1, self.settings.cpu_workers)
+        with ThreadPoolExecutor(max_workers=workers) as pool, _bar(len(gallery), "img", "ingest", self.progress) as bar:
+            for part in _upload_batches(gallery, self.batch):
+                items = [images.IngestItem(str(r.path), r.path.read_bytes(), r.tag, r.walk, r.frame) for r in part]
+                with session_scope(self.session_factory) as session:
+                    images.ingest(session, self.settings, self.building_id, items, map_fn=pool.map)
+                bar.update(len(part))
+        with _bar(100, "%", "train", self.progress) as bar:
+            def report(fraction: float, message: str) -> None:
+                bar.n = round(100 * fraction)
+                bar.set_postfix_str(message[:50])
+                bar.refresh()
+
+            result, self.serving = train_building(self.session_factory, self.settings, self.building_id,
+                                                  vocabulary_size, report)
+            bar.n = 100
+            bar.refresh()
+        self.train_result = result.to_dict()
+        with self.session_factory() as session:
+            self.graph = load_graph(session, self.building_id)
+
+    def index_config(self) -> dict[str, Any]:
+        return {"train": self.train_result, "config": dict(self.serving.map_index.config),
+                "calibration_samples": (self.serving.map_index.calibration or {}).get("samples")}
+
+    def _view(self, row: ManifestRow):
+        from app.services.localization import describe
+
+        view = self._views.get(row.path)
+        if view is None:
+            view = describe(self.serving, self.settings, [(row.path.name, row.path.read_bytes())])[0]
+            self._views[row.path] = view
+            while len(self._views) > 16:  # questions come walk by walk: a short memory suffices
+                self._views.popitem(last=False)
+        else:
+            self._views.move_to_end(row.path)
+        return view
+
+    def ask(self, rows: Sequence[ManifestRow], subsets: Sequence[Subset]) -> list[dict[str, Any]]:
+        """One response body per subset; features are extracted once per photo. ``total`` in
+        ``timings_ms`` is decode + features of every view plus that subset's answer time."""
+        from app.services.localization import answer, parse_tests
+
+        views = [self._view(row) for row in rows]
+        describe_ms = sum(v.decode_ms + v.features_ms for v in views)
+        bodies = []
+        for subset in subsets:
+            chosen = parse_tests(_subset_name(subset), len(views))
+            started = time.perf_counter()
+            body = answer(self.serving, self.graph, self.settings, views, chosen)
+            body["timings_ms"]["total"] = round(describe_ms + (time.perf_counter() - started) * 1000, 2)
+            bodies.append(body)
+        return bodies
+
+
+class OverHttp:
+    """The same steps through a running server's HTTP API (admin token required)."""
+
+    def __init__(self, url: str | None, token: str | None, client: Any = None, progress: bool = True,
+                 batch: int = 16, poll_s: float = 1.0) -> None:
+        import httpx
+
+        self.own = client is None
+        if client is None:
+            if not url:
+                raise ValueError("an HTTP evaluation needs --url")
+            client = httpx.Client(base_url=url.rstrip("/"), timeout=httpx.Timeout(300.0, connect=10.0))
+        self.http = client
+        self.headers = {"Authorization": f"Bearer {token}"} if token else {}
+        self.progress, self.batch, self.poll_s = progress, batch, poll_s
+        self.building_id: int | None = None
+        self.train_result: dict[str, Any] = {}
+
+    def _check(self, response) -> Any:
+        if response.status_code >= 400:
+            try:
+                body = response.json()
+                detail = body.get("detail") or body.get("error")
+            except ValueError:
+                detail = response.text[:200]
+            raise RuntimeError(f"{response.request.method} {response.request.url.path}: "
+                               f"HTTP {response.status_code}: {detail}")
+        return response.json() if response.content else None
+
+    def close(self) -> None:
+        try:
+            if self.building_id is not None:
+                self._check(self.http.delete(f"/v1/buildings/{self.building_id}", headers=self.headers))
+        finally:
+            if self.own:
+                self.http.close()
+
+    def build(self, graph_doc: dict[str, Any], gallery: Sequence[ManifestRow], vocabulary_size: int | None) -> None:
+        created = self._check(self.http.post("/v1/buildings", json={"name": f"eval-{uuid.uuid4().hex[:8]}"},
+                                             headers=self.headers))
+        self.building_id = created["id"]
+        base = f"/v1/buildings/{self.building_id}"
+        self._check(self.http.put(f"{base}/graph", json=graph_doc, headers=self.headers))
+        with _bar(len(gallery), "img", "upload", self.progress) as bar:
+            for part in _upload_batches(gallery, self.batch):
+                data = {"tag": part[0].tag}
+                if part[0].walk is not None:
+                    data["walk"] = part[0].walk
+                if part[0].frame is not None:
+                    data["order"] = str(part[0].frame)
+                files = [("files", (r.path.name, r.path.read_bytes(), "application/octet-stream")) for r in part]
+                self._check(self.http.post(f"{base}/images", data=data, files=files, headers=self.headers))
+                bar.update(len(part))
+        job_id = self._check(self.http.post(f"{base}/train", json={"vocabulary_size": vocabulary_size},
+                                            headers=self.headers))["job_id"]
+        with _bar(100, "%", f"train (job {job_id})", self.progress) as bar:
+            while True:
+                job = self._check(self.http.get(f"/v1/jobs/{job_id}", headers=self.headers))
+                bar.n = round(100 * (job.get("progress") or 0))
+                bar.refresh()
+                if job["state"] == "succeeded":
+                    self.train_result = job.get("result") or {}
+                    break
+                if job["state"] == "failed":
+                    raise RuntimeError(f"training job {job_id} failed: {job.get('error')}")
+                time.sleep(self.poll_s)
+
+    def index_config(self) -> dict[str, Any]:
+        return {"train": self.train_result, "url": str(self.http.base_url)}
+
+    def ask(self, rows: Sequence[ManifestRow], subsets: Sequence[Subset]) -> list[dict[str, Any]]:
+        """One localize request per subset (the server extracts features each time)."""
+        payload = [(row.path.name, row.path.read_bytes()) for row in rows]
+        bodies = []
+        for subset in subsets:
+            files = [("images", (name, data, "image/jpeg")) for name, data in payload]
+            started = time.perf_counter()
+            body = self._check(self.http.post(f"/v1/buildings/{self.building_id}/localize", files=files,
+                                              data={"tests": _subset_name(subset)}, headers=self.headers))
+            body.setdefault("timings_ms", {})["round_trip"] = round((time.perf_counter() - started) * 1000, 2)
+            bodies.append(body)
+        return bodies
+
+
+# ---------------------------------------------------------------- the run
+
+
+def _subsets(tests: str | None, sequence: int) -> tuple[list[Subset], Subset, bool]:
+    """(subsets to ask, the headline subset, is an ablation)."""
+    from app.services.localization import parse_tests
+
+    if tests is not None and tests.strip().lower() == "ablation":
+        subsets = ablation_subsets(sequence)
+        return subsets, subsets[-1], True
+    chosen = parse_tests(tests, max(sequence, 1))
+    return [chosen], chosen, False
+
+
+def _floors(graph_doc: dict[str, Any], rows: Sequence[ManifestRow]) -> dict[str, int]:
+    floor_of = {n["tag"]: n["floor"] for n in graph_doc.get("nodes", []) if n.get("floor") is not None}
+    for row in rows:
+        if row.floor is not None:
+            floor_of.setdefault(row.tag, row.floor)
+    return floor_of
+
+
+def _settings_meta(backend: Any) -> dict[str, Any]:
+    settings = getattr(backend, "settings", None)
+    if settings is None:
+        return {}
+    keys = ("feature_long_side", "top_k", "verify_top_n", "min_inliers", "localized_confidence",
+            "not_found_confidence", "cpu_workers")
+    return {k: getattr(settings, k) for k in keys}
+
+
+def run_eval(options: EvalOptions, out: Callable[[str], None] = print) -> EvalResult:
+    """Build the map, ask every question (every subset), write the report; see the module
+    docstring. Raises ``ValueError`` for a bad protocol, sequence or manifest."""
+    if options.protocol not in PROTOCOLS:
+        raise ValueError(f"unknown protocol {options.protocol!r}; choose from {', '.join(PROTOCOLS)}")
+    started = time.perf_counter()
+    rows = read_manifest(options.manifest)
+    split: Split = PROTOCOLS[options.protocol](rows, sequence=options.sequence)
+    if not split.gallery:
+        raise ValueError(f"{options.manifest}: the {options.protocol} protocol leaves no gallery image")
+    questions: list[Question] = _spread(split.questions, options.limit)
+    if not questions:
+        raise ValueError(f"{options.manifest}: the {options.protocol} protocol gives no question")
+    graph_doc = (json.loads(Path(options.graph).read_text(encoding="utf-8")) if options.graph
+                 else synthesize_graph(rows))
+    floor_of = _floors(graph_doc, rows)
+    distractors = _distractor_rows(Path(options.distractors)) if options.distractors else []
+    distractors = _spread(distractors, options.limit)
+    subsets, headline, is_ablation = _subsets(options.tests, options.sequence)
+
+    if options.url or options.client is not None:
+        backend: Any = OverHttp(options.url, options.token, options.client, options.progress, options.batch)
+    else:
+        backend = InProcess(options.settings, options.progress, options.batch)
+    answers: dict[Subset, list[Answer]] = {s: [] for s in subsets}
+    lengths: list[int] = []
+    try:
+        build_started = time.perf_counter()
+        backend.build(graph_doc, split.gallery, options.vocabulary_size)
+        build_s = time.perf_counter() - build_started
+        asked = [(q.rows, q.current) for q in questions] + [([row], None) for row in distractors]
+        ask_started = time.perf_counter()
+        with _bar(len(asked), "q", f"questions x {len(subsets)} subsets", options.progress) as bar:
+            for question_rows, current in asked:
+                for subset, body in zip(subsets, backend.ask(question_rows, subsets), strict=True):
+                    answers[subset].append(to_answer(current, body, floor_of))
+                if current is not None:
+                    lengths.append(len(question_rows))
+                bar.update(1)
+        ask_s = time.perf_counter() - ask_started
+        index_meta = backend.index_config()
+    finally:
+        backend.close()
+
+    headline_answers = answers[headline]
+    metrics = summarize(headline_answers)["metrics"]
+    ablation = [{"tests": list(s), "metrics": summarize(answers[s])["metrics"]} for s in subsets] if is_ablation else None
+    extra: dict[str, Any] = {}
+    if options.sequence >= 2:
+        in_map = [a for a in headline_answers if not a.is_distractor]
+        full = [a for a, n in zip(in_map, lengths, strict=True) if n == options.sequence]
+        extra["metrics_full_length"] = {"questions": len(full), **summarize(full)["metrics"]}
+        if is_ablation:
+            for item, subset in zip(ablation, subsets, strict=True):
+                chosen = [a for a, n in zip([a for a in answers[subset] if not a.is_distractor], lengths, strict=True)
+                          if n == options.sequence]
+                item["metrics_full_length"] = summarize(chosen)["metrics"]
+    if distractors:
+        extra["distractor_summary"] = summarize(headline_answers)["distractors"]
+    meta: dict[str, Any] = {
+        "manifest": str(Path(options.manifest).resolve()),
+        "protocol": options.protocol,
+        "mode": "http" if isinstance(backend, OverHttp) else "in-process",
+        "tests": "ablation" if is_ablation else _subset_name(headline),
+        "headline_tests": _subset_name(headline),
+        "sequence": options.sequence,
+        "counts": {**split.counts(), "asked": len(questions), "distractors": len(distractors),
+                   "sequence_lengths": dict(sorted({n: lengths.count(n) for n in set(lengths)}.items()))},
+        "settings": _settings_meta(backend),
+        "index": index_meta,
+        "seconds": {"build": round(build_s, 1), "questions": round(ask_s, 1),
+                    "total": round(time.perf_counter() - started, 1)},
+        "git_commit": _git_commit(),
+    }
+    paths = write_report(options.out, metrics, ablation, meta, headline_answers)
+    if extra:
+        report = json.loads(paths["json"].read_text(encoding="utf-8"))
+        report.update(json.loads(json.dumps(extra, default=str, allow_nan=False)))
+        paths["json"].write_text(json.dumps(report, indent=2) + "\n", encoding="utf-8")
+    table = _table(metrics, ablation, extra, headline)
+    out(table)
+    out(f"report: {paths['json']}  summary: {paths['summary']}")
+    return EvalResult(metrics, ablation, answers, meta, paths, table, extra)
+
+
+def _table(metrics: dict[str, float], ablation: list[dict[str, Any]] | None, extra: dict[str, Any],
+           headline: Subset) -> str:
+    if ablation is not None:
+        rows = ablation_rows(ablation)
+        present = [k for k in METRIC_KEYS if any(k in row for row in rows)]
+        text = markdown_table(rows, ["tests", *present])
+    else:
+        text = markdown_table([{"tests": " + ".join(headline) or "baseline", **metrics}], ["tests", *[k for k in METRIC_KEYS if k in metrics]])
+    full = extra.get("metrics_full_length")
+    if full:
+        keys = [k for k in METRIC_KEYS if k in full]
+        text += f"\nQuestions with the full sequence ({full['questions']}):\n"
+        text += markdown_table([{"tests": " + ".join(headline) or "baseline", **full}], ["tests", *keys])
+    distractors = extra.get("distractor_summary")
+    if distractors:
+        text += "\nOut-of-map photos:\n"
+        text += markdown_table([distractors], [("count", "photos"), "share_not_found", "share_uncertain",
+                                               ("share_localized", "localized %")])
+    return text
+

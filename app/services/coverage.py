@@ -1,0 +1,82 @@
+"""The coverage report of a trained building (``GET /v1/buildings/{id}/coverage``, ``wayfinder coverage``).
+
+The computation is ``app.evaluation.coverage.place_coverage`` over the building's serving
+index; this module finds the index (the registry in the server, the stored record in the
+CLI's local mode), the graph (adjacency, and the places with no image yet) and the localizer
+settings. Raises ``NotFound`` for an unknown building and ``NotTrained`` (409) before training.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+from sqlalchemy.orm import Session, sessionmaker
+
+from app.config import Settings
+from app.errors import InvalidInput, NotTrained
+from app.evaluation.coverage import CoverageConfig, place_coverage
+from app.services.buildings import get_building
+from app.services.localization import adjacency, load_graph, localizer_config
+from app.serving import IndexRegistry, ServingIndex, load_serving_index
+
+__all__ = ["MAX_PER_PLACE", "coverage_report", "coverage_report_local", "format_report"]
+
+MAX_PER_PLACE = 50
+
+
+def _config(settings: Settings, per_place: int | None) -> CoverageConfig:
+    if per_place is not None and not 1 <= per_place <= MAX_PER_PLACE:
+        raise InvalidInput(f"per_place must be between 1 and {MAX_PER_PLACE}, got {per_place}")
+    base = CoverageConfig(workers=settings.cpu_workers)
+    if per_place is None:
+        return base
+    return CoverageConfig(**{**base.to_dict(), "per_place": per_place,
+                             "max_samples": max(base.max_samples, per_place), "tests": base.tests})
+
+
+def _report(session: Session, settings: Settings, building_id: int, serving: ServingIndex,
+            per_place: int | None) -> dict[str, Any]:
+    graph = load_graph(session, building_id)
+    report = place_coverage(serving.map_index, adjacency(graph), localizer_config(settings),
+                            _config(settings, per_place), all_tags=graph.tags)
+    return {"building_id": building_id, "index_version": serving.version, **report.to_dict()}
+
+
+def coverage_report(session: Session, settings: Settings, registry: IndexRegistry, building_id: int,
+                    per_place: int | None = None) -> dict[str, Any]:
+    """The report for the building's serving index (server side)."""
+    get_building(session, building_id)
+    return _report(session, settings, building_id, registry.get(building_id), per_place)
+
+
+def coverage_report_local(session_factory: sessionmaker[Session], settings: Settings, building_id: int,
+                          per_place: int | None = None) -> dict[str, Any]:
+    """The report for the stored index, loaded from the database (the CLI's local mode)."""
+    with session_factory() as session:
+        building = get_building(session, building_id)
+        if building.serving_index_id is None:
+            raise NotTrained(f"building {building_id} has no trained index yet; run `wayfinder train`")
+        serving = load_serving_index(session, building_id, building.serving_index_id)
+        return _report(session, settings, building_id, serving, per_place)
+
+
+def format_report(report: dict[str, Any]) -> str:
+    """A plain-text table of the report, flags first (for the CLI)."""
+    from app.evaluation.report import markdown_table
+
+    rows = [{
+        "tag": p["tag"], "images": p["images"], "walks": p["walks"], "mean_features": p["mean_features"],
+        "sampled": p["sampled"], "self": p["self_localization"],
+        "confused": ", ".join(f"{c['tag']} ({100 * c['share']:.0f}%)" for c in p["confused_with"][:3]),
+    } for p in report["places"]]
+    rate = report["self_localization"]
+    shown = "-" if rate is None else f"{100 * rate:.1f}%"
+    lines = [f"building {report['building_id']} (index v{report['index_version']}): {len(rows)} places, "
+             f"{report['flagged_places']} flagged, self-localization {shown} "
+             f"over {report['sampled']} images in {report['seconds']:.1f}s", ""]
+    lines += [f"- {flag}" for flag in report["flags"]] or ["no flags"]
+    lines.append("")
+    lines.append(markdown_table(rows, [("tag", "place"), ("images", "images"), ("walks", "walks"),
+                                       ("mean_features", "features/image"), ("sampled", "asked"),
+                                       ("self", "self-localized %"), ("confused", "confused with")]))
+    return "\n".join(lines)

@@ -1,0 +1,251 @@
+"""Localize latency over HTTP against the speed targets of the localization issue.
+
+Targets a running server (``--url``) or starts one (``wayfinder serve``) on a SQLite file
+(``--db``), first importing and training the whole dataset (``wayfinder import --train``,
+all 1528 ie-tower-dev images) when that file has no trained building of that name. Then
+measures, with every test on unless ``--tests`` says otherwise:
+
+1. 1280x720 JPEG, one client: p50 and p95;
+2. 4032x3024 JPEG (a real frame upscaled with ``cv2.resize``, JPEG quality 90): p50;
+3. a 3-image sequence against a single image (p50 ratio);
+4. 4 concurrent clients against 1: throughput ratio and errors;
+5. ``/health`` latency while 3 localize requests are in flight (max and p95).
+
+Prints a table beside the targets; never asserts timings. Loopback only.
+
+    python bench/latency.py [--url URL --token T --building ID] [--db PATH] [--port 8765]
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import secrets
+import sqlite3
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from load import check_loopback, find_server_pid, memory_mb, query_payloads, run_load, table  # noqa: E402
+
+DATASET = Path(__file__).resolve().parents[1].parent / "shared" / "datasets" / "ie-tower-dev"
+NAME = "ie-tower-dev"
+
+
+def _wayfinder() -> list[str]:
+    script = Path(sys.executable).with_name("wayfinder")
+    return [str(script)] if script.exists() else [sys.executable, "-m", "app.cli"]
+
+
+def trained_building(db: Path, name: str) -> bool:
+    if not db.exists():
+        return False
+    try:
+        with sqlite3.connect(db) as connection:
+            row = connection.execute("SELECT serving_index_id FROM buildings WHERE name = ?", (name,)).fetchone()
+    except sqlite3.Error:
+        return False
+    return row is not None and row[0] is not None
+
+
+def start_server(db: Path, port: int, dataset: Path, name: str, token: str) -> subprocess.Popen:
+    env = {**os.environ, "WAYFINDER_DATABASE_URL": f"sqlite:///{db}", "WAYFINDER_ADMIN_TOKEN": token}
+    env.pop("WAYFINDER_CLIENT_TOKEN", None)
+    if not trained_building(db, name):
+        db.parent.mkdir(parents=True, exist_ok=True)
+        print(f"importing and training {dataset} into {db} (a few minutes) ...", file=sys.stderr)
+        subprocess.run([*_wayfinder(), "import", name, str(dataset / "manifest.csv"), "--graph",
+                        str(dataset / "graph.json"), "--train"], env=env, check=True)
+    log = open(db.with_suffix(".server.log"), "ab")  # noqa: SIM115 - lives as long as the server
+    server = subprocess.Popen([*_wayfinder(), "serve", "--host", "127.0.0.1", "--port", str(port)],
+                              env=env, stdout=log, stderr=subprocess.STDOUT)
+    wait_healthy(f"http://127.0.0.1:{port}", server)
+    return server
+
+
+def wait_healthy(url: str, server: subprocess.Popen | None = None, timeout_s: float = 120.0) -> None:
+    import httpx
+
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if server is not None and server.poll() is not None:
+            raise SystemExit(f"the server exited with code {server.returncode}")
+        try:
+            if httpx.get(f"{url}/health", timeout=2).status_code == 200:
+                return
+        except httpx.HTTPError:
+            pass
+        time.sleep(0.5)
+    raise SystemExit(f"{url} did not become healthy in {timeout_s:.0f}s")
+
+
+def building_id_of(url: str, headers: dict[str, str], name: str) -> int:
+    import httpx
+
+    for building in httpx.get(f"{url}/v1/buildings", headers=headers, timeout=30).json()["buildings"]:
+        if building["name"] == name:
+            return int(building["id"])
+    raise SystemExit(f"no building named {name!r} on {url}; pass --building")
+
+
+def upscaled(payload: bytes, size: tuple[int, int] = (4032, 3024), quality: int = 90) -> bytes:
+    import cv2
+
+    image = cv2.imdecode(np.frombuffer(payload, np.uint8), cv2.IMREAD_COLOR)
+    big = cv2.resize(image, size, interpolation=cv2.INTER_CUBIC)
+    ok, buffer = cv2.imencode(".jpg", big, [cv2.IMWRITE_JPEG_QUALITY, quality])
+    assert ok
+    return buffer.tobytes()
+
+
+def frame_size(payload: bytes) -> str:
+    import cv2
+
+    image = cv2.imdecode(np.frombuffer(payload, np.uint8), cv2.IMREAD_GRAYSCALE)
+    return "?" if image is None else f"{image.shape[1]}x{image.shape[0]}"
+
+
+def timed_requests(url: str, building_id: int, payloads: list, n: int, headers: dict[str, str],
+                   tests: str | None) -> tuple[list[float], int]:
+    """``n`` sequential localize requests; (latencies in ms of the 200s, errors)."""
+    import httpx
+
+    latencies, errors = [], 0
+    data = {"tests": tests} if tests else {}
+    with httpx.Client(base_url=url, headers=headers, timeout=120) as http:
+        for i in range(n):
+            files = [("images", (name, content, "image/jpeg")) for name, content in payloads[i % len(payloads)]]
+            started = time.perf_counter()
+            try:
+                response = http.post(f"/v1/buildings/{building_id}/localize", files=files, data=data)
+                ok = response.status_code == 200
+            except httpx.HTTPError:
+                ok = False
+            if ok:
+                latencies.append((time.perf_counter() - started) * 1000)
+            else:
+                errors += 1
+    return latencies, errors
+
+
+def health_under_load(url: str, building_id: int, payloads: list, headers: dict[str, str], tests: str | None,
+                      in_flight: int = 3, seconds: float = 8.0) -> tuple[list[float], int]:
+    """/health latencies (ms) polled every 50 ms while ``in_flight`` clients localize."""
+    import httpx
+
+    result: dict[str, object] = {}
+
+    def load() -> None:
+        result["run"] = run_load(url, building_id, payloads, in_flight, seconds, 10_000, headers, tests)
+
+    thread = threading.Thread(target=load, daemon=True)
+    thread.start()
+    time.sleep(1.0)  # let the requests get going
+    latencies = []
+    with httpx.Client(base_url=url, timeout=10) as http:
+        deadline = time.perf_counter() + seconds - 1.5
+        while time.perf_counter() < deadline:
+            started = time.perf_counter()
+            http.get("/health")
+            latencies.append((time.perf_counter() - started) * 1000)
+            time.sleep(0.05)
+    thread.join()
+    return latencies, result["run"].requests  # type: ignore[union-attr]
+
+
+def pct(values: list[float], q: float) -> float | None:
+    return float(np.percentile(values, q)) if values else None
+
+
+def fmt(value: float | None, unit: str = "ms") -> str:
+    if value is None:
+        return "-"
+    return f"{value:.0f} ms" if unit == "ms" else f"{value:.2f}{unit}"
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--url", help="a running server (default: start one on --db)")
+    parser.add_argument("--token", default=os.environ.get("WAYFINDER_ADMIN_TOKEN"), help="admin token for --url")
+    parser.add_argument("--building", type=int, help="building id (default: the one named --name)")
+    parser.add_argument("--name", default=NAME, help=f"building name (default {NAME})")
+    parser.add_argument("--dataset", type=Path, default=DATASET)
+    parser.add_argument("--db", type=Path, default=Path("/tmp/wayfinder-bench/latency.db"),
+                        help="SQLite file of the started server (imported and trained when needed)")
+    parser.add_argument("--port", type=int, default=8765)
+    parser.add_argument("--tests", default=None, help="tests form field (default: every test that applies)")
+    parser.add_argument("--requests", type=int, default=40, help="single-client requests (default 40)")
+    args = parser.parse_args(argv)
+
+    server = None
+    token = args.token
+    if args.url:
+        url = args.url.rstrip("/")
+        check_loopback(url)
+    else:
+        token = token or secrets.token_urlsafe(24)
+        url = f"http://127.0.0.1:{args.port}"
+        server = start_server(args.db.resolve(), args.port, args.dataset, args.name, token)
+    headers = {"Authorization": f"Bearer {token}"} if token else {}
+    try:
+        building_id = args.building or building_id_of(url, headers, args.name)
+        manifest = args.dataset / "manifest.csv"
+        singles = query_payloads(manifest, 1, limit=100)
+        sequences = query_payloads(manifest, 3, limit=40)
+        big = [[(name, upscaled(content))] for [(name, content)] in singles[:5]]
+        pid = server.pid if server is not None else find_server_pid(int(url.rsplit(":", 1)[1]))
+
+        timed_requests(url, building_id, singles, 3, headers, args.tests)  # warm-up
+        started = time.perf_counter()
+        single, single_errors = timed_requests(url, building_id, singles, args.requests, headers, args.tests)
+        one_client_rps = len(single) / (time.perf_counter() - started)
+        large, large_errors = timed_requests(url, building_id, big, 10, headers, args.tests)
+        seq, seq_errors = timed_requests(url, building_id, sequences, 15, headers, args.tests)
+        four = run_load(url, building_id, singles, 4, 20.0, 10 * 4 * 4, headers, args.tests, pid)
+        health, loaded = health_under_load(url, building_id, singles, headers, args.tests)
+        memory = memory_mb(pid)
+
+        p50 = pct(single, 50)
+        size = frame_size(singles[0][0][1])
+        rows = [
+            [f"{size}, 1 client, p50", fmt(p50), "<= 80 ms", f"{len(single)} ok, {single_errors} errors"],
+            [f"{size}, 1 client, p95", fmt(pct(single, 95)), "<= 150 ms", ""],
+            ["4032x3024, p50", fmt(pct(large, 50)), "<= 150 ms", f"{len(large)} ok, {large_errors} errors"],
+            ["3-image sequence, p50", fmt(pct(seq, 50)), "", f"{len(seq)} ok, {seq_errors} errors"],
+            ["sequence / single (p50)", fmt(pct(seq, 50) / p50 if seq and p50 else None, "x"), "<= 2.5x", ""],
+            ["1 client throughput", f"{one_client_rps:.2f} req/s", "", ""],
+            ["4 clients throughput", f"{four.throughput:.2f} req/s", "", f"{four.requests} requests"],
+            ["4 clients / 1 client", fmt(four.throughput / one_client_rps if one_client_rps else None, "x"),
+             ">= 1.6x", ""],
+            ["4 clients errors", str(four.errors), "0", ", ".join(f"{k}: {v}" for k, v in four.error_kinds.items())],
+            ["/health max, 3 in flight", fmt(max(health) if health else None), "<= 50 ms",
+             f"{len(health)} polls during {loaded} localizes"],
+            ["/health p95, 3 in flight", fmt(pct(health, 95)), "", ""],
+            ["server VmHWM", "-" if "VmHWM" not in memory else f"{memory['VmHWM']:.0f} MB", "", f"pid {pid}"],
+        ]
+        try:
+            load_avg = os.getloadavg()
+            rows.append(["machine load (1/5/15 min)", " / ".join(f"{v:.1f}" for v in load_avg), "",
+                         f"{os.cpu_count()} CPUs"])
+        except OSError:
+            pass
+        print(table(rows, ["measure", "value", "target", "notes"]))
+    finally:
+        if server is not None:
+            server.terminate()
+            try:
+                server.wait(timeout=20)
+            except subprocess.TimeoutExpired:
+                server.kill()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,62 @@
+"""GET /v1/buildings/{id}/coverage on a building trained on synthetic scenes."""
+
+from __future__ import annotations
+
+from app.evaluation.coverage import CoverageConfig, _flags, PlaceCoverage, Confusion
+
+
+def test_coverage_lists_every_place_with_figures_and_flags(trained_building):
+    client, building_id, info = trained_building
+    response = client.get(f"/v1/buildings/{building_id}/coverage", headers=info.headers)
+    assert response.status_code == 200, response.text
+    body = response.json()
+    assert body["building_id"] == building_id
+    places = {p["tag"]: p for p in body["places"]}
+    assert set(places) == set(info.tags)
+    for tag, place in places.items():
+        assert place["images"] == len(info.images[tag])
+        assert place["walks"] == 1
+        assert place["mean_features"] > 0
+        # Two images in one walk, both within the hidden neighbourhood: nothing left to find.
+        assert place["self_localization"] is None
+        assert f"{tag} has 2 images; add at least 3" in place["flags"]
+    assert body["flagged_places"] == len(info.tags)
+    assert len(body["flags"]) >= len(info.tags)
+
+
+def test_coverage_self_localizes_with_enough_images(app_client, admin_headers):
+    from tests.conftest import build_trained
+
+    building_id, info = build_trained(app_client, admin_headers, views_per_place=8)
+    body = app_client.get(f"/v1/buildings/{building_id}/coverage", params={"per_place": 4},
+                          headers=admin_headers).json()
+    for place in body["places"]:
+        assert place["sampled"] == 4
+        assert place["self_localization"] == 1.0, place
+        assert place["confused_with"] == []
+        assert not any("confused" in flag for flag in place["flags"])
+
+
+def test_coverage_needs_the_admin_token(trained_building):
+    client, building_id, _ = trained_building
+    assert client.get(f"/v1/buildings/{building_id}/coverage").status_code == 401
+    wrong = {"Authorization": "Bearer nope"}
+    assert client.get(f"/v1/buildings/{building_id}/coverage", headers=wrong).status_code == 401
+
+
+def test_coverage_of_an_untrained_building_is_409(app_client, admin_headers):
+    building_id = app_client.post("/v1/buildings", json={"name": "Empty"}, headers=admin_headers).json()["id"]
+    response = app_client.get(f"/v1/buildings/{building_id}/coverage", headers=admin_headers)
+    assert response.status_code == 409
+    assert response.json()["error"] == "not_trained"
+    assert app_client.get("/v1/buildings/9999/coverage", headers=admin_headers).status_code == 404
+
+
+def test_flags_name_the_place_and_the_share():
+    config = CoverageConfig()
+    place = PlaceCoverage("basement3/lefteatspace_east", images=1, walks=1, mean_features=300.0, sampled=0,
+                          self_localization=None)
+    assert _flags(place, config) == ["basement3/lefteatspace_east has 1 image; add at least 4"]
+    place = PlaceCoverage("floor10/hallway", images=30, walks=2, mean_features=400.0, sampled=10,
+                          self_localization=0.7, confused_with=[Confusion("floor11/hallway", 3, 0.3)])
+    assert _flags(place, config) == ["floor10/hallway is confused with floor11/hallway in 30% of cases"]

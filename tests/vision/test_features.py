@@ -1,0 +1,157 @@
+"""features: SIFT extraction, resizing into the analysis band, RootSIFT and blobs."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+
+from app.vision import features
+from tests.utils import scenes
+
+
+@pytest.fixture(scope="module")
+def texture() -> np.ndarray:
+    return scenes.place_texture(21)
+
+
+@pytest.mark.parametrize("upright", [True, False])
+@pytest.mark.parametrize("max_keypoints", [50, 2000])
+def test_extract_shapes_dtypes_and_cap(texture, upright, max_keypoints):
+    config = features.FeatureConfig(max_keypoints=max_keypoints, upright=upright)
+    feats = features.extract(texture, config)
+    n = len(feats)
+    assert 0 < n <= max_keypoints
+    assert feats.keypoints.shape == (n, 2) and feats.keypoints.dtype == np.float32
+    assert feats.descriptors.shape == (n, 128) and feats.descriptors.dtype == np.uint8
+    assert feats.image_size == (640, 480)
+    assert np.all(feats.keypoints >= 0)
+    assert np.all(feats.keypoints[:, 0] < 640) and np.all(feats.keypoints[:, 1] < 480)
+    if max_keypoints == 50 and not upright:
+        assert n == 50  # a rich texture fills the cap
+    if max_keypoints == 50 and upright:
+        # The cap is SIFT's nfeatures, applied before duplicates are folded: upright
+        # keeps the distinct locations among SIFT's 50 strongest.
+        sift = cv2.SIFT_create(50, 3, 0.04, 10.0, 1.6, cv2.CV_8U)
+        assert n == len(features._upright(sift.detect(texture, None)))
+
+
+@pytest.mark.parametrize("upright", [True, False])
+def test_blank_image_gives_empty_features_with_shapes(upright):
+    feats = features.extract(np.full((480, 640), 128, np.uint8), features.FeatureConfig(upright=upright))
+    assert len(feats) == 0
+    assert feats.keypoints.shape == (0, 2) and feats.keypoints.dtype == np.float32
+    assert feats.descriptors.shape == (0, 128) and feats.descriptors.dtype == np.uint8
+    assert feats.image_size == (640, 480)
+
+
+@pytest.mark.parametrize("bad", [np.zeros((10, 10, 3), np.uint8), np.zeros((10, 10), np.float32)])
+def test_extract_rejects_non_gray_uint8(bad):
+    with pytest.raises(ValueError):
+        features.extract(bad)
+
+
+def test_upright_keeps_one_keypoint_per_location_with_angle_zero(texture):
+    sift = cv2.SIFT_create(0, 3, 0.04, 10.0, 1.6, cv2.CV_8U)
+    detected = sift.detect(texture, None)
+
+    def key(kp):
+        return (round(kp.pt[0], 1), round(kp.pt[1], 1), round(kp.size, 1))
+
+    distinct = {key(kp) for kp in detected}
+    assert len(distinct) < len(detected)  # SIFT does emit several orientations per location
+    kept = features._upright(detected)
+    assert len(kept) == len(distinct)
+    assert len({key(kp) for kp in kept}) == len(kept)
+    assert all(kp.angle == 0.0 for kp in kept)
+    responses = [kp.response for kp in kept]
+    assert responses == sorted(responses, reverse=True)
+    # Of each group of duplicates, the strongest survives.
+    strongest: dict = {}
+    for kp in detected:
+        strongest[key(kp)] = max(strongest.get(key(kp), -np.inf), kp.response)
+    assert all(kp.response == strongest[key(kp)] for kp in kept)
+
+
+def test_upright_extract_has_fewer_and_unique_locations(texture):
+    upright = features.extract(texture, features.FeatureConfig(max_keypoints=0, upright=True))
+    rotated = features.extract(texture, features.FeatureConfig(max_keypoints=0, upright=False))
+    assert len(upright) < len(rotated)
+    locations = np.round(rotated.keypoints, 1)
+    assert len(np.unique(locations, axis=0)) < len(rotated)  # duplicates without upright
+    # Upright: locations equal the distinct (x, y) of the rotation-invariant run
+    # (the same detector; only the duplicates differ), up to keypoints with two sizes.
+    upright_locations = np.unique(np.round(upright.keypoints, 1), axis=0)
+    assert len(upright_locations) >= 0.97 * len(upright)
+
+
+def test_prepare_upscales_small_and_downsizes_big():
+    config = features.FeatureConfig(long_side=640, min_long_side=480)
+    small = np.zeros((120, 160), np.uint8)
+    assert features.prepare(small, config).shape == (360, 480)
+    big = np.zeros((960, 1280), np.uint8)
+    assert features.prepare(big, config).shape == (480, 640)
+    tall = np.zeros((2000, 500), np.uint8)
+    assert features.prepare(tall, config).shape == (640, 160)
+    inside = np.zeros((400, 520), np.uint8)
+    assert features.prepare(inside, config) is inside
+    assert features.prepare(np.zeros((480, 640), np.uint8), config).shape == (480, 640)
+
+
+def test_extract_reports_the_analysed_size():
+    small = scenes.place_texture(22, (160, 120))
+    feats = features.extract(small)
+    assert feats.image_size == (480, 360)
+    assert len(feats) > 0
+    assert feats.keypoints[:, 0].max() < 480 and feats.keypoints[:, 1].max() < 360
+
+
+def test_root_sift_by_hand(texture):
+    raw = features.extract(texture).descriptors
+    rs = features.root_sift(raw)
+    assert rs.shape == raw.shape and rs.dtype == np.float32 and rs.flags["C_CONTIGUOUS"]
+    x = raw.astype(np.float64)
+    expected = np.sqrt(x / x.sum(axis=1, keepdims=True))
+    np.testing.assert_allclose(rs, expected, rtol=0, atol=1e-6)
+    np.testing.assert_allclose(np.linalg.norm(rs, axis=1), 1.0, atol=1e-5)
+
+
+def test_root_sift_of_a_hand_row_and_no_mutation():
+    row = np.zeros((1, 128), np.float32)
+    row[0, :4] = [1, 4, 0, 11]  # L1 = 16
+    before = row.copy()
+    out = features.root_sift(row)
+    np.testing.assert_allclose(out[0, :4], [0.25, 0.5, 0.0, np.sqrt(11 / 16)], atol=1e-7)
+    assert np.all(out[0, 4:] == 0)
+    assert np.array_equal(row, before)
+
+
+def test_root_sift_empty():
+    out = features.root_sift(np.zeros((0, 128), np.uint8))
+    assert out.shape == (0, 128) and out.dtype == np.float32
+
+
+def test_blobs_round_trip(texture):
+    feats = features.extract(texture, features.FeatureConfig(max_keypoints=300))
+    kp_blob, desc_blob = features.to_blobs(feats)
+    assert len(kp_blob) == len(feats) * 2 * 4 and len(desc_blob) == len(feats) * 128
+    kp, desc = features.from_blobs(kp_blob, desc_blob)
+    assert kp.dtype == np.float32 and desc.dtype == np.uint8
+    assert np.array_equal(kp, feats.keypoints) and np.array_equal(desc, feats.descriptors)
+
+
+def test_blobs_round_trip_empty():
+    empty = features.Features(np.zeros((0, 2), np.float32), np.zeros((0, 128), np.uint8), (10, 10))
+    kp, desc = features.from_blobs(*features.to_blobs(empty))
+    assert kp.shape == (0, 2) and desc.shape == (0, 128)
+
+
+def test_from_blobs_with_mismatched_lengths_raises(texture):
+    feats = features.extract(texture, features.FeatureConfig(max_keypoints=100))
+    kp_blob, desc_blob = features.to_blobs(feats)
+    with pytest.raises(ValueError):
+        features.from_blobs(kp_blob, desc_blob[:-128])
+    with pytest.raises(ValueError):
+        features.from_blobs(kp_blob[:-8], desc_blob)
+    with pytest.raises(ValueError):  # not a whole number of descriptors
+        features.from_blobs(kp_blob, desc_blob[:-1])

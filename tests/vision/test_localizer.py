@@ -1,0 +1,438 @@
+"""localizer: a small synthetic map of 4 places x 3 views, queried with new views.
+
+Truth: the place a query view was generated from; brute-force recomputation of the
+votes from the index's own scores; Viterbi paths enumerated by hand.
+"""
+
+from __future__ import annotations
+
+import functools
+import itertools
+
+import numpy as np
+import pytest
+
+from app.vision import confidence, features, localizer, vocabulary
+from app.vision.localizer import LocalizerConfig, ViewResult
+from app.vision.map_index import ImageEntry, MapIndex
+from tests.utils import scenes
+
+N_PLACES, VIEWS_PER_PLACE = 4, 3
+SIZE = (480, 360)  # inside the analysis band, so keypoints stay in texture pixels
+FEATURES = features.FeatureConfig(max_keypoints=400)
+
+
+def texture_of(place: int) -> np.ndarray:
+    return scenes.place_texture(500 + place, SIZE)
+
+
+def extract_view(texture: np.ndarray, seed: int) -> features.Features:
+    return features.extract(scenes.view(texture, seed)[0], FEATURES)
+
+
+@functools.lru_cache(maxsize=None)
+def small_map(match_dims: int = 128) -> tuple[MapIndex, dict[int, features.Features]]:
+    """The map and the features of each image, by image id (built once per session).
+
+    ``match_dims=128`` keeps the projection the identity, which skips an SVD that is
+    slow on a loaded machine; ``MatchProjection`` has its own tests.
+    """
+    entries, feats = [], {}
+    for place in range(N_PLACES):
+        texture = texture_of(place)
+        for v in range(VIEWS_PER_PLACE):
+            image_id = 100 + place * 10 + v
+            f = extract_view(texture, 5000 + 10 * place + v)
+            feats[image_id] = f
+            entries.append(ImageEntry(image_id, f"place-{place}", f.keypoints, f.descriptors))
+    index = MapIndex.build(entries, vocabulary.VocabularyConfig(size=64, iterations=5), match_dims=match_dims)
+    return index, feats
+
+
+def query_of(index: MapIndex, feats: features.Features) -> localizer.QueryFeatures:
+    return localizer.encode(index, feats.keypoints, feats.descriptors)
+
+
+@functools.lru_cache(maxsize=None)
+def _query_features(kind: str) -> features.Features:
+    if kind == "place-2":
+        return extract_view(texture_of(2), 9999)
+    return extract_view(scenes.place_texture(777, SIZE), 1)  # a place not in the map
+
+
+def chain(a: str, b: str) -> bool:
+    """place-i is adjacent to place-(i +- 1)."""
+    return abs(int(a.rsplit("-", 1)[1]) - int(b.rsplit("-", 1)[1])) == 1
+
+
+@pytest.fixture(scope="module")
+def index() -> MapIndex:
+    return small_map()[0]
+
+
+@pytest.fixture(scope="module")
+def place2(index) -> localizer.QueryFeatures:
+    return query_of(index, _query_features("place-2"))
+
+
+@pytest.fixture(scope="module")
+def unrelated(index) -> localizer.QueryFeatures:
+    return query_of(index, _query_features("unrelated"))
+
+
+def rows_of(index: MapIndex, tag: str) -> set[int]:
+    return {r for r, t in enumerate(index.tags) if t == tag}
+
+
+def test_map_shape(index):
+    assert index.size == N_PLACES * VIEWS_PER_PLACE
+    assert index.inverted.n_images == index.size and index.inverted.vocabulary_size == 64
+    assert all(w.shape[0] == k.shape[0] == d.shape[0] for w, k, d in zip(index.words, index.keypoints, index.descriptors))
+
+
+def test_encode_matches_the_index(index, place2):
+    raw = _query_features("place-2")
+    rootsift = features.root_sift(raw.descriptors)
+    assert place2.n_keypoints == len(raw)
+    assert np.array_equal(place2.words, index.quantizer.assign(rootsift))
+    np.testing.assert_allclose(place2.descriptors, index.projection.apply(rootsift))
+    np.testing.assert_allclose(index.inverted.score(place2.vector),
+                               index.inverted.score(index.inverted.vectorize(place2.words)))
+
+
+def test_homography_localizes_a_new_view(index, place2):
+    result = localizer.localize_view(index, place2, ("homography",))
+    assert result.tag == "place-2"
+    assert result.verified
+    assert result.evidence.best_inliers >= 12
+    assert result.evidence.best_inliers > 3 * result.evidence.second_inliers
+    assert {m.tag for m in result.matches} == {"place-2"}  # only images passing min_inliers
+    assert all(m.inliers is not None and m.inliers >= 12 for m in result.matches)
+    inliers = [m.inliers for m in result.matches]
+    assert inliers == sorted(inliers, reverse=True)
+    report = result.tests["homography"]
+    assert report["checked"] == index.size and report["kept"] == VIEWS_PER_PLACE
+    assert report["rejected"] == report["checked"] - report["kept"]
+    assert next(iter(result.place_scores)) == "place-2"
+    assert set(result.timings_ms) >= {"rank", "homography", "decide"}
+
+
+def test_ranking_and_majority_vote_without_homography(index, place2):
+    result = localizer.localize_view(index, place2, ())
+    assert result.tag == "place-2"
+    assert not result.verified
+    assert all(m.inliers is None for m in result.matches)
+    # The ranking equals the index's scores, sorted, positive only.
+    scores = index.inverted.score(place2.vector)
+    expected = [int(r) for r in np.argsort(-scores, kind="stable") if scores[r] > 0]
+    assert [m.row for m in result.matches] == expected
+    np.testing.assert_allclose([m.similarity for m in result.matches], scores[expected], rtol=1e-6)
+    # Majority of the top vote_top tags, by hand.
+    top = [index.tags[r] for r in expected[:LocalizerConfig().vote_top]]
+    assert max(set(top), key=top.count) == "place-2"
+    assert result.evidence.best_inliers == 0.0
+    assert result.evidence.top_similarity == pytest.approx(max(scores[r] for r in rows_of(index, "place-2")))
+
+
+def test_unrelated_texture_is_not_found(index, unrelated):
+    result = localizer.localize_view(index, unrelated, ("homography",))
+    assert result.evidence.best_inliers < 12
+    status, p = localizer.decide(result.evidence, result.verified, result.tag is not None, {},
+                                 min_inliers=12, localized_at=0.7, not_found_below=0.2)
+    assert status == "not_found"
+    assert 0.0 <= p <= 1.0
+
+
+def test_full_pipeline_localizes(index, place2):
+    result = localizer.localize_view(index, place2, localizer.TESTS, adjacent=chain)
+    assert result.tag == "place-2"
+    assert set(result.tests) == {"homography", "query_expansion", "graph"}
+    status, p = localizer.decide(result.evidence, True, True, {}, 12, 0.7, 0.2)
+    assert status == "localized" and p >= 0.7
+
+
+@pytest.mark.parametrize("tests", [("homography",), (), ("homography", "query_expansion", "graph"), ("graph",)])
+def test_exclude_hides_rows(index, place2, tests):
+    hidden = rows_of(index, "place-2") | {0}
+    for expansion in ("average", "recursive"):
+        config = LocalizerConfig(expansion=expansion)
+        result = localizer.localize_view(index, place2, tests + ("query_expansion",), config, chain, exclude=hidden)
+        assert not {m.row for m in result.matches} & hidden
+        assert result.tag != "place-2"
+        if "homography" in tests:
+            assert result.tests["homography"]["checked"] == index.size - len(hidden)
+            assert result.evidence.best_inliers < 12
+
+
+def test_exclude_one_image_still_finds_the_place(index, place2):
+    best = localizer.localize_view(index, place2, ("homography",)).matches[0].row
+    result = localizer.localize_view(index, place2, ("homography",), exclude={best})
+    assert result.tag == "place-2"
+    assert best not in {m.row for m in result.matches}
+    assert len(result.matches) == VIEWS_PER_PLACE - 1
+
+
+@pytest.mark.parametrize("expansion", ["average", "recursive"])
+@pytest.mark.parametrize("with_homography", [True, False])
+def test_query_expansion_keeps_the_right_answer(index, place2, expansion, with_homography):
+    tests = ("homography", "query_expansion") if with_homography else ("query_expansion",)
+    result = localizer.localize_view(index, place2, tests, LocalizerConfig(expansion=expansion))
+    assert result.tag == "place-2"
+    report = result.tests["query_expansion"]
+    assert report["mode"] == expansion
+    assert report["seeds"] >= 1
+    assert len({m.row for m in result.matches}) == len(result.matches)  # no row twice
+
+
+def _dense(vector, size: int = 64) -> np.ndarray:
+    out = np.zeros(size)
+    np.add.at(out, vector.words, vector.weights)
+    return out
+
+
+@pytest.mark.parametrize("top_k", [1, 3, 5])
+def test_average_expansion_by_hand(index, place2, top_k):
+    """Ranking only: re-query with the normalised sum of the query and its top
+    ``expansion_top`` images; new rows of that ranking join, up to ``expansion_extra``."""
+    config = LocalizerConfig(top_k=top_k, expansion="average", expansion_top=2, expansion_extra=2)
+    result = localizer.localize_view(index, place2, ("query_expansion",), config)
+    scores = index.inverted.score(place2.vector)
+    ranked = [int(r) for r in np.argsort(-scores, kind="stable")[:top_k]]
+    expanded = _dense(place2.vector) + sum(_dense(index.inverted.image_vector(r)) for r in ranked[:2])
+    expanded /= np.linalg.norm(expanded)
+    database = np.stack([_dense(index.inverted.image_vector(r)) for r in range(index.size)])
+    expanded_scores = database @ expanded
+    fresh = [int(r) for r in np.argsort(-expanded_scores, kind="stable")[:top_k] if int(r) not in ranked][:2]
+    assert result.tests["query_expansion"] == {"mode": "average", "seeds": min(2, top_k), "added": len(fresh),
+                                                "rejected": 0}
+    assert {m.row for m in result.matches} == set(ranked) | set(fresh)
+    assert result.tag == "place-2"
+
+
+def test_recursive_expansion_rejects_a_candidate_in_the_bug_scenario(index, unrelated):
+    """The precondition of the next test, asserted on its own so it cannot hide."""
+    config = LocalizerConfig(top_k=2, verify_top_n=2, expansion="recursive", expansion_top=1)
+    result = localizer.localize_view(index, unrelated, ("homography", "query_expansion"), config)
+    assert result.tests["query_expansion"]["rejected"] >= 1
+    # Without homography the rejection is honoured: only the recurring rows remain.
+    plain = localizer.localize_view(index, unrelated, ("query_expansion",), config)
+    assert len(plain.matches) == 2 - plain.tests["query_expansion"]["rejected"] + plain.tests["query_expansion"]["added"]
+
+
+def test_recursive_expansion_rejections_are_honoured_with_homography(index, unrelated):
+    # top_k=2, one seed: the other candidate recurs only if it is in the seed's top 2.
+    config = LocalizerConfig(top_k=2, verify_top_n=2, expansion="recursive", expansion_top=1)
+    plain = localizer.localize_view(index, unrelated, ("homography",), config)
+    result = localizer.localize_view(index, unrelated, ("homography", "query_expansion"), config)
+    report = result.tests["query_expansion"]
+    assert report["rejected"] >= 1  # the case under test happens
+    assert len(result.matches) <= len(plain.matches) - report["rejected"] + report["added"]
+
+
+def test_graph_test_by_hand(index, place2):
+    config = LocalizerConfig(graph_min_share=0.3)
+    result = localizer.localize_view(index, place2, ("graph",), config, adjacent=chain)
+    scores = index.inverted.score(place2.vector)
+    votes: dict[str, float] = {}
+    for r in range(index.size):
+        if scores[r] > 0:
+            votes[index.tags[r]] = votes.get(index.tags[r], 0.0) + float(scores[r])
+    supported = {t: v + 0.25 * sum(u for s, u in votes.items() if chain(t, s)) for t, v in votes.items()}
+    total = sum(supported.values())
+    kept = {t for t, v in supported.items() if v / total >= 0.3} | {max(supported, key=supported.get)}
+    report = result.tests["graph"]
+    assert report["winner"] == "place-2" == result.tag
+    assert report["kept_tags"] == sorted(kept)
+    assert report["rejected_tags"] == sorted(set(votes) - kept)
+    assert report["rejected_tags"]  # the case under test happens
+    assert report["rejected_images"] == sum(1 for r in range(index.size) if scores[r] > 0 and index.tags[r] not in kept)
+    assert {m.tag for m in result.matches} == kept
+    assert result.evidence.vote_share == pytest.approx(supported["place-2"] / sum(supported[t] for t in kept), rel=1e-5)
+
+
+def test_graph_test_with_homography_keeps_the_place(index, place2):
+    result = localizer.localize_view(index, place2, ("homography", "graph"), adjacent=chain)
+    assert result.tag == "place-2"
+    assert result.tests["graph"]["winner"] == "place-2"
+    assert result.tests["graph"]["rejected_images"] == 0
+
+
+# --- sequences: hand-made views ---------------------------------------------------
+
+def view(scores: dict[str, float], tag: str | None = None, verified: bool = True) -> ViewResult:
+    best = max(scores, key=scores.get) if scores and tag is None else tag
+    return ViewResult(best, dict(scores), [], confidence.Evidence(top_similarity=0.5, second_similarity=0.1),
+                      verified, {}, {})
+
+
+def ab_bc(a: str, b: str) -> bool:
+    return {a, b} in ({"A", "B"}, {"B", "C"})
+
+
+def all_adjacent(a: str, b: str) -> bool:
+    return True
+
+
+SEQUENCE = [view({"A": 30.0, "B": 1.0}), view({"C": 20.0}), view({"C": 20.0})]
+
+
+@pytest.mark.parametrize(
+    "adjacent,expected_path,expected_total",
+    [
+        # No adjacency: one place for all views. AAA = 30, BBB = 1, CCC = 40.
+        (None, ["C", "C", "C"], 40.0),
+        # A-B and B-C only: A cannot sit next to C, but A,B,C chains: 30 + 0 + 20 = 50
+        # beats CCC = 40 and B,C,C = 41.
+        (ab_bc, ["A", "B", "C"], 50.0),
+        # Everything adjacent: A,C,C = 70.
+        (all_adjacent, ["A", "C", "C"], 70.0),
+    ],
+)
+def test_combine_sequence_by_hand(adjacent, expected_path, expected_total):
+    result = localizer.combine_sequence(SEQUENCE, adjacent)
+    assert result.view_tags == expected_path
+    assert result.tag == expected_path[0]
+    assert result.evidence.views == 3
+    assert result.evidence.best_inliers == pytest.approx(expected_total / 3)
+
+
+def test_combine_sequence_two_strong_previous_views_outvote_a_weak_current():
+    views = [view({"A": 10.0, "B": 8.0}), view({"B": 20.0}), view({"B": 20.0})]
+    result = localizer.combine_sequence(views, None)
+    assert result.view_tags == ["B", "B", "B"]
+    assert result.tag == "B"
+    assert result.agreeing_views == 2  # the current view itself said A
+    assert result.evidence.vote_share == pytest.approx(2 / 3)
+    assert result.evidence.best_inliers == pytest.approx(48 / 3)
+    assert result.evidence.second_inliers == pytest.approx(10 / 3)  # best total ending at A
+    # A adjacent to B: the current view may stay at A, the walk came from B.
+    adjacent = localizer.combine_sequence(views, lambda a, b: True)
+    assert adjacent.view_tags == ["A", "B", "B"] and adjacent.agreeing_views == 3
+
+
+def _brute_force_path(views, tags, adjacent):
+    best, best_path = -np.inf, None
+    for path in itertools.product(tags, repeat=len(views)):
+        if any(a != b and not (adjacent and adjacent(a, b)) for a, b in zip(path, path[1:])):
+            continue
+        total = sum(v.place_scores.get(t, 0.0) for v, t in zip(views, path))
+        if total > best:
+            best, best_path = total, list(path)
+    return best_path, best
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_combine_sequence_equals_brute_force_viterbi(seed):
+    rng = np.random.default_rng(seed)
+    tags = ["A", "B", "C", "D"]
+    edges = {frozenset(p) for p in itertools.combinations(tags, 2) if rng.random() < 0.4}
+
+    def adjacent(a, b):
+        return frozenset((a, b)) in edges
+
+    views = []
+    for _ in range(int(rng.integers(1, 5))):
+        present = [t for t in tags if rng.random() < 0.7] or ["A"]
+        views.append(view({t: float(rng.uniform(1, 100)) for t in present}))
+    seen = sorted({t for v in views for t in v.place_scores})
+    expected_path, expected_total = _brute_force_path(views, seen, adjacent)
+    result = localizer.combine_sequence(views, adjacent)
+    assert result.view_tags == expected_path
+    assert result.evidence.best_inliers == pytest.approx(expected_total / len(views))
+
+
+def test_combine_sequence_unverified_uses_similarity_evidence():
+    views = [view({"A": 0.9}, verified=False), view({"A": 0.7}, verified=False)]
+    result = localizer.combine_sequence(views, None)
+    assert result.tag == "A"
+    assert result.evidence.best_inliers == 0.0
+    assert result.evidence.top_similarity == pytest.approx(0.8)
+
+
+def test_combine_sequence_with_nothing_seen():
+    empty = ViewResult(None, {}, [], confidence.Evidence(), True, {}, {})
+    result = localizer.combine_sequence([empty, empty], None)
+    assert result.tag is None and result.view_tags == [None, None] and result.agreeing_views == 0
+
+
+# --- decide -----------------------------------------------------------------------
+
+CALIBRATION = {
+    # p = sigmoid(log1p(best_inliers) - 3)
+    "verified": {"mean": [0.0] * 7, "scale": [1.0] * 7, "weights": [1, 0, 0, 0, 0, 0, 0], "bias": -3.0},
+    # p = sigmoid(10 * top_similarity - 5)
+    "unverified": {"mean": [0.0] * 7, "scale": [1.0] * 7, "weights": [0, 0, 0, 0, 10, 0, 0], "bias": -5.0},
+}
+
+
+def _sigmoid(z: float) -> float:
+    return 1.0 / (1.0 + np.exp(-z))
+
+
+@pytest.mark.parametrize(
+    "evidence,verified,expected_status,expected_p",
+    [
+        (confidence.Evidence(best_inliers=5), True, "not_found", _sigmoid(np.log(6) - 3)),  # below min_inliers
+        (confidence.Evidence(best_inliers=11), True, "not_found", _sigmoid(np.log(12) - 3)),
+        (confidence.Evidence(best_inliers=20), True, "uncertain", _sigmoid(np.log(21) - 3)),  # p = 0.51
+        (confidence.Evidence(best_inliers=50), True, "localized", _sigmoid(np.log(51) - 3)),  # p = 0.72
+        (confidence.Evidence(top_similarity=0.2), False, "not_found", _sigmoid(-3)),  # p = 0.047 < 0.1
+        (confidence.Evidence(top_similarity=0.5), False, "uncertain", 0.5),
+        (confidence.Evidence(top_similarity=0.9), False, "localized", _sigmoid(4)),
+    ],
+)
+def test_decide_thresholds(evidence, verified, expected_status, expected_p):
+    status, p = localizer.decide(evidence, verified, True, CALIBRATION, min_inliers=12,
+                                 localized_at=0.7, not_found_below=0.1)
+    assert status == expected_status
+    assert p == pytest.approx(expected_p, rel=1e-9)
+
+
+def test_decide_at_exact_threshold_is_localized():
+    evidence = confidence.Evidence(top_similarity=0.5)  # p = 0.5 exactly
+    assert localizer.decide(evidence, False, True, CALIBRATION, 12, 0.5, 0.1)[0] == "localized"
+    evidence = confidence.Evidence(best_inliers=12)
+    assert localizer.decide(evidence, True, True, CALIBRATION, 12, 0.0, 0.1)[0] == "localized"
+
+
+def test_decide_without_a_tag_and_with_default_models():
+    assert localizer.decide(confidence.Evidence(best_inliers=500), True, False, CALIBRATION, 12, 0.7, 0.1) == ("not_found", 0.0)
+    evidence = confidence.Evidence(best_inliers=40, second_inliers=3, vote_share=1.0)
+    expected = confidence.predict(confidence.DEFAULT_CALIBRATION["verified"], confidence.feature_vector(evidence))[0]
+    for calibration in ({}, None, {"unverified": CALIBRATION["unverified"]}):
+        assert localizer.decide(evidence, True, True, calibration, 12, 0.7, 0.1)[1] == pytest.approx(expected)
+
+
+# --- self-calibration -------------------------------------------------------------
+
+def test_self_calibrate_runs_on_the_small_map(index):
+    calls: list[float] = []
+    result = localizer.self_calibrate(index, chain, samples=6, sequences=5, progress=calls.append)
+    assert isinstance(result, dict)
+    assert result["samples"] <= 2 * 6
+    assert set(result) <= {"samples", "verified", "unverified"}
+    for kind in ("verified", "unverified"):
+        if kind in result:
+            assert len(result[kind]["weights"]) == len(confidence.FEATURE_NAMES)
+    assert calls and all(0.0 <= c <= 1.0 for c in calls)
+
+
+def test_self_calibrate_with_walks_and_tiny_maps(index):
+    assert localizer.self_calibrate(_tiny(index, 3), None) == {}
+    walked = _tiny(index, index.size)
+    walked.walks = [f"walk-{t}" for t in walked.tags]
+    walked.orders = [r % VIEWS_PER_PLACE for r in range(walked.size)]
+    result = localizer.self_calibrate(walked, chain, samples=4, sequences=3)
+    assert isinstance(result, dict) and "samples" in result
+
+
+def _tiny(index: MapIndex, n: int) -> MapIndex:
+    import dataclasses
+
+    return dataclasses.replace(
+        index,
+        image_ids=index.image_ids[:n],
+        tags=list(index.tags[:n]),
+        walks=list(index.walks[:n]),
+        orders=list(index.orders[:n]),
+    )

@@ -1,0 +1,195 @@
+"""map_index: building, and the blob round trip with features handed back per image."""
+
+from __future__ import annotations
+
+import io
+import json
+
+import numpy as np
+import pytest
+
+from app.vision import features, localizer, vocabulary
+from app.vision.map_index import FORMAT_VERSION, ImageEntry, MapIndex
+from tests.utils import scenes
+from tests.vision.test_localizer import SIZE, _query_features, chain, query_of, small_map
+
+
+@pytest.fixture(scope="module")
+def built():
+    return small_map()
+
+
+@pytest.fixture(scope="module")
+def projected():
+    """A tiny map with a real (PCA) projection: 2 places x 2 views, few keypoints."""
+    config = features.FeatureConfig(max_keypoints=150)
+    entries, feats = [], {}
+    for place in range(2):
+        texture = scenes.place_texture(600 + place, SIZE)
+        for v in range(2):
+            f = features.extract(scenes.view(texture, 6000 + 10 * place + v)[0], config)
+            image_id = 7 + 2 * place + v
+            feats[image_id] = f
+            entries.append(ImageEntry(image_id, f"room-{place}", f.keypoints, f.descriptors, walk=f"w{place}", order=v))
+    stages: list[tuple[str, float]] = []
+    index = MapIndex.build(entries, vocabulary.VocabularyConfig(size=16, iterations=3), match_dims=32,
+                           progress=lambda s, f: stages.append((s, f)), extra_config={"note": "tiny"})
+    return index, feats, stages
+
+
+def _images(feats: dict[int, features.Features]) -> dict[int, tuple[np.ndarray, np.ndarray]]:
+    return {image_id: features.from_blobs(*features.to_blobs(f)) for image_id, f in feats.items()}
+
+
+def _round_trip(index: MapIndex, feats) -> MapIndex:
+    centroids = MapIndex.centroids_from_bytes(index.centroids_bytes())
+    return MapIndex.from_bytes(index.to_bytes(), centroids, _images(feats))
+
+
+def _assert_same(a: MapIndex, b: MapIndex) -> None:
+    assert np.array_equal(a.image_ids, b.image_ids) and b.image_ids.dtype == np.int64
+    assert a.tags == b.tags and a.walks == b.walks and a.orders == b.orders
+    assert a.config == b.config and a.calibration == b.calibration
+    assert np.array_equal(a.centroids, b.centroids)
+    assert all(np.array_equal(x, y) and y.dtype == np.int32 for x, y in zip(a.words, b.words, strict=True))
+    assert all(np.array_equal(x, y) for x, y in zip(a.keypoints, b.keypoints, strict=True))
+    assert all(np.array_equal(x, y) for x, y in zip(a.descriptors, b.descriptors, strict=True))
+    assert np.array_equal(a.projection.basis, b.projection.basis)
+    assert np.array_equal(a.inverted.idf, b.inverted.idf)
+    rng = np.random.default_rng(0)
+    for _ in range(5):
+        words = rng.integers(0, a.inverted.vocabulary_size, 80)
+        assert np.array_equal(a.inverted.score(a.inverted.vectorize(words)), b.inverted.score(b.inverted.vectorize(words)))
+    for row in range(a.size):
+        assert np.array_equal(a.inverted.score(a.inverted.image_vector(row)), b.inverted.score(b.inverted.image_vector(row)))
+
+
+def test_build_records_its_recipe(projected):
+    index, feats, stages = projected
+    assert index.size == 4 and index.tags == ["room-0", "room-0", "room-1", "room-1"]
+    assert index.walks == ["w0", "w0", "w1", "w1"] and index.orders == [0, 1, 0, 1]
+    assert index.row_of() == {7: 0, 8: 1, 9: 2, 10: 3}
+    n_descriptors = sum(len(f) for f in feats.values())
+    assert index.config == {
+        "format_version": FORMAT_VERSION,
+        "vocabulary": vocabulary.VocabularyConfig(size=16, iterations=3).to_dict(),
+        "bow": {"sqrt_tf": True},
+        "n_images": 4,
+        "n_descriptors": n_descriptors,
+        "vocabulary_size": 16,
+        "match_dims": 32,
+        "note": "tiny",
+    }
+    assert index.centroids.shape == (16, 128)
+    assert all(d.shape == (len(f), 32) for d, f in zip(index.descriptors, feats.values()))
+    # Words are the nearest centroid of each RootSIFT descriptor, by brute force.
+    for words, f in zip(index.words, feats.values()):
+        rs = features.root_sift(f.descriptors)
+        d2 = ((rs[:, None, :] - index.centroids[None, :, :]) ** 2).sum(axis=2)
+        nearest = d2.argmin(axis=1)
+        sorted_d2 = np.sort(d2, axis=1)
+        clear = sorted_d2[:, 1] - sorted_d2[:, 0] > 1e-5
+        assert np.array_equal(words[clear], nearest[clear])
+    assert {s for s, _ in stages} == {"kmeans", "assign", "index"}
+    assert stages[-1] == ("index", 1.0)
+    assert all(0.0 <= f <= 1.0 for _, f in stages)
+
+
+def test_round_trip_gives_identical_scores_and_tags(built):
+    index, feats = built
+    index.calibration = {"verified": {"weights": [1.0] * 7}}  # carried through the blob
+    try:
+        again = _round_trip(index, feats)
+        _assert_same(index, again)
+    finally:
+        index.calibration = {}
+
+
+def test_round_trip_localizes_identically(built):
+    index, feats = built
+    again = _round_trip(index, feats)
+    raw = _query_features("place-2")
+    a = localizer.localize_view(index, query_of(index, raw), adjacent=chain)
+    b = localizer.localize_view(again, query_of(again, raw), adjacent=chain)
+    assert a.tag == b.tag == "place-2"
+    assert [(m.row, m.tag, m.similarity, m.inliers) for m in a.matches] == [
+        (m.row, m.tag, m.similarity, m.inliers) for m in b.matches
+    ]
+
+
+def test_round_trip_with_a_real_projection(projected):
+    index, feats, _ = projected
+    again = _round_trip(index, feats)
+    _assert_same(index, again)
+    assert again.projection.dims == 32
+
+
+def test_from_bytes_with_a_missing_image_raises(built):
+    index, feats = built
+    images = _images(feats)
+    del images[int(index.image_ids[5])]
+    with pytest.raises(ValueError, match="no stored features"):
+        MapIndex.from_bytes(index.to_bytes(), index.centroids, images)
+
+
+def test_from_bytes_with_mismatched_keypoint_count_raises(built):
+    index, feats = built
+    images = _images(feats)
+    image_id = int(index.image_ids[3])
+    kp, desc = images[image_id]
+    images[image_id] = (kp[:-1], desc[:-1])
+    with pytest.raises(ValueError, match="keypoints but"):
+        MapIndex.from_bytes(index.to_bytes(), index.centroids, images)
+
+
+def test_from_bytes_with_the_wrong_vocabulary_raises(built):
+    index, feats = built
+    with pytest.raises(ValueError, match="vocabulary"):
+        MapIndex.from_bytes(index.to_bytes(), index.centroids[:-1], _images(feats))
+
+
+@pytest.mark.parametrize("kind", ["empty", "random", "truncated", "text"])
+def test_garbage_blob_raises_value_error(built, kind):
+    index, feats = built
+    blob = index.to_bytes()
+    garbage = {
+        "empty": b"",
+        "random": np.random.default_rng(1).integers(0, 256, 4096, dtype=np.uint8).tobytes(),
+        "truncated": blob[: len(blob) // 2],
+        "text": b"not an index at all",
+    }[kind]
+    with pytest.raises(ValueError):
+        MapIndex.from_bytes(garbage, index.centroids, _images(feats))
+
+
+def _with_meta(blob: bytes, meta: dict) -> bytes:
+    with np.load(io.BytesIO(blob), allow_pickle=False) as z:
+        arrays = {k: z[k] for k in z.files}
+    arrays["meta"] = np.frombuffer(json.dumps(meta).encode(), np.uint8)
+    buffer = io.BytesIO()
+    np.savez(buffer, **arrays)
+    return buffer.getvalue()
+
+
+def test_blob_with_a_missing_array_raises_value_error(built):
+    index, feats = built
+    with np.load(io.BytesIO(index.to_bytes()), allow_pickle=False) as z:
+        arrays = {k: z[k] for k in z.files if k != "inverted"}
+    buffer = io.BytesIO()
+    np.savez(buffer, **arrays)
+    with pytest.raises(ValueError):
+        MapIndex.from_bytes(buffer.getvalue(), index.centroids, _images(feats))
+
+
+def test_blob_with_incomplete_meta_raises_value_error(built):
+    index, feats = built
+    with pytest.raises(ValueError):
+        MapIndex.from_bytes(_with_meta(index.to_bytes(), {"tags": index.tags}), index.centroids, _images(feats))
+
+
+def test_centroids_bytes_round_trip(built):
+    index, _ = built
+    blob = index.centroids_bytes()
+    assert len(blob) == index.centroids.shape[0] * 128 * 4
+    again = MapIndex.centroids_from_bytes(blob)
+    assert np.array_equal(again, index.centroids) and again.flags["WRITEABLE"]

@@ -1,0 +1,221 @@
+"""verify: ratio-test matching against brute force, homographies against known warps."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+
+from app.vision import features, verify
+from tests.utils import scenes
+
+
+def _unit(rng: np.random.Generator, n: int, d: int) -> np.ndarray:
+    x = rng.normal(size=(n, d)).astype(np.float32)
+    return x / np.linalg.norm(x, axis=1, keepdims=True)
+
+
+def _brute_ratio(query: np.ndarray, reference: np.ndarray, ratio: float) -> tuple[set, set]:
+    """(certain matches, borderline query rows) by squared Euclidean distance in float64."""
+    if reference.shape[0] < 2 or query.shape[0] == 0:
+        return set(), set()
+    q, r = query.astype(np.float64), reference.astype(np.float64)
+    d2 = ((q[:, None, :] - r[None, :, :]) ** 2).sum(axis=2)
+    order = np.argsort(d2, axis=1)
+    d1 = d2[np.arange(len(q)), order[:, 0]]
+    dn = d2[np.arange(len(q)), order[:, 1]]
+    margin = d1 - ratio * ratio * dn
+    matches = {(i, int(order[i, 0])) for i in range(len(q)) if margin[i] < -1e-4}
+    borderline = {i for i in range(len(q)) if abs(margin[i]) <= 1e-4}
+    return matches, borderline
+
+
+@pytest.mark.parametrize("ratio", [0.85, 0.95])
+@pytest.mark.parametrize("d", [8, 64])
+def test_batch_ratio_matches_equals_brute_force(d, ratio):
+    rng = np.random.default_rng(d)
+    query = _unit(rng, 80, d)
+    # Some references are noisy copies of query rows, so both matches and rejections occur.
+    references = []
+    for m in (0, 1, 2, 5, 40, 120):
+        ref = _unit(rng, m, d)
+        if m >= 5:
+            picks = rng.choice(80, m // 2, replace=False)
+            noisy = query[picks] + rng.normal(0, 0.15, (m // 2, d)).astype(np.float32)
+            ref[: m // 2] = noisy / np.linalg.norm(noisy, axis=1, keepdims=True)
+        references.append(ref)
+    got = verify.batch_ratio_matches(query, references, ratio)
+    assert len(got) == len(references)
+    total = 0
+    for ref, pairs in zip(references, got):
+        assert pairs.dtype == np.int32 and pairs.ndim == 2 and pairs.shape[1] == 2
+        expected, borderline = _brute_ratio(query, ref, ratio)
+        found = {(int(a), int(b)) for a, b in pairs if int(a) not in borderline}
+        assert found == expected
+        assert len(pairs[:, 0]) == len(set(pairs[:, 0].tolist()))  # one match per query row
+        total += len(expected)
+        # Matching alone equals matching in the batch.
+        alone = verify.ratio_matches(query, ref, ratio)
+        assert np.array_equal(alone, pairs)
+    assert total > 20
+
+
+def test_references_with_fewer_than_two_descriptors_get_no_matches():
+    rng = np.random.default_rng(1)
+    query = _unit(rng, 10, 16)
+    got = verify.batch_ratio_matches(query, [_unit(rng, 0, 16), query[:1].copy(), _unit(rng, 0, 16)])
+    assert [p.shape for p in got] == [(0, 2)] * 3
+    assert verify.batch_ratio_matches(query, []) == []
+
+
+def test_empty_query_gives_empty_matches():
+    rng = np.random.default_rng(2)
+    got = verify.batch_ratio_matches(np.zeros((0, 16), np.float32), [_unit(rng, 5, 16), _unit(rng, 0, 16)])
+    assert [p.shape for p in got] == [(0, 2), (0, 2)]
+    assert all(p.dtype == np.int32 for p in got)
+
+
+def test_exact_copy_matches_itself():
+    rng = np.random.default_rng(3)
+    ref = _unit(rng, 50, 32)
+    pairs = verify.ratio_matches(ref, ref)
+    assert pairs.shape == (50, 2)
+    assert np.array_equal(pairs[:, 0], pairs[:, 1])
+
+
+# --- geometry on synthetic views -------------------------------------------------
+
+@pytest.fixture(scope="module")
+def place():
+    texture = scenes.place_texture(31)
+    image, homography = scenes.view(texture, seed=310)
+    return texture, features.extract(texture), features.extract(image), homography
+
+
+def _match(query_feats, reference_feats, ratio=0.85):
+    q = features.root_sift(query_feats.descriptors)
+    r = features.root_sift(reference_feats.descriptors)
+    pairs = verify.ratio_matches(q, r, ratio)
+    return query_feats.keypoints[pairs[:, 0]], reference_feats.keypoints[pairs[:, 1]]
+
+
+def _transfer(h: np.ndarray, points: np.ndarray) -> np.ndarray:
+    return cv2.perspectiveTransform(points.reshape(-1, 1, 2).astype(np.float64), h).reshape(-1, 2)
+
+
+@pytest.mark.parametrize("method", sorted(verify.METHODS))
+def test_homography_of_a_synthetic_view_recovers_the_true_warp(place, method):
+    texture, texture_feats, view_feats, true_h = place
+    query_points, reference_points = _match(view_feats, texture_feats)
+    count, estimated = verify.homography_inliers(query_points, reference_points, verify.VerifyConfig(method=method))
+    assert count >= 60
+    assert estimated is not None and estimated.shape == (3, 3)
+    height, width = texture.shape
+    grid = np.stack(np.meshgrid(np.linspace(50, width - 50, 8), np.linspace(50, height - 50, 6)), -1).reshape(-1, 2)
+    error = np.linalg.norm(_transfer(estimated, grid) - _transfer(true_h, grid), axis=1)
+    assert error.max() < 3.0
+    # The true homography agrees with the inlier count, too (within the threshold).
+    residual = np.linalg.norm(_transfer(true_h, reference_points) - query_points, axis=1)
+    assert int((residual < 4.0).sum()) >= 0.8 * count
+
+
+def test_unrelated_texture_gives_few_inliers(place):
+    _, texture_feats, _, _ = place
+    other = features.extract(scenes.view(scenes.place_texture(32), seed=320)[0])
+    count, _ = verify.homography_inliers(*_match(other, texture_feats))
+    assert count < 15
+
+
+def test_homography_needs_four_points():
+    points = np.float32([[0, 0], [10, 0], [0, 10]])
+    assert verify.homography_inliers(points, points) == (0, None)
+    assert verify.homography_inliers(np.zeros((0, 2), np.float32), np.zeros((0, 2), np.float32)) == (0, None)
+
+
+def test_homography_of_exact_hand_points():
+    rng = np.random.default_rng(4)
+    true_h = scenes.random_homography(5, (640, 480), 0.05)
+    reference = rng.uniform(0, 640, (60, 2)).astype(np.float32)
+    query = _transfer(true_h, reference).astype(np.float32)
+    query[:15] = rng.uniform(0, 640, (15, 2))  # 15 gross outliers
+    count, estimated = verify.homography_inliers(query, reference, verify.VerifyConfig(method="ransac"))
+    assert count == 45
+    np.testing.assert_allclose(_transfer(estimated, reference[15:]), query[15:], atol=0.05)
+
+
+def test_verify_candidates_ranks_the_same_place_first(place):
+    texture, texture_feats, view_feats, _ = place
+    other_feats = features.extract(scenes.place_texture(33))
+    projection = verify.MatchProjection.fit(
+        features.root_sift(np.concatenate([texture_feats.descriptors, other_feats.descriptors])), dims=64
+    )
+    q = projection.apply(features.root_sift(view_feats.descriptors))
+    candidates = [other_feats, texture_feats, other_feats]
+    counts = verify.verify_candidates(
+        view_feats.keypoints, q,
+        [c.keypoints for c in candidates],
+        [projection.apply(features.root_sift(c.descriptors)) for c in candidates],
+    )
+    assert counts.dtype == np.int32 and counts.shape == (3,)
+    assert int(np.argmax(counts)) == 1
+    assert counts[1] >= 40 and counts[0] < 15 and counts[2] < 15
+
+
+def test_verify_candidates_with_no_candidates_or_empty_query():
+    assert verify.verify_candidates(np.zeros((0, 2), np.float32), np.zeros((0, 64), np.float32), [], []).shape == (0,)
+    rng = np.random.default_rng(6)
+    counts = verify.verify_candidates(
+        np.zeros((0, 2), np.float32), np.zeros((0, 64), np.float32),
+        [rng.uniform(0, 100, (10, 2)).astype(np.float32)], [_unit(rng, 10, 64)],
+    )
+    assert counts.tolist() == [0]
+
+
+# --- MatchProjection --------------------------------------------------------------
+
+def test_projection_fit_apply_gives_unit_rows_with_dims_columns():
+    rng = np.random.default_rng(7)
+    x = np.abs(rng.normal(size=(500, 128))).astype(np.float32)
+    x = np.sqrt(x / x.sum(axis=1, keepdims=True))
+    projection = verify.MatchProjection.fit(x, dims=32)
+    assert projection.dims == 32
+    assert projection.mean.shape == (128,) and projection.basis.shape == (128, 32)
+    np.testing.assert_allclose(projection.basis.T @ projection.basis, np.eye(32), atol=1e-4)
+    y = projection.apply(x)
+    assert y.shape == (500, 32) and y.dtype == np.float32 and y.flags["C_CONTIGUOUS"]
+    np.testing.assert_allclose(np.linalg.norm(y, axis=1), 1.0, atol=1e-5)
+    np.testing.assert_allclose(projection.mean, x.mean(axis=0), atol=1e-6)
+    # The first component carries the most variance of any direction in the basis.
+    variances = ((x - projection.mean) @ projection.basis).var(axis=0)
+    assert np.all(np.diff(variances) <= 1e-6)
+    assert projection.apply(np.zeros((0, 128), np.float32)).shape == (0, 32)
+
+
+@pytest.mark.parametrize("n,dims", [(10, 64), (1, 64), (0, 64), (500, 128), (500, 200)])
+def test_projection_is_identity_when_too_few_samples_or_no_reduction(n, dims):
+    rng = np.random.default_rng(8)
+    x = _unit(rng, n, 128)
+    projection = verify.MatchProjection.fit(x, dims=dims)
+    assert projection.dims == 128
+    assert np.array_equal(projection.basis, np.eye(128, dtype=np.float32))
+    assert np.array_equal(projection.mean, np.zeros(128, np.float32))
+    probe = _unit(rng, 20, 128)
+    np.testing.assert_allclose(projection.apply(probe), probe, atol=1e-6)
+
+
+def test_projection_subsamples_with_a_seed():
+    rng = np.random.default_rng(9)
+    x = _unit(rng, 300, 128)
+    a = verify.MatchProjection.fit(x, dims=16, max_samples=100, seed=1)
+    b = verify.MatchProjection.fit(x, dims=16, max_samples=100, seed=1)
+    assert np.array_equal(a.basis, b.basis) and np.array_equal(a.mean, b.mean)
+
+
+def test_projection_bytes_round_trip():
+    rng = np.random.default_rng(10)
+    projection = verify.MatchProjection.fit(_unit(rng, 400, 128), dims=48)
+    again = verify.MatchProjection.from_bytes(projection.to_bytes())
+    assert again.dims == 48
+    assert np.array_equal(again.mean, projection.mean) and np.array_equal(again.basis, projection.basis)
+    probe = _unit(rng, 10, 128)
+    assert np.array_equal(again.apply(probe), projection.apply(probe))
