@@ -218,6 +218,7 @@ def answer(
         evidence,
         verified=current.verified,
         has_tag=tag is not None,
+        tag=tag,
         calibration=index.calibration,
         min_inliers=config.min_inliers,
         localized_at=settings.localized_confidence,

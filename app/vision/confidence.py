@@ -23,6 +23,7 @@ FEATURE_NAMES = (
     "top_similarity",
     "similarity_margin",
     "log_views",
+    "place_reliability",
 )
 
 
@@ -42,10 +43,11 @@ class Evidence:
     top_similarity: float = 0.0
     second_similarity: float = 0.0
     views: int = 1
+    place_reliability: float = 0.5
 
 
 def feature_vector(e: Evidence) -> np.ndarray:
-    """(7,) float64 features in ``FEATURE_NAMES`` order."""
+    """(8,) float64 features in ``FEATURE_NAMES`` order."""
     return np.array(
         [
             np.log1p(e.best_inliers),
@@ -55,6 +57,7 @@ def feature_vector(e: Evidence) -> np.ndarray:
             e.top_similarity,
             e.top_similarity - e.second_similarity,
             np.log(max(1, e.views)),
+            e.place_reliability,
         ],
         np.float64,
     )
@@ -112,14 +115,14 @@ DEFAULT_CALIBRATION: dict = {
     "verified": {
         "mean": [0.0] * len(FEATURE_NAMES),
         "scale": [1.0] * len(FEATURE_NAMES),
-        "weights": [1.2, -0.8, 3.0, 1.0, 0.0, 0.0, 0.3],
+        "weights": [1.2, -0.8, 3.0, 1.0, 0.0, 0.0, 0.3, 0.0],
         "bias": -4.0,
         "n": 0,
     },
     "unverified": {
         "mean": [0.0] * len(FEATURE_NAMES),
         "scale": [1.0] * len(FEATURE_NAMES),
-        "weights": [0.0, 0.0, 0.0, 2.0, 4.0, 8.0, 0.3],
+        "weights": [0.0, 0.0, 0.0, 2.0, 4.0, 8.0, 0.3, 0.0],
         "bias": -3.0,
         "n": 0,
     },

@@ -454,6 +454,7 @@ def decide(
     min_inliers: int,
     localized_at: float,
     not_found_below: float,
+    tag: str | None = None,
 ) -> tuple[str, float]:
     """Status and calibrated confidence for an answer.
 
@@ -464,7 +465,11 @@ def decide(
     if not has_tag:
         return "not_found", 0.0
     kind = "verified" if verified else "unverified"
-    model = (calibration or {}).get(kind) or confidence.DEFAULT_CALIBRATION[kind]
+    fitted = (calibration or {}).get(kind)
+    model = fitted or confidence.DEFAULT_CALIBRATION[kind]
+    if fitted and tag is not None:
+        reliability = fitted.get("place_reliability", {})
+        evidence = replace(evidence, place_reliability=reliability.get(tag, fitted.get("positive_rate", 0.5)))
     p = float(confidence.predict(model, confidence.feature_vector(evidence))[0])
     if verified and evidence.best_inliers < min_inliers:
         return "not_found", p
@@ -521,7 +526,8 @@ def self_calibrate(
             by_walk.setdefault(w, []).append((o, r))
     order_lookup = {w: dict(items) for w, items in by_walk.items()}
     full_tests = ("homography", "query_expansion", "graph")
-    x_verified, y_verified, x_plain, y_plain = [], [], [], []
+    verified_samples: list[tuple[confidence.Evidence, str, bool]] = []
+    plain_samples: list[tuple[confidence.Evidence, str, bool]] = []
     total_work = len(rows) + sequences
     for i, row in enumerate(rows):
         row = int(row)
@@ -529,12 +535,10 @@ def self_calibrate(
         hidden = _neighbourhood(index, row, None if hide_walk else neighbour_frames)
         query = _stored_query(index, row)
         truth = index.tags[row]
-        for tests, xs, ys in ((full_tests, x_verified, y_verified), (("graph",), x_plain, y_plain)):
+        for tests, samples in ((full_tests, verified_samples), (("graph",), plain_samples)):
             result = localize_view(index, query, tests, config, adjacent, hidden)
-            if result.tag is None:
-                continue
-            xs.append(confidence.feature_vector(result.evidence))
-            ys.append(result.tag == truth)
+            if result.tag is not None:
+                samples.append((result.evidence, result.tag, result.tag == truth))
         if progress and i % 20 == 0:
             progress(i / total_work)
     walks_with_room = [w for w, items in by_walk.items() if len(items) >= 11]
@@ -551,18 +555,42 @@ def self_calibrate(
         results = [localize_view(index, _stored_query(index, int(v)), full_tests, config, adjacent, hidden) for v in views]
         combined = combine_sequence(results, adjacent)
         if combined.tag is not None:
-            x_verified.append(confidence.feature_vector(combined.evidence))
-            y_verified.append(combined.tag == index.tags[row])
+            verified_samples.append((combined.evidence, combined.tag, combined.tag == index.tags[row]))
         if progress and j % 20 == 0:
             progress((len(rows) + j) / total_work)
-    out: dict = {"samples": len(y_verified) + len(y_plain)}
-    verified_model = confidence.fit(np.array(x_verified), np.array(y_verified)) if x_verified else {}
-    plain_model = confidence.fit(np.array(x_plain), np.array(y_plain)) if x_plain else {}
-    if verified_model:
-        out["verified"] = verified_model
-    if plain_model:
-        out["unverified"] = plain_model
+    out: dict = {"samples": len(verified_samples) + len(plain_samples)}
+    for kind, samples in (("verified", verified_samples), ("unverified", plain_samples)):
+        model = _fit_with_reliability(samples)
+        if model:
+            out[kind] = model
     return out
+
+
+def _fit_with_reliability(samples: list[tuple[confidence.Evidence, str, bool]], prior_weight: float = 5.0) -> dict:
+    """Fit the logistic model, with each place's reliability as a feature.
+
+    A place's reliability is its answers' success rate, shrunk toward the overall
+    rate by ``prior_weight`` pseudo-answers; each sample sees it computed without
+    itself (leave one out), so the feature cannot simply echo the label.
+    """
+    if not samples:
+        return {}
+    overall = float(np.mean([ok for _, _, ok in samples]))
+    right: dict[str, int] = {}
+    seen: dict[str, int] = {}
+    for _, tag, ok in samples:
+        seen[tag] = seen.get(tag, 0) + 1
+        right[tag] = right.get(tag, 0) + int(ok)
+    features_rows = []
+    for evidence, tag, ok in samples:
+        loo = (right[tag] - int(ok) + prior_weight * overall) / (seen[tag] - 1 + prior_weight)
+        features_rows.append(confidence.feature_vector(replace(evidence, place_reliability=loo)))
+    model = confidence.fit(np.array(features_rows), np.array([ok for _, _, ok in samples]))
+    if model:
+        model["place_reliability"] = {
+            tag: round((right[tag] + prior_weight * overall) / (seen[tag] + prior_weight), 4) for tag in seen
+        }
+    return model
 
 
 def with_overrides(config: LocalizerConfig, **changes: object) -> LocalizerConfig:

@@ -111,18 +111,19 @@ def test_predict_by_hand():
 
 def test_feature_vector_by_hand():
     e = confidence.Evidence(best_inliers=20, second_inliers=5, vote_share=0.6, top_similarity=0.5,
-                            second_similarity=0.2, views=3)
+                            second_similarity=0.2, views=3, place_reliability=0.7)
     v = confidence.feature_vector(e)
     assert v.dtype == np.float64 and v.shape == (len(confidence.FEATURE_NAMES),)
-    expected = [np.log(21), np.log(6), 15 / 35, 0.6, 0.5, 0.3, np.log(3)]
+    expected = [np.log(21), np.log(6), 15 / 35, 0.6, 0.5, 0.3, np.log(3), 0.7]
     np.testing.assert_allclose(v, expected, rtol=1e-12)
     assert confidence.FEATURE_NAMES == ("log_best_inliers", "log_second_inliers", "inlier_margin", "vote_share",
-                                        "top_similarity", "similarity_margin", "log_views")
+                                        "top_similarity", "similarity_margin", "log_views",
+                                        "place_reliability")
 
 
 def test_feature_vector_of_empty_evidence():
     v = confidence.feature_vector(confidence.Evidence(views=0))
-    assert np.array_equal(v, np.zeros(7))
+    assert np.array_equal(v, np.array([0, 0, 0, 0, 0, 0, 0, 0.5]))
 
 
 def test_default_calibration_shapes():

@@ -359,9 +359,9 @@ def test_combine_sequence_with_nothing_seen():
 
 CALIBRATION = {
     # p = sigmoid(log1p(best_inliers) - 3)
-    "verified": {"mean": [0.0] * 7, "scale": [1.0] * 7, "weights": [1, 0, 0, 0, 0, 0, 0], "bias": -3.0},
+    "verified": {"mean": [0.0] * 8, "scale": [1.0] * 8, "weights": [1, 0, 0, 0, 0, 0, 0, 0], "bias": -3.0},
     # p = sigmoid(10 * top_similarity - 5)
-    "unverified": {"mean": [0.0] * 7, "scale": [1.0] * 7, "weights": [0, 0, 0, 0, 10, 0, 0], "bias": -5.0},
+    "unverified": {"mean": [0.0] * 8, "scale": [1.0] * 8, "weights": [0, 0, 0, 0, 10, 0, 0, 0], "bias": -5.0},
 }
 
 
