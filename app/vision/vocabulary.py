@@ -35,10 +35,12 @@ class VocabularyConfig:
     ``hnsw``: quantize with an HNSW graph instead of exact search.
 
     The defaults (8 iterations on at most 16 descriptors per word) cost 8 x 160k
-    x 10k x 128 x 2 = 3.3 TFLOP for k=10000 (about 20 s of GEMM on two idle cores
-    here) against 16 TFLOP for the previous 10 iterations at 64 per word, and
-    measured the same place top-1 on ie-tower-dev (see bench/kmeans.py and the
-    README for the figures).
+    x 10k x 128 x 2 = 3.3 TFLOP for k=10000, against 16 TFLOP for the previous
+    10 iterations at 64 per word: 1M RootSIFT train in 51 s on one faiss thread
+    with the machine loaded (bench/kmeans.py). On ie-tower-dev (stride split, 5k
+    words) their place top-1 is within the spread between two seeds of the same
+    config (ranking 0.714 and 0.748, verified 0.891 and 0.883, against 0.752 and
+    0.898 for the previous settings).
     """
 
     size: int = 5000
