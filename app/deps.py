@@ -12,7 +12,7 @@ from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 from sqlalchemy.orm import Session
 
 from app.config import Settings
-from app.db import run_on_commit
+from app.db import session_scope
 from app.errors import Unauthorized
 from app.services.jobs import JobRunner
 from app.serving import IndexRegistry
@@ -25,17 +25,9 @@ _bearer = HTTPBearer(auto_error=False, description="WAYFINDER_ADMIN_TOKEN (admin
 
 def get_session(request: Request) -> Iterator[Session]:
     """The request's unit of work: commit if the route returns, roll back if it raises.
-    This is the only place a request commits."""
-    session: Session = request.app.state.session_factory()
-    try:
+    This is the only place a request commits (through ``session_scope``)."""
+    with session_scope(request.app.state.session_factory) as session:
         yield session
-        session.commit()
-    except BaseException:
-        session.rollback()
-        raise
-    finally:
-        session.close()
-    run_on_commit(session)
 
 
 def get_settings(request: Request) -> Settings:

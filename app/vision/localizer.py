@@ -549,9 +549,10 @@ def self_calibrate(
         views = [row] + [order_lookup[walk].get(o - 5 * k) for k in (1, 2)]
         if any(v is None for v in views):
             continue
+        hide_walk = rng.random() < unseen_share
         hidden: set[int] = set()
         for v in views:
-            hidden |= _neighbourhood(index, int(v), neighbour_frames)
+            hidden |= _neighbourhood(index, int(v), None if hide_walk else neighbour_frames)
         results = [localize_view(index, _stored_query(index, int(v)), full_tests, config, adjacent, hidden) for v in views]
         combined = combine_sequence(results, adjacent)
         if combined.tag is not None:
