@@ -98,7 +98,8 @@ def place_top1(rows: list[dict], feats: list, k: int) -> tuple[float, float, flo
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--dataset", type=Path, default=Path("/work/shared/datasets/ie-tower-dev"))
+    parser.add_argument("--dataset", type=Path,
+                        default=Path(__file__).resolve().parents[2] / "shared" / "datasets" / "ie-tower-dev")
     parser.add_argument("--sizes", type=int, nargs="+", default=[480, 640, 800, 960])
     parser.add_argument("--k", type=int, default=5000)
     parser.add_argument("--cache-dir", type=Path, default=Path("/tmp/research"))

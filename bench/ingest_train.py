@@ -25,7 +25,8 @@ def peak_rss_mb() -> float:
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--dataset", type=Path, default=Path("/work/shared/datasets/ie-tower-dev"))
+    parser.add_argument("--dataset", type=Path,
+                        default=Path(__file__).resolve().parents[2] / "shared" / "datasets" / "ie-tower-dev")
     parser.add_argument("--keep", type=Path, help="write the database here instead of a temporary file")
     parser.add_argument("--batch", type=int, default=16)
     parser.add_argument("--reuse", type=Path,

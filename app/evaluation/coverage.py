@@ -41,18 +41,20 @@ class CoverageConfig:
       ``min_per_place`` each;
     - ``min_images``: a place with fewer images is flagged ("add at least N");
     - ``min_self_localization``: a place whose rate is lower is flagged;
-    - ``confusion_share``: a confusion with another place at least this often is flagged;
+    - ``confusion_share``: a confusion with another place at least this often (and at least
+      ``min_confusions`` times, so that one stray answer is not a flag) is flagged;
     - ``tests``: the single-view tests of the run (the serving default).
     """
 
     per_place: int = 20
-    max_samples: int = 150
-    min_per_place: int = 3
+    max_samples: int = 300
+    min_per_place: int = 5
     neighbour_frames: int = 2
     min_images: int = 5
     min_features: int = 100
     min_self_localization: float = 0.7
     confusion_share: float = 0.2
+    min_confusions: int = 2
     tests: tuple[str, ...] = ("homography", "query_expansion", "graph")
     seed: int = 0
     workers: int = 1
@@ -215,7 +217,7 @@ def _flags(place: PlaceCoverage, config: CoverageConfig) -> list[str]:
         flags.append(f"{place.tag} finds itself in only {100 * place.self_localization:.0f}% of cases; "
                      f"add photos from more positions")
     for confusion in place.confused_with:
-        if confusion.share >= config.confusion_share:
+        if confusion.share >= config.confusion_share and confusion.count >= config.min_confusions:
             flags.append(f"{place.tag} is confused with {confusion.tag} in {100 * confusion.share:.0f}% of cases")
     return flags
 

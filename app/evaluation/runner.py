@@ -176,7 +176,16 @@ def _git_commit() -> str | None:
                               capture_output=True, text=True, timeout=5, check=False)
     except (OSError, subprocess.SubprocessError):
         return None
-    return done.stdout.strip() or None if done.returncode == 0 else None
+    commit = done.stdout.strip() if done.returncode == 0 else ""
+    if not commit:
+        return None
+    try:
+        status = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"],
+                                cwd=Path(__file__).resolve().parent, capture_output=True, text=True, timeout=5,
+                                check=False)
+    except (OSError, subprocess.SubprocessError):
+        return commit
+    return f"{commit}+dirty" if status.stdout.strip() else commit
 
 
 # ---------------------------------------------------------------- backends
@@ -398,6 +407,7 @@ def run_eval(options: EvalOptions, out: Callable[[str], None] = print) -> EvalRe
     if options.protocol not in PROTOCOLS:
         raise ValueError(f"unknown protocol {options.protocol!r}; choose from {', '.join(PROTOCOLS)}")
     started = time.perf_counter()
+    commit = _git_commit()  # at the start: the code the run imports
     rows = read_manifest(options.manifest)
     split: Split = PROTOCOLS[options.protocol](rows, sequence=options.sequence)
     if not split.gallery:
@@ -464,7 +474,7 @@ def run_eval(options: EvalOptions, out: Callable[[str], None] = print) -> EvalRe
         "index": index_meta,
         "seconds": {"build": round(build_s, 1), "questions": round(ask_s, 1),
                     "total": round(time.perf_counter() - started, 1)},
-        "git_commit": _git_commit(),
+        "git_commit": commit,
     }
     paths = write_report(options.out, metrics, ablation, meta, headline_answers)
     if extra:

@@ -65,8 +65,9 @@ def format_report(report: dict[str, Any]) -> str:
     from app.evaluation.report import markdown_table
 
     rows = [{
-        "tag": p["tag"], "images": p["images"], "walks": p["walks"], "mean_features": p["mean_features"],
-        "sampled": p["sampled"], "self": p["self_localization"],
+        "tag": p["tag"], "images": p["images"], "walks": p["walks"], "mean_features": f"{p['mean_features']:.0f}",
+        "sampled": p["sampled"],
+        "self": "-" if p["self_localization"] is None else f"{100 * p['self_localization']:.0f}",
         "confused": ", ".join(f"{c['tag']} ({100 * c['share']:.0f}%)" for c in p["confused_with"][:3]),
     } for p in report["places"]]
     rate = report["self_localization"]

@@ -466,6 +466,10 @@ def decide(
         return "not_found", 0.0
     kind = "verified" if verified else "unverified"
     fitted = (calibration or {}).get(kind)
+    if fitted and len(fitted.get("weights", ())) != len(confidence.FEATURE_NAMES):
+        # Fitted by an older release with other features: the default still answers
+        # (the building reports that a retrain is advisable).
+        fitted = None
     model = fitted or confidence.DEFAULT_CALIBRATION[kind]
     if fitted and tag is not None:
         reliability = fitted.get("place_reliability", {})

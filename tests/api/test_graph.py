@@ -5,7 +5,7 @@ import pytest
 
 from tests.utils import scenes
 
-DATASET_GRAPH = Path("/work/shared/datasets/ie-tower-dev/graph.json")
+DATASET_GRAPH = Path(__file__).resolve().parents[3] / "shared" / "datasets" / "ie-tower-dev" / "graph.json"
 
 
 @pytest.fixture

@@ -436,3 +436,13 @@ def _tiny(index: MapIndex, n: int) -> MapIndex:
         walks=list(index.walks[:n]),
         orders=list(index.orders[:n]),
     )
+
+
+def test_decide_falls_back_to_the_default_for_a_calibration_of_other_features():
+    """An index calibrated by an older release (7 features) must still answer."""
+    stale = {"verified": {"mean": [0.0] * 7, "scale": [1.0] * 7, "weights": [1.0] * 7, "bias": 0.0}}
+    evidence = confidence.Evidence(best_inliers=80, second_inliers=5, vote_share=1.0, top_similarity=0.3)
+    status, p = localizer.decide(evidence, True, True, stale, 12, 0.7, 0.1, tag="a")
+    expected = confidence.predict(confidence.DEFAULT_CALIBRATION["verified"], confidence.feature_vector(evidence))[0]
+    assert p == pytest.approx(expected)
+    assert status in {"localized", "uncertain"}
