@@ -78,9 +78,14 @@ def render(stride: dict | None, heldout: dict | None, corridor: dict | None) -> 
         out.append("\n" + _meta_line(heldout) + "\n")
     if corridor is not None:
         out.append("\n#### corridor, retrieval (correct when the answer is within +-2 frames)\n\n")
-        out.append("`wayfinder eval ../shared/datasets/corridor/manifest.csv --protocol retrieval --out eval/corridor`\n\n")
+        out.append("`wayfinder eval ../shared/datasets/corridor/manifest.csv --protocol retrieval --tests ablation "
+                   "--distractors ../shared/datasets/ie-tower-dev/images/floor10 --out eval/corridor`\n\n")
         rows = ablation_rows(corridor.get("ablation", [])) or [_headline(corridor, "default tests")]
         out.append(markdown_table(rows, RETRIEVAL_COLUMNS))
+        distractors = corridor.get("distractors")
+        if distractors:
+            out.append("\nOut-of-map photos (IE Tower floor-10 frames asked against this Corridor map):\n\n")
+            out.append(markdown_table([distractors], [k for k in distractors if not isinstance(distractors[k], dict)]))
         out.append("\n" + _meta_line(corridor) + "\n")
     out.append("\n#### Published anchors (from `../shared/datasets/README.md`)\n\n")
     out.append(markdown_table(
