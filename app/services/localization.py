@@ -16,7 +16,7 @@ from typing import Any
 from sqlalchemy.orm import Session
 
 from app.config import Settings
-from app.errors import InvalidInput
+from app.errors import InvalidInput, NotFound, WayfinderError
 from app.navigation.graph import BuildingGraph
 from app.navigation.instructions import spoken_instructions
 from app.navigation.routing import Route, resolve_destination, shortest_route
@@ -101,8 +101,7 @@ def _describe(serving: ServingIndex, settings: Settings, name: str, data: bytes)
 
 
 def _named(name: str, exc: Exception) -> Exception:
-    from app.errors import WayfinderError
-
+    """The same error with the photo's name in front; anything else is an undecodable photo."""
     if isinstance(exc, WayfinderError):
         return type(exc)(f"{name}: {exc.detail}", extra=exc.extra) if type(exc).__init__ is WayfinderError.__init__ else exc
     return InvalidInput(f"{name}: the image could not be decoded")
@@ -130,8 +129,6 @@ def route(session: Session, building_id: int, source: str, destination: str) -> 
     get_building(session, building_id)
     graph = load_graph(session, building_id)
     if source not in graph:
-        from app.errors import NotFound
-
         raise NotFound(f"tag {source!r} is not a place of building {building_id}")
     target = resolve_destination(graph, destination)
     return route_body(graph, shortest_route(graph, source, target))

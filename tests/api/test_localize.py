@@ -141,3 +141,17 @@ def test_route_endpoint(trained_building):
     assert client.get(f"/v1/buildings/{building_id}/route", params={"from": "attic", "to": "place-1"}).status_code == 404
     bad = client.get(f"/v1/buildings/{building_id}/route", params={"from": "place-0", "to": "zzz"})
     assert bad.status_code == 422 and "candidates" in bad.json()
+
+
+def test_unreachable_destination_is_a_422_that_says_so(trained_building):
+    client, building_id, info = trained_building
+    nodes = [{"tag": tag, "name": tag.replace("-", " ").title(), "floor": 0} for tag in info.tags]
+    assert client.put(f"/v1/buildings/{building_id}/graph", json={"nodes": nodes, "edges": []},
+                      headers=info.headers).status_code == 200
+    response = client.get(f"/v1/buildings/{building_id}/route", params={"from": "place-0", "to": "place-2"})
+    assert response.status_code == 422
+    assert "not connected" in response.json()["detail"]
+    query, _ = scenes.view(info.textures["place-0"], seed=21)
+    located = client.post(f"/v1/buildings/{building_id}/localize", files={"image": _jpeg(query)},
+                          data={"destination": "place-2"})
+    assert located.status_code == 422 and "not connected" in located.json()["detail"]
