@@ -79,22 +79,6 @@ def read_manifest(manifest: Path, allow_outside: bool = False) -> list[ManifestR
     return rows
 
 
-def _batches(rows: list[ManifestRow], size: int) -> Iterator[list[ManifestRow]]:
-    """Runs of rows with one tag and walk and consecutive frames (one upload request each)."""
-    batch: list[ManifestRow] = []
-    for row in rows:
-        if batch:
-            last = batch[-1]
-            follows = (row.order is None and last.order is None) or (
-                row.order is not None and last.order is not None and row.order == last.order + 1)
-            if len(batch) >= size or row.tag != last.tag or row.walk != last.walk or not follows:
-                yield batch
-                batch = []
-        batch.append(row)
-    if batch:
-        yield batch
-
-
 def _progress_bar(total: int, unit: str, desc: str):
     from tqdm import tqdm
 
@@ -319,12 +303,14 @@ def run_import(args: argparse.Namespace) -> int:
         if unknown:
             raise CliError(f"{len(unknown)} manifest tag(s) are not nodes of building {building_id}: "
                            f"{', '.join(unknown[:5])}{' ...' if len(unknown) > 5 else ''}; pass --graph")
+        from app.services import images as images_service
+
         stored = duplicates = 0
         failed: list[str] = []
         started = time.perf_counter()
         with ThreadPoolExecutor(max_workers=os.cpu_count() or 1) as pool, \
                 _progress_bar(len(rows), "img", "importing") as bar:
-            for batch in _batches(rows, args.batch):
+            for batch in images_service.walk_batches(rows, args.batch, lambda row: row.order):
                 for part, outcome in _upload_batch(backend, building_id, batch, pool):
                     if isinstance(outcome, Exception):
                         failed.append(f"{part.path} (line {part.line}): {outcome}")

@@ -39,6 +39,7 @@ from app.evaluation.manifest import ManifestRow, read_manifest
 from app.evaluation.metrics import METRIC_KEYS, Answer, summarize
 from app.evaluation.protocols import PROTOCOLS, Question, Split
 from app.evaluation.report import ablation_rows, markdown_table, write_report
+from app.services.images import walk_batches
 
 __all__ = ["EvalOptions", "EvalResult", "run_eval", "ablation_subsets", "synthesize_graph", "to_answer",
            "InProcess", "OverHttp", "IMAGE_SUFFIXES"]
@@ -148,22 +149,6 @@ def _distractor_rows(source: Path) -> list[ManifestRow]:
     return read_manifest(source)
 
 
-def _upload_batches(rows: Sequence[ManifestRow], size: int) -> Iterator[list[ManifestRow]]:
-    """Runs of rows with one tag and walk and consecutive frames (one upload each)."""
-    batch: list[ManifestRow] = []
-    for row in rows:
-        if batch:
-            last = batch[-1]
-            follows = (row.frame is None and last.frame is None) or (
-                row.frame is not None and last.frame is not None and row.frame == last.frame + 1)
-            if len(batch) >= size or row.tag != last.tag or row.walk != last.walk or not follows:
-                yield batch
-                batch = []
-        batch.append(row)
-    if batch:
-        yield batch
-
-
 def _bar(total: int, unit: str, desc: str, enabled: bool):
     from tqdm import tqdm
 
@@ -233,7 +218,7 @@ class InProcess:
             )
         workers = max(1, self.settings.cpu_workers)
         with ThreadPoolExecutor(max_workers=workers) as pool, _bar(len(gallery), "img", "ingest", self.progress) as bar:
-            for part in _upload_batches(gallery, self.batch):
+            for part in walk_batches(gallery, self.batch, lambda row: row.frame):
                 items = [images.IngestItem(str(r.path), r.path.read_bytes(), r.tag, r.walk, r.frame) for r in part]
                 with session_scope(self.session_factory) as session:
                     images.ingest(session, self.settings, self.building_id, items, map_fn=pool.map)
@@ -330,7 +315,7 @@ class OverHttp:
         base = f"/v1/buildings/{self.building_id}"
         self._check(self.http.put(f"{base}/graph", json=graph_doc, headers=self.headers))
         with _bar(len(gallery), "img", "upload", self.progress) as bar:
-            for part in _upload_batches(gallery, self.batch):
+            for part in walk_batches(gallery, self.batch, lambda row: row.frame):
                 data = {"tag": part[0].tag}
                 if part[0].walk is not None:
                     data["walk"] = part[0].walk

@@ -9,8 +9,9 @@ re-running an import safe.
 from __future__ import annotations
 
 import hashlib
-from collections.abc import Callable, Iterable, Iterator
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import asdict, dataclass
+from typing import TypeVar
 
 import cv2
 from sqlalchemy import select
@@ -26,7 +27,10 @@ from app.services.jobs import active_job
 from app.serving import IndexRegistry
 from app.vision import decode, features
 
+T = TypeVar("T")
+
 __all__ = [
+    "walk_batches",
     "IngestItem",
     "IngestResult",
     "Analysed",
@@ -66,6 +70,25 @@ class IngestResult:
     tag: str
     keypoints: int
     duplicate: bool
+
+
+def walk_batches(rows: Sequence[T], size: int, position: Callable[[T], int | None]) -> Iterator[list[T]]:
+    """Runs of at most ``size`` rows with one ``tag`` and ``walk`` and consecutive
+    ``position`` values: each run can be one upload request (``order`` = its first
+    position). Rows are taken in the given order."""
+    batch: list[T] = []
+    for row in rows:
+        if batch:
+            last = batch[-1]
+            here, before = position(row), position(last)
+            follows = (here is None and before is None) or (
+                here is not None and before is not None and here == before + 1)
+            if len(batch) >= size or row.tag != last.tag or row.walk != last.walk or not follows:  # type: ignore[attr-defined]
+                yield batch
+                batch = []
+        batch.append(row)
+    if batch:
+        yield batch
 
 
 def feature_config(settings: Settings) -> features.FeatureConfig:
