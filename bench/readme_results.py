@@ -67,7 +67,7 @@ def render(stride: dict | None, heldout: dict | None, corridor: dict | None) -> 
     if heldout is not None:
         out.append("\n#### ie-tower-dev, held-out walks (each multi-walk place's longest walk asked against the rest)\n\n")
         out.append("`wayfinder eval ../shared/datasets/ie-tower-dev/manifest.csv --graph "
-                   "../shared/datasets/ie-tower-dev/graph.json --protocol heldout-walk --sequence 3 "
+                   "../shared/datasets/ie-tower-dev/graph.json --protocol heldout-walk --tests ablation --sequence 3 "
                    "--distractors ../shared/datasets/corridor/query --out eval/heldout`\n\n")
         rows = ablation_rows(heldout.get("ablation", [])) or [_headline(heldout, "all four tests")]
         out.append(markdown_table(rows, COLUMNS))
