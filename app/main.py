@@ -115,7 +115,9 @@ def _install_middleware(app: FastAPI, settings: Settings) -> None:
                                  "detail": "send a Content-Length header (chunked uploads are not accepted)"},
                                 status_code=411)
         response = await call_next(request)
-        if request.method in _MUTATING and request.url.path.startswith("/v1/buildings"):
+        path = request.url.path
+        # Admin mutations only: a localize request is a question, not an action on the map.
+        if request.method in _MUTATING and path.startswith("/v1/buildings") and not path.endswith("/localize"):
             await run_in_threadpool(_audit, request, response.status_code)
         return response
 

@@ -155,3 +155,18 @@ def test_unreachable_destination_is_a_422_that_says_so(trained_building):
     located = client.post(f"/v1/buildings/{building_id}/localize", files={"image": _jpeg(query)},
                           data={"destination": "place-2"})
     assert located.status_code == 422 and "not connected" in located.json()["detail"]
+
+
+def test_localize_requests_are_not_written_to_the_audit_log(trained_building):
+    from sqlalchemy import func, select
+
+    from app.models import AuditLog
+
+    client, building_id, info = trained_building
+    factory = client.app.state.session_factory
+    with factory() as session:
+        before = session.scalar(select(func.count(AuditLog.id)))
+    query, _ = scenes.view(info.textures["place-1"], seed=31)
+    assert client.post(f"/v1/buildings/{building_id}/localize", files={"image": _jpeg(query)}).status_code == 200
+    with factory() as session:
+        assert session.scalar(select(func.count(AuditLog.id))) == before
