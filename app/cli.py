@@ -23,6 +23,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from app.remote import error_detail
+
 __all__ = ["main", "SUBCOMMANDS", "ManifestRow", "read_manifest"]
 
 Configure = Callable[[argparse.ArgumentParser], None]
@@ -182,11 +184,7 @@ class _Remote:
 
     def _check(self, response) -> Any:
         if response.status_code >= 400:
-            try:
-                body = response.json()
-                detail = body.get("detail") or body.get("error")
-            except ValueError:
-                detail = response.text[:200]
+            detail = error_detail(response)
             raise _RemoteError(response.status_code, str(detail))
         return response.json() if response.content else None
 

@@ -39,6 +39,7 @@ from app.evaluation.manifest import ManifestRow, read_manifest
 from app.evaluation.metrics import METRIC_KEYS, Answer, summarize
 from app.evaluation.protocols import PROTOCOLS, Question, Split
 from app.evaluation.report import ablation_rows, markdown_table, write_report
+from app.remote import error_detail
 from app.services.images import walk_batches
 
 __all__ = ["EvalOptions", "EvalResult", "run_eval", "ablation_subsets", "synthesize_graph", "to_answer",
@@ -291,11 +292,7 @@ class OverHttp:
 
     def _check(self, response) -> Any:
         if response.status_code >= 400:
-            try:
-                body = response.json()
-                detail = body.get("detail") or body.get("error")
-            except ValueError:
-                detail = response.text[:200]
+            detail = error_detail(response)
             raise RuntimeError(f"{response.request.method} {response.request.url.path}: "
                                f"HTTP {response.status_code}: {detail}")
         return response.json() if response.content else None

@@ -31,6 +31,7 @@ T = TypeVar("T")
 
 __all__ = [
     "walk_batches",
+    "named_error",
     "IngestItem",
     "IngestResult",
     "Analysed",
@@ -109,7 +110,7 @@ def analyse(data: bytes, settings: Settings) -> Analysed:
     return Analysed(info, features.extract(gray, feature_config(settings)))
 
 
-def _named(filename: str, exc: WayfinderError) -> WayfinderError:
+def named_error(filename: str, exc: WayfinderError) -> WayfinderError:
     """The same error class with the file's name in front of the message."""
     if type(exc).__init__ is WayfinderError.__init__:
         return type(exc)(f"{filename}: {exc.detail}", extra=exc.extra)
@@ -163,7 +164,7 @@ def ingest(
         try:
             return analyse(items[i].data, settings)
         except WayfinderError as exc:
-            return _named(items[i].filename, exc)
+            return named_error(items[i].filename, exc)
         except (cv2.error, ValueError) as exc:  # a decoder failure is a bad file, not a server error
             return InvalidImage(f"{items[i].filename}: the image could not be decoded ({type(exc).__name__})")
 

@@ -23,6 +23,7 @@ from app.navigation.routing import Route, resolve_destination, shortest_route
 from app.serving import IndexRegistry, ServingIndex
 from app.services.buildings import get_building
 from app.services.graph import get_graph
+from app.services.images import named_error
 from app.vision import decode, features, localizer
 
 __all__ = ["SCORERS", "MAX_VIEWS", "View", "parse_tests", "load_graph", "adjacency", "localizer_config",
@@ -89,8 +90,10 @@ def _describe(serving: ServingIndex, settings: Settings, name: str, data: bytes)
     started = time.perf_counter()
     try:
         gray = decode.decode_gray(data, decode.DecodeConfig(max_long_side=long_side, max_pixels=settings.max_image_pixels))
-    except Exception as exc:
-        raise _named(name, exc) from exc
+    except WayfinderError as exc:
+        raise named_error(name, exc) from exc
+    except Exception as exc:  # any other decoder failure is a bad photo, not a server error
+        raise InvalidInput(f"{name}: the image could not be decoded") from exc
     decoded = time.perf_counter()
     known = {k: v for k, v in feature_cfg.items() if k in features.FeatureConfig.__dataclass_fields__}
     config = features.FeatureConfig(**{**known, "long_side": long_side})
@@ -98,13 +101,6 @@ def _describe(serving: ServingIndex, settings: Settings, name: str, data: bytes)
     query = localizer.encode(serving.map_index, feats.keypoints, feats.descriptors)
     done = time.perf_counter()
     return View(len(feats), query, (decoded - started) * 1000, (done - decoded) * 1000)
-
-
-def _named(name: str, exc: Exception) -> Exception:
-    """The same error with the photo's name in front; anything else is an undecodable photo."""
-    if isinstance(exc, WayfinderError):
-        return type(exc)(f"{name}: {exc.detail}", extra=exc.extra) if type(exc).__init__ is WayfinderError.__init__ else exc
-    return InvalidInput(f"{name}: the image could not be decoded")
 
 
 def _place(graph: BuildingGraph, tag: str | None) -> dict[str, Any]:
