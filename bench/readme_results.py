@@ -49,44 +49,46 @@ def _meta_line(report: dict[str, Any]) -> str:
             f"questions asked in {seconds.get('questions', 0):.0f} s.")
 
 
+def _section(report: dict[str, Any], title: str, command: str, columns: list[str], default_label: str,
+             distractor_label: str, lead: str = "\n", full_length: bool = False) -> str:
+    """One dataset's table: title, the command that made it, the ablation rows (or the
+    headline), the out-of-map photos when they were asked, and the run's provenance."""
+    out = [f"{lead}#### {title}\n\n", f"`{command}`\n\n"]
+    rows = ablation_rows(report.get("ablation", [])) or [_headline(report, default_label)]
+    out.append(markdown_table(rows, columns))
+    full = report.get("metrics_full_length") if full_length else None
+    if full:
+        out.append(f"\nOnly the {full.get('questions')} questions that really have 3 photos (the others have "
+                   "1 or 2, because query frames are every ~5th frame of short walks), every test on:\n\n")
+        out.append(markdown_table([{"tests": "all four tests", **full}], columns))
+    distractors = report.get("distractors")
+    if distractors and distractors.get("count"):
+        out.append(f"\nOut-of-map photos ({distractor_label}):\n\n")
+        out.append(markdown_table([distractors], [k for k in distractors if not isinstance(distractors[k], dict)]))
+    out.append("\n" + _meta_line(report) + "\n")
+    return "".join(out)
+
+
 def render(stride: dict | None, heldout: dict | None, corridor: dict | None) -> str:
+    ie = "wayfinder eval ../shared/datasets/ie-tower-dev/manifest.csv --graph ../shared/datasets/ie-tower-dev/graph.json"
     out: list[str] = []
     if stride is not None:
-        out.append("#### ie-tower-dev, stride split (gallery = `split=gallery`, questions = `split=query`)\n\n")
-        out.append("`wayfinder eval ../shared/datasets/ie-tower-dev/manifest.csv --graph "
-                   "../shared/datasets/ie-tower-dev/graph.json --protocol stride --tests ablation --sequence 3 "
-                   "--out eval/stride`\n\n")
-        rows = ablation_rows(stride.get("ablation", [])) or [_headline(stride, "default")]
-        out.append(markdown_table(rows, COLUMNS))
-        full = stride.get("metrics_full_length")
-        if full:
-            out.append(f"\nOnly the {full.get('questions')} questions that really have 3 photos (the others have "
-                       "1 or 2, because query frames are every ~5th frame of short walks), every test on:\n\n")
-            out.append(markdown_table([{"tests": "all four tests", **full}], COLUMNS))
-        out.append("\n" + _meta_line(stride) + "\n")
+        out.append(_section(
+            stride, "ie-tower-dev, stride split (gallery = `split=gallery`, questions = `split=query`)",
+            f"{ie} --protocol stride --tests ablation --sequence 3 --out eval/stride",
+            COLUMNS, "default", "photos from elsewhere", lead="", full_length=True))
     if heldout is not None:
-        out.append("\n#### ie-tower-dev, held-out walks (each multi-walk place's longest walk asked against the rest)\n\n")
-        out.append("`wayfinder eval ../shared/datasets/ie-tower-dev/manifest.csv --graph "
-                   "../shared/datasets/ie-tower-dev/graph.json --protocol heldout-walk --tests ablation --sequence 3 "
-                   "--distractors ../shared/datasets/corridor/query --out eval/heldout`\n\n")
-        rows = ablation_rows(heldout.get("ablation", [])) or [_headline(heldout, "all four tests")]
-        out.append(markdown_table(rows, COLUMNS))
-        distractors = heldout.get("distractors")
-        if distractors:
-            out.append("\nOut-of-map photos (Corridor frames asked against this IE Tower map):\n\n")
-            out.append(markdown_table([distractors], [k for k in distractors if not isinstance(distractors[k], dict)]))
-        out.append("\n" + _meta_line(heldout) + "\n")
+        out.append(_section(
+            heldout, "ie-tower-dev, held-out walks (each multi-walk place's longest walk asked against the rest)",
+            f"{ie} --protocol heldout-walk --tests ablation --sequence 3 "
+            "--distractors ../shared/datasets/corridor/query --out eval/heldout",
+            COLUMNS, "all four tests", "Corridor frames asked against this IE Tower map"))
     if corridor is not None:
-        out.append("\n#### corridor, retrieval (correct when the answer is within +-2 frames)\n\n")
-        out.append("`wayfinder eval ../shared/datasets/corridor/manifest.csv --protocol retrieval --tests ablation "
-                   "--distractors ../shared/datasets/ie-tower-dev/images/floor10 --out eval/corridor`\n\n")
-        rows = ablation_rows(corridor.get("ablation", [])) or [_headline(corridor, "default tests")]
-        out.append(markdown_table(rows, RETRIEVAL_COLUMNS))
-        distractors = corridor.get("distractors")
-        if distractors:
-            out.append("\nOut-of-map photos (IE Tower floor-10 frames asked against this Corridor map):\n\n")
-            out.append(markdown_table([distractors], [k for k in distractors if not isinstance(distractors[k], dict)]))
-        out.append("\n" + _meta_line(corridor) + "\n")
+        out.append(_section(
+            corridor, "corridor, retrieval (correct when the answer is within +-2 frames)",
+            "wayfinder eval ../shared/datasets/corridor/manifest.csv --protocol retrieval --tests ablation "
+            "--distractors ../shared/datasets/ie-tower-dev/images/floor10 --out eval/corridor",
+            RETRIEVAL_COLUMNS, "default tests", "IE Tower floor-10 frames asked against this Corridor map"))
     out.append("\n#### Published anchors (from `../shared/datasets/README.md`)\n\n")
     out.append(markdown_table(
         [
