@@ -36,9 +36,13 @@ class Settings(BaseSettings):
     localized_confidence: float = Field(default=0.8, ge=0.0, le=1.0)
     not_found_confidence: float = Field(default=0.2, ge=0.0, le=1.0)
 
-    # Concurrency: CPU-bound localize work runs in a bounded thread pool.
+    # Concurrency: at most cpu_workers localize requests compute at once and
+    # max_queue_depth more wait; past that the answer is 503 with Retry-After.
     cpu_workers: int = Field(default=2, ge=1, le=64)
-    max_queue_depth: int = Field(default=16, ge=1)
+    max_queue_depth: int = Field(default=16, ge=0, le=1000)
+    # Optional per-client (address) localize rate; 0 turns it off.
+    localize_rate_per_minute: float = Field(default=0.0, ge=0.0)
+    localize_rate_burst: int = Field(default=10, ge=1)
 
     cors_origins: list[str] = Field(default_factory=list)
     log_level: str = "info"

@@ -11,14 +11,15 @@ from fastapi import Depends, Request
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 from sqlalchemy.orm import Session
 
+from app.admission import AdmissionGate, RateLimiter
 from app.config import Settings
 from app.db import session_scope
 from app.errors import Unauthorized
 from app.services.jobs import JobRunner
 from app.serving import IndexRegistry
 
-__all__ = ["SessionDep", "SettingsDep", "RegistryDep", "JobRunnerDep", "AdminDep", "ClientDep",
-           "get_session", "token_matches"]
+__all__ = ["SessionDep", "SettingsDep", "RegistryDep", "JobRunnerDep", "AdminDep", "ClientDep", "GateDep",
+           "LocalizeRateDep", "get_session", "token_matches"]
 
 _bearer = HTTPBearer(auto_error=False, description="WAYFINDER_ADMIN_TOKEN (admin routes) or WAYFINDER_CLIENT_TOKEN")
 
@@ -40,6 +41,17 @@ def get_registry(request: Request) -> IndexRegistry:
 
 def get_job_runner(request: Request) -> JobRunner:
     return request.app.state.job_runner
+
+
+def get_gate(request: Request) -> AdmissionGate:
+    return request.app.state.admission
+
+
+def check_localize_rate(request: Request) -> None:
+    """The optional per-client rate limit (``WAYFINDER_LOCALIZE_RATE_PER_MINUTE``)."""
+    limiter: RateLimiter | None = request.app.state.rate_limiter
+    if limiter is not None:
+        limiter.check(request.client.host if request.client else "unknown")
 
 
 def token_matches(presented: str | None, expected: str | None) -> bool:
@@ -74,3 +86,5 @@ RegistryDep = Annotated[IndexRegistry, Depends(get_registry)]
 JobRunnerDep = Annotated[JobRunner, Depends(get_job_runner)]
 AdminDep = Annotated[None, Depends(require_admin)]
 ClientDep = Annotated[None, Depends(require_client)]
+GateDep = Annotated[AdmissionGate, Depends(get_gate)]
+LocalizeRateDep = Annotated[None, Depends(check_localize_rate)]

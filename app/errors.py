@@ -17,7 +17,8 @@ vision library and the services can raise these freely.
     │   └── UnknownDestination .............. 422  no, or several, places match a name
     ├── PayloadTooLarge ..................... 413  bytes or pixels over the limits
     ├── Unauthorized ........................ 401  missing or wrong bearer token
-    ├── Overloaded .......................... 503  queue full; carries Retry-After
+    ├── Overloaded .......................... 503  localize queue full; carries Retry-After
+    │   └── RateLimited ..................... 429  one client over its localize rate; Retry-After
     └── StorageUnavailable .................. 503  database read-only or unreachable
         └── StorageFull ..................... 507  disk full
 """
@@ -39,6 +40,7 @@ __all__ = [
     "UnknownDestination",
     "PayloadTooLarge",
     "Unauthorized",
+    "RateLimited",
     "Overloaded",
     "StorageUnavailable",
     "StorageFull",
@@ -116,8 +118,15 @@ class Overloaded(WayfinderError):
     code = "overloaded"
 
     def __init__(self, detail: str, *, retry_after_s: int = 1) -> None:
-        super().__init__(detail)
+        super().__init__(detail, extra={"retry_after_s": retry_after_s})
         self.retry_after_s = retry_after_s
+
+
+class RateLimited(Overloaded):
+    """A 429 rather than a 503: the service is fine, this one client asks too often."""
+
+    status_code = 429
+    code = "rate_limited"
 
 
 class StorageUnavailable(WayfinderError):

@@ -19,6 +19,7 @@ from fastapi.middleware.cors import CORSMiddleware
 from fastapi.responses import JSONResponse
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
+from app.admission import AdmissionGate, RateLimiter
 from app.api import ROUTERS
 from app.config import Settings
 from app.db import create_engine_from_settings, create_session_factory, current_revision, head_revision, session_scope
@@ -56,6 +57,9 @@ async def lifespan(app: FastAPI) -> AsyncIterator[None]:
     runner.start()
     app.state.engine, app.state.session_factory = engine, session_factory
     app.state.registry, app.state.job_runner = registry, runner
+    app.state.admission = AdmissionGate(settings.cpu_workers, settings.max_queue_depth)
+    app.state.rate_limiter = (RateLimiter(settings.localize_rate_per_minute, settings.localize_rate_burst)
+                              if settings.localize_rate_per_minute > 0 else None)
     try:
         yield
     finally:

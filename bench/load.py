@@ -3,10 +3,13 @@
 For each client count, that many threads (one ``httpx.Client`` each) send localize requests
 back to back for ``--duration`` seconds (or until ``--max-requests`` in all), with the
 ``split=query`` photos of a manifest (or ``--sequence N`` photos per request: the current
-query frame and the N-1 before it in its walk). Prints, per client count: requests/s,
-p50/p95/p99 latency, errors, and the server's resident memory (peak VmHWM and the highest
-VmRSS seen; the server is ``--server-pid`` or the process listening on the URL's port,
-found through /proc). Loopback servers only. Not a pass/fail test.
+query frame and the N-1 before it in its walk). A 503 with ``Retry-After`` is counted as
+shed, not as an error, and that client waits as long as it was told (as the phone app
+does). Prints, per client count: requests/s, p50/p95/p99 latency of the answered
+requests, errors, shed requests, and the server's resident memory (VmRSS at the start
+and the end of the run, its growth, the highest seen, and VmHWM; the server is
+``--server-pid`` or the process listening on the URL's port, found through /proc).
+Loopback servers only. Not a pass/fail test.
 
     python bench/load.py --url http://127.0.0.1:8000 --manifest ../shared/datasets/ie-tower-dev/manifest.csv \\
         --clients 1,4,8 --duration 30 [--token T] [--building ID] [--sequence N] [--server-pid PID]
@@ -149,12 +152,22 @@ class Run:
     latencies_ms: list[float] = field(default_factory=list)
     errors: int = 0
     error_kinds: dict[str, int] = field(default_factory=dict)
+    shed: int = 0
+    retry_after_s: list[int] = field(default_factory=list)
+    rss_start_mb: float | None = None
+    rss_end_mb: float | None = None
     rss_peak_mb: float | None = None
     hwm_mb: float | None = None
 
     @property
     def requests(self) -> int:
-        return len(self.latencies_ms) + self.errors
+        return len(self.latencies_ms) + self.errors + self.shed
+
+    @property
+    def rss_growth(self) -> float | None:
+        if not self.rss_start_mb or self.rss_end_mb is None:
+            return None
+        return self.rss_end_mb / self.rss_start_mb - 1.0
 
     def percentile(self, q: float) -> float | None:
         return float(np.percentile(self.latencies_ms, q)) if self.latencies_ms else None
@@ -195,20 +208,29 @@ def run_load(url: str, building_id: int, payloads: list[list[tuple[str, bytes]]]
                 i += clients
                 started = time.perf_counter()
                 kind = None
+                retry_after = None
                 try:
                     response = http.post(path, files=files, data=data)
-                    if response.status_code != 200:
+                    if response.status_code == 503 and response.headers.get("Retry-After", "").isdigit():
+                        retry_after = int(response.headers["Retry-After"])
+                    elif response.status_code != 200:
                         kind = f"HTTP {response.status_code}"
                 except httpx.HTTPError as exc:
                     kind = type(exc).__name__
                 elapsed = (time.perf_counter() - started) * 1000
                 with lock:
-                    if kind is None:
+                    if retry_after is not None:
+                        run.shed += 1
+                        run.retry_after_s.append(retry_after)
+                    elif kind is None:
                         run.latencies_ms.append(elapsed)
                     else:
                         run.errors += 1
                         run.error_kinds[kind] = run.error_kinds.get(kind, 0) + 1
+                if retry_after is not None:
+                    time.sleep(max(0.0, min(float(retry_after), deadline - time.perf_counter())))
 
+    run.rss_start_mb = memory_mb(server_pid).get("VmRSS")
     with MemoryWatch(server_pid) as watch:
         started = time.perf_counter()
         threads = [threading.Thread(target=worker, args=(k,), daemon=True) for k in range(clients)]
@@ -218,7 +240,8 @@ def run_load(url: str, building_id: int, payloads: list[list[tuple[str, bytes]]]
             thread.join(duration_s + timeout_s + 5)
         run.seconds = time.perf_counter() - started
     run.rss_peak_mb = watch.peak or None
-    run.hwm_mb = memory_mb(server_pid).get("VmHWM")
+    after = memory_mb(server_pid)
+    run.rss_end_mb, run.hwm_mb = after.get("VmRSS"), after.get("VmHWM")
     return run
 
 
@@ -259,6 +282,10 @@ def table(rows: list[list[str]], header: list[str]) -> str:
 
 
 def _ms(value: float | None) -> str:
+    return "-" if value is None else f"{value:.0f}"
+
+
+def _mb(value: float | None) -> str:
     return "-" if value is None else f"{value:.0f}"
 
 
@@ -304,10 +331,13 @@ def main(argv: list[str] | None = None) -> int:
              f"{r.throughput / base:.2f}x" if base else "-",
              _ms(r.percentile(50)), _ms(r.percentile(95)), _ms(r.percentile(99)),
              f"{r.errors}" + (f" ({', '.join(f'{k}: {v}' for k, v in r.error_kinds.items())})" if r.errors else ""),
-             "-" if r.rss_peak_mb is None else f"{r.rss_peak_mb:.0f}",
-             "-" if r.hwm_mb is None else f"{r.hwm_mb:.0f}"] for r in results]
-    print(table(rows, ["clients", "requests", "req/s", f"vs {counts[0]}", "p50 ms", "p95 ms", "p99 ms",
-                       "errors", "peak RSS MB", "VmHWM MB"]))
+             f"{r.shed}" + (f" (Retry-After {min(r.retry_after_s)}-{max(r.retry_after_s)} s)" if r.shed else ""),
+             _mb(r.rss_start_mb), _mb(r.rss_end_mb),
+             "-" if r.rss_growth is None else f"{100 * r.rss_growth:+.1f}%",
+             _mb(r.rss_peak_mb), _mb(r.hwm_mb)] for r in results]
+    print(table(rows, ["clients", "answered+shed", "req/s", f"vs {counts[0]}", "p50 ms", "p95 ms", "p99 ms",
+                       "errors", "shed (503)", "RSS start MB", "RSS end MB", "growth", "peak RSS MB",
+                       "VmHWM MB"]))
     return 0
 
 

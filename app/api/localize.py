@@ -7,7 +7,7 @@ from typing import Annotated, Any
 from fastapi import APIRouter, File, Form, Query, UploadFile
 
 from app.api.uploads import read_bounded
-from app.deps import ClientDep, RegistryDep, SessionDep, SettingsDep
+from app.deps import ClientDep, GateDep, LocalizeRateDep, RegistryDep, SessionDep, SettingsDep
 from app.errors import InvalidInput
 from app.schemas.common import ErrorBody
 from app.services import localization
@@ -16,10 +16,13 @@ router = APIRouter(prefix="/v1/buildings/{building_id}", tags=["localization"],
                    responses={401: {"model": ErrorBody}, 404: {"model": ErrorBody}})
 
 
-@router.post("/localize", responses={409: {"model": ErrorBody}, 413: {"model": ErrorBody}, 422: {"model": ErrorBody}})
+@router.post("/localize", responses={409: {"model": ErrorBody}, 413: {"model": ErrorBody}, 422: {"model": ErrorBody},
+                                     429: {"model": ErrorBody}, 503: {"model": ErrorBody}})
 def localize(
     building_id: int,
     _: ClientDep,
+    __: LocalizeRateDep,
+    gate: GateDep,
     session: SessionDep,
     settings: SettingsDep,
     registry: RegistryDep,
@@ -38,7 +41,8 @@ def localize(
     if len(uploads) > localization.MAX_VIEWS:
         raise InvalidInput(f"{len(uploads)} images were sent; send at most {localization.MAX_VIEWS}")
     files = [(u.filename or f"images[{i}]", read_bounded(u, settings.max_upload_bytes)) for i, u in enumerate(uploads)]
-    return localization.localize(session, settings, registry, building_id, files, destination, tests, scorer)
+    with gate.admit():
+        return localization.localize(session, settings, registry, building_id, files, destination, tests, scorer)
 
 
 @router.get("/route", responses={422: {"model": ErrorBody}})

@@ -2,7 +2,7 @@ from __future__ import annotations
 
 from datetime import datetime
 
-from sqlalchemy import JSON, CheckConstraint, Float, ForeignKey, Integer, String, Text
+from sqlalchemy import JSON, CheckConstraint, Float, ForeignKey, Index, Integer, String, Text, text
 from sqlalchemy.orm import Mapped, mapped_column
 
 from app.models.base import Base, UTCDateTime, utcnow
@@ -11,6 +11,8 @@ __all__ = ["Job", "JOB_STATES"]
 
 JOB_STATES = ("queued", "running", "succeeded", "failed")
 
+_ACTIVE = text("state IN ('queued', 'running')")
+
 
 class Job(Base):
     """A background task (training). ``progress`` is 0..1; ``result`` is set on success."""
@@ -18,6 +20,10 @@ class Job(Base):
     __tablename__ = "jobs"
     __table_args__ = (
         CheckConstraint("state IN ('queued', 'running', 'succeeded', 'failed')", name="state_known"),
+        # At most one queued or running job of a kind per building, even when two
+        # requests race past the service's own check.
+        Index("ix_jobs_one_active", "building_id", "kind", unique=True,
+              sqlite_where=_ACTIVE, postgresql_where=_ACTIVE),
     )
 
     id: Mapped[int] = mapped_column(Integer, primary_key=True)

@@ -119,10 +119,12 @@ def test_queued_jobs_run_and_running_jobs_fail_after_restart(settings_factory, m
     settings = settings_factory()
     with make_client(settings) as client:
         building_id, _ = build_trained(client, admin_headers)
+        # One active job per building is the rule, so the lost one belongs to another building.
+        other_id = client.post("/v1/buildings", json={"name": "Other"}, headers=admin_headers).json()["id"]
         client.app.state.job_runner.stop()
         factory = client.app.state.session_factory
         with session_scope(factory) as session:
-            lost = jobs.create_job(session, "train", building_id, {"vocabulary_size": 20})
+            lost = jobs.create_job(session, "train", other_id, {"vocabulary_size": 20})
             lost.state = "running"
             waiting = jobs.create_job(session, "train", building_id, {"vocabulary_size": 20})
             lost_id, waiting_id = lost.id, waiting.id

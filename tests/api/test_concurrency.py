@@ -1,0 +1,213 @@
+"""Concurrency over real HTTP (uvicorn in a thread, several httpx clients at once):
+retraining under localize load, racing trainings, deleting a building in use,
+and load shedding past the queue depth."""
+
+from __future__ import annotations
+
+import sqlite3
+import threading
+import time
+from collections import Counter
+
+import httpx
+
+from tests.conftest import build_trained, wait_for_job
+from tests.utils import scenes
+from tests.utils.live import live_server
+
+
+def _query_files(info, n: int) -> list[bytes]:
+    tags = info.tags
+    return [scenes.encode_jpeg(scenes.view(info.textures[tags[i % len(tags)]], 7000 + i)[0]) for i in range(n)]
+
+
+class _Localizers:
+    """``n`` threads, each its own client, localizing back to back until stopped."""
+
+    def __init__(self, url: str, building_id: int, photos: list[bytes], n: int) -> None:
+        self.answers: list[list[tuple[int, dict]]] = [[] for _ in range(n)]
+        self._stop = threading.Event()
+        self._threads = [threading.Thread(target=self._run, args=(url, building_id, photos, i), daemon=True)
+                         for i in range(n)]
+
+    def _run(self, url: str, building_id: int, photos: list[bytes], i: int) -> None:
+        with httpx.Client(base_url=url, timeout=60) as client:
+            k = i
+            while not self._stop.is_set():
+                photo = photos[k % len(photos)]
+                k += 1
+                response = client.post(f"/v1/buildings/{building_id}/localize",
+                                       files={"image": ("q.jpg", photo, "image/jpeg")})
+                body = response.json() if response.headers.get("content-type", "").startswith("application/json") \
+                    else {"raw": response.text}
+                self.answers[i].append((response.status_code, body))
+
+    def __enter__(self) -> _Localizers:
+        for thread in self._threads:
+            thread.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self._stop.set()
+        for thread in self._threads:
+            thread.join(60)
+
+
+def _wait_until(predicate, timeout_s: float = 60.0) -> None:
+    deadline = time.monotonic() + timeout_s
+    while not predicate():
+        assert time.monotonic() < deadline, "timed out"
+        time.sleep(0.05)
+
+
+def test_retraining_while_four_clients_localize_switches_version_once(settings_factory, admin_headers):
+    with live_server(settings_factory()) as (url, _app), httpx.Client(base_url=url, timeout=60) as admin:
+        building_id, info = build_trained(admin, admin_headers, views_per_place=3)
+        with _Localizers(url, building_id, _query_files(info, 6), 4) as load:
+            _wait_until(lambda: all(len(a) >= 2 for a in load.answers))
+            job = admin.post(f"/v1/buildings/{building_id}/train", json={"vocabulary_size": 60},
+                             headers=admin_headers)
+            assert job.status_code == 202, job.text
+            done = wait_for_job(admin, job.json()["job_id"], admin_headers)
+            assert done["state"] == "succeeded" and done["result"]["version"] == 2
+            seen = [len(a) for a in load.answers]
+            _wait_until(lambda: all(len(a) >= s + 2 for a, s in zip(load.answers, seen, strict=True)))
+
+    for answers in load.answers:
+        assert [status for status, _ in answers] == [200] * len(answers), answers[:3]
+        versions = [body["index_version"] for _, body in answers]
+        # Each client sees version 1, then version 2, and never goes back.
+        assert versions[0] == 1 and versions[-1] == 2
+        switches = sum(1 for a, b in zip(versions, versions[1:]) if a != b)
+        assert switches == 1, versions
+
+
+def test_two_trainings_requested_at_once_one_runs(settings_factory, admin_headers):
+    with live_server(settings_factory()) as (url, _app), httpx.Client(base_url=url, timeout=60) as admin:
+        building_id, _ = build_trained(admin, admin_headers)
+        barrier = threading.Barrier(4)
+        statuses: list[int] = []
+
+        def request() -> None:
+            with httpx.Client(base_url=url, timeout=60) as client:
+                barrier.wait()
+                response = client.post(f"/v1/buildings/{building_id}/train", json={"vocabulary_size": 40},
+                                       headers=admin_headers)
+                statuses.append(response.status_code)
+                assert response.status_code in (202, 409), response.text
+
+        threads = [threading.Thread(target=request) for _ in range(4)]
+        for thread in threads:
+            thread.start()
+        for thread in threads:
+            thread.join(60)
+        assert sorted(statuses) == [202, 409, 409, 409]
+        jobs = admin.get(f"/v1/buildings/{building_id}", headers=admin_headers)
+        assert jobs.status_code == 200
+        # Wait for the one job; then there must be exactly two training jobs in all.
+        _wait_until(lambda: admin.get(f"/v1/buildings/{building_id}", headers=admin_headers)
+                    .json()["index"].get("version") == 2)
+
+
+def _orphans(db_path: str) -> dict[str, int]:
+    queries = {
+        "nodes": "SELECT COUNT(*) FROM nodes WHERE building_id NOT IN (SELECT id FROM buildings)",
+        "edges": "SELECT COUNT(*) FROM edges WHERE building_id NOT IN (SELECT id FROM buildings)",
+        "images": "SELECT COUNT(*) FROM images WHERE building_id NOT IN (SELECT id FROM buildings)",
+        "image_features": "SELECT COUNT(*) FROM image_features WHERE image_id NOT IN (SELECT id FROM images)",
+        "vocabularies": "SELECT COUNT(*) FROM vocabularies WHERE building_id NOT IN (SELECT id FROM buildings)",
+        "indexes": "SELECT COUNT(*) FROM indexes WHERE building_id NOT IN (SELECT id FROM buildings)",
+        "jobs": "SELECT COUNT(*) FROM jobs WHERE building_id IS NOT NULL "
+                "AND building_id NOT IN (SELECT id FROM buildings)",
+    }
+    with sqlite3.connect(db_path) as connection:
+        return {table: connection.execute(sql).fetchone()[0] for table, sql in queries.items()}
+
+
+def test_deleting_a_building_while_queried_and_trained(settings_factory, admin_headers):
+    settings = settings_factory()
+    with live_server(settings) as (url, _app), httpx.Client(base_url=url, timeout=60) as admin:
+        building_id, info = build_trained(admin, admin_headers, views_per_place=3)
+        keep_id, _ = build_trained(admin, admin_headers, name="Kept Tower")
+        with _Localizers(url, building_id, _query_files(info, 4), 3) as load:
+            _wait_until(lambda: all(len(a) >= 1 for a in load.answers))
+            job = admin.post(f"/v1/buildings/{building_id}/train", json={"vocabulary_size": 60},
+                             headers=admin_headers)
+            assert job.status_code == 202
+            _wait_until(lambda: admin.get(f"/v1/jobs/{job.json()['job_id']}", headers=admin_headers)
+                        .json().get("state") != "queued")
+            deleted = admin.delete(f"/v1/buildings/{building_id}", headers=admin_headers)
+            assert deleted.status_code == 204, deleted.text
+            seen = [len(a) for a in load.answers]
+            _wait_until(lambda: all(len(a) >= s + 2 for a, s in zip(load.answers, seen, strict=True)))
+        # The job's row went with the building; give its thread time to notice and stop.
+        _wait_until(lambda: admin.get(f"/v1/jobs/{job.json()['job_id']}", headers=admin_headers).status_code == 404)
+        time.sleep(0.5)
+        assert admin.get(f"/v1/buildings/{building_id}", headers=admin_headers).status_code == 404
+        after = admin.post(f"/v1/buildings/{building_id}/localize",
+                           files={"image": ("q.jpg", _query_files(info, 1)[0], "image/jpeg")})
+        assert after.status_code == 404 and "does not exist" in after.json()["detail"]
+        # The other building is untouched and a new training of it works.
+        job = admin.post(f"/v1/buildings/{keep_id}/train", json={"vocabulary_size": 40}, headers=admin_headers)
+        assert wait_for_job(admin, job.json()["job_id"], admin_headers)["state"] == "succeeded"
+        assert _app.state.registry.peek(building_id) == (None, None)
+
+    statuses = Counter(status for answers in load.answers for status, _ in answers)
+    # In-flight answers are 200 (before) or 404 (after); nothing else, and never a 5xx.
+    assert set(statuses) <= {200, 404}, statuses
+    assert statuses[404] >= 3
+    assert _orphans(settings.database_url.removeprefix("sqlite:///")) == dict.fromkeys(
+        ["nodes", "edges", "images", "image_features", "vocabularies", "indexes", "jobs"], 0)
+
+
+def test_past_the_queue_depth_localize_sheds_with_503_and_retry_after(settings_factory, admin_headers):
+    settings = settings_factory(cpu_workers=1, max_queue_depth=1)
+    with live_server(settings) as (url, app), httpx.Client(base_url=url, timeout=60) as admin:
+        building_id, info = build_trained(admin, admin_headers)
+        photos = _query_files(info, 3)
+        barrier = threading.Barrier(8)
+        results: list[httpx.Response] = []
+        lock = threading.Lock()
+
+        def client_loop(i: int) -> None:
+            with httpx.Client(base_url=url, timeout=60) as client:
+                barrier.wait()
+                for k in range(3):
+                    response = client.post(f"/v1/buildings/{building_id}/localize",
+                                           files={"image": ("q.jpg", photos[(i + k) % 3], "image/jpeg")})
+                    with lock:
+                        results.append(response)
+
+        threads = [threading.Thread(target=client_loop, args=(i,)) for i in range(8)]
+        for thread in threads:
+            thread.start()
+        for thread in threads:
+            thread.join(120)
+        gate = app.state.admission
+        assert gate.admitted == 0
+
+    statuses = Counter(r.status_code for r in results)
+    assert set(statuses) == {200, 503}, statuses
+    for response in results:
+        if response.status_code == 503:
+            body = response.json()
+            assert body["error"] == "overloaded" and "WAYFINDER_MAX_QUEUE_DEPTH" in body["detail"]
+            assert int(response.headers["Retry-After"]) >= 1 and body["retry_after_s"] >= 1
+    assert gate.shed == statuses[503]
+
+
+def test_per_client_rate_limit_answers_429(settings_factory, admin_headers):
+    settings = settings_factory(localize_rate_per_minute=30, localize_rate_burst=2)
+    with live_server(settings) as (url, _app), httpx.Client(base_url=url, timeout=60) as admin:
+        building_id, info = build_trained(admin, admin_headers)
+        photo = _query_files(info, 1)[0]
+        statuses = []
+        for _ in range(3):
+            response = admin.post(f"/v1/buildings/{building_id}/localize",
+                                  files={"image": ("q.jpg", photo, "image/jpeg")})
+            statuses.append(response.status_code)
+        assert statuses == [200, 200, 429]
+        assert response.json()["error"] == "rate_limited"
+        assert 1 <= int(response.headers["Retry-After"]) <= 2
+        # Admin routes are not rate limited.
+        assert admin.get(f"/v1/buildings/{building_id}", headers=admin_headers).status_code == 200

@@ -1,0 +1,99 @@
+"""Tokens are never logged or echoed, CORS is off unless configured, and the admin
+surface really is closed to anyone without the token."""
+
+from __future__ import annotations
+
+import logging
+import sqlite3
+
+import pytest
+
+from tests.conftest import ADMIN_TOKEN
+
+WRONG_TOKEN = "guess-0123456789-not-the-token"
+
+
+def _all_admin_routes(app) -> list[tuple[str, str]]:
+    """Every admin operation in the OpenAPI document, with ids filled in."""
+    routes = []
+    for path, operations in app.openapi()["paths"].items():
+        if not path.startswith("/v1/") or path.endswith(("/localize", "/route")):
+            continue
+        for method in operations:
+            routes.append((method.upper(), path.replace("{building_id}", "1").replace("{image_id}", "1")
+                           .replace("{job_id}", "1")))
+    return routes
+
+
+def test_every_admin_route_refuses_a_wrong_token_without_echoing_it(app_client, caplog):
+    caplog.set_level(logging.DEBUG)
+    routes = _all_admin_routes(app_client.app)
+    assert len(routes) >= 10
+    for method, path in routes:
+        for headers in ({}, {"Authorization": f"Bearer {WRONG_TOKEN}"}, {"Authorization": WRONG_TOKEN}):
+            response = app_client.request(method, path, headers=headers)
+            assert response.status_code == 401, (method, path, response.status_code, response.text)
+            assert WRONG_TOKEN not in response.text and ADMIN_TOKEN not in response.text
+            assert response.headers["WWW-Authenticate"] == "Bearer"
+    assert WRONG_TOKEN not in caplog.text and ADMIN_TOKEN not in caplog.text
+
+
+def test_tokens_are_neither_logged_nor_stored(app_client, admin_headers, settings_factory, caplog):
+    caplog.set_level(logging.DEBUG)
+    created = app_client.post("/v1/buildings", json={"name": "Audited"}, headers=admin_headers)
+    assert created.status_code == 201
+    app_client.post("/v1/buildings", json={"name": "Nope"}, headers={"Authorization": f"Bearer {WRONG_TOKEN}"})
+    assert ADMIN_TOKEN not in caplog.text and WRONG_TOKEN not in caplog.text
+    database = settings_factory().database_url.removeprefix("sqlite:///")
+    with sqlite3.connect(database) as connection:
+        rows = connection.execute("SELECT route, method, actor, outcome_status FROM audit_log").fetchall()
+    assert ("/v1/buildings", "POST", "admin", 201) in rows and ("/v1/buildings", "POST", "anonymous", 401) in rows
+    assert not any(ADMIN_TOKEN in str(row) or WRONG_TOKEN in str(row) for row in rows)
+    assert ADMIN_TOKEN not in repr(app_client.app.state.settings)
+
+
+def test_cors_is_off_unless_configured(settings_factory, make_client):
+    preflight = {"Origin": "https://evil.example", "Access-Control-Request-Method": "POST"}
+    with make_client(settings_factory()) as client:
+        response = client.options("/v1/buildings", headers=preflight)
+        assert "access-control-allow-origin" not in response.headers
+        response = client.get("/health", headers={"Origin": "https://evil.example"})
+        assert "access-control-allow-origin" not in response.headers
+    with make_client(settings_factory(cors_origins=["https://app.example"])) as client:
+        allowed = client.options("/v1/buildings", headers={**preflight, "Origin": "https://app.example"})
+        assert allowed.headers.get("access-control-allow-origin") == "https://app.example"
+        refused = client.options("/v1/buildings", headers=preflight)
+        assert "access-control-allow-origin" not in refused.headers
+
+
+@pytest.mark.parametrize("token", [None, ""])
+def test_an_unset_admin_token_locks_the_admin_api(settings_factory, make_client, token):
+    with make_client(settings_factory(admin_token=token)) as client:
+        for presented in ("", "None", "null"):
+            response = client.get("/v1/buildings", headers={"Authorization": f"Bearer {presented}"})
+            assert response.status_code == 401
+
+
+def _png_bomb(width: int, height: int) -> bytes:
+    """A tiny PNG whose header claims ``width x height`` pixels (a decompression bomb)."""
+    import struct
+    import zlib
+
+    def chunk(kind: bytes, payload: bytes) -> bytes:
+        return struct.pack(">I", len(payload)) + kind + payload + struct.pack(">I", zlib.crc32(kind + payload))
+
+    ihdr = struct.pack(">IIBBBBB", width, height, 8, 0, 0, 0, 0)
+    return (b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", ihdr) + chunk(b"IDAT", zlib.compress(b"\x00" * 64))
+            + chunk(b"IEND", b""))
+
+
+def test_pixel_bombs_are_refused_from_the_header_on_both_upload_routes(trained_building):
+    client, building_id, info = trained_building
+    bomb = _png_bomb(60_000, 60_000)
+    assert len(bomb) < 200
+    upload = client.post(f"/v1/buildings/{building_id}/images", headers=info.headers, data={"tag": "place-0"},
+                         files=[("files", ("bomb.png", bomb, "image/png"))])
+    assert upload.status_code == 413 and "bomb.png" in upload.json()["detail"]
+    assert "pixels" in upload.json()["detail"]
+    query = client.post(f"/v1/buildings/{building_id}/localize", files={"image": ("bomb.png", bomb, "image/png")})
+    assert query.status_code == 413 and "pixels" in query.json()["detail"]
