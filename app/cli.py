@@ -432,6 +432,41 @@ def run_coverage(args: argparse.Namespace) -> int:
     return 0
 
 
+# ---------------------------------------------------------------- backup / restore
+
+
+def configure_backup(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("path", type=Path, help="file to write (replaced atomically if it exists)")
+
+
+def run_backup(args: argparse.Namespace) -> int:
+    from app.config import Settings
+    from app.services.backup import backup_database
+
+    settings = Settings()
+    if not settings.database_url.startswith("sqlite"):
+        raise CliError("backup is built in for SQLite only; for PostgreSQL use pg_dump "
+                       "(e.g. pg_dump -Fc -f wayfinder.dump \"$DATABASE\") and pg_restore")
+    print(f"backed up {settings.database_url} to {backup_database(settings.database_url, args.path).describe()}")
+    return 0
+
+
+def configure_restore(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("path", type=Path, help="a file written by `wayfinder backup`")
+
+
+def run_restore(args: argparse.Namespace) -> int:
+    from app.config import Settings
+    from app.services.backup import restore_database
+
+    settings = Settings()
+    if not settings.database_url.startswith("sqlite"):
+        raise CliError("restore is built in for SQLite only; for PostgreSQL use pg_restore")
+    summary = restore_database(args.path, settings.database_url)
+    print(f"restored {args.path} into {summary.describe()}")
+    return 0
+
+
 # ---------------------------------------------------------------- entry point
 
 SUBCOMMANDS: dict[str, tuple[str, Configure, Run]] = {
@@ -440,6 +475,9 @@ SUBCOMMANDS: dict[str, tuple[str, Configure, Run]] = {
     "train": ("train a building's index", configure_train, run_train),
     "eval": ("evaluate accuracy on a manifest (temporary building, or --url)", configure_eval, run_eval),
     "coverage": ("per-place coverage and distinctiveness of a trained building", configure_coverage, run_coverage),
+    "backup": ("copy the SQLite database consistently while the service runs", configure_backup, run_backup),
+    "restore": ("replace the SQLite database with a checked backup (stop the server first)",
+                configure_restore, run_restore),
 }
 
 

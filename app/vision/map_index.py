@@ -1,9 +1,10 @@
 """The trained map of one building as arrays: vocabulary, inverted file and the
 per-image features that verification needs.
 
-``MapIndex.build`` runs the training stages (k-means, word assignment, tf-idf);
-``to_bytes``/``from_bytes`` keep the trained part as one blob, while keypoints and
-descriptors stay with each image and are handed back in at load time.
+``MapIndex.build`` runs the training stages (k-means, word assignment, tf-idf, and
+the FAB-MAP appearance model over the same words: a Chow-Liu tree and one place per
+tag); ``to_bytes``/``from_bytes`` keep the trained part as one blob, while keypoints
+and descriptors stay with each image and are handed back in at load time.
 """
 
 from __future__ import annotations
@@ -16,6 +17,7 @@ from typing import Callable
 import numpy as np
 
 from app.vision import bow, features, verify, vocabulary
+from app.vision.fabmap import FabMap, FabMapConfig, observations
 
 __all__ = ["MapIndex", "ImageEntry"]
 
@@ -43,6 +45,8 @@ class MapIndex:
     RootSIFT projected by ``projection`` for matching. ``keypoints``: N arrays
     (n_i, 2) float32. ``calibration``: the confidence model's parameters (see
     ``confidence``), fitted after training; empty means the built-in default.
+    ``fabmap``: the FAB-MAP model whose places are the distinct tags in ``fabmap_tags``
+    order (None for an index trained without it).
     """
 
     centroids: np.ndarray
@@ -58,6 +62,8 @@ class MapIndex:
     projection: verify.MatchProjection
     config: dict = field(default_factory=dict)
     calibration: dict = field(default_factory=dict)
+    fabmap: FabMap | None = None
+    fabmap_tags: list[str] = field(default_factory=list)
 
     def centroids_bytes(self) -> bytes:
         """The vocabulary as raw float32 bytes (k * 128 * 4)."""
@@ -83,8 +89,10 @@ class MapIndex:
         match_dims: int = 64,
         progress: Callable[[str, float], None] | None = None,
         extra_config: dict | None = None,
+        fabmap_config: FabMapConfig | None = FabMapConfig(),
     ) -> "MapIndex":
-        """Train a vocabulary on all entries' RootSIFT, assign words, build tf-idf.
+        """Train a vocabulary on all entries' RootSIFT, assign words, build tf-idf and
+        (unless ``fabmap_config`` is None) the FAB-MAP model.
 
         ``progress(stage, fraction)`` is called with stages "kmeans", "assign", "index".
         """
@@ -107,6 +115,9 @@ class MapIndex:
         report("assign", 1.0)
         inverted = bow.InvertedIndex.from_word_lists(words, quantizer.size, bow_config)
         projection = verify.MatchProjection.fit(all_descriptors, match_dims, seed=vocabulary_config.seed)
+        tags = [e.tag for e in entries]
+        appearance, fabmap_tags = (build_fabmap(words, tags, quantizer.size, fabmap_config)
+                                   if fabmap_config is not None and entries else (None, []))
         report("index", 1.0)
         config = {
             "format_version": FORMAT_VERSION,
@@ -116,6 +127,8 @@ class MapIndex:
             "n_descriptors": int(all_descriptors.shape[0]),
             "vocabulary_size": int(quantizer.size),
             "match_dims": projection.dims,
+            "fabmap": None if appearance is None else {**appearance.config.to_dict(), "places": "tag",
+                                                       "tree_total_mi": round(appearance.tree.total_mi, 6)},
         }
         config.update(extra_config or {})
         return cls(
@@ -123,7 +136,7 @@ class MapIndex:
             quantizer=quantizer,
             inverted=inverted,
             image_ids=np.array([e.image_id for e in entries], np.int64),
-            tags=[e.tag for e in entries],
+            tags=tags,
             walks=[e.walk for e in entries],
             orders=[e.order for e in entries],
             words=words,
@@ -131,6 +144,8 @@ class MapIndex:
             descriptors=[projection.apply(r) for r in rootsift],
             projection=projection,
             config=config,
+            fabmap=appearance,
+            fabmap_tags=fabmap_tags,
         )
 
     def to_bytes(self) -> bytes:
@@ -148,10 +163,13 @@ class MapIndex:
             "walks": self.walks,
             "orders": self.orders,
             "calibration": self.calibration,
+            "fabmap_tags": self.fabmap_tags,
         }
+        optional = {} if self.fabmap is None else {"fabmap": np.frombuffer(self.fabmap.to_bytes(), np.uint8)}
         buffer = io.BytesIO()
         np.savez(
             buffer,
+            **optional,
             image_ids=self.image_ids.astype(np.int64),
             word_lengths=lengths,
             words=flat_words.astype(np.int32),
@@ -179,6 +197,7 @@ class MapIndex:
                 inverted = bow.InvertedIndex.from_bytes(z["inverted"].tobytes())
                 projection = verify.MatchProjection.from_bytes(z["projection"].tobytes())
                 meta = json.loads(z["meta"].tobytes().decode())
+                appearance = FabMap.from_bytes(z["fabmap"].tobytes()) if "fabmap" in z.files else None
             config = meta["config"]
             tags, walks, orders = list(meta["tags"]), list(meta["walks"]), list(meta["orders"])
         except Exception as exc:  # any damage to the blob is one failure to the caller
@@ -211,4 +230,22 @@ class MapIndex:
             projection=projection,
             config=config,
             calibration=dict(meta.get("calibration") or {}),
+            fabmap=appearance,
+            fabmap_tags=list(meta.get("fabmap_tags") or []),
         )
+
+
+def build_fabmap(
+    words: list[np.ndarray], tags: list[str], n_words: int, config: FabMapConfig = FabMapConfig()
+) -> tuple[FabMap, list[str]]:
+    """The FAB-MAP model of a map: the Chow-Liu tree learned from every image's
+    words, one place per distinct tag (in first-appearance order, returned), and
+    new-place samples drawn from the mapped images themselves.
+
+    The paper samples images of other places; a building has only its own, and a
+    query that resembles one sample as much as its own place still loses only about
+    ``p_new / (1 - p_new) * n_places / n_samples`` of its posterior (see ``FabMap.fit``).
+    """
+    model = FabMap.fit(observations(words, n_words), config)
+    model.add_places(words, groups=tags)
+    return model, list(dict.fromkeys(tags))

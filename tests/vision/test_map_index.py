@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from app.vision import features, localizer, vocabulary
+from app.vision.fabmap import FabMapConfig
 from app.vision.map_index import FORMAT_VERSION, ImageEntry, MapIndex
 from tests.utils import scenes
 from tests.vision.test_localizer import SIZE, _query_features, chain, query_of, small_map
@@ -78,8 +79,13 @@ def test_build_records_its_recipe(projected):
         "n_descriptors": n_descriptors,
         "vocabulary_size": 16,
         "match_dims": 32,
+        "fabmap": {**FabMapConfig().to_dict(), "places": "tag",
+                   "tree_total_mi": round(index.fabmap.tree.total_mi, 6)},
         "note": "tiny",
     }
+    # FAB-MAP: one place per tag, each built from exactly its tag's images.
+    assert index.fabmap_tags == ["room-0", "room-1"]
+    assert index.fabmap.place_members.tolist() == [2, 2] and index.fabmap.n_words == 16
     assert index.centroids.shape == (16, 128)
     assert all(d.shape == (len(f), 32) for d, f in zip(index.descriptors, feats.values()))
     # Words are the nearest centroid of each RootSIFT descriptor, by brute force.
@@ -122,6 +128,21 @@ def test_round_trip_with_a_real_projection(projected):
     again = _round_trip(index, feats)
     _assert_same(index, again)
     assert again.projection.dims == 32
+
+
+def test_round_trip_keeps_the_fabmap_model(projected):
+    index, feats, _ = projected
+    loaded = _round_trip(index, feats)
+    assert loaded.fabmap_tags == index.fabmap_tags
+    for words in index.words:
+        np.testing.assert_array_equal(loaded.fabmap.posterior(words), index.fabmap.posterior(words))
+
+
+def test_an_index_built_without_fabmap_has_none_and_round_trips(projected):
+    index, feats, _ = projected
+    index.fabmap, index.fabmap_tags = None, []
+    loaded = _round_trip(index, feats)
+    assert loaded.fabmap is None and loaded.fabmap_tags == []
 
 
 def test_from_bytes_with_a_missing_image_raises(built):
