@@ -6,17 +6,18 @@ from typing import Annotated, Any
 
 from fastapi import APIRouter, Query
 
+from app.api.params import INVALID_REQUEST, BuildingId
 from app.deps import AdminDep, RegistryDep, SessionDep, SettingsDep
 from app.schemas.common import ErrorBody
 from app.services import coverage
 
 router = APIRouter(prefix="/v1/buildings/{building_id}", tags=["buildings"],
-                   responses={401: {"model": ErrorBody}, 404: {"model": ErrorBody}})
+                   responses={401: {"model": ErrorBody}, 404: {"model": ErrorBody}, **INVALID_REQUEST})
 
 
 @router.get("/coverage", responses={409: {"model": ErrorBody}, 422: {"model": ErrorBody}})
 def get_coverage(
-    building_id: int,
+    building_id: BuildingId,
     _: AdminDep,
     session: SessionDep,
     settings: SettingsDep,

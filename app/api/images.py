@@ -6,6 +6,7 @@ from typing import Annotated
 
 from fastapi import APIRouter, File, Form, Response, UploadFile, status
 
+from app.api.params import INVALID_REQUEST, BuildingId, ImageId
 from app.deps import AdminDep, RegistryDep, SessionDep, SettingsDep
 from app.errors import InvalidInput, PayloadTooLarge
 from app.api.uploads import read_bounded
@@ -14,13 +15,13 @@ from app.schemas.images import ImageList, ImageOut, UploadedImage, UploadRespons
 from app.services import images
 
 router = APIRouter(prefix="/v1/buildings/{building_id}/images", tags=["images"],
-                   responses={401: {"model": ErrorBody}, 404: {"model": ErrorBody}})
+                   responses={401: {"model": ErrorBody}, 404: {"model": ErrorBody}, **INVALID_REQUEST})
 
 
 @router.post("", status_code=status.HTTP_201_CREATED, response_model=UploadResponse,
              responses={413: {"model": ErrorBody}, 422: {"model": ErrorBody}})
 def upload_images(
-    building_id: int,
+    building_id: BuildingId,
     _: AdminDep,
     session: SessionDep,
     settings: SettingsDep,
@@ -54,7 +55,7 @@ def upload_images(
 
 
 @router.get("", response_model=ImageList)
-def list_images(building_id: int, _: AdminDep, session: SessionDep, tag: str | None = None) -> ImageList:
+def list_images(building_id: BuildingId, _: AdminDep, session: SessionDep, tag: str | None = None) -> ImageList:
     return ImageList(images=[
         ImageOut(id=image.id, tag=node_tag, walk=image.walk, order=image.order, content_type=image.content_type,
                  width=image.width, height=image.height, byte_size=image.byte_size, sha256=image.sha256,
@@ -65,13 +66,13 @@ def list_images(building_id: int, _: AdminDep, session: SessionDep, tag: str | N
 
 @router.get("/{image_id}/content", response_class=Response,
             responses={200: {"content": {"image/jpeg": {}, "image/png": {}}}})
-def image_content(building_id: int, image_id: int, _: AdminDep, session: SessionDep) -> Response:
+def image_content(building_id: BuildingId, image_id: ImageId, _: AdminDep, session: SessionDep) -> Response:
     image = images.get_image(session, building_id, image_id)
     return Response(content=image.content, media_type=image.content_type)
 
 
 @router.delete("/{image_id}", status_code=status.HTTP_204_NO_CONTENT, responses={409: {"model": ErrorBody}})
-def delete_image(building_id: int, image_id: int, _: AdminDep, session: SessionDep,
+def delete_image(building_id: BuildingId, image_id: ImageId, _: AdminDep, session: SessionDep,
                  registry: RegistryDep) -> Response:
     images.delete_image(session, registry, building_id, image_id)
     return Response(status_code=status.HTTP_204_NO_CONTENT)
