@@ -8,24 +8,35 @@ Transactions have exactly two owners:
 
 Services and repositories only ``flush()``. The schema comes only from the Alembic
 migrations in the ``migrations`` package (``migrate_to_head``).
+
+Because every unit of work ends in ``session_scope``, it is also the one place where
+the database's own storage failures become domain errors (``storage_error``): a full
+disk is ``StorageFull`` (507), a read-only, unopenable or failing database is
+``StorageUnavailable`` (503). Either way the unit of work was rolled back, so the
+message can say nothing was saved.
 """
 
 from __future__ import annotations
 
+import logging
+import sqlite3
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
 from sqlalchemy import Engine, create_engine, event
+from sqlalchemy.exc import DBAPIError
 from sqlalchemy.orm import Session, sessionmaker
 
 from app.config import Settings
+from app.errors import StorageFull, StorageUnavailable
 
 __all__ = [
     "create_engine_from_settings",
     "create_engine_from_url",
     "create_session_factory",
     "session_scope",
+    "storage_error",
     "migrate_to_head",
     "current_revision",
     "head_revision",
@@ -34,6 +45,18 @@ __all__ = [
 
 #: ``session.info`` key of a list of callables run after that session commits.
 ON_COMMIT = "wayfinder.on_commit"
+
+log = logging.getLogger(__name__)
+
+_NOT_SAVED = "nothing of this change was saved"
+
+# SQLite primary result codes (sqlite3.h); extended codes carry them in the low byte.
+_SQLITE_BUSY, _SQLITE_LOCKED, _SQLITE_READONLY, _SQLITE_IOERR = 5, 6, 8, 10
+_SQLITE_CORRUPT, _SQLITE_FULL, _SQLITE_CANTOPEN, _SQLITE_NOTADB = 11, 13, 14, 26
+
+# PostgreSQL SQLSTATEs: disk_full, read_only_sql_transaction, cannot_connect_now, admin/crash shutdown.
+_PG_FULL = {"53100"}
+_PG_UNAVAILABLE = {"25006", "57P01", "57P02", "57P03"}
 
 
 def _sqlite_pragmas(dbapi_connection, connection_record) -> None:
@@ -70,15 +93,65 @@ def run_on_commit(session: Session) -> None:
         callback()
 
 
+def storage_error(exc: BaseException) -> StorageUnavailable | None:
+    """The domain error for a database storage failure, or None for anything else.
+
+    SQLite reports these as ``OperationalError`` with a result code; the code (not
+    the English message) decides, with the message as a fallback for drivers that
+    do not expose it. PostgreSQL is recognised by SQLSTATE. Constraint violations,
+    SQL mistakes and everything else stay what they are.
+    """
+    orig = exc.orig if isinstance(exc, DBAPIError) else exc
+    if isinstance(exc, DBAPIError) and exc.connection_invalidated:
+        return StorageUnavailable(f"the database connection was lost ({orig}); {_NOT_SAVED}; retry")
+    if isinstance(orig, sqlite3.Error):
+        code = getattr(orig, "sqlite_errorcode", None)
+        primary = code & 0xFF if isinstance(code, int) else None
+        text = str(orig)
+        lowered = text.lower()
+        if primary == _SQLITE_FULL or "database or disk is full" in lowered:
+            return StorageFull(f"the database's disk is full (SQLite: {text}); {_NOT_SAVED}; "
+                               "free disk space and retry")
+        if primary == _SQLITE_READONLY or "readonly database" in lowered:
+            return StorageUnavailable(f"the database is read-only (SQLite: {text}); {_NOT_SAVED}")
+        if primary == _SQLITE_CANTOPEN or "unable to open" in lowered:
+            return StorageUnavailable(f"the database file cannot be opened (SQLite: {text}); {_NOT_SAVED}")
+        if primary == _SQLITE_IOERR or "disk i/o error" in lowered:
+            return StorageUnavailable(f"the database's storage failed with an I/O error (SQLite: {text}); "
+                                      f"{_NOT_SAVED}")
+        if primary in (_SQLITE_CORRUPT, _SQLITE_NOTADB) or "malformed" in lowered:
+            return StorageUnavailable(f"the database file is damaged (SQLite: {text}); {_NOT_SAVED}")
+        if primary in (_SQLITE_BUSY, _SQLITE_LOCKED) or "database is locked" in lowered:
+            return StorageUnavailable(f"the database stayed locked by another writer (SQLite: {text}); "
+                                      f"{_NOT_SAVED}; retry")
+        return None
+    sqlstate = getattr(orig, "sqlstate", None) or getattr(orig, "pgcode", None)
+    if sqlstate in _PG_FULL:
+        return StorageFull(f"the database's disk is full ({orig}); {_NOT_SAVED}; free disk space and retry")
+    if sqlstate in _PG_UNAVAILABLE or (isinstance(sqlstate, str) and sqlstate.startswith("08")):
+        return StorageUnavailable(f"the database is unavailable ({orig}); {_NOT_SAVED}")
+    return None
+
+
 @contextmanager
 def session_scope(session_factory: sessionmaker[Session]) -> Iterator[Session]:
-    """A unit of work outside a request: commit on success, roll back on error."""
+    """A unit of work outside a request: commit on success, roll back on error.
+
+    A storage failure (see ``storage_error``) is re-raised as ``StorageFull`` or
+    ``StorageUnavailable``, chained to the driver's error.
+    """
     session = session_factory()
     try:
         yield session
         session.commit()
-    except BaseException:
-        session.rollback()
+    except BaseException as exc:
+        try:
+            session.rollback()
+        except Exception:  # a broken connection may refuse even the rollback; the first error is the one to report
+            log.warning("rollback failed after %r", exc, exc_info=True)
+        storage = storage_error(exc)
+        if storage is not None:
+            raise storage from exc
         raise
     finally:
         session.close()

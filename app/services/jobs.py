@@ -17,11 +17,12 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from sqlalchemy import select, update
+from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session, sessionmaker
 
 from app.config import Settings
 from app.db import ON_COMMIT, session_scope
-from app.errors import NotFound, WayfinderError
+from app.errors import Conflict, NotFound, StorageUnavailable, WayfinderError
 from app.models import Job, utcnow
 from app.serving import IndexRegistry
 
@@ -68,10 +69,17 @@ Handler = Callable[[JobContext, JobSpec, Progress], dict[str, Any]]
 
 def create_job(session: Session, kind: str, building_id: int | None, params: dict[str, Any],
                runner: JobRunner | None = None) -> Job:
-    """Queue a job in ``session``'s transaction; ``runner`` is woken once it commits."""
+    """Queue a job in ``session``'s transaction; ``runner`` is woken once it commits.
+
+    Raises ``Conflict`` when the building already has a queued or running job of
+    ``kind`` (the partial unique index ``ix_jobs_one_active`` decides races).
+    """
     job = Job(kind=kind, building_id=building_id, params=params, state="queued", progress=0.0, message="queued")
     session.add(job)
-    session.flush()
+    try:
+        session.flush()
+    except IntegrityError as exc:  # the caller's unit of work rolls back on the way out
+        raise Conflict(f"building {building_id} already has a {kind} job queued or running") from exc
     if runner is not None:
         session.info.setdefault(ON_COMMIT, []).append(runner.notify)
     return job
@@ -108,6 +116,8 @@ class JobRunner:
         self._wake = threading.Event()
         self._stopping = threading.Event()
         self._thread: threading.Thread | None = None
+        #: job id -> the final column values ``_finish`` could not write (storage trouble).
+        self._unrecorded: dict[int, dict[str, Any]] = {}
 
     def start(self) -> None:
         self.recover()
@@ -126,18 +136,28 @@ class JobRunner:
         self._wake.set()
 
     def recover(self) -> int:
-        """Mark jobs left ``running`` by a dead process as failed; returns how many."""
-        with session_scope(self._session_factory) as session:
-            result = session.execute(
-                update(Job)
-                .where(Job.state == "running")
-                .values(state="failed", error=INTERRUPTED, message=INTERRUPTED, finished_at=utcnow())
-            )
-            return int(result.rowcount or 0)
+        """Mark jobs left ``running`` by a dead process as failed; returns how many.
+
+        On a database that cannot be written (read-only, full) this logs and returns 0:
+        the server must still start and answer reads; the jobs are recovered at the next
+        start on writable storage.
+        """
+        try:
+            with session_scope(self._session_factory) as session:
+                result = session.execute(
+                    update(Job)
+                    .where(Job.state == "running")
+                    .values(state="failed", error=INTERRUPTED, message=INTERRUPTED, finished_at=utcnow())
+                )
+                return int(result.rowcount or 0)
+        except StorageUnavailable as exc:
+            log.warning("could not mark interrupted jobs as failed: %s", exc.detail)
+            return 0
 
     def _loop(self) -> None:
         while not self._stopping.is_set():
             try:
+                self._record_unrecorded()
                 spec = self._claim_next()
             except Exception:  # database trouble: log, wait, retry
                 log.exception("could not claim the next job")
@@ -146,7 +166,10 @@ class JobRunner:
                 self._wake.wait(self._poll_s)
                 self._wake.clear()
                 continue
-            self._run(spec)
+            try:
+                self._run(spec)
+            except Exception:  # the worker thread must outlive any one job
+                log.exception("job %s (%s): the runner failed around it", spec.id, spec.kind)
 
     def _claim_next(self) -> JobSpec | None:
         with session_scope(self._session_factory) as session:
@@ -172,7 +195,12 @@ class JobRunner:
                     and now - last["at"] < 1.0):
                 return
             last.update(fraction=fraction, message=message, at=now)
-            self._update(job_id, progress=fraction, message=message)
+            try:
+                self._update(job_id, progress=fraction, message=message)
+            except StorageUnavailable as exc:
+                # Progress is only a report: a full or read-only disk must not abort the
+                # work by itself. The job's own writes meet the same error and fail it.
+                log.warning("job %s: progress not recorded: %s", job_id, exc.detail)
 
         return report
 
@@ -198,5 +226,22 @@ class JobRunner:
             values.update(progress=1.0, result=result)
         try:
             self._update(job_id, **values)
+        except StorageUnavailable as exc:
+            # The disk that failed the job may refuse this row too. Keep the end and write
+            # it on a later tick, so the job does not stay "running" (blocking the next
+            # training of the building) once space or write access comes back.
+            log.error("could not record the end of job %s (%s) yet: %s", job_id, state, exc.detail)
+            self._unrecorded[job_id] = values
         except Exception:
             log.exception("could not record the end of job %s", job_id)
+
+    def _record_unrecorded(self) -> None:
+        for job_id, values in list(self._unrecorded.items()):
+            try:
+                self._update(job_id, **values)
+            except StorageUnavailable:
+                return  # still failing: try again on the next tick
+            except Exception:  # anything else will not heal by retrying
+                log.exception("could not record the end of job %s", job_id)
+            del self._unrecorded[job_id]
+            log.info("recorded the end of job %s (%s)", job_id, values["state"])
