@@ -149,8 +149,8 @@ class _Local:
         with session_scope(self.session_factory) as session:
             return [r.duplicate for r in images.ingest(session, self.settings, building_id, items, map_fn=pool.map)]
 
-    def train(self, building_id: int, vocabulary_size: int | None) -> dict:
-        from app.services.training import train_building
+    def train(self, building_id: int, vocabulary_size: int | None, mode: str = "full") -> dict:
+        from app.services.training import train_building, update_building
 
         with _progress_bar(100, "%", "training") as bar:
             def report(fraction: float, message: str) -> None:
@@ -158,7 +158,10 @@ class _Local:
                 bar.n = round(100 * fraction)
                 bar.refresh()
 
-            result, _ = train_building(self.session_factory, self.settings, building_id, vocabulary_size, report)
+            if mode == "incremental":
+                result, _ = update_building(self.session_factory, self.settings, building_id, report)
+            else:
+                result, _ = train_building(self.session_factory, self.settings, building_id, vocabulary_size, report)
             bar.n = 100
             bar.refresh()
         return result.to_dict()
@@ -217,9 +220,9 @@ class _Remote:
         body = self._check(self.http.post(f"/v1/buildings/{building_id}/images", data=data, files=files))
         return [image["duplicate"] for image in body["images"]]
 
-    def train(self, building_id: int, vocabulary_size: int | None) -> dict:
-        job_id = self._check(self.http.post(f"/v1/buildings/{building_id}/train",
-                                            json={"vocabulary_size": vocabulary_size}))["job_id"]
+    def train(self, building_id: int, vocabulary_size: int | None, mode: str = "full") -> dict:
+        body: dict[str, Any] = {"mode": mode} if mode != "full" else {"vocabulary_size": vocabulary_size}
+        job_id = self._check(self.http.post(f"/v1/buildings/{building_id}/train", json=body))["job_id"]
         with _progress_bar(100, "%", f"training (job {job_id})") as bar:
             while True:
                 job = self._check(self.http.get(f"/v1/jobs/{job_id}"))
@@ -349,14 +352,19 @@ def configure_train(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("building", help="building name or numeric id")
     parser.add_argument("--vocabulary-size", type=int, default=None,
                         help="words k (default: chosen from the descriptor count)")
+    parser.add_argument("--mode", choices=("full", "incremental"), default="full",
+                        help="full: new vocabulary (default); incremental: add new and drop deleted images on the "
+                             "serving index's vocabulary")
     _add_remote_options(parser)
 
 
 def run_train(args: argparse.Namespace) -> int:
+    if args.mode == "incremental" and args.vocabulary_size is not None:
+        raise CliError("--vocabulary-size applies to a full training; an incremental one keeps the vocabulary")
     backend = _backend(args)
     try:
         building_id = backend.building(args.building, create=False)
-        print(json.dumps(backend.train(building_id, args.vocabulary_size)))
+        print(json.dumps(backend.train(building_id, args.vocabulary_size, args.mode)))
         return 0
     finally:
         backend.close()
@@ -372,6 +380,9 @@ def configure_eval(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--tests", default=None,
                         help="comma-separated tests, 'none', or 'ablation' (every subset); default: all that apply")
     parser.add_argument("--sequence", type=int, default=1, help="photos per question (current + N-1 earlier)")
+    parser.add_argument("--scorers", default="tfidf",
+                        help="comma-separated: tfidf, fabmap (one place per tag), fabmap_image (one per image, "
+                             "in process); several are compared on one map (default tfidf)")
     parser.add_argument("--distractors", type=Path, help="folder of images (or a manifest) from somewhere else")
     parser.add_argument("--out", type=Path, default=Path("eval-out"), help="report folder (default ./eval-out)")
     parser.add_argument("--vocabulary-size", type=int, default=None)
@@ -392,6 +403,7 @@ def run_eval(args: argparse.Namespace) -> int:
             manifest=args.manifest, graph=args.graph, protocol=args.protocol, tests=args.tests,
             sequence=args.sequence, distractors=args.distractors, url=args.url, token=token, out=args.out,
             vocabulary_size=args.vocabulary_size, limit=args.limit, progress=not args.no_progress,
+            scorers=args.scorers,
         ))
     except (ValueError, FileNotFoundError, RuntimeError) as exc:
         raise CliError(str(exc)) from exc
@@ -467,6 +479,131 @@ def run_restore(args: argparse.Namespace) -> int:
     return 0
 
 
+# ---------------------------------------------------------------- walk
+
+_FRAME_SUFFIXES = (".jpg", ".jpeg", ".png")
+
+
+def configure_walk(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("path", type=Path,
+                        help="a walk-through video (MP4/MOV/AVI), or a folder of JPEG/PNG frames (in name order)")
+    parser.add_argument("--building", required=True, help="building name or numeric id")
+    parser.add_argument("--tag", help="the place the walk shows (default for frames outside --segments)")
+    parser.add_argument("--segments", type=Path,
+                        help='JSON file [{"start_s", "end_s", "tag"}] for a walk past several places')
+    parser.add_argument("--propose", action="store_true",
+                        help="untagged walk on a trained building: propose segments (confirm them via the API)")
+    parser.add_argument("--name", help="the walk's name (default walk-<id>)")
+    _add_remote_options(parser)
+
+
+def _walk_inputs(args: argparse.Namespace) -> tuple[tuple[str, bytes] | None, list[tuple[str, bytes]] | None,
+                                                    str | None]:
+    """(video, frames, segments JSON text) from the command line."""
+    if not args.path.exists():
+        raise CliError(f"no such file or folder {args.path}")
+    if args.propose and (args.tag or args.segments):
+        raise CliError("--propose takes an untagged walk: leave out --tag and --segments")
+    if not args.propose and not (args.tag or args.segments):
+        raise CliError("give --tag (and/or --segments), or --propose")
+    segments = args.segments.read_text(encoding="utf-8") if args.segments else None
+    if args.path.is_dir():
+        frames = [(p.name, p.read_bytes()) for p in sorted(args.path.iterdir())
+                  if p.is_file() and p.suffix.lower() in _FRAME_SUFFIXES]
+        if not frames:
+            raise CliError(f"{args.path} holds no .jpg/.jpeg/.png frames")
+        return None, frames, segments
+    return (args.path.name, args.path.read_bytes()), None, segments
+
+
+def _walk_local(args: argparse.Namespace, video, frames, segments) -> dict:
+    """Local mode: the request's validation and the job's work, in this process. The
+    job row is claimed here (running) so a server on the same database leaves it alone."""
+    from app.db import session_scope
+    from app.models import utcnow
+    from app.services import jobs, walks
+    from app.serving import IndexRegistry
+
+    local = _Local()
+    try:
+        building_id = local.building(args.building, create=False)
+        registry = IndexRegistry()
+        if args.propose:
+            registry.load_all(local.session_factory)
+        with session_scope(local.session_factory) as session:
+            walk = walks.create_walk(
+                session, local.settings, registry, building_id, mode="propose" if args.propose else "map",
+                tag=args.tag, segments=walks.parse_segments(segments), name=args.name,
+                video_upload=walks.Upload(*video) if video else None,
+                files=[walks.Upload(*f) for f in frames] if frames else None)
+            job = jobs.get_job(session, walk.job_id)
+            job.state, job.started_at, job.message = "running", utcnow(), "running in the CLI"
+            spec = jobs.JobSpec(job.id, job.kind, building_id, dict(job.params))
+        context = jobs.JobContext(local.session_factory, local.settings, registry)
+        with _progress_bar(100, "%", f"walk {spec.params['walk_id']}") as bar:
+            def report(fraction: float, message: str) -> None:
+                bar.n = round(100 * fraction)
+                bar.set_postfix_str(message[:60])
+                bar.refresh()
+
+            try:
+                result = walks.run_walk_job(context, spec, report)
+            except Exception as exc:
+                with session_scope(local.session_factory) as session:
+                    failed = jobs.get_job(session, spec.id)
+                    failed.state, failed.finished_at, failed.message = "failed", utcnow(), "failed"
+                    failed.error = getattr(exc, "detail", None) or f"{type(exc).__name__}: {exc}"
+                raise
+        with session_scope(local.session_factory) as session:
+            done = jobs.get_job(session, spec.id)
+            done.state, done.finished_at, done.progress, done.message = "succeeded", utcnow(), 1.0, "done"
+            done.result = result
+        return result
+    finally:
+        local.close()
+
+
+def _walk_remote(args: argparse.Namespace, video, frames, segments) -> dict:
+    remote = _Remote(args.url, args.token)
+    try:
+        building_id = remote.building(args.building, create=False)
+        data: dict[str, str] = {}
+        for key, value in (("tag", args.tag), ("segments", segments), ("walk", args.name),
+                           ("learn", "propose" if args.propose else None)):
+            if value is not None:
+                data[key] = value
+        parts = ([("video", (video[0], video[1], "application/octet-stream"))] if video else
+                 [("files", (name, content, "application/octet-stream")) for name, content in frames or []])
+        created = remote._check(remote.http.post(f"/v1/buildings/{building_id}/walks", data=data, files=parts))
+        job_id, walk_id = created["job_id"], created["walk_id"]
+        with _progress_bar(100, "%", f"walk {walk_id} (job {job_id})") as bar:
+            while True:
+                job = remote._check(remote.http.get(f"/v1/jobs/{job_id}"))
+                bar.n = round(100 * job["progress"])
+                bar.set_postfix_str((job["message"] or "")[:60])
+                bar.refresh()
+                if job["state"] == "succeeded":
+                    return job["result"]
+                if job["state"] == "failed":
+                    raise CliError(f"walk job {job_id} failed: {job['error']}")
+                time.sleep(0.5)
+    finally:
+        remote.close()
+
+
+def run_walk(args: argparse.Namespace) -> int:
+    video, frames, segments = _walk_inputs(args)
+    result = (_walk_remote if args.url else _walk_local)(args, video, frames, segments)
+    if args.propose:
+        print(f"walk {result['walk_id']}: {len(result['segments'])} proposed segments; confirm with "
+              f"POST /v1/buildings/<id>/walks/{result['walk_id']}/confirm", file=sys.stderr)
+    else:
+        print(f"walk {result['walk_id']}: {result['frames_kept']} key frames of {result['frames_seen']} frames; "
+              f"{result['stored']} stored, {result['duplicates']} already there", file=sys.stderr)
+    print(json.dumps(result))
+    return 0
+
+
 # ---------------------------------------------------------------- entry point
 
 SUBCOMMANDS: dict[str, tuple[str, Configure, Run]] = {
@@ -478,6 +615,8 @@ SUBCOMMANDS: dict[str, tuple[str, Configure, Run]] = {
     "backup": ("copy the SQLite database consistently while the service runs", configure_backup, run_backup),
     "restore": ("replace the SQLite database with a checked backup (stop the server first)",
                 configure_restore, run_restore),
+    "walk": ("map a walk-through video or frame folder by key frames (or --propose places)",
+             configure_walk, run_walk),
 }
 
 

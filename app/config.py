@@ -35,14 +35,28 @@ class Settings(BaseSettings):
     min_inliers: int = Field(default=12, ge=4)
     localized_confidence: float = Field(default=0.8, ge=0.0, le=1.0)
     not_found_confidence: float = Field(default=0.2, ge=0.0, le=1.0)
+    # scorer=fabmap: the posterior a place needs to be reported (the FAB-MAP paper's 0.9).
+    fabmap_threshold: float = Field(default=0.9, gt=0.0, le=1.0)
 
     # Concurrency: at most cpu_workers localize requests compute at once and
     # max_queue_depth more wait; past that the answer is 503 with Retry-After.
     cpu_workers: int = Field(default=2, ge=1, le=64)
-    max_queue_depth: int = Field(default=16, ge=0, le=1000)
+    max_queue_depth: int = Field(default=8, ge=0, le=1000)
     # Optional per-client (address) localize rate; 0 turns it off.
     localize_rate_per_minute: float = Field(default=0.0, ge=0.0)
     localize_rate_burst: int = Field(default=10, ge=1)
+
+    # Walk-through uploads (POST /v1/buildings/{id}/walks). A key frame is kept when its
+    # GIST distance to the last key frame exceeds keyframe_threshold (MICA's 0.25 on
+    # unit-length GIST, see app.vision.keyframes); videos are sampled at walk_sample_fps;
+    # a ``files`` sequence is taken to be filmed at walk_frames_fps, which turns segment
+    # times into frame indices (1: one still a second, as ie-tower-dev's frames).
+    keyframe_threshold: float = Field(default=0.25, ge=0.0, le=2.0)
+    walk_sample_fps: float = Field(default=2.0, gt=0.0, le=60.0)
+    walk_frames_fps: float = Field(default=1.0, gt=0.0, le=240.0)
+    walk_max_duration_s: float = Field(default=600.0, gt=0.0)
+    # Sampled video frames, or files of a sequence, per walk.
+    walk_max_frames: int = Field(default=1200, gt=0, le=100_000)
 
     cors_origins: list[str] = Field(default_factory=list)
     log_level: str = "info"

@@ -24,10 +24,11 @@ from app.api import ROUTERS
 from app.config import Settings
 from app.db import create_engine_from_settings, create_session_factory, current_revision, head_revision, session_scope
 from app.deps import token_matches
-from app.errors import Overloaded, PayloadTooLarge, Unauthorized, WayfinderError
+from app.errors import Overloaded, PayloadTooLarge, StorageUnavailable, Unauthorized, WayfinderError
 from app.models import AuditLog
 from app.services.jobs import JobContext, JobRunner
 from app.services.training import TRAIN, run_train_job
+from app.services.walks import WALK, run_walk_job
 from app.serving import IndexRegistry
 from app.vision._kernels import warm_up as warm_up_kernels
 
@@ -53,7 +54,8 @@ async def lifespan(app: FastAPI) -> AsyncIterator[None]:
     registry = IndexRegistry()
     await run_in_threadpool(registry.load_all, session_factory)
     await run_in_threadpool(warm_up_kernels)
-    runner = JobRunner(session_factory, JobContext(session_factory, settings, registry), {TRAIN: run_train_job})
+    runner = JobRunner(session_factory, JobContext(session_factory, settings, registry),
+                       {TRAIN: run_train_job, WALK: run_walk_job})
     runner.start()
     app.state.engine, app.state.session_factory = engine, session_factory
     app.state.registry, app.state.job_runner = registry, runner
@@ -140,6 +142,8 @@ def _audit(request: Request, status_code: int) -> None:
     try:
         with session_scope(request.app.state.session_factory) as session:
             session.add(AuditLog(route=path[:300], method=request.method, actor=actor, outcome_status=status_code))
+    except StorageUnavailable as exc:  # a full or read-only disk: one line, not a traceback per request
+        log.warning("could not write the audit log: %s", exc.detail)
     except Exception:  # auditing must never turn a good answer into an error
         log.exception("could not write the audit log")
 

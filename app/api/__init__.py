@@ -3,9 +3,9 @@
 ``ROUTERS`` is the list ``app.main.create_app`` mounts, in this order.
 """
 
-from app.api import archive, buildings, coverage, health, images, jobs, localize
+from app.api import archive, buildings, coverage, health, images, jobs, localize, walks
 
 ROUTERS = [health.router, buildings.router, images.router, jobs.router, localize.router, coverage.router,
-           archive.router]
+           archive.router, walks.router]
 
 __all__ = ["ROUTERS"]

@@ -7,6 +7,7 @@ from app.models.graph import VIA_VALUES, Edge, Node
 from app.models.image import Image, ImageFeatures
 from app.models.index import MapIndexRecord, Vocabulary
 from app.models.job import JOB_STATES, Job
+from app.models.walk import WALK_MODES, WALK_SOURCES, WALK_STATES, Walk, WalkKeyframe, WalkUpload
 
 __all__ = [
     "Base",
@@ -22,4 +23,10 @@ __all__ = [
     "Job",
     "JOB_STATES",
     "AuditLog",
+    "Walk",
+    "WalkUpload",
+    "WalkKeyframe",
+    "WALK_STATES",
+    "WALK_MODES",
+    "WALK_SOURCES",
 ]
