@@ -7,19 +7,20 @@ from typing import Annotated, Any
 from fastapi import APIRouter, File, Form, Query, UploadFile
 
 from app.api.uploads import read_bounded
+from app.api.params import INVALID_REQUEST, BuildingId
 from app.deps import ClientDep, GateDep, LocalizeRateDep, RegistryDep, SessionDep, SettingsDep
 from app.errors import InvalidInput
 from app.schemas.common import ErrorBody
 from app.services import localization
 
 router = APIRouter(prefix="/v1/buildings/{building_id}", tags=["localization"],
-                   responses={401: {"model": ErrorBody}, 404: {"model": ErrorBody}})
+                   responses={401: {"model": ErrorBody}, 404: {"model": ErrorBody}, **INVALID_REQUEST})
 
 
 @router.post("/localize", responses={409: {"model": ErrorBody}, 413: {"model": ErrorBody}, 422: {"model": ErrorBody},
                                      429: {"model": ErrorBody}, 503: {"model": ErrorBody}})
 def localize(
-    building_id: int,
+    building_id: BuildingId,
     _: ClientDep,
     __: LocalizeRateDep,
     gate: GateDep,
@@ -32,7 +33,7 @@ def localize(
     destination: Annotated[str | None, Form(max_length=200, description="a tag or place name to route to")] = None,
     tests: Annotated[str | None, Form(max_length=200,
                                       description="comma-separated subset of homography,query_expansion,graph,sequence")] = None,
-    scorer: Annotated[str, Form(max_length=20, description="tfidf")] = "tfidf",
+    scorer: Annotated[str, Form(max_length=20, description="tfidf (default) or fabmap")] = "tfidf",
 ) -> dict[str, Any]:
     """Where am I? Answers ``localized``, ``uncertain`` (take another photo) or ``not_found``."""
     uploads = list(images or []) + ([image] if image is not None else [])
@@ -47,7 +48,7 @@ def localize(
 
 @router.get("/route", responses={422: {"model": ErrorBody}})
 def route(
-    building_id: int,
+    building_id: BuildingId,
     _: ClientDep,
     session: SessionDep,
     source: Annotated[str, Query(alias="from", min_length=1, max_length=200, description="the tag you are at")],

@@ -15,6 +15,14 @@ the glue that builds a map and asks the questions, in one of two places:
 ``run_eval(EvalOptions(...))`` returns an ``EvalResult`` (answers per subset, the report's
 metrics and the paths written). ``ablation_subsets`` is the list of test subsets of an
 ablation, the baseline (no tests) first.
+
+``--scorers tfidf,fabmap`` asks every question of both scorers on the same map and the
+same features. A FAB-MAP subset is written with a leading ``"fabmap"`` (``("fabmap",
+"homography")``: FAB-MAP ranking, then the homography test); FAB-MAP subsets use only the
+homography and sequence tests. ``fabmap_image`` (in process only) is FAB-MAP with one
+place per mapped image instead of one per tag, built from the same words at the start of
+the questions. The report then has one summary per scorer and a PR curve each
+(``pr_<scorer>.png``).
 """
 
 from __future__ import annotations
@@ -46,6 +54,10 @@ __all__ = ["EvalOptions", "EvalResult", "run_eval", "ablation_subsets", "synthes
            "InProcess", "OverHttp", "IMAGE_SUFFIXES"]
 
 ALL_TESTS = ("homography", "query_expansion", "graph", "sequence")
+FABMAP = "fabmap"
+FABMAP_IMAGE = "fabmap_image"
+EVAL_SCORERS = ("tfidf", FABMAP, FABMAP_IMAGE)
+FABMAP_TESTS = ("homography", "sequence")
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png")
 DISTRACTOR = "(out of map)"
 Subset = tuple[str, ...]
@@ -73,6 +85,7 @@ class EvalOptions:
     progress: bool = True
     settings: Any = None
     client: Any = None
+    scorers: str = "tfidf"
 
 
 @dataclass
@@ -98,6 +111,21 @@ def ablation_subsets(sequence: int) -> list[Subset]:
 
 def _subset_name(subset: Subset) -> str:
     return ",".join(subset) if subset else "none"
+
+
+def split_scorer(subset: Subset) -> tuple[str, Subset]:
+    """("fabmap", tests...) -> ("fabmap", tests); a plain subset is tf-idf's."""
+    if subset and subset[0] in (FABMAP, FABMAP_IMAGE):
+        return subset[0], subset[1:]
+    return "tfidf", subset
+
+
+def fabmap_subsets(subsets: Sequence[Subset], marker: str = FABMAP) -> list[Subset]:
+    """The FAB-MAP counterparts of tf-idf ``subsets``: only the tests FAB-MAP uses, once each."""
+    seen: dict[Subset, None] = {}
+    for subset in subsets:
+        seen.setdefault((marker, *(t for t in subset if t in FABMAP_TESTS)), None)
+    return list(seen)
 
 
 def synthesize_graph(rows: Sequence[ManifestRow]) -> dict[str, Any]:
@@ -264,12 +292,31 @@ class InProcess:
         describe_ms = sum(v.decode_ms + v.features_ms for v in views)
         bodies = []
         for subset in subsets:
-            chosen = parse_tests(_subset_name(subset), len(views))
+            scorer, tests = split_scorer(subset)
+            chosen = parse_tests(_subset_name(tests), len(views))
+            serving = self._per_image_serving() if scorer == FABMAP_IMAGE else self.serving
             started = time.perf_counter()
-            body = answer(self.serving, self.graph, self.settings, views, chosen)
+            body = answer(serving, self.graph, self.settings, views, chosen,
+                          scorer=FABMAP if scorer == FABMAP_IMAGE else scorer)
             body["timings_ms"]["total"] = round(describe_ms + (time.perf_counter() - started) * 1000, 2)
             bodies.append(body)
         return bodies
+
+
+    def _per_image_serving(self):
+        """The serving index with FAB-MAP places per mapped image (same tree data and samples)."""
+        if getattr(self, "_image_serving", None) is None:
+            import dataclasses
+
+            from app.vision.fabmap import FabMap, observations
+
+            index = self.serving.map_index
+            model = FabMap.fit(observations(index.words, index.quantizer.size), index.fabmap.config,
+                               train_labels=index.tags)
+            model.add_places(index.words)
+            self._image_serving = dataclasses.replace(
+                self.serving, map_index=dataclasses.replace(index, fabmap=model, fabmap_tags=list(index.tags)))
+        return self._image_serving
 
 
 class OverHttp:
@@ -343,10 +390,14 @@ class OverHttp:
         payload = [(row.path.name, row.path.read_bytes()) for row in rows]
         bodies = []
         for subset in subsets:
+            scorer, tests = split_scorer(subset)
+            if scorer == FABMAP_IMAGE:
+                raise ValueError("the fabmap_image scorer is an in-process comparison; drop --url")
             files = [("images", (name, data, "image/jpeg")) for name, data in payload]
             started = time.perf_counter()
             body = self._check(self.http.post(f"/v1/buildings/{self.building_id}/localize", files=files,
-                                              data={"tests": _subset_name(subset)}, headers=self.headers))
+                                              data={"tests": _subset_name(tests), "scorer": scorer},
+                                              headers=self.headers))
             body.setdefault("timings_ms", {})["round_trip"] = round((time.perf_counter() - started) * 1000, 2)
             bodies.append(body)
         return bodies
@@ -355,15 +406,32 @@ class OverHttp:
 # ---------------------------------------------------------------- the run
 
 
-def _subsets(tests: str | None, sequence: int) -> tuple[list[Subset], Subset, bool]:
-    """(subsets to ask, the headline subset, is an ablation)."""
+def _subsets(tests: str | None, sequence: int, scorers: str = "tfidf") -> tuple[list[Subset], Subset, bool]:
+    """(subsets to ask, the headline subset, is an ablation). With several scorers the
+    headline is tf-idf's; it is an ablation whenever more than one subset is asked."""
     from app.services.localization import parse_tests
 
+    wanted = [s.strip().lower() for s in scorers.split(",") if s.strip()]
+    unknown = [s for s in wanted if s not in EVAL_SCORERS]
+    if unknown or not wanted:
+        raise ValueError(f"unknown scorer(s) {', '.join(unknown) or '(none)'}; choose from {', '.join(EVAL_SCORERS)}")
     if tests is not None and tests.strip().lower() == "ablation":
-        subsets = ablation_subsets(sequence)
-        return subsets, subsets[-1], True
-    chosen = parse_tests(tests, max(sequence, 1))
-    return [chosen], chosen, False
+        plain = ablation_subsets(sequence)
+    else:
+        plain = [parse_tests(tests, max(sequence, 1))]
+    subsets = (plain if "tfidf" in wanted else []) + [
+        subset for marker in (FABMAP, FABMAP_IMAGE) if marker in wanted for subset in fabmap_subsets(plain, marker)]
+    return subsets, subsets[len(plain) - 1] if "tfidf" in wanted else subsets[-1], len(subsets) > 1
+
+
+def _scorer_headlines(subsets: Sequence[Subset], headline: Subset) -> dict[str, Subset]:
+    """Per scorer, its fullest subset: the headline for tf-idf, the last one for FAB-MAP."""
+    heads: dict[str, Subset] = {}
+    for subset in subsets:
+        heads[split_scorer(subset)[0]] = subset
+    if split_scorer(headline)[0] == "tfidf":
+        heads["tfidf"] = headline
+    return heads
 
 
 def _floors(graph_doc: dict[str, Any], rows: Sequence[ManifestRow]) -> dict[str, int]:
@@ -402,7 +470,7 @@ def run_eval(options: EvalOptions, out: Callable[[str], None] = print) -> EvalRe
     floor_of = _floors(graph_doc, rows)
     distractors = _distractor_rows(Path(options.distractors)) if options.distractors else []
     distractors = _spread(distractors, options.limit)
-    subsets, headline, is_ablation = _subsets(options.tests, options.sequence)
+    subsets, headline, is_ablation = _subsets(options.tests, options.sequence, options.scorers)
 
     if options.url or options.client is not None:
         backend: Any = OverHttp(options.url, options.token, options.client, options.progress, options.batch)
@@ -443,6 +511,13 @@ def run_eval(options: EvalOptions, out: Callable[[str], None] = print) -> EvalRe
                 item["metrics_full_length"] = summarize(chosen)["metrics"]
     if distractors:
         extra["distractor_summary"] = summarize(headline_answers)["distractors"]
+    scorer_heads = _scorer_headlines(subsets, headline)
+    if len(scorer_heads) > 1:
+        extra["scorers"] = {}
+        for scorer, subset in scorer_heads.items():
+            summary = summarize(answers[subset])
+            extra["scorers"][scorer] = {"tests": list(subset), "metrics": summary["metrics"],
+                                        "pr_curve": summary["pr_curve"], "distractors": summary["distractors"]}
     meta: dict[str, Any] = {
         "manifest": str(Path(options.manifest).resolve()),
         "protocol": options.protocol,
@@ -458,7 +533,12 @@ def run_eval(options: EvalOptions, out: Callable[[str], None] = print) -> EvalRe
                     "total": round(time.perf_counter() - started, 1)},
         "git_commit": commit,
     }
+    meta["scorers"] = options.scorers
     paths = write_report(options.out, metrics, ablation, meta, headline_answers)
+    for scorer, item in extra.get("scorers", {}).items():
+        from app.evaluation.plots import plot_pr
+
+        paths[f"pr_{scorer}"] = plot_pr(item["pr_curve"], Path(options.out) / f"pr_{scorer}.png")
     if extra:
         report = json.loads(paths["json"].read_text(encoding="utf-8"))
         report.update(json.loads(json.dumps(extra, default=str, allow_nan=False)))

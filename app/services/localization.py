@@ -3,7 +3,9 @@
 ``localize`` decodes and describes each photo, runs the vision pipeline of
 ``app.vision.localizer`` against the building's serving index, combines the views
 when there are several, turns the evidence into a calibrated confidence and a
-status, and adds spoken directions when a destination was asked for.
+status, and adds spoken directions when a destination was asked for. With
+``scorer="fabmap"`` the places are ranked by the FAB-MAP posterior instead, and the
+status follows FAB-MAP's own rule (``WAYFINDER_FABMAP_THRESHOLD``).
 """
 
 from __future__ import annotations
@@ -16,7 +18,7 @@ from typing import Any
 from sqlalchemy.orm import Session
 
 from app.config import Settings
-from app.errors import InvalidInput, NotFound, WayfinderError
+from app.errors import Conflict, InvalidInput, NotFound, WayfinderError
 from app.navigation.graph import BuildingGraph
 from app.navigation.instructions import spoken_instructions
 from app.navigation.routing import Route, resolve_destination, shortest_route
@@ -29,7 +31,7 @@ from app.vision import decode, features, localizer
 __all__ = ["SCORERS", "MAX_VIEWS", "View", "parse_tests", "load_graph", "adjacency", "localizer_config",
            "localize", "describe", "answer", "route", "route_body"]
 
-SCORERS = ("tfidf",)
+SCORERS = localizer.SCORERS
 MAX_VIEWS = 5
 
 
@@ -153,8 +155,11 @@ def localize(
     graph = load_graph(session, building_id)
     target = resolve_destination(graph, destination) if destination else None
     serving = registry.get(building_id)
+    if scorer == "fabmap" and serving.map_index.fabmap is None:
+        raise Conflict(f"building {building_id}'s index (version {serving.version}) was trained without "
+                       "FAB-MAP; train it again to use scorer=fabmap")
     views = describe(serving, settings, images)
-    body = answer(serving, graph, settings, views, chosen, target)
+    body = answer(serving, graph, settings, views, chosen, target, scorer)
     body["timings_ms"]["total"] = round((time.perf_counter() - started) * 1000, 2)
     return body
 
@@ -174,6 +179,7 @@ def answer(
     views: list[View],
     chosen: tuple[str, ...],
     target: str | None = None,
+    scorer: str = "tfidf",
 ) -> dict[str, Any]:
     """Localize described views (current first) and shape the response body."""
     started = time.perf_counter()
@@ -181,7 +187,7 @@ def answer(
     config = localizer_config(settings)
     adjacent = adjacency(graph)
     view_tests = tuple(t for t in chosen if t != "sequence")
-    results = [localizer.localize_view(index, v.query, view_tests, config, adjacent) for v in views]
+    results = [localizer.localize_view(index, v.query, view_tests, config, adjacent, scorer=scorer) for v in views]
     current = results[0]
     timings: dict[str, float] = {
         "decode": sum(v.decode_ms for v in views),
@@ -194,6 +200,7 @@ def answer(
     tag, evidence = current.tag, current.evidence
     test_report: dict[str, Any] = dict(current.tests)
     view_tags: list[str | None] = [r.tag for r in results]
+    path: list[str | None] = view_tags
     if "sequence" in chosen and len(results) > 1:
         clock = time.perf_counter()
         combined = localizer.combine_sequence(results, adjacent)
@@ -205,18 +212,23 @@ def answer(
             "agreeing_views": combined.agreeing_views,
             "changed_answer": combined.tag != current.tag,
         }
-        tag, evidence = combined.tag, combined.evidence
+        tag, evidence, path = combined.tag, combined.evidence, combined.view_tags
 
-    status, confidence = localizer.decide(
-        evidence,
-        verified=current.verified,
-        has_tag=tag is not None,
-        tag=tag,
-        calibration=index.calibration,
-        min_inliers=config.min_inliers,
-        localized_at=settings.localized_confidence,
-        not_found_below=settings.not_found_confidence,
-    )
+    if scorer == "fabmap":
+        # A sequence's probability: the mean posterior of each view at its place on the path.
+        probability = sum(r.place_scores.get(t, 0.0) for r, t in zip(results, path, strict=True)) / len(results)
+        status, confidence = localizer.fabmap_decide(probability, tag is not None, settings.fabmap_threshold)
+    else:
+        status, confidence = localizer.decide(
+            evidence,
+            verified=current.verified,
+            has_tag=tag is not None,
+            tag=tag,
+            calibration=index.calibration,
+            min_inliers=config.min_inliers,
+            localized_at=settings.localized_confidence,
+            not_found_below=settings.not_found_confidence,
+        )
     body: dict[str, Any] = {
         "status": status,
         **(_place(graph, tag) if status != "not_found" else {"tag": None, "name": None, "floor": None}),
@@ -231,6 +243,7 @@ def answer(
             }
             for m in current.matches[:10]
         ],
+        "scorer": scorer,
         "tests": {"applied": list(chosen), **test_report},
         "index_version": serving.version,
         "keypoints": [v.keypoints for v in views],

@@ -493,6 +493,7 @@ class FabMap:
         self._places = _PlaceSet(tree.n_words, self._dtype)
         self._samples = _PlaceSet(tree.n_words, self._dtype)
         self._mean_field = _PlaceSet(tree.n_words, self._dtype)
+        self.sample_labels: list[str] | None = None
         self._prepare()
 
     # -- derived per-word constants -------------------------------------------------
@@ -532,6 +533,7 @@ class FabMap:
         train: sp.spmatrix | np.ndarray,
         config: FabMapConfig = FabMapConfig(),
         samples: sp.spmatrix | np.ndarray | None = None,
+        train_labels: Sequence[str] | None = None,
     ) -> "FabMap":
         """Learn the tree from (n_train, W) presences; new-place samples are
         ``samples`` (n_s, W) if given, else ``config.n_samples`` training rows drawn
@@ -549,13 +551,20 @@ class FabMap:
             n = train.shape[0]
             rows = np.sort(rng.choice(n, min(n, config.n_samples), replace=False)) if n else np.zeros(0, np.int64)
             samples = train[rows]
-        model.set_samples(samples)
+            labels = [str(train_labels[int(r)]) for r in rows] if train_labels is not None else None
+            model.set_samples(samples, labels)
+        else:
+            model.set_samples(samples)
         return model
 
-    def set_samples(self, samples: sp.spmatrix | np.ndarray) -> None:
-        """Replace the new-place samples: (n_s, W) presences, one place each."""
+    def set_samples(self, samples: sp.spmatrix | np.ndarray, labels: Sequence[str] | None = None) -> None:
+        """Replace the new-place samples: (n_s, W) presences, one place each, with an
+        optional label each (the place a sample was drawn from; see ``posterior_leaving_out``)."""
         s = _as_presence(samples)
         self._check_width(s)
+        if labels is not None and len(labels) != s.shape[0]:
+            raise ValueError(f"{len(labels)} labels for {s.shape[0]} samples")
+        self.sample_labels = None if labels is None else [str(label) for label in labels]
         self._samples = _PlaceSet(self.n_words, self._dtype)
         self._samples.append(self, s.astype(np.float64), np.ones(s.shape[0], np.int64))
 
@@ -685,6 +694,24 @@ class FabMap:
             new = float(self._mean_field.loglik(*state)[0])
         return self._normalise(known, new)
 
+    def posterior_leaving_out(self, words: np.ndarray, place_labels: Sequence[str]) -> np.ndarray:
+        """``posterior`` with the samples labelled like the likeliest known place left out
+        of the new-place term. ``place_labels``: (n_places,) the label of each place.
+
+        For samples drawn from the map itself (``sample_labels``): a view of a mapped
+        place must not look new because it resembles its own place's images, which
+        the paper's samples (from other places) never include.
+        """
+        state = self._active(words)
+        known = self._places.loglik(*state)
+        if self.config.new_place != "sampled" or not self._samples.size or self.sample_labels is None or not known.size:
+            return self.posterior(words)
+        ll = self._samples.loglik(*state)
+        best = place_labels[int(np.argmax(known))]
+        keep = np.array([label != best for label in self.sample_labels], bool)
+        ll = ll[keep] if keep.any() else ll
+        return self._normalise(known, float(logsumexp(ll) - np.log(ll.size)))
+
     def _normalise(self, known: np.ndarray, new: float) -> np.ndarray:
         p_new = float(self.config.p_new_place)
         n = known.size
@@ -731,7 +758,8 @@ class FabMap:
             "cond": self.tree.cond,
             "tree_meta": np.array([self.tree.total_mi, self.tree.n_train], np.float64),
             "meta": np.frombuffer(
-                json.dumps({"format_version": FORMAT_VERSION, "config": self.config.to_dict()}).encode(), np.uint8
+                json.dumps({"format_version": FORMAT_VERSION, "config": self.config.to_dict(),
+                            "sample_labels": self.sample_labels}).encode(), np.uint8
             ),
         }
         for name, ps in (("places", self._places), ("samples", self._samples)):
@@ -771,4 +799,6 @@ class FabMap:
         model = cls(tree, config)
         model._places.append(model, *parts["places"])
         model._samples.append(model, *parts["samples"])
+        labels = meta.get("sample_labels")
+        model.sample_labels = None if labels is None else [str(label) for label in labels]
         return model

@@ -17,6 +17,12 @@ Stages, each switchable for ablations (``TESTS``):
 Without ``graph`` the place is the best verified image's tag (or, without
 ``homography`` either, the majority tag among the top ranked images: the thesis's
 baseline). Arrays in, dataclasses out: no database, no HTTP.
+
+``scorer="fabmap"`` replaces stage 1 with the FAB-MAP posterior over places (tags)
+plus a new place (``MapIndex.fabmap``): candidates are the images of the likeliest
+places, the homography test can follow, and the answer carries the posterior as its
+probability (``fabmap_decide``). Query expansion and the graph test belong to the
+tf-idf ranking and are skipped.
 """
 
 from __future__ import annotations
@@ -43,10 +49,12 @@ __all__ = [
     "localize_view",
     "combine_sequence",
     "decide",
+    "fabmap_decide",
     "self_calibrate",
 ]
 
 TESTS = ("homography", "query_expansion", "graph", "sequence")
+SCORERS = ("tfidf", "fabmap")
 Adjacency = Callable[[str, str], bool]
 
 
@@ -100,6 +108,9 @@ class Match:
 
 @dataclass
 class ViewResult:
+    """``fabmap`` (FAB-MAP scorer only): ``{"probability", "new_place", "best"}``, the
+    posterior of the answer's place, of the new place, and the likeliest place."""
+
     tag: str | None
     place_scores: dict[str, float]
     matches: list[Match]
@@ -107,6 +118,7 @@ class ViewResult:
     verified: bool
     tests: dict[str, dict]
     timings_ms: dict[str, float]
+    fabmap: dict | None = None
 
 
 @dataclass
@@ -189,8 +201,14 @@ def localize_view(
     config: LocalizerConfig = LocalizerConfig(),
     adjacent: Adjacency | None = None,
     exclude: set[int] | None = None,
+    scorer: str = "tfidf",
 ) -> ViewResult:
-    """Localize one view. ``exclude``: map rows to ignore (self-calibration)."""
+    """Localize one view. ``exclude``: map rows to ignore (self-calibration).
+    ``scorer``: "tfidf" or "fabmap" (``ValueError`` if the index has no FAB-MAP model)."""
+    if scorer == "fabmap":
+        return _localize_fabmap(index, query, set(tests), config)
+    if scorer != "tfidf":
+        raise ValueError(f"unknown scorer {scorer!r}")
     tests = set(tests)
     timings: dict[str, float] = {}
     report: dict[str, dict] = {}
@@ -253,6 +271,84 @@ def localize_view(
         for r in candidates[: config.verify_top_n]
     ]
     return ViewResult(tag, place_scores, matches, evidence, use_homography, report, timings)
+
+
+def _localize_fabmap(index: MapIndex, query: QueryFeatures, tests: set[str], config: LocalizerConfig) -> ViewResult:
+    """FAB-MAP ranking of places, then (optionally) the homography test on their images.
+
+    Candidates: the images of the places in posterior order, each place's images in
+    tf-idf order, ``top_k`` in all. With the homography test the answer is the
+    likeliest place that has a verified image; without it, the likeliest place.
+    """
+    if index.fabmap is None:
+        raise ValueError("this index has no FAB-MAP model; train the building again")
+    timings: dict[str, float] = {}
+    report: dict[str, dict] = {}
+    clock = time.perf_counter()
+    posterior = index.fabmap.posterior_leaving_out(query.words, index.fabmap_tags)
+    known, new_place = posterior[:-1], float(posterior[-1])
+    # A FAB-MAP place is a tag or a single image; a tag's probability sums its places.
+    probability_of: dict[str, float] = {}
+    for label, p in zip(index.fabmap_tags, known.tolist(), strict=True):
+        probability_of[label] = probability_of.get(label, 0.0) + p
+    tag_order = sorted(probability_of, key=lambda t: -probability_of[t])
+    scores = index.inverted.score(query.vector)
+    rows_of: dict[str, list[int]] = {}
+    for row, tag in enumerate(index.tags):
+        rows_of.setdefault(tag, []).append(row)
+    ranked: list[int] = []
+    for place in tag_order:
+        if len(ranked) >= config.top_k:
+            break
+        rows = sorted(rows_of.get(place, ()), key=lambda r: -scores[r])
+        ranked.extend(rows[: config.top_k - len(ranked)])
+    similarity = {r: float(scores[r]) for r in ranked}
+    timings["rank"] = (time.perf_counter() - clock) * 1000
+    place_scores = {t: probability_of[t] for t in tag_order if probability_of[t] > 1e-6}
+    for skipped in ("query_expansion", "graph"):
+        if skipped in tests:
+            report[skipped] = {"skipped": "not used with the fabmap scorer"}
+
+    use_homography = "homography" in tests
+    inliers: dict[int, int] = {}
+    if use_homography:
+        clock = time.perf_counter()
+        verifier = _Verifier(index, query, config.verify)
+        verifier.check(ranked[: config.verify_top_n])
+        inliers = verifier.inliers
+        timings["homography"] = (time.perf_counter() - clock) * 1000
+        passed = [r for r in ranked if inliers.get(r, 0) >= config.min_inliers]
+        report["homography"] = {"checked": len(inliers), "kept": len(passed), "rejected": len(inliers) - len(passed)}
+        verified_tags = {index.tags[r] for r in passed}
+        tag = next((t for t in tag_order if t in verified_tags), None)
+        candidates = sorted(passed, key=lambda r: (-probability_of[index.tags[r]], -inliers[r]))
+    else:
+        tag = tag_order[0] if tag_order else None
+        candidates = ranked
+    best = tag_order[0] if tag_order else None
+    fabmap_report = {"probability": probability_of.get(tag, 0.0) if tag else 0.0, "new_place": new_place,
+                     "best": best}
+    report["fabmap"] = {**fabmap_report, "places": len(index.fabmap_tags)}
+    same = [r for r in candidates if index.tags[r] == tag]
+    evidence = confidence.Evidence(
+        best_inliers=float(max((inliers.get(r, 0) for r in same), default=0)),
+        second_inliers=float(max((inliers.get(r, 0) for r in inliers if index.tags[r] != tag), default=0)),
+        vote_share=fabmap_report["probability"],
+        top_similarity=max((similarity[r] for r in same), default=0.0),
+        second_similarity=max((similarity[r] for r in similarity if index.tags[r] != tag), default=0.0),
+        views=1,
+    )
+    matches = [Match(r, index.tags[r], similarity[r], inliers.get(r) if use_homography else None)
+               for r in candidates[: config.verify_top_n]]
+    return ViewResult(tag, place_scores, matches, evidence, use_homography, report, timings, fabmap_report)
+
+
+def fabmap_decide(probability: float, has_tag: bool, threshold: float) -> tuple[str, float]:
+    """FAB-MAP's own rule: ``localized`` when the place's posterior reaches
+    ``threshold`` (the paper's 0.9), else ``not_found``; the posterior is the confidence."""
+    if not has_tag:
+        return "not_found", 0.0
+    return ("localized" if probability >= threshold else "not_found"), float(probability)
 
 
 def _expand(

@@ -170,3 +170,24 @@ def test_localize_requests_are_not_written_to_the_audit_log(trained_building):
     assert client.post(f"/v1/buildings/{building_id}/localize", files={"image": _jpeg(query)}).status_code == 200
     with factory() as session:
         assert session.scalar(select(func.count(AuditLog.id))) == before
+
+
+def test_fabmap_scorer_localizes_a_known_place_and_refuses_elsewhere(trained_building):
+    client, building_id, info = trained_building
+    url = f"/v1/buildings/{building_id}/localize"
+    query, _ = scenes.view(info.textures["place-2"], seed=4321)
+    body = client.post(url, files={"image": _jpeg(query)}, data={"scorer": "fabmap"}).json()
+    assert body["scorer"] == "fabmap" and body["tests"]["fabmap"]["best"] == "place-2"
+    assert body["confidence"] == round(body["tests"]["fabmap"]["probability"], 4) > 0.5
+    # FAB-MAP's own rule: a place at posterior 0.9 or more, else not found.
+    assert body["status"] == ("localized" if body["confidence"] >= 0.9 else "not_found")
+    assert body["tag"] == ("place-2" if body["status"] == "localized" else None)
+    assert body["matches"] and {m["tag"] for m in body["matches"]} == {"place-2"}
+    elsewhere, _ = scenes.view(scenes.place_texture(99_999), seed=3)
+    away = client.post(url, files={"image": _jpeg(elsewhere)}, data={"scorer": "fabmap"}).json()
+    assert away["status"] == "not_found" and away["tag"] is None
+    sequence = [("images", _jpeg(v)) for v in scenes.sequence(info.textures["place-0"], 2468, 3)]
+    walked = client.post(url, files=sequence, data={"scorer": "fabmap"}).json()
+    assert walked["tests"]["sequence"]["path"] == ["place-0"] * 3
+    unknown = client.post(url, files={"image": _jpeg(query)}, data={"scorer": "bm25"})
+    assert unknown.status_code == 422 and "fabmap" in unknown.json()["detail"]

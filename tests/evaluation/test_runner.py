@@ -141,3 +141,43 @@ def test_bad_protocol_is_a_clear_error(tmp_path):
     manifest, _ = write_dataset(tmp_path)
     with pytest.raises(ValueError, match="unknown protocol"):
         run_eval(EvalOptions(manifest=manifest, protocol="nope", progress=False))
+
+
+def test_both_scorers_on_one_map_in_process(tmp_path, settings_factory):
+    manifest, graph = write_dataset(tmp_path / "data")
+    distractors = write_distractors(tmp_path / "elsewhere")
+    out = tmp_path / "out"
+    result = run_eval(EvalOptions(manifest=manifest, graph=graph, tests="ablation", out=out, vocabulary_size=50,
+                                  distractors=distractors, progress=False, settings=settings_factory(),
+                                  scorers="tfidf,fabmap,fabmap_image"))
+    fabmap_rows = [("fabmap",), ("fabmap", "homography"), ("fabmap_image",), ("fabmap_image", "homography")]
+    assert list(result.answers)[-4:] == fabmap_rows and len(result.answers) == 8 + 4
+    report = json.loads((out / "report.json").read_text())
+    assert report["meta"]["headline_tests"] == "homography,query_expansion,graph"
+    assert set(report["scorers"]) == {"tfidf", "fabmap", "fabmap_image"}
+    assert report["scorers"]["fabmap"]["tests"] == ["fabmap", "homography"]
+    fab = report["scorers"]["fabmap"]["metrics"]
+    # 50 words leave FAB-MAP little to tell places apart by; the figures must exist.
+    assert fab["place_top1"] >= 0.5 and {"share_localized", "pr_auc", "latency_ms_p50"} <= set(fab)
+    # FAB-MAP's statuses follow its own rule: localized exactly at posterior >= 0.9.
+    for answer in result.answers[("fabmap", "homography")]:
+        assert answer.status in ("localized", "not_found")
+        assert (answer.status == "localized") == (answer.confidence >= 0.9)
+    assert report["scorers"]["fabmap_image"]["metrics"]["place_top1"] >= 0.5
+    for name in ("pr_tfidf.png", "pr_fabmap.png", "pr_fabmap_image.png"):
+        assert (out / name).stat().st_size > 0
+
+
+def test_fabmap_alone_over_http(tmp_path, app_client):
+    manifest, graph = write_dataset(tmp_path / "data")
+    result = run_eval(EvalOptions(manifest=manifest, graph=graph, tests="homography", out=tmp_path / "out",
+                                  vocabulary_size=50, progress=False, client=app_client, token=ADMIN_TOKEN,
+                                  scorers="fabmap"))
+    assert list(result.answers) == [("fabmap", "homography")]
+    assert result.metrics["place_top1"] == 1.0
+
+
+def test_unknown_scorer_is_a_clear_error(tmp_path):
+    manifest, graph = write_dataset(tmp_path / "data")
+    with pytest.raises(ValueError, match="unknown scorer"):
+        run_eval(EvalOptions(manifest=manifest, graph=graph, out=tmp_path / "out", scorers="bm25", progress=False))
