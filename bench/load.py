@@ -9,7 +9,10 @@ does). Prints, per client count: requests/s, p50/p95/p99 latency of the answered
 requests, errors, shed requests, and the server's resident memory (VmRSS at the start
 and the end of the run, its growth, the highest seen, and VmHWM; the server is
 ``--server-pid`` or the process listening on the URL's port, found through /proc).
-Loopback servers only. Not a pass/fail test.
+Before each client count, ``--warmup`` seconds of the same load are run and discarded, so
+that the memory growth reported is that of a warm server (the first requests of a fresh
+process fill caches, thread arenas and the kernels' buffers). Loopback servers only. Not
+a pass/fail test.
 
     python bench/load.py --url http://127.0.0.1:8000 --manifest ../shared/datasets/ie-tower-dev/manifest.csv \\
         --clients 1,4,8 --duration 30 [--token T] [--building ID] [--sequence N] [--server-pid PID]
@@ -302,6 +305,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--sequence", type=int, default=1, help="photos per request (default 1)")
     parser.add_argument("--tests", default=None, help="tests form field (default: the server's default)")
     parser.add_argument("--server-pid", type=int, help="server pid for memory (default: found from the port)")
+    parser.add_argument("--warmup", type=float, default=15.0,
+                        help="seconds of discarded load before each client count (default 15)")
     args = parser.parse_args(argv)
 
     url = args.url.rstrip("/")
@@ -323,6 +328,9 @@ def main(argv: list[str] | None = None) -> int:
 
     results: list[Run] = []
     for clients in counts:
+        if args.warmup > 0:
+            run_load(url, building_id, payloads, clients, min(args.warmup, MAX_DURATION_S), args.max_requests,
+                     headers, args.tests, pid)
         run = run_load(url, building_id, payloads, clients, duration, args.max_requests, headers, args.tests, pid)
         results.append(run)
         print(f"  {clients} client(s): {run.requests} requests, {run.errors} errors", file=sys.stderr)
