@@ -28,7 +28,9 @@ log = logging.getLogger(__name__)
 
 @dataclass(frozen=True)
 class ServingIndex:
-    """The index a building localizes against. ``trained_at`` is the record's creation time."""
+    """The index a building localizes against. ``trained_at`` is the record's creation time.
+    ``dropped_images``: ids of the stored index's images that were deleted before it was
+    loaded, left out in memory (an incremental training stores the index without them)."""
 
     building_id: int
     version: int
@@ -36,12 +38,16 @@ class ServingIndex:
     map_index: MapIndex
     loaded_at: datetime
     trained_at: datetime | None = None
+    dropped_images: tuple[int, ...] = ()
 
 
 def load_serving_index(session: Session, building_id: int, index_id: int) -> ServingIndex:
     """Rebuild the stored index ``index_id``: vocabulary, blob and the images' features.
 
-    Raises ``ValueError``/``LookupError`` when anything is missing or damaged.
+    Images deleted since the index was stored (deletion is allowed while an index
+    serves) are dropped in memory, as an incremental update would drop them, and
+    listed in ``dropped_images``. Raises ``ValueError``/``LookupError`` when anything
+    else is missing or damaged.
     """
     record = session.get(MapIndexRecord, index_id)
     if record is None or record.building_id != building_id:
@@ -56,7 +62,10 @@ def load_serving_index(session: Session, building_id: int, index_id: int) -> Ser
         .where(Image.building_id == building_id)
     )
     images = {image_id: features.from_blobs(kp, desc) for image_id, kp, desc in rows}
-    map_index = MapIndex.from_bytes(record.blob, centroids, images)
+    dropped = tuple(int(i) for i in MapIndex.stored_image_ids(record.blob) if int(i) not in images)
+    map_index = MapIndex.from_bytes(record.blob, centroids, images, drop_missing=True)
+    if dropped:
+        log.info("building %s: index %s loaded without %d deleted images", building_id, index_id, len(dropped))
     return ServingIndex(
         building_id=building_id,
         version=record.version,
@@ -64,6 +73,7 @@ def load_serving_index(session: Session, building_id: int, index_id: int) -> Ser
         map_index=map_index,
         loaded_at=utcnow(),
         trained_at=record.created_at,
+        dropped_images=dropped,
     )
 
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 from fastapi import APIRouter, Response, status
 
 from app.db import ON_COMMIT
+from app.api.params import INVALID_REQUEST, BuildingId
 from app.deps import AdminDep, JobRunnerDep, RegistryDep, SessionDep, SettingsDep
 from app.errors import Conflict
 from app.schemas.buildings import BuildingCreate, BuildingList, BuildingOut, IndexState
@@ -14,7 +15,7 @@ from app.schemas.jobs import JobCreated, TrainRequest
 from app.services import buildings, graph, jobs, training
 
 router = APIRouter(prefix="/v1/buildings", tags=["buildings"],
-                   responses={401: {"model": ErrorBody}, 404: {"model": ErrorBody}})
+                   responses={401: {"model": ErrorBody}, 404: {"model": ErrorBody}, **INVALID_REQUEST})
 
 
 def _out(info: buildings.BuildingInfo) -> BuildingOut:
@@ -42,19 +43,19 @@ def list_buildings(_: AdminDep, session: SessionDep, registry: RegistryDep) -> B
 
 
 @router.get("/{building_id}", response_model=BuildingOut)
-def get_building(building_id: int, _: AdminDep, session: SessionDep, registry: RegistryDep) -> BuildingOut:
+def get_building(building_id: BuildingId, _: AdminDep, session: SessionDep, registry: RegistryDep) -> BuildingOut:
     return _out(buildings.describe(session, buildings.get_building(session, building_id), registry))
 
 
 @router.delete("/{building_id}", status_code=status.HTTP_204_NO_CONTENT)
-def delete_building(building_id: int, _: AdminDep, session: SessionDep, registry: RegistryDep) -> Response:
+def delete_building(building_id: BuildingId, _: AdminDep, session: SessionDep, registry: RegistryDep) -> Response:
     buildings.delete_building(session, building_id)
     session.info.setdefault(ON_COMMIT, []).append(lambda: registry.drop(building_id))
     return Response(status_code=status.HTTP_204_NO_CONTENT)
 
 
 @router.put("/{building_id}/graph", response_model=GraphOut, responses={422: {"model": ErrorBody}})
-def put_graph(building_id: int, body: GraphIn, _: AdminDep, session: SessionDep) -> GraphOut:
+def put_graph(building_id: BuildingId, body: GraphIn, _: AdminDep, session: SessionDep) -> GraphOut:
     buildings.get_building(session, building_id)
     graph.replace_graph(
         session,
@@ -66,7 +67,7 @@ def put_graph(building_id: int, body: GraphIn, _: AdminDep, session: SessionDep)
 
 
 @router.get("/{building_id}/graph", response_model=GraphOut)
-def get_graph(building_id: int, _: AdminDep, session: SessionDep) -> GraphOut:
+def get_graph(building_id: BuildingId, _: AdminDep, session: SessionDep) -> GraphOut:
     buildings.get_building(session, building_id)
     return _graph_out(session, building_id)
 
@@ -82,15 +83,19 @@ def _graph_out(session, building_id: int) -> GraphOut:
 
 @router.post("/{building_id}/train", status_code=status.HTTP_202_ACCEPTED, response_model=JobCreated,
              responses={409: {"model": ErrorBody}})
-def train(building_id: int, _: AdminDep, session: SessionDep, settings: SettingsDep, runner: JobRunnerDep,
+def train(building_id: BuildingId, _: AdminDep, session: SessionDep, settings: SettingsDep, runner: JobRunnerDep,
           body: TrainRequest | None = None) -> JobCreated:
-    """Queue training; poll ``GET /v1/jobs/{job_id}``. The previous index serves meanwhile."""
+    """Queue training; poll ``GET /v1/jobs/{job_id}``. The previous index serves meanwhile.
+    ``mode: "incremental"`` extends the serving index (409 when there is none)."""
+    body = body or TrainRequest()
     buildings.get_building(session, building_id)
     running = jobs.active_job(session, building_id, training.TRAIN)
     if running is not None:
         raise Conflict(f"building {building_id} is already training (job {running.id}, {running.state})",
                        extra={"job_id": running.id})
     training.check_trainable(session, settings, building_id)
-    params = {"vocabulary_size": body.vocabulary_size if body else None}
+    if body.mode == "incremental":
+        training.check_extendable(session, building_id)
+    params = {"vocabulary_size": body.vocabulary_size, "mode": body.mode}
     job = jobs.create_job(session, training.TRAIN, building_id, params, runner=runner)
     return JobCreated(job_id=job.id)

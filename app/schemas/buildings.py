@@ -1,7 +1,7 @@
 from __future__ import annotations
 
 from datetime import datetime
-from typing import Literal
+from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
@@ -21,6 +21,14 @@ class IndexState(BaseModel):
     vocabulary_size: int | None = None
     n_images: int | None = None
     reason: str | None = None
+    mode: Literal["full", "incremental"] | None = Field(
+        default=None, description="how the serving index was made")
+    retrain_advisable: bool | None = Field(
+        default=None, description="a full training is advisable (see advice); null without an index")
+    advice: str | None = None
+    advice_numbers: dict[str, Any] | None = Field(
+        default=None, description="what the advice rests on: images added/removed since the last full training, "
+                                  "their share, mean quantization distances and their ratio")
 
 
 class BuildingOut(BaseModel):

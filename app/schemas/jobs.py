@@ -3,16 +3,26 @@ from __future__ import annotations
 from datetime import datetime
 from typing import Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 __all__ = ["TrainRequest", "JobCreated", "JobOut"]
 
 
 class TrainRequest(BaseModel):
-    model_config = ConfigDict(json_schema_extra={"examples": [{}, {"vocabulary_size": 5000}]})
+    model_config = ConfigDict(json_schema_extra={"examples": [{}, {"vocabulary_size": 5000}, {"mode": "incremental"}]})
 
     vocabulary_size: int | None = Field(default=None, ge=2, le=200_000,
                                         description="words k; chosen from the descriptor count when absent")
+    mode: Literal["full", "incremental"] = Field(
+        default="full",
+        description="full: train a new vocabulary; incremental: add the images stored since and drop the deleted "
+                    "ones on the serving index's vocabulary (seconds, no k-means)")
+
+    @model_validator(mode="after")
+    def _size_is_for_full_training(self) -> "TrainRequest":
+        if self.mode == "incremental" and self.vocabulary_size is not None:
+            raise ValueError("vocabulary_size applies to a full training; an incremental one keeps the vocabulary")
+        return self
 
 
 class JobCreated(BaseModel):

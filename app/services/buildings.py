@@ -14,7 +14,19 @@ from app.models import Building, Image, Node
 from app.serving import IndexRegistry
 
 __all__ = ["BuildingInfo", "create_building", "get_building", "find_building", "list_buildings",
-           "describe", "delete_building", "index_state"]
+           "describe", "delete_building", "index_state", "retrain_advice",
+           "RETRAIN_CHANGED_SHARE", "RETRAIN_DISTANCE_RATIO", "MIN_ADVICE_DESCRIPTORS"]
+
+# A full retraining is advised when, since the last one, added plus removed images
+# exceed this share of the images it was trained on (the vocabulary, tree and
+# confidence model then describe a map that is mostly another one) ...
+RETRAIN_CHANGED_SHARE = 0.5
+# ... or when the added descriptors sit this much farther from their words than the
+# training descriptors did (a vocabulary that does not fit the new views). Held-out
+# views of the same building measure about 1.0 (bench/incremental.py).
+RETRAIN_DISTANCE_RATIO = 1.10
+# Below this many added descriptors the mean distance is too noisy to judge the fit.
+MIN_ADVICE_DESCRIPTORS = 2000
 
 
 @dataclass
@@ -55,24 +67,85 @@ def list_buildings(session: Session) -> list[Building]:
     return list(session.scalars(select(Building).order_by(Building.id)))
 
 
-def index_state(building: Building, registry: IndexRegistry) -> dict[str, Any]:
-    """``{"state": "none"|"ready"|"unavailable", "version", "trained_at", ...}``."""
+def retrain_advice(config: dict[str, Any]) -> tuple[bool, str | None, dict[str, Any]]:
+    """(retrain advisable, why, the numbers behind it) from an index's config.
+
+    A full training has nothing to advise (its numbers are its own baseline). After
+    incremental updates: the share of images added or removed since the last full
+    training against ``RETRAIN_CHANGED_SHARE``, and the ratio of the added
+    descriptors' mean quantization distance to the training descriptors' against
+    ``RETRAIN_DISTANCE_RATIO`` (judged from ``MIN_ADVICE_DESCRIPTORS`` added ones).
+    """
+    update = config.get("update") or {}
+    train_distance = (config.get("quantization") or {}).get("train_mean_distance")
+    numbers: dict[str, Any] = {"mode": config.get("mode", "full"), "train_mean_distance": train_distance}
+    if update.get("mode") != "incremental":
+        return False, None, numbers
+    at_full = int(update.get("images_at_full") or 0)
+    changed = int(update.get("added_since_full", 0)) + int(update.get("removed_since_full", 0))
+    share = changed / at_full if at_full else None
+    added_descriptors = int(update.get("added_descriptors_since_full", 0))
+    added_distance = update.get("added_mean_distance_since_full")
+    ratio = (added_distance / train_distance
+             if added_distance is not None and train_distance and added_descriptors >= MIN_ADVICE_DESCRIPTORS else None)
+    numbers.update(
+        full_index_id=update.get("full_index_id"), images_at_full=at_full,
+        added_since_full=update.get("added_since_full", 0), removed_since_full=update.get("removed_since_full", 0),
+        changed_share=None if share is None else round(share, 4),
+        added_descriptors_since_full=added_descriptors, added_mean_distance=added_distance,
+        distance_ratio=None if ratio is None else round(ratio, 4),
+    )
+    reasons = []
+    if share is not None and share > RETRAIN_CHANGED_SHARE:
+        reasons.append(f"{changed} images were added or removed since the last full training, "
+                       f"{share:.0%} of its {at_full} (over {RETRAIN_CHANGED_SHARE:.0%})")
+    if ratio is not None and ratio > RETRAIN_DISTANCE_RATIO:
+        reasons.append(f"the added descriptors fit the vocabulary poorly: mean quantization distance "
+                       f"{added_distance:.4f} against {train_distance:.4f} for the training descriptors "
+                       f"(x{ratio:.2f}, over x{RETRAIN_DISTANCE_RATIO:.2f})")
+    if not reasons:
+        return False, None, numbers
+    return True, "; ".join(reasons) + "; a full training (mode \"full\") is advisable", numbers
+
+
+def index_state(building: Building, registry: IndexRegistry, present_ids: set[int] | None = None) -> dict[str, Any]:
+    """``{"state": "none"|"ready"|"unavailable", "version", "trained_at", ...}``.
+
+    ``present_ids``: the building's stored image ids, to report serving images that
+    were deleted since (omitted: not checked).
+    """
     state: dict[str, Any] = {
         "state": "none", "version": None, "trained_at": None,
         "vocabulary_size": None, "n_images": None, "reason": None,
+        "mode": None, "retrain_advisable": None, "advice": None, "advice_numbers": None,
     }
     serving, reason = registry.peek(building.id)
     if serving is not None:
+        advisable, advice, numbers = retrain_advice(serving.map_index.config)
         state.update(
             state="ready",
             version=serving.version,
             trained_at=serving.trained_at,
             vocabulary_size=int(serving.map_index.quantizer.size),
             n_images=serving.map_index.size,
+            mode=numbers["mode"],
+            retrain_advisable=advisable,
+            advice=advice,
+            advice_numbers=numbers,
         )
+        notes = []
         if building.serving_index_id not in (None, serving.index_id):
-            state["reason"] = (f"a newer index (id {building.serving_index_id}) was stored by another process; "
-                               "restart the server to serve it")
+            notes.append(f"a newer index (id {building.serving_index_id}) was stored by another process; "
+                         "restart the server to serve it")
+        if serving.dropped_images:
+            notes.append(f"{len(serving.dropped_images)} images of stored index {serving.index_id} were deleted "
+                         "before it was loaded and are left out in memory; an incremental training stores that")
+        if present_ids is not None:
+            deleted = [i for i in serving.map_index.image_ids.tolist() if int(i) not in present_ids]
+            if deleted:
+                notes.append(f"{len(deleted)} images of the serving index were deleted (e.g. {deleted[0]}); it "
+                             "still matches them until an incremental training (mode \"incremental\") drops them")
+        state["reason"] = "; ".join(notes) or None
     elif reason is not None:
         state.update(state="unavailable", reason=reason)
     elif building.serving_index_id is not None:
@@ -83,7 +156,8 @@ def index_state(building: Building, registry: IndexRegistry) -> dict[str, Any]:
 def describe(session: Session, building: Building, registry: IndexRegistry) -> BuildingInfo:
     image_count = session.scalar(select(func.count(Image.id)).where(Image.building_id == building.id)) or 0
     node_count = session.scalar(select(func.count(Node.id)).where(Node.building_id == building.id)) or 0
-    return BuildingInfo(building, int(image_count), int(node_count), index_state(building, registry))
+    present = set(session.scalars(select(Image.id).where(Image.building_id == building.id)))
+    return BuildingInfo(building, int(image_count), int(node_count), index_state(building, registry, present))
 
 
 def delete_building(session: Session, building_id: int) -> None:

@@ -251,17 +251,18 @@ def get_image(session: Session, building_id: int, image_id: int) -> Image:
 
 
 def delete_image(session: Session, registry: IndexRegistry, building_id: int, image_id: int) -> None:
-    """Delete one image. Refused (409) while the building trains, and for an image the
-    serving index uses: deleting it would leave the stored index unloadable after a restart."""
+    """Delete one image. Refused (409) while the building trains (the job reads the
+    building's images).
+
+    An image of the serving index may be deleted: that index keeps serving from memory
+    (it still matches the image) until the next training, incremental or full, leaves
+    it out; the building's ``index.reason`` says so meanwhile. After a restart the
+    stored index loads without the deleted images (``app.serving.load_serving_index``).
+    ``registry`` is kept for callers; the policy no longer needs it.
+    """
     image = get_image(session, building_id, image_id)
     training = active_job(session, building_id, "train")
     if training is not None:
         raise Conflict(f"building {building_id} is training (job {training.id}); delete images after it finishes")
-    serving, _ = registry.peek(building_id)
-    if serving is not None and image_id in serving.map_index.row_of():
-        raise Conflict(
-            f"image {image_id} is part of the serving index (version {serving.version}); "
-            "it cannot be deleted while that index serves"
-        )
     session.delete(image)
     session.flush()

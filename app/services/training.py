@@ -5,6 +5,15 @@ or inside the job runner (``run_train_job``). The new vocabulary and index are
 stored in one transaction that also points the building at them; only after that
 commit is the serving index swapped. A failure anywhere leaves the previous
 index stored and serving.
+
+``update_building`` is the incremental mode: no k-means. It takes the serving index,
+quantizes the images stored since with its vocabulary and match projection, drops
+the deleted ones, rebuilds the tf-idf and the FAB-MAP places of the affected tags on
+the kept Chow-Liu tree (``MapIndex.updated``), keeps the confidence calibration (a
+new tag gets the calibration's default place reliability, its overall positive
+rate), and stores a new index version on the same vocabulary, swapped in the same
+way. Its config's ``update`` block records what changed since the last full
+training; ``app.services.buildings.retrain_advice`` reads it.
 """
 
 from __future__ import annotations
@@ -19,17 +28,20 @@ from sqlalchemy.orm import Session, sessionmaker
 from app.config import Settings
 from app.db import session_scope
 from app.errors import Conflict, TooFewImages
-from app.models import Image, ImageFeatures, MapIndexRecord, Node, Vocabulary, utcnow
+from app.models import Building, Image, ImageFeatures, MapIndexRecord, Node, Vocabulary, utcnow
 from app.services.buildings import get_building
 from app.services.jobs import JobContext, JobSpec, Progress
-from app.serving import ServingIndex
+from app.serving import ServingIndex, load_serving_index
 from app.services.localization import adjacency, load_graph, localizer_config
 from app.vision import features, localizer, vocabulary
-from app.vision.map_index import ImageEntry, MapIndex
+from app.vision.map_index import ImageEntry, MapIndex, UpdateStats
 
-__all__ = ["TrainResult", "check_trainable", "train_building", "run_train_job", "TRAIN"]
+__all__ = ["TrainResult", "check_trainable", "check_extendable", "train_building", "update_building",
+           "run_train_job", "TRAIN", "MODES", "NO_INDEX_TO_EXTEND"]
 
 TRAIN = "train"
+MODES = ("full", "incremental")
+NO_INDEX_TO_EXTEND = "no trained index to extend; run a full training"
 
 
 @dataclass(frozen=True)
@@ -42,6 +54,10 @@ class TrainResult:
     n_images: int
     n_descriptors: int
     seconds: float
+    mode: str = "full"
+    base_index_id: int | None = None
+    images_added: int = 0
+    images_removed: int = 0
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -63,8 +79,16 @@ def check_trainable(session: Session, settings: Settings, building_id: int) -> t
     return int(n_images), int(n_descriptors)
 
 
-def _load_entries(session: Session, building_id: int) -> tuple[list[ImageEntry], dict[str, Any]]:
-    rows = session.execute(
+def check_extendable(session: Session, building_id: int) -> int:
+    """The serving index id an incremental training would extend; ``Conflict`` if none."""
+    building = get_building(session, building_id)
+    if building.serving_index_id is None:
+        raise Conflict(NO_INDEX_TO_EXTEND)
+    return int(building.serving_index_id)
+
+
+def _entry_query(building_id: int):
+    return (
         select(Image.id, Node.tag, Image.walk, Image.order, ImageFeatures.keypoints,
                ImageFeatures.descriptors, ImageFeatures.config)
         .join(Node, Node.id == Image.node_id)
@@ -72,6 +96,10 @@ def _load_entries(session: Session, building_id: int) -> tuple[list[ImageEntry],
         .where(Image.building_id == building_id)
         .order_by(Image.id)
     )
+
+
+def _load_entries(session: Session, building_id: int) -> tuple[list[ImageEntry], dict[str, Any]]:
+    rows = session.execute(_entry_query(building_id))
     entries: list[ImageEntry] = []
     feature_config: dict[str, Any] = {}
     for image_id, tag, walk, order, kp_blob, desc_blob, config in rows:
@@ -79,6 +107,35 @@ def _load_entries(session: Session, building_id: int) -> tuple[list[ImageEntry],
         entries.append(ImageEntry(image_id, tag, keypoints, descriptors, walk, order))
         feature_config = feature_config or dict(config or {})
     return entries, feature_config
+
+
+def _load_some_entries(session: Session, building_id: int, image_ids: list[int]
+                       ) -> tuple[list[ImageEntry], list[dict[str, Any]]]:
+    """The entries of ``image_ids`` (ascending id) and each one's feature config.
+    Chunks keep the IN list under SQLite's bound-parameter limit."""
+    entries: list[ImageEntry] = []
+    configs: list[dict[str, Any]] = []
+    for start in range(0, len(image_ids), 500):
+        chunk = image_ids[start : start + 500]
+        for image_id, tag, walk, order, kp_blob, desc_blob, config in session.execute(
+                _entry_query(building_id).where(Image.id.in_(chunk))):
+            keypoints, descriptors = features.from_blobs(kp_blob, desc_blob)
+            entries.append(ImageEntry(image_id, tag, keypoints, descriptors, walk, order))
+            configs.append(dict(config or {}))
+    return entries, configs
+
+
+def _store_serving_record(session: Session, building: Building, vocabulary_id: int,
+                          map_index: MapIndex) -> MapIndexRecord:
+    """Store ``map_index`` as the building's next index version and make it the serving one."""
+    previous = session.scalar(select(func.max(MapIndexRecord.version)).where(MapIndexRecord.building_id == building.id))
+    record = MapIndexRecord(building_id=building.id, version=int(previous or 0) + 1, vocabulary_id=vocabulary_id,
+                            blob=map_index.to_bytes(), config=map_index.config, n_images=map_index.size)
+    session.add(record)
+    session.flush()
+    building.serving_index_id = record.id
+    session.flush()
+    return record
 
 
 def train_building(
@@ -122,6 +179,7 @@ def train_building(
         progress=lambda fraction: report(round(0.76 + 0.19 * fraction, 4), "calibrating confidence"),
     )
     map_index.config["localizer"] = localizer_cfg.to_dict()
+    map_index.config["mode"] = "full"
     report(0.96, "saving")
     with session_scope(session_factory) as session:
         building = get_building(session, building_id)
@@ -132,27 +190,15 @@ def train_building(
         stored_vocabulary = Vocabulary(
             building_id=building_id,
             size=int(map_index.quantizer.size),
-            config=config.to_dict(),
+            # The fit of the vocabulary to its own training descriptors, the baseline of
+            # the retrain advice (also in the index config, carried by incremental versions).
+            config={**config.to_dict(), "quantization": map_index.config.get("quantization")},
             centroids=map_index.centroids_bytes(),
             n_descriptors=n_descriptors,
         )
         session.add(stored_vocabulary)
         session.flush()
-        previous = session.scalar(
-            select(func.max(MapIndexRecord.version)).where(MapIndexRecord.building_id == building_id)
-        )
-        record = MapIndexRecord(
-            building_id=building_id,
-            version=int(previous or 0) + 1,
-            vocabulary_id=stored_vocabulary.id,
-            blob=map_index.to_bytes(),
-            config=map_index.config,
-            n_images=map_index.size,
-        )
-        session.add(record)
-        session.flush()
-        building.serving_index_id = record.id
-        session.flush()
+        record = _store_serving_record(session, building, stored_vocabulary.id, map_index)
         result = TrainResult(
             building_id=building_id,
             index_id=record.id,
@@ -164,23 +210,125 @@ def train_building(
             seconds=round(time.perf_counter() - started, 3),
         )
         trained_at = record.created_at
-    serving = ServingIndex(
-        building_id=building_id,
-        version=result.version,
-        index_id=result.index_id,
-        map_index=map_index,
-        loaded_at=utcnow(),
-        trained_at=trained_at,
-    )
-    return result, serving
+    return result, ServingIndex(building_id=building_id, version=result.version, index_id=result.index_id,
+                                map_index=map_index, loaded_at=utcnow(), trained_at=trained_at)
+
+
+def _update_record(base: ServingIndex, base_config: dict[str, Any], stats: UpdateStats) -> dict[str, Any]:
+    """The ``update`` block of an incremental index's config: this step, and the running
+    totals since the last full training that the retrain advice reads."""
+    previous = base_config.get("update") or {}
+    removed = sorted(set(stats.removed_ids) | set(base.dropped_images))
+    descriptors = int(previous.get("added_descriptors_since_full", 0)) + stats.added_descriptors
+    distance_sum = float(previous.get("added_distance_sum_since_full", 0.0))
+    if stats.added_mean_distance is not None:
+        distance_sum += stats.added_mean_distance * stats.added_descriptors
+    return {
+        "mode": "incremental",
+        "base_index_id": base.index_id,
+        "base_version": base.version,
+        "images_added": len(stats.added_ids),
+        "images_removed": len(removed),
+        "added_image_ids": stats.added_ids,
+        "removed_image_ids": removed,
+        "new_tags": stats.new_tags,
+        "affected_tags": stats.affected_tags,
+        "added_descriptors": stats.added_descriptors,
+        "added_mean_distance": stats.added_mean_distance,
+        "full_index_id": int(previous.get("full_index_id", base.index_id)),
+        "images_at_full": int(previous.get("images_at_full", base_config.get("n_images", base.map_index.size))),
+        "added_since_full": int(previous.get("added_since_full", 0)) + len(stats.added_ids),
+        "removed_since_full": int(previous.get("removed_since_full", 0)) + len(removed),
+        "added_descriptors_since_full": descriptors,
+        "added_distance_sum_since_full": round(distance_sum, 6),
+        "added_mean_distance_since_full": round(distance_sum / descriptors, 6) if descriptors else None,
+    }
+
+
+def update_building(
+    session_factory: sessionmaker[Session],
+    settings: Settings,
+    building_id: int,
+    progress: Progress | None = None,
+    base: ServingIndex | None = None,
+) -> tuple[TrainResult, ServingIndex]:
+    """Incremental training: the serving index plus the images stored since, minus the
+    deleted ones, on the same vocabulary; stored as a new version (not yet swapped).
+
+    ``base``: the index in memory (the registry's), used when it is the building's
+    serving index; otherwise that index is loaded from the database. Raises
+    ``NotFound``, ``TooFewImages``, ``Conflict`` (no index to extend; images of other
+    feature settings; the index or images changed meanwhile), or what loading raises.
+    """
+    report = progress or (lambda fraction, message: None)
+    started = time.perf_counter()
+    report(0.0, "loading the serving index and the new images")
+    with session_scope(session_factory) as session:
+        check_trainable(session, settings, building_id)
+        index_id = check_extendable(session, building_id)
+        if base is None or base.index_id != index_id or base.building_id != building_id:
+            base = load_serving_index(session, building_id, index_id)
+        vocabulary_id = session.get(MapIndexRecord, index_id).vocabulary_id
+        present = set(session.scalars(select(Image.id).where(Image.building_id == building_id)))
+        in_index = {int(i) for i in base.map_index.image_ids}
+        entries, configs = _load_some_entries(session, building_id, sorted(present - in_index))
+    removed = sorted(in_index - present)
+    base_config = base.map_index.config
+    wanted = base_config.get("features")
+    odd = [e.image_id for e, c in zip(entries, configs, strict=True) if wanted and c != wanted]
+    if odd:
+        raise Conflict(f"{len(odd)} new images (e.g. {odd[0]}) were analysed with other feature settings than the "
+                       "index; run a full training")
+    loaded_s = time.perf_counter() - started
+    report(0.2, f"quantizing {len(entries)} new images, dropping {len(removed)}")
+    map_index, stats = base.map_index.updated(entries, removed)
+    updated_s = time.perf_counter() - started - loaded_s
+    map_index.config["mode"] = "incremental"
+    map_index.config["update"] = _update_record(base, base_config, stats)
+    # Where the time goes: loading (features of the new images, or the whole index when
+    # it is not in memory) and the update itself (mostly quantizing the new descriptors).
+    map_index.config["update"]["seconds"] = {"load": round(loaded_s, 3), "update": round(updated_s, 3)}
+    report(0.9, "saving")
+    with session_scope(session_factory) as session:
+        building = get_building(session, building_id)
+        if building.serving_index_id != index_id:
+            raise Conflict(f"the serving index of building {building_id} changed during the update; train again")
+        still = set(session.scalars(select(Image.id).where(Image.building_id == building_id)))
+        gone = [i for i in stats.added_ids if i not in still]
+        if gone:
+            raise Conflict(f"{len(gone)} images were deleted during training (e.g. {gone[0]}); train again")
+        record = _store_serving_record(session, building, vocabulary_id, map_index)
+        result = TrainResult(
+            building_id=building_id,
+            index_id=record.id,
+            version=record.version,
+            vocabulary_id=vocabulary_id,
+            vocabulary_size=int(map_index.quantizer.size),
+            n_images=map_index.size,
+            n_descriptors=int(map_index.config["n_descriptors"]),
+            seconds=round(time.perf_counter() - started, 3),
+            mode="incremental",
+            base_index_id=index_id,
+            images_added=len(stats.added_ids),
+            images_removed=int(map_index.config["update"]["images_removed"]),
+        )
+        trained_at = record.created_at
+    return result, ServingIndex(building_id=building_id, version=result.version, index_id=result.index_id,
+                                map_index=map_index, loaded_at=utcnow(), trained_at=trained_at)
 
 
 def run_train_job(context: JobContext, spec: JobSpec, progress: Progress) -> dict[str, Any]:
-    """Job handler: train, commit, then swap the serving index."""
+    """Job handler: train (``params["mode"]``: "full" or "incremental"), commit, then
+    swap the serving index."""
     assert spec.building_id is not None
-    result, serving = train_building(
-        context.session_factory, context.settings, spec.building_id,
-        vocabulary_size=spec.params.get("vocabulary_size"), progress=progress,
-    )
+    if spec.params.get("mode", "full") == "incremental":
+        current, _ = context.registry.peek(spec.building_id)
+        result, serving = update_building(context.session_factory, context.settings, spec.building_id,
+                                          progress=progress, base=current)
+    else:
+        result, serving = train_building(
+            context.session_factory, context.settings, spec.building_id,
+            vocabulary_size=spec.params.get("vocabulary_size"), progress=progress,
+        )
     context.registry.swap(spec.building_id, serving)
     return result.to_dict()

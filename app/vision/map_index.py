@@ -5,6 +5,12 @@ per-image features that verification needs.
 the FAB-MAP appearance model over the same words: a Chow-Liu tree and one place per
 tag); ``to_bytes``/``from_bytes`` keep the trained part as one blob, while keypoints
 and descriptors stay with each image and are handed back in at load time.
+
+``MapIndex.updated`` is the incremental path: new images are quantized with the
+index's own vocabulary and match projection (no k-means), deleted ones dropped, the
+tf-idf rebuilt from every word list, and the FAB-MAP places of the affected tags
+rebuilt on the kept Chow-Liu tree. ``MapIndex.rebuilt_on_vocabulary`` does the same
+from scratch, as the brute-force reference it must equal.
 """
 
 from __future__ import annotations
@@ -12,16 +18,52 @@ from __future__ import annotations
 import io
 import json
 from dataclasses import dataclass, field
-from typing import Callable
+from typing import Callable, Iterable, Sequence
 
 import numpy as np
 
 from app.vision import bow, features, verify, vocabulary
 from app.vision.fabmap import FabMap, FabMapConfig, observations
 
-__all__ = ["MapIndex", "ImageEntry"]
+__all__ = ["MapIndex", "ImageEntry", "UpdateStats", "quantization_distances"]
 
 FORMAT_VERSION = 1
+
+# Descriptors per faiss search: one call over many images keeps BLAS at throughput.
+_CHUNK = 100_000
+
+
+def quantization_distances(descriptors: np.ndarray, centroids: np.ndarray, words: np.ndarray) -> np.ndarray:
+    """(N,) float32 Euclidean distance of each (N, 128) float32 RootSIFT row to its
+    word's centroid ((k, 128) float32, ``words`` (N,) int32; a ``-1`` word gives NaN).
+
+    RootSIFT rows have unit norm, so distances lie in [0, 2]; their mean says how well
+    a vocabulary fits a set of descriptors (the retrain advice compares new images'
+    mean with the training descriptors').
+    """
+    out = np.full(descriptors.shape[0], np.nan, np.float32)
+    for start in range(0, descriptors.shape[0], _CHUNK):
+        x = descriptors[start : start + _CHUNK]
+        w = words[start : start + _CHUNK]
+        ok = w >= 0
+        diff = x[ok] - centroids[w[ok]]
+        out[start : start + _CHUNK][ok] = np.sqrt(np.einsum("ij,ij->i", diff, diff))
+    return out
+
+
+@dataclass(frozen=True)
+class UpdateStats:
+    """What ``MapIndex.updated`` changed. ``added_mean_distance``: mean quantization
+    distance of the added descriptors (None when none was added). ``new_tags``: tags
+    the previous index did not have (their confidence uses the calibration's default
+    place reliability). ``affected_tags``: tags whose FAB-MAP place was rebuilt."""
+
+    added_ids: list[int]
+    removed_ids: list[int]
+    added_descriptors: int
+    added_mean_distance: float | None
+    new_tags: list[str]
+    affected_tags: list[str]
 
 
 @dataclass
@@ -105,11 +147,12 @@ class MapIndex:
         quantizer = vocabulary.Quantizer(centroids, hnsw=vocabulary_config.hnsw)
         # One search per chunk of many images: per-image calls leave faiss's BLAS
         # far from its throughput (measured 3 vs 15 GFLOPS on this machine).
-        chunk = 100_000
+        chunk = _CHUNK
         flat_words = np.zeros(all_descriptors.shape[0], np.int32)
         for start in range(0, all_descriptors.shape[0], chunk):
             flat_words[start : start + chunk] = quantizer.assign(all_descriptors[start : start + chunk])
             report("assign", min(1.0, (start + chunk) / max(1, all_descriptors.shape[0])))
+        distances = quantization_distances(all_descriptors, centroids, flat_words)
         lengths = np.array([d.shape[0] for d in rootsift], np.int64)
         words = list(np.split(flat_words, np.cumsum(lengths)[:-1])) if len(rootsift) else []
         report("assign", 1.0)
@@ -129,6 +172,8 @@ class MapIndex:
             "match_dims": projection.dims,
             "fabmap": None if appearance is None else {**appearance.config.to_dict(), "places": "tag",
                                                        "tree_total_mi": round(appearance.tree.total_mi, 6)},
+            # The baseline the retrain advice compares later additions with.
+            "quantization": {"train_mean_distance": _nanmean(distances), "n_descriptors": int(distances.size)},
         }
         config.update(extra_config or {})
         return cls(
@@ -147,6 +192,144 @@ class MapIndex:
             fabmap=appearance,
             fabmap_tags=fabmap_tags,
         )
+
+    # -- incremental updates ------------------------------------------------------
+
+    def _encode(self, entries: Sequence[ImageEntry]) -> tuple[list[np.ndarray], list[np.ndarray], np.ndarray]:
+        """Words (n_i,) int32 and projected descriptors (n_i, d) float32 per entry with
+        this index's quantizer and projection, and the (sum n_i,) float32 quantization
+        distances."""
+        rootsift = [features.root_sift(e.descriptors) for e in entries]
+        flat = np.concatenate(rootsift, axis=0) if rootsift else np.zeros((0, 128), np.float32)
+        flat_words = np.zeros(flat.shape[0], np.int32)
+        for start in range(0, flat.shape[0], _CHUNK):
+            flat_words[start : start + _CHUNK] = self.quantizer.assign(flat[start : start + _CHUNK])
+        distances = quantization_distances(flat, self.centroids, flat_words)
+        lengths = np.array([r.shape[0] for r in rootsift], np.int64)
+        words = list(np.split(flat_words, np.cumsum(lengths)[:-1])) if rootsift else []
+        return words, [self.projection.apply(r) for r in rootsift], distances
+
+    def _derived(self, image_ids: np.ndarray, tags: list[str], walks: list, orders: list, words: list[np.ndarray],
+                 keypoints: list[np.ndarray], descriptors: list[np.ndarray], fabmap: FabMap | None,
+                 fabmap_tags: list[str]) -> "MapIndex":
+        """A new index on this one's vocabulary, projection and calibration, with the
+        tf-idf rebuilt from ``words``: the idf depends on every image, so there is no
+        cheaper exact update (bench/incremental.py times it)."""
+        config = json.loads(json.dumps(self.config))  # a deep copy: the serving index keeps its own
+        config["n_images"] = int(image_ids.shape[0])
+        config["n_descriptors"] = int(sum(int(w.shape[0]) for w in words))
+        return MapIndex(
+            centroids=self.centroids,
+            quantizer=self.quantizer,
+            inverted=bow.InvertedIndex.from_word_lists(words, self.quantizer.size, self.inverted.config),
+            image_ids=image_ids,
+            tags=tags,
+            walks=walks,
+            orders=orders,
+            words=words,
+            keypoints=keypoints,
+            descriptors=descriptors,
+            projection=self.projection,
+            config=config,
+            calibration=json.loads(json.dumps(self.calibration)),
+            fabmap=fabmap,
+            fabmap_tags=fabmap_tags,
+        )
+
+    def _fabmap_copy(self) -> FabMap | None:
+        """A private copy of the FAB-MAP model (same tree, places and samples): the
+        serving index keeps answering with the original while the copy changes."""
+        return None if self.fabmap is None else FabMap.from_bytes(self.fabmap.to_bytes())
+
+    def updated(
+        self, added: Sequence[ImageEntry], removed: Iterable[int] = (), refresh_marginals: bool = True
+    ) -> tuple["MapIndex", "UpdateStats"]:
+        """This index with ``added`` images and without the ``removed`` image ids, on
+        the same vocabulary: no k-means, no new projection, no new Chow-Liu tree.
+
+        Kept rows keep their order, words and descriptors; added rows follow in the
+        given order. The inverted file is rebuilt from all word lists (the idf changes
+        with every image). FAB-MAP: the places of the tags that gained or lost images
+        are removed and re-added from all their images (so they move to the end of
+        ``fabmap_tags``); with ``refresh_marginals`` the tree's marginals and
+        conditionals are re-estimated from all images (same structure) and every place
+        rebuilt on them. The confidence calibration is kept as it is. ``self`` is not
+        changed. Raises ``ValueError`` if an added image id is already in the index.
+        """
+        removed_ids = {int(i) for i in removed} & {int(i) for i in self.image_ids}
+        present = {int(i) for i in self.image_ids} - removed_ids
+        for e in added:
+            if int(e.image_id) in present:
+                raise ValueError(f"image {e.image_id} is already in the index")
+            present.add(int(e.image_id))
+        keep = [r for r, image_id in enumerate(self.image_ids) if int(image_id) not in removed_ids]
+        new_words, new_descriptors, distances = self._encode(added)
+        tags = [self.tags[r] for r in keep] + [e.tag for e in added]
+        words = [self.words[r] for r in keep] + new_words
+        image_ids = np.array([int(self.image_ids[r]) for r in keep] + [int(e.image_id) for e in added], np.int64)
+        affected = list(dict.fromkeys([self.tags[r] for r in range(self.size) if int(self.image_ids[r]) in removed_ids]
+                                      + [e.tag for e in added]))
+        fabmap, fabmap_tags = self._fabmap_copy(), list(self.fabmap_tags)
+        if fabmap is not None:
+            affected_set = set(affected)
+            fabmap.remove_places([p for p, t in enumerate(fabmap_tags) if t in affected_set])
+            fabmap_tags = [t for t in fabmap_tags if t not in affected_set]
+            rows = [r for r, t in enumerate(tags) if t in affected_set]
+            fabmap.add_places([words[r] for r in rows], groups=[tags[r] for r in rows])
+            fabmap_tags += list(dict.fromkeys(tags[r] for r in rows))
+            if refresh_marginals:
+                fabmap.refresh_marginals(observations(words, self.quantizer.size))
+        index = self._derived(
+            image_ids, tags,
+            [self.walks[r] for r in keep] + [e.walk for e in added],
+            [self.orders[r] for r in keep] + [e.order for e in added],
+            words,
+            [self.keypoints[r] for r in keep] + [np.ascontiguousarray(e.keypoints, np.float32) for e in added],
+            [self.descriptors[r] for r in keep] + new_descriptors,
+            fabmap, fabmap_tags,
+        )
+        if fabmap is not None:
+            index.config["fabmap"] = {**(index.config.get("fabmap") or {}),
+                                      "marginals": "refreshed" if refresh_marginals else "kept"}
+        known = set(self.tags)
+        stats = UpdateStats(
+            added_ids=[int(e.image_id) for e in added],
+            removed_ids=sorted(removed_ids),
+            added_descriptors=int(distances.size),
+            added_mean_distance=_nanmean(distances) if distances.size else None,
+            new_tags=[t for t in dict.fromkeys(e.tag for e in added) if t not in known],
+            affected_tags=affected,
+        )
+        return index, stats
+
+    def rebuilt_on_vocabulary(self, entries: Sequence[ImageEntry], refresh_marginals: bool = True) -> "MapIndex":
+        """From scratch on this index's vocabulary, projection, Chow-Liu tree (and
+        new-place samples) and calibration: every entry quantized, the tf-idf and
+        every FAB-MAP place built anew. The brute-force reference ``updated`` must
+        equal, and what a rebuild without k-means would give."""
+        words, descriptors, _ = self._encode(entries)
+        tags = [e.tag for e in entries]
+        fabmap, fabmap_tags = self._fabmap_copy(), []
+        if fabmap is not None:
+            fabmap.remove_places(np.arange(fabmap.n_places))
+            if refresh_marginals:
+                fabmap.refresh_marginals(observations(words, self.quantizer.size))
+            fabmap.add_places(words, groups=tags)
+            fabmap_tags = list(dict.fromkeys(tags))
+        return self._derived(
+            np.array([e.image_id for e in entries], np.int64), tags, [e.walk for e in entries],
+            [e.order for e in entries], words, [np.ascontiguousarray(e.keypoints, np.float32) for e in entries],
+            descriptors, fabmap, fabmap_tags,
+        )
+
+    @staticmethod
+    def stored_image_ids(blob: bytes) -> np.ndarray:
+        """(N,) int64 image ids of a ``to_bytes`` blob (``ValueError`` if unreadable)."""
+        try:
+            with np.load(io.BytesIO(blob), allow_pickle=False) as z:
+                return z["image_ids"].astype(np.int64)
+        except Exception as exc:
+            raise ValueError(f"index blob is unreadable: {exc!r}") from exc
 
     def to_bytes(self) -> bytes:
         """The trained part: word ids per image, tf-idf counts, config, tags.
@@ -181,13 +364,16 @@ class MapIndex:
 
     @classmethod
     def from_bytes(
-        cls, blob: bytes, centroids: np.ndarray, images: dict[int, tuple[np.ndarray, np.ndarray]]
+        cls, blob: bytes, centroids: np.ndarray, images: dict[int, tuple[np.ndarray, np.ndarray]],
+        drop_missing: bool = False,
     ) -> "MapIndex":
         """Rebuild from ``to_bytes`` output, the (k, 128) float32 vocabulary, and
         ``images[image_id] = (keypoints, raw SIFT)`` as ``features.from_blobs`` gives.
 
-        Raises ``ValueError`` if the blob is malformed or an image is missing or its
-        keypoint count disagrees with the stored word ids.
+        Raises ``ValueError`` if the blob is malformed or an image's keypoint count
+        disagrees with the stored word ids, or an image is missing. With
+        ``drop_missing`` a missing image (deleted since the index was stored) is left
+        out instead, exactly as ``updated(removed=...)`` leaves it out.
         """
         try:
             with np.load(io.BytesIO(blob), allow_pickle=False) as z:
@@ -207,16 +393,23 @@ class MapIndex:
             raise ValueError(f"vocabulary has {centroids.shape[0]} words but the index expects {inverted.vocabulary_size}")
         words = np.split(flat_words, np.cumsum(lengths)[:-1]) if len(lengths) else []
         keypoints, descriptors = [], []
+        missing: list[int] = []
         for image_id, w in zip(image_ids, words):
             if int(image_id) not in images:
-                raise ValueError(f"image {int(image_id)} of the index has no stored features")
+                if not drop_missing:
+                    raise ValueError(f"image {int(image_id)} of the index has no stored features")
+                # A placeholder row, removed by ``updated`` below.
+                missing.append(int(image_id))
+                keypoints.append(np.zeros((0, 2), np.float32))
+                descriptors.append(np.zeros((0, projection.dims), np.float32))
+                continue
             kp, desc = images[int(image_id)]
             if kp.shape[0] != w.shape[0]:
                 raise ValueError(f"image {int(image_id)}: {kp.shape[0]} keypoints but {w.shape[0]} words")
             keypoints.append(np.ascontiguousarray(kp, np.float32))
             descriptors.append(projection.apply(features.root_sift(desc)))
         quantizer = vocabulary.Quantizer(centroids, hnsw=bool(config.get("vocabulary", {}).get("hnsw", False)))
-        return cls(
+        loaded = cls(
             centroids=centroids,
             quantizer=quantizer,
             inverted=inverted,
@@ -233,6 +426,14 @@ class MapIndex:
             fabmap=appearance,
             fabmap_tags=list(meta.get("fabmap_tags") or []),
         )
+        if missing:
+            loaded, _ = loaded.updated([], missing)
+        return loaded
+
+
+def _nanmean(values: np.ndarray) -> float | None:
+    finite = values[np.isfinite(values)]
+    return round(float(finite.mean()), 6) if finite.size else None
 
 
 def build_fabmap(
@@ -240,12 +441,12 @@ def build_fabmap(
 ) -> tuple[FabMap, list[str]]:
     """The FAB-MAP model of a map: the Chow-Liu tree learned from every image's
     words, one place per distinct tag (in first-appearance order, returned), and
-    new-place samples drawn from the mapped images themselves.
+    new-place samples drawn from the mapped images themselves, labelled by tag.
 
-    The paper samples images of other places; a building has only its own, and a
-    query that resembles one sample as much as its own place still loses only about
-    ``p_new / (1 - p_new) * n_places / n_samples`` of its posterior (see ``FabMap.fit``).
+    The paper samples images of other places; a building has only its own, so at
+    query time the samples of the likeliest place are left out of the new-place term
+    (``FabMap.posterior_leaving_out``).
     """
-    model = FabMap.fit(observations(words, n_words), config)
+    model = FabMap.fit(observations(words, n_words), config, train_labels=tags)
     model.add_places(words, groups=tags)
     return model, list(dict.fromkeys(tags))

@@ -144,12 +144,15 @@ def test_unknown_tag_building_image_and_missing_fields(app_client, admin_headers
     assert stored_count(app_client) == (0, 0)
 
 
-def test_images_of_the_serving_index_cannot_be_deleted(trained_building):
+def test_images_of_the_serving_index_can_be_deleted(trained_building):
+    # The index keeps serving from memory and says so; tests/api/test_incremental.py
+    # covers the incremental training that drops the image and the restart.
     client, building_id, info = trained_building
     image_id = info.images[info.tags[0]][0]
     response = client.delete(f"/v1/buildings/{building_id}/images/{image_id}", headers=info.headers)
-    assert response.status_code == 409
-    assert "serving index" in response.json()["detail"]
+    assert response.status_code == 204
+    index = client.get(f"/v1/buildings/{building_id}", headers=info.headers).json()["index"]
+    assert index["state"] == "ready" and "1 images of the serving index were deleted" in index["reason"]
 
 
 def test_chunked_uploads_without_length_are_refused(app_client, admin_headers, building):

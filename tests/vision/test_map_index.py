@@ -81,8 +81,11 @@ def test_build_records_its_recipe(projected):
         "match_dims": 32,
         "fabmap": {**FabMapConfig().to_dict(), "places": "tag",
                    "tree_total_mi": round(index.fabmap.tree.total_mi, 6)},
+        "quantization": {"train_mean_distance": index.config["quantization"]["train_mean_distance"],
+                         "n_descriptors": n_descriptors},
         "note": "tiny",
     }
+    assert 0 < index.config["quantization"]["train_mean_distance"] < 2
     # FAB-MAP: one place per tag, each built from exactly its tag's images.
     assert index.fabmap_tags == ["room-0", "room-1"]
     assert index.fabmap.place_members.tolist() == [2, 2] and index.fabmap.n_words == 16
