@@ -381,8 +381,8 @@ def configure_eval(parser: argparse.ArgumentParser) -> None:
                         help="comma-separated tests, 'none', or 'ablation' (every subset); default: all that apply")
     parser.add_argument("--sequence", type=int, default=1, help="photos per question (current + N-1 earlier)")
     parser.add_argument("--scorers", default="tfidf",
-                        help="comma-separated: tfidf, fabmap (one place per tag), fabmap_image (one per image, "
-                             "in process); several are compared on one map (default tfidf)")
+                        help="comma-separated: tfidf, fabmap, and in process fabmap_image / fabmap_tag (places "
+                             "per image or per tag); several are compared on one map (default tfidf)")
     parser.add_argument("--distractors", type=Path, help="folder of images (or a manifest) from somewhere else")
     parser.add_argument("--out", type=Path, default=Path("eval-out"), help="report folder (default ./eval-out)")
     parser.add_argument("--vocabulary-size", type=int, default=None)

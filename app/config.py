@@ -6,6 +6,8 @@ validation error), rather than failing on the first request.
 
 from __future__ import annotations
 
+from typing import Literal
+
 from pydantic import Field, field_validator, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
@@ -37,6 +39,8 @@ class Settings(BaseSettings):
     not_found_confidence: float = Field(default=0.2, ge=0.0, le=1.0)
     # scorer=fabmap: the posterior a place needs to be reported (the FAB-MAP paper's 0.9).
     fabmap_threshold: float = Field(default=0.9, gt=0.0, le=1.0)
+    # FAB-MAP places at training time: one per mapped image (measured best) or one per tag.
+    fabmap_places: Literal["image", "tag"] = "image"
 
     # Concurrency: at most cpu_workers localize requests compute at once and
     # max_queue_depth more wait; past that the answer is 503 with Retry-After.

@@ -19,9 +19,9 @@ ablation, the baseline (no tests) first.
 ``--scorers tfidf,fabmap`` asks every question of both scorers on the same map and the
 same features. A FAB-MAP subset is written with a leading ``"fabmap"`` (``("fabmap",
 "homography")``: FAB-MAP ranking, then the homography test); FAB-MAP subsets use only the
-homography and sequence tests. ``fabmap_image`` (in process only) is FAB-MAP with one
-place per mapped image instead of one per tag, built from the same words at the start of
-the questions. The report then has one summary per scorer and a PR curve each
+homography and sequence tests. ``fabmap_image`` and ``fabmap_tag`` (in process only)
+are FAB-MAP with one place per mapped image or one per tag, whatever the index was
+trained with (the other kind is built from the same words before the first question). The report then has one summary per scorer and a PR curve each
 (``pr_<scorer>.png``).
 """
 
@@ -56,7 +56,9 @@ __all__ = ["EvalOptions", "EvalResult", "run_eval", "ablation_subsets", "synthes
 ALL_TESTS = ("homography", "query_expansion", "graph", "sequence")
 FABMAP = "fabmap"
 FABMAP_IMAGE = "fabmap_image"
-EVAL_SCORERS = ("tfidf", FABMAP, FABMAP_IMAGE)
+FABMAP_TAG = "fabmap_tag"
+FABMAP_VARIANTS = {FABMAP_IMAGE: "image", FABMAP_TAG: "tag"}
+EVAL_SCORERS = ("tfidf", FABMAP, FABMAP_IMAGE, FABMAP_TAG)
 FABMAP_TESTS = ("homography", "sequence")
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png")
 DISTRACTOR = "(out of map)"
@@ -115,7 +117,7 @@ def _subset_name(subset: Subset) -> str:
 
 def split_scorer(subset: Subset) -> tuple[str, Subset]:
     """("fabmap", tests...) -> ("fabmap", tests); a plain subset is tf-idf's."""
-    if subset and subset[0] in (FABMAP, FABMAP_IMAGE):
+    if subset and (subset[0] == FABMAP or subset[0] in FABMAP_VARIANTS):
         return subset[0], subset[1:]
     return "tfidf", subset
 
@@ -294,29 +296,31 @@ class InProcess:
         for subset in subsets:
             scorer, tests = split_scorer(subset)
             chosen = parse_tests(_subset_name(tests), len(views))
-            serving = self._per_image_serving() if scorer == FABMAP_IMAGE else self.serving
+            serving = self._fabmap_serving(FABMAP_VARIANTS[scorer]) if scorer in FABMAP_VARIANTS else self.serving
             started = time.perf_counter()
             body = answer(serving, self.graph, self.settings, views, chosen,
-                          scorer=FABMAP if scorer == FABMAP_IMAGE else scorer)
+                          scorer=FABMAP if scorer in FABMAP_VARIANTS else scorer)
             body["timings_ms"]["total"] = round(describe_ms + (time.perf_counter() - started) * 1000, 2)
             bodies.append(body)
         return bodies
 
 
-    def _per_image_serving(self):
-        """The serving index with FAB-MAP places per mapped image (same tree data and samples)."""
-        if getattr(self, "_image_serving", None) is None:
+    def _fabmap_serving(self, places: str):
+        """The serving index with FAB-MAP places per image or per tag (same words, tree and samples)."""
+        index = self.serving.map_index
+        if index.fabmap_places == places:
+            return self.serving
+        cache = self.__dict__.setdefault("_fabmap_variants", {})
+        if places not in cache:
             import dataclasses
 
-            from app.vision.fabmap import FabMap, observations
+            from app.vision.map_index import build_fabmap
 
-            index = self.serving.map_index
-            model = FabMap.fit(observations(index.words, index.quantizer.size), index.fabmap.config,
-                               train_labels=index.tags)
-            model.add_places(index.words)
-            self._image_serving = dataclasses.replace(
-                self.serving, map_index=dataclasses.replace(index, fabmap=model, fabmap_tags=list(index.tags)))
-        return self._image_serving
+            model, labels = build_fabmap(index.words, index.tags, index.quantizer.size, index.fabmap.config, places)
+            config = {**index.config, "fabmap": {**(index.config.get("fabmap") or {}), "places": places}}
+            cache[places] = dataclasses.replace(self.serving, map_index=dataclasses.replace(
+                index, fabmap=model, fabmap_tags=labels, config=config))
+        return cache[places]
 
 
 class OverHttp:
@@ -391,8 +395,8 @@ class OverHttp:
         bodies = []
         for subset in subsets:
             scorer, tests = split_scorer(subset)
-            if scorer == FABMAP_IMAGE:
-                raise ValueError("the fabmap_image scorer is an in-process comparison; drop --url")
+            if scorer in FABMAP_VARIANTS:
+                raise ValueError(f"the {scorer} scorer is an in-process comparison; drop --url")
             files = [("images", (name, data, "image/jpeg")) for name, data in payload]
             started = time.perf_counter()
             body = self._check(self.http.post(f"/v1/buildings/{self.building_id}/localize", files=files,
@@ -420,7 +424,7 @@ def _subsets(tests: str | None, sequence: int, scorers: str = "tfidf") -> tuple[
     else:
         plain = [parse_tests(tests, max(sequence, 1))]
     subsets = (plain if "tfidf" in wanted else []) + [
-        subset for marker in (FABMAP, FABMAP_IMAGE) if marker in wanted for subset in fabmap_subsets(plain, marker)]
+        subset for marker in (FABMAP, *FABMAP_VARIANTS) if marker in wanted for subset in fabmap_subsets(plain, marker)]
     return subsets, subsets[len(plain) - 1] if "tfidf" in wanted else subsets[-1], len(subsets) > 1
 
 

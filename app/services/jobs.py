@@ -10,6 +10,7 @@ marked failed and jobs still ``queued`` run.
 from __future__ import annotations
 
 import logging
+from datetime import datetime
 import threading
 import time
 from collections.abc import Callable
@@ -57,10 +58,15 @@ class JobContext:
 
 @dataclass(frozen=True)
 class JobSpec:
+    """A claimed job. ``started_at`` identifies this run of row ``id``: SQLite hands the
+    id of a deleted newest row out again, so a job whose building was deleted while it
+    ran must not write its end into the next job that got the same id."""
+
     id: int
     kind: str
     building_id: int | None
     params: dict[str, Any] = field(default_factory=dict)
+    started_at: datetime | None = None
 
 
 #: A handler returns the job's ``result`` (JSON-able) or raises.
@@ -117,7 +123,7 @@ class JobRunner:
         self._stopping = threading.Event()
         self._thread: threading.Thread | None = None
         #: job id -> the final column values ``_finish`` could not write (storage trouble).
-        self._unrecorded: dict[int, dict[str, Any]] = {}
+        self._unrecorded: dict[tuple[int, datetime | None], dict[str, Any]] = {}
 
     def start(self) -> None:
         self.recover()
@@ -179,13 +185,14 @@ class JobRunner:
             now = utcnow()
             job.state, job.started_at, job.heartbeat_at = "running", now, now
             job.message = "started"
-            return JobSpec(job.id, job.kind, job.building_id, dict(job.params or {}))
+            return JobSpec(job.id, job.kind, job.building_id, dict(job.params or {}), now)
 
-    def _update(self, job_id: int, **values: Any) -> None:
+    def _update(self, job_id: int, started_at: datetime | None, **values: Any) -> None:
         with session_scope(self._session_factory) as session:
-            session.execute(update(Job).where(Job.id == job_id).values(heartbeat_at=utcnow(), **values))
+            session.execute(update(Job).where(Job.id == job_id, Job.started_at == started_at)
+                            .values(heartbeat_at=utcnow(), **values))
 
-    def _progress_for(self, job_id: int) -> Progress:
+    def _progress_for(self, spec: JobSpec) -> Progress:
         last = {"fraction": -1.0, "message": None, "at": 0.0}
 
         def report(fraction: float, message: str) -> None:
@@ -196,11 +203,11 @@ class JobRunner:
                 return
             last.update(fraction=fraction, message=message, at=now)
             try:
-                self._update(job_id, progress=fraction, message=message)
+                self._update(spec.id, spec.started_at, progress=fraction, message=message)
             except StorageUnavailable as exc:
                 # Progress is only a report: a full or read-only disk must not abort the
                 # work by itself. The job's own writes meet the same error and fail it.
-                log.warning("job %s: progress not recorded: %s", job_id, exc.detail)
+                log.warning("job %s: progress not recorded: %s", spec.id, exc.detail)
 
         return report
 
@@ -209,39 +216,40 @@ class JobRunner:
         try:
             if handler is None:
                 raise WayfinderError(f"unknown job kind {spec.kind!r}")
-            result = handler(self._context, spec, self._progress_for(spec.id))
+            result = handler(self._context, spec, self._progress_for(spec))
         except WayfinderError as exc:
             log.warning("job %s (%s) failed: %s", spec.id, spec.kind, exc.detail)
-            self._finish(spec.id, "failed", error=exc.detail)
+            self._finish(spec, "failed", error=exc.detail)
         except Exception as exc:
             log.exception("job %s (%s) failed", spec.id, spec.kind)
-            self._finish(spec.id, "failed", error=f"{type(exc).__name__}: {exc}")
+            self._finish(spec, "failed", error=f"{type(exc).__name__}: {exc}")
         else:
-            self._finish(spec.id, "succeeded", result=result)
+            self._finish(spec, "succeeded", result=result)
 
-    def _finish(self, job_id: int, state: str, error: str | None = None, result: dict | None = None) -> None:
+    def _finish(self, spec: JobSpec, state: str, error: str | None = None, result: dict | None = None) -> None:
+        job_id = spec.id
         message = "done" if state == "succeeded" else "failed"
         values: dict[str, Any] = {"state": state, "error": error, "message": message, "finished_at": utcnow()}
         if state == "succeeded":
             values.update(progress=1.0, result=result)
         try:
-            self._update(job_id, **values)
+            self._update(job_id, spec.started_at, **values)
         except StorageUnavailable as exc:
             # The disk that failed the job may refuse this row too. Keep the end and write
             # it on a later tick, so the job does not stay "running" (blocking the next
             # training of the building) once space or write access comes back.
             log.error("could not record the end of job %s (%s) yet: %s", job_id, state, exc.detail)
-            self._unrecorded[job_id] = values
+            self._unrecorded[(job_id, spec.started_at)] = values
         except Exception:
             log.exception("could not record the end of job %s", job_id)
 
     def _record_unrecorded(self) -> None:
-        for job_id, values in list(self._unrecorded.items()):
+        for (job_id, started_at), values in list(self._unrecorded.items()):
             try:
-                self._update(job_id, **values)
+                self._update(job_id, started_at, **values)
             except StorageUnavailable:
                 return  # still failing: try again on the next tick
             except Exception:  # anything else will not heal by retrying
                 log.exception("could not record the end of job %s", job_id)
-            del self._unrecorded[job_id]
+            del self._unrecorded[(job_id, started_at)]
             log.info("recorded the end of job %s (%s)", job_id, values["state"])

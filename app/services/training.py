@@ -171,7 +171,8 @@ def train_building(
         else:
             report(0.75, "building the inverted index")
 
-    map_index = MapIndex.build(entries, config, progress=on_stage, extra_config={"features": feature_config})
+    map_index = MapIndex.build(entries, config, progress=on_stage, extra_config={"features": feature_config},
+                               fabmap_places=settings.fabmap_places)
     report(0.76, "calibrating confidence on the map's own images")
     localizer_cfg = localizer_config(settings)
     map_index.calibration = localizer.self_calibrate(

@@ -87,8 +87,9 @@ class MapIndex:
     RootSIFT projected by ``projection`` for matching. ``keypoints``: N arrays
     (n_i, 2) float32. ``calibration``: the confidence model's parameters (see
     ``confidence``), fitted after training; empty means the built-in default.
-    ``fabmap``: the FAB-MAP model whose places are the distinct tags in ``fabmap_tags``
-    order (None for an index trained without it).
+    ``fabmap``: the FAB-MAP model (None for an index trained without it); its places
+    are labelled by ``fabmap_tags``: one per row, or one per distinct tag
+    (``fabmap_places``).
     """
 
     centroids: np.ndarray
@@ -132,9 +133,11 @@ class MapIndex:
         progress: Callable[[str, float], None] | None = None,
         extra_config: dict | None = None,
         fabmap_config: FabMapConfig | None = FabMapConfig(),
+        fabmap_places: str = "image",
     ) -> "MapIndex":
         """Train a vocabulary on all entries' RootSIFT, assign words, build tf-idf and
-        (unless ``fabmap_config`` is None) the FAB-MAP model.
+        (unless ``fabmap_config`` is None) the FAB-MAP model, with one place per image
+        (``fabmap_places="image"``, measured best on ie-tower-dev) or per tag ("tag").
 
         ``progress(stage, fraction)`` is called with stages "kmeans", "assign", "index".
         """
@@ -159,7 +162,7 @@ class MapIndex:
         inverted = bow.InvertedIndex.from_word_lists(words, quantizer.size, bow_config)
         projection = verify.MatchProjection.fit(all_descriptors, match_dims, seed=vocabulary_config.seed)
         tags = [e.tag for e in entries]
-        appearance, fabmap_tags = (build_fabmap(words, tags, quantizer.size, fabmap_config)
+        appearance, fabmap_tags = (build_fabmap(words, tags, quantizer.size, fabmap_config, fabmap_places)
                                    if fabmap_config is not None and entries else (None, []))
         report("index", 1.0)
         config = {
@@ -170,7 +173,7 @@ class MapIndex:
             "n_descriptors": int(all_descriptors.shape[0]),
             "vocabulary_size": int(quantizer.size),
             "match_dims": projection.dims,
-            "fabmap": None if appearance is None else {**appearance.config.to_dict(), "places": "tag",
+            "fabmap": None if appearance is None else {**appearance.config.to_dict(), "places": fabmap_places,
                                                        "tree_total_mi": round(appearance.tree.total_mi, 6)},
             # The baseline the retrain advice compares later additions with.
             "quantization": {"train_mean_distance": _nanmean(distances), "n_descriptors": int(distances.size)},
@@ -270,7 +273,14 @@ class MapIndex:
         affected = list(dict.fromkeys([self.tags[r] for r in range(self.size) if int(self.image_ids[r]) in removed_ids]
                                       + [e.tag for e in added]))
         fabmap, fabmap_tags = self._fabmap_copy(), list(self.fabmap_tags)
-        if fabmap is not None:
+        if fabmap is not None and self.fabmap_places == "image":
+            # One place per row, in row order: drop the removed rows' places, append the new.
+            fabmap.remove_places([r for r in range(self.size) if r not in set(keep)])
+            fabmap.add_places(new_words)
+            fabmap_tags = list(tags)
+            if refresh_marginals:
+                fabmap.refresh_marginals(observations(words, self.quantizer.size))
+        elif fabmap is not None:
             affected_set = set(affected)
             fabmap.remove_places([p for p, t in enumerate(fabmap_tags) if t in affected_set])
             fabmap_tags = [t for t in fabmap_tags if t not in affected_set]
@@ -314,13 +324,19 @@ class MapIndex:
             fabmap.remove_places(np.arange(fabmap.n_places))
             if refresh_marginals:
                 fabmap.refresh_marginals(observations(words, self.quantizer.size))
-            fabmap.add_places(words, groups=tags)
-            fabmap_tags = list(dict.fromkeys(tags))
+            per_image = self.fabmap_places == "image"
+            fabmap.add_places(words, groups=None if per_image else tags)
+            fabmap_tags = list(tags) if per_image else list(dict.fromkeys(tags))
         return self._derived(
             np.array([e.image_id for e in entries], np.int64), tags, [e.walk for e in entries],
             [e.order for e in entries], words, [np.ascontiguousarray(e.keypoints, np.float32) for e in entries],
             descriptors, fabmap, fabmap_tags,
         )
+
+    @property
+    def fabmap_places(self) -> str:
+        """"image" (one FAB-MAP place per row) or "tag" (one per distinct tag)."""
+        return str((self.config.get("fabmap") or {}).get("places", "tag"))
 
     @staticmethod
     def stored_image_ids(blob: bytes) -> np.ndarray:
@@ -437,16 +453,23 @@ def _nanmean(values: np.ndarray) -> float | None:
 
 
 def build_fabmap(
-    words: list[np.ndarray], tags: list[str], n_words: int, config: FabMapConfig = FabMapConfig()
+    words: list[np.ndarray], tags: list[str], n_words: int, config: FabMapConfig = FabMapConfig(),
+    places: str = "image",
 ) -> tuple[FabMap, list[str]]:
     """The FAB-MAP model of a map: the Chow-Liu tree learned from every image's
-    words, one place per distinct tag (in first-appearance order, returned), and
-    new-place samples drawn from the mapped images themselves, labelled by tag.
+    words; one place per image (``places="image"``) or per distinct tag ("tag", in
+    first-appearance order); the label (tag) of each place is returned. New-place
+    samples are drawn from the mapped images themselves, labelled by tag.
 
     The paper samples images of other places; a building has only its own, so at
     query time the samples of the likeliest place are left out of the new-place term
     (``FabMap.posterior_leaving_out``).
     """
+    if places not in ("image", "tag"):
+        raise ValueError(f"FAB-MAP places are 'image' or 'tag', not {places!r}")
     model = FabMap.fit(observations(words, n_words), config, train_labels=tags)
+    if places == "image":
+        model.add_places(words)
+        return model, list(tags)
     model.add_places(words, groups=tags)
     return model, list(dict.fromkeys(tags))

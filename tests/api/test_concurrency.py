@@ -149,7 +149,8 @@ def test_deleting_a_building_while_queried_and_trained(settings_factory, admin_h
         assert after.status_code == 404 and "does not exist" in after.json()["detail"]
         # The other building is untouched and a new training of it works.
         job = admin.post(f"/v1/buildings/{keep_id}/train", json={"vocabulary_size": 40}, headers=admin_headers)
-        assert wait_for_job(admin, job.json()["job_id"], admin_headers)["state"] == "succeeded"
+        done = wait_for_job(admin, job.json()["job_id"], admin_headers)
+        assert done["state"] == "succeeded", done
         assert _app.state.registry.peek(building_id) == (None, None)
 
     statuses = Counter(status for answers in load.answers for status, _ in answers)

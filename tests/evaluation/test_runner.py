@@ -149,12 +149,12 @@ def test_both_scorers_on_one_map_in_process(tmp_path, settings_factory):
     out = tmp_path / "out"
     result = run_eval(EvalOptions(manifest=manifest, graph=graph, tests="ablation", out=out, vocabulary_size=50,
                                   distractors=distractors, progress=False, settings=settings_factory(),
-                                  scorers="tfidf,fabmap,fabmap_image"))
-    fabmap_rows = [("fabmap",), ("fabmap", "homography"), ("fabmap_image",), ("fabmap_image", "homography")]
+                                  scorers="tfidf,fabmap,fabmap_tag"))
+    fabmap_rows = [("fabmap",), ("fabmap", "homography"), ("fabmap_tag",), ("fabmap_tag", "homography")]
     assert list(result.answers)[-4:] == fabmap_rows and len(result.answers) == 8 + 4
     report = json.loads((out / "report.json").read_text())
     assert report["meta"]["headline_tests"] == "homography,query_expansion,graph"
-    assert set(report["scorers"]) == {"tfidf", "fabmap", "fabmap_image"}
+    assert set(report["scorers"]) == {"tfidf", "fabmap", "fabmap_tag"}
     assert report["scorers"]["fabmap"]["tests"] == ["fabmap", "homography"]
     fab = report["scorers"]["fabmap"]["metrics"]
     # 50 words leave FAB-MAP little to tell places apart by; the figures must exist.
@@ -163,8 +163,8 @@ def test_both_scorers_on_one_map_in_process(tmp_path, settings_factory):
     for answer in result.answers[("fabmap", "homography")]:
         assert answer.status in ("localized", "not_found")
         assert (answer.status == "localized") == (answer.confidence >= 0.9)
-    assert report["scorers"]["fabmap_image"]["metrics"]["place_top1"] >= 0.5
-    for name in ("pr_tfidf.png", "pr_fabmap.png", "pr_fabmap_image.png"):
+    assert report["scorers"]["fabmap_tag"]["metrics"]["place_top1"] >= 0.5
+    for name in ("pr_tfidf.png", "pr_fabmap.png", "pr_fabmap_tag.png"):
         assert (out / name).stat().st_size > 0
 
 

@@ -30,13 +30,17 @@ def unrelated(index):
 def test_candidates_follow_the_posterior_then_tfidf(index, place2):
     result = localizer.localize_view(index, place2, (), scorer="fabmap")
     posterior = index.fabmap.posterior_leaving_out(place2.words, index.fabmap_tags)
-    order = [index.fabmap_tags[i] for i in np.argsort(-posterior[:-1], kind="stable")]
+    by_tag: dict[str, float] = {}
+    for label, p in zip(index.fabmap_tags, posterior[:-1]):  # one place per image: a tag sums them
+        by_tag[label] = by_tag.get(label, 0.0) + float(p)
+    order = sorted(by_tag, key=lambda t: -by_tag[t])
     scores = index.inverted.score(place2.vector)
     expected = [r for tag in order for r in sorted((r for r, t in enumerate(index.tags) if t == tag),
                                                    key=lambda r: -scores[r])]
     assert [m.row for m in result.matches] == expected[: len(result.matches)]
     assert result.tag == order[0] == "place-2"
-    assert result.fabmap["probability"] == pytest.approx(float(posterior[index.fabmap_tags.index("place-2")]))
+    assert index.fabmap_places == "image" and len(index.fabmap_tags) == index.size
+    assert result.fabmap["probability"] == pytest.approx(by_tag["place-2"])
     assert result.fabmap["new_place"] == pytest.approx(float(posterior[-1]))
     assert result.place_scores["place-2"] == pytest.approx(result.fabmap["probability"])
 
@@ -79,7 +83,7 @@ def test_leaving_out_the_best_places_samples_by_hand(index, place2):
     best = index.fabmap_tags[int(np.argmax(known))]
     samples = model._samples.loglik(*model._active(place2.words))
     keep = np.array([label != best for label in model.sample_labels])
-    assert keep.sum() == len(model.sample_labels) - 3  # the 3 images of the best place
+    assert keep.sum() == len(model.sample_labels) - 3  # the 3 images of the best image's place
     log_new = np.logaddexp.reduce(samples[keep]) - np.log(keep.sum())
     prior = np.log(0.9 / known.size)
     joint = np.append(known + prior, log_new + np.log(0.1))

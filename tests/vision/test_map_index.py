@@ -79,16 +79,16 @@ def test_build_records_its_recipe(projected):
         "n_descriptors": n_descriptors,
         "vocabulary_size": 16,
         "match_dims": 32,
-        "fabmap": {**FabMapConfig().to_dict(), "places": "tag",
+        "fabmap": {**FabMapConfig().to_dict(), "places": "image",
                    "tree_total_mi": round(index.fabmap.tree.total_mi, 6)},
         "quantization": {"train_mean_distance": index.config["quantization"]["train_mean_distance"],
                          "n_descriptors": n_descriptors},
         "note": "tiny",
     }
     assert 0 < index.config["quantization"]["train_mean_distance"] < 2
-    # FAB-MAP: one place per tag, each built from exactly its tag's images.
-    assert index.fabmap_tags == ["room-0", "room-1"]
-    assert index.fabmap.place_members.tolist() == [2, 2] and index.fabmap.n_words == 16
+    # FAB-MAP: one place per image, labelled with its tag.
+    assert index.fabmap_tags == index.tags and index.fabmap_places == "image"
+    assert index.fabmap.place_members.tolist() == [1, 1, 1, 1] and index.fabmap.n_words == 16
     assert index.centroids.shape == (16, 128)
     assert all(d.shape == (len(f), 32) for d, f in zip(index.descriptors, feats.values()))
     # Words are the nearest centroid of each RootSIFT descriptor, by brute force.

@@ -27,11 +27,12 @@ def _entries(places: range, views: range) -> list[ImageEntry]:
     return [_entry(p, v) for p in places for v in views]
 
 
-@pytest.fixture(scope="module")
-def base() -> MapIndex:
-    """Places 0-2, two views each; vocabulary and tree learned here only."""
+@pytest.fixture(scope="module", params=["image", "tag"])
+def base(request) -> MapIndex:
+    """Places 0-2, two views each; vocabulary and tree learned here only; FAB-MAP
+    places per image (the default) and per tag."""
     index = MapIndex.build(_entries(range(3), range(2)), vocabulary.VocabularyConfig(size=48, iterations=4),
-                           match_dims=128)
+                           match_dims=128, fabmap_places=request.param)
     index.calibration = {"verified": {"place_reliability": {"place-0": 0.9}}, "samples": 12}
     return index
 
@@ -61,8 +62,12 @@ def _assert_equivalent(incremental: MapIndex, reference: MapIndex) -> None:
         want = reference.inverted.score(reference.inverted.vectorize(words))
         np.testing.assert_allclose(got, want[perm], rtol=1e-5, atol=1e-6)
     assert sorted(incremental.fabmap_tags) == sorted(reference.fabmap_tags)
-    place_ref = {t: p for p, t in enumerate(reference.fabmap_tags)}
-    order = [place_ref[t] for t in incremental.fabmap_tags] + [len(reference.fabmap_tags)]
+    assert incremental.fabmap_places == reference.fabmap_places
+    if incremental.fabmap_places == "image":  # place p is row p
+        order = [*perm.tolist(), len(reference.fabmap_tags)]
+    else:
+        place_ref = {t: p for p, t in enumerate(reference.fabmap_tags)}
+        order = [place_ref[t] for t in incremental.fabmap_tags] + [len(reference.fabmap_tags)]
     np.testing.assert_allclose(incremental.fabmap.tree.marginal, reference.fabmap.tree.marginal, rtol=1e-12)
     np.testing.assert_array_equal(incremental.fabmap.tree.parent, reference.fabmap.tree.parent)
     for words in word_lists:
@@ -88,7 +93,8 @@ def test_adding_a_new_place_equals_a_rebuild_on_the_same_vocabulary(base):
     assert incremental.centroids is base.centroids and incremental.projection is base.projection
     assert incremental.calibration == base.calibration and incremental.calibration is not base.calibration
     assert incremental.config["vocabulary_size"] == base.config["vocabulary_size"]
-    assert incremental.config["n_images"] == 6 + len(added) and base.size == 6 and base.fabmap.n_places == 3
+    assert incremental.config["n_images"] == 6 + len(added) and base.size == 6
+    assert base.fabmap.n_places == (6 if base.fabmap_places == "image" else 3)
     # The new place is found by the incremental index.
     q = _queries()[3]
     assert localizer.localize_view(incremental, localizer.encode(incremental, q.keypoints, q.descriptors)).tag == "place-3"
