@@ -41,6 +41,9 @@ class Settings(BaseSettings):
     fabmap_threshold: float = Field(default=0.9, gt=0.0, le=1.0)
     # FAB-MAP places at training time: one per mapped image (measured best) or one per tag.
     fabmap_places: Literal["image", "tag"] = "image"
+    # FAB-MAP's detector model, p(z=1 | e=1) and p(z=1 | e=0) (the paper's values).
+    fabmap_p_z_given_e: float = Field(default=0.39, gt=0.0, lt=1.0)
+    fabmap_p_z_given_not_e: float = Field(default=0.005, gt=0.0, lt=1.0)
 
     # Concurrency: at most cpu_workers localize requests compute at once and
     # max_queue_depth more wait; past that the answer is 503 with Retry-After.
@@ -83,6 +86,8 @@ class Settings(BaseSettings):
     def _consistent_thresholds(self) -> "Settings":
         if self.not_found_confidence > self.localized_confidence:
             raise ValueError("WAYFINDER_NOT_FOUND_CONFIDENCE must not exceed WAYFINDER_LOCALIZED_CONFIDENCE")
+        if self.fabmap_p_z_given_not_e >= self.fabmap_p_z_given_e:
+            raise ValueError("WAYFINDER_FABMAP_P_Z_GIVEN_NOT_E must be below WAYFINDER_FABMAP_P_Z_GIVEN_E")
         if self.verify_top_n > self.top_k:
             raise ValueError("WAYFINDER_VERIFY_TOP_N must not exceed WAYFINDER_TOP_K")
         return self

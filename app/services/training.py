@@ -34,6 +34,7 @@ from app.services.jobs import JobContext, JobSpec, Progress
 from app.serving import ServingIndex, load_serving_index
 from app.services.localization import adjacency, load_graph, localizer_config
 from app.vision import features, localizer, vocabulary
+from app.vision.fabmap import FabMapConfig
 from app.vision.map_index import ImageEntry, MapIndex, UpdateStats
 
 __all__ = ["TrainResult", "check_trainable", "check_extendable", "train_building", "update_building",
@@ -171,8 +172,9 @@ def train_building(
         else:
             report(0.75, "building the inverted index")
 
+    detector = FabMapConfig(p_z_given_e=settings.fabmap_p_z_given_e, p_z_given_not_e=settings.fabmap_p_z_given_not_e)
     map_index = MapIndex.build(entries, config, progress=on_stage, extra_config={"features": feature_config},
-                               fabmap_places=settings.fabmap_places)
+                               fabmap_config=detector, fabmap_places=settings.fabmap_places)
     report(0.76, "calibrating confidence on the map's own images")
     localizer_cfg = localizer_config(settings)
     map_index.calibration = localizer.self_calibrate(
