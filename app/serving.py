@@ -113,6 +113,11 @@ class IndexRegistry:
             raise IndexUnavailable(f"building {building_id}: {reason}")
         raise NotTrained(f"building {building_id} has no trained index yet; POST /v1/buildings/{building_id}/train")
 
+    def unavailable_ids(self) -> list[int]:
+        """Buildings whose stored index could not be loaded, in id order."""
+        with self._lock:
+            return sorted(self._unavailable)
+
     def peek(self, building_id: int) -> tuple[ServingIndex | None, str | None]:
         """(serving index or None, unavailable reason or None), without raising."""
         with self._lock:

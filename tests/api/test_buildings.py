@@ -4,7 +4,13 @@ import pytest
 def test_health_needs_no_token(app_client):
     response = app_client.get("/health")
     assert response.status_code == 200
-    assert response.json() == {"status": "ok"}
+    assert response.json() == {"status": "ok", "unavailable_buildings": []}
+
+
+def test_health_names_buildings_whose_index_is_unavailable_without_the_reason(app_client):
+    app_client.app.state.registry.mark_unavailable(7, "stored index 3 could not be loaded: /secret/path")
+    body = app_client.get("/health").json()
+    assert body == {"status": "degraded", "unavailable_buildings": [7]}
 
 
 @pytest.mark.parametrize("method,path", [

@@ -105,7 +105,9 @@ def test_a_damaged_index_marks_only_its_building_unavailable(
     assert integrity(db) == "ok"  # the file is sound; what it holds is not
 
     server = servers.start(db)
-    assert server.http.get("/health").status_code == 200
+    health = server.http.get("/health")
+    assert health.status_code == 200
+    assert health.json() == {"status": "degraded", "unavailable_buildings": [damaged.id]}
     index = server.http.get(f"/v1/buildings/{damaged.id}").json()["index"]
     assert index["state"] == "unavailable", index
     assert str(index_id) in index["reason"] and reason in index["reason"], index
@@ -126,4 +128,4 @@ def test_a_damaged_index_marks_only_its_building_unavailable(
     answers = localize_answers(server.http, damaged.id, two_buildings.damaged_queries)
     assert [a[0] for a in answers].count("localized") >= 2, answers
     assert all(a[1] == tag for a, tag in zip(answers, damaged.tags, strict=True) if a[0] == "localized"), answers
-    assert server.http.get("/health").status_code == 200
+    assert server.http.get("/health").json() == {"status": "ok", "unavailable_buildings": []}
