@@ -1,8 +1,16 @@
 """Shared fixtures: real migrated SQLite files in ``tmp_path`` and the real app.
 
-- ``settings_factory(**overrides)`` -> ``Settings`` on a fresh, migrated SQLite file
-  in ``tmp_path`` (the same file on every call of one test, so a second app built
-  from it is a "restart"). Pass ``database_url=...`` to use another file.
+With ``WAYFINDER_TEST_DATABASE_URL`` set (a ``postgresql+psycopg://`` URL of a server,
+e.g. its maintenance database ``.../postgres``; ``scripts/pg_test_server.sh start``
+starts a throwaway one), each test's database is instead a fresh PostgreSQL database
+(``CREATE DATABASE`` with a unique name, dropped at teardown), and tests marked
+``@pytest.mark.sqlite_only("why")`` are skipped. Unset, nothing changes.
+
+- ``database_url`` -> the URL of this test's database (not yet migrated): the SQLite
+  file ``tmp_path / "wayfinder.db"``, or a fresh PostgreSQL database.
+- ``settings_factory(**overrides)`` -> ``Settings`` on that database, migrated
+  (the same database on every call of one test, so a second app built from it is a
+  "restart"). Pass ``database_url=...`` to use another file.
 - ``app_client`` -> a ``TestClient`` with the lifespan running and the admin token set.
 - ``admin_headers`` -> ``{"Authorization": "Bearer <admin token>"}``.
 - ``make_client(settings)`` -> context manager giving another ``TestClient`` (e.g. a restart).
@@ -16,7 +24,9 @@
 
 from __future__ import annotations
 
+import os
 import time
+import uuid
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, field
@@ -25,6 +35,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 from fastapi.testclient import TestClient
+from sqlalchemy import Engine, create_engine, make_url
+from sqlalchemy.pool import NullPool
 
 from app.config import Settings
 from app.db import migrate_to_head
@@ -33,13 +45,72 @@ from tests.utils import scenes
 
 ADMIN_TOKEN = "test-admin-token"
 
+#: A PostgreSQL server to run the tests on instead of SQLite files (None: SQLite).
+TEST_DATABASE_URL: str | None = os.environ.get("WAYFINDER_TEST_DATABASE_URL") or None
+ON_POSTGRES = TEST_DATABASE_URL is not None
+
+
+def pytest_configure(config: pytest.Config) -> None:
+    config.addinivalue_line("markers", "sqlite_only(reason): the test needs the SQLite backend; skipped when "
+                                       "WAYFINDER_TEST_DATABASE_URL selects PostgreSQL")
+    if TEST_DATABASE_URL is not None and not TEST_DATABASE_URL.startswith("postgresql"):
+        raise pytest.UsageError("WAYFINDER_TEST_DATABASE_URL must be a postgresql+psycopg:// URL of a server")
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    if not ON_POSTGRES:
+        return
+    for item in items:
+        marker = item.get_closest_marker("sqlite_only")
+        if marker is not None:
+            why = marker.args[0] if marker.args else marker.kwargs.get("reason", "needs SQLite")
+            item.add_marker(pytest.mark.skip(reason=f"SQLite only: {why}"))
+
+
+@pytest.fixture(scope="session")
+def _postgres_admin() -> Iterator[Engine]:
+    """An AUTOCOMMIT engine on the server's maintenance database (CREATE/DROP DATABASE)."""
+    engine = create_engine(TEST_DATABASE_URL, isolation_level="AUTOCOMMIT", poolclass=NullPool)
+    yield engine
+    engine.dispose()
+
 
 @pytest.fixture
-def settings_factory(tmp_path: Path) -> Callable[..., Settings]:
+def database_factory(request: pytest.FixtureRequest, tmp_path: Path) -> Iterator[Callable[[str], str]]:
+    """``make(name)`` -> the URL of a new, empty database of this test: the SQLite file
+    ``tmp_path / f"{name}.db"``, or on PostgreSQL a fresh database dropped at teardown."""
+    created: list[str] = []
+
+    def make(name: str) -> str:
+        if not ON_POSTGRES:
+            return f"sqlite:///{tmp_path / f'{name}.db'}"
+        admin = request.getfixturevalue("_postgres_admin")
+        database = f"wft_{uuid.uuid4().hex[:16]}"
+        with admin.connect() as connection:
+            connection.exec_driver_sql(f'CREATE DATABASE "{database}"')
+        created.append(database)
+        return make_url(TEST_DATABASE_URL).set(database=database).render_as_string(hide_password=False)
+
+    yield make
+    if created:
+        admin = request.getfixturevalue("_postgres_admin")
+        with admin.connect() as connection:
+            for database in created:
+                # FORCE: an app or thread of the test may still hold a pooled connection.
+                connection.exec_driver_sql(f'DROP DATABASE IF EXISTS "{database}" WITH (FORCE)')
+
+
+@pytest.fixture
+def database_url(database_factory) -> str:
+    return database_factory("wayfinder")
+
+
+@pytest.fixture
+def settings_factory(database_url: str) -> Callable[..., Settings]:
     migrated: set[str] = set()
 
     def make(**overrides) -> Settings:
-        values = {"database_url": f"sqlite:///{tmp_path / 'wayfinder.db'}", "admin_token": ADMIN_TOKEN}
+        values = {"database_url": database_url, "admin_token": ADMIN_TOKEN}
         values.update(overrides)
         settings = Settings(**values)
         if settings.database_url not in migrated:

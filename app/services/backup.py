@@ -11,7 +11,7 @@ leaves a half-written file under the target's name.
 current migration head, copies it the same way into a temporary file beside the
 live database, renames it into place and removes the old ``-wal``/``-shm`` files,
 which belong to the replaced database and would corrupt the new one if replayed.
-Restore is meant for a stopped service: a running one keeps the file it opened.
+Restore refuses while another process (a running server) has the database open.
 
 PostgreSQL is not handled here: use ``pg_dump`` / ``pg_restore``.
 """
@@ -31,7 +31,7 @@ from sqlalchemy.engine import make_url
 from sqlalchemy.exc import SQLAlchemyError
 
 from app.db import current_revision, head_revision
-from app.errors import InvalidInput, NotFound
+from app.errors import Conflict, InvalidInput, NotFound
 from app.models import Base
 
 __all__ = ["BuildingSummary", "DatabaseSummary", "sqlite_file", "inspect_database", "backup_database",
@@ -201,11 +201,39 @@ def backup_database(database_url: str, target: Path) -> DatabaseSummary:
         return _summary(target, connection, _revision(target))
 
 
+def processes_holding(path: Path) -> list[int]:
+    """Pids of other processes that have ``path`` (or its -wal/-shm) open, from /proc
+    (empty where /proc cannot be read)."""
+    targets = {str(path.resolve()), f"{path.resolve()}-wal", f"{path.resolve()}-shm"}
+    holders: list[int] = []
+    try:
+        entries = list(Path("/proc").iterdir())
+    except OSError:
+        return holders
+    for entry in entries:
+        if not entry.name.isdigit() or int(entry.name) == os.getpid():
+            continue
+        try:
+            if any(os.readlink(fd) in targets for fd in (entry / "fd").iterdir()):
+                holders.append(int(entry.name))
+        except OSError:
+            continue
+    return sorted(holders)
+
+
 def restore_database(source: Path, database_url: str) -> DatabaseSummary:
-    """Replace the database of ``database_url`` with the backup ``source`` (checked first)."""
+    """Replace the database of ``database_url`` with the backup ``source`` (checked first).
+
+    Raises ``Conflict`` while another process (a running server) has the database
+    open: it would go on writing to the replaced file.
+    """
     live = sqlite_file(database_url)
     inspect_database(source)
     _check_target(live, source)
+    holders = processes_holding(live) if live.exists() else []
+    if holders:
+        raise Conflict(f"{live} is open in process(es) {', '.join(map(str, holders))} (a running server?); "
+                          "stop it first, then restore")
     _copy(source, "ro", live)
     # The replaced database's log must not be replayed onto the restored one.
     for suffix in ("-wal", "-shm", "-journal"):

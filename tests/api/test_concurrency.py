@@ -109,7 +109,7 @@ def test_two_trainings_requested_at_once_one_runs(settings_factory, admin_header
                     .json()["index"].get("version") == 2)
 
 
-def _orphans(db_path: str) -> dict[str, int]:
+def _orphans(database_url: str) -> dict[str, int]:
     queries = {
         "nodes": "SELECT COUNT(*) FROM nodes WHERE building_id NOT IN (SELECT id FROM buildings)",
         "edges": "SELECT COUNT(*) FROM edges WHERE building_id NOT IN (SELECT id FROM buildings)",
@@ -120,8 +120,12 @@ def _orphans(db_path: str) -> dict[str, int]:
         "jobs": "SELECT COUNT(*) FROM jobs WHERE building_id IS NOT NULL "
                 "AND building_id NOT IN (SELECT id FROM buildings)",
     }
-    with sqlite3.connect(db_path) as connection:
-        return {table: connection.execute(sql).fetchone()[0] for table, sql in queries.items()}
+    engine = create_engine_from_url(database_url)
+    try:
+        with engine.connect() as connection:
+            return {table: connection.exec_driver_sql(sql).scalar_one() for table, sql in queries.items()}
+    finally:
+        engine.dispose()
 
 
 def test_deleting_a_building_while_queried_and_trained(settings_factory, admin_headers):
@@ -157,7 +161,7 @@ def test_deleting_a_building_while_queried_and_trained(settings_factory, admin_h
     # In-flight answers are 200 (before) or 404 (after); nothing else, and never a 5xx.
     assert set(statuses) <= {200, 404}, statuses
     assert statuses[404] >= 3
-    assert _orphans(settings.database_url.removeprefix("sqlite:///")) == dict.fromkeys(
+    assert _orphans(settings.database_url) == dict.fromkeys(
         ["nodes", "edges", "images", "image_features", "vocabularies", "indexes", "jobs"], 0)
 
 

@@ -44,9 +44,11 @@ def test_tokens_are_neither_logged_nor_stored(app_client, admin_headers, setting
     assert created.status_code == 201
     app_client.post("/v1/buildings", json={"name": "Nope"}, headers={"Authorization": f"Bearer {WRONG_TOKEN}"})
     assert ADMIN_TOKEN not in caplog.text and WRONG_TOKEN not in caplog.text
-    database = settings_factory().database_url.removeprefix("sqlite:///")
-    with sqlite3.connect(database) as connection:
-        rows = connection.execute("SELECT route, method, actor, outcome_status FROM audit_log").fetchall()
+    engine = create_engine_from_url(settings_factory().database_url)
+    with engine.connect() as connection:
+        rows = [tuple(row) for row in
+                connection.exec_driver_sql("SELECT route, method, actor, outcome_status FROM audit_log")]
+    engine.dispose()
     assert ("/v1/buildings", "POST", "admin", 201) in rows and ("/v1/buildings", "POST", "anonymous", 401) in rows
     assert not any(ADMIN_TOKEN in str(row) or WRONG_TOKEN in str(row) for row in rows)
     assert ADMIN_TOKEN not in repr(app_client.app.state.settings)

@@ -21,6 +21,8 @@ from app.services.backup import backup_database
 from tests.conftest import ADMIN_TOKEN, build_trained
 from tests.utils.questions import probe_questions
 
+pytestmark = pytest.mark.sqlite_only("wayfinder backup/restore copy SQLite files (PostgreSQL: pg_dump)")
+
 
 def _file_of(settings: Settings) -> Path:
     return Path(settings.database_url.removeprefix("sqlite:///"))
@@ -206,3 +208,29 @@ def test_in_memory_database_cannot_be_backed_up(url, tmp_path):
     with pytest.raises(InvalidInput, match="not an SQLite file"):
         backup_database(url, tmp_path / "x.db")
 
+
+
+def test_restore_refuses_while_another_process_has_the_database_open(settings_factory, tmp_path, monkeypatch,
+                                                                     capsys):
+    import subprocess
+    import sys
+
+    settings = settings_factory()
+    live = _file_of(settings)
+    backup = tmp_path / "copy.db"
+    backup_database(settings.database_url, backup)
+    monkeypatch.setenv("WAYFINDER_DATABASE_URL", settings.database_url)
+    before = hashlib.sha256(live.read_bytes()).hexdigest()
+    holder = subprocess.Popen([sys.executable, "-c", (
+        "import sqlite3, sys, time; c = sqlite3.connect(sys.argv[1]); c.execute('SELECT 1').fetchall(); "
+        "print('open', flush=True); time.sleep(60)"), str(live)], stdout=subprocess.PIPE, text=True)
+    try:
+        assert holder.stdout.readline().strip() == "open"
+        assert main(["restore", str(backup)]) == 2
+        err = capsys.readouterr().err
+        assert f"process(es) {holder.pid}" in err and "stop it first" in err
+        assert hashlib.sha256(live.read_bytes()).hexdigest() == before
+    finally:
+        holder.kill()
+        holder.wait(10)
+    assert main(["restore", str(backup)]) == 0
