@@ -65,6 +65,12 @@ class Settings(BaseSettings):
     # Sampled video frames, or files of a sequence, per walk.
     walk_max_frames: int = Field(default=1200, gt=0, le=100_000)
 
+    # Serving indexes: at most this many in memory per process (0: no bound; least
+    # recently used evicted, loaded again on use), and how often a building's stored
+    # serving index is checked for a newer version (another process trained it).
+    max_loaded_indexes: int = Field(default=0, ge=0)
+    index_poll_s: float = Field(default=2.0, ge=0.0)
+
     cors_origins: list[str] = Field(default_factory=list)
     log_level: str = "info"
 

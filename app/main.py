@@ -51,7 +51,7 @@ async def lifespan(app: FastAPI) -> AsyncIterator[None]:
             "or app.db.migrate_to_head first"
         )
     session_factory = create_session_factory(engine)
-    registry = IndexRegistry()
+    registry = IndexRegistry(session_factory, settings.max_loaded_indexes, settings.index_poll_s)
     await run_in_threadpool(registry.load_all, session_factory)
     await run_in_threadpool(warm_up_kernels)
     runner = JobRunner(session_factory, JobContext(session_factory, settings, registry),

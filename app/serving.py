@@ -1,7 +1,9 @@
 """The serving indexes: one trained ``MapIndex`` per building, held in memory.
 
 ``IndexRegistry`` is created in the lifespan, filled by ``load_all`` from the
-database, and swapped atomically when training succeeds. A building whose stored
+database, swapped atomically when training succeeds, and (with a session factory)
+kept in step with the database: lazy loading, newer versions stored by another
+process, and a bound on how many indexes stay in memory. A building whose stored
 index cannot be loaded is marked unavailable with the reason; the others keep
 serving. Every method is thread-safe.
 """
@@ -10,6 +12,9 @@ from __future__ import annotations
 
 import logging
 import threading
+import time
+from collections import OrderedDict
+from collections.abc import Callable
 from dataclasses import dataclass
 from datetime import datetime
 
@@ -78,34 +83,67 @@ def load_serving_index(session: Session, building_id: int, index_id: int) -> Ser
 
 
 class IndexRegistry:
-    """Per building: a ``ServingIndex``, or the reason the stored one is unavailable."""
+    """Per building: a ``ServingIndex``, or the reason the stored one is unavailable.
 
-    def __init__(self) -> None:
+    With a ``session_factory`` the registry also follows the database, so several
+    processes (API replicas, a CLI training next to a server) share one truth:
+
+    - a building's index is loaded on first use (``get``) if it was not at start-up;
+    - every ``poll_s`` seconds per building, ``get`` checks the building's serving
+      index in the database and loads a newer version when there is one; it never
+      goes back to an older version than the one it has served;
+    - with ``max_loaded`` > 0 at most that many indexes stay in memory, the least
+      recently used are evicted (and loaded again on their next use).
+    """
+
+    def __init__(self, session_factory: sessionmaker[Session] | None = None, max_loaded: int = 0,
+                 poll_s: float = 2.0, clock: Callable[[], float] = time.monotonic) -> None:
         self._lock = threading.Lock()
-        self._serving: dict[int, ServingIndex] = {}
+        self._serving: OrderedDict[int, ServingIndex] = OrderedDict()
         self._unavailable: dict[int, str] = {}
+        self._session_factory = session_factory
+        self._max_loaded = max_loaded
+        self._poll_s = poll_s
+        self._clock = clock
+        self._checked: dict[int, float] = {}
+        self._failed: dict[int, int] = {}  # building -> index id that could not be loaded
+        self._loading: dict[int, threading.Lock] = {}
 
     def load_all(self, session_factory: sessionmaker[Session]) -> None:
-        """Load every building's serving index; a failure marks only that building."""
+        """Load the buildings' serving indexes (the ``max_loaded`` most recently stored
+        ones when bounded); a failure marks only that building."""
         with session_factory() as session:
-            targets = session.execute(
-                select(Building.id, Building.serving_index_id).where(Building.serving_index_id.is_not(None))
-            ).all()
-            for building_id, index_id in targets:
-                try:
-                    serving = load_serving_index(session, building_id, index_id)
-                except Exception as exc:  # one damaged index must not stop the others
-                    reason = f"stored index {index_id} could not be loaded: {exc}"
-                    log.warning("building %s: %s", building_id, reason)
-                    self.mark_unavailable(building_id, reason)
-                else:
-                    self.swap(building_id, serving)
-                    log.info("building %s: serving index version %s", building_id, serving.version)
+            query = (select(Building.id, Building.serving_index_id).where(Building.serving_index_id.is_not(None))
+                     .order_by(Building.serving_index_id.desc()))
+            if self._max_loaded > 0:
+                query = query.limit(self._max_loaded)
+            for building_id, index_id in session.execute(query).all():
+                self._load(session, building_id, index_id)
+
+    def _load(self, session: Session, building_id: int, index_id: int) -> ServingIndex | None:
+        try:
+            serving = load_serving_index(session, building_id, index_id)
+        except Exception as exc:  # one damaged index must not stop the others
+            reason = f"stored index {index_id} could not be loaded: {exc}"
+            log.warning("building %s: %s", building_id, reason)
+            with self._lock:
+                self._failed[building_id] = index_id
+                if building_id not in self._serving:
+                    self._unavailable[building_id] = reason
+            return None
+        self.swap(building_id, serving)
+        log.info("building %s: serving index version %s", building_id, serving.version)
+        return serving
 
     def get(self, building_id: int) -> ServingIndex:
-        """The serving index, or ``NotTrained`` / ``IndexUnavailable``."""
+        """The serving index (loaded or refreshed from the database when due), or
+        ``NotTrained`` / ``IndexUnavailable``."""
+        if self._session_factory is not None:
+            self._refresh(building_id)
         with self._lock:
             serving = self._serving.get(building_id)
+            if serving is not None:
+                self._serving.move_to_end(building_id)
             reason = self._unavailable.get(building_id)
         if serving is not None:
             return serving
@@ -113,20 +151,65 @@ class IndexRegistry:
             raise IndexUnavailable(f"building {building_id}: {reason}")
         raise NotTrained(f"building {building_id} has no trained index yet; POST /v1/buildings/{building_id}/train")
 
+    def _refresh(self, building_id: int) -> None:
+        """Load the building's stored serving index if it is not loaded, or newer."""
+        now = self._clock()
+        with self._lock:
+            loaded = building_id in self._serving
+            last = self._checked.get(building_id)
+            if loaded and last is not None and now - last < self._poll_s:
+                return
+            self._checked[building_id] = now
+            guard = self._loading.setdefault(building_id, threading.Lock())
+        with guard, self._session_factory() as session:
+            row = session.execute(
+                select(Building.serving_index_id, MapIndexRecord.version)
+                .join(MapIndexRecord, MapIndexRecord.id == Building.serving_index_id)
+                .where(Building.id == building_id)
+            ).first()
+            if row is None:
+                return
+            index_id, version = row
+            with self._lock:
+                current = self._serving.get(building_id)
+                failed = self._failed.get(building_id)
+            if current is not None and (current.index_id == index_id or current.version >= version):
+                return
+            if failed == index_id:
+                return  # the same damaged index: it stays unavailable until a new one is stored
+            self._load(session, building_id, index_id)
+
     def unavailable_ids(self) -> list[int]:
         """Buildings whose stored index could not be loaded, in id order."""
         with self._lock:
             return sorted(self._unavailable)
 
     def peek(self, building_id: int) -> tuple[ServingIndex | None, str | None]:
-        """(serving index or None, unavailable reason or None), without raising."""
+        """(serving index or None, unavailable reason or None), without raising or loading."""
         with self._lock:
             return self._serving.get(building_id), self._unavailable.get(building_id)
 
     def swap(self, building_id: int, serving: ServingIndex) -> None:
+        """Serve ``serving`` from now on, unless a newer version already serves."""
         with self._lock:
+            current = self._serving.get(building_id)
+            if current is not None and current.version > serving.version:
+                log.warning("building %s: not going back from version %s to %s", building_id, current.version,
+                            serving.version)
+                return
             self._serving[building_id] = serving
+            self._serving.move_to_end(building_id)
             self._unavailable.pop(building_id, None)
+            self._failed.pop(building_id, None)
+            while self._max_loaded > 0 and len(self._serving) > self._max_loaded:
+                evicted, _ = self._serving.popitem(last=False)
+                self._checked.pop(evicted, None)
+                log.info("building %s: index evicted (WAYFINDER_MAX_LOADED_INDEXES=%s)", evicted, self._max_loaded)
+
+    def loaded_ids(self) -> list[int]:
+        """Buildings with an index in memory, least recently used first."""
+        with self._lock:
+            return list(self._serving)
 
     def mark_unavailable(self, building_id: int, reason: str) -> None:
         with self._lock:
@@ -137,3 +220,5 @@ class IndexRegistry:
         with self._lock:
             self._serving.pop(building_id, None)
             self._unavailable.pop(building_id, None)
+            self._checked.pop(building_id, None)
+            self._failed.pop(building_id, None)

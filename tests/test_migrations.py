@@ -7,8 +7,8 @@ from app.db import _alembic_config, create_engine_from_url, current_revision, he
 from app.models import Base
 
 
-def test_upgrade_downgrade_upgrade_and_metadata_matches(tmp_path):
-    url = f"sqlite:///{tmp_path / 'm.db'}"
+def test_upgrade_downgrade_upgrade_and_metadata_matches(database_factory):
+    url = database_factory("m")
     migrate_to_head(url)
     command.downgrade(_alembic_config(url), "base")
     engine = create_engine_from_url(url)
@@ -18,19 +18,20 @@ def test_upgrade_downgrade_upgrade_and_metadata_matches(tmp_path):
     with engine.connect() as connection:
         context = MigrationContext.configure(connection, opts={"compare_type": True})
         assert compare_metadata(context, Base.metadata) == []
-        assert connection.exec_driver_sql("PRAGMA foreign_keys").scalar() == 1
-        assert connection.exec_driver_sql("PRAGMA journal_mode").scalar() == "wal"
+        if engine.dialect.name == "sqlite":
+            assert connection.exec_driver_sql("PRAGMA foreign_keys").scalar() == 1
+            assert connection.exec_driver_sql("PRAGMA journal_mode").scalar() == "wal"
     engine.dispose()
 
 
-def test_app_refuses_an_unmigrated_database(tmp_path):
+def test_app_refuses_an_unmigrated_database(database_factory):
     import pytest
     from fastapi.testclient import TestClient
 
     from app.config import Settings
     from app.main import create_app
 
-    settings = Settings(database_url=f"sqlite:///{tmp_path / 'empty.db'}", admin_token="x")
+    settings = Settings(database_url=database_factory("empty"), admin_token="x")
     with pytest.raises(RuntimeError, match="migration"):
         with TestClient(create_app(settings)):
             pass

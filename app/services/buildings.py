@@ -136,7 +136,7 @@ def index_state(building: Building, registry: IndexRegistry, present_ids: set[in
         notes = []
         if building.serving_index_id not in (None, serving.index_id):
             notes.append(f"a newer index (id {building.serving_index_id}) was stored by another process; "
-                         "restart the server to serve it")
+                         "it serves from the next localize request (WAYFINDER_INDEX_POLL_S)")
         if serving.dropped_images:
             notes.append(f"{len(serving.dropped_images)} images of stored index {serving.index_id} were deleted "
                          "before it was loaded and are left out in memory; an incremental training stores that")
@@ -149,7 +149,9 @@ def index_state(building: Building, registry: IndexRegistry, present_ids: set[in
     elif reason is not None:
         state.update(state="unavailable", reason=reason)
     elif building.serving_index_id is not None:
-        state.update(state="unavailable", reason="the stored index is not loaded; restart the server")
+        # Not in this process's memory (never used yet, or evicted): it loads on first use.
+        state.update(state="ready", reason=f"stored index {building.serving_index_id} is not in memory in this "
+                                           "process; it loads on the next localize request")
     return state
 
 

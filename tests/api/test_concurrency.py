@@ -4,13 +4,13 @@ and load shedding past the queue depth."""
 
 from __future__ import annotations
 
-import sqlite3
 import threading
 import time
 from collections import Counter
 
 import httpx
 
+from app.db import create_engine_from_url
 from tests.conftest import build_trained, wait_for_job
 from tests.utils import scenes
 from tests.utils.live import live_server

@@ -4,10 +4,10 @@ surface really is closed to anyone without the token."""
 from __future__ import annotations
 
 import logging
-import sqlite3
 
 import pytest
 
+from app.db import create_engine_from_url
 from tests.conftest import ADMIN_TOKEN
 
 WRONG_TOKEN = "guess-0123456789-not-the-token"

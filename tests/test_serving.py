@@ -1,0 +1,57 @@
+"""IndexRegistry following the database: lazy loading, newer versions stored by another
+process (two apps on one SQLite file), never going back, and the LRU bound."""
+
+from __future__ import annotations
+
+import sqlite3
+import time
+
+from tests.conftest import build_trained, wait_for_job
+from tests.utils import scenes
+
+
+def _localize(client, building_id: int, info) -> dict:
+    query, _ = scenes.view(info.textures[info.tags[1]], seed=4242)
+    response = client.post(f"/v1/buildings/{building_id}/localize",
+                           files={"image": ("q.jpg", scenes.encode_jpeg(query), "image/jpeg")})
+    assert response.status_code == 200, response.text
+    return response.json()
+
+
+def test_a_second_process_serves_what_the_first_trained_and_never_goes_back(settings_factory, make_client,
+                                                                             admin_headers):
+    settings = settings_factory()
+    with make_client(settings) as trainer, make_client(settings.model_copy(update={"index_poll_s": 0.2})) as replica:
+        building_id, info = build_trained(trainer, admin_headers)
+        assert replica.app.state.registry.peek(building_id) == (None, None)
+        state = replica.get(f"/v1/buildings/{building_id}", headers=admin_headers).json()["index"]
+        assert state["state"] == "ready" and "loads on the next localize request" in state["reason"]
+        assert _localize(replica, building_id, info)["index_version"] == 1  # loaded on first use
+        job = trainer.post(f"/v1/buildings/{building_id}/train", json={"vocabulary_size": 40}, headers=admin_headers)
+        assert wait_for_job(trainer, job.json()["job_id"], admin_headers)["state"] == "succeeded"
+        time.sleep(0.3)
+        assert _localize(replica, building_id, info)["index_version"] == 2
+        # The database pointing back at version 1 (say, a restored backup) must not make it go back.
+        database = settings.database_url.removeprefix("sqlite:///")
+        with sqlite3.connect(database) as connection:
+            first = connection.execute("SELECT id FROM indexes WHERE building_id = ? AND version = 1",
+                                       (building_id,)).fetchone()[0]
+            connection.execute("UPDATE buildings SET serving_index_id = ? WHERE id = ?", (first, building_id))
+        time.sleep(0.3)
+        assert _localize(replica, building_id, info)["index_version"] == 2
+
+
+def test_at_most_max_loaded_indexes_stay_in_memory(settings_factory, make_client, admin_headers):
+    settings = settings_factory()
+    with make_client(settings) as client:
+        a, info_a = build_trained(client, admin_headers, name="A")
+        b, info_b = build_trained(client, admin_headers, name="B")
+    with make_client(settings.model_copy(update={"max_loaded_indexes": 1})) as client:
+        registry = client.app.state.registry
+        assert registry.loaded_ids() == [b]  # at start: the most recently stored only
+        assert _localize(client, a, info_a)["index_version"] == 1
+        assert registry.loaded_ids() == [a]
+        assert _localize(client, b, info_b)["index_version"] == 1
+        assert registry.loaded_ids() == [b]
+        assert _localize(client, a, info_a)["tag"] == _localize(client, a, info_a)["tag"]
+        assert registry.loaded_ids() == [a]
