@@ -178,14 +178,21 @@ class JobRunner:
                 log.exception("job %s (%s): the runner failed around it", spec.id, spec.kind)
 
     def _claim_next(self) -> JobSpec | None:
+        """The oldest queued job, now ``running`` for this runner, or None.
+
+        The claim is a conditional UPDATE (``WHERE state = 'queued'``): when several
+        processes share the database, exactly one of them gets each job."""
         with session_scope(self._session_factory) as session:
-            job = session.scalar(select(Job).where(Job.state == "queued").order_by(Job.id).limit(1))
-            if job is None:
-                return None
-            now = utcnow()
-            job.state, job.started_at, job.heartbeat_at = "running", now, now
-            job.message = "started"
-            return JobSpec(job.id, job.kind, job.building_id, dict(job.params or {}), now)
+            for job in session.scalars(select(Job).where(Job.state == "queued").order_by(Job.id).limit(5)):
+                now = utcnow()
+                claimed = session.execute(
+                    update(Job).where(Job.id == job.id, Job.state == "queued")
+                    .values(state="running", started_at=now, heartbeat_at=now, message="started")
+                    .execution_options(synchronize_session=False)
+                ).rowcount
+                if claimed == 1:
+                    return JobSpec(job.id, job.kind, job.building_id, dict(job.params or {}), now)
+            return None
 
     def _update(self, job_id: int, started_at: datetime | None, **values: Any) -> None:
         with session_scope(self._session_factory) as session:

@@ -152,3 +152,37 @@ def test_an_inverted_detector_model_is_refused_at_start():
 
     with pytest.raises(ValidationError, match="FABMAP_P_Z_GIVEN_NOT_E"):
         Settings(fabmap_p_z_given_e=0.01, fabmap_p_z_given_not_e=0.2)
+
+
+def test_two_runners_on_one_database_claim_each_job_once(settings_factory):
+    from app.db import create_engine_from_settings, create_session_factory, session_scope
+    from app.services.jobs import JobRunner, create_job
+
+    settings = settings_factory()
+    factory = create_session_factory(create_engine_from_settings(settings))
+    with session_scope(factory) as session:
+        from app.models import Building
+
+        session.add(Building(name="Queue"))
+        session.flush()
+        ids = [create_job(session, f"kind-{i}", None, {}).id for i in range(12)]
+    # Four runners racing as four processes would: each claims until the queue is empty.
+    import threading
+
+    runners = [JobRunner(factory, None, {}) for _ in range(4)]
+    barrier = threading.Barrier(len(runners))
+    claimed: list[int] = []
+    lock = threading.Lock()
+
+    def drain(runner: JobRunner) -> None:
+        barrier.wait()
+        while (spec := runner._claim_next()) is not None:
+            with lock:
+                claimed.append(spec.id)
+
+    threads = [threading.Thread(target=drain, args=(r,)) for r in runners]
+    for thread in threads:
+        thread.start()
+    for thread in threads:
+        thread.join(30)
+    assert sorted(claimed) == ids  # every job claimed once, none twice
