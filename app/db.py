@@ -29,7 +29,7 @@ from sqlalchemy.exc import DBAPIError
 from sqlalchemy.orm import Session, sessionmaker
 
 from app.config import Settings
-from app.errors import StorageFull, StorageUnavailable
+from app.errors import InvalidInput, StorageFull, StorageUnavailable
 
 __all__ = [
     "create_engine_from_settings",
@@ -37,6 +37,7 @@ __all__ = [
     "create_session_factory",
     "session_scope",
     "storage_error",
+    "unstorable_text",
     "migrate_to_head",
     "current_revision",
     "head_revision",
@@ -133,6 +134,16 @@ def storage_error(exc: BaseException) -> StorageUnavailable | None:
     return None
 
 
+def unstorable_text(exc: BaseException) -> InvalidInput | None:
+    """``InvalidInput`` for text PostgreSQL cannot store (a NUL character, which SQLite
+    keeps), or None. psycopg refuses it before sending, as a ``DataError``; without this
+    it would be a 500 on PostgreSQL for input that SQLite accepts."""
+    orig = exc.orig if isinstance(exc, DBAPIError) else exc
+    if type(orig).__name__ == "DataError" and "NUL (0x00)" in str(orig):
+        return InvalidInput(f"text must not contain NUL (0x00) characters; {_NOT_SAVED}")
+    return None
+
+
 @contextmanager
 def session_scope(session_factory: sessionmaker[Session]) -> Iterator[Session]:
     """A unit of work outside a request: commit on success, roll back on error.
@@ -152,6 +163,9 @@ def session_scope(session_factory: sessionmaker[Session]) -> Iterator[Session]:
         storage = storage_error(exc)
         if storage is not None:
             raise storage from exc
+        invalid = unstorable_text(exc)
+        if invalid is not None:
+            raise invalid from exc
         raise
     finally:
         session.close()

@@ -1,7 +1,7 @@
 """Shared fixtures: real migrated SQLite files in ``tmp_path`` and the real app.
 
 With ``WAYFINDER_TEST_DATABASE_URL`` set (a ``postgresql+psycopg://`` URL of a server,
-e.g. its maintenance database ``.../postgres``; ``scripts/pg_test_server.sh start``
+e.g. its maintenance database ``.../postgres``; ``tests/pg_test_server.sh start``
 starts a throwaway one), each test's database is instead a fresh PostgreSQL database
 (``CREATE DATABASE`` with a unique name, dropped at teardown), and tests marked
 ``@pytest.mark.sqlite_only("why")`` are skipped. Unset, nothing changes.

@@ -41,9 +41,9 @@ def count_images(session_factory) -> int:
         return session.scalar(select(func.count(Image.id)))
 
 
-def test_local_import_twice_then_train(tmp_path, monkeypatch, capsys):
+def test_local_import_twice_then_train(tmp_path, database_factory, monkeypatch, capsys):
     manifest, graph = write_dataset(tmp_path / "data")
-    monkeypatch.setenv("WAYFINDER_DATABASE_URL", f"sqlite:///{tmp_path / 'cli.db'}")
+    monkeypatch.setenv("WAYFINDER_DATABASE_URL", database_factory("cli"))
     assert main(["import", "Tower", str(manifest), "--graph", str(graph), "--batch", "4"]) == 0
     assert "6 stored, 0 already there" in capsys.readouterr().err
     assert main(["import", "Tower", str(manifest)]) == 0
@@ -78,9 +78,9 @@ def test_manifest_paths_must_stay_inside(tmp_path):
     assert len(read_manifest(manifest)) == 3
 
 
-def test_unknown_tags_without_graph_fail_cleanly(tmp_path, monkeypatch, capsys):
+def test_unknown_tags_without_graph_fail_cleanly(tmp_path, database_factory, monkeypatch, capsys):
     manifest, _ = write_dataset(tmp_path / "data", views=1)
-    monkeypatch.setenv("WAYFINDER_DATABASE_URL", f"sqlite:///{tmp_path / 'cli.db'}")
+    monkeypatch.setenv("WAYFINDER_DATABASE_URL", database_factory("cli"))
     assert main(["import", "Tower", str(manifest)]) == 2
     assert "not nodes" in capsys.readouterr().err
 

@@ -3,9 +3,11 @@ process (two apps on one SQLite file), never going back, and the LRU bound."""
 
 from __future__ import annotations
 
-import sqlite3
 import time
 
+from sqlalchemy import text
+
+from app.db import create_engine_from_url
 from tests.conftest import build_trained, wait_for_job
 from tests.utils import scenes
 
@@ -32,11 +34,13 @@ def test_a_second_process_serves_what_the_first_trained_and_never_goes_back(sett
         time.sleep(0.3)
         assert _localize(replica, building_id, info)["index_version"] == 2
         # The database pointing back at version 1 (say, a restored backup) must not make it go back.
-        database = settings.database_url.removeprefix("sqlite:///")
-        with sqlite3.connect(database) as connection:
-            first = connection.execute("SELECT id FROM indexes WHERE building_id = ? AND version = 1",
-                                       (building_id,)).fetchone()[0]
-            connection.execute("UPDATE buildings SET serving_index_id = ? WHERE id = ?", (first, building_id))
+        engine = create_engine_from_url(settings.database_url)
+        with engine.begin() as connection:
+            first = connection.execute(text("SELECT id FROM indexes WHERE building_id = :b AND version = 1"),
+                                       {"b": building_id}).scalar_one()
+            connection.execute(text("UPDATE buildings SET serving_index_id = :i WHERE id = :b"),
+                               {"i": first, "b": building_id})
+        engine.dispose()
         time.sleep(0.3)
         assert _localize(replica, building_id, info)["index_version"] == 2
 

@@ -122,3 +122,18 @@ def test_unexpected_error_answer_has_no_traceback_or_path(settings_factory):
     assert response.status_code == 500
     assert response.json() == {"error": "internal_error", "detail": "an unexpected error occurred"}
     assert INTERNALS.search(response.text) is None
+
+
+def test_a_nul_character_in_stored_text_is_never_a_500(app_client, admin_headers):
+    # PostgreSQL cannot store NUL in text (psycopg refuses it as a DataError, which was a 500);
+    # SQLite keeps it. Either the text is stored or the answer is a 422 saying why.
+    created = app_client.post("/v1/buildings", json={"name": "Nul\x00Tower"}, headers=admin_headers)
+    assert created.status_code in (201, 422), created.text
+    if created.status_code == 422:
+        assert created.json()["error"] == "invalid_input" and "NUL" in created.json()["detail"]
+        assert app_client.get("/v1/buildings", headers=admin_headers).json()["buildings"] == []
+    building = app_client.post("/v1/buildings", json={"name": "Plain Tower"}, headers=admin_headers).json()["id"]
+    graph = {"nodes": [{"tag": "hall\x00", "name": "Hall"}], "edges": []}
+    response = app_client.put(f"/v1/buildings/{building}/graph", json=graph, headers=admin_headers)
+    assert response.status_code in (200, 422), response.text
+    assert INTERNALS.search(response.text) is None, response.text

@@ -221,13 +221,13 @@ def test_a_failed_incremental_job_leaves_the_previous_index_serving(trained_buil
     assert _localize(client, building_id, scenes.view(info.textures["place-1"], seed=777)[0])["tag"] == "place-1"
 
 
-def test_cli_train_mode_incremental(tmp_path, monkeypatch, capsys):
+def test_cli_train_mode_incremental(tmp_path, database_factory, monkeypatch, capsys):
     import json
 
     from app.cli import main
     from tests.test_cli import write_dataset
 
-    monkeypatch.setenv("WAYFINDER_DATABASE_URL", f"sqlite:///{tmp_path / 'cli.db'}")
+    monkeypatch.setenv("WAYFINDER_DATABASE_URL", database_factory("cli"))
     manifest, graph = write_dataset(tmp_path / "first", views=2)
     assert main(["import", "Tower", str(manifest), "--graph", str(graph)]) == 0
     assert main(["train", "Tower", "--mode", "incremental"]) == 2

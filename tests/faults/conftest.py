@@ -1,8 +1,8 @@
 """Fixtures of the fault tests: ``servers`` (real server processes) and ``tmpfs``."""
 
-from tests.faults.server import servers, tmpfs  # noqa: F401  (pytest finds fixtures by name)
-
 import pytest
+
+from tests.faults.server import servers, tmpfs  # noqa: F401  (pytest finds fixtures by name)
 
 # Every fault test runs on a SQLite file of its own (not the ``database_url`` fixture),
 # so with WAYFINDER_TEST_DATABASE_URL set they are skipped rather than re-run on SQLite.

@@ -108,8 +108,8 @@ def test_a_walk_whose_job_died_can_be_deleted(database):
     assert _count(factory, Walk) == 0 and _count(factory, WalkUpload) == 0
 
 
-def test_cli_local_mode(tmp_path, monkeypatch, capsys):
-    url = f"sqlite:///{tmp_path / 'cli.db'}"
+def test_cli_local_mode(tmp_path, database_factory, monkeypatch, capsys):
+    url = database_factory("cli")
     monkeypatch.setenv("WAYFINDER_DATABASE_URL", url)
     folder = tmp_path / "frames"
     folder.mkdir()
