@@ -1,4 +1,4 @@
-"""Shared fixtures: real migrated SQLite files in ``tmp_path`` and the real app.
+"""Shared fixtures: real migrated databases (SQLite files in ``tmp_path``, or PostgreSQL) and the real app.
 
 With ``WAYFINDER_TEST_DATABASE_URL`` set (a ``postgresql+psycopg://`` URL of a server,
 e.g. its maintenance database ``.../postgres``; ``tests/pg_test_server.sh start``
