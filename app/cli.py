@@ -276,6 +276,46 @@ def run_serve(args: argparse.Namespace) -> int:
     return 0
 
 
+def configure_worker(parser: argparse.ArgumentParser) -> None:
+    """No options: the database and the job timings come from WAYFINDER_* settings."""
+
+
+def run_worker(args: argparse.Namespace) -> int:
+    """Run queued jobs (trainings, walks) until SIGTERM or Ctrl-C, beside API servers
+    started with WAYFINDER_RUN_JOBS=false (or as extra workers)."""
+    import logging
+    import signal
+    import threading
+
+    from app.config import Settings
+    from app.db import create_engine_from_settings, create_session_factory, current_revision, head_revision
+    from app.main import JOB_HANDLERS
+    from app.services.jobs import JobContext, make_runner
+    from app.serving import IndexRegistry
+
+    settings = Settings()
+    logging.basicConfig(level=settings.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    engine = create_engine_from_settings(settings)
+    if current_revision(engine) != head_revision():
+        engine.dispose()
+        raise CliError("the database is not migrated to this version's head; start `wayfinder serve` once first")
+    session_factory = create_session_factory(engine)
+    registry = IndexRegistry(session_factory, settings.max_loaded_indexes, settings.index_poll_s)
+    runner = make_runner(session_factory, JobContext(session_factory, settings, registry), JOB_HANDLERS, settings,
+                         in_server=False)
+    stopping = threading.Event()
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(sig, lambda *_: stopping.set())
+    runner.start()
+    print(f"wayfinder worker: running jobs from {engine.url.render_as_string(hide_password=True)}", flush=True)
+    try:
+        stopping.wait()
+    finally:
+        runner.stop()
+        engine.dispose()
+    return 0
+
+
 # ---------------------------------------------------------------- import
 
 
@@ -608,6 +648,8 @@ def run_walk(args: argparse.Namespace) -> int:
 
 SUBCOMMANDS: dict[str, tuple[str, Configure, Run]] = {
     "serve": ("migrate the database to head, then serve HTTP", configure_serve, run_serve),
+    "worker": ("run queued jobs beside servers started with WAYFINDER_RUN_JOBS=false", configure_worker,
+               run_worker),
     "import": ("bulk-load a manifest of images (safe to re-run)", configure_import, run_import),
     "train": ("train a building's index", configure_train, run_train),
     "eval": ("evaluate accuracy on a manifest (temporary building, or --url)", configure_eval, run_eval),

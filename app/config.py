@@ -65,6 +65,13 @@ class Settings(BaseSettings):
     # Sampled video frames, or files of a sequence, per walk.
     walk_max_frames: int = Field(default=1200, gt=0, le=100_000)
 
+    # Jobs: whether `wayfinder serve` runs them itself (off for API replicas that leave
+    # them to `wayfinder worker`), the heartbeat of a running job, and after how long
+    # without one a job counts as abandoned by a dead worker and is queued again.
+    run_jobs: bool = True
+    job_heartbeat_s: float = Field(default=5.0, gt=0.0, le=3600.0)
+    job_stale_s: float = Field(default=60.0, gt=0.0)
+
     # Serving indexes: at most this many in memory per process (0: no bound; least
     # recently used evicted, loaded again on use), and how often a building's stored
     # serving index is checked for a newer version (another process trained it).
@@ -94,6 +101,8 @@ class Settings(BaseSettings):
             raise ValueError("WAYFINDER_NOT_FOUND_CONFIDENCE must not exceed WAYFINDER_LOCALIZED_CONFIDENCE")
         if self.fabmap_p_z_given_not_e >= self.fabmap_p_z_given_e:
             raise ValueError("WAYFINDER_FABMAP_P_Z_GIVEN_NOT_E must be below WAYFINDER_FABMAP_P_Z_GIVEN_E")
+        if self.job_stale_s <= 2 * self.job_heartbeat_s:
+            raise ValueError("WAYFINDER_JOB_STALE_S must exceed twice WAYFINDER_JOB_HEARTBEAT_S")
         if self.verify_top_n > self.top_k:
             raise ValueError("WAYFINDER_VERIFY_TOP_N must not exceed WAYFINDER_TOP_K")
         return self

@@ -39,7 +39,8 @@ def get_registry(request: Request) -> IndexRegistry:
     return request.app.state.registry
 
 
-def get_job_runner(request: Request) -> JobRunner:
+def get_job_runner(request: Request) -> JobRunner | None:
+    """The in-process runner, or None when this server leaves jobs to ``wayfinder worker``."""
     return request.app.state.job_runner
 
 
@@ -83,7 +84,7 @@ def require_client(request: Request, credentials: Credentials) -> None:
 SessionDep = Annotated[Session, Depends(get_session, scope="function")]
 SettingsDep = Annotated[Settings, Depends(get_settings)]
 RegistryDep = Annotated[IndexRegistry, Depends(get_registry)]
-JobRunnerDep = Annotated[JobRunner, Depends(get_job_runner)]
+JobRunnerDep = Annotated[JobRunner | None, Depends(get_job_runner)]
 AdminDep = Annotated[None, Depends(require_admin)]
 ClientDep = Annotated[None, Depends(require_client)]
 GateDep = Annotated[AdmissionGate, Depends(get_gate)]

@@ -26,7 +26,7 @@ from app.db import create_engine_from_settings, create_session_factory, current_
 from app.deps import token_matches
 from app.errors import Overloaded, PayloadTooLarge, StorageUnavailable, Unauthorized, WayfinderError
 from app.models import AuditLog
-from app.services.jobs import JobContext, JobRunner
+from app.services.jobs import JobContext, JobRunner, make_runner
 from app.services.training import TRAIN, run_train_job
 from app.services.walks import WALK, run_walk_job
 from app.serving import IndexRegistry
@@ -37,6 +37,9 @@ __all__ = ["create_app"]
 log = logging.getLogger("app")
 
 _MUTATING = {"POST", "PUT", "PATCH", "DELETE"}
+
+#: The job kinds and their handlers, for the server's runner and ``wayfinder worker``.
+JOB_HANDLERS = {TRAIN: run_train_job, WALK: run_walk_job}
 
 
 @asynccontextmanager
@@ -54,9 +57,11 @@ async def lifespan(app: FastAPI) -> AsyncIterator[None]:
     registry = IndexRegistry(session_factory, settings.max_loaded_indexes, settings.index_poll_s)
     await run_in_threadpool(registry.load_all, session_factory)
     await run_in_threadpool(warm_up_kernels)
-    runner = JobRunner(session_factory, JobContext(session_factory, settings, registry),
-                       {TRAIN: run_train_job, WALK: run_walk_job})
-    runner.start()
+    runner: JobRunner | None = None
+    if settings.run_jobs:
+        runner = make_runner(session_factory, JobContext(session_factory, settings, registry), JOB_HANDLERS,
+                             settings, in_server=True)
+        runner.start()
     app.state.engine, app.state.session_factory = engine, session_factory
     app.state.registry, app.state.job_runner = registry, runner
     app.state.admission = AdmissionGate(settings.cpu_workers, settings.max_queue_depth)
@@ -65,7 +70,8 @@ async def lifespan(app: FastAPI) -> AsyncIterator[None]:
     try:
         yield
     finally:
-        await run_in_threadpool(runner.stop)
+        if runner is not None:
+            await run_in_threadpool(runner.stop)
         engine.dispose()
 
 

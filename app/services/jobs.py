@@ -10,7 +10,7 @@ marked failed and jobs still ``queued`` run.
 from __future__ import annotations
 
 import logging
-from datetime import datetime
+from datetime import datetime, timedelta
 import threading
 import time
 from collections.abc import Callable
@@ -34,6 +34,7 @@ __all__ = [
     "Handler",
     "JobRunner",
     "create_job",
+    "make_runner",
     "get_job",
     "active_job",
     "INTERRUPTED",
@@ -73,6 +74,16 @@ class JobSpec:
 Handler = Callable[[JobContext, JobSpec, Progress], dict[str, Any]]
 
 
+def make_runner(session_factory: sessionmaker[Session], context: JobContext, handlers: dict[str, Handler],
+                settings: Settings, in_server: bool) -> JobRunner:
+    """The runner for ``settings``. Only a server on SQLite fails jobs left running at
+    start: there it is the only process that runs jobs (``wayfinder worker`` processes,
+    or a PostgreSQL deployment, rely on the heartbeat instead)."""
+    return JobRunner(session_factory, context, handlers, heartbeat_s=settings.job_heartbeat_s,
+                     stale_s=settings.job_stale_s,
+                     fail_running_at_start=in_server and settings.database_url.startswith("sqlite"))
+
+
 def create_job(session: Session, kind: str, building_id: int | None, params: dict[str, Any],
                runner: JobRunner | None = None) -> Job:
     """Queue a job in ``session``'s transaction; ``runner`` is woken once it commits.
@@ -106,7 +117,16 @@ def active_job(session: Session, building_id: int, kind: str) -> Job | None:
 
 
 class JobRunner:
-    """One worker thread executing queued jobs in creation order."""
+    """One worker thread executing queued jobs in creation order.
+
+    While a job runs, a heartbeat thread stamps ``heartbeat_at`` every ``heartbeat_s``.
+    Every runner re-queues jobs whose heartbeat is older than ``stale_s`` (their worker
+    died: several runners, in ``wayfinder serve`` or ``wayfinder worker`` processes, may
+    share the database), up to ``max_attempts`` runs, after which the job fails. With
+    ``fail_running_at_start`` (one process on SQLite, the default deployment) a
+    starting runner fails every job left ``running`` at once instead: no other process
+    can be running them.
+    """
 
     def __init__(
         self,
@@ -114,11 +134,19 @@ class JobRunner:
         context: JobContext,
         handlers: dict[str, Handler],
         poll_s: float = 1.0,
+        heartbeat_s: float = 5.0,
+        stale_s: float = 60.0,
+        fail_running_at_start: bool = True,
+        max_attempts: int = 3,
     ) -> None:
         self._session_factory = session_factory
         self._context = context
         self._handlers = dict(handlers)
         self._poll_s = poll_s
+        self._heartbeat_s = heartbeat_s
+        self._stale_s = stale_s
+        self._fail_running_at_start = fail_running_at_start
+        self._max_attempts = max_attempts
         self._wake = threading.Event()
         self._stopping = threading.Event()
         self._thread: threading.Thread | None = None
@@ -126,7 +154,8 @@ class JobRunner:
         self._unrecorded: dict[tuple[int, datetime | None], dict[str, Any]] = {}
 
     def start(self) -> None:
-        self.recover()
+        if self._fail_running_at_start:
+            self.recover()
         self._thread = threading.Thread(target=self._loop, name="wayfinder-jobs", daemon=True)
         self._thread.start()
 
@@ -164,6 +193,7 @@ class JobRunner:
         while not self._stopping.is_set():
             try:
                 self._record_unrecorded()
+                self.requeue_stale()
                 spec = self._claim_next()
             except Exception:  # database trouble: log, wait, retry
                 log.exception("could not claim the next job")
@@ -176,6 +206,45 @@ class JobRunner:
                 self._run(spec)
             except Exception:  # the worker thread must outlive any one job
                 log.exception("job %s (%s): the runner failed around it", spec.id, spec.kind)
+
+    def requeue_stale(self) -> int:
+        """Jobs ``running`` without a heartbeat for ``stale_s``: queued again (or failed
+        after ``max_attempts`` runs). Returns how many were re-queued or failed."""
+        cutoff = utcnow() - timedelta(seconds=self._stale_s)
+        changed = 0
+        with session_scope(self._session_factory) as session:
+            stale = session.execute(
+                select(Job.id, Job.started_at, Job.params)
+                .where(Job.state == "running", Job.heartbeat_at.is_not(None), Job.heartbeat_at < cutoff)
+            ).all()
+            for job_id, started_at, params in stale:
+                params = dict(params or {})
+                attempts = int(params.get("attempts", 1))
+                if attempts >= self._max_attempts:
+                    values: dict[str, Any] = {
+                        "state": "failed", "finished_at": utcnow(),
+                        "error": f"{INTERRUPTED} {attempts} times (no heartbeat for {self._stale_s:g} s)",
+                        "message": "failed"}
+                else:
+                    params["attempts"] = attempts + 1
+                    values = {"state": "queued", "started_at": None, "heartbeat_at": None, "params": params,
+                              "message": f"re-queued: its worker stopped (no heartbeat for {self._stale_s:g} s)"}
+                # Only the run that went stale: its worker may come back and claim nothing.
+                changed += session.execute(
+                    update(Job).where(Job.id == job_id, Job.state == "running", Job.started_at == started_at)
+                    .values(**values).execution_options(synchronize_session=False)
+                ).rowcount or 0
+        if changed:
+            log.warning("%d stale job(s) re-queued or failed", changed)
+            self._wake.set()
+        return changed
+
+    def _beat(self, spec: JobSpec, done: threading.Event) -> None:
+        while not done.wait(self._heartbeat_s):
+            try:
+                self._update(spec.id, spec.started_at)
+            except Exception as exc:  # a missed beat only risks a re-queue, never the job
+                log.warning("job %s: heartbeat not recorded: %s", spec.id, exc)
 
     def _claim_next(self) -> JobSpec | None:
         """The oldest queued job, now ``running`` for this runner, or None.
@@ -220,6 +289,17 @@ class JobRunner:
 
     def _run(self, spec: JobSpec) -> None:
         handler = self._handlers.get(spec.kind)
+        done = threading.Event()
+        heartbeat = threading.Thread(target=self._beat, args=(spec, done), name=f"wayfinder-job-{spec.id}-heartbeat",
+                                     daemon=True)
+        heartbeat.start()
+        try:
+            self._execute(handler, spec)
+        finally:
+            done.set()
+            heartbeat.join(self._heartbeat_s + 5)
+
+    def _execute(self, handler: Handler | None, spec: JobSpec) -> None:
         try:
             if handler is None:
                 raise WayfinderError(f"unknown job kind {spec.kind!r}")

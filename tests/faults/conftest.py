@@ -11,6 +11,7 @@ _SQLITE_ONLY = {
     "test_storage_errors.py": "SQLite result codes via PRAGMA max_page_count and a read-only file URI",
     "test_index_damage.py": "damages the stored index inside the SQLite file with sqlite3",
     "test_kill.py": "ServerPool serves a SQLite file (not yet ported to PostgreSQL)",
+    "test_workers.py": "ServerPool serves a SQLite file (not yet ported to PostgreSQL)",
 }
 
 

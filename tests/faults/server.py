@@ -224,6 +224,18 @@ def wait_for_state(http: httpx.Client, job_id: int, states: set[str], timeout_s:
     raise AssertionError(f"job {job_id} did not reach {sorted(states)} in {timeout_s}s: {body}")
 
 
+def wait_until_working(http: httpx.Client, job_id: int, progress: float = 0.05, timeout_s: float = 30.0) -> dict:
+    """Until the job is ``running`` with at least ``progress`` (real work under way:
+    features loaded, k-means or calibration); fails if it ends or stalls first."""
+    job = wait_for_state(http, job_id, {"running", "succeeded", "failed"})
+    deadline = time.monotonic() + timeout_s
+    while job["state"] == "running" and job["progress"] < progress and time.monotonic() < deadline:
+        time.sleep(0.01)
+        job = http.get(f"/v1/jobs/{job_id}").json()
+    assert job["state"] == "running" and job["progress"] >= progress, f"the kill would come too late: {job}"
+    return job
+
+
 def wait_for_job(http: httpx.Client, job_id: int, timeout_s: float = 90.0) -> dict:
     return wait_for_state(http, job_id, {"succeeded", "failed"}, timeout_s, poll_s=0.1)
 

@@ -30,7 +30,7 @@ from tests.faults.server import (
     server_env,
     train,
     wait_for_job,
-    wait_for_state,
+    wait_until_working,
     wayfinder_command,
 )
 from tests.utils import scenes
@@ -51,12 +51,7 @@ def test_kill_during_training_keeps_the_old_index_and_fails_the_job(servers: Ser
 
     job_id = train(server.http, building.id, vocabulary_size=80)
     # Kill once the job is doing real work (features loaded, k-means or calibration under way).
-    job = wait_for_state(server.http, job_id, {"running", "succeeded", "failed"})
-    deadline = time.monotonic() + 30
-    while job["state"] == "running" and job["progress"] < 0.05 and time.monotonic() < deadline:
-        time.sleep(0.01)
-        job = server.http.get(f"/v1/jobs/{job_id}").json()
-    assert job["state"] == "running" and job["progress"] >= 0.05, f"the kill would come too late: {job}"
+    wait_until_working(server.http, job_id)
     server.kill()
 
     server = servers.restart(server)
