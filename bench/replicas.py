@@ -1,0 +1,231 @@
+"""Two API replicas and job workers on one real PostgreSQL, over loopback.
+
+    python bench/replicas.py [--seconds 15]
+
+Starts a throwaway PostgreSQL (``tests/pg_test_server.sh``), makes a fresh database on it,
+starts replicas A and B (``wayfinder serve`` with ``WAYFINDER_RUN_JOBS=false``) and worker 1
+(``wayfinder worker``), then checks and prints:
+
+1. a building mapped through A (synthetic textured scenes) and trained through B;
+2. localize through both replicas, two clients each, while a second training runs: 0 errors;
+3. worker 1 killed with SIGKILL mid-training; worker 2 finishes the job once the heartbeat
+   is stale;
+4. after the job succeeds, how long until both replicas answer with the new ``index_version``
+   (target: within 5 s);
+5. requests per second of 4 clients against one replica, and against both (2 each).
+
+Exits non-zero when a check fails. Everything is stopped at the end. On 2 cores this
+shows correctness, not speed-up: the replicas share the same two cores.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+import uuid
+from pathlib import Path
+
+import httpx
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from tests.faults.server import free_port, make_building, query_images, wait_until_working  # noqa: E402
+
+PG_SCRIPT = ROOT / "tests" / "pg_test_server.sh"
+TOKEN = "replicas-bench-token"
+ENV = {"WAYFINDER_ADMIN_TOKEN": TOKEN, "WAYFINDER_RUN_JOBS": "false", "WAYFINDER_INDEX_POLL_S": "1",
+       "WAYFINDER_JOB_HEARTBEAT_S": "1", "WAYFINDER_JOB_STALE_S": "5", "WAYFINDER_CPU_WORKERS": "1",
+       "WAYFINDER_LOG_LEVEL": "warning"}
+
+
+def _wayfinder() -> list[str]:
+    script = Path(sys.executable).with_name("wayfinder")
+    return [str(script)] if script.exists() else [sys.executable, "-m", "app.cli"]
+
+
+class Processes:
+    """Every started process, killed (process group) at the end."""
+
+    def __init__(self, folder: Path, database_url: str) -> None:
+        self.folder, self.database_url, self.started = folder, database_url, []
+
+    def start(self, name: str, *args: str, **env: str) -> subprocess.Popen:
+        merged = {k: v for k, v in os.environ.items() if not k.startswith("WAYFINDER_")}
+        merged.update({**ENV, "WAYFINDER_DATABASE_URL": self.database_url, **env})
+        with (self.folder / f"{name}.log").open("wb") as log:
+            process = subprocess.Popen([*_wayfinder(), *args], env=merged, stdout=log, stderr=subprocess.STDOUT,
+                                       stdin=subprocess.DEVNULL, start_new_session=True)
+        self.started.append(process)
+        return process
+
+    @staticmethod
+    def kill(process: subprocess.Popen) -> None:
+        if process.poll() is None:
+            os.killpg(process.pid, signal.SIGKILL)
+        process.wait(20)
+
+    def close(self) -> None:
+        for process in self.started:
+            try:
+                self.kill(process)
+            except Exception:  # reach every process
+                pass
+
+
+def _replica(processes: Processes, name: str) -> httpx.Client:
+    port = free_port()
+    processes.start(name, "serve", "--host", "127.0.0.1", "--port", str(port))
+    client = httpx.Client(base_url=f"http://127.0.0.1:{port}", headers={"Authorization": f"Bearer {TOKEN}"},
+                          timeout=60)
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline:
+        try:
+            if client.get("/health").status_code == 200:
+                return client
+        except httpx.HTTPError:
+            pass
+        time.sleep(0.2)
+    raise SystemExit(f"replica {name} did not start; see {processes.folder / (name + '.log')}")
+
+
+def _version(client: httpx.Client, building_id: int, photo: bytes) -> int | None:
+    response = client.post(f"/v1/buildings/{building_id}/localize", files={"image": ("q.jpg", photo, "image/jpeg")})
+    return response.json().get("index_version") if response.status_code == 200 else None
+
+
+class Load:
+    """Closed-loop localize clients; counts answers and errors."""
+
+    def __init__(self, targets: list[httpx.Client], building_id: int, photos: list[bytes]) -> None:
+        self.ok = self.errors = 0
+        self.versions: set[int] = set()
+        self._stop = threading.Event()
+        self._lock = threading.Lock()
+        self._threads = [threading.Thread(target=self._run, args=(t.base_url, building_id, photos, i), daemon=True)
+                         for i, t in enumerate(targets)]
+
+    def _run(self, url, building_id: int, photos: list[bytes], k: int) -> None:
+        with httpx.Client(base_url=url, timeout=60) as client:
+            while not self._stop.is_set():
+                photo = photos[k % len(photos)]
+                k += 1
+                try:
+                    response = client.post(f"/v1/buildings/{building_id}/localize",
+                                           files={"image": ("q.jpg", photo, "image/jpeg")})
+                    good = response.status_code == 200
+                    version = response.json().get("index_version") if good else None
+                except httpx.HTTPError:
+                    good, version = False, None
+                with self._lock:
+                    if good:
+                        self.ok += 1
+                        self.versions.add(version)
+                    else:
+                        self.errors += 1
+
+    def __enter__(self) -> "Load":
+        self.started = time.perf_counter()
+        for thread in self._threads:
+            thread.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self._stop.set()
+        for thread in self._threads:
+            thread.join(60)
+        self.seconds = time.perf_counter() - self.started
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--seconds", type=float, default=15.0, help="seconds of each throughput run (default 15)")
+    args = parser.parse_args(argv)
+    folder = Path(os.environ.get("TMPDIR", "/tmp")) / f"wayfinder-replicas-{uuid.uuid4().hex[:8]}"
+    folder.mkdir(parents=True)
+    started = subprocess.run(["bash", str(PG_SCRIPT), "start"], capture_output=True, text=True, check=True)
+    admin_url = started.stdout.strip().splitlines()[-1].split("=", 1)[1]
+    database = f"wf_replicas_{uuid.uuid4().hex[:8]}"
+    from sqlalchemy import create_engine, make_url
+
+    admin = create_engine(admin_url, isolation_level="AUTOCOMMIT")
+    with admin.connect() as connection:
+        connection.exec_driver_sql(f'CREATE DATABASE "{database}"')
+    database_url = make_url(admin_url).set(database=database).render_as_string(hide_password=False)
+    processes = Processes(folder, database_url)
+    failures: list[str] = []
+    try:
+        from app.db import migrate_to_head
+
+        migrate_to_head(database_url)
+        a, b = _replica(processes, "replica-a"), _replica(processes, "replica-b")
+        worker_1 = processes.start("worker-1", "worker")
+        building = make_building(a, "Replicated Tower", n_places=4, views=3)
+        photos = query_images(building)
+        first = b.post(f"/v1/buildings/{building.id}/train", json={"vocabulary_size": 80}).json()["job_id"]
+        _wait_job(a, first)
+        _both_serve(a, b, building.id, photos[0], 1, failures)
+
+        with Load([a, a, b, b], building.id, photos) as during:
+            job_id = b.post(f"/v1/buildings/{building.id}/train", json={"vocabulary_size": 80}).json()["job_id"]
+            wait_until_working(a, job_id)
+            processes.kill(worker_1)
+            killed_at = time.perf_counter()
+            processes.start("worker-2", "worker")
+            done = _wait_job(a, job_id)
+            finished_at = time.perf_counter()
+            seen = _both_serve(a, b, building.id, photos[0], 2, failures)
+        print(f"training through B while 4 clients localized on A and B: {during.ok} answers, {during.errors} errors, "
+              f"versions seen {sorted(v for v in during.versions if v is not None)}")
+        print(f"worker 1 killed mid-training; worker 2 finished the job {finished_at - killed_at:.1f} s later "
+              f"(state {done['state']}, version {(done.get('result') or {}).get('version')})")
+        print(f"both replicas answered with version 2 within {seen:.1f} s of the job's success (target 5 s)")
+        if during.errors:
+            failures.append(f"{during.errors} localize errors during training")
+        if done["state"] != "succeeded":
+            failures.append(f"the re-run job ended {done['state']}: {done.get('error')}")
+
+        for label, targets in (("1 replica (A), 4 clients", [a] * 4), ("2 replicas, 2 clients each", [a, a, b, b])):
+            with Load(targets, building.id, photos) as run:
+                time.sleep(args.seconds)
+            print(f"{label}: {run.ok / run.seconds:.2f} requests/s, {run.errors} errors")
+            if run.errors:
+                failures.append(f"{run.errors} errors with {label}")
+    finally:
+        processes.close()
+        admin.dispose()
+        subprocess.run(["bash", str(PG_SCRIPT), "stop"], capture_output=True)
+    for failure in failures:
+        print(f"FAILED: {failure}", file=sys.stderr)
+    return 1 if failures else 0
+
+
+def _wait_job(client: httpx.Client, job_id: int, timeout_s: float = 180.0) -> dict:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        job = client.get(f"/v1/jobs/{job_id}").json()
+        if job["state"] in ("succeeded", "failed"):
+            return job
+        time.sleep(0.2)
+    raise SystemExit(f"job {job_id} did not finish in {timeout_s:.0f} s: {job}")
+
+
+def _both_serve(a: httpx.Client, b: httpx.Client, building_id: int, photo: bytes, version: int,
+                failures: list[str], within_s: float = 5.0) -> float:
+    """Seconds until both replicas answer with ``version`` (a failure past ``within_s``)."""
+    started = time.perf_counter()
+    while time.perf_counter() - started < within_s:
+        if _version(a, building_id, photo) == version and _version(b, building_id, photo) == version:
+            return time.perf_counter() - started
+        time.sleep(0.1)
+    failures.append(f"the replicas did not both serve version {version} within {within_s} s")
+    return time.perf_counter() - started
+
+
+if __name__ == "__main__":
+    sys.exit(main())
