@@ -17,7 +17,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
-from sqlalchemy import select, update
+from sqlalchemy import and_, or_, select, update
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session, sessionmaker
 
@@ -215,7 +215,11 @@ class JobRunner:
         with session_scope(self._session_factory) as session:
             stale = session.execute(
                 select(Job.id, Job.started_at, Job.params)
-                .where(Job.state == "running", Job.heartbeat_at.is_not(None), Job.heartbeat_at < cutoff)
+                .where(Job.state == "running", or_(
+                    Job.heartbeat_at < cutoff,
+                    # Never beat at all (claimed by a release without heartbeats, or died at once).
+                    and_(Job.heartbeat_at.is_(None), or_(Job.started_at.is_(None), Job.started_at < cutoff)),
+                ))
             ).all()
             for job_id, started_at, params in stale:
                 params = dict(params or {})

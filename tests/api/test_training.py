@@ -1,3 +1,5 @@
+import pytest
+
 from sqlalchemy import update
 
 from app.models import ImageFeatures, MapIndexRecord
@@ -113,6 +115,8 @@ def test_damaged_stored_index_is_unavailable_after_restart(settings_factory, mak
         assert client.get(f"/v1/buildings/{healthy}", headers=admin_headers).json()["index"]["state"] == "ready"
 
 
+@pytest.mark.sqlite_only("a server on SQLite fails jobs left running at its start; elsewhere a stale heartbeat "
+                        "re-queues them (tests/faults/test_workers.py)")
 def test_queued_jobs_run_and_running_jobs_fail_after_restart(settings_factory, make_client, admin_headers):
     from app.db import session_scope
 
@@ -186,3 +190,32 @@ def test_two_runners_on_one_database_claim_each_job_once(settings_factory):
     for thread in threads:
         thread.join(30)
     assert sorted(claimed) == ids  # every job claimed once, none twice
+
+
+def test_stale_running_jobs_are_queued_again_then_failed_after_three_runs(settings_factory):
+    from datetime import timedelta
+
+    from app.db import create_engine_from_settings, create_session_factory, session_scope
+    from app.models import Building, Job, utcnow
+    from app.services.jobs import INTERRUPTED, JobRunner, create_job
+
+    factory = create_session_factory(create_engine_from_settings(settings_factory()))
+    with session_scope(factory) as session:
+        session.add(Building(name="Stale"))
+        session.flush()
+        old = utcnow() - timedelta(seconds=120)
+        never_beat = create_job(session, "kind-a", None, {})
+        never_beat.state, never_beat.started_at = "running", old
+        silent = create_job(session, "kind-b", None, {"attempts": 3})
+        silent.state, silent.started_at, silent.heartbeat_at = "running", old, old
+        alive = create_job(session, "kind-c", None, {})
+        alive.state, alive.started_at, alive.heartbeat_at = "running", old, utcnow()
+        ids = never_beat.id, silent.id, alive.id
+    runner = JobRunner(factory, None, {}, heartbeat_s=1.0, stale_s=60.0)
+    assert runner.requeue_stale() == 2
+    with session_scope(factory) as session:
+        first, second, third = (session.get(Job, i) for i in ids)
+        assert first.state == "queued" and first.params["attempts"] == 2 and first.started_at is None
+        assert second.state == "failed" and second.error.startswith(INTERRUPTED) and "3 times" in second.error
+        assert third.state == "running"  # its heartbeat is fresh: another worker is on it
+    assert runner.requeue_stale() == 0
