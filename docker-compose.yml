@@ -1,5 +1,7 @@
 # SQLite (default):        docker compose up --build
 # PostgreSQL (the path to scale):  docker compose --profile postgres up --build wayfinder-pg
+# Scale-out: PostgreSQL, 2 API replicas behind nginx on :8080, 1 job worker:
+#                           docker compose --profile cluster up --build proxy worker
 # Set WAYFINDER_ADMIN_TOKEN in the environment or an .env file; without it the
 # service prints a generated token once at start (docker compose logs wayfinder).
 services:
@@ -44,6 +46,75 @@ services:
         condition: service_healthy
     restart: unless-stopped
 
+  # The cluster profile: the schema is migrated once (migrate), then two stateless replicas
+  # that leave jobs to the worker and follow new index versions through the database.
+  migrate:
+    build: .
+    image: wayfinder:latest
+    profiles: ["cluster"]
+    command: ["python", "-c", "import os; from app.db import migrate_to_head; migrate_to_head(os.environ['WAYFINDER_DATABASE_URL'])"]
+    environment: &cluster-env
+      WAYFINDER_DATABASE_URL: postgresql+psycopg://wayfinder:${POSTGRES_PASSWORD:-wayfinder}@postgres-cluster:5432/wayfinder
+      # Set it: without one, each replica would generate (and print) a token of its own.
+      WAYFINDER_ADMIN_TOKEN: ${WAYFINDER_ADMIN_TOKEN:-}
+      WAYFINDER_RUN_JOBS: "false"
+    depends_on:
+      postgres-cluster:
+        condition: service_healthy
+
+  postgres-cluster:
+    image: postgres:16
+    profiles: ["cluster"]
+    environment:
+      POSTGRES_USER: wayfinder
+      POSTGRES_PASSWORD: ${POSTGRES_PASSWORD:-wayfinder}
+      POSTGRES_DB: wayfinder
+    volumes:
+      - postgres-cluster-data:/var/lib/postgresql/data
+    healthcheck:
+      test: ["CMD-SHELL", "pg_isready -U wayfinder -d wayfinder"]
+      interval: 5s
+      timeout: 5s
+      retries: 10
+
+  api-1: &replica
+    build: .
+    image: wayfinder:latest
+    profiles: ["cluster"]
+    environment: *cluster-env
+    depends_on:
+      migrate:
+        condition: service_completed_successfully
+    restart: unless-stopped
+
+  api-2: *replica
+
+  worker:
+    build: .
+    image: wayfinder:latest
+    profiles: ["cluster"]
+    command: ["wayfinder", "worker"]
+    environment:
+      <<: *cluster-env
+      WAYFINDER_RUN_JOBS: "true"
+    depends_on:
+      migrate:
+        condition: service_completed_successfully
+    restart: unless-stopped
+
+  proxy:
+    image: nginx:1.27-alpine
+    profiles: ["cluster"]
+    ports:
+      - "8080:80"
+    volumes:
+      - ./deploy/nginx.conf:/etc/nginx/conf.d/default.conf:ro
+    depends_on:
+      - api-1
+      - api-2
+    restart: unless-stopped
+
 volumes:
   wayfinder-data:
   postgres-data:
+  postgres-cluster-data:
