@@ -491,14 +491,20 @@ def configure_backup(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("path", type=Path, help="file to write (replaced atomically if it exists)")
 
 
-def run_backup(args: argparse.Namespace) -> int:
+def _sqlite_settings(action: str, postgres_hint: str):
+    """The settings, if they name an SQLite database (backup and restore are SQLite's)."""
     from app.config import Settings
-    from app.services.backup import backup_database
 
     settings = Settings()
     if not settings.database_url.startswith("sqlite"):
-        raise CliError("backup is built in for SQLite only; for PostgreSQL use pg_dump "
-                       "(e.g. pg_dump -Fc -f wayfinder.dump \"$DATABASE\") and pg_restore")
+        raise CliError(f"{action} is built in for SQLite only; for PostgreSQL use {postgres_hint}")
+    return settings
+
+
+def run_backup(args: argparse.Namespace) -> int:
+    from app.services.backup import backup_database
+
+    settings = _sqlite_settings("backup", 'pg_dump (e.g. pg_dump -Fc -f wayfinder.dump "$DATABASE") and pg_restore')
     print(f"backed up {settings.database_url} to {backup_database(settings.database_url, args.path).describe()}")
     return 0
 
@@ -508,12 +514,9 @@ def configure_restore(parser: argparse.ArgumentParser) -> None:
 
 
 def run_restore(args: argparse.Namespace) -> int:
-    from app.config import Settings
     from app.services.backup import restore_database
 
-    settings = Settings()
-    if not settings.database_url.startswith("sqlite"):
-        raise CliError("restore is built in for SQLite only; for PostgreSQL use pg_restore")
+    settings = _sqlite_settings("restore", "pg_restore")
     summary = restore_database(args.path, settings.database_url)
     print(f"restored {args.path} into {summary.describe()}")
     return 0

@@ -23,7 +23,6 @@ import json
 import os
 import secrets
 import shutil
-import socket
 import subprocess
 import sys
 import tempfile
@@ -134,28 +133,6 @@ def _st() -> list[str]:
     return [str(script)] if script.exists() else [sys.executable, "-m", "schemathesis.cli"]
 
 
-def free_port() -> int:
-    with socket.socket() as probe:
-        probe.bind(("127.0.0.1", 0))
-        return int(probe.getsockname()[1])
-
-
-def wait_healthy(url: str, server: subprocess.Popen, timeout_s: float = 120.0) -> None:
-    import httpx
-
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if server.poll() is not None:
-            raise SystemExit(f"the server exited with code {server.returncode}")
-        try:
-            if httpx.get(f"{url}/health", timeout=2).status_code == 200:
-                return
-        except httpx.HTTPError:
-            pass
-        time.sleep(0.3)
-    raise SystemExit(f"{url} did not become healthy in {timeout_s:.0f}s")
-
-
 def seed(url: str, token: str, workdir: Path) -> dict[str, Any]:
     """A trained building of 3 synthetic places (2 views each, 50 words), one extra image
     outside its index, and a spare empty building; returns the ids for the hooks."""
@@ -226,6 +203,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", type=Path, default=Path("fuzz-report"),
                         help="folder for the HAR, the JSON report and the server log")
     args = parser.parse_args(argv)
+    # Here, not at the top: `st` imports this file as its hooks module too.
+    sys.path[:0] = [str(ROOT), str(ROOT / "bench")]
+    from load import wait_healthy
+    from tests.utils.live import free_port
 
     args.out.mkdir(parents=True, exist_ok=True)
     workdir = Path(tempfile.mkdtemp(prefix="wayfinder-fuzz-"))
@@ -241,7 +222,7 @@ def main(argv: list[str] | None = None) -> int:
         server = subprocess.Popen([*_wayfinder(), "serve", "--host", "127.0.0.1", "--port", str(port)],
                                   env=env, stdout=log, stderr=subprocess.STDOUT, cwd=ROOT)
         try:
-            wait_healthy(url, server)
+            wait_healthy(url, server, timeout_s=120.0)
             ids = seed(url, token, workdir)
             print(f"seeded {url}: {ids} ({time.monotonic() - started:.1f}s)", flush=True)
             har = args.out / "fuzz.har"

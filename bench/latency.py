@@ -33,7 +33,9 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from load import check_loopback, find_server_pid, memory_mb, query_payloads, run_load, table  # noqa: E402
+from load import (  # noqa: E402
+    check_loopback, find_server_pid, memory_mb, query_payloads, run_load, table, wait_healthy,
+)
 
 DATASET = Path(__file__).resolve().parents[1].parent / "shared" / "datasets" / "ie-tower-dev"
 NAME = "ie-tower-dev"
@@ -66,24 +68,8 @@ def start_server(db: Path, port: int, dataset: Path, name: str, token: str) -> s
     log = open(db.with_suffix(".server.log"), "ab")  # noqa: SIM115 - lives as long as the server
     server = subprocess.Popen([*_wayfinder(), "serve", "--host", "127.0.0.1", "--port", str(port)],
                               env=env, stdout=log, stderr=subprocess.STDOUT)
-    wait_healthy(f"http://127.0.0.1:{port}", server)
+    wait_healthy(f"http://127.0.0.1:{port}", server, timeout_s=120.0)
     return server
-
-
-def wait_healthy(url: str, server: subprocess.Popen | None = None, timeout_s: float = 120.0) -> None:
-    import httpx
-
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if server is not None and server.poll() is not None:
-            raise SystemExit(f"the server exited with code {server.returncode}")
-        try:
-            if httpx.get(f"{url}/health", timeout=2).status_code == 200:
-                return
-        except httpx.HTTPError:
-            pass
-        time.sleep(0.5)
-    raise SystemExit(f"{url} did not become healthy in {timeout_s:.0f}s")
 
 
 def building_id_of(url: str, headers: dict[str, str], name: str) -> int:

@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import subprocess
 import sys
 import threading
 import time
@@ -248,12 +249,15 @@ def run_load(url: str, building_id: int, payloads: list[list[tuple[str, bytes]]]
     return run
 
 
-def wait_healthy(url: str, timeout_s: float = 60.0) -> None:
-    """Wait until ``/health`` answers 200 (a server that is still loading its indexes)."""
+def wait_healthy(url: str, server: "subprocess.Popen | None" = None, timeout_s: float = 60.0) -> None:
+    """Wait until ``/health`` answers 200 (a server that is still loading its indexes);
+    give up at once if ``server``, the process serving ``url``, has exited."""
     import httpx
 
     deadline = time.monotonic() + timeout_s
     while True:
+        if server is not None and server.poll() is not None:
+            raise SystemExit(f"the server exited with code {server.returncode}")
         try:
             if httpx.get(f"{url}/health", timeout=2).status_code == 200:
                 return

@@ -33,9 +33,11 @@ from pathlib import Path
 import httpx
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
+sys.path[:0] = [str(ROOT), str(ROOT / "bench")]
 
-from tests.faults.server import free_port, make_building, query_images, wait_until_working  # noqa: E402
+from load import wait_healthy  # noqa: E402
+from tests.faults.server import make_building, query_images, wait_until_working  # noqa: E402
+from tests.utils.live import free_port  # noqa: E402
 
 PG_SCRIPT = ROOT / "tests" / "pg_test_server.sh"
 TOKEN = "replicas-bench-token"
@@ -80,18 +82,10 @@ class Processes:
 
 def _replica(processes: Processes, name: str) -> httpx.Client:
     port = free_port()
-    processes.start(name, "serve", "--host", "127.0.0.1", "--port", str(port))
-    client = httpx.Client(base_url=f"http://127.0.0.1:{port}", headers={"Authorization": f"Bearer {TOKEN}"},
-                          timeout=60)
-    deadline = time.monotonic() + 60
-    while time.monotonic() < deadline:
-        try:
-            if client.get("/health").status_code == 200:
-                return client
-        except httpx.HTTPError:
-            pass
-        time.sleep(0.2)
-    raise SystemExit(f"replica {name} did not start; see {processes.folder / (name + '.log')}")
+    server = processes.start(name, "serve", "--host", "127.0.0.1", "--port", str(port))
+    url = f"http://127.0.0.1:{port}"
+    wait_healthy(url, server)
+    return httpx.Client(base_url=url, headers={"Authorization": f"Bearer {TOKEN}"}, timeout=60)
 
 
 def _version(client: httpx.Client, building_id: int, photo: bytes) -> int | None:

@@ -275,7 +275,8 @@ class MapIndex:
         fabmap, fabmap_tags = self._fabmap_copy(), list(self.fabmap_tags)
         if fabmap is not None and self.fabmap_places == "image":
             # One place per row, in row order: drop the removed rows' places, append the new.
-            fabmap.remove_places([r for r in range(self.size) if r not in set(keep)])
+            kept = set(keep)
+            fabmap.remove_places([r for r in range(self.size) if r not in kept])
             fabmap.add_places(new_words)
             fabmap_tags = list(tags)
             if refresh_marginals:

@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import os
 import signal
-import socket
 import sqlite3
 import subprocess
 import sys
@@ -30,6 +29,7 @@ import pytest
 
 from tests.conftest import ADMIN_TOKEN, graph_for
 from tests.utils import scenes
+from tests.utils.live import free_port
 
 __all__ = ["Server", "ServerPool", "servers", "free_port", "wayfinder_command", "server_env", "HEADERS", "Building",
            "make_building", "train", "wait_for_job", "wait_for_state", "query_images", "localize_answers", "image_hashes",
@@ -38,12 +38,6 @@ __all__ = ["Server", "ServerPool", "servers", "free_port", "wayfinder_command", 
 HEADERS = {"Authorization": f"Bearer {ADMIN_TOKEN}"}
 START_TIMEOUT_S = 60.0
 STOP_TIMEOUT_S = 15.0
-
-
-def free_port() -> int:
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        return int(sock.getsockname()[1])
 
 
 def wayfinder_command() -> list[str]:
