@@ -24,7 +24,7 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
-from sqlalchemy import Engine, create_engine, event
+from sqlalchemy import Engine, Select, create_engine, event
 from sqlalchemy.exc import DBAPIError
 from sqlalchemy.orm import Session, sessionmaker
 
@@ -38,6 +38,7 @@ __all__ = [
     "session_scope",
     "storage_error",
     "unstorable_text",
+    "read_large_binary",
     "migrate_to_head",
     "current_revision",
     "head_revision",
@@ -142,6 +143,25 @@ def unstorable_text(exc: BaseException) -> InvalidInput | None:
     if type(orig).__name__ == "DataError" and "NUL (0x00)" in str(orig):
         return InvalidInput(f"text must not contain NUL (0x00) characters; {_NOT_SAVED}")
     return None
+
+
+def read_large_binary(session: Session, statement: Select) -> bytes | None:
+    """The one value of ``statement`` (a select of one binary column that finds at most
+    one row), in the session's transaction; None when no row matches.
+
+    On PostgreSQL the value is fetched in binary format: psycopg's default text format
+    sends a bytea as hex, twice its size, and decodes it client-side. For a 61 MB index
+    blob that measured 0.45 s against 0.15 s on loopback.
+    """
+    connection = session.connection()
+    if connection.dialect.name != "postgresql":
+        return session.execute(statement).scalar_one_or_none()
+    compiled = statement.compile(dialect=connection.dialect)
+    driver = connection.connection.driver_connection
+    with driver.cursor(binary=True) as cursor:
+        cursor.execute(str(compiled), compiled.params)
+        row = cursor.fetchone()
+    return None if row is None else bytes(row[0])
 
 
 @contextmanager

@@ -21,6 +21,7 @@ from datetime import datetime
 from sqlalchemy import select
 from sqlalchemy.orm import Session, sessionmaker
 
+from app.db import read_large_binary
 from app.errors import IndexUnavailable, NotTrained
 from app.models import Building, Image, ImageFeatures, MapIndexRecord, Vocabulary, utcnow
 from app.vision import features
@@ -47,7 +48,8 @@ class ServingIndex:
 
 
 def load_serving_index(session: Session, building_id: int, index_id: int) -> ServingIndex:
-    """Rebuild the stored index ``index_id``: vocabulary, blob and the images' features.
+    """Rebuild the stored index ``index_id`` from its vocabulary and blob (and, for a
+    format-1 blob, the images' features).
 
     Images deleted since the index was stored (deletion is allowed while an index
     serves) are dropped in memory, as an incremental update would drop them, and
@@ -61,14 +63,22 @@ def load_serving_index(session: Session, building_id: int, index_id: int) -> Ser
     if vocabulary is None:
         raise LookupError(f"vocabulary {record.vocabulary_id} of index {index_id} does not exist")
     centroids = MapIndex.centroids_from_bytes(vocabulary.centroids)
-    rows = session.execute(
-        select(ImageFeatures.image_id, ImageFeatures.keypoints, ImageFeatures.descriptors)
-        .join(Image, Image.id == ImageFeatures.image_id)
-        .where(Image.building_id == building_id)
-    )
-    images = {image_id: features.from_blobs(kp, desc) for image_id, kp, desc in rows}
-    dropped = tuple(int(i) for i in MapIndex.stored_image_ids(record.blob) if int(i) not in images)
-    map_index = MapIndex.from_bytes(record.blob, centroids, images, drop_missing=True)
+    blob = read_large_binary(session, select(MapIndexRecord.blob).where(MapIndexRecord.id == index_id)) or b""
+    if MapIndex.carries_matching(blob):
+        present = set(session.scalars(select(Image.id).where(Image.building_id == building_id)))
+        map_index_args: dict = {"present": present}
+    else:
+        # A format-1 index, stored without keypoints and match codes: rebuild them from the features.
+        rows = session.execute(
+            select(ImageFeatures.image_id, ImageFeatures.keypoints, ImageFeatures.descriptors)
+            .join(Image, Image.id == ImageFeatures.image_id)
+            .where(Image.building_id == building_id)
+        )
+        images = {image_id: features.from_blobs(kp, desc) for image_id, kp, desc in rows}
+        present = set(images)
+        map_index_args = {"images": images}
+    dropped = tuple(int(i) for i in MapIndex.stored_image_ids(blob) if int(i) not in present)
+    map_index = MapIndex.from_bytes(blob, centroids, drop_missing=True, **map_index_args)
     if dropped:
         log.info("building %s: index %s loaded without %d deleted images", building_id, index_id, len(dropped))
     return ServingIndex(

@@ -12,7 +12,11 @@ starts replicas A and B (``wayfinder serve`` with ``WAYFINDER_RUN_JOBS=false``) 
    is stale;
 4. after the job succeeds, how long until both replicas answer with the new ``index_version``
    (target: within 5 s);
-5. requests per second of 4 clients against one replica, and against both (2 each).
+5. requests per second of 4 clients against one replica, against both (2 each), and
+   against both behind nginx running ``deploy/nginx.conf`` (the compose ``proxy``), with
+   the upstream names pointed at the two loopback ports; nginx's access log shows how
+   the proxy spread the requests. Skipped, and said so, when ``nginx`` is not installed
+   (``apt-get install nginx-light``).
 
 Exits non-zero when a check fails. Everything is stopped at the end. On 2 cores this
 shows correctness, not speed-up: the replicas share the same two cores.
@@ -22,6 +26,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -40,6 +45,7 @@ from tests.faults.server import make_building, query_images, wait_until_working 
 from tests.utils.live import free_port  # noqa: E402
 
 PG_SCRIPT = ROOT / "tests" / "pg_test_server.sh"
+NGINX_CONF = ROOT / "deploy" / "nginx.conf"
 TOKEN = "replicas-bench-token"
 ENV = {"WAYFINDER_ADMIN_TOKEN": TOKEN, "WAYFINDER_RUN_JOBS": "false", "WAYFINDER_INDEX_POLL_S": "1",
        "WAYFINDER_JOB_HEARTBEAT_S": "1", "WAYFINDER_JOB_STALE_S": "5", "WAYFINDER_CPU_WORKERS": "1",
@@ -78,6 +84,54 @@ class Processes:
                 self.kill(process)
             except Exception:  # reach every process
                 pass
+
+
+def _proxy_config(folder: Path, listen_port: int, upstream_ports: list[int]) -> Path:
+    """``deploy/nginx.conf`` inside a minimal main config, its two upstream servers and its
+    listen port moved to loopback, every path inside ``folder``."""
+    site = NGINX_CONF.read_text()
+    for name, port in zip(("api-1", "api-2"), upstream_ports, strict=True):
+        if f"server {name}:8000;" not in site:
+            raise SystemExit(f"{NGINX_CONF} no longer names upstream {name}:8000; update this bench")
+        site = site.replace(f"server {name}:8000;", f"server 127.0.0.1:{port};")
+    if "listen 80;" not in site:
+        raise SystemExit(f"{NGINX_CONF} no longer listens on 80; update this bench")
+    site = site.replace("listen 80;", f"listen 127.0.0.1:{listen_port};")
+    temp = folder / "nginx-temp"
+    temp.mkdir()
+    temp.chmod(0o777)  # nginx's workers run as nobody when started as root
+    conf = folder / "nginx.conf"
+    conf.write_text(f"""pid {folder}/nginx.pid;
+error_log {folder}/nginx-error.log warn;
+events {{ worker_connections 256; }}
+http {{
+    log_format upstream '$upstream_addr $status';
+    access_log {folder}/nginx-access.log upstream;
+    client_body_temp_path {temp}/body;
+    proxy_temp_path {temp}/proxy;
+    fastcgi_temp_path {temp}/fastcgi;
+    uwsgi_temp_path {temp}/uwsgi;
+    scgi_temp_path {temp}/scgi;
+{site}
+}}
+""")
+    return conf
+
+
+def _start_proxy(processes: Processes, upstreams: list[httpx.Client]) -> httpx.Client | None:
+    """nginx in front of the replicas, or None when nginx is not installed."""
+    nginx = shutil.which("nginx") or ("/usr/sbin/nginx" if Path("/usr/sbin/nginx").exists() else None)
+    if nginx is None:
+        return None
+    port = free_port()
+    conf = _proxy_config(processes.folder, port, [c.base_url.port for c in upstreams])
+    subprocess.run([nginx, "-t", "-c", str(conf)], check=True, capture_output=True)
+    with (processes.folder / "nginx.log").open("wb") as log:
+        processes.started.append(subprocess.Popen([nginx, "-c", str(conf), "-g", "daemon off;"], stdout=log,
+                                                  stderr=subprocess.STDOUT, start_new_session=True))
+    url = f"http://127.0.0.1:{port}"
+    wait_healthy(url, processes.started[-1])
+    return httpx.Client(base_url=url, headers={"Authorization": f"Bearer {TOKEN}"}, timeout=60)
 
 
 def _replica(processes: Processes, name: str) -> httpx.Client:
@@ -142,6 +196,8 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     folder = Path(os.environ.get("TMPDIR", "/tmp")) / f"wayfinder-replicas-{uuid.uuid4().hex[:8]}"
     folder.mkdir(parents=True)
+    # A server someone else started (say, for the test suite) is used and left running.
+    was_running = subprocess.run(["bash", str(PG_SCRIPT), "status"], capture_output=True).returncode == 0
     started = subprocess.run(["bash", str(PG_SCRIPT), "start"], capture_output=True, text=True, check=True)
     admin_url = started.stdout.strip().splitlines()[-1].split("=", 1)[1]
     database = f"wf_replicas_{uuid.uuid4().hex[:8]}"
@@ -184,19 +240,41 @@ def main(argv: list[str] | None = None) -> int:
         if done["state"] != "succeeded":
             failures.append(f"the re-run job ended {done['state']}: {done.get('error')}")
 
-        for label, targets in (("1 replica (A), 4 clients", [a] * 4), ("2 replicas, 2 clients each", [a, a, b, b])):
+        runs = [("1 replica (A), 4 clients", [a] * 4), ("2 replicas, 2 clients each", [a, a, b, b])]
+        proxy = _start_proxy(processes, [a, b])
+        if proxy is None:
+            print("nginx is not installed: the run behind deploy/nginx.conf is skipped")
+        else:
+            runs.append(("2 replicas behind nginx (deploy/nginx.conf), 4 clients", [proxy] * 4))
+        for label, targets in runs:
             with Load(targets, building.id, photos) as run:
                 time.sleep(args.seconds)
             print(f"{label}: {run.ok / run.seconds:.2f} requests/s, {run.errors} errors")
             if run.errors:
                 failures.append(f"{run.errors} errors with {label}")
+        if proxy is not None:
+            spread = _proxy_spread(processes.folder / "nginx-access.log")
+            print(f"nginx sent requests to: {spread}")
+            if len([upstream for upstream in spread if upstream != "-"]) != 2:
+                failures.append(f"the proxy did not use both replicas: {spread}")
     finally:
         processes.close()
         admin.dispose()
-        subprocess.run(["bash", str(PG_SCRIPT), "stop"], capture_output=True)
+        if not was_running:
+            subprocess.run(["bash", str(PG_SCRIPT), "stop"], capture_output=True)
     for failure in failures:
         print(f"FAILED: {failure}", file=sys.stderr)
     return 1 if failures else 0
+
+
+def _proxy_spread(access_log: Path) -> dict[str, dict[str, int]]:
+    """Requests per upstream address and status, from the access log's '$upstream_addr $status' lines."""
+    spread: dict[str, dict[str, int]] = {}
+    for line in access_log.read_text().splitlines():
+        upstream, status = line.rsplit(" ", 1)
+        per_status = spread.setdefault(upstream, {})
+        per_status[status] = per_status.get(status, 0) + 1
+    return spread
 
 
 def _wait_job(client: httpx.Client, job_id: int, timeout_s: float = 180.0) -> dict:

@@ -2,6 +2,7 @@
 # A throwaway PostgreSQL server for the test suite, on loopback only.
 #
 #   tests/pg_test_server.sh start   # install (Debian) if needed, initdb, start; prints the URL
+#                                   # (already running: prints the URL and leaves it running)
 #   tests/pg_test_server.sh stop    # stop it and delete its data directory
 #   tests/pg_test_server.sh status
 #
@@ -46,6 +47,11 @@ start() {
     [ "$(id -u)" = 0 ] && chown postgres:postgres "$PGTEST_DIR"
     if [ ! -s "$PGDATA/PG_VERSION" ]; then
         as_postgres "$bin/initdb" -D "$PGDATA" -U postgres --auth=trust --encoding=UTF8 --locale=C.UTF-8 >/dev/null
+    fi
+    # Already running (an earlier start): say where it is and leave it be.
+    if as_postgres "$bin/pg_ctl" -D "$PGDATA" status >/dev/null 2>&1; then
+        echo "WAYFINDER_TEST_DATABASE_URL=postgresql+psycopg://postgres@127.0.0.1:$PGTEST_PORT/postgres"
+        return 0
     fi
     as_postgres "$bin/pg_ctl" -D "$PGDATA" -l "$LOG" -w -t 60 start -o \
         "-k $PGTEST_DIR -p $PGTEST_PORT -c listen_addresses=127.0.0.1 -c fsync=off -c synchronous_commit=off -c full_page_writes=off -c max_connections=200"

@@ -5,9 +5,11 @@ from __future__ import annotations
 
 import time
 
+import numpy as np
 from sqlalchemy import text
 
 from app.db import create_engine_from_url
+from app.vision.map_index import MapIndex
 from tests.conftest import build_trained, wait_for_job
 from tests.utils import scenes
 
@@ -59,3 +61,27 @@ def test_at_most_max_loaded_indexes_stay_in_memory(settings_factory, make_client
         assert registry.loaded_ids() == [b]
         assert _localize(client, a, info_a)["tag"] == _localize(client, a, info_a)["tag"]
         assert registry.loaded_ids() == [a]
+
+
+def test_an_index_stored_without_match_codes_still_serves(settings_factory, make_client, admin_headers):
+    """A format-1 index (from before the blob carried keypoints and match codes) loads
+    from the images' features and answers exactly as the format-2 one."""
+    settings = settings_factory()
+    with make_client(settings) as client:
+        building_id, info = build_trained(client, admin_headers)
+        before = _localize(client, building_id, info)
+    engine = create_engine_from_url(settings.database_url)
+    with engine.begin() as connection:
+        index_id, blob = connection.execute(text("SELECT id, blob FROM indexes WHERE building_id = :b"),
+                                            {"b": building_id}).one()
+        assert MapIndex.carries_matching(blob)
+        connection.execute(text("UPDATE indexes SET blob = :blob WHERE id = :i"),
+                           {"blob": MapIndex.without_matching(blob), "i": index_id})
+    engine.dispose()
+    with make_client(settings) as client:
+        after = _localize(client, building_id, info)
+        assert client.app.state.registry.peek(building_id)[0].map_index.descriptors[0].dtype == np.int8
+    assert after["status"] == before["status"] and after["tag"] == before["tag"]
+    assert after["confidence"] == before["confidence"]
+    assert [(m["image_id"], m["inliers"]) for m in after["matches"]] == [
+        (m["image_id"], m["inliers"]) for m in before["matches"]]

@@ -34,7 +34,8 @@ class MapIndexRecord(Base):
     building_id: Mapped[int] = mapped_column(ForeignKey("buildings.id", ondelete="CASCADE"), index=True)
     version: Mapped[int] = mapped_column(Integer)
     vocabulary_id: Mapped[int] = mapped_column(ForeignKey("vocabularies.id", ondelete="CASCADE"))
-    blob: Mapped[bytes] = mapped_column(LargeBinary)
+    # Deferred: tens of MB per version, read only when an index is loaded or exported.
+    blob: Mapped[bytes] = mapped_column(LargeBinary, deferred=True)
     config: Mapped[dict] = mapped_column(JSON)
     n_images: Mapped[int] = mapped_column(Integer)
     created_at: Mapped[datetime] = mapped_column(UTCDateTime, default=utcnow)

@@ -103,7 +103,8 @@ class ArchiveVocabulary(_Strict):
 
 
 class ArchiveIndex(_Strict):
-    """The serving index: ``MapIndex.to_bytes()`` as stored, with its record's fields."""
+    """The serving index: ``MapIndex.to_bytes()`` as stored (without keypoints and match
+    codes, which import recomputes from the features), with its record's fields."""
 
     version: int = Field(ge=1, le=_MAX_INT)
     created_at: datetime | None = None

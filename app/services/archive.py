@@ -8,6 +8,8 @@ Layout (format version 1)::
     features/000000.descriptors     uint8 (n, 128) raw SIFT
     index/vocabulary.f32            float32 (k, 128) centroids
     index/map_index.npz             ``MapIndex.to_bytes()`` of the serving index, as stored
+                                    but without its keypoints and match codes
+                                    (``MapIndex.without_matching``)
 
 ``manifest.files`` lists every other member with its uncompressed size and sha256;
 import refuses an archive whose members differ from that list in any way.
@@ -15,8 +17,9 @@ import refuses an archive whose members differ from that list in any way.
 Image ids are not portable: the index blob names its images by their id in the
 exporting database. Each manifest image carries that id as ``source_id``; import
 stores the images (getting new ids), rebuilds the index from the blob with the
-features keyed by ``source_id``, swaps in the new ids and stores the re-serialised
-blob. The rows, words, tf-idf, projection and calibration are untouched, so the
+features keyed by ``source_id`` (recomputing the match codes from them: an archive's
+own codes are neither carried nor trusted), swaps in the new ids and stores the
+re-serialised blob. The rows, words, tf-idf, projection and calibration are untouched, so the
 imported building answers exactly as the exported one.
 
 Import reads every member in memory (nothing is extracted to disk) within bounds
@@ -146,7 +149,8 @@ def export_building(session: Session, building_id: int) -> ExportedArchive:
         vocabulary = session.get(Vocabulary, record.vocabulary_id)
         if vocabulary is not None:
             members["index/vocabulary.f32"] = vocabulary.centroids
-            members["index/map_index.npz"] = record.blob
+            # The features are in the archive already; the codes would add half their size again.
+            members["index/map_index.npz"] = MapIndex.without_matching(record.blob)
             index = ArchiveIndex(
                 version=record.version, created_at=record.created_at, n_images=record.n_images,
                 config=dict(record.config or {}), blob="index/map_index.npz",

@@ -58,6 +58,7 @@ from __future__ import annotations
 
 import io
 import json
+import threading
 from dataclasses import asdict, dataclass, fields
 from typing import Sequence
 
@@ -408,6 +409,10 @@ class _PlaceSet:
     rows: ``m`` (W, P) p(e_q = 1 | L), ``log00`` (W, P) log p(z_q=0 | z_p=0, L),
     ``base`` (P,) float64 their column sums (the log-likelihood of the all-absent
     observation).
+
+    The caches are computed on first use after ``append(..., lazy=True)`` or
+    ``rebuild``: for a per-image model of ie-tower-dev they are about 120 MB and
+    0.4 s, which a loaded index should pay only when it is asked with FAB-MAP.
     """
 
     def __init__(self, n_words: int, dtype: np.dtype) -> None:
@@ -415,13 +420,42 @@ class _PlaceSet:
         self.dtype = dtype
         self.counts = sp.csr_matrix((0, n_words), dtype=np.float64)
         self.members = np.zeros(0, np.int64)
-        self.m = np.zeros((n_words, 0), dtype)
-        self.log00 = np.zeros((n_words, 0), dtype)
-        self.base = np.zeros(0, np.float64)
+        self._cache: tuple[np.ndarray, np.ndarray, np.ndarray] | None = (
+            np.zeros((n_words, 0), dtype), np.zeros((n_words, 0), dtype), np.zeros(0, np.float64))
+        self._owner: FabMap | None = None
+        # Concurrent queries on a just-loaded model must compute the caches once.
+        self._lock = threading.Lock()
 
     @property
     def size(self) -> int:
         return int(self.members.shape[0])
+
+    def _caches(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        cache = self._cache
+        if cache is not None:
+            return cache
+        with self._lock:
+            if self._cache is None:
+                m = self._models(self._owner, self.counts, self.members)
+                log00 = self._log00(self._owner, m)
+                self._cache = (m, log00, log00.sum(axis=0, dtype=np.float64))
+            return self._cache
+
+    @property
+    def m(self) -> np.ndarray:
+        return self._caches()[0]
+
+    @property
+    def log00(self) -> np.ndarray:
+        return self._caches()[1]
+
+    @property
+    def base(self) -> np.ndarray:
+        return self._caches()[2]
+
+    def set_caches(self, m: np.ndarray, log00: np.ndarray) -> None:
+        """Write the caches directly (the mean-field place, which has no member counts)."""
+        self._cache = (m, log00, log00.sum(axis=0, dtype=np.float64))
 
     def _models(self, model: "FabMap", counts: sp.csr_matrix, members: np.ndarray) -> np.ndarray:
         """(W, p) p(e_q = 1 | L) for the given places."""
@@ -444,28 +478,35 @@ class _PlaceSet:
         d = (model._table[:, 1, 0, 0] - model._table[:, 0, 0, 0]).astype(self.dtype)[:, None]
         return np.log(p0 + m * d)
 
-    def append(self, model: "FabMap", counts: sp.csr_matrix, members: np.ndarray) -> None:
-        m = self._models(model, counts, members)
-        log00 = self._log00(model, m)
+    def append(self, model: "FabMap", counts: sp.csr_matrix, members: np.ndarray, lazy: bool = False) -> None:
+        """Add places; their caches are computed now, or with ``lazy`` (or while the
+        caches are still pending) on first use."""
         self.counts = sp.vstack([self.counts, counts.astype(np.float64)]).tocsr()
         self.members = np.concatenate([self.members, members.astype(np.int64)])
-        self.m = np.concatenate([self.m, m], axis=1)
-        self.log00 = np.concatenate([self.log00, log00], axis=1)
-        self.base = np.concatenate([self.base, log00.sum(axis=0, dtype=np.float64)])
+        self._owner = model
+        if lazy or self._cache is None:
+            self._cache = None
+            return
+        m = self._models(model, counts, members)
+        log00 = self._log00(model, m)
+        old_m, old_log00, old_base = self._cache
+        self._cache = (np.concatenate([old_m, m], axis=1), np.concatenate([old_log00, log00], axis=1),
+                       np.concatenate([old_base, log00.sum(axis=0, dtype=np.float64)]))
 
     def remove(self, positions: np.ndarray) -> None:
         keep = np.ones(self.size, bool)
         keep[positions] = False
         self.counts = self.counts[np.flatnonzero(keep)]
         self.members = self.members[keep]
-        self.m = np.ascontiguousarray(self.m[:, keep])
-        self.log00 = np.ascontiguousarray(self.log00[:, keep])
-        self.base = self.base[keep]
+        if self._cache is not None:
+            m, log00, base = self._cache
+            self._cache = (np.ascontiguousarray(m[:, keep]), np.ascontiguousarray(log00[:, keep]), base[keep])
 
     def rebuild(self, model: "FabMap") -> None:
-        counts, members = self.counts, self.members
-        self.__init__(self.n_words, self.dtype)
-        self.append(model, counts, members)
+        """Recompute the caches from the member counts (on first use) with ``model``'s
+        current constants."""
+        self._owner = model
+        self._cache = None
 
     def loglik(self, active: np.ndarray, p0: np.ndarray, d: np.ndarray) -> np.ndarray:
         """(P,) float64 log p(Z | L) given the query's active words (those whose
@@ -520,10 +561,9 @@ class FabMap:
         mf = self._mean_field
         mf.__init__(tree.n_words, self._dtype)
         m = prior.astype(self._dtype)[:, None]
-        log00 = mf._log00(self, m)
         mf.counts = sp.csr_matrix((1, tree.n_words), dtype=np.float64)
         mf.members = np.ones(1, np.int64)
-        mf.m, mf.log00, mf.base = m, log00, log00.sum(axis=0, dtype=np.float64)
+        mf.set_caches(m, mf._log00(self, m))
 
     # -- construction ---------------------------------------------------------------
 
@@ -797,8 +837,9 @@ class FabMap:
         except Exception as exc:  # any damage to the blob is one failure to the caller
             raise ValueError(f"fabmap blob is unreadable: {exc!r}") from exc
         model = cls(tree, config)
-        model._places.append(model, *parts["places"])
-        model._samples.append(model, *parts["samples"])
+        # Lazy: the dense caches are built on the first query, not at load.
+        model._places.append(model, *parts["places"], lazy=True)
+        model._samples.append(model, *parts["samples"], lazy=True)
         labels = meta.get("sample_labels")
         model.sample_labels = None if labels is None else [str(label) for label in labels]
         return model

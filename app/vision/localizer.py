@@ -35,7 +35,7 @@ import numpy as np
 
 from app.vision import bow, confidence, features
 from app.vision.map_index import MapIndex
-from app.vision.verify import VerifyConfig, verify_candidates
+from app.vision.verify import VerifyConfig, unpack_codes, verify_candidates
 
 __all__ = [
     "TESTS",
@@ -144,7 +144,8 @@ def encode(index: MapIndex, keypoints: np.ndarray, raw_descriptors: np.ndarray) 
 def _stored_query(index: MapIndex, row: int) -> QueryFeatures:
     """A mapped image as a query (self-calibration): its stored words and descriptors."""
     words = index.words[row]
-    return QueryFeatures(index.keypoints[row], words, index.descriptors[row], index.inverted.vectorize(words))
+    return QueryFeatures(index.keypoints[row], words, unpack_codes(index.descriptors[row]),
+                         index.inverted.vectorize(words))
 
 
 def _top_rows(scores: np.ndarray, k: int, exclude: set[int] | None = None) -> np.ndarray:

@@ -3,8 +3,10 @@ per-image features that verification needs.
 
 ``MapIndex.build`` runs the training stages (k-means, word assignment, tf-idf, and
 the FAB-MAP appearance model over the same words: a Chow-Liu tree and one place per
-tag); ``to_bytes``/``from_bytes`` keep the trained part as one blob, while keypoints
-and descriptors stay with each image and are handed back in at load time.
+tag); ``to_bytes``/``from_bytes`` keep it all as one blob, the images' keypoints
+and int8 match codes included, so loading reads arrays and recomputes nothing
+(format 2). A format-1 blob (no matching arrays) loads with the images' stored
+features handed back in, as does an archive import, which trusts no stored codes.
 
 ``MapIndex.updated`` is the incremental path: new images are quantized with the
 index's own vocabulary and match projection (no k-means), deleted ones dropped, the
@@ -18,7 +20,7 @@ from __future__ import annotations
 import io
 import json
 from dataclasses import dataclass, field
-from typing import Callable, Iterable, Sequence
+from typing import Callable, Collection, Iterable, Sequence
 
 import numpy as np
 
@@ -27,7 +29,9 @@ from app.vision.fabmap import FabMap, FabMapConfig, observations
 
 __all__ = ["MapIndex", "ImageEntry", "UpdateStats", "quantization_distances"]
 
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
+# The npz members that let an index load without the images' features (format 2).
+_MATCHING_MEMBERS = ("keypoints", "match_codes")
 
 # Descriptors per faiss search: one call over many images keeps BLAS at throughput.
 _CHUNK = 100_000
@@ -83,9 +87,9 @@ class MapIndex:
     """Everything localization reads, in memory.
 
     ``image_ids``: (N,) int64. ``tags``: N place tags. ``words``: N arrays (n_i,) int32,
-    aligned with each image's keypoints. ``descriptors``: N arrays (n_i, d) float32,
-    RootSIFT projected by ``projection`` for matching. ``keypoints``: N arrays
-    (n_i, 2) float32. ``calibration``: the confidence model's parameters (see
+    aligned with each image's keypoints. ``descriptors``: N arrays (n_i, d) int8,
+    the match codes (``verify.pack_codes``) of RootSIFT projected by ``projection``.
+    ``keypoints``: N arrays (n_i, 2) float32. ``calibration``: the confidence model's parameters (see
     ``confidence``), fitted after training; empty means the built-in default.
     ``fabmap``: the FAB-MAP model (None for an index trained without it); its places
     are labelled by ``fabmap_tags``: one per row, or one per distinct tag
@@ -189,7 +193,7 @@ class MapIndex:
             orders=[e.order for e in entries],
             words=words,
             keypoints=[np.ascontiguousarray(e.keypoints, np.float32) for e in entries],
-            descriptors=[projection.apply(r) for r in rootsift],
+            descriptors=[verify.pack_codes(projection.apply(r)) for r in rootsift],
             projection=projection,
             config=config,
             fabmap=appearance,
@@ -199,8 +203,8 @@ class MapIndex:
     # -- incremental updates ------------------------------------------------------
 
     def _encode(self, entries: Sequence[ImageEntry]) -> tuple[list[np.ndarray], list[np.ndarray], np.ndarray]:
-        """Words (n_i,) int32 and projected descriptors (n_i, d) float32 per entry with
-        this index's quantizer and projection, and the (sum n_i,) float32 quantization
+        """Words (n_i,) int32 and match codes (n_i, d) int8 per entry with this
+        index's quantizer and projection, and the (sum n_i,) float32 quantization
         distances."""
         rootsift = [features.root_sift(e.descriptors) for e in entries]
         flat = np.concatenate(rootsift, axis=0) if rootsift else np.zeros((0, 128), np.float32)
@@ -210,7 +214,7 @@ class MapIndex:
         distances = quantization_distances(flat, self.centroids, flat_words)
         lengths = np.array([r.shape[0] for r in rootsift], np.int64)
         words = list(np.split(flat_words, np.cumsum(lengths)[:-1])) if rootsift else []
-        return words, [self.projection.apply(r) for r in rootsift], distances
+        return words, [verify.pack_codes(self.projection.apply(r)) for r in rootsift], distances
 
     def _derived(self, image_ids: np.ndarray, tags: list[str], walks: list, orders: list, words: list[np.ndarray],
                  keypoints: list[np.ndarray], descriptors: list[np.ndarray], fabmap: FabMap | None,
@@ -348,15 +352,44 @@ class MapIndex:
         except Exception as exc:
             raise ValueError(f"index blob is unreadable: {exc!r}") from exc
 
-    def to_bytes(self) -> bytes:
-        """The trained part: word ids per image, tf-idf counts, config, tags.
+    @staticmethod
+    def carries_matching(blob: bytes) -> bool:
+        """Whether a ``to_bytes`` blob holds the keypoints and match codes (format 2),
+        so ``from_bytes`` needs no image features (``ValueError`` if unreadable)."""
+        try:
+            with np.load(io.BytesIO(blob), allow_pickle=False) as z:
+                return all(name in z.files for name in _MATCHING_MEMBERS)
+        except Exception as exc:
+            raise ValueError(f"index blob is unreadable: {exc!r}") from exc
 
-        The centroids are not in it (they are the vocabulary, stored on their own
-        and shared by incremental versions), nor are keypoints and descriptors,
-        which live with the images.
+    @staticmethod
+    def without_matching(blob: bytes) -> bytes:
+        """The blob without its keypoints and match codes (what an archive carries: the
+        images' features are in it already, and an import recomputes the codes)."""
+        try:
+            with np.load(io.BytesIO(blob), allow_pickle=False) as z:
+                members = {name: z[name] for name in z.files if name not in _MATCHING_MEMBERS}
+        except Exception as exc:
+            raise ValueError(f"index blob is unreadable: {exc!r}") from exc
+        buffer = io.BytesIO()
+        np.savez(buffer, **members)
+        return buffer.getvalue()
+
+    def to_bytes(self) -> bytes:
+        """Everything but the centroids: word ids, keypoints and int8 match codes per
+        image (flat, split by ``word_lengths``), tf-idf counts, projection, FAB-MAP,
+        config and tags.
+
+        The centroids are the vocabulary, stored on their own and shared by
+        incremental versions.
         """
         lengths = np.array([w.shape[0] for w in self.words], np.int64)
         flat_words = np.concatenate(self.words) if self.words else np.zeros(0, np.int32)
+        dims = self.projection.dims
+        flat_keypoints = (np.concatenate(self.keypoints).astype(np.float32, copy=False) if self.keypoints
+                          else np.zeros((0, 2), np.float32))
+        flat_codes = (np.concatenate(self.descriptors).astype(np.int8, copy=False) if self.descriptors
+                      else np.zeros((0, dims), np.int8))
         meta = {
             "config": self.config,
             "tags": self.tags,
@@ -373,6 +406,8 @@ class MapIndex:
             image_ids=self.image_ids.astype(np.int64),
             word_lengths=lengths,
             words=flat_words.astype(np.int32),
+            keypoints=flat_keypoints.reshape(-1, 2),
+            match_codes=flat_codes.reshape(-1, dims),
             inverted=np.frombuffer(self.inverted.to_bytes(), np.uint8),
             projection=np.frombuffer(self.projection.to_bytes(), np.uint8),
             meta=np.frombuffer(json.dumps(meta).encode(), np.uint8),
@@ -381,26 +416,33 @@ class MapIndex:
 
     @classmethod
     def from_bytes(
-        cls, blob: bytes, centroids: np.ndarray, images: dict[int, tuple[np.ndarray, np.ndarray]],
-        drop_missing: bool = False,
+        cls, blob: bytes, centroids: np.ndarray, images: dict[int, tuple[np.ndarray, np.ndarray]] | None = None,
+        drop_missing: bool = False, present: Collection[int] | None = None,
     ) -> "MapIndex":
-        """Rebuild from ``to_bytes`` output, the (k, 128) float32 vocabulary, and
-        ``images[image_id] = (keypoints, raw SIFT)`` as ``features.from_blobs`` gives.
+        """Rebuild from ``to_bytes`` output and the (k, 128) float32 vocabulary.
 
-        Raises ``ValueError`` if the blob is malformed or an image's keypoint count
-        disagrees with the stored word ids, or an image is missing. With
-        ``drop_missing`` a missing image (deleted since the index was stored) is left
-        out instead, exactly as ``updated(removed=...)`` leaves it out.
+        Keypoints and match codes come from the blob itself, or, when ``images`` is
+        given (``images[image_id] = (keypoints, raw SIFT)`` as ``features.from_blobs``
+        gives them; required for a format-1 blob), are recomputed from those features
+        and the blob's projection, and every image must be there. Without ``images``,
+        ``present`` names the image ids that still exist (None: all of them).
+
+        Raises ``ValueError`` if the blob is malformed, an image's keypoint count
+        disagrees with its word ids, or an image is missing. With ``drop_missing`` a
+        missing image (deleted since the index was stored) is left out instead,
+        exactly as ``updated(removed=...)`` leaves it out.
         """
         try:
             with np.load(io.BytesIO(blob), allow_pickle=False) as z:
                 image_ids = z["image_ids"].astype(np.int64)
-                lengths = z["word_lengths"]
+                lengths = z["word_lengths"].astype(np.int64)
                 flat_words = z["words"].astype(np.int32)
                 inverted = bow.InvertedIndex.from_bytes(z["inverted"].tobytes())
                 projection = verify.MatchProjection.from_bytes(z["projection"].tobytes())
                 meta = json.loads(z["meta"].tobytes().decode())
                 appearance = FabMap.from_bytes(z["fabmap"].tobytes()) if "fabmap" in z.files else None
+                stored = (z["keypoints"], z["match_codes"]) if images is None and all(
+                    name in z.files for name in _MATCHING_MEMBERS) else None
             config = meta["config"]
             tags, walks, orders = list(meta["tags"]), list(meta["walks"]), list(meta["orders"])
         except Exception as exc:  # any damage to the blob is one failure to the caller
@@ -408,23 +450,22 @@ class MapIndex:
         centroids = np.ascontiguousarray(centroids, np.float32)
         if centroids.shape[0] != inverted.vocabulary_size:
             raise ValueError(f"vocabulary has {centroids.shape[0]} words but the index expects {inverted.vocabulary_size}")
-        words = np.split(flat_words, np.cumsum(lengths)[:-1]) if len(lengths) else []
-        keypoints, descriptors = [], []
-        missing: list[int] = []
-        for image_id, w in zip(image_ids, words):
-            if int(image_id) not in images:
-                if not drop_missing:
-                    raise ValueError(f"image {int(image_id)} of the index has no stored features")
-                # A placeholder row, removed by ``updated`` below.
-                missing.append(int(image_id))
-                keypoints.append(np.zeros((0, 2), np.float32))
-                descriptors.append(np.zeros((0, projection.dims), np.float32))
-                continue
-            kp, desc = images[int(image_id)]
-            if kp.shape[0] != w.shape[0]:
-                raise ValueError(f"image {int(image_id)}: {kp.shape[0]} keypoints but {w.shape[0]} words")
-            keypoints.append(np.ascontiguousarray(kp, np.float32))
-            descriptors.append(projection.apply(features.root_sift(desc)))
+        if (lengths < 0).any() or int(lengths.sum()) != flat_words.shape[0] or lengths.shape != image_ids.shape:
+            raise ValueError(f"word lengths do not split {flat_words.shape[0]} words over {image_ids.shape[0]} images")
+        splits = np.cumsum(lengths)[:-1]
+        words = np.split(flat_words, splits) if len(lengths) else []
+        if stored is not None:
+            keypoints, descriptors = cls._stored_matching(stored, splits, flat_words.shape[0], projection.dims)
+            alive = None if present is None else {int(i) for i in present}
+            missing = [] if alive is None else [int(i) for i in image_ids if int(i) not in alive]
+            if missing and not drop_missing:
+                raise ValueError(f"image {missing[0]} of the index no longer exists")
+        elif images is None:
+            raise ValueError("index blob has no keypoints or match codes (format 1): "
+                             "the images' features are needed to load it")
+        else:
+            keypoints, descriptors, missing = cls._recomputed_matching(image_ids, words, images, projection,
+                                                                       drop_missing)
         quantizer = vocabulary.Quantizer(centroids, hnsw=bool(config.get("vocabulary", {}).get("hnsw", False)))
         loaded = cls(
             centroids=centroids,
@@ -446,6 +487,41 @@ class MapIndex:
         if missing:
             loaded, _ = loaded.updated([], missing)
         return loaded
+
+    @staticmethod
+    def _stored_matching(stored: tuple[np.ndarray, np.ndarray], splits: np.ndarray, n_words: int,
+                         dims: int) -> tuple[list[np.ndarray], list[np.ndarray]]:
+        """Per-image views of the blob's flat (M, 2) float32 keypoints and (M, d) int8 codes."""
+        flat_keypoints, flat_codes = stored
+        if flat_keypoints.dtype != np.float32 or flat_keypoints.shape != (n_words, 2):
+            raise ValueError(f"keypoints are {flat_keypoints.dtype} {flat_keypoints.shape}, expected float32 "
+                             f"({n_words}, 2)")
+        if flat_codes.dtype != np.int8 or flat_codes.shape != (n_words, dims):
+            raise ValueError(f"match codes are {flat_codes.dtype} {flat_codes.shape}, expected int8 ({n_words}, {dims})")
+        return list(np.split(flat_keypoints, splits)), list(np.split(flat_codes, splits))
+
+    @staticmethod
+    def _recomputed_matching(image_ids: np.ndarray, words: list[np.ndarray],
+                             images: dict[int, tuple[np.ndarray, np.ndarray]], projection: verify.MatchProjection,
+                             drop_missing: bool) -> tuple[list[np.ndarray], list[np.ndarray], list[int]]:
+        """Keypoints and match codes from the images' raw SIFT, and the missing ids."""
+        keypoints, descriptors = [], []
+        missing: list[int] = []
+        for image_id, w in zip(image_ids, words):
+            if int(image_id) not in images:
+                if not drop_missing:
+                    raise ValueError(f"image {int(image_id)} of the index has no stored features")
+                # A placeholder row, removed by ``updated``.
+                missing.append(int(image_id))
+                keypoints.append(np.zeros((0, 2), np.float32))
+                descriptors.append(np.zeros((0, projection.dims), np.int8))
+                continue
+            kp, desc = images[int(image_id)]
+            if kp.shape[0] != w.shape[0]:
+                raise ValueError(f"image {int(image_id)}: {kp.shape[0]} keypoints but {w.shape[0]} words")
+            keypoints.append(np.ascontiguousarray(kp, np.float32))
+            descriptors.append(verify.pack_codes(projection.apply(features.root_sift(desc))))
+        return keypoints, descriptors, missing
 
 
 def _nanmean(values: np.ndarray) -> float | None:

@@ -2,7 +2,10 @@
 
 Correspondences come from Lowe's ratio test between the query and each candidate
 image, on RootSIFT projected by PCA to ``MatchProjection.dims`` dimensions (64
-matched full 128-d accuracy on ie-tower-dev at half the cost). All candidates are
+matched full 128-d accuracy on ie-tower-dev at half the cost). A map keeps its
+projected descriptors as int8 codes (``pack_codes``: each row scaled so its largest
+component is 127), a quarter of float32's bytes, so an index loads from one stored
+array instead of re-projecting every image. All candidates are
 matched in one matrix product; a compiled kernel finds each query descriptor's two
 nearest neighbours inside every candidate. ``homography_inliers`` then counts the
 correspondences consistent with one homography (``cv2.USAC_MAGSAC`` by default,
@@ -23,6 +26,8 @@ __all__ = [
     "VerifyConfig",
     "MatchProjection",
     "ratio_matches",
+    "pack_codes",
+    "unpack_codes",
     "batch_ratio_matches",
     "homography_inliers",
     "verify_candidates",
@@ -95,6 +100,26 @@ class MatchProjection:
             return cls(z["mean"].astype(np.float32), np.ascontiguousarray(z["basis"], np.float32))
 
 
+def pack_codes(descriptors: np.ndarray) -> np.ndarray:
+    """(n, d) float32 unit rows -> (n, d) int8 match codes, each row scaled so its
+    largest magnitude is 127. Only directions matter (``unpack_codes`` renormalises),
+    so no scale is stored. Empty in, empty out."""
+    x = np.asarray(descriptors, np.float32)
+    if x.shape[0] == 0:
+        return np.zeros(x.shape, np.int8)
+    peak = np.maximum(np.abs(x).max(axis=1, keepdims=True), 1e-12)
+    return np.ascontiguousarray(np.rint(x * (127.0 / peak)), dtype=np.int8)
+
+
+def unpack_codes(codes: np.ndarray) -> np.ndarray:
+    """(n, d) int8 match codes -> (n, d) float32 unit rows. Empty in, empty out."""
+    x = np.asarray(codes).astype(np.float32)
+    if x.shape[0] == 0:
+        return x
+    x /= np.maximum(np.sqrt(np.einsum("ij,ij->i", x, x))[:, None], 1e-7)
+    return x
+
+
 def _ratio_keep(best: np.ndarray, second: np.ndarray, ratio: float) -> np.ndarray:
     # Unit vectors: squared distance = 2 - 2 * cosine.
     d_best = np.maximum(2.0 - 2.0 * best, 0.0)
@@ -105,7 +130,8 @@ def _ratio_keep(best: np.ndarray, second: np.ndarray, ratio: float) -> np.ndarra
 def batch_ratio_matches(query: np.ndarray, references: list[np.ndarray], ratio: float = 0.85) -> list[np.ndarray]:
     """Ratio-test matches of one query against several images, one matrix product.
 
-    ``query``: (n, d) unit float32; ``references``: list of (m_i, d) unit float32.
+    ``query``: (n, d) unit float32; ``references``: list of (m_i, d) unit float32,
+    or of (m_i, d) int8 match codes (``pack_codes``), unpacked here in one pass.
     Returns one (k_i, 2) int32 array of ``(query_row, reference_row)`` per reference;
     a reference with fewer than 2 descriptors gets no matches.
     """
@@ -120,6 +146,8 @@ def batch_ratio_matches(query: np.ndarray, references: list[np.ndarray], ratio: 
     stacked = np.concatenate(references, axis=0) if len(references) > 1 else references[0]
     if stacked.shape[0] == 0:
         return [empty for _ in references]
+    if stacked.dtype == np.int8:
+        stacked = unpack_codes(stacked)
     similarity = np.ascontiguousarray(query @ stacked.T, dtype=np.float32)
     best_index, best, second = segment_top2(similarity, starts, ends)
     keep = _ratio_keep(best, second, ratio)
@@ -173,7 +201,8 @@ def verify_candidates(
     """Homography inlier count of the query against each candidate: (C,) int32.
 
     ``query_keypoints`` (n, 2) float32 and ``query_descriptors`` (n, d) unit float32
-    (already projected); candidates likewise, one array each.
+    (already projected); candidates likewise, one array each (descriptors may be int8
+    match codes, as a ``MapIndex`` keeps them).
     """
     matches = batch_ratio_matches(query_descriptors, candidate_descriptors, config.ratio)
     inliers = np.zeros(len(candidate_keypoints), np.int32)

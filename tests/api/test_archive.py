@@ -22,6 +22,7 @@ from fastapi.testclient import TestClient
 from app.config import Settings
 from app.db import migrate_to_head
 from app.main import create_app
+from app.vision.map_index import MapIndex
 from tests.conftest import ADMIN_TOKEN, TrainedBuilding, build_trained, graph_for
 from tests.utils import scenes
 from tests.utils.questions import probe_questions
@@ -136,6 +137,8 @@ def test_export_is_one_zip_with_manifest_images_features_and_index(source):
     assert index["version"] == 1 and index["n_images"] == 6 and index["image_key"] == "source_id"
     assert index["vocabulary"]["size"] == 50
     assert len(members[index["vocabulary"]["centroids"]]) == 50 * 128 * 4
+    # The features are in the archive; the blob leaves out the keypoints and codes made from them.
+    assert not MapIndex.carries_matching(members[index["blob"]])
     assert set(manifest["files"]) == set(members)
     for name, entry in manifest["files"].items():
         assert entry == {"size": len(members[name]), "sha256": hashlib.sha256(members[name]).hexdigest()}

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import itertools
 import math
+import threading
 
 import numpy as np
 import pytest
@@ -323,6 +324,31 @@ def test_serialization_round_trip() -> None:
         np.testing.assert_array_equal(again.posterior(words), model.posterior(words))
     with pytest.raises(ValueError):
         FabMap.from_bytes(b"not a blob")
+
+
+def test_a_loaded_model_builds_its_dense_caches_on_first_use_only() -> None:
+    images, tags, w = separated()
+    model = FabMap.fit(fabmap.observations(images, w), FabMapConfig(n_samples=5, p_new_place=0.2))
+    model.add_places(images)
+    again = FabMap.from_bytes(model.to_bytes())
+    assert again._places._cache is None and again._samples._cache is None
+    # Size, members and serialisation need no caches.
+    assert again.n_places == model.n_places and again.place_members.tolist() == model.place_members.tolist()
+    assert again.to_bytes() == model.to_bytes() and again._places._cache is None
+    # Removing and adding before the first query, then querying, equals doing it eagerly.
+    for m in (model, again):
+        m.remove_places([1])
+        m.add_places(images[:2])
+    assert again._places._cache is None
+    results: list[np.ndarray] = []
+    threads = [threading.Thread(target=lambda: results.append(again.posterior(images[0]))) for _ in range(4)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert len(results) == 4 and all(np.array_equal(r, model.posterior(images[0])) for r in results)
+    np.testing.assert_array_equal(again.place_models, model.place_models)
+    np.testing.assert_array_equal(again.sample_models, model.sample_models)
 
 
 def test_incremental_add_remove_matches_scratch() -> None:

@@ -8,7 +8,7 @@ import json
 import numpy as np
 import pytest
 
-from app.vision import features, localizer, vocabulary
+from app.vision import features, localizer, verify, vocabulary
 from app.vision.fabmap import FabMapConfig
 from app.vision.map_index import FORMAT_VERSION, ImageEntry, MapIndex
 from tests.utils import scenes
@@ -102,6 +102,72 @@ def test_build_records_its_recipe(projected):
     assert {s for s, _ in stages} == {"kmeans", "assign", "index"}
     assert stages[-1] == ("index", 1.0)
     assert all(0.0 <= f <= 1.0 for _, f in stages)
+
+
+def test_match_codes_are_the_packed_projection_of_rootsift(projected):
+    index, feats, _ = projected
+    for codes, f in zip(index.descriptors, feats.values(), strict=True):
+        expected = verify.pack_codes(index.projection.apply(features.root_sift(f.descriptors)))
+        assert codes.dtype == np.int8 and np.array_equal(codes, expected)
+
+
+def _with_arrays(blob: bytes, **replaced: np.ndarray) -> bytes:
+    with np.load(io.BytesIO(blob), allow_pickle=False) as z:
+        arrays = {k: z[k] for k in z.files}
+    arrays.update(replaced)
+    buffer = io.BytesIO()
+    np.savez(buffer, **arrays)
+    return buffer.getvalue()
+
+
+def test_a_stored_blob_loads_without_the_images_features(projected):
+    index, feats, _ = projected
+    blob = index.to_bytes()
+    assert MapIndex.carries_matching(blob)
+    centroids = MapIndex.centroids_from_bytes(index.centroids_bytes())
+    from_blob = MapIndex.from_bytes(blob, centroids)
+    _assert_same(index, from_blob)
+    # The same arrays as recomputing them from the features.
+    _assert_same(from_blob, _round_trip(index, feats))
+    assert all(d.dtype == np.int8 for d in from_blob.descriptors)
+    assert all(k.dtype == np.float32 for k in from_blob.keypoints)
+
+
+def test_a_format_1_blob_needs_the_features(projected):
+    index, feats, _ = projected
+    old = MapIndex.without_matching(index.to_bytes())
+    assert not MapIndex.carries_matching(old)
+    with pytest.raises(ValueError, match="format 1"):
+        MapIndex.from_bytes(old, index.centroids)
+    _assert_same(index, MapIndex.from_bytes(old, index.centroids, _images(feats)))
+
+
+def test_stored_blob_with_a_deleted_image(projected):
+    index, _, _ = projected
+    blob, gone = index.to_bytes(), int(index.image_ids[1])
+    present = [int(i) for i in index.image_ids if int(i) != gone]
+    with pytest.raises(ValueError, match=f"image {gone} of the index no longer exists"):
+        MapIndex.from_bytes(blob, index.centroids, present=present)
+    dropped = MapIndex.from_bytes(blob, index.centroids, present=present, drop_missing=True)
+    expected, _ = index.updated([], [gone])
+    _assert_same(expected, dropped)
+
+
+@pytest.mark.parametrize("damage", ["codes_dtype", "codes_rows", "codes_dims", "keypoints_rows", "lengths"])
+def test_stored_blob_with_damaged_matching_arrays_raises(projected, damage):
+    index, _, _ = projected
+    blob = index.to_bytes()
+    with np.load(io.BytesIO(blob), allow_pickle=False) as z:
+        codes, keypoints, lengths = z["match_codes"], z["keypoints"], z["word_lengths"]
+    replaced = {
+        "codes_dtype": {"match_codes": codes.astype(np.float32)},
+        "codes_rows": {"match_codes": codes[:-1]},
+        "codes_dims": {"match_codes": codes[:, :-1]},
+        "keypoints_rows": {"keypoints": keypoints[1:]},
+        "lengths": {"word_lengths": lengths + 1},
+    }[damage]
+    with pytest.raises(ValueError):
+        MapIndex.from_bytes(_with_arrays(blob, **replaced), index.centroids)
 
 
 def test_round_trip_gives_identical_scores_and_tags(built):

@@ -219,3 +219,35 @@ def test_projection_bytes_round_trip():
     assert np.array_equal(again.mean, projection.mean) and np.array_equal(again.basis, projection.basis)
     probe = _unit(rng, 10, 128)
     assert np.array_equal(again.apply(probe), projection.apply(probe))
+
+
+@pytest.mark.parametrize("d", [8, 64, 128])
+def test_match_codes_keep_directions(d):
+    x = _unit(np.random.default_rng(d), 500, d)
+    codes = verify.pack_codes(x)
+    assert codes.dtype == np.int8 and codes.shape == x.shape
+    # Each row is scaled so its largest magnitude is exactly 127.
+    assert (np.abs(codes.astype(np.int16)).max(axis=1) == 127).all()
+    back = verify.unpack_codes(codes)
+    assert back.dtype == np.float32
+    np.testing.assert_allclose(np.linalg.norm(back, axis=1), 1.0, atol=1e-5)
+    # Rounding moves each component by at most half a step of peak/127.
+    cosines = np.einsum("ij,ij->i", back, x)
+    assert cosines.min() > 1 - 1e-3
+
+
+def test_match_codes_of_nothing_are_empty():
+    assert verify.pack_codes(np.zeros((0, 64), np.float32)).shape == (0, 64)
+    assert verify.unpack_codes(np.zeros((0, 64), np.int8)).shape == (0, 64)
+
+
+def test_ratio_matches_against_codes_equal_matches_against_their_unpacked_rows():
+    rng = np.random.default_rng(5)
+    query = _unit(rng, 60, 32)
+    references = [_unit(rng, m, 32) for m in (40, 1, 0, 75)]
+    codes = [verify.pack_codes(r) for r in references]
+    from_codes = verify.batch_ratio_matches(query, codes, 0.85)
+    unpacked = verify.batch_ratio_matches(query, [verify.unpack_codes(c) for c in codes], 0.85)
+    assert len(from_codes) == 4
+    assert all(np.array_equal(a, b) for a, b in zip(from_codes, unpacked, strict=True))
+    assert from_codes[1].shape == (0, 2) and from_codes[2].shape == (0, 2)
