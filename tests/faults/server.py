@@ -1,8 +1,9 @@
 """The real server as a child process, for tests that kill it.
 
 ``ServerPool`` starts ``wayfinder serve`` (the installed console script, so start-up
-migrates exactly as in production) on 127.0.0.1 with a free port, a SQLite file and
-the test admin token; ``kill()`` sends SIGKILL, ``stop()`` SIGTERM, ``restart()``
+migrates exactly as in production) on 127.0.0.1 with a free port, a database (a
+SQLite file, or any database URL such as the ``database_url`` fixture's) and the test
+admin token; ``kill()`` sends SIGKILL, ``stop()`` SIGTERM, ``restart()``
 starts a new process on the same database. Every wait is bounded, and the pool
 kills whatever is still running when the test ends, so a failing test never leaves
 a server behind. Each process logs to its own file, whose tail is put into the
@@ -48,10 +49,15 @@ def wayfinder_command() -> list[str]:
     return [sys.executable, "-c", "import sys; from app.cli import main; sys.exit(main())"]
 
 
-def server_env(db_path: Path, **extra: str) -> dict[str, str]:
+def database_url_of(database: Path | str) -> str:
+    """A SQLite file's URL, or ``database`` itself when it already is a URL."""
+    return database if isinstance(database, str) and "://" in database else f"sqlite:///{database}"
+
+
+def server_env(database: Path | str, **extra: str) -> dict[str, str]:
     env = {k: v for k, v in os.environ.items() if not k.startswith("WAYFINDER_")}
     env.update({
-        "WAYFINDER_DATABASE_URL": f"sqlite:///{db_path}",
+        "WAYFINDER_DATABASE_URL": database_url_of(database),
         "WAYFINDER_ADMIN_TOKEN": ADMIN_TOKEN,
         "WAYFINDER_LOG_LEVEL": "info",
         # The machine is shared: one localize worker is plenty for these tests.
@@ -70,9 +76,9 @@ def _tail(path: Path, lines: int = 40) -> str:
 
 @dataclass
 class Server:
-    """One running ``wayfinder serve`` process."""
+    """One running ``wayfinder serve`` process on ``db_path`` (a SQLite file or a URL)."""
 
-    db_path: Path
+    db_path: Path | str
     port: int
     process: subprocess.Popen
     log_path: Path
@@ -131,7 +137,7 @@ class ServerPool:
         self.workdir = workdir
         self.started: list[Server] = []
 
-    def start(self, db_path: Path, wait: bool = True, **env: str) -> Server:
+    def start(self, db_path: Path | str, wait: bool = True, **env: str) -> Server:
         port = free_port()
         log_path = self.workdir / f"server-{len(self.started) + 1}.log"
         with log_path.open("wb") as log:
