@@ -253,10 +253,15 @@ class JobRunner:
     def _claim_next(self) -> JobSpec | None:
         """The oldest queued job, now ``running`` for this runner, or None.
 
-        The claim is a conditional UPDATE (``WHERE state = 'queued'``): when several
+        On PostgreSQL the candidates are read ``FOR UPDATE SKIP LOCKED``, so runners
+        claiming at the same moment take different jobs instead of queueing on one row
+        (SQLite has no row locks; SQLAlchemy leaves the clause out there). Either way the
+        claim itself is a conditional UPDATE (``WHERE state = 'queued'``): when several
         processes share the database, exactly one of them gets each job."""
         with session_scope(self._session_factory) as session:
-            for job in session.scalars(select(Job).where(Job.state == "queued").order_by(Job.id).limit(5)):
+            candidates = (select(Job).where(Job.state == "queued").order_by(Job.id).limit(5)
+                          .with_for_update(skip_locked=True))
+            for job in session.scalars(candidates):
                 now = utcnow()
                 claimed = session.execute(
                     update(Job).where(Job.id == job.id, Job.state == "queued")
