@@ -411,8 +411,8 @@ class _PlaceSet:
     observation).
 
     The caches are computed on first use after ``append(..., lazy=True)`` or
-    ``rebuild``: for a per-image model of ie-tower-dev they are about 120 MB and
-    0.4 s, which a loaded index should pay only when it is asked with FAB-MAP.
+    ``rebuild``: for a per-image model of ie-tower-dev they are about 190 MB and
+    0.8 s, which a loaded index should pay only when it is asked with FAB-MAP.
     """
 
     def __init__(self, n_words: int, dtype: np.dtype) -> None:
