@@ -89,8 +89,9 @@ class MapIndex:
     ``image_ids``: (N,) int64. ``tags``: N place tags. ``words``: N arrays (n_i,) int32,
     aligned with each image's keypoints. ``descriptors``: N arrays (n_i, d) int8,
     the match codes (``verify.pack_codes``) of RootSIFT projected by ``projection``.
-    ``keypoints``: N arrays (n_i, 2) float32. ``calibration``: the confidence model's parameters (see
-    ``confidence``), fitted after training; empty means the built-in default.
+    ``keypoints``: N arrays (n_i, 2) float32. ``calibration``: the confidence model's
+    parameters (see ``confidence``), fitted after training; empty means the built-in
+    default.
     ``fabmap``: the FAB-MAP model (None for an index trained without it); its places
     are labelled by ``fabmap_tags``: one per row, or one per distinct tag
     (``fabmap_places``).
