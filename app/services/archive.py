@@ -19,8 +19,8 @@ exporting database. Each manifest image carries that id as ``source_id``; import
 stores the images (getting new ids), rebuilds the index from the blob with the
 features keyed by ``source_id`` (recomputing the match codes from them: an archive's
 own codes are neither carried nor trusted), swaps in the new ids and stores the
-re-serialised blob. The rows, words, tf-idf, projection and calibration are untouched, so the
-imported building answers exactly as the exported one.
+re-serialised blob. The rows, words, tf-idf, projection and calibration are untouched,
+so the imported building answers exactly as the exported one.
 
 Import reads every member in memory (nothing is extracted to disk) within bounds
 taken from ``Settings``: the archive and the sum of its members' uncompressed sizes
