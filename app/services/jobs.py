@@ -17,7 +17,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
-from sqlalchemy import and_, or_, select, update
+from sqlalchemy import Select, and_, or_, select, update
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session, sessionmaker
 
@@ -33,6 +33,7 @@ __all__ = [
     "Progress",
     "Handler",
     "JobRunner",
+    "claim_candidates",
     "create_job",
     "make_runner",
     "get_job",
@@ -114,6 +115,12 @@ def active_job(session: Session, building_id: int, kind: str) -> Job | None:
     return session.scalar(
         select(Job).where(Job.building_id == building_id, Job.kind == kind, Job.state.in_(("queued", "running")))
     )
+
+
+def claim_candidates(limit: int = 5) -> Select:
+    """The oldest queued jobs, read ``FOR UPDATE SKIP LOCKED`` (PostgreSQL; SQLite renders
+    no locking clause): rows another runner is claiming right now are passed over."""
+    return select(Job).where(Job.state == "queued").order_by(Job.id).limit(limit).with_for_update(skip_locked=True)
 
 
 class JobRunner:
@@ -259,9 +266,7 @@ class JobRunner:
         claim itself is a conditional UPDATE (``WHERE state = 'queued'``): when several
         processes share the database, exactly one of them gets each job."""
         with session_scope(self._session_factory) as session:
-            candidates = (select(Job).where(Job.state == "queued").order_by(Job.id).limit(5)
-                          .with_for_update(skip_locked=True))
-            for job in session.scalars(candidates):
+            for job in session.scalars(claim_candidates()):
                 now = utcnow()
                 claimed = session.execute(
                     update(Job).where(Job.id == job.id, Job.state == "queued")

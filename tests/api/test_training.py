@@ -192,6 +192,15 @@ def test_two_runners_on_one_database_claim_each_job_once(settings_factory):
     assert sorted(claimed) == ids  # every job claimed once, none twice
 
 
+def test_claim_candidates_skip_rows_locked_by_another_runner_on_postgresql():
+    from sqlalchemy.dialects import postgresql, sqlite
+
+    from app.services.jobs import claim_candidates
+
+    assert str(claim_candidates().compile(dialect=postgresql.dialect())).endswith("FOR UPDATE SKIP LOCKED")
+    assert "FOR UPDATE" not in str(claim_candidates().compile(dialect=sqlite.dialect()))
+
+
 def test_stale_running_jobs_are_queued_again_then_failed_after_three_runs(settings_factory):
     from datetime import timedelta
 
