@@ -223,7 +223,12 @@ class _Remote:
     def train(self, building_id: int, vocabulary_size: int | None, mode: str = "full") -> dict:
         body: dict[str, Any] = {"mode": mode} if mode != "full" else {"vocabulary_size": vocabulary_size}
         job_id = self._check(self.http.post(f"/v1/buildings/{building_id}/train", json=body))["job_id"]
-        with _progress_bar(100, "%", f"training (job {job_id})") as bar:
+        return self.follow_job(job_id, f"training (job {job_id})", f"training job {job_id}", 1.0)
+
+    def follow_job(self, job_id: int, label: str, name: str, poll_s: float) -> dict:
+        """Poll a job every ``poll_s`` seconds under a progress bar ``label``; its result
+        when it succeeds, ``CliError`` naming it as ``name`` when it fails."""
+        with _progress_bar(100, "%", label) as bar:
             while True:
                 job = self._check(self.http.get(f"/v1/jobs/{job_id}"))
                 bar.n = round(100 * job["progress"])
@@ -232,8 +237,8 @@ class _Remote:
                 if job["state"] == "succeeded":
                     return job["result"]
                 if job["state"] == "failed":
-                    raise CliError(f"training job {job_id} failed: {job['error']}")
-                time.sleep(1.0)
+                    raise CliError(f"{name} failed: {job['error']}")
+                time.sleep(poll_s)
 
 
 class _RemoteError(Exception):
@@ -619,17 +624,7 @@ def _walk_remote(args: argparse.Namespace, video, frames, segments) -> dict:
                  [("files", (name, content, "application/octet-stream")) for name, content in frames or []])
         created = remote._check(remote.http.post(f"/v1/buildings/{building_id}/walks", data=data, files=parts))
         job_id, walk_id = created["job_id"], created["walk_id"]
-        with _progress_bar(100, "%", f"walk {walk_id} (job {job_id})") as bar:
-            while True:
-                job = remote._check(remote.http.get(f"/v1/jobs/{job_id}"))
-                bar.n = round(100 * job["progress"])
-                bar.set_postfix_str((job["message"] or "")[:60])
-                bar.refresh()
-                if job["state"] == "succeeded":
-                    return job["result"]
-                if job["state"] == "failed":
-                    raise CliError(f"walk job {job_id} failed: {job['error']}")
-                time.sleep(0.5)
+        return remote.follow_job(job_id, f"walk {walk_id} (job {job_id})", f"walk job {job_id}", 0.5)
     finally:
         remote.close()
 
