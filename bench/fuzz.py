@@ -37,24 +37,12 @@ IDS_ENV = "WAYFINDER_FUZZ_IDS"  # JSON written by the seeding step, read by the 
 # ---------------------------------------------------------------- schemathesis hooks (in the `st` process)
 
 
-def files_as_files(document: dict[str, Any]) -> dict[str, Any]:
-    """Optional file fields (``UploadFile | None``) are documented as ``anyOf: [binary, null]``,
-    which schemathesis sends as plain form fields (no filename), so the server never sees a file:
-    for the fuzz, such a property is documented as its file branch alone (it stays optional)."""
-    for model in document.get("components", {}).get("schemas", {}).values():
-        for name, prop in (model.get("properties") or {}).items():
-            branches = prop.get("anyOf") or []
-            files = [b for b in branches if b.get("format") == "binary"
-                     or (b.get("items") or {}).get("format") == "binary"]
-            if files and all(b in files or b == {"type": "null"} for b in branches):
-                rest = {k: v for k, v in prop.items() if k != "anyOf"}
-                model["properties"][name] = {**rest, **files[0]}
-    return document
-
-
 def _register_hooks() -> None:
     import schemathesis
     from hypothesis import strategies as st
+
+    sys.path.insert(0, str(ROOT))
+    from tests.utils.openapi import files_as_files
 
     seeded: dict[str, Any] = json.loads(os.environ[IDS_ENV])
     jpeg = Path(seeded["jpeg"]).read_bytes()

@@ -25,6 +25,7 @@ from schemathesis.specs.openapi.checks import response_schema_conformance
 from app.main import create_app
 from tests.conftest import build_trained
 from tests.utils import scenes
+from tests.utils.openapi import files_as_files
 
 # About this many cases in all, shared evenly by the operations (more routes: fewer cases each).
 TARGET_CASES = 200
@@ -95,20 +96,6 @@ def fuzz_schema(seeded, settings_factory):
         return st.sampled_from(variants)
 
     return schema
-
-
-def files_as_files(document: dict[str, Any]) -> dict[str, Any]:
-    """As in bench/fuzz.py: optional file fields are ``anyOf: [binary, null]``, which schemathesis
-    sends as plain form fields, so the fuzz documents them as their file branch alone."""
-    for model in document.get("components", {}).get("schemas", {}).values():
-        for name, prop in (model.get("properties") or {}).items():
-            branches = prop.get("anyOf") or []
-            files = [b for b in branches if b.get("format") == "binary"
-                     or (b.get("items") or {}).get("format") == "binary"]
-            if files and all(b in files or b == {"type": "null"} for b in branches):
-                rest = {k: v for k, v in prop.items() if k != "anyOf"}
-                model["properties"][name] = {**rest, **files[0]}
-    return document
 
 
 def _strategy(operation) -> st.SearchStrategy:
