@@ -30,7 +30,6 @@ import shutil
 import signal
 import subprocess
 import sys
-import threading
 import time
 import uuid
 from pathlib import Path
@@ -42,7 +41,7 @@ sys.path[:0] = [str(ROOT), str(ROOT / "bench")]
 
 from load import wait_healthy  # noqa: E402
 from tests.faults.server import make_building, query_images, wait_until_working  # noqa: E402
-from tests.utils.live import free_port  # noqa: E402
+from tests.utils.live import LocalizeClients, free_port  # noqa: E402
 
 PG_SCRIPT = ROOT / "tests" / "pg_test_server.sh"
 NGINX_CONF = ROOT / "deploy" / "nginx.conf"
@@ -147,47 +146,24 @@ def _version(client: httpx.Client, building_id: int, photo: bytes) -> int | None
     return response.json().get("index_version") if response.status_code == 200 else None
 
 
-class Load:
-    """Closed-loop localize clients; counts answers and errors."""
+class Load(LocalizeClients):
+    """Closed-loop localize clients (``tests.utils.live.LocalizeClients``), counted:
+    ``ok`` 200 answers, ``errors`` the rest, ``versions`` the index versions answered."""
 
     def __init__(self, targets: list[httpx.Client], building_id: int, photos: list[bytes]) -> None:
-        self.ok = self.errors = 0
-        self.versions: set[int] = set()
-        self._stop = threading.Event()
-        self._lock = threading.Lock()
-        self._threads = [threading.Thread(target=self._run, args=(t.base_url, building_id, photos, i), daemon=True)
-                         for i, t in enumerate(targets)]
+        super().__init__([str(t.base_url) for t in targets], building_id, photos)
 
-    def _run(self, url, building_id: int, photos: list[bytes], k: int) -> None:
-        with httpx.Client(base_url=url, timeout=60) as client:
-            while not self._stop.is_set():
-                photo = photos[k % len(photos)]
-                k += 1
-                try:
-                    response = client.post(f"/v1/buildings/{building_id}/localize",
-                                           files={"image": ("q.jpg", photo, "image/jpeg")})
-                    good = response.status_code == 200
-                    version = response.json().get("index_version") if good else None
-                except httpx.HTTPError:
-                    good, version = False, None
-                with self._lock:
-                    if good:
-                        self.ok += 1
-                        self.versions.add(version)
-                    else:
-                        self.errors += 1
+    @property
+    def ok(self) -> int:
+        return sum(1 for status, _ in self.all_answers() if status == 200)
 
-    def __enter__(self) -> "Load":
-        self.started = time.perf_counter()
-        for thread in self._threads:
-            thread.start()
-        return self
+    @property
+    def errors(self) -> int:
+        return sum(1 for status, _ in self.all_answers() if status != 200)
 
-    def __exit__(self, *exc) -> None:
-        self._stop.set()
-        for thread in self._threads:
-            thread.join(60)
-        self.seconds = time.perf_counter() - self.started
+    @property
+    def versions(self) -> set[int | None]:
+        return {body.get("index_version") for status, body in self.all_answers() if status == 200}
 
 
 def main(argv: list[str] | None = None) -> int:

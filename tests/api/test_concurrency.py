@@ -13,44 +13,12 @@ import httpx
 from app.db import create_engine_from_url
 from tests.conftest import build_trained, wait_for_job
 from tests.utils import scenes
-from tests.utils.live import live_server
+from tests.utils.live import LocalizeClients, live_server
 
 
 def _query_files(info, n: int) -> list[bytes]:
     tags = info.tags
     return [scenes.encode_jpeg(scenes.view(info.textures[tags[i % len(tags)]], 7000 + i)[0]) for i in range(n)]
-
-
-class _Localizers:
-    """``n`` threads, each its own client, localizing back to back until stopped."""
-
-    def __init__(self, url: str, building_id: int, photos: list[bytes], n: int) -> None:
-        self.answers: list[list[tuple[int, dict]]] = [[] for _ in range(n)]
-        self._stop = threading.Event()
-        self._threads = [threading.Thread(target=self._run, args=(url, building_id, photos, i), daemon=True)
-                         for i in range(n)]
-
-    def _run(self, url: str, building_id: int, photos: list[bytes], i: int) -> None:
-        with httpx.Client(base_url=url, timeout=60) as client:
-            k = i
-            while not self._stop.is_set():
-                photo = photos[k % len(photos)]
-                k += 1
-                response = client.post(f"/v1/buildings/{building_id}/localize",
-                                       files={"image": ("q.jpg", photo, "image/jpeg")})
-                body = response.json() if response.headers.get("content-type", "").startswith("application/json") \
-                    else {"raw": response.text}
-                self.answers[i].append((response.status_code, body))
-
-    def __enter__(self) -> _Localizers:
-        for thread in self._threads:
-            thread.start()
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self._stop.set()
-        for thread in self._threads:
-            thread.join(60)
 
 
 def _wait_until(predicate, timeout_s: float = 60.0) -> None:
@@ -63,7 +31,7 @@ def _wait_until(predicate, timeout_s: float = 60.0) -> None:
 def test_retraining_while_four_clients_localize_switches_version_once(settings_factory, admin_headers):
     with live_server(settings_factory()) as (url, _app), httpx.Client(base_url=url, timeout=60) as admin:
         building_id, info = build_trained(admin, admin_headers, views_per_place=3)
-        with _Localizers(url, building_id, _query_files(info, 6), 4) as load:
+        with LocalizeClients([url] * 4, building_id, _query_files(info, 6)) as load:
             _wait_until(lambda: all(len(a) >= 2 for a in load.answers))
             job = admin.post(f"/v1/buildings/{building_id}/train", json={"vocabulary_size": 60},
                              headers=admin_headers)
@@ -133,7 +101,7 @@ def test_deleting_a_building_while_queried_and_trained(settings_factory, admin_h
     with live_server(settings) as (url, _app), httpx.Client(base_url=url, timeout=60) as admin:
         building_id, info = build_trained(admin, admin_headers, views_per_place=3)
         keep_id, _ = build_trained(admin, admin_headers, name="Kept Tower")
-        with _Localizers(url, building_id, _query_files(info, 4), 3) as load:
+        with LocalizeClients([url] * 3, building_id, _query_files(info, 4)) as load:
             _wait_until(lambda: all(len(a) >= 1 for a in load.answers))
             job = admin.post(f"/v1/buildings/{building_id}/train", json={"vocabulary_size": 60},
                              headers=admin_headers)

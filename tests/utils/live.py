@@ -1,5 +1,6 @@
 """A real uvicorn server in a background thread, for tests that need real HTTP and
-real concurrency (several clients at once) against one in-process app."""
+real concurrency (several clients at once) against one in-process app; and
+``LocalizeClients``, closed-loop localize clients for such tests and the benches."""
 
 from __future__ import annotations
 
@@ -43,3 +44,49 @@ def live_server(settings: Settings, timeout_s: float = 30.0) -> Iterator[tuple[s
     finally:
         server.should_exit = True
         thread.join(timeout_s)
+
+
+class LocalizeClients:
+    """One thread per URL in ``urls`` (repeat a URL for several clients on it), each with
+    its own client, localizing back to back until the ``with`` block ends.
+
+    ``answers[i]``: client i's ``(status, body)`` answers in order; a request that got no
+    HTTP answer is ``(0, {"error": ...})``. ``seconds``: how long the clients ran.
+    """
+
+    def __init__(self, urls: list[str], building_id: int, photos: list[bytes]) -> None:
+        self.answers: list[list[tuple[int, dict]]] = [[] for _ in urls]
+        self.seconds = 0.0
+        self._stop = threading.Event()
+        self._threads = [threading.Thread(target=self._run, args=(url, building_id, photos, i), daemon=True)
+                         for i, url in enumerate(urls)]
+
+    def _run(self, url: str, building_id: int, photos: list[bytes], i: int) -> None:
+        with httpx.Client(base_url=url, timeout=60) as client:
+            k = i
+            while not self._stop.is_set():
+                photo = photos[k % len(photos)]
+                k += 1
+                try:
+                    response = client.post(f"/v1/buildings/{building_id}/localize",
+                                           files={"image": ("q.jpg", photo, "image/jpeg")})
+                except httpx.HTTPError as exc:
+                    self.answers[i].append((0, {"error": repr(exc)}))
+                    continue
+                is_json = response.headers.get("content-type", "").startswith("application/json")
+                self.answers[i].append((response.status_code, response.json() if is_json else {"raw": response.text}))
+
+    def all_answers(self) -> list[tuple[int, dict]]:
+        return [answer for answers in self.answers for answer in answers]
+
+    def __enter__(self) -> "LocalizeClients":
+        self._started = time.perf_counter()
+        for thread in self._threads:
+            thread.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self._stop.set()
+        for thread in self._threads:
+            thread.join(60)
+        self.seconds = time.perf_counter() - self._started
