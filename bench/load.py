@@ -252,20 +252,11 @@ def run_load(url: str, building_id: int, payloads: list[list[tuple[str, bytes]]]
 def wait_healthy(url: str, server: "subprocess.Popen | None" = None, timeout_s: float = 60.0) -> None:
     """Wait until ``/health`` answers 200 (a server that is still loading its indexes);
     give up at once if ``server``, the process serving ``url``, has exited."""
-    import httpx
+    from tests.utils.health import wait_for_health
 
-    deadline = time.monotonic() + timeout_s
-    while True:
-        if server is not None and server.poll() is not None:
-            raise SystemExit(f"the server exited with code {server.returncode}")
-        try:
-            if httpx.get(f"{url}/health", timeout=2).status_code == 200:
-                return
-        except httpx.HTTPError:
-            pass
-        if time.monotonic() > deadline:
-            raise SystemExit(f"{url}/health did not answer in {timeout_s:.0f}s")
-        time.sleep(0.5)
+    failure = wait_for_health(url, server, timeout_s, interval_s=0.5, request_timeout_s=2.0)
+    if failure is not None:
+        raise SystemExit(failure)
 
 
 def pick_building(url: str, headers: dict[str, str]) -> int:

@@ -30,6 +30,7 @@ import pytest
 
 from tests.conftest import ADMIN_TOKEN, graph_for
 from tests.utils import scenes
+from tests.utils.health import wait_for_health
 from tests.utils.live import free_port
 
 __all__ = ["Server", "ServerPool", "servers", "free_port", "wayfinder_command", "server_env", "HEADERS", "Building",
@@ -99,17 +100,9 @@ class Server:
 
     def wait_healthy(self, timeout_s: float = START_TIMEOUT_S) -> None:
         """Until ``GET /health`` answers 200; fails early (with the log) if the process dies."""
-        deadline = time.monotonic() + timeout_s
-        while time.monotonic() < deadline:
-            if not self.alive():
-                raise AssertionError(f"the server exited with {self.process.returncode} during start-up:\n{self.log()}")
-            try:
-                if httpx.get(f"{self.url}/health", timeout=1.0).status_code == 200:
-                    return
-            except httpx.HTTPError:
-                pass
-            time.sleep(0.1)
-        raise AssertionError(f"the server did not become healthy in {timeout_s}s:\n{self.log()}")
+        failure = wait_for_health(self.url, self.process, timeout_s)
+        if failure is not None:
+            raise AssertionError(f"{failure} during start-up:\n{self.log()}")
 
     def kill(self) -> None:
         """SIGKILL: no shutdown hook, no lifespan exit, no SQLite close. Waits until it is gone."""
