@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import io
 import json
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Callable, Collection, Iterable, Sequence
 
 import numpy as np
@@ -226,9 +226,9 @@ class MapIndex:
         config = json.loads(json.dumps(self.config))  # a deep copy: the serving index keeps its own
         config["n_images"] = int(image_ids.shape[0])
         config["n_descriptors"] = int(sum(int(w.shape[0]) for w in words))
-        return MapIndex(
-            centroids=self.centroids,
-            quantizer=self.quantizer,
+        # The vocabulary (centroids, quantizer) and the projection are shared, not copied.
+        return replace(
+            self,
             inverted=bow.InvertedIndex.from_word_lists(words, self.quantizer.size, self.inverted.config),
             image_ids=image_ids,
             tags=tags,
@@ -237,7 +237,6 @@ class MapIndex:
             words=words,
             keypoints=keypoints,
             descriptors=descriptors,
-            projection=self.projection,
             config=config,
             calibration=json.loads(json.dumps(self.calibration)),
             fabmap=fabmap,
