@@ -40,7 +40,7 @@ class FeatureConfig:
 
 @dataclass
 class Features:
-    """Keypoints of one image.
+    """Keypoints of one image, strongest (largest SIFT response) first.
 
     ``keypoints``: (N, 2) float32 x, y in the pixel frame of the analysed image,
     divided by ``scale`` to give coordinates at analysis resolution 1.0.
@@ -96,6 +96,9 @@ def extract(gray: np.ndarray, config: FeatureConfig = FeatureConfig()) -> Featur
         return Features(np.zeros((0, 2), np.float32), np.zeros((0, 128), np.uint8), (width, height))
     coords = np.array([kp.pt for kp in keypoints], dtype=np.float32).reshape(-1, 2)
     descriptors = np.ascontiguousarray(descriptors, dtype=np.uint8)
+    if not config.upright:
+        strongest_first = np.argsort([-kp.response for kp in keypoints], kind="stable")
+        coords, descriptors = coords[strongest_first], np.ascontiguousarray(descriptors[strongest_first])
     if config.max_keypoints and len(coords) > config.max_keypoints:
         coords, descriptors = coords[: config.max_keypoints], descriptors[: config.max_keypoints]
     return Features(coords, descriptors, (width, height))

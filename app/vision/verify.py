@@ -40,13 +40,20 @@ METHODS = {"magsac": cv2.USAC_MAGSAC, "ransac": cv2.RANSAC}
 @dataclass(frozen=True)
 class VerifyConfig:
     """``ratio``: Lowe's ratio on Euclidean distances. ``threshold``: reprojection
-    error in pixels at analysis resolution. ``method``: a key of ``METHODS``."""
+    error in pixels at analysis resolution. ``method``: a key of ``METHODS``.
+    ``query_points`` / ``reference_points``: match at most this many keypoints of the
+    query / of each candidate (0 = all). ``features.extract`` keeps keypoints strongest
+    first, so a cap keeps the strongest; matching cost is proportional to both. On the
+    ie-tower-dev stride split, 500 and 1000 cut the answer's p95 from 175 to 91 ms for
+    the same place top-1 (README, "Localization speed")."""
 
     ratio: float = 0.85
     method: str = "magsac"
     threshold: float = 4.0
     max_iterations: int = 1000
     confidence: float = 0.999
+    query_points: int = 500
+    reference_points: int = 1000
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -204,6 +211,11 @@ def verify_candidates(
     (already projected); candidates likewise, one array each (descriptors may be int8
     match codes, as a ``MapIndex`` keeps them).
     """
+    if config.query_points:
+        query_keypoints = query_keypoints[: config.query_points]
+        query_descriptors = query_descriptors[: config.query_points]
+    if config.reference_points:
+        candidate_descriptors = [d[: config.reference_points] for d in candidate_descriptors]
     matches = batch_ratio_matches(query_descriptors, candidate_descriptors, config.ratio)
     inliers = np.zeros(len(candidate_keypoints), np.int32)
     for c, (pairs, keypoints) in enumerate(zip(matches, candidate_keypoints)):

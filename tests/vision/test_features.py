@@ -37,6 +37,20 @@ def test_extract_shapes_dtypes_and_cap(texture, upright, max_keypoints):
 
 
 @pytest.mark.parametrize("upright", [True, False])
+def test_extract_keeps_the_strongest_keypoints_first(texture, upright):
+    """Verification caps the keypoints it matches by taking the first ones."""
+    feats = features.extract(texture, features.FeatureConfig(upright=upright))
+    sift = cv2.SIFT_create(2000, 3, 0.04, 10.0, 1.6, cv2.CV_8U)
+    response = {}
+    for kp in sift.detect(texture, None):
+        key = (round(kp.pt[0], 2), round(kp.pt[1], 2))
+        response[key] = max(response.get(key, 0.0), kp.response)
+    ordered = [response[(round(float(x), 2), round(float(y), 2))] for x, y in feats.keypoints]
+    assert len(ordered) > 100
+    assert all(a >= b for a, b in zip(ordered, ordered[1:]))
+
+
+@pytest.mark.parametrize("upright", [True, False])
 def test_blank_image_gives_empty_features_with_shapes(upright):
     feats = features.extract(np.full((480, 640), 128, np.uint8), features.FeatureConfig(upright=upright))
     assert len(feats) == 0

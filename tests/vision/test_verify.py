@@ -161,6 +161,26 @@ def test_verify_candidates_ranks_the_same_place_first(place):
     assert counts[1] >= 40 and counts[0] < 15 and counts[2] < 15
 
 
+def test_point_caps_match_only_the_first_keypoints(place):
+    """A cap equals verifying the sliced arrays without one; caps beyond the sizes change nothing."""
+    texture, texture_feats, view_feats, _ = place
+    projection = verify.MatchProjection.fit(features.root_sift(texture_feats.descriptors), dims=64)
+    q = projection.apply(features.root_sift(view_feats.descriptors))
+    r = projection.apply(features.root_sift(texture_feats.descriptors))
+    uncapped = verify.VerifyConfig(query_points=0, reference_points=0)
+    n_query, n_reference = q.shape[0] // 2, r.shape[0] // 3
+    capped = verify.verify_candidates(view_feats.keypoints, q, [texture_feats.keypoints], [r],
+                                      verify.VerifyConfig(query_points=n_query, reference_points=n_reference))
+    sliced = verify.verify_candidates(view_feats.keypoints[:n_query], q[:n_query], [texture_feats.keypoints],
+                                      [r[:n_reference]], uncapped)
+    assert capped.tolist() == sliced.tolist() and 0 < capped[0]
+    full = verify.verify_candidates(view_feats.keypoints, q, [texture_feats.keypoints], [r], uncapped)
+    generous = verify.VerifyConfig(query_points=q.shape[0] + 1, reference_points=r.shape[0] + 1)
+    assert verify.verify_candidates(view_feats.keypoints, q, [texture_feats.keypoints], [r], generous).tolist() \
+        == full.tolist()
+    assert capped[0] < full[0]
+
+
 def test_verify_candidates_with_no_candidates_or_empty_query():
     assert verify.verify_candidates(np.zeros((0, 2), np.float32), np.zeros((0, 64), np.float32), [], []).shape == (0,)
     rng = np.random.default_rng(6)
