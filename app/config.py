@@ -35,6 +35,9 @@ class Settings(BaseSettings):
     top_k: int = Field(default=30, ge=1, le=500)
     verify_top_n: int = Field(default=30, ge=1, le=200)
     min_inliers: int = Field(default=12, ge=4)
+    # Keypoints matched in verification, strongest first (0 = all); see verify.VerifyConfig.
+    verify_query_points: int = Field(default=500, ge=0)
+    verify_reference_points: int = Field(default=1000, ge=0)
     localized_confidence: float = Field(default=0.8, ge=0.0, le=1.0)
     not_found_confidence: float = Field(default=0.2, ge=0.0, le=1.0)
     # scorer=fabmap: the posterior a place needs to be reported (the FAB-MAP paper's 0.9).

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import time
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 from sqlalchemy.orm import Session
@@ -75,6 +75,8 @@ def localizer_config(settings: Settings) -> localizer.LocalizerConfig:
         top_k=settings.top_k,
         verify_top_n=settings.verify_top_n,
         min_inliers=settings.min_inliers,
+        verify=replace(localizer.PRESETS["default"].verify, query_points=settings.verify_query_points,
+                       reference_points=settings.verify_reference_points),
     )
 
 

@@ -4,7 +4,7 @@ per-image features that verification needs.
 ``MapIndex.build`` runs the training stages (k-means, word assignment, tf-idf, and
 the FAB-MAP appearance model over the same words: a Chow-Liu tree and one place per
 tag); ``to_bytes``/``from_bytes`` keep it all as one blob, the images' keypoints
-and int8 match codes included, so loading reads arrays and recomputes nothing
+and float16 match codes included, so loading reads arrays and recomputes nothing
 (format 2). A format-1 blob (no matching arrays) loads with the images' stored
 features handed back in, as does an archive import, which trusts no stored codes.
 
@@ -87,7 +87,7 @@ class MapIndex:
     """Everything localization reads, in memory.
 
     ``image_ids``: (N,) int64. ``tags``: N place tags. ``words``: N arrays (n_i,) int32,
-    aligned with each image's keypoints. ``descriptors``: N arrays (n_i, d) int8,
+    aligned with each image's keypoints. ``descriptors``: N arrays (n_i, d) float16,
     the match codes (``verify.pack_codes``) of RootSIFT projected by ``projection``.
     ``keypoints``: N arrays (n_i, 2) float32. ``calibration``: the confidence model's
     parameters (see ``confidence``), fitted after training; empty means the built-in
@@ -204,7 +204,7 @@ class MapIndex:
     # -- incremental updates ------------------------------------------------------
 
     def _encode(self, entries: Sequence[ImageEntry]) -> tuple[list[np.ndarray], list[np.ndarray], np.ndarray]:
-        """Words (n_i,) int32 and match codes (n_i, d) int8 per entry with this
+        """Words (n_i,) int32 and match codes (n_i, d) float16 per entry with this
         index's quantizer and projection, and the (sum n_i,) float32 quantization
         distances."""
         rootsift = [features.root_sift(e.descriptors) for e in entries]
@@ -376,7 +376,7 @@ class MapIndex:
         return buffer.getvalue()
 
     def to_bytes(self) -> bytes:
-        """Everything but the centroids: word ids, keypoints and int8 match codes per
+        """Everything but the centroids: word ids, keypoints and float16 match codes per
         image (flat, split by ``word_lengths``), tf-idf counts, projection, FAB-MAP,
         config and tags.
 
@@ -388,8 +388,8 @@ class MapIndex:
         dims = self.projection.dims
         flat_keypoints = (np.concatenate(self.keypoints).astype(np.float32, copy=False) if self.keypoints
                           else np.zeros((0, 2), np.float32))
-        flat_codes = (np.concatenate(self.descriptors).astype(np.int8, copy=False) if self.descriptors
-                      else np.zeros((0, dims), np.int8))
+        flat_codes = (np.concatenate(self.descriptors).astype(verify.CODE_DTYPE, copy=False) if self.descriptors
+                      else np.zeros((0, dims), verify.CODE_DTYPE))
         meta = {
             "config": self.config,
             "tags": self.tags,
@@ -491,13 +491,15 @@ class MapIndex:
     @staticmethod
     def _stored_matching(stored: tuple[np.ndarray, np.ndarray], splits: np.ndarray, n_words: int,
                          dims: int) -> tuple[list[np.ndarray], list[np.ndarray]]:
-        """Per-image views of the blob's flat (M, 2) float32 keypoints and (M, d) int8 codes."""
+        """Per-image views of the blob's flat (M, 2) float32 keypoints and (M, d) codes
+        (float16, or int8 from earlier versions)."""
         flat_keypoints, flat_codes = stored
         if flat_keypoints.dtype != np.float32 or flat_keypoints.shape != (n_words, 2):
             raise ValueError(f"keypoints are {flat_keypoints.dtype} {flat_keypoints.shape}, expected float32 "
                              f"({n_words}, 2)")
-        if flat_codes.dtype != np.int8 or flat_codes.shape != (n_words, dims):
-            raise ValueError(f"match codes are {flat_codes.dtype} {flat_codes.shape}, expected int8 ({n_words}, {dims})")
+        if flat_codes.dtype not in verify.CODE_DTYPES or flat_codes.shape != (n_words, dims):
+            raise ValueError(f"match codes are {flat_codes.dtype} {flat_codes.shape}, expected float16 or int8 "
+                             f"({n_words}, {dims})")
         return list(np.split(flat_keypoints, splits)), list(np.split(flat_codes, splits))
 
     @staticmethod
@@ -514,7 +516,7 @@ class MapIndex:
                 # A placeholder row, removed by ``updated``.
                 missing.append(int(image_id))
                 keypoints.append(np.zeros((0, 2), np.float32))
-                descriptors.append(np.zeros((0, projection.dims), np.int8))
+                descriptors.append(np.zeros((0, projection.dims), verify.CODE_DTYPE))
                 continue
             kp, desc = images[int(image_id)]
             if kp.shape[0] != w.shape[0]:

@@ -3,10 +3,11 @@
 Correspondences come from Lowe's ratio test between the query and each candidate
 image, on RootSIFT projected by PCA to ``MatchProjection.dims`` dimensions (64
 matched full 128-d accuracy on ie-tower-dev at half the cost). A map keeps its
-projected descriptors as int8 codes (``pack_codes``: each row scaled so its largest
-component is 127), a quarter of float32's bytes, so an index loads from one stored
-array instead of re-projecting every image. All candidates are
-matched in one matrix product; a compiled kernel finds each query descriptor's two
+projected descriptors as float16 match codes (``pack_codes``), half of float32's
+bytes, so an index loads from one stored array instead of re-projecting every image.
+(int8 codes, a quarter, measured worse: Corridor Recall@1 67.6 -> 63.1 % and more
+confident wrong answers on ie-tower-dev's held-out walks; older int8 blobs still load.)
+All candidates are matched in one matrix product; a compiled kernel finds each query descriptor's two
 nearest neighbours inside every candidate. ``homography_inliers`` then counts the
 correspondences consistent with one homography (``cv2.USAC_MAGSAC`` by default,
 ``cv2.RANSAC`` as the classic alternative).
@@ -26,6 +27,8 @@ __all__ = [
     "VerifyConfig",
     "MatchProjection",
     "ratio_matches",
+    "CODE_DTYPE",
+    "CODE_DTYPES",
     "pack_codes",
     "unpack_codes",
     "batch_ratio_matches",
@@ -35,6 +38,10 @@ __all__ = [
 ]
 
 METHODS = {"magsac": cv2.USAC_MAGSAC, "ransac": cv2.RANSAC}
+# Match codes are written as float16; int8 ones (each row scaled to a peak of 127) were
+# written by earlier versions and are still read.
+CODE_DTYPE = np.dtype(np.float16)
+CODE_DTYPES = (CODE_DTYPE, np.dtype(np.int8))
 
 
 @dataclass(frozen=True)
@@ -108,18 +115,14 @@ class MatchProjection:
 
 
 def pack_codes(descriptors: np.ndarray) -> np.ndarray:
-    """(n, d) float32 unit rows -> (n, d) int8 match codes, each row scaled so its
-    largest magnitude is 127. Only directions matter (``unpack_codes`` renormalises),
-    so no scale is stored. Empty in, empty out."""
-    x = np.asarray(descriptors, np.float32)
-    if x.shape[0] == 0:
-        return np.zeros(x.shape, np.int8)
-    peak = np.maximum(np.abs(x).max(axis=1, keepdims=True), 1e-12)
-    return np.ascontiguousarray(np.rint(x * (127.0 / peak)), dtype=np.int8)
+    """(n, d) float32 unit rows -> (n, d) float16 match codes. Only directions matter
+    (``unpack_codes`` renormalises). Empty in, empty out."""
+    return np.ascontiguousarray(np.asarray(descriptors, np.float32), dtype=CODE_DTYPE)
 
 
 def unpack_codes(codes: np.ndarray) -> np.ndarray:
-    """(n, d) int8 match codes -> (n, d) float32 unit rows. Empty in, empty out."""
+    """(n, d) float16 (or older int8) match codes -> (n, d) float32 unit rows. Empty
+    in, empty out."""
     x = np.asarray(codes).astype(np.float32)
     if x.shape[0] == 0:
         return x
@@ -138,7 +141,7 @@ def batch_ratio_matches(query: np.ndarray, references: list[np.ndarray], ratio: 
     """Ratio-test matches of one query against several images, one matrix product.
 
     ``query``: (n, d) unit float32; ``references``: list of (m_i, d) unit float32,
-    or of (m_i, d) int8 match codes (``pack_codes``), unpacked here in one pass.
+    or of (m_i, d) match codes (``pack_codes``), unpacked here in one pass.
     Returns one (k_i, 2) int32 array of ``(query_row, reference_row)`` per reference;
     a reference with fewer than 2 descriptors gets no matches.
     """
@@ -153,7 +156,7 @@ def batch_ratio_matches(query: np.ndarray, references: list[np.ndarray], ratio: 
     stacked = np.concatenate(references, axis=0) if len(references) > 1 else references[0]
     if stacked.shape[0] == 0:
         return [empty for _ in references]
-    if stacked.dtype == np.int8:
+    if stacked.dtype in CODE_DTYPES:
         stacked = unpack_codes(stacked)
     similarity = np.ascontiguousarray(query @ stacked.T, dtype=np.float32)
     best_index, best, second = segment_top2(similarity, starts, ends)
@@ -208,7 +211,7 @@ def verify_candidates(
     """Homography inlier count of the query against each candidate: (C,) int32.
 
     ``query_keypoints`` (n, 2) float32 and ``query_descriptors`` (n, d) unit float32
-    (already projected); candidates likewise, one array each (descriptors may be int8
+    (already projected); candidates likewise, one array each (descriptors may be
     match codes, as a ``MapIndex`` keeps them).
     """
     if config.query_points:

@@ -108,7 +108,7 @@ def test_match_codes_are_the_packed_projection_of_rootsift(projected):
     index, feats, _ = projected
     for codes, f in zip(index.descriptors, feats.values(), strict=True):
         expected = verify.pack_codes(index.projection.apply(features.root_sift(f.descriptors)))
-        assert codes.dtype == np.int8 and np.array_equal(codes, expected)
+        assert codes.dtype == np.float16 and np.array_equal(codes, expected)
 
 
 def _with_arrays(blob: bytes, **replaced: np.ndarray) -> bytes:
@@ -129,8 +129,23 @@ def test_a_stored_blob_loads_without_the_images_features(projected):
     _assert_same(index, from_blob)
     # The same arrays as recomputing them from the features.
     _assert_same(from_blob, _round_trip(index, feats))
-    assert all(d.dtype == np.int8 for d in from_blob.descriptors)
+    assert all(d.dtype == np.float16 for d in from_blob.descriptors)
     assert all(k.dtype == np.float32 for k in from_blob.keypoints)
+
+
+def test_a_blob_with_older_int8_codes_still_loads(projected):
+    index, _, _ = projected
+    blob = index.to_bytes()
+    with np.load(io.BytesIO(blob), allow_pickle=False) as z:
+        codes = z["match_codes"].astype(np.float32)
+    peak = np.maximum(np.abs(codes).max(axis=1, keepdims=True), 1e-12)
+    older = MapIndex.from_bytes(_with_arrays(blob, match_codes=np.rint(codes * (127.0 / peak)).astype(np.int8)),
+                                MapIndex.centroids_from_bytes(index.centroids_bytes()))
+    assert all(d.dtype == np.int8 for d in older.descriptors)
+    assert [d.shape for d in older.descriptors] == [d.shape for d in index.descriptors]
+    for mine, theirs in zip(index.descriptors, older.descriptors, strict=True):
+        cosines = np.einsum("ij,ij->i", verify.unpack_codes(mine), verify.unpack_codes(theirs))
+        assert cosines.size == 0 or cosines.min() > 1 - 1e-3
 
 
 def test_a_format_1_blob_needs_the_features(projected):

@@ -245,19 +245,32 @@ def test_projection_bytes_round_trip():
 def test_match_codes_keep_directions(d):
     x = _unit(np.random.default_rng(d), 500, d)
     codes = verify.pack_codes(x)
-    assert codes.dtype == np.int8 and codes.shape == x.shape
-    # Each row is scaled so its largest magnitude is exactly 127.
-    assert (np.abs(codes.astype(np.int16)).max(axis=1) == 127).all()
+    assert codes.dtype == np.float16 and codes.shape == x.shape
     back = verify.unpack_codes(codes)
     assert back.dtype == np.float32
     np.testing.assert_allclose(np.linalg.norm(back, axis=1), 1.0, atol=1e-5)
-    # Rounding moves each component by at most half a step of peak/127.
-    cosines = np.einsum("ij,ij->i", back, x)
-    assert cosines.min() > 1 - 1e-3
+    # float16 keeps 11 significant bits: each component within 2**-11 of its value.
+    np.testing.assert_allclose(back, x, atol=2e-3)
+    assert np.einsum("ij,ij->i", back, x).min() > 1 - 1e-5
+
+
+def test_older_int8_codes_still_unpack_to_their_directions():
+    """Codes written as int8 (each row scaled to a peak of 127) by earlier versions."""
+    x = _unit(np.random.default_rng(3), 200, 64)
+    peak = np.abs(x).max(axis=1, keepdims=True)
+    codes = np.rint(x * (127.0 / peak)).astype(np.int8)
+    back = verify.unpack_codes(codes)
+    assert back.dtype == np.float32
+    np.testing.assert_allclose(np.linalg.norm(back, axis=1), 1.0, atol=1e-5)
+    assert np.einsum("ij,ij->i", back, x).min() > 1 - 1e-3
+    query = _unit(np.random.default_rng(4), 30, 64)
+    from_int8 = verify.batch_ratio_matches(query, [codes], 0.85)[0]
+    assert np.array_equal(from_int8, verify.batch_ratio_matches(query, [back], 0.85)[0])
 
 
 def test_match_codes_of_nothing_are_empty():
     assert verify.pack_codes(np.zeros((0, 64), np.float32)).shape == (0, 64)
+    assert verify.unpack_codes(np.zeros((0, 64), np.float16)).shape == (0, 64)
     assert verify.unpack_codes(np.zeros((0, 64), np.int8)).shape == (0, 64)
 
 
