@@ -1,0 +1,111 @@
+"""What capping the keypoints that geometric verification matches costs and saves.
+
+Builds the ie-tower-dev stride map once (in process, default settings, the split of
+``wayfinder eval --protocol stride --sequence 3``, so the questions are the README table's). Then
+for each variant below it refits the confidence model on the map with that variant
+(``localizer.self_calibrate``, as training does) and localizes every single-photo question with
+homography, query expansion and the graph test. Features are extracted once per photo. The time
+is the pipeline after them (``localize_view`` plus the decision), one question at a time.
+Prints place and floor top-1, the share localized, the precision of ``localized``, ECE and the
+answer time's p50 and p95 per variant. Not a pass/fail test.
+
+    python bench/verify_caps.py [--dataset DIR] [--variants a,b,...]
+
+Variants: ``uncapped`` (every keypoint, the top 30 verified: the defaults before the caps),
+``default`` (the current defaults: the 500 strongest query keypoints against the 1000 strongest of
+each of the top 30), ``top20`` (the caps, with 20 verified), ``q300`` (300 query keypoints),
+``r500`` (500 keypoints a candidate).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from calibration_sampling import expected_calibration_error  # noqa: E402
+
+VARIANTS: dict[str, dict] = {
+    "uncapped": {"verify": {"query_points": 0, "reference_points": 0}},
+    "default": {},
+    "top20": {"verify_top_n": 20},
+    "q300": {"verify": {"query_points": 300}},
+    "r500": {"verify": {"reference_points": 500}},
+}
+TESTS = ("homography", "query_expansion", "graph")
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--dataset", type=Path,
+                        default=Path(__file__).resolve().parents[2] / "shared" / "datasets" / "ie-tower-dev")
+    parser.add_argument("--variants", default=",".join(VARIANTS), help="comma-separated names of VARIANTS")
+    args = parser.parse_args()
+    names = [n for n in args.variants.split(",") if n]
+    unknown = [n for n in names if n not in VARIANTS]
+    if unknown:
+        parser.error(f"unknown variants {unknown}; choose from {', '.join(VARIANTS)}")
+
+    from app.evaluation.manifest import read_manifest
+    from app.evaluation.protocols import PROTOCOLS
+    from app.evaluation.runner import InProcess, _floors
+    from app.services.localization import adjacency, localizer_config
+    from app.vision import localizer
+
+    graph_doc = json.loads((args.dataset / "graph.json").read_text())
+    rows = read_manifest(args.dataset / "manifest.csv")
+    floor_of = _floors(graph_doc, rows)
+    split = PROTOCOLS["stride"](rows, sequence=3)
+    backend = InProcess(progress=False)
+    try:
+        backend.build(graph_doc, split.gallery, None)
+        index, settings = backend.serving.map_index, backend.settings
+        adjacent = adjacency(backend.graph)
+        views = [backend._view(q.current).query for q in split.questions]
+        base = localizer_config(settings)
+        print(f"{len(split.gallery)} mapped images, {len(views)} questions", file=sys.stderr)
+        for name in names:
+            options = dict(VARIANTS[name])
+            verify = dataclasses.replace(base.verify, **options.pop("verify", {}))
+            config = dataclasses.replace(base, **options, verify=verify)
+            started = time.perf_counter()
+            calibration = localizer.self_calibrate(index, adjacent, config)
+            calibrate_s = time.perf_counter() - started
+            right, floor_right, localized, confidences, times = [], [], [], [], []
+            for question, query in zip(split.questions, views, strict=True):
+                clock = time.perf_counter()
+                result = localizer.localize_view(index, query, TESTS, config, adjacent)
+                status, p = localizer.decide(result.evidence, result.verified, result.tag is not None, calibration,
+                                             config.min_inliers, settings.localized_confidence,
+                                             settings.not_found_confidence, result.tag)
+                times.append((time.perf_counter() - clock) * 1000)
+                truth = question.current
+                correct = result.tag is not None and (result.tag == truth.tag or result.tag in truth.accepted)
+                right.append(correct)
+                floor_right.append(result.tag is not None
+                                   and floor_of.get(result.tag) == floor_of.get(truth.tag, truth.floor))
+                localized.append(status == "localized")
+                confidences.append(p if result.tag is not None else 0.0)
+            y, loc = np.array(right), np.array(localized)
+            precision = y[loc].mean() if loc.any() else 0.0
+            print(f"{name:9s} place top-1 {y.mean():.1%} floor top-1 {np.mean(floor_right):.1%} "
+                  f"localized {loc.mean():.1%} precision {precision:.1%} "
+                  f"ECE {expected_calibration_error(np.array(confidences), y):.3f} "
+                  f"answer p50 {statistics.median(times):.1f} ms p95 {np.percentile(times, 95):.1f} ms "
+                  f"(calibration {calibrate_s:.0f} s)", flush=True)
+    finally:
+        backend.close()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
