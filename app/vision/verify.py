@@ -7,8 +7,8 @@ projected descriptors as float16 match codes (``pack_codes``), half of float32's
 bytes, so an index loads from one stored array instead of re-projecting every image.
 (int8 codes, a quarter, measured worse: Corridor Recall@1 67.6 -> 63.1 % and more
 confident wrong answers on ie-tower-dev's held-out walks; older int8 blobs still load.)
-All candidates are matched in one matrix product; a compiled kernel finds each query descriptor's two
-nearest neighbours inside every candidate. ``homography_inliers`` then counts the
+All candidates are matched in one matrix product; a compiled kernel finds each query
+descriptor's two nearest neighbours inside every candidate. ``homography_inliers`` then counts the
 correspondences consistent with one homography (``cv2.USAC_MAGSAC`` by default,
 ``cv2.RANSAC`` as the classic alternative).
 """
@@ -51,8 +51,8 @@ class VerifyConfig:
     ``query_points`` / ``reference_points``: match at most this many keypoints of the
     query / of each candidate (0 = all). ``features.extract`` keeps keypoints strongest
     first, so a cap keeps the strongest; matching cost is proportional to both. On the
-    ie-tower-dev stride split, 500 and 1000 cut the answer's p95 from 175 to 91 ms for
-    the same place top-1 (README, "Localization speed")."""
+    ie-tower-dev stride split, 500 and 1000 cut the answer's p95 from 248 to 108 ms for
+    the same place top-1 (``bench/verify_caps.py``; README, "Localization speed")."""
 
     ratio: float = 0.85
     method: str = "magsac"
