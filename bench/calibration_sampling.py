@@ -45,6 +45,11 @@ def expected_calibration_error(confidence: np.ndarray, right: np.ndarray, bins: 
     return total
 
 
+def right_answer(tag: str | None, row) -> bool:
+    """Whether ``tag`` answers the question whose current frame is manifest ``row``."""
+    return tag is not None and (tag == row.tag or tag in row.accepted)
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--dataset", type=Path,
@@ -72,9 +77,7 @@ def main() -> int:
                 view = backend._view(question.current)
                 result = localizer.localize_view(index, view.query, ("homography", "query_expansion", "graph"),
                                                  config, adjacent)
-                right = result.tag is not None and (result.tag == question.current.tag
-                                                    or result.tag in question.current.accepted)
-                answers.append((result.evidence, result.tag, right))
+                answers.append((result.evidence, result.tag, right_answer(result.tag, question.current)))
             calibrations = {}
             for name, options in VARIANTS.items():
                 started = time.perf_counter()

@@ -32,7 +32,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from calibration_sampling import expected_calibration_error  # noqa: E402
+from calibration_sampling import expected_calibration_error, right_answer  # noqa: E402
 
 VARIANTS: dict[str, dict] = {
     "uncapped": {"verify": {"query_points": 0, "reference_points": 0}},
@@ -89,8 +89,7 @@ def main() -> int:
                                              settings.not_found_confidence, result.tag)
                 times.append((time.perf_counter() - clock) * 1000)
                 truth = question.current
-                correct = result.tag is not None and (result.tag == truth.tag or result.tag in truth.accepted)
-                right.append(correct)
+                right.append(right_answer(result.tag, truth))
                 floor_right.append(result.tag is not None
                                    and floor_of.get(result.tag) == floor_of.get(truth.tag, truth.floor))
                 localized.append(status == "localized")
