@@ -12,6 +12,7 @@ from app.vision import features, localizer, verify, vocabulary
 from app.vision.fabmap import FabMapConfig
 from app.vision.map_index import FORMAT_VERSION, ImageEntry, MapIndex
 from tests.utils import scenes
+from tests.utils.codes import older_int8_codes
 from tests.vision.test_localizer import SIZE, _query_features, chain, query_of, small_map
 
 
@@ -137,9 +138,8 @@ def test_a_blob_with_older_int8_codes_still_loads(projected):
     index, _, _ = projected
     blob = index.to_bytes()
     with np.load(io.BytesIO(blob), allow_pickle=False) as z:
-        codes = z["match_codes"].astype(np.float32)
-    peak = np.maximum(np.abs(codes).max(axis=1, keepdims=True), 1e-12)
-    older = MapIndex.from_bytes(_with_arrays(blob, match_codes=np.rint(codes * (127.0 / peak)).astype(np.int8)),
+        codes = older_int8_codes(z["match_codes"])
+    older = MapIndex.from_bytes(_with_arrays(blob, match_codes=codes),
                                 MapIndex.centroids_from_bytes(index.centroids_bytes()))
     assert all(d.dtype == np.int8 for d in older.descriptors)
     assert [d.shape for d in older.descriptors] == [d.shape for d in index.descriptors]

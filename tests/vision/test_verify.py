@@ -8,6 +8,7 @@ import pytest
 
 from app.vision import features, verify
 from tests.utils import scenes
+from tests.utils.codes import older_int8_codes
 
 
 def _unit(rng: np.random.Generator, n: int, d: int) -> np.ndarray:
@@ -257,8 +258,8 @@ def test_match_codes_keep_directions(d):
 def test_older_int8_codes_still_unpack_to_their_directions():
     """Codes written as int8 (each row scaled to a peak of 127) by earlier versions."""
     x = _unit(np.random.default_rng(3), 200, 64)
-    peak = np.abs(x).max(axis=1, keepdims=True)
-    codes = np.rint(x * (127.0 / peak)).astype(np.int8)
+    codes = older_int8_codes(x)
+    assert (np.abs(codes.astype(np.int16)).max(axis=1) == 127).all()
     back = verify.unpack_codes(codes)
     assert back.dtype == np.float32
     np.testing.assert_allclose(np.linalg.norm(back, axis=1), 1.0, atol=1e-5)
