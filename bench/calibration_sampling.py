@@ -50,6 +50,25 @@ def right_answer(tag: str | None, row) -> bool:
     return tag is not None and (tag == row.tag or tag in row.accepted)
 
 
+def chosen_variants(parser: argparse.ArgumentParser, spec: str, variants: dict) -> list[str]:
+    """The comma-separated names in ``spec``; a name not in ``variants`` is a usage error."""
+    names = [n for n in spec.split(",") if n]
+    unknown = [n for n in names if n not in variants]
+    if unknown:
+        parser.error(f"unknown variants {unknown}; choose from {', '.join(variants)}")
+    return names
+
+
+def read_dataset(folder: Path) -> tuple[dict, list, dict[str, int]]:
+    """A dataset folder's graph document, manifest rows and floor of each tag."""
+    from app.evaluation.manifest import read_manifest
+    from app.evaluation.runner import _floors
+
+    graph_doc = json.loads((folder / "graph.json").read_text())
+    rows = read_manifest(folder / "manifest.csv")
+    return graph_doc, rows, _floors(graph_doc, rows)
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--dataset", type=Path,

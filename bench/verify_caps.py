@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import statistics
 import sys
 import time
@@ -32,7 +31,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from calibration_sampling import expected_calibration_error, right_answer  # noqa: E402
+from calibration_sampling import chosen_variants, expected_calibration_error, read_dataset, right_answer  # noqa: E402
 
 VARIANTS: dict[str, dict] = {
     "uncapped": {"verify": {"query_points": 0, "reference_points": 0}},
@@ -50,20 +49,14 @@ def main() -> int:
                         default=Path(__file__).resolve().parents[2] / "shared" / "datasets" / "ie-tower-dev")
     parser.add_argument("--variants", default=",".join(VARIANTS), help="comma-separated names of VARIANTS")
     args = parser.parse_args()
-    names = [n for n in args.variants.split(",") if n]
-    unknown = [n for n in names if n not in VARIANTS]
-    if unknown:
-        parser.error(f"unknown variants {unknown}; choose from {', '.join(VARIANTS)}")
+    names = chosen_variants(parser, args.variants, VARIANTS)
 
-    from app.evaluation.manifest import read_manifest
     from app.evaluation.protocols import PROTOCOLS
-    from app.evaluation.runner import InProcess, _floors
+    from app.evaluation.runner import InProcess
     from app.services.localization import adjacency, localizer_config
     from app.vision import localizer
 
-    graph_doc = json.loads((args.dataset / "graph.json").read_text())
-    rows = read_manifest(args.dataset / "manifest.csv")
-    floor_of = _floors(graph_doc, rows)
+    graph_doc, rows, floor_of = read_dataset(args.dataset)
     split = PROTOCOLS["stride"](rows, sequence=3)
     backend = InProcess(progress=False)
     try:

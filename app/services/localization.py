@@ -182,11 +182,14 @@ def answer(
     chosen: tuple[str, ...],
     target: str | None = None,
     scorer: str = "tfidf",
+    config: localizer.LocalizerConfig | None = None,
 ) -> dict[str, Any]:
-    """Localize described views (current first) and shape the response body."""
+    """Localize described views (current first) and shape the response body.
+    ``config``: the localizer's configuration (default: ``localizer_config(settings)``;
+    benches pass variants)."""
     started = time.perf_counter()
     index = serving.map_index
-    config = localizer_config(settings)
+    config = config if config is not None else localizer_config(settings)
     adjacent = adjacency(graph)
     view_tests = tuple(t for t in chosen if t != "sequence")
     results = [localizer.localize_view(index, v.query, view_tests, config, adjacent, scorer=scorer) for v in views]

@@ -9,8 +9,10 @@ Stages, each switchable for ablations (``TESTS``):
    query and its best verified results) or ``recursive`` (the thesis: re-query with
    each of the top results and keep what recurs);
 4. ``graph``: the physical-graph test, a vote over place tags weighted by inliers
-   and similarity, where adjacent places support each other; minority tags are
-   rejected;
+   and similarity (adjacent places may support each other: ``neighbour_support``);
+   minority tags are rejected. With ``graph_winner="best_image"`` (the default) the
+   answer is then the best verified image among the kept tags; with ``"votes"`` (the
+   thesis) it is the vote winner;
 5. ``sequence``: the views of a short walk are combined with a Viterbi pass over the
    building graph, so consecutive views sit at the same or adjacent places.
 
@@ -50,11 +52,13 @@ __all__ = [
     "combine_sequence",
     "decide",
     "fabmap_decide",
+    "graph_answer",
     "self_calibrate",
 ]
 
 TESTS = ("homography", "query_expansion", "graph", "sequence")
 SCORERS = ("tfidf", "fabmap")
+GRAPH_WINNERS = ("votes", "best_image")
 Adjacency = Callable[[str, str], bool]
 
 
@@ -67,10 +71,18 @@ class LocalizerConfig:
     expansion_top: int = 5
     expansion_extra: int = 10
     vote_top: int = 5
-    inlier_power: float = 2.0
-    neighbour_support: float = 0.25
+    # The graph test's defaults were measured by bench/graph_variants.py on ie-tower-dev: the
+    # thesis's vote winner (inliers squared, adjacent places adding a quarter of their votes)
+    # answered 88.3 % place top-1 on the stride split against 89.8 % for this choice.
+    inlier_power: float = 3.0
+    neighbour_support: float = 0.0
     graph_min_share: float = 0.1
+    graph_winner: str = "best_image"
     verify: VerifyConfig = field(default_factory=VerifyConfig)
+
+    def __post_init__(self) -> None:
+        if self.graph_winner not in GRAPH_WINNERS:
+            raise ValueError(f"graph_winner must be one of {GRAPH_WINNERS}, not {self.graph_winner!r}")
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -78,7 +90,8 @@ class LocalizerConfig:
 
 PRESETS: dict[str, LocalizerConfig] = {
     "default": LocalizerConfig(),
-    "thesis": LocalizerConfig(expansion="recursive", verify=VerifyConfig(method="ransac")),
+    "thesis": LocalizerConfig(expansion="recursive", verify=VerifyConfig(method="ransac"), graph_winner="votes",
+                              inlier_power=2.0, neighbour_support=0.25),
     "fast": LocalizerConfig(top_k=20, verify_top_n=15, expansion_extra=5),
 }
 
@@ -256,7 +269,9 @@ def localize_view(
     place_votes = _votes(index, candidates, similarity, inliers, config, use_homography)
     if "graph" in tests and place_votes:
         place_votes, candidates = _graph_test(index, place_votes, candidates, config, adjacent, report)
-        tag = max(place_votes, key=place_votes.get)
+        tag = graph_answer([index.tags[r] for r in candidates], place_votes,
+                           config.graph_winner if use_homography else "votes")
+        report["graph"]["winner"] = tag
     elif not candidates:
         tag = None
     elif use_homography:
@@ -443,6 +458,17 @@ def _graph_test(
         "rejected_images": len(rows) - len(kept_rows),
     }
     return {t: v for t, v in supported.items() if t in keep_tags}, kept_rows
+
+
+def graph_answer(kept_tags_by_inliers: list[str], votes: dict[str, float], winner: str) -> str:
+    """The place after the graph test. ``kept_tags_by_inliers``: the tag of each kept
+    image, best verified first; ``votes``: the kept tags' supported votes (not empty).
+    ``"votes"`` answers the vote winner; ``"best_image"`` the best kept image's tag,
+    because summed votes favour a place with many look-alike images over the one
+    image that verifies best (stride split, ``bench/graph_winner.py``)."""
+    if winner == "best_image" and kept_tags_by_inliers:
+        return kept_tags_by_inliers[0]
+    return max(votes, key=votes.get)
 
 
 def _majority(index: MapIndex, rows: list[int], similarity: dict[int, float]) -> str | None:

@@ -230,7 +230,7 @@ def test_recursive_expansion_rejections_are_honoured_with_homography(index, unre
 
 
 def test_graph_test_by_hand(index, place2):
-    config = LocalizerConfig(graph_min_share=0.3)
+    config = LocalizerConfig(graph_min_share=0.3, neighbour_support=0.25)
     result = localizer.localize_view(index, place2, ("graph",), config, adjacent=chain)
     scores = index.inverted.score(place2.vector)
     votes: dict[str, float] = {}
@@ -255,6 +255,28 @@ def test_graph_test_with_homography_keeps_the_place(index, place2):
     assert result.tag == "place-2"
     assert result.tests["graph"]["winner"] == "place-2"
     assert result.tests["graph"]["rejected_images"] == 0
+
+
+def test_graph_answer_by_hand():
+    # B's one image verifies best; A's two weaker ones sum to more votes.
+    kept_by_inliers = ["B", "A", "A"]
+    votes = {"A": 30.0**2 + 28.0**2, "B": 40.0**2}
+    assert localizer.graph_answer(kept_by_inliers, votes, "votes") == "A"
+    assert localizer.graph_answer(kept_by_inliers, votes, "best_image") == "B"
+    assert localizer.graph_answer([], {"A": 1.0}, "best_image") == "A"
+
+
+@pytest.mark.parametrize("winner", localizer.GRAPH_WINNERS)
+def test_graph_winner_answers_a_kept_tag(index, place2, winner):
+    config = LocalizerConfig(graph_winner=winner)
+    result = localizer.localize_view(index, place2, ("homography", "graph"), config, adjacent=chain)
+    assert result.tag == "place-2" == result.tests["graph"]["winner"]
+    assert result.tag in result.tests["graph"]["kept_tags"]
+
+
+def test_unknown_graph_winner_is_refused():
+    with pytest.raises(ValueError, match="graph_winner"):
+        LocalizerConfig(graph_winner="loudest")
 
 
 # --- sequences: hand-made views ---------------------------------------------------
