@@ -12,10 +12,12 @@ from sqlalchemy.orm import Session
 from app.errors import Conflict, InvalidInput, NotFound
 from app.models import Building, Image, Node
 from app.serving import IndexRegistry
+from app.vision import localizer
 
 __all__ = ["BuildingInfo", "create_building", "get_building", "find_building", "list_buildings",
            "describe", "delete_building", "index_state", "retrain_advice",
-           "RETRAIN_CHANGED_SHARE", "RETRAIN_DISTANCE_RATIO", "MIN_ADVICE_DESCRIPTORS"]
+           "RETRAIN_CHANGED_SHARE", "RETRAIN_DISTANCE_RATIO", "MIN_ADVICE_DESCRIPTORS",
+           "CALIBRATED_LOCALIZER_FIELDS"]
 
 # A full retraining is advised when, since the last one, added plus removed images
 # exceed this share of the images it was trained on (the vocabulary, tree and
@@ -27,6 +29,11 @@ RETRAIN_CHANGED_SHARE = 0.5
 RETRAIN_DISTANCE_RATIO = 1.10
 # Below this many added descriptors the mean distance is too noisy to judge the fit.
 MIN_ADVICE_DESCRIPTORS = 2000
+# Localizer choices that are code defaults, not settings, and change the evidence the
+# confidence model was fitted on: an index trained with other values answers with a
+# calibration that no longer matches (a full training refits it).
+CALIBRATED_LOCALIZER_FIELDS = ("graph_winner", "inlier_power", "neighbour_support", "graph_min_share",
+                               "expansion", "expansion_top", "expansion_extra")
 
 
 @dataclass
@@ -70,8 +77,10 @@ def list_buildings(session: Session) -> list[Building]:
 def retrain_advice(config: dict[str, Any]) -> tuple[bool, str | None, dict[str, Any]]:
     """(retrain advisable, why, the numbers behind it) from an index's config.
 
-    A full training has nothing to advise (its numbers are its own baseline). After
-    incremental updates: the share of images added or removed since the last full
+    Any index: a full training is advised when the localizer it was calibrated with
+    differs from today's defaults in ``CALIBRATED_LOCALIZER_FIELDS`` (an index from
+    an older release). Otherwise a full training has nothing to advise (its numbers
+    are its own baseline). After incremental updates: the share of images added or removed since the last full
     training against ``RETRAIN_CHANGED_SHARE``, and the ratio of the added
     descriptors' mean quantization distance to the training descriptors' against
     ``RETRAIN_DISTANCE_RATIO`` (judged from ``MIN_ADVICE_DESCRIPTORS`` added ones).
@@ -79,8 +88,19 @@ def retrain_advice(config: dict[str, Any]) -> tuple[bool, str | None, dict[str, 
     update = config.get("update") or {}
     train_distance = (config.get("quantization") or {}).get("train_mean_distance")
     numbers: dict[str, Any] = {"mode": config.get("mode", "full"), "train_mean_distance": train_distance}
+    reasons = []
+    recorded = config.get("localizer")
+    if isinstance(recorded, dict):
+        current = localizer.PRESETS["default"].to_dict()
+        changes = {k: [recorded.get(k), current[k]] for k in CALIBRATED_LOCALIZER_FIELDS if recorded.get(k) != current[k]}
+        numbers["localizer_changes"] = changes
+        if changes:
+            reasons.append("the confidence model was fitted with an older localizer ("
+                           + ", ".join(f"{k} {old!r} -> {new!r}" for k, (old, new) in changes.items()) + ")")
     if update.get("mode") != "incremental":
-        return False, None, numbers
+        if not reasons:
+            return False, None, numbers
+        return True, "; ".join(reasons) + "; a full training (mode \"full\") is advisable", numbers
     at_full = int(update.get("images_at_full") or 0)
     changed = int(update.get("added_since_full", 0)) + int(update.get("removed_since_full", 0))
     share = changed / at_full if at_full else None
@@ -95,7 +115,6 @@ def retrain_advice(config: dict[str, Any]) -> tuple[bool, str | None, dict[str, 
         added_descriptors_since_full=added_descriptors, added_mean_distance=added_distance,
         distance_ratio=None if ratio is None else round(ratio, 4),
     )
-    reasons = []
     if share is not None and share > RETRAIN_CHANGED_SHARE:
         reasons.append(f"{changed} images were added or removed since the last full training, "
                        f"{share:.0%} of its {at_full} (over {RETRAIN_CHANGED_SHARE:.0%})")

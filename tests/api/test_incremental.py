@@ -9,6 +9,7 @@ from sqlalchemy import select, update
 from app.models import Image, ImageFeatures, MapIndexRecord
 from app.services.buildings import RETRAIN_CHANGED_SHARE, retrain_advice
 from app.services.training import NO_INDEX_TO_EXTEND
+from app.vision import localizer
 from tests.conftest import build_trained, graph_for, wait_for_job
 from tests.utils import scenes
 
@@ -202,6 +203,19 @@ def test_retrain_advice_on_a_poorly_fitting_vocabulary():
     assert retrain_advice(few)[0] is False and retrain_advice(few)[2]["distance_ratio"] is None
     assert retrain_advice({"quantization": {"train_mean_distance": 0.5}}) == (
         False, None, {"mode": "full", "train_mean_distance": 0.5})
+
+
+def test_retrain_advice_for_an_index_calibrated_with_an_older_localizer():
+    current = localizer.PRESETS["default"].to_dict()
+    assert retrain_advice({"mode": "full", "localizer": current})[:2] == (False, None)
+    older = {**current, "inlier_power": 2.0, "neighbour_support": 0.25}
+    del older["graph_winner"]  # before the choice existed
+    advisable, advice, numbers = retrain_advice({"mode": "full", "localizer": older})
+    assert advisable and "older localizer" in advice and "graph_winner None -> 'best_image'" in advice
+    assert numbers["localizer_changes"] == {"graph_winner": [None, "best_image"], "inlier_power": [2.0, 3.0],
+                                            "neighbour_support": [0.25, 0.0]}
+    # The settings-controlled fields (top_k, min_inliers, ...) are not a reason.
+    assert retrain_advice({"mode": "full", "localizer": {**current, "top_k": 5}})[0] is False
 
 
 def test_a_failed_incremental_job_leaves_the_previous_index_serving(trained_building):
