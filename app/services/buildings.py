@@ -80,8 +80,8 @@ def retrain_advice(config: dict[str, Any]) -> tuple[bool, str | None, dict[str, 
     Any index: a full training is advised when the localizer it was calibrated with
     differs from today's defaults in ``CALIBRATED_LOCALIZER_FIELDS`` (an index from
     an older release). Otherwise a full training has nothing to advise (its numbers
-    are its own baseline). After incremental updates: the share of images added or removed since the last full
-    training against ``RETRAIN_CHANGED_SHARE``, and the ratio of the added
+    are its own baseline). After incremental updates: the share of images added or
+    removed since the last full training against ``RETRAIN_CHANGED_SHARE``, and the ratio of the added
     descriptors' mean quantization distance to the training descriptors' against
     ``RETRAIN_DISTANCE_RATIO`` (judged from ``MIN_ADVICE_DESCRIPTORS`` added ones).
     """

@@ -72,8 +72,8 @@ class LocalizerConfig:
     expansion_extra: int = 10
     vote_top: int = 5
     # The graph test's defaults were measured by bench/graph_variants.py on ie-tower-dev: the
-    # thesis's vote winner (inliers squared, adjacent places adding a quarter of their votes)
-    # answered 88.3 % place top-1 on the stride split against 89.8 % for this choice.
+    # vote winner with inliers squared and adjacent places adding a quarter of their votes (the
+    # previous defaults) answered 88.3 % place top-1 on the stride split, these 89.8 %.
     inlier_power: float = 3.0
     neighbour_support: float = 0.0
     graph_min_share: float = 0.1
