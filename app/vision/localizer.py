@@ -465,7 +465,7 @@ def graph_answer(kept_tags_by_inliers: list[str], votes: dict[str, float], winne
     image, best verified first; ``votes``: the kept tags' supported votes (not empty).
     ``"votes"`` answers the vote winner; ``"best_image"`` the best kept image's tag,
     because summed votes favour a place with many look-alike images over the one
-    image that verifies best (stride split, ``bench/graph_winner.py``)."""
+    image that verifies best (stride split, ``bench/graph_variants.py``)."""
     if winner == "best_image" and kept_tags_by_inliers:
         return kept_tags_by_inliers[0]
     return max(votes, key=votes.get)
