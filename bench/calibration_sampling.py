@@ -75,14 +75,12 @@ def main() -> int:
                         default=Path(__file__).resolve().parents[2] / "shared" / "datasets" / "ie-tower-dev")
     args = parser.parse_args()
 
-    from app.evaluation.manifest import read_manifest
     from app.evaluation.protocols import PROTOCOLS
     from app.evaluation.runner import InProcess
     from app.services.localization import adjacency, localizer_config
     from app.vision import localizer
 
-    graph_doc = json.loads((args.dataset / "graph.json").read_text())
-    rows = read_manifest(args.dataset / "manifest.csv")
+    graph_doc, rows, _ = read_dataset(args.dataset)
     results: dict[str, tuple[list, dict, dict]] = {}
     for protocol in ("stride", "heldout-walk"):
         split = PROTOCOLS[protocol](rows, sequence=1)

@@ -88,19 +88,31 @@ def retrain_advice(config: dict[str, Any]) -> tuple[bool, str | None, dict[str, 
     update = config.get("update") or {}
     train_distance = (config.get("quantization") or {}).get("train_mean_distance")
     numbers: dict[str, Any] = {"mode": config.get("mode", "full"), "train_mean_distance": train_distance}
-    reasons = []
-    recorded = config.get("localizer")
-    if isinstance(recorded, dict):
-        current = localizer.PRESETS["default"].to_dict()
-        changes = {k: [recorded.get(k), current[k]] for k in CALIBRATED_LOCALIZER_FIELDS if recorded.get(k) != current[k]}
-        numbers["localizer_changes"] = changes
-        if changes:
-            reasons.append("the confidence model was fitted with an older localizer ("
-                           + ", ".join(f"{k} {old!r} -> {new!r}" for k, (old, new) in changes.items()) + ")")
-    if update.get("mode") != "incremental":
-        if not reasons:
-            return False, None, numbers
-        return True, "; ".join(reasons) + "; a full training (mode \"full\") is advisable", numbers
+    reasons = _localizer_reasons(config.get("localizer"), numbers)
+    if update.get("mode") == "incremental":
+        reasons += _update_reasons(update, train_distance, numbers)
+    if not reasons:
+        return False, None, numbers
+    return True, "; ".join(reasons) + "; a full training (mode \"full\") is advisable", numbers
+
+
+def _localizer_reasons(recorded: Any, numbers: dict[str, Any]) -> list[str]:
+    """Why the index's calibration no longer matches today's localizer (``numbers``
+    gains ``localizer_changes`` when the index recorded its localizer)."""
+    if not isinstance(recorded, dict):
+        return []
+    current = localizer.PRESETS["default"].to_dict()
+    changes = {k: [recorded.get(k), current[k]] for k in CALIBRATED_LOCALIZER_FIELDS if recorded.get(k) != current[k]}
+    numbers["localizer_changes"] = changes
+    if not changes:
+        return []
+    return ["the confidence model was fitted with an older localizer ("
+            + ", ".join(f"{k} {old!r} -> {new!r}" for k, (old, new) in changes.items()) + ")"]
+
+
+def _update_reasons(update: dict[str, Any], train_distance: float | None, numbers: dict[str, Any]) -> list[str]:
+    """Why the incremental updates since the last full training call for a new one
+    (``numbers`` gains the figures behind it)."""
     at_full = int(update.get("images_at_full") or 0)
     changed = int(update.get("added_since_full", 0)) + int(update.get("removed_since_full", 0))
     share = changed / at_full if at_full else None
@@ -115,6 +127,7 @@ def retrain_advice(config: dict[str, Any]) -> tuple[bool, str | None, dict[str, 
         added_descriptors_since_full=added_descriptors, added_mean_distance=added_distance,
         distance_ratio=None if ratio is None else round(ratio, 4),
     )
+    reasons = []
     if share is not None and share > RETRAIN_CHANGED_SHARE:
         reasons.append(f"{changed} images were added or removed since the last full training, "
                        f"{share:.0%} of its {at_full} (over {RETRAIN_CHANGED_SHARE:.0%})")
@@ -122,9 +135,7 @@ def retrain_advice(config: dict[str, Any]) -> tuple[bool, str | None, dict[str, 
         reasons.append(f"the added descriptors fit the vocabulary poorly: mean quantization distance "
                        f"{added_distance:.4f} against {train_distance:.4f} for the training descriptors "
                        f"(x{ratio:.2f}, over x{RETRAIN_DISTANCE_RATIO:.2f})")
-    if not reasons:
-        return False, None, numbers
-    return True, "; ".join(reasons) + "; a full training (mode \"full\") is advisable", numbers
+    return reasons
 
 
 def index_state(building: Building, registry: IndexRegistry, present_ids: set[int] | None = None) -> dict[str, Any]:
