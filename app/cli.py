@@ -297,8 +297,10 @@ def run_worker(args: argparse.Namespace) -> int:
     from app.main import JOB_HANDLERS
     from app.services.jobs import JobContext, make_runner
     from app.serving import IndexRegistry
+    from app.threads import limit_numpy_blas
 
     settings = Settings()
+    limit_numpy_blas(settings.numpy_blas_threads)
     logging.basicConfig(level=settings.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     engine = create_engine_from_settings(settings)
     if current_revision(engine) != head_revision():

@@ -52,6 +52,8 @@ class Settings(BaseSettings):
     # max_queue_depth more wait; past that the answer is 503 with Retry-After.
     cpu_workers: int = Field(default=2, ge=1, le=64)
     max_queue_depth: int = Field(default=8, ge=0, le=1000)
+    # Threads numpy's BLAS may use (0 = its own default, one a core); see app/threads.py.
+    numpy_blas_threads: int = Field(default=1, ge=0, le=64)
     # Optional per-client (address) localize rate; 0 turns it off.
     localize_rate_per_minute: float = Field(default=0.0, ge=0.0)
     localize_rate_burst: int = Field(default=10, ge=1)

@@ -30,7 +30,7 @@ from app.services.jobs import JobContext, JobRunner, make_runner
 from app.services.training import TRAIN, run_train_job
 from app.services.walks import WALK, run_walk_job
 from app.serving import IndexRegistry
-from app.vision._kernels import warm_up as warm_up_kernels
+from app.threads import limit_numpy_blas
 
 __all__ = ["create_app"]
 
@@ -45,6 +45,7 @@ JOB_HANDLERS = {TRAIN: run_train_job, WALK: run_walk_job}
 @asynccontextmanager
 async def lifespan(app: FastAPI) -> AsyncIterator[None]:
     settings: Settings = app.state.settings
+    limit_numpy_blas(settings.numpy_blas_threads)
     engine = create_engine_from_settings(settings)
     at, head = current_revision(engine), head_revision()
     if at != head:
@@ -56,7 +57,6 @@ async def lifespan(app: FastAPI) -> AsyncIterator[None]:
     session_factory = create_session_factory(engine)
     registry = IndexRegistry(session_factory, settings.max_loaded_indexes, settings.index_poll_s)
     await run_in_threadpool(registry.load_all, session_factory)
-    await run_in_threadpool(warm_up_kernels)
     runner: JobRunner | None = None
     if settings.run_jobs:
         runner = make_runner(session_factory, JobContext(session_factory, settings, registry), JOB_HANDLERS,

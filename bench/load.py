@@ -11,7 +11,7 @@ and the end of the run, its growth, the highest seen, and VmHWM; the server is
 ``--server-pid`` or the process listening on the URL's port, found through /proc).
 Before each client count, ``--warmup`` seconds of the same load are run and discarded, so
 that the memory growth reported is that of a warm server (the first requests of a fresh
-process fill caches, thread arenas and the kernels' buffers). Loopback servers only. Not
+process fill caches, thread arenas and BLAS buffers). Loopback servers only. Not
 a pass/fail test.
 
     python bench/load.py --url http://127.0.0.1:8000 --manifest ../shared/datasets/ie-tower-dev/manifest.csv \\

@@ -7,10 +7,9 @@ projected descriptors as float16 match codes (``pack_codes``), half of float32's
 bytes, so an index loads from one stored array instead of re-projecting every image.
 (int8 codes, a quarter, measured worse: Corridor Recall@1 67.6 -> 63.1 % and more
 confident wrong answers on ie-tower-dev's held-out walks; older int8 blobs still load.)
-All candidates are matched in one matrix product; a compiled kernel finds each query
-descriptor's two nearest neighbours inside every candidate. ``homography_inliers`` then counts the
-correspondences consistent with one homography (``cv2.USAC_MAGSAC`` by default,
-``cv2.RANSAC`` as the classic alternative).
+Each candidate is matched with its own matrix product, small enough to stay in cache;
+``homography_inliers`` then counts the correspondences consistent with one homography
+(``cv2.USAC_MAGSAC`` by default, ``cv2.RANSAC`` as the classic alternative).
 """
 
 from __future__ import annotations
@@ -21,7 +20,6 @@ from dataclasses import asdict, dataclass
 import cv2
 import numpy as np
 
-from app.vision._kernels import segment_top2
 
 __all__ = [
     "VerifyConfig",
@@ -138,36 +136,35 @@ def _ratio_keep(best: np.ndarray, second: np.ndarray, ratio: float) -> np.ndarra
 
 
 def batch_ratio_matches(query: np.ndarray, references: list[np.ndarray], ratio: float = 0.85) -> list[np.ndarray]:
-    """Ratio-test matches of one query against several images, one matrix product.
+    """Ratio-test matches of one query against several images.
 
     ``query``: (n, d) unit float32; ``references``: list of (m_i, d) unit float32,
-    or of (m_i, d) match codes (``pack_codes``), unpacked here in one pass.
+    or of (m_i, d) match codes (``pack_codes``), unpacked one image at a time.
     Returns one (k_i, 2) int32 array of ``(query_row, reference_row)`` per reference;
     a reference with fewer than 2 descriptors gets no matches.
     """
-    if not references:
-        return []
     empty = np.zeros((0, 2), np.int32)
     if query.shape[0] == 0:
         return [empty for _ in references]
-    lengths = np.array([r.shape[0] for r in references], np.int64)
-    ends = np.cumsum(lengths)
-    starts = ends - lengths
-    stacked = np.concatenate(references, axis=0) if len(references) > 1 else references[0]
-    if stacked.shape[0] == 0:
-        return [empty for _ in references]
-    if stacked.dtype in CODE_DTYPES:
-        stacked = unpack_codes(stacked)
-    similarity = np.ascontiguousarray(query @ stacked.T, dtype=np.float32)
-    best_index, best, second = segment_top2(similarity, starts, ends)
-    keep = _ratio_keep(best, second, ratio)
+    query = np.ascontiguousarray(query, dtype=np.float32)
+    rows = np.arange(query.shape[0])
     out: list[np.ndarray] = []
-    for s, length in enumerate(lengths):
-        if length < 2:
+    for reference in references:
+        if reference.shape[0] < 2:
             out.append(empty)
             continue
-        rows = np.nonzero(keep[:, s])[0]
-        out.append(np.stack([rows, best_index[rows, s]], axis=1).astype(np.int32))
+        if reference.dtype in CODE_DTYPES:
+            reference = unpack_codes(reference)
+        # One image's (n, m_i) block stays in the core's cache (500 x 1000 float32 is
+        # 2 MB); one product over every candidate wrote a 50 MB matrix and then read it
+        # back, and measured 35 ms against 20 ms for this loop on ie-tower-dev.
+        similarity = query @ reference.T
+        best_index = np.argmax(similarity, axis=1)
+        best = similarity[rows, best_index]
+        similarity[rows, best_index] = -3.0  # below any cosine
+        second = similarity.max(axis=1)
+        kept = np.nonzero(_ratio_keep(best, second, ratio))[0]
+        out.append(np.stack([kept, best_index[kept]], axis=1).astype(np.int32))
     return out
 
 
