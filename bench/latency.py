@@ -9,7 +9,10 @@ measures, with every test on unless ``--tests`` says otherwise:
 2. 4032x3024 JPEG (a real frame upscaled with ``cv2.resize``, JPEG quality 90): p50;
 3. a 3-image sequence against a single image (p50 ratio);
 4. 4 concurrent clients against 1: throughput ratio and errors;
-5. ``/health`` latency while 3 localize requests are in flight (max and p95).
+5. ``/health`` latency while 3 localize requests are in flight (max and p95);
+
+and, for the 1280x720 requests, the p50 and p95 of each stage the server reports in its
+answers' ``timings_ms`` (decode, features, rank, homography, ...).
 
 Prints a table beside the targets; never asserts timings. Loopback only.
 
@@ -99,8 +102,9 @@ def frame_size(payload: bytes) -> str:
 
 
 def timed_requests(url: str, building_id: int, payloads: list, n: int, headers: dict[str, str],
-                   tests: str | None) -> tuple[list[float], int]:
-    """``n`` sequential localize requests; (latencies in ms of the 200s, errors)."""
+                   tests: str | None, stages: dict[str, list[float]] | None = None) -> tuple[list[float], int]:
+    """``n`` sequential localize requests; (latencies in ms of the 200s, errors). ``stages``,
+    when given, collects each answer's own ``timings_ms``, stage by stage."""
     import httpx
 
     latencies, errors = [], 0
@@ -116,6 +120,9 @@ def timed_requests(url: str, building_id: int, payloads: list, n: int, headers: 
                 ok = False
             if ok:
                 latencies.append((time.perf_counter() - started) * 1000)
+                if stages is not None:
+                    for stage, ms in response.json().get("timings_ms", {}).items():
+                        stages.setdefault(stage, []).append(float(ms))
             else:
                 errors += 1
     return latencies, errors
@@ -190,7 +197,8 @@ def main(argv: list[str] | None = None) -> int:
 
         timed_requests(url, building_id, singles, 3, headers, args.tests)  # warm-up
         started = time.perf_counter()
-        single, single_errors = timed_requests(url, building_id, singles, args.requests, headers, args.tests)
+        stages: dict[str, list[float]] = {}
+        single, single_errors = timed_requests(url, building_id, singles, args.requests, headers, args.tests, stages)
         one_client_rps = len(single) / (time.perf_counter() - started)
         large, large_errors = timed_requests(url, building_id, big, 10, headers, args.tests)
         seq, seq_errors = timed_requests(url, building_id, sequences, 15, headers, args.tests)
@@ -223,6 +231,9 @@ def main(argv: list[str] | None = None) -> int:
         except OSError:
             pass
         print(table(rows, ["measure", "value", "target", "notes"]))
+        print(f"\nwhere the {size} single-client time goes (the server's own timings_ms):")
+        print(table([[stage, f"{pct(ms, 50):.1f} ms", f"{pct(ms, 95):.1f} ms"] for stage, ms in stages.items()],
+                    ["stage", "p50", "p95"]))
     finally:
         if server is not None:
             server.terminate()
