@@ -38,8 +38,11 @@ class Settings(BaseSettings):
     # Keypoints matched in verification, strongest first (0 = all); see verify.VerifyConfig.
     verify_query_points: int = Field(default=500, ge=0)
     verify_reference_points: int = Field(default=1000, ge=0)
-    localized_confidence: float = Field(default=0.8, ge=0.0, le=1.0)
+    localized_confidence: float = Field(default=0.5, ge=0.0, le=1.0)
     not_found_confidence: float = Field(default=0.2, ge=0.0, le=1.0)
+    # A verified answer is "localized" only with this many inliers or more (a sequence: their
+    # mean over the views); fewer gives "uncertain" whatever the confidence. 0 turns it off.
+    localized_min_inliers: int = Field(default=34, ge=0)
     # scorer=fabmap: the posterior a place needs to be reported (the FAB-MAP paper's 0.9).
     fabmap_threshold: float = Field(default=0.9, gt=0.0, le=1.0)
     # FAB-MAP places at training time: one per mapped image (measured best) or one per tag.

@@ -102,7 +102,8 @@ def main() -> int:
                 print(f"{protocol}: {name} fitted in {time.perf_counter() - started:.0f} s", file=sys.stderr)
             results[protocol] = (answers, calibrations, {"min_inliers": config.min_inliers,
                                                          "localized": backend.settings.localized_confidence,
-                                                         "not_found": backend.settings.not_found_confidence})
+                                                         "not_found": backend.settings.not_found_confidence,
+                                                         "min_localized": backend.settings.localized_min_inliers})
         finally:
             backend.close()
     for name in VARIANTS:
@@ -112,7 +113,8 @@ def main() -> int:
             for evidence, tag, correct in answers:
                 status, p = localizer.decide(evidence, True, tag is not None, calibrations[name],
                                              thresholds["min_inliers"], thresholds["localized"],
-                                             thresholds["not_found"], tag)
+                                             thresholds["not_found"], tag,
+                                             localized_min_inliers=thresholds["min_localized"])
                 confidences.append(p if tag is not None else 0.0)
                 right.append(correct)
                 localized.append(status == "localized")

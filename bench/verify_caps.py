@@ -79,7 +79,8 @@ def main() -> int:
                 result = localizer.localize_view(index, query, TESTS, config, adjacent)
                 status, p = localizer.decide(result.evidence, result.verified, result.tag is not None, calibration,
                                              config.min_inliers, settings.localized_confidence,
-                                             settings.not_found_confidence, result.tag)
+                                             settings.not_found_confidence, result.tag,
+                                             localized_min_inliers=settings.localized_min_inliers)
                 times.append((time.perf_counter() - clock) * 1000)
                 truth = question.current
                 right.append(right_answer(result.tag, truth))

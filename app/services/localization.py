@@ -233,6 +233,7 @@ def answer(
             min_inliers=config.min_inliers,
             localized_at=settings.localized_confidence,
             not_found_below=settings.not_found_confidence,
+            localized_min_inliers=settings.localized_min_inliers,
         )
     body: dict[str, Any] = {
         "status": status,
@@ -250,6 +251,12 @@ def answer(
         ],
         "scorer": scorer,
         "tests": {"applied": list(chosen), **test_report},
+        "evidence": {
+            "best_inliers": round(float(evidence.best_inliers), 2),
+            "second_inliers": round(float(evidence.second_inliers), 2),
+            "vote_share": round(float(evidence.vote_share), 4),
+            "views": int(evidence.views),
+        },
         "index_version": serving.version,
         "keypoints": [v.keypoints for v in views],
     }

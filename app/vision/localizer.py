@@ -578,12 +578,21 @@ def decide(
     localized_at: float,
     not_found_below: float,
     tag: str | None = None,
+    localized_min_inliers: float = 0.0,
 ) -> tuple[str, float]:
     """Status and calibrated confidence for an answer.
 
     ``not_found`` when nothing was verified (or, without the homography test, the
     confidence is under ``not_found_below``); ``localized`` at ``localized_at`` or
-    more; ``uncertain`` between.
+    more, and, when the homography test ran, with the answer's best inliers (a
+    sequence's: their mean over the views) at ``localized_min_inliers`` or more;
+    ``uncertain`` otherwise.
+
+    The inlier floor is there because the confidence model is fitted on the map's own
+    images, whose views the map nearly always holds. A view of an unmapped wing that
+    matches the same wing on another, identical floor gets a few dozen inliers, which
+    the model reads as a safe answer; on ie-tower-dev's held-out walks such answers had
+    22-47 inliers, against a median of 74 for the right stride answers.
     """
     if not has_tag:
         return "not_found", 0.0
@@ -602,7 +611,8 @@ def decide(
         return "not_found", p
     if not verified and p < not_found_below:
         return "not_found", p
-    return ("localized" if p >= localized_at else "uncertain"), p
+    sure = p >= localized_at and (not verified or evidence.best_inliers >= localized_min_inliers)
+    return ("localized" if sure else "uncertain"), p
 
 
 def _neighbourhood(index: MapIndex, row: int, frames: int | None) -> set[int]:

@@ -191,3 +191,21 @@ def test_fabmap_scorer_localizes_a_known_place_and_refuses_elsewhere(trained_bui
     assert walked["tests"]["sequence"]["path"] == ["place-0"] * 3
     unknown = client.post(url, files={"image": _jpeg(query)}, data={"scorer": "bm25"})
     assert unknown.status_code == 422 and "fabmap" in unknown.json()["detail"]
+
+
+def test_inlier_floor_setting_makes_a_confident_answer_uncertain(trained_building, settings_factory, make_client):
+    client, building_id, info = trained_building
+    query, _ = scenes.view(info.textures["place-1"], seed=777)
+    body = client.post(f"/v1/buildings/{building_id}/localize", files={"image": _jpeg(query)},
+                       data={"destination": "place-2"}).json()
+    assert body["status"] == "localized" and "route" in body
+    evidence = body["evidence"]
+    assert evidence["views"] == 1
+    assert evidence["best_inliers"] == max(m["inliers"] for m in body["matches"] if m["tag"] == body["tag"])
+    floor = int(evidence["best_inliers"]) + 1
+    with make_client(settings_factory(localized_min_inliers=floor)) as strict:
+        again = strict.post(f"/v1/buildings/{building_id}/localize", files={"image": _jpeg(query)},
+                            data={"destination": "place-2"}).json()
+    assert again["status"] == "uncertain"
+    assert again["tag"] == body["tag"] and again["confidence"] == body["confidence"]
+    assert "route" not in again  # directions only for a localized answer

@@ -417,6 +417,21 @@ def test_decide_at_exact_threshold_is_localized():
     assert localizer.decide(evidence, True, True, CALIBRATION, 12, 0.0, 0.1)[0] == "localized"
 
 
+def test_decide_inlier_floor_turns_localized_into_uncertain():
+    # verified: p = sigmoid(log(1 + inliers) - 3); 50 inliers give p = 0.72, above 0.7.
+    evidence = confidence.Evidence(best_inliers=50)
+    status, p = localizer.decide(evidence, True, True, CALIBRATION, 12, 0.7, 0.1)
+    assert status == "localized"
+    for floor, expected in ((50, "localized"), (51, "uncertain"), (0, "localized")):
+        got = localizer.decide(evidence, True, True, CALIBRATION, 12, 0.7, 0.1, localized_min_inliers=floor)
+        assert got == (expected, p)  # the confidence itself never moves
+    # Below min_inliers is still not_found, and unverified answers have no inliers to floor.
+    assert localizer.decide(confidence.Evidence(best_inliers=11), True, True, CALIBRATION, 12, 0.7, 0.1,
+                            localized_min_inliers=40)[0] == "not_found"
+    assert localizer.decide(confidence.Evidence(top_similarity=0.9), False, True, CALIBRATION, 12, 0.7, 0.1,
+                            localized_min_inliers=40)[0] == "localized"
+
+
 def test_decide_without_a_tag_and_with_default_models():
     assert localizer.decide(confidence.Evidence(best_inliers=500), True, False, CALIBRATION, 12, 0.7, 0.1) == ("not_found", 0.0)
     evidence = confidence.Evidence(best_inliers=40, second_inliers=3, vote_share=1.0)
