@@ -43,6 +43,9 @@ class Settings(BaseSettings):
     # A verified answer is "localized" only with this many inliers or more (a sequence: their
     # mean over the views); fewer gives "uncertain" whatever the confidence. 0 turns it off.
     localized_min_inliers: int = Field(default=34, ge=0)
+    # Without the homography test (a tests= subset) there are no inliers to floor: such an
+    # answer needs this confidence instead of localized_confidence.
+    unverified_localized_confidence: float = Field(default=0.8, ge=0.0, le=1.0)
     # scorer=fabmap: the posterior a place needs to be reported (the FAB-MAP paper's 0.9).
     fabmap_threshold: float = Field(default=0.9, gt=0.0, le=1.0)
     # FAB-MAP places at training time: one per mapped image (measured best) or one per tag.

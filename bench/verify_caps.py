@@ -80,7 +80,8 @@ def main() -> int:
                 status, p = localizer.decide(result.evidence, result.verified, result.tag is not None, calibration,
                                              config.min_inliers, settings.localized_confidence,
                                              settings.not_found_confidence, result.tag,
-                                             localized_min_inliers=settings.localized_min_inliers)
+                                             localized_min_inliers=settings.localized_min_inliers,
+                                             unverified_localized_at=settings.unverified_localized_confidence)
                 times.append((time.perf_counter() - clock) * 1000)
                 truth = question.current
                 right.append(right_answer(result.tag, truth))

@@ -234,6 +234,7 @@ def answer(
             localized_at=settings.localized_confidence,
             not_found_below=settings.not_found_confidence,
             localized_min_inliers=settings.localized_min_inliers,
+            unverified_localized_at=settings.unverified_localized_confidence,
         )
     body: dict[str, Any] = {
         "status": status,

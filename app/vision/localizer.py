@@ -579,6 +579,7 @@ def decide(
     not_found_below: float,
     tag: str | None = None,
     localized_min_inliers: float = 0.0,
+    unverified_localized_at: float | None = None,
 ) -> tuple[str, float]:
     """Status and calibrated confidence for an answer.
 
@@ -586,7 +587,8 @@ def decide(
     confidence is under ``not_found_below``); ``localized`` at ``localized_at`` or
     more, and, when the homography test ran, with the answer's best inliers (a
     sequence's: their mean over the views) at ``localized_min_inliers`` or more;
-    ``uncertain`` otherwise.
+    ``uncertain`` otherwise. Without the homography test there are no inliers to
+    floor, so ``unverified_localized_at`` (when given) replaces ``localized_at``.
 
     The inlier floor is there because the confidence model is fitted on the map's own
     images, whose views the map nearly always holds. A view of an unmapped wing that
@@ -611,7 +613,10 @@ def decide(
         return "not_found", p
     if not verified and p < not_found_below:
         return "not_found", p
-    sure = p >= localized_at and (not verified or evidence.best_inliers >= localized_min_inliers)
+    if verified:
+        sure = p >= localized_at and evidence.best_inliers >= localized_min_inliers
+    else:
+        sure = p >= (localized_at if unverified_localized_at is None else unverified_localized_at)
     return ("localized" if sure else "uncertain"), p
 
 

@@ -432,6 +432,16 @@ def test_decide_inlier_floor_turns_localized_into_uncertain():
                             localized_min_inliers=40)[0] == "localized"
 
 
+def test_unverified_answers_use_their_own_confidence_threshold():
+    unverified = confidence.Evidence(top_similarity=0.6)  # p = sigmoid(1) = 0.73
+    verified = confidence.Evidence(best_inliers=50)  # p = 0.72
+    assert localizer.decide(unverified, False, True, CALIBRATION, 12, 0.7, 0.1)[0] == "localized"
+    assert localizer.decide(unverified, False, True, CALIBRATION, 12, 0.7, 0.1,
+                            unverified_localized_at=0.8)[0] == "uncertain"
+    assert localizer.decide(verified, True, True, CALIBRATION, 12, 0.7, 0.1,
+                            unverified_localized_at=0.8)[0] == "localized"
+
+
 def test_decide_without_a_tag_and_with_default_models():
     assert localizer.decide(confidence.Evidence(best_inliers=500), True, False, CALIBRATION, 12, 0.7, 0.1) == ("not_found", 0.0)
     evidence = confidence.Evidence(best_inliers=40, second_inliers=3, vote_share=1.0)
