@@ -6,8 +6,9 @@ for each variant below it refits the confidence model on the map with that varia
 (``localizer.self_calibrate``, as training does) and localizes every single-photo question with
 homography, query expansion and the graph test. Features are extracted once per photo. The time
 is the pipeline after them (``localize_view`` plus the decision), one question at a time.
-Prints place and floor top-1, the share localized, the precision of ``localized``, ECE and the
-answer time's p50 and p95 per variant. Not a pass/fail test.
+Prints place and floor top-1, the share localized, the precision of ``localized``, ECE (from
+``app.evaluation.metrics.summarize``, as in ``wayfinder eval``) and the answer time's p50 and
+p95 per variant. Not a pass/fail test.
 
     python bench/verify_caps.py [--dataset DIR] [--variants a,b,...]
 
@@ -31,7 +32,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from calibration_sampling import chosen_variants, expected_calibration_error, read_dataset, right_answer  # noqa: E402
+from calibration_sampling import chosen_variants, read_dataset  # noqa: E402
 
 VARIANTS: dict[str, dict] = {
     "uncapped": {"verify": {"query_points": 0, "reference_points": 0}},
@@ -43,6 +44,24 @@ VARIANTS: dict[str, dict] = {
 TESTS = ("homography", "query_expansion", "graph")
 
 
+def _answer(row, result, status: str, confidence: float, floor_of: dict[str, int]):
+    """A ``localize_view`` result as an ``app.evaluation.metrics.Answer``, ranked as the
+    endpoint ranks its candidates (the answer first, then by place score)."""
+    from app.evaluation.metrics import Answer
+
+    others = sorted((t for t in result.place_scores if t != result.tag), key=lambda t: -result.place_scores[t])
+    return Answer(
+        question_tag=row.tag,
+        accepted=row.accepted,
+        status=status,
+        predicted_tag=result.tag if status != "not_found" else None,
+        confidence=confidence if result.tag is not None else 0.0,
+        ranked_tags=([result.tag] if result.tag is not None else []) + others,
+        ranked_image_tags=[m.tag for m in result.matches],
+        true_floor=floor_of.get(row.tag, row.floor),
+    ).with_floors(floor_of)
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--dataset", type=Path,
@@ -51,6 +70,7 @@ def main() -> int:
     args = parser.parse_args()
     names = chosen_variants(parser, args.variants, VARIANTS)
 
+    from app.evaluation.metrics import summarize
     from app.evaluation.protocols import PROTOCOLS
     from app.evaluation.runner import InProcess
     from app.services.localization import adjacency, localizer_config
@@ -73,7 +93,7 @@ def main() -> int:
             started = time.perf_counter()
             calibration = localizer.self_calibrate(index, adjacent, config)
             calibrate_s = time.perf_counter() - started
-            right, floor_right, localized, confidences, times = [], [], [], [], []
+            answers, times = [], []
             for question, query in zip(split.questions, views, strict=True):
                 clock = time.perf_counter()
                 result = localizer.localize_view(index, query, TESTS, config, adjacent)
@@ -83,17 +103,11 @@ def main() -> int:
                                              localized_min_inliers=settings.localized_min_inliers,
                                              unverified_localized_at=settings.unverified_localized_confidence)
                 times.append((time.perf_counter() - clock) * 1000)
-                truth = question.current
-                right.append(right_answer(result.tag, truth))
-                floor_right.append(result.tag is not None
-                                   and floor_of.get(result.tag) == floor_of.get(truth.tag, truth.floor))
-                localized.append(status == "localized")
-                confidences.append(p if result.tag is not None else 0.0)
-            y, loc = np.array(right), np.array(localized)
-            precision = y[loc].mean() if loc.any() else 0.0
-            print(f"{name:9s} place top-1 {y.mean():.1%} floor top-1 {np.mean(floor_right):.1%} "
-                  f"localized {loc.mean():.1%} precision {precision:.1%} "
-                  f"ECE {expected_calibration_error(np.array(confidences), y):.3f} "
+                answers.append(_answer(question.current, result, status, p, floor_of))
+            m = summarize(answers)["metrics"]
+            print(f"{name:9s} place top-1 {m['place_top1']:.1%} floor top-1 {m['floor_top1']:.1%} "
+                  f"localized {m['share_localized']:.1%} precision {m.get('precision_when_localized') or 0.0:.1%} "
+                  f"ECE {m['ece']:.3f} "
                   f"answer p50 {statistics.median(times):.1f} ms p95 {np.percentile(times, 95):.1f} ms "
                   f"(calibration {calibrate_s:.0f} s)", flush=True)
     finally:
