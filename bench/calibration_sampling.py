@@ -77,11 +77,11 @@ def main() -> int:
 
     from app.evaluation.protocols import PROTOCOLS
     from app.evaluation.runner import InProcess
-    from app.services.localization import adjacency, localizer_config
+    from app.services.localization import adjacency, decide, localizer_config
     from app.vision import localizer
 
     graph_doc, rows, _ = read_dataset(args.dataset)
-    results: dict[str, tuple[list, dict, dict]] = {}
+    results: dict[str, tuple[list, dict, tuple]] = {}
     for protocol in ("stride", "heldout-walk"):
         split = PROTOCOLS[protocol](rows, sequence=1)
         backend = InProcess(progress=False)
@@ -100,21 +100,15 @@ def main() -> int:
                 started = time.perf_counter()
                 calibrations[name] = localizer.self_calibrate(index, adjacent, config, **options)
                 print(f"{protocol}: {name} fitted in {time.perf_counter() - started:.0f} s", file=sys.stderr)
-            results[protocol] = (answers, calibrations, {"min_inliers": config.min_inliers,
-                                                         "localized": backend.settings.localized_confidence,
-                                                         "not_found": backend.settings.not_found_confidence,
-                                                         "min_localized": backend.settings.localized_min_inliers})
+            results[protocol] = (answers, calibrations, (backend.settings, config))
         finally:
             backend.close()
     for name in VARIANTS:
         line = [f"{name:13s}"]
-        for protocol, (answers, calibrations, thresholds) in results.items():
+        for protocol, (answers, calibrations, (settings, config)) in results.items():
             confidences, right, localized = [], [], []
             for evidence, tag, correct in answers:
-                status, p = localizer.decide(evidence, True, tag is not None, calibrations[name],
-                                             thresholds["min_inliers"], thresholds["localized"],
-                                             thresholds["not_found"], tag,
-                                             localized_min_inliers=thresholds["min_localized"])
+                status, p = decide(settings, config, evidence, True, tag, calibrations[name])
                 confidences.append(p if tag is not None else 0.0)
                 right.append(correct)
                 localized.append(status == "localized")

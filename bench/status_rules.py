@@ -7,9 +7,9 @@ question once through ``services.localization.answer`` (the endpoint's code path
 homography, query expansion and the graph test: with the current photo alone, and with the
 sequence test over the question's photos. Each answer carries its confidence and its
 ``evidence.best_inliers``; the status under each pair of thresholds is then re-derived from
-them, as ``localizer.decide`` derives it: ``not_found`` stays ``not_found``, and an answer is
-``localized`` when its confidence reaches ``WAYFINDER_LOCALIZED_CONFIDENCE`` and its best inliers
-reach ``WAYFINDER_LOCALIZED_MIN_INLIERS``. (At the settings the answers were made with, the
+them with ``localizer.status_for``, the rule the endpoint uses: ``not_found`` stays ``not_found``,
+and an answer is ``localized`` when its confidence reaches ``WAYFINDER_LOCALIZED_CONFIDENCE`` and its
+best inliers reach ``WAYFINDER_LOCALIZED_MIN_INLIERS``. (At the settings the answers were made with, the
 re-derived status must equal the answer's own; the bench stops if it does not.) Metrics come from
 ``app.evaluation.metrics.summarize``. Not a pass/fail test.
 
@@ -31,12 +31,18 @@ SINGLE = ("homography", "query_expansion", "graph")
 PROTOCOLS = ("stride", "heldout-walk")
 
 
-def restated(body: dict, localized_at: float, min_inliers: float) -> dict:
-    """``body`` with the status the two thresholds give it (verified answers)."""
+def restated(body: dict, settings, localized_at: float, min_inliers: float) -> dict:
+    """``body`` (a verified answer) with the status ``localizer.status_for`` gives it under
+    the two thresholds; ``settings`` supply the others."""
+    from app.services.localization import localizer_config
+    from app.vision.localizer import status_for
+
     if body["status"] == "not_found":
         return body
-    sure = body["confidence"] >= localized_at and body["evidence"]["best_inliers"] >= min_inliers
-    return {**body, "status": "localized" if sure else "uncertain"}
+    status = status_for(body["confidence"], True, body["evidence"]["best_inliers"],
+                        localizer_config(settings).min_inliers, localized_at, settings.not_found_confidence,
+                        min_inliers, settings.unverified_localized_confidence)
+    return {**body, "status": status}
 
 
 def _floats(text: str) -> list[float]:
@@ -58,14 +64,14 @@ def main() -> int:
 
     graph_doc, rows, floor_of = read_dataset(args.dataset)
     bodies: dict[tuple[str, str], list[tuple[object, dict]]] = {}
-    made_with: tuple[float, float] | None = None
+    made_with = None  # the Settings the answers were made with
     for protocol in PROTOCOLS:
         split = SPLITS[protocol](rows, sequence=3)
         backend = InProcess(progress=False)
         try:
             backend.build(graph_doc, split.gallery, None)
             serving, settings = backend.serving, backend.settings
-            made_with = (settings.localized_confidence, settings.localized_min_inliers)
+            made_with = settings
             print(f"{protocol}: {len(split.gallery)} mapped images, {len(split.questions)} questions", file=sys.stderr)
             for label, chosen, take in (("1 photo", SINGLE, 1), ("3 photos", SINGLE + ("sequence",), 3)):
                 found = bodies.setdefault((protocol, label), [])
@@ -78,10 +84,12 @@ def main() -> int:
     assert made_with is not None
     for key, found in bodies.items():
         for _, body in found:
-            if restated(body, *made_with)["status"] != body["status"]:
+            if restated(body, made_with, made_with.localized_confidence,
+                        made_with.localized_min_inliers)["status"] != body["status"]:
                 raise SystemExit(f"{key}: the re-derived status differs from the answer's own; fix restated()")
 
-    print(f"answers made with localized_confidence={made_with[0]}, localized_min_inliers={made_with[1]}")
+    print(f"answers made with localized_confidence={made_with.localized_confidence}, "
+          f"localized_min_inliers={made_with.localized_min_inliers}")
     header = ["confidence", "min inliers"] + [f"{p} {label}: {m}" for p in PROTOCOLS
                                               for label in ("1 photo", "3 photos")
                                               for m in ("localized", "precision", "loc&wrong")]
@@ -91,7 +99,7 @@ def main() -> int:
             cells = [f"{localized_at:.2f}", f"{min_inliers:.0f}"]
             for protocol in PROTOCOLS:
                 for label in ("1 photo", "3 photos"):
-                    answers = [to_answer(row, restated(body, localized_at, min_inliers), floor_of)
+                    answers = [to_answer(row, restated(body, made_with, localized_at, min_inliers), floor_of)
                                for row, body in bodies[(protocol, label)]]
                     m = summarize(answers)["metrics"]
                     precision = m.get("precision_when_localized")  # absent when nothing is localized

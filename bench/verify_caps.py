@@ -4,8 +4,9 @@ Builds the ie-tower-dev stride map once (in process, default settings, the split
 ``wayfinder eval --protocol stride --sequence 3``, so the questions are the README table's). Then
 for each variant below it refits the confidence model on the map with that variant
 (``localizer.self_calibrate``, as training does) and localizes every single-photo question with
-homography, query expansion and the graph test. Features are extracted once per photo. The time
-is the pipeline after them (``localize_view`` plus the decision), one question at a time.
+homography, query expansion and the graph test, through ``services.localization.answer`` (the
+endpoint's code path). Features are extracted once per photo. The time is the answer after them
+(the pipeline, the decision and the response body), one question at a time.
 Prints place and floor top-1, the share localized, the precision of ``localized``, ECE (from
 ``app.evaluation.metrics.summarize``, as in ``wayfinder eval``) and the answer time's p50 and
 p95 per variant. Not a pass/fail test.
@@ -44,24 +45,6 @@ VARIANTS: dict[str, dict] = {
 TESTS = ("homography", "query_expansion", "graph")
 
 
-def _answer(row, result, status: str, confidence: float, floor_of: dict[str, int]):
-    """A ``localize_view`` result as an ``app.evaluation.metrics.Answer``, ranked as the
-    endpoint ranks its candidates (the answer first, then by place score)."""
-    from app.evaluation.metrics import Answer
-
-    others = sorted((t for t in result.place_scores if t != result.tag), key=lambda t: -result.place_scores[t])
-    return Answer(
-        question_tag=row.tag,
-        accepted=row.accepted,
-        status=status,
-        predicted_tag=result.tag if status != "not_found" else None,
-        confidence=confidence if result.tag is not None else 0.0,
-        ranked_tags=([result.tag] if result.tag is not None else []) + others,
-        ranked_image_tags=[m.tag for m in result.matches],
-        true_floor=floor_of.get(row.tag, row.floor),
-    ).with_floors(floor_of)
-
-
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--dataset", type=Path,
@@ -72,8 +55,8 @@ def main() -> int:
 
     from app.evaluation.metrics import summarize
     from app.evaluation.protocols import PROTOCOLS
-    from app.evaluation.runner import InProcess
-    from app.services.localization import adjacency, localizer_config
+    from app.evaluation.runner import InProcess, to_answer
+    from app.services.localization import adjacency, answer, localizer_config
     from app.vision import localizer
 
     graph_doc, rows, floor_of = read_dataset(args.dataset)
@@ -81,9 +64,10 @@ def main() -> int:
     backend = InProcess(progress=False)
     try:
         backend.build(graph_doc, split.gallery, None)
-        index, settings = backend.serving.map_index, backend.settings
-        adjacent = adjacency(backend.graph)
-        views = [backend._view(q.current).query for q in split.questions]
+        serving, settings = backend.serving, backend.settings
+        index, adjacent = serving.map_index, adjacency(backend.graph)
+        views = [backend._view(q.current) for q in split.questions]
+        fitted = index.calibration
         base = localizer_config(settings)
         print(f"{len(split.gallery)} mapped images, {len(views)} questions", file=sys.stderr)
         for name in names:
@@ -91,25 +75,21 @@ def main() -> int:
             verify = dataclasses.replace(base.verify, **options.pop("verify", {}))
             config = dataclasses.replace(base, **options, verify=verify)
             started = time.perf_counter()
-            calibration = localizer.self_calibrate(index, adjacent, config)
+            index.calibration = localizer.self_calibrate(index, adjacent, config)
             calibrate_s = time.perf_counter() - started
             answers, times = [], []
-            for question, query in zip(split.questions, views, strict=True):
+            for question, view in zip(split.questions, views, strict=True):
                 clock = time.perf_counter()
-                result = localizer.localize_view(index, query, TESTS, config, adjacent)
-                status, p = localizer.decide(result.evidence, result.verified, result.tag is not None, calibration,
-                                             config.min_inliers, settings.localized_confidence,
-                                             settings.not_found_confidence, result.tag,
-                                             localized_min_inliers=settings.localized_min_inliers,
-                                             unverified_localized_at=settings.unverified_localized_confidence)
+                body = answer(serving, backend.graph, settings, [view], TESTS, config=config)
                 times.append((time.perf_counter() - clock) * 1000)
-                answers.append(_answer(question.current, result, status, p, floor_of))
+                answers.append(to_answer(question.current, body, floor_of))
             m = summarize(answers)["metrics"]
             print(f"{name:9s} place top-1 {m['place_top1']:.1%} floor top-1 {m['floor_top1']:.1%} "
                   f"localized {m['share_localized']:.1%} precision {m.get('precision_when_localized') or 0.0:.1%} "
                   f"ECE {m['ece']:.3f} "
                   f"answer p50 {statistics.median(times):.1f} ms p95 {np.percentile(times, 95):.1f} ms "
                   f"(calibration {calibrate_s:.0f} s)", flush=True)
+        index.calibration = fitted
     finally:
         backend.close()
     return 0

@@ -27,9 +27,10 @@ from app.services.buildings import get_building
 from app.services.graph import get_graph
 from app.services.images import named_error
 from app.vision import decode, features, localizer
+from app.vision.confidence import Evidence
 
 __all__ = ["SCORERS", "MAX_VIEWS", "View", "parse_tests", "load_graph", "adjacency", "localizer_config",
-           "localize", "describe", "answer", "route", "route_body"]
+           "localize", "describe", "decide", "answer", "route", "route_body"]
 
 SCORERS = localizer.SCORERS
 MAX_VIEWS = 5
@@ -174,6 +175,23 @@ def describe(serving: ServingIndex, settings: Settings, images: list[tuple[str, 
         return list(pool.map(lambda item: _describe(serving, settings, *item), images))
 
 
+def decide(settings: Settings, config: localizer.LocalizerConfig, evidence: Evidence,
+           verified: bool, tag: str | None, calibration: dict) -> tuple[str, float]:
+    """``localizer.decide`` with this server's status thresholds: (status, confidence)."""
+    return localizer.decide(
+        evidence,
+        verified=verified,
+        has_tag=tag is not None,
+        tag=tag,
+        calibration=calibration,
+        min_inliers=config.min_inliers,
+        localized_at=settings.localized_confidence,
+        not_found_below=settings.not_found_confidence,
+        localized_min_inliers=settings.localized_min_inliers,
+        unverified_localized_at=settings.unverified_localized_confidence,
+    )
+
+
 def answer(
     serving: ServingIndex,
     graph: BuildingGraph,
@@ -224,18 +242,7 @@ def answer(
         probability = sum(r.place_scores.get(t, 0.0) for r, t in zip(results, path, strict=True)) / len(results)
         status, confidence = localizer.fabmap_decide(probability, tag is not None, settings.fabmap_threshold)
     else:
-        status, confidence = localizer.decide(
-            evidence,
-            verified=current.verified,
-            has_tag=tag is not None,
-            tag=tag,
-            calibration=index.calibration,
-            min_inliers=config.min_inliers,
-            localized_at=settings.localized_confidence,
-            not_found_below=settings.not_found_confidence,
-            localized_min_inliers=settings.localized_min_inliers,
-            unverified_localized_at=settings.unverified_localized_confidence,
-        )
+        status, confidence = decide(settings, config, evidence, current.verified, tag, index.calibration)
     body: dict[str, Any] = {
         "status": status,
         **(_place(graph, tag) if status != "not_found" else {"tag": None, "name": None, "floor": None}),

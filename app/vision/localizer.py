@@ -53,6 +53,7 @@ __all__ = [
     "decide",
     "fabmap_decide",
     "graph_answer",
+    "status_for",
     "self_calibrate",
 ]
 
@@ -609,15 +610,31 @@ def decide(
         reliability = fitted.get("place_reliability", {})
         evidence = replace(evidence, place_reliability=reliability.get(tag, fitted.get("positive_rate", 0.5)))
     p = float(confidence.predict(model, confidence.feature_vector(evidence))[0])
-    if verified and evidence.best_inliers < min_inliers:
-        return "not_found", p
+    return status_for(p, verified, evidence.best_inliers, min_inliers, localized_at, not_found_below,
+                      localized_min_inliers, unverified_localized_at), p
+
+
+def status_for(
+    p: float,
+    verified: bool,
+    best_inliers: float,
+    min_inliers: int,
+    localized_at: float,
+    not_found_below: float,
+    localized_min_inliers: float = 0.0,
+    unverified_localized_at: float | None = None,
+) -> str:
+    """The status of an answer (it has a tag) with confidence ``p``; the rule ``decide``
+    states. Benches re-derive statuses under other thresholds with it."""
+    if verified and best_inliers < min_inliers:
+        return "not_found"
     if not verified and p < not_found_below:
-        return "not_found", p
+        return "not_found"
     if verified:
-        sure = p >= localized_at and evidence.best_inliers >= localized_min_inliers
+        sure = p >= localized_at and best_inliers >= localized_min_inliers
     else:
         sure = p >= (localized_at if unverified_localized_at is None else unverified_localized_at)
-    return ("localized" if sure else "uncertain"), p
+    return "localized" if sure else "uncertain"
 
 
 def _neighbourhood(index: MapIndex, row: int, frames: int | None) -> set[int]:
