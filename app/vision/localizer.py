@@ -453,7 +453,6 @@ def _graph_test(
     keep_tags.add(winner)
     kept_rows = [r for r in rows if index.tags[r] in keep_tags]
     report["graph"] = {
-        "winner": winner,
         "kept_tags": sorted(keep_tags),
         "rejected_tags": sorted(set(votes) - keep_tags),
         "rejected_images": len(rows) - len(kept_rows),
