@@ -1,17 +1,25 @@
 """How the confidence model's self-calibration samples trade the stride split against held-out walks.
 
 Builds the ie-tower-dev maps of the stride and held-out-walk protocols once (in process, default
-settings), localizes every single-photo question with homography, query expansion and the graph
-test, then refits the confidence model with ``localizer.self_calibrate`` under each variant below
-and re-decides every answer with it (the evidence does not depend on the calibration, so only the
-refit is repeated). Prints, per variant and protocol: the share localized, the precision of
-``localized``, localized-and-wrong, ECE (10 bins) and place top-1. Not a pass/fail test.
+settings, the splits of ``wayfinder eval --sequence 3``), localizes every question once with
+homography, query expansion and the graph test (the current photo alone, and its up to 3 photos
+combined by the sequence test), then refits the confidence model with ``localizer.self_calibrate``
+under each variant below and re-decides every answer with it through
+``services.localization.decide``, the endpoint's rule and thresholds (the evidence does not depend
+on the calibration, so only the refit is repeated). Metrics come from
+``app.evaluation.metrics.summarize``: per variant, protocol and photo count, the share localized,
+the precision of ``localized``, localized-and-wrong, ECE (10 bins), the precision of answers with
+confidence 0.9 or more, and place top-1. Not a pass/fail test.
 
-    python bench/calibration_sampling.py [--dataset DIR]
+    python bench/calibration_sampling.py [--dataset DIR] [--variants default,unseen10,...]
 
-Variants: ``current`` (the defaults: each sample hides only itself, a quarter hide their whole
-walk), ``nf2`` (hide walk neighbours within 2 frames), ``unseen50`` (half hide their whole walk),
-``nf2_unseen50``, ``s600`` (600 samples instead of 300), ``unseen10`` (a tenth hide their walk).
+Variants: ``default`` (``CalibrationSampling()``: 600 samples, 200 sequences, 15 % hide their whole
+walk). The others start from the defaults before this bench chose them (300 samples, 100 sequences,
+each sample hides itself): ``unseen25`` (a quarter hide their whole walk, that default),
+``unseen10``, ``unseen15``, ``unseen20``, ``unseen50`` (a tenth, 15 %, a fifth, half), ``nf2`` (a
+quarter, and the others hide walk neighbours within 2 frames), ``s600`` (a quarter, 600 samples);
+``unseen15_s600`` and ``unseen10_s600`` (600 samples and 200 sequences); ``unseen15_seed1`` and the
+like draw the samples with another seed.
 """
 
 from __future__ import annotations
@@ -22,32 +30,28 @@ import sys
 import time
 from pathlib import Path
 
-import numpy as np
 
-VARIANTS: dict[str, dict] = {
-    "current": {},
-    "nf2": {"neighbour_frames": 2},
-    "unseen50": {"unseen_share": 0.5},
-    "nf2_unseen50": {"neighbour_frames": 2, "unseen_share": 0.5},
-    "s600": {"samples": 600},
-    "unseen10": {"unseen_share": 0.1},
+_BEFORE = {"samples": 300, "sequences": 100}
+BASE_VARIANTS: dict[str, dict] = {
+    "default": {},
+    "unseen25": {**_BEFORE, "unseen_share": 0.25},
+    "unseen10": {**_BEFORE, "unseen_share": 0.1},
+    "unseen15": {**_BEFORE, "unseen_share": 0.15},
+    "unseen20": {**_BEFORE, "unseen_share": 0.2},
+    "unseen50": {**_BEFORE, "unseen_share": 0.5},
+    "nf2": {**_BEFORE, "unseen_share": 0.25, "neighbour_frames": 2},
+    "s600": {**_BEFORE, "unseen_share": 0.25, "samples": 600},
+    "unseen15_s600": {"unseen_share": 0.15, "samples": 600, "sequences": 200},
+    "unseen10_s600": {"unseen_share": 0.1, "samples": 600, "sequences": 200},
 }
-
-
-def expected_calibration_error(confidence: np.ndarray, right: np.ndarray, bins: int = 10) -> float:
-    """ECE over ``bins`` equal-width confidence bins (the last one closed), as in the eval report."""
-    total = 0.0
-    for b in range(bins):
-        upper = (confidence < (b + 1) / bins) if b < bins - 1 else (confidence <= 1.0)
-        chosen = (confidence >= b / bins) & upper
-        if chosen.any():
-            total += chosen.mean() * abs(confidence[chosen].mean() - right[chosen].mean())
-    return total
-
-
-def right_answer(tag: str | None, row) -> bool:
-    """Whether ``tag`` answers the question whose current frame is manifest ``row``."""
-    return tag is not None and (tag == row.tag or tag in row.accepted)
+# Other draws of the same sampling (``unseen15_seed1``, ...): how much of a difference is the draw's.
+VARIANTS: dict[str, dict] = {
+    **BASE_VARIANTS,
+    **{f"{name}_seed{seed}": {**BASE_VARIANTS[name], "seed": seed}
+       for name in ("unseen15", "unseen25", "unseen15_s600", "unseen10_s600") for seed in (1, 2)},
+}
+SINGLE = ("homography", "query_expansion", "graph")
+PHOTOS = ("1 photo", "3 photos")
 
 
 def chosen_variants(parser: argparse.ArgumentParser, spec: str, variants: dict) -> list[str]:
@@ -73,51 +77,64 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--dataset", type=Path,
                         default=Path(__file__).resolve().parents[2] / "shared" / "datasets" / "ie-tower-dev")
+    parser.add_argument("--variants", default=",".join(VARIANTS))
     args = parser.parse_args()
+    names = chosen_variants(parser, args.variants, VARIANTS)
 
+    from app.evaluation.metrics import summarize
     from app.evaluation.protocols import PROTOCOLS
-    from app.evaluation.runner import InProcess
-    from app.services.localization import adjacency, decide, localizer_config
+    from app.evaluation.runner import InProcess, to_answer
+    from app.services.localization import _candidates, adjacency, decide, localizer_config
     from app.vision import localizer
 
-    graph_doc, rows, _ = read_dataset(args.dataset)
-    results: dict[str, tuple[list, dict, tuple]] = {}
+    graph_doc, rows, floor_of = read_dataset(args.dataset)
+    lines: dict[str, list[str]] = {name: [] for name in names}
     for protocol in ("stride", "heldout-walk"):
-        split = PROTOCOLS[protocol](rows, sequence=1)
+        split = PROTOCOLS[protocol](rows, sequence=3)
         backend = InProcess(progress=False)
         try:
             backend.build(graph_doc, split.gallery, None)
-            index = backend.serving.map_index
-            config, adjacent = localizer_config(backend.settings), adjacency(backend.graph)
-            answers = []
+            index, graph, settings = backend.serving.map_index, backend.graph, backend.settings
+            config, adjacent = localizer_config(settings), adjacency(graph)
+            # Per question and photo count: (current row, the current view's result, evidence, tag).
+            asked: dict[str, list[tuple]] = {label: [] for label in PHOTOS}
             for question in split.questions:
-                view = backend._view(question.current)
-                result = localizer.localize_view(index, view.query, ("homography", "query_expansion", "graph"),
-                                                 config, adjacent)
-                answers.append((result.evidence, result.tag, right_answer(result.tag, question.current)))
-            calibrations = {}
-            for name, options in VARIANTS.items():
+                results = [localizer.localize_view(index, backend._view(r).query, SINGLE, config, adjacent)
+                           for r in question.rows[:3]]
+                current = results[0]
+                asked["1 photo"].append((question.current, current, current.evidence, current.tag))
+                if len(results) > 1:
+                    combined = localizer.combine_sequence(results, adjacent)
+                    asked["3 photos"].append((question.current, current, combined.evidence, combined.tag))
+                else:
+                    asked["3 photos"].append((question.current, current, current.evidence, current.tag))
+            for name in names:
                 started = time.perf_counter()
-                calibrations[name] = localizer.self_calibrate(index, adjacent, config, **options)
+                calibration = localizer.self_calibrate(index, adjacent, config,
+                                                       localizer.CalibrationSampling(**VARIANTS[name]))
                 print(f"{protocol}: {name} fitted in {time.perf_counter() - started:.0f} s", file=sys.stderr)
-            results[protocol] = (answers, calibrations, (backend.settings, config))
+                for label in PHOTOS:
+                    answers = []
+                    for row, current, evidence, tag in asked[label]:
+                        status, p = decide(settings, config, evidence, current.verified, tag, calibration)
+                        body = {"status": status, "tag": tag, "confidence": p,
+                                "candidates": _candidates(graph, current, tag),
+                                "matches": [{"tag": m.tag} for m in current.matches[:10]]}
+                        answers.append(to_answer(row, body, floor_of))
+                    summary = summarize(answers)
+                    m, confident = summary["metrics"], summary["calibration"]["confident"]
+                    precision = m.get("precision_when_localized")  # absent when nothing is localized
+                    sure = confident["precision"]
+                    lines[name].append(
+                        f"{protocol} {label}: localized {m['share_localized']:.1%} "
+                        f"precision {'-' if precision is None else f'{precision:.1%}'} "
+                        f"localized&wrong {m['wrong_localized_share']:.1%} ECE {m['ece']:.3f} "
+                        f"conf>=0.9 {confident['count']} ({'-' if sure is None else f'{sure:.1%}'} right) "
+                        f"top-1 {m['place_top1']:.1%}")
         finally:
             backend.close()
-    for name in VARIANTS:
-        line = [f"{name:13s}"]
-        for protocol, (answers, calibrations, (settings, config)) in results.items():
-            confidences, right, localized = [], [], []
-            for evidence, tag, correct in answers:
-                status, p = decide(settings, config, evidence, True, tag, calibrations[name])
-                confidences.append(p if tag is not None else 0.0)
-                right.append(correct)
-                localized.append(status == "localized")
-            c, y, loc = np.array(confidences), np.array(right), np.array(localized)
-            precision = y[loc].mean() if loc.any() else 0.0
-            line.append(f"{protocol}: localized {loc.mean():.1%} precision {precision:.1%} "
-                        f"localized&wrong {(loc & ~y).mean():.1%} ECE {expected_calibration_error(c, y):.3f} "
-                        f"top-1 {y.mean():.1%}")
-        print(" | ".join(line))
+    for name in names:
+        print(f"{name}: " + " | ".join(lines[name]))
     return 0
 
 

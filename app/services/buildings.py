@@ -78,7 +78,8 @@ def retrain_advice(config: dict[str, Any]) -> tuple[bool, str | None, dict[str, 
     """(retrain advisable, why, the numbers behind it) from an index's config.
 
     Any index: a full training is advised when the localizer it was calibrated with
-    differs from today's defaults in ``CALIBRATED_LOCALIZER_FIELDS`` (an index from
+    differs from today's defaults in ``CALIBRATED_LOCALIZER_FIELDS``, or its
+    self-calibration sampling from ``localizer.CalibrationSampling()`` (an index from
     an older release). Otherwise a full training has nothing to advise (its numbers
     are its own baseline). After incremental updates: the share of images added or
     removed since the last full training against ``RETRAIN_CHANGED_SHARE``, and the ratio of the added
@@ -89,6 +90,7 @@ def retrain_advice(config: dict[str, Any]) -> tuple[bool, str | None, dict[str, 
     train_distance = (config.get("quantization") or {}).get("train_mean_distance")
     numbers: dict[str, Any] = {"mode": config.get("mode", "full"), "train_mean_distance": train_distance}
     reasons = _localizer_reasons(config.get("localizer"), numbers)
+    reasons += _sampling_reasons(config, numbers)
     if update.get("mode") == "incremental":
         reasons += _update_reasons(update, train_distance, numbers)
     if not reasons:
@@ -107,6 +109,25 @@ def _localizer_reasons(recorded: Any, numbers: dict[str, Any]) -> list[str]:
     if not changes:
         return []
     return ["the confidence model was fitted with an older localizer ("
+            + ", ".join(f"{k} {old!r} -> {new!r}" for k, (old, new) in changes.items()) + ")"]
+
+
+def _sampling_reasons(config: dict[str, Any], numbers: dict[str, Any]) -> list[str]:
+    """Why the index's confidence model was fitted on other self-calibration samples than
+    today's (``numbers`` gains ``calibration_sampling_changes``). An index that recorded its
+    localizer but not its sampling predates the record and used
+    ``localizer.UNRECORDED_CALIBRATION_SAMPLING``."""
+    recorded = config.get("calibration_sampling")
+    if not isinstance(recorded, dict):
+        if not isinstance(config.get("localizer"), dict):
+            return []
+        recorded = localizer.UNRECORDED_CALIBRATION_SAMPLING.to_dict()
+    current = localizer.CalibrationSampling().to_dict()
+    changes = {k: [recorded.get(k), v] for k, v in current.items() if recorded.get(k) != v}
+    numbers["calibration_sampling_changes"] = changes
+    if not changes:
+        return []
+    return ["the confidence model was fitted on other self-calibration samples ("
             + ", ".join(f"{k} {old!r} -> {new!r}" for k, (old, new) in changes.items()) + ")"]
 
 

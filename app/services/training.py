@@ -177,11 +177,13 @@ def train_building(
                                fabmap_config=detector, fabmap_places=settings.fabmap_places)
     report(0.76, "calibrating confidence on the map's own images")
     localizer_cfg = localizer_config(settings)
+    sampling = localizer.CalibrationSampling()
     map_index.calibration = localizer.self_calibrate(
-        map_index, adjacency(graph), localizer_cfg,
+        map_index, adjacency(graph), localizer_cfg, sampling,
         progress=lambda fraction: report(round(0.76 + 0.19 * fraction, 4), "calibrating confidence"),
     )
     map_index.config["localizer"] = localizer_cfg.to_dict()
+    map_index.config["calibration_sampling"] = sampling.to_dict()
     map_index.config["mode"] = "full"
     report(0.96, "saving")
     with session_scope(session_factory) as session:

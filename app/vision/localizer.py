@@ -55,6 +55,7 @@ __all__ = [
     "graph_answer",
     "status_for",
     "self_calibrate",
+    "CalibrationSampling",
 ]
 
 TESTS = ("homography", "query_expansion", "graph", "sequence")
@@ -652,32 +653,61 @@ def _neighbourhood(index: MapIndex, row: int, frames: int | None) -> set[int]:
     return hidden
 
 
+@dataclass(frozen=True)
+class CalibrationSampling:
+    """How ``self_calibrate`` draws the map's own images as queries.
+
+    ``samples`` single images and ``sequences`` short walks, drawn with ``seed``. Each
+    sample hides itself and its walk neighbours within ``neighbour_frames`` (a new
+    photo of a mapped view); a share ``unseen_share`` hides its whole walk instead (a
+    view the map may not hold).
+
+    Until the status gained its inlier floor (``localized_min_inliers``) the defaults
+    were 300 samples, 100 sequences and a quarter unseen, to keep held-out walks'
+    confident wrong answers down; the floor does that now. ``bench/calibration_sampling.py``
+    on ie-tower-dev: a quarter unseen left the stride split's mid confidences too low
+    (ECE 0.070-0.086 over three seeds); 15 % with twice the samples gave 0.042-0.049,
+    with held-out walks still at most 2.1 % localized and wrong (README, "Confidence
+    calibration").
+    """
+
+    samples: int = 600
+    sequences: int = 200
+    seed: int = 0
+    neighbour_frames: int = 0
+    unseen_share: float = 0.15
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+# What indexes trained before the sampling was recorded with them were fitted with.
+UNRECORDED_CALIBRATION_SAMPLING = CalibrationSampling(samples=300, sequences=100, unseen_share=0.25)
+
+
 def self_calibrate(
     index: MapIndex,
     adjacent: Adjacency | None,
     config: LocalizerConfig = LocalizerConfig(),
-    samples: int = 300,
-    sequences: int = 100,
-    seed: int = 0,
-    neighbour_frames: int = 0,
-    unseen_share: float = 0.25,
+    sampling: CalibrationSampling = CalibrationSampling(),
     progress: Callable[[float], None] | None = None,
 ) -> dict:
     """Fit the confidence models on the map itself.
 
     Mapped images play queries with themselves (and their walk neighbours within
-    ``neighbour_frames``) hidden: a new photo of a mapped view. A share
-    ``unseen_share`` of them has its whole walk hidden instead: a view the map may
-    not contain, right only if another walk filmed the same place. Short walks of
-    three such images, five frames apart, calibrate sequences. Returns
-    ``{"verified": model, "unverified": model, "samples": n}``; a model is left out
-    when there is too little data, and the default is used instead.
+    ``sampling.neighbour_frames``) hidden: a new photo of a mapped view. A share
+    ``sampling.unseen_share`` of them has its whole walk hidden instead: a view the
+    map may not contain, right only if another walk filmed the same place. Short
+    walks of three such images, five frames apart, calibrate sequences. Returns
+    ``{"verified": model, "unverified": model, "samples": n, "sampling": dict}``; a
+    model is left out when there is too little data, and the default is used instead.
     """
-    rng = np.random.default_rng(seed)
+    neighbour_frames, unseen_share = sampling.neighbour_frames, sampling.unseen_share
+    rng = np.random.default_rng(sampling.seed)
     n = index.size
     if n < 4:
         return {}
-    rows = rng.choice(n, size=min(samples, n), replace=False)
+    rows = rng.choice(n, size=min(sampling.samples, n), replace=False)
     by_walk: dict[str, list[tuple[int, int]]] = {}
     for r, (w, o) in enumerate(zip(index.walks, index.orders)):
         if w is not None and o is not None:
@@ -686,7 +716,7 @@ def self_calibrate(
     full_tests = ("homography", "query_expansion", "graph")
     verified_samples: list[tuple[confidence.Evidence, str, bool]] = []
     plain_samples: list[tuple[confidence.Evidence, str, bool]] = []
-    total_work = len(rows) + sequences
+    total_work = len(rows) + sampling.sequences
     for i, row in enumerate(rows):
         row = int(row)
         hide_walk = index.walks[row] is not None and rng.random() < unseen_share
@@ -700,7 +730,7 @@ def self_calibrate(
         if progress and i % 20 == 0:
             progress(i / total_work)
     walks_with_room = [w for w, items in by_walk.items() if len(items) >= 11]
-    for j in range(sequences if walks_with_room else 0):
+    for j in range(sampling.sequences if walks_with_room else 0):
         walk = walks_with_room[int(rng.integers(len(walks_with_room)))]
         items = sorted(by_walk[walk])
         o, row = items[int(rng.integers(10, len(items)))]
@@ -717,7 +747,7 @@ def self_calibrate(
             verified_samples.append((combined.evidence, combined.tag, combined.tag == index.tags[row]))
         if progress and j % 20 == 0:
             progress((len(rows) + j) / total_work)
-    out: dict = {"samples": len(verified_samples) + len(plain_samples)}
+    out: dict = {"samples": len(verified_samples) + len(plain_samples), "sampling": sampling.to_dict()}
     for kind, samples in (("verified", verified_samples), ("unverified", plain_samples)):
         model = _fit_with_reliability(samples)
         if model:

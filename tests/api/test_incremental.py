@@ -207,15 +207,35 @@ def test_retrain_advice_on_a_poorly_fitting_vocabulary():
 
 def test_retrain_advice_for_an_index_calibrated_with_an_older_localizer():
     current = localizer.PRESETS["default"].to_dict()
-    assert retrain_advice({"mode": "full", "localizer": current})[:2] == (False, None)
+    sampling = localizer.CalibrationSampling().to_dict()
+    assert retrain_advice({"mode": "full", "localizer": current, "calibration_sampling": sampling})[:2] == (
+        False, None)
     older = {**current, "inlier_power": 2.0, "neighbour_support": 0.25}
     del older["graph_winner"]  # before the choice existed
-    advisable, advice, numbers = retrain_advice({"mode": "full", "localizer": older})
+    advisable, advice, numbers = retrain_advice({"mode": "full", "localizer": older, "calibration_sampling": sampling})
     assert advisable and "older localizer" in advice and "graph_winner None -> 'best_image'" in advice
     assert numbers["localizer_changes"] == {"graph_winner": [None, "best_image"], "inlier_power": [2.0, 3.0],
                                             "neighbour_support": [0.25, 0.0]}
     # The settings-controlled fields (top_k, min_inliers, ...) are not a reason.
-    assert retrain_advice({"mode": "full", "localizer": {**current, "top_k": 5}})[0] is False
+    assert retrain_advice({"mode": "full", "localizer": {**current, "top_k": 5},
+                           "calibration_sampling": sampling})[0] is False
+
+
+def test_retrain_advice_for_an_index_calibrated_on_other_samples():
+    current = localizer.PRESETS["default"].to_dict()
+    sampling = localizer.CalibrationSampling().to_dict()
+    other = {**sampling, "unseen_share": sampling["unseen_share"] + 0.1}
+    advisable, advice, numbers = retrain_advice({"mode": "full", "localizer": current, "calibration_sampling": other})
+    assert advisable and "other self-calibration samples" in advice and "unseen_share" in advice
+    assert numbers["calibration_sampling_changes"] == {"unseen_share": [other["unseen_share"], sampling["unseen_share"]]}
+    # An index that recorded its localizer but not its sampling was fitted with the sampling of then.
+    unrecorded = localizer.UNRECORDED_CALIBRATION_SAMPLING.to_dict()
+    advisable, _, numbers = retrain_advice({"mode": "full", "localizer": current})
+    assert advisable is (unrecorded != sampling)
+    assert numbers["calibration_sampling_changes"] == {
+        k: [unrecorded[k], v] for k, v in sampling.items() if unrecorded[k] != v}
+    # An index with no localizer record at all (hand-made configs, very old releases): nothing to compare.
+    assert "calibration_sampling_changes" not in retrain_advice({"mode": "full"})[2]
 
 
 def test_a_failed_incremental_job_leaves_the_previous_index_serving(trained_building):

@@ -454,10 +454,13 @@ def test_decide_without_a_tag_and_with_default_models():
 
 def test_self_calibrate_runs_on_the_small_map(index):
     calls: list[float] = []
-    result = localizer.self_calibrate(index, chain, samples=6, sequences=5, progress=calls.append)
+    sampling = localizer.CalibrationSampling(samples=6, sequences=5)
+    result = localizer.self_calibrate(index, chain, sampling=sampling, progress=calls.append)
     assert isinstance(result, dict)
     assert result["samples"] <= 2 * 6
-    assert set(result) <= {"samples", "verified", "unverified"}
+    assert set(result) <= {"samples", "sampling", "verified", "unverified"}
+    assert result["sampling"] == {"samples": 6, "sequences": 5, "seed": 0, "neighbour_frames": 0,
+                                  "unseen_share": localizer.CalibrationSampling().unseen_share}
     for kind in ("verified", "unverified"):
         if kind in result:
             assert len(result[kind]["weights"]) == len(confidence.FEATURE_NAMES)
@@ -469,7 +472,7 @@ def test_self_calibrate_with_walks_and_tiny_maps(index):
     walked = _tiny(index, index.size)
     walked.walks = [f"walk-{t}" for t in walked.tags]
     walked.orders = [r % VIEWS_PER_PLACE for r in range(walked.size)]
-    result = localizer.self_calibrate(walked, chain, samples=4, sequences=3)
+    result = localizer.self_calibrate(walked, chain, sampling=localizer.CalibrationSampling(samples=4, sequences=3))
     assert isinstance(result, dict) and "samples" in result
 
 
