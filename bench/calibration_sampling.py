@@ -102,12 +102,10 @@ def main() -> int:
                 results = [localizer.localize_view(index, backend._view(r).query, SINGLE, config, adjacent)
                            for r in question.rows[:3]]
                 current = results[0]
+                # As the endpoint does, the sequence test applies only when there are several views.
+                combined = localizer.combine_sequence(results, adjacent) if len(results) > 1 else current
                 asked["1 photo"].append((question.current, current, current.evidence, current.tag))
-                if len(results) > 1:
-                    combined = localizer.combine_sequence(results, adjacent)
-                    asked["3 photos"].append((question.current, current, combined.evidence, combined.tag))
-                else:
-                    asked["3 photos"].append((question.current, current, current.evidence, current.tag))
+                asked["3 photos"].append((question.current, current, combined.evidence, combined.tag))
             for name in names:
                 started = time.perf_counter()
                 calibration = localizer.self_calibrate(index, adjacent, config,

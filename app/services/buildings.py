@@ -98,18 +98,27 @@ def retrain_advice(config: dict[str, Any]) -> tuple[bool, str | None, dict[str, 
     return True, "; ".join(reasons) + "; a full training (mode \"full\") is advisable", numbers
 
 
+def _changed_fields(recorded: dict[str, Any], current: dict[str, Any], keys: Any) -> dict[str, list[Any]]:
+    """``{key: [recorded value, current value]}`` for the ``keys`` whose values differ."""
+    return {k: [recorded.get(k), current[k]] for k in keys if recorded.get(k) != current[k]}
+
+
+def _fitted_otherwise(what: str, changes: dict[str, list[Any]]) -> list[str]:
+    """The reason, if any, that the confidence model was fitted ``what`` (its ``changes``)."""
+    if not changes:
+        return []
+    return [f"the confidence model was fitted {what} ("
+            + ", ".join(f"{k} {old!r} -> {new!r}" for k, (old, new) in changes.items()) + ")"]
+
+
 def _localizer_reasons(recorded: Any, numbers: dict[str, Any]) -> list[str]:
     """Why the index's calibration no longer matches today's localizer (``numbers``
     gains ``localizer_changes`` when the index recorded its localizer)."""
     if not isinstance(recorded, dict):
         return []
-    current = localizer.PRESETS["default"].to_dict()
-    changes = {k: [recorded.get(k), current[k]] for k in CALIBRATED_LOCALIZER_FIELDS if recorded.get(k) != current[k]}
+    changes = _changed_fields(recorded, localizer.PRESETS["default"].to_dict(), CALIBRATED_LOCALIZER_FIELDS)
     numbers["localizer_changes"] = changes
-    if not changes:
-        return []
-    return ["the confidence model was fitted with an older localizer ("
-            + ", ".join(f"{k} {old!r} -> {new!r}" for k, (old, new) in changes.items()) + ")"]
+    return _fitted_otherwise("with an older localizer", changes)
 
 
 def _sampling_reasons(config: dict[str, Any], numbers: dict[str, Any]) -> list[str]:
@@ -123,12 +132,9 @@ def _sampling_reasons(config: dict[str, Any], numbers: dict[str, Any]) -> list[s
             return []
         recorded = localizer.UNRECORDED_CALIBRATION_SAMPLING.to_dict()
     current = localizer.CalibrationSampling().to_dict()
-    changes = {k: [recorded.get(k), v] for k, v in current.items() if recorded.get(k) != v}
+    changes = _changed_fields(recorded, current, current)
     numbers["calibration_sampling_changes"] = changes
-    if not changes:
-        return []
-    return ["the confidence model was fitted on other self-calibration samples ("
-            + ", ".join(f"{k} {old!r} -> {new!r}" for k, (old, new) in changes.items()) + ")"]
+    return _fitted_otherwise("on other self-calibration samples", changes)
 
 
 def _update_reasons(update: dict[str, Any], train_distance: float | None, numbers: dict[str, Any]) -> list[str]:
