@@ -13,7 +13,14 @@ best inliers reach ``WAYFINDER_LOCALIZED_MIN_INLIERS``. (At the settings the ans
 re-derived status must equal the answer's own; the bench stops if it does not.) Metrics come from
 ``app.evaluation.metrics.summarize``. Not a pass/fail test.
 
-    python bench/status_rules.py [--dataset DIR] [--confidences 0.6,0.7,0.8] [--inliers 0,30,35,40]
+``--folds`` checks the choice itself, which the grid makes on the same questions it reports.
+The questions are split by the parity of their floor (both protocols). On each half the
+bench picks the grid's setting with the most stride questions localized (1 photo plus 3
+photos) among those whose stride precision is at least 97 % and whose held-out "localized
+and wrong" share is at most 3 %, with 1 and with 3 photos (the issue's bounds). It then
+reports that setting, and the server's defaults, on the other half.
+
+    python bench/status_rules.py [--dataset DIR] [--confidences 0.6,0.7,0.8] [--inliers 0,30,35,40] [--folds]
 """
 
 from __future__ import annotations
@@ -29,6 +36,9 @@ from calibration_sampling import read_dataset  # noqa: E402
 
 SINGLE = ("homography", "query_expansion", "graph")
 PROTOCOLS = ("stride", "heldout-walk")
+LABELS = ("1 photo", "3 photos")
+MIN_PRECISION = 0.97  # the issue's bounds, which --folds chooses under
+MAX_WRONG_LOCALIZED = 0.03
 
 
 def restated(body: dict, settings, localized_at: float, min_inliers: float) -> dict:
@@ -45,6 +55,69 @@ def restated(body: dict, settings, localized_at: float, min_inliers: float) -> d
     return {**body, "status": status}
 
 
+def grid_metrics(bodies: dict, settings, floor_of: dict[str, int], localized_at: float, min_inliers: float,
+                 floors: set[int] | None = None) -> dict[tuple[str, str], dict]:
+    """``summarize`` metrics per (protocol, photos) under the two thresholds, over the
+    questions whose place is on one of ``floors`` (all questions when None)."""
+    from app.evaluation.metrics import summarize
+    from app.evaluation.runner import to_answer
+
+    out = {}
+    for key, found in bodies.items():
+        answers = [to_answer(row, restated(body, settings, localized_at, min_inliers), floor_of)
+                   for row, body in found if floors is None or floor_of.get(row.tag) in floors]
+        out[key] = summarize(answers)["metrics"]
+    return out
+
+
+def admissible(metrics: dict[tuple[str, str], dict]) -> bool:
+    """Within the issue's bounds: stride precision and held-out confident wrong answers."""
+    for label in LABELS:
+        precision = metrics[("stride", label)].get("precision_when_localized")
+        if precision is None or precision < MIN_PRECISION:
+            return False
+        if metrics[("heldout-walk", label)]["wrong_localized_share"] > MAX_WRONG_LOCALIZED:
+            return False
+    return True
+
+
+def _row_cells(metrics: dict[tuple[str, str], dict]) -> list[str]:
+    cells = []
+    for protocol in PROTOCOLS:
+        for label in LABELS:
+            m = metrics[(protocol, label)]
+            precision = m.get("precision_when_localized")  # absent when nothing is localized
+            cells += [f"{m['share_localized']:.1%}", "-" if precision is None else f"{precision:.1%}",
+                      f"{m['wrong_localized_share']:.1%}"]
+    return cells
+
+
+def folds(bodies: dict, settings, floor_of: dict[str, int], grid: list[tuple[float, float]]) -> None:
+    """Choose on the floors of one parity, report on the other (see the module docstring)."""
+    all_floors = {f for found in bodies.values() for row, _ in found if (f := floor_of.get(row.tag)) is not None}
+    halves = {"even floors": {f for f in all_floors if f % 2 == 0}, "odd floors": {f for f in all_floors if f % 2}}
+    defaults = (settings.localized_confidence, settings.localized_min_inliers)
+    for fit_name, fit_floors in halves.items():
+        test_name, test_floors = next((n, f) for n, f in halves.items() if n != fit_name)
+        scored = []
+        for setting in grid:
+            m = grid_metrics(bodies, settings, floor_of, *setting, floors=fit_floors)
+            if admissible(m):
+                scored.append((sum(m[("stride", label)]["share_localized"] for label in LABELS), setting))
+        if not scored:
+            print(f"chosen on {fit_name}: no setting of the grid is within the bounds")
+            continue
+        chosen = max(scored)[1]
+        sizes = ", ".join(f"{sum(1 for row, _ in bodies[(p, LABELS[0])] if floor_of.get(row.tag) in test_floors)} {p}"
+                          for p in PROTOCOLS)
+        print(f"chosen on {fit_name}: confidence {chosen[0]:.2f}, min inliers {chosen[1]:.0f}; "
+              f"on {test_name} ({sizes} questions):")
+        for name, setting in (("chosen", chosen), ("defaults", defaults)):
+            m = grid_metrics(bodies, settings, floor_of, *setting, floors=test_floors)
+            print(" | ".join([f"  {name} {setting[0]:.2f}", f"{setting[1]:.0f}"] + _row_cells(m)
+                             + ["within bounds" if admissible(m) else "outside bounds"]), flush=True)
+
+
 def _floats(text: str) -> list[float]:
     return [float(v) for v in text.split(",") if v.strip()]
 
@@ -55,10 +128,11 @@ def main() -> int:
                         default=Path(__file__).resolve().parents[2] / "shared" / "datasets" / "ie-tower-dev")
     parser.add_argument("--confidences", default="0.5,0.6,0.7,0.8,0.9")
     parser.add_argument("--inliers", default="0,25,30,35,40,50")
+    parser.add_argument("--folds", action="store_true",
+                        help="choose the thresholds on half the floors and report them on the other half")
     args = parser.parse_args()
 
-    from app.evaluation.metrics import summarize
-    from app.evaluation.runner import InProcess, to_answer
+    from app.evaluation.runner import InProcess
     from app.evaluation.protocols import PROTOCOLS as SPLITS
     from app.services.localization import answer
 
@@ -73,7 +147,7 @@ def main() -> int:
             serving, settings = backend.serving, backend.settings
             made_with = settings
             print(f"{protocol}: {len(split.gallery)} mapped images, {len(split.questions)} questions", file=sys.stderr)
-            for label, chosen, take in (("1 photo", SINGLE, 1), ("3 photos", SINGLE + ("sequence",), 3)):
+            for label, chosen, take in zip(LABELS, (SINGLE, SINGLE + ("sequence",)), (1, 3)):
                 found = bodies.setdefault((protocol, label), [])
                 for question in split.questions:
                     views = [backend._view(r) for r in question.rows[:take]]
@@ -90,22 +164,15 @@ def main() -> int:
 
     print(f"answers made with localized_confidence={made_with.localized_confidence}, "
           f"localized_min_inliers={made_with.localized_min_inliers}")
-    header = ["confidence", "min inliers"] + [f"{p} {label}: {m}" for p in PROTOCOLS
-                                              for label in ("1 photo", "3 photos")
+    header = ["confidence", "min inliers"] + [f"{p} {label}: {m}" for p in PROTOCOLS for label in LABELS
                                               for m in ("localized", "precision", "loc&wrong")]
     print(" | ".join(header))
-    for localized_at in _floats(args.confidences):
-        for min_inliers in _floats(args.inliers):
-            cells = [f"{localized_at:.2f}", f"{min_inliers:.0f}"]
-            for protocol in PROTOCOLS:
-                for label in ("1 photo", "3 photos"):
-                    answers = [to_answer(row, restated(body, made_with, localized_at, min_inliers), floor_of)
-                               for row, body in bodies[(protocol, label)]]
-                    m = summarize(answers)["metrics"]
-                    precision = m.get("precision_when_localized")  # absent when nothing is localized
-                    cells += [f"{m['share_localized']:.1%}", "-" if precision is None else f"{precision:.1%}",
-                              f"{m['wrong_localized_share']:.1%}"]
-            print(" | ".join(cells), flush=True)
+    grid = [(c, i) for c in _floats(args.confidences) for i in _floats(args.inliers)]
+    for localized_at, min_inliers in grid:
+        metrics = grid_metrics(bodies, made_with, floor_of, localized_at, min_inliers)
+        print(" | ".join([f"{localized_at:.2f}", f"{min_inliers:.0f}"] + _row_cells(metrics)), flush=True)
+    if args.folds:
+        folds(bodies, made_with, floor_of, grid)
     return 0
 
 
