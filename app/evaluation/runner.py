@@ -226,7 +226,7 @@ class InProcess:
         self.serving = None
         self.graph = None
         self.train_result: dict[str, Any] = {}
-        self._views: OrderedDict[Path, Any] = OrderedDict()
+        self._views: OrderedDict[tuple[Path, str], Any] = OrderedDict()
 
     def close(self) -> None:
         self.engine.dispose()
@@ -272,29 +272,31 @@ class InProcess:
         return {"train": self.train_result, "config": dict(self.serving.map_index.config),
                 "calibration_samples": (self.serving.map_index.calibration or {}).get("samples")}
 
-    def _view(self, row: ManifestRow):
+    def _view(self, row: ManifestRow, scorer: str = "tfidf"):
         from app.services.localization import describe
 
-        view = self._views.get(row.path)
+        key = (row.path, scorer)
+        view = self._views.get(key)
         if view is None:
-            view = describe(self.serving, self.settings, [(row.path.name, row.path.read_bytes())])[0]
-            self._views[row.path] = view
-            while len(self._views) > 16:  # questions come walk by walk: a short memory suffices
+            view = describe(self.serving, self.settings, [(row.path.name, row.path.read_bytes())], scorer)[0]
+            self._views[key] = view
+            while len(self._views) > 32:  # questions come walk by walk: a short memory suffices
                 self._views.popitem(last=False)
         else:
-            self._views.move_to_end(row.path)
+            self._views.move_to_end(key)
         return view
 
     def ask(self, rows: Sequence[ManifestRow], subsets: Sequence[Subset]) -> list[dict[str, Any]]:
-        """One response body per subset; features are extracted once per photo. ``total`` in
-        ``timings_ms`` is decode + features of every view plus that subset's answer time."""
+        """One response body per subset; features are extracted once per photo and scorer
+        (FAB-MAP's photos keep every keypoint). ``total`` in ``timings_ms`` is decode +
+        features of every view plus that subset's answer time."""
         from app.services.localization import answer, parse_tests
 
-        views = [self._view(row) for row in rows]
-        describe_ms = sum(v.decode_ms + v.features_ms for v in views)
         bodies = []
         for subset in subsets:
             scorer, tests = split_scorer(subset)
+            views = [self._view(row, FABMAP if scorer in FABMAP_VARIANTS else "tfidf") for row in rows]
+            describe_ms = sum(v.decode_ms + v.features_ms for v in views)
             chosen = parse_tests(_subset_name(tests), len(views))
             serving = self._fabmap_serving(FABMAP_VARIANTS[scorer]) if scorer in FABMAP_VARIANTS else self.serving
             started = time.perf_counter()
@@ -450,7 +452,7 @@ def _settings_meta(backend: Any) -> dict[str, Any]:
     settings = getattr(backend, "settings", None)
     if settings is None:
         return {}
-    keys = ("feature_long_side", "top_k", "verify_top_n", "min_inliers", "localized_confidence",
+    keys = ("feature_long_side", "query_max_keypoints", "top_k", "verify_top_n", "min_inliers", "localized_confidence",
             "localized_min_inliers", "unverified_localized_confidence", "not_found_confidence", "cpu_workers")
     return {k: getattr(settings, k) for k in keys}
 

@@ -81,6 +81,13 @@ def localizer_config(settings: Settings) -> localizer.LocalizerConfig:
     )
 
 
+def query_keypoint_cap(map_cap: int, query_cap: int) -> int:
+    """The keypoint cap of a photo to localize: the tighter of the map's and the
+    server's (0 means no cap on either side)."""
+    caps = [c for c in (map_cap, query_cap) if c > 0]
+    return min(caps) if caps else 0
+
+
 @dataclass
 class View:
     keypoints: int
@@ -89,7 +96,7 @@ class View:
     features_ms: float
 
 
-def _describe(serving: ServingIndex, settings: Settings, name: str, data: bytes) -> View:
+def _describe(serving: ServingIndex, settings: Settings, name: str, data: bytes, scorer: str = "tfidf") -> View:
     feature_cfg = dict(serving.map_index.config.get("features") or {})
     long_side = int(feature_cfg.get("long_side") or settings.feature_long_side)
     started = time.perf_counter()
@@ -102,6 +109,10 @@ def _describe(serving: ServingIndex, settings: Settings, name: str, data: bytes)
     decoded = time.perf_counter()
     known = {k: v for k, v in feature_cfg.items() if k in features.FeatureConfig.__dataclass_fields__}
     config = features.FeatureConfig(**{**known, "long_side": long_side})
+    if scorer == "tfidf":
+        # FAB-MAP reads which words a photo lacks as evidence, so its photos keep as many
+        # keypoints as the map's images did.
+        config = replace(config, max_keypoints=query_keypoint_cap(config.max_keypoints, settings.query_max_keypoints))
     feats = features.extract(gray, config)
     query = localizer.encode(serving.map_index, feats.keypoints, feats.descriptors)
     done = time.perf_counter()
@@ -161,18 +172,19 @@ def localize(
     if scorer == "fabmap" and serving.map_index.fabmap is None:
         raise Conflict(f"building {building_id}'s index (version {serving.version}) was trained without "
                        "FAB-MAP; train it again to use scorer=fabmap")
-    views = describe(serving, settings, images)
+    views = describe(serving, settings, images, scorer)
     body = answer(serving, graph, settings, views, chosen, target, scorer)
     body["timings_ms"]["total"] = round((time.perf_counter() - started) * 1000, 2)
     return body
 
 
-def describe(serving: ServingIndex, settings: Settings, images: list[tuple[str, bytes]]) -> list[View]:
-    """Decode and describe each photo (in parallel when there are several)."""
+def describe(serving: ServingIndex, settings: Settings, images: list[tuple[str, bytes]],
+             scorer: str = "tfidf") -> list[View]:
+    """Decode and describe each photo for ``scorer`` (in parallel when there are several)."""
     if len(images) == 1:
-        return [_describe(serving, settings, *images[0])]
+        return [_describe(serving, settings, *images[0], scorer)]
     with ThreadPoolExecutor(max_workers=min(len(images), settings.cpu_workers)) as pool:
-        return list(pool.map(lambda item: _describe(serving, settings, *item), images))
+        return list(pool.map(lambda item: _describe(serving, settings, *item, scorer), images))
 
 
 def decide(settings: Settings, config: localizer.LocalizerConfig, evidence: Evidence,

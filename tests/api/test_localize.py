@@ -2,8 +2,11 @@
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
 
+from app.vision import features
+from tests.conftest import build_trained
 from tests.utils import scenes
 
 
@@ -209,3 +212,14 @@ def test_inlier_floor_setting_makes_a_confident_answer_uncertain(trained_buildin
     assert again["status"] == "uncertain"
     assert again["tag"] == body["tag"] and again["confidence"] == body["confidence"]
     assert "route" not in again  # directions only for a localized answer
+
+
+def test_a_photo_keeps_at_most_the_servers_keypoint_cap(settings_factory, make_client, admin_headers):
+    with make_client(settings_factory(query_max_keypoints=60)) as client:
+        building_id, info = build_trained(client, admin_headers)
+        query, _ = scenes.view(info.textures["place-1"], seed=777)
+        body = client.post(f"/v1/buildings/{building_id}/localize", files={"image": _jpeg(query)}).json()
+    gray = cv2.imdecode(np.frombuffer(scenes.encode_jpeg(query), np.uint8), cv2.IMREAD_GRAYSCALE)
+    assert len(features.extract(gray)) > 60  # the cap, not the photo, limits the count
+    assert 0 < body["keypoints"][0] <= 60
+    assert body["tag"] == "place-1"

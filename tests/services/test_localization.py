@@ -6,7 +6,7 @@ import pytest
 from pydantic import ValidationError
 
 from app.config import Settings
-from app.services.localization import localizer_config
+from app.services.localization import localizer_config, query_keypoint_cap
 from app.vision.localizer import PRESETS
 
 
@@ -26,3 +26,19 @@ def test_verification_caps_and_counts_come_from_the_environment(monkeypatch) -> 
 def test_a_negative_cap_is_refused_at_start() -> None:
     with pytest.raises(ValidationError, match="verify_query_points"):
         Settings(admin_token="x", verify_query_points=-1)
+
+
+def test_a_photos_keypoint_cap_is_the_tighter_of_map_and_server() -> None:
+    assert query_keypoint_cap(2000, 700) == 700
+    assert query_keypoint_cap(500, 700) == 500
+    assert query_keypoint_cap(2000, 0) == 2000
+    assert query_keypoint_cap(0, 700) == 700
+    assert query_keypoint_cap(0, 0) == 0
+
+
+def test_the_query_keypoint_cap_comes_from_the_environment(monkeypatch) -> None:
+    assert Settings(admin_token="x").query_max_keypoints == 700
+    monkeypatch.setenv("WAYFINDER_QUERY_MAX_KEYPOINTS", "0")
+    assert Settings(admin_token="x").query_max_keypoints == 0
+    with pytest.raises(ValidationError, match="query_max_keypoints"):
+        Settings(admin_token="x", query_max_keypoints=-5)
