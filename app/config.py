@@ -37,8 +37,8 @@ class Settings(BaseSettings):
     min_inliers: int = Field(default=12, ge=4)
     # A photo to localize keeps at most this many SIFT keypoints, strongest first (0 = as
     # many as the map's images). The map's images keep up to 2000; a photo's weakest ones
-    # cost SIFT descriptor time and quantization on busy frames and changed no answer on
-    # ie-tower-dev (README, "Localization speed").
+    # cost SIFT descriptor time and quantization on busy frames, and dropping them measured
+    # no loss on ie-tower-dev (README, "Localization speed").
     query_max_keypoints: int = Field(default=700, ge=0, le=100_000)
     # Keypoints matched in verification, strongest first (0 = all); see verify.VerifyConfig.
     verify_query_points: int = Field(default=500, ge=0)

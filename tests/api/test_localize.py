@@ -219,7 +219,10 @@ def test_a_photo_keeps_at_most_the_servers_keypoint_cap(settings_factory, make_c
         building_id, info = build_trained(client, admin_headers)
         query, _ = scenes.view(info.textures["place-1"], seed=777)
         body = client.post(f"/v1/buildings/{building_id}/localize", files={"image": _jpeg(query)}).json()
+        fabmap = client.post(f"/v1/buildings/{building_id}/localize", files={"image": _jpeg(query)},
+                             data={"scorer": "fabmap"}).json()
     gray = cv2.imdecode(np.frombuffer(scenes.encode_jpeg(query), np.uint8), cv2.IMREAD_GRAYSCALE)
     assert len(features.extract(gray)) > 60  # the cap, not the photo, limits the count
     assert 0 < body["keypoints"][0] <= 60
     assert body["tag"] == "place-1"
+    assert fabmap["keypoints"][0] > 60  # FAB-MAP reads missing words as evidence: no cap
