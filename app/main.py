@@ -25,6 +25,7 @@ from app.config import Settings
 from app.db import create_engine_from_settings, create_session_factory, current_revision, head_revision, session_scope
 from app.deps import token_matches
 from app.errors import Overloaded, PayloadTooLarge, StorageUnavailable, Unauthorized, WayfinderError
+from app.heap import freeze_startup_objects, thaw
 from app.models import AuditLog
 from app.services.jobs import JobContext, JobRunner, make_runner
 from app.services.training import TRAIN, run_train_job
@@ -67,9 +68,11 @@ async def lifespan(app: FastAPI) -> AsyncIterator[None]:
     app.state.admission = AdmissionGate(settings.cpu_workers, settings.max_queue_depth)
     app.state.rate_limiter = (RateLimiter(settings.localize_rate_per_minute, settings.localize_rate_burst)
                               if settings.localize_rate_per_minute > 0 else None)
+    freeze_startup_objects()
     try:
         yield
     finally:
+        thaw()
         if runner is not None:
             await run_in_threadpool(runner.stop)
         engine.dispose()
