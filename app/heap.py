@@ -10,6 +10,10 @@ for 76-90 ms about once every 20 s, and ``/health`` then answered in up to 96 ms
 Almost all of those objects live as long as the server, so ``freeze_startup_objects``
 moves them into the permanent generation once startup is done, and the collector stops
 walking them; ``thaw`` puts them back at shutdown (tests start many apps in one process).
+Frozen objects are still freed by reference counting when they are dropped. Only a
+frozen object caught in a reference cycle would stay until shutdown, and a serving index
+has none: one loaded from the 1528-image ie-tower-dev map, frozen, was freed as soon as
+its last reference went (an ad-hoc weakref check), so a retrain's swap frees the old one.
 """
 
 from __future__ import annotations
