@@ -1,7 +1,8 @@
 """The FastAPI application: ``create_app(settings)``.
 
 The lifespan opens the engine, checks the schema is migrated, loads the serving
-indexes and starts the job runner; everything lives on ``app.state`` and is
+indexes, starts the job runner and freezes the startup heap (``app.heap``: the garbage
+collector's pauses stalled the event loop); everything lives on ``app.state`` and is
 reached through ``app.deps``. Errors are turned into ``{"error", "detail"}`` here,
 and only here.
 """
