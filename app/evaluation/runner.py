@@ -295,13 +295,14 @@ class InProcess:
         bodies = []
         for subset in subsets:
             scorer, tests = split_scorer(subset)
-            views = [self._view(row, FABMAP if scorer in FABMAP_VARIANTS else "tfidf") for row in rows]
+            # The endpoint's scorer: the FAB-MAP variants differ only in their places.
+            engine = FABMAP if scorer in FABMAP_VARIANTS else scorer
+            views = [self._view(row, engine) for row in rows]
             describe_ms = sum(v.decode_ms + v.features_ms for v in views)
             chosen = parse_tests(_subset_name(tests), len(views))
             serving = self._fabmap_serving(FABMAP_VARIANTS[scorer]) if scorer in FABMAP_VARIANTS else self.serving
             started = time.perf_counter()
-            body = answer(serving, self.graph, self.settings, views, chosen,
-                          scorer=FABMAP if scorer in FABMAP_VARIANTS else scorer)
+            body = answer(serving, self.graph, self.settings, views, chosen, scorer=engine)
             body["timings_ms"]["total"] = round(describe_ms + (time.perf_counter() - started) * 1000, 2)
             bodies.append(body)
         return bodies

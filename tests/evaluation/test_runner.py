@@ -181,3 +181,16 @@ def test_unknown_scorer_is_a_clear_error(tmp_path):
     manifest, graph = write_dataset(tmp_path / "data")
     with pytest.raises(ValueError, match="unknown scorer"):
         run_eval(EvalOptions(manifest=manifest, graph=graph, out=tmp_path / "out", scorers="bm25", progress=False))
+
+
+def test_fabmap_in_process_describes_photos_without_the_query_keypoint_cap(tmp_path, settings_factory):
+    # The endpoint gives FAB-MAP photos every keypoint; the in-process eval must ask the same.
+    manifest, graph = write_dataset(tmp_path / "data")
+
+    def fabmap_answers(cap: int) -> list[tuple]:
+        result = run_eval(EvalOptions(manifest=manifest, graph=graph, tests="homography", out=tmp_path / f"out{cap}",
+                                      vocabulary_size=50, progress=False, scorers="fabmap",
+                                      settings=settings_factory(query_max_keypoints=cap)))
+        return [(a.predicted_tag, a.confidence) for a in result.answers[("fabmap", "homography")]]
+
+    assert fabmap_answers(0) == fabmap_answers(20)
