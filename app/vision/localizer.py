@@ -56,6 +56,7 @@ __all__ = [
     "status_for",
     "self_calibrate",
     "CalibrationSampling",
+    "UNRECORDED_CALIBRATION_SAMPLING",
 ]
 
 TESTS = ("homography", "query_expansion", "graph", "sequence")
