@@ -97,7 +97,10 @@ class _Local:
         from app.config import Settings
         from app.db import create_engine_from_settings, create_session_factory, migrate_to_head
 
+        from app.allocator import keep_freed_memory
+
         self.settings = Settings()
+        keep_freed_memory(self.settings.malloc_trim_threshold_mb)
         migrate_to_head(self.settings.database_url)
         self.engine = create_engine_from_settings(self.settings)
         self.session_factory = create_session_factory(self.engine)
@@ -297,10 +300,12 @@ def run_worker(args: argparse.Namespace) -> int:
     from app.main import JOB_HANDLERS
     from app.services.jobs import JobContext, make_runner
     from app.serving import IndexRegistry
+    from app.allocator import keep_freed_memory
     from app.threads import limit_numpy_blas
 
     settings = Settings()
     limit_numpy_blas(settings.numpy_blas_threads)
+    keep_freed_memory(settings.malloc_trim_threshold_mb)
     logging.basicConfig(level=settings.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     engine = create_engine_from_settings(settings)
     if current_revision(engine) != head_revision():

@@ -26,6 +26,7 @@ from app.config import Settings
 from app.db import create_engine_from_settings, create_session_factory, current_revision, head_revision, session_scope
 from app.deps import token_matches
 from app.errors import Overloaded, PayloadTooLarge, StorageUnavailable, Unauthorized, WayfinderError
+from app.allocator import keep_freed_memory
 from app.heap import freeze_startup_objects, thaw
 from app.models import AuditLog
 from app.services.jobs import JobContext, JobRunner, make_runner
@@ -48,6 +49,7 @@ JOB_HANDLERS = {TRAIN: run_train_job, WALK: run_walk_job}
 async def lifespan(app: FastAPI) -> AsyncIterator[None]:
     settings: Settings = app.state.settings
     limit_numpy_blas(settings.numpy_blas_threads)
+    keep_freed_memory(settings.malloc_trim_threshold_mb)
     engine = create_engine_from_settings(settings)
     at, head = current_revision(engine), head_revision()
     if at != head:

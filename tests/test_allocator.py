@@ -1,0 +1,131 @@
+"""app.allocator: freed SIFT-sized blocks stay in the heap instead of faulting in again.
+
+mallopt is process-wide and glibc's dynamic thresholds cannot be restored, so every
+check runs in a fresh interpreter. The probe does what one extraction does to the heap:
+sixteen 3.7 MB blocks (a 1280x720 float32 pyramid layer each) allocated, written and
+freed together, round after round, counting the minor page faults of the last rounds.
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import pytest
+
+from app.allocator import _glibc, keep_freed_memory
+
+pytestmark = pytest.mark.skipif(_glibc() is None, reason="mallopt is glibc's")
+
+ROOT = Path(__file__).resolve().parents[1]
+
+PROBE = textwrap.dedent("""
+    import ctypes, json, resource, sys
+
+    def faults_per_round(libc, rounds=6, blocks=16, size=1280 * 720 * 4):
+        libc.malloc.restype = ctypes.c_void_p
+        libc.malloc.argtypes = (ctypes.c_size_t,)
+        libc.free.argtypes = (ctypes.c_void_p,)
+        counts = []
+        for _ in range(rounds):
+            before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+            pointers = [libc.malloc(size) for _ in range(blocks)]
+            for p in pointers:
+                ctypes.memset(p, 1, size)
+            for p in pointers:
+                libc.free(p)
+            counts.append(resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before)
+        return counts[2:]
+""")
+
+
+def _run(body: str, env: dict[str, str] | None = None) -> dict:
+    code = PROBE + textwrap.dedent(body)
+    done = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=120,
+                          env=env)
+    assert done.returncode == 0, done.stderr
+    return json.loads(done.stdout.strip().splitlines()[-1])
+
+
+def test_glibc_defaults_fault_every_round_and_kept_memory_does_not() -> None:
+    default = _run("""
+        libc = ctypes.CDLL("libc.so.6")
+        print(json.dumps({"faults": faults_per_round(libc)}))
+    """)
+    kept = _run("""
+        from app.allocator import _glibc, keep_freed_memory
+        applied = keep_freed_memory(256)
+        print(json.dumps({"applied": applied, "faults": faults_per_round(_glibc())}))
+    """)
+    blocks_pages = 16 * 1280 * 720 * 4 // 4096
+    # Trimmed memory comes back one page at a time (give or take huge pages).
+    assert min(default["faults"]) > blocks_pages // 4
+    assert kept["applied"] is True
+    assert max(kept["faults"]) < blocks_pages // 50
+
+
+def test_a_worker_threads_arena_keeps_freed_memory_too() -> None:
+    # Requests compute in worker threads, whose allocations come from per-thread arenas.
+    body = """
+        import threading
+        from app.allocator import _glibc, keep_freed_memory
+        keep_freed_memory(%d)
+        out = {}
+        worker = threading.Thread(target=lambda: out.update(faults=faults_per_round(_glibc())))
+        worker.start()
+        worker.join()
+        print(json.dumps(out))
+    """
+    blocks_pages = 16 * 1280 * 720 * 4 // 4096
+    assert min(_run(body % 0)["faults"]) > blocks_pages // 4
+    assert max(_run(body % 256)["faults"]) < blocks_pages // 50
+
+
+def test_zero_leaves_glibc_alone() -> None:
+    assert keep_freed_memory(0) is False
+    untouched = _run("""
+        from app.allocator import _glibc, keep_freed_memory
+        applied = keep_freed_memory(0)
+        print(json.dumps({"applied": applied, "faults": faults_per_round(_glibc())}))
+    """)
+    assert untouched["applied"] is False
+    assert min(untouched["faults"]) > 16 * 1280 * 720 * 4 // 4096 // 4
+
+
+def test_the_server_keeps_freed_memory_from_its_settings(tmp_path: Path) -> None:
+    body = """
+        import os
+        from fastapi.testclient import TestClient
+        from app.allocator import _glibc
+        from app.config import Settings
+        from app.db import migrate_to_head
+        from app.main import create_app
+
+        settings = Settings(database_url=os.environ["PROBE_DB"], admin_token="t" * 24)
+        migrate_to_head(settings.database_url)
+        with TestClient(create_app(settings)) as client:
+            assert client.get("/health").status_code == 200
+            print(json.dumps({"faults": faults_per_round(_glibc())}))
+    """
+    env = {"PATH": "/usr/bin:/bin", "PROBE_DB": f"sqlite:///{tmp_path / 'probe.db'}"}
+    served = _run(body, env=env)
+    assert max(served["faults"]) < 16 * 1280 * 720 * 4 // 4096 // 50
+    untuned = _run(body, env={**env, "WAYFINDER_MALLOC_TRIM_THRESHOLD_MB": "0"})
+    assert min(untuned["faults"]) > 16 * 1280 * 720 * 4 // 4096 // 4
+
+
+def test_the_setting_is_read_from_the_environment_and_refuses_bad_values(monkeypatch) -> None:
+    from pydantic import ValidationError
+
+    from app.config import Settings
+
+    assert Settings(admin_token="x").malloc_trim_threshold_mb == 256
+    monkeypatch.setenv("WAYFINDER_MALLOC_TRIM_THRESHOLD_MB", "0")
+    assert Settings(admin_token="x").malloc_trim_threshold_mb == 0
+    for bad in ("-1", "2048", "lots"):
+        monkeypatch.setenv("WAYFINDER_MALLOC_TRIM_THRESHOLD_MB", bad)
+        with pytest.raises(ValidationError, match="malloc_trim_threshold_mb"):
+            Settings(admin_token="x")
