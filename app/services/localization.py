@@ -28,6 +28,7 @@ from app.services.graph import get_graph
 from app.services.images import named_error
 from app.vision import decode, features, localizer
 from app.vision.confidence import Evidence
+from app.vision.map_index import MapIndex
 
 __all__ = ["SCORERS", "MAX_VIEWS", "View", "parse_tests", "load_graph", "adjacency", "localizer_config",
            "localize", "describe", "decide", "answer", "route", "route_body"]
@@ -222,7 +223,7 @@ def answer(
     config = config if config is not None else localizer_config(settings)
     adjacent = adjacency(graph)
     view_tests = tuple(t for t in chosen if t != "sequence")
-    results = [localizer.localize_view(index, v.query, view_tests, config, adjacent, scorer=scorer) for v in views]
+    results = _localize_views(index, views, view_tests, config, adjacent, scorer, settings.cpu_workers)
     current = results[0]
     timings: dict[str, float] = {
         "decode": sum(v.decode_ms for v in views),
@@ -285,6 +286,19 @@ def answer(
     timings["answer"] = (time.perf_counter() - started) * 1000
     body["timings_ms"] = {k: round(v, 2) for k, v in timings.items()}
     return body
+
+
+def _localize_views(index: MapIndex, views: list[View], tests: tuple[str, ...], config: localizer.LocalizerConfig,
+                    adjacent: localizer.Adjacency, scorer: str, workers: int) -> list[localizer.ViewResult]:
+    """``localizer.localize_view`` for each view, current first; a sequence's views run
+    in parallel (their matching and RANSAC release the GIL), as ``describe`` does."""
+    def one(view: View) -> localizer.ViewResult:
+        return localizer.localize_view(index, view.query, tests, config, adjacent, scorer=scorer)
+
+    if len(views) == 1 or workers <= 1:
+        return [one(view) for view in views]
+    with ThreadPoolExecutor(max_workers=min(len(views), workers)) as pool:
+        return list(pool.map(one, views))
 
 
 def _candidates(graph: BuildingGraph, view: localizer.ViewResult, answer: str | None) -> list[dict[str, Any]]:

@@ -196,6 +196,20 @@ def test_fabmap_scorer_localizes_a_known_place_and_refuses_elsewhere(trained_bui
     assert unknown.status_code == 422 and "fabmap" in unknown.json()["detail"]
 
 
+def test_a_sequences_views_localized_in_parallel_answer_as_one_at_a_time(trained_building, settings_factory,
+                                                                        make_client):
+    client, building_id, info = trained_building
+    # Views of three places, so that any reordering of the per-view results shows.
+    views = [scenes.view(info.textures[tag], seed=900 + i)[0] for i, tag in enumerate(("place-2", "place-1", "place-0"))]
+    files = [("images", _jpeg(v)) for v in views]
+    parallel = client.post(f"/v1/buildings/{building_id}/localize", files=files).json()
+    with make_client(settings_factory(cpu_workers=1)) as serial_client:
+        serial = serial_client.post(f"/v1/buildings/{building_id}/localize", files=files).json()
+    assert parallel["tests"]["sequence"]["view_tags"] == ["place-2", "place-1", "place-0"]
+    parallel.pop("timings_ms"), serial.pop("timings_ms")
+    assert parallel == serial
+
+
 def test_inlier_floor_setting_makes_a_confident_answer_uncertain(trained_building, settings_factory, make_client):
     client, building_id, info = trained_building
     query, _ = scenes.view(info.textures["place-1"], seed=777)
