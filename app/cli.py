@@ -94,10 +94,9 @@ class _Local:
     """The services on ``WAYFINDER_DATABASE_URL``, migrated first."""
 
     def __init__(self) -> None:
+        from app.allocator import keep_freed_memory
         from app.config import Settings
         from app.db import create_engine_from_settings, create_session_factory, migrate_to_head
-
-        from app.allocator import keep_freed_memory
 
         self.settings = Settings()
         keep_freed_memory(self.settings.malloc_trim_threshold_mb)
@@ -295,12 +294,12 @@ def run_worker(args: argparse.Namespace) -> int:
     import signal
     import threading
 
+    from app.allocator import keep_freed_memory
     from app.config import Settings
     from app.db import create_engine_from_settings, create_session_factory, current_revision, head_revision
     from app.main import JOB_HANDLERS
     from app.services.jobs import JobContext, make_runner
     from app.serving import IndexRegistry
-    from app.allocator import keep_freed_memory
     from app.threads import limit_numpy_blas
 
     settings = Settings()

@@ -1,7 +1,9 @@
 """The FastAPI application: ``create_app(settings)``.
 
-The lifespan opens the engine, checks the schema is migrated, loads the serving
-indexes, starts the job runner and freezes the startup heap (``app.heap``: the garbage
+The lifespan sets the native libraries up (numpy's BLAS threads, ``app.threads``; glibc
+keeping freed memory, ``app.allocator``: SIFT's pyramids page-faulted in again on every
+photo), opens the engine, checks the schema is migrated, loads the serving indexes,
+starts the job runner and freezes the startup heap (``app.heap``: the garbage
 collector's pauses stalled the event loop); everything lives on ``app.state`` and is
 reached through ``app.deps``. Errors are turned into ``{"error", "detail"}`` here,
 and only here.
@@ -21,12 +23,12 @@ from fastapi.responses import JSONResponse
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from app.admission import AdmissionGate, RateLimiter
+from app.allocator import keep_freed_memory
 from app.api import ROUTERS
 from app.config import Settings
 from app.db import create_engine_from_settings, create_session_factory, current_revision, head_revision, session_scope
 from app.deps import token_matches
 from app.errors import Overloaded, PayloadTooLarge, StorageUnavailable, Unauthorized, WayfinderError
-from app.allocator import keep_freed_memory
 from app.heap import freeze_startup_objects, thaw
 from app.models import AuditLog
 from app.services.jobs import JobContext, JobRunner, make_runner

@@ -229,6 +229,8 @@ def answer(
         "decode": sum(v.decode_ms for v in views),
         "features": sum(v.features_ms for v in views),
     }
+    # Each stage sums its time over the views; a sequence's views run in parallel, so the
+    # stages can add up to more than the total.
     for result in results:
         for stage, ms in result.timings_ms.items():
             timings[stage] = timings.get(stage, 0.0) + ms
