@@ -21,11 +21,14 @@ from app.allocator import _glibc, keep_freed_memory
 pytestmark = pytest.mark.skipif(_glibc() is None, reason="mallopt is glibc's")
 
 ROOT = Path(__file__).resolve().parents[1]
+#: Blocks a probe round allocates; memory given back faults in again at least once a block
+#: (about 900 times with 4 KB pages, fewer with transparent huge pages).
+BLOCKS = 16
 
 PROBE = textwrap.dedent("""
     import ctypes, json, resource, sys
 
-    def faults_per_round(libc, rounds=6, blocks=16, size=1280 * 720 * 4):
+    def faults_per_round(libc, rounds=6, blocks=16, size=1280 * 720 * 4):  # blocks: BLOCKS
         libc.malloc.restype = ctypes.c_void_p
         libc.malloc.argtypes = (ctypes.c_size_t,)
         libc.free.argtypes = (ctypes.c_void_p,)
@@ -60,11 +63,9 @@ def test_glibc_defaults_fault_every_round_and_kept_memory_does_not() -> None:
         applied = keep_freed_memory(256)
         print(json.dumps({"applied": applied, "faults": faults_per_round(_glibc())}))
     """)
-    blocks_pages = 16 * 1280 * 720 * 4 // 4096
-    # Trimmed memory comes back one page at a time (give or take huge pages).
-    assert min(default["faults"]) > blocks_pages // 4
+    assert min(default["faults"]) >= BLOCKS  # returned memory faults in again, block by block
     assert kept["applied"] is True
-    assert max(kept["faults"]) < blocks_pages // 50
+    assert max(kept["faults"]) < BLOCKS
 
 
 def test_a_worker_threads_arena_keeps_freed_memory_too() -> None:
@@ -79,9 +80,8 @@ def test_a_worker_threads_arena_keeps_freed_memory_too() -> None:
         worker.join()
         print(json.dumps(out))
     """
-    blocks_pages = 16 * 1280 * 720 * 4 // 4096
-    assert min(_run(body % 0)["faults"]) > blocks_pages // 4
-    assert max(_run(body % 256)["faults"]) < blocks_pages // 50
+    assert min(_run(body % 0)["faults"]) >= BLOCKS
+    assert max(_run(body % 256)["faults"]) < BLOCKS
 
 
 def test_zero_leaves_glibc_alone() -> None:
@@ -92,7 +92,7 @@ def test_zero_leaves_glibc_alone() -> None:
         print(json.dumps({"applied": applied, "faults": faults_per_round(_glibc())}))
     """)
     assert untouched["applied"] is False
-    assert min(untouched["faults"]) > 16 * 1280 * 720 * 4 // 4096 // 4
+    assert min(untouched["faults"]) >= BLOCKS
 
 
 def test_the_server_keeps_freed_memory_from_its_settings(tmp_path: Path) -> None:
@@ -112,9 +112,9 @@ def test_the_server_keeps_freed_memory_from_its_settings(tmp_path: Path) -> None
     """
     env = {"PATH": "/usr/bin:/bin", "PROBE_DB": f"sqlite:///{tmp_path / 'probe.db'}"}
     served = _run(body, env=env)
-    assert max(served["faults"]) < 16 * 1280 * 720 * 4 // 4096 // 50
+    assert max(served["faults"]) < BLOCKS
     untuned = _run(body, env={**env, "WAYFINDER_MALLOC_TRIM_THRESHOLD_MB": "0"})
-    assert min(untuned["faults"]) > 16 * 1280 * 720 * 4 // 4096 // 4
+    assert min(untuned["faults"]) >= BLOCKS
 
 
 def test_the_setting_is_read_from_the_environment_and_refuses_bad_values(monkeypatch) -> None:
