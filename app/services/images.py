@@ -43,6 +43,8 @@ __all__ = [
     "delete_image",
     "known_hashes",
     "sha256_hex",
+    "stale_feature_ids",
+    "reanalyse",
 ]
 
 MapFn = Callable[[Callable, Iterable], Iterator]
@@ -108,6 +110,42 @@ def analyse(data: bytes, settings: Settings) -> Analysed:
     config = decode.DecodeConfig(max_long_side=settings.feature_long_side, max_pixels=settings.max_image_pixels)
     gray = decode.decode_gray(data, config)
     return Analysed(info, features.extract(gray, feature_config(settings)))
+
+
+def stale_feature_ids(session: Session, settings: Settings, building_id: int) -> list[int]:
+    """Ids (ascending) of the building's images whose stored features were made with other
+    feature settings than ``feature_config(settings)`` (an older version, or another
+    ``WAYFINDER_FEATURE_LONG_SIDE``)."""
+    wanted = feature_config(settings)
+    rows = session.execute(
+        select(ImageFeatures.image_id, ImageFeatures.config)
+        .join(Image, Image.id == ImageFeatures.image_id)
+        .where(Image.building_id == building_id)
+        .order_by(ImageFeatures.image_id)
+    )
+    return [int(image_id) for image_id, config in rows if features.config_from_record(config or {}) != wanted]
+
+
+def reanalyse(session: Session, settings: Settings, image_ids: Sequence[int], map_fn: MapFn = map) -> int:
+    """Extract the features of ``image_ids`` again from their stored originals, with this
+    server's feature settings, and replace the stored ones. Returns how many were redone."""
+    found = list(session.scalars(select(Image).where(Image.id.in_(list(image_ids))).order_by(Image.id)))
+    if not found:
+        return 0
+    stored = {f.image_id: f for f in session.scalars(select(ImageFeatures).where(
+        ImageFeatures.image_id.in_([image.id for image in found])))}
+    config = asdict(feature_config(settings))
+    for image, result in zip(found, map_fn(lambda image: analyse(image.content, settings), found), strict=True):
+        kp_blob, desc_blob = features.to_blobs(result.feats)
+        width, height = result.feats.image_size
+        row = stored.get(image.id)
+        if row is None:
+            row = ImageFeatures(image_id=image.id)
+            session.add(row)
+        row.n_keypoints, row.keypoints, row.descriptors = len(result.feats), kp_blob, desc_blob
+        row.analysed_width, row.analysed_height, row.config = width, height, dict(config)
+    session.flush()
+    return len(found)
 
 
 def named_error(filename: str, exc: WayfinderError) -> WayfinderError:

@@ -108,8 +108,8 @@ def _describe(serving: ServingIndex, settings: Settings, name: str, data: bytes,
     except Exception as exc:  # any other decoder failure is a bad photo, not a server error
         raise InvalidInput(f"{name}: the image could not be decoded") from exc
     decoded = time.perf_counter()
-    known = {k: v for k, v in feature_cfg.items() if k in features.FeatureConfig.__dataclass_fields__}
-    config = features.FeatureConfig(**{**known, "long_side": long_side})
+    # The photo is described as the map's images were, whatever this server's settings say.
+    config = replace(features.config_from_record(feature_cfg), long_side=long_side)
     if scorer == "tfidf":
         # FAB-MAP reads which words a photo lacks as evidence, so its photos keep as many
         # keypoints as the map's images did.

@@ -19,6 +19,7 @@ training; ``app.services.buildings.retrain_advice`` reads it.
 from __future__ import annotations
 
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass
 from typing import Any
 
@@ -30,6 +31,7 @@ from app.db import session_scope
 from app.errors import Conflict, TooFewImages
 from app.models import Building, Image, ImageFeatures, MapIndexRecord, Node, Vocabulary, utcnow
 from app.services.buildings import get_building
+from app.services.images import reanalyse, stale_feature_ids
 from app.services.jobs import JobContext, JobSpec, Progress
 from app.serving import ServingIndex, load_serving_index
 from app.services.localization import adjacency, load_graph, localizer_config
@@ -59,6 +61,8 @@ class TrainResult:
     base_index_id: int | None = None
     images_added: int = 0
     images_removed: int = 0
+    # Images whose features were extracted again first (made with other feature settings).
+    images_reanalysed: int = 0
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -139,6 +143,25 @@ def _store_serving_record(session: Session, building: Building, vocabulary_id: i
     return record
 
 
+#: Images re-analysed per transaction, so that uploads are not locked out for long.
+REANALYSE_BATCH = 32
+
+
+def _reanalyse_in_batches(session_factory: sessionmaker[Session], settings: Settings, image_ids: list[int],
+                          report: Progress) -> None:
+    """Bring images made with other feature settings up to this server's before a full
+    training, so that one index never mixes two kinds of descriptors. Each batch commits
+    on its own; an interrupted run leaves the rest for the next training."""
+    if not image_ids:
+        return
+    with ThreadPoolExecutor(max_workers=max(1, settings.cpu_workers)) as pool:
+        for start in range(0, len(image_ids), REANALYSE_BATCH):
+            report(0.0, f"re-analysing {len(image_ids)} images made with other feature settings "
+                        f"({start} done)")
+            with session_scope(session_factory) as session:
+                reanalyse(session, settings, image_ids[start : start + REANALYSE_BATCH], pool.map)
+
+
 def train_building(
     session_factory: sessionmaker[Session],
     settings: Settings,
@@ -148,14 +171,20 @@ def train_building(
 ) -> tuple[TrainResult, ServingIndex]:
     """Train, store and return the new index (not yet swapped into any registry).
 
+    Images whose features were made with other feature settings than this server's are
+    analysed again first, from their stored originals (``images_reanalysed``).
     Progress: 0.05 loaded, 0.05-0.80 k-means, 0.80-0.95 word assignment, then save.
     Raises ``NotFound``, ``TooFewImages``, or whatever the vision stages raise.
     """
     report = progress or (lambda fraction, message: None)
     started = time.perf_counter()
-    report(0.0, "loading features")
     with session_scope(session_factory) as session:
         get_building(session, building_id)
+        check_trainable(session, settings, building_id)
+        stale = stale_feature_ids(session, settings, building_id)
+    _reanalyse_in_batches(session_factory, settings, stale, report)
+    report(0.0, "loading features")
+    with session_scope(session_factory) as session:
         check_trainable(session, settings, building_id)
         entries, feature_config = _load_entries(session, building_id)
         graph = load_graph(session, building_id)
@@ -212,6 +241,7 @@ def train_building(
             vocabulary_size=int(map_index.quantizer.size),
             n_images=map_index.size,
             n_descriptors=n_descriptors,
+            images_reanalysed=len(stale),
             seconds=round(time.perf_counter() - started, 3),
         )
         trained_at = record.created_at

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from dataclasses import asdict
+
 import cv2
 import numpy as np
 import pytest
@@ -169,3 +171,47 @@ def test_from_blobs_with_mismatched_lengths_raises(texture):
         features.from_blobs(kp_blob[:-8], desc_blob)
     with pytest.raises(ValueError):  # not a whole number of descriptors
         features.from_blobs(kp_blob, desc_blob[:-1])
+
+
+def _octave(kp: cv2.KeyPoint) -> int:
+    low = kp.octave & 0xFF
+    return low - 256 if low >= 128 else low
+
+
+def test_describing_from_octave_zero_keeps_the_keypoints_and_what_the_descriptors_say(texture):
+    exact = features.extract(texture, features.FeatureConfig(describe_from_octave=-1))
+    fast = features.extract(texture, features.FeatureConfig(describe_from_octave=0))
+    np.testing.assert_array_equal(fast.keypoints, exact.keypoints)
+    # -1 is OpenCV's own description of the upright keypoints.
+    sift = cv2.SIFT_create(2000, 3, 0.04, 10.0, 1.6, cv2.CV_8U)
+    kept = features._upright(sift.detect(features.prepare(texture), None))
+    fine = np.array([_octave(kp) == -1 for kp in kept])
+    _, by_hand = sift.compute(features.prepare(texture), kept)
+    np.testing.assert_array_equal(exact.descriptors, by_hand[: len(exact)])
+    assert 0.3 < fine.mean() < 0.9  # many keypoints come from the upsampled octave
+    cosine = np.sum(features.root_sift(fast.descriptors) * features.root_sift(exact.descriptors), axis=1)
+    assert not np.array_equal(fast.descriptors, exact.descriptors)
+    assert np.median(cosine[fine[: len(cosine)]]) > 0.9
+    assert np.median(cosine[~fine[: len(cosine)]]) > 0.95
+
+
+def test_octave_relabelling_touches_only_the_upsampled_octave(texture):
+    sift = cv2.SIFT_create(0, 3, 0.04, 10.0, 1.6, cv2.CV_8U)
+    kept = features._upright(sift.detect(texture, None))
+    before = [(_octave(kp), kp.octave) for kp in kept]
+    features._describe_upsampled_from_octave_zero(kept)
+    for (octave, packed), kp in zip(before, kept, strict=True):
+        assert kp.octave == (0 if octave == -1 else packed)
+
+
+def test_only_octaves_minus_one_and_zero_are_accepted():
+    with pytest.raises(ValueError, match="describe_from_octave"):
+        features.FeatureConfig(describe_from_octave=1)
+
+
+def test_a_stored_config_reads_back_with_legacy_values_for_later_fields():
+    assert features.config_from_record(asdict(features.FeatureConfig())) == features.FeatureConfig()
+    legacy = {k: v for k, v in asdict(features.FeatureConfig(long_side=480)).items() if k != "describe_from_octave"}
+    assert features.config_from_record(legacy) == features.FeatureConfig(long_side=480, describe_from_octave=-1)
+    assert features.config_from_record({"long_side": 800, "from_the_future": 1}) == features.FeatureConfig(
+        long_side=800, describe_from_octave=-1)
