@@ -12,11 +12,15 @@ For each long side L, on the 1280x720 frames of a dataset in the shared format
   the homography test, at k words (default 5000, the default vocabulary config
   otherwise).
 
-Features of every size are cached as ``<cache-dir>/size_<L>.pkl``
+``--describe-from-octave -1 0`` compares ``FeatureConfig.describe_from_octave`` at each size
+(-1 describes the fine keypoints in the upsampled octave, 0 from octave 0; the default is 0).
+
+Features of every size are cached as ``<cache-dir>/size_<L>_octave<o>.pkl``
 (``{"rows": manifest rows, "feats": [(keypoints (n, 2) float32, raw SIFT (n, 128) uint8)]}``)
 so a second run only evaluates. Prints figures; asserts nothing about timing.
 
-    python bench/feature_size.py [--sizes 480 640 800 960] [--k 5000] [--stage all|extract|eval]
+    python bench/feature_size.py [--sizes 480 640 800 960] [--describe-from-octave 0] [--k 5000]
+                                 [--stage all|extract|eval]
 """
 
 from __future__ import annotations
@@ -39,13 +43,14 @@ from app.vision import decode, features, localizer, vocabulary  # noqa: E402
 from app.vision.map_index import ImageEntry, MapIndex  # noqa: E402
 
 
-def extract_one(data: bytes, long_side: int) -> tuple[np.ndarray, np.ndarray]:
+def extract_one(data: bytes, long_side: int, octave: int = 0) -> tuple[np.ndarray, np.ndarray]:
     gray = decode.decode_gray(data, decode.DecodeConfig(max_long_side=long_side))
-    feats = features.extract(gray, features.FeatureConfig(long_side=long_side))
+    feats = features.extract(gray, features.FeatureConfig(long_side=long_side, describe_from_octave=octave))
     return feats.keypoints, feats.descriptors
 
 
-def time_extraction(root: Path, rows: list[dict], long_side: int, n_frames: int) -> tuple[float, float]:
+def time_extraction(root: Path, rows: list[dict], long_side: int, n_frames: int, octave: int = 0
+                    ) -> tuple[float, float]:
     """Median wall ms and mean CPU ms per frame (decode + extract), serial, one OpenCV
     thread, over a strided sample. CPU time is the figure to trust on a loaded machine."""
     step = max(1, len(rows) // n_frames)
@@ -53,11 +58,11 @@ def time_extraction(root: Path, rows: list[dict], long_side: int, n_frames: int)
     threads = cv2.getNumThreads()
     cv2.setNumThreads(1)
     try:
-        extract_one(sample[0], long_side)  # warm-up
+        extract_one(sample[0], long_side, octave)  # warm-up
         wall, cpu = [], []
         for data in sample:
             started, started_cpu = time.perf_counter(), time.process_time()
-            extract_one(data, long_side)
+            extract_one(data, long_side, octave)
             wall.append((time.perf_counter() - started) * 1000)
             cpu.append((time.process_time() - started_cpu) * 1000)
     finally:
@@ -65,12 +70,13 @@ def time_extraction(root: Path, rows: list[dict], long_side: int, n_frames: int)
     return float(np.median(wall)), float(np.mean(cpu))
 
 
-def cached_features(root: Path, rows: list[dict], long_side: int, cache: Path, workers: int) -> list:
+def cached_features(root: Path, rows: list[dict], long_side: int, cache: Path, workers: int,
+                    octave: int = 0) -> list:
     if cache.exists():
         with cache.open("rb") as f:
             return pickle.load(f)["feats"]
     with ThreadPoolExecutor(workers) as pool:
-        feats = list(pool.map(lambda r: extract_one((root / r["path"]).read_bytes(), long_side), rows))
+        feats = list(pool.map(lambda r: extract_one((root / r["path"]).read_bytes(), long_side, octave), rows))
     with cache.open("wb") as f:
         pickle.dump({"rows": rows, "feats": feats}, f)
     return feats
@@ -101,6 +107,7 @@ def main() -> int:
     parser.add_argument("--dataset", type=Path,
                         default=Path(__file__).resolve().parents[2] / "shared" / "datasets" / "ie-tower-dev")
     parser.add_argument("--sizes", type=int, nargs="+", default=[480, 640, 800, 960])
+    parser.add_argument("--describe-from-octave", type=int, nargs="+", default=[0], choices=(-1, 0))
     parser.add_argument("--k", type=int, default=5000)
     parser.add_argument("--cache-dir", type=Path, default=Path("/tmp/research"))
     parser.add_argument("--timing-frames", type=int, default=60)
@@ -111,19 +118,19 @@ def main() -> int:
     rows = list(csv.DictReader((args.dataset / "manifest.csv").open()))
     args.cache_dir.mkdir(parents=True, exist_ok=True)
     print(f"dataset {args.dataset.name}: {len(rows)} images; load {os.getloadavg()[0]:.2f}", flush=True)
-    print("long_side  ms/frame(wall median, cpu mean)  keypoints/img(median)  top1_rank  top1_homography  build_s",
-          flush=True)
-    for long_side in args.sizes:
+    print("long_side octave  ms/frame(wall median, cpu mean)  keypoints/img(median)  top1_rank  top1_homography"
+          "  build_s", flush=True)
+    for long_side, octave in [(size, o) for size in args.sizes for o in args.describe_from_octave]:
         timing = (float("nan"), float("nan"))
         if args.stage in ("all", "extract"):
-            timing = time_extraction(args.dataset, rows, long_side, args.timing_frames)
-        feats = cached_features(args.dataset, rows, long_side, args.cache_dir / f"size_{long_side}.pkl",
-                                args.workers)
+            timing = time_extraction(args.dataset, rows, long_side, args.timing_frames, octave)
+        feats = cached_features(args.dataset, rows, long_side, args.cache_dir / f"size_{long_side}_octave{octave}.pkl",
+                                args.workers, octave)
         keypoints = float(np.median([kp.shape[0] for kp, _ in feats]))
         rank = hom = build_s = float("nan")
         if args.stage in ("all", "eval"):
             rank, hom, build_s = place_top1(rows, feats, args.k)
-        print(f"{long_side:9d}  {timing[0]:8.1f} {timing[1]:8.1f}  {keypoints:21.0f}  {rank:9.3f}  {hom:15.3f}"
+        print(f"{long_side:9d} {octave:6d}  {timing[0]:8.1f} {timing[1]:8.1f}  {keypoints:21.0f}  {rank:9.3f}  {hom:15.3f}"
               f"  {build_s:7.1f}   (load {os.getloadavg()[0]:.2f})", flush=True)
     return 0
 

@@ -32,8 +32,9 @@ class FeatureConfig:
     its 2x upsampled first octave (-1, over half of them) from octave 0's first layer,
     at the same position and size, so the description pass builds no upsampled pyramid;
     -1 describes every keypoint in its own octave (OpenCV's way). On ie-tower-dev (stride
-    split, 5k words, ``bench/feature_size.py`` with both) 0 took 41 against 61 ms of CPU
-    a frame at 640 px, with the same place top-1 (71.4 % ranking, 88.0 % verified).
+    split, 5k words; ``bench/feature_size.py --describe-from-octave -1 0`` runs the
+    comparison) 0 took 41 against 61 ms of CPU a frame at 640 px, with the same place
+    top-1 (71.4 % ranking, 88.0 % verified).
     """
 
     long_side: int = 640
