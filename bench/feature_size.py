@@ -13,13 +13,13 @@ For each long side L, on the 1280x720 frames of a dataset in the shared format
   otherwise).
 
 ``--describe-from-octave -1 0`` compares ``FeatureConfig.describe_from_octave`` at each size
-(-1 describes the fine keypoints in the upsampled octave, 0 from octave 0; the default is 0).
+(-1, the default, describes the fine keypoints in the upsampled octave, 0 from octave 0).
 
 Features of every size are cached as ``<cache-dir>/size_<L>_octave<o>.pkl``
 (``{"rows": manifest rows, "feats": [(keypoints (n, 2) float32, raw SIFT (n, 128) uint8)]}``)
 so a second run only evaluates. Prints figures; asserts nothing about timing.
 
-    python bench/feature_size.py [--sizes 480 640 800 960] [--describe-from-octave 0] [--k 5000]
+    python bench/feature_size.py [--sizes 480 640 800 960] [--describe-from-octave -1] [--k 5000]
                                  [--stage all|extract|eval]
 """
 
@@ -43,13 +43,13 @@ from app.vision import decode, features, localizer, vocabulary  # noqa: E402
 from app.vision.map_index import ImageEntry, MapIndex  # noqa: E402
 
 
-def extract_one(data: bytes, long_side: int, octave: int = 0) -> tuple[np.ndarray, np.ndarray]:
+def extract_one(data: bytes, long_side: int, octave: int = -1) -> tuple[np.ndarray, np.ndarray]:
     gray = decode.decode_gray(data, decode.DecodeConfig(max_long_side=long_side))
     feats = features.extract(gray, features.FeatureConfig(long_side=long_side, describe_from_octave=octave))
     return feats.keypoints, feats.descriptors
 
 
-def time_extraction(root: Path, rows: list[dict], long_side: int, n_frames: int, octave: int = 0
+def time_extraction(root: Path, rows: list[dict], long_side: int, n_frames: int, octave: int = -1
                     ) -> tuple[float, float]:
     """Median wall ms and mean CPU ms per frame (decode + extract), serial, one OpenCV
     thread, over a strided sample. CPU time is the figure to trust on a loaded machine."""
@@ -71,7 +71,7 @@ def time_extraction(root: Path, rows: list[dict], long_side: int, n_frames: int,
 
 
 def cached_features(root: Path, rows: list[dict], long_side: int, cache: Path, workers: int,
-                    octave: int = 0) -> list:
+                    octave: int = -1) -> list:
     if cache.exists():
         with cache.open("rb") as f:
             return pickle.load(f)["feats"]
@@ -107,7 +107,7 @@ def main() -> int:
     parser.add_argument("--dataset", type=Path,
                         default=Path(__file__).resolve().parents[2] / "shared" / "datasets" / "ie-tower-dev")
     parser.add_argument("--sizes", type=int, nargs="+", default=[480, 640, 800, 960])
-    parser.add_argument("--describe-from-octave", type=int, nargs="+", default=[0], choices=(-1, 0))
+    parser.add_argument("--describe-from-octave", type=int, nargs="+", default=[-1], choices=(-1, 0))
     parser.add_argument("--k", type=int, default=5000)
     parser.add_argument("--cache-dir", type=Path, default=Path("/tmp/research"))
     parser.add_argument("--timing-frames", type=int, default=60)

@@ -28,13 +28,15 @@ class FeatureConfig:
     of walls and corridors are upright; dropping rotation invariance measured
     +3.7 points ranking top-1 and +1.2 points verified top-1 on ie-tower-dev
     (stride split, 5k words), with about 15% fewer keypoints.
-    ``describe_from_octave`` (upright only): 0 describes the keypoints that SIFT found in
-    its 2x upsampled first octave (-1, over half of them) from octave 0's first layer,
-    at the same position and size, so the description pass builds no upsampled pyramid;
-    -1 describes every keypoint in its own octave (OpenCV's way). On ie-tower-dev (stride
-    split, 5k words; ``bench/feature_size.py --describe-from-octave -1 0`` runs the
-    comparison) 0 took 41 against 61 ms of CPU a frame at 640 px, with the same place
-    top-1 (71.4 % ranking, 88.0 % verified).
+    ``describe_from_octave`` (upright only): -1 (the default) describes every keypoint in
+    the octave it was found in (OpenCV's way); 0 describes the keypoints that SIFT found
+    in its 2x upsampled first octave (over half of them) from octave 0's first layer, at
+    the same position and size, so the description pass builds no upsampled pyramid. On
+    ie-tower-dev at 640 px, 0 took 41 against 61 ms of CPU a frame with the same place
+    top-1 at 5k words (71.4 % ranking, 88.0 % verified; ``bench/feature_size.py
+    --describe-from-octave -1 0``), but ``wayfinder eval`` (stride split, every default)
+    measured a loss: 88.7 against 90.2 % place top-1 and 89.5 against 90.6 % floor top-1
+    with one photo, and 78.9 against 81.2 % localized with every test. So -1 stays.
     """
 
     long_side: int = 640
@@ -44,7 +46,7 @@ class FeatureConfig:
     edge_threshold: float = 10.0
     sigma: float = 1.6
     upright: bool = True
-    describe_from_octave: int = 0
+    describe_from_octave: int = -1
 
     def __post_init__(self) -> None:
         if self.describe_from_octave not in (-1, 0):

@@ -1,6 +1,7 @@
 """A full training first re-analyses images whose features were made with other feature
-settings (an older version's), from their stored originals, so one index never mixes
-two kinds of descriptors; photos are described as the serving index's images were."""
+settings (another long side, an older version's), from their stored originals, so one
+index never mixes two kinds of descriptors; photos are described as the serving index's
+images were."""
 
 from __future__ import annotations
 
@@ -23,7 +24,7 @@ def _train(client, building_id: int, headers: dict[str, str]) -> dict:
     return job["result"]
 
 
-def test_a_full_training_reanalyses_images_made_with_older_feature_settings(trained_building):
+def test_a_full_training_reanalyses_images_made_with_other_feature_settings(trained_building):
     client, building_id, info = trained_building
     settings = client.app.state.settings
     assert info.job["result"]["images_reanalysed"] == 0
@@ -31,8 +32,8 @@ def test_a_full_training_reanalyses_images_made_with_older_feature_settings(trai
     with client.app.state.session_factory() as session, session.begin():
         for image_id in legacy:
             row = session.get(ImageFeatures, image_id)
-            # As stored before describe_from_octave existed, with descriptors to notice.
-            row.config = {k: v for k, v in row.config.items() if k != "describe_from_octave"}
+            # As a server at WAYFINDER_FEATURE_LONG_SIDE=480 stored them, with descriptors to notice.
+            row.config = {**row.config, "long_side": 480}
             row.descriptors = bytes(len(row.descriptors))
         assert images.stale_feature_ids(session, settings, building_id) == sorted(legacy)
 
@@ -59,15 +60,15 @@ def test_photos_are_described_as_the_serving_indexs_images_were(trained_building
     query, _ = scenes.view(info.textures["place-1"], seed=5)
     data = scenes.encode_jpeg(query)
     recorded = serving.map_index.config["features"]
-    assert recorded["describe_from_octave"] == 0
+    assert recorded["describe_from_octave"] == -1
 
     def described(record: dict) -> np.ndarray:
         serving.map_index.config["features"] = record
         return localization.describe(serving, settings, [("q.jpg", data)])[0].query.descriptors
 
     try:
-        current = described(dict(recorded))
-        # An index trained before the field existed: its photos are described in their own octave.
+        current = described({**recorded, "describe_from_octave": 0})
+        # An index stored before the field existed was made the only way there was then: -1.
         older = described({k: v for k, v in recorded.items() if k != "describe_from_octave"})
     finally:
         serving.map_index.config["features"] = recorded

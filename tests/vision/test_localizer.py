@@ -57,10 +57,7 @@ def query_of(index: MapIndex, feats: features.Features) -> localizer.QueryFeatur
 def _query_features(kind: str) -> features.Features:
     if kind == "place-2":
         return extract_view(texture_of(2), 9999)
-    # A place not in the map (texture 779: one whose recursive expansion rejects a
-    # candidate, which the tests below need; 777 stopped doing so when the fine
-    # keypoints began to be described from octave 0).
-    return extract_view(scenes.place_texture(779, SIZE), 1)
+    return extract_view(scenes.place_texture(777, SIZE), 1)  # a place not in the map
 
 
 def chain(a: str, b: str) -> bool:
