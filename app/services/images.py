@@ -128,24 +128,27 @@ def stale_feature_ids(session: Session, settings: Settings, building_id: int) ->
 
 def reanalyse(session: Session, settings: Settings, image_ids: Sequence[int], map_fn: MapFn = map) -> int:
     """Extract the features of ``image_ids`` again from their stored originals, with this
-    server's feature settings, and replace the stored ones. Returns how many were redone."""
-    found = list(session.scalars(select(Image).where(Image.id.in_(list(image_ids))).order_by(Image.id)))
-    if not found:
-        return 0
-    stored = {f.image_id: f for f in session.scalars(select(ImageFeatures).where(
-        ImageFeatures.image_id.in_([image.id for image in found])))}
+    server's feature settings, and replace the stored ones (images without stored features
+    are skipped). Returns how many were redone."""
+    pairs = list(session.execute(
+        select(Image, ImageFeatures).join(ImageFeatures, ImageFeatures.image_id == Image.id)
+        .where(Image.id.in_(list(image_ids))).order_by(Image.id)
+    ))
     config = asdict(feature_config(settings))
-    for image, result in zip(found, map_fn(lambda image: analyse(image.content, settings), found), strict=True):
-        kp_blob, desc_blob = features.to_blobs(result.feats)
-        width, height = result.feats.image_size
-        row = stored.get(image.id)
-        if row is None:
-            row = ImageFeatures(image_id=image.id)
-            session.add(row)
-        row.n_keypoints, row.keypoints, row.descriptors = len(result.feats), kp_blob, desc_blob
-        row.analysed_width, row.analysed_height, row.config = width, height, dict(config)
+    analysed = map_fn(lambda pair: analyse(pair[0].content, settings), pairs)
+    for (_, row), result in zip(pairs, analysed, strict=True):
+        for name, value in _feature_columns(result.feats, config).items():
+            setattr(row, name, value)
     session.flush()
-    return len(found)
+    return len(pairs)
+
+
+def _feature_columns(feats: features.Features, config: dict) -> dict:
+    """The ``ImageFeatures`` columns that store ``feats``, made with ``config``."""
+    kp_blob, desc_blob = features.to_blobs(feats)
+    width, height = feats.image_size
+    return {"n_keypoints": len(feats), "keypoints": kp_blob, "descriptors": desc_blob,
+            "analysed_width": width, "analysed_height": height, "config": dict(config)}
 
 
 def named_error(filename: str, exc: WayfinderError) -> WayfinderError:
@@ -240,16 +243,7 @@ def ingest(
             byte_size=len(item.data),
         )
         session.add(image)
-        kp_blob, desc_blob = features.to_blobs(result.feats)
-        width, height = result.feats.image_size
-        image_features = ImageFeatures(
-            n_keypoints=len(result.feats),
-            keypoints=kp_blob,
-            descriptors=desc_blob,
-            analysed_width=width,
-            analysed_height=height,
-            config=dict(config),
-        )
+        image_features = ImageFeatures(**_feature_columns(result.feats, config))
         created[digest] = IngestResult(image, item.tag, len(result.feats), False)
         results.append(created[digest])
         image.features = image_features
