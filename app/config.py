@@ -40,6 +40,11 @@ class Settings(BaseSettings):
     # cost SIFT descriptor time and quantization on busy frames, and dropping them measured
     # no loss on ie-tower-dev (README, "Localization speed").
     query_max_keypoints: int = Field(default=700, ge=0, le=100_000)
+    # A photo's descriptors are assigned to visual words through an HNSW graph over the
+    # vocabulary at this beam width (0 = exact search, as the map's own images). At 16 it
+    # agreed with exact search on 99.77 % of ie-tower-dev query descriptors for half the
+    # CPU (README, "Localization speed").
+    query_hnsw_ef_search: int = Field(default=16, ge=0, le=4096)
     # Keypoints matched in verification, strongest first (0 = all); see verify.VerifyConfig.
     verify_query_points: int = Field(default=500, ge=0)
     verify_reference_points: int = Field(default=1000, ge=0)

@@ -400,7 +400,8 @@ def _smoke_test(serving: ServingIndex, session: Session, settings: Settings, bui
     keypoints, descriptors = probe
     try:
         view = localization.View(int(keypoints.shape[0]),
-                                 localizer.encode(serving.map_index, keypoints, descriptors), 0.0, 0.0)
+                                 localizer.encode(serving.map_index, keypoints, descriptors,
+                                                  settings.query_hnsw_ef_search), 0.0, 0.0)
         body = localization.answer(serving, localization.load_graph(session, building_id), settings, [view],
                                    localization.parse_tests(None, 1))
         finite = math.isfinite(body["confidence"])

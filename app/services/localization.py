@@ -115,7 +115,7 @@ def _describe(serving: ServingIndex, settings: Settings, name: str, data: bytes,
         # keypoints as the map's images did.
         config = replace(config, max_keypoints=query_keypoint_cap(config.max_keypoints, settings.query_max_keypoints))
     feats = features.extract(gray, config)
-    query = localizer.encode(serving.map_index, feats.keypoints, feats.descriptors)
+    query = localizer.encode(serving.map_index, feats.keypoints, feats.descriptors, settings.query_hnsw_ef_search)
     done = time.perf_counter()
     return View(len(feats), query, (decoded - started) * 1000, (done - decoded) * 1000)
 

@@ -145,10 +145,12 @@ class SequenceResult:
     agreeing_views: int
 
 
-def encode(index: MapIndex, keypoints: np.ndarray, raw_descriptors: np.ndarray) -> QueryFeatures:
-    """Raw SIFT (n, 128) uint8 and (n, 2) keypoints -> ``QueryFeatures`` for ``index``."""
+def encode(index: MapIndex, keypoints: np.ndarray, raw_descriptors: np.ndarray, ef_search: int = 0) -> QueryFeatures:
+    """Raw SIFT (n, 128) uint8 and (n, 2) keypoints -> ``QueryFeatures`` for ``index``.
+    ``ef_search`` > 0 assigns words through the vocabulary's HNSW graph at that width
+    (``vocabulary.Quantizer.assign``); 0 searches exactly."""
     rootsift = features.root_sift(raw_descriptors)
-    words = index.quantizer.assign(rootsift)
+    words = index.quantizer.assign(rootsift, ef_search)
     return QueryFeatures(
         np.ascontiguousarray(keypoints, np.float32),
         words,

@@ -12,6 +12,7 @@ each call. Empty clusters are split off large ones as faiss does.
 
 from __future__ import annotations
 
+import threading
 from dataclasses import asdict, dataclass
 from typing import Callable
 
@@ -158,29 +159,60 @@ class Quantizer:
     Exact (``IndexFlatL2``) by default. ``hnsw=True`` uses an HNSW graph over the
     centroids (``m`` neighbours, ``ef_search``); the issue allows it only where it
     agrees with exact assignment on 99% or more of descriptors.
+
+    ``assign(..., ef_search=n)`` searches an HNSW graph over the same centroids at
+    beam width ``n`` whatever ``hnsw`` says. The graph is built on the first such call
+    (0.2 s for 10,000 words on 2 cores) and kept. Localization uses it: a photo's ~500
+    descriptors cost 15 ms of CPU through exact search and 8 ms at ``n`` = 16, with
+    99.77 % of them given the same word (README, "Localization speed"). The map's
+    own images keep exact assignment.
     """
 
     def __init__(self, centroids: np.ndarray, hnsw: bool = False, m: int = 32, ef_search: int = 64) -> None:
         self.centroids = _as_faiss_input(centroids)
         self.size = int(self.centroids.shape[0])
-        dim = int(self.centroids.shape[1]) if self.centroids.ndim == 2 else 128
+        self._dim = int(self.centroids.shape[1]) if self.centroids.ndim == 2 else 128
+        self._m = m
         if hnsw:
-            index = faiss.IndexHNSWFlat(dim, m)
+            index = self._hnsw_graph()
             index.hnsw.efSearch = ef_search
         else:
-            index = faiss.IndexFlatL2(dim)
-        if self.size:
-            index.add(self.centroids)
+            index = faiss.IndexFlatL2(self._dim)
+            if self.size:
+                index.add(self.centroids)
         self._index = index
+        self._graph: faiss.IndexHNSWFlat | None = index if hnsw else None
+        self._graph_lock = threading.Lock()
 
-    def assign(self, descriptors: np.ndarray) -> np.ndarray:
+    def _hnsw_graph(self) -> faiss.IndexHNSWFlat:
+        graph = faiss.IndexHNSWFlat(self._dim, self._m)
+        if self.size:
+            graph.add(self.centroids)
+        return graph
+
+    def _approximate(self) -> faiss.IndexHNSWFlat:
+        if self._graph is None:
+            with self._graph_lock:  # concurrent first requests build it once
+                if self._graph is None:
+                    self._graph = self._hnsw_graph()
+        return self._graph
+
+    def assign(self, descriptors: np.ndarray, ef_search: int = 0) -> np.ndarray:
         """(N, 128) float32 -> (N,) int32 word ids, aligned with the rows.
 
-        Empty in, empty out. A row faiss could not assign (HNSW can return ``-1``)
-        keeps ``-1``; ``bow`` drops those when it counts words.
+        ``ef_search`` > 0: through the HNSW graph at that beam width (see the class
+        docstring); 0: the quantizer's own search. Empty in, empty out. A row faiss
+        could not assign (HNSW can return ``-1``) keeps ``-1``; ``bow`` drops those
+        when it counts words.
         """
+        if ef_search < 0:
+            raise ValueError(f"ef_search must be >= 0, got {ef_search}")
         x = _as_faiss_input(descriptors)
         if x.ndim != 2 or x.shape[0] == 0 or self.size == 0:
             return np.zeros((0,), np.int32)
-        _, labels = self._index.search(x, 1)
+        if ef_search:
+            # Per-call parameters: threads asking at different widths never race on the graph.
+            _, labels = self._approximate().search(x, 1, params=faiss.SearchParametersHNSW(efSearch=ef_search))
+        else:
+            _, labels = self._index.search(x, 1)
         return labels[:, 0].astype(np.int32)

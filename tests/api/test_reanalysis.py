@@ -5,13 +5,13 @@ images were."""
 
 from __future__ import annotations
 
-from dataclasses import asdict
+from dataclasses import asdict, replace
 
 import numpy as np
 
 from app.models import Image, ImageFeatures
 from app.services import images, localization
-from app.vision import decode, features, localizer
+from app.vision import decode, features, localizer, vocabulary
 from tests.conftest import wait_for_job
 from tests.utils import scenes
 
@@ -79,3 +79,28 @@ def test_photos_are_described_as_the_serving_indexs_images_were(trained_building
         expected = localizer.encode(serving.map_index, feats.keypoints, feats.descriptors).descriptors
         np.testing.assert_allclose(got, expected, atol=1e-6)
     assert not np.allclose(current, older)
+
+
+def test_a_photos_words_come_through_the_vocabulary_graph_at_the_settings_width(trained_building):
+    client, building_id, info = trained_building
+    settings = client.app.state.settings
+    assert settings.query_hnsw_ef_search == 16
+    serving = client.app.state.registry.get(building_id)
+    # A fresh quantizer over the same words, so whether its graph was built shows which
+    # search a photo went through.
+    fresh = vocabulary.Quantizer(serving.map_index.centroids)
+    probe = replace(serving, map_index=replace(serving.map_index, quantizer=fresh))
+    query, _ = scenes.view(info.textures["place-1"], seed=5)
+    data = scenes.encode_jpeg(query)
+
+    exact = localization.describe(probe, settings.model_copy(update={"query_hnsw_ef_search": 0}), [("q.jpg", data)])
+    assert fresh._graph is None
+    approximate = localization.describe(probe, settings, [("q.jpg", data)])
+    assert fresh._graph is not None
+
+    recorded = serving.map_index.config["features"]
+    gray = decode.decode_gray(data, decode.DecodeConfig(max_long_side=recorded["long_side"]))
+    cap = localization.query_keypoint_cap(recorded["max_keypoints"], settings.query_max_keypoints)
+    rootsift = features.root_sift(features.extract(gray, features.FeatureConfig(max_keypoints=cap)).descriptors)
+    np.testing.assert_array_equal(exact[0].query.words, fresh.assign(rootsift))
+    np.testing.assert_array_equal(approximate[0].query.words, fresh.assign(rootsift, ef_search=16))

@@ -42,3 +42,11 @@ def test_the_query_keypoint_cap_comes_from_the_environment(monkeypatch) -> None:
     assert Settings(admin_token="x").query_max_keypoints == 0
     with pytest.raises(ValidationError, match="query_max_keypoints"):
         Settings(admin_token="x", query_max_keypoints=-5)
+
+
+def test_the_query_quantizer_width_comes_from_the_environment(monkeypatch) -> None:
+    assert Settings(admin_token="x").query_hnsw_ef_search == 16
+    monkeypatch.setenv("WAYFINDER_QUERY_HNSW_EF_SEARCH", "0")
+    assert Settings(admin_token="x").query_hnsw_ef_search == 0
+    with pytest.raises(ValidationError, match="query_hnsw_ef_search"):
+        Settings(admin_token="x", query_hnsw_ef_search=-1)

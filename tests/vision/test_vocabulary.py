@@ -110,6 +110,53 @@ def test_assign_matches_brute_force_nearest_centroid(hnsw):
         np.testing.assert_array_equal(words, truth)
 
 
+def test_assign_through_the_graph_agrees_with_brute_force_on_clustered_descriptors():
+    # Descriptors near their words, as SIFT is near its vocabulary: the approximate search
+    # must give nearly every one the word brute force gives it, at the localizer's width.
+    # (At this spread a beam of 1 or 2 agrees on only 80 or 95 %.)
+    points, centres = clustered(n_clusters=400, per_cluster=5, spread=1.1, seed=3)
+    quantizer = Quantizer(centres)
+    truth = pairwise_sq(points, centres).argmin(axis=1)
+    for ef_search in (16, 64):
+        words = quantizer.assign(points, ef_search=ef_search)
+        assert words.dtype == np.int32 and words.shape == (points.shape[0],)
+        assert (words == truth).mean() >= 0.99, ef_search
+    # The quantizer's own (exact) search is untouched by the graph beside it.
+    np.testing.assert_array_equal(quantizer.assign(points), truth)
+
+
+def test_assign_through_the_graph_is_repeatable_and_built_once_across_threads():
+    from concurrent.futures import ThreadPoolExecutor
+
+    rng = np.random.default_rng(11)
+    centroids = rng.normal(size=(2000, 128)).astype(np.float32)
+    queries = rng.normal(size=(300, 128)).astype(np.float32)
+    quantizer = Quantizer(centroids)
+    with ThreadPoolExecutor(max_workers=4) as pool:  # four first requests at once
+        results = list(pool.map(lambda _: quantizer.assign(queries, ef_search=16), range(4)))
+    graph = quantizer._graph
+    assert graph is not None and graph.ntotal == 2000
+    quantizer.assign(queries, ef_search=16)
+    assert quantizer._graph is graph
+    for words in results[1:]:
+        np.testing.assert_array_equal(words, results[0])
+    # Another quantizer over the same words (a restarted server) answers the same.
+    np.testing.assert_array_equal(Quantizer(centroids).assign(queries, ef_search=16), results[0])
+    # A wider beam can only get closer to exact search on these hard, unclustered queries.
+    truth = pairwise_sq(queries, centroids).argmin(axis=1)
+    assert (quantizer.assign(queries, ef_search=256) == truth).mean() >= (results[0] == truth).mean()
+
+
+def test_assign_through_the_graph_keeps_empty_in_empty_out_and_refuses_a_negative_width():
+    q = Quantizer(np.eye(3, 128, dtype=np.float32))
+    assert q.assign(np.zeros((0, 128), np.float32), ef_search=16).shape == (0,)
+    np.testing.assert_array_equal(q.assign(np.eye(3, 128) * 0.9, ef_search=16), [0, 1, 2])
+    empty = Quantizer(np.zeros((0, 128), np.float32))
+    assert empty.assign(np.ones((3, 128), np.float32), ef_search=16).shape == (0,)
+    with pytest.raises(ValueError, match="ef_search"):
+        q.assign(np.eye(3, 128), ef_search=-1)
+
+
 def test_assign_accepts_float64_and_uint8_like_input():
     centroids = np.eye(4, 128, dtype=np.float32)
     words = Quantizer(centroids).assign(np.eye(4, 128) * 0.9)  # float64, non-faiss dtype
