@@ -311,7 +311,8 @@ def run_worker(args: argparse.Namespace) -> int:
         engine.dispose()
         raise CliError("the database is not migrated to this version's head; start `wayfinder serve` once first")
     session_factory = create_session_factory(engine)
-    registry = IndexRegistry(session_factory, settings.max_loaded_indexes, settings.index_poll_s)
+    registry = IndexRegistry(session_factory, settings.max_loaded_indexes, settings.index_poll_s,
+                             query_graph=settings.query_hnsw_ef_search > 0)
     runner = make_runner(session_factory, JobContext(session_factory, settings, registry), JOB_HANDLERS, settings,
                          in_server=False)
     stopping = threading.Event()

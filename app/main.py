@@ -61,7 +61,8 @@ async def lifespan(app: FastAPI) -> AsyncIterator[None]:
             "or app.db.migrate_to_head first"
         )
     session_factory = create_session_factory(engine)
-    registry = IndexRegistry(session_factory, settings.max_loaded_indexes, settings.index_poll_s)
+    registry = IndexRegistry(session_factory, settings.max_loaded_indexes, settings.index_poll_s,
+                             query_graph=settings.query_hnsw_ef_search > 0)
     await run_in_threadpool(registry.load_all, session_factory)
     runner: JobRunner | None = None
     if settings.run_jobs:

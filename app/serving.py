@@ -104,10 +104,16 @@ class IndexRegistry:
       goes back to an older version than the one it has served;
     - with ``max_loaded`` > 0 at most that many indexes stay in memory, the least
       recently used are evicted (and loaded again on their next use).
+
+    With ``query_graph`` every index that starts serving (loaded, refreshed, trained,
+    imported) first builds its vocabulary's HNSW graph for photos
+    (``vocabulary.Quantizer.build_graph``), so the first photo after a load or a training
+    does not wait for it.
     """
 
     def __init__(self, session_factory: sessionmaker[Session] | None = None, max_loaded: int = 0,
-                 poll_s: float = 2.0, clock: Callable[[], float] = time.monotonic) -> None:
+                 poll_s: float = 2.0, clock: Callable[[], float] = time.monotonic,
+                 query_graph: bool = False) -> None:
         self._lock = threading.Lock()
         self._serving: OrderedDict[int, ServingIndex] = OrderedDict()
         self._unavailable: dict[int, str] = {}
@@ -118,6 +124,7 @@ class IndexRegistry:
         self._checked: dict[int, float] = {}
         self._failed: dict[int, int] = {}  # building -> index id that could not be loaded
         self._loading: dict[int, threading.Lock] = {}
+        self._query_graph = query_graph
 
     def load_all(self, session_factory: sessionmaker[Session]) -> None:
         """Load the buildings' serving indexes (the ``max_loaded`` most recently stored
@@ -201,6 +208,8 @@ class IndexRegistry:
 
     def swap(self, building_id: int, serving: ServingIndex) -> None:
         """Serve ``serving`` from now on, unless a newer version already serves."""
+        if self._query_graph:
+            serving.map_index.quantizer.build_graph()  # outside the lock: it takes a moment
         with self._lock:
             current = self._serving.get(building_id)
             if current is not None and current.version > serving.version:

@@ -85,3 +85,29 @@ def test_an_index_stored_without_match_codes_still_serves(settings_factory, make
     assert after["confidence"] == before["confidence"]
     assert [(m["image_id"], m["inliers"]) for m in after["matches"]] == [
         (m["image_id"], m["inliers"]) for m in before["matches"]]
+
+
+def test_an_index_that_starts_serving_has_its_photo_graph_built_before_the_first_photo(settings_factory, make_client,
+                                                                                        admin_headers):
+    from dataclasses import replace
+
+    from app.serving import IndexRegistry
+    from app.vision.vocabulary import Quantizer
+
+    settings = settings_factory()
+    with make_client(settings) as client:
+        building_id, info = build_trained(client, admin_headers)
+        trained = client.app.state.registry.peek(building_id)[0]
+        assert trained.map_index.quantizer._graph is not None  # swapped in by the training job
+    with make_client(settings) as client:  # a restart: loaded at start-up, no photo asked yet
+        loaded, _ = client.app.state.registry.peek(building_id)
+        assert loaded.map_index.quantizer._graph is not None
+    # Exact search for photos (WAYFINDER_QUERY_HNSW_EF_SEARCH=0) builds no graph.
+    with make_client(settings.model_copy(update={"query_hnsw_ef_search": 0})) as client:
+        loaded, _ = client.app.state.registry.peek(building_id)
+        assert loaded.map_index.quantizer._graph is None
+        assert _localize(client, building_id, info)["tag"] == info.tags[1]
+        assert loaded.map_index.quantizer._graph is None
+    fresh = replace(loaded, map_index=replace(loaded.map_index, quantizer=Quantizer(loaded.map_index.centroids)))
+    IndexRegistry().swap(building_id, fresh)
+    assert fresh.map_index.quantizer._graph is None

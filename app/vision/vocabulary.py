@@ -161,8 +161,8 @@ class Quantizer:
     agrees with exact assignment on 99% or more of descriptors.
 
     ``assign(..., ef_search=n)`` searches an HNSW graph over the same centroids at
-    beam width ``n`` whatever ``hnsw`` says. The graph is built on the first such call
-    (0.2 s for 10,000 words on 2 cores) and kept. Localization uses it: a photo's ~500
+    beam width ``n`` whatever ``hnsw`` says. The graph is built by ``build_graph`` or on
+    the first such call (0.2 s for 10,000 words on 2 cores) and kept. Localization uses it: a photo's ~500
     descriptors cost 15 ms of CPU through exact search and 8 ms at ``n`` = 16, with
     99.77 % of them given the same word (README, "Localization speed"). The map's
     own images keep exact assignment.
@@ -189,6 +189,10 @@ class Quantizer:
         if self.size:
             graph.add(self.centroids)
         return graph
+
+    def build_graph(self) -> None:
+        """Build the HNSW graph ``assign(..., ef_search=n)`` searches, if it is not built yet."""
+        self._approximate()
 
     def _approximate(self) -> faiss.IndexHNSWFlat:
         if self._graph is None:
