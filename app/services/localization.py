@@ -110,12 +110,15 @@ def _describe(serving: ServingIndex, settings: Settings, name: str, data: bytes,
     decoded = time.perf_counter()
     # The photo is described as the map's images were, whatever this server's settings say.
     config = replace(features.config_from_record(feature_cfg), long_side=long_side)
+    ef_search = 0
     if scorer == "tfidf":
         # FAB-MAP reads which words a photo lacks as evidence, so its photos keep as many
-        # keypoints as the map's images did.
+        # keypoints as the map's images did, and get their words by the same exact search
+        # (its README figures were measured so).
         config = replace(config, max_keypoints=query_keypoint_cap(config.max_keypoints, settings.query_max_keypoints))
+        ef_search = settings.query_hnsw_ef_search
     feats = features.extract(gray, config)
-    query = localizer.encode(serving.map_index, feats.keypoints, feats.descriptors, settings.query_hnsw_ef_search)
+    query = localizer.encode(serving.map_index, feats.keypoints, feats.descriptors, ef_search)
     done = time.perf_counter()
     return View(len(feats), query, (decoded - started) * 1000, (done - decoded) * 1000)
 

@@ -104,3 +104,11 @@ def test_a_photos_words_come_through_the_vocabulary_graph_at_the_settings_width(
     rootsift = features.root_sift(features.extract(gray, features.FeatureConfig(max_keypoints=cap)).descriptors)
     np.testing.assert_array_equal(exact[0].query.words, fresh.assign(rootsift))
     np.testing.assert_array_equal(approximate[0].query.words, fresh.assign(rootsift, ef_search=16))
+
+    # FAB-MAP photos keep every keypoint and exact search, as its figures were measured.
+    unbuilt = vocabulary.Quantizer(serving.map_index.centroids)
+    probe = replace(serving, map_index=replace(serving.map_index, quantizer=unbuilt))
+    fabmap_view = localization.describe(probe, settings, [("q.jpg", data)], scorer="fabmap")[0]
+    assert unbuilt._graph is None
+    all_points = features.extract(gray, features.FeatureConfig(max_keypoints=recorded["max_keypoints"]))
+    np.testing.assert_array_equal(fabmap_view.query.words, unbuilt.assign(features.root_sift(all_points.descriptors)))
