@@ -161,11 +161,11 @@ class Quantizer:
     agrees with exact assignment on 99% or more of descriptors.
 
     ``assign(..., ef_search=n)`` searches an HNSW graph over the same centroids at
-    beam width ``n`` whatever ``hnsw`` says. The graph is built by ``build_graph`` or on
-    the first such call (0.2 s for 10,000 words on 2 cores) and kept. Localization uses it: a photo's ~500
-    descriptors cost 15 ms of CPU through exact search and 8 ms at ``n`` = 16, with
-    99.77 % of them given the same word (README, "Localization speed"). The map's
-    own images keep exact assignment.
+    beam width ``n`` whatever ``hnsw`` says. The graph is built by ``build_graph`` or
+    on the first such call (0.2 s for 10,000 words on 2 cores) and kept. Localization
+    uses it: a photo's ~500 descriptors cost 15 ms of CPU through exact search and 8 ms
+    at ``n`` = 16, with 99.77 % of them given the same word (README, "Localization
+    speed"). The map's own images keep exact assignment.
     """
 
     def __init__(self, centroids: np.ndarray, hnsw: bool = False, m: int = 32, ef_search: int = 64) -> None:
