@@ -1,0 +1,104 @@
+"""Word assignment of photos: exact search against the HNSW graph at several beam widths.
+
+Loads one building's serving index (as a server does), extracts SIFT from query frames
+of a manifest as the endpoint does (the index's recorded feature settings and the query
+keypoint cap), then times ``Quantizer.assign`` on each frame's RootSIFT for every width: CPU time (``time.process_time``, all threads) and wall time
+per frame, and the share of descriptors given the same word as exact search. numpy's
+BLAS is limited to one thread and glibc keeps freed memory, as in the server; faiss
+keeps its own threads. Not a pass/fail test.
+
+    python bench/quantize.py --database-url sqlite:////tmp/s6/wf-latency.db
+        [--building ie-tower-dev] [--manifest ../shared/datasets/ie-tower-dev/manifest.csv]
+        [--frames 60] [--widths 0,16,32,64] [--repeat 2]
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+DEFAULT_MANIFEST = Path(__file__).resolve().parents[2] / "shared" / "datasets" / "ie-tower-dev" / "manifest.csv"
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--database-url", required=True)
+    parser.add_argument("--building", default="ie-tower-dev", help="building name or id")
+    parser.add_argument("--manifest", type=Path, default=DEFAULT_MANIFEST)
+    parser.add_argument("--frames", type=int, default=60, help="query frames, evenly spread (split=query)")
+    parser.add_argument("--widths", default="0,16,32,64", help="beam widths; 0 is exact search")
+    parser.add_argument("--repeat", type=int, default=2, help="timed passes per width (the last is reported)")
+    args = parser.parse_args()
+
+    from sqlalchemy import select
+
+    from app.allocator import keep_freed_memory
+    from app.config import Settings
+    from app.db import create_engine_from_url, create_session_factory
+    from app.evaluation.manifest import read_manifest
+    from app.models import Building
+    from app.serving import load_serving_index
+    from app.threads import limit_numpy_blas
+    from app.vision import features
+
+    settings = Settings(admin_token="bench-" + "x" * 20, database_url=args.database_url)
+    keep_freed_memory(settings.malloc_trim_threshold_mb)
+    limit_numpy_blas(settings.numpy_blas_threads)
+    engine = create_engine_from_url(args.database_url)
+    with create_session_factory(engine)() as session:
+        where = Building.id == int(args.building) if args.building.isdigit() else Building.name == args.building
+        building = session.scalars(select(Building).where(where)).one()
+        serving = load_serving_index(session, building.id, building.serving_index_id)
+    engine.dispose()
+    quantizer = serving.map_index.quantizer
+
+    questions = [row for row in read_manifest(args.manifest) if row.split == "query"]
+    step = max(1, len(questions) // max(1, args.frames))
+    rows = questions[::step][: args.frames]
+    rootsift = [features.root_sift(_raw_descriptors(serving, settings, row)) for row in rows]
+    rootsift = [x for x in rootsift if x.shape[0]]
+    exact = [quantizer.assign(x) for x in rootsift]
+    quantizer.build_graph()
+    print(f"{building.name}: {quantizer.size} words; {len(rootsift)} frames, median "
+          f"{statistics.median(x.shape[0] for x in rootsift):.0f} descriptors a frame")
+    print(f"{'search':>16} {'CPU p50':>9} {'wall p50':>9} {'same word':>10}")
+    for width in (int(w) for w in args.widths.split(",") if w.strip()):
+        for _ in range(max(1, args.repeat)):
+            cpu, wall, same, total = [], [], 0, 0
+            for x, truth in zip(rootsift, exact):
+                c0, w0 = time.process_time(), time.perf_counter()
+                words = quantizer.assign(x, width)
+                wall.append((time.perf_counter() - w0) * 1000)
+                cpu.append((time.process_time() - c0) * 1000)
+                same += int((words == truth).sum())
+                total += truth.size
+        name = "exact" if width == 0 else f"HNSW ef {width}"
+        print(f"{name:>16} {statistics.median(cpu):7.2f} ms {statistics.median(wall):7.2f} ms "
+              f"{same / max(1, total):9.2%}")
+    return 0
+
+
+def _raw_descriptors(serving, settings, row):
+    """(n, 128) uint8 raw SIFT of the frame, decoded and extracted as the endpoint's
+    ``describe`` does for a tf-idf photo."""
+    from dataclasses import replace
+
+    from app.services.localization import query_keypoint_cap
+    from app.vision import decode, features
+
+    recorded = dict(serving.map_index.config.get("features") or {})
+    long_side = int(recorded.get("long_side") or settings.feature_long_side)
+    gray = decode.decode_gray(row.path.read_bytes(),
+                              decode.DecodeConfig(max_long_side=long_side, max_pixels=settings.max_image_pixels))
+    config = replace(features.config_from_record(recorded), long_side=long_side)
+    config = replace(config, max_keypoints=query_keypoint_cap(config.max_keypoints, settings.query_max_keypoints))
+    return features.extract(gray, config).descriptors
+
+
+if __name__ == "__main__":
+    sys.exit(main())
