@@ -162,7 +162,7 @@ class Quantizer:
 
     ``assign(..., ef_search=n)`` searches an HNSW graph over the same centroids at
     beam width ``n`` whatever ``hnsw`` says. The graph is built by ``build_graph`` or
-    on the first such call (0.2 s for 10,000 words on 2 cores) and kept. Localization
+    on the first such call (0.7 s for 10,000 words, on one thread) and kept. Localization
     uses it: a photo's ~500 descriptors cost 15 ms of CPU through exact search and 8 ms
     at ``n`` = 16, with 99.77 % of them given the same word (README, "Localization
     speed"). The map's own images keep exact assignment.
@@ -187,7 +187,16 @@ class Quantizer:
     def _hnsw_graph(self) -> faiss.IndexHNSWFlat:
         graph = faiss.IndexHNSWFlat(self._dim, self._m)
         if self.size:
-            graph.add(self.centroids)
+            # faiss inserts a batch's vectors from several threads, in an order that depends
+            # on their timing. One thread makes every build of these words the same graph,
+            # so replicas and restarts give a photo the same words. OpenMP's thread count is
+            # per calling thread: other threads' searches keep theirs.
+            threads = faiss.omp_get_max_threads()
+            faiss.omp_set_num_threads(1)
+            try:
+                graph.add(self.centroids)
+            finally:
+                faiss.omp_set_num_threads(threads)
         return graph
 
     def build_graph(self) -> None:

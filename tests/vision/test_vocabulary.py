@@ -3,6 +3,7 @@ brute-force nearest centroids in numpy. Seeded and small (well under a second ea
 
 from __future__ import annotations
 
+import faiss
 import numpy as np
 import pytest
 
@@ -140,8 +141,15 @@ def test_assign_through_the_graph_is_repeatable_and_built_once_across_threads():
     assert quantizer._graph is graph
     for words in results[1:]:
         np.testing.assert_array_equal(words, results[0])
-    # Another quantizer over the same words (a restarted server) answers the same.
-    np.testing.assert_array_equal(Quantizer(centroids).assign(queries, ef_search=16), results[0])
+    # Another quantizer over the same words (a restarted server, a replica) builds the same
+    # graph, and the builder's thread keeps its OpenMP thread count.
+    threads = faiss.omp_get_max_threads()
+    again = Quantizer(centroids)
+    again.build_graph()
+    assert faiss.omp_get_max_threads() == threads
+    np.testing.assert_array_equal(faiss.vector_to_array(again._graph.hnsw.neighbors),
+                                  faiss.vector_to_array(graph.hnsw.neighbors))
+    np.testing.assert_array_equal(again.assign(queries, ef_search=16), results[0])
     # A wider beam can only get closer to exact search on these hard, unclustered queries.
     truth = pairwise_sq(queries, centroids).argmin(axis=1)
     assert (quantizer.assign(queries, ef_search=256) == truth).mean() >= (results[0] == truth).mean()
