@@ -1,8 +1,8 @@
 """Word assignment of photos: exact search against the HNSW graph at several beam widths.
 
 Loads one building's serving index (as a server does), extracts SIFT from query frames
-of a manifest as the endpoint does (the index's recorded feature settings and the query
-keypoint cap), then times ``Quantizer.assign`` on each frame's RootSIFT for every width: CPU time (``time.process_time``, all threads) and wall time
+of a manifest as the endpoint does (``services.localization.photo_recipe``: the index's
+recorded feature settings and the query keypoint cap), then times ``Quantizer.assign`` on each frame's RootSIFT for every width: CPU time (``time.process_time``, all threads) and wall time
 per frame, and the share of descriptors given the same word as exact search. numpy's
 BLAS is limited to one thread and glibc keeps freed memory, as in the server; faiss
 keeps its own threads. Not a pass/fail test.
@@ -84,20 +84,13 @@ def main() -> int:
 
 
 def _raw_descriptors(serving, settings, row):
-    """(n, 128) uint8 raw SIFT of the frame, decoded and extracted as the endpoint's
-    ``describe`` does for a tf-idf photo."""
-    from dataclasses import replace
-
-    from app.services.localization import query_keypoint_cap
+    """(n, 128) uint8 raw SIFT of the frame, decoded and extracted by the endpoint's recipe
+    for a tf-idf photo."""
+    from app.services.localization import photo_recipe
     from app.vision import decode, features
 
-    recorded = dict(serving.map_index.config.get("features") or {})
-    long_side = int(recorded.get("long_side") or settings.feature_long_side)
-    gray = decode.decode_gray(row.path.read_bytes(),
-                              decode.DecodeConfig(max_long_side=long_side, max_pixels=settings.max_image_pixels))
-    config = replace(features.config_from_record(recorded), long_side=long_side)
-    config = replace(config, max_keypoints=query_keypoint_cap(config.max_keypoints, settings.query_max_keypoints))
-    return features.extract(gray, config).descriptors
+    recipe = photo_recipe(serving, settings)
+    return features.extract(decode.decode_gray(row.path.read_bytes(), recipe.decode), recipe.features).descriptors
 
 
 if __name__ == "__main__":

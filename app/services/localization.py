@@ -31,6 +31,7 @@ from app.vision.confidence import Evidence
 from app.vision.map_index import MapIndex
 
 __all__ = ["SCORERS", "MAX_VIEWS", "View", "parse_tests", "load_graph", "adjacency", "localizer_config",
+           "PhotoRecipe", "photo_recipe",
            "localize", "describe", "decide", "answer", "route", "route_body"]
 
 SCORERS = localizer.SCORERS
@@ -97,17 +98,20 @@ class View:
     features_ms: float
 
 
-def _describe(serving: ServingIndex, settings: Settings, name: str, data: bytes, scorer: str = "tfidf") -> View:
+@dataclass(frozen=True)
+class PhotoRecipe:
+    """How a photo to localize against an index is decoded, described and given its words
+    (``ef_search`` as in ``localizer.encode``)."""
+
+    decode: decode.DecodeConfig
+    features: features.FeatureConfig
+    ef_search: int
+
+
+def photo_recipe(serving: ServingIndex, settings: Settings, scorer: str = "tfidf") -> PhotoRecipe:
+    """The recipe for a photo asked of ``serving`` with ``scorer``."""
     feature_cfg = dict(serving.map_index.config.get("features") or {})
     long_side = int(feature_cfg.get("long_side") or settings.feature_long_side)
-    started = time.perf_counter()
-    try:
-        gray = decode.decode_gray(data, decode.DecodeConfig(max_long_side=long_side, max_pixels=settings.max_image_pixels))
-    except WayfinderError as exc:
-        raise named_error(name, exc) from exc
-    except Exception as exc:  # any other decoder failure is a bad photo, not a server error
-        raise InvalidInput(f"{name}: the image could not be decoded") from exc
-    decoded = time.perf_counter()
     # The photo is described as the map's images were, whatever this server's settings say.
     config = replace(features.config_from_record(feature_cfg), long_side=long_side)
     ef_search = 0
@@ -117,8 +121,22 @@ def _describe(serving: ServingIndex, settings: Settings, name: str, data: bytes,
         # (its README figures were measured so).
         config = replace(config, max_keypoints=query_keypoint_cap(config.max_keypoints, settings.query_max_keypoints))
         ef_search = settings.query_hnsw_ef_search
-    feats = features.extract(gray, config)
-    query = localizer.encode(serving.map_index, feats.keypoints, feats.descriptors, ef_search)
+    return PhotoRecipe(decode.DecodeConfig(max_long_side=long_side, max_pixels=settings.max_image_pixels), config,
+                       ef_search)
+
+
+def _describe(serving: ServingIndex, settings: Settings, name: str, data: bytes, scorer: str = "tfidf") -> View:
+    recipe = photo_recipe(serving, settings, scorer)
+    started = time.perf_counter()
+    try:
+        gray = decode.decode_gray(data, recipe.decode)
+    except WayfinderError as exc:
+        raise named_error(name, exc) from exc
+    except Exception as exc:  # any other decoder failure is a bad photo, not a server error
+        raise InvalidInput(f"{name}: the image could not be decoded") from exc
+    decoded = time.perf_counter()
+    feats = features.extract(gray, recipe.features)
+    query = localizer.encode(serving.map_index, feats.keypoints, feats.descriptors, recipe.ef_search)
     done = time.perf_counter()
     return View(len(feats), query, (decoded - started) * 1000, (done - decoded) * 1000)
 
