@@ -52,7 +52,10 @@ class Settings(BaseSettings):
     not_found_confidence: float = Field(default=0.2, ge=0.0, le=1.0)
     # A verified answer is "localized" only with this many inliers or more (a sequence: their
     # mean over the views); fewer gives "uncertain" whatever the confidence. 0 turns it off.
-    localized_min_inliers: int = Field(default=34, ge=0)
+    # A place's own floor can be higher: its look-alikes' inliers at look_alike_percentile
+    # (localizer.localized_floor; an index calibrated without look-alike probes keeps 34).
+    localized_min_inliers: int = Field(default=22, ge=0)
+    look_alike_percentile: float = Field(default=75.0, ge=0.0, le=100.0)
     # Without the homography test (a tests= subset) there are no inliers to floor: such an
     # answer needs this confidence instead of localized_confidence.
     unverified_localized_confidence: float = Field(default=0.8, ge=0.0, le=1.0)

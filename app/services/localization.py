@@ -223,6 +223,7 @@ def decide(settings: Settings, config: localizer.LocalizerConfig, evidence: Evid
         not_found_below=settings.not_found_confidence,
         localized_min_inliers=settings.localized_min_inliers,
         unverified_localized_at=settings.unverified_localized_confidence,
+        look_alike_percentile=settings.look_alike_percentile,
     )
 
 

@@ -54,6 +54,8 @@ __all__ = [
     "fabmap_decide",
     "graph_answer",
     "status_for",
+    "localized_floor",
+    "LEGACY_LOCALIZED_MIN_INLIERS",
     "self_calibrate",
     "CalibrationSampling",
     "UNRECORDED_CALIBRATION_SAMPLING",
@@ -584,21 +586,25 @@ def decide(
     tag: str | None = None,
     localized_min_inliers: float = 0.0,
     unverified_localized_at: float | None = None,
+    look_alike_percentile: float = 75.0,
 ) -> tuple[str, float]:
     """Status and calibrated confidence for an answer.
 
     ``not_found`` when nothing was verified (or, without the homography test, the
     confidence is under ``not_found_below``); ``localized`` at ``localized_at`` or
     more, and, when the homography test ran, with the answer's best inliers (a
-    sequence's: their mean over the views) at ``localized_min_inliers`` or more;
-    ``uncertain`` otherwise. Without the homography test there are no inliers to
-    floor, so ``unverified_localized_at`` (when given) replaces ``localized_at``.
+    sequence's: their mean over the views) at ``localized_floor(calibration, tag,
+    localized_min_inliers, look_alike_percentile)`` or more; ``uncertain`` otherwise.
+    Without the homography test there are no inliers to floor, so
+    ``unverified_localized_at`` (when given) replaces ``localized_at``.
 
     The inlier floor is there because the confidence model is fitted on the map's own
     images, whose views the map nearly always holds. A view of an unmapped wing that
     matches the same wing on another, identical floor gets a few dozen inliers, which
     the model reads as a safe answer; on ie-tower-dev's held-out walks such answers had
-    22-47 inliers, against a median of 74 for the right stride answers.
+    22-47 inliers, against a median of 74 for the right stride answers. How many depends
+    on the place (stairs and lifts look alike on every floor, a lobby does not), so the
+    floor is set per place from the map's own look-alikes.
     """
     if not has_tag:
         return "not_found", 0.0
@@ -613,8 +619,38 @@ def decide(
         reliability = fitted.get("place_reliability", {})
         evidence = replace(evidence, place_reliability=reliability.get(tag, fitted.get("positive_rate", 0.5)))
     p = float(confidence.predict(model, confidence.feature_vector(evidence))[0])
+    floor = localized_floor(calibration, tag, localized_min_inliers, look_alike_percentile)
     return status_for(p, verified, evidence.best_inliers, min_inliers, localized_at, not_found_below,
-                      localized_min_inliers, unverified_localized_at), p
+                      floor, unverified_localized_at), p
+
+
+#: The inlier floor of every place before floors were set per place from look-alikes
+#: (chosen on ie-tower-dev; README, "Status thresholds"). A calibration without
+#: look-alike probes (an older index, or a map of a single walk, where hiding a walk
+#: leaves nothing to ask) keeps it, and so does a place added after the calibration.
+LEGACY_LOCALIZED_MIN_INLIERS = 34.0
+
+
+def localized_floor(calibration: dict | None, tag: str | None, base: float, percentile: float) -> float:
+    """The best inliers an answer naming ``tag`` needs to be ``localized``.
+
+    ``calibration["look_alikes"]`` (from ``self_calibrate``) holds, for each place of
+    the map, the best inliers of the wrong answers that named it while the walk of the
+    photo asked was hidden: how much evidence a view of somewhere else can carry for
+    that place. The floor is their ``percentile`` plus one, and never under ``base``.
+    A place no hidden walk was mistaken for gets ``base``; without look-alike probes
+    (or for a place the probes never knew) the floor is at least
+    ``LEGACY_LOCALIZED_MIN_INLIERS``. ``base`` 0 turns every floor off.
+    """
+    if base <= 0:
+        return 0.0
+    look_alikes = (calibration or {}).get("look_alikes")
+    if not isinstance(look_alikes, dict) or tag is None or tag not in look_alikes:
+        return max(base, LEGACY_LOCALIZED_MIN_INLIERS)
+    counts = look_alikes[tag]
+    if not counts:
+        return float(base)
+    return max(float(base), float(np.percentile(np.asarray(counts, np.float64), percentile)) + 1.0)
 
 
 def status_for(
@@ -672,6 +708,10 @@ class CalibrationSampling:
     (ECE 0.070-0.086 over three seeds); 15 % with twice the samples gave 0.042-0.049,
     with held-out walks still at most 2.1 % localized and wrong (README, "Confidence
     calibration").
+
+    ``walk_probes``: the look-alike probes (``localized_floor``). Each walk is hidden in
+    turn and up to this many of its frames, evenly spaced, are asked of the rest of the
+    map; 0 skips them.
     """
 
     samples: int = 600
@@ -679,6 +719,7 @@ class CalibrationSampling:
     seed: int = 0
     neighbour_frames: int = 0
     unseen_share: float = 0.15
+    walk_probes: int = 8
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -704,6 +745,8 @@ def self_calibrate(
     walks of three such images, five frames apart, calibrate sequences. Returns
     ``{"verified": model, "unverified": model, "samples": n, "sampling": dict}``; a
     model is left out when there is too little data, and the default is used instead.
+    With two walks or more and ``sampling.walk_probes``, ``"look_alikes"`` is
+    ``look_alike_inliers``'s answer.
     """
     neighbour_frames, unseen_share = sampling.neighbour_frames, sampling.unseen_share
     rng = np.random.default_rng(sampling.seed)
@@ -719,7 +762,8 @@ def self_calibrate(
     full_tests = ("homography", "query_expansion", "graph")
     verified_samples: list[tuple[confidence.Evidence, str, bool]] = []
     plain_samples: list[tuple[confidence.Evidence, str, bool]] = []
-    total_work = len(rows) + sampling.sequences
+    probes = _walk_probes(index, sampling.walk_probes)
+    total_work = len(rows) + sampling.sequences + sum(len(p) for _, p in probes)
     for i, row in enumerate(rows):
         row = int(row)
         hide_walk = index.walks[row] is not None and rng.random() < unseen_share
@@ -755,7 +799,63 @@ def self_calibrate(
         model = _fit_with_reliability(samples)
         if model:
             out[kind] = model
+    if len(probes) >= 2:
+        done = len(rows) + sampling.sequences
+
+        def tick(k: int) -> None:
+            if progress and k % 20 == 0:
+                progress((done + k) / total_work)
+
+        out["look_alikes"] = look_alike_inliers(index, adjacent, config, probes, tick)
     return out
+
+
+def _walk_probes(index: MapIndex, per_walk: int) -> list[tuple[str, list[int]]]:
+    """``(walk, rows to ask)`` for every walk of the map: up to ``per_walk`` of its rows,
+    evenly spaced along the walk."""
+    if per_walk <= 0:
+        return []
+    by_walk: dict[str, list[int]] = {}
+    for r, walk in enumerate(index.walks):
+        if walk is not None:
+            by_walk.setdefault(walk, []).append(r)
+    probes = []
+    for walk, rows in by_walk.items():
+        rows.sort(key=lambda r: (index.orders[r] if index.orders[r] is not None else -1, r))
+        picks = sorted({rows[int(i)] for i in np.linspace(0, len(rows) - 1, min(per_walk, len(rows)))})
+        probes.append((walk, picks))
+    return probes
+
+
+def look_alike_inliers(
+    index: MapIndex,
+    adjacent: Adjacency | None,
+    config: LocalizerConfig,
+    probes: list[tuple[str, list[int]]],
+    tick: Callable[[int], None] | None = None,
+) -> dict[str, list[int]]:
+    """For each place of the map, the best inliers of every wrong answer that named it
+    while a probe's whole walk was hidden (homography, query expansion and the graph
+    test), sorted; places never named wrongly get an empty list.
+
+    A walk films places the rest of the map may not hold, and the identical wings of
+    other floors then answer for them. On ie-tower-dev's held-out walks, most confident
+    wrong answers named one such place (floor 9's hallway, for the hallways of five
+    other floors), which the sampled self-localization had found reliable.
+    """
+    found: dict[str, list[int]] = {tag: [] for tag in index.tags}
+    full_tests = ("homography", "query_expansion", "graph")
+    k = 0
+    for walk, rows in probes:
+        hidden = {r for r, w in enumerate(index.walks) if w == walk}
+        for row in rows:
+            result = localize_view(index, _stored_query(index, row), full_tests, config, adjacent, hidden)
+            if result.tag is not None and result.tag != index.tags[row]:
+                found[result.tag].append(int(result.evidence.best_inliers))
+            if tick:
+                tick(k)
+            k += 1
+    return {tag: sorted(counts) for tag, counts in found.items()}
 
 
 def _fit_with_reliability(samples: list[tuple[confidence.Evidence, str, bool]], prior_weight: float = 5.0) -> dict:

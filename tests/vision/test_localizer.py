@@ -458,9 +458,10 @@ def test_self_calibrate_runs_on_the_small_map(index):
     result = localizer.self_calibrate(index, chain, sampling=sampling, progress=calls.append)
     assert isinstance(result, dict)
     assert result["samples"] <= 2 * 6
-    assert set(result) <= {"samples", "sampling", "verified", "unverified"}
+    assert set(result) <= {"samples", "sampling", "verified", "unverified", "look_alikes"}
     assert result["sampling"] == {"samples": 6, "sequences": 5, "seed": 0, "neighbour_frames": 0,
-                                  "unseen_share": localizer.CalibrationSampling().unseen_share}
+                                  "unseen_share": localizer.CalibrationSampling().unseen_share,
+                                  "walk_probes": localizer.CalibrationSampling().walk_probes}
     for kind in ("verified", "unverified"):
         if kind in result:
             assert len(result[kind]["weights"]) == len(confidence.FEATURE_NAMES)
