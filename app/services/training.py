@@ -11,7 +11,8 @@ quantizes the images stored since with its vocabulary and match projection, drop
 the deleted ones, rebuilds the tf-idf and the FAB-MAP places of the affected tags on
 the kept Chow-Liu tree (``MapIndex.updated``), keeps the confidence calibration (a
 new tag gets the calibration's default place reliability, its overall positive
-rate), and stores a new index version on the same vocabulary, swapped in the same
+rate, and the legacy inlier floor, ``localizer.LEGACY_LOCALIZED_MIN_INLIERS``, since
+no look-alike probe knew it), and stores a new index version on the same vocabulary, swapped in the same
 way. Its config's ``update`` block records what changed since the last full
 training; ``app.services.buildings.retrain_advice`` reads it.
 """

@@ -85,6 +85,11 @@ def test_incremental_training_adds_a_new_place_that_localize_finds(trained_build
     assert "place-new" in serving.fabmap_tags
     for kind in ("verified", "unverified"):
         assert "place-new" not in (serving.calibration.get(kind) or {}).get("place_reliability", {})
+    # Each place was filmed in its own walk, so training probed look-alikes for every old
+    # place; none knew the new one, which keeps the legacy inlier floor.
+    look_alikes = serving.calibration["look_alikes"]
+    assert set(look_alikes) == {"place-0", "place-1", "place-2"}
+    assert localizer.localized_floor(serving.calibration, "place-new", 22, 75) == localizer.LEGACY_LOCALIZED_MIN_INLIERS
 
 
 def test_deleted_images_drop_out_and_a_restart_loads_cleanly(settings_factory, make_client, admin_headers):

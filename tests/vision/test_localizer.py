@@ -6,6 +6,7 @@ votes from the index's own scores; Viterbi paths enumerated by hand.
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import itertools
 
@@ -430,6 +431,73 @@ def test_decide_inlier_floor_turns_localized_into_uncertain():
                             localized_min_inliers=40)[0] == "not_found"
     assert localizer.decide(confidence.Evidence(top_similarity=0.9), False, True, CALIBRATION, 12, 0.7, 0.1,
                             localized_min_inliers=40)[0] == "localized"
+
+
+def test_localized_floor_per_place_from_look_alikes():
+    look = {"look_alikes": {"lobby": [], "stairs": [10, 20, 30, 40], "lift": [50]}}
+    assert localizer.localized_floor(look, "lobby", 22, 75) == 22.0  # never mistaken: the base
+    # numpy's linear percentile: the 75th of 10, 20, 30, 40 is 32.5; one more is needed.
+    assert localizer.localized_floor(look, "stairs", 22, 75) == pytest.approx(33.5)
+    assert localizer.localized_floor(look, "stairs", 22, 0) == 22.0  # 10 + 1 is under the base
+    assert localizer.localized_floor(look, "stairs", 22, 100) == 41.0
+    assert localizer.localized_floor(look, "lift", 22, 75) == 51.0
+    legacy = localizer.LEGACY_LOCALIZED_MIN_INLIERS
+    # No probes, or a place the probes did not know (added later): the old global floor.
+    for calibration, tag in ((look, "new-place"), ({}, "lobby"), (None, "lobby"), (look, None)):
+        assert localizer.localized_floor(calibration, tag, 22, 75) == legacy
+    assert localizer.localized_floor({}, "lobby", 40, 75) == 40.0
+    assert localizer.localized_floor(look, "lift", 0, 75) == 0.0  # 0 turns every floor off
+
+
+def test_decide_uses_the_floor_of_the_answered_place():
+    # p = sigmoid(log(1 + 30) - 3) = 0.61 >= 0.5 with 30 inliers.
+    calibration = {**CALIBRATION, "look_alikes": {"lobby": [], "stairs": [28, 40, 45, 60]}}
+    evidence = confidence.Evidence(best_inliers=30)
+    lobby = localizer.decide(evidence, True, True, calibration, 12, 0.5, 0.1, tag="lobby", localized_min_inliers=22)
+    stairs = localizer.decide(evidence, True, True, calibration, 12, 0.5, 0.1, tag="stairs", localized_min_inliers=22)
+    assert lobby[0] == "localized" and stairs[0] == "uncertain"
+    assert lobby[1] == stairs[1]  # the floor moves the status, never the confidence
+    assert localizer.decide(evidence, True, True, calibration, 12, 0.5, 0.1, tag="stairs", localized_min_inliers=22,
+                            look_alike_percentile=0)[0] == "localized"  # the 0th percentile, 28, is under 30
+
+
+def test_look_alikes_name_the_place_a_hidden_walk_is_mistaken_for():
+    """Place 4 is a second copy of place 0's scene, filmed in another walk. Hiding either
+    walk makes its views answer the other place, with many inliers; a walk of a unique
+    place is mistaken for nothing with as much evidence."""
+    twin_entries = []
+    texture = texture_of(0)
+    for v in range(VIEWS_PER_PLACE):
+        f = extract_view(texture, 7000 + v)
+        twin_entries.append(ImageEntry(900 + v, "place-4", f.keypoints, f.descriptors, "walk-4", v))
+    base_entries = []
+    for place in range(N_PLACES):
+        for v in range(VIEWS_PER_PLACE):
+            f = extract_view(texture_of(place), 5000 + 10 * place + v)
+            base_entries.append(ImageEntry(100 + place * 10 + v, f"place-{place}", f.keypoints, f.descriptors,
+                                           f"walk-{place}", v))
+    twinned = MapIndex.build(base_entries + twin_entries, vocabulary.VocabularyConfig(size=64, iterations=5),
+                             match_dims=128)
+    probes = localizer._walk_probes(twinned, 2)
+    assert sorted(w for w, _ in probes) == [f"walk-{p}" for p in range(5)]
+    assert all(len(rows) == 2 for _, rows in probes)  # the first and the last frame of each walk
+    look = localizer.look_alike_inliers(twinned, None, LocalizerConfig(), probes)
+    assert set(look) == set(twinned.tags)
+    assert all(counts == sorted(counts) for counts in look.values())
+    # Each twin answered for both probes of the other, with many inliers.
+    assert sum(n >= 40 for n in look["place-0"]) == 2 and sum(n >= 40 for n in look["place-4"]) == 2
+    unique = [n for tag in ("place-1", "place-2", "place-3") for n in look[tag]]
+    assert max(unique, default=0) < 20
+    calibration = {"look_alikes": look}
+    assert localizer.localized_floor(calibration, "place-4", 22, 75) > 40
+    assert localizer.localized_floor(calibration, "place-2", 22, 75) == 22.0
+    # self_calibrate records them; with one walk there is nothing to hide, and no record.
+    fitted = localizer.self_calibrate(twinned, None, sampling=localizer.CalibrationSampling(samples=4, sequences=0,
+                                                                                             walk_probes=2))
+    assert fitted["look_alikes"] == look
+    single = dataclasses.replace(twinned, walks=["one"] * twinned.size)
+    assert "look_alikes" not in localizer.self_calibrate(single, None, sampling=localizer.CalibrationSampling(
+        samples=4, sequences=0, walk_probes=2))
 
 
 def test_unverified_answers_use_their_own_confidence_threshold():
