@@ -53,9 +53,12 @@ class Settings(BaseSettings):
     # A verified answer is "localized" only with this many inliers or more (a sequence: their
     # mean over the views); fewer gives "uncertain" whatever the confidence. 0 turns it off.
     # A place's own floor can be higher: its look-alikes' inliers at look_alike_percentile
-    # (localizer.localized_floor; an index calibrated without look-alike probes keeps 34).
+    # (localizer.localized_floor). A place the look-alike probes did not cover (an index
+    # trained before them, a map of one walk, a place added incrementally) needs at least
+    # unprobed_min_inliers, the single floor chosen before the probes.
     localized_min_inliers: int = Field(default=22, ge=0)
     look_alike_percentile: float = Field(default=75.0, ge=0.0, le=100.0)
+    unprobed_min_inliers: int = Field(default=34, ge=0)
     # Without the homography test (a tests= subset) there are no inliers to floor: such an
     # answer needs this confidence instead of localized_confidence.
     unverified_localized_confidence: float = Field(default=0.8, ge=0.0, le=1.0)

@@ -55,7 +55,7 @@ def restated(body: dict, settings, calibration: dict, setting: Setting) -> dict:
     if body["status"] == "not_found":
         return body
     localized_at, min_inliers, percentile = setting
-    floor = localized_floor(calibration, body["tag"], min_inliers, percentile)
+    floor = localized_floor(calibration, body["tag"], min_inliers, percentile, settings.unprobed_min_inliers)
     status = status_for(body["confidence"], True, body["evidence"]["best_inliers"],
                         localizer_config(settings).min_inliers, localized_at, settings.not_found_confidence,
                         floor, settings.unverified_localized_confidence)

@@ -456,8 +456,8 @@ def _settings_meta(backend: Any) -> dict[str, Any]:
     if settings is None:
         return {}
     keys = ("feature_long_side", "query_max_keypoints", "top_k", "verify_top_n", "min_inliers", "localized_confidence",
-            "localized_min_inliers", "look_alike_percentile", "unverified_localized_confidence", "not_found_confidence",
-            "cpu_workers")
+            "localized_min_inliers", "look_alike_percentile", "unprobed_min_inliers", "unverified_localized_confidence",
+            "not_found_confidence", "cpu_workers")
     return {k: getattr(settings, k) for k in keys}
 
 

@@ -224,6 +224,7 @@ def decide(settings: Settings, config: localizer.LocalizerConfig, evidence: Evid
         localized_min_inliers=settings.localized_min_inliers,
         unverified_localized_at=settings.unverified_localized_confidence,
         look_alike_percentile=settings.look_alike_percentile,
+        unprobed_min_inliers=settings.unprobed_min_inliers,
     )
 
 

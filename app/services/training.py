@@ -11,10 +11,11 @@ quantizes the images stored since with its vocabulary and match projection, drop
 the deleted ones, rebuilds the tf-idf and the FAB-MAP places of the affected tags on
 the kept Chow-Liu tree (``MapIndex.updated``), keeps the confidence calibration (a
 new tag gets the calibration's default place reliability, its overall positive
-rate, and the legacy inlier floor, ``localizer.LEGACY_LOCALIZED_MIN_INLIERS``, since
-no look-alike probe knew it), and stores a new index version on the same vocabulary, swapped in the same
-way. Its config's ``update`` block records what changed since the last full
-training; ``app.services.buildings.retrain_advice`` reads it.
+rate, and the inlier floor of a place no look-alike probe covered,
+``WAYFINDER_UNPROBED_MIN_INLIERS``), and stores a new index version on the same
+vocabulary, swapped in the same way. Its config's ``update`` block records what
+changed since the last full training; ``app.services.buildings.retrain_advice``
+reads it.
 """
 
 from __future__ import annotations

@@ -587,6 +587,7 @@ def decide(
     localized_min_inliers: float = 0.0,
     unverified_localized_at: float | None = None,
     look_alike_percentile: float = 75.0,
+    unprobed_min_inliers: float = 34.0,
 ) -> tuple[str, float]:
     """Status and calibrated confidence for an answer.
 
@@ -594,7 +595,8 @@ def decide(
     confidence is under ``not_found_below``); ``localized`` at ``localized_at`` or
     more, and, when the homography test ran, with the answer's best inliers (a
     sequence's: their mean over the views) at ``localized_floor(calibration, tag,
-    localized_min_inliers, look_alike_percentile)`` or more; ``uncertain`` otherwise.
+    localized_min_inliers, look_alike_percentile, unprobed_min_inliers)`` or more;
+    ``uncertain`` otherwise.
     Without the homography test there are no inliers to floor, so
     ``unverified_localized_at`` (when given) replaces ``localized_at``.
 
@@ -619,34 +621,36 @@ def decide(
         reliability = fitted.get("place_reliability", {})
         evidence = replace(evidence, place_reliability=reliability.get(tag, fitted.get("positive_rate", 0.5)))
     p = float(confidence.predict(model, confidence.feature_vector(evidence))[0])
-    floor = localized_floor(calibration, tag, localized_min_inliers, look_alike_percentile)
+    floor = localized_floor(calibration, tag, localized_min_inliers, look_alike_percentile, unprobed_min_inliers)
     return status_for(p, verified, evidence.best_inliers, min_inliers, localized_at, not_found_below,
                       floor, unverified_localized_at), p
 
 
 #: The inlier floor of every place before floors were set per place from look-alikes
-#: (chosen on ie-tower-dev; README, "Status thresholds"). A calibration without
-#: look-alike probes (an older index, or a map of a single walk, where hiding a walk
-#: leaves nothing to ask) keeps it, and so does a place added after the calibration.
+#: (chosen on ie-tower-dev; README, "Status thresholds"): the default floor of a place
+#: the look-alike probes did not cover (``localized_floor``).
 LEGACY_LOCALIZED_MIN_INLIERS = 34.0
 
 
-def localized_floor(calibration: dict | None, tag: str | None, base: float, percentile: float) -> float:
+def localized_floor(calibration: dict | None, tag: str | None, base: float, percentile: float,
+                    unprobed: float = LEGACY_LOCALIZED_MIN_INLIERS) -> float:
     """The best inliers an answer naming ``tag`` needs to be ``localized``.
 
     ``calibration["look_alikes"]`` (from ``self_calibrate``) holds, for each place of
     the map, the best inliers of the wrong answers that named it while the walk of the
     photo asked was hidden: how much evidence a view of somewhere else can carry for
     that place. The floor is their ``percentile`` plus one, and never under ``base``.
-    A place no hidden walk was mistaken for gets ``base``; without look-alike probes
-    (or for a place the probes never knew) the floor is at least
-    ``LEGACY_LOCALIZED_MIN_INLIERS``. ``base`` 0 turns every floor off.
+    A place no hidden walk was mistaken for gets ``base``. A place the probes did not
+    cover (a calibration without them: an older index, or a map of a single walk, where
+    hiding the walk leaves nothing to ask; or a place added after the calibration) gets
+    ``max(base, unprobed)``, since nothing is known of its look-alikes. ``base`` 0 turns
+    every floor off.
     """
     if base <= 0:
         return 0.0
     look_alikes = (calibration or {}).get("look_alikes")
     if not isinstance(look_alikes, dict) or tag is None or tag not in look_alikes:
-        return max(base, LEGACY_LOCALIZED_MIN_INLIERS)
+        return float(max(base, unprobed))
     counts = look_alikes[tag]
     if not counts:
         return float(base)
@@ -840,8 +844,8 @@ def look_alike_inliers(
 
     A walk films places the rest of the map may not hold, and the identical wings of
     other floors then answer for them. On ie-tower-dev's held-out walks, most confident
-    wrong answers named one such place (floor 9's hallway, for the hallways of five
-    other floors), which the sampled self-localization had found reliable.
+    wrong answers named one such place (floor 9's hallway, for the hallways of other
+    floors), which the sampled self-localization had found reliable.
     """
     found: dict[str, list[int]] = {tag: [] for tag in index.tags}
     full_tests = ("homography", "query_expansion", "graph")

@@ -50,3 +50,32 @@ def test_the_query_quantizer_width_comes_from_the_environment(monkeypatch) -> No
     assert Settings(admin_token="x").query_hnsw_ef_search == 0
     with pytest.raises(ValidationError, match="query_hnsw_ef_search"):
         Settings(admin_token="x", query_hnsw_ef_search=-1)
+
+
+def test_the_status_floors_come_from_the_environment(monkeypatch) -> None:
+    from app.services.localization import decide
+    from app.vision.confidence import Evidence
+
+    # p = sigmoid(log1p(best_inliers) - 3): 0.61 at 30 inliers, over the 0.5 to be localized.
+    calibration = {"verified": {"mean": [0.0] * 8, "scale": [1.0] * 8, "weights": [1, 0, 0, 0, 0, 0, 0, 0],
+                                "bias": -3.0},
+                   "look_alikes": {"stairs": [20, 30, 40, 50], "lobby": []}}
+    evidence = Evidence(best_inliers=30)
+
+    def status(tag: str) -> str:
+        settings = Settings(admin_token="x")
+        return decide(settings, localizer_config(settings), evidence, True, tag, calibration)[0]
+
+    defaults = Settings(admin_token="x")
+    assert (defaults.localized_min_inliers, defaults.look_alike_percentile, defaults.unprobed_min_inliers) == (22, 75, 34)
+    # The lobby was never mistaken (22), the stairs' 75th percentile is 42.5, the atrium was not probed (34).
+    assert [status(t) for t in ("lobby", "stairs", "atrium")] == ["localized", "uncertain", "uncertain"]
+    monkeypatch.setenv("WAYFINDER_LOOK_ALIKE_PERCENTILE", "25")  # 27.5: 30 inliers are enough
+    monkeypatch.setenv("WAYFINDER_UNPROBED_MIN_INLIERS", "30")
+    assert [status(t) for t in ("lobby", "stairs", "atrium")] == ["localized", "localized", "localized"]
+    monkeypatch.setenv("WAYFINDER_LOCALIZED_MIN_INLIERS", "31")  # the base lifts every floor
+    assert [status(t) for t in ("lobby", "stairs", "atrium")] == ["uncertain", "uncertain", "uncertain"]
+    with pytest.raises(ValidationError, match="look_alike_percentile"):
+        Settings(admin_token="x", look_alike_percentile=101)
+    with pytest.raises(ValidationError, match="unprobed_min_inliers"):
+        Settings(admin_token="x", unprobed_min_inliers=-1)

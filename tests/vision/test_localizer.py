@@ -446,6 +446,10 @@ def test_localized_floor_per_place_from_look_alikes():
     for calibration, tag in ((look, "new-place"), ({}, "lobby"), (None, "lobby"), (look, None)):
         assert localizer.localized_floor(calibration, tag, 22, 75) == legacy
     assert localizer.localized_floor({}, "lobby", 40, 75) == 40.0
+    # The floor of a place the probes did not cover is a setting of its own.
+    assert localizer.localized_floor({}, "lobby", 22, 75, unprobed=25) == 25.0
+    assert localizer.localized_floor(look, "new-place", 22, 75, unprobed=10) == 22.0
+    assert localizer.localized_floor(look, "lift", 22, 75, unprobed=10) == 51.0  # a probed place ignores it
     assert localizer.localized_floor(look, "lift", 0, 75) == 0.0  # 0 turns every floor off
 
 
@@ -459,6 +463,11 @@ def test_decide_uses_the_floor_of_the_answered_place():
     assert lobby[1] == stairs[1]  # the floor moves the status, never the confidence
     assert localizer.decide(evidence, True, True, calibration, 12, 0.5, 0.1, tag="stairs", localized_min_inliers=22,
                             look_alike_percentile=0)[0] == "localized"  # the 0th percentile, 28, is under 30
+    # A place the probes did not cover: the unprobed floor (34 by default, here 30).
+    assert localizer.decide(evidence, True, True, calibration, 12, 0.5, 0.1, tag="atrium",
+                            localized_min_inliers=22)[0] == "uncertain"
+    assert localizer.decide(evidence, True, True, calibration, 12, 0.5, 0.1, tag="atrium", localized_min_inliers=22,
+                            unprobed_min_inliers=30)[0] == "localized"
 
 
 def test_look_alikes_name_the_place_a_hidden_walk_is_mistaken_for():
