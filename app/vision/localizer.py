@@ -55,6 +55,7 @@ __all__ = [
     "graph_answer",
     "status_for",
     "localized_floor",
+    "look_alike_inliers",
     "LEGACY_LOCALIZED_MIN_INLIERS",
     "self_calibrate",
     "CalibrationSampling",
