@@ -576,6 +576,12 @@ def combine_sequence(views: list[ViewResult], adjacent: Adjacency | None) -> Seq
     return SequenceResult(view_tags[0], view_tags, evidence, agreeing)
 
 
+#: The inlier floor of every place before floors were set per place from look-alikes
+#: (chosen on ie-tower-dev; README, "Status thresholds"): the default floor of a place
+#: the look-alike probes did not cover (``localized_floor``).
+LEGACY_LOCALIZED_MIN_INLIERS = 34.0
+
+
 def decide(
     evidence: confidence.Evidence,
     verified: bool,
@@ -588,7 +594,7 @@ def decide(
     localized_min_inliers: float = 0.0,
     unverified_localized_at: float | None = None,
     look_alike_percentile: float = 75.0,
-    unprobed_min_inliers: float = 34.0,
+    unprobed_min_inliers: float = LEGACY_LOCALIZED_MIN_INLIERS,
 ) -> tuple[str, float]:
     """Status and calibrated confidence for an answer.
 
@@ -625,12 +631,6 @@ def decide(
     floor = localized_floor(calibration, tag, localized_min_inliers, look_alike_percentile, unprobed_min_inliers)
     return status_for(p, verified, evidence.best_inliers, min_inliers, localized_at, not_found_below,
                       floor, unverified_localized_at), p
-
-
-#: The inlier floor of every place before floors were set per place from look-alikes
-#: (chosen on ie-tower-dev; README, "Status thresholds"): the default floor of a place
-#: the look-alike probes did not cover (``localized_floor``).
-LEGACY_LOCALIZED_MIN_INLIERS = 34.0
 
 
 def localized_floor(calibration: dict | None, tag: str | None, base: float, percentile: float,
@@ -695,6 +695,10 @@ def _neighbourhood(index: MapIndex, row: int, frames: int | None) -> set[int]:
             hidden.add(r)
     hidden.add(row)
     return hidden
+
+
+#: The tests a self-calibration sample and a look-alike probe are answered with.
+CALIBRATION_TESTS = ("homography", "query_expansion", "graph")
 
 
 @dataclass(frozen=True)
@@ -764,7 +768,6 @@ def self_calibrate(
         if w is not None and o is not None:
             by_walk.setdefault(w, []).append((o, r))
     order_lookup = {w: dict(items) for w, items in by_walk.items()}
-    full_tests = ("homography", "query_expansion", "graph")
     verified_samples: list[tuple[confidence.Evidence, str, bool]] = []
     plain_samples: list[tuple[confidence.Evidence, str, bool]] = []
     probes = _walk_probes(index, sampling.walk_probes)
@@ -775,7 +778,7 @@ def self_calibrate(
         hidden = _neighbourhood(index, row, None if hide_walk else neighbour_frames)
         query = _stored_query(index, row)
         truth = index.tags[row]
-        for tests, samples in ((full_tests, verified_samples), (("graph",), plain_samples)):
+        for tests, samples in ((CALIBRATION_TESTS, verified_samples), (("graph",), plain_samples)):
             result = localize_view(index, query, tests, config, adjacent, hidden)
             if result.tag is not None:
                 samples.append((result.evidence, result.tag, result.tag == truth))
@@ -793,7 +796,8 @@ def self_calibrate(
         hidden: set[int] = set()
         for v in views:
             hidden |= _neighbourhood(index, int(v), None if hide_walk else neighbour_frames)
-        results = [localize_view(index, _stored_query(index, int(v)), full_tests, config, adjacent, hidden) for v in views]
+        results = [localize_view(index, _stored_query(index, int(v)), CALIBRATION_TESTS, config, adjacent, hidden)
+                   for v in views]
         combined = combine_sequence(results, adjacent)
         if combined.tag is not None:
             verified_samples.append((combined.evidence, combined.tag, combined.tag == index.tags[row]))
@@ -849,12 +853,11 @@ def look_alike_inliers(
     floors), which the sampled self-localization had found reliable.
     """
     found: dict[str, list[int]] = {tag: [] for tag in index.tags}
-    full_tests = ("homography", "query_expansion", "graph")
     k = 0
-    for walk, rows in probes:
-        hidden = {r for r, w in enumerate(index.walks) if w == walk}
+    for _, rows in probes:
+        hidden = _neighbourhood(index, rows[0], None)  # the probe's whole walk
         for row in rows:
-            result = localize_view(index, _stored_query(index, row), full_tests, config, adjacent, hidden)
+            result = localize_view(index, _stored_query(index, row), CALIBRATION_TESTS, config, adjacent, hidden)
             if result.tag is not None and result.tag != index.tags[row]:
                 found[result.tag].append(int(result.evidence.best_inliers))
             if tick:
