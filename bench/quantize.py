@@ -2,8 +2,9 @@
 
 Loads one building's serving index (as a server does), extracts SIFT from query frames
 of a manifest as the endpoint does (``services.localization.photo_recipe``: the index's
-recorded feature settings and the query keypoint cap), then times ``Quantizer.assign`` on each frame's RootSIFT for every width: CPU time (``time.process_time``, all threads) and wall time
-per frame, and the share of descriptors given the same word as exact search. numpy's
+recorded feature settings and the query keypoint cap), then times ``Quantizer.assign`` on
+each frame's RootSIFT for every width: CPU time (``time.process_time``, all threads) and wall
+time per frame, and the share of descriptors given the same word as exact search. numpy's
 BLAS is limited to one thread and glibc keeps freed memory, as in the server; faiss
 keeps its own threads. Not a pass/fail test.
 
@@ -43,8 +44,9 @@ def main() -> int:
     from app.evaluation.manifest import read_manifest
     from app.models import Building
     from app.serving import load_serving_index
+    from app.services.localization import photo_recipe
     from app.threads import limit_numpy_blas
-    from app.vision import features
+    from app.vision import decode, features
 
     settings = Settings(admin_token="bench-" + "x" * 20, database_url=args.database_url)
     keep_freed_memory(settings.malloc_trim_threshold_mb)
@@ -60,7 +62,9 @@ def main() -> int:
     questions = [row for row in read_manifest(args.manifest) if row.split == "query"]
     step = max(1, len(questions) // max(1, args.frames))
     rows = questions[::step][: args.frames]
-    rootsift = [features.root_sift(_raw_descriptors(serving, settings, row)) for row in rows]
+    recipe = photo_recipe(serving, settings)  # a tf-idf photo's decode and SIFT settings
+    rootsift = [features.root_sift(features.extract(decode.decode_gray(row.path.read_bytes(), recipe.decode),
+                                                    recipe.features).descriptors) for row in rows]
     rootsift = [x for x in rootsift if x.shape[0]]
     exact = [quantizer.assign(x) for x in rootsift]
     quantizer.build_graph()
@@ -81,16 +85,6 @@ def main() -> int:
         print(f"{name:>16} {statistics.median(cpu):7.2f} ms {statistics.median(wall):7.2f} ms "
               f"{same / max(1, total):9.2%}")
     return 0
-
-
-def _raw_descriptors(serving, settings, row):
-    """(n, 128) uint8 raw SIFT of the frame, decoded and extracted by the endpoint's recipe
-    for a tf-idf photo."""
-    from app.services.localization import photo_recipe
-    from app.vision import decode, features
-
-    recipe = photo_recipe(serving, settings)
-    return features.extract(decode.decode_gray(row.path.read_bytes(), recipe.decode), recipe.features).descriptors
 
 
 if __name__ == "__main__":
