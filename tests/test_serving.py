@@ -80,7 +80,7 @@ def test_an_index_stored_without_match_codes_still_serves(settings_factory, make
     engine.dispose()
     with make_client(settings) as client:
         after = _localize(client, building_id, info)
-        assert client.app.state.registry.peek(building_id)[0].map_index.descriptors[0].dtype == np.float16
+        assert client.app.state.registry.peek(building_id)[0].map_index.descriptors[0].dtype == np.float32
     assert after["status"] == before["status"] and after["tag"] == before["tag"]
     assert after["confidence"] == before["confidence"]
     assert [(m["image_id"], m["inliers"]) for m in after["matches"]] == [

@@ -212,6 +212,7 @@ class _Verifier:
             [self.index.keypoints[r] for r in todo],
             [self.index.descriptors[r] for r in todo],
             self.config,
+            codes=True,
         )
         self.inliers.update(zip(todo, (int(c) for c in counts)))
 

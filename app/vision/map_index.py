@@ -87,8 +87,10 @@ class MapIndex:
     """Everything localization reads, in memory.
 
     ``image_ids``: (N,) int64. ``tags``: N place tags. ``words``: N arrays (n_i,) int32,
-    aligned with each image's keypoints. ``descriptors``: N arrays (n_i, d) float16,
-    the match codes (``verify.pack_codes``) of RootSIFT projected by ``projection``.
+    aligned with each image's keypoints. ``descriptors``: N arrays (n_i, d) float32, the
+    match codes (``verify.pack_codes``) of RootSIFT projected by ``projection``, widened
+    from float16 (``verify.widened_codes``: the same values, so ``to_bytes`` stores the
+    codes unchanged; read them with ``verify.unpack_codes``).
     ``keypoints``: N arrays (n_i, 2) float32. ``calibration``: the confidence model's
     parameters (see ``confidence``), fitted after training; empty means the built-in
     default.
@@ -194,7 +196,7 @@ class MapIndex:
             orders=[e.order for e in entries],
             words=words,
             keypoints=[np.ascontiguousarray(e.keypoints, np.float32) for e in entries],
-            descriptors=[verify.pack_codes(projection.apply(r)) for r in rootsift],
+            descriptors=[verify.widened_codes(verify.pack_codes(projection.apply(r))) for r in rootsift],
             projection=projection,
             config=config,
             fabmap=appearance,
@@ -204,8 +206,8 @@ class MapIndex:
     # -- incremental updates ------------------------------------------------------
 
     def _encode(self, entries: Sequence[ImageEntry]) -> tuple[list[np.ndarray], list[np.ndarray], np.ndarray]:
-        """Words (n_i,) int32 and match codes (n_i, d) float16 per entry with this
-        index's quantizer and projection, and the (sum n_i,) float32 quantization
+        """Words (n_i,) int32 and widened match codes (n_i, d) float32 per entry with
+        this index's quantizer and projection, and the (sum n_i,) float32 quantization
         distances."""
         rootsift = [features.root_sift(e.descriptors) for e in entries]
         flat = np.concatenate(rootsift, axis=0) if rootsift else np.zeros((0, 128), np.float32)
@@ -215,7 +217,7 @@ class MapIndex:
         distances = quantization_distances(flat, self.centroids, flat_words)
         lengths = np.array([r.shape[0] for r in rootsift], np.int64)
         words = list(np.split(flat_words, np.cumsum(lengths)[:-1])) if rootsift else []
-        return words, [verify.pack_codes(self.projection.apply(r)) for r in rootsift], distances
+        return words, [verify.widened_codes(verify.pack_codes(self.projection.apply(r))) for r in rootsift], distances
 
     def _derived(self, image_ids: np.ndarray, tags: list[str], walks: list, orders: list, words: list[np.ndarray],
                  keypoints: list[np.ndarray], descriptors: list[np.ndarray], fabmap: FabMap | None,
@@ -491,8 +493,8 @@ class MapIndex:
     @staticmethod
     def _stored_matching(stored: tuple[np.ndarray, np.ndarray], splits: np.ndarray, n_words: int,
                          dims: int) -> tuple[list[np.ndarray], list[np.ndarray]]:
-        """Per-image views of the blob's flat (M, 2) float32 keypoints and (M, d) codes
-        (float16, or int8 from earlier versions)."""
+        """Per-image views of the blob's flat (M, 2) float32 keypoints and of its (M, d)
+        codes (float16, or int8 from earlier versions) widened to float32."""
         flat_keypoints, flat_codes = stored
         if flat_keypoints.dtype != np.float32 or flat_keypoints.shape != (n_words, 2):
             raise ValueError(f"keypoints are {flat_keypoints.dtype} {flat_keypoints.shape}, expected float32 "
@@ -500,7 +502,7 @@ class MapIndex:
         if flat_codes.dtype not in verify.CODE_DTYPES or flat_codes.shape != (n_words, dims):
             raise ValueError(f"match codes are {flat_codes.dtype} {flat_codes.shape}, expected float16 or int8 "
                              f"({n_words}, {dims})")
-        return list(np.split(flat_keypoints, splits)), list(np.split(flat_codes, splits))
+        return list(np.split(flat_keypoints, splits)), list(np.split(verify.widened_codes(flat_codes), splits))
 
     @staticmethod
     def _recomputed_matching(image_ids: np.ndarray, words: list[np.ndarray],
@@ -516,13 +518,13 @@ class MapIndex:
                 # A placeholder row, removed by ``updated``.
                 missing.append(int(image_id))
                 keypoints.append(np.zeros((0, 2), np.float32))
-                descriptors.append(np.zeros((0, projection.dims), verify.CODE_DTYPE))
+                descriptors.append(np.zeros((0, projection.dims), np.float32))
                 continue
             kp, desc = images[int(image_id)]
             if kp.shape[0] != w.shape[0]:
                 raise ValueError(f"image {int(image_id)}: {kp.shape[0]} keypoints but {w.shape[0]} words")
             keypoints.append(np.ascontiguousarray(kp, np.float32))
-            descriptors.append(verify.pack_codes(projection.apply(features.root_sift(desc))))
+            descriptors.append(verify.widened_codes(verify.pack_codes(projection.apply(features.root_sift(desc)))))
         return keypoints, descriptors, missing
 
 

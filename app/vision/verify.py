@@ -5,6 +5,9 @@ image, on RootSIFT projected by PCA to ``MatchProjection.dims`` dimensions (64
 matched full 128-d accuracy on ie-tower-dev at half the cost). A map keeps its
 projected descriptors as float16 match codes (``pack_codes``), half of float32's
 bytes, so an index loads from one stored array instead of re-projecting every image.
+In memory the codes are widened to float32 once, when the index is built or loaded
+(``widened_codes``), because converting float16 on every photo was most of the cost of
+unpacking the candidates' codes.
 (int8 codes, a quarter, measured worse: Corridor Recall@1 67.6 -> 63.1 % and more
 confident wrong answers on ie-tower-dev's held-out walks; older int8 blobs still load.)
 Each candidate is matched with its own matrix product, small enough to stay in cache;
@@ -29,6 +32,7 @@ __all__ = [
     "CODE_DTYPES",
     "pack_codes",
     "unpack_codes",
+    "widened_codes",
     "batch_ratio_matches",
     "homography_inliers",
     "verify_candidates",
@@ -119,13 +123,23 @@ def pack_codes(descriptors: np.ndarray) -> np.ndarray:
 
 
 def unpack_codes(codes: np.ndarray) -> np.ndarray:
-    """(n, d) float16 (or older int8) match codes -> (n, d) float32 unit rows. Empty
-    in, empty out."""
+    """(n, d) float16 (or older int8) match codes, or ``widened_codes`` of them ->
+    (n, d) float32 unit rows. Empty in, empty out."""
     x = np.asarray(codes).astype(np.float32)
     if x.shape[0] == 0:
         return x
     x /= np.maximum(np.sqrt(np.einsum("ij,ij->i", x, x))[:, None], 1e-7)
     return x
+
+
+def widened_codes(codes: np.ndarray) -> np.ndarray:
+    """(n, d) float16 (or older int8) match codes -> (n, d) float32 holding the very same
+    values, not renormalised: what a ``MapIndex`` keeps in memory. ``unpack_codes`` of
+    them equals ``unpack_codes`` of the codes, bit for bit, and ``pack_codes`` of float16
+    ones gives those codes back; converting float16 once at load instead of on every
+    photo saves the conversion that took most of ``unpack_codes``'s time. Empty in,
+    empty out."""
+    return np.ascontiguousarray(codes, dtype=np.float32)
 
 
 def _ratio_keep(best: np.ndarray, second: np.ndarray, ratio: float) -> np.ndarray:
@@ -135,11 +149,14 @@ def _ratio_keep(best: np.ndarray, second: np.ndarray, ratio: float) -> np.ndarra
     return d_best < (ratio * ratio) * d_second
 
 
-def batch_ratio_matches(query: np.ndarray, references: list[np.ndarray], ratio: float = 0.85) -> list[np.ndarray]:
+def batch_ratio_matches(query: np.ndarray, references: list[np.ndarray], ratio: float = 0.85,
+                        codes: bool = False) -> list[np.ndarray]:
     """Ratio-test matches of one query against several images.
 
     ``query``: (n, d) unit float32; ``references``: list of (m_i, d) unit float32,
-    or of (m_i, d) match codes (``pack_codes``), unpacked one image at a time.
+    or of (m_i, d) match codes (``pack_codes``), unpacked one image at a time. With
+    ``codes`` every reference is read as match codes, float32 ones too (``widened_codes``,
+    as a ``MapIndex`` keeps them).
     Returns one (k_i, 2) int32 array of ``(query_row, reference_row)`` per reference;
     a reference with fewer than 2 descriptors gets no matches.
     """
@@ -153,7 +170,7 @@ def batch_ratio_matches(query: np.ndarray, references: list[np.ndarray], ratio: 
         if reference.shape[0] < 2:
             out.append(empty)
             continue
-        if reference.dtype in CODE_DTYPES:
+        if codes or reference.dtype in CODE_DTYPES:
             reference = unpack_codes(reference)
         # One image's (n, m_i) block stays in the core's cache (500 x 1000 float32 is
         # 2 MB); one product over every candidate wrote a 50 MB matrix and then read it
@@ -204,19 +221,20 @@ def verify_candidates(
     candidate_keypoints: list[np.ndarray],
     candidate_descriptors: list[np.ndarray],
     config: VerifyConfig = VerifyConfig(),
+    codes: bool = False,
 ) -> np.ndarray:
     """Homography inlier count of the query against each candidate: (C,) int32.
 
     ``query_keypoints`` (n, 2) float32 and ``query_descriptors`` (n, d) unit float32
     (already projected); candidates likewise, one array each (descriptors may be
-    match codes, as a ``MapIndex`` keeps them).
+    match codes; ``codes`` as in ``batch_ratio_matches``).
     """
     if config.query_points:
         query_keypoints = query_keypoints[: config.query_points]
         query_descriptors = query_descriptors[: config.query_points]
     if config.reference_points:
         candidate_descriptors = [d[: config.reference_points] for d in candidate_descriptors]
-    matches = batch_ratio_matches(query_descriptors, candidate_descriptors, config.ratio)
+    matches = batch_ratio_matches(query_descriptors, candidate_descriptors, config.ratio, codes)
     inliers = np.zeros(len(candidate_keypoints), np.int32)
     for c, (pairs, keypoints) in enumerate(zip(matches, candidate_keypoints)):
         if pairs.shape[0] >= 4:

@@ -105,11 +105,13 @@ def test_build_records_its_recipe(projected):
     assert all(0.0 <= f <= 1.0 for _, f in stages)
 
 
-def test_match_codes_are_the_packed_projection_of_rootsift(projected):
+def test_match_codes_are_the_packed_projection_of_rootsift_held_as_float32(projected):
     index, feats, _ = projected
     for codes, f in zip(index.descriptors, feats.values(), strict=True):
         expected = verify.pack_codes(index.projection.apply(features.root_sift(f.descriptors)))
-        assert codes.dtype == np.float16 and np.array_equal(codes, expected)
+        assert codes.dtype == np.float32 and np.array_equal(codes, expected.astype(np.float32))
+        assert np.array_equal(verify.pack_codes(codes), expected)
+        assert np.array_equal(verify.unpack_codes(codes), verify.unpack_codes(expected))
 
 
 def _with_arrays(blob: bytes, **replaced: np.ndarray) -> bytes:
@@ -130,8 +132,14 @@ def test_a_stored_blob_loads_without_the_images_features(projected):
     _assert_same(index, from_blob)
     # The same arrays as recomputing them from the features.
     _assert_same(from_blob, _round_trip(index, feats))
-    assert all(d.dtype == np.float16 for d in from_blob.descriptors)
+    assert all(d.dtype == np.float32 for d in from_blob.descriptors)
     assert all(k.dtype == np.float32 for k in from_blob.keypoints)
+    # Stored as float16 codes; saving the loaded index writes the very same codes.
+    with np.load(io.BytesIO(blob), allow_pickle=False) as z, \
+            np.load(io.BytesIO(from_blob.to_bytes()), allow_pickle=False) as again:
+        assert z["match_codes"].dtype == np.float16
+        assert again["match_codes"].dtype == np.float16
+        assert np.array_equal(z["match_codes"], again["match_codes"])
 
 
 def test_a_blob_with_older_int8_codes_still_loads(projected):
@@ -141,7 +149,8 @@ def test_a_blob_with_older_int8_codes_still_loads(projected):
         codes = older_int8_codes(z["match_codes"])
     older = MapIndex.from_bytes(_with_arrays(blob, match_codes=codes),
                                 MapIndex.centroids_from_bytes(index.centroids_bytes()))
-    assert all(d.dtype == np.int8 for d in older.descriptors)
+    assert all(d.dtype == np.float32 for d in older.descriptors)
+    assert np.array_equal(np.concatenate(older.descriptors), codes.astype(np.float32))
     assert [d.shape for d in older.descriptors] == [d.shape for d in index.descriptors]
     for mine, theirs in zip(index.descriptors, older.descriptors, strict=True):
         cosines = np.einsum("ij,ij->i", verify.unpack_codes(mine), verify.unpack_codes(theirs))

@@ -285,3 +285,20 @@ def test_ratio_matches_against_codes_equal_matches_against_their_unpacked_rows()
     assert len(from_codes) == 4
     assert all(np.array_equal(a, b) for a, b in zip(from_codes, unpacked, strict=True))
     assert from_codes[1].shape == (0, 2) and from_codes[2].shape == (0, 2)
+
+
+def test_widened_codes_hold_the_codes_values_and_match_as_the_codes_do():
+    """A MapIndex keeps float16 codes widened to float32; read as codes they give the
+    same rows and matches bit for bit, and they pack back to the same codes."""
+    rng = np.random.default_rng(6)
+    query = _unit(rng, 60, 32)
+    codes = [verify.pack_codes(_unit(rng, m, 32)) for m in (40, 1, 0, 75)]
+    widened = [verify.widened_codes(c) for c in codes]
+    assert all(w.dtype == np.float32 and w.flags.c_contiguous for w in widened)
+    assert all(np.array_equal(verify.pack_codes(w), c) for w, c in zip(widened, codes, strict=True))
+    assert all(np.array_equal(verify.unpack_codes(w), verify.unpack_codes(c)) for w, c in zip(widened, codes))
+    from_codes = verify.batch_ratio_matches(query, codes, 0.85)
+    from_widened = verify.batch_ratio_matches(query, widened, 0.85, codes=True)
+    assert all(np.array_equal(a, b) for a, b in zip(from_codes, from_widened, strict=True))
+    assert sum(m.shape[0] for m in from_codes) > 0
+    assert verify.widened_codes(np.zeros((0, 32), np.float16)).shape == (0, 32)
