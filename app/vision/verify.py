@@ -135,10 +135,8 @@ def unpack_codes(codes: np.ndarray) -> np.ndarray:
 def widened_codes(codes: np.ndarray) -> np.ndarray:
     """(n, d) float16 (or older int8) match codes -> (n, d) float32 holding the very same
     values, not renormalised: what a ``MapIndex`` keeps in memory. ``unpack_codes`` of
-    them equals ``unpack_codes`` of the codes, bit for bit, and ``pack_codes`` of float16
-    ones gives those codes back; converting float16 once at load instead of on every
-    photo saves the conversion that took most of ``unpack_codes``'s time. Empty in,
-    empty out."""
+    them equals ``unpack_codes`` of the codes bit for bit, and ``pack_codes`` of float16
+    ones gives those codes back. Empty in, empty out."""
     return np.ascontiguousarray(codes, dtype=np.float32)
 
 
