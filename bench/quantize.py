@@ -21,54 +21,34 @@ import sys
 import time
 from pathlib import Path
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-DEFAULT_MANIFEST = Path(__file__).resolve().parents[2] / "shared" / "datasets" / "ie-tower-dev" / "manifest.csv"
+from serving_index import add_index_arguments, open_serving_index, query_rows  # noqa: E402
 
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--database-url", required=True)
-    parser.add_argument("--building", default="ie-tower-dev", help="building name or id")
-    parser.add_argument("--manifest", type=Path, default=DEFAULT_MANIFEST)
+    add_index_arguments(parser)
     parser.add_argument("--frames", type=int, default=60, help="query frames, evenly spread (split=query)")
     parser.add_argument("--widths", default="0,16,32,64", help="beam widths; 0 is exact search")
     parser.add_argument("--repeat", type=int, default=2, help="timed passes per width (the last is reported)")
     args = parser.parse_args()
 
-    from sqlalchemy import select
-
-    from app.allocator import keep_freed_memory
-    from app.config import Settings
-    from app.db import create_engine_from_url, create_session_factory
-    from app.evaluation.manifest import read_manifest
-    from app.models import Building
-    from app.serving import load_serving_index
     from app.services.localization import photo_recipe
-    from app.threads import limit_numpy_blas
     from app.vision import decode, features
 
-    settings = Settings(admin_token="bench-" + "x" * 20, database_url=args.database_url)
-    keep_freed_memory(settings.malloc_trim_threshold_mb)
-    limit_numpy_blas(settings.numpy_blas_threads)
-    engine = create_engine_from_url(args.database_url)
-    with create_session_factory(engine)() as session:
-        where = Building.id == int(args.building) if args.building.isdigit() else Building.name == args.building
-        building = session.scalars(select(Building).where(where)).one()
-        serving = load_serving_index(session, building.id, building.serving_index_id)
-    engine.dispose()
+    name, serving, settings = open_serving_index(args.database_url, args.building)
     quantizer = serving.map_index.quantizer
 
-    questions = [row for row in read_manifest(args.manifest) if row.split == "query"]
-    step = max(1, len(questions) // max(1, args.frames))
-    rows = questions[::step][: args.frames]
+    rows = query_rows(args.manifest, args.frames)
     recipe = photo_recipe(serving, settings)  # a tf-idf photo's decode and SIFT settings
     rootsift = [features.root_sift(features.extract(decode.decode_gray(row.path.read_bytes(), recipe.decode),
                                                     recipe.features).descriptors) for row in rows]
     rootsift = [x for x in rootsift if x.shape[0]]
     exact = [quantizer.assign(x) for x in rootsift]
     quantizer.build_graph()
-    print(f"{building.name}: {quantizer.size} words; {len(rootsift)} frames, median "
+    print(f"{name}: {quantizer.size} words; {len(rootsift)} frames, median "
           f"{statistics.median(x.shape[0] for x in rootsift):.0f} descriptors a frame")
     print(f"{'search':>16} {'CPU p50':>9} {'wall p50':>9} {'same word':>10}")
     for width in (int(w) for w in args.widths.split(",") if w.strip()):

@@ -1,0 +1,64 @@
+"""One building's serving index, loaded in a bench process as a server loads it.
+
+Shared by the in-process benches that time the request path on a trained database
+(``quantize.py``, ``match_codes.py``).
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from app.config import Settings
+    from app.evaluation.manifest import ManifestRow
+    from app.serving import ServingIndex
+
+DEFAULT_MANIFEST = Path(__file__).resolve().parents[2] / "shared" / "datasets" / "ie-tower-dev" / "manifest.csv"
+
+
+def add_index_arguments(parser: argparse.ArgumentParser) -> None:
+    """``--database-url``, ``--building`` and ``--manifest`` (whose query frames are asked)."""
+    parser.add_argument("--database-url", required=True)
+    parser.add_argument("--building", default="ie-tower-dev", help="building name or id")
+    parser.add_argument("--manifest", type=Path, default=DEFAULT_MANIFEST)
+
+
+def query_rows(manifest: Path, frames: int) -> list[ManifestRow]:
+    """Up to ``frames`` rows of ``split=query``, evenly spread over the manifest."""
+    from app.evaluation.manifest import read_manifest
+
+    questions = [row for row in read_manifest(manifest) if row.split == "query"]
+    step = max(1, len(questions) // max(1, frames))
+    return questions[::step][:frames]
+
+
+def open_serving_index(database_url: str, building: str) -> tuple[str, ServingIndex, Settings]:
+    """``(building name, ServingIndex, Settings)`` for ``building`` (a name or an id).
+
+    Applies the server's process settings first: glibc keeps freed memory and numpy's
+    BLAS runs its configured threads (one by default); faiss keeps its own threads.
+    """
+    from sqlalchemy import select
+
+    from app.allocator import keep_freed_memory
+    from app.config import Settings
+    from app.db import create_engine_from_url, create_session_factory
+    from app.models import Building
+    from app.serving import load_serving_index
+    from app.threads import limit_numpy_blas
+
+    settings = Settings(admin_token="bench-" + "x" * 20, database_url=database_url)
+    keep_freed_memory(settings.malloc_trim_threshold_mb)
+    limit_numpy_blas(settings.numpy_blas_threads)
+    engine = create_engine_from_url(database_url)
+    try:
+        with create_session_factory(engine)() as session:
+            where = Building.id == int(building) if building.isdigit() else Building.name == building
+            found = session.scalars(select(Building).where(where)).one()
+            serving = load_serving_index(session, found.id, found.serving_index_id)
+            name = found.name
+    finally:
+        engine.dispose()
+    return name, serving, settings
