@@ -196,7 +196,7 @@ class MapIndex:
             orders=[e.order for e in entries],
             words=words,
             keypoints=[np.ascontiguousarray(e.keypoints, np.float32) for e in entries],
-            descriptors=[verify.widened_codes(verify.pack_codes(projection.apply(r))) for r in rootsift],
+            descriptors=[_held_codes(projection, r) for r in rootsift],
             projection=projection,
             config=config,
             fabmap=appearance,
@@ -217,7 +217,7 @@ class MapIndex:
         distances = quantization_distances(flat, self.centroids, flat_words)
         lengths = np.array([r.shape[0] for r in rootsift], np.int64)
         words = list(np.split(flat_words, np.cumsum(lengths)[:-1])) if rootsift else []
-        return words, [verify.widened_codes(verify.pack_codes(self.projection.apply(r))) for r in rootsift], distances
+        return words, [_held_codes(self.projection, r) for r in rootsift], distances
 
     def _derived(self, image_ids: np.ndarray, tags: list[str], walks: list, orders: list, words: list[np.ndarray],
                  keypoints: list[np.ndarray], descriptors: list[np.ndarray], fabmap: FabMap | None,
@@ -524,8 +524,14 @@ class MapIndex:
             if kp.shape[0] != w.shape[0]:
                 raise ValueError(f"image {int(image_id)}: {kp.shape[0]} keypoints but {w.shape[0]} words")
             keypoints.append(np.ascontiguousarray(kp, np.float32))
-            descriptors.append(verify.widened_codes(verify.pack_codes(projection.apply(features.root_sift(desc)))))
+            descriptors.append(_held_codes(projection, features.root_sift(desc)))
         return keypoints, descriptors, missing
+
+
+def _held_codes(projection: verify.MatchProjection, rootsift: np.ndarray) -> np.ndarray:
+    """(n, 128) float32 RootSIFT -> its (n, d) match codes as a ``MapIndex`` holds them:
+    projected, packed to float16 (what the blob stores), widened back to float32."""
+    return verify.widened_codes(verify.pack_codes(projection.apply(rootsift)))
 
 
 def _nanmean(values: np.ndarray) -> float | None:
