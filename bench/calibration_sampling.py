@@ -73,6 +73,25 @@ def read_dataset(folder: Path) -> tuple[dict, list, dict[str, int]]:
     return graph_doc, rows, _floors(graph_doc, rows)
 
 
+def ask_questions(backend, split, config, adjacent) -> dict[str, list[tuple]]:
+    """Every question of ``split`` asked once of ``backend``'s map with homography, query
+    expansion and the graph test: per photo count (``PHOTOS``), one ``(current row, the
+    current view's result, evidence, tag)`` a question."""
+    from app.vision import localizer
+
+    index = backend.serving.map_index
+    asked: dict[str, list[tuple]] = {label: [] for label in PHOTOS}
+    for question in split.questions:
+        results = [localizer.localize_view(index, backend._view(r).query, SINGLE, config, adjacent)
+                   for r in question.rows[:3]]
+        current = results[0]
+        # As the endpoint does, the sequence test applies only when there are several views.
+        combined = localizer.combine_sequence(results, adjacent) if len(results) > 1 else current
+        asked["1 photo"].append((question.current, current, current.evidence, current.tag))
+        asked["3 photos"].append((question.current, current, combined.evidence, combined.tag))
+    return asked
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--dataset", type=Path,
@@ -96,16 +115,7 @@ def main() -> int:
             backend.build(graph_doc, split.gallery, None)
             index, graph, settings = backend.serving.map_index, backend.graph, backend.settings
             config, adjacent = localizer_config(settings), adjacency(graph)
-            # Per question and photo count: (current row, the current view's result, evidence, tag).
-            asked: dict[str, list[tuple]] = {label: [] for label in PHOTOS}
-            for question in split.questions:
-                results = [localizer.localize_view(index, backend._view(r).query, SINGLE, config, adjacent)
-                           for r in question.rows[:3]]
-                current = results[0]
-                # As the endpoint does, the sequence test applies only when there are several views.
-                combined = localizer.combine_sequence(results, adjacent) if len(results) > 1 else current
-                asked["1 photo"].append((question.current, current, current.evidence, current.tag))
-                asked["3 photos"].append((question.current, current, combined.evidence, combined.tag))
+            asked = ask_questions(backend, split, config, adjacent)
             for name in names:
                 started = time.perf_counter()
                 calibration = localizer.self_calibrate(index, adjacent, config,

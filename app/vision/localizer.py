@@ -58,6 +58,7 @@ __all__ = [
     "look_alike_inliers",
     "LEGACY_LOCALIZED_MIN_INLIERS",
     "self_calibrate",
+    "fit_with_reliability",
     "CalibrationSampling",
     "UNRECORDED_CALIBRATION_SAMPLING",
 ]
@@ -745,6 +746,7 @@ def self_calibrate(
     config: LocalizerConfig = LocalizerConfig(),
     sampling: CalibrationSampling = CalibrationSampling(),
     progress: Callable[[float], None] | None = None,
+    samples_out: dict[str, list[tuple[confidence.Evidence, str, bool]]] | None = None,
 ) -> dict:
     """Fit the confidence models on the map itself.
 
@@ -756,7 +758,9 @@ def self_calibrate(
     ``{"verified": model, "unverified": model, "samples": n, "sampling": dict}``; a
     model is left out when there is too little data, and the default is used instead.
     With two walks or more and ``sampling.walk_probes``, ``"look_alikes"`` is
-    ``look_alike_inliers``'s answer.
+    ``look_alike_inliers``'s answer. ``samples_out``, when given, receives the samples
+    each model was fitted on, as ``{"verified": [(evidence, answered tag, right)],
+    "unverified": [...]}``, for benches that refit them.
     """
     neighbour_frames, unseen_share = sampling.neighbour_frames, sampling.unseen_share
     rng = np.random.default_rng(sampling.seed)
@@ -805,8 +809,10 @@ def self_calibrate(
         if progress and j % 20 == 0:
             progress((len(rows) + j) / total_work)
     out: dict = {"samples": len(verified_samples) + len(plain_samples), "sampling": sampling.to_dict()}
+    if samples_out is not None:
+        samples_out.update(verified=verified_samples, unverified=plain_samples)
     for kind, samples in (("verified", verified_samples), ("unverified", plain_samples)):
-        model = _fit_with_reliability(samples)
+        model = fit_with_reliability(samples)
         if model:
             out[kind] = model
     if len(probes) >= 2:
@@ -867,12 +873,19 @@ def look_alike_inliers(
     return {tag: sorted(counts) for tag, counts in found.items()}
 
 
-def _fit_with_reliability(samples: list[tuple[confidence.Evidence, str, bool]], prior_weight: float = 5.0) -> dict:
+def fit_with_reliability(
+    samples: list[tuple[confidence.Evidence, str, bool]],
+    prior_weight: float = 5.0,
+    extra_features: Callable[[confidence.Evidence, str], Iterable[float]] | None = None,
+) -> dict:
     """Fit the logistic model, with each place's reliability as a feature.
 
     A place's reliability is its answers' success rate, shrunk toward the overall
     rate by ``prior_weight`` pseudo-answers; each sample sees it computed without
     itself (leave one out), so the feature cannot simply echo the label.
+    ``extra_features(evidence, tag)``, when given, appends features to each sample's
+    row: benches try features this way, and ``decide`` reads only models of
+    ``confidence.FEATURE_NAMES``.
     """
     if not samples:
         return {}
@@ -885,7 +898,10 @@ def _fit_with_reliability(samples: list[tuple[confidence.Evidence, str, bool]], 
     features_rows = []
     for evidence, tag, ok in samples:
         loo = (right[tag] - int(ok) + prior_weight * overall) / (seen[tag] - 1 + prior_weight)
-        features_rows.append(confidence.feature_vector(replace(evidence, place_reliability=loo)))
+        row = confidence.feature_vector(replace(evidence, place_reliability=loo))
+        if extra_features is not None:
+            row = np.concatenate([row, np.asarray(list(extra_features(evidence, tag)), np.float64)])
+        features_rows.append(row)
     model = confidence.fit(np.array(features_rows), np.array([ok for _, _, ok in samples]))
     if model:
         model["place_reliability"] = {

@@ -545,6 +545,40 @@ def test_self_calibrate_runs_on_the_small_map(index):
     assert calls and all(0.0 <= c <= 1.0 for c in calls)
 
 
+def test_self_calibrate_hands_out_the_samples_it_fitted(index):
+    sampling = localizer.CalibrationSampling(samples=24, sequences=5)
+    kept: dict = {}
+    result = localizer.self_calibrate(index, chain, sampling=sampling, samples_out=kept)
+    assert set(kept) == {"verified", "unverified"}
+    assert len(kept["verified"]) + len(kept["unverified"]) == result["samples"] > 0
+    for evidence, tag, right in kept["verified"] + kept["unverified"]:
+        assert isinstance(evidence, confidence.Evidence) and tag in index.tags and isinstance(right, bool)
+    # The same draw without the sink fits the same models, and the samples are what they were
+    # fitted on (this small map has too few for a model, so both kinds fall back to the default).
+    assert localizer.self_calibrate(index, chain, sampling=sampling) == result
+    for kind in ("verified", "unverified"):
+        refitted = localizer.fit_with_reliability(kept[kind])
+        assert refitted == result.get(kind, {})
+
+
+def test_fit_with_reliability_appends_extra_features():
+    rng = np.random.default_rng(3)
+    samples = []
+    for i in range(60):
+        evidence = confidence.Evidence(best_inliers=float(rng.integers(12, 80)), second_inliers=float(rng.integers(0, 12)),
+                                       vote_share=float(rng.random()), top_similarity=float(rng.random()))
+        samples.append((evidence, f"place-{i % 3}", bool(rng.random() < 0.5)))
+    plain = localizer.fit_with_reliability(samples)
+    assert len(plain["weights"]) == len(confidence.FEATURE_NAMES)
+    # An extra feature that tells the answers apart (here the label itself) takes the
+    # largest weight; the plain features are noise here.
+    label_of = {id(evidence): right for evidence, _, right in samples}
+    extended = localizer.fit_with_reliability(samples, extra_features=lambda e, tag: [float(label_of[id(e)])])
+    assert len(extended["weights"]) == len(confidence.FEATURE_NAMES) + 1
+    assert abs(extended["weights"][-1]) == max(abs(w) for w in extended["weights"]) > 0
+    assert extended["place_reliability"] == plain["place_reliability"]
+
+
 def test_self_calibrate_with_walks_and_tiny_maps(index):
     assert localizer.self_calibrate(_tiny(index, 3), None) == {}
     walked = _tiny(index, index.size)
