@@ -26,8 +26,8 @@ thresholds, and metrics come from ``app.evaluation.metrics.summarize``. Unverifi
 keep the map's own model. Not a pass/fail test.
 
 ``--cache DIR`` keeps each protocol's answers and samples in a pickle there (building and
-asking took about 8 min a protocol with nothing else running on two cores), so later runs
-refit in seconds.
+asking took about 8 min a protocol on two cores), so later runs refit in seconds. The pickle
+records the settings it was made with; a run with other settings stops rather than reuse it.
 
     python bench/confidence_features.py [--dataset DIR] [--cache DIR] [--variants none,margin,...]
         [--caps none,fitted,0.4]
@@ -138,9 +138,12 @@ def report(data: dict, floor_of: dict[str, int], settings, variant: str, cap: st
         model = refit(samples, calibration, settings, variant)
         under = [right for evidence, tag, right in samples
                  if config.min_inliers <= evidence.best_inliers < place_floor(settings, calibration, tag)]
-        ceiling = None if cap == "none" else float(np.mean(under)) if cap == "fitted" else float(cap)
-        if ceiling is not None:
-            parts.append(f"{protocol} cap {ceiling:.3f}")
+        if cap == "fitted":
+            ceiling = float(np.mean(under)) if under else None  # nothing under a floor: nothing to cap
+        else:
+            ceiling = None if cap == "none" else float(cap)
+        if cap != "none":
+            parts.append(f"{protocol} cap {'-' if ceiling is None else f'{ceiling:.3f}'}")
         for label in PHOTOS:
             answers = []
             for row, verified, evidence, tag, candidates, matches in found["answers"][label]:
@@ -229,14 +232,17 @@ def main() -> int:
     from app.config import Settings
 
     settings = Settings()
+    made_with = settings.model_dump(mode="json", exclude={"database_url", "admin_token", "client_token"})
     graph_doc, rows, floor_of = read_dataset(args.dataset)
     data = {}
     for protocol in PROTOCOLS:
         path = args.cache / f"{protocol}.pickle" if args.cache else None
         if path is not None and path.exists():
             data[protocol] = pickle.loads(path.read_bytes())
+            if data[protocol].get("settings") != made_with:
+                raise SystemExit(f"{path} was made with other settings; delete it to rebuild")
             continue
-        data[protocol] = collect(protocol, graph_doc, rows)
+        data[protocol] = {**collect(protocol, graph_doc, rows), "settings": made_with}
         if path is not None:
             path.parent.mkdir(parents=True, exist_ok=True)
             path.write_bytes(pickle.dumps(data[protocol]))
