@@ -565,7 +565,8 @@ def test_fit_with_reliability_appends_extra_features():
     rng = np.random.default_rng(3)
     samples = []
     for i in range(60):
-        evidence = confidence.Evidence(best_inliers=float(rng.integers(12, 80)), second_inliers=float(rng.integers(0, 12)),
+        evidence = confidence.Evidence(best_inliers=float(rng.integers(12, 80)),
+                                       second_inliers=float(rng.integers(0, 12)),
                                        vote_share=float(rng.random()), top_similarity=float(rng.random()))
         samples.append((evidence, f"place-{i % 3}", bool(rng.random() < 0.5)))
     plain = localizer.fit_with_reliability(samples)
