@@ -124,8 +124,9 @@ def collect(protocol: str, graph_doc: dict, rows: list) -> dict:
         backend.close()
 
 
-def report(data: dict, floor_of: dict[str, int], settings, variant: str, cap: str) -> str:
-    """One line: per protocol and photo count, the figures under ``variant`` and ``cap``."""
+def report(data: dict, floor_of: dict[str, int], settings, variant: str, models: dict[str, dict], cap: str) -> str:
+    """One line: per protocol and photo count, the figures under ``variant`` (whose refitted
+    model of each protocol is ``models[protocol]``) and ``cap``."""
     from app.evaluation.metrics import summarize
     from app.evaluation.runner import to_answer
     from app.services.localization import decide, localizer_config
@@ -135,7 +136,7 @@ def report(data: dict, floor_of: dict[str, int], settings, variant: str, cap: st
     parts = []
     for protocol, found in data.items():
         calibration, samples = found["calibration"], found["samples"]
-        model = refit(samples, calibration, settings, variant)
+        model = models[protocol]
         under = [right for evidence, tag, right in samples
                  if config.min_inliers <= evidence.best_inliers < place_floor(settings, calibration, tag)]
         if cap == "fitted":
@@ -248,9 +249,12 @@ def main() -> int:
             path.write_bytes(pickle.dumps(data[protocol]))
     print(look_alike_band(data), flush=True)
     print(under_floor(data, settings), flush=True)
+    # A variant's model does not depend on the cap: fitted once, reported under every cap.
+    models = {variant: {protocol: refit(found["samples"], found["calibration"], settings, variant)
+                        for protocol, found in data.items()} for variant in variants}
     for cap in caps:
         for variant in variants:
-            print(report(data, floor_of, settings, variant, cap), flush=True)
+            print(report(data, floor_of, settings, variant, models[variant], cap), flush=True)
     return 0
 
 
