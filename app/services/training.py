@@ -23,7 +23,7 @@ from __future__ import annotations
 import time
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass
-from typing import Any
+from typing import Any, Iterable
 
 from sqlalchemy import func, select
 from sqlalchemy.orm import Session, sessionmaker
@@ -103,6 +103,17 @@ def _entry_query(building_id: int):
         .where(Image.building_id == building_id)
         .order_by(Image.id)
     )
+
+
+def _count_grid_images(session: Session, building_id: int, image_ids: Iterable[int],
+                       feature_record: dict[str, Any]) -> int:
+    """How many of ``image_ids`` were described on the dense grid, judged by their
+    original size and the feature settings they were analysed with."""
+    wanted = {int(i) for i in image_ids}
+    config = features.config_from_record(feature_record or {})
+    rows = session.execute(select(Image.id, Image.width, Image.height).where(Image.building_id == building_id))
+    return sum(1 for image_id, width, height in rows
+               if image_id in wanted and features.described_on_grid(width, height, config))
 
 
 def _load_entries(session: Session, building_id: int) -> tuple[list[ImageEntry], dict[str, Any]]:
@@ -189,6 +200,7 @@ def train_building(
     with session_scope(session_factory) as session:
         check_trainable(session, settings, building_id)
         entries, feature_config = _load_entries(session, building_id)
+        grid_images = _count_grid_images(session, building_id, (e.image_id for e in entries), feature_config)
         graph = load_graph(session, building_id)
     n_descriptors = sum(int(e.descriptors.shape[0]) for e in entries)
     size = vocabulary_size or vocabulary.choose_size(n_descriptors)
@@ -206,6 +218,9 @@ def train_building(
     detector = FabMapConfig(p_z_given_e=settings.fabmap_p_z_given_e, p_z_given_not_e=settings.fabmap_p_z_given_not_e)
     map_index = MapIndex.build(entries, config, progress=on_stage, extra_config={"features": feature_config},
                                fabmap_config=detector, fabmap_places=settings.fabmap_places)
+    # Before self-calibration: it localizes as serving will, and the order of verified
+    # images follows the grid share.
+    map_index.config["grid_images"] = grid_images
     report(0.76, "calibrating confidence on the map's own images")
     localizer_cfg = localizer_config(settings)
     sampling = localizer.CalibrationSampling()
@@ -309,7 +324,9 @@ def update_building(
         present = set(session.scalars(select(Image.id).where(Image.building_id == building_id)))
         in_index = {int(i) for i in base.map_index.image_ids}
         entries, configs = _load_some_entries(session, building_id, sorted(present - in_index))
-    removed = sorted(in_index - present)
+        removed = sorted(in_index - present)
+        grid_images = _count_grid_images(session, building_id, (in_index - set(removed)) | {e.image_id for e in entries},
+                                         base.map_index.config.get("features") or {})
     base_config = base.map_index.config
     wanted = base_config.get("features")
     odd = [e.image_id for e, c in zip(entries, configs, strict=True) if wanted and c != wanted]
@@ -320,6 +337,7 @@ def update_building(
     report(0.2, f"quantizing {len(entries)} new images, dropping {len(removed)}")
     map_index, stats = base.map_index.updated(entries, removed)
     updated_s = time.perf_counter() - started - loaded_s
+    map_index.config["grid_images"] = grid_images
     map_index.config["mode"] = "incremental"
     map_index.config["update"] = _update_record(base, base_config, stats)
     # Where the time goes: loading (features of the new images, or the whole index when

@@ -12,8 +12,8 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-__all__ = ["FeatureConfig", "Features", "LEGACY_FIELDS", "config_from_record", "extract", "root_sift", "prepare",
-           "to_blobs", "from_blobs"]
+__all__ = ["FeatureConfig", "Features", "LEGACY_FIELDS", "config_from_record", "described_on_grid", "extract",
+           "root_sift", "prepare", "to_blobs", "from_blobs"]
 
 
 @dataclass(frozen=True)
@@ -37,6 +37,15 @@ class FeatureConfig:
     --describe-from-octave -1 0``), but ``wayfinder eval`` (stride split, every default)
     measured a loss: 88.7 against 90.2 % place top-1 and 89.5 against 90.6 % floor top-1
     with one photo, and 78.9 against 81.2 % localized with every test. So -1 stays.
+    ``grid_step``, ``grid_size``: an image smaller than ``min_long_side`` (a tiny fisheye
+    frame, never a phone photo) is described on a dense grid instead of at SIFT's
+    detections: upright descriptors every ``grid_step`` pixels of the upscaled image, of
+    sizes ``grid_size`` and twice that (0 = detections for every image). Upscaled 160x120
+    Corridor frames carry about 200 detections, and most of them sit on the same few
+    edges; the grid describes the plain walls and floor too, and the bag of such words
+    tells one spot of a corridor from the next. Corridor R@1 from ranking alone (the
+    evaluation's baseline row) rose from 64.9 to 90.1 %; see README, "Tiny frames on a
+    dense grid".
     """
 
     long_side: int = 640
@@ -47,15 +56,19 @@ class FeatureConfig:
     sigma: float = 1.6
     upright: bool = True
     describe_from_octave: int = -1
+    grid_step: int = 24
+    grid_size: int = 16
 
     def __post_init__(self) -> None:
         if self.describe_from_octave not in (-1, 0):
             raise ValueError(f"describe_from_octave must be -1 or 0, not {self.describe_from_octave!r}")
+        if self.grid_step < 0 or self.grid_size < 1:
+            raise ValueError(f"grid_step must be >= 0 and grid_size >= 1, not {self.grid_step!r} and {self.grid_size!r}")
 
 
 #: Fields added to ``FeatureConfig`` after features were first stored, with the value
 #: that a stored config without them was made with.
-LEGACY_FIELDS: dict[str, object] = {"describe_from_octave": -1}
+LEGACY_FIELDS: dict[str, object] = {"describe_from_octave": -1, "grid_step": 0, "grid_size": 16}
 
 
 def config_from_record(record: dict) -> FeatureConfig:
@@ -104,8 +117,14 @@ def prepare(gray: np.ndarray, config: FeatureConfig = FeatureConfig()) -> np.nda
     return cv2.resize(gray, size, interpolation=interpolation)
 
 
+def described_on_grid(width: int, height: int, config: FeatureConfig = FeatureConfig()) -> bool:
+    """Whether an image of this original size is described on the dense grid."""
+    return config.grid_step > 0 and max(width, height) < config.min_long_side
+
+
 def extract(gray: np.ndarray, config: FeatureConfig = FeatureConfig()) -> Features:
-    """SIFT on an (H, W) uint8 grayscale image.
+    """SIFT on an (H, W) uint8 grayscale image: at its detections, or on a dense grid
+    when the image is tiny (``described_on_grid``).
 
     Returns ``Features`` with (N, 2) float32 keypoints and (N, 128) uint8 descriptors;
     N may be 0 for a blank image.
@@ -118,7 +137,10 @@ def extract(gray: np.ndarray, config: FeatureConfig = FeatureConfig()) -> Featur
         config.max_keypoints, 3, config.contrast_threshold, config.edge_threshold, config.sigma, cv2.CV_8U
     )
     height, width = image.shape[:2]
-    if config.upright:
+    if described_on_grid(gray.shape[1], gray.shape[0], config):
+        grid = _grid(width, height, config.grid_step, config.grid_size)
+        keypoints, descriptors = sift.compute(image, grid) if grid else ((), None)
+    elif config.upright:
         keypoints = _upright(sift.detect(image, None))
         if config.describe_from_octave == 0:
             _describe_upsampled_from_octave_zero(keypoints)
@@ -129,12 +151,23 @@ def extract(gray: np.ndarray, config: FeatureConfig = FeatureConfig()) -> Featur
         return Features(np.zeros((0, 2), np.float32), np.zeros((0, 128), np.uint8), (width, height))
     coords = np.array([kp.pt for kp in keypoints], dtype=np.float32).reshape(-1, 2)
     descriptors = np.ascontiguousarray(descriptors, dtype=np.uint8)
-    if not config.upright:
+    if not config.upright and not described_on_grid(gray.shape[1], gray.shape[0], config):
         strongest_first = np.argsort([-kp.response for kp in keypoints], kind="stable")
         coords, descriptors = coords[strongest_first], np.ascontiguousarray(descriptors[strongest_first])
     if config.max_keypoints and len(coords) > config.max_keypoints:
         coords, descriptors = coords[: config.max_keypoints], descriptors[: config.max_keypoints]
     return Features(coords, descriptors, (width, height))
+
+
+def _grid(width: int, height: int, step: int, size: int) -> list:
+    """Upright keypoints every ``step`` pixels at sizes ``size`` and ``2 * size``, each
+    kept a size away from the border so that its whole patch is inside the image."""
+    keypoints = []
+    for diameter in (size, 2 * size):
+        for y in range(diameter, height - diameter + 1, step):
+            for x in range(diameter, width - diameter + 1, step):
+                keypoints.append(cv2.KeyPoint(float(x), float(y), float(diameter), 0.0, 0.0))
+    return keypoints
 
 
 def _upright(keypoints: tuple) -> list:

@@ -53,6 +53,7 @@ __all__ = [
     "decide",
     "fabmap_decide",
     "graph_answer",
+    "orders_by_similarity",
     "status_for",
     "localized_floor",
     "look_alike_inliers",
@@ -66,6 +67,7 @@ __all__ = [
 TESTS = ("homography", "query_expansion", "graph", "sequence")
 SCORERS = ("tfidf", "fabmap")
 GRAPH_WINNERS = ("votes", "best_image")
+VERIFIED_ORDERS = ("auto", "inliers", "similarity")
 Adjacency = Callable[[str, str], bool]
 
 
@@ -85,11 +87,20 @@ class LocalizerConfig:
     neighbour_support: float = 0.0
     graph_min_share: float = 0.1
     graph_winner: str = "best_image"
+    # How the images that pass the homography test are ordered: by inliers, or by their
+    # tf-idf similarity (the test then only rejects). "auto": by similarity when most of
+    # the map's images were described on the dense grid (``MapIndex.grid_share``), whose
+    # inliers count repeated texture more than viewpoint (Corridor R@1 with the homography
+    # test: 60.4 % by inliers against 90.1 % by similarity), else by inliers (ie-tower-dev's
+    # stride split: 89.5 % place top-1 against 75.9 % from ranking).
+    verified_order: str = "auto"
     verify: VerifyConfig = field(default_factory=VerifyConfig)
 
     def __post_init__(self) -> None:
         if self.graph_winner not in GRAPH_WINNERS:
             raise ValueError(f"graph_winner must be one of {GRAPH_WINNERS}, not {self.graph_winner!r}")
+        if self.verified_order not in VERIFIED_ORDERS:
+            raise ValueError(f"verified_order must be one of {VERIFIED_ORDERS}, not {self.verified_order!r}")
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -244,6 +255,7 @@ def localize_view(
     timings["rank"] = (time.perf_counter() - clock) * 1000
 
     use_homography = "homography" in tests
+    by_similarity = orders_by_similarity(index, config)
     verifier = _Verifier(index, query, config.verify) if use_homography else None
     if verifier is not None:
         clock = time.perf_counter()
@@ -255,7 +267,10 @@ def localize_view(
         images with any inliers stand in as a guess: the answer then reads
         ``not_found`` but its candidate ranking is still the best available."""
         assert verifier is not None
-        by_inliers = sorted(verifier.inliers, key=lambda r: (-verifier.inliers[r], -similarity.get(r, 0.0)))
+        if by_similarity:
+            by_inliers = sorted(verifier.inliers, key=lambda r: -similarity.get(r, 0.0))
+        else:
+            by_inliers = sorted(verifier.inliers, key=lambda r: (-verifier.inliers[r], -similarity.get(r, 0.0)))
         passed = [r for r in by_inliers if verifier.inliers[r] >= config.min_inliers]
         return passed or [r for r in by_inliers if verifier.inliers[r] > 0]
 
@@ -276,7 +291,8 @@ def localize_view(
 
     inliers = verifier.inliers if verifier is not None else {}
     clock = time.perf_counter()
-    place_votes = _votes(index, candidates, similarity, inliers, config, use_homography)
+    # On a map whose inliers do not order its images, they do not weigh their votes either.
+    place_votes = _votes(index, candidates, similarity, inliers, config, use_homography and not by_similarity)
     if "graph" in tests and place_votes:
         place_votes, candidates = _graph_test(index, place_votes, candidates, config, adjacent, report)
         tag = graph_answer([index.tags[r] for r in candidates], place_votes,
@@ -297,6 +313,13 @@ def localize_view(
         for r in candidates[: config.verify_top_n]
     ]
     return ViewResult(tag, place_scores, matches, evidence, use_homography, report, timings)
+
+
+def orders_by_similarity(index: MapIndex, config: LocalizerConfig) -> bool:
+    """Whether verified images are ordered by similarity on this map (``verified_order``)."""
+    if config.verified_order == "auto":
+        return index.grid_share > 0.5
+    return config.verified_order == "similarity"
 
 
 def _localize_fabmap(index: MapIndex, query: QueryFeatures, tests: set[str], config: LocalizerConfig) -> ViewResult:

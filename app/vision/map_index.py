@@ -97,6 +97,8 @@ class MapIndex:
     ``fabmap``: the FAB-MAP model (None for an index trained without it); its places
     are labelled by ``fabmap_tags``: one per row, or one per distinct tag
     (``fabmap_places``).
+    ``config["grid_images"]``: how many of the images were described on the dense grid
+    (``features.described_on_grid``), as training counted them; read by ``grid_share``.
     """
 
     centroids: np.ndarray
@@ -126,6 +128,11 @@ class MapIndex:
     @property
     def size(self) -> int:
         return int(self.image_ids.shape[0])
+
+    @property
+    def grid_share(self) -> float:
+        """The share of the images described on the dense grid (0 when unrecorded)."""
+        return float(self.config.get("grid_images", 0)) / self.size if self.size else 0.0
 
     def row_of(self) -> dict[int, int]:
         return {int(image_id): row for row, image_id in enumerate(self.image_ids)}

@@ -74,3 +74,29 @@ def test_training_refuses_too_few_images_and_unknown_buildings(factory):
         training.train_building(session_factory, settings, 999)
     with session_factory() as session:
         assert session.scalar(select(func.count(Image.id))) == 0
+
+
+def test_training_counts_the_images_described_on_the_grid(factory):
+    """Tiny frames are described on the dense grid, and the index records how many, for
+    the localizer's order of verified images; an incremental update counts again."""
+    settings, session_factory = factory
+
+    def tiny(place: int, view: int) -> bytes:
+        frame = scenes.view(scenes.place_texture(40 + place, (160, 120)), 100 * place + view)[0]
+        return scenes.encode_png(frame)
+
+    with session_scope(session_factory) as session:
+        building_id = buildings.create_building(session, "Tiny frames").id
+        graph.replace_graph(session, building_id, [graph.NodeSpec("a", "A"), graph.NodeSpec("b", "B")], [])
+        big = [images.IngestItem(f"b{i}.jpg", scenes.encode_jpeg(view), "b", "wb", i)
+               for i, view in enumerate(scenes.sequence(scenes.place_texture(7), 70, 2))]
+        small = [images.IngestItem(f"a{i}.png", tiny(0, i), "a", "wa", i) for i in range(3)]
+        images.ingest(session, settings, building_id, big + small)
+    _, serving = training.train_building(session_factory, settings, building_id, 30)
+    assert serving.map_index.config["grid_images"] == 3
+    assert serving.map_index.grid_share == pytest.approx(3 / 5)
+
+    with session_scope(session_factory) as session:
+        images.ingest(session, settings, building_id, [images.IngestItem("a9.png", tiny(0, 9), "a", "wa", 9)])
+    _, updated = training.update_building(session_factory, settings, building_id, base=serving)
+    assert updated.map_index.config["grid_images"] == 4 and updated.map_index.size == 6

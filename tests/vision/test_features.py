@@ -214,4 +214,62 @@ def test_a_stored_config_reads_back_with_legacy_values_for_later_fields():
     legacy = {k: v for k, v in asdict(features.FeatureConfig(long_side=480)).items() if k != "describe_from_octave"}
     assert features.config_from_record(legacy) == features.FeatureConfig(long_side=480, describe_from_octave=-1)
     assert features.config_from_record({"long_side": 800, "from_the_future": 1}) == features.FeatureConfig(
-        long_side=800, describe_from_octave=-1)
+        long_side=800, describe_from_octave=-1, grid_step=0)
+
+
+def test_a_config_stored_before_the_grid_describes_tiny_images_at_detections():
+    before = {k: v for k, v in asdict(features.FeatureConfig()).items() if k not in ("grid_step", "grid_size")}
+    config = features.config_from_record(before)
+    assert (config.grid_step, config.grid_size) == (0, 16)
+    assert not features.described_on_grid(160, 120, config)
+
+
+def _grid_by_hand(width: int, height: int, step: int, size: int) -> np.ndarray:
+    points = [(x, y) for d in (size, 2 * size) for y in range(d, height - d + 1, step)
+              for x in range(d, width - d + 1, step)]
+    return np.array(points, np.float32)
+
+
+def test_a_tiny_image_is_described_on_the_grid():
+    tiny = scenes.place_texture(31, (160, 120))
+    config = features.FeatureConfig(grid_step=24, grid_size=16)
+    feats = features.extract(tiny, config)
+    assert feats.image_size == (480, 360)
+    # 19 x 14 points of size 16 and 18 x 13 of size 32 on the 480 x 360 upscaled image
+    assert len(feats) == 19 * 14 + 18 * 13
+    np.testing.assert_array_equal(feats.keypoints, _grid_by_hand(480, 360, 24, 16))
+    assert feats.descriptors.shape == (len(feats), 128) and feats.descriptors.dtype == np.uint8
+    # the descriptors are SIFT's own at those points, upright
+    image = features.prepare(tiny, config)
+    sift = cv2.SIFT_create(config.max_keypoints, 3, config.contrast_threshold, config.edge_threshold, config.sigma,
+                           cv2.CV_8U)
+    by_hand = [cv2.KeyPoint(float(x), float(y), float(d), 0.0) for d in (16, 32)
+               for y in range(d, 360 - d + 1, 24) for x in range(d, 480 - d + 1, 24)]
+    _, expected = sift.compute(image, by_hand)
+    np.testing.assert_array_equal(feats.descriptors, expected)
+
+
+@pytest.mark.parametrize("upright", [True, False])
+def test_images_inside_the_band_ignore_the_grid(texture, upright):
+    with_grid = features.extract(texture, features.FeatureConfig(upright=upright, grid_step=24))
+    without = features.extract(texture, features.FeatureConfig(upright=upright, grid_step=0))
+    np.testing.assert_array_equal(with_grid.keypoints, without.keypoints)
+    np.testing.assert_array_equal(with_grid.descriptors, without.descriptors)
+
+
+def test_grid_step_zero_describes_tiny_images_at_detections():
+    tiny = scenes.place_texture(31, (160, 120))
+    feats = features.extract(tiny, features.FeatureConfig(grid_step=0))
+    assert 0 < len(feats) and not np.array_equal(feats.keypoints[:5], _grid_by_hand(480, 360, 24, 16)[:5])
+    assert features.described_on_grid(479, 100) and not features.described_on_grid(480, 100)
+
+
+def test_a_grid_too_coarse_for_the_image_gives_empty_features():
+    feats = features.extract(scenes.place_texture(31, (160, 120)), features.FeatureConfig(grid_step=24, grid_size=200))
+    assert len(feats) == 0 and feats.descriptors.shape == (0, 128)
+
+
+@pytest.mark.parametrize("step, size", [(-1, 16), (24, 0)])
+def test_bad_grid_settings_are_refused(step, size):
+    with pytest.raises(ValueError, match="grid_step"):
+        features.FeatureConfig(grid_step=step, grid_size=size)

@@ -275,6 +275,57 @@ def test_graph_winner_answers_a_kept_tag(index, place2, winner):
     assert result.tag in result.tests["graph"]["kept_tags"]
 
 
+def _as_grid_map(index: MapIndex) -> MapIndex:
+    """The same map, recorded as if every image had been described on the dense grid."""
+    return dataclasses.replace(index, config={**index.config, "grid_images": index.size})
+
+
+def test_a_grid_map_orders_verified_images_by_similarity(index, place2):
+    by_inliers = localizer.localize_view(index, place2, ("homography",))
+    grid = _as_grid_map(index)
+    assert index.grid_share == 0.0 and grid.grid_share == 1.0
+    by_similarity = localizer.localize_view(grid, place2, ("homography",))
+    inliers_of = {m.row: m.inliers for m in by_inliers.matches}
+    # the same images pass, with the same inliers, in the order of their tf-idf scores
+    assert {m.row: m.inliers for m in by_similarity.matches} == inliers_of
+    scores = index.inverted.score(place2.vector)
+    assert [m.row for m in by_similarity.matches] == sorted(inliers_of, key=lambda r: -scores[r])
+    assert [m.inliers for m in by_inliers.matches] == sorted(inliers_of.values(), reverse=True)
+    assert by_similarity.tag == "place-2"
+
+
+def test_verified_order_can_be_forced_either_way(index, place2):
+    grid = _as_grid_map(index)
+    forced = localizer.localize_view(index, place2, ("homography",), LocalizerConfig(verified_order="similarity"))
+    auto = localizer.localize_view(grid, place2, ("homography",))
+    assert [m.row for m in forced.matches] == [m.row for m in auto.matches]
+    kept = localizer.localize_view(grid, place2, ("homography",), LocalizerConfig(verified_order="inliers"))
+    plain = localizer.localize_view(index, place2, ("homography",))
+    assert [m.row for m in kept.matches] == [m.row for m in plain.matches]
+    with pytest.raises(ValueError, match="verified_order"):
+        LocalizerConfig(verified_order="loudest")
+
+
+def test_a_grid_map_weighs_votes_by_similarity_alone(index, place2):
+    """The vote share, by hand: similarity on a grid map, inliers ** power x similarity
+    otherwise; a low ``min_inliers`` lets other places' images into the vote."""
+    config = LocalizerConfig(min_inliers=1)
+    scores = index.inverted.score(place2.vector)
+
+    def share(result: ViewResult, weight) -> float:
+        votes = [(m.tag, weight(m)) for m in result.matches]
+        return sum(w for t, w in votes if t == result.tag) / sum(w for _, w in votes)
+
+    plain = localizer.localize_view(index, place2, ("homography",), config)
+    grid = localizer.localize_view(_as_grid_map(index), place2, ("homography",), config)
+    assert len({m.tag for m in grid.matches}) > 1
+    by_inliers = share(plain, lambda m: float(m.inliers) ** config.inlier_power * float(scores[m.row]))
+    by_similarity = share(grid, lambda m: float(scores[m.row]))
+    assert plain.evidence.vote_share == pytest.approx(by_inliers)
+    assert grid.evidence.vote_share == pytest.approx(by_similarity)
+    assert by_similarity < by_inliers - 0.05
+
+
 def test_unknown_graph_winner_is_refused():
     with pytest.raises(ValueError, match="graph_winner"):
         LocalizerConfig(graph_winner="loudest")
