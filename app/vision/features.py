@@ -41,7 +41,7 @@ class FeatureConfig:
     frame, never a phone photo) is described on a dense grid instead of at SIFT's
     detections: upright descriptors every ``grid_step`` pixels of the upscaled image, of
     sizes ``grid_size`` and twice that (0 = detections for every image). Upscaled 160x120
-    Corridor frames carry about 200 detections, and most of them sit on the same few
+    Corridor frames carry about 220 detections, and most of them sit on the same few
     edges; the grid describes the plain walls and floor too, and the bag of such words
     tells one spot of a corridor from the next. Corridor R@1 from ranking alone (the
     evaluation's baseline row) rose from 64.9 to 90.1 %; see README, "Tiny frames on a

@@ -4,7 +4,8 @@ Stages, each switchable for ablations (``TESTS``):
 
 1. rank: tf-idf cosine over the inverted file (always on);
 2. ``homography``: ratio-test matching and a RANSAC homography for the top
-   ``verify_top_n``; images under ``min_inliers`` are rejected;
+   ``verify_top_n``; images under ``min_inliers`` are rejected, and the others are
+   ordered by inliers (by similarity on a map of tiny frames: ``verified_order``);
 3. ``query_expansion``: ``average`` (Chum et al. 2007: re-query with the mean of the
    query and its best verified results) or ``recursive`` (the thesis: re-query with
    each of the top results and keep what recurs);
@@ -268,11 +269,11 @@ def localize_view(
         ``not_found`` but its candidate ranking is still the best available."""
         assert verifier is not None
         if by_similarity:
-            by_inliers = sorted(verifier.inliers, key=lambda r: -similarity.get(r, 0.0))
+            ordered = sorted(verifier.inliers, key=lambda r: -similarity.get(r, 0.0))
         else:
-            by_inliers = sorted(verifier.inliers, key=lambda r: (-verifier.inliers[r], -similarity.get(r, 0.0)))
-        passed = [r for r in by_inliers if verifier.inliers[r] >= config.min_inliers]
-        return passed or [r for r in by_inliers if verifier.inliers[r] > 0]
+            ordered = sorted(verifier.inliers, key=lambda r: (-verifier.inliers[r], -similarity.get(r, 0.0)))
+        passed = [r for r in ordered if verifier.inliers[r] >= config.min_inliers]
+        return passed or [r for r in ordered if verifier.inliers[r] > 0]
 
     candidates: list[int] = verified_rows() if verifier is not None else [int(r) for r in ranked]
     if verifier is not None:
@@ -492,14 +493,14 @@ def _graph_test(
     return {t: v for t, v in supported.items() if t in keep_tags}, kept_rows
 
 
-def graph_answer(kept_tags_by_inliers: list[str], votes: dict[str, float], winner: str) -> str:
-    """The place after the graph test. ``kept_tags_by_inliers``: the tag of each kept
-    image, best verified first; ``votes``: the kept tags' supported votes (not empty).
+def graph_answer(kept_tags_best_first: list[str], votes: dict[str, float], winner: str) -> str:
+    """The place after the graph test. ``kept_tags_best_first``: the tag of each kept
+    image, best verified first (``verified_order``); ``votes``: the kept tags' supported votes (not empty).
     ``"votes"`` answers the vote winner; ``"best_image"`` the best kept image's tag,
     because summed votes favour a place with many look-alike images over the one
     image that verifies best (stride split, ``bench/graph_variants.py``)."""
-    if winner == "best_image" and kept_tags_by_inliers:
-        return kept_tags_by_inliers[0]
+    if winner == "best_image" and kept_tags_best_first:
+        return kept_tags_best_first[0]
     return max(votes, key=votes.get)
 
 
