@@ -325,8 +325,8 @@ def update_building(
         in_index = {int(i) for i in base.map_index.image_ids}
         entries, configs = _load_some_entries(session, building_id, sorted(present - in_index))
         removed = sorted(in_index - present)
-        grid_images = _count_grid_images(session, building_id, (in_index - set(removed)) | {e.image_id for e in entries},
-                                         base.map_index.config.get("features") or {})
+        kept_ids = (in_index - set(removed)) | {e.image_id for e in entries}
+        grid_images = _count_grid_images(session, building_id, kept_ids, base.map_index.config.get("features") or {})
     base_config = base.map_index.config
     wanted = base_config.get("features")
     odd = [e.image_id for e, c in zip(entries, configs, strict=True) if wanted and c != wanted]

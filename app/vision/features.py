@@ -63,7 +63,8 @@ class FeatureConfig:
         if self.describe_from_octave not in (-1, 0):
             raise ValueError(f"describe_from_octave must be -1 or 0, not {self.describe_from_octave!r}")
         if self.grid_step < 0 or self.grid_size < 1:
-            raise ValueError(f"grid_step must be >= 0 and grid_size >= 1, not {self.grid_step!r} and {self.grid_size!r}")
+            raise ValueError(
+                f"grid_step must be >= 0 and grid_size >= 1, not {self.grid_step!r} and {self.grid_size!r}")
 
 
 #: Fields added to ``FeatureConfig`` after features were first stored, with the value
