@@ -40,7 +40,8 @@ class FeatureConfig:
     ``grid_step``, ``grid_size``: an image smaller than ``min_long_side`` (a tiny fisheye
     frame, never a phone photo) is described on a dense grid instead of at SIFT's
     detections: upright descriptors every ``grid_step`` pixels of the upscaled image, of
-    sizes ``grid_size`` and twice that (0 = detections for every image). Upscaled 160x120
+    sizes ``grid_size`` and twice that (0 = detections for every image), less the points
+    whose patch has no gradient at all (a blank frame keeps none). Upscaled 160x120
     Corridor frames carry about 220 detections, and most of them sit on the same few
     edges; the grid describes the plain walls and floor too, and the bag of such words
     tells one spot of a corridor from the next. Corridor R@1 from ranking alone (the
@@ -141,6 +142,11 @@ def extract(gray: np.ndarray, config: FeatureConfig = FeatureConfig()) -> Featur
     if described_on_grid(gray.shape[1], gray.shape[0], config):
         grid = _grid(width, height, config.grid_step, config.grid_size)
         keypoints, descriptors = sift.compute(image, grid) if grid else ((), None)
+        if descriptors is not None:
+            # A patch without any gradient describes nothing (its descriptor is all
+            # zeros): a blank frame keeps no keypoints, as at detections.
+            textured = np.flatnonzero(descriptors.astype(np.int64).sum(axis=1) > 0)
+            keypoints, descriptors = [keypoints[i] for i in textured], descriptors[textured]
     elif config.upright:
         keypoints = _upright(sift.detect(image, None))
         if config.describe_from_octave == 0:

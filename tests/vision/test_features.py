@@ -264,6 +264,17 @@ def test_grid_step_zero_describes_tiny_images_at_detections():
     assert features.described_on_grid(479, 100) and not features.described_on_grid(480, 100)
 
 
+def test_blank_patches_of_a_tiny_image_keep_no_grid_points():
+    assert len(features.extract(np.full((120, 160), 10, np.uint8))) == 0
+    half = scenes.place_texture(31, (160, 120)).copy()
+    half[:, 80:] = 128  # the right half blank, in the upscaled frame x >= 240
+    feats = features.extract(half)
+    assert 0 < len(feats) < 500 and feats.descriptors.sum(axis=1).min() > 0
+    # SIFT's window reaches beyond a keypoint's size, so points near the seam still see
+    # texture; deep in the blank half the full grid has points and the kept one none.
+    assert _grid_by_hand(480, 360, 24, 16)[:, 0].max() >= 440 and feats.keypoints[:, 0].max() < 400
+
+
 def test_a_grid_too_coarse_for_the_image_gives_empty_features():
     feats = features.extract(scenes.place_texture(31, (160, 120)), features.FeatureConfig(grid_step=24, grid_size=200))
     assert len(feats) == 0 and feats.descriptors.shape == (0, 128)
