@@ -325,7 +325,7 @@ def update_building(
         in_index = {int(i) for i in base.map_index.image_ids}
         entries, configs = _load_some_entries(session, building_id, sorted(present - in_index))
         removed = sorted(in_index - present)
-        kept_ids = (in_index - set(removed)) | {e.image_id for e in entries}
+        kept_ids = (in_index & present) | {e.image_id for e in entries}
         grid_images = _count_grid_images(session, building_id, kept_ids, base.map_index.config.get("features") or {})
     base_config = base.map_index.config
     wanted = base_config.get("features")

@@ -139,7 +139,8 @@ def extract(gray: np.ndarray, config: FeatureConfig = FeatureConfig()) -> Featur
         config.max_keypoints, 3, config.contrast_threshold, config.edge_threshold, config.sigma, cv2.CV_8U
     )
     height, width = image.shape[:2]
-    if described_on_grid(gray.shape[1], gray.shape[0], config):
+    on_grid = described_on_grid(gray.shape[1], gray.shape[0], config)
+    if on_grid:
         grid = _grid(width, height, config.grid_step, config.grid_size)
         keypoints, descriptors = sift.compute(image, grid) if grid else ((), None)
         if descriptors is not None:
@@ -158,7 +159,7 @@ def extract(gray: np.ndarray, config: FeatureConfig = FeatureConfig()) -> Featur
         return Features(np.zeros((0, 2), np.float32), np.zeros((0, 128), np.uint8), (width, height))
     coords = np.array([kp.pt for kp in keypoints], dtype=np.float32).reshape(-1, 2)
     descriptors = np.ascontiguousarray(descriptors, dtype=np.uint8)
-    if not config.upright and not described_on_grid(gray.shape[1], gray.shape[0], config):
+    if not config.upright and not on_grid:
         strongest_first = np.argsort([-kp.response for kp in keypoints], kind="stable")
         coords, descriptors = coords[strongest_first], np.ascontiguousarray(descriptors[strongest_first])
     if config.max_keypoints and len(coords) > config.max_keypoints:
