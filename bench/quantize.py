@@ -44,7 +44,8 @@ def main() -> int:
     rows = query_rows(args.manifest, args.frames)
     recipe = photo_recipe(serving, settings)  # a tf-idf photo's decode and SIFT settings
     rootsift = [features.root_sift(features.extract(decode.decode_gray(row.path.read_bytes(), recipe.decode),
-                                                    recipe.features).descriptors) for row in rows]
+                                                    recipe.features, on_grid=recipe.on_grid).descriptors)
+                for row in rows]
     rootsift = [x for x in rootsift if x.shape[0]]
     exact = [quantizer.assign(x) for x in rootsift]
     quantizer.build_graph()

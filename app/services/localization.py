@@ -101,11 +101,13 @@ class View:
 @dataclass(frozen=True)
 class PhotoRecipe:
     """How a photo to localize against an index is decoded, described and given its words
-    (``ef_search`` as in ``localizer.encode``)."""
+    (``ef_search`` as in ``localizer.encode``). ``on_grid``: described on the dense grid
+    (``features.extract``), as the map's images mostly were (``MapIndex.on_grid``)."""
 
     decode: decode.DecodeConfig
     features: features.FeatureConfig
     ef_search: int
+    on_grid: bool
 
 
 def photo_recipe(serving: ServingIndex, settings: Settings, scorer: str = "tfidf") -> PhotoRecipe:
@@ -121,8 +123,13 @@ def photo_recipe(serving: ServingIndex, settings: Settings, scorer: str = "tfidf
         # (its README figures were measured so).
         config = replace(config, max_keypoints=query_keypoint_cap(config.max_keypoints, settings.query_max_keypoints))
         ef_search = settings.query_hnsw_ef_search
+    # Not by the photo's own size: a 400 px phone photo asked of a map of phone photos
+    # would go on the grid and match nothing (0 of 133 ie-tower-dev stride questions
+    # right, against 113 at detections), and a 640 px corridor frame asked of Corridor's
+    # map would go to detections (0 of 111 against 99 on the grid; bench/photo_sizes.py).
+    on_grid = serving.map_index.on_grid and config.grid_step > 0
     return PhotoRecipe(decode.DecodeConfig(max_long_side=long_side, max_pixels=settings.max_image_pixels), config,
-                       ef_search)
+                       ef_search, on_grid)
 
 
 def _describe(serving: ServingIndex, settings: Settings, name: str, data: bytes, scorer: str = "tfidf") -> View:
@@ -135,7 +142,7 @@ def _describe(serving: ServingIndex, settings: Settings, name: str, data: bytes,
     except Exception as exc:  # any other decoder failure is a bad photo, not a server error
         raise InvalidInput(f"{name}: the image could not be decoded") from exc
     decoded = time.perf_counter()
-    feats = features.extract(gray, recipe.features)
+    feats = features.extract(gray, recipe.features, on_grid=recipe.on_grid)
     query = localizer.encode(serving.map_index, feats.keypoints, feats.descriptors, recipe.ef_search)
     done = time.perf_counter()
     return View(len(feats), query, (decoded - started) * 1000, (done - decoded) * 1000)

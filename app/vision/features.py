@@ -102,12 +102,16 @@ class Features:
         return int(self.keypoints.shape[0])
 
 
-def prepare(gray: np.ndarray, config: FeatureConfig = FeatureConfig()) -> np.ndarray:
-    """Resize an (H, W) uint8 image so its long side is within the configured band."""
+def prepare(gray: np.ndarray, config: FeatureConfig = FeatureConfig(), on_grid: bool = False) -> np.ndarray:
+    """Resize an (H, W) uint8 image so its long side is within the configured band, or,
+    for the dense grid (``on_grid``), is ``min_long_side``: the size a tiny frame is
+    upscaled to, so that every grid-described image is described at one scale."""
     height, width = gray.shape[:2]
     long_side = max(height, width)
     target = long_side
-    if long_side > config.long_side:
+    if on_grid:
+        target = config.min_long_side
+    elif long_side > config.long_side:
         target = config.long_side
     elif long_side < config.min_long_side:
         target = config.min_long_side
@@ -124,22 +128,28 @@ def described_on_grid(width: int, height: int, config: FeatureConfig = FeatureCo
     return config.grid_step > 0 and max(width, height) < config.min_long_side
 
 
-def extract(gray: np.ndarray, config: FeatureConfig = FeatureConfig()) -> Features:
-    """SIFT on an (H, W) uint8 grayscale image: at its detections, or on a dense grid
-    when the image is tiny (``described_on_grid``).
+def extract(gray: np.ndarray, config: FeatureConfig = FeatureConfig(), on_grid: bool | None = None) -> Features:
+    """SIFT on an (H, W) uint8 grayscale image: at its detections, or on a dense grid.
+
+    ``on_grid``: None decides by the image's own size (``described_on_grid``: tiny
+    frames go on the grid). True or False describes it as a map's images were, whatever
+    its size (a photo asked of a map); True needs ``config.grid_step > 0``.
 
     Returns ``Features`` with (N, 2) float32 keypoints and (N, 128) uint8 descriptors;
     N may be 0 for a blank image.
     """
     if gray.ndim != 2 or gray.dtype != np.uint8:
         raise ValueError("extract expects an (H, W) uint8 image")
-    image = prepare(gray, config)
+    if on_grid is None:
+        on_grid = described_on_grid(gray.shape[1], gray.shape[0], config)
+    elif on_grid and config.grid_step <= 0:
+        raise ValueError("on_grid=True needs a FeatureConfig with grid_step > 0")
+    image = prepare(gray, config, on_grid)
     # Positional: the overload that takes descriptorType has no keyword form.
     sift = cv2.SIFT_create(
         config.max_keypoints, 3, config.contrast_threshold, config.edge_threshold, config.sigma, cv2.CV_8U
     )
     height, width = image.shape[:2]
-    on_grid = described_on_grid(gray.shape[1], gray.shape[0], config)
     if on_grid:
         grid = _grid(width, height, config.grid_step, config.grid_size)
         keypoints, descriptors = sift.compute(image, grid) if grid else ((), None)

@@ -90,7 +90,7 @@ class LocalizerConfig:
     graph_winner: str = "best_image"
     # How the images that pass the homography test are ordered: by inliers, or by their
     # tf-idf similarity (the test then only rejects). "auto": by similarity when most of
-    # the map's images were described on the dense grid (``MapIndex.grid_share``), whose
+    # the map's images were described on the dense grid (``MapIndex.on_grid``), whose
     # inliers count repeated texture more than viewpoint (Corridor R@1 with the homography
     # test: 60.4 % by inliers against 90.1 % by similarity), else by inliers (ie-tower-dev's
     # stride split: 89.5 % place top-1 against 75.9 % from ranking).
@@ -319,7 +319,7 @@ def localize_view(
 def orders_by_similarity(index: MapIndex, config: LocalizerConfig) -> bool:
     """Whether verified images are ordered by similarity on this map (``verified_order``)."""
     if config.verified_order == "auto":
-        return index.grid_share > 0.5
+        return index.on_grid
     return config.verified_order == "similarity"
 
 

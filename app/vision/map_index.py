@@ -134,6 +134,13 @@ class MapIndex:
         """The share of the images described on the dense grid (0 when unrecorded)."""
         return float(self.config.get("grid_images", 0)) / self.size if self.size else 0.0
 
+    @property
+    def on_grid(self) -> bool:
+        """Whether most of the images were described on the dense grid. A photo asked of
+        the map is then described on the grid too, whatever its size, and one asked of
+        any other map at detections: grid descriptors and detections' hardly ever match."""
+        return self.grid_share > 0.5
+
     def row_of(self) -> dict[int, int]:
         return {int(image_id): row for row, image_id in enumerate(self.image_ids)}
 

@@ -240,3 +240,31 @@ def test_a_photo_keeps_at_most_the_servers_keypoint_cap(settings_factory, make_c
     assert 0 < body["keypoints"][0] <= 60
     assert body["tag"] == "place-1"
     assert fabmap["keypoints"][0] > 60  # FAB-MAP reads missing words as evidence: no cap
+
+
+def _resized(image: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+    shrink = size[0] < image.shape[1]
+    return cv2.resize(image, size, interpolation=cv2.INTER_AREA if shrink else cv2.INTER_CUBIC)
+
+
+def test_a_reduced_photo_is_described_at_detections_like_the_maps_photos(trained_building):
+    """A 320 px preview is under the size whose images go on the dense grid, but the map's
+    photos were described at detections, so it is too: a grid descriptor matches none."""
+    client, building_id, info = trained_building
+    query, _ = scenes.view(info.textures["place-1"], seed=777)
+    body = client.post(f"/v1/buildings/{building_id}/localize",
+                       files={"image": _jpeg(_resized(query, (320, 240)))}).json()
+    assert body["tag"] == "place-1" and body["status"] == "localized", body
+    assert body["matches"][0]["inliers"] >= 12
+
+
+def test_a_large_photo_asked_of_a_map_of_tiny_frames_is_described_on_the_grid(app_client, admin_headers):
+    building_id, info = build_trained(app_client, admin_headers, name="Tiny frames", image_size=(160, 120))
+    query, _ = scenes.view(info.textures["place-1"], seed=777)
+    for size in ((160, 120), (640, 480), (1280, 960)):
+        body = app_client.post(f"/v1/buildings/{building_id}/localize",
+                               files={"image": _jpeg(_resized(query, size))}).json()
+        assert body["tag"] == "place-1", (size, body)
+        # Described at the size the map's frames were upscaled to, so every size gives the
+        # same grid: 19 x 14 points of size 16 and 18 x 13 of size 32 in 480 x 360.
+        assert body["keypoints"][0] == 19 * 14 + 18 * 13

@@ -6,7 +6,7 @@ from sqlalchemy import func, select
 from app.db import create_engine_from_settings, create_session_factory, session_scope
 from app.errors import IndexUnavailable, NotFound, NotTrained, TooFewImages
 from app.models import Building, Image
-from app.services import buildings, graph, images, training
+from app.services import buildings, graph, images, localization, training
 from app.serving import IndexRegistry, load_serving_index
 from tests.utils import scenes
 
@@ -95,6 +95,8 @@ def test_training_counts_the_images_described_on_the_grid(factory):
     _, serving = training.train_building(session_factory, settings, building_id, 30)
     assert serving.map_index.config["grid_images"] == 3
     assert serving.map_index.grid_share == pytest.approx(3 / 5)
+    # Most are on the grid, so every photo asked of this map is described on it too.
+    assert serving.map_index.on_grid and localization.photo_recipe(serving, settings).on_grid
 
     with session_scope(session_factory) as session:
         images.ingest(session, settings, building_id, [images.IngestItem("a9.png", tiny(0, 9), "a", "wa", 9)])

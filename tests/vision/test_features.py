@@ -264,6 +264,37 @@ def test_grid_step_zero_describes_tiny_images_at_detections():
     assert features.described_on_grid(479, 100) and not features.described_on_grid(480, 100)
 
 
+@pytest.mark.parametrize("size", [(640, 480), (1280, 960), (320, 240)])
+def test_on_grid_describes_any_image_on_the_grid_at_the_tiny_frames_scale(size):
+    image = cv2.resize(scenes.place_texture(31, (160, 120)), size, interpolation=cv2.INTER_CUBIC)
+    config = features.FeatureConfig(grid_step=24, grid_size=16)
+    feats = features.extract(image, config, on_grid=True)
+    assert feats.image_size == (480, 360)
+    np.testing.assert_array_equal(feats.keypoints, _grid_by_hand(480, 360, 24, 16))
+    resized = cv2.resize(image, (480, 360), interpolation=cv2.INTER_AREA if size[0] > 480 else cv2.INTER_CUBIC)
+    sift = cv2.SIFT_create(config.max_keypoints, 3, config.contrast_threshold, config.edge_threshold, config.sigma,
+                           cv2.CV_8U)
+    _, expected = sift.compute(resized, [cv2.KeyPoint(float(x), float(y), float(d), 0.0) for d in (16, 32)
+                                         for y in range(d, 360 - d + 1, 24) for x in range(d, 480 - d + 1, 24)])
+    np.testing.assert_array_equal(feats.descriptors, expected)
+
+
+def test_on_grid_false_describes_a_tiny_image_at_detections():
+    tiny = scenes.place_texture(31, (160, 120))
+    forced = features.extract(tiny, features.FeatureConfig(grid_step=24), on_grid=False)
+    detections = features.extract(tiny, features.FeatureConfig(grid_step=0))
+    np.testing.assert_array_equal(forced.keypoints, detections.keypoints)
+    np.testing.assert_array_equal(forced.descriptors, detections.descriptors)
+    # and None still decides by the image's size
+    by_size = features.extract(tiny, features.FeatureConfig(grid_step=24), on_grid=None)
+    np.testing.assert_array_equal(by_size.keypoints, _grid_by_hand(480, 360, 24, 16))
+
+
+def test_on_grid_without_a_grid_step_is_refused(texture):
+    with pytest.raises(ValueError, match="grid_step"):
+        features.extract(texture, features.FeatureConfig(grid_step=0), on_grid=True)
+
+
 def test_blank_patches_of_a_tiny_image_keep_no_grid_points():
     assert len(features.extract(np.full((120, 160), 10, np.uint8))) == 0
     half = scenes.place_texture(31, (160, 120)).copy()
