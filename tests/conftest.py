@@ -176,16 +176,17 @@ def build_trained(
     views_per_place: int = 2,
     vocabulary_size: int | None = 50,
     image_size: tuple[int, int] = (640, 480),
+    sizes: dict[str, tuple[int, int]] | None = None,
 ) -> tuple[int, TrainedBuilding]:
     """Create, map and train a building of ``n_places`` synthetic places, their photos
-    ``image_size`` (width, height) pixels; returns (id, info)."""
+    ``image_size`` (width, height) pixels, or ``sizes[tag]``; returns (id, info)."""
     tags = [f"place-{i}" for i in range(n_places)]
     building_id = client.post("/v1/buildings", json={"name": name}, headers=headers).json()["id"]
     response = client.put(f"/v1/buildings/{building_id}/graph", json=graph_for(tags), headers=headers)
     assert response.status_code == 200, response.text
     info = TrainedBuilding(tags=tags, headers=headers)
     for p, tag in enumerate(tags):
-        texture = scenes.place_texture(100 + p, image_size)
+        texture = scenes.place_texture(100 + p, (sizes or {}).get(tag, image_size))
         info.textures[tag] = texture
         files = [("files", (f"{tag}-{i}.jpg", scenes.encode_jpeg(image), "image/jpeg"))
                  for i, image in enumerate(scenes.sequence(texture, 1000 * (p + 1), views_per_place))]

@@ -107,9 +107,15 @@ def analyse(data: bytes, settings: Settings) -> Analysed:
     if len(data) > settings.max_upload_bytes:
         raise PayloadTooLarge(f"file is {len(data)} bytes; the limit is {settings.max_upload_bytes}")
     info = decode.probe(data)
-    config = decode.DecodeConfig(max_long_side=settings.feature_long_side, max_pixels=settings.max_image_pixels)
-    gray = decode.decode_gray(data, config)
-    return Analysed(info, features.extract(gray, feature_config(settings)))
+    return Analysed(info, describe_as(data, settings, feature_config(settings)))
+
+
+def describe_as(data: bytes, settings: Settings, config: features.FeatureConfig,
+                on_grid: bool | None = None) -> features.Features:
+    """An image's features with ``config``: on the dense grid or at detections as
+    ``on_grid`` says (None: by the image's size, as at ingest; ``features.extract``)."""
+    decode_config = decode.DecodeConfig(max_long_side=config.long_side, max_pixels=settings.max_image_pixels)
+    return features.extract(decode.decode_gray(data, decode_config), config, on_grid=on_grid)
 
 
 def stale_feature_ids(session: Session, settings: Settings, building_id: int) -> list[int]:

@@ -102,7 +102,7 @@ class View:
 class PhotoRecipe:
     """How a photo to localize against an index is decoded, described and given its words
     (``ef_search`` as in ``localizer.encode``). ``on_grid``: described on the dense grid
-    (``features.extract``), as the map's images mostly were (``MapIndex.on_grid``)."""
+    (``features.extract``), as the map's images are (``MapIndex.on_grid``)."""
 
     decode: decode.DecodeConfig
     features: features.FeatureConfig

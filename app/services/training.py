@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import time
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from typing import Any, Iterable
 
 from sqlalchemy import func, select
@@ -33,7 +33,7 @@ from app.db import session_scope
 from app.errors import Conflict, TooFewImages
 from app.models import Building, Image, ImageFeatures, MapIndexRecord, Node, Vocabulary, utcnow
 from app.services.buildings import get_building
-from app.services.images import reanalyse, stale_feature_ids
+from app.services.images import describe_as, reanalyse, stale_feature_ids
 from app.services.jobs import JobContext, JobSpec, Progress
 from app.serving import ServingIndex, load_serving_index
 from app.services.localization import adjacency, load_graph, localizer_config
@@ -105,15 +105,38 @@ def _entry_query(building_id: int):
     )
 
 
-def _count_grid_images(session: Session, building_id: int, image_ids: Iterable[int],
-                       feature_record: dict[str, Any]) -> int:
-    """How many of ``image_ids`` were described on the dense grid, judged by their
-    original size and the feature settings they were analysed with."""
+def _grid_by_size(session: Session, building_id: int, image_ids: Iterable[int],
+                  feature_record: dict[str, Any]) -> dict[int, bool]:
+    """Whether each of ``image_ids`` was described on the dense grid at ingest, judged
+    by its original size and the feature settings it was analysed with."""
     wanted = {int(i) for i in image_ids}
     config = features.config_from_record(feature_record or {})
     rows = session.execute(select(Image.id, Image.width, Image.height).where(Image.building_id == building_id))
-    return sum(1 for image_id, width, height in rows
-               if image_id in wanted and features.described_on_grid(width, height, config))
+    return {int(image_id): features.described_on_grid(width, height, config)
+            for image_id, width, height in rows if image_id in wanted}
+
+
+def _described_again(session_factory: sessionmaker[Session], settings: Settings, entries: list[ImageEntry],
+                     image_ids: list[int], feature_record: dict[str, Any], on_grid: bool) -> list[ImageEntry]:
+    """``entries``, those of ``image_ids`` described again from their stored originals on
+    the grid or at detections as ``on_grid`` says, so that one index holds one kind of
+    descriptor (a grid descriptor and a detection's hardly ever match). In memory only:
+    the stored features stay as ingest made them, and each training decides again. The
+    originals are read ``REANALYSE_BATCH`` at a time, so memory stays bounded."""
+    if not image_ids:
+        return entries
+    config = features.config_from_record(feature_record or {})
+    described: dict[int, features.Features] = {}
+    with ThreadPoolExecutor(max_workers=max(1, settings.cpu_workers)) as pool:
+        for start in range(0, len(image_ids), REANALYSE_BATCH):
+            with session_scope(session_factory) as session:
+                originals = session.execute(select(Image.id, Image.content).where(
+                    Image.id.in_(image_ids[start : start + REANALYSE_BATCH]))).all()
+            for (image_id, _), feats in zip(originals, pool.map(
+                    lambda row: describe_as(row[1], settings, config, on_grid), originals), strict=True):
+                described[int(image_id)] = feats
+    return [replace(e, keypoints=described[e.image_id].keypoints, descriptors=described[e.image_id].descriptors)
+            if e.image_id in described else e for e in entries]
 
 
 def _load_entries(session: Session, building_id: int) -> tuple[list[ImageEntry], dict[str, Any]]:
@@ -154,6 +177,15 @@ def _store_serving_record(session: Session, building: Building, vocabulary_id: i
     building.serving_index_id = record.id
     session.flush()
     return record
+
+
+def _record_description(map_index: MapIndex, by_size: dict[int, bool], on_grid: bool, described_again: int) -> None:
+    """Record in the index's config how its images are described: ``on_grid`` (read by
+    ``MapIndex.on_grid``), how many images their own size put on the grid
+    (``grid_images``), and how many this training described again the map's way."""
+    map_index.config["on_grid"] = bool(on_grid)
+    map_index.config["grid_images"] = sum(by_size.values())
+    map_index.config["described_again"] = int(described_again)
 
 
 #: Images re-analysed per transaction, so that uploads are not locked out for long.
@@ -200,8 +232,15 @@ def train_building(
     with session_scope(session_factory) as session:
         check_trainable(session, settings, building_id)
         entries, feature_config = _load_entries(session, building_id)
-        grid_images = _count_grid_images(session, building_id, (e.image_id for e in entries), feature_config)
+        by_size = _grid_by_size(session, building_id, (e.image_id for e in entries), feature_config)
+        # Photos asked of the map are described as most of its images are (``MapIndex.on_grid``).
+        on_grid = sum(by_size.values()) > len(entries) / 2
+        other_way = sorted(i for i, grid in by_size.items() if grid != on_grid)
         graph = load_graph(session, building_id)
+    if other_way:
+        report(0.0, f"describing {len(other_way)} images {'on the grid' if on_grid else 'at detections'}, "
+                    "as most of the map's images are")
+    entries = _described_again(session_factory, settings, entries, other_way, feature_config, on_grid)
     n_descriptors = sum(int(e.descriptors.shape[0]) for e in entries)
     size = vocabulary_size or vocabulary.choose_size(n_descriptors)
     config = vocabulary.VocabularyConfig(size=size)
@@ -219,8 +258,8 @@ def train_building(
     map_index = MapIndex.build(entries, config, progress=on_stage, extra_config={"features": feature_config},
                                fabmap_config=detector, fabmap_places=settings.fabmap_places)
     # Before self-calibration: it localizes as serving will, and the order of verified
-    # images follows the grid share.
-    map_index.config["grid_images"] = grid_images
+    # images follows the grid.
+    _record_description(map_index, by_size, on_grid, len(other_way))
     report(0.76, "calibrating confidence on the map's own images")
     localizer_cfg = localizer_config(settings)
     sampling = localizer.CalibrationSampling()
@@ -326,18 +365,22 @@ def update_building(
         entries, configs = _load_some_entries(session, building_id, sorted(present - in_index))
         removed = sorted(in_index - present)
         kept_ids = (in_index & present) | {e.image_id for e in entries}
-        grid_images = _count_grid_images(session, building_id, kept_ids, base.map_index.config.get("features") or {})
-    base_config = base.map_index.config
-    wanted = base_config.get("features")
-    odd = [e.image_id for e, c in zip(entries, configs, strict=True) if wanted and c != wanted]
-    if odd:
-        raise Conflict(f"{len(odd)} new images (e.g. {odd[0]}) were analysed with other feature settings than the "
-                       "index; run a full training")
+        base_config = base.map_index.config
+        wanted = base_config.get("features")
+        odd = [e.image_id for e, c in zip(entries, configs, strict=True) if wanted and c != wanted]
+        if odd:
+            raise Conflict(f"{len(odd)} new images (e.g. {odd[0]}) were analysed with other feature settings "
+                           "than the index; run a full training")
+        by_size = _grid_by_size(session, building_id, kept_ids, wanted or {})
+        on_grid = base.map_index.on_grid
+        new_ids = {e.image_id for e in entries}
+        other_way = sorted(i for i in new_ids if by_size.get(i, on_grid) != on_grid)
+    entries = _described_again(session_factory, settings, entries, other_way, wanted or {}, on_grid)
     loaded_s = time.perf_counter() - started
     report(0.2, f"quantizing {len(entries)} new images, dropping {len(removed)}")
     map_index, stats = base.map_index.updated(entries, removed)
     updated_s = time.perf_counter() - started - loaded_s
-    map_index.config["grid_images"] = grid_images
+    _record_description(map_index, by_size, on_grid, len(other_way))
     map_index.config["mode"] = "incremental"
     map_index.config["update"] = _update_record(base, base_config, stats)
     # Where the time goes: loading (features of the new images, or the whole index when

@@ -97,8 +97,10 @@ class MapIndex:
     ``fabmap``: the FAB-MAP model (None for an index trained without it); its places
     are labelled by ``fabmap_tags``: one per row, or one per distinct tag
     (``fabmap_places``).
-    ``config["grid_images"]``: how many of the images were described on the dense grid
-    (``features.described_on_grid``), as training counted them; read by ``grid_share``.
+    ``config["grid_images"]``: how many of the images their own size put on the dense
+    grid (``features.described_on_grid``), as training counted them; read by
+    ``grid_share``. ``config["on_grid"]``: whether the index describes every image on the
+    grid (training describes the minority again the majority's way); read by ``on_grid``.
     """
 
     centroids: np.ndarray
@@ -136,9 +138,12 @@ class MapIndex:
 
     @property
     def on_grid(self) -> bool:
-        """Whether most of the images were described on the dense grid. A photo asked of
-        the map is then described on the grid too, whatever its size, and one asked of
-        any other map at detections: grid descriptors and detections' hardly ever match."""
+        """Whether the images are described on the dense grid (an index trained before
+        ``config["on_grid"]`` was recorded: most of them). A photo asked of the map is
+        then described on the grid too, whatever its size, and one asked of any other map
+        at detections: grid descriptors and detections' hardly ever match."""
+        if "on_grid" in self.config:
+            return bool(self.config["on_grid"])
         return self.grid_share > 0.5
 
     def row_of(self) -> dict[int, int]:

@@ -268,3 +268,15 @@ def test_a_large_photo_asked_of_a_map_of_tiny_frames_is_described_on_the_grid(ap
         # Described at the size the map's frames were upscaled to, so every size gives the
         # same grid: 19 x 14 points of size 16 and 18 x 13 of size 32 in 480 x 360.
         assert body["keypoints"][0] == 19 * 14 + 18 * 13
+
+
+def test_a_place_mapped_with_tiny_frames_among_photos_is_found(app_client, admin_headers):
+    """Most of the map is 640 px photos, so training describes place-2's two 160x120
+    frames at detections like them, and a tiny photo of place-2 (described so too) finds
+    them; on the grid, as ingest stored them, no photo could."""
+    building_id, info = build_trained(app_client, admin_headers, name="Mixed", sizes={"place-2": (160, 120)})
+    assert info.job["result"]["n_images"] == 6
+    query, _ = scenes.view(info.textures["place-2"], seed=777)
+    body = app_client.post(f"/v1/buildings/{building_id}/localize", files={"image": _jpeg(query)}).json()
+    assert body["tag"] == "place-2" and body["status"] != "not_found", body
+    assert body["matches"][0]["tag"] == "place-2" and body["matches"][0]["inliers"] >= 12

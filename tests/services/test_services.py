@@ -1,13 +1,16 @@
 """Services without HTTP: the synchronous training use case, the registry, session_scope."""
 
+import cv2
+import numpy as np
 import pytest
 from sqlalchemy import func, select
 
 from app.db import create_engine_from_settings, create_session_factory, session_scope
 from app.errors import IndexUnavailable, NotFound, NotTrained, TooFewImages
-from app.models import Building, Image
+from app.models import Building, Image, ImageFeatures
 from app.services import buildings, graph, images, localization, training
 from app.serving import IndexRegistry, load_serving_index
+from app.vision import features
 from tests.utils import scenes
 
 
@@ -76,29 +79,79 @@ def test_training_refuses_too_few_images_and_unknown_buildings(factory):
         assert session.scalar(select(func.count(Image.id))) == 0
 
 
-def test_training_counts_the_images_described_on_the_grid(factory):
-    """Tiny frames are described on the dense grid, and the index records how many, for
-    the localizer's order of verified images; an incremental update counts again."""
+def _tiny_frame(place: int, view: int) -> bytes:
+    return scenes.encode_png(scenes.view(scenes.place_texture(40 + place, (160, 120)), 100 * place + view)[0])
+
+
+def _grid_480x360() -> np.ndarray:
+    return np.array([(x, y) for d in (16, 32) for y in range(d, 360 - d + 1, 24) for x in range(d, 480 - d + 1, 24)],
+                    np.float32)
+
+
+def _photos_and_tiny_frames(factory, name: str, photos: int, frames: int) -> tuple[int, list[int]]:
+    """A building with ``photos`` 640 px photos of place b and ``frames`` 160x120 frames
+    of place a; returns (building id, the frames' image ids)."""
     settings, session_factory = factory
-
-    def tiny(place: int, view: int) -> bytes:
-        frame = scenes.view(scenes.place_texture(40 + place, (160, 120)), 100 * place + view)[0]
-        return scenes.encode_png(frame)
-
     with session_scope(session_factory) as session:
-        building_id = buildings.create_building(session, "Tiny frames").id
+        building_id = buildings.create_building(session, name).id
         graph.replace_graph(session, building_id, [graph.NodeSpec("a", "A"), graph.NodeSpec("b", "B")], [])
         big = [images.IngestItem(f"b{i}.jpg", scenes.encode_jpeg(view), "b", "wb", i)
-               for i, view in enumerate(scenes.sequence(scenes.place_texture(7), 70, 2))]
-        small = [images.IngestItem(f"a{i}.png", tiny(0, i), "a", "wa", i) for i in range(3)]
-        images.ingest(session, settings, building_id, big + small)
+               for i, view in enumerate(scenes.sequence(scenes.place_texture(7), 70, photos))]
+        small = [images.IngestItem(f"a{i}.png", _tiny_frame(0, i), "a", "wa", i) for i in range(frames)]
+        stored = images.ingest(session, settings, building_id, big + small)
+        return building_id, [r.image.id for r in stored[photos:]]
+
+
+def test_training_describes_a_map_of_mostly_tiny_frames_on_the_grid(factory):
+    """Most images are tiny frames, so the index describes every image on the dense grid,
+    the two 640 px photos too, and records how; an incremental update keeps the grid."""
+    settings, session_factory = factory
+    building_id, _ = _photos_and_tiny_frames(factory, "Tiny frames", photos=2, frames=3)
     _, serving = training.train_building(session_factory, settings, building_id, 30)
-    assert serving.map_index.config["grid_images"] == 3
+    config = serving.map_index.config
+    assert (config["on_grid"], config["grid_images"], config["described_again"]) == (True, 3, 2)
     assert serving.map_index.grid_share == pytest.approx(3 / 5)
-    # Most are on the grid, so every photo asked of this map is described on it too.
+    # Every image is on the grid (all textured, so no point is dropped), the photos too.
+    assert all(np.array_equal(k, _grid_480x360()) for k in serving.map_index.keypoints)
+    # So every photo asked of this map is described on it too.
     assert serving.map_index.on_grid and localization.photo_recipe(serving, settings).on_grid
 
     with session_scope(session_factory) as session:
-        images.ingest(session, settings, building_id, [images.IngestItem("a9.png", tiny(0, 9), "a", "wa", 9)])
+        images.ingest(session, settings, building_id, [images.IngestItem("a9.png", _tiny_frame(0, 9), "a", "wa", 9)])
     _, updated = training.update_building(session_factory, settings, building_id, base=serving)
-    assert updated.map_index.config["grid_images"] == 4 and updated.map_index.size == 6
+    config = updated.map_index.config
+    assert (config["on_grid"], config["grid_images"], config["described_again"]) == (True, 4, 0)
+    assert updated.map_index.size == 6
+
+
+def test_training_describes_the_tiny_frames_of_a_map_of_photos_at_detections(factory):
+    """Most images are 640 px photos: the index describes the tiny frame at detections
+    like them (upscaled to 480 px), which is how a photo is described when asked of it;
+    a tiny frame added by an incremental update is described so too."""
+    settings, session_factory = factory
+    building_id, (tiny_id,) = _photos_and_tiny_frames(factory, "Photos", photos=3, frames=1)
+    _, serving = training.train_building(session_factory, settings, building_id, 30)
+    config = serving.map_index.config
+    assert (config["on_grid"], config["grid_images"], config["described_again"]) == (False, 1, 1)
+    assert not localization.photo_recipe(serving, settings).on_grid
+
+    def at_detections(data: bytes) -> np.ndarray:
+        gray = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_GRAYSCALE)
+        return features.extract(gray, images.feature_config(settings), on_grid=False).keypoints
+
+    row = serving.map_index.row_of()[tiny_id]
+    np.testing.assert_array_equal(serving.map_index.keypoints[row], at_detections(_tiny_frame(0, 0)))
+    assert len(serving.map_index.keypoints[row]) != len(_grid_480x360())
+    # The stored features stay as ingest made them: on the grid.
+    with session_factory() as session:
+        assert session.get(ImageFeatures, tiny_id).n_keypoints == len(_grid_480x360())
+
+    with session_scope(session_factory) as session:
+        added = images.ingest(session, settings, building_id,
+                              [images.IngestItem("a1.png", _tiny_frame(0, 1), "a", "wa", 1)])
+        added_id = added[0].image.id
+    _, updated = training.update_building(session_factory, settings, building_id, base=serving)
+    config = updated.map_index.config
+    assert (config["on_grid"], config["grid_images"], config["described_again"]) == (False, 2, 1)
+    row = updated.map_index.row_of()[added_id]
+    np.testing.assert_array_equal(updated.map_index.keypoints[row], at_detections(_tiny_frame(0, 1)))
