@@ -133,7 +133,8 @@ class MapIndex:
 
     @property
     def grid_share(self) -> float:
-        """The share of the images described on the dense grid (0 when unrecorded)."""
+        """The share of the images whose own size put them on the dense grid at ingest
+        (0 when unrecorded)."""
         return float(self.config.get("grid_images", 0)) / self.size if self.size else 0.0
 
     @property
