@@ -71,7 +71,9 @@ class Settings(BaseSettings):
     fabmap_p_z_given_not_e: float = Field(default=0.005, gt=0.0, lt=1.0)
 
     # Concurrency: at most cpu_workers localize requests compute at once and
-    # max_queue_depth more wait; past that the answer is 503 with Retry-After.
+    # max_queue_depth more wait; past that the answer is 503 with Retry-After. One
+    # request's photos, and a single photo's verified candidates, are shared among
+    # cpu_workers threads too (the cores one request can use alone).
     cpu_workers: int = Field(default=2, ge=1, le=64)
     max_queue_depth: int = Field(default=8, ge=0, le=1000)
     # Threads numpy's BLAS may use (0 = its own default, one a core); see app/threads.py.

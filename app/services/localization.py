@@ -79,7 +79,7 @@ def localizer_config(settings: Settings) -> localizer.LocalizerConfig:
         verify_top_n=settings.verify_top_n,
         min_inliers=settings.min_inliers,
         verify=replace(localizer.PRESETS["default"].verify, query_points=settings.verify_query_points,
-                       reference_points=settings.verify_reference_points),
+                       reference_points=settings.verify_reference_points, workers=settings.cpu_workers),
     )
 
 
@@ -323,13 +323,20 @@ def answer(
 def _localize_views(index: MapIndex, views: list[View], tests: tuple[str, ...], config: localizer.LocalizerConfig,
                     adjacent: localizer.Adjacency, scorer: str, workers: int) -> list[localizer.ViewResult]:
     """``localizer.localize_view`` for each view, current first; a sequence's views run
-    in parallel (their matching and RANSAC release the GIL), as ``describe`` does."""
+    in parallel (their matching and RANSAC release the GIL), as ``describe`` does. The
+    threads left over verify each view's candidates (``VerifyConfig.workers``): all of
+    them for a single photo."""
+    parallel_views = 1 if workers <= 1 else min(len(views), workers)
+    per_view = max(1, min(config.verify.workers, workers // parallel_views))
+    if per_view != config.verify.workers:
+        config = localizer.with_overrides(config, verify=replace(config.verify, workers=per_view))
+
     def one(view: View) -> localizer.ViewResult:
         return localizer.localize_view(index, view.query, tests, config, adjacent, scorer=scorer)
 
-    if len(views) == 1 or workers <= 1:
+    if parallel_views == 1:
         return [one(view) for view in views]
-    with ThreadPoolExecutor(max_workers=min(len(views), workers)) as pool:
+    with ThreadPoolExecutor(max_workers=parallel_views) as pool:
         return list(pool.map(one, views))
 
 

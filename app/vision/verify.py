@@ -12,12 +12,16 @@ unpacking the candidates' codes.
 confident wrong answers on ie-tower-dev's held-out walks; older int8 blobs still load.)
 Each candidate is matched with its own matrix product, small enough to stay in cache;
 ``homography_inliers`` then counts the correspondences consistent with one homography
-(``cv2.USAC_MAGSAC`` by default, ``cv2.RANSAC`` as the classic alternative).
+(``cv2.USAC_MAGSAC`` by default, ``cv2.RANSAC`` as the classic alternative). The
+candidates can be verified on several threads (``VerifyConfig.workers``): the matrix
+products and OpenCV release the GIL, and one photo's verification otherwise leaves the
+second core idle.
 """
 
 from __future__ import annotations
 
 import io
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass
 
 import cv2
@@ -54,7 +58,9 @@ class VerifyConfig:
     query / of each candidate (0 = all). ``features.extract`` keeps keypoints strongest
     first, so a cap keeps the strongest; matching cost is proportional to both. On the
     ie-tower-dev stride split, 500 and 1000 cut the answer's p95 from 248 to 108 ms for
-    the same place top-1 (``bench/verify_caps.py``; README, "Localization speed")."""
+    the same place top-1 (``bench/verify_caps.py``; README, "Localization speed").
+    ``workers``: threads that verify the candidates at once (how, not what: the inlier
+    counts are the same for any value)."""
 
     ratio: float = 0.85
     method: str = "magsac"
@@ -63,6 +69,11 @@ class VerifyConfig:
     confidence: float = 0.999
     query_points: int = 500
     reference_points: int = 1000
+    workers: int = 1
+
+    def __post_init__(self) -> None:
+        if self.workers < 1:
+            raise ValueError(f"workers must be at least 1, not {self.workers!r}")
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -225,13 +236,43 @@ def verify_candidates(
 
     ``query_keypoints`` (n, 2) float32 and ``query_descriptors`` (n, d) unit float32
     (already projected); candidates likewise, one array each (descriptors may be
-    match codes; ``codes`` as in ``batch_ratio_matches``).
+    match codes; ``codes`` as in ``batch_ratio_matches``). With ``config.workers`` above
+    1 the candidates are shared among that many threads.
     """
     if config.query_points:
         query_keypoints = query_keypoints[: config.query_points]
         query_descriptors = query_descriptors[: config.query_points]
     if config.reference_points:
         candidate_descriptors = [d[: config.reference_points] for d in candidate_descriptors]
+    threads = min(config.workers, len(candidate_keypoints))
+    if threads <= 1:
+        return _verify_each(query_keypoints, query_descriptors, candidate_keypoints, candidate_descriptors,
+                            config, codes)
+    inliers = np.zeros(len(candidate_keypoints), np.int32)
+    # Every ``threads``-th candidate to each thread: the best-ranked candidates have the
+    # most matches and the longest RANSAC, so interleaving shares the work evenly.
+    with ThreadPoolExecutor(max_workers=threads - 1) as pool:
+        others = [
+            pool.submit(_verify_each, query_keypoints, query_descriptors, candidate_keypoints[k::threads],
+                        candidate_descriptors[k::threads], config, codes)
+            for k in range(1, threads)
+        ]
+        inliers[0::threads] = _verify_each(query_keypoints, query_descriptors, candidate_keypoints[0::threads],
+                                           candidate_descriptors[0::threads], config, codes)
+        for k, future in enumerate(others, start=1):
+            inliers[k::threads] = future.result()
+    return inliers
+
+
+def _verify_each(
+    query_keypoints: np.ndarray,
+    query_descriptors: np.ndarray,
+    candidate_keypoints: list[np.ndarray],
+    candidate_descriptors: list[np.ndarray],
+    config: VerifyConfig,
+    codes: bool,
+) -> np.ndarray:
+    """``verify_candidates`` on this thread, the caps already applied: (C,) int32."""
     matches = batch_ratio_matches(query_descriptors, candidate_descriptors, config.ratio, codes)
     inliers = np.zeros(len(candidate_keypoints), np.int32)
     for c, (pairs, keypoints) in enumerate(zip(matches, candidate_keypoints)):

@@ -210,6 +210,22 @@ def test_a_sequences_views_localized_in_parallel_answer_as_one_at_a_time(trained
     assert parallel == serial
 
 
+def test_a_photos_candidates_verified_on_threads_answer_as_on_one(trained_building, settings_factory, make_client):
+    client, building_id, info = trained_building
+    query, _ = scenes.view(info.textures["place-1"], seed=4242)
+    url = f"/v1/buildings/{building_id}/localize"
+    threaded = client.post(url, files={"image": _jpeg(query)}).json()  # the default: 2 workers
+    assert threaded["status"] == "localized" and threaded["tag"] == "place-1"
+    assert threaded["tests"]["homography"]["checked"] >= 3  # enough candidates to share out
+    answers = []
+    for workers in (1, 3):
+        with make_client(settings_factory(cpu_workers=workers)) as other:
+            answers.append(other.post(url, files={"image": _jpeg(query)}).json())
+    for body in [threaded, *answers]:
+        body.pop("timings_ms")
+    assert answers == [threaded, threaded]
+
+
 def test_inlier_floor_setting_makes_a_confident_answer_uncertain(trained_building, settings_factory, make_client):
     client, building_id, info = trained_building
     query, _ = scenes.view(info.textures["place-1"], seed=777)

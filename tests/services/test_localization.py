@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import pytest
 from pydantic import ValidationError
 
@@ -10,8 +12,11 @@ from app.services.localization import localizer_config, query_keypoint_cap
 from app.vision.localizer import PRESETS
 
 
-def test_defaults_are_the_default_preset() -> None:
-    assert localizer_config(Settings(admin_token="x")) == PRESETS["default"]
+def test_defaults_are_the_default_preset_on_the_servers_threads() -> None:
+    default = PRESETS["default"]
+    settings = Settings(admin_token="x")
+    assert localizer_config(settings) == replace(default, verify=replace(default.verify, workers=settings.cpu_workers))
+    assert localizer_config(Settings(admin_token="x", cpu_workers=3)).verify.workers == 3
 
 
 def test_verification_caps_and_counts_come_from_the_environment(monkeypatch) -> None:

@@ -162,6 +162,31 @@ def test_verify_candidates_ranks_the_same_place_first(place):
     assert counts[1] >= 40 and counts[0] < 15 and counts[2] < 15
 
 
+@pytest.mark.parametrize("workers", [2, 3, 8])
+def test_verify_candidates_on_threads_equals_one_candidate_at_a_time(place, workers):
+    """Shared among threads, every candidate keeps its own count, in its own position."""
+    texture, texture_feats, view_feats, _ = place
+    others = [features.extract(scenes.place_texture(seed)) for seed in (33, 34, 35)]
+    projection = verify.MatchProjection.fit(features.root_sift(texture_feats.descriptors), dims=64)
+    q = projection.apply(features.root_sift(view_feats.descriptors))
+    # The place at several positions, so a misplaced count would show.
+    candidates = [others[0], texture_feats, others[1], others[2], texture_feats, others[0], texture_feats]
+    keypoints = [c.keypoints for c in candidates]
+    descriptors = [projection.apply(features.root_sift(c.descriptors)) for c in candidates]
+    one_by_one = [int(verify.verify_candidates(view_feats.keypoints, q, [k], [d])[0])
+                  for k, d in zip(keypoints, descriptors)]
+    threaded = verify.verify_candidates(view_feats.keypoints, q, keypoints, descriptors,
+                                        verify.VerifyConfig(workers=workers))
+    assert threaded.dtype == np.int32 and threaded.tolist() == one_by_one
+    assert [n >= 40 for n in one_by_one] == [c is texture_feats for c in candidates]
+    assert verify.verify_candidates(view_feats.keypoints, q, [], [], verify.VerifyConfig(workers=workers)).shape == (0,)
+
+
+def test_verify_config_needs_a_worker():
+    with pytest.raises(ValueError, match="workers"):
+        verify.VerifyConfig(workers=0)
+
+
 def test_point_caps_match_only_the_first_keypoints(place):
     """A cap equals verifying the sliced arrays without one; caps beyond the sizes change nothing."""
     texture, texture_feats, view_feats, _ = place
