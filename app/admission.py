@@ -4,6 +4,9 @@
 more wait for a slot. Past that a request is refused at once with ``Overloaded`` (503 and
 ``Retry-After``), so latency stays bounded under overload instead of growing with the
 backlog: a phone that is told to retry in a second does better than one that waits ten.
+An admitted request learns how many threads it may use: all ``workers`` when it computes
+alone, its share when others compute too, so that one photo uses the idle cores without
+crowding the requests of a busy server.
 
 ``RateLimiter`` is an optional token bucket per client address (``RateLimited``, 429).
 
@@ -39,6 +42,7 @@ class AdmissionGate:
         self._slots = threading.BoundedSemaphore(workers)
         self._lock = threading.Lock()
         self._admitted = 0
+        self._running = 0
         self._service_s = initial_service_s
         self.shed = 0
 
@@ -56,8 +60,12 @@ class AdmissionGate:
         return max(1, math.ceil(backlog * service_s / self.workers))
 
     @contextmanager
-    def admit(self) -> Iterator[None]:
-        """Hold a compute slot for the body of the ``with``; raises ``Overloaded`` when full."""
+    def admit(self) -> Iterator[int]:
+        """Hold a compute slot for the body of the ``with``; raises ``Overloaded`` when full.
+
+        Yields the threads the request may use: ``workers`` divided by the requests
+        computing once it has its slot (itself included), at least 1.
+        """
         with self._lock:
             if self._admitted >= self.workers + self.queue_depth:
                 self.shed += 1
@@ -75,12 +83,16 @@ class AdmissionGate:
             )
         try:
             with self._slots:
+                with self._lock:
+                    self._running += 1
+                    threads = max(1, self.workers // self._running)
                 started = time.perf_counter()
                 try:
-                    yield
+                    yield threads
                 finally:
                     elapsed = time.perf_counter() - started
                     with self._lock:
+                        self._running -= 1
                         self._service_s += _EWMA_WEIGHT * (elapsed - self._service_s)
         finally:
             with self._lock:

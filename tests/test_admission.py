@@ -58,6 +58,25 @@ def test_gate_releases_its_slot_when_the_work_raises():
         assert gate.admitted == 1
 
 
+def test_a_request_computing_alone_gets_every_thread_and_shares_them_otherwise():
+    gate = AdmissionGate(workers=4, queue_depth=2)
+    with gate.admit() as alone:
+        with gate.admit() as second:
+            with gate.admit() as third:
+                shares = (alone, second, third)
+    assert shares == (4, 2, 1)  # 4 // 1, 4 // 2, 4 // 3
+    with gate.admit() as again:  # the others are done
+        assert again == 4
+    pair = AdmissionGate(workers=2, queue_depth=0)
+    with pair.admit() as first, pair.admit() as other:
+        assert (first, other) == (2, 1)
+    with pytest.raises(ValueError):
+        with pair.admit():
+            raise ValueError("boom")
+    with pair.admit() as after_a_failure:
+        assert after_a_failure == 2
+
+
 def test_retry_after_follows_the_backlog_and_service_time():
     gate = AdmissionGate(workers=2, queue_depth=10, initial_service_s=1.5)
     assert gate.retry_after_s() == 1  # nothing admitted: the minimum

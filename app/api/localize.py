@@ -42,8 +42,9 @@ def localize(
     if len(uploads) > localization.MAX_VIEWS:
         raise InvalidInput(f"{len(uploads)} images were sent; send at most {localization.MAX_VIEWS}")
     files = [(u.filename or f"images[{i}]", read_bounded(u, settings.max_upload_bytes)) for i, u in enumerate(uploads)]
-    with gate.admit():
-        return localization.localize(session, settings, registry, building_id, files, destination, tests, scorer)
+    with gate.admit() as threads:
+        return localization.localize(session, settings, registry, building_id, files, destination, tests, scorer,
+                                     threads)
 
 
 @router.get("/route", responses={422: {"model": ErrorBody}})

@@ -184,8 +184,11 @@ def localize(
     destination: str | None = None,
     tests: str | None = None,
     scorer: str = "tfidf",
+    threads: int | None = None,
 ) -> dict[str, Any]:
-    """The ``POST /localize`` use case. ``images``: (name, bytes), current view first."""
+    """The ``POST /localize`` use case. ``images``: (name, bytes), current view first.
+    ``threads``: how many this request may compute on (default ``settings.cpu_workers``;
+    the route passes its share from the admission gate)."""
     started = time.perf_counter()
     if not images:
         raise InvalidInput("no image was sent; send 1 to 5 files as 'images' (or one as 'image')")
@@ -201,18 +204,20 @@ def localize(
     if scorer == "fabmap" and serving.map_index.fabmap is None:
         raise Conflict(f"building {building_id}'s index (version {serving.version}) was trained without "
                        "FAB-MAP; train it again to use scorer=fabmap")
-    views = describe(serving, settings, images, scorer)
-    body = answer(serving, graph, settings, views, chosen, target, scorer)
+    views = describe(serving, settings, images, scorer, threads)
+    body = answer(serving, graph, settings, views, chosen, target, scorer, threads=threads)
     body["timings_ms"]["total"] = round((time.perf_counter() - started) * 1000, 2)
     return body
 
 
 def describe(serving: ServingIndex, settings: Settings, images: list[tuple[str, bytes]],
-             scorer: str = "tfidf") -> list[View]:
-    """Decode and describe each photo for ``scorer`` (in parallel when there are several)."""
-    if len(images) == 1:
-        return [_describe(serving, settings, *images[0], scorer)]
-    with ThreadPoolExecutor(max_workers=min(len(images), settings.cpu_workers)) as pool:
+             scorer: str = "tfidf", threads: int | None = None) -> list[View]:
+    """Decode and describe each photo for ``scorer`` (in parallel on up to ``threads``,
+    default ``settings.cpu_workers``, when there are several)."""
+    threads = settings.cpu_workers if threads is None else threads
+    if len(images) == 1 or threads <= 1:
+        return [_describe(serving, settings, *item, scorer) for item in images]
+    with ThreadPoolExecutor(max_workers=min(len(images), threads)) as pool:
         return list(pool.map(lambda item: _describe(serving, settings, *item, scorer), images))
 
 
@@ -244,16 +249,18 @@ def answer(
     target: str | None = None,
     scorer: str = "tfidf",
     config: localizer.LocalizerConfig | None = None,
+    threads: int | None = None,
 ) -> dict[str, Any]:
     """Localize described views (current first) and shape the response body.
     ``config``: the localizer's configuration (default: ``localizer_config(settings)``;
-    benches pass variants)."""
+    benches pass variants). ``threads``: as in ``localize``."""
     started = time.perf_counter()
     index = serving.map_index
     config = config if config is not None else localizer_config(settings)
     adjacent = adjacency(graph)
     view_tests = tuple(t for t in chosen if t != "sequence")
-    results = _localize_views(index, views, view_tests, config, adjacent, scorer, settings.cpu_workers)
+    threads = settings.cpu_workers if threads is None else threads
+    results = _localize_views(index, views, view_tests, config, adjacent, scorer, threads)
     current = results[0]
     timings: dict[str, float] = {
         "decode": sum(v.decode_ms for v in views),
