@@ -11,7 +11,7 @@ status follows FAB-MAP's own rule (``WAYFINDER_FABMAP_THRESHOLD``).
 from __future__ import annotations
 
 import time
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import FIRST_COMPLETED, Future, ThreadPoolExecutor, wait
 from dataclasses import dataclass, replace
 from typing import Any
 
@@ -204,8 +204,12 @@ def localize(
     if scorer == "fabmap" and serving.map_index.fabmap is None:
         raise Conflict(f"building {building_id}'s index (version {serving.version}) was trained without "
                        "FAB-MAP; train it again to use scorer=fabmap")
-    views = describe(serving, settings, images, scorer, threads)
-    body = answer(serving, graph, settings, views, chosen, target, scorer, threads=threads)
+    threads = settings.cpu_workers if threads is None else threads
+    if len(images) > 1 and threads > 1:
+        views, localized = _described_and_localized(serving, settings, graph, images, chosen, scorer, threads)
+    else:
+        views, localized = describe(serving, settings, images, scorer, threads), None
+    body = answer(serving, graph, settings, views, chosen, target, scorer, threads=threads, localized=localized)
     body["timings_ms"]["total"] = round((time.perf_counter() - started) * 1000, 2)
     return body
 
@@ -250,17 +254,20 @@ def answer(
     scorer: str = "tfidf",
     config: localizer.LocalizerConfig | None = None,
     threads: int | None = None,
+    localized: list[localizer.ViewResult] | None = None,
 ) -> dict[str, Any]:
     """Localize described views (current first) and shape the response body.
     ``config``: the localizer's configuration (default: ``localizer_config(settings)``;
-    benches pass variants). ``threads``: as in ``localize``."""
+    benches pass variants). ``threads``: as in ``localize``. ``localized``: the views'
+    results when they were localized already (``_described_and_localized``, with
+    ``localizer_config(settings)``)."""
     started = time.perf_counter()
     index = serving.map_index
     config = config if config is not None else localizer_config(settings)
     adjacent = adjacency(graph)
-    view_tests = tuple(t for t in chosen if t != "sequence")
     threads = settings.cpu_workers if threads is None else threads
-    results = _localize_views(index, views, view_tests, config, adjacent, scorer, threads)
+    results = localized if localized is not None else _localize_views(
+        index, views, _view_tests(chosen), config, adjacent, scorer, threads)
     current = results[0]
     timings: dict[str, float] = {
         "decode": sum(v.decode_ms for v in views),
@@ -345,6 +352,52 @@ def _localize_views(index: MapIndex, views: list[View], tests: tuple[str, ...], 
         return [one(view) for view in views]
     with ThreadPoolExecutor(max_workers=parallel_views) as pool:
         return list(pool.map(one, views))
+
+
+def _view_tests(chosen: tuple[str, ...]) -> tuple[str, ...]:
+    """The tests each view is localized with: all but the sequence test, which combines them."""
+    return tuple(t for t in chosen if t != "sequence")
+
+
+def _described_and_localized(serving: ServingIndex, settings: Settings, graph: BuildingGraph,
+                             images: list[tuple[str, bytes]], chosen: tuple[str, ...], scorer: str,
+                             threads: int) -> tuple[list[View], list[localizer.ViewResult]]:
+    """A sequence's photos described (``describe``) and localized (``_localize_views``) on
+    ``threads`` threads, each view localized as soon as its photo is described. In two
+    phases (every photo described, then every view localized), the third photo of a
+    sequence on two threads was described, and then localized, while one core idled.
+    Returns both lists in the request's order; a bad photo raises as in ``describe``
+    (the first bad one in the request's order)."""
+    index = serving.map_index
+    config = localizer_config(settings)
+    # The views run beside each other and beside the photos still being described.
+    config = localizer.with_overrides(config, verify=replace(config.verify, workers=1))
+    tests, adjacent = _view_tests(chosen), adjacency(graph)
+    views: list[View | None] = [None] * len(images)
+    results: list[localizer.ViewResult | None] = [None] * len(images)
+    pool = ThreadPoolExecutor(max_workers=min(len(images), threads))
+    try:
+        in_order = [pool.submit(_describe, serving, settings, name, data, scorer) for name, data in images]
+        describing: dict[Future, int] = {future: i for i, future in enumerate(in_order)}
+        localizing: dict[Future, int] = {}
+        while describing or localizing:
+            done, _ = wait([*describing, *localizing], return_when=FIRST_COMPLETED)
+            for future in done:
+                if future in localizing:
+                    results[localizing.pop(future)] = future.result()
+                    continue
+                i = describing.pop(future)
+                if future.exception() is not None:
+                    for earlier in in_order:
+                        earlier.result()  # the first bad photo in the request's order raises
+                views[i] = future.result()
+                localizing[pool.submit(localizer.localize_view, index, views[i].query, tests, config, adjacent,
+                                       scorer=scorer)] = i
+    except BaseException:
+        pool.shutdown(wait=False, cancel_futures=True)
+        raise
+    pool.shutdown(wait=True)
+    return [v for v in views if v is not None], [r for r in results if r is not None]
 
 
 def _candidates(graph: BuildingGraph, view: localizer.ViewResult, answer: str | None) -> list[dict[str, Any]]:

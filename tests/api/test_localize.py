@@ -226,6 +226,22 @@ def test_a_photos_candidates_verified_on_threads_answer_as_on_one(trained_buildi
     assert answers == [threaded, threaded]
 
 
+def test_a_sequence_with_bad_photos_names_the_first_in_order(trained_building, settings_factory, make_client):
+    client, building_id, info = trained_building
+    good, _ = scenes.view(info.textures["place-0"], seed=17)
+    files = [("images", ("one.jpg", scenes.encode_jpeg(good), "image/jpeg")),
+             ("images", ("two.jpg", b"not a photo", "image/jpeg")),
+             ("images", ("three.jpg", b"", "image/jpeg"))]
+    url = f"/v1/buildings/{building_id}/localize"
+    answers = [client.post(url, files=files)]
+    for workers in (1, 3):
+        with make_client(settings_factory(cpu_workers=workers)) as other:
+            answers.append(other.post(url, files=files))
+    for response in answers:
+        assert response.status_code == 422 and "two.jpg" in response.text and "three.jpg" not in response.text
+    assert client.post(url, files=[files[0], files[0]]).status_code == 200  # and the server still answers
+
+
 def test_inlier_floor_setting_makes_a_confident_answer_uncertain(trained_building, settings_factory, make_client):
     client, building_id, info = trained_building
     query, _ = scenes.view(info.textures["place-1"], seed=777)
