@@ -370,12 +370,15 @@ def _described_and_localized(serving: ServingIndex, settings: Settings, graph: B
     (the first bad one in the request's order)."""
     index = serving.map_index
     config = localizer_config(settings)
-    # The views run beside each other and beside the photos still being described.
-    config = localizer.with_overrides(config, verify=replace(config.verify, workers=1))
+    size = min(len(images), threads)
+    # The views run beside each other and beside the photos still being described, so
+    # each verifies on the threads left over, as in ``_localize_views``.
+    per_view = max(1, min(config.verify.workers, threads // size))
+    config = localizer.with_overrides(config, verify=replace(config.verify, workers=per_view))
     tests, adjacent = _view_tests(chosen), adjacency(graph)
     views: list[View | None] = [None] * len(images)
     results: list[localizer.ViewResult | None] = [None] * len(images)
-    pool = ThreadPoolExecutor(max_workers=min(len(images), threads))
+    pool = ThreadPoolExecutor(max_workers=size)
     try:
         in_order = [pool.submit(_describe, serving, settings, name, data, scorer) for name, data in images]
         describing: dict[Future, int] = {future: i for i, future in enumerate(in_order)}
@@ -394,7 +397,8 @@ def _described_and_localized(serving: ServingIndex, settings: Settings, graph: B
                 localizing[pool.submit(localizer.localize_view, index, views[i].query, tests, config, adjacent,
                                        scorer=scorer)] = i
     except BaseException:
-        pool.shutdown(wait=False, cancel_futures=True)
+        # The photos still being described finish before the request gives up its slot.
+        pool.shutdown(wait=True, cancel_futures=True)
         raise
     pool.shutdown(wait=True)
     return [v for v in views if v is not None], [r for r in results if r is not None]
