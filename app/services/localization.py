@@ -341,9 +341,7 @@ def _localize_views(index: MapIndex, views: list[View], tests: tuple[str, ...], 
     threads left over verify each view's candidates (``VerifyConfig.workers``): all of
     them for a single photo."""
     parallel_views = 1 if workers <= 1 else min(len(views), workers)
-    per_view = max(1, min(config.verify.workers, workers // parallel_views))
-    if per_view != config.verify.workers:
-        config = localizer.with_overrides(config, verify=replace(config.verify, workers=per_view))
+    config = _sharing_threads(config, workers, parallel_views)
 
     def one(view: View) -> localizer.ViewResult:
         return localizer.localize_view(index, view.query, tests, config, adjacent, scorer=scorer)
@@ -352,6 +350,15 @@ def _localize_views(index: MapIndex, views: list[View], tests: tuple[str, ...], 
         return [one(view) for view in views]
     with ThreadPoolExecutor(max_workers=parallel_views) as pool:
         return list(pool.map(one, views))
+
+
+def _sharing_threads(config: localizer.LocalizerConfig, threads: int, parallel: int) -> localizer.LocalizerConfig:
+    """``config`` for views that run ``parallel`` at a time on ``threads`` threads: each
+    verifies its candidates on the threads left over (never more than ``config`` says)."""
+    per_view = max(1, min(config.verify.workers, threads // parallel))
+    if per_view == config.verify.workers:
+        return config
+    return localizer.with_overrides(config, verify=replace(config.verify, workers=per_view))
 
 
 def _view_tests(chosen: tuple[str, ...]) -> tuple[str, ...]:
@@ -369,12 +376,9 @@ def _described_and_localized(serving: ServingIndex, settings: Settings, graph: B
     Returns both lists in the request's order; a bad photo raises as in ``describe``
     (the first bad one in the request's order)."""
     index = serving.map_index
-    config = localizer_config(settings)
     size = min(len(images), threads)
-    # The views run beside each other and beside the photos still being described, so
-    # each verifies on the threads left over, as in ``_localize_views``.
-    per_view = max(1, min(config.verify.workers, threads // size))
-    config = localizer.with_overrides(config, verify=replace(config.verify, workers=per_view))
+    # The views run beside each other and beside the photos still being described.
+    config = _sharing_threads(localizer_config(settings), threads, size)
     tests, adjacent = _view_tests(chosen), adjacency(graph)
     views: list[View | None] = [None] * len(images)
     results: list[localizer.ViewResult | None] = [None] * len(images)
