@@ -97,9 +97,12 @@ class _Local:
         from app.allocator import keep_freed_memory
         from app.config import Settings
         from app.db import create_engine_from_settings, create_session_factory, migrate_to_head
+        from app.threads import limit_numpy_blas
 
         self.settings = Settings()
         keep_freed_memory(self.settings.malloc_trim_threshold_mb)
+        # Training and walks compute here, in this process, as they would in the server.
+        limit_numpy_blas(self.settings.numpy_blas_threads)
         migrate_to_head(self.settings.database_url)
         self.engine = create_engine_from_settings(self.settings)
         self.session_factory = create_session_factory(self.engine)

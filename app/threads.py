@@ -7,6 +7,12 @@ same two cores, so the spinning threads only take time from them. On ie-tower-de
 query frames, every test on, in process) one numpy BLAS thread measured 130 ms a photo at
 the median against 153 ms with two (SIFT 71 against 85 ms). faiss's and OpenCV's own
 BLAS copies are left alone: faiss's quantization at one BLAS thread took 83 ms against 10.
+
+Every process that computes sets it: the server, ``wayfinder worker``, the CLI's local mode
+(``wayfinder import --train``, ``train``, ``walk``) and the in-process evaluation. The last two
+did not until 2026-12-18: training all 1528 ie-tower-dev images took 168 s there against 124 s
+(the confidence self-calibration 90 against 44 s), and the Corridor evaluation 112 against 73 s
+with the same report.
 """
 
 from __future__ import annotations

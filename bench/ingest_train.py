@@ -45,6 +45,7 @@ def main() -> int:
     from app.db import create_engine_from_settings, create_session_factory
     from app.models import Image, ImageFeatures, MapIndexRecord, Vocabulary
     from app.services.training import train_building
+    from app.threads import limit_numpy_blas
 
     manifest = args.dataset / "manifest.csv"
     rows = read_manifest(manifest)
@@ -60,6 +61,8 @@ def main() -> int:
     rss_after_ingest = peak_rss_mb()
 
     settings = Settings()
+    # As the server and the CLI do (the import above already did, but not with --reuse).
+    limit_numpy_blas(settings.numpy_blas_threads)
     engine = create_engine_from_settings(settings)
     session_factory = create_session_factory(engine)
     with session_factory() as session:

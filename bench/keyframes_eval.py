@@ -66,6 +66,7 @@ def main() -> int:
     from app.services import buildings, graph, images
     from app.services.localization import View, answer, load_graph, parse_tests
     from app.services.training import train_building
+    from app.threads import limit_numpy_blas
     from app.vision import decode, features, gist, keyframes, localizer
 
     started = time.perf_counter()
@@ -82,6 +83,7 @@ def main() -> int:
     folder = Path(tempfile.mkdtemp(prefix="wayfinder-keyframes-"))
     url = f"sqlite:///{folder / 'bench.db'}"
     settings = Settings(database_url=url)
+    limit_numpy_blas(settings.numpy_blas_threads)  # it trains here, as the server would
     migrate_to_head(url)
     engine = create_engine_from_url(url)
     factory = create_session_factory(engine)

@@ -37,3 +37,34 @@ def test_only_numpys_blas_is_limited(restore_threads):
 def test_zero_leaves_every_library_as_it_was(restore_threads):
     assert limit_numpy_blas(0) == 0
     assert {lib.filepath: lib.num_threads for lib in ThreadpoolController().lib_controllers} == restore_threads
+
+
+def _numpy_blas_threads() -> list[int]:
+    return [lib.num_threads for lib in ThreadpoolController().select(user_api="blas").lib_controllers
+            if _numpy_own(lib.filepath)]
+
+
+def _widen_numpy_blas() -> None:
+    for lib in ThreadpoolController().select(user_api="blas").lib_controllers:
+        if _numpy_own(lib.filepath):
+            lib.set_num_threads(2)
+
+
+def test_local_mode_and_in_process_evaluation_limit_numpys_blas(restore_threads, tmp_path, monkeypatch):
+    # They train and localize in their own process, which must compute as the server does:
+    # two BLAS threads beside the verification threads doubled the self-calibration's time.
+    if not _numpy_blas_threads():
+        pytest.skip("numpy here does not vendor its BLAS")
+    from app.cli import _Local
+    from app.evaluation.runner import InProcess
+
+    monkeypatch.setenv("WAYFINDER_DATABASE_URL", f"sqlite:///{tmp_path / 'local.db'}")
+    monkeypatch.setenv("WAYFINDER_NUMPY_BLAS_THREADS", "1")
+    _widen_numpy_blas()
+    assert set(_numpy_blas_threads()) == {2}
+    _Local().close()
+    assert set(_numpy_blas_threads()) == {1}
+
+    _widen_numpy_blas()
+    InProcess(progress=False).close()
+    assert set(_numpy_blas_threads()) == {1}
