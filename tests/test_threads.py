@@ -39,32 +39,51 @@ def test_zero_leaves_every_library_as_it_was(restore_threads):
     assert {lib.filepath: lib.num_threads for lib in ThreadpoolController().lib_controllers} == restore_threads
 
 
-def _numpy_blas_threads() -> list[int]:
-    return [lib.num_threads for lib in ThreadpoolController().select(user_api="blas").lib_controllers
-            if _numpy_own(lib.filepath)]
 
+# Run in a fresh process: once this process's numpy BLAS has been limited (any app's lifespan
+# does it), OpenBLAS may not take more threads again, so the test could not widen it first.
+_LIMITED_BY = """
+import json, sys
+from pathlib import Path
+import numpy as np
+from threadpoolctl import ThreadpoolController
 
-def _widen_numpy_blas() -> None:
+def numpy_threads():
+    root = Path(np.__file__).resolve().parent.parent / "numpy.libs"
+    return sorted({lib.num_threads for lib in ThreadpoolController().select(user_api="blas").lib_controllers
+                   if Path(lib.filepath).resolve().is_relative_to(root)})
+
+def widen():
     for lib in ThreadpoolController().select(user_api="blas").lib_controllers:
-        if _numpy_own(lib.filepath):
-            lib.set_num_threads(2)
+        lib.set_num_threads(2)
+    return numpy_threads()
+
+from app.cli import _Local
+from app.evaluation.runner import InProcess
+seen = {"widened": widen()}
+_Local().close()
+seen["local"] = numpy_threads()
+seen["widened_again"] = widen()
+InProcess(progress=False).close()
+seen["in_process"] = numpy_threads()
+print(json.dumps(seen))
+"""
 
 
-def test_local_mode_and_in_process_evaluation_limit_numpys_blas(restore_threads, tmp_path, monkeypatch):
+def test_local_mode_and_in_process_evaluation_limit_numpys_blas(tmp_path):
     # They train and localize in their own process, which must compute as the server does:
     # two BLAS threads beside the verification threads doubled the self-calibration's time.
-    if not _numpy_blas_threads():
-        pytest.skip("numpy here does not vendor its BLAS")
-    from app.cli import _Local
-    from app.evaluation.runner import InProcess
+    import json
+    import os
+    import subprocess
+    import sys
 
-    monkeypatch.setenv("WAYFINDER_DATABASE_URL", f"sqlite:///{tmp_path / 'local.db'}")
-    monkeypatch.setenv("WAYFINDER_NUMPY_BLAS_THREADS", "1")
-    _widen_numpy_blas()
-    assert set(_numpy_blas_threads()) == {2}
-    _Local().close()
-    assert set(_numpy_blas_threads()) == {1}
-
-    _widen_numpy_blas()
-    InProcess(progress=False).close()
-    assert set(_numpy_blas_threads()) == {1}
+    env = {**os.environ, "WAYFINDER_DATABASE_URL": f"sqlite:///{tmp_path / 'local.db'}",
+           "WAYFINDER_NUMPY_BLAS_THREADS": "1", "PYTHONPATH": str(Path(__file__).resolve().parents[1])}
+    done = subprocess.run([sys.executable, "-c", _LIMITED_BY], env=env, capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr
+    seen = json.loads(done.stdout.strip().splitlines()[-1])
+    if seen["widened"] != [2] or seen["widened_again"] != [2]:
+        pytest.skip(f"numpy's BLAS here does not take 2 threads ({seen})")
+    assert seen["local"] == [1]
+    assert seen["in_process"] == [1]
