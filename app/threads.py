@@ -10,9 +10,9 @@ BLAS copies are left alone: faiss's quantization at one BLAS thread took 83 ms a
 
 Every process that computes sets it: the server, ``wayfinder worker``, the CLI's local mode
 (``wayfinder import --train``, ``train``, ``walk``) and the in-process evaluation. The last two
-did not until 2026-12-18: training all 1528 ie-tower-dev images took 168 s there against 124 s
-(the confidence self-calibration 90 against 44 s), and the Corridor evaluation 112 against 73 s
-with the same report.
+did not until 2026-12-18. Training all 1528 ie-tower-dev images there took 173-199 s against
+134-151 s in three runs each (``bench/ingest_train.py``; the confidence self-calibration 90
+against 44 s in an ad-hoc run), and the Corridor evaluation 109 against 70 s, with the same report.
 """
 
 from __future__ import annotations

@@ -1,3 +1,7 @@
+import json
+import os
+import subprocess
+import sys
 from pathlib import Path
 
 import cv2  # noqa: F401 - loads OpenCV's own BLAS, which must be left alone
@@ -39,11 +43,10 @@ def test_zero_leaves_every_library_as_it_was(restore_threads):
     assert {lib.filepath: lib.num_threads for lib in ThreadpoolController().lib_controllers} == restore_threads
 
 
-
 # Run in a fresh process: once this process's numpy BLAS has been limited (any app's lifespan
 # does it), OpenBLAS may not take more threads again, so the test could not widen it first.
 _LIMITED_BY = """
-import json, sys
+import json
 from pathlib import Path
 import numpy as np
 from threadpoolctl import ThreadpoolController
@@ -73,11 +76,6 @@ print(json.dumps(seen))
 def test_local_mode_and_in_process_evaluation_limit_numpys_blas(tmp_path):
     # They train and localize in their own process, which must compute as the server does:
     # two BLAS threads beside the verification threads doubled the self-calibration's time.
-    import json
-    import os
-    import subprocess
-    import sys
-
     env = {**os.environ, "WAYFINDER_DATABASE_URL": f"sqlite:///{tmp_path / 'local.db'}",
            "WAYFINDER_NUMPY_BLAS_THREADS": "1", "PYTHONPATH": str(Path(__file__).resolve().parents[1])}
     done = subprocess.run([sys.executable, "-c", _LIMITED_BY], env=env, capture_output=True, text=True, timeout=120)
