@@ -94,15 +94,13 @@ class _Local:
     """The services on ``WAYFINDER_DATABASE_URL``, migrated first."""
 
     def __init__(self) -> None:
-        from app.allocator import keep_freed_memory
         from app.config import Settings
         from app.db import create_engine_from_settings, create_session_factory, migrate_to_head
-        from app.threads import limit_numpy_blas
+        from app.process import prepare_compute_process
 
         self.settings = Settings()
-        keep_freed_memory(self.settings.malloc_trim_threshold_mb)
         # Training and walks compute here, in this process, as they would in the server.
-        limit_numpy_blas(self.settings.numpy_blas_threads)
+        prepare_compute_process(self.settings)
         migrate_to_head(self.settings.database_url)
         self.engine = create_engine_from_settings(self.settings)
         self.session_factory = create_session_factory(self.engine)
@@ -297,17 +295,15 @@ def run_worker(args: argparse.Namespace) -> int:
     import signal
     import threading
 
-    from app.allocator import keep_freed_memory
     from app.config import Settings
     from app.db import create_engine_from_settings, create_session_factory, current_revision, head_revision
     from app.main import JOB_HANDLERS
+    from app.process import prepare_compute_process
     from app.services.jobs import JobContext, make_runner
     from app.serving import IndexRegistry
-    from app.threads import limit_numpy_blas
 
     settings = Settings()
-    limit_numpy_blas(settings.numpy_blas_threads)
-    keep_freed_memory(settings.malloc_trim_threshold_mb)
+    prepare_compute_process(settings)
     logging.basicConfig(level=settings.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     engine = create_engine_from_settings(settings)
     if current_revision(engine) != head_revision():

@@ -23,7 +23,6 @@ from fastapi.responses import JSONResponse
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from app.admission import AdmissionGate, RateLimiter
-from app.allocator import keep_freed_memory
 from app.api import ROUTERS
 from app.config import Settings
 from app.db import create_engine_from_settings, create_session_factory, current_revision, head_revision, session_scope
@@ -31,11 +30,11 @@ from app.deps import token_matches
 from app.errors import Overloaded, PayloadTooLarge, StorageUnavailable, Unauthorized, WayfinderError
 from app.heap import freeze_startup_objects, thaw
 from app.models import AuditLog
+from app.process import prepare_compute_process
 from app.services.jobs import JobContext, JobRunner, make_runner
 from app.services.training import TRAIN, run_train_job
 from app.services.walks import WALK, run_walk_job
 from app.serving import IndexRegistry
-from app.threads import limit_numpy_blas
 
 __all__ = ["create_app"]
 
@@ -50,8 +49,7 @@ JOB_HANDLERS = {TRAIN: run_train_job, WALK: run_walk_job}
 @asynccontextmanager
 async def lifespan(app: FastAPI) -> AsyncIterator[None]:
     settings: Settings = app.state.settings
-    limit_numpy_blas(settings.numpy_blas_threads)
-    keep_freed_memory(settings.malloc_trim_threshold_mb)
+    prepare_compute_process(settings)
     engine = create_engine_from_settings(settings)
     at, head = current_revision(engine), head_revision()
     if at != head:

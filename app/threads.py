@@ -8,11 +8,12 @@ query frames, every test on, in process) one numpy BLAS thread measured 130 ms a
 the median against 153 ms with two (SIFT 71 against 85 ms). faiss's and OpenCV's own
 BLAS copies are left alone: faiss's quantization at one BLAS thread took 83 ms against 10.
 
-Every process that computes sets it: the server, ``wayfinder worker``, the CLI's local mode
-(``wayfinder import --train``, ``train``, ``walk``) and the in-process evaluation. The last two
-did not until 2026-12-18. Training all 1528 ie-tower-dev images there took 173-199 s against
-134-151 s in three runs each (``bench/ingest_train.py``; the confidence self-calibration 90
-against 44 s in an ad-hoc run), and the Corridor evaluation 109 against 70 s, with the same report.
+Every process that computes sets it through ``app.process.prepare_compute_process``: the
+server, ``wayfinder worker``, the CLI's local mode (``wayfinder import --train``, ``train``,
+``walk``) and the in-process evaluation. The last two did not until 2026-12-18. Training all
+1528 ie-tower-dev images there took 173-199 s against 134-151 s in three runs each
+(``bench/ingest_train.py``; the confidence self-calibration 90 against 44 s in an ad-hoc run),
+and the Corridor evaluation 109 against 70 s, with the same report.
 """
 
 from __future__ import annotations

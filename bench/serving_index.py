@@ -42,16 +42,14 @@ def open_serving_index(database_url: str, building: str) -> tuple[str, ServingIn
     """
     from sqlalchemy import select
 
-    from app.allocator import keep_freed_memory
     from app.config import Settings
     from app.db import create_engine_from_url, create_session_factory
     from app.models import Building
+    from app.process import prepare_compute_process
     from app.serving import load_serving_index
-    from app.threads import limit_numpy_blas
 
     settings = Settings(admin_token="bench-" + "x" * 20, database_url=database_url)
-    keep_freed_memory(settings.malloc_trim_threshold_mb)
-    limit_numpy_blas(settings.numpy_blas_threads)
+    prepare_compute_process(settings)
     engine = create_engine_from_url(database_url)
     try:
         with create_session_factory(engine)() as session:

@@ -211,18 +211,16 @@ class InProcess:
     """A throw-away building in a temporary SQLite file, driven through the services."""
 
     def __init__(self, settings: Any = None, progress: bool = True, batch: int = 16) -> None:
-        from app.allocator import keep_freed_memory
         from app.config import Settings
         from app.db import create_engine_from_url, create_session_factory, migrate_to_head
-        from app.threads import limit_numpy_blas
+        from app.process import prepare_compute_process
 
         self.folder = Path(tempfile.mkdtemp(prefix="wayfinder-eval-"))
         url = f"sqlite:///{self.folder / 'eval.db'}"
         base = settings if settings is not None else Settings(database_url=url)
         self.settings = base.model_copy(update={"database_url": url})
-        keep_freed_memory(self.settings.malloc_trim_threshold_mb)
         # The map is trained and asked here, so this process computes as the server does.
-        limit_numpy_blas(self.settings.numpy_blas_threads)
+        prepare_compute_process(self.settings)
         migrate_to_head(url)
         self.engine = create_engine_from_url(url)
         self.session_factory = create_session_factory(self.engine)
