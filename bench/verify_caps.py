@@ -16,7 +16,8 @@ p95 per variant. Not a pass/fail test.
 Variants: ``uncapped`` (every keypoint, the top 30 verified: the defaults before the caps),
 ``default`` (the current defaults: the 500 strongest query keypoints against the 1000 strongest of
 each of the top 30), ``top20`` (the caps, with 20 verified), ``q300`` (300 query keypoints),
-``r500`` (500 keypoints a candidate).
+``r500`` (500 keypoints a candidate), ``q400``, ``r700`` and ``q400r700`` (between those and the
+defaults).
 """
 
 from __future__ import annotations
@@ -41,6 +42,9 @@ VARIANTS: dict[str, dict] = {
     "top20": {"verify_top_n": 20},
     "q300": {"verify": {"query_points": 300}},
     "r500": {"verify": {"reference_points": 500}},
+    "q400": {"verify": {"query_points": 400}},
+    "r700": {"verify": {"reference_points": 700}},
+    "q400r700": {"verify": {"query_points": 400, "reference_points": 700}},
 }
 TESTS = ("homography", "query_expansion", "graph")
 
