@@ -84,6 +84,24 @@ def test_a_worker_threads_arena_keeps_freed_memory_too() -> None:
     assert max(_run(body % 256)["faults"]) < BLOCKS
 
 
+def test_a_worker_threads_arena_past_one_heap_keeps_its_memory() -> None:
+    # A thread arena grows in heaps of at most 64 MB, and glibc unmaps a heap that frees up
+    # whatever the trim threshold. One request's SIFT buffers, numpy arrays and index reads
+    # can take a worker past one heap: on one ie-tower-dev database every request then took
+    # about 13,000 faults (README, "Localization speed"). 24 blocks are 88 MB.
+    body = """
+        import threading
+        from app.allocator import _glibc, keep_freed_memory
+        keep_freed_memory(256)
+        out = {}
+        worker = threading.Thread(target=lambda: out.update(faults=faults_per_round(_glibc(), blocks=24)))
+        worker.start()
+        worker.join()
+        print(json.dumps(out))
+    """
+    assert max(_run(body)["faults"]) < 24
+
+
 def test_zero_leaves_glibc_alone() -> None:
     assert keep_freed_memory(0) is False
     untouched = _run("""
