@@ -33,7 +33,8 @@ MIN_ADVICE_DESCRIPTORS = 2000
 # confidence model was fitted on: an index trained with other values answers with a
 # calibration that no longer matches (a full training refits it).
 CALIBRATED_LOCALIZER_FIELDS = ("graph_winner", "inlier_power", "neighbour_support", "graph_min_share",
-                               "expansion", "expansion_top", "expansion_extra")
+                               "expansion", "expansion_top", "expansion_extra", "early_exit_top",
+                               "early_exit_inliers")
 
 
 @dataclass

@@ -5,7 +5,9 @@ Stages, each switchable for ablations (``TESTS``):
 1. rank: tf-idf cosine over the inverted file (always on);
 2. ``homography``: ratio-test matching and a RANSAC homography for the top
    ``verify_top_n``; images under ``min_inliers`` are rejected, and the others are
-   ordered by inliers (by similarity on a map of tiny frames: ``verified_order``);
+   ordered by inliers (by similarity on a map of tiny frames: ``verified_order``).
+   The top ``early_exit_top`` go first: when one reaches ``early_exit_inliers``, the
+   others are not verified and query expansion is skipped;
 3. ``query_expansion``: ``average`` (Chum et al. 2007: re-query with the mean of the
    query and its best verified results) or ``recursive`` (the thesis: re-query with
    each of the top results and keep what recurs);
@@ -95,6 +97,14 @@ class LocalizerConfig:
     # test: 60.4 % by inliers against 90.1 % by similarity), else by inliers (ie-tower-dev's
     # stride split: 89.5 % place top-1 against 75.9 % from ranking).
     verified_order: str = "auto"
+    # Early exit from the homography test: verify the top ``early_exit_top`` first, and when
+    # one of them has ``early_exit_inliers`` or more, stop there and skip query expansion
+    # (0 turns it off). On ie-tower-dev's stride split the best of the top 5 had 40 or more
+    # inliers for 65 % of the questions, and each of those got the answer that verifying
+    # all 30 and expanding gave (README, "Early exit from verification"). Not on a map whose
+    # verified images are ordered by similarity: there inliers do not choose the answer.
+    early_exit_top: int = 5
+    early_exit_inliers: int = 40
     verify: VerifyConfig = field(default_factory=VerifyConfig)
 
     def __post_init__(self) -> None:
@@ -102,6 +112,9 @@ class LocalizerConfig:
             raise ValueError(f"graph_winner must be one of {GRAPH_WINNERS}, not {self.graph_winner!r}")
         if self.verified_order not in VERIFIED_ORDERS:
             raise ValueError(f"verified_order must be one of {VERIFIED_ORDERS}, not {self.verified_order!r}")
+        if self.early_exit_top < 1 or self.early_exit_inliers < 0:
+            raise ValueError(f"early_exit_top must be at least 1 and early_exit_inliers at least 0, not "
+                             f"{self.early_exit_top!r} and {self.early_exit_inliers!r}")
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -110,7 +123,7 @@ class LocalizerConfig:
 PRESETS: dict[str, LocalizerConfig] = {
     "default": LocalizerConfig(),
     "thesis": LocalizerConfig(expansion="recursive", verify=VerifyConfig(method="ransac"), graph_winner="votes",
-                              inlier_power=2.0, neighbour_support=0.25),
+                              inlier_power=2.0, neighbour_support=0.25, early_exit_inliers=0),
     "fast": LocalizerConfig(top_k=20, verify_top_n=15, expansion_extra=5),
 }
 
@@ -258,9 +271,10 @@ def localize_view(
     use_homography = "homography" in tests
     by_similarity = orders_by_similarity(index, config)
     verifier = _Verifier(index, query, config.verify) if use_homography else None
+    exited = False
     if verifier is not None:
         clock = time.perf_counter()
-        verifier.check(ranked[: config.verify_top_n])
+        exited = _verify_ranked(verifier, ranked, config, by_similarity)
         timings["homography"] = (time.perf_counter() - clock) * 1000
 
     def verified_rows() -> list[int]:
@@ -279,9 +293,14 @@ def localize_view(
     if verifier is not None:
         checked = len(verifier.inliers)
         passed = sum(1 for n in verifier.inliers.values() if n >= config.min_inliers)
-        report["homography"] = {"checked": checked, "kept": passed, "rejected": checked - passed}
+        report["homography"] = {"checked": checked, "kept": passed, "rejected": checked - passed,
+                                "early_exit": exited}
 
-    if "query_expansion" in tests and candidates:
+    if "query_expansion" in tests and exited:
+        report["query_expansion"] = {"mode": config.expansion, "seeds": 0, "added": 0, "rejected": 0,
+                                     "skipped": f"an image of the top {config.early_exit_top} verified with "
+                                                f"{config.early_exit_inliers} inliers or more"}
+    elif "query_expansion" in tests and candidates:
         clock = time.perf_counter()
         kept = set(_expand(index, query, config, candidates, similarity, scores, verifier, exclude, report))
         # Re-read the verified rows (expansion verified new ones), keeping only what
@@ -314,6 +333,20 @@ def localize_view(
         for r in candidates[: config.verify_top_n]
     ]
     return ViewResult(tag, place_scores, matches, evidence, use_homography, report, timings)
+
+
+def _verify_ranked(verifier: _Verifier, ranked: np.ndarray, config: LocalizerConfig, by_similarity: bool) -> bool:
+    """Run the homography test on the top ``verify_top_n`` of ``ranked``, or only on the
+    top ``early_exit_top`` when one of those reaches ``early_exit_inliers``; returns
+    whether it stopped early. The best-ranked images come first because they are the
+    likeliest to verify strongly."""
+    first = config.early_exit_top
+    if config.early_exit_inliers > 0 and not by_similarity and first < min(config.verify_top_n, len(ranked)):
+        verifier.check(ranked[:first])
+        if max(verifier.inliers.values(), default=0) >= config.early_exit_inliers:
+            return True
+    verifier.check(ranked[: config.verify_top_n])
+    return False
 
 
 def orders_by_similarity(index: MapIndex, config: LocalizerConfig) -> bool:

@@ -221,6 +221,11 @@ def test_retrain_advice_for_an_index_calibrated_with_an_older_localizer():
     assert advisable and "older localizer" in advice and "graph_winner None -> 'best_image'" in advice
     assert numbers["localizer_changes"] == {"graph_winner": [None, "best_image"], "inlier_power": [2.0, 3.0],
                                             "neighbour_support": [0.25, 0.0]}
+    before_early_exit = {k: v for k, v in current.items() if not k.startswith("early_exit")}
+    advisable, advice, numbers = retrain_advice({"mode": "full", "localizer": before_early_exit,
+                                                 "calibration_sampling": sampling})
+    assert advisable and "early_exit_inliers None -> 40" in advice
+    assert numbers["localizer_changes"] == {"early_exit_top": [None, 5], "early_exit_inliers": [None, 40]}
     # The settings-controlled fields (top_k, min_inliers, ...) are not a reason.
     assert retrain_advice({"mode": "full", "localizer": {**current, "top_k": 5},
                            "calibration_sampling": sampling})[0] is False

@@ -101,8 +101,12 @@ def test_encode_matches_the_index(index, place2):
                                index.inverted.score(index.inverted.vectorize(place2.words)))
 
 
+VERIFY_ALL = LocalizerConfig(early_exit_inliers=0)
+TESTS_FULL = ("homography", "query_expansion", "graph")
+
+
 def test_homography_localizes_a_new_view(index, place2):
-    result = localizer.localize_view(index, place2, ("homography",))
+    result = localizer.localize_view(index, place2, ("homography",), VERIFY_ALL)
     assert result.tag == "place-2"
     assert result.verified
     assert result.evidence.best_inliers >= 12
@@ -177,9 +181,10 @@ def test_exclude_one_image_still_finds_the_place(index, place2):
 @pytest.mark.parametrize("with_homography", [True, False])
 def test_query_expansion_keeps_the_right_answer(index, place2, expansion, with_homography):
     tests = ("homography", "query_expansion") if with_homography else ("query_expansion",)
-    result = localizer.localize_view(index, place2, tests, LocalizerConfig(expansion=expansion))
+    result = localizer.localize_view(index, place2, tests, LocalizerConfig(expansion=expansion, early_exit_inliers=0))
     assert result.tag == "place-2"
     report = result.tests["query_expansion"]
+    assert "skipped" not in report
     assert report["mode"] == expansion
     assert report["seeds"] >= 1
     assert len({m.row for m in result.matches}) == len(result.matches)  # no row twice
@@ -324,6 +329,49 @@ def test_a_grid_map_weighs_votes_by_similarity_alone(index, place2):
     assert plain.evidence.vote_share == pytest.approx(by_inliers)
     assert grid.evidence.vote_share == pytest.approx(by_similarity)
     assert by_similarity < by_inliers - 0.05
+
+
+def test_early_exit_stops_at_a_strong_image_among_the_top(index, place2):
+    full = localizer.localize_view(index, place2, TESTS_FULL, VERIFY_ALL, chain)
+    strongest = max(m.inliers for m in full.matches)
+    early = localizer.localize_view(index, place2, TESTS_FULL,
+                                    LocalizerConfig(early_exit_top=2, early_exit_inliers=strongest // 4), chain)
+    assert early.tests["homography"]["early_exit"] is True
+    assert early.tests["homography"]["checked"] == 2
+    assert "skipped" in early.tests["query_expansion"] and early.tests["query_expansion"]["added"] == 0
+    assert "query_expansion" not in early.timings_ms
+    assert early.tag == full.tag == "place-2"
+    # the two best-ranked images, verified as the full test verifies them
+    ranked = np.argsort(-index.inverted.score(place2.vector), kind="stable")[:2]
+    full_inliers = {m.row: m.inliers for m in full.matches}
+    for m in early.matches:
+        assert m.row in set(ranked.tolist())
+        assert m.inliers == full_inliers[m.row]
+
+
+def test_early_exit_below_its_threshold_verifies_everything(index, place2):
+    full = localizer.localize_view(index, place2, TESTS_FULL, VERIFY_ALL, chain)
+    unmet = localizer.localize_view(index, place2, TESTS_FULL,
+                                    LocalizerConfig(early_exit_top=2, early_exit_inliers=10**6), chain)
+    assert unmet.tests["homography"]["early_exit"] is False
+    assert unmet.tests["homography"]["checked"] == full.tests["homography"]["checked"] == index.size
+    assert "skipped" not in unmet.tests["query_expansion"]
+    assert (unmet.tag, unmet.evidence) == (full.tag, full.evidence)
+    assert [(m.row, m.inliers) for m in unmet.matches] == [(m.row, m.inliers) for m in full.matches]
+
+
+def test_early_exit_is_not_taken_on_a_grid_map(index, place2):
+    """On a grid map inliers do not choose the answer, so a strong one cannot end the test."""
+    grid = _as_grid_map(index)
+    result = localizer.localize_view(grid, place2, ("homography",), LocalizerConfig(early_exit_top=2, early_exit_inliers=1))
+    assert result.tests["homography"]["early_exit"] is False
+    assert result.tests["homography"]["checked"] == index.size
+
+
+@pytest.mark.parametrize("changes", [{"early_exit_top": 0}, {"early_exit_inliers": -1}])
+def test_bad_early_exit_settings_are_refused(changes):
+    with pytest.raises(ValueError, match="early_exit"):
+        LocalizerConfig(**changes)
 
 
 def test_unknown_graph_winner_is_refused():
