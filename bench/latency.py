@@ -16,7 +16,11 @@ answers' ``timings_ms`` (decode, features, rank, homography, ...).
 
 Prints a table beside the targets; never asserts timings. Loopback only.
 
-    python bench/latency.py [--url URL --token T --building ID] [--db PATH] [--port 8765]
+    python bench/latency.py [--url URL --token T --building ID] [--db PATH] [--port 8765] [--map-split gallery]
+
+The issue's index holds all 1528 images, so each query frame is also in the map and
+verifies strongly. ``--map-split gallery`` maps only the gallery rows (1262), so the
+query frames are new photos, as in ``wayfinder eval --protocol stride``.
 """
 
 from __future__ import annotations
@@ -60,14 +64,37 @@ def trained_building(db: Path, name: str) -> bool:
     return row is not None and row[0] is not None
 
 
-def start_server(db: Path, port: int, dataset: Path, name: str, token: str) -> subprocess.Popen:
+def split_manifest(dataset: Path, split: str, out: Path) -> Path:
+    """A copy of the dataset's manifest with only the rows of ``split``, its image paths
+    made absolute so that it can live at ``out``."""
+    import csv
+
+    with open(dataset / "manifest.csv", newline="") as source:
+        reader = csv.DictReader(source)
+        rows = [row for row in reader if row.get("split") == split]
+        fields = reader.fieldnames or []
+    if not rows:
+        raise SystemExit(f"{dataset / 'manifest.csv'} has no rows with split={split}")
+    with open(out, "w", newline="") as target:
+        writer = csv.DictWriter(target, fieldnames=fields)
+        writer.writeheader()
+        for row in rows:
+            writer.writerow({**row, "path": str((dataset / row["path"]).resolve())})
+    return out
+
+
+def start_server(db: Path, port: int, dataset: Path, name: str, token: str,
+                 map_split: str | None = None) -> subprocess.Popen:
     env = {**os.environ, "WAYFINDER_DATABASE_URL": f"sqlite:///{db}", "WAYFINDER_ADMIN_TOKEN": token}
     env.pop("WAYFINDER_CLIENT_TOKEN", None)
     if not trained_building(db, name):
         db.parent.mkdir(parents=True, exist_ok=True)
-        print(f"importing and training {dataset} into {db} (a few minutes) ...", file=sys.stderr)
-        subprocess.run([*_wayfinder(), "import", name, str(dataset / "manifest.csv"), "--graph",
-                        str(dataset / "graph.json"), "--train"], env=env, check=True)
+        manifest, outside = dataset / "manifest.csv", []
+        if map_split:  # its rows name the dataset's images by absolute path
+            manifest, outside = split_manifest(dataset, map_split, db.with_suffix(".manifest.csv")), ["--allow-outside"]
+        print(f"importing and training {manifest} into {db} (a few minutes) ...", file=sys.stderr)
+        subprocess.run([*_wayfinder(), "import", name, str(manifest), "--graph",
+                        str(dataset / "graph.json"), "--train", *outside], env=env, check=True)
     log = open(db.with_suffix(".server.log"), "ab")  # noqa: SIM115 - lives as long as the server
     server = subprocess.Popen([*_wayfinder(), "serve", "--host", "127.0.0.1", "--port", str(port)],
                               env=env, stdout=log, stderr=subprocess.STDOUT)
@@ -175,6 +202,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--port", type=int, default=8765)
     parser.add_argument("--tests", default=None, help="tests form field (default: every test that applies)")
     parser.add_argument("--requests", type=int, default=40, help="single-client requests (default 40)")
+    parser.add_argument("--map-split", default=None,
+                        help="map only the manifest rows of this split when --db needs an import (e.g. gallery: "
+                             "the query frames are then new photos, as in the evaluation's stride split; "
+                             "default: every image, as the localization issue's speed targets say)")
     args = parser.parse_args(argv)
 
     server = None
@@ -185,7 +216,7 @@ def main(argv: list[str] | None = None) -> int:
     else:
         token = token or secrets.token_urlsafe(24)
         url = f"http://127.0.0.1:{args.port}"
-        server = start_server(args.db.resolve(), args.port, args.dataset, args.name, token)
+        server = start_server(args.db.resolve(), args.port, args.dataset, args.name, token, args.map_split)
     headers = {"Authorization": f"Bearer {token}"} if token else {}
     try:
         building_id = args.building or building_id_of(url, headers, args.name)
@@ -231,9 +262,11 @@ def main(argv: list[str] | None = None) -> int:
         except OSError:
             pass
         print(table(rows, ["measure", "value", "target", "notes"]))
+        # A stage an answer skipped (query expansion after an early exit) is not in its
+        # timings_ms, so each stage's percentiles are over the answers that ran it.
         print(f"\nwhere the {size} single-client time goes (the server's own timings_ms):")
-        print(table([[stage, f"{pct(ms, 50):.1f} ms", f"{pct(ms, 95):.1f} ms"] for stage, ms in stages.items()],
-                    ["stage", "p50", "p95"]))
+        print(table([[stage, f"{pct(ms, 50):.1f} ms", f"{pct(ms, 95):.1f} ms", str(len(ms))]
+                     for stage, ms in stages.items()], ["stage", "p50", "p95", "answers"]))
     finally:
         if server is not None:
             server.terminate()
