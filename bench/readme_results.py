@@ -43,9 +43,9 @@ def _meta_line(report: dict[str, Any]) -> str:
     index = meta.get("index") or {}
     train = index.get("train", {})
     seconds = meta.get("seconds", {})
-    commit = str(meta.get("git_commit", "?"))
     # A report made from uncommitted code says so ("+dirty"), and the table must too.
-    commit = commit.split("+")[0][:12] + ("+" + commit.split("+", 1)[1] if "+" in commit else "")
+    sha, mark, suffix = str(meta.get("git_commit", "?")).partition("+")
+    commit = sha[:12] + mark + suffix
     return (f"Commit `{commit}`; {counts.get('gallery', '?')} mapped images, "
             f"{counts.get('questions', '?')} questions, {train.get('vocabulary_size', '?')} words; map built "
             f"and trained in {seconds.get('build', 0):.0f} s (training {train.get('seconds', 0):.0f} s), "

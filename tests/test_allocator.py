@@ -68,20 +68,25 @@ def test_glibc_defaults_fault_every_round_and_kept_memory_does_not() -> None:
     assert max(kept["faults"]) < BLOCKS
 
 
-def test_a_worker_threads_arena_keeps_freed_memory_too() -> None:
-    # Requests compute in worker threads, whose allocations come from per-thread arenas.
-    body = """
+def _worker_faults(trim_threshold_mb: int, blocks: int = BLOCKS) -> list[int]:
+    """Faults a round in a worker thread of a fresh interpreter, after
+    ``keep_freed_memory(trim_threshold_mb)``."""
+    return _run(f"""
         import threading
         from app.allocator import _glibc, keep_freed_memory
-        keep_freed_memory(%d)
-        out = {}
-        worker = threading.Thread(target=lambda: out.update(faults=faults_per_round(_glibc())))
+        keep_freed_memory({trim_threshold_mb})
+        out = {{}}
+        worker = threading.Thread(target=lambda: out.update(faults=faults_per_round(_glibc(), blocks={blocks})))
         worker.start()
         worker.join()
         print(json.dumps(out))
-    """
-    assert min(_run(body % 0)["faults"]) >= BLOCKS
-    assert max(_run(body % 256)["faults"]) < BLOCKS
+    """)["faults"]
+
+
+def test_a_worker_threads_arena_keeps_freed_memory_too() -> None:
+    # Requests compute in worker threads, whose allocations come from per-thread arenas.
+    assert min(_worker_faults(0)) >= BLOCKS
+    assert max(_worker_faults(256)) < BLOCKS
 
 
 def test_a_worker_threads_arena_past_one_heap_keeps_its_memory() -> None:
@@ -89,17 +94,7 @@ def test_a_worker_threads_arena_past_one_heap_keeps_its_memory() -> None:
     # whatever the trim threshold. One request's SIFT buffers, numpy arrays and index reads
     # can take a worker past one heap: on one ie-tower-dev database every request then took
     # about 13,000 faults (README, "Localization speed"). 24 blocks are 88 MB.
-    body = """
-        import threading
-        from app.allocator import _glibc, keep_freed_memory
-        keep_freed_memory(256)
-        out = {}
-        worker = threading.Thread(target=lambda: out.update(faults=faults_per_round(_glibc(), blocks=24)))
-        worker.start()
-        worker.join()
-        print(json.dumps(out))
-    """
-    assert max(_run(body)["faults"]) < 24
+    assert max(_worker_faults(256, blocks=24)) < 24
 
 
 def test_zero_leaves_glibc_alone() -> None:
