@@ -1,5 +1,10 @@
 """Request dependencies, as ``Annotated`` aliases. Everything comes from ``app.state``,
-which the lifespan in ``app.main`` fills; nothing is created at import time."""
+which the lifespan in ``app.main`` fills; nothing is created at import time.
+
+The ones that only read ``app.state`` (or compare a token) are ``async``: FastAPI runs a
+plain ``def`` dependency on the thread pool, and each such hop cost a localize request
+time for nothing. The session stays a plain generator, because committing may wait on
+the database."""
 
 from __future__ import annotations
 
@@ -31,24 +36,24 @@ def get_session(request: Request) -> Iterator[Session]:
         yield session
 
 
-def get_settings(request: Request) -> Settings:
+async def get_settings(request: Request) -> Settings:
     return request.app.state.settings
 
 
-def get_registry(request: Request) -> IndexRegistry:
+async def get_registry(request: Request) -> IndexRegistry:
     return request.app.state.registry
 
 
-def get_job_runner(request: Request) -> JobRunner | None:
+async def get_job_runner(request: Request) -> JobRunner | None:
     """The in-process runner, or None when this server leaves jobs to ``wayfinder worker``."""
     return request.app.state.job_runner
 
 
-def get_gate(request: Request) -> AdmissionGate:
+async def get_gate(request: Request) -> AdmissionGate:
     return request.app.state.admission
 
 
-def check_localize_rate(request: Request) -> None:
+async def check_localize_rate(request: Request) -> None:
     """The optional per-client rate limit (``WAYFINDER_LOCALIZE_RATE_PER_MINUTE``)."""
     limiter: RateLimiter | None = request.app.state.rate_limiter
     if limiter is not None:
@@ -65,14 +70,14 @@ def token_matches(presented: str | None, expected: str | None) -> bool:
 Credentials = Annotated[HTTPAuthorizationCredentials | None, Depends(_bearer)]
 
 
-def require_admin(request: Request, credentials: Credentials) -> None:
+async def require_admin(request: Request, credentials: Credentials) -> None:
     presented = credentials.credentials if credentials is not None else None
     if not token_matches(presented, request.app.state.settings.admin_token):
         raise Unauthorized("a valid admin bearer token is required (Authorization: Bearer $WAYFINDER_ADMIN_TOKEN)")
     request.state.actor = "admin"
 
 
-def require_client(request: Request, credentials: Credentials) -> None:
+async def require_client(request: Request, credentials: Credentials) -> None:
     expected = request.app.state.settings.client_token
     if expected is None:
         return

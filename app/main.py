@@ -20,7 +20,9 @@ from fastapi.concurrency import run_in_threadpool
 from fastapi.exceptions import RequestValidationError
 from fastapi.middleware.cors import CORSMiddleware
 from fastapi.responses import JSONResponse
+from starlette.datastructures import Headers
 from starlette.exceptions import HTTPException as StarletteHTTPException
+from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from app.admission import AdmissionGate, RateLimiter
 from app.api import ROUTERS
@@ -121,25 +123,52 @@ def _install_error_handlers(app: FastAPI) -> None:
         return JSONResponse({"error": "internal_error", "detail": "an unexpected error occurred"}, status_code=500)
 
 
-def _install_middleware(app: FastAPI, settings: Settings) -> None:
-    @app.middleware("http")
-    async def bound_and_audit(request: Request, call_next):
-        length = request.headers.get("content-length")
-        if length is not None and length.isdigit() and int(length) > settings.max_request_bytes:
-            return _error_response(PayloadTooLarge(
-                f"request body is {length} bytes; the limit is {settings.max_request_bytes}"))
-        if length is None and request.method in _MUTATING and request.headers.get("transfer-encoding"):
-            # Without a length the body could not be bounded before it is spooled.
-            return JSONResponse({"error": "length_required",
-                                 "detail": "send a Content-Length header (chunked uploads are not accepted)"},
-                                status_code=411)
-        response = await call_next(request)
-        path = request.url.path
-        # Admin mutations only: a localize request is a question, not an action on the map.
-        if request.method in _MUTATING and path.startswith("/v1/buildings") and not path.endswith("/localize"):
-            await run_in_threadpool(_audit, request, response.status_code)
-        return response
+class BoundAndAudit:
+    """Refuses bodies over ``max_request_bytes`` (413) and chunked mutations (411) from
+    the headers, before anything is read, and writes an audit row for each admin
+    mutation before its response leaves.
 
+    Plain ASGI rather than ``@app.middleware("http")``: Starlette's ``BaseHTTPMiddleware``
+    relays every request and response through its own streams and tasks, which cost
+    each localize request about 0.4 ms (an ad-hoc timing of the server in process).
+    """
+
+    def __init__(self, app: ASGIApp, settings: Settings) -> None:
+        self.app = app
+        self.settings = settings
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+        method, path = scope["method"], scope["path"]
+        headers = Headers(scope=scope)
+        length = headers.get("content-length")
+        if length is not None and length.isdigit() and int(length) > self.settings.max_request_bytes:
+            await _error_response(PayloadTooLarge(
+                f"request body is {length} bytes; the limit is {self.settings.max_request_bytes}"))(scope, receive, send)
+            return
+        if length is None and method in _MUTATING and headers.get("transfer-encoding"):
+            # Without a length the body could not be bounded before it is spooled.
+            await JSONResponse({"error": "length_required",
+                                "detail": "send a Content-Length header (chunked uploads are not accepted)"},
+                               status_code=411)(scope, receive, send)
+            return
+        # Admin mutations only: a localize request is a question, not an action on the map.
+        if not (method in _MUTATING and path.startswith("/v1/buildings") and not path.endswith("/localize")):
+            await self.app(scope, receive, send)
+            return
+
+        async def audited_send(message: Message) -> None:
+            if message["type"] == "http.response.start":
+                await run_in_threadpool(_audit, Request(scope), message["status"])
+            await send(message)
+
+        await self.app(scope, receive, audited_send)
+
+
+def _install_middleware(app: FastAPI, settings: Settings) -> None:
+    app.add_middleware(BoundAndAudit, settings=settings)
     if settings.cors_origins:
         app.add_middleware(CORSMiddleware, allow_origins=settings.cors_origins, allow_methods=["*"],
                            allow_headers=["*"])

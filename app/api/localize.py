@@ -5,6 +5,7 @@ from __future__ import annotations
 from typing import Annotated, Any
 
 from fastapi import APIRouter, File, Form, Query, UploadFile
+from fastapi.responses import JSONResponse
 
 from app.api.uploads import read_bounded
 from app.api.params import INVALID_REQUEST, BuildingId
@@ -34,7 +35,7 @@ def localize(
     tests: Annotated[str | None, Form(max_length=200,
                                       description="comma-separated subset of homography,query_expansion,graph,sequence")] = None,
     scorer: Annotated[str, Form(max_length=20, description="tfidf (default) or fabmap")] = "tfidf",
-) -> dict[str, Any]:
+) -> JSONResponse:
     """Where am I? Answers ``localized``, ``uncertain`` (take another photo) or ``not_found``."""
     uploads = list(images or []) + ([image] if image is not None else [])
     if not uploads:
@@ -43,8 +44,12 @@ def localize(
         raise InvalidInput(f"{len(uploads)} images were sent; send at most {localization.MAX_VIEWS}")
     files = [(u.filename or f"images[{i}]", read_bounded(u, settings.max_upload_bytes)) for i, u in enumerate(uploads)]
     with gate.admit() as threads:
-        return localization.localize(session, settings, registry, building_id, files, destination, tests, scorer,
+        body = localization.localize(session, settings, registry, building_id, files, destination, tests, scorer,
                                      threads)
+    # Rendered here, on the request's worker thread: the body is plain JSON types already, and
+    # FastAPI's validation and encoding of a dict cost a hop to the thread pool and 0.3 ms of
+    # the event loop per request.
+    return JSONResponse(body)
 
 
 @router.get("/route", responses={422: {"model": ErrorBody}})

@@ -93,9 +93,13 @@ def test_admin_mutations_are_audited(app_client, admin_headers):
 
     from app.models import AuditLog
 
-    app_client.post("/v1/buildings", json={"name": "Audited"}, headers=admin_headers)
+    building = app_client.post("/v1/buildings", json={"name": "Audited"}, headers=admin_headers).json()["id"]
     app_client.post("/v1/buildings", json={"name": "Nope"}, headers={"Authorization": "Bearer wrong"})
+    graph = {"nodes": [{"tag": "a", "name": "A"}], "edges": []}
+    assert app_client.put(f"/v1/buildings/{building}/graph", json=graph, headers=admin_headers).status_code == 200
     with app_client.app.state.session_factory() as session:
-        rows = session.execute(select(AuditLog.method, AuditLog.actor, AuditLog.outcome_status)).all()
-    assert ("POST", "admin", 201) in rows
-    assert ("POST", "anonymous", 401) in rows
+        rows = session.execute(select(AuditLog.route, AuditLog.method, AuditLog.actor, AuditLog.outcome_status)).all()
+    assert ("/v1/buildings", "POST", "admin", 201) in rows
+    assert ("/v1/buildings", "POST", "anonymous", 401) in rows
+    # The route's template, not the path with its ids.
+    assert ("/v1/buildings/{building_id}/graph", "PUT", "admin", 200) in rows
