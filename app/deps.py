@@ -21,10 +21,11 @@ from app.config import Settings
 from app.db import session_scope
 from app.errors import Unauthorized
 from app.services.jobs import JobRunner
+from app.services.localization import GraphCache
 from app.serving import IndexRegistry
 
-__all__ = ["SessionDep", "SettingsDep", "RegistryDep", "JobRunnerDep", "AdminDep", "ClientDep", "GateDep",
-           "LocalizeRateDep", "get_session", "token_matches"]
+__all__ = ["SessionDep", "SettingsDep", "RegistryDep", "GraphsDep", "JobRunnerDep", "AdminDep", "ClientDep",
+           "GateDep", "LocalizeRateDep", "get_session", "token_matches"]
 
 _bearer = HTTPBearer(auto_error=False, description="WAYFINDER_ADMIN_TOKEN (admin routes) or WAYFINDER_CLIENT_TOKEN")
 
@@ -42,6 +43,10 @@ async def get_settings(request: Request) -> Settings:
 
 async def get_registry(request: Request) -> IndexRegistry:
     return request.app.state.registry
+
+
+async def get_graphs(request: Request) -> GraphCache:
+    return request.app.state.graphs
 
 
 async def get_job_runner(request: Request) -> JobRunner | None:
@@ -89,6 +94,7 @@ async def require_client(request: Request, credentials: Credentials) -> None:
 SessionDep = Annotated[Session, Depends(get_session, scope="function")]
 SettingsDep = Annotated[Settings, Depends(get_settings)]
 RegistryDep = Annotated[IndexRegistry, Depends(get_registry)]
+GraphsDep = Annotated[GraphCache, Depends(get_graphs)]
 JobRunnerDep = Annotated[JobRunner | None, Depends(get_job_runner)]
 AdminDep = Annotated[None, Depends(require_admin)]
 ClientDep = Annotated[None, Depends(require_client)]

@@ -3,10 +3,10 @@
 The lifespan sets the native libraries up (numpy's BLAS threads, ``app.threads``; glibc
 keeping freed memory, ``app.allocator``: SIFT's pyramids page-faulted in again on every
 photo), opens the engine, checks the schema is migrated, loads the serving indexes,
-starts the job runner and freezes the startup heap (``app.heap``: the garbage
-collector's pauses stalled the event loop); everything lives on ``app.state`` and is
-reached through ``app.deps``. Errors are turned into ``{"error", "detail"}`` here,
-and only here.
+starts the job runner, makes the cache of the buildings' graphs and freezes the startup
+heap (``app.heap``: the garbage collector's pauses stalled the event loop); everything
+lives on ``app.state`` and is reached through ``app.deps``. Errors are turned into
+``{"error", "detail"}`` here, and only here.
 """
 
 from __future__ import annotations
@@ -34,6 +34,7 @@ from app.heap import freeze_startup_objects, thaw
 from app.models import AuditLog
 from app.process import prepare_compute_process
 from app.services.jobs import JobContext, JobRunner, make_runner
+from app.services.localization import GraphCache
 from app.services.training import TRAIN, run_train_job
 from app.services.walks import WALK, run_walk_job
 from app.serving import IndexRegistry
@@ -71,6 +72,7 @@ async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         runner.start()
     app.state.engine, app.state.session_factory = engine, session_factory
     app.state.registry, app.state.job_runner = registry, runner
+    app.state.graphs = GraphCache()
     app.state.admission = AdmissionGate(settings.cpu_workers, settings.max_queue_depth)
     app.state.rate_limiter = (RateLimiter(settings.localize_rate_per_minute, settings.localize_rate_burst)
                               if settings.localize_rate_per_minute > 0 else None)

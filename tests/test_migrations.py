@@ -35,3 +35,24 @@ def test_app_refuses_an_unmigrated_database(database_factory):
     with pytest.raises(RuntimeError, match="migration"):
         with TestClient(create_app(settings)):
             pass
+
+
+def test_the_graph_version_migration_keeps_every_building_row_and_what_hangs_from_it(database_factory):
+    from sqlalchemy import text
+
+    url = database_factory("gv")
+    migrate_to_head(url)
+    engine = create_engine_from_url(url)
+    with engine.begin() as connection:
+        connection.execute(text("INSERT INTO buildings (id, name, created_at) VALUES (1, 'Tower', CURRENT_TIMESTAMP)"))
+        connection.execute(text("INSERT INTO nodes (building_id, tag, name) VALUES (1, 'lobby', 'Lobby')"))
+    command.downgrade(_alembic_config(url), "0003")
+    with engine.connect() as connection:
+        assert "graph_version" not in {c["name"] for c in inspect(connection).get_columns("buildings")}
+        # Copying the table (batch mode) and dropping the old one would have cascaded to the nodes.
+        assert connection.execute(text("SELECT count(*) FROM nodes")).scalar() == 1
+    migrate_to_head(url)
+    with engine.connect() as connection:
+        assert connection.execute(text("SELECT graph_version FROM buildings")).scalar() == 0
+        assert connection.execute(text("SELECT count(*) FROM nodes")).scalar() == 1
+    engine.dispose()

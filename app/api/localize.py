@@ -9,7 +9,7 @@ from fastapi.responses import JSONResponse
 
 from app.api.uploads import read_bounded
 from app.api.params import INVALID_REQUEST, BuildingId
-from app.deps import ClientDep, GateDep, LocalizeRateDep, RegistryDep, SessionDep, SettingsDep
+from app.deps import ClientDep, GateDep, GraphsDep, LocalizeRateDep, RegistryDep, SessionDep, SettingsDep
 from app.errors import InvalidInput
 from app.schemas.common import ErrorBody
 from app.services import localization
@@ -28,6 +28,7 @@ def localize(
     session: SessionDep,
     settings: SettingsDep,
     registry: RegistryDep,
+    graphs: GraphsDep,
     images: Annotated[list[UploadFile] | None, File(
         description="1 to 5 photos: the current view first, then the views just before it, most recent first")] = None,
     image: Annotated[UploadFile | None, File(description="a single photo (alternative to 'images')")] = None,
@@ -45,7 +46,7 @@ def localize(
     files = [(u.filename or f"images[{i}]", read_bounded(u, settings.max_upload_bytes)) for i, u in enumerate(uploads)]
     with gate.admit() as threads:
         body = localization.localize(session, settings, registry, building_id, files, destination, tests, scorer,
-                                     threads)
+                                     threads, graphs)
     # Rendered here, on the request's worker thread: the body is plain JSON types already, and
     # FastAPI's validation and encoding of a dict cost a hop to the thread pool and 0.3 ms of
     # the event loop per request.
@@ -57,8 +58,9 @@ def route(
     building_id: BuildingId,
     _: ClientDep,
     session: SessionDep,
+    graphs: GraphsDep,
     source: Annotated[str, Query(alias="from", min_length=1, max_length=200, description="the tag you are at")],
     target: Annotated[str, Query(alias="to", min_length=1, max_length=200, description="a tag or place name")],
 ) -> dict[str, Any]:
     """Shortest route by steps, with sentences ready for text-to-speech."""
-    return localization.route(session, building_id, source, target)
+    return localization.route(session, building_id, source, target, graphs)

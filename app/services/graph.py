@@ -1,7 +1,9 @@
 """The building graph: nodes (places, by tag) and edges (measured in steps).
 
 ``replace_graph`` validates the whole document first and names the offending entry;
-nodes whose tag persists keep their id, so their images stay attached.
+nodes whose tag persists keep their id, so their images stay attached. Every replacement
+counts up the building's ``graph_version``, in the same transaction, so a server that
+keeps a graph it read (``services.localization.GraphCache``) sees that it changed.
 """
 
 from __future__ import annotations
@@ -9,11 +11,11 @@ from __future__ import annotations
 from collections import Counter
 from dataclasses import dataclass
 
-from sqlalchemy import delete, func, select
+from sqlalchemy import delete, func, select, update
 from sqlalchemy.orm import Session
 
 from app.errors import InvalidGraph, NotFound
-from app.models import VIA_VALUES, Edge, Image, Node
+from app.models import VIA_VALUES, Building, Edge, Image, Node
 
 MAX_STEPS = 1_000_000
 
@@ -104,6 +106,9 @@ def replace_graph(session: Session, building_id: int, nodes: list[NodeSpec], edg
                 bidirectional=spec.bidirectional,
             )
         )
+    # In SQL, not read and written back: two replacements at once each count.
+    session.execute(update(Building).where(Building.id == building_id)
+                    .values(graph_version=Building.graph_version + 1))
     session.flush()
 
 

@@ -5,12 +5,15 @@
 when there are several, turns the evidence into a calibrated confidence and a
 status, and adds spoken directions when a destination was asked for. With
 ``scorer="fabmap"`` the places are ranked by the FAB-MAP posterior instead, and the
-status follows FAB-MAP's own rule (``WAYFINDER_FABMAP_THRESHOLD``).
+status follows FAB-MAP's own rule (``WAYFINDER_FABMAP_THRESHOLD``). A server keeps
+the buildings' graphs it read in a ``GraphCache`` until their ``graph_version`` moves.
 """
 
 from __future__ import annotations
 
+import threading
 import time
+from collections import OrderedDict
 from concurrent.futures import FIRST_COMPLETED, Future, ThreadPoolExecutor, wait
 from dataclasses import dataclass, replace
 from typing import Any
@@ -22,6 +25,7 @@ from app.errors import Conflict, InvalidInput, NotFound, WayfinderError
 from app.navigation.graph import BuildingGraph
 from app.navigation.instructions import spoken_instructions
 from app.navigation.routing import Route, resolve_destination, shortest_route
+from app.models import Building
 from app.serving import IndexRegistry, ServingIndex
 from app.services.buildings import get_building
 from app.services.graph import get_graph
@@ -30,7 +34,7 @@ from app.vision import decode, features, localizer
 from app.vision.confidence import Evidence
 from app.vision.map_index import MapIndex
 
-__all__ = ["SCORERS", "MAX_VIEWS", "View", "parse_tests", "load_graph", "adjacency", "localizer_config",
+__all__ = ["SCORERS", "MAX_VIEWS", "View", "parse_tests", "load_graph", "GraphCache", "adjacency", "localizer_config",
            "PhotoRecipe", "photo_recipe",
            "localize", "describe", "decide", "answer", "route", "route_body"]
 
@@ -63,6 +67,48 @@ def load_graph(session: Session, building_id: int) -> BuildingGraph:
         [{"tag": n.tag, "name": n.name, "floor": n.floor, "x": n.x, "y": n.y} for n in nodes],
         [{"from": f, "to": t, "steps": e.steps, "via": e.via, "bidirectional": e.bidirectional} for e, f, t in edges],
     )
+
+
+class GraphCache:
+    """Each building's graph as last read, kept while the building's ``graph_version``
+    (counted up by every ``replace_graph``, in the same transaction) stays the same.
+
+    Read on every request, the graph cost a localize request about 2.8 ms: two queries,
+    then validating and building it (59 places and 70 edges on ie-tower-dev; an ad-hoc
+    timing). The key holds the building's creation time too: SQLite may give a deleted
+    building's id to the next building, whose version starts again at 0. At most
+    ``max_buildings`` graphs are kept, the least recently used are dropped. Thread-safe.
+    """
+
+    def __init__(self, max_buildings: int = 256) -> None:
+        if max_buildings < 1:
+            raise ValueError("max_buildings must be >= 1")
+        self.max_buildings = max_buildings
+        self._lock = threading.Lock()
+        self._graphs: OrderedDict[int, tuple[tuple[Any, int], BuildingGraph]] = OrderedDict()
+        self.reads = 0
+
+    def graph(self, session: Session, building: Building) -> BuildingGraph:
+        """``building``'s graph, read through ``session`` unless the one kept is current.
+
+        If a replacement commits between the building's read and the graph's (possible
+        under PostgreSQL's read committed; SQLite reads one snapshot), the newer graph is
+        kept under the older version, and the next request, which reads the newer
+        version, reads the graph again."""
+        key = (building.created_at, building.graph_version)
+        with self._lock:
+            kept = self._graphs.get(building.id)
+            if kept is not None and kept[0] == key:
+                self._graphs.move_to_end(building.id)
+                return kept[1]
+        graph = load_graph(session, building.id)
+        with self._lock:
+            self.reads += 1
+            self._graphs[building.id] = (key, graph)
+            self._graphs.move_to_end(building.id)
+            while len(self._graphs) > self.max_buildings:
+                self._graphs.popitem(last=False)
+        return graph
 
 
 def adjacency(graph: BuildingGraph) -> localizer.Adjacency:
@@ -165,10 +211,11 @@ def route_body(graph: BuildingGraph, found: Route) -> dict[str, Any]:
     }
 
 
-def route(session: Session, building_id: int, source: str, destination: str) -> dict[str, Any]:
-    """Shortest route by steps from a tag to a tag or place name."""
-    get_building(session, building_id)
-    graph = load_graph(session, building_id)
+def route(session: Session, building_id: int, source: str, destination: str,
+          graphs: GraphCache | None = None) -> dict[str, Any]:
+    """Shortest route by steps from a tag to a tag or place name. ``graphs``: the
+    server's kept graphs (default: read the graph)."""
+    graph = _graph(session, get_building(session, building_id), graphs)
     if source not in graph:
         raise NotFound(f"tag {source!r} is not a place of building {building_id}")
     target = resolve_destination(graph, destination)
@@ -185,10 +232,12 @@ def localize(
     tests: str | None = None,
     scorer: str = "tfidf",
     threads: int | None = None,
+    graphs: GraphCache | None = None,
 ) -> dict[str, Any]:
     """The ``POST /localize`` use case. ``images``: (name, bytes), current view first.
     ``threads``: how many this request may compute on (default ``settings.cpu_workers``;
-    the route passes its share from the admission gate)."""
+    the route passes its share from the admission gate). ``graphs``: the server's kept
+    graphs (default: read the graph)."""
     started = time.perf_counter()
     if not images:
         raise InvalidInput("no image was sent; send 1 to 5 files as 'images' (or one as 'image')")
@@ -197,8 +246,7 @@ def localize(
     if scorer not in SCORERS:
         raise InvalidInput(f"unknown scorer {scorer!r}; choose from {', '.join(SCORERS)}")
     chosen = parse_tests(tests, len(images))
-    get_building(session, building_id)
-    graph = load_graph(session, building_id)
+    graph = _graph(session, get_building(session, building_id), graphs)
     target = resolve_destination(graph, destination) if destination else None
     serving = registry.get(building_id)
     if scorer == "fabmap" and serving.map_index.fabmap is None:
@@ -212,6 +260,10 @@ def localize(
     body = answer(serving, graph, settings, views, chosen, target, scorer, threads=threads, localized=localized)
     body["timings_ms"]["total"] = round((time.perf_counter() - started) * 1000, 2)
     return body
+
+
+def _graph(session: Session, building: Building, graphs: GraphCache | None) -> BuildingGraph:
+    return graphs.graph(session, building) if graphs is not None else load_graph(session, building.id)
 
 
 def describe(serving: ServingIndex, settings: Settings, images: list[tuple[str, bytes]],

@@ -146,6 +146,35 @@ def test_route_endpoint(trained_building):
     assert bad.status_code == 422 and "candidates" in bad.json()
 
 
+def test_routes_follow_a_replaced_graph_at_once(trained_building):
+    """The server keeps the graph it read; a PUT, or a write to the database by another
+    process (the CLI's local mode), must still show in the very next answer."""
+    from app.db import session_scope
+    from app.services import graph as graph_service
+
+    client, building_id, info = trained_building
+    url = f"/v1/buildings/{building_id}/route"
+    nodes = [{"tag": tag, "name": tag.replace("-", " ").title(), "floor": 0} for tag in info.tags]
+
+    def chain(steps: int) -> list[dict]:
+        return [{"from": a, "to": b, "steps": steps} for a, b in zip(info.tags, info.tags[1:])]
+
+    assert client.put(f"/v1/buildings/{building_id}/graph", json={"nodes": nodes, "edges": chain(7)},
+                      headers=info.headers).status_code == 200
+    assert client.get(url, params={"from": "place-0", "to": "place-2"}).json()["total_steps"] == 14
+    assert client.put(f"/v1/buildings/{building_id}/graph", json={"nodes": nodes, "edges": chain(30)},
+                      headers=info.headers).status_code == 200
+    assert client.get(url, params={"from": "place-0", "to": "place-2"}).json()["total_steps"] == 60
+    with session_scope(client.app.state.session_factory) as session:
+        graph_service.replace_graph(session, building_id, [graph_service.NodeSpec(n["tag"], n["name"], 0) for n in nodes],
+                                    [graph_service.EdgeSpec(e["from"], e["to"], 11) for e in chain(11)])
+    assert client.get(url, params={"from": "place-0", "to": "place-2"}).json()["total_steps"] == 22
+    query, _ = scenes.view(info.textures["place-0"], seed=21)
+    located = client.post(f"/v1/buildings/{building_id}/localize", files={"image": _jpeg(query)},
+                          data={"destination": "place-2"}).json()
+    assert located["tag"] == "place-0" and located["route"]["total_steps"] == 22
+
+
 def test_unreachable_destination_is_a_422_that_says_so(trained_building):
     client, building_id, info = trained_building
     nodes = [{"tag": tag, "name": tag.replace("-", " ").title(), "floor": 0} for tag in info.tags]

@@ -155,3 +155,72 @@ def test_training_describes_the_tiny_frames_of_a_map_of_photos_at_detections(fac
     assert (config["on_grid"], config["grid_images"], config["described_again"]) == (False, 2, 1)
     row = updated.map_index.row_of()[added_id]
     np.testing.assert_array_equal(updated.map_index.keypoints[row], at_detections(_tiny_frame(0, 1)))
+
+
+def _put_graph(session_factory, building_id: int, steps: int, tags=("a", "b")) -> None:
+    with session_scope(session_factory) as session:
+        graph.replace_graph(session, building_id, [graph.NodeSpec(tag, tag.upper()) for tag in tags],
+                            [graph.EdgeSpec(tags[0], tags[1], steps)])
+
+
+def _kept_graph(session_factory, graphs: localization.GraphCache, building_id: int):
+    with session_factory() as session:
+        return graphs.graph(session, buildings.get_building(session, building_id))
+
+
+def _building_with_a_graph(session_factory, name: str, steps: int) -> int:
+    with session_scope(session_factory) as session:
+        building_id = buildings.create_building(session, name).id
+    _put_graph(session_factory, building_id, steps=steps)
+    return building_id
+
+
+def test_a_kept_graph_serves_until_the_stored_one_is_replaced(factory):
+    _, session_factory = factory
+    building_id = _building_with_a_graph(session_factory, "Kept", steps=10)
+    graphs = localization.GraphCache()
+    first = _kept_graph(session_factory, graphs, building_id)
+    assert first.link("a", "b").steps == 10
+    assert _kept_graph(session_factory, graphs, building_id) is first
+    assert graphs.reads == 1
+    # Another session (as another process would) replaces the graph: the next read sees it.
+    _put_graph(session_factory, building_id, steps=25)
+    assert _kept_graph(session_factory, graphs, building_id).link("a", "b").steps == 25
+    assert graphs.reads == 2
+    # A replacement that rolls back leaves the version, and so the kept graph, as it was.
+    with pytest.raises(RuntimeError):
+        with session_scope(session_factory) as session:
+            graph.replace_graph(session, building_id, [graph.NodeSpec("a", "A")], [])
+            raise RuntimeError("boom")
+    assert _kept_graph(session_factory, graphs, building_id).link("a", "b").steps == 25
+    assert graphs.reads == 2
+
+
+def test_a_new_building_with_a_deleted_buildings_id_gets_its_own_graph(factory):
+    _, session_factory = factory
+    first_id = _building_with_a_graph(session_factory, "Old", steps=10)
+    graphs = localization.GraphCache()
+    assert _kept_graph(session_factory, graphs, first_id).link("a", "b").steps == 10
+    with session_scope(session_factory) as session:
+        buildings.delete_building(session, first_id)
+    with session_scope(session_factory) as session:
+        second_id = buildings.create_building(session, "New").id
+    _put_graph(session_factory, second_id, steps=99, tags=("x", "y"))
+    # SQLite hands the id out again; both buildings are then at graph version 1.
+    kept = _kept_graph(session_factory, graphs, second_id)
+    assert (kept.tags, kept.link("x", "y").steps) == (("x", "y"), 99)
+
+
+def test_the_graph_cache_keeps_the_most_recently_used_buildings(factory):
+    _, session_factory = factory
+    ids = [_building_with_a_graph(session_factory, f"B{i}", steps=i + 1) for i in range(3)]
+    graphs = localization.GraphCache(max_buildings=2)
+    for i, building_id in enumerate(ids):
+        assert _kept_graph(session_factory, graphs, building_id).link("a", "b").steps == i + 1
+    assert graphs.reads == 3
+    _kept_graph(session_factory, graphs, ids[2])  # still kept
+    assert graphs.reads == 3
+    _kept_graph(session_factory, graphs, ids[0])  # dropped as the least recently used
+    assert graphs.reads == 4
+    with pytest.raises(ValueError):
+        localization.GraphCache(max_buildings=0)
