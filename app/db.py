@@ -212,6 +212,13 @@ def migrate_to_head(database_url: str) -> None:
     command.upgrade(_alembic_config(database_url), "head")
 
 
+def known_revisions() -> set[str]:
+    """Every migration revision this version of the code knows (older ones and the head)."""
+    from alembic.script import ScriptDirectory
+
+    return {script.revision for script in ScriptDirectory.from_config(_alembic_config("sqlite://")).walk_revisions()}
+
+
 def head_revision() -> str | None:
     from alembic.script import ScriptDirectory
 

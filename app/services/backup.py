@@ -8,10 +8,13 @@ and only then renamed over the target, so a failed or interrupted backup never
 leaves a half-written file under the target's name.
 
 ``restore_database`` refuses anything but a sound Wayfinder database at the
-current migration head, copies it the same way into a temporary file beside the
-live database, renames it into place and removes the old ``-wal``/``-shm`` files,
-which belong to the replaced database and would corrupt the new one if replayed.
-Restore refuses while another process (a running server) has the database open.
+current migration head or an older one this version knows. It copies it the same way
+into a temporary file beside the live database, migrates that copy to the head when
+it is older (so a backup taken before an upgrade still restores; a copy that fails to
+migrate is removed and the live database is left as it was), renames it into place and
+removes the old ``-wal``/``-shm`` files, which belong to the replaced database and would
+corrupt the new one if replayed. Restore refuses while another process (a running
+server) has the database open.
 
 PostgreSQL is not handled here: use ``pg_dump`` / ``pg_restore``.
 """
@@ -30,7 +33,7 @@ from sqlalchemy import create_engine
 from sqlalchemy.engine import make_url
 from sqlalchemy.exc import SQLAlchemyError
 
-from app.db import current_revision, head_revision
+from app.db import current_revision, head_revision, known_revisions, migrate_to_head
 from app.errors import Conflict, InvalidInput, NotFound
 from app.models import Base
 
@@ -118,8 +121,10 @@ def _revision(path: Path) -> str | None:
         engine.dispose()
 
 
-def inspect_database(path: Path) -> DatabaseSummary:
-    """Check that ``path`` is a sound Wayfinder database at the migration head.
+def inspect_database(path: Path, older: bool = False) -> DatabaseSummary:
+    """Check that ``path`` is a sound Wayfinder database at the migration head (with
+    ``older``: or at an older revision this version knows, whose tables are then
+    checked by migrating it).
 
     Raises ``NotFound`` for a missing file and ``InvalidInput`` naming the problem:
     not SQLite, damaged, not Wayfinder's schema, or another migration.
@@ -133,13 +138,19 @@ def inspect_database(path: Path) -> DatabaseSummary:
     with _open(path, "ro") as connection:
         _integrity(connection, str(path))
         tables = {row[0] for row in connection.execute("SELECT name FROM sqlite_master WHERE type = 'table'")}
-        missing = sorted(({"alembic_version"} | set(Base.metadata.tables)) - tables)
-        if missing:
-            raise InvalidInput(f"{path} is not a Wayfinder database (missing table(s): {', '.join(missing)})")
+        if "alembic_version" not in tables:
+            raise InvalidInput(f"{path} is not a Wayfinder database (missing table(s): alembic_version)")
         revision, head = _revision(path), head_revision()
-        if revision != head:
-            raise InvalidInput(f"{path} is at migration {revision!r}, not this version's head {head!r}; restore it "
-                               "with the Wayfinder version that wrote it, then migrate (wayfinder serve)")
+        if revision != head and revision not in known_revisions():
+            raise InvalidInput(f"{path} is at migration {revision!r}, which this version (head {head!r}) does not "
+                               "know; restore it with the Wayfinder version that wrote it")
+        if revision != head and not older:
+            raise InvalidInput(f"{path} is at migration {revision!r}, older than this version's head {head!r}; "
+                               "wayfinder restore migrates it")
+        if revision == head:
+            missing = sorted(set(Base.metadata.tables) - tables)
+            if missing:
+                raise InvalidInput(f"{path} is not a Wayfinder database (missing table(s): {', '.join(missing)})")
         return _summary(path, connection, revision)
 
 
@@ -165,6 +176,30 @@ def _copy(source: Path, source_mode: str, target: Path) -> None:
         temporary.unlink(missing_ok=True)
         for suffix in ("-journal", "-wal", "-shm"):
             Path(f"{temporary}{suffix}").unlink(missing_ok=True)
+
+
+def _migrated_copy(source: Path, revision: str | None, live: Path) -> None:
+    """``_copy`` of an older backup to a file beside ``live``, migrated to the head and
+    checked there, then renamed over ``live``. On any failure ``live`` is untouched."""
+    staged = live.with_name(f".{live.name}.restore-{uuid.uuid4().hex[:12]}.db")
+    try:
+        _copy(source, "ro", staged)
+        try:
+            migrate_to_head(f"sqlite:///{staged}")
+        except Exception as exc:
+            raise InvalidInput(f"{source} is at migration {revision!r} and could not be migrated to "
+                               f"{head_revision()!r}: {exc}") from exc
+        # Migrating opened it as app.db does, in WAL mode; the restored file is one file.
+        with closing(sqlite3.connect(staged)) as connection:
+            connection.execute("PRAGMA journal_mode=DELETE")
+        inspect_database(staged)
+        with staged.open("rb+") as handle:
+            os.fsync(handle.fileno())
+        os.replace(staged, live)
+        _fsync_folder(live.parent)
+    finally:
+        for suffix in ("", "-journal", "-wal", "-shm"):
+            Path(f"{staged}{suffix}").unlink(missing_ok=True)
 
 
 def _fsync_folder(folder: Path) -> None:
@@ -228,13 +263,16 @@ def restore_database(source: Path, database_url: str) -> DatabaseSummary:
     open: it would go on writing to the replaced file.
     """
     live = sqlite_file(database_url)
-    inspect_database(source)
+    revision = inspect_database(source, older=True).revision
     _check_target(live, source)
     holders = processes_holding(live) if live.exists() else []
     if holders:
         raise Conflict(f"{live} is open in process(es) {', '.join(map(str, holders))} (a running server?); "
                           "stop it first, then restore")
-    _copy(source, "ro", live)
+    if revision == head_revision():
+        _copy(source, "ro", live)
+    else:
+        _migrated_copy(source, revision, live)
     # The replaced database's log must not be replayed onto the restored one.
     for suffix in ("-wal", "-shm", "-journal"):
         Path(f"{live}{suffix}").unlink(missing_ok=True)

@@ -15,7 +15,7 @@ from pathlib import Path
 import pytest
 from app.cli import main
 from app.config import Settings
-from app.db import create_engine_from_settings, create_session_factory, migrate_to_head, session_scope
+from app.db import create_engine_from_settings, create_session_factory, head_revision, migrate_to_head, session_scope
 from app.models import Building, Node
 from app.services.backup import backup_database
 from tests.conftest import ADMIN_TOKEN, build_trained
@@ -182,6 +182,50 @@ def test_restore_refuses_what_is_not_a_current_wayfinder_database(settings_facto
     assert main(["restore", str(good)]) == 0
     with sqlite3.connect(live) as connection:
         assert connection.execute("SELECT count(*) FROM buildings").fetchone()[0] == 0
+
+
+def _backup_at_0003(path: Path, building: str) -> Path:
+    """A backup as a Wayfinder at migration 0003 (before graph_version) wrote it."""
+    from alembic import command
+
+    from app.db import _alembic_config
+
+    _wayfinder_db(path)
+    with sqlite3.connect(path) as connection:
+        connection.execute("INSERT INTO buildings (id, name, created_at) VALUES (1, ?, CURRENT_TIMESTAMP)", (building,))
+        connection.execute("INSERT INTO nodes (building_id, tag, name) VALUES (1, 'lobby', 'Lobby')")
+    command.downgrade(_alembic_config(f"sqlite:///{path}"), "0003")
+    return path
+
+
+def test_a_backup_from_before_an_upgrade_is_migrated_as_it_is_restored(settings_factory, tmp_path, monkeypatch,
+                                                                       capsys):
+    settings = settings_factory()
+    live = _file_of(settings)
+    monkeypatch.setenv("WAYFINDER_DATABASE_URL", settings.database_url)
+    old = _backup_at_0003(tmp_path / "before-upgrade.db", "Old Tower")
+    old_bytes = _sha256(old)
+    assert main(["restore", str(old)]) == 0
+    assert "Old Tower" in capsys.readouterr().out
+    assert _sha256(old) == old_bytes, "the backup itself is only read"
+    with sqlite3.connect(live) as connection:
+        assert connection.execute("SELECT version_num FROM alembic_version").fetchone()[0] == head_revision()
+        assert connection.execute("SELECT name, graph_version FROM buildings").fetchall() == [("Old Tower", 0)]
+        assert connection.execute("SELECT count(*) FROM nodes").fetchone()[0] == 1
+        assert connection.execute("PRAGMA journal_mode").fetchone()[0] == "delete"
+    assert [p.name for p in live.parent.iterdir() if ".restore-" in p.name or p.name.endswith(".tmp")] == []
+
+    # A copy that cannot be migrated (here the column it would add is already there) leaves
+    # the live database as it was.
+    broken = _backup_at_0003(tmp_path / "broken.db", "Broken Tower")
+    with sqlite3.connect(broken) as connection:
+        connection.execute("ALTER TABLE buildings ADD COLUMN graph_version INTEGER")
+    before = _sha256(live)
+    assert main(["restore", str(broken)]) == 2
+    err = capsys.readouterr().err
+    assert "is at migration '0003' and could not be migrated" in err, err
+    assert _sha256(live) == before
+    assert [p.name for p in live.parent.iterdir() if ".restore-" in p.name or p.name.endswith(".tmp")] == []
 
 
 def test_postgres_and_bad_targets_are_refused_clearly(settings_factory, tmp_path, monkeypatch, capsys):
