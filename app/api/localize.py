@@ -12,14 +12,15 @@ from app.api.params import INVALID_REQUEST, BuildingId
 from app.deps import ClientDep, GateDep, GraphsDep, LocalizeRateDep, RegistryDep, SessionDep, SettingsDep
 from app.errors import InvalidInput
 from app.schemas.common import ErrorBody
+from app.schemas.localization import LocalizeAnswer, RouteOut
 from app.services import localization
 
 router = APIRouter(prefix="/v1/buildings/{building_id}", tags=["localization"],
                    responses={401: {"model": ErrorBody}, 404: {"model": ErrorBody}, **INVALID_REQUEST})
 
 
-@router.post("/localize", responses={409: {"model": ErrorBody}, 413: {"model": ErrorBody}, 422: {"model": ErrorBody},
-                                     429: {"model": ErrorBody}, 503: {"model": ErrorBody}})
+@router.post("/localize", responses={200: {"model": LocalizeAnswer}, 409: {"model": ErrorBody}, 413: {"model": ErrorBody},
+                                     422: {"model": ErrorBody}, 429: {"model": ErrorBody}, 503: {"model": ErrorBody}})
 def localize(
     building_id: BuildingId,
     _: ClientDep,
@@ -53,7 +54,7 @@ def localize(
     return JSONResponse(body)
 
 
-@router.get("/route", responses={422: {"model": ErrorBody}})
+@router.get("/route", response_model=RouteOut, responses={422: {"model": ErrorBody}})
 def route(
     building_id: BuildingId,
     _: ClientDep,

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import cv2
 import numpy as np
+import pytest
 
 from app.vision import features
 from tests.conftest import build_trained
@@ -341,3 +342,43 @@ def test_a_place_mapped_with_tiny_frames_among_photos_is_found(app_client, admin
     body = app_client.post(f"/v1/buildings/{building_id}/localize", files={"image": _jpeg(query)}).json()
     assert body["tag"] == "place-2" and body["status"] != "not_found", body
     assert body["matches"][0]["tag"] == "place-2" and body["matches"][0]["inliers"] >= 12
+
+
+def test_every_kind_of_answer_is_what_openapi_documents(trained_building):
+    """The localize route renders its dict without validating it, so the model that
+    /openapi.json documents (``app.schemas.localization``) is checked here against each
+    kind of real answer."""
+    import pydantic
+
+    from app.schemas.localization import LocalizeAnswer, RouteOut
+
+    client, building_id, info = trained_building
+    url = f"/v1/buildings/{building_id}/localize"
+    paths = client.get("/openapi.json").json()["paths"]
+    documented = {
+        path: paths[f"/v1/buildings/{{building_id}}/{path}"][method]["responses"]["200"]["content"]["application/json"]
+        ["schema"]["$ref"] for path, method in (("localize", "post"), ("route", "get"))
+    }
+    assert documented == {"localize": "#/components/schemas/LocalizeAnswer", "route": "#/components/schemas/RouteOut"}
+    query, _ = scenes.view(info.textures["place-1"], seed=778)
+    elsewhere, _ = scenes.view(scenes.place_texture(99_998), seed=5)
+    sequence = [("images", _jpeg(v)) for v in scenes.sequence(info.textures["place-2"], seed=4243, n=3)]
+    answers = {
+        "localized, with a route": client.post(url, files={"image": _jpeg(query)}, data={"destination": "place-2"}),
+        "not found": client.post(url, files={"image": _jpeg(elsewhere)}),
+        "a sequence": client.post(url, files=sequence),
+        "no tests": client.post(url, files={"image": _jpeg(query)}, data={"tests": "none"}),
+        "fabmap": client.post(url, files={"image": _jpeg(query)}, data={"scorer": "fabmap"}),
+    }
+    for kind, response in answers.items():
+        assert response.status_code == 200, (kind, response.text)
+        LocalizeAnswer.model_validate_json(response.content, strict=True)
+    assert answers["localized, with a route"].json()["route"]["to"] == "place-2"
+    assert answers["not found"].json()["status"] == "not_found"
+    route = client.get(f"/v1/buildings/{building_id}/route", params={"from": "place-0", "to": "place-2"})
+    RouteOut.model_validate_json(route.content, strict=True)
+    # The model is not vacuous: an answer without its status, or with a status of its own, fails.
+    body = answers["not found"].json()
+    for broken in ({k: v for k, v in body.items() if k != "status"}, {**body, "status": "lost"}):
+        with pytest.raises(pydantic.ValidationError):
+            LocalizeAnswer.model_validate(broken)
