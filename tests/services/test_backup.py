@@ -10,6 +10,7 @@ import hashlib
 import shutil
 import sqlite3
 import threading
+from contextlib import closing
 from pathlib import Path
 
 import pytest
@@ -191,10 +192,14 @@ def _backup_at_0003(path: Path, building: str) -> Path:
     from app.db import _alembic_config
 
     _wayfinder_db(path)
-    with sqlite3.connect(path) as connection:
+    with closing(sqlite3.connect(path)) as connection, connection:
         connection.execute("INSERT INTO buildings (id, name, created_at) VALUES (1, ?, CURRENT_TIMESTAMP)", (building,))
         connection.execute("INSERT INTO nodes (building_id, tag, name) VALUES (1, 'lobby', 'Lobby')")
     command.downgrade(_alembic_config(f"sqlite:///{path}"), "0003")
+    # One file, as `wayfinder backup` writes it: a WAL file left beside it would be folded
+    # into it whenever its last connection closes, and its bytes would change.
+    with closing(sqlite3.connect(path)) as connection:
+        connection.execute("PRAGMA journal_mode=DELETE")
     return path
 
 
@@ -218,7 +223,7 @@ def test_a_backup_from_before_an_upgrade_is_migrated_as_it_is_restored(settings_
     # A copy that cannot be migrated (here the column it would add is already there) leaves
     # the live database as it was.
     broken = _backup_at_0003(tmp_path / "broken.db", "Broken Tower")
-    with sqlite3.connect(broken) as connection:
+    with closing(sqlite3.connect(broken)) as connection:
         connection.execute("ALTER TABLE buildings ADD COLUMN graph_version INTEGER")
     before = _sha256(live)
     assert main(["restore", str(broken)]) == 2
