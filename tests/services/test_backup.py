@@ -213,7 +213,7 @@ def test_a_backup_from_before_an_upgrade_is_migrated_as_it_is_restored(settings_
     assert main(["restore", str(old)]) == 0
     assert "Old Tower" in capsys.readouterr().out
     assert _sha256(old) == old_bytes, "the backup itself is only read"
-    with sqlite3.connect(live) as connection:
+    with closing(sqlite3.connect(live)) as connection:
         assert connection.execute("SELECT version_num FROM alembic_version").fetchone()[0] == head_revision()
         assert connection.execute("SELECT name, graph_version FROM buildings").fetchall() == [("Old Tower", 0)]
         assert connection.execute("SELECT count(*) FROM nodes").fetchone()[0] == 1
