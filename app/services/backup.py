@@ -158,8 +158,10 @@ def _temporary_beside(target: Path) -> Path:
     return target.with_name(f".{target.name}.{uuid.uuid4().hex[:12]}.tmp")
 
 
-def _copy(source: Path, source_mode: str, target: Path) -> None:
-    """Copy ``source`` to ``target`` atomically with the backup API and an integrity check."""
+def _copy(source: Path, source_mode: str, target: Path, migrate_from: str | None = None) -> None:
+    """Copy ``source`` to ``target`` atomically with the backup API and an integrity check.
+    ``migrate_from``: the copy is at that older revision; migrate it to the head and check
+    it there before it replaces ``target`` (``InvalidInput`` if it cannot be migrated)."""
     temporary = _temporary_beside(target)
     try:
         with _open(source, source_mode) as src, closing(sqlite3.connect(temporary)) as dst:
@@ -168,6 +170,16 @@ def _copy(source: Path, source_mode: str, target: Path) -> None:
             # The header copied from a WAL database says WAL; a backup must be one file.
             dst.execute("PRAGMA journal_mode=DELETE")
             _integrity(dst, f"the copy of {source}")
+        if migrate_from is not None:
+            try:
+                migrate_to_head(f"sqlite:///{temporary}")
+            except Exception as exc:
+                raise InvalidInput(f"{source} is at migration {migrate_from!r} and could not be migrated to "
+                                   f"{head_revision()!r}: {exc}") from exc
+            # Migrating opened it as app.db does, in WAL mode; the copy must be one file again.
+            with closing(sqlite3.connect(temporary)) as connection:
+                connection.execute("PRAGMA journal_mode=DELETE")
+            inspect_database(temporary)
         with temporary.open("rb+") as handle:
             os.fsync(handle.fileno())
         os.replace(temporary, target)
@@ -176,30 +188,6 @@ def _copy(source: Path, source_mode: str, target: Path) -> None:
         temporary.unlink(missing_ok=True)
         for suffix in ("-journal", "-wal", "-shm"):
             Path(f"{temporary}{suffix}").unlink(missing_ok=True)
-
-
-def _migrated_copy(source: Path, revision: str | None, live: Path) -> None:
-    """``_copy`` of an older backup to a file beside ``live``, migrated to the head and
-    checked there, then renamed over ``live``. On any failure ``live`` is untouched."""
-    staged = live.with_name(f".{live.name}.restore-{uuid.uuid4().hex[:12]}.db")
-    try:
-        _copy(source, "ro", staged)
-        try:
-            migrate_to_head(f"sqlite:///{staged}")
-        except Exception as exc:
-            raise InvalidInput(f"{source} is at migration {revision!r} and could not be migrated to "
-                               f"{head_revision()!r}: {exc}") from exc
-        # Migrating opened it as app.db does, in WAL mode; the restored file is one file.
-        with closing(sqlite3.connect(staged)) as connection:
-            connection.execute("PRAGMA journal_mode=DELETE")
-        inspect_database(staged)
-        with staged.open("rb+") as handle:
-            os.fsync(handle.fileno())
-        os.replace(staged, live)
-        _fsync_folder(live.parent)
-    finally:
-        for suffix in ("", "-journal", "-wal", "-shm"):
-            Path(f"{staged}{suffix}").unlink(missing_ok=True)
 
 
 def _fsync_folder(folder: Path) -> None:
@@ -269,10 +257,7 @@ def restore_database(source: Path, database_url: str) -> DatabaseSummary:
     if holders:
         raise Conflict(f"{live} is open in process(es) {', '.join(map(str, holders))} (a running server?); "
                           "stop it first, then restore")
-    if revision == head_revision():
-        _copy(source, "ro", live)
-    else:
-        _migrated_copy(source, revision, live)
+    _copy(source, "ro", live, migrate_from=None if revision == head_revision() else revision)
     # The replaced database's log must not be replayed onto the restored one.
     for suffix in ("-wal", "-shm", "-journal"):
         Path(f"{live}{suffix}").unlink(missing_ok=True)
