@@ -212,17 +212,20 @@ def migrate_to_head(database_url: str) -> None:
     command.upgrade(_alembic_config(database_url), "head")
 
 
-def known_revisions() -> set[str]:
-    """Every migration revision this version of the code knows (older ones and the head)."""
+def _scripts():
+    """This version's migration scripts."""
     from alembic.script import ScriptDirectory
 
-    return {script.revision for script in ScriptDirectory.from_config(_alembic_config("sqlite://")).walk_revisions()}
+    return ScriptDirectory.from_config(_alembic_config("sqlite://"))
+
+
+def known_revisions() -> set[str]:
+    """Every migration revision this version of the code knows (older ones and the head)."""
+    return {script.revision for script in _scripts().walk_revisions()}
 
 
 def head_revision() -> str | None:
-    from alembic.script import ScriptDirectory
-
-    return ScriptDirectory.from_config(_alembic_config("sqlite://")).get_current_head()
+    return _scripts().get_current_head()
 
 
 def current_revision(engine: Engine) -> str | None:

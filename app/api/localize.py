@@ -47,7 +47,7 @@ def localize(
     files = [(u.filename or f"images[{i}]", read_bounded(u, settings.max_upload_bytes)) for i, u in enumerate(uploads)]
     with gate.admit() as threads:
         body = localization.localize(session, settings, registry, building_id, files, destination, tests, scorer,
-                                     threads, graphs)
+                                     threads, graphs=graphs)
     # Rendered here, on the request's worker thread: the body is plain JSON types already, and
     # FastAPI's validation and encoding of a dict cost a hop to the thread pool and 0.3 ms of
     # the event loop per request.

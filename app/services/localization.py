@@ -212,10 +212,10 @@ def route_body(graph: BuildingGraph, found: Route) -> dict[str, Any]:
 
 
 def route(session: Session, building_id: int, source: str, destination: str,
-          graphs: GraphCache | None = None) -> dict[str, Any]:
+          graphs: GraphCache) -> dict[str, Any]:
     """Shortest route by steps from a tag to a tag or place name. ``graphs``: the
-    server's kept graphs (default: read the graph)."""
-    graph = _graph(session, get_building(session, building_id), graphs)
+    server's kept graphs."""
+    graph = graphs.graph(session, get_building(session, building_id))
     if source not in graph:
         raise NotFound(f"tag {source!r} is not a place of building {building_id}")
     target = resolve_destination(graph, destination)
@@ -232,12 +232,13 @@ def localize(
     tests: str | None = None,
     scorer: str = "tfidf",
     threads: int | None = None,
-    graphs: GraphCache | None = None,
+    *,
+    graphs: GraphCache,
 ) -> dict[str, Any]:
     """The ``POST /localize`` use case. ``images``: (name, bytes), current view first.
     ``threads``: how many this request may compute on (default ``settings.cpu_workers``;
     the route passes its share from the admission gate). ``graphs``: the server's kept
-    graphs (default: read the graph)."""
+    graphs."""
     started = time.perf_counter()
     if not images:
         raise InvalidInput("no image was sent; send 1 to 5 files as 'images' (or one as 'image')")
@@ -246,7 +247,7 @@ def localize(
     if scorer not in SCORERS:
         raise InvalidInput(f"unknown scorer {scorer!r}; choose from {', '.join(SCORERS)}")
     chosen = parse_tests(tests, len(images))
-    graph = _graph(session, get_building(session, building_id), graphs)
+    graph = graphs.graph(session, get_building(session, building_id))
     target = resolve_destination(graph, destination) if destination else None
     serving = registry.get(building_id)
     if scorer == "fabmap" and serving.map_index.fabmap is None:
@@ -260,10 +261,6 @@ def localize(
     body = answer(serving, graph, settings, views, chosen, target, scorer, threads=threads, localized=localized)
     body["timings_ms"]["total"] = round((time.perf_counter() - started) * 1000, 2)
     return body
-
-
-def _graph(session: Session, building: Building, graphs: GraphCache | None) -> BuildingGraph:
-    return graphs.graph(session, building) if graphs is not None else load_graph(session, building.id)
 
 
 def describe(serving: ServingIndex, settings: Settings, images: list[tuple[str, bytes]],
