@@ -60,7 +60,7 @@ import io
 import json
 import threading
 from dataclasses import asdict, dataclass, fields
-from typing import Sequence
+from typing import Iterator, Sequence
 
 import numpy as np
 import scipy.sparse as sp
@@ -217,7 +217,8 @@ class _MutualInformation:
         self.marginal_term = self.t[self.counts] + self.t[self.n - self.counts]
         self.block = max(1, int(block_elements) // max(1, self.w))
 
-    def blocks(self):
+    def blocks(self) -> Iterator[np.ndarray]:
+        """(k,) int64 word ids, ``self.block`` at a time, covering all W words in order."""
         for start in range(0, self.w, self.block):
             yield np.arange(start, min(self.w, start + self.block))
 
