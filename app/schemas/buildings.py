@@ -5,13 +5,21 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
-__all__ = ["BuildingCreate", "IndexState", "BuildingOut", "BuildingList"]
+__all__ = ["BuildingCreate", "ConfidenceState", "IndexState", "BuildingOut", "BuildingList"]
 
 
 class BuildingCreate(BaseModel):
     model_config = ConfigDict(json_schema_extra={"examples": [{"name": "IE Tower"}]})
 
     name: str = Field(min_length=1, max_length=200)
+
+
+class ConfidenceState(BaseModel):
+    fitted: bool = Field(description="the confidence of a photo checked by the homography test comes from a model "
+                                     "fitted on this map; false: from a built-in model (see note)")
+    answered: int | None = Field(default=None, description="self-calibration answers it was fitted on")
+    right: int | None = Field(default=None, description="how many of them were right")
+    note: str | None = Field(default=None, description="why no model was fitted, and what to do")
 
 
 class IndexState(BaseModel):
@@ -29,6 +37,7 @@ class IndexState(BaseModel):
     advice_numbers: dict[str, Any] | None = Field(
         default=None, description="what the advice rests on: images added/removed since the last full training, "
                                   "their share, mean quantization distances and their ratio")
+    confidence: ConfidenceState | None = Field(default=None, description="null without a loaded index")
 
 
 class BuildingOut(BaseModel):

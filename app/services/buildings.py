@@ -12,10 +12,10 @@ from sqlalchemy.orm import Session
 from app.errors import Conflict, InvalidInput, NotFound
 from app.models import Building, Image, Node
 from app.serving import IndexRegistry
-from app.vision import localizer
+from app.vision import confidence, localizer
 
 __all__ = ["BuildingInfo", "create_building", "get_building", "find_building", "list_buildings",
-           "describe", "delete_building", "index_state", "retrain_advice",
+           "describe", "delete_building", "index_state", "retrain_advice", "confidence_state",
            "RETRAIN_CHANGED_SHARE", "RETRAIN_DISTANCE_RATIO", "MIN_ADVICE_DESCRIPTORS",
            "CALIBRATED_LOCALIZER_FIELDS"]
 
@@ -166,6 +166,35 @@ def _update_reasons(update: dict[str, Any], train_distance: float | None, number
     return reasons
 
 
+def confidence_state(calibration: dict[str, Any] | None) -> dict[str, Any]:
+    """Whether the confidence of a photo checked by the homography test (the default
+    tests) comes from a model fitted on this map (``localizer.self_calibrate``), and
+    when it does not, why and what to do: ``{"fitted", "answered", "right", "note"}``,
+    the counts of the verified self-calibration answers (None for an index from before
+    they were recorded)."""
+    calibration = calibration or {}
+    answered = (calibration.get("answered") or {}).get("verified")
+    right = (calibration.get("right") or {}).get("verified")
+    if "verified" in calibration:
+        return {"fitted": True, "answered": answered, "right": right, "note": None}
+    if answered is None:
+        why = "this index records no self-calibration answers (an older release made it); train it again"
+    elif answered < confidence.MIN_FIT_SAMPLES:
+        why = (f"its self-calibration had {answered} verified answers and a fit needs {confidence.MIN_FIT_SAMPLES}; "
+               "map more images and train again")
+    elif right == 0:
+        why = (f"none of its {answered} verified self-calibration answers was right, as on a map with one image of "
+               "each place (the image asked is hidden, and its place with it); map two images or more of each "
+               "place (the coverage report lists the places with fewer) and train again")
+    elif right == answered:
+        why = (f"all {answered} of its verified self-calibration answers were right, so nothing told a right "
+               "answer from a wrong one; map more images and train again")
+    else:
+        why = f"its self-calibration fitted no model on {answered} verified answers, {right} of them right"
+    return {"fitted": False, "answered": answered, "right": right,
+            "note": f"confidences come from a built-in model, not from this map: {why}"}
+
+
 def index_state(building: Building, registry: IndexRegistry, present_ids: set[int] | None = None) -> dict[str, Any]:
     """``{"state": "none"|"ready"|"unavailable", "version", "trained_at", ...}``.
 
@@ -175,7 +204,7 @@ def index_state(building: Building, registry: IndexRegistry, present_ids: set[in
     state: dict[str, Any] = {
         "state": "none", "version": None, "trained_at": None,
         "vocabulary_size": None, "n_images": None, "reason": None,
-        "mode": None, "retrain_advisable": None, "advice": None, "advice_numbers": None,
+        "mode": None, "retrain_advisable": None, "advice": None, "advice_numbers": None, "confidence": None,
     }
     serving, reason = registry.peek(building.id)
     if serving is not None:
@@ -190,6 +219,7 @@ def index_state(building: Building, registry: IndexRegistry, present_ids: set[in
             retrain_advisable=advisable,
             advice=advice,
             advice_numbers=numbers,
+            confidence=confidence_state(serving.map_index.calibration),
         )
         notes = []
         if building.serving_index_id not in (None, serving.index_id):

@@ -13,7 +13,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["Evidence", "FEATURE_NAMES", "feature_vector", "fit", "predict", "DEFAULT_CALIBRATION"]
+__all__ = ["Evidence", "FEATURE_NAMES", "MIN_FIT_SAMPLES", "feature_vector", "fit", "predict", "DEFAULT_CALIBRATION"]
+
+#: ``fit`` needs at least this many samples, and both right and wrong ones among them.
+MIN_FIT_SAMPLES = 20
 
 FEATURE_NAMES = (
     "log_best_inliers",
@@ -73,7 +76,7 @@ def fit(features: np.ndarray, correct: np.ndarray, l2: float = 1.0, iterations: 
     """
     x = np.asarray(features, np.float64)
     y = np.asarray(correct, np.float64)
-    if x.shape[0] < 20 or y.min() == y.max():
+    if x.shape[0] < MIN_FIT_SAMPLES or y.min() == y.max():
         return {}
     mean = x.mean(axis=0)
     scale = x.std(axis=0)

@@ -812,8 +812,11 @@ def self_calibrate(
     ``sampling.unseen_share`` of them has its whole walk hidden instead: a view the
     map may not contain, right only if another walk filmed the same place. Short
     walks of three such images, five frames apart, calibrate sequences. Returns
-    ``{"verified": model, "unverified": model, "samples": n, "sampling": dict}``; a
-    model is left out when there is too little data, and the default is used instead.
+    ``{"verified": model, "unverified": model, "samples": n, "sampling": dict,
+    "answered": {kind: n}, "right": {kind: n}}``; a model is left out when there is too
+    little data (``confidence.fit``: fewer than ``MIN_FIT_SAMPLES`` answers, or all of them
+    right or all wrong), and the default is used instead. A map with one image of each
+    place has no right answer: the image asked is hidden, and its place with it.
     With two walks or more and ``sampling.walk_probes``, ``"look_alikes"`` is
     ``look_alike_inliers``'s answer. ``samples_out``, when given, receives the samples
     each model was fitted on, as ``{"verified": [(evidence, answered tag, right)],
@@ -865,7 +868,10 @@ def self_calibrate(
             verified_samples.append((combined.evidence, combined.tag, combined.tag == index.tags[row]))
         if progress and j % 20 == 0:
             progress((len(rows) + j) / total_work)
-    out: dict = {"samples": len(verified_samples) + len(plain_samples), "sampling": sampling.to_dict()}
+    out: dict = {"samples": len(verified_samples) + len(plain_samples), "sampling": sampling.to_dict(),
+                 "answered": {"verified": len(verified_samples), "unverified": len(plain_samples)},
+                 "right": {"verified": int(sum(ok for _, _, ok in verified_samples)),
+                           "unverified": int(sum(ok for _, _, ok in plain_samples))}}
     if samples_out is not None:
         samples_out.update(verified=verified_samples, unverified=plain_samples)
     for kind, samples in (("verified", verified_samples), ("unverified", plain_samples)):

@@ -103,3 +103,15 @@ def test_admin_mutations_are_audited(app_client, admin_headers):
     assert ("/v1/buildings", "POST", "anonymous", 401) in rows
     # The route's template, not the path with its ids.
     assert ("/v1/buildings/{building_id}/graph", "PUT", "admin", 200) in rows
+
+
+def test_a_building_says_whether_its_confidence_was_fitted_on_its_own_map(trained_building):
+    """The synthetic building's self-calibration has too few answers for a fit, so its
+    confidences come from the built-in model, and the building says so and what to do."""
+    client, building_id, info = trained_building
+    index = client.get(f"/v1/buildings/{building_id}", headers=info.headers).json()["index"]
+    calibration = client.app.state.registry.get(building_id).map_index.calibration
+    assert index["confidence"]["answered"] == calibration["answered"]["verified"] > 0
+    assert index["confidence"]["right"] == calibration["right"]["verified"]
+    assert "verified" not in calibration and index["confidence"]["fitted"] is False
+    assert "built-in model" in index["confidence"]["note"] and "a fit needs 20" in index["confidence"]["note"]

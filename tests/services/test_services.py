@@ -157,6 +157,25 @@ def test_training_describes_the_tiny_frames_of_a_map_of_photos_at_detections(fac
     np.testing.assert_array_equal(updated.map_index.keypoints[row], at_detections(_tiny_frame(0, 1)))
 
 
+@pytest.mark.parametrize("calibration,fitted,says", [
+    ({"verified": {"weights": []}, "answered": {"verified": 900}, "right": {"verified": 700}}, True, None),
+    ({"verified": {"weights": []}}, True, None),  # fitted before the counts were recorded
+    ({}, False, "records no self-calibration answers"),
+    ({"answered": {"verified": 12}, "right": {"verified": 5}}, False, "12 verified answers and a fit needs 20"),
+    ({"answered": {"verified": 111}, "right": {"verified": 0}}, False, "one image of each place"),
+    ({"answered": {"verified": 40}, "right": {"verified": 40}}, False, "all 40 of its verified"),
+])
+def test_the_confidence_state_says_why_no_model_was_fitted(calibration, fitted, says):
+    state = buildings.confidence_state(calibration)
+    assert state["fitted"] is fitted
+    assert (state["answered"], state["right"]) == ((calibration.get("answered") or {}).get("verified"),
+                                                   (calibration.get("right") or {}).get("verified"))
+    if says is None:
+        assert state["note"] is None
+    else:
+        assert state["note"].startswith("confidences come from a built-in model") and says in state["note"]
+
+
 def _put_graph(session_factory, building_id: int, steps: int, tags=("a", "b")) -> None:
     with session_scope(session_factory) as session:
         graph.replace_graph(session, building_id, [graph.NodeSpec(tag, tag.upper()) for tag in tags],

@@ -634,7 +634,7 @@ def test_self_calibrate_runs_on_the_small_map(index):
     result = localizer.self_calibrate(index, chain, sampling=sampling, progress=calls.append)
     assert isinstance(result, dict)
     assert result["samples"] <= 2 * 6
-    assert set(result) <= {"samples", "sampling", "verified", "unverified", "look_alikes"}
+    assert set(result) <= {"samples", "sampling", "answered", "right", "verified", "unverified", "look_alikes"}
     assert result["sampling"] == {"samples": 6, "sequences": 5, "seed": 0, "neighbour_frames": 0,
                                   "unseen_share": localizer.CalibrationSampling().unseen_share,
                                   "walk_probes": localizer.CalibrationSampling().walk_probes}
@@ -658,6 +658,23 @@ def test_self_calibrate_hands_out_the_samples_it_fitted(index):
     for kind in ("verified", "unverified"):
         refitted = localizer.fit_with_reliability(kept[kind])
         assert refitted == result.get(kind, {})
+        assert result["answered"][kind] == len(kept[kind])
+        assert result["right"][kind] == sum(right for _, _, right in kept[kind])
+    assert result["right"]["verified"] > 0
+
+
+def test_a_map_with_one_image_of_each_place_has_no_right_self_calibration_answer(index):
+    """Each image its own place: the image asked is hidden, and its place with it, so no
+    answer can be right (the same map with its real places gets some right)."""
+    import dataclasses
+
+    sampling = localizer.CalibrationSampling(samples=24, sequences=0)
+    alone = dataclasses.replace(index, tags=[f"place-{r}" for r in range(index.size)])
+    result = localizer.self_calibrate(alone, chain, sampling=sampling)
+    assert result["answered"]["verified"] == index.size
+    assert result["right"] == {"verified": 0, "unverified": 0}
+    assert localizer.self_calibrate(index, chain, sampling=sampling)["right"]["verified"] > 0
+    assert "verified" not in result and "unverified" not in result
 
 
 def test_fit_with_reliability_appends_extra_features():
