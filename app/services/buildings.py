@@ -184,8 +184,8 @@ def confidence_state(calibration: dict[str, Any] | None) -> dict[str, Any]:
                "map more images and train again")
     elif right == 0:
         why = (f"none of its {answered} verified self-calibration answers was right, as on a map with one image of "
-               "each place (the image asked is hidden, and its place with it); map two images or more of each "
-               "place (the coverage report lists the places with fewer) and train again")
+               "each place (the image asked is hidden, and its place with it); map more images of each place "
+               "(the coverage report lists the places with too few) and train again")
     elif right == answered:
         why = (f"all {answered} of its verified self-calibration answers were right, so nothing told a right "
                "answer from a wrong one; map more images and train again")
