@@ -141,16 +141,16 @@ def inspect_database(path: Path, older: bool = False) -> DatabaseSummary:
         if "alembic_version" not in tables:
             raise InvalidInput(f"{path} is not a Wayfinder database (missing table(s): alembic_version)")
         revision, head = _revision(path), head_revision()
-        if revision != head and revision not in known_revisions():
-            raise InvalidInput(f"{path} is at migration {revision!r}, which this version (head {head!r}) does not "
-                               "know; restore it with the Wayfinder version that wrote it")
-        if revision != head and not older:
-            raise InvalidInput(f"{path} is at migration {revision!r}, older than this version's head {head!r}; "
-                               "wayfinder restore migrates it")
         if revision == head:
             missing = sorted(set(Base.metadata.tables) - tables)
             if missing:
                 raise InvalidInput(f"{path} is not a Wayfinder database (missing table(s): {', '.join(missing)})")
+        elif revision not in known_revisions():
+            raise InvalidInput(f"{path} is at migration {revision!r}, which this version (head {head!r}) does not "
+                               "know; restore it with the Wayfinder version that wrote it")
+        elif not older:
+            raise InvalidInput(f"{path} is at migration {revision!r}, older than this version's head {head!r}; "
+                               "wayfinder restore migrates it")
         return _summary(path, connection, revision)
 
 
