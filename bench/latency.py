@@ -8,7 +8,9 @@ measures, with every test on unless ``--tests`` says otherwise:
 1. 1280x720 JPEG, one client: p50 and p95;
 2. 4032x3024 JPEG (a real frame upscaled with ``cv2.resize``, JPEG quality 90): p50;
 3. a 3-image sequence against a single image (p50 ratio);
-4. 4 concurrent clients against 1: throughput ratio and errors;
+4. 4 concurrent clients against 1: throughput ratio and errors, the server's CPU time per
+   request in both (from ``/proc``, when the server is local), and the highest ratio those
+   allow on this machine's cores;
 5. ``/health`` latency while 3 localize requests are in flight (max and p95);
 
 and, for the 1280x720 requests, the p50 and p95 of each stage the server reports in its
@@ -41,7 +43,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from load import (  # noqa: E402
-    check_loopback, find_server_pid, memory_mb, query_payloads, run_load, table, wait_healthy,
+    check_loopback, cpu_seconds, find_server_pid, memory_mb, query_payloads, run_load, table, wait_healthy,
 )
 
 DATASET = Path(__file__).resolve().parents[1].parent / "shared" / "datasets" / "ie-tower-dev"
@@ -180,6 +182,28 @@ def health_under_load(url: str, building_id: int, payloads: list, headers: dict[
     return latencies, result["run"].requests  # type: ignore[union-attr]
 
 
+def per_request_ms(cpu_before: float | None, cpu_after: float | None, requests: int) -> float | None:
+    """The server's CPU time per request between two ``cpu_seconds`` readings, in ms."""
+    if cpu_before is None or cpu_after is None or requests <= 0:
+        return None
+    return (cpu_after - cpu_before) * 1000 / requests
+
+
+def busy(cpu_ms: float | None, requests: int, seconds: float) -> str:
+    """How many cores the server kept busy on average, as a note."""
+    if cpu_ms is None or seconds <= 0:
+        return ""
+    return f"{cpu_ms * requests / 1000 / seconds:.2f} cores busy"
+
+
+def ratio_ceiling(cores: int, one_client_rps: float, four_cpu_ms: float | None) -> float | None:
+    """The highest 4-client / 1-client throughput ratio ``cores`` allow: ``cores`` s of CPU a
+    second over ``four_cpu_ms`` a request, against one client's ``one_client_rps``."""
+    if not four_cpu_ms or one_client_rps <= 0:
+        return None
+    return cores * 1000 / four_cpu_ms / one_client_rps
+
+
 def pct(values: list[float], q: float) -> float | None:
     return float(np.percentile(values, q)) if values else None
 
@@ -228,12 +252,18 @@ def main(argv: list[str] | None = None) -> int:
 
         timed_requests(url, building_id, singles, 3, headers, args.tests)  # warm-up
         started = time.perf_counter()
+        cpu_started = cpu_seconds(pid)
         stages: dict[str, list[float]] = {}
         single, single_errors = timed_requests(url, building_id, singles, args.requests, headers, args.tests, stages)
-        one_client_rps = len(single) / (time.perf_counter() - started)
+        one_client_s = time.perf_counter() - started
+        one_client_cpu = per_request_ms(cpu_started, cpu_seconds(pid), len(single) + single_errors)
+        one_client_rps = len(single) / one_client_s
         large, large_errors = timed_requests(url, building_id, big, 10, headers, args.tests)
         seq, seq_errors = timed_requests(url, building_id, sequences, 15, headers, args.tests)
+        cpu_started = cpu_seconds(pid)
         four = run_load(url, building_id, singles, 4, 20.0, 10 * 4 * 4, headers, args.tests, pid)
+        four_cpu = per_request_ms(cpu_started, cpu_seconds(pid), four.requests)
+        cores = len(os.sched_getaffinity(0))
         health, loaded = health_under_load(url, building_id, singles, headers, args.tests)
         memory = memory_mb(pid)
 
@@ -250,6 +280,13 @@ def main(argv: list[str] | None = None) -> int:
             ["4 clients / 1 client", fmt(four.throughput / one_client_rps if one_client_rps else None, "x"),
              ">= 1.6x", ""],
             ["4 clients errors", str(four.errors), "0", ", ".join(f"{k}: {v}" for k, v in four.error_kinds.items())],
+            ["server CPU / request, 1 client", fmt(one_client_cpu), "",
+             busy(one_client_cpu, len(single) + single_errors, one_client_s)],
+            ["server CPU / request, 4 clients", fmt(four_cpu), "", busy(four_cpu, four.requests, four.seconds)],
+            # A 1-client request that keeps more of the cores busy finishes sooner but lowers this
+            # ceiling: 4 clients can only share out the cores' CPU time ("Localization speed").
+            ["4 clients / 1 client, ceiling", fmt(ratio_ceiling(cores, one_client_rps, four_cpu), "x"), "",
+             f"{cores} cores x 1-client time / 4-client CPU"],
             ["/health max, 3 in flight", fmt(max(health) if health else None), "<= 50 ms",
              f"{len(health)} polls during {loaded} localizes"],
             ["/health p95, 3 in flight", fmt(pct(health, 95)), "", ""],

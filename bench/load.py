@@ -91,6 +91,18 @@ def memory_mb(pid: int | None) -> dict[str, float]:
     return out
 
 
+def cpu_seconds(pid: int | None) -> float | None:
+    """User plus system CPU time ``pid`` has used so far, in s (None when unreadable)."""
+    if pid is None:
+        return None
+    try:
+        # The command name in field 2 may hold spaces; the counters follow its ")".
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    except (OSError, IndexError):
+        return None
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
 class MemoryWatch:
     """Samples the server's VmRSS every ``interval`` s in a thread; ``peak`` is the highest."""
 
