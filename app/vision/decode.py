@@ -4,6 +4,10 @@ The header is read before any pixel is decoded, so an upload that claims
 50,000 x 50,000 pixels (a decompression bomb) is refused without allocating it.
 Large JPEGs are decoded at 1/2, 1/4 or 1/8 scale directly by libjpeg
 (``IMREAD_REDUCED_*``), so a 12 MP phone photo costs little more than a small one.
+A JPEG's EXIF orientation is applied (``cv2.imdecode`` does it unless told
+``IMREAD_IGNORE_ORIENTATION``): a phone held upright stores its sensor's pixels on their
+side, and upright SIFT would match none of the map's images with them. ``probe`` reports
+the stored size, before any turn.
 """
 
 from __future__ import annotations

@@ -33,6 +33,21 @@ def test_single_photo_is_localized_at_the_right_place(trained_building):
     assert {"decode", "features", "rank", "homography", "total"} <= set(body["timings_ms"])
 
 
+def test_a_phone_photo_held_upright_is_localized_through_its_exif_orientation(trained_building):
+    client, building_id, info = trained_building
+    query, _ = scenes.view(info.textures["place-1"], seed=778)
+    # The sensor's pixels are the view turned a quarter counter-clockwise; EXIF 6 says to
+    # turn them back clockwise for display.
+    stored = scenes.encode_jpeg(np.ascontiguousarray(np.rot90(query, 1)))
+    path = f"/v1/buildings/{building_id}/localize"
+    tagged = client.post(path, files={"image": ("q.jpg", scenes.with_exif_orientation(stored, 6), "image/jpeg")})
+    assert tagged.status_code == 200, tagged.text
+    assert (tagged.json()["status"], tagged.json()["tag"]) == ("localized", "place-1")
+    # Without the tag the same pixels are a view on its side, which upright SIFT cannot place.
+    untagged = client.post(path, files={"image": ("q.jpg", stored, "image/jpeg")}).json()
+    assert untagged["status"] != "localized"
+
+
 def test_photo_from_elsewhere_is_not_found(trained_building):
     client, building_id, _ = trained_building
     elsewhere, _ = scenes.view(scenes.place_texture(99_999), seed=3)

@@ -7,10 +7,13 @@ true geometry. Nothing here reads files.
 
 from __future__ import annotations
 
+import struct
+
 import cv2
 import numpy as np
 
-__all__ = ["place_texture", "view", "random_homography", "encode_jpeg", "encode_png", "sequence"]
+__all__ = ["place_texture", "view", "random_homography", "encode_jpeg", "encode_png", "sequence",
+           "with_exif_orientation"]
 
 
 def place_texture(seed: int, size: tuple[int, int] = (640, 480)) -> np.ndarray:
@@ -71,3 +74,11 @@ def encode_png(image: np.ndarray) -> bytes:
     ok, buffer = cv2.imencode(".png", image)
     assert ok
     return buffer.tobytes()
+
+
+def with_exif_orientation(jpeg: bytes, orientation: int) -> bytes:
+    """``jpeg`` with an EXIF APP1 segment right after SOI, as phones write it: one IFD0
+    entry, Orientation (0x0112, SHORT) = ``orientation`` (6: turn 90 degrees clockwise to show)."""
+    ifd = struct.pack(">H", 1) + struct.pack(">HHIHH", 0x0112, 3, 1, orientation, 0) + struct.pack(">I", 0)
+    payload = b"Exif\x00\x00" + b"MM\x00\x2a" + struct.pack(">I", 8) + ifd
+    return jpeg[:2] + b"\xff\xe1" + struct.pack(">H", len(payload) + 2) + payload + jpeg[2:]

@@ -188,3 +188,25 @@ def test_colour_jpeg_decodes_to_gray():
     assert gray.shape == (120, 160) and gray.dtype == np.uint8
     expected = cv2.cvtColor(bgr, cv2.COLOR_BGR2GRAY)
     assert np.abs(gray.astype(np.int16) - expected.astype(np.int16)).mean() < 4.0
+
+
+
+@pytest.mark.parametrize("size", [(400, 300), (1280, 960)])  # decoded whole; decoded at 1/2 by libjpeg
+@pytest.mark.parametrize("orientation,quarter_turns", [(3, 2), (6, -1), (8, 1)])
+def test_a_phone_photo_is_analysed_the_way_up_its_exif_orientation_says(size, orientation, quarter_turns):
+    # A phone held upright stores the sensor's landscape pixels and says in EXIF how to turn
+    # them. Upright SIFT is not rotation invariant: a photo analysed on its side would match
+    # none of the map's upright images.
+    plain = scenes.encode_jpeg(_texture(*size, seed=9), quality=92)
+    tagged = scenes.with_exif_orientation(plain, orientation)
+    assert decode.probe(tagged) == decode.probe(plain)  # the header's size is the stored one
+    config = decode.DecodeConfig(max_long_side=640)
+    upright = decode.decode_gray(plain, config)
+    turned = decode.decode_gray(tagged, config)
+    assert np.array_equal(turned, np.rot90(upright, quarter_turns))
+    assert turned.flags["C_CONTIGUOUS"]
+
+
+def test_exif_orientation_1_leaves_the_photo_as_stored():
+    plain = scenes.encode_jpeg(_texture(400, 300, seed=9), quality=92)
+    assert np.array_equal(decode.decode_gray(scenes.with_exif_orientation(plain, 1)), decode.decode_gray(plain))
