@@ -24,7 +24,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from serving_index import add_index_arguments, open_serving_index, query_rows  # noqa: E402
+from serving_index import add_index_arguments, open_building_graph, open_serving_index, query_rows  # noqa: E402
 
 
 def resized_jpeg(path: Path, long_side: int) -> bytes:
@@ -51,20 +51,10 @@ def main() -> int:
     parser.add_argument("--sizes", default="1280,640,400,320,240", help="long sides in pixels")
     args = parser.parse_args()
 
-    from sqlalchemy import select
-
-    from app.db import create_engine_from_url, create_session_factory
-    from app.models import Building
-    from app.services.localization import answer, describe, load_graph, parse_tests, photo_recipe
+    from app.services.localization import answer, describe, parse_tests, photo_recipe
 
     name, serving, settings = open_serving_index(args.database_url, args.building)
-    engine = create_engine_from_url(args.database_url)
-    try:
-        with create_session_factory(engine)() as session:
-            building_id = session.scalars(select(Building.id).where(Building.name == name)).one()
-            graph = load_graph(session, building_id)
-    finally:
-        engine.dispose()
+    graph = open_building_graph(args.database_url, name)
     rows = query_rows(args.manifest, args.frames)
     tests = parse_tests(None, 1)
     recipe = photo_recipe(serving, settings)

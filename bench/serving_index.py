@@ -1,7 +1,8 @@
 """One building's serving index, loaded in a bench process as a server loads it.
 
-Shared by the in-process benches that time the request path on a trained database
-(``quantize.py``, ``match_codes.py``).
+Shared by the in-process benches that run the request path on a trained database
+(``quantize.py``, ``match_codes.py``, ``photo_sizes.py``, ``photo_quality.py``), with the
+building's graph where they answer as the endpoint does.
 """
 
 from __future__ import annotations
@@ -13,6 +14,7 @@ from typing import TYPE_CHECKING
 if TYPE_CHECKING:
     from app.config import Settings
     from app.evaluation.manifest import ManifestRow
+    from app.navigation.graph import BuildingGraph
     from app.serving import ServingIndex
 
 DEFAULT_MANIFEST = Path(__file__).resolve().parents[2] / "shared" / "datasets" / "ie-tower-dev" / "manifest.csv"
@@ -60,3 +62,19 @@ def open_serving_index(database_url: str, building: str) -> tuple[str, ServingIn
     finally:
         engine.dispose()
     return name, serving, settings
+
+
+def open_building_graph(database_url: str, name: str) -> BuildingGraph:
+    """The graph of the building named ``name``, as the endpoint reads it."""
+    from sqlalchemy import select
+
+    from app.db import create_engine_from_url, create_session_factory
+    from app.models import Building
+    from app.services.localization import load_graph
+
+    engine = create_engine_from_url(database_url)
+    try:
+        with create_session_factory(engine)() as session:
+            return load_graph(session, session.scalars(select(Building.id).where(Building.name == name)).one())
+    finally:
+        engine.dispose()

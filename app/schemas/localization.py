@@ -12,7 +12,7 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
-__all__ = ["RouteLeg", "RouteOut", "PlaceCandidate", "ImageMatch", "AnswerEvidence", "LocalizeAnswer"]
+__all__ = ["RouteLeg", "RouteOut", "PlaceCandidate", "ImageMatch", "AnswerEvidence", "PhotoReport", "LocalizeAnswer"]
 
 
 class RouteLeg(BaseModel):
@@ -59,6 +59,17 @@ class AnswerEvidence(BaseModel):
     views: int
 
 
+class PhotoReport(BaseModel):
+    """The current photo's quality (``app.vision.quality``)."""
+
+    brightness: float = Field(description="mean grey level, 0..255")
+    contrast: float = Field(description="standard deviation of the grey levels")
+    blur: float = Field(description="blur effect, 0 (sharp) to 1 (flat)")
+    keypoints: int
+    problems: list[Literal["dark", "blurred", "little_detail"]] = Field(
+        description="what makes the photo hard to place; empty for a good photo")
+
+
 class LocalizeAnswer(BaseModel):
     """Where the photo was taken. ``uncertain``: take another photo; ``not_found``: no
     verified match (then ``tag``, ``name`` and ``floor`` are null)."""
@@ -75,5 +86,8 @@ class LocalizeAnswer(BaseModel):
     evidence: AnswerEvidence
     index_version: int
     keypoints: list[int] = Field(description="keypoints described in each photo, current first")
+    photo: PhotoReport | None = Field(description="the current photo's quality")
+    advice: str | None = Field(description="when the photo was not placed and has a problem: a sentence for "
+                                           "text-to-speech on how to take a better one")
     route: RouteOut | None = Field(None, description="present when a destination was given and the user was localized")
     timings_ms: dict[str, float]

@@ -30,7 +30,7 @@ from app.serving import IndexRegistry, ServingIndex
 from app.services.buildings import get_building
 from app.services.graph import get_graph
 from app.services.images import named_error
-from app.vision import decode, features, localizer
+from app.vision import decode, features, localizer, quality
 from app.vision.confidence import Evidence
 from app.vision.map_index import MapIndex
 
@@ -142,6 +142,7 @@ class View:
     query: localizer.QueryFeatures
     decode_ms: float
     features_ms: float
+    photo: quality.PhotoQuality | None = None  # None where no image was decoded here
 
 
 @dataclass(frozen=True)
@@ -191,7 +192,8 @@ def _describe(serving: ServingIndex, settings: Settings, name: str, data: bytes,
     feats = features.extract(gray, recipe.features, on_grid=recipe.on_grid)
     query = localizer.encode(serving.map_index, feats.keypoints, feats.descriptors, recipe.ef_search)
     done = time.perf_counter()
-    return View(len(feats), query, (decoded - started) * 1000, (done - decoded) * 1000)
+    return View(len(feats), query, (decoded - started) * 1000, (done - decoded) * 1000,
+                quality.assess(gray, len(feats)))
 
 
 def _place(graph: BuildingGraph, tag: str | None) -> dict[str, Any]:
@@ -375,12 +377,26 @@ def answer(
         },
         "index_version": serving.version,
         "keypoints": [v.keypoints for v in views],
+        **_photo_report(views[0].photo, status),
     }
     if target is not None and status == "localized" and tag is not None:
         body["route"] = route_body(graph, shortest_route(graph, tag, target))
     timings["answer"] = (time.perf_counter() - started) * 1000
     body["timings_ms"] = {k: round(v, 2) for k, v in timings.items()}
     return body
+
+
+def _photo_report(photo: quality.PhotoQuality | None, status: str) -> dict[str, Any]:
+    """The current photo's quality and, when it was not placed and has a problem, what to
+    say about it (``quality.ADVICE``)."""
+    if photo is None:
+        return {"photo": None, "advice": None}
+    advice = quality.ADVICE[photo.problems[0]] if photo.problems and status != "localized" else None
+    return {
+        "photo": {"brightness": photo.brightness, "contrast": photo.contrast, "blur": photo.blur,
+                  "keypoints": photo.keypoints, "problems": list(photo.problems)},
+        "advice": advice,
+    }
 
 
 def _localize_views(index: MapIndex, views: list[View], tests: tuple[str, ...], config: localizer.LocalizerConfig,

@@ -63,6 +63,28 @@ def test_blank_photo_is_not_found_rather_than_an_error(trained_building):
     response = client.post(f"/v1/buildings/{building_id}/localize", files={"image": _jpeg(blank)})
     assert response.status_code == 200
     assert response.json()["status"] == "not_found"
+    assert response.json()["photo"]["problems"] == ["little_detail"]
+    assert "too little detail" in response.json()["advice"]
+
+
+def test_a_photo_that_is_not_placed_says_what_was_wrong_with_it(trained_building):
+    client, building_id, info = trained_building
+    path = f"/v1/buildings/{building_id}/localize"
+    query, _ = scenes.view(info.textures["place-1"], seed=779)
+    good = client.post(path, files={"image": _jpeg(query)}).json()
+    assert (good["status"], good["photo"]["problems"], good["advice"]) == ("localized", [], None)
+    assert good["photo"]["keypoints"] == good["keypoints"][0]
+
+    # The same view with a finger over the lens, and taken while walking on.
+    covered = np.clip(query.astype(np.float32) * 0.05 + 3, 0, 255).astype(np.uint8)
+    dark = client.post(path, files={"image": _jpeg(covered)}).json()
+    assert dark["status"] != "localized"
+    assert dark["photo"]["problems"] == ["dark"] and dark["photo"]["brightness"] < 40
+    assert dark["advice"].startswith("The photo is too dark.")
+    blurred = client.post(path, files={"image": _jpeg(cv2.GaussianBlur(query, (0, 0), 12))}).json()
+    assert blurred["status"] != "localized"
+    assert blurred["photo"]["problems"] == ["blurred"] and blurred["photo"]["blur"] >= 0.7
+    assert blurred["advice"].startswith("The photo is blurred.")
 
 
 def test_sequence_of_photos_uses_the_sequence_test(trained_building):
