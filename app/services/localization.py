@@ -191,9 +191,9 @@ def _describe(serving: ServingIndex, settings: Settings, name: str, data: bytes,
     decoded = time.perf_counter()
     feats = features.extract(gray, recipe.features, on_grid=recipe.on_grid)
     query = localizer.encode(serving.map_index, feats.keypoints, feats.descriptors, recipe.ef_search)
-    done = time.perf_counter()
-    return View(len(feats), query, (decoded - started) * 1000, (done - decoded) * 1000,
-                quality.assess(gray, len(feats)))
+    photo = quality.assess(gray, len(feats))
+    done = time.perf_counter()  # the photo's quality counts in the features stage
+    return View(len(feats), query, (decoded - started) * 1000, (done - decoded) * 1000, photo)
 
 
 def _place(graph: BuildingGraph, tag: str | None) -> dict[str, Any]:
