@@ -15,7 +15,8 @@ Prints, per level: place top-1 (a row's ``matches`` when the manifest has them, 
 tag), the share ``localized``, the share ``localized`` and wrong, the share of photos
 whose ``photo.problems`` name each problem, and the share of the answers not
 ``localized`` that carry ``advice``. Then, for every image of the manifest as it is, how
-many ``app.vision.quality.assess`` flags (none should be). Not a pass/fail test.
+many ``app.vision.quality.assess`` gives each problem (on ie-tower-dev: bare walls, as
+``little_detail``). Not a pass/fail test.
 
     python bench/photo_quality.py --database-url sqlite:////tmp/gallery.db --building ie-gallery
         [--manifest ../shared/datasets/ie-tower-dev/manifest.csv] [--frames 133] [--seed 0]
@@ -71,6 +72,7 @@ def main() -> int:
     args = parser.parse_args()
 
     import cv2
+
     from app.evaluation.manifest import read_manifest
     from app.services.localization import answer, describe, parse_tests, photo_recipe
     from app.vision import decode, features, quality
@@ -107,7 +109,7 @@ def main() -> int:
               + f" {f'{advised}/{unplaced}':>22}", flush=True)
 
     recipe = photo_recipe(serving, settings)
-    every = [row for row in read_manifest(args.manifest)]
+    every = list(read_manifest(args.manifest))
     flags: Counter[str] = Counter()
     for row in every:
         gray = decode.decode_gray(row.path.read_bytes(), recipe.decode)

@@ -13,9 +13,10 @@ be better rather than the same. Four measures of the analysed grayscale image:
   axes is kept, so motion blur along either one counts;
 - ``keypoints``: the SIFT keypoints described (few on a bare wall, floor or ceiling).
 
-The default thresholds come from ``bench/photo_quality.py`` on ie-tower-dev: none of its
-1528 images nor of Corridor's 222 frames is flagged, and the darkened or blurred copies
-that the localizer rarely places are (README, "Photo quality").
+The default thresholds were checked with ``bench/photo_quality.py`` on ie-tower-dev: none
+of its 1528 images is dark or blurred (20 bare walls have too little detail), nor is any
+of Corridor's 222 frames, and the darkened or blurred copies that the localizer rarely
+places are flagged (README, "Photo quality").
 """
 
 from __future__ import annotations
