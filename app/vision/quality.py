@@ -38,7 +38,7 @@ class QualityConfig:
 
     min_brightness: float = 40.0
     min_contrast: float = 8.0
-    max_blur: float = 0.70
+    max_blur: float = 0.65  # 0.70 at first; README, "Photo quality"
     min_keypoints: int = 30
     blur_window: int = 9
 

@@ -6,7 +6,7 @@ import cv2
 import numpy as np
 import pytest
 
-from app.vision import features
+from app.vision import features, quality
 from tests.conftest import build_trained
 from tests.utils import scenes
 
@@ -79,11 +79,11 @@ def test_a_photo_that_is_not_placed_says_what_was_wrong_with_it(trained_building
     covered = np.clip(query.astype(np.float32) * 0.05 + 3, 0, 255).astype(np.uint8)
     dark = client.post(path, files={"image": _jpeg(covered)}).json()
     assert dark["status"] != "localized"
-    assert dark["photo"]["problems"] == ["dark"] and dark["photo"]["brightness"] < 40
+    assert dark["photo"]["problems"] == ["dark"] and dark["photo"]["brightness"] < quality.QualityConfig().min_brightness
     assert dark["advice"].startswith("The photo is too dark.")
     blurred = client.post(path, files={"image": _jpeg(cv2.GaussianBlur(query, (0, 0), 12))}).json()
     assert blurred["status"] != "localized"
-    assert blurred["photo"]["problems"] == ["blurred"] and blurred["photo"]["blur"] >= 0.7
+    assert blurred["photo"]["problems"] == ["blurred"] and blurred["photo"]["blur"] >= quality.QualityConfig().max_blur
     assert blurred["advice"].startswith("The photo is blurred.")
 
 
