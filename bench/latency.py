@@ -182,18 +182,15 @@ def health_under_load(url: str, building_id: int, payloads: list, headers: dict[
     return latencies, result["run"].requests  # type: ignore[union-attr]
 
 
-def per_request_ms(cpu_before: float | None, cpu_after: float | None, requests: int) -> float | None:
-    """The server's CPU time per request between two ``cpu_seconds`` readings, in ms."""
-    if cpu_before is None or cpu_after is None or requests <= 0:
-        return None
-    return (cpu_after - cpu_before) * 1000 / requests
-
-
-def busy(cpu_ms: float | None, requests: int, seconds: float) -> str:
-    """How many cores the server kept busy on average, as a note."""
-    if cpu_ms is None or seconds <= 0:
-        return ""
-    return f"{cpu_ms * requests / 1000 / seconds:.2f} cores busy"
+def cpu_use(cpu_before: float | None, cpu_after: float | None, requests: int,
+            seconds: float) -> tuple[float | None, str]:
+    """Between two ``cpu_seconds`` readings ``seconds`` apart, over ``requests``: the
+    server's CPU time per request in ms, and how many cores it kept busy, as a note
+    (None and "" when the server's counters could not be read)."""
+    if cpu_before is None or cpu_after is None or requests <= 0 or seconds <= 0:
+        return None, ""
+    used = cpu_after - cpu_before
+    return used * 1000 / requests, f"{used / seconds:.2f} cores busy"
 
 
 def ratio_ceiling(cores: int, one_client_rps: float, four_cpu_ms: float | None) -> float | None:
@@ -256,13 +253,14 @@ def main(argv: list[str] | None = None) -> int:
         stages: dict[str, list[float]] = {}
         single, single_errors = timed_requests(url, building_id, singles, args.requests, headers, args.tests, stages)
         one_client_s = time.perf_counter() - started
-        one_client_cpu = per_request_ms(cpu_started, cpu_seconds(pid), len(single) + single_errors)
+        one_client_cpu, one_client_busy = cpu_use(cpu_started, cpu_seconds(pid), len(single) + single_errors,
+                                                  one_client_s)
         one_client_rps = len(single) / one_client_s
         large, large_errors = timed_requests(url, building_id, big, 10, headers, args.tests)
         seq, seq_errors = timed_requests(url, building_id, sequences, 15, headers, args.tests)
         cpu_started = cpu_seconds(pid)
         four = run_load(url, building_id, singles, 4, 20.0, 10 * 4 * 4, headers, args.tests, pid)
-        four_cpu = per_request_ms(cpu_started, cpu_seconds(pid), four.requests)
+        four_cpu, four_busy = cpu_use(cpu_started, cpu_seconds(pid), four.requests, four.seconds)
         cores = len(os.sched_getaffinity(0))
         health, loaded = health_under_load(url, building_id, singles, headers, args.tests)
         memory = memory_mb(pid)
@@ -280,9 +278,8 @@ def main(argv: list[str] | None = None) -> int:
             ["4 clients / 1 client", fmt(four.throughput / one_client_rps if one_client_rps else None, "x"),
              ">= 1.6x", ""],
             ["4 clients errors", str(four.errors), "0", ", ".join(f"{k}: {v}" for k, v in four.error_kinds.items())],
-            ["server CPU / request, 1 client", fmt(one_client_cpu), "",
-             busy(one_client_cpu, len(single) + single_errors, one_client_s)],
-            ["server CPU / request, 4 clients", fmt(four_cpu), "", busy(four_cpu, four.requests, four.seconds)],
+            ["server CPU / request, 1 client", fmt(one_client_cpu), "", one_client_busy],
+            ["server CPU / request, 4 clients", fmt(four_cpu), "", four_busy],
             # A 1-client request that keeps more of the cores busy finishes sooner but lowers this
             # ceiling: 4 clients can only share out the cores' CPU time ("Localization speed").
             ["4 clients / 1 client, ceiling", fmt(ratio_ceiling(cores, one_client_rps, four_cpu), "x"), "",

@@ -110,7 +110,7 @@ def blur_effect(gray: np.ndarray, window: int = 9) -> float:
 def assess(gray: np.ndarray, keypoints: int, config: QualityConfig = QualityConfig()) -> PhotoQuality:
     """The quality of an (H, W) uint8 image that had ``keypoints`` keypoints described."""
     level, spread = brightness(gray), contrast(gray)
-    blur = blur_effect(gray, config.blur_window) if gray.size else 1.0
+    blur = blur_effect(gray, config.blur_window)
     if level < config.min_brightness:
         problems: tuple[str, ...] = ("dark",)
     elif spread < config.min_contrast:
