@@ -15,8 +15,9 @@ Prints, per level: place top-1 (a row's ``matches`` when the manifest has them, 
 tag), the share ``localized``, the share ``localized`` and wrong, the share of photos
 whose ``photo.problems`` name each problem, and the share of the answers not
 ``localized`` that carry ``advice``. Then, for every image of the manifest as it is, how
-many ``app.vision.quality.assess`` gives each problem (on ie-tower-dev: bare walls, as
-``little_detail``). Not a pass/fail test.
+many ``services.localization.photo_quality`` gives each problem (on ie-tower-dev: bare
+walls, as ``little_detail``; a few soft or smeared frames, as ``blurred``), and lists the
+``blurred`` ones. Not a pass/fail test.
 
     python bench/photo_quality.py --database-url sqlite:////tmp/gallery.db --building ie-gallery
         [--manifest ../shared/datasets/ie-tower-dev/manifest.csv] [--frames 133] [--seed 0]
@@ -74,8 +75,8 @@ def main() -> int:
     import cv2
 
     from app.evaluation.manifest import read_manifest
-    from app.services.localization import answer, describe, parse_tests, photo_recipe
-    from app.vision import decode, features, quality
+    from app.services.localization import answer, describe, parse_tests, photo_quality, photo_recipe
+    from app.vision import decode, features
 
     name, serving, settings = open_serving_index(args.database_url, args.building)
     graph = open_building_graph(args.database_url, name)
@@ -111,12 +112,18 @@ def main() -> int:
     recipe = photo_recipe(serving, settings)
     every = list(read_manifest(args.manifest))
     flags: Counter[str] = Counter()
+    blurred: list[tuple[str, float, float | None]] = []
     for row in every:
         gray = decode.decode_gray(row.path.read_bytes(), recipe.decode)
         described = features.extract(gray, recipe.features, on_grid=recipe.on_grid)
-        flags.update(quality.assess(gray, len(described)).problems)
+        photo = photo_quality(gray, described, recipe)
+        flags.update(photo.problems)
+        if "blurred" in photo.problems:
+            blurred.append((str(row.path), photo.blur, photo.fine_detail))
     print(f"every image of the manifest as it is ({len(every)}): "
           + ", ".join(f"{p} {flags[p]}" for p in PROBLEMS))
+    for path, blur, fine in blurred:
+        print(f"  blurred: {path} (blur {blur}, fine detail {fine})")
     return 0
 
 

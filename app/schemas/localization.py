@@ -66,6 +66,9 @@ class PhotoReport(BaseModel):
     contrast: float = Field(description="standard deviation of the grey levels")
     blur: float = Field(description="blur effect, 0 (sharp) to 1 (flat)")
     keypoints: int
+    fine_detail: float | None = Field(
+        description="share of the keypoints at SIFT's finest scale, 0..1 (a sharp photo has about half, a "
+                    "blurred one few); null when not measured (a photo upscaled or described on a grid)")
     problems: list[Literal["dark", "blurred", "little_detail"]] = Field(
         description="what makes the photo hard to place; empty for a good photo")
 

@@ -18,6 +18,7 @@ from concurrent.futures import FIRST_COMPLETED, Future, ThreadPoolExecutor, wait
 from dataclasses import dataclass, replace
 from typing import Any
 
+import numpy as np
 from sqlalchemy.orm import Session
 
 from app.config import Settings
@@ -179,6 +180,14 @@ def photo_recipe(serving: ServingIndex, settings: Settings, scorer: str = "tfidf
                        ef_search, on_grid)
 
 
+def photo_quality(gray: np.ndarray, feats: features.Features, recipe: PhotoRecipe) -> quality.PhotoQuality:
+    """``quality.assess`` of a decoded (H, W) uint8 photo described as ``recipe`` says. Its
+    fine detail counts only when the photo was described at detections at its own size or
+    smaller: an upscaled photo's finest scale is the interpolation's, soft whatever the photo."""
+    native = not recipe.on_grid and max(gray.shape) >= recipe.features.min_long_side
+    return quality.assess(gray, len(feats), fine=quality.fine_detail(feats.octaves) if native else None)
+
+
 def _describe(serving: ServingIndex, settings: Settings, name: str, data: bytes, scorer: str = "tfidf") -> View:
     recipe = photo_recipe(serving, settings, scorer)
     started = time.perf_counter()
@@ -191,7 +200,7 @@ def _describe(serving: ServingIndex, settings: Settings, name: str, data: bytes,
     decoded = time.perf_counter()
     feats = features.extract(gray, recipe.features, on_grid=recipe.on_grid)
     query = localizer.encode(serving.map_index, feats.keypoints, feats.descriptors, recipe.ef_search)
-    photo = quality.assess(gray, len(feats))
+    photo = photo_quality(gray, feats, recipe)
     done = time.perf_counter()  # the photo's quality counts in the features stage
     return View(len(feats), query, (decoded - started) * 1000, (done - decoded) * 1000, photo)
 
@@ -394,7 +403,8 @@ def _photo_report(photo: quality.PhotoQuality | None, status: str) -> dict[str, 
     advice = quality.ADVICE[photo.problems[0]] if photo.problems and status != "localized" else None
     return {
         "photo": {"brightness": photo.brightness, "contrast": photo.contrast, "blur": photo.blur,
-                  "keypoints": photo.keypoints, "problems": list(photo.problems)},
+                  "keypoints": photo.keypoints, "fine_detail": photo.fine_detail,
+                  "problems": list(photo.problems)},
         "advice": advice,
     }
 

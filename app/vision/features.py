@@ -92,11 +92,15 @@ class Features:
     divided by ``scale`` to give coordinates at analysis resolution 1.0.
     ``descriptors``: (N, 128) uint8 raw SIFT.
     ``image_size``: (width, height) of the analysed image.
+    ``octaves``: (N,) int8, the SIFT octave each keypoint was detected in (-1 is the 2x
+    upsampled first octave, the finest scale), or None when described on the dense grid.
+    Not stored: photo quality reads it (``quality.fine_detail``).
     """
 
     keypoints: np.ndarray
     descriptors: np.ndarray
     image_size: tuple[int, int]
+    octaves: np.ndarray | None = None
 
     def __len__(self) -> int:
         return int(self.keypoints.shape[0])
@@ -135,8 +139,8 @@ def extract(gray: np.ndarray, config: FeatureConfig = FeatureConfig(), on_grid: 
     frames go on the grid). True or False describes it as a map's images were, whatever
     its size (a photo asked of a map); True needs ``config.grid_step > 0``.
 
-    Returns ``Features`` with (N, 2) float32 keypoints and (N, 128) uint8 descriptors;
-    N may be 0 for a blank image.
+    Returns ``Features`` with (N, 2) float32 keypoints, (N, 128) uint8 descriptors and,
+    at detections, (N,) int8 octaves; N may be 0 for a blank image.
     """
     if gray.ndim != 2 or gray.dtype != np.uint8:
         raise ValueError("extract expects an (H, W) uint8 image")
@@ -150,6 +154,7 @@ def extract(gray: np.ndarray, config: FeatureConfig = FeatureConfig(), on_grid: 
         config.max_keypoints, 3, config.contrast_threshold, config.edge_threshold, config.sigma, cv2.CV_8U
     )
     height, width = image.shape[:2]
+    octaves: np.ndarray | None = None
     if on_grid:
         grid = _grid(width, height, config.grid_step, config.grid_size)
         keypoints, descriptors = sift.compute(image, grid) if grid else ((), None)
@@ -160,21 +165,29 @@ def extract(gray: np.ndarray, config: FeatureConfig = FeatureConfig(), on_grid: 
             keypoints, descriptors = [keypoints[i] for i in textured], descriptors[textured]
     elif config.upright:
         keypoints = _upright(sift.detect(image, None))
+        # Read before the re-labelling below: the octave the keypoint was found in.
+        octaves = _octaves(keypoints)
         if config.describe_from_octave == 0:
             _describe_upsampled_from_octave_zero(keypoints)
         keypoints, descriptors = sift.compute(image, keypoints) if keypoints else ((), None)
+        if len(keypoints) != len(octaves):  # had compute dropped some, the octaves would not line up
+            octaves = None
     else:
         keypoints, descriptors = sift.detectAndCompute(image, None)
+        octaves = _octaves(keypoints)
     if descriptors is None or not keypoints:
-        return Features(np.zeros((0, 2), np.float32), np.zeros((0, 128), np.uint8), (width, height))
+        return Features(np.zeros((0, 2), np.float32), np.zeros((0, 128), np.uint8), (width, height),
+                        None if on_grid else np.zeros(0, np.int8))
     coords = np.array([kp.pt for kp in keypoints], dtype=np.float32).reshape(-1, 2)
     descriptors = np.ascontiguousarray(descriptors, dtype=np.uint8)
     if not config.upright and not on_grid:
         strongest_first = np.argsort([-kp.response for kp in keypoints], kind="stable")
         coords, descriptors = coords[strongest_first], np.ascontiguousarray(descriptors[strongest_first])
+        octaves = octaves[strongest_first]
     if config.max_keypoints and len(coords) > config.max_keypoints:
         coords, descriptors = coords[: config.max_keypoints], descriptors[: config.max_keypoints]
-    return Features(coords, descriptors, (width, height))
+        octaves = None if octaves is None else octaves[: config.max_keypoints]
+    return Features(coords, descriptors, (width, height), octaves)
 
 
 def _grid(width: int, height: int, step: int, size: int) -> list:
@@ -203,6 +216,11 @@ def _upright(keypoints: tuple) -> list:
         kp.angle = 0.0
         kept.append(kp)
     return kept
+
+
+def _octaves(keypoints: list | tuple) -> np.ndarray:
+    """(N,) int8 octaves of OpenCV SIFT keypoints: the low byte of ``octave``, signed."""
+    return np.array([kp.octave & 0xFF for kp in keypoints], dtype=np.uint8).view(np.int8)
 
 
 def _describe_upsampled_from_octave_zero(keypoints: list) -> None:

@@ -11,12 +11,17 @@ be better rather than the same. Four measures of the analysed grayscale image:
   (flat): blur the image along each axis and measure how much of its neighbour-to-
   neighbour variation survives; a blurred image loses little more. The larger of the two
   axes is kept, so motion blur along either one counts;
-- ``keypoints``: the SIFT keypoints described (few on a bare wall, floor or ceiling).
+- ``keypoints``: the SIFT keypoints described (few on a bare wall, floor or ceiling);
+- ``fine_detail``: the share of those keypoints that SIFT found at its finest scale (its
+  2x upsampled first octave). Blur wipes out the finest scale first: a sharp photo has
+  over half its keypoints there, one blurred by 4 px almost none. It tells a blurred
+  photo from a sharp smooth scene, which the blur effect alone confuses.
 
 The default thresholds were checked with ``bench/photo_quality.py`` on ie-tower-dev: none
-of its 1528 images is dark or blurred (20 bare walls have too little detail), nor is any
-of Corridor's 222 frames, and the darkened or blurred copies that the localizer rarely
-places are flagged (README, "Photo quality").
+of its 1528 images is dark, 20 bare walls have too little detail, and 5 soft or smeared
+frames are blurred; none of Corridor's 222 frames is dark or blurred.
+The darkened or blurred copies that the localizer rarely places are flagged (README,
+"Photo quality").
 """
 
 from __future__ import annotations
@@ -26,19 +31,22 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-__all__ = ["QualityConfig", "PhotoQuality", "ADVICE", "brightness", "contrast", "blur_effect", "assess"]
+__all__ = ["QualityConfig", "PhotoQuality", "ADVICE", "brightness", "contrast", "blur_effect", "fine_detail",
+           "assess"]
 
 
 @dataclass(frozen=True)
 class QualityConfig:
-    """Thresholds: a photo darker than ``min_brightness``, blurrier than ``max_blur``, or
-    with less contrast than ``min_contrast`` or fewer than ``min_keypoints`` keypoints
-    has that problem. ``blur_window``: the length in pixels of the box filter of the blur
-    measure."""
+    """Thresholds: a photo darker than ``min_brightness``, blurrier than ``max_blur`` or
+    with less ``fine_detail`` than ``min_fine_detail`` (when it has ``min_keypoints`` to
+    measure it on), or with less contrast than ``min_contrast`` or fewer than
+    ``min_keypoints`` keypoints has that problem. ``blur_window``: the length in pixels of
+    the box filter of the blur measure."""
 
     min_brightness: float = 40.0
     min_contrast: float = 8.0
     max_blur: float = 0.65  # 0.70 at first; README, "Photo quality"
+    min_fine_detail: float = 0.15
     min_keypoints: int = 30
     blur_window: int = 9
 
@@ -54,6 +62,7 @@ class PhotoQuality:
     contrast: float
     blur: float
     keypoints: int
+    fine_detail: float | None
     problems: tuple[str, ...]
 
 
@@ -107,18 +116,31 @@ def blur_effect(gray: np.ndarray, window: int = 9) -> float:
     return worst
 
 
-def assess(gray: np.ndarray, keypoints: int, config: QualityConfig = QualityConfig()) -> PhotoQuality:
-    """The quality of an (H, W) uint8 image that had ``keypoints`` keypoints described."""
+def fine_detail(octaves: np.ndarray | None) -> float | None:
+    """Share of keypoints at SIFT's finest scale: ``octaves`` (N,) int8 as in
+    ``features.Features`` (-1 is the finest). None without octaves or keypoints."""
+    if octaves is None or octaves.size == 0:
+        return None
+    return float(np.count_nonzero(octaves == -1)) / octaves.size
+
+
+def assess(gray: np.ndarray, keypoints: int, config: QualityConfig = QualityConfig(),
+           fine: float | None = None) -> PhotoQuality:
+    """The quality of an (H, W) uint8 image that had ``keypoints`` keypoints described,
+    ``fine`` of them at the finest scale (``fine_detail``; None: not measured, as for a
+    photo upscaled to be described, whose finest scale is the interpolation's)."""
     level, spread = brightness(gray), contrast(gray)
     blur = blur_effect(gray, config.blur_window)
+    soft = fine is not None and keypoints >= config.min_keypoints and fine < config.min_fine_detail
     if level < config.min_brightness:
         problems: tuple[str, ...] = ("dark",)
     elif spread < config.min_contrast:
         problems = ("little_detail",)
-    elif blur >= config.max_blur:
+    elif blur >= config.max_blur or soft:
         problems = ("blurred",)
     elif keypoints < config.min_keypoints:
         problems = ("little_detail",)
     else:
         problems = ()
-    return PhotoQuality(round(level, 1), round(spread, 1), round(blur, 3), int(keypoints), problems)
+    return PhotoQuality(round(level, 1), round(spread, 1), round(blur, 3), int(keypoints),
+                        None if fine is None else round(fine, 3), problems)

@@ -85,6 +85,16 @@ def test_a_photo_that_is_not_placed_says_what_was_wrong_with_it(trained_building
     assert blurred["status"] != "localized"
     assert blurred["photo"]["problems"] == ["blurred"] and blurred["photo"]["blur"] >= quality.QualityConfig().max_blur
     assert blurred["advice"].startswith("The photo is blurred.")
+    # Blurred less, by the blur effect still a sharp photo, but its finest scale is gone.
+    config = quality.QualityConfig()
+    assert good["photo"]["fine_detail"] >= config.min_fine_detail
+    soft = client.post(path, files={"image": _jpeg(cv2.GaussianBlur(query, (0, 0), 1.5))}).json()
+    assert soft["photo"]["blur"] < config.max_blur and soft["photo"]["fine_detail"] < config.min_fine_detail
+    assert soft["photo"]["problems"] == ["blurred"]
+    assert soft["advice"] == (quality.ADVICE["blurred"] if soft["status"] != "localized" else None)
+    # A small photo is upscaled to be described, and its finest scale is then the interpolation's.
+    small = client.post(path, files={"image": _jpeg(cv2.resize(query, (320, 240), interpolation=cv2.INTER_AREA))}).json()
+    assert small["photo"]["fine_detail"] is None and "blurred" not in small["photo"]["problems"]
 
 
 def test_sequence_of_photos_uses_the_sequence_test(trained_building):

@@ -53,6 +53,30 @@ def test_extract_keeps_the_strongest_keypoints_first(texture, upright):
 
 
 @pytest.mark.parametrize("upright", [True, False])
+@pytest.mark.parametrize("max_keypoints", [60, 2000])
+def test_each_keypoint_has_the_octave_sift_found_it_in(texture, upright, max_keypoints):
+    feats = features.extract(texture, features.FeatureConfig(upright=upright, max_keypoints=max_keypoints))
+    assert feats.octaves is not None and feats.octaves.dtype == np.int8 and feats.octaves.shape == (len(feats),)
+    sift = cv2.SIFT_create(max_keypoints, 3, 0.04, 10.0, 1.6, cv2.CV_8U)
+    found = {}
+    for kp in sift.detect(texture, None):
+        low = kp.octave & 0xFF
+        found[(round(kp.pt[0], 2), round(kp.pt[1], 2))] = low - 256 if low > 127 else low
+    assert [found[(round(float(x), 2), round(float(y), 2))] for x, y in feats.keypoints] == feats.octaves.tolist()
+    assert -1 in feats.octaves and 0 in feats.octaves  # the upsampled octave and the image's own
+    relabelled = features.extract(texture, features.FeatureConfig(upright=True, describe_from_octave=0,
+                                                                   max_keypoints=max_keypoints))
+    assert relabelled.octaves.tolist() == features.extract(
+        texture, features.FeatureConfig(upright=True, max_keypoints=max_keypoints)).octaves.tolist()
+
+
+def test_grid_features_have_no_octaves():
+    tiny = scenes.place_texture(3, (160, 120))
+    feats = features.extract(tiny)
+    assert len(feats) > 0 and feats.octaves is None
+
+
+@pytest.mark.parametrize("upright", [True, False])
 def test_blank_image_gives_empty_features_with_shapes(upright):
     feats = features.extract(np.full((480, 640), 128, np.uint8), features.FeatureConfig(upright=upright))
     assert len(feats) == 0

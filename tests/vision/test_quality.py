@@ -10,7 +10,7 @@ import cv2
 import numpy as np
 import pytest
 
-from app.vision import quality
+from app.vision import features, quality
 from tests.utils import scenes
 
 
@@ -101,6 +101,36 @@ def test_each_photo_is_given_its_most_fundamental_problem():
     measured = quality.assess(scene, 400, config)
     assert measured.brightness == round(float(scene.mean()), 1) and measured.keypoints == 400
     assert set(quality.ADVICE) == {"dark", "blurred", "little_detail"}
+
+
+def test_fine_detail_is_the_share_of_keypoints_in_the_finest_octave():
+    assert quality.fine_detail(np.array([-1, 0, -1, 2, 1], np.int8)) == pytest.approx(0.4)
+    assert quality.fine_detail(np.array([0, 1], np.int8)) == 0.0
+    assert quality.fine_detail(np.zeros(0, np.int8)) is None and quality.fine_detail(None) is None
+
+
+def test_a_photo_with_little_fine_detail_is_blurred_when_there_is_enough_to_measure():
+    scene = scenes.place_texture(5, (640, 480))
+    config = quality.QualityConfig()
+    assert quality.blur_effect(scene) < config.max_blur
+    assert quality.assess(scene, 400, config, fine=config.min_fine_detail).problems == ()
+    soft = quality.assess(scene, 400, config, fine=config.min_fine_detail - 0.01)
+    assert soft.problems == ("blurred",) and soft.fine_detail == round(config.min_fine_detail - 0.01, 3)
+    # Too few keypoints to tell: the problem is then the detail, not the blur.
+    assert quality.assess(scene, config.min_keypoints - 1, config, fine=0.0).problems == ("little_detail",)
+    assert quality.assess(scene, 400, config, fine=None).fine_detail is None
+    # Dark still comes first.
+    assert quality.assess(_darkened(scene, 0.1), 400, config, fine=0.0).problems == ("dark",)
+
+
+def test_blur_leaves_fewer_keypoints_at_the_finest_scale():
+    scene = scenes.place_texture(8, (640, 480))
+    shares = []
+    for sigma in (0, 1.5, 4):
+        image = cv2.GaussianBlur(scene, (0, 0), sigma) if sigma else scene
+        shares.append(quality.fine_detail(features.extract(image, features.FeatureConfig(max_keypoints=700)).octaves))
+    assert shares[0] > shares[1] > shares[2]
+    assert shares[0] >= quality.QualityConfig().min_fine_detail > shares[2]
 
 
 def test_the_thresholds_are_the_configs():
