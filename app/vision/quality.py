@@ -2,7 +2,7 @@
 
 A blind user cannot see that the finger is over the lens or that the phone moved. When a
 photo is not placed, the answer says which of these it was, so that the next photo can
-be better rather than the same. Four measures of the analysed grayscale image:
+be better rather than the same. Five measures of the analysed grayscale image:
 
 - ``brightness``: its mean grey level, 0..255;
 - ``contrast``: the standard deviation of its grey levels (a bare wall has little; blur
@@ -18,10 +18,9 @@ be better rather than the same. Four measures of the analysed grayscale image:
   photo from a sharp smooth scene, which the blur effect alone confuses.
 
 The default thresholds were checked with ``bench/photo_quality.py`` on ie-tower-dev: none
-of its 1528 images is dark, 20 bare walls have too little detail, and 5 soft or smeared
-frames are blurred; none of Corridor's 222 frames is dark or blurred.
-The darkened or blurred copies that the localizer rarely places are flagged (README,
-"Photo quality").
+of its 1528 images is dark, 20 bare walls have too little detail and 5 soft or smeared
+frames are blurred, and none of Corridor's 222 frames is dark or blurred. The darkened or
+blurred copies that the localizer rarely places are flagged (README, "Photo quality").
 """
 
 from __future__ import annotations
@@ -56,7 +55,8 @@ class PhotoQuality:
     """The measures of one photo and its problem, if any, the most fundamental one:
     ``dark`` (blur and keypoints are then the sensor noise's), ``little_detail`` for a
     featureless view (a flat one would also measure as blurred), ``blurred``, and
-    ``little_detail`` again for a sharp view with too few keypoints."""
+    ``little_detail`` again for a sharp view with too few keypoints. ``fine_detail`` is
+    None where it was not measured."""
 
     brightness: float
     contrast: float

@@ -1,4 +1,5 @@
-"""quality: brightness, contrast, the blur effect and the problem each photo is given.
+"""quality: brightness, contrast, the blur effect, the fine detail and the problem each
+photo is given.
 
 Truth: a loop-by-loop reading of Crété-Roffet et al.'s formula on seeded images, and
 synthetic scenes darkened, blurred or emptied by amounts we choose.
