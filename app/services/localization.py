@@ -15,7 +15,7 @@ import threading
 import time
 from collections import OrderedDict
 from concurrent.futures import FIRST_COMPLETED, Future, ThreadPoolExecutor, wait
-from dataclasses import dataclass, replace
+from dataclasses import asdict, dataclass, replace
 from typing import Any
 
 import numpy as np
@@ -401,12 +401,7 @@ def _photo_report(photo: quality.PhotoQuality | None, status: str) -> dict[str, 
     if photo is None:
         return {"photo": None, "advice": None}
     advice = quality.ADVICE[photo.problems[0]] if photo.problems and status != "localized" else None
-    return {
-        "photo": {"brightness": photo.brightness, "contrast": photo.contrast, "blur": photo.blur,
-                  "keypoints": photo.keypoints, "fine_detail": photo.fine_detail,
-                  "problems": list(photo.problems)},
-        "advice": advice,
-    }
+    return {"photo": {**asdict(photo), "problems": list(photo.problems)}, "advice": advice}
 
 
 def _localize_views(index: MapIndex, views: list[View], tests: tuple[str, ...], config: localizer.LocalizerConfig,

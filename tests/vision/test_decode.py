@@ -190,7 +190,6 @@ def test_colour_jpeg_decodes_to_gray():
     assert np.abs(gray.astype(np.int16) - expected.astype(np.int16)).mean() < 4.0
 
 
-
 @pytest.mark.parametrize("size", [(400, 300), (1280, 960)])  # decoded whole; decoded at 1/2 by libjpeg
 @pytest.mark.parametrize("orientation,quarter_turns", [(3, 2), (6, -1), (8, 1)])
 def test_a_phone_photo_is_analysed_the_way_up_its_exif_orientation_says(size, orientation, quarter_turns):
