@@ -388,10 +388,18 @@ def answer(
         "keypoints": [v.keypoints for v in views],
         **_photo_report(views[0].photo, status),
     }
+    unreachable: InvalidInput | None = None
     if target is not None and status == "localized" and tag is not None:
-        body["route"] = route_body(graph, shortest_route(graph, tag, target))
+        try:
+            body["route"] = route_body(graph, shortest_route(graph, tag, target))
+        except InvalidInput as exc:  # the two places are not connected
+            unreachable = exc
     timings["answer"] = (time.perf_counter() - started) * 1000
     body["timings_ms"] = {k: round(v, 2) for k, v in timings.items()}
+    if unreachable is not None:
+        # The contract's 422 for a destination that cannot be reached from here. It still
+        # carries the answer: where the user is, which is what the photo was sent for.
+        raise InvalidInput(unreachable.detail, extra={**unreachable.extra, "localization": body}) from unreachable
     return body
 
 

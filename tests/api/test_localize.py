@@ -235,6 +235,9 @@ def test_unreachable_destination_is_a_422_that_says_so(trained_building):
     located = client.post(f"/v1/buildings/{building_id}/localize", files={"image": _jpeg(query)},
                           data={"destination": "place-2"})
     assert located.status_code == 422 and "not connected" in located.json()["detail"]
+    # The user is still told where they are.
+    answer = located.json()["localization"]
+    assert answer["status"] == "localized" and answer["tag"] == "place-0" and "route" not in answer
 
 
 def test_localize_requests_are_not_written_to_the_audit_log(trained_building):
