@@ -9,7 +9,7 @@ from sqlalchemy import DateTime, Dialect, MetaData
 from sqlalchemy.orm import DeclarativeBase
 from sqlalchemy.types import TypeDecorator
 
-__all__ = ["Base", "UTCDateTime", "utcnow"]
+__all__ = ["Base", "UTCDateTime", "utcnow", "IDS_NEVER_REUSED"]
 
 NAMING_CONVENTION = {
     "ix": "ix_%(column_0_label)s",
@@ -18,6 +18,12 @@ NAMING_CONVENTION = {
     "fk": "fk_%(table_name)s_%(column_0_name)s_%(referred_table_name)s",
     "pk": "pk_%(table_name)s",
 }
+
+
+#: Table options of the tables whose ids name things to clients and to other rows (an index
+#: names its images by id): SQLite would otherwise give a deleted row's id to the next row
+#: (migration 0005). PostgreSQL's sequences never give an id twice.
+IDS_NEVER_REUSED = {"sqlite_autoincrement": True}
 
 
 def utcnow() -> datetime:

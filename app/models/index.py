@@ -5,7 +5,7 @@ from datetime import datetime
 from sqlalchemy import JSON, ForeignKey, Integer, LargeBinary, UniqueConstraint
 from sqlalchemy.orm import Mapped, mapped_column
 
-from app.models.base import Base, UTCDateTime, utcnow
+from app.models.base import IDS_NEVER_REUSED, Base, UTCDateTime, utcnow
 
 __all__ = ["Vocabulary", "MapIndexRecord"]
 
@@ -14,6 +14,7 @@ class Vocabulary(Base):
     """k-means centroids, (size, 128) float32 bytes, with the config that trained them."""
 
     __tablename__ = "vocabularies"
+    __table_args__ = IDS_NEVER_REUSED
 
     id: Mapped[int] = mapped_column(Integer, primary_key=True)
     building_id: Mapped[int] = mapped_column(ForeignKey("buildings.id", ondelete="CASCADE"), index=True)
@@ -28,7 +29,7 @@ class MapIndexRecord(Base):
     """One trained index version of a building: ``MapIndex.to_bytes()`` and its recipe."""
 
     __tablename__ = "indexes"
-    __table_args__ = (UniqueConstraint("building_id", "version"),)
+    __table_args__ = (UniqueConstraint("building_id", "version"), IDS_NEVER_REUSED)
 
     id: Mapped[int] = mapped_column(Integer, primary_key=True)
     building_id: Mapped[int] = mapped_column(ForeignKey("buildings.id", ondelete="CASCADE"), index=True)

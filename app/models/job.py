@@ -5,7 +5,7 @@ from datetime import datetime
 from sqlalchemy import JSON, CheckConstraint, Float, ForeignKey, Index, Integer, String, Text, text
 from sqlalchemy.orm import Mapped, mapped_column
 
-from app.models.base import Base, UTCDateTime, utcnow
+from app.models.base import IDS_NEVER_REUSED, Base, UTCDateTime, utcnow
 
 __all__ = ["Job", "JOB_STATES"]
 
@@ -24,6 +24,7 @@ class Job(Base):
         # requests race past the service's own check.
         Index("ix_jobs_one_active", "building_id", "kind", unique=True,
               sqlite_where=_ACTIVE, postgresql_where=_ACTIVE),
+        IDS_NEVER_REUSED,
     )
 
     id: Mapped[int] = mapped_column(Integer, primary_key=True)

@@ -5,7 +5,7 @@ from datetime import datetime
 from sqlalchemy import JSON, CheckConstraint, Float, ForeignKey, Integer, LargeBinary, String, Text, UniqueConstraint
 from sqlalchemy.orm import Mapped, mapped_column
 
-from app.models.base import Base, UTCDateTime, utcnow
+from app.models.base import IDS_NEVER_REUSED, Base, UTCDateTime, utcnow
 
 __all__ = ["Walk", "WalkUpload", "WalkKeyframe", "WALK_STATES", "WALK_MODES", "WALK_SOURCES"]
 
@@ -27,6 +27,7 @@ class Walk(Base):
         CheckConstraint("state IN ('queued', 'processing', 'proposed', 'stored', 'failed')", name="state_known"),
         CheckConstraint("mode IN ('map', 'propose')", name="mode_known"),
         CheckConstraint("source IN ('video', 'files')", name="source_known"),
+        IDS_NEVER_REUSED,
     )
 
     id: Mapped[int] = mapped_column(Integer, primary_key=True)

@@ -286,3 +286,21 @@ def test_cli_train_mode_incremental(tmp_path, database_factory, monkeypatch, cap
     result = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert (result["mode"], result["version"], result["images_added"], result["n_images"]) == ("incremental", 2, 3, 9)
     assert result["vocabulary_size"] == 40
+
+
+def test_an_image_uploaded_after_the_newest_was_deleted_gets_a_new_id_and_is_indexed(trained_building):
+    # SQLite gave the next row the largest id in use plus one: the new image took the deleted
+    # one's id, and incremental training, which compares ids, saw nothing to add or drop.
+    client, building_id, info = trained_building
+    newest = max(max(ids) for ids in info.images.values())
+    assert client.delete(f"/v1/buildings/{building_id}/images/{newest}", headers=info.headers).status_code == 204
+    added = _add_place(client, building_id, info, "place-new", seed=4242, views=1)
+    assert added[0] > newest
+
+    job = _train(client, building_id, info.headers, {"mode": "incremental"})
+    assert job["state"] == "succeeded", job
+    assert (job["result"]["images_added"], job["result"]["images_removed"]) == (1, 1)
+    served = client.app.state.registry.get(building_id).map_index
+    assert newest not in served.image_ids.tolist() and added[0] in served.image_ids.tolist()
+    body = _localize(client, building_id, scenes.view(info.textures["place-new"], seed=4243)[0])
+    assert body["tag"] == "place-new" and body["matches"][0]["image_id"] == added[0]
