@@ -11,7 +11,11 @@ from typing import Literal
 from pydantic import Field, field_validator, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
-__all__ = ["Settings"]
+__all__ = ["Settings", "MULTIPART_MAX_PARTS"]
+
+
+#: Parts the multipart parser (Starlette's) accepts in one request; more get 413.
+MULTIPART_MAX_PARTS = 1000
 
 
 class Settings(BaseSettings):
@@ -24,7 +28,7 @@ class Settings(BaseSettings):
     # Upload bounds, checked before an image is decoded.
     max_upload_bytes: int = Field(default=25 * 1024 * 1024, gt=0)
     max_request_bytes: int = Field(default=200 * 1024 * 1024, gt=0)
-    max_files_per_request: int = Field(default=64, gt=0)
+    max_files_per_request: int = Field(default=64, gt=0, le=MULTIPART_MAX_PARTS)
     max_image_pixels: int = Field(default=50_000_000, gt=0)
 
     # Vision defaults; the chosen values are justified in the README.

@@ -65,6 +65,21 @@ async def check_localize_rate(request: Request) -> None:
         limiter.check(request.client.host if request.client else "unknown")
 
 
+ADMIN_TOKEN_REQUIRED = "a valid admin bearer token is required (Authorization: Bearer $WAYFINDER_ADMIN_TOKEN)"
+CLIENT_TOKEN_REQUIRED = "a valid client bearer token is required (Authorization: Bearer $WAYFINDER_CLIENT_TOKEN)"
+
+
+def bearer_token(authorization: str | None) -> str | None:
+    """The token of an ``Authorization`` header's value, as ``HTTPBearer`` reads it, or None."""
+    scheme, _, token = (authorization or "").partition(" ")
+    return token if scheme.lower() == "bearer" and token else None
+
+
+def client_admitted(settings: Settings, presented: str | None) -> bool:
+    """Whether a phone route (localize, route) admits a request presenting this token."""
+    return not settings.client_token or token_matches(presented, settings.client_token)
+
+
 def token_matches(presented: str | None, expected: str | None) -> bool:
     """Constant-time comparison; an unset expected token matches nothing."""
     if not presented or not expected:
@@ -78,17 +93,14 @@ Credentials = Annotated[HTTPAuthorizationCredentials | None, Depends(_bearer)]
 async def require_admin(request: Request, credentials: Credentials) -> None:
     presented = credentials.credentials if credentials is not None else None
     if not token_matches(presented, request.app.state.settings.admin_token):
-        raise Unauthorized("a valid admin bearer token is required (Authorization: Bearer $WAYFINDER_ADMIN_TOKEN)")
+        raise Unauthorized(ADMIN_TOKEN_REQUIRED)
     request.state.actor = "admin"
 
 
 async def require_client(request: Request, credentials: Credentials) -> None:
-    expected = request.app.state.settings.client_token
-    if expected is None:
-        return
-    presented = credentials.credentials if credentials is not None else None
-    if not token_matches(presented, expected):
-        raise Unauthorized("a valid client bearer token is required (Authorization: Bearer $WAYFINDER_CLIENT_TOKEN)")
+    # Unset, or set empty (``WAYFINDER_CLIENT_TOKEN=``): the phone routes are open.
+    if not client_admitted(request.app.state.settings, credentials.credentials if credentials is not None else None):
+        raise Unauthorized(CLIENT_TOKEN_REQUIRED)
 
 
 SessionDep = Annotated[Session, Depends(get_session, scope="function")]

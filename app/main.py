@@ -15,6 +15,7 @@ import logging
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
 
+import anyio.to_thread
 from fastapi import FastAPI, Request
 from fastapi.concurrency import run_in_threadpool
 from fastapi.exceptions import RequestValidationError
@@ -26,9 +27,9 @@ from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from app.admission import AdmissionGate, RateLimiter
 from app.api import ROUTERS
-from app.config import Settings
+from app.config import MULTIPART_MAX_PARTS, Settings
 from app.db import create_engine_from_settings, create_session_factory, current_revision, head_revision, session_scope
-from app.deps import token_matches
+from app.deps import ADMIN_TOKEN_REQUIRED, CLIENT_TOKEN_REQUIRED, bearer_token, client_admitted, token_matches
 from app.errors import Overloaded, PayloadTooLarge, StorageUnavailable, Unauthorized, WayfinderError
 from app.heap import freeze_startup_objects, thaw
 from app.models import AuditLog
@@ -44,6 +45,9 @@ __all__ = ["create_app"]
 log = logging.getLogger("app")
 
 _MUTATING = {"POST", "PUT", "PATCH", "DELETE"}
+#: anyio's threads kept for the routes other than the localize requests waiting for a
+#: slot (anyio's own default for its whole pool).
+THREADS_BESIDE_LOCALIZE = 40
 
 #: The job kinds and their handlers, for the server's runner and ``wayfinder worker``.
 JOB_HANDLERS = {TRAIN: run_train_job, WALK: run_walk_job}
@@ -74,6 +78,11 @@ async def lifespan(app: FastAPI) -> AsyncIterator[None]:
     app.state.registry, app.state.job_runner = registry, runner
     app.state.graphs = GraphCache()
     app.state.admission = AdmissionGate(settings.cpu_workers, settings.max_queue_depth)
+    # A localize request waits for its gate slot on one of anyio's threads, which also run
+    # every other sync route: with too few, requests past the queue would wait unseen
+    # instead of getting their 503, and admin routes behind them.
+    limiter = anyio.to_thread.current_default_thread_limiter()
+    limiter.total_tokens = max(limiter.total_tokens, settings.cpu_workers + settings.max_queue_depth + THREADS_BESIDE_LOCALIZE)
     app.state.rate_limiter = (RateLimiter(settings.localize_rate_per_minute, settings.localize_rate_burst)
                               if settings.localize_rate_per_minute > 0 else None)
     freeze_startup_objects()
@@ -115,6 +124,10 @@ def _install_error_handlers(app: FastAPI) -> None:
 
     @app.exception_handler(StarletteHTTPException)
     async def http_error(request: Request, exc: StarletteHTTPException) -> JSONResponse:
+        if exc.status_code == 400 and str(exc.detail).startswith(("Too many files", "Too many fields")):
+            # The multipart parser's own bound (1000 parts), a size limit like ours.
+            return _error_response(PayloadTooLarge(
+                f"{exc.detail} Send at most {MULTIPART_MAX_PARTS} files in one request (a longer walk as a video)."))
         code = {404: "not_found", 405: "method_not_allowed"}.get(exc.status_code, "http_error")
         return JSONResponse({"error": code, "detail": str(exc.detail)}, status_code=exc.status_code,
                             headers=getattr(exc, "headers", None))
@@ -156,8 +169,16 @@ class BoundAndAudit:
                                 "detail": "send a Content-Length header (chunked uploads are not accepted)"},
                                status_code=411)(scope, receive, send)
             return
+        # The routes' own dependencies check tokens only after the body is parsed, files
+        # spooled to disk: a request without the token is refused here, unread.
+        presented = bearer_token(headers.get("authorization"))
+        mutation = method in _MUTATING and path.startswith("/v1/buildings")
+        if mutation and path.endswith("/localize"):
+            if not client_admitted(self.settings, presented):
+                await _error_response(Unauthorized(CLIENT_TOKEN_REQUIRED))(scope, receive, send)
+                return
         # Admin mutations only: a localize request is a question, not an action on the map.
-        if not (method in _MUTATING and path.startswith("/v1/buildings") and not path.endswith("/localize")):
+        if not mutation or path.endswith("/localize"):
             await self.app(scope, receive, send)
             return
 
@@ -166,6 +187,9 @@ class BoundAndAudit:
                 await run_in_threadpool(_audit, Request(scope), message["status"])
             await send(message)
 
+        if not token_matches(presented, self.settings.admin_token):
+            await _error_response(Unauthorized(ADMIN_TOKEN_REQUIRED))(scope, receive, audited_send)
+            return
         await self.app(scope, receive, audited_send)
 
 
@@ -178,8 +202,7 @@ def _install_middleware(app: FastAPI, settings: Settings) -> None:
 
 def _audit(request: Request, status_code: int) -> None:
     """One row per admin mutation; the token itself is never stored."""
-    header = request.headers.get("authorization", "")
-    presented = header[7:] if header.lower().startswith("bearer ") else None
+    presented = bearer_token(request.headers.get("authorization"))
     actor = "admin" if token_matches(presented, request.app.state.settings.admin_token) else "anonymous"
     route = request.scope.get("route")
     path = getattr(route, "path", request.url.path)

@@ -9,6 +9,7 @@ from fastapi import APIRouter, File, Form, Response, UploadFile, status
 from app.api.params import INVALID_REQUEST, BuildingId, ImageId
 from app.deps import AdminDep, RegistryDep, SessionDep, SettingsDep
 from app.errors import InvalidInput, PayloadTooLarge
+from app.models import MAX_WALK_ORDER
 from app.api.uploads import read_bounded
 from app.schemas.common import ErrorBody
 from app.schemas.images import ImageList, ImageOut, UploadedImage, UploadResponse
@@ -28,7 +29,7 @@ def upload_images(
     files: Annotated[list[UploadFile], File(description="one or more JPEG or PNG files")],
     tag: Annotated[str, Form(min_length=1, max_length=200, description="the node the photos were taken at")],
     walk: Annotated[str | None, Form(max_length=200, description="the walk (sequence) the photos belong to")] = None,
-    order: Annotated[int | None, Form(ge=0, le=100_000_000,
+    order: Annotated[int | None, Form(ge=0, le=MAX_WALK_ORDER,
                                       description="position of the first file in the walk")] = None,
 ) -> UploadResponse:
     """Store all files or none. Identical bytes already stored come back with ``duplicate: true``."""
@@ -36,6 +37,11 @@ def upload_images(
         raise InvalidInput("no files were uploaded; send one or more 'files' parts")
     if len(files) > settings.max_files_per_request:
         raise PayloadTooLarge(f"{len(files)} files in one request; the limit is {settings.max_files_per_request}")
+    if order is not None and order + len(files) - 1 > MAX_WALK_ORDER:
+        # File i is stored at order + i: the last one must stay within the bound too (an
+        # export, which checks it, would fail for the building).
+        raise InvalidInput(f"order {order} puts the last of {len(files)} files at {order + len(files) - 1}; "
+                           f"the largest order is {MAX_WALK_ORDER}")
     items = [
         images.IngestItem(
             filename=upload.filename or f"files[{i}]",

@@ -4,7 +4,7 @@ from app.models.audit import AuditLog
 from app.models.base import Base, utcnow
 from app.models.building import Building
 from app.models.graph import VIA_VALUES, Edge, Node
-from app.models.image import Image, ImageFeatures
+from app.models.image import MAX_WALK_ORDER, Image, ImageFeatures
 from app.models.index import MapIndexRecord, Vocabulary
 from app.models.job import JOB_STATES, Job
 from app.models.walk import WALK_MODES, WALK_SOURCES, WALK_STATES, Walk, WalkKeyframe, WalkUpload
@@ -18,6 +18,7 @@ __all__ = [
     "VIA_VALUES",
     "Image",
     "ImageFeatures",
+    "MAX_WALK_ORDER",
     "Vocabulary",
     "MapIndexRecord",
     "Job",

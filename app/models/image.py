@@ -7,7 +7,10 @@ from sqlalchemy.orm import Mapped, mapped_column, relationship
 
 from app.models.base import IDS_NEVER_REUSED, Base, UTCDateTime, utcnow
 
-__all__ = ["Image", "ImageFeatures"]
+__all__ = ["Image", "ImageFeatures", "MAX_WALK_ORDER"]
+
+#: The largest position an image can have in its walk (uploads, archives).
+MAX_WALK_ORDER = 100_000_000
 
 
 class Image(Base):

@@ -13,6 +13,7 @@ from typing import Annotated, Any, Literal
 
 from pydantic import AfterValidator, BaseModel, ConfigDict, Field, field_validator
 
+from app.models.image import MAX_WALK_ORDER
 from app.schemas.graph import GraphIn
 
 __all__ = [
@@ -82,7 +83,7 @@ class ArchiveImage(_Strict):
     source_id: int = Field(ge=0, le=_MAX_INT)
     tag: str = Field(min_length=1, max_length=200)
     walk: str | None = Field(default=None, max_length=200)
-    order: int | None = Field(default=None, ge=0, le=100_000_000)
+    order: int | None = Field(default=None, ge=0, le=MAX_WALK_ORDER)
     content_type: Literal["image/jpeg", "image/png"]
     width: int = Field(gt=0, le=_MAX_SIDE)
     height: int = Field(gt=0, le=_MAX_SIDE)

@@ -140,6 +140,9 @@ def parse_segments(raw: str | None) -> list[Segment] | None:
         document = json.loads(raw)
     except ValueError as exc:
         raise InvalidInput(f"segments is not valid JSON: {exc}") from None
+    except RecursionError:  # nesting deeper than the parser's stack
+        raise InvalidInput("segments is nested too deeply; send a flat JSON list of "
+                           '{"start_s", "end_s", "tag"}') from None
     if not isinstance(document, list) or not document:
         raise InvalidInput('segments must be a non-empty JSON list of {"start_s", "end_s", "tag"}')
     if len(document) > 1000:

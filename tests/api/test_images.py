@@ -4,7 +4,7 @@ import zlib
 import pytest
 from sqlalchemy import func, select
 
-from app.models import Image, ImageFeatures
+from app.models import MAX_WALK_ORDER, Image, ImageFeatures
 from tests.utils import scenes
 
 
@@ -163,3 +163,15 @@ def test_chunked_uploads_without_length_are_refused(app_client, admin_headers, b
                                headers={**admin_headers, "Content-Type": "multipart/form-data; boundary=x"})
     assert response.status_code == 411
     assert response.json()["error"] == "length_required"
+
+
+def test_the_last_file_of_an_upload_must_stay_within_the_largest_order(app_client, admin_headers, building):
+    # File i is stored at order + i; past the bound the building could no longer be exported.
+    files = [("a.jpg", jpeg(1)), ("b.jpg", jpeg(2))]
+    over = upload(app_client, admin_headers, building, files, order=str(MAX_WALK_ORDER))
+    assert over.status_code == 422 and f"{MAX_WALK_ORDER + 1}" in over.json()["detail"]
+    assert stored_count(app_client) == (0, 0)
+    fits = upload(app_client, admin_headers, building, files, order=str(MAX_WALK_ORDER - 1))
+    assert fits.status_code == 201 and [i["order"] for i in fits.json()["images"]] == [MAX_WALK_ORDER - 1,
+                                                                                    MAX_WALK_ORDER]
+    assert app_client.get(f"/v1/buildings/{building}/export", headers=admin_headers).status_code == 200

@@ -99,3 +99,56 @@ def test_pixel_bombs_are_refused_from_the_header_on_both_upload_routes(trained_b
     assert "pixels" in upload.json()["detail"]
     query = client.post(f"/v1/buildings/{building_id}/localize", files={"image": ("bomb.png", bomb, "image/png")})
     assert query.status_code == 413 and "pixels" in query.json()["detail"]
+
+
+def test_an_empty_client_token_leaves_the_phone_routes_open(settings_factory, make_client, admin_headers):
+    # WAYFINDER_CLIENT_TOKEN= (a compose file's ${VAR:-}) is no token, not one nobody can match.
+    with make_client(settings_factory(client_token="")) as client:
+        building_id = client.post("/v1/buildings", json={"name": "Open"}, headers=admin_headers).json()["id"]
+        client.put(f"/v1/buildings/{building_id}/graph", json={"nodes": [{"tag": "a", "name": "A"}]},
+                   headers=admin_headers)
+        response = client.get(f"/v1/buildings/{building_id}/route", params={"from": "a", "to": "a"})
+        assert response.status_code == 200, response.text
+
+
+def test_the_thread_pool_holds_every_waiting_localize_request(settings_factory, make_client):
+    import anyio.to_thread
+
+    from app.main import THREADS_BESIDE_LOCALIZE
+
+    settings = settings_factory(cpu_workers=2, max_queue_depth=100)
+    with make_client(settings) as client:
+        tokens = client.portal.call(lambda: anyio.to_thread.current_default_thread_limiter().total_tokens)
+    assert tokens >= 2 + 100 + THREADS_BESIDE_LOCALIZE
+
+
+@pytest.mark.parametrize("path, token", [("/v1/buildings/1/images", None), ("/v1/buildings/1/images", "wrong"),
+                                         ("/v1/buildings/1/localize", None)])
+def test_a_request_without_its_token_is_refused_before_its_body_is_read(settings_factory, make_client, path, token):
+    import anyio
+
+    from app.models import AuditLog
+
+    with make_client(settings_factory(client_token="phone-token-" + "y" * 20)) as client:
+        reads: list[int] = []
+        sent: list[dict] = []
+        body = b"x" * 1_000_000
+
+        async def receive() -> dict:
+            reads.append(1)
+            return {"type": "http.request", "body": body, "more_body": False}
+
+        async def send(message: dict) -> None:
+            sent.append(message)
+
+        headers = [(b"content-type", b"multipart/form-data; boundary=b"), (b"content-length", str(len(body)).encode())]
+        if token:
+            headers.append((b"authorization", f"Bearer {token}".encode()))
+        scope = {"type": "http", "method": "POST", "path": path, "raw_path": path.encode(), "query_string": b"",
+                 "headers": headers, "client": ("127.0.0.1", 1), "server": ("testserver", 80), "scheme": "http",
+                 "http_version": "1.1", "root_path": "", "app": client.app}
+        anyio.run(client.app, scope, receive, send)
+        assert sent[0]["status"] == 401 and reads == []
+        with client.app.state.session_factory() as session:
+            audited = [(row.method, row.actor, row.outcome_status) for row in session.query(AuditLog)]
+        assert audited == ([] if path.endswith("/localize") else [("POST", "anonymous", 401)])

@@ -345,3 +345,16 @@ def test_cli_walk_against_a_server(settings_factory, admin_headers, walk_avi, tm
         assert "roof" in capsys.readouterr().err
         assert cli_main(["walk", str(video), "--building", "CLI Tower", "--propose", *remote]) == 2
         assert "409" in capsys.readouterr().err
+
+
+def test_deep_segments_and_more_files_than_the_parser_takes_are_refused_by_name(app_client, admin_headers):
+    building_id = _building(app_client, admin_headers)
+    still = scenes.encode_jpeg(scenes.place_texture(2, (64, 48)))
+    deep = _post_walk(app_client, admin_headers, building_id, files=[("a.jpg", still)],
+                      data={"segments": "[" * 5000 + "]" * 5000})
+    assert deep.status_code == 422 and "nested too deeply" in deep.json()["detail"]
+    # More parts than the multipart parser accepts (1000), below walk_max_frames (1200).
+    many = _post_walk(app_client, admin_headers, building_id, files=[(f"{i}.jpg", still) for i in range(1001)],
+                      data={"tag": "hall"})
+    assert many.status_code == 413 and "at most 1000 files" in many.json()["detail"]
+    assert _count(app_client, Walk) == 0
