@@ -4,6 +4,8 @@ from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
+from app.services.graph import MAX_EDGES, MAX_NODES
+
 __all__ = ["NodeIn", "EdgeIn", "GraphIn", "GraphOut"]
 
 
@@ -33,8 +35,8 @@ class GraphIn(BaseModel):
         "edges": [{"from": "floor3/lift", "to": "floor3/cafe", "steps": 24, "via": "walk", "bidirectional": True}],
     }]})
 
-    nodes: list[NodeIn]
-    edges: list[EdgeIn] = Field(default_factory=list)
+    nodes: list[NodeIn] = Field(max_length=MAX_NODES)
+    edges: list[EdgeIn] = Field(default_factory=list, max_length=MAX_EDGES)
 
 
 class GraphOut(GraphIn):

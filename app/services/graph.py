@@ -1,7 +1,9 @@
 """The building graph: nodes (places, by tag) and edges (measured in steps).
 
-``replace_graph`` validates the whole document first and names the offending entry;
-nodes whose tag persists keep their id, so their images stay attached. Every replacement
+``replace_graph`` validates the whole document first and names the offending entry, with
+the checks of ``app.navigation`` too, run on the very spec ``graph_spec`` gives the graph's
+readers (``services.localization.load_graph``): a graph stored is a graph that can be read.
+Nodes whose tag persists keep their id, so their images stay attached. Every replacement
 counts up the building's ``graph_version``, in the same transaction, so a server that
 keeps a graph it read (``services.localization.GraphCache``) sees that it changed.
 """
@@ -9,17 +11,25 @@ keeps a graph it read (``services.localization.GraphCache``) sees that it change
 from __future__ import annotations
 
 from collections import Counter
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
+from typing import Any
 
 from sqlalchemy import delete, func, select, update
 from sqlalchemy.orm import Session
 
 from app.errors import InvalidGraph, NotFound
 from app.models import VIA_VALUES, Building, Edge, Image, Node
+from app.navigation.graph import validate_graph_spec
 
 MAX_STEPS = 1_000_000
+#: The most nodes and edges a graph may have. Every route and every destination the user
+#: names is worked out over the whole graph, per request; these bounds keep that cheap.
+MAX_NODES = 5_000
+MAX_EDGES = 20_000
 
-__all__ = ["MAX_STEPS", "NodeSpec", "EdgeSpec", "replace_graph", "get_graph", "node_by_tag", "nodes_by_tag"]
+__all__ = ["MAX_STEPS", "MAX_NODES", "MAX_EDGES", "NodeSpec", "EdgeSpec", "validate_graph", "graph_spec",
+           "replace_graph", "get_graph", "node_by_tag", "nodes_by_tag"]
 
 
 @dataclass(frozen=True)
@@ -40,7 +50,23 @@ class EdgeSpec:
     bidirectional: bool = True
 
 
-def _validate(nodes: list[NodeSpec], edges: list[EdgeSpec]) -> None:
+def graph_spec(nodes: Iterable[NodeSpec | Node],
+               edges: Iterable[tuple[EdgeSpec | Edge, str, str]]) -> tuple[list[dict[str, Any]], list[dict[str, Any]]]:
+    """The graph in the JSON shape of ``app.navigation`` (nodes, edges), from nodes and
+    (edge, from tag, to tag): what ``replace_graph`` checks and the graph's readers build."""
+    return (
+        [{"tag": n.tag, "name": n.name, "floor": n.floor, "x": n.x, "y": n.y} for n in nodes],
+        [{"from": f, "to": t, "steps": e.steps, "via": e.via, "bidirectional": e.bidirectional} for e, f, t in edges],
+    )
+
+
+def validate_graph(nodes: Sequence[NodeSpec], edges: Sequence[EdgeSpec]) -> None:
+    """What ``replace_graph`` checks before touching the database; ``InvalidGraph`` naming
+    the bad entry (or the limit passed)."""
+    if len(nodes) > MAX_NODES:
+        raise InvalidGraph(f"a graph has at most {MAX_NODES} nodes, got {len(nodes)}", extra={"limit": MAX_NODES})
+    if len(edges) > MAX_EDGES:
+        raise InvalidGraph(f"a graph has at most {MAX_EDGES} edges, got {len(edges)}", extra={"limit": MAX_EDGES})
     for i, node in enumerate(nodes):
         if not node.tag.strip():
             raise InvalidGraph(f"nodes[{i}]: the tag must not be empty")
@@ -61,11 +87,13 @@ def _validate(nodes: list[NodeSpec], edges: list[EdgeSpec]) -> None:
             raise InvalidGraph(f"{label}: steps must be at most {MAX_STEPS}, got {edge.steps}", extra={"edge": i})
         if edge.via not in VIA_VALUES:
             raise InvalidGraph(f"{label}: via must be one of {', '.join(VIA_VALUES)}", extra={"edge": i})
+    # The rest (a blank name, x without y, ...) as the readers check it, so the two cannot disagree.
+    validate_graph_spec(*graph_spec(nodes, ((edge, edge.from_tag, edge.to_tag) for edge in edges)))
 
 
 def replace_graph(session: Session, building_id: int, nodes: list[NodeSpec], edges: list[EdgeSpec]) -> None:
     """Replace the building's graph. Raises ``InvalidGraph`` naming the bad entry."""
-    _validate(nodes, edges)
+    validate_graph(nodes, edges)
     existing = {node.tag: node for node in session.scalars(select(Node).where(Node.building_id == building_id))}
     wanted = {node.tag for node in nodes}
     removed = [node for tag, node in existing.items() if tag not in wanted]

@@ -29,7 +29,7 @@ from app.navigation.routing import Route, resolve_destination, shortest_route
 from app.models import Building
 from app.serving import IndexRegistry, ServingIndex
 from app.services.buildings import get_building
-from app.services.graph import get_graph
+from app.services.graph import get_graph, graph_spec
 from app.services.images import named_error
 from app.vision import decode, features, localizer, quality
 from app.vision.confidence import Evidence
@@ -63,11 +63,7 @@ def parse_tests(raw: str | None, n_views: int) -> tuple[str, ...]:
 
 
 def load_graph(session: Session, building_id: int) -> BuildingGraph:
-    nodes, edges = get_graph(session, building_id)
-    return BuildingGraph.from_spec(
-        [{"tag": n.tag, "name": n.name, "floor": n.floor, "x": n.x, "y": n.y} for n in nodes],
-        [{"from": f, "to": t, "steps": e.steps, "via": e.via, "bidirectional": e.bidirectional} for e, f, t in edges],
-    )
+    return BuildingGraph.from_spec(*graph_spec(*get_graph(session, building_id)))
 
 
 class GraphCache:

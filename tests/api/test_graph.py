@@ -3,6 +3,7 @@ from pathlib import Path
 
 import pytest
 
+from app.services.graph import MAX_EDGES, MAX_NODES
 from tests.utils import scenes
 
 DATASET_GRAPH = Path(__file__).resolve().parents[3] / "shared" / "datasets" / "ie-tower-dev" / "graph.json"
@@ -91,3 +92,33 @@ def test_replacing_keeps_node_ids_and_refuses_to_orphan_images(app_client, admin
     assert app_client.put(url, json=renamed, headers=admin_headers).status_code == 200
     listed = app_client.get(f"/v1/buildings/{building}/images?tag=b", headers=admin_headers).json()["images"]
     assert [image["id"] for image in listed] == [image_id]
+
+
+@pytest.mark.parametrize("node,message", [
+    ({"tag": "a", "name": "   "}, "nodes[0]: name must be a non-empty string"),
+    ({"tag": "a", "name": "A", "x": 1.0}, "nodes[0]: x and y must be given together"),
+])
+def test_a_graph_the_readers_would_refuse_is_not_stored(app_client, admin_headers, building, node, message):
+    """The upload is checked as the graph is read back (route, localize, training): once
+    such a graph was stored with a 200, every one of those answered invalid_graph."""
+    url = f"/v1/buildings/{building}/graph"
+    edges = [{"from": "a", "to": "b", "steps": 3}]
+    assert app_client.put(url, json={"nodes": [{"tag": "a", "name": "A"}, {"tag": "b", "name": "B"}],
+                                     "edges": edges}, headers=admin_headers).status_code == 200
+    response = app_client.put(url, json={"nodes": [node, {"tag": "b", "name": "B"}], "edges": edges},
+                              headers=admin_headers)
+    assert response.status_code == 422
+    assert response.json()["error"] == "invalid_graph"
+    assert message in response.json()["detail"]
+    route = app_client.get(f"/v1/buildings/{building}/route", params={"from": "a", "to": "b"})
+    assert route.status_code == 200, route.text  # the graph before still serves
+
+
+@pytest.mark.parametrize("nodes,edges,limit", [(MAX_NODES + 1, 0, f"at most {MAX_NODES}"),
+                                               (3, MAX_EDGES + 1, f"at most {MAX_EDGES}")])
+def test_graph_size_is_bounded(app_client, admin_headers, building, nodes, edges, limit):
+    document = {"nodes": [{"tag": f"n{i}", "name": f"N{i}"} for i in range(nodes)],
+                "edges": [{"from": "n0", "to": "n1", "steps": 1}] * edges}
+    response = app_client.put(f"/v1/buildings/{building}/graph", json=document, headers=admin_headers)
+    assert response.status_code == 422
+    assert limit in response.json()["detail"]

@@ -1,12 +1,14 @@
 """Services without HTTP: the synchronous training use case, the registry, session_scope."""
 
+import re
+
 import cv2
 import numpy as np
 import pytest
 from sqlalchemy import func, select
 
 from app.db import create_engine_from_settings, create_session_factory, session_scope
-from app.errors import IndexUnavailable, NotFound, NotTrained, TooFewImages
+from app.errors import IndexUnavailable, InvalidGraph, NotFound, NotTrained, TooFewImages
 from app.models import Building, Image, ImageFeatures
 from app.services import buildings, graph, images, localization, training
 from app.serving import IndexRegistry, load_serving_index
@@ -243,3 +245,22 @@ def test_the_graph_cache_keeps_the_most_recently_used_buildings(factory):
     assert graphs.reads == 4
     with pytest.raises(ValueError):
         localization.GraphCache(max_buildings=0)
+
+
+@pytest.mark.parametrize("nodes,edges,message", [
+    ([graph.NodeSpec("a", " "), graph.NodeSpec("b", "B")], [], "nodes[0]: name must be a non-empty string"),
+    ([graph.NodeSpec("a", "A"), graph.NodeSpec("b", "B", y=2.0)], [], "nodes[1]: x and y must be given together"),
+    ([graph.NodeSpec(f"n{i}", "N") for i in range(graph.MAX_NODES + 1)], [], f"at most {graph.MAX_NODES} nodes"),
+    ([graph.NodeSpec("a", "A"), graph.NodeSpec("b", "B")], [graph.EdgeSpec("a", "b", 1)] * (graph.MAX_EDGES + 1),
+     f"at most {graph.MAX_EDGES} edges"),
+])
+def test_replace_graph_refuses_what_load_graph_would(factory, nodes, edges, message):
+    """Every writer (HTTP, CLI, walks, archives) goes through replace_graph, so none can
+    store a graph that the route, localize and training reads then refuse."""
+    _, session_factory = factory
+    building_id = _building_with_a_graph(session_factory, "Checked", steps=10)
+    with pytest.raises(InvalidGraph, match=re.escape(message)):
+        with session_scope(session_factory) as session:
+            graph.replace_graph(session, building_id, nodes, edges)
+    with session_factory() as session:
+        assert localization.load_graph(session, building_id).link("a", "b").steps == 10
