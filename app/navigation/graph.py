@@ -26,7 +26,11 @@ from typing import Any
 
 from app.errors import InvalidGraph, NotFound
 
-__all__ = ["VIAS", "Place", "Link", "BuildingGraph", "validate_graph_spec"]
+__all__ = ["VIAS", "MAX_COORDINATE", "Place", "Link", "BuildingGraph", "validate_graph_spec"]
+
+#: The largest absolute ``x`` or ``y``. Any building fits well inside it, and it keeps the
+#: differences and products of ``app.navigation.instructions`` far from overflowing.
+MAX_COORDINATE = 1e9
 
 #: The ways of getting from one place to the next, in tie-breaking order.
 VIAS: tuple[str, ...] = ("walk", "stairs", "elevator")
@@ -107,6 +111,11 @@ def _validate_nodes(nodes: Any) -> dict[str, int]:
                 raise InvalidGraph(
                     f"{where}: {axis} must be a finite number or null, got {_show(value)}"
                 )
+            if value is not None and abs(value) > MAX_COORDINATE:
+                raise InvalidGraph(
+                    f"{where}: {axis} must be at most {MAX_COORDINATE:g} in absolute value,"
+                    f" got {_show(value)}"
+                )
         if (node.get("x") is None) != (node.get("y") is None):
             raise InvalidGraph(f"{where}: x and y must be given together")
         seen[tag] = i
@@ -149,10 +158,11 @@ def validate_graph_spec(
     """Check a graph in its API shape; raise ``InvalidGraph`` naming the first bad entry.
 
     Checks, in order: each node is an object with a non-empty string ``tag`` (unique) and
-    ``name``, an integer-or-null ``floor``, finite-or-null ``x``/``y`` given together; each
-    edge is an object whose ``from``/``to`` are known, different tags, with a positive
-    integer ``steps``, a ``via`` among walk/stairs/elevator and a boolean ``bidirectional``.
-    Keys not listed here are ignored.
+    ``name``, an integer-or-null ``floor``, ``x``/``y`` given together, each null or a finite
+    number of at most ``MAX_COORDINATE`` in absolute value; each edge is an object whose
+    ``from``/``to`` are known, different tags, with a positive integer ``steps``, a ``via``
+    among walk/stairs/elevator and a boolean ``bidirectional``. Keys not listed here are
+    ignored.
     """
     tags = _validate_nodes(nodes)
     _validate_edges(edges, tags)

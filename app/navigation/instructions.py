@@ -20,7 +20,8 @@ angle from the incoming direction ``d_in`` to the outgoing ``d_out`` is
 angle is a left turn. Under 30 degrees either way is "Continue straight on", over 150 is
 "Turn around", anything else "Turn left" / "Turn right". There is no turn phrase on the
 first leg or after an elevator or stairs (the user's heading is unknown), nor when any
-of the three places lacks coordinates or two of them coincide.
+of the three places lacks coordinates or two of them coincide, nor when the coordinates
+overflow the arithmetic (the graph validator bounds them, so only for hand-built places).
 """
 
 from __future__ import annotations
@@ -45,8 +46,8 @@ def _plural(count: int, word: str) -> str:
 def turn_phrase(before: Place, junction: Place, after: Place) -> str | None:
     """"Turn left", "Turn right", "Continue straight on", "Turn around", or ``None``.
 
-    ``None`` when a place lacks coordinates or two consecutive places coincide.
-    Conventions as in the module docstring.
+    ``None`` when a place lacks coordinates, two consecutive places coincide, or the
+    coordinates are too large to compute the angle. Conventions as in the module docstring.
     """
     if not (before.has_position and junction.has_position and after.has_position):
         return None
@@ -56,6 +57,10 @@ def turn_phrase(before: Place, junction: Place, after: Place) -> str | None:
         return None
     cross = in_x * out_y - in_y * out_x
     dot = in_x * out_x + in_y * out_y
+    if not (math.isfinite(cross) and math.isfinite(dot)):
+        # Coordinates so large the arithmetic overflowed: atan2 would give NaN (read as a
+        # right turn) or a made-up 45 degrees. No turn rather than a wrong one.
+        return None
     angle = math.degrees(math.atan2(cross, dot))
     if abs(angle) < STRAIGHT_DEGREES:
         return "Continue straight on"

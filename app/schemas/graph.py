@@ -4,17 +4,20 @@ from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
+from app.navigation.graph import MAX_COORDINATE
 from app.services.graph import MAX_EDGES, MAX_NODES
 
 __all__ = ["NodeIn", "EdgeIn", "GraphIn", "GraphOut"]
 
 
+# Strict: true, "12" or "yes" are mistakes to refuse, not to store as 1, 12 and true. A
+# strict float still takes a JSON integer.
 class NodeIn(BaseModel):
     tag: str = Field(min_length=1, max_length=200)
     name: str = Field(min_length=1, max_length=200)
-    floor: int | None = Field(default=None, ge=-1000, le=1000)
-    x: float | None = Field(default=None, allow_inf_nan=False)
-    y: float | None = Field(default=None, allow_inf_nan=False)
+    floor: int | None = Field(default=None, ge=-1000, le=1000, strict=True)
+    x: float | None = Field(default=None, allow_inf_nan=False, ge=-MAX_COORDINATE, le=MAX_COORDINATE, strict=True)
+    y: float | None = Field(default=None, allow_inf_nan=False, ge=-MAX_COORDINATE, le=MAX_COORDINATE, strict=True)
 
 
 class EdgeIn(BaseModel):
@@ -22,10 +25,10 @@ class EdgeIn(BaseModel):
 
     from_: str = Field(alias="from", max_length=200)
     to: str = Field(max_length=200)
-    # Checked by the service, so the 422 names the edge rather than a JSON path.
-    steps: int
+    # Its range is checked by the service, so the 422 names the edge rather than a JSON path.
+    steps: int = Field(strict=True)
     via: Literal["walk", "stairs", "elevator"] = "walk"
-    bidirectional: bool = True
+    bidirectional: bool = Field(default=True, strict=True)
 
 
 class GraphIn(BaseModel):

@@ -114,6 +114,38 @@ def test_a_graph_the_readers_would_refuse_is_not_stored(app_client, admin_header
     assert route.status_code == 200, route.text  # the graph before still serves
 
 
+def _one_edge(edge=None, node=None):
+    return {"nodes": [{"tag": "a", "name": "A", **(node or {})}, {"tag": "b", "name": "B"}],
+            "edges": [{"from": "a", "to": "b", "steps": 3, **(edge or {})}]}
+
+
+@pytest.mark.parametrize("document,field", [
+    (_one_edge(edge={"steps": True}), "edges.0.steps"),
+    (_one_edge(edge={"steps": "12"}), "edges.0.steps"),
+    (_one_edge(edge={"steps": 12.0}), "edges.0.steps"),
+    (_one_edge(edge={"bidirectional": "yes"}), "edges.0.bidirectional"),
+    (_one_edge(edge={"bidirectional": 1}), "edges.0.bidirectional"),
+    (_one_edge(node={"floor": True}), "nodes.0.floor"),
+    (_one_edge(node={"floor": "2"}), "nodes.0.floor"),
+    (_one_edge(node={"x": "1", "y": 1}), "nodes.0.x"),
+    (_one_edge(node={"x": 1, "y": True}), "nodes.0.y"),
+    (_one_edge(node={"x": 1e308, "y": 1}), "nodes.0.x"),
+    (_one_edge(node={"x": 0, "y": -1.5e9}), "nodes.0.y"),
+])
+def test_values_of_the_wrong_type_or_too_large_are_refused(app_client, admin_headers, building, document, field):
+    """Not coerced: true, "12" and "yes" were stored as 1, 12 and true."""
+    response = app_client.put(f"/v1/buildings/{building}/graph", json=document, headers=admin_headers)
+    assert response.status_code == 422, response.text
+    assert response.json()["detail"].startswith(f"{field}: ")
+
+
+def test_integer_coordinates_are_numbers(app_client, admin_headers, building):
+    document = _one_edge(node={"x": 3, "y": -1_000_000_000, "floor": -2})
+    response = app_client.put(f"/v1/buildings/{building}/graph", json=document, headers=admin_headers)
+    assert response.status_code == 200, response.text
+    assert response.json()["nodes"][0] == {"tag": "a", "name": "A", "floor": -2, "x": 3.0, "y": -1e9}
+
+
 @pytest.mark.parametrize("nodes,edges,limit", [(MAX_NODES + 1, 0, f"at most {MAX_NODES}"),
                                                (3, MAX_EDGES + 1, f"at most {MAX_EDGES}")])
 def test_graph_size_is_bounded(app_client, admin_headers, building, nodes, edges, limit):

@@ -8,7 +8,7 @@ from typing import Any
 import pytest
 
 from app.errors import InvalidGraph, NotFound
-from app.navigation.graph import BuildingGraph, Link, Place, validate_graph_spec
+from app.navigation.graph import MAX_COORDINATE, BuildingGraph, Link, Place, validate_graph_spec
 
 NODES: list[dict[str, Any]] = [
     {"tag": "a", "name": "Alpha", "floor": 1, "x": 0, "y": 0},
@@ -123,6 +123,9 @@ def _bad(path: str, value: Any, *, delete: bool = False) -> tuple[list, list]:
         (_bad("nodes.0.floor", True), "nodes[0]: floor must be an integer or null, got true"),
         (_bad("nodes.0.x", float("nan")), "nodes[0]: x must be a finite number or null, got nan"),
         (_bad("nodes.0.y", None), "nodes[0]: x and y must be given together"),
+        (_bad("nodes.0.x", 1e308), "nodes[0]: x must be at most 1e+09 in absolute value, got 1e+308"),
+        (_bad("nodes.3.y", -1_000_000_001),
+         "nodes[3]: y must be at most 1e+09 in absolute value, got -1000000001"),
         (_bad("edges.2.to", "x"), "edges[2]: unknown tag 'x' in 'to'"),
         (_bad("edges.0.from", "x"), "edges[0]: unknown tag 'x' in 'from'"),
         (_bad("edges.1.from", None, delete=True), "edges[1]: 'from' must be a tag, got null"),
@@ -162,6 +165,7 @@ def test_validation_of_the_containers(nodes: Any, edges: Any, message: str) -> N
 
 def test_valid_specs_pass() -> None:
     validate_graph_spec(NODES, EDGES)
+    validate_graph_spec([{"tag": "a", "name": "A", "x": -MAX_COORDINATE, "y": MAX_COORDINATE}], [])
     validate_graph_spec([], [])
     validate_graph_spec(NODES, [{"from": "a", "to": "b", "steps": 1, "via": "walk", "extra": 1}])
 

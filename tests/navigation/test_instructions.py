@@ -207,6 +207,24 @@ def test_turn_phrase_thresholds() -> None:
     assert turn_phrase(a, b, Place("c", "C")) is None
 
 
+@pytest.mark.parametrize(
+    "before,junction,after",
+    [
+        # the differences overflow to inf: the angle was NaN, which fell through to "Turn right"
+        ((-1e308, 0), (1e308, 0), (1e308, 1e308)),
+        ((-1e308, -1e308), (1e308, 1e308), (-1e308, 1e308)),
+        # finite differences whose products overflow: atan2(inf, inf) made up 45 degrees
+        ((0, 0), (1e200, 0), (2e200, 1e200)),
+    ],
+)
+def test_no_turn_phrase_when_the_arithmetic_overflows(
+    before: tuple[float, float], junction: tuple[float, float], after: tuple[float, float]
+) -> None:
+    # Places built by hand: the graph validator refuses such coordinates.
+    places = [Place(tag, tag.upper(), x=x, y=y) for tag, (x, y) in zip("abc", (before, junction, after))]
+    assert turn_phrase(*places) is None
+
+
 def test_no_turn_phrase_after_an_elevator() -> None:
     g = BuildingGraph.from_spec(
         [
