@@ -2,8 +2,12 @@
 
 ``shortest_route`` is Dijkstra with steps as weights. Among routes of equal steps it is
 deterministic and independent of the order of the spec: it prefers fewer legs, then the
-lexicographically smallest sequence of tags. That order is a total order that extending
-a route preserves, so Dijkstra over it returns exactly the minimum over all routes.
+lexicographically smallest sequence of tags. Dijkstra over (steps, legs) finds each
+place's best pair and keeps every link that reaches a place at its best; the best routes
+to the target are exactly the paths over those links, all with the same number of legs,
+so the smallest sequence of tags is the one that takes the smallest next tag at each
+place. That is the minimum over all routes, in time O(E log V) and memory O(V + E): no
+route is copied per place, which made a long corridor quadratic.
 
 ``resolve_destination`` turns what the user said or typed into a tag; see its docstring
 for the matching rules.
@@ -18,7 +22,7 @@ from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 
 from app.errors import InvalidInput, UnknownDestination
-from app.navigation.graph import BuildingGraph, Place
+from app.navigation.graph import BuildingGraph, Link, Place
 
 __all__ = ["Leg", "Route", "shortest_route", "resolve_destination"]
 
@@ -65,37 +69,63 @@ def shortest_route(graph: BuildingGraph, source_tag: str, target_tag: str) -> Ro
     if source_tag == target_tag:
         return Route(source_tag, target_tag, 0, ())
 
-    # Heap entries are (steps, legs, path); the path tuple doubles as the tie-breaker.
-    heap: list[tuple[int, int, tuple[str, ...]]] = [(0, 0, (source_tag,))]
+    # Heap entries are (steps, legs, tag); the tag only makes the pops deterministic.
+    heap: list[tuple[int, int, str]] = [(0, 0, source_tag)]
     done: set[str] = set()
-    best: dict[str, tuple[int, int, tuple[str, ...]]] = {source_tag: heap[0]}
+    best: dict[str, tuple[int, int]] = {source_tag: (0, 0)}
+    # Every link reaching a place at its best (steps, legs): complete once the place is
+    # done, as each such link leaves a place with a smaller best, done before it.
+    best_in: dict[str, list[Link]] = {source_tag: []}
     while heap:
-        entry = heapq.heappop(heap)
-        steps, n_legs, path = entry
-        tag = path[-1]
+        steps, n_legs, tag = heapq.heappop(heap)
         if tag in done:
             continue
         done.add(tag)
         if tag == target_tag:
-            legs = tuple(
-                Leg(link.source, link.target, link.steps, link.via)
-                for link in (graph.link(a, b) for a, b in zip(path, path[1:]))
-                if link is not None
-            )
+            legs = _smallest_best_route(best_in, source_tag, target_tag)
             return Route(source_tag, target_tag, steps, legs)
         for link in graph.links(tag):
             if link.target in done:
                 continue
-            candidate = (steps + link.steps, n_legs + 1, (*path, link.target))
+            candidate = (steps + link.steps, n_legs + 1)
             known = best.get(link.target)
             if known is None or candidate < known:
                 best[link.target] = candidate
-                heapq.heappush(heap, candidate)
+                best_in[link.target] = [link]
+                heapq.heappush(heap, (*candidate, link.target))
+            elif candidate == known:
+                best_in[link.target].append(link)
 
     raise InvalidInput(
         f"no route from {source_tag!r} to {target_tag!r}: the two places are not connected",
         extra={"from": source_tag, "to": target_tag},
     )
+
+
+def _smallest_best_route(
+    best_in: dict[str, list[Link]], source_tag: str, target_tag: str
+) -> tuple[Leg, ...]:
+    """The legs of the best route with the smallest sequence of tags, from the links that
+    reach each place at its best (see ``shortest_route``)."""
+    # The links of some best route to the target, found walking back from it.
+    onward: dict[str, list[Link]] = {}
+    seen = {target_tag}
+    stack = [target_tag]
+    while stack:
+        for link in best_in[stack.pop()]:
+            onward.setdefault(link.source, []).append(link)
+            if link.source not in seen:
+                seen.add(link.source)
+                stack.append(link.source)
+    # All of those routes have the same number of legs, so the smallest sequence of tags
+    # is the one taking the smallest next tag at each place.
+    legs: list[Leg] = []
+    tag = source_tag
+    while tag != target_tag:
+        link = min(onward[tag], key=lambda near: near.target)
+        legs.append(Leg(link.source, link.target, link.steps, link.via))
+        tag = link.target
+    return tuple(legs)
 
 
 _WORD = re.compile(r"[^\W_]+")

@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import heapq
 import json
 import random
+import tracemalloc
 from pathlib import Path
 from typing import Any
 
@@ -83,6 +85,74 @@ def test_dijkstra_matches_brute_force(seed: int) -> None:
             for leg in route.legs:
                 assert g.link(leg.source, leg.target) is not None
     assert reached > 0
+
+
+def reference_route(
+    g: BuildingGraph, source: str, target: str
+) -> tuple[int, tuple[str, ...]] | None:
+    """The former Dijkstra, which kept each route's whole path (quadratic on a corridor):
+    (steps, legs, path) is a total order that extending a route preserves, so it returns
+    the brute force's answer; it stands in for it where enumerating paths is too slow."""
+    heap = [(0, 0, (source,))]
+    done: set[str] = set()
+    while heap:
+        steps, n_legs, path = heapq.heappop(heap)
+        if path[-1] in done:
+            continue
+        done.add(path[-1])
+        if path[-1] == target:
+            return steps, path
+        for link in g.links(path[-1]):
+            if link.target not in done:
+                heapq.heappush(heap, (steps + link.steps, n_legs + 1, (*path, link.target)))
+    return None
+
+
+def grid_spec(side: int) -> tuple[list, list]:
+    """A side x side grid of one-step corridors: a great many routes of equal steps."""
+    nodes = [{"tag": f"r{r}c{c}", "name": f"R{r}C{c}"} for r in range(side) for c in range(side)]
+    edges = [{"from": f"r{r}c{c}", "to": f"r{r + dr}c{c + dc}", "steps": 1}
+             for r in range(side) for c in range(side) for dr, dc in ((0, 1), (1, 0))
+             if r + dr < side and c + dc < side]
+    return nodes, edges
+
+
+@pytest.mark.parametrize(
+    "spec",
+    [grid_spec(6), *(random_spec(seed, 30, 60) for seed in range(4))],
+    ids=["grid", "random0", "random1", "random2", "random3"],
+)
+def test_dijkstra_matches_the_path_keeping_dijkstra(spec: tuple[list, list]) -> None:
+    g = BuildingGraph.from_spec(*spec)
+    for source in g.tags:
+        for target in g.tags:
+            if source == target:
+                continue
+            truth = reference_route(g, source, target)
+            if truth is None:
+                with pytest.raises(InvalidInput):
+                    shortest_route(g, source, target)
+            else:
+                route = shortest_route(g, source, target)
+                assert (route.total_steps, route.tags) == truth
+
+
+def test_a_long_corridor_costs_memory_in_proportion_to_its_length() -> None:
+    """Keeping each place's whole path made a 3,000-place corridor hold ~4.5 million
+    references (tens of MB); predecessor links keep it to a few per place."""
+    n = 3000
+    g = BuildingGraph.from_spec(
+        [{"tag": f"n{i}", "name": f"N{i}"} for i in range(n)],
+        [{"from": f"n{i}", "to": f"n{i + 1}", "steps": 1} for i in range(n - 1)],
+    )
+    tracemalloc.start()
+    try:
+        route = shortest_route(g, "n0", f"n{n - 1}")
+        _, peak = tracemalloc.get_traced_memory()
+    finally:
+        tracemalloc.stop()
+    assert route.total_steps == n - 1 and route.tags == tuple(f"n{i}" for i in range(n))
+    assert peak < 5_000_000
 
 
 def test_route_does_not_depend_on_spec_order() -> None:
