@@ -18,6 +18,7 @@ from __future__ import annotations
 import difflib
 import heapq
 import re
+import unicodedata
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 
@@ -131,12 +132,19 @@ def _smallest_best_route(
 _WORD = re.compile(r"[^\W_]+")
 
 
+def _fold(text: str) -> str:
+    """``text`` for caseless matching. NFKC first: a decomposed "Café" (e + combining
+    accent), as some keyboards and files give it, or a fullwidth "ＣＡＦＥ" is the same text
+    as the composed, plain one, which casefold alone does not see."""
+    return unicodedata.normalize("NFKC", text).casefold()
+
+
 def _normalise(text: str) -> str:
-    return " ".join(text.split()).casefold()
+    return " ".join(_fold(text).split())
 
 
 def _words(text: str) -> list[str]:
-    return _WORD.findall(text.casefold())
+    return _WORD.findall(_fold(text))
 
 
 def _word_prefix_match(query: list[str], words: list[str]) -> bool:
@@ -150,7 +158,7 @@ def _word_prefix_match(query: list[str], words: list[str]) -> bool:
 
 def _similarity(query: str, query_words: list[str], place: Place) -> float:
     """How alike ``query`` is to the place's tag, name, or a run of their words."""
-    texts = [place.tag.casefold(), place.name.casefold()]
+    texts = [_fold(place.tag), _fold(place.name)]
     n = max(len(query_words), 1)
     joined = " ".join(query_words)
     for source in (place.tag, place.name):
@@ -164,7 +172,8 @@ def _similarity(query: str, query_words: list[str], place: Place) -> float:
 def _natural(tag: str) -> list[tuple[int, int | str]]:
     """Sort key reading digit runs as numbers, so 'floor3/x' comes before 'floor10/x'."""
     parts = (part for part in re.split(r"(\d+)", tag) if part)
-    return [(0, int(part)) if part.isdigit() else (1, part) for part in parts]
+    # isdecimal, not isdigit: "²" is a digit that int() refuses, and \d does not split off.
+    return [(0, int(part)) if part.isdecimal() else (1, part) for part in parts]
 
 
 def _listing(places: Iterable[Place]) -> list[dict[str, str]]:
@@ -176,7 +185,8 @@ def resolve_destination(graph: BuildingGraph, query: str) -> str:
 
     Tried in order, stopping at the first rule that matches anything:
 
-    1. the exact tag, with its case (a tag is an identifier and always wins);
+    1. the exact tag, with its case (a tag is an identifier and always wins), or failing
+       that the one tag equal to it in Unicode NFKC form;
     2. a tag or a name equal to the query, ignoring case and repeated spaces;
     3. a tag or a name that starts with the query ("floor10/hall", "Floor 10 cl");
     4. word prefixes: the query's words start a consecutive run of the words of a tag or
@@ -191,6 +201,11 @@ def resolve_destination(graph: BuildingGraph, query: str) -> str:
     """
     if query in graph:
         return query
+    # The same tag in another Unicode form (decomposed accents, fullwidth letters).
+    composed = unicodedata.normalize("NFKC", query)
+    same = [tag for tag in graph.tags if unicodedata.normalize("NFKC", tag) == composed]
+    if len(same) == 1:
+        return same[0]
     wanted = _normalise(query)
     if not wanted:
         raise UnknownDestination("the destination is empty", extra={"candidates": []})

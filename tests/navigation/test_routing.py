@@ -6,6 +6,7 @@ import heapq
 import json
 import random
 import tracemalloc
+import unicodedata
 from pathlib import Path
 from typing import Any
 
@@ -318,6 +319,43 @@ def test_unknown_destination_suggests_close_names() -> None:
     with pytest.raises(UnknownDestination) as caught:
         resolve_destination(PLACES, "zzzz")
     assert caught.value.extra["candidates"] == []
+
+
+NFD = unicodedata.normalize("NFD", "Café")  # "Cafe" and a combining acute accent
+UNICODE_PLACES = BuildingGraph.from_spec(
+    [
+        {"tag": "f1/" + NFD.lower(), "name": NFD + " du coin"},
+        {"tag": "f1/strasse", "name": "Straße"},
+        {"tag": "f1/lobby", "name": "Lobby"},
+        {"tag": "f2/ｌｉｆｔ", "name": "Lift"},  # a fullwidth tag
+    ],
+    [],
+)
+
+
+@pytest.mark.parametrize(
+    ("query", "tag"),
+    [
+        ("Café du coin", "f1/" + NFD.lower()),  # composed query, decomposed name
+        ("café", "f1/" + NFD.lower()),  # a prefix, across the forms
+        ("f1/café", "f1/" + NFD.lower()),  # the tag, composed
+        ("ＬＯＢＢＹ", "f1/lobby"),  # fullwidth letters
+        ("STRASSE", "f1/strasse"),
+        ("f2/lift", "f2/ｌｉｆｔ"),  # the exact tag in its NFKC form
+    ],
+)
+def test_resolve_destination_across_unicode_forms(query: str, tag: str) -> None:
+    assert resolve_destination(UNICODE_PLACES, query) == tag
+
+
+def test_candidates_sort_tags_with_digits_int_refuses() -> None:
+    """'²' is a digit to str.isdigit but not to int(): sorting such a tag raised ValueError."""
+    g = BuildingGraph.from_spec(
+        [{"tag": "room1²", "name": "Room one"}, {"tag": "room0", "name": "Room two"}], []
+    )
+    with pytest.raises(UnknownDestination) as caught:
+        resolve_destination(g, "room")
+    assert [c["tag"] for c in caught.value.extra["candidates"]] == ["room0", "room1²"]
 
 
 def test_empty_destination() -> None:
