@@ -156,17 +156,27 @@ def _word_prefix_match(query: list[str], words: list[str]) -> bool:
     )
 
 
-def _similarity(query: str, query_words: list[str], place: Place) -> float:
-    """How alike ``query`` is to the place's tag, name, or a run of their words."""
-    texts = [_fold(place.tag), _fold(place.name)]
-    n = max(len(query_words), 1)
-    joined = " ".join(query_words)
+def _similarity(matchers: list[difflib.SequenceMatcher], n_words: int, place: Place) -> float:
+    """How alike the query is to the place's tag, name, or a run of ``n_words`` of their
+    words: the best ``ratio()`` of ``matchers`` (whose second sequence is the query, or its
+    words joined). Exact when at least ``SUGGESTION_CUTOFF``; below it, only some score
+    below it, as no more is needed and ``ratio()`` is costly (2.4 s for 2,000 places)."""
+    texts = {_fold(place.tag), _fold(place.name)}
     for source in (place.tag, place.name):
         words = _words(source)
-        texts.extend(" ".join(words[i : i + n]) for i in range(max(len(words) - n + 1, 1)))
-    return max(
-        difflib.SequenceMatcher(None, text, q).ratio() for text in texts for q in (query, joined)
-    )
+        starts = range(max(len(words) - n_words + 1, 1))
+        texts.update(" ".join(words[i : i + n_words]) for i in starts)
+    best = 0.0
+    for matcher in matchers:
+        for text in texts:
+            matcher.set_seq1(text)
+            # Both quick ratios bound ratio() from above: skip what cannot reach the cutoff.
+            if (
+                matcher.real_quick_ratio() >= SUGGESTION_CUTOFF
+                and matcher.quick_ratio() >= SUGGESTION_CUTOFF
+            ):
+                best = max(best, matcher.ratio())
+    return best
 
 
 def _natural(tag: str) -> list[tuple[int, int | str]]:
@@ -227,8 +237,11 @@ def resolve_destination(graph: BuildingGraph, query: str) -> str:
                 extra={"candidates": _listing(found[:MAX_CANDIDATES])},
             )
 
+    # One matcher per form of the query: SequenceMatcher indexes its second sequence once.
+    matchers = [difflib.SequenceMatcher(None, "", q) for q in (wanted, " ".join(query_words))]
+    n_words = max(len(query_words), 1)
     scored = sorted(
-        ((_similarity(wanted, query_words, place), place) for place in places),
+        ((_similarity(matchers, n_words, place), place) for place in places),
         key=lambda pair: (-pair[0], _natural(pair[1].tag)),
     )
     close = [place for score, place in scored if score >= SUGGESTION_CUTOFF][:MAX_SUGGESTIONS]

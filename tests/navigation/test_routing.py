@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import difflib
 import heapq
 import json
 import random
@@ -356,6 +357,34 @@ def test_candidates_sort_tags_with_digits_int_refuses() -> None:
     with pytest.raises(UnknownDestination) as caught:
         resolve_destination(g, "room")
     assert [c["tag"] for c in caught.value.extra["candidates"]] == ["room0", "room1²"]
+
+
+def test_unknown_destination_compares_in_full_only_what_can_be_suggested(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """SequenceMatcher.ratio() on every text of every place took 2.4 s for 2,000 places;
+    its cheap upper bounds rule out what cannot reach SUGGESTION_CUTOFF."""
+    calls = 0
+    ratio = difflib.SequenceMatcher.ratio
+
+    def counted(self: difflib.SequenceMatcher) -> float:
+        nonlocal calls
+        calls += 1
+        return ratio(self)
+
+    monkeypatch.setattr(difflib.SequenceMatcher, "ratio", counted)
+    g = BuildingGraph.from_spec(
+        [{"tag": f"floor{i % 40}/room_{i}", "name": f"Floor {i % 40} room {i} north wing"}
+         for i in range(500)], []
+    )
+    with pytest.raises(UnknownDestination) as caught:
+        resolve_destination(g, "x" * 200)
+    assert caught.value.extra["candidates"] == [] and calls == 0
+    with pytest.raises(UnknownDestination) as caught:
+        resolve_destination(g, "room 12 north wong")
+    assert caught.value.extra["candidates"][0] == {
+        "tag": "floor12/room_12", "name": "Floor 12 room 12 north wing"
+    }
 
 
 def test_empty_destination() -> None:
