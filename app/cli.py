@@ -21,11 +21,15 @@ from collections.abc import Callable, Iterator
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from app.remote import error_detail
 
-__all__ = ["main", "SUBCOMMANDS", "ManifestRow", "read_manifest"]
+if TYPE_CHECKING:
+    from app.schemas.graph import GraphIn
+    from app.services.graph import EdgeSpec, NodeSpec
+
+__all__ = ["main", "SUBCOMMANDS", "ManifestRow", "read_manifest", "read_graph"]
 
 Configure = Callable[[argparse.ArgumentParser], None]
 Run = Callable[[argparse.Namespace], int]
@@ -54,7 +58,11 @@ def read_manifest(manifest: Path, allow_outside: bool = False) -> list[ManifestR
     ``allow_outside``; refuses missing files. Raises ``CliError``.
     """
     root = manifest.resolve().parent
-    with manifest.open(newline="", encoding="utf-8") as handle:
+    try:
+        handle = manifest.open(newline="", encoding="utf-8")
+    except OSError as exc:
+        raise CliError(f"{manifest}: cannot read the manifest: {exc.strerror or exc}") from None
+    with handle:
         reader = csv.DictReader(handle)
         missing = {"path", "tag"} - set(reader.fieldnames or [])
         if missing:
@@ -79,6 +87,44 @@ def read_manifest(manifest: Path, allow_outside: bool = False) -> list[ManifestR
                 raise CliError(f"{manifest}:{line}: frame {frame!r} is not an integer") from None
             rows.append(ManifestRow(line, resolved, tag, (record.get("walk") or "").strip() or None, order))
     return rows
+
+
+def read_graph(path: Path) -> GraphIn:
+    """The graph document in ``path``, checked as ``PUT /graph`` checks it, so a bad file
+    is reported before anything is created. Raises ``CliError`` naming the file."""
+    from pydantic import ValidationError
+
+    from app.errors import InvalidGraph
+    from app.schemas.graph import GraphIn
+    from app.services import graph
+
+    try:
+        document = json.loads(path.read_text(encoding="utf-8"))
+    except OSError as exc:
+        raise CliError(f"{path}: cannot read the graph: {exc.strerror or exc}") from None
+    except UnicodeDecodeError as exc:
+        raise CliError(f"{path}: the graph is not UTF-8 text ({exc.reason} at byte {exc.start})") from None
+    except json.JSONDecodeError as exc:
+        raise CliError(f"{path}:{exc.lineno}:{exc.colno}: the graph is not valid JSON: {exc.msg}") from None
+    try:
+        body = GraphIn.model_validate(document)
+    except ValidationError as exc:
+        problems = "; ".join(f"{'.'.join(str(part) for part in error['loc']) or 'graph'}: {error['msg']}"
+                             for error in exc.errors())
+        raise CliError(f"{path}: invalid graph: {problems}") from None
+    try:
+        graph.validate_graph(*_graph_specs(body))
+    except InvalidGraph as exc:
+        raise CliError(f"{path}: invalid graph: {exc.detail}") from None
+    return body
+
+
+def _graph_specs(body: GraphIn) -> tuple[list[NodeSpec], list[EdgeSpec]]:
+    """The nodes and edges of a checked document, as ``services.graph`` takes them."""
+    from app.services.graph import EdgeSpec, NodeSpec
+
+    return ([NodeSpec(n.tag, n.name, n.floor, n.x, n.y) for n in body.nodes],
+            [EdgeSpec(e.from_, e.to, e.steps, e.via, e.bidirectional) for e in body.edges])
 
 
 def _progress_bar(total: int, unit: str, desc: str):
@@ -110,11 +156,19 @@ class _Local:
 
     def building(self, ref: str, create: bool) -> int:
         from app.db import session_scope
+        from app.errors import NotFound
         from app.services import buildings
 
         with session_scope(self.session_factory) as session:
-            if ref.isdigit():
-                return buildings.get_building(session, int(ref)).id
+            # isascii too: "²" is a digit to isdigit that int() refuses.
+            if ref.isascii() and ref.isdigit():
+                try:
+                    return buildings.get_building(session, int(ref)).id
+                except NotFound:
+                    # No building has that id: it may be a building's name ("2024").
+                    if (named := buildings.find_building(session, ref)) is None:
+                        raise
+                    return named.id
             found = buildings.find_building(session, ref)
             if found is not None:
                 return found.id
@@ -124,18 +178,12 @@ class _Local:
             print(f"created building {building.id} ({ref})", file=sys.stderr)
             return building.id
 
-    def put_graph(self, building_id: int, document: dict) -> None:
+    def put_graph(self, building_id: int, body: GraphIn) -> None:
         from app.db import session_scope
-        from app.schemas.graph import GraphIn
         from app.services import graph
 
-        body = GraphIn.model_validate(document)
         with session_scope(self.session_factory) as session:
-            graph.replace_graph(
-                session, building_id,
-                [graph.NodeSpec(n.tag, n.name, n.floor, n.x, n.y) for n in body.nodes],
-                [graph.EdgeSpec(e.from_, e.to, e.steps, e.via, e.bidirectional) for e in body.edges],
-            )
+            graph.replace_graph(session, building_id, *_graph_specs(body))
 
     def tags(self, building_id: int) -> set[str]:
         from app.services import graph
@@ -194,19 +242,28 @@ class _Remote:
             raise _RemoteError(response.status_code, str(detail))
         return response.json() if response.content else None
 
-    def building(self, ref: str, create: bool) -> int:
-        if ref.isdigit():
-            return self._check(self.http.get(f"/v1/buildings/{ref}"))["id"]
+    def _named(self, name: str) -> int | None:
         for building in self._check(self.http.get("/v1/buildings"))["buildings"]:
-            if building["name"] == ref:
+            if building["name"] == name:
                 return building["id"]
+        return None
+
+    def building(self, ref: str, create: bool) -> int:
+        if ref.isascii() and ref.isdigit():  # as _Local.building
+            response = self.http.get(f"/v1/buildings/{ref}")
+            if response.status_code == 404 and (named := self._named(ref)) is not None:
+                return named
+            return self._check(response)["id"]
+        if (named := self._named(ref)) is not None:
+            return named
         if not create:
             raise CliError(f"no building named {ref!r}")
         building = self._check(self.http.post("/v1/buildings", json={"name": ref}))
         print(f"created building {building['id']} ({ref})", file=sys.stderr)
         return building["id"]
 
-    def put_graph(self, building_id: int, document: dict) -> None:
+    def put_graph(self, building_id: int, body: GraphIn) -> None:
+        document = body.model_dump(mode="json", by_alias=True)
         self._check(self.http.put(f"/v1/buildings/{building_id}/graph", json=document))
 
     def tags(self, building_id: int) -> set[str]:
@@ -345,12 +402,14 @@ def configure_import(parser: argparse.ArgumentParser) -> None:
 def run_import(args: argparse.Namespace) -> int:
     if args.batch < 1:
         raise CliError("--batch must be at least 1")
+    # Both files are read and checked first: a mistake in either creates no building.
     rows = read_manifest(args.manifest, allow_outside=args.allow_outside)
+    body = read_graph(args.graph) if args.graph else None
     backend = _backend(args)
     try:
         building_id = backend.building(args.building, create=True)
-        if args.graph:
-            backend.put_graph(building_id, json.loads(args.graph.read_text(encoding="utf-8")))
+        if body is not None:
+            backend.put_graph(building_id, body)
         unknown = sorted({row.tag for row in rows} - backend.tags(building_id))
         if unknown:
             raise CliError(f"{len(unknown)} manifest tag(s) are not nodes of building {building_id}: "

@@ -85,6 +85,72 @@ def test_unknown_tags_without_graph_fail_cleanly(tmp_path, database_factory, mon
     assert "not nodes" in capsys.readouterr().err
 
 
+def _building_names() -> list[str]:
+    from app.config import Settings
+    from app.db import create_engine_from_settings, create_session_factory, migrate_to_head
+    from app.services import buildings
+
+    settings = Settings()
+    migrate_to_head(settings.database_url)  # the import may have stopped before it did
+    engine = create_engine_from_settings(settings)
+    try:
+        with create_session_factory(engine)() as session:
+            return [building.name for building in buildings.list_buildings(session)]
+    finally:
+        engine.dispose()
+
+
+@pytest.mark.parametrize("content,says", [
+    ('{"nodes": [{"tag": "hall", "name": "Hall"},', "graph.json:1:44: the graph is not valid JSON: Expecting value"),
+    ('{"nodes": [{"tag": "hall", "name": "Hall"}], "edges": [{"from": "hall", "to": "lift", "steps": "many"}]}',
+     "graph.json: invalid graph: edges.0.steps: Input should be a valid integer"),
+    ('[1, 2]', "graph.json: invalid graph: graph: Input should be a valid dictionary"),
+    ('{"nodes": [{"tag": "hall", "name": " "}]}', "graph.json: invalid graph: nodes[0]: name must be a non-empty"),
+    (None, "graph.json: cannot read the graph: No such file or directory"),
+])
+def test_a_bad_graph_file_is_reported_before_anything_is_created(tmp_path, database_factory, monkeypatch, capsys,
+                                                                 content, says):
+    """Once a JSON syntax error or a missing file was a traceback, a schema error "invalid
+    configuration", and the building was created before the graph was read."""
+    manifest, _ = write_dataset(tmp_path / "data", views=1)
+    graph = tmp_path / "graph.json"
+    if content is not None:
+        graph.write_text(content)
+    monkeypatch.setenv("WAYFINDER_DATABASE_URL", database_factory("cli"))
+    assert main(["import", "Tower", str(manifest), "--graph", str(graph)]) == 2
+    err = capsys.readouterr().err
+    assert says in err and "Traceback" not in err and "configuration" not in err
+    assert _building_names() == []
+
+
+def test_a_missing_manifest_is_reported(tmp_path, database_factory, monkeypatch, capsys):
+    monkeypatch.setenv("WAYFINDER_DATABASE_URL", database_factory("cli"))
+    assert main(["import", "Tower", str(tmp_path / "nope.csv")]) == 2
+    assert "nope.csv: cannot read the manifest: No such file or directory" in capsys.readouterr().err
+
+
+def test_building_references(tmp_path, database_factory, monkeypatch):
+    from app.cli import _Local
+    from app.db import session_scope
+    from app.errors import NotFound
+    from app.services import buildings
+
+    monkeypatch.setenv("WAYFINDER_DATABASE_URL", database_factory("cli"))
+    local = _Local()
+    try:
+        with session_scope(local.session_factory) as session:
+            first, named = buildings.create_building(session, "Tower").id, buildings.create_building(session, "2024").id
+        assert local.building(str(first), create=False) == first
+        assert local.building("2024", create=False) == named  # no building has id 2024
+        # "²" is a digit to str.isdigit, and int() refused it with a ValueError
+        with pytest.raises(CliError, match="no building named '²'"):
+            local.building("²", create=False)
+        with pytest.raises(NotFound):
+            local.building("77", create=False)
+    finally:
+        local.close()
+
+
 def _free_port() -> int:
     with socket.socket() as sock:
         sock.bind(("127.0.0.1", 0))
