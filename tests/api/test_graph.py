@@ -3,6 +3,7 @@ from pathlib import Path
 
 import pytest
 
+from app.services.graph import MAX_EDGES, MAX_NODES
 from tests.utils import scenes
 
 DATASET_GRAPH = Path(__file__).resolve().parents[3] / "shared" / "datasets" / "ie-tower-dev" / "graph.json"
@@ -91,3 +92,65 @@ def test_replacing_keeps_node_ids_and_refuses_to_orphan_images(app_client, admin
     assert app_client.put(url, json=renamed, headers=admin_headers).status_code == 200
     listed = app_client.get(f"/v1/buildings/{building}/images?tag=b", headers=admin_headers).json()["images"]
     assert [image["id"] for image in listed] == [image_id]
+
+
+@pytest.mark.parametrize("node,message", [
+    ({"tag": "a", "name": "   "}, "nodes[0]: name must be a non-empty string"),
+    ({"tag": "a", "name": "A", "x": 1.0}, "nodes[0]: x and y must be given together"),
+])
+def test_a_graph_the_readers_would_refuse_is_not_stored(app_client, admin_headers, building, node, message):
+    """The upload is checked as the graph is read back (route, localize, training): once
+    such a graph was stored with a 200, every one of those answered invalid_graph."""
+    url = f"/v1/buildings/{building}/graph"
+    edges = [{"from": "a", "to": "b", "steps": 3}]
+    assert app_client.put(url, json={"nodes": [{"tag": "a", "name": "A"}, {"tag": "b", "name": "B"}],
+                                     "edges": edges}, headers=admin_headers).status_code == 200
+    response = app_client.put(url, json={"nodes": [node, {"tag": "b", "name": "B"}], "edges": edges},
+                              headers=admin_headers)
+    assert response.status_code == 422
+    assert response.json()["error"] == "invalid_graph"
+    assert message in response.json()["detail"]
+    route = app_client.get(f"/v1/buildings/{building}/route", params={"from": "a", "to": "b"})
+    assert route.status_code == 200, route.text  # the graph before still serves
+
+
+def _one_edge(edge=None, node=None):
+    return {"nodes": [{"tag": "a", "name": "A", **(node or {})}, {"tag": "b", "name": "B"}],
+            "edges": [{"from": "a", "to": "b", "steps": 3, **(edge or {})}]}
+
+
+@pytest.mark.parametrize("document,field", [
+    (_one_edge(edge={"steps": True}), "edges.0.steps"),
+    (_one_edge(edge={"steps": "12"}), "edges.0.steps"),
+    (_one_edge(edge={"steps": 12.0}), "edges.0.steps"),
+    (_one_edge(edge={"bidirectional": "yes"}), "edges.0.bidirectional"),
+    (_one_edge(edge={"bidirectional": 1}), "edges.0.bidirectional"),
+    (_one_edge(node={"floor": True}), "nodes.0.floor"),
+    (_one_edge(node={"floor": "2"}), "nodes.0.floor"),
+    (_one_edge(node={"x": "1", "y": 1}), "nodes.0.x"),
+    (_one_edge(node={"x": 1, "y": True}), "nodes.0.y"),
+    (_one_edge(node={"x": 1e308, "y": 1}), "nodes.0.x"),
+    (_one_edge(node={"x": 0, "y": -1.5e9}), "nodes.0.y"),
+])
+def test_values_of_the_wrong_type_or_too_large_are_refused(app_client, admin_headers, building, document, field):
+    """Not coerced: true, "12" and "yes" were stored as 1, 12 and true."""
+    response = app_client.put(f"/v1/buildings/{building}/graph", json=document, headers=admin_headers)
+    assert response.status_code == 422, response.text
+    assert response.json()["detail"].startswith(f"{field}: ")
+
+
+def test_integer_coordinates_are_numbers(app_client, admin_headers, building):
+    document = _one_edge(node={"x": 3, "y": -1_000_000_000, "floor": -2})
+    response = app_client.put(f"/v1/buildings/{building}/graph", json=document, headers=admin_headers)
+    assert response.status_code == 200, response.text
+    assert response.json()["nodes"][0] == {"tag": "a", "name": "A", "floor": -2, "x": 3.0, "y": -1e9}
+
+
+@pytest.mark.parametrize("nodes,edges,limit", [(MAX_NODES + 1, 0, f"at most {MAX_NODES}"),
+                                               (3, MAX_EDGES + 1, f"at most {MAX_EDGES}")])
+def test_graph_size_is_bounded(app_client, admin_headers, building, nodes, edges, limit):
+    document = {"nodes": [{"tag": f"n{i}", "name": f"N{i}"} for i in range(nodes)],
+                "edges": [{"from": "n0", "to": "n1", "steps": 1}] * edges}
+    response = app_client.put(f"/v1/buildings/{building}/graph", json=document, headers=admin_headers)
+    assert response.status_code == 422
+    assert limit in response.json()["detail"]

@@ -2,8 +2,12 @@
 
 from __future__ import annotations
 
+import difflib
+import heapq
 import json
 import random
+import tracemalloc
+import unicodedata
 from pathlib import Path
 from typing import Any
 
@@ -83,6 +87,74 @@ def test_dijkstra_matches_brute_force(seed: int) -> None:
             for leg in route.legs:
                 assert g.link(leg.source, leg.target) is not None
     assert reached > 0
+
+
+def reference_route(
+    g: BuildingGraph, source: str, target: str
+) -> tuple[int, tuple[str, ...]] | None:
+    """The former Dijkstra, which kept each route's whole path (quadratic on a corridor):
+    (steps, legs, path) is a total order that extending a route preserves, so it returns
+    the brute force's answer; it stands in for it where enumerating paths is too slow."""
+    heap = [(0, 0, (source,))]
+    done: set[str] = set()
+    while heap:
+        steps, n_legs, path = heapq.heappop(heap)
+        if path[-1] in done:
+            continue
+        done.add(path[-1])
+        if path[-1] == target:
+            return steps, path
+        for link in g.links(path[-1]):
+            if link.target not in done:
+                heapq.heappush(heap, (steps + link.steps, n_legs + 1, (*path, link.target)))
+    return None
+
+
+def grid_spec(side: int) -> tuple[list, list]:
+    """A side x side grid of one-step corridors: a great many routes of equal steps."""
+    nodes = [{"tag": f"r{r}c{c}", "name": f"R{r}C{c}"} for r in range(side) for c in range(side)]
+    edges = [{"from": f"r{r}c{c}", "to": f"r{r + dr}c{c + dc}", "steps": 1}
+             for r in range(side) for c in range(side) for dr, dc in ((0, 1), (1, 0))
+             if r + dr < side and c + dc < side]
+    return nodes, edges
+
+
+@pytest.mark.parametrize(
+    "spec",
+    [grid_spec(6), *(random_spec(seed, 30, 60) for seed in range(4))],
+    ids=["grid", "random0", "random1", "random2", "random3"],
+)
+def test_dijkstra_matches_the_path_keeping_dijkstra(spec: tuple[list, list]) -> None:
+    g = BuildingGraph.from_spec(*spec)
+    for source in g.tags:
+        for target in g.tags:
+            if source == target:
+                continue
+            truth = reference_route(g, source, target)
+            if truth is None:
+                with pytest.raises(InvalidInput):
+                    shortest_route(g, source, target)
+            else:
+                route = shortest_route(g, source, target)
+                assert (route.total_steps, route.tags) == truth
+
+
+def test_a_long_corridor_costs_memory_in_proportion_to_its_length() -> None:
+    """Keeping each place's whole path made a 3,000-place corridor hold ~4.5 million
+    references (tens of MB); predecessor links keep it to a few per place."""
+    n = 3000
+    g = BuildingGraph.from_spec(
+        [{"tag": f"n{i}", "name": f"N{i}"} for i in range(n)],
+        [{"from": f"n{i}", "to": f"n{i + 1}", "steps": 1} for i in range(n - 1)],
+    )
+    tracemalloc.start()
+    try:
+        route = shortest_route(g, "n0", f"n{n - 1}")
+        _, peak = tracemalloc.get_traced_memory()
+    finally:
+        tracemalloc.stop()
+    assert route.total_steps == n - 1 and route.tags == tuple(f"n{i}" for i in range(n))
+    assert peak < 5_000_000
 
 
 def test_route_does_not_depend_on_spec_order() -> None:
@@ -248,6 +320,71 @@ def test_unknown_destination_suggests_close_names() -> None:
     with pytest.raises(UnknownDestination) as caught:
         resolve_destination(PLACES, "zzzz")
     assert caught.value.extra["candidates"] == []
+
+
+NFD = unicodedata.normalize("NFD", "Café")  # "Cafe" and a combining acute accent
+UNICODE_PLACES = BuildingGraph.from_spec(
+    [
+        {"tag": "f1/" + NFD.lower(), "name": NFD + " du coin"},
+        {"tag": "f1/strasse", "name": "Straße"},
+        {"tag": "f1/lobby", "name": "Lobby"},
+        {"tag": "f2/ｌｉｆｔ", "name": "Lift"},  # a fullwidth tag
+    ],
+    [],
+)
+
+
+@pytest.mark.parametrize(
+    ("query", "tag"),
+    [
+        ("Café du coin", "f1/" + NFD.lower()),  # composed query, decomposed name
+        ("café", "f1/" + NFD.lower()),  # a prefix, across the forms
+        ("f1/café", "f1/" + NFD.lower()),  # the tag, composed
+        ("ＬＯＢＢＹ", "f1/lobby"),  # fullwidth letters
+        ("STRASSE", "f1/strasse"),
+        ("f2/lift", "f2/ｌｉｆｔ"),  # the exact tag in its NFKC form
+    ],
+)
+def test_resolve_destination_across_unicode_forms(query: str, tag: str) -> None:
+    assert resolve_destination(UNICODE_PLACES, query) == tag
+
+
+def test_candidates_sort_tags_with_digits_int_refuses() -> None:
+    """'²' is a digit to str.isdigit but not to int(): sorting such a tag raised ValueError."""
+    g = BuildingGraph.from_spec(
+        [{"tag": "room1²", "name": "Room one"}, {"tag": "room0", "name": "Room two"}], []
+    )
+    with pytest.raises(UnknownDestination) as caught:
+        resolve_destination(g, "room")
+    assert [c["tag"] for c in caught.value.extra["candidates"]] == ["room0", "room1²"]
+
+
+def test_unknown_destination_compares_in_full_only_what_can_be_suggested(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """SequenceMatcher.ratio() on every text of every place took 2.4 s for 2,000 places;
+    its cheap upper bounds rule out what cannot reach SUGGESTION_CUTOFF."""
+    calls = 0
+    ratio = difflib.SequenceMatcher.ratio
+
+    def counted(self: difflib.SequenceMatcher) -> float:
+        nonlocal calls
+        calls += 1
+        return ratio(self)
+
+    monkeypatch.setattr(difflib.SequenceMatcher, "ratio", counted)
+    g = BuildingGraph.from_spec(
+        [{"tag": f"floor{i % 40}/room_{i}", "name": f"Floor {i % 40} room {i} north wing"}
+         for i in range(500)], []
+    )
+    with pytest.raises(UnknownDestination) as caught:
+        resolve_destination(g, "x" * 200)
+    assert caught.value.extra["candidates"] == [] and calls == 0
+    with pytest.raises(UnknownDestination) as caught:
+        resolve_destination(g, "room 12 north wong")
+    assert caught.value.extra["candidates"][0] == {
+        "tag": "floor12/room_12", "name": "Floor 12 room 12 north wing"
+    }
 
 
 def test_empty_destination() -> None:
