@@ -87,6 +87,41 @@ def test_an_index_stored_without_match_codes_still_serves(settings_factory, make
         (m["image_id"], m["inliers"]) for m in before["matches"]]
 
 
+def test_a_format_1_index_still_loads_after_a_training_re_analysed_its_features(settings_factory, make_client,
+                                                                               admin_headers):
+    """A format-1 index is rebuilt from the images' stored features, which a full training
+    after a feature-settings change overwrites before its k-means: had that training
+    failed, or had another process loaded the index meanwhile, the old version could no
+    longer be loaded. The training stores it whole (format 2) first."""
+    from app.serving import load_serving_index
+
+    settings = settings_factory()
+    with make_client(settings) as client:
+        building_id, info = build_trained(client, admin_headers)
+        before = _localize(client, building_id, info)
+    engine = create_engine_from_url(settings.database_url)
+    with engine.begin() as connection:
+        old_id, blob = connection.execute(text("SELECT id, blob FROM indexes WHERE building_id = :b"),
+                                          {"b": building_id}).one()
+        connection.execute(text("UPDATE indexes SET blob = :blob WHERE id = :i"),
+                           {"blob": MapIndex.without_matching(blob), "i": old_id})
+    engine.dispose()
+    changed = settings.model_copy(update={"feature_long_side": 480})  # every stored feature is now stale
+    with make_client(changed) as client:
+        job = client.post(f"/v1/buildings/{building_id}/train", json={"vocabulary_size": 50}, headers=admin_headers)
+        assert wait_for_job(client, job.json()["job_id"], admin_headers)["result"]["images_reanalysed"] == 6
+        with client.app.state.session_factory() as session:
+            old = load_serving_index(session, building_id, old_id)
+        assert old.version == 1 and old.map_index.size == 6
+    with make_client(settings) as client:  # serving version 1 again, from the stored blob
+        with client.app.state.session_factory() as session, session.begin():
+            session.execute(text("UPDATE buildings SET serving_index_id = :i"), {"i": old_id})
+            session.execute(text("DELETE FROM indexes WHERE id != :i"), {"i": old_id})
+    with make_client(settings) as client:
+        after = _localize(client, building_id, info)
+    assert (after["index_version"], after["tag"], after["confidence"]) == (1, before["tag"], before["confidence"])
+
+
 def test_an_index_that_starts_serving_has_its_photo_graph_built_before_the_first_photo(settings_factory, make_client,
                                                                                         admin_headers):
     from dataclasses import replace

@@ -29,7 +29,7 @@ from sqlalchemy import func, select
 from sqlalchemy.orm import Session, sessionmaker
 
 from app.config import Settings
-from app.db import session_scope
+from app.db import read_large_binary, session_scope
 from app.errors import Conflict, TooFewImages
 from app.models import Building, Image, ImageFeatures, MapIndexRecord, Node, Vocabulary, utcnow
 from app.services.buildings import get_building
@@ -199,12 +199,37 @@ def _reanalyse_in_batches(session_factory: sessionmaker[Session], settings: Sett
     on its own; an interrupted run leaves the rest for the next training."""
     if not image_ids:
         return
+    _store_serving_index_whole(session_factory, image_ids)
     with ThreadPoolExecutor(max_workers=max(1, settings.cpu_workers)) as pool:
         for start in range(0, len(image_ids), REANALYSE_BATCH):
             report(0.0, f"re-analysing {len(image_ids)} images made with other feature settings "
                         f"({start} done)")
             with session_scope(session_factory) as session:
                 reanalyse(session, settings, image_ids[start : start + REANALYSE_BATCH], pool.map)
+
+
+def _store_serving_index_whole(session_factory: sessionmaker[Session], image_ids: list[int]) -> None:
+    """Store a format-1 serving index (an older release's) as format 2 before its images'
+    features are re-analysed.
+
+    A format-1 blob has no keypoints or match codes: loading it rebuilds them from the
+    stored features, which the re-analysis overwrites batch by batch. Had the training then
+    failed, or had another process loaded the index meanwhile, the previous index could no
+    longer be loaded ("750 keypoints but 1100 words") and the building answered 409 where
+    it should have kept serving. The format-2 blob carries the same index whole.
+    """
+    with session_scope(session_factory) as session:
+        building_ids = set(session.scalars(select(Image.building_id).where(Image.id.in_(image_ids))))
+        for building in session.scalars(select(Building).where(Building.id.in_(building_ids))):
+            index_id = building.serving_index_id
+            if index_id is None:
+                continue
+            blob = read_large_binary(session, select(MapIndexRecord.blob).where(MapIndexRecord.id == index_id))
+            if blob is None or MapIndex.carries_matching(blob):
+                continue
+            whole = load_serving_index(session, building.id, index_id).map_index.to_bytes()
+            session.get(MapIndexRecord, index_id).blob = whole
+            session.flush()
 
 
 def train_building(
