@@ -22,6 +22,20 @@ def _localize(client, building_id: int, info) -> dict:
     return response.json()
 
 
+def _store_as_format_1(database_url: str, building_id: int) -> int:
+    """Rewrite the building's one index as an older release stored it, without keypoints
+    and match codes (format 1); returns its id."""
+    engine = create_engine_from_url(database_url)
+    with engine.begin() as connection:
+        index_id, blob = connection.execute(text("SELECT id, blob FROM indexes WHERE building_id = :b"),
+                                            {"b": building_id}).one()
+        assert MapIndex.carries_matching(blob)
+        connection.execute(text("UPDATE indexes SET blob = :blob WHERE id = :i"),
+                           {"blob": MapIndex.without_matching(blob), "i": index_id})
+    engine.dispose()
+    return index_id
+
+
 def test_a_second_process_serves_what_the_first_trained_and_never_goes_back(settings_factory, make_client,
                                                                              admin_headers):
     settings = settings_factory()
@@ -70,14 +84,7 @@ def test_an_index_stored_without_match_codes_still_serves(settings_factory, make
     with make_client(settings) as client:
         building_id, info = build_trained(client, admin_headers)
         before = _localize(client, building_id, info)
-    engine = create_engine_from_url(settings.database_url)
-    with engine.begin() as connection:
-        index_id, blob = connection.execute(text("SELECT id, blob FROM indexes WHERE building_id = :b"),
-                                            {"b": building_id}).one()
-        assert MapIndex.carries_matching(blob)
-        connection.execute(text("UPDATE indexes SET blob = :blob WHERE id = :i"),
-                           {"blob": MapIndex.without_matching(blob), "i": index_id})
-    engine.dispose()
+    _store_as_format_1(settings.database_url, building_id)
     with make_client(settings) as client:
         after = _localize(client, building_id, info)
         assert client.app.state.registry.peek(building_id)[0].map_index.descriptors[0].dtype == np.float32
@@ -99,13 +106,7 @@ def test_a_format_1_index_still_loads_after_a_training_re_analysed_its_features(
     with make_client(settings) as client:
         building_id, info = build_trained(client, admin_headers)
         before = _localize(client, building_id, info)
-    engine = create_engine_from_url(settings.database_url)
-    with engine.begin() as connection:
-        old_id, blob = connection.execute(text("SELECT id, blob FROM indexes WHERE building_id = :b"),
-                                          {"b": building_id}).one()
-        connection.execute(text("UPDATE indexes SET blob = :blob WHERE id = :i"),
-                           {"blob": MapIndex.without_matching(blob), "i": old_id})
-    engine.dispose()
+    old_id = _store_as_format_1(settings.database_url, building_id)
     changed = settings.model_copy(update={"feature_long_side": 480})  # every stored feature is now stale
     with make_client(changed) as client:
         job = client.post(f"/v1/buildings/{building_id}/train", json={"vocabulary_size": 50}, headers=admin_headers)
