@@ -26,11 +26,18 @@ from typing import Any
 
 from app.errors import InvalidGraph, NotFound
 
-__all__ = ["VIAS", "MAX_COORDINATE", "Place", "Link", "BuildingGraph", "validate_graph_spec"]
+__all__ = ["VIAS", "MAX_COORDINATE", "MAX_STEPS", "MAX_NODES", "MAX_EDGES", "Place", "Link", "BuildingGraph",
+           "validate_graph_spec"]
 
 #: The largest absolute ``x`` or ``y``. Any building fits well inside it, and it keeps the
 #: differences and products of ``app.navigation.instructions`` far from overflowing.
 MAX_COORDINATE = 1e9
+#: The most steps one edge may carry.
+MAX_STEPS = 1_000_000
+#: The most nodes and edges a graph may have. Every route and every destination the user
+#: names is worked out over the whole graph, per request; these bounds keep that cheap.
+MAX_NODES = 5_000
+MAX_EDGES = 20_000
 
 #: The ways of getting from one place to the next, in tie-breaking order.
 VIAS: tuple[str, ...] = ("walk", "stairs", "elevator")

@@ -4,8 +4,7 @@ from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
-from app.navigation.graph import MAX_COORDINATE
-from app.services.graph import MAX_EDGES, MAX_NODES
+from app.navigation.graph import MAX_COORDINATE, MAX_EDGES, MAX_NODES
 
 __all__ = ["NodeIn", "EdgeIn", "GraphIn", "GraphOut"]
 

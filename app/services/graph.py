@@ -20,13 +20,7 @@ from sqlalchemy.orm import Session
 
 from app.errors import InvalidGraph, NotFound
 from app.models import VIA_VALUES, Building, Edge, Image, Node
-from app.navigation.graph import validate_graph_spec
-
-MAX_STEPS = 1_000_000
-#: The most nodes and edges a graph may have. Every route and every destination the user
-#: names is worked out over the whole graph, per request; these bounds keep that cheap.
-MAX_NODES = 5_000
-MAX_EDGES = 20_000
+from app.navigation.graph import MAX_EDGES, MAX_NODES, MAX_STEPS, validate_graph_spec
 
 __all__ = ["MAX_STEPS", "MAX_NODES", "MAX_EDGES", "NodeSpec", "EdgeSpec", "validate_graph", "graph_spec",
            "replace_graph", "get_graph", "node_by_tag", "nodes_by_tag"]
