@@ -182,15 +182,25 @@ class BoundAndAudit:
             await self.app(scope, receive, send)
             return
 
+        answered = False
+
         async def audited_send(message: Message) -> None:
+            nonlocal answered
             if message["type"] == "http.response.start":
+                answered = True
                 await run_in_threadpool(_audit, Request(scope), message["status"])
             await send(message)
 
         if not token_matches(presented, self.settings.admin_token):
             await _error_response(Unauthorized(ADMIN_TOKEN_REQUIRED))(scope, receive, audited_send)
             return
-        await self.app(scope, receive, audited_send)
+        try:
+            await self.app(scope, receive, audited_send)
+        except Exception:
+            # The 500 is sent by Starlette's outermost middleware, past this one: audit it here.
+            if not answered:
+                await run_in_threadpool(_audit, Request(scope), 500)
+            raise
 
 
 def _install_middleware(app: FastAPI, settings: Settings) -> None:

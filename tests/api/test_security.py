@@ -152,3 +152,23 @@ def test_a_request_without_its_token_is_refused_before_its_body_is_read(settings
         with client.app.state.session_factory() as session:
             audited = [(row.method, row.actor, row.outcome_status) for row in session.query(AuditLog)]
         assert audited == ([] if path.endswith("/localize") else [("POST", "anonymous", 401)])
+
+
+def test_an_admin_mutation_that_fails_unexpectedly_is_audited_as_a_500(settings_factory, admin_headers):
+    from fastapi.testclient import TestClient
+
+    from app.main import create_app
+    from app.models import AuditLog
+
+    app = create_app(settings_factory())
+
+    def fails() -> None:
+        raise RuntimeError("a bug")
+
+    app.add_api_route("/v1/buildings/{building_id}/fails", fails, methods=["POST"])
+    with TestClient(app, raise_server_exceptions=False) as client:
+        response = client.post("/v1/buildings/1/fails", headers=admin_headers)
+        assert response.status_code == 500 and response.json()["error"] == "internal_error"
+        with client.app.state.session_factory() as session:
+            audited = [(row.method, row.actor, row.outcome_status) for row in session.query(AuditLog)]
+    assert audited == [("POST", "admin", 500)]
