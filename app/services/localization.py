@@ -354,7 +354,11 @@ def answer(
 
     if scorer == "fabmap":
         # A sequence's probability: the mean posterior of each view at its place on the path.
-        probability = sum(r.place_scores.get(t, 0.0) for r, t in zip(results, path, strict=True)) / len(results)
+        # Without the sequence test the answer is the current view's alone, and so is its
+        # probability: the other photos neither lower nor raise it.
+        combined = "sequence" in chosen and len(results) > 1
+        probability = (sum(r.place_scores.get(t, 0.0) for r, t in zip(results, path, strict=True)) / len(results)
+                       if combined else current.place_scores.get(tag, 0.0) if tag is not None else 0.0)
         status, confidence = localizer.fabmap_decide(probability, tag is not None, settings.fabmap_threshold)
     else:
         status, confidence = decide(settings, config, evidence, current.verified, tag, index.calibration)
@@ -386,10 +390,15 @@ def answer(
     }
     unreachable: InvalidInput | None = None
     if target is not None and status == "localized" and tag is not None:
-        try:
-            body["route"] = route_body(graph, shortest_route(graph, tag, target))
-        except InvalidInput as exc:  # the two places are not connected
-            unreachable = exc
+        if tag not in graph:
+            # Its images still serve from the index in memory, after the graph dropped it.
+            unreachable = InvalidInput(f"no route from {tag!r}: that place is no longer in the building's graph",
+                                       extra={"from": tag, "to": target})
+        else:
+            try:
+                body["route"] = route_body(graph, shortest_route(graph, tag, target))
+            except InvalidInput as exc:  # the two places are not connected
+                unreachable = exc
     timings["answer"] = (time.perf_counter() - started) * 1000
     body["timings_ms"] = {k: round(v, 2) for k, v in timings.items()}
     if unreachable is not None:

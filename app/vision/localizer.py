@@ -583,12 +583,17 @@ def _evidence(
     )
 
 
+#: Relative to the largest place score of a sequence: how much staying at a place is
+#: preferred to moving when two paths score the same (``combine_sequence``).
+_STAY_TIE_BREAK = 1e-9
+
+
 def combine_sequence(views: list[ViewResult], adjacent: Adjacency | None) -> SequenceResult:
     """Combine views (current first, then earlier ones, most recent first).
 
     Viterbi over place tags: a view's score for a tag is its place score there (0 if
-    unseen); consecutive views must be at the same or adjacent places. The answer is
-    the current view's tag on the best path.
+    unseen); consecutive views must be at the same or adjacent places. Of equal paths,
+    the one that moves least wins. The answer is the current view's tag on the best path.
     """
     tags = sorted({t for v in views for t in v.place_scores})
     if not tags:
@@ -601,11 +606,15 @@ def combine_sequence(views: list[ViewResult], adjacent: Adjacency | None) -> Seq
                 if adjacent(tags[i], tags[j]):
                     allowed[i, j] = allowed[j, i] = True
     emission = np.array([[v.place_scores.get(t, 0.0) for t in tags] for v in views], np.float64)
+    # Of paths with equal totals, one that stays at a place wins over one that moves: a view
+    # that saw nothing (a blank photo) sits where the view next to it in time is, not at
+    # whichever neighbouring tag sorts first. The bonus is far below any real difference.
+    stay = np.eye(n_tags) * (_STAY_TIE_BREAK * max(1.0, float(np.abs(emission).max())))
     # Backward pass from the oldest view: best[i] = best total of views k.. given view k at tag i.
     best = emission[-1].copy()
     choices: list[np.ndarray] = []
     for k in range(len(views) - 2, -1, -1):
-        options = np.where(allowed, best[np.newaxis, :], -np.inf)
+        options = np.where(allowed, best[np.newaxis, :] + stay, -np.inf)
         choice = options.argmax(axis=1)
         best = emission[k] + options.max(axis=1)
         choices.append(choice)
@@ -615,7 +624,7 @@ def combine_sequence(views: list[ViewResult], adjacent: Adjacency | None) -> Seq
     for choice in choices:
         path.append(int(choice[path[-1]]))
     view_tags = [tags[i] for i in path]
-    total = float(best[start])
+    total = float(sum(emission[k, i] for k, i in enumerate(path)))  # without the tie-break bonus
     others = [float(best[i]) for i in range(n_tags) if i != start]
     second_total = max(others, default=0.0)
     n = len(views)

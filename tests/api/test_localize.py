@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from app.vision import features, quality
-from tests.conftest import build_trained
+from tests.conftest import build_trained, graph_for
 from tests.utils import scenes
 
 
@@ -432,3 +432,31 @@ def test_every_kind_of_answer_is_what_openapi_documents(trained_building):
     for broken in ({k: v for k, v in body.items() if k != "status"}, {**body, "status": "lost"}):
         with pytest.raises(pydantic.ValidationError):
             LocalizeAnswer.model_validate(broken)
+
+
+def test_with_fabmap_and_no_sequence_test_the_other_photos_do_not_move_the_answer(trained_building):
+    client, building_id, info = trained_building
+    url = f"/v1/buildings/{building_id}/localize"
+    query, _ = scenes.view(info.textures["place-2"], seed=21)
+    blank = _jpeg(np.full((480, 640), 128, np.uint8))
+    alone = client.post(url, files=[("images", _jpeg(query))], data={"scorer": "fabmap", "tests": "homography"}).json()
+    with_blank = client.post(url, files=[("images", _jpeg(query)), ("images", blank)],
+                             data={"scorer": "fabmap", "tests": "homography"}).json()
+    assert (with_blank["status"], with_blank["tag"], with_blank["confidence"]) == (
+        alone["status"], alone["tag"], alone["confidence"])
+    assert with_blank["confidence"] == round(with_blank["tests"]["fabmap"]["probability"], 4)
+
+
+def test_a_destination_from_a_place_dropped_from_the_graph_still_says_where_the_user_is(trained_building):
+    # The index keeps serving the deleted images of a place the new graph no longer has.
+    client, building_id, info = trained_building
+    for image_id in info.images["place-1"]:
+        assert client.delete(f"/v1/buildings/{building_id}/images/{image_id}", headers=info.headers).status_code == 204
+    assert client.put(f"/v1/buildings/{building_id}/graph", json=graph_for(["place-0", "place-2"]),
+                      headers=info.headers).status_code == 200
+    query, _ = scenes.view(info.textures["place-1"], seed=777)
+    url = f"/v1/buildings/{building_id}/localize"
+    assert client.post(url, files={"image": _jpeg(query)}).json()["tag"] == "place-1"
+    response = client.post(url, files={"image": _jpeg(query)}, data={"destination": "place-2"})
+    assert response.status_code == 422 and "no longer in the building's graph" in response.json()["detail"]
+    assert response.json()["localization"]["tag"] == "place-1"

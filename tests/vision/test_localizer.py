@@ -471,6 +471,17 @@ def test_combine_sequence_unverified_uses_similarity_evidence():
     assert result.evidence.top_similarity == pytest.approx(0.8)
 
 
+@pytest.mark.parametrize("earlier", [1, 4])
+def test_a_current_view_that_saw_nothing_stays_where_the_earlier_views_are(earlier):
+    # A-B-C in a row; the current photo is blank, the earlier ones show B (with a little of
+    # A and C). A current view at A, B or C followed by B scores the same, and A used to win
+    # because it sorts first.
+    views = [view({})] + [view({"B": 50.0, "A": 1.0, "C": 1.0}) for _ in range(earlier)]
+    result = localizer.combine_sequence(views, ab_bc)
+    assert result.tag == "B" and result.view_tags == ["B"] * (earlier + 1)
+    assert result.evidence.best_inliers == pytest.approx(50.0 * earlier / (earlier + 1), rel=1e-12)
+
+
 def test_combine_sequence_with_nothing_seen():
     empty = ViewResult(None, {}, [], confidence.Evidence(), True, {}, {})
     result = localizer.combine_sequence([empty, empty], None)
