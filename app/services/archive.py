@@ -8,8 +8,9 @@ Layout (format version 1)::
     features/000000.descriptors     uint8 (n, 128) raw SIFT
     index/vocabulary.f32            float32 (k, 128) centroids
     index/map_index.npz             ``MapIndex.to_bytes()`` of the serving index, as stored
-                                    but without its keypoints and match codes
-                                    (``MapIndex.without_matching``)
+                                    but for the images deleted since, and without its
+                                    keypoints and match codes (``MapIndex.without_matching``)
+                                    when the archived features rebuild them
 
 ``manifest.files`` lists every other member with its uncompressed size and sha256;
 import refuses an archive whose members differ from that list in any way.
@@ -17,9 +18,11 @@ import refuses an archive whose members differ from that list in any way.
 Image ids are not portable: the index blob names its images by their id in the
 exporting database. Each manifest image carries that id as ``source_id``; import
 stores the images (getting new ids), rebuilds the index from the blob with the
-features keyed by ``source_id`` (recomputing the match codes from them: an archive's
-own codes are neither carried nor trusted), swaps in the new ids and stores the
-re-serialised blob. The rows, words, tf-idf, projection and calibration are untouched,
+features keyed by ``source_id`` (recomputing the match codes from them), swaps in the
+new ids and stores the re-serialised blob. An index some of whose images' features do
+not rebuild it (an image described again the map's way, as a tiny frame in a map of
+photos is; one analysed again by a full training that failed or still runs) carries its
+own keypoints and codes, which import checks for shape and dtype. The rows, words, tf-idf, projection and calibration are untouched,
 so the imported building answers exactly as the exported one.
 
 Import reads every member in memory (nothing is extracted to disk) within bounds
@@ -48,7 +51,7 @@ from sqlalchemy.orm import Session
 
 from app.config import Settings
 from app.db import ON_COMMIT, head_revision
-from app.errors import InvalidInput, PayloadTooLarge, WayfinderError
+from app.errors import Conflict, InvalidInput, PayloadTooLarge, WayfinderError
 from app.models import Image, ImageFeatures, MapIndexRecord, Node, Vocabulary, utcnow
 from app.schemas.archive import (
     ARCHIVE_FORMAT,
@@ -63,7 +66,7 @@ from app.schemas.archive import (
 from app.schemas.graph import EdgeIn, GraphIn, NodeIn
 from app.services import graph as graph_service
 from app.services import localization
-from app.services.buildings import create_building, get_building
+from app.services.buildings import create_building, get_building, retrain_advice
 from app.serving import IndexRegistry, ServingIndex
 from app.vision import decode, features, localizer
 from app.vision.map_index import MapIndex
@@ -109,6 +112,37 @@ def _filename(building_id: int, name: str) -> str:
     return f"wayfinder-building-{building_id}-{slug}.zip"
 
 
+def _archived_index_blob(record: MapIndexRecord, vocabulary: Vocabulary, images: list[ArchiveImage]) -> bytes:
+    """The serving index's blob as the archive carries it.
+
+    An image deleted since the training is still in the stored blob (the index keeps
+    matching it from memory until the next training) but not in the archive: it is left
+    out, as loading the index leaves it out. The keypoints and match codes are left out
+    too when the archived features rebuild them exactly (they would add half the
+    features' size again), and kept when some image's features do not fit the index: one
+    described again the map's way (a tiny frame in a map of photos, or the reverse), or
+    analysed again by a full training that failed or is still running.
+    """
+    blob = record.blob
+    archived = {image.source_id: image.features for image in images if image.features is not None}
+    matching = MapIndex.carries_matching(blob)
+    if not set(MapIndex.stored_image_ids(blob).tolist()) <= set(archived):
+        if not matching:
+            raise Conflict("the serving index is of an older format and some of its images were deleted since; "
+                           "run a training, then export")
+        centroids = MapIndex.centroids_from_bytes(vocabulary.centroids)
+        blob = MapIndex.from_bytes(blob, centroids, drop_missing=True, present=set(archived)).to_bytes()
+    wanted = (record.config or {}).get("features")
+    fits = all(archived[image_id].n_keypoints == count and (not wanted or archived[image_id].config == wanted)
+               for image_id, count in MapIndex.stored_word_counts(blob).items())
+    if fits:
+        return MapIndex.without_matching(blob)
+    if not matching:
+        raise Conflict("some images of the serving index were analysed again since it was trained, and an index "
+                       "of this older format is rebuilt from their features; run a training, then export")
+    return blob
+
+
 def export_building(session: Session, building_id: int) -> ExportedArchive:
     """The building, its graph, images, features and serving index as one zip (``NotFound``)."""
     building = get_building(session, building_id)
@@ -150,9 +184,11 @@ def export_building(session: Session, building_id: int) -> ExportedArchive:
         if vocabulary is not None:
             members["index/vocabulary.f32"] = vocabulary.centroids
             # The features are in the archive already; the codes would add half their size again.
-            members["index/map_index.npz"] = MapIndex.without_matching(record.blob)
+            blob = _archived_index_blob(record, vocabulary, images)
+            members["index/map_index.npz"] = blob
             index = ArchiveIndex(
-                version=record.version, created_at=record.created_at, n_images=record.n_images,
+                version=record.version, created_at=record.created_at,
+                n_images=int(MapIndex.stored_image_ids(blob).shape[0]),
                 config=dict(record.config or {}), blob="index/map_index.npz",
                 vocabulary=ArchiveVocabulary(size=vocabulary.size, n_descriptors=vocabulary.n_descriptors,
                                              config=dict(vocabulary.config or {}), centroids="index/vocabulary.f32"),
@@ -363,7 +399,9 @@ def _rebuild_index(members: _Members, spec: ArchiveIndex, manifest: ArchiveManif
         raise InvalidInput("index.vocabulary: centroids hold NaN or infinite values")
     blob = members.read(spec.blob, "index")
     try:
-        map_index = MapIndex.from_bytes(blob, centroids, arrays)
+        # An index some of whose images' features do not rebuild it carries its own matching.
+        map_index = (MapIndex.from_bytes(blob, centroids, present=set(arrays)) if MapIndex.carries_matching(blob)
+                     else MapIndex.from_bytes(blob, centroids, arrays))
     except Exception as exc:  # untrusted arrays: any failure (ValueError names the damage) is the archive's
         raise InvalidInput(f"index: {exc}") from exc
     _check_shapes(map_index)
@@ -405,6 +443,8 @@ def _smoke_test(serving: ServingIndex, session: Session, settings: Settings, bui
         body = localization.answer(serving, localization.load_graph(session, building_id), settings, [view],
                                    localization.parse_tests(None, 1))
         finite = math.isfinite(body["confidence"])
+        # What reading the building reports of its index (GET /v1/buildings) must work too.
+        retrain_advice(serving.map_index.config)
     except Exception as exc:  # any failure here is the archive's, reported as such
         raise InvalidInput(f"index: the archived index cannot answer a test query ({type(exc).__name__}: {exc})") \
             from exc

@@ -375,6 +375,16 @@ class MapIndex:
             raise ValueError(f"index blob is unreadable: {exc!r}") from exc
 
     @staticmethod
+    def stored_word_counts(blob: bytes) -> dict[int, int]:
+        """``{image id: its number of words}`` (one a keypoint) of a ``to_bytes`` blob
+        (``ValueError`` if unreadable)."""
+        try:
+            with np.load(io.BytesIO(blob), allow_pickle=False) as z:
+                return dict(zip(z["image_ids"].astype(np.int64).tolist(), z["word_lengths"].astype(np.int64).tolist()))
+        except Exception as exc:
+            raise ValueError(f"index blob is unreadable: {exc!r}") from exc
+
+    @staticmethod
     def carries_matching(blob: bytes) -> bool:
         """Whether a ``to_bytes`` blob holds the keypoints and match codes (format 2),
         so ``from_bytes`` needs no image features (``ValueError`` if unreadable)."""

@@ -356,3 +356,58 @@ def test_export_and_import_need_the_admin_token_and_a_known_building(target):
         assert missing.status_code == 404 and "41" in missing.json()["detail"]
         no_file = client.post("/v1/buildings/import", headers=HEADERS)
         assert no_file.status_code == 422 and "archive" in no_file.json()["detail"]
+
+
+def _round_trip(settings: Settings, building_id: int, info: TrainedBuilding, target) -> None:
+    """Export ``building_id``, import it as a copy, and compare the answers to its questions
+    with the source's after a restart (which, as the import, leaves out images deleted since
+    the training)."""
+    queries = _queries(info)
+    with TestClient(create_app(settings)) as source_client:
+        before = _answers(source_client, building_id, queries, _sha_of_id(source_client, building_id))
+        exported = source_client.get(f"/v1/buildings/{building_id}/export", headers=HEADERS)
+        assert exported.status_code == 200, exported.text
+    with target() as client:
+        imported = _import(client, exported.content, name=f"copy of {building_id}")
+        assert imported.status_code == 201, imported.text
+        new_id = imported.json()["id"]
+        assert _answers(client, new_id, queries, _sha_of_id(client, new_id)) == before
+
+
+def test_a_building_whose_index_its_stored_features_do_not_rebuild_exports_and_imports(target, settings_factory,
+                                                                                      make_client):
+    # Each of these exported an archive that no import accepted: an image deleted since the
+    # training (still in the stored index); a tiny frame described again the map's way; the
+    # features analysed again by a full training that has not finished.
+    from app.services.images import reanalyse
+
+    settings = settings_factory()
+    with make_client(settings) as client:
+        deleted_id, deleted = build_trained(client, HEADERS, name="Deleted")
+        gone = deleted.images["place-0"].pop()
+        assert client.delete(f"/v1/buildings/{deleted_id}/images/{gone}", headers=HEADERS).status_code == 204
+        mixed_id, mixed = build_trained(client, HEADERS, name="Mixed", sizes={"place-2": (160, 120)})
+        assert client.app.state.registry.get(mixed_id).map_index.config["described_again"] == 2
+        reanalysed_id, reanalysed = build_trained(client, HEADERS, name="Reanalysed")
+        changed = settings.model_copy(update={"feature_long_side": 480})
+        with client.app.state.session_factory() as session, session.begin():
+            assert reanalyse(session, changed, [i for ids in reanalysed.images.values() for i in ids]) == 6
+    for building_id, info in ((deleted_id, deleted), (mixed_id, mixed), (reanalysed_id, reanalysed)):
+        _round_trip(settings, building_id, info, target)
+
+
+def test_an_index_config_that_reading_the_building_cannot_use_is_refused(source, target):
+    manifest, members = _members(source.archive)
+    with np.load(io.BytesIO(members["index/map_index.npz"]), allow_pickle=False) as z:
+        arrays = {name: z[name] for name in z.files}
+    meta = json.loads(arrays["meta"].tobytes().decode())
+    meta["config"]["update"] = "not an object"
+    arrays["meta"] = np.frombuffer(json.dumps(meta).encode(), np.uint8)
+    buffer = io.BytesIO()
+    np.savez(buffer, **arrays)
+    members["index/map_index.npz"] = buffer.getvalue()
+    with target() as client:
+        response = _import(client, _zip(_relisted(manifest, members), members))
+        assert response.status_code == 422 and "index" in response.json()["detail"]
+        assert client.get("/v1/buildings", headers=HEADERS).status_code == 200
+        assert client.get("/v1/buildings", headers=HEADERS).json()["buildings"] == []
