@@ -29,6 +29,7 @@ from contextlib import closing, contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
+from alembic.util import CommandError
 from sqlalchemy import create_engine
 from sqlalchemy.engine import make_url
 from sqlalchemy.exc import SQLAlchemyError
@@ -117,6 +118,8 @@ def _revision(path: Path) -> str | None:
         return current_revision(engine)
     except SQLAlchemyError as exc:
         raise InvalidInput(f"{path} could not be read as a database: {exc.orig or exc}") from exc
+    except CommandError as exc:  # alembic's own: e.g. two rows in alembic_version
+        raise InvalidInput(f"{path} has no single migration revision: {exc}") from exc
     finally:
         engine.dispose()
 

@@ -37,7 +37,7 @@ from typing import Any
 
 import cv2
 import numpy as np
-from sqlalchemy import delete, select
+from sqlalchemy import delete, select, update
 from sqlalchemy.orm import Session
 
 from app.config import Settings
@@ -594,8 +594,14 @@ def confirm_walk(session: Session, settings: Settings, building_id: int, walk_id
     ``Conflict`` (the walk is not awaiting confirmation), ``InvalidInput`` /
     ``InvalidGraph`` (422: bad index, unknown or taken tag, bad edge).
     """
+    # Claimed first, by the transaction's first statement (a write: it waits for any other
+    # writer rather than reading a snapshot that one could change): of two confirms at once,
+    # the second finds the walk stored and gets 409, where it used to store the same places
+    # again and fail on their unique tags with a 500. An error later rolls the claim back.
+    claimed = session.execute(update(Walk).where(Walk.id == walk_id, Walk.building_id == building_id,
+                                                 Walk.state == "proposed").values(state="stored"))
     walk = get_walk(session, building_id, walk_id)
-    if walk.state != "proposed" or not walk.proposal:
+    if claimed.rowcount != 1 or not walk.proposal:
         raise Conflict(f"walk {walk_id} is {walk.state}, not awaiting confirmation")
     proposed = walk.proposal["segments"]
     seen: set[int] = set()

@@ -358,3 +358,32 @@ def test_deep_segments_and_more_files_than_the_parser_takes_are_refused_by_name(
                       data={"tag": "hall"})
     assert many.status_code == 413 and "at most 1000 files" in many.json()["detail"]
     assert _count(app_client, Walk) == 0
+
+
+def test_two_confirms_at_once_store_once_and_the_second_is_a_409(learning_building, tmp_path):
+    # Both used to read "proposed" before either committed; the second then added the same
+    # new place again and failed on its unique tag with a 500.
+    import threading
+
+    client, building_id, info = learning_building
+    job, walk = _run(client, info.headers, building_id, video=_known_then_unseen(info, tmp_path),
+                     data={"learn": "propose"})
+    assert job["state"] == "succeeded", job
+    new_place = {"tag": "place-new", "name": "New place", "connect_to": [{"tag": "place-0", "steps": 7}]}
+    decisions = [{"index": s["index"], "new_place": new_place} if i == 0 else {"index": s["index"], "skip": True}
+                 for i, s in enumerate(walk["proposal"]["segments"])]
+    url = f"/v1/buildings/{building_id}/walks/{walk['id']}/confirm"
+    barrier, statuses = threading.Barrier(2), []
+
+    def confirm() -> None:
+        barrier.wait()
+        statuses.append(client.post(url, json={"segments": decisions}, headers=info.headers).status_code)
+
+    threads = [threading.Thread(target=confirm) for _ in range(2)]
+    for thread in threads:
+        thread.start()
+    for thread in threads:
+        thread.join()
+    assert sorted(statuses) == [200, 409]
+    nodes = client.get(f"/v1/buildings/{building_id}/graph", headers=info.headers).json()["nodes"]
+    assert [n["tag"] for n in nodes].count("place-new") == 1

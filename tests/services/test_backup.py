@@ -156,6 +156,9 @@ def test_restore_refuses_what_is_not_a_current_wayfinder_database(settings_facto
     old = _wayfinder_db(tmp_path / "old.db")
     with sqlite3.connect(old) as connection:
         connection.execute("UPDATE alembic_version SET version_num = '0000_older'")
+    two_heads = _wayfinder_db(tmp_path / "two_heads.db")
+    with sqlite3.connect(two_heads) as connection:
+        connection.execute("INSERT INTO alembic_version (version_num) VALUES ('0000_other')")
     damaged = _wayfinder_db(tmp_path / "damaged.db")
     data = bytearray(damaged.read_bytes())
     data[4096:] = b"\x55" * (len(data) - 4096)  # page 1 (the schema) survives; every table's pages do not
@@ -166,6 +169,7 @@ def test_restore_refuses_what_is_not_a_current_wayfinder_database(settings_facto
         (empty, "is empty"),
         (foreign, "is not a Wayfinder database"),
         (old, "is at migration '0000_older'"),
+        (two_heads, "has no single migration revision"),
         (damaged, "damaged.db"),
         (tmp_path / "missing.db", "does not exist"),
     ]
