@@ -631,7 +631,9 @@ def _walk_inputs(args: argparse.Namespace) -> tuple[tuple[str, bytes] | None, li
 
 def _walk_local(args: argparse.Namespace, video, frames, segments) -> dict:
     """Local mode: the request's validation and the job's work, in this process. The
-    job row is claimed here (running) so a server on the same database leaves it alone."""
+    job row is claimed here (running) and its heartbeat stamped while the work runs, so a
+    server on the same database leaves it alone (without the beat, a walk longer than
+    ``WAYFINDER_JOB_STALE_S`` was taken for an abandoned job and run a second time)."""
     from app.db import session_scope
     from app.models import utcnow
     from app.services import jobs, walks
@@ -650,8 +652,9 @@ def _walk_local(args: argparse.Namespace, video, frames, segments) -> dict:
                 video_upload=walks.Upload(*video) if video else None,
                 files=[walks.Upload(*f) for f in frames] if frames else None)
             job = jobs.get_job(session, walk.job_id)
-            job.state, job.started_at, job.message = "running", utcnow(), "running in the CLI"
-            spec = jobs.JobSpec(job.id, job.kind, building_id, dict(job.params))
+            started = utcnow()
+            job.state, job.started_at, job.heartbeat_at, job.message = "running", started, started, "running in the CLI"
+            spec = jobs.JobSpec(job.id, job.kind, building_id, dict(job.params), started)
         context = jobs.JobContext(local.session_factory, local.settings, registry)
         with _progress_bar(100, "%", f"walk {spec.params['walk_id']}") as bar:
             def report(fraction: float, message: str) -> None:
@@ -660,7 +663,8 @@ def _walk_local(args: argparse.Namespace, video, frames, segments) -> dict:
                 bar.refresh()
 
             try:
-                result = walks.run_walk_job(context, spec, report)
+                with jobs.heartbeat(local.session_factory, spec.id, started, local.settings.job_heartbeat_s):
+                    result = walks.run_walk_job(context, spec, report)
             except Exception as exc:
                 with session_scope(local.session_factory) as session:
                     failed = jobs.get_job(session, spec.id)

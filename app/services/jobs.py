@@ -13,7 +13,8 @@ import logging
 from datetime import datetime, timedelta
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -34,6 +35,8 @@ __all__ = [
     "Handler",
     "JobRunner",
     "claim_candidates",
+    "stamp_heartbeat",
+    "heartbeat",
     "create_job",
     "make_runner",
     "get_job",
@@ -60,9 +63,10 @@ class JobContext:
 
 @dataclass(frozen=True)
 class JobSpec:
-    """A claimed job. ``started_at`` identifies this run of row ``id``: SQLite hands the
-    id of a deleted newest row out again, so a job whose building was deleted while it
-    ran must not write its end into the next job that got the same id."""
+    """A claimed job. ``started_at`` identifies this run of row ``id``: a job re-queued
+    and claimed again (its first worker taken for dead) is another run, and the first
+    must not write its end over it. (SQLite also handed a deleted newest row's id out
+    again before migration 0005.)"""
 
     id: int
     kind: str
@@ -115,6 +119,38 @@ def active_job(session: Session, building_id: int, kind: str) -> Job | None:
     return session.scalar(
         select(Job).where(Job.building_id == building_id, Job.kind == kind, Job.state.in_(("queued", "running")))
     )
+
+
+def stamp_heartbeat(session_factory: sessionmaker[Session], job_id: int, started_at: datetime | None,
+                    **values: Any) -> None:
+    """Record that the run of ``job_id`` that started at ``started_at`` is alive (and
+    ``values``, e.g. its progress); a run that another process took over is left alone."""
+    with session_scope(session_factory) as session:
+        session.execute(update(Job).where(Job.id == job_id, Job.started_at == started_at)
+                        .values(heartbeat_at=utcnow(), **values))
+
+
+@contextmanager
+def heartbeat(session_factory: sessionmaker[Session], job_id: int, started_at: datetime | None,
+              every_s: float) -> Iterator[None]:
+    """Stamp the job's heartbeat every ``every_s`` from a thread while the block runs, so
+    that no runner takes the job for one whose worker died (``JobRunner``'s stale check)."""
+    done = threading.Event()
+
+    def beat() -> None:
+        while not done.wait(every_s):
+            try:
+                stamp_heartbeat(session_factory, job_id, started_at)
+            except Exception as exc:  # a missed beat only risks a re-queue, never the job
+                log.warning("job %s: heartbeat not recorded: %s", job_id, exc)
+
+    thread = threading.Thread(target=beat, name=f"wayfinder-job-{job_id}-heartbeat", daemon=True)
+    thread.start()
+    try:
+        yield
+    finally:
+        done.set()
+        thread.join(every_s + 5)
 
 
 def claim_candidates(limit: int = 5) -> Select:
@@ -250,13 +286,6 @@ class JobRunner:
             self._wake.set()
         return changed
 
-    def _beat(self, spec: JobSpec, done: threading.Event) -> None:
-        while not done.wait(self._heartbeat_s):
-            try:
-                self._update(spec.id, spec.started_at)
-            except Exception as exc:  # a missed beat only risks a re-queue, never the job
-                log.warning("job %s: heartbeat not recorded: %s", spec.id, exc)
-
     def _claim_next(self) -> JobSpec | None:
         """The oldest queued job, now ``running`` for this runner, or None.
 
@@ -278,9 +307,7 @@ class JobRunner:
             return None
 
     def _update(self, job_id: int, started_at: datetime | None, **values: Any) -> None:
-        with session_scope(self._session_factory) as session:
-            session.execute(update(Job).where(Job.id == job_id, Job.started_at == started_at)
-                            .values(heartbeat_at=utcnow(), **values))
+        stamp_heartbeat(self._session_factory, job_id, started_at, **values)
 
     def _progress_for(self, spec: JobSpec) -> Progress:
         last = {"fraction": -1.0, "message": None, "at": 0.0}
@@ -303,15 +330,8 @@ class JobRunner:
 
     def _run(self, spec: JobSpec) -> None:
         handler = self._handlers.get(spec.kind)
-        done = threading.Event()
-        heartbeat = threading.Thread(target=self._beat, args=(spec, done), name=f"wayfinder-job-{spec.id}-heartbeat",
-                                     daemon=True)
-        heartbeat.start()
-        try:
+        with heartbeat(self._session_factory, spec.id, spec.started_at, self._heartbeat_s):
             self._execute(handler, spec)
-        finally:
-            done.set()
-            heartbeat.join(self._heartbeat_s + 5)
 
     def _execute(self, handler: Handler | None, spec: JobSpec) -> None:
         try:

@@ -447,9 +447,11 @@ def run_walk_job(context: JobContext, spec: JobSpec, progress: Progress) -> dict
         detail = exc.detail if isinstance(exc, WayfinderError) else f"{type(exc).__name__}: {exc}"
         try:
             with session_scope(context.session_factory) as session:
-                walk = session.get(Walk, walk_id)
-                if walk is not None:
-                    walk.state, walk.error = "failed", detail
+                # Conditional: a walk another run stored or proposed meanwhile keeps its state.
+                failed = session.execute(update(Walk).where(Walk.id == walk_id,
+                                                            Walk.state.in_(("queued", "processing")))
+                                         .values(state="failed", error=detail)).rowcount
+                if failed:
                     session.execute(delete(WalkUpload).where(WalkUpload.walk_id == walk_id))
         except Exception:  # the job's own failure is the one to report
             log.exception("walk %s: could not record the failure", walk_id)
@@ -462,6 +464,8 @@ def _run(context: JobContext, walk_id: int, progress: Progress) -> dict[str, Any
         walk = session.get(Walk, walk_id)
         if walk is None:
             raise NotFound(f"walk {walk_id} no longer exists")
+        if walk.state not in ("queued", "processing"):  # a replayed job: the walk is done already
+            raise Conflict(f"walk {walk_id} is {walk.state} already; its job has nothing left to do")
         walk.state = "processing"
         building_id, mode, source, tag, name = walk.building_id, walk.mode, walk.source, walk.tag, walk.name
         segments = [Segment(**s) for s in walk.segments] if walk.segments else None

@@ -80,11 +80,14 @@ def test_job_maps_a_frame_run_and_refuses_a_second_walk_meanwhile(database):
     with factory() as session:
         assert session.get(Walk, walk_id).state == "stored"
         assert {i.content_type for i in session.scalars(select(Image))} == {"image/png"}
-    # Running it again (e.g. a replayed job) finds no upload: it fails and stores nothing more.
-    with pytest.raises(InvalidInput, match="no uploaded data"):
+    # Running it again (e.g. a replayed job) finds the walk stored: it fails, stores nothing
+    # more, and the walk stays stored.
+    with pytest.raises(Conflict, match="is stored already"):
         walks.run_walk_job(context, jobs.JobSpec(job_id, walks.WALK, building_id, {"walk_id": walk_id}),
                            lambda fraction, message: None)
     assert _count(factory, Image) == result["stored"]
+    with factory() as session:
+        assert session.get(Walk, walk_id).state == "stored"
 
 
 def test_a_walk_whose_job_died_can_be_deleted(database):
@@ -111,6 +114,9 @@ def test_a_walk_whose_job_died_can_be_deleted(database):
 def test_cli_local_mode(tmp_path, database_factory, monkeypatch, capsys):
     url = database_factory("cli")
     monkeypatch.setenv("WAYFINDER_DATABASE_URL", url)
+    # Beating often enough to be seen in a short walk: a server on the same database must
+    # not take the CLI's running job for an abandoned one.
+    monkeypatch.setenv("WAYFINDER_JOB_HEARTBEAT_S", "0.02")
     folder = tmp_path / "frames"
     folder.mkdir()
     frames, _ = synthetic_walk()
@@ -130,6 +136,7 @@ def test_cli_local_mode(tmp_path, database_factory, monkeypatch, capsys):
     with factory() as session:
         job = session.scalar(select(Job).where(Job.kind == "walk"))
         assert job.state == "succeeded" and job.result == result
+        assert job.heartbeat_at > job.started_at
     engine.dispose()
     assert cli_main(["walk", str(folder), "--building", "Local Tower", "--tag", "nowhere"]) == 2
     assert "nowhere" in capsys.readouterr().err
