@@ -82,7 +82,8 @@ async def lifespan(app: FastAPI) -> AsyncIterator[None]:
     # every other sync route: with too few, requests past the queue would wait unseen
     # instead of getting their 503, and admin routes behind them.
     limiter = anyio.to_thread.current_default_thread_limiter()
-    limiter.total_tokens = max(limiter.total_tokens, settings.cpu_workers + settings.max_queue_depth + THREADS_BESIDE_LOCALIZE)
+    waiting = settings.cpu_workers + settings.max_queue_depth
+    limiter.total_tokens = max(limiter.total_tokens, waiting + THREADS_BESIDE_LOCALIZE)
     app.state.rate_limiter = (RateLimiter(settings.localize_rate_per_minute, settings.localize_rate_burst)
                               if settings.localize_rate_per_minute > 0 else None)
     freeze_startup_objects()
@@ -139,9 +140,10 @@ def _install_error_handlers(app: FastAPI) -> None:
 
 
 class BoundAndAudit:
-    """Refuses bodies over ``max_request_bytes`` (413) and chunked mutations (411) from
-    the headers, before anything is read, and writes an audit row for each admin
-    mutation before its response leaves.
+    """Refuses bodies over ``max_request_bytes`` (413), chunked mutations (411) and
+    uploads or localize requests without their bearer token (401) from the headers,
+    before anything is read, and writes an audit row for each admin mutation before its
+    response leaves (a 500 included).
 
     Plain ASGI rather than ``@app.middleware("http")``: Starlette's ``BaseHTTPMiddleware``
     relays every request and response through its own streams and tasks, which cost
