@@ -22,8 +22,9 @@ features keyed by ``source_id`` (recomputing the match codes from them), swaps i
 new ids and stores the re-serialised blob. An index some of whose images' features do
 not rebuild it (an image described again the map's way, as a tiny frame in a map of
 photos is; one analysed again by a full training that failed or still runs) carries its
-own keypoints and codes, which import checks for shape and dtype. The rows, words, tf-idf, projection and calibration are untouched,
-so the imported building answers exactly as the exported one.
+own keypoints and codes, which import checks for shape and dtype. The rows, words,
+tf-idf, projection and calibration are untouched, so the imported building answers
+exactly as the exported one.
 
 Import reads every member in memory (nothing is extracted to disk) within bounds
 taken from ``Settings``: the archive and the sum of its members' uncompressed sizes

@@ -356,9 +356,10 @@ def answer(
         # A sequence's probability: the mean posterior of each view at its place on the path.
         # Without the sequence test the answer is the current view's alone, and so is its
         # probability: the other photos neither lower nor raise it.
-        combined = "sequence" in chosen and len(results) > 1
-        probability = (sum(r.place_scores.get(t, 0.0) for r, t in zip(results, path, strict=True)) / len(results)
-                       if combined else current.place_scores.get(tag, 0.0) if tag is not None else 0.0)
+        if "sequence" in chosen and len(results) > 1:
+            probability = sum(r.place_scores.get(t, 0.0) for r, t in zip(results, path, strict=True)) / len(results)
+        else:
+            probability = current.place_scores.get(tag, 0.0) if tag is not None else 0.0
         status, confidence = localizer.fabmap_decide(probability, tag is not None, settings.fabmap_threshold)
     else:
         status, confidence = decide(settings, config, evidence, current.verified, tag, index.calibration)

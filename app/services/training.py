@@ -199,7 +199,6 @@ def _reanalyse_in_batches(session_factory: sessionmaker[Session], settings: Sett
     on its own; an interrupted run leaves the rest for the next training."""
     if not image_ids:
         return
-    _store_serving_index_whole(session_factory, image_ids)
     with ThreadPoolExecutor(max_workers=max(1, settings.cpu_workers)) as pool:
         for start in range(0, len(image_ids), REANALYSE_BATCH):
             report(0.0, f"re-analysing {len(image_ids)} images made with other feature settings "
@@ -208,7 +207,7 @@ def _reanalyse_in_batches(session_factory: sessionmaker[Session], settings: Sett
                 reanalyse(session, settings, image_ids[start : start + REANALYSE_BATCH], pool.map)
 
 
-def _store_serving_index_whole(session_factory: sessionmaker[Session], image_ids: list[int]) -> None:
+def _store_serving_index_whole(session_factory: sessionmaker[Session], building_id: int) -> None:
     """Store a format-1 serving index (an older release's) as format 2 before its images'
     features are re-analysed.
 
@@ -219,17 +218,15 @@ def _store_serving_index_whole(session_factory: sessionmaker[Session], image_ids
     it should have kept serving. The format-2 blob carries the same index whole.
     """
     with session_scope(session_factory) as session:
-        building_ids = set(session.scalars(select(Image.building_id).where(Image.id.in_(image_ids))))
-        for building in session.scalars(select(Building).where(Building.id.in_(building_ids))):
-            index_id = building.serving_index_id
-            if index_id is None:
-                continue
-            blob = read_large_binary(session, select(MapIndexRecord.blob).where(MapIndexRecord.id == index_id))
-            if blob is None or MapIndex.carries_matching(blob):
-                continue
-            whole = load_serving_index(session, building.id, index_id).map_index.to_bytes()
-            session.get(MapIndexRecord, index_id).blob = whole
-            session.flush()
+        index_id = get_building(session, building_id).serving_index_id
+        if index_id is None:
+            return
+        blob = read_large_binary(session, select(MapIndexRecord.blob).where(MapIndexRecord.id == index_id))
+        if blob is None or MapIndex.carries_matching(blob):
+            return
+        whole = load_serving_index(session, building_id, index_id).map_index.to_bytes()
+        session.get(MapIndexRecord, index_id).blob = whole
+        session.flush()
 
 
 def train_building(
@@ -252,6 +249,8 @@ def train_building(
         get_building(session, building_id)
         check_trainable(session, settings, building_id)
         stale = stale_feature_ids(session, settings, building_id)
+    if stale:
+        _store_serving_index_whole(session_factory, building_id)
     _reanalyse_in_batches(session_factory, settings, stale, report)
     report(0.0, "loading features")
     with session_scope(session_factory) as session:
