@@ -27,7 +27,6 @@ from app.remote import error_detail
 
 if TYPE_CHECKING:
     from app.schemas.graph import GraphIn
-    from app.services.graph import EdgeSpec, NodeSpec
 
 __all__ = ["main", "SUBCOMMANDS", "ManifestRow", "read_manifest", "read_graph"]
 
@@ -113,18 +112,10 @@ def read_graph(path: Path) -> GraphIn:
                              for error in exc.errors())
         raise CliError(f"{path}: invalid graph: {problems}") from None
     try:
-        graph.validate_graph(*_graph_specs(body))
+        graph.validate_graph(*graph.specs_of(body))
     except InvalidGraph as exc:
         raise CliError(f"{path}: invalid graph: {exc.detail}") from None
     return body
-
-
-def _graph_specs(body: GraphIn) -> tuple[list[NodeSpec], list[EdgeSpec]]:
-    """The nodes and edges of a checked document, as ``services.graph`` takes them."""
-    from app.services.graph import EdgeSpec, NodeSpec
-
-    return ([NodeSpec(n.tag, n.name, n.floor, n.x, n.y) for n in body.nodes],
-            [EdgeSpec(e.from_, e.to, e.steps, e.via, e.bidirectional) for e in body.edges])
 
 
 def _progress_bar(total: int, unit: str, desc: str):
@@ -183,7 +174,7 @@ class _Local:
         from app.services import graph
 
         with session_scope(self.session_factory) as session:
-            graph.replace_graph(session, building_id, *_graph_specs(body))
+            graph.replace_graph(session, building_id, *graph.specs_of(body))
 
     def tags(self, building_id: int) -> set[str]:
         from app.services import graph

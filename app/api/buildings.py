@@ -57,12 +57,7 @@ def delete_building(building_id: BuildingId, _: AdminDep, session: SessionDep, r
 @router.put("/{building_id}/graph", response_model=GraphOut, responses={422: {"model": ErrorBody}})
 def put_graph(building_id: BuildingId, body: GraphIn, _: AdminDep, session: SessionDep) -> GraphOut:
     buildings.get_building(session, building_id)
-    graph.replace_graph(
-        session,
-        building_id,
-        [graph.NodeSpec(n.tag, n.name, n.floor, n.x, n.y) for n in body.nodes],
-        [graph.EdgeSpec(e.from_, e.to, e.steps, e.via, e.bidirectional) for e in body.edges],
-    )
+    graph.replace_graph(session, building_id, *graph.specs_of(body))
     return _graph_out(session, building_id)
 
 

@@ -245,11 +245,7 @@ class InProcess:
         body = GraphIn.model_validate(graph_doc)
         with session_scope(self.session_factory) as session:
             self.building_id = buildings.create_building(session, f"eval-{uuid.uuid4().hex[:8]}").id
-            graph.replace_graph(
-                session, self.building_id,
-                [graph.NodeSpec(n.tag, n.name, n.floor, n.x, n.y) for n in body.nodes],
-                [graph.EdgeSpec(e.from_, e.to, e.steps, e.via, e.bidirectional) for e in body.edges],
-            )
+            graph.replace_graph(session, self.building_id, *graph.specs_of(body))
         workers = max(1, self.settings.cpu_workers)
         with ThreadPoolExecutor(max_workers=workers) as pool, _bar(len(gallery), "img", "ingest", self.progress) as bar:
             for part in walk_batches(gallery, self.batch, lambda row: row.frame):

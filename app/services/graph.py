@@ -22,7 +22,7 @@ from app.errors import InvalidGraph, NotFound
 from app.models import VIA_VALUES, Building, Edge, Image, Node
 from app.navigation.graph import MAX_EDGES, MAX_NODES, MAX_STEPS, validate_graph_spec
 
-__all__ = ["MAX_STEPS", "MAX_NODES", "MAX_EDGES", "NodeSpec", "EdgeSpec", "validate_graph", "graph_spec",
+__all__ = ["MAX_STEPS", "MAX_NODES", "MAX_EDGES", "NodeSpec", "EdgeSpec", "specs_of", "validate_graph", "graph_spec",
            "replace_graph", "get_graph", "node_by_tag", "nodes_by_tag"]
 
 
@@ -52,6 +52,14 @@ def graph_spec(nodes: Iterable[NodeSpec | Node],
         [{"tag": n.tag, "name": n.name, "floor": n.floor, "x": n.x, "y": n.y} for n in nodes],
         [{"from": f, "to": t, "steps": e.steps, "via": e.via, "bidirectional": e.bidirectional} for e, f, t in edges],
     )
+
+
+def specs_of(document: Any) -> tuple[list[NodeSpec], list[EdgeSpec]]:
+    """The nodes and edges of a graph document, as ``replace_graph`` takes them: anything
+    with ``nodes`` (tag, name, floor, x, y) and ``edges`` (from_, to, steps, via,
+    bidirectional), as ``app.schemas.graph.GraphIn`` has them."""
+    return ([NodeSpec(n.tag, n.name, n.floor, n.x, n.y) for n in document.nodes],
+            [EdgeSpec(e.from_, e.to, e.steps, e.via, e.bidirectional) for e in document.edges])
 
 
 def validate_graph(nodes: Sequence[NodeSpec], edges: Sequence[EdgeSpec]) -> None:
