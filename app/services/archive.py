@@ -127,15 +127,17 @@ def _archived_index_blob(record: MapIndexRecord, vocabulary: Vocabulary, images:
     blob = record.blob
     archived = {image.source_id: image.features for image in images if image.features is not None}
     matching = MapIndex.carries_matching(blob)
-    if not set(MapIndex.stored_image_ids(blob).tolist()) <= set(archived):
+    counts = MapIndex.stored_word_counts(blob)
+    if not set(counts) <= set(archived):
         if not matching:
             raise Conflict("the serving index is of an older format and some of its images were deleted since; "
                            "run a training, then export")
         centroids = MapIndex.centroids_from_bytes(vocabulary.centroids)
         blob = MapIndex.from_bytes(blob, centroids, drop_missing=True, present=set(archived)).to_bytes()
+        counts = {image_id: count for image_id, count in counts.items() if image_id in archived}
     wanted = (record.config or {}).get("features")
     fits = all(archived[image_id].n_keypoints == count and (not wanted or archived[image_id].config == wanted)
-               for image_id, count in MapIndex.stored_word_counts(blob).items())
+               for image_id, count in counts.items())
     if fits:
         return MapIndex.without_matching(blob)
     if not matching:
@@ -490,11 +492,7 @@ def import_building(session: Session, settings: Settings, registry: IndexRegistr
     if name is not None and not name.strip():
         raise InvalidInput("name must not be empty")
     building = create_building(session, name if name is not None else manifest.building.name)
-    graph_service.replace_graph(
-        session, building.id,
-        [graph_service.NodeSpec(n.tag, n.name, n.floor, n.x, n.y) for n in manifest.graph.nodes],
-        [graph_service.EdgeSpec(e.from_, e.to, e.steps, e.via, e.bidirectional) for e in manifest.graph.edges],
-    )
+    graph_service.replace_graph(session, building.id, *graph_service.specs_of(manifest.graph))
     nodes = graph_service.nodes_by_tag(session, building.id)
     stored: list[tuple[int, Image]] = []
     arrays: dict[int, tuple[np.ndarray, np.ndarray]] = {}
