@@ -25,7 +25,7 @@ from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass, replace
 from typing import Any, Iterable
 
-from sqlalchemy import func, select
+from sqlalchemy import func, select, update
 from sqlalchemy.orm import Session, sessionmaker
 
 from app.config import Settings
@@ -167,16 +167,36 @@ def _load_some_entries(session: Session, building_id: int, image_ids: list[int]
 
 
 def _store_serving_record(session: Session, building: Building, vocabulary_id: int,
-                          map_index: MapIndex) -> MapIndexRecord:
-    """Store ``map_index`` as the building's next index version and make it the serving one."""
+                          map_index: MapIndex, blob: bytes) -> MapIndexRecord:
+    """Store ``map_index`` (serialised as ``blob``, before the transaction, so that the lock
+    is not held meanwhile) as the building's next index version and make it the serving one.
+
+    The caller holds the write lock already (a row written in this transaction), so no
+    other training's version lands between reading the last version and adding this one."""
     previous = session.scalar(select(func.max(MapIndexRecord.version)).where(MapIndexRecord.building_id == building.id))
     record = MapIndexRecord(building_id=building.id, version=int(previous or 0) + 1, vocabulary_id=vocabulary_id,
-                            blob=map_index.to_bytes(), config=map_index.config, n_images=map_index.size)
+                            blob=blob, config=map_index.config, n_images=map_index.size)
     session.add(record)
     session.flush()
     building.serving_index_id = record.id
     session.flush()
     return record
+
+
+def _claim_switch_over(session: Session, building_id: int, based_on: int) -> None:
+    """Take the building's row for an incremental version built on index ``based_on``, or
+    raise ``Conflict`` when another index serves now.
+
+    One conditional write: a plain read of the serving index, then the insert, left a
+    window in which a full training (the CLI beside a server, say) could commit, and the
+    update built on the older index would have replaced it. The write also takes SQLite's
+    write lock (PostgreSQL's lock on the row) until the commit."""
+    claimed = session.execute(
+        update(Building).where(Building.id == building_id, Building.serving_index_id == based_on)
+        .values(serving_index_id=based_on).execution_options(synchronize_session=False)
+    ).rowcount
+    if claimed != 1:
+        raise Conflict(f"the serving index of building {building_id} changed during the update; train again")
 
 
 def _record_description(map_index: MapIndex, by_size: dict[int, bool], on_grid: bool, described_again: int) -> None:
@@ -295,6 +315,7 @@ def train_building(
     map_index.config["calibration_sampling"] = sampling.to_dict()
     map_index.config["mode"] = "full"
     report(0.96, "saving")
+    blob = map_index.to_bytes()
     with session_scope(session_factory) as session:
         building = get_building(session, building_id)
         present = set(session.scalars(select(Image.id).where(Image.building_id == building_id)))
@@ -312,7 +333,7 @@ def train_building(
         )
         session.add(stored_vocabulary)
         session.flush()
-        record = _store_serving_record(session, building, stored_vocabulary.id, map_index)
+        record = _store_serving_record(session, building, stored_vocabulary.id, map_index, blob)
         result = TrainResult(
             building_id=building_id,
             index_id=record.id,
@@ -411,15 +432,15 @@ def update_building(
     # it is not in memory) and the update itself (mostly quantizing the new descriptors).
     map_index.config["update"]["seconds"] = {"load": round(loaded_s, 3), "update": round(updated_s, 3)}
     report(0.9, "saving")
+    blob = map_index.to_bytes()
     with session_scope(session_factory) as session:
         building = get_building(session, building_id)
-        if building.serving_index_id != index_id:
-            raise Conflict(f"the serving index of building {building_id} changed during the update; train again")
+        _claim_switch_over(session, building_id, index_id)
         still = set(session.scalars(select(Image.id).where(Image.building_id == building_id)))
         gone = [i for i in stats.added_ids if i not in still]
         if gone:
             raise Conflict(f"{len(gone)} images were deleted during training (e.g. {gone[0]}); train again")
-        record = _store_serving_record(session, building, vocabulary_id, map_index)
+        record = _store_serving_record(session, building, vocabulary_id, map_index, blob)
         result = TrainResult(
             building_id=building_id,
             index_id=record.id,

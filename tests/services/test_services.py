@@ -8,7 +8,7 @@ import pytest
 from sqlalchemy import func, select
 
 from app.db import create_engine_from_settings, create_session_factory, session_scope
-from app.errors import IndexUnavailable, InvalidGraph, NotFound, NotTrained, TooFewImages
+from app.errors import Conflict, IndexUnavailable, InvalidGraph, NotFound, NotTrained, TooFewImages
 from app.models import Building, Image, ImageFeatures
 from app.services import buildings, graph, images, localization, training
 from app.serving import IndexRegistry, load_serving_index
@@ -79,6 +79,58 @@ def test_training_refuses_too_few_images_and_unknown_buildings(factory):
         training.train_building(session_factory, settings, 999)
     with session_factory() as session:
         assert session.scalar(select(func.count(Image.id))) == 0
+
+
+def test_an_update_built_on_an_index_that_no_longer_serves_is_refused(factory, monkeypatch):
+    """A full training that commits while an incremental update saves (after the update
+    read the building, before it stored its version) keeps serving: the update is refused."""
+    settings, session_factory = factory
+    with session_scope(session_factory) as session:
+        building_id = buildings.create_building(session, "Raced").id
+        graph.replace_graph(session, building_id, [graph.NodeSpec("a", "A"), graph.NodeSpec("b", "B")], [])
+        images.ingest(session, settings, building_id, [
+            images.IngestItem(f"{tag}{i}.jpg", scenes.encode_jpeg(view), tag, "w", i)
+            for p, tag in enumerate("ab") for i, view in enumerate(scenes.sequence(scenes.place_texture(p), 10 * p, 2))])
+    _, serving = training.train_building(session_factory, settings, building_id, 30)
+    with session_scope(session_factory) as session:
+        images.ingest(session, settings, building_id, [images.IngestItem(
+            "a9.jpg", scenes.encode_jpeg(scenes.sequence(scenes.place_texture(0), 5, 1)[0]), "a", "w2", 0)])
+
+    saving, raced = [], []
+    real_get_building = training.get_building
+
+    def read_then_raced(session, wanted_id):
+        building = real_get_building(session, wanted_id)
+        if saving and not raced:
+            raced.append(True)
+            training.train_building(session_factory, settings, building_id, 30)  # another process's commit
+        return building
+
+    def progress(fraction: float, message: str) -> None:
+        if message == "saving":
+            saving.append(True)
+
+    monkeypatch.setattr(training, "get_building", read_then_raced)
+    with pytest.raises(Conflict, match="changed during the update"):
+        training.update_building(session_factory, settings, building_id, base=serving, progress=progress)
+    assert raced
+    with session_factory() as session:
+        serving_id = session.get(Building, building_id).serving_index_id
+        assert load_serving_index(session, building_id, serving_id).version == 2
+
+
+def test_a_map_too_small_to_calibrate_says_to_map_more(factory):
+    settings, session_factory = factory
+    with session_scope(session_factory) as session:
+        building_id = buildings.create_building(session, "Two photos").id
+        graph.replace_graph(session, building_id, [graph.NodeSpec("a", "A"), graph.NodeSpec("b", "B")], [])
+        images.ingest(session, settings, building_id, [
+            images.IngestItem(f"{tag}.jpg", scenes.encode_jpeg(scenes.sequence(scenes.place_texture(p), 0, 1)[0]), tag)
+            for p, tag in enumerate("ab")])
+    _, serving = training.train_building(session_factory, settings, building_id, 30)
+    state = buildings.confidence_state(serving.map_index.calibration)
+    assert not state["fitted"] and state["answered"] == 0
+    assert "map more images" in state["note"] and "older release" not in state["note"]
 
 
 def _tiny_frame(place: int, view: int) -> bytes:
