@@ -835,7 +835,10 @@ def self_calibrate(
     rng = np.random.default_rng(sampling.seed)
     n = index.size
     if n < 4:
-        return {}
+        # Too small to draw from: recorded as no answers, so the building says "map more
+        # images", not that an older release made its index.
+        nothing = {"verified": 0, "unverified": 0}
+        return {"samples": 0, "sampling": sampling.to_dict(), "answered": dict(nothing), "right": dict(nothing)}
     rows = rng.choice(n, size=min(sampling.samples, n), replace=False)
     by_walk: dict[str, list[tuple[int, int]]] = {}
     for r, (w, o) in enumerate(zip(index.walks, index.orders)):

@@ -708,7 +708,11 @@ def test_fit_with_reliability_appends_extra_features():
 
 
 def test_self_calibrate_with_walks_and_tiny_maps(index):
-    assert localizer.self_calibrate(_tiny(index, 3), None) == {}
+    # Too small to draw from: no model, and no answers on record (the building says to map more).
+    tiny = localizer.self_calibrate(_tiny(index, 3), None)
+    assert (tiny["samples"], tiny["answered"], tiny["right"]) == (0, {"verified": 0, "unverified": 0},
+                                                                  {"verified": 0, "unverified": 0})
+    assert "verified" not in tiny and "look_alikes" not in tiny
     walked = _tiny(index, index.size)
     walked.walks = [f"walk-{t}" for t in walked.tags]
     walked.orders = [r % VIEWS_PER_PLACE for r in range(walked.size)]
