@@ -470,7 +470,9 @@ class _PlaceSet:
                 m = model._e_absent[:, None] + (model._e_present - model._e_absent)[:, None] * (c / n)
             else:
                 logit = model._prior_logit[:, None] + c * model._llr_present + (n - c) * model._llr_absent
-                m = 1.0 / (1.0 + np.exp(-logit))
+                # Clipped: thousands of images of one place push the logit past exp's range;
+                # the probability is 0 or 1 to float precision long before.
+                m = 1.0 / (1.0 + np.exp(-np.clip(logit, -500.0, 500.0)))
             out[:, start : start + chunk] = m
         return out
 

@@ -405,6 +405,9 @@ def _localize_fabmap(index: MapIndex, query: QueryFeatures, tests: set[str], con
         verified_tags = {index.tags[r] for r in passed}
         tag = next((t for t in tag_order if t in verified_tags), None)
         candidates = sorted(passed, key=lambda r: (-probability_of[index.tags[r]], -inliers[r]))
+        # The sequence test and a sequence's probability read these: a place no view of it
+        # verified must not win the path, as it cannot win a single view.
+        place_scores = {t: p for t, p in place_scores.items() if t in verified_tags}
     else:
         tag = tag_order[0] if tag_order else None
         candidates = ranked

@@ -53,11 +53,25 @@ def test_homography_after_fabmap_keeps_verified_images_of_the_place(index, place
     assert all(m.inliers >= config.min_inliers for m in result.matches)
     assert {m.tag for m in result.matches} == {"place-2"}
     assert result.evidence.best_inliers == max(m.inliers for m in result.matches)
+    # Only verified places keep a score: the sequence test reads them.
+    assert set(result.place_scores) == {"place-2"}
+    assert result.place_scores["place-2"] == pytest.approx(result.fabmap["probability"])
+
+
+def test_a_sequence_under_the_homography_test_follows_verified_places_only(index, place2, unrelated):
+    """Views that verified nothing carry no place: the path stays where the verified view is,
+    not at a place FAB-MAP ranked high but no view verified."""
+    tests = ("homography",)
+    seen = localizer.localize_view(index, place2, tests, scorer="fabmap")
+    blank = localizer.localize_view(index, unrelated, tests, scorer="fabmap")
+    assert blank.place_scores == {}
+    combined = localizer.combine_sequence([blank, seen, blank], None)
+    assert combined.view_tags == ["place-2"] * 3
 
 
 def test_an_unrelated_view_has_no_verified_place(index, unrelated):
     result = localizer.localize_view(index, unrelated, ("homography",), scorer="fabmap")
-    assert result.tag is None and result.matches == []
+    assert result.tag is None and result.matches == [] and result.place_scores == {}
     assert localizer.fabmap_decide(result.fabmap["probability"], result.tag is not None, 0.9) == ("not_found", 0.0)
 
 
