@@ -25,7 +25,7 @@ import numpy as np
 
 from app.errors import InvalidInput, PayloadTooLarge
 
-__all__ = ["VideoConfig", "VideoInfo", "probe_video", "sample_frames"]
+__all__ = ["VideoConfig", "VideoInfo", "probe_video", "sample_frames", "still_image_format"]
 
 # Phones film at most 240 (slow motion 960) frames a second; a rate outside
 # (0, 1000] in the header is a broken or hostile file, not a camera.
@@ -76,12 +76,36 @@ def _open_capture(path: str) -> Any:
     return cv2.VideoCapture(path, cv2.CAP_FFMPEG)
 
 
+#: Opening bytes of still-image formats. FFmpeg's image demuxers open a single photo as a
+#: one-frame "video", which would then be mapped as a walk.
+_STILL_SIGNATURES = (
+    (b"\xff\xd8\xff", "JPEG"),
+    (b"\x89PNG\r\n\x1a\n", "PNG"),
+    (b"GIF87a", "GIF"),
+    (b"GIF89a", "GIF"),
+    (b"BM", "BMP"),
+    (b"II*\x00", "TIFF"),
+    (b"MM\x00*", "TIFF"),
+)
+
+
+def still_image_format(head: bytes) -> str | None:
+    """The still-image format a file's opening bytes ``head`` announce, or None."""
+    if head[:4] == b"RIFF" and head[8:12] == b"WEBP":
+        return "WebP"
+    return next((name for signature, name in _STILL_SIGNATURES if head.startswith(signature)), None)
+
+
 def _open(path: str) -> tuple[Any, VideoInfo]:
     if not os.path.isfile(path):
         # The caller's own temp file is missing: a bug, not the client's fault.
         raise FileNotFoundError(path)
     if os.path.getsize(path) == 0:
         raise InvalidInput("the video file is empty")
+    with open(path, "rb") as file:
+        still = still_image_format(file.read(16))
+    if still is not None:
+        raise InvalidInput(f"the file is a {still} image, not a video; send a walk's photos as 'files'")
     capture = _open_capture(path)
     if not capture.isOpened():
         capture.release()

@@ -158,6 +158,26 @@ def test_empty_garbage_and_missing_files(tmp_path):
         video.sample_frames(str(tmp_path / "missing.avi"), 2.0)
 
 
+@pytest.mark.parametrize("extension,named", [(".jpg", "JPEG"), (".png", "PNG"), (".bmp", "BMP"), (".tiff", "TIFF")])
+def test_a_still_image_is_not_a_video(walk, tmp_path, extension, named):
+    """FFmpeg opens a single photo as a one-frame video; it would have been mapped as a walk."""
+    ok, encoded = cv2.imencode(extension, walk[0][0])
+    assert ok
+    path = tmp_path / "walk.mp4"
+    path.write_bytes(encoded.tobytes())
+    for read in (video.probe_video, lambda p: next(video.sample_frames(p, 2.0))):
+        with pytest.raises(InvalidInput, match=f"the file is a {named} image, not a video"):
+            read(str(path))
+
+
+def test_still_image_formats_by_their_opening_bytes():
+    assert video.still_image_format(b"RIFF\x10\x00\x00\x00WEBPVP8 ") == "WebP"
+    assert video.still_image_format(b"GIF89a\x01\x00") == "GIF"
+    assert video.still_image_format(b"RIFF\x10\x00\x00\x00AVI LIST") is None  # an AVI is RIFF too
+    assert video.still_image_format(b"\x00\x00\x00\x18ftypmp42") is None
+    assert video.still_image_format(b"") is None
+
+
 def test_truncated_avi_and_mp4(walk, walk_avi, tmp_path):
     data = walk_avi.read_bytes()
     half = tmp_path / "half.avi"
