@@ -230,8 +230,8 @@ def _check_image(image: np.ndarray) -> np.ndarray:
 def prepare(image: np.ndarray, config: GistConfig = GistConfig()) -> np.ndarray:
     """(H, W) or (H, W, 3) BGR uint8 -> (S, S) float32 in 0..255, S = ``image_size``.
 
-    Resized so the short side is S, centre-cropped to a square (keeping the aspect
-    ratio, so the filters' orientations mean the same on every frame), then
+    Centre-cropped to a square and resized to S x S (keeping the aspect ratio, so
+    the filters' orientations mean the same on every frame), then
     stretched so the darkest pixel is 0 and the brightest 255: a global gain or
     offset in exposure does not change the descriptor. A constant image gives zeros.
     Raises ``InvalidImage`` for anything but a non-empty uint8 image.
@@ -239,12 +239,13 @@ def prepare(image: np.ndarray, config: GistConfig = GistConfig()) -> np.ndarray:
     gray = _check_image(image)
     size = config.image_size
     height, width = gray.shape
-    scale = size / min(height, width)
-    new_w, new_h = max(size, round(width * scale)), max(size, round(height * scale))
-    interpolation = cv2.INTER_AREA if scale < 1 else cv2.INTER_LINEAR
-    resized = cv2.resize(gray, (new_w, new_h), interpolation=interpolation)
-    top, left = (new_h - size) // 2, (new_w - size) // 2
-    square = resized[top : top + size, left : left + size].astype(np.float32)
+    # Cropped in source pixels before resizing: resizing a 40000x1 video frame's short side
+    # to S first would allocate a 5-megapixel row of S lines just to keep S columns of it.
+    side = min(height, width)
+    top, left = (height - side) // 2, (width - side) // 2
+    crop = gray[top : top + side, left : left + side]
+    interpolation = cv2.INTER_AREA if side > size else cv2.INTER_LINEAR
+    square = cv2.resize(crop, (size, size), interpolation=interpolation).astype(np.float32)
     low, high = float(square.min()), float(square.max())
     if high <= low:
         return np.zeros((size, size), np.float32)

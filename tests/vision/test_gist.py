@@ -183,3 +183,17 @@ def test_bad_images_raise_invalid_image(bad):
 def test_config_rejects_sizes_the_grid_cannot_hold():
     with pytest.raises(ValueError):
         gist.GistConfig(image_size=130, blocks=4)
+
+
+def test_prepare_crops_in_source_pixels_before_resizing():
+    """The centre square of the frame, resized: a 3 x 60000 frame costs a 3 x 3 crop, where
+    resizing its short side first would have made a 128 x 2.56M image to crop from."""
+    rng = np.random.default_rng(3)
+    thin = rng.integers(0, 256, (3, 60_000), dtype=np.uint8)
+    square = cv2.resize(thin[:, 29_998:30_001], (128, 128), interpolation=cv2.INTER_LINEAR).astype(np.float32)
+    low, high = float(square.min()), float(square.max())
+    np.testing.assert_allclose(gist.prepare(thin), (square - low) * (255.0 / (high - low)), atol=1e-3)
+    wide = rng.integers(0, 256, (480, 640), dtype=np.uint8)
+    crop = cv2.resize(wide[:, 80:560], (128, 128), interpolation=cv2.INTER_AREA).astype(np.float32)
+    low, high = float(crop.min()), float(crop.max())
+    np.testing.assert_allclose(gist.prepare(wide), (crop - low) * (255.0 / (high - low)), atol=1e-3)
