@@ -115,7 +115,11 @@ def _install_error_handlers(app: FastAPI) -> None:
         problems = []
         for error in exc.errors():
             where = ".".join(str(part) for part in error.get("loc", ()) if part != "body") or "request"
-            problems.append(f"{where}: {error.get('msg')}")
+            message = str(error.get("msg"))
+            if "Expected UploadFile" in message:
+                # A part without a filename reaches the route as text, not as a file.
+                message = "expected a file, and this part came as text: give it a filename (curl: -F images=@photo.jpg)"
+            problems.append(f"{where}: {message}")
         return JSONResponse(
             {"error": "invalid_request", "detail": "; ".join(problems),
              "errors": [{"loc": list(e.get("loc", ())), "msg": e.get("msg"), "type": e.get("type")}
@@ -129,6 +133,12 @@ def _install_error_handlers(app: FastAPI) -> None:
             # The multipart parser's own bound (1000 parts), a size limit like ours.
             return _error_response(PayloadTooLarge(
                 f"{exc.detail} Send at most {MULTIPART_MAX_PARTS} files in one request (a longer walk as a video)."))
+        if exc.status_code == 400 and str(exc.detail).startswith(("Part exceeded maximum size", "Field exceeded maximum size")):
+            # The parser's bound on a text field (1 MB): photos travel as files, and our text
+            # fields take at most a few hundred characters.
+            return _error_response(PayloadTooLarge(
+                f"{exc.detail} A text form field is over the parser's 1 MB; fields such as destination, tests "
+                "and tag take at most 200 characters, and photos are sent as file parts."))
         code = {404: "not_found", 405: "method_not_allowed"}.get(exc.status_code, "http_error")
         return JSONResponse({"error": code, "detail": str(exc.detail)}, status_code=exc.status_code,
                             headers=getattr(exc, "headers", None))

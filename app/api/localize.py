@@ -39,6 +39,9 @@ def localize(
     scorer: Annotated[str, Form(max_length=20, description="tfidf (default) or fabmap")] = "tfidf",
 ) -> JSONResponse:
     """Where am I? Answers ``localized``, ``uncertain`` (take another photo) or ``not_found``."""
+    if image is not None and images:
+        # Which of the two is the current view would be a guess, and a wrong guess is a wrong answer.
+        raise InvalidInput("send the photos either as 'images' (1 to 5 files) or one as 'image', not both")
     uploads = list(images or []) + ([image] if image is not None else [])
     if not uploads:
         raise InvalidInput("no image was sent; send 1 to 5 files as 'images' (or one as 'image')")

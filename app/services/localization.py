@@ -52,6 +52,10 @@ def parse_tests(raw: str | None, n_views: int) -> tuple[str, ...]:
         chosen = set()
     else:
         chosen = {part.strip().lower() for part in raw.split(",") if part.strip()}
+        if not chosen:
+            raise InvalidInput(f"tests {raw!r} names no test; choose from {', '.join(localizer.TESTS)} (or 'none')")
+        if "none" in chosen:
+            raise InvalidInput("tests: 'none' stands alone; it cannot be combined with other tests")
         unknown = sorted(chosen - set(localizer.TESTS))
         if unknown:
             raise InvalidInput(

@@ -28,10 +28,15 @@ _PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 
 @dataclass(frozen=True)
 class DecodeConfig:
-    """How large an image may be and how large it is analysed."""
+    """How large an image may be, how small, and how large it is analysed.
+
+    ``min_side``: fewer pixels than this on a side is not a photo (a 1x1 tracking pixel,
+    a 40000x1 strip): SIFT finds nothing in it, and as a map image it would count as
+    covering its place."""
 
     max_long_side: int = 640
     max_pixels: int = 50_000_000
+    min_side: int = 32
 
 
 @dataclass(frozen=True)
@@ -104,8 +109,8 @@ def decode_gray(data: bytes, config: DecodeConfig = DecodeConfig()) -> np.ndarra
     """Decode to grayscale with the long side at most ``config.max_long_side``.
 
     Returns an (H, W) uint8 array. Smaller images are not upscaled here.
-    Raises ``InvalidImage`` for undecodable bytes and ``PayloadTooLarge`` when the
-    header's pixel count exceeds ``config.max_pixels``.
+    Raises ``InvalidImage`` for undecodable bytes or a side under ``config.min_side``,
+    and ``PayloadTooLarge`` when the header's pixel count exceeds ``config.max_pixels``.
     """
     info = probe(data)
     if info.width * info.height > config.max_pixels:
@@ -113,6 +118,9 @@ def decode_gray(data: bytes, config: DecodeConfig = DecodeConfig()) -> np.ndarra
             f"image is {info.width}x{info.height} = {info.width * info.height} pixels; "
             f"the limit is {config.max_pixels}"
         )
+    if min(info.width, info.height) < config.min_side:
+        raise InvalidImage(f"image is {info.width}x{info.height} pixels; a photo needs at least "
+                           f"{config.min_side} on each side")
     flag, _ = _reduced_flag(info, config.max_long_side)
     buffer = np.frombuffer(data, dtype=np.uint8)
     image = cv2.imdecode(buffer, flag)

@@ -145,8 +145,16 @@ def test_bad_requests_get_named_4xx(trained_building):
         ({"data": {"tests": "homography"}}, 422, "no image"),
         ({"files": {"image": _jpeg(query)}, "data": {"tests": "homography,telepathy"}}, 422, "telepathy"),
         ({"files": {"image": _jpeg(query)}, "data": {"scorer": "magic"}}, 422, "magic"),
+        ({"files": {"image": _jpeg(query)}, "data": {"tests": ",, ,"}}, 422, "names no test"),
+        ({"files": {"image": _jpeg(query)}, "data": {"tests": "none,graph"}}, 422, "'none' stands alone"),
         ({"files": {"image": _jpeg(query)}, "data": {"destination": "nowhere-at-all"}}, 422, "nowhere"),
         ({"files": {"image": _jpeg(query)}, "data": {"destination": "place"}}, 422, "matches"),
+        ({"files": {"image": ("", b"\xff\xd8\xff", "image/jpeg")}}, 422, "give it a filename"),
+        # Which of the two would be the current view is a guess.
+        ({"files": [("images", _jpeg(query)), ("image", _jpeg(query))]}, 422, "not both"),
+        # Over the multipart parser's 1 MB for a text field: once a bare 400.
+        ({"files": {"image": _jpeg(query)}, "data": {"destination": "x" * (1024 * 1024 + 1)}}, 413,
+         "destination, tests and tag take at most 200 characters"),
     ]
     for kwargs, status, needle in cases:
         response = client.post(url, **kwargs)

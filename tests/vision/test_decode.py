@@ -106,6 +106,17 @@ def test_pixel_limit_is_inclusive():
         decode.decode_gray(data, decode.DecodeConfig(max_pixels=4999))
 
 
+@pytest.mark.parametrize("width,height", [(1, 1), (31, 480), (40_000, 1)])
+def test_a_side_under_the_minimum_is_not_a_photo(width, height):
+    data = scenes.encode_png(np.full((height, width), 128, np.uint8))
+    with pytest.raises(InvalidImage, match=f"image is {width}x{height} pixels; a photo needs at least 32"):
+        decode.decode_gray(data)
+
+
+def test_the_minimum_side_is_inclusive():
+    assert decode.decode_gray(scenes.encode_png(_texture(32, 32))).shape == (32, 32)
+
+
 def test_large_jpeg_is_decoded_reduced_to_exactly_the_long_side(monkeypatch):
     small = _texture(640, 480, seed=5)
     big = cv2.resize(small, (4000, 3000), interpolation=cv2.INTER_CUBIC)
