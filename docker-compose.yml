@@ -81,7 +81,12 @@ services:
     build: .
     image: wayfinder:latest
     profiles: ["cluster"]
-    environment: *cluster-env
+    environment:
+      <<: *cluster-env
+      # uvicorn takes the client's address from nginx's X-Forwarded-For only from trusted
+      # peers; the replicas are reachable only through the proxy, so the per-client rate
+      # then counts each phone rather than one bucket for everyone behind nginx.
+      FORWARDED_ALLOW_IPS: "*"
     depends_on:
       migrate:
         condition: service_completed_successfully

@@ -38,6 +38,29 @@ class CliError(Exception):
     """A problem to report in one line and exit with status 2."""
 
 
+# ---------------------------------------------------------------- argument types
+
+
+def _bounded_int(low: int, high: int) -> Callable[[str], int]:
+    """An argparse type: an integer in ``low..high``, or a usage error naming the range."""
+
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
+        if not low <= value <= high:
+            raise argparse.ArgumentTypeError(f"{value} is outside {low}..{high}")
+        return value
+
+    return parse
+
+
+PORT = _bounded_int(0, 65535)
+# The bounds of POST /train's vocabulary_size.
+VOCABULARY_SIZE = _bounded_int(2, 200_000)
+
+
 # ---------------------------------------------------------------- manifest
 
 
@@ -58,33 +81,49 @@ def read_manifest(manifest: Path, allow_outside: bool = False) -> list[ManifestR
     """
     root = manifest.resolve().parent
     try:
-        handle = manifest.open(newline="", encoding="utf-8")
+        # utf-8-sig: a spreadsheet's CSV export starts with a byte-order mark.
+        handle = manifest.open(newline="", encoding="utf-8-sig")
     except OSError as exc:
         raise CliError(f"{manifest}: cannot read the manifest: {exc.strerror or exc}") from None
     with handle:
-        reader = csv.DictReader(handle)
-        missing = {"path", "tag"} - set(reader.fieldnames or [])
-        if missing:
-            raise CliError(f"{manifest}: missing column(s) {', '.join(sorted(missing))}")
-        rows: list[ManifestRow] = []
-        for line, record in enumerate(reader, start=2):
-            raw, tag = (record.get("path") or "").strip(), (record.get("tag") or "").strip()
-            if not raw or not tag:
-                raise CliError(f"{manifest}:{line}: path and tag are required")
-            candidate = Path(raw)
-            if candidate.is_absolute() and not allow_outside:
-                raise CliError(f"{manifest}:{line}: absolute path {raw!r} refused (use --allow-outside)")
-            resolved = (root / candidate).resolve()
-            if not allow_outside and not resolved.is_relative_to(root):
-                raise CliError(f"{manifest}:{line}: {raw!r} leads outside {root} (use --allow-outside)")
-            if not resolved.is_file():
-                raise CliError(f"{manifest}:{line}: no such file {raw!r}")
-            frame = (record.get("frame") or "").strip()
-            try:
-                order = int(frame) if frame else None
-            except ValueError:
-                raise CliError(f"{manifest}:{line}: frame {frame!r} is not an integer") from None
-            rows.append(ManifestRow(line, resolved, tag, (record.get("walk") or "").strip() or None, order))
+        try:
+            return _manifest_rows(manifest, root, csv.DictReader(handle), allow_outside)
+        except UnicodeDecodeError as exc:
+            raise CliError(f"{manifest}: not UTF-8 text (byte {exc.start} of a line: {exc.reason})") from None
+
+
+def _manifest_rows(manifest: Path, root: Path, reader: csv.DictReader, allow_outside: bool) -> list[ManifestRow]:
+    missing = {"path", "tag"} - set(reader.fieldnames or [])
+    if missing:
+        raise CliError(f"{manifest}: missing column(s) {', '.join(sorted(missing))}")
+    rows: list[ManifestRow] = []
+    first_line_of: dict[Path, ManifestRow] = {}
+    for line, record in enumerate(reader, start=2):
+        raw, tag = (record.get("path") or "").strip(), (record.get("tag") or "").strip()
+        if not raw or not tag:
+            raise CliError(f"{manifest}:{line}: path and tag are required")
+        if "\0" in raw:
+            raise CliError(f"{manifest}:{line}: the path holds a NUL character")
+        candidate = Path(raw)
+        if candidate.is_absolute() and not allow_outside:
+            raise CliError(f"{manifest}:{line}: absolute path {raw!r} refused (use --allow-outside)")
+        resolved = (root / candidate).resolve()
+        if not allow_outside and not resolved.is_relative_to(root):
+            raise CliError(f"{manifest}:{line}: {raw!r} leads outside {root} (use --allow-outside)")
+        if not resolved.is_file():
+            raise CliError(f"{manifest}:{line}: no such file {raw!r}")
+        frame = (record.get("frame") or "").strip()
+        try:
+            order = int(frame) if frame else None
+        except ValueError:
+            raise CliError(f"{manifest}:{line}: frame {frame!r} is not an integer") from None
+        row = ManifestRow(line, resolved, tag, (record.get("walk") or "").strip() or None, order)
+        earlier = first_line_of.setdefault(resolved, row)
+        if (earlier.tag, earlier.walk, earlier.order) != (row.tag, row.walk, row.order):
+            # One file is stored once: which of two tags it would keep is a guess.
+            raise CliError(f"{manifest}:{line}: {raw!r} is also on line {earlier.line} with another "
+                           f"tag, walk or frame ({earlier.tag!r} there, {tag!r} here)")
+        rows.append(row)
     return rows
 
 
@@ -312,7 +351,7 @@ def _add_remote_options(parser: argparse.ArgumentParser) -> None:
 
 def configure_serve(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--host", default="127.0.0.1")
-    parser.add_argument("--port", type=int, default=8000)
+    parser.add_argument("--port", type=PORT, default=8000)
 
 
 def run_serve(args: argparse.Namespace) -> int:
@@ -383,7 +422,7 @@ def configure_import(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("manifest", type=Path, help="CSV with path,tag and optional walk,frame columns")
     parser.add_argument("--graph", type=Path, help="graph.json to PUT before importing")
     parser.add_argument("--train", action="store_true", help="train after importing")
-    parser.add_argument("--vocabulary-size", type=int, default=None)
+    parser.add_argument("--vocabulary-size", type=VOCABULARY_SIZE, default=None)
     parser.add_argument("--batch", type=int, default=16, help="images per transaction / request (default 16)")
     parser.add_argument("--allow-outside", action="store_true",
                         help="accept manifest paths outside the manifest's folder")
@@ -396,15 +435,18 @@ def run_import(args: argparse.Namespace) -> int:
     # Both files are read and checked first: a mistake in either creates no building.
     rows = read_manifest(args.manifest, allow_outside=args.allow_outside)
     body = read_graph(args.graph) if args.graph else None
+    if body is not None:
+        _refuse_unknown_tags(rows, {node.tag for node in body.nodes}, f"the nodes of {args.graph}", "")
     backend = _backend(args)
     try:
-        building_id = backend.building(args.building, create=True)
+        # A new building needs its graph: without one every tag would be unknown.
+        try:
+            building_id = backend.building(args.building, create=body is not None)
+        except CliError as exc:
+            raise CliError(f"{exc}; pass --graph to create it with its places") from None
         if body is not None:
             backend.put_graph(building_id, body)
-        unknown = sorted({row.tag for row in rows} - backend.tags(building_id))
-        if unknown:
-            raise CliError(f"{len(unknown)} manifest tag(s) are not nodes of building {building_id}: "
-                           f"{', '.join(unknown[:5])}{' ...' if len(unknown) > 5 else ''}; pass --graph")
+        _refuse_unknown_tags(rows, backend.tags(building_id), f"nodes of building {building_id}", "; pass --graph")
         from app.services import images as images_service
 
         stored = duplicates = 0
@@ -434,6 +476,13 @@ def run_import(args: argparse.Namespace) -> int:
         backend.close()
 
 
+def _refuse_unknown_tags(rows: list[ManifestRow], known: set[str], what: str, hint: str) -> None:
+    unknown = sorted({row.tag for row in rows} - known)
+    if unknown:
+        raise CliError(f"{len(unknown)} manifest tag(s) are not {what}: "
+                       f"{', '.join(unknown[:5])}{' ...' if len(unknown) > 5 else ''}{hint}")
+
+
 def _upload_batch(backend, building_id: int, batch: list[ManifestRow], pool) -> list[tuple[ManifestRow, Any]]:
     """Upload a batch; if it is refused (all or nothing), retry file by file to name the bad ones."""
     from app.errors import WayfinderError
@@ -451,7 +500,7 @@ def _upload_batch(backend, building_id: int, batch: list[ManifestRow], pool) -> 
 
 def configure_train(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("building", help="building name or numeric id")
-    parser.add_argument("--vocabulary-size", type=int, default=None,
+    parser.add_argument("--vocabulary-size", type=VOCABULARY_SIZE, default=None,
                         help="words k (default: chosen from the descriptor count)")
     parser.add_argument("--mode", choices=("full", "incremental"), default="full",
                         help="full: new vocabulary (default); incremental: add new and drop deleted images on the "
@@ -486,7 +535,7 @@ def configure_eval(parser: argparse.ArgumentParser) -> None:
                              "per image or per tag); several are compared on one map (default tfidf)")
     parser.add_argument("--distractors", type=Path, help="folder of images (or a manifest) from somewhere else")
     parser.add_argument("--out", type=Path, default=Path("eval-out"), help="report folder (default ./eval-out)")
-    parser.add_argument("--vocabulary-size", type=int, default=None)
+    parser.add_argument("--vocabulary-size", type=VOCABULARY_SIZE, default=None)
     parser.add_argument("--limit", type=int, default=None, help="ask at most N questions (evenly spaced)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
     _add_remote_options(parser)
@@ -610,7 +659,12 @@ def _walk_inputs(args: argparse.Namespace) -> tuple[tuple[str, bytes] | None, li
         raise CliError("--propose takes an untagged walk: leave out --tag and --segments")
     if not args.propose and not (args.tag or args.segments):
         raise CliError("give --tag (and/or --segments), or --propose")
-    segments = args.segments.read_text(encoding="utf-8") if args.segments else None
+    try:
+        segments = args.segments.read_text(encoding="utf-8") if args.segments else None
+    except OSError as exc:
+        raise CliError(f"{args.segments}: cannot read the segments: {exc.strerror or exc}") from None
+    except UnicodeDecodeError:
+        raise CliError(f"{args.segments}: not UTF-8 text") from None
     if args.path.is_dir():
         frames = [(p.name, p.read_bytes()) for p in sorted(args.path.iterdir())
                   if p.is_file() and p.suffix.lower() in _FRAME_SUFFIXES]
@@ -732,6 +786,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     from pydantic import ValidationError
+    from pydantic_settings import SettingsError
 
     from app.errors import WayfinderError
 
@@ -740,6 +795,10 @@ def main(argv: list[str] | None = None) -> int:
         return args.run(args)
     except ValidationError as exc:  # Settings: a bad WAYFINDER_* value
         print(f"wayfinder: invalid configuration:\n{exc}", file=sys.stderr)
+    except SettingsError as exc:  # Settings: a list value that is not JSON, say
+        cause = f" ({exc.__cause__})" if exc.__cause__ else ""
+        print(f"wayfinder: invalid configuration: {exc}{cause}; a list setting takes JSON, "
+              """e.g. WAYFINDER_CORS_ORIGINS='["https://app.example"]'""", file=sys.stderr)
     except (CliError, WayfinderError, _RemoteError) as exc:
         print(f"wayfinder: {exc}", file=sys.stderr)
     except KeyboardInterrupt:

@@ -6,6 +6,8 @@ validation error), rather than failing on the first request.
 
 from __future__ import annotations
 
+import os
+from pathlib import Path
 from typing import Literal
 
 from pydantic import Field, field_validator, model_validator
@@ -19,7 +21,9 @@ MULTIPART_MAX_PARTS = 1000
 
 
 class Settings(BaseSettings):
-    model_config = SettingsConfigDict(env_prefix="WAYFINDER_", extra="ignore", frozen=True)
+    # No inf or nan anywhere: "inf" parses as a float, and an infinite timeout or interval
+    # overflows the first date computed from it.
+    model_config = SettingsConfigDict(env_prefix="WAYFINDER_", extra="ignore", frozen=True, allow_inf_nan=False)
 
     database_url: str = "sqlite:///./wayfinder.db"
     admin_token: str | None = Field(default=None, repr=False)
@@ -97,7 +101,7 @@ class Settings(BaseSettings):
     keyframe_threshold: float = Field(default=0.25, ge=0.0, le=2.0)
     walk_sample_fps: float = Field(default=2.0, gt=0.0, le=60.0)
     walk_frames_fps: float = Field(default=1.0, gt=0.0, le=240.0)
-    walk_max_duration_s: float = Field(default=600.0, gt=0.0)
+    walk_max_duration_s: float = Field(default=600.0, gt=0.0, le=86_400.0)
     # Sampled video frames, or files of a sequence, per walk.
     walk_max_frames: int = Field(default=1200, gt=0, le=100_000)
 
@@ -106,13 +110,13 @@ class Settings(BaseSettings):
     # without one a job counts as abandoned by a dead worker and is queued again.
     run_jobs: bool = True
     job_heartbeat_s: float = Field(default=5.0, gt=0.0, le=3600.0)
-    job_stale_s: float = Field(default=60.0, gt=0.0)
+    job_stale_s: float = Field(default=60.0, gt=0.0, le=7 * 86_400.0)
 
     # Serving indexes: at most this many in memory per process (0: no bound; least
     # recently used evicted, loaded again on use), and how often a building's stored
     # serving index is checked for a newer version (another process trained it).
     max_loaded_indexes: int = Field(default=0, ge=0)
-    index_poll_s: float = Field(default=2.0, ge=0.0)
+    index_poll_s: float = Field(default=2.0, ge=0.0, le=3600.0)
 
     cors_origins: list[str] = Field(default_factory=list)
     log_level: str = "info"
@@ -120,8 +124,24 @@ class Settings(BaseSettings):
     @field_validator("database_url")
     @classmethod
     def _known_scheme(cls, value: str) -> str:
-        if not (value.startswith("sqlite") or value.startswith("postgresql")):
+        from sqlalchemy.engine import make_url
+        from sqlalchemy.exc import ArgumentError
+
+        try:
+            url = make_url(value)
+        except ArgumentError:
+            raise ValueError("WAYFINDER_DATABASE_URL is not a database URL; give sqlite:///path/to/file.db "
+                             "or postgresql+psycopg://user:password@host/database") from None
+        backend = url.get_backend_name()
+        if backend not in ("sqlite", "postgresql"):
             raise ValueError("WAYFINDER_DATABASE_URL must be a sqlite:// or postgresql:// URL")
+        if backend == "sqlite" and url.database and url.database != ":memory:" and not url.query.get("uri"):
+            # SQLite creates the file, not its folder, and needs to write its journal beside it.
+            folder = Path(url.database).expanduser().absolute().parent
+            if not folder.is_dir():
+                raise ValueError(f"WAYFINDER_DATABASE_URL: the SQLite file's folder {folder} does not exist")
+            if not os.access(folder, os.W_OK | os.X_OK):
+                raise ValueError(f"WAYFINDER_DATABASE_URL: the SQLite file's folder {folder} is not writable")
         return value
 
     @field_validator("log_level")

@@ -79,10 +79,91 @@ def test_manifest_paths_must_stay_inside(tmp_path):
 
 
 def test_unknown_tags_without_graph_fail_cleanly(tmp_path, database_factory, monkeypatch, capsys):
-    manifest, _ = write_dataset(tmp_path / "data", views=1)
+    manifest, graph = write_dataset(tmp_path / "data", views=1)
     monkeypatch.setenv("WAYFINDER_DATABASE_URL", database_factory("cli"))
+    # A new building needs its graph, or every tag would be unknown: nothing is created.
     assert main(["import", "Tower", str(manifest)]) == 2
-    assert "not nodes" in capsys.readouterr().err
+    assert "no building named 'Tower'; pass --graph" in capsys.readouterr().err
+    assert _building_names() == []
+    # An existing building, and a new graph that lacks a tag: refused before the graph is replaced.
+    small = tmp_path / "small.json"
+    small.write_text(json.dumps(graph_for(TAGS[:2])))
+    assert main(["import", "Tower", str(manifest), "--graph", str(graph)]) == 0
+    capsys.readouterr()
+    extra = tmp_path / "data" / "more.csv"
+    extra.write_text("path,tag\nimages/cafe_1.jpg,cafe\n")
+    assert main(["import", "Tower", str(extra), "--graph", str(small)]) == 2
+    assert "1 manifest tag(s) are not the nodes of" in capsys.readouterr().err
+
+
+def test_a_graph_without_the_manifest_tags_creates_no_building(tmp_path, database_factory, monkeypatch, capsys):
+    """Once the building was created and its graph stored before the tags were compared."""
+    manifest, _ = write_dataset(tmp_path / "data", views=1)
+    small = tmp_path / "small.json"
+    small.write_text(json.dumps(graph_for(TAGS[:2])))
+    monkeypatch.setenv("WAYFINDER_DATABASE_URL", database_factory("cli"))
+    assert main(["import", "Tower", str(manifest), "--graph", str(small)]) == 2
+    assert "1 manifest tag(s) are not the nodes of" in capsys.readouterr().err
+    assert _building_names() == []
+
+
+def test_manifest_text_problems(tmp_path):
+    manifest, _ = write_dataset(tmp_path / "data", views=1)
+    folder = manifest.parent
+    bom = folder / "bom.csv"
+    bom.write_bytes(b"\xef\xbb\xbf" + manifest.read_bytes())  # a spreadsheet's export
+    assert [r.tag for r in read_manifest(bom)] == [r.tag for r in read_manifest(manifest)]
+    latin = folder / "latin.csv"
+    latin.write_bytes(b"path,tag\nimages/hall_1.jpg,caf\xe9\n")
+    with pytest.raises(CliError, match="latin.csv: not UTF-8 text"):
+        read_manifest(latin)
+    nul = folder / "nul.csv"
+    nul.write_bytes(b"path,tag\nimages/hall_1.jpg\x00x,hall\n")
+    with pytest.raises(CliError, match="nul.csv:2: the path holds a NUL"):
+        read_manifest(nul)
+    twice = folder / "twice.csv"
+    twice.write_text("path,tag\nimages/hall_1.jpg,hall\nimages/lift_1.jpg,lift\n./images/hall_1.jpg,lift\n")
+    with pytest.raises(CliError, match="twice.csv:4: './images/hall_1.jpg' is also on line 2"):
+        read_manifest(twice)
+    same = folder / "same.csv"
+    same.write_text("path,tag\nimages/hall_1.jpg,hall\nimages/hall_1.jpg,hall\n")
+    assert len(read_manifest(same)) == 2  # the same row twice is only a duplicate
+
+
+@pytest.mark.parametrize("argv,says", [
+    (["serve", "--port", "99999"], "argument --port: 99999 is outside 0..65535"),
+    (["train", "Tower", "--vocabulary-size", "-5"], "argument --vocabulary-size: -5 is outside 2..200000"),
+    (["import", "Tower", "m.csv", "--vocabulary-size", "x"], "argument --vocabulary-size: 'x' is not an integer"),
+])
+def test_bad_arguments_are_usage_errors(argv, says, capsys):
+    with pytest.raises(SystemExit) as stopped:
+        main(argv)
+    assert stopped.value.code == 2 and says in capsys.readouterr().err
+
+
+def test_an_unreadable_segments_file_is_reported(tmp_path, database_factory, monkeypatch, capsys):
+    monkeypatch.setenv("WAYFINDER_DATABASE_URL", database_factory("cli"))
+    video = tmp_path / "walk.mp4"
+    video.write_bytes(b"not read")
+    assert main(["walk", str(video), "--building", "Tower", "--segments", str(tmp_path / "nope.json")]) == 2
+    assert "nope.json: cannot read the segments: No such file or directory" in capsys.readouterr().err
+    latin = tmp_path / "latin.json"
+    latin.write_bytes(b"[\xe9]")
+    assert main(["walk", str(video), "--building", "Tower", "--segments", str(latin)]) == 2
+    assert "latin.json: not UTF-8 text" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("name,value,says", [
+    ("WAYFINDER_CORS_ORIGINS", "http://a.example", "a list setting takes JSON"),
+    ("WAYFINDER_JOB_STALE_S", "inf", "job_stale_s"),
+    ("WAYFINDER_DATABASE_URL", "postgresql", "is not a database URL"),
+    ("WAYFINDER_DATABASE_URL", "sqlite:////no/such/folder/w.db", "folder /no/such/folder does not exist"),
+])
+def test_bad_settings_stop_the_cli_with_one_message(name, value, says, monkeypatch, capsys):
+    monkeypatch.setenv(name, value)
+    assert main(["coverage", "1"]) == 2
+    err = capsys.readouterr().err
+    assert "invalid configuration" in err and says in err and "Traceback" not in err
 
 
 def _building_names() -> list[str]:
