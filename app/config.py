@@ -6,7 +6,6 @@ validation error), rather than failing on the first request.
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 from typing import Literal
 
@@ -136,12 +135,11 @@ class Settings(BaseSettings):
         if backend not in ("sqlite", "postgresql"):
             raise ValueError("WAYFINDER_DATABASE_URL must be a sqlite:// or postgresql:// URL")
         if backend == "sqlite" and url.database and url.database != ":memory:" and not url.query.get("uri"):
-            # SQLite creates the file, not its folder, and needs to write its journal beside it.
+            # SQLite creates the file, not its folder. A read-only folder is left alone: the
+            # service then serves what it holds and answers writes 503.
             folder = Path(url.database).expanduser().absolute().parent
             if not folder.is_dir():
                 raise ValueError(f"WAYFINDER_DATABASE_URL: the SQLite file's folder {folder} does not exist")
-            if not os.access(folder, os.W_OK | os.X_OK):
-                raise ValueError(f"WAYFINDER_DATABASE_URL: the SQLite file's folder {folder} is not writable")
         return value
 
     @field_validator("log_level")
