@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import io
 import json
 import os
 import secrets
@@ -61,6 +62,18 @@ PORT = _bounded_int(0, 65535)
 VOCABULARY_SIZE = _bounded_int(2, 200_000)
 
 
+def _read_text(path: Path, what: str, encoding: str = "utf-8") -> str:
+    """The text of the ``what`` file at ``path`` (newlines as written), or a ``CliError``
+    naming the file when it cannot be read or is not UTF-8."""
+    try:
+        with path.open(encoding=encoding, newline="") as handle:
+            return handle.read()
+    except OSError as exc:
+        raise CliError(f"{path}: cannot read the {what}: {exc.strerror or exc}") from None
+    except UnicodeDecodeError as exc:
+        raise CliError(f"{path}: not UTF-8 text ({exc.reason} at byte {exc.start})") from None
+
+
 # ---------------------------------------------------------------- manifest
 
 
@@ -80,19 +93,8 @@ def read_manifest(manifest: Path, allow_outside: bool = False) -> list[ManifestR
     ``allow_outside``; refuses missing files. Raises ``CliError``.
     """
     root = manifest.resolve().parent
-    try:
-        # utf-8-sig: a spreadsheet's CSV export starts with a byte-order mark.
-        handle = manifest.open(newline="", encoding="utf-8-sig")
-    except OSError as exc:
-        raise CliError(f"{manifest}: cannot read the manifest: {exc.strerror or exc}") from None
-    with handle:
-        try:
-            return _manifest_rows(manifest, root, csv.DictReader(handle), allow_outside)
-        except UnicodeDecodeError as exc:
-            raise CliError(f"{manifest}: not UTF-8 text (byte {exc.start} of a line: {exc.reason})") from None
-
-
-def _manifest_rows(manifest: Path, root: Path, reader: csv.DictReader, allow_outside: bool) -> list[ManifestRow]:
+    # utf-8-sig: a spreadsheet's CSV export starts with a byte-order mark.
+    reader = csv.DictReader(io.StringIO(_read_text(manifest, "manifest", encoding="utf-8-sig"), newline=""))
     missing = {"path", "tag"} - set(reader.fieldnames or [])
     if missing:
         raise CliError(f"{manifest}: missing column(s) {', '.join(sorted(missing))}")
@@ -136,12 +138,9 @@ def read_graph(path: Path) -> GraphIn:
     from app.schemas.graph import GraphIn
     from app.services import graph
 
+    text = _read_text(path, "graph")
     try:
-        document = json.loads(path.read_text(encoding="utf-8"))
-    except OSError as exc:
-        raise CliError(f"{path}: cannot read the graph: {exc.strerror or exc}") from None
-    except UnicodeDecodeError as exc:
-        raise CliError(f"{path}: the graph is not UTF-8 text ({exc.reason} at byte {exc.start})") from None
+        document = json.loads(text)
     except json.JSONDecodeError as exc:
         raise CliError(f"{path}:{exc.lineno}:{exc.colno}: the graph is not valid JSON: {exc.msg}") from None
     try:
@@ -659,12 +658,7 @@ def _walk_inputs(args: argparse.Namespace) -> tuple[tuple[str, bytes] | None, li
         raise CliError("--propose takes an untagged walk: leave out --tag and --segments")
     if not args.propose and not (args.tag or args.segments):
         raise CliError("give --tag (and/or --segments), or --propose")
-    try:
-        segments = args.segments.read_text(encoding="utf-8") if args.segments else None
-    except OSError as exc:
-        raise CliError(f"{args.segments}: cannot read the segments: {exc.strerror or exc}") from None
-    except UnicodeDecodeError:
-        raise CliError(f"{args.segments}: not UTF-8 text") from None
+    segments = _read_text(args.segments, "segments") if args.segments else None
     if args.path.is_dir():
         frames = [(p.name, p.read_bytes()) for p in sorted(args.path.iterdir())
                   if p.is_file() and p.suffix.lower() in _FRAME_SUFFIXES]
