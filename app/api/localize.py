@@ -7,7 +7,7 @@ from typing import Annotated, Any
 from fastapi import APIRouter, File, Form, Query, UploadFile
 from fastapi.responses import JSONResponse
 
-from app.api.uploads import read_bounded
+from app.api.uploads import check_size, read_bounded
 from app.api.params import INVALID_REQUEST, BuildingId
 from app.deps import ClientDep, GateDep, GraphsDep, LocalizeRateDep, RegistryDep, SessionDep, SettingsDep
 from app.errors import InvalidInput
@@ -47,8 +47,14 @@ def localize(
         raise InvalidInput("no image was sent; send 1 to 5 files as 'images' (or one as 'image')")
     if len(uploads) > localization.MAX_VIEWS:
         raise InvalidInput(f"{len(uploads)} images were sent; send at most {localization.MAX_VIEWS}")
-    files = [(u.filename or f"images[{i}]", read_bounded(u, settings.max_upload_bytes)) for i, u in enumerate(uploads)]
+    for upload in uploads:
+        check_size(upload, settings.max_upload_bytes)
     with gate.admit() as threads:
+        # Read only once admitted: until then the parts stay in Starlette's spooled
+        # temporary files (on disk past 1 MB), so a request the gate sheds, or one waiting
+        # in its queue, holds none of its up to 5 x 25 MB in memory.
+        files = [(u.filename or f"images[{i}]", read_bounded(u, settings.max_upload_bytes))
+                 for i, u in enumerate(uploads)]
         body = localization.localize(session, settings, registry, building_id, files, destination, tests, scorer,
                                      threads, graphs=graphs)
     # Rendered here, on the request's worker thread: the body is plain JSON types already, and

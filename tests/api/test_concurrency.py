@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import threading
 import time
+import tracemalloc
 from collections import Counter
 
 import httpx
@@ -167,6 +168,38 @@ def test_past_the_queue_depth_localize_sheds_with_503_and_retry_after(settings_f
             assert body["error"] == "overloaded" and "WAYFINDER_MAX_QUEUE_DEPTH" in body["detail"]
             assert int(response.headers["Retry-After"]) >= 1 and body["retry_after_s"] >= 1
     assert gate.shed == statuses[503]
+
+
+def test_a_shed_localize_request_leaves_its_photos_unread(settings_factory, admin_headers):
+    # 5 x 25 MB a request: read before the gate, every shed request would hold its
+    # photos in memory only to be told to retry.
+    settings = settings_factory(cpu_workers=1, max_queue_depth=0)
+    photo = b"\xff\xd8\xff" + bytes(8 * 1024 * 1024)
+    # Built before tracing starts, so that only the server's allocations are counted.
+    part = b'--b\r\nContent-Disposition: form-data; name="images"; filename="p.jpg"\r\n' \
+           b"Content-Type: image/jpeg\r\n\r\n" + photo + b"\r\n"
+    body = part + part + b"--b--\r\n"
+
+    def in_chunks():  # whole, httpx would join the body into one more copy under the trace
+        for start in range(0, len(body), 65536):
+            yield body[start:start + 65536]
+
+    with live_server(settings) as (url, app), httpx.Client(base_url=url, timeout=60) as client:
+        building_id, _ = build_trained(client, admin_headers)
+        with app.state.admission.admit():  # the only slot, and no queue behind it
+            tracemalloc.start()
+            try:
+                response = client.post(f"/v1/buildings/{building_id}/localize", content=in_chunks(),
+                                       headers={"Content-Type": "multipart/form-data; boundary=b",
+                                                "Content-Length": str(len(body))})
+                _, peak = tracemalloc.get_traced_memory()
+            finally:
+                tracemalloc.stop()
+    assert response.status_code == 503, response.text
+    assert response.json()["error"] == "overloaded"
+    # Reading the two photos allocates 16 MB (35 MB peak, measured); the parser's spooled
+    # files cost about 2.5 MB.
+    assert peak < 8 * 1024 * 1024, peak
 
 
 def test_per_client_rate_limit_answers_429(settings_factory, admin_headers):
