@@ -10,6 +10,7 @@ keeps a graph it read (``services.localization.GraphCache``) sees that it change
 
 from __future__ import annotations
 
+import unicodedata
 from collections import Counter
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
@@ -72,6 +73,13 @@ def validate_graph(nodes: Sequence[NodeSpec], edges: Sequence[EdgeSpec]) -> None
     for i, node in enumerate(nodes):
         if not node.tag.strip():
             raise InvalidGraph(f"nodes[{i}]: the tag must not be empty")
+        for field, text in (("tag", node.tag), ("name", node.name)):
+            # A NUL, a newline or an escape in a tag or a spoken name is never meant, and
+            # SQLite would store it as given.
+            control = next((c for c in text if unicodedata.category(c) == "Cc"), None)
+            if control is not None:
+                raise InvalidGraph(f"nodes[{i}]: the {field} {text!r} contains the control character "
+                                   f"U+{ord(control):04X}", extra={"node": i})
     duplicates = [tag for tag, n in Counter(node.tag for node in nodes).items() if n > 1]
     if duplicates:
         raise InvalidGraph(f"duplicate node tag {duplicates[0]!r}", extra={"tag": duplicates[0]})
