@@ -5,7 +5,11 @@ database, swapped atomically when training succeeds, and (with a session factory
 kept in step with the database: lazy loading, newer versions stored by another
 process, and a bound on how many indexes stay in memory. A building whose stored
 index cannot be loaded is marked unavailable with the reason; the others keep
-serving. Every method is thread-safe.
+serving. A database error while loading is not such a reason: the load is tried
+again (at the next request, or the next poll when an older version serves). A
+building deleted (here, or through another process sharing the database) is
+forgotten for good: building ids are never given twice (migration 0005), so no late
+load or training can put its index back. Every method is thread-safe.
 """
 
 from __future__ import annotations
@@ -19,10 +23,11 @@ from dataclasses import dataclass
 from datetime import datetime
 
 from sqlalchemy import select
+from sqlalchemy.exc import SQLAlchemyError
 from sqlalchemy.orm import Session, sessionmaker
 
-from app.db import read_large_binary
-from app.errors import IndexUnavailable, NotTrained
+from app.db import read_large_binary, storage_error
+from app.errors import IndexUnavailable, NotFound, NotTrained, StorageUnavailable
 from app.models import Building, Image, ImageFeatures, MapIndexRecord, Vocabulary, utcnow
 from app.vision import features
 from app.vision.map_index import MapIndex
@@ -124,6 +129,7 @@ class IndexRegistry:
         self._checked: dict[int, float] = {}
         self._failed: dict[int, int] = {}  # building -> index id that could not be loaded
         self._loading: dict[int, threading.Lock] = {}
+        self._deleted: set[int] = set()
         self._query_graph = query_graph
 
     def load_all(self, session_factory: sessionmaker[Session]) -> None:
@@ -135,66 +141,105 @@ class IndexRegistry:
             if self._max_loaded > 0:
                 query = query.limit(self._max_loaded)
             for building_id, index_id in session.execute(query).all():
-                self._load(session, building_id, index_id)
+                try:
+                    self._load(session, building_id, index_id)
+                except StorageUnavailable:
+                    pass  # logged; it loads on first use instead
 
     def _load(self, session: Session, building_id: int, index_id: int) -> ServingIndex | None:
+        """Load and swap in the stored index; None when it is damaged (the building is then
+        marked unavailable, unless another index serves). ``StorageUnavailable`` when the
+        database failed meanwhile: nothing is marked, so the next attempt loads it again."""
         try:
             serving = load_serving_index(session, building_id, index_id)
+        except SQLAlchemyError as exc:
+            log.warning("building %s: the database failed while loading index %s; it is tried again: %s",
+                        building_id, index_id, exc)
+            raise storage_error(exc) or StorageUnavailable(
+                f"the database failed while loading building {building_id}'s index; retry") from exc
         except Exception as exc:  # one damaged index must not stop the others
             reason = f"stored index {index_id} could not be loaded: {exc}"
             log.warning("building %s: %s", building_id, reason)
             with self._lock:
+                if building_id in self._deleted:
+                    return None  # the index went with its building while it loaded
                 self._failed[building_id] = index_id
                 if building_id not in self._serving:
                     self._unavailable[building_id] = reason
             return None
-        self.swap(building_id, serving)
+        if not self.swap(building_id, serving):
+            return None
         log.info("building %s: serving index version %s", building_id, serving.version)
         return serving
 
     def get(self, building_id: int) -> ServingIndex:
         """The serving index (loaded or refreshed from the database when due), or
-        ``NotTrained`` / ``IndexUnavailable``."""
-        if self._session_factory is not None:
-            self._refresh(building_id)
+        ``NotTrained`` / ``IndexUnavailable`` / ``NotFound`` (deleted); ``StorageUnavailable``
+        when it had to be loaded and the database failed."""
+        refreshed = self._refresh(building_id) if self._session_factory is not None else None
         with self._lock:
             serving = self._serving.get(building_id)
             if serving is not None:
                 self._serving.move_to_end(building_id)
+            elif building_id not in self._deleted:
+                # Evicted by another building's load since the refresh: still this request's answer.
+                serving = refreshed
             reason = self._unavailable.get(building_id)
         if serving is not None:
             return serving
+        if building_id in self._deleted:
+            raise NotFound(f"building {building_id} does not exist")
         if reason is not None:
             raise IndexUnavailable(f"building {building_id}: {reason}")
         raise NotTrained(f"building {building_id} has no trained index yet; POST /v1/buildings/{building_id}/train")
 
-    def _refresh(self, building_id: int) -> None:
-        """Load the building's stored serving index if it is not loaded, or newer."""
+    def _refresh(self, building_id: int) -> ServingIndex | None:
+        """Load the building's stored serving index if it is not loaded, or newer; answer
+        the index that serves after it (None when none does)."""
         now = self._clock()
         with self._lock:
-            loaded = building_id in self._serving
+            if building_id in self._deleted:
+                return None
+            current = self._serving.get(building_id)
             last = self._checked.get(building_id)
-            if loaded and last is not None and now - last < self._poll_s:
-                return
+            if current is not None and last is not None and now - last < self._poll_s:
+                return current
             self._checked[building_id] = now
             guard = self._loading.setdefault(building_id, threading.Lock())
         with guard, self._session_factory() as session:
-            row = session.execute(
-                select(Building.serving_index_id, MapIndexRecord.version)
-                .join(MapIndexRecord, MapIndexRecord.id == Building.serving_index_id)
-                .where(Building.id == building_id)
-            ).first()
+            try:
+                row = session.execute(
+                    select(Building.id, Building.serving_index_id, MapIndexRecord.version)
+                    .outerjoin(MapIndexRecord, MapIndexRecord.id == Building.serving_index_id)
+                    .where(Building.id == building_id)
+                ).first()
+            except SQLAlchemyError as exc:
+                if current is not None:
+                    log.warning("building %s: the database failed while checking for a newer index: %s",
+                                building_id, exc)
+                    return current  # what it served a moment ago; checked again at the next poll
+                raise storage_error(exc) or StorageUnavailable(
+                    f"the database failed while looking up building {building_id}'s index; retry") from exc
             if row is None:
-                return
-            index_id, version = row
+                self.forget(building_id)
+                return None
+            _, index_id, version = row
             with self._lock:
                 current = self._serving.get(building_id)
                 failed = self._failed.get(building_id)
+            if index_id is None or version is None:
+                return current
             if current is not None and (current.index_id == index_id or current.version >= version):
-                return
+                return current
             if failed == index_id:
-                return  # the same damaged index: it stays unavailable until a new one is stored
-            self._load(session, building_id, index_id)
+                return current  # the same damaged index: it stays unavailable until a new one is stored
+            try:
+                loaded = self._load(session, building_id, index_id)
+            except StorageUnavailable:
+                if current is not None:
+                    return current  # the newer version is tried again at the next poll
+                raise
+            return loaded or current
 
     def unavailable_ids(self) -> list[int]:
         """Buildings whose stored index could not be loaded, in id order."""
@@ -206,16 +251,21 @@ class IndexRegistry:
         with self._lock:
             return self._serving.get(building_id), self._unavailable.get(building_id)
 
-    def swap(self, building_id: int, serving: ServingIndex) -> None:
-        """Serve ``serving`` from now on, unless a newer version already serves."""
+    def swap(self, building_id: int, serving: ServingIndex) -> bool:
+        """Serve ``serving`` from now on, unless a newer version already serves or the
+        building was deleted (a load or a training that finished after the delete).
+        Answers whether it serves."""
         if self._query_graph:
             serving.map_index.quantizer.build_graph()  # outside the lock: it takes a moment
         with self._lock:
+            if building_id in self._deleted:
+                log.info("building %s: deleted; its index version %s is not served", building_id, serving.version)
+                return False
             current = self._serving.get(building_id)
             if current is not None and current.version > serving.version:
                 log.warning("building %s: not going back from version %s to %s", building_id, current.version,
                             serving.version)
-                return
+                return False
             self._serving[building_id] = serving
             self._serving.move_to_end(building_id)
             self._unavailable.pop(building_id, None)
@@ -224,6 +274,7 @@ class IndexRegistry:
                 evicted, _ = self._serving.popitem(last=False)
                 self._checked.pop(evicted, None)
                 log.info("building %s: index evicted (WAYFINDER_MAX_LOADED_INDEXES=%s)", evicted, self._max_loaded)
+        return True
 
     def loaded_ids(self) -> list[int]:
         """Buildings with an index in memory, least recently used first."""
@@ -235,9 +286,22 @@ class IndexRegistry:
             self._serving.pop(building_id, None)
             self._unavailable[building_id] = reason
 
-    def drop(self, building_id: int) -> None:
+    def forget(self, building_id: int) -> None:
+        """The building is not in the database: ``drop`` it if this process held its index
+        or its unavailable reason (it was deleted, perhaps through another process sharing
+        the database). An id it never knew is left alone, since it may be created later."""
         with self._lock:
+            known = building_id in self._serving or building_id in self._unavailable
+        if known:
+            self.drop(building_id)
+
+    def drop(self, building_id: int) -> None:
+        """Forget a deleted building for good: a load or a training of it still under way
+        is not served when it finishes."""
+        with self._lock:
+            self._deleted.add(building_id)
             self._serving.pop(building_id, None)
             self._unavailable.pop(building_id, None)
             self._checked.pop(building_id, None)
             self._failed.pop(building_id, None)
+            self._loading.pop(building_id, None)

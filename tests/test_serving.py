@@ -3,12 +3,16 @@ process (two apps on one SQLite file), never going back, and the LRU bound."""
 
 from __future__ import annotations
 
+import threading
 import time
 
 import numpy as np
-from sqlalchemy import text
+import pytest
+from sqlalchemy import event, text
 
-from app.db import create_engine_from_url
+from app.db import create_engine_from_url, create_session_factory
+from app.errors import NotFound, NotTrained, StorageUnavailable
+from app.serving import IndexRegistry
 from app.vision.map_index import MapIndex
 from tests.conftest import build_trained, wait_for_job
 from tests.utils import scenes
@@ -147,3 +151,113 @@ def test_an_index_that_starts_serving_has_its_photo_graph_built_before_the_first
     fresh = replace(loaded, map_index=replace(loaded.map_index, quantizer=Quantizer(loaded.map_index.centroids)))
     IndexRegistry().swap(building_id, fresh)
     assert fresh.map_index.quantizer._graph is None
+
+
+class _InterruptedIndexReads:
+    """Interrupts the next ``left`` reads of an index blob inside SQLite itself (its
+    progress handler): what a database failing for a moment looks like to the registry."""
+
+    def __init__(self, engine) -> None:
+        self.left = 0
+        event.listen(engine, "before_cursor_execute", self._before)
+
+    def _before(self, connection, cursor, statement, parameters, context, executemany) -> None:
+        raw = connection.connection.driver_connection
+        if self.left and statement.startswith("SELECT indexes.blob"):
+            self.left -= 1
+            raw.set_progress_handler(lambda: 1, 1)
+        else:
+            raw.set_progress_handler(None, 1)
+
+
+def _registry(database_url: str, **options) -> tuple[IndexRegistry, _InterruptedIndexReads]:
+    engine = create_engine_from_url(database_url)
+    return IndexRegistry(create_session_factory(engine), **options), _InterruptedIndexReads(engine)
+
+
+def test_a_database_error_while_loading_is_tried_again_not_kept(settings_factory, make_client, admin_headers):
+    settings = settings_factory()
+    with make_client(settings) as client:
+        building_id, _ = build_trained(client, admin_headers)
+    registry, interrupt = _registry(settings.database_url)
+    interrupt.left = 1
+    with pytest.raises(StorageUnavailable):
+        registry.get(building_id)
+    assert registry.unavailable_ids() == []  # not "damaged" for the rest of the process's life
+    assert registry.get(building_id).version == 1
+
+
+def test_a_replica_keeps_serving_through_a_database_error_and_then_loads_the_newer_version(
+        settings_factory, make_client, admin_headers):
+    settings = settings_factory()
+    with make_client(settings) as trainer:
+        building_id, _ = build_trained(trainer, admin_headers)
+        registry, interrupt = _registry(settings.database_url, poll_s=0.0)
+        assert registry.get(building_id).version == 1
+        job = trainer.post(f"/v1/buildings/{building_id}/train", json={"vocabulary_size": 40}, headers=admin_headers)
+        assert wait_for_job(trainer, job.json()["job_id"], admin_headers)["state"] == "succeeded"
+    interrupt.left = 1
+    assert registry.get(building_id).version == 1
+    assert registry.get(building_id).version == 2
+
+
+def test_a_building_deleted_through_another_process_is_forgotten(settings_factory, make_client, admin_headers):
+    settings = settings_factory()
+    with make_client(settings) as deleter, make_client(settings) as replica:
+        building_id, info = build_trained(deleter, admin_headers)
+        assert _localize(replica, building_id, info)["index_version"] == 1
+        assert replica.app.state.registry.loaded_ids() == [building_id]
+        assert deleter.delete(f"/v1/buildings/{building_id}", headers=admin_headers).status_code == 204
+        query, _ = scenes.view(info.textures[info.tags[1]], seed=4242)
+        response = replica.post(f"/v1/buildings/{building_id}/localize",
+                                files={"image": ("q.jpg", scenes.encode_jpeg(query), "image/jpeg")})
+        assert response.status_code == 404
+        assert replica.app.state.registry.loaded_ids() == []
+    registry, _ = _registry(settings.database_url)
+    for _ in range(2):  # an id it never held is not marked as deleted: it may be created later
+        with pytest.raises(NotTrained):
+            registry.get(building_id + 1)
+
+
+def test_an_index_that_finishes_loading_or_training_after_its_building_was_deleted_is_not_served(
+        settings_factory, make_client, admin_headers):
+    settings = settings_factory()
+    with make_client(settings) as client:
+        building_id, _ = build_trained(client, admin_headers)
+        late = client.app.state.registry.get(building_id)  # what a job or a loader has in hand
+    registry, _ = _registry(settings.database_url)
+    registry.drop(building_id)
+    assert registry.swap(building_id, late) is False
+    assert registry.loaded_ids() == [] and registry.unavailable_ids() == []
+    with pytest.raises(NotFound):
+        registry.get(building_id)
+
+
+def test_an_index_evicted_between_its_refresh_and_its_lookup_still_answers(settings_factory, make_client,
+                                                                          admin_headers):
+    settings = settings_factory()
+    with make_client(settings) as client:
+        a, _ = build_trained(client, admin_headers, name="A")
+        b, _ = build_trained(client, admin_headers, name="B")
+    refreshed, resume = threading.Event(), threading.Event()
+
+    class PausingRegistry(IndexRegistry):
+        def _refresh(self, building_id):
+            serving = super()._refresh(building_id)
+            if threading.current_thread().name == "paused":
+                refreshed.set()
+                resume.wait(30)
+            return serving
+
+    engine = create_engine_from_url(settings.database_url)
+    registry = PausingRegistry(create_session_factory(engine), max_loaded=1)
+    assert registry.get(a).building_id == a
+    answers: list = []
+    thread = threading.Thread(target=lambda: answers.append(registry.get(a)), name="paused")
+    thread.start()
+    assert refreshed.wait(30)
+    registry.get(b)  # loads b, which evicts a
+    assert registry.loaded_ids() == [b]
+    resume.set()
+    thread.join(30)
+    assert [s.building_id for s in answers] == [a]  # it was NotTrained: "no trained index yet"

@@ -258,7 +258,12 @@ def localize(
     if scorer not in SCORERS:
         raise InvalidInput(f"unknown scorer {scorer!r}; choose from {', '.join(SCORERS)}")
     chosen = parse_tests(tests, len(images))
-    graph = graphs.graph(session, get_building(session, building_id))
+    try:
+        building = get_building(session, building_id)
+    except NotFound:
+        registry.forget(building_id)  # deleted through another process: let its index go here too
+        raise
+    graph = graphs.graph(session, building)
     target = resolve_destination(graph, destination) if destination else None
     serving = registry.get(building_id)
     if scorer == "fabmap" and serving.map_index.fabmap is None:
