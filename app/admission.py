@@ -87,13 +87,18 @@ class AdmissionGate:
                     self._running += 1
                     threads = max(1, self.workers // self._running)
                 started = time.perf_counter()
+                answered = False
                 try:
                     yield threads
+                    answered = True
                 finally:
                     elapsed = time.perf_counter() - started
                     with self._lock:
                         self._running -= 1
-                        self._service_s += _EWMA_WEIGHT * (elapsed - self._service_s)
+                        # Only answers: a photo refused in a millisecond says nothing of how
+                        # long the queue takes to drain, and many of them made Retry-After 1 s.
+                        if answered:
+                            self._service_s += _EWMA_WEIGHT * (elapsed - self._service_s)
         finally:
             with self._lock:
                 self._admitted -= 1

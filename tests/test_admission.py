@@ -84,6 +84,15 @@ def test_retry_after_follows_the_backlog_and_service_time():
     assert gate.retry_after_s() == 6
 
 
+def test_requests_that_fail_inside_the_gate_leave_the_service_time_alone():
+    gate = AdmissionGate(workers=1, queue_depth=10, initial_service_s=1.5)
+    for _ in range(60):
+        with pytest.raises(ValueError), gate.admit():
+            raise ValueError("a corrupt photo, refused at once")
+    gate._admitted = 2
+    assert gate.retry_after_s() == 3  # 2 x 1.5 s on one worker, not the 1 s of the failures
+
+
 def test_rate_limiter_refills_with_time_and_keys_are_separate():
     now = [100.0]
     limiter = RateLimiter(per_minute=60, burst=2, clock=lambda: now[0])
