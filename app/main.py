@@ -185,12 +185,15 @@ class BoundAndAudit:
         # spooled to disk: a request without the token is refused here, unread.
         presented = bearer_token(headers.get("authorization"))
         mutation = method in _MUTATING and path.startswith("/v1/buildings")
-        if mutation and path.endswith("/localize"):
+        # With a trailing slash too: the router redirects it to the route (307), and it must
+        # not be taken for an admin mutation on the way (a 401 and an audit row).
+        localize = path.rstrip("/").endswith("/localize")
+        if mutation and localize:
             if not client_admitted(self.settings, presented):
                 await _error_response(Unauthorized(CLIENT_TOKEN_REQUIRED))(scope, receive, send)
                 return
         # Admin mutations only: a localize request is a question, not an action on the map.
-        if not mutation or path.endswith("/localize"):
+        if not mutation or localize:
             await self.app(scope, receive, send)
             return
 

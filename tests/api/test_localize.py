@@ -263,6 +263,23 @@ def test_localize_requests_are_not_written_to_the_audit_log(trained_building):
         assert session.scalar(select(func.count(AuditLog.id))) == before
 
 
+def test_localize_with_a_trailing_slash_is_localize_not_an_admin_mutation(trained_building):
+    from sqlalchemy import func, select
+
+    from app.models import AuditLog
+
+    client, building_id, info = trained_building
+    factory = client.app.state.session_factory
+    with factory() as session:
+        before = session.scalar(select(func.count(AuditLog.id)))
+    query, _ = scenes.view(info.textures["place-1"], seed=31)
+    response = client.post(f"/v1/buildings/{building_id}/localize/", files={"image": _jpeg(query)})
+    assert response.status_code == 200, response.text  # through the router's 307; was 401 "admin token"
+    assert response.json()["tag"] == "place-1"
+    with factory() as session:
+        assert session.scalar(select(func.count(AuditLog.id))) == before
+
+
 def test_fabmap_scorer_localizes_a_known_place_and_refuses_elsewhere(trained_building):
     client, building_id, info = trained_building
     url = f"/v1/buildings/{building_id}/localize"
