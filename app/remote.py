@@ -13,6 +13,8 @@ def error_detail(response: Any) -> str:
     when the body is not JSON. ``response`` is an ``httpx.Response``."""
     try:
         body = response.json()
-        return str(body.get("detail") or body.get("error"))
     except ValueError:
         return response.text[:200]
+    if not isinstance(body, dict):  # a proxy's or another service's JSON, not ours
+        return response.text[:200]
+    return str(body.get("detail") or body.get("error"))
