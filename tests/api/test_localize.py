@@ -248,7 +248,10 @@ def test_unreachable_destination_is_a_422_that_says_so(trained_building):
     assert answer["status"] == "localized" and answer["tag"] == "place-0" and "route" not in answer
 
 
-def test_localize_requests_are_not_written_to_the_audit_log(trained_building):
+# With a trailing slash the router's 307 reaches the route; it used to be taken for an
+# admin mutation on the way (401 "admin token", and an audit row).
+@pytest.mark.parametrize("slash", ["", "/"])
+def test_localize_requests_are_not_written_to_the_audit_log(trained_building, slash):
     from sqlalchemy import func, select
 
     from app.models import AuditLog
@@ -258,23 +261,8 @@ def test_localize_requests_are_not_written_to_the_audit_log(trained_building):
     with factory() as session:
         before = session.scalar(select(func.count(AuditLog.id)))
     query, _ = scenes.view(info.textures["place-1"], seed=31)
-    assert client.post(f"/v1/buildings/{building_id}/localize", files={"image": _jpeg(query)}).status_code == 200
-    with factory() as session:
-        assert session.scalar(select(func.count(AuditLog.id))) == before
-
-
-def test_localize_with_a_trailing_slash_is_localize_not_an_admin_mutation(trained_building):
-    from sqlalchemy import func, select
-
-    from app.models import AuditLog
-
-    client, building_id, info = trained_building
-    factory = client.app.state.session_factory
-    with factory() as session:
-        before = session.scalar(select(func.count(AuditLog.id)))
-    query, _ = scenes.view(info.textures["place-1"], seed=31)
-    response = client.post(f"/v1/buildings/{building_id}/localize/", files={"image": _jpeg(query)})
-    assert response.status_code == 200, response.text  # through the router's 307; was 401 "admin token"
+    response = client.post(f"/v1/buildings/{building_id}/localize{slash}", files={"image": _jpeg(query)})
+    assert response.status_code == 200, response.text
     assert response.json()["tag"] == "place-1"
     with factory() as session:
         assert session.scalar(select(func.count(AuditLog.id))) == before
