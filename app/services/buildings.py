@@ -5,7 +5,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any
 
-from sqlalchemy import delete, func, select
+from sqlalchemy import delete, func, select, update
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
@@ -251,10 +251,13 @@ def describe(session: Session, building: Building, registry: IndexRegistry) -> B
 
 
 def delete_building(session: Session, building_id: int) -> None:
-    """Delete the building and everything in it. Images go first: their node link is RESTRICT."""
-    building = get_building(session, building_id)
-    building.serving_index_id = None
-    session.flush()
+    """Delete the building and everything in it. Images go first: their node link is RESTRICT.
+
+    Allowed while it trains: the job's row goes with the building, and the job stops when
+    it finds the building gone. Statements rather than the ORM's delete, so that of two
+    deletes at once the second is a ``NotFound``, not a stale-row error (a 500)."""
+    get_building(session, building_id)
+    session.execute(update(Building).where(Building.id == building_id).values(serving_index_id=None))
     session.execute(delete(Image).where(Image.building_id == building_id))
-    session.delete(building)
-    session.flush()
+    if session.execute(delete(Building).where(Building.id == building_id)).rowcount == 0:
+        raise NotFound(f"building {building_id} does not exist")

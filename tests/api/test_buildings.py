@@ -115,3 +115,16 @@ def test_a_building_says_whether_its_confidence_was_fitted_on_its_own_map(traine
     assert index["confidence"]["right"] == calibration["right"]["verified"]
     assert "verified" not in calibration and index["confidence"]["fitted"] is False
     assert "built-in model" in index["confidence"]["note"] and "a fit needs 20" in index["confidence"]["note"]
+
+
+def test_two_deletes_at_once_answer_one_204_and_404s(settings_factory, admin_headers):
+    import httpx
+
+    from tests.conftest import build_trained
+    from tests.utils.live import at_once, live_server
+
+    with live_server(settings_factory()) as (url, _app), httpx.Client(base_url=url, timeout=60) as admin:
+        building_id, _ = build_trained(admin, admin_headers)
+        answers = at_once(url, 4, lambda client: client.delete(f"/v1/buildings/{building_id}", headers=admin_headers))
+    # The ORM's delete of a row another request had just deleted was a 500 (StaleDataError).
+    assert sorted(a.status_code for a in answers) == [204, 404, 404, 404], [a.text for a in answers]

@@ -14,7 +14,7 @@ import httpx
 from app.db import create_engine_from_url
 from tests.conftest import build_trained, wait_for_job
 from tests.utils import scenes
-from tests.utils.live import LocalizeClients, live_server
+from tests.utils.live import LocalizeClients, at_once, live_server
 
 
 def _query_files(info, n: int) -> list[bytes]:
@@ -54,23 +54,9 @@ def test_retraining_while_four_clients_localize_switches_version_once(settings_f
 def test_two_trainings_requested_at_once_one_runs(settings_factory, admin_headers):
     with live_server(settings_factory()) as (url, _app), httpx.Client(base_url=url, timeout=60) as admin:
         building_id, _ = build_trained(admin, admin_headers)
-        barrier = threading.Barrier(4)
-        statuses: list[int] = []
-
-        def request() -> None:
-            with httpx.Client(base_url=url, timeout=60) as client:
-                barrier.wait()
-                response = client.post(f"/v1/buildings/{building_id}/train", json={"vocabulary_size": 40},
-                                       headers=admin_headers)
-                statuses.append(response.status_code)
-                assert response.status_code in (202, 409), response.text
-
-        threads = [threading.Thread(target=request) for _ in range(4)]
-        for thread in threads:
-            thread.start()
-        for thread in threads:
-            thread.join(60)
-        assert sorted(statuses) == [202, 409, 409, 409]
+        answers = at_once(url, 4, lambda client: client.post(f"/v1/buildings/{building_id}/train",
+                                                             json={"vocabulary_size": 40}, headers=admin_headers))
+        assert sorted(a.status_code for a in answers) == [202, 409, 409, 409], [a.text for a in answers]
         jobs = admin.get(f"/v1/buildings/{building_id}", headers=admin_headers)
         assert jobs.status_code == 200
         # Wait for the one job; then there must be exactly two training jobs in all.

@@ -7,7 +7,7 @@ from __future__ import annotations
 import socket
 import threading
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 
 import httpx
@@ -44,6 +44,24 @@ def live_server(settings: Settings, timeout_s: float = 30.0) -> Iterator[tuple[s
     finally:
         server.should_exit = True
         thread.join(timeout_s)
+
+
+def at_once(url: str, n: int, request: Callable[[httpx.Client], httpx.Response]) -> list[httpx.Response]:
+    """``request`` from ``n`` threads with a client each, released together; their answers."""
+    barrier = threading.Barrier(n)
+    answers: list[httpx.Response] = []
+
+    def run() -> None:
+        with httpx.Client(base_url=url, timeout=60) as client:
+            barrier.wait()
+            answers.append(request(client))
+
+    threads = [threading.Thread(target=run) for _ in range(n)]
+    for thread in threads:
+        thread.start()
+    for thread in threads:
+        thread.join(60)
+    return answers
 
 
 class LocalizeClients:
