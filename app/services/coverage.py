@@ -10,11 +10,13 @@ from __future__ import annotations
 
 from typing import Any
 
+from sqlalchemy import select
 from sqlalchemy.orm import Session, sessionmaker
 
 from app.config import Settings
 from app.errors import InvalidInput, NotTrained
 from app.evaluation.coverage import CoverageConfig, place_coverage
+from app.models import Image
 from app.services.buildings import get_building
 from app.services.localization import adjacency, load_graph, localizer_config
 from app.serving import IndexRegistry, ServingIndex, load_serving_index
@@ -44,9 +46,15 @@ def _report(session: Session, settings: Settings, building_id: int, serving: Ser
 
 def coverage_report(session: Session, settings: Settings, registry: IndexRegistry, building_id: int,
                     per_place: int | None = None) -> dict[str, Any]:
-    """The report for the building's serving index (server side)."""
+    """The report for the building's serving index (server side). Images deleted since it
+    was trained still match from memory until the next training; the report leaves them
+    out, as the CLI's report and a restarted server do, so it counts what is mapped."""
     get_building(session, building_id)
-    return _report(session, settings, building_id, registry.get(building_id), per_place)
+    serving = registry.get(building_id)
+    present = set(session.scalars(select(Image.id).where(Image.building_id == building_id)))
+    if any(int(image_id) not in present for image_id in serving.map_index.image_ids):
+        serving = load_serving_index(session, building_id, serving.index_id)
+    return _report(session, settings, building_id, serving, per_place)
 
 
 def coverage_report_local(session_factory: sessionmaker[Session], settings: Settings, building_id: int,

@@ -37,6 +37,18 @@ def test_coverage_self_localizes_with_enough_images(app_client, admin_headers):
         assert not any("confused" in flag for flag in place["flags"])
 
 
+def test_coverage_leaves_out_images_deleted_since_training(trained_building):
+    client, building_id, info = trained_building
+    for image_id in info.images["place-0"]:
+        assert client.delete(f"/v1/buildings/{building_id}/images/{image_id}", headers=info.headers).status_code == 204
+    places = {p["tag"]: p for p in client.get(f"/v1/buildings/{building_id}/coverage",
+                                              headers=info.headers).json()["places"]}
+    # The serving index still matches them from memory; the report counted them as mapped.
+    assert places["place-0"]["images"] == 0 and places["place-0"]["sampled"] == 0
+    assert "place-0 has 0 images; add at least 5" in places["place-0"]["flags"]
+    assert places["place-1"]["images"] == len(info.images["place-1"])
+
+
 def test_coverage_needs_the_admin_token(trained_building):
     client, building_id, _ = trained_building
     assert client.get(f"/v1/buildings/{building_id}/coverage").status_code == 401
