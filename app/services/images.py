@@ -284,6 +284,7 @@ def list_images(session: Session, building_id: int, tag: str | None = None) -> l
 def get_image(session: Session, building_id: int, image_id: int) -> Image:
     image = session.get(Image, image_id)
     if image is None or image.building_id != building_id:
+        get_building(session, building_id)  # an unknown building is named as such
         raise NotFound(f"image {image_id} does not exist in building {building_id}")
     return image
 

@@ -133,7 +133,13 @@ def test_unknown_tag_building_image_and_missing_fields(app_client, admin_headers
     unknown_building = upload(app_client, admin_headers, 999, [("a.jpg", jpeg(10))])
     assert unknown_building.status_code == 404 and "building 999" in unknown_building.json()["detail"]
     assert app_client.get("/v1/buildings/999/images", headers=admin_headers).status_code == 404
-    assert app_client.delete(f"/v1/buildings/{building}/images/12345", headers=admin_headers).status_code == 404
+    missing_image = app_client.delete(f"/v1/buildings/{building}/images/12345", headers=admin_headers)
+    assert missing_image.status_code == 404
+    assert missing_image.json()["detail"] == f"image 12345 does not exist in building {building}"
+    for method in ("get", "delete"):  # the building is what is missing, and the answer says so
+        path = "/v1/buildings/999/images/1" + ("/content" if method == "get" else "")
+        answer = getattr(app_client, method)(path, headers=admin_headers)
+        assert answer.status_code == 404 and answer.json()["detail"] == "building 999 does not exist"
     no_files = app_client.post(f"/v1/buildings/{building}/images", data={"tag": "lobby"}, headers=admin_headers)
     assert no_files.status_code == 422 and "files" in no_files.json()["detail"]
     no_tag = app_client.post(f"/v1/buildings/{building}/images",
