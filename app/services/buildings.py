@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import unicodedata
 from dataclasses import dataclass
 from typing import Any
 
@@ -14,7 +15,7 @@ from app.models import Building, Image, Node
 from app.serving import IndexRegistry
 from app.vision import confidence, localizer
 
-__all__ = ["BuildingInfo", "create_building", "get_building", "find_building", "list_buildings",
+__all__ = ["BuildingInfo", "clean_name", "create_building", "get_building", "find_building", "list_buildings",
            "describe", "delete_building", "index_state", "retrain_advice", "confidence_state",
            "RETRAIN_CHANGED_SHARE", "RETRAIN_DISTANCE_RATIO", "MIN_ADVICE_DESCRIPTORS",
            "CALIBRATED_LOCALIZER_FIELDS"]
@@ -45,10 +46,31 @@ class BuildingInfo:
     index: dict[str, Any]
 
 
-def create_building(session: Session, name: str) -> Building:
-    name = name.strip()
-    if not name:
+_INVISIBLE = dict.fromkeys(map(ord, "\u200b\u2060\ufeff"))
+
+
+def clean_name(name: str) -> str:
+    """A building name as stored and looked up: NFC, without zero-width spaces, word
+    joiners or byte-order marks, and without spaces or invisible format characters at
+    either end. So a name typed on macOS (decomposed accents) or pasted with a stray
+    zero-width space finds the same building. Joiners inside a name stay: some scripts
+    are written with them. ``InvalidInput`` when nothing is left or a control character
+    is in it."""
+    cleaned = unicodedata.normalize("NFC", name).translate(_INVISIBLE)
+    while cleaned and (cleaned[0].isspace() or unicodedata.category(cleaned[0]) == "Cf"):
+        cleaned = cleaned[1:]
+    while cleaned and (cleaned[-1].isspace() or unicodedata.category(cleaned[-1]) == "Cf"):
+        cleaned = cleaned[:-1]
+    if not cleaned:
         raise InvalidInput("building name must not be empty")
+    control = next((c for c in cleaned if unicodedata.category(c) == "Cc"), None)
+    if control is not None:
+        raise InvalidInput(f"building name {name!r} contains the control character U+{ord(control):04X}")
+    return cleaned
+
+
+def create_building(session: Session, name: str) -> Building:
+    name = clean_name(name)
     if session.scalar(select(Building.id).where(Building.name == name)) is not None:
         raise Conflict(f"a building named {name!r} already exists")
     building = Building(name=name)
@@ -68,6 +90,10 @@ def get_building(session: Session, building_id: int) -> Building:
 
 
 def find_building(session: Session, name: str) -> Building | None:
+    try:
+        name = clean_name(name)
+    except InvalidInput:
+        return None  # no building is stored under such a name
     return session.scalar(select(Building).where(Building.name == name))
 
 

@@ -128,3 +128,26 @@ def test_two_deletes_at_once_answer_one_204_and_404s(settings_factory, admin_hea
         answers = at_once(url, 4, lambda client: client.delete(f"/v1/buildings/{building_id}", headers=admin_headers))
     # The ORM's delete of a row another request had just deleted was a 500 (StaleDataError).
     assert sorted(a.status_code for a in answers) == [204, 404, 404, 404], [a.text for a in answers]
+
+
+@pytest.mark.parametrize("same", ["Cafe\u0301 Tower", "Caf\u00e9 Tower\u200b", "\ufeffCaf\u00e9 Tower", " Caf\u00e9 Tower\u2060 "])
+def test_a_name_that_only_looks_different_is_the_same_building(app_client, admin_headers, same):
+    assert app_client.post("/v1/buildings", json={"name": "Caf\u00e9 Tower"}, headers=admin_headers).status_code == 201
+    again = app_client.post("/v1/buildings", json={"name": same}, headers=admin_headers)
+    assert again.status_code == 409 and "already exists" in again.json()["detail"]
+
+
+@pytest.mark.parametrize("name, detail", [("\u200b", "building name must not be empty"),
+                                          ("Tower\x00", "contains the control character U+0000")])
+def test_an_invisible_or_control_character_name_is_refused(app_client, admin_headers, name, detail):
+    refused = app_client.post("/v1/buildings", json={"name": name}, headers=admin_headers)
+    assert refused.status_code == 422 and detail in refused.json()["detail"]
+
+
+def test_find_building_reads_a_name_as_create_stores_it(app_client, admin_headers):
+    from app.services import buildings
+
+    building_id = app_client.post("/v1/buildings", json={"name": "Caf\u00e9 Tower"}, headers=admin_headers).json()["id"]
+    with app_client.app.state.session_factory() as session:
+        assert buildings.find_building(session, "Cafe\u0301 Tower\u200b").id == building_id
+        assert buildings.find_building(session, "\x00") is None
