@@ -20,7 +20,9 @@ router = APIRouter(prefix="/v1/buildings/{building_id}/images", tags=["images"],
 
 
 @router.post("", status_code=status.HTTP_201_CREATED, response_model=UploadResponse,
-             responses={413: {"model": ErrorBody}, 422: {"model": ErrorBody}})
+             responses={409: {"model": ErrorBody, "description": "another upload stored the same bytes at the "
+                                                                 "same moment; retry (the retry answers duplicate: true)"},
+                        413: {"model": ErrorBody}, 422: {"model": ErrorBody}})
 def upload_images(
     building_id: BuildingId,
     _: AdminDep,

@@ -181,3 +181,26 @@ def test_the_last_file_of_an_upload_must_stay_within_the_largest_order(app_clien
     assert fits.status_code == 201 and [i["order"] for i in fits.json()["images"]] == [MAX_WALK_ORDER - 1,
                                                                                     MAX_WALK_ORDER]
     assert app_client.get(f"/v1/buildings/{building}/export", headers=admin_headers).status_code == 200
+
+
+def test_the_same_bytes_uploaded_twice_at_once_store_one_image(settings_factory, admin_headers):
+    import httpx
+
+    from tests.utils.live import at_once, live_server
+
+    photo = jpeg(21)
+    with live_server(settings_factory()) as (url, app), httpx.Client(base_url=url, timeout=60) as admin:
+        building_id = admin.post("/v1/buildings", json={"name": "Twice"}, headers=admin_headers).json()["id"]
+        admin.put(f"/v1/buildings/{building_id}/graph", json={"nodes": [{"tag": "lobby", "name": "Lobby"}]},
+                  headers=admin_headers)
+        answers = at_once(url, 3, lambda client: upload(client, admin_headers, building_id, [("a.jpg", photo)]))
+        for answer in answers:
+            assert answer.status_code in (201, 409), answer.text
+            if answer.status_code == 409:
+                assert "retry the request" in answer.json()["detail"]
+        retry = upload(admin, admin_headers, building_id, [("a.jpg", photo)])
+        assert retry.status_code == 201 and retry.json()["images"][0]["duplicate"] is True
+        documented = admin.get("/openapi.json").json()["paths"]["/v1/buildings/{building_id}/images"]["post"]
+        assert "409" in documented["responses"]  # the race's answer, which the phone app's schema lacked
+    with app.state.session_factory() as session:
+        assert session.scalar(select(func.count(Image.id))) == 1
