@@ -17,9 +17,10 @@ from dataclasses import dataclass
 from typing import Any
 
 from sqlalchemy import delete, func, select, update
+from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
-from app.errors import InvalidGraph, NotFound
+from app.errors import Conflict, InvalidGraph, NotFound
 from app.models import VIA_VALUES, Building, Edge, Image, Node
 from app.navigation.graph import MAX_EDGES, MAX_NODES, MAX_STEPS, validate_graph_spec
 
@@ -101,9 +102,24 @@ def validate_graph(nodes: Sequence[NodeSpec], edges: Sequence[EdgeSpec]) -> None
     validate_graph_spec(*graph_spec(nodes, ((edge, edge.from_tag, edge.to_tag) for edge in edges)))
 
 
+def _flush_replacement(session: Session) -> None:
+    try:
+        session.flush()
+    except IntegrityError as exc:  # an image uploaded to a removed node meanwhile (PostgreSQL)
+        raise Conflict("the building's images changed during this graph replacement; retry the request") from exc
+
+
 def replace_graph(session: Session, building_id: int, nodes: list[NodeSpec], edges: list[EdgeSpec]) -> None:
-    """Replace the building's graph. Raises ``InvalidGraph`` naming the bad entry."""
+    """Replace the building's graph. Raises ``InvalidGraph`` naming the bad entry.
+
+    The building's version is counted up first: that statement takes the building's write
+    lock (SQLite's database lock, PostgreSQL's row lock), so replacements at once run one
+    after the other and each reads the nodes the one before left. (Read first, two saves
+    of one graph that adds a node both inserted it, and one was a 500.)"""
     validate_graph(nodes, edges)
+    # In SQL, not read and written back: two replacements at once each count.
+    session.execute(update(Building).where(Building.id == building_id)
+                    .values(graph_version=Building.graph_version + 1))
     existing = {node.tag: node for node in session.scalars(select(Node).where(Node.building_id == building_id))}
     wanted = {node.tag for node in nodes}
     removed = [node for tag, node in existing.items() if tag not in wanted]
@@ -132,7 +148,7 @@ def replace_graph(session: Session, building_id: int, nodes: list[NodeSpec], edg
             session.add(node)
         node.name, node.floor, node.x, node.y = spec.name, spec.floor, spec.x, spec.y
         ids[spec.tag] = node
-    session.flush()
+    _flush_replacement(session)
     for spec in edges:
         session.add(
             Edge(
@@ -144,10 +160,7 @@ def replace_graph(session: Session, building_id: int, nodes: list[NodeSpec], edg
                 bidirectional=spec.bidirectional,
             )
         )
-    # In SQL, not read and written back: two replacements at once each count.
-    session.execute(update(Building).where(Building.id == building_id)
-                    .values(graph_version=Building.graph_version + 1))
-    session.flush()
+    _flush_replacement(session)
 
 
 def get_graph(session: Session, building_id: int) -> tuple[list[Node], list[tuple[Edge, str, str]]]:

@@ -158,3 +158,25 @@ def test_graph_size_is_bounded(app_client, admin_headers, building, nodes, edges
     response = app_client.put(f"/v1/buildings/{building}/graph", json=document, headers=admin_headers)
     assert response.status_code == 422
     assert limit in response.json()["detail"]
+
+
+def test_the_same_graph_saved_three_times_at_once(settings_factory, admin_headers):
+    import httpx
+
+    from tests.utils.live import at_once, live_server
+
+    document = {"nodes": [{"tag": "a", "name": "A"}, {"tag": "z", "name": "Z"}],
+                "edges": [{"from": "a", "to": "z", "steps": 3}]}
+    with live_server(settings_factory()) as (url, _app), httpx.Client(base_url=url, timeout=60) as admin:
+        building_id = admin.post("/v1/buildings", json={"name": "Saved"}, headers=admin_headers).json()["id"]
+        assert admin.put(f"/v1/buildings/{building_id}/graph", json=graph("a"), headers=admin_headers).status_code == 200
+        answers = at_once(url, 3, lambda client: client.put(f"/v1/buildings/{building_id}/graph", json=document,
+                                                            headers=admin_headers))
+        # Each read the nodes before the others inserted "z", and two of three were 500s.
+        assert [a.status_code for a in answers] == [200] * 3, [a.text for a in answers]
+        stored = admin.get(f"/v1/buildings/{building_id}/graph", headers=admin_headers).json()
+        assert sorted(n["tag"] for n in stored["nodes"]) == ["a", "z"] and len(stored["edges"]) == 1
+    from app.models import Building
+
+    with _app.state.session_factory() as session:
+        assert session.get(Building, building_id).graph_version == 4  # each replacement counted
