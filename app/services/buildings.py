@@ -13,6 +13,7 @@ from sqlalchemy.orm import Session
 from app.errors import Conflict, InvalidInput, NotFound
 from app.models import Building, Image, Node
 from app.serving import IndexRegistry
+from app.text import control_character
 from app.vision import confidence, localizer
 
 __all__ = ["BuildingInfo", "clean_name", "create_building", "get_building", "find_building", "list_buildings",
@@ -63,9 +64,9 @@ def clean_name(name: str) -> str:
         cleaned = cleaned[:-1]
     if not cleaned:
         raise InvalidInput("building name must not be empty")
-    control = next((c for c in cleaned if unicodedata.category(c) == "Cc"), None)
+    control = control_character(cleaned)
     if control is not None:
-        raise InvalidInput(f"building name {name!r} contains the control character U+{ord(control):04X}")
+        raise InvalidInput(f"building name {name!r} contains the control character {control}")
     return cleaned
 
 

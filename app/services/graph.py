@@ -10,7 +10,6 @@ keeps a graph it read (``services.localization.GraphCache``) sees that it change
 
 from __future__ import annotations
 
-import unicodedata
 from collections import Counter
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
@@ -23,6 +22,7 @@ from sqlalchemy.orm import Session
 from app.errors import Conflict, InvalidGraph, NotFound
 from app.models import VIA_VALUES, Building, Edge, Image, Node
 from app.navigation.graph import MAX_EDGES, MAX_NODES, MAX_STEPS, validate_graph_spec
+from app.text import control_character
 
 __all__ = ["MAX_STEPS", "MAX_NODES", "MAX_EDGES", "NodeSpec", "EdgeSpec", "specs_of", "validate_graph", "graph_spec",
            "replace_graph", "get_graph", "node_by_tag", "nodes_by_tag"]
@@ -75,12 +75,10 @@ def validate_graph(nodes: Sequence[NodeSpec], edges: Sequence[EdgeSpec]) -> None
         if not node.tag.strip():
             raise InvalidGraph(f"nodes[{i}]: the tag must not be empty")
         for field, text in (("tag", node.tag), ("name", node.name)):
-            # A NUL, a newline or an escape in a tag or a spoken name is never meant, and
-            # SQLite would store it as given.
-            control = next((c for c in text if unicodedata.category(c) == "Cc"), None)
+            control = control_character(text)
             if control is not None:
-                raise InvalidGraph(f"nodes[{i}]: the {field} {text!r} contains the control character "
-                                   f"U+{ord(control):04X}", extra={"node": i})
+                raise InvalidGraph(f"nodes[{i}]: the {field} {text!r} contains the control character {control}",
+                                   extra={"node": i})
     duplicates = [tag for tag, n in Counter(node.tag for node in nodes).items() if n > 1]
     if duplicates:
         raise InvalidGraph(f"duplicate node tag {duplicates[0]!r}", extra={"tag": duplicates[0]})

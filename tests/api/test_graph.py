@@ -50,7 +50,7 @@ def test_the_real_example_graph_is_accepted(app_client, admin_headers, building)
      "edges[1]"),
     (graph("a", "b", edges=[{"from": "a", "to": "b", "steps": -4}]), "edges[0]"),
     (graph("a", edges=[{"from": "a", "to": "a", "steps": 4}]), "edges[0]"),
-    (graph("a", "b\x00"), "nodes[1]: the tag 'b\\x00' contains the control character U+0000"),
+    (graph("a", "b\x00"), "nodes[1]: the tag 'b\\x00' contains the control character U+0000 (NUL)"),
     (graph("a", "\x1b[2Jb"), "U+001B"),
 ])
 def test_invalid_graphs_are_422_naming_the_entry(app_client, admin_headers, building, document, named):
@@ -99,7 +99,7 @@ def test_replacing_keeps_node_ids_and_refuses_to_orphan_images(app_client, admin
 @pytest.mark.parametrize("node,message", [
     ({"tag": "a", "name": "   "}, "nodes[0]: name must be a non-empty string"),
     ({"tag": "a", "name": "A", "x": 1.0}, "nodes[0]: x and y must be given together"),
-    ({"tag": "a", "name": "A\x00"}, "nodes[0]: the name 'A\\x00' contains the control character U+0000"),
+    ({"tag": "a", "name": "A\x00"}, "nodes[0]: the name 'A\\x00' contains the control character U+0000 (NUL)"),
     ({"tag": "a", "name": "Line\nbreak"}, "control character U+000A"),
 ])
 def test_a_graph_the_readers_would_refuse_is_not_stored(app_client, admin_headers, building, node, message):
