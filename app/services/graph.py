@@ -25,7 +25,7 @@ from app.navigation.graph import MAX_EDGES, MAX_NODES, MAX_STEPS, validate_graph
 from app.text import control_character
 
 __all__ = ["MAX_STEPS", "MAX_NODES", "MAX_EDGES", "NodeSpec", "EdgeSpec", "specs_of", "validate_graph", "graph_spec",
-           "replace_graph", "get_graph", "node_by_tag", "nodes_by_tag"]
+           "replace_graph", "extend_graph", "get_graph", "node_by_tag", "nodes_by_tag"]
 
 
 @dataclass(frozen=True)
@@ -107,17 +107,39 @@ def _flush_replacement(session: Session) -> None:
         raise Conflict("the building's images changed during this graph replacement; retry the request") from exc
 
 
-def replace_graph(session: Session, building_id: int, nodes: list[NodeSpec], edges: list[EdgeSpec]) -> None:
-    """Replace the building's graph. Raises ``InvalidGraph`` naming the bad entry.
-
-    The building's version is counted up first: that statement takes the building's write
-    lock (SQLite's database lock, PostgreSQL's row lock), so replacements at once run one
-    after the other and each reads the nodes the one before left. (Read first, two saves
-    of one graph that adds a node both inserted it, and one was a 500.)"""
-    validate_graph(nodes, edges)
+def _hold_graph(session: Session, building_id: int) -> None:
+    """Count the building's graph version up, first in a replacement: that statement takes
+    the building's write lock (SQLite's database lock, PostgreSQL's row lock), so
+    replacements at once run one after the other and each reads the graph the one before
+    left. (Read first, two saves of one graph that adds a node both inserted it, and one
+    was a 500.)"""
     # In SQL, not read and written back: two replacements at once each count.
-    session.execute(update(Building).where(Building.id == building_id)
-                    .values(graph_version=Building.graph_version + 1))
+    counted = session.execute(update(Building).where(Building.id == building_id)
+                              .values(graph_version=Building.graph_version + 1))
+    if counted.rowcount == 0:
+        raise NotFound(f"building {building_id} does not exist")
+
+
+def replace_graph(session: Session, building_id: int, nodes: list[NodeSpec], edges: list[EdgeSpec]) -> None:
+    """Replace the building's graph. Raises ``InvalidGraph`` naming the bad entry."""
+    validate_graph(nodes, edges)
+    _hold_graph(session, building_id)
+    _write_graph(session, building_id, nodes, edges)
+
+
+def extend_graph(session: Session, building_id: int, nodes: list[NodeSpec], edges: list[EdgeSpec]) -> None:
+    """Add places, and edges that reach them, to the graph as it stands once this
+    transaction holds it. A replacement committed meanwhile is kept; read before and
+    written back whole, it was undone (a walk's new place saved beside a graph upload)."""
+    _hold_graph(session, building_id)
+    current_nodes, current_edges = get_graph(session, building_id)
+    nodes = [NodeSpec(n.tag, n.name, n.floor, n.x, n.y) for n in current_nodes] + list(nodes)
+    edges = [EdgeSpec(a, b, e.steps, e.via, e.bidirectional) for e, a, b in current_edges] + list(edges)
+    validate_graph(nodes, edges)
+    _write_graph(session, building_id, nodes, edges)
+
+
+def _write_graph(session: Session, building_id: int, nodes: list[NodeSpec], edges: list[EdgeSpec]) -> None:
     existing = {node.tag: node for node in session.scalars(select(Node).where(Node.building_id == building_id))}
     wanted = {node.tag for node in nodes}
     removed = [node for tag, node in existing.items() if tag not in wanted]
@@ -161,15 +183,33 @@ def replace_graph(session: Session, building_id: int, nodes: list[NodeSpec], edg
     _flush_replacement(session)
 
 
+#: Reads of a graph that kept changing under them before ``get_graph`` gives up.
+_GRAPH_READS = 5
+
+
 def get_graph(session: Session, building_id: int) -> tuple[list[Node], list[tuple[Edge, str, str]]]:
-    """(nodes by id, [(edge, from tag, to tag)])."""
-    nodes = list(session.scalars(select(Node).where(Node.building_id == building_id).order_by(Node.id)))
-    tag_of = {node.id: node.tag for node in nodes}
-    edges = [
-        (edge, tag_of[edge.from_node_id], tag_of[edge.to_node_id])
-        for edge in session.scalars(select(Edge).where(Edge.building_id == building_id).order_by(Edge.id))
-    ]
-    return nodes, edges
+    """(nodes by id, [(edge, from tag, to tag)]), as one replacement left them.
+
+    Nodes and edges are two statements, and a replacement can commit between them
+    (PostgreSQL reads each statement's own snapshot, and so does SQLite outside a write):
+    such a read gave edges whose nodes it had not read, a 500. The building's graph
+    version, counted up in every replacement's transaction, is read before and after;
+    when it moved, the graph is read again. ``Conflict`` if it kept moving."""
+    version = select(Building.graph_version).where(Building.id == building_id)
+    # populate_existing: a second read must not keep the first one's objects as they were.
+    node_query = (select(Node).where(Node.building_id == building_id).order_by(Node.id)
+                  .execution_options(populate_existing=True))
+    edge_query = (select(Edge).where(Edge.building_id == building_id).order_by(Edge.id)
+                  .execution_options(populate_existing=True))
+    for _ in range(_GRAPH_READS):
+        before = session.scalar(version)
+        nodes = list(session.scalars(node_query))
+        tag_of = {node.id: node.tag for node in nodes}
+        rows = list(session.scalars(edge_query))
+        if session.scalar(version) == before and all(
+                e.from_node_id in tag_of and e.to_node_id in tag_of for e in rows):
+            return nodes, [(edge, tag_of[edge.from_node_id], tag_of[edge.to_node_id]) for edge in rows]
+    raise Conflict(f"building {building_id}'s graph kept changing while it was read; retry")
 
 
 def nodes_by_tag(session: Session, building_id: int) -> dict[str, Node]:

@@ -93,7 +93,7 @@ class GraphCache:
         """``building``'s graph, read through ``session`` unless the one kept is current.
 
         If a replacement commits between the building's read and the graph's (possible
-        under PostgreSQL's read committed; SQLite reads one snapshot), the newer graph is
+        under read committed, and on SQLite outside a write), the newer graph is
         kept under the older version, and the next request, which reads the newer
         version, reads the graph again."""
         key = (building.created_at, building.graph_version)

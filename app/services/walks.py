@@ -617,7 +617,7 @@ def confirm_walk(session: Session, settings: Settings, building_id: int, walk_id
             raise InvalidInput(f"segments[{i}]: segment {decision.index} is listed twice")
         seen.add(decision.index)
 
-    nodes, edges = graph_service.get_graph(session, building_id)
+    nodes, _ = graph_service.get_graph(session, building_id)
     existing = {node.tag for node in nodes}
     new_places = [d.new_place for d in decisions if d.new_place is not None]
     new_tags: set[str] = set()
@@ -633,11 +633,9 @@ def confirm_walk(session: Session, settings: Settings, building_id: int, walk_id
             raise InvalidInput(f"segments[{i}].tag {decision.tag!r} is not a node of building {building_id}",
                                extra={"tag": decision.tag})
     if new_places:
-        node_specs = [graph_service.NodeSpec(n.tag, n.name, n.floor, n.x, n.y) for n in nodes]
-        node_specs += [graph_service.NodeSpec(p.tag, p.name, p.floor) for p in new_places]
-        edge_specs = [graph_service.EdgeSpec(a, b, e.steps, e.via, e.bidirectional) for e, a, b in edges]
-        edge_specs += [graph_service.EdgeSpec(p.tag, c.tag, c.steps, c.via) for p in new_places for c in p.connect_to]
-        graph_service.replace_graph(session, building_id, node_specs, edge_specs)
+        graph_service.extend_graph(
+            session, building_id, [graph_service.NodeSpec(p.tag, p.name, p.floor) for p in new_places],
+            [graph_service.EdgeSpec(p.tag, c.tag, c.steps, c.via) for p in new_places for c in p.connect_to])
 
     tag_for = {d.index: (d.tag or d.new_place.tag) for d in decisions if not d.skip}  # type: ignore[union-attr]
     keyframes = list(session.scalars(select(WalkKeyframe).where(WalkKeyframe.walk_id == walk_id)

@@ -61,8 +61,8 @@ def test_train_building_synchronously_then_reload(factory):
     registry.mark_unavailable(building_id, "disk on fire")
     with pytest.raises(IndexUnavailable, match="disk on fire"):
         registry.get(building_id)
-    registry.drop(building_id)
-    with pytest.raises(NotTrained):
+    registry.drop(building_id)  # the building was deleted: so it stays, whatever a late load brings
+    with pytest.raises(NotFound):
         registry.get(building_id)
     with session_factory() as session:
         with pytest.raises(LookupError):
@@ -316,3 +316,49 @@ def test_replace_graph_refuses_what_load_graph_would(factory, nodes, edges, mess
             graph.replace_graph(session, building_id, nodes, edges)
     with session_factory() as session:
         assert localization.load_graph(session, building_id).link("a", "b").steps == 10
+
+
+def test_extend_graph_keeps_a_replacement_committed_after_the_caller_read_the_graph(factory):
+    # A walk's confirm reads the graph, a PUT /graph commits, then the confirm adds its new
+    # place: built from the confirm's own read, the write undid the PUT (PostgreSQL).
+    _, session_factory = factory
+    building_id = _building_with_a_graph(session_factory, "Extended", steps=3)
+    with session_scope(session_factory) as confirm:
+        seen, _ = graph.get_graph(confirm, building_id)
+        assert [n.tag for n in seen] == ["a", "b"]
+        with session_scope(session_factory) as upload:
+            graph.replace_graph(upload, building_id, [graph.NodeSpec("a", "A"), graph.NodeSpec("b", "B"),
+                                                      graph.NodeSpec("c", "C")],
+                                [graph.EdgeSpec("a", "b", 3), graph.EdgeSpec("b", "c", 4)])
+        graph.extend_graph(confirm, building_id, [graph.NodeSpec("n", "New")], [graph.EdgeSpec("n", "a", 2)])
+    with session_factory() as session:
+        nodes, edges = graph.get_graph(session, building_id)
+    assert [n.tag for n in nodes] == ["a", "b", "c", "n"]
+    assert sorted((a, b, e.steps) for e, a, b in edges) == [("a", "b", 3), ("b", "c", 4), ("n", "a", 2)]
+
+
+def test_a_graph_replaced_under_a_reader_is_read_again_whole(factory):
+    # Nodes and edges are two statements; a replacement committing between them gave edges
+    # whose nodes were not read (a KeyError, 500). Here a replacement commits inside the read.
+    from sqlalchemy import event
+
+    _, session_factory = factory
+    building_id = _building_with_a_graph(session_factory, "Torn", steps=3)
+    with session_factory() as reader:
+        engine = reader.get_bind()
+        replaced: list[bool] = []
+
+        def between(connection, cursor, statement, parameters, context, executemany) -> None:
+            if statement.startswith("SELECT edges.") and not replaced:
+                replaced.append(True)
+                with session_scope(session_factory) as writer:
+                    graph.replace_graph(writer, building_id, [graph.NodeSpec("a", "A"), graph.NodeSpec("z", "Z")],
+                                        [graph.EdgeSpec("a", "z", 9)])
+
+        event.listen(engine, "before_cursor_execute", between)
+        try:
+            nodes, edges = graph.get_graph(reader, building_id)
+        finally:
+            event.remove(engine, "before_cursor_execute", between)
+    assert replaced == [True]
+    assert [n.tag for n in nodes] == ["a", "z"] and [(a, b, e.steps) for e, a, b in edges] == [("a", "z", 9)]
