@@ -43,7 +43,9 @@ def _store_as_format_1(database_url: str, building_id: int) -> int:
 def test_a_second_process_serves_what_the_first_trained_and_never_goes_back(settings_factory, make_client,
                                                                              admin_headers):
     settings = settings_factory()
-    with make_client(settings) as trainer, make_client(settings.model_copy(update={"index_poll_s": 0.2})) as replica:
+    # The replica runs no jobs: had its runner claimed the training, it would have served it from the start.
+    replica_settings = settings.model_copy(update={"index_poll_s": 0.2, "run_jobs": False})
+    with make_client(settings) as trainer, make_client(replica_settings) as replica:
         building_id, info = build_trained(trainer, admin_headers)
         assert replica.app.state.registry.peek(building_id) == (None, None)
         state = replica.get(f"/v1/buildings/{building_id}", headers=admin_headers).json()["index"]
@@ -170,16 +172,21 @@ class _InterruptedIndexReads:
             raw.set_progress_handler(None, 1)
 
 
-def _registry(database_url: str, **options) -> tuple[IndexRegistry, _InterruptedIndexReads]:
+def _registry(database_url: str, **options) -> IndexRegistry:
+    return IndexRegistry(create_session_factory(create_engine_from_url(database_url)), **options)
+
+
+def _interruptible_registry(database_url: str, **options) -> tuple[IndexRegistry, _InterruptedIndexReads]:
     engine = create_engine_from_url(database_url)
     return IndexRegistry(create_session_factory(engine), **options), _InterruptedIndexReads(engine)
 
 
+@pytest.mark.sqlite_only("interrupts the read through SQLite's progress handler")
 def test_a_database_error_while_loading_is_tried_again_not_kept(settings_factory, make_client, admin_headers):
     settings = settings_factory()
     with make_client(settings) as client:
         building_id, _ = build_trained(client, admin_headers)
-    registry, interrupt = _registry(settings.database_url)
+    registry, interrupt = _interruptible_registry(settings.database_url)
     interrupt.left = 1
     with pytest.raises(StorageUnavailable):
         registry.get(building_id)
@@ -187,12 +194,13 @@ def test_a_database_error_while_loading_is_tried_again_not_kept(settings_factory
     assert registry.get(building_id).version == 1
 
 
+@pytest.mark.sqlite_only("interrupts the read through SQLite's progress handler")
 def test_a_replica_keeps_serving_through_a_database_error_and_then_loads_the_newer_version(
         settings_factory, make_client, admin_headers):
     settings = settings_factory()
     with make_client(settings) as trainer:
         building_id, _ = build_trained(trainer, admin_headers)
-        registry, interrupt = _registry(settings.database_url, poll_s=0.0)
+        registry, interrupt = _interruptible_registry(settings.database_url, poll_s=0.0)
         assert registry.get(building_id).version == 1
         job = trainer.post(f"/v1/buildings/{building_id}/train", json={"vocabulary_size": 40}, headers=admin_headers)
         assert wait_for_job(trainer, job.json()["job_id"], admin_headers)["state"] == "succeeded"
@@ -213,7 +221,7 @@ def test_a_building_deleted_through_another_process_is_forgotten(settings_factor
                                 files={"image": ("q.jpg", scenes.encode_jpeg(query), "image/jpeg")})
         assert response.status_code == 404
         assert replica.app.state.registry.loaded_ids() == []
-    registry, _ = _registry(settings.database_url)
+    registry = _registry(settings.database_url)
     for _ in range(2):  # an id it never held is not marked as deleted: it may be created later
         with pytest.raises(NotTrained):
             registry.get(building_id + 1)
@@ -225,7 +233,7 @@ def test_an_index_that_finishes_loading_or_training_after_its_building_was_delet
     with make_client(settings) as client:
         building_id, _ = build_trained(client, admin_headers)
         late = client.app.state.registry.get(building_id)  # what a job or a loader has in hand
-    registry, _ = _registry(settings.database_url)
+    registry = _registry(settings.database_url)
     registry.drop(building_id)
     assert registry.swap(building_id, late) is False
     assert registry.loaded_ids() == [] and registry.unavailable_ids() == []
