@@ -362,3 +362,9 @@ def test_a_graph_replaced_under_a_reader_is_read_again_whole(factory):
             event.remove(engine, "before_cursor_execute", between)
     assert replaced == [True]
     assert [n.tag for n in nodes] == ["a", "z"] and [(a, b, e.steps) for e, a, b in edges] == [("a", "z", 9)]
+
+
+def test_a_graph_saved_on_a_building_deleted_meanwhile_is_not_found(factory):
+    _, session_factory = factory
+    with pytest.raises(NotFound, match="building 999 does not exist"), session_scope(session_factory) as session:
+        graph.replace_graph(session, 999, [graph.NodeSpec("a", "A")], [])
