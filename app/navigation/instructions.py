@@ -1,7 +1,9 @@
 """Spoken directions: a ``Route`` turned into short sentences for text-to-speech.
 
-One sentence per walk leg, one per run of consecutive elevator (or stairs) legs, and an
-arrival sentence at the end::
+One sentence per walk leg, one per run of consecutive elevator (or stairs) legs that keep
+going the same way (up, or down), and an arrival sentence at the end. An elevator leg's
+steps are its cost for the route (the wait and the ride, counted in steps, so a route's
+``total_steps`` includes them) and are not spoken::
 
     Walk about 9 steps to Floor 8 elevator.
     Take the elevator up 2 floors to Floor 10 elevator.
@@ -69,15 +71,32 @@ def turn_phrase(before: Place, junction: Place, after: Place) -> str | None:
     return "Turn left" if angle > 0 else "Turn right"
 
 
-def _groups(legs: tuple[Leg, ...]) -> list[list[Leg]]:
-    """Walk legs alone; consecutive elevator legs together, and likewise stairs."""
+def _direction(graph: BuildingGraph, leg: Leg) -> int:
+    """+1 up, -1 down, 0 level or unknown."""
+    start, end = graph.place(leg.source).floor, graph.place(leg.target).floor
+    return 0 if start is None or end is None else (end > start) - (end < start)
+
+
+def _groups(graph: BuildingGraph, legs: tuple[Leg, ...]) -> list[list[Leg]]:
+    """Walk legs alone; consecutive elevator legs together, and likewise stairs, while
+    they keep going the same way. Up 30 floors to a sky lobby, then down 2 in another
+    lift, spoken as one group, was "up 28 floors"."""
     groups: list[list[Leg]] = []
+    heading = 0
     for leg in legs:
-        if groups and leg.via != "walk" and groups[-1][-1].via == leg.via:
+        direction = _direction(graph, leg)
+        if groups and leg.via != "walk" and groups[-1][-1].via == leg.via and direction * heading >= 0:
             groups[-1].append(leg)
+            heading = heading or direction
         else:
             groups.append([leg])
+            heading = direction
     return groups
+
+
+def _sentence(text: str) -> str:
+    """``text`` with a full stop, unless a place name already ended it ("Exit!", "St.")."""
+    return text if text.endswith((".", "!", "?")) else text + "."
 
 
 def _floor_change(start: Place, end: Place) -> str:
@@ -95,21 +114,21 @@ def spoken_instructions(graph: BuildingGraph, route: Route) -> list[str]:
     A zero-length route gives only ``["You are already at <name>."]``.
     """
     if not route.legs:
-        return [f"You are already at {graph.place(route.source).name}."]
+        return [_sentence(f"You are already at {graph.place(route.source).name}")]
 
     sentences: list[str] = []
     previous: Leg | None = None
-    for group in _groups(route.legs):
+    for group in _groups(graph, route.legs):
         first, last = group[0], group[-1]
         start, end = graph.place(first.source), graph.place(last.target)
         if first.via == "walk":
-            walk = f"walk about {_plural(first.steps, 'step')} to {end.name}."
+            walk = _sentence(f"walk about {_plural(first.steps, 'step')} to {end.name}")
             turn = None
             if previous is not None and previous.via == "walk":
                 turn = turn_phrase(graph.place(previous.source), start, end)
             sentences.append(f"{turn}, then {walk}" if turn else walk[0].upper() + walk[1:])
         elif first.via == "elevator":
-            sentences.append(f"Take the elevator{_floor_change(start, end)} to {end.name}.")
+            sentences.append(_sentence(f"Take the elevator{_floor_change(start, end)} to {end.name}"))
         else:
             steps = sum(leg.steps for leg in group)
             sentences.append(
@@ -117,5 +136,5 @@ def spoken_instructions(graph: BuildingGraph, route: Route) -> list[str]:
                 f"about {_plural(steps, 'step')}."
             )
         previous = last
-    sentences.append(f"You have arrived at {graph.place(route.target).name}.")
+    sentences.append(_sentence(f"You have arrived at {graph.place(route.target).name}"))
     return sentences

@@ -245,3 +245,48 @@ def test_no_turn_phrase_after_an_elevator() -> None:
         "Turn right, then walk about 5 steps to Room 2.",
         "You have arrived at Room 2.",
     ]
+
+
+def test_a_lift_ride_that_turns_back_is_two_sentences() -> None:
+    # Up to a sky lobby in one lift, then down two floors in another: as one group it was
+    # spoken as the net change, "up 28 floors".
+    g = BuildingGraph.from_spec(
+        [{"tag": "g", "name": "Ground lift", "floor": 0}, {"tag": "sky", "name": "Sky lobby", "floor": 30},
+         {"tag": "f28", "name": "Floor 28 lift", "floor": 28}, {"tag": "f32", "name": "Floor 32 lift", "floor": 32}],
+        [{"from": "g", "to": "sky", "steps": 30, "via": "elevator"},
+         {"from": "sky", "to": "f28", "steps": 10, "via": "elevator"},
+         {"from": "sky", "to": "f32", "steps": 10, "via": "elevator"}],
+    )
+    assert say(g, "g", "f28") == [
+        "Take the elevator up 30 floors to Sky lobby.",
+        "Take the elevator down 2 floors to Floor 28 lift.",
+        "You have arrived at Floor 28 lift.",
+    ]
+    assert say(g, "g", "f32") == [  # the same way all along: still one sentence
+        "Take the elevator up 32 floors to Floor 32 lift.",
+        "You have arrived at Floor 32 lift.",
+    ]
+
+
+def test_stairs_up_then_down_are_two_sentences() -> None:
+    g = BuildingGraph.from_spec(
+        [{"tag": "s0", "name": "West stairs", "floor": 0}, {"tag": "s1", "name": "Bridge", "floor": 1},
+         {"tag": "s0e", "name": "East stairs", "floor": 0}],
+        [{"from": "s0", "to": "s1", "steps": 20, "via": "stairs"},
+         {"from": "s1", "to": "s0e", "steps": 20, "via": "stairs"}],
+    )
+    assert say(g, "s0", "s0e") == [
+        "Take the stairs up 1 floor to Bridge, about 20 steps.",
+        "Take the stairs down 1 floor to East stairs, about 20 steps.",
+        "You have arrived at East stairs.",
+    ]
+
+
+def test_a_name_that_ends_a_sentence_itself_gets_no_second_stop() -> None:
+    g = BuildingGraph.from_spec(
+        [{"tag": "a", "name": "Lobby"}, {"tag": "b", "name": "Help desk?"}, {"tag": "c", "name": "Main St."}],
+        [{"from": "a", "to": "b", "steps": 3}, {"from": "b", "to": "c", "steps": 4}],
+    )
+    assert say(g, "a", "c") == ["Walk about 3 steps to Help desk?", "Walk about 4 steps to Main St.",
+                                "You have arrived at Main St."]
+    assert say(g, "c", "c") == ["You are already at Main St."]
