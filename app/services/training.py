@@ -30,7 +30,7 @@ from sqlalchemy.orm import Session, sessionmaker
 
 from app.config import Settings
 from app.db import read_large_binary, session_scope
-from app.errors import Conflict, TooFewImages
+from app.errors import Conflict, NotFound, TooFewImages
 from app.models import Building, Image, ImageFeatures, MapIndexRecord, Node, Vocabulary, utcnow
 from app.services.buildings import get_building
 from app.services.images import describe_as, reanalyse, stale_feature_ids
@@ -183,6 +183,17 @@ def _store_serving_record(session: Session, building: Building, vocabulary_id: i
     return record
 
 
+def _hold_building(session: Session, building_id: int) -> None:
+    """Take the building's row first in a full training's last transaction: SQLite's write
+    lock, PostgreSQL's row lock. Without it, on PostgreSQL, two trainings finishing at once
+    both read the same last version (a unique-key error), or deadlocked against an update."""
+    held = session.execute(update(Building).where(Building.id == building_id)
+                           .values(serving_index_id=Building.serving_index_id)
+                           .execution_options(synchronize_session=False)).rowcount
+    if held != 1:
+        raise NotFound(f"building {building_id} does not exist")
+
+
 def _claim_switch_over(session: Session, building_id: int, based_on: int) -> None:
     """Take the building's row for an incremental version built on index ``based_on``, or
     raise ``Conflict`` when another index serves now.
@@ -317,6 +328,7 @@ def train_building(
     report(0.96, "saving")
     blob = map_index.to_bytes()
     with session_scope(session_factory) as session:
+        _hold_building(session, building_id)
         building = get_building(session, building_id)
         present = set(session.scalars(select(Image.id).where(Image.building_id == building_id)))
         gone = [e.image_id for e in entries if e.image_id not in present]

@@ -368,3 +368,47 @@ def test_a_graph_saved_on_a_building_deleted_meanwhile_is_not_found(factory):
     _, session_factory = factory
     with pytest.raises(NotFound, match="building 999 does not exist"), session_scope(session_factory) as session:
         graph.replace_graph(session, 999, [graph.NodeSpec("a", "A")], [])
+
+
+def test_two_full_trainings_finishing_together_store_consecutive_versions(factory, monkeypatch):
+    # On PostgreSQL both read the same last version and one failed on the unique
+    # (building, version), unless the building's row is held first; SQLite's write lock
+    # always did that. The first training waits inside its last transaction for the
+    # second to reach the same point, which the held row does not let it do.
+    import threading
+
+    settings, session_factory = factory
+    with session_scope(session_factory) as session:
+        building_id = buildings.create_building(session, "Twice").id
+        graph.replace_graph(session, building_id, [graph.NodeSpec("a", "A"), graph.NodeSpec("b", "B")], [])
+        items = [images.IngestItem(f"{tag}{i}.jpg", scenes.encode_jpeg(view), tag, "w", i)
+                 for p, tag in enumerate("ab")
+                 for i, view in enumerate(scenes.sequence(scenes.place_texture(p), 10 * p, 2))]
+        images.ingest(session, settings, building_id, items)
+    store = training._store_serving_record
+    inside = threading.Semaphore(0)
+    first = threading.Event()
+
+    def meeting(*args, **kwargs):
+        if not first.is_set():
+            first.set()
+            inside.acquire(timeout=3)  # the other one, if it can get this far meanwhile
+        else:
+            inside.release()
+        return store(*args, **kwargs)
+
+    monkeypatch.setattr(training, "_store_serving_record", meeting)
+    outcomes: list = []
+
+    def train() -> None:
+        try:
+            outcomes.append(training.train_building(session_factory, settings, building_id, 30)[0].version)
+        except Exception as exc:  # noqa: BLE001 - the failure is what the test reports
+            outcomes.append(exc)
+
+    threads = [threading.Thread(target=train) for _ in range(2)]
+    for thread in threads:
+        thread.start()
+    for thread in threads:
+        thread.join(120)
+    assert sorted(outcomes, key=str) == [1, 2], outcomes
