@@ -34,16 +34,23 @@ def test_session_scope_rolls_back_on_error(factory):
         assert session.scalar(select(func.count(Building.id))) == 0
 
 
-def test_train_building_synchronously_then_reload(factory):
+def _two_places_mapped(factory, name: str) -> int:
+    """A building of places a and b, two photos each; its id."""
     settings, session_factory = factory
     with session_scope(session_factory) as session:
-        building_id = buildings.create_building(session, "Sync").id
+        building_id = buildings.create_building(session, name).id
         graph.replace_graph(session, building_id, [graph.NodeSpec("a", "A"), graph.NodeSpec("b", "B")], [])
         items = [images.IngestItem(f"{tag}{i}.jpg", scenes.encode_jpeg(view), tag, "w", i)
                  for p, tag in enumerate("ab")
                  for i, view in enumerate(scenes.sequence(scenes.place_texture(p), 10 * p, 2))]
         results = images.ingest(session, settings, building_id, items)
         assert [r.duplicate for r in results] == [False] * 4
+    return building_id
+
+
+def test_train_building_synchronously_then_reload(factory):
+    settings, session_factory = factory
+    building_id = _two_places_mapped(factory, "Sync")
 
     reports: list[float] = []
     result, serving = training.train_building(session_factory, settings, building_id, 30,
@@ -378,13 +385,7 @@ def test_two_full_trainings_finishing_together_store_consecutive_versions(factor
     import threading
 
     settings, session_factory = factory
-    with session_scope(session_factory) as session:
-        building_id = buildings.create_building(session, "Twice").id
-        graph.replace_graph(session, building_id, [graph.NodeSpec("a", "A"), graph.NodeSpec("b", "B")], [])
-        items = [images.IngestItem(f"{tag}{i}.jpg", scenes.encode_jpeg(view), tag, "w", i)
-                 for p, tag in enumerate("ab")
-                 for i, view in enumerate(scenes.sequence(scenes.place_texture(p), 10 * p, 2))]
-        images.ingest(session, settings, building_id, items)
+    building_id = _two_places_mapped(factory, "Twice")
     store = training._store_serving_record
     inside = threading.Semaphore(0)
     first = threading.Event()
