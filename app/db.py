@@ -35,6 +35,7 @@ __all__ = [
     "create_engine_from_settings",
     "create_engine_from_url",
     "create_session_factory",
+    "broken_reference",
     "session_scope",
     "storage_error",
     "unstorable_text",
@@ -143,6 +144,17 @@ def unstorable_text(exc: BaseException) -> InvalidInput | None:
     if type(orig).__name__ == "DataError" and "NUL (0x00)" in str(orig):
         return InvalidInput(f"text must not contain NUL (0x00) characters; {_NOT_SAVED}")
     return None
+
+
+def broken_reference(exc: BaseException) -> bool:
+    """Whether ``exc`` is a foreign-key violation: a row written for a parent (a building,
+    a place) that another request deleted meanwhile. A unique violation, or anything
+    else, is not. PostgreSQL says so by SQLSTATE 23503, SQLite only in its message."""
+    orig = exc.orig if isinstance(exc, DBAPIError) else exc
+    sqlstate = getattr(orig, "sqlstate", None) or getattr(orig, "pgcode", None)
+    if sqlstate is not None:
+        return sqlstate == "23503"
+    return "FOREIGN KEY constraint failed" in str(orig)
 
 
 def read_large_binary(session: Session, statement: Select) -> bytes | None:

@@ -37,3 +37,28 @@ def test_read_large_binary_gives_the_stored_bytes_or_none(database_url):
         assert read_large_binary(session, select(MapIndexRecord.blob).where(MapIndexRecord.id == record_id)) == b"changed"
         session.rollback()
     engine.dispose()
+
+
+def test_broken_reference_tells_a_foreign_key_from_a_unique_violation(tmp_path):
+    import sqlite3
+
+    from sqlalchemy.exc import IntegrityError
+
+    from app.db import broken_reference
+
+    connection = sqlite3.connect(tmp_path / "fk.db")
+    connection.execute("PRAGMA foreign_keys=ON")
+    connection.execute("CREATE TABLE parent (id INTEGER PRIMARY KEY)")
+    connection.execute("CREATE TABLE child (id INTEGER PRIMARY KEY, parent_id INTEGER REFERENCES parent(id), "
+                       "name TEXT UNIQUE)")
+    connection.execute("INSERT INTO parent VALUES (1)")
+    connection.execute("INSERT INTO child VALUES (1, 1, 'a')")
+    caught = {}
+    for kind, sql in (("foreign", "INSERT INTO child VALUES (2, 99, 'b')"), ("unique", "INSERT INTO child VALUES (3, 1, 'a')")):
+        try:
+            connection.execute(sql)
+        except sqlite3.IntegrityError as exc:
+            caught[kind] = IntegrityError(sql, {}, exc)
+    connection.close()
+    assert broken_reference(caught["foreign"]) is True
+    assert broken_reference(caught["unique"]) is False

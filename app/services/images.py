@@ -19,6 +19,7 @@ from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session, defer
 
 from app.config import Settings
+from app.db import broken_reference
 from app.errors import Conflict, InvalidImage, NotFound, PayloadTooLarge, WayfinderError
 from app.models import Image, ImageFeatures, Node
 from app.services.buildings import get_building
@@ -256,6 +257,9 @@ def ingest(
     try:
         session.flush()
     except IntegrityError as exc:
+        if broken_reference(exc):
+            raise NotFound(f"building {building_id}, or one of the places {sorted({i.tag for i in items})}, was "
+                           "deleted while the upload was stored; nothing was saved") from exc
         raise Conflict("another upload stored the same image at the same time; retry the request") from exc
     return results
 

@@ -38,10 +38,11 @@ from typing import Any
 import cv2
 import numpy as np
 from sqlalchemy import delete, select, update
+from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
 from app.config import Settings
-from app.db import session_scope
+from app.db import broken_reference, session_scope
 from app.errors import Conflict, InvalidImage, InvalidInput, NotFound, PayloadTooLarge, WayfinderError
 from app.models import Job, Walk, WalkKeyframe, WalkUpload
 from app.services import graph as graph_service
@@ -310,7 +311,12 @@ def create_walk(
                 source="video" if video_upload is not None else "files", state="queued", tag=tag,
                 segments=[s.to_dict() for s in segments] if segments else None)
     session.add(walk)
-    session.flush()
+    try:
+        session.flush()
+    except IntegrityError as exc:
+        if broken_reference(exc):  # the building was deleted meanwhile
+            raise NotFound(f"building {building_id} does not exist") from exc
+        raise
     if name is None:
         walk.name = f"walk-{walk.id}"
     for position, upload in enumerate(uploads):

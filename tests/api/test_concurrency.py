@@ -14,7 +14,7 @@ import httpx
 from app.db import create_engine_from_url
 from tests.conftest import build_trained, wait_for_job
 from tests.utils import scenes
-from tests.utils.live import LocalizeClients, at_once, live_server
+from tests.utils.live import LocalizeClients, at_once, at_once_each, live_server
 
 
 def _query_files(info, n: int) -> list[bytes]:
@@ -203,3 +203,34 @@ def test_per_client_rate_limit_answers_429(settings_factory, admin_headers):
         assert 1 <= int(response.headers["Retry-After"]) <= 2
         # Admin routes are not rate limited.
         assert admin.get(f"/v1/buildings/{building_id}", headers=admin_headers).status_code == 200
+
+
+def test_an_upload_racing_its_buildings_delete_is_a_404_not_a_500(settings_factory, admin_headers):
+    # The upload's rows then point at a building (or place) another request just deleted:
+    # a walk's was a 500, an image's a 409 "another upload stored the same image".
+    photo = scenes.encode_jpeg(scenes.view(scenes.place_texture(5, (320, 240)), 1)[0])
+    uploads = {
+        "walk": lambda b: (lambda c: c.post(f"/v1/buildings/{b}/walks", data={"tag": "a"}, headers=admin_headers,
+                                            files=[("files", ("f.jpg", photo, "image/jpeg"))])),
+        "image": lambda b: (lambda c: c.post(f"/v1/buildings/{b}/images", data={"tag": "a"}, headers=admin_headers,
+                                             files=[("files", ("f.jpg", photo, "image/jpeg"))])),
+    }
+    seen: Counter = Counter()
+    with live_server(settings_factory(run_jobs=False)) as (url, _app), httpx.Client(base_url=url, timeout=60) as admin:
+        for round_ in range(6):
+            for kind, upload in uploads.items():
+                building_id = admin.post("/v1/buildings", json={"name": f"{kind} {round_}"},
+                                         headers=admin_headers).json()["id"]
+                admin.put(f"/v1/buildings/{building_id}/graph", json={"nodes": [{"tag": "a", "name": "A"}]},
+                          headers=admin_headers)
+                actions = [lambda c: c.delete(f"/v1/buildings/{building_id}", headers=admin_headers),
+                           upload(building_id)]
+                answers = at_once_each(url, actions)
+                assert answers[0].status_code == 204, answers[0].text
+                assert answers[1].status_code in (201, 202, 404, 422), (kind, answers[1].text)
+                if answers[1].status_code == 404:
+                    assert "does not exist" in answers[1].text or "deleted" in answers[1].text or \
+                        "not a node" in answers[1].text, answers[1].text
+                seen[(kind, answers[1].status_code)] += 1
+                assert admin.get(f"/v1/buildings/{building_id}", headers=admin_headers).status_code == 404
+    assert sum(seen.values()) == 12, seen

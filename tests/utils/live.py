@@ -46,22 +46,29 @@ def live_server(settings: Settings, timeout_s: float = 30.0) -> Iterator[tuple[s
         thread.join(timeout_s)
 
 
-def at_once(url: str, n: int, request: Callable[[httpx.Client], httpx.Response]) -> list[httpx.Response]:
-    """``request`` from ``n`` threads with a client each, released together; their answers."""
-    barrier = threading.Barrier(n)
-    answers: list[httpx.Response] = []
+def at_once_each(url: str, requests: list[Callable[[httpx.Client], httpx.Response]]) -> list[httpx.Response]:
+    """Each of ``requests`` from a thread with a client of its own, released together;
+    their answers, in the order of ``requests``."""
+    barrier = threading.Barrier(len(requests))
+    answers: list[httpx.Response | None] = [None] * len(requests)
 
-    def run() -> None:
+    def run(i: int) -> None:
         with httpx.Client(base_url=url, timeout=60) as client:
             barrier.wait()
-            answers.append(request(client))
+            answers[i] = requests[i](client)
 
-    threads = [threading.Thread(target=run) for _ in range(n)]
+    threads = [threading.Thread(target=run, args=(i,)) for i in range(len(requests))]
     for thread in threads:
         thread.start()
     for thread in threads:
         thread.join(60)
-    return answers
+    assert all(a is not None for a in answers), "a request got no answer"
+    return answers  # type: ignore[return-value]
+
+
+def at_once(url: str, n: int, request: Callable[[httpx.Client], httpx.Response]) -> list[httpx.Response]:
+    """``request`` from ``n`` threads with a client each, released together; their answers."""
+    return at_once_each(url, [request] * n)
 
 
 class LocalizeClients:
