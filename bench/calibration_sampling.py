@@ -126,7 +126,7 @@ def main() -> int:
                     for row, current, evidence, tag in asked[label]:
                         status, p = decide(settings, config, evidence, current.verified, tag, calibration)
                         body = {"status": status, "tag": tag, "confidence": p,
-                                "candidates": _candidates(graph, current, tag),
+                                "candidates": _candidates(graph, current.place_scores, tag),
                                 "matches": [{"tag": m.tag} for m in current.matches[:10]]}
                         answers.append(to_answer(row, body, floor_of))
                     summary = summarize(answers)

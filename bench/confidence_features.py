@@ -115,7 +115,7 @@ def collect(protocol: str, graph_doc: dict, rows: list) -> dict:
                                                samples_out=samples)
         if calibration.get("verified") != index.calibration.get("verified"):
             raise SystemExit(f"{protocol}: the refitted calibration differs from the training's")
-        answers = {label: [(row, current.verified, evidence, tag, _candidates(graph, current, tag),
+        answers = {label: [(row, current.verified, evidence, tag, _candidates(graph, current.place_scores, tag),
                             [{"tag": m.tag} for m in current.matches[:10]])
                            for row, current, evidence, tag in found]
                    for label, found in asked.items()}

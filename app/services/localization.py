@@ -344,7 +344,7 @@ def answer(
         for stage, ms in result.timings_ms.items():
             timings[stage] = timings.get(stage, 0.0) + ms
 
-    tag, evidence = current.tag, current.evidence
+    tag, evidence, place_scores = current.tag, current.evidence, current.place_scores
     test_report: dict[str, Any] = dict(current.tests)
     view_tags: list[str | None] = [r.tag for r in results]
     path: list[str | None] = view_tags
@@ -360,6 +360,8 @@ def answer(
             "changed_answer": combined.tag != current.tag,
         }
         tag, evidence, path = combined.tag, combined.evidence, combined.view_tags
+        if scorer != "fabmap":  # FAB-MAP's scores are posteriors per view; a path's sum is not one
+            place_scores = combined.tag_scores
 
     if scorer == "fabmap":
         # A sequence's probability: the mean posterior of each view at its place on the path.
@@ -376,7 +378,7 @@ def answer(
         "status": status,
         **(_place(graph, tag) if status != "not_found" else {"tag": None, "name": None, "floor": None}),
         "confidence": round(confidence, 4),
-        "candidates": _candidates(graph, current, tag),
+        "candidates": _candidates(graph, place_scores, tag),
         "matches": [
             {
                 "image_id": int(index.image_ids[m.row]),
@@ -501,10 +503,12 @@ def _described_and_localized(serving: ServingIndex, settings: Settings, graph: B
     return [v for v in views if v is not None], [r for r in results if r is not None]
 
 
-def _candidates(graph: BuildingGraph, view: localizer.ViewResult, answer: str | None) -> list[dict[str, Any]]:
-    """Ranked places with a score in 0..1 (their share of the place evidence); the
-    answer first when the sequence test chose it."""
-    scores = dict(view.place_scores)
+def _candidates(graph: BuildingGraph, place_scores: dict[str, float], answer: str | None) -> list[dict[str, Any]]:
+    """Up to 10 places with a score in 0..1, their share of the place evidence: the answer
+    first (the graph test answers with the best verified image's place, which need not
+    hold the most evidence), then by score. For a sequence, the evidence of its best path
+    through each place, so every view counts, not the current one's alone."""
+    scores = dict(place_scores)
     if answer is not None and answer not in scores:
         scores[answer] = 0.0
     total = sum(scores.values()) or 1.0

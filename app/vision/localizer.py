@@ -168,10 +168,15 @@ class ViewResult:
 
 @dataclass
 class SequenceResult:
+    """``tag_scores``: for each tag the current view could be at, the total place score of
+    the best path that puts it there (the answer's is the highest), so that a sequence's
+    candidates rank by the evidence of every view, not the current one's alone."""
+
     tag: str | None
     view_tags: list[str | None]
     evidence: confidence.Evidence
     agreeing_views: int
+    tag_scores: dict[str, float] = field(default_factory=dict)
 
 
 def encode(index: MapIndex, keypoints: np.ndarray, raw_descriptors: np.ndarray, ef_search: int = 0) -> QueryFeatures:
@@ -627,7 +632,16 @@ def combine_sequence(views: list[ViewResult], adjacent: Adjacency | None) -> Seq
     for choice in choices:
         path.append(int(choice[path[-1]]))
     view_tags = [tags[i] for i in path]
-    total = float(sum(emission[k, i] for k, i in enumerate(path)))  # without the tie-break bonus
+
+    def path_total(first: int) -> float:  # without the tie-break bonus
+        at, total_score = first, float(emission[0, first])
+        for k, choice in enumerate(choices, start=1):
+            at = int(choice[at])
+            total_score += float(emission[k, at])
+        return total_score
+
+    tag_scores = {tags[i]: path_total(i) for i in range(n_tags)}
+    total = tag_scores[tags[start]]
     others = [float(best[i]) for i in range(n_tags) if i != start]
     second_total = max(others, default=0.0)
     n = len(views)
@@ -644,7 +658,7 @@ def combine_sequence(views: list[ViewResult], adjacent: Adjacency | None) -> Seq
     if not views[0].verified:
         evidence.top_similarity = total / n
         evidence.second_similarity = second_total / n
-    return SequenceResult(view_tags[0], view_tags, evidence, agreeing)
+    return SequenceResult(view_tags[0], view_tags, evidence, agreeing, {t: v for t, v in tag_scores.items() if v > 0})
 
 
 #: The inlier floor of every place before floors were set per place from look-alikes

@@ -108,6 +108,21 @@ def test_sequence_of_photos_uses_the_sequence_test(trained_building):
     assert len(body["keypoints"]) == 3
 
 
+def test_a_sequences_candidates_rank_by_every_views_evidence(trained_building):
+    # The current photo saw nothing; the earlier one is place-1. The answer is place-1, and
+    # its candidate score was the current view's share: 0.0.
+    client, building_id, info = trained_building
+    blank = _jpeg(np.full((480, 640), 128, np.uint8))
+    earlier, _ = scenes.view(info.textures["place-1"], seed=4343)
+    body = client.post(f"/v1/buildings/{building_id}/localize",
+                       files=[("images", blank), ("images", _jpeg(earlier))]).json()
+    assert body["tag"] == "place-1", body
+    candidates = body["candidates"]
+    assert candidates[0]["tag"] == "place-1" and candidates[0]["score"] > 0.5, candidates
+    assert [c["score"] for c in candidates] == sorted((c["score"] for c in candidates), reverse=True)
+    assert sum(c["score"] for c in candidates) == pytest.approx(1.0, abs=1e-3)
+
+
 def test_destination_adds_spoken_route(trained_building):
     client, building_id, info = trained_building
     query, _ = scenes.view(info.textures["place-0"], seed=11)

@@ -461,6 +461,14 @@ def test_combine_sequence_equals_brute_force_viterbi(seed):
     result = localizer.combine_sequence(views, adjacent)
     assert result.view_tags == expected_path
     assert result.evidence.best_inliers == pytest.approx(expected_total / len(views))
+    # Each tag's score: the best total of the paths that put the current view there.
+    for tag in seen:
+        best = max((sum(v.place_scores.get(t, 0.0) for v, t in zip(views, path))
+                    for path in itertools.product(seen, repeat=len(views))
+                    if path[0] == tag and not any(a != b and not adjacent(a, b) for a, b in zip(path, path[1:]))),
+                   default=0.0)
+        assert result.tag_scores.get(tag, 0.0) == pytest.approx(best), tag
+    assert max(result.tag_scores, key=result.tag_scores.get) == result.tag
 
 
 def test_combine_sequence_unverified_uses_similarity_evidence():
