@@ -82,7 +82,9 @@ class LocalizeAnswer(BaseModel):
     name: str | None
     floor: int | None
     confidence: float = Field(ge=0, le=1, description="the probability that tag is right")
-    candidates: list[PlaceCandidate] = Field(description="up to 10 places: the answer first, then by score, each place's share of the evidence (of a sequence's best path through it, with the sequence test)")
+    candidates: list[PlaceCandidate] = Field(
+        description="up to 10 places: the answer first, then by score, each place's share of the evidence "
+                    "(with the sequence test, of the sequence's best path through the place)")
     matches: list[ImageMatch]
     scorer: Literal["tfidf", "fabmap"]
     tests: dict[str, Any] = Field(description="per test, what it kept and what it rejected; 'applied' lists them")

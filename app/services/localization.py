@@ -374,6 +374,11 @@ def answer(
         status, confidence = localizer.fabmap_decide(probability, tag is not None, settings.fabmap_threshold)
     else:
         status, confidence = decide(settings, config, evidence, current.verified, tag, index.calibration)
+    if tag is not None and tag not in graph:
+        # A place removed from the graph after its images were deleted: the index still
+        # matches them until the next training, but there is no such place to be at (its
+        # name would have been spoken as the bare tag). No place is named, so none is right.
+        status, confidence = "not_found", 0.0
     body: dict[str, Any] = {
         "status": status,
         **(_place(graph, tag) if status != "not_found" else {"tag": None, "name": None, "floor": None}),
@@ -401,16 +406,11 @@ def answer(
         **_photo_report(views[0].photo, status),
     }
     unreachable: InvalidInput | None = None
-    if target is not None and status == "localized" and tag is not None:
-        if tag not in graph:
-            # Its images still serve from the index in memory, after the graph dropped it.
-            unreachable = InvalidInput(f"no route from {tag!r}: that place is no longer in the building's graph",
-                                       extra={"from": tag, "to": target})
-        else:
-            try:
-                body["route"] = route_body(graph, shortest_route(graph, tag, target))
-            except InvalidInput as exc:  # the two places are not connected
-                unreachable = exc
+    if target is not None and status == "localized" and tag is not None:  # a tag of the graph, as above
+        try:
+            body["route"] = route_body(graph, shortest_route(graph, tag, target))
+        except InvalidInput as exc:  # the two places are not connected
+            unreachable = exc
     timings["answer"] = (time.perf_counter() - started) * 1000
     body["timings_ms"] = {k: round(v, 2) for k, v in timings.items()}
     if unreachable is not None:
@@ -508,7 +508,8 @@ def _candidates(graph: BuildingGraph, place_scores: dict[str, float], answer: st
     first (the graph test answers with the best verified image's place, which need not
     hold the most evidence), then by score. For a sequence, the evidence of its best path
     through each place, so every view counts, not the current one's alone."""
-    scores = dict(place_scores)
+    scores = {tag: score for tag, score in place_scores.items() if tag in graph}
+    answer = answer if answer in graph else None
     if answer is not None and answer not in scores:
         scores[answer] = 0.0
     total = sum(scores.values()) or 1.0

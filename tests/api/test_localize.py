@@ -475,8 +475,10 @@ def test_with_fabmap_and_no_sequence_test_the_other_photos_do_not_move_the_answe
     assert with_blank["confidence"] == round(with_blank["tests"]["fabmap"]["probability"], 4)
 
 
-def test_a_destination_from_a_place_dropped_from_the_graph_still_says_where_the_user_is(trained_building):
-    # The index keeps serving the deleted images of a place the new graph no longer has.
+def test_a_place_dropped_from_the_graph_is_not_answered(trained_building):
+    # The index keeps serving the deleted images of a place the new graph no longer has,
+    # and answered "localized" at the bare tag, which a screen reader spoke; with a
+    # destination it was a 404 once, then a 422 naming that tag as where the user is.
     client, building_id, info = trained_building
     for image_id in info.images["place-1"]:
         assert client.delete(f"/v1/buildings/{building_id}/images/{image_id}", headers=info.headers).status_code == 204
@@ -484,7 +486,9 @@ def test_a_destination_from_a_place_dropped_from_the_graph_still_says_where_the_
                       headers=info.headers).status_code == 200
     query, _ = scenes.view(info.textures["place-1"], seed=777)
     url = f"/v1/buildings/{building_id}/localize"
-    assert client.post(url, files={"image": _jpeg(query)}).json()["tag"] == "place-1"
+    body = client.post(url, files={"image": _jpeg(query)}).json()
+    assert (body["status"], body["tag"], body["confidence"]) == ("not_found", None, 0.0), body
+    assert all(c["tag"] in ("place-0", "place-2") for c in body["candidates"])
     response = client.post(url, files={"image": _jpeg(query)}, data={"destination": "place-2"})
-    assert response.status_code == 422 and "no longer in the building's graph" in response.json()["detail"]
-    assert response.json()["localization"]["tag"] == "place-1"
+    assert response.status_code == 200, response.text
+    assert response.json()["status"] == "not_found" and "route" not in response.json()
