@@ -394,7 +394,8 @@ def answer(
             for m in current.matches[:10]
         ],
         "scorer": scorer,
-        "tests": {"applied": list(chosen), **test_report},
+        # FAB-MAP ranks places itself: query expansion and the graph vote do not run with it.
+        "tests": {"applied": [t for t in chosen if scorer != "fabmap" or t in localizer.FABMAP_TESTS], **test_report},
         "evidence": {
             "best_inliers": round(float(evidence.best_inliers), 2),
             "second_inliers": round(float(evidence.second_inliers), 2),

@@ -64,10 +64,13 @@ __all__ = [
     "self_calibrate",
     "fit_with_reliability",
     "CalibrationSampling",
+    "FABMAP_TESTS",
     "UNRECORDED_CALIBRATION_SAMPLING",
 ]
 
 TESTS = ("homography", "query_expansion", "graph", "sequence")
+#: The tests that run with the FAB-MAP scorer, which ranks places itself.
+FABMAP_TESTS = ("homography", "sequence")
 SCORERS = ("tfidf", "fabmap")
 GRAPH_WINNERS = ("votes", "best_image")
 VERIFIED_ORDERS = ("auto", "inliers", "similarity")
@@ -313,6 +316,9 @@ def localize_view(
         candidates = [r for r in verified_rows() if r in kept] if verifier is not None else [
             r for r in candidates if r in kept] + [r for r in kept if r not in set(candidates)]
         timings["query_expansion"] = (time.perf_counter() - clock) * 1000
+    elif "query_expansion" in tests:
+        report["query_expansion"] = {"mode": config.expansion, "seeds": 0, "added": 0, "rejected": 0,
+                                     "skipped": "no verified image to expand from"}
 
     inliers = verifier.inliers if verifier is not None else {}
     clock = time.perf_counter()
@@ -325,6 +331,8 @@ def localize_view(
         report["graph"]["winner"] = tag
     elif not candidates:
         tag = None
+        if "graph" in tests:
+            report["graph"] = {"skipped": "no verified image to vote"}
     elif use_homography:
         tag = index.tags[candidates[0]]
     else:
@@ -393,7 +401,7 @@ def _localize_fabmap(index: MapIndex, query: QueryFeatures, tests: set[str], con
     similarity = {r: float(scores[r]) for r in ranked}
     timings["rank"] = (time.perf_counter() - clock) * 1000
     place_scores = {t: probability_of[t] for t in tag_order if probability_of[t] > 1e-6}
-    for skipped in ("query_expansion", "graph"):
+    for skipped in set(TESTS) - set(FABMAP_TESTS):
         if skipped in tests:
             report[skipped] = {"skipped": "not used with the fabmap scorer"}
 

@@ -67,6 +67,22 @@ def test_blank_photo_is_not_found_rather_than_an_error(trained_building):
     assert "too little detail" in response.json()["advice"]
 
 
+@pytest.mark.parametrize("scorer, tests", [("tfidf", None), ("tfidf", "query_expansion,graph"), ("fabmap", None),
+                                           ("fabmap", "graph")])
+def test_every_applied_test_reports_and_only_tests_that_ran_are_applied(trained_building, scorer, tests):
+    # A blank photo verifies nothing: query expansion and the graph vote wrote no report,
+    # though "applied" listed them; with FAB-MAP they never run, and "applied" said they did.
+    client, building_id, info = trained_building
+    query, _ = scenes.view(info.textures["place-0"], seed=14)
+    for photo in (np.full((480, 640), 128, np.uint8), query):
+        data = {"scorer": scorer, **({"tests": tests} if tests else {})}
+        body = client.post(f"/v1/buildings/{building_id}/localize", files={"image": _jpeg(photo)}, data=data).json()
+        applied = body["tests"]["applied"]
+        assert all(test in body["tests"] for test in applied), body["tests"]
+        if scorer == "fabmap":
+            assert not {"query_expansion", "graph"} & set(applied), applied
+
+
 def test_a_photo_that_is_not_placed_says_what_was_wrong_with_it(trained_building):
     client, building_id, info = trained_building
     path = f"/v1/buildings/{building_id}/localize"
