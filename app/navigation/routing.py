@@ -25,7 +25,7 @@ from dataclasses import dataclass
 from app.errors import InvalidInput, UnknownDestination
 from app.navigation.graph import BuildingGraph, Link, Place
 
-__all__ = ["Leg", "Route", "shortest_route", "resolve_destination"]
+__all__ = ["Leg", "Route", "shortest_route", "resolve_tag", "resolve_destination"]
 
 #: How many places an ambiguous or unknown destination lists at most.
 MAX_CANDIDATES = 10
@@ -98,7 +98,8 @@ def shortest_route(graph: BuildingGraph, source_tag: str, target_tag: str) -> Ro
                 best_in[link.target].append(link)
 
     raise InvalidInput(
-        f"no route from {source_tag!r} to {target_tag!r}: the two places are not connected",
+        f"no route from {graph.place(source_tag).name} ({source_tag!r}) to {graph.place(target_tag).name} "
+        f"({target_tag!r}): the two places are not connected",
         extra={"from": source_tag, "to": target_tag},
     )
 
@@ -190,6 +191,16 @@ def _listing(places: Iterable[Place]) -> list[dict[str, str]]:
     return [{"tag": place.tag, "name": place.name} for place in places]
 
 
+def resolve_tag(graph: BuildingGraph, tag: str) -> str | None:
+    """The graph's tag equal to ``tag``, with its case, or failing that the one equal to it
+    in Unicode NFKC form (decomposed accents, fullwidth letters); None otherwise."""
+    if tag in graph:
+        return tag
+    composed = unicodedata.normalize("NFKC", tag)
+    same = [t for t in graph.tags if unicodedata.normalize("NFKC", t) == composed]
+    return same[0] if len(same) == 1 else None
+
+
 def resolve_destination(graph: BuildingGraph, query: str) -> str:
     """The tag of the one place ``query`` names, matched case-insensitively.
 
@@ -209,13 +220,9 @@ def resolve_destination(graph: BuildingGraph, query: str) -> str:
     candidates are the places most alike by ``difflib`` (possibly none). Misspellings are
     only ever suggested, never taken.
     """
-    if query in graph:
-        return query
-    # The same tag in another Unicode form (decomposed accents, fullwidth letters).
-    composed = unicodedata.normalize("NFKC", query)
-    same = [tag for tag in graph.tags if unicodedata.normalize("NFKC", tag) == composed]
-    if len(same) == 1:
-        return same[0]
+    same = resolve_tag(graph, query)
+    if same is not None:
+        return same
     wanted = _normalise(query)
     if not wanted:
         raise UnknownDestination("the destination is empty", extra={"candidates": []})

@@ -25,7 +25,7 @@ from app.config import Settings
 from app.errors import Conflict, InvalidInput, NotFound, WayfinderError
 from app.navigation.graph import BuildingGraph
 from app.navigation.instructions import spoken_instructions
-from app.navigation.routing import Route, resolve_destination, shortest_route
+from app.navigation.routing import Route, resolve_destination, resolve_tag, shortest_route
 from app.models import Building
 from app.serving import IndexRegistry, ServingIndex
 from app.services.buildings import get_building
@@ -227,10 +227,11 @@ def route(session: Session, building_id: int, source: str, destination: str,
     """Shortest route by steps from a tag to a tag or place name. ``graphs``: the
     server's kept graphs."""
     graph = graphs.graph(session, get_building(session, building_id))
-    if source not in graph:
+    start = resolve_tag(graph, source)
+    if start is None:
         raise NotFound(f"tag {source!r} is not a place of building {building_id}")
     target = resolve_destination(graph, destination)
-    return route_body(graph, shortest_route(graph, source, target))
+    return route_body(graph, shortest_route(graph, start, target))
 
 
 def localize(

@@ -229,6 +229,9 @@ def test_route_endpoint(trained_building):
     assert [leg["from"] for leg in body["legs"]][0] == "place-0"
     assert body["instructions"][-1].startswith("You have arrived")
     assert client.get(f"/v1/buildings/{building_id}/route", params={"from": "attic", "to": "place-1"}).status_code == 404
+    # "from" in another Unicode form (fullwidth, as some keyboards type it), which "to" took already.
+    wide = client.get(f"/v1/buildings/{building_id}/route", params={"from": "\uff50lace-0", "to": "place-2"})
+    assert wide.status_code == 200 and wide.json()["from"] == "place-0", wide.text
     bad = client.get(f"/v1/buildings/{building_id}/route", params={"from": "place-0", "to": "zzz"})
     assert bad.status_code == 422 and "candidates" in bad.json()
 

@@ -215,7 +215,7 @@ def test_one_way_edges_are_honoured() -> None:
     assert shortest_route(one_way, "a", "b").total_steps == 1
     with pytest.raises(InvalidInput) as caught:
         shortest_route(one_way, "b", "a")
-    assert caught.value.detail == "no route from 'b' to 'a': the two places are not connected"
+    assert caught.value.detail == "no route from B ('b') to A ('a'): the two places are not connected"
 
 
 def test_same_place_is_a_zero_length_route() -> None:
@@ -232,7 +232,7 @@ def test_unreachable_is_invalid_input_with_both_ends() -> None:
     assert caught.value.status_code == 422
     assert caught.value.to_body() == {
         "error": "invalid_input",
-        "detail": "no route from 'a' to 'd': the two places are not connected",
+        "detail": "no route from A ('a') to D ('d'): the two places are not connected",
         "from": "a",
         "to": "d",
     }
@@ -432,3 +432,13 @@ def test_ie_tower_route_by_elevator() -> None:
         "floor10/classroom",
     )
     assert [leg.via for leg in route.legs] == ["walk", "elevator", "elevator", "walk", "walk"]
+
+
+def test_resolve_tag_takes_the_tag_in_another_unicode_form() -> None:
+    from app.navigation.routing import resolve_tag
+
+    g = BuildingGraph.from_spec([{"tag": "floor1/caf\u00e9", "name": "Caf\u00e9"}, {"tag": "b", "name": "B"}], [])
+    assert resolve_tag(g, "floor1/caf\u00e9") == "floor1/caf\u00e9"
+    assert resolve_tag(g, "floor1/cafe\u0301") == "floor1/caf\u00e9"  # decomposed, as macOS types it
+    assert resolve_tag(g, "\uff42") == "b"  # fullwidth
+    assert resolve_tag(g, "c") is None
