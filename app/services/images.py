@@ -14,7 +14,7 @@ from dataclasses import asdict, dataclass
 from typing import TypeVar
 
 import cv2
-from sqlalchemy import select
+from sqlalchemy import delete, select
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session, defer
 
@@ -307,5 +307,7 @@ def delete_image(session: Session, registry: IndexRegistry, building_id: int, im
     training = active_job(session, building_id, "train")
     if training is not None:
         raise Conflict(f"building {building_id} is training (job {training.id}); delete images after it finishes")
-    session.delete(image)
-    session.flush()
+    # A statement, so that of two deletes at once the second is told (PostgreSQL answered
+    # both 204, with only a warning that the ORM's delete had matched no row).
+    if session.execute(delete(Image).where(Image.id == image.id)).rowcount == 0:
+        raise NotFound(f"image {image_id} does not exist in building {building_id}")

@@ -204,3 +204,20 @@ def test_the_same_bytes_uploaded_twice_at_once_store_one_image(settings_factory,
         assert "409" in documented["responses"]  # the race's answer, which the phone app's schema lacked
     with app.state.session_factory() as session:
         assert session.scalar(select(func.count(Image.id))) == 1
+
+
+def test_two_deletes_of_one_image_at_once_answer_204_and_404(settings_factory, admin_headers):
+    import httpx
+
+    from tests.utils.live import at_once, live_server
+
+    with live_server(settings_factory()) as (url, _app), httpx.Client(base_url=url, timeout=60) as admin:
+        building_id = admin.post("/v1/buildings", json={"name": "Deleted twice"}, headers=admin_headers).json()["id"]
+        admin.put(f"/v1/buildings/{building_id}/graph", json={"nodes": [{"tag": "lobby", "name": "Lobby"}]},
+                  headers=admin_headers)
+        for seed in range(3):
+            image_id = upload(admin, admin_headers, building_id, [("a.jpg", jpeg(40 + seed))]).json()["images"][0]["id"]
+            answers = at_once(url, 2, lambda client: client.delete(f"/v1/buildings/{building_id}/images/{image_id}",
+                                                                   headers=admin_headers))
+            # PostgreSQL answered 204 twice: the ORM's delete warns, and goes on, when it matches no row.
+            assert sorted(a.status_code for a in answers) == [204, 404], [a.text for a in answers]
