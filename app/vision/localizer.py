@@ -401,7 +401,7 @@ def _localize_fabmap(index: MapIndex, query: QueryFeatures, tests: set[str], con
     similarity = {r: float(scores[r]) for r in ranked}
     timings["rank"] = (time.perf_counter() - clock) * 1000
     place_scores = {t: probability_of[t] for t in tag_order if probability_of[t] > 1e-6}
-    for skipped in set(TESTS) - set(FABMAP_TESTS):
+    for skipped in (test for test in TESTS if test not in FABMAP_TESTS):
         if skipped in tests:
             report[skipped] = {"skipped": "not used with the fabmap scorer"}
 
