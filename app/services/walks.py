@@ -360,8 +360,9 @@ def delete_walk(session: Session, building_id: int, walk_id: int) -> None:
     job = session.get(Job, walk.job_id) if walk.job_id is not None else None
     if walk.state in ("queued", "processing") and job is not None and job.state in ("queued", "running"):
         raise Conflict(f"walk {walk_id} is {walk.state} (job {walk.job_id}); delete it after the job finishes")
-    session.delete(walk)
-    session.flush()
+    # A statement, so that of two deletes at once the second is told, as for images.
+    if session.execute(delete(Walk).where(Walk.id == walk.id)).rowcount == 0:
+        raise NotFound(f"walk {walk_id} does not exist in building {building_id}")
 
 
 # ---------------------------------------------------------------- the job

@@ -387,3 +387,24 @@ def test_two_confirms_at_once_store_once_and_the_second_is_a_409(learning_buildi
     assert sorted(statuses) == [200, 409]
     nodes = client.get(f"/v1/buildings/{building_id}/graph", headers=info.headers).json()["nodes"]
     assert [n["tag"] for n in nodes].count("place-new") == 1
+
+
+def test_two_deletes_of_one_walk_at_once_answer_204_and_404(settings_factory, admin_headers):
+    import httpx
+
+    from tests.utils.live import at_once, live_server
+
+    frames = [("files", (f"{i}.jpg", scenes.encode_jpeg(view), "image/jpeg"))
+              for i, view in enumerate(scenes.sequence(scenes.place_texture(3), 70, 3))]
+    with live_server(settings_factory()) as (url, _app), httpx.Client(base_url=url, timeout=60) as admin:
+        building_id = admin.post("/v1/buildings", json={"name": "Walked"}, headers=admin_headers).json()["id"]
+        admin.put(f"/v1/buildings/{building_id}/graph", json={"nodes": [{"tag": "a", "name": "A"}]},
+                  headers=admin_headers)
+        created = admin.post(f"/v1/buildings/{building_id}/walks", files=frames, data={"tag": "a"},
+                             headers=admin_headers)
+        assert created.status_code == 202, created.text
+        assert wait_for_job(admin, created.json()["job_id"], admin_headers)["state"] == "succeeded"
+        walk_id = created.json()["walk_id"]
+        answers = at_once(url, 2, lambda client: client.delete(f"/v1/buildings/{building_id}/walks/{walk_id}",
+                                                               headers=admin_headers))
+    assert sorted(a.status_code for a in answers) == [204, 404], [a.text for a in answers]
