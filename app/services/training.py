@@ -187,8 +187,10 @@ def _hold_building(session: Session, building_id: int) -> None:
     """Take the building's row first in a full training's last transaction: SQLite's write
     lock, PostgreSQL's row lock. Without it, on PostgreSQL, two trainings finishing at once
     both read the same last version (a unique-key error), or deadlocked against an update."""
+    # A column no key refers through: rewriting serving_index_id would check its foreign key,
+    # and a building whose serving index row is missing must still be able to train anew.
     held = session.execute(update(Building).where(Building.id == building_id)
-                           .values(serving_index_id=Building.serving_index_id)
+                           .values(graph_version=Building.graph_version)
                            .execution_options(synchronize_session=False)).rowcount
     if held != 1:
         raise NotFound(f"building {building_id} does not exist")
