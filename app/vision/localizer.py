@@ -635,20 +635,17 @@ def combine_sequence(views: list[ViewResult], adjacent: Adjacency | None) -> Seq
         best = emission[k] + options.max(axis=1)
         choices.append(choice)
     choices.reverse()
+    def path_from(first: int) -> list[int]:
+        """The best path that puts the current view at tag ``first``."""
+        path = [first]
+        for choice in choices:
+            path.append(int(choice[path[-1]]))
+        return path
+
     start = int(best.argmax())
-    path = [start]
-    for choice in choices:
-        path.append(int(choice[path[-1]]))
-    view_tags = [tags[i] for i in path]
-
-    def path_total(first: int) -> float:  # without the tie-break bonus
-        at, total_score = first, float(emission[0, first])
-        for k, choice in enumerate(choices, start=1):
-            at = int(choice[at])
-            total_score += float(emission[k, at])
-        return total_score
-
-    tag_scores = {tags[i]: path_total(i) for i in range(n_tags)}
+    view_tags = [tags[i] for i in path_from(start)]
+    # Each path's total without the tie-break bonus.
+    tag_scores = {tags[i]: float(sum(emission[k, t] for k, t in enumerate(path_from(i)))) for i in range(n_tags)}
     total = tag_scores[tags[start]]
     others = [float(best[i]) for i in range(n_tags) if i != start]
     second_total = max(others, default=0.0)
