@@ -624,8 +624,7 @@ def confirm_walk(session: Session, settings: Settings, building_id: int, walk_id
             raise InvalidInput(f"segments[{i}]: segment {decision.index} is listed twice")
         seen.add(decision.index)
 
-    nodes, _ = graph_service.get_graph(session, building_id)
-    existing = {node.tag for node in nodes}
+    existing = set(graph_service.nodes_by_tag(session, building_id))
     new_places = [d.new_place for d in decisions if d.new_place is not None]
     new_tags: set[str] = set()
     for place in new_places:
