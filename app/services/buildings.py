@@ -16,7 +16,7 @@ from app.serving import IndexRegistry
 from app.text import control_character
 from app.vision import confidence, localizer
 
-__all__ = ["BuildingInfo", "clean_name", "create_building", "get_building", "find_building", "list_buildings",
+__all__ = ["BuildingInfo", "clean_name", "create_building", "get_building", "hold_building", "find_building", "list_buildings",
            "describe", "delete_building", "index_state", "retrain_advice", "confidence_state",
            "RETRAIN_CHANGED_SHARE", "RETRAIN_DISTANCE_RATIO", "MIN_ADVICE_DESCRIPTORS",
            "CALIBRATED_LOCALIZER_FIELDS"]
@@ -88,6 +88,16 @@ def get_building(session: Session, building_id: int) -> Building:
     if building is None:
         raise NotFound(f"building {building_id} does not exist")
     return building
+
+
+def hold_building(session: Session, building_id: int, **values: Any) -> None:
+    """Write ``values`` to the building's row, first in a transaction that must run one at
+    a time per building: the write takes SQLite's write lock (PostgreSQL's row lock) until
+    the commit, so what the transaction reads next is what the one before it left.
+    ``NotFound`` when the building is gone."""
+    held = session.execute(update(Building).where(Building.id == building_id).values(**values)).rowcount
+    if held != 1:
+        raise NotFound(f"building {building_id} does not exist")
 
 
 def find_building(session: Session, name: str) -> Building | None:

@@ -15,13 +15,14 @@ from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from typing import Any
 
-from sqlalchemy import delete, func, select, update
+from sqlalchemy import delete, func, select
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
 from app.errors import Conflict, InvalidGraph, NotFound
 from app.models import VIA_VALUES, Building, Edge, Image, Node
 from app.navigation.graph import MAX_EDGES, MAX_NODES, MAX_STEPS, validate_graph_spec
+from app.services.buildings import hold_building
 from app.text import control_character
 
 __all__ = ["MAX_STEPS", "MAX_NODES", "MAX_EDGES", "NodeSpec", "EdgeSpec", "specs_of", "validate_graph", "graph_spec",
@@ -108,16 +109,11 @@ def _flush_replacement(session: Session) -> None:
 
 
 def _hold_graph(session: Session, building_id: int) -> None:
-    """Count the building's graph version up, first in a replacement: that statement takes
-    the building's write lock (SQLite's database lock, PostgreSQL's row lock), so
+    """Count the building's graph version up, first in a replacement (``hold_building``):
     replacements at once run one after the other and each reads the graph the one before
     left. (Read first, two saves of one graph that adds a node both inserted it, and one
-    was a 500.)"""
-    # In SQL, not read and written back: two replacements at once each count.
-    counted = session.execute(update(Building).where(Building.id == building_id)
-                              .values(graph_version=Building.graph_version + 1))
-    if counted.rowcount == 0:
-        raise NotFound(f"building {building_id} does not exist")
+    was a 500.) In SQL, not read and written back: two replacements at once each count."""
+    hold_building(session, building_id, graph_version=Building.graph_version + 1)
 
 
 def replace_graph(session: Session, building_id: int, nodes: list[NodeSpec], edges: list[EdgeSpec]) -> None:

@@ -30,9 +30,9 @@ from sqlalchemy.orm import Session, sessionmaker
 
 from app.config import Settings
 from app.db import read_large_binary, session_scope
-from app.errors import Conflict, NotFound, TooFewImages
+from app.errors import Conflict, TooFewImages
 from app.models import Building, Image, ImageFeatures, MapIndexRecord, Node, Vocabulary, utcnow
-from app.services.buildings import get_building
+from app.services.buildings import get_building, hold_building
 from app.services.images import describe_as, reanalyse, stale_feature_ids
 from app.services.jobs import JobContext, JobSpec, Progress
 from app.serving import ServingIndex, load_serving_index
@@ -183,19 +183,6 @@ def _store_serving_record(session: Session, building: Building, vocabulary_id: i
     return record
 
 
-def _hold_building(session: Session, building_id: int) -> None:
-    """Take the building's row first in a full training's last transaction: SQLite's write
-    lock, PostgreSQL's row lock. Without it, on PostgreSQL, two trainings finishing at once
-    both read the same last version (a unique-key error), or deadlocked against an update."""
-    # A column no key refers through: rewriting serving_index_id would check its foreign key,
-    # and a building whose serving index row is missing must still be able to train anew.
-    held = session.execute(update(Building).where(Building.id == building_id)
-                           .values(graph_version=Building.graph_version)
-                           .execution_options(synchronize_session=False)).rowcount
-    if held != 1:
-        raise NotFound(f"building {building_id} does not exist")
-
-
 def _claim_switch_over(session: Session, building_id: int, based_on: int) -> None:
     """Take the building's row for an incremental version built on index ``based_on``, or
     raise ``Conflict`` when another index serves now.
@@ -330,7 +317,12 @@ def train_building(
     report(0.96, "saving")
     blob = map_index.to_bytes()
     with session_scope(session_factory) as session:
-        _hold_building(session, building_id)
+        # Held first: without it, on PostgreSQL, two trainings finishing at once both read
+        # the same last version (a unique-key error), or deadlocked against an update. The
+        # value written is a column no key refers through: rewriting serving_index_id would
+        # check its foreign key, and a building whose serving index row is missing must
+        # still be able to train anew.
+        hold_building(session, building_id, graph_version=Building.graph_version)
         building = get_building(session, building_id)
         present = set(session.scalars(select(Image.id).where(Image.building_id == building_id)))
         gone = [e.image_id for e in entries if e.image_id not in present]
