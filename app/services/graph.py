@@ -75,6 +75,8 @@ def validate_graph(nodes: Sequence[NodeSpec], edges: Sequence[EdgeSpec]) -> None
     for i, node in enumerate(nodes):
         if not node.tag.strip():
             raise InvalidGraph(f"nodes[{i}]: the tag must not be empty")
+        # Here, on the way in, not in the readers' validate_graph_spec below: a graph stored
+        # before this check must still be read (localize, route and training read it).
         for field, text in (("tag", node.tag), ("name", node.name)):
             control = control_character(text)
             if control is not None:
