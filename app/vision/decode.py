@@ -20,10 +20,12 @@ import numpy as np
 
 from app.errors import InvalidImage, PayloadTooLarge
 
-__all__ = ["ImageInfo", "probe", "decode_gray", "DecodeConfig"]
+__all__ = ["ImageInfo", "probe", "decode_gray", "DecodeConfig", "JPEG_SIGNATURE", "PNG_SIGNATURE"]
 
 _JPEG_SOF_MARKERS = {0xC0, 0xC1, 0xC2, 0xC3, 0xC5, 0xC6, 0xC7, 0xC9, 0xCA, 0xCB, 0xCD, 0xCE, 0xCF}
-_PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+#: The opening bytes of each format this module decodes.
+JPEG_SIGNATURE = b"\xff\xd8\xff"
+PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 
 
 @dataclass(frozen=True)
@@ -80,10 +82,10 @@ def probe(data: bytes) -> ImageInfo:
     """
     if not data:
         raise InvalidImage("empty file")
-    if data[:3] == b"\xff\xd8\xff":
+    if data.startswith(JPEG_SIGNATURE):
         width, height = _probe_jpeg(data)
         return ImageInfo("jpeg", width, height)
-    if data[:8] == _PNG_SIGNATURE:
+    if data.startswith(PNG_SIGNATURE):
         if len(data) < 24 or data[12:16] != b"IHDR":
             raise InvalidImage("corrupt PNG: missing IHDR header")
         width, height = struct.unpack(">II", data[16:24])

@@ -24,6 +24,7 @@ import cv2
 import numpy as np
 
 from app.errors import InvalidInput, PayloadTooLarge
+from app.vision.decode import JPEG_SIGNATURE, PNG_SIGNATURE
 
 __all__ = ["VideoConfig", "VideoInfo", "probe_video", "sample_frames", "still_image_format"]
 
@@ -79,8 +80,8 @@ def _open_capture(path: str) -> Any:
 #: Opening bytes of still-image formats. FFmpeg's image demuxers open a single photo as a
 #: one-frame "video", which would then be mapped as a walk.
 _STILL_SIGNATURES = (
-    (b"\xff\xd8\xff", "JPEG"),
-    (b"\x89PNG\r\n\x1a\n", "PNG"),
+    (JPEG_SIGNATURE, "JPEG"),
+    (PNG_SIGNATURE, "PNG"),
     (b"GIF87a", "GIF"),
     (b"GIF89a", "GIF"),
     (b"BM", "BMP"),
