@@ -638,7 +638,7 @@ _FRAME_SUFFIXES = (".jpg", ".jpeg", ".png")
 
 def configure_walk(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("path", type=Path,
-                        help="a walk-through video (MP4/MOV/AVI), or a folder of JPEG/PNG frames (in name order)")
+                        help="a walk-through video (MP4/MOV/AVI/MKV), or a folder of JPEG/PNG frames (in name order)")
     parser.add_argument("--building", required=True, help="building name or numeric id")
     parser.add_argument("--tag", help="the place the walk shows (default for frames outside --segments)")
     parser.add_argument("--segments", type=Path,

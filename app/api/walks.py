@@ -37,7 +37,7 @@ def upload_walk(
     settings: SettingsDep,
     registry: RegistryDep,
     runner: JobRunnerDep,
-    video: Annotated[UploadFile | None, File(description="an MP4, MOV or AVI walk-through video")] = None,
+    video: Annotated[UploadFile | None, File(description="an MP4, MOV, AVI or MKV walk-through video")] = None,
     files: Annotated[list[UploadFile] | None, File(description="or: the walk's frames in order (JPEG/PNG)")] = None,
     tag: Annotated[str | None, Form(min_length=1, max_length=200, description=(
         "the place the walk shows (the default for frames outside segments)"))] = None,

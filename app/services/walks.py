@@ -80,7 +80,7 @@ WALK = "walk"
 MODES = ("map", "propose")
 # The containers a phone produces; FFmpeg sniffs the content anyway, the suffix only
 # names the temporary file so the demuxer need not guess.
-VIDEO_SUFFIXES = (".mp4", ".mov", ".avi", ".m4v")
+VIDEO_SUFFIXES = (".mp4", ".mov", ".avi", ".m4v", ".mkv", ".webm")
 _JPEG_QUALITY = 90
 
 

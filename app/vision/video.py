@@ -250,12 +250,25 @@ def _frames(
             grabbed = bool(capture.grab())
         claimed = info.frame_count
         # Containers estimate the count from the duration, so allow a small shortfall.
-        if claimed is not None and decoded < 0.98 * claimed - 2:
+        if claimed is not None and decoded < 0.98 * claimed - 2 and not _lasted(timestamp + step_s, info, step_s):
             raise InvalidInput(
                 f"the video stopped after {decoded} of {claimed} frames: truncated or corrupt"
             )
     finally:
         capture.release()
+
+
+def _lasted(seconds: float, info: VideoInfo, step_s: float) -> bool:
+    """Whether frames that lasted ``seconds`` (by their presentation times) fill the
+    container's duration, with the same small shortfall the frame count allows.
+
+    Matroska and WebM store no frame count, so FFmpeg reports their duration times their
+    highest rate: a variable-rate video (a phone slowing down in a dim corridor, a browser's
+    recorder) has fewer frames than that, and is whole. A cut one ends early in time too.
+    Without usable presentation times ``seconds`` counts frames at the claimed rate, and
+    this says what the frame count says.
+    """
+    return info.duration_s is not None and seconds >= 0.98 * info.duration_s - 2 * step_s
 
 
 def _as_bgr(frame: np.ndarray, index: int) -> np.ndarray:

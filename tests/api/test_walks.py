@@ -21,6 +21,7 @@ from app.models import Image, Job, Walk, WalkKeyframe, WalkUpload
 from tests.conftest import ADMIN_TOKEN, build_trained, graph_for, wait_for_job
 from tests.utils import scenes
 from tests.utils.live import live_server
+from tests.utils.matroska import retime
 from tests.vision.test_keyframes import synthetic_walk
 
 FPS = 10.0  # synthetic_walk: 110 frames -> an 11 s video; sampled at the default 2 fps -> 22 frames
@@ -55,10 +56,10 @@ def _count(client, model, *where) -> int:
         return int(session.scalar(select(func.count()).select_from(model).where(*where)))
 
 
-def _post_walk(client, headers, building_id, data=None, video=None, files=None):
+def _post_walk(client, headers, building_id, data=None, video=None, files=None, video_name="walk.avi"):
     parts = []
     if video is not None:
-        parts.append(("video", ("walk.avi", video, "video/x-msvideo")))
+        parts.append(("video", (video_name, video, "video/x-msvideo")))
     for name, content in files or []:
         parts.append(("files", (name, content, "image/jpeg")))
     return client.post(f"/v1/buildings/{building_id}/walks", data=data or {}, files=parts, headers=headers)
@@ -91,6 +92,21 @@ def test_video_walk_stores_only_key_frames_with_the_tag(app_client, admin_header
     assert all(image["keypoints"] > 0 and image["content_type"] == "image/jpeg" for image in stored)
     # The upload is gone once the job has run.
     assert _count(app_client, WalkUpload) == 0
+
+
+def test_variable_rate_matroska_walk_is_whole(app_client, admin_headers, tmp_path):
+    # A phone that halves its rate halfway through: 55 frames at 10 fps, then 55 at 5 fps,
+    # 16.4 s by the frames' own times. Matroska has no frame count, and FFmpeg's estimate
+    # (the duration at 10 fps) once made this walk a "truncated or corrupt" 422.
+    frames, _ = synthetic_walk()
+    times_ms = [100 * i for i in range(55)] + [5400 + 200 * (j + 1) for j in range(55)]
+    even = write_video(tmp_path / "even.mkv", frames)
+    building_id = _building(app_client, admin_headers)
+    job, walk = _run(app_client, admin_headers, building_id, video=retime(even.read_bytes(), times_ms),
+                     video_name="walk.mkv", data={"tag": "hall"})
+    assert job["state"] == "succeeded", job
+    assert job["result"]["frames_seen"] == 33  # 0, 0.5, ..., 16 s at the default 2 fps
+    assert walk["state"] == "stored"
 
 
 def test_segments_tag_each_stretch(app_client, admin_headers, walk_avi):

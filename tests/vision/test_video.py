@@ -18,6 +18,7 @@ import pytest
 
 from app.errors import InvalidInput, PayloadTooLarge
 from app.vision import keyframes, video
+from tests.utils.matroska import retime
 from tests.vision.test_keyframes import synthetic_walk
 
 FPS = 10.0
@@ -195,6 +196,40 @@ def test_truncated_avi_and_mp4(walk, walk_avi, tmp_path):
     cut.write_bytes(mp4.read_bytes()[: os.path.getsize(mp4) // 2])
     with pytest.raises(InvalidInput):
         list(video.sample_frames(str(cut), 2.0))
+
+
+def _slowing_mkv(walk, tmp_path: Path, name: str = "slowing.mkv") -> tuple[Path, list[float]]:
+    """40 frames, the first 20 at 30 fps and the rest at 15 fps (a phone in a dim corridor),
+    in Matroska, which has no frame count: ``(path, the frames' times in s)``."""
+    times_ms = [round(1000 * i / 30) for i in range(20)] + [round(1000 * (19 / 30 + (j + 1) / 15)) for j in range(20)]
+    written = _write(tmp_path / "even.mkv", walk[0][:40], fps=30.0)
+    path = tmp_path / name
+    path.write_bytes(retime(written.read_bytes(), times_ms))
+    return path, [t / 1000 for t in times_ms]
+
+
+def test_variable_rate_matroska_is_sampled_by_its_times(walk, tmp_path):
+    path, times = _slowing_mkv(walk, tmp_path)
+    info = video.probe_video(str(path))
+    # The count FFmpeg reports is the duration at the first, faster rate: 61, over the 40
+    # frames the file has. The file is whole all the same.
+    assert info.fps == 30.0 and info.frame_count == 61
+    samples = [t for t, _ in video.sample_frames(str(path), sample_fps=2.0)]
+    expected = [next(t for t in times if t + 1e-3 >= k / 2) for k in range(4)]  # 0, .5, 1.0, 1.5 s
+    # Read at the nominal rate, the 40 frames would end at 39 / 30 s, before the 1.5 s sample.
+    np.testing.assert_allclose(samples, expected, atol=2e-3)
+
+
+def test_truncated_matroska_even_or_variable(walk, tmp_path):
+    # A cut file keeps its header's duration, which its times then fall short of.
+    even = _write(tmp_path / "even.mkv", walk[0][:40], fps=10.0)
+    slowing, _ = _slowing_mkv(walk, tmp_path)
+    for whole in (even, slowing):
+        data = whole.read_bytes()
+        cut = tmp_path / f"cut-{whole.name}"
+        cut.write_bytes(data[: len(data) // 2])
+        with pytest.raises(InvalidInput, match="truncated"):
+            list(video.sample_frames(str(cut), 2.0))
 
 
 def test_too_long_by_metadata_is_refused_before_decoding(walk_avi):
