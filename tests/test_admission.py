@@ -115,3 +115,59 @@ def test_rate_limiter_forgets_the_oldest_clients_beyond_its_bound():
     limiter.check("a")  # "a" was evicted, so it starts with a full bucket again
     with pytest.raises(RateLimited):
         limiter.check("d")
+
+
+def test_retry_after_rounds_up() -> None:
+    # A backlog of 4 at 1 s over 3 workers drains in 1.33 s: told 1 s, the phones come back
+    # before a slot is free and are shed again.
+    gate = AdmissionGate(workers=3, queue_depth=10, initial_service_s=1.0)
+    gate._admitted = 4
+    assert gate.retry_after_s() == 2
+
+
+def test_retry_after_learns_the_recent_service_time() -> None:
+    # Twenty answers that take no time pull a 100 s estimate down by 0.95 ** 20 (the last ~20
+    # requests): 35.8 s, so a backlog of one is told 36 s, not the stale 100 s.
+    gate = AdmissionGate(workers=1, queue_depth=10, initial_service_s=100.0)
+    for _ in range(20):
+        with gate.admit():
+            pass
+    gate._admitted = 1
+    assert gate.retry_after_s() == 36
+
+
+def test_rate_limiter_bursts_no_more_than_burst_after_idling() -> None:
+    # A client idle for a long time gets its burst back, not every token of the idle time.
+    now = [0.0]
+    limiter = RateLimiter(per_minute=60, burst=2, clock=lambda: now[0])
+    limiter.check("a")
+    limiter.check("a")
+    now[0] += 100.0
+    limiter.check("a")
+    limiter.check("a")
+    with pytest.raises(RateLimited):
+        limiter.check("a")
+
+
+def test_rate_limiter_remembers_exactly_max_clients() -> None:
+    # With room for three clients, the third arrival must not push out the first.
+    limiter = RateLimiter(per_minute=1, burst=1, max_clients=3, clock=lambda: 0.0)
+    for key in "abc":
+        limiter.check(key)
+    with pytest.raises(RateLimited):
+        limiter.check("a")
+
+
+def test_rate_limited_retry_after_counts_the_partial_token() -> None:
+    # 7 a minute: an empty bucket needs 60/7 = 8.6 s for a token, so 9 s (rounded up); 4 s
+    # later 0.47 of it has come back and the rest needs 4.6 s, so 5 s, not 9 s again.
+    now = [0.0]
+    limiter = RateLimiter(per_minute=7, burst=1, clock=lambda: now[0])
+    limiter.check("a")
+    with pytest.raises(RateLimited) as empty:
+        limiter.check("a")
+    assert empty.value.retry_after_s == 9
+    now[0] += 4.0
+    with pytest.raises(RateLimited) as partial:
+        limiter.check("a")
+    assert partial.value.retry_after_s == 5

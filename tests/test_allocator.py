@@ -9,6 +9,7 @@ freed together, round after round, counting the minor page faults of the last ro
 from __future__ import annotations
 
 import json
+import platform
 import subprocess
 import sys
 import textwrap
@@ -16,9 +17,12 @@ from pathlib import Path
 
 import pytest
 
-from app.allocator import _glibc, keep_freed_memory
+from app.allocator import keep_freed_memory
 
-pytestmark = pytest.mark.skipif(_glibc() is None, reason="mallopt is glibc's")
+# The skip asks the platform, not ``_glibc`` itself: a ``_glibc`` that failed to find glibc
+# would otherwise skip every check here and pass.
+pytestmark = pytest.mark.skipif(platform.system() != "Linux" or platform.libc_ver()[0] != "glibc",
+                                reason="mallopt is glibc's")
 
 ROOT = Path(__file__).resolve().parents[1]
 #: Blocks a probe round allocates; memory given back faults in again at least once a block

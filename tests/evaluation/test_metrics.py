@@ -253,3 +253,50 @@ def test_answer_validation() -> None:
         answer("A", "localized", "A", float("nan"))
     a = answer("A", "localized", "A", 0.5, accepted={"A"}, ranked_tags=["A"])
     assert isinstance(a.accepted, frozenset) and a.ranked_tags == ("A",)
+
+
+def test_the_prediction_heads_the_top_places_even_when_ranked_lower() -> None:
+    # The localizer may answer a place that is not its first candidate (the sequence vote and
+    # the verification can reorder them); top-1 and the confusions must judge the answer given.
+    a = answer("B", "localized", "B", 0.6, ranked_tags=("A", "B"))
+    assert a.top_places() == ["B", "A"] and a.top_place == "B"
+    assert place_top_k([a], 1) == 1.0
+    wrong = answer("C", "localized", "D", 0.6, ranked_tags=("C", "D"))
+    assert top_confusions([wrong]) == [{"true": "C", "predicted": "D", "count": 1}]
+
+
+def test_with_floors_fills_only_missing_floors() -> None:
+    # Floors the caller already knows (the manifest's, the server's) must not be replaced by the map.
+    floors = {"f1/a": 1, "f2/a": 2}
+    kept = answer("f1/a", "localized", "f2/a", 0.5, true_floor=3, predicted_floor=4).with_floors(floors)
+    assert (kept.true_floor, kept.predicted_floor) == (3, 4)
+    filled = answer("f1/a", "localized", "f2/a", 0.5).with_floors(floors)
+    assert (filled.true_floor, filled.predicted_floor) == (1, 2)
+
+
+def test_wrong_localized_share_counts_the_wrong_ones() -> None:
+    # Three right and one wrong localized answer, one uncertain: 1/5 are dangerous, not 3/5.
+    answers = [answer("A", "localized", "A", 0.9)] * 3 + [
+        answer("B", "localized", "A", 0.9), answer("C", "uncertain", "D", 0.4),
+    ]
+    assert wrong_localized_share(answers) == pytest.approx(0.2)
+    assert precision_when_localized(answers) == pytest.approx(0.75)
+
+
+def test_summarize_reports_floor_and_recall_when_only_some_answers_have_them() -> None:
+    # One question with a floor and an image ranking, one without: the figures still apply,
+    # over every in-map question (the one without counts as a miss).
+    with_both = answer("f1/a", "localized", "f1/a", 0.9, true_floor=1, predicted_floor=1, ranked_image_tags=("f1/a",))
+    without = answer("f1/b", "localized", "f1/b", 0.9)
+    metrics = summarize([with_both, without])["metrics"]
+    assert metrics["floor_top1"] == 1.0
+    assert metrics["recall_at_1"] == 0.5
+
+
+def test_summarize_keeps_figures_that_are_zero() -> None:
+    # A run where everything is wrong must show place_top1 = 0 and precision = 0, not hide them
+    # as if they did not apply; a run with no wrong localized answer must show 0 dangerous.
+    wrong = summarize([answer("A", "localized", "B", 0.9), answer("C", "localized", "D", 0.8)])["metrics"]
+    assert wrong["place_top1"] == 0.0 and wrong["precision_when_localized"] == 0.0 and wrong["pr_auc"] == 0.0
+    right = summarize([answer("A", "localized", "A", 0.9)])["metrics"]
+    assert right["wrong_localized_share"] == 0.0

@@ -170,3 +170,32 @@ def test_corridor_manifest() -> None:
     assert split.questions[0].accepted == frozenset({"c000", "c001", "c002"})
     assert split.questions[5].accepted == frozenset({"c003", "c004", "c005", "c006", "c007"})
     assert held_out_walks(rows) == {}
+
+
+def test_heldout_walk_split_refuses_a_photo_in_both_sides(tmp_path: Path) -> None:
+    # The same file under two walks: held out in one, mapped in the other. The module promises
+    # every protocol refuses that, or the evaluation would ask a photo the map already holds.
+    manifest = tmp_path / "m.csv"
+    manifest.write_text("path,tag,walk,frame\na.jpg,A,w1,1\na.jpg,A,w2,1\n", encoding="utf-8")
+    with pytest.raises(ValueError, match="also in the gallery"):
+        heldout_walk_split(read_manifest(manifest))
+
+
+def test_stride_counts_the_rows_it_ignores(tmp_path: Path) -> None:
+    # Rows of neither split are left out; the report says how many, so a mistyped split shows.
+    manifest = tmp_path / "m.csv"
+    manifest.write_text("path,tag,split\na.jpg,A,gallery\nb.jpg,A,query\nc.jpg,A,train\nd.jpg,A,\n",
+                        encoding="utf-8")
+    split = stride_split(read_manifest(manifest))
+    assert split.counts() == {"gallery": 1, "questions": 1, "short_sequences": 0}
+    assert split.details["ignored"] == 2
+
+
+def test_rows_without_a_walk_are_not_a_walk(tmp_path: Path) -> None:
+    # Photos uploaded one by one (no walk) must not make a single-walk tag look filmed twice
+    # and have its only walk taken out of the map.
+    manifest = tmp_path / "m.csv"
+    manifest.write_text("path,tag,walk,frame\na.jpg,A,,\nb.jpg,A,w1,1\nc.jpg,A,w1,2\n", encoding="utf-8")
+    rows = read_manifest(manifest)
+    assert held_out_walks(rows) == {}
+    assert heldout_walk_split(rows).questions == []
