@@ -179,3 +179,18 @@ def test_counts_matrix_with_duplicate_entries_is_summed():
     dense = coo.toarray()
     np.testing.assert_allclose(index.idf, _dense_idf(dense), rtol=1e-6)
     assert index.counts[0, 3] == 2
+
+
+def test_a_csr_counts_matrix_with_duplicate_entries_is_summed() -> None:
+    """A CSR matrix built from (data, indices, indptr) keeps duplicate entries as they are
+    (unlike a COO one converted to CSR): they must count once towards the document
+    frequency, or the idf of a repeated word is too low and every score changes."""
+    # Image 0 has word 3 twice as two entries, image 1 word 3 once, image 2 word 1 once.
+    counts = sp.csr_matrix((np.ones(4, np.float32), np.array([3, 3, 3, 1]), np.array([0, 2, 3, 4])), shape=(3, 5))
+    assert counts.nnz == 4 and not counts.has_canonical_format
+    index = bow.InvertedIndex(counts)
+    np.testing.assert_allclose(index.idf, [0.0, np.log(3), 0.0, np.log(1.5), 0.0], rtol=1e-6)
+    assert index.counts[0, 3] == 2
+    # Image 0's vector is word 3 alone (unit weight), so its own score is 1.
+    assert index.image_vector(0).words.tolist() == [3]
+    np.testing.assert_allclose(index.image_vector(0).weights, [1.0], rtol=1e-6)

@@ -220,3 +220,26 @@ def test_a_phone_photo_is_analysed_the_way_up_its_exif_orientation_says(size, or
 def test_exif_orientation_1_leaves_the_photo_as_stored():
     plain = scenes.encode_jpeg(_texture(400, 300, seed=9), quality=92)
     assert np.array_equal(decode.decode_gray(scenes.with_exif_orientation(plain, 1)), decode.decode_gray(plain))
+
+
+def test_a_png_cut_inside_its_header_is_an_invalid_image() -> None:
+    """An upload cut off within the IHDR chunk, or whose first chunk is not IHDR, is a 422
+    ``InvalidImage``, not a crash (``struct.error``) or a size read from other bytes."""
+    png = scenes.encode_png(_texture(320, 240))
+    assert png[12:16] == b"IHDR"
+    for data in (png[:20], png[:23], png[:12] + b"IDAT" + png[16:]):
+        with pytest.raises(InvalidImage, match="IHDR"):
+            decode.probe(data)
+        with pytest.raises(InvalidImage):
+            decode.decode_gray(data)
+
+
+def test_a_jpeg_frame_header_of_zero_width_is_refused() -> None:
+    """The JPEG frame header's width of 0 is corrupt, as the PNG's is: ``probe`` (which the
+    walk and archive uploads call before decoding) must not report a 0-pixel image."""
+    jpeg = scenes.encode_jpeg(_texture(320, 240))
+    sof = jpeg.index(b"\xff\xc0")
+    assert struct.unpack(">HH", jpeg[sof + 5 : sof + 9]) == (240, 320)
+    zero_width = jpeg[: sof + 7] + b"\x00\x00" + jpeg[sof + 9 :]
+    with pytest.raises(InvalidImage, match="zero width or height"):
+        decode.probe(zero_width)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import io
 import json
 
@@ -10,7 +11,7 @@ import pytest
 
 from app.vision import features, localizer, verify, vocabulary
 from app.vision.fabmap import FabMapConfig
-from app.vision.map_index import FORMAT_VERSION, ImageEntry, MapIndex
+from app.vision.map_index import FORMAT_VERSION, ImageEntry, MapIndex, quantization_distances
 from tests.utils import scenes
 from tests.utils.codes import older_int8_codes
 from tests.vision.test_localizer import SIZE, _query_features, chain, query_of, small_map
@@ -307,3 +308,44 @@ def test_centroids_bytes_round_trip(built):
     assert len(blob) == index.centroids.shape[0] * 128 * 4
     again = MapIndex.centroids_from_bytes(blob)
     assert np.array_equal(again, index.centroids) and again.flags["WRITEABLE"]
+
+
+def test_quantization_distances_by_brute_force() -> None:
+    """The retrain advice compares mean quantization distances: word 0 is a word like any
+    other, only ``-1`` (no word) is NaN."""
+    rng = np.random.default_rng(14)
+    descriptors = rng.normal(size=(6, 128)).astype(np.float32)
+    descriptors /= np.linalg.norm(descriptors, axis=1, keepdims=True)
+    centroids = rng.normal(size=(3, 128)).astype(np.float32)
+    words = np.array([0, 2, -1, 0, 1, 0], np.int32)
+    got = quantization_distances(descriptors, centroids, words)
+    assert got.dtype == np.float32 and got.shape == (6,)
+    assert np.isnan(got[2]) and np.isfinite(np.delete(got, 2)).all()
+    for i in (0, 1, 3, 4, 5):
+        expected = np.sqrt(((descriptors[i].astype(np.float64) - centroids[words[i]]) ** 2).sum())
+        assert got[i] == pytest.approx(expected, rel=1e-5)
+
+
+def test_on_grid_of_an_index_without_the_record_needs_most_images_on_the_grid(projected: tuple) -> None:
+    """An index trained before ``config["on_grid"]`` was recorded is on the grid when most
+    of its images are: exactly half is not most (training's own rule is a strict
+    majority), and a recorded value wins over the count."""
+    index, _, _ = projected
+    base = {k: v for k, v in index.config.items() if k != "on_grid"}
+    assert index.size == 4
+    on = {n: dataclasses.replace(index, config={**base, "grid_images": n}).on_grid for n in range(5)}
+    assert on == {0: False, 1: False, 2: False, 3: True, 4: True}
+    assert dataclasses.replace(index, config={**base, "grid_images": 4, "on_grid": False}).on_grid is False
+    assert dataclasses.replace(index, config={**base, "grid_images": 0, "on_grid": True}).on_grid is True
+
+
+def test_stored_blob_with_more_word_lengths_than_images_raises(projected: tuple) -> None:
+    """A ``word_lengths`` array one entry longer than ``image_ids`` (the words still summing
+    up) would shift every image's words, keypoints and codes: refuse it."""
+    index, _, _ = projected
+    blob = index.to_bytes()
+    with np.load(io.BytesIO(blob), allow_pickle=False) as z:
+        lengths = z["word_lengths"]
+    damaged = _with_arrays(blob, word_lengths=np.append(lengths, 0))
+    with pytest.raises(ValueError, match="word lengths"):
+        MapIndex.from_bytes(damaged, index.centroids)

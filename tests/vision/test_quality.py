@@ -142,3 +142,26 @@ def test_the_thresholds_are_the_configs():
     blur = quality.blur_effect(scene)
     assert quality.assess(scene, 400, quality.QualityConfig(max_blur=blur)).problems == ("blurred",)
     assert quality.assess(scene, 400, quality.QualityConfig(max_blur=blur + 0.01)).problems == ()
+
+
+def test_the_threshold_boundaries_are_as_documented() -> None:
+    """At exactly ``min_keypoints`` there is enough to measure the fine detail, so a photo
+    with none is blurred; a photo exactly at ``min_brightness`` is not dark ("darker than")."""
+    scene = scenes.place_texture(5, (640, 480))
+    config = quality.QualityConfig()
+    assert quality.assess(scene, config.min_keypoints, config, fine=0.0).problems == ("blurred",)
+    level = quality.brightness(scene)
+    assert quality.assess(scene, 400, quality.QualityConfig(min_brightness=level)).problems == ()
+
+
+def test_a_photo_blurred_just_past_the_default_threshold_is_blurred() -> None:
+    """README, "Photo quality": the first threshold of 0.70 let a photo at a blur of 0.658
+    through as not found with no advice, so it became 0.65. A frame blurred to about
+    0.657 must be flagged by default; a sharper one (about 0.61) must not."""
+    scene = scenes.place_texture(5, (640, 480))
+    soft = cv2.GaussianBlur(scene, (0, 0), 2.0)
+    assert 0.65 <= quality.blur_effect(soft) < 0.70
+    assert quality.assess(soft, 400).problems == ("blurred",)
+    sharper = cv2.GaussianBlur(scene, (0, 0), 1.75)
+    assert 0.60 < quality.blur_effect(sharper) < 0.65
+    assert quality.assess(sharper, 400).problems == ()

@@ -327,3 +327,48 @@ def test_widened_codes_hold_the_codes_values_and_match_as_the_codes_do():
     assert all(np.array_equal(a, b) for a, b in zip(from_codes, from_widened, strict=True))
     assert sum(m.shape[0] for m in from_codes) > 0
     assert verify.widened_codes(np.zeros((0, 32), np.float16)).shape == (0, 32)
+
+
+def test_a_tie_between_two_identical_reference_rows_is_no_match() -> None:
+    """Lowe's test keeps a match only when the best neighbour is clearly nearer than the
+    second: a query row equal to two identical reference rows (distance 0 to both) is
+    ambiguous and must be dropped, while a unique row still matches. Basis vectors keep
+    the cosines exact, so the tie is a true 0 against 0."""
+    eye = np.eye(8, dtype=np.float32)
+    reference = np.stack([eye[0], eye[0], eye[1], eye[2]])
+    query = np.stack([eye[0], eye[1]])
+    assert verify.ratio_matches(query, reference, 0.85).tolist() == [[1, 2]]
+    # With every ratio, including one just below 1.
+    assert verify.ratio_matches(query, reference, 0.999).tolist() == [[1, 2]]
+
+
+def test_widened_older_int8_codes_match_as_the_int8_codes_do() -> None:
+    """An index loaded from an older int8 blob holds those codes widened to float32 (values
+    up to 127, not unit rows) and the localizer matches them with ``codes=True``: they must
+    be renormalised like the int8 codes themselves, or every distance clips to 0 and the
+    whole map verifies nothing."""
+    rng = np.random.default_rng(12)
+    query = _unit(rng, 40, 64)
+    noisy = query[:30] + rng.normal(0, 0.15, (30, 64)).astype(np.float32)
+    reference = np.concatenate([noisy / np.linalg.norm(noisy, axis=1, keepdims=True), _unit(rng, 50, 64)])
+    codes = older_int8_codes(reference)
+    widened = verify.widened_codes(codes)
+    assert widened.dtype == np.float32 and np.abs(widened).max() == 127
+    from_codes = verify.batch_ratio_matches(query, [codes], 0.85)[0]
+    from_widened = verify.batch_ratio_matches(query, [widened], 0.85, codes=True)[0]
+    assert from_codes.shape[0] >= 20
+    assert np.array_equal(from_widened, from_codes)
+
+
+@pytest.mark.parametrize("method", sorted(verify.METHODS))
+def test_four_exact_correspondences_are_enough_to_verify(method: str) -> None:
+    """Four correspondences determine a homography (the documented minimum): a candidate
+    with exactly four ratio-test matches gets its four inliers, not 0."""
+    rng = np.random.default_rng(13)
+    true_h = scenes.random_homography(5, (640, 480), 0.05)
+    reference_points = np.float32([[100, 100], [500, 120], [480, 400], [120, 380]])
+    query_points = _transfer(true_h, reference_points).astype(np.float32)
+    descriptors = _unit(rng, 4, 16)  # distinct rows: each matches only its copy
+    counts = verify.verify_candidates(query_points, descriptors, [reference_points], [descriptors],
+                                      verify.VerifyConfig(method=method))
+    assert counts.tolist() == [4]
