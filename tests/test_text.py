@@ -16,6 +16,8 @@ from app.text import control_character
     ("Tab\there", "U+0009 (tab)"),
     ("\x7f", "U+007F"),
     ("\x85next line", "U+0085"),
+    ("a\tb\x00c", "U+0009 (tab)"),  # the first of several, as the error message says
+    ("\x1b[2J\nCafe", "U+001B (escape)"),
 ])
 def test_control_character_names_the_first_one(text, found):
     assert control_character(text) == found

@@ -180,3 +180,16 @@ def test_the_same_graph_saved_three_times_at_once(settings_factory, admin_header
 
     with _app.state.session_factory() as session:
         assert session.get(Building, building_id).graph_version == 4  # each replacement counted
+
+
+def test_steps_past_max_steps_are_a_422_naming_the_edge(app_client, admin_headers, building):
+    """The schema leaves the range of steps to the service; without its bound a huge value
+    would be stored (more than PostgreSQL's INTEGER column holds: a 500 there)."""
+    from app.services.graph import MAX_STEPS
+
+    url = f"/v1/buildings/{building}/graph"
+    refused = app_client.put(url, json=_one_edge(edge={"steps": MAX_STEPS + 1}), headers=admin_headers)
+    assert refused.status_code == 422, refused.text
+    assert refused.json()["error"] == "invalid_graph"
+    assert refused.json()["detail"].startswith(f"edges[0] ('a' -> 'b'): steps must be at most {MAX_STEPS}")
+    assert app_client.put(url, json=_one_edge(edge={"steps": MAX_STEPS}), headers=admin_headers).status_code == 200

@@ -87,6 +87,21 @@ def test_parallel_edges_keep_the_cheapest() -> None:
     assert g.link("b", "a") == Link("b", "a", 4, "walk")
 
 
+def test_links_and_neighbours_are_sorted_whatever_the_spec_order() -> None:
+    """links() and neighbours() promise target-tag order, not spec order: callers list them
+    to a mapper and compare them across uploads of one graph in another order. Eight
+    neighbours, so that a set's own order is almost never the sorted one by chance."""
+    spokes = ["h", "g", "f", "e", "d", "c", "b", "a"]  # the spec lists them backwards
+    nodes = [{"tag": "hub", "name": "Hub"}, *({"tag": t, "name": t.upper()} for t in spokes)]
+    edges = [{"from": t, "to": "hub", "steps": 1, "bidirectional": t in "aceg"} for t in spokes]
+    edges += [{"from": "hub", "to": t, "steps": 2, "bidirectional": False} for t in "hdb"]
+    g = BuildingGraph.from_spec(nodes, edges)
+    assert g.neighbours("hub") == ("a", "b", "c", "d", "e", "g", "h")  # out: a c e g both ways; b d h one way
+    assert [link.target for link in g.links("hub")] == ["a", "b", "c", "d", "e", "g", "h"]
+    assert g.neighbours("hub", directed=False) == ("a", "b", "c", "d", "e", "f", "g", "h")
+    assert g.neighbours("f") == ("hub",) and g.neighbours("f", directed=False) == ("hub",)
+
+
 def test_unknown_tags_are_not_found() -> None:
     g = graph()
     for call in (
@@ -116,6 +131,8 @@ def _bad(path: str, value: Any, *, delete: bool = False) -> tuple[list, list]:
     [
         (_bad("nodes.2.tag", "a"), "nodes[2]: duplicate tag 'a'"),
         (_bad("nodes.1.tag", ""), "nodes[1]: tag must be a non-empty string, got ''"),
+        # Blank is empty: a stored "   " tag could never be typed back or told from another.
+        (_bad("nodes.1.tag", "   "), "nodes[1]: tag must be a non-empty string, got '   '"),
         (_bad("nodes.1.tag", None, delete=True), "nodes[1]: tag must be a non-empty string, got null"),
         (_bad("nodes.3.name", 7), "nodes[3]: name must be a non-empty string, got 7"),
         (_bad("nodes.0.floor", "2"), "nodes[0]: floor must be an integer or null, got '2'"),

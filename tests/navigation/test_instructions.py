@@ -290,3 +290,76 @@ def test_a_name_that_ends_a_sentence_itself_gets_no_second_stop() -> None:
     assert say(g, "a", "c") == ["Walk about 3 steps to Help desk?", "Walk about 4 steps to Main St.",
                                 "You have arrived at Main St."]
     assert say(g, "c", "c") == ["You are already at Main St."]
+
+
+def test_no_turn_phrase_when_the_place_before_the_junction_coincides_with_it() -> None:
+    """A lift door and its lobby mapped at one spot: there is no incoming heading, and
+    atan2(0, 0) = 0 would have said "Continue straight on" whatever the way out."""
+    door, lobby = Place("d", "Door", x=2, y=2), Place("l", "Lobby", x=2, y=2)
+    for after in (Place("w", "West", x=-3, y=2), Place("n", "North", x=2, y=9)):
+        assert turn_phrase(door, lobby, after) is None
+
+
+def test_no_turn_phrase_after_the_stairs_even_with_coordinates() -> None:
+    """Off the stairs the user faces whichever way the flight turned: a "Turn left" computed
+    from the stairwell's two ends would be a guess. Here the places are apart, so the turn
+    is computable and only the rule keeps it unsaid."""
+    g = BuildingGraph.from_spec(
+        [
+            {"tag": "s1", "name": "Stairs 1", "floor": 1, "x": 0, "y": 0},
+            {"tag": "s2", "name": "Stairs 2", "floor": 2, "x": 0, "y": 3},
+            {"tag": "h2", "name": "Hall 2", "floor": 2, "x": -5, "y": 3},
+            {"tag": "r2", "name": "Room 2", "floor": 2, "x": -5, "y": 9},
+        ],
+        [
+            {"from": "s1", "to": "s2", "steps": 18, "via": "stairs"},
+            {"from": "s2", "to": "h2", "steps": 6},
+            {"from": "h2", "to": "r2", "steps": 7},
+        ],
+    )
+    assert turn_phrase(g.place("s1"), g.place("s2"), g.place("h2")) == "Turn left"  # computable
+    assert say(g, "s1", "r2") == [
+        "Take the stairs up 1 floor to Stairs 2, about 18 steps.",
+        "Walk about 6 steps to Hall 2.",
+        "Turn right, then walk about 7 steps to Room 2.",
+        "You have arrived at Room 2.",
+    ]
+
+
+def test_a_level_lift_leg_neither_splits_nor_turns_the_ride() -> None:
+    """Up 30 floors, across the sky lobby in a level (or unknown-floor) lift leg, then down
+    2: the level leg joins the ride up, and the ride down stays a sentence of its own.
+    Forgetting the heading at the level leg would merge it all into "up 28 floors"."""
+    g = BuildingGraph.from_spec(
+        [{"tag": "g", "name": "Ground lift", "floor": 0}, {"tag": "sky", "name": "Sky lobby", "floor": 30},
+         {"tag": "sky2", "name": "Sky lobby east", "floor": 30}, {"tag": "f28", "name": "Floor 28 lift", "floor": 28},
+         {"tag": "mid", "name": "Transfer lift"}, {"tag": "f3", "name": "Floor 3 lift", "floor": 3}],
+        [{"from": "g", "to": "sky", "steps": 30, "via": "elevator"},
+         {"from": "sky", "to": "sky2", "steps": 5, "via": "elevator"},
+         {"from": "sky2", "to": "f28", "steps": 10, "via": "elevator"},
+         {"from": "g", "to": "mid", "steps": 4, "via": "elevator"},
+         {"from": "mid", "to": "f3", "steps": 4, "via": "elevator"}],
+    )
+    assert say(g, "g", "f28") == [
+        "Take the elevator up 30 floors to Sky lobby east.",
+        "Take the elevator down 2 floors to Floor 28 lift.",
+        "You have arrived at Floor 28 lift.",
+    ]
+    # an unknown floor in between: one ride, counted from the two known ends
+    assert say(g, "g", "f3") == [
+        "Take the elevator up 3 floors to Floor 3 lift.",
+        "You have arrived at Floor 3 lift.",
+    ]
+
+
+def test_stairs_that_stay_on_one_floor_name_no_floor_change() -> None:
+    """A few steps between two split levels mapped on one floor: "down 0 floors" is
+    nonsense to hear; the sentence just says where to."""
+    g = BuildingGraph.from_spec(
+        [{"tag": "a", "name": "Gallery", "floor": 2}, {"tag": "b", "name": "Mezzanine", "floor": 2}],
+        [{"from": "a", "to": "b", "steps": 6, "via": "stairs"}],
+    )
+    assert say(g, "a", "b") == [
+        "Take the stairs to Mezzanine, about 6 steps.",
+        "You have arrived at Mezzanine.",
+    ]

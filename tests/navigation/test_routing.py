@@ -15,7 +15,7 @@ import pytest
 
 from app.errors import InvalidInput, NotFound, UnknownDestination
 from app.navigation.graph import BuildingGraph
-from app.navigation.routing import Leg, Route, resolve_destination, shortest_route
+from app.navigation.routing import Leg, Route, resolve_destination, resolve_tag, shortest_route
 
 DATASETS = Path(__file__).resolve().parents[2].parent / "shared" / "datasets"
 
@@ -442,3 +442,55 @@ def test_resolve_tag_takes_the_tag_in_another_unicode_form() -> None:
     assert resolve_tag(g, "floor1/cafe\u0301") == "floor1/caf\u00e9"  # decomposed, as macOS types it
     assert resolve_tag(g, "\uff42") == "b"  # fullwidth
     assert resolve_tag(g, "c") is None
+
+
+def test_a_tag_stored_in_two_unicode_forms_is_asked_about_not_guessed() -> None:
+    """Two tags that differ only in Unicode form are two places to the graph's readers.
+    A query in a third form must list both rather than take whichever the spec put first:
+    a wrong start or destination is a wrong route, spoken with confidence."""
+    composed = "f1/caf\u00e9"
+    decomposed = unicodedata.normalize("NFD", composed)
+    g = BuildingGraph.from_spec(
+        [{"tag": composed, "name": "Cafe east"}, {"tag": decomposed, "name": "Cafe west"}], []
+    )
+    fullwidth = "\uff461/caf\u00e9"  # "ｆ1/café": NFKC-equal to both
+    assert resolve_tag(g, fullwidth) is None
+    assert resolve_tag(g, composed) == composed and resolve_tag(g, decomposed) == decomposed
+    with pytest.raises(UnknownDestination) as caught:
+        resolve_destination(g, fullwidth)
+    assert caught.value.detail == f"{fullwidth!r} matches 2 places"
+    assert {c["tag"] for c in caught.value.extra["candidates"]} == {composed, decomposed}
+
+
+@pytest.mark.parametrize("query", ["?!", "--", "\u2192"])
+def test_a_query_without_letters_or_digits_matches_no_place(query: str) -> None:
+    """No words in the query: the word-prefix rule must not match every place (an empty
+    run of words is a prefix of anything), which would answer "'?!' matches 7 places"."""
+    with pytest.raises(UnknownDestination) as caught:
+        resolve_destination(PLACES, query)
+    assert caught.value.detail == f"no place matches {query!r}"
+    assert caught.value.extra["candidates"] == []
+
+
+def test_candidates_read_floor_numbers_as_numbers() -> None:
+    """Candidates are listed floor 2 before floor 10, as a person reads them, not as
+    strings ("floor10" < "floor2")."""
+    g = BuildingGraph.from_spec(
+        [{"tag": t, "name": f"Cafe {t[:-5]}"} for t in ("floor10/cafe", "floor2/cafe", "floor1/cafe")], []
+    )
+    with pytest.raises(UnknownDestination) as caught:
+        resolve_destination(g, "cafe")
+    assert [c["tag"] for c in caught.value.extra["candidates"]] == ["floor1/cafe", "floor2/cafe", "floor10/cafe"]
+
+
+def test_at_most_five_suggestions_best_then_in_tag_order() -> None:
+    """"halk" is as alike (0.75: "hal" of 4 + 4 letters) to the word "hall" of each of eight
+    places: the answer lists MAX_SUGGESTIONS of them, the first in natural tag order."""
+    g = BuildingGraph.from_spec(
+        [{"tag": f"hall{i}", "name": f"Hall {i}"} for i in (12, 3, 10, 1, 2, 11, 4, 5)], []
+    )
+    assert difflib.SequenceMatcher(None, "hall", "halk").ratio() == 0.75
+    with pytest.raises(UnknownDestination) as caught:
+        resolve_destination(g, "halk")
+    assert caught.value.detail == "no place matches 'halk'"
+    assert caught.value.extra["candidates"] == [{"tag": f"hall{i}", "name": f"Hall {i}"} for i in range(1, 6)]
