@@ -10,6 +10,7 @@ keeps a graph it read (``services.localization.GraphCache``) sees that it change
 
 from __future__ import annotations
 
+import unicodedata
 from collections import Counter
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
@@ -85,6 +86,16 @@ def validate_graph(nodes: Sequence[NodeSpec], edges: Sequence[EdgeSpec]) -> None
     duplicates = [tag for tag, n in Counter(node.tag for node in nodes).items() if n > 1]
     if duplicates:
         raise InvalidGraph(f"duplicate node tag {duplicates[0]!r}", extra={"tag": duplicates[0]})
+    # Tags equal in NFKC form (a composed and a decomposed "café", a fullwidth letter) look
+    # and sound the same, and a phone's keyboard types either: such two places could only be
+    # told apart by luck. On the way in, as the control characters above.
+    forms: dict[str, str] = {}
+    for i, node in enumerate(nodes):
+        form = unicodedata.normalize("NFKC", node.tag)
+        if form in forms:
+            raise InvalidGraph(f"nodes[{i}]: the tag {node.tag!r} is the tag {forms[form]!r} in another Unicode form",
+                               extra={"node": i, "tag": node.tag})
+        forms[form] = node.tag
     tags = {node.tag for node in nodes}
     for i, edge in enumerate(edges):
         label = f"edges[{i}] ({edge.from_tag!r} -> {edge.to_tag!r})"

@@ -445,7 +445,8 @@ def test_resolve_tag_takes_the_tag_in_another_unicode_form() -> None:
 
 
 def test_a_tag_stored_in_two_unicode_forms_is_asked_about_not_guessed() -> None:
-    """Two tags that differ only in Unicode form are two places to the graph's readers.
+    """Two tags that differ only in Unicode form are two places to a graph stored before
+    uploads refused them (the readers' validator still takes it).
     A query in a third form must list both rather than take whichever the spec put first:
     a wrong start or destination is a wrong route, spoken with confidence."""
     composed = "f1/caf\u00e9"

@@ -35,3 +35,15 @@ def test_steps_are_bounded_by_max_steps() -> None:
     assert caught.value.detail == f"edges[0] ('n0' -> 'n1'): steps must be at most {MAX_STEPS}, got {MAX_STEPS + 1}"
     assert caught.value.extra == {"edge": 0}
 
+
+
+@pytest.mark.parametrize("other", ["f1/cafe\u0301", "\uff461/caf\u00e9"], ids=["decomposed", "fullwidth"])
+def test_two_tags_equal_in_unicode_form_are_refused(other: str) -> None:
+    """A composed "f1/café" and a decomposed or fullwidth one look and sound the same: two
+    places so tagged would be reached by whichever form the user's keyboard typed."""
+    nodes = [NodeSpec("f1/caf\u00e9", "Cafe east"), NodeSpec("f1/hall", "Hall"), NodeSpec(other, "Cafe west")]
+    with pytest.raises(InvalidGraph) as caught:
+        validate_graph(nodes, [])
+    assert caught.value.detail == f"nodes[2]: the tag {other!r} is the tag 'f1/caf\u00e9' in another Unicode form"
+    assert caught.value.extra == {"node": 2, "tag": other}
+    validate_graph(nodes[:2] + [NodeSpec("f1/cafe", "Cafe west")], [])  # a plain "cafe" is another tag
