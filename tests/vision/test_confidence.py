@@ -134,3 +134,27 @@ def test_default_calibration_shapes():
     weak = confidence.feature_vector(confidence.Evidence(best_inliers=12, second_inliers=11, vote_share=0.5))
     model = confidence.DEFAULT_CALIBRATION["verified"]
     assert confidence.predict(model, strong)[0] > confidence.predict(model, weak)[0]
+
+
+def test_fitted_model_is_calibrated_in_the_large() -> None:
+    """The bias is not regularised: at the optimum the mean predicted probability on the
+    training data equals the share of right answers (the score equation of the intercept),
+    even on few samples, where a shrunk bias would pull it toward 0.5."""
+    x, y, _ = _draw(5, 40)
+    assert 0 < y.mean() < 1
+    model = confidence.fit(x, y)
+    assert model["positive_rate"] == pytest.approx(y.mean())
+    assert confidence.predict(model, x).mean() == pytest.approx(y.mean(), abs=1e-6)
+
+
+def test_default_verified_calibration_by_hand() -> None:
+    """The hand-set curve a building uses until it has its own model: a second place with
+    many inliers (a look-alike) must lower the confidence, not raise it."""
+    model = confidence.DEFAULT_CALIBRATION["verified"]
+    e = confidence.Evidence(best_inliers=40, second_inliers=3, vote_share=1.0)
+    logit = 1.2 * np.log(41) - 0.8 * np.log(4) + 3.0 * 37 / 53 + 1.0 - 4.0
+    assert confidence.predict(model, confidence.feature_vector(e))[0] == pytest.approx(_sigmoid(logit), rel=1e-12)
+    ps = [confidence.predict(model, confidence.feature_vector(confidence.Evidence(best_inliers=40, second_inliers=s,
+                                                                                  vote_share=1.0)))[0]
+          for s in (0, 10, 20, 30)]
+    assert ps == sorted(ps, reverse=True) and ps[0] > ps[-1]

@@ -13,7 +13,7 @@ import itertools
 import numpy as np
 import pytest
 
-from app.vision import confidence, features, localizer, vocabulary
+from app.vision import bow, confidence, features, localizer, vocabulary
 from app.vision.localizer import LocalizerConfig, ViewResult
 from app.vision.map_index import ImageEntry, MapIndex
 from tests.utils import scenes
@@ -748,3 +748,227 @@ def test_decide_falls_back_to_the_default_for_a_calibration_of_other_features():
     expected = confidence.predict(confidence.DEFAULT_CALIBRATION["verified"], confidence.feature_vector(evidence))[0]
     assert p == pytest.approx(expected)
     assert status in {"localized", "uncertain"}
+
+
+# --- ranking, verification and voting: boundaries and guards -------------------------
+
+def _relabelled(index: MapIndex, tag_of_row: dict[int, str], other: str) -> MapIndex:
+    """The same images (the same ranking), with the tags given by row and ``other`` elsewhere."""
+    return dataclasses.replace(index, tags=[tag_of_row.get(r, other) for r in range(index.size)])
+
+
+def _rarest_word(index: MapIndex) -> int:
+    """The word held by the fewest images (but by one at least)."""
+    return min(range(index.inverted.vocabulary_size),
+               key=lambda w: (sum(w in set(ws.tolist()) for ws in index.words) or index.size + 1))
+
+
+def test_excluded_rows_do_not_shorten_the_ranking(index: MapIndex, place2: localizer.QueryFeatures) -> None:
+    """Self-calibration hides the asked image and its neighbours: the ranking must still
+    hold ``top_k`` images, the best of those not hidden (here the 3rd to 5th best)."""
+    scores = index.inverted.score(place2.vector)
+    order = [int(r) for r in np.argsort(-scores, kind="stable")]
+    hidden = set(order[:2])
+    result = localizer.localize_view(index, place2, (), LocalizerConfig(top_k=3), exclude=hidden)
+    assert [m.row for m in result.matches] == order[2:5]
+
+
+def test_images_sharing_no_word_with_the_query_are_not_candidates(index: MapIndex,
+                                                                  place2: localizer.QueryFeatures) -> None:
+    """A query of one visual word: only the images holding that word score above 0, and
+    only they may be ranked (a 0 score is no evidence, and each candidate costs a homography)."""
+    word = _rarest_word(index)
+    holders = {r for r, ws in enumerate(index.words) if word in set(ws.tolist())}
+    assert 0 < len(holders) < index.size  # the case under test happens
+    query = dataclasses.replace(place2, vector=index.inverted.vectorize(np.array([word], np.int32)))
+    result = localizer.localize_view(index, query, ())
+    assert {m.row for m in result.matches} == holders
+    assert all(m.similarity > 0 for m in result.matches)
+
+
+def test_an_image_with_exactly_min_inliers_passes(index: MapIndex, place2: localizer.QueryFeatures) -> None:
+    """``min_inliers`` is the least an image needs, as in ``decide`` (12 inliers pass 12)."""
+    loose = localizer.localize_view(index, place2, ("homography",), LocalizerConfig(min_inliers=1, early_exit_inliers=0))
+    weakest = min(m.inliers for m in loose.matches if m.tag == "place-2")
+    strict = localizer.localize_view(index, place2, ("homography",),
+                                     LocalizerConfig(min_inliers=weakest, early_exit_inliers=0))
+    assert weakest in [m.inliers for m in strict.matches]
+    assert strict.tests["homography"]["kept"] == sum(1 for m in loose.matches if m.inliers >= weakest)
+
+
+def test_place_scores_are_each_places_best_image(index: MapIndex, place2: localizer.QueryFeatures) -> None:
+    """The candidates and the sequence test read a place's best image, not a sum that
+    would favour a place with many weak look-alike images."""
+    config = LocalizerConfig(min_inliers=1, early_exit_inliers=0)
+    verified = localizer.localize_view(index, place2, ("homography",), config)
+    assert any(sum(m.tag == t for m in verified.matches) > 1 for t in verified.place_scores)
+    for tag, score in verified.place_scores.items():
+        assert score == max(m.inliers for m in verified.matches if m.tag == tag)
+    ranked = localizer.localize_view(index, place2, ())
+    for tag, score in ranked.place_scores.items():
+        assert score == pytest.approx(max(m.similarity for m in ranked.matches if m.tag == tag))
+
+
+def test_majority_vote_counts_the_top_vote_top_and_breaks_ties_by_similarity(
+        index: MapIndex, place2: localizer.QueryFeatures) -> None:
+    """Ranking only (the thesis's baseline), on relabelled copies of the map."""
+    order = [int(r) for r in np.argsort(-index.inverted.score(place2.vector), kind="stable")]
+    # X holds the three best images, Y the other nine: X has 3 of the top 5.
+    three_best = _relabelled(index, {r: "X" for r in order[:3]}, "Y")
+    assert localizer.localize_view(three_best, place2, ()).tag == "X"
+    # The top 4 read A, B, B, A: two each, and B's images are the more similar
+    # (the 2nd and 3rd best against the 1st and 4th, by the scores).
+    scores = index.inverted.score(place2.vector)
+    assert scores[order[1]] + scores[order[2]] > scores[order[0]] + scores[order[3]]
+    tied = _relabelled(index, {order[0]: "A", order[1]: "B", order[2]: "B", order[3]: "A"}, "C")
+    assert localizer.localize_view(tied, place2, (), LocalizerConfig(vote_top=4)).tag == "B"
+
+
+def test_the_graph_test_without_homography_answers_the_vote_winner(index: MapIndex,
+                                                                   place2: localizer.QueryFeatures) -> None:
+    """With no verified image there is no "best verified image": ``best_image`` answers
+    the vote winner (here Y's many images against X's single best-ranked one)."""
+    order = [int(r) for r in np.argsort(-index.inverted.score(place2.vector), kind="stable")]
+    one_best = _relabelled(index, {order[0]: "X"}, "Y")
+    result = localizer.localize_view(one_best, place2, ("graph",), LocalizerConfig(graph_winner="best_image"))
+    assert "X" in result.tests["graph"]["kept_tags"]  # the best image survived the vote
+    assert result.tag == result.tests["graph"]["winner"] == "Y"
+
+
+def test_the_graph_test_keeps_the_winner_whatever_its_share(index: MapIndex,
+                                                            place2: localizer.QueryFeatures) -> None:
+    """A ``graph_min_share`` no place reaches must not reject every place (and then fail)."""
+    result = localizer.localize_view(index, place2, ("graph",), LocalizerConfig(graph_min_share=0.99))
+    assert result.tag == "place-2"
+    assert result.tests["graph"]["kept_tags"] == ["place-2"]
+    assert result.evidence.vote_share == pytest.approx(1.0)
+
+
+def test_early_exit_at_exactly_its_threshold(index: MapIndex, place2: localizer.QueryFeatures) -> None:
+    """``early_exit_inliers`` or more ends the test (the README's "40 or more")."""
+    top2 = [int(r) for r in np.argsort(-index.inverted.score(place2.vector), kind="stable")[:2]]
+    full = localizer.localize_view(index, place2, ("homography",), VERIFY_ALL)
+    strongest = max(m.inliers for m in full.matches if m.row in top2)
+    early = localizer.localize_view(index, place2, ("homography",),
+                                    LocalizerConfig(early_exit_top=2, early_exit_inliers=strongest))
+    assert early.tests["homography"]["early_exit"] is True
+    assert early.tests["homography"]["checked"] == 2
+
+
+def test_no_early_exit_when_the_first_batch_is_everything_verified(index: MapIndex,
+                                                                   place2: localizer.QueryFeatures) -> None:
+    """With ``verify_top_n`` no more than ``early_exit_top`` nothing is left to skip: it is
+    not an early exit, and query expansion still runs (``WAYFINDER_VERIFY_TOP_N=2``, say)."""
+    config = LocalizerConfig(verify_top_n=2, early_exit_top=2, early_exit_inliers=1)
+    result = localizer.localize_view(index, place2, TESTS_FULL, config, chain)
+    assert result.tests["homography"]["early_exit"] is False
+    assert "skipped" not in result.tests["query_expansion"]
+
+
+# --- decide: place reliability and boundaries ------------------------------------------
+
+RELIABILITY_CALIBRATION = {
+    # p = sigmoid(4 * place_reliability - 2)
+    "verified": {"mean": [0.0] * 8, "scale": [1.0] * 8, "weights": [0, 0, 0, 0, 0, 0, 0, 4.0], "bias": -2.0,
+                 "place_reliability": {"lobby": 0.9}, "positive_rate": 0.25},
+}
+
+
+def test_decide_reads_the_answered_places_reliability() -> None:
+    """A place the map's own answers found reliable is more likely right; a place the
+    calibration did not see (added later) gets the overall success rate."""
+    evidence = confidence.Evidence(best_inliers=100)  # its own place_reliability (0.5) is replaced
+    for tag, reliability in (("lobby", 0.9), ("atrium", 0.25)):
+        p = localizer.decide(evidence, True, True, RELIABILITY_CALIBRATION, 12, 0.7, 0.1, tag=tag)[1]
+        assert p == pytest.approx(_sigmoid(4 * reliability - 2), rel=1e-12), tag
+    # The default model has no reliabilities: the evidence is read as it is.
+    assert localizer.decide(evidence, True, True, {}, 12, 0.7, 0.1, tag="lobby")[1] == pytest.approx(
+        confidence.predict(confidence.DEFAULT_CALIBRATION["verified"], confidence.feature_vector(evidence))[0])
+
+
+def test_decide_at_exactly_not_found_below_is_not_not_found() -> None:
+    """``not_found`` is for confidences *under* ``not_found_below``."""
+    evidence = confidence.Evidence(top_similarity=0.5)  # p = 0.5 exactly
+    assert localizer.decide(evidence, False, True, CALIBRATION, 12, 0.7, 0.5)[0] == "uncertain"
+
+
+def test_fit_with_reliability_leaves_each_sample_out_of_its_own_reliability() -> None:
+    """By hand: tag A has 9 right of 12, B 3 of 12, overall 0.5, prior 5 pseudo-answers.
+    Left out, a right A sample reads (8 + 2.5) / 16 and a wrong one (9 + 2.5) / 16 (B:
+    4.5 / 16 and 5.5 / 16); without leaving out, the feature would carry the label."""
+    rng = np.random.default_rng(11)
+    samples = []
+    for tag, n_right in (("A", 9), ("B", 3)):
+        for i in range(12):
+            evidence = confidence.Evidence(best_inliers=float(rng.integers(12, 80)), vote_share=float(rng.random()))
+            samples.append((evidence, tag, i < n_right))
+    model = localizer.fit_with_reliability(samples)
+    expected = np.array([10.5] * 9 + [11.5] * 3 + [4.5] * 3 + [5.5] * 9) / 16
+    assert model["mean"][7] == pytest.approx(expected.mean(), rel=1e-12)
+    assert model["scale"][7] == pytest.approx(expected.std(), rel=1e-12)
+    assert model["place_reliability"] == {"A": round(11.5 / 17, 4), "B": round(5.5 / 17, 4)}
+
+
+# --- self-calibration: what a sample hides ------------------------------------------------
+
+def test_neighbourhood_hides_walk_neighbours_within_the_frames(index: MapIndex) -> None:
+    walked = dataclasses.replace(index, walks=["w"] * index.size, orders=list(range(index.size)))
+    assert localizer._neighbourhood(walked, 5, 0) == {5}
+    assert localizer._neighbourhood(walked, 5, 1) == {4, 5, 6}
+    assert localizer._neighbourhood(walked, 5, 2) == {3, 4, 5, 6, 7}
+    assert localizer._neighbourhood(walked, 5, None) == set(range(index.size))
+
+
+def test_self_calibration_unseen_share_hides_whole_walks(index: MapIndex) -> None:
+    """Each place filmed by its own walk: when every sample hides its walk (``unseen_share``
+    1) the place is gone and no answer is right; when none does (0), some are."""
+    walked = dataclasses.replace(index, walks=[f"walk-{t}" for t in index.tags],
+                                 orders=[r % VIEWS_PER_PLACE for r in range(index.size)])
+
+    def right(share: float) -> int:
+        sampling = localizer.CalibrationSampling(samples=4, sequences=0, unseen_share=share, walk_probes=0)
+        return localizer.self_calibrate(walked, chain, sampling=sampling)["right"]["verified"]
+
+    assert right(1.0) == 0
+    assert right(0.0) > 0
+
+
+def test_a_photo_sharing_no_word_with_the_map_answers_nothing(index: MapIndex, place2: localizer.QueryFeatures) -> None:
+    """A blank photo (no keypoints, an empty vector): no candidate, so no answer, and each
+    test says why it did not run instead of failing on an empty vote."""
+    blank = dataclasses.replace(place2, vector=bow.SparseVector.empty())
+    for tests in (("query_expansion", "graph"), TESTS_FULL):
+        result = localizer.localize_view(index, blank, tests, VERIFY_ALL, chain)
+        assert result.tag is None and result.matches == [] and result.place_scores == {}
+        assert result.tests["query_expansion"]["skipped"] == "no verified image to expand from"
+        assert result.tests["graph"] == {"skipped": "no verified image to vote"}
+
+
+def test_average_expansion_adds_at_most_expansion_extra(index: MapIndex, place2: localizer.QueryFeatures) -> None:
+    """A query of one word ranks only the few images holding it; the expanded query (the
+    mean with those images) reaches others, of which ``expansion_extra`` join, no more."""
+    word = _rarest_word(index)
+    query = dataclasses.replace(place2, vector=index.inverted.vectorize(np.array([word], np.int32)))
+    unlimited = localizer.localize_view(index, query, ("query_expansion",),
+                                        LocalizerConfig(top_k=6, expansion_extra=10))
+    assert unlimited.tests["query_expansion"]["added"] >= 2  # the case under test happens
+    capped = localizer.localize_view(index, query, ("query_expansion",), LocalizerConfig(top_k=6, expansion_extra=1))
+    assert capped.tests["query_expansion"]["added"] == 1
+    assert len(capped.matches) == len(unlimited.matches) - unlimited.tests["query_expansion"]["added"] + 1
+
+
+def test_verified_images_with_equal_inliers_go_by_similarity(index: MapIndex,
+                                                            unrelated: localizer.QueryFeatures) -> None:
+    """The first verified image names the place: of equal inliers, the more similar wins."""
+    result = localizer.localize_view(index, unrelated, ("homography",), LocalizerConfig(min_inliers=1,
+                                                                                        early_exit_inliers=0))
+    keys = [(m.inliers, m.similarity) for m in result.matches]
+    assert len({n for n, _ in keys}) < len(keys)  # ties happen
+    assert keys == sorted(keys, key=lambda k: (-k[0], -k[1]))
+
+
+def test_self_calibration_draws_sequences_from_a_walk_of_eleven_frames(index: MapIndex) -> None:
+    """A sequence is a frame and the frames 5 and 10 before it: 11 frames are enough."""
+    walked = dataclasses.replace(index, walks=["long"] * 11 + ["short"], orders=list(range(11)) + [0])
+    sampling = localizer.CalibrationSampling(samples=0, sequences=2, walk_probes=0)
+    assert localizer.self_calibrate(walked, chain, sampling=sampling)["answered"]["verified"] == 2

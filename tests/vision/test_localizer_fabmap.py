@@ -103,3 +103,15 @@ def test_leaving_out_the_best_places_samples_by_hand(index, place2):
     joint = np.append(known + prior, log_new + np.log(0.1))
     expected = np.exp(joint - np.logaddexp.reduce(joint))
     np.testing.assert_allclose(model.posterior_leaving_out(place2.words, index.fabmap_tags), expected, rtol=1e-9)
+
+
+def test_verified_images_of_a_place_come_best_verified_first(index, place2) -> None:
+    """After FAB-MAP's place order, a place's images are listed by their inliers."""
+    config = localizer.LocalizerConfig(min_inliers=1)
+    result = localizer.localize_view(index, place2, ("homography",), config, scorer="fabmap")
+    by_tag: dict[str, list[int]] = {}
+    for m in result.matches:
+        by_tag.setdefault(m.tag, []).append(m.inliers)
+    assert any(len(v) > 1 and len(set(v)) > 1 for v in by_tag.values())  # the case under test happens
+    for inliers in by_tag.values():
+        assert inliers == sorted(inliers, reverse=True)
