@@ -72,6 +72,7 @@ TESTS = ("homography", "query_expansion", "graph", "sequence")
 #: The tests that run with the FAB-MAP scorer, which ranks places itself.
 FABMAP_TESTS = ("homography", "sequence")
 SCORERS = ("tfidf", "fabmap")
+EXPANSIONS = ("average", "recursive")
 GRAPH_WINNERS = ("votes", "best_image")
 VERIFIED_ORDERS = ("auto", "inliers", "similarity")
 Adjacency = Callable[[str, str], bool]
@@ -111,6 +112,9 @@ class LocalizerConfig:
     verify: VerifyConfig = field(default_factory=VerifyConfig)
 
     def __post_init__(self) -> None:
+        if self.expansion not in EXPANSIONS:
+            # Checked: any other word ran the average expansion, and a report named the typo.
+            raise ValueError(f"expansion must be one of {EXPANSIONS}, not {self.expansion!r}")
         if self.graph_winner not in GRAPH_WINNERS:
             raise ValueError(f"graph_winner must be one of {GRAPH_WINNERS}, not {self.graph_winner!r}")
         if self.verified_order not in VERIFIED_ORDERS:

@@ -379,6 +379,13 @@ def test_unknown_graph_winner_is_refused():
         LocalizerConfig(graph_winner="loudest")
 
 
+def test_unknown_expansion_is_refused() -> None:
+    # A typo used to run the average expansion while the report named the typo as the mode.
+    with pytest.raises(ValueError, match="expansion must be one of \\('average', 'recursive'\\), not 'recursve'"):
+        LocalizerConfig(expansion="recursve")
+    assert {LocalizerConfig(expansion=e).expansion for e in localizer.EXPANSIONS} == {"average", "recursive"}
+
+
 # --- sequences: hand-made views ---------------------------------------------------
 
 def view(scores: dict[str, float], tag: str | None = None, verified: bool = True) -> ViewResult:
