@@ -403,3 +403,124 @@ def test_empty_inputs() -> None:
     model.remove_places([])
     again = FabMap.from_bytes(model.to_bytes())
     np.testing.assert_array_equal(again.posterior(np.zeros(0, np.int64)), [1.0])
+
+
+# -- mutation-audit additions -----------------------------------------------------------
+
+
+def test_observations_drop_the_id_equal_to_n_words() -> None:
+    # The off-by-one a quantizer would produce: id n_words is outside [0, n_words) and must
+    # not become a column past the matrix's width.
+    x = fabmap.observations([np.array([0, 5, 4])], 5)
+    assert x.indices.tolist() == [0, 4]
+    np.testing.assert_array_equal(x.toarray(), [[1, 0, 0, 0, 1]])
+
+
+@pytest.mark.parametrize("seed", [4, 5])
+def test_one_candidate_per_word_with_boruvka_is_exact(seed: int) -> None:
+    """Each word's best partner and each component's best outgoing edge lie in the maximum
+    spanning tree (cut property), so candidate_k=1 plus Boruvka must give the exact tree:
+    a sweep that joined components by any other edge would lose mutual information."""
+    rng = np.random.default_rng(seed)
+    x = (rng.random((150, 30)) < rng.uniform(0.05, 0.5, 30)).astype(np.uint8)
+    tree = fabmap.fit_chow_liu(sp.csr_matrix(x), FabMapConfig(candidate_k=1, block_elements=64))
+    mi = brute_mi(x)
+    assert tree.n_components == 1
+    assert tree_weight(tree.parent, mi) == pytest.approx(brute_max_spanning_weight(mi), abs=1e-12)
+
+
+def test_the_tree_is_rooted_at_the_most_frequent_word_with_parent_minus_one() -> None:
+    # The documented deterministic root: FAB-MAP's per-word likelihoods depend on the
+    # orientation, so a different root would change every posterior of a rebuilt map.
+    x, _ = planted()
+    tree = fabmap.fit_chow_liu(sp.csr_matrix(x), F64)
+    roots = np.flatnonzero(tree.parent < 0)
+    assert roots.tolist() == [int(np.argmax(x.sum(axis=0)))]
+    assert tree.parent[roots[0]] == -1
+
+
+def test_fit_draws_config_n_samples_training_rows() -> None:
+    # n_samples sets the new-place term's size (and the query cost); it must be honoured.
+    x, _ = planted()
+    model = FabMap.fit(sp.csr_matrix(x), FabMapConfig(dtype="float64", n_samples=7))
+    assert model.n_samples == 7
+    rows = {tuple(r) for r in x.astype(bool)}
+    assert all(tuple(r) in rows for r in model._samples.counts.toarray().astype(bool))
+    assert FabMap.fit(sp.csr_matrix(x), FabMapConfig(n_samples=1000)).n_samples == x.shape[0]
+
+
+def test_sampled_model_without_samples_falls_back_to_mean_field() -> None:
+    # A model built from a tree alone (FabMap(tree, config)) has no samples: its posterior
+    # must use the mean-field new place, not an empty mean (NaN for every place).
+    x, _ = planted()
+    tree = fabmap.fit_chow_liu(sp.csr_matrix(x), F64)
+    places = [np.flatnonzero(r) for r in x[:5]]
+    bare = FabMap(tree, F64)
+    bare.add_places(places)
+    mf = FabMap(tree, FabMapConfig(dtype="float64", new_place="mean_field"))
+    mf.add_places(places)
+    words = np.flatnonzero(x[0])
+    assert bare.n_samples == 0
+    assert np.all(np.isfinite(bare.posterior(words)))
+    np.testing.assert_allclose(bare.posterior(words), mf.posterior(words), rtol=1e-12)
+    assert bare.new_place_log_likelihood(words) == pytest.approx(brute_loglik(bare, words, tree.marginal), abs=1e-9)
+
+
+def test_leaving_out_keeps_all_samples_when_every_sample_is_of_the_best_place() -> None:
+    # A map of one tag: every sample is labelled like the best place. Leaving them all out
+    # would leave an empty new-place mean (NaN); the rule falls back to all samples.
+    x, _ = planted()
+    model = FabMap.fit(sp.csr_matrix(x), FabMapConfig(dtype="float64", n_samples=10), train_labels=["a"] * x.shape[0])
+    model.add_places([np.flatnonzero(r) for r in x[:4]])
+    words = np.flatnonzero(x[1])
+    post = model.posterior_leaving_out(words, ["a"] * 4)
+    assert np.all(np.isfinite(post))
+    np.testing.assert_array_equal(post, model.posterior(words))
+
+
+def test_posterior_smoothing_by_hand() -> None:
+    # openFABMAP's sFactor: sigma * p + (1 - sigma) / (n_places + 1), which still sums to 1.
+    x, _ = planted()
+    plain = FabMap.fit(sp.csr_matrix(x), F64)
+    smooth = FabMap.fit(sp.csr_matrix(x), FabMapConfig(dtype="float64", posterior_smoothing=0.8))
+    for m in (plain, smooth):
+        m.add_places([np.flatnonzero(r) for r in x[:5]])
+    words = np.flatnonzero(x[2])
+    p = plain.posterior(words)
+    np.testing.assert_allclose(smooth.posterior(words), 0.8 * p + 0.2 / 6, rtol=1e-12)
+
+
+def test_localize_accepts_a_posterior_equal_to_the_threshold() -> None:
+    # "A best known-place posterior below it is not found": reaching it exactly is found.
+    images, _, w = separated()
+    model = FabMap.fit(fabmap.observations(images, w), F64)
+    model.add_places(images)
+    first = model.localize(images[4])
+    assert first.best is not None
+    model.config = FabMapConfig(dtype="float64", threshold=first.probability)
+    again = model.localize(images[4])
+    assert again.probability == first.probability and again.place == first.best
+
+
+@pytest.mark.parametrize("p_new", [0.0, 1.0])
+def test_config_refuses_a_certain_new_place_prior(p_new: float) -> None:
+    # 0 or 1 puts log(0) into the posterior: every query new, or none ever.
+    with pytest.raises(ValueError):
+        FabMapConfig(p_new_place=p_new)
+
+
+def test_refresh_marginals_rebuilds_the_new_place_samples_too() -> None:
+    # The new-place term must follow the refreshed tree, or a refreshed map compares its
+    # places (new constants) with samples built on the old ones.
+    images, _, w = separated()
+    x = fabmap.observations(images, w)
+    model = FabMap.fit(x[:12], F64)
+    model.add_places(images[:4])
+    _ = model.posterior(images[5])  # caches built on the old marginals
+    model.refresh_marginals(x)
+    ref = FabMap(model.tree, F64)
+    ref.set_samples(model._samples.counts)
+    ref.add_places(images[:4])
+    np.testing.assert_allclose(model.sample_models, ref.sample_models, rtol=1e-12)
+    assert model.new_place_log_likelihood(images[5]) == pytest.approx(ref.new_place_log_likelihood(images[5]), abs=1e-9)
+    np.testing.assert_allclose(model.posterior(images[5]), ref.posterior(images[5]), rtol=1e-9)

@@ -197,3 +197,32 @@ def test_prepare_crops_in_source_pixels_before_resizing():
     crop = cv2.resize(wide[:, 80:560], (128, 128), interpolation=cv2.INTER_AREA).astype(np.float32)
     low, high = float(crop.min()), float(crop.max())
     np.testing.assert_allclose(gist.prepare(wide), (crop - low) * (255.0 / (high - low)), atol=1e-3)
+
+
+def test_bgra_image_is_its_bgr_luminance():
+    """A decoder may hand over BGRA (a PNG with alpha, a capture backend): its GIST is the
+    BGR image's, luminance weighted, whatever the alpha channel holds."""
+    texture = scenes.place_texture(3, (320, 240))
+    bgr = np.dstack([texture, np.roll(texture, 37, axis=1), 255 - texture])
+    alpha = np.random.default_rng(5).integers(0, 256, texture.shape, dtype=np.uint8)
+    bgra = np.dstack([bgr, alpha])
+    np.testing.assert_allclose(gist.gist(bgra), gist.gist(bgr), atol=1e-6)
+
+
+def test_gabor_transfer_functions_are_the_reference_create_gabor():
+    """``createGabor.m``, transcribed: exp(-10 * 0.35 * (fr / n / f0 - 1)^2 - 2 * (16 or^2 / 32^2) * pi * tr^2),
+    f0 = 0.3 / 1.85^scale, with this module's orientation sign (tr = angle - theta). The
+    brute-force GIST above reuses the bank, so the bank's own constants are checked here."""
+    config = gist.GistConfig()
+    n = config.image_size + 2 * config.boundary
+    k = np.fft.fftfreq(n, 1.0 / n)
+    fx, fy = np.meshgrid(k, k)
+    fr, t = np.sqrt(fx**2 + fy**2), np.arctan2(fy, fx)
+    expected = []
+    for scale, n_orient in enumerate(config.orientations_per_scale):
+        for j in range(n_orient):
+            tr = t - math.pi * j / n_orient
+            tr = tr + 2 * math.pi * (tr < -math.pi) - 2 * math.pi * (tr > math.pi)
+            f0 = 0.3 / 1.85**scale
+            expected.append(np.exp(-10 * 0.35 * (fr / n / f0 - 1) ** 2 - 2 * (16 * n_orient**2 / 32**2) * math.pi * tr**2))
+    np.testing.assert_allclose(gist.gabor_bank(config).transfer, np.stack(expected), rtol=0, atol=1e-6)

@@ -139,3 +139,14 @@ def test_walk_from_decoded_stills():
 def test_bad_frame_in_stream_raises_invalid_image():
     with pytest.raises(InvalidImage):
         keyframes.select_keyframe_frames([np.zeros((10, 10), np.float64)])
+
+
+def test_selector_refuses_a_descriptor_of_another_length():
+    # A 1-value descriptor would broadcast against the last key frame and be compared
+    # silently; a stream of mixed descriptor sizes is bad input, not a key-frame decision.
+    selector = keyframes.KeyframeSelector(0.25)
+    assert selector.offer(np.zeros(4, np.float32))
+    for wrong in (np.zeros(1, np.float32), np.zeros(3, np.float32)):
+        with pytest.raises(InvalidInput):
+            selector.offer(wrong)
+    assert selector.indices.tolist() == [0]

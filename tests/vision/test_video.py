@@ -308,3 +308,55 @@ def test_gray_decoder_output_becomes_bgr(fake):
 def test_bad_parameters(walk_avi, kwargs):
     with pytest.raises(InvalidInput):
         video.sample_frames(str(walk_avi), **{"sample_fps": 2.0, **kwargs})
+
+
+def test_limits_are_inclusive(walk_avi):
+    # A 320x240 video under a 320*240 pixel limit, and its 22 samples under a 22-frame
+    # limit, are within the limits: only going over them is refused (413).
+    assert len(list(video.sample_frames(str(walk_avi), 2.0, max_pixels=320 * 240))) == 22
+    assert len(list(video.sample_frames(str(walk_avi), 2.0, max_frames=22))) == 22
+    with pytest.raises(PayloadTooLarge, match="frames"):
+        list(video.sample_frames(str(walk_avi), 2.0, max_frames=21))
+
+
+def test_a_wild_timestamp_jump_is_not_believed(fake):
+    # One corrupt packet puts frames 20.. an hour later; steps over 10 s are not believed,
+    # so the 4 s video is neither refused as too long nor sampled with a hole.
+    path, _ = fake(n=40, pos_ms=lambda i: 100.0 * i + (3_600_000.0 if i >= 20 else 0.0))
+    times = [t for t, _ in video.sample_frames(path, 2.0)]
+    np.testing.assert_allclose(times, 0.5 * np.arange(8), atol=1e-9)
+
+
+def test_a_gap_in_time_does_not_turn_into_a_burst(fake):
+    # Frames 0-9 every 0.1 s, then a believable 5 s gap (frame 10 at 6.0 s), then 0.1 s
+    # again: after the gap sampling resumes every 0.5 s from 6.0 s, not with one frame for
+    # each missed period.
+    path, _ = fake(n=40, pos_ms=lambda i: 100.0 * i + (5_000.0 if i >= 10 else 0.0))
+    times = [t for t, _ in video.sample_frames(path, 2.0)]
+    np.testing.assert_allclose(times, [0.0, 0.5, 6.0, 6.5, 7.0, 7.5, 8.0, 8.5], atol=1e-9)
+
+
+def test_bgra_decoder_output_becomes_bgr(fake):
+    path, capture = fake(n=3, shape=(48, 64, 4))
+    (_, frame), *_ = list(video.sample_frames(path, 100.0))
+    assert frame.shape == (48, 64, 3)
+    np.testing.assert_array_equal(frame, capture.frames[0][:, :, :3])
+
+
+def test_no_decodable_frame_is_refused_when_called(fake):
+    # The upload probe relies on sample_frames refusing at the call, before iteration.
+    path, capture = fake(n=0, size=(64, 48))
+    with pytest.raises(InvalidInput, match="no decodable frames"):
+        video.sample_frames(path, 2.0)
+    assert capture.released
+
+
+@pytest.mark.parametrize("fps,count,expected_fps,expected_count", [
+    (1000.0, 40, 1000.0, 40),  # the top of the plausible range (0, 1000] is believed
+    (10.0, 0, 10.0, None),  # a zero frame count is no claim
+])
+def test_metadata_claims_at_their_bounds(fake, fps, count, expected_fps, expected_count):
+    path, _ = fake(n=40, fps=fps, count=count)
+    info = video.probe_video(path)
+    assert info.fps == expected_fps and info.frame_count == expected_count
+    assert info.duration_s == (None if expected_count is None else pytest.approx(count / fps))
