@@ -94,6 +94,8 @@ def test_bad_files_are_refused_and_named(app_client, admin_headers, building, na
     response = upload(app_client, admin_headers, building, [(name, content)])
     assert response.status_code == status, response.text
     assert name in response.json()["detail"] and words in response.json()["detail"]
+    # The code a client branches on: a bad photo (retake it) is not a generic bad request.
+    assert response.json()["error"] == {422: "invalid_image", 413: "payload_too_large"}[status]
     assert stored_count(app_client) == (0, 0)
 
 

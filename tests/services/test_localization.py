@@ -1,15 +1,40 @@
-"""services.localization: the localizer configuration comes from the settings."""
+"""services.localization: the localizer configuration comes from the settings; parsing the
+tests, the photo recipe, the candidates and the answer of a small trained building."""
 
 from __future__ import annotations
 
+import dataclasses
+from typing import Any
+from collections.abc import Iterator
 from dataclasses import replace
+from pathlib import Path
 
+import numpy as np
 import pytest
 from pydantic import ValidationError
+from sqlalchemy.orm import Session, sessionmaker
 
 from app.config import Settings
-from app.services.localization import localizer_config, query_keypoint_cap
+from app.db import create_engine_from_settings, create_session_factory, migrate_to_head, session_scope
+from app.errors import Conflict, InvalidInput
+from app.navigation.graph import BuildingGraph
+from app.services import buildings, graph, images, training
+from app.services.localization import (
+    MAX_VIEWS,
+    GraphCache,
+    PhotoRecipe,
+    _candidates,
+    localize,
+    localizer_config,
+    parse_tests,
+    photo_quality,
+    photo_recipe,
+    query_keypoint_cap,
+)
+from app.serving import IndexRegistry, ServingIndex
+from app.vision import decode, features
 from app.vision.localizer import PRESETS
+from tests.utils import scenes
 
 
 def test_defaults_are_the_default_preset_on_the_servers_threads() -> None:
@@ -84,3 +109,140 @@ def test_the_status_floors_come_from_the_environment(monkeypatch) -> None:
         Settings(admin_token="x", look_alike_percentile=101)
     with pytest.raises(ValidationError, match="unprobed_min_inliers"):
         Settings(admin_token="x", unprobed_min_inliers=-1)
+
+
+
+@dataclasses.dataclass
+class _Trained:
+    settings: Settings
+    session_factory: sessionmaker[Session]
+    building_id: int
+    serving: ServingIndex
+    textures: dict[str, np.ndarray]
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory: pytest.TempPathFactory) -> Iterator[_Trained]:
+    """One building of places a - b - c, two photos each, trained once for the module
+    (about 1.5 s) on a SQLite file: these cases call the service, not a database feature."""
+    url = f"sqlite:///{Path(tmp_path_factory.mktemp('localization')) / 'wayfinder.db'}"
+    migrate_to_head(url)
+    settings = Settings(database_url=url, admin_token="x")
+    engine = create_engine_from_settings(settings)
+    session_factory = create_session_factory(engine)
+    textures = {tag: scenes.place_texture(300 + p) for p, tag in enumerate("abc")}
+    with session_scope(session_factory) as session:
+        building_id = buildings.create_building(session, "Audited").id
+        graph.replace_graph(session, building_id, [graph.NodeSpec(t, t.upper()) for t in "abc"],
+                            [graph.EdgeSpec("a", "b", 10), graph.EdgeSpec("b", "c", 12)])
+        items = [images.IngestItem(f"{tag}{i}.jpg", scenes.encode_jpeg(view), tag, f"w{tag}", i + 1)
+                 for p, tag in enumerate("abc") for i, view in enumerate(scenes.sequence(textures[tag], 50 + p, 2))]
+        images.ingest(session, settings, building_id, items)
+    _, serving = training.train_building(session_factory, settings, building_id, 30)
+    yield _Trained(settings, session_factory, building_id, serving, textures)
+    engine.dispose()
+
+
+def _localize(trained: _Trained, photos: list[np.ndarray], serving: ServingIndex | None = None,
+              **kwargs: Any) -> dict[str, Any]:
+    registry = IndexRegistry()
+    registry.swap(trained.building_id, serving or trained.serving)
+    with trained.session_factory() as session:
+        return localize(session, trained.settings, registry, trained.building_id,
+                        [(f"p{i}.jpg", scenes.encode_jpeg(p)) for i, p in enumerate(photos)],
+                        graphs=GraphCache(), **kwargs)
+
+
+@pytest.mark.parametrize("raw", ["none", "NONE", " None "])
+def test_tests_none_is_read_in_any_case(raw: str) -> None:
+    # Test names are case-insensitive ("Homography" runs the homography test), so "None"
+    # must run none, not be refused as "'none' stands alone".
+    assert parse_tests(raw, 3) == ()
+    assert parse_tests(" Homography , GRAPH ", 1) == ("homography", "graph")
+
+
+def test_five_photos_are_localized_and_six_are_refused(trained: _Trained) -> None:
+    """``MAX_VIEWS`` (5) is the most a request may send: five photos are a sequence, not a 422."""
+    photos = [scenes.view(trained.textures["b"], seed=60 + i)[0] for i in range(MAX_VIEWS)]
+    body = _localize(trained, photos, threads=1)
+    assert body["tests"]["sequence"]["views"] == MAX_VIEWS and len(body["keypoints"]) == MAX_VIEWS
+    assert body["tag"] == "b"
+    with pytest.raises(InvalidInput, match="send at most 5"):
+        _localize(trained, photos + photos[:1], threads=1)
+
+
+def test_an_index_without_fabmap_refuses_the_scorer_with_a_409(trained: _Trained) -> None:
+    """An index from a release without FAB-MAP asked with scorer=fabmap is the caller's
+    conflict to resolve (train again), not a 500 from the localizer's ValueError."""
+    plain = dataclasses.replace(trained.serving, map_index=dataclasses.replace(
+        trained.serving.map_index, fabmap=None, fabmap_tags=[]))
+    photo = scenes.view(trained.textures["a"], seed=70)[0]
+    with pytest.raises(Conflict, match="trained without FAB-MAP") as refused:
+        _localize(trained, [photo], serving=plain, scorer="fabmap")
+    assert refused.value.status_code == 409
+
+
+def test_a_fabmap_sequences_confidence_is_the_mean_of_its_views_posteriors(trained: _Trained) -> None:
+    """Each view's posterior at its place on the path, averaged: three views that each
+    place "a" give their mean, a probability in 0..1, not their sum."""
+    views = [scenes.view(trained.textures["a"], seed=80 + i)[0] for i in range(3)]
+    alone = [_localize(trained, [v], scorer="fabmap", tests="homography") for v in views]
+    assert [body["tests"]["fabmap"]["best"] for body in alone] == ["a"] * 3
+    walked = _localize(trained, views, scorer="fabmap", threads=1)
+    assert walked["tests"]["sequence"]["path"] == ["a"] * 3
+    mean = sum(body["tests"]["fabmap"]["probability"] for body in alone) / 3
+    assert 0.0 <= walked["confidence"] <= 1.0
+    assert walked["confidence"] == pytest.approx(mean, abs=1e-4), [b["tests"]["fabmap"] for b in alone]
+
+
+def test_a_photo_is_described_as_the_maps_images_were_whatever_the_servers_settings(trained: _Trained) -> None:
+    """The index was trained at long side 640; a server started since with 800 must still
+    describe photos at 640 (else they match nothing), and tf-idf photos get their words by
+    the server's HNSW width while FAB-MAP photos use the exact search (ef_search 0)."""
+    settings = Settings(admin_token="x", feature_long_side=800, query_hnsw_ef_search=24, query_max_keypoints=300)
+    assert trained.serving.map_index.config["features"]["long_side"] == 640
+    tfidf = photo_recipe(trained.serving, settings)
+    assert (tfidf.decode.max_long_side, tfidf.features.long_side) == (640, 640)
+    assert (tfidf.ef_search, tfidf.on_grid) == (24, False)
+    assert tfidf.features.max_keypoints == query_keypoint_cap(trained.serving.map_index.config["features"]
+                                                               ["max_keypoints"], 300)
+    fabmap = photo_recipe(trained.serving, settings, "fabmap")
+    assert (fabmap.decode.max_long_side, fabmap.ef_search) == (640, 0)
+
+
+def test_a_photo_at_the_smallest_native_size_has_its_fine_detail_measured() -> None:
+    """A photo whose long side is ``min_long_side`` (480) is described at its own size,
+    so its finest scale is its own and counts; one pixel smaller it is upscaled, and
+    the interpolation's finest scale says nothing about the photo."""
+    config = features.FeatureConfig()
+    recipe = PhotoRecipe(decode.DecodeConfig(max_long_side=config.long_side), config, 0, False)
+    sharp = scenes.place_texture(5, (480, 360))
+    feats = features.extract(sharp, config, on_grid=False)
+    assert feats.image_size == (480, 360)  # not resized
+    assert photo_quality(sharp, feats, recipe).fine_detail is not None
+    smaller = sharp[:, :479]
+    assert photo_quality(smaller, features.extract(smaller, config, on_grid=False), recipe).fine_detail is None
+
+
+def _chain(n: int) -> BuildingGraph:
+    tags = [f"p{i:02d}" for i in range(n)]
+    return BuildingGraph.from_spec([{"tag": t, "name": t.upper()} for t in tags],
+                                   [{"from": a, "to": b, "steps": 1} for a, b in zip(tags, tags[1:])])
+
+
+def test_candidates_put_the_answer_first_then_rank_by_share_and_keep_ten() -> None:
+    """The graph test may answer with a place that holds less evidence than another, or
+    none: the answer still leads, the rest follow by score, and the scores are shares."""
+    g = _chain(12)
+    scores = {f"p{i:02d}": float(i + 1) for i in range(12)}  # p11 holds the most (12 of 78)
+    scores["gone"] = 100.0  # a tag no longer in the graph counts for nothing
+    ranked = _candidates(g, scores, "p03")
+    assert [c["tag"] for c in ranked] == ["p03", "p11", "p10", "p09", "p08", "p07", "p06", "p05", "p04", "p02"]
+    assert [c["score"] for c in ranked[:3]] == [round(4 / 78, 4), round(12 / 78, 4), round(11 / 78, 4)]
+    assert ranked[0]["name"] == "P03"
+    # An answer without evidence of its own is still the first candidate, at 0; with no
+    # evidence at all its share is 0, not a division by zero.
+    assert [(c["tag"], c["score"]) for c in _candidates(g, {"p01": 3.0, "p02": 1.0}, "p05")] == [
+        ("p05", 0.0), ("p01", 0.75), ("p02", 0.25)]
+    assert _candidates(g, {}, "p05") == [{"tag": "p05", "name": "P05", "score": 0.0}]
+    assert _candidates(g, {}, None) == []

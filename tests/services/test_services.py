@@ -225,6 +225,9 @@ def test_training_describes_the_tiny_frames_of_a_map_of_photos_at_detections(fac
     ({"answered": {"verified": 12}, "right": {"verified": 5}}, False, "12 verified answers and a fit needs 20"),
     ({"answered": {"verified": 111}, "right": {"verified": 0}}, False, "one image of each place"),
     ({"answered": {"verified": 40}, "right": {"verified": 40}}, False, "all 40 of its verified"),
+    # Exactly MIN_FIT_SAMPLES (20) answers are enough to try a fit: not "a fit needs 20".
+    ({"answered": {"verified": 20}, "right": {"verified": 9}}, False, "fitted no model on 20 verified answers, 9 of"),
+    ({"answered": {"verified": 40}, "right": {"verified": 39}}, False, "on 40 verified answers, 39 of them right"),
 ])
 def test_the_confidence_state_says_why_no_model_was_fitted(calibration, fitted, says):
     state = buildings.confidence_state(calibration)
@@ -235,6 +238,20 @@ def test_the_confidence_state_says_why_no_model_was_fitted(calibration, fitted, 
         assert state["note"] is None
     else:
         assert state["note"].startswith("confidences come from a built-in model") and says in state["note"]
+
+
+def test_retrain_advice_needs_more_than_the_changed_share() -> None:
+    """``RETRAIN_CHANGED_SHARE`` (0.5) is a bound to exceed: 50 of 100 images changed since
+    the full training is not yet advice, 51 is (3 added + 1 removed of 8 likewise not)."""
+    def update(added: int, removed: int, at_full: int) -> dict:
+        return {"mode": "incremental", "update": {"mode": "incremental", "images_at_full": at_full,
+                                                  "added_since_full": added, "removed_since_full": removed}}
+
+    at_half = buildings.retrain_advice(update(40, 10, 100))
+    assert at_half[0] is False and at_half[1] is None and at_half[2]["changed_share"] == 0.5
+    assert buildings.retrain_advice(update(3, 1, 8))[0] is False
+    over = buildings.retrain_advice(update(41, 10, 100))
+    assert over[0] is True and "51 images were added or removed" in over[1] and over[2]["changed_share"] == 0.51
 
 
 def _put_graph(session_factory, building_id: int, steps: int, tags=("a", "b")) -> None:
