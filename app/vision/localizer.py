@@ -113,7 +113,7 @@ class LocalizerConfig:
 
     def __post_init__(self) -> None:
         if self.expansion not in EXPANSIONS:
-            # Checked: any other word ran the average expansion, and a report named the typo.
+            # Unchecked, any other word ran the average expansion under the typo's name.
             raise ValueError(f"expansion must be one of {EXPANSIONS}, not {self.expansion!r}")
         if self.graph_winner not in GRAPH_WINNERS:
             raise ValueError(f"graph_winner must be one of {GRAPH_WINNERS}, not {self.graph_winner!r}")

@@ -262,9 +262,10 @@ def _lasted(seconds: float, info: VideoInfo, step_s: float) -> bool:
     """Whether frames that lasted ``seconds`` (by their presentation times) fill the
     container's duration, with the same small shortfall the frame count allows.
 
-    Matroska and WebM store no frame count, so FFmpeg reports their duration times their
-    highest rate: a variable-rate video (a phone slowing down in a dim corridor, a browser's
-    recorder) has fewer frames than that, and is whole. A cut one ends early in time too.
+    Matroska and WebM store no frame count, so FFmpeg reports their duration times the
+    rate it takes for the stream (the first frames' here): a variable-rate video (a phone
+    slowing down in a dim corridor, a browser's recorder) has fewer frames than that, and
+    is whole. A cut one ends early in time too.
     Without usable presentation times ``seconds`` counts frames at the claimed rate, and
     this says what the frame count says.
     """
