@@ -4,10 +4,10 @@ tests, the photo recipe, the candidates and the answer of a small trained buildi
 from __future__ import annotations
 
 import dataclasses
-from typing import Any
 from collections.abc import Iterator
 from dataclasses import replace
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -109,7 +109,6 @@ def test_the_status_floors_come_from_the_environment(monkeypatch) -> None:
         Settings(admin_token="x", look_alike_percentile=101)
     with pytest.raises(ValidationError, match="unprobed_min_inliers"):
         Settings(admin_token="x", unprobed_min_inliers=-1)
-
 
 
 @dataclasses.dataclass
