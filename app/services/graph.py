@@ -93,8 +93,9 @@ def validate_graph(nodes: Sequence[NodeSpec], edges: Sequence[EdgeSpec]) -> None
     for i, node in enumerate(nodes):
         form = unicodedata.normalize("NFKC", node.tag)
         if form in forms:
-            raise InvalidGraph(f"nodes[{i}]: the tag {node.tag!r} is the tag {forms[form]!r} in another Unicode form",
-                               extra={"node": i, "tag": node.tag})
+            # ascii(): the two look the same, so the message shows their code points.
+            raise InvalidGraph(f"nodes[{i}]: the tag {ascii(node.tag)} is the tag {ascii(forms[form])} in another "
+                               "Unicode form", extra={"node": i, "tag": node.tag})
         forms[form] = node.tag
     tags = {node.tag for node in nodes}
     for i, edge in enumerate(edges):

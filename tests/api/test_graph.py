@@ -52,7 +52,7 @@ def test_the_real_example_graph_is_accepted(app_client, admin_headers, building)
     (graph("a", edges=[{"from": "a", "to": "a", "steps": 4}]), "edges[0]"),
     (graph("a", "b\x00"), "nodes[1]: the tag 'b\\x00' contains the control character U+0000 (NUL)"),
     (graph("a", "\x1b[2Jb"), "U+001B"),
-    (graph("caf\u00e9", "cafe\u0301"), "nodes[1]: the tag 'cafe\u0301' is the tag 'caf\u00e9' in another Unicode form"),
+    (graph("caf\u00e9", "cafe\u0301"), "nodes[1]: the tag 'cafe\\u0301' is the tag 'caf\\xe9' in another Unicode form"),
 ])
 def test_invalid_graphs_are_422_naming_the_entry(app_client, admin_headers, building, document, named):
     response = app_client.put(f"/v1/buildings/{building}/graph", json=document, headers=admin_headers)

@@ -44,6 +44,6 @@ def test_two_tags_equal_in_unicode_form_are_refused(other: str) -> None:
     nodes = [NodeSpec("f1/caf\u00e9", "Cafe east"), NodeSpec("f1/hall", "Hall"), NodeSpec(other, "Cafe west")]
     with pytest.raises(InvalidGraph) as caught:
         validate_graph(nodes, [])
-    assert caught.value.detail == f"nodes[2]: the tag {other!r} is the tag 'f1/caf\u00e9' in another Unicode form"
+    assert caught.value.detail == f"nodes[2]: the tag {ascii(other)} is the tag 'f1/caf\\xe9' in another Unicode form"
     assert caught.value.extra == {"node": 2, "tag": other}
     validate_graph(nodes[:2] + [NodeSpec("f1/cafe", "Cafe west")], [])  # a plain "cafe" is another tag
