@@ -269,3 +269,97 @@ def test_an_index_evicted_between_its_refresh_and_its_lookup_still_answers(setti
     resume.set()
     thread.join(30)
     assert [s.building_id for s in answers] == [a]  # it was NotTrained: "no trained index yet"
+
+
+def test_a_lookup_counts_as_a_use_for_the_lru_bound(settings_factory, make_client, admin_headers):
+    """``max_loaded`` evicts the least recently *used* index: a building asked for a
+    moment ago must outlive one only loaded earlier, or a busy building would be
+    reloaded from the database again and again."""
+    from dataclasses import replace
+
+    settings = settings_factory()
+    with make_client(settings) as client:
+        building_id, _ = build_trained(client, admin_headers)
+        serving = client.app.state.registry.get(building_id)
+    registry = IndexRegistry(max_loaded=2)
+    registry.swap(1, replace(serving, building_id=1))
+    registry.swap(2, replace(serving, building_id=2))
+    assert registry.get(1).building_id == 1  # 1 is now the most recently used
+    registry.swap(3, replace(serving, building_id=3))
+    assert registry.loaded_ids() == [1, 3]  # 2 went: loaded after 1, but not used since
+    # A building marked unavailable serves again, and says so, once a new index swaps in.
+    registry.mark_unavailable(1, "stored index 1 could not be loaded: damaged")
+    assert registry.unavailable_ids() == [1]
+    assert registry.swap(1, replace(serving, building_id=1)) is True
+    assert registry.unavailable_ids() == [] and registry.peek(1)[1] is None
+
+
+def test_a_replica_checks_for_newer_versions_every_poll_s_and_a_damaged_one_leaves_it_serving(
+        settings_factory, make_client, admin_headers):
+    """A newer version is looked for only once ``poll_s`` has passed (not on every
+    request), and a newer version that cannot be loaded does not make the building
+    "unavailable" while the older version still serves it."""
+    from sqlalchemy import update as sql_update
+
+    from app.models import MapIndexRecord
+
+    settings = settings_factory()
+    now = [1000.0]
+    with make_client(settings) as trainer:
+        building_id, _ = build_trained(trainer, admin_headers)
+        registry = _registry(settings.database_url, poll_s=60.0, clock=lambda: now[0])
+        assert registry.get(building_id).version == 1
+        job = trainer.post(f"/v1/buildings/{building_id}/train", json={"vocabulary_size": 40}, headers=admin_headers)
+        assert wait_for_job(trainer, job.json()["job_id"], admin_headers)["state"] == "succeeded"
+        now[0] += 59.9
+        assert registry.get(building_id).version == 1  # not due yet
+        now[0] += 0.1  # exactly poll_s since the last check: due
+        assert registry.get(building_id).version == 2
+        job = trainer.post(f"/v1/buildings/{building_id}/train", json={"vocabulary_size": 40}, headers=admin_headers)
+        assert wait_for_job(trainer, job.json()["job_id"], admin_headers)["state"] == "succeeded"
+        with trainer.app.state.session_factory() as session, session.begin():
+            session.execute(sql_update(MapIndexRecord).where(MapIndexRecord.building_id == building_id,
+                                                             MapIndexRecord.version == 3)
+                            .values(blob=b"not an index"))
+    now[0] += 60.0
+    assert registry.get(building_id).version == 2
+    assert registry.unavailable_ids() == [] and registry.peek(building_id)[1] is None
+
+
+def test_a_building_whose_index_was_unavailable_is_forgotten_when_deleted_elsewhere(settings_factory, make_client,
+                                                                                   admin_headers):
+    """Deleted through another process, a building is 404 here too, also when its
+    stored index could not be loaded (not a lasting 409 "unavailable")."""
+    from sqlalchemy import update as sql_update
+
+    from app.errors import IndexUnavailable
+    from app.models import MapIndexRecord
+
+    settings = settings_factory()
+    with make_client(settings) as client:
+        building_id, _ = build_trained(client, admin_headers)
+        with client.app.state.session_factory() as session, session.begin():
+            session.execute(sql_update(MapIndexRecord).where(MapIndexRecord.building_id == building_id)
+                            .values(blob=b"not an index"))
+        registry = _registry(settings.database_url)
+        with pytest.raises(IndexUnavailable):
+            registry.get(building_id)
+        assert client.delete(f"/v1/buildings/{building_id}", headers=admin_headers).status_code == 204
+    with pytest.raises(NotFound):
+        registry.get(building_id)
+    assert registry.unavailable_ids() == []
+
+
+def test_an_index_of_another_building_is_not_loaded_for_this_one(settings_factory, make_client, admin_headers):
+    """A serving_index_id pointing at another building's record (a bad restore, a hand
+    edit) must not make this building answer with the other building's places."""
+    from app.serving import load_serving_index
+
+    settings = settings_factory()
+    with make_client(settings) as client:
+        a, _ = build_trained(client, admin_headers, name="A")
+        b, _ = build_trained(client, admin_headers, name="B")
+        with client.app.state.session_factory() as session:
+            index_of_a = load_serving_index(session, a, client.app.state.registry.get(a).index_id).index_id
+            with pytest.raises(LookupError, match=f"index {index_of_a} does not exist"):
+                load_serving_index(session, b, index_of_a)

@@ -304,3 +304,34 @@ def test_an_image_uploaded_after_the_newest_was_deleted_gets_a_new_id_and_is_ind
     assert newest not in served.image_ids.tolist() and added[0] in served.image_ids.tolist()
     body = _localize(client, building_id, scenes.view(info.textures["place-new"], seed=4243)[0])
     assert body["tag"] == "place-new" and body["matches"][0]["image_id"] == added[0]
+
+
+def test_an_incremental_training_never_replaces_a_full_one_committed_meanwhile(trained_building) -> None:
+    """An update is built on the index that served when it started. A full training that
+    commits meanwhile (the CLI beside a server) must win: the update is a Conflict. An
+    update handed a stale in-memory base extends the index that serves now instead."""
+    import pytest
+
+    from app.errors import Conflict
+    from app.services.training import train_building, update_building
+
+    client, building_id, info = trained_building
+    factory, settings = client.app.state.session_factory, client.app.state.settings
+    stale = client.app.state.registry.peek(building_id)[0]
+    assert (stale.version, stale.map_index.quantizer.size) == (1, 50)
+    _add_place(client, building_id, info, "place-new", seed=4242, views=1)
+    full: list = []
+
+    def progress(fraction: float, message: str) -> None:
+        if message.startswith("quantizing") and not full:  # after it read the serving index
+            full.append(train_building(factory, settings, building_id, vocabulary_size=40)[0])
+
+    with pytest.raises(Conflict, match="changed during the update"):
+        update_building(factory, settings, building_id, progress=progress, base=stale)
+    with factory() as session:
+        assert session.scalars(select(MapIndexRecord.version).where(
+            MapIndexRecord.building_id == building_id).order_by(MapIndexRecord.version)).all() == [1, 2]
+    result, _ = update_building(factory, settings, building_id, base=stale)
+    assert (result.version, result.base_index_id, result.vocabulary_id) == (3, full[0].index_id,
+                                                                            full[0].vocabulary_id)
+    assert (result.vocabulary_size, result.images_added, result.n_images) == (40, 0, 7)

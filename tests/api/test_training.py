@@ -228,3 +228,71 @@ def test_stale_running_jobs_are_queued_again_then_failed_after_three_runs(settin
         assert second.state == "failed" and second.error.startswith(INTERRUPTED) and "3 times" in second.error
         assert third.state == "running"  # its heartbeat is fresh: another worker is on it
     assert runner.requeue_stale() == 0
+
+
+def test_jobs_are_claimed_in_creation_order_and_a_failed_one_says_failed(settings_factory) -> None:
+    """The runner executes queued jobs oldest first (a training queued early must not
+    wait behind later ones), and a job that fails reads "failed" everywhere, not "done"."""
+    from app.db import create_engine_from_settings, create_session_factory, session_scope
+    from app.models import Building, Job
+    from app.services.jobs import JobRunner, create_job
+
+    factory = create_session_factory(create_engine_from_settings(settings_factory()))
+    with session_scope(factory) as session:
+        session.add(Building(name="Order"))
+        session.flush()
+        ids = [create_job(session, f"kind-{i}", None, {}).id for i in range(3)]
+    runner = JobRunner(factory, None, {}, heartbeat_s=0.5)
+    first = runner._claim_next()
+    assert first is not None and first.id == ids[0]
+    runner._run(first)  # no handler for "kind-0"
+    with session_scope(factory) as session:
+        job = session.get(Job, ids[0])
+        assert (job.state, job.message, job.error) == ("failed", "failed", "unknown job kind 'kind-0'")
+        assert job.result is None and job.finished_at is not None
+    assert [runner._claim_next().id for _ in range(2)] == ids[1:]
+
+
+def test_a_running_training_blocks_image_deletion_and_a_second_training(trained_building) -> None:
+    """While a training job runs (not only while it is queued) it reads the building's
+    images: deleting one is a 409, and a second training is a 409 naming the running job."""
+    from app.db import session_scope
+
+    client, building_id, info = trained_building
+    client.app.state.job_runner.stop()
+    with session_scope(client.app.state.session_factory) as session:
+        running = jobs.create_job(session, "train", building_id, {"vocabulary_size": 20})
+        running.state = "running"
+        job_id = running.id
+    image_id = info.images[info.tags[0]][0]
+    response = client.delete(f"/v1/buildings/{building_id}/images/{image_id}", headers=info.headers)
+    assert response.status_code == 409 and f"job {job_id}" in response.json()["detail"]
+    second = client.post(f"/v1/buildings/{building_id}/train", json={}, headers=info.headers)
+    assert second.status_code == 409 and second.json()["job_id"] == job_id
+
+
+def test_an_image_deleted_during_a_full_training_fails_it_and_stores_nothing(trained_building) -> None:
+    """Training reads the images, then stores the index; one deleted in between (the CLI
+    training beside a server) must not end up in the new index: Conflict, version 1 stays."""
+    from sqlalchemy import select
+
+    from app.db import session_scope
+    from app.errors import Conflict
+    from app.serving import IndexRegistry
+    from app.services.images import delete_image
+    from app.services.training import train_building
+
+    client, building_id, info = trained_building
+    factory, settings = client.app.state.session_factory, client.app.state.settings
+    victim = info.images[info.tags[0]][0]
+
+    def progress(fraction: float, message: str) -> None:
+        if message == "saving":
+            with session_scope(factory) as session:
+                delete_image(session, IndexRegistry(), building_id, victim)
+
+    with pytest.raises(Conflict, match=f"deleted during training \\(e.g. {victim}\\)"):
+        train_building(factory, settings, building_id, vocabulary_size=30, progress=progress)
+    with factory() as session:
+        assert session.scalars(select(MapIndexRecord.version).where(
+            MapIndexRecord.building_id == building_id)).all() == [1]
