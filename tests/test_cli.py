@@ -262,3 +262,74 @@ def test_import_and_train_against_a_server(tmp_path, settings_factory, capsys):
     finally:
         server.should_exit = True
         thread.join(20)
+
+
+def test_argument_bounds_are_inclusive() -> None:
+    """--vocabulary-size takes exactly POST /train's 2..200000 and --port 0..65535: the
+    edges themselves are valid, one step past them is a usage error."""
+    from app.cli import build_parser
+
+    parser = build_parser()
+    for size in (2, 200_000):
+        assert parser.parse_args(["train", "T", "--vocabulary-size", str(size)]).vocabulary_size == size
+    for port in (0, 65535):
+        assert parser.parse_args(["serve", "--port", str(port)]).port == port
+
+
+@pytest.mark.parametrize("argv,says", [
+    (["train", "Tower", "--vocabulary-size", "1"], "argument --vocabulary-size: 1 is outside 2..200000"),
+    (["train", "Tower", "--vocabulary-size", "200001"], "argument --vocabulary-size: 200001 is outside 2..200000"),
+])
+def test_argument_bounds_one_past_the_edge_are_usage_errors(argv: list[str], says: str, capsys) -> None:
+    with pytest.raises(SystemExit) as stopped:
+        main(argv)
+    assert stopped.value.code == 2 and says in capsys.readouterr().err
+
+
+def test_argument_combinations_are_refused_before_any_work(tmp_path: Path, database_factory, monkeypatch,
+                                                           capsys) -> None:
+    """--batch 0 would never upload (1 is the smallest batch), and an incremental training
+    keeps its vocabulary, so a size for it is a mistake to name, not to ignore."""
+    monkeypatch.setenv("WAYFINDER_DATABASE_URL", database_factory("cli"))
+    manifest = tmp_path / "empty.csv"
+    manifest.write_text("path,tag\n")
+    graph = tmp_path / "graph.json"
+    graph.write_text(json.dumps(graph_for(["hall"])))
+    assert main(["import", "Tower", str(manifest), "--graph", str(graph), "--batch", "0"]) == 2
+    assert "--batch must be at least 1" in capsys.readouterr().err
+    assert _building_names() == []
+    assert main(["import", "Tower", str(manifest), "--graph", str(graph), "--batch", "1"]) == 0
+    capsys.readouterr()
+    assert main(["train", "Tower", "--mode", "incremental", "--vocabulary-size", "40"]) == 2
+    assert "--vocabulary-size applies to a full training" in capsys.readouterr().err
+
+
+def test_walk_folder_frames_are_chosen_by_suffix_in_any_case(tmp_path: Path) -> None:
+    """A camera's IMG_0001.JPG is a frame as much as a.jpg; other files are not, and the
+    frames go in name order."""
+    import argparse
+
+    from app.cli import _walk_inputs
+
+    folder = tmp_path / "frames"
+    folder.mkdir()
+    for name in ("b.png", "A.JPG", "c.Jpeg", "notes.txt"):
+        (folder / name).write_bytes(b"x")
+    args = argparse.Namespace(path=folder, propose=False, tag="hall", segments=None)
+    video, frames, segments = _walk_inputs(args)
+    assert video is None and segments is None
+    assert [name for name, _ in frames] == ["A.JPG", "b.png", "c.Jpeg"]
+
+
+def test_manifest_rows_need_a_tag_and_one_file_one_frame(tmp_path: Path) -> None:
+    """A row without a tag is refused by line; the same file twice with the same tag but
+    another walk or frame is ambiguous (stored once, which order?) and refused too."""
+    manifest, _ = write_dataset(tmp_path / "data", views=1)
+    for name, text, refusal in [
+        ("untagged.csv", "path,tag\nimages/hall_1.jpg, \n", "untagged.csv:2: path and tag are required"),
+        ("frames.csv", "path,tag,frame\nimages/hall_1.jpg,hall,1\nimages/hall_1.jpg,hall,2\n",
+         "frames.csv:3: 'images/hall_1.jpg' is also on line 2"),
+    ]:
+        (manifest.parent / name).write_text(text)
+        with pytest.raises(CliError, match=refusal):
+            read_manifest(manifest.parent / name)

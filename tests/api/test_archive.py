@@ -411,3 +411,37 @@ def test_an_index_config_that_reading_the_building_cannot_use_is_refused(source,
         assert response.status_code == 422 and "index" in response.json()["detail"]
         assert client.get("/v1/buildings", headers=HEADERS).status_code == 200
         assert client.get("/v1/buildings", headers=HEADERS).json()["buildings"] == []
+
+
+def test_manifest_fields_that_disagree_with_the_archive_are_refused(source: Source, target) -> None:
+    """Each fault leaves every member's size and sha256 in ``files`` right, so only the
+    per-image checks can see it: a byte_size or sha256 that is not the image's (the row
+    would store a wrong size or a hash that breaks duplicate detection), n_keypoints that
+    the feature blobs do not hold, the same bytes twice, and a boolean format_version."""
+    manifest, members = _members(source.archive)
+    first = manifest["images"][0]
+
+    def edited(edit: Callable[[dict], None]) -> bytes:
+        m = json.loads(json.dumps(manifest))
+        edit(m)
+        return _zip(m, members)
+
+    def twice(m: dict) -> None:
+        m["images"].append({**m["images"][0], "source_id": max(i["source_id"] for i in m["images"]) + 1000})
+
+    cases = [
+        ("byte_size off by one", edited(lambda m: m["images"][0].update(byte_size=first["byte_size"] + 1)),
+         "do not match its byte_size/sha256"),
+        ("sha256 of other bytes", edited(lambda m: m["images"][0].update(sha256=hashlib.sha256(b"other").hexdigest())),
+         "do not match its byte_size/sha256"),
+        ("n_keypoints off by one", edited(lambda m: m["images"][0]["features"].update(
+            n_keypoints=first["features"]["n_keypoints"] + 1)), "n_keypoints says"),
+        ("same bytes twice", edited(twice), "the same bytes as images[0]"),
+        ("boolean format_version", edited(lambda m: m.update(format_version=True)), "unknown format_version True"),
+    ]
+    with target() as client:
+        for label, archive, fragment in cases:
+            response = _import(client, archive)
+            assert response.status_code == 422, (label, response.text)
+            assert fragment in response.json()["detail"], (label, response.json())
+            assert client.get("/v1/buildings", headers=HEADERS).json()["buildings"] == [], label

@@ -262,6 +262,8 @@ def test_propose_then_confirm_learns_a_new_place(learning_building, tmp_path):
             assert not segment["matched"] and segment["tag"] is None, segments
     assert segments[0]["matched"] and segments[0]["confidence"] >= 0.8 and segments[0]["name"]
     assert segments[0]["start_s"] == 0.0 and segments[-1]["end_s"] == 4.5
+    # The segments tile the walk: each ends where the next starts (the times the mapper confirms by).
+    assert len(segments) >= 2 and [s["end_s"] for s in segments[:-1]] == [s["start_s"] for s in segments[1:]]
     assert proposal["matched"] and proposal["unmatched"]
     # The mapper can look at a proposed key frame before naming the place.
     content = client.get(f"/v1/buildings/{building_id}/walks/{walk['id']}/keyframes/{segments[-1]['keyframes'][0]}"

@@ -287,3 +287,45 @@ def test_restore_refuses_while_another_process_has_the_database_open(settings_fa
         holder.kill()
         holder.wait(10)
     assert main(["restore", str(backup)]) == 0
+
+
+def test_restore_refuses_a_head_database_missing_a_table(settings_factory, tmp_path: Path, monkeypatch,
+                                                         capsys) -> None:
+    """At the head revision yet without one of its tables (dropped by hand, a half-made
+    copy): restoring it would leave a server failing on every request that needs it."""
+    settings = settings_factory()
+    monkeypatch.setenv("WAYFINDER_DATABASE_URL", settings.database_url)
+    partial = _wayfinder_db(tmp_path / "partial.db")
+    with closing(sqlite3.connect(partial)) as connection, connection:
+        connection.execute("DROP TABLE walk_keyframes")
+    before = _sha256(_file_of(settings))
+    assert main(["restore", str(partial)]) == 2
+    assert "is not a Wayfinder database (missing table(s): walk_keyframes)" in capsys.readouterr().err
+    assert _sha256(_file_of(settings)) == before
+
+
+def test_restore_removes_the_replaced_databases_write_ahead_log(settings_factory, tmp_path: Path, monkeypatch,
+                                                                capsys) -> None:
+    """A -wal left beside the live file (a crash) belongs to the database being replaced;
+    were it kept, SQLite would replay its pages onto the restored file."""
+    settings = settings_factory()
+    live = _file_of(settings)
+    monkeypatch.setenv("WAYFINDER_DATABASE_URL", settings.database_url)
+    backup = tmp_path / "blank.db"
+    backup_database(settings.database_url, backup)
+    wal = Path(f"{live}-wal")
+    connection = sqlite3.connect(live)
+    try:
+        connection.execute("PRAGMA journal_mode=WAL")
+        connection.execute("PRAGMA wal_autocheckpoint=0")
+        with connection:
+            connection.execute("INSERT INTO buildings (name, created_at) VALUES ('Stale', CURRENT_TIMESTAMP)")
+        stale = wal.read_bytes()
+    finally:
+        connection.close()
+    wal.write_bytes(stale)
+    assert main(["restore", str(backup)]) == 0
+    capsys.readouterr()
+    assert not wal.exists()
+    with closing(sqlite3.connect(live)) as connection:
+        assert connection.execute("SELECT count(*) FROM buildings").fetchone()[0] == 0

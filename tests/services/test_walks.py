@@ -11,7 +11,7 @@ from sqlalchemy import func, select
 from app.cli import main as cli_main
 from app.db import create_engine_from_url, create_session_factory, session_scope
 from app.errors import Conflict, InvalidInput, NotTrained
-from app.models import Image, Job, Walk, WalkUpload
+from app.models import Image, Job, Node, Walk, WalkKeyframe, WalkUpload
 from app.services import buildings, graph, jobs, walks
 from app.serving import IndexRegistry
 from tests.utils import scenes
@@ -141,3 +141,111 @@ def test_cli_local_mode(tmp_path, database_factory, monkeypatch, capsys):
     assert cli_main(["walk", str(folder), "--building", "Local Tower", "--tag", "nowhere"]) == 2
     assert "nowhere" in capsys.readouterr().err
     assert cli_main(["walk", str(folder), "--building", "Local Tower"]) == 2
+
+
+def test_parse_segments_limits_are_exact() -> None:
+    """The documented bounds (1000 entries, tags of 1..200 visible characters) hold at the
+    edge: one more entry or character is refused, a blank tag never names a place."""
+    def entries(n: int, tag: str = "a") -> str:
+        return json.dumps([{"start_s": i, "end_s": i + 1, "tag": tag} for i in range(n)])
+
+    assert len(walks.parse_segments(entries(1000))) == 1000
+    with pytest.raises(InvalidInput, match="the limit is 1000"):
+        walks.parse_segments(entries(1001))
+    assert walks.parse_segments(entries(1, "t" * 200))[0].tag == "t" * 200
+    for tag in ("t" * 201, "   "):
+        with pytest.raises(InvalidInput, match=r"segments\[0\]\.tag must be a non-empty string"):
+            walks.parse_segments(entries(1, tag))
+
+
+def _small_still(seed: int) -> bytes:
+    return scenes.encode_jpeg(scenes.place_texture(seed, (160, 120)))
+
+
+def test_create_walk_request_checks_at_their_edges(database) -> None:
+    """Three stills at the default 1 fps span 0..2 s: a segment may start at 2.0 s (the
+    last frame is in it) but not after; learn=propose with a tag is a 422 for the
+    mapper, not "train first"; a blank name falls back to walk-<id>."""
+    settings, factory = database
+    assert settings.walk_frames_fps == 1.0
+    stills = [walks.Upload(f"f{i}.jpg", _small_still(30 + i)) for i in range(3)]
+    registry = IndexRegistry()
+    with session_scope(factory) as session:
+        building_id = buildings.create_building(session, "Edge Tower").id
+        graph.replace_graph(session, building_id, [graph.NodeSpec("hall", "Hall")], [])
+    late = [walks.Segment(2.01, 3.0, "hall")]
+    with pytest.raises(InvalidInput, match=r"after the walk's end \(2\.00 s"), session_scope(factory) as session:
+        walks.create_walk(session, settings, registry, building_id, segments=late, files=stills)
+    with pytest.raises(InvalidInput, match="learn=propose takes an untagged"), session_scope(factory) as session:
+        walks.create_walk(session, settings, registry, building_id, mode="propose", tag="hall", files=stills)
+    at_end = [walks.Segment(2.0, 3.0, "hall")]
+    with session_scope(factory) as session:
+        walk = walks.create_walk(session, settings, registry, building_id, segments=at_end, files=stills, name="  ")
+        assert walk.name == f"walk-{walk.id}"
+
+
+def test_untagged_segments_skip_the_rest_and_each_keeps_its_first_frame(database) -> None:
+    """Six near-identical frames (one scene, JPEG qualities differ; GIST barely moves):
+    segments hall [0, 2) and lift [2, 4) without a walk tag. Frames 4 and 5 lie outside
+    every segment and are skipped; lift's first frame is kept although it looks like hall's
+    key frame, because a new place starts a new key-frame selection."""
+    settings, factory = database
+    scene = scenes.place_texture(41, (320, 240))
+    stills = [walks.Upload(f"f{i}.jpg", scenes.encode_jpeg(scene, quality=80 + i)) for i in range(6)]
+    registry = IndexRegistry()
+    with session_scope(factory) as session:
+        building_id = buildings.create_building(session, "Skip Tower").id
+        graph.replace_graph(session, building_id, [graph.NodeSpec("hall", "Hall"), graph.NodeSpec("lift", "Lift")],
+                            [])
+        segments = [walks.Segment(0.0, 2.0, "hall"), walks.Segment(2.0, 4.0, "lift")]
+        walk = walks.create_walk(session, settings, registry, building_id, segments=segments, files=stills)
+        walk_id, job_id = walk.id, walk.job_id
+    context = jobs.JobContext(factory, settings, registry)
+    result = walks.run_walk_job(context, jobs.JobSpec(job_id, walks.WALK, building_id, {"walk_id": walk_id}),
+                                lambda fraction, message: None)
+    assert result["frames_seen"] == 6 and result["frames_kept"] == 2
+    assert [(s["tag"], s["frames_seen"], s["frames_kept"]) for s in result["segments"]] == \
+        [("hall", 2, 1), ("lift", 2, 1)]
+    assert "outside_segments" not in result and "tagged" not in result
+    with factory() as session:
+        assert sorted(session.execute(select(Image.order, Node.tag).join(Node, Node.id == Image.node_id)).all()) == [(0, "hall"), (2, "lift")]
+
+
+def _proposed_walk(factory) -> tuple[int, int]:
+    """A walk as the propose job leaves it: two proposed segments of one key frame each."""
+    with session_scope(factory) as session:
+        building_id = buildings.create_building(session, "Confirm Tower").id
+        graph.replace_graph(session, building_id, [graph.NodeSpec("hall", "Hall")], [])
+        segments = [{"index": i, "matched": False, "tag": None, "name": None, "keyframes": [i], "statuses": {},
+                     "start_s": float(i), "end_s": float(i + 1), "frames": 1, "confidence": 0.0} for i in range(2)]
+        walk = Walk(building_id=building_id, name="trial", mode="propose", source="files", state="proposed",
+                    proposal={"segments": segments})
+        session.add(walk)
+        session.flush()
+        for i in range(2):
+            session.add(WalkKeyframe(walk_id=walk.id, position=i, frame=i, timestamp_s=float(i), segment=i,
+                                     filename=f"k{i}.jpg", content=_small_still(70 + i)))
+        return building_id, walk.id
+
+
+def test_confirm_refuses_bad_decisions_and_reports_skips(database) -> None:
+    """Index == number of segments is out of range, a segment listed twice or a new place
+    given twice is a 422 (nothing stored); an explicit skip is reported as "skip"."""
+    settings, factory = database
+    building_id, walk_id = _proposed_walk(factory)
+    place = walks.NewPlaceSpec("annex", "Annex")
+    bad = [
+        ([walks.Decision(2, tag="hall")], r"segments\[0\]\.index 2 is not a proposed segment \(0\.\.1\)"),
+        ([walks.Decision(0, tag="hall"), walks.Decision(0, skip=True)], "segment 0 is listed twice"),
+        ([walks.Decision(0, new_place=place), walks.Decision(1, new_place=place)], "'annex' is given twice"),
+    ]
+    for decisions, words in bad:
+        with pytest.raises(InvalidInput, match=words), session_scope(factory) as session:
+            walks.confirm_walk(session, settings, building_id, walk_id, decisions)
+    assert _count(factory, Image) == 0
+    with session_scope(factory) as session:
+        walk = walks.confirm_walk(session, settings, building_id, walk_id,
+                                  [walks.Decision(0, tag="hall"), walks.Decision(1, skip=True)])
+        assert [(s["action"], s["tag"], s["stored"]) for s in walk.result["segments"]] == \
+            [("tag", "hall", 1), ("skip", None, 0)]
+    assert _count(factory, Image) == 1
