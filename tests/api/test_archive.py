@@ -253,14 +253,12 @@ def _tamper(source: Source) -> list[tuple[str, bytes, int, str]]:
 
     case("index blob damaged", 422, "index blob is unreadable", damage_blob)
 
-    def edit_blob_meta(edit: Callable[[dict], None]) -> Callable[[dict, dict[str, bytes]], None]:
+    def edit_blob(edit: Callable[[dict[str, np.ndarray]], None]) -> Callable[[dict, dict[str, bytes]], None]:
         # Reaches into MapIndex.to_bytes()'s npz layout to make parts that are each well-formed disagree.
         def apply(m: dict, z: dict[str, bytes]) -> None:
             with np.load(io.BytesIO(z[m["index"]["blob"]])) as npz:
                 arrays = {key: npz[key] for key in npz.files}
-            meta = json.loads(arrays["meta"].tobytes())
-            edit(meta)
-            arrays["meta"] = np.frombuffer(json.dumps(meta).encode(), np.uint8)
+            edit(arrays)
             buffer = io.BytesIO()
             np.savez(buffer, **arrays)
             z[m["index"]["blob"]] = buffer.getvalue()
@@ -268,10 +266,24 @@ def _tamper(source: Source) -> list[tuple[str, bytes, int, str]]:
 
         return apply
 
+    def edit_blob_meta(edit: Callable[[dict], None]) -> Callable[[dict, dict[str, bytes]], None]:
+        def edit_meta(arrays: dict[str, np.ndarray]) -> None:
+            meta = json.loads(arrays["meta"].tobytes())
+            edit(meta)
+            arrays["meta"] = np.frombuffer(json.dumps(meta).encode(), np.uint8)
+
+        return edit_blob(edit_meta)
+
+    def word_past_the_vocabulary(arrays: dict[str, np.ndarray]) -> None:
+        arrays["words"] = arrays["words"].copy()
+        arrays["words"][0] = 50  # image 0's first word; the 50 words are 0..49
+
     case("index has fewer tags than images", 422, "index: 5 tags for 6 images",
          edit_blob_meta(lambda meta: meta["tags"].pop()))
     case("index tags disagree with the manifest", 422, "is tagged 'place-2' in the index but 'place-0'",
          edit_blob_meta(lambda meta: meta["tags"].__setitem__(0, "place-2")))
+    case("index word id past the vocabulary", 422, "row 0 has word ids outside the 50-word vocabulary",
+         edit_blob(word_past_the_vocabulary))
     case("index calibration unusable", 422, "cannot answer a test query",
          edit_blob_meta(lambda meta: meta.update(calibration={"verified": 5, "unverified": 5})))
     kp = first["features"]["keypoints"]

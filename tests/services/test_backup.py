@@ -18,7 +18,7 @@ from app.cli import main
 from app.config import Settings
 from app.db import create_engine_from_settings, create_session_factory, head_revision, migrate_to_head, session_scope
 from app.models import Building, Node
-from app.services.backup import backup_database
+from app.services.backup import backup_database, sqlite_file
 from tests.conftest import ADMIN_TOKEN, build_trained
 from tests.utils.questions import probe_questions
 
@@ -159,6 +159,16 @@ def test_restore_refuses_what_is_not_a_current_wayfinder_database(settings_facto
     two_heads = _wayfinder_db(tmp_path / "two_heads.db")
     with sqlite3.connect(two_heads) as connection:
         connection.execute("INSERT INTO alembic_version (version_num) VALUES ('0000_other')")
+    inconsistent = _wayfinder_db(tmp_path / "inconsistent.db")
+    with closing(sqlite3.connect(inconsistent)) as connection, connection:
+        connection.execute("CREATE TABLE t (a INTEGER, b INTEGER)")
+        connection.execute("CREATE INDEX ix_t_a ON t (a)")
+        connection.executemany("INSERT INTO t VALUES (?, ?)", [(i, 100 + i) for i in range(10)])
+    with closing(sqlite3.connect(inconsistent)) as connection, connection:
+        # Every page still reads, but the index no longer matches its table: only SQLite's
+        # integrity_check sees it.
+        connection.execute("PRAGMA writable_schema = ON")
+        connection.execute("UPDATE sqlite_master SET sql = 'CREATE INDEX ix_t_a ON t (b)' WHERE name = 'ix_t_a'")
     damaged = _wayfinder_db(tmp_path / "damaged.db")
     data = bytearray(damaged.read_bytes())
     data[4096:] = b"\x55" * (len(data) - 4096)  # page 1 (the schema) survives; every table's pages do not
@@ -171,6 +181,7 @@ def test_restore_refuses_what_is_not_a_current_wayfinder_database(settings_facto
         (old, "is at migration '0000_older'"),
         (two_heads, "has no single migration revision"),
         (damaged, "damaged.db"),
+        (inconsistent, "inconsistent.db failed the integrity check: row 1 missing from index ix_t_a"),
         (tmp_path / "missing.db", "does not exist"),
     ]
     before = _sha256(live)
@@ -260,6 +271,16 @@ def test_in_memory_database_cannot_be_backed_up(url, tmp_path):
 
     with pytest.raises(InvalidInput, match="not an SQLite file"):
         backup_database(url, tmp_path / "x.db")
+
+
+def test_a_uri_filename_is_not_taken_for_a_file() -> None:
+    # SQLite reads "file:..." as a URI (an in-memory database, a read-only mode); taken for a
+    # path, a restore would write a new file literally named "file:wayfinder.db?mode=memory".
+    from app.errors import InvalidInput
+
+    with pytest.raises(InvalidInput, match="not an SQLite file"):
+        sqlite_file("sqlite:///file:wayfinder.db?mode=memory&uri=true")
+    assert sqlite_file("sqlite:///data/wayfinder.db") == Path("data/wayfinder.db")
 
 
 
