@@ -16,8 +16,8 @@ from app.serving import IndexRegistry
 from app.text import control_character
 from app.vision import confidence, localizer
 
-__all__ = ["BuildingInfo", "clean_name", "create_building", "get_building", "hold_building", "find_building", "list_buildings",
-           "describe", "delete_building", "index_state", "retrain_advice", "confidence_state",
+__all__ = ["BuildingInfo", "clean_name", "create_building", "get_building", "hold_building", "find_building",
+           "list_buildings", "describe", "delete_building", "index_state", "retrain_advice", "confidence_state",
            "RETRAIN_CHANGED_SHARE", "RETRAIN_DISTANCE_RATIO", "MIN_ADVICE_DESCRIPTORS",
            "CALIBRATED_LOCALIZER_FIELDS"]
 

@@ -3,14 +3,12 @@ errors, the size limit's boundary, and which building an image belongs to."""
 
 from __future__ import annotations
 
-from collections.abc import Iterator
-
 import pytest
 from sqlalchemy import func, select
 from sqlalchemy.orm import Session, sessionmaker
 
 from app.config import Settings
-from app.db import create_engine_from_settings, create_session_factory, session_scope
+from app.db import session_scope
 from app.errors import Conflict, InvalidImage, NotFound, PayloadTooLarge
 from app.models import Image
 from app.serving import IndexRegistry
@@ -19,14 +17,6 @@ from app.services.images import IngestItem, walk_batches
 from tests.utils import scenes
 
 Factory = tuple[Settings, sessionmaker[Session]]
-
-
-@pytest.fixture
-def factory(settings_factory) -> Iterator[Factory]:
-    settings = settings_factory()
-    engine = create_engine_from_settings(settings)
-    yield settings, create_session_factory(engine)
-    engine.dispose()
 
 
 def _building(session_factory: sessionmaker[Session], name: str) -> int:
@@ -61,8 +51,8 @@ def test_a_walks_batches_are_runs_of_consecutive_positions_of_at_most_size() -> 
     assert list(walk_batches([], 3, lambda r: r.order)) == []
 
 
-def test_of_several_bad_files_the_first_in_upload_order_is_named(factory: Factory) -> None:
-    settings, session_factory = factory
+def test_of_several_bad_files_the_first_in_upload_order_is_named(database: Factory) -> None:
+    settings, session_factory = database
     building_id = _building(session_factory, "Two bad")
     good = scenes.encode_jpeg(scenes.place_texture(1))
     items = [IngestItem("good.jpg", good, "lobby"), IngestItem("first-bad.jpg", b"nope", "lobby"),
@@ -74,9 +64,9 @@ def test_of_several_bad_files_the_first_in_upload_order_is_named(factory: Factor
         assert session.scalar(select(func.count(Image.id))) == 0
 
 
-def test_a_file_of_exactly_the_upload_limit_is_stored(factory: Factory, settings_factory) -> None:
+def test_a_file_of_exactly_the_upload_limit_is_stored(database: Factory, settings_factory) -> None:
     """``WAYFINDER_MAX_UPLOAD_BYTES`` is the largest size allowed, not the first refused."""
-    _, session_factory = factory
+    _, session_factory = database
     building_id = _building(session_factory, "Limit")
     data = scenes.encode_jpeg(scenes.place_texture(2, (160, 120)), quality=50)
     tight = settings_factory(max_upload_bytes=len(data) - 1)
@@ -88,10 +78,10 @@ def test_a_file_of_exactly_the_upload_limit_is_stored(factory: Factory, settings
     assert [r.duplicate for r in stored] == [False]
 
 
-def test_an_image_is_found_and_deleted_only_through_its_own_building(factory: Factory) -> None:
+def test_an_image_is_found_and_deleted_only_through_its_own_building(database: Factory) -> None:
     """Image ids are global: building A's URL with building B's image id must be a 404,
     neither B's photo nor a delete of it."""
-    settings, session_factory = factory
+    settings, session_factory = database
     a, b = _building(session_factory, "A"), _building(session_factory, "B")
     with session_scope(session_factory) as session:
         image_id = images.ingest(session, settings, b, [IngestItem("b.jpg", scenes.encode_jpeg(scenes.place_texture(3)),
@@ -106,9 +96,9 @@ def test_an_image_is_found_and_deleted_only_through_its_own_building(factory: Fa
         assert session.get(Image, image_id) is not None
 
 
-def test_an_image_is_not_deleted_while_its_building_trains(factory: Factory) -> None:
+def test_an_image_is_not_deleted_while_its_building_trains(database: Factory) -> None:
     """The training job reads the building's images; deleting one under it is a 409."""
-    settings, session_factory = factory
+    settings, session_factory = database
     building_id = _building(session_factory, "Training")
     with session_scope(session_factory) as session:
         photo = IngestItem("a.jpg", scenes.encode_jpeg(scenes.place_texture(4)), "lobby")

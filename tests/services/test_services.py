@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 from sqlalchemy import func, select
 
-from app.db import create_engine_from_settings, create_session_factory, session_scope
+from app.db import session_scope
 from app.errors import Conflict, IndexUnavailable, InvalidGraph, NotFound, NotTrained, TooFewImages
 from app.models import Building, Image, ImageFeatures
 from app.services import buildings, graph, images, localization, training
@@ -16,16 +16,8 @@ from app.vision import features
 from tests.utils import scenes
 
 
-@pytest.fixture
-def factory(settings_factory):
-    settings = settings_factory()
-    engine = create_engine_from_settings(settings)
-    yield settings, create_session_factory(engine)
-    engine.dispose()
-
-
-def test_session_scope_rolls_back_on_error(factory):
-    _, session_factory = factory
+def test_session_scope_rolls_back_on_error(database):
+    _, session_factory = database
     with pytest.raises(RuntimeError):
         with session_scope(session_factory) as session:
             buildings.create_building(session, "Rolled back")
@@ -34,9 +26,9 @@ def test_session_scope_rolls_back_on_error(factory):
         assert session.scalar(select(func.count(Building.id))) == 0
 
 
-def _two_places_mapped(factory, name: str) -> int:
+def _two_places_mapped(database, name: str) -> int:
     """A building of places a and b, two photos each; its id."""
-    settings, session_factory = factory
+    settings, session_factory = database
     with session_scope(session_factory) as session:
         building_id = buildings.create_building(session, name).id
         graph.replace_graph(session, building_id, [graph.NodeSpec("a", "A"), graph.NodeSpec("b", "B")], [])
@@ -48,9 +40,9 @@ def _two_places_mapped(factory, name: str) -> int:
     return building_id
 
 
-def test_train_building_synchronously_then_reload(factory):
-    settings, session_factory = factory
-    building_id = _two_places_mapped(factory, "Sync")
+def test_train_building_synchronously_then_reload(database):
+    settings, session_factory = database
+    building_id = _two_places_mapped(database, "Sync")
 
     reports: list[float] = []
     result, serving = training.train_building(session_factory, settings, building_id, 30,
@@ -76,8 +68,8 @@ def test_train_building_synchronously_then_reload(factory):
             load_serving_index(session, building_id, 999)
 
 
-def test_training_refuses_too_few_images_and_unknown_buildings(factory):
-    settings, session_factory = factory
+def test_training_refuses_too_few_images_and_unknown_buildings(database):
+    settings, session_factory = database
     with session_scope(session_factory) as session:
         building_id = buildings.create_building(session, "Small").id
     with pytest.raises(TooFewImages):
@@ -88,10 +80,10 @@ def test_training_refuses_too_few_images_and_unknown_buildings(factory):
         assert session.scalar(select(func.count(Image.id))) == 0
 
 
-def test_an_update_built_on_an_index_that_no_longer_serves_is_refused(factory, monkeypatch):
+def test_an_update_built_on_an_index_that_no_longer_serves_is_refused(database, monkeypatch):
     """A full training that commits while an incremental update saves (after the update
     read the building, before it stored its version) keeps serving: the update is refused."""
-    settings, session_factory = factory
+    settings, session_factory = database
     with session_scope(session_factory) as session:
         building_id = buildings.create_building(session, "Raced").id
         graph.replace_graph(session, building_id, [graph.NodeSpec("a", "A"), graph.NodeSpec("b", "B")], [])
@@ -126,8 +118,8 @@ def test_an_update_built_on_an_index_that_no_longer_serves_is_refused(factory, m
         assert load_serving_index(session, building_id, serving_id).version == 2
 
 
-def test_a_map_too_small_to_calibrate_says_to_map_more(factory):
-    settings, session_factory = factory
+def test_a_map_too_small_to_calibrate_says_to_map_more(database):
+    settings, session_factory = database
     with session_scope(session_factory) as session:
         building_id = buildings.create_building(session, "Two photos").id
         graph.replace_graph(session, building_id, [graph.NodeSpec("a", "A"), graph.NodeSpec("b", "B")], [])
@@ -149,10 +141,10 @@ def _grid_480x360() -> np.ndarray:
                     np.float32)
 
 
-def _photos_and_tiny_frames(factory, name: str, photos: int, frames: int) -> tuple[int, list[int]]:
+def _photos_and_tiny_frames(database, name: str, photos: int, frames: int) -> tuple[int, list[int]]:
     """A building with ``photos`` 640 px photos of place b and ``frames`` 160x120 frames
     of place a; returns (building id, the frames' image ids)."""
-    settings, session_factory = factory
+    settings, session_factory = database
     with session_scope(session_factory) as session:
         building_id = buildings.create_building(session, name).id
         graph.replace_graph(session, building_id, [graph.NodeSpec("a", "A"), graph.NodeSpec("b", "B")], [])
@@ -163,11 +155,11 @@ def _photos_and_tiny_frames(factory, name: str, photos: int, frames: int) -> tup
         return building_id, [r.image.id for r in stored[photos:]]
 
 
-def test_training_describes_a_map_of_mostly_tiny_frames_on_the_grid(factory):
+def test_training_describes_a_map_of_mostly_tiny_frames_on_the_grid(database):
     """Most images are tiny frames, so the index describes every image on the dense grid,
     the two 640 px photos too, and records how; an incremental update keeps the grid."""
-    settings, session_factory = factory
-    building_id, _ = _photos_and_tiny_frames(factory, "Tiny frames", photos=2, frames=3)
+    settings, session_factory = database
+    building_id, _ = _photos_and_tiny_frames(database, "Tiny frames", photos=2, frames=3)
     _, serving = training.train_building(session_factory, settings, building_id, 30)
     config = serving.map_index.config
     assert (config["on_grid"], config["grid_images"], config["described_again"]) == (True, 3, 2)
@@ -185,12 +177,12 @@ def test_training_describes_a_map_of_mostly_tiny_frames_on_the_grid(factory):
     assert updated.map_index.size == 6
 
 
-def test_training_describes_the_tiny_frames_of_a_map_of_photos_at_detections(factory):
+def test_training_describes_the_tiny_frames_of_a_map_of_photos_at_detections(database):
     """Most images are 640 px photos: the index describes the tiny frame at detections
     like them (upscaled to 480 px), which is how a photo is described when asked of it;
     a tiny frame added by an incremental update is described so too."""
-    settings, session_factory = factory
-    building_id, (tiny_id,) = _photos_and_tiny_frames(factory, "Photos", photos=3, frames=1)
+    settings, session_factory = database
+    building_id, (tiny_id,) = _photos_and_tiny_frames(database, "Photos", photos=3, frames=1)
     _, serving = training.train_building(session_factory, settings, building_id, 30)
     config = serving.map_index.config
     assert (config["on_grid"], config["grid_images"], config["described_again"]) == (False, 1, 1)
@@ -272,8 +264,8 @@ def _building_with_a_graph(session_factory, name: str, steps: int) -> int:
     return building_id
 
 
-def test_a_kept_graph_serves_until_the_stored_one_is_replaced(factory):
-    _, session_factory = factory
+def test_a_kept_graph_serves_until_the_stored_one_is_replaced(database):
+    _, session_factory = database
     building_id = _building_with_a_graph(session_factory, "Kept", steps=10)
     graphs = localization.GraphCache()
     first = _kept_graph(session_factory, graphs, building_id)
@@ -293,8 +285,8 @@ def test_a_kept_graph_serves_until_the_stored_one_is_replaced(factory):
     assert graphs.reads == 2
 
 
-def test_a_new_building_with_a_deleted_buildings_id_gets_its_own_graph(factory):
-    _, session_factory = factory
+def test_a_new_building_with_a_deleted_buildings_id_gets_its_own_graph(database):
+    _, session_factory = database
     first_id = _building_with_a_graph(session_factory, "Old", steps=10)
     graphs = localization.GraphCache()
     assert _kept_graph(session_factory, graphs, first_id).link("a", "b").steps == 10
@@ -308,8 +300,8 @@ def test_a_new_building_with_a_deleted_buildings_id_gets_its_own_graph(factory):
     assert (kept.tags, kept.link("x", "y").steps) == (("x", "y"), 99)
 
 
-def test_the_graph_cache_keeps_the_most_recently_used_buildings(factory):
-    _, session_factory = factory
+def test_the_graph_cache_keeps_the_most_recently_used_buildings(database):
+    _, session_factory = database
     ids = [_building_with_a_graph(session_factory, f"B{i}", steps=i + 1) for i in range(3)]
     graphs = localization.GraphCache(max_buildings=2)
     for i, building_id in enumerate(ids):
@@ -330,10 +322,10 @@ def test_the_graph_cache_keeps_the_most_recently_used_buildings(factory):
     ([graph.NodeSpec("a", "A"), graph.NodeSpec("b", "B")], [graph.EdgeSpec("a", "b", 1)] * (graph.MAX_EDGES + 1),
      f"at most {graph.MAX_EDGES} edges"),
 ])
-def test_replace_graph_refuses_what_load_graph_would(factory, nodes, edges, message):
+def test_replace_graph_refuses_what_load_graph_would(database, nodes, edges, message):
     """Every writer (HTTP, CLI, walks, archives) goes through replace_graph, so none can
     store a graph that the route, localize and training reads then refuse."""
-    _, session_factory = factory
+    _, session_factory = database
     building_id = _building_with_a_graph(session_factory, "Checked", steps=10)
     with pytest.raises(InvalidGraph, match=re.escape(message)):
         with session_scope(session_factory) as session:
@@ -342,10 +334,10 @@ def test_replace_graph_refuses_what_load_graph_would(factory, nodes, edges, mess
         assert localization.load_graph(session, building_id).link("a", "b").steps == 10
 
 
-def test_extend_graph_keeps_a_replacement_committed_after_the_caller_read_the_graph(factory):
+def test_extend_graph_keeps_a_replacement_committed_after_the_caller_read_the_graph(database):
     # A walk's confirm reads the graph, a PUT /graph commits, then the confirm adds its new
     # place: built from the confirm's own read, the write undid the PUT (PostgreSQL).
-    _, session_factory = factory
+    _, session_factory = database
     building_id = _building_with_a_graph(session_factory, "Extended", steps=3)
     with session_scope(session_factory) as confirm:
         seen, _ = graph.get_graph(confirm, building_id)
@@ -361,12 +353,12 @@ def test_extend_graph_keeps_a_replacement_committed_after_the_caller_read_the_gr
     assert sorted((a, b, e.steps) for e, a, b in edges) == [("a", "b", 3), ("b", "c", 4), ("n", "a", 2)]
 
 
-def test_a_graph_replaced_under_a_reader_is_read_again_whole(factory):
+def test_a_graph_replaced_under_a_reader_is_read_again_whole(database):
     # Nodes and edges are two statements; a replacement committing between them gave edges
     # whose nodes were not read (a KeyError, 500). Here a replacement commits inside the read.
     from sqlalchemy import event
 
-    _, session_factory = factory
+    _, session_factory = database
     building_id = _building_with_a_graph(session_factory, "Torn", steps=3)
     with session_factory() as reader:
         engine = reader.get_bind()
@@ -388,21 +380,21 @@ def test_a_graph_replaced_under_a_reader_is_read_again_whole(factory):
     assert [n.tag for n in nodes] == ["a", "z"] and [(a, b, e.steps) for e, a, b in edges] == [("a", "z", 9)]
 
 
-def test_a_graph_saved_on_a_building_deleted_meanwhile_is_not_found(factory):
-    _, session_factory = factory
+def test_a_graph_saved_on_a_building_deleted_meanwhile_is_not_found(database):
+    _, session_factory = database
     with pytest.raises(NotFound, match="building 999 does not exist"), session_scope(session_factory) as session:
         graph.replace_graph(session, 999, [graph.NodeSpec("a", "A")], [])
 
 
-def test_two_full_trainings_finishing_together_store_consecutive_versions(factory, monkeypatch):
+def test_two_full_trainings_finishing_together_store_consecutive_versions(database, monkeypatch):
     # On PostgreSQL both read the same last version and one failed on the unique
     # (building, version), unless the building's row is held first; SQLite's write lock
     # always did that. The first training waits inside its last transaction for the
     # second to reach the same point, which the held row does not let it do.
     import threading
 
-    settings, session_factory = factory
-    building_id = _two_places_mapped(factory, "Twice")
+    settings, session_factory = database
+    building_id = _two_places_mapped(database, "Twice")
     store = training._store_serving_record
     inside = threading.Semaphore(0)
     first = threading.Event()

@@ -42,14 +42,6 @@ def test_parse_segments_sorts_and_names_problems():
             walks.parse_segments(raw)
 
 
-@pytest.fixture
-def database(settings_factory):
-    settings = settings_factory()
-    engine = create_engine_from_url(settings.database_url)
-    yield settings, create_session_factory(engine)
-    engine.dispose()
-
-
 def _count(factory, model) -> int:
     with factory() as session:
         return int(session.scalar(select(func.count()).select_from(model)))
@@ -208,7 +200,8 @@ def test_untagged_segments_skip_the_rest_and_each_keeps_its_first_frame(database
         [("hall", 2, 1), ("lift", 2, 1)]
     assert "outside_segments" not in result and "tagged" not in result
     with factory() as session:
-        assert sorted(session.execute(select(Image.order, Node.tag).join(Node, Node.id == Image.node_id)).all()) == [(0, "hall"), (2, "lift")]
+        stored = session.execute(select(Image.order, Node.tag).join(Node, Node.id == Image.node_id)).all()
+        assert sorted(stored) == [(0, "hall"), (2, "lift")]
 
 
 def _proposed_walk(factory) -> tuple[int, int]:
