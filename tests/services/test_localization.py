@@ -194,6 +194,46 @@ def test_a_fabmap_sequences_confidence_is_the_mean_of_its_views_posteriors(train
     assert walked["confidence"] == pytest.approx(mean, abs=1e-4), [b["tests"]["fabmap"] for b in alone]
 
 
+def test_a_fabmap_sequences_candidates_are_its_current_views_posteriors(trained: _Trained) -> None:
+    """A sum of posteriors along a path (how a tf-idf sequence ranks its candidates) is
+    not a probability: at "b" after two views of "a", the candidates stay the current
+    view's posteriors, not "b" 3 parts to "a" 2."""
+    views = [scenes.view(trained.textures[t], seed=84 + i)[0] for i, t in enumerate("baa")]
+    walked = _localize(trained, views, scorer="fabmap", threads=1)
+    assert walked["tests"]["sequence"]["path"] == ["b", "a", "a"]
+    current = _localize(trained, views[:1], scorer="fabmap", threads=1)
+    assert walked["candidates"] == current["candidates"]
+    assert walked["candidates"][0]["tag"] == "b"
+
+
+def test_an_answer_lists_its_ten_best_matches_of_more(trained: _Trained) -> None:
+    """A hall mapped with 11 photos, beside two places of one photo each: ranking alone
+    keeps every hall photo, and the answer lists the 10 best, best first. One walk per photo
+    keeps the training's self-calibration short (no walk is long enough for sequences)."""
+    others = ["lift", "desk"]
+    hall = scenes.place_texture(390)
+    with session_scope(trained.session_factory) as session:
+        building_id = buildings.create_building(session, "Eleven views").id
+        graph.replace_graph(session, building_id, [graph.NodeSpec(t, t.title()) for t in ["hall", *others]],
+                            [graph.EdgeSpec("hall", t, 5) for t in others])
+        items = [images.IngestItem(f"hall{i}.jpg", scenes.encode_jpeg(view), "hall", f"w{i}", 1)
+                 for i, view in enumerate(scenes.sequence(hall, 91, 11))]
+        items += [images.IngestItem(f"{t}.jpg", scenes.encode_jpeg(scenes.view(scenes.place_texture(391 + p), 92)[0]),
+                                    t, f"w{t}", 1) for p, t in enumerate(others)]
+        images.ingest(session, trained.settings, building_id, items)
+    _, serving = training.train_building(trained.session_factory, trained.settings, building_id, 200)
+    registry = IndexRegistry()
+    registry.swap(building_id, serving)
+    photo = scenes.view(hall, seed=93)[0]
+    with trained.session_factory() as session:
+        body = localize(session, trained.settings, registry, building_id, [("p.jpg", scenes.encode_jpeg(photo))],
+                        graphs=GraphCache(), tests="none")
+    assert body["tag"] == "hall"
+    hall_ids = {m["image_id"] for m in body["matches"] if m["tag"] == "hall"}
+    similarities = [m["similarity"] for m in body["matches"]]
+    assert len(hall_ids) == len(similarities) == 10 and similarities == sorted(similarities, reverse=True)
+
+
 def test_a_photo_is_described_as_the_maps_images_were_whatever_the_servers_settings(trained: _Trained) -> None:
     """The index was trained at long side 640; a server started since with 800 must still
     describe photos at 640 (else they match nothing), and tf-idf photos get their words by

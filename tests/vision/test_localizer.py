@@ -9,6 +9,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import itertools
+import types
 
 import numpy as np
 import pytest
@@ -849,6 +850,19 @@ def test_the_graph_test_keeps_the_winner_whatever_its_share(index: MapIndex,
     assert result.tag == "place-2"
     assert result.tests["graph"]["kept_tags"] == ["place-2"]
     assert result.evidence.vote_share == pytest.approx(1.0)
+
+
+def test_the_graph_test_keeps_a_place_at_exactly_the_minimum_share() -> None:
+    """``graph_min_share`` or more keeps a place: B holds 1 of 10 votes, exactly the
+    default 0.1 (1/10 rounds to the same double), and a hair less is rejected."""
+    rows_by_tag = types.SimpleNamespace(tags=["A", "A", "B"])
+    config = LocalizerConfig()
+    assert config.graph_min_share == 0.1
+    for b_votes, kept, kept_rows in ((1.0, ["A", "B"], [0, 1, 2]), (0.999, ["A"], [0, 1])):
+        report: dict[str, dict] = {}
+        supported, rows = localizer._graph_test(rows_by_tag, {"A": 9.0, "B": b_votes}, [0, 1, 2], config, None, report)
+        assert report["graph"]["kept_tags"] == kept == sorted(supported)
+        assert rows == kept_rows
 
 
 def test_early_exit_at_exactly_its_threshold(index: MapIndex, place2: localizer.QueryFeatures) -> None:

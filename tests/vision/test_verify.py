@@ -372,3 +372,21 @@ def test_four_exact_correspondences_are_enough_to_verify(method: str) -> None:
     counts = verify.verify_candidates(query_points, descriptors, [reference_points], [descriptors],
                                       verify.VerifyConfig(method=method))
     assert counts.tolist() == [4]
+
+
+def test_lowes_default_ratio_keeps_a_match_at_084_and_drops_one_at_086() -> None:
+    """The default ratio is 0.85 on distances (not squared ones), for the functions and the
+    configuration alike. Each query row's best reference is at ``r`` times the distance of
+    its second, an orthogonal row (distance sqrt(2)); cosines are set so by hand."""
+    eye = np.eye(8, dtype=np.float32)
+
+    def at_ratio(r: float, axis: int) -> np.ndarray:
+        cosine = 1.0 - r * r  # |q - b|^2 = 2 - 2 cos = r^2 * 2
+        return cosine * eye[axis] + np.sqrt(1.0 - cosine * cosine) * eye[axis + 4]
+
+    query = np.stack([eye[0], eye[1]])
+    reference = np.stack([at_ratio(0.84, 0), at_ratio(0.86, 1), eye[2], eye[3]]).astype(np.float32)
+    assert verify.ratio_matches(query, reference).tolist() == [[0, 0]]
+    assert [p.tolist() for p in verify.batch_ratio_matches(query, [reference])] == [[[0, 0]]]
+    assert verify.ratio_matches(query, reference, 0.87).tolist() == [[0, 0], [1, 1]]
+    assert verify.VerifyConfig().ratio == 0.85
