@@ -1,4 +1,5 @@
-"""Admission control for the CPU-bound localize work: a bounded queue and a per-client rate.
+"""Admission control for the CPU-bound localize work (and the mapper's coverage report, which
+runs the localizer too): a bounded queue and a per-client rate.
 
 ``AdmissionGate`` lets ``workers`` requests compute at once and at most ``queue_depth``
 more wait for a slot. Past that a request is refused at once with ``Overloaded`` (503 and
@@ -60,11 +61,13 @@ class AdmissionGate:
         return max(1, math.ceil(backlog * service_s / self.workers))
 
     @contextmanager
-    def admit(self) -> Iterator[int]:
+    def admit(self, timed: bool = True) -> Iterator[int]:
         """Hold a compute slot for the body of the ``with``; raises ``Overloaded`` when full.
 
         Yields the threads the request may use: ``workers`` divided by the requests
-        computing once it has its slot (itself included), at least 1.
+        computing once it has its slot (itself included), at least 1. ``timed=False``
+        leaves the service time behind Retry-After alone: the coverage report's seconds
+        of self-localization say nothing of how soon a photo's queue drains.
         """
         with self._lock:
             if self._admitted >= self.workers + self.queue_depth:
@@ -97,7 +100,7 @@ class AdmissionGate:
                         self._running -= 1
                         # Only answers: a photo refused in a millisecond says nothing of how
                         # long the queue takes to drain, and many of them made Retry-After 1 s.
-                        if answered:
+                        if answered and timed:
                             self._service_s += _EWMA_WEIGHT * (elapsed - self._service_s)
         finally:
             with self._lock:

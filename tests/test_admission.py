@@ -93,6 +93,18 @@ def test_requests_that_fail_inside_the_gate_leave_the_service_time_alone():
     assert gate.retry_after_s() == 3  # 2 x 1.5 s on one worker, not the 1 s of the failures
 
 
+def test_an_untimed_request_leaves_the_service_time_alone():
+    """The coverage report is admitted untimed: its seconds of work must not tell phones to
+    wait, and its speed must not tell them to hurry. Timed answers do move the estimate."""
+    untimed = AdmissionGate(workers=1, queue_depth=10, initial_service_s=1.5)
+    timed = AdmissionGate(workers=1, queue_depth=10, initial_service_s=1.5)
+    for _ in range(60):
+        with untimed.admit(timed=False), timed.admit():
+            pass
+    untimed._admitted = timed._admitted = 2
+    assert (untimed.retry_after_s(), timed.retry_after_s()) == (3, 1)
+
+
 def test_rate_limiter_refills_with_time_and_keys_are_separate():
     now = [100.0]
     limiter = RateLimiter(per_minute=60, burst=2, clock=lambda: now[0])

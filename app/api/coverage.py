@@ -7,7 +7,7 @@ from typing import Annotated, Any
 from fastapi import APIRouter, Query
 
 from app.api.params import INVALID_REQUEST, BuildingId
-from app.deps import AdminDep, RegistryDep, SessionDep, SettingsDep
+from app.deps import AdminDep, GateDep, RegistryDep, SessionDep, SettingsDep
 from app.schemas.common import ErrorBody
 from app.services import coverage
 
@@ -15,10 +15,11 @@ router = APIRouter(prefix="/v1/buildings/{building_id}", tags=["buildings"],
                    responses={401: {"model": ErrorBody}, 404: {"model": ErrorBody}, **INVALID_REQUEST})
 
 
-@router.get("/coverage", responses={409: {"model": ErrorBody}, 422: {"model": ErrorBody}})
+@router.get("/coverage", responses={409: {"model": ErrorBody}, 422: {"model": ErrorBody}, 503: {"model": ErrorBody}})
 def get_coverage(
     building_id: BuildingId,
     _: AdminDep,
+    gate: GateDep,
     session: SessionDep,
     settings: SettingsDep,
     registry: RegistryDep,
@@ -26,5 +27,10 @@ def get_coverage(
                                            description="images asked per place (default 20)")] = None,
 ) -> dict[str, Any]:
     """Per place: images, walks, features per image and leave-one-out self-localization, with
-    the places it is confused with; ``flags`` says where to take more photos."""
-    return coverage.coverage_report(session, settings, registry, building_id, per_place)
+    the places it is confused with; ``flags`` says where to take more photos.
+
+    Up to 300 localizations: it takes a compute slot as a photo does (503 with Retry-After
+    when the queue is full), so a report asked at a busy time shares the cores with the
+    phones' requests instead of taking them all."""
+    with gate.admit(timed=False) as threads:
+        return coverage.coverage_report(session, settings, registry, building_id, per_place, workers=threads)

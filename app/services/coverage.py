@@ -26,10 +26,10 @@ __all__ = ["MAX_PER_PLACE", "coverage_report", "coverage_report_local", "format_
 MAX_PER_PLACE = 50
 
 
-def _config(settings: Settings, per_place: int | None) -> CoverageConfig:
+def _config(settings: Settings, per_place: int | None, workers: int | None = None) -> CoverageConfig:
     if per_place is not None and not 1 <= per_place <= MAX_PER_PLACE:
         raise InvalidInput(f"per_place must be between 1 and {MAX_PER_PLACE}, got {per_place}")
-    base = CoverageConfig(workers=settings.cpu_workers)
+    base = CoverageConfig(workers=workers or settings.cpu_workers)
     if per_place is None:
         return base
     return CoverageConfig(**{**base.to_dict(), "per_place": per_place,
@@ -37,24 +37,25 @@ def _config(settings: Settings, per_place: int | None) -> CoverageConfig:
 
 
 def _report(session: Session, settings: Settings, building_id: int, serving: ServingIndex,
-            per_place: int | None) -> dict[str, Any]:
+            per_place: int | None, workers: int | None = None) -> dict[str, Any]:
     graph = load_graph(session, building_id)
     report = place_coverage(serving.map_index, adjacency(graph), localizer_config(settings),
-                            _config(settings, per_place), all_tags=graph.tags)
+                            _config(settings, per_place, workers), all_tags=graph.tags)
     return {"building_id": building_id, "index_version": serving.version, **report.to_dict()}
 
 
 def coverage_report(session: Session, settings: Settings, registry: IndexRegistry, building_id: int,
-                    per_place: int | None = None) -> dict[str, Any]:
-    """The report for the building's serving index (server side). Images deleted since it
-    was trained still match from memory until the next training; the report leaves them
-    out, as the CLI's report and a restarted server do, so it counts what is mapped."""
+                    per_place: int | None = None, workers: int | None = None) -> dict[str, Any]:
+    """The report for the building's serving index (server side), on ``workers`` threads
+    (default ``settings.cpu_workers``). Images deleted since it was trained still match
+    from memory until the next training; the report leaves them out, as the CLI's report
+    and a restarted server do, so it counts what is mapped."""
     get_building(session, building_id)
     serving = registry.get(building_id)
     present = set(session.scalars(select(Image.id).where(Image.building_id == building_id)))
     if any(int(image_id) not in present for image_id in serving.map_index.image_ids):
         serving = load_serving_index(session, building_id, serving.index_id)
-    return _report(session, settings, building_id, serving, per_place)
+    return _report(session, settings, building_id, serving, per_place, workers)
 
 
 def coverage_report_local(session_factory: sessionmaker[Session], settings: Settings, building_id: int,

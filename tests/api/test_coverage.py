@@ -64,6 +64,28 @@ def test_coverage_of_an_untrained_building_is_409(app_client, admin_headers):
     assert app_client.get("/v1/buildings/9999/coverage", headers=admin_headers).status_code == 404
 
 
+def test_coverage_takes_a_compute_slot_and_its_share_of_the_threads(settings_factory, make_client, admin_headers):
+    """Up to 300 localizations: with both slots computing and no queue the report is shed
+    as a photo would be (503, Retry-After); beside one running request it gets one thread
+    of the two, not both."""
+    from tests.conftest import build_trained
+
+    with make_client(settings_factory(cpu_workers=2, max_queue_depth=0)) as client:
+        building_id, _ = build_trained(client, admin_headers)
+        gate = client.app.state.admission
+        url = f"/v1/buildings/{building_id}/coverage"
+        with gate.admit():
+            with gate.admit():
+                shed = client.get(url, headers=admin_headers)
+            beside_one = client.get(url, headers=admin_headers)
+        alone = client.get(url, headers=admin_headers)
+    assert shed.status_code == 503 and shed.json()["error"] == "overloaded", shed.text
+    assert int(shed.headers["Retry-After"]) >= 1
+    assert beside_one.status_code == alone.status_code == 200, beside_one.text
+    assert (beside_one.json()["config"]["workers"], alone.json()["config"]["workers"]) == (1, 2)
+    assert gate.admitted == 0
+
+
 def test_flags_name_the_place_and_the_share():
     config = CoverageConfig()
     place = PlaceCoverage("basement3/lefteatspace_east", images=1, walks=1, mean_features=300.0, sampled=0,
