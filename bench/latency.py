@@ -104,6 +104,43 @@ def start_server(db: Path, port: int, dataset: Path, name: str, token: str,
     return server
 
 
+def add_server_arguments(parser: argparse.ArgumentParser, port: int) -> None:
+    """The options that say which server to measure: ``--url`` (with ``--token``), or a
+    server started on ``--db`` at ``--port``; the building by ``--building`` or ``--name``."""
+    parser.add_argument("--url", help="a running server (default: start one on --db)")
+    parser.add_argument("--token", default=os.environ.get("WAYFINDER_ADMIN_TOKEN"), help="admin token for --url")
+    parser.add_argument("--building", type=int, help="building id (default: the one named --name)")
+    parser.add_argument("--name", default=NAME, help=f"building name (default {NAME})")
+    parser.add_argument("--dataset", type=Path, default=DATASET)
+    parser.add_argument("--db", type=Path, default=Path("/tmp/wayfinder-bench/latency.db"),
+                        help="SQLite file of the started server (imported and trained when needed)")
+    parser.add_argument("--port", type=int, default=port)
+
+
+def open_server(args: argparse.Namespace, map_split: str | None = None) -> tuple[str, dict[str, str],
+                                                                                subprocess.Popen | None]:
+    """``(url, headers, started server or None)`` for ``add_server_arguments``'s options."""
+    if args.url:
+        url = args.url.rstrip("/")
+        check_loopback(url)
+        token = args.token
+        server = None
+    else:
+        token = args.token or secrets.token_urlsafe(24)
+        url = f"http://127.0.0.1:{args.port}"
+        server = start_server(args.db.resolve(), args.port, args.dataset, args.name, token, map_split)
+    return url, ({"Authorization": f"Bearer {token}"} if token else {}), server
+
+
+def stop_server(server: subprocess.Popen | None) -> None:
+    if server is not None:
+        server.terminate()
+        try:
+            server.wait(timeout=20)
+        except subprocess.TimeoutExpired:
+            server.kill()
+
+
 def building_id_of(url: str, headers: dict[str, str], name: str) -> int:
     import httpx
 
@@ -213,14 +250,7 @@ def fmt(value: float | None, unit: str = "ms") -> str:
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--url", help="a running server (default: start one on --db)")
-    parser.add_argument("--token", default=os.environ.get("WAYFINDER_ADMIN_TOKEN"), help="admin token for --url")
-    parser.add_argument("--building", type=int, help="building id (default: the one named --name)")
-    parser.add_argument("--name", default=NAME, help=f"building name (default {NAME})")
-    parser.add_argument("--dataset", type=Path, default=DATASET)
-    parser.add_argument("--db", type=Path, default=Path("/tmp/wayfinder-bench/latency.db"),
-                        help="SQLite file of the started server (imported and trained when needed)")
-    parser.add_argument("--port", type=int, default=8765)
+    add_server_arguments(parser, port=8765)
     parser.add_argument("--tests", default=None, help="tests form field (default: every test that applies)")
     parser.add_argument("--requests", type=int, default=40, help="single-client requests (default 40)")
     parser.add_argument("--map-split", default=None,
@@ -229,16 +259,7 @@ def main(argv: list[str] | None = None) -> int:
                              "default: every image, as the localization issue's speed targets say)")
     args = parser.parse_args(argv)
 
-    server = None
-    token = args.token
-    if args.url:
-        url = args.url.rstrip("/")
-        check_loopback(url)
-    else:
-        token = token or secrets.token_urlsafe(24)
-        url = f"http://127.0.0.1:{args.port}"
-        server = start_server(args.db.resolve(), args.port, args.dataset, args.name, token, args.map_split)
-    headers = {"Authorization": f"Bearer {token}"} if token else {}
+    url, headers, server = open_server(args, args.map_split)
     try:
         building_id = args.building or building_id_of(url, headers, args.name)
         manifest = args.dataset / "manifest.csv"
@@ -302,12 +323,7 @@ def main(argv: list[str] | None = None) -> int:
         print(table([[stage, f"{pct(ms, 50):.1f} ms", f"{pct(ms, 95):.1f} ms", str(len(ms))]
                      for stage, ms in stages.items()], ["stage", "p50", "p95", "answers"]))
     finally:
-        if server is not None:
-            server.terminate()
-            try:
-                server.wait(timeout=20)
-            except subprocess.TimeoutExpired:
-                server.kill()
+        stop_server(server)
     return 0
 
 
