@@ -30,7 +30,9 @@ def get_coverage(
     the places it is confused with; ``flags`` says where to take more photos.
 
     Up to 300 localizations: it takes a compute slot as a photo does (503 with Retry-After
-    when the queue is full), so a report asked at a busy time shares the cores with the
-    phones' requests instead of taking them all."""
-    with gate.admit(timed=False) as threads:
-        return coverage.coverage_report(session, settings, registry, building_id, per_place, workers=threads)
+    when the queue is full), and one thread whatever the gate allows, which leaves a core to
+    the phones. On ie-tower-dev a report took as long alone on one thread as on two, and a
+    phone's p50 beside it was 91-102 ms, against 135-137 ms when it ran outside the gate on
+    two (``bench/coverage_contention.py``; README, "Operating Wayfinder")."""
+    with gate.admit(timed=False):
+        return coverage.coverage_report(session, settings, registry, building_id, per_place, workers=1)

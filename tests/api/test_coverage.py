@@ -64,10 +64,10 @@ def test_coverage_of_an_untrained_building_is_409(app_client, admin_headers):
     assert app_client.get("/v1/buildings/9999/coverage", headers=admin_headers).status_code == 404
 
 
-def test_coverage_takes_a_compute_slot_and_its_share_of_the_threads(settings_factory, make_client, admin_headers):
+def test_coverage_takes_a_compute_slot_and_one_thread(settings_factory, make_client, admin_headers):
     """Up to 300 localizations: with both slots computing and no queue the report is shed
-    as a photo would be (503, Retry-After); beside one running request it gets one thread
-    of the two, not both."""
+    as a photo would be (503, Retry-After); admitted, it runs on one thread of the two,
+    alone or not, so that a core stays free for the phones."""
     from tests.conftest import build_trained
 
     with make_client(settings_factory(cpu_workers=2, max_queue_depth=0)) as client:
@@ -82,7 +82,7 @@ def test_coverage_takes_a_compute_slot_and_its_share_of_the_threads(settings_fac
     assert shed.status_code == 503 and shed.json()["error"] == "overloaded", shed.text
     assert int(shed.headers["Retry-After"]) >= 1
     assert beside_one.status_code == alone.status_code == 200, beside_one.text
-    assert (beside_one.json()["config"]["workers"], alone.json()["config"]["workers"]) == (1, 2)
+    assert (beside_one.json()["config"]["workers"], alone.json()["config"]["workers"]) == (1, 1)
     assert gate.admitted == 0
 
 
