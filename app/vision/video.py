@@ -265,7 +265,9 @@ def _lasted(seconds: float, info: VideoInfo, step_s: float) -> bool:
     Matroska and WebM store no frame count, so FFmpeg reports their duration times the
     rate it takes for the stream (the first frames' here): a variable-rate video (a phone
     slowing down in a dim corridor, a browser's recorder) has fewer frames than that, and
-    is whole. A cut one ends early in time too.
+    is whole. A cut one ends early in time too. An MP4 counts its frames exactly and FFmpeg
+    reports their mean rate, so a variable-rate MP4 is whole by its count, and a cut one
+    (its index first, or it would not open) is short by both.
     Without usable presentation times ``seconds`` counts frames at the claimed rate, and
     this says what the frame count says.
     """

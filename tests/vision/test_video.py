@@ -19,6 +19,7 @@ import pytest
 from app.errors import InvalidInput, PayloadTooLarge
 from app.vision import keyframes, video
 from tests.utils.matroska import retime
+from tests.utils.mp4 import retime_fast_start
 from tests.vision.test_keyframes import synthetic_walk
 
 FPS = 10.0
@@ -230,6 +231,40 @@ def test_truncated_matroska_even_or_variable(walk, tmp_path):
         cut.write_bytes(data[: len(data) // 2])
         with pytest.raises(InvalidInput, match="truncated"):
             list(video.sample_frames(str(cut), 2.0))
+
+
+def _mp4(walk, tmp_path: Path, times: list[float], name: str) -> Path:
+    written = _write(tmp_path / f"written-{name}", walk[0][: len(times)], fps=30.0, fourcc="mp4v")
+    path = tmp_path / name
+    path.write_bytes(retime_fast_start(written.read_bytes(), times))
+    return path
+
+
+SLOWING = [i / 30 for i in range(20)] + [19 / 30 + (j + 1) / 15 for j in range(20)]  # 30 fps, then 15
+
+
+def test_variable_rate_mp4_is_whole_and_sampled_by_its_times(walk, tmp_path):
+    """An MP4 counts its frames exactly and FFmpeg reports their mean rate, so a phone's
+    slowing video is whole by its count, and sampled by its frames' times."""
+    path = _mp4(walk, tmp_path, SLOWING, "slowing.mp4")
+    info = video.probe_video(str(path))
+    assert info.frame_count == 40 and info.fps == pytest.approx(40 / (SLOWING[-1] + 1 / 15))
+    samples = [t for t, _ in video.sample_frames(str(path), sample_fps=2.0)]
+    expected = [next(t for t in SLOWING if t + 1e-3 >= k / 2) for k in range(4)]  # 0, .5, 1.0, 1.5 s
+    np.testing.assert_allclose(samples, expected, atol=2e-3)
+
+
+@pytest.mark.parametrize("times", [[i / 30 for i in range(40)], SLOWING], ids=["even", "slowing"])
+@pytest.mark.parametrize("kept", [0.5, 0.9])
+def test_a_cut_fast_start_mp4_is_truncated_even_or_variable(walk, tmp_path, times, kept):
+    """With its index (``moov``) first, a cut MP4 still opens and decodes its first frames; the
+    shortfall against the count is found at the end. (Index last, it does not open.)"""
+    data = _mp4(walk, tmp_path, times, "whole.mp4").read_bytes()
+    cut = tmp_path / "cut.mp4"
+    cut.write_bytes(data[: int(len(data) * kept)])
+    assert video.probe_video(str(cut)).frame_count == 40
+    with pytest.raises(InvalidInput, match="truncated"):
+        list(video.sample_frames(str(cut), 2.0))
 
 
 def test_too_long_by_metadata_is_refused_before_decoding(walk_avi):
