@@ -326,21 +326,27 @@ def test_a_replica_checks_for_newer_versions_every_poll_s_and_a_damaged_one_leav
     assert registry.unavailable_ids() == [] and registry.peek(building_id)[1] is None
 
 
+def _damage_stored_indexes(client, building_id: int) -> None:
+    """Overwrite every stored index of the building with bytes that are no index."""
+    from sqlalchemy import update as sql_update
+
+    from app.models import MapIndexRecord
+
+    with client.app.state.session_factory() as session, session.begin():
+        session.execute(sql_update(MapIndexRecord).where(MapIndexRecord.building_id == building_id)
+                        .values(blob=b"not an index"))
+
+
 def test_a_building_whose_index_was_unavailable_is_forgotten_when_deleted_elsewhere(settings_factory, make_client,
                                                                                    admin_headers):
     """Deleted through another process, a building is 404 here too, also when its
     stored index could not be loaded (not a lasting 409 "unavailable")."""
-    from sqlalchemy import update as sql_update
-
     from app.errors import IndexUnavailable
-    from app.models import MapIndexRecord
 
     settings = settings_factory()
     with make_client(settings) as client:
         building_id, _ = build_trained(client, admin_headers)
-        with client.app.state.session_factory() as session, session.begin():
-            session.execute(sql_update(MapIndexRecord).where(MapIndexRecord.building_id == building_id)
-                            .values(blob=b"not an index"))
+        _damage_stored_indexes(client, building_id)
         registry = _registry(settings.database_url)
         with pytest.raises(IndexUnavailable):
             registry.get(building_id)
@@ -348,6 +354,31 @@ def test_a_building_whose_index_was_unavailable_is_forgotten_when_deleted_elsewh
     with pytest.raises(NotFound):
         registry.get(building_id)
     assert registry.unavailable_ids() == []
+
+
+def test_a_damaged_index_whose_building_is_deleted_while_it_loads_leaves_nothing_behind(
+        settings_factory, make_client, admin_headers):
+    """The delete lands once the registry has looked the building's index up and before the
+    damaged blob fails to load (here: from the engine's own hook, at the look-up; PostgreSQL
+    reads the blob on the driver's cursor, past SQLAlchemy's events). The failed load must
+    not mark the deleted building unavailable: it would stay in ``/health``'s degraded list
+    until a restart."""
+    settings = settings_factory()
+    with make_client(settings) as client:
+        building_id, _ = build_trained(client, admin_headers)
+        _damage_stored_indexes(client, building_id)
+    engine = create_engine_from_url(settings.database_url)
+    registry = IndexRegistry(create_session_factory(engine))
+
+    def delete_meanwhile(connection, cursor, statement, parameters, context, executemany) -> None:
+        if statement.startswith("SELECT buildings.id, buildings.serving_index_id"):
+            registry.drop(building_id)
+
+    event.listen(engine, "before_cursor_execute", delete_meanwhile)
+    with pytest.raises(NotFound):
+        registry.get(building_id)
+    assert registry.unavailable_ids() == [] and registry.loaded_ids() == []
+    engine.dispose()
 
 
 def test_an_index_of_another_building_is_not_loaded_for_this_one(settings_factory, make_client, admin_headers):

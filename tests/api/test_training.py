@@ -230,6 +230,49 @@ def test_stale_running_jobs_are_queued_again_then_failed_after_three_runs(settin
     assert runner.requeue_stale() == 0
 
 
+def test_a_stale_run_claimed_again_before_the_requeue_lands_is_left_running(settings_factory) -> None:
+    """Between reading the stale jobs and re-queuing one, another runner may re-queue it and
+    a worker claim it again (a new ``started_at``, a fresh heartbeat). The re-queue is for
+    the run that went stale only: the new run keeps going, not queued under its worker."""
+    from datetime import timedelta
+
+    from sqlalchemy import event, update
+
+    from app.db import create_engine_from_settings, create_session_factory, session_scope
+    from app.models import Building, Job, utcnow
+    from app.services.jobs import JobRunner, create_job
+
+    settings = settings_factory()
+    other_engine, engine = create_engine_from_settings(settings), create_engine_from_settings(settings)
+    other = create_session_factory(other_engine)
+    factory = create_session_factory(engine)
+    with session_scope(factory) as session:
+        session.add(Building(name="Claimed again"))
+        session.flush()
+        old = utcnow() - timedelta(seconds=120)
+        job = create_job(session, "kind-a", None, {})
+        job.state, job.started_at, job.heartbeat_at = "running", old, old
+        job_id = job.id
+    reclaimed_at = utcnow()
+    fired: list[bool] = []
+
+    def claimed_meanwhile(connection, cursor, statement, parameters, context, executemany) -> None:
+        if statement.startswith("UPDATE jobs") and not fired:
+            fired.append(True)
+            with session_scope(other) as session:
+                session.execute(update(Job).where(Job.id == job_id).values(
+                    state="running", started_at=reclaimed_at, heartbeat_at=reclaimed_at))
+
+    event.listen(engine, "before_cursor_execute", claimed_meanwhile)
+    assert JobRunner(factory, None, {}, heartbeat_s=1.0, stale_s=60.0).requeue_stale() == 0
+    assert fired  # the case under test happened
+    with session_scope(factory) as session:
+        job = session.get(Job, job_id)
+        assert job.state == "running" and job.started_at == reclaimed_at and "attempts" not in job.params
+    engine.dispose()
+    other_engine.dispose()
+
+
 def test_jobs_are_claimed_in_creation_order_and_a_failed_one_says_failed(settings_factory) -> None:
     """The runner executes queued jobs oldest first (a training queued early must not
     wait behind later ones), and a job that fails reads "failed" everywhere, not "done"."""
