@@ -276,7 +276,10 @@ def reliability(answers: Sequence[Answer], bins: int = 10) -> list[dict[str, Any
         raise ValueError("bins must be >= 1")
     confidence = np.array([a.confidence for a in answers], np.float64)
     correct = np.array([a.correct for a in answers], np.float64)
-    index = np.minimum((confidence * bins).astype(np.int64), bins - 1)
+    # Against the edges the bins report, not confidence * bins: 0.29 * 100 is 28.999...,
+    # which put an answer at exactly 0.29 in the bin below.
+    edges = np.arange(bins + 1) / bins
+    index = np.minimum(np.searchsorted(edges, confidence, side="right") - 1, bins - 1)
     out: list[dict[str, Any]] = []
     for b in range(bins):
         mask = index == b

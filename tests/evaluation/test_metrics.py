@@ -149,6 +149,16 @@ def test_confidence_one_falls_in_the_last_bin() -> None:
     assert bins[-1]["count"] == 1 and bins[-1]["upper"] == 1.0
 
 
+@pytest.mark.parametrize("bins", [4, 10, 100])
+def test_a_confidence_on_a_bin_edge_falls_in_the_bin_it_opens(bins: int) -> None:
+    """Every edge as an answer's confidence: the bin whose ``lower`` it equals holds it (the
+    last bin holds 1.0 too), also where k / bins * bins rounds under k (0.29, 0.57, 0.58
+    at 100 bins)."""
+    table = reliability([answer("A", "localized", "A", k / bins) for k in range(bins + 1)], bins)
+    assert [b["count"] for b in table] == [1] * (bins - 1) + [2]
+    assert all(b["mean_confidence"] == b["lower"] for b in table[:-1])
+
+
 def test_ece_of_calibrated_sets_is_about_zero() -> None:
     exact = [answer("A", "localized", "A" if i < 7 else "B", 0.75) for i in range(10)]
     exact += [answer("A", "uncertain", "A" if i < 2 else "B", 0.25) for i in range(10)]
