@@ -86,6 +86,18 @@ def check_trainable(session: Session, settings: Settings, building_id: int) -> t
     return int(n_images), int(n_descriptors)
 
 
+def _check_words_tell_images_apart(map_index: MapIndex) -> None:
+    """``TooFewImages`` when every visual word is in every image (idf 0 for all): every
+    tf-idf vector is then zero, and the index would answer every photo "not found". Seen
+    with a tiny ``vocabulary_size`` over images of one place, or with near-copies of one view."""
+    idf = map_index.inverted.idf
+    if idf.size and not (idf > 0).any():
+        raise TooFewImages(
+            f"each of the {idf.size} visual words is in every one of the {map_index.size} images, so no word "
+            "tells them apart and no photo could be matched; map photos of other places, or train with a "
+            "larger vocabulary_size (or the default)")
+
+
 def check_extendable(session: Session, building_id: int) -> int:
     """The serving index id an incremental training would extend; ``Conflict`` if none."""
     building = get_building(session, building_id)
@@ -301,6 +313,7 @@ def train_building(
     detector = FabMapConfig(p_z_given_e=settings.fabmap_p_z_given_e, p_z_given_not_e=settings.fabmap_p_z_given_not_e)
     map_index = MapIndex.build(entries, config, progress=on_stage, extra_config={"features": feature_config},
                                fabmap_config=detector, fabmap_places=settings.fabmap_places)
+    _check_words_tell_images_apart(map_index)
     # Before self-calibration: it localizes as serving will, and the order of verified
     # images follows the grid.
     _record_description(map_index, by_size, on_grid, len(other_way))

@@ -160,9 +160,10 @@ def test_mode_is_validated_and_incremental_needs_an_index(app_client, admin_head
     assert none.status_code == 409 and none.json()["detail"] == NO_INDEX_TO_EXTEND
     assert app_client.post("/v1/buildings/999/train", json={"mode": "incremental"},
                            headers=admin_headers).status_code == 404
-    # The default stays a full training.
-    job = wait_for_job(app_client, app_client.post(url, json={"vocabulary_size": 30},
-                                                   headers=admin_headers).json()["job_id"], admin_headers)
+    # The default stays a full training. (At 30 words, each word was in both views of the one
+    # place: a training that could match nothing, now refused.)
+    job = wait_for_job(app_client, app_client.post(url, json={}, headers=admin_headers).json()["job_id"],
+                       admin_headers)
     assert job["state"] == "succeeded" and job["result"]["mode"] == "full"
 
 

@@ -27,7 +27,8 @@ def test_session_scope_rolls_back_on_error(database):
 
 
 def _two_places_mapped(database, name: str) -> int:
-    """A building of places a and b, two photos each; its id."""
+    """A building of places a and b, two photos each; its id. Trained with 200 words: at 30,
+    each word is in all four photos, and such a training is refused (it could match nothing)."""
     settings, session_factory = database
     with session_scope(session_factory) as session:
         building_id = buildings.create_building(session, name).id
@@ -45,10 +46,10 @@ def test_train_building_synchronously_then_reload(database):
     building_id = _two_places_mapped(database, "Sync")
 
     reports: list[float] = []
-    result, serving = training.train_building(session_factory, settings, building_id, 30,
+    result, serving = training.train_building(session_factory, settings, building_id, 200,
                                               lambda fraction, message: reports.append(fraction))
     assert reports == sorted(reports) and reports[0] == 0.0 and reports[-1] >= 0.95
-    assert (result.version, result.n_images, result.vocabulary_size) == (1, 4, 30)
+    assert (result.version, result.n_images, result.vocabulary_size) == (1, 4, 200)
     assert serving.map_index.config["features"]["long_side"] == settings.feature_long_side
 
     registry = IndexRegistry()
@@ -80,6 +81,30 @@ def test_training_refuses_too_few_images_and_unknown_buildings(database):
         assert session.scalar(select(func.count(Image.id))) == 0
 
 
+def test_a_training_whose_words_are_in_every_image_is_refused_and_stores_nothing(database):
+    """30 words over 12 photos of one hall and one of a lift: each word is in all 13 images,
+    so every idf is 0 and the index would find nothing (what a test of the answer's match
+    cap first met). The training says so, and the building stays untrained; the default
+    vocabulary of the same images trains."""
+    settings, session_factory = database
+    hall = scenes.place_texture(390)
+    with session_scope(session_factory) as session:
+        building_id = buildings.create_building(session, "One word for all").id
+        graph.replace_graph(session, building_id, [graph.NodeSpec("hall", "Hall"), graph.NodeSpec("lift", "Lift")],
+                            [graph.EdgeSpec("hall", "lift", 5)])
+        items = [images.IngestItem(f"h{i}.jpg", scenes.encode_jpeg(view), "hall", f"w{i}", 1)
+                 for i, view in enumerate(scenes.sequence(hall, 91, 12))]
+        items.append(images.IngestItem("l.jpg", scenes.encode_jpeg(scenes.view(scenes.place_texture(391), 92)[0]),
+                                       "lift", "wl", 1))
+        images.ingest(session, settings, building_id, items)
+    with pytest.raises(TooFewImages, match="each of the 30 visual words is in every one of the 13 images"):
+        training.train_building(session_factory, settings, building_id, 30)
+    with session_factory() as session:
+        assert buildings.get_building(session, building_id).serving_index_id is None
+    _, serving = training.train_building(session_factory, settings, building_id)
+    assert (serving.map_index.inverted.idf > 0).any()
+
+
 def test_an_update_built_on_an_index_that_no_longer_serves_is_refused(database, monkeypatch):
     """A full training that commits while an incremental update saves (after the update
     read the building, before it stored its version) keeps serving: the update is refused."""
@@ -90,7 +115,7 @@ def test_an_update_built_on_an_index_that_no_longer_serves_is_refused(database, 
         images.ingest(session, settings, building_id, [
             images.IngestItem(f"{tag}{i}.jpg", scenes.encode_jpeg(view), tag, "w", i)
             for p, tag in enumerate("ab") for i, view in enumerate(scenes.sequence(scenes.place_texture(p), 10 * p, 2))])
-    _, serving = training.train_building(session_factory, settings, building_id, 30)
+    _, serving = training.train_building(session_factory, settings, building_id, 200)
     with session_scope(session_factory) as session:
         images.ingest(session, settings, building_id, [images.IngestItem(
             "a9.jpg", scenes.encode_jpeg(scenes.sequence(scenes.place_texture(0), 5, 1)[0]), "a", "w2", 0)])
@@ -102,7 +127,7 @@ def test_an_update_built_on_an_index_that_no_longer_serves_is_refused(database, 
         building = real_get_building(session, wanted_id)
         if saving and not raced:
             raced.append(True)
-            training.train_building(session_factory, settings, building_id, 30)  # another process's commit
+            training.train_building(session_factory, settings, building_id, 200)  # another process's commit
         return building
 
     def progress(fraction: float, message: str) -> None:
@@ -126,7 +151,7 @@ def test_a_map_too_small_to_calibrate_says_to_map_more(database):
         images.ingest(session, settings, building_id, [
             images.IngestItem(f"{tag}.jpg", scenes.encode_jpeg(scenes.sequence(scenes.place_texture(p), 0, 1)[0]), tag)
             for p, tag in enumerate("ab")])
-    _, serving = training.train_building(session_factory, settings, building_id, 30)
+    _, serving = training.train_building(session_factory, settings, building_id, 200)
     state = buildings.confidence_state(serving.map_index.calibration)
     assert not state["fitted"] and state["answered"] == 0
     assert "map more images" in state["note"] and "older release" not in state["note"]
@@ -412,7 +437,7 @@ def test_two_full_trainings_finishing_together_store_consecutive_versions(databa
 
     def train() -> None:
         try:
-            outcomes.append(training.train_building(session_factory, settings, building_id, 30)[0].version)
+            outcomes.append(training.train_building(session_factory, settings, building_id, 200)[0].version)
         except Exception as exc:  # noqa: BLE001 - the failure is what the test reports
             outcomes.append(exc)
 
