@@ -143,11 +143,14 @@ def trained(tmp_path_factory: pytest.TempPathFactory) -> Iterator[_Trained]:
 
 
 def _localize(trained: _Trained, photos: list[np.ndarray], serving: ServingIndex | None = None,
-              **kwargs: Any) -> dict[str, Any]:
+              building_id: int | None = None, **kwargs: Any) -> dict[str, Any]:
+    """The answer for ``photos`` from ``serving`` (default: the module's building's index)
+    as ``building_id``'s index (default: the module's building)."""
+    building_id = trained.building_id if building_id is None else building_id
     registry = IndexRegistry()
-    registry.swap(trained.building_id, serving or trained.serving)
+    registry.swap(building_id, serving or trained.serving)
     with trained.session_factory() as session:
-        return localize(session, trained.settings, registry, trained.building_id,
+        return localize(session, trained.settings, registry, building_id,
                         [(f"p{i}.jpg", scenes.encode_jpeg(p)) for i, p in enumerate(photos)],
                         graphs=GraphCache(), **kwargs)
 
@@ -222,12 +225,7 @@ def test_an_answer_lists_its_ten_best_matches_of_more(trained: _Trained) -> None
                                     t, f"w{t}", 1) for p, t in enumerate(others)]
         images.ingest(session, trained.settings, building_id, items)
     _, serving = training.train_building(trained.session_factory, trained.settings, building_id, 200)
-    registry = IndexRegistry()
-    registry.swap(building_id, serving)
-    photo = scenes.view(hall, seed=93)[0]
-    with trained.session_factory() as session:
-        body = localize(session, trained.settings, registry, building_id, [("p.jpg", scenes.encode_jpeg(photo))],
-                        graphs=GraphCache(), tests="none")
+    body = _localize(trained, [scenes.view(hall, seed=93)[0]], serving=serving, building_id=building_id, tests="none")
     assert body["tag"] == "hall"
     hall_ids = {m["image_id"] for m in body["matches"] if m["tag"] == "hall"}
     similarities = [m["similarity"] for m in body["matches"]]
