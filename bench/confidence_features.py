@@ -17,7 +17,14 @@ that model with each variant's extra features and re-decides every verified answ
 - ``below``: 1 under the floor, else 0;
 - ``exceedance``: the share of the place's look-alikes with as many inliers or more,
   (count + 0.5) / (look-alikes + 1);
-- ``look_alike_level``: log(1 + the 75th percentile of the place's look-alikes).
+- ``look_alike_level``: log(1 + the 75th percentile of the place's look-alikes);
+- ``own_median``, ``own_p25``: log(1 + best inliers) less the median (or the 25th
+  percentile) of log(1 + best inliers) over the place's right single-photo self-calibration
+  samples (a place with fewer than two: the median of the places' levels). A view of
+  another floor's identical wing shares the architecture but not the posters and scuffs,
+  so it may draw fewer inliers than the place's own new photos do. The training does not
+  record these levels; the bench derives them from the samples the training drew, the
+  sample itself included.
 
 ``--caps`` adds, for each variant, a cap on the confidence of answers under their floor:
 ``none``, ``fitted`` (the share of the self-calibration samples under their floor that were
@@ -49,7 +56,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from calibration_sampling import PHOTOS, ask_questions, chosen_variants, read_dataset  # noqa: E402
 
 PROTOCOLS = ("stride", "heldout-walk")
-VARIANTS = ("none", "margin", "margin_below", "below", "exceedance", "look_alike_level")
+VARIANTS = ("none", "margin", "margin_below", "below", "exceedance", "look_alike_level", "own_median", "own_p25")
+OWN_LEVELS = {"own_median": 50.0, "own_p25": 25.0}
 
 
 def place_floor(settings, calibration: dict, tag: str) -> float:
@@ -76,7 +84,24 @@ def extra_features(variant: str, best_inliers: float, tag: str, calibration: dic
         return [(float((counts >= best_inliers).sum()) + 0.5) / (counts.size + 1.0)]
     if variant == "look_alike_level":
         return [float(np.log1p(np.percentile(counts, 75))) if counts.size else 0.0]
+    if variant in OWN_LEVELS:
+        levels = calibration["own_levels"][variant]
+        return [float(np.log1p(best_inliers) - levels["places"].get(tag, levels["default"]))]
     raise ValueError(variant)
+
+
+def own_levels(samples: list) -> dict[str, dict]:
+    """Per ``OWN_LEVELS`` variant: each place's level of log(1 + best inliers) over its right
+    single-photo samples (places with two or more), and the median of those levels."""
+    by_place: dict[str, list[float]] = {}
+    for evidence, tag, right in samples:
+        if right and evidence.views == 1:
+            by_place.setdefault(tag, []).append(float(np.log1p(evidence.best_inliers)))
+    out = {}
+    for variant, percentile in OWN_LEVELS.items():
+        places = {tag: float(np.percentile(values, percentile)) for tag, values in by_place.items() if len(values) >= 2}
+        out[variant] = {"places": places, "default": float(np.median(list(places.values()))) if places else 0.0}
+    return out
 
 
 def refit(samples: list, calibration: dict, settings, variant: str) -> dict:
@@ -247,6 +272,8 @@ def main() -> int:
         if path is not None:
             path.parent.mkdir(parents=True, exist_ok=True)
             path.write_bytes(pickle.dumps(data[protocol]))
+    for found in data.values():
+        found["calibration"] = {**found["calibration"], "own_levels": own_levels(found["samples"])}
     print(look_alike_band(data), flush=True)
     print(under_floor(data, settings), flush=True)
     # A variant's model does not depend on the cap: fitted once, reported under every cap.
