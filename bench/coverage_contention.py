@@ -55,12 +55,9 @@ def during_coverage(url: str, building_id: int, payloads: list, headers: dict[st
 
     thread = threading.Thread(target=ask, daemon=True)
     thread.start()
-    latencies: list[float] = []
-    errors = 0
-    while thread.is_alive():
-        got, failed = timed_requests(url, building_id, payloads[len(latencies) % len(payloads):], 1, headers, tests)
-        latencies += got
-        errors += failed
+    # One connection, as the requests alone use: a new one each time would add a loopback
+    # connect to every request beside the report.
+    latencies, errors = timed_requests(url, building_id, payloads, 0, headers, tests, keep_going=thread.is_alive)
     thread.join()
     seconds, status = report["coverage"]
     return latencies, errors, seconds, status

@@ -28,13 +28,16 @@ query frames are new photos, as in ``wayfinder eval --protocol stride``.
 from __future__ import annotations
 
 import argparse
+import itertools
 import os
 import secrets
+import socket
 import sqlite3
 import subprocess
 import sys
 import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -97,11 +100,26 @@ def start_server(db: Path, port: int, dataset: Path, name: str, token: str,
         print(f"importing and training {manifest} into {db} (a few minutes) ...", file=sys.stderr)
         subprocess.run([*_wayfinder(), "import", name, str(manifest), "--graph",
                         str(dataset / "graph.json"), "--train", *outside], env=env, check=True)
+    check_port_free(port)
     log = open(db.with_suffix(".server.log"), "ab")  # noqa: SIM115 - lives as long as the server
     server = subprocess.Popen([*_wayfinder(), "serve", "--host", "127.0.0.1", "--port", str(port)],
                               env=env, stdout=log, stderr=subprocess.STDOUT)
-    wait_healthy(f"http://127.0.0.1:{port}", server, timeout_s=120.0)
+    try:
+        wait_healthy(f"http://127.0.0.1:{port}", server, timeout_s=120.0)
+    except BaseException:
+        stop_server(server)
+        raise
     return server
+
+
+def check_port_free(port: int) -> None:
+    """Stop unless nothing listens on 127.0.0.1:``port``. Another server there (a bench
+    left running) would answer ``/health`` before ours fails to bind, and the bench would
+    measure that one, with a token it does not know."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as probe:
+        probe.settimeout(1.0)
+        if probe.connect_ex(("127.0.0.1", port)) == 0:
+            raise SystemExit(f"something already listens on 127.0.0.1:{port}; stop it or pass --port")
 
 
 def add_server_arguments(parser: argparse.ArgumentParser, port: int) -> None:
@@ -168,15 +186,20 @@ def frame_size(payload: bytes) -> str:
 
 
 def timed_requests(url: str, building_id: int, payloads: list, n: int, headers: dict[str, str],
-                   tests: str | None, stages: dict[str, list[float]] | None = None) -> tuple[list[float], int]:
-    """``n`` sequential localize requests; (latencies in ms of the 200s, errors). ``stages``,
-    when given, collects each answer's own ``timings_ms``, stage by stage."""
+                   tests: str | None, stages: dict[str, list[float]] | None = None,
+                   keep_going: Callable[[], bool] | None = None) -> tuple[list[float], int]:
+    """``n`` sequential localize requests on one connection; (latencies in ms of the 200s,
+    errors). ``stages``, when given, collects each answer's own ``timings_ms``, stage by
+    stage. ``keep_going``, when given, is asked before each request, and the requests stop
+    when it says no (``n`` is then ignored)."""
     import httpx
 
     latencies, errors = [], 0
     data = {"tests": tests} if tests else {}
     with httpx.Client(base_url=url, headers=headers, timeout=120) as http:
-        for i in range(n):
+        for i in (itertools.count() if keep_going is not None else range(n)):
+            if keep_going is not None and not keep_going():
+                break
             files = [("images", (name, content, "image/jpeg")) for name, content in payloads[i % len(payloads)]]
             started = time.perf_counter()
             try:
