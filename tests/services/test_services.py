@@ -109,12 +109,7 @@ def test_an_update_built_on_an_index_that_no_longer_serves_is_refused(database, 
     """A full training that commits while an incremental update saves (after the update
     read the building, before it stored its version) keeps serving: the update is refused."""
     settings, session_factory = database
-    with session_scope(session_factory) as session:
-        building_id = buildings.create_building(session, "Raced").id
-        graph.replace_graph(session, building_id, [graph.NodeSpec("a", "A"), graph.NodeSpec("b", "B")], [])
-        images.ingest(session, settings, building_id, [
-            images.IngestItem(f"{tag}{i}.jpg", scenes.encode_jpeg(view), tag, "w", i)
-            for p, tag in enumerate("ab") for i, view in enumerate(scenes.sequence(scenes.place_texture(p), 10 * p, 2))])
+    building_id = _two_places_mapped(database, "Raced")
     _, serving = training.train_building(session_factory, settings, building_id, 200)
     with session_scope(session_factory) as session:
         images.ingest(session, settings, building_id, [images.IngestItem(
