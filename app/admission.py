@@ -114,8 +114,9 @@ class RateLimiter:
     so a flood of spoofed sources costs bounded memory.
     """
 
-    def __init__(self, per_minute: float, burst: int, max_clients: int = 10_000,
-                 clock: Callable[[], float] = time.monotonic) -> None:
+    def __init__(
+        self, per_minute: float, burst: int, max_clients: int = 10_000, clock: Callable[[], float] = time.monotonic
+    ) -> None:
         if per_minute <= 0 or burst < 1:
             raise ValueError("per_minute must be > 0 and burst >= 1")
         self.rate_per_s = per_minute / 60.0

@@ -70,5 +70,8 @@ def keep_freed_memory(trim_threshold_mb: int) -> bool:
     libc.mallopt.argtypes = (ctypes.c_int, ctypes.c_int)
     libc.mallopt.restype = ctypes.c_int
     trim = min(trim_threshold_mb * 1024 * 1024, 2**31 - 1)
-    return (bool(libc.mallopt(_M_MMAP_THRESHOLD, MAX_MMAP_THRESHOLD)) and bool(libc.mallopt(_M_TRIM_THRESHOLD, trim))
-            and bool(libc.mallopt(_M_TOP_PAD, ARENA_HEAP_SIZE)))
+    return (
+        bool(libc.mallopt(_M_MMAP_THRESHOLD, MAX_MMAP_THRESHOLD))
+        and bool(libc.mallopt(_M_TRIM_THRESHOLD, trim))
+        and bool(libc.mallopt(_M_TOP_PAD, ARENA_HEAP_SIZE))
+    )

@@ -18,7 +18,7 @@ import os
 import secrets
 import sys
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
@@ -123,8 +123,10 @@ def read_manifest(manifest: Path, allow_outside: bool = False) -> list[ManifestR
         earlier = first_line_of.setdefault(resolved, row)
         if (earlier.tag, earlier.walk, earlier.order) != (row.tag, row.walk, row.order):
             # One file is stored once: which of two tags it would keep is a guess.
-            raise CliError(f"{manifest}:{line}: {raw!r} is also on line {earlier.line} with another "
-                           f"tag, walk or frame ({earlier.tag!r} there, {tag!r} here)")
+            raise CliError(
+                f"{manifest}:{line}: {raw!r} is also on line {earlier.line} with another "
+                f"tag, walk or frame ({earlier.tag!r} there, {tag!r} here)"
+            )
         rows.append(row)
     return rows
 
@@ -146,8 +148,9 @@ def read_graph(path: Path) -> GraphIn:
     try:
         body = GraphIn.model_validate(document)
     except ValidationError as exc:
-        problems = "; ".join(f"{'.'.join(str(part) for part in error['loc']) or 'graph'}: {error['msg']}"
-                             for error in exc.errors())
+        problems = "; ".join(
+            f"{'.'.join(str(part) for part in error['loc']) or 'graph'}: {error['msg']}" for error in exc.errors()
+        )
         raise CliError(f"{path}: invalid graph: {problems}") from None
     try:
         graph.validate_graph(*graph.specs_of(body))
@@ -233,6 +236,7 @@ class _Local:
         from app.services.training import train_building, update_building
 
         with _progress_bar(100, "%", "training") as bar:
+
             def report(fraction: float, message: str) -> None:
                 bar.set_postfix_str(message[:60])
                 bar.n = round(100 * fraction)
@@ -259,8 +263,11 @@ class _Remote:
         token = token or os.environ.get("WAYFINDER_ADMIN_TOKEN")
         if not token:
             raise CliError("--url needs --token or WAYFINDER_ADMIN_TOKEN")
-        self.http = httpx.Client(base_url=url.rstrip("/"), headers={"Authorization": f"Bearer {token}"},
-                                 timeout=httpx.Timeout(300.0, connect=10.0))
+        self.http = httpx.Client(
+            base_url=url.rstrip("/"),
+            headers={"Authorization": f"Bearer {token}"},
+            timeout=httpx.Timeout(300.0, connect=10.0),
+        )
 
     def close(self) -> None:
         self.http.close()
@@ -396,10 +403,15 @@ def run_worker(args: argparse.Namespace) -> int:
         engine.dispose()
         raise CliError("the database is not migrated to this version's head; start `wayfinder serve` once first")
     session_factory = create_session_factory(engine)
-    registry = IndexRegistry(session_factory, settings.max_loaded_indexes, settings.index_poll_s,
-                             query_graph=settings.query_hnsw_ef_search > 0)
-    runner = make_runner(session_factory, JobContext(session_factory, settings, registry), JOB_HANDLERS, settings,
-                         in_server=False)
+    registry = IndexRegistry(
+        session_factory,
+        settings.max_loaded_indexes,
+        settings.index_poll_s,
+        query_graph=settings.query_hnsw_ef_search > 0,
+    )
+    runner = make_runner(
+        session_factory, JobContext(session_factory, settings, registry), JOB_HANDLERS, settings, in_server=False
+    )
     stopping = threading.Event()
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, lambda *_: stopping.set())
@@ -423,8 +435,9 @@ def configure_import(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--train", action="store_true", help="train after importing")
     parser.add_argument("--vocabulary-size", type=VOCABULARY_SIZE, default=None)
     parser.add_argument("--batch", type=int, default=16, help="images per transaction / request (default 16)")
-    parser.add_argument("--allow-outside", action="store_true",
-                        help="accept manifest paths outside the manifest's folder")
+    parser.add_argument(
+        "--allow-outside", action="store_true", help="accept manifest paths outside the manifest's folder"
+    )
     _add_remote_options(parser)
 
 
@@ -451,8 +464,10 @@ def run_import(args: argparse.Namespace) -> int:
         stored = duplicates = 0
         failed: list[str] = []
         started = time.perf_counter()
-        with ThreadPoolExecutor(max_workers=os.cpu_count() or 1) as pool, \
-                _progress_bar(len(rows), "img", "importing") as bar:
+        with (
+            ThreadPoolExecutor(max_workers=os.cpu_count() or 1) as pool,
+            _progress_bar(len(rows), "img", "importing") as bar,
+        ):
             for batch in images_service.walk_batches(rows, args.batch, lambda row: row.order):
                 for part, outcome in _upload_batch(backend, building_id, batch, pool):
                     if isinstance(outcome, Exception):
@@ -463,8 +478,11 @@ def run_import(args: argparse.Namespace) -> int:
                         stored += 1
                 bar.update(len(batch))
         seconds = time.perf_counter() - started
-        print(f"building {building_id}: {stored} stored, {duplicates} already there, {len(failed)} failed "
-              f"in {seconds:.1f}s ({len(rows) / max(seconds, 1e-9):.1f} images/s)", file=sys.stderr)
+        print(
+            f"building {building_id}: {stored} stored, {duplicates} already there, {len(failed)} failed "
+            f"in {seconds:.1f}s ({len(rows) / max(seconds, 1e-9):.1f} images/s)",
+            file=sys.stderr,
+        )
         for line in failed:
             print(f"  failed: {line}", file=sys.stderr)
         if args.train:
@@ -478,8 +496,10 @@ def run_import(args: argparse.Namespace) -> int:
 def _refuse_unknown_tags(rows: list[ManifestRow], known: set[str], what: str, hint: str) -> None:
     unknown = sorted({row.tag for row in rows} - known)
     if unknown:
-        raise CliError(f"{len(unknown)} manifest tag(s) are not {what}: "
-                       f"{', '.join(unknown[:5])}{' ...' if len(unknown) > 5 else ''}{hint}")
+        raise CliError(
+            f"{len(unknown)} manifest tag(s) are not {what}: "
+            f"{', '.join(unknown[:5])}{' ...' if len(unknown) > 5 else ''}{hint}"
+        )
 
 
 def _upload_batch(backend, building_id: int, batch: list[ManifestRow], pool) -> list[tuple[ManifestRow, Any]]:
@@ -499,11 +519,19 @@ def _upload_batch(backend, building_id: int, batch: list[ManifestRow], pool) -> 
 
 def configure_train(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("building", help="building name or numeric id")
-    parser.add_argument("--vocabulary-size", type=VOCABULARY_SIZE, default=None,
-                        help="words k (default: chosen from the descriptor count)")
-    parser.add_argument("--mode", choices=("full", "incremental"), default="full",
-                        help="full: new vocabulary (default); incremental: add new and drop deleted images on the "
-                             "serving index's vocabulary")
+    parser.add_argument(
+        "--vocabulary-size",
+        type=VOCABULARY_SIZE,
+        default=None,
+        help="words k (default: chosen from the descriptor count)",
+    )
+    parser.add_argument(
+        "--mode",
+        choices=("full", "incremental"),
+        default="full",
+        help="full: new vocabulary (default); incremental: add new and drop deleted images on the "
+        "serving index's vocabulary",
+    )
     _add_remote_options(parser)
 
 
@@ -526,12 +554,18 @@ def configure_eval(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("manifest", type=Path, help="CSV with path,tag,split and optional walk,frame,floor,matches")
     parser.add_argument("--graph", type=Path, help="graph.json (default: one node per manifest tag, no edges)")
     parser.add_argument("--protocol", default="stride", choices=["stride", "heldout-walk", "retrieval"])
-    parser.add_argument("--tests", default=None,
-                        help="comma-separated tests, 'none', or 'ablation' (every subset); default: all that apply")
+    parser.add_argument(
+        "--tests",
+        default=None,
+        help="comma-separated tests, 'none', or 'ablation' (every subset); default: all that apply",
+    )
     parser.add_argument("--sequence", type=int, default=1, help="photos per question (current + N-1 earlier)")
-    parser.add_argument("--scorers", default="tfidf",
-                        help="comma-separated: tfidf, fabmap, and in process fabmap_image / fabmap_tag (places "
-                             "per image or per tag); several are compared on one map (default tfidf)")
+    parser.add_argument(
+        "--scorers",
+        default="tfidf",
+        help="comma-separated: tfidf, fabmap, and in process fabmap_image / fabmap_tag (places "
+        "per image or per tag); several are compared on one map (default tfidf)",
+    )
     parser.add_argument("--distractors", type=Path, help="folder of images (or a manifest) from somewhere else")
     parser.add_argument("--out", type=Path, default=Path("eval-out"), help="report folder (default ./eval-out)")
     parser.add_argument("--vocabulary-size", type=VOCABULARY_SIZE, default=None)
@@ -548,12 +582,23 @@ def run_eval(args: argparse.Namespace) -> int:
     if args.url and not token:
         raise CliError("--url needs --token or WAYFINDER_ADMIN_TOKEN")
     try:
-        evaluate(EvalOptions(
-            manifest=args.manifest, graph=args.graph, protocol=args.protocol, tests=args.tests,
-            sequence=args.sequence, distractors=args.distractors, url=args.url, token=token, out=args.out,
-            vocabulary_size=args.vocabulary_size, limit=args.limit, progress=not args.no_progress,
-            scorers=args.scorers,
-        ))
+        evaluate(
+            EvalOptions(
+                manifest=args.manifest,
+                graph=args.graph,
+                protocol=args.protocol,
+                tests=args.tests,
+                sequence=args.sequence,
+                distractors=args.distractors,
+                url=args.url,
+                token=token,
+                out=args.out,
+                vocabulary_size=args.vocabulary_size,
+                limit=args.limit,
+                progress=not args.no_progress,
+                scorers=args.scorers,
+            )
+        )
     except (ValueError, FileNotFoundError, RuntimeError) as exc:
         raise CliError(str(exc)) from exc
     return 0
@@ -637,20 +682,26 @@ _FRAME_SUFFIXES = (".jpg", ".jpeg", ".png")
 
 
 def configure_walk(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("path", type=Path,
-                        help="a walk-through video (MP4/MOV/AVI/MKV), or a folder of JPEG/PNG frames (in name order)")
+    parser.add_argument(
+        "path", type=Path, help="a walk-through video (MP4/MOV/AVI/MKV), or a folder of JPEG/PNG frames (in name order)"
+    )
     parser.add_argument("--building", required=True, help="building name or numeric id")
     parser.add_argument("--tag", help="the place the walk shows (default for frames outside --segments)")
-    parser.add_argument("--segments", type=Path,
-                        help='JSON file [{"start_s", "end_s", "tag"}] for a walk past several places')
-    parser.add_argument("--propose", action="store_true",
-                        help="untagged walk on a trained building: propose segments (confirm them via the API)")
+    parser.add_argument(
+        "--segments", type=Path, help='JSON file [{"start_s", "end_s", "tag"}] for a walk past several places'
+    )
+    parser.add_argument(
+        "--propose",
+        action="store_true",
+        help="untagged walk on a trained building: propose segments (confirm them via the API)",
+    )
     parser.add_argument("--name", help="the walk's name (default walk-<id>)")
     _add_remote_options(parser)
 
 
-def _walk_inputs(args: argparse.Namespace) -> tuple[tuple[str, bytes] | None, list[tuple[str, bytes]] | None,
-                                                    str | None]:
+def _walk_inputs(
+    args: argparse.Namespace,
+) -> tuple[tuple[str, bytes] | None, list[tuple[str, bytes]] | None, str | None]:
     """(video, frames, segments JSON text) from the command line."""
     if not args.path.exists():
         raise CliError(f"no such file or folder {args.path}")
@@ -660,8 +711,11 @@ def _walk_inputs(args: argparse.Namespace) -> tuple[tuple[str, bytes] | None, li
         raise CliError("give --tag (and/or --segments), or --propose")
     segments = _read_text(args.segments, "segments") if args.segments else None
     if args.path.is_dir():
-        frames = [(p.name, p.read_bytes()) for p in sorted(args.path.iterdir())
-                  if p.is_file() and p.suffix.lower() in _FRAME_SUFFIXES]
+        frames = [
+            (p.name, p.read_bytes())
+            for p in sorted(args.path.iterdir())
+            if p.is_file() and p.suffix.lower() in _FRAME_SUFFIXES
+        ]
         if not frames:
             raise CliError(f"{args.path} holds no .jpg/.jpeg/.png frames")
         return None, frames, segments
@@ -686,16 +740,24 @@ def _walk_local(args: argparse.Namespace, video, frames, segments) -> dict:
             registry.load_all(local.session_factory)
         with session_scope(local.session_factory) as session:
             walk = walks.create_walk(
-                session, local.settings, registry, building_id, mode="propose" if args.propose else "map",
-                tag=args.tag, segments=walks.parse_segments(segments), name=args.name,
+                session,
+                local.settings,
+                registry,
+                building_id,
+                mode="propose" if args.propose else "map",
+                tag=args.tag,
+                segments=walks.parse_segments(segments),
+                name=args.name,
                 video_upload=walks.Upload(*video) if video else None,
-                files=[walks.Upload(*f) for f in frames] if frames else None)
+                files=[walks.Upload(*f) for f in frames] if frames else None,
+            )
             job = jobs.get_job(session, walk.job_id)
             started = utcnow()
             job.state, job.started_at, job.heartbeat_at, job.message = "running", started, started, "running in the CLI"
             spec = jobs.JobSpec(job.id, job.kind, building_id, dict(job.params), started)
         context = jobs.JobContext(local.session_factory, local.settings, registry)
         with _progress_bar(100, "%", f"walk {spec.params['walk_id']}") as bar:
+
             def report(fraction: float, message: str) -> None:
                 bar.n = round(100 * fraction)
                 bar.set_postfix_str(message[:60])
@@ -724,12 +786,19 @@ def _walk_remote(args: argparse.Namespace, video, frames, segments) -> dict:
     try:
         building_id = remote.building(args.building, create=False)
         data: dict[str, str] = {}
-        for key, value in (("tag", args.tag), ("segments", segments), ("walk", args.name),
-                           ("learn", "propose" if args.propose else None)):
+        for key, value in (
+            ("tag", args.tag),
+            ("segments", segments),
+            ("walk", args.name),
+            ("learn", "propose" if args.propose else None),
+        ):
             if value is not None:
                 data[key] = value
-        parts = ([("video", (video[0], video[1], "application/octet-stream"))] if video else
-                 [("files", (name, content, "application/octet-stream")) for name, content in frames or []])
+        parts = (
+            [("video", (video[0], video[1], "application/octet-stream"))]
+            if video
+            else [("files", (name, content, "application/octet-stream")) for name, content in frames or []]
+        )
         created = remote._check(remote.http.post(f"/v1/buildings/{building_id}/walks", data=data, files=parts))
         job_id, walk_id = created["job_id"], created["walk_id"]
         return remote.follow_job(job_id, f"walk {walk_id} (job {job_id})", f"walk job {job_id}", 0.5)
@@ -741,11 +810,17 @@ def run_walk(args: argparse.Namespace) -> int:
     video, frames, segments = _walk_inputs(args)
     result = (_walk_remote if args.url else _walk_local)(args, video, frames, segments)
     if args.propose:
-        print(f"walk {result['walk_id']}: {len(result['segments'])} proposed segments; confirm with "
-              f"POST /v1/buildings/<id>/walks/{result['walk_id']}/confirm", file=sys.stderr)
+        print(
+            f"walk {result['walk_id']}: {len(result['segments'])} proposed segments; confirm with "
+            f"POST /v1/buildings/<id>/walks/{result['walk_id']}/confirm",
+            file=sys.stderr,
+        )
     else:
-        print(f"walk {result['walk_id']}: {result['frames_kept']} key frames of {result['frames_seen']} frames; "
-              f"{result['stored']} stored, {result['duplicates']} already there", file=sys.stderr)
+        print(
+            f"walk {result['walk_id']}: {result['frames_kept']} key frames of {result['frames_seen']} frames; "
+            f"{result['stored']} stored, {result['duplicates']} already there",
+            file=sys.stderr,
+        )
     print(json.dumps(result))
     return 0
 
@@ -754,17 +829,18 @@ def run_walk(args: argparse.Namespace) -> int:
 
 SUBCOMMANDS: dict[str, tuple[str, Configure, Run]] = {
     "serve": ("migrate the database to head, then serve HTTP", configure_serve, run_serve),
-    "worker": ("run queued jobs beside servers started with WAYFINDER_RUN_JOBS=false", configure_worker,
-               run_worker),
+    "worker": ("run queued jobs beside servers started with WAYFINDER_RUN_JOBS=false", configure_worker, run_worker),
     "import": ("bulk-load a manifest of images (safe to re-run)", configure_import, run_import),
     "train": ("train a building's index", configure_train, run_train),
     "eval": ("evaluate accuracy on a manifest (temporary building, or --url)", configure_eval, run_eval),
     "coverage": ("per-place coverage and distinctiveness of a trained building", configure_coverage, run_coverage),
     "backup": ("copy the SQLite database consistently while the service runs", configure_backup, run_backup),
-    "restore": ("replace the SQLite database with a checked backup (stop the server first)",
-                configure_restore, run_restore),
-    "walk": ("map a walk-through video or frame folder by key frames (or --propose places)",
-             configure_walk, run_walk),
+    "restore": (
+        "replace the SQLite database with a checked backup (stop the server first)",
+        configure_restore,
+        run_restore,
+    ),
+    "walk": ("map a walk-through video or frame folder by key frames (or --propose places)", configure_walk, run_walk),
 }
 
 
@@ -791,8 +867,11 @@ def main(argv: list[str] | None = None) -> int:
         print(f"wayfinder: invalid configuration:\n{exc}", file=sys.stderr)
     except SettingsError as exc:  # Settings: a list value that is not JSON, say
         cause = f" ({exc.__cause__})" if exc.__cause__ else ""
-        print(f"wayfinder: invalid configuration: {exc}{cause}; a list setting takes JSON, "
-              """e.g. WAYFINDER_CORS_ORIGINS='["https://app.example"]'""", file=sys.stderr)
+        print(
+            f"wayfinder: invalid configuration: {exc}{cause}; a list setting takes JSON, "
+            """e.g. WAYFINDER_CORS_ORIGINS='["https://app.example"]'""",
+            file=sys.stderr,
+        )
     except (CliError, WayfinderError, _RemoteError) as exc:
         print(f"wayfinder: {exc}", file=sys.stderr)
     except KeyboardInterrupt:

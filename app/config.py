@@ -129,8 +129,10 @@ class Settings(BaseSettings):
         try:
             url = make_url(value)
         except ArgumentError:
-            raise ValueError("WAYFINDER_DATABASE_URL is not a database URL; give sqlite:///path/to/file.db "
-                             "or postgresql+psycopg://user:password@host/database") from None
+            raise ValueError(
+                "WAYFINDER_DATABASE_URL is not a database URL; give sqlite:///path/to/file.db "
+                "or postgresql+psycopg://user:password@host/database"
+            ) from None
         backend = url.get_backend_name()
         if backend not in ("sqlite", "postgresql"):
             raise ValueError("WAYFINDER_DATABASE_URL must be a sqlite:// or postgresql:// URL")
@@ -150,7 +152,7 @@ class Settings(BaseSettings):
         return value.lower()
 
     @model_validator(mode="after")
-    def _consistent_thresholds(self) -> "Settings":
+    def _consistent_thresholds(self) -> Settings:
         if self.not_found_confidence > self.localized_confidence:
             raise ValueError("WAYFINDER_NOT_FOUND_CONFIDENCE must not exceed WAYFINDER_LOCALIZED_CONFIDENCE")
         if self.fabmap_p_z_given_not_e >= self.fabmap_p_z_given_e:

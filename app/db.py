@@ -113,20 +113,19 @@ def storage_error(exc: BaseException) -> StorageUnavailable | None:
         text = str(orig)
         lowered = text.lower()
         if primary == _SQLITE_FULL or "database or disk is full" in lowered:
-            return StorageFull(f"the database's disk is full (SQLite: {text}); {_NOT_SAVED}; "
-                               "free disk space and retry")
+            return StorageFull(f"the database's disk is full (SQLite: {text}); {_NOT_SAVED}; free disk space and retry")
         if primary == _SQLITE_READONLY or "readonly database" in lowered:
             return StorageUnavailable(f"the database is read-only (SQLite: {text}); {_NOT_SAVED}")
         if primary == _SQLITE_CANTOPEN or "unable to open" in lowered:
             return StorageUnavailable(f"the database file cannot be opened (SQLite: {text}); {_NOT_SAVED}")
         if primary == _SQLITE_IOERR or "disk i/o error" in lowered:
-            return StorageUnavailable(f"the database's storage failed with an I/O error (SQLite: {text}); "
-                                      f"{_NOT_SAVED}")
+            return StorageUnavailable(f"the database's storage failed with an I/O error (SQLite: {text}); {_NOT_SAVED}")
         if primary in (_SQLITE_CORRUPT, _SQLITE_NOTADB) or "malformed" in lowered:
             return StorageUnavailable(f"the database file is damaged (SQLite: {text}); {_NOT_SAVED}")
         if primary in (_SQLITE_BUSY, _SQLITE_LOCKED) or "database is locked" in lowered:
-            return StorageUnavailable(f"the database stayed locked by another writer (SQLite: {text}); "
-                                      f"{_NOT_SAVED}; retry")
+            return StorageUnavailable(
+                f"the database stayed locked by another writer (SQLite: {text}); {_NOT_SAVED}; retry"
+            )
         return None
     sqlstate = getattr(orig, "sqlstate", None) or getattr(orig, "pgcode", None)
     if sqlstate in _PG_FULL:

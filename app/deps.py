@@ -24,8 +24,19 @@ from app.services.jobs import JobRunner
 from app.services.localization import GraphCache
 from app.serving import IndexRegistry
 
-__all__ = ["SessionDep", "SettingsDep", "RegistryDep", "GraphsDep", "JobRunnerDep", "AdminDep", "ClientDep",
-           "GateDep", "LocalizeRateDep", "get_session", "token_matches"]
+__all__ = [
+    "SessionDep",
+    "SettingsDep",
+    "RegistryDep",
+    "GraphsDep",
+    "JobRunnerDep",
+    "AdminDep",
+    "ClientDep",
+    "GateDep",
+    "LocalizeRateDep",
+    "get_session",
+    "token_matches",
+]
 
 _bearer = HTTPBearer(auto_error=False, description="WAYFINDER_ADMIN_TOKEN (admin routes) or WAYFINDER_CLIENT_TOKEN")
 

@@ -66,13 +66,18 @@ async def lifespan(app: FastAPI) -> AsyncIterator[None]:
             "or app.db.migrate_to_head first"
         )
     session_factory = create_session_factory(engine)
-    registry = IndexRegistry(session_factory, settings.max_loaded_indexes, settings.index_poll_s,
-                             query_graph=settings.query_hnsw_ef_search > 0)
+    registry = IndexRegistry(
+        session_factory,
+        settings.max_loaded_indexes,
+        settings.index_poll_s,
+        query_graph=settings.query_hnsw_ef_search > 0,
+    )
     await run_in_threadpool(registry.load_all, session_factory)
     runner: JobRunner | None = None
     if settings.run_jobs:
-        runner = make_runner(session_factory, JobContext(session_factory, settings, registry), JOB_HANDLERS,
-                             settings, in_server=True)
+        runner = make_runner(
+            session_factory, JobContext(session_factory, settings, registry), JOB_HANDLERS, settings, in_server=True
+        )
         runner.start()
     app.state.engine, app.state.session_factory = engine, session_factory
     app.state.registry, app.state.job_runner = registry, runner
@@ -84,8 +89,11 @@ async def lifespan(app: FastAPI) -> AsyncIterator[None]:
     limiter = anyio.to_thread.current_default_thread_limiter()
     waiting = settings.cpu_workers + settings.max_queue_depth
     limiter.total_tokens = max(limiter.total_tokens, waiting + THREADS_BESIDE_LOCALIZE)
-    app.state.rate_limiter = (RateLimiter(settings.localize_rate_per_minute, settings.localize_rate_burst)
-                              if settings.localize_rate_per_minute > 0 else None)
+    app.state.rate_limiter = (
+        RateLimiter(settings.localize_rate_per_minute, settings.localize_rate_burst)
+        if settings.localize_rate_per_minute > 0
+        else None
+    )
     freeze_startup_objects()
     try:
         yield
@@ -121,9 +129,13 @@ def _install_error_handlers(app: FastAPI) -> None:
                 message = "expected a file, and this part came as text: give it a filename (curl: -F images=@photo.jpg)"
             problems.append(f"{where}: {message}")
         return JSONResponse(
-            {"error": "invalid_request", "detail": "; ".join(problems),
-             "errors": [{"loc": list(e.get("loc", ())), "msg": e.get("msg"), "type": e.get("type")}
-                        for e in exc.errors()]},
+            {
+                "error": "invalid_request",
+                "detail": "; ".join(problems),
+                "errors": [
+                    {"loc": list(e.get("loc", ())), "msg": e.get("msg"), "type": e.get("type")} for e in exc.errors()
+                ],
+            },
             status_code=422,
         )
 
@@ -131,17 +143,28 @@ def _install_error_handlers(app: FastAPI) -> None:
     async def http_error(request: Request, exc: StarletteHTTPException) -> JSONResponse:
         if exc.status_code == 400 and str(exc.detail).startswith(("Too many files", "Too many fields")):
             # The multipart parser's own bound (1000 parts), a size limit like ours.
-            return _error_response(PayloadTooLarge(
-                f"{exc.detail} Send at most {MULTIPART_MAX_PARTS} files in one request (a longer walk as a video)."))
-        if exc.status_code == 400 and str(exc.detail).startswith(("Part exceeded maximum size", "Field exceeded maximum size")):
+            return _error_response(
+                PayloadTooLarge(
+                    f"{exc.detail} Send at most {MULTIPART_MAX_PARTS} files in one request (a longer walk as a video)."
+                )
+            )
+        if exc.status_code == 400 and str(exc.detail).startswith(
+            ("Part exceeded maximum size", "Field exceeded maximum size")
+        ):
             # The parser's bound on a text field (1 MB): photos travel as files, and our text
             # fields take at most a few hundred characters.
-            return _error_response(PayloadTooLarge(
-                f"{exc.detail} A text form field is over the parser's 1 MB; fields such as destination, tests "
-                "and tag take at most 200 characters, and photos are sent as file parts."))
+            return _error_response(
+                PayloadTooLarge(
+                    f"{exc.detail} A text form field is over the parser's 1 MB; fields such as destination, tests "
+                    "and tag take at most 200 characters, and photos are sent as file parts."
+                )
+            )
         code = {404: "not_found", 405: "method_not_allowed"}.get(exc.status_code, "http_error")
-        return JSONResponse({"error": code, "detail": str(exc.detail)}, status_code=exc.status_code,
-                            headers=getattr(exc, "headers", None))
+        return JSONResponse(
+            {"error": code, "detail": str(exc.detail)},
+            status_code=exc.status_code,
+            headers=getattr(exc, "headers", None),
+        )
 
     @app.exception_handler(Exception)
     async def unexpected(request: Request, exc: Exception) -> JSONResponse:
@@ -172,14 +195,19 @@ class BoundAndAudit:
         headers = Headers(scope=scope)
         length = headers.get("content-length")
         if length is not None and length.isdigit() and int(length) > self.settings.max_request_bytes:
-            await _error_response(PayloadTooLarge(
-                f"request body is {length} bytes; the limit is {self.settings.max_request_bytes}"))(scope, receive, send)
+            await _error_response(
+                PayloadTooLarge(f"request body is {length} bytes; the limit is {self.settings.max_request_bytes}")
+            )(scope, receive, send)
             return
         if length is None and method in _MUTATING and headers.get("transfer-encoding"):
             # Without a length the body could not be bounded before it is spooled.
-            await JSONResponse({"error": "length_required",
-                                "detail": "send a Content-Length header (chunked uploads are not accepted)"},
-                               status_code=411)(scope, receive, send)
+            await JSONResponse(
+                {
+                    "error": "length_required",
+                    "detail": "send a Content-Length header (chunked uploads are not accepted)",
+                },
+                status_code=411,
+            )(scope, receive, send)
             return
         # The routes' own dependencies check tokens only after the body is parsed, files
         # spooled to disk: a request without the token is refused here, unread.
@@ -221,8 +249,9 @@ class BoundAndAudit:
 def _install_middleware(app: FastAPI, settings: Settings) -> None:
     app.add_middleware(BoundAndAudit, settings=settings)
     if settings.cors_origins:
-        app.add_middleware(CORSMiddleware, allow_origins=settings.cors_origins, allow_methods=["*"],
-                           allow_headers=["*"])
+        app.add_middleware(
+            CORSMiddleware, allow_origins=settings.cors_origins, allow_methods=["*"], allow_headers=["*"]
+        )
 
 
 def _audit(request: Request, status_code: int) -> None:

@@ -116,9 +116,14 @@ class IndexRegistry:
     does not wait for it.
     """
 
-    def __init__(self, session_factory: sessionmaker[Session] | None = None, max_loaded: int = 0,
-                 poll_s: float = 2.0, clock: Callable[[], float] = time.monotonic,
-                 query_graph: bool = False) -> None:
+    def __init__(
+        self,
+        session_factory: sessionmaker[Session] | None = None,
+        max_loaded: int = 0,
+        poll_s: float = 2.0,
+        clock: Callable[[], float] = time.monotonic,
+        query_graph: bool = False,
+    ) -> None:
         self._lock = threading.Lock()
         self._serving: OrderedDict[int, ServingIndex] = OrderedDict()
         self._unavailable: dict[int, str] = {}
@@ -136,8 +141,11 @@ class IndexRegistry:
         """Load the buildings' serving indexes (the ``max_loaded`` most recently stored
         ones when bounded); a failure marks only that building."""
         with session_factory() as session:
-            query = (select(Building.id, Building.serving_index_id).where(Building.serving_index_id.is_not(None))
-                     .order_by(Building.serving_index_id.desc()))
+            query = (
+                select(Building.id, Building.serving_index_id)
+                .where(Building.serving_index_id.is_not(None))
+                .order_by(Building.serving_index_id.desc())
+            )
             if self._max_loaded > 0:
                 query = query.limit(self._max_loaded)
             for building_id, index_id in session.execute(query).all():
@@ -153,10 +161,15 @@ class IndexRegistry:
         try:
             serving = load_serving_index(session, building_id, index_id)
         except SQLAlchemyError as exc:
-            log.warning("building %s: the database failed while loading index %s; it is tried again: %s",
-                        building_id, index_id, exc)
+            log.warning(
+                "building %s: the database failed while loading index %s; it is tried again: %s",
+                building_id,
+                index_id,
+                exc,
+            )
             raise storage_error(exc) or StorageUnavailable(
-                f"the database failed while loading building {building_id}'s index; retry") from exc
+                f"the database failed while loading building {building_id}'s index; retry"
+            ) from exc
         except Exception as exc:  # one damaged index must not stop the others
             reason = f"stored index {index_id} could not be loaded: {exc}"
             log.warning("building %s: %s", building_id, reason)
@@ -215,11 +228,13 @@ class IndexRegistry:
                 ).first()
             except SQLAlchemyError as exc:
                 if current is not None:
-                    log.warning("building %s: the database failed while checking for a newer index: %s",
-                                building_id, exc)
+                    log.warning(
+                        "building %s: the database failed while checking for a newer index: %s", building_id, exc
+                    )
                     return current  # what it served a moment ago; checked again at the next poll
                 raise storage_error(exc) or StorageUnavailable(
-                    f"the database failed while looking up building {building_id}'s index; retry") from exc
+                    f"the database failed while looking up building {building_id}'s index; retry"
+                ) from exc
             if row is None:
                 self.forget(building_id)
                 return None
@@ -263,8 +278,9 @@ class IndexRegistry:
                 return False
             current = self._serving.get(building_id)
             if current is not None and current.version > serving.version:
-                log.warning("building %s: not going back from version %s to %s", building_id, current.version,
-                            serving.version)
+                log.warning(
+                    "building %s: not going back from version %s to %s", building_id, current.version, serving.version
+                )
                 return False
             self._serving[building_id] = serving
             self._serving.move_to_end(building_id)

@@ -30,7 +30,6 @@ import sys
 import time
 from pathlib import Path
 
-
 _BEFORE = {"samples": 300, "sequences": 100}
 BASE_VARIANTS: dict[str, dict] = {
     "default": {},
@@ -47,8 +46,11 @@ BASE_VARIANTS: dict[str, dict] = {
 # Other draws of the same sampling (``unseen15_seed1``, ...): how much of a difference is the draw's.
 VARIANTS: dict[str, dict] = {
     **BASE_VARIANTS,
-    **{f"{name}_seed{seed}": {**BASE_VARIANTS[name], "seed": seed}
-       for name in ("unseen15", "unseen25", "unseen15_s600", "unseen10_s600") for seed in (1, 2)},
+    **{
+        f"{name}_seed{seed}": {**BASE_VARIANTS[name], "seed": seed}
+        for name in ("unseen15", "unseen25", "unseen15_s600", "unseen10_s600")
+        for seed in (1, 2)
+    },
 }
 SINGLE = ("homography", "query_expansion", "graph")
 PHOTOS = ("1 photo", "3 photos")
@@ -82,8 +84,9 @@ def ask_questions(backend, split, config, adjacent) -> dict[str, list[tuple]]:
     index = backend.serving.map_index
     asked: dict[str, list[tuple]] = {label: [] for label in PHOTOS}
     for question in split.questions:
-        results = [localizer.localize_view(index, backend._view(r).query, SINGLE, config, adjacent)
-                   for r in question.rows[:3]]
+        results = [
+            localizer.localize_view(index, backend._view(r).query, SINGLE, config, adjacent) for r in question.rows[:3]
+        ]
         current = results[0]
         # As the endpoint does, the sequence test applies only when there are several views.
         combined = localizer.combine_sequence(results, adjacent) if len(results) > 1 else current
@@ -94,8 +97,9 @@ def ask_questions(backend, split, config, adjacent) -> dict[str, list[tuple]]:
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--dataset", type=Path,
-                        default=Path(__file__).resolve().parents[2] / "shared" / "datasets" / "ie-tower-dev")
+    parser.add_argument(
+        "--dataset", type=Path, default=Path(__file__).resolve().parents[2] / "shared" / "datasets" / "ie-tower-dev"
+    )
     parser.add_argument("--variants", default=",".join(VARIANTS))
     args = parser.parse_args()
     names = chosen_variants(parser, args.variants, VARIANTS)
@@ -118,16 +122,21 @@ def main() -> int:
             asked = ask_questions(backend, split, config, adjacent)
             for name in names:
                 started = time.perf_counter()
-                calibration = localizer.self_calibrate(index, adjacent, config,
-                                                       localizer.CalibrationSampling(**VARIANTS[name]))
+                calibration = localizer.self_calibrate(
+                    index, adjacent, config, localizer.CalibrationSampling(**VARIANTS[name])
+                )
                 print(f"{protocol}: {name} fitted in {time.perf_counter() - started:.0f} s", file=sys.stderr)
                 for label in PHOTOS:
                     answers = []
                     for row, current, evidence, tag in asked[label]:
                         status, p = decide(settings, config, evidence, current.verified, tag, calibration)
-                        body = {"status": status, "tag": tag, "confidence": p,
-                                "candidates": _candidates(graph, current.place_scores, tag),
-                                "matches": [{"tag": m.tag} for m in current.matches[:10]]}
+                        body = {
+                            "status": status,
+                            "tag": tag,
+                            "confidence": p,
+                            "candidates": _candidates(graph, current.place_scores, tag),
+                            "matches": [{"tag": m.tag} for m in current.matches[:10]],
+                        }
                         answers.append(to_answer(row, body, floor_of))
                     summary = summarize(answers)
                     m, confident = summary["metrics"], summary["calibration"]["confident"]
@@ -138,7 +147,8 @@ def main() -> int:
                         f"precision {'-' if precision is None else f'{precision:.1%}'} "
                         f"localized&wrong {m['wrong_localized_share']:.1%} ECE {m['ece']:.3f} "
                         f"conf>=0.9 {confident['count']} ({'-' if sure is None else f'{sure:.1%}'} right) "
-                        f"top-1 {m['place_top1']:.1%}")
+                        f"top-1 {m['place_top1']:.1%}"
+                    )
         finally:
             backend.close()
     for name in names:

@@ -46,8 +46,10 @@ def arrays_mb(index) -> float:
     plus centroids and the tf-idf matrix: the data, without allocator overhead."""
     per_row = sum(a.nbytes for rows in (index.keypoints, index.descriptors, index.words) for a in rows)
     inverted = index.inverted
-    sparse = sum(m.data.nbytes + m.indices.nbytes + m.indptr.nbytes
-                 for m in (inverted.counts, inverted.by_image, inverted.by_word))
+    sparse = sum(
+        m.data.nbytes + m.indices.nbytes + m.indptr.nbytes
+        for m in (inverted.counts, inverted.by_image, inverted.by_word)
+    )
     return (per_row + index.centroids.nbytes + sparse) / 1e6
 
 
@@ -81,19 +83,26 @@ def child(database_url: str, building_id: int, blob_format: int) -> dict:
     engine.dispose()
     gc.collect()
     index = serving.map_index
-    return {"seconds": seconds, "rss_peak_growth_mb": peak - before, "rss_kept_mb": rss_mb() - before,
-            "blob_mb": blob_bytes / 1e6, "arrays_mb": arrays_mb(index),
-            "images": index.size, "descriptors": int(sum(w.shape[0] for w in index.words)),
-            "vocabulary": int(index.quantizer.size), "version": serving.version,
-            "fabmap": index.fabmap is not None}
+    return {
+        "seconds": seconds,
+        "rss_peak_growth_mb": peak - before,
+        "rss_kept_mb": rss_mb() - before,
+        "blob_mb": blob_bytes / 1e6,
+        "arrays_mb": arrays_mb(index),
+        "images": index.size,
+        "descriptors": int(sum(w.shape[0] for w in index.words)),
+        "vocabulary": int(index.quantizer.size),
+        "version": serving.version,
+        "fabmap": index.fabmap is not None,
+    }
 
 
 def copy_building(source_url: str, source_building: int, target_url: str) -> int:
     """Export ``source_building`` from ``source_url`` and import it into ``target_url``."""
     from app.config import Settings
     from app.db import create_engine_from_url, create_session_factory, migrate_to_head, session_scope
-    from app.serving import IndexRegistry
     from app.services.archive import export_building, import_building
+    from app.serving import IndexRegistry
 
     migrate_to_head(target_url)
     source = create_engine_from_url(source_url)
@@ -103,11 +112,15 @@ def copy_building(source_url: str, source_building: int, target_url: str) -> int
     settings = Settings(database_url=target_url, max_request_bytes=1 << 31)
     target = create_engine_from_url(target_url)
     with session_scope(create_session_factory(target)) as session:
-        outcome = import_building(session, settings, IndexRegistry(), archive.data,
-                                  name=f"cold-load copy {time.time():.0f}")
+        outcome = import_building(
+            session, settings, IndexRegistry(), archive.data, name=f"cold-load copy {time.time():.0f}"
+        )
     target.dispose()
-    print(f"copied building {source_building} ({len(archive.data) / 1e6:.0f} MB archive) "
-          f"to building {outcome.building_id}", file=sys.stderr)
+    print(
+        f"copied building {source_building} ({len(archive.data) / 1e6:.0f} MB archive) "
+        f"to building {outcome.building_id}",
+        file=sys.stderr,
+    )
     return outcome.building_id
 
 
@@ -116,8 +129,14 @@ def main() -> int:
     parser.add_argument("--database-url", required=True)
     parser.add_argument("--building", type=int, default=1)
     parser.add_argument("--repeat", type=int, default=5)
-    parser.add_argument("--format", type=int, choices=(1, 2), default=2, dest="blob_format",
-                        help="2: the stored blob; 1: the same blob without keypoints and codes")
+    parser.add_argument(
+        "--format",
+        type=int,
+        choices=(1, 2),
+        default=2,
+        dest="blob_format",
+        help="2: the stored blob; 1: the same blob without keypoints and codes",
+    )
     parser.add_argument("--copy-from", help="database URL to copy the building from first")
     parser.add_argument("--copy-building", type=int, default=1)
     parser.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
@@ -130,20 +149,40 @@ def main() -> int:
         building = copy_building(args.copy_from, args.copy_building, args.database_url)
     runs = []
     for _ in range(args.repeat):
-        out = subprocess.run([sys.executable, __file__, "--child", "--database-url", args.database_url,
-                              "--building", str(building), "--format", str(args.blob_format)],
-                             cwd=ROOT, capture_output=True, text=True, check=True)
+        out = subprocess.run(
+            [
+                sys.executable,
+                __file__,
+                "--child",
+                "--database-url",
+                args.database_url,
+                "--building",
+                str(building),
+                "--format",
+                str(args.blob_format),
+            ],
+            cwd=ROOT,
+            capture_output=True,
+            text=True,
+            check=True,
+        )
         runs.append(json.loads(out.stdout.strip().splitlines()[-1]))
     seconds = [r["seconds"] for r in runs]
     first = runs[0]
-    print(f"building {building}: {first['images']} images, {first['descriptors']} descriptors, "
-          f"{first['vocabulary']} words, FAB-MAP {'on' if first['fabmap'] else 'off'}, index version "
-          f"{first['version']}, blob {first['blob_mb']:.1f} MB (format {args.blob_format})")
-    print(f"load s: first {seconds[0]:.3f}  median {statistics.median(seconds):.3f}  "
-          f"min {min(seconds):.3f}  max {max(seconds):.3f}  ({len(runs)} fresh processes)")
-    print(f"RSS MB held by the loaded building: median {statistics.median(r['rss_kept_mb'] for r in runs):.0f} "
-          f"(growth at the end of the load, with the blob still read: "
-          f"{statistics.median(r['rss_peak_growth_mb'] for r in runs):.0f}); its arrays: {first['arrays_mb']:.0f}")
+    print(
+        f"building {building}: {first['images']} images, {first['descriptors']} descriptors, "
+        f"{first['vocabulary']} words, FAB-MAP {'on' if first['fabmap'] else 'off'}, index version "
+        f"{first['version']}, blob {first['blob_mb']:.1f} MB (format {args.blob_format})"
+    )
+    print(
+        f"load s: first {seconds[0]:.3f}  median {statistics.median(seconds):.3f}  "
+        f"min {min(seconds):.3f}  max {max(seconds):.3f}  ({len(runs)} fresh processes)"
+    )
+    print(
+        f"RSS MB held by the loaded building: median {statistics.median(r['rss_kept_mb'] for r in runs):.0f} "
+        f"(growth at the end of the load, with the blob still read: "
+        f"{statistics.median(r['rss_peak_growth_mb'] for r in runs):.0f}); its arrays: {first['arrays_mb']:.0f}"
+    )
     return 0
 
 

@@ -64,8 +64,9 @@ def place_floor(settings, calibration: dict, tag: str) -> float:
     """The inlier floor ``decide`` applies to an answer naming ``tag``."""
     from app.vision.localizer import localized_floor
 
-    return localized_floor(calibration, tag, settings.localized_min_inliers, settings.look_alike_percentile,
-                           settings.unprobed_min_inliers)
+    return localized_floor(
+        calibration, tag, settings.localized_min_inliers, settings.look_alike_percentile, settings.unprobed_min_inliers
+    )
 
 
 def extra_features(variant: str, best_inliers: float, tag: str, calibration: dict, settings) -> list[float]:
@@ -108,16 +109,22 @@ def refit(samples: list, calibration: dict, settings, variant: str) -> dict:
     """The verified model refitted on ``samples`` with the variant's features appended."""
     from app.vision.localizer import fit_with_reliability
 
-    return fit_with_reliability(samples, extra_features=lambda evidence, tag: extra_features(
-        variant, evidence.best_inliers, tag, calibration, settings))
+    return fit_with_reliability(
+        samples,
+        extra_features=lambda evidence, tag: extra_features(variant, evidence.best_inliers, tag, calibration, settings),
+    )
 
 
 def confidence_of(model: dict, evidence, tag: str, calibration: dict, settings, variant: str) -> float:
     from app.vision import confidence
 
     reliability = model["place_reliability"].get(tag, model["positive_rate"])
-    x = np.concatenate([confidence.feature_vector(replace(evidence, place_reliability=reliability)),
-                        extra_features(variant, evidence.best_inliers, tag, calibration, settings)])
+    x = np.concatenate(
+        [
+            confidence.feature_vector(replace(evidence, place_reliability=reliability)),
+            extra_features(variant, evidence.best_inliers, tag, calibration, settings),
+        ]
+    )
     return float(confidence.predict(model, x)[0])
 
 
@@ -136,14 +143,25 @@ def collect(protocol: str, graph_doc: dict, rows: list) -> dict:
         config, adjacent = localizer_config(backend.settings), adjacency(graph)
         asked = ask_questions(backend, split, config, adjacent)
         samples: dict = {}
-        calibration = localizer.self_calibrate(index, adjacent, config, localizer.CalibrationSampling(),
-                                               samples_out=samples)
+        calibration = localizer.self_calibrate(
+            index, adjacent, config, localizer.CalibrationSampling(), samples_out=samples
+        )
         if calibration.get("verified") != index.calibration.get("verified"):
             raise SystemExit(f"{protocol}: the refitted calibration differs from the training's")
-        answers = {label: [(row, current.verified, evidence, tag, _candidates(graph, current.place_scores, tag),
-                            [{"tag": m.tag} for m in current.matches[:10]])
-                           for row, current, evidence, tag in found]
-                   for label, found in asked.items()}
+        answers = {
+            label: [
+                (
+                    row,
+                    current.verified,
+                    evidence,
+                    tag,
+                    _candidates(graph, current.place_scores, tag),
+                    [{"tag": m.tag} for m in current.matches[:10]],
+                )
+                for row, current, evidence, tag in found
+            ]
+            for label, found in asked.items()
+        }
         return {"answers": answers, "samples": samples["verified"], "calibration": index.calibration}
     finally:
         backend.close()
@@ -162,8 +180,11 @@ def report(data: dict, floor_of: dict[str, int], settings, variant: str, models:
     for protocol, found in data.items():
         calibration, samples = found["calibration"], found["samples"]
         model = models[protocol]
-        under = [right for evidence, tag, right in samples
-                 if config.min_inliers <= evidence.best_inliers < place_floor(settings, calibration, tag)]
+        under = [
+            right
+            for evidence, tag, right in samples
+            if config.min_inliers <= evidence.best_inliers < place_floor(settings, calibration, tag)
+        ]
         if cap == "fitted":
             ceiling = float(np.mean(under)) if under else None  # nothing under a floor: nothing to cap
         else:
@@ -182,9 +203,16 @@ def report(data: dict, floor_of: dict[str, int], settings, variant: str, models:
                     if ceiling is not None and evidence.best_inliers < floor:
                         mine = min(mine, ceiling)
                     p = mine
-                    status = status_for(p, True, evidence.best_inliers, config.min_inliers,
-                                        settings.localized_confidence, settings.not_found_confidence, floor,
-                                        settings.unverified_localized_confidence)
+                    status = status_for(
+                        p,
+                        True,
+                        evidence.best_inliers,
+                        config.min_inliers,
+                        settings.localized_confidence,
+                        settings.not_found_confidence,
+                        floor,
+                        settings.unverified_localized_confidence,
+                    )
                 body = {"status": status, "tag": tag, "confidence": p, "candidates": candidates, "matches": matches}
                 answers.append(to_answer(row, body, floor_of))
             summary = summarize(answers)
@@ -194,7 +222,8 @@ def report(data: dict, floor_of: dict[str, int], settings, variant: str, models:
                 f"{protocol} {label}: localized {m['share_localized']:.1%} "
                 f"({'-' if precision is None else f'{precision:.1%}'}) wrong {m['wrong_localized_share']:.1%} "
                 f"ECE {m['ece']:.3f} conf>=0.9 {sure['count']} "
-                f"({'-' if sure_right is None else f'{sure_right:.0%}'} right)")
+                f"({'-' if sure_right is None else f'{sure_right:.0%}'} right)"
+            )
     return f"{variant} / cap {cap}: " + " | ".join(parts)
 
 
@@ -211,11 +240,16 @@ def look_alike_band(data: dict, low: int = 20, high: int = 48) -> str:
                 named.setdefault(tag, []).append(tag in row.accepted)
         answers = [right for rights in named.values() for right in rights]
         top = max(named.items(), key=lambda kv: len(kv[1]), default=None)
-        band = [right for evidence, _, right in found["samples"]
-                if low <= evidence.best_inliers < high and evidence.vote_share >= 0.9]
-        parts.append(f"{protocol}: {sum(answers)} of {len(answers)} right"
-                     + (f", {len(top[1])} naming {top[0]} ({sum(top[1])} right)" if top else "")
-                     + f"; self-calibration samples {sum(band)} of {len(band)} right")
+        band = [
+            right
+            for evidence, _, right in found["samples"]
+            if low <= evidence.best_inliers < high and evidence.vote_share >= 0.9
+        ]
+        parts.append(
+            f"{protocol}: {sum(answers)} of {len(answers)} right"
+            + (f", {len(top[1])} naming {top[0]} ({sum(top[1])} right)" if top else "")
+            + f"; self-calibration samples {sum(band)} of {len(band)} right"
+        )
     return f"1 photo, {low}-{high - 1} inliers, vote share >= 0.9: " + " | ".join(parts)
 
 
@@ -228,17 +262,22 @@ def under_floor(data: dict, settings) -> str:
     parts = []
     for protocol, found in data.items():
         for label in PHOTOS:
-            rights = [tag in row.accepted for row, verified, evidence, tag, _, _ in found["answers"][label]
-                      if verified and tag is not None
-                      and min_inliers <= evidence.best_inliers < place_floor(settings, found["calibration"], tag)]
+            rights = [
+                tag in row.accepted
+                for row, verified, evidence, tag, _, _ in found["answers"][label]
+                if verified
+                and tag is not None
+                and min_inliers <= evidence.best_inliers < place_floor(settings, found["calibration"], tag)
+            ]
             parts.append(f"{protocol} {label}: {sum(rights)} of {len(rights)} right")
     return "under their place's floor: " + " | ".join(parts)
 
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--dataset", type=Path,
-                        default=Path(__file__).resolve().parents[2] / "shared" / "datasets" / "ie-tower-dev")
+    parser.add_argument(
+        "--dataset", type=Path, default=Path(__file__).resolve().parents[2] / "shared" / "datasets" / "ie-tower-dev"
+    )
     parser.add_argument("--cache", type=Path, help="keep (and reuse) each protocol's answers here")
     parser.add_argument("--variants", default=",".join(VARIANTS))
     parser.add_argument("--caps", default="none", help="comma-separated: none, fitted or a number in 0..1")
@@ -277,8 +316,13 @@ def main() -> int:
     print(look_alike_band(data), flush=True)
     print(under_floor(data, settings), flush=True)
     # A variant's model does not depend on the cap: fitted once, reported under every cap.
-    models = {variant: {protocol: refit(found["samples"], found["calibration"], settings, variant)
-                        for protocol, found in data.items()} for variant in variants}
+    models = {
+        variant: {
+            protocol: refit(found["samples"], found["calibration"], settings, variant)
+            for protocol, found in data.items()
+        }
+        for variant in variants
+    }
     for cap in caps:
         for variant in variants:
             print(report(data, floor_of, settings, variant, models[variant], cap), flush=True)

@@ -27,7 +27,13 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from latency import (  # noqa: E402
-    add_server_arguments, building_id_of, fmt, open_server, pct, stop_server, timed_requests,
+    add_server_arguments,
+    building_id_of,
+    fmt,
+    open_server,
+    pct,
+    stop_server,
+    timed_requests,
 )
 from load import query_payloads, table  # noqa: E402
 
@@ -37,15 +43,17 @@ def coverage_seconds(url: str, building_id: int, headers: dict[str, str], per_pl
     import httpx
 
     started = time.perf_counter()
-    response = httpx.get(f"{url}/v1/buildings/{building_id}/coverage", params={"per_place": per_place},
-                         headers=headers, timeout=600)
+    response = httpx.get(
+        f"{url}/v1/buildings/{building_id}/coverage", params={"per_place": per_place}, headers=headers, timeout=600
+    )
     seconds = time.perf_counter() - started
     workers = response.json().get("config", {}).get("workers") if response.status_code == 200 else None
     return seconds, f"HTTP {response.status_code}, workers={workers}"
 
 
-def during_coverage(url: str, building_id: int, payloads: list, headers: dict[str, str], per_place: int,
-                    tests: str | None) -> tuple[list[float], int, float, str]:
+def during_coverage(
+    url: str, building_id: int, payloads: list, headers: dict[str, str], per_place: int, tests: str | None
+) -> tuple[list[float], int, float, str]:
     """Localize requests back to back while one coverage report runs: (their latencies in
     ms, errors, the report's seconds, its status and threads)."""
     report: dict[str, tuple[float, str]] = {}
@@ -79,7 +87,8 @@ def main(argv: list[str] | None = None) -> int:
         alone, alone_errors = timed_requests(url, building_id, singles, args.requests, headers, args.tests)
         report_alone, status_alone = coverage_seconds(url, building_id, headers, args.per_place)
         during, during_errors, report_during, status_during = during_coverage(
-            url, building_id, singles, headers, args.per_place, args.tests)
+            url, building_id, singles, headers, args.per_place, args.tests
+        )
         rows = [
             ["localize alone, p50", fmt(pct(alone, 50)), f"{len(alone)} ok, {alone_errors} errors"],
             ["localize alone, p95", fmt(pct(alone, 95)), ""],

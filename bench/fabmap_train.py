@@ -117,21 +117,31 @@ def run(n_words: int, args: argparse.Namespace) -> None:
         f"{samples.shape[0]} new-place samples, candidate_k={config.candidate_k}"
     )
     if co_pairs is not None:
-        print(f"  nonzero co-occurrence entries (X.T @ X): {co_pairs:,} of {n_words ** 2:,}")
-    print(f"  observations {t_obs:.2f} s; Chow-Liu tree {t_tree:.2f} s (total MI {tree.total_mi:.3f}, "
-          f"{tree.n_components} component); tree traced peak {tree_peak / 2**20:.0f} MB")
-    print(f"  place models: per-image {t_img:.2f} s, per-tag {t_tag:.2f} s, samples {t_samples:.2f} s; "
-          f"traced peak with places {places_peak / 2**20:.0f} MB; max RSS {rss_before / 1024:.0f} -> {rss_after / 1024:.0f} MB")
-    print(f"  query per-image places ({model.n_places}+{model.n_samples} samples): {q_img[0]:.1f} ms/query, "
-          f"top-1 tag {q_img[1]:.3f}, posterior>=0.9 {q_img[2]:.3f}")
-    print(f"  query per-tag places ({by_tag.n_places}+{by_tag.n_samples} samples): {q_tag[0]:.1f} ms/query, "
-          f"top-1 tag {q_tag[1]:.3f}, posterior>=0.9 {q_tag[2]:.3f}")
+        print(f"  nonzero co-occurrence entries (X.T @ X): {co_pairs:,} of {n_words**2:,}")
+    print(
+        f"  observations {t_obs:.2f} s; Chow-Liu tree {t_tree:.2f} s (total MI {tree.total_mi:.3f}, "
+        f"{tree.n_components} component); tree traced peak {tree_peak / 2**20:.0f} MB"
+    )
+    print(
+        f"  place models: per-image {t_img:.2f} s, per-tag {t_tag:.2f} s, samples {t_samples:.2f} s; "
+        f"traced peak with places {places_peak / 2**20:.0f} MB; max RSS {rss_before / 1024:.0f} -> {rss_after / 1024:.0f} MB"
+    )
+    print(
+        f"  query per-image places ({model.n_places}+{model.n_samples} samples): {q_img[0]:.1f} ms/query, "
+        f"top-1 tag {q_img[1]:.3f}, posterior>=0.9 {q_img[2]:.3f}"
+    )
+    print(
+        f"  query per-tag places ({by_tag.n_places}+{by_tag.n_samples} samples): {q_tag[0]:.1f} ms/query, "
+        f"top-1 tag {q_tag[1]:.3f}, posterior>=0.9 {q_tag[2]:.3f}"
+    )
     print(f"  per-tag model blob {len(blob) / 2**20:.1f} MB")
     if args.check_exact:
         exact, t_exact = timed(fabmap.fit_chow_liu, x, FabMapConfig(candidate_k=n_words - 1))
-        print(f"  exact tree (all pairs as candidates) {t_exact:.2f} s, total MI {exact.total_mi:.6f} vs "
-              f"top-{config.candidate_k} {tree.total_mi:.6f} (ratio {tree.total_mi / exact.total_mi:.6f}); "
-              f"shared edges {_same_edges(exact, tree):.4f}")
+        print(
+            f"  exact tree (all pairs as candidates) {t_exact:.2f} s, total MI {exact.total_mi:.6f} vs "
+            f"top-{config.candidate_k} {tree.total_mi:.6f} (ratio {tree.total_mi / exact.total_mi:.6f}); "
+            f"shared edges {_same_edges(exact, tree):.4f}"
+        )
 
 
 def _edges(tree: fabmap.ChowLiuTree) -> set:

@@ -49,8 +49,9 @@ def extract_one(data: bytes, long_side: int, octave: int = -1) -> tuple[np.ndarr
     return feats.keypoints, feats.descriptors
 
 
-def time_extraction(root: Path, rows: list[dict], long_side: int, n_frames: int, octave: int = -1
-                    ) -> tuple[float, float]:
+def time_extraction(
+    root: Path, rows: list[dict], long_side: int, n_frames: int, octave: int = -1
+) -> tuple[float, float]:
     """Median wall ms and mean CPU ms per frame (decode + extract), serial, one OpenCV
     thread, over a strided sample. CPU time is the figure to trust on a loaded machine."""
     step = max(1, len(rows) // n_frames)
@@ -70,8 +71,7 @@ def time_extraction(root: Path, rows: list[dict], long_side: int, n_frames: int,
     return float(np.median(wall)), float(np.mean(cpu))
 
 
-def cached_features(root: Path, rows: list[dict], long_side: int, cache: Path, workers: int,
-                    octave: int = -1) -> list:
+def cached_features(root: Path, rows: list[dict], long_side: int, cache: Path, workers: int, octave: int = -1) -> list:
     if cache.exists():
         with cache.open("rb") as f:
             return pickle.load(f)["feats"]
@@ -86,8 +86,10 @@ def place_top1(rows: list[dict], feats: list, k: int) -> tuple[float, float, flo
     """(ranking-only top-1, homography top-1, build seconds) on the stride split."""
     gallery = [i for i, r in enumerate(rows) if r["split"] == "gallery"]
     queries = [i for i, r in enumerate(rows) if r["split"] == "query"]
-    entries = [ImageEntry(i, rows[i]["tag"], feats[i][0], feats[i][1], rows[i].get("walk"),
-                          int(rows[i].get("frame") or 0)) for i in gallery]
+    entries = [
+        ImageEntry(i, rows[i]["tag"], feats[i][0], feats[i][1], rows[i].get("walk"), int(rows[i].get("frame") or 0))
+        for i in gallery
+    ]
     started = time.perf_counter()
     index = MapIndex.build(entries, vocabulary.VocabularyConfig(size=k))
     build_s = time.perf_counter() - started
@@ -104,8 +106,9 @@ def place_top1(rows: list[dict], feats: list, k: int) -> tuple[float, float, flo
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--dataset", type=Path,
-                        default=Path(__file__).resolve().parents[2] / "shared" / "datasets" / "ie-tower-dev")
+    parser.add_argument(
+        "--dataset", type=Path, default=Path(__file__).resolve().parents[2] / "shared" / "datasets" / "ie-tower-dev"
+    )
     parser.add_argument("--sizes", type=int, nargs="+", default=[480, 640, 800, 960])
     parser.add_argument("--describe-from-octave", type=int, nargs="+", default=[-1], choices=(-1, 0))
     parser.add_argument("--k", type=int, default=5000)
@@ -118,20 +121,26 @@ def main() -> int:
     rows = list(csv.DictReader((args.dataset / "manifest.csv").open()))
     args.cache_dir.mkdir(parents=True, exist_ok=True)
     print(f"dataset {args.dataset.name}: {len(rows)} images; load {os.getloadavg()[0]:.2f}", flush=True)
-    print("long_side octave  ms/frame(wall median, cpu mean)  keypoints/img(median)  top1_rank  top1_homography"
-          "  build_s", flush=True)
+    print(
+        "long_side octave  ms/frame(wall median, cpu mean)  keypoints/img(median)  top1_rank  top1_homography  build_s",
+        flush=True,
+    )
     for long_side, octave in [(size, o) for size in args.sizes for o in args.describe_from_octave]:
         timing = (float("nan"), float("nan"))
         if args.stage in ("all", "extract"):
             timing = time_extraction(args.dataset, rows, long_side, args.timing_frames, octave)
-        feats = cached_features(args.dataset, rows, long_side, args.cache_dir / f"size_{long_side}_octave{octave}.pkl",
-                                args.workers, octave)
+        feats = cached_features(
+            args.dataset, rows, long_side, args.cache_dir / f"size_{long_side}_octave{octave}.pkl", args.workers, octave
+        )
         keypoints = float(np.median([kp.shape[0] for kp, _ in feats]))
         rank = hom = build_s = float("nan")
         if args.stage in ("all", "eval"):
             rank, hom, build_s = place_top1(rows, feats, args.k)
-        print(f"{long_side:9d} {octave:6d}  {timing[0]:8.1f} {timing[1]:8.1f}  {keypoints:21.0f}  {rank:9.3f}  {hom:15.3f}"
-              f"  {build_s:7.1f}   (load {os.getloadavg()[0]:.2f})", flush=True)
+        print(
+            f"{long_side:9d} {octave:6d}  {timing[0]:8.1f} {timing[1]:8.1f}  {keypoints:21.0f}  {rank:9.3f}  {hom:15.3f}"
+            f"  {build_s:7.1f}   (load {os.getloadavg()[0]:.2f})",
+            flush=True,
+        )
     return 0
 
 

@@ -91,16 +91,21 @@ def _register_hooks() -> None:
         if operation is None or not operation.path.endswith("/route") or not isinstance(query, dict):
             return st.just(query)
         # Random tags are all unknown (404); real ones reach the routing and its answers.
-        return st.sampled_from([query, {**query, "from": seeded["tag"], "to": seeded["other_tag"]},
-                                {**query, "from": seeded["tag"]}])
+        return st.sampled_from(
+            [query, {**query, "from": seeded["tag"], "to": seeded["other_tag"]}, {**query, "from": seeded["tag"]}]
+        )
 
     @schemathesis.hook
     def before_call(context, case, kwargs: dict[str, Any]) -> None:
         # The coverage and stateful phases make their own ids (small numbers such as 1 come up
         # on purpose): the trained building must survive the whole run all the same.
         params = case.path_parameters
-        if (case.operation.method.upper() == "DELETE" and case.operation.path == "/v1/buildings/{building_id}" and params
-                and str(params.get("building_id")) == str(seeded["building"])):
+        if (
+            case.operation.method.upper() == "DELETE"
+            and case.operation.path == "/v1/buildings/{building_id}"
+            and params
+            and str(params.get("building_id")) == str(seeded["building"])
+        ):
             params["building_id"] = seeded["spare_building"]
 
 
@@ -131,25 +136,38 @@ def seed(url: str, token: str, workdir: Path) -> dict[str, Any]:
 
     headers = {"Authorization": f"Bearer {token}"}
     with httpx.Client(base_url=url, headers=headers, timeout=120) as http:
+
         def ok(response: httpx.Response, status: int) -> dict[str, Any]:
             if response.status_code != status:
-                raise SystemExit(f"seeding failed: {response.request.method} {response.request.url} -> "
-                                 f"{response.status_code} {response.text}")
+                raise SystemExit(
+                    f"seeding failed: {response.request.method} {response.request.url} -> "
+                    f"{response.status_code} {response.text}"
+                )
             return response.json() if response.content else {}
 
         building = ok(http.post("/v1/buildings", json={"name": "Fuzz Tower"}), 201)["id"]
         spare = ok(http.post("/v1/buildings", json={"name": "Fuzz Spare"}), 201)["id"]
         tags = [f"place-{i}" for i in range(3)]
-        graph = {"nodes": [{"tag": t, "name": t.replace("-", " ").title(), "floor": 0} for t in tags],
-                 "edges": [{"from": a, "to": b, "steps": 10} for a, b in zip(tags, tags[1:])]}
+        graph = {
+            "nodes": [{"tag": t, "name": t.replace("-", " ").title(), "floor": 0} for t in tags],
+            "edges": [{"from": a, "to": b, "steps": 10} for a, b in zip(tags, tags[1:])],
+        }
         ok(http.put(f"/v1/buildings/{building}/graph", json=graph), 200)
         image_ids: list[int] = []
         for p, tag in enumerate(tags):
             texture = scenes.place_texture(100 + p)
-            files = [("files", (f"{tag}-{i}.jpg", scenes.encode_jpeg(view), "image/jpeg"))
-                     for i, view in enumerate(scenes.sequence(texture, 1000 * (p + 1), 2))]
-            body = ok(http.post(f"/v1/buildings/{building}/images", files=files,
-                                data={"tag": tag, "walk": f"walk-{p}", "order": "1"}), 201)
+            files = [
+                ("files", (f"{tag}-{i}.jpg", scenes.encode_jpeg(view), "image/jpeg"))
+                for i, view in enumerate(scenes.sequence(texture, 1000 * (p + 1), 2))
+            ]
+            body = ok(
+                http.post(
+                    f"/v1/buildings/{building}/images",
+                    files=files,
+                    data={"tag": tag, "walk": f"walk-{p}", "order": "1"},
+                ),
+                201,
+            )
             image_ids += [image["id"] for image in body["images"]]
         job = ok(http.post(f"/v1/buildings/{building}/train", json={"vocabulary_size": 50}), 202)["job_id"]
         deadline = time.monotonic() + 300
@@ -163,13 +181,26 @@ def seed(url: str, token: str, workdir: Path) -> dict[str, Any]:
         if state["state"] != "succeeded":
             raise SystemExit(f"training failed: {state}")
         query = scenes.encode_jpeg(scenes.view(scenes.place_texture(100), 4242)[0])
-        extra = ok(http.post(f"/v1/buildings/{building}/images",
-                             files=[("files", ("extra.jpg", query, "image/jpeg"))], data={"tag": tags[0]}), 201)
+        extra = ok(
+            http.post(
+                f"/v1/buildings/{building}/images",
+                files=[("files", ("extra.jpg", query, "image/jpeg"))],
+                data={"tag": tags[0]},
+            ),
+            201,
+        )
     jpeg = workdir / "query.jpg"
     jpeg.write_bytes(scenes.encode_jpeg(scenes.view(scenes.place_texture(101), 777)[0]))
-    return {"building": building, "spare_building": spare, "image": image_ids[0],
-            "extra_image": extra["images"][0]["id"], "job": job, "tag": tags[0], "other_tag": tags[-1],
-            "jpeg": str(jpeg)}
+    return {
+        "building": building,
+        "spare_building": spare,
+        "image": image_ids[0],
+        "extra_image": extra["images"][0]["id"],
+        "job": job,
+        "tag": tags[0],
+        "other_tag": tags[-1],
+        "jpeg": str(jpeg),
+    }
 
 
 def summarise_har(path: Path) -> tuple[int, list[dict[str, Any]]]:
@@ -184,16 +215,22 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--max-examples", type=int, default=80, help="per operation and phase (default 80)")
     parser.add_argument("--seed", type=int, default=6)
     # Not st's --max-time: that one makes fuzzing repeat until the time is spent.
-    parser.add_argument("--max-time", type=int, default=1200,
-                        help="stop (and fail) if schemathesis runs longer than this (default 1200 s)")
+    parser.add_argument(
+        "--max-time",
+        type=int,
+        default=1200,
+        help="stop (and fail) if schemathesis runs longer than this (default 1200 s)",
+    )
     parser.add_argument("--checks", default="not_a_server_error,response_schema_conformance")
     parser.add_argument("--phases", default="examples,coverage,fuzzing,stateful")
-    parser.add_argument("--out", type=Path, default=Path("fuzz-report"),
-                        help="folder for the HAR, the JSON report and the server log")
+    parser.add_argument(
+        "--out", type=Path, default=Path("fuzz-report"), help="folder for the HAR, the JSON report and the server log"
+    )
     args = parser.parse_args(argv)
     # Here, not at the top: `st` imports this file as its hooks module too.
     sys.path[:0] = [str(ROOT), str(ROOT / "bench")]
     from load import wait_healthy
+
     from tests.utils.live import free_port
 
     args.out.mkdir(parents=True, exist_ok=True)
@@ -201,14 +238,23 @@ def main(argv: list[str] | None = None) -> int:
     token = secrets.token_urlsafe(24)
     port = free_port()
     url = f"http://127.0.0.1:{port}"
-    env = {**os.environ, "WAYFINDER_DATABASE_URL": f"sqlite:///{workdir / 'fuzz.db'}",
-           "WAYFINDER_ADMIN_TOKEN": token, "WAYFINDER_LOG_LEVEL": "warning"}
+    env = {
+        **os.environ,
+        "WAYFINDER_DATABASE_URL": f"sqlite:///{workdir / 'fuzz.db'}",
+        "WAYFINDER_ADMIN_TOKEN": token,
+        "WAYFINDER_LOG_LEVEL": "warning",
+    }
     env.pop("WAYFINDER_CLIENT_TOKEN", None)
     server_log = args.out / "server.log"
     started = time.monotonic()
     with server_log.open("wb") as log:
-        server = subprocess.Popen([*_wayfinder(), "serve", "--host", "127.0.0.1", "--port", str(port)],
-                                  env=env, stdout=log, stderr=subprocess.STDOUT, cwd=ROOT)
+        server = subprocess.Popen(
+            [*_wayfinder(), "serve", "--host", "127.0.0.1", "--port", str(port)],
+            env=env,
+            stdout=log,
+            stderr=subprocess.STDOUT,
+            cwd=ROOT,
+        )
         try:
             wait_healthy(url, server, timeout_s=120.0)
             ids = seed(url, token, workdir)
@@ -216,22 +262,45 @@ def main(argv: list[str] | None = None) -> int:
             har = args.out / "fuzz.har"
             har.unlink(missing_ok=True)
             command = [
-                *_st(), "run", f"{url}/openapi.json",
-                "--header", f"Authorization: Bearer {token}",
-                "--checks", args.checks, "--phases", args.phases,
-                "--max-examples", str(args.max_examples), "--seed", str(args.seed),
-                "--workers", "1",
+                *_st(),
+                "run",
+                f"{url}/openapi.json",
+                "--header",
+                f"Authorization: Bearer {token}",
+                "--checks",
+                args.checks,
+                "--phases",
+                args.phases,
+                "--max-examples",
+                str(args.max_examples),
+                "--seed",
+                str(args.seed),
+                "--workers",
+                "1",
                 # A request over this is a hang, reported as a failure rather than waited for.
-                "--request-timeout", "30",
-                "--suppress-health-check", "all", "--no-color",
-                "--report", "har,junit", "--report-dir", str(args.out), "--report-har-path", str(har),
+                "--request-timeout",
+                "30",
+                "--suppress-health-check",
+                "all",
+                "--no-color",
+                "--report",
+                "har,junit",
+                "--report-dir",
+                str(args.out),
+                "--report-har-path",
+                str(har),
             ]
-            st_env = {**env, "SCHEMATHESIS_HOOKS": "fuzz", IDS_ENV: json.dumps(ids),
-                      "PYTHONPATH": os.pathsep.join([str(Path(__file__).resolve().parent), str(ROOT)])}
+            st_env = {
+                **env,
+                "SCHEMATHESIS_HOOKS": "fuzz",
+                IDS_ENV: json.dumps(ids),
+                "PYTHONPATH": os.pathsep.join([str(Path(__file__).resolve().parent), str(ROOT)]),
+            }
             fuzz_started = time.monotonic()
             try:
-                run = subprocess.run(command, env=st_env, cwd=ROOT, timeout=args.max_time,
-                                     capture_output=True, text=True)
+                run = subprocess.run(
+                    command, env=st_env, cwd=ROOT, timeout=args.max_time, capture_output=True, text=True
+                )
             except subprocess.TimeoutExpired:
                 print("schemathesis did not stop in time", file=sys.stderr)
                 return 3
@@ -253,9 +322,11 @@ def main(argv: list[str] | None = None) -> int:
             shutil.rmtree(workdir, ignore_errors=True)
     for entry in errors[:20]:
         print(f"  5xx: {entry['request']['method']} {entry['request']['url']} -> {entry['response']['status']}")
-    print(f"cases: {cases} requests; server errors (5xx): {len(errors)}; schemathesis exit: {run.returncode} "
-          f"({'check failures' if run.returncode else 'no check failures'}); fuzzing {fuzz_seconds:.0f}s, "
-          f"total {time.monotonic() - started:.0f}s; reports in {args.out}")
+    print(
+        f"cases: {cases} requests; server errors (5xx): {len(errors)}; schemathesis exit: {run.returncode} "
+        f"({'check failures' if run.returncode else 'no check failures'}); fuzzing {fuzz_seconds:.0f}s, "
+        f"total {time.monotonic() - started:.0f}s; reports in {args.out}"
+    )
     if errors:
         return 1
     # Other failed checks (e.g. a response off its documented schema) fail the run too, distinctly.

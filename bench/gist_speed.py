@@ -119,8 +119,10 @@ def real_walks(which: str, threshold: float) -> None:
             print(f"  walk {name}: {len(d)} frames, kept {len(kept)} at {threshold}: {kept.tolist()}")
     elapsed = time.perf_counter() - start
     consecutive_a = np.array(consecutive)
-    print(f"Real walks ({len(names)} walk(s) of ie-tower-dev, {frames_total} frames at 1 frame/s; "
-          f"decode + GIST {elapsed / max(1, frames_total) * 1e3:.1f} ms a frame):")
+    print(
+        f"Real walks ({len(names)} walk(s) of ie-tower-dev, {frames_total} frames at 1 frame/s; "
+        f"decode + GIST {elapsed / max(1, frames_total) * 1e3:.1f} ms a frame):"
+    )
     print(f"  raw (unnormalised) GIST norm: {_percentiles(np.array(raw_norms))}")
     print(f"  consecutive frames (1 s apart): {_percentiles(consecutive_a)}")
     print(f"  fraction of consecutive distances > {threshold}: {(consecutive_a > threshold).mean():.1%}")

@@ -42,8 +42,9 @@ SINGLE = ("homography", "query_expansion", "graph")
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--dataset", type=Path,
-                        default=Path(__file__).resolve().parents[2] / "shared" / "datasets" / "ie-tower-dev")
+    parser.add_argument(
+        "--dataset", type=Path, default=Path(__file__).resolve().parents[2] / "shared" / "datasets" / "ie-tower-dev"
+    )
     parser.add_argument("--protocols", default="stride,heldout-walk")
     parser.add_argument("--variants", default=",".join(VARIANTS), help="comma-separated names of VARIANTS")
     args = parser.parse_args()
@@ -64,8 +65,7 @@ def main() -> int:
             serving, settings = backend.serving, backend.settings
             adjacent = adjacency(backend.graph)
             views = {r.path: backend._view(r) for q in split.questions for r in q.rows}
-            print(f"{protocol}: {len(split.gallery)} mapped images, {len(split.questions)} questions",
-                  file=sys.stderr)
+            print(f"{protocol}: {len(split.gallery)} mapped images, {len(split.questions)} questions", file=sys.stderr)
             fitted = serving.map_index.calibration
             for name in names:
                 config = dataclasses.replace(localizer_config(settings), **VARIANTS[name])
@@ -73,14 +73,23 @@ def main() -> int:
                 for label, chosen, take in (("1 photo", SINGLE, 1), ("3 photos", SINGLE + ("sequence",), 3)):
                     answers = []
                     for question in split.questions:
-                        body = answer(serving, backend.graph, settings, [views[r.path] for r in question.rows[:take]],
-                                      chosen, config=config)
+                        body = answer(
+                            serving,
+                            backend.graph,
+                            settings,
+                            [views[r.path] for r in question.rows[:take]],
+                            chosen,
+                            config=config,
+                        )
                         answers.append(to_answer(question.current, body, floor_of))
                     m = summarize(answers)["metrics"]
-                    print(f"{protocol:12s} {name:15s} {label:8s} place top-1 {m['place_top1']:.1%} "
-                          f"floor top-1 {m['floor_top1']:.1%} localized {m['share_localized']:.1%} "
-                          f"precision {m['precision_when_localized']:.1%} "
-                          f"localized&wrong {m['wrong_localized_share']:.1%} ECE {m['ece']:.3f}", flush=True)
+                    print(
+                        f"{protocol:12s} {name:15s} {label:8s} place top-1 {m['place_top1']:.1%} "
+                        f"floor top-1 {m['floor_top1']:.1%} localized {m['share_localized']:.1%} "
+                        f"precision {m['precision_when_localized']:.1%} "
+                        f"localized&wrong {m['wrong_localized_share']:.1%} ECE {m['ece']:.3f}",
+                        flush=True,
+                    )
             serving.map_index.calibration = fitted
         finally:
             backend.close()

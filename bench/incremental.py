@@ -45,8 +45,14 @@ from app.services.training import train_building, update_building  # noqa: E402
 from app.vision import bow  # noqa: E402
 
 DEFAULT_MANIFEST = ROOT.parent / "shared" / "datasets" / "ie-tower-dev" / "manifest.csv"
-KEYS = ("place_top1", "place_top5", "floor_top1", "share_localized", "precision_when_localized",
-        "wrong_localized_share")
+KEYS = (
+    "place_top1",
+    "place_top5",
+    "floor_top1",
+    "share_localized",
+    "precision_when_localized",
+    "wrong_localized_share",
+)
 
 
 def split_halves(gallery: list[ManifestRow]) -> tuple[list[ManifestRow], list[ManifestRow]]:
@@ -62,7 +68,7 @@ def split_halves(gallery: list[ManifestRow]) -> tuple[list[ManifestRow], list[Ma
             for i, walk in enumerate(walks):
                 (base if i % 2 == 0 else added).extend(by_tag[tag][walk])
         else:
-            rows = sorted(by_tag[tag][walks[0]], key=lambda r: (r.frame or 0))
+            rows = sorted(by_tag[tag][walks[0]], key=lambda r: r.frame or 0)
             half = (len(rows) + 1) // 2
             base.extend(rows[:half])
             added.extend(rows[half:])
@@ -90,8 +96,11 @@ def evaluate(backend: InProcess, serving, questions, floor_of) -> dict:
         body = backend.ask(q.rows, [chosen])[0]
         answers.append(to_answer(q.current, body, floor_of))
     metrics = summarize(answers)["metrics"]
-    return {"questions": len(answers), "seconds": round(time.perf_counter() - started, 1),
-            **{k: metrics.get(k) for k in KEYS}}
+    return {
+        "questions": len(answers),
+        "seconds": round(time.perf_counter() - started, 1),
+        **{k: metrics.get(k) for k in KEYS},
+    }
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -114,10 +123,15 @@ def main(argv: list[str] | None = None) -> int:
     graph_doc = json.loads(graph_path.read_text(encoding="utf-8"))
     floor_of = _floors(graph_doc, rows)
     base_rows, added_rows = split_halves(split.gallery)
-    report: dict = {"manifest": str(args.manifest), "vocabulary_size": args.vocabulary_size,
-                    "gallery": len(split.gallery), "base_images": len(base_rows), "added_images": len(added_rows),
-                    "split": "multi-walk places: alternate walks; single-walk places: first/second half of frames",
-                    "questions": len(questions)}
+    report: dict = {
+        "manifest": str(args.manifest),
+        "vocabulary_size": args.vocabulary_size,
+        "gallery": len(split.gallery),
+        "base_images": len(base_rows),
+        "added_images": len(added_rows),
+        "split": "multi-walk places: alternate walks; single-walk places: first/second half of frames",
+        "questions": len(questions),
+    }
     print(json.dumps({k: report[k] for k in ("gallery", "base_images", "added_images", "questions")}), flush=True)
 
     backend = InProcess(progress=False)
@@ -126,7 +140,8 @@ def main(argv: list[str] | None = None) -> int:
         with session_scope(backend.session_factory) as session:
             backend.building_id = buildings.create_building(session, "bench-incremental").id
             graph.replace_graph(
-                session, backend.building_id,
+                session,
+                backend.building_id,
                 [graph.NodeSpec(n.tag, n.name, n.floor, n.x, n.y) for n in body.nodes],
                 [graph.EdgeSpec(e.from_, e.to, e.steps, e.via, e.bidirectional) for e in body.edges],
             )
@@ -154,8 +169,16 @@ def main(argv: list[str] | None = None) -> int:
         report["tfidf_rebuild_s"] = round(time.perf_counter() - started, 3)
         advisable, advice, numbers = retrain_advice(index.config)
         report["advice"] = {"retrain_advisable": advisable, "advice": advice, "numbers": numbers}
-        print(json.dumps({"incremental_s": report["incremental_s"], "tfidf_rebuild_s": report["tfidf_rebuild_s"],
-                          "advice": report["advice"]}), flush=True)
+        print(
+            json.dumps(
+                {
+                    "incremental_s": report["incremental_s"],
+                    "tfidf_rebuild_s": report["tfidf_rebuild_s"],
+                    "advice": report["advice"],
+                }
+            ),
+            flush=True,
+        )
         report["incremental"] = evaluate(backend, inc_serving, questions, floor_of)
         print(json.dumps({"incremental": report["incremental"]}), flush=True)
 
@@ -166,8 +189,14 @@ def main(argv: list[str] | None = None) -> int:
         print(json.dumps({"full_train_all_s": report["full_train_all_s"]}), flush=True)
         report["full"] = evaluate(backend, full_serving, questions, floor_of)
         print(json.dumps({"full": report["full"]}), flush=True)
-        report["gap_points"] = {k: (None if report["full"][k] is None or report["incremental"][k] is None else
-                                    round(100 * (report["full"][k] - report["incremental"][k]), 2)) for k in KEYS}
+        report["gap_points"] = {
+            k: (
+                None
+                if report["full"][k] is None or report["incremental"][k] is None
+                else round(100 * (report["full"][k] - report["incremental"][k]), 2)
+            )
+            for k in KEYS
+        }
     finally:
         backend.close()
     text = json.dumps(report, indent=2, default=str)

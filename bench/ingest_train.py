@@ -25,12 +25,14 @@ def peak_rss_mb() -> float:
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--dataset", type=Path,
-                        default=Path(__file__).resolve().parents[2] / "shared" / "datasets" / "ie-tower-dev")
+    parser.add_argument(
+        "--dataset", type=Path, default=Path(__file__).resolve().parents[2] / "shared" / "datasets" / "ie-tower-dev"
+    )
     parser.add_argument("--keep", type=Path, help="write the database here instead of a temporary file")
     parser.add_argument("--batch", type=int, default=16)
-    parser.add_argument("--reuse", type=Path,
-                        help="skip the import: train again on this database (written by an earlier --keep run)")
+    parser.add_argument(
+        "--reuse", type=Path, help="skip the import: train again on this database (written by an earlier --keep run)"
+    )
     args = parser.parse_args()
 
     workdir = Path(tempfile.mkdtemp(prefix="wayfinder-bench-"))
@@ -52,8 +54,9 @@ def main() -> int:
     ingest_s = None
     if args.reuse is None:
         started = time.perf_counter()
-        code = cli_main(["import", "bench", str(manifest), "--graph", str(args.dataset / "graph.json"),
-                         "--batch", str(args.batch)])
+        code = cli_main(
+            ["import", "bench", str(manifest), "--graph", str(args.dataset / "graph.json"), "--batch", str(args.batch)]
+        )
         ingest_s = time.perf_counter() - started
         if code != 0:
             print(f"import failed with exit code {code}", file=sys.stderr)
@@ -74,30 +77,42 @@ def main() -> int:
 
     with session_factory() as session:
         n, original, width, height = session.execute(
-            select(func.count(Image.id), func.sum(func.length(Image.content)),
-                   func.avg(Image.width), func.avg(Image.height))
+            select(
+                func.count(Image.id),
+                func.sum(func.length(Image.content)),
+                func.avg(Image.width),
+                func.avg(Image.height),
+            )
         ).one()
         kp, desc, n_kp = session.execute(
-            select(func.sum(func.length(ImageFeatures.keypoints)), func.sum(func.length(ImageFeatures.descriptors)),
-                   func.sum(ImageFeatures.n_keypoints))
+            select(
+                func.sum(func.length(ImageFeatures.keypoints)),
+                func.sum(func.length(ImageFeatures.descriptors)),
+                func.sum(ImageFeatures.n_keypoints),
+            )
         ).one()
         index_bytes = session.scalar(select(func.sum(func.length(MapIndexRecord.blob))))
         vocab_bytes = session.scalar(select(func.sum(func.length(Vocabulary.centroids))))
     engine.dispose()
     db_bytes = sum(p.stat().st_size for p in db_path.parent.glob(db_path.name + "*"))
 
-    print(f"dataset: {args.dataset} ({len(rows)} manifest rows, {n} images stored, "
-          f"mean size {width:.0f}x{height:.0f}), feature_long_side={settings.feature_long_side}, "
-          f"cpus={os.cpu_count()}")
+    print(
+        f"dataset: {args.dataset} ({len(rows)} manifest rows, {n} images stored, "
+        f"mean size {width:.0f}x{height:.0f}), feature_long_side={settings.feature_long_side}, "
+        f"cpus={os.cpu_count()}"
+    )
     if ingest_s is not None:
         print(f"ingest: {ingest_s:.1f} s, {n / ingest_s:.1f} images/s (decode + SIFT + store, batch {args.batch})")
-    print(f"training: {train_s:.1f} s, vocabulary {result.vocabulary_size} words, "
-          f"{result.n_descriptors} descriptors")
+    print(f"training: {train_s:.1f} s, vocabulary {result.vocabulary_size} words, {result.n_descriptors} descriptors")
     print(f"peak RSS: {rss_after_ingest:.0f} MB after ingest, {rss_after_train:.0f} MB after training")
-    print(f"stored bytes per image: original {original / n:,.0f}; features {(kp + desc) / n:,.0f} "
-          f"(keypoints {kp / n:,.0f} + descriptors {desc / n:,.0f}; {n_kp / n:.0f} keypoints/image)")
-    print(f"index blob {index_bytes:,} bytes ({index_bytes / n:,.0f}/image); vocabulary {vocab_bytes:,} bytes; "
-          f"database files {db_bytes:,} bytes ({db_bytes / n:,.0f}/image)")
+    print(
+        f"stored bytes per image: original {original / n:,.0f}; features {(kp + desc) / n:,.0f} "
+        f"(keypoints {kp / n:,.0f} + descriptors {desc / n:,.0f}; {n_kp / n:.0f} keypoints/image)"
+    )
+    print(
+        f"index blob {index_bytes:,} bytes ({index_bytes / n:,.0f}/image); vocabulary {vocab_bytes:,} bytes; "
+        f"database files {db_bytes:,} bytes ({db_bytes / n:,.0f}/image)"
+    )
     return 0
 
 

@@ -47,8 +47,9 @@ import numpy as np
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--dataset", type=Path,
-                        default=Path(__file__).resolve().parents[2] / "shared" / "datasets" / "ie-tower-dev")
+    parser.add_argument(
+        "--dataset", type=Path, default=Path(__file__).resolve().parents[2] / "shared" / "datasets" / "ie-tower-dev"
+    )
     parser.add_argument("--thresholds", default="0.25,0.5,0.6,0.7")
     parser.add_argument("--vocabulary-size", type=int, default=2000)
     parser.add_argument("--limit", type=int, default=None, help="ask at most N queries (evenly spaced)")
@@ -115,10 +116,16 @@ def main() -> int:
         walks[r.walk or str(r.path)].append(r)
     for walk_rows in walks.values():
         walk_rows.sort(key=lambda r: (r.frame or 0, r.line))
-    steps = [float(np.linalg.norm(descriptor[a.path] - descriptor[b.path]))
-             for walk_rows in walks.values() for a, b in zip(walk_rows, walk_rows[1:])]
-    print(f"GIST of {len(gallery)} frames in {time.perf_counter() - clock:.0f}s; consecutive distance "
-          f"median {statistics.median(steps):.3f}", file=sys.stderr)
+    steps = [
+        float(np.linalg.norm(descriptor[a.path] - descriptor[b.path]))
+        for walk_rows in walks.values()
+        for a, b in zip(walk_rows, walk_rows[1:])
+    ]
+    print(
+        f"GIST of {len(gallery)} frames in {time.perf_counter() - clock:.0f}s; consecutive distance "
+        f"median {statistics.median(steps):.3f}",
+        file=sys.stderr,
+    )
 
     def kept_rows(threshold: float | None) -> list:
         if threshold is None:
@@ -147,32 +154,42 @@ def main() -> int:
         with session_scope(factory) as session:
             connection = session.connection()
             for start in range(0, len(ids), 500):
-                chunk = ",".join(str(i) for i in ids[start:start + 500])
-                connection.execute(text(
-                    'INSERT INTO images (building_id, node_id, walk, "order", content, content_type, width, '
-                    'height, sha256, byte_size, created_at) '
-                    'SELECT :b, new.id, i.walk, i."order", i.content, i.content_type, i.width, i.height, i.sha256, '
-                    'i.byte_size, i.created_at FROM images i JOIN nodes old ON old.id = i.node_id '
-                    f'JOIN nodes new ON new.building_id = :b AND new.tag = old.tag WHERE i.id IN ({chunk})'
-                ), {"b": building_id})
-            connection.execute(text(
-                "INSERT INTO image_features (image_id, n_keypoints, keypoints, descriptors, analysed_width, "
-                "analysed_height, config) SELECT c.id, f.n_keypoints, f.keypoints, f.descriptors, f.analysed_width, "
-                "f.analysed_height, f.config FROM images c JOIN images s ON s.sha256 = c.sha256 AND s.building_id = :s "
-                "JOIN image_features f ON f.image_id = s.id WHERE c.building_id = :b"
-            ), {"b": building_id, "s": source})
+                chunk = ",".join(str(i) for i in ids[start : start + 500])
+                connection.execute(
+                    text(
+                        'INSERT INTO images (building_id, node_id, walk, "order", content, content_type, width, '
+                        "height, sha256, byte_size, created_at) "
+                        'SELECT :b, new.id, i.walk, i."order", i.content, i.content_type, i.width, i.height, i.sha256, '
+                        "i.byte_size, i.created_at FROM images i JOIN nodes old ON old.id = i.node_id "
+                        f"JOIN nodes new ON new.building_id = :b AND new.tag = old.tag WHERE i.id IN ({chunk})"
+                    ),
+                    {"b": building_id},
+                )
+            connection.execute(
+                text(
+                    "INSERT INTO image_features (image_id, n_keypoints, keypoints, descriptors, analysed_width, "
+                    "analysed_height, config) SELECT c.id, f.n_keypoints, f.keypoints, f.descriptors, f.analysed_width, "
+                    "f.analysed_height, f.config FROM images c JOIN images s ON s.sha256 = c.sha256 AND s.building_id = :s "
+                    "JOIN image_features f ON f.image_id = s.id WHERE c.building_id = :b"
+                ),
+                {"b": building_id, "s": source},
+            )
         clock = time.perf_counter()
         result, serving = train_building(factory, settings, building_id, args.vocabulary_size)
         train_s = time.perf_counter() - clock
         with factory() as session:
             bldg_graph = load_graph(session, building_id)
             image_bytes, feature_bytes = session.execute(
-                select(func.sum(Image.byte_size),
-                       func.sum(func.length(ImageFeatures.keypoints) + func.length(ImageFeatures.descriptors)))
-                .join(ImageFeatures, ImageFeatures.image_id == Image.id).where(Image.building_id == building_id)
+                select(
+                    func.sum(Image.byte_size),
+                    func.sum(func.length(ImageFeatures.keypoints) + func.length(ImageFeatures.descriptors)),
+                )
+                .join(ImageFeatures, ImageFeatures.image_id == Image.id)
+                .where(Image.building_id == building_id)
             ).one()
-            blob_bytes = session.scalar(select(func.length(MapIndexRecord.blob))
-                                        .where(MapIndexRecord.id == result.index_id))
+            blob_bytes = session.scalar(
+                select(func.length(MapIndexRecord.blob)).where(MapIndexRecord.id == result.index_id)
+            )
         clock = time.perf_counter()
         top1 = localized = localized_right = 0
         for r, feats in zip(queries, query_feats, strict=True):
@@ -185,36 +202,52 @@ def main() -> int:
                 localized_right += body["tag"] in r.accepted
         n = len(queries)
         variant = {
-            "variant": label, "threshold": threshold, "images": len(ids),
+            "variant": label,
+            "threshold": threshold,
+            "images": len(ids),
             "share_of_gallery": round(len(kept) / len(gallery), 4),
-            "image_bytes": int(image_bytes or 0), "feature_bytes": int(feature_bytes or 0),
-            "index_blob_bytes": int(blob_bytes or 0), "vocabulary_size": result.vocabulary_size,
-            "queries": n, "place_top1": round(top1 / n, 4), "localized_share": round(localized / n, 4),
+            "image_bytes": int(image_bytes or 0),
+            "feature_bytes": int(feature_bytes or 0),
+            "index_blob_bytes": int(blob_bytes or 0),
+            "vocabulary_size": result.vocabulary_size,
+            "queries": n,
+            "place_top1": round(top1 / n, 4),
+            "localized_share": round(localized / n, 4),
             "precision_when_localized": round(localized_right / localized, 4) if localized else None,
             "localized_correct_share": round(localized_right / n, 4),
-            "train_s": round(train_s, 1), "query_s": round(time.perf_counter() - clock, 1),
+            "train_s": round(train_s, 1),
+            "query_s": round(time.perf_counter() - clock, 1),
         }
         variants.append(variant)
         print(json.dumps(variant), file=sys.stderr, flush=True)
 
     report = {
-        "dataset": str(args.dataset), "gallery_frames": len(gallery), "walks": len(walks),
-        "vocabulary_size": args.vocabulary_size, "tests": list(chosen),
+        "dataset": str(args.dataset),
+        "gallery_frames": len(gallery),
+        "walks": len(walks),
+        "vocabulary_size": args.vocabulary_size,
+        "tests": list(chosen),
         "consecutive_gist_distance": {
             "median": round(statistics.median(steps), 4),
-            "p10": round(float(np.percentile(steps, 10)), 4), "p90": round(float(np.percentile(steps, 90)), 4),
+            "p10": round(float(np.percentile(steps, 10)), 4),
+            "p90": round(float(np.percentile(steps, 90)), 4),
             "share_above_0.25": round(float(np.mean(np.array(steps) > 0.25)), 4),
         },
-        "variants": variants, "seconds": round(time.perf_counter() - started, 1),
+        "variants": variants,
+        "seconds": round(time.perf_counter() - started, 1),
     }
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(report, indent=2))
-    header = f"{'variant':<8} {'images':>6} {'top1':>6} {'loc':>6} {'prec':>6} {'loc_ok':>6} {'blob MB':>8} {'feat MB':>8}"
+    header = (
+        f"{'variant':<8} {'images':>6} {'top1':>6} {'loc':>6} {'prec':>6} {'loc_ok':>6} {'blob MB':>8} {'feat MB':>8}"
+    )
     print(header)
     for v in variants:
         prec = "-" if v["precision_when_localized"] is None else f"{v['precision_when_localized']:.3f}"
-        print(f"{v['variant']:<8} {v['images']:>6} {v['place_top1']:>6.3f} {v['localized_share']:>6.3f} {prec:>6} "
-              f"{v['localized_correct_share']:>6.3f} {v['index_blob_bytes'] / 1e6:>8.2f} {v['feature_bytes'] / 1e6:>8.2f}")
+        print(
+            f"{v['variant']:<8} {v['images']:>6} {v['place_top1']:>6.3f} {v['localized_share']:>6.3f} {prec:>6} "
+            f"{v['localized_correct_share']:>6.3f} {v['index_blob_bytes'] / 1e6:>8.2f} {v['feature_bytes'] / 1e6:>8.2f}"
+        )
     print(f"wrote {args.out}")
     engine.dispose()
     import shutil

@@ -97,8 +97,11 @@ def quantization(centroids: np.ndarray, queries: np.ndarray, per_image: int, ef_
     started = time.perf_counter()
     truth = np.concatenate([exact.assign(b) for b in batches])
     dt = time.perf_counter() - started
-    print(f"  k={k:5d} exact: {queries.shape[0] / dt:9.0f} desc/s, {dt / len(batches) * 1000:6.1f} ms/image "
-          f"({per_image} desc)", flush=True)
+    print(
+        f"  k={k:5d} exact: {queries.shape[0] / dt:9.0f} desc/s, {dt / len(batches) * 1000:6.1f} ms/image "
+        f"({per_image} desc)",
+        flush=True,
+    )
     started = time.perf_counter()
     hnsw = vocabulary.Quantizer(centroids, hnsw=True)
     build = time.perf_counter() - started
@@ -108,9 +111,12 @@ def quantization(centroids: np.ndarray, queries: np.ndarray, per_image: int, ef_
         started = time.perf_counter()
         words = np.concatenate([hnsw.assign(b) for b in batches])
         dt = time.perf_counter() - started
-        print(f"  k={k:5d} HNSW M=32 efSearch={ef:3d}: {queries.shape[0] / dt:9.0f} desc/s, "
-              f"{dt / len(batches) * 1000:6.1f} ms/image, agreement with exact {np.mean(words == truth) * 100:.2f}%"
-              f" (build {build:.1f}s)", flush=True)
+        print(
+            f"  k={k:5d} HNSW M=32 efSearch={ef:3d}: {queries.shape[0] / dt:9.0f} desc/s, "
+            f"{dt / len(batches) * 1000:6.1f} ms/image, agreement with exact {np.mean(words == truth) * 100:.2f}%"
+            f" (build {build:.1f}s)",
+            flush=True,
+        )
 
 
 def main() -> int:
@@ -137,8 +143,10 @@ def main() -> int:
     else:
         x, source = synthetic_descriptors(args.n, rng)
     print(f"{x.shape[0]} x {x.shape[1]} float32 descriptors: {source}", flush=True)
-    print(f"faiss {faiss.__version__}, {faiss.omp_get_max_threads()} threads, {os.cpu_count()} cores; {load()}",
-          flush=True)
+    print(
+        f"faiss {faiss.__version__}, {faiss.omp_get_max_threads()} threads, {os.cpu_count()} cores; {load()}",
+        flush=True,
+    )
 
     overrides = {}
     if args.iterations is not None:
@@ -148,19 +156,27 @@ def main() -> int:
     config = vocabulary.VocabularyConfig(size=args.k, **overrides)
     centroids, total, cpu, per_iteration = timed_train(x, config)
     sample = min(x.shape[0], config.size * config.max_points_per_centroid)
-    print(f"chosen config {config.to_dict()}: sample {sample} rows, training {total:.1f}s "
-          f"(iterations: {', '.join(f'{t:.1f}' for t in per_iteration)} s); {load()}", flush=True)
+    print(
+        f"chosen config {config.to_dict()}: sample {sample} rows, training {total:.1f}s "
+        f"(iterations: {', '.join(f'{t:.1f}' for t in per_iteration)} s); {load()}",
+        flush=True,
+    )
 
     if args.old_loop:
         old = old_loop_train(x, args.k, 10, 64, config.seed)
-        print(f"previous implementation (faiss niter=1 per call, 10 iterations, 64 per word): {old:.1f}s; {load()}",
-              flush=True)
+        print(
+            f"previous implementation (faiss niter=1 per call, 10 iterations, 64 per word): {old:.1f}s; {load()}",
+            flush=True,
+        )
     if not args.skip_baseline:
         started = time.perf_counter()
         baseline = faiss.Kmeans(x.shape[1], args.k, niter=20, seed=config.seed, max_points_per_centroid=256)
         baseline.train(x)
-        print(f"baseline full faiss k-means (20 iterations, {min(x.shape[0], args.k * 256)} rows): "
-              f"{time.perf_counter() - started:.1f}s; {load()}", flush=True)
+        print(
+            f"baseline full faiss k-means (20 iterations, {min(x.shape[0], args.k * 256)} rows): "
+            f"{time.perf_counter() - started:.1f}s; {load()}",
+            flush=True,
+        )
 
     if not args.skip_quantization:
         queries = x[rng.choice(x.shape[0], min(args.queries, x.shape[0]), replace=False)]
@@ -171,8 +187,11 @@ def main() -> int:
         started = time.perf_counter()
         vocabulary.Quantizer(centroids).assign(x)
         dt = time.perf_counter() - started
-        print(f"  k={args.k} exact, all {x.shape[0]} rows in one call (training's word assignment): "
-              f"{dt:.1f}s, {x.shape[0] / dt:.0f} desc/s; {load()}", flush=True)
+        print(
+            f"  k={args.k} exact, all {x.shape[0]} rows in one call (training's word assignment): "
+            f"{dt:.1f}s, {x.shape[0] / dt:.0f} desc/s; {load()}",
+            flush=True,
+        )
     return 0
 
 

@@ -46,7 +46,14 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from load import (  # noqa: E402
-    check_loopback, cpu_seconds, find_server_pid, memory_mb, query_payloads, run_load, table, wait_healthy,
+    check_loopback,
+    cpu_seconds,
+    find_server_pid,
+    memory_mb,
+    query_payloads,
+    run_load,
+    table,
+    wait_healthy,
 )
 
 DATASET = Path(__file__).resolve().parents[1].parent / "shared" / "datasets" / "ie-tower-dev"
@@ -88,8 +95,9 @@ def split_manifest(dataset: Path, split: str, out: Path) -> Path:
     return out
 
 
-def start_server(db: Path, port: int, dataset: Path, name: str, token: str,
-                 map_split: str | None = None) -> subprocess.Popen:
+def start_server(
+    db: Path, port: int, dataset: Path, name: str, token: str, map_split: str | None = None
+) -> subprocess.Popen:
     env = {**os.environ, "WAYFINDER_DATABASE_URL": f"sqlite:///{db}", "WAYFINDER_ADMIN_TOKEN": token}
     env.pop("WAYFINDER_CLIENT_TOKEN", None)
     if not trained_building(db, name):
@@ -98,12 +106,19 @@ def start_server(db: Path, port: int, dataset: Path, name: str, token: str,
         if map_split:  # its rows name the dataset's images by absolute path
             manifest, outside = split_manifest(dataset, map_split, db.with_suffix(".manifest.csv")), ["--allow-outside"]
         print(f"importing and training {manifest} into {db} (a few minutes) ...", file=sys.stderr)
-        subprocess.run([*_wayfinder(), "import", name, str(manifest), "--graph",
-                        str(dataset / "graph.json"), "--train", *outside], env=env, check=True)
+        subprocess.run(
+            [*_wayfinder(), "import", name, str(manifest), "--graph", str(dataset / "graph.json"), "--train", *outside],
+            env=env,
+            check=True,
+        )
     check_port_free(port)
     log = open(db.with_suffix(".server.log"), "ab")  # noqa: SIM115 - lives as long as the server
-    server = subprocess.Popen([*_wayfinder(), "serve", "--host", "127.0.0.1", "--port", str(port)],
-                              env=env, stdout=log, stderr=subprocess.STDOUT)
+    server = subprocess.Popen(
+        [*_wayfinder(), "serve", "--host", "127.0.0.1", "--port", str(port)],
+        env=env,
+        stdout=log,
+        stderr=subprocess.STDOUT,
+    )
     try:
         wait_healthy(f"http://127.0.0.1:{port}", server, timeout_s=120.0)
     except BaseException:
@@ -130,13 +145,18 @@ def add_server_arguments(parser: argparse.ArgumentParser, port: int) -> None:
     parser.add_argument("--building", type=int, help="building id (default: the one named --name)")
     parser.add_argument("--name", default=NAME, help=f"building name (default {NAME})")
     parser.add_argument("--dataset", type=Path, default=DATASET)
-    parser.add_argument("--db", type=Path, default=Path("/tmp/wayfinder-bench/latency.db"),
-                        help="SQLite file of the started server (imported and trained when needed)")
+    parser.add_argument(
+        "--db",
+        type=Path,
+        default=Path("/tmp/wayfinder-bench/latency.db"),
+        help="SQLite file of the started server (imported and trained when needed)",
+    )
     parser.add_argument("--port", type=int, default=port)
 
 
-def open_server(args: argparse.Namespace, map_split: str | None = None) -> tuple[str, dict[str, str],
-                                                                                subprocess.Popen | None]:
+def open_server(
+    args: argparse.Namespace, map_split: str | None = None
+) -> tuple[str, dict[str, str], subprocess.Popen | None]:
     """``(url, headers, started server or None)`` for ``add_server_arguments``'s options."""
     if args.url:
         url = args.url.rstrip("/")
@@ -185,9 +205,16 @@ def frame_size(payload: bytes) -> str:
     return "?" if image is None else f"{image.shape[1]}x{image.shape[0]}"
 
 
-def timed_requests(url: str, building_id: int, payloads: list, n: int, headers: dict[str, str],
-                   tests: str | None, stages: dict[str, list[float]] | None = None,
-                   keep_going: Callable[[], bool] | None = None) -> tuple[list[float], int]:
+def timed_requests(
+    url: str,
+    building_id: int,
+    payloads: list,
+    n: int,
+    headers: dict[str, str],
+    tests: str | None,
+    stages: dict[str, list[float]] | None = None,
+    keep_going: Callable[[], bool] | None = None,
+) -> tuple[list[float], int]:
     """``n`` sequential localize requests on one connection; (latencies in ms of the 200s,
     errors). ``stages``, when given, collects each answer's own ``timings_ms``, stage by
     stage. ``keep_going``, when given, is asked before each request, and the requests stop
@@ -197,7 +224,7 @@ def timed_requests(url: str, building_id: int, payloads: list, n: int, headers: 
     latencies, errors = [], 0
     data = {"tests": tests} if tests else {}
     with httpx.Client(base_url=url, headers=headers, timeout=120) as http:
-        for i in (itertools.count() if keep_going is not None else range(n)):
+        for i in itertools.count() if keep_going is not None else range(n):
             if keep_going is not None and not keep_going():
                 break
             files = [("images", (name, content, "image/jpeg")) for name, content in payloads[i % len(payloads)]]
@@ -217,8 +244,15 @@ def timed_requests(url: str, building_id: int, payloads: list, n: int, headers: 
     return latencies, errors
 
 
-def health_under_load(url: str, building_id: int, payloads: list, headers: dict[str, str], tests: str | None,
-                      in_flight: int = 3, seconds: float = 8.0) -> tuple[list[float], int]:
+def health_under_load(
+    url: str,
+    building_id: int,
+    payloads: list,
+    headers: dict[str, str],
+    tests: str | None,
+    in_flight: int = 3,
+    seconds: float = 8.0,
+) -> tuple[list[float], int]:
     """/health latencies (ms) polled every 50 ms while ``in_flight`` clients localize."""
     import httpx
 
@@ -242,8 +276,9 @@ def health_under_load(url: str, building_id: int, payloads: list, headers: dict[
     return latencies, result["run"].requests  # type: ignore[union-attr]
 
 
-def cpu_use(cpu_before: float | None, cpu_after: float | None, requests: int,
-            seconds: float) -> tuple[float | None, str]:
+def cpu_use(
+    cpu_before: float | None, cpu_after: float | None, requests: int, seconds: float
+) -> tuple[float | None, str]:
     """Between two ``cpu_seconds`` readings ``seconds`` apart, over ``requests``: the
     server's CPU time per request in ms, and how many cores it kept busy, as a note
     (None and "" when the server's counters could not be read)."""
@@ -276,10 +311,13 @@ def main(argv: list[str] | None = None) -> int:
     add_server_arguments(parser, port=8765)
     parser.add_argument("--tests", default=None, help="tests form field (default: every test that applies)")
     parser.add_argument("--requests", type=int, default=40, help="single-client requests (default 40)")
-    parser.add_argument("--map-split", default=None,
-                        help="map only the manifest rows of this split when --db needs an import (e.g. gallery: "
-                             "the query frames are then new photos, as in the evaluation's stride split; "
-                             "default: every image, as the localization issue's speed targets say)")
+    parser.add_argument(
+        "--map-split",
+        default=None,
+        help="map only the manifest rows of this split when --db needs an import (e.g. gallery: "
+        "the query frames are then new photos, as in the evaluation's stride split; "
+        "default: every image, as the localization issue's speed targets say)",
+    )
     args = parser.parse_args(argv)
 
     url, headers, server = open_server(args, args.map_split)
@@ -297,8 +335,9 @@ def main(argv: list[str] | None = None) -> int:
         stages: dict[str, list[float]] = {}
         single, single_errors = timed_requests(url, building_id, singles, args.requests, headers, args.tests, stages)
         one_client_s = time.perf_counter() - started
-        one_client_cpu, one_client_busy = cpu_use(cpu_started, cpu_seconds(pid), len(single) + single_errors,
-                                                  one_client_s)
+        one_client_cpu, one_client_busy = cpu_use(
+            cpu_started, cpu_seconds(pid), len(single) + single_errors, one_client_s
+        )
         one_client_rps = len(single) / one_client_s
         large, large_errors = timed_requests(url, building_id, big, 10, headers, args.tests)
         seq, seq_errors = timed_requests(url, building_id, sequences, 15, headers, args.tests)
@@ -319,32 +358,52 @@ def main(argv: list[str] | None = None) -> int:
             ["sequence / single (p50)", fmt(pct(seq, 50) / p50 if seq and p50 else None, "x"), "<= 2.5x", ""],
             ["1 client throughput", f"{one_client_rps:.2f} req/s", "", ""],
             ["4 clients throughput", f"{four.throughput:.2f} req/s", "", f"{four.requests} requests"],
-            ["4 clients / 1 client", fmt(four.throughput / one_client_rps if one_client_rps else None, "x"),
-             ">= 1.6x", ""],
+            [
+                "4 clients / 1 client",
+                fmt(four.throughput / one_client_rps if one_client_rps else None, "x"),
+                ">= 1.6x",
+                "",
+            ],
             ["4 clients errors", str(four.errors), "0", ", ".join(f"{k}: {v}" for k, v in four.error_kinds.items())],
             ["server CPU / request, 1 client", fmt(one_client_cpu), "", one_client_busy],
             ["server CPU / request, 4 clients", fmt(four_cpu), "", four_busy],
             # A 1-client request that keeps more of the cores busy finishes sooner but lowers this
             # ceiling: 4 clients can only share out the cores' CPU time ("Localization speed").
-            ["4 clients / 1 client, ceiling", fmt(ratio_ceiling(cores, one_client_rps, four_cpu), "x"), "",
-             f"{cores} cores x 1-client time / 4-client CPU"],
-            ["/health max, 3 in flight", fmt(max(health) if health else None), "<= 50 ms",
-             f"{len(health)} polls during {loaded} localizes"],
+            [
+                "4 clients / 1 client, ceiling",
+                fmt(ratio_ceiling(cores, one_client_rps, four_cpu), "x"),
+                "",
+                f"{cores} cores x 1-client time / 4-client CPU",
+            ],
+            [
+                "/health max, 3 in flight",
+                fmt(max(health) if health else None),
+                "<= 50 ms",
+                f"{len(health)} polls during {loaded} localizes",
+            ],
             ["/health p95, 3 in flight", fmt(pct(health, 95)), "", ""],
             ["server VmHWM", "-" if "VmHWM" not in memory else f"{memory['VmHWM']:.0f} MB", "", f"pid {pid}"],
         ]
         try:
             load_avg = os.getloadavg()
-            rows.append(["machine load (1/5/15 min)", " / ".join(f"{v:.1f}" for v in load_avg), "",
-                         f"{os.cpu_count()} CPUs"])
+            rows.append(
+                ["machine load (1/5/15 min)", " / ".join(f"{v:.1f}" for v in load_avg), "", f"{os.cpu_count()} CPUs"]
+            )
         except OSError:
             pass
         print(table(rows, ["measure", "value", "target", "notes"]))
         # A stage an answer skipped (query expansion after an early exit) is not in its
         # timings_ms, so each stage's percentiles are over the answers that ran it.
         print(f"\nwhere the {size} single-client time goes (the server's own timings_ms):")
-        print(table([[stage, f"{pct(ms, 50):.1f} ms", f"{pct(ms, 95):.1f} ms", str(len(ms))]
-                     for stage, ms in stages.items()], ["stage", "p50", "p95", "answers"]))
+        print(
+            table(
+                [
+                    [stage, f"{pct(ms, 50):.1f} ms", f"{pct(ms, 95):.1f} ms", str(len(ms))]
+                    for stage, ms in stages.items()
+                ],
+                ["stage", "p50", "p95", "answers"],
+            )
+        )
     finally:
         stop_server(server)
     return 0

@@ -116,7 +116,7 @@ class MemoryWatch:
             self.peak = max(self.peak, memory_mb(self.pid).get("VmRSS", 0.0))
             self._stop.wait(self.interval)
 
-    def __enter__(self) -> "MemoryWatch":
+    def __enter__(self) -> MemoryWatch:
         self._thread.start()
         return self
 
@@ -140,7 +140,7 @@ def query_payloads(manifest: Path, sequence: int = 1, limit: int = MAX_PHOTOS) -
     except ValueError:  # no walk/frame columns: consecutive query rows stand in for a walk
         queries = [row for row in rows if row.split == "query"]
         questions = [_single(row) for row in queries]
-        questions = [type(q)([*reversed(queries[max(0, i - sequence + 1): i + 1])]) for i, q in enumerate(questions)]
+        questions = [type(q)([*reversed(queries[max(0, i - sequence + 1) : i + 1])]) for i, q in enumerate(questions)]
     if not questions:  # a manifest without a split: every row is a question
         questions = [_single(row) for row in rows]
     if sequence > 1:
@@ -199,9 +199,18 @@ def check_loopback(url: str) -> None:
         raise SystemExit(f"refusing {url}: this benchmark only targets a server on this machine (loopback)")
 
 
-def run_load(url: str, building_id: int, payloads: list[list[tuple[str, bytes]]], clients: int,
-             duration_s: float, max_requests: int, headers: dict[str, str], tests: str | None = None,
-             server_pid: int | None = None, timeout_s: float = 60.0) -> Run:
+def run_load(
+    url: str,
+    building_id: int,
+    payloads: list[list[tuple[str, bytes]]],
+    clients: int,
+    duration_s: float,
+    max_requests: int,
+    headers: dict[str, str],
+    tests: str | None = None,
+    server_pid: int | None = None,
+    timeout_s: float = 60.0,
+) -> Run:
     """``clients`` closed-loop threads for ``duration_s`` (at most ``max_requests`` in all)."""
     import httpx
 
@@ -261,7 +270,7 @@ def run_load(url: str, building_id: int, payloads: list[list[tuple[str, bytes]]]
     return run
 
 
-def wait_healthy(url: str, server: "subprocess.Popen | None" = None, timeout_s: float = 60.0) -> None:
+def wait_healthy(url: str, server: subprocess.Popen | None = None, timeout_s: float = 60.0) -> None:
     """Wait until ``/health`` answers 200 (a server that is still loading its indexes);
     give up at once if ``server``, the process serving ``url``, has exited."""
     from tests.utils.health import wait_for_health
@@ -306,14 +315,18 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--clients", default="1,4,8", help="comma-separated client counts (default 1,4,8)")
     parser.add_argument("--duration", type=float, default=30.0, help="seconds per client count (default 30)")
     parser.add_argument("--max-requests", type=int, default=2000, help="cap per client count (default 2000)")
-    parser.add_argument("--token", default=os.environ.get("WAYFINDER_ADMIN_TOKEN"),
-                        help="bearer token (admin, or the client token when set; default $WAYFINDER_ADMIN_TOKEN)")
+    parser.add_argument(
+        "--token",
+        default=os.environ.get("WAYFINDER_ADMIN_TOKEN"),
+        help="bearer token (admin, or the client token when set; default $WAYFINDER_ADMIN_TOKEN)",
+    )
     parser.add_argument("--building", type=int, help="building id (default: the first trained one)")
     parser.add_argument("--sequence", type=int, default=1, help="photos per request (default 1)")
     parser.add_argument("--tests", default=None, help="tests form field (default: the server's default)")
     parser.add_argument("--server-pid", type=int, help="server pid for memory (default: found from the port)")
-    parser.add_argument("--warmup", type=float, default=15.0,
-                        help="seconds of discarded load before each client count (default 15)")
+    parser.add_argument(
+        "--warmup", type=float, default=15.0, help="seconds of discarded load before each client count (default 15)"
+    )
     args = parser.parse_args(argv)
 
     url = args.url.rstrip("/")
@@ -330,29 +343,70 @@ def main(argv: list[str] | None = None) -> int:
         raise SystemExit(f"{args.manifest}: no query photos")
     port = urlparse(url).port or 80
     pid = args.server_pid or find_server_pid(port)
-    print(f"building {building_id}, {len(payloads)} requests' worth of photos ({args.sequence} per request), "
-          f"server pid {pid if pid else 'unknown'}, {duration:.0f}s per client count", file=sys.stderr)
+    print(
+        f"building {building_id}, {len(payloads)} requests' worth of photos ({args.sequence} per request), "
+        f"server pid {pid if pid else 'unknown'}, {duration:.0f}s per client count",
+        file=sys.stderr,
+    )
 
     results: list[Run] = []
     for clients in counts:
         if args.warmup > 0:
-            run_load(url, building_id, payloads, clients, min(args.warmup, MAX_DURATION_S), args.max_requests,
-                     headers, args.tests, pid)
+            run_load(
+                url,
+                building_id,
+                payloads,
+                clients,
+                min(args.warmup, MAX_DURATION_S),
+                args.max_requests,
+                headers,
+                args.tests,
+                pid,
+            )
         run = run_load(url, building_id, payloads, clients, duration, args.max_requests, headers, args.tests, pid)
         results.append(run)
         print(f"  {clients} client(s): {run.requests} requests, {run.errors} errors", file=sys.stderr)
     base = results[0].throughput if results else 0.0
-    rows = [[str(r.clients), str(r.requests), f"{r.throughput:.2f}",
-             f"{r.throughput / base:.2f}x" if base else "-",
-             _ms(r.percentile(50)), _ms(r.percentile(95)), _ms(r.percentile(99)),
-             f"{r.errors}" + (f" ({', '.join(f'{k}: {v}' for k, v in r.error_kinds.items())})" if r.errors else ""),
-             f"{r.shed}" + (f" (Retry-After {min(r.retry_after_s)}-{max(r.retry_after_s)} s)" if r.shed else ""),
-             _mb(r.rss_start_mb), _mb(r.rss_end_mb),
-             "-" if r.rss_growth is None else f"{100 * r.rss_growth:+.1f}%",
-             _mb(r.rss_peak_mb), _mb(r.hwm_mb)] for r in results]
-    print(table(rows, ["clients", "answered+shed", "req/s", f"vs {counts[0]}", "p50 ms", "p95 ms", "p99 ms",
-                       "errors", "shed (503)", "RSS start MB", "RSS end MB", "growth", "peak RSS MB",
-                       "VmHWM MB"]))
+    rows = [
+        [
+            str(r.clients),
+            str(r.requests),
+            f"{r.throughput:.2f}",
+            f"{r.throughput / base:.2f}x" if base else "-",
+            _ms(r.percentile(50)),
+            _ms(r.percentile(95)),
+            _ms(r.percentile(99)),
+            f"{r.errors}" + (f" ({', '.join(f'{k}: {v}' for k, v in r.error_kinds.items())})" if r.errors else ""),
+            f"{r.shed}" + (f" (Retry-After {min(r.retry_after_s)}-{max(r.retry_after_s)} s)" if r.shed else ""),
+            _mb(r.rss_start_mb),
+            _mb(r.rss_end_mb),
+            "-" if r.rss_growth is None else f"{100 * r.rss_growth:+.1f}%",
+            _mb(r.rss_peak_mb),
+            _mb(r.hwm_mb),
+        ]
+        for r in results
+    ]
+    print(
+        table(
+            rows,
+            [
+                "clients",
+                "answered+shed",
+                "req/s",
+                f"vs {counts[0]}",
+                "p50 ms",
+                "p95 ms",
+                "p99 ms",
+                "errors",
+                "shed (503)",
+                "RSS start MB",
+                "RSS end MB",
+                "growth",
+                "peak RSS MB",
+                "VmHWM MB",
+            ],
+        )
+    )
     return 0
 
 

@@ -56,10 +56,12 @@ def main() -> int:
         cases.append((np.ascontiguousarray(query.descriptors[:query_points]), stored, widened))
 
     ways = {
-        "float16 codes, unpacked a photo at a time (before e77ba42)":
-            lambda q, stored, widened: verify.batch_ratio_matches(q, stored, config.verify.ratio),
-        "codes widened at load (now)":
-            lambda q, stored, widened: verify.batch_ratio_matches(q, widened, config.verify.ratio, codes=True),
+        "float16 codes, unpacked a photo at a time (before e77ba42)": lambda q, stored, widened: (
+            verify.batch_ratio_matches(q, stored, config.verify.ratio)
+        ),
+        "codes widened at load (now)": lambda q, stored, widened: verify.batch_ratio_matches(
+            q, widened, config.verify.ratio, codes=True
+        ),
     }
     seconds = dict.fromkeys(ways, 0.0)
     differing = 0
@@ -72,13 +74,17 @@ def main() -> int:
                 seconds[name] += time.perf_counter() - started
             differing += sum(not np.array_equal(a, b) for a, b in zip(*results, strict=True))
     frames = len(cases) * max(1, args.passes)
-    print(f"{building_name}: {len(cases)} frames, {sum(len(c[1]) for c in cases)} candidates, "
-          f"{max(1, args.passes)} passes")
+    print(
+        f"{building_name}: {len(cases)} frames, {sum(len(c[1]) for c in cases)} candidates, "
+        f"{max(1, args.passes)} passes"
+    )
     for name, total in seconds.items():
         print(f"  {name}: {total / frames * 1000:.2f} ms a frame")
     before, now = seconds.values()
-    print(f"  saved: {(before - now) / frames * 1000:.2f} ms a frame ({(before - now) / before:.1%}); "
-          f"candidates with different matches: {differing}")
+    print(
+        f"  saved: {(before - now) / frames * 1000:.2f} ms a frame ({(before - now) / before:.1%}); "
+        f"candidates with different matches: {differing}"
+    )
     return 0
 
 

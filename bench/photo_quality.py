@@ -51,6 +51,7 @@ def degradations(seed: int) -> list[tuple[str, Callable[[np.ndarray], np.ndarray
         def apply(image: np.ndarray) -> np.ndarray:
             noisy = image.astype(np.float32) * factor + rng.normal(0.0, 2.0, image.shape)
             return np.clip(noisy, 0, 255).astype(np.uint8)
+
         return apply
 
     def moved(length: int) -> Callable[[np.ndarray], np.ndarray]:
@@ -83,8 +84,11 @@ def main() -> int:
     rows = query_rows(args.manifest, args.frames)
     tests = parse_tests(None, 1)
     print(f"{name}: {serving.map_index.size} images; {len(rows)} questions")
-    header = (f"{'photo':>14} {'top-1':>6} {'localized':>9} {'loc&wrong':>9} "
-              + " ".join(f"{p:>13}" for p in PROBLEMS) + f" {'advice when not placed':>22}")
+    header = (
+        f"{'photo':>14} {'top-1':>6} {'localized':>9} {'loc&wrong':>9} "
+        + " ".join(f"{p:>13}" for p in PROBLEMS)
+        + f" {'advice when not placed':>22}"
+    )
     print(header)
     originals = [cv2.imread(str(row.path), cv2.IMREAD_COLOR) for row in rows]
     for level, degrade in degradations(args.seed):
@@ -105,9 +109,12 @@ def main() -> int:
                 unplaced += 1
                 advised += body["advice"] is not None
         n = len(rows)
-        print(f"{level:>14} {right / n:6.1%} {localized / n:9.1%} {wrong / n:9.1%} "
-              + " ".join(f"{flagged[p] / n:13.1%}" for p in PROBLEMS)
-              + f" {f'{advised}/{unplaced}':>22}", flush=True)
+        print(
+            f"{level:>14} {right / n:6.1%} {localized / n:9.1%} {wrong / n:9.1%} "
+            + " ".join(f"{flagged[p] / n:13.1%}" for p in PROBLEMS)
+            + f" {f'{advised}/{unplaced}':>22}",
+            flush=True,
+        )
 
     recipe = photo_recipe(serving, settings)
     every = list(read_manifest(args.manifest))
@@ -120,8 +127,7 @@ def main() -> int:
         flags.update(photo.problems)
         if "blurred" in photo.problems:
             blurred.append((str(row.path), photo.blur, photo.fine_detail))
-    print(f"every image of the manifest as it is ({len(every)}): "
-          + ", ".join(f"{p} {flags[p]}" for p in PROBLEMS))
+    print(f"every image of the manifest as it is ({len(every)}): " + ", ".join(f"{p} {flags[p]}" for p in PROBLEMS))
     for path, blur, fine in blurred:
         print(f"  blurred: {path} (blur {blur}, fine detail {fine})")
     return 0

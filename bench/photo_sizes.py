@@ -58,8 +58,10 @@ def main() -> int:
     rows = query_rows(args.manifest, args.frames)
     tests = parse_tests(None, 1)
     recipe = photo_recipe(serving, settings)
-    print(f"{name}: {serving.map_index.size} images, grid share {serving.map_index.grid_share:.2f}; "
-          f"photos described {'on the grid' if recipe.on_grid else 'at detections'}; {len(rows)} questions")
+    print(
+        f"{name}: {serving.map_index.size} images, grid share {serving.map_index.grid_share:.2f}; "
+        f"photos described {'on the grid' if recipe.on_grid else 'at detections'}; {len(rows)} questions"
+    )
     print(f"{'long side':>9} {'keypoints':>9} {'top-1':>7} {'localized':>9} {'loc&wrong':>9}")
     for long_side in (int(s) for s in args.sizes.split(",") if s.strip()):
         keypoints, right, localized, wrong = [], 0, 0, 0
@@ -72,8 +74,11 @@ def main() -> int:
             localized += body["status"] == "localized"
             wrong += body["status"] == "localized" and not correct
         n = max(1, len(rows))
-        print(f"{long_side:>9} {statistics.median(keypoints):>9.0f} {100 * right / n:>6.1f}% "
-              f"{100 * localized / n:>8.1f}% {100 * wrong / n:>8.1f}%", flush=True)
+        print(
+            f"{long_side:>9} {statistics.median(keypoints):>9.0f} {100 * right / n:>6.1f}% "
+            f"{100 * localized / n:>8.1f}% {100 * wrong / n:>8.1f}%",
+            flush=True,
+        )
     return 0
 
 

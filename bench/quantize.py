@@ -43,14 +43,21 @@ def main() -> int:
 
     rows = query_rows(args.manifest, args.frames)
     recipe = photo_recipe(serving, settings)  # a tf-idf photo's decode and SIFT settings
-    rootsift = [features.root_sift(features.extract(decode.decode_gray(row.path.read_bytes(), recipe.decode),
-                                                    recipe.features, on_grid=recipe.on_grid).descriptors)
-                for row in rows]
+    rootsift = [
+        features.root_sift(
+            features.extract(
+                decode.decode_gray(row.path.read_bytes(), recipe.decode), recipe.features, on_grid=recipe.on_grid
+            ).descriptors
+        )
+        for row in rows
+    ]
     rootsift = [x for x in rootsift if x.shape[0]]
     exact = [quantizer.assign(x) for x in rootsift]
     quantizer.build_graph()
-    print(f"{name}: {quantizer.size} words; {len(rootsift)} frames, median "
-          f"{statistics.median(x.shape[0] for x in rootsift):.0f} descriptors a frame")
+    print(
+        f"{name}: {quantizer.size} words; {len(rootsift)} frames, median "
+        f"{statistics.median(x.shape[0] for x in rootsift):.0f} descriptors a frame"
+    )
     print(f"{'search':>16} {'CPU p50':>9} {'wall p50':>9} {'same word':>10}")
     for width in (int(w) for w in args.widths.split(",") if w.strip()):
         for _ in range(max(1, args.repeat)):
@@ -63,8 +70,9 @@ def main() -> int:
                 same += int((words == truth).sum())
                 total += truth.size
         name = "exact" if width == 0 else f"HNSW ef {width}"
-        print(f"{name:>16} {statistics.median(cpu):7.2f} ms {statistics.median(wall):7.2f} ms "
-              f"{same / max(1, total):9.2%}")
+        print(
+            f"{name:>16} {statistics.median(cpu):7.2f} ms {statistics.median(wall):7.2f} ms {same / max(1, total):9.2%}"
+        )
     return 0
 
 

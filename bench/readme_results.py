@@ -21,10 +21,28 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from app.evaluation.report import BASELINE, ablation_rows, markdown_table  # noqa: E402
 
 START, END = "<!-- results:start -->", "<!-- results:end -->"
-COLUMNS = ["tests", "place_top1", "place_top5", "floor_top1", "precision_when_localized", "share_localized",
-           "wrong_localized_share", "pr_auc", "ece", "latency_ms_p50", "latency_ms_p95"]
-RETRIEVAL_COLUMNS = ["tests", "recall_at_1", "recall_at_5", "recall_at_10", "share_localized", "pr_auc",
-                     "latency_ms_p50"]
+COLUMNS = [
+    "tests",
+    "place_top1",
+    "place_top5",
+    "floor_top1",
+    "precision_when_localized",
+    "share_localized",
+    "wrong_localized_share",
+    "pr_auc",
+    "ece",
+    "latency_ms_p50",
+    "latency_ms_p95",
+]
+RETRIEVAL_COLUMNS = [
+    "tests",
+    "recall_at_1",
+    "recall_at_5",
+    "recall_at_10",
+    "share_localized",
+    "pr_auc",
+    "latency_ms_p50",
+]
 
 
 def _load(folder: Path | None) -> dict[str, Any] | None:
@@ -46,14 +64,24 @@ def _meta_line(report: dict[str, Any]) -> str:
     # A report made from uncommitted code says so ("+dirty"), and the table must too.
     sha, mark, suffix = str(meta.get("git_commit", "?")).partition("+")
     commit = sha[:12] + mark + suffix
-    return (f"Commit `{commit}`; {counts.get('gallery', '?')} mapped images, "
-            f"{counts.get('questions', '?')} questions, {train.get('vocabulary_size', '?')} words; map built "
-            f"and trained in {seconds.get('build', 0):.0f} s (training {train.get('seconds', 0):.0f} s), "
-            f"questions asked in {seconds.get('questions', 0):.0f} s.")
+    return (
+        f"Commit `{commit}`; {counts.get('gallery', '?')} mapped images, "
+        f"{counts.get('questions', '?')} questions, {train.get('vocabulary_size', '?')} words; map built "
+        f"and trained in {seconds.get('build', 0):.0f} s (training {train.get('seconds', 0):.0f} s), "
+        f"questions asked in {seconds.get('questions', 0):.0f} s."
+    )
 
 
-def _section(report: dict[str, Any], title: str, command: str, columns: list[str], default_label: str,
-             distractor_label: str, lead: str = "\n", full_length: bool = False) -> str:
+def _section(
+    report: dict[str, Any],
+    title: str,
+    command: str,
+    columns: list[str],
+    default_label: str,
+    distractor_label: str,
+    lead: str = "\n",
+    full_length: bool = False,
+) -> str:
     """One dataset's table: title, the command that made it, the ablation rows (or the
     headline), the out-of-map photos when they were asked, and the run's provenance."""
     out = [f"{lead}#### {title}\n\n", f"`{command}`\n\n"]
@@ -61,8 +89,10 @@ def _section(report: dict[str, Any], title: str, command: str, columns: list[str
     out.append(markdown_table(rows, columns))
     full = report.get("metrics_full_length") if full_length else None
     if full:
-        out.append(f"\nOnly the {full.get('questions')} questions that really have 3 photos (the others have "
-                   "1 or 2, because query frames are every ~5th frame of short walks), every test on:\n\n")
+        out.append(
+            f"\nOnly the {full.get('questions')} questions that really have 3 photos (the others have "
+            "1 or 2, because query frames are every ~5th frame of short walks), every test on:\n\n"
+        )
         out.append(markdown_table([{"tests": "all four tests", **full}], columns))
     distractors = report.get("distractors")
     if distractors and distractors.get("count"):
@@ -73,35 +103,63 @@ def _section(report: dict[str, Any], title: str, command: str, columns: list[str
 
 
 def render(stride: dict | None, heldout: dict | None, corridor: dict | None) -> str:
-    ie = "wayfinder eval ../shared/datasets/ie-tower-dev/manifest.csv --graph ../shared/datasets/ie-tower-dev/graph.json"
+    ie = (
+        "wayfinder eval ../shared/datasets/ie-tower-dev/manifest.csv --graph ../shared/datasets/ie-tower-dev/graph.json"
+    )
     out: list[str] = []
     if stride is not None:
-        out.append(_section(
-            stride, "ie-tower-dev, stride split (gallery = `split=gallery`, questions = `split=query`)",
-            f"{ie} --protocol stride --tests ablation --sequence 3 --out eval/stride",
-            COLUMNS, "default", "photos from elsewhere", lead="", full_length=True))
+        out.append(
+            _section(
+                stride,
+                "ie-tower-dev, stride split (gallery = `split=gallery`, questions = `split=query`)",
+                f"{ie} --protocol stride --tests ablation --sequence 3 --out eval/stride",
+                COLUMNS,
+                "default",
+                "photos from elsewhere",
+                lead="",
+                full_length=True,
+            )
+        )
     if heldout is not None:
-        out.append(_section(
-            heldout, "ie-tower-dev, held-out walks (each multi-walk place's longest walk asked against the rest)",
-            f"{ie} --protocol heldout-walk --tests ablation --sequence 3 "
-            "--distractors ../shared/datasets/corridor/query --out eval/heldout",
-            COLUMNS, "all four tests", "Corridor frames asked against this IE Tower map"))
+        out.append(
+            _section(
+                heldout,
+                "ie-tower-dev, held-out walks (each multi-walk place's longest walk asked against the rest)",
+                f"{ie} --protocol heldout-walk --tests ablation --sequence 3 "
+                "--distractors ../shared/datasets/corridor/query --out eval/heldout",
+                COLUMNS,
+                "all four tests",
+                "Corridor frames asked against this IE Tower map",
+            )
+        )
     if corridor is not None:
-        out.append(_section(
-            corridor, "corridor, retrieval (correct when the answer is within +-2 frames)",
-            "wayfinder eval ../shared/datasets/corridor/manifest.csv --protocol retrieval --tests ablation "
-            "--distractors ../shared/datasets/ie-tower-dev/images/floor10 --out eval/corridor",
-            RETRIEVAL_COLUMNS, "default tests", "IE Tower floor-10 frames asked against this Corridor map"))
+        out.append(
+            _section(
+                corridor,
+                "corridor, retrieval (correct when the answer is within +-2 frames)",
+                "wayfinder eval ../shared/datasets/corridor/manifest.csv --protocol retrieval --tests ablation "
+                "--distractors ../shared/datasets/ie-tower-dev/images/floor10 --out eval/corridor",
+                RETRIEVAL_COLUMNS,
+                "default tests",
+                "IE Tower floor-10 frames asked against this Corridor map",
+            )
+        )
     out.append("\n#### Published anchors (from `../shared/datasets/README.md`)\n\n")
-    out.append(markdown_table(
-        [
-            {"what": "ie-tower-dev: DINOv2 ViT-S/14 + faiss, whole 25-level building, stride split",
-             "figure": "floor top-1 52.8 %, top-5 72.0 %"},
-            {"what": "corridor Recall@1: HybridNet / AMOSNet / DenseVLAD / NetVLAD / HOG",
-             "figure": "0.901 / 0.847 / 0.703 / 0.676 / 0.477"},
-        ],
-        [("what", "method"), ("figure", "published")],
-    ))
+    out.append(
+        markdown_table(
+            [
+                {
+                    "what": "ie-tower-dev: DINOv2 ViT-S/14 + faiss, whole 25-level building, stride split",
+                    "figure": "floor top-1 52.8 %, top-5 72.0 %",
+                },
+                {
+                    "what": "corridor Recall@1: HybridNet / AMOSNet / DenseVLAD / NetVLAD / HOG",
+                    "figure": "0.901 / 0.847 / 0.703 / 0.676 / 0.477",
+                },
+            ],
+            [("what", "method"), ("figure", "published")],
+        )
+    )
     out.append(f"\n({BASELINE}: the thesis's baseline; the other rows add tests to it.)\n")
     return "".join(out)
 

@@ -40,15 +40,22 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path[:0] = [str(ROOT), str(ROOT / "bench")]
 
 from load import wait_healthy  # noqa: E402
+
 from tests.faults.server import make_building, query_images, wait_until_working  # noqa: E402
 from tests.utils.live import LocalizeClients, free_port  # noqa: E402
 
 PG_SCRIPT = ROOT / "tests" / "pg_test_server.sh"
 NGINX_CONF = ROOT / "deploy" / "nginx.conf"
 TOKEN = "replicas-bench-token"
-ENV = {"WAYFINDER_ADMIN_TOKEN": TOKEN, "WAYFINDER_RUN_JOBS": "false", "WAYFINDER_INDEX_POLL_S": "1",
-       "WAYFINDER_JOB_HEARTBEAT_S": "1", "WAYFINDER_JOB_STALE_S": "5", "WAYFINDER_CPU_WORKERS": "1",
-       "WAYFINDER_LOG_LEVEL": "warning"}
+ENV = {
+    "WAYFINDER_ADMIN_TOKEN": TOKEN,
+    "WAYFINDER_RUN_JOBS": "false",
+    "WAYFINDER_INDEX_POLL_S": "1",
+    "WAYFINDER_JOB_HEARTBEAT_S": "1",
+    "WAYFINDER_JOB_STALE_S": "5",
+    "WAYFINDER_CPU_WORKERS": "1",
+    "WAYFINDER_LOG_LEVEL": "warning",
+}
 
 
 def _wayfinder() -> list[str]:
@@ -66,8 +73,14 @@ class Processes:
         merged = {k: v for k, v in os.environ.items() if not k.startswith("WAYFINDER_")}
         merged.update({**ENV, "WAYFINDER_DATABASE_URL": self.database_url, **env})
         with (self.folder / f"{name}.log").open("wb") as log:
-            process = subprocess.Popen([*_wayfinder(), *args], env=merged, stdout=log, stderr=subprocess.STDOUT,
-                                       stdin=subprocess.DEVNULL, start_new_session=True)
+            process = subprocess.Popen(
+                [*_wayfinder(), *args],
+                env=merged,
+                stdout=log,
+                stderr=subprocess.STDOUT,
+                stdin=subprocess.DEVNULL,
+                start_new_session=True,
+            )
         self.started.append(process)
         return process
 
@@ -126,8 +139,14 @@ def _start_proxy(processes: Processes, upstreams: list[httpx.Client]) -> httpx.C
     conf = _proxy_config(processes.folder, port, [c.base_url.port for c in upstreams])
     subprocess.run([nginx, "-t", "-c", str(conf)], check=True, capture_output=True)
     with (processes.folder / "nginx.log").open("wb") as log:
-        processes.started.append(subprocess.Popen([nginx, "-c", str(conf), "-g", "daemon off;"], stdout=log,
-                                                  stderr=subprocess.STDOUT, start_new_session=True))
+        processes.started.append(
+            subprocess.Popen(
+                [nginx, "-c", str(conf), "-g", "daemon off;"],
+                stdout=log,
+                stderr=subprocess.STDOUT,
+                start_new_session=True,
+            )
+        )
     url = f"http://127.0.0.1:{port}"
     wait_healthy(url, processes.started[-1])
     return httpx.Client(base_url=url, headers={"Authorization": f"Bearer {TOKEN}"}, timeout=60)
@@ -206,10 +225,14 @@ def main(argv: list[str] | None = None) -> int:
             done = _wait_job(a, job_id)
             finished_at = time.perf_counter()
             seen = _both_serve(a, b, building.id, photos[0], 2, failures)
-        print(f"training through B while 4 clients localized on A and B: {during.ok} answers, {during.errors} errors, "
-              f"versions seen {sorted(v for v in during.versions if v is not None)}")
-        print(f"worker 1 killed mid-training; worker 2 finished the job {finished_at - killed_at:.1f} s later "
-              f"(state {done['state']}, version {(done.get('result') or {}).get('version')})")
+        print(
+            f"training through B while 4 clients localized on A and B: {during.ok} answers, {during.errors} errors, "
+            f"versions seen {sorted(v for v in during.versions if v is not None)}"
+        )
+        print(
+            f"worker 1 killed mid-training; worker 2 finished the job {finished_at - killed_at:.1f} s later "
+            f"(state {done['state']}, version {(done.get('result') or {}).get('version')})"
+        )
         print(f"both replicas answered with version 2 within {seen:.1f} s of the job's success (target 5 s)")
         if during.errors:
             failures.append(f"{during.errors} localize errors during training")
@@ -263,8 +286,15 @@ def _wait_job(client: httpx.Client, job_id: int, timeout_s: float = 180.0) -> di
     raise SystemExit(f"job {job_id} did not finish in {timeout_s:.0f} s: {job}")
 
 
-def _both_serve(a: httpx.Client, b: httpx.Client, building_id: int, photo: bytes, version: int,
-                failures: list[str], within_s: float = 5.0) -> float:
+def _both_serve(
+    a: httpx.Client,
+    b: httpx.Client,
+    building_id: int,
+    photo: bytes,
+    version: int,
+    failures: list[str],
+    within_s: float = 5.0,
+) -> float:
     """Seconds until both replicas answer with ``version`` (a failure past ``within_s``)."""
     started = time.perf_counter()
     while time.perf_counter() - started < within_s:

@@ -56,14 +56,27 @@ def restated(body: dict, settings, calibration: dict, setting: Setting) -> dict:
         return body
     localized_at, min_inliers, percentile = setting
     floor = localized_floor(calibration, body["tag"], min_inliers, percentile, settings.unprobed_min_inliers)
-    status = status_for(body["confidence"], True, body["evidence"]["best_inliers"],
-                        localizer_config(settings).min_inliers, localized_at, settings.not_found_confidence,
-                        floor, settings.unverified_localized_confidence)
+    status = status_for(
+        body["confidence"],
+        True,
+        body["evidence"]["best_inliers"],
+        localizer_config(settings).min_inliers,
+        localized_at,
+        settings.not_found_confidence,
+        floor,
+        settings.unverified_localized_confidence,
+    )
     return {**body, "status": status}
 
 
-def grid_metrics(bodies: dict, settings, calibrations: dict[str, dict], floor_of: dict[str, int], setting: Setting,
-                 floors: set[int] | None = None) -> dict[tuple[str, str], dict]:
+def grid_metrics(
+    bodies: dict,
+    settings,
+    calibrations: dict[str, dict],
+    floor_of: dict[str, int],
+    setting: Setting,
+    floors: set[int] | None = None,
+) -> dict[tuple[str, str], dict]:
     """``summarize`` metrics per (protocol, photos) under ``setting``, over the questions
     whose place is on one of ``floors`` (all questions when None)."""
     from app.evaluation.metrics import summarize
@@ -72,8 +85,11 @@ def grid_metrics(bodies: dict, settings, calibrations: dict[str, dict], floor_of
     out = {}
     for key, found in bodies.items():
         calibration = calibrations[key[0]]
-        answers = [to_answer(row, restated(body, settings, calibration, setting), floor_of)
-                   for row, body in found if floors is None or floor_of.get(row.tag) in floors]
+        answers = [
+            to_answer(row, restated(body, settings, calibration, setting), floor_of)
+            for row, body in found
+            if floors is None or floor_of.get(row.tag) in floors
+        ]
         out[key] = summarize(answers)["metrics"]
     return out
 
@@ -95,8 +111,11 @@ def _row_cells(metrics: dict[tuple[str, str], dict]) -> list[str]:
         for label in LABELS:
             m = metrics[(protocol, label)]
             precision = m.get("precision_when_localized")  # absent when nothing is localized
-            cells += [f"{m['share_localized']:.1%}", "-" if precision is None else f"{precision:.1%}",
-                      f"{m['wrong_localized_share']:.1%}"]
+            cells += [
+                f"{m['share_localized']:.1%}",
+                "-" if precision is None else f"{precision:.1%}",
+                f"{m['wrong_localized_share']:.1%}",
+            ]
     return cells
 
 
@@ -120,14 +139,25 @@ def folds(bodies: dict, settings, calibrations: dict[str, dict], floor_of: dict[
             print(f"chosen on {fit_name}: no setting of the grid is within the bounds")
             continue
         chosen = max(scored)[1]
-        sizes = ", ".join(f"{sum(1 for row, _ in bodies[(p, LABELS[0])] if floor_of.get(row.tag) in test_floors)} {p}"
-                          for p in PROTOCOLS)
-        print(f"chosen on {fit_name}: confidence {chosen[0]:.2f}, min inliers {chosen[1]:.0f}, "
-              f"look-alike percentile {chosen[2]:.0f}; on {test_name} ({sizes} questions):")
+        sizes = ", ".join(
+            f"{sum(1 for row, _ in bodies[(p, LABELS[0])] if floor_of.get(row.tag) in test_floors)} {p}"
+            for p in PROTOCOLS
+        )
+        print(
+            f"chosen on {fit_name}: confidence {chosen[0]:.2f}, min inliers {chosen[1]:.0f}, "
+            f"look-alike percentile {chosen[2]:.0f}; on {test_name} ({sizes} questions):"
+        )
         for name, setting in (("chosen", chosen), ("defaults", defaults)):
             m = grid_metrics(bodies, settings, calibrations, floor_of, setting, floors=test_floors)
-            print(" | ".join([f"  {name}"] + _label(setting) + _row_cells(m)
-                             + ["within bounds" if admissible(m) else "outside bounds"]), flush=True)
+            print(
+                " | ".join(
+                    [f"  {name}"]
+                    + _label(setting)
+                    + _row_cells(m)
+                    + ["within bounds" if admissible(m) else "outside bounds"]
+                ),
+                flush=True,
+            )
 
 
 def _defaults(settings) -> Setting:
@@ -140,18 +170,25 @@ def _floats(text: str) -> list[float]:
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--dataset", type=Path,
-                        default=Path(__file__).resolve().parents[2] / "shared" / "datasets" / "ie-tower-dev")
+    parser.add_argument(
+        "--dataset", type=Path, default=Path(__file__).resolve().parents[2] / "shared" / "datasets" / "ie-tower-dev"
+    )
     parser.add_argument("--confidences", default="0.5,0.6,0.7,0.8,0.9")
     parser.add_argument("--inliers", default="0,25,30,35,40,50")
-    parser.add_argument("--percentiles", default="50,75,90",
-                        help="look-alike percentiles of the per-place floors (localizer.localized_floor)")
-    parser.add_argument("--folds", action="store_true",
-                        help="choose the thresholds on half the floors and report them on the other half")
+    parser.add_argument(
+        "--percentiles",
+        default="50,75,90",
+        help="look-alike percentiles of the per-place floors (localizer.localized_floor)",
+    )
+    parser.add_argument(
+        "--folds",
+        action="store_true",
+        help="choose the thresholds on half the floors and report them on the other half",
+    )
     args = parser.parse_args()
 
-    from app.evaluation.runner import InProcess
     from app.evaluation.protocols import PROTOCOLS as SPLITS
+    from app.evaluation.runner import InProcess
     from app.services.localization import answer
 
     graph_doc, rows, floor_of = read_dataset(args.dataset)
@@ -181,14 +218,18 @@ def main() -> int:
             if restated(body, made_with, calibrations[key[0]], _defaults(made_with))["status"] != body["status"]:
                 raise SystemExit(f"{key}: the re-derived status differs from the answer's own; fix restated()")
 
-    print(f"answers made with localized_confidence={made_with.localized_confidence}, "
-          f"localized_min_inliers={made_with.localized_min_inliers}, "
-          f"look_alike_percentile={made_with.look_alike_percentile}")
+    print(
+        f"answers made with localized_confidence={made_with.localized_confidence}, "
+        f"localized_min_inliers={made_with.localized_min_inliers}, "
+        f"look_alike_percentile={made_with.look_alike_percentile}"
+    )
     header = ["confidence", "min inliers", "percentile"] + [
-        f"{p} {label}: {m}" for p in PROTOCOLS for label in LABELS for m in ("localized", "precision", "loc&wrong")]
+        f"{p} {label}: {m}" for p in PROTOCOLS for label in LABELS for m in ("localized", "precision", "loc&wrong")
+    ]
     print(" | ".join(header))
-    grid = [(c, i, q) for c in _floats(args.confidences) for i in _floats(args.inliers)
-            for q in _floats(args.percentiles)]
+    grid = [
+        (c, i, q) for c in _floats(args.confidences) for i in _floats(args.inliers) for q in _floats(args.percentiles)
+    ]
     for setting in grid:
         metrics = grid_metrics(bodies, made_with, calibrations, floor_of, setting)
         print(" | ".join(_label(setting) + _row_cells(metrics)), flush=True)

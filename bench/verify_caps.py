@@ -51,8 +51,9 @@ TESTS = ("homography", "query_expansion", "graph")
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--dataset", type=Path,
-                        default=Path(__file__).resolve().parents[2] / "shared" / "datasets" / "ie-tower-dev")
+    parser.add_argument(
+        "--dataset", type=Path, default=Path(__file__).resolve().parents[2] / "shared" / "datasets" / "ie-tower-dev"
+    )
     parser.add_argument("--variants", default=",".join(VARIANTS), help="comma-separated names of VARIANTS")
     args = parser.parse_args()
     names = chosen_variants(parser, args.variants, VARIANTS)
@@ -88,11 +89,14 @@ def main() -> int:
                 times.append((time.perf_counter() - clock) * 1000)
                 answers.append(to_answer(question.current, body, floor_of))
             m = summarize(answers)["metrics"]
-            print(f"{name:9s} place top-1 {m['place_top1']:.1%} floor top-1 {m['floor_top1']:.1%} "
-                  f"localized {m['share_localized']:.1%} precision {m.get('precision_when_localized') or 0.0:.1%} "
-                  f"ECE {m['ece']:.3f} "
-                  f"answer p50 {statistics.median(times):.1f} ms p95 {np.percentile(times, 95):.1f} ms "
-                  f"(calibration {calibrate_s:.0f} s)", flush=True)
+            print(
+                f"{name:9s} place top-1 {m['place_top1']:.1%} floor top-1 {m['floor_top1']:.1%} "
+                f"localized {m['share_localized']:.1%} precision {m.get('precision_when_localized') or 0.0:.1%} "
+                f"ECE {m['ece']:.3f} "
+                f"answer p50 {statistics.median(times):.1f} ms p95 {np.percentile(times, 95):.1f} ms "
+                f"(calibration {calibrate_s:.0f} s)",
+                flush=True,
+            )
         index.calibration = fitted
     finally:
         backend.close()

@@ -51,8 +51,11 @@ ON_POSTGRES = TEST_DATABASE_URL is not None
 
 
 def pytest_configure(config: pytest.Config) -> None:
-    config.addinivalue_line("markers", "sqlite_only(reason): the test needs the SQLite backend; skipped when "
-                                       "WAYFINDER_TEST_DATABASE_URL selects PostgreSQL")
+    config.addinivalue_line(
+        "markers",
+        "sqlite_only(reason): the test needs the SQLite backend; skipped when "
+        "WAYFINDER_TEST_DATABASE_URL selects PostgreSQL",
+    )
     if TEST_DATABASE_URL is not None and not TEST_DATABASE_URL.startswith("postgresql"):
         raise pytest.UsageError("WAYFINDER_TEST_DATABASE_URL must be a postgresql+psycopg:// URL of a server")
 
@@ -188,14 +191,21 @@ def build_trained(
     for p, tag in enumerate(tags):
         texture = scenes.place_texture(100 + p, (sizes or {}).get(tag, image_size))
         info.textures[tag] = texture
-        files = [("files", (f"{tag}-{i}.jpg", scenes.encode_jpeg(image), "image/jpeg"))
-                 for i, image in enumerate(scenes.sequence(texture, 1000 * (p + 1), views_per_place))]
-        response = client.post(f"/v1/buildings/{building_id}/images", files=files,
-                               data={"tag": tag, "walk": f"walk-{p}", "order": "1"}, headers=headers)
+        files = [
+            ("files", (f"{tag}-{i}.jpg", scenes.encode_jpeg(image), "image/jpeg"))
+            for i, image in enumerate(scenes.sequence(texture, 1000 * (p + 1), views_per_place))
+        ]
+        response = client.post(
+            f"/v1/buildings/{building_id}/images",
+            files=files,
+            data={"tag": tag, "walk": f"walk-{p}", "order": "1"},
+            headers=headers,
+        )
         assert response.status_code == 201, response.text
         info.images[tag] = [image["id"] for image in response.json()["images"]]
-    response = client.post(f"/v1/buildings/{building_id}/train", json={"vocabulary_size": vocabulary_size},
-                           headers=headers)
+    response = client.post(
+        f"/v1/buildings/{building_id}/train", json={"vocabulary_size": vocabulary_size}, headers=headers
+    )
     assert response.status_code == 202, response.text
     info.job = wait_for_job(client, response.json()["job_id"], headers)
     assert info.job["state"] == "succeeded", info.job

@@ -21,8 +21,9 @@ from app.allocator import keep_freed_memory
 
 # The skip asks the platform, not ``_glibc`` itself: a ``_glibc`` that failed to find glibc
 # would otherwise skip every check here and pass.
-pytestmark = pytest.mark.skipif(platform.system() != "Linux" or platform.libc_ver()[0] != "glibc",
-                                reason="mallopt is glibc's")
+pytestmark = pytest.mark.skipif(
+    platform.system() != "Linux" or platform.libc_ver()[0] != "glibc", reason="mallopt is glibc's"
+)
 
 ROOT = Path(__file__).resolve().parents[1]
 #: Blocks a probe round allocates; memory given back faults in again at least once a block
@@ -51,8 +52,7 @@ PROBE = textwrap.dedent("""
 
 def _run(body: str, env: dict[str, str] | None = None) -> dict:
     code = PROBE + textwrap.dedent(body)
-    done = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=120,
-                          env=env)
+    done = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=120, env=env)
     assert done.returncode == 0, done.stderr
     return json.loads(done.stdout.strip().splitlines()[-1])
 

@@ -130,11 +130,14 @@ def test_manifest_text_problems(tmp_path):
     assert len(read_manifest(same)) == 2  # the same row twice is only a duplicate
 
 
-@pytest.mark.parametrize("argv,says", [
-    (["serve", "--port", "99999"], "argument --port: 99999 is outside 0..65535"),
-    (["train", "Tower", "--vocabulary-size", "-5"], "argument --vocabulary-size: -5 is outside 2..200000"),
-    (["import", "Tower", "m.csv", "--vocabulary-size", "x"], "argument --vocabulary-size: 'x' is not an integer"),
-])
+@pytest.mark.parametrize(
+    "argv,says",
+    [
+        (["serve", "--port", "99999"], "argument --port: 99999 is outside 0..65535"),
+        (["train", "Tower", "--vocabulary-size", "-5"], "argument --vocabulary-size: -5 is outside 2..200000"),
+        (["import", "Tower", "m.csv", "--vocabulary-size", "x"], "argument --vocabulary-size: 'x' is not an integer"),
+    ],
+)
 def test_bad_arguments_are_usage_errors(argv, says, capsys):
     with pytest.raises(SystemExit) as stopped:
         main(argv)
@@ -153,12 +156,15 @@ def test_an_unreadable_segments_file_is_reported(tmp_path, database_factory, mon
     assert "latin.json: not UTF-8 text" in capsys.readouterr().err
 
 
-@pytest.mark.parametrize("name,value,says", [
-    ("WAYFINDER_CORS_ORIGINS", "http://a.example", "a list setting takes JSON"),
-    ("WAYFINDER_JOB_STALE_S", "inf", "job_stale_s"),
-    ("WAYFINDER_DATABASE_URL", "postgresql", "is not a database URL"),
-    ("WAYFINDER_DATABASE_URL", "sqlite:////no/such/folder/w.db", "folder /no/such/folder does not exist"),
-])
+@pytest.mark.parametrize(
+    "name,value,says",
+    [
+        ("WAYFINDER_CORS_ORIGINS", "http://a.example", "a list setting takes JSON"),
+        ("WAYFINDER_JOB_STALE_S", "inf", "job_stale_s"),
+        ("WAYFINDER_DATABASE_URL", "postgresql", "is not a database URL"),
+        ("WAYFINDER_DATABASE_URL", "sqlite:////no/such/folder/w.db", "folder /no/such/folder does not exist"),
+    ],
+)
 def test_bad_settings_stop_the_cli_with_one_message(name, value, says, monkeypatch, capsys):
     monkeypatch.setenv(name, value)
     assert main(["coverage", "1"]) == 2
@@ -181,16 +187,25 @@ def _building_names() -> list[str]:
         engine.dispose()
 
 
-@pytest.mark.parametrize("content,says", [
-    ('{"nodes": [{"tag": "hall", "name": "Hall"},', "graph.json:1:44: the graph is not valid JSON: Expecting value"),
-    ('{"nodes": [{"tag": "hall", "name": "Hall"}], "edges": [{"from": "hall", "to": "lift", "steps": "many"}]}',
-     "graph.json: invalid graph: edges.0.steps: Input should be a valid integer"),
-    ('[1, 2]', "graph.json: invalid graph: graph: Input should be a valid dictionary"),
-    ('{"nodes": [{"tag": "hall", "name": " "}]}', "graph.json: invalid graph: nodes[0]: name must be a non-empty"),
-    (None, "graph.json: cannot read the graph: No such file or directory"),
-])
-def test_a_bad_graph_file_is_reported_before_anything_is_created(tmp_path, database_factory, monkeypatch, capsys,
-                                                                 content, says):
+@pytest.mark.parametrize(
+    "content,says",
+    [
+        (
+            '{"nodes": [{"tag": "hall", "name": "Hall"},',
+            "graph.json:1:44: the graph is not valid JSON: Expecting value",
+        ),
+        (
+            '{"nodes": [{"tag": "hall", "name": "Hall"}], "edges": [{"from": "hall", "to": "lift", "steps": "many"}]}',
+            "graph.json: invalid graph: edges.0.steps: Input should be a valid integer",
+        ),
+        ("[1, 2]", "graph.json: invalid graph: graph: Input should be a valid dictionary"),
+        ('{"nodes": [{"tag": "hall", "name": " "}]}', "graph.json: invalid graph: nodes[0]: name must be a non-empty"),
+        (None, "graph.json: cannot read the graph: No such file or directory"),
+    ],
+)
+def test_a_bad_graph_file_is_reported_before_anything_is_created(
+    tmp_path, database_factory, monkeypatch, capsys, content, says
+):
     """Once a JSON syntax error or a missing file was a traceback, a schema error "invalid
     configuration", and the building was created before the graph was read."""
     manifest, _ = write_dataset(tmp_path / "data", views=1)
@@ -241,8 +256,9 @@ def _free_port() -> int:
 def test_import_and_train_against_a_server(tmp_path, settings_factory, capsys):
     manifest, graph = write_dataset(tmp_path / "data")
     port = _free_port()
-    server = uvicorn.Server(uvicorn.Config(create_app(settings_factory()), host="127.0.0.1", port=port,
-                                           log_level="warning"))
+    server = uvicorn.Server(
+        uvicorn.Config(create_app(settings_factory()), host="127.0.0.1", port=port, log_level="warning")
+    )
     thread = threading.Thread(target=server.run, daemon=True)
     thread.start()
     try:
@@ -276,18 +292,22 @@ def test_argument_bounds_are_inclusive() -> None:
         assert parser.parse_args(["serve", "--port", str(port)]).port == port
 
 
-@pytest.mark.parametrize("argv,says", [
-    (["train", "Tower", "--vocabulary-size", "1"], "argument --vocabulary-size: 1 is outside 2..200000"),
-    (["train", "Tower", "--vocabulary-size", "200001"], "argument --vocabulary-size: 200001 is outside 2..200000"),
-])
+@pytest.mark.parametrize(
+    "argv,says",
+    [
+        (["train", "Tower", "--vocabulary-size", "1"], "argument --vocabulary-size: 1 is outside 2..200000"),
+        (["train", "Tower", "--vocabulary-size", "200001"], "argument --vocabulary-size: 200001 is outside 2..200000"),
+    ],
+)
 def test_argument_bounds_one_past_the_edge_are_usage_errors(argv: list[str], says: str, capsys) -> None:
     with pytest.raises(SystemExit) as stopped:
         main(argv)
     assert stopped.value.code == 2 and says in capsys.readouterr().err
 
 
-def test_argument_combinations_are_refused_before_any_work(tmp_path: Path, database_factory, monkeypatch,
-                                                           capsys) -> None:
+def test_argument_combinations_are_refused_before_any_work(
+    tmp_path: Path, database_factory, monkeypatch, capsys
+) -> None:
     """--batch 0 would never upload (1 is the smallest batch), and an incremental training
     keeps its vocabulary, so a size for it is a mistake to name, not to ignore."""
     monkeypatch.setenv("WAYFINDER_DATABASE_URL", database_factory("cli"))
@@ -327,8 +347,11 @@ def test_manifest_rows_need_a_tag_and_one_file_one_frame(tmp_path: Path) -> None
     manifest, _ = write_dataset(tmp_path / "data", views=1)
     for name, text, refusal in [
         ("untagged.csv", "path,tag\nimages/hall_1.jpg, \n", "untagged.csv:2: path and tag are required"),
-        ("frames.csv", "path,tag,frame\nimages/hall_1.jpg,hall,1\nimages/hall_1.jpg,hall,2\n",
-         "frames.csv:3: 'images/hall_1.jpg' is also on line 2"),
+        (
+            "frames.csv",
+            "path,tag,frame\nimages/hall_1.jpg,hall,1\nimages/hall_1.jpg,hall,2\n",
+            "frames.csv:3: 'images/hall_1.jpg' is also on line 2",
+        ),
     ]:
         (manifest.parent / name).write_text(text)
         with pytest.raises(CliError, match=refusal):

@@ -22,8 +22,9 @@ def test_read_large_binary_gives_the_stored_bytes_or_none(database_url):
         vocabulary = Vocabulary(building_id=building.id, size=1, config={}, centroids=b"\0" * 512, n_descriptors=0)
         session.add(vocabulary)
         session.flush()
-        record = MapIndexRecord(building_id=building.id, version=1, vocabulary_id=vocabulary.id, blob=payload,
-                                config={}, n_images=0)
+        record = MapIndexRecord(
+            building_id=building.id, version=1, vocabulary_id=vocabulary.id, blob=payload, config={}, n_images=0
+        )
         session.add(record)
         session.commit()
         record_id = record.id
@@ -34,7 +35,9 @@ def test_read_large_binary_gives_the_stored_bytes_or_none(database_url):
         # It reads inside the session's own transaction: an uncommitted change is seen.
         session.get(MapIndexRecord, record_id).blob = b"changed"
         session.flush()
-        assert read_large_binary(session, select(MapIndexRecord.blob).where(MapIndexRecord.id == record_id)) == b"changed"
+        assert (
+            read_large_binary(session, select(MapIndexRecord.blob).where(MapIndexRecord.id == record_id)) == b"changed"
+        )
         session.rollback()
     engine.dispose()
 
@@ -49,12 +52,16 @@ def test_broken_reference_tells_a_foreign_key_from_a_unique_violation(tmp_path):
     connection = sqlite3.connect(tmp_path / "fk.db")
     connection.execute("PRAGMA foreign_keys=ON")
     connection.execute("CREATE TABLE parent (id INTEGER PRIMARY KEY)")
-    connection.execute("CREATE TABLE child (id INTEGER PRIMARY KEY, parent_id INTEGER REFERENCES parent(id), "
-                       "name TEXT UNIQUE)")
+    connection.execute(
+        "CREATE TABLE child (id INTEGER PRIMARY KEY, parent_id INTEGER REFERENCES parent(id), name TEXT UNIQUE)"
+    )
     connection.execute("INSERT INTO parent VALUES (1)")
     connection.execute("INSERT INTO child VALUES (1, 1, 'a')")
     caught = {}
-    for kind, sql in (("foreign", "INSERT INTO child VALUES (2, 99, 'b')"), ("unique", "INSERT INTO child VALUES (3, 1, 'a')")):
+    for kind, sql in (
+        ("foreign", "INSERT INTO child VALUES (2, 99, 'b')"),
+        ("unique", "INSERT INTO child VALUES (3, 1, 'a')"),
+    ):
         try:
             connection.execute(sql)
         except sqlite3.IntegrityError as exc:

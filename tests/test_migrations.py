@@ -66,14 +66,21 @@ def test_ids_are_never_given_twice_and_the_id_migration_keeps_every_row(database
     engine = create_engine_from_url(url)
 
     def add_image(connection, sha: str) -> int:
-        connection.execute(text(
-            "INSERT INTO images (building_id, node_id, content, content_type, width, height, sha256, byte_size, "
-            "created_at) VALUES (1, 1, :content, 'image/jpeg', 1, 1, :sha, 1, CURRENT_TIMESTAMP)"),
-            {"content": b"\xff", "sha": sha})
+        connection.execute(
+            text(
+                "INSERT INTO images (building_id, node_id, content, content_type, width, height, sha256, byte_size, "
+                "created_at) VALUES (1, 1, :content, 'image/jpeg', 1, 1, :sha, 1, CURRENT_TIMESTAMP)"
+            ),
+            {"content": b"\xff", "sha": sha},
+        )
         image_id = connection.execute(text("SELECT id FROM images WHERE sha256 = :sha"), {"sha": sha}).scalar()
-        connection.execute(text(
-            "INSERT INTO image_features (image_id, n_keypoints, keypoints, descriptors, analysed_width, "
-            "analysed_height, config) VALUES (:id, 0, :empty, :empty, 1, 1, '{}')"), {"id": image_id, "empty": b""})
+        connection.execute(
+            text(
+                "INSERT INTO image_features (image_id, n_keypoints, keypoints, descriptors, analysed_width, "
+                "analysed_height, config) VALUES (:id, 0, :empty, :empty, 1, 1, '{}')"
+            ),
+            {"id": image_id, "empty": b""},
+        )
         return image_id
 
     with engine.begin() as connection:
@@ -83,8 +90,10 @@ def test_ids_are_never_given_twice_and_the_id_migration_keeps_every_row(database
     migrate_to_head(url)
 
     def counts(connection) -> tuple[int, int, int, int]:
-        return tuple(connection.execute(text(f"SELECT count(*) FROM {table}")).scalar()
-                     for table in ("buildings", "nodes", "images", "image_features"))
+        return tuple(
+            connection.execute(text(f"SELECT count(*) FROM {table}")).scalar()
+            for table in ("buildings", "nodes", "images", "image_features")
+        )
 
     with engine.begin() as connection:
         # Copying the tables with foreign keys on would have cascaded from the old buildings.
@@ -94,22 +103,29 @@ def test_ids_are_never_given_twice_and_the_id_migration_keeps_every_row(database
         assert add_image(connection, "d") > newest > max(before)
     with engine.connect() as connection:
         if engine.dialect.name == "sqlite":
-            tables = {name: sql for name, sql in connection.execute(
-                text("SELECT name, sql FROM sqlite_master WHERE type = 'table'"))}
-            chosen = {table.name for table in Base.metadata.sorted_tables
-                      if table.dialect_options["sqlite"]["autoincrement"]}
+            tables = {
+                name: sql
+                for name, sql in connection.execute(text("SELECT name, sql FROM sqlite_master WHERE type = 'table'"))
+            }
+            chosen = {
+                table.name for table in Base.metadata.sorted_tables if table.dialect_options["sqlite"]["autoincrement"]
+            }
             assert chosen == {name for name, sql in tables.items() if "AUTOINCREMENT" in sql}
             assert {"buildings", "images", "indexes"} <= chosen
             assert connection.exec_driver_sql("PRAGMA foreign_keys").scalar() == 1
             assert connection.exec_driver_sql("PRAGMA foreign_key_check").fetchall() == []
-            indexes = {row[0] for row in connection.exec_driver_sql("SELECT name FROM sqlite_master WHERE type = 'index'")}
+            indexes = {
+                row[0] for row in connection.exec_driver_sql("SELECT name FROM sqlite_master WHERE type = 'index'")
+            }
             assert {"ix_images_building_id", "ix_jobs_one_active", "ix_walks_building_id"} <= indexes
     command.downgrade(_alembic_config(url), "0004")
     with engine.connect() as connection:
         assert counts(connection) == (1, 1, 3, 3)
         if engine.dialect.name == "sqlite":
-            assert "AUTOINCREMENT" not in connection.execute(
-                text("SELECT sql FROM sqlite_master WHERE name = 'images'")).scalar()
+            assert (
+                "AUTOINCREMENT"
+                not in connection.execute(text("SELECT sql FROM sqlite_master WHERE name = 'images'")).scalar()
+            )
     migrate_to_head(url)
     with engine.connect() as connection:
         assert counts(connection) == (1, 1, 3, 3)

@@ -20,8 +20,9 @@ from tests.utils import scenes
 
 def _localize(client, building_id: int, info) -> dict:
     query, _ = scenes.view(info.textures[info.tags[1]], seed=4242)
-    response = client.post(f"/v1/buildings/{building_id}/localize",
-                           files={"image": ("q.jpg", scenes.encode_jpeg(query), "image/jpeg")})
+    response = client.post(
+        f"/v1/buildings/{building_id}/localize", files={"image": ("q.jpg", scenes.encode_jpeg(query), "image/jpeg")}
+    )
     assert response.status_code == 200, response.text
     return response.json()
 
@@ -31,17 +32,21 @@ def _store_as_format_1(database_url: str, building_id: int) -> int:
     and match codes (format 1); returns its id."""
     engine = create_engine_from_url(database_url)
     with engine.begin() as connection:
-        index_id, blob = connection.execute(text("SELECT id, blob FROM indexes WHERE building_id = :b"),
-                                            {"b": building_id}).one()
+        index_id, blob = connection.execute(
+            text("SELECT id, blob FROM indexes WHERE building_id = :b"), {"b": building_id}
+        ).one()
         assert MapIndex.carries_matching(blob)
-        connection.execute(text("UPDATE indexes SET blob = :blob WHERE id = :i"),
-                           {"blob": MapIndex.without_matching(blob), "i": index_id})
+        connection.execute(
+            text("UPDATE indexes SET blob = :blob WHERE id = :i"),
+            {"blob": MapIndex.without_matching(blob), "i": index_id},
+        )
     engine.dispose()
     return index_id
 
 
-def test_a_second_process_serves_what_the_first_trained_and_never_goes_back(settings_factory, make_client,
-                                                                             admin_headers):
+def test_a_second_process_serves_what_the_first_trained_and_never_goes_back(
+    settings_factory, make_client, admin_headers
+):
     settings = settings_factory()
     # The replica runs no jobs: had its runner claimed the training, it would have served it from the start.
     replica_settings = settings.model_copy(update={"index_poll_s": 0.2, "run_jobs": False})
@@ -58,10 +63,12 @@ def test_a_second_process_serves_what_the_first_trained_and_never_goes_back(sett
         # The database pointing back at version 1 (say, a restored backup) must not make it go back.
         engine = create_engine_from_url(settings.database_url)
         with engine.begin() as connection:
-            first = connection.execute(text("SELECT id FROM indexes WHERE building_id = :b AND version = 1"),
-                                       {"b": building_id}).scalar_one()
-            connection.execute(text("UPDATE buildings SET serving_index_id = :i WHERE id = :b"),
-                               {"i": first, "b": building_id})
+            first = connection.execute(
+                text("SELECT id FROM indexes WHERE building_id = :b AND version = 1"), {"b": building_id}
+            ).scalar_one()
+            connection.execute(
+                text("UPDATE buildings SET serving_index_id = :i WHERE id = :b"), {"i": first, "b": building_id}
+            )
         engine.dispose()
         time.sleep(0.3)
         assert _localize(replica, building_id, info)["index_version"] == 2
@@ -97,11 +104,13 @@ def test_an_index_stored_without_match_codes_still_serves(settings_factory, make
     assert after["status"] == before["status"] and after["tag"] == before["tag"]
     assert after["confidence"] == before["confidence"]
     assert [(m["image_id"], m["inliers"]) for m in after["matches"]] == [
-        (m["image_id"], m["inliers"]) for m in before["matches"]]
+        (m["image_id"], m["inliers"]) for m in before["matches"]
+    ]
 
 
-def test_a_format_1_index_still_loads_after_a_training_re_analysed_its_features(settings_factory, make_client,
-                                                                               admin_headers):
+def test_a_format_1_index_still_loads_after_a_training_re_analysed_its_features(
+    settings_factory, make_client, admin_headers
+):
     """A format-1 index is rebuilt from the images' stored features, which a full training
     after a feature-settings change overwrites before its k-means: had that training
     failed, or had another process loaded the index meanwhile, the old version could no
@@ -129,8 +138,9 @@ def test_a_format_1_index_still_loads_after_a_training_re_analysed_its_features(
     assert (after["index_version"], after["tag"], after["confidence"]) == (1, before["tag"], before["confidence"])
 
 
-def test_an_index_that_starts_serving_has_its_photo_graph_built_before_the_first_photo(settings_factory, make_client,
-                                                                                        admin_headers):
+def test_an_index_that_starts_serving_has_its_photo_graph_built_before_the_first_photo(
+    settings_factory, make_client, admin_headers
+):
     from dataclasses import replace
 
     from app.serving import IndexRegistry
@@ -196,7 +206,8 @@ def test_a_database_error_while_loading_is_tried_again_not_kept(settings_factory
 
 @pytest.mark.sqlite_only("interrupts the read through SQLite's progress handler")
 def test_a_replica_keeps_serving_through_a_database_error_and_then_loads_the_newer_version(
-        settings_factory, make_client, admin_headers):
+    settings_factory, make_client, admin_headers
+):
     settings = settings_factory()
     with make_client(settings) as trainer:
         building_id, _ = build_trained(trainer, admin_headers)
@@ -217,8 +228,9 @@ def test_a_building_deleted_through_another_process_is_forgotten(settings_factor
         assert replica.app.state.registry.loaded_ids() == [building_id]
         assert deleter.delete(f"/v1/buildings/{building_id}", headers=admin_headers).status_code == 204
         query, _ = scenes.view(info.textures[info.tags[1]], seed=4242)
-        response = replica.post(f"/v1/buildings/{building_id}/localize",
-                                files={"image": ("q.jpg", scenes.encode_jpeg(query), "image/jpeg")})
+        response = replica.post(
+            f"/v1/buildings/{building_id}/localize", files={"image": ("q.jpg", scenes.encode_jpeg(query), "image/jpeg")}
+        )
         assert response.status_code == 404
         assert replica.app.state.registry.loaded_ids() == []
     registry = _registry(settings.database_url)
@@ -228,7 +240,8 @@ def test_a_building_deleted_through_another_process_is_forgotten(settings_factor
 
 
 def test_an_index_that_finishes_loading_or_training_after_its_building_was_deleted_is_not_served(
-        settings_factory, make_client, admin_headers):
+    settings_factory, make_client, admin_headers
+):
     settings = settings_factory()
     with make_client(settings) as client:
         building_id, _ = build_trained(client, admin_headers)
@@ -241,8 +254,9 @@ def test_an_index_that_finishes_loading_or_training_after_its_building_was_delet
         registry.get(building_id)
 
 
-def test_an_index_evicted_between_its_refresh_and_its_lookup_still_answers(settings_factory, make_client,
-                                                                          admin_headers):
+def test_an_index_evicted_between_its_refresh_and_its_lookup_still_answers(
+    settings_factory, make_client, admin_headers
+):
     settings = settings_factory()
     with make_client(settings) as client:
         a, _ = build_trained(client, admin_headers, name="A")
@@ -295,7 +309,8 @@ def test_a_lookup_counts_as_a_use_for_the_lru_bound(settings_factory, make_clien
 
 
 def test_a_replica_checks_for_newer_versions_every_poll_s_and_a_damaged_one_leaves_it_serving(
-        settings_factory, make_client, admin_headers):
+    settings_factory, make_client, admin_headers
+):
     """A newer version is looked for only once ``poll_s`` has passed (not on every
     request), and a newer version that cannot be loaded does not make the building
     "unavailable" while the older version still serves it."""
@@ -318,9 +333,11 @@ def test_a_replica_checks_for_newer_versions_every_poll_s_and_a_damaged_one_leav
         job = trainer.post(f"/v1/buildings/{building_id}/train", json={"vocabulary_size": 40}, headers=admin_headers)
         assert wait_for_job(trainer, job.json()["job_id"], admin_headers)["state"] == "succeeded"
         with trainer.app.state.session_factory() as session, session.begin():
-            session.execute(sql_update(MapIndexRecord).where(MapIndexRecord.building_id == building_id,
-                                                             MapIndexRecord.version == 3)
-                            .values(blob=b"not an index"))
+            session.execute(
+                sql_update(MapIndexRecord)
+                .where(MapIndexRecord.building_id == building_id, MapIndexRecord.version == 3)
+                .values(blob=b"not an index")
+            )
     now[0] += 60.0
     assert registry.get(building_id).version == 2
     assert registry.unavailable_ids() == [] and registry.peek(building_id)[1] is None
@@ -333,12 +350,14 @@ def _damage_stored_indexes(client, building_id: int) -> None:
     from app.models import MapIndexRecord
 
     with client.app.state.session_factory() as session, session.begin():
-        session.execute(sql_update(MapIndexRecord).where(MapIndexRecord.building_id == building_id)
-                        .values(blob=b"not an index"))
+        session.execute(
+            sql_update(MapIndexRecord).where(MapIndexRecord.building_id == building_id).values(blob=b"not an index")
+        )
 
 
-def test_a_building_whose_index_was_unavailable_is_forgotten_when_deleted_elsewhere(settings_factory, make_client,
-                                                                                   admin_headers):
+def test_a_building_whose_index_was_unavailable_is_forgotten_when_deleted_elsewhere(
+    settings_factory, make_client, admin_headers
+):
     """Deleted through another process, a building is 404 here too, also when its
     stored index could not be loaded (not a lasting 409 "unavailable")."""
     from app.errors import IndexUnavailable
@@ -357,7 +376,8 @@ def test_a_building_whose_index_was_unavailable_is_forgotten_when_deleted_elsewh
 
 
 def test_a_damaged_index_whose_building_is_deleted_while_it_loads_leaves_nothing_behind(
-        settings_factory, make_client, admin_headers):
+    settings_factory, make_client, admin_headers
+):
     """The delete lands once the registry has looked the building's index up and before the
     damaged blob fails to load (here: from the engine's own hook, at the look-up; PostgreSQL
     reads the blob on the driver's cursor, past SQLAlchemy's events). The failed load must

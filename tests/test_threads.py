@@ -76,8 +76,12 @@ print(json.dumps(seen))
 def test_local_mode_and_in_process_evaluation_limit_numpys_blas(tmp_path):
     # They train and localize in their own process, which must compute as the server does:
     # two BLAS threads beside the verification threads doubled the self-calibration's time.
-    env = {**os.environ, "WAYFINDER_DATABASE_URL": f"sqlite:///{tmp_path / 'local.db'}",
-           "WAYFINDER_NUMPY_BLAS_THREADS": "1", "PYTHONPATH": str(Path(__file__).resolve().parents[1])}
+    env = {
+        **os.environ,
+        "WAYFINDER_DATABASE_URL": f"sqlite:///{tmp_path / 'local.db'}",
+        "WAYFINDER_NUMPY_BLAS_THREADS": "1",
+        "PYTHONPATH": str(Path(__file__).resolve().parents[1]),
+    }
     done = subprocess.run([sys.executable, "-c", _LIMITED_BY], env=env, capture_output=True, text=True, timeout=120)
     assert done.returncode == 0, done.stderr
     seen = json.loads(done.stdout.strip().splitlines()[-1])

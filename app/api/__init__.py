@@ -5,7 +5,15 @@
 
 from app.api import archive, buildings, coverage, health, images, jobs, localize, walks
 
-ROUTERS = [health.router, buildings.router, images.router, jobs.router, localize.router, coverage.router,
-           archive.router, walks.router]
+ROUTERS = [
+    health.router,
+    buildings.router,
+    images.router,
+    jobs.router,
+    localize.router,
+    coverage.router,
+    archive.router,
+    walks.router,
+]
 
 __all__ = ["ROUTERS"]

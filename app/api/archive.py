@@ -13,38 +13,64 @@ from app.schemas.archive import ImportedBuilding
 from app.schemas.common import ErrorBody
 from app.services import archive
 
-router = APIRouter(prefix="/v1/buildings", tags=["archive"],
-                   responses={401: {"model": ErrorBody}, 404: {"model": ErrorBody}, **INVALID_REQUEST})
+router = APIRouter(
+    prefix="/v1/buildings",
+    tags=["archive"],
+    responses={401: {"model": ErrorBody}, 404: {"model": ErrorBody}, **INVALID_REQUEST},
+)
 
 
-@router.get("/{building_id}/export", response_class=Response,
-            responses={200: {"content": {"application/zip": {}},
-                             "description": "the building, graph, images, features and serving index"}})
+@router.get(
+    "/{building_id}/export",
+    response_class=Response,
+    responses={
+        200: {
+            "content": {"application/zip": {}},
+            "description": "the building, graph, images, features and serving index",
+        }
+    },
+)
 def export_building(building_id: BuildingId, _: AdminDep, session: SessionDep) -> Response:
     """One portable zip; ``POST /v1/buildings/import`` on another instance loads it."""
     exported = archive.export_building(session, building_id)
-    return Response(content=exported.data, media_type="application/zip",
-                    headers={"Content-Disposition": f'attachment; filename="{exported.filename}"'})
+    return Response(
+        content=exported.data,
+        media_type="application/zip",
+        headers={"Content-Disposition": f'attachment; filename="{exported.filename}"'},
+    )
 
 
-@router.post("/import", status_code=status.HTTP_201_CREATED, response_model=ImportedBuilding,
-             responses={409: {"model": ErrorBody}, 413: {"model": ErrorBody}, 422: {"model": ErrorBody}})
+@router.post(
+    "/import",
+    status_code=status.HTTP_201_CREATED,
+    response_model=ImportedBuilding,
+    responses={409: {"model": ErrorBody}, 413: {"model": ErrorBody}, 422: {"model": ErrorBody}},
+)
 def import_building(
     _: AdminDep,
     session: SessionDep,
     settings: SettingsDep,
     registry: RegistryDep,
     archive_file: Annotated[UploadFile, File(alias="archive", description="a zip from GET .../export")],
-    name: Annotated[str | None, Form(min_length=1, max_length=200,
-                                     description="name of the new building (default: the archive's); "
-                                                 "a name already taken gets 409")] = None,
+    name: Annotated[
+        str | None,
+        Form(
+            min_length=1,
+            max_length=200,
+            description="name of the new building (default: the archive's); a name already taken gets 409",
+        ),
+    ] = None,
 ) -> ImportedBuilding:
     """All or nothing: a bad archive gets 422 (413 over a size limit) and stores nothing.
     The imported index serves as soon as this answers."""
     data = read_bounded(archive_file, settings.max_request_bytes)
     outcome = archive.import_building(session, settings, registry, data, name)
     return ImportedBuilding(
-        id=outcome.building_id, name=outcome.name, image_count=outcome.image_count, node_count=outcome.node_count,
-        index_version=outcome.index_version, vocabulary_size=outcome.vocabulary_size,
+        id=outcome.building_id,
+        name=outcome.name,
+        image_count=outcome.image_count,
+        node_count=outcome.node_count,
+        index_version=outcome.index_version,
+        vocabulary_size=outcome.vocabulary_size,
         source_name=outcome.source_name,
     )

@@ -4,8 +4,8 @@ from __future__ import annotations
 
 from fastapi import APIRouter, Response, status
 
-from app.db import ON_COMMIT
 from app.api.params import INVALID_REQUEST, BuildingId
+from app.db import ON_COMMIT
 from app.deps import AdminDep, JobRunnerDep, RegistryDep, SessionDep, SettingsDep
 from app.errors import Conflict
 from app.schemas.buildings import BuildingCreate, BuildingList, BuildingOut, IndexState
@@ -14,8 +14,11 @@ from app.schemas.graph import EdgeIn, GraphIn, GraphOut, NodeIn
 from app.schemas.jobs import JobCreated, TrainRequest
 from app.services import buildings, graph, jobs, training
 
-router = APIRouter(prefix="/v1/buildings", tags=["buildings"],
-                   responses={401: {"model": ErrorBody}, 404: {"model": ErrorBody}, **INVALID_REQUEST})
+router = APIRouter(
+    prefix="/v1/buildings",
+    tags=["buildings"],
+    responses={401: {"model": ErrorBody}, 404: {"model": ErrorBody}, **INVALID_REQUEST},
+)
 
 
 def _out(info: buildings.BuildingInfo) -> BuildingOut:
@@ -29,8 +32,7 @@ def _out(info: buildings.BuildingInfo) -> BuildingOut:
     )
 
 
-@router.post("", status_code=status.HTTP_201_CREATED, response_model=BuildingOut,
-             responses={409: {"model": ErrorBody}})
+@router.post("", status_code=status.HTTP_201_CREATED, response_model=BuildingOut, responses={409: {"model": ErrorBody}})
 def create_building(body: BuildingCreate, _: AdminDep, session: SessionDep, registry: RegistryDep) -> BuildingOut:
     building = buildings.create_building(session, body.name)
     return _out(buildings.describe(session, building, registry))
@@ -38,8 +40,9 @@ def create_building(body: BuildingCreate, _: AdminDep, session: SessionDep, regi
 
 @router.get("", response_model=BuildingList)
 def list_buildings(_: AdminDep, session: SessionDep, registry: RegistryDep) -> BuildingList:
-    return BuildingList(buildings=[_out(buildings.describe(session, b, registry))
-                                   for b in buildings.list_buildings(session)])
+    return BuildingList(
+        buildings=[_out(buildings.describe(session, b, registry)) for b in buildings.list_buildings(session)]
+    )
 
 
 @router.get("/{building_id}", response_model=BuildingOut)
@@ -71,23 +74,34 @@ def _graph_out(session, building_id: int) -> GraphOut:
     nodes, edges = graph.get_graph(session, building_id)
     return GraphOut(
         nodes=[NodeIn(tag=n.tag, name=n.name, floor=n.floor, x=n.x, y=n.y) for n in nodes],
-        edges=[EdgeIn(from_=a, to=b, steps=e.steps, via=e.via, bidirectional=e.bidirectional)
-               for e, a, b in edges],
+        edges=[EdgeIn(from_=a, to=b, steps=e.steps, via=e.via, bidirectional=e.bidirectional) for e, a, b in edges],
     )
 
 
-@router.post("/{building_id}/train", status_code=status.HTTP_202_ACCEPTED, response_model=JobCreated,
-             responses={409: {"model": ErrorBody}})
-def train(building_id: BuildingId, _: AdminDep, session: SessionDep, settings: SettingsDep, runner: JobRunnerDep,
-          body: TrainRequest | None = None) -> JobCreated:
+@router.post(
+    "/{building_id}/train",
+    status_code=status.HTTP_202_ACCEPTED,
+    response_model=JobCreated,
+    responses={409: {"model": ErrorBody}},
+)
+def train(
+    building_id: BuildingId,
+    _: AdminDep,
+    session: SessionDep,
+    settings: SettingsDep,
+    runner: JobRunnerDep,
+    body: TrainRequest | None = None,
+) -> JobCreated:
     """Queue training; poll ``GET /v1/jobs/{job_id}``. The previous index serves meanwhile.
     ``mode: "incremental"`` extends the serving index (409 when there is none)."""
     body = body or TrainRequest()
     buildings.get_building(session, building_id)
     running = jobs.active_job(session, building_id, training.TRAIN)
     if running is not None:
-        raise Conflict(f"building {building_id} is already training (job {running.id}, {running.state})",
-                       extra={"job_id": running.id})
+        raise Conflict(
+            f"building {building_id} is already training (job {running.id}, {running.state})",
+            extra={"job_id": running.id},
+        )
     training.check_trainable(session, settings, building_id)
     if body.mode == "incremental":
         training.check_extendable(session, building_id)

@@ -11,8 +11,11 @@ from app.deps import AdminDep, GateDep, RegistryDep, SessionDep, SettingsDep
 from app.schemas.common import ErrorBody
 from app.services import coverage
 
-router = APIRouter(prefix="/v1/buildings/{building_id}", tags=["buildings"],
-                   responses={401: {"model": ErrorBody}, 404: {"model": ErrorBody}, **INVALID_REQUEST})
+router = APIRouter(
+    prefix="/v1/buildings/{building_id}",
+    tags=["buildings"],
+    responses={401: {"model": ErrorBody}, 404: {"model": ErrorBody}, **INVALID_REQUEST},
+)
 
 
 @router.get("/coverage", responses={409: {"model": ErrorBody}, 422: {"model": ErrorBody}, 503: {"model": ErrorBody}})
@@ -23,8 +26,9 @@ def get_coverage(
     session: SessionDep,
     settings: SettingsDep,
     registry: RegistryDep,
-    per_place: Annotated[int | None, Query(ge=1, le=coverage.MAX_PER_PLACE,
-                                           description="images asked per place (default 20)")] = None,
+    per_place: Annotated[
+        int | None, Query(ge=1, le=coverage.MAX_PER_PLACE, description="images asked per place (default 20)")
+    ] = None,
 ) -> dict[str, Any]:
     """Per place: images, walks, features per image and leave-one-out self-localization, with
     the places it is confused with; ``flags`` says where to take more photos.

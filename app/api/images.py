@@ -7,22 +7,35 @@ from typing import Annotated
 from fastapi import APIRouter, File, Form, Response, UploadFile, status
 
 from app.api.params import INVALID_REQUEST, BuildingId, ImageId
+from app.api.uploads import read_bounded
 from app.deps import AdminDep, RegistryDep, SessionDep, SettingsDep
 from app.errors import InvalidInput, PayloadTooLarge
 from app.models import MAX_WALK_ORDER
-from app.api.uploads import read_bounded
 from app.schemas.common import ErrorBody
 from app.schemas.images import ImageList, ImageOut, UploadedImage, UploadResponse
 from app.services import images
 
-router = APIRouter(prefix="/v1/buildings/{building_id}/images", tags=["images"],
-                   responses={401: {"model": ErrorBody}, 404: {"model": ErrorBody}, **INVALID_REQUEST})
+router = APIRouter(
+    prefix="/v1/buildings/{building_id}/images",
+    tags=["images"],
+    responses={401: {"model": ErrorBody}, 404: {"model": ErrorBody}, **INVALID_REQUEST},
+)
 
 
-@router.post("", status_code=status.HTTP_201_CREATED, response_model=UploadResponse,
-             responses={409: {"model": ErrorBody, "description": "another upload stored the same bytes at the "
-                                                                 "same moment; retry (the retry answers duplicate: true)"},
-                        413: {"model": ErrorBody}, 422: {"model": ErrorBody}})
+@router.post(
+    "",
+    status_code=status.HTTP_201_CREATED,
+    response_model=UploadResponse,
+    responses={
+        409: {
+            "model": ErrorBody,
+            "description": "another upload stored the same bytes at the "
+            "same moment; retry (the retry answers duplicate: true)",
+        },
+        413: {"model": ErrorBody},
+        422: {"model": ErrorBody},
+    },
+)
 def upload_images(
     building_id: BuildingId,
     _: AdminDep,
@@ -31,8 +44,9 @@ def upload_images(
     files: Annotated[list[UploadFile], File(description="one or more JPEG or PNG files")],
     tag: Annotated[str, Form(min_length=1, max_length=200, description="the node the photos were taken at")],
     walk: Annotated[str | None, Form(max_length=200, description="the walk (sequence) the photos belong to")] = None,
-    order: Annotated[int | None, Form(ge=0, le=MAX_WALK_ORDER,
-                                      description="position of the first file in the walk")] = None,
+    order: Annotated[
+        int | None, Form(ge=0, le=MAX_WALK_ORDER, description="position of the first file in the walk")
+    ] = None,
 ) -> UploadResponse:
     """Store all files or none. Identical bytes already stored come back with ``duplicate: true``."""
     if not files:
@@ -42,8 +56,10 @@ def upload_images(
     if order is not None and order + len(files) - 1 > MAX_WALK_ORDER:
         # File i is stored at order + i: the last one must stay within the bound too (an
         # export, which checks it, would fail for the building).
-        raise InvalidInput(f"order {order} puts the last of {len(files)} files at {order + len(files) - 1}; "
-                           f"the largest order is {MAX_WALK_ORDER}")
+        raise InvalidInput(
+            f"order {order} puts the last of {len(files)} files at {order + len(files) - 1}; "
+            f"the largest order is {MAX_WALK_ORDER}"
+        )
     items = [
         images.IngestItem(
             filename=upload.filename or f"files[{i}]",
@@ -55,32 +71,54 @@ def upload_images(
         for i, upload in enumerate(files)
     ]
     results = images.ingest(session, settings, building_id, items)
-    return UploadResponse(images=[
-        UploadedImage(id=r.image.id, tag=r.tag, keypoints=r.keypoints, walk=r.image.walk, order=r.image.order,
-                      duplicate=r.duplicate)
-        for r in results
-    ])
+    return UploadResponse(
+        images=[
+            UploadedImage(
+                id=r.image.id,
+                tag=r.tag,
+                keypoints=r.keypoints,
+                walk=r.image.walk,
+                order=r.image.order,
+                duplicate=r.duplicate,
+            )
+            for r in results
+        ]
+    )
 
 
 @router.get("", response_model=ImageList)
 def list_images(building_id: BuildingId, _: AdminDep, session: SessionDep, tag: str | None = None) -> ImageList:
-    return ImageList(images=[
-        ImageOut(id=image.id, tag=node_tag, walk=image.walk, order=image.order, content_type=image.content_type,
-                 width=image.width, height=image.height, byte_size=image.byte_size, sha256=image.sha256,
-                 keypoints=keypoints, created_at=image.created_at)
-        for image, node_tag, keypoints in images.list_images(session, building_id, tag)
-    ])
+    return ImageList(
+        images=[
+            ImageOut(
+                id=image.id,
+                tag=node_tag,
+                walk=image.walk,
+                order=image.order,
+                content_type=image.content_type,
+                width=image.width,
+                height=image.height,
+                byte_size=image.byte_size,
+                sha256=image.sha256,
+                keypoints=keypoints,
+                created_at=image.created_at,
+            )
+            for image, node_tag, keypoints in images.list_images(session, building_id, tag)
+        ]
+    )
 
 
-@router.get("/{image_id}/content", response_class=Response,
-            responses={200: {"content": {"image/jpeg": {}, "image/png": {}}}})
+@router.get(
+    "/{image_id}/content", response_class=Response, responses={200: {"content": {"image/jpeg": {}, "image/png": {}}}}
+)
 def image_content(building_id: BuildingId, image_id: ImageId, _: AdminDep, session: SessionDep) -> Response:
     image = images.get_image(session, building_id, image_id)
     return Response(content=image.content, media_type=image.content_type)
 
 
 @router.delete("/{image_id}", status_code=status.HTTP_204_NO_CONTENT, responses={409: {"model": ErrorBody}})
-def delete_image(building_id: BuildingId, image_id: ImageId, _: AdminDep, session: SessionDep,
-                 registry: RegistryDep) -> Response:
+def delete_image(
+    building_id: BuildingId, image_id: ImageId, _: AdminDep, session: SessionDep, registry: RegistryDep
+) -> Response:
     images.delete_image(session, registry, building_id, image_id)
     return Response(status_code=status.HTTP_204_NO_CONTENT)

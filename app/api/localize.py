@@ -7,20 +7,32 @@ from typing import Annotated, Any
 from fastapi import APIRouter, File, Form, Query, UploadFile
 from fastapi.responses import JSONResponse
 
-from app.api.uploads import check_size, read_bounded
 from app.api.params import INVALID_REQUEST, BuildingId
+from app.api.uploads import check_size, read_bounded
 from app.deps import ClientDep, GateDep, GraphsDep, LocalizeRateDep, RegistryDep, SessionDep, SettingsDep
 from app.errors import InvalidInput
 from app.schemas.common import ErrorBody
 from app.schemas.localization import LocalizeAnswer, RouteOut
 from app.services import localization
 
-router = APIRouter(prefix="/v1/buildings/{building_id}", tags=["localization"],
-                   responses={401: {"model": ErrorBody}, 404: {"model": ErrorBody}, **INVALID_REQUEST})
+router = APIRouter(
+    prefix="/v1/buildings/{building_id}",
+    tags=["localization"],
+    responses={401: {"model": ErrorBody}, 404: {"model": ErrorBody}, **INVALID_REQUEST},
+)
 
 
-@router.post("/localize", responses={200: {"model": LocalizeAnswer}, 409: {"model": ErrorBody}, 413: {"model": ErrorBody},
-                                     422: {"model": ErrorBody}, 429: {"model": ErrorBody}, 503: {"model": ErrorBody}})
+@router.post(
+    "/localize",
+    responses={
+        200: {"model": LocalizeAnswer},
+        409: {"model": ErrorBody},
+        413: {"model": ErrorBody},
+        422: {"model": ErrorBody},
+        429: {"model": ErrorBody},
+        503: {"model": ErrorBody},
+    },
+)
 def localize(
     building_id: BuildingId,
     _: ClientDep,
@@ -30,12 +42,16 @@ def localize(
     settings: SettingsDep,
     registry: RegistryDep,
     graphs: GraphsDep,
-    images: Annotated[list[UploadFile] | None, File(
-        description="1 to 5 photos: the current view first, then the views just before it, most recent first")] = None,
+    images: Annotated[
+        list[UploadFile] | None,
+        File(description="1 to 5 photos: the current view first, then the views just before it, most recent first"),
+    ] = None,
     image: Annotated[UploadFile | None, File(description="a single photo (alternative to 'images')")] = None,
     destination: Annotated[str | None, Form(max_length=200, description="a tag or place name to route to")] = None,
-    tests: Annotated[str | None, Form(max_length=200,
-                                      description="comma-separated subset of homography,query_expansion,graph,sequence")] = None,
+    tests: Annotated[
+        str | None,
+        Form(max_length=200, description="comma-separated subset of homography,query_expansion,graph,sequence"),
+    ] = None,
     scorer: Annotated[str, Form(max_length=20, description="tfidf (default) or fabmap")] = "tfidf",
 ) -> JSONResponse:
     """Where am I? Answers ``localized``, ``uncertain`` (take another photo) or ``not_found``."""
@@ -53,10 +69,12 @@ def localize(
         # Read only once admitted: until then the parts stay in Starlette's spooled
         # temporary files (on disk past 1 MB), so a request the gate sheds, or one waiting
         # in its queue, holds none of its up to 5 x 25 MB in memory.
-        files = [(u.filename or f"images[{i}]", read_bounded(u, settings.max_upload_bytes))
-                 for i, u in enumerate(uploads)]
-        body = localization.localize(session, settings, registry, building_id, files, destination, tests, scorer,
-                                     threads, graphs=graphs)
+        files = [
+            (u.filename or f"images[{i}]", read_bounded(u, settings.max_upload_bytes)) for i, u in enumerate(uploads)
+        ]
+        body = localization.localize(
+            session, settings, registry, building_id, files, destination, tests, scorer, threads, graphs=graphs
+        )
     # Rendered here, on the request's worker thread: the body is plain JSON types already, and
     # FastAPI's validation and encoding of a dict cost a hop to the thread pool and 0.3 ms of
     # the event loop per request.

@@ -15,21 +15,40 @@ from app.schemas.common import ErrorBody
 from app.schemas.walks import ConfirmRequest, ConfirmResponse, WalkCreated, WalkList, WalkOut
 from app.services import walks
 
-router = APIRouter(prefix="/v1/buildings/{building_id}/walks", tags=["walks"],
-                   responses={401: {"model": ErrorBody}, 404: {"model": ErrorBody}, **INVALID_REQUEST})
+router = APIRouter(
+    prefix="/v1/buildings/{building_id}/walks",
+    tags=["walks"],
+    responses={401: {"model": ErrorBody}, 404: {"model": ErrorBody}, **INVALID_REQUEST},
+)
 
 WalkId = Annotated[int, Path(ge=1, le=MAX_ID, description="the walk's id")]
 
 
 def _out(walk: Walk) -> WalkOut:
-    return WalkOut(id=walk.id, building_id=walk.building_id, name=walk.name, mode=walk.mode, source=walk.source,
-                   state=walk.state, tag=walk.tag, segments=walk.segments, job_id=walk.job_id, error=walk.error,
-                   proposal=walk.proposal, result=walk.result, created_at=walk.created_at,
-                   updated_at=walk.updated_at)
+    return WalkOut(
+        id=walk.id,
+        building_id=walk.building_id,
+        name=walk.name,
+        mode=walk.mode,
+        source=walk.source,
+        state=walk.state,
+        tag=walk.tag,
+        segments=walk.segments,
+        job_id=walk.job_id,
+        error=walk.error,
+        proposal=walk.proposal,
+        result=walk.result,
+        created_at=walk.created_at,
+        updated_at=walk.updated_at,
+    )
 
 
-@router.post("", status_code=status.HTTP_202_ACCEPTED, response_model=WalkCreated,
-             responses={409: {"model": ErrorBody}, 413: {"model": ErrorBody}})
+@router.post(
+    "",
+    status_code=status.HTTP_202_ACCEPTED,
+    response_model=WalkCreated,
+    responses={409: {"model": ErrorBody}, 413: {"model": ErrorBody}},
+)
 def upload_walk(
     building_id: BuildingId,
     _: AdminDep,
@@ -39,14 +58,34 @@ def upload_walk(
     runner: JobRunnerDep,
     video: Annotated[UploadFile | None, File(description="an MP4, MOV, AVI or MKV walk-through video")] = None,
     files: Annotated[list[UploadFile] | None, File(description="or: the walk's frames in order (JPEG/PNG)")] = None,
-    tag: Annotated[str | None, Form(min_length=1, max_length=200, description=(
-        "the place the walk shows (the default for frames outside segments)"))] = None,
-    segments: Annotated[str | None, Form(max_length=200_000, description=(
-        'JSON [{"start_s", "end_s", "tag"}]: stretches at several places, in seconds from the first frame '
-        "(for files: frame index / WAYFINDER_WALK_FRAMES_FPS)"))] = None,
+    tag: Annotated[
+        str | None,
+        Form(
+            min_length=1,
+            max_length=200,
+            description=("the place the walk shows (the default for frames outside segments)"),
+        ),
+    ] = None,
+    segments: Annotated[
+        str | None,
+        Form(
+            max_length=200_000,
+            description=(
+                'JSON [{"start_s", "end_s", "tag"}]: stretches at several places, in seconds from the first frame '
+                "(for files: frame index / WAYFINDER_WALK_FRAMES_FPS)"
+            ),
+        ),
+    ] = None,
     walk: Annotated[str | None, Form(max_length=200, description="the walk's name (default walk-<id>)")] = None,
-    learn: Annotated[str | None, Form(max_length=16, description=(
-        "'propose': localize an untagged walk and propose segments; nothing is stored until confirmed"))] = None,
+    learn: Annotated[
+        str | None,
+        Form(
+            max_length=16,
+            description=(
+                "'propose': localize an untagged walk and propose segments; nothing is stored until confirmed"
+            ),
+        ),
+    ] = None,
 ) -> WalkCreated:
     """Queue the walk; poll ``GET /v1/jobs/{job_id}`` or ``GET .../walks/{walk_id}``."""
     parsed = walks.parse_segments(segments)
@@ -58,11 +97,22 @@ def upload_walk(
     if files:
         if len(files) > settings.walk_max_frames:
             raise PayloadTooLarge(f"{len(files)} frames in one walk; the limit is {settings.walk_max_frames}")
-        frames = [walks.Upload(upload.filename or f"files[{i}]", read_bounded(upload, settings.max_upload_bytes))
-                  for i, upload in enumerate(files)]
+        frames = [
+            walks.Upload(upload.filename or f"files[{i}]", read_bounded(upload, settings.max_upload_bytes))
+            for i, upload in enumerate(files)
+        ]
     created = walks.create_walk(
-        session, settings, registry, building_id, mode="propose" if learn == "propose" else (learn or "map"),
-        tag=tag, segments=parsed, name=walk, video_upload=video_upload, files=frames, runner=runner,
+        session,
+        settings,
+        registry,
+        building_id,
+        mode="propose" if learn == "propose" else (learn or "map"),
+        tag=tag,
+        segments=parsed,
+        name=walk,
+        video_upload=video_upload,
+        files=frames,
+        runner=runner,
     )
     return WalkCreated(job_id=created.job_id, walk_id=created.id)
 
@@ -78,11 +128,18 @@ def get_walk(building_id: BuildingId, walk_id: WalkId, _: AdminDep, session: Ses
     return _out(walks.get_walk(session, building_id, walk_id))
 
 
-@router.get("/{walk_id}/keyframes/{position}/content", response_class=Response,
-            responses={200: {"content": {"image/jpeg": {}, "image/png": {}}}})
-def keyframe_content(building_id: BuildingId, walk_id: WalkId,
-                     position: Annotated[int, Path(ge=0, le=MAX_ID, description="the key frame's position")],
-                     _: AdminDep, session: SessionDep) -> Response:
+@router.get(
+    "/{walk_id}/keyframes/{position}/content",
+    response_class=Response,
+    responses={200: {"content": {"image/jpeg": {}, "image/png": {}}}},
+)
+def keyframe_content(
+    building_id: BuildingId,
+    walk_id: WalkId,
+    position: Annotated[int, Path(ge=0, le=MAX_ID, description="the key frame's position")],
+    _: AdminDep,
+    session: SessionDep,
+) -> Response:
     """A proposed key frame's bytes (``proposal.segments[i].keyframes`` lists positions)."""
     keyframe = walks.get_keyframe(session, building_id, walk_id, position)
     media = "image/png" if keyframe.content.startswith(b"\x89PNG") else "image/jpeg"
@@ -90,15 +147,28 @@ def keyframe_content(building_id: BuildingId, walk_id: WalkId,
 
 
 @router.post("/{walk_id}/confirm", response_model=ConfirmResponse, responses={409: {"model": ErrorBody}})
-def confirm_walk(building_id: BuildingId, walk_id: WalkId, body: ConfirmRequest, _: AdminDep,
-                 session: SessionDep, settings: SettingsDep) -> ConfirmResponse:
+def confirm_walk(
+    building_id: BuildingId,
+    walk_id: WalkId,
+    body: ConfirmRequest,
+    _: AdminDep,
+    session: SessionDep,
+    settings: SettingsDep,
+) -> ConfirmResponse:
     """Store the confirmed segments' key frames (and new places) in one transaction."""
     decisions = [
         walks.Decision(
-            index=s.index, tag=s.tag, skip=s.skip,
-            new_place=None if s.new_place is None else walks.NewPlaceSpec(
-                s.new_place.tag, s.new_place.name, s.new_place.floor,
-                tuple(walks.ConnectSpec(c.tag, c.steps, c.via) for c in s.new_place.connect_to)),
+            index=s.index,
+            tag=s.tag,
+            skip=s.skip,
+            new_place=None
+            if s.new_place is None
+            else walks.NewPlaceSpec(
+                s.new_place.tag,
+                s.new_place.name,
+                s.new_place.floor,
+                tuple(walks.ConnectSpec(c.tag, c.steps, c.via) for c in s.new_place.connect_to),
+            ),
         )
         for s in body.segments
     ]

@@ -113,8 +113,11 @@ class CoverageReport:
     def to_dict(self) -> dict[str, Any]:
         return {
             "places": [
-                {**{k: v for k, v in asdict(p).items() if k != "confused_with"},
-                 "confused_with": [asdict(c) for c in p.confused_with], "flagged": p.flagged}
+                {
+                    **{k: v for k, v in asdict(p).items() if k != "confused_with"},
+                    "confused_with": [asdict(c) for c in p.confused_with],
+                    "flagged": p.flagged,
+                }
                 for p in self.places
             ],
             "flags": self.flags,
@@ -197,8 +200,10 @@ def place_coverage(
             sampled=len(answers),
             self_localization=(sum(a == tag for a in answers) / len(answers)) if answers else None,
             not_found=sum(a is None for a in answers),
-            confused_with=[Confusion(t, n, n / len(answers)) for t, n in
-                           sorted(wrong.items(), key=lambda item: (-item[1], item[0]))[:5]],
+            confused_with=[
+                Confusion(t, n, n / len(answers))
+                for t, n in sorted(wrong.items(), key=lambda item: (-item[1], item[0]))[:5]
+            ],
         )
         place.flags = _flags(place, config)
         places.append(place)
@@ -209,15 +214,20 @@ def place_coverage(
 def _flags(place: PlaceCoverage, config: CoverageConfig) -> list[str]:
     flags: list[str] = []
     if place.images < config.min_images:
-        flags.append(f"{place.tag} has {_plural(place.images, 'image')}; add at least {config.min_images - place.images}")
+        flags.append(
+            f"{place.tag} has {_plural(place.images, 'image')}; add at least {config.min_images - place.images}"
+        )
     if place.images and place.mean_features < config.min_features:
-        flags.append(f"{place.tag} images have {place.mean_features:.0f} features on average "
-                     f"(under {config.min_features}); photograph more textured views")
+        flags.append(
+            f"{place.tag} images have {place.mean_features:.0f} features on average "
+            f"(under {config.min_features}); photograph more textured views"
+        )
     if place.self_localization is not None and place.self_localization < config.min_self_localization:
-        flags.append(f"{place.tag} finds itself in only {100 * place.self_localization:.0f}% of cases; "
-                     f"add photos from more positions")
+        flags.append(
+            f"{place.tag} finds itself in only {100 * place.self_localization:.0f}% of cases; "
+            f"add photos from more positions"
+        )
     for confusion in place.confused_with:
         if confusion.share >= config.confusion_share and confusion.count >= config.min_confusions:
             flags.append(f"{place.tag} is confused with {confusion.tag} in {100 * confusion.share:.0f}% of cases")
     return flags
-

@@ -296,7 +296,9 @@ def reliability(answers: Sequence[Answer], bins: int = 10) -> list[dict[str, Any
     return out
 
 
-def expected_calibration_error(answers_or_bins: Sequence[Answer] | Sequence[dict[str, Any]], bins: int = 10) -> float | None:
+def expected_calibration_error(
+    answers_or_bins: Sequence[Answer] | Sequence[dict[str, Any]], bins: int = 10
+) -> float | None:
     """ECE = sum over bins of count/N * |accuracy - mean confidence|. Accepts answers (binned
     with ``bins``) or the output of ``reliability``. ``None`` without answers."""
     table = answers_or_bins
@@ -328,9 +330,7 @@ def top_confusions(answers: Sequence[Answer], n: int = 10) -> list[dict[str, Any
     top place is wrong when not accepted. Each item ``{true, predicted, count}``, most
     frequent first, ties by tag."""
     pairs = Counter(
-        (a.question_tag, a.top_place)
-        for a in answers
-        if a.top_place is not None and a.top_place not in a.accepted
+        (a.question_tag, a.top_place) for a in answers if a.top_place is not None and a.top_place not in a.accepted
     )
     ranked = sorted(pairs.items(), key=lambda item: (-item[1], item[0]))
     return [{"true": t, "predicted": p, "count": c} for (t, p), c in ranked[:n]]

@@ -45,8 +45,13 @@ def plot_pr(curve: PRCurve | Mapping[str, Any], path: str | PathLike[str]) -> Pa
         ax.plot(recall, precision, ".", color="tab:blue", markersize=3)
     else:
         ax.text(0.5, 0.5, "no answers named a place", ha="center", va="center")
-    ax.set(xlim=(0, 1), ylim=(0, 1.02), xlabel="recall (correct and accepted / all questions)",
-           ylabel="precision", title="Precision / recall over confidence")
+    ax.set(
+        xlim=(0, 1),
+        ylim=(0, 1.02),
+        xlabel="recall (correct and accepted / all questions)",
+        ylabel="precision",
+        title="Precision / recall over confidence",
+    )
     ax.grid(alpha=0.3)
     return _save(figure, path)
 
@@ -61,8 +66,9 @@ def plot_reliability(bins: Sequence[Mapping[str, Any]], path: str | PathLike[str
     counts = np.array([b["count"] for b in bins], float)
     accuracy = np.array([b["accuracy"] if b["count"] else 0.0 for b in bins], float)
     confidence = np.array([b["mean_confidence"] if b["count"] else np.nan for b in bins], float)
-    top.bar(lower, accuracy, width=width, align="edge", edgecolor="black", color="tab:blue",
-            alpha=0.7, label="accuracy")
+    top.bar(
+        lower, accuracy, width=width, align="edge", edgecolor="black", color="tab:blue", alpha=0.7, label="accuracy"
+    )
     top.plot(confidence, confidence, "o", color="tab:red", markersize=4, label="mean confidence")
     top.plot([0, 1], [0, 1], "--", color="gray", label="perfect calibration")
     top.set(xlim=(0, 1), ylim=(0, 1), ylabel="share correct", title="Reliability")
@@ -77,16 +83,24 @@ def plot_confusion(answers: Sequence[Answer], path: str | PathLike[str], max_pla
     the in-map answers. Only the ``max_places`` most frequent true places are drawn (a column
     ``(none)`` holds answers with no place at all). Returns the PNG path."""
     in_map = [a for a in answers if not a.is_distractor]
-    frequent = [t for t, _ in sorted(Counter(a.question_tag for a in in_map).items(),
-                                     key=lambda item: (-item[1], item[0]))[:max_places]]
+    frequent = [
+        t
+        for t, _ in sorted(Counter(a.question_tag for a in in_map).items(), key=lambda item: (-item[1], item[0]))[
+            :max_places
+        ]
+    ]
     places = sorted(frequent)
     rows = {tag: i for i, tag in enumerate(places)}
-    predicted = sorted({a.top_place for a in in_map if a.question_tag in rows and a.top_place is not None}
-                       | set(places))
+    predicted = sorted(
+        {a.top_place for a in in_map if a.question_tag in rows and a.top_place is not None} | set(places)
+    )
     if len(predicted) > max_places:
         # Keep the drawn true places plus the most frequent other predictions.
-        others = Counter(a.top_place for a in in_map
-                         if a.question_tag in rows and a.top_place is not None and a.top_place not in rows)
+        others = Counter(
+            a.top_place
+            for a in in_map
+            if a.question_tag in rows and a.top_place is not None and a.top_place not in rows
+        )
         extra = [t for t, _ in others.most_common(max(0, max_places - len(places)))]
         predicted = sorted(set(places) | set(extra))
     columns = {tag: j for j, tag in enumerate([*predicted, NO_PLACE])}

@@ -147,12 +147,19 @@ def _summary_markdown(
 ) -> str:
     parts = ["# Wayfinder evaluation\n"]
     if meta:
-        parts.append(markdown_table([{"key": k, "value": format_value(k, v)} for k, v in meta.items()],
-                                    [("key", "run"), ("value", "value")]))
+        parts.append(
+            markdown_table(
+                [{"key": k, "value": format_value(k, v)} for k, v in meta.items()], [("key", "run"), ("value", "value")]
+            )
+        )
     keys = [k for k in METRIC_KEYS if k in metrics] + [k for k in metrics if k not in METRIC_KEYS]
     parts.append("## Metrics\n")
-    parts.append(markdown_table([{"metric": LABELS.get(k, k), "value": format_value(k, metrics[k])} for k in keys],
-                                [("metric", "metric"), ("value", "value")]))
+    parts.append(
+        markdown_table(
+            [{"metric": LABELS.get(k, k), "value": format_value(k, metrics[k])} for k in keys],
+            [("metric", "metric"), ("value", "value")],
+        )
+    )
     shares = summary["status_shares"]
     parts.append("## Status shares\n")
     parts.append(markdown_table([shares], ["localized", "uncertain", "not_found"]))
@@ -170,18 +177,29 @@ def _summary_markdown(
         parts.append(markdown_table(rows, ["tests", *present]))
     if summary["confusions"]:
         parts.append("## Most-confused places\n")
-        parts.append(markdown_table(summary["confusions"], [("true", "true place"), ("predicted", "answered"), ("count", "count")]))
+        parts.append(
+            markdown_table(
+                summary["confusions"], [("true", "true place"), ("predicted", "answered"), ("count", "count")]
+            )
+        )
     distractors = summary.get("distractors")
     if distractors:
         parts.append("## Out-of-map photos\n")
-        row = {"count": distractors["count"], "share_not_found": distractors["share_not_found"],
-               "share_uncertain": distractors["share_uncertain"],
-               "share_localized_distractor": distractors["share_localized"]}
-        parts.append(markdown_table([row], [("count", "photos"), "share_not_found", "share_uncertain",
-                                            "share_localized_distractor"]))
+        row = {
+            "count": distractors["count"],
+            "share_not_found": distractors["share_not_found"],
+            "share_uncertain": distractors["share_uncertain"],
+            "share_localized_distractor": distractors["share_localized"],
+        }
+        parts.append(
+            markdown_table(
+                [row], [("count", "photos"), "share_not_found", "share_uncertain", "share_localized_distractor"]
+            )
+        )
     parts.append("## Plots\n")
-    parts.append(f"![PR curve]({FILES['pr']}) ![Reliability]({FILES['reliability']}) "
-                 f"![Confusion]({FILES['confusion']})\n")
+    parts.append(
+        f"![PR curve]({FILES['pr']}) ![Reliability]({FILES['reliability']}) ![Confusion]({FILES['confusion']})\n"
+    )
     return "\n".join(parts)
 
 

@@ -37,7 +37,7 @@ import tempfile
 import time
 import uuid
 from collections import OrderedDict
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -50,8 +50,17 @@ from app.evaluation.report import ablation_rows, markdown_table, write_report
 from app.remote import error_detail
 from app.services.images import walk_batches
 
-__all__ = ["EvalOptions", "EvalResult", "run_eval", "ablation_subsets", "synthesize_graph", "to_answer",
-           "InProcess", "OverHttp", "IMAGE_SUFFIXES"]
+__all__ = [
+    "EvalOptions",
+    "EvalResult",
+    "run_eval",
+    "ablation_subsets",
+    "synthesize_graph",
+    "to_answer",
+    "InProcess",
+    "OverHttp",
+    "IMAGE_SUFFIXES",
+]
 
 ALL_TESTS = ("homography", "query_expansion", "graph", "sequence")
 FABMAP = "fabmap"
@@ -136,12 +145,12 @@ def synthesize_graph(rows: Sequence[ManifestRow]) -> dict[str, Any]:
     for row in rows:
         if floors.get(row.tag) is None:
             floors[row.tag] = row.floor
-    return {"nodes": [{"tag": tag, "name": tag, "floor": floor} for tag, floor in sorted(floors.items())],
-            "edges": []}
+    return {"nodes": [{"tag": tag, "name": tag, "floor": floor} for tag, floor in sorted(floors.items())], "edges": []}
 
 
-def to_answer(row: ManifestRow | None, body: dict[str, Any], floor_of: dict[str, int],
-              latency_ms: dict[str, float] | None = None) -> Answer:
+def to_answer(
+    row: ManifestRow | None, body: dict[str, Any], floor_of: dict[str, int], latency_ms: dict[str, float] | None = None
+) -> Answer:
     """A localize response body -> ``Answer`` for the question whose current frame is ``row``
     (``None``: a distractor). The candidate ranking counts even when ``not_found``."""
     status = body["status"]
@@ -188,17 +197,28 @@ def _bar(total: int, unit: str, desc: str, enabled: bool):
 
 def _git_commit() -> str | None:
     try:
-        done = subprocess.run(["git", "rev-parse", "HEAD"], cwd=Path(__file__).resolve().parent,
-                              capture_output=True, text=True, timeout=5, check=False)
+        done = subprocess.run(
+            ["git", "rev-parse", "HEAD"],
+            cwd=Path(__file__).resolve().parent,
+            capture_output=True,
+            text=True,
+            timeout=5,
+            check=False,
+        )
     except (OSError, subprocess.SubprocessError):
         return None
     commit = done.stdout.strip() if done.returncode == 0 else ""
     if not commit:
         return None
     try:
-        status = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"],
-                                cwd=Path(__file__).resolve().parent, capture_output=True, text=True, timeout=5,
-                                check=False)
+        status = subprocess.run(
+            ["git", "status", "--porcelain", "--untracked-files=no"],
+            cwd=Path(__file__).resolve().parent,
+            capture_output=True,
+            text=True,
+            timeout=5,
+            check=False,
+        )
     except (OSError, subprocess.SubprocessError):
         return commit
     return f"{commit}+dirty" if status.stdout.strip() else commit
@@ -254,13 +274,15 @@ class InProcess:
                     images.ingest(session, self.settings, self.building_id, items, map_fn=pool.map)
                 bar.update(len(part))
         with _bar(100, "%", "train", self.progress) as bar:
+
             def report(fraction: float, message: str) -> None:
                 bar.n = round(100 * fraction)
                 bar.set_postfix_str(message[:50])
                 bar.refresh()
 
-            result, self.serving = train_building(self.session_factory, self.settings, self.building_id,
-                                                  vocabulary_size, report)
+            result, self.serving = train_building(
+                self.session_factory, self.settings, self.building_id, vocabulary_size, report
+            )
             bar.n = 100
             bar.refresh()
         self.train_result = result.to_dict()
@@ -268,8 +290,11 @@ class InProcess:
             self.graph = load_graph(session, self.building_id)
 
     def index_config(self) -> dict[str, Any]:
-        return {"train": self.train_result, "config": dict(self.serving.map_index.config),
-                "calibration_samples": (self.serving.map_index.calibration or {}).get("samples")}
+        return {
+            "train": self.train_result,
+            "config": dict(self.serving.map_index.config),
+            "calibration_samples": (self.serving.map_index.calibration or {}).get("samples"),
+        }
 
     def _view(self, row: ManifestRow, scorer: str = "tfidf"):
         from app.services.localization import describe
@@ -306,7 +331,6 @@ class InProcess:
             bodies.append(body)
         return bodies
 
-
     def _fabmap_serving(self, places: str):
         """The serving index with FAB-MAP places per image or per tag (same words, tree and samples)."""
         index = self.serving.map_index
@@ -320,16 +344,24 @@ class InProcess:
 
             model, labels = build_fabmap(index.words, index.tags, index.quantizer.size, index.fabmap.config, places)
             config = {**index.config, "fabmap": {**(index.config.get("fabmap") or {}), "places": places}}
-            cache[places] = dataclasses.replace(self.serving, map_index=dataclasses.replace(
-                index, fabmap=model, fabmap_tags=labels, config=config))
+            cache[places] = dataclasses.replace(
+                self.serving, map_index=dataclasses.replace(index, fabmap=model, fabmap_tags=labels, config=config)
+            )
         return cache[places]
 
 
 class OverHttp:
     """The same steps through a running server's HTTP API (admin token required)."""
 
-    def __init__(self, url: str | None, token: str | None, client: Any = None, progress: bool = True,
-                 batch: int = 16, poll_s: float = 1.0) -> None:
+    def __init__(
+        self,
+        url: str | None,
+        token: str | None,
+        client: Any = None,
+        progress: bool = True,
+        batch: int = 16,
+        poll_s: float = 1.0,
+    ) -> None:
         import httpx
 
         self.own = client is None
@@ -346,8 +378,9 @@ class OverHttp:
     def _check(self, response) -> Any:
         if response.status_code >= 400:
             detail = error_detail(response)
-            raise RuntimeError(f"{response.request.method} {response.request.url.path}: "
-                               f"HTTP {response.status_code}: {detail}")
+            raise RuntimeError(
+                f"{response.request.method} {response.request.url.path}: HTTP {response.status_code}: {detail}"
+            )
         return response.json() if response.content else None
 
     def close(self) -> None:
@@ -359,8 +392,9 @@ class OverHttp:
                 self.http.close()
 
     def build(self, graph_doc: dict[str, Any], gallery: Sequence[ManifestRow], vocabulary_size: int | None) -> None:
-        created = self._check(self.http.post("/v1/buildings", json={"name": f"eval-{uuid.uuid4().hex[:8]}"},
-                                             headers=self.headers))
+        created = self._check(
+            self.http.post("/v1/buildings", json={"name": f"eval-{uuid.uuid4().hex[:8]}"}, headers=self.headers)
+        )
         self.building_id = created["id"]
         base = f"/v1/buildings/{self.building_id}"
         self._check(self.http.put(f"{base}/graph", json=graph_doc, headers=self.headers))
@@ -374,8 +408,9 @@ class OverHttp:
                 files = [("files", (r.path.name, r.path.read_bytes(), "application/octet-stream")) for r in part]
                 self._check(self.http.post(f"{base}/images", data=data, files=files, headers=self.headers))
                 bar.update(len(part))
-        job_id = self._check(self.http.post(f"{base}/train", json={"vocabulary_size": vocabulary_size},
-                                            headers=self.headers))["job_id"]
+        job_id = self._check(
+            self.http.post(f"{base}/train", json={"vocabulary_size": vocabulary_size}, headers=self.headers)
+        )["job_id"]
         with _bar(100, "%", f"train (job {job_id})", self.progress) as bar:
             while True:
                 job = self._check(self.http.get(f"/v1/jobs/{job_id}", headers=self.headers))
@@ -401,9 +436,14 @@ class OverHttp:
                 raise ValueError(f"the {scorer} scorer is an in-process comparison; drop --url")
             files = [("images", (name, data, "image/jpeg")) for name, data in payload]
             started = time.perf_counter()
-            body = self._check(self.http.post(f"/v1/buildings/{self.building_id}/localize", files=files,
-                                              data={"tests": _subset_name(tests), "scorer": scorer},
-                                              headers=self.headers))
+            body = self._check(
+                self.http.post(
+                    f"/v1/buildings/{self.building_id}/localize",
+                    files=files,
+                    data={"tests": _subset_name(tests), "scorer": scorer},
+                    headers=self.headers,
+                )
+            )
             body.setdefault("timings_ms", {})["round_trip"] = round((time.perf_counter() - started) * 1000, 2)
             bodies.append(body)
         return bodies
@@ -426,7 +466,8 @@ def _subsets(tests: str | None, sequence: int, scorers: str = "tfidf") -> tuple[
     else:
         plain = [parse_tests(tests, max(sequence, 1))]
     subsets = (plain if "tfidf" in wanted else []) + [
-        subset for marker in (FABMAP, *FABMAP_VARIANTS) if marker in wanted for subset in fabmap_subsets(plain, marker)]
+        subset for marker in (FABMAP, *FABMAP_VARIANTS) if marker in wanted for subset in fabmap_subsets(plain, marker)
+    ]
     return subsets, subsets[len(plain) - 1] if "tfidf" in wanted else subsets[-1], len(subsets) > 1
 
 
@@ -452,9 +493,20 @@ def _settings_meta(backend: Any) -> dict[str, Any]:
     settings = getattr(backend, "settings", None)
     if settings is None:
         return {}
-    keys = ("feature_long_side", "query_max_keypoints", "top_k", "verify_top_n", "min_inliers", "localized_confidence",
-            "localized_min_inliers", "look_alike_percentile", "unprobed_min_inliers", "unverified_localized_confidence",
-            "not_found_confidence", "cpu_workers")
+    keys = (
+        "feature_long_side",
+        "query_max_keypoints",
+        "top_k",
+        "verify_top_n",
+        "min_inliers",
+        "localized_confidence",
+        "localized_min_inliers",
+        "look_alike_percentile",
+        "unprobed_min_inliers",
+        "unverified_localized_confidence",
+        "not_found_confidence",
+        "cpu_workers",
+    )
     return {k: getattr(settings, k) for k in keys}
 
 
@@ -472,8 +524,7 @@ def run_eval(options: EvalOptions, out: Callable[[str], None] = print) -> EvalRe
     questions: list[Question] = _spread(split.questions, options.limit)
     if not questions:
         raise ValueError(f"{options.manifest}: the {options.protocol} protocol gives no question")
-    graph_doc = (json.loads(Path(options.graph).read_text(encoding="utf-8")) if options.graph
-                 else synthesize_graph(rows))
+    graph_doc = json.loads(Path(options.graph).read_text(encoding="utf-8")) if options.graph else synthesize_graph(rows)
     floor_of = _floors(graph_doc, rows)
     distractors = _distractor_rows(Path(options.distractors)) if options.distractors else []
     distractors = _spread(distractors, options.limit)
@@ -505,7 +556,9 @@ def run_eval(options: EvalOptions, out: Callable[[str], None] = print) -> EvalRe
 
     headline_answers = answers[headline]
     metrics = summarize(headline_answers)["metrics"]
-    ablation = [{"tests": list(s), "metrics": summarize(answers[s])["metrics"]} for s in subsets] if is_ablation else None
+    ablation = (
+        [{"tests": list(s), "metrics": summarize(answers[s])["metrics"]} for s in subsets] if is_ablation else None
+    )
     extra: dict[str, Any] = {}
     if options.sequence >= 2:
         in_map = [a for a in headline_answers if not a.is_distractor]
@@ -513,8 +566,11 @@ def run_eval(options: EvalOptions, out: Callable[[str], None] = print) -> EvalRe
         extra["metrics_full_length"] = {"questions": len(full), **summarize(full)["metrics"]}
         if is_ablation:
             for item, subset in zip(ablation, subsets, strict=True):
-                chosen = [a for a, n in zip([a for a in answers[subset] if not a.is_distractor], lengths, strict=True)
-                          if n == options.sequence]
+                chosen = [
+                    a
+                    for a, n in zip([a for a in answers[subset] if not a.is_distractor], lengths, strict=True)
+                    if n == options.sequence
+                ]
                 item["metrics_full_length"] = summarize(chosen)["metrics"]
     if distractors:
         extra["distractor_summary"] = summarize(headline_answers)["distractors"]
@@ -523,8 +579,12 @@ def run_eval(options: EvalOptions, out: Callable[[str], None] = print) -> EvalRe
         extra["scorers"] = {}
         for scorer, subset in scorer_heads.items():
             summary = summarize(answers[subset])
-            extra["scorers"][scorer] = {"tests": list(subset), "metrics": summary["metrics"],
-                                        "pr_curve": summary["pr_curve"], "distractors": summary["distractors"]}
+            extra["scorers"][scorer] = {
+                "tests": list(subset),
+                "metrics": summary["metrics"],
+                "pr_curve": summary["pr_curve"],
+                "distractors": summary["distractors"],
+            }
     meta: dict[str, Any] = {
         "manifest": str(Path(options.manifest).resolve()),
         "protocol": options.protocol,
@@ -532,12 +592,19 @@ def run_eval(options: EvalOptions, out: Callable[[str], None] = print) -> EvalRe
         "tests": "ablation" if is_ablation else _subset_name(headline),
         "headline_tests": _subset_name(headline),
         "sequence": options.sequence,
-        "counts": {**split.counts(), "asked": len(questions), "distractors": len(distractors),
-                   "sequence_lengths": dict(sorted({n: lengths.count(n) for n in set(lengths)}.items()))},
+        "counts": {
+            **split.counts(),
+            "asked": len(questions),
+            "distractors": len(distractors),
+            "sequence_lengths": dict(sorted({n: lengths.count(n) for n in set(lengths)}.items())),
+        },
         "settings": _settings_meta(backend),
         "index": index_meta,
-        "seconds": {"build": round(build_s, 1), "questions": round(ask_s, 1),
-                    "total": round(time.perf_counter() - started, 1)},
+        "seconds": {
+            "build": round(build_s, 1),
+            "questions": round(ask_s, 1),
+            "total": round(time.perf_counter() - started, 1),
+        },
         "git_commit": commit,
     }
     meta["scorers"] = options.scorers
@@ -556,14 +623,18 @@ def run_eval(options: EvalOptions, out: Callable[[str], None] = print) -> EvalRe
     return EvalResult(metrics, ablation, answers, meta, paths, table, extra)
 
 
-def _table(metrics: dict[str, float], ablation: list[dict[str, Any]] | None, extra: dict[str, Any],
-           headline: Subset) -> str:
+def _table(
+    metrics: dict[str, float], ablation: list[dict[str, Any]] | None, extra: dict[str, Any], headline: Subset
+) -> str:
     if ablation is not None:
         rows = ablation_rows(ablation)
         present = [k for k in METRIC_KEYS if any(k in row for row in rows)]
         text = markdown_table(rows, ["tests", *present])
     else:
-        text = markdown_table([{"tests": " + ".join(headline) or "baseline", **metrics}], ["tests", *[k for k in METRIC_KEYS if k in metrics]])
+        text = markdown_table(
+            [{"tests": " + ".join(headline) or "baseline", **metrics}],
+            ["tests", *[k for k in METRIC_KEYS if k in metrics]],
+        )
     full = extra.get("metrics_full_length")
     if full:
         keys = [k for k in METRIC_KEYS if k in full]
@@ -572,7 +643,8 @@ def _table(metrics: dict[str, float], ablation: list[dict[str, Any]] | None, ext
     distractors = extra.get("distractor_summary")
     if distractors:
         text += "\nOut-of-map photos:\n"
-        text += markdown_table([distractors], [("count", "photos"), "share_not_found", "share_uncertain",
-                                               ("share_localized", "localized %")])
+        text += markdown_table(
+            [distractors],
+            [("count", "photos"), "share_not_found", "share_uncertain", ("share_localized", "localized %")],
+        )
     return text
-

@@ -22,8 +22,7 @@ class Job(Base):
         CheckConstraint("state IN ('queued', 'running', 'succeeded', 'failed')", name="state_known"),
         # At most one queued or running job of a kind per building, even when two
         # requests race past the service's own check.
-        Index("ix_jobs_one_active", "building_id", "kind", unique=True,
-              sqlite_where=_ACTIVE, postgresql_where=_ACTIVE),
+        Index("ix_jobs_one_active", "building_id", "kind", unique=True, sqlite_where=_ACTIVE, postgresql_where=_ACTIVE),
         IDS_NEVER_REUSED,
     )
 

@@ -26,8 +26,17 @@ from typing import Any
 
 from app.errors import InvalidGraph, NotFound
 
-__all__ = ["VIAS", "MAX_COORDINATE", "MAX_STEPS", "MAX_NODES", "MAX_EDGES", "Place", "Link", "BuildingGraph",
-           "validate_graph_spec"]
+__all__ = [
+    "VIAS",
+    "MAX_COORDINATE",
+    "MAX_STEPS",
+    "MAX_NODES",
+    "MAX_EDGES",
+    "Place",
+    "Link",
+    "BuildingGraph",
+    "validate_graph_spec",
+]
 
 #: The largest absolute ``x`` or ``y``. Any building fits well inside it, and it keeps the
 #: differences and products of ``app.navigation.instructions`` far from overflowing.
@@ -85,11 +94,7 @@ def _is_int(value: Any) -> bool:
 
 
 def _is_coordinate(value: Any) -> bool:
-    return (
-        isinstance(value, (int, float))
-        and not isinstance(value, bool)
-        and math.isfinite(value)
-    )
+    return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
 
 
 def _validate_nodes(nodes: Any) -> dict[str, int]:
@@ -115,13 +120,10 @@ def _validate_nodes(nodes: Any) -> dict[str, int]:
         for axis in ("x", "y"):
             value = node.get(axis)
             if value is not None and not _is_coordinate(value):
-                raise InvalidGraph(
-                    f"{where}: {axis} must be a finite number or null, got {_show(value)}"
-                )
+                raise InvalidGraph(f"{where}: {axis} must be a finite number or null, got {_show(value)}")
             if value is not None and abs(value) > MAX_COORDINATE:
                 raise InvalidGraph(
-                    f"{where}: {axis} must be at most {MAX_COORDINATE:g} in absolute value,"
-                    f" got {_show(value)}"
+                    f"{where}: {axis} must be at most {MAX_COORDINATE:g} in absolute value, got {_show(value)}"
                 )
         if (node.get("x") is None) != (node.get("y") is None):
             raise InvalidGraph(f"{where}: x and y must be given together")
@@ -143,9 +145,7 @@ def _validate_edges(edges: Any, tags: Mapping[str, int]) -> None:
             if tag not in tags:
                 raise InvalidGraph(f"{where}: unknown tag {tag!r} in {end!r}")
         if edge["from"] == edge["to"]:
-            raise InvalidGraph(
-                f"{where}: self-loop on {edge['from']!r}; 'from' and 'to' must differ"
-            )
+            raise InvalidGraph(f"{where}: self-loop on {edge['from']!r}; 'from' and 'to' must differ")
         steps = edge.get("steps")
         if not _is_int(steps) or steps <= 0:
             raise InvalidGraph(f"{where}: steps must be a positive integer, got {_show(steps)}")
@@ -154,14 +154,10 @@ def _validate_edges(edges: Any, tags: Mapping[str, int]) -> None:
             raise InvalidGraph(f"{where}: via must be walk, stairs or elevator, got {_show(via)}")
         bidirectional = edge.get("bidirectional", True)
         if not isinstance(bidirectional, bool):
-            raise InvalidGraph(
-                f"{where}: bidirectional must be true or false, got {_show(bidirectional)}"
-            )
+            raise InvalidGraph(f"{where}: bidirectional must be true or false, got {_show(bidirectional)}")
 
 
-def validate_graph_spec(
-    nodes: Sequence[Mapping[str, Any]], edges: Sequence[Mapping[str, Any]]
-) -> None:
+def validate_graph_spec(nodes: Sequence[Mapping[str, Any]], edges: Sequence[Mapping[str, Any]]) -> None:
     """Check a graph in its API shape; raise ``InvalidGraph`` naming the first bad entry.
 
     Checks, in order: each node is an object with a non-empty string ``tag`` (unique) and
@@ -206,9 +202,7 @@ class BuildingGraph:
         self._undirected = {tag: tuple(sorted(near)) for tag, near in undirected.items()}
 
     @classmethod
-    def from_spec(
-        cls, nodes: Sequence[Mapping[str, Any]], edges: Sequence[Mapping[str, Any]]
-    ) -> BuildingGraph:
+    def from_spec(cls, nodes: Sequence[Mapping[str, Any]], edges: Sequence[Mapping[str, Any]]) -> BuildingGraph:
         """Validate a graph in its API shape (see the module docstring) and build it."""
         validate_graph_spec(nodes, edges)
         places = [
@@ -292,9 +286,7 @@ class BuildingGraph:
         self._check(b)
         return b in self.neighbours(a, directed=directed)
 
-    def hops(
-        self, a: str, b: str, *, max_hops: int | None = None, directed: bool = False
-    ) -> int | None:
+    def hops(self, a: str, b: str, *, max_hops: int | None = None, directed: bool = False) -> int | None:
         """The fewest links between ``a`` and ``b`` (breadth-first), ignoring steps.
 
         0 when ``a == b``; ``None`` when they are not connected, or are more than

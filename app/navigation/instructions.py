@@ -46,7 +46,7 @@ def _plural(count: int, word: str) -> str:
 
 
 def turn_phrase(before: Place, junction: Place, after: Place) -> str | None:
-    """"Turn left", "Turn right", "Continue straight on", "Turn around", or ``None``.
+    """ "Turn left", "Turn right", "Continue straight on", "Turn around", or ``None``.
 
     ``None`` when a place lacks coordinates, two consecutive places coincide, or the
     coordinates are too large to compute the angle. Conventions as in the module docstring.
@@ -100,7 +100,7 @@ def _sentence(text: str) -> str:
 
 
 def _floor_change(start: Place, end: Place) -> str:
-    """" up 2 floors" / " down 1 floor", or "" when unknown or level."""
+    """ " up 2 floors" / " down 1 floor", or "" when unknown or level."""
     if start.floor is None or end.floor is None or start.floor == end.floor:
         return ""
     change = end.floor - start.floor
@@ -132,8 +132,7 @@ def spoken_instructions(graph: BuildingGraph, route: Route) -> list[str]:
         else:
             steps = sum(leg.steps for leg in group)
             sentences.append(
-                f"Take the {first.via}{_floor_change(start, end)} to {end.name}, "
-                f"about {_plural(steps, 'step')}."
+                f"Take the {first.via}{_floor_change(start, end)} to {end.name}, about {_plural(steps, 'step')}."
             )
         previous = last
     sentences.append(_sentence(f"You have arrived at {graph.place(route.target).name}"))

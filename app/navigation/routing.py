@@ -104,9 +104,7 @@ def shortest_route(graph: BuildingGraph, source_tag: str, target_tag: str) -> Ro
     )
 
 
-def _smallest_best_route(
-    best_in: dict[str, list[Link]], source_tag: str, target_tag: str
-) -> tuple[Leg, ...]:
+def _smallest_best_route(best_in: dict[str, list[Link]], source_tag: str, target_tag: str) -> tuple[Leg, ...]:
     """The legs of the best route with the smallest sequence of tags, from the links that
     reach each place at its best (see ``shortest_route``)."""
     # The links of some best route to the target, found walking back from it.
@@ -151,10 +149,7 @@ def _words(text: str) -> list[str]:
 def _word_prefix_match(query: list[str], words: list[str]) -> bool:
     """True when the query words are prefixes of a consecutive run of ``words``."""
     n = len(query)
-    return any(
-        all(words[start + k].startswith(query[k]) for k in range(n))
-        for start in range(len(words) - n + 1)
-    )
+    return any(all(words[start + k].startswith(query[k]) for k in range(n)) for start in range(len(words) - n + 1))
 
 
 def _similarity(matchers: list[difflib.SequenceMatcher], n_words: int, place: Place) -> float:
@@ -172,10 +167,7 @@ def _similarity(matchers: list[difflib.SequenceMatcher], n_words: int, place: Pl
         for text in texts:
             matcher.set_seq1(text)
             # Both quick ratios bound ratio() from above: skip what cannot reach the cutoff.
-            if (
-                matcher.real_quick_ratio() >= SUGGESTION_CUTOFF
-                and matcher.quick_ratio() >= SUGGESTION_CUTOFF
-            ):
+            if matcher.real_quick_ratio() >= SUGGESTION_CUTOFF and matcher.quick_ratio() >= SUGGESTION_CUTOFF:
                 best = max(best, matcher.ratio())
     return best
 

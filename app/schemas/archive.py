@@ -44,8 +44,13 @@ class _Strict(BaseModel):
 def _member_path(value: str) -> str:
     """A member name as the archive stores it: relative, forward slashes, no ``..``."""
     parts = value.split("/")
-    if (not value or value.startswith("/") or "\\" in value or ":" in value
-            or any(part in ("", ".", "..") for part in parts)):
+    if (
+        not value
+        or value.startswith("/")
+        or "\\" in value
+        or ":" in value
+        or any(part in ("", ".", "..") for part in parts)
+    ):
         raise ValueError(f"{value!r} is not a safe relative member path")
     return value
 
@@ -138,10 +143,21 @@ class ArchiveManifest(_Strict):
 class ImportedBuilding(BaseModel):
     """``POST /v1/buildings/import``: the new building, and what came with it."""
 
-    model_config = ConfigDict(json_schema_extra={"examples": [{
-        "id": 4, "name": "IE Tower", "image_count": 1528, "node_count": 59, "index_version": 3,
-        "vocabulary_size": 10000, "source_name": "IE Tower",
-    }]})
+    model_config = ConfigDict(
+        json_schema_extra={
+            "examples": [
+                {
+                    "id": 4,
+                    "name": "IE Tower",
+                    "image_count": 1528,
+                    "node_count": 59,
+                    "index_version": 3,
+                    "vocabulary_size": 10000,
+                    "source_name": "IE Tower",
+                }
+            ]
+        }
+    )
 
     id: int
     name: str

@@ -8,9 +8,9 @@ __all__ = ["ErrorBody"]
 class ErrorBody(BaseModel):
     """Every 4xx/5xx answer: a stable machine code and a sentence for people."""
 
-    model_config = ConfigDict(extra="allow", json_schema_extra={
-        "examples": [{"error": "not_found", "detail": "building 7 does not exist"}]
-    })
+    model_config = ConfigDict(
+        extra="allow", json_schema_extra={"examples": [{"error": "not_found", "detail": "building 7 does not exist"}]}
+    )
 
     error: str
     detail: str | None = None

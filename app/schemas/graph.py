@@ -31,11 +31,21 @@ class EdgeIn(BaseModel):
 
 
 class GraphIn(BaseModel):
-    model_config = ConfigDict(json_schema_extra={"examples": [{
-        "nodes": [{"tag": "floor3/lift", "name": "Floor 3 lift", "floor": 3},
-                  {"tag": "floor3/cafe", "name": "Floor 3 cafe", "floor": 3}],
-        "edges": [{"from": "floor3/lift", "to": "floor3/cafe", "steps": 24, "via": "walk", "bidirectional": True}],
-    }]})
+    model_config = ConfigDict(
+        json_schema_extra={
+            "examples": [
+                {
+                    "nodes": [
+                        {"tag": "floor3/lift", "name": "Floor 3 lift", "floor": 3},
+                        {"tag": "floor3/cafe", "name": "Floor 3 cafe", "floor": 3},
+                    ],
+                    "edges": [
+                        {"from": "floor3/lift", "to": "floor3/cafe", "steps": 24, "via": "walk", "bidirectional": True}
+                    ],
+                }
+            ]
+        }
+    )
 
     nodes: list[NodeIn] = Field(max_length=MAX_NODES)
     edges: list[EdgeIn] = Field(default_factory=list, max_length=MAX_EDGES)

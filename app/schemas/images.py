@@ -17,9 +17,24 @@ class UploadedImage(BaseModel):
 
 
 class UploadResponse(BaseModel):
-    model_config = ConfigDict(json_schema_extra={"examples": [{"images": [
-        {"id": 12, "tag": "floor3/lift", "keypoints": 1874, "walk": "w1", "order": 1, "duplicate": False}
-    ]}]})
+    model_config = ConfigDict(
+        json_schema_extra={
+            "examples": [
+                {
+                    "images": [
+                        {
+                            "id": 12,
+                            "tag": "floor3/lift",
+                            "keypoints": 1874,
+                            "walk": "w1",
+                            "order": 1,
+                            "duplicate": False,
+                        }
+                    ]
+                }
+            ]
+        }
+    )
 
     images: list[UploadedImage]
 

@@ -11,15 +11,17 @@ __all__ = ["TrainRequest", "JobCreated", "JobOut"]
 class TrainRequest(BaseModel):
     model_config = ConfigDict(json_schema_extra={"examples": [{}, {"vocabulary_size": 5000}, {"mode": "incremental"}]})
 
-    vocabulary_size: int | None = Field(default=None, ge=2, le=200_000,
-                                        description="words k; chosen from the descriptor count when absent")
+    vocabulary_size: int | None = Field(
+        default=None, ge=2, le=200_000, description="words k; chosen from the descriptor count when absent"
+    )
     mode: Literal["full", "incremental"] = Field(
         default="full",
         description="full: train a new vocabulary; incremental: add the images stored since and drop the deleted "
-                    "ones on the serving index's vocabulary (seconds, no k-means)")
+        "ones on the serving index's vocabulary (seconds, no k-means)",
+    )
 
     @model_validator(mode="after")
-    def _size_is_for_full_training(self) -> "TrainRequest":
+    def _size_is_for_full_training(self) -> TrainRequest:
         if self.mode == "incremental" and self.vocabulary_size is not None:
             raise ValueError("vocabulary_size applies to a full training; an incremental one keeps the vocabulary")
         return self
@@ -30,11 +32,25 @@ class JobCreated(BaseModel):
 
 
 class JobOut(BaseModel):
-    model_config = ConfigDict(json_schema_extra={"examples": [{
-        "id": 3, "state": "running", "progress": 0.42, "message": "k-means (10000 words)", "error": None,
-        "building_id": 1, "kind": "train", "created_at": "2026-12-14T10:00:00Z",
-        "started_at": "2026-12-14T10:00:01Z", "finished_at": None, "result": None,
-    }]})
+    model_config = ConfigDict(
+        json_schema_extra={
+            "examples": [
+                {
+                    "id": 3,
+                    "state": "running",
+                    "progress": 0.42,
+                    "message": "k-means (10000 words)",
+                    "error": None,
+                    "building_id": 1,
+                    "kind": "train",
+                    "created_at": "2026-12-14T10:00:00Z",
+                    "started_at": "2026-12-14T10:00:01Z",
+                    "finished_at": None,
+                    "result": None,
+                }
+            ]
+        }
+    )
 
     id: int
     state: Literal["queued", "running", "succeeded", "failed"]

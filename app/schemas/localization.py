@@ -68,9 +68,11 @@ class PhotoReport(BaseModel):
     keypoints: int
     fine_detail: float | None = Field(
         description="share of the keypoints at SIFT's finest scale, 0..1 (a sharp photo has about half, a "
-                    "blurred one few); null when not measured (a photo upscaled or described on a grid)")
+        "blurred one few); null when not measured (a photo upscaled or described on a grid)"
+    )
     problems: list[Literal["dark", "blurred", "little_detail"]] = Field(
-        description="what makes the photo hard to place; empty for a good photo")
+        description="what makes the photo hard to place; empty for a good photo"
+    )
 
 
 class LocalizeAnswer(BaseModel):
@@ -84,7 +86,8 @@ class LocalizeAnswer(BaseModel):
     confidence: float = Field(ge=0, le=1, description="the probability that tag is right")
     candidates: list[PlaceCandidate] = Field(
         description="up to 10 places: the answer first, then by score, each place's share of the evidence "
-                    "(with the sequence test, of the sequence's best path through the place)")
+        "(with the sequence test, of the sequence's best path through the place)"
+    )
     matches: list[ImageMatch]
     scorer: Literal["tfidf", "fabmap"]
     tests: dict[str, Any] = Field(description="per test, what it kept and what it rejected; 'applied' lists them")
@@ -92,7 +95,9 @@ class LocalizeAnswer(BaseModel):
     index_version: int
     keypoints: list[int] = Field(description="keypoints described in each photo, current first")
     photo: PhotoReport | None = Field(description="the current photo's quality")
-    advice: str | None = Field(description="when the photo was not placed and has a problem: a sentence for "
-                                           "text-to-speech on how to take a better one")
+    advice: str | None = Field(
+        description="when the photo was not placed and has a problem: a sentence for "
+        "text-to-speech on how to take a better one"
+    )
     route: RouteOut | None = Field(None, description="present when a destination was given and the user was localized")
     timings_ms: dict[str, float]

@@ -5,8 +5,17 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-__all__ = ["SegmentIn", "WalkCreated", "WalkOut", "WalkList", "ConnectTo", "NewPlace", "ConfirmSegment",
-           "ConfirmRequest", "ConfirmResponse"]
+__all__ = [
+    "SegmentIn",
+    "WalkCreated",
+    "WalkOut",
+    "WalkList",
+    "ConnectTo",
+    "NewPlace",
+    "ConfirmSegment",
+    "ConfirmRequest",
+    "ConfirmResponse",
+]
 
 
 class SegmentIn(BaseModel):
@@ -74,7 +83,7 @@ class ConfirmSegment(BaseModel):
     skip: bool = False
 
     @model_validator(mode="after")
-    def _one_choice(self) -> "ConfirmSegment":
+    def _one_choice(self) -> ConfirmSegment:
         chosen = sum([self.tag is not None, self.new_place is not None, self.skip])
         if chosen != 1:
             raise ValueError("give exactly one of 'tag', 'new_place' or 'skip': true")
@@ -82,12 +91,28 @@ class ConfirmSegment(BaseModel):
 
 
 class ConfirmRequest(BaseModel):
-    model_config = ConfigDict(extra="forbid", json_schema_extra={"examples": [{"segments": [
-        {"index": 0, "tag": "floor3/lift"},
-        {"index": 1, "new_place": {"tag": "floor3/quiet_room", "name": "Floor 3 quiet room", "floor": 3,
-                                   "connect_to": [{"tag": "floor3/lift", "steps": 12}]}},
-        {"index": 2, "skip": True},
-    ]}]})
+    model_config = ConfigDict(
+        extra="forbid",
+        json_schema_extra={
+            "examples": [
+                {
+                    "segments": [
+                        {"index": 0, "tag": "floor3/lift"},
+                        {
+                            "index": 1,
+                            "new_place": {
+                                "tag": "floor3/quiet_room",
+                                "name": "Floor 3 quiet room",
+                                "floor": 3,
+                                "connect_to": [{"tag": "floor3/lift", "steps": 12}],
+                            },
+                        },
+                        {"index": 2, "skip": True},
+                    ]
+                }
+            ]
+        },
+    )
 
     segments: list[ConfirmSegment] = Field(min_length=1, max_length=10_000)
 

@@ -130,19 +130,25 @@ def _archived_index_blob(record: MapIndexRecord, vocabulary: Vocabulary, images:
     counts = MapIndex.stored_word_counts(blob)
     if not set(counts) <= set(archived):
         if not matching:
-            raise Conflict("the serving index is of an older format and some of its images were deleted since; "
-                           "run a training, then export")
+            raise Conflict(
+                "the serving index is of an older format and some of its images were deleted since; "
+                "run a training, then export"
+            )
         centroids = MapIndex.centroids_from_bytes(vocabulary.centroids)
         blob = MapIndex.from_bytes(blob, centroids, drop_missing=True, present=set(archived)).to_bytes()
         counts = {image_id: count for image_id, count in counts.items() if image_id in archived}
     wanted = (record.config or {}).get("features")
-    fits = all(archived[image_id].n_keypoints == count and (not wanted or archived[image_id].config == wanted)
-               for image_id, count in counts.items())
+    fits = all(
+        archived[image_id].n_keypoints == count and (not wanted or archived[image_id].config == wanted)
+        for image_id, count in counts.items()
+    )
     if fits:
         return MapIndex.without_matching(blob)
     if not matching:
-        raise Conflict("some images of the serving index were analysed again since it was trained, and an index "
-                       "of this older format is rebuilt from their features; run a training, then export")
+        raise Conflict(
+            "some images of the serving index were analysed again since it was trained, and an index "
+            "of this older format is rebuilt from their features; run a training, then export"
+        )
     return blob
 
 
@@ -171,15 +177,29 @@ def export_building(session: Session, building_id: int) -> ExportedArchive:
             kp_name, desc_name = f"features/{position:06d}.keypoints", f"features/{position:06d}.descriptors"
             members[kp_name], members[desc_name] = stored.keypoints, stored.descriptors
             archived_features = ArchiveFeatures(
-                n_keypoints=stored.n_keypoints, analysed_width=stored.analysed_width,
-                analysed_height=stored.analysed_height, config=dict(stored.config or {}),
-                keypoints=kp_name, descriptors=desc_name,
+                n_keypoints=stored.n_keypoints,
+                analysed_width=stored.analysed_width,
+                analysed_height=stored.analysed_height,
+                config=dict(stored.config or {}),
+                keypoints=kp_name,
+                descriptors=desc_name,
             )
-        images.append(ArchiveImage(
-            source_id=image.id, tag=tag, walk=image.walk, order=image.order, content_type=image.content_type,
-            width=image.width, height=image.height, byte_size=image.byte_size, sha256=image.sha256,
-            created_at=image.created_at, content=content, features=archived_features,
-        ))
+        images.append(
+            ArchiveImage(
+                source_id=image.id,
+                tag=tag,
+                walk=image.walk,
+                order=image.order,
+                content_type=image.content_type,
+                width=image.width,
+                height=image.height,
+                byte_size=image.byte_size,
+                sha256=image.sha256,
+                created_at=image.created_at,
+                content=content,
+                features=archived_features,
+            )
+        )
     index = None
     record = session.get(MapIndexRecord, building.serving_index_id) if building.serving_index_id else None
     if record is not None:
@@ -190,11 +210,17 @@ def export_building(session: Session, building_id: int) -> ExportedArchive:
             blob = _archived_index_blob(record, vocabulary, images)
             members["index/map_index.npz"] = blob
             index = ArchiveIndex(
-                version=record.version, created_at=record.created_at,
+                version=record.version,
+                created_at=record.created_at,
                 n_images=int(MapIndex.stored_image_ids(blob).shape[0]),
-                config=dict(record.config or {}), blob="index/map_index.npz",
-                vocabulary=ArchiveVocabulary(size=vocabulary.size, n_descriptors=vocabulary.n_descriptors,
-                                             config=dict(vocabulary.config or {}), centroids="index/vocabulary.f32"),
+                config=dict(record.config or {}),
+                blob="index/map_index.npz",
+                vocabulary=ArchiveVocabulary(
+                    size=vocabulary.size,
+                    n_descriptors=vocabulary.n_descriptors,
+                    config=dict(vocabulary.config or {}),
+                    centroids="index/vocabulary.f32",
+                ),
             )
     manifest = ArchiveManifest(
         format=ARCHIVE_FORMAT,
@@ -239,8 +265,9 @@ class _Archive:
         for info in infos:
             name = info.filename
             if not _safe_name(name):
-                raise InvalidInput(f"archive member {name!r}: absolute paths, '..', backslashes and drive "
-                                   "letters are refused")
+                raise InvalidInput(
+                    f"archive member {name!r}: absolute paths, '..', backslashes and drive letters are refused"
+                )
             if name in self.infos:
                 raise InvalidInput(f"archive member {name!r} appears twice")
             if info.is_dir():
@@ -251,8 +278,10 @@ class _Archive:
                 raise InvalidInput(f"archive member {name!r}: only stored or deflated members are accepted")
             declared += info.file_size
             if declared > self.limit:
-                raise PayloadTooLarge(f"archive members declare more than {self.limit} bytes uncompressed "
-                                      f"(at {name!r}); the limit is {self.limit}")
+                raise PayloadTooLarge(
+                    f"archive members declare more than {self.limit} bytes uncompressed "
+                    f"(at {name!r}); the limit is {self.limit}"
+                )
             self.infos[name] = info
         self.read_total = 0
 
@@ -296,8 +325,10 @@ def _read_manifest(archive: _Archive) -> ArchiveManifest:
         raise InvalidInput(f"{MANIFEST}: format must be {ARCHIVE_FORMAT!r}, got {document.get('format')!r}")
     version = document.get("format_version")
     if version not in SUPPORTED_VERSIONS or isinstance(version, bool):
-        raise InvalidInput(f"{MANIFEST}: unknown format_version {version!r}; this server reads "
-                           f"{', '.join(map(str, SUPPORTED_VERSIONS))}")
+        raise InvalidInput(
+            f"{MANIFEST}: unknown format_version {version!r}; this server reads "
+            f"{', '.join(map(str, SUPPORTED_VERSIONS))}"
+        )
     try:
         return ArchiveManifest.model_validate(document)
     except ValidationError as exc:
@@ -349,8 +380,9 @@ def _check_images(manifest: ArchiveManifest) -> None:
         seen_hashes[image.sha256] = i
 
 
-def _image_row(members: _Members, settings: Settings, building_id: int, node: Node, i: int,
-               entry: ArchiveImage) -> tuple[Image, tuple[np.ndarray, np.ndarray] | None]:
+def _image_row(
+    members: _Members, settings: Settings, building_id: int, node: Node, i: int, entry: ArchiveImage
+) -> tuple[Image, tuple[np.ndarray, np.ndarray] | None]:
     label = f"images[{i}]"
     data = members.read(entry.content, label, settings.max_upload_bytes)
     if len(data) != entry.byte_size or _sha256(data) != entry.sha256:
@@ -360,13 +392,25 @@ def _image_row(members: _Members, settings: Settings, building_id: int, node: No
     except WayfinderError as exc:
         raise InvalidInput(f"{label}: {exc.detail}") from exc
     if f"image/{info.format}" != entry.content_type or (info.width, info.height) != (entry.width, entry.height):
-        raise InvalidInput(f"{label}: the file is image/{info.format} {info.width}x{info.height}, the manifest "
-                           f"says {entry.content_type} {entry.width}x{entry.height}")
+        raise InvalidInput(
+            f"{label}: the file is image/{info.format} {info.width}x{info.height}, the manifest "
+            f"says {entry.content_type} {entry.width}x{entry.height}"
+        )
     if info.width * info.height > settings.max_image_pixels:
         raise PayloadTooLarge(f"{label}: {info.width}x{info.height} pixels; the limit is {settings.max_image_pixels}")
-    image = Image(building_id=building_id, node_id=node.id, walk=entry.walk, order=entry.order, content=data,
-                  content_type=entry.content_type, width=entry.width, height=entry.height, sha256=entry.sha256,
-                  byte_size=entry.byte_size, created_at=entry.created_at or utcnow())
+    image = Image(
+        building_id=building_id,
+        node_id=node.id,
+        walk=entry.walk,
+        order=entry.order,
+        content=data,
+        content_type=entry.content_type,
+        width=entry.width,
+        height=entry.height,
+        sha256=entry.sha256,
+        byte_size=entry.byte_size,
+        created_at=entry.created_at or utcnow(),
+    )
     arrays = None
     if entry.features is not None:
         spec = entry.features
@@ -378,41 +422,57 @@ def _image_row(members: _Members, settings: Settings, building_id: int, node: No
             raise InvalidInput(f"{label}.features: {exc}") from exc
         if kp.shape[0] != spec.n_keypoints:
             raise InvalidInput(f"{label}.features: {kp.shape[0]} keypoints stored, n_keypoints says {spec.n_keypoints}")
-        image.features = ImageFeatures(n_keypoints=spec.n_keypoints, keypoints=kp_blob, descriptors=desc_blob,
-                                       analysed_width=spec.analysed_width, analysed_height=spec.analysed_height,
-                                       config=dict(spec.config))
+        image.features = ImageFeatures(
+            n_keypoints=spec.n_keypoints,
+            keypoints=kp_blob,
+            descriptors=desc_blob,
+            analysed_width=spec.analysed_width,
+            analysed_height=spec.analysed_height,
+            config=dict(spec.config),
+        )
         arrays = (kp, desc)
     return image, arrays
 
 
-def _rebuild_index(members: _Members, spec: ArchiveIndex, manifest: ArchiveManifest,
-                   arrays: dict[int, tuple[np.ndarray, np.ndarray]],
-                   new_ids: dict[int, int]) -> tuple[MapIndex, bytes, bytes]:
+def _rebuild_index(
+    members: _Members,
+    spec: ArchiveIndex,
+    manifest: ArchiveManifest,
+    arrays: dict[int, tuple[np.ndarray, np.ndarray]],
+    new_ids: dict[int, int],
+) -> tuple[MapIndex, bytes, bytes]:
     """(index, its blob, the centroid bytes): the archived index with its image ids mapped
     from ``source_id`` to the new ids."""
     centroid_bytes = members.read(spec.vocabulary.centroids, "index.vocabulary")
     if len(centroid_bytes) == 0 or len(centroid_bytes) % _CENTROID_BYTES:
-        raise InvalidInput(f"index.vocabulary: {len(centroid_bytes)} bytes is not a whole number of "
-                           "128-dimensional float32 centroids")
+        raise InvalidInput(
+            f"index.vocabulary: {len(centroid_bytes)} bytes is not a whole number of 128-dimensional float32 centroids"
+        )
     centroids = MapIndex.centroids_from_bytes(centroid_bytes)
     if centroids.shape[0] != spec.vocabulary.size:
-        raise InvalidInput(f"index.vocabulary: {centroids.shape[0]} centroids, the manifest says "
-                           f"{spec.vocabulary.size}")
+        raise InvalidInput(
+            f"index.vocabulary: {centroids.shape[0]} centroids, the manifest says {spec.vocabulary.size}"
+        )
     if not np.isfinite(centroids).all():
         raise InvalidInput("index.vocabulary: centroids hold NaN or infinite values")
     blob = members.read(spec.blob, "index")
     try:
         # An index some of whose images' features do not rebuild it carries its own matching.
-        map_index = (MapIndex.from_bytes(blob, centroids, present=set(arrays)) if MapIndex.carries_matching(blob)
-                     else MapIndex.from_bytes(blob, centroids, arrays))
+        map_index = (
+            MapIndex.from_bytes(blob, centroids, present=set(arrays))
+            if MapIndex.carries_matching(blob)
+            else MapIndex.from_bytes(blob, centroids, arrays)
+        )
     except Exception as exc:  # untrusted arrays: any failure (ValueError names the damage) is the archive's
         raise InvalidInput(f"index: {exc}") from exc
     _check_shapes(map_index)
     tag_of = {image.source_id: image.tag for image in manifest.images}
     for row, (source_id, tag) in enumerate(zip(map_index.image_ids.tolist(), map_index.tags, strict=True)):
         if tag_of.get(int(source_id)) != tag:
-            raise InvalidInput(f"index: row {row} (image {source_id}) is tagged {tag!r} in the index but "
-                               f"{tag_of.get(int(source_id))!r} in the manifest")
+            raise InvalidInput(
+                f"index: row {row} (image {source_id}) is tagged {tag!r} in the index but "
+                f"{tag_of.get(int(source_id))!r} in the manifest"
+            )
     if map_index.size != spec.n_images:
         raise InvalidInput(f"index: {map_index.size} images in the blob, n_images says {spec.n_images}")
     map_index.image_ids = np.array([new_ids[int(source_id)] for source_id in map_index.image_ids], np.int64)
@@ -423,8 +483,13 @@ def _check_shapes(map_index: MapIndex) -> None:
     """What ``MapIndex.from_bytes`` does not check but localization indexes by: one row per
     image everywhere, and word ids inside the vocabulary."""
     n, words = map_index.size, map_index.quantizer.size
-    lengths = {"tags": len(map_index.tags), "walks": len(map_index.walks), "orders": len(map_index.orders),
-               "words": len(map_index.words), "tf-idf rows": map_index.inverted.n_images}
+    lengths = {
+        "tags": len(map_index.tags),
+        "walks": len(map_index.walks),
+        "orders": len(map_index.orders),
+        "words": len(map_index.words),
+        "tf-idf rows": map_index.inverted.n_images,
+    }
     for what, length in lengths.items():
         if length != n:
             raise InvalidInput(f"index: {length} {what} for {n} images")
@@ -433,51 +498,83 @@ def _check_shapes(map_index: MapIndex) -> None:
             raise InvalidInput(f"index: row {row} has word ids outside the {words}-word vocabulary")
 
 
-def _smoke_test(serving: ServingIndex, session: Session, settings: Settings, building_id: int,
-                probe: tuple[np.ndarray, np.ndarray]) -> None:
+def _smoke_test(
+    serving: ServingIndex, session: Session, settings: Settings, building_id: int, probe: tuple[np.ndarray, np.ndarray]
+) -> None:
     """Ask the imported index one question (one of its own images) before accepting it, so
     an archive whose parts are each well-formed but do not fit together is refused here
     rather than failing every later localize."""
     keypoints, descriptors = probe
     try:
-        view = localization.View(int(keypoints.shape[0]),
-                                 localizer.encode(serving.map_index, keypoints, descriptors,
-                                                  settings.query_hnsw_ef_search), 0.0, 0.0)
-        body = localization.answer(serving, localization.load_graph(session, building_id), settings, [view],
-                                   localization.parse_tests(None, 1))
+        view = localization.View(
+            int(keypoints.shape[0]),
+            localizer.encode(serving.map_index, keypoints, descriptors, settings.query_hnsw_ef_search),
+            0.0,
+            0.0,
+        )
+        body = localization.answer(
+            serving, localization.load_graph(session, building_id), settings, [view], localization.parse_tests(None, 1)
+        )
         finite = math.isfinite(body["confidence"])
         # What reading the building reports of its index (GET /v1/buildings) must work too.
         retrain_advice(serving.map_index.config)
     except Exception as exc:  # any failure here is the archive's, reported as such
-        raise InvalidInput(f"index: the archived index cannot answer a test query ({type(exc).__name__}: {exc})") \
-            from exc
+        raise InvalidInput(
+            f"index: the archived index cannot answer a test query ({type(exc).__name__}: {exc})"
+        ) from exc
     if not finite:
         raise InvalidInput("index: the archived index answers a test query with a non-finite confidence")
 
 
-def _store_index(session: Session, settings: Settings, building_id: int, spec: ArchiveIndex,
-                 manifest: ArchiveManifest, members: _Members, arrays: dict[int, tuple[np.ndarray, np.ndarray]],
-                 new_ids: dict[int, int]) -> ServingIndex:
+def _store_index(
+    session: Session,
+    settings: Settings,
+    building_id: int,
+    spec: ArchiveIndex,
+    manifest: ArchiveManifest,
+    members: _Members,
+    arrays: dict[int, tuple[np.ndarray, np.ndarray]],
+    new_ids: dict[int, int],
+) -> ServingIndex:
     """Store the archived vocabulary and index (remapped to ``new_ids``), tested with one query."""
     map_index, blob, centroid_bytes = _rebuild_index(members, spec, manifest, arrays, new_ids)
-    vocabulary = Vocabulary(building_id=building_id, size=spec.vocabulary.size, config=dict(spec.vocabulary.config),
-                            centroids=centroid_bytes, n_descriptors=spec.vocabulary.n_descriptors)
+    vocabulary = Vocabulary(
+        building_id=building_id,
+        size=spec.vocabulary.size,
+        config=dict(spec.vocabulary.config),
+        centroids=centroid_bytes,
+        n_descriptors=spec.vocabulary.n_descriptors,
+    )
     session.add(vocabulary)
     session.flush()
-    record = MapIndexRecord(building_id=building_id, version=spec.version, vocabulary_id=vocabulary.id, blob=blob,
-                            config=dict(spec.config), n_images=map_index.size, created_at=spec.created_at or utcnow())
+    record = MapIndexRecord(
+        building_id=building_id,
+        version=spec.version,
+        vocabulary_id=vocabulary.id,
+        blob=blob,
+        config=dict(spec.config),
+        n_images=map_index.size,
+        created_at=spec.created_at or utcnow(),
+    )
     session.add(record)
     session.flush()
-    serving = ServingIndex(building_id=building_id, version=record.version, index_id=record.id,
-                           map_index=map_index, loaded_at=utcnow(), trained_at=record.created_at)
+    serving = ServingIndex(
+        building_id=building_id,
+        version=record.version,
+        index_id=record.id,
+        map_index=map_index,
+        loaded_at=utcnow(),
+        trained_at=record.created_at,
+    )
     if map_index.size:
         source_of = {image_id: source_id for source_id, image_id in new_ids.items()}
         _smoke_test(serving, session, settings, building_id, arrays[source_of[int(map_index.image_ids[0])]])
     return serving
 
 
-def import_building(session: Session, settings: Settings, registry: IndexRegistry, data: bytes,
-                    name: str | None = None) -> ImportOutcome:
+def import_building(
+    session: Session, settings: Settings, registry: IndexRegistry, data: bytes, name: str | None = None
+) -> ImportOutcome:
     """Load an ``export_building`` archive as a new building named ``name`` (default: the
     archive's). Flushes only; the serving index is swapped in after the caller commits.
 
@@ -513,9 +610,11 @@ def import_building(session: Session, settings: Settings, registry: IndexRegistr
         # Only once the rows are committed may localize use them (a rollback must leave nothing serving).
         session.info.setdefault(ON_COMMIT, []).append(partial(registry.swap, building.id, serving))
     return ImportOutcome(
-        building_id=building.id, name=building.name, source_name=manifest.building.name,
-        image_count=len(stored), node_count=len(nodes),
+        building_id=building.id,
+        name=building.name,
+        source_name=manifest.building.name,
+        image_count=len(stored),
+        node_count=len(nodes),
         index_version=serving.version if serving else None,
         vocabulary_size=int(serving.map_index.quantizer.size) if serving else None,
     )
-

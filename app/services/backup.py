@@ -38,8 +38,14 @@ from app.db import current_revision, head_revision, known_revisions, migrate_to_
 from app.errors import Conflict, InvalidInput, NotFound
 from app.models import Base
 
-__all__ = ["BuildingSummary", "DatabaseSummary", "sqlite_file", "inspect_database", "backup_database",
-           "restore_database"]
+__all__ = [
+    "BuildingSummary",
+    "DatabaseSummary",
+    "sqlite_file",
+    "inspect_database",
+    "backup_database",
+    "restore_database",
+]
 
 _SQLITE_MAGIC = b"SQLite format 3\x00"
 
@@ -62,8 +68,10 @@ class DatabaseSummary:
     buildings: list[BuildingSummary]
 
     def describe(self) -> str:
-        lines = [f"{self.path}: {self.size_bytes:,} bytes ({self.size_bytes / 1e6:.1f} MB), schema {self.revision}, "
-                 f"{len(self.buildings)} building(s)"]
+        lines = [
+            f"{self.path}: {self.size_bytes:,} bytes ({self.size_bytes / 1e6:.1f} MB), schema {self.revision}, "
+            f"{len(self.buildings)} building(s)"
+        ]
         for b in self.buildings:
             index = f"index v{b.index_version}" if b.index_version is not None else "not trained"
             lines.append(f"  {b.id}: {b.name!r}, {b.images} image(s), {index}")
@@ -107,8 +115,9 @@ def _summary(path: Path, connection: sqlite3.Connection, revision: str | None) -
         ).fetchall()
     except sqlite3.DatabaseError as exc:
         raise InvalidInput(f"{path} does not hold Wayfinder's tables: {exc}") from exc
-    return DatabaseSummary(path, path.stat().st_size, revision,
-                           [BuildingSummary(int(i), str(n), int(c), v) for i, n, c, v in rows])
+    return DatabaseSummary(
+        path, path.stat().st_size, revision, [BuildingSummary(int(i), str(n), int(c), v) for i, n, c, v in rows]
+    )
 
 
 def _revision(path: Path) -> str | None:
@@ -149,11 +158,15 @@ def inspect_database(path: Path, older: bool = False) -> DatabaseSummary:
             if missing:
                 raise InvalidInput(f"{path} is not a Wayfinder database (missing table(s): {', '.join(missing)})")
         elif revision not in known_revisions():
-            raise InvalidInput(f"{path} is at migration {revision!r}, which this version (head {head!r}) does not "
-                               "know; restore it with the Wayfinder version that wrote it")
+            raise InvalidInput(
+                f"{path} is at migration {revision!r}, which this version (head {head!r}) does not "
+                "know; restore it with the Wayfinder version that wrote it"
+            )
         elif not older:
-            raise InvalidInput(f"{path} is at migration {revision!r}, older than this version's head {head!r}; "
-                               "wayfinder restore migrates it")
+            raise InvalidInput(
+                f"{path} is at migration {revision!r}, older than this version's head {head!r}; "
+                "wayfinder restore migrates it"
+            )
         return _summary(path, connection, revision)
 
 
@@ -177,8 +190,9 @@ def _copy(source: Path, source_mode: str, target: Path, migrate_from: str | None
             try:
                 migrate_to_head(f"sqlite:///{temporary}")
             except Exception as exc:
-                raise InvalidInput(f"{source} is at migration {migrate_from!r} and could not be migrated to "
-                                   f"{head_revision()!r}: {exc}") from exc
+                raise InvalidInput(
+                    f"{source} is at migration {migrate_from!r} and could not be migrated to {head_revision()!r}: {exc}"
+                ) from exc
             # Migrating opened it as app.db does, in WAL mode; the copy must be one file again.
             with closing(sqlite3.connect(temporary)) as connection:
                 connection.execute("PRAGMA journal_mode=DELETE")
@@ -258,8 +272,10 @@ def restore_database(source: Path, database_url: str) -> DatabaseSummary:
     _check_target(live, source)
     holders = processes_holding(live) if live.exists() else []
     if holders:
-        raise Conflict(f"{live} is open in process(es) {', '.join(map(str, holders))} (a running server?); "
-                          "stop it first, then restore")
+        raise Conflict(
+            f"{live} is open in process(es) {', '.join(map(str, holders))} (a running server?); "
+            "stop it first, then restore"
+        )
     _copy(source, "ro", live, migrate_from=None if revision == head_revision() else revision)
     # The replaced database's log must not be replayed onto the restored one.
     for suffix in ("-wal", "-shm", "-journal"):

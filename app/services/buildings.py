@@ -16,10 +16,24 @@ from app.serving import IndexRegistry
 from app.text import control_character
 from app.vision import confidence, localizer
 
-__all__ = ["BuildingInfo", "clean_name", "create_building", "get_building", "hold_building", "find_building",
-           "list_buildings", "describe", "delete_building", "index_state", "retrain_advice", "confidence_state",
-           "RETRAIN_CHANGED_SHARE", "RETRAIN_DISTANCE_RATIO", "MIN_ADVICE_DESCRIPTORS",
-           "CALIBRATED_LOCALIZER_FIELDS"]
+__all__ = [
+    "BuildingInfo",
+    "clean_name",
+    "create_building",
+    "get_building",
+    "hold_building",
+    "find_building",
+    "list_buildings",
+    "describe",
+    "delete_building",
+    "index_state",
+    "retrain_advice",
+    "confidence_state",
+    "RETRAIN_CHANGED_SHARE",
+    "RETRAIN_DISTANCE_RATIO",
+    "MIN_ADVICE_DESCRIPTORS",
+    "CALIBRATED_LOCALIZER_FIELDS",
+]
 
 # A full retraining is advised when, since the last one, added plus removed images
 # exceed this share of the images it was trained on (the vocabulary, tree and
@@ -34,9 +48,17 @@ MIN_ADVICE_DESCRIPTORS = 2000
 # Localizer choices that are code defaults, not settings, and change the evidence the
 # confidence model was fitted on: an index trained with other values answers with a
 # calibration that no longer matches (a full training refits it).
-CALIBRATED_LOCALIZER_FIELDS = ("graph_winner", "inlier_power", "neighbour_support", "graph_min_share",
-                               "expansion", "expansion_top", "expansion_extra", "early_exit_top",
-                               "early_exit_inliers")
+CALIBRATED_LOCALIZER_FIELDS = (
+    "graph_winner",
+    "inlier_power",
+    "neighbour_support",
+    "graph_min_share",
+    "expansion",
+    "expansion_top",
+    "expansion_extra",
+    "early_exit_top",
+    "early_exit_inliers",
+)
 
 
 @dataclass
@@ -133,7 +155,7 @@ def retrain_advice(config: dict[str, Any]) -> tuple[bool, str | None, dict[str, 
         reasons += _update_reasons(update, train_distance, numbers)
     if not reasons:
         return False, None, numbers
-    return True, "; ".join(reasons) + "; a full training (mode \"full\") is advisable", numbers
+    return True, "; ".join(reasons) + '; a full training (mode "full") is advisable', numbers
 
 
 def _changed_fields(recorded: dict[str, Any], current: dict[str, Any], keys: Any) -> dict[str, list[Any]]:
@@ -145,8 +167,11 @@ def _fitted_otherwise(what: str, changes: dict[str, list[Any]]) -> list[str]:
     """The reason, if any, that the confidence model was fitted ``what`` (its ``changes``)."""
     if not changes:
         return []
-    return [f"the confidence model was fitted {what} ("
-            + ", ".join(f"{k} {old!r} -> {new!r}" for k, (old, new) in changes.items()) + ")"]
+    return [
+        f"the confidence model was fitted {what} ("
+        + ", ".join(f"{k} {old!r} -> {new!r}" for k, (old, new) in changes.items())
+        + ")"
+    ]
 
 
 def _localizer_reasons(recorded: Any, numbers: dict[str, Any]) -> list[str]:
@@ -183,23 +208,33 @@ def _update_reasons(update: dict[str, Any], train_distance: float | None, number
     share = changed / at_full if at_full else None
     added_descriptors = int(update.get("added_descriptors_since_full", 0))
     added_distance = update.get("added_mean_distance_since_full")
-    ratio = (added_distance / train_distance
-             if added_distance is not None and train_distance and added_descriptors >= MIN_ADVICE_DESCRIPTORS else None)
+    ratio = (
+        added_distance / train_distance
+        if added_distance is not None and train_distance and added_descriptors >= MIN_ADVICE_DESCRIPTORS
+        else None
+    )
     numbers.update(
-        full_index_id=update.get("full_index_id"), images_at_full=at_full,
-        added_since_full=update.get("added_since_full", 0), removed_since_full=update.get("removed_since_full", 0),
+        full_index_id=update.get("full_index_id"),
+        images_at_full=at_full,
+        added_since_full=update.get("added_since_full", 0),
+        removed_since_full=update.get("removed_since_full", 0),
         changed_share=None if share is None else round(share, 4),
-        added_descriptors_since_full=added_descriptors, added_mean_distance=added_distance,
+        added_descriptors_since_full=added_descriptors,
+        added_mean_distance=added_distance,
         distance_ratio=None if ratio is None else round(ratio, 4),
     )
     reasons = []
     if share is not None and share > RETRAIN_CHANGED_SHARE:
-        reasons.append(f"{changed} images were added or removed since the last full training, "
-                       f"{share:.0%} of its {at_full} (over {RETRAIN_CHANGED_SHARE:.0%})")
+        reasons.append(
+            f"{changed} images were added or removed since the last full training, "
+            f"{share:.0%} of its {at_full} (over {RETRAIN_CHANGED_SHARE:.0%})"
+        )
     if ratio is not None and ratio > RETRAIN_DISTANCE_RATIO:
-        reasons.append(f"the added descriptors fit the vocabulary poorly: mean quantization distance "
-                       f"{added_distance:.4f} against {train_distance:.4f} for the training descriptors "
-                       f"(x{ratio:.2f}, over x{RETRAIN_DISTANCE_RATIO:.2f})")
+        reasons.append(
+            f"the added descriptors fit the vocabulary poorly: mean quantization distance "
+            f"{added_distance:.4f} against {train_distance:.4f} for the training descriptors "
+            f"(x{ratio:.2f}, over x{RETRAIN_DISTANCE_RATIO:.2f})"
+        )
     return reasons
 
 
@@ -217,19 +252,29 @@ def confidence_state(calibration: dict[str, Any] | None) -> dict[str, Any]:
     if answered is None:
         why = "this index records no self-calibration answers (an older release made it); train it again"
     elif answered < confidence.MIN_FIT_SAMPLES:
-        why = (f"its self-calibration had {answered} verified answers and a fit needs {confidence.MIN_FIT_SAMPLES}; "
-               "map more images and train again")
+        why = (
+            f"its self-calibration had {answered} verified answers and a fit needs {confidence.MIN_FIT_SAMPLES}; "
+            "map more images and train again"
+        )
     elif right == 0:
-        why = (f"none of its {answered} verified self-calibration answers was right, as on a map with one image of "
-               "each place (the image asked is hidden, and its place with it); map more images of each place "
-               "(the coverage report lists the places with too few) and train again")
+        why = (
+            f"none of its {answered} verified self-calibration answers was right, as on a map with one image of "
+            "each place (the image asked is hidden, and its place with it); map more images of each place "
+            "(the coverage report lists the places with too few) and train again"
+        )
     elif right == answered:
-        why = (f"all {answered} of its verified self-calibration answers were right, so nothing told a right "
-               "answer from a wrong one; map more images and train again")
+        why = (
+            f"all {answered} of its verified self-calibration answers were right, so nothing told a right "
+            "answer from a wrong one; map more images and train again"
+        )
     else:
         why = f"its self-calibration fitted no model on {answered} verified answers, {right} of them right"
-    return {"fitted": False, "answered": answered, "right": right,
-            "note": f"confidences come from a built-in model, not from this map: {why}"}
+    return {
+        "fitted": False,
+        "answered": answered,
+        "right": right,
+        "note": f"confidences come from a built-in model, not from this map: {why}",
+    }
 
 
 def index_state(building: Building, registry: IndexRegistry, present_ids: set[int] | None = None) -> dict[str, Any]:
@@ -239,9 +284,17 @@ def index_state(building: Building, registry: IndexRegistry, present_ids: set[in
     were deleted since (omitted: not checked).
     """
     state: dict[str, Any] = {
-        "state": "none", "version": None, "trained_at": None,
-        "vocabulary_size": None, "n_images": None, "reason": None,
-        "mode": None, "retrain_advisable": None, "advice": None, "advice_numbers": None, "confidence": None,
+        "state": "none",
+        "version": None,
+        "trained_at": None,
+        "vocabulary_size": None,
+        "n_images": None,
+        "reason": None,
+        "mode": None,
+        "retrain_advisable": None,
+        "advice": None,
+        "advice_numbers": None,
+        "confidence": None,
     }
     serving, reason = registry.peek(building.id)
     if serving is not None:
@@ -260,23 +313,32 @@ def index_state(building: Building, registry: IndexRegistry, present_ids: set[in
         )
         notes = []
         if building.serving_index_id not in (None, serving.index_id):
-            notes.append(f"a newer index (id {building.serving_index_id}) was stored by another process; "
-                         "it serves from the next localize request (WAYFINDER_INDEX_POLL_S)")
+            notes.append(
+                f"a newer index (id {building.serving_index_id}) was stored by another process; "
+                "it serves from the next localize request (WAYFINDER_INDEX_POLL_S)"
+            )
         if serving.dropped_images:
-            notes.append(f"{len(serving.dropped_images)} images of stored index {serving.index_id} were deleted "
-                         "before it was loaded and are left out in memory; an incremental training stores that")
+            notes.append(
+                f"{len(serving.dropped_images)} images of stored index {serving.index_id} were deleted "
+                "before it was loaded and are left out in memory; an incremental training stores that"
+            )
         if present_ids is not None:
             deleted = [i for i in serving.map_index.image_ids.tolist() if int(i) not in present_ids]
             if deleted:
-                notes.append(f"{len(deleted)} images of the serving index were deleted (e.g. {deleted[0]}); it "
-                             "still matches them until an incremental training (mode \"incremental\") drops them")
+                notes.append(
+                    f"{len(deleted)} images of the serving index were deleted (e.g. {deleted[0]}); it "
+                    'still matches them until an incremental training (mode "incremental") drops them'
+                )
         state["reason"] = "; ".join(notes) or None
     elif reason is not None:
         state.update(state="unavailable", reason=reason)
     elif building.serving_index_id is not None:
         # Not in this process's memory (never used yet, or evicted): it loads on first use.
-        state.update(state="ready", reason=f"stored index {building.serving_index_id} is not in memory in this "
-                                           "process; it loads on the next localize request")
+        state.update(
+            state="ready",
+            reason=f"stored index {building.serving_index_id} is not in memory in this "
+            "process; it loads on the next localize request",
+        )
     return state
 
 

@@ -32,20 +32,43 @@ def _config(settings: Settings, per_place: int | None, workers: int | None = Non
     base = CoverageConfig(workers=workers or settings.cpu_workers)
     if per_place is None:
         return base
-    return CoverageConfig(**{**base.to_dict(), "per_place": per_place,
-                             "max_samples": max(base.max_samples, per_place), "tests": base.tests})
+    return CoverageConfig(
+        **{
+            **base.to_dict(),
+            "per_place": per_place,
+            "max_samples": max(base.max_samples, per_place),
+            "tests": base.tests,
+        }
+    )
 
 
-def _report(session: Session, settings: Settings, building_id: int, serving: ServingIndex,
-            per_place: int | None, workers: int | None = None) -> dict[str, Any]:
+def _report(
+    session: Session,
+    settings: Settings,
+    building_id: int,
+    serving: ServingIndex,
+    per_place: int | None,
+    workers: int | None = None,
+) -> dict[str, Any]:
     graph = load_graph(session, building_id)
-    report = place_coverage(serving.map_index, adjacency(graph), localizer_config(settings),
-                            _config(settings, per_place, workers), all_tags=graph.tags)
+    report = place_coverage(
+        serving.map_index,
+        adjacency(graph),
+        localizer_config(settings),
+        _config(settings, per_place, workers),
+        all_tags=graph.tags,
+    )
     return {"building_id": building_id, "index_version": serving.version, **report.to_dict()}
 
 
-def coverage_report(session: Session, settings: Settings, registry: IndexRegistry, building_id: int,
-                    per_place: int | None = None, workers: int | None = None) -> dict[str, Any]:
+def coverage_report(
+    session: Session,
+    settings: Settings,
+    registry: IndexRegistry,
+    building_id: int,
+    per_place: int | None = None,
+    workers: int | None = None,
+) -> dict[str, Any]:
     """The report for the building's serving index (server side), on ``workers`` threads
     (default ``settings.cpu_workers``). Images deleted since it was trained still match
     from memory until the next training; the report leaves them out, as the CLI's report
@@ -58,8 +81,9 @@ def coverage_report(session: Session, settings: Settings, registry: IndexRegistr
     return _report(session, settings, building_id, serving, per_place, workers)
 
 
-def coverage_report_local(session_factory: sessionmaker[Session], settings: Settings, building_id: int,
-                          per_place: int | None = None) -> dict[str, Any]:
+def coverage_report_local(
+    session_factory: sessionmaker[Session], settings: Settings, building_id: int, per_place: int | None = None
+) -> dict[str, Any]:
     """The report for the stored index, loaded from the database (the CLI's local mode)."""
     with session_factory() as session:
         building = get_building(session, building_id)
@@ -73,20 +97,40 @@ def format_report(report: dict[str, Any]) -> str:
     """A plain-text table of the report, flags first (for the CLI)."""
     from app.evaluation.report import markdown_table
 
-    rows = [{
-        "tag": p["tag"], "images": p["images"], "walks": p["walks"], "mean_features": f"{p['mean_features']:.0f}",
-        "sampled": p["sampled"],
-        "self": "-" if p["self_localization"] is None else f"{100 * p['self_localization']:.0f}",
-        "confused": ", ".join(f"{c['tag']} ({100 * c['share']:.0f}%)" for c in p["confused_with"][:3]),
-    } for p in report["places"]]
+    rows = [
+        {
+            "tag": p["tag"],
+            "images": p["images"],
+            "walks": p["walks"],
+            "mean_features": f"{p['mean_features']:.0f}",
+            "sampled": p["sampled"],
+            "self": "-" if p["self_localization"] is None else f"{100 * p['self_localization']:.0f}",
+            "confused": ", ".join(f"{c['tag']} ({100 * c['share']:.0f}%)" for c in p["confused_with"][:3]),
+        }
+        for p in report["places"]
+    ]
     rate = report["self_localization"]
     shown = "-" if rate is None else f"{100 * rate:.1f}%"
-    lines = [f"building {report['building_id']} (index v{report['index_version']}): {len(rows)} places, "
-             f"{report['flagged_places']} flagged, self-localization {shown} "
-             f"over {report['sampled']} images in {report['seconds']:.1f}s", ""]
+    lines = [
+        f"building {report['building_id']} (index v{report['index_version']}): {len(rows)} places, "
+        f"{report['flagged_places']} flagged, self-localization {shown} "
+        f"over {report['sampled']} images in {report['seconds']:.1f}s",
+        "",
+    ]
     lines += [f"- {flag}" for flag in report["flags"]] or ["no flags"]
     lines.append("")
-    lines.append(markdown_table(rows, [("tag", "place"), ("images", "images"), ("walks", "walks"),
-                                       ("mean_features", "features/image"), ("sampled", "asked"),
-                                       ("self", "self-localized %"), ("confused", "confused with")]))
+    lines.append(
+        markdown_table(
+            rows,
+            [
+                ("tag", "place"),
+                ("images", "images"),
+                ("walks", "walks"),
+                ("mean_features", "features/image"),
+                ("sampled", "asked"),
+                ("self", "self-localized %"),
+                ("confused", "confused with"),
+            ],
+        )
+    )
     return "\n".join(lines)

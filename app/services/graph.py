@@ -26,8 +26,21 @@ from app.navigation.graph import MAX_EDGES, MAX_NODES, MAX_STEPS, validate_graph
 from app.services.buildings import hold_building
 from app.text import control_character
 
-__all__ = ["MAX_STEPS", "MAX_NODES", "MAX_EDGES", "NodeSpec", "EdgeSpec", "specs_of", "validate_graph", "graph_spec",
-           "replace_graph", "extend_graph", "get_graph", "node_by_tag", "nodes_by_tag"]
+__all__ = [
+    "MAX_STEPS",
+    "MAX_NODES",
+    "MAX_EDGES",
+    "NodeSpec",
+    "EdgeSpec",
+    "specs_of",
+    "validate_graph",
+    "graph_spec",
+    "replace_graph",
+    "extend_graph",
+    "get_graph",
+    "node_by_tag",
+    "nodes_by_tag",
+]
 
 
 @dataclass(frozen=True)
@@ -48,8 +61,9 @@ class EdgeSpec:
     bidirectional: bool = True
 
 
-def graph_spec(nodes: Iterable[NodeSpec | Node],
-               edges: Iterable[tuple[EdgeSpec | Edge, str, str]]) -> tuple[list[dict[str, Any]], list[dict[str, Any]]]:
+def graph_spec(
+    nodes: Iterable[NodeSpec | Node], edges: Iterable[tuple[EdgeSpec | Edge, str, str]]
+) -> tuple[list[dict[str, Any]], list[dict[str, Any]]]:
     """The graph in the JSON shape of ``app.navigation`` (nodes, edges), from nodes and
     (edge, from tag, to tag): what ``replace_graph`` checks and the graph's readers build."""
     return (
@@ -62,8 +76,10 @@ def specs_of(document: Any) -> tuple[list[NodeSpec], list[EdgeSpec]]:
     """The nodes and edges of a graph document, as ``replace_graph`` takes them: anything
     with ``nodes`` (tag, name, floor, x, y) and ``edges`` (from_, to, steps, via,
     bidirectional), as ``app.schemas.graph.GraphIn`` has them."""
-    return ([NodeSpec(n.tag, n.name, n.floor, n.x, n.y) for n in document.nodes],
-            [EdgeSpec(e.from_, e.to, e.steps, e.via, e.bidirectional) for e in document.edges])
+    return (
+        [NodeSpec(n.tag, n.name, n.floor, n.x, n.y) for n in document.nodes],
+        [EdgeSpec(e.from_, e.to, e.steps, e.via, e.bidirectional) for e in document.edges],
+    )
 
 
 def validate_graph(nodes: Sequence[NodeSpec], edges: Sequence[EdgeSpec]) -> None:
@@ -81,8 +97,9 @@ def validate_graph(nodes: Sequence[NodeSpec], edges: Sequence[EdgeSpec]) -> None
         for field, text in (("tag", node.tag), ("name", node.name)):
             control = control_character(text)
             if control is not None:
-                raise InvalidGraph(f"nodes[{i}]: the {field} {text!r} contains the control character {control}",
-                                   extra={"node": i})
+                raise InvalidGraph(
+                    f"nodes[{i}]: the {field} {text!r} contains the control character {control}", extra={"node": i}
+                )
     duplicates = [tag for tag, n in Counter(node.tag for node in nodes).items() if n > 1]
     if duplicates:
         raise InvalidGraph(f"duplicate node tag {duplicates[0]!r}", extra={"tag": duplicates[0]})
@@ -94,8 +111,10 @@ def validate_graph(nodes: Sequence[NodeSpec], edges: Sequence[EdgeSpec]) -> None
         form = unicodedata.normalize("NFKC", node.tag)
         if form in forms:
             # ascii(): the two look the same, so the message shows their code points.
-            raise InvalidGraph(f"nodes[{i}]: the tag {ascii(node.tag)} is the tag {ascii(forms[form])} in another "
-                               "Unicode form", extra={"node": i, "tag": node.tag})
+            raise InvalidGraph(
+                f"nodes[{i}]: the tag {ascii(node.tag)} is the tag {ascii(forms[form])} in another Unicode form",
+                extra={"node": i, "tag": node.tag},
+            )
         forms[form] = node.tag
     tags = {node.tag for node in nodes}
     for i, edge in enumerate(edges):
@@ -207,17 +226,18 @@ def get_graph(session: Session, building_id: int) -> tuple[list[Node], list[tupl
     when it moved, the graph is read again. ``Conflict`` if it kept moving."""
     version = select(Building.graph_version).where(Building.id == building_id)
     # populate_existing: a second read must not keep the first one's objects as they were.
-    node_query = (select(Node).where(Node.building_id == building_id).order_by(Node.id)
-                  .execution_options(populate_existing=True))
-    edge_query = (select(Edge).where(Edge.building_id == building_id).order_by(Edge.id)
-                  .execution_options(populate_existing=True))
+    node_query = (
+        select(Node).where(Node.building_id == building_id).order_by(Node.id).execution_options(populate_existing=True)
+    )
+    edge_query = (
+        select(Edge).where(Edge.building_id == building_id).order_by(Edge.id).execution_options(populate_existing=True)
+    )
     for _ in range(_GRAPH_READS):
         before = session.scalar(version)
         nodes = list(session.scalars(node_query))
         tag_of = {node.id: node.tag for node in nodes}
         rows = list(session.scalars(edge_query))
-        if session.scalar(version) == before and all(
-                e.from_node_id in tag_of and e.to_node_id in tag_of for e in rows):
+        if session.scalar(version) == before and all(e.from_node_id in tag_of and e.to_node_id in tag_of for e in rows):
             return nodes, [(edge, tag_of[edge.from_node_id], tag_of[edge.to_node_id]) for edge in rows]
     raise Conflict(f"building {building_id}'s graph kept changing while it was read; retry")
 

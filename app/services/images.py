@@ -86,7 +86,8 @@ def walk_batches(rows: Sequence[T], size: int, position: Callable[[T], int | Non
             last = batch[-1]
             here, before = position(row), position(last)
             follows = (here is None and before is None) or (
-                here is not None and before is not None and here == before + 1)
+                here is not None and before is not None and here == before + 1
+            )
             if len(batch) >= size or row.tag != last.tag or row.walk != last.walk or not follows:  # type: ignore[attr-defined]
                 yield batch
                 batch = []
@@ -111,8 +112,9 @@ def analyse(data: bytes, settings: Settings) -> Analysed:
     return Analysed(info, describe_as(data, settings, feature_config(settings)))
 
 
-def describe_as(data: bytes, settings: Settings, config: features.FeatureConfig,
-                on_grid: bool | None = None) -> features.Features:
+def describe_as(
+    data: bytes, settings: Settings, config: features.FeatureConfig, on_grid: bool | None = None
+) -> features.Features:
     """An image's features with ``config``: on the dense grid or at detections as
     ``on_grid`` says (None: by the image's size, as at ingest; ``features.extract``)."""
     decode_config = decode.DecodeConfig(max_long_side=config.long_side, max_pixels=settings.max_image_pixels)
@@ -137,10 +139,14 @@ def reanalyse(session: Session, settings: Settings, image_ids: Sequence[int], ma
     """Extract the features of ``image_ids`` again from their stored originals, with this
     server's feature settings, and replace the stored ones (images without stored features
     are skipped). Returns how many were redone."""
-    pairs = list(session.execute(
-        select(Image, ImageFeatures).join(ImageFeatures, ImageFeatures.image_id == Image.id)
-        .where(Image.id.in_(list(image_ids))).order_by(Image.id)
-    ))
+    pairs = list(
+        session.execute(
+            select(Image, ImageFeatures)
+            .join(ImageFeatures, ImageFeatures.image_id == Image.id)
+            .where(Image.id.in_(list(image_ids)))
+            .order_by(Image.id)
+        )
+    )
     config = asdict(feature_config(settings))
     analysed = map_fn(lambda pair: analyse(pair[0].content, settings), pairs)
     for (_, row), result in zip(pairs, analysed, strict=True):
@@ -154,8 +160,14 @@ def _feature_columns(feats: features.Features, config: dict) -> dict:
     """The ``ImageFeatures`` columns that store ``feats``, made with ``config``."""
     kp_blob, desc_blob = features.to_blobs(feats)
     width, height = feats.image_size
-    return {"n_keypoints": len(feats), "keypoints": kp_blob, "descriptors": desc_blob,
-            "analysed_width": width, "analysed_height": height, "config": dict(config)}
+    return {
+        "n_keypoints": len(feats),
+        "keypoints": kp_blob,
+        "descriptors": desc_blob,
+        "analysed_width": width,
+        "analysed_height": height,
+        "config": dict(config),
+    }
 
 
 def named_error(filename: str, exc: WayfinderError) -> WayfinderError:
@@ -170,8 +182,9 @@ def known_hashes(session: Session, building_id: int, hashes: Iterable[str]) -> d
     found: dict[str, Image] = {}
     for start in range(0, len(hashes), 500):
         chunk = hashes[start : start + 500]
-        query = (select(Image).options(defer(Image.content))
-                 .where(Image.building_id == building_id, Image.sha256.in_(chunk)))
+        query = (
+            select(Image).options(defer(Image.content)).where(Image.building_id == building_id, Image.sha256.in_(chunk))
+        )
         for image in session.scalars(query):
             found[image.sha256] = image
     return found
@@ -258,8 +271,10 @@ def ingest(
         session.flush()
     except IntegrityError as exc:
         if broken_reference(exc):
-            raise NotFound(f"building {building_id}, or one of the places {sorted({i.tag for i in items})}, was "
-                           "deleted while the upload was stored; nothing was saved") from exc
+            raise NotFound(
+                f"building {building_id}, or one of the places {sorted({i.tag for i in items})}, was "
+                "deleted while the upload was stored; nothing was saved"
+            ) from exc
         raise Conflict("another upload stored the same image at the same time; retry the request") from exc
     return results
 

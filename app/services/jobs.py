@@ -10,12 +10,12 @@ marked failed and jobs still ``queued`` run.
 from __future__ import annotations
 
 import logging
-from datetime import datetime, timedelta
 import threading
 import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, field
+from datetime import datetime, timedelta
 from typing import Any
 
 from sqlalchemy import Select, and_, or_, select, update
@@ -79,18 +79,29 @@ class JobSpec:
 Handler = Callable[[JobContext, JobSpec, Progress], dict[str, Any]]
 
 
-def make_runner(session_factory: sessionmaker[Session], context: JobContext, handlers: dict[str, Handler],
-                settings: Settings, in_server: bool) -> JobRunner:
+def make_runner(
+    session_factory: sessionmaker[Session],
+    context: JobContext,
+    handlers: dict[str, Handler],
+    settings: Settings,
+    in_server: bool,
+) -> JobRunner:
     """The runner for ``settings``. Only a server on SQLite fails jobs left running at
     start: there it is the only process that runs jobs (``wayfinder worker`` processes,
     or a PostgreSQL deployment, rely on the heartbeat instead)."""
-    return JobRunner(session_factory, context, handlers, heartbeat_s=settings.job_heartbeat_s,
-                     stale_s=settings.job_stale_s,
-                     fail_running_at_start=in_server and settings.database_url.startswith("sqlite"))
+    return JobRunner(
+        session_factory,
+        context,
+        handlers,
+        heartbeat_s=settings.job_heartbeat_s,
+        stale_s=settings.job_stale_s,
+        fail_running_at_start=in_server and settings.database_url.startswith("sqlite"),
+    )
 
 
-def create_job(session: Session, kind: str, building_id: int | None, params: dict[str, Any],
-               runner: JobRunner | None = None) -> Job:
+def create_job(
+    session: Session, kind: str, building_id: int | None, params: dict[str, Any], runner: JobRunner | None = None
+) -> Job:
     """Queue a job in ``session``'s transaction; ``runner`` is woken once it commits.
 
     Raises ``Conflict`` when the building already has a queued or running job of
@@ -121,18 +132,21 @@ def active_job(session: Session, building_id: int, kind: str) -> Job | None:
     )
 
 
-def stamp_heartbeat(session_factory: sessionmaker[Session], job_id: int, started_at: datetime | None,
-                    **values: Any) -> None:
+def stamp_heartbeat(
+    session_factory: sessionmaker[Session], job_id: int, started_at: datetime | None, **values: Any
+) -> None:
     """Record that the run of ``job_id`` that started at ``started_at`` is alive (and
     ``values``, e.g. its progress); a run that another process took over is left alone."""
     with session_scope(session_factory) as session:
-        session.execute(update(Job).where(Job.id == job_id, Job.started_at == started_at)
-                        .values(heartbeat_at=utcnow(), **values))
+        session.execute(
+            update(Job).where(Job.id == job_id, Job.started_at == started_at).values(heartbeat_at=utcnow(), **values)
+        )
 
 
 @contextmanager
-def heartbeat(session_factory: sessionmaker[Session], job_id: int, started_at: datetime | None,
-              every_s: float) -> Iterator[None]:
+def heartbeat(
+    session_factory: sessionmaker[Session], job_id: int, started_at: datetime | None, every_s: float
+) -> Iterator[None]:
     """Stamp the job's heartbeat every ``every_s`` from a thread while the block runs, so
     that no runner takes the job for one whose worker died (``JobRunner``'s stale check)."""
     done = threading.Event()
@@ -257,30 +271,44 @@ class JobRunner:
         changed = 0
         with session_scope(self._session_factory) as session:
             stale = session.execute(
-                select(Job.id, Job.started_at, Job.params)
-                .where(Job.state == "running", or_(
-                    Job.heartbeat_at < cutoff,
-                    # Never beat at all (claimed by a release without heartbeats, or died at once).
-                    and_(Job.heartbeat_at.is_(None), or_(Job.started_at.is_(None), Job.started_at < cutoff)),
-                ))
+                select(Job.id, Job.started_at, Job.params).where(
+                    Job.state == "running",
+                    or_(
+                        Job.heartbeat_at < cutoff,
+                        # Never beat at all (claimed by a release without heartbeats, or died at once).
+                        and_(Job.heartbeat_at.is_(None), or_(Job.started_at.is_(None), Job.started_at < cutoff)),
+                    ),
+                )
             ).all()
             for job_id, started_at, params in stale:
                 params = dict(params or {})
                 attempts = int(params.get("attempts", 1))
                 if attempts >= self._max_attempts:
                     values: dict[str, Any] = {
-                        "state": "failed", "finished_at": utcnow(),
+                        "state": "failed",
+                        "finished_at": utcnow(),
                         "error": f"{INTERRUPTED} {attempts} times (no heartbeat for {self._stale_s:g} s)",
-                        "message": "failed"}
+                        "message": "failed",
+                    }
                 else:
                     params["attempts"] = attempts + 1
-                    values = {"state": "queued", "started_at": None, "heartbeat_at": None, "params": params,
-                              "message": f"re-queued: its worker stopped (no heartbeat for {self._stale_s:g} s)"}
+                    values = {
+                        "state": "queued",
+                        "started_at": None,
+                        "heartbeat_at": None,
+                        "params": params,
+                        "message": f"re-queued: its worker stopped (no heartbeat for {self._stale_s:g} s)",
+                    }
                 # Only the run that went stale: its worker may come back and claim nothing.
-                changed += session.execute(
-                    update(Job).where(Job.id == job_id, Job.state == "running", Job.started_at == started_at)
-                    .values(**values).execution_options(synchronize_session=False)
-                ).rowcount or 0
+                changed += (
+                    session.execute(
+                        update(Job)
+                        .where(Job.id == job_id, Job.state == "running", Job.started_at == started_at)
+                        .values(**values)
+                        .execution_options(synchronize_session=False)
+                    ).rowcount
+                    or 0
+                )
         if changed:
             log.warning("%d stale job(s) re-queued or failed", changed)
             self._wake.set()
@@ -298,7 +326,8 @@ class JobRunner:
             for job in session.scalars(claim_candidates()):
                 now = utcnow()
                 claimed = session.execute(
-                    update(Job).where(Job.id == job.id, Job.state == "queued")
+                    update(Job)
+                    .where(Job.id == job.id, Job.state == "queued")
                     .values(state="running", started_at=now, heartbeat_at=now, message="started")
                     .execution_options(synchronize_session=False)
                 ).rowcount
@@ -315,8 +344,7 @@ class JobRunner:
         def report(fraction: float, message: str) -> None:
             fraction = min(1.0, max(0.0, float(fraction)))
             now = time.monotonic()
-            if (message == last["message"] and fraction - last["fraction"] < 0.01
-                    and now - last["at"] < 1.0):
+            if message == last["message"] and fraction - last["fraction"] < 0.01 and now - last["at"] < 1.0:
                 return
             last.update(fraction=fraction, message=message, at=now)
             try:

@@ -23,21 +23,36 @@ from sqlalchemy.orm import Session
 
 from app.config import Settings
 from app.errors import Conflict, InvalidInput, NotFound, WayfinderError
+from app.models import Building
 from app.navigation.graph import BuildingGraph
 from app.navigation.instructions import spoken_instructions
 from app.navigation.routing import Route, resolve_destination, resolve_tag, shortest_route
-from app.models import Building
-from app.serving import IndexRegistry, ServingIndex
 from app.services.buildings import get_building
 from app.services.graph import get_graph, graph_spec
 from app.services.images import named_error
+from app.serving import IndexRegistry, ServingIndex
 from app.vision import decode, features, localizer, quality
 from app.vision.confidence import Evidence
 from app.vision.map_index import MapIndex
 
-__all__ = ["SCORERS", "MAX_VIEWS", "View", "parse_tests", "load_graph", "GraphCache", "adjacency", "localizer_config",
-           "PhotoRecipe", "photo_recipe",
-           "localize", "describe", "decide", "answer", "route", "route_body"]
+__all__ = [
+    "SCORERS",
+    "MAX_VIEWS",
+    "View",
+    "parse_tests",
+    "load_graph",
+    "GraphCache",
+    "adjacency",
+    "localizer_config",
+    "PhotoRecipe",
+    "photo_recipe",
+    "localize",
+    "describe",
+    "decide",
+    "answer",
+    "route",
+    "route_body",
+]
 
 SCORERS = localizer.SCORERS
 MAX_VIEWS = 5
@@ -125,8 +140,12 @@ def localizer_config(settings: Settings) -> localizer.LocalizerConfig:
         top_k=settings.top_k,
         verify_top_n=settings.verify_top_n,
         min_inliers=settings.min_inliers,
-        verify=replace(localizer.PRESETS["default"].verify, query_points=settings.verify_query_points,
-                       reference_points=settings.verify_reference_points, workers=settings.cpu_workers),
+        verify=replace(
+            localizer.PRESETS["default"].verify,
+            query_points=settings.verify_query_points,
+            reference_points=settings.verify_reference_points,
+            workers=settings.cpu_workers,
+        ),
     )
 
 
@@ -176,8 +195,9 @@ def photo_recipe(serving: ServingIndex, settings: Settings, scorer: str = "tfidf
     # right, against 113 at detections), and a 640 px corridor frame asked of Corridor's
     # map would go to detections (0 of 111 against 99 on the grid; bench/photo_sizes.py).
     on_grid = serving.map_index.on_grid and config.grid_step > 0
-    return PhotoRecipe(decode.DecodeConfig(max_long_side=long_side, max_pixels=settings.max_image_pixels), config,
-                       ef_search, on_grid)
+    return PhotoRecipe(
+        decode.DecodeConfig(max_long_side=long_side, max_pixels=settings.max_image_pixels), config, ef_search, on_grid
+    )
 
 
 def photo_quality(gray: np.ndarray, feats: features.Features, recipe: PhotoRecipe) -> quality.PhotoQuality:
@@ -222,8 +242,7 @@ def route_body(graph: BuildingGraph, found: Route) -> dict[str, Any]:
     }
 
 
-def route(session: Session, building_id: int, source: str, destination: str,
-          graphs: GraphCache) -> dict[str, Any]:
+def route(session: Session, building_id: int, source: str, destination: str, graphs: GraphCache) -> dict[str, Any]:
     """Shortest route by steps from a tag to a tag or place name. ``graphs``: the
     server's kept graphs."""
     graph = graphs.graph(session, get_building(session, building_id))
@@ -268,8 +287,10 @@ def localize(
     target = resolve_destination(graph, destination) if destination else None
     serving = registry.get(building_id)
     if scorer == "fabmap" and serving.map_index.fabmap is None:
-        raise Conflict(f"building {building_id}'s index (version {serving.version}) was trained without "
-                       "FAB-MAP; train it again to use scorer=fabmap")
+        raise Conflict(
+            f"building {building_id}'s index (version {serving.version}) was trained without "
+            "FAB-MAP; train it again to use scorer=fabmap"
+        )
     threads = settings.cpu_workers if threads is None else threads
     if len(images) > 1 and threads > 1:
         views, localized = _described_and_localized(serving, settings, graph, images, chosen, scorer, threads)
@@ -280,8 +301,13 @@ def localize(
     return body
 
 
-def describe(serving: ServingIndex, settings: Settings, images: list[tuple[str, bytes]],
-             scorer: str = "tfidf", threads: int | None = None) -> list[View]:
+def describe(
+    serving: ServingIndex,
+    settings: Settings,
+    images: list[tuple[str, bytes]],
+    scorer: str = "tfidf",
+    threads: int | None = None,
+) -> list[View]:
     """Decode and describe each photo for ``scorer`` (in parallel on up to ``threads``,
     default ``settings.cpu_workers``, when there are several)."""
     threads = settings.cpu_workers if threads is None else threads
@@ -291,8 +317,14 @@ def describe(serving: ServingIndex, settings: Settings, images: list[tuple[str, 
         return list(pool.map(lambda item: _describe(serving, settings, *item, scorer), images))
 
 
-def decide(settings: Settings, config: localizer.LocalizerConfig, evidence: Evidence,
-           verified: bool, tag: str | None, calibration: dict) -> tuple[str, float]:
+def decide(
+    settings: Settings,
+    config: localizer.LocalizerConfig,
+    evidence: Evidence,
+    verified: bool,
+    tag: str | None,
+    calibration: dict,
+) -> tuple[str, float]:
     """``localizer.decide`` with this server's status thresholds: (status, confidence)."""
     return localizer.decide(
         evidence,
@@ -332,8 +364,11 @@ def answer(
     config = config if config is not None else localizer_config(settings)
     adjacent = adjacency(graph)
     threads = settings.cpu_workers if threads is None else threads
-    results = localized if localized is not None else _localize_views(
-        index, views, _view_tests(chosen), config, adjacent, scorer, threads)
+    results = (
+        localized
+        if localized is not None
+        else _localize_views(index, views, _view_tests(chosen), config, adjacent, scorer, threads)
+    )
     current = results[0]
     timings: dict[str, float] = {
         "decode": sum(v.decode_ms for v in views),
@@ -431,8 +466,15 @@ def _photo_report(photo: quality.PhotoQuality | None, status: str) -> dict[str, 
     return {"photo": {**asdict(photo), "problems": list(photo.problems)}, "advice": advice}
 
 
-def _localize_views(index: MapIndex, views: list[View], tests: tuple[str, ...], config: localizer.LocalizerConfig,
-                    adjacent: localizer.Adjacency, scorer: str, workers: int) -> list[localizer.ViewResult]:
+def _localize_views(
+    index: MapIndex,
+    views: list[View],
+    tests: tuple[str, ...],
+    config: localizer.LocalizerConfig,
+    adjacent: localizer.Adjacency,
+    scorer: str,
+    workers: int,
+) -> list[localizer.ViewResult]:
     """``localizer.localize_view`` for each view, current first; a sequence's views run
     in parallel (their matching and RANSAC release the GIL), as ``describe`` does. The
     threads left over verify each view's candidates (``VerifyConfig.workers``): all of
@@ -463,9 +505,15 @@ def _view_tests(chosen: tuple[str, ...]) -> tuple[str, ...]:
     return tuple(t for t in chosen if t != "sequence")
 
 
-def _described_and_localized(serving: ServingIndex, settings: Settings, graph: BuildingGraph,
-                             images: list[tuple[str, bytes]], chosen: tuple[str, ...], scorer: str,
-                             threads: int) -> tuple[list[View], list[localizer.ViewResult]]:
+def _described_and_localized(
+    serving: ServingIndex,
+    settings: Settings,
+    graph: BuildingGraph,
+    images: list[tuple[str, bytes]],
+    chosen: tuple[str, ...],
+    scorer: str,
+    threads: int,
+) -> tuple[list[View], list[localizer.ViewResult]]:
     """A sequence's photos described (``describe``) and localized (``_localize_views``) on
     ``threads`` threads, each view localized as soon as its photo is described. In two
     phases (every photo described, then every view localized), the third photo of a
@@ -495,8 +543,9 @@ def _described_and_localized(serving: ServingIndex, settings: Settings, graph: B
                     for earlier in in_order:
                         earlier.result()  # the first bad photo in the request's order raises
                 views[i] = future.result()
-                localizing[pool.submit(localizer.localize_view, index, views[i].query, tests, config, adjacent,
-                                       scorer=scorer)] = i
+                localizing[
+                    pool.submit(localizer.localize_view, index, views[i].query, tests, config, adjacent, scorer=scorer)
+                ] = i
     except BaseException:
         # The photos still being described finish before the request gives up its slot.
         pool.shutdown(wait=True, cancel_futures=True)
@@ -517,6 +566,5 @@ def _candidates(graph: BuildingGraph, place_scores: dict[str, float], answer: st
     total = sum(scores.values()) or 1.0
     ranked = sorted(scores.items(), key=lambda kv: (kv[0] != answer, -kv[1]))
     return [
-        {"tag": tag, "name": _place(graph, tag)["name"], "score": round(score / total, 4)}
-        for tag, score in ranked[:10]
+        {"tag": tag, "name": _place(graph, tag)["name"], "score": round(score / total, 4)} for tag, score in ranked[:10]
     ]

@@ -21,9 +21,10 @@ reads it.
 from __future__ import annotations
 
 import time
+from collections.abc import Iterable
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass, replace
-from typing import Any, Iterable
+from typing import Any
 
 from sqlalchemy import func, select, update
 from sqlalchemy.orm import Session, sessionmaker
@@ -35,14 +36,23 @@ from app.models import Building, Image, ImageFeatures, MapIndexRecord, Node, Voc
 from app.services.buildings import get_building, hold_building
 from app.services.images import describe_as, reanalyse, stale_feature_ids
 from app.services.jobs import JobContext, JobSpec, Progress
-from app.serving import ServingIndex, load_serving_index
 from app.services.localization import adjacency, load_graph, localizer_config
+from app.serving import ServingIndex, load_serving_index
 from app.vision import features, localizer, vocabulary
 from app.vision.fabmap import FabMapConfig
 from app.vision.map_index import ImageEntry, MapIndex, UpdateStats
 
-__all__ = ["TrainResult", "check_trainable", "check_extendable", "train_building", "update_building",
-           "run_train_job", "TRAIN", "MODES", "NO_INDEX_TO_EXTEND"]
+__all__ = [
+    "TrainResult",
+    "check_trainable",
+    "check_extendable",
+    "train_building",
+    "update_building",
+    "run_train_job",
+    "TRAIN",
+    "MODES",
+    "NO_INDEX_TO_EXTEND",
+]
 
 TRAIN = "train"
 MODES = ("full", "incremental")
@@ -95,7 +105,8 @@ def _check_words_tell_images_apart(map_index: MapIndex) -> None:
         raise TooFewImages(
             f"each of the {idf.size} visual words is in every one of the {map_index.size} images, so no word "
             "tells them apart and no photo could be matched; map photos of other places, or train with a "
-            "larger vocabulary_size (or the default)")
+            "larger vocabulary_size (or the default)"
+        )
 
 
 def check_extendable(session: Session, building_id: int) -> int:
@@ -108,8 +119,15 @@ def check_extendable(session: Session, building_id: int) -> int:
 
 def _entry_query(building_id: int):
     return (
-        select(Image.id, Node.tag, Image.walk, Image.order, ImageFeatures.keypoints,
-               ImageFeatures.descriptors, ImageFeatures.config)
+        select(
+            Image.id,
+            Node.tag,
+            Image.walk,
+            Image.order,
+            ImageFeatures.keypoints,
+            ImageFeatures.descriptors,
+            ImageFeatures.config,
+        )
         .join(Node, Node.id == Image.node_id)
         .join(ImageFeatures, ImageFeatures.image_id == Image.id)
         .where(Image.building_id == building_id)
@@ -117,19 +135,29 @@ def _entry_query(building_id: int):
     )
 
 
-def _grid_by_size(session: Session, building_id: int, image_ids: Iterable[int],
-                  feature_record: dict[str, Any]) -> dict[int, bool]:
+def _grid_by_size(
+    session: Session, building_id: int, image_ids: Iterable[int], feature_record: dict[str, Any]
+) -> dict[int, bool]:
     """Whether each of ``image_ids`` was described on the dense grid at ingest, judged
     by its original size and the feature settings it was analysed with."""
     wanted = {int(i) for i in image_ids}
     config = features.config_from_record(feature_record or {})
     rows = session.execute(select(Image.id, Image.width, Image.height).where(Image.building_id == building_id))
-    return {int(image_id): features.described_on_grid(width, height, config)
-            for image_id, width, height in rows if image_id in wanted}
+    return {
+        int(image_id): features.described_on_grid(width, height, config)
+        for image_id, width, height in rows
+        if image_id in wanted
+    }
 
 
-def _described_again(session_factory: sessionmaker[Session], settings: Settings, entries: list[ImageEntry],
-                     image_ids: list[int], feature_record: dict[str, Any], on_grid: bool) -> list[ImageEntry]:
+def _described_again(
+    session_factory: sessionmaker[Session],
+    settings: Settings,
+    entries: list[ImageEntry],
+    image_ids: list[int],
+    feature_record: dict[str, Any],
+    on_grid: bool,
+) -> list[ImageEntry]:
     """``entries``, those of ``image_ids`` described again from their stored originals on
     the grid or at detections as ``on_grid`` says, so that one index holds one kind of
     descriptor (a grid descriptor and a detection's hardly ever match). In memory only:
@@ -142,13 +170,19 @@ def _described_again(session_factory: sessionmaker[Session], settings: Settings,
     with ThreadPoolExecutor(max_workers=max(1, settings.cpu_workers)) as pool:
         for start in range(0, len(image_ids), REANALYSE_BATCH):
             with session_scope(session_factory) as session:
-                originals = session.execute(select(Image.id, Image.content).where(
-                    Image.id.in_(image_ids[start : start + REANALYSE_BATCH]))).all()
-            for (image_id, _), feats in zip(originals, pool.map(
-                    lambda row: describe_as(row[1], settings, config, on_grid), originals), strict=True):
+                originals = session.execute(
+                    select(Image.id, Image.content).where(Image.id.in_(image_ids[start : start + REANALYSE_BATCH]))
+                ).all()
+            for (image_id, _), feats in zip(
+                originals, pool.map(lambda row: describe_as(row[1], settings, config, on_grid), originals), strict=True
+            ):
                 described[int(image_id)] = feats
-    return [replace(e, keypoints=described[e.image_id].keypoints, descriptors=described[e.image_id].descriptors)
-            if e.image_id in described else e for e in entries]
+    return [
+        replace(e, keypoints=described[e.image_id].keypoints, descriptors=described[e.image_id].descriptors)
+        if e.image_id in described
+        else e
+        for e in entries
+    ]
 
 
 def _load_entries(session: Session, building_id: int) -> tuple[list[ImageEntry], dict[str, Any]]:
@@ -162,8 +196,9 @@ def _load_entries(session: Session, building_id: int) -> tuple[list[ImageEntry],
     return entries, feature_config
 
 
-def _load_some_entries(session: Session, building_id: int, image_ids: list[int]
-                       ) -> tuple[list[ImageEntry], list[dict[str, Any]]]:
+def _load_some_entries(
+    session: Session, building_id: int, image_ids: list[int]
+) -> tuple[list[ImageEntry], list[dict[str, Any]]]:
     """The entries of ``image_ids`` (ascending id) and each one's feature config.
     Chunks keep the IN list under SQLite's bound-parameter limit."""
     entries: list[ImageEntry] = []
@@ -171,23 +206,31 @@ def _load_some_entries(session: Session, building_id: int, image_ids: list[int]
     for start in range(0, len(image_ids), 500):
         chunk = image_ids[start : start + 500]
         for image_id, tag, walk, order, kp_blob, desc_blob, config in session.execute(
-                _entry_query(building_id).where(Image.id.in_(chunk))):
+            _entry_query(building_id).where(Image.id.in_(chunk))
+        ):
             keypoints, descriptors = features.from_blobs(kp_blob, desc_blob)
             entries.append(ImageEntry(image_id, tag, keypoints, descriptors, walk, order))
             configs.append(dict(config or {}))
     return entries, configs
 
 
-def _store_serving_record(session: Session, building: Building, vocabulary_id: int,
-                          map_index: MapIndex, blob: bytes) -> MapIndexRecord:
+def _store_serving_record(
+    session: Session, building: Building, vocabulary_id: int, map_index: MapIndex, blob: bytes
+) -> MapIndexRecord:
     """Store ``map_index`` (serialised as ``blob``, before the transaction, so that the lock
     is not held meanwhile) as the building's next index version and make it the serving one.
 
     The caller holds the write lock already (a row written in this transaction), so no
     other training's version lands between reading the last version and adding this one."""
     previous = session.scalar(select(func.max(MapIndexRecord.version)).where(MapIndexRecord.building_id == building.id))
-    record = MapIndexRecord(building_id=building.id, version=int(previous or 0) + 1, vocabulary_id=vocabulary_id,
-                            blob=blob, config=map_index.config, n_images=map_index.size)
+    record = MapIndexRecord(
+        building_id=building.id,
+        version=int(previous or 0) + 1,
+        vocabulary_id=vocabulary_id,
+        blob=blob,
+        config=map_index.config,
+        n_images=map_index.size,
+    )
     session.add(record)
     session.flush()
     building.serving_index_id = record.id
@@ -204,8 +247,10 @@ def _claim_switch_over(session: Session, building_id: int, based_on: int) -> Non
     update built on the older index would have replaced it. The write also takes SQLite's
     write lock (PostgreSQL's lock on the row) until the commit."""
     claimed = session.execute(
-        update(Building).where(Building.id == building_id, Building.serving_index_id == based_on)
-        .values(serving_index_id=based_on).execution_options(synchronize_session=False)
+        update(Building)
+        .where(Building.id == building_id, Building.serving_index_id == based_on)
+        .values(serving_index_id=based_on)
+        .execution_options(synchronize_session=False)
     ).rowcount
     if claimed != 1:
         raise Conflict(f"the serving index of building {building_id} changed during the update; train again")
@@ -224,8 +269,9 @@ def _record_description(map_index: MapIndex, by_size: dict[int, bool], on_grid: 
 REANALYSE_BATCH = 32
 
 
-def _reanalyse_in_batches(session_factory: sessionmaker[Session], settings: Settings, image_ids: list[int],
-                          report: Progress) -> None:
+def _reanalyse_in_batches(
+    session_factory: sessionmaker[Session], settings: Settings, image_ids: list[int], report: Progress
+) -> None:
     """Bring images made with other feature settings up to this server's before a full
     training, so that one index never mixes two kinds of descriptors. Each batch commits
     on its own; an interrupted run leaves the rest for the next training."""
@@ -233,8 +279,7 @@ def _reanalyse_in_batches(session_factory: sessionmaker[Session], settings: Sett
         return
     with ThreadPoolExecutor(max_workers=max(1, settings.cpu_workers)) as pool:
         for start in range(0, len(image_ids), REANALYSE_BATCH):
-            report(0.0, f"re-analysing {len(image_ids)} images made with other feature settings "
-                        f"({start} done)")
+            report(0.0, f"re-analysing {len(image_ids)} images made with other feature settings ({start} done)")
             with session_scope(session_factory) as session:
                 reanalyse(session, settings, image_ids[start : start + REANALYSE_BATCH], pool.map)
 
@@ -294,8 +339,11 @@ def train_building(
         other_way = sorted(i for i, grid in by_size.items() if grid != on_grid)
         graph = load_graph(session, building_id)
     if other_way:
-        report(0.0, f"describing {len(other_way)} images {'on the grid' if on_grid else 'at detections'}, "
-                    "as most of the map's images are")
+        report(
+            0.0,
+            f"describing {len(other_way)} images {'on the grid' if on_grid else 'at detections'}, "
+            "as most of the map's images are",
+        )
     entries = _described_again(session_factory, settings, entries, other_way, feature_config, on_grid)
     n_descriptors = sum(int(e.descriptors.shape[0]) for e in entries)
     size = vocabulary_size or vocabulary.choose_size(n_descriptors)
@@ -311,8 +359,14 @@ def train_building(
             report(0.75, "building the inverted index")
 
     detector = FabMapConfig(p_z_given_e=settings.fabmap_p_z_given_e, p_z_given_not_e=settings.fabmap_p_z_given_not_e)
-    map_index = MapIndex.build(entries, config, progress=on_stage, extra_config={"features": feature_config},
-                               fabmap_config=detector, fabmap_places=settings.fabmap_places)
+    map_index = MapIndex.build(
+        entries,
+        config,
+        progress=on_stage,
+        extra_config={"features": feature_config},
+        fabmap_config=detector,
+        fabmap_places=settings.fabmap_places,
+    )
     _check_words_tell_images_apart(map_index)
     # Before self-calibration: it localizes as serving will, and the order of verified
     # images follows the grid.
@@ -321,7 +375,10 @@ def train_building(
     localizer_cfg = localizer_config(settings)
     sampling = localizer.CalibrationSampling()
     map_index.calibration = localizer.self_calibrate(
-        map_index, adjacency(graph), localizer_cfg, sampling,
+        map_index,
+        adjacency(graph),
+        localizer_cfg,
+        sampling,
         progress=lambda fraction: report(round(0.76 + 0.19 * fraction, 4), "calibrating confidence"),
     )
     map_index.config["localizer"] = localizer_cfg.to_dict()
@@ -365,8 +422,14 @@ def train_building(
             seconds=round(time.perf_counter() - started, 3),
         )
         trained_at = record.created_at
-    return result, ServingIndex(building_id=building_id, version=result.version, index_id=result.index_id,
-                                map_index=map_index, loaded_at=utcnow(), trained_at=trained_at)
+    return result, ServingIndex(
+        building_id=building_id,
+        version=result.version,
+        index_id=result.index_id,
+        map_index=map_index,
+        loaded_at=utcnow(),
+        trained_at=trained_at,
+    )
 
 
 def _update_record(base: ServingIndex, base_config: dict[str, Any], stats: UpdateStats) -> dict[str, Any]:
@@ -433,8 +496,10 @@ def update_building(
         wanted = base_config.get("features")
         odd = [e.image_id for e, c in zip(entries, configs, strict=True) if wanted and c != wanted]
         if odd:
-            raise Conflict(f"{len(odd)} new images (e.g. {odd[0]}) were analysed with other feature settings "
-                           "than the index; run a full training")
+            raise Conflict(
+                f"{len(odd)} new images (e.g. {odd[0]}) were analysed with other feature settings "
+                "than the index; run a full training"
+            )
         by_size = _grid_by_size(session, building_id, kept_ids, wanted or {})
         on_grid = base.map_index.on_grid
         new_ids = {e.image_id for e in entries}
@@ -475,8 +540,14 @@ def update_building(
             images_removed=int(map_index.config["update"]["images_removed"]),
         )
         trained_at = record.created_at
-    return result, ServingIndex(building_id=building_id, version=result.version, index_id=result.index_id,
-                                map_index=map_index, loaded_at=utcnow(), trained_at=trained_at)
+    return result, ServingIndex(
+        building_id=building_id,
+        version=result.version,
+        index_id=result.index_id,
+        map_index=map_index,
+        loaded_at=utcnow(),
+        trained_at=trained_at,
+    )
 
 
 def run_train_job(context: JobContext, spec: JobSpec, progress: Progress) -> dict[str, Any]:
@@ -485,12 +556,16 @@ def run_train_job(context: JobContext, spec: JobSpec, progress: Progress) -> dic
     assert spec.building_id is not None
     if spec.params.get("mode", "full") == "incremental":
         current, _ = context.registry.peek(spec.building_id)
-        result, serving = update_building(context.session_factory, context.settings, spec.building_id,
-                                          progress=progress, base=current)
+        result, serving = update_building(
+            context.session_factory, context.settings, spec.building_id, progress=progress, base=current
+        )
     else:
         result, serving = train_building(
-            context.session_factory, context.settings, spec.building_id,
-            vocabulary_size=spec.params.get("vocabulary_size"), progress=progress,
+            context.session_factory,
+            context.settings,
+            spec.building_id,
+            vocabulary_size=spec.params.get("vocabulary_size"),
+            progress=progress,
         )
     context.registry.swap(spec.building_id, serving)
     return result.to_dict()

@@ -142,8 +142,9 @@ def parse_segments(raw: str | None) -> list[Segment] | None:
     except ValueError as exc:
         raise InvalidInput(f"segments is not valid JSON: {exc}") from None
     except RecursionError:  # nesting deeper than the parser's stack
-        raise InvalidInput("segments is nested too deeply; send a flat JSON list of "
-                           '{"start_s", "end_s", "tag"}') from None
+        raise InvalidInput(
+            'segments is nested too deeply; send a flat JSON list of {"start_s", "end_s", "tag"}'
+        ) from None
     if not isinstance(document, list) or not document:
         raise InvalidInput('segments must be a non-empty JSON list of {"start_s", "end_s", "tag"}')
     if len(document) > 1000:
@@ -166,25 +167,32 @@ def parse_segments(raw: str | None) -> list[Segment] | None:
     parsed.sort(key=lambda item: item[1].start_s)
     for (i, a), (j, b) in zip(parsed, parsed[1:]):
         if b.start_s < a.end_s:
-            raise InvalidInput(f"segments[{i}] ({a.start_s}-{a.end_s} s) and segments[{j}] "
-                               f"({b.start_s}-{b.end_s} s) overlap")
+            raise InvalidInput(
+                f"segments[{i}] ({a.start_s}-{a.end_s} s) and segments[{j}] ({b.start_s}-{b.end_s} s) overlap"
+            )
     return [segment for _, segment in parsed]
 
 
 def _check_tags(session: Session, building_id: int, tag: str | None, segments: list[Segment] | None) -> None:
     known = set(graph_service.nodes_by_tag(session, building_id))
     if tag is not None and tag not in known:
-        raise InvalidInput(f"tag {tag!r} is not a node of building {building_id}; PUT the graph first",
-                           extra={"tag": tag})
+        raise InvalidInput(
+            f"tag {tag!r} is not a node of building {building_id}; PUT the graph first", extra={"tag": tag}
+        )
     for i, segment in enumerate(segments or []):
         if segment.tag not in known:
-            raise InvalidInput(f"segments[{i}].tag {segment.tag!r} is not a node of building {building_id}",
-                               extra={"tag": segment.tag})
+            raise InvalidInput(
+                f"segments[{i}].tag {segment.tag!r} is not a node of building {building_id}", extra={"tag": segment.tag}
+            )
 
 
 def _video_config(settings: Settings) -> dict[str, Any]:
-    return {"sample_fps": settings.walk_sample_fps, "max_duration_s": settings.walk_max_duration_s,
-            "max_frames": settings.walk_max_frames, "max_pixels": settings.max_image_pixels}
+    return {
+        "sample_fps": settings.walk_sample_fps,
+        "max_duration_s": settings.walk_max_duration_s,
+        "max_frames": settings.walk_max_frames,
+        "max_pixels": settings.max_image_pixels,
+    }
 
 
 class _VideoFile:
@@ -240,15 +248,17 @@ def _probe_files(settings: Settings, files: list[Upload]) -> None:
         raise PayloadTooLarge(f"{len(files)} frames in one walk; the limit is {settings.walk_max_frames}")
     for upload in files:
         if len(upload.data) > settings.max_upload_bytes:
-            raise PayloadTooLarge(f"{upload.filename}: file is {len(upload.data)} bytes; "
-                                  f"the limit is {settings.max_upload_bytes}")
+            raise PayloadTooLarge(
+                f"{upload.filename}: file is {len(upload.data)} bytes; the limit is {settings.max_upload_bytes}"
+            )
         try:
             info = decode.probe(upload.data)
         except WayfinderError as exc:
             raise images.named_error(upload.filename, exc) from exc
         if info.width * info.height > settings.max_image_pixels:
-            raise PayloadTooLarge(f"{upload.filename}: {info.width}x{info.height} pixels; "
-                                  f"the limit is {settings.max_image_pixels}")
+            raise PayloadTooLarge(
+                f"{upload.filename}: {info.width}x{info.height} pixels; the limit is {settings.max_image_pixels}"
+            )
 
 
 def create_walk(
@@ -276,14 +286,18 @@ def create_walk(
     if mode not in MODES:
         raise InvalidInput(f"learn must be 'propose' or absent, got {mode!r}")
     if (video_upload is None) == (not files):
-        raise InvalidInput("send either one 'video' file or an ordered 'files' sequence of JPEG/PNG frames, not "
-                           + ("both" if video_upload is not None else "neither"))
+        raise InvalidInput(
+            "send either one 'video' file or an ordered 'files' sequence of JPEG/PNG frames, not "
+            + ("both" if video_upload is not None else "neither")
+        )
     if name is not None and not name.strip():
         name = None
     if mode == "map":
         if tag is None and not segments:
-            raise InvalidInput("a walk to map needs 'tag' (the place it shows) or 'segments'; "
-                               "for an untagged walk on a trained building send learn=propose")
+            raise InvalidInput(
+                "a walk to map needs 'tag' (the place it shows) or 'segments'; "
+                "for an untagged walk on a trained building send learn=propose"
+            )
         _check_tags(session, building_id, tag, segments)
     else:
         if tag is not None or segments:
@@ -291,8 +305,11 @@ def create_walk(
         registry.get(building_id)  # NotTrained / IndexUnavailable: nothing to localize against
     running = active_job(session, building_id, WALK)
     if running is not None:
-        raise Conflict(f"building {building_id} is already processing a walk (job {running.id}, {running.state}); "
-                       "send the next one when it finishes", extra={"job_id": running.id})
+        raise Conflict(
+            f"building {building_id} is already processing a walk (job {running.id}, {running.state}); "
+            "send the next one when it finishes",
+            extra={"job_id": running.id},
+        )
 
     if video_upload is not None:
         duration = _probe_upload_video(settings, video_upload)
@@ -304,12 +321,20 @@ def create_walk(
         uploads = files
     for i, segment in enumerate(segments or []):
         if duration is not None and segment.start_s > duration:
-            raise InvalidInput(f"segments[{i}] starts at {segment.start_s} s, after the walk's end ({duration:.2f} s"
-                               + (f" = {len(files)} frames at {settings.walk_frames_fps:g} fps)" if files else ")"))
+            raise InvalidInput(
+                f"segments[{i}] starts at {segment.start_s} s, after the walk's end ({duration:.2f} s"
+                + (f" = {len(files)} frames at {settings.walk_frames_fps:g} fps)" if files else ")")
+            )
 
-    walk = Walk(building_id=building_id, name=(name or "").strip() or "walk", mode=mode,
-                source="video" if video_upload is not None else "files", state="queued", tag=tag,
-                segments=[s.to_dict() for s in segments] if segments else None)
+    walk = Walk(
+        building_id=building_id,
+        name=(name or "").strip() or "walk",
+        mode=mode,
+        source="video" if video_upload is not None else "files",
+        state="queued",
+        tag=tag,
+        segments=[s.to_dict() for s in segments] if segments else None,
+    )
     session.add(walk)
     try:
         session.flush()
@@ -320,8 +345,7 @@ def create_walk(
     if name is None:
         walk.name = f"walk-{walk.id}"
     for position, upload in enumerate(uploads):
-        session.add(WalkUpload(walk_id=walk.id, position=position, filename=upload.filename[:300],
-                               content=upload.data))
+        session.add(WalkUpload(walk_id=walk.id, position=position, filename=upload.filename[:300], content=upload.data))
     job = create_job(session, WALK, building_id, {"walk_id": walk.id}, runner=runner)
     walk.job_id = job.id
     session.flush()
@@ -344,8 +368,9 @@ def list_walks(session: Session, building_id: int) -> list[Walk]:
 def get_keyframe(session: Session, building_id: int, walk_id: int, position: int) -> WalkKeyframe:
     """A proposed key frame (to look at before naming a new place)."""
     get_walk(session, building_id, walk_id)
-    keyframe = session.scalar(select(WalkKeyframe).where(WalkKeyframe.walk_id == walk_id,
-                                                          WalkKeyframe.position == position))
+    keyframe = session.scalar(
+        select(WalkKeyframe).where(WalkKeyframe.walk_id == walk_id, WalkKeyframe.position == position)
+    )
     if keyframe is None:
         raise NotFound(f"walk {walk_id} holds no proposed key frame {position}")
     return keyframe
@@ -394,8 +419,9 @@ def _label_at(t: float, segments: list[Segment] | None, tag: str | None) -> int 
     return -1 if tag is not None else "skip"
 
 
-def _frames(settings: Settings, source: str, uploads: list[WalkUpload], path: str | None
-            ) -> Iterator[tuple[int, float, np.ndarray, str, bytes | None]]:
+def _frames(
+    settings: Settings, source: str, uploads: list[WalkUpload], path: str | None
+) -> Iterator[tuple[int, float, np.ndarray, str, bytes | None]]:
     """(frame index, seconds, image, filename, original bytes or None) in walk order."""
     if source == "video":
         assert path is not None
@@ -413,8 +439,14 @@ def _frames(settings: Settings, source: str, uploads: list[WalkUpload], path: st
         yield index, index / settings.walk_frames_fps, gray, upload.filename, upload.content
 
 
-def _select(settings: Settings, frames: Iterator, segments: list[Segment] | None, tag: str | None,
-            expected: int | None, progress: Progress) -> _Selection:
+def _select(
+    settings: Settings,
+    frames: Iterator,
+    segments: list[Segment] | None,
+    tag: str | None,
+    expected: int | None,
+    progress: Progress,
+) -> _Selection:
     selection = _Selection()
     selector: KeyframeSelector | None = None
     current: Any = object()
@@ -455,9 +487,11 @@ def run_walk_job(context: JobContext, spec: JobSpec, progress: Progress) -> dict
         try:
             with session_scope(context.session_factory) as session:
                 # Conditional: a walk another run stored or proposed meanwhile keeps its state.
-                failed = session.execute(update(Walk).where(Walk.id == walk_id,
-                                                            Walk.state.in_(("queued", "processing")))
-                                         .values(state="failed", error=detail)).rowcount
+                failed = session.execute(
+                    update(Walk)
+                    .where(Walk.id == walk_id, Walk.state.in_(("queued", "processing")))
+                    .values(state="failed", error=detail)
+                ).rowcount
                 if failed:
                     session.execute(delete(WalkUpload).where(WalkUpload.walk_id == walk_id))
         except Exception:  # the job's own failure is the one to report
@@ -476,8 +510,9 @@ def _run(context: JobContext, walk_id: int, progress: Progress) -> dict[str, Any
         walk.state = "processing"
         building_id, mode, source, tag, name = walk.building_id, walk.mode, walk.source, walk.tag, walk.name
         segments = [Segment(**s) for s in walk.segments] if walk.segments else None
-        uploads = list(session.scalars(select(WalkUpload).where(WalkUpload.walk_id == walk_id)
-                                       .order_by(WalkUpload.position)))
+        uploads = list(
+            session.scalars(select(WalkUpload).where(WalkUpload.walk_id == walk_id).order_by(WalkUpload.position))
+        )
     if not uploads:
         raise InvalidInput(f"walk {walk_id} has no uploaded data left")
     progress(0.01, "sampling frames")
@@ -491,9 +526,13 @@ def _run(context: JobContext, walk_id: int, progress: Progress) -> dict[str, Any
         selection = _select(settings, _frames(settings, source, uploads, None), segments, tag, len(uploads), progress)
     uploads.clear()  # the bytes are in the key frames now; let the rest go
     summary = {
-        "walk_id": walk_id, "mode": mode, "source": source, "threshold": settings.keyframe_threshold,
+        "walk_id": walk_id,
+        "mode": mode,
+        "source": source,
+        "threshold": settings.keyframe_threshold,
         "sample_fps": settings.walk_sample_fps if source == "video" else settings.walk_frames_fps,
-        "frames_seen": selection.frames_seen, "frames_kept": len(selection.kept),
+        "frames_seen": selection.frames_seen,
+        "frames_kept": len(selection.kept),
         "duration_s": round(selection.last_timestamp_s, 3),
     }
     if mode == "map":
@@ -501,9 +540,17 @@ def _run(context: JobContext, walk_id: int, progress: Progress) -> dict[str, Any
     return _propose(context, walk_id, building_id, selection, summary, progress)
 
 
-def _store_mapped(context: JobContext, walk_id: int, building_id: int, name: str, tag: str | None,
-                  segments: list[Segment] | None, selection: _Selection, summary: dict[str, Any],
-                  progress: Progress) -> dict[str, Any]:
+def _store_mapped(
+    context: JobContext,
+    walk_id: int,
+    building_id: int,
+    name: str,
+    tag: str | None,
+    segments: list[Segment] | None,
+    selection: _Selection,
+    summary: dict[str, Any],
+    progress: Progress,
+) -> dict[str, Any]:
     def tag_of(label: int) -> str:
         return tag if label == -1 else segments[label].tag  # type: ignore[index, return-value]
 
@@ -527,21 +574,29 @@ def _store_mapped(context: JobContext, walk_id: int, building_id: int, name: str
             "duplicates": sum(r.duplicate for r in results),
             "image_ids": [r.image.id for r in results],
             "segments": [
-                {"index": i, **s.to_dict(), "frames_seen": selection.seen_by_label.get(i, 0),
-                 **per_label.get(i, empty)}
+                {"index": i, **s.to_dict(), "frames_seen": selection.seen_by_label.get(i, 0), **per_label.get(i, empty)}
                 for i, s in enumerate(segments or [])
             ],
         }
         if tag is not None:
             report["outside_segments" if segments else "tagged"] = {
-                "tag": tag, "frames_seen": selection.seen_by_label.get(-1, 0), **per_label.get(-1, empty)}
+                "tag": tag,
+                "frames_seen": selection.seen_by_label.get(-1, 0),
+                **per_label.get(-1, empty),
+            }
         walk.state, walk.result, walk.error = "stored", report, None
         session.execute(delete(WalkUpload).where(WalkUpload.walk_id == walk_id))
     return report
 
 
-def _propose(context: JobContext, walk_id: int, building_id: int, selection: _Selection,
-             summary: dict[str, Any], progress: Progress) -> dict[str, Any]:
+def _propose(
+    context: JobContext,
+    walk_id: int,
+    building_id: int,
+    selection: _Selection,
+    summary: dict[str, Any],
+    progress: Progress,
+) -> dict[str, Any]:
     settings = context.settings
     serving = context.registry.get(building_id)
     with context.session_factory() as session:
@@ -553,18 +608,33 @@ def _propose(context: JobContext, walk_id: int, building_id: int, selection: _Se
         body = answer(serving, place_graph, settings, views, chosen)
         # Only a "localized" answer names a known place; uncertain and not_found are "nothing known".
         localized = body["status"] == "localized"
-        answers.append((body["tag"] if localized else None, body["name"] if localized else None, body["status"],
-                        float(body["confidence"])))
+        answers.append(
+            (
+                body["tag"] if localized else None,
+                body["name"] if localized else None,
+                body["status"],
+                float(body["confidence"]),
+            )
+        )
         progress(0.7 + 0.25 * (i + 1) / len(selection.kept), f"localizing key frame {i + 1}/{len(selection.kept)}")
 
     proposal_segments: list[dict[str, Any]] = []
     for position, (kept, (label, place_name, status, confidence)) in enumerate(
-            zip(selection.kept, answers, strict=True)):
+        zip(selection.kept, answers, strict=True)
+    ):
         if not proposal_segments or proposal_segments[-1]["tag"] != label:
-            proposal_segments.append({"index": len(proposal_segments), "matched": label is not None, "tag": label,
-                                      "name": place_name,
-                                      "keyframes": [], "confidences": [], "statuses": {},
-                                      "start_s": kept.timestamp_s})
+            proposal_segments.append(
+                {
+                    "index": len(proposal_segments),
+                    "matched": label is not None,
+                    "tag": label,
+                    "name": place_name,
+                    "keyframes": [],
+                    "confidences": [],
+                    "statuses": {},
+                    "start_s": kept.timestamp_s,
+                }
+            )
         segment = proposal_segments[-1]
         segment["keyframes"].append(position)
         segment["confidences"].append(confidence)
@@ -576,18 +646,30 @@ def _propose(context: JobContext, walk_id: int, building_id: int, selection: _Se
         confidences = segment.pop("confidences")
         segment["frames"] = len(segment["keyframes"])
         segment["confidence"] = round(sum(confidences) / len(confidences), 4)
-    proposal = {**summary, "index_version": serving.version, "segments": proposal_segments,
-                "matched": [s["index"] for s in proposal_segments if s["matched"]],
-                "unmatched": [s["index"] for s in proposal_segments if not s["matched"]]}
+    proposal = {
+        **summary,
+        "index_version": serving.version,
+        "segments": proposal_segments,
+        "matched": [s["index"] for s in proposal_segments if s["matched"]],
+        "unmatched": [s["index"] for s in proposal_segments if not s["matched"]],
+    }
     progress(0.97, "saving the proposal")
     with session_scope(context.session_factory) as session:
         walk = session.get(Walk, walk_id)
         if walk is None:
             raise NotFound(f"walk {walk_id} was deleted while it was processed")
         for position, kept in enumerate(selection.kept):
-            session.add(WalkKeyframe(walk_id=walk_id, position=position, frame=kept.frame,
-                                     timestamp_s=kept.timestamp_s, segment=int(kept.label or 0),
-                                     filename=kept.filename[:300], content=kept.data))
+            session.add(
+                WalkKeyframe(
+                    walk_id=walk_id,
+                    position=position,
+                    frame=kept.frame,
+                    timestamp_s=kept.timestamp_s,
+                    segment=int(kept.label or 0),
+                    filename=kept.filename[:300],
+                    content=kept.data,
+                )
+            )
         walk.state, walk.proposal, walk.error = "proposed", proposal, None
         session.execute(delete(WalkUpload).where(WalkUpload.walk_id == walk_id))
     return proposal
@@ -596,8 +678,9 @@ def _propose(context: JobContext, walk_id: int, building_id: int, selection: _Se
 # ---------------------------------------------------------------- confirm
 
 
-def confirm_walk(session: Session, settings: Settings, building_id: int, walk_id: int,
-                 decisions: list[Decision]) -> Walk:
+def confirm_walk(
+    session: Session, settings: Settings, building_id: int, walk_id: int, decisions: list[Decision]
+) -> Walk:
     """Store the confirmed segments of a proposal in the caller's transaction.
 
     Segments not listed are skipped. New places join the graph (validated as
@@ -609,8 +692,11 @@ def confirm_walk(session: Session, settings: Settings, building_id: int, walk_id
     # writer rather than reading a snapshot that one could change): of two confirms at once,
     # the second finds the walk stored and gets 409, where it used to store the same places
     # again and fail on their unique tags with a 500. An error later rolls the claim back.
-    claimed = session.execute(update(Walk).where(Walk.id == walk_id, Walk.building_id == building_id,
-                                                 Walk.state == "proposed").values(state="stored"))
+    claimed = session.execute(
+        update(Walk)
+        .where(Walk.id == walk_id, Walk.building_id == building_id, Walk.state == "proposed")
+        .values(state="stored")
+    )
     walk = get_walk(session, building_id, walk_id)
     if claimed.rowcount != 1 or not walk.proposal:
         raise Conflict(f"walk {walk_id} is {walk.state}, not awaiting confirmation")
@@ -618,8 +704,9 @@ def confirm_walk(session: Session, settings: Settings, building_id: int, walk_id
     seen: set[int] = set()
     for i, decision in enumerate(decisions):
         if not 0 <= decision.index < len(proposed):
-            raise InvalidInput(f"segments[{i}].index {decision.index} is not a proposed segment "
-                               f"(0..{len(proposed) - 1})")
+            raise InvalidInput(
+                f"segments[{i}].index {decision.index} is not a proposed segment (0..{len(proposed) - 1})"
+            )
         if decision.index in seen:
             raise InvalidInput(f"segments[{i}]: segment {decision.index} is listed twice")
         seen.add(decision.index)
@@ -629,23 +716,32 @@ def confirm_walk(session: Session, settings: Settings, building_id: int, walk_id
     new_tags: set[str] = set()
     for place in new_places:
         if place.tag in existing:
-            raise InvalidInput(f"new place {place.tag!r} is already a node of building {building_id}; "
-                               "confirm the segment with \"tag\" instead", extra={"tag": place.tag})
+            raise InvalidInput(
+                f"new place {place.tag!r} is already a node of building {building_id}; "
+                'confirm the segment with "tag" instead',
+                extra={"tag": place.tag},
+            )
         if place.tag in new_tags:
             raise InvalidInput(f"new place {place.tag!r} is given twice", extra={"tag": place.tag})
         new_tags.add(place.tag)
     for i, decision in enumerate(decisions):
         if decision.tag is not None and decision.tag not in existing | new_tags:
-            raise InvalidInput(f"segments[{i}].tag {decision.tag!r} is not a node of building {building_id}",
-                               extra={"tag": decision.tag})
+            raise InvalidInput(
+                f"segments[{i}].tag {decision.tag!r} is not a node of building {building_id}",
+                extra={"tag": decision.tag},
+            )
     if new_places:
         graph_service.extend_graph(
-            session, building_id, [graph_service.NodeSpec(p.tag, p.name, p.floor) for p in new_places],
-            [graph_service.EdgeSpec(p.tag, c.tag, c.steps, c.via) for p in new_places for c in p.connect_to])
+            session,
+            building_id,
+            [graph_service.NodeSpec(p.tag, p.name, p.floor) for p in new_places],
+            [graph_service.EdgeSpec(p.tag, c.tag, c.steps, c.via) for p in new_places for c in p.connect_to],
+        )
 
     tag_for = {d.index: (d.tag or d.new_place.tag) for d in decisions if not d.skip}  # type: ignore[union-attr]
-    keyframes = list(session.scalars(select(WalkKeyframe).where(WalkKeyframe.walk_id == walk_id)
-                                     .order_by(WalkKeyframe.position)))
+    keyframes = list(
+        session.scalars(select(WalkKeyframe).where(WalkKeyframe.walk_id == walk_id).order_by(WalkKeyframe.position))
+    )
     chosen = [k for k in keyframes if k.segment in tag_for]
     items = [images.IngestItem(k.filename, k.content, tag_for[k.segment], walk.name, k.frame) for k in chosen]
     results = images.ingest(session, settings, building_id, items) if items else []
@@ -658,16 +754,24 @@ def confirm_walk(session: Session, settings: Settings, building_id: int, walk_id
     report_segments = []
     for segment in proposed:
         decision = decided.get(segment["index"])
-        action = ("skip" if decision is None or decision.skip else "new_place" if decision.new_place else "tag")
-        report_segments.append({
-            "index": segment["index"], "action": action, "tag": tag_for.get(segment["index"]),
-            "frames": segment["frames"],
-            **by_segment.get(segment["index"], {"stored": 0, "duplicates": 0, "image_ids": []}),
-        })
+        action = "skip" if decision is None or decision.skip else "new_place" if decision.new_place else "tag"
+        report_segments.append(
+            {
+                "index": segment["index"],
+                "action": action,
+                "tag": tag_for.get(segment["index"]),
+                "frames": segment["frames"],
+                **by_segment.get(segment["index"], {"stored": 0, "duplicates": 0, "image_ids": []}),
+            }
+        )
     walk.result = {
-        "walk_id": walk_id, "mode": "propose", "confirmed": True,
-        "stored": sum(not r.duplicate for r in results), "duplicates": sum(r.duplicate for r in results),
-        "image_ids": [r.image.id for r in results], "created_places": [p.tag for p in new_places],
+        "walk_id": walk_id,
+        "mode": "propose",
+        "confirmed": True,
+        "stored": sum(not r.duplicate for r in results),
+        "duplicates": sum(r.duplicate for r in results),
+        "image_ids": [r.image.id for r in results],
+        "created_places": [p.tag for p in new_places],
         "segments": report_segments,
     }
     walk.state = "stored"

@@ -36,7 +36,7 @@ class SparseVector:
     weights: np.ndarray
 
     @classmethod
-    def empty(cls) -> "SparseVector":
+    def empty(cls) -> SparseVector:
         return cls(np.zeros(0, np.int32), np.zeros(0, np.float32))
 
 
@@ -83,7 +83,7 @@ class InvertedIndex:
     @classmethod
     def from_word_lists(
         cls, word_lists: list[np.ndarray], vocabulary_size: int, config: BowConfig = BowConfig()
-    ) -> "InvertedIndex":
+    ) -> InvertedIndex:
         """Build from one (n_i,) int array of word ids per image."""
         rows, cols, vals = [], [], []
         for row, words in enumerate(word_lists):
@@ -148,7 +148,7 @@ class InvertedIndex:
         return buffer.getvalue()
 
     @classmethod
-    def from_bytes(cls, blob: bytes) -> "InvertedIndex":
+    def from_bytes(cls, blob: bytes) -> InvertedIndex:
         with np.load(io.BytesIO(blob)) as z:
             shape = tuple(int(v) for v in z["shape"])
             counts = sp.csr_matrix((z["data"], z["indices"], z["indptr"]), shape=shape)

@@ -100,8 +100,11 @@ def _reduced_flag(info: ImageInfo, long_side: int) -> tuple[int, int]:
     if info.format != "jpeg":
         return cv2.IMREAD_GRAYSCALE, 1
     source_long = max(info.width, info.height)
-    for factor, flag in ((8, cv2.IMREAD_REDUCED_GRAYSCALE_8), (4, cv2.IMREAD_REDUCED_GRAYSCALE_4),
-                         (2, cv2.IMREAD_REDUCED_GRAYSCALE_2)):
+    for factor, flag in (
+        (8, cv2.IMREAD_REDUCED_GRAYSCALE_8),
+        (4, cv2.IMREAD_REDUCED_GRAYSCALE_4),
+        (2, cv2.IMREAD_REDUCED_GRAYSCALE_2),
+    ):
         if source_long // factor >= long_side:
             return flag, factor
     return cv2.IMREAD_GRAYSCALE, 1
@@ -117,12 +120,12 @@ def decode_gray(data: bytes, config: DecodeConfig = DecodeConfig()) -> np.ndarra
     info = probe(data)
     if info.width * info.height > config.max_pixels:
         raise PayloadTooLarge(
-            f"image is {info.width}x{info.height} = {info.width * info.height} pixels; "
-            f"the limit is {config.max_pixels}"
+            f"image is {info.width}x{info.height} = {info.width * info.height} pixels; the limit is {config.max_pixels}"
         )
     if min(info.width, info.height) < config.min_side:
-        raise InvalidImage(f"image is {info.width}x{info.height} pixels; a photo needs at least "
-                           f"{config.min_side} on each side")
+        raise InvalidImage(
+            f"image is {info.width}x{info.height} pixels; a photo needs at least {config.min_side} on each side"
+        )
     flag, _ = _reduced_flag(info, config.max_long_side)
     buffer = np.frombuffer(data, dtype=np.uint8)
     image = cv2.imdecode(buffer, flag)

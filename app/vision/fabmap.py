@@ -59,8 +59,8 @@ from __future__ import annotations
 import io
 import json
 import threading
+from collections.abc import Iterator, Sequence
 from dataclasses import asdict, dataclass, fields
-from typing import Iterator, Sequence
 
 import numpy as np
 import scipy.sparse as sp
@@ -133,7 +133,7 @@ class FabMapConfig:
         return asdict(self)
 
     @classmethod
-    def from_dict(cls, values: dict) -> "FabMapConfig":
+    def from_dict(cls, values: dict) -> FabMapConfig:
         known = {f.name for f in fields(cls)}
         return cls(**{k: v for k, v in values.items() if k in known})
 
@@ -150,9 +150,7 @@ def observations(word_lists: Sequence[np.ndarray], n_words: int) -> sp.csr_matri
         columns.append(w)
         indptr[row + 1] = indptr[row] + w.size
     indices = np.concatenate(columns) if columns else np.zeros(0, np.int32)
-    return sp.csr_matrix(
-        (np.ones(indices.size, bool), indices, indptr), shape=(len(word_lists), n_words)
-    )
+    return sp.csr_matrix((np.ones(indices.size, bool), indices, indptr), shape=(len(word_lists), n_words))
 
 
 def _as_presence(x: sp.spmatrix | np.ndarray) -> sp.csr_matrix:
@@ -422,7 +420,10 @@ class _PlaceSet:
         self.counts = sp.csr_matrix((0, n_words), dtype=np.float64)
         self.members = np.zeros(0, np.int64)
         self._cache: tuple[np.ndarray, np.ndarray, np.ndarray] | None = (
-            np.zeros((n_words, 0), dtype), np.zeros((n_words, 0), dtype), np.zeros(0, np.float64))
+            np.zeros((n_words, 0), dtype),
+            np.zeros((n_words, 0), dtype),
+            np.zeros(0, np.float64),
+        )
         self._owner: FabMap | None = None
         # Concurrent queries on a just-loaded model must compute the caches once.
         self._lock = threading.Lock()
@@ -458,7 +459,7 @@ class _PlaceSet:
         """Write the caches directly (the mean-field place, which has no member counts)."""
         self._cache = (m, log00, log00.sum(axis=0, dtype=np.float64))
 
-    def _models(self, model: "FabMap", counts: sp.csr_matrix, members: np.ndarray) -> np.ndarray:
+    def _models(self, model: FabMap, counts: sp.csr_matrix, members: np.ndarray) -> np.ndarray:
         """(W, p) p(e_q = 1 | L) for the given places."""
         p = members.shape[0]
         out = np.empty((self.n_words, p), self.dtype)
@@ -476,12 +477,12 @@ class _PlaceSet:
             out[:, start : start + chunk] = m
         return out
 
-    def _log00(self, model: "FabMap", m: np.ndarray) -> np.ndarray:
+    def _log00(self, model: FabMap, m: np.ndarray) -> np.ndarray:
         p0 = model._table[:, 0, 0, 0].astype(self.dtype)[:, None]
         d = (model._table[:, 1, 0, 0] - model._table[:, 0, 0, 0]).astype(self.dtype)[:, None]
         return np.log(p0 + m * d)
 
-    def append(self, model: "FabMap", counts: sp.csr_matrix, members: np.ndarray, lazy: bool = False) -> None:
+    def append(self, model: FabMap, counts: sp.csr_matrix, members: np.ndarray, lazy: bool = False) -> None:
         """Add places; their caches are computed now, or with ``lazy`` (or while the
         caches are still pending) on first use."""
         self.counts = sp.vstack([self.counts, counts.astype(np.float64)]).tocsr()
@@ -493,8 +494,11 @@ class _PlaceSet:
         m = self._models(model, counts, members)
         log00 = self._log00(model, m)
         old_m, old_log00, old_base = self._cache
-        self._cache = (np.concatenate([old_m, m], axis=1), np.concatenate([old_log00, log00], axis=1),
-                       np.concatenate([old_base, log00.sum(axis=0, dtype=np.float64)]))
+        self._cache = (
+            np.concatenate([old_m, m], axis=1),
+            np.concatenate([old_log00, log00], axis=1),
+            np.concatenate([old_base, log00.sum(axis=0, dtype=np.float64)]),
+        )
 
     def remove(self, positions: np.ndarray) -> None:
         keep = np.ones(self.size, bool)
@@ -505,7 +509,7 @@ class _PlaceSet:
             m, log00, base = self._cache
             self._cache = (np.ascontiguousarray(m[:, keep]), np.ascontiguousarray(log00[:, keep]), base[keep])
 
-    def rebuild(self, model: "FabMap") -> None:
+    def rebuild(self, model: FabMap) -> None:
         """Recompute the caches from the member counts (on first use) with ``model``'s
         current constants."""
         self._owner = model
@@ -577,7 +581,7 @@ class FabMap:
         config: FabMapConfig = FabMapConfig(),
         samples: sp.spmatrix | np.ndarray | None = None,
         train_labels: Sequence[str] | None = None,
-    ) -> "FabMap":
+    ) -> FabMap:
         """Learn the tree from (n_train, W) presences; new-place samples are
         ``samples`` (n_s, W) if given, else ``config.n_samples`` training rows drawn
         with ``config.seed``.
@@ -635,9 +639,7 @@ class FabMap:
                 raise ValueError(f"{len(groups)} group labels for {x.shape[0]} images")
             index: dict = {}
             code = np.array([index.setdefault(g, len(index)) for g in groups], np.int64)
-            assign = sp.csr_matrix(
-                (np.ones(code.size), (code, np.arange(code.size))), shape=(len(index), code.size)
-            )
+            assign = sp.csr_matrix((np.ones(code.size), (code, np.arange(code.size))), shape=(len(index), code.size))
             counts = (assign @ x.astype(np.float64)).tocsr()
             members = np.bincount(code, minlength=len(index)).astype(np.int64)
         self._places.append(self, counts, members)
@@ -801,8 +803,14 @@ class FabMap:
             "cond": self.tree.cond,
             "tree_meta": np.array([self.tree.total_mi, self.tree.n_train], np.float64),
             "meta": np.frombuffer(
-                json.dumps({"format_version": FORMAT_VERSION, "config": self.config.to_dict(),
-                            "sample_labels": self.sample_labels}).encode(), np.uint8
+                json.dumps(
+                    {
+                        "format_version": FORMAT_VERSION,
+                        "config": self.config.to_dict(),
+                        "sample_labels": self.sample_labels,
+                    }
+                ).encode(),
+                np.uint8,
             ),
         }
         for name, ps in (("places", self._places), ("samples", self._samples)):
@@ -815,7 +823,7 @@ class FabMap:
         return buffer.getvalue()
 
     @classmethod
-    def from_bytes(cls, blob: bytes) -> "FabMap":
+    def from_bytes(cls, blob: bytes) -> FabMap:
         """Inverse of ``to_bytes``; raises ``ValueError`` on a damaged blob."""
         try:
             with np.load(io.BytesIO(blob), allow_pickle=False) as z:

@@ -12,8 +12,18 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-__all__ = ["FeatureConfig", "Features", "LEGACY_FIELDS", "config_from_record", "described_on_grid", "extract",
-           "root_sift", "prepare", "to_blobs", "from_blobs"]
+__all__ = [
+    "FeatureConfig",
+    "Features",
+    "LEGACY_FIELDS",
+    "config_from_record",
+    "described_on_grid",
+    "extract",
+    "root_sift",
+    "prepare",
+    "to_blobs",
+    "from_blobs",
+]
 
 
 @dataclass(frozen=True)
@@ -65,7 +75,8 @@ class FeatureConfig:
             raise ValueError(f"describe_from_octave must be -1 or 0, not {self.describe_from_octave!r}")
         if self.grid_step < 0 or self.grid_size < 1:
             raise ValueError(
-                f"grid_step must be >= 0 and grid_size >= 1, not {self.grid_step!r} and {self.grid_size!r}")
+                f"grid_step must be >= 0 and grid_size >= 1, not {self.grid_step!r} and {self.grid_size!r}"
+            )
 
 
 #: Fields added to ``FeatureConfig`` after features were first stored, with the value
@@ -176,8 +187,12 @@ def extract(gray: np.ndarray, config: FeatureConfig = FeatureConfig(), on_grid: 
         keypoints, descriptors = sift.detectAndCompute(image, None)
         octaves = _octaves(keypoints)
     if descriptors is None or not keypoints:
-        return Features(np.zeros((0, 2), np.float32), np.zeros((0, 128), np.uint8), (width, height),
-                        None if on_grid else np.zeros(0, np.int8))
+        return Features(
+            np.zeros((0, 2), np.float32),
+            np.zeros((0, 128), np.uint8),
+            (width, height),
+            None if on_grid else np.zeros(0, np.int8),
+        )
     coords = np.array([kp.pt for kp in keypoints], dtype=np.float32).reshape(-1, 2)
     descriptors = np.ascontiguousarray(descriptors, dtype=np.uint8)
     if not config.upright and not on_grid:

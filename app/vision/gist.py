@@ -201,7 +201,11 @@ def _window(g: np.ndarray, n: int, support_tol: float, strides: tuple[int, ...])
 def _strides(config: GistConfig) -> tuple[int, ...]:
     """Sampling strides that keep the crop and every block on the coarse grid."""
     n = config.image_size + 2 * config.boundary
-    step = math.gcd(config.boundary, config.image_size // config.blocks) if config.boundary else config.image_size // config.blocks
+    step = (
+        math.gcd(config.boundary, config.image_size // config.blocks)
+        if config.boundary
+        else config.image_size // config.blocks
+    )
     return tuple(s for s in range(1, step + 1) if step % s == 0 and n % s == 0 and n // s >= 8)
 
 

@@ -33,8 +33,8 @@ tf-idf ranking and are skipped.
 from __future__ import annotations
 
 import time
+from collections.abc import Callable, Iterable
 from dataclasses import asdict, dataclass, field, replace
-from typing import Callable, Iterable
 
 import numpy as np
 
@@ -120,8 +120,10 @@ class LocalizerConfig:
         if self.verified_order not in VERIFIED_ORDERS:
             raise ValueError(f"verified_order must be one of {VERIFIED_ORDERS}, not {self.verified_order!r}")
         if self.early_exit_top < 1 or self.early_exit_inliers < 0:
-            raise ValueError(f"early_exit_top must be at least 1 and early_exit_inliers at least 0, not "
-                             f"{self.early_exit_top!r} and {self.early_exit_inliers!r}")
+            raise ValueError(
+                f"early_exit_top must be at least 1 and early_exit_inliers at least 0, not "
+                f"{self.early_exit_top!r} and {self.early_exit_inliers!r}"
+            )
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -129,8 +131,14 @@ class LocalizerConfig:
 
 PRESETS: dict[str, LocalizerConfig] = {
     "default": LocalizerConfig(),
-    "thesis": LocalizerConfig(expansion="recursive", verify=VerifyConfig(method="ransac"), graph_winner="votes",
-                              inlier_power=2.0, neighbour_support=0.25, early_exit_inliers=0),
+    "thesis": LocalizerConfig(
+        expansion="recursive",
+        verify=VerifyConfig(method="ransac"),
+        graph_winner="votes",
+        inlier_power=2.0,
+        neighbour_support=0.25,
+        early_exit_inliers=0,
+    ),
     "fast": LocalizerConfig(top_k=20, verify_top_n=15, expansion_extra=5),
 }
 
@@ -203,8 +211,9 @@ def encode(index: MapIndex, keypoints: np.ndarray, raw_descriptors: np.ndarray, 
 def _stored_query(index: MapIndex, row: int) -> QueryFeatures:
     """A mapped image as a query (self-calibration): its stored words and descriptors."""
     words = index.words[row]
-    return QueryFeatures(index.keypoints[row], words, unpack_codes(index.descriptors[row]),
-                         index.inverted.vectorize(words))
+    return QueryFeatures(
+        index.keypoints[row], words, unpack_codes(index.descriptors[row]), index.inverted.vectorize(words)
+    )
 
 
 def _top_rows(scores: np.ndarray, k: int, exclude: set[int] | None = None) -> np.ndarray:
@@ -305,24 +314,36 @@ def localize_view(
     if verifier is not None:
         checked = len(verifier.inliers)
         passed = sum(1 for n in verifier.inliers.values() if n >= config.min_inliers)
-        report["homography"] = {"checked": checked, "kept": passed, "rejected": checked - passed,
-                                "early_exit": exited}
+        report["homography"] = {"checked": checked, "kept": passed, "rejected": checked - passed, "early_exit": exited}
 
     if "query_expansion" in tests and exited:
-        report["query_expansion"] = {"mode": config.expansion, "seeds": 0, "added": 0, "rejected": 0,
-                                     "skipped": f"an image of the top {config.early_exit_top} verified with "
-                                                f"{config.early_exit_inliers} inliers or more"}
+        report["query_expansion"] = {
+            "mode": config.expansion,
+            "seeds": 0,
+            "added": 0,
+            "rejected": 0,
+            "skipped": f"an image of the top {config.early_exit_top} verified with "
+            f"{config.early_exit_inliers} inliers or more",
+        }
     elif "query_expansion" in tests and candidates:
         clock = time.perf_counter()
         kept = set(_expand(index, query, config, candidates, similarity, scores, verifier, exclude, report))
         # Re-read the verified rows (expansion verified new ones), keeping only what
         # expansion kept: recursive expansion drops rows that do not recur.
-        candidates = [r for r in verified_rows() if r in kept] if verifier is not None else [
-            r for r in candidates if r in kept] + [r for r in kept if r not in set(candidates)]
+        candidates = (
+            [r for r in verified_rows() if r in kept]
+            if verifier is not None
+            else [r for r in candidates if r in kept] + [r for r in kept if r not in set(candidates)]
+        )
         timings["query_expansion"] = (time.perf_counter() - clock) * 1000
     elif "query_expansion" in tests:
-        report["query_expansion"] = {"mode": config.expansion, "seeds": 0, "added": 0, "rejected": 0,
-                                     "skipped": "no verified image to expand from"}
+        report["query_expansion"] = {
+            "mode": config.expansion,
+            "seeds": 0,
+            "added": 0,
+            "rejected": 0,
+            "skipped": "no verified image to expand from",
+        }
 
     inliers = verifier.inliers if verifier is not None else {}
     clock = time.perf_counter()
@@ -330,8 +351,9 @@ def localize_view(
     place_votes = _votes(index, candidates, similarity, inliers, config, use_homography and not by_similarity)
     if "graph" in tests and place_votes:
         place_votes, candidates = _graph_test(index, place_votes, candidates, config, adjacent, report)
-        tag = graph_answer([index.tags[r] for r in candidates], place_votes,
-                           config.graph_winner if use_homography else "votes")
+        tag = graph_answer(
+            [index.tags[r] for r in candidates], place_votes, config.graph_winner if use_homography else "votes"
+        )
         report["graph"]["winner"] = tag
     elif not candidates:
         tag = None
@@ -429,8 +451,7 @@ def _localize_fabmap(index: MapIndex, query: QueryFeatures, tests: set[str], con
         tag = tag_order[0] if tag_order else None
         candidates = ranked
     best = tag_order[0] if tag_order else None
-    fabmap_report = {"probability": probability_of.get(tag, 0.0) if tag else 0.0, "new_place": new_place,
-                     "best": best}
+    fabmap_report = {"probability": probability_of.get(tag, 0.0) if tag else 0.0, "new_place": new_place, "best": best}
     report["fabmap"] = {**fabmap_report, "places": len(index.fabmap_tags)}
     same = [r for r in candidates if index.tags[r] == tag]
     evidence = confidence.Evidence(
@@ -441,8 +462,10 @@ def _localize_fabmap(index: MapIndex, query: QueryFeatures, tests: set[str], con
         second_similarity=max((similarity[r] for r in similarity if index.tags[r] != tag), default=0.0),
         views=1,
     )
-    matches = [Match(r, index.tags[r], similarity[r], inliers.get(r) if use_homography else None)
-               for r in candidates[: config.verify_top_n]]
+    matches = [
+        Match(r, index.tags[r], similarity[r], inliers.get(r) if use_homography else None)
+        for r in candidates[: config.verify_top_n]
+    ]
     return ViewResult(tag, place_scores, matches, evidence, use_homography, report, timings, fabmap_report)
 
 
@@ -480,7 +503,9 @@ def _expand(
             verifier.check(new[: config.expansion_extra])
         kept = [r for r in candidates if counts.get(r, 0) >= 2] + [r for r in new[: config.expansion_extra]]
         report["query_expansion"] = {
-            "mode": "recursive", "seeds": len(seeds), "added": len(new[: config.expansion_extra]),
+            "mode": "recursive",
+            "seeds": len(seeds),
+            "added": len(new[: config.expansion_extra]),
             "rejected": len(candidates) - len([r for r in candidates if counts.get(r, 0) >= 2]),
         }
         return kept if verifier is not None else sorted(kept, key=lambda r: -similarity.get(r, 0.0))
@@ -532,7 +557,9 @@ def _graph_test(
     supported = dict(votes)
     if adjacent is not None and config.neighbour_support > 0:
         for tag in votes:
-            supported[tag] += config.neighbour_support * sum(v for t, v in votes.items() if t != tag and adjacent(tag, t))
+            supported[tag] += config.neighbour_support * sum(
+                v for t, v in votes.items() if t != tag and adjacent(tag, t)
+            )
     total = sum(supported.values()) or 1.0
     keep_tags = {t for t, v in supported.items() if v / total >= config.graph_min_share}
     winner = max(supported, key=supported.get)
@@ -639,6 +666,7 @@ def combine_sequence(views: list[ViewResult], adjacent: Adjacency | None) -> Seq
         best = emission[k] + options.max(axis=1)
         choices.append(choice)
     choices.reverse()
+
     def path_from(first: int) -> list[int]:
         """The best path that puts the current view at tag ``first``."""
         path = [first]
@@ -655,7 +683,11 @@ def combine_sequence(views: list[ViewResult], adjacent: Adjacency | None) -> Seq
     second_total = max(others, default=0.0)
     n = len(views)
     current = views[0].evidence
-    agreeing = sum(1 for v in views if v.tag is not None and (v.tag == view_tags[0] or (adjacent and adjacent(v.tag, view_tags[0]))))
+    agreeing = sum(
+        1
+        for v in views
+        if v.tag is not None and (v.tag == view_tags[0] or (adjacent and adjacent(v.tag, view_tags[0])))
+    )
     evidence = confidence.Evidence(
         best_inliers=total / n if views[0].verified else 0.0,
         second_inliers=second_total / n if views[0].verified else 0.0,
@@ -723,12 +755,18 @@ def decide(
         evidence = replace(evidence, place_reliability=reliability.get(tag, fitted.get("positive_rate", 0.5)))
     p = float(confidence.predict(model, confidence.feature_vector(evidence))[0])
     floor = localized_floor(calibration, tag, localized_min_inliers, look_alike_percentile, unprobed_min_inliers)
-    return status_for(p, verified, evidence.best_inliers, min_inliers, localized_at, not_found_below,
-                      floor, unverified_localized_at), p
+    return status_for(
+        p, verified, evidence.best_inliers, min_inliers, localized_at, not_found_below, floor, unverified_localized_at
+    ), p
 
 
-def localized_floor(calibration: dict | None, tag: str | None, base: float, percentile: float,
-                    unprobed: float = LEGACY_LOCALIZED_MIN_INLIERS) -> float:
+def localized_floor(
+    calibration: dict | None,
+    tag: str | None,
+    base: float,
+    percentile: float,
+    unprobed: float = LEGACY_LOCALIZED_MIN_INLIERS,
+) -> float:
     """The best inliers an answer naming ``tag`` needs to be ``localized``.
 
     ``calibration["look_alikes"]`` (from ``self_calibrate``) holds, for each place of
@@ -899,17 +937,24 @@ def self_calibrate(
         hidden: set[int] = set()
         for v in views:
             hidden |= _neighbourhood(index, int(v), None if hide_walk else neighbour_frames)
-        results = [localize_view(index, _stored_query(index, int(v)), CALIBRATION_TESTS, config, adjacent, hidden)
-                   for v in views]
+        results = [
+            localize_view(index, _stored_query(index, int(v)), CALIBRATION_TESTS, config, adjacent, hidden)
+            for v in views
+        ]
         combined = combine_sequence(results, adjacent)
         if combined.tag is not None:
             verified_samples.append((combined.evidence, combined.tag, combined.tag == index.tags[row]))
         if progress and j % 20 == 0:
             progress((len(rows) + j) / total_work)
-    out: dict = {"samples": len(verified_samples) + len(plain_samples), "sampling": sampling.to_dict(),
-                 "answered": {"verified": len(verified_samples), "unverified": len(plain_samples)},
-                 "right": {"verified": int(sum(ok for _, _, ok in verified_samples)),
-                           "unverified": int(sum(ok for _, _, ok in plain_samples))}}
+    out: dict = {
+        "samples": len(verified_samples) + len(plain_samples),
+        "sampling": sampling.to_dict(),
+        "answered": {"verified": len(verified_samples), "unverified": len(plain_samples)},
+        "right": {
+            "verified": int(sum(ok for _, _, ok in verified_samples)),
+            "unverified": int(sum(ok for _, _, ok in plain_samples)),
+        },
+    }
     if samples_out is not None:
         samples_out.update(verified=verified_samples, unverified=plain_samples)
     for kind, samples in (("verified", verified_samples), ("unverified", plain_samples)):

@@ -19,8 +19,8 @@ from __future__ import annotations
 
 import io
 import json
+from collections.abc import Callable, Collection, Iterable, Sequence
 from dataclasses import dataclass, field, replace
-from typing import Callable, Collection, Iterable, Sequence
 
 import numpy as np
 
@@ -161,7 +161,7 @@ class MapIndex:
         extra_config: dict | None = None,
         fabmap_config: FabMapConfig | None = FabMapConfig(),
         fabmap_places: str = "image",
-    ) -> "MapIndex":
+    ) -> MapIndex:
         """Train a vocabulary on all entries' RootSIFT, assign words, build tf-idf and
         (unless ``fabmap_config`` is None) the FAB-MAP model, with one place per image
         (``fabmap_places="image"``, measured best on ie-tower-dev) or per tag ("tag").
@@ -170,9 +170,7 @@ class MapIndex:
         """
         report = progress or (lambda stage, fraction: None)
         rootsift = [features.root_sift(e.descriptors) for e in entries]
-        all_descriptors = (
-            np.concatenate(rootsift, axis=0) if rootsift else np.zeros((0, 128), np.float32)
-        )
+        all_descriptors = np.concatenate(rootsift, axis=0) if rootsift else np.zeros((0, 128), np.float32)
         centroids = vocabulary.train(all_descriptors, vocabulary_config, lambda f: report("kmeans", f))
         quantizer = vocabulary.Quantizer(centroids, hnsw=vocabulary_config.hnsw)
         # One search per chunk of many images: per-image calls leave faiss's BLAS
@@ -189,8 +187,11 @@ class MapIndex:
         inverted = bow.InvertedIndex.from_word_lists(words, quantizer.size, bow_config)
         projection = verify.MatchProjection.fit(all_descriptors, match_dims, seed=vocabulary_config.seed)
         tags = [e.tag for e in entries]
-        appearance, fabmap_tags = (build_fabmap(words, tags, quantizer.size, fabmap_config, fabmap_places)
-                                   if fabmap_config is not None and entries else (None, []))
+        appearance, fabmap_tags = (
+            build_fabmap(words, tags, quantizer.size, fabmap_config, fabmap_places)
+            if fabmap_config is not None and entries
+            else (None, [])
+        )
         report("index", 1.0)
         config = {
             "format_version": FORMAT_VERSION,
@@ -200,8 +201,13 @@ class MapIndex:
             "n_descriptors": int(all_descriptors.shape[0]),
             "vocabulary_size": int(quantizer.size),
             "match_dims": projection.dims,
-            "fabmap": None if appearance is None else {**appearance.config.to_dict(), "places": fabmap_places,
-                                                       "tree_total_mi": round(appearance.tree.total_mi, 6)},
+            "fabmap": None
+            if appearance is None
+            else {
+                **appearance.config.to_dict(),
+                "places": fabmap_places,
+                "tree_total_mi": round(appearance.tree.total_mi, 6),
+            },
             # The baseline the retrain advice compares later additions with.
             "quantization": {"train_mean_distance": _nanmean(distances), "n_descriptors": int(distances.size)},
         }
@@ -239,9 +245,18 @@ class MapIndex:
         words = list(np.split(flat_words, np.cumsum(lengths)[:-1])) if rootsift else []
         return words, [_held_codes(self.projection, r) for r in rootsift], distances
 
-    def _derived(self, image_ids: np.ndarray, tags: list[str], walks: list, orders: list, words: list[np.ndarray],
-                 keypoints: list[np.ndarray], descriptors: list[np.ndarray], fabmap: FabMap | None,
-                 fabmap_tags: list[str]) -> "MapIndex":
+    def _derived(
+        self,
+        image_ids: np.ndarray,
+        tags: list[str],
+        walks: list,
+        orders: list,
+        words: list[np.ndarray],
+        keypoints: list[np.ndarray],
+        descriptors: list[np.ndarray],
+        fabmap: FabMap | None,
+        fabmap_tags: list[str],
+    ) -> MapIndex:
         """A new index on this one's vocabulary, projection and calibration, with the
         tf-idf rebuilt from ``words``: the idf depends on every image, so there is no
         cheaper exact update (bench/incremental.py times it)."""
@@ -272,7 +287,7 @@ class MapIndex:
 
     def updated(
         self, added: Sequence[ImageEntry], removed: Iterable[int] = (), refresh_marginals: bool = True
-    ) -> tuple["MapIndex", "UpdateStats"]:
+    ) -> tuple[MapIndex, UpdateStats]:
         """This index with ``added`` images and without the ``removed`` image ids, on
         the same vocabulary: no k-means, no new projection, no new Chow-Liu tree.
 
@@ -296,8 +311,12 @@ class MapIndex:
         tags = [self.tags[r] for r in keep] + [e.tag for e in added]
         words = [self.words[r] for r in keep] + new_words
         image_ids = np.array([int(self.image_ids[r]) for r in keep] + [int(e.image_id) for e in added], np.int64)
-        affected = list(dict.fromkeys([self.tags[r] for r in range(self.size) if int(self.image_ids[r]) in removed_ids]
-                                      + [e.tag for e in added]))
+        affected = list(
+            dict.fromkeys(
+                [self.tags[r] for r in range(self.size) if int(self.image_ids[r]) in removed_ids]
+                + [e.tag for e in added]
+            )
+        )
         fabmap, fabmap_tags = self._fabmap_copy(), list(self.fabmap_tags)
         if fabmap is not None and self.fabmap_places == "image":
             # One place per row, in row order: drop the removed rows' places, append the new.
@@ -317,17 +336,21 @@ class MapIndex:
             if refresh_marginals:
                 fabmap.refresh_marginals(observations(words, self.quantizer.size))
         index = self._derived(
-            image_ids, tags,
+            image_ids,
+            tags,
             [self.walks[r] for r in keep] + [e.walk for e in added],
             [self.orders[r] for r in keep] + [e.order for e in added],
             words,
             [self.keypoints[r] for r in keep] + [np.ascontiguousarray(e.keypoints, np.float32) for e in added],
             [self.descriptors[r] for r in keep] + new_descriptors,
-            fabmap, fabmap_tags,
+            fabmap,
+            fabmap_tags,
         )
         if fabmap is not None:
-            index.config["fabmap"] = {**(index.config.get("fabmap") or {}),
-                                      "marginals": "refreshed" if refresh_marginals else "kept"}
+            index.config["fabmap"] = {
+                **(index.config.get("fabmap") or {}),
+                "marginals": "refreshed" if refresh_marginals else "kept",
+            }
         known = set(self.tags)
         stats = UpdateStats(
             added_ids=[int(e.image_id) for e in added],
@@ -339,7 +362,7 @@ class MapIndex:
         )
         return index, stats
 
-    def rebuilt_on_vocabulary(self, entries: Sequence[ImageEntry], refresh_marginals: bool = True) -> "MapIndex":
+    def rebuilt_on_vocabulary(self, entries: Sequence[ImageEntry], refresh_marginals: bool = True) -> MapIndex:
         """From scratch on this index's vocabulary, projection, Chow-Liu tree (and
         new-place samples) and calibration: every entry quantized, the tf-idf and
         every FAB-MAP place built anew. The brute-force reference ``updated`` must
@@ -355,14 +378,20 @@ class MapIndex:
             fabmap.add_places(words, groups=None if per_image else tags)
             fabmap_tags = list(tags) if per_image else list(dict.fromkeys(tags))
         return self._derived(
-            np.array([e.image_id for e in entries], np.int64), tags, [e.walk for e in entries],
-            [e.order for e in entries], words, [np.ascontiguousarray(e.keypoints, np.float32) for e in entries],
-            descriptors, fabmap, fabmap_tags,
+            np.array([e.image_id for e in entries], np.int64),
+            tags,
+            [e.walk for e in entries],
+            [e.order for e in entries],
+            words,
+            [np.ascontiguousarray(e.keypoints, np.float32) for e in entries],
+            descriptors,
+            fabmap,
+            fabmap_tags,
         )
 
     @property
     def fabmap_places(self) -> str:
-        """"image" (one FAB-MAP place per row) or "tag" (one per distinct tag)."""
+        """ "image" (one FAB-MAP place per row) or "tag" (one per distinct tag)."""
         return str((self.config.get("fabmap") or {}).get("places", "tag"))
 
     @staticmethod
@@ -418,10 +447,16 @@ class MapIndex:
         lengths = np.array([w.shape[0] for w in self.words], np.int64)
         flat_words = np.concatenate(self.words) if self.words else np.zeros(0, np.int32)
         dims = self.projection.dims
-        flat_keypoints = (np.concatenate(self.keypoints).astype(np.float32, copy=False) if self.keypoints
-                          else np.zeros((0, 2), np.float32))
-        flat_codes = (np.concatenate(self.descriptors).astype(verify.CODE_DTYPE, copy=False) if self.descriptors
-                      else np.zeros((0, dims), verify.CODE_DTYPE))
+        flat_keypoints = (
+            np.concatenate(self.keypoints).astype(np.float32, copy=False)
+            if self.keypoints
+            else np.zeros((0, 2), np.float32)
+        )
+        flat_codes = (
+            np.concatenate(self.descriptors).astype(verify.CODE_DTYPE, copy=False)
+            if self.descriptors
+            else np.zeros((0, dims), verify.CODE_DTYPE)
+        )
         meta = {
             "config": self.config,
             "tags": self.tags,
@@ -448,9 +483,13 @@ class MapIndex:
 
     @classmethod
     def from_bytes(
-        cls, blob: bytes, centroids: np.ndarray, images: dict[int, tuple[np.ndarray, np.ndarray]] | None = None,
-        drop_missing: bool = False, present: Collection[int] | None = None,
-    ) -> "MapIndex":
+        cls,
+        blob: bytes,
+        centroids: np.ndarray,
+        images: dict[int, tuple[np.ndarray, np.ndarray]] | None = None,
+        drop_missing: bool = False,
+        present: Collection[int] | None = None,
+    ) -> MapIndex:
         """Rebuild from ``to_bytes`` output and the (k, 128) float32 vocabulary.
 
         Keypoints and match codes come from the blob itself, or, when ``images`` is
@@ -473,15 +512,20 @@ class MapIndex:
                 projection = verify.MatchProjection.from_bytes(z["projection"].tobytes())
                 meta = json.loads(z["meta"].tobytes().decode())
                 appearance = FabMap.from_bytes(z["fabmap"].tobytes()) if "fabmap" in z.files else None
-                stored = (z["keypoints"], z["match_codes"]) if images is None and all(
-                    name in z.files for name in _MATCHING_MEMBERS) else None
+                stored = (
+                    (z["keypoints"], z["match_codes"])
+                    if images is None and all(name in z.files for name in _MATCHING_MEMBERS)
+                    else None
+                )
             config = meta["config"]
             tags, walks, orders = list(meta["tags"]), list(meta["walks"]), list(meta["orders"])
         except Exception as exc:  # any damage to the blob is one failure to the caller
             raise ValueError(f"index blob is unreadable: {exc!r}") from exc
         centroids = np.ascontiguousarray(centroids, np.float32)
         if centroids.shape[0] != inverted.vocabulary_size:
-            raise ValueError(f"vocabulary has {centroids.shape[0]} words but the index expects {inverted.vocabulary_size}")
+            raise ValueError(
+                f"vocabulary has {centroids.shape[0]} words but the index expects {inverted.vocabulary_size}"
+            )
         if (lengths < 0).any() or int(lengths.sum()) != flat_words.shape[0] or lengths.shape != image_ids.shape:
             raise ValueError(f"word lengths do not split {flat_words.shape[0]} words over {image_ids.shape[0]} images")
         splits = np.cumsum(lengths)[:-1]
@@ -493,11 +537,13 @@ class MapIndex:
             if missing and not drop_missing:
                 raise ValueError(f"image {missing[0]} of the index no longer exists")
         elif images is None:
-            raise ValueError("index blob has no keypoints or match codes (format 1): "
-                             "the images' features are needed to load it")
+            raise ValueError(
+                "index blob has no keypoints or match codes (format 1): the images' features are needed to load it"
+            )
         else:
-            keypoints, descriptors, missing = cls._recomputed_matching(image_ids, words, images, projection,
-                                                                       drop_missing)
+            keypoints, descriptors, missing = cls._recomputed_matching(
+                image_ids, words, images, projection, drop_missing
+            )
         quantizer = vocabulary.Quantizer(centroids, hnsw=bool(config.get("vocabulary", {}).get("hnsw", False)))
         loaded = cls(
             centroids=centroids,
@@ -521,23 +567,30 @@ class MapIndex:
         return loaded
 
     @staticmethod
-    def _stored_matching(stored: tuple[np.ndarray, np.ndarray], splits: np.ndarray, n_words: int,
-                         dims: int) -> tuple[list[np.ndarray], list[np.ndarray]]:
+    def _stored_matching(
+        stored: tuple[np.ndarray, np.ndarray], splits: np.ndarray, n_words: int, dims: int
+    ) -> tuple[list[np.ndarray], list[np.ndarray]]:
         """Per-image views of the blob's flat (M, 2) float32 keypoints and of its (M, d)
         codes (float16, or int8 from earlier versions) widened to float32."""
         flat_keypoints, flat_codes = stored
         if flat_keypoints.dtype != np.float32 or flat_keypoints.shape != (n_words, 2):
-            raise ValueError(f"keypoints are {flat_keypoints.dtype} {flat_keypoints.shape}, expected float32 "
-                             f"({n_words}, 2)")
+            raise ValueError(
+                f"keypoints are {flat_keypoints.dtype} {flat_keypoints.shape}, expected float32 ({n_words}, 2)"
+            )
         if flat_codes.dtype not in verify.CODE_DTYPES or flat_codes.shape != (n_words, dims):
-            raise ValueError(f"match codes are {flat_codes.dtype} {flat_codes.shape}, expected float16 or int8 "
-                             f"({n_words}, {dims})")
+            raise ValueError(
+                f"match codes are {flat_codes.dtype} {flat_codes.shape}, expected float16 or int8 ({n_words}, {dims})"
+            )
         return list(np.split(flat_keypoints, splits)), list(np.split(verify.widened_codes(flat_codes), splits))
 
     @staticmethod
-    def _recomputed_matching(image_ids: np.ndarray, words: list[np.ndarray],
-                             images: dict[int, tuple[np.ndarray, np.ndarray]], projection: verify.MatchProjection,
-                             drop_missing: bool) -> tuple[list[np.ndarray], list[np.ndarray], list[int]]:
+    def _recomputed_matching(
+        image_ids: np.ndarray,
+        words: list[np.ndarray],
+        images: dict[int, tuple[np.ndarray, np.ndarray]],
+        projection: verify.MatchProjection,
+        drop_missing: bool,
+    ) -> tuple[list[np.ndarray], list[np.ndarray], list[int]]:
         """Keypoints and match codes from the images' raw SIFT, and the missing ids."""
         keypoints, descriptors = [], []
         missing: list[int] = []
@@ -570,7 +623,10 @@ def _nanmean(values: np.ndarray) -> float | None:
 
 
 def build_fabmap(
-    words: list[np.ndarray], tags: list[str], n_words: int, config: FabMapConfig = FabMapConfig(),
+    words: list[np.ndarray],
+    tags: list[str],
+    n_words: int,
+    config: FabMapConfig = FabMapConfig(),
     places: str = "image",
 ) -> tuple[FabMap, list[str]]:
     """The FAB-MAP model of a map: the Chow-Liu tree learned from every image's

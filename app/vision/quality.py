@@ -30,8 +30,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-__all__ = ["QualityConfig", "PhotoQuality", "ADVICE", "brightness", "contrast", "blur_effect", "fine_detail",
-           "assess"]
+__all__ = ["QualityConfig", "PhotoQuality", "ADVICE", "brightness", "contrast", "blur_effect", "fine_detail", "assess"]
 
 
 @dataclass(frozen=True)
@@ -71,7 +70,7 @@ ADVICE = {
     "dark": "The photo is too dark. Check that nothing covers the camera, and take another.",
     "blurred": "The photo is blurred. Hold the phone still for a moment, and take another.",
     "little_detail": "The photo shows too little detail. Point the camera along the corridor, "
-                     "not at a wall or the floor, and take another.",
+    "not at a wall or the floor, and take another.",
 }
 
 
@@ -105,8 +104,11 @@ def blur_effect(gray: np.ndarray, window: int = 9) -> float:
             worst = max(worst, 1.0)
             continue
         smoothed = cv2.blur(image, size, borderType=cv2.BORDER_REFLECT)
-        ahead, behind = ((slice(1, None), slice(None)), (slice(None, -1), slice(None))) if axis == 0 else \
-            ((slice(None), slice(1, None)), (slice(None), slice(None, -1)))
+        ahead, behind = (
+            ((slice(1, None), slice(None)), (slice(None, -1), slice(None)))
+            if axis == 0
+            else ((slice(None), slice(1, None)), (slice(None), slice(None, -1)))
+        )
         variation = cv2.absdiff(image[ahead], image[behind])
         kept = cv2.absdiff(smoothed[ahead], smoothed[behind])
         total = cv2.sumElems(variation)[0]
@@ -124,8 +126,9 @@ def fine_detail(octaves: np.ndarray | None) -> float | None:
     return float(np.count_nonzero(octaves == -1)) / octaves.size
 
 
-def assess(gray: np.ndarray, keypoints: int, config: QualityConfig = QualityConfig(),
-           fine: float | None = None) -> PhotoQuality:
+def assess(
+    gray: np.ndarray, keypoints: int, config: QualityConfig = QualityConfig(), fine: float | None = None
+) -> PhotoQuality:
     """The quality of an (H, W) uint8 image that had ``keypoints`` keypoints described,
     ``fine`` of them at the finest scale (``fine_detail``; None: not measured, as for a
     photo upscaled to be described, whose finest scale is the interpolation's)."""
@@ -142,5 +145,11 @@ def assess(gray: np.ndarray, keypoints: int, config: QualityConfig = QualityConf
         problems = ("little_detail",)
     else:
         problems = ()
-    return PhotoQuality(round(level, 1), round(spread, 1), round(blur, 3), int(keypoints),
-                        None if fine is None else round(fine, 3), problems)
+    return PhotoQuality(
+        round(level, 1),
+        round(spread, 1),
+        round(blur, 3),
+        int(keypoints),
+        None if fine is None else round(fine, 3),
+        problems,
+    )

@@ -27,7 +27,6 @@ from dataclasses import asdict, dataclass
 import cv2
 import numpy as np
 
-
 __all__ = [
     "VerifyConfig",
     "MatchProjection",
@@ -91,7 +90,7 @@ class MatchProjection:
         return int(self.basis.shape[1])
 
     @classmethod
-    def fit(cls, descriptors: np.ndarray, dims: int = 64, max_samples: int = 200_000, seed: int = 0) -> "MatchProjection":
+    def fit(cls, descriptors: np.ndarray, dims: int = 64, max_samples: int = 200_000, seed: int = 0) -> MatchProjection:
         """Fit on (N, 128) float32 RootSIFT. With fewer than ``dims`` samples, or
         ``dims >= 128``, the projection is the identity (no reduction)."""
         x = np.asarray(descriptors, np.float32)
@@ -122,7 +121,7 @@ class MatchProjection:
         return buffer.getvalue()
 
     @classmethod
-    def from_bytes(cls, blob: bytes) -> "MatchProjection":
+    def from_bytes(cls, blob: bytes) -> MatchProjection:
         with np.load(io.BytesIO(blob), allow_pickle=False) as z:
             return cls(z["mean"].astype(np.float32), np.ascontiguousarray(z["basis"], np.float32))
 
@@ -158,8 +157,9 @@ def _ratio_keep(best: np.ndarray, second: np.ndarray, ratio: float) -> np.ndarra
     return d_best < (ratio * ratio) * d_second
 
 
-def batch_ratio_matches(query: np.ndarray, references: list[np.ndarray], ratio: float = 0.85,
-                        codes: bool = False) -> list[np.ndarray]:
+def batch_ratio_matches(
+    query: np.ndarray, references: list[np.ndarray], ratio: float = 0.85, codes: bool = False
+) -> list[np.ndarray]:
     """Ratio-test matches of one query against several images.
 
     ``query``: (n, d) unit float32; ``references``: list of (m_i, d) unit float32,
@@ -214,8 +214,12 @@ def homography_inliers(
     dst = np.ascontiguousarray(query_points, dtype=np.float32).reshape(-1, 1, 2)
     try:
         homography, mask = cv2.findHomography(
-            src, dst, METHODS[config.method], config.threshold,
-            maxIters=config.max_iterations, confidence=config.confidence,
+            src,
+            dst,
+            METHODS[config.method],
+            config.threshold,
+            maxIters=config.max_iterations,
+            confidence=config.confidence,
         )
     except cv2.error:
         return 0, None
@@ -246,19 +250,33 @@ def verify_candidates(
         candidate_descriptors = [d[: config.reference_points] for d in candidate_descriptors]
     threads = min(config.workers, len(candidate_keypoints))
     if threads <= 1:
-        return _verify_each(query_keypoints, query_descriptors, candidate_keypoints, candidate_descriptors,
-                            config, codes)
+        return _verify_each(
+            query_keypoints, query_descriptors, candidate_keypoints, candidate_descriptors, config, codes
+        )
     inliers = np.zeros(len(candidate_keypoints), np.int32)
     # Every ``threads``-th candidate to each thread: the best-ranked candidates have the
     # most matches and the longest RANSAC, so interleaving shares the work evenly.
     with ThreadPoolExecutor(max_workers=threads - 1) as pool:
         others = [
-            pool.submit(_verify_each, query_keypoints, query_descriptors, candidate_keypoints[k::threads],
-                        candidate_descriptors[k::threads], config, codes)
+            pool.submit(
+                _verify_each,
+                query_keypoints,
+                query_descriptors,
+                candidate_keypoints[k::threads],
+                candidate_descriptors[k::threads],
+                config,
+                codes,
+            )
             for k in range(1, threads)
         ]
-        inliers[0::threads] = _verify_each(query_keypoints, query_descriptors, candidate_keypoints[0::threads],
-                                           candidate_descriptors[0::threads], config, codes)
+        inliers[0::threads] = _verify_each(
+            query_keypoints,
+            query_descriptors,
+            candidate_keypoints[0::threads],
+            candidate_descriptors[0::threads],
+            config,
+            codes,
+        )
         for k, future in enumerate(others, start=1):
             inliers[k::threads] = future.result()
     return inliers

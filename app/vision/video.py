@@ -251,9 +251,7 @@ def _frames(
         claimed = info.frame_count
         # Containers estimate the count from the duration, so allow a small shortfall.
         if claimed is not None and decoded < 0.98 * claimed - 2 and not _lasted(timestamp + step_s, info, step_s):
-            raise InvalidInput(
-                f"the video stopped after {decoded} of {claimed} frames: truncated or corrupt"
-            )
+            raise InvalidInput(f"the video stopped after {decoded} of {claimed} frames: truncated or corrupt")
     finally:
         capture.release()
 

@@ -13,8 +13,8 @@ each call. Empty clusters are split off large ones as faiss does.
 from __future__ import annotations
 
 import threading
+from collections.abc import Callable
 from dataclasses import asdict, dataclass
-from typing import Callable
 
 import faiss
 import numpy as np
@@ -92,9 +92,7 @@ def _subsample(x: np.ndarray, n_max: int, rng: np.random.Generator) -> np.ndarra
     return np.ascontiguousarray(x[rows])
 
 
-def _update_centroids(
-    x: np.ndarray, labels: np.ndarray, centroids: np.ndarray, rng: np.random.Generator
-) -> np.ndarray:
+def _update_centroids(x: np.ndarray, labels: np.ndarray, centroids: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     """Means of the (n, d) rows per label; empty clusters split a large one."""
     k, dim = centroids.shape
     counts = np.bincount(labels, minlength=k).astype(np.int64)

@@ -12,8 +12,8 @@ from collections.abc import Sequence
 import sqlalchemy as sa
 from alembic import op
 
-revision: str = '0002'
-down_revision: str | None = '0001'
+revision: str = "0002"
+down_revision: str | None = "0001"
 branch_labels: str | Sequence[str] | None = None
 depends_on: str | Sequence[str] | None = None
 
@@ -28,9 +28,15 @@ def upgrade() -> None:
         "message = 'failed' WHERE state IN ('queued', 'running') AND id NOT IN ("
         "SELECT MIN(id) FROM jobs WHERE state IN ('queued', 'running') GROUP BY building_id, kind)"
     )
-    op.create_index('ix_jobs_one_active', 'jobs', ['building_id', 'kind'], unique=True,
-                    sqlite_where=_ACTIVE, postgresql_where=_ACTIVE)
+    op.create_index(
+        "ix_jobs_one_active",
+        "jobs",
+        ["building_id", "kind"],
+        unique=True,
+        sqlite_where=_ACTIVE,
+        postgresql_where=_ACTIVE,
+    )
 
 
 def downgrade() -> None:
-    op.drop_index('ix_jobs_one_active', table_name='jobs', sqlite_where=_ACTIVE, postgresql_where=_ACTIVE)
+    op.drop_index("ix_jobs_one_active", table_name="jobs", sqlite_where=_ACTIVE, postgresql_where=_ACTIVE)

@@ -25,8 +25,8 @@ from collections.abc import Sequence
 
 from alembic import op
 
-revision: str = '0005'
-down_revision: str | None = '0004'
+revision: str = "0005"
+down_revision: str | None = "0004"
 branch_labels: str | Sequence[str] | None = None
 depends_on: str | Sequence[str] | None = None
 
@@ -67,10 +67,13 @@ def _copy_tables(rewrite) -> None:
     if bind.exec_driver_sql("PRAGMA foreign_keys").scalar():
         raise RuntimeError("foreign keys could not be turned off; the tables were not copied")
     for table in TABLES:
-        (sql,) = bind.exec_driver_sql(
-            "SELECT sql FROM sqlite_master WHERE type = 'table' AND name = ?", (table,)).one()
-        indexes = [row[0] for row in bind.exec_driver_sql(
-            "SELECT sql FROM sqlite_master WHERE type = 'index' AND tbl_name = ? AND sql IS NOT NULL", (table,))]
+        (sql,) = bind.exec_driver_sql("SELECT sql FROM sqlite_master WHERE type = 'table' AND name = ?", (table,)).one()
+        indexes = [
+            row[0]
+            for row in bind.exec_driver_sql(
+                "SELECT sql FROM sqlite_master WHERE type = 'index' AND tbl_name = ? AND sql IS NOT NULL", (table,)
+            )
+        ]
         count = bind.exec_driver_sql(f'SELECT count(*) FROM "{table}"').scalar()
         created = rewrite(table, sql)
         name_at = created.index("(")

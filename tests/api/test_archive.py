@@ -81,15 +81,17 @@ def source(tmp_path_factory) -> Source:
 @pytest.fixture
 def target(settings_factory, make_client):
     """A second app on its own SQLite file; ``target(**settings)`` for other limits."""
+
     def make(**overrides):
         return make_client(settings_factory(**overrides))
 
     return make
 
 
-def _import(client: TestClient, archive: bytes, **data) -> "object":
-    return client.post("/v1/buildings/import", files={"archive": ("b.zip", archive, "application/zip")},
-                       data=data, headers=HEADERS)
+def _import(client: TestClient, archive: bytes, **data) -> object:
+    return client.post(
+        "/v1/buildings/import", files={"archive": ("b.zip", archive, "application/zip")}, data=data, headers=HEADERS
+    )
 
 
 def _members(archive: bytes) -> tuple[dict, dict[str, bytes]]:
@@ -110,22 +112,26 @@ def _zip(manifest: dict | bytes | None, members: dict[str, bytes]) -> bytes:
 
 def _relisted(manifest: dict, members: dict[str, bytes]) -> dict:
     """The manifest with its ``files`` table recomputed, so only the intended fault remains."""
-    manifest["files"] = {name: {"size": len(data), "sha256": hashlib.sha256(data).hexdigest()}
-                         for name, data in members.items()}
+    manifest["files"] = {
+        name: {"size": len(data), "sha256": hashlib.sha256(data).hexdigest()} for name, data in members.items()
+    }
     return manifest
 
 
 def test_export_is_one_zip_with_manifest_images_features_and_index(source):
     assert source.response_headers["content-type"] == "application/zip"
-    assert source.response_headers["content-disposition"] == \
-        f'attachment; filename="wayfinder-building-{source.building_id}-export-tower.zip"'
+    assert (
+        source.response_headers["content-disposition"]
+        == f'attachment; filename="wayfinder-building-{source.building_id}-export-tower.zip"'
+    )
     manifest, members = _members(source.archive)
     assert manifest["format"] == "wayfinder.building" and manifest["format_version"] == 1
     assert manifest["building"]["name"] == "Export Tower"
-    assert manifest["graph"] == {**graph_for(source.info.tags),
-                                 "nodes": [{**n, "x": None, "y": None} for n in graph_for(source.info.tags)["nodes"]],
-                                 "edges": [{**e, "via": "walk", "bidirectional": True}
-                                           for e in graph_for(source.info.tags)["edges"]]}
+    assert manifest["graph"] == {
+        **graph_for(source.info.tags),
+        "nodes": [{**n, "x": None, "y": None} for n in graph_for(source.info.tags)["nodes"]],
+        "edges": [{**e, "via": "walk", "bidirectional": True} for e in graph_for(source.info.tags)["edges"]],
+    }
     assert len(manifest["images"]) == 6
     for image in manifest["images"]:
         content = members[image["content"]]
@@ -149,16 +155,29 @@ def test_import_into_another_database_answers_localize_identically(source, targe
         # Another building first, so the imported images get other ids than in the source.
         other_id = client.post("/v1/buildings", json={"name": "Other"}, headers=HEADERS).json()["id"]
         client.put(f"/v1/buildings/{other_id}/graph", json=graph_for(["lobby"]), headers=HEADERS)
-        files = [("files", (f"o{i}.jpg", scenes.encode_jpeg(image), "image/jpeg"))
-                 for i, image in enumerate(scenes.sequence(scenes.place_texture(4), 1, 3))]
-        assert client.post(f"/v1/buildings/{other_id}/images", files=files, data={"tag": "lobby"},
-                           headers=HEADERS).status_code == 201
+        files = [
+            ("files", (f"o{i}.jpg", scenes.encode_jpeg(image), "image/jpeg"))
+            for i, image in enumerate(scenes.sequence(scenes.place_texture(4), 1, 3))
+        ]
+        assert (
+            client.post(
+                f"/v1/buildings/{other_id}/images", files=files, data={"tag": "lobby"}, headers=HEADERS
+            ).status_code
+            == 201
+        )
 
         response = _import(client, source.archive)
         assert response.status_code == 201, response.text
         body = response.json()
-        assert body == {"id": body["id"], "name": "Export Tower", "image_count": 6, "node_count": 3,
-                        "index_version": 1, "vocabulary_size": 50, "source_name": "Export Tower"}
+        assert body == {
+            "id": body["id"],
+            "name": "Export Tower",
+            "image_count": 6,
+            "node_count": 3,
+            "index_version": 1,
+            "vocabulary_size": 50,
+            "source_name": "Export Tower",
+        }
         new_id = body["id"]
         described = client.get(f"/v1/buildings/{new_id}", headers=HEADERS).json()
         assert described["index"]["state"] == "ready" and described["index"]["version"] == 1
@@ -166,8 +185,9 @@ def test_import_into_another_database_answers_localize_identically(source, targe
         sha_of_id = _sha_of_id(client, new_id)
         assert set(sha_of_id.values()) == set(source.sha_of_id.values())
         old_id_of = {sha: image_id for image_id, sha in source.sha_of_id.items()}
-        assert all(old_id_of[sha] != image_id for image_id, sha in sha_of_id.items()), \
+        assert all(old_id_of[sha] != image_id for image_id, sha in sha_of_id.items()), (
             "the test needs every image to get another id than in the source"
+        )
         assert _answers(client, new_id, source.queries, sha_of_id) == source.answers
         graph = client.get(f"/v1/buildings/{new_id}/graph", headers=HEADERS).json()
         assert [n["tag"] for n in graph["nodes"]] == source.info.tags
@@ -200,7 +220,8 @@ def _tamper(source: Source) -> list[tuple[str, bytes, int, str]]:
     manifest, members = _members(source.archive)
     first = manifest["images"][0]
     cases: list[tuple[str, bytes, int, str]] = [
-        ("not a zip", b"PK\x03\x04 certainly not a zip", 422, "not a readable zip")]
+        ("not a zip", b"PK\x03\x04 certainly not a zip", 422, "not a readable zip")
+    ]
 
     def case(label: str, status: int, fragment: str, edit: Callable[[dict, dict[str, bytes]], object]) -> None:
         m, z = json.loads(json.dumps(manifest)), dict(members)
@@ -214,8 +235,12 @@ def _tamper(source: Source) -> list[tuple[str, bytes, int, str]]:
     case("manifest without building", 422, "building: Field required", lambda m, z: m.pop("building"))
     case("parent path member", 422, "'../evil.txt'", lambda m, z: z.update({"../evil.txt": b"x"}))
     case("absolute path member", 422, "'/etc/passwd'", lambda m, z: z.update({"/etc/passwd": b"x"}))
-    case("manifest names a path outside", 422, "not a safe relative member path",
-         lambda m, z: m["images"][0].update(content="../../etc/passwd"))
+    case(
+        "manifest names a path outside",
+        422,
+        "not a safe relative member path",
+        lambda m, z: m["images"][0].update(content="../../etc/passwd"),
+    )
     case("member not listed", 422, "'extra.bin' is not listed", lambda m, z: z.update({"extra.bin": b"x"}))
     case("listed member missing", 422, "is missing", lambda m, z: z.__delitem__(first["content"]))
 
@@ -225,10 +250,13 @@ def _tamper(source: Source) -> list[tuple[str, bytes, int, str]]:
         z[first["content"]] = bytes(data)
 
     case("image bytes changed", 422, "checksum mismatch", flip_byte)
-    case("graph edge with zero steps", 422, "steps must be > 0",
-         lambda m, z: m["graph"]["edges"][0].update(steps=0))
-    case("graph edge to an unknown tag", 422, "unknown tag 'nowhere'",
-         lambda m, z: m["graph"]["edges"][0].update(to="nowhere"))
+    case("graph edge with zero steps", 422, "steps must be > 0", lambda m, z: m["graph"]["edges"][0].update(steps=0))
+    case(
+        "graph edge to an unknown tag",
+        422,
+        "unknown tag 'nowhere'",
+        lambda m, z: m["graph"]["edges"][0].update(to="nowhere"),
+    )
     case("image tag not in the graph", 422, "images[0]: tag 'attic'", lambda m, z: m["images"][0].update(tag="attic"))
 
     def drop_image(m: dict, z: dict[str, bytes]) -> None:
@@ -237,8 +265,12 @@ def _tamper(source: Source) -> list[tuple[str, bytes, int, str]]:
             z.pop(name)
         _relisted(m, z)
 
-    case("index refers to a missing image", 422, f"image {first['source_id']} of the index has no stored features",
-         drop_image)
+    case(
+        "index refers to a missing image",
+        422,
+        f"image {first['source_id']} of the index has no stored features",
+        drop_image,
+    )
 
     def truncate_keypoints(m: dict, z: dict[str, bytes]) -> None:
         name = first["features"]["keypoints"]
@@ -278,19 +310,43 @@ def _tamper(source: Source) -> list[tuple[str, bytes, int, str]]:
         arrays["words"] = arrays["words"].copy()
         arrays["words"][0] = 50  # image 0's first word; the 50 words are 0..49
 
-    case("index has fewer tags than images", 422, "index: 5 tags for 6 images",
-         edit_blob_meta(lambda meta: meta["tags"].pop()))
-    case("index tags disagree with the manifest", 422, "is tagged 'place-2' in the index but 'place-0'",
-         edit_blob_meta(lambda meta: meta["tags"].__setitem__(0, "place-2")))
-    case("index word id past the vocabulary", 422, "row 0 has word ids outside the 50-word vocabulary",
-         edit_blob(word_past_the_vocabulary))
-    case("index calibration unusable", 422, "cannot answer a test query",
-         edit_blob_meta(lambda meta: meta.update(calibration={"verified": 5, "unverified": 5})))
+    case(
+        "index has fewer tags than images",
+        422,
+        "index: 5 tags for 6 images",
+        edit_blob_meta(lambda meta: meta["tags"].pop()),
+    )
+    case(
+        "index tags disagree with the manifest",
+        422,
+        "is tagged 'place-2' in the index but 'place-0'",
+        edit_blob_meta(lambda meta: meta["tags"].__setitem__(0, "place-2")),
+    )
+    case(
+        "index word id past the vocabulary",
+        422,
+        "row 0 has word ids outside the 50-word vocabulary",
+        edit_blob(word_past_the_vocabulary),
+    )
+    case(
+        "index calibration unusable",
+        422,
+        "cannot answer a test query",
+        edit_blob_meta(lambda meta: meta.update(calibration={"verified": 5, "unverified": 5})),
+    )
     kp = first["features"]["keypoints"]
-    case("member larger than it declares", 422, f"archive member '{kp}' is corrupt",
-         lambda m, z: _lying_sizes(_zip(m, z), kp, len(z[kp]) - 8))
-    case("member smaller than it declares", 422, f"archive member '{kp}' holds",
-         lambda m, z: _lying_sizes(_zip(m, z), kp, len(z[kp]) + 8))
+    case(
+        "member larger than it declares",
+        422,
+        f"archive member '{kp}' is corrupt",
+        lambda m, z: _lying_sizes(_zip(m, z), kp, len(z[kp]) - 8),
+    )
+    case(
+        "member smaller than it declares",
+        422,
+        f"archive member '{kp}' holds",
+        lambda m, z: _lying_sizes(_zip(m, z), kp, len(z[kp]) + 8),
+    )
     return cases
 
 
@@ -314,7 +370,7 @@ def _lying_sizes(archive: bytes, name: str, declared: int) -> bytes:
     position = data.find(b"PK\x01\x02")
     while position != -1:
         (name_length,) = struct.unpack_from("<H", data, position + 28)
-        if data[position + 46:position + 46 + name_length].decode() == name:
+        if data[position + 46 : position + 46 + name_length].decode() == name:
             struct.pack_into("<I", data, position + 24, declared)
             return bytes(data)
         position = data.find(b"PK\x01\x02", position + 4)
@@ -344,8 +400,15 @@ def test_untrained_building_round_trips_without_an_index(target):
         building_id = client.post("/v1/buildings", json={"name": "Draft"}, headers=HEADERS).json()["id"]
         client.put(f"/v1/buildings/{building_id}/graph", json=graph_for(["a", "b"]), headers=HEADERS)
         png = scenes.encode_png(scenes.view(scenes.place_texture(8), 2)[0])
-        assert client.post(f"/v1/buildings/{building_id}/images", files=[("files", ("a.png", png, "image/png"))],
-                           data={"tag": "a", "walk": "w", "order": "7"}, headers=HEADERS).status_code == 201
+        assert (
+            client.post(
+                f"/v1/buildings/{building_id}/images",
+                files=[("files", ("a.png", png, "image/png"))],
+                data={"tag": "a", "walk": "w", "order": "7"},
+                headers=HEADERS,
+            ).status_code
+            == 201
+        )
         exported = client.get(f"/v1/buildings/{building_id}/export", headers=HEADERS)
         manifest, members = _members(exported.content)
         assert manifest["index"] is None and manifest["images"][0]["content"] == "images/000000.png"
@@ -386,8 +449,9 @@ def _round_trip(settings: Settings, building_id: int, info: TrainedBuilding, tar
         assert _answers(client, new_id, queries, _sha_of_id(client, new_id)) == before
 
 
-def test_a_building_whose_index_its_stored_features_do_not_rebuild_exports_and_imports(target, settings_factory,
-                                                                                      make_client):
+def test_a_building_whose_index_its_stored_features_do_not_rebuild_exports_and_imports(
+    target, settings_factory, make_client
+):
     # Each of these exported an archive that no import accepted: an image deleted since the
     # training (still in the stored index); a tiny frame described again the map's way; the
     # features analysed again by a full training that has not finished.
@@ -442,12 +506,21 @@ def test_manifest_fields_that_disagree_with_the_archive_are_refused(source: Sour
         m["images"].append({**m["images"][0], "source_id": max(i["source_id"] for i in m["images"]) + 1000})
 
     cases = [
-        ("byte_size off by one", edited(lambda m: m["images"][0].update(byte_size=first["byte_size"] + 1)),
-         "do not match its byte_size/sha256"),
-        ("sha256 of other bytes", edited(lambda m: m["images"][0].update(sha256=hashlib.sha256(b"other").hexdigest())),
-         "do not match its byte_size/sha256"),
-        ("n_keypoints off by one", edited(lambda m: m["images"][0]["features"].update(
-            n_keypoints=first["features"]["n_keypoints"] + 1)), "n_keypoints says"),
+        (
+            "byte_size off by one",
+            edited(lambda m: m["images"][0].update(byte_size=first["byte_size"] + 1)),
+            "do not match its byte_size/sha256",
+        ),
+        (
+            "sha256 of other bytes",
+            edited(lambda m: m["images"][0].update(sha256=hashlib.sha256(b"other").hexdigest())),
+            "do not match its byte_size/sha256",
+        ),
+        (
+            "n_keypoints off by one",
+            edited(lambda m: m["images"][0]["features"].update(n_keypoints=first["features"]["n_keypoints"] + 1)),
+            "n_keypoints says",
+        ),
         ("same bytes twice", edited(twice), "the same bytes as images[0]"),
         ("boolean format_version", edited(lambda m: m.update(format_version=True)), "unknown format_version True"),
     ]

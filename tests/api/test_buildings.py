@@ -13,18 +13,21 @@ def test_health_names_buildings_whose_index_is_unavailable_without_the_reason(ap
     assert body == {"status": "degraded", "unavailable_buildings": [7]}
 
 
-@pytest.mark.parametrize("method,path", [
-    ("get", "/v1/buildings"),
-    ("post", "/v1/buildings"),
-    ("get", "/v1/buildings/1"),
-    ("delete", "/v1/buildings/1"),
-    ("put", "/v1/buildings/1/graph"),
-    ("get", "/v1/buildings/1/graph"),
-    ("post", "/v1/buildings/1/images"),
-    ("get", "/v1/buildings/1/images"),
-    ("post", "/v1/buildings/1/train"),
-    ("get", "/v1/jobs/1"),
-])
+@pytest.mark.parametrize(
+    "method,path",
+    [
+        ("get", "/v1/buildings"),
+        ("post", "/v1/buildings"),
+        ("get", "/v1/buildings/1"),
+        ("delete", "/v1/buildings/1"),
+        ("put", "/v1/buildings/1/graph"),
+        ("get", "/v1/buildings/1/graph"),
+        ("post", "/v1/buildings/1/images"),
+        ("get", "/v1/buildings/1/images"),
+        ("post", "/v1/buildings/1/train"),
+        ("get", "/v1/jobs/1"),
+    ],
+)
 @pytest.mark.parametrize("headers", [{}, {"Authorization": "Bearer wrong"}, {"Authorization": "Basic abc"}])
 def test_admin_routes_need_the_token(app_client, method, path, headers):
     response = getattr(app_client, method)(path, headers=headers)
@@ -66,8 +69,9 @@ def test_duplicate_name_is_409_and_bad_body_is_422(app_client, admin_headers):
     missing = app_client.post("/v1/buildings", json={}, headers=admin_headers)
     assert missing.status_code == 422
     assert "name" in missing.json()["detail"]
-    not_json = app_client.post("/v1/buildings", content=b"{", headers={**admin_headers,
-                                                                      "Content-Type": "application/json"})
+    not_json = app_client.post(
+        "/v1/buildings", content=b"{", headers={**admin_headers, "Content-Type": "application/json"}
+    )
     assert not_json.status_code == 422
 
 
@@ -130,15 +134,19 @@ def test_two_deletes_at_once_answer_one_204_and_404s(settings_factory, admin_hea
     assert sorted(a.status_code for a in answers) == [204, 404, 404, 404], [a.text for a in answers]
 
 
-@pytest.mark.parametrize("same", ["Cafe\u0301 Tower", "Caf\u00e9 Tower\u200b", "\ufeffCaf\u00e9 Tower", " Caf\u00e9 Tower\u2060 "])
+@pytest.mark.parametrize(
+    "same", ["Cafe\u0301 Tower", "Caf\u00e9 Tower\u200b", "\ufeffCaf\u00e9 Tower", " Caf\u00e9 Tower\u2060 "]
+)
 def test_a_name_that_only_looks_different_is_the_same_building(app_client, admin_headers, same):
     assert app_client.post("/v1/buildings", json={"name": "Caf\u00e9 Tower"}, headers=admin_headers).status_code == 201
     again = app_client.post("/v1/buildings", json={"name": same}, headers=admin_headers)
     assert again.status_code == 409 and "already exists" in again.json()["detail"]
 
 
-@pytest.mark.parametrize("name, detail", [("\u200b", "building name must not be empty"),
-                                          ("Tower\x00", "contains the control character U+0000")])
+@pytest.mark.parametrize(
+    "name, detail",
+    [("\u200b", "building name must not be empty"), ("Tower\x00", "contains the control character U+0000")],
+)
 def test_an_invisible_or_control_character_name_is_refused(app_client, admin_headers, name, detail):
     refused = app_client.post("/v1/buildings", json={"name": name}, headers=admin_headers)
     assert refused.status_code == 422 and detail in refused.json()["detail"]

@@ -34,8 +34,7 @@ def test_retraining_while_four_clients_localize_switches_version_once(settings_f
         building_id, info = build_trained(admin, admin_headers, views_per_place=3)
         with LocalizeClients([url] * 4, building_id, _query_files(info, 6)) as load:
             _wait_until(lambda: all(len(a) >= 2 for a in load.answers))
-            job = admin.post(f"/v1/buildings/{building_id}/train", json={"vocabulary_size": 60},
-                             headers=admin_headers)
+            job = admin.post(f"/v1/buildings/{building_id}/train", json={"vocabulary_size": 60}, headers=admin_headers)
             assert job.status_code == 202, job.text
             done = wait_for_job(admin, job.json()["job_id"], admin_headers)
             assert done["state"] == "succeeded" and done["result"]["version"] == 2
@@ -54,14 +53,20 @@ def test_retraining_while_four_clients_localize_switches_version_once(settings_f
 def test_two_trainings_requested_at_once_one_runs(settings_factory, admin_headers):
     with live_server(settings_factory()) as (url, _app), httpx.Client(base_url=url, timeout=60) as admin:
         building_id, _ = build_trained(admin, admin_headers)
-        answers = at_once(url, 4, lambda client: client.post(f"/v1/buildings/{building_id}/train",
-                                                             json={"vocabulary_size": 40}, headers=admin_headers))
+        answers = at_once(
+            url,
+            4,
+            lambda client: client.post(
+                f"/v1/buildings/{building_id}/train", json={"vocabulary_size": 40}, headers=admin_headers
+            ),
+        )
         assert sorted(a.status_code for a in answers) == [202, 409, 409, 409], [a.text for a in answers]
         jobs = admin.get(f"/v1/buildings/{building_id}", headers=admin_headers)
         assert jobs.status_code == 200
         # Wait for the one job; then there must be exactly two training jobs in all.
-        _wait_until(lambda: admin.get(f"/v1/buildings/{building_id}", headers=admin_headers)
-                    .json()["index"].get("version") == 2)
+        _wait_until(
+            lambda: admin.get(f"/v1/buildings/{building_id}", headers=admin_headers).json()["index"].get("version") == 2
+        )
 
 
 def _orphans(database_url: str) -> dict[str, int]:
@@ -73,7 +78,7 @@ def _orphans(database_url: str) -> dict[str, int]:
         "vocabularies": "SELECT COUNT(*) FROM vocabularies WHERE building_id NOT IN (SELECT id FROM buildings)",
         "indexes": "SELECT COUNT(*) FROM indexes WHERE building_id NOT IN (SELECT id FROM buildings)",
         "jobs": "SELECT COUNT(*) FROM jobs WHERE building_id IS NOT NULL "
-                "AND building_id NOT IN (SELECT id FROM buildings)",
+        "AND building_id NOT IN (SELECT id FROM buildings)",
     }
     engine = create_engine_from_url(database_url)
     try:
@@ -90,11 +95,13 @@ def test_deleting_a_building_while_queried_and_trained(settings_factory, admin_h
         keep_id, _ = build_trained(admin, admin_headers, name="Kept Tower")
         with LocalizeClients([url] * 3, building_id, _query_files(info, 4)) as load:
             _wait_until(lambda: all(len(a) >= 1 for a in load.answers))
-            job = admin.post(f"/v1/buildings/{building_id}/train", json={"vocabulary_size": 60},
-                             headers=admin_headers)
+            job = admin.post(f"/v1/buildings/{building_id}/train", json={"vocabulary_size": 60}, headers=admin_headers)
             assert job.status_code == 202
-            _wait_until(lambda: admin.get(f"/v1/jobs/{job.json()['job_id']}", headers=admin_headers)
-                        .json().get("state") != "queued")
+            _wait_until(
+                lambda: (
+                    admin.get(f"/v1/jobs/{job.json()['job_id']}", headers=admin_headers).json().get("state") != "queued"
+                )
+            )
             deleted = admin.delete(f"/v1/buildings/{building_id}", headers=admin_headers)
             assert deleted.status_code == 204, deleted.text
             seen = [len(a) for a in load.answers]
@@ -103,8 +110,9 @@ def test_deleting_a_building_while_queried_and_trained(settings_factory, admin_h
         _wait_until(lambda: admin.get(f"/v1/jobs/{job.json()['job_id']}", headers=admin_headers).status_code == 404)
         time.sleep(0.5)
         assert admin.get(f"/v1/buildings/{building_id}", headers=admin_headers).status_code == 404
-        after = admin.post(f"/v1/buildings/{building_id}/localize",
-                           files={"image": ("q.jpg", _query_files(info, 1)[0], "image/jpeg")})
+        after = admin.post(
+            f"/v1/buildings/{building_id}/localize", files={"image": ("q.jpg", _query_files(info, 1)[0], "image/jpeg")}
+        )
         assert after.status_code == 404 and "does not exist" in after.json()["detail"]
         # The other building is untouched and a new training of it works.
         job = admin.post(f"/v1/buildings/{keep_id}/train", json={"vocabulary_size": 40}, headers=admin_headers)
@@ -117,7 +125,8 @@ def test_deleting_a_building_while_queried_and_trained(settings_factory, admin_h
     assert set(statuses) <= {200, 404}, statuses
     assert statuses[404] >= 3
     assert _orphans(settings.database_url) == dict.fromkeys(
-        ["nodes", "edges", "images", "image_features", "vocabularies", "indexes", "jobs"], 0)
+        ["nodes", "edges", "images", "image_features", "vocabularies", "indexes", "jobs"], 0
+    )
 
 
 def test_past_the_queue_depth_localize_sheds_with_503_and_retry_after(settings_factory, admin_headers):
@@ -133,8 +142,10 @@ def test_past_the_queue_depth_localize_sheds_with_503_and_retry_after(settings_f
             with httpx.Client(base_url=url, timeout=60) as client:
                 barrier.wait()
                 for k in range(3):
-                    response = client.post(f"/v1/buildings/{building_id}/localize",
-                                           files={"image": ("q.jpg", photos[(i + k) % 3], "image/jpeg")})
+                    response = client.post(
+                        f"/v1/buildings/{building_id}/localize",
+                        files={"image": ("q.jpg", photos[(i + k) % 3], "image/jpeg")},
+                    )
                     with lock:
                         results.append(response)
 
@@ -162,22 +173,26 @@ def test_a_shed_localize_request_leaves_its_photos_unread(settings_factory, admi
     settings = settings_factory(cpu_workers=1, max_queue_depth=0)
     photo = b"\xff\xd8\xff" + bytes(8 * 1024 * 1024)
     # Built before tracing starts, so that only the server's allocations are counted.
-    part = b'--b\r\nContent-Disposition: form-data; name="images"; filename="p.jpg"\r\n' \
-           b"Content-Type: image/jpeg\r\n\r\n" + photo + b"\r\n"
+    part = (
+        b'--b\r\nContent-Disposition: form-data; name="images"; filename="p.jpg"\r\n'
+        b"Content-Type: image/jpeg\r\n\r\n" + photo + b"\r\n"
+    )
     body = part + part + b"--b--\r\n"
 
     def in_chunks():  # whole, httpx would join the body into one more copy under the trace
         for start in range(0, len(body), 65536):
-            yield body[start:start + 65536]
+            yield body[start : start + 65536]
 
     with live_server(settings) as (url, app), httpx.Client(base_url=url, timeout=60) as client:
         building_id, _ = build_trained(client, admin_headers)
         with app.state.admission.admit():  # the only slot, and no queue behind it
             tracemalloc.start()
             try:
-                response = client.post(f"/v1/buildings/{building_id}/localize", content=in_chunks(),
-                                       headers={"Content-Type": "multipart/form-data; boundary=b",
-                                                "Content-Length": str(len(body))})
+                response = client.post(
+                    f"/v1/buildings/{building_id}/localize",
+                    content=in_chunks(),
+                    headers={"Content-Type": "multipart/form-data; boundary=b", "Content-Length": str(len(body))},
+                )
                 _, peak = tracemalloc.get_traced_memory()
             finally:
                 tracemalloc.stop()
@@ -195,8 +210,9 @@ def test_per_client_rate_limit_answers_429(settings_factory, admin_headers):
         photo = _query_files(info, 1)[0]
         statuses = []
         for _ in range(3):
-            response = admin.post(f"/v1/buildings/{building_id}/localize",
-                                  files={"image": ("q.jpg", photo, "image/jpeg")})
+            response = admin.post(
+                f"/v1/buildings/{building_id}/localize", files={"image": ("q.jpg", photo, "image/jpeg")}
+            )
             statuses.append(response.status_code)
         assert statuses == [200, 200, 429]
         assert response.json()["error"] == "rate_limited"
@@ -210,27 +226,48 @@ def test_an_upload_racing_its_buildings_delete_is_a_404_not_a_500(settings_facto
     # a walk's was a 500, an image's a 409 "another upload stored the same image".
     photo = scenes.encode_jpeg(scenes.view(scenes.place_texture(5, (320, 240)), 1)[0])
     uploads = {
-        "walk": lambda b: (lambda c: c.post(f"/v1/buildings/{b}/walks", data={"tag": "a"}, headers=admin_headers,
-                                            files=[("files", ("f.jpg", photo, "image/jpeg"))])),
-        "image": lambda b: (lambda c: c.post(f"/v1/buildings/{b}/images", data={"tag": "a"}, headers=admin_headers,
-                                             files=[("files", ("f.jpg", photo, "image/jpeg"))])),
+        "walk": lambda b: (
+            lambda c: c.post(
+                f"/v1/buildings/{b}/walks",
+                data={"tag": "a"},
+                headers=admin_headers,
+                files=[("files", ("f.jpg", photo, "image/jpeg"))],
+            )
+        ),
+        "image": lambda b: (
+            lambda c: c.post(
+                f"/v1/buildings/{b}/images",
+                data={"tag": "a"},
+                headers=admin_headers,
+                files=[("files", ("f.jpg", photo, "image/jpeg"))],
+            )
+        ),
     }
     seen: Counter = Counter()
     with live_server(settings_factory(run_jobs=False)) as (url, _app), httpx.Client(base_url=url, timeout=60) as admin:
         for round_ in range(6):
             for kind, upload in uploads.items():
-                building_id = admin.post("/v1/buildings", json={"name": f"{kind} {round_}"},
-                                         headers=admin_headers).json()["id"]
-                admin.put(f"/v1/buildings/{building_id}/graph", json={"nodes": [{"tag": "a", "name": "A"}]},
-                          headers=admin_headers)
-                actions = [lambda c: c.delete(f"/v1/buildings/{building_id}", headers=admin_headers),
-                           upload(building_id)]
+                building_id = admin.post(
+                    "/v1/buildings", json={"name": f"{kind} {round_}"}, headers=admin_headers
+                ).json()["id"]
+                admin.put(
+                    f"/v1/buildings/{building_id}/graph",
+                    json={"nodes": [{"tag": "a", "name": "A"}]},
+                    headers=admin_headers,
+                )
+                actions = [
+                    lambda c: c.delete(f"/v1/buildings/{building_id}", headers=admin_headers),
+                    upload(building_id),
+                ]
                 answers = at_once_each(url, actions)
                 assert answers[0].status_code == 204, answers[0].text
                 assert answers[1].status_code in (201, 202, 404, 422), (kind, answers[1].text)
                 if answers[1].status_code == 404:
-                    assert "does not exist" in answers[1].text or "deleted" in answers[1].text or \
-                        "not a node" in answers[1].text, answers[1].text
+                    assert (
+                        "does not exist" in answers[1].text
+                        or "deleted" in answers[1].text
+                        or "not a node" in answers[1].text
+                    ), answers[1].text
                 seen[(kind, answers[1].status_code)] += 1
                 assert admin.get(f"/v1/buildings/{building_id}", headers=admin_headers).status_code == 404
     assert sum(seen.values()) == 12, seen

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from app.evaluation.coverage import CoverageConfig, _flags, PlaceCoverage, Confusion
+from app.evaluation.coverage import Confusion, CoverageConfig, PlaceCoverage, _flags
 
 
 def test_coverage_lists_every_place_with_figures_and_flags(trained_building):
@@ -28,8 +28,9 @@ def test_coverage_self_localizes_with_enough_images(app_client, admin_headers):
     from tests.conftest import build_trained
 
     building_id, info = build_trained(app_client, admin_headers, views_per_place=8)
-    body = app_client.get(f"/v1/buildings/{building_id}/coverage", params={"per_place": 4},
-                          headers=admin_headers).json()
+    body = app_client.get(
+        f"/v1/buildings/{building_id}/coverage", params={"per_place": 4}, headers=admin_headers
+    ).json()
     for place in body["places"]:
         assert place["sampled"] == 4
         assert place["self_localization"] == 1.0, place
@@ -41,8 +42,9 @@ def test_coverage_leaves_out_images_deleted_since_training(trained_building):
     client, building_id, info = trained_building
     for image_id in info.images["place-0"]:
         assert client.delete(f"/v1/buildings/{building_id}/images/{image_id}", headers=info.headers).status_code == 204
-    places = {p["tag"]: p for p in client.get(f"/v1/buildings/{building_id}/coverage",
-                                              headers=info.headers).json()["places"]}
+    places = {
+        p["tag"]: p for p in client.get(f"/v1/buildings/{building_id}/coverage", headers=info.headers).json()["places"]
+    }
     # The serving index still matches them from memory; the report counted them as mapped.
     assert places["place-0"]["images"] == 0 and places["place-0"]["sampled"] == 0
     assert "place-0 has 0 images; add at least 5" in places["place-0"]["flags"]
@@ -88,9 +90,17 @@ def test_coverage_takes_a_compute_slot_and_one_thread(settings_factory, make_cli
 
 def test_flags_name_the_place_and_the_share():
     config = CoverageConfig()
-    place = PlaceCoverage("basement3/lefteatspace_east", images=1, walks=1, mean_features=300.0, sampled=0,
-                          self_localization=None)
+    place = PlaceCoverage(
+        "basement3/lefteatspace_east", images=1, walks=1, mean_features=300.0, sampled=0, self_localization=None
+    )
     assert _flags(place, config) == ["basement3/lefteatspace_east has 1 image; add at least 4"]
-    place = PlaceCoverage("floor10/hallway", images=30, walks=2, mean_features=400.0, sampled=10,
-                          self_localization=0.7, confused_with=[Confusion("floor11/hallway", 3, 0.3)])
+    place = PlaceCoverage(
+        "floor10/hallway",
+        images=30,
+        walks=2,
+        mean_features=400.0,
+        sampled=10,
+        self_localization=0.7,
+        confused_with=[Confusion("floor11/hallway", 3, 0.3)],
+    )
     assert _flags(place, config) == ["floor10/hallway is confused with floor11/hallway in 30% of cases"]

@@ -38,19 +38,33 @@ LEAKS = re.compile(
     re.IGNORECASE,
 )
 
+
 @pytest.fixture
 def seeded(settings_factory, make_client, admin_headers) -> dict[str, Any]:
     with make_client(settings_factory()) as client:
         building_id, info = build_trained(client, admin_headers)
         extra = client.post(
-            f"/v1/buildings/{building_id}/images", headers=admin_headers, data={"tag": info.tags[0]},
-            files=[("files", ("extra.jpg", scenes.encode_jpeg(scenes.view(info.textures[info.tags[0]], 99)[0]),
-                              "image/jpeg"))],
+            f"/v1/buildings/{building_id}/images",
+            headers=admin_headers,
+            data={"tag": info.tags[0]},
+            files=[
+                (
+                    "files",
+                    ("extra.jpg", scenes.encode_jpeg(scenes.view(info.textures[info.tags[0]], 99)[0]), "image/jpeg"),
+                )
+            ],
         ).json()["images"][0]["id"]
         spare = client.post("/v1/buildings", json={"name": "Spare"}, headers=admin_headers).json()["id"]
     jpeg = scenes.encode_jpeg(scenes.view(info.textures[info.tags[1]], 7)[0])
-    return {"building": building_id, "spare": spare, "image": info.images[info.tags[0]][0], "extra": extra,
-            "job": info.job["id"], "tags": info.tags, "jpeg": jpeg}
+    return {
+        "building": building_id,
+        "spare": spare,
+        "image": info.images[info.tags[0]][0],
+        "extra": extra,
+        "job": info.job["id"],
+        "tags": info.tags,
+        "jpeg": jpeg,
+    }
 
 
 @pytest.fixture
@@ -90,7 +104,9 @@ def fuzz_schema(seeded, settings_factory):
             return st.just(body)
         variants = [body]
         if operation.path.endswith("/localize"):
-            variants += [{**body, key: [jpeg] if key == "images" else jpeg} for key in ("images", "image") if key in body]
+            variants += [
+                {**body, key: [jpeg] if key == "images" else jpeg} for key in ("images", "image") if key in body
+            ]
         elif operation.path.endswith("/images") and "files" in body:
             variants.append({**body, "files": [jpeg], "tag": seeded["tags"][1]})
         return st.sampled_from(variants)
@@ -121,19 +137,30 @@ def test_fuzz_no_server_error(fuzz_schema, seeded, admin_headers):
     max_examples = max(4, round(TARGET_CASES / len(operations)))
     for operation in operations:
 
-        @settings(max_examples=max_examples, deadline=None, derandomize=True, database=None,
-                  suppress_health_check=list(HealthCheck), phases=[Phase.explicit, Phase.generate])
+        @settings(
+            max_examples=max_examples,
+            deadline=None,
+            derandomize=True,
+            database=None,
+            suppress_health_check=list(HealthCheck),
+            phases=[Phase.explicit, Phase.generate],
+        )
         @given(case=_strategy(operation))
         def fuzz(case) -> None:
             params = case.path_parameters
-            if (case.operation.method.upper() == "DELETE" and case.operation.path == "/v1/buildings/{building_id}"
-                    and params and str(params.get("building_id")) == str(seeded["building"])):
+            if (
+                case.operation.method.upper() == "DELETE"
+                and case.operation.path == "/v1/buildings/{building_id}"
+                and params
+                and str(params.get("building_id")) == str(seeded["building"])
+            ):
                 # The trained building must serve the rest of the run.
                 params["building_id"] = seeded["spare"]
             response = case.call(headers=admin_headers)
             calls.append((operation.label, response.status_code))
-            case.validate_response(response, checks=[not_a_server_error, response_schema_conformance],
-                                   headers=admin_headers)
+            case.validate_response(
+                response, checks=[not_a_server_error, response_schema_conformance], headers=admin_headers
+            )
             # Schemathesis's response headers are lists of values.
             if any(v.startswith("application/json") for v in response.headers.get("content-type", [])):
                 leak = LEAKS.search(response.text)
@@ -144,12 +171,15 @@ def test_fuzz_no_server_error(fuzz_schema, seeded, admin_headers):
         except (Exception, BaseExceptionGroup) as exc:  # every operation's failure, reported together
             failures.append(f"{operation.label}: {exc}")
     assert not failures, "\n\n".join(failures)
-    documented = {f"{method.upper()} {path}" for path, item in fuzz_schema.raw_schema["paths"].items()
-                  for method in item}
+    documented = {
+        f"{method.upper()} {path}" for path, item in fuzz_schema.raw_schema["paths"].items() for method in item
+    }
     assert documented <= {label for label, _ in calls}, sorted(documented - {label for label, _ in calls})
     by_operation: dict[str, set[int]] = {}
     for label, status in calls:
         by_operation.setdefault(label, set()).add(status)
-    print(f"fuzzed {len(calls)} cases over {len(operations)} operations:",
-          "; ".join(f"{label} {sorted(statuses)}" for label, statuses in by_operation.items()))
+    print(
+        f"fuzzed {len(calls)} cases over {len(operations)} operations:",
+        "; ".join(f"{label} {sorted(statuses)}" for label, statuses in by_operation.items()),
+    )
     assert 150 <= len(calls) <= 400, len(calls)

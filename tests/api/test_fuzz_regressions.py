@@ -33,37 +33,52 @@ def _assert_clear_422(response, parameter: str) -> None:
     assert INTERNALS.search(response.text) is None, response.text
 
 
-@pytest.mark.parametrize(("method", "path", "parameter"), [
-    ("GET", "/v1/buildings/-32589158477190044731", "building_id"),
-    ("DELETE", f"/v1/buildings/{HUGE}", "building_id"),
-    ("GET", "/v1/buildings/3374171997708865241088/graph", "building_id"),
-    ("GET", f"/v1/buildings/{HUGE}/images", "building_id"),
-    ("GET", "/v1/buildings/1/images/531689973063852062932992/content", "image_id"),
-    ("DELETE", "/v1/buildings/1/images/36893488147419103231", "image_id"),
-    ("DELETE", "/v1/buildings/1/images/-911571890444746429886804923783315456", "image_id"),
-    ("GET", f"/v1/jobs/{HUGE}", "job_id"),
-    ("GET", f"/v1/buildings/{HUGE}/coverage", "building_id"),
-    ("GET", f"/v1/buildings/{HUGE}/export", "building_id"),
-    ("GET", "/v1/buildings/134265697283246756200448/route?from=floor3%2Flift&to=place-2", "building_id"),
-])
+@pytest.mark.parametrize(
+    ("method", "path", "parameter"),
+    [
+        ("GET", "/v1/buildings/-32589158477190044731", "building_id"),
+        ("DELETE", f"/v1/buildings/{HUGE}", "building_id"),
+        ("GET", "/v1/buildings/3374171997708865241088/graph", "building_id"),
+        ("GET", f"/v1/buildings/{HUGE}/images", "building_id"),
+        ("GET", "/v1/buildings/1/images/531689973063852062932992/content", "image_id"),
+        ("DELETE", "/v1/buildings/1/images/36893488147419103231", "image_id"),
+        ("DELETE", "/v1/buildings/1/images/-911571890444746429886804923783315456", "image_id"),
+        ("GET", f"/v1/jobs/{HUGE}", "job_id"),
+        ("GET", f"/v1/buildings/{HUGE}/coverage", "building_id"),
+        ("GET", f"/v1/buildings/{HUGE}/export", "building_id"),
+        ("GET", "/v1/buildings/134265697283246756200448/route?from=floor3%2Flift&to=place-2", "building_id"),
+    ],
+)
 def test_out_of_range_id_is_422_not_500(app_client, admin_headers, method, path, parameter):
     _assert_clear_422(app_client.request(method, path, headers=admin_headers), parameter)
 
 
 def test_out_of_range_id_in_bodied_requests(app_client, admin_headers):
     graph = {"nodes": [{"tag": "a", "name": "A"}], "edges": []}
-    _assert_clear_422(app_client.put("/v1/buildings/31659994101313069056/graph", json=graph, headers=admin_headers),
-                      "building_id")
-    _assert_clear_422(app_client.post("/v1/buildings/42358746902053896192/train", json={}, headers=admin_headers),
-                      "building_id")
-    _assert_clear_422(app_client.post("/v1/buildings/-20195722410440359108363345967164948480/train",
-                                      headers=admin_headers), "building_id")
+    _assert_clear_422(
+        app_client.put("/v1/buildings/31659994101313069056/graph", json=graph, headers=admin_headers), "building_id"
+    )
+    _assert_clear_422(
+        app_client.post("/v1/buildings/42358746902053896192/train", json={}, headers=admin_headers), "building_id"
+    )
+    _assert_clear_422(
+        app_client.post("/v1/buildings/-20195722410440359108363345967164948480/train", headers=admin_headers),
+        "building_id",
+    )
     jpeg = scenes.encode_jpeg(scenes.place_texture(1))
-    _assert_clear_422(app_client.post(f"/v1/buildings/{HUGE}/images", data={"tag": "a"},
-                                      files=[("files", ("a.jpg", jpeg, "image/jpeg"))], headers=admin_headers),
-                      "building_id")
-    _assert_clear_422(app_client.post(f"/v1/buildings/{HUGE}/localize",
-                                      files=[("images", ("q.jpg", jpeg, "image/jpeg"))]), "building_id")
+    _assert_clear_422(
+        app_client.post(
+            f"/v1/buildings/{HUGE}/images",
+            data={"tag": "a"},
+            files=[("files", ("a.jpg", jpeg, "image/jpeg"))],
+            headers=admin_headers,
+        ),
+        "building_id",
+    )
+    _assert_clear_422(
+        app_client.post(f"/v1/buildings/{HUGE}/localize", files=[("images", ("q.jpg", jpeg, "image/jpeg"))]),
+        "building_id",
+    )
 
 
 def test_id_bounds(app_client, admin_headers):
@@ -91,19 +106,24 @@ def test_validation_error_matches_documented_422(app_client, admin_headers):
 
 
 def test_malformed_json_answer_has_no_internals(app_client, admin_headers):
-    response = app_client.post("/v1/buildings", content=b'{"name": ', headers={**admin_headers,
-                                                                             "Content-Type": "application/json"})
+    response = app_client.post(
+        "/v1/buildings", content=b'{"name": ', headers={**admin_headers, "Content-Type": "application/json"}
+    )
     assert response.status_code == 422
     assert INTERNALS.search(response.text) is None, response.text
 
 
 def test_undecodable_upload_answer_has_no_internals(app_client, admin_headers):
     building = app_client.post("/v1/buildings", json={"name": "B"}, headers=admin_headers).json()["id"]
-    app_client.put(f"/v1/buildings/{building}/graph", json={"nodes": [{"tag": "a", "name": "A"}]},
-                   headers=admin_headers)
-    response = app_client.post(f"/v1/buildings/{building}/images", data={"tag": "a"},
-                               files=[("files", ("x.jpg", b"\xff\xd8\xff\xe0 not really a jpeg", "image/jpeg"))],
-                               headers=admin_headers)
+    app_client.put(
+        f"/v1/buildings/{building}/graph", json={"nodes": [{"tag": "a", "name": "A"}]}, headers=admin_headers
+    )
+    response = app_client.post(
+        f"/v1/buildings/{building}/images",
+        data={"tag": "a"},
+        files=[("files", ("x.jpg", b"\xff\xd8\xff\xe0 not really a jpeg", "image/jpeg"))],
+        headers=admin_headers,
+    )
     assert response.status_code == 422, response.text
     assert INTERNALS.search(response.text) is None, response.text
 

@@ -27,8 +27,10 @@ def test_put_and_get_round_trip(app_client, admin_headers, building):
     assert response.status_code == 200, response.text
     got = app_client.get(f"/v1/buildings/{building}/graph", headers=admin_headers).json()
     assert got == {
-        "nodes": [{"tag": "a", "name": "A", "floor": 1, "x": 1.5, "y": 2.0},
-                  {"tag": "b", "name": "B", "floor": None, "x": None, "y": None}],
+        "nodes": [
+            {"tag": "a", "name": "A", "floor": 1, "x": 1.5, "y": 2.0},
+            {"tag": "b", "name": "B", "floor": None, "x": None, "y": None},
+        ],
         "edges": [{"from": "a", "to": "b", "steps": 12, "via": "stairs", "bidirectional": False}],
     }
     info = app_client.get(f"/v1/buildings/{building}", headers=admin_headers).json()
@@ -43,17 +45,25 @@ def test_the_real_example_graph_is_accepted(app_client, admin_headers, building)
     assert len(response.json()["nodes"]) == len(document["nodes"])
 
 
-@pytest.mark.parametrize("document,named", [
-    (graph("a", "a"), "'a'"),
-    (graph("a", "b", edges=[{"from": "a", "to": "zz", "steps": 3}]), "'zz'"),
-    (graph("a", "b", edges=[{"from": "a", "to": "b", "steps": 3}, {"from": "b", "to": "a", "steps": 0}]),
-     "edges[1]"),
-    (graph("a", "b", edges=[{"from": "a", "to": "b", "steps": -4}]), "edges[0]"),
-    (graph("a", edges=[{"from": "a", "to": "a", "steps": 4}]), "edges[0]"),
-    (graph("a", "b\x00"), "nodes[1]: the tag 'b\\x00' contains the control character U+0000 (NUL)"),
-    (graph("a", "\x1b[2Jb"), "U+001B"),
-    (graph("caf\u00e9", "cafe\u0301"), "nodes[1]: the tag 'cafe\\u0301' is the tag 'caf\\xe9' in another Unicode form"),
-])
+@pytest.mark.parametrize(
+    "document,named",
+    [
+        (graph("a", "a"), "'a'"),
+        (graph("a", "b", edges=[{"from": "a", "to": "zz", "steps": 3}]), "'zz'"),
+        (
+            graph("a", "b", edges=[{"from": "a", "to": "b", "steps": 3}, {"from": "b", "to": "a", "steps": 0}]),
+            "edges[1]",
+        ),
+        (graph("a", "b", edges=[{"from": "a", "to": "b", "steps": -4}]), "edges[0]"),
+        (graph("a", edges=[{"from": "a", "to": "a", "steps": 4}]), "edges[0]"),
+        (graph("a", "b\x00"), "nodes[1]: the tag 'b\\x00' contains the control character U+0000 (NUL)"),
+        (graph("a", "\x1b[2Jb"), "U+001B"),
+        (
+            graph("caf\u00e9", "cafe\u0301"),
+            "nodes[1]: the tag 'cafe\\u0301' is the tag 'caf\\xe9' in another Unicode form",
+        ),
+    ],
+)
 def test_invalid_graphs_are_422_naming_the_entry(app_client, admin_headers, building, document, named):
     response = app_client.put(f"/v1/buildings/{building}/graph", json=document, headers=admin_headers)
     assert response.status_code == 422
@@ -67,8 +77,12 @@ def test_schema_errors_are_422(app_client, admin_headers, building):
     response = app_client.put(f"/v1/buildings/{building}/graph", json=bad_via, headers=admin_headers)
     assert response.status_code == 422
     assert "via" in response.json()["detail"]
-    assert app_client.put(f"/v1/buildings/{building}/graph", json={"nodes": [{"tag": "a"}]},
-                          headers=admin_headers).status_code == 422
+    assert (
+        app_client.put(
+            f"/v1/buildings/{building}/graph", json={"nodes": [{"tag": "a"}]}, headers=admin_headers
+        ).status_code
+        == 422
+    )
 
 
 def test_unknown_building_is_404(app_client, admin_headers):
@@ -80,8 +94,12 @@ def test_replacing_keeps_node_ids_and_refuses_to_orphan_images(app_client, admin
     url = f"/v1/buildings/{building}/graph"
     assert app_client.put(url, json=graph("a", "b", "c"), headers=admin_headers).status_code == 200
     jpeg = scenes.encode_jpeg(scenes.place_texture(1))
-    uploaded = app_client.post(f"/v1/buildings/{building}/images", files=[("files", ("a.jpg", jpeg, "image/jpeg"))],
-                               data={"tag": "b"}, headers=admin_headers)
+    uploaded = app_client.post(
+        f"/v1/buildings/{building}/images",
+        files=[("files", ("a.jpg", jpeg, "image/jpeg"))],
+        data={"tag": "b"},
+        headers=admin_headers,
+    )
     assert uploaded.status_code == 201
     image_id = uploaded.json()["images"][0]["id"]
 
@@ -90,28 +108,40 @@ def test_replacing_keeps_node_ids_and_refuses_to_orphan_images(app_client, admin
     assert "'b'" in refused.json()["detail"] and "images" in refused.json()["detail"]
     assert len(app_client.get(url, headers=admin_headers).json()["nodes"]) == 3  # nothing changed
 
-    renamed = {"nodes": [{"tag": "b", "name": "Bee"}, {"tag": "d", "name": "D"}],
-               "edges": [{"from": "b", "to": "d", "steps": 5}]}
+    renamed = {
+        "nodes": [{"tag": "b", "name": "Bee"}, {"tag": "d", "name": "D"}],
+        "edges": [{"from": "b", "to": "d", "steps": 5}],
+    }
     assert app_client.put(url, json=renamed, headers=admin_headers).status_code == 200
     listed = app_client.get(f"/v1/buildings/{building}/images?tag=b", headers=admin_headers).json()["images"]
     assert [image["id"] for image in listed] == [image_id]
 
 
-@pytest.mark.parametrize("node,message", [
-    ({"tag": "a", "name": "   "}, "nodes[0]: name must be a non-empty string"),
-    ({"tag": "a", "name": "A", "x": 1.0}, "nodes[0]: x and y must be given together"),
-    ({"tag": "a", "name": "A\x00"}, "nodes[0]: the name 'A\\x00' contains the control character U+0000 (NUL)"),
-    ({"tag": "a", "name": "Line\nbreak"}, "control character U+000A"),
-])
+@pytest.mark.parametrize(
+    "node,message",
+    [
+        ({"tag": "a", "name": "   "}, "nodes[0]: name must be a non-empty string"),
+        ({"tag": "a", "name": "A", "x": 1.0}, "nodes[0]: x and y must be given together"),
+        ({"tag": "a", "name": "A\x00"}, "nodes[0]: the name 'A\\x00' contains the control character U+0000 (NUL)"),
+        ({"tag": "a", "name": "Line\nbreak"}, "control character U+000A"),
+    ],
+)
 def test_a_graph_the_readers_would_refuse_is_not_stored(app_client, admin_headers, building, node, message):
     """The upload is checked as the graph is read back (route, localize, training): once
     such a graph was stored with a 200, every one of those answered invalid_graph."""
     url = f"/v1/buildings/{building}/graph"
     edges = [{"from": "a", "to": "b", "steps": 3}]
-    assert app_client.put(url, json={"nodes": [{"tag": "a", "name": "A"}, {"tag": "b", "name": "B"}],
-                                     "edges": edges}, headers=admin_headers).status_code == 200
-    response = app_client.put(url, json={"nodes": [node, {"tag": "b", "name": "B"}], "edges": edges},
-                              headers=admin_headers)
+    assert (
+        app_client.put(
+            url,
+            json={"nodes": [{"tag": "a", "name": "A"}, {"tag": "b", "name": "B"}], "edges": edges},
+            headers=admin_headers,
+        ).status_code
+        == 200
+    )
+    response = app_client.put(
+        url, json={"nodes": [node, {"tag": "b", "name": "B"}], "edges": edges}, headers=admin_headers
+    )
     assert response.status_code == 422
     assert response.json()["error"] == "invalid_graph"
     assert message in response.json()["detail"]
@@ -120,23 +150,28 @@ def test_a_graph_the_readers_would_refuse_is_not_stored(app_client, admin_header
 
 
 def _one_edge(edge=None, node=None):
-    return {"nodes": [{"tag": "a", "name": "A", **(node or {})}, {"tag": "b", "name": "B"}],
-            "edges": [{"from": "a", "to": "b", "steps": 3, **(edge or {})}]}
+    return {
+        "nodes": [{"tag": "a", "name": "A", **(node or {})}, {"tag": "b", "name": "B"}],
+        "edges": [{"from": "a", "to": "b", "steps": 3, **(edge or {})}],
+    }
 
 
-@pytest.mark.parametrize("document,field", [
-    (_one_edge(edge={"steps": True}), "edges.0.steps"),
-    (_one_edge(edge={"steps": "12"}), "edges.0.steps"),
-    (_one_edge(edge={"steps": 12.0}), "edges.0.steps"),
-    (_one_edge(edge={"bidirectional": "yes"}), "edges.0.bidirectional"),
-    (_one_edge(edge={"bidirectional": 1}), "edges.0.bidirectional"),
-    (_one_edge(node={"floor": True}), "nodes.0.floor"),
-    (_one_edge(node={"floor": "2"}), "nodes.0.floor"),
-    (_one_edge(node={"x": "1", "y": 1}), "nodes.0.x"),
-    (_one_edge(node={"x": 1, "y": True}), "nodes.0.y"),
-    (_one_edge(node={"x": 1e308, "y": 1}), "nodes.0.x"),
-    (_one_edge(node={"x": 0, "y": -1.5e9}), "nodes.0.y"),
-])
+@pytest.mark.parametrize(
+    "document,field",
+    [
+        (_one_edge(edge={"steps": True}), "edges.0.steps"),
+        (_one_edge(edge={"steps": "12"}), "edges.0.steps"),
+        (_one_edge(edge={"steps": 12.0}), "edges.0.steps"),
+        (_one_edge(edge={"bidirectional": "yes"}), "edges.0.bidirectional"),
+        (_one_edge(edge={"bidirectional": 1}), "edges.0.bidirectional"),
+        (_one_edge(node={"floor": True}), "nodes.0.floor"),
+        (_one_edge(node={"floor": "2"}), "nodes.0.floor"),
+        (_one_edge(node={"x": "1", "y": 1}), "nodes.0.x"),
+        (_one_edge(node={"x": 1, "y": True}), "nodes.0.y"),
+        (_one_edge(node={"x": 1e308, "y": 1}), "nodes.0.x"),
+        (_one_edge(node={"x": 0, "y": -1.5e9}), "nodes.0.y"),
+    ],
+)
 def test_values_of_the_wrong_type_or_too_large_are_refused(app_client, admin_headers, building, document, field):
     """Not coerced: true, "12" and "yes" were stored as 1, 12 and true."""
     response = app_client.put(f"/v1/buildings/{building}/graph", json=document, headers=admin_headers)
@@ -151,11 +186,14 @@ def test_integer_coordinates_are_numbers(app_client, admin_headers, building):
     assert response.json()["nodes"][0] == {"tag": "a", "name": "A", "floor": -2, "x": 3.0, "y": -1e9}
 
 
-@pytest.mark.parametrize("nodes,edges,limit", [(MAX_NODES + 1, 0, f"at most {MAX_NODES}"),
-                                               (3, MAX_EDGES + 1, f"at most {MAX_EDGES}")])
+@pytest.mark.parametrize(
+    "nodes,edges,limit", [(MAX_NODES + 1, 0, f"at most {MAX_NODES}"), (3, MAX_EDGES + 1, f"at most {MAX_EDGES}")]
+)
 def test_graph_size_is_bounded(app_client, admin_headers, building, nodes, edges, limit):
-    document = {"nodes": [{"tag": f"n{i}", "name": f"N{i}"} for i in range(nodes)],
-                "edges": [{"from": "n0", "to": "n1", "steps": 1}] * edges}
+    document = {
+        "nodes": [{"tag": f"n{i}", "name": f"N{i}"} for i in range(nodes)],
+        "edges": [{"from": "n0", "to": "n1", "steps": 1}] * edges,
+    }
     response = app_client.put(f"/v1/buildings/{building}/graph", json=document, headers=admin_headers)
     assert response.status_code == 422
     assert limit in response.json()["detail"]
@@ -166,13 +204,20 @@ def test_the_same_graph_saved_three_times_at_once(settings_factory, admin_header
 
     from tests.utils.live import at_once, live_server
 
-    document = {"nodes": [{"tag": "a", "name": "A"}, {"tag": "z", "name": "Z"}],
-                "edges": [{"from": "a", "to": "z", "steps": 3}]}
+    document = {
+        "nodes": [{"tag": "a", "name": "A"}, {"tag": "z", "name": "Z"}],
+        "edges": [{"from": "a", "to": "z", "steps": 3}],
+    }
     with live_server(settings_factory()) as (url, _app), httpx.Client(base_url=url, timeout=60) as admin:
         building_id = admin.post("/v1/buildings", json={"name": "Saved"}, headers=admin_headers).json()["id"]
-        assert admin.put(f"/v1/buildings/{building_id}/graph", json=graph("a"), headers=admin_headers).status_code == 200
-        answers = at_once(url, 3, lambda client: client.put(f"/v1/buildings/{building_id}/graph", json=document,
-                                                            headers=admin_headers))
+        assert (
+            admin.put(f"/v1/buildings/{building_id}/graph", json=graph("a"), headers=admin_headers).status_code == 200
+        )
+        answers = at_once(
+            url,
+            3,
+            lambda client: client.put(f"/v1/buildings/{building_id}/graph", json=document, headers=admin_headers),
+        )
         # Each read the nodes before the others inserted "z", and two of three were 500s.
         assert [a.status_code for a in answers] == [200] * 3, [a.text for a in answers]
         stored = admin.get(f"/v1/buildings/{building_id}/graph", headers=admin_headers).json()

@@ -21,14 +21,22 @@ def _jpeg(image: np.ndarray) -> tuple[str, bytes, str]:
 def _add_place(client, building_id: int, info, tag: str, seed: int, views: int = 2) -> list[int]:
     """Add ``tag`` to the graph (existing tags keep their nodes) and upload its views."""
     tags = info.tags + [tag]
-    assert client.put(f"/v1/buildings/{building_id}/graph", json=graph_for(tags), headers=info.headers).status_code == 200
+    assert (
+        client.put(f"/v1/buildings/{building_id}/graph", json=graph_for(tags), headers=info.headers).status_code == 200
+    )
     info.tags = tags
     texture = scenes.place_texture(seed)
     info.textures[tag] = texture
-    files = [("files", (f"{tag}-{i}.jpg", scenes.encode_jpeg(image), "image/jpeg"))
-             for i, image in enumerate(scenes.sequence(texture, 50 * seed, views))]
-    response = client.post(f"/v1/buildings/{building_id}/images", files=files,
-                           data={"tag": tag, "walk": f"walk-{tag}", "order": "1"}, headers=info.headers)
+    files = [
+        ("files", (f"{tag}-{i}.jpg", scenes.encode_jpeg(image), "image/jpeg"))
+        for i, image in enumerate(scenes.sequence(texture, 50 * seed, views))
+    ]
+    response = client.post(
+        f"/v1/buildings/{building_id}/images",
+        files=files,
+        data={"tag": tag, "walk": f"walk-{tag}", "order": "1"},
+        headers=info.headers,
+    )
     assert response.status_code == 201, response.text
     info.images[tag] = [image["id"] for image in response.json()["images"]]
     return info.images[tag]
@@ -60,7 +68,11 @@ def test_incremental_training_adds_a_new_place_that_localize_finds(trained_build
     assert job["state"] == "succeeded", job
     result = job["result"]
     assert (result["mode"], result["version"], result["images_added"], result["images_removed"]) == (
-        "incremental", 2, 2, 0)
+        "incremental",
+        2,
+        2,
+        0,
+    )
     assert result["vocabulary_id"] == info.job["result"]["vocabulary_id"] and result["vocabulary_size"] == 50
     assert result["base_index_id"] == info.job["result"]["index_id"]
 
@@ -98,8 +110,10 @@ def test_deleted_images_drop_out_and_a_restart_loads_cleanly(settings_factory, m
         building_id, info = build_trained(client, admin_headers)
         gone = info.images["place-2"] + info.images["place-0"][:1]
         for image_id in gone:
-            assert client.delete(f"/v1/buildings/{building_id}/images/{image_id}",
-                                 headers=admin_headers).status_code == 204
+            assert (
+                client.delete(f"/v1/buildings/{building_id}/images/{image_id}", headers=admin_headers).status_code
+                == 204
+            )
         # The serving index keeps working from memory and says what is stale.
         index = _index(client, building_id, admin_headers)
         assert index["state"] == "ready" and "3 images of the serving index were deleted" in index["reason"]
@@ -124,8 +138,7 @@ def test_deleted_images_drop_out_and_a_restart_loads_cleanly(settings_factory, m
         assert _localize(client, building_id, scenes.view(info.textures["place-1"], seed=777)[0])["tag"] == "place-1"
 
 
-def test_a_restart_after_deletions_without_training_drops_them_in_memory(settings_factory, make_client,
-                                                                          admin_headers):
+def test_a_restart_after_deletions_without_training_drops_them_in_memory(settings_factory, make_client, admin_headers):
     settings = settings_factory()
     with make_client(settings) as client:
         building_id, info = build_trained(client, admin_headers)
@@ -148,22 +161,29 @@ def test_a_restart_after_deletions_without_training_drops_them_in_memory(setting
 def test_mode_is_validated_and_incremental_needs_an_index(app_client, admin_headers):
     building_id = app_client.post("/v1/buildings", json={"name": "Fresh"}, headers=admin_headers).json()["id"]
     app_client.put(f"/v1/buildings/{building_id}/graph", json=graph_for(["a"]), headers=admin_headers)
-    files = [("files", (f"{i}.jpg", scenes.encode_jpeg(image), "image/jpeg"))
-             for i, image in enumerate(scenes.sequence(scenes.place_texture(9), 90, 2))]
-    assert app_client.post(f"/v1/buildings/{building_id}/images", files=files, data={"tag": "a"},
-                           headers=admin_headers).status_code == 201
+    files = [
+        ("files", (f"{i}.jpg", scenes.encode_jpeg(image), "image/jpeg"))
+        for i, image in enumerate(scenes.sequence(scenes.place_texture(9), 90, 2))
+    ]
+    assert (
+        app_client.post(
+            f"/v1/buildings/{building_id}/images", files=files, data={"tag": "a"}, headers=admin_headers
+        ).status_code
+        == 201
+    )
     url = f"/v1/buildings/{building_id}/train"
     assert app_client.post(url, json={"mode": "partial"}, headers=admin_headers).status_code == 422
     both = app_client.post(url, json={"mode": "incremental", "vocabulary_size": 40}, headers=admin_headers)
     assert both.status_code == 422 and "vocabulary_size" in both.json()["detail"]
     none = app_client.post(url, json={"mode": "incremental"}, headers=admin_headers)
     assert none.status_code == 409 and none.json()["detail"] == NO_INDEX_TO_EXTEND
-    assert app_client.post("/v1/buildings/999/train", json={"mode": "incremental"},
-                           headers=admin_headers).status_code == 404
+    assert (
+        app_client.post("/v1/buildings/999/train", json={"mode": "incremental"}, headers=admin_headers).status_code
+        == 404
+    )
     # The default stays a full training. (At 30 words, each word was in both views of the one
     # place: a training that could match nothing, now refused.)
-    job = wait_for_job(app_client, app_client.post(url, json={}, headers=admin_headers).json()["job_id"],
-                       admin_headers)
+    job = wait_for_job(app_client, app_client.post(url, json={}, headers=admin_headers).json()["job_id"], admin_headers)
     assert job["state"] == "succeeded" and job["result"]["mode"] == "full"
 
 
@@ -197,9 +217,18 @@ def test_retrain_advice_appears_only_when_much_changed(trained_building):
 
 
 def test_retrain_advice_on_a_poorly_fitting_vocabulary():
-    base = {"mode": "incremental", "quantization": {"train_mean_distance": 0.5},
-            "update": {"mode": "incremental", "images_at_full": 100, "added_since_full": 10, "removed_since_full": 0,
-                       "added_descriptors_since_full": 50_000, "added_mean_distance_since_full": 0.52}}
+    base = {
+        "mode": "incremental",
+        "quantization": {"train_mean_distance": 0.5},
+        "update": {
+            "mode": "incremental",
+            "images_at_full": 100,
+            "added_since_full": 10,
+            "removed_since_full": 0,
+            "added_descriptors_since_full": 50_000,
+            "added_mean_distance_since_full": 0.52,
+        },
+    }
     advisable, advice, numbers = retrain_advice(base)
     assert not advisable and advice is None and numbers["distance_ratio"] == 1.04
     poor = {**base, "update": {**base["update"], "added_mean_distance_since_full": 0.6}}
@@ -208,28 +237,36 @@ def test_retrain_advice_on_a_poorly_fitting_vocabulary():
     few = {**poor, "update": {**poor["update"], "added_descriptors_since_full": 100}}
     assert retrain_advice(few)[0] is False and retrain_advice(few)[2]["distance_ratio"] is None
     assert retrain_advice({"quantization": {"train_mean_distance": 0.5}}) == (
-        False, None, {"mode": "full", "train_mean_distance": 0.5})
+        False,
+        None,
+        {"mode": "full", "train_mean_distance": 0.5},
+    )
 
 
 def test_retrain_advice_for_an_index_calibrated_with_an_older_localizer():
     current = localizer.PRESETS["default"].to_dict()
     sampling = localizer.CalibrationSampling().to_dict()
-    assert retrain_advice({"mode": "full", "localizer": current, "calibration_sampling": sampling})[:2] == (
-        False, None)
+    assert retrain_advice({"mode": "full", "localizer": current, "calibration_sampling": sampling})[:2] == (False, None)
     older = {**current, "inlier_power": 2.0, "neighbour_support": 0.25}
     del older["graph_winner"]  # before the choice existed
     advisable, advice, numbers = retrain_advice({"mode": "full", "localizer": older, "calibration_sampling": sampling})
     assert advisable and "older localizer" in advice and "graph_winner None -> 'best_image'" in advice
-    assert numbers["localizer_changes"] == {"graph_winner": [None, "best_image"], "inlier_power": [2.0, 3.0],
-                                            "neighbour_support": [0.25, 0.0]}
+    assert numbers["localizer_changes"] == {
+        "graph_winner": [None, "best_image"],
+        "inlier_power": [2.0, 3.0],
+        "neighbour_support": [0.25, 0.0],
+    }
     before_early_exit = {k: v for k, v in current.items() if not k.startswith("early_exit")}
-    advisable, advice, numbers = retrain_advice({"mode": "full", "localizer": before_early_exit,
-                                                 "calibration_sampling": sampling})
+    advisable, advice, numbers = retrain_advice(
+        {"mode": "full", "localizer": before_early_exit, "calibration_sampling": sampling}
+    )
     assert advisable and "early_exit_inliers None -> 40" in advice
     assert numbers["localizer_changes"] == {"early_exit_top": [None, 5], "early_exit_inliers": [None, 40]}
     # The settings-controlled fields (top_k, min_inliers, ...) are not a reason.
-    assert retrain_advice({"mode": "full", "localizer": {**current, "top_k": 5},
-                           "calibration_sampling": sampling})[0] is False
+    assert (
+        retrain_advice({"mode": "full", "localizer": {**current, "top_k": 5}, "calibration_sampling": sampling})[0]
+        is False
+    )
 
 
 def test_retrain_advice_for_an_index_calibrated_on_other_samples():
@@ -238,13 +275,16 @@ def test_retrain_advice_for_an_index_calibrated_on_other_samples():
     other = {**sampling, "unseen_share": sampling["unseen_share"] + 0.1}
     advisable, advice, numbers = retrain_advice({"mode": "full", "localizer": current, "calibration_sampling": other})
     assert advisable and "other self-calibration samples" in advice and "unseen_share" in advice
-    assert numbers["calibration_sampling_changes"] == {"unseen_share": [other["unseen_share"], sampling["unseen_share"]]}
+    assert numbers["calibration_sampling_changes"] == {
+        "unseen_share": [other["unseen_share"], sampling["unseen_share"]]
+    }
     # An index that recorded its localizer but not its sampling was fitted with the sampling of then.
     unrecorded = localizer.UNRECORDED_CALIBRATION_SAMPLING.to_dict()
     advisable, _, numbers = retrain_advice({"mode": "full", "localizer": current})
     assert advisable is (unrecorded != sampling)
     assert numbers["calibration_sampling_changes"] == {
-        k: [unrecorded[k], v] for k, v in sampling.items() if unrecorded[k] != v}
+        k: [unrecorded[k], v] for k, v in sampling.items() if unrecorded[k] != v
+    }
     # An index with no localizer record at all (hand-made configs, very old releases): nothing to compare.
     assert "calibration_sampling_changes" not in retrain_advice({"mode": "full"})[2]
 
@@ -253,15 +293,17 @@ def test_a_failed_incremental_job_leaves_the_previous_index_serving(trained_buil
     client, building_id, info = trained_building
     added = _add_place(client, building_id, info, "place-x", seed=777, views=1)
     with client.app.state.session_factory() as session, session.begin():
-        session.execute(update(ImageFeatures).where(ImageFeatures.image_id == added[0])
-                        .values(descriptors=b"\x01\x02\x03"))
+        session.execute(
+            update(ImageFeatures).where(ImageFeatures.image_id == added[0]).values(descriptors=b"\x01\x02\x03")
+        )
     job = _train(client, building_id, info.headers, {"mode": "incremental"})
     assert job["state"] == "failed" and job["result"] is None and job["error"]
     index = _index(client, building_id, info.headers)
     assert (index["state"], index["version"], index["mode"]) == ("ready", 1, "full")
     with client.app.state.session_factory() as session:
-        assert session.scalars(select(MapIndexRecord.version).where(
-            MapIndexRecord.building_id == building_id)).all() == [1]
+        assert session.scalars(
+            select(MapIndexRecord.version).where(MapIndexRecord.building_id == building_id)
+        ).all() == [1]
         assert session.get(Image, added[0]) is not None
     assert _localize(client, building_id, scenes.view(info.textures["place-1"], seed=777)[0])["tag"] == "place-1"
 
@@ -330,9 +372,11 @@ def test_an_incremental_training_never_replaces_a_full_one_committed_meanwhile(t
     with pytest.raises(Conflict, match="changed during the update"):
         update_building(factory, settings, building_id, progress=progress, base=stale)
     with factory() as session:
-        assert session.scalars(select(MapIndexRecord.version).where(
-            MapIndexRecord.building_id == building_id).order_by(MapIndexRecord.version)).all() == [1, 2]
+        assert session.scalars(
+            select(MapIndexRecord.version)
+            .where(MapIndexRecord.building_id == building_id)
+            .order_by(MapIndexRecord.version)
+        ).all() == [1, 2]
     result, _ = update_building(factory, settings, building_id, base=stale)
-    assert (result.version, result.base_index_id, result.vocabulary_id) == (3, full[0].index_id,
-                                                                            full[0].vocabulary_id)
+    assert (result.version, result.base_index_id, result.vocabulary_id) == (3, full[0].index_id, full[0].vocabulary_id)
     assert (result.vocabulary_size, result.images_added, result.n_images) == (40, 0, 7)

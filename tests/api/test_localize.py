@@ -67,8 +67,9 @@ def test_blank_photo_is_not_found_rather_than_an_error(trained_building):
     assert "too little detail" in response.json()["advice"]
 
 
-@pytest.mark.parametrize("scorer, tests", [("tfidf", None), ("tfidf", "query_expansion,graph"), ("fabmap", None),
-                                           ("fabmap", "graph")])
+@pytest.mark.parametrize(
+    "scorer, tests", [("tfidf", None), ("tfidf", "query_expansion,graph"), ("fabmap", None), ("fabmap", "graph")]
+)
 def test_every_applied_test_reports_and_only_tests_that_ran_are_applied(trained_building, scorer, tests):
     # A blank photo verifies nothing: query expansion and the graph vote wrote no report,
     # though "applied" listed them; with FAB-MAP they never run, and "applied" said they did.
@@ -95,7 +96,9 @@ def test_a_photo_that_is_not_placed_says_what_was_wrong_with_it(trained_building
     covered = np.clip(query.astype(np.float32) * 0.05 + 3, 0, 255).astype(np.uint8)
     dark = client.post(path, files={"image": _jpeg(covered)}).json()
     assert dark["status"] != "localized"
-    assert dark["photo"]["problems"] == ["dark"] and dark["photo"]["brightness"] < quality.QualityConfig().min_brightness
+    assert (
+        dark["photo"]["problems"] == ["dark"] and dark["photo"]["brightness"] < quality.QualityConfig().min_brightness
+    )
     assert dark["advice"].startswith("The photo is too dark.")
     blurred = client.post(path, files={"image": _jpeg(cv2.GaussianBlur(query, (0, 0), 12))}).json()
     assert blurred["status"] != "localized"
@@ -109,7 +112,9 @@ def test_a_photo_that_is_not_placed_says_what_was_wrong_with_it(trained_building
     assert soft["photo"]["problems"] == ["blurred"]
     assert soft["advice"] == (quality.ADVICE["blurred"] if soft["status"] != "localized" else None)
     # A small photo is upscaled to be described, and its finest scale is then the interpolation's.
-    small = client.post(path, files={"image": _jpeg(cv2.resize(query, (320, 240), interpolation=cv2.INTER_AREA))}).json()
+    small = client.post(
+        path, files={"image": _jpeg(cv2.resize(query, (320, 240), interpolation=cv2.INTER_AREA))}
+    ).json()
     assert small["photo"]["fine_detail"] is None and "blurred" not in small["photo"]["problems"]
 
 
@@ -130,8 +135,9 @@ def test_a_sequences_candidates_rank_by_every_views_evidence(trained_building):
     client, building_id, info = trained_building
     blank = _jpeg(np.full((480, 640), 128, np.uint8))
     earlier, _ = scenes.view(info.textures["place-1"], seed=4343)
-    body = client.post(f"/v1/buildings/{building_id}/localize",
-                       files=[("images", blank), ("images", _jpeg(earlier))]).json()
+    body = client.post(
+        f"/v1/buildings/{building_id}/localize", files=[("images", blank), ("images", _jpeg(earlier))]
+    ).json()
     assert body["tag"] == "place-1", body
     candidates = body["candidates"]
     assert candidates[0]["tag"] == "place-1" and candidates[0]["score"] > 0.5, candidates
@@ -142,8 +148,9 @@ def test_a_sequences_candidates_rank_by_every_views_evidence(trained_building):
 def test_destination_adds_spoken_route(trained_building):
     client, building_id, info = trained_building
     query, _ = scenes.view(info.textures["place-0"], seed=11)
-    body = client.post(f"/v1/buildings/{building_id}/localize", files={"image": _jpeg(query)},
-                       data={"destination": "place-2"}).json()
+    body = client.post(
+        f"/v1/buildings/{building_id}/localize", files={"image": _jpeg(query)}, data={"destination": "place-2"}
+    ).json()
     assert body["status"] == "localized", body
     route = body["route"]
     assert route["from"] == "place-0" and route["to"] == "place-2"
@@ -154,12 +161,14 @@ def test_destination_adds_spoken_route(trained_building):
 def test_requested_subset_of_tests(trained_building):
     client, building_id, info = trained_building
     query, _ = scenes.view(info.textures["place-0"], seed=12)
-    body = client.post(f"/v1/buildings/{building_id}/localize", files={"image": _jpeg(query)},
-                       data={"tests": "homography"}).json()
+    body = client.post(
+        f"/v1/buildings/{building_id}/localize", files={"image": _jpeg(query)}, data={"tests": "homography"}
+    ).json()
     assert body["tests"]["applied"] == ["homography"]
     assert "query_expansion" not in body["tests"]
-    body = client.post(f"/v1/buildings/{building_id}/localize", files={"image": _jpeg(query)},
-                       data={"tests": "none"}).json()
+    body = client.post(
+        f"/v1/buildings/{building_id}/localize", files={"image": _jpeg(query)}, data={"tests": "none"}
+    ).json()
     assert body["tests"]["applied"] == []
     assert body["tag"] == "place-0"
     assert body["matches"][0]["inliers"] is None
@@ -184,8 +193,11 @@ def test_bad_requests_get_named_4xx(trained_building):
         # Which of the two would be the current view is a guess.
         ({"files": [("images", _jpeg(query)), ("image", _jpeg(query))]}, 422, "not both"),
         # Over the multipart parser's 1 MB for a text field: once a bare 400.
-        ({"files": {"image": _jpeg(query)}, "data": {"destination": "x" * (1024 * 1024 + 1)}}, 413,
-         "destination, tests and tag take at most 200 characters"),
+        (
+            {"files": {"image": _jpeg(query)}, "data": {"destination": "x" * (1024 * 1024 + 1)}},
+            413,
+            "destination, tests and tag take at most 200 characters",
+        ),
     ]
     for kwargs, status, needle in cases:
         response = client.post(url, **kwargs)
@@ -228,7 +240,9 @@ def test_route_endpoint(trained_building):
     assert body["from"] == "place-0" and body["to"] == "place-2"
     assert [leg["from"] for leg in body["legs"]][0] == "place-0"
     assert body["instructions"][-1].startswith("You have arrived")
-    assert client.get(f"/v1/buildings/{building_id}/route", params={"from": "attic", "to": "place-1"}).status_code == 404
+    assert (
+        client.get(f"/v1/buildings/{building_id}/route", params={"from": "attic", "to": "place-1"}).status_code == 404
+    )
     # "from" in another Unicode form (fullwidth, as some keyboards type it), which "to" took already.
     wide = client.get(f"/v1/buildings/{building_id}/route", params={"from": "\uff50lace-0", "to": "place-2"})
     assert wide.status_code == 200 and wide.json()["from"] == "place-0", wide.text
@@ -249,33 +263,51 @@ def test_routes_follow_a_replaced_graph_at_once(trained_building):
     def chain(steps: int) -> list[dict]:
         return [{"from": a, "to": b, "steps": steps} for a, b in zip(info.tags, info.tags[1:])]
 
-    assert client.put(f"/v1/buildings/{building_id}/graph", json={"nodes": nodes, "edges": chain(7)},
-                      headers=info.headers).status_code == 200
+    assert (
+        client.put(
+            f"/v1/buildings/{building_id}/graph", json={"nodes": nodes, "edges": chain(7)}, headers=info.headers
+        ).status_code
+        == 200
+    )
     assert client.get(url, params={"from": "place-0", "to": "place-2"}).json()["total_steps"] == 14
-    assert client.put(f"/v1/buildings/{building_id}/graph", json={"nodes": nodes, "edges": chain(30)},
-                      headers=info.headers).status_code == 200
+    assert (
+        client.put(
+            f"/v1/buildings/{building_id}/graph", json={"nodes": nodes, "edges": chain(30)}, headers=info.headers
+        ).status_code
+        == 200
+    )
     assert client.get(url, params={"from": "place-0", "to": "place-2"}).json()["total_steps"] == 60
     with session_scope(client.app.state.session_factory) as session:
-        graph_service.replace_graph(session, building_id, [graph_service.NodeSpec(n["tag"], n["name"], 0) for n in nodes],
-                                    [graph_service.EdgeSpec(e["from"], e["to"], 11) for e in chain(11)])
+        graph_service.replace_graph(
+            session,
+            building_id,
+            [graph_service.NodeSpec(n["tag"], n["name"], 0) for n in nodes],
+            [graph_service.EdgeSpec(e["from"], e["to"], 11) for e in chain(11)],
+        )
     assert client.get(url, params={"from": "place-0", "to": "place-2"}).json()["total_steps"] == 22
     query, _ = scenes.view(info.textures["place-0"], seed=21)
-    located = client.post(f"/v1/buildings/{building_id}/localize", files={"image": _jpeg(query)},
-                          data={"destination": "place-2"}).json()
+    located = client.post(
+        f"/v1/buildings/{building_id}/localize", files={"image": _jpeg(query)}, data={"destination": "place-2"}
+    ).json()
     assert located["tag"] == "place-0" and located["route"]["total_steps"] == 22
 
 
 def test_unreachable_destination_is_a_422_that_says_so(trained_building):
     client, building_id, info = trained_building
     nodes = [{"tag": tag, "name": tag.replace("-", " ").title(), "floor": 0} for tag in info.tags]
-    assert client.put(f"/v1/buildings/{building_id}/graph", json={"nodes": nodes, "edges": []},
-                      headers=info.headers).status_code == 200
+    assert (
+        client.put(
+            f"/v1/buildings/{building_id}/graph", json={"nodes": nodes, "edges": []}, headers=info.headers
+        ).status_code
+        == 200
+    )
     response = client.get(f"/v1/buildings/{building_id}/route", params={"from": "place-0", "to": "place-2"})
     assert response.status_code == 422
     assert "not connected" in response.json()["detail"]
     query, _ = scenes.view(info.textures["place-0"], seed=21)
-    located = client.post(f"/v1/buildings/{building_id}/localize", files={"image": _jpeg(query)},
-                          data={"destination": "place-2"})
+    located = client.post(
+        f"/v1/buildings/{building_id}/localize", files={"image": _jpeg(query)}, data={"destination": "place-2"}
+    )
     assert located.status_code == 422 and "not connected" in located.json()["detail"]
     # The user is still told where they are.
     answer = located.json()["localization"]
@@ -323,11 +355,14 @@ def test_fabmap_scorer_localizes_a_known_place_and_refuses_elsewhere(trained_bui
     assert unknown.status_code == 422 and "fabmap" in unknown.json()["detail"]
 
 
-def test_a_sequences_views_localized_in_parallel_answer_as_one_at_a_time(trained_building, settings_factory,
-                                                                        make_client):
+def test_a_sequences_views_localized_in_parallel_answer_as_one_at_a_time(
+    trained_building, settings_factory, make_client
+):
     client, building_id, info = trained_building
     # Views of three places, so that any reordering of the per-view results shows.
-    views = [scenes.view(info.textures[tag], seed=900 + i)[0] for i, tag in enumerate(("place-2", "place-1", "place-0"))]
+    views = [
+        scenes.view(info.textures[tag], seed=900 + i)[0] for i, tag in enumerate(("place-2", "place-1", "place-0"))
+    ]
     files = [("images", _jpeg(v)) for v in views]
     parallel = client.post(f"/v1/buildings/{building_id}/localize", files=files).json()
     with make_client(settings_factory(cpu_workers=1)) as serial_client:
@@ -356,9 +391,11 @@ def test_a_photos_candidates_verified_on_threads_answer_as_on_one(trained_buildi
 def test_a_sequence_with_bad_photos_names_the_first_in_order(trained_building, settings_factory, make_client):
     client, building_id, info = trained_building
     good, _ = scenes.view(info.textures["place-0"], seed=17)
-    files = [("images", ("one.jpg", scenes.encode_jpeg(good), "image/jpeg")),
-             ("images", ("two.jpg", b"not a photo", "image/jpeg")),
-             ("images", ("three.jpg", b"", "image/jpeg"))]
+    files = [
+        ("images", ("one.jpg", scenes.encode_jpeg(good), "image/jpeg")),
+        ("images", ("two.jpg", b"not a photo", "image/jpeg")),
+        ("images", ("three.jpg", b"", "image/jpeg")),
+    ]
     url = f"/v1/buildings/{building_id}/localize"
     answers = [client.post(url, files=files)]
     for workers in (1, 3):
@@ -372,16 +409,18 @@ def test_a_sequence_with_bad_photos_names_the_first_in_order(trained_building, s
 def test_inlier_floor_setting_makes_a_confident_answer_uncertain(trained_building, settings_factory, make_client):
     client, building_id, info = trained_building
     query, _ = scenes.view(info.textures["place-1"], seed=777)
-    body = client.post(f"/v1/buildings/{building_id}/localize", files={"image": _jpeg(query)},
-                       data={"destination": "place-2"}).json()
+    body = client.post(
+        f"/v1/buildings/{building_id}/localize", files={"image": _jpeg(query)}, data={"destination": "place-2"}
+    ).json()
     assert body["status"] == "localized" and "route" in body
     evidence = body["evidence"]
     assert evidence["views"] == 1
     assert evidence["best_inliers"] == max(m["inliers"] for m in body["matches"] if m["tag"] == body["tag"])
     floor = int(evidence["best_inliers"]) + 1
     with make_client(settings_factory(localized_min_inliers=floor)) as strict:
-        again = strict.post(f"/v1/buildings/{building_id}/localize", files={"image": _jpeg(query)},
-                            data={"destination": "place-2"}).json()
+        again = strict.post(
+            f"/v1/buildings/{building_id}/localize", files={"image": _jpeg(query)}, data={"destination": "place-2"}
+        ).json()
     assert again["status"] == "uncertain"
     assert again["tag"] == body["tag"] and again["confidence"] == body["confidence"]
     assert "route" not in again  # directions only for a localized answer
@@ -392,8 +431,9 @@ def test_a_photo_keeps_at_most_the_servers_keypoint_cap(settings_factory, make_c
         building_id, info = build_trained(client, admin_headers)
         query, _ = scenes.view(info.textures["place-1"], seed=777)
         body = client.post(f"/v1/buildings/{building_id}/localize", files={"image": _jpeg(query)}).json()
-        fabmap = client.post(f"/v1/buildings/{building_id}/localize", files={"image": _jpeg(query)},
-                             data={"scorer": "fabmap"}).json()
+        fabmap = client.post(
+            f"/v1/buildings/{building_id}/localize", files={"image": _jpeg(query)}, data={"scorer": "fabmap"}
+        ).json()
     gray = cv2.imdecode(np.frombuffer(scenes.encode_jpeg(query), np.uint8), cv2.IMREAD_GRAYSCALE)
     assert len(features.extract(gray)) > 60  # the cap, not the photo, limits the count
     assert 0 < body["keypoints"][0] <= 60
@@ -411,8 +451,9 @@ def test_a_reduced_photo_is_described_at_detections_like_the_maps_photos(trained
     photos were described at detections, so it is too: a grid descriptor matches none."""
     client, building_id, info = trained_building
     query, _ = scenes.view(info.textures["place-1"], seed=777)
-    body = client.post(f"/v1/buildings/{building_id}/localize",
-                       files={"image": _jpeg(_resized(query, (320, 240)))}).json()
+    body = client.post(
+        f"/v1/buildings/{building_id}/localize", files={"image": _jpeg(_resized(query, (320, 240)))}
+    ).json()
     assert body["tag"] == "place-1" and body["status"] == "localized", body
     assert body["matches"][0]["inliers"] >= 12
 
@@ -421,8 +462,9 @@ def test_a_large_photo_asked_of_a_map_of_tiny_frames_is_described_on_the_grid(ap
     building_id, info = build_trained(app_client, admin_headers, name="Tiny frames", image_size=(160, 120))
     query, _ = scenes.view(info.textures["place-1"], seed=777)
     for size in ((160, 120), (640, 480), (1280, 960)):
-        body = app_client.post(f"/v1/buildings/{building_id}/localize",
-                               files={"image": _jpeg(_resized(query, size))}).json()
+        body = app_client.post(
+            f"/v1/buildings/{building_id}/localize", files={"image": _jpeg(_resized(query, size))}
+        ).json()
         assert body["tag"] == "place-1", (size, body)
         # Described at the size the map's frames were upscaled to, so every size gives the
         # same grid: 19 x 14 points of size 16 and 18 x 13 of size 32 in 480 x 360.
@@ -453,8 +495,10 @@ def test_every_kind_of_answer_is_what_openapi_documents(trained_building):
     url = f"/v1/buildings/{building_id}/localize"
     paths = client.get("/openapi.json").json()["paths"]
     documented = {
-        path: paths[f"/v1/buildings/{{building_id}}/{path}"][method]["responses"]["200"]["content"]["application/json"]
-        ["schema"]["$ref"] for path, method in (("localize", "post"), ("route", "get"))
+        path: paths[f"/v1/buildings/{{building_id}}/{path}"][method]["responses"]["200"]["content"]["application/json"][
+            "schema"
+        ]["$ref"]
+        for path, method in (("localize", "post"), ("route", "get"))
     }
     assert documented == {"localize": "#/components/schemas/LocalizeAnswer", "route": "#/components/schemas/RouteOut"}
     query, _ = scenes.view(info.textures["place-1"], seed=778)
@@ -487,10 +531,14 @@ def test_with_fabmap_and_no_sequence_test_the_other_photos_do_not_move_the_answe
     query, _ = scenes.view(info.textures["place-2"], seed=21)
     blank = _jpeg(np.full((480, 640), 128, np.uint8))
     alone = client.post(url, files=[("images", _jpeg(query))], data={"scorer": "fabmap", "tests": "homography"}).json()
-    with_blank = client.post(url, files=[("images", _jpeg(query)), ("images", blank)],
-                             data={"scorer": "fabmap", "tests": "homography"}).json()
+    with_blank = client.post(
+        url, files=[("images", _jpeg(query)), ("images", blank)], data={"scorer": "fabmap", "tests": "homography"}
+    ).json()
     assert (with_blank["status"], with_blank["tag"], with_blank["confidence"]) == (
-        alone["status"], alone["tag"], alone["confidence"])
+        alone["status"],
+        alone["tag"],
+        alone["confidence"],
+    )
     assert with_blank["confidence"] == round(with_blank["tests"]["fabmap"]["probability"], 4)
 
 
@@ -501,8 +549,12 @@ def test_a_place_dropped_from_the_graph_is_not_answered(trained_building):
     client, building_id, info = trained_building
     for image_id in info.images["place-1"]:
         assert client.delete(f"/v1/buildings/{building_id}/images/{image_id}", headers=info.headers).status_code == 204
-    assert client.put(f"/v1/buildings/{building_id}/graph", json=graph_for(["place-0", "place-2"]),
-                      headers=info.headers).status_code == 200
+    assert (
+        client.put(
+            f"/v1/buildings/{building_id}/graph", json=graph_for(["place-0", "place-2"]), headers=info.headers
+        ).status_code
+        == 200
+    )
     query, _ = scenes.view(info.textures["place-1"], seed=777)
     url = f"/v1/buildings/{building_id}/localize"
     body = client.post(url, files={"image": _jpeg(query)}).json()

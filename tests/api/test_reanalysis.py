@@ -48,8 +48,9 @@ def test_a_full_training_reanalyses_images_made_with_other_feature_settings(trai
             assert row.n_keypoints == len(fresh)
     assert _train(client, building_id, info.headers)["images_reanalysed"] == 0
     query, _ = scenes.view(info.textures["place-0"], seed=31)
-    body = client.post(f"/v1/buildings/{building_id}/localize",
-                       files={"image": ("q.jpg", scenes.encode_jpeg(query), "image/jpeg")}).json()
+    body = client.post(
+        f"/v1/buildings/{building_id}/localize", files={"image": ("q.jpg", scenes.encode_jpeg(query), "image/jpeg")}
+    ).json()
     assert body["tag"] == "place-0"
 
 

@@ -20,8 +20,9 @@ def _all_admin_routes(app) -> list[tuple[str, str]]:
         if not path.startswith("/v1/") or path.endswith(("/localize", "/route")):
             continue
         for method in operations:
-            routes.append((method.upper(), path.replace("{building_id}", "1").replace("{image_id}", "1")
-                           .replace("{job_id}", "1")))
+            routes.append(
+                (method.upper(), path.replace("{building_id}", "1").replace("{image_id}", "1").replace("{job_id}", "1"))
+            )
     return routes
 
 
@@ -46,8 +47,10 @@ def test_tokens_are_neither_logged_nor_stored(app_client, admin_headers, setting
     assert ADMIN_TOKEN not in caplog.text and WRONG_TOKEN not in caplog.text
     engine = create_engine_from_url(settings_factory().database_url)
     with engine.connect() as connection:
-        rows = [tuple(row) for row in
-                connection.exec_driver_sql("SELECT route, method, actor, outcome_status FROM audit_log")]
+        rows = [
+            tuple(row)
+            for row in connection.exec_driver_sql("SELECT route, method, actor, outcome_status FROM audit_log")
+        ]
     engine.dispose()
     assert ("/v1/buildings", "POST", "admin", 201) in rows and ("/v1/buildings", "POST", "anonymous", 401) in rows
     assert not any(ADMIN_TOKEN in str(row) or WRONG_TOKEN in str(row) for row in rows)
@@ -85,16 +88,21 @@ def _png_bomb(width: int, height: int) -> bytes:
         return struct.pack(">I", len(payload)) + kind + payload + struct.pack(">I", zlib.crc32(kind + payload))
 
     ihdr = struct.pack(">IIBBBBB", width, height, 8, 0, 0, 0, 0)
-    return (b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", ihdr) + chunk(b"IDAT", zlib.compress(b"\x00" * 64))
-            + chunk(b"IEND", b""))
+    return (
+        b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", ihdr) + chunk(b"IDAT", zlib.compress(b"\x00" * 64)) + chunk(b"IEND", b"")
+    )
 
 
 def test_pixel_bombs_are_refused_from_the_header_on_both_upload_routes(trained_building):
     client, building_id, info = trained_building
     bomb = _png_bomb(60_000, 60_000)
     assert len(bomb) < 200
-    upload = client.post(f"/v1/buildings/{building_id}/images", headers=info.headers, data={"tag": "place-0"},
-                         files=[("files", ("bomb.png", bomb, "image/png"))])
+    upload = client.post(
+        f"/v1/buildings/{building_id}/images",
+        headers=info.headers,
+        data={"tag": "place-0"},
+        files=[("files", ("bomb.png", bomb, "image/png"))],
+    )
     assert upload.status_code == 413 and "bomb.png" in upload.json()["detail"]
     assert "pixels" in upload.json()["detail"]
     query = client.post(f"/v1/buildings/{building_id}/localize", files={"image": ("bomb.png", bomb, "image/png")})
@@ -105,8 +113,9 @@ def test_an_empty_client_token_leaves_the_phone_routes_open(settings_factory, ma
     # WAYFINDER_CLIENT_TOKEN= (a compose file's ${VAR:-}) is no token, not one nobody can match.
     with make_client(settings_factory(client_token="")) as client:
         building_id = client.post("/v1/buildings", json={"name": "Open"}, headers=admin_headers).json()["id"]
-        client.put(f"/v1/buildings/{building_id}/graph", json={"nodes": [{"tag": "a", "name": "A"}]},
-                   headers=admin_headers)
+        client.put(
+            f"/v1/buildings/{building_id}/graph", json={"nodes": [{"tag": "a", "name": "A"}]}, headers=admin_headers
+        )
         response = client.get(f"/v1/buildings/{building_id}/route", params={"from": "a", "to": "a"})
         assert response.status_code == 200, response.text
 
@@ -122,8 +131,10 @@ def test_the_thread_pool_holds_every_waiting_localize_request(settings_factory, 
     assert tokens >= 2 + 100 + THREADS_BESIDE_LOCALIZE
 
 
-@pytest.mark.parametrize("path, token", [("/v1/buildings/1/images", None), ("/v1/buildings/1/images", "wrong"),
-                                         ("/v1/buildings/1/localize", None)])
+@pytest.mark.parametrize(
+    "path, token",
+    [("/v1/buildings/1/images", None), ("/v1/buildings/1/images", "wrong"), ("/v1/buildings/1/localize", None)],
+)
 def test_a_request_without_its_token_is_refused_before_its_body_is_read(settings_factory, make_client, path, token):
     import anyio
 
@@ -144,9 +155,20 @@ def test_a_request_without_its_token_is_refused_before_its_body_is_read(settings
         headers = [(b"content-type", b"multipart/form-data; boundary=b"), (b"content-length", str(len(body)).encode())]
         if token:
             headers.append((b"authorization", f"Bearer {token}".encode()))
-        scope = {"type": "http", "method": "POST", "path": path, "raw_path": path.encode(), "query_string": b"",
-                 "headers": headers, "client": ("127.0.0.1", 1), "server": ("testserver", 80), "scheme": "http",
-                 "http_version": "1.1", "root_path": "", "app": client.app}
+        scope = {
+            "type": "http",
+            "method": "POST",
+            "path": path,
+            "raw_path": path.encode(),
+            "query_string": b"",
+            "headers": headers,
+            "client": ("127.0.0.1", 1),
+            "server": ("testserver", 80),
+            "scheme": "http",
+            "http_version": "1.1",
+            "root_path": "",
+            "app": client.app,
+        }
         anyio.run(client.app, scope, receive, send)
         assert sent[0]["status"] == 401 and reads == []
         with client.app.state.session_factory() as session:

@@ -1,5 +1,4 @@
 import pytest
-
 from sqlalchemy import update
 
 from app.models import ImageFeatures, MapIndexRecord
@@ -44,8 +43,9 @@ def test_retraining_swaps_to_a_new_version(trained_building):
 
 
 def test_default_vocabulary_size_is_chosen(app_client, admin_headers):
-    building_id, info = build_trained(app_client, admin_headers, name="Default", n_places=2, views_per_place=1,
-                                      vocabulary_size=None)
+    building_id, info = build_trained(
+        app_client, admin_headers, name="Default", n_places=2, views_per_place=1, vocabulary_size=None
+    )
     assert info.job["result"]["vocabulary_size"] > 0
 
 
@@ -60,14 +60,17 @@ def test_too_few_images_is_409(app_client, admin_headers):
 
 def test_blank_images_have_no_descriptors_409(app_client, admin_headers):
     building_id = app_client.post("/v1/buildings", json={"name": "Blank"}, headers=admin_headers).json()["id"]
-    app_client.put(f"/v1/buildings/{building_id}/graph", json={"nodes": [{"tag": "w", "name": "Wall"}]},
-                   headers=admin_headers)
+    app_client.put(
+        f"/v1/buildings/{building_id}/graph", json={"nodes": [{"tag": "w", "name": "Wall"}]}, headers=admin_headers
+    )
     import numpy as np
 
-    files = [("files", (f"{v}.png", scenes.encode_png(np.full((240, 320), v, np.uint8)), "image/png"))
-             for v in (10, 200)]
-    uploaded = app_client.post(f"/v1/buildings/{building_id}/images", files=files, data={"tag": "w"},
-                               headers=admin_headers)
+    files = [
+        ("files", (f"{v}.png", scenes.encode_png(np.full((240, 320), v, np.uint8)), "image/png")) for v in (10, 200)
+    ]
+    uploaded = app_client.post(
+        f"/v1/buildings/{building_id}/images", files=files, data={"tag": "w"}, headers=admin_headers
+    )
     assert [i["keypoints"] for i in uploaded.json()["images"]] == [0, 0]
     response = app_client.post(f"/v1/buildings/{building_id}/train", headers=admin_headers)
     assert response.status_code == 409 and "no keypoints" in response.json()["detail"]
@@ -89,8 +92,11 @@ def test_failed_training_keeps_the_previous_index_serving(trained_building):
     client, building_id, info = trained_building
     # Damage one image's stored features: the next training cannot read them.
     with client.app.state.session_factory() as session, session.begin():
-        session.execute(update(ImageFeatures).where(ImageFeatures.image_id == info.images[info.tags[0]][0])
-                        .values(descriptors=b"\x01\x02\x03"))
+        session.execute(
+            update(ImageFeatures)
+            .where(ImageFeatures.image_id == info.images[info.tags[0]][0])
+            .values(descriptors=b"\x01\x02\x03")
+        )
     response = client.post(f"/v1/buildings/{building_id}/train", json={"vocabulary_size": 30}, headers=info.headers)
     job = wait_for_job(client, response.json()["job_id"], info.headers)
     assert job["state"] == "failed" and job["result"] is None
@@ -107,16 +113,19 @@ def test_damaged_stored_index_is_unavailable_after_restart(settings_factory, mak
         damaged, _ = build_trained(client, admin_headers, name="Damaged")
         healthy, _ = build_trained(client, admin_headers, name="Healthy")
         with client.app.state.session_factory() as session, session.begin():
-            session.execute(update(MapIndexRecord).where(MapIndexRecord.building_id == damaged)
-                            .values(blob=b"not an index"))
+            session.execute(
+                update(MapIndexRecord).where(MapIndexRecord.building_id == damaged).values(blob=b"not an index")
+            )
     with make_client(settings) as client:
         index = client.get(f"/v1/buildings/{damaged}", headers=admin_headers).json()["index"]
         assert index["state"] == "unavailable" and "could not be loaded" in index["reason"]
         assert client.get(f"/v1/buildings/{healthy}", headers=admin_headers).json()["index"]["state"] == "ready"
 
 
-@pytest.mark.sqlite_only("a server on SQLite fails jobs left running at its start; elsewhere a stale heartbeat "
-                        "re-queues them (tests/faults/test_workers.py)")
+@pytest.mark.sqlite_only(
+    "a server on SQLite fails jobs left running at its start; elsewhere a stale heartbeat "
+    "re-queues them (tests/faults/test_workers.py)"
+)
 def test_queued_jobs_run_and_running_jobs_fail_after_restart(settings_factory, make_client, admin_headers):
     from app.db import session_scope
 
@@ -260,8 +269,11 @@ def test_a_stale_run_claimed_again_before_the_requeue_lands_is_left_running(sett
         if statement.startswith("UPDATE jobs") and not fired:
             fired.append(True)
             with session_scope(other) as session:
-                session.execute(update(Job).where(Job.id == job_id).values(
-                    state="running", started_at=reclaimed_at, heartbeat_at=reclaimed_at))
+                session.execute(
+                    update(Job)
+                    .where(Job.id == job_id)
+                    .values(state="running", started_at=reclaimed_at, heartbeat_at=reclaimed_at)
+                )
 
     event.listen(engine, "before_cursor_execute", claimed_meanwhile)
     assert JobRunner(factory, None, {}, heartbeat_s=1.0, stale_s=60.0).requeue_stale() == 0
@@ -321,9 +333,9 @@ def test_an_image_deleted_during_a_full_training_fails_it_and_stores_nothing(tra
 
     from app.db import session_scope
     from app.errors import Conflict
-    from app.serving import IndexRegistry
     from app.services.images import delete_image
     from app.services.training import train_building
+    from app.serving import IndexRegistry
 
     client, building_id, info = trained_building
     factory, settings = client.app.state.session_factory, client.app.state.settings
@@ -337,5 +349,6 @@ def test_an_image_deleted_during_a_full_training_fails_it_and_stores_nothing(tra
     with pytest.raises(Conflict, match=f"deleted during training \\(e.g. {victim}\\)"):
         train_building(factory, settings, building_id, vocabulary_size=30, progress=progress)
     with factory() as session:
-        assert session.scalars(select(MapIndexRecord.version).where(
-            MapIndexRecord.building_id == building_id)).all() == [1]
+        assert session.scalars(
+            select(MapIndexRecord.version).where(MapIndexRecord.building_id == building_id)
+        ).all() == [1]

@@ -46,8 +46,9 @@ def walk_avi(tmp_path_factory) -> bytes:
 
 def _building(client, headers, tags=("hall", "lift")) -> int:
     building_id = client.post("/v1/buildings", json={"name": "Walk Tower"}, headers=headers).json()["id"]
-    assert client.put(f"/v1/buildings/{building_id}/graph", json=graph_for(list(tags)),
-                      headers=headers).status_code == 200
+    assert (
+        client.put(f"/v1/buildings/{building_id}/graph", json=graph_for(list(tags)), headers=headers).status_code == 200
+    )
     return building_id
 
 
@@ -102,8 +103,14 @@ def test_variable_rate_matroska_walk_is_whole(app_client, admin_headers, tmp_pat
     times_ms = [100 * i for i in range(55)] + [5400 + 200 * (j + 1) for j in range(55)]
     even = write_video(tmp_path / "even.mkv", frames)
     building_id = _building(app_client, admin_headers)
-    job, walk = _run(app_client, admin_headers, building_id, video=retime(even.read_bytes(), times_ms),
-                     video_name="walk.mkv", data={"tag": "hall"})
+    job, walk = _run(
+        app_client,
+        admin_headers,
+        building_id,
+        video=retime(even.read_bytes(), times_ms),
+        video_name="walk.mkv",
+        data={"tag": "hall"},
+    )
     assert job["state"] == "succeeded", job
     assert job["result"]["frames_seen"] == 33  # 0, 0.5, ..., 16 s at the default 2 fps
     assert walk["state"] == "stored"
@@ -112,8 +119,7 @@ def test_variable_rate_matroska_walk_is_whole(app_client, admin_headers, tmp_pat
 def test_segments_tag_each_stretch(app_client, admin_headers, walk_avi):
     building_id = _building(app_client, admin_headers)
     segments = [{"start_s": 5.5, "end_s": 20, "tag": "lift"}, {"start_s": 0, "end_s": 5.5, "tag": "hall"}]
-    job, walk = _run(app_client, admin_headers, building_id, video=walk_avi,
-                     data={"segments": json.dumps(segments)})
+    job, walk = _run(app_client, admin_headers, building_id, video=walk_avi, data={"segments": json.dumps(segments)})
     assert job["state"] == "succeeded", job
     by_tag = {s["tag"]: s for s in job["result"]["segments"]}
     # Sorted by start; frames at 0, 0.5, ... 10.5 s: 11 before 5.5 s, 11 after.
@@ -132,8 +138,13 @@ def test_files_walk_keeps_the_original_stills(app_client, admin_headers):
     frames, _ = synthetic_walk()
     stills = [(f"f{i:03d}.jpg", scenes.encode_jpeg(frame)) for i, frame in enumerate(frames[::2])]  # 55 frames
     segments = [{"start_s": 30, "end_s": 55, "tag": "lift"}]  # 1 fps: frames 30..54
-    job, _ = _run(app_client, admin_headers, building_id, files=stills,
-                  data={"tag": "hall", "segments": json.dumps(segments), "walk": "stills"})
+    job, _ = _run(
+        app_client,
+        admin_headers,
+        building_id,
+        files=stills,
+        data={"tag": "hall", "segments": json.dumps(segments), "walk": "stills"},
+    )
     assert job["state"] == "succeeded", job
     result = job["result"]
     assert result["source"] == "files" and result["frames_seen"] == 55
@@ -158,15 +169,29 @@ def test_bad_requests_are_refused_and_store_nothing(app_client, admin_headers, w
         (dict(video=walk_avi[:4096], data={"tag": "hall"}), 422, "video"),
         (dict(files=[("x.jpg", b"not an image")], data={"tag": "hall"}), 422, "x.jpg"),
         (dict(video=walk_avi, data={"tag": "nowhere"}), 422, "nowhere"),
-        (dict(video=walk_avi, data={"segments": json.dumps([{"start_s": 0, "end_s": 3, "tag": "roof"}])}),
-         422, "roof"),
-        (dict(video=walk_avi, data={"segments": json.dumps([{"start_s": 0, "end_s": 5, "tag": "hall"},
-                                                            {"start_s": 4, "end_s": 8, "tag": "lift"}])}),
-         422, "overlap"),
-        (dict(video=walk_avi, data={"segments": json.dumps([{"start_s": 3, "end_s": 2, "tag": "hall"}])}),
-         422, "greater"),
-        (dict(video=walk_avi, data={"segments": json.dumps([{"start_s": 30, "end_s": 40, "tag": "hall"}])}),
-         422, "after the walk"),
+        (dict(video=walk_avi, data={"segments": json.dumps([{"start_s": 0, "end_s": 3, "tag": "roof"}])}), 422, "roof"),
+        (
+            dict(
+                video=walk_avi,
+                data={
+                    "segments": json.dumps(
+                        [{"start_s": 0, "end_s": 5, "tag": "hall"}, {"start_s": 4, "end_s": 8, "tag": "lift"}]
+                    )
+                },
+            ),
+            422,
+            "overlap",
+        ),
+        (
+            dict(video=walk_avi, data={"segments": json.dumps([{"start_s": 3, "end_s": 2, "tag": "hall"}])}),
+            422,
+            "greater",
+        ),
+        (
+            dict(video=walk_avi, data={"segments": json.dumps([{"start_s": 30, "end_s": 40, "tag": "hall"}])}),
+            422,
+            "after the walk",
+        ),
         (dict(video=walk_avi, data={"segments": "[{"}), 422, "JSON"),
         (dict(video=walk_avi, data={}), 422, "tag"),
         (dict(data={"tag": "hall"}), 422, "neither"),
@@ -179,8 +204,12 @@ def test_bad_requests_are_refused_and_store_nothing(app_client, admin_headers, w
         assert response.status_code == status, (kwargs.get("data"), response.text)
         assert words.lower() in response.json()["detail"].lower(), response.json()
     assert _count(app_client, Walk) == 0 and _count(app_client, WalkUpload) == 0 and _count(app_client, Job) == 0
-    assert app_client.post(f"/v1/buildings/{building_id}/walks", data={"tag": "hall"},
-                           files=[("video", ("w.avi", walk_avi))]).status_code == 401
+    assert (
+        app_client.post(
+            f"/v1/buildings/{building_id}/walks", data={"tag": "hall"}, files=[("video", ("w.avi", walk_avi))]
+        ).status_code
+        == 401
+    )
     assert _post_walk(app_client, admin_headers, 999, video=walk_avi, data={"tag": "hall"}).status_code == 404
 
 
@@ -191,11 +220,11 @@ def test_limits_give_413(settings_factory, make_client, admin_headers, walk_avi)
         too_long = _post_walk(client, admin_headers, building_id, video=walk_avi, data={"tag": "hall"})
         assert too_long.status_code == 413 and "11.0 s" in too_long.json()["detail"]
         still = scenes.encode_jpeg(scenes.place_texture(2))
-        too_many = _post_walk(client, admin_headers, building_id, files=[(f"{i}.jpg", still) for i in range(4)],
-                              data={"tag": "hall"})
+        too_many = _post_walk(
+            client, admin_headers, building_id, files=[(f"{i}.jpg", still) for i in range(4)], data={"tag": "hall"}
+        )
         assert too_many.status_code == 413 and "limit is 3" in too_many.json()["detail"]
-        big = _post_walk(client, admin_headers, building_id, files=[("big.jpg", walk_avi + b"x")],
-                         data={"tag": "hall"})
+        big = _post_walk(client, admin_headers, building_id, files=[("big.jpg", walk_avi + b"x")], data={"tag": "hall"})
         assert big.status_code == 413
         assert _count(client, Walk) == 0
 
@@ -204,19 +233,21 @@ def test_failed_job_stores_nothing(app_client, admin_headers, walk_avi):
     building_id = _building(app_client, admin_headers)
     # Cut in half: the header and first frames are intact, so the request's probe passes;
     # the job finds the truncation only after sampling, and must leave the map untouched.
-    job, walk = _run(app_client, admin_headers, building_id, video=walk_avi[: len(walk_avi) // 2],
-                     data={"tag": "hall"})
+    job, walk = _run(app_client, admin_headers, building_id, video=walk_avi[: len(walk_avi) // 2], data={"tag": "hall"})
     assert job["state"] == "failed" and "truncated" in job["error"]
     assert walk["state"] == "failed" and "truncated" in walk["error"] and walk["result"] is None
     assert _count(app_client, Image) == 0 and _count(app_client, WalkUpload) == 0
     # A finished walk can be deleted; a stored/failed walk cannot be confirmed.
-    confirm = app_client.post(f"/v1/buildings/{building_id}/walks/{walk['id']}/confirm",
-                              json={"segments": [{"index": 0, "skip": True}]}, headers=admin_headers)
+    confirm = app_client.post(
+        f"/v1/buildings/{building_id}/walks/{walk['id']}/confirm",
+        json={"segments": [{"index": 0, "skip": True}]},
+        headers=admin_headers,
+    )
     assert confirm.status_code == 409
-    assert app_client.delete(f"/v1/buildings/{building_id}/walks/{walk['id']}",
-                             headers=admin_headers).status_code == 204
-    assert app_client.get(f"/v1/buildings/{building_id}/walks/{walk['id']}",
-                          headers=admin_headers).status_code == 404
+    assert (
+        app_client.delete(f"/v1/buildings/{building_id}/walks/{walk['id']}", headers=admin_headers).status_code == 204
+    )
+    assert app_client.get(f"/v1/buildings/{building_id}/walks/{walk['id']}", headers=admin_headers).status_code == 404
 
 
 @pytest.fixture
@@ -241,8 +272,13 @@ def test_propose_then_confirm_learns_a_new_place(learning_building, tmp_path):
     client, building_id, info = learning_building
     headers = info.headers
     images_before = _count(client, Image)
-    job, walk = _run(client, headers, building_id, video=_known_then_unseen(info, tmp_path),
-                     data={"learn": "propose", "walk": "trial"})
+    job, walk = _run(
+        client,
+        headers,
+        building_id,
+        video=_known_then_unseen(info, tmp_path),
+        data={"learn": "propose", "walk": "trial"},
+    )
     assert job["state"] == "succeeded", job
     proposal = walk["proposal"]
     assert walk["state"] == "proposed" and proposal == job["result"]
@@ -266,12 +302,16 @@ def test_propose_then_confirm_learns_a_new_place(learning_building, tmp_path):
     assert len(segments) >= 2 and [s["end_s"] for s in segments[:-1]] == [s["start_s"] for s in segments[1:]]
     assert proposal["matched"] and proposal["unmatched"]
     # The mapper can look at a proposed key frame before naming the place.
-    content = client.get(f"/v1/buildings/{building_id}/walks/{walk['id']}/keyframes/{segments[-1]['keyframes'][0]}"
-                         "/content", headers=headers)
+    content = client.get(
+        f"/v1/buildings/{building_id}/walks/{walk['id']}/keyframes/{segments[-1]['keyframes'][0]}/content",
+        headers=headers,
+    )
     assert content.status_code == 200 and content.headers["content-type"] == "image/jpeg"
     assert cv2.imdecode(np.frombuffer(content.content, np.uint8), cv2.IMREAD_COLOR).shape == (480, 640, 3)
-    assert client.get(f"/v1/buildings/{building_id}/walks/{walk['id']}/keyframes/999/content",
-                      headers=headers).status_code == 404
+    assert (
+        client.get(f"/v1/buildings/{building_id}/walks/{walk['id']}/keyframes/999/content", headers=headers).status_code
+        == 404
+    )
     # Nothing enters the map before confirmation.
     assert _count(client, Image) == images_before
     assert _count(client, WalkKeyframe, WalkKeyframe.walk_id == walk["id"]) == proposal["frames_kept"]
@@ -283,18 +323,23 @@ def test_propose_then_confirm_learns_a_new_place(learning_building, tmp_path):
         ({"segments": [{"index": 0, "tag": "nowhere"}]}, "nowhere"),
         ({"segments": [{"index": 0, "tag": "place-0", "skip": True}]}, "exactly one"),
         ({"segments": [{"index": 0, "new_place": {**new_place, "tag": "place-1"}}]}, "already a node"),
-        ({"segments": [{"index": 0, "new_place": {**new_place, "connect_to": [{"tag": "place-0", "steps": 0}]}}]},
-         "steps"),
-        ({"segments": [{"index": 0, "new_place": {**new_place, "connect_to": [{"tag": "x", "steps": 3}]}}]},
-         "unknown tag"),
+        (
+            {"segments": [{"index": 0, "new_place": {**new_place, "connect_to": [{"tag": "place-0", "steps": 0}]}}]},
+            "steps",
+        ),
+        (
+            {"segments": [{"index": 0, "new_place": {**new_place, "connect_to": [{"tag": "x", "steps": 3}]}}]},
+            "unknown tag",
+        ),
     ]
     for body, words in bad:
         response = client.post(url, json=body, headers=headers)
         assert response.status_code == 422, response.text
         assert words in response.json()["detail"], response.json()
     assert _count(client, Image) == images_before
-    assert "place-new" not in {n["tag"] for n in client.get(f"/v1/buildings/{building_id}/graph",
-                                                            headers=headers).json()["nodes"]}
+    assert "place-new" not in {
+        n["tag"] for n in client.get(f"/v1/buildings/{building_id}/graph", headers=headers).json()["nodes"]
+    }
 
     decisions, created = [], False
     for segment in segments:
@@ -332,8 +377,11 @@ def test_proposal_can_be_skipped_or_deleted(learning_building, tmp_path):
     assert _count(client, WalkKeyframe) == 0 and _count(client, Image) == images_before
     _, walk = _run(client, headers, building_id, video=video, data={"learn": "propose"})
     # Only the first segment is listed: the others are skipped.
-    response = client.post(f"/v1/buildings/{building_id}/walks/{walk['id']}/confirm",
-                           json={"segments": [{"index": 0, "tag": "place-0"}]}, headers=headers)
+    response = client.post(
+        f"/v1/buildings/{building_id}/walks/{walk['id']}/confirm",
+        json={"segments": [{"index": 0, "tag": "place-0"}]},
+        headers=headers,
+    )
     assert response.status_code == 200, response.text
     result = response.json()["result"]
     assert {s["action"] for s in result["segments"][1:]} <= {"skip"}
@@ -354,8 +402,12 @@ def test_cli_walk_against_a_server(settings_factory, admin_headers, walk_avi, tm
             building_id = http.post("/v1/buildings", json={"name": "CLI Tower"}).json()["id"]
             http.put(f"/v1/buildings/{building_id}/graph", json=graph_for(["hall", "lift"])).raise_for_status()
         remote = ["--url", url, "--token", ADMIN_TOKEN]
-        assert cli_main(["walk", str(video), "--building", "CLI Tower", "--tag", "lift",
-                         "--segments", str(segments), *remote]) == 0
+        assert (
+            cli_main(
+                ["walk", str(video), "--building", "CLI Tower", "--tag", "lift", "--segments", str(segments), *remote]
+            )
+            == 0
+        )
         result = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
         assert result["frames_seen"] == 22 and result["segments"][0]["tag"] == "hall"
         assert result["outside_segments"]["tag"] == "lift"
@@ -368,12 +420,14 @@ def test_cli_walk_against_a_server(settings_factory, admin_headers, walk_avi, tm
 def test_deep_segments_and_more_files_than_the_parser_takes_are_refused_by_name(app_client, admin_headers):
     building_id = _building(app_client, admin_headers)
     still = scenes.encode_jpeg(scenes.place_texture(2, (64, 48)))
-    deep = _post_walk(app_client, admin_headers, building_id, files=[("a.jpg", still)],
-                      data={"segments": "[" * 5000 + "]" * 5000})
+    deep = _post_walk(
+        app_client, admin_headers, building_id, files=[("a.jpg", still)], data={"segments": "[" * 5000 + "]" * 5000}
+    )
     assert deep.status_code == 422 and "nested too deeply" in deep.json()["detail"]
     # More parts than the multipart parser accepts (1000), below walk_max_frames (1200).
-    many = _post_walk(app_client, admin_headers, building_id, files=[(f"{i}.jpg", still) for i in range(1001)],
-                      data={"tag": "hall"})
+    many = _post_walk(
+        app_client, admin_headers, building_id, files=[(f"{i}.jpg", still) for i in range(1001)], data={"tag": "hall"}
+    )
     assert many.status_code == 413 and "at most 1000 files" in many.json()["detail"]
     assert _count(app_client, Walk) == 0
 
@@ -384,12 +438,15 @@ def test_two_confirms_at_once_store_once_and_the_second_is_a_409(learning_buildi
     import threading
 
     client, building_id, info = learning_building
-    job, walk = _run(client, info.headers, building_id, video=_known_then_unseen(info, tmp_path),
-                     data={"learn": "propose"})
+    job, walk = _run(
+        client, info.headers, building_id, video=_known_then_unseen(info, tmp_path), data={"learn": "propose"}
+    )
     assert job["state"] == "succeeded", job
     new_place = {"tag": "place-new", "name": "New place", "connect_to": [{"tag": "place-0", "steps": 7}]}
-    decisions = [{"index": s["index"], "new_place": new_place} if i == 0 else {"index": s["index"], "skip": True}
-                 for i, s in enumerate(walk["proposal"]["segments"])]
+    decisions = [
+        {"index": s["index"], "new_place": new_place} if i == 0 else {"index": s["index"], "skip": True}
+        for i, s in enumerate(walk["proposal"]["segments"])
+    ]
     url = f"/v1/buildings/{building_id}/walks/{walk['id']}/confirm"
     barrier, statuses = threading.Barrier(2), []
 
@@ -412,17 +469,22 @@ def test_two_deletes_of_one_walk_at_once_answer_204_and_404(settings_factory, ad
 
     from tests.utils.live import at_once, live_server
 
-    frames = [("files", (f"{i}.jpg", scenes.encode_jpeg(view), "image/jpeg"))
-              for i, view in enumerate(scenes.sequence(scenes.place_texture(3), 70, 3))]
+    frames = [
+        ("files", (f"{i}.jpg", scenes.encode_jpeg(view), "image/jpeg"))
+        for i, view in enumerate(scenes.sequence(scenes.place_texture(3), 70, 3))
+    ]
     with live_server(settings_factory()) as (url, _app), httpx.Client(base_url=url, timeout=60) as admin:
         building_id = admin.post("/v1/buildings", json={"name": "Walked"}, headers=admin_headers).json()["id"]
-        admin.put(f"/v1/buildings/{building_id}/graph", json={"nodes": [{"tag": "a", "name": "A"}]},
-                  headers=admin_headers)
-        created = admin.post(f"/v1/buildings/{building_id}/walks", files=frames, data={"tag": "a"},
-                             headers=admin_headers)
+        admin.put(
+            f"/v1/buildings/{building_id}/graph", json={"nodes": [{"tag": "a", "name": "A"}]}, headers=admin_headers
+        )
+        created = admin.post(
+            f"/v1/buildings/{building_id}/walks", files=frames, data={"tag": "a"}, headers=admin_headers
+        )
         assert created.status_code == 202, created.text
         assert wait_for_job(admin, created.json()["job_id"], admin_headers)["state"] == "succeeded"
         walk_id = created.json()["walk_id"]
-        answers = at_once(url, 2, lambda client: client.delete(f"/v1/buildings/{building_id}/walks/{walk_id}",
-                                                               headers=admin_headers))
+        answers = at_once(
+            url, 2, lambda client: client.delete(f"/v1/buildings/{building_id}/walks/{walk_id}", headers=admin_headers)
+        )
     assert sorted(a.status_code for a in answers) == [204, 404], [a.text for a in answers]

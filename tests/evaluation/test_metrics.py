@@ -71,8 +71,14 @@ def test_top_k_counts_distinct_places() -> None:
 
 
 def test_recall_at_k_is_image_level() -> None:
-    a = answer("c005", "localized", "c000", 0.5, accepted=frozenset({"c003", "c004", "c005", "c006", "c007"}),
-               ranked_image_tags=("c000", "c000", "c004"))
+    a = answer(
+        "c005",
+        "localized",
+        "c000",
+        0.5,
+        accepted=frozenset({"c003", "c004", "c005", "c006", "c007"}),
+        ranked_image_tags=("c000", "c000", "c004"),
+    )
     b = answer("c010", "localized", "c010", 0.5, accepted=frozenset({"c010"}), ranked_image_tags=("c010",))
     assert recall_at_k([a, b], 1) == 0.5
     assert recall_at_k([a, b], 2) == 0.5  # duplicates count at image level
@@ -121,8 +127,14 @@ def test_pr_curve_recall_is_monotone() -> None:
     for i in range(500):
         right = rng.random() < 0.7
         named = rng.random() < 0.9
-        answers.append(answer(f"t{i % 7}", "localized", (f"t{i % 7}" if right else "x") if named else None,
-                              float(np.round(rng.random(), 2))))
+        answers.append(
+            answer(
+                f"t{i % 7}",
+                "localized",
+                (f"t{i % 7}" if right else "x") if named else None,
+                float(np.round(rng.random(), 2)),
+            )
+        )
     curve = pr_curve(answers)
     assert np.all(np.diff(curve.recall) >= 0)
     assert np.all(np.diff(curve.thresholds) < 0)
@@ -174,8 +186,11 @@ def test_ece_of_calibrated_sets_is_about_zero() -> None:
 
 
 def test_precision_above() -> None:
-    answers = [answer("A", "localized", "A", 0.95), answer("B", "localized", "A", 0.9),
-               answer("C", "uncertain", "C", 0.5)]
+    answers = [
+        answer("A", "localized", "A", 0.95),
+        answer("B", "localized", "A", 0.9),
+        answer("C", "uncertain", "C", 0.5),
+    ]
     assert precision_above(answers, 0.9) == {"threshold": 0.9, "count": 2, "share": 2 / 3, "precision": 0.5}
     assert precision_above(answers, 0.99)["precision"] is None
 
@@ -220,7 +235,10 @@ def test_distractors() -> None:
     ]
     assert all(a.is_distractor and not a.correct for a in outside)
     assert distractor_summary(outside) == {
-        "count": 4, "share_not_found": 0.5, "share_uncertain": 0.25, "share_localized": 0.25,
+        "count": 4,
+        "share_not_found": 0.5,
+        "share_uncertain": 0.25,
+        "share_localized": 0.25,
     }
     assert distractor_summary([answer("A", "localized", "A", 0.9)]) is None
 
@@ -287,7 +305,8 @@ def test_with_floors_fills_only_missing_floors() -> None:
 def test_wrong_localized_share_counts_the_wrong_ones() -> None:
     # Three right and one wrong localized answer, one uncertain: 1/5 are dangerous, not 3/5.
     answers = [answer("A", "localized", "A", 0.9)] * 3 + [
-        answer("B", "localized", "A", 0.9), answer("C", "uncertain", "D", 0.4),
+        answer("B", "localized", "A", 0.9),
+        answer("C", "uncertain", "D", 0.4),
     ]
     assert wrong_localized_share(answers) == pytest.approx(0.2)
     assert precision_when_localized(answers) == pytest.approx(0.75)

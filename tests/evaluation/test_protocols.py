@@ -184,8 +184,7 @@ def test_heldout_walk_split_refuses_a_photo_in_both_sides(tmp_path: Path) -> Non
 def test_stride_counts_the_rows_it_ignores(tmp_path: Path) -> None:
     # Rows of neither split are left out; the report says how many, so a mistyped split shows.
     manifest = tmp_path / "m.csv"
-    manifest.write_text("path,tag,split\na.jpg,A,gallery\nb.jpg,A,query\nc.jpg,A,train\nd.jpg,A,\n",
-                        encoding="utf-8")
+    manifest.write_text("path,tag,split\na.jpg,A,gallery\nb.jpg,A,query\nc.jpg,A,train\nd.jpg,A,\n", encoding="utf-8")
     split = stride_split(read_manifest(manifest))
     assert split.counts() == {"gallery": 1, "questions": 1, "short_sequences": 0}
     assert split.details["ignored"] == 2

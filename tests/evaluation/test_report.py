@@ -18,16 +18,28 @@ def answers() -> list[Answer]:
         tag = f"floor{i % 4}/hall"
         predicted = tag if i % 5 else f"floor{(i + 1) % 4}/hall"
         status = "localized" if i % 3 else "uncertain"
-        out.append(Answer(tag, frozenset({tag}), status, predicted, (i % 10) / 10,
-                          ranked_tags=(predicted, tag), true_floor=i % 4,
-                          predicted_floor=int(predicted[5]), latency_ms={"rank": 5.0 + i, "verify": 20.0}))
+        out.append(
+            Answer(
+                tag,
+                frozenset({tag}),
+                status,
+                predicted,
+                (i % 10) / 10,
+                ranked_tags=(predicted, tag),
+                true_floor=i % 4,
+                predicted_floor=int(predicted[5]),
+                latency_ms={"rank": 5.0 + i, "verify": 20.0},
+            )
+        )
     out.append(Answer("outside", frozenset(), "not_found", None, 0.0, latency_ms={"rank": 3.0}))
     return out
 
 
 def test_markdown_table() -> None:
-    rows = [{"tests": "baseline", "place_top1": 0.8812, "ece": 0.0312, "latency_ms_p50": 71.6},
-            {"tests": "a|b", "place_top1": None}]
+    rows = [
+        {"tests": "baseline", "place_top1": 0.8812, "ece": 0.0312, "latency_ms_p50": 71.6},
+        {"tests": "a|b", "place_top1": None},
+    ]
     table = markdown_table(rows, ["tests", "place_top1", ("ece", "ECE"), "latency_ms_p50"])
     assert table == (
         "| tests | place top-1 % | ECE | latency p50 ms |\n"
@@ -40,11 +52,13 @@ def test_markdown_table() -> None:
 
 
 def test_ablation_rows_put_the_baseline_first() -> None:
-    rows = ablation_rows([
-        {"tests": ["homography"], "metrics": {"place_top1": 0.8}},
-        {"tests": [], "metrics": {"place_top1": 0.6}},
-        {"tests": ["homography", "graph"], "metrics": {"place_top1": 0.85}},
-    ])
+    rows = ablation_rows(
+        [
+            {"tests": ["homography"], "metrics": {"place_top1": 0.8}},
+            {"tests": [], "metrics": {"place_top1": 0.6}},
+            {"tests": ["homography", "graph"], "metrics": {"place_top1": 0.85}},
+        ]
+    )
     assert [r["tests"] for r in rows] == ["baseline (ranking + majority vote)", "homography", "homography + graph"]
     assert rows[0]["place_top1"] == 0.6
 

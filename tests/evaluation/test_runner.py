@@ -8,9 +8,9 @@ from pathlib import Path
 
 import pytest
 
+from app.evaluation.manifest import ManifestRow
 from app.evaluation.metrics import METRIC_KEYS
 from app.evaluation.runner import EvalOptions, ablation_subsets, run_eval, synthesize_graph, to_answer
-from app.evaluation.manifest import ManifestRow
 from tests.conftest import ADMIN_TOKEN, graph_for
 from tests.utils import scenes
 
@@ -28,8 +28,16 @@ def write_dataset(folder: Path) -> tuple[Path, Path]:
             path = folder / "images" / f"{tag}-{frame}.jpg"
             path.parent.mkdir(parents=True, exist_ok=True)
             path.write_bytes(scenes.encode_jpeg(image))
-            records.append({"path": f"images/{path.name}", "tag": tag, "floor": p, "walk": f"walk-{p}",
-                            "frame": frame, "split": "gallery" if frame % 2 else "query"})
+            records.append(
+                {
+                    "path": f"images/{path.name}",
+                    "tag": tag,
+                    "floor": p,
+                    "walk": f"walk-{p}",
+                    "frame": frame,
+                    "split": "gallery" if frame % 2 else "query",
+                }
+            )
     manifest = folder / "manifest.csv"
     with manifest.open("w", newline="") as handle:
         writer = csv.DictWriter(handle, fieldnames=list(records[0]))
@@ -59,9 +67,14 @@ def test_ablation_subsets_put_the_baseline_first():
 
 def test_to_answer_keeps_the_ranking_when_not_found():
     row = ManifestRow(path=Path("/x.jpg"), tag="a")
-    body = {"status": "not_found", "tag": None, "confidence": 0.0,
-            "candidates": [{"tag": "b"}, {"tag": "a"}], "matches": [{"tag": "b"}, {"tag": "b"}, {"tag": "a"}],
-            "timings_ms": {"rank": 1.0, "total": 5.0}}
+    body = {
+        "status": "not_found",
+        "tag": None,
+        "confidence": 0.0,
+        "candidates": [{"tag": "b"}, {"tag": "a"}],
+        "matches": [{"tag": "b"}, {"tag": "b"}, {"tag": "a"}],
+        "timings_ms": {"rank": 1.0, "total": 5.0},
+    }
     answer = to_answer(row, body, {"a": 1, "b": 2})
     assert answer.predicted_tag is None and not answer.correct
     assert answer.top_places() == ["b", "a"]
@@ -71,18 +84,33 @@ def test_to_answer_keeps_the_ranking_when_not_found():
 
 
 def test_synthesized_graph_has_one_node_per_tag():
-    rows = [ManifestRow(path=Path("/1"), tag="c001"), ManifestRow(path=Path("/2"), tag="c000", floor=3),
-            ManifestRow(path=Path("/3"), tag="c001")]
-    assert synthesize_graph(rows) == {"nodes": [{"tag": "c000", "name": "c000", "floor": 3},
-                                                {"tag": "c001", "name": "c001", "floor": None}], "edges": []}
+    rows = [
+        ManifestRow(path=Path("/1"), tag="c001"),
+        ManifestRow(path=Path("/2"), tag="c000", floor=3),
+        ManifestRow(path=Path("/3"), tag="c001"),
+    ]
+    assert synthesize_graph(rows) == {
+        "nodes": [{"tag": "c000", "name": "c000", "floor": 3}, {"tag": "c001", "name": "c001", "floor": None}],
+        "edges": [],
+    }
 
 
 def test_in_process_ablation_writes_the_report(tmp_path, settings_factory, capsys):
     manifest, graph = write_dataset(tmp_path / "data")
     distractors = write_distractors(tmp_path / "elsewhere")
     out = tmp_path / "out"
-    result = run_eval(EvalOptions(manifest=manifest, graph=graph, tests="ablation", out=out, vocabulary_size=50,
-                                  distractors=distractors, progress=False, settings=settings_factory()))
+    result = run_eval(
+        EvalOptions(
+            manifest=manifest,
+            graph=graph,
+            tests="ablation",
+            out=out,
+            vocabulary_size=50,
+            distractors=distractors,
+            progress=False,
+            settings=settings_factory(),
+        )
+    )
     report = json.loads((out / "report.json").read_text())
     assert set(report["metrics"]) <= set(METRIC_KEYS)
     for key in ("place_top1", "place_top5", "floor_top1", "share_localized", "latency_ms_p50", "latency_ms_p95"):
@@ -109,8 +137,19 @@ def test_in_process_ablation_writes_the_report(tmp_path, settings_factory, capsy
 def test_over_http_with_sequences(tmp_path, app_client, admin_headers):
     manifest, graph = write_dataset(tmp_path / "data")
     out = tmp_path / "out"
-    result = run_eval(EvalOptions(manifest=manifest, graph=graph, sequence=2, tests="homography,graph,sequence",
-                                  out=out, vocabulary_size=50, progress=False, client=app_client, token=ADMIN_TOKEN))
+    result = run_eval(
+        EvalOptions(
+            manifest=manifest,
+            graph=graph,
+            sequence=2,
+            tests="homography,graph,sequence",
+            out=out,
+            vocabulary_size=50,
+            progress=False,
+            client=app_client,
+            token=ADMIN_TOKEN,
+        )
+    )
     report = json.loads((out / "report.json").read_text())
     assert report["meta"]["mode"] == "http"
     assert report["metrics"]["place_top1"] == 1.0
@@ -130,8 +169,21 @@ def test_cli_eval_parses_and_runs(tmp_path, monkeypatch):
 
     seen = {}
     monkeypatch.setattr("app.evaluation.runner.run_eval", lambda options: seen.setdefault("options", options))
-    code = cli.main(["eval", str(tmp_path / "m.csv"), "--protocol", "retrieval", "--tests", "ablation",
-                     "--limit", "5", "--out", str(tmp_path / "o"), "--no-progress"])
+    code = cli.main(
+        [
+            "eval",
+            str(tmp_path / "m.csv"),
+            "--protocol",
+            "retrieval",
+            "--tests",
+            "ablation",
+            "--limit",
+            "5",
+            "--out",
+            str(tmp_path / "o"),
+            "--no-progress",
+        ]
+    )
     assert code == 0
     options = seen["options"]
     assert (options.protocol, options.tests, options.limit, options.progress) == ("retrieval", "ablation", 5, False)
@@ -147,9 +199,19 @@ def test_both_scorers_on_one_map_in_process(tmp_path, settings_factory):
     manifest, graph = write_dataset(tmp_path / "data")
     distractors = write_distractors(tmp_path / "elsewhere")
     out = tmp_path / "out"
-    result = run_eval(EvalOptions(manifest=manifest, graph=graph, tests="ablation", out=out, vocabulary_size=50,
-                                  distractors=distractors, progress=False, settings=settings_factory(),
-                                  scorers="tfidf,fabmap,fabmap_tag"))
+    result = run_eval(
+        EvalOptions(
+            manifest=manifest,
+            graph=graph,
+            tests="ablation",
+            out=out,
+            vocabulary_size=50,
+            distractors=distractors,
+            progress=False,
+            settings=settings_factory(),
+            scorers="tfidf,fabmap,fabmap_tag",
+        )
+    )
     fabmap_rows = [("fabmap",), ("fabmap", "homography"), ("fabmap_tag",), ("fabmap_tag", "homography")]
     assert list(result.answers)[-4:] == fabmap_rows and len(result.answers) == 8 + 4
     report = json.loads((out / "report.json").read_text())
@@ -170,9 +232,19 @@ def test_both_scorers_on_one_map_in_process(tmp_path, settings_factory):
 
 def test_fabmap_alone_over_http(tmp_path, app_client):
     manifest, graph = write_dataset(tmp_path / "data")
-    result = run_eval(EvalOptions(manifest=manifest, graph=graph, tests="homography", out=tmp_path / "out",
-                                  vocabulary_size=50, progress=False, client=app_client, token=ADMIN_TOKEN,
-                                  scorers="fabmap"))
+    result = run_eval(
+        EvalOptions(
+            manifest=manifest,
+            graph=graph,
+            tests="homography",
+            out=tmp_path / "out",
+            vocabulary_size=50,
+            progress=False,
+            client=app_client,
+            token=ADMIN_TOKEN,
+            scorers="fabmap",
+        )
+    )
     assert list(result.answers) == [("fabmap", "homography")]
     assert result.metrics["place_top1"] == 1.0
 
@@ -188,9 +260,18 @@ def test_fabmap_in_process_describes_photos_without_the_query_keypoint_cap(tmp_p
     manifest, graph = write_dataset(tmp_path / "data")
 
     def fabmap_answers(cap: int) -> list[tuple]:
-        result = run_eval(EvalOptions(manifest=manifest, graph=graph, tests="homography", out=tmp_path / f"out{cap}",
-                                      vocabulary_size=50, progress=False, scorers="fabmap",
-                                      settings=settings_factory(query_max_keypoints=cap)))
+        result = run_eval(
+            EvalOptions(
+                manifest=manifest,
+                graph=graph,
+                tests="homography",
+                out=tmp_path / f"out{cap}",
+                vocabulary_size=50,
+                progress=False,
+                scorers="fabmap",
+                settings=settings_factory(query_max_keypoints=cap),
+            )
+        )
         return [(a.predicted_tag, a.confidence) for a in result.answers[("fabmap", "homography")]]
 
     assert fabmap_answers(0) == fabmap_answers(20)

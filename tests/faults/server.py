@@ -33,9 +33,29 @@ from tests.utils import scenes
 from tests.utils.health import wait_for_health
 from tests.utils.live import free_port
 
-__all__ = ["Server", "ServerPool", "servers", "free_port", "wayfinder_command", "server_env", "HEADERS", "Building",
-           "make_building", "train", "wait_for_job", "wait_for_state", "query_images", "localize_answers", "image_hashes",
-           "Tmpfs", "tmpfs", "integrity", "scalar", "checkpoint", "cpu_seconds"]
+__all__ = [
+    "Server",
+    "ServerPool",
+    "servers",
+    "free_port",
+    "wayfinder_command",
+    "server_env",
+    "HEADERS",
+    "Building",
+    "make_building",
+    "train",
+    "wait_for_job",
+    "wait_for_state",
+    "query_images",
+    "localize_answers",
+    "image_hashes",
+    "Tmpfs",
+    "tmpfs",
+    "integrity",
+    "scalar",
+    "checkpoint",
+    "cpu_seconds",
+]
 
 HEADERS = {"Authorization": f"Bearer {ADMIN_TOKEN}"}
 START_TIMEOUT_S = 60.0
@@ -57,13 +77,15 @@ def database_url_of(database: Path | str) -> str:
 
 def server_env(database: Path | str, **extra: str) -> dict[str, str]:
     env = {k: v for k, v in os.environ.items() if not k.startswith("WAYFINDER_")}
-    env.update({
-        "WAYFINDER_DATABASE_URL": database_url_of(database),
-        "WAYFINDER_ADMIN_TOKEN": ADMIN_TOKEN,
-        "WAYFINDER_LOG_LEVEL": "info",
-        # The machine is shared: one localize worker is plenty for these tests.
-        "WAYFINDER_CPU_WORKERS": "1",
-    })
+    env.update(
+        {
+            "WAYFINDER_DATABASE_URL": database_url_of(database),
+            "WAYFINDER_ADMIN_TOKEN": ADMIN_TOKEN,
+            "WAYFINDER_LOG_LEVEL": "info",
+            # The machine is shared: one localize worker is plenty for these tests.
+            "WAYFINDER_CPU_WORKERS": "1",
+        }
+    )
     env.update(extra)
     return env
 
@@ -137,7 +159,10 @@ class ServerPool:
             # Own process group: the kill reaches the server and nothing else.
             process = subprocess.Popen(
                 [*wayfinder_command(), "serve", "--host", "127.0.0.1", "--port", str(port)],
-                env=server_env(db_path, **env), stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
+                env=server_env(db_path, **env),
+                stdout=log,
+                stderr=subprocess.STDOUT,
+                stdin=subprocess.DEVNULL,
                 start_new_session=True,
             )
         server = Server(db_path, port, process, log_path)
@@ -191,10 +216,13 @@ def make_building(http: httpx.Client, name: str, n_places: int = 3, views: int =
     for p, tag in enumerate(tags):
         texture = scenes.place_texture(seed + p)
         textures[tag] = texture
-        files = [("files", (f"{tag}-{i}.jpg", scenes.encode_jpeg(image), "image/jpeg"))
-                 for i, image in enumerate(scenes.sequence(texture, 1000 * (p + 1) + seed, views))]
-        response = http.post(f"/v1/buildings/{building_id}/images", files=files,
-                             data={"tag": tag, "walk": f"walk-{p}", "order": "1"})
+        files = [
+            ("files", (f"{tag}-{i}.jpg", scenes.encode_jpeg(image), "image/jpeg"))
+            for i, image in enumerate(scenes.sequence(texture, 1000 * (p + 1) + seed, views))
+        ]
+        response = http.post(
+            f"/v1/buildings/{building_id}/images", files=files, data={"tag": tag, "walk": f"walk-{p}", "order": "1"}
+        )
         assert response.status_code == 201, response.text
     return Building(building_id, tags, textures)
 
@@ -205,8 +233,9 @@ def train(http: httpx.Client, building_id: int, vocabulary_size: int = 50) -> in
     return int(response.json()["job_id"])
 
 
-def wait_for_state(http: httpx.Client, job_id: int, states: set[str], timeout_s: float = 90.0,
-                   poll_s: float = 0.02) -> dict:
+def wait_for_state(
+    http: httpx.Client, job_id: int, states: set[str], timeout_s: float = 90.0, poll_s: float = 0.02
+) -> dict:
     deadline = time.monotonic() + timeout_s
     body: dict = {}
     while time.monotonic() < deadline:
@@ -235,16 +264,20 @@ def wait_for_job(http: httpx.Client, job_id: int, timeout_s: float = 90.0) -> di
 
 def query_images(building: Building, per_place: int = 1) -> list[bytes]:
     """Fresh views (seeds no mapped image used) of every place, as JPEG bytes."""
-    return [scenes.encode_jpeg(scenes.view(building.textures[tag], 50_000 + 100 * p + i)[0])
-            for p, tag in enumerate(building.tags) for i in range(per_place)]
+    return [
+        scenes.encode_jpeg(scenes.view(building.textures[tag], 50_000 + 100 * p + i)[0])
+        for p, tag in enumerate(building.tags)
+        for i in range(per_place)
+    ]
 
 
 def localize_answers(http: httpx.Client, building_id: int, queries: list[bytes]) -> list[tuple]:
     """(status, tag, confidence, index_version) per query; asserts each answer is a 200."""
     answers = []
     for i, data in enumerate(queries):
-        response = http.post(f"/v1/buildings/{building_id}/localize",
-                             files={"image": (f"query-{i}.jpg", data, "image/jpeg")})
+        response = http.post(
+            f"/v1/buildings/{building_id}/localize", files={"image": (f"query-{i}.jpg", data, "image/jpeg")}
+        )
         assert response.status_code == 200, response.text
         body = response.json()
         answers.append((body["status"], body["tag"], body["confidence"], body["index_version"]))
@@ -297,8 +330,7 @@ class Tmpfs:
         self.filler.unlink(missing_ok=True)
 
     def remount(self, mode: str) -> None:
-        subprocess.run(["mount", "-o", f"remount,{mode}", str(self.path)], check=True, capture_output=True,
-                       timeout=10)
+        subprocess.run(["mount", "-o", f"remount,{mode}", str(self.path)], check=True, capture_output=True, timeout=10)
 
 
 @pytest.fixture
@@ -307,8 +339,12 @@ def tmpfs(tmp_path: Path, servers: ServerPool) -> Iterator[Tmpfs]:
     path = tmp_path / "tmpfs"
     path.mkdir()
     try:
-        subprocess.run(["mount", "-t", "tmpfs", "-o", "size=64m,mode=0700", "tmpfs", str(path)], check=True,
-                       capture_output=True, timeout=10)
+        subprocess.run(
+            ["mount", "-t", "tmpfs", "-o", "size=64m,mode=0700", "tmpfs", str(path)],
+            check=True,
+            capture_output=True,
+            timeout=10,
+        )
     except (OSError, subprocess.SubprocessError) as exc:
         pytest.skip(f"cannot mount a tmpfs here ({exc}); the disk-full and read-only variants need one")
     mounted = Tmpfs(path)

@@ -61,8 +61,9 @@ def two_buildings(tmp_path_factory: pytest.TempPathFactory) -> TwoBuildings:
         assert not wal.exists() or wal.stat().st_size == 0
     finally:
         pool.close()
-    return TwoBuildings(workdir / "wayfinder.db", damaged, healthy, query_images(damaged), healthy_queries,
-                        healthy_answers)
+    return TwoBuildings(
+        workdir / "wayfinder.db", damaged, healthy, query_images(damaged), healthy_queries, healthy_answers
+    )
 
 
 def _garbage_blob(connection: sqlite3.Connection, index_id: int) -> None:
@@ -75,29 +76,39 @@ def _empty_blob(connection: sqlite3.Connection, index_id: int) -> None:
 
 def _missing_vocabulary(connection: sqlite3.Connection, index_id: int) -> None:
     # foreign_keys is off on a plain connection, as it is for any tool outside the service.
-    connection.execute("DELETE FROM vocabularies WHERE id = (SELECT vocabulary_id FROM indexes WHERE id = ?)",
-                       (index_id,))
+    connection.execute(
+        "DELETE FROM vocabularies WHERE id = (SELECT vocabulary_id FROM indexes WHERE id = ?)", (index_id,)
+    )
 
 
 def _missing_index_row(connection: sqlite3.Connection, index_id: int) -> None:
     connection.execute("DELETE FROM indexes WHERE id = ?", (index_id,))
 
 
-@pytest.mark.parametrize("damage, reason", [
-    (_garbage_blob, "unreadable"),
-    (_missing_vocabulary, "vocabulary"),
-    (_missing_index_row, "does not exist"),
-], ids=["garbage-blob", "missing-vocabulary", "missing-index-row"])
+@pytest.mark.parametrize(
+    "damage, reason",
+    [
+        (_garbage_blob, "unreadable"),
+        (_missing_vocabulary, "vocabulary"),
+        (_missing_index_row, "does not exist"),
+    ],
+    ids=["garbage-blob", "missing-vocabulary", "missing-index-row"],
+)
 def test_a_damaged_index_marks_only_its_building_unavailable(
-        two_buildings: TwoBuildings, servers: ServerPool, tmp_path: Path,
-        damage: Callable[[sqlite3.Connection, int], None], reason: str) -> None:
+    two_buildings: TwoBuildings,
+    servers: ServerPool,
+    tmp_path: Path,
+    damage: Callable[[sqlite3.Connection, int], None],
+    reason: str,
+) -> None:
     db = tmp_path / "wayfinder.db"
     shutil.copyfile(two_buildings.db, db)
     damaged, healthy = two_buildings.damaged, two_buildings.healthy
     connection = sqlite3.connect(db)
     try:
-        (index_id,) = connection.execute("SELECT serving_index_id FROM buildings WHERE id = ?",
-                                         (damaged.id,)).fetchone()
+        (index_id,) = connection.execute(
+            "SELECT serving_index_id FROM buildings WHERE id = ?", (damaged.id,)
+        ).fetchone()
         damage(connection, index_id)
         connection.commit()
     finally:
@@ -114,8 +125,10 @@ def test_a_damaged_index_marks_only_its_building_unavailable(
     listed = {b["id"]: b["index"]["state"] for b in server.http.get("/v1/buildings").json()["buildings"]}
     assert listed == {damaged.id: "unavailable", healthy.id: "ready"}
 
-    response = server.http.post(f"/v1/buildings/{damaged.id}/localize",
-                                files={"image": ("q.jpg", two_buildings.damaged_queries[0], "image/jpeg")})
+    response = server.http.post(
+        f"/v1/buildings/{damaged.id}/localize",
+        files={"image": ("q.jpg", two_buildings.damaged_queries[0], "image/jpeg")},
+    )
     assert response.status_code == 409, response.text
     body = response.json()
     assert body["error"] == "index_unavailable" and reason in body["detail"], body

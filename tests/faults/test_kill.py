@@ -17,6 +17,7 @@ from pathlib import Path
 
 import httpx
 
+from app.services.images import sha256_hex
 from tests.conftest import ADMIN_TOKEN, graph_for
 from tests.faults.server import (
     ServerPool,
@@ -34,7 +35,6 @@ from tests.faults.server import (
     wayfinder_command,
 )
 from tests.utils import scenes
-from app.services.images import sha256_hex
 
 
 def test_kill_during_training_keeps_the_old_index_and_fails_the_job(servers: ServerPool, tmp_path: Path) -> None:
@@ -106,8 +106,11 @@ def test_kill_during_a_multi_file_upload_stores_all_or_nothing(servers: ServerPo
         return [("files", (p.name, p.read_bytes(), "image/jpeg")) for p in chosen]
 
     # An earlier request that completed: the re-run must count these as already there.
-    response = server.http.post(f"/v1/buildings/{building_id}/images", files=files(paths[:n_first]),
-                                data={"tag": "hall", "walk": "walk-1", "order": "1"})
+    response = server.http.post(
+        f"/v1/buildings/{building_id}/images",
+        files=files(paths[:n_first]),
+        data={"tag": "hall", "walk": "walk-1", "order": "1"},
+    )
     assert response.status_code == 201, response.text
 
     # The big request: every file is decoded and analysed before the one commit, so the
@@ -118,9 +121,12 @@ def test_kill_during_a_multi_file_upload_stores_all_or_nothing(servers: ServerPo
     def send() -> None:
         try:
             outcome["response"] = httpx.post(
-                f"{server.url}/v1/buildings/{building_id}/images", files=files(big),
+                f"{server.url}/v1/buildings/{building_id}/images",
+                files=files(big),
                 data={"tag": "hall", "walk": "walk-1", "order": str(n_first + 1)},
-                headers={"Authorization": f"Bearer {ADMIN_TOKEN}"}, timeout=60)
+                headers={"Authorization": f"Bearer {ADMIN_TOKEN}"},
+                timeout=60,
+            )
         except httpx.HTTPError as exc:
             outcome["error"] = exc
 
@@ -146,7 +152,10 @@ def test_kill_during_a_multi_file_upload_stores_all_or_nothing(servers: ServerPo
     # The re-run of the same import completes the set, without duplicates.
     result = subprocess.run(
         [*wayfinder_command(), "import", "Upload Tower", str(manifest), "--url", server.url, "--batch", "16"],
-        env=server_env(db), capture_output=True, text=True, timeout=120,
+        env=server_env(db),
+        capture_output=True,
+        text=True,
+        timeout=120,
     )
     assert result.returncode == 0, result.stderr[-2000:]
     already = n_first + len(of_request)

@@ -10,10 +10,6 @@ starts on it. Both variants skip where mounting is not permitted.
 
 from __future__ import annotations
 
-from pathlib import Path
-
-import httpx
-
 from tests.faults.server import (
     Building,
     Server,
@@ -45,8 +41,10 @@ def _trained(server: Server, name: str, n_places: int = 3, views: int = 2) -> tu
 
 def _new_files(building: Building, seed: int, n: int = 4) -> list[tuple]:
     texture = building.textures[building.tags[0]]
-    return [("files", (f"new-{i}.jpg", scenes.encode_jpeg(image), "image/jpeg"))
-            for i, image in enumerate(scenes.sequence(texture, seed, n))]
+    return [
+        ("files", (f"new-{i}.jpg", scenes.encode_jpeg(image), "image/jpeg"))
+        for i, image in enumerate(scenes.sequence(texture, seed, n))
+    ]
 
 
 def _still_serving(server: Server, building: Building, queries: list[bytes], answers: list) -> None:
@@ -58,7 +56,8 @@ def _still_serving(server: Server, building: Building, queries: list[bytes], ans
 
 
 def test_disk_full_during_an_upload_is_507_stores_nothing_and_reads_keep_working(
-        servers: ServerPool, tmpfs: Tmpfs) -> None:
+    servers: ServerPool, tmpfs: Tmpfs
+) -> None:
     db = tmpfs.path / "wayfinder.db"
     server = servers.start(db)
     building, queries, answers = _trained(server, "Full Tower")
@@ -82,8 +81,7 @@ def test_disk_full_during_an_upload_is_507_stores_nothing_and_reads_keep_working
     assert integrity(db) == "ok"
 
 
-def test_disk_full_during_training_fails_the_job_and_the_old_index_serves(
-        servers: ServerPool, tmpfs: Tmpfs) -> None:
+def test_disk_full_during_training_fails_the_job_and_the_old_index_serves(servers: ServerPool, tmpfs: Tmpfs) -> None:
     db = tmpfs.path / "wayfinder.db"
     server = servers.start(db)
     building, queries, answers = _trained(server, "Full Training Tower", n_places=3, views=3)
@@ -108,8 +106,7 @@ def test_disk_full_during_training_fails_the_job_and_the_old_index_serves(
     assert integrity(db) == "ok"
 
 
-def test_read_only_database_is_503_stores_nothing_and_reads_keep_working(
-        servers: ServerPool, tmpfs: Tmpfs) -> None:
+def test_read_only_database_is_503_stores_nothing_and_reads_keep_working(servers: ServerPool, tmpfs: Tmpfs) -> None:
     db = tmpfs.path / "wayfinder.db"
     server = servers.start(db)
     building, queries, answers = _trained(server, "Read-only Tower")
@@ -119,8 +116,9 @@ def test_read_only_database_is_503_stores_nothing_and_reads_keep_working(
 
     server = servers.start(db)
     _still_serving(server, building, queries, answers)
-    response = server.http.post(f"/v1/buildings/{building.id}/images", files=_new_files(building, seed=888),
-                                data={"tag": building.tags[0]})
+    response = server.http.post(
+        f"/v1/buildings/{building.id}/images", files=_new_files(building, seed=888), data={"tag": building.tags[0]}
+    )
     assert response.status_code == 503, response.text
     body = response.json()
     assert body["error"] == "storage_unavailable" and "read-only" in body["detail"], body

@@ -49,8 +49,9 @@ def test_a_full_database_is_storage_full_and_rolls_back(db_url: str) -> None:
     try:
         with pytest.raises(StorageFull) as raised, session_scope(factory) as session:
             buildings.create_building(session, "Quota Tower")
-            session.add_all(AuditLog(route="/x" * 140, method="POST", actor="admin", outcome_status=201)
-                            for _ in range(500))
+            session.add_all(
+                AuditLog(route="/x" * 140, method="POST", actor="admin", outcome_status=201) for _ in range(500)
+            )
     finally:
         engine.dispose()
     assert raised.value.status_code == 507 and "full" in raised.value.detail and "saved" in raised.value.detail

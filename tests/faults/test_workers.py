@@ -31,15 +31,24 @@ from tests.faults.server import (
     wayfinder_command,
 )
 
-JOB_ENV = {"WAYFINDER_RUN_JOBS": "false", "WAYFINDER_JOB_HEARTBEAT_S": "0.5", "WAYFINDER_JOB_STALE_S": "3",
-           "WAYFINDER_INDEX_POLL_S": "0.5"}
+JOB_ENV = {
+    "WAYFINDER_RUN_JOBS": "false",
+    "WAYFINDER_JOB_HEARTBEAT_S": "0.5",
+    "WAYFINDER_JOB_STALE_S": "3",
+    "WAYFINDER_INDEX_POLL_S": "0.5",
+}
 
 
 def _worker(db: str, log: Path) -> subprocess.Popen:
     with log.open("wb") as out:
-        return subprocess.Popen([*wayfinder_command(), "worker"], env=server_env(db, **{**JOB_ENV,
-                                "WAYFINDER_RUN_JOBS": "true"}), stdout=out, stderr=subprocess.STDOUT,
-                                stdin=subprocess.DEVNULL, start_new_session=True)
+        return subprocess.Popen(
+            [*wayfinder_command(), "worker"],
+            env=server_env(db, **{**JOB_ENV, "WAYFINDER_RUN_JOBS": "true"}),
+            stdout=out,
+            stderr=subprocess.STDOUT,
+            stdin=subprocess.DEVNULL,
+            start_new_session=True,
+        )
 
 
 def _kill(process: subprocess.Popen) -> None:
@@ -48,8 +57,9 @@ def _kill(process: subprocess.Popen) -> None:
     process.wait(20)
 
 
-def test_a_killed_worker_s_job_is_finished_by_another_and_the_server_serves_it(servers: ServerPool, tmp_path: Path,
-                                                                                database_url: str) -> None:
+def test_a_killed_worker_s_job_is_finished_by_another_and_the_server_serves_it(
+    servers: ServerPool, tmp_path: Path, database_url: str
+) -> None:
     db = database_url
     server = servers.start(db, **JOB_ENV)
     building = make_building(server.http, "Worked Tower", n_places=4, views=3)
@@ -65,7 +75,9 @@ def test_a_killed_worker_s_job_is_finished_by_another_and_the_server_serves_it(s
         second = _worker(db, tmp_path / "worker-2.log")
         done = wait_for_job(server.http, job_id, timeout_s=120)
         assert done["state"] == "succeeded" and done["result"]["version"] == 1, (
-            done, (tmp_path / "worker-2.log").read_text(errors="replace")[-2000:])
+            done,
+            (tmp_path / "worker-2.log").read_text(errors="replace")[-2000:],
+        )
         # The server picks the new index up from the database within its poll interval.
         deadline = time.monotonic() + 5
         while time.monotonic() < deadline:
@@ -82,10 +94,12 @@ def test_a_killed_worker_s_job_is_finished_by_another_and_the_server_serves_it(s
             _kill(second)
 
 
-@pytest.mark.skipif(not ON_POSTGRES, reason="PostgreSQL only: on SQLite a restarted server fails the job "
-                    "instead (test_kill.py)")
-def test_a_server_killed_mid_training_on_postgresql_leaves_its_job_to_another_replica(servers: ServerPool,
-                                                                                      database_url: str) -> None:
+@pytest.mark.skipif(
+    not ON_POSTGRES, reason="PostgreSQL only: on SQLite a restarted server fails the job instead (test_kill.py)"
+)
+def test_a_server_killed_mid_training_on_postgresql_leaves_its_job_to_another_replica(
+    servers: ServerPool, database_url: str
+) -> None:
     """The server runs jobs itself (WAYFINDER_RUN_JOBS=true, the default) and is killed
     mid-training. Another replica on the same database serves the old version unchanged,
     re-queues the job once its heartbeat is stale and finishes it; nothing of the killed
@@ -109,8 +123,9 @@ def test_a_server_killed_mid_training_on_postgresql_leaves_its_job_to_another_re
     try:
         with engine.connect() as connection:
             for table in ("indexes", "vocabularies"):
-                count = connection.execute(text(f"SELECT count(*) FROM {table} WHERE building_id = :b"),
-                                           {"b": building.id}).scalar_one()
+                count = connection.execute(
+                    text(f"SELECT count(*) FROM {table} WHERE building_id = :b"), {"b": building.id}
+                ).scalar_one()
                 assert count == 2, (table, count)
     finally:
         engine.dispose()

@@ -47,9 +47,7 @@ def test_ie_tower_down_from_the_top() -> None:
 
 
 def test_ie_tower_already_there() -> None:
-    assert say(_ie_tower(), "floor4/central", "floor4/central") == [
-        "You are already at Floor 4 central."
-    ]
+    assert say(_ie_tower(), "floor4/central", "floor4/central") == ["You are already at Floor 4 central."]
 
 
 # -- a hand-made tower: stairs only between 2 and 3, elevator between every floor ---------
@@ -251,11 +249,17 @@ def test_a_lift_ride_that_turns_back_is_two_sentences() -> None:
     # Up to a sky lobby in one lift, then down two floors in another: as one group it was
     # spoken as the net change, "up 28 floors".
     g = BuildingGraph.from_spec(
-        [{"tag": "g", "name": "Ground lift", "floor": 0}, {"tag": "sky", "name": "Sky lobby", "floor": 30},
-         {"tag": "f28", "name": "Floor 28 lift", "floor": 28}, {"tag": "f32", "name": "Floor 32 lift", "floor": 32}],
-        [{"from": "g", "to": "sky", "steps": 30, "via": "elevator"},
-         {"from": "sky", "to": "f28", "steps": 10, "via": "elevator"},
-         {"from": "sky", "to": "f32", "steps": 10, "via": "elevator"}],
+        [
+            {"tag": "g", "name": "Ground lift", "floor": 0},
+            {"tag": "sky", "name": "Sky lobby", "floor": 30},
+            {"tag": "f28", "name": "Floor 28 lift", "floor": 28},
+            {"tag": "f32", "name": "Floor 32 lift", "floor": 32},
+        ],
+        [
+            {"from": "g", "to": "sky", "steps": 30, "via": "elevator"},
+            {"from": "sky", "to": "f28", "steps": 10, "via": "elevator"},
+            {"from": "sky", "to": "f32", "steps": 10, "via": "elevator"},
+        ],
     )
     assert say(g, "g", "f28") == [
         "Take the elevator up 30 floors to Sky lobby.",
@@ -270,10 +274,15 @@ def test_a_lift_ride_that_turns_back_is_two_sentences() -> None:
 
 def test_stairs_up_then_down_are_two_sentences() -> None:
     g = BuildingGraph.from_spec(
-        [{"tag": "s0", "name": "West stairs", "floor": 0}, {"tag": "s1", "name": "Bridge", "floor": 1},
-         {"tag": "s0e", "name": "East stairs", "floor": 0}],
-        [{"from": "s0", "to": "s1", "steps": 20, "via": "stairs"},
-         {"from": "s1", "to": "s0e", "steps": 20, "via": "stairs"}],
+        [
+            {"tag": "s0", "name": "West stairs", "floor": 0},
+            {"tag": "s1", "name": "Bridge", "floor": 1},
+            {"tag": "s0e", "name": "East stairs", "floor": 0},
+        ],
+        [
+            {"from": "s0", "to": "s1", "steps": 20, "via": "stairs"},
+            {"from": "s1", "to": "s0e", "steps": 20, "via": "stairs"},
+        ],
     )
     assert say(g, "s0", "s0e") == [
         "Take the stairs up 1 floor to Bridge, about 20 steps.",
@@ -287,8 +296,11 @@ def test_a_name_that_ends_a_sentence_itself_gets_no_second_stop() -> None:
         [{"tag": "a", "name": "Lobby"}, {"tag": "b", "name": "Help desk?"}, {"tag": "c", "name": "Main St."}],
         [{"from": "a", "to": "b", "steps": 3}, {"from": "b", "to": "c", "steps": 4}],
     )
-    assert say(g, "a", "c") == ["Walk about 3 steps to Help desk?", "Walk about 4 steps to Main St.",
-                                "You have arrived at Main St."]
+    assert say(g, "a", "c") == [
+        "Walk about 3 steps to Help desk?",
+        "Walk about 4 steps to Main St.",
+        "You have arrived at Main St.",
+    ]
     assert say(g, "c", "c") == ["You are already at Main St."]
 
 
@@ -331,14 +343,21 @@ def test_a_level_lift_leg_neither_splits_nor_turns_the_ride() -> None:
     2: the level leg joins the ride up, and the ride down stays a sentence of its own.
     Forgetting the heading at the level leg would merge it all into "up 28 floors"."""
     g = BuildingGraph.from_spec(
-        [{"tag": "g", "name": "Ground lift", "floor": 0}, {"tag": "sky", "name": "Sky lobby", "floor": 30},
-         {"tag": "sky2", "name": "Sky lobby east", "floor": 30}, {"tag": "f28", "name": "Floor 28 lift", "floor": 28},
-         {"tag": "mid", "name": "Transfer lift"}, {"tag": "f3", "name": "Floor 3 lift", "floor": 3}],
-        [{"from": "g", "to": "sky", "steps": 30, "via": "elevator"},
-         {"from": "sky", "to": "sky2", "steps": 5, "via": "elevator"},
-         {"from": "sky2", "to": "f28", "steps": 10, "via": "elevator"},
-         {"from": "g", "to": "mid", "steps": 4, "via": "elevator"},
-         {"from": "mid", "to": "f3", "steps": 4, "via": "elevator"}],
+        [
+            {"tag": "g", "name": "Ground lift", "floor": 0},
+            {"tag": "sky", "name": "Sky lobby", "floor": 30},
+            {"tag": "sky2", "name": "Sky lobby east", "floor": 30},
+            {"tag": "f28", "name": "Floor 28 lift", "floor": 28},
+            {"tag": "mid", "name": "Transfer lift"},
+            {"tag": "f3", "name": "Floor 3 lift", "floor": 3},
+        ],
+        [
+            {"from": "g", "to": "sky", "steps": 30, "via": "elevator"},
+            {"from": "sky", "to": "sky2", "steps": 5, "via": "elevator"},
+            {"from": "sky2", "to": "f28", "steps": 10, "via": "elevator"},
+            {"from": "g", "to": "mid", "steps": 4, "via": "elevator"},
+            {"from": "mid", "to": "f3", "steps": 4, "via": "elevator"},
+        ],
     )
     assert say(g, "g", "f28") == [
         "Take the elevator up 30 floors to Sky lobby east.",

@@ -38,9 +38,7 @@ def random_spec(seed: int, n_nodes: int = 8, n_edges: int = 14) -> tuple[list, l
     return nodes, edges
 
 
-def brute_force(
-    nodes: list, edges: list, source: str, target: str
-) -> tuple[int, tuple[str, ...]] | None:
+def brute_force(nodes: list, edges: list, source: str, target: str) -> tuple[int, tuple[str, ...]] | None:
     """The best simple path by (steps, legs, tags), enumerating every simple path."""
     weight: dict[tuple[str, str], int] = {}
     for e in edges:
@@ -89,9 +87,7 @@ def test_dijkstra_matches_brute_force(seed: int) -> None:
     assert reached > 0
 
 
-def reference_route(
-    g: BuildingGraph, source: str, target: str
-) -> tuple[int, tuple[str, ...]] | None:
+def reference_route(g: BuildingGraph, source: str, target: str) -> tuple[int, tuple[str, ...]] | None:
     """The former Dijkstra, which kept each route's whole path (quadratic on a corridor):
     (steps, legs, path) is a total order that extending a route preserves, so it returns
     the brute force's answer; it stands in for it where enumerating paths is too slow."""
@@ -113,9 +109,13 @@ def reference_route(
 def grid_spec(side: int) -> tuple[list, list]:
     """A side x side grid of one-step corridors: a great many routes of equal steps."""
     nodes = [{"tag": f"r{r}c{c}", "name": f"R{r}C{c}"} for r in range(side) for c in range(side)]
-    edges = [{"from": f"r{r}c{c}", "to": f"r{r + dr}c{c + dc}", "steps": 1}
-             for r in range(side) for c in range(side) for dr, dc in ((0, 1), (1, 0))
-             if r + dr < side and c + dc < side]
+    edges = [
+        {"from": f"r{r}c{c}", "to": f"r{r + dr}c{c + dc}", "steps": 1}
+        for r in range(side)
+        for c in range(side)
+        for dr, dc in ((0, 1), (1, 0))
+        if r + dr < side and c + dc < side
+    ]
     return nodes, edges
 
 
@@ -207,9 +207,7 @@ def test_one_way_edges_are_honoured() -> None:
             {"from": "a", "to": "c", "steps": 10, "via": "stairs"},
         ]
     )
-    assert shortest_route(g, "a", "c") == Route(
-        "a", "c", 2, (Leg("a", "b", 1, "walk"), Leg("b", "c", 1, "walk"))
-    )
+    assert shortest_route(g, "a", "c") == Route("a", "c", 2, (Leg("a", "b", 1, "walk"), Leg("b", "c", 1, "walk")))
     assert shortest_route(g, "c", "a") == Route("c", "a", 10, (Leg("c", "a", 10, "stairs"),))
     one_way = _graph([{"from": "a", "to": "b", "steps": 1, "bidirectional": False}])
     assert shortest_route(one_way, "a", "b").total_steps == 1
@@ -314,9 +312,7 @@ def test_unknown_destination_suggests_close_names() -> None:
     assert caught.value.extra["candidates"] == [{"tag": "floor1/cafe", "name": "Cafeteria"}]
     with pytest.raises(UnknownDestination) as caught:
         resolve_destination(PLACES, "elevatr")
-    assert caught.value.extra["candidates"] == [
-        {"tag": "floor1/elevator", "name": "Floor 1 elevator"}
-    ]
+    assert caught.value.extra["candidates"] == [{"tag": "floor1/elevator", "name": "Floor 1 elevator"}]
     with pytest.raises(UnknownDestination) as caught:
         resolve_destination(PLACES, "zzzz")
     assert caught.value.extra["candidates"] == []
@@ -351,9 +347,7 @@ def test_resolve_destination_across_unicode_forms(query: str, tag: str) -> None:
 
 def test_candidates_sort_tags_with_digits_int_refuses() -> None:
     """'²' is a digit to str.isdigit but not to int(): sorting such a tag raised ValueError."""
-    g = BuildingGraph.from_spec(
-        [{"tag": "room1²", "name": "Room one"}, {"tag": "room0", "name": "Room two"}], []
-    )
+    g = BuildingGraph.from_spec([{"tag": "room1²", "name": "Room one"}, {"tag": "room0", "name": "Room two"}], [])
     with pytest.raises(UnknownDestination) as caught:
         resolve_destination(g, "room")
     assert [c["tag"] for c in caught.value.extra["candidates"]] == ["room0", "room1²"]
@@ -374,17 +368,14 @@ def test_unknown_destination_compares_in_full_only_what_can_be_suggested(
 
     monkeypatch.setattr(difflib.SequenceMatcher, "ratio", counted)
     g = BuildingGraph.from_spec(
-        [{"tag": f"floor{i % 40}/room_{i}", "name": f"Floor {i % 40} room {i} north wing"}
-         for i in range(500)], []
+        [{"tag": f"floor{i % 40}/room_{i}", "name": f"Floor {i % 40} room {i} north wing"} for i in range(500)], []
     )
     with pytest.raises(UnknownDestination) as caught:
         resolve_destination(g, "x" * 200)
     assert caught.value.extra["candidates"] == [] and calls == 0
     with pytest.raises(UnknownDestination) as caught:
         resolve_destination(g, "room 12 north wong")
-    assert caught.value.extra["candidates"][0] == {
-        "tag": "floor12/room_12", "name": "Floor 12 room 12 north wing"
-    }
+    assert caught.value.extra["candidates"][0] == {"tag": "floor12/room_12", "name": "Floor 12 room 12 north wing"}
 
 
 def test_empty_destination() -> None:
@@ -451,9 +442,7 @@ def test_a_tag_stored_in_two_unicode_forms_is_asked_about_not_guessed() -> None:
     a wrong start or destination is a wrong route, spoken with confidence."""
     composed = "f1/caf\u00e9"
     decomposed = unicodedata.normalize("NFD", composed)
-    g = BuildingGraph.from_spec(
-        [{"tag": composed, "name": "Cafe east"}, {"tag": decomposed, "name": "Cafe west"}], []
-    )
+    g = BuildingGraph.from_spec([{"tag": composed, "name": "Cafe east"}, {"tag": decomposed, "name": "Cafe west"}], [])
     fullwidth = "\uff461/caf\u00e9"  # "ｆ1/café": NFKC-equal to both
     assert resolve_tag(g, fullwidth) is None
     assert resolve_tag(g, composed) == composed and resolve_tag(g, decomposed) == decomposed
@@ -485,11 +474,9 @@ def test_candidates_read_floor_numbers_as_numbers() -> None:
 
 
 def test_at_most_five_suggestions_best_then_in_tag_order() -> None:
-    """"halk" is as alike (0.75: "hal" of 4 + 4 letters) to the word "hall" of each of eight
+    """ "halk" is as alike (0.75: "hal" of 4 + 4 letters) to the word "hall" of each of eight
     places: the answer lists MAX_SUGGESTIONS of them, the first in natural tag order."""
-    g = BuildingGraph.from_spec(
-        [{"tag": f"hall{i}", "name": f"Hall {i}"} for i in (12, 3, 10, 1, 2, 11, 4, 5)], []
-    )
+    g = BuildingGraph.from_spec([{"tag": f"hall{i}", "name": f"Hall {i}"} for i in (12, 3, 10, 1, 2, 11, 4, 5)], [])
     assert difflib.SequenceMatcher(None, "hall", "halk").ratio() == 0.75
     with pytest.raises(UnknownDestination) as caught:
         resolve_destination(g, "halk")

@@ -14,6 +14,7 @@ from contextlib import closing
 from pathlib import Path
 
 import pytest
+
 from app.cli import main
 from app.config import Settings
 from app.db import create_engine_from_settings, create_session_factory, head_revision, migrate_to_head, session_scope
@@ -49,7 +50,8 @@ def _sha256(path: Path) -> str:
 
 
 def test_backup_while_serving_restores_to_identical_localize_answers(
-        settings_factory, make_client, admin_headers, tmp_path, monkeypatch, capsys):
+    settings_factory, make_client, admin_headers, tmp_path, monkeypatch, capsys
+):
     settings = settings_factory()
     backup = tmp_path / "backups" / "wayfinder-backup.db"
     backup.parent.mkdir()
@@ -113,8 +115,10 @@ def test_backup_during_concurrent_writes_is_a_consistent_snapshot(settings_facto
             with sqlite3.connect(tmp_path / f"copy-{i}.db") as copy:
                 assert copy.execute("PRAGMA integrity_check").fetchone()[0] == "ok"
                 buildings = copy.execute("SELECT count(*) FROM buildings").fetchone()[0]
-                orphans = copy.execute("SELECT count(*) FROM buildings b WHERE NOT EXISTS "
-                                       "(SELECT 1 FROM nodes n WHERE n.building_id = b.id)").fetchone()[0]
+                orphans = copy.execute(
+                    "SELECT count(*) FROM buildings b WHERE NOT EXISTS "
+                    "(SELECT 1 FROM nodes n WHERE n.building_id = b.id)"
+                ).fetchone()[0]
                 names = {row[0] for row in copy.execute("SELECT name FROM buildings")}
             assert orphans == 0
             assert names == {f"b{j}" for j in range(buildings)}, "a snapshot holds a prefix of the commits"
@@ -218,8 +222,7 @@ def _backup_at_0003(path: Path, building: str) -> Path:
     return path
 
 
-def test_a_backup_from_before_an_upgrade_is_migrated_as_it_is_restored(settings_factory, tmp_path, monkeypatch,
-                                                                       capsys):
+def test_a_backup_from_before_an_upgrade_is_migrated_as_it_is_restored(settings_factory, tmp_path, monkeypatch, capsys):
     settings = settings_factory()
     live = _file_of(settings)
     monkeypatch.setenv("WAYFINDER_DATABASE_URL", settings.database_url)
@@ -283,9 +286,7 @@ def test_a_uri_filename_is_not_taken_for_a_file() -> None:
     assert sqlite_file("sqlite:///data/wayfinder.db") == Path("data/wayfinder.db")
 
 
-
-def test_restore_refuses_while_another_process_has_the_database_open(settings_factory, tmp_path, monkeypatch,
-                                                                     capsys):
+def test_restore_refuses_while_another_process_has_the_database_open(settings_factory, tmp_path, monkeypatch, capsys):
     import subprocess
     import sys
 
@@ -295,9 +296,19 @@ def test_restore_refuses_while_another_process_has_the_database_open(settings_fa
     backup_database(settings.database_url, backup)
     monkeypatch.setenv("WAYFINDER_DATABASE_URL", settings.database_url)
     before = hashlib.sha256(live.read_bytes()).hexdigest()
-    holder = subprocess.Popen([sys.executable, "-c", (
-        "import sqlite3, sys, time; c = sqlite3.connect(sys.argv[1]); c.execute('SELECT 1').fetchall(); "
-        "print('open', flush=True); time.sleep(60)"), str(live)], stdout=subprocess.PIPE, text=True)
+    holder = subprocess.Popen(
+        [
+            sys.executable,
+            "-c",
+            (
+                "import sqlite3, sys, time; c = sqlite3.connect(sys.argv[1]); c.execute('SELECT 1').fetchall(); "
+                "print('open', flush=True); time.sleep(60)"
+            ),
+            str(live),
+        ],
+        stdout=subprocess.PIPE,
+        text=True,
+    )
     try:
         assert holder.stdout.readline().strip() == "open"
         assert main(["restore", str(backup)]) == 2
@@ -310,8 +321,7 @@ def test_restore_refuses_while_another_process_has_the_database_open(settings_fa
     assert main(["restore", str(backup)]) == 0
 
 
-def test_restore_refuses_a_head_database_missing_a_table(settings_factory, tmp_path: Path, monkeypatch,
-                                                         capsys) -> None:
+def test_restore_refuses_a_head_database_missing_a_table(settings_factory, tmp_path: Path, monkeypatch, capsys) -> None:
     """At the head revision yet without one of its tables (dropped by hand, a half-made
     copy): restoring it would leave a server failing on every request that needs it."""
     settings = settings_factory()
@@ -325,8 +335,9 @@ def test_restore_refuses_a_head_database_missing_a_table(settings_factory, tmp_p
     assert _sha256(_file_of(settings)) == before
 
 
-def test_restore_removes_the_replaced_databases_write_ahead_log(settings_factory, tmp_path: Path, monkeypatch,
-                                                                capsys) -> None:
+def test_restore_removes_the_replaced_databases_write_ahead_log(
+    settings_factory, tmp_path: Path, monkeypatch, capsys
+) -> None:
     """A -wal left beside the live file (a crash) belongs to the database being replaced;
     were it kept, SQLite would replay its pages onto the restored file."""
     settings = settings_factory()

@@ -36,7 +36,6 @@ def test_steps_are_bounded_by_max_steps() -> None:
     assert caught.value.extra == {"edge": 0}
 
 
-
 @pytest.mark.parametrize("other", ["f1/cafe\u0301", "\uff461/caf\u00e9"], ids=["decomposed", "fullwidth"])
 def test_two_tags_equal_in_unicode_form_are_refused(other: str) -> None:
     """A composed "f1/café" and a decomposed or fullwidth one look and sound the same: two

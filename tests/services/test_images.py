@@ -11,9 +11,9 @@ from app.config import Settings
 from app.db import session_scope
 from app.errors import Conflict, InvalidImage, NotFound, PayloadTooLarge
 from app.models import Image
-from app.serving import IndexRegistry
 from app.services import buildings, graph, images, jobs
 from app.services.images import IngestItem, walk_batches
+from app.serving import IndexRegistry
 from tests.utils import scenes
 
 Factory = tuple[Settings, sessionmaker[Session]]
@@ -44,10 +44,19 @@ def test_a_walks_batches_are_runs_of_consecutive_positions_of_at_most_size() -> 
     one_each = walk_batches([_row(o) for o in range(1, 6)], 1, lambda r: r.order)
     assert _orders(list(one_each)) == [[1], [2], [3], [4], [5]]
     # Rows without positions go together; a tag or a walk of its own starts a batch.
-    unordered = [_row(None), _row(None), _row(None, tag="cafe"), _row(None, tag="cafe", walk="v"), _row(1, tag="cafe",
-                                                                                                         walk="v")]
+    unordered = [
+        _row(None),
+        _row(None),
+        _row(None, tag="cafe"),
+        _row(None, tag="cafe", walk="v"),
+        _row(1, tag="cafe", walk="v"),
+    ]
     assert [(b[0].tag, b[0].walk, len(b)) for b in walk_batches(unordered, 10, lambda r: r.order)] == [
-        ("lobby", "w", 2), ("cafe", "w", 1), ("cafe", "v", 1), ("cafe", "v", 1)]
+        ("lobby", "w", 2),
+        ("cafe", "w", 1),
+        ("cafe", "v", 1),
+        ("cafe", "v", 1),
+    ]
     assert list(walk_batches([], 3, lambda r: r.order)) == []
 
 
@@ -55,8 +64,11 @@ def test_of_several_bad_files_the_first_in_upload_order_is_named(database: Facto
     settings, session_factory = database
     building_id = _building(session_factory, "Two bad")
     good = scenes.encode_jpeg(scenes.place_texture(1))
-    items = [IngestItem("good.jpg", good, "lobby"), IngestItem("first-bad.jpg", b"nope", "lobby"),
-             IngestItem("second-bad.jpg", b"", "lobby")]
+    items = [
+        IngestItem("good.jpg", good, "lobby"),
+        IngestItem("first-bad.jpg", b"nope", "lobby"),
+        IngestItem("second-bad.jpg", b"", "lobby"),
+    ]
     with pytest.raises(InvalidImage) as refused, session_scope(session_factory) as session:
         images.ingest(session, settings, building_id, items)
     assert "first-bad.jpg" in refused.value.detail and "second-bad.jpg" not in refused.value.detail
@@ -84,8 +96,9 @@ def test_an_image_is_found_and_deleted_only_through_its_own_building(database: F
     settings, session_factory = database
     a, b = _building(session_factory, "A"), _building(session_factory, "B")
     with session_scope(session_factory) as session:
-        image_id = images.ingest(session, settings, b, [IngestItem("b.jpg", scenes.encode_jpeg(scenes.place_texture(3)),
-                                                                   "lobby")])[0].image.id
+        image_id = images.ingest(
+            session, settings, b, [IngestItem("b.jpg", scenes.encode_jpeg(scenes.place_texture(3)), "lobby")]
+        )[0].image.id
     with session_factory() as session:
         with pytest.raises(NotFound, match=f"image {image_id} does not exist in building {a}"):
             images.get_image(session, a, image_id)

@@ -87,9 +87,10 @@ def test_the_status_floors_come_from_the_environment(monkeypatch) -> None:
     from app.vision.confidence import Evidence
 
     # p = sigmoid(log1p(best_inliers) - 3): 0.61 at 30 inliers, over the 0.5 to be localized.
-    calibration = {"verified": {"mean": [0.0] * 8, "scale": [1.0] * 8, "weights": [1, 0, 0, 0, 0, 0, 0, 0],
-                                "bias": -3.0},
-                   "look_alikes": {"stairs": [20, 30, 40, 50], "lobby": []}}
+    calibration = {
+        "verified": {"mean": [0.0] * 8, "scale": [1.0] * 8, "weights": [1, 0, 0, 0, 0, 0, 0, 0], "bias": -3.0},
+        "look_alikes": {"stairs": [20, 30, 40, 50], "lobby": []},
+    }
     evidence = Evidence(best_inliers=30)
 
     def status(tag: str) -> str:
@@ -97,7 +98,11 @@ def test_the_status_floors_come_from_the_environment(monkeypatch) -> None:
         return decide(settings, localizer_config(settings), evidence, True, tag, calibration)[0]
 
     defaults = Settings(admin_token="x")
-    assert (defaults.localized_min_inliers, defaults.look_alike_percentile, defaults.unprobed_min_inliers) == (22, 75, 34)
+    assert (defaults.localized_min_inliers, defaults.look_alike_percentile, defaults.unprobed_min_inliers) == (
+        22,
+        75,
+        34,
+    )
     # The lobby was never mistaken (22), the stairs' 75th percentile is 42.5, the atrium was not probed (34).
     assert [status(t) for t in ("lobby", "stairs", "atrium")] == ["localized", "uncertain", "uncertain"]
     monkeypatch.setenv("WAYFINDER_LOOK_ALIKE_PERCENTILE", "25")  # 27.5: 30 inliers are enough
@@ -132,27 +137,45 @@ def trained(tmp_path_factory: pytest.TempPathFactory) -> Iterator[_Trained]:
     textures = {tag: scenes.place_texture(300 + p) for p, tag in enumerate("abc")}
     with session_scope(session_factory) as session:
         building_id = buildings.create_building(session, "Audited").id
-        graph.replace_graph(session, building_id, [graph.NodeSpec(t, t.upper()) for t in "abc"],
-                            [graph.EdgeSpec("a", "b", 10), graph.EdgeSpec("b", "c", 12)])
-        items = [images.IngestItem(f"{tag}{i}.jpg", scenes.encode_jpeg(view), tag, f"w{tag}", i + 1)
-                 for p, tag in enumerate("abc") for i, view in enumerate(scenes.sequence(textures[tag], 50 + p, 2))]
+        graph.replace_graph(
+            session,
+            building_id,
+            [graph.NodeSpec(t, t.upper()) for t in "abc"],
+            [graph.EdgeSpec("a", "b", 10), graph.EdgeSpec("b", "c", 12)],
+        )
+        items = [
+            images.IngestItem(f"{tag}{i}.jpg", scenes.encode_jpeg(view), tag, f"w{tag}", i + 1)
+            for p, tag in enumerate("abc")
+            for i, view in enumerate(scenes.sequence(textures[tag], 50 + p, 2))
+        ]
         images.ingest(session, settings, building_id, items)
     _, serving = training.train_building(session_factory, settings, building_id, 30)
     yield _Trained(settings, session_factory, building_id, serving, textures)
     engine.dispose()
 
 
-def _localize(trained: _Trained, photos: list[np.ndarray], serving: ServingIndex | None = None,
-              building_id: int | None = None, **kwargs: Any) -> dict[str, Any]:
+def _localize(
+    trained: _Trained,
+    photos: list[np.ndarray],
+    serving: ServingIndex | None = None,
+    building_id: int | None = None,
+    **kwargs: Any,
+) -> dict[str, Any]:
     """The answer for ``photos`` from ``serving`` (default: the module's building's index)
     as ``building_id``'s index (default: the module's building)."""
     building_id = trained.building_id if building_id is None else building_id
     registry = IndexRegistry()
     registry.swap(building_id, serving or trained.serving)
     with trained.session_factory() as session:
-        return localize(session, trained.settings, registry, building_id,
-                        [(f"p{i}.jpg", scenes.encode_jpeg(p)) for i, p in enumerate(photos)],
-                        graphs=GraphCache(), **kwargs)
+        return localize(
+            session,
+            trained.settings,
+            registry,
+            building_id,
+            [(f"p{i}.jpg", scenes.encode_jpeg(p)) for i, p in enumerate(photos)],
+            graphs=GraphCache(),
+            **kwargs,
+        )
 
 
 @pytest.mark.parametrize("raw", ["none", "NONE", " None "])
@@ -176,8 +199,9 @@ def test_five_photos_are_localized_and_six_are_refused(trained: _Trained) -> Non
 def test_an_index_without_fabmap_refuses_the_scorer_with_a_409(trained: _Trained) -> None:
     """An index from a release without FAB-MAP asked with scorer=fabmap is the caller's
     conflict to resolve (train again), not a 500 from the localizer's ValueError."""
-    plain = dataclasses.replace(trained.serving, map_index=dataclasses.replace(
-        trained.serving.map_index, fabmap=None, fabmap_tags=[]))
+    plain = dataclasses.replace(
+        trained.serving, map_index=dataclasses.replace(trained.serving.map_index, fabmap=None, fabmap_tags=[])
+    )
     photo = scenes.view(trained.textures["a"], seed=70)[0]
     with pytest.raises(Conflict, match="trained without FAB-MAP") as refused:
         _localize(trained, [photo], serving=plain, scorer="fabmap")
@@ -217,12 +241,22 @@ def test_an_answer_lists_its_ten_best_matches_of_more(trained: _Trained) -> None
     hall = scenes.place_texture(390)
     with session_scope(trained.session_factory) as session:
         building_id = buildings.create_building(session, "Eleven views").id
-        graph.replace_graph(session, building_id, [graph.NodeSpec(t, t.title()) for t in ["hall", *others]],
-                            [graph.EdgeSpec("hall", t, 5) for t in others])
-        items = [images.IngestItem(f"hall{i}.jpg", scenes.encode_jpeg(view), "hall", f"w{i}", 1)
-                 for i, view in enumerate(scenes.sequence(hall, 91, 11))]
-        items += [images.IngestItem(f"{t}.jpg", scenes.encode_jpeg(scenes.view(scenes.place_texture(391 + p), 92)[0]),
-                                    t, f"w{t}", 1) for p, t in enumerate(others)]
+        graph.replace_graph(
+            session,
+            building_id,
+            [graph.NodeSpec(t, t.title()) for t in ["hall", *others]],
+            [graph.EdgeSpec("hall", t, 5) for t in others],
+        )
+        items = [
+            images.IngestItem(f"hall{i}.jpg", scenes.encode_jpeg(view), "hall", f"w{i}", 1)
+            for i, view in enumerate(scenes.sequence(hall, 91, 11))
+        ]
+        items += [
+            images.IngestItem(
+                f"{t}.jpg", scenes.encode_jpeg(scenes.view(scenes.place_texture(391 + p), 92)[0]), t, f"w{t}", 1
+            )
+            for p, t in enumerate(others)
+        ]
         images.ingest(session, trained.settings, building_id, items)
     _, serving = training.train_building(trained.session_factory, trained.settings, building_id, 200)
     body = _localize(trained, [scenes.view(hall, seed=93)[0]], serving=serving, building_id=building_id, tests="none")
@@ -241,8 +275,9 @@ def test_a_photo_is_described_as_the_maps_images_were_whatever_the_servers_setti
     tfidf = photo_recipe(trained.serving, settings)
     assert (tfidf.decode.max_long_side, tfidf.features.long_side) == (640, 640)
     assert (tfidf.ef_search, tfidf.on_grid) == (24, False)
-    assert tfidf.features.max_keypoints == query_keypoint_cap(trained.serving.map_index.config["features"]
-                                                               ["max_keypoints"], 300)
+    assert tfidf.features.max_keypoints == query_keypoint_cap(
+        trained.serving.map_index.config["features"]["max_keypoints"], 300
+    )
     fabmap = photo_recipe(trained.serving, settings, "fabmap")
     assert (fabmap.decode.max_long_side, fabmap.ef_search) == (640, 0)
 
@@ -263,8 +298,10 @@ def test_a_photo_at_the_smallest_native_size_has_its_fine_detail_measured() -> N
 
 def _chain(n: int) -> BuildingGraph:
     tags = [f"p{i:02d}" for i in range(n)]
-    return BuildingGraph.from_spec([{"tag": t, "name": t.upper()} for t in tags],
-                                   [{"from": a, "to": b, "steps": 1} for a, b in zip(tags, tags[1:])])
+    return BuildingGraph.from_spec(
+        [{"tag": t, "name": t.upper()} for t in tags],
+        [{"from": a, "to": b, "steps": 1} for a, b in zip(tags, tags[1:])],
+    )
 
 
 def test_candidates_put_the_answer_first_then_rank_by_share_and_keep_ten() -> None:
@@ -280,6 +317,9 @@ def test_candidates_put_the_answer_first_then_rank_by_share_and_keep_ten() -> No
     # An answer without evidence of its own is still the first candidate, at 0; with no
     # evidence at all its share is 0, not a division by zero.
     assert [(c["tag"], c["score"]) for c in _candidates(g, {"p01": 3.0, "p02": 1.0}, "p05")] == [
-        ("p05", 0.0), ("p01", 0.75), ("p02", 0.25)]
+        ("p05", 0.0),
+        ("p01", 0.75),
+        ("p02", 0.25),
+    ]
     assert _candidates(g, {}, "p05") == [{"tag": "p05", "name": "P05", "score": 0.0}]
     assert _candidates(g, {}, None) == []

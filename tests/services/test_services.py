@@ -33,9 +33,11 @@ def _two_places_mapped(database, name: str) -> int:
     with session_scope(session_factory) as session:
         building_id = buildings.create_building(session, name).id
         graph.replace_graph(session, building_id, [graph.NodeSpec("a", "A"), graph.NodeSpec("b", "B")], [])
-        items = [images.IngestItem(f"{tag}{i}.jpg", scenes.encode_jpeg(view), tag, "w", i)
-                 for p, tag in enumerate("ab")
-                 for i, view in enumerate(scenes.sequence(scenes.place_texture(p), 10 * p, 2))]
+        items = [
+            images.IngestItem(f"{tag}{i}.jpg", scenes.encode_jpeg(view), tag, "w", i)
+            for p, tag in enumerate("ab")
+            for i, view in enumerate(scenes.sequence(scenes.place_texture(p), 10 * p, 2))
+        ]
         results = images.ingest(session, settings, building_id, items)
         assert [r.duplicate for r in results] == [False] * 4
     return building_id
@@ -46,8 +48,9 @@ def test_train_building_synchronously_then_reload(database):
     building_id = _two_places_mapped(database, "Sync")
 
     reports: list[float] = []
-    result, serving = training.train_building(session_factory, settings, building_id, 200,
-                                              lambda fraction, message: reports.append(fraction))
+    result, serving = training.train_building(
+        session_factory, settings, building_id, 200, lambda fraction, message: reports.append(fraction)
+    )
     assert reports == sorted(reports) and reports[0] == 0.0 and reports[-1] >= 0.95
     assert (result.version, result.n_images, result.vocabulary_size) == (1, 4, 200)
     assert serving.map_index.config["features"]["long_side"] == settings.feature_long_side
@@ -90,12 +93,21 @@ def test_a_training_whose_words_are_in_every_image_is_refused_and_stores_nothing
     hall = scenes.place_texture(390)
     with session_scope(session_factory) as session:
         building_id = buildings.create_building(session, "One word for all").id
-        graph.replace_graph(session, building_id, [graph.NodeSpec("hall", "Hall"), graph.NodeSpec("lift", "Lift")],
-                            [graph.EdgeSpec("hall", "lift", 5)])
-        items = [images.IngestItem(f"h{i}.jpg", scenes.encode_jpeg(view), "hall", f"w{i}", 1)
-                 for i, view in enumerate(scenes.sequence(hall, 91, 12))]
-        items.append(images.IngestItem("l.jpg", scenes.encode_jpeg(scenes.view(scenes.place_texture(391), 92)[0]),
-                                       "lift", "wl", 1))
+        graph.replace_graph(
+            session,
+            building_id,
+            [graph.NodeSpec("hall", "Hall"), graph.NodeSpec("lift", "Lift")],
+            [graph.EdgeSpec("hall", "lift", 5)],
+        )
+        items = [
+            images.IngestItem(f"h{i}.jpg", scenes.encode_jpeg(view), "hall", f"w{i}", 1)
+            for i, view in enumerate(scenes.sequence(hall, 91, 12))
+        ]
+        items.append(
+            images.IngestItem(
+                "l.jpg", scenes.encode_jpeg(scenes.view(scenes.place_texture(391), 92)[0]), "lift", "wl", 1
+            )
+        )
         images.ingest(session, settings, building_id, items)
     with pytest.raises(TooFewImages, match="each of the 30 visual words is in every one of the 13 images"):
         training.train_building(session_factory, settings, building_id, 30)
@@ -112,8 +124,16 @@ def test_an_update_built_on_an_index_that_no_longer_serves_is_refused(database, 
     building_id = _two_places_mapped(database, "Raced")
     _, serving = training.train_building(session_factory, settings, building_id, 200)
     with session_scope(session_factory) as session:
-        images.ingest(session, settings, building_id, [images.IngestItem(
-            "a9.jpg", scenes.encode_jpeg(scenes.sequence(scenes.place_texture(0), 5, 1)[0]), "a", "w2", 0)])
+        images.ingest(
+            session,
+            settings,
+            building_id,
+            [
+                images.IngestItem(
+                    "a9.jpg", scenes.encode_jpeg(scenes.sequence(scenes.place_texture(0), 5, 1)[0]), "a", "w2", 0
+                )
+            ],
+        )
 
     saving, raced = [], []
     real_get_building = training.get_building
@@ -143,9 +163,17 @@ def test_a_map_too_small_to_calibrate_says_to_map_more(database):
     with session_scope(session_factory) as session:
         building_id = buildings.create_building(session, "Two photos").id
         graph.replace_graph(session, building_id, [graph.NodeSpec("a", "A"), graph.NodeSpec("b", "B")], [])
-        images.ingest(session, settings, building_id, [
-            images.IngestItem(f"{tag}.jpg", scenes.encode_jpeg(scenes.sequence(scenes.place_texture(p), 0, 1)[0]), tag)
-            for p, tag in enumerate("ab")])
+        images.ingest(
+            session,
+            settings,
+            building_id,
+            [
+                images.IngestItem(
+                    f"{tag}.jpg", scenes.encode_jpeg(scenes.sequence(scenes.place_texture(p), 0, 1)[0]), tag
+                )
+                for p, tag in enumerate("ab")
+            ],
+        )
     _, serving = training.train_building(session_factory, settings, building_id, 200)
     state = buildings.confidence_state(serving.map_index.calibration)
     assert not state["fitted"] and state["answered"] == 0
@@ -157,8 +185,9 @@ def _tiny_frame(place: int, view: int) -> bytes:
 
 
 def _grid_480x360() -> np.ndarray:
-    return np.array([(x, y) for d in (16, 32) for y in range(d, 360 - d + 1, 24) for x in range(d, 480 - d + 1, 24)],
-                    np.float32)
+    return np.array(
+        [(x, y) for d in (16, 32) for y in range(d, 360 - d + 1, 24) for x in range(d, 480 - d + 1, 24)], np.float32
+    )
 
 
 def _photos_and_tiny_frames(database, name: str, photos: int, frames: int) -> tuple[int, list[int]]:
@@ -168,8 +197,10 @@ def _photos_and_tiny_frames(database, name: str, photos: int, frames: int) -> tu
     with session_scope(session_factory) as session:
         building_id = buildings.create_building(session, name).id
         graph.replace_graph(session, building_id, [graph.NodeSpec("a", "A"), graph.NodeSpec("b", "B")], [])
-        big = [images.IngestItem(f"b{i}.jpg", scenes.encode_jpeg(view), "b", "wb", i)
-               for i, view in enumerate(scenes.sequence(scenes.place_texture(7), 70, photos))]
+        big = [
+            images.IngestItem(f"b{i}.jpg", scenes.encode_jpeg(view), "b", "wb", i)
+            for i, view in enumerate(scenes.sequence(scenes.place_texture(7), 70, photos))
+        ]
         small = [images.IngestItem(f"a{i}.png", _tiny_frame(0, i), "a", "wa", i) for i in range(frames)]
         stored = images.ingest(session, settings, building_id, big + small)
         return building_id, [r.image.id for r in stored[photos:]]
@@ -220,8 +251,9 @@ def test_training_describes_the_tiny_frames_of_a_map_of_photos_at_detections(dat
         assert session.get(ImageFeatures, tiny_id).n_keypoints == len(_grid_480x360())
 
     with session_scope(session_factory) as session:
-        added = images.ingest(session, settings, building_id,
-                              [images.IngestItem("a1.png", _tiny_frame(0, 1), "a", "wa", 1)])
+        added = images.ingest(
+            session, settings, building_id, [images.IngestItem("a1.png", _tiny_frame(0, 1), "a", "wa", 1)]
+        )
         added_id = added[0].image.id
     _, updated = training.update_building(session_factory, settings, building_id, base=serving)
     config = updated.map_index.config
@@ -230,22 +262,31 @@ def test_training_describes_the_tiny_frames_of_a_map_of_photos_at_detections(dat
     np.testing.assert_array_equal(updated.map_index.keypoints[row], at_detections(_tiny_frame(0, 1)))
 
 
-@pytest.mark.parametrize("calibration,fitted,says", [
-    ({"verified": {"weights": []}, "answered": {"verified": 900}, "right": {"verified": 700}}, True, None),
-    ({"verified": {"weights": []}}, True, None),  # fitted before the counts were recorded
-    ({}, False, "records no self-calibration answers"),
-    ({"answered": {"verified": 12}, "right": {"verified": 5}}, False, "12 verified answers and a fit needs 20"),
-    ({"answered": {"verified": 111}, "right": {"verified": 0}}, False, "one image of each place"),
-    ({"answered": {"verified": 40}, "right": {"verified": 40}}, False, "all 40 of its verified"),
-    # Exactly MIN_FIT_SAMPLES (20) answers are enough to try a fit: not "a fit needs 20".
-    ({"answered": {"verified": 20}, "right": {"verified": 9}}, False, "fitted no model on 20 verified answers, 9 of"),
-    ({"answered": {"verified": 40}, "right": {"verified": 39}}, False, "on 40 verified answers, 39 of them right"),
-])
+@pytest.mark.parametrize(
+    "calibration,fitted,says",
+    [
+        ({"verified": {"weights": []}, "answered": {"verified": 900}, "right": {"verified": 700}}, True, None),
+        ({"verified": {"weights": []}}, True, None),  # fitted before the counts were recorded
+        ({}, False, "records no self-calibration answers"),
+        ({"answered": {"verified": 12}, "right": {"verified": 5}}, False, "12 verified answers and a fit needs 20"),
+        ({"answered": {"verified": 111}, "right": {"verified": 0}}, False, "one image of each place"),
+        ({"answered": {"verified": 40}, "right": {"verified": 40}}, False, "all 40 of its verified"),
+        # Exactly MIN_FIT_SAMPLES (20) answers are enough to try a fit: not "a fit needs 20".
+        (
+            {"answered": {"verified": 20}, "right": {"verified": 9}},
+            False,
+            "fitted no model on 20 verified answers, 9 of",
+        ),
+        ({"answered": {"verified": 40}, "right": {"verified": 39}}, False, "on 40 verified answers, 39 of them right"),
+    ],
+)
 def test_the_confidence_state_says_why_no_model_was_fitted(calibration, fitted, says):
     state = buildings.confidence_state(calibration)
     assert state["fitted"] is fitted
-    assert (state["answered"], state["right"]) == ((calibration.get("answered") or {}).get("verified"),
-                                                   (calibration.get("right") or {}).get("verified"))
+    assert (state["answered"], state["right"]) == (
+        (calibration.get("answered") or {}).get("verified"),
+        (calibration.get("right") or {}).get("verified"),
+    )
     if says is None:
         assert state["note"] is None
     else:
@@ -255,9 +296,17 @@ def test_the_confidence_state_says_why_no_model_was_fitted(calibration, fitted, 
 def test_retrain_advice_needs_more_than_the_changed_share() -> None:
     """``RETRAIN_CHANGED_SHARE`` (0.5) is a bound to exceed: 50 of 100 images changed since
     the full training is not yet advice, 51 is (3 added + 1 removed of 8 likewise not)."""
+
     def update(added: int, removed: int, at_full: int) -> dict:
-        return {"mode": "incremental", "update": {"mode": "incremental", "images_at_full": at_full,
-                                                  "added_since_full": added, "removed_since_full": removed}}
+        return {
+            "mode": "incremental",
+            "update": {
+                "mode": "incremental",
+                "images_at_full": at_full,
+                "added_since_full": added,
+                "removed_since_full": removed,
+            },
+        }
 
     at_half = buildings.retrain_advice(update(40, 10, 100))
     assert at_half[0] is False and at_half[1] is None and at_half[2]["changed_share"] == 0.5
@@ -268,8 +317,12 @@ def test_retrain_advice_needs_more_than_the_changed_share() -> None:
 
 def _put_graph(session_factory, building_id: int, steps: int, tags=("a", "b")) -> None:
     with session_scope(session_factory) as session:
-        graph.replace_graph(session, building_id, [graph.NodeSpec(tag, tag.upper()) for tag in tags],
-                            [graph.EdgeSpec(tags[0], tags[1], steps)])
+        graph.replace_graph(
+            session,
+            building_id,
+            [graph.NodeSpec(tag, tag.upper()) for tag in tags],
+            [graph.EdgeSpec(tags[0], tags[1], steps)],
+        )
 
 
 def _kept_graph(session_factory, graphs: localization.GraphCache, building_id: int):
@@ -335,13 +388,19 @@ def test_the_graph_cache_keeps_the_most_recently_used_buildings(database):
         localization.GraphCache(max_buildings=0)
 
 
-@pytest.mark.parametrize("nodes,edges,message", [
-    ([graph.NodeSpec("a", " "), graph.NodeSpec("b", "B")], [], "nodes[0]: name must be a non-empty string"),
-    ([graph.NodeSpec("a", "A"), graph.NodeSpec("b", "B", y=2.0)], [], "nodes[1]: x and y must be given together"),
-    ([graph.NodeSpec(f"n{i}", "N") for i in range(graph.MAX_NODES + 1)], [], f"at most {graph.MAX_NODES} nodes"),
-    ([graph.NodeSpec("a", "A"), graph.NodeSpec("b", "B")], [graph.EdgeSpec("a", "b", 1)] * (graph.MAX_EDGES + 1),
-     f"at most {graph.MAX_EDGES} edges"),
-])
+@pytest.mark.parametrize(
+    "nodes,edges,message",
+    [
+        ([graph.NodeSpec("a", " "), graph.NodeSpec("b", "B")], [], "nodes[0]: name must be a non-empty string"),
+        ([graph.NodeSpec("a", "A"), graph.NodeSpec("b", "B", y=2.0)], [], "nodes[1]: x and y must be given together"),
+        ([graph.NodeSpec(f"n{i}", "N") for i in range(graph.MAX_NODES + 1)], [], f"at most {graph.MAX_NODES} nodes"),
+        (
+            [graph.NodeSpec("a", "A"), graph.NodeSpec("b", "B")],
+            [graph.EdgeSpec("a", "b", 1)] * (graph.MAX_EDGES + 1),
+            f"at most {graph.MAX_EDGES} edges",
+        ),
+    ],
+)
 def test_replace_graph_refuses_what_load_graph_would(database, nodes, edges, message):
     """Every writer (HTTP, CLI, walks, archives) goes through replace_graph, so none can
     store a graph that the route, localize and training reads then refuse."""
@@ -363,9 +422,12 @@ def test_extend_graph_keeps_a_replacement_committed_after_the_caller_read_the_gr
         seen, _ = graph.get_graph(confirm, building_id)
         assert [n.tag for n in seen] == ["a", "b"]
         with session_scope(session_factory) as upload:
-            graph.replace_graph(upload, building_id, [graph.NodeSpec("a", "A"), graph.NodeSpec("b", "B"),
-                                                      graph.NodeSpec("c", "C")],
-                                [graph.EdgeSpec("a", "b", 3), graph.EdgeSpec("b", "c", 4)])
+            graph.replace_graph(
+                upload,
+                building_id,
+                [graph.NodeSpec("a", "A"), graph.NodeSpec("b", "B"), graph.NodeSpec("c", "C")],
+                [graph.EdgeSpec("a", "b", 3), graph.EdgeSpec("b", "c", 4)],
+            )
         graph.extend_graph(confirm, building_id, [graph.NodeSpec("n", "New")], [graph.EdgeSpec("n", "a", 2)])
     with session_factory() as session:
         nodes, edges = graph.get_graph(session, building_id)
@@ -388,8 +450,12 @@ def test_a_graph_replaced_under_a_reader_is_read_again_whole(database):
             if statement.startswith("SELECT edges.") and not replaced:
                 replaced.append(True)
                 with session_scope(session_factory) as writer:
-                    graph.replace_graph(writer, building_id, [graph.NodeSpec("a", "A"), graph.NodeSpec("z", "Z")],
-                                        [graph.EdgeSpec("a", "z", 9)])
+                    graph.replace_graph(
+                        writer,
+                        building_id,
+                        [graph.NodeSpec("a", "A"), graph.NodeSpec("z", "Z")],
+                        [graph.EdgeSpec("a", "z", 9)],
+                    )
 
         event.listen(engine, "before_cursor_execute", between)
         try:

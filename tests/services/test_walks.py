@@ -19,8 +19,9 @@ from tests.vision.test_keyframes import synthetic_walk
 
 
 def test_parse_segments_sorts_and_names_problems():
-    parsed = walks.parse_segments(json.dumps([{"start_s": 4, "end_s": 9.5, "tag": "b"},
-                                              {"start_s": 0, "end_s": 4, "tag": "a"}]))
+    parsed = walks.parse_segments(
+        json.dumps([{"start_s": 4, "end_s": 9.5, "tag": "b"}, {"start_s": 0, "end_s": 4, "tag": "a"}])
+    )
     assert parsed == [walks.Segment(0.0, 4.0, "a"), walks.Segment(4.0, 9.5, "b")]
     assert walks.parse_segments(None) is None and walks.parse_segments("  ") is None
     bad = [
@@ -65,8 +66,9 @@ def test_job_maps_a_frame_run_and_refuses_a_second_walk_meanwhile(database):
         with pytest.raises(NotTrained):
             walks.create_walk(session, settings, registry, building_id, mode="propose", files=stills[:1])
     context = jobs.JobContext(factory, settings, registry)
-    result = walks.run_walk_job(context, jobs.JobSpec(job_id, walks.WALK, building_id, {"walk_id": walk_id}),
-                                lambda fraction, message: None)
+    result = walks.run_walk_job(
+        context, jobs.JobSpec(job_id, walks.WALK, building_id, {"walk_id": walk_id}), lambda fraction, message: None
+    )
     assert result["frames_seen"] == len(stills) and 1 <= result["frames_kept"] < len(stills)
     assert _count(factory, Image) == result["stored"] and _count(factory, WalkUpload) == 0
     with factory() as session:
@@ -75,8 +77,9 @@ def test_job_maps_a_frame_run_and_refuses_a_second_walk_meanwhile(database):
     # Running it again (e.g. a replayed job) finds the walk stored: it fails, stores nothing
     # more, and the walk stays stored.
     with pytest.raises(Conflict, match="is stored already"):
-        walks.run_walk_job(context, jobs.JobSpec(job_id, walks.WALK, building_id, {"walk_id": walk_id}),
-                           lambda fraction, message: None)
+        walks.run_walk_job(
+            context, jobs.JobSpec(job_id, walks.WALK, building_id, {"walk_id": walk_id}), lambda fraction, message: None
+        )
     assert _count(factory, Image) == result["stored"]
     with factory() as session:
         assert session.get(Walk, walk_id).state == "stored"
@@ -138,6 +141,7 @@ def test_cli_local_mode(tmp_path, database_factory, monkeypatch, capsys):
 def test_parse_segments_limits_are_exact() -> None:
     """The documented bounds (1000 entries, tags of 1..200 visible characters) hold at the
     edge: one more entry or character is refused, a blank tag never names a place."""
+
     def entries(n: int, tag: str = "a") -> str:
         return json.dumps([{"start_s": i, "end_s": i + 1, "tag": tag} for i in range(n)])
 
@@ -187,17 +191,19 @@ def test_untagged_segments_skip_the_rest_and_each_keeps_its_first_frame(database
     registry = IndexRegistry()
     with session_scope(factory) as session:
         building_id = buildings.create_building(session, "Skip Tower").id
-        graph.replace_graph(session, building_id, [graph.NodeSpec("hall", "Hall"), graph.NodeSpec("lift", "Lift")],
-                            [])
+        graph.replace_graph(session, building_id, [graph.NodeSpec("hall", "Hall"), graph.NodeSpec("lift", "Lift")], [])
         segments = [walks.Segment(0.0, 2.0, "hall"), walks.Segment(2.0, 4.0, "lift")]
         walk = walks.create_walk(session, settings, registry, building_id, segments=segments, files=stills)
         walk_id, job_id = walk.id, walk.job_id
     context = jobs.JobContext(factory, settings, registry)
-    result = walks.run_walk_job(context, jobs.JobSpec(job_id, walks.WALK, building_id, {"walk_id": walk_id}),
-                                lambda fraction, message: None)
+    result = walks.run_walk_job(
+        context, jobs.JobSpec(job_id, walks.WALK, building_id, {"walk_id": walk_id}), lambda fraction, message: None
+    )
     assert result["frames_seen"] == 6 and result["frames_kept"] == 2
-    assert [(s["tag"], s["frames_seen"], s["frames_kept"]) for s in result["segments"]] == \
-        [("hall", 2, 1), ("lift", 2, 1)]
+    assert [(s["tag"], s["frames_seen"], s["frames_kept"]) for s in result["segments"]] == [
+        ("hall", 2, 1),
+        ("lift", 2, 1),
+    ]
     assert "outside_segments" not in result and "tagged" not in result
     with factory() as session:
         stored = session.execute(select(Image.order, Node.tag).join(Node, Node.id == Image.node_id)).all()
@@ -209,15 +215,43 @@ def _proposed_walk(factory) -> tuple[int, int]:
     with session_scope(factory) as session:
         building_id = buildings.create_building(session, "Confirm Tower").id
         graph.replace_graph(session, building_id, [graph.NodeSpec("hall", "Hall")], [])
-        segments = [{"index": i, "matched": False, "tag": None, "name": None, "keyframes": [i], "statuses": {},
-                     "start_s": float(i), "end_s": float(i + 1), "frames": 1, "confidence": 0.0} for i in range(2)]
-        walk = Walk(building_id=building_id, name="trial", mode="propose", source="files", state="proposed",
-                    proposal={"segments": segments})
+        segments = [
+            {
+                "index": i,
+                "matched": False,
+                "tag": None,
+                "name": None,
+                "keyframes": [i],
+                "statuses": {},
+                "start_s": float(i),
+                "end_s": float(i + 1),
+                "frames": 1,
+                "confidence": 0.0,
+            }
+            for i in range(2)
+        ]
+        walk = Walk(
+            building_id=building_id,
+            name="trial",
+            mode="propose",
+            source="files",
+            state="proposed",
+            proposal={"segments": segments},
+        )
         session.add(walk)
         session.flush()
         for i in range(2):
-            session.add(WalkKeyframe(walk_id=walk.id, position=i, frame=i, timestamp_s=float(i), segment=i,
-                                     filename=f"k{i}.jpg", content=_small_still(70 + i)))
+            session.add(
+                WalkKeyframe(
+                    walk_id=walk.id,
+                    position=i,
+                    frame=i,
+                    timestamp_s=float(i),
+                    segment=i,
+                    filename=f"k{i}.jpg",
+                    content=_small_still(70 + i),
+                )
+            )
         return building_id, walk.id
 
 
@@ -237,8 +271,11 @@ def test_confirm_refuses_bad_decisions_and_reports_skips(database) -> None:
             walks.confirm_walk(session, settings, building_id, walk_id, decisions)
     assert _count(factory, Image) == 0
     with session_scope(factory) as session:
-        walk = walks.confirm_walk(session, settings, building_id, walk_id,
-                                  [walks.Decision(0, tag="hall"), walks.Decision(1, skip=True)])
-        assert [(s["action"], s["tag"], s["stored"]) for s in walk.result["segments"]] == \
-            [("tag", "hall", 1), ("skip", None, 0)]
+        walk = walks.confirm_walk(
+            session, settings, building_id, walk_id, [walks.Decision(0, tag="hall"), walks.Decision(1, skip=True)]
+        )
+        assert [(s["action"], s["tag"], s["stored"]) for s in walk.result["segments"]] == [
+            ("tag", "hall", 1),
+            ("skip", None, 0),
+        ]
     assert _count(factory, Image) == 1

@@ -11,8 +11,13 @@ import httpx
 __all__ = ["wait_for_health"]
 
 
-def wait_for_health(url: str, process: subprocess.Popen | None = None, timeout_s: float = 60.0,
-                    interval_s: float = 0.1, request_timeout_s: float = 1.0) -> str | None:
+def wait_for_health(
+    url: str,
+    process: subprocess.Popen | None = None,
+    timeout_s: float = 60.0,
+    interval_s: float = 0.1,
+    request_timeout_s: float = 1.0,
+) -> str | None:
     """Poll ``url``/health every ``interval_s`` until it answers 200: None then, else why not.
 
     Gives up at once, with the exit code, if ``process`` (the one serving ``url``) has

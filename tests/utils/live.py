@@ -28,8 +28,11 @@ def live_server(settings: Settings, timeout_s: float = 30.0) -> Iterator[tuple[s
     """Serve ``create_app(settings)`` on 127.0.0.1; yields (base URL, the app)."""
     app = create_app(settings)
     port = free_port()
-    server = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=port, log_level="warning",
-                                           lifespan="on", timeout_graceful_shutdown=5))
+    server = uvicorn.Server(
+        uvicorn.Config(
+            app, host="127.0.0.1", port=port, log_level="warning", lifespan="on", timeout_graceful_shutdown=5
+        )
+    )
     thread = threading.Thread(target=server.run, name="live-server", daemon=True)
     thread.start()
     url = f"http://127.0.0.1:{port}"
@@ -83,8 +86,10 @@ class LocalizeClients:
         self.answers: list[list[tuple[int, dict]]] = [[] for _ in urls]
         self.seconds = 0.0
         self._stop = threading.Event()
-        self._threads = [threading.Thread(target=self._run, args=(url, building_id, photos, i), daemon=True)
-                         for i, url in enumerate(urls)]
+        self._threads = [
+            threading.Thread(target=self._run, args=(url, building_id, photos, i), daemon=True)
+            for i, url in enumerate(urls)
+        ]
 
     def _run(self, url: str, building_id: int, photos: list[bytes], i: int) -> None:
         with httpx.Client(base_url=url, timeout=60) as client:
@@ -93,8 +98,9 @@ class LocalizeClients:
                 photo = photos[k % len(photos)]
                 k += 1
                 try:
-                    response = client.post(f"/v1/buildings/{building_id}/localize",
-                                           files={"image": ("q.jpg", photo, "image/jpeg")})
+                    response = client.post(
+                        f"/v1/buildings/{building_id}/localize", files={"image": ("q.jpg", photo, "image/jpeg")}
+                    )
                 except httpx.HTTPError as exc:
                     self.answers[i].append((0, {"error": repr(exc)}))
                     continue
@@ -104,7 +110,7 @@ class LocalizeClients:
     def all_answers(self) -> list[tuple[int, dict]]:
         return [answer for answers in self.answers for answer in answers]
 
-    def __enter__(self) -> "LocalizeClients":
+    def __enter__(self) -> LocalizeClients:
         self._started = time.perf_counter()
         for thread in self._threads:
             thread.start()

@@ -66,8 +66,9 @@ def retime(data: bytes, times_ms: list[int]) -> bytes:
             for kind, block, _ in parts:
                 if kind == _SIMPLE_BLOCK:
                     _, track_length = _vint(out, block)
-                    out[block + track_length:block + track_length + 2] = (times_ms[frame] - base).to_bytes(
-                        2, "big", signed=True)
+                    out[block + track_length : block + track_length + 2] = (times_ms[frame] - base).to_bytes(
+                        2, "big", signed=True
+                    )
                     frame += 1
             _seal(out, start, end)
         elif element == _INFO:

@@ -21,10 +21,10 @@ def _parse(data: bytes) -> list[Box]:
     boxes: list[Box] = []
     at = 0
     while at < len(data):
-        size, kind = struct.unpack(">I4s", data[at:at + 8])
+        size, kind = struct.unpack(">I4s", data[at : at + 8])
         if size < 8:
             raise ValueError(f"box {kind!r} at {at} has size {size}; only 32-bit sizes are handled")
-        payload = data[at + 8:at + size]
+        payload = data[at + 8 : at + size]
         boxes.append((kind, _parse(payload) if kind in _CONTAINERS else payload))
         at += size
     return boxes
@@ -47,7 +47,7 @@ def _find(boxes: list[Box], *path: bytes) -> list[Box]:
 def _set_duration(payload: bytes, offset_v0: int, value: int) -> bytes:
     if payload[0] != 0:
         raise ValueError("only version-0 headers are handled")
-    return payload[:offset_v0] + struct.pack(">I", value) + payload[offset_v0 + 4:]
+    return payload[:offset_v0] + struct.pack(">I", value) + payload[offset_v0 + 4 :]
 
 
 def retime_fast_start(data: bytes, times_s: list[float]) -> bytes:
@@ -70,12 +70,16 @@ def retime_fast_start(data: bytes, times_s: list[float]) -> bytes:
     if min(deltas) <= 0:
         raise ValueError("times must increase")
     stts = next(i for i, (k, _) in enumerate(stbl) if k == b"stts")
-    old_count = sum(struct.unpack(">II", stbl[stts][1][8 + 8 * e:16 + 8 * e])[0]
-                    for e in range(struct.unpack(">I", stbl[stts][1][4:8])[0]))
+    old_count = sum(
+        struct.unpack(">II", stbl[stts][1][8 + 8 * e : 16 + 8 * e])[0]
+        for e in range(struct.unpack(">I", stbl[stts][1][4:8])[0])
+    )
     if old_count != len(times_s):
         raise ValueError(f"the file has {old_count} frames, not {len(times_s)}")
-    stbl[stts] = (b"stts", b"\0\0\0\0" + struct.pack(">I", len(deltas))
-                  + b"".join(struct.pack(">II", 1, d) for d in deltas))
+    stbl[stts] = (
+        b"stts",
+        b"\0\0\0\0" + struct.pack(">I", len(deltas)) + b"".join(struct.pack(">II", 1, d) for d in deltas),
+    )
     media_duration = sum(deltas)
     movie_duration = round(media_duration * movie_scale / media_scale)
     mdia[mdhd] = (b"mdhd", _set_duration(mdia[mdhd][1], 16, media_duration))
@@ -91,7 +95,7 @@ def retime_fast_start(data: bytes, times_s: list[float]) -> bytes:
     stco = next(i for i, (k, _) in enumerate(stbl) if k == b"stco")
     body = stbl[stco][1]
     count = struct.unpack(">I", body[4:8])[0]
-    offsets = struct.unpack(f">{count}I", body[8:8 + 4 * count])
+    offsets = struct.unpack(f">{count}I", body[8 : 8 + 4 * count])
     stbl[stco] = (b"stco", body[:8] + struct.pack(f">{count}I", *(o + moov_size for o in offsets)))
     ordered.insert(mdat_at, (b"moov", moov))
     return _serialize(ordered)

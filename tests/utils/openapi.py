@@ -15,8 +15,9 @@ def files_as_files(document: dict[str, Any]) -> dict[str, Any]:
     for model in document.get("components", {}).get("schemas", {}).values():
         for name, prop in (model.get("properties") or {}).items():
             branches = prop.get("anyOf") or []
-            files = [b for b in branches if b.get("format") == "binary"
-                     or (b.get("items") or {}).get("format") == "binary"]
+            files = [
+                b for b in branches if b.get("format") == "binary" or (b.get("items") or {}).get("format") == "binary"
+            ]
             if files and all(b in files or b == {"type": "null"} for b in branches):
                 rest = {k: v for k, v in prop.items() if k != "anyOf"}
                 model["properties"][name] = {**rest, **files[0]}

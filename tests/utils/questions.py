@@ -10,6 +10,7 @@ Files = list[tuple[str, tuple[str, bytes, str]]]
 def probe_questions(info, seed: int) -> list[Files]:
     """Requests' files for a ``TrainedBuilding``: one view of each place, a photo from
     elsewhere, and a 2-photo sequence of the last place."""
+
     def jpeg(image) -> tuple[str, bytes, str]:
         return ("q.jpg", scenes.encode_jpeg(image), "image/jpeg")
 

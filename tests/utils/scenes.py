@@ -12,8 +12,15 @@ import struct
 import cv2
 import numpy as np
 
-__all__ = ["place_texture", "view", "random_homography", "encode_jpeg", "encode_png", "sequence",
-           "with_exif_orientation"]
+__all__ = [
+    "place_texture",
+    "view",
+    "random_homography",
+    "encode_jpeg",
+    "encode_png",
+    "sequence",
+    "with_exif_orientation",
+]
 
 
 def place_texture(seed: int, size: tuple[int, int] = (640, 480)) -> np.ndarray:

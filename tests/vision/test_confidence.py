@@ -110,15 +110,29 @@ def test_predict_by_hand():
 
 
 def test_feature_vector_by_hand():
-    e = confidence.Evidence(best_inliers=20, second_inliers=5, vote_share=0.6, top_similarity=0.5,
-                            second_similarity=0.2, views=3, place_reliability=0.7)
+    e = confidence.Evidence(
+        best_inliers=20,
+        second_inliers=5,
+        vote_share=0.6,
+        top_similarity=0.5,
+        second_similarity=0.2,
+        views=3,
+        place_reliability=0.7,
+    )
     v = confidence.feature_vector(e)
     assert v.dtype == np.float64 and v.shape == (len(confidence.FEATURE_NAMES),)
     expected = [np.log(21), np.log(6), 15 / 35, 0.6, 0.5, 0.3, np.log(3), 0.7]
     np.testing.assert_allclose(v, expected, rtol=1e-12)
-    assert confidence.FEATURE_NAMES == ("log_best_inliers", "log_second_inliers", "inlier_margin", "vote_share",
-                                        "top_similarity", "similarity_margin", "log_views",
-                                        "place_reliability")
+    assert confidence.FEATURE_NAMES == (
+        "log_best_inliers",
+        "log_second_inliers",
+        "inlier_margin",
+        "vote_share",
+        "top_similarity",
+        "similarity_margin",
+        "log_views",
+        "place_reliability",
+    )
 
 
 def test_feature_vector_of_empty_evidence():
@@ -154,7 +168,10 @@ def test_default_verified_calibration_by_hand() -> None:
     e = confidence.Evidence(best_inliers=40, second_inliers=3, vote_share=1.0)
     logit = 1.2 * np.log(41) - 0.8 * np.log(4) + 3.0 * 37 / 53 + 1.0 - 4.0
     assert confidence.predict(model, confidence.feature_vector(e))[0] == pytest.approx(_sigmoid(logit), rel=1e-12)
-    ps = [confidence.predict(model, confidence.feature_vector(confidence.Evidence(best_inliers=40, second_inliers=s,
-                                                                                  vote_share=1.0)))[0]
-          for s in (0, 10, 20, 30)]
+    ps = [
+        confidence.predict(
+            model, confidence.feature_vector(confidence.Evidence(best_inliers=40, second_inliers=s, vote_share=1.0))
+        )[0]
+        for s in (0, 10, 20, 30)
+    ]
     assert ps == sorted(ps, reverse=True) and ps[0] > ps[-1]

@@ -80,7 +80,9 @@ def test_undecodable_bytes_raise_invalid_image(name):
         decode.decode_gray(data)
 
 
-@pytest.mark.parametrize("name", ["empty", "random", "text", "jpeg_header_only", "png_signature_only", "png_zero_width"])
+@pytest.mark.parametrize(
+    "name", ["empty", "random", "text", "jpeg_header_only", "png_signature_only", "png_zero_width"]
+)
 def test_probe_rejects_bad_headers(name):
     with pytest.raises(InvalidImage):
         decode.probe(_bad_inputs()[name])

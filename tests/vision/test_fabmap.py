@@ -40,7 +40,7 @@ def brute_max_spanning_weight(mi: np.ndarray) -> float:
     in_tree = {0}
     total = 0.0
     while len(in_tree) < w:
-        best = max(((mi[u, v], v) for u in in_tree for v in range(w) if v not in in_tree))
+        best = max((mi[u, v], v) for u in in_tree for v in range(w) if v not in in_tree)
         total += best[0]
         in_tree.add(best[1])
     return total
@@ -264,7 +264,9 @@ def test_posterior_normalised_with_prior() -> None:
     post = model.posterior(words)
     assert post.shape == (6,) and post.dtype == np.float64
     assert post.sum() == pytest.approx(1.0, abs=1e-12)
-    joint = np.append(model.log_likelihoods(words) + np.log(0.9 / 5), model.new_place_log_likelihood(words) + np.log(0.1))
+    joint = np.append(
+        model.log_likelihoods(words) + np.log(0.9 / 5), model.new_place_log_likelihood(words) + np.log(0.1)
+    )
     np.testing.assert_allclose(post, np.exp(joint) / np.exp(joint).sum(), rtol=1e-9)
 
 
@@ -298,7 +300,9 @@ def test_unseen_place_goes_to_new_place(new_place: str) -> None:
     world = fabmap.observations(images, w)
     label = np.array([int(t[1:]) for t in tags])
     model = FabMap.fit(world, FabMapConfig(new_place=new_place), samples=world[np.flatnonzero(label >= 8)])
-    model.add_places([im for im, l in zip(images, label) if l < 8], groups=[t for t, l in zip(tags, label) if l < 8])
+    model.add_places(
+        [im for im, place in zip(images, label) if place < 8], groups=[t for t, place in zip(tags, label) if place < 8]
+    )
     fresh, fresh_tags, _ = separated(n_places=16, seed=2)
     unseen = [f for f, t in zip(fresh, fresh_tags) if int(t[1:]) >= 8]
     post = model.posteriors(unseen)

@@ -64,10 +64,13 @@ def test_each_keypoint_has_the_octave_sift_found_it_in(texture, upright, max_key
         found[(round(kp.pt[0], 2), round(kp.pt[1], 2))] = low - 256 if low > 127 else low
     assert [found[(round(float(x), 2), round(float(y), 2))] for x, y in feats.keypoints] == feats.octaves.tolist()
     assert -1 in feats.octaves and 0 in feats.octaves  # the upsampled octave and the image's own
-    relabelled = features.extract(texture, features.FeatureConfig(upright=True, describe_from_octave=0,
-                                                                   max_keypoints=max_keypoints))
-    assert relabelled.octaves.tolist() == features.extract(
-        texture, features.FeatureConfig(upright=True, max_keypoints=max_keypoints)).octaves.tolist()
+    relabelled = features.extract(
+        texture, features.FeatureConfig(upright=True, describe_from_octave=0, max_keypoints=max_keypoints)
+    )
+    assert (
+        relabelled.octaves.tolist()
+        == features.extract(texture, features.FeatureConfig(upright=True, max_keypoints=max_keypoints)).octaves.tolist()
+    )
 
 
 def test_grid_features_have_no_octaves():
@@ -238,7 +241,8 @@ def test_a_stored_config_reads_back_with_legacy_values_for_later_fields():
     legacy = {k: v for k, v in asdict(features.FeatureConfig(long_side=480)).items() if k != "describe_from_octave"}
     assert features.config_from_record(legacy) == features.FeatureConfig(long_side=480, describe_from_octave=-1)
     assert features.config_from_record({"long_side": 800, "from_the_future": 1}) == features.FeatureConfig(
-        long_side=800, describe_from_octave=-1, grid_step=0)
+        long_side=800, describe_from_octave=-1, grid_step=0
+    )
 
 
 def test_a_config_stored_before_the_grid_describes_tiny_images_at_detections():
@@ -249,8 +253,9 @@ def test_a_config_stored_before_the_grid_describes_tiny_images_at_detections():
 
 
 def _grid_by_hand(width: int, height: int, step: int, size: int) -> np.ndarray:
-    points = [(x, y) for d in (size, 2 * size) for y in range(d, height - d + 1, step)
-              for x in range(d, width - d + 1, step)]
+    points = [
+        (x, y) for d in (size, 2 * size) for y in range(d, height - d + 1, step) for x in range(d, width - d + 1, step)
+    ]
     return np.array(points, np.float32)
 
 
@@ -265,10 +270,15 @@ def test_a_tiny_image_is_described_on_the_grid():
     assert feats.descriptors.shape == (len(feats), 128) and feats.descriptors.dtype == np.uint8
     # the descriptors are SIFT's own at those points, upright
     image = features.prepare(tiny, config)
-    sift = cv2.SIFT_create(config.max_keypoints, 3, config.contrast_threshold, config.edge_threshold, config.sigma,
-                           cv2.CV_8U)
-    by_hand = [cv2.KeyPoint(float(x), float(y), float(d), 0.0) for d in (16, 32)
-               for y in range(d, 360 - d + 1, 24) for x in range(d, 480 - d + 1, 24)]
+    sift = cv2.SIFT_create(
+        config.max_keypoints, 3, config.contrast_threshold, config.edge_threshold, config.sigma, cv2.CV_8U
+    )
+    by_hand = [
+        cv2.KeyPoint(float(x), float(y), float(d), 0.0)
+        for d in (16, 32)
+        for y in range(d, 360 - d + 1, 24)
+        for x in range(d, 480 - d + 1, 24)
+    ]
     _, expected = sift.compute(image, by_hand)
     np.testing.assert_array_equal(feats.descriptors, expected)
 
@@ -296,10 +306,18 @@ def test_on_grid_describes_any_image_on_the_grid_at_the_tiny_frames_scale(size):
     assert feats.image_size == (480, 360)
     np.testing.assert_array_equal(feats.keypoints, _grid_by_hand(480, 360, 24, 16))
     resized = cv2.resize(image, (480, 360), interpolation=cv2.INTER_AREA if size[0] > 480 else cv2.INTER_CUBIC)
-    sift = cv2.SIFT_create(config.max_keypoints, 3, config.contrast_threshold, config.edge_threshold, config.sigma,
-                           cv2.CV_8U)
-    _, expected = sift.compute(resized, [cv2.KeyPoint(float(x), float(y), float(d), 0.0) for d in (16, 32)
-                                         for y in range(d, 360 - d + 1, 24) for x in range(d, 480 - d + 1, 24)])
+    sift = cv2.SIFT_create(
+        config.max_keypoints, 3, config.contrast_threshold, config.edge_threshold, config.sigma, cv2.CV_8U
+    )
+    _, expected = sift.compute(
+        resized,
+        [
+            cv2.KeyPoint(float(x), float(y), float(d), 0.0)
+            for d in (16, 32)
+            for y in range(d, 360 - d + 1, 24)
+            for x in range(d, 480 - d + 1, 24)
+        ],
+    )
     np.testing.assert_array_equal(feats.descriptors, expected)
 
 

@@ -171,8 +171,13 @@ def test_batch_matches_singles_and_empty_gives_empty():
 
 @pytest.mark.parametrize(
     "bad",
-    [np.zeros((0, 10), np.uint8), np.zeros((10, 10), np.float32), np.zeros((10, 10, 2), np.uint8),
-     np.zeros((2, 10, 10, 3), np.uint8), [[1, 2], [3, 4]]],
+    [
+        np.zeros((0, 10), np.uint8),
+        np.zeros((10, 10), np.float32),
+        np.zeros((10, 10, 2), np.uint8),
+        np.zeros((2, 10, 10, 3), np.uint8),
+        [[1, 2], [3, 4]],
+    ],
     ids=["empty", "float", "two-channel", "4-d", "list"],
 )
 def test_bad_images_raise_invalid_image(bad):
@@ -224,5 +229,7 @@ def test_gabor_transfer_functions_are_the_reference_create_gabor():
             tr = t - math.pi * j / n_orient
             tr = tr + 2 * math.pi * (tr < -math.pi) - 2 * math.pi * (tr > math.pi)
             f0 = 0.3 / 1.85**scale
-            expected.append(np.exp(-10 * 0.35 * (fr / n / f0 - 1) ** 2 - 2 * (16 * n_orient**2 / 32**2) * math.pi * tr**2))
+            expected.append(
+                np.exp(-10 * 0.35 * (fr / n / f0 - 1) ** 2 - 2 * (16 * n_orient**2 / 32**2) * math.pi * tr**2)
+            )
     np.testing.assert_allclose(gist.gabor_bank(config).transfer, np.stack(expected), rtol=0, atol=1e-6)

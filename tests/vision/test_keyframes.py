@@ -65,7 +65,7 @@ def test_two_dimensional_example_compares_with_the_last_key_frame_not_the_previo
 
 def test_matches_brute_force_on_random_walks():
     rng = np.random.default_rng(4)
-    for trial in range(5):
+    for _ in range(5):
         steps = rng.normal(0, 0.05, (200, 16)).astype(np.float32)
         descriptors = np.cumsum(steps, axis=0)
         for threshold in (0.0, 0.1, 0.25, 0.6):

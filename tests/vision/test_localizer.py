@@ -32,7 +32,7 @@ def extract_view(texture: np.ndarray, seed: int) -> features.Features:
     return features.extract(scenes.view(texture, seed)[0], FEATURES)
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def small_map(match_dims: int = 128) -> tuple[MapIndex, dict[int, features.Features]]:
     """The map and the features of each image, by image id (built once per session).
 
@@ -55,7 +55,7 @@ def query_of(index: MapIndex, feats: features.Features) -> localizer.QueryFeatur
     return localizer.encode(index, feats.keypoints, feats.descriptors)
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _query_features(kind: str) -> features.Features:
     if kind == "place-2":
         return extract_view(texture_of(2), 9999)
@@ -89,7 +89,9 @@ def rows_of(index: MapIndex, tag: str) -> set[int]:
 def test_map_shape(index):
     assert index.size == N_PLACES * VIEWS_PER_PLACE
     assert index.inverted.n_images == index.size and index.inverted.vocabulary_size == 64
-    assert all(w.shape[0] == k.shape[0] == d.shape[0] for w, k, d in zip(index.words, index.keypoints, index.descriptors))
+    assert all(
+        w.shape[0] == k.shape[0] == d.shape[0] for w, k, d in zip(index.words, index.keypoints, index.descriptors)
+    )
 
 
 def test_encode_matches_the_index(index, place2):
@@ -98,8 +100,9 @@ def test_encode_matches_the_index(index, place2):
     assert place2.n_keypoints == len(raw)
     assert np.array_equal(place2.words, index.quantizer.assign(rootsift))
     np.testing.assert_allclose(place2.descriptors, index.projection.apply(rootsift))
-    np.testing.assert_allclose(index.inverted.score(place2.vector),
-                               index.inverted.score(index.inverted.vectorize(place2.words)))
+    np.testing.assert_allclose(
+        index.inverted.score(place2.vector), index.inverted.score(index.inverted.vectorize(place2.words))
+    )
 
 
 VERIFY_ALL = LocalizerConfig(early_exit_inliers=0)
@@ -134,7 +137,7 @@ def test_ranking_and_majority_vote_without_homography(index, place2):
     assert [m.row for m in result.matches] == expected
     np.testing.assert_allclose([m.similarity for m in result.matches], scores[expected], rtol=1e-6)
     # Majority of the top vote_top tags, by hand.
-    top = [index.tags[r] for r in expected[:LocalizerConfig().vote_top]]
+    top = [index.tags[r] for r in expected[: LocalizerConfig().vote_top]]
     assert max(set(top), key=top.count) == "place-2"
     assert result.evidence.best_inliers == 0.0
     assert result.evidence.top_similarity == pytest.approx(max(scores[r] for r in rows_of(index, "place-2")))
@@ -143,8 +146,15 @@ def test_ranking_and_majority_vote_without_homography(index, place2):
 def test_unrelated_texture_is_not_found(index, unrelated):
     result = localizer.localize_view(index, unrelated, ("homography",))
     assert result.evidence.best_inliers < 12
-    status, p = localizer.decide(result.evidence, result.verified, result.tag is not None, {},
-                                 min_inliers=12, localized_at=0.7, not_found_below=0.2)
+    status, p = localizer.decide(
+        result.evidence,
+        result.verified,
+        result.tag is not None,
+        {},
+        min_inliers=12,
+        localized_at=0.7,
+        not_found_below=0.2,
+    )
     assert status == "not_found"
     assert 0.0 <= p <= 1.0
 
@@ -210,8 +220,12 @@ def test_average_expansion_by_hand(index, place2, top_k):
     database = np.stack([_dense(index.inverted.image_vector(r)) for r in range(index.size)])
     expanded_scores = database @ expanded
     fresh = [int(r) for r in np.argsort(-expanded_scores, kind="stable")[:top_k] if int(r) not in ranked][:2]
-    assert result.tests["query_expansion"] == {"mode": "average", "seeds": min(2, top_k), "added": len(fresh),
-                                                "rejected": 0}
+    assert result.tests["query_expansion"] == {
+        "mode": "average",
+        "seeds": min(2, top_k),
+        "added": len(fresh),
+        "rejected": 0,
+    }
     assert {m.row for m in result.matches} == set(ranked) | set(fresh)
     assert result.tag == "place-2"
 
@@ -223,7 +237,9 @@ def test_recursive_expansion_rejects_a_candidate_in_the_bug_scenario(index, unre
     assert result.tests["query_expansion"]["rejected"] >= 1
     # Without homography the rejection is honoured: only the recurring rows remain.
     plain = localizer.localize_view(index, unrelated, ("query_expansion",), config)
-    assert len(plain.matches) == 2 - plain.tests["query_expansion"]["rejected"] + plain.tests["query_expansion"]["added"]
+    assert (
+        len(plain.matches) == 2 - plain.tests["query_expansion"]["rejected"] + plain.tests["query_expansion"]["added"]
+    )
 
 
 def test_recursive_expansion_rejections_are_honoured_with_homography(index, unrelated):
@@ -335,8 +351,9 @@ def test_a_grid_map_weighs_votes_by_similarity_alone(index, place2):
 def test_early_exit_stops_at_a_strong_image_among_the_top(index, place2):
     full = localizer.localize_view(index, place2, TESTS_FULL, VERIFY_ALL, chain)
     strongest = max(m.inliers for m in full.matches)
-    early = localizer.localize_view(index, place2, TESTS_FULL,
-                                    LocalizerConfig(early_exit_top=2, early_exit_inliers=strongest // 4), chain)
+    early = localizer.localize_view(
+        index, place2, TESTS_FULL, LocalizerConfig(early_exit_top=2, early_exit_inliers=strongest // 4), chain
+    )
     assert early.tests["homography"]["early_exit"] is True
     assert early.tests["homography"]["checked"] == 2
     assert "skipped" in early.tests["query_expansion"] and early.tests["query_expansion"]["added"] == 0
@@ -352,8 +369,9 @@ def test_early_exit_stops_at_a_strong_image_among_the_top(index, place2):
 
 def test_early_exit_below_its_threshold_verifies_everything(index, place2):
     full = localizer.localize_view(index, place2, TESTS_FULL, VERIFY_ALL, chain)
-    unmet = localizer.localize_view(index, place2, TESTS_FULL,
-                                    LocalizerConfig(early_exit_top=2, early_exit_inliers=10**6), chain)
+    unmet = localizer.localize_view(
+        index, place2, TESTS_FULL, LocalizerConfig(early_exit_top=2, early_exit_inliers=10**6), chain
+    )
     assert unmet.tests["homography"]["early_exit"] is False
     assert unmet.tests["homography"]["checked"] == full.tests["homography"]["checked"] == index.size
     assert "skipped" not in unmet.tests["query_expansion"]
@@ -364,7 +382,9 @@ def test_early_exit_below_its_threshold_verifies_everything(index, place2):
 def test_early_exit_is_not_taken_on_a_grid_map(index, place2):
     """On a grid map inliers do not choose the answer, so a strong one cannot end the test."""
     grid = _as_grid_map(index)
-    result = localizer.localize_view(grid, place2, ("homography",), LocalizerConfig(early_exit_top=2, early_exit_inliers=1))
+    result = localizer.localize_view(
+        grid, place2, ("homography",), LocalizerConfig(early_exit_top=2, early_exit_inliers=1)
+    )
     assert result.tests["homography"]["early_exit"] is False
     assert result.tests["homography"]["checked"] == index.size
 
@@ -389,10 +409,12 @@ def test_unknown_expansion_is_refused() -> None:
 
 # --- sequences: hand-made views ---------------------------------------------------
 
+
 def view(scores: dict[str, float], tag: str | None = None, verified: bool = True) -> ViewResult:
     best = max(scores, key=scores.get) if scores and tag is None else tag
-    return ViewResult(best, dict(scores), [], confidence.Evidence(top_similarity=0.5, second_similarity=0.1),
-                      verified, {}, {})
+    return ViewResult(
+        best, dict(scores), [], confidence.Evidence(top_similarity=0.5, second_similarity=0.1), verified, {}, {}
+    )
 
 
 def ab_bc(a: str, b: str) -> bool:
@@ -471,10 +493,14 @@ def test_combine_sequence_equals_brute_force_viterbi(seed):
     assert result.evidence.best_inliers == pytest.approx(expected_total / len(views))
     # Each tag's score: the best total of the paths that put the current view there.
     for tag in seen:
-        best = max((sum(v.place_scores.get(t, 0.0) for v, t in zip(views, path))
-                    for path in itertools.product(seen, repeat=len(views))
-                    if path[0] == tag and not any(a != b and not adjacent(a, b) for a, b in zip(path, path[1:]))),
-                   default=0.0)
+        best = max(
+            (
+                sum(v.place_scores.get(t, 0.0) for v, t in zip(views, path))
+                for path in itertools.product(seen, repeat=len(views))
+                if path[0] == tag and not any(a != b and not adjacent(a, b) for a, b in zip(path, path[1:]))
+            ),
+            default=0.0,
+        )
         assert result.tag_scores.get(tag, 0.0) == pytest.approx(best), tag
     assert max(result.tag_scores, key=result.tag_scores.get) == result.tag
 
@@ -531,8 +557,9 @@ def _sigmoid(z: float) -> float:
     ],
 )
 def test_decide_thresholds(evidence, verified, expected_status, expected_p):
-    status, p = localizer.decide(evidence, verified, True, CALIBRATION, min_inliers=12,
-                                 localized_at=0.7, not_found_below=0.1)
+    status, p = localizer.decide(
+        evidence, verified, True, CALIBRATION, min_inliers=12, localized_at=0.7, not_found_below=0.1
+    )
     assert status == expected_status
     assert p == pytest.approx(expected_p, rel=1e-9)
 
@@ -553,10 +580,18 @@ def test_decide_inlier_floor_turns_localized_into_uncertain():
         got = localizer.decide(evidence, True, True, CALIBRATION, 12, 0.7, 0.1, localized_min_inliers=floor)
         assert got == (expected, p)  # the confidence itself never moves
     # Below min_inliers is still not_found, and unverified answers have no inliers to floor.
-    assert localizer.decide(confidence.Evidence(best_inliers=11), True, True, CALIBRATION, 12, 0.7, 0.1,
-                            localized_min_inliers=40)[0] == "not_found"
-    assert localizer.decide(confidence.Evidence(top_similarity=0.9), False, True, CALIBRATION, 12, 0.7, 0.1,
-                            localized_min_inliers=40)[0] == "localized"
+    assert (
+        localizer.decide(
+            confidence.Evidence(best_inliers=11), True, True, CALIBRATION, 12, 0.7, 0.1, localized_min_inliers=40
+        )[0]
+        == "not_found"
+    )
+    assert (
+        localizer.decide(
+            confidence.Evidence(top_similarity=0.9), False, True, CALIBRATION, 12, 0.7, 0.1, localized_min_inliers=40
+        )[0]
+        == "localized"
+    )
 
 
 def test_localized_floor_per_place_from_look_alikes():
@@ -587,13 +622,41 @@ def test_decide_uses_the_floor_of_the_answered_place():
     stairs = localizer.decide(evidence, True, True, calibration, 12, 0.5, 0.1, tag="stairs", localized_min_inliers=22)
     assert lobby[0] == "localized" and stairs[0] == "uncertain"
     assert lobby[1] == stairs[1]  # the floor moves the status, never the confidence
-    assert localizer.decide(evidence, True, True, calibration, 12, 0.5, 0.1, tag="stairs", localized_min_inliers=22,
-                            look_alike_percentile=0)[0] == "localized"  # the 0th percentile, 28, is under 30
+    assert (
+        localizer.decide(
+            evidence,
+            True,
+            True,
+            calibration,
+            12,
+            0.5,
+            0.1,
+            tag="stairs",
+            localized_min_inliers=22,
+            look_alike_percentile=0,
+        )[0]
+        == "localized"
+    )  # the 0th percentile, 28, is under 30
     # A place the probes did not cover: the unprobed floor (34 by default, here 30).
-    assert localizer.decide(evidence, True, True, calibration, 12, 0.5, 0.1, tag="atrium",
-                            localized_min_inliers=22)[0] == "uncertain"
-    assert localizer.decide(evidence, True, True, calibration, 12, 0.5, 0.1, tag="atrium", localized_min_inliers=22,
-                            unprobed_min_inliers=30)[0] == "localized"
+    assert (
+        localizer.decide(evidence, True, True, calibration, 12, 0.5, 0.1, tag="atrium", localized_min_inliers=22)[0]
+        == "uncertain"
+    )
+    assert (
+        localizer.decide(
+            evidence,
+            True,
+            True,
+            calibration,
+            12,
+            0.5,
+            0.1,
+            tag="atrium",
+            localized_min_inliers=22,
+            unprobed_min_inliers=30,
+        )[0]
+        == "localized"
+    )
 
 
 def test_look_alikes_name_the_place_a_hidden_walk_is_mistaken_for():
@@ -609,10 +672,12 @@ def test_look_alikes_name_the_place_a_hidden_walk_is_mistaken_for():
     for place in range(N_PLACES):
         for v in range(VIEWS_PER_PLACE):
             f = extract_view(texture_of(place), 5000 + 10 * place + v)
-            base_entries.append(ImageEntry(100 + place * 10 + v, f"place-{place}", f.keypoints, f.descriptors,
-                                           f"walk-{place}", v))
-    twinned = MapIndex.build(base_entries + twin_entries, vocabulary.VocabularyConfig(size=64, iterations=5),
-                             match_dims=128)
+            base_entries.append(
+                ImageEntry(100 + place * 10 + v, f"place-{place}", f.keypoints, f.descriptors, f"walk-{place}", v)
+            )
+    twinned = MapIndex.build(
+        base_entries + twin_entries, vocabulary.VocabularyConfig(size=64, iterations=5), match_dims=128
+    )
     probes = localizer._walk_probes(twinned, 2)
     assert sorted(w for w, _ in probes) == [f"walk-{p}" for p in range(5)]
     assert all(len(rows) == 2 for _, rows in probes)  # the first and the last frame of each walk
@@ -627,26 +692,34 @@ def test_look_alikes_name_the_place_a_hidden_walk_is_mistaken_for():
     assert localizer.localized_floor(calibration, "place-4", 22, 75) > 40
     assert localizer.localized_floor(calibration, "place-2", 22, 75) == 22.0
     # self_calibrate records them; with one walk there is nothing to hide, and no record.
-    fitted = localizer.self_calibrate(twinned, None, sampling=localizer.CalibrationSampling(samples=4, sequences=0,
-                                                                                             walk_probes=2))
+    fitted = localizer.self_calibrate(
+        twinned, None, sampling=localizer.CalibrationSampling(samples=4, sequences=0, walk_probes=2)
+    )
     assert fitted["look_alikes"] == look
     single = dataclasses.replace(twinned, walks=["one"] * twinned.size)
-    assert "look_alikes" not in localizer.self_calibrate(single, None, sampling=localizer.CalibrationSampling(
-        samples=4, sequences=0, walk_probes=2))
+    assert "look_alikes" not in localizer.self_calibrate(
+        single, None, sampling=localizer.CalibrationSampling(samples=4, sequences=0, walk_probes=2)
+    )
 
 
 def test_unverified_answers_use_their_own_confidence_threshold():
     unverified = confidence.Evidence(top_similarity=0.6)  # p = sigmoid(1) = 0.73
     verified = confidence.Evidence(best_inliers=50)  # p = 0.72
     assert localizer.decide(unverified, False, True, CALIBRATION, 12, 0.7, 0.1)[0] == "localized"
-    assert localizer.decide(unverified, False, True, CALIBRATION, 12, 0.7, 0.1,
-                            unverified_localized_at=0.8)[0] == "uncertain"
-    assert localizer.decide(verified, True, True, CALIBRATION, 12, 0.7, 0.1,
-                            unverified_localized_at=0.8)[0] == "localized"
+    assert (
+        localizer.decide(unverified, False, True, CALIBRATION, 12, 0.7, 0.1, unverified_localized_at=0.8)[0]
+        == "uncertain"
+    )
+    assert (
+        localizer.decide(verified, True, True, CALIBRATION, 12, 0.7, 0.1, unverified_localized_at=0.8)[0] == "localized"
+    )
 
 
 def test_decide_without_a_tag_and_with_default_models():
-    assert localizer.decide(confidence.Evidence(best_inliers=500), True, False, CALIBRATION, 12, 0.7, 0.1) == ("not_found", 0.0)
+    assert localizer.decide(confidence.Evidence(best_inliers=500), True, False, CALIBRATION, 12, 0.7, 0.1) == (
+        "not_found",
+        0.0,
+    )
     evidence = confidence.Evidence(best_inliers=40, second_inliers=3, vote_share=1.0)
     expected = confidence.predict(confidence.DEFAULT_CALIBRATION["verified"], confidence.feature_vector(evidence))[0]
     for calibration in ({}, None, {"unverified": CALIBRATION["unverified"]}):
@@ -655,6 +728,7 @@ def test_decide_without_a_tag_and_with_default_models():
 
 # --- self-calibration -------------------------------------------------------------
 
+
 def test_self_calibrate_runs_on_the_small_map(index):
     calls: list[float] = []
     sampling = localizer.CalibrationSampling(samples=6, sequences=5)
@@ -662,9 +736,14 @@ def test_self_calibrate_runs_on_the_small_map(index):
     assert isinstance(result, dict)
     assert result["samples"] <= 2 * 6
     assert set(result) <= {"samples", "sampling", "answered", "right", "verified", "unverified", "look_alikes"}
-    assert result["sampling"] == {"samples": 6, "sequences": 5, "seed": 0, "neighbour_frames": 0,
-                                  "unseen_share": localizer.CalibrationSampling().unseen_share,
-                                  "walk_probes": localizer.CalibrationSampling().walk_probes}
+    assert result["sampling"] == {
+        "samples": 6,
+        "sequences": 5,
+        "seed": 0,
+        "neighbour_frames": 0,
+        "unseen_share": localizer.CalibrationSampling().unseen_share,
+        "walk_probes": localizer.CalibrationSampling().walk_probes,
+    }
     for kind in ("verified", "unverified"):
         if kind in result:
             assert len(result[kind]["weights"]) == len(confidence.FEATURE_NAMES)
@@ -708,9 +787,12 @@ def test_fit_with_reliability_appends_extra_features():
     rng = np.random.default_rng(3)
     samples = []
     for i in range(60):
-        evidence = confidence.Evidence(best_inliers=float(rng.integers(12, 80)),
-                                       second_inliers=float(rng.integers(0, 12)),
-                                       vote_share=float(rng.random()), top_similarity=float(rng.random()))
+        evidence = confidence.Evidence(
+            best_inliers=float(rng.integers(12, 80)),
+            second_inliers=float(rng.integers(0, 12)),
+            vote_share=float(rng.random()),
+            top_similarity=float(rng.random()),
+        )
         samples.append((evidence, f"place-{i % 3}", bool(rng.random() < 0.5)))
     plain = localizer.fit_with_reliability(samples)
     assert len(plain["weights"]) == len(confidence.FEATURE_NAMES)
@@ -726,8 +808,11 @@ def test_fit_with_reliability_appends_extra_features():
 def test_self_calibrate_with_walks_and_tiny_maps(index):
     # Too small to draw from: no model, and no answers on record (the building says to map more).
     tiny = localizer.self_calibrate(_tiny(index, 3), None)
-    assert (tiny["samples"], tiny["answered"], tiny["right"]) == (0, {"verified": 0, "unverified": 0},
-                                                                  {"verified": 0, "unverified": 0})
+    assert (tiny["samples"], tiny["answered"], tiny["right"]) == (
+        0,
+        {"verified": 0, "unverified": 0},
+        {"verified": 0, "unverified": 0},
+    )
     assert "verified" not in tiny and "look_alikes" not in tiny
     walked = _tiny(index, index.size)
     walked.walks = [f"walk-{t}" for t in walked.tags]
@@ -760,6 +845,7 @@ def test_decide_falls_back_to_the_default_for_a_calibration_of_other_features():
 
 # --- ranking, verification and voting: boundaries and guards -------------------------
 
+
 def _relabelled(index: MapIndex, tag_of_row: dict[int, str], other: str) -> MapIndex:
     """The same images (the same ranking), with the tags given by row and ``other`` elsewhere."""
     return dataclasses.replace(index, tags=[tag_of_row.get(r, other) for r in range(index.size)])
@@ -767,8 +853,10 @@ def _relabelled(index: MapIndex, tag_of_row: dict[int, str], other: str) -> MapI
 
 def _rarest_word(index: MapIndex) -> int:
     """The word held by the fewest images (but by one at least)."""
-    return min(range(index.inverted.vocabulary_size),
-               key=lambda w: (sum(w in set(ws.tolist()) for ws in index.words) or index.size + 1))
+    return min(
+        range(index.inverted.vocabulary_size),
+        key=lambda w: sum(w in set(ws.tolist()) for ws in index.words) or index.size + 1,
+    )
 
 
 def test_excluded_rows_do_not_shorten_the_ranking(index: MapIndex, place2: localizer.QueryFeatures) -> None:
@@ -781,8 +869,9 @@ def test_excluded_rows_do_not_shorten_the_ranking(index: MapIndex, place2: local
     assert [m.row for m in result.matches] == order[2:5]
 
 
-def test_images_sharing_no_word_with_the_query_are_not_candidates(index: MapIndex,
-                                                                  place2: localizer.QueryFeatures) -> None:
+def test_images_sharing_no_word_with_the_query_are_not_candidates(
+    index: MapIndex, place2: localizer.QueryFeatures
+) -> None:
     """A query of one visual word: only the images holding that word score above 0, and
     only they may be ranked (a 0 score is no evidence, and each candidate costs a homography)."""
     word = _rarest_word(index)
@@ -796,10 +885,13 @@ def test_images_sharing_no_word_with_the_query_are_not_candidates(index: MapInde
 
 def test_an_image_with_exactly_min_inliers_passes(index: MapIndex, place2: localizer.QueryFeatures) -> None:
     """``min_inliers`` is the least an image needs, as in ``decide`` (12 inliers pass 12)."""
-    loose = localizer.localize_view(index, place2, ("homography",), LocalizerConfig(min_inliers=1, early_exit_inliers=0))
+    loose = localizer.localize_view(
+        index, place2, ("homography",), LocalizerConfig(min_inliers=1, early_exit_inliers=0)
+    )
     weakest = min(m.inliers for m in loose.matches if m.tag == "place-2")
-    strict = localizer.localize_view(index, place2, ("homography",),
-                                     LocalizerConfig(min_inliers=weakest, early_exit_inliers=0))
+    strict = localizer.localize_view(
+        index, place2, ("homography",), LocalizerConfig(min_inliers=weakest, early_exit_inliers=0)
+    )
     assert weakest in [m.inliers for m in strict.matches]
     assert strict.tests["homography"]["kept"] == sum(1 for m in loose.matches if m.inliers >= weakest)
 
@@ -818,7 +910,8 @@ def test_place_scores_are_each_places_best_image(index: MapIndex, place2: locali
 
 
 def test_majority_vote_counts_the_top_vote_top_and_breaks_ties_by_similarity(
-        index: MapIndex, place2: localizer.QueryFeatures) -> None:
+    index: MapIndex, place2: localizer.QueryFeatures
+) -> None:
     """Ranking only (the thesis's baseline), on relabelled copies of the map."""
     order = [int(r) for r in np.argsort(-index.inverted.score(place2.vector), kind="stable")]
     # X holds the three best images, Y the other nine: X has 3 of the top 5.
@@ -832,8 +925,9 @@ def test_majority_vote_counts_the_top_vote_top_and_breaks_ties_by_similarity(
     assert localizer.localize_view(tied, place2, (), LocalizerConfig(vote_top=4)).tag == "B"
 
 
-def test_the_graph_test_without_homography_answers_the_vote_winner(index: MapIndex,
-                                                                   place2: localizer.QueryFeatures) -> None:
+def test_the_graph_test_without_homography_answers_the_vote_winner(
+    index: MapIndex, place2: localizer.QueryFeatures
+) -> None:
     """With no verified image there is no "best verified image": ``best_image`` answers
     the vote winner (here Y's many images against X's single best-ranked one)."""
     order = [int(r) for r in np.argsort(-index.inverted.score(place2.vector), kind="stable")]
@@ -843,8 +937,7 @@ def test_the_graph_test_without_homography_answers_the_vote_winner(index: MapInd
     assert result.tag == result.tests["graph"]["winner"] == "Y"
 
 
-def test_the_graph_test_keeps_the_winner_whatever_its_share(index: MapIndex,
-                                                            place2: localizer.QueryFeatures) -> None:
+def test_the_graph_test_keeps_the_winner_whatever_its_share(index: MapIndex, place2: localizer.QueryFeatures) -> None:
     """A ``graph_min_share`` no place reaches must not reject every place (and then fail)."""
     result = localizer.localize_view(index, place2, ("graph",), LocalizerConfig(graph_min_share=0.99))
     assert result.tag == "place-2"
@@ -870,14 +963,16 @@ def test_early_exit_at_exactly_its_threshold(index: MapIndex, place2: localizer.
     top2 = [int(r) for r in np.argsort(-index.inverted.score(place2.vector), kind="stable")[:2]]
     full = localizer.localize_view(index, place2, ("homography",), VERIFY_ALL)
     strongest = max(m.inliers for m in full.matches if m.row in top2)
-    early = localizer.localize_view(index, place2, ("homography",),
-                                    LocalizerConfig(early_exit_top=2, early_exit_inliers=strongest))
+    early = localizer.localize_view(
+        index, place2, ("homography",), LocalizerConfig(early_exit_top=2, early_exit_inliers=strongest)
+    )
     assert early.tests["homography"]["early_exit"] is True
     assert early.tests["homography"]["checked"] == 2
 
 
-def test_no_early_exit_when_the_first_batch_is_everything_verified(index: MapIndex,
-                                                                   place2: localizer.QueryFeatures) -> None:
+def test_no_early_exit_when_the_first_batch_is_everything_verified(
+    index: MapIndex, place2: localizer.QueryFeatures
+) -> None:
     """With ``verify_top_n`` no more than ``early_exit_top`` nothing is left to skip: it is
     not an early exit, and query expansion still runs (``WAYFINDER_VERIFY_TOP_N=2``, say)."""
     config = LocalizerConfig(verify_top_n=2, early_exit_top=2, early_exit_inliers=1)
@@ -890,8 +985,14 @@ def test_no_early_exit_when_the_first_batch_is_everything_verified(index: MapInd
 
 RELIABILITY_CALIBRATION = {
     # p = sigmoid(4 * place_reliability - 2)
-    "verified": {"mean": [0.0] * 8, "scale": [1.0] * 8, "weights": [0, 0, 0, 0, 0, 0, 0, 4.0], "bias": -2.0,
-                 "place_reliability": {"lobby": 0.9}, "positive_rate": 0.25},
+    "verified": {
+        "mean": [0.0] * 8,
+        "scale": [1.0] * 8,
+        "weights": [0, 0, 0, 0, 0, 0, 0, 4.0],
+        "bias": -2.0,
+        "place_reliability": {"lobby": 0.9},
+        "positive_rate": 0.25,
+    },
 }
 
 
@@ -904,7 +1005,8 @@ def test_decide_reads_the_answered_places_reliability() -> None:
         assert p == pytest.approx(_sigmoid(4 * reliability - 2), rel=1e-12), tag
     # The default model has no reliabilities: the evidence is read as it is.
     assert localizer.decide(evidence, True, True, {}, 12, 0.7, 0.1, tag="lobby")[1] == pytest.approx(
-        confidence.predict(confidence.DEFAULT_CALIBRATION["verified"], confidence.feature_vector(evidence))[0])
+        confidence.predict(confidence.DEFAULT_CALIBRATION["verified"], confidence.feature_vector(evidence))[0]
+    )
 
 
 def test_decide_at_exactly_not_found_below_is_not_not_found() -> None:
@@ -932,6 +1034,7 @@ def test_fit_with_reliability_leaves_each_sample_out_of_its_own_reliability() ->
 
 # --- self-calibration: what a sample hides ------------------------------------------------
 
+
 def test_neighbourhood_hides_walk_neighbours_within_the_frames(index: MapIndex) -> None:
     walked = dataclasses.replace(index, walks=["w"] * index.size, orders=list(range(index.size)))
     assert localizer._neighbourhood(walked, 5, 0) == {5}
@@ -943,8 +1046,9 @@ def test_neighbourhood_hides_walk_neighbours_within_the_frames(index: MapIndex) 
 def test_self_calibration_unseen_share_hides_whole_walks(index: MapIndex) -> None:
     """Each place filmed by its own walk: when every sample hides its walk (``unseen_share``
     1) the place is gone and no answer is right; when none does (0), some are."""
-    walked = dataclasses.replace(index, walks=[f"walk-{t}" for t in index.tags],
-                                 orders=[r % VIEWS_PER_PLACE for r in range(index.size)])
+    walked = dataclasses.replace(
+        index, walks=[f"walk-{t}" for t in index.tags], orders=[r % VIEWS_PER_PLACE for r in range(index.size)]
+    )
 
     def right(share: float) -> int:
         sampling = localizer.CalibrationSampling(samples=4, sequences=0, unseen_share=share, walk_probes=0)
@@ -970,19 +1074,22 @@ def test_average_expansion_adds_at_most_expansion_extra(index: MapIndex, place2:
     mean with those images) reaches others, of which ``expansion_extra`` join, no more."""
     word = _rarest_word(index)
     query = dataclasses.replace(place2, vector=index.inverted.vectorize(np.array([word], np.int32)))
-    unlimited = localizer.localize_view(index, query, ("query_expansion",),
-                                        LocalizerConfig(top_k=6, expansion_extra=10))
+    unlimited = localizer.localize_view(
+        index, query, ("query_expansion",), LocalizerConfig(top_k=6, expansion_extra=10)
+    )
     assert unlimited.tests["query_expansion"]["added"] >= 2  # the case under test happens
     capped = localizer.localize_view(index, query, ("query_expansion",), LocalizerConfig(top_k=6, expansion_extra=1))
     assert capped.tests["query_expansion"]["added"] == 1
     assert len(capped.matches) == len(unlimited.matches) - unlimited.tests["query_expansion"]["added"] + 1
 
 
-def test_verified_images_with_equal_inliers_go_by_similarity(index: MapIndex,
-                                                            unrelated: localizer.QueryFeatures) -> None:
+def test_verified_images_with_equal_inliers_go_by_similarity(
+    index: MapIndex, unrelated: localizer.QueryFeatures
+) -> None:
     """The first verified image names the place: of equal inliers, the more similar wins."""
-    result = localizer.localize_view(index, unrelated, ("homography",), LocalizerConfig(min_inliers=1,
-                                                                                        early_exit_inliers=0))
+    result = localizer.localize_view(
+        index, unrelated, ("homography",), LocalizerConfig(min_inliers=1, early_exit_inliers=0)
+    )
     keys = [(m.inliers, m.similarity) for m in result.matches]
     assert len({n for n, _ in keys}) < len(keys)  # ties happen
     assert keys == sorted(keys, key=lambda k: (-k[0], -k[1]))

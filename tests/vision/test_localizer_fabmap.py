@@ -35,8 +35,9 @@ def test_candidates_follow_the_posterior_then_tfidf(index, place2):
         by_tag[label] = by_tag.get(label, 0.0) + float(p)
     order = sorted(by_tag, key=lambda t: -by_tag[t])
     scores = index.inverted.score(place2.vector)
-    expected = [r for tag in order for r in sorted((r for r, t in enumerate(index.tags) if t == tag),
-                                                   key=lambda r: -scores[r])]
+    expected = [
+        r for tag in order for r in sorted((r for r, t in enumerate(index.tags) if t == tag), key=lambda r: -scores[r])
+    ]
     assert [m.row for m in result.matches] == expected[: len(result.matches)]
     assert result.tag == order[0] == "place-2"
     assert index.fabmap_places == "image" and len(index.fabmap_tags) == index.size
@@ -75,10 +76,15 @@ def test_an_unrelated_view_has_no_verified_place(index, unrelated):
     assert localizer.fabmap_decide(result.fabmap["probability"], result.tag is not None, 0.9) == ("not_found", 0.0)
 
 
-@pytest.mark.parametrize("probability,has_tag,expected", [
-    (0.95, True, ("localized", 0.95)), (0.9, True, ("localized", 0.9)),
-    (0.89, True, ("not_found", 0.89)), (0.99, False, ("not_found", 0.0)),
-])
+@pytest.mark.parametrize(
+    "probability,has_tag,expected",
+    [
+        (0.95, True, ("localized", 0.95)),
+        (0.9, True, ("localized", 0.9)),
+        (0.89, True, ("not_found", 0.89)),
+        (0.99, False, ("not_found", 0.0)),
+    ],
+)
 def test_fabmap_decide_by_hand(probability, has_tag, expected):
     assert localizer.fabmap_decide(probability, has_tag, 0.9) == expected
 

@@ -35,8 +35,13 @@ def projected():
             feats[image_id] = f
             entries.append(ImageEntry(image_id, f"room-{place}", f.keypoints, f.descriptors, walk=f"w{place}", order=v))
     stages: list[tuple[str, float]] = []
-    index = MapIndex.build(entries, vocabulary.VocabularyConfig(size=16, iterations=3), match_dims=32,
-                           progress=lambda s, f: stages.append((s, f)), extra_config={"note": "tiny"})
+    index = MapIndex.build(
+        entries,
+        vocabulary.VocabularyConfig(size=16, iterations=3),
+        match_dims=32,
+        progress=lambda s, f: stages.append((s, f)),
+        extra_config={"note": "tiny"},
+    )
     return index, feats, stages
 
 
@@ -62,9 +67,13 @@ def _assert_same(a: MapIndex, b: MapIndex) -> None:
     rng = np.random.default_rng(0)
     for _ in range(5):
         words = rng.integers(0, a.inverted.vocabulary_size, 80)
-        assert np.array_equal(a.inverted.score(a.inverted.vectorize(words)), b.inverted.score(b.inverted.vectorize(words)))
+        assert np.array_equal(
+            a.inverted.score(a.inverted.vectorize(words)), b.inverted.score(b.inverted.vectorize(words))
+        )
     for row in range(a.size):
-        assert np.array_equal(a.inverted.score(a.inverted.image_vector(row)), b.inverted.score(b.inverted.image_vector(row)))
+        assert np.array_equal(
+            a.inverted.score(a.inverted.image_vector(row)), b.inverted.score(b.inverted.image_vector(row))
+        )
 
 
 def test_build_records_its_recipe(projected):
@@ -81,10 +90,15 @@ def test_build_records_its_recipe(projected):
         "n_descriptors": n_descriptors,
         "vocabulary_size": 16,
         "match_dims": 32,
-        "fabmap": {**FabMapConfig().to_dict(), "places": "image",
-                   "tree_total_mi": round(index.fabmap.tree.total_mi, 6)},
-        "quantization": {"train_mean_distance": index.config["quantization"]["train_mean_distance"],
-                         "n_descriptors": n_descriptors},
+        "fabmap": {
+            **FabMapConfig().to_dict(),
+            "places": "image",
+            "tree_total_mi": round(index.fabmap.tree.total_mi, 6),
+        },
+        "quantization": {
+            "train_mean_distance": index.config["quantization"]["train_mean_distance"],
+            "n_descriptors": n_descriptors,
+        },
         "note": "tiny",
     }
     assert 0 < index.config["quantization"]["train_mean_distance"] < 2
@@ -136,8 +150,10 @@ def test_a_stored_blob_loads_without_the_images_features(projected):
     assert all(d.dtype == np.float32 for d in from_blob.descriptors)
     assert all(k.dtype == np.float32 for k in from_blob.keypoints)
     # Stored as float16 codes; saving the loaded index writes the very same codes.
-    with np.load(io.BytesIO(blob), allow_pickle=False) as z, \
-            np.load(io.BytesIO(from_blob.to_bytes()), allow_pickle=False) as again:
+    with (
+        np.load(io.BytesIO(blob), allow_pickle=False) as z,
+        np.load(io.BytesIO(from_blob.to_bytes()), allow_pickle=False) as again,
+    ):
         assert z["match_codes"].dtype == np.float16
         assert again["match_codes"].dtype == np.float16
         assert np.array_equal(z["match_codes"], again["match_codes"])
@@ -148,8 +164,9 @@ def test_a_blob_with_older_int8_codes_still_loads(projected):
     blob = index.to_bytes()
     with np.load(io.BytesIO(blob), allow_pickle=False) as z:
         codes = older_int8_codes(z["match_codes"])
-    older = MapIndex.from_bytes(_with_arrays(blob, match_codes=codes),
-                                MapIndex.centroids_from_bytes(index.centroids_bytes()))
+    older = MapIndex.from_bytes(
+        _with_arrays(blob, match_codes=codes), MapIndex.centroids_from_bytes(index.centroids_bytes())
+    )
     assert all(d.dtype == np.float32 for d in older.descriptors)
     assert np.array_equal(np.concatenate(older.descriptors), codes.astype(np.float32))
     assert [d.shape for d in older.descriptors] == [d.shape for d in index.descriptors]

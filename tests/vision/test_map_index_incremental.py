@@ -16,11 +16,12 @@ SIZE = (480, 360)
 FEATURES = features.FeatureConfig(max_keypoints=300)
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _entry(place: int, view: int) -> ImageEntry:
     f = features.extract(scenes.view(scenes.place_texture(900 + place, SIZE), 7000 + 10 * place + view)[0], FEATURES)
-    return ImageEntry(1000 + 10 * place + view, f"place-{place}", f.keypoints, f.descriptors,
-                      walk=f"walk-{place}", order=view)
+    return ImageEntry(
+        1000 + 10 * place + view, f"place-{place}", f.keypoints, f.descriptors, walk=f"walk-{place}", order=view
+    )
 
 
 def _entries(places: range, views: range) -> list[ImageEntry]:
@@ -31,15 +32,18 @@ def _entries(places: range, views: range) -> list[ImageEntry]:
 def base(request) -> MapIndex:
     """Places 0-2, two views each; vocabulary and tree learned here only; FAB-MAP
     places per image (the default) and per tag."""
-    index = MapIndex.build(_entries(range(3), range(2)), vocabulary.VocabularyConfig(size=48, iterations=4),
-                           match_dims=128, fabmap_places=request.param)
+    index = MapIndex.build(
+        _entries(range(3), range(2)),
+        vocabulary.VocabularyConfig(size=48, iterations=4),
+        match_dims=128,
+        fabmap_places=request.param,
+    )
     index.calibration = {"verified": {"place_reliability": {"place-0": 0.9}}, "samples": 12}
     return index
 
 
 def _queries() -> list[features.Features]:
-    return [features.extract(scenes.view(scenes.place_texture(900 + p, SIZE), 8800 + p)[0], FEATURES)
-            for p in range(4)]
+    return [features.extract(scenes.view(scenes.place_texture(900 + p, SIZE), 8800 + p)[0], FEATURES) for p in range(4)]
 
 
 def _assert_equivalent(incremental: MapIndex, reference: MapIndex) -> None:
@@ -71,8 +75,9 @@ def _assert_equivalent(incremental: MapIndex, reference: MapIndex) -> None:
     np.testing.assert_allclose(incremental.fabmap.tree.marginal, reference.fabmap.tree.marginal, rtol=1e-12)
     np.testing.assert_array_equal(incremental.fabmap.tree.parent, reference.fabmap.tree.parent)
     for words in word_lists:
-        np.testing.assert_allclose(incremental.fabmap.posterior(words), reference.fabmap.posterior(words)[order],
-                                   rtol=1e-5, atol=1e-9)
+        np.testing.assert_allclose(
+            incremental.fabmap.posterior(words), reference.fabmap.posterior(words)[order], rtol=1e-5, atol=1e-9
+        )
     # Localization answers the same: rank, verification and vote on identical arrays.
     for q in _queries():
         a = localizer.localize_view(incremental, localizer.encode(incremental, q.keypoints, q.descriptors))
@@ -97,7 +102,9 @@ def test_adding_a_new_place_equals_a_rebuild_on_the_same_vocabulary(base):
     assert base.fabmap.n_places == (6 if base.fabmap_places == "image" else 3)
     # The new place is found by the incremental index.
     q = _queries()[3]
-    assert localizer.localize_view(incremental, localizer.encode(incremental, q.keypoints, q.descriptors)).tag == "place-3"
+    assert (
+        localizer.localize_view(incremental, localizer.encode(incremental, q.keypoints, q.descriptors)).tag == "place-3"
+    )
 
 
 def test_removing_images_and_a_whole_place_equals_a_rebuild(base):
@@ -112,8 +119,16 @@ def test_removing_images_and_a_whole_place_equals_a_rebuild(base):
 def test_chained_updates_with_adds_and_removes_equal_a_rebuild(base):
     step1, _ = base.updated(_entries(range(3, 4), range(2)), [_entry(1, 0).image_id])
     step2, stats = step1.updated([_entry(1, 2), _entry(3, 2)], [_entry(3, 0).image_id])
-    final = [_entry(0, 0), _entry(0, 1), _entry(1, 1), _entry(2, 0), _entry(2, 1), _entry(3, 1),
-             _entry(1, 2), _entry(3, 2)]
+    final = [
+        _entry(0, 0),
+        _entry(0, 1),
+        _entry(1, 1),
+        _entry(2, 0),
+        _entry(2, 1),
+        _entry(3, 1),
+        _entry(1, 2),
+        _entry(3, 2),
+    ]
     _assert_equivalent(step2, base.rebuilt_on_vocabulary(final))
     assert stats.new_tags == []  # place-3 came in step 1
 
@@ -121,8 +136,12 @@ def test_chained_updates_with_adds_and_removes_equal_a_rebuild(base):
 def test_without_marginal_refresh_the_tree_is_kept(base):
     incremental, _ = base.updated(_entries(range(3, 4), range(2)), refresh_marginals=False)
     np.testing.assert_array_equal(incremental.fabmap.tree.marginal, base.fabmap.tree.marginal)
-    _assert_equivalent(incremental, base.rebuilt_on_vocabulary(_entries(range(3), range(2)) + _entries(range(3, 4), range(2)),
-                                                               refresh_marginals=False))
+    _assert_equivalent(
+        incremental,
+        base.rebuilt_on_vocabulary(
+            _entries(range(3), range(2)) + _entries(range(3, 4), range(2)), refresh_marginals=False
+        ),
+    )
     assert incremental.config["fabmap"]["marginals"] == "kept"
 
 

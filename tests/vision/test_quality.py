@@ -30,8 +30,9 @@ def _blur_by_loops(image: np.ndarray, window: int) -> float:
         lost = total = 0.0
         for line in lines.astype(float).tolist():
             half = window // 2
-            smoothed = [sum(_reflected(line, i + k) for k in range(-half, window - half)) / window
-                        for i in range(len(line))]
+            smoothed = [
+                sum(_reflected(line, i + k) for k in range(-half, window - half)) / window for i in range(len(line))
+            ]
             for i in range(1, len(line)):
                 variation = abs(line[i] - line[i - 1])
                 kept = abs(smoothed[i] - smoothed[i - 1])
@@ -51,8 +52,10 @@ def test_blur_effect_is_the_papers_formula(seed, shape):
 
 def test_blur_grows_with_gaussian_and_with_motion_blur():
     scene = scenes.place_texture(4, (640, 480))
-    gaussian = [quality.blur_effect(cv2.GaussianBlur(scene, (0, 0), s)) if s else quality.blur_effect(scene)
-                for s in (0, 1, 2, 4, 8)]
+    gaussian = [
+        quality.blur_effect(cv2.GaussianBlur(scene, (0, 0), s)) if s else quality.blur_effect(scene)
+        for s in (0, 1, 2, 4, 8)
+    ]
     assert gaussian[:4] == sorted(gaussian[:4]) and gaussian[3] - gaussian[0] > 0.3
     # Past that it saturates: what variation is left is the grey levels' rounding, which
     # the box filter also removes.

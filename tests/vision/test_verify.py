@@ -86,6 +86,7 @@ def test_exact_copy_matches_itself():
 
 # --- geometry on synthetic views -------------------------------------------------
 
+
 @pytest.fixture(scope="module")
 def place():
     texture = scenes.place_texture(31)
@@ -153,7 +154,8 @@ def test_verify_candidates_ranks_the_same_place_first(place):
     q = projection.apply(features.root_sift(view_feats.descriptors))
     candidates = [other_feats, texture_feats, other_feats]
     counts = verify.verify_candidates(
-        view_feats.keypoints, q,
+        view_feats.keypoints,
+        q,
         [c.keypoints for c in candidates],
         [projection.apply(features.root_sift(c.descriptors)) for c in candidates],
     )
@@ -173,10 +175,12 @@ def test_verify_candidates_on_threads_equals_one_candidate_at_a_time(place, work
     candidates = [others[0], texture_feats, others[1], others[2], texture_feats, others[0], texture_feats]
     keypoints = [c.keypoints for c in candidates]
     descriptors = [projection.apply(features.root_sift(c.descriptors)) for c in candidates]
-    one_by_one = [int(verify.verify_candidates(view_feats.keypoints, q, [k], [d])[0])
-                  for k, d in zip(keypoints, descriptors)]
-    threaded = verify.verify_candidates(view_feats.keypoints, q, keypoints, descriptors,
-                                        verify.VerifyConfig(workers=workers))
+    one_by_one = [
+        int(verify.verify_candidates(view_feats.keypoints, q, [k], [d])[0]) for k, d in zip(keypoints, descriptors)
+    ]
+    threaded = verify.verify_candidates(
+        view_feats.keypoints, q, keypoints, descriptors, verify.VerifyConfig(workers=workers)
+    )
     assert threaded.dtype == np.int32 and threaded.tolist() == one_by_one
     assert [n >= 40 for n in one_by_one] == [c is texture_feats for c in candidates]
     assert verify.verify_candidates(view_feats.keypoints, q, [], [], verify.VerifyConfig(workers=workers)).shape == (0,)
@@ -195,15 +199,23 @@ def test_point_caps_match_only_the_first_keypoints(place):
     r = projection.apply(features.root_sift(texture_feats.descriptors))
     uncapped = verify.VerifyConfig(query_points=0, reference_points=0)
     n_query, n_reference = q.shape[0] // 2, r.shape[0] // 3
-    capped = verify.verify_candidates(view_feats.keypoints, q, [texture_feats.keypoints], [r],
-                                      verify.VerifyConfig(query_points=n_query, reference_points=n_reference))
-    sliced = verify.verify_candidates(view_feats.keypoints[:n_query], q[:n_query], [texture_feats.keypoints],
-                                      [r[:n_reference]], uncapped)
+    capped = verify.verify_candidates(
+        view_feats.keypoints,
+        q,
+        [texture_feats.keypoints],
+        [r],
+        verify.VerifyConfig(query_points=n_query, reference_points=n_reference),
+    )
+    sliced = verify.verify_candidates(
+        view_feats.keypoints[:n_query], q[:n_query], [texture_feats.keypoints], [r[:n_reference]], uncapped
+    )
     assert capped.tolist() == sliced.tolist() and 0 < capped[0]
     full = verify.verify_candidates(view_feats.keypoints, q, [texture_feats.keypoints], [r], uncapped)
     generous = verify.VerifyConfig(query_points=q.shape[0] + 1, reference_points=r.shape[0] + 1)
-    assert verify.verify_candidates(view_feats.keypoints, q, [texture_feats.keypoints], [r], generous).tolist() \
+    assert (
+        verify.verify_candidates(view_feats.keypoints, q, [texture_feats.keypoints], [r], generous).tolist()
         == full.tolist()
+    )
     assert capped[0] < full[0]
 
 
@@ -211,13 +223,16 @@ def test_verify_candidates_with_no_candidates_or_empty_query():
     assert verify.verify_candidates(np.zeros((0, 2), np.float32), np.zeros((0, 64), np.float32), [], []).shape == (0,)
     rng = np.random.default_rng(6)
     counts = verify.verify_candidates(
-        np.zeros((0, 2), np.float32), np.zeros((0, 64), np.float32),
-        [rng.uniform(0, 100, (10, 2)).astype(np.float32)], [_unit(rng, 10, 64)],
+        np.zeros((0, 2), np.float32),
+        np.zeros((0, 64), np.float32),
+        [rng.uniform(0, 100, (10, 2)).astype(np.float32)],
+        [_unit(rng, 10, 64)],
     )
     assert counts.tolist() == [0]
 
 
 # --- MatchProjection --------------------------------------------------------------
+
 
 def test_projection_fit_apply_gives_unit_rows_with_dims_columns():
     rng = np.random.default_rng(7)
@@ -369,8 +384,9 @@ def test_four_exact_correspondences_are_enough_to_verify(method: str) -> None:
     reference_points = np.float32([[100, 100], [500, 120], [480, 400], [120, 380]])
     query_points = _transfer(true_h, reference_points).astype(np.float32)
     descriptors = _unit(rng, 4, 16)  # distinct rows: each matches only its copy
-    counts = verify.verify_candidates(query_points, descriptors, [reference_points], [descriptors],
-                                      verify.VerifyConfig(method=method))
+    counts = verify.verify_candidates(
+        query_points, descriptors, [reference_points], [descriptors], verify.VerifyConfig(method=method)
+    )
     assert counts.tolist() == [4]
 
 

@@ -338,8 +338,10 @@ def test_gray_decoder_output_becomes_bgr(fake):
     assert frame.shape == (48, 64, 3)
 
 
-@pytest.mark.parametrize("kwargs", [{"sample_fps": 0}, {"sample_fps": float("nan")}, {"max_frames": 0},
-                                    {"max_duration_s": -1}, {"max_pixels": 0}])
+@pytest.mark.parametrize(
+    "kwargs",
+    [{"sample_fps": 0}, {"sample_fps": float("nan")}, {"max_frames": 0}, {"max_duration_s": -1}, {"max_pixels": 0}],
+)
 def test_bad_parameters(walk_avi, kwargs):
     with pytest.raises(InvalidInput):
         video.sample_frames(str(walk_avi), **{"sample_fps": 2.0, **kwargs})
@@ -386,10 +388,13 @@ def test_no_decodable_frame_is_refused_when_called(fake):
     assert capture.released
 
 
-@pytest.mark.parametrize("fps,count,expected_fps,expected_count", [
-    (1000.0, 40, 1000.0, 40),  # the top of the plausible range (0, 1000] is believed
-    (10.0, 0, 10.0, None),  # a zero frame count is no claim
-])
+@pytest.mark.parametrize(
+    "fps,count,expected_fps,expected_count",
+    [
+        (1000.0, 40, 1000.0, 40),  # the top of the plausible range (0, 1000] is believed
+        (10.0, 0, 10.0, None),  # a zero frame count is no claim
+    ],
+)
 def test_metadata_claims_at_their_bounds(fake, fps, count, expected_fps, expected_count):
     path, _ = fake(n=40, fps=fps, count=count)
     info = video.probe_video(path)

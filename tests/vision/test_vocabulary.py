@@ -55,8 +55,9 @@ def test_train_is_deterministic_for_a_seed_and_subsamples():
     config = VocabularyConfig(size=20, iterations=3, max_points_per_centroid=10, seed=7)  # 200 of 2000 rows
     a, b = train(points, config), train(points, config)
     np.testing.assert_array_equal(a, b)
-    assert not np.array_equal(a, train(points, VocabularyConfig(size=20, iterations=3, max_points_per_centroid=10,
-                                                                  seed=8)))
+    assert not np.array_equal(
+        a, train(points, VocabularyConfig(size=20, iterations=3, max_points_per_centroid=10, seed=8))
+    )
 
 
 def test_train_caps_k_at_n_and_handles_empty_input():
@@ -147,8 +148,9 @@ def test_assign_through_the_graph_is_repeatable_and_built_once_across_threads():
     again = Quantizer(centroids)
     again.build_graph()
     assert faiss.omp_get_max_threads() == threads
-    np.testing.assert_array_equal(faiss.vector_to_array(again._graph.hnsw.neighbors),
-                                  faiss.vector_to_array(graph.hnsw.neighbors))
+    np.testing.assert_array_equal(
+        faiss.vector_to_array(again._graph.hnsw.neighbors), faiss.vector_to_array(graph.hnsw.neighbors)
+    )
     np.testing.assert_array_equal(again.assign(queries, ef_search=16), results[0])
     # A wider beam can only get closer to exact search on these hard, unclustered queries.
     truth = pairwise_sq(queries, centroids).argmin(axis=1)
