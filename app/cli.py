@@ -393,7 +393,7 @@ def run_worker(args: argparse.Namespace) -> int:
     from app.main import JOB_HANDLERS
     from app.process import prepare_compute_process
     from app.services.jobs import JobContext, make_runner
-    from app.serving import IndexRegistry
+    from app.services.serving import IndexRegistry
 
     settings = Settings()
     prepare_compute_process(settings)
@@ -730,7 +730,7 @@ def _walk_local(args: argparse.Namespace, video, frames, segments) -> dict:
     from app.db import session_scope
     from app.models import utcnow
     from app.services import jobs, walks
-    from app.serving import IndexRegistry
+    from app.services.serving import IndexRegistry
 
     local = _Local()
     try:

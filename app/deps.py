@@ -16,13 +16,13 @@ from fastapi import Depends, Request
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 from sqlalchemy.orm import Session
 
-from app.admission import AdmissionGate, RateLimiter
+from app.api.admission import AdmissionGate, RateLimiter
 from app.config import Settings
 from app.db import session_scope
 from app.errors import Unauthorized
 from app.services.jobs import JobRunner
 from app.services.localization import GraphCache
-from app.serving import IndexRegistry
+from app.services.serving import IndexRegistry
 
 __all__ = [
     "SessionDep",

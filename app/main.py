@@ -25,8 +25,8 @@ from starlette.datastructures import Headers
 from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
-from app.admission import AdmissionGate, RateLimiter
 from app.api import ROUTERS
+from app.api.admission import AdmissionGate, RateLimiter
 from app.config import MULTIPART_MAX_PARTS, Settings
 from app.db import create_engine_from_settings, create_session_factory, current_revision, head_revision, session_scope
 from app.deps import ADMIN_TOKEN_REQUIRED, CLIENT_TOKEN_REQUIRED, bearer_token, client_admitted, token_matches
@@ -36,9 +36,9 @@ from app.models import AuditLog
 from app.process import prepare_compute_process
 from app.services.jobs import JobContext, JobRunner, make_runner
 from app.services.localization import GraphCache
+from app.services.serving import IndexRegistry
 from app.services.training import TRAIN, run_train_job
 from app.services.walks import WALK, run_walk_job
-from app.serving import IndexRegistry
 
 __all__ = ["create_app"]
 

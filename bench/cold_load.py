@@ -59,7 +59,7 @@ def child(database_url: str, building_id: int, blob_format: int) -> dict:
 
     from app.db import create_engine_from_url, create_session_factory
     from app.models import Building, MapIndexRecord
-    from app.serving import load_serving_index
+    from app.services.serving import load_serving_index
     from app.vision.map_index import MapIndex
 
     engine = create_engine_from_url(database_url)
@@ -102,7 +102,7 @@ def copy_building(source_url: str, source_building: int, target_url: str) -> int
     from app.config import Settings
     from app.db import create_engine_from_url, create_session_factory, migrate_to_head, session_scope
     from app.services.archive import export_building, import_building
-    from app.serving import IndexRegistry
+    from app.services.serving import IndexRegistry
 
     migrate_to_head(target_url)
     source = create_engine_from_url(source_url)

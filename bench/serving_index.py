@@ -15,7 +15,7 @@ if TYPE_CHECKING:
     from app.config import Settings
     from app.evaluation.manifest import ManifestRow
     from app.navigation.graph import BuildingGraph
-    from app.serving import ServingIndex
+    from app.services.serving import ServingIndex
 
 DEFAULT_MANIFEST = Path(__file__).resolve().parents[2] / "shared" / "datasets" / "ie-tower-dev" / "manifest.csv"
 
@@ -48,7 +48,7 @@ def open_serving_index(database_url: str, building: str) -> tuple[str, ServingIn
     from app.db import create_engine_from_url, create_session_factory
     from app.models import Building
     from app.process import prepare_compute_process
-    from app.serving import load_serving_index
+    from app.services.serving import load_serving_index
 
     settings = Settings(admin_token="bench-" + "x" * 20, database_url=database_url)
     prepare_compute_process(settings)

@@ -68,7 +68,7 @@ from app.schemas.graph import EdgeIn, GraphIn, NodeIn
 from app.services import graph as graph_service
 from app.services import localization
 from app.services.buildings import create_building, get_building, retrain_advice
-from app.serving import IndexRegistry, ServingIndex
+from app.services.serving import IndexRegistry, ServingIndex
 from app.vision import decode, features, localizer
 from app.vision.map_index import MapIndex
 

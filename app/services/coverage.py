@@ -19,7 +19,7 @@ from app.evaluation.coverage import CoverageConfig, place_coverage
 from app.models import Image
 from app.services.buildings import get_building
 from app.services.localization import adjacency, load_graph, localizer_config
-from app.serving import IndexRegistry, ServingIndex, load_serving_index
+from app.services.serving import IndexRegistry, ServingIndex, load_serving_index
 
 __all__ = ["MAX_PER_PLACE", "coverage_report", "coverage_report_local", "format_report"]
 

@@ -25,7 +25,7 @@ from app.models import Image, ImageFeatures, Node
 from app.services.buildings import get_building
 from app.services.graph import node_by_tag
 from app.services.jobs import active_job
-from app.serving import IndexRegistry
+from app.services.serving import IndexRegistry
 from app.vision import decode, features
 
 T = TypeVar("T")
@@ -315,7 +315,7 @@ def delete_image(session: Session, registry: IndexRegistry, building_id: int, im
     An image of the serving index may be deleted: that index keeps serving from memory
     (it still matches the image) until the next training, incremental or full, leaves
     it out; the building's ``index.reason`` says so meanwhile. After a restart the
-    stored index loads without the deleted images (``app.serving.load_serving_index``).
+    stored index loads without the deleted images (``app.services.serving.load_serving_index``).
     ``registry`` is kept for callers; the policy no longer needs it.
     """
     image = get_image(session, building_id, image_id)

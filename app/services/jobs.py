@@ -26,7 +26,7 @@ from app.config import Settings
 from app.db import ON_COMMIT, session_scope
 from app.errors import Conflict, NotFound, StorageUnavailable, WayfinderError
 from app.models import Job, utcnow
-from app.serving import IndexRegistry
+from app.services.serving import IndexRegistry
 
 __all__ = [
     "JobContext",

@@ -30,7 +30,7 @@ from app.navigation.routing import Route, resolve_destination, resolve_tag, shor
 from app.services.buildings import get_building
 from app.services.graph import get_graph, graph_spec
 from app.services.images import named_error
-from app.serving import IndexRegistry, ServingIndex
+from app.services.serving import IndexRegistry, ServingIndex
 from app.vision import decode, features, localizer, quality
 from app.vision.confidence import Evidence
 from app.vision.map_index import MapIndex

@@ -37,7 +37,7 @@ from app.services.buildings import get_building, hold_building
 from app.services.images import describe_as, reanalyse, stale_feature_ids
 from app.services.jobs import JobContext, JobSpec, Progress
 from app.services.localization import adjacency, load_graph, localizer_config
-from app.serving import ServingIndex, load_serving_index
+from app.services.serving import ServingIndex, load_serving_index
 from app.vision import features, localizer, vocabulary
 from app.vision.fabmap import FabMapConfig
 from app.vision.map_index import ImageEntry, MapIndex, UpdateStats

@@ -50,7 +50,7 @@ from app.services import images
 from app.services.buildings import get_building
 from app.services.jobs import JobContext, JobRunner, JobSpec, Progress, active_job, create_job
 from app.services.localization import answer, describe, load_graph, parse_tests
-from app.serving import IndexRegistry
+from app.services.serving import IndexRegistry
 from app.vision import decode, video
 from app.vision.gist import gist
 from app.vision.keyframes import KeyframeSelector

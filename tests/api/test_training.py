@@ -334,8 +334,8 @@ def test_an_image_deleted_during_a_full_training_fails_it_and_stores_nothing(tra
     from app.db import session_scope
     from app.errors import Conflict
     from app.services.images import delete_image
+    from app.services.serving import IndexRegistry
     from app.services.training import train_building
-    from app.serving import IndexRegistry
 
     client, building_id, info = trained_building
     factory, settings = client.app.state.session_factory, client.app.state.settings

@@ -13,7 +13,7 @@ from app.errors import Conflict, InvalidImage, NotFound, PayloadTooLarge
 from app.models import Image
 from app.services import buildings, graph, images, jobs
 from app.services.images import IngestItem, walk_batches
-from app.serving import IndexRegistry
+from app.services.serving import IndexRegistry
 from tests.utils import scenes
 
 Factory = tuple[Settings, sessionmaker[Session]]

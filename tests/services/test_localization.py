@@ -31,7 +31,7 @@ from app.services.localization import (
     photo_recipe,
     query_keypoint_cap,
 )
-from app.serving import IndexRegistry, ServingIndex
+from app.services.serving import IndexRegistry, ServingIndex
 from app.vision import decode, features
 from app.vision.localizer import PRESETS
 from tests.utils import scenes

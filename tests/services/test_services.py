@@ -11,7 +11,7 @@ from app.db import session_scope
 from app.errors import Conflict, IndexUnavailable, InvalidGraph, NotFound, NotTrained, TooFewImages
 from app.models import Building, Image, ImageFeatures
 from app.services import buildings, graph, images, localization, training
-from app.serving import IndexRegistry, load_serving_index
+from app.services.serving import IndexRegistry, load_serving_index
 from app.vision import features
 from tests.utils import scenes
 

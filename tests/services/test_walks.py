@@ -13,7 +13,7 @@ from app.db import create_engine_from_url, create_session_factory, session_scope
 from app.errors import Conflict, InvalidInput, NotTrained
 from app.models import Image, Job, Node, Walk, WalkKeyframe, WalkUpload
 from app.services import buildings, graph, jobs, walks
-from app.serving import IndexRegistry
+from app.services.serving import IndexRegistry
 from tests.utils import scenes
 from tests.vision.test_keyframes import synthetic_walk
 

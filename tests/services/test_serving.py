@@ -12,7 +12,7 @@ from sqlalchemy import event, text
 
 from app.db import create_engine_from_url, create_session_factory
 from app.errors import NotFound, NotTrained, StorageUnavailable
-from app.serving import IndexRegistry
+from app.services.serving import IndexRegistry
 from app.vision.map_index import MapIndex
 from tests.conftest import build_trained, wait_for_job
 from tests.utils import scenes
@@ -115,7 +115,7 @@ def test_a_format_1_index_still_loads_after_a_training_re_analysed_its_features(
     after a feature-settings change overwrites before its k-means: had that training
     failed, or had another process loaded the index meanwhile, the old version could no
     longer be loaded. The training stores it whole (format 2) first."""
-    from app.serving import load_serving_index
+    from app.services.serving import load_serving_index
 
     settings = settings_factory()
     with make_client(settings) as client:
@@ -143,7 +143,7 @@ def test_an_index_that_starts_serving_has_its_photo_graph_built_before_the_first
 ):
     from dataclasses import replace
 
-    from app.serving import IndexRegistry
+    from app.services.serving import IndexRegistry
     from app.vision.vocabulary import Quantizer
 
     settings = settings_factory()
@@ -404,7 +404,7 @@ def test_a_damaged_index_whose_building_is_deleted_while_it_loads_leaves_nothing
 def test_an_index_of_another_building_is_not_loaded_for_this_one(settings_factory, make_client, admin_headers):
     """A serving_index_id pointing at another building's record (a bad restore, a hand
     edit) must not make this building answer with the other building's places."""
-    from app.serving import load_serving_index
+    from app.services.serving import load_serving_index
 
     settings = settings_factory()
     with make_client(settings) as client:

@@ -6,7 +6,7 @@ import threading
 
 import pytest
 
-from app.admission import AdmissionGate, RateLimiter
+from app.api.admission import AdmissionGate, RateLimiter
 from app.errors import Overloaded, RateLimited
 
 
