@@ -34,11 +34,9 @@ from app.errors import Overloaded, PayloadTooLarge, StorageUnavailable, Unauthor
 from app.heap import freeze_startup_objects, thaw
 from app.models import AuditLog
 from app.process import prepare_compute_process
-from app.services.jobs import JobContext, JobRunner, make_runner
+from app.services.jobs import JobContext, JobRunner, job_handlers, make_runner
 from app.services.localization import GraphCache
 from app.services.serving import IndexRegistry
-from app.services.training import TRAIN, run_train_job
-from app.services.walks import WALK, run_walk_job
 
 __all__ = ["create_app"]
 
@@ -48,9 +46,6 @@ _MUTATING = {"POST", "PUT", "PATCH", "DELETE"}
 #: anyio's threads kept for the routes other than the localize requests waiting for a
 #: slot (anyio's own default for its whole pool).
 THREADS_BESIDE_LOCALIZE = 40
-
-#: The job kinds and their handlers, for the server's runner and ``wayfinder worker``.
-JOB_HANDLERS = {TRAIN: run_train_job, WALK: run_walk_job}
 
 
 @asynccontextmanager
@@ -76,7 +71,7 @@ async def lifespan(app: FastAPI) -> AsyncIterator[None]:
     runner: JobRunner | None = None
     if settings.run_jobs:
         runner = make_runner(
-            session_factory, JobContext(session_factory, settings, registry), JOB_HANDLERS, settings, in_server=True
+            session_factory, JobContext(session_factory, settings, registry), job_handlers(), settings, in_server=True
         )
         runner.start()
     app.state.engine, app.state.session_factory = engine, session_factory

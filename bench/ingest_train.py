@@ -42,9 +42,9 @@ def main() -> int:
     from sqlalchemy import func, select
 
     from app.cli import main as cli_main
-    from app.cli import read_manifest
     from app.config import Settings
     from app.db import create_engine_from_settings, create_session_factory
+    from app.evaluation.manifest import read_manifest
     from app.models import Image, ImageFeatures, MapIndexRecord, Vocabulary
     from app.services.training import train_building
     from app.threads import limit_numpy_blas

@@ -9,7 +9,8 @@ import pytest
 import uvicorn
 from sqlalchemy import func, select
 
-from app.cli import CliError, main, read_manifest
+from app.cli import CliError, main
+from app.cli.inputs import import_rows
 from app.main import create_app
 from app.models import Image
 from tests.conftest import ADMIN_TOKEN, graph_for
@@ -69,13 +70,13 @@ def test_manifest_paths_must_stay_inside(tmp_path):
         bad = tmp_path / "data" / "bad.csv"
         bad.write_text(f"path,tag\n{path},hall\n")
         with pytest.raises(CliError, match="allow-outside"):
-            read_manifest(bad)
-        assert len(read_manifest(bad, allow_outside=True)) == 1
+            import_rows(bad)
+        assert len(import_rows(bad, allow_outside=True)) == 1
     missing = tmp_path / "data" / "missing.csv"
     missing.write_text("path,tag\nimages/nope.jpg,hall\n")
     with pytest.raises(CliError, match="no such file"):
-        read_manifest(missing)
-    assert len(read_manifest(manifest)) == 3
+        import_rows(missing)
+    assert len(import_rows(manifest)) == 3
 
 
 def test_unknown_tags_without_graph_fail_cleanly(tmp_path, database_factory, monkeypatch, capsys):
@@ -112,22 +113,22 @@ def test_manifest_text_problems(tmp_path):
     folder = manifest.parent
     bom = folder / "bom.csv"
     bom.write_bytes(b"\xef\xbb\xbf" + manifest.read_bytes())  # a spreadsheet's export
-    assert [r.tag for r in read_manifest(bom)] == [r.tag for r in read_manifest(manifest)]
+    assert [r.tag for r in import_rows(bom)] == [r.tag for r in import_rows(manifest)]
     latin = folder / "latin.csv"
     latin.write_bytes(b"path,tag\nimages/hall_1.jpg,caf\xe9\n")
     with pytest.raises(CliError, match="latin.csv: not UTF-8 text"):
-        read_manifest(latin)
+        import_rows(latin)
     nul = folder / "nul.csv"
     nul.write_bytes(b"path,tag\nimages/hall_1.jpg\x00x,hall\n")
-    with pytest.raises(CliError, match="nul.csv:2: the path holds a NUL"):
-        read_manifest(nul)
+    with pytest.raises(CliError, match="nul.csv line 2: the path holds a NUL"):
+        import_rows(nul)
     twice = folder / "twice.csv"
     twice.write_text("path,tag\nimages/hall_1.jpg,hall\nimages/lift_1.jpg,lift\n./images/hall_1.jpg,lift\n")
-    with pytest.raises(CliError, match="twice.csv:4: './images/hall_1.jpg' is also on line 2"):
-        read_manifest(twice)
+    with pytest.raises(CliError, match="twice.csv line 4: './images/hall_1.jpg' is also on line 2"):
+        import_rows(twice)
     same = folder / "same.csv"
     same.write_text("path,tag\nimages/hall_1.jpg,hall\nimages/hall_1.jpg,hall\n")
-    assert len(read_manifest(same)) == 2  # the same row twice is only a duplicate
+    assert len(import_rows(same)) == 2  # the same row twice is only a duplicate
 
 
 @pytest.mark.parametrize(
@@ -226,13 +227,13 @@ def test_a_missing_manifest_is_reported(tmp_path, database_factory, monkeypatch,
 
 
 def test_building_references(tmp_path, database_factory, monkeypatch):
-    from app.cli import _Local
+    from app.cli.local import LocalBackend
     from app.db import session_scope
     from app.errors import NotFound
     from app.services import buildings
 
     monkeypatch.setenv("WAYFINDER_DATABASE_URL", database_factory("cli"))
-    local = _Local()
+    local = LocalBackend()
     try:
         with session_scope(local.session_factory) as session:
             first, named = buildings.create_building(session, "Tower").id, buildings.create_building(session, "2024").id
@@ -329,16 +330,16 @@ def test_walk_folder_frames_are_chosen_by_suffix_in_any_case(tmp_path: Path) -> 
     frames go in name order."""
     import argparse
 
-    from app.cli import _walk_inputs
+    from app.cli.inputs import walk_inputs
 
     folder = tmp_path / "frames"
     folder.mkdir()
     for name in ("b.png", "A.JPG", "c.Jpeg", "notes.txt"):
         (folder / name).write_bytes(b"x")
-    args = argparse.Namespace(path=folder, propose=False, tag="hall", segments=None)
-    video, frames, segments = _walk_inputs(args)
-    assert video is None and segments is None
-    assert [name for name, _ in frames] == ["A.JPG", "b.png", "c.Jpeg"]
+    args = argparse.Namespace(path=folder, propose=False, tag="hall", segments=None, name=None)
+    inputs = walk_inputs(args)
+    assert inputs.video is None and inputs.segments is None
+    assert [name for name, _ in inputs.frames] == ["A.JPG", "b.png", "c.Jpeg"]
 
 
 def test_manifest_rows_need_a_tag_and_one_file_one_frame(tmp_path: Path) -> None:
@@ -346,13 +347,13 @@ def test_manifest_rows_need_a_tag_and_one_file_one_frame(tmp_path: Path) -> None
     another walk or frame is ambiguous (stored once, which order?) and refused too."""
     manifest, _ = write_dataset(tmp_path / "data", views=1)
     for name, text, refusal in [
-        ("untagged.csv", "path,tag\nimages/hall_1.jpg, \n", "untagged.csv:2: path and tag are required"),
+        ("untagged.csv", "path,tag\nimages/hall_1.jpg, \n", "untagged.csv line 2: empty tag"),
         (
             "frames.csv",
             "path,tag,frame\nimages/hall_1.jpg,hall,1\nimages/hall_1.jpg,hall,2\n",
-            "frames.csv:3: 'images/hall_1.jpg' is also on line 2",
+            "frames.csv line 3: 'images/hall_1.jpg' is also on line 2",
         ),
     ]:
         (manifest.parent / name).write_text(text)
         with pytest.raises(CliError, match=refusal):
-            read_manifest(manifest.parent / name)
+            import_rows(manifest.parent / name)

@@ -61,10 +61,10 @@ def widen():
         lib.set_num_threads(2)
     return numpy_threads()
 
-from app.cli import _Local
+from app.cli.local import LocalBackend
 from app.evaluation.runner import InProcess
 seen = {"widened": widen()}
-_Local().close()
+LocalBackend().close()
 seen["local"] = numpy_threads()
 seen["widened_again"] = widen()
 InProcess(progress=False).close()

@@ -1,4 +1,4 @@
-"""Read an evaluation manifest: one CSV row per image.
+"""Read a manifest (``wayfinder eval`` and ``wayfinder import``): one CSV row per image.
 
 Columns (header names, any order; extra columns are ignored):
 
@@ -12,25 +12,33 @@ Columns (header names, any order; extra columns are ignored):
 - ``matches`` (optional): the accepted tags for a question, separated by spaces, ``;`` or
   ``|`` (the Corridor manifest uses spaces: ``c000 c001 c002``).
 
-Empty cells read as ``None`` (or ``()`` for ``matches``). A missing required column, an empty
-``path`` or ``tag``, or a value that is not an integer raises ``ValueError`` naming the
-manifest and the line.
+Empty cells read as ``None`` (or ``()`` for ``matches``). An unreadable or non-UTF-8 file, a
+missing required column, an empty ``path`` or ``tag``, a path holding a NUL or a value that is
+not an integer raises ``ManifestError`` (a ``ValueError``) naming the manifest and the line.
+
+One reader serves ``wayfinder eval`` and ``wayfinder import``; the import adds its own checks
+on the files (``app/cli/inputs.py``).
 """
 
 from __future__ import annotations
 
 import csv
+import io
 import re
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from os import PathLike
 from pathlib import Path
 
-__all__ = ["ManifestRow", "read_manifest", "REQUIRED_COLUMNS", "OPTIONAL_COLUMNS"]
+__all__ = ["ManifestRow", "ManifestError", "read_manifest", "REQUIRED_COLUMNS", "OPTIONAL_COLUMNS"]
 
 REQUIRED_COLUMNS = ("path", "tag")
 OPTIONAL_COLUMNS = ("split", "walk", "frame", "floor", "matches")
 
 _MATCH_SEPARATORS = re.compile(r"[;|\s]+")
+
+
+class ManifestError(ValueError):
+    """A manifest that cannot be read, named with its line."""
 
 
 @dataclass(frozen=True)
@@ -46,6 +54,8 @@ class ManifestRow:
     floor: int | None = None
     matches: tuple[str, ...] = ()
     line: int = 0
+    #: The ``path`` cell as written, for messages.
+    written: str = field(default="", compare=False)
 
     @property
     def accepted(self) -> frozenset[str]:
@@ -67,43 +77,51 @@ def _integer(value: str | None, column: str, where: str) -> int | None:
     try:
         return int(value)
     except ValueError:
-        raise ValueError(f"{where}: {column} {value!r} is not an integer") from None
+        raise ManifestError(f"{where}: {column} {value!r} is not an integer") from None
+
+
+def _text(manifest: Path) -> str:
+    try:
+        # utf-8-sig: a spreadsheet's CSV export starts with a byte-order mark.
+        with manifest.open(encoding="utf-8-sig", newline="") as handle:
+            return handle.read()
+    except OSError as exc:
+        raise ManifestError(f"{manifest}: cannot read the manifest: {exc.strerror or exc}") from None
+    except UnicodeDecodeError as exc:
+        raise ManifestError(f"{manifest}: not UTF-8 text ({exc.reason} at byte {exc.start})") from None
 
 
 def read_manifest(path: str | PathLike[str]) -> list[ManifestRow]:
-    """Parse the manifest at ``path`` into rows, in file order.
-
-    Raises ``ValueError`` (naming the file and line) for a missing required column, an empty
-    ``path`` or ``tag`` cell, or a ``frame``/``floor`` that is not an integer; raises
-    ``FileNotFoundError`` when the manifest does not exist.
-    """
-    manifest = Path(path).resolve()
-    folder = manifest.parent
+    """Parse the manifest at ``path`` into rows, in file order. Raises ``ManifestError``."""
+    manifest = Path(path)
+    folder = manifest.resolve().parent
     rows: list[ManifestRow] = []
-    with manifest.open(newline="", encoding="utf-8-sig") as handle:
-        reader = csv.DictReader(handle)
-        header = [name.strip() for name in (reader.fieldnames or [])]
-        missing = [column for column in REQUIRED_COLUMNS if column not in header]
-        if missing:
-            raise ValueError(f"{manifest} line 1: missing required column(s) {', '.join(missing)}")
-        reader.fieldnames = header
-        for record in reader:
-            where = f"{manifest} line {reader.line_num}"
-            image = _cell(record, "path")
-            tag = _cell(record, "tag")
-            if image is None or tag is None:
-                raise ValueError(f"{where}: empty {'path' if image is None else 'tag'}")
-            matches = _cell(record, "matches")
-            rows.append(
-                ManifestRow(
-                    path=(folder / image).resolve(),
-                    tag=tag,
-                    split=_cell(record, "split"),
-                    walk=_cell(record, "walk"),
-                    frame=_integer(_cell(record, "frame"), "frame", where),
-                    floor=_integer(_cell(record, "floor"), "floor", where),
-                    matches=tuple(t for t in _MATCH_SEPARATORS.split(matches) if t) if matches else (),
-                    line=reader.line_num,
-                )
+    reader = csv.DictReader(io.StringIO(_text(manifest), newline=""))
+    header = [name.strip() for name in (reader.fieldnames or [])]
+    missing = [column for column in REQUIRED_COLUMNS if column not in header]
+    if missing:
+        raise ManifestError(f"{manifest} line 1: missing required column(s) {', '.join(missing)}")
+    reader.fieldnames = header
+    for record in reader:
+        where = f"{manifest} line {reader.line_num}"
+        image = _cell(record, "path")
+        tag = _cell(record, "tag")
+        if image is None or tag is None:
+            raise ManifestError(f"{where}: empty {'path' if image is None else 'tag'}")
+        if "\0" in image:
+            raise ManifestError(f"{where}: the path holds a NUL character")
+        matches = _cell(record, "matches")
+        rows.append(
+            ManifestRow(
+                path=(folder / image).resolve(),
+                tag=tag,
+                split=_cell(record, "split"),
+                walk=_cell(record, "walk"),
+                frame=_integer(_cell(record, "frame"), "frame", where),
+                floor=_integer(_cell(record, "floor"), "floor", where),
+                matches=tuple(t for t in _MATCH_SEPARATORS.split(matches) if t) if matches else (),
+                line=reader.line_num,
+                written=image,
             )
+        )
     return rows

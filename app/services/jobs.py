@@ -39,6 +39,7 @@ __all__ = [
     "heartbeat",
     "create_job",
     "make_runner",
+    "job_handlers",
     "get_job",
     "active_job",
     "INTERRUPTED",
@@ -97,6 +98,16 @@ def make_runner(
         stale_s=settings.job_stale_s,
         fail_running_at_start=in_server and settings.database_url.startswith("sqlite"),
     )
+
+
+def job_handlers() -> dict[str, Handler]:
+    """The job kinds and their handlers, for the server's runner, ``wayfinder worker`` and
+    the CLI's local walk."""
+    # Imported here: training and walks import this module for JobContext and JobSpec.
+    from app.services.training import TRAIN, run_train_job
+    from app.services.walks import WALK, run_walk_job
+
+    return {TRAIN: run_train_job, WALK: run_walk_job}
 
 
 def create_job(
@@ -324,16 +335,31 @@ class JobRunner:
         processes share the database, exactly one of them gets each job."""
         with session_scope(self._session_factory) as session:
             for job in session.scalars(claim_candidates()):
-                now = utcnow()
-                claimed = session.execute(
-                    update(Job)
-                    .where(Job.id == job.id, Job.state == "queued")
-                    .values(state="running", started_at=now, heartbeat_at=now, message="started")
-                    .execution_options(synchronize_session=False)
-                ).rowcount
-                if claimed == 1:
-                    return JobSpec(job.id, job.kind, job.building_id, dict(job.params or {}), now)
+                spec = self._claim(session, job)
+                if spec is not None:
+                    return spec
             return None
+
+    def _claim(self, session: Session, job: Job) -> JobSpec | None:
+        """``job``, now ``running`` for this runner, or None when another runner claimed it first."""
+        now = utcnow()
+        claimed = session.execute(
+            update(Job)
+            .where(Job.id == job.id, Job.state == "queued")
+            .values(state="running", started_at=now, heartbeat_at=now, message="started")
+            .execution_options(synchronize_session=False)
+        ).rowcount
+        return JobSpec(job.id, job.kind, job.building_id, dict(job.params or {}), now) if claimed == 1 else None
+
+    def run_job(self, job_id: int) -> bool:
+        """Claim the queued job ``job_id`` and run it in the calling thread, as the worker
+        thread would (the CLI's local mode). False when another runner claimed it first."""
+        with session_scope(self._session_factory) as session:
+            spec = self._claim(session, get_job(session, job_id))
+        if spec is None:
+            return False
+        self._run(spec)
+        return True
 
     def _update(self, job_id: int, started_at: datetime | None, **values: Any) -> None:
         stamp_heartbeat(self._session_factory, job_id, started_at, **values)
