@@ -83,10 +83,10 @@ class Settings(BaseSettings):
     # cpu_workers threads too (the cores one request can use alone).
     cpu_workers: int = Field(default=2, ge=1, le=64)
     max_queue_depth: int = Field(default=8, ge=0, le=1000)
-    # Threads numpy's BLAS may use (0 = its own default, one a core); see app/threads.py.
+    # Threads numpy's BLAS may use (0 = its own default, one a core); see app/runtime.py.
     numpy_blas_threads: int = Field(default=1, ge=0, le=64)
     # Free memory glibc keeps at each heap's top instead of returning it (MB; 0 = glibc's
-    # defaults); without it every SIFT pyramid page faults again, see app/allocator.py.
+    # defaults); without it every SIFT pyramid page faults again, see app/runtime.py.
     malloc_trim_threshold_mb: int = Field(default=256, ge=0, le=2047)
     # Optional per-client (address) localize rate; 0 turns it off.
     localize_rate_per_minute: float = Field(default=0.0, ge=0.0)

@@ -1,10 +1,9 @@
 """The FastAPI application: ``create_app(settings)``.
 
-The lifespan sets the native libraries up (numpy's BLAS threads, ``app.threads``; glibc
-keeping freed memory, ``app.allocator``: SIFT's pyramids page-faulted in again on every
-photo), opens the engine, checks the schema is migrated, loads the serving indexes,
-starts the job runner, makes the cache of the buildings' graphs and freezes the startup
-heap (``app.heap``: the garbage collector's pauses stalled the event loop); everything
+The lifespan sets the process up and opens the database (``app.runtime.open_job_process``:
+numpy's BLAS threads, glibc keeping freed memory), loads the serving indexes, starts the
+job runner, makes the cache of the buildings' graphs and exempts the startup objects from
+the garbage collector (its pauses stalled the event loop; ``app/runtime.py``); everything
 lives on ``app.state`` and is reached through ``app.deps``. Errors are turned into
 ``{"error", "detail"}`` here, and only here.
 """
@@ -28,15 +27,13 @@ from starlette.types import ASGIApp, Message, Receive, Scope, Send
 from app.api import ROUTERS
 from app.api.admission import AdmissionGate, RateLimiter
 from app.config import MULTIPART_MAX_PARTS, Settings
-from app.db import create_engine_from_settings, create_session_factory, current_revision, head_revision, session_scope
+from app.db import session_scope
 from app.deps import ADMIN_TOKEN_REQUIRED, CLIENT_TOKEN_REQUIRED, bearer_token, client_admitted, token_matches
 from app.errors import Overloaded, PayloadTooLarge, StorageUnavailable, Unauthorized, WayfinderError
-from app.heap import freeze_startup_objects, thaw
 from app.models import AuditLog
-from app.process import prepare_compute_process
-from app.services.jobs import JobContext, JobRunner, job_handlers, make_runner
+from app.runtime import exempt_startup_objects_from_gc, open_job_process, return_startup_objects_to_gc
+from app.services.jobs import JobRunner
 from app.services.localization import GraphCache
-from app.services.serving import IndexRegistry
 
 __all__ = ["create_app"]
 
@@ -51,28 +48,12 @@ THREADS_BESIDE_LOCALIZE = 40
 @asynccontextmanager
 async def lifespan(app: FastAPI) -> AsyncIterator[None]:
     settings: Settings = app.state.settings
-    prepare_compute_process(settings)
-    engine = create_engine_from_settings(settings)
-    at, head = current_revision(engine), head_revision()
-    if at != head:
-        engine.dispose()
-        raise RuntimeError(
-            f"the database is at migration {at!r}, not {head!r}; run `wayfinder serve` (it migrates) "
-            "or app.db.migrate_to_head first"
-        )
-    session_factory = create_session_factory(engine)
-    registry = IndexRegistry(
-        session_factory,
-        settings.max_loaded_indexes,
-        settings.index_poll_s,
-        query_graph=settings.query_hnsw_ef_search > 0,
-    )
+    process = open_job_process(settings)
+    engine, session_factory, registry = process.engine, process.session_factory, process.registry
     await run_in_threadpool(registry.load_all, session_factory)
     runner: JobRunner | None = None
     if settings.run_jobs:
-        runner = make_runner(
-            session_factory, JobContext(session_factory, settings, registry), job_handlers(), settings, in_server=True
-        )
+        runner = process.job_runner(in_server=True)
         runner.start()
     app.state.engine, app.state.session_factory = engine, session_factory
     app.state.registry, app.state.job_runner = registry, runner
@@ -89,11 +70,11 @@ async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         if settings.localize_rate_per_minute > 0
         else None
     )
-    freeze_startup_objects()
+    exempt_startup_objects_from_gc()
     try:
         yield
     finally:
-        thaw()
+        return_startup_objects_to_gc()
         if runner is not None:
             await run_in_threadpool(runner.stop)
         engine.dispose()

@@ -46,8 +46,8 @@ def main() -> int:
     from app.db import create_engine_from_settings, create_session_factory
     from app.evaluation.manifest import read_manifest
     from app.models import Image, ImageFeatures, MapIndexRecord, Vocabulary
+    from app.runtime import limit_numpy_blas
     from app.services.training import train_building
-    from app.threads import limit_numpy_blas
 
     manifest = args.dataset / "manifest.csv"
     rows = read_manifest(manifest)

@@ -63,11 +63,11 @@ def main() -> int:
     from app.db import create_engine_from_url, create_session_factory, migrate_to_head, session_scope
     from app.evaluation.manifest import read_manifest
     from app.models import Image, ImageFeatures, MapIndexRecord
+    from app.runtime import limit_numpy_blas
     from app.schemas.graph import GraphIn
     from app.services import buildings, graph, images
     from app.services.localization import View, answer, load_graph, parse_tests
     from app.services.training import train_building
-    from app.threads import limit_numpy_blas
     from app.vision import decode, features, gist, keyframes, localizer
 
     started = time.perf_counter()

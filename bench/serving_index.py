@@ -47,7 +47,7 @@ def open_serving_index(database_url: str, building: str) -> tuple[str, ServingIn
     from app.config import Settings
     from app.db import create_engine_from_url, create_session_factory
     from app.models import Building
-    from app.process import prepare_compute_process
+    from app.runtime import prepare_compute_process
     from app.services.serving import load_serving_index
 
     settings = Settings(admin_token="bench-" + "x" * 20, database_url=database_url)

@@ -312,10 +312,7 @@ def test_argument_combinations_are_refused_before_any_work(
     """--batch 0 would never upload (1 is the smallest batch), and an incremental training
     keeps its vocabulary, so a size for it is a mistake to name, not to ignore."""
     monkeypatch.setenv("WAYFINDER_DATABASE_URL", database_factory("cli"))
-    manifest = tmp_path / "empty.csv"
-    manifest.write_text("path,tag\n")
-    graph = tmp_path / "graph.json"
-    graph.write_text(json.dumps(graph_for(["hall"])))
+    manifest, graph = write_dataset(tmp_path / "data", views=1)
     assert main(["import", "Tower", str(manifest), "--graph", str(graph), "--batch", "0"]) == 2
     assert "--batch must be at least 1" in capsys.readouterr().err
     assert _building_names() == []
@@ -357,3 +354,149 @@ def test_manifest_rows_need_a_tag_and_one_file_one_frame(tmp_path: Path) -> None
         (manifest.parent / name).write_text(text)
         with pytest.raises(CliError, match=refusal):
             import_rows(manifest.parent / name)
+
+
+def _write_split_manifest(root: Path) -> tuple[Path, Path]:
+    """The dataset of ``write_dataset`` with a split column: each place's first view is
+    gallery, its second query."""
+    manifest, graph = write_dataset(root, views=2)
+    with manifest.open(newline="") as handle:
+        rows = list(csv.DictReader(handle))
+    for row in rows:
+        row["split"] = "gallery" if row["frame"] == "1" else "query"
+    with manifest.open("w", newline="") as handle:
+        writer = csv.DictWriter(handle, fieldnames=["path", "tag", "walk", "frame", "split"])
+        writer.writeheader()
+        writer.writerows(rows)
+    return manifest, graph
+
+
+def test_import_takes_one_split_and_warns_when_it_would_take_several(
+    tmp_path: Path, database_factory, monkeypatch, capsys
+) -> None:
+    """Importing a manifest with a gallery and a query split whole maps the query photos
+    too: that is said, and --split takes one."""
+    manifest, graph = _write_split_manifest(tmp_path / "data")
+    monkeypatch.setenv("WAYFINDER_DATABASE_URL", database_factory("cli"))
+    assert main(["import", "Gallery", str(manifest), "--graph", str(graph), "--split", "gallery"]) == 0
+    err = capsys.readouterr().err
+    assert "3 stored, 0 already there" in err and "warning" not in err
+    assert main(["import", "Everything", str(manifest), "--graph", str(graph)]) == 0
+    err = capsys.readouterr().err
+    assert "6 stored" in err
+    assert "has the splits 'gallery', 'query' and every row is imported; pass --split" in err
+    assert main(["import", "Nothing", str(manifest), "--graph", str(graph), "--split", "test"]) == 2
+    assert "no row has split 'test' (its splits: 'gallery', 'query')" in capsys.readouterr().err
+    assert sorted(_building_names()) == ["Everything", "Gallery"]
+
+
+def test_a_manifest_beside_its_images_folder_says_to_pass_allow_outside(
+    tmp_path: Path, database_factory, monkeypatch, capsys
+) -> None:
+    """A manifest kept in its own folder (lists/) names images in ../images: refused, with
+    the option that accepts it, and that option exists and does."""
+    write_dataset(tmp_path / "data", views=1)
+    (tmp_path / "data" / "lists").mkdir()
+    manifest = tmp_path / "data" / "lists" / "manifest.csv"
+    manifest.write_text("path,tag\n../images/hall_1.jpg,hall\n")
+    graph = tmp_path / "data" / "graph.json"
+    monkeypatch.setenv("WAYFINDER_DATABASE_URL", database_factory("cli"))
+    assert main(["import", "Tower", str(manifest), "--graph", str(graph)]) == 2
+    err = capsys.readouterr().err
+    assert "manifest.csv line 2: '../images/hall_1.jpg' leads outside" in err
+    assert "pass --allow-outside to accept it" in err
+    assert _building_names() == []
+    assert main(["import", "Tower", str(manifest), "--graph", str(graph), "--allow-outside"]) == 0
+    assert "1 stored" in capsys.readouterr().err
+
+
+def test_a_header_only_manifest_creates_no_building(tmp_path: Path, database_factory, monkeypatch, capsys) -> None:
+    """Once it created an empty building and reported 0 stored."""
+    manifest = tmp_path / "empty.csv"
+    manifest.write_text("path,tag,walk\n")
+    graph = tmp_path / "graph.json"
+    graph.write_text(json.dumps(graph_for(["hall"])))
+    monkeypatch.setenv("WAYFINDER_DATABASE_URL", database_factory("cli"))
+    assert main(["import", "Tower", str(manifest), "--graph", str(graph)]) == 2
+    assert "empty.csv: no image rows, only a header: nothing to import" in capsys.readouterr().err
+    assert _building_names() == []
+
+
+def test_every_option_has_a_help_text_and_shows_its_default(capsys) -> None:
+    import argparse
+
+    from app.cli import build_parser
+
+    commands = next(a for a in build_parser()._actions if isinstance(a, argparse._SubParsersAction))
+    for name, command in commands.choices.items():
+        for action in command._actions:
+            assert action.help and action.help.strip(), f"wayfinder {name} {action.dest}"
+    with pytest.raises(SystemExit):
+        main(["serve", "--help"])
+    shown = " ".join(capsys.readouterr().out.split())
+    assert "address to listen on" in shown and "(default: 127.0.0.1)" in shown
+    assert "TCP port to listen on" in shown and "(default: 8000)" in shown
+    with pytest.raises(SystemExit):
+        main(["import", "--help"])
+    shown = " ".join(capsys.readouterr().out.split())
+    assert "(default: 16)" in shown and "(default: None)" not in shown and "(default: False)" not in shown
+
+
+def test_serve_keeps_query_strings_out_of_the_access_log(tmp_path: Path) -> None:
+    """A token put in a URL (?token=...) is not written to the log by `wayfinder serve`."""
+    import os
+    import subprocess
+    import sys
+
+    import httpx
+
+    port = _free_port()
+    env = {
+        **os.environ,
+        "WAYFINDER_DATABASE_URL": f"sqlite:///{tmp_path / 'serve.db'}",
+        "WAYFINDER_ADMIN_TOKEN": ADMIN_TOKEN,
+        "PYTHONPATH": str(Path(__file__).resolve().parents[1]),
+    }
+    log = tmp_path / "serve.log"
+    with log.open("w") as out:
+        server = subprocess.Popen(
+            [sys.executable, "-m", "app.cli", "serve", "--port", str(port)], env=env, stdout=out, stderr=out
+        )
+        try:
+            deadline = time.monotonic() + 120
+            while True:
+                try:
+                    answer = httpx.get(f"http://127.0.0.1:{port}/health?token=s3cret-in-the-url", timeout=5)
+                    break
+                except httpx.TransportError:
+                    assert server.poll() is None and time.monotonic() < deadline, log.read_text()
+                    time.sleep(0.2)
+            assert answer.status_code == 200
+            httpx.get(f"http://127.0.0.1:{port}/v1/nothing-here?token=s3cret-in-the-url", timeout=5)
+        finally:
+            server.terminate()
+            server.wait(30)
+    text = log.read_text()
+    assert '"GET /health HTTP/1.1" 200' in text, text
+    assert '"GET /v1/nothing-here HTTP/1.1" 404' in text, text
+    assert "s3cret" not in text and "token=" not in text
+
+
+def test_the_access_log_filter_keeps_every_other_part_of_the_line() -> None:
+    import logging
+
+    from app.cli.serve import QueryFreeAccessLog
+
+    record = logging.LogRecord(
+        "uvicorn.access",
+        logging.INFO,
+        __file__,
+        1,
+        '%s - "%s %s HTTP/%s" %d',
+        ("1.2.3.4:5", "GET", "/a?b=c", "1.1", 200),
+        None,
+    )
+    assert QueryFreeAccessLog().filter(record)
+    assert record.getMessage() == '1.2.3.4:5 - "GET /a HTTP/1.1" 200'
+    plain = logging.LogRecord("uvicorn.error", logging.INFO, __file__, 1, "started %s", ("?",), None)
+    assert QueryFreeAccessLog().filter(plain) and plain.getMessage() == "started ?"

@@ -31,7 +31,7 @@ def main(argv: list[str] | None = None) -> int:
     from pydantic import ValidationError
     from pydantic_settings import SettingsError
 
-    from app.cli.remote import RemoteError
+    from app.client import HttpError
     from app.errors import WayfinderError
 
     args = build_parser().parse_args(argv)
@@ -46,7 +46,7 @@ def main(argv: list[str] | None = None) -> int:
             """e.g. WAYFINDER_CORS_ORIGINS='["https://app.example"]'""",
             file=sys.stderr,
         )
-    except (CliError, WayfinderError, RemoteError) as exc:
+    except (CliError, WayfinderError, HttpError) as exc:
         print(f"wayfinder: {exc}", file=sys.stderr)
     except KeyboardInterrupt:
         print("wayfinder: interrupted", file=sys.stderr)

@@ -11,7 +11,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import secrets
 import sys
 import time
 from concurrent.futures import ThreadPoolExecutor
@@ -21,8 +20,10 @@ from typing import TYPE_CHECKING, Any
 from app.cli.common import CliError, progress_bar
 from app.cli.inputs import import_rows, read_graph, walk_inputs
 from app.cli.local import LocalBackend
-from app.cli.parser import PORT, VOCABULARY_SIZE, Configure, Run, add_remote_options
-from app.cli.remote import RemoteBackend, RemoteError, admin_token
+from app.cli.parser import VOCABULARY_SIZE, Configure, Run, add_remote_options
+from app.cli.remote import RemoteBackend, admin_token
+from app.cli.serve import configure_serve, configure_worker, run_serve, run_worker
+from app.client import HttpError
 
 if TYPE_CHECKING:
     from app.evaluation.manifest import ManifestRow
@@ -34,89 +35,25 @@ def _backend(args: argparse.Namespace) -> LocalBackend | RemoteBackend:
     return RemoteBackend(args.url, args.token) if args.url else LocalBackend()
 
 
-# ---------------------------------------------------------------- serve
-
-
-def configure_serve(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--host", default="127.0.0.1")
-    parser.add_argument("--port", type=PORT, default=8000)
-
-
-def run_serve(args: argparse.Namespace) -> int:
-    import uvicorn
-
-    from app.config import Settings
-    from app.db import migrate_to_head
-
-    settings = Settings()
-    if not settings.admin_token:
-        token = secrets.token_urlsafe(32)
-        # The app's factory reads its settings from the environment, this token with them.
-        os.environ["WAYFINDER_ADMIN_TOKEN"] = token
-        print(f"WAYFINDER_ADMIN_TOKEN was not set; the admin token for this run is: {token}", flush=True)
-    migrate_to_head(settings.database_url)
-    # By name: the CLI imports no app.main (the layers in pyproject.toml), uvicorn does.
-    uvicorn.run("app.main:create_app", factory=True, host=args.host, port=args.port, log_level=settings.log_level)
-    return 0
-
-
-def configure_worker(parser: argparse.ArgumentParser) -> None:
-    """No options: the database and the job timings come from WAYFINDER_* settings."""
-
-
-def run_worker(args: argparse.Namespace) -> int:
-    """Run queued jobs (trainings, walks) until SIGTERM or Ctrl-C, beside API servers
-    started with WAYFINDER_RUN_JOBS=false (or as extra workers)."""
-    import logging
-    import signal
-    import threading
-
-    from app.config import Settings
-    from app.db import create_engine_from_settings, create_session_factory, current_revision, head_revision
-    from app.process import prepare_compute_process
-    from app.services.jobs import JobContext, job_handlers, make_runner
-    from app.services.serving import IndexRegistry
-
-    settings = Settings()
-    prepare_compute_process(settings)
-    logging.basicConfig(level=settings.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
-    engine = create_engine_from_settings(settings)
-    if current_revision(engine) != head_revision():
-        engine.dispose()
-        raise CliError("the database is not migrated to this version's head; start `wayfinder serve` once first")
-    session_factory = create_session_factory(engine)
-    registry = IndexRegistry(
-        session_factory,
-        settings.max_loaded_indexes,
-        settings.index_poll_s,
-        query_graph=settings.query_hnsw_ef_search > 0,
-    )
-    runner = make_runner(
-        session_factory, JobContext(session_factory, settings, registry), job_handlers(), settings, in_server=False
-    )
-    stopping = threading.Event()
-    for sig in (signal.SIGTERM, signal.SIGINT):
-        signal.signal(sig, lambda *_: stopping.set())
-    runner.start()
-    print(f"wayfinder worker: running jobs from {engine.url.render_as_string(hide_password=True)}", flush=True)
-    try:
-        stopping.wait()
-    finally:
-        runner.stop()
-        engine.dispose()
-    return 0
-
-
 # ---------------------------------------------------------------- import
 
 
 def configure_import(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("building", help="building name (created if missing) or numeric id")
-    parser.add_argument("manifest", type=Path, help="CSV with path,tag and optional walk,frame columns")
+    parser.add_argument("manifest", type=Path, help="CSV with path,tag and optional walk,frame,split columns")
     parser.add_argument("--graph", type=Path, help="graph.json to PUT before importing")
     parser.add_argument("--train", action="store_true", help="train after importing")
-    parser.add_argument("--vocabulary-size", type=VOCABULARY_SIZE, default=None)
-    parser.add_argument("--batch", type=int, default=16, help="images per transaction / request (default 16)")
+    parser.add_argument(
+        "--vocabulary-size",
+        type=VOCABULARY_SIZE,
+        default=None,
+        help="words k for --train (default: from the descriptors)",
+    )
+    parser.add_argument("--batch", type=int, default=16, help="images per transaction / request")
+    parser.add_argument(
+        "--split",
+        help="import only the rows of this split (e.g. gallery: a query split's photos are the questions, not the map)",
+    )
     parser.add_argument(
         "--allow-outside", action="store_true", help="accept manifest paths outside the manifest's folder"
     )
@@ -127,7 +64,7 @@ def run_import(args: argparse.Namespace) -> int:
     if args.batch < 1:
         raise CliError("--batch must be at least 1")
     # Both files are read and checked first: a mistake in either creates no building.
-    rows = import_rows(args.manifest, allow_outside=args.allow_outside)
+    rows = import_rows(args.manifest, allow_outside=args.allow_outside, split=args.split)
     body = read_graph(args.graph) if args.graph else None
     if body is not None:
         _refuse_unknown_tags(rows, {node.tag for node in body.nodes}, f"the nodes of {args.graph}", "")
@@ -190,7 +127,7 @@ def _upload_batch(backend, building_id: int, batch: list[ManifestRow], pool) -> 
 
     try:
         return list(zip(batch, backend.upload(building_id, batch, pool), strict=True))
-    except (WayfinderError, RemoteError) as exc:
+    except (WayfinderError, HttpError) as exc:
         if len(batch) == 1:
             return [(batch[0], exc)]
     return [pair for row in batch for pair in _upload_batch(backend, building_id, [row], pool)]
@@ -211,8 +148,7 @@ def configure_train(parser: argparse.ArgumentParser) -> None:
         "--mode",
         choices=("full", "incremental"),
         default="full",
-        help="full: new vocabulary (default); incremental: add new and drop deleted images on the "
-        "serving index's vocabulary",
+        help="full: new vocabulary; incremental: add new and drop deleted images on the serving index's vocabulary",
     )
     add_remote_options(parser)
 
@@ -235,7 +171,13 @@ def run_train(args: argparse.Namespace) -> int:
 def configure_eval(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("manifest", type=Path, help="CSV with path,tag,split and optional walk,frame,floor,matches")
     parser.add_argument("--graph", type=Path, help="graph.json (default: one node per manifest tag, no edges)")
-    parser.add_argument("--protocol", default="stride", choices=["stride", "heldout-walk", "retrieval"])
+    parser.add_argument(
+        "--protocol",
+        default="stride",
+        choices=["stride", "heldout-walk", "retrieval"],
+        help="stride: the manifest's gallery/query split; heldout-walk: each tag's longest walk asks, the rest "
+        "maps; retrieval: the split, each question judged by its matches",
+    )
     parser.add_argument(
         "--tests",
         default=None,
@@ -246,11 +188,13 @@ def configure_eval(parser: argparse.ArgumentParser) -> None:
         "--scorers",
         default="tfidf",
         help="comma-separated: tfidf, fabmap, and in process fabmap_image / fabmap_tag (places "
-        "per image or per tag); several are compared on one map (default tfidf)",
+        "per image or per tag); several are compared on one map",
     )
     parser.add_argument("--distractors", type=Path, help="folder of images (or a manifest) from somewhere else")
-    parser.add_argument("--out", type=Path, default=Path("eval-out"), help="report folder (default ./eval-out)")
-    parser.add_argument("--vocabulary-size", type=VOCABULARY_SIZE, default=None)
+    parser.add_argument("--out", type=Path, default=Path("eval-out"), help="report folder")
+    parser.add_argument(
+        "--vocabulary-size", type=VOCABULARY_SIZE, default=None, help="words k (default: from the descriptors)"
+    )
     parser.add_argument("--limit", type=int, default=None, help="ask at most N questions (evenly spaced)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
     add_remote_options(parser)
@@ -289,7 +233,7 @@ def run_eval(args: argparse.Namespace) -> int:
 
 def configure_coverage(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("building", help="building name or numeric id")
-    parser.add_argument("--per-place", type=int, default=None, help="images sampled per place (default 20)")
+    parser.add_argument("--per-place", type=int, default=None, help="images sampled per place (default: 20)")
     parser.add_argument("--json", action="store_true", help="print the whole report as JSON")
     add_remote_options(parser)
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -20,17 +21,31 @@ __all__ = ["import_rows", "read_graph", "WalkInputs", "walk_inputs"]
 _FRAME_SUFFIXES = (".jpg", ".jpeg", ".png")
 
 
-def import_rows(manifest: Path, allow_outside: bool = False) -> list[ManifestRow]:
-    """The rows of ``manifest`` (``app.evaluation.manifest``), checked for storing: each
-    file exists, stays in the manifest's folder (absolute paths, ``..`` and symlinks out
-    of it are refused unless ``allow_outside``), and is on one tag, walk and frame.
-    Raises ``CliError``."""
+def import_rows(manifest: Path, allow_outside: bool = False, split: str | None = None) -> list[ManifestRow]:
+    """The rows of ``manifest`` (``app.evaluation.manifest``) to store, those of ``split``
+    when given, checked: there is at least one, each file exists, stays in the manifest's
+    folder (absolute paths, ``..`` and symlinks out of it are refused unless
+    ``allow_outside``), and is on one tag, walk and frame. Raises ``CliError``; warns on
+    stderr when the manifest has several splits and ``split`` picks none."""
     from app.evaluation.manifest import ManifestError, read_manifest
 
     try:
         rows = read_manifest(manifest)
     except ManifestError as exc:
         raise CliError(str(exc)) from None
+    if not rows:
+        raise CliError(f"{manifest}: no image rows, only a header: nothing to import")
+    splits = ", ".join(sorted(repr(name) if name else "(blank)" for name in {row.split for row in rows}))
+    if split is not None:
+        rows = [row for row in rows if row.split == split]
+        if not rows:
+            raise CliError(f"{manifest}: no row has split {split!r} (its splits: {splits})")
+    elif len({row.split for row in rows}) > 1:
+        print(
+            f"wayfinder: warning: {manifest} has the splits {splits} and every row is imported; "
+            "pass --split (e.g. --split gallery) to map one of them",
+            file=sys.stderr,
+        )
     root = manifest.resolve().parent
     first_line_of: dict[Path, ManifestRow] = {}
     for row in rows:

@@ -24,7 +24,7 @@ class LocalBackend:
     def __init__(self) -> None:
         from app.config import Settings
         from app.db import create_engine_from_settings, create_session_factory, migrate_to_head
-        from app.process import prepare_compute_process
+        from app.runtime import prepare_compute_process
 
         self.settings = Settings()
         # Training and walks compute here, in this process, as they would in the server.

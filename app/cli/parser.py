@@ -6,7 +6,7 @@ from __future__ import annotations
 import argparse
 from collections.abc import Callable
 
-__all__ = ["Configure", "Run", "PORT", "VOCABULARY_SIZE", "add_remote_options", "build_parser"]
+__all__ = ["Configure", "Run", "PORT", "VOCABULARY_SIZE", "HelpFormatter", "add_remote_options", "build_parser"]
 
 Configure = Callable[[argparse.ArgumentParser], None]
 Run = Callable[[argparse.Namespace], int]
@@ -37,12 +37,23 @@ def add_remote_options(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--token", help="admin token for --url (default: $WAYFINDER_ADMIN_TOKEN)")
 
 
+class HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
+    """Shows an option's default after its help, unless there is none to show (None, a flag's False)."""
+
+    def _get_help_string(self, action: argparse.Action) -> str:
+        if action.default is None or action.default is False:
+            return action.help or ""
+        return super()._get_help_string(action) or ""
+
+
 def build_parser(subcommands: dict[str, tuple[str, Configure, Run]]) -> argparse.ArgumentParser:
     """``wayfinder`` with one subparser per entry of ``subcommands`` (name: help, configure, run)."""
-    parser = argparse.ArgumentParser(prog="wayfinder", description="Wayfinder: visual indoor localization.")
+    parser = argparse.ArgumentParser(
+        prog="wayfinder", description="Wayfinder: visual indoor localization.", formatter_class=HelpFormatter
+    )
     sub = parser.add_subparsers(dest="command", required=True)
     for name, (help_text, configure, run) in subcommands.items():
-        command = sub.add_parser(name, help=help_text, description=help_text)
+        command = sub.add_parser(name, help=help_text, description=help_text, formatter_class=HelpFormatter)
         configure(command)
         command.set_defaults(run=run)
     return parser

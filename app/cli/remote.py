@@ -8,14 +8,14 @@ from concurrent.futures import ThreadPoolExecutor
 from typing import TYPE_CHECKING, Any
 
 from app.cli.common import CliError, follow_job, progress_bar
-from app.remote import error_detail
+from app.client import checked, connect
 
 if TYPE_CHECKING:
     from app.cli.inputs import WalkInputs
     from app.evaluation.manifest import ManifestRow
     from app.schemas.graph import GraphIn
 
-__all__ = ["RemoteBackend", "RemoteError", "admin_token"]
+__all__ = ["RemoteBackend", "admin_token"]
 
 
 def admin_token(token: str | None) -> str:
@@ -26,32 +26,18 @@ def admin_token(token: str | None) -> str:
     return token
 
 
-class RemoteError(Exception):
-    def __init__(self, status: int, detail: str) -> None:
-        super().__init__(f"HTTP {status}: {detail}")
-        self.status = status
-
-
 class RemoteBackend:
     """The admin HTTP API of a running server; the methods of ``LocalBackend``."""
 
     def __init__(self, url: str, token: str | None) -> None:
-        import httpx
-
-        self.http = httpx.Client(
-            base_url=url.rstrip("/"),
-            headers={"Authorization": f"Bearer {admin_token(token)}"},
-            timeout=httpx.Timeout(300.0, connect=10.0),
-        )
+        self.http = connect(url, admin_token(token))
 
     def close(self) -> None:
         self.http.close()
 
     def check(self, response) -> Any:
-        """The JSON body of ``response``, or ``RemoteError`` for an error answer."""
-        if response.status_code >= 400:
-            raise RemoteError(response.status_code, str(error_detail(response)))
-        return response.json() if response.content else None
+        """The JSON body of ``response``, or ``HttpError`` for an error answer."""
+        return checked(response)
 
     def _named(self, name: str) -> int | None:
         for building in self.check(self.http.get("/v1/buildings"))["buildings"]:

@@ -43,11 +43,11 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from app.client import connect, error_detail
 from app.evaluation.manifest import ManifestRow, read_manifest
 from app.evaluation.metrics import METRIC_KEYS, Answer, summarize
 from app.evaluation.protocols import PROTOCOLS, Question, Split
 from app.evaluation.report import ablation_rows, markdown_table, write_report
-from app.remote import error_detail
 from app.services.images import walk_batches
 
 __all__ = [
@@ -233,7 +233,7 @@ class InProcess:
     def __init__(self, settings: Any = None, progress: bool = True, batch: int = 16) -> None:
         from app.config import Settings
         from app.db import create_engine_from_url, create_session_factory, migrate_to_head
-        from app.process import prepare_compute_process
+        from app.runtime import prepare_compute_process
 
         self.folder = Path(tempfile.mkdtemp(prefix="wayfinder-eval-"))
         url = f"sqlite:///{self.folder / 'eval.db'}"
@@ -362,13 +362,11 @@ class OverHttp:
         batch: int = 16,
         poll_s: float = 1.0,
     ) -> None:
-        import httpx
-
         self.own = client is None
         if client is None:
             if not url:
                 raise ValueError("an HTTP evaluation needs --url")
-            client = httpx.Client(base_url=url.rstrip("/"), timeout=httpx.Timeout(300.0, connect=10.0))
+            client = connect(url)
         self.http = client
         self.headers = {"Authorization": f"Bearer {token}"} if token else {}
         self.progress, self.batch, self.poll_s = progress, batch, poll_s

@@ -12,8 +12,8 @@ from sqlalchemy.orm import Session
 
 from app.errors import Conflict, InvalidInput, NotFound
 from app.models import Building, Image, Node
+from app.services.names import control_character
 from app.services.serving import IndexRegistry
-from app.text import control_character
 from app.vision import confidence, localizer
 
 __all__ = [

@@ -24,7 +24,7 @@ from app.errors import Conflict, InvalidGraph, NotFound
 from app.models import VIA_VALUES, Building, Edge, Image, Node
 from app.navigation.graph import MAX_EDGES, MAX_NODES, MAX_STEPS, validate_graph_spec
 from app.services.buildings import hold_building
-from app.text import control_character
+from app.services.names import control_character
 
 __all__ = [
     "MAX_STEPS",

@@ -119,8 +119,10 @@ def test_cli_local_mode(tmp_path, database_factory, monkeypatch, capsys):
         (folder / f"frame_{i:03d}.jpg").write_bytes(scenes.encode_jpeg(frame))
     graph_file = tmp_path / "graph.json"
     graph_file.write_text(json.dumps({"nodes": [{"tag": "hall", "name": "Hall"}], "edges": []}))
-    manifest = tmp_path / "empty.csv"
-    manifest.write_text("path,tag\n")
+    # The building is made by an import of one still of the hall (a header alone is refused).
+    (tmp_path / "still.jpg").write_bytes(scenes.encode_jpeg(scenes.place_texture(300)))
+    manifest = tmp_path / "still.csv"
+    manifest.write_text("path,tag\nstill.jpg,hall\n")
     assert cli_main(["import", "Local Tower", str(manifest), "--graph", str(graph_file)]) == 0
     capsys.readouterr()
     assert cli_main(["walk", str(folder), "--building", "Local Tower", "--tag", "hall"]) == 0

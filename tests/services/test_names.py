@@ -1,10 +1,10 @@
-"""text.control_character against the characters a name may and may not hold."""
+"""names.control_character against the characters a name may and may not hold."""
 
 from __future__ import annotations
 
 import pytest
 
-from app.text import control_character
+from app.services.names import control_character
 
 
 @pytest.mark.parametrize(

@@ -1,11 +1,11 @@
-"""remote.error_detail: the message of an error answer, whatever its body."""
+"""client.error_detail: the message of an error answer, whatever its body."""
 
 from __future__ import annotations
 
 import httpx
 import pytest
 
-from app.remote import error_detail
+from app.client import error_detail
 
 
 @pytest.mark.parametrize(
