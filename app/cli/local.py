@@ -127,6 +127,7 @@ class LocalBackend:
                 video_upload=walks.Upload(*inputs.video) if inputs.video else None,
                 files=[walks.Upload(*f) for f in inputs.frames] if inputs.frames else None,
             )
+            assert walk.job_id is not None  # create_walk queues the walk's job with it
             job_id, walk_id = walk.job_id, walk.id
         context = jobs.JobContext(self.session_factory, self.settings, registry)
         with progress_bar(100, "%", f"walk {walk_id}") as bar:
