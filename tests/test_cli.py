@@ -9,7 +9,8 @@ import pytest
 import uvicorn
 from sqlalchemy import func, select
 
-from app.cli import CliError, main, read_manifest
+from app.cli import CliError, main
+from app.cli.inputs import import_rows
 from app.main import create_app
 from app.models import Image
 from tests.conftest import ADMIN_TOKEN, graph_for
@@ -69,13 +70,13 @@ def test_manifest_paths_must_stay_inside(tmp_path):
         bad = tmp_path / "data" / "bad.csv"
         bad.write_text(f"path,tag\n{path},hall\n")
         with pytest.raises(CliError, match="allow-outside"):
-            read_manifest(bad)
-        assert len(read_manifest(bad, allow_outside=True)) == 1
+            import_rows(bad)
+        assert len(import_rows(bad, allow_outside=True)) == 1
     missing = tmp_path / "data" / "missing.csv"
     missing.write_text("path,tag\nimages/nope.jpg,hall\n")
     with pytest.raises(CliError, match="no such file"):
-        read_manifest(missing)
-    assert len(read_manifest(manifest)) == 3
+        import_rows(missing)
+    assert len(import_rows(manifest)) == 3
 
 
 def test_unknown_tags_without_graph_fail_cleanly(tmp_path, database_factory, monkeypatch, capsys):
@@ -112,22 +113,22 @@ def test_manifest_text_problems(tmp_path):
     folder = manifest.parent
     bom = folder / "bom.csv"
     bom.write_bytes(b"\xef\xbb\xbf" + manifest.read_bytes())  # a spreadsheet's export
-    assert [r.tag for r in read_manifest(bom)] == [r.tag for r in read_manifest(manifest)]
+    assert [r.tag for r in import_rows(bom)] == [r.tag for r in import_rows(manifest)]
     latin = folder / "latin.csv"
     latin.write_bytes(b"path,tag\nimages/hall_1.jpg,caf\xe9\n")
     with pytest.raises(CliError, match="latin.csv: not UTF-8 text"):
-        read_manifest(latin)
+        import_rows(latin)
     nul = folder / "nul.csv"
     nul.write_bytes(b"path,tag\nimages/hall_1.jpg\x00x,hall\n")
-    with pytest.raises(CliError, match="nul.csv:2: the path holds a NUL"):
-        read_manifest(nul)
+    with pytest.raises(CliError, match="nul.csv line 2: the path holds a NUL"):
+        import_rows(nul)
     twice = folder / "twice.csv"
     twice.write_text("path,tag\nimages/hall_1.jpg,hall\nimages/lift_1.jpg,lift\n./images/hall_1.jpg,lift\n")
-    with pytest.raises(CliError, match="twice.csv:4: './images/hall_1.jpg' is also on line 2"):
-        read_manifest(twice)
+    with pytest.raises(CliError, match="twice.csv line 4: './images/hall_1.jpg' is also on line 2"):
+        import_rows(twice)
     same = folder / "same.csv"
     same.write_text("path,tag\nimages/hall_1.jpg,hall\nimages/hall_1.jpg,hall\n")
-    assert len(read_manifest(same)) == 2  # the same row twice is only a duplicate
+    assert len(import_rows(same)) == 2  # the same row twice is only a duplicate
 
 
 @pytest.mark.parametrize(
@@ -226,13 +227,13 @@ def test_a_missing_manifest_is_reported(tmp_path, database_factory, monkeypatch,
 
 
 def test_building_references(tmp_path, database_factory, monkeypatch):
-    from app.cli import _Local
+    from app.cli.local import LocalBackend
     from app.db import session_scope
     from app.errors import NotFound
     from app.services import buildings
 
     monkeypatch.setenv("WAYFINDER_DATABASE_URL", database_factory("cli"))
-    local = _Local()
+    local = LocalBackend()
     try:
         with session_scope(local.session_factory) as session:
             first, named = buildings.create_building(session, "Tower").id, buildings.create_building(session, "2024").id
@@ -311,10 +312,7 @@ def test_argument_combinations_are_refused_before_any_work(
     """--batch 0 would never upload (1 is the smallest batch), and an incremental training
     keeps its vocabulary, so a size for it is a mistake to name, not to ignore."""
     monkeypatch.setenv("WAYFINDER_DATABASE_URL", database_factory("cli"))
-    manifest = tmp_path / "empty.csv"
-    manifest.write_text("path,tag\n")
-    graph = tmp_path / "graph.json"
-    graph.write_text(json.dumps(graph_for(["hall"])))
+    manifest, graph = write_dataset(tmp_path / "data", views=1)
     assert main(["import", "Tower", str(manifest), "--graph", str(graph), "--batch", "0"]) == 2
     assert "--batch must be at least 1" in capsys.readouterr().err
     assert _building_names() == []
@@ -329,16 +327,16 @@ def test_walk_folder_frames_are_chosen_by_suffix_in_any_case(tmp_path: Path) -> 
     frames go in name order."""
     import argparse
 
-    from app.cli import _walk_inputs
+    from app.cli.inputs import walk_inputs
 
     folder = tmp_path / "frames"
     folder.mkdir()
     for name in ("b.png", "A.JPG", "c.Jpeg", "notes.txt"):
         (folder / name).write_bytes(b"x")
-    args = argparse.Namespace(path=folder, propose=False, tag="hall", segments=None)
-    video, frames, segments = _walk_inputs(args)
-    assert video is None and segments is None
-    assert [name for name, _ in frames] == ["A.JPG", "b.png", "c.Jpeg"]
+    args = argparse.Namespace(path=folder, propose=False, tag="hall", segments=None, name=None)
+    inputs = walk_inputs(args)
+    assert inputs.video is None and inputs.segments is None
+    assert [name for name, _ in inputs.frames] == ["A.JPG", "b.png", "c.Jpeg"]
 
 
 def test_manifest_rows_need_a_tag_and_one_file_one_frame(tmp_path: Path) -> None:
@@ -346,13 +344,159 @@ def test_manifest_rows_need_a_tag_and_one_file_one_frame(tmp_path: Path) -> None
     another walk or frame is ambiguous (stored once, which order?) and refused too."""
     manifest, _ = write_dataset(tmp_path / "data", views=1)
     for name, text, refusal in [
-        ("untagged.csv", "path,tag\nimages/hall_1.jpg, \n", "untagged.csv:2: path and tag are required"),
+        ("untagged.csv", "path,tag\nimages/hall_1.jpg, \n", "untagged.csv line 2: empty tag"),
         (
             "frames.csv",
             "path,tag,frame\nimages/hall_1.jpg,hall,1\nimages/hall_1.jpg,hall,2\n",
-            "frames.csv:3: 'images/hall_1.jpg' is also on line 2",
+            "frames.csv line 3: 'images/hall_1.jpg' is also on line 2",
         ),
     ]:
         (manifest.parent / name).write_text(text)
         with pytest.raises(CliError, match=refusal):
-            read_manifest(manifest.parent / name)
+            import_rows(manifest.parent / name)
+
+
+def _write_split_manifest(root: Path) -> tuple[Path, Path]:
+    """The dataset of ``write_dataset`` with a split column: each place's first view is
+    gallery, its second query."""
+    manifest, graph = write_dataset(root, views=2)
+    with manifest.open(newline="") as handle:
+        rows = list(csv.DictReader(handle))
+    for row in rows:
+        row["split"] = "gallery" if row["frame"] == "1" else "query"
+    with manifest.open("w", newline="") as handle:
+        writer = csv.DictWriter(handle, fieldnames=["path", "tag", "walk", "frame", "split"])
+        writer.writeheader()
+        writer.writerows(rows)
+    return manifest, graph
+
+
+def test_import_takes_one_split_and_warns_when_it_would_take_several(
+    tmp_path: Path, database_factory, monkeypatch, capsys
+) -> None:
+    """Importing a manifest with a gallery and a query split whole maps the query photos
+    too: that is said, and --split takes one."""
+    manifest, graph = _write_split_manifest(tmp_path / "data")
+    monkeypatch.setenv("WAYFINDER_DATABASE_URL", database_factory("cli"))
+    assert main(["import", "Gallery", str(manifest), "--graph", str(graph), "--split", "gallery"]) == 0
+    err = capsys.readouterr().err
+    assert "3 stored, 0 already there" in err and "warning" not in err
+    assert main(["import", "Everything", str(manifest), "--graph", str(graph)]) == 0
+    err = capsys.readouterr().err
+    assert "6 stored" in err
+    assert "has the splits 'gallery', 'query' and every row is imported; pass --split" in err
+    assert main(["import", "Nothing", str(manifest), "--graph", str(graph), "--split", "test"]) == 2
+    assert "no row has split 'test' (its splits: 'gallery', 'query')" in capsys.readouterr().err
+    assert sorted(_building_names()) == ["Everything", "Gallery"]
+
+
+def test_a_manifest_beside_its_images_folder_says_to_pass_allow_outside(
+    tmp_path: Path, database_factory, monkeypatch, capsys
+) -> None:
+    """A manifest kept in its own folder (lists/) names images in ../images: refused, with
+    the option that accepts it, and that option exists and does."""
+    write_dataset(tmp_path / "data", views=1)
+    (tmp_path / "data" / "lists").mkdir()
+    manifest = tmp_path / "data" / "lists" / "manifest.csv"
+    manifest.write_text("path,tag\n../images/hall_1.jpg,hall\n")
+    graph = tmp_path / "data" / "graph.json"
+    monkeypatch.setenv("WAYFINDER_DATABASE_URL", database_factory("cli"))
+    assert main(["import", "Tower", str(manifest), "--graph", str(graph)]) == 2
+    err = capsys.readouterr().err
+    assert "manifest.csv line 2: '../images/hall_1.jpg' leads outside" in err
+    assert "pass --allow-outside to accept it" in err
+    assert _building_names() == []
+    assert main(["import", "Tower", str(manifest), "--graph", str(graph), "--allow-outside"]) == 0
+    assert "1 stored" in capsys.readouterr().err
+
+
+def test_a_header_only_manifest_creates_no_building(tmp_path: Path, database_factory, monkeypatch, capsys) -> None:
+    """Once it created an empty building and reported 0 stored."""
+    manifest = tmp_path / "empty.csv"
+    manifest.write_text("path,tag,walk\n")
+    graph = tmp_path / "graph.json"
+    graph.write_text(json.dumps(graph_for(["hall"])))
+    monkeypatch.setenv("WAYFINDER_DATABASE_URL", database_factory("cli"))
+    assert main(["import", "Tower", str(manifest), "--graph", str(graph)]) == 2
+    assert "empty.csv: no image rows, only a header: nothing to import" in capsys.readouterr().err
+    assert _building_names() == []
+
+
+def test_every_option_has_a_help_text_and_shows_its_default(capsys) -> None:
+    import argparse
+
+    from app.cli import build_parser
+
+    commands = next(a for a in build_parser()._actions if isinstance(a, argparse._SubParsersAction))
+    for name, command in commands.choices.items():
+        for action in command._actions:
+            assert action.help and action.help.strip(), f"wayfinder {name} {action.dest}"
+    with pytest.raises(SystemExit):
+        main(["serve", "--help"])
+    shown = " ".join(capsys.readouterr().out.split())
+    assert "address to listen on" in shown and "(default: 127.0.0.1)" in shown
+    assert "TCP port to listen on" in shown and "(default: 8000)" in shown
+    with pytest.raises(SystemExit):
+        main(["import", "--help"])
+    shown = " ".join(capsys.readouterr().out.split())
+    assert "(default: 16)" in shown and "(default: None)" not in shown and "(default: False)" not in shown
+
+
+def test_serve_keeps_query_strings_out_of_the_access_log(tmp_path: Path) -> None:
+    """A token put in a URL (?token=...) is not written to the log by `wayfinder serve`."""
+    import os
+    import subprocess
+    import sys
+
+    import httpx
+
+    port = _free_port()
+    env = {
+        **os.environ,
+        "WAYFINDER_DATABASE_URL": f"sqlite:///{tmp_path / 'serve.db'}",
+        "WAYFINDER_ADMIN_TOKEN": ADMIN_TOKEN,
+        "PYTHONPATH": str(Path(__file__).resolve().parents[1]),
+    }
+    log = tmp_path / "serve.log"
+    with log.open("w") as out:
+        server = subprocess.Popen(
+            [sys.executable, "-m", "app.cli", "serve", "--port", str(port)], env=env, stdout=out, stderr=out
+        )
+        try:
+            deadline = time.monotonic() + 120
+            while True:
+                try:
+                    answer = httpx.get(f"http://127.0.0.1:{port}/health?token=s3cret-in-the-url", timeout=5)
+                    break
+                except httpx.TransportError:
+                    assert server.poll() is None and time.monotonic() < deadline, log.read_text()
+                    time.sleep(0.2)
+            assert answer.status_code == 200
+            httpx.get(f"http://127.0.0.1:{port}/v1/nothing-here?token=s3cret-in-the-url", timeout=5)
+        finally:
+            server.terminate()
+            server.wait(30)
+    text = log.read_text()
+    assert '"GET /health HTTP/1.1" 200' in text, text
+    assert '"GET /v1/nothing-here HTTP/1.1" 404' in text, text
+    assert "s3cret" not in text and "token=" not in text
+
+
+def test_the_access_log_filter_keeps_every_other_part_of_the_line() -> None:
+    import logging
+
+    from app.cli.serve import QueryFreeAccessLog
+
+    record = logging.LogRecord(
+        "uvicorn.access",
+        logging.INFO,
+        __file__,
+        1,
+        '%s - "%s %s HTTP/%s" %d',
+        ("1.2.3.4:5", "GET", "/a?b=c", "1.1", 200),
+        None,
+    )
+    assert QueryFreeAccessLog().filter(record)
+    assert record.getMessage() == '1.2.3.4:5 - "GET /a HTTP/1.1" 200'
+    plain = logging.LogRecord("uvicorn.error", logging.INFO, __file__, 1, "started %s", ("?",), None)
+    assert QueryFreeAccessLog().filter(plain) and plain.getMessage() == "started ?"
