@@ -9,6 +9,7 @@ import pytest
 
 from app.db import create_engine_from_url
 from tests.conftest import ADMIN_TOKEN
+from tests.utils import crafted
 
 WRONG_TOKEN = "guess-0123456789-not-the-token"
 
@@ -194,3 +195,21 @@ def test_an_admin_mutation_that_fails_unexpectedly_is_audited_as_a_500(settings_
         with client.app.state.session_factory() as session:
             audited = [(row.method, row.actor, row.outcome_status) for row in session.query(AuditLog)]
     assert audited == [("POST", "admin", 500)]
+
+
+def test_a_jpeg_hiding_a_huge_frame_header_is_refused_on_both_upload_routes(trained_building):
+    client, building_id, info = trained_building
+    bomb = crafted.hidden_frame_jpeg()
+    upload = client.post(
+        f"/v1/buildings/{building_id}/images",
+        headers=info.headers,
+        data={"tag": "place-0"},
+        files=[("files", ("bomb.jpg", bomb, "image/jpeg"))],
+    )
+    assert upload.status_code == 422, upload.text
+    assert "bomb.jpg" in upload.json()["detail"] and "FF 00" in upload.json()["detail"]
+    query = client.post(f"/v1/buildings/{building_id}/localize", files={"image": ("bomb.jpg", bomb, "image/jpeg")})
+    assert query.status_code == 422 and "FF 00" in query.json()["detail"]
+    lie = crafted.lying_jpeg(7000, 7000)
+    query = client.post(f"/v1/buildings/{building_id}/localize", files={"image": ("lie.jpg", lie, "image/jpeg")})
+    assert query.status_code == 422 and "ends before the 7000x7000 frame" in query.json()["detail"]

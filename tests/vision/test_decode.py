@@ -6,8 +6,12 @@ OpenCV's full-resolution decode followed by a resize.
 
 from __future__ import annotations
 
+import os
 import struct
+import subprocess
+import sys
 import zlib
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -15,7 +19,7 @@ import pytest
 
 from app.errors import InvalidImage, PayloadTooLarge
 from app.vision import decode
-from tests.utils import scenes
+from tests.utils import crafted, scenes
 
 
 def _texture(width: int, height: int, seed: int = 3) -> np.ndarray:
@@ -245,3 +249,100 @@ def test_a_jpeg_frame_header_of_zero_width_is_refused() -> None:
     zero_width = jpeg[: sof + 7] + b"\x00\x00" + jpeg[sof + 9 :]
     with pytest.raises(InvalidImage, match="zero width or height"):
         decode.probe(zero_width)
+
+
+# -- crafted files of the outside attack -------------------------------------------------
+
+
+def test_a_stuffed_ff00_cannot_hide_a_huge_frame_header():
+    data = crafted.hidden_frame_jpeg()
+    assert len(data) < 4000
+    with pytest.raises(InvalidImage, match="FF 00"):
+        decode.probe(data)
+    with pytest.raises(InvalidImage, match="FF 00"):
+        decode.decode_gray(data)
+
+
+def test_stray_bytes_between_jpeg_segments_are_refused():
+    jpeg = scenes.encode_jpeg(_texture(320, 240))
+    segments, _ = crafted.jpeg_segments(jpeg)
+    after_first = 2 + len(segments[0][1])
+    with pytest.raises(InvalidImage, match="not a marker"):
+        decode.probe(jpeg[:after_first] + b"\x00\x00" + jpeg[after_first:])
+
+
+def test_a_png_chunk_longer_than_the_file_is_refused():
+    data = crafted.png_with_long_chunk()
+    with pytest.raises(InvalidImage, match="declares 2147483632 bytes"):
+        decode.probe(data)
+    with pytest.raises(InvalidImage, match="tEXt"):
+        decode.decode_gray(data)
+
+
+_MEASURE = """
+import resource, sys
+from app.vision import decode
+data = open(sys.argv[1], "rb").read()
+if sys.argv[2] == "trust-probe":
+    decode.probe = lambda _: decode.ImageInfo("jpeg", 100, 100)  # a probe that misreads, as it once did
+before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+try:
+    decode.decode_gray(data)
+    outcome = "decoded"
+except Exception as exc:
+    outcome = type(exc).__name__
+print(outcome, (resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - before) // 1024)
+"""
+
+
+def _decode_in_a_process(data: bytes, tmp_path, mode: str = "") -> tuple[str, int]:
+    """(what decode_gray did, the growth of the peak RSS in MB) in a fresh interpreter."""
+    path = tmp_path / "upload"
+    path.write_bytes(data)
+    env = {k: v for k, v in os.environ.items() if k != "OPENCV_IO_MAX_IMAGE_PIXELS"}
+    env["PYTHONPATH"] = str(Path(decode.__file__).resolve().parents[2])
+    done = subprocess.run(
+        [sys.executable, "-c", _MEASURE, str(path), mode], capture_output=True, text=True, env=env, timeout=120
+    )
+    assert done.returncode == 0, done.stderr
+    outcome, grown = done.stdout.split()
+    return outcome, int(grown)
+
+
+@pytest.mark.parametrize("make", [crafted.hidden_frame_jpeg, crafted.png_with_long_chunk], ids=lambda f: f.__name__)
+def test_a_crafted_upload_is_refused_without_its_memory(make, tmp_path):
+    data = make()
+    outcome, grown_mb = _decode_in_a_process(data, tmp_path)
+    assert outcome == "InvalidImage"
+    assert grown_mb < 50
+
+
+def test_opencv_bounds_the_decode_when_the_probe_reads_another_size(tmp_path):
+    # The probe is the first check; OpenCV's own, on libjpeg's header, holds without it.
+    outcome, grown_mb = _decode_in_a_process(crafted.hidden_frame_jpeg(), tmp_path, "trust-probe")
+    assert outcome == "PayloadTooLarge"
+    assert grown_mb < 50
+
+
+@pytest.mark.parametrize("orientation", [None, 3, 6, 8])
+def test_a_frame_header_claiming_more_than_its_data_is_refused(orientation):
+    data = crafted.lying_jpeg(7000, 7000, orientation)
+    assert decode.probe(data) == decode.ImageInfo("jpeg", 7000, 7000)
+    with pytest.raises(InvalidImage, match="ends before the 7000x7000 frame"):
+        decode.decode_gray(data)
+    with pytest.raises(InvalidImage, match="ends before the 1280x1440 frame"):
+        decode.decode_gray(crafted.lying_jpeg(1280, 1440, orientation))
+
+
+def test_a_flat_mid_gray_photo_is_still_decoded():
+    # A blank photo is libjpeg's fill everywhere: a valid image, for the later checks to judge.
+    blank = scenes.encode_jpeg(np.full((480, 640), 128, np.uint8))
+    assert np.all(decode.decode_gray(blank) == 128)
+
+
+def test_a_decoded_size_other_than_the_header_is_refused():
+    with pytest.raises(InvalidImage, match="header says 50x40 but its data decodes as 100x80"):
+        decode._check_decoded(np.zeros((80, 100), np.uint8), decode.ImageInfo("png", 50, 40), 1)
+    # At 1/8 libjpeg rounds up; turned a quarter by EXIF orientation, it is the same image.
+    decode._check_decoded(np.ones((5, 13), np.uint8), decode.ImageInfo("jpeg", 97, 33), 8)
+    decode._check_decoded(np.ones((13, 5), np.uint8), decode.ImageInfo("jpeg", 97, 33), 8)
