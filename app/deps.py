@@ -15,6 +15,7 @@ from typing import Annotated
 from fastapi import Depends, Request
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 from sqlalchemy.orm import Session
+from starlette.requests import HTTPConnection
 
 from app.admission import AdmissionGate, RateLimiter
 from app.config import Settings
@@ -37,8 +38,6 @@ __all__ = [
     "get_session",
     "token_matches",
 ]
-
-_bearer = HTTPBearer(auto_error=False, description="WAYFINDER_ADMIN_TOKEN (admin routes) or WAYFINDER_CLIENT_TOKEN")
 
 
 def get_session(request: Request) -> Iterator[Session]:
@@ -81,9 +80,14 @@ CLIENT_TOKEN_REQUIRED = "a valid client bearer token is required (Authorization:
 
 
 def bearer_token(authorization: str | None) -> str | None:
-    """The token of an ``Authorization`` header's value, as ``HTTPBearer`` reads it, or None."""
-    scheme, _, token = (authorization or "").partition(" ")
-    return token if scheme.lower() == "bearer" and token else None
+    """The token of an ``Authorization`` header's value, or None: the one reading of it, for
+    the middleware and the routes' dependencies alike. RFC 7235 and 6750: the scheme
+    ``Bearer`` in any case, one or more spaces, then the token, which holds no whitespace."""
+    scheme, _, rest = (authorization or "").partition(" ")
+    token = rest.strip(" ")
+    if scheme.lower() != "bearer" or not token or any(c.isspace() for c in token):
+        return None
+    return token
 
 
 def client_admitted(settings: Settings, presented: str | None) -> bool:
@@ -97,6 +101,17 @@ def token_matches(presented: str | None, expected: str | None) -> bool:
         return False
     return hmac.compare_digest(presented.encode(), expected.encode())
 
+
+class _Bearer(HTTPBearer):
+    """``HTTPBearer`` (for the OpenAPI document) reading the header with ``bearer_token``, as
+    the middleware does: one header cannot pass one check and fail the other."""
+
+    async def __call__(self, request: HTTPConnection) -> HTTPAuthorizationCredentials | None:
+        token = bearer_token(request.headers.get("authorization"))
+        return None if token is None else HTTPAuthorizationCredentials(scheme="Bearer", credentials=token)
+
+
+_bearer = _Bearer(auto_error=False, description="WAYFINDER_ADMIN_TOKEN (admin routes) or WAYFINDER_CLIENT_TOKEN")
 
 Credentials = Annotated[HTTPAuthorizationCredentials | None, Depends(_bearer)]
 

@@ -9,7 +9,7 @@ import pytest
 
 from app.db import create_engine_from_url
 from tests.conftest import ADMIN_TOKEN
-from tests.utils import crafted
+from tests.utils import crafted, scenes
 
 WRONG_TOKEN = "guess-0123456789-not-the-token"
 
@@ -213,3 +213,60 @@ def test_a_jpeg_hiding_a_huge_frame_header_is_refused_on_both_upload_routes(trai
     lie = crafted.lying_jpeg(7000, 7000)
     query = client.post(f"/v1/buildings/{building_id}/localize", files={"image": ("lie.jpg", lie, "image/jpeg")})
     assert query.status_code == 422 and "ends before the 7000x7000 frame" in query.json()["detail"]
+
+
+CLIENT_TOKEN = "phone-token-" + "z" * 20
+#: Authorization values and whether they carry the token ``{t}``: RFC 7235 and 6750, the
+#: scheme in any case, one or more spaces, a token without whitespace.
+_AUTHORIZATION_FORMS = [
+    ("Bearer {t}", True),
+    ("Bearer  {t}", True),
+    ("Bearer   {t}", True),
+    ("bearer {t}", True),
+    ("BEARER {t}", True),
+    ("Bearer {t} trailing", False),
+    ("Bearer\t{t}", False),
+    ("Bearer{t}", False),
+    ("Basic {t}", False),
+    ("{t}", False),
+    ("Bearer ", False),
+]
+
+
+@pytest.mark.parametrize("form, carries", _AUTHORIZATION_FORMS)
+def test_every_route_kind_reads_the_authorization_header_one_way(settings_factory, make_client, form, carries):
+    jpeg = scenes.encode_jpeg(scenes.place_texture(2))
+    with make_client(settings_factory(client_token=CLIENT_TOKEN)) as client:
+        good = {"Authorization": f"Bearer {ADMIN_TOKEN}"}
+        building = client.post("/v1/buildings", json={"name": "One way"}, headers=good).json()["id"]
+        graph = {"nodes": [{"tag": "a", "name": "A"}, {"tag": "b", "name": "B"}], "edges": []}
+        assert client.put(f"/v1/buildings/{building}/graph", json=graph, headers=good).status_code == 200
+        doomed = client.post("/v1/buildings", json={"name": "Doomed"}, headers=good).json()["id"]
+        admin = {"Authorization": form.format(t=ADMIN_TOKEN)}
+        phone = {"Authorization": form.format(t=CLIENT_TOKEN)}
+        answers = {
+            "admin GET": client.get("/v1/buildings", headers=admin),
+            "admin POST": client.post("/v1/buildings", json={"name": "Made"}, headers=admin),
+            "admin PUT": client.put(f"/v1/buildings/{building}/graph", json=graph, headers=admin),
+            "admin DELETE": client.delete(f"/v1/buildings/{doomed}", headers=admin),
+            "localize": client.post(
+                f"/v1/buildings/{building}/localize", files={"image": ("q.jpg", jpeg, "image/jpeg")}, headers=phone
+            ),
+            "route": client.get(f"/v1/buildings/{building}/route", params={"from": "a", "to": "a"}, headers=phone),
+        }
+    refused = {kind: response.status_code == 401 for kind, response in answers.items()}
+    assert refused == dict.fromkeys(answers, not carries), {k: r.status_code for k, r in answers.items()}
+
+
+@pytest.mark.parametrize("parameter", ["token", "access_token", "Access_Token", "%61ccess_token"])
+@pytest.mark.parametrize("method, path", [("GET", "/v1/buildings"), ("POST", "/v1/buildings"), ("GET", "/health")])
+def test_a_token_in_the_query_string_is_refused_and_named(app_client, admin_headers, parameter, method, path):
+    response = app_client.request(
+        method, f"{path}?{parameter}={ADMIN_TOKEN}", json={"name": "X"}, headers=admin_headers
+    )
+    assert response.status_code == 400, response.text
+    named = parameter.replace("%61", "a")
+    assert response.json()["error"] == "bad_request" and repr(named) in response.json()["detail"]
+    assert ADMIN_TOKEN not in response.text
+    # Other query parameters are the routes' own.
+    assert app_client.get("/v1/buildings?tokens=1", headers=admin_headers).status_code == 200
