@@ -15,6 +15,7 @@ vision library and the services can raise these freely.
     │   ├── InvalidImage .................... 422  not an image, corrupt, or empty
     │   ├── InvalidGraph .................... 422  duplicate tags, unknown tags, bad steps
     │   └── UnknownDestination .............. 422  no, or several, places match a name
+    ├── BadRequest .......................... 400  a request refused as sent (a token in the URL)
     ├── PayloadTooLarge ..................... 413  bytes or pixels over the limits
     ├── Unauthorized ........................ 401  missing or wrong bearer token
     ├── Overloaded .......................... 503  localize queue full; carries Retry-After
@@ -38,6 +39,7 @@ __all__ = [
     "InvalidImage",
     "InvalidGraph",
     "UnknownDestination",
+    "BadRequest",
     "PayloadTooLarge",
     "Unauthorized",
     "RateLimited",
@@ -101,6 +103,11 @@ class InvalidGraph(InvalidInput):
 
 class UnknownDestination(InvalidInput):
     code = "unknown_destination"
+
+
+class BadRequest(WayfinderError):
+    status_code = 400
+    code = "bad_request"
 
 
 class PayloadTooLarge(WayfinderError):

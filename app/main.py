@@ -14,6 +14,7 @@ from __future__ import annotations
 import logging
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
+from urllib.parse import parse_qsl
 
 import anyio.to_thread
 from fastapi import FastAPI, Request
@@ -30,7 +31,7 @@ from app.api import ROUTERS
 from app.config import MULTIPART_MAX_PARTS, Settings
 from app.db import create_engine_from_settings, create_session_factory, current_revision, head_revision, session_scope
 from app.deps import ADMIN_TOKEN_REQUIRED, CLIENT_TOKEN_REQUIRED, bearer_token, client_admitted, token_matches
-from app.errors import Overloaded, PayloadTooLarge, StorageUnavailable, Unauthorized, WayfinderError
+from app.errors import BadRequest, Overloaded, PayloadTooLarge, StorageUnavailable, Unauthorized, WayfinderError
 from app.heap import freeze_startup_objects, thaw
 from app.models import AuditLog
 from app.process import prepare_compute_process
@@ -45,6 +46,8 @@ __all__ = ["create_app"]
 log = logging.getLogger("app")
 
 _MUTATING = {"POST", "PUT", "PATCH", "DELETE"}
+#: Query parameters that carry a token: a URL is written to access logs and proxies' logs.
+TOKEN_PARAMETERS = ("token", "access_token", "bearer", "authorization", "admin_token", "client_token")
 #: anyio's threads kept for the routes other than the localize requests waiting for a
 #: slot (anyio's own default for its whole pool).
 THREADS_BESIDE_LOCALIZE = 40
@@ -173,8 +176,9 @@ def _install_error_handlers(app: FastAPI) -> None:
 
 
 class BoundAndAudit:
-    """Refuses bodies over ``max_request_bytes`` (413), chunked mutations (411) and
-    uploads or localize requests without their bearer token (401) from the headers,
+    """Refuses a token in the query string (400: URLs are logged), bodies over
+    ``max_request_bytes`` (413), chunked mutations (411) and uploads or localize requests
+    without their bearer token (401) from the headers,
     before anything is read, and writes an audit row for each admin mutation before its
     response leaves (a 500 included).
 
@@ -192,6 +196,15 @@ class BoundAndAudit:
             await self.app(scope, receive, send)
             return
         method, path = scope["method"], scope["path"]
+        in_url = _token_parameter(scope.get("query_string", b""))
+        if in_url is not None:
+            await _error_response(
+                BadRequest(
+                    f"a token was sent in the URL (query parameter {in_url!r}), where access logs record it: "
+                    "send it as the Authorization: Bearer header, and replace the token if it was a real one"
+                )
+            )(scope, receive, send)
+            return
         headers = Headers(scope=scope)
         length = headers.get("content-length")
         if length is not None and length.isdigit() and int(length) > self.settings.max_request_bytes:
@@ -244,6 +257,16 @@ class BoundAndAudit:
             if not answered:
                 await run_in_threadpool(_audit, Request(scope), 500)
             raise
+
+
+def _token_parameter(query_string: bytes) -> str | None:
+    """The first query parameter named as a token carrier (any case), or None."""
+    if not query_string:
+        return None
+    for name, _ in parse_qsl(query_string.decode("latin-1"), keep_blank_values=True):
+        if name.lower() in TOKEN_PARAMETERS:
+            return name
+    return None
 
 
 def _install_middleware(app: FastAPI, settings: Settings) -> None:
