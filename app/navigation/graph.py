@@ -14,6 +14,8 @@ east and y to the north (see ``app.navigation.instructions``).
 Between two places at most one directed link is kept: when the spec gives several
 (parallel edges, or ``a->b`` plus a bidirectional ``b->a``), the one with the fewest
 steps wins, ties broken walk < stairs < elevator. Routing and instructions rely on that.
+A graph sent to the API cannot give several (``services.graph.validate_graph`` refuses
+them); one stored before that check is read this way.
 """
 
 from __future__ import annotations

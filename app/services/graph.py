@@ -24,7 +24,7 @@ from app.errors import Conflict, InvalidGraph, NotFound
 from app.models import VIA_VALUES, Building, Edge, Image, Node
 from app.navigation.graph import MAX_EDGES, MAX_NODES, MAX_STEPS, validate_graph_spec
 from app.services.buildings import hold_building
-from app.text import control_character
+from app.text import control_character, format_character
 
 __all__ = [
     "MAX_STEPS",
@@ -82,6 +82,11 @@ def specs_of(document: Any) -> tuple[list[NodeSpec], list[EdgeSpec]]:
     )
 
 
+def _edge_label(i: int, edge: EdgeSpec) -> str:
+    arrow = "<->" if edge.bidirectional else "->"
+    return f"edges[{i}] ({edge.from_tag!r} {arrow} {edge.to_tag!r}, {edge.steps} steps, {edge.via})"
+
+
 def validate_graph(nodes: Sequence[NodeSpec], edges: Sequence[EdgeSpec]) -> None:
     """What ``replace_graph`` checks before touching the database; ``InvalidGraph`` naming
     the bad entry (or the limit passed)."""
@@ -100,6 +105,14 @@ def validate_graph(nodes: Sequence[NodeSpec], edges: Sequence[EdgeSpec]) -> None
                 raise InvalidGraph(
                     f"nodes[{i}]: the {field} {text!r} contains the control character {control}", extra={"node": i}
                 )
+        invisible = format_character(node.tag)
+        if invisible is not None:
+            # ascii(): the character does not show, so the message spells the tag's code points.
+            raise InvalidGraph(
+                f"nodes[{i}]: the tag {ascii(node.tag)} contains the invisible character {invisible}; "
+                "a tag is typed and compared as it shows",
+                extra={"node": i, "tag": node.tag},
+            )
     duplicates = [tag for tag, n in Counter(node.tag for node in nodes).items() if n > 1]
     if duplicates:
         raise InvalidGraph(f"duplicate node tag {duplicates[0]!r}", extra={"tag": duplicates[0]})
@@ -117,6 +130,9 @@ def validate_graph(nodes: Sequence[NodeSpec], edges: Sequence[EdgeSpec]) -> None
             )
         forms[form] = node.tag
     tags = {node.tag for node in nodes}
+    # Each way between two places is given once: the graph keeps one link per direction (the
+    # fewest steps), so a second edge was stored and then silently ignored by routing.
+    ways: dict[tuple[str, str], int] = {}
     for i, edge in enumerate(edges):
         label = f"edges[{i}] ({edge.from_tag!r} -> {edge.to_tag!r})"
         for end in (edge.from_tag, edge.to_tag):
@@ -130,6 +146,15 @@ def validate_graph(nodes: Sequence[NodeSpec], edges: Sequence[EdgeSpec]) -> None
             raise InvalidGraph(f"{label}: steps must be at most {MAX_STEPS}, got {edge.steps}", extra={"edge": i})
         if edge.via not in VIA_VALUES:
             raise InvalidGraph(f"{label}: via must be one of {', '.join(VIA_VALUES)}", extra={"edge": i})
+        directions = [(edge.from_tag, edge.to_tag)] + ([(edge.to_tag, edge.from_tag)] if edge.bidirectional else [])
+        for way in directions:
+            j = ways.setdefault(way, i)
+            if j != i:
+                raise InvalidGraph(
+                    f"{_edge_label(j, edges[j])} and {_edge_label(i, edge)} both lead from {way[0]!r} to {way[1]!r}; "
+                    "give each way between two places once (one edge, bidirectional or not, per direction)",
+                    extra={"edges": [j, i]},
+                )
     # The rest (a blank name, x without y, ...) as the readers check it, so the two cannot disagree.
     validate_graph_spec(*graph_spec(nodes, ((edge, edge.from_tag, edge.to_tag) for edge in edges)))
 

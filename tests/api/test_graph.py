@@ -239,3 +239,26 @@ def test_steps_past_max_steps_are_a_422_naming_the_edge(app_client, admin_header
     assert refused.json()["error"] == "invalid_graph"
     assert refused.json()["detail"].startswith(f"edges[0] ('a' -> 'b'): steps must be at most {MAX_STEPS}")
     assert app_client.put(url, json=_one_edge(edge={"steps": MAX_STEPS}), headers=admin_headers).status_code == 200
+
+
+def test_a_tag_with_a_zero_width_space_is_a_422_naming_tag_and_code_point(app_client, admin_headers, building):
+    # "a\u200bb" and "ab" look and sound alike: they would be two places.
+    response = app_client.put(f"/v1/buildings/{building}/graph", json=graph("ab", "a\u200bb"), headers=admin_headers)
+    assert response.status_code == 422, response.text
+    detail = response.json()["detail"]
+    assert "'a\\u200bb'" in detail and "U+200B (ZERO WIDTH SPACE)" in detail
+    response = app_client.put(f"/v1/buildings/{building}/graph", json=graph("exit\u202e"), headers=admin_headers)
+    assert response.status_code == 422 and "U+202E (RIGHT-TO-LEFT OVERRIDE)" in response.json()["detail"]
+    assert app_client.get(f"/v1/buildings/{building}/graph", headers=admin_headers).json()["nodes"] == []
+
+
+def test_two_edges_between_the_same_places_are_a_422_naming_both(app_client, admin_headers, building):
+    # Stored silently before, and routing took the smaller count.
+    edges = [{"from": "a", "to": "b", "steps": 10}, {"from": "a", "to": "b", "steps": 12}]
+    response = app_client.put(
+        f"/v1/buildings/{building}/graph", json=graph("a", "b", edges=edges), headers=admin_headers
+    )
+    assert response.status_code == 422, response.text
+    body = response.json()
+    assert "edges[0] ('a' <-> 'b', 10 steps, walk) and edges[1] ('a' <-> 'b', 12 steps, walk)" in body["detail"]
+    assert body["edges"] == [0, 1]

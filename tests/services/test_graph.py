@@ -9,9 +9,10 @@ from app.services.graph import MAX_EDGES, MAX_NODES, MAX_STEPS, EdgeSpec, NodeSp
 
 
 def _ring(n_nodes: int, n_edges: int, steps: int = 1) -> tuple[list[NodeSpec], list[EdgeSpec]]:
-    """n_nodes places and n_edges edges around them (parallel edges once the ring is full)."""
+    """n_nodes places and n_edges edges, each pair joined once: the ring, then chords 2, 3, ...
+    places apart (fewer than n_nodes / 2 rounds)."""
     nodes = [NodeSpec(f"n{i}", f"N{i}") for i in range(n_nodes)]
-    edges = [EdgeSpec(f"n{i % n_nodes}", f"n{(i + 1) % n_nodes}", steps) for i in range(n_edges)]
+    edges = [EdgeSpec(f"n{i % n_nodes}", f"n{(i + 1 + i // n_nodes) % n_nodes}", steps) for i in range(n_edges)]
     return nodes, edges
 
 
@@ -46,3 +47,61 @@ def test_two_tags_equal_in_unicode_form_are_refused(other: str) -> None:
     assert caught.value.detail == f"nodes[2]: the tag {ascii(other)} is the tag 'f1/caf\\xe9' in another Unicode form"
     assert caught.value.extra == {"node": 2, "tag": other}
     validate_graph(nodes[:2] + [NodeSpec("f1/cafe", "Cafe west")], [])  # a plain "cafe" is another tag
+
+
+@pytest.mark.parametrize(
+    "tag, code_point",
+    [
+        ("a\u200bb", "U+200B (ZERO WIDTH SPACE)"),
+        ("exit\u202etixe", "U+202E (RIGHT-TO-LEFT OVERRIDE)"),
+        ("\ufefflift", "U+FEFF (ZERO WIDTH NO-BREAK SPACE)"),
+        ("caf\u200de", "U+200D (ZERO WIDTH JOINER)"),
+        ("f1/\u2066hall", "U+2066 (LEFT-TO-RIGHT ISOLATE)"),
+    ],
+)
+def test_a_tag_with_an_invisible_character_is_refused_naming_it(tag: str, code_point: str) -> None:
+    """``a\u200bb`` shows and sounds as ``ab``: two such tags are two places told apart by
+    luck, and U+202E shows a tag reversed. Refused as the control characters are."""
+    nodes = [NodeSpec("ab", "A"), NodeSpec(tag, "Other")]
+    with pytest.raises(InvalidGraph) as caught:
+        validate_graph(nodes, [])
+    assert caught.value.detail.startswith(
+        f"nodes[1]: the tag {ascii(tag)} contains the invisible character {code_point}"
+    )
+    assert caught.value.extra == {"node": 1, "tag": tag}
+
+
+def test_a_place_name_keeps_its_joiners() -> None:
+    # Names are text some scripts write with a zero-width joiner or non-joiner; tags are identifiers.
+    validate_graph([NodeSpec("f1/room", "\u0645\u06cc\u200c\u062e\u0648\u0627\u0647\u0645")], [])
+
+
+def _pair(*edges: EdgeSpec) -> tuple[list[NodeSpec], list[EdgeSpec]]:
+    return [NodeSpec("a", "A"), NodeSpec("b", "B"), NodeSpec("c", "C")], [EdgeSpec("b", "c", 3), *edges]
+
+
+@pytest.mark.parametrize(
+    "second, way",
+    [
+        (EdgeSpec("a", "b", 12), "'a' to 'b'"),  # the attack: 10 and 12 steps, routing took 10
+        (EdgeSpec("a", "b", 10), "'a' to 'b'"),  # the same edge twice
+        (EdgeSpec("b", "a", 10), "'b' to 'a'"),  # the way back, which the first already gives
+        (EdgeSpec("b", "a", 10, bidirectional=False), "'b' to 'a'"),
+        (EdgeSpec("a", "b", 10, via="stairs"), "'a' to 'b'"),
+    ],
+)
+def test_two_edges_for_one_way_between_two_places_are_refused_naming_both(second: EdgeSpec, way: str) -> None:
+    nodes, edges = _pair(EdgeSpec("a", "b", 10), second)
+    with pytest.raises(InvalidGraph) as caught:
+        validate_graph(nodes, edges)
+    assert caught.value.detail.startswith(
+        f"edges[1] ('a' <-> 'b', 10 steps, walk) and edges[2] ('{second.from_tag}' "
+        f"{'<->' if second.bidirectional else '->'} '{second.to_tag}', {second.steps} steps, {second.via}) "
+        f"both lead from {way}"
+    )
+    assert caught.value.extra == {"edges": [1, 2]}
+
+
+def test_one_way_edges_may_give_the_two_directions_apart() -> None:
+    # Up a ramp and down it can take different steps: two one-way edges, one per direction.
+    validate_graph(*_pair(EdgeSpec("a", "b", 10, bidirectional=False), EdgeSpec("b", "a", 14, bidirectional=False)))
