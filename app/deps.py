@@ -111,7 +111,11 @@ class _Bearer(HTTPBearer):
         return None if token is None else HTTPAuthorizationCredentials(scheme="Bearer", credentials=token)
 
 
-_bearer = _Bearer(auto_error=False, description="WAYFINDER_ADMIN_TOKEN (admin routes) or WAYFINDER_CLIENT_TOKEN")
+_bearer = _Bearer(
+    auto_error=False,
+    scheme_name="HTTPBearer",  # the OpenAPI security scheme's name, which generated clients use
+    description="WAYFINDER_ADMIN_TOKEN (admin routes) or WAYFINDER_CLIENT_TOKEN",
+)
 
 Credentials = Annotated[HTTPAuthorizationCredentials | None, Depends(_bearer)]
 
