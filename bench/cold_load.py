@@ -13,10 +13,10 @@ transaction and rolls it back: nothing is committed.
 
 ``--copy-from URL`` first copies the building from another database through the
 archive export and import (the import recomputes the match codes), for example from
-the SQLite file ``bench/ingest_train.py --keep`` trained into a throwaway PostgreSQL.
+the SQLite file ``python -m bench.ingest_train --keep`` trained into a throwaway PostgreSQL.
 
-    python bench/cold_load.py --database-url sqlite:////tmp/bench.db [--building 1]
-        [--repeat 5] [--format 1|2] [--copy-from URL --copy-building 1]
+    python -m bench.cold_load --database-url sqlite:////tmp/bench.db [--building 1]
+        [--repeat 5] [--format 1|2] [--copy-from URL --copy-building 1] [--json PATH]
 """
 
 from __future__ import annotations
@@ -29,9 +29,8 @@ import statistics
 import subprocess
 import sys
 import time
-from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
+from bench.common import ROOT, add_json_argument, write_json
 
 
 def rss_mb() -> float:
@@ -140,6 +139,7 @@ def main() -> int:
     parser.add_argument("--copy-from", help="database URL to copy the building from first")
     parser.add_argument("--copy-building", type=int, default=1)
     parser.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
+    add_json_argument(parser)
     args = parser.parse_args()
     if args.child:
         print(json.dumps(child(args.database_url, args.building, args.blob_format)))
@@ -152,7 +152,8 @@ def main() -> int:
         out = subprocess.run(
             [
                 sys.executable,
-                __file__,
+                "-m",
+                "bench.cold_load",
                 "--child",
                 "--database-url",
                 args.database_url,
@@ -182,6 +183,25 @@ def main() -> int:
         f"RSS MB held by the loaded building: median {statistics.median(r['rss_kept_mb'] for r in runs):.0f} "
         f"(growth at the end of the load, with the blob still read: "
         f"{statistics.median(r['rss_peak_growth_mb'] for r in runs):.0f}); its arrays: {first['arrays_mb']:.0f}"
+    )
+    write_json(
+        args.json,
+        "cold_load",
+        {
+            "building": building,
+            "format": args.blob_format,
+            **{
+                k: first[k]
+                for k in ("images", "descriptors", "vocabulary", "version", "fabmap", "blob_mb", "arrays_mb")
+            },
+            "load_first_s": seconds[0],
+            "load_median_s": statistics.median(seconds),
+            "load_min_s": min(seconds),
+            "load_max_s": max(seconds),
+            "rss_kept_median_mb": statistics.median(r["rss_kept_mb"] for r in runs),
+            "rss_peak_growth_median_mb": statistics.median(r["rss_peak_growth_mb"] for r in runs),
+            "runs": runs,
+        },
     )
     return 0
 

@@ -8,34 +8,32 @@ phone waits meanwhile, and how long the report takes:
 3. the report again, with one client sending localize requests back to back until the
    report is done: those requests' p50, p95 and max, and the report's seconds.
 
-Starts a server on ``--db`` as ``bench/latency.py`` does (importing and training
+Starts a server on ``--db`` as ``bench.latency`` does (importing and training
 ie-tower-dev when that file has no trained building of that name), or targets ``--url``.
 Prints a table; never asserts timings. Loopback only.
 
-    python bench/coverage_contention.py [--db PATH] [--port 8766] [--per-place 20]
+    python -m bench.coverage_contention [--db PATH] [--port 8766] [--per-place 20] [--json PATH]
 """
 
 from __future__ import annotations
 
 import argparse
-import sys
 import threading
 import time
-from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from latency import (  # noqa: E402
+from bench.common import (
+    add_json_argument,
     add_server_arguments,
     building_id_of,
     fmt,
     open_server,
     pct,
+    query_payloads,
     stop_server,
-    timed_requests,
+    table,
+    write_json,
 )
-from load import query_payloads, table  # noqa: E402
+from bench.latency import timed_requests
 
 
 def coverage_seconds(url: str, building_id: int, headers: dict[str, str], per_place: int) -> tuple[float, str]:
@@ -77,6 +75,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--per-place", type=int, default=20, help="the report's per_place (default 20)")
     parser.add_argument("--requests", type=int, default=40, help="localize requests alone (default 40)")
     parser.add_argument("--tests", default=None, help="tests form field (default: every test that applies)")
+    add_json_argument(parser)
     args = parser.parse_args(argv)
 
     url, headers, server = open_server(args)
@@ -99,6 +98,27 @@ def main(argv: list[str] | None = None) -> int:
             ["coverage beside one client", f"{report_during:.1f} s", status_during],
         ]
         print(table(rows, ["measure", "value", "note"]))
+        write_json(
+            args.json,
+            "coverage_contention",
+            {
+                "building": building_id,
+                "per_place": args.per_place,
+                "localize_alone_p50_ms": pct(alone, 50),
+                "localize_alone_p95_ms": pct(alone, 95),
+                "localize_alone_ok": len(alone),
+                "localize_alone_errors": alone_errors,
+                "coverage_alone_s": report_alone,
+                "coverage_alone_status": status_alone,
+                "localize_during_coverage_p50_ms": pct(during, 50),
+                "localize_during_coverage_p95_ms": pct(during, 95),
+                "localize_during_coverage_max_ms": max(during) if during else None,
+                "localize_during_coverage_ok": len(during),
+                "localize_during_coverage_errors": during_errors,
+                "coverage_beside_one_client_s": report_during,
+                "coverage_beside_one_client_status": status_during,
+            },
+        )
     finally:
         stop_server(server)
     return 0

@@ -1,6 +1,6 @@
 """Fuzz the live server with schemathesis: no request may get a server error (5xx).
 
-    python bench/fuzz.py [--max-examples 80] [--seed 6] [--max-time 1200] [--out fuzz-report]
+    python -m bench.fuzz [--max-examples 80] [--seed 6] [--max-time 1200] [--out fuzz-report] [--json PATH]
 
 Starts ``wayfinder serve`` on a free port of 127.0.0.1 with a temporary SQLite file (serve
 migrates it) and a fresh admin token, seeds it over HTTP with a small trained building made of
@@ -10,7 +10,7 @@ operation is covered; ``--max-examples`` is per operation and per phase, so the 
 over 1000 requests at the default. Prints the number of requests (cases) sent and the server
 errors and check failures, and exits non-zero on any server error, failed check or hang.
 
-This file is also the schemathesis hooks module of that run (``SCHEMATHESIS_HOOKS=fuzz``): the
+This module is also the schemathesis hooks module of that run (``SCHEMATHESIS_HOOKS=bench.fuzz``): the
 hooks below swap some generated path parameters for the seeded ids, and some uploaded file
 contents for a real JPEG, because random integers and random bytes almost never reach past the
 404 of an unknown building or the 422 of an undecodable image.
@@ -30,7 +30,9 @@ import time
 from pathlib import Path
 from typing import Any
 
-ROOT = Path(__file__).resolve().parents[1]
+from bench.common import ROOT, add_json_argument, stop_server, wait_healthy, wayfinder, write_json
+
+HOOKS_MODULE = "bench.fuzz"
 IDS_ENV = "WAYFINDER_FUZZ_IDS"  # JSON written by the seeding step, read by the hooks
 
 
@@ -41,7 +43,6 @@ def _register_hooks() -> None:
     import schemathesis
     from hypothesis import strategies as st
 
-    sys.path.insert(0, str(ROOT))
     from tests.utils.openapi import files_as_files
 
     seeded: dict[str, Any] = json.loads(os.environ[IDS_ENV])
@@ -109,16 +110,11 @@ def _register_hooks() -> None:
             params["building_id"] = seeded["spare_building"]
 
 
-if os.environ.get(IDS_ENV) and os.environ.get("SCHEMATHESIS_HOOKS") == "fuzz":
+if os.environ.get(IDS_ENV) and os.environ.get("SCHEMATHESIS_HOOKS") == HOOKS_MODULE:
     _register_hooks()
 
 
 # ---------------------------------------------------------------- the run (in this process)
-
-
-def _wayfinder() -> list[str]:
-    script = Path(sys.executable).with_name("wayfinder")
-    return [str(script)] if script.exists() else [sys.executable, "-m", "app.cli"]
 
 
 def _st() -> list[str]:
@@ -131,7 +127,6 @@ def seed(url: str, token: str, workdir: Path) -> dict[str, Any]:
     outside its index, and a spare empty building; returns the ids for the hooks."""
     import httpx
 
-    sys.path.insert(0, str(ROOT))
     from tests.utils import scenes
 
     headers = {"Authorization": f"Bearer {token}"}
@@ -226,11 +221,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--out", type=Path, default=Path("fuzz-report"), help="folder for the HAR, the JSON report and the server log"
     )
+    add_json_argument(parser)
     args = parser.parse_args(argv)
-    # Here, not at the top: `st` imports this file as its hooks module too.
-    sys.path[:0] = [str(ROOT), str(ROOT / "bench")]
-    from load import wait_healthy
-
+    # Here, not at the top: `st` imports this module as its hooks module too.
     from tests.utils.live import free_port
 
     args.out.mkdir(parents=True, exist_ok=True)
@@ -249,7 +242,7 @@ def main(argv: list[str] | None = None) -> int:
     started = time.monotonic()
     with server_log.open("wb") as log:
         server = subprocess.Popen(
-            [*_wayfinder(), "serve", "--host", "127.0.0.1", "--port", str(port)],
+            [*wayfinder(), "serve", "--host", "127.0.0.1", "--port", str(port)],
             env=env,
             stdout=log,
             stderr=subprocess.STDOUT,
@@ -292,9 +285,9 @@ def main(argv: list[str] | None = None) -> int:
             ]
             st_env = {
                 **env,
-                "SCHEMATHESIS_HOOKS": "fuzz",
+                "SCHEMATHESIS_HOOKS": HOOKS_MODULE,
                 IDS_ENV: json.dumps(ids),
-                "PYTHONPATH": os.pathsep.join([str(Path(__file__).resolve().parent), str(ROOT)]),
+                "PYTHONPATH": str(ROOT),
             }
             fuzz_started = time.monotonic()
             try:
@@ -314,18 +307,33 @@ def main(argv: list[str] | None = None) -> int:
                 return 3
             cases, errors = summarise_har(har)
         finally:
-            server.terminate()
-            try:
-                server.wait(timeout=20)
-            except subprocess.TimeoutExpired:
-                server.kill()
+            stop_server(server)
             shutil.rmtree(workdir, ignore_errors=True)
     for entry in errors[:20]:
         print(f"  5xx: {entry['request']['method']} {entry['request']['url']} -> {entry['response']['status']}")
+    total_s = time.monotonic() - started
+    write_json(
+        args.json,
+        "fuzz",
+        {
+            "cases": cases,
+            "server_errors": len(errors),
+            "server_error_requests": [
+                {"method": e["request"]["method"], "url": e["request"]["url"], "status": e["response"]["status"]}
+                for e in errors
+            ],
+            "schemathesis_exit": run.returncode,
+            "fuzzing_s": fuzz_seconds,
+            "total_s": total_s,
+            "max_examples": args.max_examples,
+            "seed": args.seed,
+            "reports": str(args.out),
+        },
+    )
     print(
         f"cases: {cases} requests; server errors (5xx): {len(errors)}; schemathesis exit: {run.returncode} "
         f"({'check failures' if run.returncode else 'no check failures'}); fuzzing {fuzz_seconds:.0f}s, "
-        f"total {time.monotonic() - started:.0f}s; reports in {args.out}"
+        f"total {total_s:.0f}s; reports in {args.out}"
     )
     if errors:
         return 1

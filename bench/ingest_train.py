@@ -5,7 +5,7 @@ Imports the whole manifest into a fresh SQLite file with the CLI's local mode
 ingest throughput (images/s), training time, peak RSS, and stored bytes per image
 (original bytes and features separately). Not a pass/fail test.
 
-    python bench/ingest_train.py [--dataset DIR] [--keep DB_PATH] [--reuse DB_PATH]
+    python -m bench.ingest_train [--dataset DIR] [--keep DB_PATH] [--reuse DB_PATH] [--json PATH]
 """
 
 from __future__ import annotations
@@ -18,6 +18,8 @@ import tempfile
 import time
 from pathlib import Path
 
+from bench.common import DATASET, add_json_argument, write_json
+
 
 def peak_rss_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # Linux reports KiB
@@ -25,14 +27,13 @@ def peak_rss_mb() -> float:
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument(
-        "--dataset", type=Path, default=Path(__file__).resolve().parents[2] / "shared" / "datasets" / "ie-tower-dev"
-    )
+    parser.add_argument("--dataset", type=Path, default=DATASET)
     parser.add_argument("--keep", type=Path, help="write the database here instead of a temporary file")
     parser.add_argument("--batch", type=int, default=16)
     parser.add_argument(
         "--reuse", type=Path, help="skip the import: train again on this database (written by an earlier --keep run)"
     )
+    add_json_argument(parser)
     args = parser.parse_args()
 
     workdir = Path(tempfile.mkdtemp(prefix="wayfinder-bench-"))
@@ -112,6 +113,34 @@ def main() -> int:
     print(
         f"index blob {index_bytes:,} bytes ({index_bytes / n:,.0f}/image); vocabulary {vocab_bytes:,} bytes; "
         f"database files {db_bytes:,} bytes ({db_bytes / n:,.0f}/image)"
+    )
+    write_json(
+        args.json,
+        "ingest_train",
+        {
+            "dataset": str(args.dataset),
+            "manifest_rows": len(rows),
+            "images": n,
+            "mean_width": width,
+            "mean_height": height,
+            "feature_long_side": settings.feature_long_side,
+            "ingest_s": ingest_s,
+            "ingest_images_per_s": n / ingest_s if ingest_s else None,
+            "batch": args.batch,
+            "train_s": train_s,
+            "vocabulary_size": result.vocabulary_size,
+            "descriptors": result.n_descriptors,
+            "peak_rss_after_ingest_mb": rss_after_ingest,
+            "peak_rss_after_train_mb": rss_after_train,
+            "original_bytes_per_image": original / n,
+            "feature_bytes_per_image": (kp + desc) / n,
+            "keypoint_bytes_per_image": kp / n,
+            "descriptor_bytes_per_image": desc / n,
+            "keypoints_per_image": n_kp / n,
+            "index_blob_bytes": index_bytes,
+            "vocabulary_bytes": vocab_bytes,
+            "database_bytes": db_bytes,
+        },
     )
     return 0
 

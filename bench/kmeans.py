@@ -18,8 +18,8 @@ Prints, never asserts:
   one search per query image of ``--per-image`` descriptors, at k=5000 and k;
   HNSW build time, ms per image, and agreement with exact assignment.
 
-    python bench/kmeans.py [--cache /tmp/research/ie-tower-dev_upright.pkl] [--n 1000000]
-        [--k 10000] [--skip-baseline] [--old-loop] [--threads T]
+    python -m bench.kmeans [--cache /tmp/research/ie-tower-dev_upright.pkl] [--n 1000000]
+        [--k 10000] [--skip-baseline] [--old-loop] [--threads T] [--json PATH]
 """
 
 from __future__ import annotations
@@ -27,16 +27,14 @@ from __future__ import annotations
 import argparse
 import os
 import pickle
-import sys
 import time
 from pathlib import Path
 
 import faiss
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from app.vision import features, vocabulary  # noqa: E402
+from app.vision import features, vocabulary
+from bench.common import add_json_argument, write_json
 
 
 def load() -> str:
@@ -89,8 +87,10 @@ def old_loop_train(x: np.ndarray, k: int, iterations: int, per_centroid: int, se
     return time.perf_counter() - started
 
 
-def quantization(centroids: np.ndarray, queries: np.ndarray, per_image: int, ef_values: list[int]) -> None:
+def quantization(centroids: np.ndarray, queries: np.ndarray, per_image: int, ef_values: list[int]) -> list[dict]:
+    """Prints, and returns as rows, exact and HNSW assignment speed at each efSearch."""
     k = centroids.shape[0]
+    rows: list[dict] = []
     batches = [queries[i : i + per_image] for i in range(0, queries.shape[0], per_image)]
     exact = vocabulary.Quantizer(centroids)
     exact.assign(batches[0])  # warm-up
@@ -101,6 +101,14 @@ def quantization(centroids: np.ndarray, queries: np.ndarray, per_image: int, ef_
         f"  k={k:5d} exact: {queries.shape[0] / dt:9.0f} desc/s, {dt / len(batches) * 1000:6.1f} ms/image "
         f"({per_image} desc)",
         flush=True,
+    )
+    rows.append(
+        {
+            "k": k,
+            "search": "exact",
+            "descriptors_per_s": queries.shape[0] / dt,
+            "ms_per_image": dt / len(batches) * 1000,
+        }
     )
     started = time.perf_counter()
     hnsw = vocabulary.Quantizer(centroids, hnsw=True)
@@ -117,6 +125,17 @@ def quantization(centroids: np.ndarray, queries: np.ndarray, per_image: int, ef_
             f" (build {build:.1f}s)",
             flush=True,
         )
+        rows.append(
+            {
+                "k": k,
+                "search": f"hnsw_ef{ef}",
+                "descriptors_per_s": queries.shape[0] / dt,
+                "ms_per_image": dt / len(batches) * 1000,
+                "agreement_with_exact": float(np.mean(words == truth)),
+                "hnsw_build_s": build,
+            }
+        )
+    return rows
 
 
 def main() -> int:
@@ -133,6 +152,7 @@ def main() -> int:
     parser.add_argument("--queries", type=int, default=50_000)
     parser.add_argument("--ef", type=int, nargs="+", default=[32, 64, 128])
     parser.add_argument("--threads", type=int, help="faiss OpenMP threads (default: faiss's, one per core)")
+    add_json_argument(parser)
     args = parser.parse_args()
 
     if args.threads:
@@ -161,6 +181,16 @@ def main() -> int:
         f"(iterations: {', '.join(f'{t:.1f}' for t in per_iteration)} s); {load()}",
         flush=True,
     )
+    figures: dict = {
+        "descriptors": source,
+        "rows": int(x.shape[0]),
+        "faiss_threads": faiss.omp_get_max_threads(),
+        "config": config.to_dict(),
+        "sample_rows": sample,
+        "train_s": total,
+        "train_cpu_s": cpu,
+        "iteration_s": [float(t) for t in per_iteration],
+    }
 
     if args.old_loop:
         old = old_loop_train(x, args.k, 10, 64, config.seed)
@@ -168,13 +198,15 @@ def main() -> int:
             f"previous implementation (faiss niter=1 per call, 10 iterations, 64 per word): {old:.1f}s; {load()}",
             flush=True,
         )
+        figures["old_loop_train_s"] = old
     if not args.skip_baseline:
         started = time.perf_counter()
         baseline = faiss.Kmeans(x.shape[1], args.k, niter=20, seed=config.seed, max_points_per_centroid=256)
         baseline.train(x)
+        figures["baseline_train_s"] = time.perf_counter() - started
         print(
             f"baseline full faiss k-means (20 iterations, {min(x.shape[0], args.k * 256)} rows): "
-            f"{time.perf_counter() - started:.1f}s; {load()}",
+            f"{figures['baseline_train_s']:.1f}s; {load()}",
             flush=True,
         )
 
@@ -182,16 +214,19 @@ def main() -> int:
         queries = x[rng.choice(x.shape[0], min(args.queries, x.shape[0]), replace=False)]
         print(f"quantization of {queries.shape[0]} descriptors, one search per image:", flush=True)
         small, _, _, _ = timed_train(x, vocabulary.VocabularyConfig(size=5000, **overrides))
-        for c in (small, centroids):
-            quantization(c, queries, args.per_image, args.ef)
+        figures["quantization"] = [
+            row for c in (small, centroids) for row in quantization(c, queries, args.per_image, args.ef)
+        ]
         started = time.perf_counter()
         vocabulary.Quantizer(centroids).assign(x)
         dt = time.perf_counter() - started
+        figures["assign_all_rows_s"] = dt
         print(
             f"  k={args.k} exact, all {x.shape[0]} rows in one call (training's word assignment): "
             f"{dt:.1f}s, {x.shape[0] / dt:.0f} desc/s; {load()}",
             flush=True,
         )
+    write_json(args.json, "kmeans", figures)
     return 0
 
 

@@ -18,7 +18,8 @@ answers' ``timings_ms`` (decode, features, rank, homography, ...).
 
 Prints a table beside the targets; never asserts timings. Loopback only.
 
-    python bench/latency.py [--url URL --token T --building ID] [--db PATH] [--port 8765] [--map-split gallery]
+    python -m bench.latency [--url URL --token T --building ID] [--db PATH] [--port 8765] [--map-split gallery]
+        [--json PATH]
 
 The issue's index holds all 1528 images, so each query frame is also in the map and
 verifies strongly. ``--map-split gallery`` maps only the gallery rows (1262), so the
@@ -30,162 +31,29 @@ from __future__ import annotations
 import argparse
 import itertools
 import os
-import secrets
-import socket
-import sqlite3
-import subprocess
 import sys
 import threading
 import time
 from collections.abc import Callable
-from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from load import (  # noqa: E402
-    check_loopback,
+from bench.common import (
+    add_json_argument,
+    add_server_arguments,
+    building_id_of,
     cpu_seconds,
     find_server_pid,
+    fmt,
     memory_mb,
+    open_server,
+    pct,
     query_payloads,
-    run_load,
+    stop_server,
     table,
-    wait_healthy,
+    write_json,
 )
-
-DATASET = Path(__file__).resolve().parents[1].parent / "shared" / "datasets" / "ie-tower-dev"
-NAME = "ie-tower-dev"
-
-
-def _wayfinder() -> list[str]:
-    script = Path(sys.executable).with_name("wayfinder")
-    return [str(script)] if script.exists() else [sys.executable, "-m", "app.cli"]
-
-
-def trained_building(db: Path, name: str) -> bool:
-    if not db.exists():
-        return False
-    try:
-        with sqlite3.connect(db) as connection:
-            row = connection.execute("SELECT serving_index_id FROM buildings WHERE name = ?", (name,)).fetchone()
-    except sqlite3.Error:
-        return False
-    return row is not None and row[0] is not None
-
-
-def split_manifest(dataset: Path, split: str, out: Path) -> Path:
-    """A copy of the dataset's manifest with only the rows of ``split``, its image paths
-    made absolute so that it can live at ``out``."""
-    import csv
-
-    with open(dataset / "manifest.csv", newline="") as source:
-        reader = csv.DictReader(source)
-        rows = [row for row in reader if row.get("split") == split]
-        fields = reader.fieldnames or []
-    if not rows:
-        raise SystemExit(f"{dataset / 'manifest.csv'} has no rows with split={split}")
-    with open(out, "w", newline="") as target:
-        writer = csv.DictWriter(target, fieldnames=fields)
-        writer.writeheader()
-        for row in rows:
-            writer.writerow({**row, "path": str((dataset / row["path"]).resolve())})
-    return out
-
-
-def start_server(
-    db: Path, port: int, dataset: Path, name: str, token: str, map_split: str | None = None
-) -> subprocess.Popen:
-    env = {**os.environ, "WAYFINDER_DATABASE_URL": f"sqlite:///{db}", "WAYFINDER_ADMIN_TOKEN": token}
-    env.pop("WAYFINDER_CLIENT_TOKEN", None)
-    if not trained_building(db, name):
-        db.parent.mkdir(parents=True, exist_ok=True)
-        manifest, outside = dataset / "manifest.csv", []
-        if map_split:  # its rows name the dataset's images by absolute path
-            manifest, outside = split_manifest(dataset, map_split, db.with_suffix(".manifest.csv")), ["--allow-outside"]
-        print(f"importing and training {manifest} into {db} (a few minutes) ...", file=sys.stderr)
-        subprocess.run(
-            [*_wayfinder(), "import", name, str(manifest), "--graph", str(dataset / "graph.json"), "--train", *outside],
-            env=env,
-            check=True,
-        )
-    check_port_free(port)
-    log = open(db.with_suffix(".server.log"), "ab")  # noqa: SIM115 - lives as long as the server
-    server = subprocess.Popen(
-        [*_wayfinder(), "serve", "--host", "127.0.0.1", "--port", str(port)],
-        env=env,
-        stdout=log,
-        stderr=subprocess.STDOUT,
-    )
-    try:
-        wait_healthy(f"http://127.0.0.1:{port}", server, timeout_s=120.0)
-    except BaseException:
-        stop_server(server)
-        raise
-    return server
-
-
-def check_port_free(port: int) -> None:
-    """Stop unless nothing listens on 127.0.0.1:``port``. Another server there (a bench
-    left running) would answer ``/health`` before ours fails to bind, and the bench would
-    measure that one, with a token it does not know."""
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as probe:
-        probe.settimeout(1.0)
-        if probe.connect_ex(("127.0.0.1", port)) == 0:
-            raise SystemExit(f"something already listens on 127.0.0.1:{port}; stop it or pass --port")
-
-
-def add_server_arguments(parser: argparse.ArgumentParser, port: int) -> None:
-    """The options that say which server to measure: ``--url`` (with ``--token``), or a
-    server started on ``--db`` at ``--port``; the building by ``--building`` or ``--name``."""
-    parser.add_argument("--url", help="a running server (default: start one on --db)")
-    parser.add_argument("--token", default=os.environ.get("WAYFINDER_ADMIN_TOKEN"), help="admin token for --url")
-    parser.add_argument("--building", type=int, help="building id (default: the one named --name)")
-    parser.add_argument("--name", default=NAME, help=f"building name (default {NAME})")
-    parser.add_argument("--dataset", type=Path, default=DATASET)
-    parser.add_argument(
-        "--db",
-        type=Path,
-        default=Path("/tmp/wayfinder-bench/latency.db"),
-        help="SQLite file of the started server (imported and trained when needed)",
-    )
-    parser.add_argument("--port", type=int, default=port)
-
-
-def open_server(
-    args: argparse.Namespace, map_split: str | None = None
-) -> tuple[str, dict[str, str], subprocess.Popen | None]:
-    """``(url, headers, started server or None)`` for ``add_server_arguments``'s options."""
-    if args.url:
-        url = args.url.rstrip("/")
-        check_loopback(url)
-        token = args.token
-        server = None
-    else:
-        token = args.token or secrets.token_urlsafe(24)
-        url = f"http://127.0.0.1:{args.port}"
-        server = start_server(args.db.resolve(), args.port, args.dataset, args.name, token, map_split)
-    return url, ({"Authorization": f"Bearer {token}"} if token else {}), server
-
-
-def stop_server(server: subprocess.Popen | None) -> None:
-    if server is not None:
-        server.terminate()
-        try:
-            server.wait(timeout=20)
-        except subprocess.TimeoutExpired:
-            server.kill()
-
-
-def building_id_of(url: str, headers: dict[str, str], name: str) -> int:
-    import httpx
-
-    for building in httpx.get(f"{url}/v1/buildings", headers=headers, timeout=30).json()["buildings"]:
-        if building["name"] == name:
-            return int(building["id"])
-    raise SystemExit(f"no building named {name!r} on {url}; pass --building")
+from bench.load import run_load
 
 
 def upscaled(payload: bytes, size: tuple[int, int] = (4032, 3024), quality: int = 90) -> bytes:
@@ -296,16 +164,6 @@ def ratio_ceiling(cores: int, one_client_rps: float, four_cpu_ms: float | None) 
     return cores * 1000 / four_cpu_ms / one_client_rps
 
 
-def pct(values: list[float], q: float) -> float | None:
-    return float(np.percentile(values, q)) if values else None
-
-
-def fmt(value: float | None, unit: str = "ms") -> str:
-    if value is None:
-        return "-"
-    return f"{value:.0f} ms" if unit == "ms" else f"{value:.2f}{unit}"
-
-
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     add_server_arguments(parser, port=8765)
@@ -318,6 +176,7 @@ def main(argv: list[str] | None = None) -> int:
         "the query frames are then new photos, as in the evaluation's stride split; "
         "default: every image, as the localization issue's speed targets say)",
     )
+    add_json_argument(parser)
     args = parser.parse_args(argv)
 
     url, headers, server = open_server(args, args.map_split)
@@ -403,6 +262,46 @@ def main(argv: list[str] | None = None) -> int:
                 ],
                 ["stage", "p50", "p95", "answers"],
             )
+        )
+        write_json(
+            args.json,
+            "latency",
+            {
+                "building": building_id,
+                "frame_size": size,
+                "single_p50_ms": p50,
+                "single_p95_ms": pct(single, 95),
+                "single_ok": len(single),
+                "single_errors": single_errors,
+                "large_4032x3024_p50_ms": pct(large, 50),
+                "large_errors": large_errors,
+                "sequence_3_p50_ms": pct(seq, 50),
+                "sequence_errors": seq_errors,
+                "sequence_over_single_p50": pct(seq, 50) / p50 if seq and p50 else None,
+                "one_client_requests_per_s": one_client_rps,
+                "four_clients_requests_per_s": four.throughput,
+                "four_over_one_client": four.throughput / one_client_rps if one_client_rps else None,
+                "four_over_one_client_ceiling": ratio_ceiling(cores, one_client_rps, four_cpu),
+                "four_clients_requests": four.requests,
+                "four_clients_errors": four.errors,
+                "server_cpu_per_request_one_client_ms": one_client_cpu,
+                "server_cpu_per_request_four_clients_ms": four_cpu,
+                "health_max_ms_3_in_flight": max(health) if health else None,
+                "health_p95_ms_3_in_flight": pct(health, 95),
+                "server_vmhwm_mb": memory.get("VmHWM"),
+                "stages_ms": {
+                    stage: {"p50": pct(ms, 50), "p95": pct(ms, 95), "answers": len(ms)} for stage, ms in stages.items()
+                },
+                "targets": {
+                    "single_p50_ms": 80,
+                    "single_p95_ms": 150,
+                    "large_4032x3024_p50_ms": 150,
+                    "sequence_over_single_p50": 2.5,
+                    "four_over_one_client": 1.6,
+                    "four_clients_errors": 0,
+                    "health_max_ms_3_in_flight": 50,
+                },
+            },
         )
     finally:
         stop_server(server)

@@ -14,15 +14,14 @@ that the memory growth reported is that of a warm server (the first requests of 
 process fill caches, thread arenas and BLAS buffers). Loopback servers only. Not
 a pass/fail test.
 
-    python bench/load.py --url http://127.0.0.1:8000 --manifest ../shared/datasets/ie-tower-dev/manifest.csv \\
-        --clients 1,4,8 --duration 30 [--token T] [--building ID] [--sequence N] [--server-pid PID]
+    python -m bench.load --url http://127.0.0.1:8000 --manifest ../shared/datasets/ie-tower-dev/manifest.csv \\
+        --clients 1,4,8 --duration 30 [--token T] [--building ID] [--sequence N] [--server-pid PID] [--json PATH]
 """
 
 from __future__ import annotations
 
 import argparse
 import os
-import subprocess
 import sys
 import threading
 import time
@@ -32,75 +31,22 @@ from urllib.parse import urlparse
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from bench.common import (
+    add_json_argument,
+    check_loopback,
+    find_server_pid,
+    memory_mb,
+    query_payloads,
+    table,
+    wait_healthy,
+    write_json,
+)
 
-LOOPBACK = {"127.0.0.1", "localhost", "::1", "[::1]"}
-MAX_PHOTOS = 200  # photos held in memory
 MAX_DURATION_S = 600.0
 MAX_CLIENTS = 32
 
 
-# ---------------------------------------------------------------- server process and memory
-
-
-def _listening_inodes(port: int) -> set[str]:
-    inodes: set[str] = set()
-    for table in ("/proc/net/tcp", "/proc/net/tcp6"):
-        try:
-            lines = Path(table).read_text().splitlines()[1:]
-        except OSError:
-            continue
-        for line in lines:
-            parts = line.split()
-            if len(parts) > 9 and parts[3] == "0A" and int(parts[1].rsplit(":", 1)[1], 16) == port:
-                inodes.add(parts[9])
-    return inodes
-
-
-def find_server_pid(port: int) -> int | None:
-    """The pid of the process listening on ``port`` (needs to be able to read its /proc/<pid>/fd)."""
-    inodes = _listening_inodes(port)
-    if not inodes:
-        return None
-    targets = {f"socket:[{inode}]" for inode in inodes}
-    for entry in Path("/proc").iterdir():
-        if not entry.name.isdigit():
-            continue
-        try:
-            for fd in (entry / "fd").iterdir():
-                if os.readlink(fd) in targets:
-                    return int(entry.name)
-        except OSError:
-            continue
-    return None
-
-
-def memory_mb(pid: int | None) -> dict[str, float]:
-    """``{"VmRSS": MB, "VmHWM": MB}`` of ``pid`` (empty when unreadable)."""
-    if pid is None:
-        return {}
-    try:
-        text = Path(f"/proc/{pid}/status").read_text()
-    except OSError:
-        return {}
-    out = {}
-    for line in text.splitlines():
-        key, _, value = line.partition(":")
-        if key in ("VmRSS", "VmHWM"):
-            out[key] = int(value.split()[0]) / 1024.0
-    return out
-
-
-def cpu_seconds(pid: int | None) -> float | None:
-    """User plus system CPU time ``pid`` has used so far, in s (None when unreadable)."""
-    if pid is None:
-        return None
-    try:
-        # The command name in field 2 may hold spaces; the counters follow its ")".
-        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-    except (OSError, IndexError):
-        return None
-    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+# ---------------------------------------------------------------- server memory
 
 
 class MemoryWatch:
@@ -124,38 +70,6 @@ class MemoryWatch:
         self._stop.set()
         self._thread.join()
         self.peak = max(self.peak, memory_mb(self.pid).get("VmRSS", 0.0))
-
-
-# ---------------------------------------------------------------- photos
-
-
-def query_payloads(manifest: Path, sequence: int = 1, limit: int = MAX_PHOTOS) -> list[list[tuple[str, bytes]]]:
-    """Requests' files: ``[(name, bytes), ...]`` current first, from the query rows."""
-    from app.evaluation.manifest import read_manifest
-    from app.evaluation.protocols import stride_split
-
-    rows = read_manifest(manifest)
-    try:
-        questions = stride_split(rows, sequence=sequence).questions
-    except ValueError:  # no walk/frame columns: consecutive query rows stand in for a walk
-        queries = [row for row in rows if row.split == "query"]
-        questions = [_single(row) for row in queries]
-        questions = [type(q)([*reversed(queries[max(0, i - sequence + 1) : i + 1])]) for i, q in enumerate(questions)]
-    if not questions:  # a manifest without a split: every row is a question
-        questions = [_single(row) for row in rows]
-    if sequence > 1:
-        full = [q for q in questions if len(q.rows) == sequence]
-        questions = full or questions
-    step = max(1, len(questions) // limit)
-    chosen = questions[::step][:limit]
-    cache: dict[Path, bytes] = {}
-    return [[(row.path.name, cache.setdefault(row.path, row.path.read_bytes())) for row in q.rows] for q in chosen]
-
-
-def _single(row):
-    from app.evaluation.protocols import Question
-
-    return Question([row])
 
 
 # ---------------------------------------------------------------- load
@@ -191,12 +105,6 @@ class Run:
     @property
     def throughput(self) -> float:
         return len(self.latencies_ms) / self.seconds if self.seconds > 0 else 0.0
-
-
-def check_loopback(url: str) -> None:
-    host = urlparse(url).hostname or ""
-    if host not in LOOPBACK and not host.startswith("127."):
-        raise SystemExit(f"refusing {url}: this benchmark only targets a server on this machine (loopback)")
 
 
 def run_load(
@@ -270,16 +178,6 @@ def run_load(
     return run
 
 
-def wait_healthy(url: str, server: subprocess.Popen | None = None, timeout_s: float = 60.0) -> None:
-    """Wait until ``/health`` answers 200 (a server that is still loading its indexes);
-    give up at once if ``server``, the process serving ``url``, has exited."""
-    from tests.utils.health import wait_for_health
-
-    failure = wait_for_health(url, server, timeout_s, interval_s=0.5, request_timeout_s=2.0)
-    if failure is not None:
-        raise SystemExit(failure)
-
-
 def pick_building(url: str, headers: dict[str, str]) -> int:
     """The first building whose index is ready (needs the admin token)."""
     import httpx
@@ -291,13 +189,6 @@ def pick_building(url: str, headers: dict[str, str]) -> int:
         if (building.get("index") or {}).get("state") == "ready":
             return int(building["id"])
     raise SystemExit("no trained building on the server; pass --building")
-
-
-def table(rows: list[list[str]], header: list[str]) -> str:
-    widths = [max(len(str(x)) for x in column) for column in zip(header, *rows, strict=True)]
-    lines = ["  ".join(h.rjust(w) for h, w in zip(header, widths, strict=True))]
-    lines += ["  ".join(str(x).rjust(w) for x, w in zip(row, widths, strict=True)) for row in rows]
-    return "\n".join(lines)
 
 
 def _ms(value: float | None) -> str:
@@ -327,6 +218,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--warmup", type=float, default=15.0, help="seconds of discarded load before each client count (default 15)"
     )
+    add_json_argument(parser)
     args = parser.parse_args(argv)
 
     url = args.url.rstrip("/")
@@ -406,6 +298,38 @@ def main(argv: list[str] | None = None) -> int:
                 "VmHWM MB",
             ],
         )
+    )
+    write_json(
+        args.json,
+        "load",
+        {
+            "building": building_id,
+            "photos_per_request": args.sequence,
+            "seconds_per_client_count": duration,
+            "server_pid": pid,
+            "runs": [
+                {
+                    "clients": r.clients,
+                    "requests": r.requests,
+                    "answered": len(r.latencies_ms),
+                    "requests_per_s": r.throughput,
+                    "throughput_vs_first": r.throughput / base if base else None,
+                    "p50_ms": r.percentile(50),
+                    "p95_ms": r.percentile(95),
+                    "p99_ms": r.percentile(99),
+                    "errors": r.errors,
+                    "error_kinds": r.error_kinds,
+                    "shed": r.shed,
+                    "retry_after_s": sorted(set(r.retry_after_s)),
+                    "rss_start_mb": r.rss_start_mb,
+                    "rss_end_mb": r.rss_end_mb,
+                    "rss_growth": r.rss_growth,
+                    "rss_peak_mb": r.rss_peak_mb,
+                    "vmhwm_mb": r.hwm_mb,
+                }
+                for r in results
+            ],
+        },
     )
     return 0
 

@@ -1,6 +1,6 @@
 """Two API replicas and job workers on one real PostgreSQL, over loopback.
 
-    python bench/replicas.py [--seconds 15]
+    python -m bench.replicas [--seconds 15] [--json PATH]
 
 Starts a throwaway PostgreSQL (``tests/pg_test_server.sh``), makes a fresh database on it,
 starts replicas A and B (``wayfinder serve`` with ``WAYFINDER_RUN_JOBS=false``) and worker 1
@@ -36,13 +36,9 @@ from pathlib import Path
 
 import httpx
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path[:0] = [str(ROOT), str(ROOT / "bench")]
-
-from load import wait_healthy  # noqa: E402
-
-from tests.faults.server import make_building, query_images, wait_until_working  # noqa: E402
-from tests.utils.live import LocalizeClients, free_port  # noqa: E402
+from bench.common import ROOT, add_json_argument, wait_healthy, wayfinder, write_json
+from tests.faults.server import make_building, query_images, wait_until_working
+from tests.utils.live import LocalizeClients, free_port
 
 PG_SCRIPT = ROOT / "tests" / "pg_test_server.sh"
 NGINX_CONF = ROOT / "deploy" / "nginx.conf"
@@ -58,11 +54,6 @@ ENV = {
 }
 
 
-def _wayfinder() -> list[str]:
-    script = Path(sys.executable).with_name("wayfinder")
-    return [str(script)] if script.exists() else [sys.executable, "-m", "app.cli"]
-
-
 class Processes:
     """Every started process, killed (process group) at the end."""
 
@@ -74,7 +65,7 @@ class Processes:
         merged.update({**ENV, "WAYFINDER_DATABASE_URL": self.database_url, **env})
         with (self.folder / f"{name}.log").open("wb") as log:
             process = subprocess.Popen(
-                [*_wayfinder(), *args],
+                [*wayfinder(), *args],
                 env=merged,
                 stdout=log,
                 stderr=subprocess.STDOUT,
@@ -188,7 +179,9 @@ class Load(LocalizeClients):
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seconds", type=float, default=15.0, help="seconds of each throughput run (default 15)")
+    add_json_argument(parser)
     args = parser.parse_args(argv)
+    figures: dict = {}
     folder = Path(os.environ.get("TMPDIR", "/tmp")) / f"wayfinder-replicas-{uuid.uuid4().hex[:8]}"
     folder.mkdir(parents=True)
     # A server someone else started (say, for the test suite) is used and left running.
@@ -234,6 +227,15 @@ def main(argv: list[str] | None = None) -> int:
             f"(state {done['state']}, version {(done.get('result') or {}).get('version')})"
         )
         print(f"both replicas answered with version 2 within {seen:.1f} s of the job's success (target 5 s)")
+        figures["during_training"] = {
+            "answers": during.ok,
+            "errors": during.errors,
+            "versions_seen": sorted(v for v in during.versions if v is not None),
+        }
+        figures["worker_takeover_s"] = finished_at - killed_at
+        figures["rerun_job_state"] = done["state"]
+        figures["new_version_on_both_replicas_s"] = seen
+        figures["new_version_target_s"] = 5.0
         if during.errors:
             failures.append(f"{during.errors} localize errors during training")
         if done["state"] != "succeeded":
@@ -249,11 +251,15 @@ def main(argv: list[str] | None = None) -> int:
             with Load(targets, building.id, photos) as run:
                 time.sleep(args.seconds)
             print(f"{label}: {run.ok / run.seconds:.2f} requests/s, {run.errors} errors")
+            figures.setdefault("throughput", []).append(
+                {"run": label, "requests_per_s": run.ok / run.seconds, "errors": run.errors}
+            )
             if run.errors:
                 failures.append(f"{run.errors} errors with {label}")
         if proxy is not None:
             spread = _proxy_spread(processes.folder / "nginx-access.log")
             print(f"nginx sent requests to: {spread}")
+            figures["proxy_spread"] = spread
             if len([upstream for upstream in spread if upstream != "-"]) != 2:
                 failures.append(f"the proxy did not use both replicas: {spread}")
     finally:
@@ -263,6 +269,7 @@ def main(argv: list[str] | None = None) -> int:
             subprocess.run(["bash", str(PG_SCRIPT), "stop"], capture_output=True)
     for failure in failures:
         print(f"FAILED: {failure}", file=sys.stderr)
+    write_json(args.json, "replicas", {**figures, "failures": failures})
     return 1 if failures else 0
 
 

@@ -1,6 +1,6 @@
 """Incremental map updates on ie-tower-dev: accuracy and time against a full retraining.
 
-    python bench/incremental.py [--manifest ../shared/datasets/ie-tower-dev/manifest.csv]
+    python -m experiments.incremental [--manifest ../shared/datasets/ie-tower-dev/manifest.csv]
                                 [--vocabulary-size 10000] [--limit N] [--eval-base] [--out FILE.json]
 
 One temporary SQLite building (the in-process machinery of ``app.evaluation.runner``):
@@ -23,28 +23,25 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
 import time
 from collections import defaultdict
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
+from app.db import session_scope
+from app.evaluation.manifest import ManifestRow, read_manifest
+from app.evaluation.metrics import summarize
+from app.evaluation.protocols import PROTOCOLS
+from app.evaluation.runner import InProcess, _floors, to_answer
+from app.schemas.graph import GraphIn
+from app.services import buildings, graph, images
+from app.services.buildings import retrain_advice
+from app.services.localization import load_graph, parse_tests
+from app.services.training import train_building, update_building
+from app.vision import bow
+from bench.common import DATASET
 
-from app.db import session_scope  # noqa: E402
-from app.evaluation.manifest import ManifestRow, read_manifest  # noqa: E402
-from app.evaluation.metrics import summarize  # noqa: E402
-from app.evaluation.protocols import PROTOCOLS  # noqa: E402
-from app.evaluation.runner import InProcess, _floors, to_answer  # noqa: E402
-from app.schemas.graph import GraphIn  # noqa: E402
-from app.services import buildings, graph, images  # noqa: E402
-from app.services.buildings import retrain_advice  # noqa: E402
-from app.services.localization import load_graph, parse_tests  # noqa: E402
-from app.services.training import train_building, update_building  # noqa: E402
-from app.vision import bow  # noqa: E402
-
-DEFAULT_MANIFEST = ROOT.parent / "shared" / "datasets" / "ie-tower-dev" / "manifest.csv"
+DEFAULT_MANIFEST = DATASET / "manifest.csv"
 KEYS = (
     "place_top1",
     "place_top5",

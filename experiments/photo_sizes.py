@@ -9,7 +9,7 @@ applies to one photo). Prints, per size: the median keypoints a photo, place top
 row's ``matches`` when the manifest has them, e.g. Corridor's +-2 frames, else its tag),
 the share ``localized`` and the share ``localized`` and wrong. Not a pass/fail test.
 
-    python bench/photo_sizes.py --database-url sqlite:////tmp/gallery.db --building ie-gallery
+    python -m experiments.photo_sizes --database-url sqlite:////tmp/gallery.db --building ie-gallery
         [--manifest ../shared/datasets/ie-tower-dev/manifest.csv] [--frames 133]
         [--sizes 1280,640,400,320,240]
 """
@@ -18,13 +18,9 @@ from __future__ import annotations
 
 import argparse
 import statistics
-import sys
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from serving_index import add_index_arguments, open_building_graph, open_serving_index, query_rows  # noqa: E402
+from experiments.serving_index import add_index_arguments, open_building_graph, open_serving_index, query_rows
 
 
 def resized_jpeg(path: Path, long_side: int) -> bytes:

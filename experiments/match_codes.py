@@ -1,17 +1,17 @@
 """Ratio-test matching against float16 match codes and against the same codes widened to
-float32 (what a ``MapIndex`` keeps in memory since e77ba42).
+float32 (what a ``MapIndex`` keeps in memory).
 
 Loads one building's serving index (as a server does) and describes query frames of a
 manifest as the endpoint does (``services.localization.describe``). For each frame it
 takes the ``verify_top_n`` images the tf-idf ranking puts first (the candidates the
 homography test verifies), and runs ``verify.batch_ratio_matches`` on them two ways:
-with the stored float16 codes, unpacked per photo (the code before e77ba42), and with
-the widened codes read as codes (``codes=True``, the code now). The two run interleaved,
+with the stored float16 codes, unpacked per photo (the former way), and with
+the widened codes read as codes (``codes=True``, the current way). The two run interleaved,
 frame by frame, over several passes, so a drift of the machine's speed hits both alike.
 Prints the mean wall time a frame for each and checks that every candidate got the same
 matches. numpy's BLAS is limited to one thread, as in the server. Not a pass/fail test.
 
-    python bench/match_codes.py --database-url sqlite:////tmp/s6/wf-latency.db
+    python -m experiments.match_codes --database-url sqlite:////tmp/s6/wf-latency.db
         [--building ie-tower-dev] [--manifest ../shared/datasets/ie-tower-dev/manifest.csv]
         [--frames 80] [--passes 5]
 """
@@ -19,16 +19,11 @@ matches. numpy's BLAS is limited to one thread, as in the server. Not a pass/fai
 from __future__ import annotations
 
 import argparse
-import sys
 import time
-from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from serving_index import add_index_arguments, open_serving_index, query_rows  # noqa: E402
+from experiments.serving_index import add_index_arguments, open_serving_index, query_rows
 
 
 def main() -> int:
@@ -56,10 +51,10 @@ def main() -> int:
         cases.append((np.ascontiguousarray(query.descriptors[:query_points]), stored, widened))
 
     ways = {
-        "float16 codes, unpacked a photo at a time (before e77ba42)": lambda q, stored, widened: (
-            verify.batch_ratio_matches(q, stored, config.verify.ratio)
+        "float16 codes, unpacked a photo at a time (former)": lambda q, stored, widened: verify.batch_ratio_matches(
+            q, stored, config.verify.ratio
         ),
-        "codes widened at load (now)": lambda q, stored, widened: verify.batch_ratio_matches(
+        "codes widened at load (current)": lambda q, stored, widened: verify.batch_ratio_matches(
             q, widened, config.verify.ratio, codes=True
         ),
     }

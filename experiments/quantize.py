@@ -8,7 +8,7 @@ time per frame, and the share of descriptors given the same word as exact search
 BLAS is limited to one thread and glibc keeps freed memory, as in the server; faiss
 keeps its own threads. Not a pass/fail test.
 
-    python bench/quantize.py --database-url sqlite:////tmp/s6/wf-latency.db
+    python -m experiments.quantize --database-url sqlite:////tmp/s6/wf-latency.db
         [--building ie-tower-dev] [--manifest ../shared/datasets/ie-tower-dev/manifest.csv]
         [--frames 60] [--widths 0,16,32,64] [--repeat 2]
 """
@@ -19,12 +19,8 @@ import argparse
 import statistics
 import sys
 import time
-from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from serving_index import add_index_arguments, open_serving_index, query_rows  # noqa: E402
+from experiments.serving_index import add_index_arguments, open_serving_index, query_rows
 
 
 def main() -> int:

@@ -8,8 +8,8 @@ for each vocabulary size: tree build time, whole-fit time, peak traced memory an
 max RSS, place-model build time, and query time per image for per-image and per-tag
 places (with the sampled new place), plus top-1 place accuracy on fresh views.
 
-    /work/venv/bin/python bench/fabmap_train.py --vocab 5000 10000
-    /work/venv/bin/python bench/fabmap_train.py --vocab 2000 --check-exact
+    python -m experiments.fabmap_train --vocab 5000 10000
+    python -m experiments.fabmap_train --vocab 2000 --check-exact
 """
 
 from __future__ import annotations

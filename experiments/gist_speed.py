@@ -10,7 +10,7 @@
 
 Prints figures; asserts nothing.
 
-    python bench/gist_speed.py [--repeats 50] [--walks all|longest|<walk name>] [--threshold 0.25]
+    python -m experiments.gist_speed [--repeats 50] [--walks all|longest|<walk name>] [--threshold 0.25]
 """
 
 from __future__ import annotations
@@ -18,22 +18,16 @@ from __future__ import annotations
 import argparse
 import csv
 import statistics
-import sys
 import time
 from collections import defaultdict
-from pathlib import Path
 
 import cv2
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
-
-from app.vision import gist, keyframes  # noqa: E402
-from tests.utils import scenes  # noqa: E402
-from tests.vision.test_keyframes import synthetic_walk  # noqa: E402
-
-DATASET = ROOT.parent / "shared" / "datasets" / "ie-tower-dev"
+from app.vision import gist, keyframes
+from bench.common import DATASET
+from tests.utils import scenes
+from tests.vision.test_keyframes import synthetic_walk
 
 
 def _time(fn, repeats: int) -> tuple[float, float]:

@@ -1,7 +1,7 @@
 """One building's serving index, loaded in a bench process as a server loads it.
 
 Shared by the in-process benches that run the request path on a trained database
-(``quantize.py``, ``match_codes.py``, ``photo_sizes.py``, ``photo_quality.py``), with the
+(``quantize``, ``match_codes``, ``photo_sizes``, ``photo_quality``), with the
 building's graph where they answer as the endpoint does.
 """
 
@@ -11,13 +11,15 @@ import argparse
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+from bench.common import DATASET
+
 if TYPE_CHECKING:
     from app.config import Settings
     from app.evaluation.manifest import ManifestRow
     from app.navigation.graph import BuildingGraph
     from app.services.serving import ServingIndex
 
-DEFAULT_MANIFEST = Path(__file__).resolve().parents[2] / "shared" / "datasets" / "ie-tower-dev" / "manifest.csv"
+DEFAULT_MANIFEST = DATASET / "manifest.csv"
 
 
 def add_index_arguments(parser: argparse.ArgumentParser) -> None:

@@ -19,7 +19,7 @@ many ``services.localization.photo_quality`` gives each problem (on ie-tower-dev
 walls, as ``little_detail``; a few soft or smeared frames, as ``blurred``), and lists the
 ``blurred`` ones. Not a pass/fail test.
 
-    python bench/photo_quality.py --database-url sqlite:////tmp/gallery.db --building ie-gallery
+    python -m experiments.photo_quality --database-url sqlite:////tmp/gallery.db --building ie-gallery
         [--manifest ../shared/datasets/ie-tower-dev/manifest.csv] [--frames 133] [--seed 0]
 """
 
@@ -29,14 +29,10 @@ import argparse
 import sys
 from collections import Counter
 from collections.abc import Callable
-from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from serving_index import add_index_arguments, open_building_graph, open_serving_index, query_rows  # noqa: E402
+from experiments.serving_index import add_index_arguments, open_building_graph, open_serving_index, query_rows
 
 PROBLEMS = ("dark", "blurred", "little_detail")
 
