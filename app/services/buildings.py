@@ -41,7 +41,7 @@ __all__ = [
 RETRAIN_CHANGED_SHARE = 0.5
 # ... or when the added descriptors sit this much farther from their words than the
 # training descriptors did (a vocabulary that does not fit the new views). Held-out
-# views of the same building measure about 1.0 (bench/incremental.py).
+# views of the same building measure about 1.0 (experiments/incremental.py).
 RETRAIN_DISTANCE_RATIO = 1.10
 # Below this many added descriptors the mean distance is too noisy to judge the fit.
 MIN_ADVICE_DESCRIPTORS = 2000

@@ -193,7 +193,7 @@ def photo_recipe(serving: ServingIndex, settings: Settings, scorer: str = "tfidf
     # Not by the photo's own size: a 400 px phone photo asked of a map of phone photos
     # would go on the grid and match nothing (0 of 133 ie-tower-dev stride questions
     # right, against 113 at detections), and a 640 px corridor frame asked of Corridor's
-    # map would go to detections (0 of 111 against 99 on the grid; bench/photo_sizes.py).
+    # map would go to detections (0 of 111 against 99 on the grid; experiments/photo_sizes.py).
     on_grid = serving.map_index.on_grid and config.grid_step > 0
     return PhotoRecipe(
         decode.DecodeConfig(max_long_side=long_side, max_pixels=settings.max_image_pixels), config, ef_search, on_grid

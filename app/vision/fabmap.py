@@ -47,8 +47,8 @@ Approximations beyond the paper's own:
   exact Chow-Liu tree. If the kept graph is disconnected, Boruvka sweeps add each
   component's best outgoing edge (again exact MI over all pairs) until one tree
   remains. The result is exact whenever no tree edge of the true maximum spanning
-  tree falls outside every word's top ``candidate_k``; ``bench/fabmap_train.py
-  --check-exact`` measures the loss on synthetic data.
+  tree falls outside every word's top ``candidate_k``; ``python -m
+  experiments.fabmap_train --check-exact`` measures the loss on synthetic data.
 * ``posterior_smoothing`` (openFABMAP's ``sFactor``) is off by default.
 
 Arrays in, arrays out: numpy and scipy only.

@@ -43,8 +43,8 @@ class FeatureConfig:
     in its 2x upsampled first octave (over half of them) from octave 0's first layer, at
     the same position and size, so the description pass builds no upsampled pyramid. On
     ie-tower-dev at 640 px, 0 took 41 against 61 ms of CPU a frame with the same place
-    top-1 at 5k words (71.4 % ranking, 88.0 % verified; ``bench/feature_size.py
-    --describe-from-octave -1 0``), but ``wayfinder eval`` (stride split, every default)
+    top-1 at 5k words (71.4 % ranking, 88.0 % verified;
+    docs/decisions/0013), but ``wayfinder eval`` (stride split, every default)
     measured a loss: 88.7 against 90.2 % place top-1 and 89.5 against 90.6 % floor top-1
     with one photo, and 78.9 against 81.2 % localized with every test. So -1 stays.
     ``grid_step``, ``grid_size``: an image smaller than ``min_long_side`` (a tiny fisheye

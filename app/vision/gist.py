@@ -56,7 +56,7 @@ class GistConfig:
     256: the filters are defined in cycles per pixel, so at 128 the bank covers
     coarser structure (6 to 38 cycles per image instead of 12 to 77), which is what
     separates scenes; and it costs about a quarter (about 4 ms against 14 ms a
-    640x480 frame here, ``bench/gist_speed.py``).
+    640x480 frame here, ``experiments/gist_speed.py``).
     ``orientations_per_scale``: orientations of each scale, finest scale first.
     ``blocks``: the response magnitudes are averaged over ``blocks x blocks`` cells.
     ``prefilter_fc``: whitening cut-off in cycles per image (reference: 4).

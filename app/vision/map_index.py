@@ -259,7 +259,7 @@ class MapIndex:
     ) -> MapIndex:
         """A new index on this one's vocabulary, projection and calibration, with the
         tf-idf rebuilt from ``words``: the idf depends on every image, so there is no
-        cheaper exact update (bench/incremental.py times it)."""
+        cheaper exact update (experiments/incremental.py times it)."""
         config = json.loads(json.dumps(self.config))  # a deep copy: the serving index keeps its own
         config["n_images"] = int(image_ids.shape[0])
         config["n_descriptors"] = int(sum(int(w.shape[0]) for w in words))

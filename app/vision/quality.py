@@ -17,7 +17,7 @@ be better rather than the same. Five measures of the analysed grayscale image:
   over half its keypoints there, one blurred by 4 px almost none. It tells a blurred
   photo from a sharp smooth scene, which the blur effect alone confuses.
 
-The default thresholds were checked with ``bench/photo_quality.py`` on ie-tower-dev: none
+The default thresholds were checked with ``experiments/photo_quality.py`` on ie-tower-dev: none
 of its 1528 images is dark, 20 bare walls have too little detail and 5 soft or smeared
 frames are blurred, and none of Corridor's 222 frames is dark or blurred. The darkened or
 blurred copies that the localizer rarely places are flagged (README, "Photo quality").
