@@ -123,7 +123,7 @@ def copy_building(source_url: str, source_building: int, target_url: str) -> int
     return outcome.building_id
 
 
-def main() -> int:
+def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--database-url", required=True)
     parser.add_argument("--building", type=int, default=1)
@@ -140,7 +140,7 @@ def main() -> int:
     parser.add_argument("--copy-building", type=int, default=1)
     parser.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
     add_json_argument(parser)
-    args = parser.parse_args()
+    args = parser.parse_args(argv)
     if args.child:
         print(json.dumps(child(args.database_url, args.building, args.blob_format)))
         return 0

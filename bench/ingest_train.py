@@ -25,7 +25,7 @@ def peak_rss_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0  # Linux reports KiB
 
 
-def main() -> int:
+def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--dataset", type=Path, default=DATASET)
     parser.add_argument("--keep", type=Path, help="write the database here instead of a temporary file")
@@ -34,7 +34,7 @@ def main() -> int:
         "--reuse", type=Path, help="skip the import: train again on this database (written by an earlier --keep run)"
     )
     add_json_argument(parser)
-    args = parser.parse_args()
+    args = parser.parse_args(argv)
 
     workdir = Path(tempfile.mkdtemp(prefix="wayfinder-bench-"))
     db_path = args.reuse or args.keep or workdir / "bench.db"

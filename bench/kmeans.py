@@ -138,7 +138,7 @@ def quantization(centroids: np.ndarray, queries: np.ndarray, per_image: int, ef_
     return rows
 
 
-def main() -> int:
+def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--cache", type=Path, default=Path("/tmp/research/ie-tower-dev_upright.pkl"))
     parser.add_argument("--n", type=int, default=1_000_000)
@@ -153,7 +153,7 @@ def main() -> int:
     parser.add_argument("--ef", type=int, nargs="+", default=[32, 64, 128])
     parser.add_argument("--threads", type=int, help="faiss OpenMP threads (default: faiss's, one per core)")
     add_json_argument(parser)
-    args = parser.parse_args()
+    args = parser.parse_args(argv)
 
     if args.threads:
         faiss.omp_set_num_threads(args.threads)
