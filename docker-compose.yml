@@ -4,12 +4,21 @@
 #                           docker compose --profile cluster up --build proxy worker
 # Set WAYFINDER_ADMIN_TOKEN in the environment or an .env file; without it the
 # service prints a generated token once at start (docker compose logs wayfinder).
+# The bases are Docker Hub's unless WAYFINDER_BASE_IMAGE, POSTGRES_IMAGE and NGINX_IMAGE
+# name others (deploy/bases/build.sh makes stand-ins from Debian's packages).
+# WAYFINDER_PUBLISH_ADDRESS (default 0.0.0.0) is the host address the ports are published on.
+x-build: &build
+  context: .
+  args:
+    BASE_IMAGE: ${WAYFINDER_BASE_IMAGE:-python:3.11-slim}
+
 services:
   wayfinder:
-    build: .
-    image: wayfinder:latest
+    build: *build
+    image: ${WAYFINDER_IMAGE:-wayfinder:latest}
+    init: true
     ports:
-      - "8000:8000"
+      - "${WAYFINDER_PUBLISH_ADDRESS:-0.0.0.0}:${WAYFINDER_PORT:-8000}:8000"
     environment:
       WAYFINDER_DATABASE_URL: sqlite:////data/wayfinder.db
       WAYFINDER_ADMIN_TOKEN: ${WAYFINDER_ADMIN_TOKEN:-}
@@ -18,7 +27,7 @@ services:
     restart: unless-stopped
 
   postgres:
-    image: postgres:16
+    image: ${POSTGRES_IMAGE:-postgres:16}
     profiles: ["postgres"]
     environment:
       POSTGRES_USER: wayfinder
@@ -33,11 +42,12 @@ services:
       retries: 10
 
   wayfinder-pg:
-    build: .
-    image: wayfinder:latest
+    build: *build
+    image: ${WAYFINDER_IMAGE:-wayfinder:latest}
+    init: true
     profiles: ["postgres"]
     ports:
-      - "8001:8000"
+      - "${WAYFINDER_PUBLISH_ADDRESS:-0.0.0.0}:${WAYFINDER_PG_PORT:-8001}:8000"
     environment:
       WAYFINDER_DATABASE_URL: postgresql+psycopg://wayfinder:${POSTGRES_PASSWORD:-wayfinder}@postgres:5432/wayfinder
       WAYFINDER_ADMIN_TOKEN: ${WAYFINDER_ADMIN_TOKEN:-}
@@ -49,8 +59,8 @@ services:
   # The cluster profile: the schema is migrated once (migrate), then two stateless replicas
   # that leave jobs to the worker and follow new index versions through the database.
   migrate:
-    build: .
-    image: wayfinder:latest
+    build: *build
+    image: ${WAYFINDER_IMAGE:-wayfinder:latest}
     profiles: ["cluster"]
     command: ["python", "-c", "import os; from app.db import migrate_to_head; migrate_to_head(os.environ['WAYFINDER_DATABASE_URL'])"]
     environment: &cluster-env
@@ -58,12 +68,14 @@ services:
       # Set it: without one, each replica would generate (and print) a token of its own.
       WAYFINDER_ADMIN_TOKEN: ${WAYFINDER_ADMIN_TOKEN:-}
       WAYFINDER_RUN_JOBS: "false"
+    healthcheck:
+      disable: true
     depends_on:
       postgres-cluster:
         condition: service_healthy
 
   postgres-cluster:
-    image: postgres:16
+    image: ${POSTGRES_IMAGE:-postgres:16}
     profiles: ["cluster"]
     environment:
       POSTGRES_USER: wayfinder
@@ -78,8 +90,9 @@ services:
       retries: 10
 
   api-1: &replica
-    build: .
-    image: wayfinder:latest
+    build: *build
+    image: ${WAYFINDER_IMAGE:-wayfinder:latest}
+    init: true
     profiles: ["cluster"]
     environment:
       <<: *cluster-env
@@ -95,28 +108,34 @@ services:
   api-2: *replica
 
   worker:
-    build: .
-    image: wayfinder:latest
+    build: *build
+    image: ${WAYFINDER_IMAGE:-wayfinder:latest}
+    init: true
     profiles: ["cluster"]
     command: ["wayfinder", "worker"]
     environment:
       <<: *cluster-env
       WAYFINDER_RUN_JOBS: "true"
+    # The image's check asks for an HTTP server, which a worker does not run.
+    healthcheck:
+      disable: true
     depends_on:
       migrate:
         condition: service_completed_successfully
     restart: unless-stopped
 
   proxy:
-    image: nginx:1.27-alpine
+    image: ${NGINX_IMAGE:-nginx:1.27-alpine}
     profiles: ["cluster"]
     ports:
-      - "8080:80"
+      - "${WAYFINDER_PUBLISH_ADDRESS:-0.0.0.0}:${WAYFINDER_PROXY_PORT:-8080}:80"
     volumes:
       - ./deploy/nginx.conf:/etc/nginx/conf.d/default.conf:ro
     depends_on:
-      - api-1
-      - api-2
+      api-1:
+        condition: service_healthy
+      api-2:
+        condition: service_healthy
     restart: unless-stopped
 
 volumes:
