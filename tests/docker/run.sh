@@ -38,6 +38,7 @@ fi
 
 work=$(mktemp -d /var/tmp/wayfinder-docker-test.XXXXXX)
 dockerd_pid=""
+made_bridge=""
 projects=()
 status=1
 
@@ -63,6 +64,8 @@ cleanup() {
         for _ in $(seq 60); do kill -0 "$dockerd_pid" 2>/dev/null || break; sleep 0.5; done
         kill -KILL "$dockerd_pid" 2>/dev/null
         [ "$status" = 0 ] || tail -n 20 "$work/dockerd.log"
+        # The bridge outlives the daemon that made it.
+        [ -z "$made_bridge" ] || ip link delete docker0 2>/dev/null
     fi
     rm -rf "$work"
     exit "$rc"
@@ -72,6 +75,7 @@ trap 'exit 130' INT TERM
 
 if ! timeout 20 docker info >/dev/null 2>&1; then
     log "starting dockerd"
+    ip link show docker0 >/dev/null 2>&1 || made_bridge=1
     dockerd >"$work/dockerd.log" 2>&1 &
     dockerd_pid=$!
     for _ in $(seq 60); do
@@ -112,7 +116,8 @@ wait_http() {
 scenario() { PYTHONPATH="$root" timeout 1200 "$py" -m tests.docker.scenario "$@"; }
 
 log "stand-in base images"
-eval "$(timeout 1500 bash deploy/bases/build.sh)"
+bases=$(timeout 1500 bash deploy/bases/build.sh)
+eval "$bases"
 export WAYFINDER_BASE_IMAGE POSTGRES_IMAGE NGINX_IMAGE
 
 # pip inside the build uses the builder's CA bundle (for a TLS-inspecting proxy) and its index.
