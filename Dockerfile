@@ -1,5 +1,6 @@
 # The base is any Debian-like image with Python 3.11 and its venv module; the default
 # comes from Docker Hub, deploy/bases/build.sh makes a stand-in from Debian's packages.
+# Needs BuildKit (RUN --mount): docker-compose 1.x uses it with COMPOSE_DOCKER_CLI_BUILD=1 DOCKER_BUILDKIT=1.
 ARG BASE_IMAGE=python:3.11-slim
 
 FROM ${BASE_IMAGE} AS build
