@@ -31,7 +31,9 @@ router = APIRouter(
     },
 )
 def export_building(building_id: BuildingId, _: AdminDep, session: SessionDep) -> Response:
-    """One portable zip; ``POST /v1/buildings/import`` on another instance loads it."""
+    """Download the building as one zip: its graph, images, features and serving index.
+
+    Load it on another instance with `POST /v1/buildings/import`. 404 for an unknown building."""
     exported = archive.export_building(session, building_id)
     return Response(
         content=exported.data,
@@ -61,8 +63,11 @@ def import_building(
         ),
     ] = None,
 ) -> ImportedBuilding:
-    """All or nothing: a bad archive gets 422 (413 over a size limit) and stores nothing.
-    The imported index serves as soon as this answers."""
+    """Create a new building from a zip made by `GET /v1/buildings/{building_id}/export`.
+
+    All or nothing: a damaged or foreign archive gets 422, one over the size limit 413, a name
+    already taken 409, and none of them stores anything. The imported index answers `localize`
+    as soon as this returns."""
     data = read_bounded(archive_file, settings.max_request_bytes)
     outcome = archive.import_building(session, settings, registry, data, name)
     return ImportedBuilding(

@@ -34,12 +34,14 @@ def _out(info: buildings.BuildingInfo) -> BuildingOut:
 
 @router.post("", status_code=status.HTTP_201_CREATED, response_model=BuildingOut, responses={409: {"model": ErrorBody}})
 def create_building(body: BuildingCreate, _: AdminDep, session: SessionDep, registry: RegistryDep) -> BuildingOut:
+    """Create an empty building. 409 when the name is taken."""
     building = buildings.create_building(session, body.name)
     return _out(buildings.describe(session, building, registry))
 
 
 @router.get("", response_model=BuildingList)
 def list_buildings(_: AdminDep, session: SessionDep, registry: RegistryDep) -> BuildingList:
+    """Every building, with its image and place counts and the state of its serving index."""
     return BuildingList(
         buildings=[_out(buildings.describe(session, b, registry)) for b in buildings.list_buildings(session)]
     )
@@ -47,11 +49,14 @@ def list_buildings(_: AdminDep, session: SessionDep, registry: RegistryDep) -> B
 
 @router.get("/{building_id}", response_model=BuildingOut)
 def get_building(building_id: BuildingId, _: AdminDep, session: SessionDep, registry: RegistryDep) -> BuildingOut:
+    """One building: counts, the serving index, whether a full training is advisable, and why an
+    index that failed to load is unavailable."""
     return _out(buildings.describe(session, buildings.get_building(session, building_id), registry))
 
 
 @router.delete("/{building_id}", status_code=status.HTTP_204_NO_CONTENT)
 def delete_building(building_id: BuildingId, _: AdminDep, session: SessionDep, registry: RegistryDep) -> Response:
+    """Delete the building with its graph, images, walks and indexes."""
     buildings.delete_building(session, building_id)
     session.info.setdefault(ON_COMMIT, []).append(lambda: registry.drop(building_id))
     return Response(status_code=status.HTTP_204_NO_CONTENT)
@@ -59,6 +64,10 @@ def delete_building(building_id: BuildingId, _: AdminDep, session: SessionDep, r
 
 @router.put("/{building_id}/graph", response_model=GraphOut, responses={422: {"model": ErrorBody}})
 def put_graph(building_id: BuildingId, body: GraphIn, _: AdminDep, session: SessionDep) -> GraphOut:
+    """Replace the building's places and the links between them, and answer the stored graph.
+
+    Duplicate tags, links to unknown tags or steps out of range get 422 naming the problem, and
+    the graph before stays; so does removing a place that still has images."""
     buildings.get_building(session, building_id)
     graph.replace_graph(session, building_id, *graph.specs_of(body))
     return _graph_out(session, building_id)
@@ -66,6 +75,7 @@ def put_graph(building_id: BuildingId, body: GraphIn, _: AdminDep, session: Sess
 
 @router.get("/{building_id}/graph", response_model=GraphOut)
 def get_graph(building_id: BuildingId, _: AdminDep, session: SessionDep) -> GraphOut:
+    """The building's places and links, as `PUT` takes them."""
     buildings.get_building(session, building_id)
     return _graph_out(session, building_id)
 
@@ -92,8 +102,11 @@ def train(
     runner: JobRunnerDep,
     body: TrainRequest | None = None,
 ) -> JobCreated:
-    """Queue training; poll ``GET /v1/jobs/{job_id}``. The previous index serves meanwhile.
-    ``mode: "incremental"`` extends the serving index (409 when there is none)."""
+    """Queue a training job and answer its id; poll `GET /v1/jobs/{job_id}`.
+
+    The index before keeps answering `localize` until the new one is ready. 409 when the
+    building is already training (the answer names the job), has too few images, or, for
+    `mode: "incremental"`, has no serving index to extend."""
     body = body or TrainRequest()
     buildings.get_building(session, building_id)
     running = jobs.active_job(session, building_id, training.TRAIN)

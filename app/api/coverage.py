@@ -30,13 +30,13 @@ def get_coverage(
         int | None, Query(ge=1, le=coverage.MAX_PER_PLACE, description="images asked per place (default 20)")
     ] = None,
 ) -> dict[str, Any]:
-    """Per place: images, walks, features per image and leave-one-out self-localization, with
-    the places it is confused with; ``flags`` says where to take more photos.
+    """How well each place of the map localizes, and where to take more photos.
 
-    Up to 300 localizations: it takes a compute slot as a photo does (503 with Retry-After
-    when the queue is full), and one thread whatever the gate allows, which leaves a core to
-    the phones. On ie-tower-dev a report took as long alone on one thread as on two, and a
-    phone's p50 beside it was 91-102 ms, against 135-137 ms when it ran outside the gate on
-    two (``bench/coverage_contention.py``; README, "Operating Wayfinder")."""
+    Per place: its images, walks, features per image, and how often its own photos, held out
+    one at a time, localize back to it, with the places they are confused with; `flags` names
+    the places that need more photos. It localizes up to 300 photos, so it takes a compute slot
+    as a phone's photo does: 503 with `Retry-After` when the queue is full, 409 before the
+    building is trained."""
+    # One thread whatever the gate allows, which leaves a core to the phones (bench/coverage_contention.py).
     with gate.admit(timed=False):
         return coverage.coverage_report(session, settings, registry, building_id, per_place, workers=1)

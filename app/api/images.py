@@ -48,7 +48,12 @@ def upload_images(
         int | None, Form(ge=0, le=MAX_WALK_ORDER, description="position of the first file in the walk")
     ] = None,
 ) -> UploadResponse:
-    """Store all files or none. Identical bytes already stored come back with ``duplicate: true``."""
+    """Upload photos taken at the place `tag`; SIFT features are extracted now.
+
+    All files are stored or none: a file that is not a JPEG or PNG gets 422, one over the size
+    or file-count limit 413, a tag not in the graph 404. A file whose bytes are already stored is not
+    stored again and comes back with `duplicate: true`. Train the building again to localize
+    against the new photos."""
     if not files:
         raise InvalidInput("no files were uploaded; send one or more 'files' parts")
     if len(files) > settings.max_files_per_request:
@@ -88,6 +93,7 @@ def upload_images(
 
 @router.get("", response_model=ImageList)
 def list_images(building_id: BuildingId, _: AdminDep, session: SessionDep, tag: str | None = None) -> ImageList:
+    """The building's images (only those of place `tag` when given), without their bytes."""
     return ImageList(
         images=[
             ImageOut(
@@ -112,6 +118,7 @@ def list_images(building_id: BuildingId, _: AdminDep, session: SessionDep, tag: 
     "/{image_id}/content", response_class=Response, responses={200: {"content": {"image/jpeg": {}, "image/png": {}}}}
 )
 def image_content(building_id: BuildingId, image_id: ImageId, _: AdminDep, session: SessionDep) -> Response:
+    """The image's bytes as uploaded (JPEG or PNG)."""
     image = images.get_image(session, building_id, image_id)
     return Response(content=image.content, media_type=image.content_type)
 
@@ -120,5 +127,6 @@ def image_content(building_id: BuildingId, image_id: ImageId, _: AdminDep, sessi
 def delete_image(
     building_id: BuildingId, image_id: ImageId, _: AdminDep, session: SessionDep, registry: RegistryDep
 ) -> Response:
+    """Delete the image. 409 while the building is training."""
     images.delete_image(session, registry, building_id, image_id)
     return Response(status_code=status.HTTP_204_NO_CONTENT)

@@ -17,6 +17,7 @@ router = APIRouter(
 
 @router.get("/{job_id}", response_model=JobOut)
 def get_job(job_id: JobId, _: AdminDep, session: SessionDep) -> JobOut:
+    """A training or walk job: its state, progress, and its result or error once finished."""
     job = jobs.get_job(session, job_id)
     return JobOut(
         id=job.id,

@@ -54,7 +54,14 @@ def localize(
     ] = None,
     scorer: Annotated[str, Form(max_length=20, description="tfidf (default) or fabmap")] = "tfidf",
 ) -> JSONResponse:
-    """Where am I? Answers ``localized``, ``uncertain`` (take another photo) or ``not_found``."""
+    """Where am I? Send 1 to 5 photos; the answer names the place and how sure it is.
+
+    `status` is `localized`, `uncertain` (take another photo) or `not_found`. With a
+    `destination` (a tag or place name) and a localized photo, the answer carries the route
+    there. A destination that matches several
+    places or none gets 422 `unknown_destination` listing `candidates`. 409 before the building
+    is trained, 413 for a file over the size limit, 429 or 503 with `Retry-After` when the
+    server is busy: retry after that many seconds."""
     if image is not None and images:
         # Which of the two is the current view would be a guess, and a wrong guess is a wrong answer.
         raise InvalidInput("send the photos either as 'images' (1 to 5 files) or one as 'image', not both")
@@ -90,5 +97,9 @@ def route(
     source: Annotated[str, Query(alias="from", min_length=1, max_length=200, description="the tag you are at")],
     target: Annotated[str, Query(alias="to", min_length=1, max_length=200, description="a tag or place name")],
 ) -> dict[str, Any]:
-    """Shortest route by steps, with sentences ready for text-to-speech."""
+    """The shortest route by steps between two places, with sentences ready for text-to-speech.
+
+    `from` takes a tag (404 when the building has no such place); `to` takes a tag or a place
+    name, matched as `destination` is in `localize`: one that matches several places or none
+    gets 422 listing `candidates`. Two places with no route between them get 422 too."""
     return localization.route(session, building_id, source, target, graphs)

@@ -87,7 +87,13 @@ def upload_walk(
         ),
     ] = None,
 ) -> WalkCreated:
-    """Queue the walk; poll ``GET /v1/jobs/{job_id}`` or ``GET .../walks/{walk_id}``."""
+    """Upload a walk-through (a video or its frames in order) and queue a job that turns it into
+    key-frame images; poll `GET /v1/jobs/{job_id}` or `GET .../walks/{walk_id}`.
+
+    Give `tag` (or `segments`) to store the key frames at those places, or `learn=propose` to
+    have the server localize an untagged walk and propose segments, stored only once confirmed.
+    413 over the size or frame-count limit; 409 while another walk of the building is processed,
+    or for `learn=propose` before the building is trained."""
     parsed = walks.parse_segments(segments)
     video_upload = None
     if video is not None:
@@ -119,12 +125,13 @@ def upload_walk(
 
 @router.get("", response_model=WalkList)
 def list_walks(building_id: BuildingId, _: AdminDep, session: SessionDep) -> WalkList:
+    """The building's walks, oldest first."""
     return WalkList(walks=[_out(w) for w in walks.list_walks(session, building_id)])
 
 
 @router.get("/{walk_id}", response_model=WalkOut)
 def get_walk(building_id: BuildingId, walk_id: WalkId, _: AdminDep, session: SessionDep) -> WalkOut:
-    """State, the proposal (learn=propose) and the result."""
+    """One walk: its state, the proposal (with `learn=propose`) and the result once stored."""
     return _out(walks.get_walk(session, building_id, walk_id))
 
 
@@ -140,7 +147,8 @@ def keyframe_content(
     _: AdminDep,
     session: SessionDep,
 ) -> Response:
-    """A proposed key frame's bytes (``proposal.segments[i].keyframes`` lists positions)."""
+    """A proposed key frame's bytes (JPEG or PNG); `proposal.segments[i].keyframes` lists the
+    positions."""
     keyframe = walks.get_keyframe(session, building_id, walk_id, position)
     media = "image/png" if keyframe.content.startswith(b"\x89PNG") else "image/jpeg"
     return Response(content=keyframe.content, media_type=media)
@@ -155,7 +163,9 @@ def confirm_walk(
     session: SessionDep,
     settings: SettingsDep,
 ) -> ConfirmResponse:
-    """Store the confirmed segments' key frames (and new places) in one transaction."""
+    """Decide each proposed segment: store its key frames at an existing `tag`, at a `new_place`
+    (added to the graph), or `skip` it. All decisions are stored together or none; 409 when the
+    walk has no proposal waiting."""
     decisions = [
         walks.Decision(
             index=s.index,
@@ -178,5 +188,7 @@ def confirm_walk(
 
 @router.delete("/{walk_id}", status_code=status.HTTP_204_NO_CONTENT, responses={409: {"model": ErrorBody}})
 def delete_walk(building_id: BuildingId, walk_id: WalkId, _: AdminDep, session: SessionDep) -> Response:
+    """Delete the walk and what it still holds (its upload, proposed key frames); images it
+    already stored stay. 409 while its job is queued or running."""
     walks.delete_walk(session, building_id, walk_id)
     return Response(status_code=status.HTTP_204_NO_CONTENT)
