@@ -14,7 +14,8 @@ vision library and the services can raise these freely.
     ├── InvalidInput ........................ 422  well-formed HTTP, unacceptable content
     │   ├── InvalidImage .................... 422  not an image, corrupt, or empty
     │   ├── InvalidGraph .................... 422  duplicate tags, unknown tags, bad steps
-    │   └── UnknownDestination .............. 422  no, or several, places match a name
+    │   └── UnknownPlace .................... 422  no, or several, places match a route's start
+    │       └── UnknownDestination .......... 422  no, or several, places match a destination
     ├── PayloadTooLarge ..................... 413  bytes or pixels over the limits
     ├── Unauthorized ........................ 401  missing or wrong bearer token
     ├── Overloaded .......................... 503  localize queue full; carries Retry-After
@@ -37,6 +38,7 @@ __all__ = [
     "InvalidInput",
     "InvalidImage",
     "InvalidGraph",
+    "UnknownPlace",
     "UnknownDestination",
     "PayloadTooLarge",
     "Unauthorized",
@@ -99,7 +101,11 @@ class InvalidGraph(InvalidInput):
     code = "invalid_graph"
 
 
-class UnknownDestination(InvalidInput):
+class UnknownPlace(InvalidInput):
+    code = "unknown_place"
+
+
+class UnknownDestination(UnknownPlace):
     code = "unknown_destination"
 
 

@@ -47,7 +47,9 @@ def localize(
         File(description="1 to 5 photos: the current view first, then the views just before it, most recent first"),
     ] = None,
     image: Annotated[UploadFile | None, File(description="a single photo (alternative to 'images')")] = None,
-    destination: Annotated[str | None, Form(max_length=200, description="a tag or place name to route to")] = None,
+    destination: Annotated[
+        str | None, Form(max_length=200, description="a tag or place name to route to (see above for the matching)")
+    ] = None,
     tests: Annotated[
         str | None,
         Form(max_length=200, description="comma-separated subset of homography,query_expansion,graph,sequence"),
@@ -57,11 +59,13 @@ def localize(
     """Where am I? Send 1 to 5 photos; the answer names the place and how sure it is.
 
     `status` is `localized`, `uncertain` (take another photo) or `not_found`. With a
-    `destination` (a tag or place name) and a localized photo, the answer carries the route
-    there. A destination that matches several
-    places or none gets 422 `unknown_destination` listing `candidates`. 409 before the building
-    is trained, 413 for a file over the size limit, 429 or 503 with `Retry-After` when the
-    server is busy: retry after that many seconds."""
+    `destination` and a localized photo, the answer carries the route there. A destination is
+    a tag or a place name, matched ignoring case and accents: the exact tag, then an exact
+    name, a tag or name that starts with it, the starts of a name's words ("post off"), and
+    last words misspelt by one letter (4 to 7 letters) or two (8 or more; numbers must be
+    right). A destination that matches several places or none gets 422 `unknown_destination`
+    listing `candidates`. 409 before the building is trained, 413 for a file over the size
+    limit, 429 or 503 with `Retry-After` when the server is busy: retry after that many seconds."""
     if image is not None and images:
         # Which of the two is the current view would be a guess, and a wrong guess is a wrong answer.
         raise InvalidInput("send the photos either as 'images' (1 to 5 files) or one as 'image', not both")
@@ -94,12 +98,14 @@ def route(
     _: ClientDep,
     session: SessionDep,
     graphs: GraphsDep,
-    source: Annotated[str, Query(alias="from", min_length=1, max_length=200, description="the tag you are at")],
+    source: Annotated[
+        str, Query(alias="from", min_length=1, max_length=200, description="where you are: a tag or place name")
+    ],
     target: Annotated[str, Query(alias="to", min_length=1, max_length=200, description="a tag or place name")],
 ) -> dict[str, Any]:
     """The shortest route by steps between two places, with sentences ready for text-to-speech.
 
-    `from` takes a tag (404 when the building has no such place); `to` takes a tag or a place
-    name, matched as `destination` is in `localize`: one that matches several places or none
-    gets 422 listing `candidates`. Two places with no route between them get 422 too."""
+    `from` and `to` each take a tag or a place name, matched as `destination` is in `localize`.
+    A name that matches several places or none gets 422 listing `candidates` (`unknown_place`
+    for `from`, `unknown_destination` for `to`). Two places with no route between them get 422."""
     return localization.route(session, building_id, source, target, graphs)

@@ -9,7 +9,7 @@ so the smallest sequence of tags is the one that takes the smallest next tag at 
 place. That is the minimum over all routes, in time O(E log V) and memory O(V + E): no
 route is copied per place, which made a long corridor quadratic.
 
-``resolve_destination`` turns what the user said or typed into a tag; see its docstring
+``resolve_place`` turns what the user said or typed into a tag; see its docstring
 for the matching rules.
 """
 
@@ -22,10 +22,10 @@ import unicodedata
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 
-from app.errors import InvalidInput, UnknownDestination
+from app.errors import InvalidInput, UnknownDestination, UnknownPlace
 from app.navigation.graph import BuildingGraph, Link, Place
 
-__all__ = ["Leg", "Route", "shortest_route", "resolve_tag", "resolve_destination"]
+__all__ = ["Leg", "Route", "shortest_route", "resolve_tag", "resolve_place"]
 
 #: How many places an ambiguous or unknown destination lists at most.
 MAX_CANDIDATES = 10
@@ -132,10 +132,12 @@ _WORD = re.compile(r"[^\W_]+")
 
 
 def _fold(text: str) -> str:
-    """``text`` for caseless matching. NFKC first: a decomposed "Café" (e + combining
-    accent), as some keyboards and files give it, or a fullwidth "ＣＡＦＥ" is the same text
-    as the composed, plain one, which casefold alone does not see."""
-    return unicodedata.normalize("NFKC", text).casefold()
+    """``text`` for case- and accent-insensitive matching: "Café", "CAFE", a decomposed
+    "Cafe\u0301" (as some keyboards and files give it) and a fullwidth "ＣＡＦＥ" all fold to
+    "cafe". NFKD splits the accents off and the fullwidth forms down, casefold makes "ß" "ss"."""
+    decomposed = unicodedata.normalize("NFKD", text)
+    bare = "".join(c for c in decomposed if not unicodedata.combining(c))
+    return unicodedata.normalize("NFC", bare.casefold())
 
 
 def _normalise(text: str) -> str:
@@ -146,10 +148,54 @@ def _words(text: str) -> list[str]:
     return _WORD.findall(_fold(text))
 
 
+def _run_match(query: list[Callable[[str], bool]], words: list[str]) -> bool:
+    """True when each of ``query``'s tests accepts one word of a consecutive run of ``words``."""
+    n = len(query)
+    return any(all(query[k](words[start + k]) for k in range(n)) for start in range(len(words) - n + 1))
+
+
 def _word_prefix_match(query: list[str], words: list[str]) -> bool:
     """True when the query words are prefixes of a consecutive run of ``words``."""
-    n = len(query)
-    return any(all(words[start + k].startswith(query[k]) for k in range(n)) for start in range(len(words) - n + 1))
+    return _run_match([lambda word, q=q: word.startswith(q) for q in query], words)
+
+
+def max_typos(a: str, b: str) -> int:
+    """How many edits may turn word ``a`` into word ``b`` for them to be taken as the same:
+    0 for a word with a digit (floor 1 is not floor 2) or under 4 letters, 1 up to 7 letters,
+    2 from 8, counted on the shorter word."""
+    if any(c.isdigit() for c in a + b):
+        return 0
+    shorter = min(len(a), len(b))
+    return 0 if shorter < 4 else 1 if shorter < 8 else 2
+
+
+def edit_distance(a: str, b: str, bound: int) -> int:
+    """Damerau-Levenshtein distance (optimal string alignment: insertions, deletions,
+    substitutions and swaps of two neighbours), or ``bound + 1`` once it must exceed ``bound``."""
+    if abs(len(a) - len(b)) > bound:
+        return bound + 1
+    before: list[int] = []
+    row = list(range(len(b) + 1))
+    for i in range(1, len(a) + 1):
+        earlier, before, row = before, row, [i] + [0] * len(b)
+        for j in range(1, len(b) + 1):
+            cost = a[i - 1] != b[j - 1]
+            row[j] = min(before[j] + 1, row[j - 1] + 1, before[j - 1] + cost)
+            if i > 1 and j > 1 and a[i - 1] == b[j - 2] and a[i - 2] == b[j - 1]:
+                row[j] = min(row[j], earlier[j - 2] + 1)
+        if min(row) > bound:
+            return bound + 1
+    return row[-1]
+
+
+def _close_words(query: list[str], places: Iterable[Place]) -> list[set[str]]:
+    """For each query word, the words of the places' tags and names it starts or is within
+    ``max_typos`` of. Over the distinct words once, not per place: a building repeats them."""
+    vocabulary = {word for place in places for source in (place.tag, place.name) for word in _words(source)}
+    return [
+        {w for w in vocabulary if w.startswith(q) or edit_distance(q, w, max_typos(q, w)) <= max_typos(q, w)}
+        for q in query
+    ]
 
 
 def _similarity(matchers: list[difflib.SequenceMatcher], n_words: int, place: Place) -> float:
@@ -193,46 +239,53 @@ def resolve_tag(graph: BuildingGraph, tag: str) -> str | None:
     return same[0] if len(same) == 1 else None
 
 
-def resolve_destination(graph: BuildingGraph, query: str) -> str:
-    """The tag of the one place ``query`` names, matched case-insensitively.
+def resolve_place(graph: BuildingGraph, query: str, *, role: str = "destination") -> str:
+    """The tag of the one place ``query`` names, matched ignoring case and accents.
 
-    Tried in order, stopping at the first rule that matches anything:
+    Tried in order, stopping at the first rule that matches anything, so an exact match
+    always beats a looser one:
 
     1. the exact tag, with its case (a tag is an identifier and always wins), or failing
        that the one tag equal to it in Unicode NFKC form;
-    2. a tag or a name equal to the query, ignoring case and repeated spaces;
+    2. a tag or a name equal to the query, ignoring case, accents and repeated spaces;
     3. a tag or a name that starts with the query ("floor10/hall", "Floor 10 cl");
     4. word prefixes: the query's words start a consecutive run of the words of a tag or
        name, words being runs of letters and digits ("post off" finds
-       "Basement 4 post office", "10 class" finds "Floor 10 classroom").
+       "Basement 4 post office", "10 class" finds "Floor 10 classroom");
+    5. misspelt words: as 4, a word also matching a word within ``max_typos`` edits of it
+       ("cafeteria" finds "Basement 4 cateferia belowview", "post ofice" the post office).
 
-    One place found wins. Several raise ``UnknownDestination`` ("'x' matches 3 places")
-    with ``extra={"candidates": [{tag, name}, ...]}`` in tag order (digits as numbers), at most
-    ``MAX_CANDIDATES``. None raise ``UnknownDestination`` ("no place matches 'x'") whose
-    candidates are the places most alike by ``difflib`` (possibly none). Misspellings are
-    only ever suggested, never taken.
+    One place found wins. Several raise ``UnknownPlace`` ("'x' matches 3 places") with
+    ``extra={"candidates": [{tag, name}, ...]}`` in tag order (digits as numbers), at most
+    ``MAX_CANDIDATES``. None raise it ("no place matches 'x'") with the places most alike by
+    ``difflib`` as candidates (possibly none). ``role`` is "destination" (raising
+    ``UnknownDestination``) or "start" (raising ``UnknownPlace``, its detail saying so).
     """
+    error, said = (UnknownDestination, "") if role == "destination" else (UnknownPlace, f"{role}: ")
     same = resolve_tag(graph, query)
     if same is not None:
         return same
     wanted = _normalise(query)
     if not wanted:
-        raise UnknownDestination("the destination is empty", extra={"candidates": []})
+        raise error(f"the {role} is empty", extra={"candidates": []})
     places = graph.places
     query_words = _words(wanted)
-    rules: tuple[Callable[[str], bool], ...] = (
+    rules: list[Callable[[str], bool]] = [
         lambda text: _normalise(text) == wanted,
         lambda text: _normalise(text).startswith(wanted),
         lambda text: bool(query_words) and _word_prefix_match(query_words, _words(text)),
-    )
+    ]
+    if query_words:
+        close = [lambda word, near=near: word in near for near in _close_words(query_words, places)]
+        rules.append(lambda text: _run_match(close, _words(text)))
     for rule in rules:
         found = [place for place in places if rule(place.tag) or rule(place.name)]
         if len(found) == 1:
             return found[0].tag
         if found:
             found.sort(key=lambda p: _natural(p.tag))
-            raise UnknownDestination(
-                f"{query!r} matches {len(found)} places",
+            raise error(
+                f"{said}{query!r} matches {len(found)} places",
                 extra={"candidates": _listing(found[:MAX_CANDIDATES])},
             )
 
@@ -243,5 +296,5 @@ def resolve_destination(graph: BuildingGraph, query: str) -> str:
         ((_similarity(matchers, n_words, place), place) for place in places),
         key=lambda pair: (-pair[0], _natural(pair[1].tag)),
     )
-    close = [place for score, place in scored if score >= SUGGESTION_CUTOFF][:MAX_SUGGESTIONS]
-    raise UnknownDestination(f"no place matches {query!r}", extra={"candidates": _listing(close)})
+    suggested = [place for score, place in scored if score >= SUGGESTION_CUTOFF][:MAX_SUGGESTIONS]
+    raise error(f"{said}no place matches {query!r}", extra={"candidates": _listing(suggested)})

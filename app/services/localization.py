@@ -26,7 +26,7 @@ from app.errors import Conflict, InvalidInput, NotFound, WayfinderError
 from app.models import Building
 from app.navigation.graph import BuildingGraph
 from app.navigation.instructions import spoken_instructions
-from app.navigation.routing import Route, resolve_destination, resolve_tag, shortest_route
+from app.navigation.routing import Route, resolve_place, shortest_route
 from app.services.buildings import get_building
 from app.services.graph import get_graph, graph_spec
 from app.services.images import named_error
@@ -243,13 +243,11 @@ def route_body(graph: BuildingGraph, found: Route) -> dict[str, Any]:
 
 
 def route(session: Session, building_id: int, source: str, destination: str, graphs: GraphCache) -> dict[str, Any]:
-    """Shortest route by steps from a tag to a tag or place name. ``graphs``: the
-    server's kept graphs."""
+    """Shortest route by steps between two places, each a tag or place name
+    (``resolve_place``). ``graphs``: the server's kept graphs."""
     graph = graphs.graph(session, get_building(session, building_id))
-    start = resolve_tag(graph, source)
-    if start is None:
-        raise NotFound(f"tag {source!r} is not a place of building {building_id}")
-    target = resolve_destination(graph, destination)
+    start = resolve_place(graph, source, role="start")
+    target = resolve_place(graph, destination)
     return route_body(graph, shortest_route(graph, start, target))
 
 
@@ -284,7 +282,7 @@ def localize(
         registry.forget(building_id)  # deleted through another process: let its index go here too
         raise
     graph = graphs.graph(session, building)
-    target = resolve_destination(graph, destination) if destination else None
+    target = resolve_place(graph, destination) if destination else None
     serving = registry.get(building_id)
     if scorer == "fabmap" and serving.map_index.fabmap is None:
         raise Conflict(

@@ -239,3 +239,48 @@ def test_steps_past_max_steps_are_a_422_naming_the_edge(app_client, admin_header
     assert refused.json()["error"] == "invalid_graph"
     assert refused.json()["detail"].startswith(f"edges[0] ('a' -> 'b'): steps must be at most {MAX_STEPS}")
     assert app_client.put(url, json=_one_edge(edge={"steps": MAX_STEPS}), headers=admin_headers).status_code == 200
+
+
+def test_route_takes_names_and_misspellings_for_from_and_to(app_client, admin_headers, building):
+    """`from` and `to` go through one resolver: tag, name, words, a misspelling; several or no
+    places get a 422 listing the candidates (`from`'s says it is the start)."""
+    body = {
+        "nodes": [
+            {"tag": "b4/cateferia", "name": "Basement 4 cateferia belowview"},  # the real dataset's spelling
+            {"tag": "b4/post_office", "name": "Basement 4 post office"},
+            {"tag": "f1/lift", "name": "Floor 1 lift"},
+        ],
+        "edges": [
+            {"from": "b4/cateferia", "to": "b4/post_office", "steps": 20},
+            {"from": "b4/post_office", "to": "f1/lift", "steps": 5},
+        ],
+    }
+    assert app_client.put(f"/v1/buildings/{building}/graph", json=body, headers=admin_headers).status_code == 200
+    url = f"/v1/buildings/{building}/route"
+    for source, target in [("cafeteria", "Floor 1 lift"), ("b4/cateferia", "lift"), ("Cafetería", "f1/lift")]:
+        response = app_client.get(url, params={"from": source, "to": target})
+        assert response.status_code == 200, (source, target, response.text)
+        assert (response.json()["from"], response.json()["to"], response.json()["total_steps"]) == (
+            "b4/cateferia",
+            "f1/lift",
+            25,
+        )
+    back = app_client.get(url, params={"from": "post ofice", "to": "cafeteria"}).json()
+    assert (back["from"], back["to"]) == ("b4/post_office", "b4/cateferia")
+
+    ambiguous = app_client.get(url, params={"from": "basement 4", "to": "f1/lift"})
+    assert ambiguous.status_code == 422
+    assert ambiguous.json() == {
+        "error": "unknown_place",
+        "detail": "start: 'basement 4' matches 2 places",
+        "candidates": [
+            {"tag": "b4/cateferia", "name": "Basement 4 cateferia belowview"},
+            {"tag": "b4/post_office", "name": "Basement 4 post office"},
+        ],
+    }
+    missing = app_client.get(url, params={"from": "f1/lift", "to": "attic"})
+    assert missing.status_code == 422
+    assert missing.json() == {"error": "unknown_destination", "detail": "no place matches 'attic'", "candidates": []}
+    start = app_client.get(url, params={"from": "attic", "to": "f1/lift"})
+    assert start.status_code == 422 and start.json()["error"] == "unknown_place"
+    assert start.json()["detail"] == "start: no place matches 'attic'"

@@ -240,9 +240,11 @@ def test_route_endpoint(trained_building):
     assert body["from"] == "place-0" and body["to"] == "place-2"
     assert [leg["from"] for leg in body["legs"]][0] == "place-0"
     assert body["instructions"][-1].startswith("You have arrived")
-    assert (
-        client.get(f"/v1/buildings/{building_id}/route", params={"from": "attic", "to": "place-1"}).status_code == 404
-    )
+    # "from" is resolved as "to" is: a name it does not match gets 422 with candidates.
+    attic = client.get(f"/v1/buildings/{building_id}/route", params={"from": "attic", "to": "place-1"})
+    assert attic.status_code == 422 and attic.json()["error"] == "unknown_place", attic.text
+    named = client.get(f"/v1/buildings/{building_id}/route", params={"from": "Place 0", "to": "place-2"})
+    assert named.status_code == 200 and named.json()["from"] == "place-0", named.text
     # "from" in another Unicode form (fullwidth, as some keyboards type it), which "to" took already.
     wide = client.get(f"/v1/buildings/{building_id}/route", params={"from": "\uff50lace-0", "to": "place-2"})
     assert wide.status_code == 200 and wide.json()["from"] == "place-0", wide.text

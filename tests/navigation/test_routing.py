@@ -13,9 +13,9 @@ from typing import Any
 
 import pytest
 
-from app.errors import InvalidInput, NotFound, UnknownDestination
+from app.errors import InvalidInput, NotFound, UnknownDestination, UnknownPlace
 from app.navigation.graph import BuildingGraph
-from app.navigation.routing import Leg, Route, resolve_destination, resolve_tag, shortest_route
+from app.navigation.routing import Leg, Route, edit_distance, resolve_place, resolve_tag, shortest_route
 
 DATASETS = Path(__file__).resolve().parents[2].parent / "shared" / "datasets"
 
@@ -276,15 +276,19 @@ PLACES = BuildingGraph.from_spec(
         ("Lab", "Lab"),  # exact tag with its case wins
         ("lab", "lab"),
         ("robotics", "Lab"),
+        ("cafetria", "floor1/cafe"),  # a word one edit away
+        ("elevatr", "floor1/elevator"),
+        ("post ofice", "floor2/post_office"),  # a misspelt word after a right one
+        ("Cafétéria", "floor1/cafe"),  # accents ignored
     ],
 )
-def test_resolve_destination(query: str, tag: str) -> None:
-    assert resolve_destination(PLACES, query) == tag
+def test_resolve_place(query: str, tag: str) -> None:
+    assert resolve_place(PLACES, query) == tag
 
 
 def test_ambiguous_destination_lists_candidates() -> None:
     with pytest.raises(UnknownDestination) as caught:
-        resolve_destination(PLACES, "floor1")
+        resolve_place(PLACES, "floor1")
     assert caught.value.status_code == 422
     assert caught.value.to_body() == {
         "error": "unknown_destination",
@@ -300,21 +304,22 @@ def test_ambiguous_destination_lists_candidates() -> None:
 
 def test_ambiguous_at_the_exact_stage() -> None:
     with pytest.raises(UnknownDestination) as caught:
-        resolve_destination(PLACES, "LAB")
+        resolve_place(PLACES, "LAB")
     assert caught.value.detail == "'LAB' matches 2 places"
     assert [c["tag"] for c in caught.value.extra["candidates"]] == ["Lab", "lab"]
 
 
 def test_unknown_destination_suggests_close_names() -> None:
+    """Past max_typos a name is only suggested, never taken."""
     with pytest.raises(UnknownDestination) as caught:
-        resolve_destination(PLACES, "cafetria")
-    assert caught.value.detail == "no place matches 'cafetria'"
+        resolve_place(PLACES, "caffeeteeria")  # three edits from "cafeteria"
+    assert caught.value.detail == "no place matches 'caffeeteeria'"
     assert caught.value.extra["candidates"] == [{"tag": "floor1/cafe", "name": "Cafeteria"}]
     with pytest.raises(UnknownDestination) as caught:
-        resolve_destination(PLACES, "elevatr")
+        resolve_place(PLACES, "eelevvaattor")
     assert caught.value.extra["candidates"] == [{"tag": "floor1/elevator", "name": "Floor 1 elevator"}]
     with pytest.raises(UnknownDestination) as caught:
-        resolve_destination(PLACES, "zzzz")
+        resolve_place(PLACES, "zzzz")
     assert caught.value.extra["candidates"] == []
 
 
@@ -341,15 +346,15 @@ UNICODE_PLACES = BuildingGraph.from_spec(
         ("f2/lift", "f2/ｌｉｆｔ"),  # the exact tag in its NFKC form
     ],
 )
-def test_resolve_destination_across_unicode_forms(query: str, tag: str) -> None:
-    assert resolve_destination(UNICODE_PLACES, query) == tag
+def test_resolve_place_across_unicode_forms(query: str, tag: str) -> None:
+    assert resolve_place(UNICODE_PLACES, query) == tag
 
 
 def test_candidates_sort_tags_with_digits_int_refuses() -> None:
     """'²' is a digit to str.isdigit but not to int(): sorting such a tag raised ValueError."""
     g = BuildingGraph.from_spec([{"tag": "room1²", "name": "Room one"}, {"tag": "room0", "name": "Room two"}], [])
     with pytest.raises(UnknownDestination) as caught:
-        resolve_destination(g, "room")
+        resolve_place(g, "room")
     assert [c["tag"] for c in caught.value.extra["candidates"]] == ["room0", "room1²"]
 
 
@@ -371,16 +376,16 @@ def test_unknown_destination_compares_in_full_only_what_can_be_suggested(
         [{"tag": f"floor{i % 40}/room_{i}", "name": f"Floor {i % 40} room {i} north wing"} for i in range(500)], []
     )
     with pytest.raises(UnknownDestination) as caught:
-        resolve_destination(g, "x" * 200)
+        resolve_place(g, "x" * 200)
     assert caught.value.extra["candidates"] == [] and calls == 0
     with pytest.raises(UnknownDestination) as caught:
-        resolve_destination(g, "room 12 north wong")
+        resolve_place(g, "room 12 north wingspan")  # four edits from "wing": suggested only
     assert caught.value.extra["candidates"][0] == {"tag": "floor12/room_12", "name": "Floor 12 room 12 north wing"}
 
 
 def test_empty_destination() -> None:
     with pytest.raises(UnknownDestination, match="empty"):
-        resolve_destination(PLACES, "   ")
+        resolve_place(PLACES, "   ")
 
 
 def _ie_tower() -> BuildingGraph:
@@ -393,21 +398,17 @@ def _ie_tower() -> BuildingGraph:
 
 def test_ie_tower_destinations() -> None:
     g = _ie_tower()
-    assert resolve_destination(g, "Floor 10 classroom") == "floor10/classroom"
-    assert resolve_destination(g, "post off") == "basement4/post_office"
+    assert resolve_place(g, "Floor 10 classroom") == "floor10/classroom"
+    assert resolve_place(g, "post off") == "basement4/post_office"
     with pytest.raises(UnknownDestination) as caught:
-        resolve_destination(g, "hallway")
+        resolve_place(g, "hallway")
     assert caught.value.detail == "'hallway' matches 11 places"
     assert len(caught.value.extra["candidates"]) == 10
     assert caught.value.extra["candidates"][:2] == [
         {"tag": "basement2/hallway_walkpath", "name": "Basement 2 hallway walkpath"},
         {"tag": "basement4/hallway_bathroom", "name": "Basement 4 hallway bathroom"},
     ]
-    with pytest.raises(UnknownDestination) as caught:
-        resolve_destination(g, "cafeteria")  # the dataset spells it "cateferia"
-    assert caught.value.extra["candidates"] == [
-        {"tag": "basement4/cateferia_belowview", "name": "Basement 4 cateferia belowview"}
-    ]
+    assert resolve_place(g, "cafeteria") == "basement4/cateferia_belowview"  # the dataset spells it "cateferia"
 
 
 def test_ie_tower_route_by_elevator() -> None:
@@ -447,7 +448,7 @@ def test_a_tag_stored_in_two_unicode_forms_is_asked_about_not_guessed() -> None:
     assert resolve_tag(g, fullwidth) is None
     assert resolve_tag(g, composed) == composed and resolve_tag(g, decomposed) == decomposed
     with pytest.raises(UnknownDestination) as caught:
-        resolve_destination(g, fullwidth)
+        resolve_place(g, fullwidth)
     assert caught.value.detail == f"{fullwidth!r} matches 2 places"
     assert {c["tag"] for c in caught.value.extra["candidates"]} == {composed, decomposed}
 
@@ -457,7 +458,7 @@ def test_a_query_without_letters_or_digits_matches_no_place(query: str) -> None:
     """No words in the query: the word-prefix rule must not match every place (an empty
     run of words is a prefix of anything), which would answer "'?!' matches 7 places"."""
     with pytest.raises(UnknownDestination) as caught:
-        resolve_destination(PLACES, query)
+        resolve_place(PLACES, query)
     assert caught.value.detail == f"no place matches {query!r}"
     assert caught.value.extra["candidates"] == []
 
@@ -469,16 +470,123 @@ def test_candidates_read_floor_numbers_as_numbers() -> None:
         [{"tag": t, "name": f"Cafe {t[:-5]}"} for t in ("floor10/cafe", "floor2/cafe", "floor1/cafe")], []
     )
     with pytest.raises(UnknownDestination) as caught:
-        resolve_destination(g, "cafe")
+        resolve_place(g, "cafe")
     assert [c["tag"] for c in caught.value.extra["candidates"]] == ["floor1/cafe", "floor2/cafe", "floor10/cafe"]
 
 
 def test_at_most_five_suggestions_best_then_in_tag_order() -> None:
-    """ "halk" is as alike (0.75: "hal" of 4 + 4 letters) to the word "hall" of each of eight
-    places: the answer lists MAX_SUGGESTIONS of them, the first in natural tag order."""
+    """ "hallow" is as alike (0.8: "hall" of 4 + 6 letters) to the word "hall" of each of eight
+    places, and two edits from it (one more than a 4-letter word takes): the answer lists
+    MAX_SUGGESTIONS of them, the first in natural tag order."""
     g = BuildingGraph.from_spec([{"tag": f"hall{i}", "name": f"Hall {i}"} for i in (12, 3, 10, 1, 2, 11, 4, 5)], [])
-    assert difflib.SequenceMatcher(None, "hall", "halk").ratio() == 0.75
+    assert difflib.SequenceMatcher(None, "hall", "hallow").ratio() == 0.8
     with pytest.raises(UnknownDestination) as caught:
-        resolve_destination(g, "halk")
-    assert caught.value.detail == "no place matches 'halk'"
+        resolve_place(g, "hallow")
+    assert caught.value.detail == "no place matches 'hallow'"
     assert caught.value.extra["candidates"] == [{"tag": f"hall{i}", "name": f"Hall {i}"} for i in range(1, 6)]
+
+
+# -- misspelt places ---------------------------------------------------------------------
+
+# The real dataset's spelling: ie-tower-dev names its cafeteria "cateferia" (two letters swapped
+# across one), so the README's destination=cafeteria must find it.
+MISSPELT = BuildingGraph.from_spec(
+    [
+        {"tag": "basement4/cateferia_belowview", "name": "Basement 4 cateferia belowview"},
+        {"tag": "basement4/post_office", "name": "Basement 4 post office"},
+        {"tag": "basement3/food_corner", "name": "Basement 3 food corner"},
+        {"tag": "floor2/hallway", "name": "Floor 2 hallway"},
+        {"tag": "floor3/lab", "name": "Floor 3 lab"},
+    ],
+    [],
+)
+
+
+@pytest.mark.parametrize("query", ["cafeteria", "CAFETERIA", "Cafetería", "cafeteria belowview", "cateferia"])
+def test_a_misspelt_place_is_found_by_the_right_spelling(query: str) -> None:
+    assert resolve_place(MISSPELT, query) == "basement4/cateferia_belowview"
+
+
+def test_an_exact_word_beats_a_misspelt_one() -> None:
+    g = BuildingGraph.from_spec(
+        [{"tag": "b4/cateferia", "name": "Basement 4 cateferia"}, {"tag": "f2/cafeteria", "name": "Floor 2 cafeteria"}],
+        [],
+    )
+    assert resolve_place(g, "cafeteria") == "f2/cafeteria"
+    assert resolve_place(g, "cateferia") == "b4/cateferia"
+
+
+def test_a_misspelling_close_to_several_places_lists_them() -> None:
+    g = BuildingGraph.from_spec(
+        [{"tag": "b4/cateferia", "name": "Basement 4 cateferia"}, {"tag": "f2/cafeteria", "name": "Floor 2 cafeteria"}],
+        [],
+    )
+    with pytest.raises(UnknownDestination) as caught:
+        resolve_place(g, "cafeferia")  # one edit from each
+    assert caught.value.status_code == 422
+    assert caught.value.to_body() == {
+        "error": "unknown_destination",
+        "detail": "'cafeferia' matches 2 places",
+        "candidates": [
+            {"tag": "b4/cateferia", "name": "Basement 4 cateferia"},
+            {"tag": "f2/cafeteria", "name": "Floor 2 cafeteria"},
+        ],
+    }
+
+
+@pytest.mark.parametrize(
+    "query",
+    [
+        "floor 3 hallway",  # numbers are never misspelt: floor 3 is not floor 2
+        "lob",  # under 4 letters a word must be right
+        "zzzz",
+    ],
+)
+def test_what_is_not_close_enough_matches_no_place(query: str) -> None:
+    with pytest.raises(UnknownDestination) as caught:
+        resolve_place(MISSPELT, query)
+    assert caught.value.detail == f"no place matches {query!r}"
+
+
+def test_a_route_start_is_resolved_alike_and_says_it_is_the_start() -> None:
+    assert resolve_place(MISSPELT, "cafeteria", role="start") == "basement4/cateferia_belowview"
+    with pytest.raises(UnknownPlace) as caught:
+        resolve_place(MISSPELT, "basement4", role="start")
+    assert not isinstance(caught.value, UnknownDestination)
+    assert caught.value.to_body()["error"] == "unknown_place"
+    assert caught.value.detail == "start: 'basement4' matches 2 places"
+    with pytest.raises(UnknownPlace, match="start: no place matches 'attic'"):
+        resolve_place(MISSPELT, "attic", role="start")
+
+
+@pytest.mark.parametrize(
+    ("a", "b", "distance"),
+    [
+        ("cafeteria", "cateferia", 2),
+        ("ofice", "office", 1),
+        ("hallwya", "hallway", 1),  # neighbours swapped: one edit
+        ("abc", "abc", 0),
+        ("kitten", "sitting", 3),
+    ],
+)
+def test_edit_distance(a: str, b: str, distance: int) -> None:
+    assert edit_distance(a, b, 5) == distance
+    assert edit_distance(a, b, distance) == distance
+    if distance:
+        assert edit_distance(a, b, distance - 1) == distance  # past the bound: bound + 1
+
+
+def test_misspelt_words_are_looked_up_fast_on_a_large_building() -> None:
+    """Rule 5 compares the query's words with the building's distinct words, not every place's."""
+    import time
+
+    g = BuildingGraph.from_spec(
+        [
+            {"tag": f"floor{i % 40}/room_{i}", "name": f"Floor {i % 40} room {i} {w} wing"}
+            for i, w in enumerate(["north", "south", "east", "west"] * 500)
+        ],
+        [],
+    )
+    started = time.perf_counter()
+    assert resolve_place(g, "floor 12 room 1012 nroth wing") == "floor12/room_1012"
+    assert time.perf_counter() - started < 1.0
