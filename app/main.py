@@ -27,6 +27,7 @@ from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from app.admission import AdmissionGate, RateLimiter
 from app.api import ROUTERS
+from app.api.docs import install_docs
 from app.config import MULTIPART_MAX_PARTS, Settings
 from app.db import create_engine_from_settings, create_session_factory, current_revision, head_revision, session_scope
 from app.deps import ADMIN_TOKEN_REQUIRED, CLIENT_TOKEN_REQUIRED, bearer_token, client_admitted, token_matches
@@ -280,10 +281,13 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         version="0.1.0",
         description="Visual indoor localization and step-count navigation for blind and visually impaired people.",
         lifespan=lifespan,
+        docs_url=None,  # install_docs serves it without a CDN
+        redoc_url=None,
     )
     app.state.settings = settings
     _install_error_handlers(app)
     _install_middleware(app, settings)
     for router in ROUTERS:
         app.include_router(router)
+    install_docs(app)
     return app
