@@ -159,10 +159,10 @@ class ImportedBuilding(BaseModel):
         }
     )
 
-    id: int
-    name: str
-    image_count: int
-    node_count: int
-    index_version: int | None
-    vocabulary_size: int | None
-    source_name: str
+    id: int = Field(description="the new building's id")
+    name: str = Field(description="the new building's name")
+    image_count: int = Field(description="images imported")
+    node_count: int = Field(description="places in the imported graph")
+    index_version: int | None = Field(description="the imported serving index's version; null when it had none")
+    vocabulary_size: int | None = Field(description="visual words of the imported index; null without one")
+    source_name: str = Field(description="the building's name in the archive")

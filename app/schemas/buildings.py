@@ -11,7 +11,7 @@ __all__ = ["BuildingCreate", "ConfidenceState", "IndexState", "BuildingOut", "Bu
 class BuildingCreate(BaseModel):
     model_config = ConfigDict(json_schema_extra={"examples": [{"name": "IE Tower"}]})
 
-    name: str = Field(min_length=1, max_length=200)
+    name: str = Field(min_length=1, max_length=200, description="the building's name, unique on this server")
 
 
 class ConfidenceState(BaseModel):
@@ -25,17 +25,21 @@ class ConfidenceState(BaseModel):
 
 
 class IndexState(BaseModel):
-    state: Literal["none", "ready", "unavailable"]
-    version: int | None = None
-    trained_at: datetime | None = None
-    vocabulary_size: int | None = None
-    n_images: int | None = None
-    reason: str | None = None
+    state: Literal["none", "ready", "unavailable"] = Field(
+        description="none: never trained; ready: localize answers; unavailable: the stored index failed to load"
+    )
+    version: int | None = Field(default=None, description="the serving index's version, counting up per training")
+    trained_at: datetime | None = Field(default=None, description="when the serving index was trained")
+    vocabulary_size: int | None = Field(default=None, description="visual words in the index's vocabulary")
+    n_images: int | None = Field(default=None, description="images in the serving index")
+    reason: str | None = Field(
+        default=None, description="why the index is unavailable, or a note on a ready one (e.g. not loaded yet)"
+    )
     mode: Literal["full", "incremental"] | None = Field(default=None, description="how the serving index was made")
     retrain_advisable: bool | None = Field(
         default=None, description="a full training is advisable (see advice); null without an index"
     )
-    advice: str | None = None
+    advice: str | None = Field(default=None, description="a sentence on whether and why to train again")
     advice_numbers: dict[str, Any] | None = Field(
         default=None,
         description="what the advice rests on: images added/removed since the last full training, "
@@ -67,13 +71,13 @@ class BuildingOut(BaseModel):
         }
     )
 
-    id: int
-    name: str
-    created_at: datetime
-    image_count: int
-    node_count: int
-    index: IndexState
+    id: int = Field(description="the building's id")
+    name: str = Field(description="the building's name")
+    created_at: datetime = Field(description="when the building was created")
+    image_count: int = Field(description="images stored")
+    node_count: int = Field(description="places in its graph")
+    index: IndexState = Field(description="the serving index, which localize answers from")
 
 
 class BuildingList(BaseModel):
-    buildings: list[BuildingOut]
+    buildings: list[BuildingOut] = Field(description="every building, by id")

@@ -1,6 +1,6 @@
 from __future__ import annotations
 
-from pydantic import BaseModel, ConfigDict
+from pydantic import BaseModel, ConfigDict, Field
 
 __all__ = ["ErrorBody"]
 
@@ -12,5 +12,5 @@ class ErrorBody(BaseModel):
         extra="allow", json_schema_extra={"examples": [{"error": "not_found", "detail": "building 7 does not exist"}]}
     )
 
-    error: str
-    detail: str | None = None
+    error: str = Field(description="a stable machine code, e.g. not_found, invalid_request, unknown_destination")
+    detail: str | None = Field(default=None, description="what went wrong, in a sentence for people")

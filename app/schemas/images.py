@@ -2,18 +2,20 @@ from __future__ import annotations
 
 from datetime import datetime
 
-from pydantic import BaseModel, ConfigDict
+from pydantic import BaseModel, ConfigDict, Field
 
 __all__ = ["UploadedImage", "UploadResponse", "ImageOut", "ImageList"]
 
 
 class UploadedImage(BaseModel):
-    id: int
-    tag: str
-    keypoints: int
-    walk: str | None = None
-    order: int | None = None
-    duplicate: bool = False
+    id: int = Field(description="the image's id")
+    tag: str = Field(description="the place the image belongs to")
+    keypoints: int = Field(description="SIFT keypoints extracted from it")
+    walk: str | None = Field(default=None, description="the walk it belongs to, if any")
+    order: int | None = Field(default=None, description="its position in the walk")
+    duplicate: bool = Field(
+        default=False, description="true: the same bytes were already stored, and this is that image"
+    )
 
 
 class UploadResponse(BaseModel):
@@ -36,22 +38,22 @@ class UploadResponse(BaseModel):
         }
     )
 
-    images: list[UploadedImage]
+    images: list[UploadedImage] = Field(description="the stored images, in the order of the files sent")
 
 
 class ImageOut(BaseModel):
-    id: int
-    tag: str
-    walk: str | None
-    order: int | None
-    content_type: str
-    width: int
-    height: int
-    byte_size: int
-    sha256: str
-    keypoints: int
-    created_at: datetime
+    id: int = Field(description="the image's id")
+    tag: str = Field(description="the place the image belongs to")
+    walk: str | None = Field(description="the walk it belongs to, if any")
+    order: int | None = Field(description="its position in the walk")
+    content_type: str = Field(description="image/jpeg or image/png")
+    width: int = Field(description="width in pixels, as uploaded")
+    height: int = Field(description="height in pixels, as uploaded")
+    byte_size: int = Field(description="size of the uploaded file in bytes")
+    sha256: str = Field(description="SHA-256 of the uploaded bytes, hex")
+    keypoints: int = Field(description="SIFT keypoints extracted from it")
+    created_at: datetime = Field(description="when it was uploaded")
 
 
 class ImageList(BaseModel):
-    images: list[ImageOut]
+    images: list[ImageOut] = Field(description="the images, by id")

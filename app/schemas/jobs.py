@@ -28,7 +28,7 @@ class TrainRequest(BaseModel):
 
 
 class JobCreated(BaseModel):
-    job_id: int
+    job_id: int = Field(description="poll GET /v1/jobs/{job_id} for its progress")
 
 
 class JobOut(BaseModel):
@@ -52,14 +52,17 @@ class JobOut(BaseModel):
         }
     )
 
-    id: int
-    state: Literal["queued", "running", "succeeded", "failed"]
-    progress: float
-    message: str | None
-    error: str | None
-    building_id: int | None
-    kind: str
-    created_at: datetime
-    started_at: datetime | None
-    finished_at: datetime | None
-    result: dict[str, Any] | None
+    id: int = Field(description="the job's id")
+    state: Literal["queued", "running", "succeeded", "failed"] = Field(description="where the job is")
+    progress: float = Field(description="share done, 0..1")
+    message: str | None = Field(description="what it is doing now")
+    error: str | None = Field(description="why it failed; null unless state is failed")
+    building_id: int | None = Field(description="the building it works on")
+    kind: str = Field(description="train or walk")
+    created_at: datetime = Field(description="when it was queued")
+    started_at: datetime | None = Field(description="when it started running")
+    finished_at: datetime | None = Field(description="when it succeeded or failed")
+    result: dict[str, Any] | None = Field(
+        description="what it made, once succeeded: for a training the new index and its sizes, for a walk what "
+        "it stored or proposed"
+    )

@@ -23,53 +23,64 @@ class SegmentIn(BaseModel):
 
     model_config = ConfigDict(extra="forbid")
 
-    start_s: float = Field(ge=0.0, allow_inf_nan=False)
-    end_s: float = Field(gt=0.0, allow_inf_nan=False)
-    tag: str = Field(min_length=1, max_length=200)
+    start_s: float = Field(ge=0.0, allow_inf_nan=False, description="where the stretch starts, in seconds")
+    end_s: float = Field(gt=0.0, allow_inf_nan=False, description="where it ends, in seconds (after start_s)")
+    tag: str = Field(min_length=1, max_length=200, description="the place the stretch shows")
 
 
 class WalkCreated(BaseModel):
-    job_id: int
-    walk_id: int
+    job_id: int = Field(description="the job processing the walk: poll GET /v1/jobs/{job_id}")
+    walk_id: int = Field(description="the walk: GET .../walks/{walk_id}")
 
 
 class WalkOut(BaseModel):
-    id: int
-    building_id: int
-    name: str
-    mode: Literal["map", "propose"]
-    source: Literal["video", "files"]
-    state: Literal["queued", "processing", "proposed", "stored", "failed"]
-    tag: str | None
-    segments: list[dict[str, Any]] | None
-    job_id: int | None
-    error: str | None
-    proposal: dict[str, Any] | None
-    result: dict[str, Any] | None
-    created_at: datetime
-    updated_at: datetime
+    id: int = Field(description="the walk's id")
+    building_id: int = Field(description="the building it maps")
+    name: str = Field(description="the walk's name; its key frames are stored under it as their walk")
+    mode: Literal["map", "propose"] = Field(
+        description="map: store key frames at the given places; propose: localize and propose segments"
+    )
+    source: Literal["video", "files"] = Field(description="uploaded as a video or as frames")
+    state: Literal["queued", "processing", "proposed", "stored", "failed"] = Field(
+        description="proposed: waiting for POST .../confirm; stored: its key frames are images of the map"
+    )
+    tag: str | None = Field(description="the place given for the whole walk, if any")
+    segments: list[dict[str, Any]] | None = Field(description="the segments given with the upload, if any")
+    job_id: int | None = Field(description="the job that processes it")
+    error: str | None = Field(description="why it failed; null unless state is failed")
+    proposal: dict[str, Any] | None = Field(
+        description="with learn=propose, once proposed: the segments found, each with the place it matched (if "
+        "any), its confidence and the positions of its key frames"
+    )
+    result: dict[str, Any] | None = Field(
+        description="once stored: the images stored and the duplicates skipped, in all and per place"
+    )
+    created_at: datetime = Field(description="when it was uploaded")
+    updated_at: datetime = Field(description="when its state last changed")
 
 
 class WalkList(BaseModel):
-    walks: list[WalkOut]
+    walks: list[WalkOut] = Field(description="the building's walks, oldest first")
 
 
 class ConnectTo(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
-    tag: str = Field(min_length=1, max_length=200)
+    tag: str = Field(min_length=1, max_length=200, description="an existing place to link the new one to")
     # Checked by the graph service, so the 422 names the edge (as PUT /graph does).
-    steps: int
-    via: Literal["walk", "stairs", "elevator"] = "walk"
+    steps: int = Field(description="walking steps between the two places")
+    via: Literal["walk", "stairs", "elevator"] = Field(default="walk", description="how the link is travelled")
 
 
 class NewPlace(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
-    tag: str = Field(min_length=1, max_length=200)
-    name: str = Field(min_length=1, max_length=200)
-    floor: int | None = Field(default=None, ge=-1000, le=1000)
-    connect_to: list[ConnectTo] = Field(default_factory=list, max_length=100)
+    tag: str = Field(min_length=1, max_length=200, description="the new place's tag, not yet in the graph")
+    name: str = Field(min_length=1, max_length=200, description="the new place's name as spoken to the user")
+    floor: int | None = Field(default=None, ge=-1000, le=1000, description="its floor number")
+    connect_to: list[ConnectTo] = Field(
+        default_factory=list, max_length=100, description="links to add from it to existing places (both ways)"
+    )
 
 
 class ConfirmSegment(BaseModel):
@@ -77,10 +88,12 @@ class ConfirmSegment(BaseModel):
 
     model_config = ConfigDict(extra="forbid")
 
-    index: int = Field(ge=0, le=100_000)
-    tag: str | None = Field(default=None, min_length=1, max_length=200)
-    new_place: NewPlace | None = None
-    skip: bool = False
+    index: int = Field(ge=0, le=100_000, description="the segment's position in proposal.segments")
+    tag: str | None = Field(
+        default=None, min_length=1, max_length=200, description="store its key frames at this existing place"
+    )
+    new_place: NewPlace | None = Field(default=None, description="add this place and store its key frames there")
+    skip: bool = Field(default=False, description="true: store nothing of it")
 
     @model_validator(mode="after")
     def _one_choice(self) -> ConfirmSegment:
@@ -114,10 +127,14 @@ class ConfirmRequest(BaseModel):
         },
     )
 
-    segments: list[ConfirmSegment] = Field(min_length=1, max_length=10_000)
+    segments: list[ConfirmSegment] = Field(
+        min_length=1, max_length=10_000, description="a decision per proposed segment"
+    )
 
 
 class ConfirmResponse(BaseModel):
-    walk_id: int
-    state: str
-    result: dict[str, Any]
+    walk_id: int = Field(description="the walk")
+    state: str = Field(description="stored, once its key frames are images of the map")
+    result: dict[str, Any] = Field(
+        description="what was stored: image ids, duplicates skipped, places created, per segment"
+    )

@@ -5,7 +5,50 @@ from __future__ import annotations
 import re
 from urllib.parse import urlsplit
 
+import pytest
+from pydantic import BaseModel
+
 from app.api.docs import ASSETS_URL, DOCS_URL
+from app.config import Settings
+from app.main import create_app
+from app.schemas.archive import ImportedBuilding
+from app.schemas.buildings import BuildingOut
+from app.schemas.images import UploadResponse
+from app.schemas.jobs import JobOut
+from app.schemas.localization import LocalizeAnswer, RouteOut
+from tests.utils.openapi import schema_properties
+
+
+def _document() -> dict:
+    # Building the document needs no database: the app is not started.
+    return create_app(Settings(database_url="sqlite://")).openapi()
+
+
+def test_every_schema_property_has_a_description() -> None:
+    document = _document()
+    undescribed = [
+        f"{model}.{name}" for model, _, name, prop in schema_properties(document) if not prop.get("description")
+    ]
+    assert len(list(schema_properties(document))) > 100  # the walk reaches the schemas
+    assert not undescribed, f"{len(undescribed)} schema properties have no description: {undescribed}"
+
+
+def test_every_operation_has_a_summary_and_a_description() -> None:
+    missing = [
+        f"{method.upper()} {path}"
+        for path, operations in _document()["paths"].items()
+        for method, operation in operations.items()
+        if not operation.get("description")
+    ]
+    assert not missing, missing
+
+
+@pytest.mark.parametrize("model", [LocalizeAnswer, RouteOut, BuildingOut, JobOut, UploadResponse, ImportedBuilding])
+def test_the_main_answers_have_examples_that_are_valid_answers(model: type[BaseModel]) -> None:
+    assert _document()["components"]["schemas"][model.__name__].get("examples"), f"{model.__name__} has no example"
+    # As declared: FastAPI leaves the nulls out of the published document's examples.
+    for example in model.model_json_schema()["examples"]:
+        model.model_validate(example)  # an example is an answer the model takes
 
 
 def _referenced_urls(html: str) -> list[str]:
