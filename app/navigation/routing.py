@@ -19,8 +19,9 @@ import difflib
 import heapq
 import re
 import unicodedata
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
+from functools import partial
 
 from app.errors import InvalidInput, UnknownDestination, UnknownPlace
 from app.navigation.graph import BuildingGraph, Link, Place
@@ -148,7 +149,7 @@ def _words(text: str) -> list[str]:
     return _WORD.findall(_fold(text))
 
 
-def _run_match(query: list[Callable[[str], bool]], words: list[str]) -> bool:
+def _run_match(query: Sequence[Callable[[str], bool]], words: list[str]) -> bool:
     """True when each of ``query``'s tests accepts one word of a consecutive run of ``words``."""
     n = len(query)
     return any(all(query[k](words[start + k]) for k in range(n)) for start in range(len(words) - n + 1))
@@ -156,7 +157,11 @@ def _run_match(query: list[Callable[[str], bool]], words: list[str]) -> bool:
 
 def _word_prefix_match(query: list[str], words: list[str]) -> bool:
     """True when the query words are prefixes of a consecutive run of ``words``."""
-    return _run_match([lambda word, q=q: word.startswith(q) for q in query], words)
+    return _run_match([partial(_starts_with, q) for q in query], words)
+
+
+def _starts_with(prefix: str, word: str) -> bool:
+    return word.startswith(prefix)
 
 
 def max_typos(a: str, b: str) -> int:
@@ -276,7 +281,7 @@ def resolve_place(graph: BuildingGraph, query: str, *, role: str = "destination"
         lambda text: bool(query_words) and _word_prefix_match(query_words, _words(text)),
     ]
     if query_words:
-        close = [lambda word, near=near: word in near for near in _close_words(query_words, places)]
+        close = [near.__contains__ for near in _close_words(query_words, places)]
         rules.append(lambda text: _run_match(close, _words(text)))
     for rule in rules:
         found = [place for place in places if rule(place.tag) or rule(place.name)]
