@@ -19,7 +19,7 @@ import difflib
 import heapq
 import re
 import unicodedata
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass
 from functools import partial
 
@@ -136,6 +136,8 @@ def _fold(text: str) -> str:
     """``text`` for case- and accent-insensitive matching: "Café", "CAFE", a decomposed
     "Cafe\u0301" (as some keyboards and files give it) and a fullwidth "ＣＡＦＥ" all fold to
     "cafe". NFKD splits the accents off and the fullwidth forms down, casefold makes "ß" "ss"."""
+    if text.isascii():
+        return text.lower()  # the same for ASCII, and most tags and names are
     decomposed = unicodedata.normalize("NFKD", text)
     bare = "".join(c for c in decomposed if not unicodedata.combining(c))
     return unicodedata.normalize("NFC", bare.casefold())
@@ -168,7 +170,7 @@ def max_typos(a: str, b: str) -> int:
     """How many edits may turn word ``a`` into word ``b`` for them to be taken as the same:
     0 for a word with a digit (floor 1 is not floor 2) or under 4 letters, 1 up to 7 letters,
     2 from 8, counted on the shorter word."""
-    if any(c.isdigit() for c in a + b):
+    if not (a.isalpha() and b.isalpha()):
         return 0
     shorter = min(len(a), len(b))
     return 0 if shorter < 4 else 1 if shorter < 8 else 2
@@ -177,7 +179,9 @@ def max_typos(a: str, b: str) -> int:
 def edit_distance(a: str, b: str, bound: int) -> int:
     """Damerau-Levenshtein distance (optimal string alignment: insertions, deletions,
     substitutions and swaps of two neighbours), or ``bound + 1`` once it must exceed ``bound``."""
-    if abs(len(a) - len(b)) > bound:
+    if a == b:
+        return 0
+    if bound == 0 or abs(len(a) - len(b)) > bound:
         return bound + 1
     before: list[int] = []
     row = list(range(len(b) + 1))
@@ -193,10 +197,9 @@ def edit_distance(a: str, b: str, bound: int) -> int:
     return row[-1]
 
 
-def _close_words(query: list[str], places: Iterable[Place]) -> list[set[str]]:
-    """For each query word, the words of the places' tags and names it starts or is within
-    ``max_typos`` of. Over the distinct words once, not per place: a building repeats them."""
-    vocabulary = {word for place in places for source in (place.tag, place.name) for word in _words(source)}
+def _close_words(query: list[str], vocabulary: set[str]) -> list[set[str]]:
+    """For each query word, the words of ``vocabulary`` (the building's distinct words: it
+    repeats them across places) that it starts or is within ``max_typos`` of."""
     return [
         {w for w in vocabulary if w.startswith(q) or edit_distance(q, w, max_typos(q, w)) <= max_typos(q, w)}
         for q in query
@@ -275,16 +278,27 @@ def resolve_place(graph: BuildingGraph, query: str, *, role: str = "destination"
         raise error(f"the {role} is empty", extra={"candidates": []})
     places = graph.places
     query_words = _words(wanted)
-    rules: list[Callable[[str], bool]] = [
-        lambda text: _normalise(text) == wanted,
-        lambda text: _normalise(text).startswith(wanted),
-        lambda text: bool(query_words) and _word_prefix_match(query_words, _words(text)),
-    ]
-    if query_words:
-        close = [near.__contains__ for near in _close_words(query_words, places)]
-        rules.append(lambda text: _run_match(close, _words(text)))
-    for rule in rules:
-        found = [place for place in places if rule(place.tag) or rule(place.name)]
+    # Each place's tag and name, folded once; their words only when a rule needs them.
+    forms = [(place, (_normalise(place.tag), _normalise(place.name))) for place in places]
+    words_of: dict[str, list[str]] = {}
+
+    def words(text: str) -> list[str]:
+        if text not in words_of:
+            words_of[text] = _WORD.findall(text)
+        return words_of[text]
+
+    def rules() -> Iterator[Callable[[str], bool]]:
+        yield lambda text: text == wanted
+        yield lambda text: text.startswith(wanted)
+        if query_words:
+            yield lambda text: _word_prefix_match(query_words, words(text))
+            # Only when the rules before found nothing: it compares every word of the building.
+            vocabulary = {word for _, texts in forms for text in texts for word in words(text)}
+            close = [near.__contains__ for near in _close_words(query_words, vocabulary)]
+            yield lambda text: _run_match(close, words(text))
+
+    for rule in rules():
+        found = [place for place, texts in forms if any(rule(text) for text in texts)]
         if len(found) == 1:
             return found[0].tag
         if found:
