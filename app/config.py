@@ -12,6 +12,8 @@ from typing import Literal
 from pydantic import Field, field_validator, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
+from app.vision.features import LONG_SIDE_RANGE, MAX_KEYPOINTS
+
 __all__ = ["Settings", "MULTIPART_MAX_PARTS"]
 
 
@@ -35,7 +37,7 @@ class Settings(BaseSettings):
     max_image_pixels: int = Field(default=50_000_000, gt=0)
 
     # Vision defaults; the chosen values are justified in the README.
-    feature_long_side: int = Field(default=640, ge=64, le=4096)
+    feature_long_side: int = Field(default=640, ge=LONG_SIDE_RANGE[0], le=LONG_SIDE_RANGE[1])
     min_training_images: int = Field(default=2, ge=1)
 
     # Localization thresholds (chosen on ie-tower-dev, see README).
@@ -46,7 +48,7 @@ class Settings(BaseSettings):
     # many as the map's images). The map's images keep up to 2000; a photo's weakest ones
     # cost SIFT descriptor time and quantization on busy frames, and dropping them measured
     # no loss on ie-tower-dev (README, "Localization speed").
-    query_max_keypoints: int = Field(default=700, ge=0, le=100_000)
+    query_max_keypoints: int = Field(default=700, ge=0, le=MAX_KEYPOINTS)
     # A photo's descriptors are assigned to visual words through an HNSW graph over the
     # vocabulary at this beam width (0 = exact search, as the map's own images). At 16 it
     # agreed with exact search on 99.77 % of ie-tower-dev query descriptors for half the

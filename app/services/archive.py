@@ -45,6 +45,7 @@ import zlib
 from dataclasses import dataclass
 from functools import partial
 
+import cv2
 import numpy as np
 from pydantic import ValidationError
 from sqlalchemy import select
@@ -364,7 +365,23 @@ class _Members:
 # ---------------------------------------------------------------- import: writing the building
 
 
+def _check_recipe(config: object, where: str) -> None:
+    """``InvalidInput`` naming the field unless ``config`` is a feature recipe within the
+    bounds the server's own recipes keep (``features.FeatureConfig`` checks them): photos
+    asked of the building are described with it, and its next training too."""
+    if config is None:
+        return
+    if not isinstance(config, dict):
+        raise InvalidInput(f"{where}: must be an object, not {type(config).__name__}")
+    try:
+        features.config_from_record(config)
+    except (TypeError, ValueError) as exc:
+        raise InvalidInput(f"{where}.{exc}", extra={"field": f"{where}.{str(exc).split(' ', 1)[0]}"}) from exc
+
+
 def _check_images(manifest: ArchiveManifest) -> None:
+    if manifest.index is not None:
+        _check_recipe(manifest.index.config.get("features"), "index.config.features")
     tags = {node.tag for node in manifest.graph.nodes}
     seen_ids: set[int] = set()
     seen_hashes: dict[str, int] = {}
@@ -378,6 +395,8 @@ def _check_images(manifest: ArchiveManifest) -> None:
             raise InvalidInput(f"{label}: the same bytes as images[{seen_hashes[image.sha256]}]")
         seen_ids.add(image.source_id)
         seen_hashes[image.sha256] = i
+        if image.features is not None:
+            _check_recipe(image.features.config, f"{label}.features.config")
 
 
 def _image_row(
@@ -465,6 +484,10 @@ def _rebuild_index(
         )
     except Exception as exc:  # untrusted arrays: any failure (ValueError names the damage) is the archive's
         raise InvalidInput(f"index: {exc}") from exc
+    # The blob's own recipe, not the manifest's, is what localize describes photos with.
+    _check_recipe(map_index.config.get("features"), "index.blob.config.features")
+    if not isinstance(map_index.config.get("on_grid", False), bool):
+        raise InvalidInput(f"index.blob.config.on_grid must be true or false, not {map_index.config['on_grid']!r}")
     _check_shapes(map_index)
     tag_of = {image.source_id: image.tag for image in manifest.images}
     for row, (source_id, tag) in enumerate(zip(map_index.image_ids.tolist(), map_index.tags, strict=True)):
@@ -498,24 +521,36 @@ def _check_shapes(map_index: MapIndex) -> None:
             raise InvalidInput(f"index: row {row} has word ids outside the {words}-word vocabulary")
 
 
+def _test_photo() -> bytes:
+    """A 640x480 JPEG of blurred noise: a photo as a phone sends one, with texture for SIFT."""
+    noise = np.random.default_rng(0).integers(0, 256, (60, 80), dtype=np.uint8)
+    image = cv2.GaussianBlur(cv2.resize(noise, (640, 480), interpolation=cv2.INTER_CUBIC), (0, 0), 1.5)
+    return cv2.imencode(".jpg", image)[1].tobytes()
+
+
 def _smoke_test(
     serving: ServingIndex, session: Session, settings: Settings, building_id: int, probe: tuple[np.ndarray, np.ndarray]
 ) -> None:
-    """Ask the imported index one question (one of its own images) before accepting it, so
-    an archive whose parts are each well-formed but do not fit together is refused here
-    rather than failing every later localize."""
+    """Ask the imported index two questions before accepting it: one of its own images (as
+    stored), and a photo decoded and described with the index's own recipe, as every
+    localize will be. An archive whose parts are each well-formed but do not fit together
+    is refused here rather than failing every later localize."""
     keypoints, descriptors = probe
     try:
-        view = localization.View(
+        stored = localization.View(
             int(keypoints.shape[0]),
             localizer.encode(serving.map_index, keypoints, descriptors, settings.query_hnsw_ef_search),
             0.0,
             0.0,
         )
-        body = localization.answer(
-            serving, localization.load_graph(session, building_id), settings, [view], localization.parse_tests(None, 1)
+        photo = localization.describe(serving, settings, [("a test photo", _test_photo())], threads=1)[0]
+        graph = localization.load_graph(session, building_id)
+        finite = all(
+            math.isfinite(
+                localization.answer(serving, graph, settings, [view], localization.parse_tests(None, 1))["confidence"]
+            )
+            for view in (stored, photo)
         )
-        finite = math.isfinite(body["confidence"])
         # What reading the building reports of its index (GET /v1/buildings) must work too.
         retrain_advice(serving.map_index.config)
     except Exception as exc:  # any failure here is the archive's, reported as such

@@ -14,6 +14,8 @@ import numpy as np
 
 __all__ = [
     "FeatureConfig",
+    "LONG_SIDE_RANGE",
+    "MAX_KEYPOINTS",
     "Features",
     "LEGACY_FIELDS",
     "config_from_record",
@@ -71,12 +73,38 @@ class FeatureConfig:
     grid_size: int = 16
 
     def __post_init__(self) -> None:
-        if self.describe_from_octave not in (-1, 0):
+        # A recipe can come from outside (an imported archive's index): every field is
+        # checked, so a bad one is refused here and not in SIFT on every later photo.
+        _in_range("long_side", self.long_side, int, *LONG_SIDE_RANGE)
+        # Upscaling past the analysis size (or the stock target, when that is smaller) only costs time.
+        _in_range("min_long_side", self.min_long_side, int, LONG_SIDE_RANGE[0], max(self.long_side, 480))
+        _in_range("max_keypoints", self.max_keypoints, int, 0, MAX_KEYPOINTS)
+        _in_range("contrast_threshold", self.contrast_threshold, float, 0.005, 0.5)
+        _in_range("edge_threshold", self.edge_threshold, float, 1.0, 100.0)
+        _in_range("sigma", self.sigma, float, 0.5, 4.0)
+        if not isinstance(self.upright, bool):
+            raise ValueError(f"upright must be true or false, not {self.upright!r}")
+        if self.describe_from_octave not in (-1, 0) or isinstance(self.describe_from_octave, bool):
             raise ValueError(f"describe_from_octave must be -1 or 0, not {self.describe_from_octave!r}")
-        if self.grid_step < 0 or self.grid_size < 1:
-            raise ValueError(
-                f"grid_step must be >= 0 and grid_size >= 1, not {self.grid_step!r} and {self.grid_size!r}"
-            )
+        # A step under 16 px puts thousands of points on a frame (8 px: several seconds a photo).
+        if self.grid_step != 0 or isinstance(self.grid_step, bool):
+            _in_range("grid_step", self.grid_step, int, 16, 256)
+        _in_range("grid_size", self.grid_size, int, 1, 1024)
+
+
+#: Bounds of ``FeatureConfig.long_side`` (``Settings.feature_long_side`` has the same).
+LONG_SIDE_RANGE = (64, 4096)
+#: Upper bound of a keypoint cap (``FeatureConfig.max_keypoints``, ``Settings.query_max_keypoints``).
+MAX_KEYPOINTS = 100_000
+
+
+def _in_range(name: str, value: object, kind: type, low: float, high: float) -> None:
+    """``ValueError`` naming ``name`` unless ``value`` is a ``kind`` (an int for a float
+    too, never a bool) within [low, high]."""
+    kinds = (int, float) if kind is float else (int,)
+    if isinstance(value, bool) or not isinstance(value, kinds) or not low <= value <= high:
+        what = "an integer" if kind is int else "a number"
+        raise ValueError(f"{name} must be {what} from {low} to {high}, not {value!r}")
 
 
 #: Fields added to ``FeatureConfig`` after features were first stored, with the value

@@ -530,3 +530,47 @@ def test_manifest_fields_that_disagree_with_the_archive_are_refused(source: Sour
             assert response.status_code == 422, (label, response.text)
             assert fragment in response.json()["detail"], (label, response.json())
             assert client.get("/v1/buildings", headers=HEADERS).json()["buildings"] == [], label
+
+
+def _with_blob_recipe(source: Source, edit: Callable[[dict], None]) -> bytes:
+    """The source archive with the index blob's meta config edited and the manifest's sha256 fixed."""
+    manifest, members = _members(source.archive)
+    with np.load(io.BytesIO(members["index/map_index.npz"]), allow_pickle=False) as z:
+        arrays = {name: z[name] for name in z.files}
+    meta = json.loads(arrays["meta"].tobytes().decode())
+    edit(meta["config"])
+    arrays["meta"] = np.frombuffer(json.dumps(meta).encode(), np.uint8)
+    buffer = io.BytesIO()
+    np.savez(buffer, **arrays)
+    members["index/map_index.npz"] = buffer.getvalue()
+    return _zip(_relisted(manifest, members), members)
+
+
+@pytest.mark.parametrize(
+    ("field", "value"),
+    [
+        ("sigma", "x"),  # SIFT_create fails on it: every localize was a 500
+        ("min_long_side", 3000),  # every photo upscaled to 3000 px: seconds and hundreds of MB a request
+        ("sigma", float("nan")),
+        ("max_keypoints", -1),
+        ("grid_step", 1),
+        ("upright", "yes"),
+    ],
+)
+def test_an_index_recipe_out_of_the_settings_bounds_is_refused_naming_the_field(source, target, field, value):
+    archive = _with_blob_recipe(source, lambda config: config["features"].update({field: value}))
+    with target() as client:
+        response = _import(client, archive)
+        assert response.status_code == 422, response.text
+        assert f"index.blob.config.features.{field}" in response.json()["detail"], response.json()
+        assert client.get("/v1/buildings", headers=HEADERS).json()["buildings"] == []
+
+
+def test_an_image_recipe_out_of_bounds_is_refused_naming_the_image(source, target):
+    manifest, members = _members(source.archive)
+    manifest["images"][2]["features"]["config"]["long_side"] = 100_000
+    with target() as client:
+        response = _import(client, _zip(manifest, members))
+        assert response.status_code == 422, response.text
+        assert "images[2].features.config.long_side" in response.json()["detail"], response.json()
+        assert client.get("/v1/buildings", headers=HEADERS).json()["buildings"] == []

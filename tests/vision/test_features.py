@@ -355,5 +355,5 @@ def test_a_grid_too_coarse_for_the_image_gives_empty_features():
 
 @pytest.mark.parametrize("step, size", [(-1, 16), (24, 0)])
 def test_bad_grid_settings_are_refused(step, size):
-    with pytest.raises(ValueError, match="grid_step"):
+    with pytest.raises(ValueError, match="grid_(step|size)"):
         features.FeatureConfig(grid_step=step, grid_size=size)
