@@ -10,7 +10,7 @@ from app.deps import AdminDep, JobRunnerDep, RegistryDep, SessionDep, SettingsDe
 from app.errors import Conflict
 from app.schemas.buildings import BuildingCreate, BuildingList, BuildingOut, IndexState
 from app.schemas.common import ErrorBody
-from app.schemas.graph import EdgeIn, GraphIn, GraphOut, NodeIn
+from app.schemas.graph import GraphIn, GraphOut
 from app.schemas.jobs import JobCreated, TrainRequest
 from app.services import buildings, graph, jobs, training
 
@@ -60,8 +60,8 @@ def delete_building(building_id: BuildingId, _: AdminDep, session: SessionDep, r
 @router.put("/{building_id}/graph", response_model=GraphOut, responses={422: {"model": ErrorBody}})
 def put_graph(building_id: BuildingId, body: GraphIn, _: AdminDep, session: SessionDep) -> GraphOut:
     buildings.get_building(session, building_id)
-    graph.replace_graph(session, building_id, *graph.specs_of(body))
-    return _graph_out(session, building_id)
+    # What was written, not read back: the read would run with the write lock held.
+    return _graph_body(*graph.replace_graph(session, building_id, *graph.specs_of(body)))
 
 
 @router.get("/{building_id}/graph", response_model=GraphOut)
@@ -71,10 +71,20 @@ def get_graph(building_id: BuildingId, _: AdminDep, session: SessionDep) -> Grap
 
 
 def _graph_out(session, building_id: int) -> GraphOut:
-    nodes, edges = graph.get_graph(session, building_id)
-    return GraphOut(
-        nodes=[NodeIn(tag=n.tag, name=n.name, floor=n.floor, x=n.x, y=n.y) for n in nodes],
-        edges=[EdgeIn(from_=a, to=b, steps=e.steps, via=e.via, bidirectional=e.bidirectional) for e, a, b in edges],
+    return _graph_body(*graph.get_graph(session, building_id))
+
+
+def _graph_body(nodes, edges) -> GraphOut:
+    # From plain dicts, validated by pydantic's core: a PUT builds this with the write lock
+    # held, and one model object per node and edge took a third of that time.
+    return GraphOut.model_validate(
+        {
+            "nodes": [{"tag": n.tag, "name": n.name, "floor": n.floor, "x": n.x, "y": n.y} for n in nodes],
+            "edges": [
+                {"from": a, "to": b, "steps": e.steps, "via": e.via, "bidirectional": e.bidirectional}
+                for e, a, b in edges
+            ],
+        }
     )
 
 

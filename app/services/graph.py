@@ -16,12 +16,12 @@ from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from typing import Any
 
-from sqlalchemy import delete, func, select
+from sqlalchemy import select
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
 from app.errors import Conflict, InvalidGraph, NotFound
-from app.models import VIA_VALUES, Building, Edge, Image, Node
+from app.models import VIA_VALUES, Building, Edge, Node
 from app.navigation.graph import MAX_EDGES, MAX_NODES, MAX_STEPS, validate_graph_spec
 from app.services.buildings import hold_building
 from app.text import control_character
@@ -134,13 +134,6 @@ def validate_graph(nodes: Sequence[NodeSpec], edges: Sequence[EdgeSpec]) -> None
     validate_graph_spec(*graph_spec(nodes, ((edge, edge.from_tag, edge.to_tag) for edge in edges)))
 
 
-def _flush_replacement(session: Session) -> None:
-    try:
-        session.flush()
-    except IntegrityError as exc:  # an image uploaded to a removed node meanwhile (PostgreSQL)
-        raise Conflict("the building's images changed during this graph replacement; retry the request") from exc
-
-
 def _hold_graph(session: Session, building_id: int) -> None:
     """Count the building's graph version up, first in a replacement (``hold_building``):
     replacements at once run one after the other and each reads the graph the one before
@@ -149,11 +142,21 @@ def _hold_graph(session: Session, building_id: int) -> None:
     hold_building(session, building_id, graph_version=Building.graph_version + 1)
 
 
-def replace_graph(session: Session, building_id: int, nodes: list[NodeSpec], edges: list[EdgeSpec]) -> None:
-    """Replace the building's graph. Raises ``InvalidGraph`` naming the bad entry."""
+def replace_graph(
+    session: Session, building_id: int, nodes: list[NodeSpec], edges: list[EdgeSpec]
+) -> tuple[list[NodeSpec], list[tuple[EdgeSpec, str, str]]]:
+    """Replace the building's graph; returns it as stored, in ``get_graph``'s shape and
+    order, so that no caller reads it back while the write lock is held. Raises
+    ``InvalidGraph`` naming the bad entry.
+
+    Everything is checked and every statement prepared before the write lock is taken:
+    with one ORM object per row, the largest graph held it for seconds (six replacements
+    at once got five 503s), and Python work under the lock stalls behind every other
+    request's for the GIL."""
     validate_graph(nodes, edges)
+    plan = _GraphWrite.prepare(session, building_id, nodes, edges)
     _hold_graph(session, building_id)
-    _write_graph(session, building_id, nodes, edges)
+    return plan.run(session)
 
 
 def extend_graph(session: Session, building_id: int, nodes: list[NodeSpec], edges: list[EdgeSpec]) -> None:
@@ -165,51 +168,110 @@ def extend_graph(session: Session, building_id: int, nodes: list[NodeSpec], edge
     nodes = [NodeSpec(n.tag, n.name, n.floor, n.x, n.y) for n in current_nodes] + list(nodes)
     edges = [EdgeSpec(a, b, e.steps, e.via, e.bidirectional) for e, a, b in current_edges] + list(edges)
     validate_graph(nodes, edges)
-    _write_graph(session, building_id, nodes, edges)
+    _GraphWrite.prepare(session, building_id, nodes, edges).run(session)
 
 
-def _write_graph(session: Session, building_id: int, nodes: list[NodeSpec], edges: list[EdgeSpec]) -> None:
-    existing = {node.tag: node for node in session.scalars(select(Node).where(Node.building_id == building_id))}
-    wanted = {node.tag for node in nodes}
-    removed = [node for tag, node in existing.items() if tag not in wanted]
-    if removed:
-        counts = dict(
-            session.execute(
-                select(Image.node_id, func.count(Image.id))
-                .where(Image.node_id.in_([node.id for node in removed]))
-                .group_by(Image.node_id)
-            ).all()
+#: Rows a statement carries (6 parameters each): within SQLite's 32,766 and PostgreSQL's 65,535.
+_ROWS_A_STATEMENT = 1000
+
+
+@dataclass(frozen=True)
+class _GraphWrite:
+    """A graph replacement as plain SQL statements with their parameters, made before the
+    write lock is taken; ``run`` only sends them. Tags are turned into node ids by the
+    database (joins on the building's unique tags), so nothing waits on Python meanwhile.
+    VALUES columns are ``column1``... in both SQLite and PostgreSQL; the casts give
+    PostgreSQL a type for a column whose every value is NULL."""
+
+    building_id: int
+    nodes: list[NodeSpec]
+    edges: list[EdgeSpec]
+    kept_with_images: tuple[str, tuple]
+    statements: list[tuple[str, tuple]]
+    stored_order: tuple[str, tuple]
+
+    @classmethod
+    def prepare(cls, session: Session, building_id: int, nodes: list[NodeSpec], edges: list[EdgeSpec]) -> _GraphWrite:
+        mark = "?" if session.get_bind().dialect.paramstyle == "qmark" else "%s"
+        b = building_id
+        tags = tuple(node.tag for node in nodes)
+        # The nodes this graph removes: every one of the building's whose tag it lacks.
+        gone = f" AND {{}}tag NOT IN ({', '.join([mark] * len(tags))})" if tags else ""
+        with_images = (
+            "SELECT n.tag, COUNT(i.id) FROM nodes n JOIN images i ON i.node_id = n.id "
+            f"WHERE n.building_id = {mark}{gone.format('n.')} GROUP BY n.tag ORDER BY n.tag",
+            (b, *tags),
         )
-        for node in removed:
-            if counts.get(node.id):
-                raise InvalidGraph(
-                    f"node {node.tag!r} still has {counts[node.id]} images; delete them before removing the node",
-                    extra={"tag": node.tag},
+        statements: list[tuple[str, tuple]] = [
+            (f"DELETE FROM edges WHERE building_id = {mark}", (b,)),
+            (f"DELETE FROM nodes WHERE building_id = {mark}{gone.format('')}", (b, *tags)),
+        ]
+        place = f"v.column2, CAST(v.column3 AS INTEGER), CAST(v.column4 AS {_FLOAT}), CAST(v.column5 AS {_FLOAT})"
+        for start in range(0, len(nodes), _ROWS_A_STATEMENT):
+            chunk = nodes[start : start + _ROWS_A_STATEMENT]
+            values = _values(mark, len(chunk))
+            params = tuple(x for i, n in enumerate(chunk, start) for x in (n.tag, n.name, n.floor, n.x, n.y, i))
+            statements.append(
+                (
+                    f"UPDATE nodes SET name = v.column2, floor = CAST(v.column3 AS INTEGER), "
+                    f"x = CAST(v.column4 AS {_FLOAT}), y = CAST(v.column5 AS {_FLOAT}) FROM ({values}) AS v "
+                    f"WHERE nodes.building_id = {mark} AND nodes.tag = v.column1",
+                    params + (b,),
                 )
-    session.execute(delete(Edge).where(Edge.building_id == building_id))
-    for node in removed:
-        session.delete(node)
-    ids: dict[str, Node] = {}
-    for spec in nodes:
-        node = existing.get(spec.tag)
-        if node is None:
-            node = Node(building_id=building_id, tag=spec.tag)
-            session.add(node)
-        node.name, node.floor, node.x, node.y = spec.name, spec.floor, spec.x, spec.y
-        ids[spec.tag] = node
-    _flush_replacement(session)
-    for spec in edges:
-        session.add(
-            Edge(
-                building_id=building_id,
-                from_node_id=ids[spec.from_tag].id,
-                to_node_id=ids[spec.to_tag].id,
-                steps=spec.steps,
-                via=spec.via,
-                bidirectional=spec.bidirectional,
             )
-        )
-    _flush_replacement(session)
+            statements.append(
+                (
+                    f"INSERT INTO nodes (building_id, tag, name, floor, x, y) SELECT {mark}, v.column1, {place} "
+                    f"FROM ({values}) AS v WHERE NOT EXISTS "
+                    f"(SELECT 1 FROM nodes n WHERE n.building_id = {mark} AND n.tag = v.column1) ORDER BY v.column6",
+                    (b, *params, b),
+                )
+            )
+        for start in range(0, len(edges), _ROWS_A_STATEMENT):
+            chunk = edges[start : start + _ROWS_A_STATEMENT]
+            params = tuple(
+                x
+                for i, e in enumerate(chunk, start)
+                for x in (e.from_tag, e.to_tag, e.steps, e.via, e.bidirectional, i)
+            )
+            statements.append(
+                (
+                    "INSERT INTO edges (building_id, from_node_id, to_node_id, steps, via, bidirectional) "
+                    f"SELECT {mark}, a.id, z.id, v.column3, v.column4, v.column5 FROM ({_values(mark, len(chunk))}) AS v "
+                    f"JOIN nodes a ON a.building_id = {mark} AND a.tag = v.column1 "
+                    f"JOIN nodes z ON z.building_id = {mark} AND z.tag = v.column2 ORDER BY v.column6",
+                    (b, *params, b, b),
+                )
+            )
+        order = (f"SELECT tag FROM nodes WHERE building_id = {mark} ORDER BY id", (b,))
+        return cls(building_id, nodes, edges, with_images, statements, order)
+
+    def run(self, session: Session) -> tuple[list[NodeSpec], list[tuple[EdgeSpec, str, str]]]:
+        """Send the statements (in the session's transaction, which holds the graph); the
+        graph as ``get_graph`` reads it: nodes by id, edges in the order given."""
+        connection = session.connection()
+        for tag, count in connection.exec_driver_sql(*self.kept_with_images):
+            raise InvalidGraph(
+                f"node {tag!r} still has {count} images; delete them before removing the node", extra={"tag": tag}
+            )
+        try:
+            for sql, params in self.statements:
+                connection.exec_driver_sql(sql, params)
+        except IntegrityError as exc:  # an image uploaded to a removed node meanwhile (PostgreSQL)
+            raise Conflict("the building's images changed during this graph replacement; retry the request") from exc
+        by_tag = {node.tag: node for node in self.nodes}
+        stored = [by_tag[tag] for (tag,) in connection.exec_driver_sql(*self.stored_order)]
+        return stored, [(e, e.from_tag, e.to_tag) for e in self.edges]
+
+
+#: A float type name both SQLite and PostgreSQL read as double precision.
+_FLOAT = "DOUBLE PRECISION"
+
+
+def _values(mark: str, rows: int, columns: int = 6) -> str:
+    """``VALUES (?, ...), ...`` for ``rows`` rows of ``columns`` parameters."""
+    one = "(" + ", ".join([mark] * columns) + ")"
+    return "VALUES " + ", ".join([one] * rows)
 
 
 #: Reads of a graph that kept changing under them before ``get_graph`` gives up.
