@@ -17,6 +17,7 @@ from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 from sqlalchemy.orm import Session
 
 from app.admission import AdmissionGate, RateLimiter
+from app.audit import AUDIT_STATE, PendingAudit, add_audit_row
 from app.config import Settings
 from app.db import session_scope
 from app.errors import Unauthorized
@@ -43,9 +44,17 @@ _bearer = HTTPBearer(auto_error=False, description="WAYFINDER_ADMIN_TOKEN (admin
 
 def get_session(request: Request) -> Iterator[Session]:
     """The request's unit of work: commit if the route returns, roll back if it raises.
-    This is the only place a request commits (through ``session_scope``)."""
+    This is the only place a request commits (through ``session_scope``). An admin
+    mutation's audit row goes into this same transaction (``app.audit``)."""
+    pending: PendingAudit | None = getattr(request.state, AUDIT_STATE, None)
     with session_scope(request.app.state.session_factory) as session:
         yield session
+        if pending is not None:
+            route = request.scope.get("route")
+            status = getattr(route, "status_code", None) or 200
+            add_audit_row(session, getattr(route, "path", request.url.path), pending.method, "admin", status)
+    if pending is not None:
+        pending.written = True
 
 
 async def get_settings(request: Request) -> Settings:

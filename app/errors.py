@@ -19,7 +19,7 @@ vision library and the services can raise these freely.
     ├── Unauthorized ........................ 401  missing or wrong bearer token
     ├── Overloaded .......................... 503  localize queue full; carries Retry-After
     │   └── RateLimited ..................... 429  one client over its localize rate; Retry-After
-    └── StorageUnavailable .................. 503  database read-only or unreachable
+    └── StorageUnavailable .................. 503  database locked, read-only or unreachable; Retry-After
         └── StorageFull ..................... 507  disk full
 """
 
@@ -132,6 +132,8 @@ class RateLimited(Overloaded):
 class StorageUnavailable(WayfinderError):
     status_code = 503
     code = "storage_unavailable"
+    #: The Retry-After of the 503: a writer holding the lock is done in well under a second.
+    retry_after_s = 2
 
 
 class StorageFull(StorageUnavailable):

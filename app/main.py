@@ -27,12 +27,12 @@ from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from app.admission import AdmissionGate, RateLimiter
 from app.api import ROUTERS
+from app.audit import AUDIT_STATE, PendingAudit, RefusedWrites, add_audit_row
 from app.config import MULTIPART_MAX_PARTS, Settings
 from app.db import create_engine_from_settings, create_session_factory, current_revision, head_revision, session_scope
 from app.deps import ADMIN_TOKEN_REQUIRED, CLIENT_TOKEN_REQUIRED, bearer_token, client_admitted, token_matches
 from app.errors import Overloaded, PayloadTooLarge, StorageUnavailable, Unauthorized, WayfinderError
 from app.heap import freeze_startup_objects, thaw
-from app.models import AuditLog
 from app.process import prepare_compute_process
 from app.services.jobs import JobContext, JobRunner, make_runner
 from app.services.localization import GraphCache
@@ -106,7 +106,7 @@ async def lifespan(app: FastAPI) -> AsyncIterator[None]:
 
 def _error_response(exc: WayfinderError) -> JSONResponse:
     headers: dict[str, str] = {}
-    if isinstance(exc, Overloaded):
+    if isinstance(exc, (Overloaded, StorageUnavailable)) and exc.status_code in (429, 503):
         headers["Retry-After"] = str(exc.retry_after_s)
     if isinstance(exc, Unauthorized):
         headers["WWW-Authenticate"] = "Bearer"
@@ -175,8 +175,9 @@ def _install_error_handlers(app: FastAPI) -> None:
 class BoundAndAudit:
     """Refuses bodies over ``max_request_bytes`` (413), chunked mutations (411) and
     uploads or localize requests without their bearer token (401) from the headers,
-    before anything is read, and writes an audit row for each admin mutation before its
-    response leaves (a 500 included).
+    before anything is read. An admin mutation gets its audit row (``app.audit``): in its
+    own transaction when carried out, here once answered when it failed (a 500 included).
+    A mutation without the admin token is only counted and logged (``refused``).
 
     Plain ASGI rather than ``@app.middleware("http")``: Starlette's ``BaseHTTPMiddleware``
     relays every request and response through its own streams and tasks, which cost
@@ -186,6 +187,7 @@ class BoundAndAudit:
     def __init__(self, app: ASGIApp, settings: Settings) -> None:
         self.app = app
         self.settings = settings
+        self.refused = RefusedWrites()
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
         if scope["type"] != "http":
@@ -225,24 +227,31 @@ class BoundAndAudit:
             await self.app(scope, receive, send)
             return
 
-        answered = False
+        if not token_matches(presented, self.settings.admin_token):
+            # Counted in memory and logged, never written: a flood of these cost a row each.
+            self.refused.note(method, path)
+            await _error_response(Unauthorized(ADMIN_TOKEN_REQUIRED))(scope, receive, send)
+            return
+        # The row of a mutation carried out is written in its own transaction (app.deps.get_session);
+        # one that failed is written here, once its answer has gone.
+        pending = PendingAudit(method)
+        scope.setdefault("state", {})[AUDIT_STATE] = pending
+        answered: int | None = None
 
         async def audited_send(message: Message) -> None:
             nonlocal answered
             if message["type"] == "http.response.start":
-                answered = True
-                await run_in_threadpool(_audit, Request(scope), message["status"])
+                answered = message["status"]
             await send(message)
+            if message["type"] == "http.response.body" and not message.get("more_body", False):
+                await _audit_failure(scope, pending, answered)
 
-        if not token_matches(presented, self.settings.admin_token):
-            await _error_response(Unauthorized(ADMIN_TOKEN_REQUIRED))(scope, receive, audited_send)
-            return
         try:
             await self.app(scope, receive, audited_send)
         except Exception:
             # The 500 is sent by Starlette's outermost middleware, past this one: audit it here.
-            if not answered:
-                await run_in_threadpool(_audit, Request(scope), 500)
+            if answered is None:
+                await _audit_failure(scope, pending, 500)
             raise
 
 
@@ -254,15 +263,25 @@ def _install_middleware(app: FastAPI, settings: Settings) -> None:
         )
 
 
-def _audit(request: Request, status_code: int) -> None:
-    """One row per admin mutation; the token itself is never stored."""
-    presented = bearer_token(request.headers.get("authorization"))
-    actor = "admin" if token_matches(presented, request.app.state.settings.admin_token) else "anonymous"
-    route = request.scope.get("route")
+async def _audit_failure(scope: Scope, pending: PendingAudit, status_code: int | None) -> None:
+    """The row of an admin mutation whose own transaction did not write one (it failed), in
+    a transaction of its own. Not for a storage failure (503, 507): that write would wait on
+    the same database for nothing, so it is a log line."""
+    if pending.written or status_code is None:
+        return
+    request = Request(scope)
+    route = scope.get("route")
     path = getattr(route, "path", request.url.path)
+    if status_code in (503, 507):
+        log.warning("admin %s %s answered %d; not written to the audit log", pending.method, ascii(path), status_code)
+        return
+    await run_in_threadpool(_write_audit_row, request.app.state.session_factory, path, pending.method, status_code)
+
+
+def _write_audit_row(session_factory, path: str, method: str, status_code: int) -> None:
     try:
-        with session_scope(request.app.state.session_factory) as session:
-            session.add(AuditLog(route=path[:300], method=request.method, actor=actor, outcome_status=status_code))
+        with session_scope(session_factory) as session:
+            add_audit_row(session, path, method, "admin", status_code)
     except StorageUnavailable as exc:  # a full or read-only disk: one line, not a traceback per request
         log.warning("could not write the audit log: %s", exc.detail)
     except Exception:  # auditing must never turn a good answer into an error

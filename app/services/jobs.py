@@ -143,6 +143,10 @@ def stamp_heartbeat(
         )
 
 
+#: Seconds before a heartbeat the database refused is tried again.
+HEARTBEAT_RETRY_S = 0.5
+
+
 @contextmanager
 def heartbeat(
     session_factory: sessionmaker[Session], job_id: int, started_at: datetime | None, every_s: float
@@ -152,11 +156,15 @@ def heartbeat(
     done = threading.Event()
 
     def beat() -> None:
-        while not done.wait(every_s):
+        wait = every_s
+        while not done.wait(wait):
             try:
                 stamp_heartbeat(session_factory, job_id, started_at)
+                wait = every_s
             except Exception as exc:  # a missed beat only risks a re-queue, never the job
                 log.warning("job %s: heartbeat not recorded: %s", job_id, exc)
+                # Tried again soon, not a whole interval later: a busy database is busy for moments.
+                wait = min(every_s, HEARTBEAT_RETRY_S)
 
     thread = threading.Thread(target=beat, name=f"wayfinder-job-{job_id}-heartbeat", daemon=True)
     thread.start()

@@ -104,7 +104,7 @@ def test_admin_mutations_are_audited(app_client, admin_headers):
     with app_client.app.state.session_factory() as session:
         rows = session.execute(select(AuditLog.route, AuditLog.method, AuditLog.actor, AuditLog.outcome_status)).all()
     assert ("/v1/buildings", "POST", "admin", 201) in rows
-    assert ("/v1/buildings", "POST", "anonymous", 401) in rows
+    assert not any(actor == "anonymous" for _, _, actor, _ in rows)  # refused, and only logged
     # The route's template, not the path with its ids.
     assert ("/v1/buildings/{building_id}/graph", "PUT", "admin", 200) in rows
 

@@ -52,7 +52,8 @@ def test_tokens_are_neither_logged_nor_stored(app_client, admin_headers, setting
             for row in connection.exec_driver_sql("SELECT route, method, actor, outcome_status FROM audit_log")
         ]
     engine.dispose()
-    assert ("/v1/buildings", "POST", "admin", 201) in rows and ("/v1/buildings", "POST", "anonymous", 401) in rows
+    # The refused request is a log line, not a row (tests/api/test_audit.py).
+    assert rows == [("/v1/buildings", "POST", "admin", 201)]
     assert not any(ADMIN_TOKEN in str(row) or WRONG_TOKEN in str(row) for row in rows)
     assert ADMIN_TOKEN not in repr(app_client.app.state.settings)
 
@@ -173,7 +174,7 @@ def test_a_request_without_its_token_is_refused_before_its_body_is_read(settings
         assert sent[0]["status"] == 401 and reads == []
         with client.app.state.session_factory() as session:
             audited = [(row.method, row.actor, row.outcome_status) for row in session.query(AuditLog)]
-        assert audited == ([] if path.endswith("/localize") else [("POST", "anonymous", 401)])
+        assert audited == []  # a refused request costs no database write
 
 
 def test_an_admin_mutation_that_fails_unexpectedly_is_audited_as_a_500(settings_factory, admin_headers):
