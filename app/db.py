@@ -62,12 +62,18 @@ _PG_FULL = {"53100"}
 _PG_UNAVAILABLE = {"25006", "57P01", "57P02", "57P03"}
 
 
+#: How long a SQLite writer waits in line for the write lock before its 503 (with Retry-After).
+#: Writers hold it for well under a second (a replacement of the largest graph included), so
+#: this is a queue of several, not one: at 5 s, six such replacements at once were five 503s.
+SQLITE_BUSY_TIMEOUT_S = 15
+
+
 def _sqlite_pragmas(dbapi_connection, connection_record) -> None:
     cursor = dbapi_connection.cursor()
     try:
         cursor.execute("PRAGMA journal_mode=WAL")
         cursor.execute("PRAGMA foreign_keys=ON")
-        cursor.execute("PRAGMA busy_timeout=5000")
+        cursor.execute(f"PRAGMA busy_timeout={SQLITE_BUSY_TIMEOUT_S * 1000}")
         cursor.execute("PRAGMA synchronous=NORMAL")
     finally:
         cursor.close()
@@ -76,7 +82,9 @@ def _sqlite_pragmas(dbapi_connection, connection_record) -> None:
 def create_engine_from_url(database_url: str) -> Engine:
     """An engine for ``database_url``; SQLite gets WAL, foreign keys and a busy timeout."""
     if database_url.startswith("sqlite"):
-        engine = create_engine(database_url, connect_args={"check_same_thread": False, "timeout": 5})
+        engine = create_engine(
+            database_url, connect_args={"check_same_thread": False, "timeout": SQLITE_BUSY_TIMEOUT_S}
+        )
         event.listen(engine, "connect", _sqlite_pragmas)
         return engine
     return create_engine(database_url, pool_pre_ping=True)

@@ -271,3 +271,56 @@ def test_an_upload_racing_its_buildings_delete_is_a_404_not_a_500(settings_facto
                 seen[(kind, answers[1].status_code)] += 1
                 assert admin.get(f"/v1/buildings/{building_id}", headers=admin_headers).status_code == 404
     assert sum(seen.values()) == 12, seen
+
+
+def _largest_graph(seed: int) -> dict:
+    """A connected graph of MAX_NODES nodes and MAX_EDGES edges; ``seed`` varies names and steps."""
+    import random
+
+    from app.navigation.graph import MAX_EDGES, MAX_NODES
+
+    rng = random.Random(seed)
+    nodes = [{"tag": f"n{i}", "name": f"Room {i} ({seed})", "floor": i % 7} for i in range(MAX_NODES)]
+    pairs = {(i, i + 1) for i in range(MAX_NODES - 1)}
+    while len(pairs) < MAX_EDGES:
+        a, b = rng.randrange(MAX_NODES), rng.randrange(MAX_NODES)
+        if a < b:
+            pairs.add((a, b))
+    return {"nodes": nodes, "edges": [{"from": f"n{a}", "to": f"n{b}", "steps": rng.randint(1, 60)} for a, b in pairs]}
+
+
+def test_six_replacements_of_the_largest_graph_at_once_all_succeed_one_after_the_other(settings_factory, admin_headers):
+    """Each held the write lock for seconds (one ORM object per row): five of six got a 503
+    after ~10 s, as did a building created beside them. Now each is written in a few
+    statements prepared beforehand, and the others wait their turn."""
+    graphs = [_largest_graph(seed) for seed in range(6)]
+    with live_server(settings_factory()) as (url, _app), httpx.Client(base_url=url, timeout=120) as admin:
+        building_id = admin.post("/v1/buildings", json={"name": "Largest"}, headers=admin_headers).json()["id"]
+        path = f"/v1/buildings/{building_id}/graph"
+        started = time.monotonic()
+        answers = at_once_each(
+            url,
+            [lambda client, g=g: client.put(path, json=g, headers=admin_headers) for g in graphs]
+            + [lambda client: client.post("/v1/buildings", json={"name": "Beside"}, headers=admin_headers)],
+        )
+        elapsed = time.monotonic() - started
+        assert [a.status_code for a in answers] == [200] * 6 + [201], [a.text[:200] for a in answers]
+        assert elapsed < 60, elapsed
+        stored = admin.get(path, headers=admin_headers).json()
+        # One of the six, whole: the last to commit.
+        names = {node["name"].rsplit(" ", 1)[1] for node in stored["nodes"]}
+        assert len(names) == 1 and len(stored["nodes"]) == 5000 and len(stored["edges"]) == 20000
+        winner = graphs[int(names.pop().strip("()"))]
+        assert [(e["from"], e["to"], e["steps"]) for e in stored["edges"]] == [
+            (e["from"], e["to"], e["steps"]) for e in winner["edges"]
+        ]
+        # Each answered with the graph it wrote.
+        for answer, graph in zip(answers[:6], graphs, strict=True):
+            assert [n["name"] for n in answer.json()["nodes"]] == [n["name"] for n in graph["nodes"]]
+        audit = create_engine_from_url(_app.state.settings.database_url)
+        with audit.connect() as connection:
+            puts = connection.exec_driver_sql(
+                "SELECT COUNT(*) FROM audit_log WHERE method = 'PUT' AND outcome_status = 200"
+            ).scalar()
+        audit.dispose()
+        assert puts == 6
