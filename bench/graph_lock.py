@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import argparse
 import multiprocessing
-import random
 import sqlite3
 import statistics
 import tempfile
@@ -24,24 +23,11 @@ import httpx
 
 from app.config import Settings
 from app.db import migrate_to_head
-from app.navigation.graph import MAX_EDGES, MAX_NODES
+from tests.utils.graphs import largest_graph
 from tests.utils.live import at_once_each, live_server
 
 TOKEN = "bench-admin-token-0123456789"
 HEADERS = {"Authorization": f"Bearer {TOKEN}"}
-
-
-def max_graph(seed: int) -> dict:
-    """A connected graph of MAX_NODES nodes and MAX_EDGES edges; ``seed`` varies names and steps."""
-    rng = random.Random(seed)
-    nodes = [{"tag": f"n{i}", "name": f"Room {i} ({seed})", "floor": i % 7} for i in range(MAX_NODES)]
-    pairs = {(i, i + 1) for i in range(MAX_NODES - 1)}
-    while len(pairs) < MAX_EDGES:
-        a, b = rng.randrange(MAX_NODES), rng.randrange(MAX_NODES)
-        if a < b:
-            pairs.add((a, b))
-    edges = [{"from": f"n{a}", "to": f"n{b}", "steps": rng.randint(1, 60)} for a, b in sorted(pairs)]
-    return {"nodes": nodes, "edges": edges}
 
 
 def _probe(path: str, stop, longest) -> None:
@@ -86,7 +72,7 @@ def main() -> None:
     url = args.database_url or f"sqlite:///{Path(folder) / 'bench.db'}"
     migrate_to_head(url)
     sqlite_path = url.removeprefix("sqlite:///") if url.startswith("sqlite") else None
-    graphs = [max_graph(seed) for seed in range(args.runs + 7)]
+    graphs = [largest_graph(seed) for seed in range(args.runs + 7)]
     with live_server(Settings(database_url=url, admin_token=TOKEN, run_jobs=False)) as (base, _app):
         with httpx.Client(base_url=base, timeout=120) as client:
             building = client.post("/v1/buildings", json={"name": f"Lock {time.time()}"}, headers=HEADERS).json()["id"]

@@ -14,6 +14,7 @@ import httpx
 from app.db import create_engine_from_url
 from tests.conftest import build_trained, wait_for_job
 from tests.utils import scenes
+from tests.utils.graphs import largest_graph
 from tests.utils.live import LocalizeClients, at_once, at_once_each, live_server
 
 
@@ -273,27 +274,11 @@ def test_an_upload_racing_its_buildings_delete_is_a_404_not_a_500(settings_facto
     assert sum(seen.values()) == 12, seen
 
 
-def _largest_graph(seed: int) -> dict:
-    """A connected graph of MAX_NODES nodes and MAX_EDGES edges; ``seed`` varies names and steps."""
-    import random
-
-    from app.navigation.graph import MAX_EDGES, MAX_NODES
-
-    rng = random.Random(seed)
-    nodes = [{"tag": f"n{i}", "name": f"Room {i} ({seed})", "floor": i % 7} for i in range(MAX_NODES)]
-    pairs = {(i, i + 1) for i in range(MAX_NODES - 1)}
-    while len(pairs) < MAX_EDGES:
-        a, b = rng.randrange(MAX_NODES), rng.randrange(MAX_NODES)
-        if a < b:
-            pairs.add((a, b))
-    return {"nodes": nodes, "edges": [{"from": f"n{a}", "to": f"n{b}", "steps": rng.randint(1, 60)} for a, b in pairs]}
-
-
 def test_six_replacements_of_the_largest_graph_at_once_all_succeed_one_after_the_other(settings_factory, admin_headers):
     """Each held the write lock for seconds (one ORM object per row): five of six got a 503
     after ~10 s, as did a building created beside them. Now each is written in a few
     statements prepared beforehand, and the others wait their turn."""
-    graphs = [_largest_graph(seed) for seed in range(6)]
+    graphs = [largest_graph(seed) for seed in range(6)]
     with live_server(settings_factory()) as (url, _app), httpx.Client(base_url=url, timeout=120) as admin:
         building_id = admin.post("/v1/buildings", json={"name": "Largest"}, headers=admin_headers).json()["id"]
         path = f"/v1/buildings/{building_id}/graph"
