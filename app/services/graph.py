@@ -12,11 +12,12 @@ from __future__ import annotations
 
 import unicodedata
 from collections import Counter
-from collections.abc import Iterable, Sequence
+from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass
 from typing import Any
 
 from sqlalchemy import select
+from sqlalchemy.engine import Dialect
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
@@ -171,19 +172,13 @@ def extend_graph(session: Session, building_id: int, nodes: list[NodeSpec], edge
     _GraphWrite.prepare(session, building_id, nodes, edges).run(session)
 
 
-#: Rows a statement carries (6 parameters each): within SQLite's 32,766 and PostgreSQL's 65,535.
-_ROWS_A_STATEMENT = 1000
-
-
 @dataclass(frozen=True)
 class _GraphWrite:
     """A graph replacement as plain SQL statements with their parameters, made before the
     write lock is taken; ``run`` only sends them. Tags are turned into node ids by the
     database (joins on the building's unique tags), so nothing waits on Python meanwhile.
-    VALUES columns are ``column1``... in both SQLite and PostgreSQL; the casts give
-    PostgreSQL a type for a column whose every value is NULL."""
+    The rows travel as ``_Rows`` (VALUES lists on SQLite, arrays on PostgreSQL)."""
 
-    building_id: int
     nodes: list[NodeSpec]
     edges: list[EdgeSpec]
     kept_with_images: tuple[str, tuple]
@@ -192,59 +187,49 @@ class _GraphWrite:
 
     @classmethod
     def prepare(cls, session: Session, building_id: int, nodes: list[NodeSpec], edges: list[EdgeSpec]) -> _GraphWrite:
-        mark = "?" if session.get_bind().dialect.paramstyle == "qmark" else "%s"
-        b = building_id
-        tags = tuple(node.tag for node in nodes)
+        rows = _Rows(session.get_bind().dialect)
+        mark, b = rows.mark, building_id
         # The nodes this graph removes: every one of the building's whose tag it lacks.
-        gone = f" AND {{}}tag NOT IN ({', '.join([mark] * len(tags))})" if tags else ""
+        gone, gone_params = rows.not_in([node.tag for node in nodes])
         with_images = (
             "SELECT n.tag, COUNT(i.id) FROM nodes n JOIN images i ON i.node_id = n.id "
-            f"WHERE n.building_id = {mark}{gone.format('n.')} GROUP BY n.tag ORDER BY n.tag",
-            (b, *tags),
+            f"WHERE n.building_id = {mark}{gone.format('n.tag')} GROUP BY n.tag ORDER BY n.tag",
+            (b, *gone_params),
         )
         statements: list[tuple[str, tuple]] = [
             (f"DELETE FROM edges WHERE building_id = {mark}", (b,)),
-            (f"DELETE FROM nodes WHERE building_id = {mark}{gone.format('')}", (b, *tags)),
+            (f"DELETE FROM nodes WHERE building_id = {mark}{gone.format('tag')}", (b, *gone_params)),
         ]
-        place = f"v.column2, CAST(v.column3 AS INTEGER), CAST(v.column4 AS {_FLOAT}), CAST(v.column5 AS {_FLOAT})"
-        for start in range(0, len(nodes), _ROWS_A_STATEMENT):
-            chunk = nodes[start : start + _ROWS_A_STATEMENT]
-            values = _values(mark, len(chunk))
-            params = tuple(x for i, n in enumerate(chunk, start) for x in (n.tag, n.name, n.floor, n.x, n.y, i))
+        node_rows = [(n.tag, n.name, n.floor, n.x, n.y) for n in nodes]
+        for source, params in rows.chunks(_NODE_COLUMNS, node_rows):
             statements.append(
                 (
-                    f"UPDATE nodes SET name = v.column2, floor = CAST(v.column3 AS INTEGER), "
-                    f"x = CAST(v.column4 AS {_FLOAT}), y = CAST(v.column5 AS {_FLOAT}) FROM ({values}) AS v "
-                    f"WHERE nodes.building_id = {mark} AND nodes.tag = v.column1",
-                    params + (b,),
+                    "UPDATE nodes SET name = v.name, floor = v.floor, x = v.x, y = v.y "
+                    f"FROM {source} AS v WHERE nodes.building_id = {mark} AND nodes.tag = v.tag",
+                    (*params, b),
                 )
             )
             statements.append(
                 (
-                    f"INSERT INTO nodes (building_id, tag, name, floor, x, y) SELECT {mark}, v.column1, {place} "
-                    f"FROM ({values}) AS v WHERE NOT EXISTS "
-                    f"(SELECT 1 FROM nodes n WHERE n.building_id = {mark} AND n.tag = v.column1) ORDER BY v.column6",
+                    "INSERT INTO nodes (building_id, tag, name, floor, x, y) "
+                    f"SELECT {mark}, v.tag, v.name, v.floor, v.x, v.y FROM {source} AS v WHERE NOT EXISTS "
+                    f"(SELECT 1 FROM nodes n WHERE n.building_id = {mark} AND n.tag = v.tag) ORDER BY v.ord",
                     (b, *params, b),
                 )
             )
-        for start in range(0, len(edges), _ROWS_A_STATEMENT):
-            chunk = edges[start : start + _ROWS_A_STATEMENT]
-            params = tuple(
-                x
-                for i, e in enumerate(chunk, start)
-                for x in (e.from_tag, e.to_tag, e.steps, e.via, e.bidirectional, i)
-            )
+        edge_rows = [(e.from_tag, e.to_tag, e.steps, e.via, e.bidirectional) for e in edges]
+        for source, params in rows.chunks(_EDGE_COLUMNS, edge_rows):
             statements.append(
                 (
                     "INSERT INTO edges (building_id, from_node_id, to_node_id, steps, via, bidirectional) "
-                    f"SELECT {mark}, a.id, z.id, v.column3, v.column4, v.column5 FROM ({_values(mark, len(chunk))}) AS v "
-                    f"JOIN nodes a ON a.building_id = {mark} AND a.tag = v.column1 "
-                    f"JOIN nodes z ON z.building_id = {mark} AND z.tag = v.column2 ORDER BY v.column6",
+                    f"SELECT {mark}, a.id, z.id, v.steps, v.via, v.bidirectional FROM {source} AS v "
+                    f"JOIN nodes a ON a.building_id = {mark} AND a.tag = v.from_tag "
+                    f"JOIN nodes z ON z.building_id = {mark} AND z.tag = v.to_tag ORDER BY v.ord",
                     (b, *params, b, b),
                 )
             )
         order = (f"SELECT tag FROM nodes WHERE building_id = {mark} ORDER BY id", (b,))
-        return cls(building_id, nodes, edges, with_images, statements, order)
+        return cls(nodes, edges, with_images, statements, order)
 
     def run(self, session: Session) -> tuple[list[NodeSpec], list[tuple[EdgeSpec, str, str]]]:
         """Send the statements (in the session's transaction, which holds the graph); the
@@ -264,14 +249,53 @@ class _GraphWrite:
         return stored, [(e, e.from_tag, e.to_tag) for e in self.edges]
 
 
-#: A float type name both SQLite and PostgreSQL read as double precision.
-_FLOAT = "DOUBLE PRECISION"
+#: (column, SQL type) of the rows ``_GraphWrite`` sends; each row source adds ``ord``, its position.
+_NODE_COLUMNS = (("tag", "TEXT"), ("name", "TEXT"), ("floor", "INTEGER"), ("x", "FLOAT8"), ("y", "FLOAT8"))
+_EDGE_COLUMNS = (
+    ("from_tag", "TEXT"),
+    ("to_tag", "TEXT"),
+    ("steps", "INTEGER"),
+    ("via", "TEXT"),
+    ("bidirectional", "BOOLEAN"),
+)
+#: Rows a SQLite statement carries (6 parameters each): within its 32,766.
+_ROWS_A_STATEMENT = 1000
 
 
-def _values(mark: str, rows: int, columns: int = 6) -> str:
-    """``VALUES (?, ...), ...`` for ``rows`` rows of ``columns`` parameters."""
-    one = "(" + ", ".join([mark] * columns) + ")"
-    return "VALUES " + ", ".join([one] * rows)
+class _Rows:
+    """Many rows as a subquery of named columns: on SQLite a VALUES list (1,000 rows a
+    statement), on PostgreSQL one array a column (``unnest``), which it plans in
+    milliseconds where a 1,000-row VALUES list took it 200 ms a statement."""
+
+    def __init__(self, dialect: Dialect) -> None:
+        self.postgresql = dialect.name == "postgresql"
+        self.mark = "%s" if dialect.paramstyle != "qmark" else "?"
+
+    def chunks(self, columns: Sequence[tuple[str, str]], rows: list[tuple]) -> Iterator[tuple[str, tuple]]:
+        """(subquery, its parameters) for ``rows`` (tuples in ``columns`` order), in pieces."""
+        names = [name for name, _ in columns]
+        if self.postgresql:
+            if rows:
+                arrays = tuple(list(column) for column in zip(*rows, strict=True))
+                unnest = ", ".join(f"{self.mark}::{kind}[]" for _, kind in columns)
+                yield f"(SELECT * FROM unnest({unnest}) WITH ORDINALITY AS u({', '.join(names)}, ord))", arrays
+            return
+        one = "(" + ", ".join([self.mark] * (len(columns) + 1)) + ")"
+        # SQLite names a VALUES list's columns column1, column2, ...: the subquery names them.
+        named = ", ".join(f"column{i} AS {name}" for i, name in enumerate([*names, "ord"], 1))
+        for start in range(0, len(rows), _ROWS_A_STATEMENT):
+            chunk = rows[start : start + _ROWS_A_STATEMENT]
+            values = "VALUES " + ", ".join([one] * len(chunk))
+            params = tuple(value for i, row in enumerate(chunk, start) for value in (*row, i))
+            yield f"(SELECT {named} FROM ({values}))", params
+
+    def not_in(self, values: list[str]) -> tuple[str, tuple]:
+        """(`` AND {} NOT IN ...``, its parameters): ``{}`` is for the column."""
+        if not values:
+            return "", ()
+        if self.postgresql:
+            return f" AND NOT ({{}} = ANY({self.mark}::text[]))", (values,)
+        return f" AND {{}} NOT IN ({', '.join([self.mark] * len(values))})", tuple(values)
 
 
 #: Reads of a graph that kept changing under them before ``get_graph`` gives up.
