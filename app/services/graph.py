@@ -6,6 +6,8 @@ readers (``services.localization.load_graph``): a graph stored is a graph that c
 Nodes whose tag persists keep their id, so their images stay attached. Every replacement
 counts up the building's ``graph_version``, in the same transaction, so a server that
 keeps a graph it read (``services.localization.GraphCache``) sees that it changed.
+The write itself is a few SQL statements prepared before the building is held
+(``_GraphWrite``), so the write lock is held for the database's own work only.
 """
 
 from __future__ import annotations

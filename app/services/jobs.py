@@ -143,7 +143,7 @@ def stamp_heartbeat(
         )
 
 
-#: Seconds before a heartbeat the database refused is tried again.
+#: Seconds before a heartbeat the database refused is first tried again.
 HEARTBEAT_RETRY_S = 0.5
 
 
@@ -163,8 +163,9 @@ def heartbeat(
                 wait = every_s
             except Exception as exc:  # a missed beat only risks a re-queue, never the job
                 log.warning("job %s: heartbeat not recorded: %s", job_id, exc)
-                # Tried again soon, not a whole interval later: a busy database is busy for moments.
-                wait = min(every_s, HEARTBEAT_RETRY_S)
+                # Soon, not a whole interval later (a busy database is busy for moments), then
+                # backing off to the interval (an unavailable one would fill the log).
+                wait = min(every_s, HEARTBEAT_RETRY_S if wait >= every_s else 2 * wait)
 
     thread = threading.Thread(target=beat, name=f"wayfinder-job-{job_id}-heartbeat", daemon=True)
     thread.start()
