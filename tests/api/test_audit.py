@@ -6,7 +6,7 @@ from __future__ import annotations
 import logging
 
 import pytest
-from sqlalchemy import func, select, text
+from sqlalchemy import func, select
 
 from app.db import create_engine_from_url
 from app.models import AuditLog, Building
@@ -60,19 +60,28 @@ def test_the_refused_writes_are_counted_in_the_next_line(caplog):
     assert "in the last 61 s" in lines[1] and "DELETE 4, POST 5, PUT 1" in lines[1]
 
 
-@pytest.mark.sqlite_only("a SQLite trigger stands in for the audit row's write failing")
+# A trigger stands in for the audit row's write failing: a full disk, to either database.
+_FAILING_AUDIT = {
+    "sqlite": [
+        "CREATE TRIGGER audit_fails BEFORE INSERT ON audit_log "
+        "BEGIN SELECT RAISE(ABORT, 'database or disk is full'); END"
+    ],
+    "postgresql": [
+        "CREATE FUNCTION audit_fails() RETURNS trigger AS $$ BEGIN "
+        "RAISE EXCEPTION 'no space left on device' USING ERRCODE = '53100'; END $$ LANGUAGE plpgsql",
+        "CREATE TRIGGER audit_fails BEFORE INSERT ON audit_log FOR EACH ROW EXECUTE FUNCTION audit_fails()",
+    ],
+}
+
+
 def test_a_mutation_whose_audit_row_cannot_be_written_is_not_carried_out(settings_factory, make_client, admin_headers):
     """Written in a transaction of its own after the answer, the row was lost while the
     mutation stayed (201, no row). In the mutation's transaction, both or neither."""
     settings = settings_factory()
     engine = create_engine_from_url(settings.database_url)
     with engine.begin() as connection:
-        connection.execute(
-            text(
-                "CREATE TRIGGER audit_fails BEFORE INSERT ON audit_log "
-                "BEGIN SELECT RAISE(ABORT, 'database or disk is full'); END"
-            )
-        )
+        for statement in _FAILING_AUDIT[engine.dialect.name]:
+            connection.exec_driver_sql(statement)
     engine.dispose()
     with make_client(settings) as client:
         response = client.post("/v1/buildings", json={"name": "Unaudited"}, headers=admin_headers)
