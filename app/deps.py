@@ -18,6 +18,7 @@ from sqlalchemy.orm import Session
 from starlette.requests import HTTPConnection
 
 from app.api.admission import AdmissionGate, RateLimiter
+from app.api.audit import AUDIT_STATE, PendingAudit, add_audit_row
 from app.config import Settings
 from app.db import session_scope
 from app.errors import Unauthorized
@@ -42,9 +43,17 @@ __all__ = [
 
 def get_session(request: Request) -> Iterator[Session]:
     """The request's unit of work: commit if the route returns, roll back if it raises.
-    This is the only place a request commits (through ``session_scope``)."""
+    This is the only place a request commits (through ``session_scope``). An admin
+    mutation's audit row goes into this same transaction (``app.api.audit``)."""
+    pending: PendingAudit | None = getattr(request.state, AUDIT_STATE, None)
     with session_scope(request.app.state.session_factory) as session:
         yield session
+        if pending is not None:
+            route = request.scope.get("route")
+            status = getattr(route, "status_code", None) or 200
+            add_audit_row(session, getattr(route, "path", request.url.path), pending.method, "admin", status)
+    if pending is not None:
+        pending.written = True
 
 
 async def get_settings(request: Request) -> Settings:

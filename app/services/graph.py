@@ -6,22 +6,25 @@ readers (``services.localization.load_graph``): a graph stored is a graph that c
 Nodes whose tag persists keep their id, so their images stay attached. Every replacement
 counts up the building's ``graph_version``, in the same transaction, so a server that
 keeps a graph it read (``services.localization.GraphCache``) sees that it changed.
+The write itself is a few SQL statements prepared before the building is held
+(``_GraphWrite``), so the write lock is held for the database's own work only.
 """
 
 from __future__ import annotations
 
 import unicodedata
 from collections import Counter
-from collections.abc import Iterable, Sequence
+from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass
 from typing import Any
 
-from sqlalchemy import delete, func, select
+from sqlalchemy import select
+from sqlalchemy.engine import Dialect
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
 from app.errors import Conflict, InvalidGraph, NotFound
-from app.models import VIA_VALUES, Building, Edge, Image, Node
+from app.models import VIA_VALUES, Building, Edge, Node
 from app.navigation.graph import MAX_EDGES, MAX_NODES, MAX_STEPS, validate_graph_spec
 from app.services.buildings import hold_building
 from app.services.names import control_character, format_character
@@ -159,13 +162,6 @@ def validate_graph(nodes: Sequence[NodeSpec], edges: Sequence[EdgeSpec]) -> None
     validate_graph_spec(*graph_spec(nodes, ((edge, edge.from_tag, edge.to_tag) for edge in edges)))
 
 
-def _flush_replacement(session: Session) -> None:
-    try:
-        session.flush()
-    except IntegrityError as exc:  # an image uploaded to a removed node meanwhile (PostgreSQL)
-        raise Conflict("the building's images changed during this graph replacement; retry the request") from exc
-
-
 def _hold_graph(session: Session, building_id: int) -> None:
     """Count the building's graph version up, first in a replacement (``hold_building``):
     replacements at once run one after the other and each reads the graph the one before
@@ -174,11 +170,21 @@ def _hold_graph(session: Session, building_id: int) -> None:
     hold_building(session, building_id, graph_version=Building.graph_version + 1)
 
 
-def replace_graph(session: Session, building_id: int, nodes: list[NodeSpec], edges: list[EdgeSpec]) -> None:
-    """Replace the building's graph. Raises ``InvalidGraph`` naming the bad entry."""
+def replace_graph(
+    session: Session, building_id: int, nodes: list[NodeSpec], edges: list[EdgeSpec]
+) -> tuple[list[NodeSpec], list[tuple[EdgeSpec, str, str]]]:
+    """Replace the building's graph; returns it as stored, in ``get_graph``'s shape and
+    order, so that no caller reads it back while the write lock is held. Raises
+    ``InvalidGraph`` naming the bad entry.
+
+    Everything is checked and every statement prepared before the write lock is taken:
+    with one ORM object per row, the largest graph held it for seconds (six replacements
+    at once got five 503s), and Python work under the lock stalls behind every other
+    request's for the GIL."""
     validate_graph(nodes, edges)
+    plan = _GraphWrite.prepare(session, building_id, nodes, edges)
     _hold_graph(session, building_id)
-    _write_graph(session, building_id, nodes, edges)
+    return plan.run(session)
 
 
 def extend_graph(session: Session, building_id: int, nodes: list[NodeSpec], edges: list[EdgeSpec]) -> None:
@@ -190,51 +196,133 @@ def extend_graph(session: Session, building_id: int, nodes: list[NodeSpec], edge
     nodes = [NodeSpec(n.tag, n.name, n.floor, n.x, n.y) for n in current_nodes] + list(nodes)
     edges = [EdgeSpec(a, b, e.steps, e.via, e.bidirectional) for e, a, b in current_edges] + list(edges)
     validate_graph(nodes, edges)
-    _write_graph(session, building_id, nodes, edges)
+    _GraphWrite.prepare(session, building_id, nodes, edges).run(session)
 
 
-def _write_graph(session: Session, building_id: int, nodes: list[NodeSpec], edges: list[EdgeSpec]) -> None:
-    existing = {node.tag: node for node in session.scalars(select(Node).where(Node.building_id == building_id))}
-    wanted = {node.tag for node in nodes}
-    removed = [node for tag, node in existing.items() if tag not in wanted]
-    if removed:
-        counts = dict(
-            session.execute(
-                select(Image.node_id, func.count(Image.id))
-                .where(Image.node_id.in_([node.id for node in removed]))
-                .group_by(Image.node_id)
-            ).all()
+@dataclass(frozen=True)
+class _GraphWrite:
+    """A graph replacement as plain SQL statements with their parameters, made before the
+    write lock is taken; ``run`` only sends them. Tags are turned into node ids by the
+    database (joins on the building's unique tags), so nothing waits on Python meanwhile.
+    The rows travel as ``_Rows`` (VALUES lists on SQLite, arrays on PostgreSQL)."""
+
+    nodes: list[NodeSpec]
+    edges: list[EdgeSpec]
+    kept_with_images: tuple[str, tuple]
+    statements: list[tuple[str, tuple]]
+    stored_order: tuple[str, tuple]
+
+    @classmethod
+    def prepare(cls, session: Session, building_id: int, nodes: list[NodeSpec], edges: list[EdgeSpec]) -> _GraphWrite:
+        rows = _Rows(session.get_bind().dialect)
+        mark, b = rows.mark, building_id
+        # The nodes this graph removes: every one of the building's whose tag it lacks.
+        gone, gone_params = rows.not_in([node.tag for node in nodes])
+        with_images = (
+            "SELECT n.tag, COUNT(i.id) FROM nodes n JOIN images i ON i.node_id = n.id "
+            f"WHERE n.building_id = {mark}{gone.format('n.tag')} GROUP BY n.tag ORDER BY n.tag",
+            (b, *gone_params),
         )
-        for node in removed:
-            if counts.get(node.id):
-                raise InvalidGraph(
-                    f"node {node.tag!r} still has {counts[node.id]} images; delete them before removing the node",
-                    extra={"tag": node.tag},
+        statements: list[tuple[str, tuple]] = [
+            (f"DELETE FROM edges WHERE building_id = {mark}", (b,)),
+            (f"DELETE FROM nodes WHERE building_id = {mark}{gone.format('tag')}", (b, *gone_params)),
+        ]
+        node_rows = [(n.tag, n.name, n.floor, n.x, n.y) for n in nodes]
+        for source, params in rows.chunks(_NODE_COLUMNS, node_rows):
+            statements.append(
+                (
+                    "UPDATE nodes SET name = v.name, floor = v.floor, x = v.x, y = v.y "
+                    f"FROM {source} AS v WHERE nodes.building_id = {mark} AND nodes.tag = v.tag",
+                    (*params, b),
                 )
-    session.execute(delete(Edge).where(Edge.building_id == building_id))
-    for node in removed:
-        session.delete(node)
-    ids: dict[str, Node] = {}
-    for spec in nodes:
-        node = existing.get(spec.tag)
-        if node is None:
-            node = Node(building_id=building_id, tag=spec.tag)
-            session.add(node)
-        node.name, node.floor, node.x, node.y = spec.name, spec.floor, spec.x, spec.y
-        ids[spec.tag] = node
-    _flush_replacement(session)
-    for spec in edges:
-        session.add(
-            Edge(
-                building_id=building_id,
-                from_node_id=ids[spec.from_tag].id,
-                to_node_id=ids[spec.to_tag].id,
-                steps=spec.steps,
-                via=spec.via,
-                bidirectional=spec.bidirectional,
             )
-        )
-    _flush_replacement(session)
+            statements.append(
+                (
+                    "INSERT INTO nodes (building_id, tag, name, floor, x, y) "
+                    f"SELECT {mark}, v.tag, v.name, v.floor, v.x, v.y FROM {source} AS v WHERE NOT EXISTS "
+                    f"(SELECT 1 FROM nodes n WHERE n.building_id = {mark} AND n.tag = v.tag) ORDER BY v.ord",
+                    (b, *params, b),
+                )
+            )
+        edge_rows = [(e.from_tag, e.to_tag, e.steps, e.via, e.bidirectional) for e in edges]
+        for source, params in rows.chunks(_EDGE_COLUMNS, edge_rows):
+            statements.append(
+                (
+                    "INSERT INTO edges (building_id, from_node_id, to_node_id, steps, via, bidirectional) "
+                    f"SELECT {mark}, a.id, z.id, v.steps, v.via, v.bidirectional FROM {source} AS v "
+                    f"JOIN nodes a ON a.building_id = {mark} AND a.tag = v.from_tag "
+                    f"JOIN nodes z ON z.building_id = {mark} AND z.tag = v.to_tag ORDER BY v.ord",
+                    (b, *params, b, b),
+                )
+            )
+        order = (f"SELECT tag FROM nodes WHERE building_id = {mark} ORDER BY id", (b,))
+        return cls(nodes, edges, with_images, statements, order)
+
+    def run(self, session: Session) -> tuple[list[NodeSpec], list[tuple[EdgeSpec, str, str]]]:
+        """Send the statements (in the session's transaction, which holds the graph); the
+        graph as ``get_graph`` reads it: nodes by id, edges in the order given."""
+        connection = session.connection()
+        for tag, count in connection.exec_driver_sql(*self.kept_with_images):
+            raise InvalidGraph(
+                f"node {tag!r} still has {count} images; delete them before removing the node", extra={"tag": tag}
+            )
+        try:
+            for sql, params in self.statements:
+                connection.exec_driver_sql(sql, params)
+        except IntegrityError as exc:  # an image uploaded to a removed node meanwhile (PostgreSQL)
+            raise Conflict("the building's images changed during this graph replacement; retry the request") from exc
+        by_tag = {node.tag: node for node in self.nodes}
+        stored = [by_tag[tag] for (tag,) in connection.exec_driver_sql(*self.stored_order)]
+        return stored, [(e, e.from_tag, e.to_tag) for e in self.edges]
+
+
+#: (column, SQL type) of the rows ``_GraphWrite`` sends; each row source adds ``ord``, its position.
+_NODE_COLUMNS = (("tag", "TEXT"), ("name", "TEXT"), ("floor", "INTEGER"), ("x", "FLOAT8"), ("y", "FLOAT8"))
+_EDGE_COLUMNS = (
+    ("from_tag", "TEXT"),
+    ("to_tag", "TEXT"),
+    ("steps", "INTEGER"),
+    ("via", "TEXT"),
+    ("bidirectional", "BOOLEAN"),
+)
+#: Rows a SQLite statement carries (6 parameters each): within its 32,766.
+_ROWS_A_STATEMENT = 1000
+
+
+class _Rows:
+    """Many rows as a subquery of named columns: on SQLite a VALUES list (1,000 rows a
+    statement), on PostgreSQL one array a column (``unnest``), which it plans in
+    milliseconds where a 1,000-row VALUES list took it 200 ms a statement."""
+
+    def __init__(self, dialect: Dialect) -> None:
+        self.postgresql = dialect.name == "postgresql"
+        self.mark = "%s" if dialect.paramstyle != "qmark" else "?"
+
+    def chunks(self, columns: Sequence[tuple[str, str]], rows: list[tuple]) -> Iterator[tuple[str, tuple]]:
+        """(subquery, its parameters) for ``rows`` (tuples in ``columns`` order), in pieces."""
+        names = [name for name, _ in columns]
+        if self.postgresql:
+            if rows:
+                arrays = tuple(list(column) for column in zip(*rows, strict=True))
+                unnest = ", ".join(f"{self.mark}::{kind}[]" for _, kind in columns)
+                yield f"(SELECT * FROM unnest({unnest}) WITH ORDINALITY AS u({', '.join(names)}, ord))", arrays
+            return
+        one = "(" + ", ".join([self.mark] * (len(columns) + 1)) + ")"
+        # SQLite names a VALUES list's columns column1, column2, ...: the subquery names them.
+        named = ", ".join(f"column{i} AS {name}" for i, name in enumerate([*names, "ord"], 1))
+        for start in range(0, len(rows), _ROWS_A_STATEMENT):
+            chunk = rows[start : start + _ROWS_A_STATEMENT]
+            values = "VALUES " + ", ".join([one] * len(chunk))
+            params = tuple(value for i, row in enumerate(chunk, start) for value in (*row, i))
+            yield f"(SELECT {named} FROM ({values}))", params
+
+    def not_in(self, values: list[str]) -> tuple[str, tuple]:
+        """(`` AND {} NOT IN ...``, its parameters): ``{}`` is for the column."""
+        if not values:
+            return "", ()
+        if self.postgresql:
+            return f" AND NOT ({{}} = ANY({self.mark}::text[]))", (values,)
+        return f" AND {{}} NOT IN ({', '.join([self.mark] * len(values))})", tuple(values)
 
 
 #: Reads of a graph that kept changing under them before ``get_graph`` gives up.

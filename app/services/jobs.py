@@ -154,6 +154,10 @@ def stamp_heartbeat(
         )
 
 
+#: Seconds before a heartbeat the database refused is first tried again.
+HEARTBEAT_RETRY_S = 0.5
+
+
 @contextmanager
 def heartbeat(
     session_factory: sessionmaker[Session], job_id: int, started_at: datetime | None, every_s: float
@@ -163,11 +167,16 @@ def heartbeat(
     done = threading.Event()
 
     def beat() -> None:
-        while not done.wait(every_s):
+        wait = every_s
+        while not done.wait(wait):
             try:
                 stamp_heartbeat(session_factory, job_id, started_at)
+                wait = every_s
             except Exception as exc:  # a missed beat only risks a re-queue, never the job
                 log.warning("job %s: heartbeat not recorded: %s", job_id, exc)
+                # Soon, not a whole interval later (a busy database is busy for moments), then
+                # backing off to the interval (an unavailable one would fill the log).
+                wait = min(every_s, HEARTBEAT_RETRY_S if wait >= every_s else 2 * wait)
 
     thread = threading.Thread(target=beat, name=f"wayfinder-job-{job_id}-heartbeat", daemon=True)
     thread.start()
