@@ -112,7 +112,7 @@ def _with_full(metrics: dict[str, Any] | None, render: Callable[[dict[str, Any] 
     full = (metrics or {}).get("full")
     if text is None or not full:
         return text
-    return f"{text} ({render(full)} of the {full.get('questions')} with 3 photos)"
+    return f"{text} ({render(full)} on the {full.get('questions')} with 3 photos)"
 
 
 def _not_found(report: dict[str, Any] | None) -> str | None:
