@@ -75,17 +75,19 @@ def _load(folder: Path | None) -> dict[str, Any] | None:
 
 
 def _metrics_of(report: dict[str, Any] | None, tests: tuple[str, ...]) -> dict[str, Any] | None:
-    """The ablation item whose tests are exactly ``tests`` (its metrics, and its
-    ``metrics_full_length`` under ``"full"``), or the headline when the run had no ablation."""
+    """The metrics of the ablation item whose tests are exactly ``tests`` (or of the headline
+    when the run had no ablation), with the report's ``metrics_full_length`` under ``"full"``
+    when ``tests`` are the run's headline tests."""
     if report is None:
         return None
-    questions = (report.get("metrics_full_length") or {}).get("questions")
+    headline = tuple(str(report.get("meta", {}).get("headline_tests", "")).split(","))
+    # The report keeps the full-length figures of its headline tests only.
+    full = report.get("metrics_full_length") if tests == headline else None
     for item in report.get("ablation") or []:
         if tuple(item.get("tests", ())) == tests:
-            full = item.get("metrics_full_length")
-            return {**item.get("metrics", {}), "full": {"questions": questions, **full} if full else None}
-    if not report.get("ablation") and tuple(report.get("meta", {}).get("headline_tests", "").split(",")) == tests:
-        return {**report.get("metrics", {}), "full": report.get("metrics_full_length")}
+            return {**item.get("metrics", {}), "full": full}
+    if not report.get("ablation") and tests == headline:
+        return {**report.get("metrics", {}), "full": full}
     return None
 
 
