@@ -696,6 +696,11 @@ def configure_walk(parser: argparse.ArgumentParser) -> None:
         help="untagged walk on a trained building: propose segments (confirm them via the API)",
     )
     parser.add_argument("--name", help="the walk's name (default walk-<id>)")
+    parser.add_argument("--steps", type=int, help="--propose: the pedometer's step count for the whole walk")
+    parser.add_argument("--step-length", type=float, help="--propose: metres a step (default 0.7)")
+    parser.add_argument(
+        "--graph-out", type=Path, help="--propose: write the proposal as graph JSON here (default walk-<id>-graph.json)"
+    )
     _add_remote_options(parser)
 
 
@@ -739,18 +744,16 @@ def _walk_local(args: argparse.Namespace, video, frames, segments) -> dict:
         if args.propose:
             registry.load_all(local.session_factory)
         with session_scope(local.session_factory) as session:
-            walk = walks.create_walk(
-                session,
-                local.settings,
-                registry,
-                building_id,
+            request = walks.WalkRequest(
                 mode="propose" if args.propose else "map",
                 tag=args.tag,
                 segments=walks.parse_segments(segments),
                 name=args.name,
-                video_upload=walks.Upload(*video) if video else None,
+                video=walks.Upload(*video) if video else None,
                 files=[walks.Upload(*f) for f in frames] if frames else None,
+                odometry=walks.OdometryOptions(args.steps, args.step_length),
             )
+            walk = walks.create_walk(session, local.settings, registry, building_id, request)
             job = jobs.get_job(session, walk.job_id)
             started = utcnow()
             job.state, job.started_at, job.heartbeat_at, job.message = "running", started, started, "running in the CLI"
@@ -791,6 +794,8 @@ def _walk_remote(args: argparse.Namespace, video, frames, segments) -> dict:
             ("segments", segments),
             ("walk", args.name),
             ("learn", "propose" if args.propose else None),
+            ("steps", None if args.steps is None else str(args.steps)),
+            ("step_length_m", None if args.step_length is None else str(args.step_length)),
         ):
             if value is not None:
                 data[key] = value
@@ -810,9 +815,14 @@ def run_walk(args: argparse.Namespace) -> int:
     video, frames, segments = _walk_inputs(args)
     result = (_walk_remote if args.url else _walk_local)(args, video, frames, segments)
     if args.propose:
+        from app.services.walks import proposal_graph, proposal_lines
+
+        print("\n".join(proposal_lines(result)), file=sys.stderr)
+        graph_out = args.graph_out or Path(f"walk-{result['walk_id']}-graph.json")
+        graph_out.write_text(json.dumps(proposal_graph(result), indent=2) + "\n")
         print(
-            f"walk {result['walk_id']}: {len(result['segments'])} proposed segments; confirm with "
-            f"POST /v1/buildings/<id>/walks/{result['walk_id']}/confirm",
+            f"walk {result['walk_id']}: {len(result['segments'])} proposed segments, graph to review in {graph_out}; "
+            f"confirm with POST /v1/buildings/<id>/walks/{result['walk_id']}/confirm",
             file=sys.stderr,
         )
     else:

@@ -37,6 +37,9 @@ def _out(walk: Walk) -> WalkOut:
         job_id=walk.job_id,
         error=walk.error,
         proposal=walk.proposal,
+        path=(walk.proposal or {}).get("path"),
+        proposed_edges=(walk.proposal or {}).get("proposed_edges"),
+        proposed_layout=(walk.proposal or {}).get("proposed_layout"),
         result=walk.result,
         created_at=walk.created_at,
         updated_at=walk.updated_at,
@@ -86,8 +89,24 @@ def upload_walk(
             ),
         ),
     ] = None,
+    steps: Annotated[
+        int | None,
+        Form(description="learn=propose: the pedometer's step count for the whole walk (shares out the edges' steps)"),
+    ] = None,
+    step_length_m: Annotated[
+        float | None,
+        Form(description="learn=propose: metres a step (default 0.7), for the proposed layout"),
+    ] = None,
+    fov_degrees: Annotated[
+        float | None,
+        Form(description="learn=propose: the camera's field of view across the frame's long side (default 65)"),
+    ] = None,
 ) -> WalkCreated:
-    """Queue the walk; poll ``GET /v1/jobs/{job_id}`` or ``GET .../walks/{walk_id}``."""
+    """Queue the walk; poll ``GET /v1/jobs/{job_id}`` or ``GET .../walks/{walk_id}``.
+
+    With ``learn=propose`` the answer also proposes the edges between the places the walk
+    passes (``proposed_edges``: steps and the turn at each place) and coordinates for the
+    places that have none (``proposed_layout``), from the video's own motion."""
     parsed = walks.parse_segments(segments)
     video_upload = None
     if video is not None:
@@ -101,19 +120,16 @@ def upload_walk(
             walks.Upload(upload.filename or f"files[{i}]", read_bounded(upload, settings.max_upload_bytes))
             for i, upload in enumerate(files)
         ]
-    created = walks.create_walk(
-        session,
-        settings,
-        registry,
-        building_id,
+    request = walks.WalkRequest(
         mode="propose" if learn == "propose" else (learn or "map"),
         tag=tag,
         segments=parsed,
         name=walk,
-        video_upload=video_upload,
+        video=video_upload,
         files=frames,
-        runner=runner,
+        odometry=walks.OdometryOptions(steps, step_length_m, fov_degrees),
     )
+    created = walks.create_walk(session, settings, registry, building_id, request, runner=runner)
     return WalkCreated(job_id=created.job_id, walk_id=created.id)
 
 
@@ -155,7 +171,9 @@ def confirm_walk(
     session: SessionDep,
     settings: SettingsDep,
 ) -> ConfirmResponse:
-    """Store the confirmed segments' key frames (and new places) in one transaction."""
+    """Store the confirmed segments' key frames, new places, edges and coordinates in one
+    transaction. ``edges`` and ``layout`` take ``proposed_edges`` and ``proposed_layout``
+    entries as they are or edited (a layout entry needs the place's ``tag``)."""
     decisions = [
         walks.Decision(
             index=s.index,
@@ -172,7 +190,9 @@ def confirm_walk(
         )
         for s in body.segments
     ]
-    walk = walks.confirm_walk(session, settings, building_id, walk_id, decisions)
+    edges = [walks.EdgeDecision(e.from_, e.to, e.steps, e.via) for e in body.edges]
+    layout = [walks.PlaceXY(p.tag, p.x, p.y) for p in body.layout]
+    walk = walks.confirm_walk(session, settings, building_id, walk_id, decisions, edges, layout)
     return ConfirmResponse(walk_id=walk.id, state=walk.state, result=walk.result or {})
 
 

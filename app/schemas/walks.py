@@ -5,6 +5,8 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
+from app.navigation.graph import MAX_COORDINATE
+
 __all__ = [
     "SegmentIn",
     "WalkCreated",
@@ -13,6 +15,8 @@ __all__ = [
     "ConnectTo",
     "NewPlace",
     "ConfirmSegment",
+    "ConfirmEdge",
+    "LayoutPoint",
     "ConfirmRequest",
     "ConfirmResponse",
 ]
@@ -45,6 +49,16 @@ class WalkOut(BaseModel):
     job_id: int | None
     error: str | None
     proposal: dict[str, Any] | None
+    path: dict[str, Any] | None = Field(
+        default=None,
+        description="learn=propose: the key frames' estimated positions and headings, and the segments along the path",
+    )
+    proposed_edges: list[dict[str, Any]] | None = Field(
+        default=None, description="learn=propose: [{from, to, steps, turn, unsure, ...}] between consecutive places"
+    )
+    proposed_layout: list[dict[str, Any]] | None = Field(
+        default=None, description="learn=propose: [{segment, tag, x, y}] for the places that have no coordinates"
+    )
     result: dict[str, Any] | None
     created_at: datetime
     updated_at: datetime
@@ -90,6 +104,30 @@ class ConfirmSegment(BaseModel):
         return self
 
 
+class ConfirmEdge(BaseModel):
+    """An edge to add (or, between two places already joined on foot, whose steps to set):
+    a ``proposed_edges`` entry as proposed or edited. Tags are existing places or new
+    places of this confirmation."""
+
+    model_config = ConfigDict(extra="ignore", populate_by_name=True)
+
+    from_: str = Field(alias="from", min_length=1, max_length=200)
+    to: str = Field(min_length=1, max_length=200)
+    # Checked by the graph service, so the 422 names the edge (as PUT /graph does).
+    steps: int
+    via: Literal["walk", "stairs", "elevator"] = "walk"
+
+
+class LayoutPoint(BaseModel):
+    """A place's coordinates: x to the east, y to the north (``proposed_layout``, in metres)."""
+
+    model_config = ConfigDict(extra="ignore")
+
+    tag: str = Field(min_length=1, max_length=200)
+    x: float = Field(ge=-MAX_COORDINATE, le=MAX_COORDINATE, allow_inf_nan=False)
+    y: float = Field(ge=-MAX_COORDINATE, le=MAX_COORDINATE, allow_inf_nan=False)
+
+
 class ConfirmRequest(BaseModel):
     model_config = ConfigDict(
         extra="forbid",
@@ -108,13 +146,17 @@ class ConfirmRequest(BaseModel):
                             },
                         },
                         {"index": 2, "skip": True},
-                    ]
+                    ],
+                    "edges": [{"from": "floor3/lift", "to": "floor3/quiet_room", "steps": 12}],
+                    "layout": [{"tag": "floor3/quiet_room", "x": 8.4, "y": 0.0}],
                 }
             ]
         },
     )
 
     segments: list[ConfirmSegment] = Field(min_length=1, max_length=10_000)
+    edges: list[ConfirmEdge] = Field(default_factory=list, max_length=10_000)
+    layout: list[LayoutPoint] = Field(default_factory=list, max_length=10_000)
 
 
 class ConfirmResponse(BaseModel):

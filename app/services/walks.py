@@ -30,8 +30,8 @@ import logging
 import math
 import os
 import tempfile
-from collections.abc import Iterator
-from dataclasses import dataclass, field
+from collections.abc import Iterator, Sequence
+from dataclasses import dataclass, field, replace
 from pathlib import PurePath
 from typing import Any
 
@@ -44,14 +44,16 @@ from sqlalchemy.orm import Session
 from app.config import Settings
 from app.db import broken_reference, session_scope
 from app.errors import Conflict, InvalidImage, InvalidInput, NotFound, PayloadTooLarge, WayfinderError
-from app.models import Job, Walk, WalkKeyframe, WalkUpload
+from app.models import Building, Job, Walk, WalkKeyframe, WalkUpload
+from app.navigation.graph import BuildingGraph
+from app.navigation.instructions import AROUND_DEGREES, STRAIGHT_DEGREES
 from app.services import graph as graph_service
 from app.services import images
-from app.services.buildings import get_building
+from app.services.buildings import get_building, hold_building
 from app.services.jobs import JobContext, JobRunner, JobSpec, Progress, active_job, create_job
 from app.services.localization import answer, describe, load_graph, parse_tests
 from app.serving import IndexRegistry
-from app.vision import decode, video
+from app.vision import decode, odometry, video
 from app.vision.gist import gist
 from app.vision.keyframes import KeyframeSelector
 
@@ -64,7 +66,13 @@ __all__ = [
     "Decision",
     "NewPlaceSpec",
     "ConnectSpec",
+    "EdgeDecision",
+    "PlaceXY",
+    "OdometryOptions",
+    "WalkRequest",
     "parse_segments",
+    "proposal_lines",
+    "proposal_graph",
     "create_walk",
     "get_walk",
     "get_keyframe",
@@ -113,6 +121,25 @@ class NewPlaceSpec:
     name: str
     floor: int | None = None
     connect_to: tuple[ConnectSpec, ...] = ()
+
+
+@dataclass(frozen=True)
+class EdgeDecision:
+    """A confirmed edge (bidirectional) between two places: existing or new in this walk."""
+
+    from_tag: str
+    to_tag: str
+    steps: int
+    via: str = "walk"
+
+
+@dataclass(frozen=True)
+class PlaceXY:
+    """Confirmed coordinates of a place (the graph's planar x east, y north)."""
+
+    tag: str
+    x: float
+    y: float
 
 
 @dataclass(frozen=True)
@@ -261,48 +288,80 @@ def _probe_files(settings: Settings, files: list[Upload]) -> None:
             )
 
 
-def create_walk(
-    session: Session,
-    settings: Settings,
-    registry: IndexRegistry,
-    building_id: int,
-    *,
-    mode: str = "map",
-    tag: str | None = None,
-    segments: list[Segment] | None = None,
-    name: str | None = None,
-    video_upload: Upload | None = None,
-    files: list[Upload] | None = None,
-    runner: JobRunner | None = None,
-) -> Walk:
-    """Validate, store the upload and queue the ``walk`` job (``walk.job_id``).
+@dataclass(frozen=True)
+class OdometryOptions:
+    """What the mapper tells about the walk for its proposed edges and layout (learn=propose).
 
-    Raises ``NotFound`` (building), ``InvalidInput`` (422: no or two sources, unknown
-    tags, bad segments, an undecodable video or image), ``PayloadTooLarge`` (413:
-    too long, too many frames or pixels), ``NotTrained`` (409, propose on an
-    untrained building) and ``Conflict`` (409, a walk job already queued or running).
+    ``steps``: the pedometer's count for the whole walk. ``step_length_m``: metres a
+    step. ``fov_degrees``: the camera's field of view across the frame's long side
+    (default a phone's, ``OdometryConfig.fov_degrees``).
     """
-    get_building(session, building_id)
-    if mode not in MODES:
-        raise InvalidInput(f"learn must be 'propose' or absent, got {mode!r}")
-    if (video_upload is None) == (not files):
+
+    steps: int | None = None
+    step_length_m: float | None = None
+    fov_degrees: float | None = None
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"steps": self.steps, "step_length_m": self.step_length_m, "fov_degrees": self.fov_degrees}
+
+    @property
+    def given(self) -> bool:
+        return any(value is not None for value in self.to_dict().values())
+
+
+@dataclass(frozen=True)
+class WalkRequest:
+    """One walk upload: exactly one of ``video`` and ``files``; ``mode`` "map" (with
+    ``tag`` and/or ``segments``) or "propose" (untagged, with optional ``odometry``)."""
+
+    mode: str = "map"
+    tag: str | None = None
+    segments: list[Segment] | None = None
+    name: str | None = None
+    video: Upload | None = None
+    files: list[Upload] | None = None
+    odometry: OdometryOptions = OdometryOptions()
+
+
+def _check_request(session: Session, registry: IndexRegistry, building_id: int, request: WalkRequest) -> None:
+    """The request's own consistency and its tags; ``NotTrained`` for propose on an untrained building."""
+    if request.mode not in MODES:
+        raise InvalidInput(f"learn must be 'propose' or absent, got {request.mode!r}")
+    if (request.video is None) == (not request.files):
         raise InvalidInput(
             "send either one 'video' file or an ordered 'files' sequence of JPEG/PNG frames, not "
-            + ("both" if video_upload is not None else "neither")
+            + ("both" if request.video is not None else "neither")
         )
-    if name is not None and not name.strip():
-        name = None
-    if mode == "map":
-        if tag is None and not segments:
+    if request.mode == "map":
+        if request.tag is None and not request.segments:
             raise InvalidInput(
                 "a walk to map needs 'tag' (the place it shows) or 'segments'; "
                 "for an untagged walk on a trained building send learn=propose"
             )
-        _check_tags(session, building_id, tag, segments)
-    else:
-        if tag is not None or segments:
-            raise InvalidInput("learn=propose takes an untagged walk: leave out 'tag' and 'segments'")
-        registry.get(building_id)  # NotTrained / IndexUnavailable: nothing to localize against
+        if request.odometry.given:
+            raise InvalidInput("steps, step_length_m and fov_degrees are for learn=propose walks only")
+        _check_tags(session, building_id, request.tag, request.segments)
+        return
+    if request.tag is not None or request.segments:
+        raise InvalidInput("learn=propose takes an untagged walk: leave out 'tag' and 'segments'")
+    _check_odometry(request.odometry)
+    registry.get(building_id)  # NotTrained / IndexUnavailable: nothing to localize against
+
+
+def _check_odometry(options: OdometryOptions) -> None:
+    if options.steps is not None and not 1 <= options.steps <= graph_service.MAX_STEPS:
+        raise InvalidInput(f"steps must be within 1..{graph_service.MAX_STEPS}, got {options.steps}")
+    if options.step_length_m is not None and not (
+        math.isfinite(options.step_length_m) and 0.1 <= options.step_length_m <= 3.0
+    ):
+        raise InvalidInput(f"step_length_m must be within 0.1..3 metres, got {options.step_length_m}")
+    if options.fov_degrees is not None and not (
+        math.isfinite(options.fov_degrees) and 20 <= options.fov_degrees <= 150
+    ):
+        raise InvalidInput(f"fov_degrees must be within 20..150, got {options.fov_degrees}")
+
+
+def _check_idle(session: Session, building_id: int) -> None:
     running = active_job(session, building_id, WALK)
     if running is not None:
         raise Conflict(
@@ -311,29 +370,40 @@ def create_walk(
             extra={"job_id": running.id},
         )
 
-    if video_upload is not None:
-        duration = _probe_upload_video(settings, video_upload)
-        uploads = [video_upload]
+
+def _probe_sources(settings: Settings, request: WalkRequest) -> list[Upload]:
+    """Decode-check the upload and check the segments against its length; the uploads in order."""
+    files = request.files
+    if request.video is not None:
+        duration = _probe_upload_video(settings, request.video)
+        uploads = [request.video]
     else:
         assert files is not None
         _probe_files(settings, files)
         duration = (len(files) - 1) / settings.walk_frames_fps
         uploads = files
-    for i, segment in enumerate(segments or []):
+    for i, segment in enumerate(request.segments or []):
         if duration is not None and segment.start_s > duration:
             raise InvalidInput(
                 f"segments[{i}] starts at {segment.start_s} s, after the walk's end ({duration:.2f} s"
                 + (f" = {len(files)} frames at {settings.walk_frames_fps:g} fps)" if files else ")")
             )
+    return uploads
 
+
+def _store_walk(
+    session: Session, building_id: int, request: WalkRequest, uploads: list[Upload], runner: JobRunner | None
+) -> Walk:
+    """The walk row, its upload and its queued job."""
+    name = request.name if request.name is not None and request.name.strip() else None
     walk = Walk(
         building_id=building_id,
         name=(name or "").strip() or "walk",
-        mode=mode,
-        source="video" if video_upload is not None else "files",
+        mode=request.mode,
+        source="video" if request.video is not None else "files",
         state="queued",
-        tag=tag,
-        segments=[s.to_dict() for s in segments] if segments else None,
+        tag=request.tag,
+        segments=[s.to_dict() for s in request.segments] if request.segments else None,
     )
     session.add(walk)
     try:
@@ -346,10 +416,36 @@ def create_walk(
         walk.name = f"walk-{walk.id}"
     for position, upload in enumerate(uploads):
         session.add(WalkUpload(walk_id=walk.id, position=position, filename=upload.filename[:300], content=upload.data))
-    job = create_job(session, WALK, building_id, {"walk_id": walk.id}, runner=runner)
+    params: dict[str, Any] = {"walk_id": walk.id}
+    if request.mode == "propose":
+        params["odometry"] = request.odometry.to_dict()
+    job = create_job(session, WALK, building_id, params, runner=runner)
     walk.job_id = job.id
     session.flush()
     return walk
+
+
+def create_walk(
+    session: Session,
+    settings: Settings,
+    registry: IndexRegistry,
+    building_id: int,
+    request: WalkRequest,
+    runner: JobRunner | None = None,
+) -> Walk:
+    """Validate, store the upload and queue the ``walk`` job (``walk.job_id``).
+
+    Raises ``NotFound`` (building), ``InvalidInput`` (422: no or two sources, unknown
+    tags, bad segments or odometry options, an undecodable video or image),
+    ``PayloadTooLarge`` (413: too long, too many frames or pixels), ``NotTrained``
+    (409, propose on an untrained building) and ``Conflict`` (409, a walk job already
+    queued or running).
+    """
+    get_building(session, building_id)
+    _check_request(session, registry, building_id, request)
+    _check_idle(session, building_id)
+    uploads = _probe_sources(settings, request)
+    return _store_walk(session, building_id, request, uploads, runner)
 
 
 def get_walk(session: Session, building_id: int, walk_id: int) -> Walk:
@@ -402,6 +498,26 @@ class _Kept:
     label: int | None  # index into the requested segments, -1 for the walk's tag, None (propose)
 
 
+class _Follow:
+    """The walk's odometry beside key-frame selection; a frame it cannot use (a still of
+    another size) stops it, with the reason, rather than failing the walk."""
+
+    def __init__(self, options: OdometryOptions) -> None:
+        config = odometry.OdometryConfig()
+        if options.fov_degrees is not None:
+            config = replace(config, fov_degrees=options.fov_degrees)
+        self.odometer: odometry.Odometer | None = odometry.Odometer(config)
+        self.stopped: str | None = None
+
+    def offer(self, timestamp: float, image: np.ndarray) -> None:
+        if self.odometer is None:
+            return
+        try:
+            self.odometer.feed(timestamp, image)
+        except InvalidInput as exc:
+            self.odometer, self.stopped = None, exc.detail
+
+
 @dataclass
 class _Selection:
     kept: list[_Kept] = field(default_factory=list)
@@ -446,6 +562,7 @@ def _select(
     tag: str | None,
     expected: int | None,
     progress: Progress,
+    odometer: _Follow | None = None,
 ) -> _Selection:
     selection = _Selection()
     selector: KeyframeSelector | None = None
@@ -454,6 +571,8 @@ def _select(
         label = _label_at(timestamp, segments, tag) if (segments or tag is not None) else None
         selection.frames_seen += 1
         selection.last_timestamp_s = timestamp
+        if odometer is not None:
+            odometer.offer(timestamp, image)
         if expected:
             progress(min(0.7, 0.7 * selection.frames_seen / expected), f"key frames: {selection.frames_seen} frames")
         if label == "skip":
@@ -481,7 +600,7 @@ def run_walk_job(context: JobContext, spec: JobSpec, progress: Progress) -> dict
     upload is deleted and no image is stored; the error is re-raised for the job."""
     walk_id = int(spec.params["walk_id"])
     try:
-        return _run(context, walk_id, progress)
+        return _run(context, walk_id, progress, spec.params.get("odometry"))
     except BaseException as exc:
         detail = exc.detail if isinstance(exc, WayfinderError) else f"{type(exc).__name__}: {exc}"
         try:
@@ -499,7 +618,7 @@ def run_walk_job(context: JobContext, spec: JobSpec, progress: Progress) -> dict
         raise
 
 
-def _run(context: JobContext, walk_id: int, progress: Progress) -> dict[str, Any]:
+def _run(context: JobContext, walk_id: int, progress: Progress, spec_odometry: dict[str, Any] | None) -> dict[str, Any]:
     settings = context.settings
     with session_scope(context.session_factory) as session:
         walk = session.get(Walk, walk_id)
@@ -509,6 +628,7 @@ def _run(context: JobContext, walk_id: int, progress: Progress) -> dict[str, Any
             raise Conflict(f"walk {walk_id} is {walk.state} already; its job has nothing left to do")
         walk.state = "processing"
         building_id, mode, source, tag, name = walk.building_id, walk.mode, walk.source, walk.tag, walk.name
+        options = OdometryOptions(**(spec_odometry or {}))
         segments = [Segment(**s) for s in walk.segments] if walk.segments else None
         uploads = list(
             session.scalars(select(WalkUpload).where(WalkUpload.walk_id == walk_id).order_by(WalkUpload.position))
@@ -516,14 +636,17 @@ def _run(context: JobContext, walk_id: int, progress: Progress) -> dict[str, Any
     if not uploads:
         raise InvalidInput(f"walk {walk_id} has no uploaded data left")
     progress(0.01, "sampling frames")
+    follow = _Follow(options) if mode == "propose" else None
     if source == "video":
         upload = uploads[0]
         with _VideoFile(Upload(upload.filename, upload.content)) as path:
             info = video.probe_video(path)
             expected = (math.ceil(info.duration_s * settings.walk_sample_fps) + 1) if info.duration_s else None
-            selection = _select(settings, _frames(settings, source, uploads, path), segments, tag, expected, progress)
+            frames = _frames(settings, source, uploads, path)
+            selection = _select(settings, frames, segments, tag, expected, progress, follow)
     else:
-        selection = _select(settings, _frames(settings, source, uploads, None), segments, tag, len(uploads), progress)
+        frames = _frames(settings, source, uploads, None)
+        selection = _select(settings, frames, segments, tag, len(uploads), progress, follow)
     uploads.clear()  # the bytes are in the key frames now; let the rest go
     summary = {
         "walk_id": walk_id,
@@ -537,7 +660,8 @@ def _run(context: JobContext, walk_id: int, progress: Progress) -> dict[str, Any
     }
     if mode == "map":
         return _store_mapped(context, walk_id, building_id, name, tag, segments, selection, summary, progress)
-    return _propose(context, walk_id, building_id, selection, summary, progress)
+    assert follow is not None
+    return _propose(context, walk_id, building_id, selection, summary, progress, follow, options)
 
 
 def _store_mapped(
@@ -596,6 +720,8 @@ def _propose(
     selection: _Selection,
     summary: dict[str, Any],
     progress: Progress,
+    follow: _Follow,
+    options: OdometryOptions,
 ) -> dict[str, Any]:
     settings = context.settings
     serving = context.registry.get(building_id)
@@ -652,6 +778,7 @@ def _propose(
         "segments": proposal_segments,
         "matched": [s["index"] for s in proposal_segments if s["matched"]],
         "unmatched": [s["index"] for s in proposal_segments if not s["matched"]],
+        **_walked(follow, options, place_graph, proposal_segments, selection.kept),
     }
     progress(0.97, "saving the proposal")
     with session_scope(context.session_factory) as session:
@@ -675,18 +802,257 @@ def _propose(
     return proposal
 
 
+def _walked(
+    follow: _Follow,
+    options: OdometryOptions,
+    place_graph: BuildingGraph,
+    segments: list[dict[str, Any]],
+    kept: list[_Kept],
+) -> dict[str, Any]:
+    """The proposal's ``path``, ``proposed_edges`` and ``proposed_layout`` (see ``confirm_walk``).
+
+    Edges join consecutive matched segments naming different places (an unmatched stretch
+    between them is walked as part of the edge); a pair of places met twice keeps its first
+    edge. The layout is the path's frame moved onto the places that have coordinates
+    (``odometry.fit_layout``), for every segment whose place has none.
+    """
+    if follow.odometer is None:
+        return {"path": {"error": follow.stopped}, "proposed_edges": [], "proposed_layout": []}
+    config = follow.odometer.config
+    track = follow.odometer.track()
+    visits = [odometry.Visit(s["start_s"], s["end_s"]) for s in segments]
+    walked = odometry.propose(track, visits, config, options.steps, options.step_length_m)
+    anchors = np.array([[p.x, p.y] for p in walked.places], np.float64).reshape(-1, 2)
+    known = {
+        i: (place.x, place.y)
+        for i, s in enumerate(segments)
+        if s["tag"] in place_graph and (place := place_graph.place(s["tag"])).has_position
+    }
+    frame = odometry.fit_layout(anchors, known)  # type: ignore[arg-type]
+    laid = frame.apply(anchors)
+    positions, headings = odometry.locate(track, [k.timestamp_s for k in kept])
+    keyframe_xy = frame.apply(positions * walked.metres_per_moving_s)
+
+    def heading(value: float) -> float:
+        return round((value + frame.rotation_degrees) % 360.0, 1)
+
+    matched = [i for i, s in enumerate(segments) if s["matched"]]
+    places = odometry.propose(track, [visits[i] for i in matched], config, options.steps, options.step_length_m)
+    edges: list[dict[str, Any]] = []
+    joined: set[frozenset[str]] = set()
+    for edge in places.edges:
+        a, b = segments[matched[edge.source]], segments[matched[edge.target]]
+        pair = frozenset((a["tag"], b["tag"]))
+        if len(pair) < 2 or pair in joined:
+            continue
+        joined.add(pair)
+        edges.append(
+            {
+                "from": a["tag"],
+                "to": b["tag"],
+                "from_segment": a["index"],
+                "to_segment": b["index"],
+                "steps": edge.steps,
+                "distance_m": edge.distance_m,
+                "turn": edge.turn_degrees,
+                "unsure": edge.unsure,
+            }
+        )
+    kinds = [p.kind for p in track.pairs]
+    return {
+        "path": {
+            "scale": walked.scale,
+            "total_steps": walked.total_steps,
+            "step_length_m": walked.metres_per_step,
+            "moving_s": walked.moving_s,
+            "frames": len(track),
+            "pairs": {kind: kinds.count(kind) for kind in odometry.MOTION_KINDS},
+            "unsure": [list(span) for span in walked.unsure_spans],
+            "bridged": [list(span) for span in walked.bridged_spans],
+            "keyframes": [
+                {
+                    "position": position,
+                    "time_s": k.timestamp_s,
+                    "x": round(float(xy[0]), 2),
+                    "y": round(float(xy[1]), 2),
+                    "heading": heading(float(h)),
+                }
+                for position, (k, xy, h) in enumerate(zip(kept, keyframe_xy, headings))
+            ],
+            "segments": [
+                {
+                    "index": s["index"],
+                    "tag": s["tag"],
+                    "time_s": fix.time_s,
+                    "x": round(float(xy[0]), 2),
+                    "y": round(float(xy[1]), 2),
+                    "heading": heading(fix.heading_degrees),
+                    "steps_at": round(fix.steps_at, 1),
+                }
+                for s, fix, xy in zip(segments, walked.places, laid)
+            ],
+        },
+        "proposed_edges": edges,
+        "proposed_layout": _layout(segments, laid, known),
+    }
+
+
+def _layout(segments: list[dict[str, Any]], laid: np.ndarray, known: dict[int, Any]) -> list[dict[str, Any]]:
+    """x/y for the segments whose place has none: a place's first segment, and every unmatched one."""
+    layout, placed = [], set()
+    for i, (segment, xy) in enumerate(zip(segments, laid)):
+        if i in known or (segment["tag"] is not None and segment["tag"] in placed):
+            continue
+        if segment["tag"] is not None:
+            placed.add(segment["tag"])
+        layout.append(
+            {
+                "segment": segment["index"],
+                "tag": segment["tag"],
+                "x": round(float(xy[0]), 2),
+                "y": round(float(xy[1]), 2),
+            }
+        )
+    return layout
+
+
+def _turn_words(turn: float | None) -> str:
+    if turn is None:
+        return "no turn known"
+    if abs(turn) < STRAIGHT_DEGREES:
+        return f"straight on ({turn:+.0f} deg)"
+    if abs(turn) > AROUND_DEGREES:
+        return f"turn around ({turn:+.0f} deg)"
+    return f"turn {'left' if turn > 0 else 'right'} {abs(turn):.0f} deg"
+
+
+def proposal_lines(proposal: dict[str, Any]) -> list[str]:
+    """A proposal for people: its segments, proposed edges (with turns) and coordinates."""
+    lines = []
+    path = proposal.get("path") or {}
+    where = {s["index"]: s for s in path.get("segments", [])}
+    for segment in proposal.get("segments", []):
+        place = where.get(segment["index"], {})
+        at = f" at ({place['x']:.1f}, {place['y']:.1f}) m" if place else ""
+        name = segment["tag"] if segment["matched"] else "unmatched (a new place?)"
+        lines.append(
+            f"segment {segment['index']}: {name}, {segment['start_s']:.1f}-{segment['end_s']:.1f} s, "
+            f"{segment['frames']} key frames{at}"
+        )
+    if path.get("error"):
+        lines.append(f"no path: {path['error']}")
+    for edge in proposal.get("proposed_edges", []):
+        unsure = " (unsure)" if edge["unsure"] else ""
+        lines.append(f"edge {edge['from']} -> {edge['to']}: {edge['steps']} steps, {_turn_words(edge['turn'])}{unsure}")
+    for point in proposal.get("proposed_layout", []):
+        lines.append(
+            f"layout: segment {point['segment']} ({point['tag'] or 'unmatched'}) at x={point['x']}, y={point['y']}"
+        )
+    if path.get("unsure"):
+        lines.append("unsure (frames lost): " + ", ".join(f"{a:.1f}-{b:.1f} s" for a, b in path["unsure"]))
+    return lines
+
+
+def proposal_graph(proposal: dict[str, Any]) -> dict[str, Any]:
+    """The proposal as a graph document to review: ``nodes`` (matched places and, as
+    ``segment-<i>``, the unmatched segments) with the proposed x/y, and ``edges``."""
+    layout = {p["segment"]: p for p in proposal.get("proposed_layout", [])}
+    nodes, seen = [], set()
+    for segment in proposal.get("segments", []):
+        tag = segment["tag"] if segment["matched"] else f"segment-{segment['index']}"
+        if tag in seen:
+            continue
+        seen.add(tag)
+        point = layout.get(segment["index"])
+        nodes.append(
+            {
+                "tag": tag,
+                "name": segment["name"] or f"unmatched segment {segment['index']}",
+                "x": point["x"] if point else None,
+                "y": point["y"] if point else None,
+            }
+        )
+    edges = [{"from": e["from"], "to": e["to"], "steps": e["steps"]} for e in proposal.get("proposed_edges", [])]
+    return {"nodes": nodes, "edges": edges}
+
+
 # ---------------------------------------------------------------- confirm
 
 
+def _check_edges_and_layout(
+    building_id: int, tags: set[str], edges: Sequence[EdgeDecision], layout: Sequence[PlaceXY]
+) -> None:
+    for i, edge in enumerate(edges):
+        for end in (edge.from_tag, edge.to_tag):
+            if end not in tags:
+                raise InvalidInput(
+                    f"edges[{i}]: {end!r} is not a node of building {building_id} nor a new place of this walk",
+                    extra={"tag": end},
+                )
+    seen: set[str] = set()
+    for i, point in enumerate(layout):
+        if point.tag not in tags:
+            raise InvalidInput(
+                f"layout[{i}].tag {point.tag!r} is not a node of building {building_id} nor a new place of this walk",
+                extra={"tag": point.tag},
+            )
+        if point.tag in seen:
+            raise InvalidInput(f"layout[{i}]: {point.tag!r} is placed twice", extra={"tag": point.tag})
+        seen.add(point.tag)
+
+
+def _change_graph(
+    session: Session,
+    building_id: int,
+    new_places: list[NewPlaceSpec],
+    edges: Sequence[EdgeDecision],
+    layout: Sequence[PlaceXY],
+) -> dict[str, Any]:
+    """New places, confirmed edges and coordinates in one graph replacement; what changed."""
+    # The building's row first: the graph read next is the one this replacement follows.
+    hold_building(session, building_id, graph_version=Building.graph_version)
+    current_nodes, current_edges = graph_service.get_graph(session, building_id)
+    xy = {p.tag: (p.x, p.y) for p in layout}
+    nodes = [
+        graph_service.NodeSpec(n.tag, n.name, n.floor, *xy.get(n.tag, (n.x, n.y)))  # type: ignore[arg-type]
+        for n in current_nodes
+    ]
+    nodes += [graph_service.NodeSpec(p.tag, p.name, p.floor, *xy.get(p.tag, (None, None))) for p in new_places]
+    specs = [graph_service.EdgeSpec(a, b, e.steps, e.via, e.bidirectional) for e, a, b in current_edges]
+    specs += [graph_service.EdgeSpec(p.tag, c.tag, c.steps, c.via) for p in new_places for c in p.connect_to]
+    report = []
+    for edge in edges:
+        pair = {edge.from_tag, edge.to_tag}
+        same = [i for i, e in enumerate(specs) if {e.from_tag, e.to_tag} == pair and e.via == edge.via]
+        if same:
+            for i in same:
+                specs[i] = replace(specs[i], steps=edge.steps)
+        else:
+            specs.append(graph_service.EdgeSpec(edge.from_tag, edge.to_tag, edge.steps, edge.via))
+        report.append(
+            {"from": edge.from_tag, "to": edge.to_tag, "steps": edge.steps, "action": "updated" if same else "added"}
+        )
+    graph_service.replace_graph(session, building_id, nodes, specs)
+    return {"edges": report, "layout": [{"tag": p.tag, "x": p.x, "y": p.y} for p in layout]}
+
+
 def confirm_walk(
-    session: Session, settings: Settings, building_id: int, walk_id: int, decisions: list[Decision]
+    session: Session,
+    settings: Settings,
+    building_id: int,
+    walk_id: int,
+    decisions: list[Decision],
+    edges: Sequence[EdgeDecision] = (),
+    layout: Sequence[PlaceXY] = (),
 ) -> Walk:
     """Store the confirmed segments of a proposal in the caller's transaction.
 
-    Segments not listed are skipped. New places join the graph (validated as
-    ``PUT /graph`` validates) before their key frames are stored. Raises
-    ``Conflict`` (the walk is not awaiting confirmation), ``InvalidInput`` /
-    ``InvalidGraph`` (422: bad index, unknown or taken tag, bad edge).
+    Segments not listed are skipped. New places, the confirmed ``edges`` (an edge
+    between two places already joined on foot replaces its steps) and ``layout`` (x/y
+    of existing or new places) change the graph in one replacement (validated as ``PUT
+    /graph`` validates, the graph's version counts up) before the key frames are stored.
+    Raises ``Conflict`` (the walk is not awaiting confirmation), ``InvalidInput`` /
+    ``InvalidGraph`` (422: bad index, unknown or taken tag, bad edge or coordinates).
     """
     # Claimed first, by the transaction's first statement (a write: it waits for any other
     # writer rather than reading a snapshot that one could change): of two confirms at once,
@@ -730,13 +1096,10 @@ def confirm_walk(
                 f"segments[{i}].tag {decision.tag!r} is not a node of building {building_id}",
                 extra={"tag": decision.tag},
             )
-    if new_places:
-        graph_service.extend_graph(
-            session,
-            building_id,
-            [graph_service.NodeSpec(p.tag, p.name, p.floor) for p in new_places],
-            [graph_service.EdgeSpec(p.tag, c.tag, c.steps, c.via) for p in new_places for c in p.connect_to],
-        )
+    _check_edges_and_layout(building_id, existing | new_tags, edges, layout)
+    graph_report: dict[str, Any] = {"edges": [], "layout": []}
+    if new_places or edges or layout:
+        graph_report = _change_graph(session, building_id, new_places, edges, layout)
 
     tag_for = {d.index: (d.tag or d.new_place.tag) for d in decisions if not d.skip}  # type: ignore[union-attr]
     keyframes = list(
@@ -773,6 +1136,7 @@ def confirm_walk(
         "image_ids": [r.image.id for r in results],
         "created_places": [p.tag for p in new_places],
         "segments": report_segments,
+        **graph_report,
     }
     walk.state = "stored"
     session.execute(delete(WalkKeyframe).where(WalkKeyframe.walk_id == walk_id))

@@ -56,15 +56,17 @@ def test_job_maps_a_frame_run_and_refuses_a_second_walk_meanwhile(database):
     with session_scope(factory) as session:
         building_id = buildings.create_building(session, "Service Tower").id
         graph.replace_graph(session, building_id, [graph.NodeSpec("hall", "Hall")], [])
-        walk = walks.create_walk(session, settings, registry, building_id, tag="hall", files=stills)
+        walk = walks.create_walk(session, settings, registry, building_id, walks.WalkRequest(tag="hall", files=stills))
         walk_id, job_id = walk.id, walk.job_id
     assert walk.name == f"walk-{walk_id}"
     with session_scope(factory) as session:
         # One walk job per building at a time (the jobs table's one-active index).
         with pytest.raises(Conflict, match="already processing a walk"):
-            walks.create_walk(session, settings, registry, building_id, tag="hall", files=stills[:1])
+            walks.create_walk(session, settings, registry, building_id, walks.WalkRequest(tag="hall", files=stills[:1]))
         with pytest.raises(NotTrained):
-            walks.create_walk(session, settings, registry, building_id, mode="propose", files=stills[:1])
+            walks.create_walk(
+                session, settings, registry, building_id, walks.WalkRequest(mode="propose", files=stills[:1])
+            )
     context = jobs.JobContext(factory, settings, registry)
     result = walks.run_walk_job(
         context, jobs.JobSpec(job_id, walks.WALK, building_id, {"walk_id": walk_id}), lambda fraction, message: None
@@ -91,7 +93,9 @@ def test_a_walk_whose_job_died_can_be_deleted(database):
     with session_scope(factory) as session:
         building_id = buildings.create_building(session, "Crash Tower").id
         graph.replace_graph(session, building_id, [graph.NodeSpec("hall", "Hall")], [])
-        walk = walks.create_walk(session, settings, IndexRegistry(), building_id, tag="hall", files=[still])
+        walk = walks.create_walk(
+            session, settings, IndexRegistry(), building_id, walks.WalkRequest(tag="hall", files=[still])
+        )
         walk_id, job_id = walk.id, walk.job_id
     with session_scope(factory) as session:
         session.get(Walk, walk_id).state = "processing"
@@ -171,12 +175,16 @@ def test_create_walk_request_checks_at_their_edges(database) -> None:
         graph.replace_graph(session, building_id, [graph.NodeSpec("hall", "Hall")], [])
     late = [walks.Segment(2.01, 3.0, "hall")]
     with pytest.raises(InvalidInput, match=r"after the walk's end \(2\.00 s"), session_scope(factory) as session:
-        walks.create_walk(session, settings, registry, building_id, segments=late, files=stills)
+        walks.create_walk(session, settings, registry, building_id, walks.WalkRequest(segments=late, files=stills))
     with pytest.raises(InvalidInput, match="learn=propose takes an untagged"), session_scope(factory) as session:
-        walks.create_walk(session, settings, registry, building_id, mode="propose", tag="hall", files=stills)
+        walks.create_walk(
+            session, settings, registry, building_id, walks.WalkRequest(mode="propose", tag="hall", files=stills)
+        )
     at_end = [walks.Segment(2.0, 3.0, "hall")]
     with session_scope(factory) as session:
-        walk = walks.create_walk(session, settings, registry, building_id, segments=at_end, files=stills, name="  ")
+        walk = walks.create_walk(
+            session, settings, registry, building_id, walks.WalkRequest(segments=at_end, files=stills, name="  ")
+        )
         assert walk.name == f"walk-{walk.id}"
 
 
@@ -193,7 +201,9 @@ def test_untagged_segments_skip_the_rest_and_each_keeps_its_first_frame(database
         building_id = buildings.create_building(session, "Skip Tower").id
         graph.replace_graph(session, building_id, [graph.NodeSpec("hall", "Hall"), graph.NodeSpec("lift", "Lift")], [])
         segments = [walks.Segment(0.0, 2.0, "hall"), walks.Segment(2.0, 4.0, "lift")]
-        walk = walks.create_walk(session, settings, registry, building_id, segments=segments, files=stills)
+        walk = walks.create_walk(
+            session, settings, registry, building_id, walks.WalkRequest(segments=segments, files=stills)
+        )
         walk_id, job_id = walk.id, walk.job_id
     context = jobs.JobContext(factory, settings, registry)
     result = walks.run_walk_job(
