@@ -62,7 +62,7 @@ def scenarios(quick: bool) -> list[dict]:
         ("left90-right90", [90, -90], [9, 8, 7]),
         ("right45-left135", [-45, 135], [8, 7, 8]),
         ("left45-left90", [45, 90], [7, 8, 6]),
-        ("right135-right90", [-135, -90], [9, 6, 8]),
+        ("right135-left90", [-135, 90], [9, 6, 8]),
     ]
     if quick:
         shapes = shapes[:2]

@@ -18,7 +18,9 @@ A pair with too little parallax for the essential matrix (standing, looking arou
 is bridged by the rotation alone, from the homography ``K R K^-1`` of a pure rotation;
 a pair with too few matches even for that (a blank wall, motion blur, a turn too fast
 for the frames to overlap) is lost: it turns at the rate of its neighbouring pairs
-(none when they are lost too), and the proposal marks the span as unsure.
+(none when they are lost too), unless a later frame overlaps the one before the loss
+(the walker looked around and back ahead), which closes the gap; the proposal marks
+lost spans as unsure.
 
 Frames: camera x right, y down, z forward. The map is the ground plane seen from
 above with x to the east and y to the north, counter-clockwise angles positive (as
@@ -30,7 +32,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import cv2
 import numpy as np
@@ -58,7 +60,7 @@ __all__ = [
     "angle_difference",
 ]
 
-MOTION_KINDS = ("pose", "rotation", "lost")
+MOTION_KINDS = ("pose", "rotation", "lost", "closed")
 
 
 @dataclass(frozen=True)
@@ -85,6 +87,8 @@ class OdometryConfig:
     best support, the one moving the camera most nearly forward wins.
     ``max_step_degrees``: a relative rotation larger than this between frames is a bad
     fit, not a turn (a person turns at most ~180 degrees a second).
+    ``close_within``: after a lost pair, this many frames are also matched to the frame
+    before the loss; the first that overlaps it gives the lost pairs their rotation.
     ``cadence_hz``: steps a second when only the step length is known.
     ``step_length_m``: metres a step, to lay the places out when only steps are known.
     ``turn_window_s``: moving seconds before and after a place whose headings give the
@@ -109,6 +113,7 @@ class OdometryConfig:
     step_length_m: float = 0.7
     turn_window_s: float = 2.0
     turn_margin_s: float = 1.0
+    close_within: int = 12
 
     def __post_init__(self) -> None:
         if self.method not in ("magsac", "ransac"):
@@ -149,7 +154,8 @@ class PairMotion:
 
     ``kind``: "pose" (essential matrix: the walker moved), "rotation" (too little
     parallax or too few essential inliers: the rotation of a homography), "lost"
-    (too few matches: no rotation known, taken as none). ``yaw_degrees``: the heading
+    (too few matches: no rotation known, taken as none), "closed" (lost, its rotation
+    found later by matching across the gap, ``Odometer``). ``yaw_degrees``: the heading
     change, left positive. ``parallax``: median residual under the rotation alone, as a
     fraction of the focal length. ``rotation``: (3, 3) float64, x_1 = R x_0 + t.
     """
@@ -326,6 +332,7 @@ class Odometer:
         self._last: feats.Features | None = None
         self._times: list[float] = []
         self._pairs: list[PairMotion] = []
+        self._anchor: tuple[int, feats.Features] | None = None
 
     def wants(self, timestamp_s: float) -> bool:
         """Whether a frame at this time would be used (not too soon after the last one)."""
@@ -341,7 +348,9 @@ class Odometer:
         if self._size is None:
             self._size = size
         elif size != self._size:
-            raise InvalidInput(f"frame at {timestamp_s} s is {size[0]}x{size[1]}, the walk's first {self._size}")
+            raise InvalidInput(
+                f"frame at {timestamp_s} s is {size[0]}x{size[1]}, the walk's first {self._size[0]}x{self._size[1]}"
+            )
         gray = _analysed(image, self.config)
         current = feats.extract(gray, _feature_config(self.config), on_grid=False)
         if self._intrinsics is None:
@@ -352,12 +361,34 @@ class Odometer:
                 native = Intrinsics(size[0], size[1], self._focal_px, size[0] / 2, size[1] / 2)
                 self._intrinsics = native.scaled(width, height)
         if self._last is not None:
-            self._pairs.append(
-                relative_motion(self._last, current, self._intrinsics, self._times[-1], timestamp_s, self.config)
-            )
+            pair = relative_motion(self._last, current, self._intrinsics, self._times[-1], timestamp_s, self.config)
+            self._pairs.append(pair)
+            if pair.kind == "lost" and self._anchor is None:
+                self._anchor = (len(self._times) - 1, self._last)
+            elif self._anchor is not None:
+                self._close(current, timestamp_s)
         self._last = current
         self._times.append(float(timestamp_s))
         return True
+
+    def _close(self, current: feats.Features, timestamp_s: float) -> None:
+        """After a loss, match the frame to the last one before it: once they overlap again
+        (the walker looked back ahead), the lost pairs get the rotation that closes the gap."""
+        index, before = self._anchor  # type: ignore[misc]
+        if len(self._times) - index > self.config.close_within:
+            self._anchor = None
+            return
+        assert self._intrinsics is not None
+        motion = relative_motion(before, current, self._intrinsics, self._times[index], timestamp_s, self.config)
+        if motion.kind == "lost":
+            return
+        between = self._pairs[index:]
+        lost = [i for i, p in enumerate(between) if p.kind == "lost"]
+        rest = sum(p.yaw_degrees for p in between if p.kind != "lost")
+        for n, i in enumerate(lost):
+            yaw = angle_difference(motion.yaw_degrees, rest) if n == 0 else 0.0
+            self._pairs[index + i] = replace(between[i], kind="closed", yaw_degrees=yaw)
+        self._anchor = None
 
     def track(self) -> Track:
         return track_of(self._times, self._pairs)
@@ -434,7 +465,7 @@ class EdgeProposal:
 class Proposal:
     """``scale``: "steps" (the mapper's count) or "cadence" (time x cadence).
     ``unsure_spans``: [(start_s, end_s)] of lost pairs; ``bridged_spans``: of pairs
-    bridged by the rotation alone."""
+    bridged by the rotation alone or closed across a loss."""
 
     places: tuple[PlaceFix, ...]
     edges: tuple[EdgeProposal, ...]
@@ -479,10 +510,10 @@ def _moving_heading(track: Track, start_moving: float, end_moving: float) -> flo
     return math.degrees(math.atan2(sy, sx))
 
 
-def _spans(track: Track, kind: str) -> tuple[tuple[float, float], ...]:
+def _spans(track: Track, *kinds: str) -> tuple[tuple[float, float], ...]:
     spans: list[tuple[float, float]] = []
     for pair in track.pairs:
-        if pair.kind != kind:
+        if pair.kind not in kinds:
             continue
         if spans and spans[-1][1] == pair.start_s:
             spans[-1] = (spans[-1][0], pair.end_s)
@@ -562,7 +593,7 @@ def propose(
         metres_per_moving_s,
         round(total_moving, 3),
         _spans(track, "lost"),
-        _spans(track, "rotation"),
+        _spans(track, "rotation", "closed"),
     )
 
 

@@ -488,3 +488,115 @@ def test_two_deletes_of_one_walk_at_once_answer_204_and_404(settings_factory, ad
             url, 2, lambda client: client.delete(f"/v1/buildings/{building_id}/walks/{walk_id}", headers=admin_headers)
         )
     assert sorted(a.status_code for a in answers) == [204, 404], [a.text for a in answers]
+
+
+# ---------------------------------------------------------------- odometry: edges, turns and layout
+
+
+def _graph_version(client, building_id: int) -> int:
+    from app.models import Building
+
+    with client.app.state.session_factory() as session:
+        return int(session.get(Building, building_id).graph_version)
+
+
+def _corridor_building(client, headers, walk, places) -> int:
+    """A building whose places (no coordinates, no edges) are mapped from rendered views of
+    the corridor at each place, trained."""
+    from tests.utils.corridor_world import render_frame
+
+    building_id = client.post("/v1/buildings", json={"name": "Corridor Tower"}, headers=headers).json()["id"]
+    nodes = [{"tag": p.tag, "name": p.tag.title(), "floor": 0} for p in places]
+    assert client.put(f"/v1/buildings/{building_id}/graph", json={"nodes": nodes}, headers=headers).status_code == 200
+    for place in places:
+        t = walk.time_at(place.at_m)
+        views = []
+        for i, (dt, dyaw) in enumerate([(-0.4, 0.0), (0.0, 8.0), (0.0, -8.0), (0.4, 0.0)]):
+            position, yaw, pitch, roll, height = walk.pose_at(min(max(t + dt, 0.0), walk.duration_s))
+            frame = render_frame(walk.corridor, position, yaw + dyaw, pitch, roll, height, (480, 360))
+            views.append(("files", (f"{place.tag}-{i}.jpg", scenes.encode_jpeg(frame), "image/jpeg")))
+        response = client.post(
+            f"/v1/buildings/{building_id}/images", files=views, data={"tag": place.tag}, headers=headers
+        )
+        assert response.status_code == 201, response.text
+    response = client.post(f"/v1/buildings/{building_id}/train", json={"vocabulary_size": 100}, headers=headers)
+    assert response.status_code == 202, response.text
+    assert wait_for_job(client, response.json()["job_id"], headers)["state"] == "succeeded"
+    return building_id
+
+
+def test_a_walk_round_a_corner_proposes_edges_and_a_layout_that_give_routes_their_turns(
+    settings_factory, make_client, admin_headers, tmp_path
+):
+    """Filmed walk -> proposal -> confirm -> /route says which way to turn, with no step
+    count or coordinate typed by hand: the mapper stands a moment at each place of an
+    L-shaped corridor (north 8 m, then west 7 m) and gives the pedometer's count."""
+    from tests.utils.corridor_world import Corridor, Place, Stop, Walk, render_walk
+
+    corridor = Corridor([(0.0, 0.0), (0.0, 8.0), (-7.0, 8.0)], seed=21)
+    places = [Place("entrance", 0.0), Place("corner", 8.0), Place("office", corridor.length)]
+    walk = Walk(corridor, stops=(Stop(0.0, 2.0, 0.0), Stop(8.0, 2.0, 0.0)), seed=8)
+    _, frames = render_walk(walk, 4.0, (480, 360))
+    video = write_video(tmp_path / "corner.avi", frames, fps=4.0).read_bytes()
+    steps = round(corridor.length / 0.7)  # 21 steps of 0.7 m
+    with make_client(settings_factory(keyframe_threshold=0.1)) as client:
+        building_id = _corridor_building(client, admin_headers, Walk(corridor, seed=9), places)
+        version = _graph_version(client, building_id)
+        job, proposed = _run(
+            client, admin_headers, building_id, video=video, data={"learn": "propose", "steps": str(steps)}
+        )
+        assert job["state"] == "succeeded", job
+        assert proposed["state"] == "proposed"
+        path, edges, layout = proposed["path"], proposed["proposed_edges"], proposed["proposed_layout"]
+        assert path["scale"] == "steps" and path["total_steps"] == pytest.approx(steps, abs=0.5)
+        assert len(path["keyframes"]) == proposed["proposal"]["frames_kept"]
+        matched = [s["tag"] for s in proposed["proposal"]["segments"] if s["matched"]]
+        assert [t for i, t in enumerate(matched) if i == 0 or matched[i - 1] != t][:3] == [
+            "entrance",
+            "corner",
+            "office",
+        ], proposed["proposal"]["segments"]
+        by_pair = {(e["from"], e["to"]): e for e in edges}
+        first, second = by_pair[("entrance", "corner")], by_pair[("corner", "office")]
+        assert second["turn"] == pytest.approx(90.0, abs=20.0)  # left at the corner
+        assert first["steps"] + second["steps"] <= steps and first["steps"] > second["steps"] * 0.8
+        assert {p["tag"] for p in layout if p["tag"]} == {"entrance", "corner", "office"}
+
+        segments = [
+            {"index": s["index"], "tag": s["tag"]} if s["matched"] else {"index": s["index"], "skip": True}
+            for s in proposed["proposal"]["segments"]
+        ]
+        body = {"segments": segments, "edges": edges, "layout": [p for p in layout if p["tag"]]}
+        url = f"/v1/buildings/{building_id}/walks/{proposed['id']}/confirm"
+        bad = client.post(url, json={**body, "layout": [{"tag": "attic", "x": 0, "y": 0}]}, headers=admin_headers)
+        assert bad.status_code == 422 and "attic" in bad.json()["detail"]
+        bad = client.post(url, json={**body, "edges": [{**edges[0], "steps": 0}]}, headers=admin_headers)
+        assert bad.status_code == 422 and "steps" in bad.json()["detail"]
+        confirmed = client.post(url, json=body, headers=admin_headers)
+        assert confirmed.status_code == 200, confirmed.text
+        assert {e["action"] for e in confirmed.json()["result"]["edges"]} == {"added"}
+
+        assert _graph_version(client, building_id) == version + 1
+        graph = client.get(f"/v1/buildings/{building_id}/graph", headers=admin_headers).json()
+        assert all(n["x"] is not None and n["y"] is not None for n in graph["nodes"])
+        route = client.get(
+            f"/v1/buildings/{building_id}/route", params={"from": "entrance", "to": "office"}, headers=admin_headers
+        )
+        assert route.status_code == 200, route.text
+        instructions = route.json()["instructions"]
+        assert instructions[1].startswith("Turn left, then walk about"), instructions
+
+
+def test_odometry_options_are_checked_at_the_request(app_client, admin_headers, walk_avi):
+    building_id = _building(app_client, admin_headers)
+    cases = [
+        ({"tag": "hall", "steps": "30"}, "learn=propose"),
+        ({"learn": "propose", "steps": "0"}, "steps"),
+        ({"learn": "propose", "step_length_m": "9"}, "step_length_m"),
+        ({"learn": "propose", "fov_degrees": "5"}, "fov_degrees"),
+    ]
+    for data, words in cases:
+        response = _post_walk(app_client, admin_headers, building_id, video=walk_avi, data=data)
+        assert response.status_code == 422, response.text
+        assert words in response.json()["detail"], response.json()
+    assert _count(app_client, Walk) == 0
