@@ -289,3 +289,76 @@ def test_confirm_refuses_bad_decisions_and_reports_skips(database) -> None:
             ("skip", None, 0),
         ]
     assert _count(factory, Image) == 1
+
+
+def test_confirm_sets_edges_and_coordinates_in_one_graph_change(database) -> None:
+    """An edge between two places already joined on foot takes the confirmed steps (no
+    second edge); a new edge joins a new place; x/y land on the places named, others keep
+    theirs; the graph's version counts up once. Bad edges and layouts are 422s naming them."""
+    from app.errors import InvalidGraph
+    from app.models import Building, Edge
+
+    settings, factory = database
+    building_id, walk_id = _proposed_walk(factory)
+    with session_scope(factory) as session:
+        graph.extend_graph(session, building_id, [graph.NodeSpec("lift", "Lift", x=5.0, y=5.0)], [])
+        graph.extend_graph(session, building_id, [], [graph.EdgeSpec("lift", "hall", 10)])
+        version = session.get(Building, building_id).graph_version
+    annex = walks.NewPlaceSpec("annex", "Annex")
+    skip_both = [walks.Decision(0, new_place=annex), walks.Decision(1, skip=True)]
+    bad = [
+        ([walks.EdgeDecision("hall", "attic", 3)], [], InvalidInput, r"edges\[0\]: 'attic' is not a node"),
+        ([walks.EdgeDecision("hall", "hall", 3)], [], InvalidGraph, "two different nodes"),
+        ([walks.EdgeDecision("hall", "annex", 0)], [], InvalidGraph, "steps must be > 0"),
+        ([], [walks.PlaceXY("attic", 0, 0)], InvalidInput, r"layout\[0\]\.tag 'attic'"),
+        ([], [walks.PlaceXY("hall", 0, 0), walks.PlaceXY("hall", 1, 1)], InvalidInput, "placed twice"),
+    ]
+    for edges, layout, error, words in bad:
+        with pytest.raises(error, match=words), session_scope(factory) as session:
+            walks.confirm_walk(session, settings, building_id, walk_id, skip_both, edges, layout)
+    edges = [walks.EdgeDecision("hall", "lift", 14), walks.EdgeDecision("annex", "hall", 9)]
+    layout = [walks.PlaceXY("hall", 0.0, 0.0), walks.PlaceXY("annex", 0.0, 6.3)]
+    with session_scope(factory) as session:
+        walk = walks.confirm_walk(session, settings, building_id, walk_id, skip_both, edges, layout)
+        assert [(e["from"], e["to"], e["action"]) for e in walk.result["edges"]] == [
+            ("hall", "lift", "updated"),
+            ("annex", "hall", "added"),
+        ]
+    with factory() as session:
+        assert session.get(Building, building_id).graph_version == version + 1
+        nodes, joined = graph.get_graph(session, building_id)
+        assert {n.tag: (n.x, n.y) for n in nodes} == {"hall": (0.0, 0.0), "lift": (5.0, 5.0), "annex": (0.0, 6.3)}
+        assert sorted((a, b, e.steps) for e, a, b in joined) == [("annex", "hall", 9), ("lift", "hall", 14)]
+        assert int(session.scalar(select(func.count()).select_from(Edge))) == 2
+
+
+def test_the_proposal_reads_as_lines_and_as_a_graph_to_review() -> None:
+    proposal = {
+        "segments": [
+            {"index": 0, "matched": True, "tag": "hall", "name": "Hall", "start_s": 0, "end_s": 3, "frames": 2},
+            {"index": 1, "matched": False, "tag": None, "name": None, "start_s": 3, "end_s": 5, "frames": 1},
+            {"index": 2, "matched": True, "tag": "lift", "name": "Lift", "start_s": 5, "end_s": 9, "frames": 3},
+        ],
+        "path": {
+            "segments": [{"index": i, "x": 0.0, "y": 2.0 * i} for i in range(3)],
+            "unsure": [[3.0, 3.5]],
+        },
+        "proposed_edges": [{"from": "hall", "to": "lift", "steps": 12, "turn": 88.0, "unsure": True}],
+        "proposed_layout": [
+            {"segment": 1, "tag": None, "x": 0.0, "y": 2.0},
+            {"segment": 2, "tag": "lift", "x": 0.0, "y": 4.0},
+        ],
+    }
+    lines = walks.proposal_lines(proposal)
+    assert "edge hall -> lift: 12 steps, turn left 88 deg (unsure)" in lines
+    assert any(line.startswith("segment 1: unmatched") for line in lines)
+    assert lines[-1] == "unsure (frames lost): 3.0-3.5 s"
+    document = walks.proposal_graph(proposal)
+    assert document == {
+        "nodes": [
+            {"tag": "hall", "name": "Hall", "x": None, "y": None},
+            {"tag": "segment-1", "name": "unmatched segment 1", "x": 0.0, "y": 2.0},
+            {"tag": "lift", "name": "Lift", "x": 0.0, "y": 4.0},
+        ],
+        "edges": [{"from": "hall", "to": "lift", "steps": 12}],
+    }
