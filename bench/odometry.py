@@ -20,7 +20,7 @@ ie-tower-dev (``--real``): each walk's frames (1 a second, ``frame`` order) are 
 a walk; the figures are the pairs' kinds and the total heading change, and the
 proposed turn at the walk's midpoint, for the hallway walks (which go straight).
 
-    python bench/odometry.py [--fps 1,2,5,10,30] [--quick] [--real] [--real-limit N]
+    python bench/odometry.py [--fps 1,2,5,10,30] [--quick] [--real | --real-only] [--real-limit N] [--dataset DIR]
 """
 
 from __future__ import annotations
@@ -42,7 +42,13 @@ from app.vision import odometry  # noqa: E402
 from tests.utils.corridor_world import Corridor, Place, Stop, Walk, render_frame  # noqa: E402
 
 STEP_M = 0.7
-DATASET = Path(__file__).resolve().parents[1] / ".." / "shared" / "datasets" / "ie-tower-dev"
+# ../shared beside the checkout (a worktree one level deeper sees it at ../../shared).
+_ROOT = Path(__file__).resolve().parents[1]
+DATASET = (
+    next((p for p in (_ROOT.parent / "shared", _ROOT.parent.parent / "shared") if p.is_dir()), _ROOT.parent / "shared")
+    / "datasets"
+    / "ie-tower-dev"
+)
 
 
 def _polyline(turns: list[float], legs: list[float]) -> list[tuple[float, float]]:
@@ -183,8 +189,8 @@ def rendered(fps_list: list[float], quick: bool) -> None:
     print(f"pairs bridged by rotation: {bridged}/{pairs}, lost: {lost}/{pairs}")
 
 
-def real(limit: int | None) -> None:
-    manifest = DATASET / "manifest.csv"
+def real(limit: int | None, dataset: Path) -> None:
+    manifest = dataset / "manifest.csv"
     if not manifest.exists():
         print(f"no {manifest}: skipping the real walks")
         return
@@ -200,7 +206,7 @@ def real(limit: int | None) -> None:
         rows = sorted(walks[name])
         odometer = odometry.Odometer()
         for frame, path, _ in rows:
-            image = cv2.imread(str(DATASET / path), cv2.IMREAD_GRAYSCALE)
+            image = cv2.imread(str(dataset / path), cv2.IMREAD_GRAYSCALE)
             odometer.feed(float(frame), image)
         track = odometer.track()
         kinds = [p.kind for p in track.pairs]
@@ -234,12 +240,13 @@ def main() -> int:
     parser.add_argument("--real", action="store_true", help="also run ie-tower-dev's walks")
     parser.add_argument("--real-only", action="store_true")
     parser.add_argument("--real-limit", type=int, default=None)
+    parser.add_argument("--dataset", type=Path, default=DATASET)
     args = parser.parse_args()
     cv2.setNumThreads(1)
     if not args.real_only:
         rendered([float(f) for f in args.fps.split(",")], args.quick)
     if args.real or args.real_only:
-        real(args.real_limit)
+        real(args.real_limit, args.dataset)
     return 0
 
 
