@@ -7,8 +7,9 @@ metre-and-a-half), a plain floor and ceiling. A pinhole camera at eye height ren
 each frame by casting a ray per pixel onto every wall plane and keeping the nearest
 hit (a z-buffer), sampling the wall's texture there (``cv2.remap``).
 
-A walk is a timeline: walking along the polyline at ``speed`` (the heading follows the
-corridor, easing through each corner over ``turn_m`` metres), optional stops where the
+A walk is a timeline: walking along the corridor at ``speed``, facing the way they
+walk (the heading eases through each corner over ``turn_m`` metres a right angle, and
+the path follows the heading, rounding the corner), optional stops where the
 walker looks around, hand shake (small random rotations and a step bounce) and
 exposure changes. ``Walk`` knows the truth at every time: position, heading, the arc
 length walked, and which places (points along the corridor) the walker is at.
@@ -112,6 +113,15 @@ class Corridor:
             heading += share * (unwrapped[i] - unwrapped[i - 1])
         return float(heading)
 
+    def corner_windows(self, ease_m: float) -> list[tuple[float, float]]:
+        """The arc-length spans (start, end) over which the heading eases at each corner."""
+        headings = np.degrees(np.unwrap(np.arctan2(self.directions[:, 1], self.directions[:, 0])))
+        windows = []
+        for i in range(1, len(headings)):
+            ease = ease_m * max(0.5, abs(headings[i] - headings[i - 1]) / 90.0)
+            windows.append((self.cumulative[i] - ease / 2, self.cumulative[i] + ease / 2))
+        return windows
+
     @property
     def length(self) -> float:
         return float(self.cumulative[-1])
@@ -139,6 +149,8 @@ class Walk:
     _times: np.ndarray = field(init=False, repr=False)
     _arc: np.ndarray = field(init=False, repr=False)
     _look: np.ndarray = field(init=False, repr=False)
+    _grid: np.ndarray = field(init=False, repr=False)
+    _xy: np.ndarray = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
         rng = np.random.default_rng(self.seed)
@@ -168,6 +180,22 @@ class Walk:
             arc.append(s)
             look.append(0.0)
         self._times, self._arc, self._look = np.array(times), np.array(arc), np.array(look)
+        # The walker faces the way they walk: the path integrates the eased heading, so
+        # it rounds each corner (by well under the corridor's half width) instead of
+        # walking the polyline's sharp bend while already turning.
+        self._grid = np.arange(0.0, self.corridor.length + 0.01, 0.01)
+        self._xy = np.array([self.corridor.point_at(g)[0] for g in self._grid])
+        for a, b in self.corridor.corner_windows(self.turn_m):
+            inside = np.flatnonzero((self._grid >= a) & (self._grid <= b))
+            if len(inside) < 2:
+                continue
+            grid = self._grid[inside]
+            angles = np.radians([self.corridor.heading_at(g, self.turn_m) for g in grid])
+            steps = np.stack([np.cos(angles[:-1]), np.sin(angles[:-1])], axis=1) * np.diff(grid)[:, None]
+            walked = self._xy[inside[0]] + np.concatenate([np.zeros((1, 2)), np.cumsum(steps, axis=0)])
+            # Back on the centre line where the corner ends: the gap closes along the way.
+            gap = walked[-1] - self._xy[inside[-1]]
+            self._xy[inside] = walked - gap * ((grid - grid[0]) / (grid[-1] - grid[0]))[:, None]
 
     @property
     def duration_s(self) -> float:
@@ -190,7 +218,7 @@ class Walk:
     def pose_at(self, t: float) -> tuple[np.ndarray, float, float, float, float]:
         """(position (2,), yaw, pitch, roll degrees, height m) of the camera at ``t``."""
         s = self.arc_at(t)
-        position, _ = self.corridor.point_at(s)
+        position = np.array([np.interp(s, self._grid, self._xy[:, 0]), np.interp(s, self._grid, self._xy[:, 1])])
         yaw = self.corridor.heading_at(s, self.turn_m) + float(np.interp(t, self._times, self._look))
         rng = np.random.default_rng((self.seed, int(round(t * 1000))))
         shake = rng.normal(0.0, self.shake_degrees, 3)
