@@ -200,7 +200,7 @@ def real(limit: int | None, dataset: Path) -> None:
             walks.setdefault(row["walk"], []).append((int(row["frame"]), row["path"], row["tag"]))
     names = sorted(walks, key=lambda n: (not n.count("hallway"), n))[: limit or None]
     print(f"\n{'walk':<42} {'frames':>6} {'pose':>4} {'rot':>4} {'lost':>4} {'heading change':>14} {'mid turn':>8}")
-    summary = {"pose": 0, "rotation": 0, "lost": 0}
+    summary = dict.fromkeys(odometry.MOTION_KINDS, 0)
     hallway_turns = []
     for name in names:
         rows = sorted(walks[name])
