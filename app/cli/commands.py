@@ -308,6 +308,11 @@ def configure_walk(parser: argparse.ArgumentParser) -> None:
         help="untagged walk on a trained building: propose segments (confirm them via the API)",
     )
     parser.add_argument("--name", help="the walk's name (default walk-<id>)")
+    parser.add_argument("--steps", type=int, help="--propose: the pedometer's step count for the whole walk")
+    parser.add_argument("--step-length", type=float, help="--propose: metres a step (default 0.7)")
+    parser.add_argument(
+        "--graph-out", type=Path, help="--propose: write the proposal as graph JSON here (default walk-<id>-graph.json)"
+    )
     add_remote_options(parser)
 
 
@@ -319,9 +324,14 @@ def run_walk(args: argparse.Namespace) -> int:
     finally:
         backend.close()
     if args.propose:
+        from app.services import walks
+
+        print("\n".join(walks.proposal_lines(result)), file=sys.stderr)
+        graph_out = args.graph_out or Path(f"walk-{result['walk_id']}-graph.json")
+        graph_out.write_text(json.dumps(walks.proposal_graph(result), indent=2) + "\n")
         print(
-            f"walk {result['walk_id']}: {len(result['segments'])} proposed segments; confirm with "
-            f"POST /v1/buildings/<id>/walks/{result['walk_id']}/confirm",
+            f"walk {result['walk_id']}: {len(result['segments'])} proposed segments, graph to review in {graph_out}; "
+            f"confirm with POST /v1/buildings/<id>/walks/{result['walk_id']}/confirm",
             file=sys.stderr,
         )
     else:

@@ -97,7 +97,8 @@ def read_graph(path: Path) -> GraphIn:
 @dataclass(frozen=True)
 class WalkInputs:
     """A walk as ``POST /walks`` takes it: a video ``(name, bytes)`` or frames, the
-    segments' JSON text, and the form's tag, name and propose."""
+    segments' JSON text, the form's tag, name and propose, and the proposal's scale (the
+    pedometer's steps for the whole walk, or metres a step)."""
 
     video: tuple[str, bytes] | None
     frames: list[tuple[str, bytes]] | None
@@ -105,6 +106,8 @@ class WalkInputs:
     tag: str | None
     name: str | None
     propose: bool
+    steps: int | None = None
+    step_length_m: float | None = None
 
 
 def walk_inputs(args: argparse.Namespace) -> WalkInputs:
@@ -127,4 +130,4 @@ def walk_inputs(args: argparse.Namespace) -> WalkInputs:
             raise CliError(f"{args.path} holds no .jpg/.jpeg/.png frames")
     else:
         video = (args.path.name, args.path.read_bytes())
-    return WalkInputs(video, frames, segments, args.tag, args.name, args.propose)
+    return WalkInputs(video, frames, segments, args.tag, args.name, args.propose, args.steps, args.step_length)

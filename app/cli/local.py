@@ -115,18 +115,16 @@ class LocalBackend:
         if inputs.propose:
             registry.load_all(self.session_factory)
         with session_scope(self.session_factory) as session:
-            walk = walks.create_walk(
-                session,
-                self.settings,
-                registry,
-                building_id,
+            request = walks.WalkRequest(
                 mode="propose" if inputs.propose else "map",
                 tag=inputs.tag,
                 segments=walks.parse_segments(inputs.segments),
                 name=inputs.name,
-                video_upload=walks.Upload(*inputs.video) if inputs.video else None,
+                video=walks.Upload(*inputs.video) if inputs.video else None,
                 files=[walks.Upload(*f) for f in inputs.frames] if inputs.frames else None,
+                odometry=walks.OdometryOptions(inputs.steps, inputs.step_length_m),
             )
+            walk = walks.create_walk(session, self.settings, registry, building_id, request)
             assert walk.job_id is not None  # create_walk queues the walk's job with it
             job_id, walk_id = walk.job_id, walk.id
         context = jobs.JobContext(self.session_factory, self.settings, registry)

@@ -90,6 +90,8 @@ class RemoteBackend:
             ("segments", inputs.segments),
             ("walk", inputs.name),
             ("learn", "propose" if inputs.propose else None),
+            ("steps", None if inputs.steps is None else str(inputs.steps)),
+            ("step_length_m", None if inputs.step_length_m is None else str(inputs.step_length_m)),
         ):
             if value is not None:
                 data[key] = value

@@ -56,15 +56,17 @@ def test_job_maps_a_frame_run_and_refuses_a_second_walk_meanwhile(database):
     with session_scope(factory) as session:
         building_id = buildings.create_building(session, "Service Tower").id
         graph.replace_graph(session, building_id, [graph.NodeSpec("hall", "Hall")], [])
-        walk = walks.create_walk(session, settings, registry, building_id, tag="hall", files=stills)
+        walk = walks.create_walk(session, settings, registry, building_id, walks.WalkRequest(tag="hall", files=stills))
         walk_id, job_id = walk.id, walk.job_id
     assert walk.name == f"walk-{walk_id}"
     with session_scope(factory) as session:
         # One walk job per building at a time (the jobs table's one-active index).
         with pytest.raises(Conflict, match="already processing a walk"):
-            walks.create_walk(session, settings, registry, building_id, tag="hall", files=stills[:1])
+            walks.create_walk(session, settings, registry, building_id, walks.WalkRequest(tag="hall", files=stills[:1]))
         with pytest.raises(NotTrained):
-            walks.create_walk(session, settings, registry, building_id, mode="propose", files=stills[:1])
+            walks.create_walk(
+                session, settings, registry, building_id, walks.WalkRequest(mode="propose", files=stills[:1])
+            )
     context = jobs.JobContext(factory, settings, registry)
     result = walks.run_walk_job(
         context, jobs.JobSpec(job_id, walks.WALK, building_id, {"walk_id": walk_id}), lambda fraction, message: None
@@ -91,7 +93,9 @@ def test_a_walk_whose_job_died_can_be_deleted(database):
     with session_scope(factory) as session:
         building_id = buildings.create_building(session, "Crash Tower").id
         graph.replace_graph(session, building_id, [graph.NodeSpec("hall", "Hall")], [])
-        walk = walks.create_walk(session, settings, IndexRegistry(), building_id, tag="hall", files=[still])
+        walk = walks.create_walk(
+            session, settings, IndexRegistry(), building_id, walks.WalkRequest(tag="hall", files=[still])
+        )
         walk_id, job_id = walk.id, walk.job_id
     with session_scope(factory) as session:
         session.get(Walk, walk_id).state = "processing"
@@ -173,12 +177,16 @@ def test_create_walk_request_checks_at_their_edges(database) -> None:
         graph.replace_graph(session, building_id, [graph.NodeSpec("hall", "Hall")], [])
     late = [walks.Segment(2.01, 3.0, "hall")]
     with pytest.raises(InvalidInput, match=r"after the walk's end \(2\.00 s"), session_scope(factory) as session:
-        walks.create_walk(session, settings, registry, building_id, segments=late, files=stills)
+        walks.create_walk(session, settings, registry, building_id, walks.WalkRequest(segments=late, files=stills))
     with pytest.raises(InvalidInput, match="learn=propose takes an untagged"), session_scope(factory) as session:
-        walks.create_walk(session, settings, registry, building_id, mode="propose", tag="hall", files=stills)
+        walks.create_walk(
+            session, settings, registry, building_id, walks.WalkRequest(mode="propose", tag="hall", files=stills)
+        )
     at_end = [walks.Segment(2.0, 3.0, "hall")]
     with session_scope(factory) as session:
-        walk = walks.create_walk(session, settings, registry, building_id, segments=at_end, files=stills, name="  ")
+        walk = walks.create_walk(
+            session, settings, registry, building_id, walks.WalkRequest(segments=at_end, files=stills, name="  ")
+        )
         assert walk.name == f"walk-{walk.id}"
 
 
@@ -195,7 +203,9 @@ def test_untagged_segments_skip_the_rest_and_each_keeps_its_first_frame(database
         building_id = buildings.create_building(session, "Skip Tower").id
         graph.replace_graph(session, building_id, [graph.NodeSpec("hall", "Hall"), graph.NodeSpec("lift", "Lift")], [])
         segments = [walks.Segment(0.0, 2.0, "hall"), walks.Segment(2.0, 4.0, "lift")]
-        walk = walks.create_walk(session, settings, registry, building_id, segments=segments, files=stills)
+        walk = walks.create_walk(
+            session, settings, registry, building_id, walks.WalkRequest(segments=segments, files=stills)
+        )
         walk_id, job_id = walk.id, walk.job_id
     context = jobs.JobContext(factory, settings, registry)
     result = walks.run_walk_job(
@@ -281,3 +291,76 @@ def test_confirm_refuses_bad_decisions_and_reports_skips(database) -> None:
             ("skip", None, 0),
         ]
     assert _count(factory, Image) == 1
+
+
+def test_confirm_sets_edges_and_coordinates_in_one_graph_change(database) -> None:
+    """An edge between two places already joined on foot takes the confirmed steps (no
+    second edge); a new edge joins a new place; x/y land on the places named, others keep
+    theirs; the graph's version counts up once. Bad edges and layouts are 422s naming them."""
+    from app.errors import InvalidGraph
+    from app.models import Building, Edge
+
+    settings, factory = database
+    building_id, walk_id = _proposed_walk(factory)
+    with session_scope(factory) as session:
+        graph.extend_graph(session, building_id, [graph.NodeSpec("lift", "Lift", x=5.0, y=5.0)], [])
+        graph.extend_graph(session, building_id, [], [graph.EdgeSpec("lift", "hall", 10)])
+        version = session.get(Building, building_id).graph_version
+    annex = walks.NewPlaceSpec("annex", "Annex")
+    skip_both = [walks.Decision(0, new_place=annex), walks.Decision(1, skip=True)]
+    bad = [
+        ([walks.EdgeDecision("hall", "attic", 3)], [], InvalidInput, r"edges\[0\]: 'attic' is not a node"),
+        ([walks.EdgeDecision("hall", "hall", 3)], [], InvalidGraph, "two different nodes"),
+        ([walks.EdgeDecision("hall", "annex", 0)], [], InvalidGraph, "steps must be > 0"),
+        ([], [walks.PlaceXY("attic", 0, 0)], InvalidInput, r"layout\[0\]\.tag 'attic'"),
+        ([], [walks.PlaceXY("hall", 0, 0), walks.PlaceXY("hall", 1, 1)], InvalidInput, "placed twice"),
+    ]
+    for edges, layout, error, words in bad:
+        with pytest.raises(error, match=words), session_scope(factory) as session:
+            walks.confirm_walk(session, settings, building_id, walk_id, skip_both, edges, layout)
+    edges = [walks.EdgeDecision("hall", "lift", 14), walks.EdgeDecision("annex", "hall", 9)]
+    layout = [walks.PlaceXY("hall", 0.0, 0.0), walks.PlaceXY("annex", 0.0, 6.3)]
+    with session_scope(factory) as session:
+        walk = walks.confirm_walk(session, settings, building_id, walk_id, skip_both, edges, layout)
+        assert [(e["from"], e["to"], e["action"]) for e in walk.result["edges"]] == [
+            ("hall", "lift", "updated"),
+            ("annex", "hall", "added"),
+        ]
+    with factory() as session:
+        assert session.get(Building, building_id).graph_version == version + 1
+        nodes, joined = graph.get_graph(session, building_id)
+        assert {n.tag: (n.x, n.y) for n in nodes} == {"hall": (0.0, 0.0), "lift": (5.0, 5.0), "annex": (0.0, 6.3)}
+        assert sorted((a, b, e.steps) for e, a, b in joined) == [("annex", "hall", 9), ("lift", "hall", 14)]
+        assert int(session.scalar(select(func.count()).select_from(Edge))) == 2
+
+
+def test_the_proposal_reads_as_lines_and_as_a_graph_to_review() -> None:
+    proposal = {
+        "segments": [
+            {"index": 0, "matched": True, "tag": "hall", "name": "Hall", "start_s": 0, "end_s": 3, "frames": 2},
+            {"index": 1, "matched": False, "tag": None, "name": None, "start_s": 3, "end_s": 5, "frames": 1},
+            {"index": 2, "matched": True, "tag": "lift", "name": "Lift", "start_s": 5, "end_s": 9, "frames": 3},
+        ],
+        "path": {
+            "segments": [{"index": i, "x": 0.0, "y": 2.0 * i} for i in range(3)],
+            "unsure": [[3.0, 3.5]],
+        },
+        "proposed_edges": [{"from": "hall", "to": "lift", "steps": 12, "turn": 88.0, "unsure": True}],
+        "proposed_layout": [
+            {"segment": 1, "tag": None, "x": 0.0, "y": 2.0},
+            {"segment": 2, "tag": "lift", "x": 0.0, "y": 4.0},
+        ],
+    }
+    lines = walks.proposal_lines(proposal)
+    assert "edge hall -> lift: 12 steps, turn left 88 deg (unsure)" in lines
+    assert any(line.startswith("segment 1: unmatched") for line in lines)
+    assert lines[-1] == "unsure (frames lost): 3.0-3.5 s"
+    document = walks.proposal_graph(proposal)
+    assert document == {
+        "nodes": [
+            {"tag": "hall", "name": "Hall", "x": None, "y": None},
+            {"tag": "segment-1", "name": "unmatched segment 1", "x": 0.0, "y": 2.0},
+            {"tag": "lift", "name": "Lift", "x": 0.0, "y": 4.0},
+        ],
+        "edges": [{"from": "hall", "to": "lift", "steps": 12}],
+    }
