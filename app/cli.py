@@ -615,7 +615,7 @@ def configure_coverage(parser: argparse.ArgumentParser) -> None:
 
 
 def run_coverage(args: argparse.Namespace) -> int:
-    from app.services.coverage import format_report
+    from app.evaluation.report import format_coverage_report
 
     params = {"per_place": args.per_place} if args.per_place else {}
     if args.url:
@@ -634,7 +634,7 @@ def run_coverage(args: argparse.Namespace) -> int:
             report = coverage_report_local(local.session_factory, local.settings, building_id, **params)
         finally:
             local.close()
-    print(json.dumps(report, indent=2) if args.json else format_report(report))
+    print(json.dumps(report, indent=2) if args.json else format_coverage_report(report))
     return 0
 
 

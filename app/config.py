@@ -60,7 +60,7 @@ class Settings(BaseSettings):
     # A verified answer is "localized" only with this many inliers or more (a sequence: their
     # mean over the views); fewer gives "uncertain" whatever the confidence. 0 turns it off.
     # A place's own floor can be higher: its look-alikes' inliers at look_alike_percentile
-    # (localizer.localized_floor). A place the look-alike probes did not cover (an index
+    # (app.vision.status.localized_floor). A place the look-alike probes did not cover (an index
     # trained before them, a map of one walk, a place added incrementally) needs at least
     # unprobed_min_inliers, the single floor chosen before the probes.
     localized_min_inliers: int = Field(default=22, ge=0)

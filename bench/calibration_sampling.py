@@ -3,7 +3,7 @@
 Builds the ie-tower-dev maps of the stride and held-out-walk protocols once (in process, default
 settings, the splits of ``wayfinder eval --sequence 3``), localizes every question once with
 homography, query expansion and the graph test (the current photo alone, and its up to 3 photos
-combined by the sequence test), then refits the confidence model with ``localizer.self_calibrate``
+combined by the sequence test), then refits the confidence model with ``app.vision.calibration.self_calibrate``
 under each variant below and re-decides every answer with it through
 ``services.localization.decide``, the endpoint's rule and thresholds (the evidence does not depend
 on the calibration, so only the refit is repeated). Metrics come from
@@ -79,7 +79,7 @@ def ask_questions(backend, split, config, adjacent) -> dict[str, list[tuple]]:
     """Every question of ``split`` asked once of ``backend``'s map with homography, query
     expansion and the graph test: per photo count (``PHOTOS``), one ``(current row, the
     current view's result, evidence, tag)`` a question."""
-    from app.vision import localizer
+    from app.vision import localizer, sequence
 
     index = backend.serving.map_index
     asked: dict[str, list[tuple]] = {label: [] for label in PHOTOS}
@@ -89,7 +89,7 @@ def ask_questions(backend, split, config, adjacent) -> dict[str, list[tuple]]:
         ]
         current = results[0]
         # As the endpoint does, the sequence test applies only when there are several views.
-        combined = localizer.combine_sequence(results, adjacent) if len(results) > 1 else current
+        combined = sequence.combine_sequence(results, adjacent) if len(results) > 1 else current
         asked["1 photo"].append((question.current, current, current.evidence, current.tag))
         asked["3 photos"].append((question.current, current, combined.evidence, combined.tag))
     return asked
@@ -108,7 +108,7 @@ def main() -> int:
     from app.evaluation.protocols import PROTOCOLS
     from app.evaluation.runner import InProcess, to_answer
     from app.services.localization import _candidates, adjacency, decide, localizer_config
-    from app.vision import localizer
+    from app.vision.calibration import CalibrationSampling, self_calibrate
 
     graph_doc, rows, floor_of = read_dataset(args.dataset)
     lines: dict[str, list[str]] = {name: [] for name in names}
@@ -122,9 +122,7 @@ def main() -> int:
             asked = ask_questions(backend, split, config, adjacent)
             for name in names:
                 started = time.perf_counter()
-                calibration = localizer.self_calibrate(
-                    index, adjacent, config, localizer.CalibrationSampling(**VARIANTS[name])
-                )
+                calibration = self_calibrate(index, adjacent, config, CalibrationSampling(**VARIANTS[name]))
                 print(f"{protocol}: {name} fitted in {time.perf_counter() - started:.0f} s", file=sys.stderr)
                 for label in PHOTOS:
                     answers = []

@@ -1,13 +1,13 @@
 """Whether the map's look-alikes, read by the confidence model, make held-out walks' confidence honest.
 
-The per-place inlier floor (``localizer.localized_floor``) moves the status of an answer
+The per-place inlier floor (``app.vision.status.localized_floor``) moves the status of an answer
 whose inliers are no more than another place's views drew for its place; the confidence
 model does not see it. This bench builds the ie-tower-dev maps of the stride and held-out-walk
 protocols (in process, default settings, the splits of ``wayfinder eval --sequence 3``),
 asks every question once with homography, query expansion and the graph test (alone, and
 with the sequence test over the question's up to 3 photos; ``calibration_sampling.ask_questions``),
 and keeps the self-calibration samples the verified model was fitted on
-(``localizer.self_calibrate(samples_out=...)``, the training's own draw). It then refits
+(``app.vision.calibration.self_calibrate(samples_out=...)``, the training's own draw). It then refits
 that model with each variant's extra features and re-decides every verified answer:
 
 - ``none``: the fitted features only (it must give the map's own confidences; the bench
@@ -28,7 +28,7 @@ that model with each variant's extra features and re-decides every verified answ
 
 ``--caps`` adds, for each variant, a cap on the confidence of answers under their floor:
 ``none``, ``fitted`` (the share of the self-calibration samples under their floor that were
-right), or a number. The status follows ``localizer.status_for`` with the server's
+right), or a number. The status follows ``app.vision.status.status_for`` with the server's
 thresholds, and metrics come from ``app.evaluation.metrics.summarize``. Unverified answers
 keep the map's own model. Not a pass/fail test.
 
@@ -62,7 +62,7 @@ OWN_LEVELS = {"own_median": 50.0, "own_p25": 25.0}
 
 def place_floor(settings, calibration: dict, tag: str) -> float:
     """The inlier floor ``decide`` applies to an answer naming ``tag``."""
-    from app.vision.localizer import localized_floor
+    from app.vision.status import localized_floor
 
     return localized_floor(
         calibration, tag, settings.localized_min_inliers, settings.look_alike_percentile, settings.unprobed_min_inliers
@@ -107,7 +107,7 @@ def own_levels(samples: list) -> dict[str, dict]:
 
 def refit(samples: list, calibration: dict, settings, variant: str) -> dict:
     """The verified model refitted on ``samples`` with the variant's features appended."""
-    from app.vision.localizer import fit_with_reliability
+    from app.vision.calibration import fit_with_reliability
 
     return fit_with_reliability(
         samples,
@@ -133,7 +133,7 @@ def collect(protocol: str, graph_doc: dict, rows: list) -> dict:
     from app.evaluation.protocols import PROTOCOLS as SPLITS
     from app.evaluation.runner import InProcess
     from app.services.localization import _candidates, adjacency, localizer_config
-    from app.vision import localizer
+    from app.vision.calibration import CalibrationSampling, self_calibrate
 
     split = SPLITS[protocol](rows, sequence=3)
     backend = InProcess(progress=False)
@@ -143,9 +143,7 @@ def collect(protocol: str, graph_doc: dict, rows: list) -> dict:
         config, adjacent = localizer_config(backend.settings), adjacency(graph)
         asked = ask_questions(backend, split, config, adjacent)
         samples: dict = {}
-        calibration = localizer.self_calibrate(
-            index, adjacent, config, localizer.CalibrationSampling(), samples_out=samples
-        )
+        calibration = self_calibrate(index, adjacent, config, CalibrationSampling(), samples_out=samples)
         if calibration.get("verified") != index.calibration.get("verified"):
             raise SystemExit(f"{protocol}: the refitted calibration differs from the training's")
         answers = {
@@ -173,7 +171,7 @@ def report(data: dict, floor_of: dict[str, int], settings, variant: str, models:
     from app.evaluation.metrics import summarize
     from app.evaluation.runner import to_answer
     from app.services.localization import decide, localizer_config
-    from app.vision.localizer import status_for
+    from app.vision.status import status_for
 
     config = localizer_config(settings)
     parts = []

@@ -39,7 +39,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from app.vision import decode, features, localizer, vocabulary  # noqa: E402
+from app.vision import decode, features, localizer, ranking, vocabulary  # noqa: E402
 from app.vision.map_index import ImageEntry, MapIndex  # noqa: E402
 
 
@@ -98,7 +98,7 @@ def place_top1(rows: list[dict], feats: list, k: int) -> tuple[float, float, flo
     for tests in ((), ("homography",)):
         ok = 0
         for qi in queries:
-            query = localizer.encode(index, feats[qi][0], feats[qi][1])
+            query = ranking.encode(index, feats[qi][0], feats[qi][1])
             ok += localizer.localize_view(index, query, tests, cfg, None).tag == rows[qi]["tag"]
         scores.append(ok / len(queries))
     return scores[0], scores[1], build_s

@@ -2,7 +2,7 @@
 
 Builds an ie-tower-dev map per protocol once (in process, default settings, the splits of
 ``wayfinder eval --sequence 3``, so the questions are the README tables'). Then for each variant
-below it refits the confidence model on the map with that variant (``localizer.self_calibrate``,
+below it refits the confidence model on the map with that variant (``calibration.self_calibrate``,
 as training does) and answers every question through ``services.localization.answer`` (the
 endpoint's code path) with homography, query expansion and the graph test, once with the
 current photo alone and once with the sequence test over all of the question's photos. Metrics
@@ -54,7 +54,7 @@ def main() -> int:
     from app.evaluation.protocols import PROTOCOLS
     from app.evaluation.runner import InProcess, to_answer
     from app.services.localization import adjacency, answer, localizer_config
-    from app.vision import localizer
+    from app.vision import calibration
 
     graph_doc, rows, floor_of = read_dataset(args.dataset)
     for protocol in [p for p in args.protocols.split(",") if p]:
@@ -69,7 +69,7 @@ def main() -> int:
             fitted = serving.map_index.calibration
             for name in names:
                 config = dataclasses.replace(localizer_config(settings), **VARIANTS[name])
-                serving.map_index.calibration = localizer.self_calibrate(serving.map_index, adjacent, config)
+                serving.map_index.calibration = calibration.self_calibrate(serving.map_index, adjacent, config)
                 for label, chosen, take in (("1 photo", SINGLE, 1), ("3 photos", SINGLE + ("sequence",), 3)):
                     answers = []
                     for question in split.questions:

@@ -68,7 +68,7 @@ def main() -> int:
     from app.services.localization import View, answer, load_graph, parse_tests
     from app.services.training import train_building
     from app.threads import limit_numpy_blas
-    from app.vision import decode, features, gist, keyframes, localizer
+    from app.vision import decode, features, gist, keyframes, ranking
 
     started = time.perf_counter()
     rows = read_manifest(args.dataset / "manifest.csv")
@@ -193,7 +193,7 @@ def main() -> int:
         clock = time.perf_counter()
         top1 = localized = localized_right = 0
         for r, feats in zip(queries, query_feats, strict=True):
-            query = localizer.encode(serving.map_index, feats.keypoints, feats.descriptors)
+            query = ranking.encode(serving.map_index, feats.keypoints, feats.descriptors)
             body = answer(serving, bldg_graph, settings, [View(len(feats), query, 0.0, 0.0)], chosen)
             first = body["candidates"][0]["tag"] if body["candidates"] else None
             top1 += first in r.accepted

@@ -7,9 +7,9 @@ question once through ``services.localization.answer`` (the endpoint's code path
 homography, query expansion and the graph test: with the current photo alone, and with the
 sequence test over the question's photos. Each answer carries its confidence and its
 ``evidence.best_inliers``; the status under each triple of thresholds is then re-derived from
-them with ``localizer.status_for``, the rule the endpoint uses: ``not_found`` stays ``not_found``,
+them with ``status.status_for``, the rule the endpoint uses: ``not_found`` stays ``not_found``,
 and an answer is ``localized`` when its confidence reaches ``WAYFINDER_LOCALIZED_CONFIDENCE`` and its
-best inliers reach its place's floor, ``localizer.localized_floor`` of the map's calibration with
+best inliers reach its place's floor, ``status.localized_floor`` of the map's calibration with
 ``WAYFINDER_LOCALIZED_MIN_INLIERS`` and ``WAYFINDER_LOOK_ALIKE_PERCENTILE``. (At the settings the
 answers were made with, the re-derived status must equal the answer's own; the bench stops if it
 does not.) Metrics come from ``app.evaluation.metrics.summarize``. Not a pass/fail test.
@@ -48,9 +48,9 @@ Setting = tuple[float, float, float]  # confidence, min inliers, look-alike perc
 
 def restated(body: dict, settings, calibration: dict, setting: Setting) -> dict:
     """``body`` (a verified answer of the map calibrated with ``calibration``) with the status
-    ``localizer.status_for`` gives it under ``setting``; ``settings`` supply the others."""
+    ``status.status_for`` gives it under ``setting``; ``settings`` supply the others."""
     from app.services.localization import localizer_config
-    from app.vision.localizer import localized_floor, status_for
+    from app.vision.status import localized_floor, status_for
 
     if body["status"] == "not_found":
         return body
@@ -178,7 +178,7 @@ def main() -> int:
     parser.add_argument(
         "--percentiles",
         default="50,75,90",
-        help="look-alike percentiles of the per-place floors (localizer.localized_floor)",
+        help="look-alike percentiles of the per-place floors (status.localized_floor)",
     )
     parser.add_argument(
         "--folds",

@@ -3,7 +3,7 @@
 Builds the ie-tower-dev stride map once (in process, default settings, the split of
 ``wayfinder eval --protocol stride --sequence 3``, so the questions are the README table's). Then
 for each variant below it refits the confidence model on the map with that variant
-(``localizer.self_calibrate``, as training does) and localizes every single-photo question with
+(``calibration.self_calibrate``, as training does) and localizes every single-photo question with
 homography, query expansion and the graph test, through ``services.localization.answer`` (the
 endpoint's code path). Features are extracted once per photo. The time is the answer after them
 (the pipeline, the decision and the response body), one question at a time.
@@ -62,7 +62,7 @@ def main() -> int:
     from app.evaluation.protocols import PROTOCOLS
     from app.evaluation.runner import InProcess, to_answer
     from app.services.localization import adjacency, answer, localizer_config
-    from app.vision import localizer
+    from app.vision import calibration
 
     graph_doc, rows, floor_of = read_dataset(args.dataset)
     split = PROTOCOLS["stride"](rows, sequence=3)
@@ -80,7 +80,7 @@ def main() -> int:
             verify = dataclasses.replace(base.verify, **options.pop("verify", {}))
             config = dataclasses.replace(base, **options, verify=verify)
             started = time.perf_counter()
-            index.calibration = localizer.self_calibrate(index, adjacent, config)
+            index.calibration = calibration.self_calibrate(index, adjacent, config)
             calibrate_s = time.perf_counter() - started
             answers, times = [], []
             for question, view in zip(split.questions, views, strict=True):

@@ -5,7 +5,8 @@ apply), an optional ``ablation`` list of ``{tests, metrics}`` with the baseline 
 (how the run was made), ``confusions``, ``calibration`` and, for the reader's convenience,
 ``status_shares``, ``latency_ms`` (per stage), ``pr_curve``, ``counts`` and ``distractors``.
 
-``markdown_table`` is the one table renderer, also used for the README's results table.
+``markdown_table`` is the one table renderer, also used for the README's results table and for
+the coverage report's text (``format_coverage_report``, ``wayfinder coverage``).
 Fractions are shown as percentages with one decimal, ``pr_auc`` and ``ece`` with three
 decimals, latencies in whole milliseconds, and a missing value as an en dash.
 """
@@ -24,7 +25,15 @@ import numpy as np
 from app.evaluation.metrics import METRIC_KEYS, Answer, summarize
 from app.evaluation.plots import plot_confusion, plot_pr, plot_reliability
 
-__all__ = ["write_report", "markdown_table", "format_value", "ablation_rows", "LABELS", "FILES"]
+__all__ = [
+    "write_report",
+    "markdown_table",
+    "format_coverage_report",
+    "format_value",
+    "ablation_rows",
+    "LABELS",
+    "FILES",
+]
 
 FILES = {
     "json": "report.json",
@@ -234,3 +243,44 @@ def write_report(
     plot_reliability(summary["calibration"]["bins"], paths["reliability"])
     plot_confusion(answers, paths["confusion"])
     return paths
+
+
+def format_coverage_report(report: dict[str, Any]) -> str:
+    """A plain-text table of the report, flags first (for the CLI)."""
+    rows = [
+        {
+            "tag": p["tag"],
+            "images": p["images"],
+            "walks": p["walks"],
+            "mean_features": f"{p['mean_features']:.0f}",
+            "sampled": p["sampled"],
+            "self": "-" if p["self_localization"] is None else f"{100 * p['self_localization']:.0f}",
+            "confused": ", ".join(f"{c['tag']} ({100 * c['share']:.0f}%)" for c in p["confused_with"][:3]),
+        }
+        for p in report["places"]
+    ]
+    rate = report["self_localization"]
+    shown = "-" if rate is None else f"{100 * rate:.1f}%"
+    lines = [
+        f"building {report['building_id']} (index v{report['index_version']}): {len(rows)} places, "
+        f"{report['flagged_places']} flagged, self-localization {shown} "
+        f"over {report['sampled']} images in {report['seconds']:.1f}s",
+        "",
+    ]
+    lines += [f"- {flag}" for flag in report["flags"]] or ["no flags"]
+    lines.append("")
+    lines.append(
+        markdown_table(
+            rows,
+            [
+                ("tag", "place"),
+                ("images", "images"),
+                ("walks", "walks"),
+                ("mean_features", "features/image"),
+                ("sampled", "asked"),
+                ("self", "self-localized %"),
+                ("confused", "confused with"),
+            ],
+        )
+    )
+    return "\n".join(lines)

@@ -39,16 +39,25 @@ import uuid
 from collections import OrderedDict
 from collections.abc import Callable, Sequence
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
+from app.config import Settings
+from app.db import create_engine_from_url, create_session_factory, migrate_to_head, session_scope
 from app.evaluation.manifest import ManifestRow, read_manifest
 from app.evaluation.metrics import METRIC_KEYS, Answer, summarize
 from app.evaluation.protocols import PROTOCOLS, Question, Split
 from app.evaluation.report import ablation_rows, markdown_table, write_report
+from app.process import prepare_compute_process
 from app.remote import error_detail
-from app.services.images import walk_batches
+from app.schemas.graph import GraphIn
+from app.services import localization
+from app.services.buildings import create_building
+from app.services.graph import replace_graph, specs_of
+from app.services.images import IngestItem, ingest, walk_batches
+from app.services.training import train_building
+from app.vision.map_index import build_fabmap
 
 __all__ = [
     "EvalOptions",
@@ -231,10 +240,6 @@ class InProcess:
     """A throw-away building in a temporary SQLite file, driven through the services."""
 
     def __init__(self, settings: Any = None, progress: bool = True, batch: int = 16) -> None:
-        from app.config import Settings
-        from app.db import create_engine_from_url, create_session_factory, migrate_to_head
-        from app.process import prepare_compute_process
-
         self.folder = Path(tempfile.mkdtemp(prefix="wayfinder-eval-"))
         url = f"sqlite:///{self.folder / 'eval.db'}"
         base = settings if settings is not None else Settings(database_url=url)
@@ -256,22 +261,16 @@ class InProcess:
         shutil.rmtree(self.folder, ignore_errors=True)
 
     def build(self, graph_doc: dict[str, Any], gallery: Sequence[ManifestRow], vocabulary_size: int | None) -> None:
-        from app.db import session_scope
-        from app.schemas.graph import GraphIn
-        from app.services import buildings, graph, images
-        from app.services.localization import load_graph
-        from app.services.training import train_building
-
         body = GraphIn.model_validate(graph_doc)
         with session_scope(self.session_factory) as session:
-            self.building_id = buildings.create_building(session, f"eval-{uuid.uuid4().hex[:8]}").id
-            graph.replace_graph(session, self.building_id, *graph.specs_of(body))
+            self.building_id = create_building(session, f"eval-{uuid.uuid4().hex[:8]}").id
+            replace_graph(session, self.building_id, *specs_of(body))
         workers = max(1, self.settings.cpu_workers)
         with ThreadPoolExecutor(max_workers=workers) as pool, _bar(len(gallery), "img", "ingest", self.progress) as bar:
             for part in walk_batches(gallery, self.batch, lambda row: row.frame):
-                items = [images.IngestItem(str(r.path), r.path.read_bytes(), r.tag, r.walk, r.frame) for r in part]
+                items = [IngestItem(str(r.path), r.path.read_bytes(), r.tag, r.walk, r.frame) for r in part]
                 with session_scope(self.session_factory) as session:
-                    images.ingest(session, self.settings, self.building_id, items, map_fn=pool.map)
+                    ingest(session, self.settings, self.building_id, items, map_fn=pool.map)
                 bar.update(len(part))
         with _bar(100, "%", "train", self.progress) as bar:
 
@@ -287,7 +286,7 @@ class InProcess:
             bar.refresh()
         self.train_result = result.to_dict()
         with self.session_factory() as session:
-            self.graph = load_graph(session, self.building_id)
+            self.graph = localization.load_graph(session, self.building_id)
 
     def index_config(self) -> dict[str, Any]:
         return {
@@ -297,12 +296,12 @@ class InProcess:
         }
 
     def _view(self, row: ManifestRow, scorer: str = "tfidf"):
-        from app.services.localization import describe
-
         key = (row.path, scorer)
         view = self._views.get(key)
         if view is None:
-            view = describe(self.serving, self.settings, [(row.path.name, row.path.read_bytes())], scorer)[0]
+            view = localization.describe(self.serving, self.settings, [(row.path.name, row.path.read_bytes())], scorer)[
+                0
+            ]
             self._views[key] = view
             while len(self._views) > 32:  # questions come walk by walk: a short memory suffices
                 self._views.popitem(last=False)
@@ -314,8 +313,6 @@ class InProcess:
         """One response body per subset; features are extracted once per photo and scorer
         (FAB-MAP's photos keep every keypoint). ``total`` in ``timings_ms`` is decode +
         features of every view plus that subset's answer time."""
-        from app.services.localization import answer, parse_tests
-
         bodies = []
         for subset in subsets:
             scorer, tests = split_scorer(subset)
@@ -323,10 +320,10 @@ class InProcess:
             engine = FABMAP if scorer in FABMAP_VARIANTS else scorer
             views = [self._view(row, engine) for row in rows]
             describe_ms = sum(v.decode_ms + v.features_ms for v in views)
-            chosen = parse_tests(_subset_name(tests), len(views))
+            chosen = localization.parse_tests(_subset_name(tests), len(views))
             serving = self._fabmap_serving(FABMAP_VARIANTS[scorer]) if scorer in FABMAP_VARIANTS else self.serving
             started = time.perf_counter()
-            body = answer(serving, self.graph, self.settings, views, chosen, scorer=engine)
+            body = localization.answer(serving, self.graph, self.settings, views, chosen, scorer=engine)
             body["timings_ms"]["total"] = round(describe_ms + (time.perf_counter() - started) * 1000, 2)
             bodies.append(body)
         return bodies
@@ -338,14 +335,10 @@ class InProcess:
             return self.serving
         cache = self.__dict__.setdefault("_fabmap_variants", {})
         if places not in cache:
-            import dataclasses
-
-            from app.vision.map_index import build_fabmap
-
             model, labels = build_fabmap(index.words, index.tags, index.quantizer.size, index.fabmap.config, places)
             config = {**index.config, "fabmap": {**(index.config.get("fabmap") or {}), "places": places}}
-            cache[places] = dataclasses.replace(
-                self.serving, map_index=dataclasses.replace(index, fabmap=model, fabmap_tags=labels, config=config)
+            cache[places] = replace(
+                self.serving, map_index=replace(index, fabmap=model, fabmap_tags=labels, config=config)
             )
         return cache[places]
 
@@ -455,8 +448,6 @@ class OverHttp:
 def _subsets(tests: str | None, sequence: int, scorers: str = "tfidf") -> tuple[list[Subset], Subset, bool]:
     """(subsets to ask, the headline subset, is an ablation). With several scorers the
     headline is tf-idf's; it is an ablation whenever more than one subset is asked."""
-    from app.services.localization import parse_tests
-
     wanted = [s.strip().lower() for s in scorers.split(",") if s.strip()]
     unknown = [s for s in wanted if s not in EVAL_SCORERS]
     if unknown or not wanted:
@@ -464,7 +455,7 @@ def _subsets(tests: str | None, sequence: int, scorers: str = "tfidf") -> tuple[
     if tests is not None and tests.strip().lower() == "ablation":
         plain = ablation_subsets(sequence)
     else:
-        plain = [parse_tests(tests, max(sequence, 1))]
+        plain = [localization.parse_tests(tests, max(sequence, 1))]
     subsets = (plain if "tfidf" in wanted else []) + [
         subset for marker in (FABMAP, *FABMAP_VARIANTS) if marker in wanted for subset in fabmap_subsets(plain, marker)
     ]

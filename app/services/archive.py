@@ -69,7 +69,7 @@ from app.services import graph as graph_service
 from app.services import localization
 from app.services.buildings import create_building, get_building, retrain_advice
 from app.serving import IndexRegistry, ServingIndex
-from app.vision import decode, features, localizer
+from app.vision import decode, features, ranking
 from app.vision.map_index import MapIndex
 
 __all__ = ["FORMAT_VERSION", "MANIFEST", "ExportedArchive", "ImportOutcome", "export_building", "import_building"]
@@ -508,7 +508,7 @@ def _smoke_test(
     try:
         view = localization.View(
             int(keypoints.shape[0]),
-            localizer.encode(serving.map_index, keypoints, descriptors, settings.query_hnsw_ef_search),
+            ranking.encode(serving.map_index, keypoints, descriptors, settings.query_hnsw_ef_search),
             0.0,
             0.0,
         )

@@ -15,6 +15,7 @@ from app.models import Building, Image, Node
 from app.serving import IndexRegistry
 from app.text import control_character
 from app.vision import confidence, localizer
+from app.vision.calibration import UNRECORDED_CALIBRATION_SAMPLING, CalibrationSampling
 
 __all__ = [
     "BuildingInfo",
@@ -139,7 +140,7 @@ def retrain_advice(config: dict[str, Any]) -> tuple[bool, str | None, dict[str, 
 
     Any index: a full training is advised when the localizer it was calibrated with
     differs from today's defaults in ``CALIBRATED_LOCALIZER_FIELDS``, or its
-    self-calibration sampling from ``localizer.CalibrationSampling()`` (an index from
+    self-calibration sampling from ``CalibrationSampling()`` (an index from
     an older release). Otherwise a full training has nothing to advise (its numbers
     are its own baseline). After incremental updates: the share of images added or
     removed since the last full training against ``RETRAIN_CHANGED_SHARE``, and the ratio of the added
@@ -188,13 +189,13 @@ def _sampling_reasons(config: dict[str, Any], numbers: dict[str, Any]) -> list[s
     """Why the index's confidence model was fitted on other self-calibration samples than
     today's (``numbers`` gains ``calibration_sampling_changes``). An index that recorded its
     localizer but not its sampling predates the record and used
-    ``localizer.UNRECORDED_CALIBRATION_SAMPLING``."""
+    ``UNRECORDED_CALIBRATION_SAMPLING``."""
     recorded = config.get("calibration_sampling")
     if not isinstance(recorded, dict):
         if not isinstance(config.get("localizer"), dict):
             return []
-        recorded = localizer.UNRECORDED_CALIBRATION_SAMPLING.to_dict()
-    current = localizer.CalibrationSampling().to_dict()
+        recorded = UNRECORDED_CALIBRATION_SAMPLING.to_dict()
+    current = CalibrationSampling().to_dict()
     changes = _changed_fields(recorded, current, current)
     numbers["calibration_sampling_changes"] = changes
     return _fitted_otherwise("on other self-calibration samples", changes)
@@ -240,7 +241,7 @@ def _update_reasons(update: dict[str, Any], train_distance: float | None, number
 
 def confidence_state(calibration: dict[str, Any] | None) -> dict[str, Any]:
     """Whether the confidence of a photo checked by the homography test (the default
-    tests) comes from a model fitted on this map (``localizer.self_calibrate``), and
+    tests) comes from a model fitted on this map (``self_calibrate``), and
     when it does not, why and what to do: ``{"fitted", "answered", "right", "note"}``,
     the counts of the verified self-calibration answers (None for an index from before
     they were recorded)."""

@@ -1,6 +1,6 @@
 """The coverage report of a trained building (``GET /v1/buildings/{id}/coverage``, ``wayfinder coverage``).
 
-The computation is ``app.evaluation.coverage.place_coverage`` over the building's serving
+The computation is ``app.vision.coverage.place_coverage`` over the building's serving
 index; this module finds the index (the registry in the server, the stored record in the
 CLI's local mode), the graph (adjacency, and the places with no image yet) and the localizer
 settings. Raises ``NotFound`` for an unknown building and ``NotTrained`` (409) before training.
@@ -15,13 +15,13 @@ from sqlalchemy.orm import Session, sessionmaker
 
 from app.config import Settings
 from app.errors import InvalidInput, NotTrained
-from app.evaluation.coverage import CoverageConfig, place_coverage
 from app.models import Image
 from app.services.buildings import get_building
 from app.services.localization import adjacency, load_graph, localizer_config
 from app.serving import IndexRegistry, ServingIndex, load_serving_index
+from app.vision.coverage import CoverageConfig, place_coverage
 
-__all__ = ["MAX_PER_PLACE", "coverage_report", "coverage_report_local", "format_report"]
+__all__ = ["MAX_PER_PLACE", "coverage_report", "coverage_report_local"]
 
 MAX_PER_PLACE = 50
 
@@ -91,46 +91,3 @@ def coverage_report_local(
             raise NotTrained(f"building {building_id} has no trained index yet; run `wayfinder train`")
         serving = load_serving_index(session, building_id, building.serving_index_id)
         return _report(session, settings, building_id, serving, per_place)
-
-
-def format_report(report: dict[str, Any]) -> str:
-    """A plain-text table of the report, flags first (for the CLI)."""
-    from app.evaluation.report import markdown_table
-
-    rows = [
-        {
-            "tag": p["tag"],
-            "images": p["images"],
-            "walks": p["walks"],
-            "mean_features": f"{p['mean_features']:.0f}",
-            "sampled": p["sampled"],
-            "self": "-" if p["self_localization"] is None else f"{100 * p['self_localization']:.0f}",
-            "confused": ", ".join(f"{c['tag']} ({100 * c['share']:.0f}%)" for c in p["confused_with"][:3]),
-        }
-        for p in report["places"]
-    ]
-    rate = report["self_localization"]
-    shown = "-" if rate is None else f"{100 * rate:.1f}%"
-    lines = [
-        f"building {report['building_id']} (index v{report['index_version']}): {len(rows)} places, "
-        f"{report['flagged_places']} flagged, self-localization {shown} "
-        f"over {report['sampled']} images in {report['seconds']:.1f}s",
-        "",
-    ]
-    lines += [f"- {flag}" for flag in report["flags"]] or ["no flags"]
-    lines.append("")
-    lines.append(
-        markdown_table(
-            rows,
-            [
-                ("tag", "place"),
-                ("images", "images"),
-                ("walks", "walks"),
-                ("mean_features", "features/image"),
-                ("sampled", "asked"),
-                ("self", "self-localized %"),
-                ("confused", "confused with"),
-            ],
-        )
-    )
-    return "\n".join(lines)

@@ -31,9 +31,11 @@ from app.services.buildings import get_building
 from app.services.graph import get_graph, graph_spec
 from app.services.images import named_error
 from app.serving import IndexRegistry, ServingIndex
-from app.vision import decode, features, localizer, quality
+from app.vision import decode, features, graph_test, localizer, quality, ranking
+from app.vision import status as status_rule
 from app.vision.confidence import Evidence
 from app.vision.map_index import MapIndex
+from app.vision.sequence import combine_sequence
 
 __all__ = [
     "SCORERS",
@@ -127,7 +129,7 @@ class GraphCache:
         return graph
 
 
-def adjacency(graph: BuildingGraph) -> localizer.Adjacency:
+def adjacency(graph: BuildingGraph) -> graph_test.Adjacency:
     def adjacent(a: str, b: str) -> bool:
         return a in graph and b in graph and graph.are_adjacent(a, b)
 
@@ -159,7 +161,7 @@ def query_keypoint_cap(map_cap: int, query_cap: int) -> int:
 @dataclass
 class View:
     keypoints: int
-    query: localizer.QueryFeatures
+    query: ranking.QueryFeatures
     decode_ms: float
     features_ms: float
     photo: quality.PhotoQuality | None = None  # None where no image was decoded here
@@ -168,7 +170,7 @@ class View:
 @dataclass(frozen=True)
 class PhotoRecipe:
     """How a photo to localize against an index is decoded, described and given its words
-    (``ef_search`` as in ``localizer.encode``). ``on_grid``: described on the dense grid
+    (``ef_search`` as in ``ranking.encode``). ``on_grid``: described on the dense grid
     (``features.extract``), as the map's images are (``MapIndex.on_grid``)."""
 
     decode: decode.DecodeConfig
@@ -219,7 +221,7 @@ def _describe(serving: ServingIndex, settings: Settings, name: str, data: bytes,
         raise InvalidInput(f"{name}: the image could not be decoded") from exc
     decoded = time.perf_counter()
     feats = features.extract(gray, recipe.features, on_grid=recipe.on_grid)
-    query = localizer.encode(serving.map_index, feats.keypoints, feats.descriptors, recipe.ef_search)
+    query = ranking.encode(serving.map_index, feats.keypoints, feats.descriptors, recipe.ef_search)
     photo = photo_quality(gray, feats, recipe)
     done = time.perf_counter()  # the photo's quality counts in the features stage
     return View(len(feats), query, (decoded - started) * 1000, (done - decoded) * 1000, photo)
@@ -325,8 +327,8 @@ def decide(
     tag: str | None,
     calibration: dict,
 ) -> tuple[str, float]:
-    """``localizer.decide`` with this server's status thresholds: (status, confidence)."""
-    return localizer.decide(
+    """``app.vision.status.decide`` with this server's status thresholds: (status, confidence)."""
+    return status_rule.decide(
         evidence,
         verified=verified,
         has_tag=tag is not None,
@@ -386,7 +388,7 @@ def answer(
     path: list[str | None] = view_tags
     if "sequence" in chosen and len(results) > 1:
         clock = time.perf_counter()
-        combined = localizer.combine_sequence(results, adjacent)
+        combined = combine_sequence(results, adjacent)
         timings["sequence"] = (time.perf_counter() - clock) * 1000
         test_report["sequence"] = {
             "views": len(results),
@@ -407,7 +409,7 @@ def answer(
             probability = sum(r.place_scores.get(t, 0.0) for r, t in zip(results, path, strict=True)) / len(results)
         else:
             probability = current.place_scores.get(tag, 0.0) if tag is not None else 0.0
-        status, confidence = localizer.fabmap_decide(probability, tag is not None, settings.fabmap_threshold)
+        status, confidence = status_rule.fabmap_decide(probability, tag is not None, settings.fabmap_threshold)
     else:
         status, confidence = decide(settings, config, evidence, current.verified, tag, index.calibration)
     if tag is not None and tag not in graph:
@@ -471,7 +473,7 @@ def _localize_views(
     views: list[View],
     tests: tuple[str, ...],
     config: localizer.LocalizerConfig,
-    adjacent: localizer.Adjacency,
+    adjacent: graph_test.Adjacency,
     scorer: str,
     workers: int,
 ) -> list[localizer.ViewResult]:

@@ -38,7 +38,8 @@ from app.services.images import describe_as, reanalyse, stale_feature_ids
 from app.services.jobs import JobContext, JobSpec, Progress
 from app.services.localization import adjacency, load_graph, localizer_config
 from app.serving import ServingIndex, load_serving_index
-from app.vision import features, localizer, vocabulary
+from app.vision import features, vocabulary
+from app.vision.calibration import CalibrationSampling, self_calibrate
 from app.vision.fabmap import FabMapConfig
 from app.vision.map_index import ImageEntry, MapIndex, UpdateStats
 
@@ -373,8 +374,8 @@ def train_building(
     _record_description(map_index, by_size, on_grid, len(other_way))
     report(0.76, "calibrating confidence on the map's own images")
     localizer_cfg = localizer_config(settings)
-    sampling = localizer.CalibrationSampling()
-    map_index.calibration = localizer.self_calibrate(
+    sampling = CalibrationSampling()
+    map_index.calibration = self_calibrate(
         map_index,
         adjacency(graph),
         localizer_cfg,

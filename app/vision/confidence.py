@@ -1,7 +1,7 @@
 """Confidence: a logistic model turning match evidence into P(answer is right).
 
 The model is fitted per building at training time on self-localization of the
-mapped images (see ``app.vision.localizer.self_calibrate``), so a 0.9 means about
+mapped images (see ``app.vision.calibration.self_calibrate``), so a 0.9 means about
 nine in ten right on that building. Two models exist because the evidence differs:
 ``verified`` (the homography test ran, inlier counts are known) and ``unverified``
 (ranking similarities only).

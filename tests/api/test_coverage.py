@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from app.evaluation.coverage import Confusion, CoverageConfig, PlaceCoverage, _flags
+from app.vision.coverage import Confusion, CoverageConfig, PlaceCoverage, _flags
 
 
 def test_coverage_lists_every_place_with_figures_and_flags(trained_building):

@@ -9,7 +9,7 @@ from sqlalchemy import select, update
 from app.models import Image, ImageFeatures, MapIndexRecord
 from app.services.buildings import RETRAIN_CHANGED_SHARE, retrain_advice
 from app.services.training import NO_INDEX_TO_EXTEND
-from app.vision import localizer
+from app.vision import calibration, localizer, status
 from tests.conftest import build_trained, graph_for, wait_for_job
 from tests.utils import scenes
 
@@ -101,7 +101,7 @@ def test_incremental_training_adds_a_new_place_that_localize_finds(trained_build
     # place; none knew the new one, which keeps the legacy inlier floor.
     look_alikes = serving.calibration["look_alikes"]
     assert set(look_alikes) == {"place-0", "place-1", "place-2"}
-    assert localizer.localized_floor(serving.calibration, "place-new", 22, 75) == localizer.LEGACY_LOCALIZED_MIN_INLIERS
+    assert status.localized_floor(serving.calibration, "place-new", 22, 75) == status.LEGACY_LOCALIZED_MIN_INLIERS
 
 
 def test_deleted_images_drop_out_and_a_restart_loads_cleanly(settings_factory, make_client, admin_headers):
@@ -245,7 +245,7 @@ def test_retrain_advice_on_a_poorly_fitting_vocabulary():
 
 def test_retrain_advice_for_an_index_calibrated_with_an_older_localizer():
     current = localizer.PRESETS["default"].to_dict()
-    sampling = localizer.CalibrationSampling().to_dict()
+    sampling = calibration.CalibrationSampling().to_dict()
     assert retrain_advice({"mode": "full", "localizer": current, "calibration_sampling": sampling})[:2] == (False, None)
     older = {**current, "inlier_power": 2.0, "neighbour_support": 0.25}
     del older["graph_winner"]  # before the choice existed
@@ -271,7 +271,7 @@ def test_retrain_advice_for_an_index_calibrated_with_an_older_localizer():
 
 def test_retrain_advice_for_an_index_calibrated_on_other_samples():
     current = localizer.PRESETS["default"].to_dict()
-    sampling = localizer.CalibrationSampling().to_dict()
+    sampling = calibration.CalibrationSampling().to_dict()
     other = {**sampling, "unseen_share": sampling["unseen_share"] + 0.1}
     advisable, advice, numbers = retrain_advice({"mode": "full", "localizer": current, "calibration_sampling": other})
     assert advisable and "other self-calibration samples" in advice and "unseen_share" in advice
@@ -279,7 +279,7 @@ def test_retrain_advice_for_an_index_calibrated_on_other_samples():
         "unseen_share": [other["unseen_share"], sampling["unseen_share"]]
     }
     # An index that recorded its localizer but not its sampling was fitted with the sampling of then.
-    unrecorded = localizer.UNRECORDED_CALIBRATION_SAMPLING.to_dict()
+    unrecorded = calibration.UNRECORDED_CALIBRATION_SAMPLING.to_dict()
     advisable, _, numbers = retrain_advice({"mode": "full", "localizer": current})
     assert advisable is (unrecorded != sampling)
     assert numbers["calibration_sampling_changes"] == {

@@ -11,7 +11,7 @@ import numpy as np
 
 from app.models import Image, ImageFeatures
 from app.services import images, localization
-from app.vision import decode, features, localizer, vocabulary
+from app.vision import decode, features, ranking, vocabulary
 from tests.conftest import wait_for_job
 from tests.utils import scenes
 
@@ -77,7 +77,7 @@ def test_photos_are_described_as_the_serving_indexs_images_were(trained_building
     cap = localization.query_keypoint_cap(recorded["max_keypoints"], settings.query_max_keypoints)
     for octave, got in ((0, current), (-1, older)):
         feats = features.extract(gray, features.FeatureConfig(max_keypoints=cap, describe_from_octave=octave))
-        expected = localizer.encode(serving.map_index, feats.keypoints, feats.descriptors).descriptors
+        expected = ranking.encode(serving.map_index, feats.keypoints, feats.descriptors).descriptors
         np.testing.assert_allclose(got, expected, atol=1e-6)
     assert not np.allclose(current, older)
 

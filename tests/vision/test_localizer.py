@@ -14,9 +14,18 @@ import types
 import numpy as np
 import pytest
 
-from app.vision import bow, confidence, features, localizer, vocabulary
+from app.vision import bow, confidence, features, graph_test, localizer, ranking, sequence, vocabulary
+from app.vision.calibration import (
+    CalibrationSampling,
+    fit_with_reliability,
+    look_alike_inliers,
+    neighbourhood,
+    self_calibrate,
+    walk_probes,
+)
 from app.vision.localizer import LocalizerConfig, ViewResult
 from app.vision.map_index import ImageEntry, MapIndex
+from app.vision.status import LEGACY_LOCALIZED_MIN_INLIERS, decide, localized_floor
 from tests.utils import scenes
 
 N_PLACES, VIEWS_PER_PLACE = 4, 3
@@ -51,8 +60,8 @@ def small_map(match_dims: int = 128) -> tuple[MapIndex, dict[int, features.Featu
     return index, feats
 
 
-def query_of(index: MapIndex, feats: features.Features) -> localizer.QueryFeatures:
-    return localizer.encode(index, feats.keypoints, feats.descriptors)
+def query_of(index: MapIndex, feats: features.Features) -> ranking.QueryFeatures:
+    return ranking.encode(index, feats.keypoints, feats.descriptors)
 
 
 @functools.cache
@@ -73,12 +82,12 @@ def index() -> MapIndex:
 
 
 @pytest.fixture(scope="module")
-def place2(index) -> localizer.QueryFeatures:
+def place2(index) -> ranking.QueryFeatures:
     return query_of(index, _query_features("place-2"))
 
 
 @pytest.fixture(scope="module")
-def unrelated(index) -> localizer.QueryFeatures:
+def unrelated(index) -> ranking.QueryFeatures:
     return query_of(index, _query_features("unrelated"))
 
 
@@ -146,7 +155,7 @@ def test_ranking_and_majority_vote_without_homography(index, place2):
 def test_unrelated_texture_is_not_found(index, unrelated):
     result = localizer.localize_view(index, unrelated, ("homography",))
     assert result.evidence.best_inliers < 12
-    status, p = localizer.decide(
+    status, p = decide(
         result.evidence,
         result.verified,
         result.tag is not None,
@@ -163,7 +172,7 @@ def test_full_pipeline_localizes(index, place2):
     result = localizer.localize_view(index, place2, localizer.TESTS, adjacent=chain)
     assert result.tag == "place-2"
     assert set(result.tests) == {"homography", "query_expansion", "graph"}
-    status, p = localizer.decide(result.evidence, True, True, {}, 12, 0.7, 0.2)
+    status, p = decide(result.evidence, True, True, {}, 12, 0.7, 0.2)
     assert status == "localized" and p >= 0.7
 
 
@@ -284,9 +293,9 @@ def test_graph_answer_by_hand():
     # B's one image verifies best; A's two weaker ones sum to more votes.
     kept_by_inliers = ["B", "A", "A"]
     votes = {"A": 30.0**2 + 28.0**2, "B": 40.0**2}
-    assert localizer.graph_answer(kept_by_inliers, votes, "votes") == "A"
-    assert localizer.graph_answer(kept_by_inliers, votes, "best_image") == "B"
-    assert localizer.graph_answer([], {"A": 1.0}, "best_image") == "A"
+    assert graph_test.graph_answer(kept_by_inliers, votes, "votes") == "A"
+    assert graph_test.graph_answer(kept_by_inliers, votes, "best_image") == "B"
+    assert graph_test.graph_answer([], {"A": 1.0}, "best_image") == "A"
 
 
 @pytest.mark.parametrize("winner", localizer.GRAPH_WINNERS)
@@ -441,7 +450,7 @@ SEQUENCE = [view({"A": 30.0, "B": 1.0}), view({"C": 20.0}), view({"C": 20.0})]
     ],
 )
 def test_combine_sequence_by_hand(adjacent, expected_path, expected_total):
-    result = localizer.combine_sequence(SEQUENCE, adjacent)
+    result = sequence.combine_sequence(SEQUENCE, adjacent)
     assert result.view_tags == expected_path
     assert result.tag == expected_path[0]
     assert result.evidence.views == 3
@@ -450,7 +459,7 @@ def test_combine_sequence_by_hand(adjacent, expected_path, expected_total):
 
 def test_combine_sequence_two_strong_previous_views_outvote_a_weak_current():
     views = [view({"A": 10.0, "B": 8.0}), view({"B": 20.0}), view({"B": 20.0})]
-    result = localizer.combine_sequence(views, None)
+    result = sequence.combine_sequence(views, None)
     assert result.view_tags == ["B", "B", "B"]
     assert result.tag == "B"
     assert result.agreeing_views == 2  # the current view itself said A
@@ -458,7 +467,7 @@ def test_combine_sequence_two_strong_previous_views_outvote_a_weak_current():
     assert result.evidence.best_inliers == pytest.approx(48 / 3)
     assert result.evidence.second_inliers == pytest.approx(10 / 3)  # best total ending at A
     # A adjacent to B: the current view may stay at A, the walk came from B.
-    adjacent = localizer.combine_sequence(views, lambda a, b: True)
+    adjacent = sequence.combine_sequence(views, lambda a, b: True)
     assert adjacent.view_tags == ["A", "B", "B"] and adjacent.agreeing_views == 3
 
 
@@ -488,7 +497,7 @@ def test_combine_sequence_equals_brute_force_viterbi(seed):
         views.append(view({t: float(rng.uniform(1, 100)) for t in present}))
     seen = sorted({t for v in views for t in v.place_scores})
     expected_path, expected_total = _brute_force_path(views, seen, adjacent)
-    result = localizer.combine_sequence(views, adjacent)
+    result = sequence.combine_sequence(views, adjacent)
     assert result.view_tags == expected_path
     assert result.evidence.best_inliers == pytest.approx(expected_total / len(views))
     # Each tag's score: the best total of the paths that put the current view there.
@@ -507,7 +516,7 @@ def test_combine_sequence_equals_brute_force_viterbi(seed):
 
 def test_combine_sequence_unverified_uses_similarity_evidence():
     views = [view({"A": 0.9}, verified=False), view({"A": 0.7}, verified=False)]
-    result = localizer.combine_sequence(views, None)
+    result = sequence.combine_sequence(views, None)
     assert result.tag == "A"
     assert result.evidence.best_inliers == 0.0
     assert result.evidence.top_similarity == pytest.approx(0.8)
@@ -519,14 +528,14 @@ def test_a_current_view_that_saw_nothing_stays_where_the_earlier_views_are(earli
     # A and C). A current view at A, B or C followed by B scores the same, and A used to win
     # because it sorts first.
     views = [view({})] + [view({"B": 50.0, "A": 1.0, "C": 1.0}) for _ in range(earlier)]
-    result = localizer.combine_sequence(views, ab_bc)
+    result = sequence.combine_sequence(views, ab_bc)
     assert result.tag == "B" and result.view_tags == ["B"] * (earlier + 1)
     assert result.evidence.best_inliers == pytest.approx(50.0 * earlier / (earlier + 1), rel=1e-12)
 
 
 def test_combine_sequence_with_nothing_seen():
     empty = ViewResult(None, {}, [], confidence.Evidence(), True, {}, {})
-    result = localizer.combine_sequence([empty, empty], None)
+    result = sequence.combine_sequence([empty, empty], None)
     assert result.tag is None and result.view_tags == [None, None] and result.agreeing_views == 0
 
 
@@ -557,37 +566,33 @@ def _sigmoid(z: float) -> float:
     ],
 )
 def test_decide_thresholds(evidence, verified, expected_status, expected_p):
-    status, p = localizer.decide(
-        evidence, verified, True, CALIBRATION, min_inliers=12, localized_at=0.7, not_found_below=0.1
-    )
+    status, p = decide(evidence, verified, True, CALIBRATION, min_inliers=12, localized_at=0.7, not_found_below=0.1)
     assert status == expected_status
     assert p == pytest.approx(expected_p, rel=1e-9)
 
 
 def test_decide_at_exact_threshold_is_localized():
     evidence = confidence.Evidence(top_similarity=0.5)  # p = 0.5 exactly
-    assert localizer.decide(evidence, False, True, CALIBRATION, 12, 0.5, 0.1)[0] == "localized"
+    assert decide(evidence, False, True, CALIBRATION, 12, 0.5, 0.1)[0] == "localized"
     evidence = confidence.Evidence(best_inliers=12)
-    assert localizer.decide(evidence, True, True, CALIBRATION, 12, 0.0, 0.1)[0] == "localized"
+    assert decide(evidence, True, True, CALIBRATION, 12, 0.0, 0.1)[0] == "localized"
 
 
 def test_decide_inlier_floor_turns_localized_into_uncertain():
     # verified: p = sigmoid(log(1 + inliers) - 3); 50 inliers give p = 0.72, above 0.7.
     evidence = confidence.Evidence(best_inliers=50)
-    status, p = localizer.decide(evidence, True, True, CALIBRATION, 12, 0.7, 0.1)
+    status, p = decide(evidence, True, True, CALIBRATION, 12, 0.7, 0.1)
     assert status == "localized"
     for floor, expected in ((50, "localized"), (51, "uncertain"), (0, "localized")):
-        got = localizer.decide(evidence, True, True, CALIBRATION, 12, 0.7, 0.1, localized_min_inliers=floor)
+        got = decide(evidence, True, True, CALIBRATION, 12, 0.7, 0.1, localized_min_inliers=floor)
         assert got == (expected, p)  # the confidence itself never moves
     # Below min_inliers is still not_found, and unverified answers have no inliers to floor.
     assert (
-        localizer.decide(
-            confidence.Evidence(best_inliers=11), True, True, CALIBRATION, 12, 0.7, 0.1, localized_min_inliers=40
-        )[0]
+        decide(confidence.Evidence(best_inliers=11), True, True, CALIBRATION, 12, 0.7, 0.1, localized_min_inliers=40)[0]
         == "not_found"
     )
     assert (
-        localizer.decide(
+        decide(
             confidence.Evidence(top_similarity=0.9), False, True, CALIBRATION, 12, 0.7, 0.1, localized_min_inliers=40
         )[0]
         == "localized"
@@ -596,34 +601,34 @@ def test_decide_inlier_floor_turns_localized_into_uncertain():
 
 def test_localized_floor_per_place_from_look_alikes():
     look = {"look_alikes": {"lobby": [], "stairs": [10, 20, 30, 40], "lift": [50]}}
-    assert localizer.localized_floor(look, "lobby", 22, 75) == 22.0  # never mistaken: the base
+    assert localized_floor(look, "lobby", 22, 75) == 22.0  # never mistaken: the base
     # numpy's linear percentile: the 75th of 10, 20, 30, 40 is 32.5; one more is needed.
-    assert localizer.localized_floor(look, "stairs", 22, 75) == pytest.approx(33.5)
-    assert localizer.localized_floor(look, "stairs", 22, 0) == 22.0  # 10 + 1 is under the base
-    assert localizer.localized_floor(look, "stairs", 22, 100) == 41.0
-    assert localizer.localized_floor(look, "lift", 22, 75) == 51.0
-    legacy = localizer.LEGACY_LOCALIZED_MIN_INLIERS
+    assert localized_floor(look, "stairs", 22, 75) == pytest.approx(33.5)
+    assert localized_floor(look, "stairs", 22, 0) == 22.0  # 10 + 1 is under the base
+    assert localized_floor(look, "stairs", 22, 100) == 41.0
+    assert localized_floor(look, "lift", 22, 75) == 51.0
+    legacy = LEGACY_LOCALIZED_MIN_INLIERS
     # No probes, or a place the probes did not know (added later): the old global floor.
     for calibration, tag in ((look, "new-place"), ({}, "lobby"), (None, "lobby"), (look, None)):
-        assert localizer.localized_floor(calibration, tag, 22, 75) == legacy
-    assert localizer.localized_floor({}, "lobby", 40, 75) == 40.0
+        assert localized_floor(calibration, tag, 22, 75) == legacy
+    assert localized_floor({}, "lobby", 40, 75) == 40.0
     # The floor of a place the probes did not cover is a setting of its own.
-    assert localizer.localized_floor({}, "lobby", 22, 75, unprobed=25) == 25.0
-    assert localizer.localized_floor(look, "new-place", 22, 75, unprobed=10) == 22.0
-    assert localizer.localized_floor(look, "lift", 22, 75, unprobed=10) == 51.0  # a probed place ignores it
-    assert localizer.localized_floor(look, "lift", 0, 75) == 0.0  # 0 turns every floor off
+    assert localized_floor({}, "lobby", 22, 75, unprobed=25) == 25.0
+    assert localized_floor(look, "new-place", 22, 75, unprobed=10) == 22.0
+    assert localized_floor(look, "lift", 22, 75, unprobed=10) == 51.0  # a probed place ignores it
+    assert localized_floor(look, "lift", 0, 75) == 0.0  # 0 turns every floor off
 
 
 def test_decide_uses_the_floor_of_the_answered_place():
     # p = sigmoid(log(1 + 30) - 3) = 0.61 >= 0.5 with 30 inliers.
     calibration = {**CALIBRATION, "look_alikes": {"lobby": [], "stairs": [28, 40, 45, 60]}}
     evidence = confidence.Evidence(best_inliers=30)
-    lobby = localizer.decide(evidence, True, True, calibration, 12, 0.5, 0.1, tag="lobby", localized_min_inliers=22)
-    stairs = localizer.decide(evidence, True, True, calibration, 12, 0.5, 0.1, tag="stairs", localized_min_inliers=22)
+    lobby = decide(evidence, True, True, calibration, 12, 0.5, 0.1, tag="lobby", localized_min_inliers=22)
+    stairs = decide(evidence, True, True, calibration, 12, 0.5, 0.1, tag="stairs", localized_min_inliers=22)
     assert lobby[0] == "localized" and stairs[0] == "uncertain"
     assert lobby[1] == stairs[1]  # the floor moves the status, never the confidence
     assert (
-        localizer.decide(
+        decide(
             evidence,
             True,
             True,
@@ -639,11 +644,11 @@ def test_decide_uses_the_floor_of_the_answered_place():
     )  # the 0th percentile, 28, is under 30
     # A place the probes did not cover: the unprobed floor (34 by default, here 30).
     assert (
-        localizer.decide(evidence, True, True, calibration, 12, 0.5, 0.1, tag="atrium", localized_min_inliers=22)[0]
+        decide(evidence, True, True, calibration, 12, 0.5, 0.1, tag="atrium", localized_min_inliers=22)[0]
         == "uncertain"
     )
     assert (
-        localizer.decide(
+        decide(
             evidence,
             True,
             True,
@@ -678,10 +683,10 @@ def test_look_alikes_name_the_place_a_hidden_walk_is_mistaken_for():
     twinned = MapIndex.build(
         base_entries + twin_entries, vocabulary.VocabularyConfig(size=64, iterations=5), match_dims=128
     )
-    probes = localizer._walk_probes(twinned, 2)
+    probes = walk_probes(twinned, 2)
     assert sorted(w for w, _ in probes) == [f"walk-{p}" for p in range(5)]
     assert all(len(rows) == 2 for _, rows in probes)  # the first and the last frame of each walk
-    look = localizer.look_alike_inliers(twinned, None, LocalizerConfig(), probes)
+    look = look_alike_inliers(twinned, None, LocalizerConfig(), probes)
     assert set(look) == set(twinned.tags)
     assert all(counts == sorted(counts) for counts in look.values())
     # Each twin answered for both probes of the other, with many inliers.
@@ -689,41 +694,34 @@ def test_look_alikes_name_the_place_a_hidden_walk_is_mistaken_for():
     unique = [n for tag in ("place-1", "place-2", "place-3") for n in look[tag]]
     assert max(unique, default=0) < 20
     calibration = {"look_alikes": look}
-    assert localizer.localized_floor(calibration, "place-4", 22, 75) > 40
-    assert localizer.localized_floor(calibration, "place-2", 22, 75) == 22.0
+    assert localized_floor(calibration, "place-4", 22, 75) > 40
+    assert localized_floor(calibration, "place-2", 22, 75) == 22.0
     # self_calibrate records them; with one walk there is nothing to hide, and no record.
-    fitted = localizer.self_calibrate(
-        twinned, None, sampling=localizer.CalibrationSampling(samples=4, sequences=0, walk_probes=2)
-    )
+    fitted = self_calibrate(twinned, None, sampling=CalibrationSampling(samples=4, sequences=0, walk_probes=2))
     assert fitted["look_alikes"] == look
     single = dataclasses.replace(twinned, walks=["one"] * twinned.size)
-    assert "look_alikes" not in localizer.self_calibrate(
-        single, None, sampling=localizer.CalibrationSampling(samples=4, sequences=0, walk_probes=2)
+    assert "look_alikes" not in self_calibrate(
+        single, None, sampling=CalibrationSampling(samples=4, sequences=0, walk_probes=2)
     )
 
 
 def test_unverified_answers_use_their_own_confidence_threshold():
     unverified = confidence.Evidence(top_similarity=0.6)  # p = sigmoid(1) = 0.73
     verified = confidence.Evidence(best_inliers=50)  # p = 0.72
-    assert localizer.decide(unverified, False, True, CALIBRATION, 12, 0.7, 0.1)[0] == "localized"
-    assert (
-        localizer.decide(unverified, False, True, CALIBRATION, 12, 0.7, 0.1, unverified_localized_at=0.8)[0]
-        == "uncertain"
-    )
-    assert (
-        localizer.decide(verified, True, True, CALIBRATION, 12, 0.7, 0.1, unverified_localized_at=0.8)[0] == "localized"
-    )
+    assert decide(unverified, False, True, CALIBRATION, 12, 0.7, 0.1)[0] == "localized"
+    assert decide(unverified, False, True, CALIBRATION, 12, 0.7, 0.1, unverified_localized_at=0.8)[0] == "uncertain"
+    assert decide(verified, True, True, CALIBRATION, 12, 0.7, 0.1, unverified_localized_at=0.8)[0] == "localized"
 
 
 def test_decide_without_a_tag_and_with_default_models():
-    assert localizer.decide(confidence.Evidence(best_inliers=500), True, False, CALIBRATION, 12, 0.7, 0.1) == (
+    assert decide(confidence.Evidence(best_inliers=500), True, False, CALIBRATION, 12, 0.7, 0.1) == (
         "not_found",
         0.0,
     )
     evidence = confidence.Evidence(best_inliers=40, second_inliers=3, vote_share=1.0)
     expected = confidence.predict(confidence.DEFAULT_CALIBRATION["verified"], confidence.feature_vector(evidence))[0]
     for calibration in ({}, None, {"unverified": CALIBRATION["unverified"]}):
-        assert localizer.decide(evidence, True, True, calibration, 12, 0.7, 0.1)[1] == pytest.approx(expected)
+        assert decide(evidence, True, True, calibration, 12, 0.7, 0.1)[1] == pytest.approx(expected)
 
 
 # --- self-calibration -------------------------------------------------------------
@@ -731,8 +729,8 @@ def test_decide_without_a_tag_and_with_default_models():
 
 def test_self_calibrate_runs_on_the_small_map(index):
     calls: list[float] = []
-    sampling = localizer.CalibrationSampling(samples=6, sequences=5)
-    result = localizer.self_calibrate(index, chain, sampling=sampling, progress=calls.append)
+    sampling = CalibrationSampling(samples=6, sequences=5)
+    result = self_calibrate(index, chain, sampling=sampling, progress=calls.append)
     assert isinstance(result, dict)
     assert result["samples"] <= 2 * 6
     assert set(result) <= {"samples", "sampling", "answered", "right", "verified", "unverified", "look_alikes"}
@@ -741,8 +739,8 @@ def test_self_calibrate_runs_on_the_small_map(index):
         "sequences": 5,
         "seed": 0,
         "neighbour_frames": 0,
-        "unseen_share": localizer.CalibrationSampling().unseen_share,
-        "walk_probes": localizer.CalibrationSampling().walk_probes,
+        "unseen_share": CalibrationSampling().unseen_share,
+        "walk_probes": CalibrationSampling().walk_probes,
     }
     for kind in ("verified", "unverified"):
         if kind in result:
@@ -751,18 +749,18 @@ def test_self_calibrate_runs_on_the_small_map(index):
 
 
 def test_self_calibrate_hands_out_the_samples_it_fitted(index):
-    sampling = localizer.CalibrationSampling(samples=24, sequences=5)
+    sampling = CalibrationSampling(samples=24, sequences=5)
     kept: dict = {}
-    result = localizer.self_calibrate(index, chain, sampling=sampling, samples_out=kept)
+    result = self_calibrate(index, chain, sampling=sampling, samples_out=kept)
     assert set(kept) == {"verified", "unverified"}
     assert len(kept["verified"]) + len(kept["unverified"]) == result["samples"] > 0
     for evidence, tag, right in kept["verified"] + kept["unverified"]:
         assert isinstance(evidence, confidence.Evidence) and tag in index.tags and isinstance(right, bool)
     # The same draw without the sink fits the same models, and the samples are what they were
     # fitted on (this small map has too few for a model, so both kinds fall back to the default).
-    assert localizer.self_calibrate(index, chain, sampling=sampling) == result
+    assert self_calibrate(index, chain, sampling=sampling) == result
     for kind in ("verified", "unverified"):
-        refitted = localizer.fit_with_reliability(kept[kind])
+        refitted = fit_with_reliability(kept[kind])
         assert refitted == result.get(kind, {})
         assert result["answered"][kind] == len(kept[kind])
         assert result["right"][kind] == sum(right for _, _, right in kept[kind])
@@ -774,12 +772,12 @@ def test_a_map_with_one_image_of_each_place_has_no_right_self_calibration_answer
     answer can be right (the same map with its real places gets some right)."""
     import dataclasses
 
-    sampling = localizer.CalibrationSampling(samples=24, sequences=0)
+    sampling = CalibrationSampling(samples=24, sequences=0)
     alone = dataclasses.replace(index, tags=[f"place-{r}" for r in range(index.size)])
-    result = localizer.self_calibrate(alone, chain, sampling=sampling)
+    result = self_calibrate(alone, chain, sampling=sampling)
     assert result["answered"]["verified"] == index.size
     assert result["right"] == {"verified": 0, "unverified": 0}
-    assert localizer.self_calibrate(index, chain, sampling=sampling)["right"]["verified"] > 0
+    assert self_calibrate(index, chain, sampling=sampling)["right"]["verified"] > 0
     assert "verified" not in result and "unverified" not in result
 
 
@@ -794,12 +792,12 @@ def test_fit_with_reliability_appends_extra_features():
             top_similarity=float(rng.random()),
         )
         samples.append((evidence, f"place-{i % 3}", bool(rng.random() < 0.5)))
-    plain = localizer.fit_with_reliability(samples)
+    plain = fit_with_reliability(samples)
     assert len(plain["weights"]) == len(confidence.FEATURE_NAMES)
     # An extra feature that tells the answers apart (here the label itself) takes the
     # largest weight; the plain features are noise here.
     label_of = {id(evidence): right for evidence, _, right in samples}
-    extended = localizer.fit_with_reliability(samples, extra_features=lambda e, tag: [float(label_of[id(e)])])
+    extended = fit_with_reliability(samples, extra_features=lambda e, tag: [float(label_of[id(e)])])
     assert len(extended["weights"]) == len(confidence.FEATURE_NAMES) + 1
     assert abs(extended["weights"][-1]) == max(abs(w) for w in extended["weights"]) > 0
     assert extended["place_reliability"] == plain["place_reliability"]
@@ -807,7 +805,7 @@ def test_fit_with_reliability_appends_extra_features():
 
 def test_self_calibrate_with_walks_and_tiny_maps(index):
     # Too small to draw from: no model, and no answers on record (the building says to map more).
-    tiny = localizer.self_calibrate(_tiny(index, 3), None)
+    tiny = self_calibrate(_tiny(index, 3), None)
     assert (tiny["samples"], tiny["answered"], tiny["right"]) == (
         0,
         {"verified": 0, "unverified": 0},
@@ -817,7 +815,7 @@ def test_self_calibrate_with_walks_and_tiny_maps(index):
     walked = _tiny(index, index.size)
     walked.walks = [f"walk-{t}" for t in walked.tags]
     walked.orders = [r % VIEWS_PER_PLACE for r in range(walked.size)]
-    result = localizer.self_calibrate(walked, chain, sampling=localizer.CalibrationSampling(samples=4, sequences=3))
+    result = self_calibrate(walked, chain, sampling=CalibrationSampling(samples=4, sequences=3))
     assert isinstance(result, dict) and "samples" in result
 
 
@@ -837,7 +835,7 @@ def test_decide_falls_back_to_the_default_for_a_calibration_of_other_features():
     """An index calibrated by an older release (7 features) must still answer."""
     stale = {"verified": {"mean": [0.0] * 7, "scale": [1.0] * 7, "weights": [1.0] * 7, "bias": 0.0}}
     evidence = confidence.Evidence(best_inliers=80, second_inliers=5, vote_share=1.0, top_similarity=0.3)
-    status, p = localizer.decide(evidence, True, True, stale, 12, 0.7, 0.1, tag="a")
+    status, p = decide(evidence, True, True, stale, 12, 0.7, 0.1, tag="a")
     expected = confidence.predict(confidence.DEFAULT_CALIBRATION["verified"], confidence.feature_vector(evidence))[0]
     assert p == pytest.approx(expected)
     assert status in {"localized", "uncertain"}
@@ -859,7 +857,7 @@ def _rarest_word(index: MapIndex) -> int:
     )
 
 
-def test_excluded_rows_do_not_shorten_the_ranking(index: MapIndex, place2: localizer.QueryFeatures) -> None:
+def test_excluded_rows_do_not_shorten_the_ranking(index: MapIndex, place2: ranking.QueryFeatures) -> None:
     """Self-calibration hides the asked image and its neighbours: the ranking must still
     hold ``top_k`` images, the best of those not hidden (here the 3rd to 5th best)."""
     scores = index.inverted.score(place2.vector)
@@ -870,7 +868,7 @@ def test_excluded_rows_do_not_shorten_the_ranking(index: MapIndex, place2: local
 
 
 def test_images_sharing_no_word_with_the_query_are_not_candidates(
-    index: MapIndex, place2: localizer.QueryFeatures
+    index: MapIndex, place2: ranking.QueryFeatures
 ) -> None:
     """A query of one visual word: only the images holding that word score above 0, and
     only they may be ranked (a 0 score is no evidence, and each candidate costs a homography)."""
@@ -883,7 +881,7 @@ def test_images_sharing_no_word_with_the_query_are_not_candidates(
     assert all(m.similarity > 0 for m in result.matches)
 
 
-def test_an_image_with_exactly_min_inliers_passes(index: MapIndex, place2: localizer.QueryFeatures) -> None:
+def test_an_image_with_exactly_min_inliers_passes(index: MapIndex, place2: ranking.QueryFeatures) -> None:
     """``min_inliers`` is the least an image needs, as in ``decide`` (12 inliers pass 12)."""
     loose = localizer.localize_view(
         index, place2, ("homography",), LocalizerConfig(min_inliers=1, early_exit_inliers=0)
@@ -896,7 +894,7 @@ def test_an_image_with_exactly_min_inliers_passes(index: MapIndex, place2: local
     assert strict.tests["homography"]["kept"] == sum(1 for m in loose.matches if m.inliers >= weakest)
 
 
-def test_place_scores_are_each_places_best_image(index: MapIndex, place2: localizer.QueryFeatures) -> None:
+def test_place_scores_are_each_places_best_image(index: MapIndex, place2: ranking.QueryFeatures) -> None:
     """The candidates and the sequence test read a place's best image, not a sum that
     would favour a place with many weak look-alike images."""
     config = LocalizerConfig(min_inliers=1, early_exit_inliers=0)
@@ -910,7 +908,7 @@ def test_place_scores_are_each_places_best_image(index: MapIndex, place2: locali
 
 
 def test_majority_vote_counts_the_top_vote_top_and_breaks_ties_by_similarity(
-    index: MapIndex, place2: localizer.QueryFeatures
+    index: MapIndex, place2: ranking.QueryFeatures
 ) -> None:
     """Ranking only (the thesis's baseline), on relabelled copies of the map."""
     order = [int(r) for r in np.argsort(-index.inverted.score(place2.vector), kind="stable")]
@@ -926,7 +924,7 @@ def test_majority_vote_counts_the_top_vote_top_and_breaks_ties_by_similarity(
 
 
 def test_the_graph_test_without_homography_answers_the_vote_winner(
-    index: MapIndex, place2: localizer.QueryFeatures
+    index: MapIndex, place2: ranking.QueryFeatures
 ) -> None:
     """With no verified image there is no "best verified image": ``best_image`` answers
     the vote winner (here Y's many images against X's single best-ranked one)."""
@@ -937,7 +935,7 @@ def test_the_graph_test_without_homography_answers_the_vote_winner(
     assert result.tag == result.tests["graph"]["winner"] == "Y"
 
 
-def test_the_graph_test_keeps_the_winner_whatever_its_share(index: MapIndex, place2: localizer.QueryFeatures) -> None:
+def test_the_graph_test_keeps_the_winner_whatever_its_share(index: MapIndex, place2: ranking.QueryFeatures) -> None:
     """A ``graph_min_share`` no place reaches must not reject every place (and then fail)."""
     result = localizer.localize_view(index, place2, ("graph",), LocalizerConfig(graph_min_share=0.99))
     assert result.tag == "place-2"
@@ -953,12 +951,12 @@ def test_the_graph_test_keeps_a_place_at_exactly_the_minimum_share() -> None:
     assert config.graph_min_share == 0.1
     for b_votes, kept, kept_rows in ((1.0, ["A", "B"], [0, 1, 2]), (0.999, ["A"], [0, 1])):
         report: dict[str, dict] = {}
-        supported, rows = localizer._graph_test(rows_by_tag, {"A": 9.0, "B": b_votes}, [0, 1, 2], config, None, report)
+        supported, rows = graph_test.graph_test(rows_by_tag, {"A": 9.0, "B": b_votes}, [0, 1, 2], config, None, report)
         assert report["graph"]["kept_tags"] == kept == sorted(supported)
         assert rows == kept_rows
 
 
-def test_early_exit_at_exactly_its_threshold(index: MapIndex, place2: localizer.QueryFeatures) -> None:
+def test_early_exit_at_exactly_its_threshold(index: MapIndex, place2: ranking.QueryFeatures) -> None:
     """``early_exit_inliers`` or more ends the test (the README's "40 or more")."""
     top2 = [int(r) for r in np.argsort(-index.inverted.score(place2.vector), kind="stable")[:2]]
     full = localizer.localize_view(index, place2, ("homography",), VERIFY_ALL)
@@ -971,7 +969,7 @@ def test_early_exit_at_exactly_its_threshold(index: MapIndex, place2: localizer.
 
 
 def test_no_early_exit_when_the_first_batch_is_everything_verified(
-    index: MapIndex, place2: localizer.QueryFeatures
+    index: MapIndex, place2: ranking.QueryFeatures
 ) -> None:
     """With ``verify_top_n`` no more than ``early_exit_top`` nothing is left to skip: it is
     not an early exit, and query expansion still runs (``WAYFINDER_VERIFY_TOP_N=2``, say)."""
@@ -1001,10 +999,10 @@ def test_decide_reads_the_answered_places_reliability() -> None:
     calibration did not see (added later) gets the overall success rate."""
     evidence = confidence.Evidence(best_inliers=100)  # its own place_reliability (0.5) is replaced
     for tag, reliability in (("lobby", 0.9), ("atrium", 0.25)):
-        p = localizer.decide(evidence, True, True, RELIABILITY_CALIBRATION, 12, 0.7, 0.1, tag=tag)[1]
+        p = decide(evidence, True, True, RELIABILITY_CALIBRATION, 12, 0.7, 0.1, tag=tag)[1]
         assert p == pytest.approx(_sigmoid(4 * reliability - 2), rel=1e-12), tag
     # The default model has no reliabilities: the evidence is read as it is.
-    assert localizer.decide(evidence, True, True, {}, 12, 0.7, 0.1, tag="lobby")[1] == pytest.approx(
+    assert decide(evidence, True, True, {}, 12, 0.7, 0.1, tag="lobby")[1] == pytest.approx(
         confidence.predict(confidence.DEFAULT_CALIBRATION["verified"], confidence.feature_vector(evidence))[0]
     )
 
@@ -1012,7 +1010,7 @@ def test_decide_reads_the_answered_places_reliability() -> None:
 def test_decide_at_exactly_not_found_below_is_not_not_found() -> None:
     """``not_found`` is for confidences *under* ``not_found_below``."""
     evidence = confidence.Evidence(top_similarity=0.5)  # p = 0.5 exactly
-    assert localizer.decide(evidence, False, True, CALIBRATION, 12, 0.7, 0.5)[0] == "uncertain"
+    assert decide(evidence, False, True, CALIBRATION, 12, 0.7, 0.5)[0] == "uncertain"
 
 
 def test_fit_with_reliability_leaves_each_sample_out_of_its_own_reliability() -> None:
@@ -1025,7 +1023,7 @@ def test_fit_with_reliability_leaves_each_sample_out_of_its_own_reliability() ->
         for i in range(12):
             evidence = confidence.Evidence(best_inliers=float(rng.integers(12, 80)), vote_share=float(rng.random()))
             samples.append((evidence, tag, i < n_right))
-    model = localizer.fit_with_reliability(samples)
+    model = fit_with_reliability(samples)
     expected = np.array([10.5] * 9 + [11.5] * 3 + [4.5] * 3 + [5.5] * 9) / 16
     assert model["mean"][7] == pytest.approx(expected.mean(), rel=1e-12)
     assert model["scale"][7] == pytest.approx(expected.std(), rel=1e-12)
@@ -1037,10 +1035,10 @@ def test_fit_with_reliability_leaves_each_sample_out_of_its_own_reliability() ->
 
 def test_neighbourhood_hides_walk_neighbours_within_the_frames(index: MapIndex) -> None:
     walked = dataclasses.replace(index, walks=["w"] * index.size, orders=list(range(index.size)))
-    assert localizer._neighbourhood(walked, 5, 0) == {5}
-    assert localizer._neighbourhood(walked, 5, 1) == {4, 5, 6}
-    assert localizer._neighbourhood(walked, 5, 2) == {3, 4, 5, 6, 7}
-    assert localizer._neighbourhood(walked, 5, None) == set(range(index.size))
+    assert neighbourhood(walked, 5, 0) == {5}
+    assert neighbourhood(walked, 5, 1) == {4, 5, 6}
+    assert neighbourhood(walked, 5, 2) == {3, 4, 5, 6, 7}
+    assert neighbourhood(walked, 5, None) == set(range(index.size))
 
 
 def test_self_calibration_unseen_share_hides_whole_walks(index: MapIndex) -> None:
@@ -1051,14 +1049,14 @@ def test_self_calibration_unseen_share_hides_whole_walks(index: MapIndex) -> Non
     )
 
     def right(share: float) -> int:
-        sampling = localizer.CalibrationSampling(samples=4, sequences=0, unseen_share=share, walk_probes=0)
-        return localizer.self_calibrate(walked, chain, sampling=sampling)["right"]["verified"]
+        sampling = CalibrationSampling(samples=4, sequences=0, unseen_share=share, walk_probes=0)
+        return self_calibrate(walked, chain, sampling=sampling)["right"]["verified"]
 
     assert right(1.0) == 0
     assert right(0.0) > 0
 
 
-def test_a_photo_sharing_no_word_with_the_map_answers_nothing(index: MapIndex, place2: localizer.QueryFeatures) -> None:
+def test_a_photo_sharing_no_word_with_the_map_answers_nothing(index: MapIndex, place2: ranking.QueryFeatures) -> None:
     """A blank photo (no keypoints, an empty vector): no candidate, so no answer, and each
     test says why it did not run instead of failing on an empty vote."""
     blank = dataclasses.replace(place2, vector=bow.SparseVector.empty())
@@ -1069,7 +1067,7 @@ def test_a_photo_sharing_no_word_with_the_map_answers_nothing(index: MapIndex, p
         assert result.tests["graph"] == {"skipped": "no verified image to vote"}
 
 
-def test_average_expansion_adds_at_most_expansion_extra(index: MapIndex, place2: localizer.QueryFeatures) -> None:
+def test_average_expansion_adds_at_most_expansion_extra(index: MapIndex, place2: ranking.QueryFeatures) -> None:
     """A query of one word ranks only the few images holding it; the expanded query (the
     mean with those images) reaches others, of which ``expansion_extra`` join, no more."""
     word = _rarest_word(index)
@@ -1083,9 +1081,7 @@ def test_average_expansion_adds_at_most_expansion_extra(index: MapIndex, place2:
     assert len(capped.matches) == len(unlimited.matches) - unlimited.tests["query_expansion"]["added"] + 1
 
 
-def test_verified_images_with_equal_inliers_go_by_similarity(
-    index: MapIndex, unrelated: localizer.QueryFeatures
-) -> None:
+def test_verified_images_with_equal_inliers_go_by_similarity(index: MapIndex, unrelated: ranking.QueryFeatures) -> None:
     """The first verified image names the place: of equal inliers, the more similar wins."""
     result = localizer.localize_view(
         index, unrelated, ("homography",), LocalizerConfig(min_inliers=1, early_exit_inliers=0)
@@ -1098,5 +1094,5 @@ def test_verified_images_with_equal_inliers_go_by_similarity(
 def test_self_calibration_draws_sequences_from_a_walk_of_eleven_frames(index: MapIndex) -> None:
     """A sequence is a frame and the frames 5 and 10 before it: 11 frames are enough."""
     walked = dataclasses.replace(index, walks=["long"] * 11 + ["short"], orders=list(range(11)) + [0])
-    sampling = localizer.CalibrationSampling(samples=0, sequences=2, walk_probes=0)
-    assert localizer.self_calibrate(walked, chain, sampling=sampling)["answered"]["verified"] == 2
+    sampling = CalibrationSampling(samples=0, sequences=2, walk_probes=0)
+    assert self_calibrate(walked, chain, sampling=sampling)["answered"]["verified"] == 2

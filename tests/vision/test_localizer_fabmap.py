@@ -8,7 +8,7 @@ import dataclasses
 import numpy as np
 import pytest
 
-from app.vision import localizer
+from app.vision import localizer, sequence, status
 from tests.vision.test_localizer import _query_features, query_of, small_map
 
 
@@ -66,14 +66,14 @@ def test_a_sequence_under_the_homography_test_follows_verified_places_only(index
     seen = localizer.localize_view(index, place2, tests, scorer="fabmap")
     blank = localizer.localize_view(index, unrelated, tests, scorer="fabmap")
     assert blank.place_scores == {}
-    combined = localizer.combine_sequence([blank, seen, blank], None)
+    combined = sequence.combine_sequence([blank, seen, blank], None)
     assert combined.view_tags == ["place-2"] * 3
 
 
 def test_an_unrelated_view_has_no_verified_place(index, unrelated):
     result = localizer.localize_view(index, unrelated, ("homography",), scorer="fabmap")
     assert result.tag is None and result.matches == [] and result.place_scores == {}
-    assert localizer.fabmap_decide(result.fabmap["probability"], result.tag is not None, 0.9) == ("not_found", 0.0)
+    assert status.fabmap_decide(result.fabmap["probability"], result.tag is not None, 0.9) == ("not_found", 0.0)
 
 
 @pytest.mark.parametrize(
@@ -86,7 +86,7 @@ def test_an_unrelated_view_has_no_verified_place(index, unrelated):
     ],
 )
 def test_fabmap_decide_by_hand(probability, has_tag, expected):
-    assert localizer.fabmap_decide(probability, has_tag, 0.9) == expected
+    assert status.fabmap_decide(probability, has_tag, 0.9) == expected
 
 
 def test_an_index_without_fabmap_refuses_the_scorer(index, place2):

@@ -8,7 +8,7 @@ import functools
 import numpy as np
 import pytest
 
-from app.vision import features, localizer, vocabulary
+from app.vision import features, localizer, ranking, vocabulary
 from app.vision.map_index import ImageEntry, MapIndex
 from tests.utils import scenes
 
@@ -59,7 +59,7 @@ def _assert_equivalent(incremental: MapIndex, reference: MapIndex) -> None:
         assert np.array_equal(incremental.descriptors[r], reference.descriptors[ref_row])
         assert np.array_equal(incremental.keypoints[r], reference.keypoints[ref_row])
     np.testing.assert_allclose(incremental.inverted.idf, reference.inverted.idf, rtol=1e-6)
-    word_lists = [localizer.encode(incremental, q.keypoints, q.descriptors).words for q in _queries()]
+    word_lists = [ranking.encode(incremental, q.keypoints, q.descriptors).words for q in _queries()]
     word_lists += [w for w in reference.words]
     for words in word_lists:
         got = incremental.inverted.score(incremental.inverted.vectorize(words))
@@ -80,8 +80,8 @@ def _assert_equivalent(incremental: MapIndex, reference: MapIndex) -> None:
         )
     # Localization answers the same: rank, verification and vote on identical arrays.
     for q in _queries():
-        a = localizer.localize_view(incremental, localizer.encode(incremental, q.keypoints, q.descriptors))
-        b = localizer.localize_view(reference, localizer.encode(reference, q.keypoints, q.descriptors))
+        a = localizer.localize_view(incremental, ranking.encode(incremental, q.keypoints, q.descriptors))
+        b = localizer.localize_view(reference, ranking.encode(reference, q.keypoints, q.descriptors))
         assert a.tag == b.tag and a.place_scores == pytest.approx(b.place_scores)
 
 
@@ -103,7 +103,7 @@ def test_adding_a_new_place_equals_a_rebuild_on_the_same_vocabulary(base):
     # The new place is found by the incremental index.
     q = _queries()[3]
     assert (
-        localizer.localize_view(incremental, localizer.encode(incremental, q.keypoints, q.descriptors)).tag == "place-3"
+        localizer.localize_view(incremental, ranking.encode(incremental, q.keypoints, q.descriptors)).tag == "place-3"
     )
 
 

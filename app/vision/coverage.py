@@ -26,7 +26,9 @@ from typing import Any
 
 import numpy as np
 
-from app.vision import localizer
+from app.vision.calibration import neighbourhood, stored_query
+from app.vision.graph_test import Adjacency
+from app.vision.localizer import LocalizerConfig, localize_view
 from app.vision.map_index import MapIndex
 
 __all__ = ["CoverageConfig", "Confusion", "PlaceCoverage", "CoverageReport", "place_coverage", "sample_rows"]
@@ -151,8 +153,8 @@ def _plural(n: int, word: str) -> str:
 
 def place_coverage(
     index: MapIndex,
-    adjacent: localizer.Adjacency | None = None,
-    localizer_config: localizer.LocalizerConfig = localizer.LocalizerConfig(),
+    adjacent: Adjacency | None = None,
+    localizer_config: LocalizerConfig = LocalizerConfig(),
     config: CoverageConfig = CoverageConfig(),
     all_tags: Iterable[str] = (),
     progress: Callable[[float], None] | None = None,
@@ -168,11 +170,11 @@ def place_coverage(
 
     def ask(job: tuple[str, int]) -> tuple[str, str | None, bool]:
         tag, row = job
-        hidden = localizer._neighbourhood(index, row, config.neighbour_frames)
+        hidden = neighbourhood(index, row, config.neighbour_frames)
         if all(r in hidden for r in rows_of[tag]):
             return tag, None, False  # nothing of this place left to find
-        query = localizer._stored_query(index, row)
-        result = localizer.localize_view(index, query, config.tests, localizer_config, adjacent, hidden)
+        query = stored_query(index, row)
+        result = localize_view(index, query, config.tests, localizer_config, adjacent, hidden)
         return tag, result.tag, True
 
     outcomes: dict[str, list[str | None]] = defaultdict(list)

@@ -1,0 +1,283 @@
+"""Self-calibration: the map's own images play queries, with themselves (and their walk
+neighbours, or their whole walk) hidden, to fit the confidence models (``self_calibrate``)
+and each place's look-alike inliers (``look_alike_inliers``). ``stored_query`` and
+``neighbourhood`` make such a self-query; the coverage report uses them too.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Iterable
+from dataclasses import asdict, dataclass, replace
+
+import numpy as np
+
+from app.vision import confidence
+from app.vision.graph_test import Adjacency
+from app.vision.localizer import LocalizerConfig, localize_view
+from app.vision.map_index import MapIndex
+from app.vision.ranking import QueryFeatures
+from app.vision.sequence import combine_sequence
+from app.vision.verify import unpack_codes
+
+__all__ = [
+    "CALIBRATION_TESTS",
+    "CalibrationSampling",
+    "UNRECORDED_CALIBRATION_SAMPLING",
+    "stored_query",
+    "neighbourhood",
+    "self_calibrate",
+    "walk_probes",
+    "look_alike_inliers",
+    "fit_with_reliability",
+]
+
+
+def stored_query(index: MapIndex, row: int) -> QueryFeatures:
+    """A mapped image as a query (self-calibration): its stored words and descriptors."""
+    words = index.words[row]
+    return QueryFeatures(
+        index.keypoints[row], words, unpack_codes(index.descriptors[row]), index.inverted.vectorize(words)
+    )
+
+
+def neighbourhood(index: MapIndex, row: int, frames: int | None) -> set[int]:
+    """Rows to hide when mapped image ``row`` plays a query: itself and its walk
+    neighbours within ``frames`` positions (the whole walk when ``frames`` is None)."""
+    walk, order = index.walks[row], index.orders[row]
+    if walk is None:
+        return {row}
+    hidden = set()
+    for r, (w, o) in enumerate(zip(index.walks, index.orders)):
+        if w != walk:
+            continue
+        if frames is None or o is None or order is None or abs(o - order) <= frames:
+            hidden.add(r)
+    hidden.add(row)
+    return hidden
+
+
+#: The tests a self-calibration sample and a look-alike probe are answered with.
+CALIBRATION_TESTS = ("homography", "query_expansion", "graph")
+
+
+@dataclass(frozen=True)
+class CalibrationSampling:
+    """How ``self_calibrate`` draws the map's own images as queries.
+
+    ``samples`` single images and ``sequences`` short walks, drawn with ``seed``. Each
+    sample hides itself and its walk neighbours within ``neighbour_frames`` (a new
+    photo of a mapped view); a share ``unseen_share`` hides its whole walk instead (a
+    view the map may not hold).
+
+    Until the status gained its inlier floor (``localized_min_inliers``) the defaults
+    were 300 samples, 100 sequences and a quarter unseen, to keep held-out walks'
+    confident wrong answers down; the floor does that now. ``bench/calibration_sampling.py``
+    on ie-tower-dev: a quarter unseen left the stride split's mid confidences too low
+    (ECE 0.070-0.086 over three seeds); 15 % with twice the samples gave 0.042-0.049,
+    with held-out walks still at most 2.1 % localized and wrong (README, "Confidence
+    calibration").
+
+    ``walk_probes``: the look-alike probes (``localized_floor``). Each walk is hidden in
+    turn and up to this many of its frames, evenly spaced, are asked of the rest of the
+    map; 0 skips them.
+    """
+
+    samples: int = 600
+    sequences: int = 200
+    seed: int = 0
+    neighbour_frames: int = 0
+    unseen_share: float = 0.15
+    walk_probes: int = 8
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+# What indexes trained before the sampling was recorded with them were fitted with.
+UNRECORDED_CALIBRATION_SAMPLING = CalibrationSampling(samples=300, sequences=100, unseen_share=0.25)
+
+
+def self_calibrate(
+    index: MapIndex,
+    adjacent: Adjacency | None,
+    config: LocalizerConfig = LocalizerConfig(),
+    sampling: CalibrationSampling = CalibrationSampling(),
+    progress: Callable[[float], None] | None = None,
+    samples_out: dict[str, list[tuple[confidence.Evidence, str, bool]]] | None = None,
+) -> dict:
+    """Fit the confidence models on the map itself.
+
+    Mapped images play queries with themselves (and their walk neighbours within
+    ``sampling.neighbour_frames``) hidden: a new photo of a mapped view. A share
+    ``sampling.unseen_share`` of them has its whole walk hidden instead: a view the
+    map may not contain, right only if another walk filmed the same place. Short
+    walks of three such images, five frames apart, calibrate sequences. Returns
+    ``{"verified": model, "unverified": model, "samples": n, "sampling": dict,
+    "answered": {kind: n}, "right": {kind: n}}``; a model is left out when there is too
+    little data (``confidence.fit``: fewer than ``MIN_FIT_SAMPLES`` answers, or all of them
+    right or all wrong), and the default is used instead. A map with one image of each
+    place has no right answer: the image asked is hidden, and its place with it.
+    With two walks or more and ``sampling.walk_probes``, ``"look_alikes"`` is
+    ``look_alike_inliers``'s answer. ``samples_out``, when given, receives the samples
+    each model was fitted on, as ``{"verified": [(evidence, answered tag, right)],
+    "unverified": [...]}``, for benches that refit them.
+    """
+    neighbour_frames, unseen_share = sampling.neighbour_frames, sampling.unseen_share
+    rng = np.random.default_rng(sampling.seed)
+    n = index.size
+    if n < 4:
+        # Too small to draw from: recorded as no answers, so the building says "map more
+        # images", not that an older release made its index.
+        nothing = {"verified": 0, "unverified": 0}
+        return {"samples": 0, "sampling": sampling.to_dict(), "answered": dict(nothing), "right": dict(nothing)}
+    rows = rng.choice(n, size=min(sampling.samples, n), replace=False)
+    by_walk: dict[str, list[tuple[int, int]]] = {}
+    for r, (w, o) in enumerate(zip(index.walks, index.orders)):
+        if w is not None and o is not None:
+            by_walk.setdefault(w, []).append((o, r))
+    order_lookup = {w: dict(items) for w, items in by_walk.items()}
+    verified_samples: list[tuple[confidence.Evidence, str, bool]] = []
+    plain_samples: list[tuple[confidence.Evidence, str, bool]] = []
+    probes = walk_probes(index, sampling.walk_probes)
+    total_work = len(rows) + sampling.sequences + sum(len(p) for _, p in probes)
+    for i, row in enumerate(rows):
+        row = int(row)
+        hide_walk = index.walks[row] is not None and rng.random() < unseen_share
+        hidden = neighbourhood(index, row, None if hide_walk else neighbour_frames)
+        query = stored_query(index, row)
+        truth = index.tags[row]
+        for tests, samples in ((CALIBRATION_TESTS, verified_samples), (("graph",), plain_samples)):
+            result = localize_view(index, query, tests, config, adjacent, hidden)
+            if result.tag is not None:
+                samples.append((result.evidence, result.tag, result.tag == truth))
+        if progress and i % 20 == 0:
+            progress(i / total_work)
+    walks_with_room = [w for w, items in by_walk.items() if len(items) >= 11]
+    for j in range(sampling.sequences if walks_with_room else 0):
+        walk = walks_with_room[int(rng.integers(len(walks_with_room)))]
+        items = sorted(by_walk[walk])
+        o, row = items[int(rng.integers(10, len(items)))]
+        views = [row] + [order_lookup[walk].get(o - 5 * k) for k in (1, 2)]
+        if any(v is None for v in views):
+            continue
+        hide_walk = rng.random() < unseen_share
+        hidden: set[int] = set()
+        for v in views:
+            hidden |= neighbourhood(index, int(v), None if hide_walk else neighbour_frames)
+        results = [
+            localize_view(index, stored_query(index, int(v)), CALIBRATION_TESTS, config, adjacent, hidden)
+            for v in views
+        ]
+        combined = combine_sequence(results, adjacent)
+        if combined.tag is not None:
+            verified_samples.append((combined.evidence, combined.tag, combined.tag == index.tags[row]))
+        if progress and j % 20 == 0:
+            progress((len(rows) + j) / total_work)
+    out: dict = {
+        "samples": len(verified_samples) + len(plain_samples),
+        "sampling": sampling.to_dict(),
+        "answered": {"verified": len(verified_samples), "unverified": len(plain_samples)},
+        "right": {
+            "verified": int(sum(ok for _, _, ok in verified_samples)),
+            "unverified": int(sum(ok for _, _, ok in plain_samples)),
+        },
+    }
+    if samples_out is not None:
+        samples_out.update(verified=verified_samples, unverified=plain_samples)
+    for kind, samples in (("verified", verified_samples), ("unverified", plain_samples)):
+        model = fit_with_reliability(samples)
+        if model:
+            out[kind] = model
+    if len(probes) >= 2:
+        done = len(rows) + sampling.sequences
+
+        def tick(k: int) -> None:
+            if progress and k % 20 == 0:
+                progress((done + k) / total_work)
+
+        out["look_alikes"] = look_alike_inliers(index, adjacent, config, probes, tick)
+    return out
+
+
+def walk_probes(index: MapIndex, per_walk: int) -> list[tuple[str, list[int]]]:
+    """``(walk, rows to ask)`` for every walk of the map: up to ``per_walk`` of its rows,
+    evenly spaced along the walk."""
+    if per_walk <= 0:
+        return []
+    by_walk: dict[str, list[int]] = {}
+    for r, walk in enumerate(index.walks):
+        if walk is not None:
+            by_walk.setdefault(walk, []).append(r)
+    probes = []
+    for walk, rows in by_walk.items():
+        rows.sort(key=lambda r: (index.orders[r] if index.orders[r] is not None else -1, r))
+        picks = sorted({rows[int(i)] for i in np.linspace(0, len(rows) - 1, min(per_walk, len(rows)))})
+        probes.append((walk, picks))
+    return probes
+
+
+def look_alike_inliers(
+    index: MapIndex,
+    adjacent: Adjacency | None,
+    config: LocalizerConfig,
+    probes: list[tuple[str, list[int]]],
+    tick: Callable[[int], None] | None = None,
+) -> dict[str, list[int]]:
+    """For each place of the map, the best inliers of every wrong answer that named it
+    while a probe's whole walk was hidden (homography, query expansion and the graph
+    test), sorted; places never named wrongly get an empty list.
+
+    A walk films places the rest of the map may not hold, and the identical wings of
+    other floors then answer for them. On ie-tower-dev's held-out walks, most confident
+    wrong answers named one such place (floor 9's hallway, for the hallways of other
+    floors), which the sampled self-localization had found reliable.
+    """
+    found: dict[str, list[int]] = {tag: [] for tag in index.tags}
+    k = 0
+    for _, rows in probes:
+        hidden = neighbourhood(index, rows[0], None)  # the probe's whole walk
+        for row in rows:
+            result = localize_view(index, stored_query(index, row), CALIBRATION_TESTS, config, adjacent, hidden)
+            if result.tag is not None and result.tag != index.tags[row]:
+                found[result.tag].append(int(result.evidence.best_inliers))
+            if tick:
+                tick(k)
+            k += 1
+    return {tag: sorted(counts) for tag, counts in found.items()}
+
+
+def fit_with_reliability(
+    samples: list[tuple[confidence.Evidence, str, bool]],
+    prior_weight: float = 5.0,
+    extra_features: Callable[[confidence.Evidence, str], Iterable[float]] | None = None,
+) -> dict:
+    """Fit the logistic model, with each place's reliability as a feature.
+
+    A place's reliability is its answers' success rate, shrunk toward the overall
+    rate by ``prior_weight`` pseudo-answers; each sample sees it computed without
+    itself (leave one out), so the feature cannot simply echo the label.
+    ``extra_features(evidence, tag)``, when given, appends features to each sample's
+    row: benches try features this way, and ``decide`` reads only models of
+    ``confidence.FEATURE_NAMES``.
+    """
+    if not samples:
+        return {}
+    overall = float(np.mean([ok for _, _, ok in samples]))
+    right: dict[str, int] = {}
+    seen: dict[str, int] = {}
+    for _, tag, ok in samples:
+        seen[tag] = seen.get(tag, 0) + 1
+        right[tag] = right.get(tag, 0) + int(ok)
+    features_rows = []
+    for evidence, tag, ok in samples:
+        loo = (right[tag] - int(ok) + prior_weight * overall) / (seen[tag] - 1 + prior_weight)
+        row = confidence.feature_vector(replace(evidence, place_reliability=loo))
+        if extra_features is not None:
+            row = np.concatenate([row, np.asarray(list(extra_features(evidence, tag)), np.float64)])
+        features_rows.append(row)
+    model = confidence.fit(np.array(features_rows), np.array([ok for _, _, ok in samples]))
+    if model:
+        model["place_reliability"] = {
+            tag: round((right[tag] + prior_weight * overall) / (seen[tag] + prior_weight), 4) for tag in seen
+        }
+    return model
