@@ -48,6 +48,11 @@ class ImageMatch(BaseModel):
     tag: str
     similarity: float = Field(description="tf-idf cosine similarity to the photo")
     inliers: int | None = Field(description="homography inliers; null when the image was not verified")
+    view: int = Field(
+        description="which photo of the request the image matched: 0 the current photo, 1.. the earlier ones, "
+        "as sent. The list holds the current photo's matches, so with the sequence test the answer (the place "
+        "on the best path through every photo) can differ from the place of these images"
+    )
 
 
 class AnswerEvidence(BaseModel):

@@ -428,6 +428,7 @@ def answer(
                 "tag": m.tag,
                 "similarity": round(m.similarity, 4),
                 "inliers": m.inliers,
+                "view": 0,  # the current photo's: a sequence's answer may lie elsewhere on its path
             }
             for m in current.matches[:10]
         ],

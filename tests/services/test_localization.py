@@ -18,6 +18,7 @@ from app.config import Settings
 from app.db import create_engine_from_settings, create_session_factory, migrate_to_head, session_scope
 from app.errors import Conflict, InvalidInput
 from app.navigation.graph import BuildingGraph
+from app.schemas.localization import ImageMatch
 from app.services import buildings, graph, images, training
 from app.services.localization import (
     MAX_VIEWS,
@@ -231,6 +232,16 @@ def test_a_fabmap_sequences_candidates_are_its_current_views_posteriors(trained:
     current = _localize(trained, views[:1], scorer="fabmap", threads=1)
     assert walked["candidates"] == current["candidates"]
     assert walked["candidates"][0]["tag"] == "b"
+
+
+def test_each_match_names_the_photo_it_belongs_to(trained: _Trained) -> None:
+    """A sequence's matches are its current photo's (view 0), whatever place the path answers."""
+    views = [scenes.view(trained.textures[t], seed=84 + i)[0] for i, t in enumerate("baa")]
+    walked = _localize(trained, views, threads=1)
+    alone = _localize(trained, views[:1], threads=1)
+    assert walked["matches"] and all(m["view"] == 0 for m in walked["matches"])
+    assert [m["image_id"] for m in walked["matches"]] == [m["image_id"] for m in alone["matches"]]
+    assert ImageMatch.model_fields["view"].description  # documented in /openapi.json
 
 
 def test_an_answer_lists_its_ten_best_matches_of_more(trained: _Trained) -> None:
