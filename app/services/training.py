@@ -20,10 +20,11 @@ reads it.
 
 from __future__ import annotations
 
+import logging
 import time
 from collections.abc import Iterable
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import asdict, dataclass, replace
+from dataclasses import asdict, dataclass, field, replace
 from typing import Any
 
 from sqlalchemy import func, select, update
@@ -33,6 +34,7 @@ from app.config import Settings
 from app.db import read_large_binary, session_scope
 from app.errors import Conflict, TooFewImages
 from app.models import Building, Image, ImageFeatures, MapIndexRecord, Node, Vocabulary, utcnow
+from app.navigation.graph import BuildingGraph
 from app.services.buildings import get_building, hold_building
 from app.services.images import describe_as, reanalyse, stale_feature_ids
 from app.services.jobs import JobContext, JobSpec, Progress
@@ -55,6 +57,8 @@ __all__ = [
     "NO_INDEX_TO_EXTEND",
 ]
 
+log = logging.getLogger(__name__)
+
 TRAIN = "train"
 MODES = ("full", "incremental")
 NO_INDEX_TO_EXTEND = "no trained index to extend; run a full training"
@@ -76,6 +80,8 @@ class TrainResult:
     images_removed: int = 0
     # Images whose features were extracted again first (made with other feature settings).
     images_reanalysed: int = 0
+    # What the training changed of what was asked, in words (a vocabulary_size reduced).
+    notes: list[str] = field(default_factory=list)
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -319,10 +325,55 @@ def train_building(
     Images whose features were made with other feature settings than this server's are
     analysed again first, from their stored originals (``images_reanalysed``).
     Progress: 0.05 loaded, 0.05-0.80 k-means, 0.80-0.95 word assignment, then save.
+    A ``vocabulary_size`` above the number of descriptors gets one word per descriptor,
+    which the progress message, the log and ``TrainResult.notes`` say.
     Raises ``NotFound``, ``TooFewImages``, or whatever the vision stages raise.
     """
     report = progress or (lambda fraction, message: None)
     started = time.perf_counter()
+    stale = _reanalyse_stale(session_factory, settings, building_id, report)
+    report(0.0, "loading features")
+    loaded = _load_for_training(session_factory, settings, building_id, report)
+    n_descriptors = sum(int(e.descriptors.shape[0]) for e in loaded.entries)
+    size = vocabulary_size or vocabulary.choose_size(n_descriptors)
+    config = vocabulary.VocabularyConfig(size=size)
+    notes = _vocabulary_notes(building_id, size, n_descriptors)
+    report(
+        0.05,
+        f"loaded {len(loaded.entries)} images, {n_descriptors} descriptors; vocabulary of {size} words"
+        + "".join(f"; {note}" for note in notes),
+    )
+    map_index = _build_index(loaded, config, settings, report)
+    _check_words_tell_images_apart(map_index)
+    # Before self-calibration: it localizes as serving will, and the order of verified
+    # images follows the grid.
+    _record_description(map_index, loaded.by_size, loaded.on_grid, len(loaded.other_way))
+    report(0.76, "calibrating confidence on the map's own images")
+    _calibrate(map_index, settings, loaded.graph, report)
+    report(0.96, "saving")
+    result, trained_at = _store_trained(
+        session_factory, building_id, loaded.entries, config, map_index, n_descriptors, len(stale), started, notes
+    )
+    return result, _serving(result, map_index, trained_at)
+
+
+def _serving(result: TrainResult, map_index: MapIndex, trained_at: Any) -> ServingIndex:
+    """The new index as a registry serves it, loaded now."""
+    return ServingIndex(
+        building_id=result.building_id,
+        version=result.version,
+        index_id=result.index_id,
+        map_index=map_index,
+        loaded_at=utcnow(),
+        trained_at=trained_at,
+    )
+
+
+def _reanalyse_stale(
+    session_factory: sessionmaker[Session], settings: Settings, building_id: int, report: Progress
+) -> list[int]:
+    """Check the building can train, then describe again the images whose features were made
+    with other feature settings than this server's (their ids are returned)."""
     with session_scope(session_factory) as session:
         get_building(session, building_id)
         check_trainable(session, settings, building_id)
@@ -330,7 +381,25 @@ def train_building(
     if stale:
         _store_serving_index_whole(session_factory, building_id)
     _reanalyse_in_batches(session_factory, settings, stale, report)
-    report(0.0, "loading features")
+    return stale
+
+
+@dataclass
+class _Loaded:
+    """A building's images ready to train on, all described one way (``on_grid``);
+    ``other_way``: the images described again for that, ``by_size`` as ``_grid_by_size``."""
+
+    entries: list[ImageEntry]
+    feature_config: dict[str, Any]
+    graph: BuildingGraph
+    by_size: dict[int, bool]
+    on_grid: bool
+    other_way: list[int]
+
+
+def _load_for_training(
+    session_factory: sessionmaker[Session], settings: Settings, building_id: int, report: Progress
+) -> _Loaded:
     with session_scope(session_factory) as session:
         check_trainable(session, settings, building_id)
         entries, feature_config = _load_entries(session, building_id)
@@ -346,33 +415,49 @@ def train_building(
             "as most of the map's images are",
         )
     entries = _described_again(session_factory, settings, entries, other_way, feature_config, on_grid)
-    n_descriptors = sum(int(e.descriptors.shape[0]) for e in entries)
-    size = vocabulary_size or vocabulary.choose_size(n_descriptors)
-    config = vocabulary.VocabularyConfig(size=size)
-    report(0.05, f"loaded {len(entries)} images, {n_descriptors} descriptors; vocabulary of {size} words")
+    return _Loaded(entries, feature_config, graph, by_size, on_grid, other_way)
+
+
+def _vocabulary_notes(building_id: int, size: int, n_descriptors: int) -> list[str]:
+    """What the job says about its vocabulary: k-means fits at most one word per
+    descriptor (``vocabulary.train``), so a larger size is reduced to their number."""
+    if size <= n_descriptors:
+        return []
+    note = (
+        f"vocabulary_size {size} reduced to {n_descriptors} words, one per descriptor: "
+        "the images hold no more descriptors to fit words to"
+    )
+    log.warning("building %s: %s", building_id, note)
+    return [note]
+
+
+def _build_index(
+    loaded: _Loaded, config: vocabulary.VocabularyConfig, settings: Settings, report: Progress
+) -> MapIndex:
+    """k-means, word assignment, the inverted file and FAB-MAP (progress 0.05-0.75)."""
 
     def on_stage(stage: str, fraction: float) -> None:
         if stage == "kmeans":
-            report(round(0.05 + 0.55 * fraction, 4), f"k-means ({size} words)")
+            report(round(0.05 + 0.55 * fraction, 4), f"k-means ({config.size} words)")
         elif stage == "assign":
             report(round(0.60 + 0.15 * fraction, 4), "assigning visual words")
         else:
             report(0.75, "building the inverted index")
 
     detector = FabMapConfig(p_z_given_e=settings.fabmap_p_z_given_e, p_z_given_not_e=settings.fabmap_p_z_given_not_e)
-    map_index = MapIndex.build(
-        entries,
+    return MapIndex.build(
+        loaded.entries,
         config,
         progress=on_stage,
-        extra_config={"features": feature_config},
+        extra_config={"features": loaded.feature_config},
         fabmap_config=detector,
         fabmap_places=settings.fabmap_places,
     )
-    _check_words_tell_images_apart(map_index)
-    # Before self-calibration: it localizes as serving will, and the order of verified
-    # images follows the grid.
-    _record_description(map_index, by_size, on_grid, len(other_way))
-    report(0.76, "calibrating confidence on the map's own images")
+
+
+def _calibrate(map_index: MapIndex, settings: Settings, graph: BuildingGraph, report: Progress) -> None:
+    """Self-calibration on the map's own images (progress 0.76-0.95), recorded with the
+    localizer configuration and the sampling it was made with."""
     localizer_cfg = localizer_config(settings)
     sampling = CalibrationSampling()
     map_index.calibration = self_calibrate(
@@ -385,7 +470,21 @@ def train_building(
     map_index.config["localizer"] = localizer_cfg.to_dict()
     map_index.config["calibration_sampling"] = sampling.to_dict()
     map_index.config["mode"] = "full"
-    report(0.96, "saving")
+
+
+def _store_trained(
+    session_factory: sessionmaker[Session],
+    building_id: int,
+    entries: list[ImageEntry],
+    config: vocabulary.VocabularyConfig,
+    map_index: MapIndex,
+    n_descriptors: int,
+    n_reanalysed: int,
+    started: float,
+    notes: list[str],
+) -> tuple[TrainResult, Any]:
+    """Store the vocabulary and the index as the building's serving version; returns the
+    result and the record's creation time. ``Conflict`` when images went meanwhile."""
     blob = map_index.to_bytes()
     with session_scope(session_factory) as session:
         # Held first: without it, on PostgreSQL, two trainings finishing at once both read
@@ -419,18 +518,11 @@ def train_building(
             vocabulary_size=int(map_index.quantizer.size),
             n_images=map_index.size,
             n_descriptors=n_descriptors,
-            images_reanalysed=len(stale),
+            images_reanalysed=n_reanalysed,
             seconds=round(time.perf_counter() - started, 3),
+            notes=notes,
         )
-        trained_at = record.created_at
-    return result, ServingIndex(
-        building_id=building_id,
-        version=result.version,
-        index_id=result.index_id,
-        map_index=map_index,
-        loaded_at=utcnow(),
-        trained_at=trained_at,
-    )
+        return result, record.created_at
 
 
 def _update_record(base: ServingIndex, base_config: dict[str, Any], stats: UpdateStats) -> dict[str, Any]:
@@ -541,14 +633,7 @@ def update_building(
             images_removed=int(map_index.config["update"]["images_removed"]),
         )
         trained_at = record.created_at
-    return result, ServingIndex(
-        building_id=building_id,
-        version=result.version,
-        index_id=result.index_id,
-        map_index=map_index,
-        loaded_at=utcnow(),
-        trained_at=trained_at,
-    )
+    return result, _serving(result, map_index, trained_at)
 
 
 def run_train_job(context: JobContext, spec: JobSpec, progress: Progress) -> dict[str, Any]:

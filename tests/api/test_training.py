@@ -49,6 +49,24 @@ def test_default_vocabulary_size_is_chosen(app_client, admin_headers):
     assert info.job["result"]["vocabulary_size"] > 0
 
 
+def test_a_vocabulary_larger_than_the_descriptors_is_reduced_and_the_job_says_so(app_client, admin_headers, caplog):
+    with caplog.at_level("WARNING", logger="app.services.training"):
+        _, info = build_trained(
+            app_client, admin_headers, name="Huge words", n_places=2, views_per_place=1, vocabulary_size=200_000
+        )
+    result = info.job["result"]
+    assert result["vocabulary_size"] == result["n_descriptors"] < 200_000
+    assert result["notes"] == [
+        f"vocabulary_size 200000 reduced to {result['n_descriptors']} words, one per descriptor: "
+        "the images hold no more descriptors to fit words to"
+    ]
+    assert any(result["notes"][0] in record.getMessage() for record in caplog.records)
+
+
+def test_a_vocabulary_the_descriptors_allow_has_no_note(trained_building):
+    assert trained_building[2].job["result"]["notes"] == []
+
+
 def test_too_few_images_is_409(app_client, admin_headers):
     building_id = app_client.post("/v1/buildings", json={"name": "Empty"}, headers=admin_headers).json()["id"]
     response = app_client.post(f"/v1/buildings/{building_id}/train", json={}, headers=admin_headers)
