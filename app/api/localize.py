@@ -59,10 +59,7 @@ def localize(
         # Which of the two is the current view would be a guess, and a wrong guess is a wrong answer.
         raise InvalidInput("send the photos either as 'images' (1 to 5 files) or one as 'image', not both")
     uploads = list(images or []) + ([image] if image is not None else [])
-    if not uploads:
-        raise InvalidInput("no image was sent; send 1 to 5 files as 'images' (or one as 'image')")
-    if len(uploads) > localization.MAX_VIEWS:
-        raise InvalidInput(f"{len(uploads)} images were sent; send at most {localization.MAX_VIEWS}")
+    localization.check_view_count(len(uploads))
     for upload in uploads:
         check_size(upload, settings.max_upload_bytes)
     with gate.admit() as threads:

@@ -42,6 +42,7 @@ __all__ = [
     "MAX_VIEWS",
     "View",
     "parse_tests",
+    "check_view_count",
     "load_graph",
     "GraphCache",
     "adjacency",
@@ -81,6 +82,15 @@ def parse_tests(raw: str | None, n_views: int) -> tuple[str, ...]:
     if n_views < 2:
         chosen.discard("sequence")
     return tuple(t for t in localizer.TESTS if t in chosen)
+
+
+def check_view_count(n_images: int) -> None:
+    """A localize request's shape: 1 to ``MAX_VIEWS`` photos, else a 422 that says so. The
+    route checks it before reading the uploads, ``localize`` for every other caller."""
+    if n_images == 0:
+        raise InvalidInput("no image was sent; send 1 to 5 files as 'images' (or one as 'image')")
+    if n_images > MAX_VIEWS:
+        raise InvalidInput(f"{n_images} images were sent; send at most {MAX_VIEWS}")
 
 
 def load_graph(session: Session, building_id: int) -> BuildingGraph:
@@ -273,10 +283,7 @@ def localize(
     the route passes its share from the admission gate). ``graphs``: the server's kept
     graphs."""
     started = time.perf_counter()
-    if not images:
-        raise InvalidInput("no image was sent; send 1 to 5 files as 'images' (or one as 'image')")
-    if len(images) > MAX_VIEWS:
-        raise InvalidInput(f"{len(images)} images were sent; send at most {MAX_VIEWS}")
+    check_view_count(len(images))
     if scorer not in SCORERS:
         raise InvalidInput(f"unknown scorer {scorer!r}; choose from {', '.join(SCORERS)}")
     chosen = parse_tests(tests, len(images))
@@ -371,57 +378,128 @@ def answer(
         if localized is not None
         else _localize_views(index, views, _view_tests(chosen), config, adjacent, scorer, threads)
     )
-    current = results[0]
+    timings = _stage_timings(views, results)
+    place = _place_of(results, chosen, adjacent, scorer, timings)
+    status, confidence = _status(settings, config, index, graph, results, place, scorer)
+    body = _answer_body(serving, graph, views, results[0], place, status, confidence, chosen, scorer)
+    unreachable = _add_route(body, graph, place.tag if status == "localized" else None, target)
+    timings["answer"] = (time.perf_counter() - started) * 1000
+    body["timings_ms"] = {k: round(v, 2) for k, v in timings.items()}
+    if unreachable is not None:
+        # The contract's 422 for a destination that cannot be reached from here. It still
+        # carries the answer: where the user is, which is what the photo was sent for.
+        raise InvalidInput(unreachable.detail, extra={**unreachable.extra, "localization": body}) from unreachable
+    return body
+
+
+def _stage_timings(views: list[View], results: list[localizer.ViewResult]) -> dict[str, float]:
+    """Milliseconds per stage. Each stage sums its time over the views; a sequence's views
+    run in parallel, so the stages can add up to more than the total."""
     timings: dict[str, float] = {
         "decode": sum(v.decode_ms for v in views),
         "features": sum(v.features_ms for v in views),
     }
-    # Each stage sums its time over the views; a sequence's views run in parallel, so the
-    # stages can add up to more than the total.
     for result in results:
         for stage, ms in result.timings_ms.items():
             timings[stage] = timings.get(stage, 0.0) + ms
+    return timings
 
-    tag, evidence, place_scores = current.tag, current.evidence, current.place_scores
-    test_report: dict[str, Any] = dict(current.tests)
+
+@dataclass
+class _Place:
+    """The answer's place and what it rests on: the current view's, or the sequence test's
+    (``combined``; ``path``: the place of each view, current first). ``tests``: the report
+    per test."""
+
+    tag: str | None
+    evidence: Evidence
+    place_scores: dict[str, float]
+    path: list[str | None]
+    tests: dict[str, Any]
+    combined: bool = False
+
+
+def _place_of(
+    results: list[localizer.ViewResult],
+    chosen: tuple[str, ...],
+    adjacent: graph_test.Adjacency,
+    scorer: str,
+    timings: dict[str, float],
+) -> _Place:
+    """The current view's place, or with the sequence test and several views, the place of
+    the best path through them (its time goes into ``timings``)."""
+    current = results[0]
     view_tags: list[str | None] = [r.tag for r in results]
-    path: list[str | None] = view_tags
-    if "sequence" in chosen and len(results) > 1:
-        clock = time.perf_counter()
-        combined = combine_sequence(results, adjacent)
-        timings["sequence"] = (time.perf_counter() - clock) * 1000
-        test_report["sequence"] = {
-            "views": len(results),
-            "view_tags": view_tags,
-            "path": combined.view_tags,
-            "agreeing_views": combined.agreeing_views,
-            "changed_answer": combined.tag != current.tag,
-        }
-        tag, evidence, path = combined.tag, combined.evidence, combined.view_tags
-        if scorer != "fabmap":  # FAB-MAP's scores are posteriors per view; a path's sum is not one
-            place_scores = combined.tag_scores
+    place = _Place(current.tag, current.evidence, current.place_scores, view_tags, dict(current.tests))
+    if "sequence" not in chosen or len(results) < 2:
+        return place
+    clock = time.perf_counter()
+    combined = combine_sequence(results, adjacent)
+    timings["sequence"] = (time.perf_counter() - clock) * 1000
+    place.tests["sequence"] = {
+        "views": len(results),
+        "view_tags": view_tags,
+        "path": combined.view_tags,
+        "agreeing_views": combined.agreeing_views,
+        "changed_answer": combined.tag != current.tag,
+    }
+    place.tag, place.evidence, place.path = combined.tag, combined.evidence, combined.view_tags
+    place.combined = True
+    if scorer != "fabmap":  # FAB-MAP's scores are posteriors per view; a path's sum is not one
+        place.place_scores = combined.tag_scores
+    return place
 
+
+def _status(
+    settings: Settings,
+    config: localizer.LocalizerConfig,
+    index: MapIndex,
+    graph: BuildingGraph,
+    results: list[localizer.ViewResult],
+    place: _Place,
+    scorer: str,
+) -> tuple[str, float]:
+    """(status, confidence) of ``place``: FAB-MAP's rule for its scorer, else ``decide``."""
+    tag, current = place.tag, results[0]
     if scorer == "fabmap":
         # A sequence's probability: the mean posterior of each view at its place on the path.
         # Without the sequence test the answer is the current view's alone, and so is its
         # probability: the other photos neither lower nor raise it.
-        if "sequence" in chosen and len(results) > 1:
-            probability = sum(r.place_scores.get(t, 0.0) for r, t in zip(results, path, strict=True)) / len(results)
+        if place.combined:
+            probability = sum(r.place_scores.get(t, 0.0) for r, t in zip(results, place.path, strict=True)) / len(
+                results
+            )
         else:
             probability = current.place_scores.get(tag, 0.0) if tag is not None else 0.0
         status, confidence = status_rule.fabmap_decide(probability, tag is not None, settings.fabmap_threshold)
     else:
-        status, confidence = decide(settings, config, evidence, current.verified, tag, index.calibration)
+        status, confidence = decide(settings, config, place.evidence, current.verified, tag, index.calibration)
     if tag is not None and tag not in graph:
         # A place removed from the graph after its images were deleted: the index still
         # matches them until the next training, but there is no such place to be at (its
         # name would have been spoken as the bare tag). No place is named, so none is right.
-        status, confidence = "not_found", 0.0
-    body: dict[str, Any] = {
+        return "not_found", 0.0
+    return status, confidence
+
+
+def _answer_body(
+    serving: ServingIndex,
+    graph: BuildingGraph,
+    views: list[View],
+    current: localizer.ViewResult,
+    place: _Place,
+    status: str,
+    confidence: float,
+    chosen: tuple[str, ...],
+    scorer: str,
+) -> dict[str, Any]:
+    """The response body, without its route and timings."""
+    index, evidence = serving.map_index, place.evidence
+    return {
         "status": status,
-        **(_place(graph, tag) if status != "not_found" else {"tag": None, "name": None, "floor": None}),
+        **(_place(graph, place.tag) if status != "not_found" else {"tag": None, "name": None, "floor": None}),
         "confidence": round(confidence, 4),
-        "candidates": _candidates(graph, place_scores, tag),
+        "candidates": _candidates(graph, place.place_scores, place.tag),
         "matches": [
             {
                 "image_id": int(index.image_ids[m.row]),
@@ -434,7 +512,7 @@ def answer(
         ],
         "scorer": scorer,
         # FAB-MAP ranks places itself: query expansion and the graph vote do not run with it.
-        "tests": {"applied": [t for t in chosen if scorer != "fabmap" or t in localizer.FABMAP_TESTS], **test_report},
+        "tests": {"applied": [t for t in chosen if scorer != "fabmap" or t in localizer.FABMAP_TESTS], **place.tests},
         "evidence": {
             "best_inliers": round(float(evidence.best_inliers), 2),
             "second_inliers": round(float(evidence.second_inliers), 2),
@@ -445,19 +523,18 @@ def answer(
         "keypoints": [v.keypoints for v in views],
         **_photo_report(views[0].photo, status),
     }
-    unreachable: InvalidInput | None = None
-    if target is not None and status == "localized" and tag is not None:  # a tag of the graph, as above
-        try:
-            body["route"] = route_body(graph, shortest_route(graph, tag, target))
-        except InvalidInput as exc:  # the two places are not connected
-            unreachable = exc
-    timings["answer"] = (time.perf_counter() - started) * 1000
-    body["timings_ms"] = {k: round(v, 2) for k, v in timings.items()}
-    if unreachable is not None:
-        # The contract's 422 for a destination that cannot be reached from here. It still
-        # carries the answer: where the user is, which is what the photo was sent for.
-        raise InvalidInput(unreachable.detail, extra={**unreachable.extra, "localization": body}) from unreachable
-    return body
+
+
+def _add_route(body: dict[str, Any], graph: BuildingGraph, at: str | None, target: str | None) -> InvalidInput | None:
+    """Add the route from ``at`` (a localized answer's place) to ``target`` to ``body``;
+    returns the 422 to raise when the two places are not connected."""
+    if target is None or at is None:
+        return None
+    try:
+        body["route"] = route_body(graph, shortest_route(graph, at, target))
+    except InvalidInput as exc:
+        return exc
+    return None
 
 
 def _photo_report(photo: quality.PhotoQuality | None, status: str) -> dict[str, Any]:
