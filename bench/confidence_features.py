@@ -7,8 +7,9 @@ protocols (in process, default settings, the splits of ``wayfinder eval --sequen
 asks every question once with homography, query expansion and the graph test (alone, and
 with the sequence test over the question's up to 3 photos; ``calibration_sampling.ask_questions``),
 and keeps the self-calibration samples the verified model was fitted on
-(``app.vision.calibration.self_calibrate(samples_out=...)``, the training's own draw). It then refits
-that model with each variant's extra features and re-decides every verified answer:
+(``app.vision.calibration.calibration_samples``, the training's own draw). It then refits
+that model with each variant's extra features appended to ``reliability_features``' rows, and
+re-decides every verified answer:
 
 - ``none``: the fitted features only (it must give the map's own confidences; the bench
   stops if it does not);
@@ -107,12 +108,18 @@ def own_levels(samples: list) -> dict[str, dict]:
 
 def refit(samples: list, calibration: dict, settings, variant: str) -> dict:
     """The verified model refitted on ``samples`` with the variant's features appended."""
-    from app.vision.calibration import fit_with_reliability
+    from app.vision import confidence
+    from app.vision.calibration import reliability_features
 
-    return fit_with_reliability(
-        samples,
-        extra_features=lambda evidence, tag: extra_features(variant, evidence.best_inliers, tag, calibration, settings),
+    rows, reliability = reliability_features(samples)
+    extra = [extra_features(variant, evidence.best_inliers, tag, calibration, settings) for evidence, tag, _ in samples]
+    model = confidence.fit(
+        np.hstack([rows, np.asarray(extra, np.float64).reshape(len(samples), -1)]),
+        np.array([ok for _, _, ok in samples]),
     )
+    if model:
+        model["place_reliability"] = reliability
+    return model
 
 
 def confidence_of(model: dict, evidence, tag: str, calibration: dict, settings, variant: str) -> float:
@@ -133,7 +140,7 @@ def collect(protocol: str, graph_doc: dict, rows: list) -> dict:
     from app.evaluation.protocols import PROTOCOLS as SPLITS
     from app.evaluation.runner import InProcess
     from app.services.localization import _candidates, adjacency, localizer_config
-    from app.vision.calibration import CalibrationSampling, self_calibrate
+    from app.vision.calibration import CalibrationSampling, calibration_samples, fit_with_reliability
 
     split = SPLITS[protocol](rows, sequence=3)
     backend = InProcess(progress=False)
@@ -142,9 +149,8 @@ def collect(protocol: str, graph_doc: dict, rows: list) -> dict:
         index, graph = backend.serving.map_index, backend.graph
         config, adjacent = localizer_config(backend.settings), adjacency(graph)
         asked = ask_questions(backend, split, config, adjacent)
-        samples: dict = {}
-        calibration = self_calibrate(index, adjacent, config, CalibrationSampling(), samples_out=samples)
-        if calibration.get("verified") != index.calibration.get("verified"):
+        samples, _ = calibration_samples(index, adjacent, config, CalibrationSampling())
+        if fit_with_reliability(samples) != index.calibration.get("verified"):
             raise SystemExit(f"{protocol}: the refitted calibration differs from the training's")
         answers = {
             label: [
@@ -160,7 +166,7 @@ def collect(protocol: str, graph_doc: dict, rows: list) -> dict:
             ]
             for label, found in asked.items()
         }
-        return {"answers": answers, "samples": samples["verified"], "calibration": index.calibration}
+        return {"answers": answers, "samples": samples, "calibration": index.calibration}
     finally:
         backend.close()
 

@@ -6,7 +6,7 @@ and each place's look-alike inliers (``look_alike_inliers``). ``stored_query`` a
 
 from __future__ import annotations
 
-from collections.abc import Callable, Iterable
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, replace
 
 import numpy as np
@@ -25,10 +25,13 @@ __all__ = [
     "UNRECORDED_CALIBRATION_SAMPLING",
     "stored_query",
     "neighbourhood",
+    "Sample",
     "self_calibrate",
+    "calibration_samples",
     "walk_probes",
     "look_alike_inliers",
     "fit_with_reliability",
+    "reliability_features",
 ]
 
 
@@ -97,82 +100,43 @@ class CalibrationSampling:
 UNRECORDED_CALIBRATION_SAMPLING = CalibrationSampling(samples=300, sequences=100, unseen_share=0.25)
 
 
+#: One self-localization answer: its evidence, the tag it named, and whether that was right.
+Sample = tuple[confidence.Evidence, str, bool]
+
+
 def self_calibrate(
     index: MapIndex,
     adjacent: Adjacency | None,
     config: LocalizerConfig = LocalizerConfig(),
     sampling: CalibrationSampling = CalibrationSampling(),
     progress: Callable[[float], None] | None = None,
-    samples_out: dict[str, list[tuple[confidence.Evidence, str, bool]]] | None = None,
 ) -> dict:
     """Fit the confidence models on the map itself.
 
-    Mapped images play queries with themselves (and their walk neighbours within
-    ``sampling.neighbour_frames``) hidden: a new photo of a mapped view. A share
-    ``sampling.unseen_share`` of them has its whole walk hidden instead: a view the
-    map may not contain, right only if another walk filmed the same place. Short
-    walks of three such images, five frames apart, calibrate sequences. Returns
+    The map's images play queries as ``calibration_samples`` draws them. Returns
     ``{"verified": model, "unverified": model, "samples": n, "sampling": dict,
     "answered": {kind: n}, "right": {kind: n}}``; a model is left out when there is too
     little data (``confidence.fit``: fewer than ``MIN_FIT_SAMPLES`` answers, or all of them
     right or all wrong), and the default is used instead. A map with one image of each
     place has no right answer: the image asked is hidden, and its place with it.
     With two walks or more and ``sampling.walk_probes``, ``"look_alikes"`` is
-    ``look_alike_inliers``'s answer. ``samples_out``, when given, receives the samples
-    each model was fitted on, as ``{"verified": [(evidence, answered tag, right)],
-    "unverified": [...]}``, for benches that refit them.
+    ``look_alike_inliers``'s answer.
     """
-    neighbour_frames, unseen_share = sampling.neighbour_frames, sampling.unseen_share
-    rng = np.random.default_rng(sampling.seed)
     n = index.size
     if n < 4:
         # Too small to draw from: recorded as no answers, so the building says "map more
         # images", not that an older release made its index.
         nothing = {"verified": 0, "unverified": 0}
         return {"samples": 0, "sampling": sampling.to_dict(), "answered": dict(nothing), "right": dict(nothing)}
-    rows = rng.choice(n, size=min(sampling.samples, n), replace=False)
-    by_walk: dict[str, list[tuple[int, int]]] = {}
-    for r, (w, o) in enumerate(zip(index.walks, index.orders)):
-        if w is not None and o is not None:
-            by_walk.setdefault(w, []).append((o, r))
-    order_lookup = {w: dict(items) for w, items in by_walk.items()}
-    verified_samples: list[tuple[confidence.Evidence, str, bool]] = []
-    plain_samples: list[tuple[confidence.Evidence, str, bool]] = []
     probes = walk_probes(index, sampling.walk_probes)
-    total_work = len(rows) + sampling.sequences + sum(len(p) for _, p in probes)
-    for i, row in enumerate(rows):
-        row = int(row)
-        hide_walk = index.walks[row] is not None and rng.random() < unseen_share
-        hidden = neighbourhood(index, row, None if hide_walk else neighbour_frames)
-        query = stored_query(index, row)
-        truth = index.tags[row]
-        for tests, samples in ((CALIBRATION_TESTS, verified_samples), (("graph",), plain_samples)):
-            result = localize_view(index, query, tests, config, adjacent, hidden)
-            if result.tag is not None:
-                samples.append((result.evidence, result.tag, result.tag == truth))
-        if progress and i % 20 == 0:
-            progress(i / total_work)
-    walks_with_room = [w for w, items in by_walk.items() if len(items) >= 11]
-    for j in range(sampling.sequences if walks_with_room else 0):
-        walk = walks_with_room[int(rng.integers(len(walks_with_room)))]
-        items = sorted(by_walk[walk])
-        o, row = items[int(rng.integers(10, len(items)))]
-        views = [row] + [order_lookup[walk].get(o - 5 * k) for k in (1, 2)]
-        if any(v is None for v in views):
-            continue
-        hide_walk = rng.random() < unseen_share
-        hidden: set[int] = set()
-        for v in views:
-            hidden |= neighbourhood(index, int(v), None if hide_walk else neighbour_frames)
-        results = [
-            localize_view(index, stored_query(index, int(v)), CALIBRATION_TESTS, config, adjacent, hidden)
-            for v in views
-        ]
-        combined = combine_sequence(results, adjacent)
-        if combined.tag is not None:
-            verified_samples.append((combined.evidence, combined.tag, combined.tag == index.tags[row]))
-        if progress and j % 20 == 0:
-            progress((len(rows) + j) / total_work)
+    asked = min(sampling.samples, n)
+    total_work = asked + sampling.sequences + sum(len(p) for _, p in probes)
+
+    def done(units: int) -> None:
+        if progress:
+            progress(units / total_work)
+
+    verified_samples, plain_samples = calibration_samples(index, adjacent, config, sampling, done)
     out: dict = {
         "samples": len(verified_samples) + len(plain_samples),
         "sampling": sampling.to_dict(),
@@ -182,21 +146,106 @@ def self_calibrate(
             "unverified": int(sum(ok for _, _, ok in plain_samples)),
         },
     }
-    if samples_out is not None:
-        samples_out.update(verified=verified_samples, unverified=plain_samples)
     for kind, samples in (("verified", verified_samples), ("unverified", plain_samples)):
         model = fit_with_reliability(samples)
         if model:
             out[kind] = model
     if len(probes) >= 2:
-        done = len(rows) + sampling.sequences
+        first = asked + sampling.sequences
 
         def tick(k: int) -> None:
-            if progress and k % 20 == 0:
-                progress((done + k) / total_work)
+            if k % 20 == 0:
+                done(first + k)
 
         out["look_alikes"] = look_alike_inliers(index, adjacent, config, probes, tick)
     return out
+
+
+def calibration_samples(
+    index: MapIndex,
+    adjacent: Adjacency | None,
+    config: LocalizerConfig = LocalizerConfig(),
+    sampling: CalibrationSampling = CalibrationSampling(),
+    done: Callable[[int], None] | None = None,
+) -> tuple[list[Sample], list[Sample]]:
+    """The answers the confidence models are fitted on: ``(verified, unverified)``.
+
+    Mapped images play queries with themselves (and their walk neighbours within
+    ``sampling.neighbour_frames``) hidden: a new photo of a mapped view. A share
+    ``sampling.unseen_share`` of them has its whole walk hidden instead: a view the
+    map may not contain, right only if another walk filmed the same place. Each is asked
+    with the homography test (verified) and without it (unverified). Short walks of three
+    such images, five frames apart, calibrate sequences (verified). For a map of 4 images
+    or more; ``done(units)`` is told every 20 questions how many were asked.
+    """
+    rng = np.random.default_rng(sampling.seed)
+    rows = rng.choice(index.size, size=min(sampling.samples, index.size), replace=False)
+    verified_samples: list[Sample] = []
+    plain_samples: list[Sample] = []
+    for i, row in enumerate(rows):
+        row = int(row)
+        hidden = _hidden_for(index, [row], rng, index.walks[row] is not None, sampling)
+        query = stored_query(index, row)
+        truth = index.tags[row]
+        for tests, samples in ((CALIBRATION_TESTS, verified_samples), (("graph",), plain_samples)):
+            result = localize_view(index, query, tests, config, adjacent, hidden)
+            if result.tag is not None:
+                samples.append((result.evidence, result.tag, result.tag == truth))
+        if done and i % 20 == 0:
+            done(i)
+    verified_samples += _sequence_samples(index, adjacent, config, sampling, rng, len(rows), done)
+    return verified_samples, plain_samples
+
+
+def _hidden_for(
+    index: MapIndex, rows: list[int], rng: np.random.Generator, may_hide_walk: bool, sampling: CalibrationSampling
+) -> set[int]:
+    """The rows hidden while ``rows`` play queries: their whole walks for a share
+    ``sampling.unseen_share`` of the draws (one draw of ``rng`` when ``may_hide_walk``), else
+    their walk neighbours within ``sampling.neighbour_frames``."""
+    hide_walk = may_hide_walk and rng.random() < sampling.unseen_share
+    hidden: set[int] = set()
+    for row in rows:
+        hidden |= neighbourhood(index, row, None if hide_walk else sampling.neighbour_frames)
+    return hidden
+
+
+def _sequence_samples(
+    index: MapIndex,
+    adjacent: Adjacency | None,
+    config: LocalizerConfig,
+    sampling: CalibrationSampling,
+    rng: np.random.Generator,
+    before: int,
+    done: Callable[[int], None] | None,
+) -> list[Sample]:
+    """``sampling.sequences`` answers of three views five frames apart along a walk of 11
+    frames or more, combined by the sequence test. ``before``: the units done already."""
+    by_walk: dict[str, list[tuple[int, int]]] = {}
+    for r, (w, o) in enumerate(zip(index.walks, index.orders)):
+        if w is not None and o is not None:
+            by_walk.setdefault(w, []).append((o, r))
+    order_lookup = {w: dict(items) for w, items in by_walk.items()}
+    walks_with_room = [w for w, items in by_walk.items() if len(items) >= 11]
+    samples: list[Sample] = []
+    for j in range(sampling.sequences if walks_with_room else 0):
+        walk = walks_with_room[int(rng.integers(len(walks_with_room)))]
+        items = sorted(by_walk[walk])
+        o, row = items[int(rng.integers(10, len(items)))]
+        views = [row] + [order_lookup[walk].get(o - 5 * k) for k in (1, 2)]
+        if any(v is None for v in views):
+            continue
+        hidden = _hidden_for(index, [int(v) for v in views], rng, True, sampling)
+        results = [
+            localize_view(index, stored_query(index, int(v)), CALIBRATION_TESTS, config, adjacent, hidden)
+            for v in views
+        ]
+        combined = combine_sequence(results, adjacent)
+        if combined.tag is not None:
+            samples.append((combined.evidence, combined.tag, combined.tag == index.tags[row]))
+        if done and j % 20 == 0:
+            done(before + j)
+    return samples
 
 
 def walk_probes(index: MapIndex, per_walk: int) -> list[tuple[str, list[int]]]:
@@ -246,38 +295,35 @@ def look_alike_inliers(
     return {tag: sorted(counts) for tag, counts in found.items()}
 
 
-def fit_with_reliability(
-    samples: list[tuple[confidence.Evidence, str, bool]],
-    prior_weight: float = 5.0,
-    extra_features: Callable[[confidence.Evidence, str], Iterable[float]] | None = None,
-) -> dict:
-    """Fit the logistic model, with each place's reliability as a feature.
+def fit_with_reliability(samples: list[Sample], prior_weight: float = 5.0) -> dict:
+    """Fit the logistic model on ``reliability_features`` of ``samples``, with each place's
+    reliability over all its samples recorded as ``"place_reliability"``."""
+    if not samples:
+        return {}
+    rows, reliability = reliability_features(samples, prior_weight)
+    model = confidence.fit(rows, np.array([ok for _, _, ok in samples]))
+    if model:
+        model["place_reliability"] = reliability
+    return model
+
+
+def reliability_features(samples: list[Sample], prior_weight: float = 5.0) -> tuple[np.ndarray, dict[str, float]]:
+    """The (n, len(FEATURE_NAMES)) float64 feature rows of ``samples``, with each place's
+    reliability as a feature, and each place's reliability over all its samples.
 
     A place's reliability is its answers' success rate, shrunk toward the overall
     rate by ``prior_weight`` pseudo-answers; each sample sees it computed without
     itself (leave one out), so the feature cannot simply echo the label.
-    ``extra_features(evidence, tag)``, when given, appends features to each sample's
-    row: benches try features this way, and ``decide`` reads only models of
-    ``confidence.FEATURE_NAMES``.
     """
-    if not samples:
-        return {}
     overall = float(np.mean([ok for _, _, ok in samples]))
     right: dict[str, int] = {}
     seen: dict[str, int] = {}
     for _, tag, ok in samples:
         seen[tag] = seen.get(tag, 0) + 1
         right[tag] = right.get(tag, 0) + int(ok)
-    features_rows = []
+    rows = []
     for evidence, tag, ok in samples:
         loo = (right[tag] - int(ok) + prior_weight * overall) / (seen[tag] - 1 + prior_weight)
-        row = confidence.feature_vector(replace(evidence, place_reliability=loo))
-        if extra_features is not None:
-            row = np.concatenate([row, np.asarray(list(extra_features(evidence, tag)), np.float64)])
-        features_rows.append(row)
-    model = confidence.fit(np.array(features_rows), np.array([ok for _, _, ok in samples]))
-    if model:
-        model["place_reliability"] = {
-            tag: round((right[tag] + prior_weight * overall) / (seen[tag] + prior_weight), 4) for tag in seen
-        }
-    return model
+        rows.append(confidence.feature_vector(replace(evidence, place_reliability=loo)))
+    reliability = {tag: round((right[tag] + prior_weight * overall) / (seen[tag] + prior_weight), 4) for tag in seen}
+    return np.array(rows), reliability

@@ -17,9 +17,11 @@ import pytest
 from app.vision import bow, confidence, features, graph_test, localizer, ranking, sequence, vocabulary
 from app.vision.calibration import (
     CalibrationSampling,
+    calibration_samples,
     fit_with_reliability,
     look_alike_inliers,
     neighbourhood,
+    reliability_features,
     self_calibrate,
     walk_probes,
 )
@@ -748,16 +750,16 @@ def test_self_calibrate_runs_on_the_small_map(index):
     assert calls and all(0.0 <= c <= 1.0 for c in calls)
 
 
-def test_self_calibrate_hands_out_the_samples_it_fitted(index):
+def test_self_calibrate_fits_the_samples_calibration_samples_draws(index):
     sampling = CalibrationSampling(samples=24, sequences=5)
-    kept: dict = {}
-    result = self_calibrate(index, chain, sampling=sampling, samples_out=kept)
-    assert set(kept) == {"verified", "unverified"}
+    verified, unverified = calibration_samples(index, chain, sampling=sampling)
+    result = self_calibrate(index, chain, sampling=sampling)
+    kept = {"verified": verified, "unverified": unverified}
     assert len(kept["verified"]) + len(kept["unverified"]) == result["samples"] > 0
     for evidence, tag, right in kept["verified"] + kept["unverified"]:
         assert isinstance(evidence, confidence.Evidence) and tag in index.tags and isinstance(right, bool)
-    # The same draw without the sink fits the same models, and the samples are what they were
-    # fitted on (this small map has too few for a model, so both kinds fall back to the default).
+    # The same draw fits the same models, and the samples are what they were fitted on (this
+    # small map has too few for a model, so both kinds fall back to the default).
     assert self_calibrate(index, chain, sampling=sampling) == result
     for kind in ("verified", "unverified"):
         refitted = fit_with_reliability(kept[kind])
@@ -781,7 +783,9 @@ def test_a_map_with_one_image_of_each_place_has_no_right_self_calibration_answer
     assert "verified" not in result and "unverified" not in result
 
 
-def test_fit_with_reliability_appends_extra_features():
+def test_reliability_features_take_extra_features_appended():
+    """A bench that tries a feature appends its column to ``reliability_features``' rows and
+    fits them itself, as ``fit_with_reliability`` fits the plain rows."""
     rng = np.random.default_rng(3)
     samples = []
     for i in range(60):
@@ -794,13 +798,15 @@ def test_fit_with_reliability_appends_extra_features():
         samples.append((evidence, f"place-{i % 3}", bool(rng.random() < 0.5)))
     plain = fit_with_reliability(samples)
     assert len(plain["weights"]) == len(confidence.FEATURE_NAMES)
+    rows, reliability = reliability_features(samples)
+    labels = np.array([right for _, _, right in samples])
+    assert rows.shape == (60, len(confidence.FEATURE_NAMES)) and reliability == plain["place_reliability"]
+    assert confidence.fit(rows, labels)["weights"] == plain["weights"]
     # An extra feature that tells the answers apart (here the label itself) takes the
     # largest weight; the plain features are noise here.
-    label_of = {id(evidence): right for evidence, _, right in samples}
-    extended = fit_with_reliability(samples, extra_features=lambda e, tag: [float(label_of[id(e)])])
+    extended = confidence.fit(np.hstack([rows, labels[:, None].astype(np.float64)]), labels)
     assert len(extended["weights"]) == len(confidence.FEATURE_NAMES) + 1
     assert abs(extended["weights"][-1]) == max(abs(w) for w in extended["weights"]) > 0
-    assert extended["place_reliability"] == plain["place_reliability"]
 
 
 def test_self_calibrate_with_walks_and_tiny_maps(index):
