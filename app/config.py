@@ -38,10 +38,6 @@ class Settings(BaseSettings):
     feature_long_side: int = Field(default=640, ge=64, le=4096)
     min_training_images: int = Field(default=2, ge=1)
 
-    # Localization thresholds (chosen on ie-tower-dev, see README).
-    top_k: int = Field(default=30, ge=1, le=500)
-    verify_top_n: int = Field(default=30, ge=1, le=200)
-    min_inliers: int = Field(default=12, ge=4)
     # A photo to localize keeps at most this many SIFT keypoints, strongest first (0 = as
     # many as the map's images). The map's images keep up to 2000; a photo's weakest ones
     # cost SIFT descriptor time and quantization on busy frames, and dropping them measured
@@ -52,25 +48,6 @@ class Settings(BaseSettings):
     # agreed with exact search on 99.77 % of ie-tower-dev query descriptors for half the
     # CPU (README, "Localization speed").
     query_hnsw_ef_search: int = Field(default=16, ge=0, le=4096)
-    # Keypoints matched in verification, strongest first (0 = all); see verify.VerifyConfig.
-    verify_query_points: int = Field(default=500, ge=0)
-    verify_reference_points: int = Field(default=1000, ge=0)
-    localized_confidence: float = Field(default=0.5, ge=0.0, le=1.0)
-    not_found_confidence: float = Field(default=0.2, ge=0.0, le=1.0)
-    # A verified answer is "localized" only with this many inliers or more (a sequence: their
-    # mean over the views); fewer gives "uncertain" whatever the confidence. 0 turns it off.
-    # A place's own floor can be higher: its look-alikes' inliers at look_alike_percentile
-    # (app.vision.status.localized_floor). A place the look-alike probes did not cover (an index
-    # trained before them, a map of one walk, a place added incrementally) needs at least
-    # unprobed_min_inliers, the single floor chosen before the probes.
-    localized_min_inliers: int = Field(default=22, ge=0)
-    look_alike_percentile: float = Field(default=75.0, ge=0.0, le=100.0)
-    unprobed_min_inliers: int = Field(default=34, ge=0)
-    # Without the homography test (a tests= subset) there are no inliers to floor: such an
-    # answer needs this confidence instead of localized_confidence.
-    unverified_localized_confidence: float = Field(default=0.8, ge=0.0, le=1.0)
-    # scorer=fabmap: the posterior a place needs to be reported (the FAB-MAP paper's 0.9).
-    fabmap_threshold: float = Field(default=0.9, gt=0.0, le=1.0)
     # FAB-MAP places at training time: one per mapped image (measured best) or one per tag.
     fabmap_places: Literal["image", "tag"] = "image"
     # FAB-MAP's detector model, p(z=1 | e=1) and p(z=1 | e=0) (the paper's values).
@@ -153,12 +130,8 @@ class Settings(BaseSettings):
 
     @model_validator(mode="after")
     def _consistent_thresholds(self) -> Settings:
-        if self.not_found_confidence > self.localized_confidence:
-            raise ValueError("WAYFINDER_NOT_FOUND_CONFIDENCE must not exceed WAYFINDER_LOCALIZED_CONFIDENCE")
         if self.fabmap_p_z_given_not_e >= self.fabmap_p_z_given_e:
             raise ValueError("WAYFINDER_FABMAP_P_Z_GIVEN_NOT_E must be below WAYFINDER_FABMAP_P_Z_GIVEN_E")
         if self.job_stale_s <= 2 * self.job_heartbeat_s:
             raise ValueError("WAYFINDER_JOB_STALE_S must exceed twice WAYFINDER_JOB_HEARTBEAT_S")
-        if self.verify_top_n > self.top_k:
-            raise ValueError("WAYFINDER_VERIFY_TOP_N must not exceed WAYFINDER_TOP_K")
         return self

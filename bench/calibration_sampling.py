@@ -127,7 +127,7 @@ def main() -> int:
                 for label in PHOTOS:
                     answers = []
                     for row, current, evidence, tag in asked[label]:
-                        status, p = decide(settings, config, evidence, current.verified, tag, calibration)
+                        status, p = decide(config, evidence, current.verified, tag, calibration)
                         body = {
                             "status": status,
                             "tag": tag,

@@ -56,6 +56,11 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from calibration_sampling import PHOTOS, ask_questions, chosen_variants, read_dataset  # noqa: E402
 
+from app.vision.localizer import PRESETS  # noqa: E402
+
+#: The status thresholds the server answers with.
+STATUS = PRESETS["default"].status
+
 PROTOCOLS = ("stride", "heldout-walk")
 VARIANTS = ("none", "margin", "margin_below", "below", "exceedance", "look_alike_level", "own_median", "own_p25")
 OWN_LEVELS = {"own_median": 50.0, "own_p25": 25.0}
@@ -66,7 +71,7 @@ def place_floor(settings, calibration: dict, tag: str) -> float:
     from app.vision.status import localized_floor
 
     return localized_floor(
-        calibration, tag, settings.localized_min_inliers, settings.look_alike_percentile, settings.unprobed_min_inliers
+        calibration, tag, STATUS.localized_min_inliers, STATUS.look_alike_percentile, STATUS.unprobed_min_inliers
     )
 
 
@@ -198,7 +203,7 @@ def report(data: dict, floor_of: dict[str, int], settings, variant: str, models:
         for label in PHOTOS:
             answers = []
             for row, verified, evidence, tag, candidates, matches in found["answers"][label]:
-                status, p = decide(settings, config, evidence, verified, tag, calibration)
+                status, p = decide(config, evidence, verified, tag, calibration)
                 if verified and tag is not None:
                     mine = confidence_of(model, evidence, tag, calibration, settings, variant)
                     if variant == "none" and abs(mine - p) > 1e-9:
@@ -212,10 +217,10 @@ def report(data: dict, floor_of: dict[str, int], settings, variant: str, models:
                         True,
                         evidence.best_inliers,
                         config.min_inliers,
-                        settings.localized_confidence,
-                        settings.not_found_confidence,
+                        STATUS.localized_confidence,
+                        STATUS.not_found_confidence,
                         floor,
-                        settings.unverified_localized_confidence,
+                        STATUS.unverified_localized_confidence,
                     )
                 body = {"status": status, "tag": tag, "confidence": p, "candidates": candidates, "matches": matches}
                 answers.append(to_answer(row, body, floor_of))

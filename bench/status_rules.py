@@ -8,9 +8,9 @@ homography, query expansion and the graph test: with the current photo alone, an
 sequence test over the question's photos. Each answer carries its confidence and its
 ``evidence.best_inliers``; the status under each triple of thresholds is then re-derived from
 them with ``status.status_for``, the rule the endpoint uses: ``not_found`` stays ``not_found``,
-and an answer is ``localized`` when its confidence reaches ``WAYFINDER_LOCALIZED_CONFIDENCE`` and its
+and an answer is ``localized`` when its confidence reaches ``StatusConfig.localized_confidence`` and its
 best inliers reach its place's floor, ``status.localized_floor`` of the map's calibration with
-``WAYFINDER_LOCALIZED_MIN_INLIERS`` and ``WAYFINDER_LOOK_ALIKE_PERCENTILE``. (At the settings the
+``localized_min_inliers`` and ``look_alike_percentile``. (At the settings the
 answers were made with, the re-derived status must equal the answer's own; the bench stops if it
 does not.) Metrics come from ``app.evaluation.metrics.summarize``. Not a pass/fail test.
 
@@ -36,6 +36,11 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from calibration_sampling import read_dataset  # noqa: E402
 
+from app.vision.localizer import PRESETS  # noqa: E402
+
+#: The status thresholds the server answers with.
+STATUS = PRESETS["default"].status
+
 SINGLE = ("homography", "query_expansion", "graph")
 PROTOCOLS = ("stride", "heldout-walk")
 LABELS = ("1 photo", "3 photos")
@@ -55,16 +60,16 @@ def restated(body: dict, settings, calibration: dict, setting: Setting) -> dict:
     if body["status"] == "not_found":
         return body
     localized_at, min_inliers, percentile = setting
-    floor = localized_floor(calibration, body["tag"], min_inliers, percentile, settings.unprobed_min_inliers)
+    floor = localized_floor(calibration, body["tag"], min_inliers, percentile, STATUS.unprobed_min_inliers)
     status = status_for(
         body["confidence"],
         True,
         body["evidence"]["best_inliers"],
         localizer_config(settings).min_inliers,
         localized_at,
-        settings.not_found_confidence,
+        STATUS.not_found_confidence,
         floor,
-        settings.unverified_localized_confidence,
+        STATUS.unverified_localized_confidence,
     )
     return {**body, "status": status}
 
@@ -161,7 +166,7 @@ def folds(bodies: dict, settings, calibrations: dict[str, dict], floor_of: dict[
 
 
 def _defaults(settings) -> Setting:
-    return (settings.localized_confidence, float(settings.localized_min_inliers), settings.look_alike_percentile)
+    return (STATUS.localized_confidence, float(STATUS.localized_min_inliers), STATUS.look_alike_percentile)
 
 
 def _floats(text: str) -> list[float]:
@@ -219,9 +224,9 @@ def main() -> int:
                 raise SystemExit(f"{key}: the re-derived status differs from the answer's own; fix restated()")
 
     print(
-        f"answers made with localized_confidence={made_with.localized_confidence}, "
-        f"localized_min_inliers={made_with.localized_min_inliers}, "
-        f"look_alike_percentile={made_with.look_alike_percentile}"
+        f"answers made with localized_confidence={STATUS.localized_confidence}, "
+        f"localized_min_inliers={STATUS.localized_min_inliers}, "
+        f"look_alike_percentile={STATUS.look_alike_percentile}"
     )
     header = ["confidence", "min inliers", "percentile"] + [
         f"{p} {label}: {m}" for p in PROTOCOLS for label in LABELS for m in ("localized", "precision", "loc&wrong")

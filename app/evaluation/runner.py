@@ -481,24 +481,26 @@ def _floors(graph_doc: dict[str, Any], rows: Sequence[ManifestRow]) -> dict[str,
 
 
 def _settings_meta(backend: Any) -> dict[str, Any]:
+    """The settings and thresholds the in-process answers were made with."""
     settings = getattr(backend, "settings", None)
     if settings is None:
         return {}
-    keys = (
-        "feature_long_side",
-        "query_max_keypoints",
-        "top_k",
-        "verify_top_n",
-        "min_inliers",
-        "localized_confidence",
-        "localized_min_inliers",
-        "look_alike_percentile",
-        "unprobed_min_inliers",
-        "unverified_localized_confidence",
-        "not_found_confidence",
-        "cpu_workers",
-    )
-    return {k: getattr(settings, k) for k in keys}
+    config = localization.localizer_config(settings)
+    thresholds = config.status
+    return {
+        "feature_long_side": settings.feature_long_side,
+        "query_max_keypoints": settings.query_max_keypoints,
+        "top_k": config.top_k,
+        "verify_top_n": config.verify_top_n,
+        "min_inliers": config.min_inliers,
+        "localized_confidence": thresholds.localized_confidence,
+        "localized_min_inliers": thresholds.localized_min_inliers,
+        "look_alike_percentile": thresholds.look_alike_percentile,
+        "unprobed_min_inliers": thresholds.unprobed_min_inliers,
+        "unverified_localized_confidence": thresholds.unverified_localized_confidence,
+        "not_found_confidence": thresholds.not_found_confidence,
+        "cpu_workers": settings.cpu_workers,
+    }
 
 
 def run_eval(options: EvalOptions, out: Callable[[str], None] = print) -> EvalResult:

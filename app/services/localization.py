@@ -5,7 +5,7 @@
 when there are several, turns the evidence into a calibrated confidence and a
 status, and adds spoken directions when a destination was asked for. With
 ``scorer="fabmap"`` the places are ranked by the FAB-MAP posterior instead, and the
-status follows FAB-MAP's own rule (``WAYFINDER_FABMAP_THRESHOLD``). A server keeps
+status follows FAB-MAP's own rule (``StatusConfig.fabmap_threshold``). A server keeps
 the buildings' graphs it read in a ``GraphCache`` until their ``graph_version`` moves.
 """
 
@@ -147,18 +147,9 @@ def adjacency(graph: BuildingGraph) -> graph_test.Adjacency:
 
 
 def localizer_config(settings: Settings) -> localizer.LocalizerConfig:
-    return localizer.with_overrides(
-        localizer.PRESETS["default"],
-        top_k=settings.top_k,
-        verify_top_n=settings.verify_top_n,
-        min_inliers=settings.min_inliers,
-        verify=replace(
-            localizer.PRESETS["default"].verify,
-            query_points=settings.verify_query_points,
-            reference_points=settings.verify_reference_points,
-            workers=settings.cpu_workers,
-        ),
-    )
+    """The default preset, verifying on this server's threads (``cpu_workers``)."""
+    default = localizer.PRESETS["default"]
+    return localizer.with_overrides(default, verify=replace(default.verify, workers=settings.cpu_workers))
 
 
 def query_keypoint_cap(map_cap: int, query_cap: int) -> int:
@@ -327,14 +318,14 @@ def describe(
 
 
 def decide(
-    settings: Settings,
     config: localizer.LocalizerConfig,
     evidence: Evidence,
     verified: bool,
     tag: str | None,
     calibration: dict,
 ) -> tuple[str, float]:
-    """``app.vision.status.decide`` with this server's status thresholds: (status, confidence)."""
+    """``app.vision.status.decide`` with ``config``'s thresholds: (status, confidence)."""
+    thresholds = config.status
     return status_rule.decide(
         evidence,
         verified=verified,
@@ -342,12 +333,12 @@ def decide(
         tag=tag,
         calibration=calibration,
         min_inliers=config.min_inliers,
-        localized_at=settings.localized_confidence,
-        not_found_below=settings.not_found_confidence,
-        localized_min_inliers=settings.localized_min_inliers,
-        unverified_localized_at=settings.unverified_localized_confidence,
-        look_alike_percentile=settings.look_alike_percentile,
-        unprobed_min_inliers=settings.unprobed_min_inliers,
+        localized_at=thresholds.localized_confidence,
+        not_found_below=thresholds.not_found_confidence,
+        localized_min_inliers=thresholds.localized_min_inliers,
+        unverified_localized_at=thresholds.unverified_localized_confidence,
+        look_alike_percentile=thresholds.look_alike_percentile,
+        unprobed_min_inliers=thresholds.unprobed_min_inliers,
     )
 
 
@@ -380,7 +371,7 @@ def answer(
     )
     timings = _stage_timings(views, results)
     place = _place_of(results, chosen, adjacent, scorer, timings)
-    status, confidence = _status(settings, config, index, graph, results, place, scorer)
+    status, confidence = _status(config, index, graph, results, place, scorer)
     body = _answer_body(serving, graph, views, results[0], place, status, confidence, chosen, scorer)
     unreachable = _add_route(body, graph, place.tag if status == "localized" else None, target)
     timings["answer"] = (time.perf_counter() - started) * 1000
@@ -451,7 +442,6 @@ def _place_of(
 
 
 def _status(
-    settings: Settings,
     config: localizer.LocalizerConfig,
     index: MapIndex,
     graph: BuildingGraph,
@@ -471,9 +461,9 @@ def _status(
             )
         else:
             probability = current.place_scores.get(tag, 0.0) if tag is not None else 0.0
-        status, confidence = status_rule.fabmap_decide(probability, tag is not None, settings.fabmap_threshold)
+        status, confidence = status_rule.fabmap_decide(probability, tag is not None, config.status.fabmap_threshold)
     else:
-        status, confidence = decide(settings, config, place.evidence, current.verified, tag, index.calibration)
+        status, confidence = decide(config, place.evidence, current.verified, tag, index.calibration)
     if tag is not None and tag not in graph:
         # A place removed from the graph after its images were deleted: the index still
         # matches them until the next training, but there is no such place to be at (its

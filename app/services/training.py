@@ -12,7 +12,7 @@ the deleted ones, rebuilds the tf-idf and the FAB-MAP places of the affected tag
 the kept Chow-Liu tree (``MapIndex.updated``), keeps the confidence calibration (a
 new tag gets the calibration's default place reliability, its overall positive
 rate, and the inlier floor of a place no look-alike probe covered,
-``WAYFINDER_UNPROBED_MIN_INLIERS``), and stores a new index version on the same
+``StatusConfig.unprobed_min_inliers``), and stores a new index version on the same
 vocabulary, swapped in the same way. Its config's ``update`` block records what
 changed since the last full training; ``app.services.buildings.retrain_advice``
 reads it.

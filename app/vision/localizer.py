@@ -41,6 +41,7 @@ from app.vision.expansion import expand
 from app.vision.graph_test import Adjacency, graph_answer, graph_test, weighted_votes
 from app.vision.map_index import MapIndex
 from app.vision.ranking import QueryFeatures, majority_tag, top_rows
+from app.vision.status import StatusConfig
 from app.vision.verify import VerifyConfig, verify_candidates
 
 __all__ = [
@@ -97,6 +98,9 @@ class LocalizerConfig:
     early_exit_top: int = 5
     early_exit_inliers: int = 40
     verify: VerifyConfig = field(default_factory=VerifyConfig)
+    # Applied to each answer, not to what the map's calibration learnt: left out of ``to_dict``,
+    # the configuration an index records its calibration with.
+    status: StatusConfig = field(default_factory=StatusConfig)
 
     def __post_init__(self) -> None:
         if self.expansion not in EXPANSIONS:
@@ -113,7 +117,7 @@ class LocalizerConfig:
             )
 
     def to_dict(self) -> dict:
-        return asdict(self)
+        return {k: v for k, v in asdict(self).items() if k != "status"}
 
 
 PRESETS: dict[str, LocalizerConfig] = {

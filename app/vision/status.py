@@ -4,13 +4,56 @@ and a calibrated confidence (``decide``; ``fabmap_decide`` for the FAB-MAP score
 
 from __future__ import annotations
 
-from dataclasses import replace
+from dataclasses import asdict, dataclass, replace
 
 import numpy as np
 
 from app.vision import confidence
 
-__all__ = ["LEGACY_LOCALIZED_MIN_INLIERS", "decide", "localized_floor", "status_for", "fabmap_decide"]
+__all__ = ["StatusConfig", "LEGACY_LOCALIZED_MIN_INLIERS", "decide", "localized_floor", "status_for", "fabmap_decide"]
+
+
+@dataclass(frozen=True)
+class StatusConfig:
+    """The status rule's thresholds (chosen on ie-tower-dev; README, "Status thresholds").
+
+    - ``localized_confidence`` / ``not_found_confidence``: ``decide``'s ``localized_at`` and
+      ``not_found_below``;
+    - ``localized_min_inliers``: a verified answer is ``localized`` only with this many inliers
+      or more (a sequence: their mean over the views), whatever the confidence; 0 turns it
+      off. A place's own floor can be higher: its look-alikes' inliers at
+      ``look_alike_percentile`` (``localized_floor``). A place the look-alike probes did not
+      cover (an index trained before them, a map of one walk, a place added incrementally)
+      needs at least ``unprobed_min_inliers``, the single floor chosen before the probes;
+    - ``unverified_localized_confidence``: without the homography test there are no inliers
+      to floor, so such an answer needs this confidence instead of ``localized_confidence``;
+    - ``fabmap_threshold``: with the FAB-MAP scorer, the posterior a place needs to be
+      reported (the FAB-MAP paper's 0.9).
+    """
+
+    localized_confidence: float = 0.5
+    not_found_confidence: float = 0.2
+    localized_min_inliers: int = 22
+    look_alike_percentile: float = 75.0
+    unprobed_min_inliers: int = 34
+    unverified_localized_confidence: float = 0.8
+    fabmap_threshold: float = 0.9
+
+    def __post_init__(self) -> None:
+        for name in ("localized_confidence", "not_found_confidence", "unverified_localized_confidence"):
+            if not 0.0 <= getattr(self, name) <= 1.0:
+                raise ValueError(f"{name} must be between 0 and 1, not {getattr(self, name)!r}")
+        if not 0.0 < self.fabmap_threshold <= 1.0:
+            raise ValueError(f"fabmap_threshold must be over 0 and at most 1, not {self.fabmap_threshold!r}")
+        if not 0.0 <= self.look_alike_percentile <= 100.0:
+            raise ValueError(f"look_alike_percentile must be between 0 and 100, not {self.look_alike_percentile!r}")
+        if self.localized_min_inliers < 0 or self.unprobed_min_inliers < 0:
+            raise ValueError("localized_min_inliers and unprobed_min_inliers must be at least 0")
+        if self.not_found_confidence > self.localized_confidence:
+            raise ValueError("not_found_confidence must not exceed localized_confidence")
+
+    def to_dict(self) -> dict:
+        return asdict(self)
 
 
 #: The inlier floor of every place before floors were set per place from look-alikes

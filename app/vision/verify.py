@@ -73,6 +73,11 @@ class VerifyConfig:
     def __post_init__(self) -> None:
         if self.workers < 1:
             raise ValueError(f"workers must be at least 1, not {self.workers!r}")
+        if self.query_points < 0 or self.reference_points < 0:
+            raise ValueError(
+                f"query_points and reference_points must be at least 0, not {self.query_points!r} and "
+                f"{self.reference_points!r}"
+            )
 
     def to_dict(self) -> dict:
         return asdict(self)

@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import cv2
 import numpy as np
 import pytest
 
-from app.vision import features, quality
+from app.vision import features, localizer, quality
 from tests.conftest import build_trained, graph_for
 from tests.utils import scenes
 
@@ -406,7 +408,9 @@ def test_a_sequence_with_bad_photos_names_the_first_in_order(trained_building, s
     assert client.post(url, files=[files[0], files[0]]).status_code == 200  # and the server still answers
 
 
-def test_inlier_floor_setting_makes_a_confident_answer_uncertain(trained_building, settings_factory, make_client):
+def test_an_inlier_floor_in_the_config_makes_a_confident_answer_uncertain(
+    trained_building, settings_factory, make_client, monkeypatch
+):
     client, building_id, info = trained_building
     query, _ = scenes.view(info.textures["place-1"], seed=777)
     body = client.post(
@@ -417,7 +421,10 @@ def test_inlier_floor_setting_makes_a_confident_answer_uncertain(trained_buildin
     assert evidence["views"] == 1
     assert evidence["best_inliers"] == max(m["inliers"] for m in body["matches"] if m["tag"] == body["tag"])
     floor = int(evidence["best_inliers"]) + 1
-    with make_client(settings_factory(localized_min_inliers=floor)) as strict:
+    default = localizer.PRESETS["default"]
+    strict_status = dataclasses.replace(default.status, localized_min_inliers=floor)
+    monkeypatch.setitem(localizer.PRESETS, "default", dataclasses.replace(default, status=strict_status))
+    with make_client(settings_factory()) as strict:
         again = strict.post(
             f"/v1/buildings/{building_id}/localize", files={"image": _jpeg(query)}, data={"destination": "place-2"}
         ).json()

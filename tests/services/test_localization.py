@@ -25,6 +25,9 @@ from app.services.localization import (
     GraphCache,
     PhotoRecipe,
     _candidates,
+    answer,
+    describe,
+    load_graph,
     localize,
     localizer_config,
     parse_tests,
@@ -35,6 +38,8 @@ from app.services.localization import (
 from app.serving import IndexRegistry, ServingIndex
 from app.vision import decode, features
 from app.vision.localizer import PRESETS
+from app.vision.status import StatusConfig
+from app.vision.verify import VerifyConfig
 from tests.utils import scenes
 
 
@@ -45,18 +50,15 @@ def test_defaults_are_the_default_preset_on_the_servers_threads() -> None:
     assert localizer_config(Settings(admin_token="x", cpu_workers=3)).verify.workers == 3
 
 
-def test_verification_caps_and_counts_come_from_the_environment(monkeypatch) -> None:
-    monkeypatch.setenv("WAYFINDER_VERIFY_QUERY_POINTS", "0")
-    monkeypatch.setenv("WAYFINDER_VERIFY_REFERENCE_POINTS", "250")
-    monkeypatch.setenv("WAYFINDER_VERIFY_TOP_N", "7")
+def test_verification_caps_and_counts_come_from_the_config() -> None:
     config = localizer_config(Settings(admin_token="x"))
-    assert (config.verify.query_points, config.verify.reference_points, config.verify_top_n) == (0, 250, 7)
+    assert (config.verify.query_points, config.verify.reference_points, config.verify_top_n) == (500, 1000, 30)
     assert config.verify.method == PRESETS["default"].verify.method
 
 
-def test_a_negative_cap_is_refused_at_start() -> None:
-    with pytest.raises(ValidationError, match="verify_query_points"):
-        Settings(admin_token="x", verify_query_points=-1)
+def test_a_negative_cap_is_refused() -> None:
+    with pytest.raises(ValueError, match="query_points"):
+        VerifyConfig(query_points=-1)
 
 
 def test_a_photos_keypoint_cap_is_the_tighter_of_map_and_server() -> None:
@@ -83,7 +85,7 @@ def test_the_query_quantizer_width_comes_from_the_environment(monkeypatch) -> No
         Settings(admin_token="x", query_hnsw_ef_search=-1)
 
 
-def test_the_status_floors_come_from_the_environment(monkeypatch) -> None:
+def test_the_status_floors_come_from_the_config() -> None:
     from app.services.localization import decide
     from app.vision.confidence import Evidence
 
@@ -93,12 +95,13 @@ def test_the_status_floors_come_from_the_environment(monkeypatch) -> None:
         "look_alikes": {"stairs": [20, 30, 40, 50], "lobby": []},
     }
     evidence = Evidence(best_inliers=30)
+    served = localizer_config(Settings(admin_token="x"))
 
-    def status(tag: str) -> str:
-        settings = Settings(admin_token="x")
-        return decide(settings, localizer_config(settings), evidence, True, tag, calibration)[0]
+    def status(tag: str, **thresholds: Any) -> str:
+        config = replace(served, status=replace(served.status, **thresholds))
+        return decide(config, evidence, True, tag, calibration)[0]
 
-    defaults = Settings(admin_token="x")
+    defaults = served.status
     assert (defaults.localized_min_inliers, defaults.look_alike_percentile, defaults.unprobed_min_inliers) == (
         22,
         75,
@@ -106,15 +109,16 @@ def test_the_status_floors_come_from_the_environment(monkeypatch) -> None:
     )
     # The lobby was never mistaken (22), the stairs' 75th percentile is 42.5, the atrium was not probed (34).
     assert [status(t) for t in ("lobby", "stairs", "atrium")] == ["localized", "uncertain", "uncertain"]
-    monkeypatch.setenv("WAYFINDER_LOOK_ALIKE_PERCENTILE", "25")  # 27.5: 30 inliers are enough
-    monkeypatch.setenv("WAYFINDER_UNPROBED_MIN_INLIERS", "30")
-    assert [status(t) for t in ("lobby", "stairs", "atrium")] == ["localized", "localized", "localized"]
-    monkeypatch.setenv("WAYFINDER_LOCALIZED_MIN_INLIERS", "31")  # the base lifts every floor
-    assert [status(t) for t in ("lobby", "stairs", "atrium")] == ["uncertain", "uncertain", "uncertain"]
-    with pytest.raises(ValidationError, match="look_alike_percentile"):
-        Settings(admin_token="x", look_alike_percentile=101)
-    with pytest.raises(ValidationError, match="unprobed_min_inliers"):
-        Settings(admin_token="x", unprobed_min_inliers=-1)
+    lower = {"look_alike_percentile": 25, "unprobed_min_inliers": 30}  # 27.5: 30 inliers are enough
+    assert [status(t, **lower) for t in ("lobby", "stairs", "atrium")] == ["localized", "localized", "localized"]
+    lifted = {**lower, "localized_min_inliers": 31}  # the base lifts every floor
+    assert [status(t, **lifted) for t in ("lobby", "stairs", "atrium")] == ["uncertain", "uncertain", "uncertain"]
+    with pytest.raises(ValueError, match="look_alike_percentile"):
+        StatusConfig(look_alike_percentile=101)
+    with pytest.raises(ValueError, match="unprobed_min_inliers"):
+        StatusConfig(unprobed_min_inliers=-1)
+    with pytest.raises(ValueError, match="not_found_confidence"):
+        StatusConfig(not_found_confidence=0.6, localized_confidence=0.5)
 
 
 @dataclasses.dataclass
@@ -232,6 +236,19 @@ def test_a_fabmap_sequences_candidates_are_its_current_views_posteriors(trained:
     current = _localize(trained, views[:1], scorer="fabmap", threads=1)
     assert walked["candidates"] == current["candidates"]
     assert walked["candidates"][0]["tag"] == "b"
+
+
+def test_an_answer_verifies_as_many_images_as_its_config_says(trained: _Trained) -> None:
+    """The number of images verified is the localizer configuration's, as a bench passes it."""
+    photo = [("p.jpg", scenes.encode_jpeg(scenes.view(trained.textures["b"], seed=61)[0]))]
+    views = describe(trained.serving, trained.settings, photo)
+    with trained.session_factory() as session:
+        building_graph = load_graph(session, trained.building_id)
+    served = localizer_config(trained.settings)
+    for top_n in (2, 5):
+        config = replace(served, verify_top_n=top_n)
+        body = answer(trained.serving, building_graph, trained.settings, views, ("homography",), config=config)
+        assert body["tests"]["homography"]["checked"] == top_n and body["tag"] == "b"
 
 
 def test_each_match_names_the_photo_it_belongs_to(trained: _Trained) -> None:

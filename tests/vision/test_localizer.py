@@ -978,7 +978,7 @@ def test_no_early_exit_when_the_first_batch_is_everything_verified(
     index: MapIndex, place2: ranking.QueryFeatures
 ) -> None:
     """With ``verify_top_n`` no more than ``early_exit_top`` nothing is left to skip: it is
-    not an early exit, and query expansion still runs (``WAYFINDER_VERIFY_TOP_N=2``, say)."""
+    not an early exit, and query expansion still runs (``verify_top_n=2``, say)."""
     config = LocalizerConfig(verify_top_n=2, early_exit_top=2, early_exit_inliers=1)
     result = localizer.localize_view(index, place2, TESTS_FULL, config, chain)
     assert result.tests["homography"]["early_exit"] is False
