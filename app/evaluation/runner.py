@@ -503,6 +503,70 @@ def _settings_meta(backend: Any) -> dict[str, Any]:
     }
 
 
+def _ask_all(
+    backend: Any,
+    questions: list[Question],
+    distractors: list[ManifestRow],
+    subsets: list[Subset],
+    floor_of: dict[str, int],
+    progress: bool,
+) -> tuple[dict[Subset, list[Answer]], list[int]]:
+    """Every question, then every distractor, asked of ``backend`` with every subset: the
+    answers per subset, and each question's number of photos."""
+    answers: dict[Subset, list[Answer]] = {s: [] for s in subsets}
+    lengths: list[int] = []
+    asked = [(q.rows, q.current) for q in questions] + [([row], None) for row in distractors]
+    with _bar(len(asked), "q", f"questions x {len(subsets)} subsets", progress) as bar:
+        for question_rows, current in asked:
+            for subset, body in zip(subsets, backend.ask(question_rows, subsets), strict=True):
+                answers[subset].append(to_answer(current, body, floor_of))
+            if current is not None:
+                lengths.append(len(question_rows))
+            bar.update(1)
+    return answers, lengths
+
+
+def _extra_summaries(
+    sequence: int,
+    answers: dict[Subset, list[Answer]],
+    lengths: list[int],
+    subsets: list[Subset],
+    headline: Subset,
+    ablation: list[dict[str, Any]] | None,
+    with_distractors: bool,
+) -> dict[str, Any]:
+    """The report's extra figures: of the full-length sequences (also into each ``ablation``
+    item), of the distractors, and of each scorer's headline subset."""
+    headline_answers = answers[headline]
+    extra: dict[str, Any] = {}
+    if sequence >= 2:
+        in_map = [a for a in headline_answers if not a.is_distractor]
+        full = [a for a, n in zip(in_map, lengths, strict=True) if n == sequence]
+        extra["metrics_full_length"] = {"questions": len(full), **summarize(full)["metrics"]}
+        if ablation is not None:
+            for item, subset in zip(ablation, subsets, strict=True):
+                chosen = [
+                    a
+                    for a, n in zip([a for a in answers[subset] if not a.is_distractor], lengths, strict=True)
+                    if n == sequence
+                ]
+                item["metrics_full_length"] = summarize(chosen)["metrics"]
+    if with_distractors:
+        extra["distractor_summary"] = summarize(headline_answers)["distractors"]
+    scorer_heads = _scorer_headlines(subsets, headline)
+    if len(scorer_heads) > 1:
+        extra["scorers"] = {}
+        for scorer, subset in scorer_heads.items():
+            summary = summarize(answers[subset])
+            extra["scorers"][scorer] = {
+                "tests": list(subset),
+                "metrics": summary["metrics"],
+                "pr_curve": summary["pr_curve"],
+                "distractors": summary["distractors"],
+            }
+    return extra
+
+
 def run_eval(options: EvalOptions, out: Callable[[str], None] = print) -> EvalResult:
     """Build the map, ask every question (every subset), write the report; see the module
     docstring. Raises ``ValueError`` for a bad protocol, sequence or manifest."""
@@ -527,21 +591,12 @@ def run_eval(options: EvalOptions, out: Callable[[str], None] = print) -> EvalRe
         backend: Any = OverHttp(options.url, options.token, options.client, options.progress, options.batch)
     else:
         backend = InProcess(options.settings, options.progress, options.batch)
-    answers: dict[Subset, list[Answer]] = {s: [] for s in subsets}
-    lengths: list[int] = []
     try:
         build_started = time.perf_counter()
         backend.build(graph_doc, split.gallery, options.vocabulary_size)
         build_s = time.perf_counter() - build_started
-        asked = [(q.rows, q.current) for q in questions] + [([row], None) for row in distractors]
         ask_started = time.perf_counter()
-        with _bar(len(asked), "q", f"questions x {len(subsets)} subsets", options.progress) as bar:
-            for question_rows, current in asked:
-                for subset, body in zip(subsets, backend.ask(question_rows, subsets), strict=True):
-                    answers[subset].append(to_answer(current, body, floor_of))
-                if current is not None:
-                    lengths.append(len(question_rows))
-                bar.update(1)
+        answers, lengths = _ask_all(backend, questions, distractors, subsets, floor_of, options.progress)
         ask_s = time.perf_counter() - ask_started
         index_meta = backend.index_config()
     finally:
@@ -552,32 +607,7 @@ def run_eval(options: EvalOptions, out: Callable[[str], None] = print) -> EvalRe
     ablation = (
         [{"tests": list(s), "metrics": summarize(answers[s])["metrics"]} for s in subsets] if is_ablation else None
     )
-    extra: dict[str, Any] = {}
-    if options.sequence >= 2:
-        in_map = [a for a in headline_answers if not a.is_distractor]
-        full = [a for a, n in zip(in_map, lengths, strict=True) if n == options.sequence]
-        extra["metrics_full_length"] = {"questions": len(full), **summarize(full)["metrics"]}
-        if is_ablation:
-            for item, subset in zip(ablation, subsets, strict=True):
-                chosen = [
-                    a
-                    for a, n in zip([a for a in answers[subset] if not a.is_distractor], lengths, strict=True)
-                    if n == options.sequence
-                ]
-                item["metrics_full_length"] = summarize(chosen)["metrics"]
-    if distractors:
-        extra["distractor_summary"] = summarize(headline_answers)["distractors"]
-    scorer_heads = _scorer_headlines(subsets, headline)
-    if len(scorer_heads) > 1:
-        extra["scorers"] = {}
-        for scorer, subset in scorer_heads.items():
-            summary = summarize(answers[subset])
-            extra["scorers"][scorer] = {
-                "tests": list(subset),
-                "metrics": summary["metrics"],
-                "pr_curve": summary["pr_curve"],
-                "distractors": summary["distractors"],
-            }
+    extra = _extra_summaries(options.sequence, answers, lengths, subsets, headline, ablation, bool(distractors))
     meta: dict[str, Any] = {
         "manifest": str(Path(options.manifest).resolve()),
         "protocol": options.protocol,

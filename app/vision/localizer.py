@@ -219,16 +219,8 @@ def localize_view(
         timings["homography"] = (time.perf_counter() - clock) * 1000
 
     def verified_rows() -> list[int]:
-        """Images that pass the homography test, best first. When none does, the
-        images with any inliers stand in as a guess: the answer then reads
-        ``not_found`` but its candidate ranking is still the best available."""
         assert verifier is not None
-        if by_similarity:
-            ordered = sorted(verifier.inliers, key=lambda r: -similarity.get(r, 0.0))
-        else:
-            ordered = sorted(verifier.inliers, key=lambda r: (-verifier.inliers[r], -similarity.get(r, 0.0)))
-        passed = [r for r in ordered if verifier.inliers[r] >= config.min_inliers]
-        return passed or [r for r in ordered if verifier.inliers[r] > 0]
+        return _verified_rows(verifier.inliers, similarity, config.min_inliers, by_similarity)
 
     candidates: list[int] = verified_rows() if verifier is not None else [int(r) for r in ranked]
     if verifier is not None:
@@ -237,14 +229,10 @@ def localize_view(
         report["homography"] = {"checked": checked, "kept": passed, "rejected": checked - passed, "early_exit": exited}
 
     if "query_expansion" in tests and exited:
-        report["query_expansion"] = {
-            "mode": config.expansion,
-            "seeds": 0,
-            "added": 0,
-            "rejected": 0,
-            "skipped": f"an image of the top {config.early_exit_top} verified with "
-            f"{config.early_exit_inliers} inliers or more",
-        }
+        report["query_expansion"] = _expansion_skipped(
+            config,
+            f"an image of the top {config.early_exit_top} verified with {config.early_exit_inliers} inliers or more",
+        )
     elif "query_expansion" in tests and candidates:
         clock = time.perf_counter()
         kept = set(expand(index, query, config, candidates, similarity, scores, verifier, exclude, report))
@@ -257,32 +245,15 @@ def localize_view(
         )
         timings["query_expansion"] = (time.perf_counter() - clock) * 1000
     elif "query_expansion" in tests:
-        report["query_expansion"] = {
-            "mode": config.expansion,
-            "seeds": 0,
-            "added": 0,
-            "rejected": 0,
-            "skipped": "no verified image to expand from",
-        }
+        report["query_expansion"] = _expansion_skipped(config, "no verified image to expand from")
 
     inliers = verifier.inliers if verifier is not None else {}
     clock = time.perf_counter()
     # On a map whose inliers do not order its images, they do not weigh their votes either.
     place_votes = weighted_votes(index, candidates, similarity, inliers, config, use_homography and not by_similarity)
-    if "graph" in tests and place_votes:
-        place_votes, candidates = graph_test(index, place_votes, candidates, config, adjacent, report)
-        tag = graph_answer(
-            [index.tags[r] for r in candidates], place_votes, config.graph_winner if use_homography else "votes"
-        )
-        report["graph"]["winner"] = tag
-    elif not candidates:
-        tag = None
-        if "graph" in tests:
-            report["graph"] = {"skipped": "no verified image to vote"}
-    elif use_homography:
-        tag = index.tags[candidates[0]]
-    else:
-        tag = majority_tag(index, candidates[: config.vote_top], similarity)
+    tag, place_votes, candidates = _decide_place(
+        index, "graph" in tests, place_votes, candidates, similarity, config, adjacent, use_homography, report
+    )
     timings["decide"] = (time.perf_counter() - clock) * 1000
 
     place_scores = _place_scores(index, candidates, similarity, inliers, use_homography)
@@ -292,6 +263,54 @@ def localize_view(
         for r in candidates[: config.verify_top_n]
     ]
     return ViewResult(tag, place_scores, matches, evidence, use_homography, report, timings)
+
+
+def _verified_rows(
+    inliers: dict[int, int], similarity: dict[int, float], min_inliers: int, by_similarity: bool
+) -> list[int]:
+    """Images that pass the homography test, best first. When none does, the
+    images with any inliers stand in as a guess: the answer then reads
+    ``not_found`` but its candidate ranking is still the best available."""
+    if by_similarity:
+        ordered = sorted(inliers, key=lambda r: -similarity.get(r, 0.0))
+    else:
+        ordered = sorted(inliers, key=lambda r: (-inliers[r], -similarity.get(r, 0.0)))
+    passed = [r for r in ordered if inliers[r] >= min_inliers]
+    return passed or [r for r in ordered if inliers[r] > 0]
+
+
+def _expansion_skipped(config: LocalizerConfig, why: str) -> dict:
+    return {"mode": config.expansion, "seeds": 0, "added": 0, "rejected": 0, "skipped": why}
+
+
+def _decide_place(
+    index: MapIndex,
+    graph: bool,
+    place_votes: dict[str, float],
+    candidates: list[int],
+    similarity: dict[int, float],
+    config: LocalizerConfig,
+    adjacent: Adjacency | None,
+    use_homography: bool,
+    report: dict[str, dict],
+) -> tuple[str | None, dict[str, float], list[int]]:
+    """(the place, the votes, the candidates left): by the graph test when ``graph``, else
+    the best verified image's tag, or without the homography test the top images' majority."""
+    if graph and place_votes:
+        place_votes, candidates = graph_test(index, place_votes, candidates, config, adjacent, report)
+        tag = graph_answer(
+            [index.tags[r] for r in candidates], place_votes, config.graph_winner if use_homography else "votes"
+        )
+        report["graph"]["winner"] = tag
+    elif not candidates:
+        tag = None
+        if graph:
+            report["graph"] = {"skipped": "no verified image to vote"}
+    elif use_homography:
+        tag = index.tags[candidates[0]]
+    else:
+        tag = majority_tag(index, candidates[: config.vote_top], similarity)
+    return tag, place_votes, candidates
 
 
 def _verify_ranked(verifier: Verifier, ranked: np.ndarray, config: LocalizerConfig, by_similarity: bool) -> bool:
