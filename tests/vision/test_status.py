@@ -3,6 +3,8 @@
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 import pytest
 
@@ -93,45 +95,14 @@ def test_decide_uses_the_floor_of_the_answered_place():
     # p = sigmoid(log(1 + 30) - 3) = 0.61 >= 0.5 with 30 inliers.
     calibration = {**CALIBRATION, "look_alikes": {"lobby": [], "stairs": [28, 40, 45, 60]}}
     evidence = confidence.Evidence(best_inliers=30)
-    lobby = decide(evidence, True, True, calibration, 12, 0.5, 0.1, tag="lobby", localized_min_inliers=22)
-    stairs = decide(evidence, True, True, calibration, 12, 0.5, 0.1, tag="stairs", localized_min_inliers=22)
+    ask = functools.partial(decide, evidence, True, True, calibration, 12, 0.5, 0.1, localized_min_inliers=22)
+    lobby, stairs = ask(tag="lobby"), ask(tag="stairs")
     assert lobby[0] == "localized" and stairs[0] == "uncertain"
     assert lobby[1] == stairs[1]  # the floor moves the status, never the confidence
-    assert (
-        decide(
-            evidence,
-            True,
-            True,
-            calibration,
-            12,
-            0.5,
-            0.1,
-            tag="stairs",
-            localized_min_inliers=22,
-            look_alike_percentile=0,
-        )[0]
-        == "localized"
-    )  # the 0th percentile, 28, is under 30
+    assert ask(tag="stairs", look_alike_percentile=0)[0] == "localized"  # the 0th percentile, 28, is under 30
     # A place the probes did not cover: the unprobed floor (34 by default, here 30).
-    assert (
-        decide(evidence, True, True, calibration, 12, 0.5, 0.1, tag="atrium", localized_min_inliers=22)[0]
-        == "uncertain"
-    )
-    assert (
-        decide(
-            evidence,
-            True,
-            True,
-            calibration,
-            12,
-            0.5,
-            0.1,
-            tag="atrium",
-            localized_min_inliers=22,
-            unprobed_min_inliers=30,
-        )[0]
-        == "localized"
-    )
+    assert ask(tag="atrium")[0] == "uncertain"
+    assert ask(tag="atrium", unprobed_min_inliers=30)[0] == "localized"
 
 
 def test_unverified_answers_use_their_own_confidence_threshold():
