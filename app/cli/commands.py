@@ -239,7 +239,7 @@ def configure_coverage(parser: argparse.ArgumentParser) -> None:
 
 
 def run_coverage(args: argparse.Namespace) -> int:
-    from app.services.coverage import format_report
+    from app.evaluation.report import format_coverage_report
 
     params = {"per_place": args.per_place} if args.per_place else {}
     backend = _backend(args)
@@ -248,7 +248,7 @@ def run_coverage(args: argparse.Namespace) -> int:
         report = backend.coverage(building_id, params)
     finally:
         backend.close()
-    print(json.dumps(report, indent=2) if args.json else format_report(report))
+    print(json.dumps(report, indent=2) if args.json else format_coverage_report(report))
     return 0
 
 

@@ -39,16 +39,25 @@ import uuid
 from collections import OrderedDict
 from collections.abc import Callable, Sequence
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
 from app.client import connect, error_detail
+from app.config import Settings
+from app.db import create_engine_from_url, create_session_factory, migrate_to_head, session_scope
 from app.evaluation.manifest import ManifestRow, read_manifest
 from app.evaluation.metrics import METRIC_KEYS, Answer, summarize
 from app.evaluation.protocols import PROTOCOLS, Question, Split
 from app.evaluation.report import ablation_rows, markdown_table, write_report
-from app.services.images import walk_batches
+from app.runtime import prepare_compute_process
+from app.schemas.graph import GraphIn
+from app.services import localization
+from app.services.buildings import create_building
+from app.services.graph import replace_graph, specs_of
+from app.services.images import IngestItem, ingest, walk_batches
+from app.services.training import train_building
+from app.vision.map_index import build_fabmap
 
 __all__ = [
     "EvalOptions",
@@ -231,10 +240,6 @@ class InProcess:
     """A throw-away building in a temporary SQLite file, driven through the services."""
 
     def __init__(self, settings: Any = None, progress: bool = True, batch: int = 16) -> None:
-        from app.config import Settings
-        from app.db import create_engine_from_url, create_session_factory, migrate_to_head
-        from app.runtime import prepare_compute_process
-
         self.folder = Path(tempfile.mkdtemp(prefix="wayfinder-eval-"))
         url = f"sqlite:///{self.folder / 'eval.db'}"
         base = settings if settings is not None else Settings(database_url=url)
@@ -256,22 +261,16 @@ class InProcess:
         shutil.rmtree(self.folder, ignore_errors=True)
 
     def build(self, graph_doc: dict[str, Any], gallery: Sequence[ManifestRow], vocabulary_size: int | None) -> None:
-        from app.db import session_scope
-        from app.schemas.graph import GraphIn
-        from app.services import buildings, graph, images
-        from app.services.localization import load_graph
-        from app.services.training import train_building
-
         body = GraphIn.model_validate(graph_doc)
         with session_scope(self.session_factory) as session:
-            self.building_id = buildings.create_building(session, f"eval-{uuid.uuid4().hex[:8]}").id
-            graph.replace_graph(session, self.building_id, *graph.specs_of(body))
+            self.building_id = create_building(session, f"eval-{uuid.uuid4().hex[:8]}").id
+            replace_graph(session, self.building_id, *specs_of(body))
         workers = max(1, self.settings.cpu_workers)
         with ThreadPoolExecutor(max_workers=workers) as pool, _bar(len(gallery), "img", "ingest", self.progress) as bar:
             for part in walk_batches(gallery, self.batch, lambda row: row.frame):
-                items = [images.IngestItem(str(r.path), r.path.read_bytes(), r.tag, r.walk, r.frame) for r in part]
+                items = [IngestItem(str(r.path), r.path.read_bytes(), r.tag, r.walk, r.frame) for r in part]
                 with session_scope(self.session_factory) as session:
-                    images.ingest(session, self.settings, self.building_id, items, map_fn=pool.map)
+                    ingest(session, self.settings, self.building_id, items, map_fn=pool.map)
                 bar.update(len(part))
         with _bar(100, "%", "train", self.progress) as bar:
 
@@ -287,7 +286,7 @@ class InProcess:
             bar.refresh()
         self.train_result = result.to_dict()
         with self.session_factory() as session:
-            self.graph = load_graph(session, self.building_id)
+            self.graph = localization.load_graph(session, self.building_id)
 
     def index_config(self) -> dict[str, Any]:
         return {
@@ -297,12 +296,12 @@ class InProcess:
         }
 
     def _view(self, row: ManifestRow, scorer: str = "tfidf"):
-        from app.services.localization import describe
-
         key = (row.path, scorer)
         view = self._views.get(key)
         if view is None:
-            view = describe(self.serving, self.settings, [(row.path.name, row.path.read_bytes())], scorer)[0]
+            view = localization.describe(self.serving, self.settings, [(row.path.name, row.path.read_bytes())], scorer)[
+                0
+            ]
             self._views[key] = view
             while len(self._views) > 32:  # questions come walk by walk: a short memory suffices
                 self._views.popitem(last=False)
@@ -314,8 +313,6 @@ class InProcess:
         """One response body per subset; features are extracted once per photo and scorer
         (FAB-MAP's photos keep every keypoint). ``total`` in ``timings_ms`` is decode +
         features of every view plus that subset's answer time."""
-        from app.services.localization import answer, parse_tests
-
         bodies = []
         for subset in subsets:
             scorer, tests = split_scorer(subset)
@@ -323,10 +320,10 @@ class InProcess:
             engine = FABMAP if scorer in FABMAP_VARIANTS else scorer
             views = [self._view(row, engine) for row in rows]
             describe_ms = sum(v.decode_ms + v.features_ms for v in views)
-            chosen = parse_tests(_subset_name(tests), len(views))
+            chosen = localization.parse_tests(_subset_name(tests), len(views))
             serving = self._fabmap_serving(FABMAP_VARIANTS[scorer]) if scorer in FABMAP_VARIANTS else self.serving
             started = time.perf_counter()
-            body = answer(serving, self.graph, self.settings, views, chosen, scorer=engine)
+            body = localization.answer(serving, self.graph, self.settings, views, chosen, scorer=engine)
             body["timings_ms"]["total"] = round(describe_ms + (time.perf_counter() - started) * 1000, 2)
             bodies.append(body)
         return bodies
@@ -338,14 +335,10 @@ class InProcess:
             return self.serving
         cache = self.__dict__.setdefault("_fabmap_variants", {})
         if places not in cache:
-            import dataclasses
-
-            from app.vision.map_index import build_fabmap
-
             model, labels = build_fabmap(index.words, index.tags, index.quantizer.size, index.fabmap.config, places)
             config = {**index.config, "fabmap": {**(index.config.get("fabmap") or {}), "places": places}}
-            cache[places] = dataclasses.replace(
-                self.serving, map_index=dataclasses.replace(index, fabmap=model, fabmap_tags=labels, config=config)
+            cache[places] = replace(
+                self.serving, map_index=replace(index, fabmap=model, fabmap_tags=labels, config=config)
             )
         return cache[places]
 
@@ -453,8 +446,6 @@ class OverHttp:
 def _subsets(tests: str | None, sequence: int, scorers: str = "tfidf") -> tuple[list[Subset], Subset, bool]:
     """(subsets to ask, the headline subset, is an ablation). With several scorers the
     headline is tf-idf's; it is an ablation whenever more than one subset is asked."""
-    from app.services.localization import parse_tests
-
     wanted = [s.strip().lower() for s in scorers.split(",") if s.strip()]
     unknown = [s for s in wanted if s not in EVAL_SCORERS]
     if unknown or not wanted:
@@ -462,7 +453,7 @@ def _subsets(tests: str | None, sequence: int, scorers: str = "tfidf") -> tuple[
     if tests is not None and tests.strip().lower() == "ablation":
         plain = ablation_subsets(sequence)
     else:
-        plain = [parse_tests(tests, max(sequence, 1))]
+        plain = [localization.parse_tests(tests, max(sequence, 1))]
     subsets = (plain if "tfidf" in wanted else []) + [
         subset for marker in (FABMAP, *FABMAP_VARIANTS) if marker in wanted for subset in fabmap_subsets(plain, marker)
     ]
@@ -488,24 +479,90 @@ def _floors(graph_doc: dict[str, Any], rows: Sequence[ManifestRow]) -> dict[str,
 
 
 def _settings_meta(backend: Any) -> dict[str, Any]:
+    """The settings and thresholds the in-process answers were made with."""
     settings = getattr(backend, "settings", None)
     if settings is None:
         return {}
-    keys = (
-        "feature_long_side",
-        "query_max_keypoints",
-        "top_k",
-        "verify_top_n",
-        "min_inliers",
-        "localized_confidence",
-        "localized_min_inliers",
-        "look_alike_percentile",
-        "unprobed_min_inliers",
-        "unverified_localized_confidence",
-        "not_found_confidence",
-        "cpu_workers",
-    )
-    return {k: getattr(settings, k) for k in keys}
+    config = localization.localizer_config(settings)
+    thresholds = config.status
+    return {
+        "feature_long_side": settings.feature_long_side,
+        "query_max_keypoints": settings.query_max_keypoints,
+        "top_k": config.top_k,
+        "verify_top_n": config.verify_top_n,
+        "min_inliers": config.min_inliers,
+        "localized_confidence": thresholds.localized_confidence,
+        "localized_min_inliers": thresholds.localized_min_inliers,
+        "look_alike_percentile": thresholds.look_alike_percentile,
+        "unprobed_min_inliers": thresholds.unprobed_min_inliers,
+        "unverified_localized_confidence": thresholds.unverified_localized_confidence,
+        "not_found_confidence": thresholds.not_found_confidence,
+        "cpu_workers": settings.cpu_workers,
+    }
+
+
+def _ask_all(
+    backend: Any,
+    questions: list[Question],
+    distractors: list[ManifestRow],
+    subsets: list[Subset],
+    floor_of: dict[str, int],
+    progress: bool,
+) -> tuple[dict[Subset, list[Answer]], list[int]]:
+    """Every question, then every distractor, asked of ``backend`` with every subset: the
+    answers per subset, and each question's number of photos."""
+    answers: dict[Subset, list[Answer]] = {s: [] for s in subsets}
+    lengths: list[int] = []
+    asked = [(q.rows, q.current) for q in questions] + [([row], None) for row in distractors]
+    with _bar(len(asked), "q", f"questions x {len(subsets)} subsets", progress) as bar:
+        for question_rows, current in asked:
+            for subset, body in zip(subsets, backend.ask(question_rows, subsets), strict=True):
+                answers[subset].append(to_answer(current, body, floor_of))
+            if current is not None:
+                lengths.append(len(question_rows))
+            bar.update(1)
+    return answers, lengths
+
+
+def _extra_summaries(
+    sequence: int,
+    answers: dict[Subset, list[Answer]],
+    lengths: list[int],
+    subsets: list[Subset],
+    headline: Subset,
+    ablation: list[dict[str, Any]] | None,
+    with_distractors: bool,
+) -> dict[str, Any]:
+    """The report's extra figures: of the full-length sequences (also into each ``ablation``
+    item), of the distractors, and of each scorer's headline subset."""
+    headline_answers = answers[headline]
+    extra: dict[str, Any] = {}
+    if sequence >= 2:
+        in_map = [a for a in headline_answers if not a.is_distractor]
+        full = [a for a, n in zip(in_map, lengths, strict=True) if n == sequence]
+        extra["metrics_full_length"] = {"questions": len(full), **summarize(full)["metrics"]}
+        if ablation is not None:
+            for item, subset in zip(ablation, subsets, strict=True):
+                chosen = [
+                    a
+                    for a, n in zip([a for a in answers[subset] if not a.is_distractor], lengths, strict=True)
+                    if n == sequence
+                ]
+                item["metrics_full_length"] = summarize(chosen)["metrics"]
+    if with_distractors:
+        extra["distractor_summary"] = summarize(headline_answers)["distractors"]
+    scorer_heads = _scorer_headlines(subsets, headline)
+    if len(scorer_heads) > 1:
+        extra["scorers"] = {}
+        for scorer, subset in scorer_heads.items():
+            summary = summarize(answers[subset])
+            extra["scorers"][scorer] = {
+                "tests": list(subset),
+                "metrics": summary["metrics"],
+                "pr_curve": summary["pr_curve"],
+                "distractors": summary["distractors"],
+            }
+    return extra
 
 
 def run_eval(options: EvalOptions, out: Callable[[str], None] = print) -> EvalResult:
@@ -532,21 +589,12 @@ def run_eval(options: EvalOptions, out: Callable[[str], None] = print) -> EvalRe
         backend: Any = OverHttp(options.url, options.token, options.client, options.progress, options.batch)
     else:
         backend = InProcess(options.settings, options.progress, options.batch)
-    answers: dict[Subset, list[Answer]] = {s: [] for s in subsets}
-    lengths: list[int] = []
     try:
         build_started = time.perf_counter()
         backend.build(graph_doc, split.gallery, options.vocabulary_size)
         build_s = time.perf_counter() - build_started
-        asked = [(q.rows, q.current) for q in questions] + [([row], None) for row in distractors]
         ask_started = time.perf_counter()
-        with _bar(len(asked), "q", f"questions x {len(subsets)} subsets", options.progress) as bar:
-            for question_rows, current in asked:
-                for subset, body in zip(subsets, backend.ask(question_rows, subsets), strict=True):
-                    answers[subset].append(to_answer(current, body, floor_of))
-                if current is not None:
-                    lengths.append(len(question_rows))
-                bar.update(1)
+        answers, lengths = _ask_all(backend, questions, distractors, subsets, floor_of, options.progress)
         ask_s = time.perf_counter() - ask_started
         index_meta = backend.index_config()
     finally:
@@ -557,32 +605,7 @@ def run_eval(options: EvalOptions, out: Callable[[str], None] = print) -> EvalRe
     ablation = (
         [{"tests": list(s), "metrics": summarize(answers[s])["metrics"]} for s in subsets] if is_ablation else None
     )
-    extra: dict[str, Any] = {}
-    if options.sequence >= 2:
-        in_map = [a for a in headline_answers if not a.is_distractor]
-        full = [a for a, n in zip(in_map, lengths, strict=True) if n == options.sequence]
-        extra["metrics_full_length"] = {"questions": len(full), **summarize(full)["metrics"]}
-        if is_ablation:
-            for item, subset in zip(ablation, subsets, strict=True):
-                chosen = [
-                    a
-                    for a, n in zip([a for a in answers[subset] if not a.is_distractor], lengths, strict=True)
-                    if n == options.sequence
-                ]
-                item["metrics_full_length"] = summarize(chosen)["metrics"]
-    if distractors:
-        extra["distractor_summary"] = summarize(headline_answers)["distractors"]
-    scorer_heads = _scorer_headlines(subsets, headline)
-    if len(scorer_heads) > 1:
-        extra["scorers"] = {}
-        for scorer, subset in scorer_heads.items():
-            summary = summarize(answers[subset])
-            extra["scorers"][scorer] = {
-                "tests": list(subset),
-                "metrics": summary["metrics"],
-                "pr_curve": summary["pr_curve"],
-                "distractors": summary["distractors"],
-            }
+    extra = _extra_summaries(options.sequence, answers, lengths, subsets, headline, ablation, bool(distractors))
     meta: dict[str, Any] = {
         "manifest": str(Path(options.manifest).resolve()),
         "protocol": options.protocol,

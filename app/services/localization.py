@@ -5,7 +5,7 @@
 when there are several, turns the evidence into a calibrated confidence and a
 status, and adds spoken directions when a destination was asked for. With
 ``scorer="fabmap"`` the places are ranked by the FAB-MAP posterior instead, and the
-status follows FAB-MAP's own rule (``WAYFINDER_FABMAP_THRESHOLD``). A server keeps
+status follows FAB-MAP's own rule (``StatusConfig.fabmap_threshold``). A server keeps
 the buildings' graphs it read in a ``GraphCache`` until their ``graph_version`` moves.
 """
 
@@ -31,15 +31,18 @@ from app.services.buildings import get_building
 from app.services.graph import get_graph, graph_spec
 from app.services.images import named_error
 from app.services.serving import IndexRegistry, ServingIndex
-from app.vision import decode, features, localizer, quality
+from app.vision import decode, features, graph_test, localizer, quality, ranking
+from app.vision import status as status_rule
 from app.vision.confidence import Evidence
 from app.vision.map_index import MapIndex
+from app.vision.sequence import combine_sequence
 
 __all__ = [
     "SCORERS",
     "MAX_VIEWS",
     "View",
     "parse_tests",
+    "check_view_count",
     "load_graph",
     "GraphCache",
     "adjacency",
@@ -79,6 +82,15 @@ def parse_tests(raw: str | None, n_views: int) -> tuple[str, ...]:
     if n_views < 2:
         chosen.discard("sequence")
     return tuple(t for t in localizer.TESTS if t in chosen)
+
+
+def check_view_count(n_images: int) -> None:
+    """A localize request's shape: 1 to ``MAX_VIEWS`` photos, else a 422 that says so. The
+    route checks it before reading the uploads, ``localize`` for every other caller."""
+    if n_images == 0:
+        raise InvalidInput("no image was sent; send 1 to 5 files as 'images' (or one as 'image')")
+    if n_images > MAX_VIEWS:
+        raise InvalidInput(f"{n_images} images were sent; send at most {MAX_VIEWS}")
 
 
 def load_graph(session: Session, building_id: int) -> BuildingGraph:
@@ -127,7 +139,7 @@ class GraphCache:
         return graph
 
 
-def adjacency(graph: BuildingGraph) -> localizer.Adjacency:
+def adjacency(graph: BuildingGraph) -> graph_test.Adjacency:
     def adjacent(a: str, b: str) -> bool:
         return a in graph and b in graph and graph.are_adjacent(a, b)
 
@@ -135,18 +147,9 @@ def adjacency(graph: BuildingGraph) -> localizer.Adjacency:
 
 
 def localizer_config(settings: Settings) -> localizer.LocalizerConfig:
-    return localizer.with_overrides(
-        localizer.PRESETS["default"],
-        top_k=settings.top_k,
-        verify_top_n=settings.verify_top_n,
-        min_inliers=settings.min_inliers,
-        verify=replace(
-            localizer.PRESETS["default"].verify,
-            query_points=settings.verify_query_points,
-            reference_points=settings.verify_reference_points,
-            workers=settings.cpu_workers,
-        ),
-    )
+    """The default preset, verifying on this server's threads (``cpu_workers``)."""
+    default = localizer.PRESETS["default"]
+    return localizer.with_overrides(default, verify=replace(default.verify, workers=settings.cpu_workers))
 
 
 def query_keypoint_cap(map_cap: int, query_cap: int) -> int:
@@ -159,7 +162,7 @@ def query_keypoint_cap(map_cap: int, query_cap: int) -> int:
 @dataclass
 class View:
     keypoints: int
-    query: localizer.QueryFeatures
+    query: ranking.QueryFeatures
     decode_ms: float
     features_ms: float
     photo: quality.PhotoQuality | None = None  # None where no image was decoded here
@@ -168,7 +171,7 @@ class View:
 @dataclass(frozen=True)
 class PhotoRecipe:
     """How a photo to localize against an index is decoded, described and given its words
-    (``ef_search`` as in ``localizer.encode``). ``on_grid``: described on the dense grid
+    (``ef_search`` as in ``ranking.encode``). ``on_grid``: described on the dense grid
     (``features.extract``), as the map's images are (``MapIndex.on_grid``)."""
 
     decode: decode.DecodeConfig
@@ -219,7 +222,7 @@ def _describe(serving: ServingIndex, settings: Settings, name: str, data: bytes,
         raise InvalidInput(f"{name}: the image could not be decoded") from exc
     decoded = time.perf_counter()
     feats = features.extract(gray, recipe.features, on_grid=recipe.on_grid)
-    query = localizer.encode(serving.map_index, feats.keypoints, feats.descriptors, recipe.ef_search)
+    query = ranking.encode(serving.map_index, feats.keypoints, feats.descriptors, recipe.ef_search)
     photo = photo_quality(gray, feats, recipe)
     done = time.perf_counter()  # the photo's quality counts in the features stage
     return View(len(feats), query, (decoded - started) * 1000, (done - decoded) * 1000, photo)
@@ -269,10 +272,7 @@ def localize(
     the route passes its share from the admission gate). ``graphs``: the server's kept
     graphs."""
     started = time.perf_counter()
-    if not images:
-        raise InvalidInput("no image was sent; send 1 to 5 files as 'images' (or one as 'image')")
-    if len(images) > MAX_VIEWS:
-        raise InvalidInput(f"{len(images)} images were sent; send at most {MAX_VIEWS}")
+    check_view_count(len(images))
     if scorer not in SCORERS:
         raise InvalidInput(f"unknown scorer {scorer!r}; choose from {', '.join(SCORERS)}")
     chosen = parse_tests(tests, len(images))
@@ -316,27 +316,27 @@ def describe(
 
 
 def decide(
-    settings: Settings,
     config: localizer.LocalizerConfig,
     evidence: Evidence,
     verified: bool,
     tag: str | None,
     calibration: dict,
 ) -> tuple[str, float]:
-    """``localizer.decide`` with this server's status thresholds: (status, confidence)."""
-    return localizer.decide(
+    """``app.vision.status.decide`` with ``config``'s thresholds: (status, confidence)."""
+    thresholds = config.status
+    return status_rule.decide(
         evidence,
         verified=verified,
         has_tag=tag is not None,
         tag=tag,
         calibration=calibration,
         min_inliers=config.min_inliers,
-        localized_at=settings.localized_confidence,
-        not_found_below=settings.not_found_confidence,
-        localized_min_inliers=settings.localized_min_inliers,
-        unverified_localized_at=settings.unverified_localized_confidence,
-        look_alike_percentile=settings.look_alike_percentile,
-        unprobed_min_inliers=settings.unprobed_min_inliers,
+        localized_at=thresholds.localized_confidence,
+        not_found_below=thresholds.not_found_confidence,
+        localized_min_inliers=thresholds.localized_min_inliers,
+        unverified_localized_at=thresholds.unverified_localized_confidence,
+        look_alike_percentile=thresholds.look_alike_percentile,
+        unprobed_min_inliers=thresholds.unprobed_min_inliers,
     )
 
 
@@ -367,69 +367,140 @@ def answer(
         if localized is not None
         else _localize_views(index, views, _view_tests(chosen), config, adjacent, scorer, threads)
     )
-    current = results[0]
+    timings = _stage_timings(views, results)
+    place = _place_of(results, chosen, adjacent, scorer, timings)
+    status, confidence = _status(config, index, graph, results, place, scorer)
+    body = _answer_body(serving, graph, views, results[0], place, status, confidence, chosen, scorer)
+    unreachable = _add_route(body, graph, place.tag if status == "localized" else None, target)
+    timings["answer"] = (time.perf_counter() - started) * 1000
+    body["timings_ms"] = {k: round(v, 2) for k, v in timings.items()}
+    if unreachable is not None:
+        # The contract's 422 for a destination that cannot be reached from here. It still
+        # carries the answer: where the user is, which is what the photo was sent for.
+        raise InvalidInput(unreachable.detail, extra={**unreachable.extra, "localization": body}) from unreachable
+    return body
+
+
+def _stage_timings(views: list[View], results: list[localizer.ViewResult]) -> dict[str, float]:
+    """Milliseconds per stage. Each stage sums its time over the views; a sequence's views
+    run in parallel, so the stages can add up to more than the total."""
     timings: dict[str, float] = {
         "decode": sum(v.decode_ms for v in views),
         "features": sum(v.features_ms for v in views),
     }
-    # Each stage sums its time over the views; a sequence's views run in parallel, so the
-    # stages can add up to more than the total.
     for result in results:
         for stage, ms in result.timings_ms.items():
             timings[stage] = timings.get(stage, 0.0) + ms
+    return timings
 
-    tag, evidence, place_scores = current.tag, current.evidence, current.place_scores
-    test_report: dict[str, Any] = dict(current.tests)
+
+@dataclass
+class _Place:
+    """The answer's place and what it rests on: the current view's, or the sequence test's
+    (``combined``; ``path``: the place of each view, current first). ``tests``: the report
+    per test."""
+
+    tag: str | None
+    evidence: Evidence
+    place_scores: dict[str, float]
+    path: list[str | None]
+    tests: dict[str, Any]
+    combined: bool = False
+
+
+def _place_of(
+    results: list[localizer.ViewResult],
+    chosen: tuple[str, ...],
+    adjacent: graph_test.Adjacency,
+    scorer: str,
+    timings: dict[str, float],
+) -> _Place:
+    """The current view's place, or with the sequence test and several views, the place of
+    the best path through them (its time goes into ``timings``)."""
+    current = results[0]
     view_tags: list[str | None] = [r.tag for r in results]
-    path: list[str | None] = view_tags
-    if "sequence" in chosen and len(results) > 1:
-        clock = time.perf_counter()
-        combined = localizer.combine_sequence(results, adjacent)
-        timings["sequence"] = (time.perf_counter() - clock) * 1000
-        test_report["sequence"] = {
-            "views": len(results),
-            "view_tags": view_tags,
-            "path": combined.view_tags,
-            "agreeing_views": combined.agreeing_views,
-            "changed_answer": combined.tag != current.tag,
-        }
-        tag, evidence, path = combined.tag, combined.evidence, combined.view_tags
-        if scorer != "fabmap":  # FAB-MAP's scores are posteriors per view; a path's sum is not one
-            place_scores = combined.tag_scores
+    place = _Place(current.tag, current.evidence, current.place_scores, view_tags, dict(current.tests))
+    if "sequence" not in chosen or len(results) < 2:
+        return place
+    clock = time.perf_counter()
+    combined = combine_sequence(results, adjacent)
+    timings["sequence"] = (time.perf_counter() - clock) * 1000
+    place.tests["sequence"] = {
+        "views": len(results),
+        "view_tags": view_tags,
+        "path": combined.view_tags,
+        "agreeing_views": combined.agreeing_views,
+        "changed_answer": combined.tag != current.tag,
+    }
+    place.tag, place.evidence, place.path = combined.tag, combined.evidence, combined.view_tags
+    place.combined = True
+    if scorer != "fabmap":  # FAB-MAP's scores are posteriors per view; a path's sum is not one
+        place.place_scores = combined.tag_scores
+    return place
 
+
+def _status(
+    config: localizer.LocalizerConfig,
+    index: MapIndex,
+    graph: BuildingGraph,
+    results: list[localizer.ViewResult],
+    place: _Place,
+    scorer: str,
+) -> tuple[str, float]:
+    """(status, confidence) of ``place``: FAB-MAP's rule for its scorer, else ``decide``."""
+    tag, current = place.tag, results[0]
     if scorer == "fabmap":
         # A sequence's probability: the mean posterior of each view at its place on the path.
         # Without the sequence test the answer is the current view's alone, and so is its
         # probability: the other photos neither lower nor raise it.
-        if "sequence" in chosen and len(results) > 1:
-            probability = sum(r.place_scores.get(t, 0.0) for r, t in zip(results, path, strict=True)) / len(results)
+        if place.combined:
+            probability = sum(r.place_scores.get(t, 0.0) for r, t in zip(results, place.path, strict=True)) / len(
+                results
+            )
         else:
             probability = current.place_scores.get(tag, 0.0) if tag is not None else 0.0
-        status, confidence = localizer.fabmap_decide(probability, tag is not None, settings.fabmap_threshold)
+        status, confidence = status_rule.fabmap_decide(probability, tag is not None, config.status.fabmap_threshold)
     else:
-        status, confidence = decide(settings, config, evidence, current.verified, tag, index.calibration)
+        status, confidence = decide(config, place.evidence, current.verified, tag, index.calibration)
     if tag is not None and tag not in graph:
         # A place removed from the graph after its images were deleted: the index still
         # matches them until the next training, but there is no such place to be at (its
         # name would have been spoken as the bare tag). No place is named, so none is right.
-        status, confidence = "not_found", 0.0
-    body: dict[str, Any] = {
+        return "not_found", 0.0
+    return status, confidence
+
+
+def _answer_body(
+    serving: ServingIndex,
+    graph: BuildingGraph,
+    views: list[View],
+    current: localizer.ViewResult,
+    place: _Place,
+    status: str,
+    confidence: float,
+    chosen: tuple[str, ...],
+    scorer: str,
+) -> dict[str, Any]:
+    """The response body, without its route and timings."""
+    index, evidence = serving.map_index, place.evidence
+    return {
         "status": status,
-        **(_place(graph, tag) if status != "not_found" else {"tag": None, "name": None, "floor": None}),
+        **(_place(graph, place.tag) if status != "not_found" else {"tag": None, "name": None, "floor": None}),
         "confidence": round(confidence, 4),
-        "candidates": _candidates(graph, place_scores, tag),
+        "candidates": _candidates(graph, place.place_scores, place.tag),
         "matches": [
             {
                 "image_id": int(index.image_ids[m.row]),
                 "tag": m.tag,
                 "similarity": round(m.similarity, 4),
                 "inliers": m.inliers,
+                "view": 0,  # the current photo's: a sequence's answer may lie elsewhere on its path
             }
             for m in current.matches[:10]
         ],
         "scorer": scorer,
         # FAB-MAP ranks places itself: query expansion and the graph vote do not run with it.
-        "tests": {"applied": [t for t in chosen if scorer != "fabmap" or t in localizer.FABMAP_TESTS], **test_report},
+        "tests": {"applied": [t for t in chosen if scorer != "fabmap" or t in localizer.FABMAP_TESTS], **place.tests},
         "evidence": {
             "best_inliers": round(float(evidence.best_inliers), 2),
             "second_inliers": round(float(evidence.second_inliers), 2),
@@ -440,19 +511,18 @@ def answer(
         "keypoints": [v.keypoints for v in views],
         **_photo_report(views[0].photo, status),
     }
-    unreachable: InvalidInput | None = None
-    if target is not None and status == "localized" and tag is not None:  # a tag of the graph, as above
-        try:
-            body["route"] = route_body(graph, shortest_route(graph, tag, target))
-        except InvalidInput as exc:  # the two places are not connected
-            unreachable = exc
-    timings["answer"] = (time.perf_counter() - started) * 1000
-    body["timings_ms"] = {k: round(v, 2) for k, v in timings.items()}
-    if unreachable is not None:
-        # The contract's 422 for a destination that cannot be reached from here. It still
-        # carries the answer: where the user is, which is what the photo was sent for.
-        raise InvalidInput(unreachable.detail, extra={**unreachable.extra, "localization": body}) from unreachable
-    return body
+
+
+def _add_route(body: dict[str, Any], graph: BuildingGraph, at: str | None, target: str | None) -> InvalidInput | None:
+    """Add the route from ``at`` (a localized answer's place) to ``target`` to ``body``;
+    returns the 422 to raise when the two places are not connected."""
+    if target is None or at is None:
+        return None
+    try:
+        body["route"] = route_body(graph, shortest_route(graph, at, target))
+    except InvalidInput as exc:
+        return exc
+    return None
 
 
 def _photo_report(photo: quality.PhotoQuality | None, status: str) -> dict[str, Any]:
@@ -469,7 +539,7 @@ def _localize_views(
     views: list[View],
     tests: tuple[str, ...],
     config: localizer.LocalizerConfig,
-    adjacent: localizer.Adjacency,
+    adjacent: graph_test.Adjacency,
     scorer: str,
     workers: int,
 ) -> list[localizer.ViewResult]:
