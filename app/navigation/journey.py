@@ -1,0 +1,278 @@
+"""Where the user is during a journey: a discrete Bayes filter over the graph's places.
+
+The belief is a probability vector over the states of a ``PlaceSpace``: the graph's
+places, in the graph's tag order, plus one last state, "somewhere unmapped" (a room or
+corridor the map does not hold). Each observation moves or reweighs it:
+
+* ``predict_steps`` (the pedometer counted ``s`` steps): from place ``i`` the user is now
+  at place ``j`` with probability proportional to ``exp(-(d_ij - s)^2 / (2 w^2))``, where
+  ``d_ij`` is the shortest walk from ``i`` to ``j`` in steps (one-way links honoured) and
+  ``w = step_error * s + step_slack``. The pedometer over- and under-counts by 10-30 %,
+  which ``step_error`` (0.2) models; ``step_slack`` covers a place being a few steps wide
+  and the count's own noise at a standstill. The kernel is normalised over the places
+  reachable from ``i``, staying at ``i`` (``d = 0``) included. The belief stays discrete:
+  a user who walked part of a long edge is counted at the place nearest along the way
+  (halfway down an edge, either end is as likely). A share ``leave_map`` of the moved mass
+  goes to the unmapped state, and a share ``rejoin_map`` of the unmapped mass comes back,
+  spread evenly over the places.
+* ``change_floor`` (the user rode ``delta`` floors, e.g. +2 after an elevator): the mass at
+  a place of floor ``f`` moves to the places of floor ``f + delta``, the nearer by the graph
+  the likelier (``exp(-d_ij / floor_change_scale)``); where no such place is reachable, to
+  the unmapped state. Places of unknown floor keep their mass: nothing says where it went.
+* ``observe_floor`` (the user says which floor): places of another known floor get
+  likelihood 0, places of unknown floor ``unknown_floor_likelihood``, the unmapped state 1.
+* ``observe`` (a photo, or any evidence as a likelihood vector over the states).
+* ``at_place`` (the user confirms a place, or starts at a known one): the belief collapses.
+
+Everything is numpy on float64 vectors of shape (n_places + 1,), the unmapped state last.
+"""
+
+from __future__ import annotations
+
+import heapq
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass
+
+import numpy as np
+
+from app.errors import InvalidInput, NotFound
+from app.navigation.graph import BuildingGraph
+
+__all__ = [
+    "UNMAPPED",
+    "JourneyConfig",
+    "Candidate",
+    "PlaceSpace",
+    "uniform",
+    "at_place",
+    "predict_steps",
+    "change_floor",
+    "observe_floor",
+    "observe",
+    "ranked",
+    "to_mapping",
+    "from_mapping",
+]
+
+#: The key of the unmapped state in a belief's mapping form.
+UNMAPPED = "__unmapped__"
+#: Mass below this at a place is not moved (its Dijkstra is skipped); the kernel's result
+#: differs from the exact one by at most this much per place.
+NEGLIGIBLE = 1e-15
+
+
+@dataclass(frozen=True, slots=True)
+class JourneyConfig:
+    """The filter's tuned constants (see the module docstring)."""
+
+    step_error: float = 0.2
+    step_slack: float = 3.0
+    #: Kernel weights beyond this many widths past the counted steps are not computed
+    #: (at 8, each is below 1e-13 of the largest).
+    reach_widths: float = 8.0
+    leave_map: float = 0.02
+    rejoin_map: float = 0.1
+    floor_change_scale: float = 30.0
+    unknown_floor_likelihood: float = 0.5
+    #: The unmapped state's prior share in ``uniform``.
+    unmapped_prior: float = 0.05
+
+
+@dataclass(frozen=True, slots=True)
+class Candidate:
+    """A state of the belief and its probability; ``tag`` is ``UNMAPPED`` for the unmapped state."""
+
+    tag: str
+    probability: float
+
+
+class PlaceSpace:
+    """The states of a belief over ``graph``: its places in tag order, then the unmapped state."""
+
+    __slots__ = ("graph", "tags", "index", "floors", "_out")
+
+    def __init__(self, graph: BuildingGraph) -> None:
+        self.graph = graph
+        self.tags: tuple[str, ...] = graph.tags
+        self.index: dict[str, int] = {tag: i for i, tag in enumerate(self.tags)}
+        #: (n_places,) float64: each place's floor, NaN where unknown.
+        self.floors = np.array(
+            [np.nan if place.floor is None else float(place.floor) for place in graph.places], dtype=np.float64
+        )
+        self._out: list[list[tuple[int, int]]] = [
+            [(self.index[link.target], link.steps) for link in graph.links(tag)] for tag in self.tags
+        ]
+
+    @property
+    def size(self) -> int:
+        """The number of states: places plus the unmapped one."""
+        return len(self.tags) + 1
+
+    @property
+    def unmapped(self) -> int:
+        """The index of the unmapped state."""
+        return len(self.tags)
+
+    def state(self, tag: str) -> int:
+        if tag not in self.index:
+            raise NotFound(f"unknown tag {tag!r}")
+        return self.index[tag]
+
+    def distances_from(self, source: int, limit: float = math.inf) -> dict[int, int]:
+        """Shortest walks in steps from place ``source`` to every place within ``limit``."""
+        best = {source: 0}
+        heap = [(0, source)]
+        while heap:
+            dist, i = heapq.heappop(heap)
+            if dist > best.get(i, math.inf):
+                continue
+            for j, steps in self._out[i]:
+                reach = dist + steps
+                if reach <= limit and reach < best.get(j, math.inf):
+                    best[j] = reach
+                    heapq.heappush(heap, (reach, j))
+        return best
+
+
+def _normalised(vector: np.ndarray) -> np.ndarray:
+    total = float(vector.sum())
+    if not math.isfinite(total) or total <= 0.0:
+        raise InvalidInput("the evidence rules out every place")
+    return vector / total
+
+
+def uniform(space: PlaceSpace, config: JourneyConfig = JourneyConfig()) -> np.ndarray:
+    """(n_places + 1,) float64: no idea where the user is (``unmapped_prior`` off the map)."""
+    n = len(space.tags)
+    belief = np.full(space.size, (1.0 - config.unmapped_prior) / n if n else 0.0, dtype=np.float64)
+    belief[space.unmapped] = config.unmapped_prior if n else 1.0
+    return belief
+
+
+def at_place(space: PlaceSpace, tag: str) -> np.ndarray:
+    """(n_places + 1,) float64: certainly at ``tag`` (``NotFound`` for an unknown tag)."""
+    belief = np.zeros(space.size, dtype=np.float64)
+    belief[space.state(tag)] = 1.0
+    return belief
+
+
+def step_kernel(distances: Mapping[int, int], steps: float, config: JourneyConfig) -> dict[int, float]:
+    """P(now at j | was at i, counted ``steps``) for the places ``distances`` (j -> d_ij) holds."""
+    width = config.step_error * steps + config.step_slack
+    weights = {j: math.exp(-((d - steps) ** 2) / (2.0 * width * width)) for j, d in distances.items()}
+    total = sum(weights.values())
+    return {j: w / total for j, w in weights.items()}
+
+
+def predict_steps(
+    space: PlaceSpace, belief: np.ndarray, steps: int, config: JourneyConfig = JourneyConfig()
+) -> np.ndarray:
+    """The belief (n_places + 1,) float64 after the user walked ``steps`` counted steps."""
+    if steps < 0:
+        raise InvalidInput(f"steps must be 0 or more, got {steps}")
+    if steps == 0:
+        return belief.copy()
+    width = config.step_error * steps + config.step_slack
+    limit = steps + config.reach_widths * width
+    moved = np.zeros(space.size, dtype=np.float64)
+    for i in np.flatnonzero(belief[: space.unmapped] > NEGLIGIBLE):
+        for j, p in step_kernel(space.distances_from(int(i), limit), steps, config).items():
+            moved[j] += belief[i] * p
+    n = len(space.tags)
+    on_map = float(belief[: space.unmapped].sum())
+    off_map = float(belief[space.unmapped])
+    out = moved * (1.0 - config.leave_map)
+    if n:
+        out[: space.unmapped] += config.rejoin_map * off_map / n
+    out[space.unmapped] = config.leave_map * on_map + (1.0 - config.rejoin_map) * off_map
+    return _normalised(out)
+
+
+def change_floor(
+    space: PlaceSpace, belief: np.ndarray, delta: int, config: JourneyConfig = JourneyConfig()
+) -> np.ndarray:
+    """The belief (n_places + 1,) float64 after the user went ``delta`` floors up (down if negative)."""
+    if delta == 0:
+        return belief.copy()
+    out = np.zeros(space.size, dtype=np.float64)
+    out[space.unmapped] = belief[space.unmapped]
+    for i in np.flatnonzero(belief[: space.unmapped] > 0.0):
+        mass = belief[i]
+        floor = space.floors[i]
+        if math.isnan(floor):
+            out[i] += mass
+            continue
+        weights = {
+            j: math.exp(-d / config.floor_change_scale)
+            for j, d in space.distances_from(int(i)).items()
+            if space.floors[j] == floor + delta
+        }
+        if not weights:
+            out[space.unmapped] += mass
+            continue
+        total = sum(weights.values())
+        for j, w in weights.items():
+            out[j] += mass * w / total
+    return _normalised(out)
+
+
+def floor_likelihood(space: PlaceSpace, floor: int, config: JourneyConfig = JourneyConfig()) -> np.ndarray:
+    """(n_places + 1,) float64: the likelihood of "I am on ``floor``" at each state."""
+    likelihood = np.where(space.floors == floor, 1.0, 0.0)
+    likelihood[np.isnan(space.floors)] = config.unknown_floor_likelihood
+    return np.append(likelihood, 1.0)
+
+
+def observe_floor(
+    space: PlaceSpace, belief: np.ndarray, floor: int, config: JourneyConfig = JourneyConfig()
+) -> np.ndarray:
+    """The belief (n_places + 1,) float64 once the user said they are on ``floor``.
+
+    When the belief had no mass left where the user says they are (not even off the
+    map), it starts again from
+    ``uniform`` restricted to that floor: the user's word is taken over the filter's."""
+    likelihood = floor_likelihood(space, floor, config)
+    posterior = belief * likelihood
+    if float(posterior.sum()) <= 0.0:
+        posterior = uniform(space, config) * likelihood
+    return _normalised(posterior)
+
+
+def observe(belief: np.ndarray, likelihood: np.ndarray) -> np.ndarray:
+    """Bayes' rule: ``belief * likelihood``, normalised; both (n_places + 1,) float64.
+
+    ``InvalidInput`` when the product is zero everywhere (the evidence rules out every
+    state the belief allows)."""
+    if likelihood.shape != belief.shape or not np.all(np.isfinite(likelihood)) or np.any(likelihood < 0):
+        raise ValueError("the likelihood must be finite, non-negative and one value per state")
+    return _normalised(belief * likelihood)
+
+
+def ranked(space: PlaceSpace, belief: np.ndarray, limit: int = 10) -> list[Candidate]:
+    """The ``limit`` likeliest states, likeliest first (ties by state order)."""
+    order = np.argsort(-belief, kind="stable")[:limit]
+    tags = (*space.tags, UNMAPPED)
+    return [Candidate(tags[i], float(belief[i])) for i in order]
+
+
+def to_mapping(space: PlaceSpace, belief: np.ndarray) -> dict[str, float]:
+    """The belief as {tag: probability} (``UNMAPPED`` for the unmapped state), zeros left out."""
+    tags = (*space.tags, UNMAPPED)
+    return {tags[i]: float(belief[i]) for i in np.flatnonzero(belief > 0.0)}
+
+
+def from_mapping(
+    space: PlaceSpace, mapping: Mapping[str, float], config: JourneyConfig = JourneyConfig()
+) -> np.ndarray:
+    """A belief (n_places + 1,) float64 from ``to_mapping``'s form over a possibly changed
+    graph: tags no longer in it are dropped; ``uniform`` when nothing is left."""
+    belief = np.zeros(space.size, dtype=np.float64)
+    for tag, p in mapping.items():
+        if tag == UNMAPPED:
+            belief[space.unmapped] = p
+        elif tag in space.index:
+            belief[space.index[tag]] = p
+    if float(belief.sum()) <= 0.0:
+        return uniform(space, config)
+    return belief / belief.sum()

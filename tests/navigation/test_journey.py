@@ -1,0 +1,277 @@
+"""The journey filter against brute-force enumeration on small graphs, and its properties."""
+
+from __future__ import annotations
+
+import itertools
+import math
+
+import numpy as np
+import pytest
+
+from app.errors import InvalidInput, NotFound
+from app.navigation.graph import BuildingGraph
+from app.navigation.journey import (
+    UNMAPPED,
+    JourneyConfig,
+    PlaceSpace,
+    at_place,
+    change_floor,
+    from_mapping,
+    observe,
+    observe_floor,
+    predict_steps,
+    ranked,
+    to_mapping,
+    uniform,
+)
+
+CONFIG = JourneyConfig()
+
+
+def _graph() -> BuildingGraph:
+    """Two floors: a corridor a-b-c on floor 0 with a one-way shortcut c->a, an elevator b-e,
+    and d-e on floor 1; f has no known floor and hangs off c."""
+    nodes = [
+        {"tag": "a", "name": "A", "floor": 0},
+        {"tag": "b", "name": "B", "floor": 0},
+        {"tag": "c", "name": "C", "floor": 0},
+        {"tag": "d", "name": "D", "floor": 1},
+        {"tag": "e", "name": "E", "floor": 1},
+        {"tag": "f", "name": "F"},
+    ]
+    edges = [
+        {"from": "a", "to": "b", "steps": 10},
+        {"from": "b", "to": "c", "steps": 25},
+        {"from": "c", "to": "a", "steps": 12, "bidirectional": False},
+        {"from": "b", "to": "e", "steps": 4, "via": "elevator"},
+        {"from": "e", "to": "d", "steps": 30},
+        {"from": "c", "to": "f", "steps": 7},
+    ]
+    return BuildingGraph.from_spec(nodes, edges)
+
+
+def _paths(graph: BuildingGraph, source: str, target: str) -> list[int]:
+    """The steps of every simple directed path from source to target, by depth-first enumeration."""
+    found: list[int] = []
+
+    def walk(tag: str, seen: set[str], steps: int) -> None:
+        if tag == target:
+            found.append(steps)
+            return
+        for link in graph.links(tag):
+            if link.target not in seen:
+                walk(link.target, seen | {link.target}, steps + link.steps)
+
+    walk(source, {source}, 0)
+    return found
+
+
+def _brute_steps(graph: BuildingGraph, prior: dict[str, float], steps: int, config: JourneyConfig) -> dict[str, float]:
+    """Every hypothesis (from i, to j, off the map or not) enumerated with its joint probability."""
+    tags = list(graph.tags)
+    width = config.step_error * steps + config.step_slack
+    posterior = dict.fromkeys([*tags, UNMAPPED], 0.0)
+    for i in tags:
+        reachable = {j: min(_paths(graph, i, j)) for j in tags if _paths(graph, i, j)}
+        weights = {j: math.exp(-((d - steps) ** 2) / (2 * width**2)) for j, d in reachable.items()}
+        total = sum(weights.values())
+        for j, w in weights.items():
+            posterior[j] += prior[i] * (w / total) * (1 - config.leave_map)
+        posterior[UNMAPPED] += prior[i] * config.leave_map
+    for j in tags:
+        posterior[j] += prior[UNMAPPED] * config.rejoin_map / len(tags)
+    posterior[UNMAPPED] += prior[UNMAPPED] * (1 - config.rejoin_map)
+    total = sum(posterior.values())
+    return {tag: p / total for tag, p in posterior.items()}
+
+
+def _vector(space: PlaceSpace, mapping: dict[str, float]) -> np.ndarray:
+    return np.array([mapping.get(tag, 0.0) for tag in (*space.tags, UNMAPPED)])
+
+
+def _prior(seed: int, space: PlaceSpace) -> np.ndarray:
+    p = np.random.default_rng(seed).random(space.size)
+    return p / p.sum()
+
+
+@pytest.mark.parametrize("steps", [0, 1, 4, 10, 14, 23, 40, 77])
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_steps_match_the_enumeration_of_every_path(steps, seed):
+    graph = _graph()
+    space = PlaceSpace(graph)
+    prior = _prior(seed, space)
+    got = predict_steps(space, prior, steps)
+    if steps == 0:
+        np.testing.assert_array_equal(got, prior)
+        return
+    expected = _brute_steps(graph, dict(zip((*space.tags, UNMAPPED), prior, strict=True)), steps, CONFIG)
+    np.testing.assert_allclose(got, _vector(space, expected), rtol=0, atol=1e-9)
+
+
+def test_steps_move_the_user_along_the_corridor_and_one_way_links_are_honoured():
+    space = PlaceSpace(_graph())
+    after = predict_steps(space, at_place(space, "a"), 10)
+    assert ranked(space, after)[0].tag == "b"
+    # From c, 12 steps reach a by the one-way shortcut; from a, c is 35 steps away.
+    from_c = predict_steps(space, at_place(space, "c"), 12)
+    assert from_c[space.state("a")] > 0.5
+    from_a = predict_steps(space, at_place(space, "a"), 12)
+    assert from_a[space.state("c")] < 1e-3
+
+
+def test_a_count_off_by_twenty_percent_still_lands_on_the_right_place():
+    space = PlaceSpace(_graph())
+    for counted in (8, 12):  # 10 steps walked, counted 20 % under and over
+        after = predict_steps(space, at_place(space, "a"), counted)
+        assert ranked(space, after)[0].tag == "b"
+
+
+def test_halfway_down_a_long_edge_either_end_is_as_likely():
+    graph = BuildingGraph.from_spec(
+        [{"tag": "x", "name": "X"}, {"tag": "y", "name": "Y"}], [{"from": "x", "to": "y", "steps": 40}]
+    )
+    space = PlaceSpace(graph)
+    after = predict_steps(space, at_place(space, "x"), 20)
+    assert after[space.state("x")] == pytest.approx(after[space.state("y")], abs=1e-12)
+
+
+def _brute_floor_change(graph: BuildingGraph, prior: dict[str, float], delta: int, scale: float) -> dict[str, float]:
+    posterior = dict.fromkeys([*graph.tags, UNMAPPED], 0.0)
+    posterior[UNMAPPED] += prior[UNMAPPED]
+    for i in graph.tags:
+        floor = graph.place(i).floor
+        if floor is None:
+            posterior[i] += prior[i]
+            continue
+        targets = {
+            j: min(_paths(graph, i, j))
+            for j in graph.tags
+            if graph.place(j).floor == floor + delta and _paths(graph, i, j)
+        }
+        if not targets:
+            posterior[UNMAPPED] += prior[i]
+            continue
+        total = sum(math.exp(-d / scale) for d in targets.values())
+        for j, d in targets.items():
+            posterior[j] += prior[i] * math.exp(-d / scale) / total
+    total = sum(posterior.values())
+    return {tag: p / total for tag, p in posterior.items()}
+
+
+@pytest.mark.parametrize("delta", [-1, 1, 2])
+@pytest.mark.parametrize("seed", [3, 4])
+def test_floor_changes_match_the_enumeration(delta, seed):
+    graph = _graph()
+    space = PlaceSpace(graph)
+    prior = _prior(seed, space)
+    got = change_floor(space, prior, delta)
+    expected = _brute_floor_change(
+        graph, dict(zip((*space.tags, UNMAPPED), prior, strict=True)), delta, CONFIG.floor_change_scale
+    )
+    np.testing.assert_allclose(got, _vector(space, expected), rtol=0, atol=1e-9)
+
+
+def test_an_elevator_up_one_floor_moves_the_belief_to_that_floor():
+    space = PlaceSpace(_graph())
+    after = change_floor(space, at_place(space, "b"), 1)
+    assert after[space.state("e")] > after[space.state("d")] > 0
+    assert after[space.state("e")] + after[space.state("d")] == pytest.approx(1.0)
+    # Two floors up there is nothing: the user is somewhere the map does not hold.
+    assert change_floor(space, at_place(space, "b"), 2)[space.unmapped] == pytest.approx(1.0)
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_saying_the_floor_restricts_the_belief_to_it(seed):
+    space = PlaceSpace(_graph())
+    prior = _prior(seed, space)
+    after = observe_floor(space, prior, 1)
+    assert after[[space.state(t) for t in ("a", "b", "c")]].sum() == 0.0
+    # The enumeration: each state's prior times its likelihood (0, 1, 0.5 unknown, 1 unmapped).
+    likelihood = {"a": 0, "b": 0, "c": 0, "d": 1, "e": 1, "f": CONFIG.unknown_floor_likelihood, UNMAPPED: 1}
+    joint = {t: p * likelihood[t] for t, p in zip((*space.tags, UNMAPPED), prior, strict=True)}
+    total = sum(joint.values())
+    np.testing.assert_allclose(after, _vector(space, {t: p / total for t, p in joint.items()}), atol=1e-12)
+
+
+def test_a_floor_the_belief_had_ruled_out_starts_again_on_that_floor():
+    space = PlaceSpace(_graph())
+    after = observe_floor(space, at_place(space, "a"), 1)
+    assert after[space.state("d")] == pytest.approx(after[space.state("e")]) and after[space.state("d")] > 0.3
+    assert after[space.state("a")] == 0.0
+
+
+def test_a_photo_likelihood_is_bayes_rule():
+    space = PlaceSpace(_graph())
+    prior = _prior(7, space)
+    likelihood = np.random.default_rng(8).random(space.size)
+    after = observe(prior, likelihood)
+    for k in range(space.size):
+        assert after[k] == pytest.approx(prior[k] * likelihood[k] / float(np.dot(prior, likelihood)), abs=1e-12)
+    with pytest.raises(InvalidInput):
+        observe(at_place(space, "a"), np.where(np.arange(space.size) == space.state("a"), 0.0, 1.0))
+    with pytest.raises(ValueError):
+        observe(prior, np.full(space.size, np.nan))
+
+
+@pytest.mark.parametrize("seed", range(10))
+def test_every_update_keeps_a_distribution(seed):
+    space = PlaceSpace(_graph())
+    rng = np.random.default_rng(seed)
+    belief = uniform(space)
+    for _ in range(20):
+        kind = rng.integers(4)
+        if kind == 0:
+            belief = predict_steps(space, belief, int(rng.integers(0, 60)))
+        elif kind == 1:
+            belief = change_floor(space, belief, int(rng.choice([-1, 1])))
+        elif kind == 2:
+            belief = observe_floor(space, belief, int(rng.integers(0, 2)))
+        else:
+            belief = observe(belief, rng.random(space.size) + 1e-3)
+        assert belief.shape == (space.size,) and belief.dtype == np.float64
+        assert belief.sum() == pytest.approx(1.0, abs=1e-12) and np.all(belief >= 0)
+
+
+def test_the_unmapped_state_leaks_in_while_walking_and_out_again():
+    space = PlaceSpace(_graph())
+    belief = at_place(space, "a")
+    walked = predict_steps(space, belief, 10)
+    assert walked[space.unmapped] == pytest.approx(CONFIG.leave_map)
+    off = np.zeros(space.size)
+    off[space.unmapped] = 1.0
+    back = predict_steps(space, off, 10)
+    assert back[space.unmapped] == pytest.approx(1 - CONFIG.rejoin_map)
+    np.testing.assert_allclose(back[: space.unmapped], CONFIG.rejoin_map / len(space.tags))
+    # Standing still moves nothing, and a floor change leaves the unmapped mass where it is.
+    np.testing.assert_array_equal(predict_steps(space, off, 0), off)
+    assert change_floor(space, off, 1)[space.unmapped] == 1.0
+    # Saying the floor cannot rule the unmapped state out.
+    assert observe_floor(space, off, 0)[space.unmapped] == 1.0
+
+
+def test_confirming_a_place_collapses_the_belief_and_the_mapping_form_round_trips():
+    space = PlaceSpace(_graph())
+    assert ranked(space, at_place(space, "d"))[0].tag == "d"
+    assert ranked(space, at_place(space, "d"))[0].probability == 1.0
+    with pytest.raises(NotFound):
+        at_place(space, "nowhere")
+    belief = predict_steps(space, uniform(space), 15)
+    np.testing.assert_allclose(from_mapping(space, to_mapping(space, belief)), belief, atol=1e-15)
+    # A tag the graph lost is dropped; nothing left is no idea at all.
+    smaller = PlaceSpace(BuildingGraph.from_spec([{"tag": "a", "name": "A"}, {"tag": "z", "name": "Z"}], []))
+    assert from_mapping(smaller, {"b": 0.5, "a": 0.25, UNMAPPED: 0.25}).tolist() == [0.5, 0.0, 0.5]
+    np.testing.assert_array_equal(from_mapping(smaller, {"b": 1.0}), uniform(smaller))
+
+
+def test_negative_steps_are_refused():
+    space = PlaceSpace(_graph())
+    with pytest.raises(InvalidInput, match="steps"):
+        predict_steps(space, uniform(space), -1)
+
+
+def test_all_pairs_reachability_agrees_with_the_enumeration():
+    graph = _graph()
+    space = PlaceSpace(graph)
+    for i, j in itertools.product(graph.tags, repeat=2):
+        paths = _paths(graph, i, j)
+        assert space.distances_from(space.state(i)).get(space.state(j)) == (min(paths) if paths else None)
