@@ -117,6 +117,9 @@ class Settings(BaseSettings):
     max_loaded_indexes: int = Field(default=0, ge=0)
     index_poll_s: float = Field(default=2.0, ge=0.0, le=3600.0)
 
+    # Journeys (POST /v1/buildings/{id}/journeys): deleted this long after they start.
+    journey_ttl_s: float = Field(default=4 * 3600.0, gt=0.0, le=7 * 86_400.0)
+
     cors_origins: list[str] = Field(default_factory=list)
     log_level: str = "info"
 

@@ -204,12 +204,12 @@ class BoundAndAudit:
         mutation = method in _MUTATING and path.startswith("/v1/buildings")
         # With a trailing slash too: the router redirects it to the route (307), and it must
         # not be taken for an admin mutation on the way (a 401 and an audit row).
-        localize = path.rstrip("/").endswith("/localize")
+        localize = path.rstrip("/").endswith("/localize") or _is_journey(path)
         if mutation and localize:
             if not client_admitted(self.settings, presented):
                 await _error_response(Unauthorized(CLIENT_TOKEN_REQUIRED))(scope, receive, send)
                 return
-        # Admin mutations only: a localize request is a question, not an action on the map.
+        # Admin mutations only: a localize request (or a journey's) is a question, not an action on the map.
         if not mutation or localize:
             await self.app(scope, receive, send)
             return
@@ -233,6 +233,12 @@ class BoundAndAudit:
             if not answered:
                 await run_in_threadpool(_audit, Request(scope), 500)
             raise
+
+
+def _is_journey(path: str) -> bool:
+    """A phone route of journeys (``/v1/buildings/{id}/journeys...``): questions, like localize."""
+    parts = path.strip("/").split("/")
+    return len(parts) >= 4 and parts[:2] == ["v1", "buildings"] and parts[3] == "journeys"
 
 
 def _token_parameter(query_string: bytes) -> str | None:

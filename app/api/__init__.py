@@ -3,7 +3,7 @@
 ``ROUTERS`` is the list ``app.main.create_app`` mounts, in this order.
 """
 
-from app.api import archive, buildings, coverage, health, images, jobs, localize, walks
+from app.api import archive, buildings, coverage, health, images, jobs, journeys, localize, walks
 
 ROUTERS = [
     health.router,
@@ -11,6 +11,7 @@ ROUTERS = [
     images.router,
     jobs.router,
     localize.router,
+    journeys.router,
     coverage.router,
     archive.router,
     walks.router,

@@ -7,6 +7,7 @@ from app.models.graph import VIA_VALUES, Edge, Node
 from app.models.image import MAX_WALK_ORDER, Image, ImageFeatures
 from app.models.index import MapIndexRecord, Vocabulary
 from app.models.job import JOB_STATES, Job
+from app.models.journey import JOURNEY_STATES, Journey
 from app.models.walk import WALK_MODES, WALK_SOURCES, WALK_STATES, Walk, WalkKeyframe, WalkUpload
 
 __all__ = [
@@ -24,6 +25,8 @@ __all__ = [
     "Job",
     "JOB_STATES",
     "AuditLog",
+    "Journey",
+    "JOURNEY_STATES",
     "Walk",
     "WalkUpload",
     "WalkKeyframe",

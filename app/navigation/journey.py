@@ -6,7 +6,8 @@ corridor the map does not hold). Each observation moves or reweighs it:
 
 * ``predict_steps`` (the pedometer counted ``s`` steps): from place ``i`` the user is now
   at place ``j`` with probability proportional to ``exp(-(d_ij - s)^2 / (2 w^2))``, where
-  ``d_ij`` is the shortest walk from ``i`` to ``j`` in steps (one-way links honoured) and
+  ``d_ij`` is the shortest walk from ``i`` to ``j`` in steps (one-way links honoured,
+  elevators left out: a ride counts no steps, it is a ``change_floor``) and
   ``w = step_error * s + step_slack``. The pedometer over- and under-counts by 10-30 %,
   which ``step_error`` (0.2) models; ``step_slack`` covers a place being a few steps wide
   and the count's own noise at a standstill. The kernel is normalised over the places
@@ -100,8 +101,9 @@ class PlaceSpace:
         self.floors = np.array(
             [np.nan if place.floor is None else float(place.floor) for place in graph.places], dtype=np.float64
         )
-        self._out: list[list[tuple[int, int]]] = [
-            [(self.index[link.target], link.steps) for link in graph.links(tag)] for tag in self.tags
+        self._out: list[list[tuple[int, int, bool]]] = [
+            [(self.index[link.target], link.steps, link.via == "elevator") for link in graph.links(tag)]
+            for tag in self.tags
         ]
 
     @property
@@ -119,15 +121,18 @@ class PlaceSpace:
             raise NotFound(f"unknown tag {tag!r}")
         return self.index[tag]
 
-    def distances_from(self, source: int, limit: float = math.inf) -> dict[int, int]:
-        """Shortest walks in steps from place ``source`` to every place within ``limit``."""
+    def distances_from(self, source: int, limit: float = math.inf, *, walking: bool = False) -> dict[int, int]:
+        """Shortest ways in steps from place ``source`` to every place within ``limit``;
+        ``walking``: on foot only, without the elevators (a ride is no steps counted)."""
         best = {source: 0}
         heap = [(0, source)]
         while heap:
             dist, i = heapq.heappop(heap)
             if dist > best.get(i, math.inf):
                 continue
-            for j, steps in self._out[i]:
+            for j, steps, elevator in self._out[i]:
+                if walking and elevator:
+                    continue
                 reach = dist + steps
                 if reach <= limit and reach < best.get(j, math.inf):
                     best[j] = reach
@@ -177,7 +182,7 @@ def predict_steps(
     limit = steps + config.reach_widths * width
     moved = np.zeros(space.size, dtype=np.float64)
     for i in np.flatnonzero(belief[: space.unmapped] > NEGLIGIBLE):
-        for j, p in step_kernel(space.distances_from(int(i), limit), steps, config).items():
+        for j, p in step_kernel(space.distances_from(int(i), limit, walking=True), steps, config).items():
             moved[j] += belief[i] * p
     n = len(space.tags)
     on_map = float(belief[: space.unmapped].sum())

@@ -50,8 +50,9 @@ def _graph() -> BuildingGraph:
     return BuildingGraph.from_spec(nodes, edges)
 
 
-def _paths(graph: BuildingGraph, source: str, target: str) -> list[int]:
-    """The steps of every simple directed path from source to target, by depth-first enumeration."""
+def _paths(graph: BuildingGraph, source: str, target: str, walking: bool = False) -> list[int]:
+    """The steps of every simple directed path from source to target, by depth-first
+    enumeration; ``walking``: without elevator links."""
     found: list[int] = []
 
     def walk(tag: str, seen: set[str], steps: int) -> None:
@@ -59,7 +60,7 @@ def _paths(graph: BuildingGraph, source: str, target: str) -> list[int]:
             found.append(steps)
             return
         for link in graph.links(tag):
-            if link.target not in seen:
+            if link.target not in seen and not (walking and link.via == "elevator"):
                 walk(link.target, seen | {link.target}, steps + link.steps)
 
     walk(source, {source}, 0)
@@ -72,7 +73,7 @@ def _brute_steps(graph: BuildingGraph, prior: dict[str, float], steps: int, conf
     width = config.step_error * steps + config.step_slack
     posterior = dict.fromkeys([*tags, UNMAPPED], 0.0)
     for i in tags:
-        reachable = {j: min(_paths(graph, i, j)) for j in tags if _paths(graph, i, j)}
+        reachable = {j: min(_paths(graph, i, j, True)) for j in tags if _paths(graph, i, j, True)}
         weights = {j: math.exp(-((d - steps) ** 2) / (2 * width**2)) for j, d in reachable.items()}
         total = sum(weights.values())
         for j, w in weights.items():
@@ -117,6 +118,12 @@ def test_steps_move_the_user_along_the_corridor_and_one_way_links_are_honoured()
     assert from_c[space.state("a")] > 0.5
     from_a = predict_steps(space, at_place(space, "a"), 12)
     assert from_a[space.state("c")] < 1e-3
+
+
+def test_an_elevator_is_not_walked():
+    space = PlaceSpace(_graph())
+    after = predict_steps(space, at_place(space, "b"), 4)  # the elevator b-e is 4 "steps" long
+    assert after[space.state("e")] == 0.0
 
 
 def test_a_count_off_by_twenty_percent_still_lands_on_the_right_place():
@@ -275,3 +282,6 @@ def test_all_pairs_reachability_agrees_with_the_enumeration():
     for i, j in itertools.product(graph.tags, repeat=2):
         paths = _paths(graph, i, j)
         assert space.distances_from(space.state(i)).get(space.state(j)) == (min(paths) if paths else None)
+        on_foot = _paths(graph, i, j, walking=True)
+        walked = space.distances_from(space.state(i), walking=True).get(space.state(j))
+        assert walked == (min(on_foot) if on_foot else None)

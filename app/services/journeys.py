@@ -1,0 +1,439 @@
+"""Journeys: following one user through a building with the filter of ``app.navigation.journey``.
+
+A journey keeps a belief over the building's places (and "somewhere unmapped"), which
+each observation updates in this order: the steps walked, the floors ridden
+(``floor_change``), the floor said, the photos, and last the place confirmed (``at``).
+No photo is stored, only the belief, the counts and the last answer. A journey lives
+``WAYFINDER_JOURNEY_TTL_S`` from its start, then is deleted: at each new journey and
+by ``delete_expired`` (an expired one is answered 404 meanwhile).
+
+A photo's evidence is the answer of ``localization.localize`` turned into a likelihood
+over the states (``photo_likelihood``): the answer's place gets its calibrated confidence
+``c`` and the other states share ``1 - c``, half by the other candidates' scores and half
+evenly. Under an even prior the belief then gives the answer's place exactly ``c``, the
+single-photo confidence; a photo with a quality problem says nothing; one found nowhere
+on a good photo makes "unmapped" ``UNMAPPED_NOT_FOUND`` times likelier.
+
+Two observations of one journey at once: each reads the journey's ``version`` and
+writes only if it is unchanged (``UPDATE ... WHERE version = :read``); the later one gets
+``Conflict`` (409) and may send its observation again.
+"""
+
+from __future__ import annotations
+
+import secrets
+import time
+from dataclasses import dataclass
+from datetime import timedelta
+from typing import Any
+
+import numpy as np
+from sqlalchemy import delete, update
+from sqlalchemy.orm import Session
+
+from app.config import Settings
+from app.errors import Conflict, InvalidInput, NotFound, UnknownDestination
+from app.models import Journey, utcnow
+from app.navigation import journey as belief_filter
+from app.navigation.graph import BuildingGraph
+from app.navigation.journey import UNMAPPED, PlaceSpace
+from app.navigation.routing import resolve_destination, shortest_route
+from app.services import localization
+from app.services.buildings import get_building
+from app.services.serving import IndexRegistry
+
+__all__ = [
+    "Observation",
+    "create_journey",
+    "observe_journey",
+    "journey_state",
+    "delete_journey",
+    "delete_expired",
+    "photo_likelihood",
+]
+
+#: How much likelier "unmapped" is than any place after a good photo found nowhere.
+UNMAPPED_NOT_FOUND = 3.0
+#: The highest confidence a photo's place is given: a certain photo would rule out every
+#: other place for good, and no later observation could bring them back.
+MAX_PHOTO_CONFIDENCE = 0.99
+#: A floor holding less than this share of the belief's places leaves the floor in doubt.
+FLOOR_SURE = 0.8
+#: The places a journey's answer lists.
+CANDIDATES = 5
+
+ASK_FLOOR = "Which floor are you on?"
+TURN_LEFT = "Take another photo, turned a little to your left."
+OFF_MAP = "This place does not seem to be on the map. Go back to the last place you knew, or say where you are."
+
+
+@dataclass(frozen=True, slots=True)
+class Observation:
+    """What the phone sends: any of these, at least one. ``images`` as in localize, current first."""
+
+    images: tuple[tuple[str, bytes], ...] = ()
+    steps: int | None = None
+    heading: float | None = None
+    floor_change: int | None = None
+    floor: int | None = None
+    at: str | None = None
+
+    @property
+    def empty(self) -> bool:
+        return not self.images and all(
+            value is None for value in (self.steps, self.heading, self.floor_change, self.floor, self.at)
+        )
+
+
+def _new_id() -> str:
+    # 24 random bytes: 192 bits, far past guessing; never a serial.
+    return secrets.token_urlsafe(24)
+
+
+def delete_expired(session: Session) -> int:
+    """Delete every journey past its ``expires_at``; returns how many."""
+    result = session.execute(
+        delete(Journey).where(Journey.expires_at < utcnow()).execution_options(synchronize_session=False)
+    )
+    return int(result.rowcount or 0)
+
+
+def _journey(session: Session, building_id: int, journey_id: str) -> Journey:
+    """The live journey; ``NotFound`` for an unknown, expired or other building's id. An
+    expired one is not deleted here: a 404 rolls its request back (``delete_expired`` does it)."""
+    found = session.get(Journey, journey_id)
+    if found is None or found.building_id != building_id or found.expires_at < utcnow():
+        raise NotFound(f"journey {journey_id!r} does not exist in building {building_id} (or it has expired)")
+    return found
+
+
+def _graph(session: Session, graphs: localization.GraphCache, building_id: int) -> BuildingGraph:
+    graph = graphs.graph(session, get_building(session, building_id))
+    if not len(graph):
+        raise Conflict(f"building {building_id} has no places yet; put its graph first")
+    return graph
+
+
+def _resolve(graph: BuildingGraph, field: str, query: str) -> str:
+    try:
+        return resolve_destination(graph, query)
+    except UnknownDestination as exc:
+        raise UnknownDestination(f"{field}: {exc.detail}", extra=exc.extra) from exc
+
+
+def _floors(graph: BuildingGraph) -> list[int]:
+    return sorted({place.floor for place in graph.places if place.floor is not None})
+
+
+def _check_floor(graph: BuildingGraph, floor: int) -> None:
+    floors = _floors(graph)
+    if floor not in floors:
+        known = ", ".join(map(str, floors)) if floors else "none (no place has a floor)"
+        raise InvalidInput(f"floor: the building has no floor {floor}; its floors are {known}")
+
+
+def _check_floor_change(graph: BuildingGraph, delta: int) -> None:
+    floors = _floors(graph)
+    span = floors[-1] - floors[0] if floors else 0
+    if abs(delta) > span:
+        raise InvalidInput(f"floor_change: {delta} is more floors than the building spans ({span})")
+
+
+def photo_likelihood(space: PlaceSpace, answer: dict[str, Any]) -> np.ndarray | None:
+    """(n_places + 1,) float64: the likelihood of a localize ``answer`` at each state, or
+    None when the photo says nothing (see the module docstring)."""
+    tag = answer.get("tag")
+    photo = answer.get("photo") or {}
+    if tag is None or tag not in space.index:
+        if photo.get("problems"):
+            return None
+        likelihood = np.ones(space.size, dtype=np.float64)
+        likelihood[space.unmapped] = UNMAPPED_NOT_FOUND
+        return likelihood
+    confidence = min(float(answer.get("confidence") or 0.0), MAX_PHOTO_CONFIDENCE)
+    answer_state = space.index[tag]
+    others = np.ones(space.size, dtype=np.float64)
+    others[answer_state] = 0.0
+    evenly = others / others.sum()
+    scored = np.zeros(space.size, dtype=np.float64)
+    for candidate in answer.get("candidates") or []:
+        state = space.index.get(candidate["tag"])
+        if state is not None and state != answer_state:
+            scored[state] = float(candidate["score"])
+    by_score = scored / scored.sum() if scored.sum() > 0 else evenly
+    likelihood = (1.0 - confidence) * (0.5 * evenly + 0.5 * by_score)
+    likelihood[answer_state] = confidence
+    return likelihood
+
+
+def _place(graph: BuildingGraph, tag: str) -> dict[str, Any]:
+    place = graph.place(tag)
+    return {"tag": tag, "name": place.name, "floor": place.floor}
+
+
+def _candidates(space: PlaceSpace, belief: np.ndarray) -> list[dict[str, Any]]:
+    ranked = belief_filter.ranked(space, belief, CANDIDATES + 1)
+    # A place the belief rules out (another floor than the one said) is no candidate.
+    places = [c for c in ranked if c.tag != UNMAPPED and round(c.probability, 4) > 0][:CANDIDATES]
+    return [
+        {"tag": c.tag, "name": space.graph.place(c.tag).name, "probability": round(c.probability, 4)} for c in places
+    ]
+
+
+def _floor_in_doubt(space: PlaceSpace, belief: np.ndarray) -> bool:
+    """True when the belief's places are split between floors, none holding ``FLOOR_SURE``."""
+    on_places = belief[: space.unmapped]
+    known = ~np.isnan(space.floors)
+    total = float(on_places[known].sum())
+    if total <= 0.0:
+        return False
+    shares = [float(on_places[space.floors == f].sum()) / total for f in np.unique(space.floors[known])]
+    return len(shares) > 1 and max(shares) < FLOOR_SURE
+
+
+def _summary(
+    settings: Settings, space: PlaceSpace, belief: np.ndarray, photo_advice: str | None
+) -> tuple[str, str | None, float, str | None]:
+    """(status, tag or None, confidence, advice) of a belief."""
+    top = belief_filter.ranked(space, belief, 1)[0]
+    if top.tag == UNMAPPED:
+        return "not_found", None, 0.0, photo_advice or OFF_MAP
+    if top.probability >= settings.localized_confidence:
+        return "localized", top.tag, top.probability, None
+    status = "uncertain" if top.probability >= settings.not_found_confidence else "not_found"
+    if _floor_in_doubt(space, belief):
+        advice = ASK_FLOOR
+    else:
+        advice = photo_advice or TURN_LEFT
+    return status, (top.tag if status == "uncertain" else None), top.probability, advice
+
+
+def _route_from(graph: BuildingGraph, source: str, target: str) -> dict[str, Any] | None:
+    try:
+        return localization.route_body(graph, shortest_route(graph, source, target))
+    except InvalidInput:  # not connected: there is no route to give
+        return None
+
+
+def _answer(
+    settings: Settings,
+    space: PlaceSpace,
+    row: Journey,
+    belief: np.ndarray,
+    photo_answer: dict[str, Any] | None,
+    evidence: dict[str, Any],
+) -> dict[str, Any]:
+    """The journey's answer for ``belief``; updates ``row``'s route and state to match."""
+    graph = space.graph
+    status, tag, confidence, advice = _summary(
+        settings, space, belief, photo_answer.get("advice") if photo_answer else None
+    )
+    route: dict[str, Any] | None = None
+    off_route = rerouted = arrived = False
+    next_instruction: str | None = None
+    if row.destination is not None and row.destination in graph and status == "localized" and tag is not None:
+        arrived = tag == row.destination
+        route = _route_from(graph, tag, row.destination)
+        planned = row.route or []
+        off_route = bool(planned) and tag not in planned
+        if route is not None:
+            if off_route:
+                rerouted = True
+            # The planned route is kept from the place it was planned at, or re-planned from here.
+            if off_route or not planned:
+                row.route = [route["from"], *(leg["to"] for leg in route["legs"])]
+            next_instruction = route["instructions"][0] if route["instructions"] else None
+        else:
+            next_instruction = f"There is no way from here to {graph.place(row.destination).name} on the map."
+    if arrived:
+        row.state = "arrived"
+        next_instruction = f"You have arrived at {graph.place(tag).name}."
+    return {
+        "id": row.id,
+        "state": row.state,
+        "status": status,
+        **(_place(graph, tag) if tag is not None else {"tag": None, "name": None, "floor": None}),
+        "confidence": round(confidence, 4),
+        "candidates": _candidates(space, belief),
+        "unmapped": round(float(belief[space.unmapped]), 4),
+        "evidence": evidence,
+        "photo": photo_answer.get("photo") if photo_answer else None,
+        "advice": advice,
+        "route": route,
+        "next_instruction": next_instruction,
+        "off_route": off_route,
+        "rerouted": rerouted,
+        "arrived": arrived,
+        "destination": row.destination,
+        "observations": row.observations,
+        "expires_at": row.expires_at.isoformat(),
+    }
+
+
+def create_journey(
+    session: Session,
+    settings: Settings,
+    graphs: localization.GraphCache,
+    building_id: int,
+    destination: str | None = None,
+    start: str | None = None,
+    floor: int | None = None,
+) -> dict[str, Any]:
+    """Start a journey; ``destination`` and ``start`` are tags or place names."""
+    delete_expired(session)
+    graph = _graph(session, graphs, building_id)
+    space = PlaceSpace(graph)
+    target = _resolve(graph, "destination", destination) if destination is not None else None
+    if start is not None:
+        belief = belief_filter.at_place(space, _resolve(graph, "start", start))
+    else:
+        belief = belief_filter.uniform(space)
+    if floor is not None:
+        _check_floor(graph, floor)
+        belief = belief_filter.observe_floor(space, belief, floor)
+    now = utcnow()
+    row = Journey(
+        id=_new_id(),
+        building_id=building_id,
+        state="active",
+        destination=target,
+        belief={},
+        observations=0,
+        photos=0,
+        steps=0,
+        version=0,
+        created_at=now,
+        updated_at=now,
+        expires_at=now + timedelta(seconds=settings.journey_ttl_s),
+    )
+    body = _answer(settings, space, row, belief, None, {"motion": None, "photo": None, "at": start is not None})
+    row.belief = belief_filter.to_mapping(space, belief)
+    row.last_answer = body
+    session.add(row)
+    session.flush()
+    return body
+
+
+def observe_journey(
+    session: Session,
+    settings: Settings,
+    registry: IndexRegistry,
+    graphs: localization.GraphCache,
+    building_id: int,
+    journey_id: str,
+    observation: Observation,
+    threads: int | None = None,
+) -> dict[str, Any]:
+    """Update the journey with ``observation`` and answer where the user now is. ``threads``:
+    how many the photos may compute on (as ``localization.localize``)."""
+    started = time.perf_counter()
+    if observation.empty:
+        raise InvalidInput("send at least one of images (or image), steps, heading, floor_change, floor or at")
+    row = _journey(session, building_id, journey_id)
+    # Detached: the ORM's own flush would write without the version check, so the changes
+    # are written by one conditional UPDATE at the end.
+    session.expunge(row)
+    read_version = row.version
+    graph = _graph(session, graphs, building_id)
+    space = PlaceSpace(graph)
+    # Checked before any photo is computed: a bad value costs no CPU.
+    if observation.floor_change is not None:
+        _check_floor_change(graph, observation.floor_change)
+    if observation.floor is not None:
+        _check_floor(graph, observation.floor)
+    at = _resolve(graph, "at", observation.at) if observation.at is not None else None
+
+    belief = belief_filter.from_mapping(space, row.belief)
+    if observation.steps:
+        belief = belief_filter.predict_steps(space, belief, observation.steps)
+    if observation.floor_change:
+        belief = belief_filter.change_floor(space, belief, observation.floor_change)
+    if observation.floor is not None:
+        belief = belief_filter.observe_floor(space, belief, observation.floor)
+    moved = belief_filter.ranked(space, belief, 1)[0]
+    motion = {
+        "steps": observation.steps,
+        "floor_change": observation.floor_change,
+        "floor": observation.floor,
+        "heading": observation.heading,
+        "top": None if moved.tag == UNMAPPED else moved.tag,
+        "probability": round(moved.probability, 4),
+    }
+
+    photo_answer: dict[str, Any] | None = None
+    photo_evidence: dict[str, Any] | None = None
+    timings: dict[str, float] = {}
+    if observation.images:
+        photo_answer = localization.localize(
+            session, settings, registry, building_id, list(observation.images), threads=threads, graphs=graphs
+        )
+        timings.update(photo_answer["timings_ms"])
+        likelihood = photo_likelihood(space, photo_answer)
+        before = float(belief[space.index[photo_answer["tag"]]]) if photo_answer["tag"] in space.index else None
+        if likelihood is not None:
+            belief = belief_filter.observe(belief, likelihood)
+        photo_evidence = {
+            "status": photo_answer["status"],
+            "tag": photo_answer["tag"],
+            "confidence": photo_answer["confidence"],
+            "used": likelihood is not None,
+            "probability_before": None if before is None else round(before, 4),
+            "probability_after": None
+            if photo_answer["tag"] not in space.index
+            else round(float(belief[space.index[photo_answer["tag"]]]), 4),
+        }
+    if at is not None:
+        belief = belief_filter.at_place(space, at)
+
+    row.observations += 1
+    row.photos += 1 if observation.images else 0
+    row.steps += observation.steps or 0
+    body = _answer(settings, space, row, belief, photo_answer, {"motion": motion, "photo": photo_evidence, "at": at})
+    timings["filter"] = (time.perf_counter() - started) * 1000 - timings.get("total", 0.0)
+    timings["total"] = (time.perf_counter() - started) * 1000
+    body["timings_ms"] = {k: round(v, 2) for k, v in timings.items()}
+    values = {
+        "belief": belief_filter.to_mapping(space, belief),
+        "state": row.state,
+        "route": row.route,
+        "observations": row.observations,
+        "photos": row.photos,
+        "steps": row.steps,
+        "last_answer": body,
+        "updated_at": utcnow(),
+        "version": read_version + 1,
+    }
+    written = session.execute(
+        update(Journey)
+        .where(Journey.id == journey_id, Journey.version == read_version)
+        .values(**values)
+        .execution_options(synchronize_session=False)
+    ).rowcount
+    if not written:
+        raise Conflict(
+            f"journey {journey_id!r} was updated by another observation meanwhile; send this one again",
+            extra={"journey_id": journey_id},
+        )
+    return body
+
+
+def journey_state(session: Session, building_id: int, journey_id: str) -> dict[str, Any]:
+    """The journey's state, counts and last answer."""
+    row = _journey(session, building_id, journey_id)
+    return {
+        "id": row.id,
+        "state": row.state,
+        "destination": row.destination,
+        "observations": row.observations,
+        "photos": row.photos,
+        "steps": row.steps,
+        "created_at": row.created_at.isoformat(),
+        "expires_at": row.expires_at.isoformat(),
+        "last_answer": row.last_answer,
+    }
+
+
+def delete_journey(session: Session, building_id: int, journey_id: str) -> None:
+    """Delete the journey and all it kept."""
+    session.delete(_journey(session, building_id, journey_id))
+    session.flush()
