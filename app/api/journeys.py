@@ -5,13 +5,12 @@ from __future__ import annotations
 from contextlib import nullcontext
 from typing import Annotated, Any
 
-from fastapi import APIRouter, File, Form, Path, Response, UploadFile
+from fastapi import APIRouter, Form, Path, Response
 from fastapi.responses import JSONResponse
 
 from app.api.params import INVALID_REQUEST, BuildingId
-from app.api.uploads import check_size, read_bounded
+from app.api.uploads import PhotoPart, PhotosPart, photo_uploads, read_bounded
 from app.deps import ClientDep, GateDep, GraphsDep, RegistryDep, SessionDep, SettingsDep
-from app.errors import InvalidInput
 from app.schemas.common import ErrorBody
 from app.schemas.journeys import JourneyAnswer, JourneyCreate, JourneyState
 from app.services import journeys, localization
@@ -59,11 +58,8 @@ def observe(
     settings: SettingsDep,
     registry: RegistryDep,
     graphs: GraphsDep,
-    images: Annotated[
-        list[UploadFile] | None,
-        File(description="1 to 5 photos: the current view first, then the views just before it, most recent first"),
-    ] = None,
-    image: Annotated[UploadFile | None, File(description="a single photo (alternative to 'images')")] = None,
+    images: PhotosPart = None,
+    image: PhotoPart = None,
     steps: Annotated[int | None, Form(ge=0, le=100_000, description="steps walked since the last observation")] = None,
     heading: Annotated[
         float | None, Form(ge=-360, le=360, allow_inf_nan=False, description="compass heading, degrees")
@@ -75,13 +71,7 @@ def observe(
     at: Annotated[str | None, Form(min_length=1, max_length=200, description="the tag or place you are at")] = None,
 ) -> JSONResponse:
     """What happened since the last observation (any of these, at least one); answers where you now are."""
-    if image is not None and images:
-        raise InvalidInput("send the photos either as 'images' (1 to 5 files) or one as 'image', not both")
-    uploads = list(images or []) + ([image] if image is not None else [])
-    if len(uploads) > localization.MAX_VIEWS:
-        raise InvalidInput(f"{len(uploads)} images were sent; send at most {localization.MAX_VIEWS}")
-    for upload in uploads:
-        check_size(upload, settings.max_upload_bytes)
+    uploads = photo_uploads(images, image, localization.MAX_VIEWS, settings.max_upload_bytes)
     # Only photos compute: motion alone needs no slot of the localize gate.
     with gate.admit() if uploads else nullcontext(None) as threads:
         files = tuple(

@@ -4,11 +4,11 @@ from __future__ import annotations
 
 from typing import Annotated, Any
 
-from fastapi import APIRouter, File, Form, Query, UploadFile
+from fastapi import APIRouter, Form, Query
 from fastapi.responses import JSONResponse
 
 from app.api.params import INVALID_REQUEST, BuildingId
-from app.api.uploads import check_size, read_bounded
+from app.api.uploads import PhotoPart, PhotosPart, photo_uploads, read_bounded
 from app.deps import ClientDep, GateDep, GraphsDep, LocalizeRateDep, RegistryDep, SessionDep, SettingsDep
 from app.errors import InvalidInput
 from app.schemas.common import ErrorBody
@@ -42,11 +42,8 @@ def localize(
     settings: SettingsDep,
     registry: RegistryDep,
     graphs: GraphsDep,
-    images: Annotated[
-        list[UploadFile] | None,
-        File(description="1 to 5 photos: the current view first, then the views just before it, most recent first"),
-    ] = None,
-    image: Annotated[UploadFile | None, File(description="a single photo (alternative to 'images')")] = None,
+    images: PhotosPart = None,
+    image: PhotoPart = None,
     destination: Annotated[str | None, Form(max_length=200, description="a tag or place name to route to")] = None,
     tests: Annotated[
         str | None,
@@ -55,16 +52,9 @@ def localize(
     scorer: Annotated[str, Form(max_length=20, description="tfidf (default) or fabmap")] = "tfidf",
 ) -> JSONResponse:
     """Where am I? Answers ``localized``, ``uncertain`` (take another photo) or ``not_found``."""
-    if image is not None and images:
-        # Which of the two is the current view would be a guess, and a wrong guess is a wrong answer.
-        raise InvalidInput("send the photos either as 'images' (1 to 5 files) or one as 'image', not both")
-    uploads = list(images or []) + ([image] if image is not None else [])
+    uploads = photo_uploads(images, image, localization.MAX_VIEWS, settings.max_upload_bytes)
     if not uploads:
         raise InvalidInput("no image was sent; send 1 to 5 files as 'images' (or one as 'image')")
-    if len(uploads) > localization.MAX_VIEWS:
-        raise InvalidInput(f"{len(uploads)} images were sent; send at most {localization.MAX_VIEWS}")
-    for upload in uploads:
-        check_size(upload, settings.max_upload_bytes)
     with gate.admit() as threads:
         # Read only once admitted: until then the parts stay in Starlette's spooled
         # temporary files (on disk past 1 MB), so a request the gate sheds, or one waiting

@@ -2,11 +2,20 @@
 
 from __future__ import annotations
 
-from fastapi import UploadFile
+from typing import Annotated
 
-from app.errors import PayloadTooLarge
+from fastapi import File, UploadFile
 
-__all__ = ["check_size", "read_bounded"]
+from app.errors import InvalidInput, PayloadTooLarge
+
+__all__ = ["PhotosPart", "PhotoPart", "check_size", "read_bounded", "photo_uploads"]
+
+#: The photos of a localize-like request: ``images`` (1 to 5) or one ``image``.
+PhotosPart = Annotated[
+    list[UploadFile] | None,
+    File(description="1 to 5 photos: the current view first, then the views just before it, most recent first"),
+]
+PhotoPart = Annotated[UploadFile | None, File(description="a single photo (alternative to 'images')")]
 
 
 def check_size(upload: UploadFile, limit: int) -> None:
@@ -24,3 +33,17 @@ def read_bounded(upload: UploadFile, limit: int) -> bytes:
     if len(data) > limit:
         raise PayloadTooLarge(f"{name}: file is over the limit of {limit} bytes")
     return data
+
+
+def photo_uploads(images: list[UploadFile] | None, image: UploadFile | None, most: int, limit: int) -> list[UploadFile]:
+    """The photos of ``PhotosPart`` and ``PhotoPart``, current first: at most ``most``, each
+    at most ``limit`` bytes as counted so far (nothing is read). None is an empty list."""
+    if image is not None and images:
+        # Which of the two is the current view would be a guess, and a wrong guess is a wrong answer.
+        raise InvalidInput("send the photos either as 'images' (1 to 5 files) or one as 'image', not both")
+    uploads = list(images or []) + ([image] if image is not None else [])
+    if len(uploads) > most:
+        raise InvalidInput(f"{len(uploads)} images were sent; send at most {most}")
+    for upload in uploads:
+        check_size(upload, limit)
+    return uploads

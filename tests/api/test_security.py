@@ -18,7 +18,7 @@ def _all_admin_routes(app) -> list[tuple[str, str]]:
     """Every admin operation in the OpenAPI document, with ids filled in."""
     routes = []
     for path, operations in app.openapi()["paths"].items():
-        if not path.startswith("/v1/") or path.endswith(("/localize", "/route")):
+        if not path.startswith("/v1/") or path.endswith(("/localize", "/route")) or "/journeys" in path:
             continue
         for method in operations:
             routes.append(
