@@ -10,6 +10,7 @@ marked failed and jobs still ``queued`` run.
 from __future__ import annotations
 
 import logging
+import math
 import threading
 import time
 from collections.abc import Callable, Iterator
@@ -97,6 +98,7 @@ def make_runner(
         heartbeat_s=settings.job_heartbeat_s,
         stale_s=settings.job_stale_s,
         fail_running_at_start=in_server and settings.database_url.startswith("sqlite"),
+        sweeps=periodic_sweeps(),
     )
 
 
@@ -108,6 +110,14 @@ def job_handlers() -> dict[str, Handler]:
     from app.services.walks import WALK, run_walk_job
 
     return {TRAIN: run_train_job, WALK: run_walk_job}
+
+
+def periodic_sweeps() -> tuple[Callable[[Session], int], ...]:
+    """What every runner deletes now and then, each in its own transaction: the expired journeys."""
+    # Imported here: journeys reach this module through localization and images.
+    from app.services.journeys import delete_expired
+
+    return (delete_expired,)
 
 
 def create_job(
@@ -206,6 +216,8 @@ class JobRunner:
         stale_s: float = 60.0,
         fail_running_at_start: bool = True,
         max_attempts: int = 3,
+        sweeps: tuple[Callable[[Session], int], ...] = (),
+        sweep_s: float = 60.0,
     ) -> None:
         self._session_factory = session_factory
         self._context = context
@@ -215,6 +227,9 @@ class JobRunner:
         self._stale_s = stale_s
         self._fail_running_at_start = fail_running_at_start
         self._max_attempts = max_attempts
+        self._sweeps = sweeps
+        self._sweep_s = sweep_s
+        self._swept_at = -math.inf
         self._wake = threading.Event()
         self._stopping = threading.Event()
         self._thread: threading.Thread | None = None
@@ -262,6 +277,7 @@ class JobRunner:
             try:
                 self._record_unrecorded()
                 self.requeue_stale()
+                self.sweep()
                 spec = self._claim_next()
             except Exception:  # database trouble: log, wait, retry
                 log.exception("could not claim the next job")
@@ -274,6 +290,19 @@ class JobRunner:
                 self._run(spec)
             except Exception:  # the worker thread must outlive any one job
                 log.exception("job %s (%s): the runner failed around it", spec.id, spec.kind)
+
+    def sweep(self, force: bool = False) -> int:
+        """Run the periodic sweeps, at most once every ``sweep_s`` unless ``force``; returns
+        how many rows they deleted."""
+        now = time.monotonic()
+        if not force and now - self._swept_at < self._sweep_s:
+            return 0
+        self._swept_at = now
+        deleted = 0
+        for sweep in self._sweeps:
+            with session_scope(self._session_factory) as session:
+                deleted += sweep(session)
+        return deleted
 
     def requeue_stale(self) -> int:
         """Jobs ``running`` without a heartbeat for ``stale_s``: queued again (or failed
