@@ -34,7 +34,7 @@ def create(
     body: JourneyCreate | None = None,
 ) -> JSONResponse:
     """Start a journey: where you go (``destination``) and, if you know, where you start."""
-    body = body or JourneyCreate()
+    body = body or JourneyCreate(destination=None, start=None, floor=None)
     answer = journeys.create_journey(session, settings, graphs, building_id, body.destination, body.start, body.floor)
     return JSONResponse(answer, status_code=201)
 

@@ -245,7 +245,7 @@ def _answer(
             next_instruction = route["instructions"][0] if route["instructions"] else None
         else:
             next_instruction = f"There is no way from here to {graph.place(row.destination).name} on the map."
-    if arrived:
+    if arrived and tag is not None:
         row.state = "arrived"
         next_instruction = f"You have arrived at {graph.place(tag).name}."
     return {
