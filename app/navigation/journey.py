@@ -15,7 +15,12 @@ corridor the map does not hold). Each observation moves or reweighs it:
   a user who walked part of a long edge is counted at the place nearest along the way
   (halfway down an edge, either end is as likely). A share ``leave_map`` of the moved mass
   goes to the unmapped state, and a share ``rejoin_map`` of the unmapped mass comes back,
-  spread evenly over the places.
+  spread evenly over the places. With a ``heading`` (the compass direction walked, degrees
+  clockwise from north) each weight is multiplied by
+  ``heading_floor + (1 - heading_floor) * exp(kappa * (cos(a) - 1))``, ``a`` the angle
+  between the heading and the straight line from ``i`` to ``j`` (x east, y north, as the
+  graph's coordinates); where that line is unknown (no coordinates, or ``j == i``) by the
+  factor's mean over all directions, so that such places neither gain nor lose.
 * ``change_floor`` (the user rode ``delta`` floors, e.g. +2 after an elevator): the mass at
   a place of floor ``f`` moves to the places of floor ``f + delta``, the nearer by the graph
   the likelier (``exp(-d_ij / floor_change_scale)``); where no such place is reachable, to
@@ -76,6 +81,11 @@ class JourneyConfig:
     rejoin_map: float = 0.1
     floor_change_scale: float = 30.0
     unknown_floor_likelihood: float = 0.5
+    #: How sharply a heading singles out a direction (von Mises concentration; 2 is about
+    #: +-40 degrees), and the share of each weight a heading never takes away (a compass
+    #: indoors is often wrong).
+    heading_kappa: float = 2.0
+    heading_floor: float = 0.1
     #: The unmapped state's prior share in ``uniform``.
     unmapped_prior: float = 0.05
 
@@ -91,7 +101,7 @@ class Candidate:
 class PlaceSpace:
     """The states of a belief over ``graph``: its places in tag order, then the unmapped state."""
 
-    __slots__ = ("graph", "tags", "index", "floors", "_out")
+    __slots__ = ("graph", "tags", "index", "floors", "positions", "_out")
 
     def __init__(self, graph: BuildingGraph) -> None:
         self.graph = graph
@@ -101,6 +111,11 @@ class PlaceSpace:
         self.floors = np.array(
             [np.nan if place.floor is None else float(place.floor) for place in graph.places], dtype=np.float64
         )
+        #: (n_places, 2) float64: each place's (x, y), NaN where unknown.
+        self.positions = np.array(
+            [(np.nan, np.nan) if not place.has_position else (place.x, place.y) for place in graph.places],
+            dtype=np.float64,
+        ).reshape(-1, 2)
         self._out: list[list[tuple[int, int, bool]]] = [
             [(self.index[link.target], link.steps, link.via == "elevator") for link in graph.links(tag)]
             for tag in self.tags
@@ -162,27 +177,54 @@ def at_place(space: PlaceSpace, tag: str) -> np.ndarray:
     return belief
 
 
-def step_kernel(distances: Mapping[int, int], steps: float, config: JourneyConfig) -> dict[int, float]:
-    """P(now at j | was at i, counted ``steps``) for the places ``distances`` (j -> d_ij) holds."""
+def step_kernel(
+    distances: Mapping[int, int], steps: float, config: JourneyConfig, factors: np.ndarray | None = None
+) -> dict[int, float]:
+    """P(now at j | was at i, counted ``steps``) for the places ``distances`` (j -> d_ij)
+    holds; ``factors`` (n_places,) float64 multiply the weights (a heading's)."""
     width = config.step_error * steps + config.step_slack
     weights = {j: math.exp(-((d - steps) ** 2) / (2.0 * width * width)) for j, d in distances.items()}
+    if factors is not None:
+        weights = {j: w * float(factors[j]) for j, w in weights.items()}
     total = sum(weights.values())
     return {j: w / total for j, w in weights.items()}
 
 
+def heading_factors(space: PlaceSpace, source: int, heading: float, config: JourneyConfig) -> np.ndarray:
+    """(n_places,) float64: each place's heading factor from place ``source`` (module docstring)."""
+    kappa, keep = config.heading_kappa, config.heading_floor
+    neutral = keep + (1.0 - keep) * float(np.i0(kappa)) * math.exp(-kappa)
+    offsets = space.positions - space.positions[source]
+    lengths = np.hypot(offsets[:, 0], offsets[:, 1])
+    rad = math.radians(heading)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        cosines = (offsets[:, 0] * math.sin(rad) + offsets[:, 1] * math.cos(rad)) / lengths
+    factors = keep + (1.0 - keep) * np.exp(kappa * (cosines - 1.0))
+    return np.where(np.isfinite(cosines), factors, neutral)
+
+
 def predict_steps(
-    space: PlaceSpace, belief: np.ndarray, steps: int, config: JourneyConfig = JourneyConfig()
+    space: PlaceSpace,
+    belief: np.ndarray,
+    steps: int,
+    config: JourneyConfig = JourneyConfig(),
+    heading: float | None = None,
 ) -> np.ndarray:
-    """The belief (n_places + 1,) float64 after the user walked ``steps`` counted steps."""
+    """The belief (n_places + 1,) float64 after the user walked ``steps`` counted steps,
+    towards ``heading`` (degrees clockwise from north) when given."""
     if steps < 0:
         raise InvalidInput(f"steps must be 0 or more, got {steps}")
+    if heading is not None and not math.isfinite(heading):
+        raise InvalidInput(f"heading must be a finite number of degrees, got {heading}")
     if steps == 0:
         return belief.copy()
     width = config.step_error * steps + config.step_slack
     limit = steps + config.reach_widths * width
     moved = np.zeros(space.size, dtype=np.float64)
     for i in np.flatnonzero(belief[: space.unmapped] > NEGLIGIBLE):
-        for j, p in step_kernel(space.distances_from(int(i), limit, walking=True), steps, config).items():
+        distances = space.distances_from(int(i), limit, walking=True)
+        factors = None if heading is None else heading_factors(space, int(i), heading, config)
+        for j, p in step_kernel(distances, steps, config, factors).items():
             moved[j] += belief[i] * p
     n = len(space.tags)
     on_map = float(belief[: space.unmapped].sum())

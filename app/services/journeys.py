@@ -345,7 +345,7 @@ def observe_journey(
 
     belief = belief_filter.from_mapping(space, row.belief)
     if observation.steps:
-        belief = belief_filter.predict_steps(space, belief, observation.steps)
+        belief = belief_filter.predict_steps(space, belief, observation.steps, heading=observation.heading)
     if observation.floor_change:
         belief = belief_filter.change_floor(space, belief, observation.floor_change)
     if observation.floor is not None:

@@ -32,11 +32,11 @@ def _graph() -> BuildingGraph:
     """Two floors: a corridor a-b-c on floor 0 with a one-way shortcut c->a, an elevator b-e,
     and d-e on floor 1; f has no known floor and hangs off c."""
     nodes = [
-        {"tag": "a", "name": "A", "floor": 0},
-        {"tag": "b", "name": "B", "floor": 0},
-        {"tag": "c", "name": "C", "floor": 0},
-        {"tag": "d", "name": "D", "floor": 1},
-        {"tag": "e", "name": "E", "floor": 1},
+        {"tag": "a", "name": "A", "floor": 0, "x": 0.0, "y": 0.0},
+        {"tag": "b", "name": "B", "floor": 0, "x": 10.0, "y": 0.0},
+        {"tag": "c", "name": "C", "floor": 0, "x": 5.0, "y": 24.0},
+        {"tag": "d", "name": "D", "floor": 1, "x": 10.0, "y": -30.0},
+        {"tag": "e", "name": "E", "floor": 1, "x": 10.0, "y": 0.0},
         {"tag": "f", "name": "F"},
     ]
     edges = [
@@ -67,14 +67,38 @@ def _paths(graph: BuildingGraph, source: str, target: str, walking: bool = False
     return found
 
 
-def _brute_steps(graph: BuildingGraph, prior: dict[str, float], steps: int, config: JourneyConfig) -> dict[str, float]:
+def _mean_heading_factor(config: JourneyConfig, n: int = 4096) -> float:
+    """The heading factor's mean over every direction, by the trapezoid rule (exact to
+    rounding for a smooth periodic function)."""
+    angles = [2 * math.pi * k / n for k in range(n)]
+    mean = sum(math.exp(config.heading_kappa * (math.cos(a) - 1)) for a in angles) / n
+    return config.heading_floor + (1 - config.heading_floor) * mean
+
+
+def _heading_factor(graph: BuildingGraph, i: str, j: str, heading: float | None, config: JourneyConfig) -> float:
+    if heading is None:
+        return 1.0
+    a, b = graph.place(i), graph.place(j)
+    if not (a.has_position and b.has_position) or (a.x, a.y) == (b.x, b.y):
+        return _mean_heading_factor(config)
+    bearing = math.atan2(b.x - a.x, b.y - a.y)  # clockwise from north
+    turn = bearing - math.radians(heading)
+    return config.heading_floor + (1 - config.heading_floor) * math.exp(config.heading_kappa * (math.cos(turn) - 1))
+
+
+def _brute_steps(
+    graph: BuildingGraph, prior: dict[str, float], steps: int, config: JourneyConfig, heading: float | None = None
+) -> dict[str, float]:
     """Every hypothesis (from i, to j, off the map or not) enumerated with its joint probability."""
     tags = list(graph.tags)
     width = config.step_error * steps + config.step_slack
     posterior = dict.fromkeys([*tags, UNMAPPED], 0.0)
     for i in tags:
         reachable = {j: min(_paths(graph, i, j, True)) for j in tags if _paths(graph, i, j, True)}
-        weights = {j: math.exp(-((d - steps) ** 2) / (2 * width**2)) for j, d in reachable.items()}
+        weights = {
+            j: math.exp(-((d - steps) ** 2) / (2 * width**2)) * _heading_factor(graph, i, j, heading, config)
+            for j, d in reachable.items()
+        }
         total = sum(weights.values())
         for j, w in weights.items():
             posterior[j] += prior[i] * (w / total) * (1 - config.leave_map)
@@ -107,6 +131,34 @@ def test_steps_match_the_enumeration_of_every_path(steps, seed):
         return
     expected = _brute_steps(graph, dict(zip((*space.tags, UNMAPPED), prior, strict=True)), steps, CONFIG)
     np.testing.assert_allclose(got, _vector(space, expected), rtol=0, atol=1e-9)
+
+
+@pytest.mark.parametrize("heading", [0.0, 90.0, 200.0, -45.0])
+@pytest.mark.parametrize("steps", [5, 12, 30])
+def test_steps_with_a_heading_match_the_enumeration(steps, heading):
+    graph = _graph()
+    space = PlaceSpace(graph)
+    prior = _prior(11, space)
+    got = predict_steps(space, prior, steps, heading=heading)
+    expected = _brute_steps(graph, dict(zip((*space.tags, UNMAPPED), prior, strict=True)), steps, CONFIG, heading)
+    np.testing.assert_allclose(got, _vector(space, expected), rtol=0, atol=1e-9)
+
+
+def test_a_heading_tells_two_places_equally_far_apart():
+    # m in the middle of a corridor running west (w) to east (e), 10 steps each way.
+    nodes = [
+        {"tag": "w", "name": "W", "x": -10.0, "y": 0.0},
+        {"tag": "m", "name": "M", "x": 0.0, "y": 0.0},
+        {"tag": "e", "name": "E", "x": 10.0, "y": 0.0},
+    ]
+    edges = [{"from": "w", "to": "m", "steps": 10}, {"from": "m", "to": "e", "steps": 10}]
+    space = PlaceSpace(BuildingGraph.from_spec(nodes, edges))
+    blind = predict_steps(space, at_place(space, "m"), 10)
+    assert blind[space.state("w")] == pytest.approx(blind[space.state("e")])
+    east = predict_steps(space, at_place(space, "m"), 10, heading=90.0)
+    assert east[space.state("e")] > 0.8 and east[space.state("w")] < 0.1
+    with pytest.raises(InvalidInput, match="heading"):
+        predict_steps(space, at_place(space, "m"), 10, heading=math.nan)
 
 
 def test_steps_move_the_user_along_the_corridor_and_one_way_links_are_honoured():
