@@ -23,8 +23,8 @@ corridor the map does not hold). Each observation moves or reweighs it:
   factor's mean over all directions, so that such places neither gain nor lose.
 * ``change_floor`` (the user rode ``delta`` floors, e.g. +2 after an elevator): the mass at
   a place of floor ``f`` moves to the places of floor ``f + delta``, the nearer by the graph
-  the likelier (``exp(-d_ij / floor_change_scale)``); where no such place is reachable, to
-  the unmapped state. Places of unknown floor keep their mass: nothing says where it went.
+  the likelier (``exp(-d_ij / floor_change_scale)``); where no such place is within
+  ``floor_change_reach`` steps, to the unmapped state (no elevator or stairs was near). Places of unknown floor keep their mass: nothing says where it went.
 * ``observe_floor`` (the user says which floor): places of another known floor get
   likelihood 0, places of unknown floor ``unknown_floor_likelihood``, the unmapped state 1.
 * ``observe`` (a photo, or any evidence as a likelihood vector over the states).
@@ -35,15 +35,16 @@ Everything is numpy on float64 vectors of shape (n_places + 1,), the unmapped st
 
 from __future__ import annotations
 
-import heapq
 import math
 from collections.abc import Mapping
 from dataclasses import dataclass
 
 import numpy as np
+import scipy.sparse as sp
+from scipy.sparse import csgraph
 
 from app.errors import InvalidInput, NotFound
-from app.navigation.graph import BuildingGraph
+from app.navigation.graph import BuildingGraph, Link
 
 __all__ = [
     "UNMAPPED",
@@ -66,6 +67,9 @@ UNMAPPED = "__unmapped__"
 #: Mass below this at a place is not moved (its Dijkstra is skipped); the kernel's result
 #: differs from the exact one by at most this much per place.
 NEGLIGIBLE = 1e-15
+#: Places whose distances are found at once: a (block, n_places) float64 matrix, 40 MB
+#: on the largest graph (5,000 places).
+SOURCE_BLOCK = 1000
 
 
 @dataclass(frozen=True, slots=True)
@@ -80,6 +84,7 @@ class JourneyConfig:
     leave_map: float = 0.02
     rejoin_map: float = 0.1
     floor_change_scale: float = 30.0
+    floor_change_reach: float = 300.0
     unknown_floor_likelihood: float = 0.5
     #: How sharply a heading singles out a direction (von Mises concentration; 2 is about
     #: +-40 degrees), and the share of each weight a heading never takes away (a compass
@@ -101,7 +106,7 @@ class Candidate:
 class PlaceSpace:
     """The states of a belief over ``graph``: its places in tag order, then the unmapped state."""
 
-    __slots__ = ("graph", "tags", "index", "floors", "positions", "_out")
+    __slots__ = ("graph", "tags", "index", "floors", "positions", "_all", "_walking")
 
     def __init__(self, graph: BuildingGraph) -> None:
         self.graph = graph
@@ -116,10 +121,19 @@ class PlaceSpace:
             [(np.nan, np.nan) if not place.has_position else (place.x, place.y) for place in graph.places],
             dtype=np.float64,
         ).reshape(-1, 2)
-        self._out: list[list[tuple[int, int, bool]]] = [
-            [(self.index[link.target], link.steps, link.via == "elevator") for link in graph.links(tag)]
-            for tag in self.tags
+        n = len(self.tags)
+        links = [
+            (self.index[link.source], self.index[link.target], link) for tag in self.tags for link in graph.links(tag)
         ]
+
+        def matrix(keep: list[tuple[int, int, Link]]) -> sp.csr_matrix:
+            rows = [i for i, _, _ in keep]
+            cols = [j for _, j, _ in keep]
+            data = [float(link.steps) for _, _, link in keep]
+            return sp.csr_matrix((data, (rows, cols)), shape=(n, n), dtype=np.float64)
+
+        self._all = matrix(links)
+        self._walking = matrix([item for item in links if item[2].via != "elevator"])
 
     @property
     def size(self) -> int:
@@ -136,23 +150,19 @@ class PlaceSpace:
             raise NotFound(f"unknown tag {tag!r}")
         return self.index[tag]
 
+    def distances(self, sources: np.ndarray, limit: float = np.inf, *, walking: bool = False) -> np.ndarray:
+        """(len(sources), n_places) float64: the shortest ways in steps from each of the places
+        ``sources`` to every place, inf past ``limit`` or where there is none. ``walking``: on
+        foot only, without the elevators (a ride is no steps counted)."""
+        if not len(sources):
+            return np.zeros((0, len(self.tags)), dtype=np.float64)
+        found = csgraph.dijkstra(self._walking if walking else self._all, directed=True, indices=sources, limit=limit)
+        return np.atleast_2d(found)
+
     def distances_from(self, source: int, limit: float = math.inf, *, walking: bool = False) -> dict[int, int]:
-        """Shortest ways in steps from place ``source`` to every place within ``limit``;
-        ``walking``: on foot only, without the elevators (a ride is no steps counted)."""
-        best = {source: 0}
-        heap = [(0, source)]
-        while heap:
-            dist, i = heapq.heappop(heap)
-            if dist > best.get(i, math.inf):
-                continue
-            for j, steps, elevator in self._out[i]:
-                if walking and elevator:
-                    continue
-                reach = dist + steps
-                if reach <= limit and reach < best.get(j, math.inf):
-                    best[j] = reach
-                    heapq.heappush(heap, (reach, j))
-        return best
+        """{place: steps} of the places reachable from place ``source`` within ``limit``."""
+        row = self.distances(np.array([source]), limit, walking=walking)[0]
+        return {int(j): int(row[j]) for j in np.flatnonzero(np.isfinite(row))}
 
 
 def _normalised(vector: np.ndarray) -> np.ndarray:
@@ -177,29 +187,30 @@ def at_place(space: PlaceSpace, tag: str) -> np.ndarray:
     return belief
 
 
-def step_kernel(
-    distances: Mapping[int, int], steps: float, config: JourneyConfig, factors: np.ndarray | None = None
-) -> dict[int, float]:
-    """P(now at j | was at i, counted ``steps``) for the places ``distances`` (j -> d_ij)
-    holds; ``factors`` (n_places,) float64 multiply the weights (a heading's)."""
+def _blocks(sources: np.ndarray) -> list[np.ndarray]:
+    return [sources[k : k + SOURCE_BLOCK] for k in range(0, len(sources), SOURCE_BLOCK)]
+
+
+def step_weights(distances: np.ndarray, steps: float, config: JourneyConfig) -> np.ndarray:
+    """The step kernel's unnormalised weights of walking distances (any shape, float64,
+    finite) after ``steps`` counted steps."""
     width = config.step_error * steps + config.step_slack
-    weights = {j: math.exp(-((d - steps) ** 2) / (2.0 * width * width)) for j, d in distances.items()}
-    if factors is not None:
-        weights = {j: w * float(factors[j]) for j, w in weights.items()}
-    total = sum(weights.values())
-    return {j: w / total for j, w in weights.items()}
+    return np.exp(-((distances - steps) ** 2) / (2.0 * width * width))
 
 
-def heading_factors(space: PlaceSpace, source: int, heading: float, config: JourneyConfig) -> np.ndarray:
-    """(n_places,) float64: each place's heading factor from place ``source`` (module docstring)."""
+def heading_factors(
+    space: PlaceSpace, sources: np.ndarray, targets: np.ndarray, heading: float, config: JourneyConfig
+) -> np.ndarray:
+    """(k,) float64: the heading factor of the way from each place of ``sources`` (k,) to
+    the place of ``targets`` (k,) beside it (module docstring)."""
     kappa, keep = config.heading_kappa, config.heading_floor
     neutral = keep + (1.0 - keep) * float(np.i0(kappa)) * math.exp(-kappa)
-    offsets = space.positions - space.positions[source]
+    offsets = space.positions[targets] - space.positions[sources]
     lengths = np.hypot(offsets[:, 0], offsets[:, 1])
     rad = math.radians(heading)
     with np.errstate(invalid="ignore", divide="ignore"):
         cosines = (offsets[:, 0] * math.sin(rad) + offsets[:, 1] * math.cos(rad)) / lengths
-    factors = keep + (1.0 - keep) * np.exp(kappa * (cosines - 1.0))
+        factors = keep + (1.0 - keep) * np.exp(kappa * (cosines - 1.0))
     return np.where(np.isfinite(cosines), factors, neutral)
 
 
@@ -218,20 +229,25 @@ def predict_steps(
         raise InvalidInput(f"heading must be a finite number of degrees, got {heading}")
     if steps == 0:
         return belief.copy()
+    n = len(space.tags)
     width = config.step_error * steps + config.step_slack
     limit = steps + config.reach_widths * width
     moved = np.zeros(space.size, dtype=np.float64)
-    for i in np.flatnonzero(belief[: space.unmapped] > NEGLIGIBLE):
-        distances = space.distances_from(int(i), limit, walking=True)
-        factors = None if heading is None else heading_factors(space, int(i), heading, config)
-        for j, p in step_kernel(distances, steps, config, factors).items():
-            moved[j] += belief[i] * p
-    n = len(space.tags)
-    on_map = float(belief[: space.unmapped].sum())
+    for block in _blocks(np.flatnonzero(belief[:n] > NEGLIGIBLE)):
+        distances = space.distances(block, limit, walking=True)
+        # Only the (source, place) pairs within reach: a few per row on a real graph.
+        rows, targets = np.nonzero(np.isfinite(distances))
+        weights = step_weights(distances[rows, targets], steps, config)
+        if heading is not None:
+            weights *= heading_factors(space, block[rows], targets, heading, config)
+        # Every row holds its own place at distance 0, with a positive weight.
+        totals = np.bincount(rows, weights=weights, minlength=len(block))
+        moved[:n] += np.bincount(targets, weights=belief[block[rows]] * weights / totals[rows], minlength=n)
+    on_map = float(belief[:n].sum())
     off_map = float(belief[space.unmapped])
     out = moved * (1.0 - config.leave_map)
     if n:
-        out[: space.unmapped] += config.rejoin_map * off_map / n
+        out[:n] += config.rejoin_map * off_map / n
     out[space.unmapped] = config.leave_map * on_map + (1.0 - config.rejoin_map) * off_map
     return _normalised(out)
 
@@ -242,25 +258,21 @@ def change_floor(
     """The belief (n_places + 1,) float64 after the user went ``delta`` floors up (down if negative)."""
     if delta == 0:
         return belief.copy()
+    n = len(space.tags)
     out = np.zeros(space.size, dtype=np.float64)
     out[space.unmapped] = belief[space.unmapped]
-    for i in np.flatnonzero(belief[: space.unmapped] > 0.0):
-        mass = belief[i]
-        floor = space.floors[i]
-        if math.isnan(floor):
-            out[i] += mass
-            continue
-        weights = {
-            j: math.exp(-d / config.floor_change_scale)
-            for j, d in space.distances_from(int(i)).items()
-            if space.floors[j] == floor + delta
-        }
-        if not weights:
-            out[space.unmapped] += mass
-            continue
-        total = sum(weights.values())
-        for j, w in weights.items():
-            out[j] += mass * w / total
+    known = ~np.isnan(space.floors)
+    unknown = np.flatnonzero(~known & (belief[:n] > 0.0))
+    out[unknown] += belief[unknown]
+    for block in _blocks(np.flatnonzero(known & (belief[:n] > 0.0))):
+        distances = space.distances(block, config.floor_change_reach)
+        rows, targets = np.nonzero(np.isfinite(distances))
+        keep = space.floors[targets] == space.floors[block[rows]] + delta
+        rows, targets = rows[keep], targets[keep]
+        weights = np.exp(-distances[rows, targets] / config.floor_change_scale)
+        totals = np.bincount(rows, weights=weights, minlength=len(block))
+        out[:n] += np.bincount(targets, weights=belief[block[rows]] * weights / totals[rows], minlength=n)
+        out[space.unmapped] += float(belief[block[totals <= 0.0]].sum())
     return _normalised(out)
 
 

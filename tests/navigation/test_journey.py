@@ -194,7 +194,9 @@ def test_halfway_down_a_long_edge_either_end_is_as_likely():
     assert after[space.state("x")] == pytest.approx(after[space.state("y")], abs=1e-12)
 
 
-def _brute_floor_change(graph: BuildingGraph, prior: dict[str, float], delta: int, scale: float) -> dict[str, float]:
+def _brute_floor_change(
+    graph: BuildingGraph, prior: dict[str, float], delta: int, scale: float, reach: float
+) -> dict[str, float]:
     posterior = dict.fromkeys([*graph.tags, UNMAPPED], 0.0)
     posterior[UNMAPPED] += prior[UNMAPPED]
     for i in graph.tags:
@@ -207,6 +209,7 @@ def _brute_floor_change(graph: BuildingGraph, prior: dict[str, float], delta: in
             for j in graph.tags
             if graph.place(j).floor == floor + delta and _paths(graph, i, j)
         }
+        targets = {j: d for j, d in targets.items() if d <= reach}
         if not targets:
             posterior[UNMAPPED] += prior[i]
             continue
@@ -225,7 +228,11 @@ def test_floor_changes_match_the_enumeration(delta, seed):
     prior = _prior(seed, space)
     got = change_floor(space, prior, delta)
     expected = _brute_floor_change(
-        graph, dict(zip((*space.tags, UNMAPPED), prior, strict=True)), delta, CONFIG.floor_change_scale
+        graph,
+        dict(zip((*space.tags, UNMAPPED), prior, strict=True)),
+        delta,
+        CONFIG.floor_change_scale,
+        CONFIG.floor_change_reach,
     )
     np.testing.assert_allclose(got, _vector(space, expected), rtol=0, atol=1e-9)
 
@@ -237,6 +244,10 @@ def test_an_elevator_up_one_floor_moves_the_belief_to_that_floor():
     assert after[space.state("e")] + after[space.state("d")] == pytest.approx(1.0)
     # Two floors up there is nothing: the user is somewhere the map does not hold.
     assert change_floor(space, at_place(space, "b"), 2)[space.unmapped] == pytest.approx(1.0)
+    # Nor is there when the nearest place of the floor is further than any elevator ride.
+    near = JourneyConfig(floor_change_reach=12.0)
+    assert change_floor(space, at_place(space, "a"), 1, near)[space.unmapped] == pytest.approx(1.0)
+    assert change_floor(space, at_place(space, "b"), 1, near)[space.state("e")] == pytest.approx(1.0)
 
 
 @pytest.mark.parametrize("seed", range(5))
