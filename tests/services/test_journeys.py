@@ -107,7 +107,7 @@ def test_expired_journeys_are_not_found_and_the_runners_sweep_deletes_them(build
         with pytest.raises(NotFound):
             journeys.journey_state(session, building_id, old)
         assert journeys.journey_state(session, building_id, kept)["state"] == "active"
-    runner = JobRunner(factory, JobContext(settings, IndexRegistry(), factory), {}, sweeps=periodic_sweeps())
+    runner = JobRunner(factory, JobContext(factory, settings, IndexRegistry()), {}, sweeps=periodic_sweeps())
     assert runner.sweep() == 1
     assert runner.sweep() == 0  # not again before sweep_s
     with session_scope(factory) as session:
