@@ -348,3 +348,35 @@ def test_all_pairs_reachability_agrees_with_the_enumeration():
         on_foot = _paths(graph, i, j, walking=True)
         walked = space.distances_from(space.state(i), walking=True).get(space.state(j))
         assert walked == (min(on_foot) if on_foot else None)
+
+
+def _walk_along_a_corridor(use_heading: bool, trials: int = 20) -> float:
+    """The share of legs after which the likeliest place is the true one, for a user who
+    walks an L-shaped corridor of 12 places (edges 8 to 25 steps) from its known start,
+    the pedometer off by up to 30 % either way and the compass by 20 degrees (sd)."""
+    rng = np.random.default_rng(5)
+    lengths = rng.integers(8, 26, size=11)
+    positions = [(0.0, 0.0)]
+    for k, length in enumerate(lengths):
+        x, y = positions[-1]
+        positions.append((x + length, y) if k < 6 else (x, y + length))
+    nodes = [{"tag": f"p{i}", "name": f"P{i}", "x": x, "y": y} for i, (x, y) in enumerate(positions)]
+    edges = [{"from": f"p{i}", "to": f"p{i + 1}", "steps": int(n)} for i, n in enumerate(lengths)]
+    space = PlaceSpace(BuildingGraph.from_spec(nodes, edges))
+    right = legs = 0
+    for _ in range(trials):
+        belief = at_place(space, "p0")
+        for here in range(11):
+            (x0, y0), (x1, y1) = positions[here], positions[here + 1]
+            counted = round(float(lengths[here]) * rng.uniform(0.7, 1.3))
+            heading = math.degrees(math.atan2(x1 - x0, y1 - y0)) + rng.normal(0, 20)
+            belief = predict_steps(space, belief, counted, heading=heading if use_heading else None)
+            legs += 1
+            right += ranked(space, belief, 1)[0].tag == f"p{here + 1}"
+    return right / legs
+
+
+def test_a_simulated_walk_is_followed_with_a_heading_and_lost_without_one():
+    # Steps alone cannot tell forward from back on a corridor: the belief spreads both ways.
+    assert _walk_along_a_corridor(use_heading=False) < 0.5
+    assert _walk_along_a_corridor(use_heading=True) >= 0.9
