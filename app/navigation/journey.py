@@ -24,7 +24,8 @@ corridor the map does not hold). Each observation moves or reweighs it:
 * ``change_floor`` (the user rode ``delta`` floors, e.g. +2 after an elevator): the mass at
   a place of floor ``f`` moves to the places of floor ``f + delta``, the nearer by the graph
   the likelier (``exp(-d_ij / floor_change_scale)``); where no such place is within
-  ``floor_change_reach`` steps, to the unmapped state (no elevator or stairs was near). Places of unknown floor keep their mass: nothing says where it went.
+  ``floor_change_reach`` steps, to the unmapped state (no elevator or stairs was near).
+  Places of unknown floor keep their mass: nothing says where it went.
 * ``observe_floor`` (the user says which floor): places of another known floor get
   likelihood 0, places of unknown floor ``unknown_floor_likelihood``, the unmapped state 1.
 * ``observe`` (a photo, or any evidence as a likelihood vector over the states).
@@ -74,7 +75,8 @@ SOURCE_BLOCK = 1000
 
 @dataclass(frozen=True, slots=True)
 class JourneyConfig:
-    """The filter's tuned constants (see the module docstring)."""
+    """The filter's constants (see the module docstring), chosen by reasoning and not yet
+    tuned on recorded journeys."""
 
     step_error: float = 0.2
     step_slack: float = 3.0
