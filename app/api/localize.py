@@ -4,13 +4,12 @@ from __future__ import annotations
 
 from typing import Annotated, Any
 
-from fastapi import APIRouter, File, Form, Query, UploadFile
+from fastapi import APIRouter, Form, Query
 from fastapi.responses import JSONResponse
 
 from app.api.params import INVALID_REQUEST, BuildingId
-from app.api.uploads import check_size, read_bounded
+from app.api.uploads import PhotoPart, PhotosPart, photo_uploads, read_bounded
 from app.deps import ClientDep, GateDep, GraphsDep, LocalizeRateDep, RegistryDep, SessionDep, SettingsDep
-from app.errors import InvalidInput
 from app.schemas.common import ErrorBody
 from app.schemas.localization import LocalizeAnswer, RouteOut
 from app.services import localization
@@ -42,11 +41,8 @@ def localize(
     settings: SettingsDep,
     registry: RegistryDep,
     graphs: GraphsDep,
-    images: Annotated[
-        list[UploadFile] | None,
-        File(description="1 to 5 photos: the current view first, then the views just before it, most recent first"),
-    ] = None,
-    image: Annotated[UploadFile | None, File(description="a single photo (alternative to 'images')")] = None,
+    images: PhotosPart = None,
+    image: PhotoPart = None,
     destination: Annotated[
         str | None, Form(max_length=200, description="a tag or place name to route to (see above for the matching)")
     ] = None,
@@ -66,13 +62,7 @@ def localize(
     right). A destination that matches several places or none gets 422 `unknown_destination`
     listing `candidates`. 409 before the building is trained, 413 for a file over the size
     limit, 429 or 503 with `Retry-After` when the server is busy: retry after that many seconds."""
-    if image is not None and images:
-        # Which of the two is the current view would be a guess, and a wrong guess is a wrong answer.
-        raise InvalidInput("send the photos either as 'images' (1 to 5 files) or one as 'image', not both")
-    uploads = list(images or []) + ([image] if image is not None else [])
-    localization.check_view_count(len(uploads))
-    for upload in uploads:
-        check_size(upload, settings.max_upload_bytes)
+    uploads = photo_uploads(images, image, settings.max_upload_bytes, localization.check_view_count)
     with gate.admit() as threads:
         # Read only once admitted: until then the parts stay in Starlette's spooled
         # temporary files (on disk past 1 MB), so a request the gate sheds, or one waiting

@@ -1,0 +1,339 @@
+"""Where the user is during a journey: a discrete Bayes filter over the graph's places.
+
+The belief is a probability vector over the states of a ``PlaceSpace``: the graph's
+places, in the graph's tag order, plus one last state, "somewhere unmapped" (a room or
+corridor the map does not hold). Each observation moves or reweighs it:
+
+* ``predict_steps`` (the pedometer counted ``s`` steps): from place ``i`` the user is now
+  at place ``j`` with probability proportional to ``exp(-(d_ij - s)^2 / (2 w^2))``, where
+  ``d_ij`` is the shortest walk from ``i`` to ``j`` in steps (one-way links honoured,
+  elevators left out: a ride counts no steps, it is a ``change_floor``) and
+  ``w = step_error * s + step_slack``. The pedometer over- and under-counts by 10-30 %,
+  which ``step_error`` (0.2) models; ``step_slack`` covers a place being a few steps wide
+  and the count's own noise at a standstill. The kernel is normalised over the places
+  reachable from ``i``, staying at ``i`` (``d = 0``) included. The belief stays discrete:
+  a user who walked part of a long edge is counted at the place nearest along the way
+  (halfway down an edge, either end is as likely). A share ``leave_map`` of the moved mass
+  goes to the unmapped state, and a share ``rejoin_map`` of the unmapped mass comes back,
+  spread evenly over the places. With a ``heading`` (the compass direction walked, degrees
+  clockwise from north) each weight is multiplied by
+  ``heading_floor + (1 - heading_floor) * exp(kappa * (cos(a) - 1))``, ``a`` the angle
+  between the heading and the straight line from ``i`` to ``j`` (x east, y north, as the
+  graph's coordinates); where that line is unknown (no coordinates, or ``j == i``) by the
+  factor's mean over all directions, so that such places neither gain nor lose.
+* ``change_floor`` (the user rode ``delta`` floors, e.g. +2 after an elevator): the mass at
+  a place of floor ``f`` moves to the places of floor ``f + delta``, the nearer by the graph
+  the likelier (``exp(-d_ij / floor_change_scale)``); where no such place is within
+  ``floor_change_reach`` steps, to the unmapped state (no elevator or stairs was near).
+  Places of unknown floor keep their mass: nothing says where it went.
+* ``observe_floor`` (the user says which floor): places of another known floor get
+  likelihood 0, places of unknown floor ``unknown_floor_likelihood``, the unmapped state 1.
+* ``observe`` (a photo, or any evidence as a likelihood vector over the states).
+* ``at_place`` (the user confirms a place, or starts at a known one): the belief collapses.
+
+Everything is numpy on float64 vectors of shape (n_places + 1,), the unmapped state last.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.sparse as sp
+from scipy.sparse import csgraph
+
+from app.errors import InvalidInput, NotFound
+from app.navigation.graph import BuildingGraph, Link
+
+__all__ = [
+    "UNMAPPED",
+    "JourneyConfig",
+    "Candidate",
+    "PlaceSpace",
+    "uniform",
+    "at_place",
+    "predict_steps",
+    "change_floor",
+    "observe_floor",
+    "observe",
+    "ranked",
+    "to_mapping",
+    "from_mapping",
+]
+
+#: The key of the unmapped state in a belief's mapping form.
+UNMAPPED = "__unmapped__"
+#: Mass below this at a place is not moved (its Dijkstra is skipped); the kernel's result
+#: differs from the exact one by at most this much per place.
+NEGLIGIBLE = 1e-15
+#: Places whose distances are found at once: a (block, n_places) float64 matrix, 40 MB
+#: on the largest graph (5,000 places).
+SOURCE_BLOCK = 1000
+
+
+@dataclass(frozen=True, slots=True)
+class JourneyConfig:
+    """The filter's constants (see the module docstring), chosen by reasoning and not yet
+    tuned on recorded journeys."""
+
+    step_error: float = 0.2
+    step_slack: float = 3.0
+    #: Kernel weights beyond this many widths past the counted steps are not computed
+    #: (at 8, each is below 1e-13 of the largest).
+    reach_widths: float = 8.0
+    leave_map: float = 0.02
+    rejoin_map: float = 0.1
+    floor_change_scale: float = 30.0
+    floor_change_reach: float = 300.0
+    unknown_floor_likelihood: float = 0.5
+    #: How sharply a heading singles out a direction (von Mises concentration; 2 is about
+    #: +-40 degrees), and the share of each weight a heading never takes away (a compass
+    #: indoors is often wrong).
+    heading_kappa: float = 2.0
+    heading_floor: float = 0.1
+    #: The unmapped state's prior share in ``uniform``.
+    unmapped_prior: float = 0.05
+
+
+@dataclass(frozen=True, slots=True)
+class Candidate:
+    """A state of the belief and its probability; ``tag`` is ``UNMAPPED`` for the unmapped state."""
+
+    tag: str
+    probability: float
+
+
+class PlaceSpace:
+    """The states of a belief over ``graph``: its places in tag order, then the unmapped state."""
+
+    __slots__ = ("graph", "tags", "index", "floors", "positions", "_all", "_walking")
+
+    def __init__(self, graph: BuildingGraph) -> None:
+        self.graph = graph
+        self.tags: tuple[str, ...] = graph.tags
+        self.index: dict[str, int] = {tag: i for i, tag in enumerate(self.tags)}
+        #: (n_places,) float64: each place's floor, NaN where unknown.
+        self.floors = np.array(
+            [np.nan if place.floor is None else float(place.floor) for place in graph.places], dtype=np.float64
+        )
+        #: (n_places, 2) float64: each place's (x, y), NaN where unknown.
+        self.positions = np.array(
+            [(np.nan, np.nan) if not place.has_position else (place.x, place.y) for place in graph.places],
+            dtype=np.float64,
+        ).reshape(-1, 2)
+        n = len(self.tags)
+        links = [
+            (self.index[link.source], self.index[link.target], link) for tag in self.tags for link in graph.links(tag)
+        ]
+
+        def matrix(keep: list[tuple[int, int, Link]]) -> sp.csr_matrix:
+            rows = [i for i, _, _ in keep]
+            cols = [j for _, j, _ in keep]
+            data = [float(link.steps) for _, _, link in keep]
+            return sp.csr_matrix((data, (rows, cols)), shape=(n, n), dtype=np.float64)
+
+        self._all = matrix(links)
+        self._walking = matrix([item for item in links if item[2].via != "elevator"])
+
+    @property
+    def size(self) -> int:
+        """The number of states: places plus the unmapped one."""
+        return len(self.tags) + 1
+
+    @property
+    def unmapped(self) -> int:
+        """The index of the unmapped state."""
+        return len(self.tags)
+
+    def state(self, tag: str) -> int:
+        if tag not in self.index:
+            raise NotFound(f"unknown tag {tag!r}")
+        return self.index[tag]
+
+    def distances(self, sources: np.ndarray, limit: float = np.inf, *, walking: bool = False) -> np.ndarray:
+        """(len(sources), n_places) float64: the shortest ways in steps from each of the places
+        ``sources`` to every place, inf past ``limit`` or where there is none. ``walking``: on
+        foot only, without the elevators (a ride is no steps counted)."""
+        if not len(sources):
+            return np.zeros((0, len(self.tags)), dtype=np.float64)
+        found = csgraph.dijkstra(self._walking if walking else self._all, directed=True, indices=sources, limit=limit)
+        return np.atleast_2d(found)
+
+    def distances_from(self, source: int, limit: float = math.inf, *, walking: bool = False) -> dict[int, int]:
+        """{place: steps} of the places reachable from place ``source`` within ``limit``."""
+        row = self.distances(np.array([source]), limit, walking=walking)[0]
+        return {int(j): int(row[j]) for j in np.flatnonzero(np.isfinite(row))}
+
+
+def _normalised(vector: np.ndarray) -> np.ndarray:
+    total = float(vector.sum())
+    if not math.isfinite(total) or total <= 0.0:
+        raise InvalidInput("the evidence rules out every place")
+    return vector / total
+
+
+def uniform(space: PlaceSpace, config: JourneyConfig = JourneyConfig()) -> np.ndarray:
+    """(n_places + 1,) float64: no idea where the user is (``unmapped_prior`` off the map)."""
+    n = len(space.tags)
+    belief = np.full(space.size, (1.0 - config.unmapped_prior) / n if n else 0.0, dtype=np.float64)
+    belief[space.unmapped] = config.unmapped_prior if n else 1.0
+    return belief
+
+
+def at_place(space: PlaceSpace, tag: str) -> np.ndarray:
+    """(n_places + 1,) float64: certainly at ``tag`` (``NotFound`` for an unknown tag)."""
+    belief = np.zeros(space.size, dtype=np.float64)
+    belief[space.state(tag)] = 1.0
+    return belief
+
+
+def _blocks(sources: np.ndarray) -> list[np.ndarray]:
+    return [sources[k : k + SOURCE_BLOCK] for k in range(0, len(sources), SOURCE_BLOCK)]
+
+
+def step_weights(distances: np.ndarray, steps: float, config: JourneyConfig) -> np.ndarray:
+    """The step kernel's unnormalised weights of walking distances (any shape, float64,
+    finite) after ``steps`` counted steps."""
+    width = config.step_error * steps + config.step_slack
+    return np.exp(-((distances - steps) ** 2) / (2.0 * width * width))
+
+
+def heading_factors(
+    space: PlaceSpace, sources: np.ndarray, targets: np.ndarray, heading: float, config: JourneyConfig
+) -> np.ndarray:
+    """(k,) float64: the heading factor of the way from each place of ``sources`` (k,) to
+    the place of ``targets`` (k,) beside it (module docstring)."""
+    kappa, keep = config.heading_kappa, config.heading_floor
+    neutral = keep + (1.0 - keep) * float(np.i0(kappa)) * math.exp(-kappa)
+    offsets = space.positions[targets] - space.positions[sources]
+    lengths = np.hypot(offsets[:, 0], offsets[:, 1])
+    rad = math.radians(heading)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        cosines = (offsets[:, 0] * math.sin(rad) + offsets[:, 1] * math.cos(rad)) / lengths
+        factors = keep + (1.0 - keep) * np.exp(kappa * (cosines - 1.0))
+    return np.where(np.isfinite(cosines), factors, neutral)
+
+
+def predict_steps(
+    space: PlaceSpace,
+    belief: np.ndarray,
+    steps: int,
+    config: JourneyConfig = JourneyConfig(),
+    heading: float | None = None,
+) -> np.ndarray:
+    """The belief (n_places + 1,) float64 after the user walked ``steps`` counted steps,
+    towards ``heading`` (degrees clockwise from north) when given."""
+    if steps < 0:
+        raise InvalidInput(f"steps must be 0 or more, got {steps}")
+    if heading is not None and not math.isfinite(heading):
+        raise InvalidInput(f"heading must be a finite number of degrees, got {heading}")
+    if steps == 0:
+        return belief.copy()
+    n = len(space.tags)
+    width = config.step_error * steps + config.step_slack
+    limit = steps + config.reach_widths * width
+    moved = np.zeros(space.size, dtype=np.float64)
+    for block in _blocks(np.flatnonzero(belief[:n] > NEGLIGIBLE)):
+        distances = space.distances(block, limit, walking=True)
+        # Only the (source, place) pairs within reach: a few per row on a real graph.
+        rows, targets = np.nonzero(np.isfinite(distances))
+        weights = step_weights(distances[rows, targets], steps, config)
+        if heading is not None:
+            weights *= heading_factors(space, block[rows], targets, heading, config)
+        # Every row holds its own place at distance 0, with a positive weight.
+        totals = np.bincount(rows, weights=weights, minlength=len(block))
+        moved[:n] += np.bincount(targets, weights=belief[block[rows]] * weights / totals[rows], minlength=n)
+    on_map = float(belief[:n].sum())
+    off_map = float(belief[space.unmapped])
+    out = moved * (1.0 - config.leave_map)
+    if n:
+        out[:n] += config.rejoin_map * off_map / n
+    out[space.unmapped] = config.leave_map * on_map + (1.0 - config.rejoin_map) * off_map
+    return _normalised(out)
+
+
+def change_floor(
+    space: PlaceSpace, belief: np.ndarray, delta: int, config: JourneyConfig = JourneyConfig()
+) -> np.ndarray:
+    """The belief (n_places + 1,) float64 after the user went ``delta`` floors up (down if negative)."""
+    if delta == 0:
+        return belief.copy()
+    n = len(space.tags)
+    out = np.zeros(space.size, dtype=np.float64)
+    out[space.unmapped] = belief[space.unmapped]
+    known = ~np.isnan(space.floors)
+    unknown = np.flatnonzero(~known & (belief[:n] > 0.0))
+    out[unknown] += belief[unknown]
+    for block in _blocks(np.flatnonzero(known & (belief[:n] > 0.0))):
+        distances = space.distances(block, config.floor_change_reach)
+        rows, targets = np.nonzero(np.isfinite(distances))
+        keep = space.floors[targets] == space.floors[block[rows]] + delta
+        rows, targets = rows[keep], targets[keep]
+        weights = np.exp(-distances[rows, targets] / config.floor_change_scale)
+        totals = np.bincount(rows, weights=weights, minlength=len(block))
+        out[:n] += np.bincount(targets, weights=belief[block[rows]] * weights / totals[rows], minlength=n)
+        out[space.unmapped] += float(belief[block[totals <= 0.0]].sum())
+    return _normalised(out)
+
+
+def floor_likelihood(space: PlaceSpace, floor: int, config: JourneyConfig = JourneyConfig()) -> np.ndarray:
+    """(n_places + 1,) float64: the likelihood of "I am on ``floor``" at each state."""
+    likelihood = np.where(space.floors == floor, 1.0, 0.0)
+    likelihood[np.isnan(space.floors)] = config.unknown_floor_likelihood
+    return np.append(likelihood, 1.0)
+
+
+def observe_floor(
+    space: PlaceSpace, belief: np.ndarray, floor: int, config: JourneyConfig = JourneyConfig()
+) -> np.ndarray:
+    """The belief (n_places + 1,) float64 once the user said they are on ``floor``.
+
+    When the belief had no mass left where the user says they are (not even off the
+    map), it starts again from
+    ``uniform`` restricted to that floor: the user's word is taken over the filter's."""
+    likelihood = floor_likelihood(space, floor, config)
+    posterior = belief * likelihood
+    if float(posterior.sum()) <= 0.0:
+        posterior = uniform(space, config) * likelihood
+    return _normalised(posterior)
+
+
+def observe(belief: np.ndarray, likelihood: np.ndarray) -> np.ndarray:
+    """Bayes' rule: ``belief * likelihood``, normalised; both (n_places + 1,) float64.
+
+    ``InvalidInput`` when the product is zero everywhere (the evidence rules out every
+    state the belief allows)."""
+    if likelihood.shape != belief.shape or not np.all(np.isfinite(likelihood)) or np.any(likelihood < 0):
+        raise ValueError("the likelihood must be finite, non-negative and one value per state")
+    return _normalised(belief * likelihood)
+
+
+def ranked(space: PlaceSpace, belief: np.ndarray, limit: int = 10) -> list[Candidate]:
+    """The ``limit`` likeliest states, likeliest first (ties by state order)."""
+    order = np.argsort(-belief, kind="stable")[:limit]
+    tags = (*space.tags, UNMAPPED)
+    return [Candidate(tags[i], float(belief[i])) for i in order]
+
+
+def to_mapping(space: PlaceSpace, belief: np.ndarray) -> dict[str, float]:
+    """The belief as {tag: probability} (``UNMAPPED`` for the unmapped state), zeros left out."""
+    tags = (*space.tags, UNMAPPED)
+    return {tags[i]: float(belief[i]) for i in np.flatnonzero(belief > 0.0)}
+
+
+def from_mapping(
+    space: PlaceSpace, mapping: Mapping[str, float], config: JourneyConfig = JourneyConfig()
+) -> np.ndarray:
+    """A belief (n_places + 1,) float64 from ``to_mapping``'s form over a possibly changed
+    graph: tags no longer in it are dropped; ``uniform`` when nothing is left."""
+    belief = np.zeros(space.size, dtype=np.float64)
+    for tag, p in mapping.items():
+        if tag == UNMAPPED:
+            belief[space.unmapped] = p
+        elif tag in space.index:
+            belief[space.index[tag]] = p
+    if float(belief.sum()) <= 0.0:
+        return uniform(space, config)
+    return belief / belief.sum()
