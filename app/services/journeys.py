@@ -32,12 +32,12 @@ from sqlalchemy import delete, update
 from sqlalchemy.orm import Session
 
 from app.config import Settings
-from app.errors import Conflict, InvalidInput, NotFound, UnknownDestination
+from app.errors import Conflict, InvalidInput, NotFound
 from app.models import Journey, utcnow
 from app.navigation import journey as belief_filter
 from app.navigation.graph import BuildingGraph
 from app.navigation.journey import UNMAPPED, PlaceSpace
-from app.navigation.routing import resolve_destination, shortest_route
+from app.navigation.routing import resolve_place, shortest_route
 from app.services import localization
 from app.services.buildings import get_building
 from app.services.serving import IndexRegistry
@@ -115,10 +115,9 @@ def _graph(session: Session, graphs: localization.GraphCache, building_id: int) 
 
 
 def _resolve(graph: BuildingGraph, field: str, query: str) -> str:
-    try:
-        return resolve_destination(graph, query)
-    except UnknownDestination as exc:
-        raise UnknownDestination(f"{field}: {exc.detail}", extra=exc.extra) from exc
+    """The one place ``query`` names; a 422 that names ``field`` otherwise (a destination's
+    is ``unknown_destination``, a start's or a confirmed place's ``unknown_place``)."""
+    return resolve_place(graph, query, role=field)
 
 
 def _floors(graph: BuildingGraph) -> list[int]:
