@@ -32,7 +32,7 @@ from sqlalchemy import delete, update
 from sqlalchemy.orm import Session
 
 from app.config import Settings
-from app.errors import Conflict, InvalidInput, NotFound
+from app.errors import Conflict, InvalidInput, NotFound, UnknownDestination
 from app.models import Journey, utcnow
 from app.navigation import journey as belief_filter
 from app.navigation.graph import BuildingGraph
@@ -117,7 +117,10 @@ def _graph(session: Session, graphs: localization.GraphCache, building_id: int) 
 def _resolve(graph: BuildingGraph, field: str, query: str) -> str:
     """The one place ``query`` names; a 422 that names ``field`` otherwise (a destination's
     is ``unknown_destination``, a start's or a confirmed place's ``unknown_place``)."""
-    return resolve_place(graph, query, role=field)
+    try:
+        return resolve_place(graph, query, role=field)
+    except UnknownDestination as exc:  # the resolver names every role but the destination
+        raise UnknownDestination(f"{field}: {exc.detail}", extra=exc.extra) from exc
 
 
 def _floors(graph: BuildingGraph) -> list[int]:

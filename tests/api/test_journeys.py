@@ -196,8 +196,12 @@ def test_bad_values_get_a_422_naming_the_field(journey_building, data, field):
 def test_a_bad_start_or_destination_is_a_422(journey_building):
     client, building_id, _ = journey_building
     path = f"/v1/buildings/{building_id}/journeys"
-    assert "destination" in client.post(path, json={"destination": "the moon"}).json()["detail"]
-    assert client.post(path, json={"start": "zzz"}).status_code == 422
+    moon = client.post(path, json={"destination": "the moon"})
+    assert (moon.status_code, moon.json()["error"]) == (422, "unknown_destination")
+    assert moon.json()["detail"].startswith("destination: ")
+    start = client.post(path, json={"start": "zzz"})
+    assert (start.status_code, start.json()["error"]) == (422, "unknown_place")
+    assert start.json()["detail"].startswith("start: ")
     assert client.post(path, json={"floor": 9}).status_code == 422
     assert client.post(path, json={"colour": "red"}).status_code == 422
     assert client.post("/v1/buildings/999/journeys", json={}).status_code == 404
