@@ -36,19 +36,19 @@ class Settings(BaseSettings):
     max_files_per_request: int = Field(default=64, gt=0, le=MULTIPART_MAX_PARTS)
     max_image_pixels: int = Field(default=50_000_000, gt=0)
 
-    # Vision defaults; the chosen values are justified in the README.
+    # Vision defaults; the chosen values are justified in docs/decisions/0005 and 0009.
     feature_long_side: int = Field(default=640, ge=LONG_SIDE_RANGE[0], le=LONG_SIDE_RANGE[1])
     min_training_images: int = Field(default=2, ge=1)
 
     # A photo to localize keeps at most this many SIFT keypoints, strongest first (0 = as
     # many as the map's images). The map's images keep up to 2000; a photo's weakest ones
     # cost SIFT descriptor time and quantization on busy frames, and dropping them measured
-    # no loss on ie-tower-dev (README, "Localization speed").
+    # no loss on ie-tower-dev (docs/decisions/0009-query-keypoint-cap.md).
     query_max_keypoints: int = Field(default=700, ge=0, le=MAX_KEYPOINTS)
     # A photo's descriptors are assigned to visual words through an HNSW graph over the
     # vocabulary at this beam width (0 = exact search, as the map's own images). At 16 it
     # agreed with exact search on 99.77 % of ie-tower-dev query descriptors for half the
-    # CPU (README, "Localization speed").
+    # CPU (docs/decisions/0014-hnsw-words-for-photos.md).
     query_hnsw_ef_search: int = Field(default=16, ge=0, le=4096)
     # FAB-MAP places at training time: one per mapped image (measured best) or one per tag.
     fabmap_places: Literal["image", "tag"] = "image"

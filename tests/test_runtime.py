@@ -119,7 +119,7 @@ def test_a_worker_threads_arena_past_one_heap_keeps_its_memory() -> None:
     # A thread arena grows in heaps of at most 64 MB, and glibc unmaps a heap that frees up
     # whatever the trim threshold. One request's SIFT buffers, numpy arrays and index reads
     # can take a worker past one heap: on one ie-tower-dev database every request then took
-    # about 13,000 faults (README, "Localization speed"). 24 blocks are 88 MB.
+    # about 13,000 faults (docs/decisions/0011-allocator-keeps-freed-memory.md). 24 blocks are 88 MB.
     assert max(_worker_faults(256, blocks=24)) < 24
 
 

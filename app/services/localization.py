@@ -190,7 +190,7 @@ def photo_recipe(serving: ServingIndex, settings: Settings, scorer: str = "tfidf
     if scorer == "tfidf":
         # FAB-MAP reads which words a photo lacks as evidence, so its photos keep as many
         # keypoints as the map's images did, and get their words by the same exact search
-        # (its README figures were measured so).
+        # (docs/decisions/0009-query-keypoint-cap.md was measured so).
         config = replace(config, max_keypoints=query_keypoint_cap(config.max_keypoints, settings.query_max_keypoints))
         ef_search = settings.query_hnsw_ef_search
     # Not by the photo's own size: a 400 px phone photo asked of a map of phone photos

@@ -74,11 +74,10 @@ class CalibrationSampling:
 
     Until the status gained its inlier floor (``localized_min_inliers``) the defaults
     were 300 samples, 100 sequences and a quarter unseen, to keep held-out walks'
-    confident wrong answers down; the floor does that now. ``bench/calibration_sampling.py``
-    on ie-tower-dev: a quarter unseen left the stride split's mid confidences too low
-    (ECE 0.070-0.086 over three seeds); 15 % with twice the samples gave 0.042-0.049,
-    with held-out walks still at most 2.1 % localized and wrong (README, "Confidence
-    calibration").
+    confident wrong answers down; the floor does that now. On ie-tower-dev
+    (docs/decisions/0029-calibration-sampling.md) a quarter unseen left the stride split's
+    mid confidences too low (ECE 0.070-0.086 over three seeds); 15 % with twice the samples
+    gave 0.042-0.049, with held-out walks still at most 2.1 % localized and wrong.
 
     ``walk_probes``: the look-alike probes (``localized_floor``). Each walk is hidden in
     turn and up to this many of its frames, evenly spaced, are asked of the rest of the

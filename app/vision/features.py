@@ -57,8 +57,8 @@ class FeatureConfig:
     Corridor frames carry about 220 detections, and most of them sit on the same few
     edges; the grid describes the plain walls and floor too, and the bag of such words
     tells one spot of a corridor from the next. Corridor R@1 from ranking alone (the
-    evaluation's baseline row) rose from 64.9 to 90.1 %; see README, "Tiny frames on a
-    dense grid".
+    evaluation's baseline row) rose from 64.9 to 90.1 %; see
+    docs/decisions/0031-dense-grid-for-tiny-frames.md.
     """
 
     long_side: int = 640

@@ -70,7 +70,7 @@ def graph_answer(kept_tags_best_first: list[str], votes: dict[str, float], winne
     image, best verified first (``verified_order``); ``votes``: the kept tags' supported votes (not empty).
     ``"votes"`` answers the vote winner; ``"best_image"`` the best kept image's tag,
     because summed votes favour a place with many look-alike images over the one
-    image that verifies best (stride split, ``bench/graph_variants.py``)."""
+    image that verifies best (stride split, docs/decisions/0028-graph-test-best-image.md)."""
     if winner == "best_image" and kept_tags_best_first:
         return kept_tags_best_first[0]
     return max(votes, key=votes.get)

@@ -75,7 +75,7 @@ class LocalizerConfig:
     expansion_top: int = 5
     expansion_extra: int = 10
     vote_top: int = 5
-    # The graph test's defaults were measured by bench/graph_variants.py on ie-tower-dev: the
+    # The graph test's defaults were measured on ie-tower-dev (docs/decisions/0028): the
     # vote winner with inliers squared and adjacent places adding a quarter of their votes (the
     # previous defaults) answered 88.3 % place top-1 on the stride split, these 89.8 %.
     inlier_power: float = 3.0
@@ -93,7 +93,7 @@ class LocalizerConfig:
     # one of them has ``early_exit_inliers`` or more, stop there and skip query expansion
     # (0 turns it off). On ie-tower-dev's stride split the best of the top 5 had 40 or more
     # inliers for 65 % of the questions, and each of those got the answer that verifying
-    # all 30 and expanding gave (README, "Early exit from verification"). Not on a map whose
+    # all 30 and expanding gave (docs/decisions/0018-early-exit.md). Not on a map whose
     # verified images are ordered by similarity: there inliers do not choose the answer.
     early_exit_top: int = 5
     early_exit_inliers: int = 40

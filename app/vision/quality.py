@@ -20,7 +20,7 @@ be better rather than the same. Five measures of the analysed grayscale image:
 The default thresholds were checked with ``experiments/photo_quality.py`` on ie-tower-dev: none
 of its 1528 images is dark, 20 bare walls have too little detail and 5 soft or smeared
 frames are blurred, and none of Corridor's 222 frames is dark or blurred. The darkened or
-blurred copies that the localizer rarely places are flagged (README, "Photo quality").
+blurred copies that the localizer rarely places are flagged (docs/decisions/0034-photo-quality-thresholds.md).
 """
 
 from __future__ import annotations
@@ -43,7 +43,7 @@ class QualityConfig:
 
     min_brightness: float = 40.0
     min_contrast: float = 8.0
-    max_blur: float = 0.65  # 0.70 at first; README, "Photo quality"
+    max_blur: float = 0.65  # 0.70 at first; docs/decisions/0034
     min_fine_detail: float = 0.15
     min_keypoints: int = 30
     blur_window: int = 9

@@ -15,7 +15,7 @@ __all__ = ["StatusConfig", "LEGACY_LOCALIZED_MIN_INLIERS", "decide", "localized_
 
 @dataclass(frozen=True)
 class StatusConfig:
-    """The status rule's thresholds (chosen on ie-tower-dev; README, "Status thresholds").
+    """The status rule's thresholds (chosen on ie-tower-dev; docs/decisions/0026, 0027).
 
     - ``localized_confidence`` / ``not_found_confidence``: ``decide``'s ``localized_at`` and
       ``not_found_below``;
@@ -57,7 +57,7 @@ class StatusConfig:
 
 
 #: The inlier floor of every place before floors were set per place from look-alikes
-#: (chosen on ie-tower-dev; README, "Status thresholds"): the default floor of a place
+#: (chosen on ie-tower-dev; docs/decisions/0026-status-thresholds.md): the default floor of a place
 #: the look-alike probes did not cover (``localized_floor``).
 LEGACY_LOCALIZED_MIN_INLIERS = 34.0
 

@@ -57,7 +57,7 @@ class VerifyConfig:
     query / of each candidate (0 = all). ``features.extract`` keeps keypoints strongest
     first, so a cap keeps the strongest; matching cost is proportional to both. On the
     ie-tower-dev stride split, 500 and 1000 cut the answer's p95 from 248 to 108 ms for
-    the same place top-1 (docs/decisions/0003; README, "Localization speed").
+    the same place top-1 (docs/decisions/0003-verification-keypoint-caps.md).
     ``workers``: threads that verify the candidates at once (how, not what: the inlier
     counts are the same for any value)."""
 

@@ -163,7 +163,7 @@ class Quantizer:
     on the first such call (about 0.45 s for ie-tower-dev's 10,000 words, on one thread)
     and kept. Localization uses it: a photo's ~500 descriptors cost 15 ms of CPU through
     exact search and 8 ms at ``n`` = 16, with 99.77 % of them given the same word
-    (README, "Localization speed"). The map's own images keep exact assignment.
+    (docs/decisions/0014-hnsw-words-for-photos.md). The map's own images keep exact assignment.
     """
 
     def __init__(self, centroids: np.ndarray, hnsw: bool = False, m: int = 32, ef_search: int = 64) -> None:

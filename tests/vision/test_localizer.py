@@ -685,7 +685,7 @@ def test_the_graph_test_keeps_a_place_at_exactly_the_minimum_share() -> None:
 
 
 def test_early_exit_at_exactly_its_threshold(index: MapIndex, place2: ranking.QueryFeatures) -> None:
-    """``early_exit_inliers`` or more ends the test (the README's "40 or more")."""
+    """``early_exit_inliers`` or more ends the test (docs/decisions/0018-early-exit.md's "40 or more")."""
     top2 = [int(r) for r in np.argsort(-index.inverted.score(place2.vector), kind="stable")[:2]]
     full = localizer.localize_view(index, place2, ("homography",), VERIFY_ALL)
     strongest = max(m.inliers for m in full.matches if m.row in top2)

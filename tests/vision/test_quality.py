@@ -158,7 +158,7 @@ def test_the_threshold_boundaries_are_as_documented() -> None:
 
 
 def test_a_photo_blurred_just_past_the_default_threshold_is_blurred() -> None:
-    """README, "Photo quality": the first threshold of 0.70 let a photo at a blur of 0.658
+    """docs/decisions/0034: the first threshold of 0.70 let a photo at a blur of 0.658
     through as not found with no advice, so it became 0.65. A frame blurred to about
     0.657 must be flagged by default; a sharper one (about 0.61) must not."""
     scene = scenes.place_texture(5, (640, 480))
