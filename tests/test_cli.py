@@ -333,7 +333,9 @@ def test_walk_folder_frames_are_chosen_by_suffix_in_any_case(tmp_path: Path) -> 
     folder.mkdir()
     for name in ("b.png", "A.JPG", "c.Jpeg", "notes.txt"):
         (folder / name).write_bytes(b"x")
-    args = argparse.Namespace(path=folder, propose=False, tag="hall", segments=None, name=None)
+    args = argparse.Namespace(
+        path=folder, propose=False, tag="hall", segments=None, name=None, steps=None, step_length=None
+    )
     inputs = walk_inputs(args)
     assert inputs.video is None and inputs.segments is None
     assert [name for name, _ in inputs.frames] == ["A.JPG", "b.png", "c.Jpeg"]
@@ -443,7 +445,8 @@ def test_every_option_has_a_help_text_and_shows_its_default(capsys) -> None:
 
 
 def test_serve_keeps_query_strings_out_of_the_access_log(tmp_path: Path) -> None:
-    """A token put in a URL (?token=...) is not written to the log by `wayfinder serve`."""
+    """A query string is not written to the log by `wayfinder serve`: a secret put in a URL
+    under any name, and a token the app refuses (400) as well."""
     import os
     import subprocess
     import sys
@@ -466,20 +469,21 @@ def test_serve_keeps_query_strings_out_of_the_access_log(tmp_path: Path) -> None
             deadline = time.monotonic() + 120
             while True:
                 try:
-                    answer = httpx.get(f"http://127.0.0.1:{port}/health?token=s3cret-in-the-url", timeout=5)
+                    answer = httpx.get(f"http://127.0.0.1:{port}/health?key=s3cret-in-the-url", timeout=5)
                     break
                 except httpx.TransportError:
                     assert server.poll() is None and time.monotonic() < deadline, log.read_text()
                     time.sleep(0.2)
             assert answer.status_code == 200
-            httpx.get(f"http://127.0.0.1:{port}/v1/nothing-here?token=s3cret-in-the-url", timeout=5)
+            refused = httpx.get(f"http://127.0.0.1:{port}/v1/nothing-here?token=s3cret-in-the-url", timeout=5)
+            assert refused.status_code == 400, refused.text
         finally:
             server.terminate()
             server.wait(30)
     text = log.read_text()
     assert '"GET /health HTTP/1.1" 200' in text, text
-    assert '"GET /v1/nothing-here HTTP/1.1" 404' in text, text
-    assert "s3cret" not in text and "token=" not in text
+    assert '"GET /v1/nothing-here HTTP/1.1" 400' in text, text
+    assert "s3cret" not in text and "token=" not in text and "key=" not in text
 
 
 def test_the_access_log_filter_keeps_every_other_part_of_the_line() -> None:

@@ -297,7 +297,10 @@ def relative_motion(
 
 
 def _feature_config(config: OdometryConfig) -> feats.FeatureConfig:
-    return feats.FeatureConfig(long_side=config.long_side, min_long_side=1, max_keypoints=config.max_keypoints)
+    # The smallest long side the recipe allows: a walk's frames are never upscaled.
+    return feats.FeatureConfig(
+        long_side=config.long_side, min_long_side=feats.LONG_SIDE_RANGE[0], max_keypoints=config.max_keypoints
+    )
 
 
 def _analysed(image: np.ndarray, config: OdometryConfig) -> np.ndarray:
