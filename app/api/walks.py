@@ -13,7 +13,7 @@ from app.errors import PayloadTooLarge
 from app.models import Walk
 from app.schemas.common import ErrorBody
 from app.schemas.walks import ConfirmRequest, ConfirmResponse, WalkCreated, WalkList, WalkOut
-from app.services import walks
+from app.services import walk_confirm, walks
 
 router = APIRouter(
     prefix="/v1/buildings/{building_id}/walks",
@@ -185,24 +185,24 @@ def confirm_walk(
     `proposed_layout` entries as they are or edited (a layout entry needs the place's `tag`).
     All decisions are stored together or none; 409 when the walk has no proposal waiting."""
     decisions = [
-        walks.Decision(
+        walk_confirm.Decision(
             index=s.index,
             tag=s.tag,
             skip=s.skip,
             new_place=None
             if s.new_place is None
-            else walks.NewPlaceSpec(
+            else walk_confirm.NewPlaceSpec(
                 s.new_place.tag,
                 s.new_place.name,
                 s.new_place.floor,
-                tuple(walks.ConnectSpec(c.tag, c.steps, c.via) for c in s.new_place.connect_to),
+                tuple(walk_confirm.ConnectSpec(c.tag, c.steps, c.via) for c in s.new_place.connect_to),
             ),
         )
         for s in body.segments
     ]
-    edges = [walks.EdgeDecision(e.from_, e.to, e.steps, e.via) for e in body.edges]
-    layout = [walks.PlaceXY(p.tag, p.x, p.y) for p in body.layout]
-    walk = walks.confirm_walk(session, settings, building_id, walk_id, decisions, edges, layout)
+    edges = [walk_confirm.EdgeDecision(e.from_, e.to, e.steps, e.via) for e in body.edges]
+    layout = [walk_confirm.PlaceXY(p.tag, p.x, p.y) for p in body.layout]
+    walk = walk_confirm.confirm_walk(session, settings, building_id, walk_id, decisions, edges, layout)
     return ConfirmResponse(walk_id=walk.id, state=walk.state, result=walk.result or {})
 
 

@@ -324,11 +324,11 @@ def run_walk(args: argparse.Namespace) -> int:
     finally:
         backend.close()
     if args.propose:
-        from app.services import walks
+        from app.services import walk_proposal
 
-        print("\n".join(walks.proposal_lines(result)), file=sys.stderr)
+        print("\n".join(walk_proposal.proposal_lines(result)), file=sys.stderr)
         graph_out = args.graph_out or Path(f"walk-{result['walk_id']}-graph.json")
-        graph_out.write_text(json.dumps(walks.proposal_graph(result), indent=2) + "\n")
+        graph_out.write_text(json.dumps(walk_proposal.proposal_graph(result), indent=2) + "\n")
         print(
             f"walk {result['walk_id']}: {len(result['segments'])} proposed segments, graph to review in {graph_out}; "
             f"confirm with POST /v1/buildings/<id>/walks/{result['walk_id']}/confirm",

@@ -108,7 +108,7 @@ class LocalBackend:
         runner, which claims it and beats its heartbeat, so a server on the same database
         leaves it alone; its result."""
         from app.db import session_scope
-        from app.services import jobs, walks
+        from app.services import jobs, walk_job, walks
         from app.services.serving import IndexRegistry
 
         registry = IndexRegistry()
@@ -135,7 +135,7 @@ class LocalBackend:
                     progress(fraction, message)
                     show_progress(bar, fraction, message)
 
-                return walks.run_walk_job(context, spec, report)
+                return walk_job.run_walk_job(context, spec, report)
 
             handlers = {**jobs.job_handlers(), walks.WALK: walk_on_bar}
             runner = jobs.make_runner(self.session_factory, context, handlers, self.settings, in_server=False)

@@ -105,9 +105,10 @@ def make_runner(
 def job_handlers() -> dict[str, Handler]:
     """The job kinds and their handlers, for the server's runner, ``wayfinder worker`` and
     the CLI's local walk."""
-    # Imported here: training and walks import this module for JobContext and JobSpec.
+    # Imported here: training and the walk modules import this module for JobContext and JobSpec.
     from app.services.training import TRAIN, run_train_job
-    from app.services.walks import WALK, run_walk_job
+    from app.services.walk_job import run_walk_job
+    from app.services.walks import WALK
 
     return {TRAIN: run_train_job, WALK: run_walk_job}
 

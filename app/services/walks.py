@@ -1,20 +1,16 @@
 """Mapping from a walk-through: a video (or an ordered run of stills) becomes key frames.
 
-``create_walk`` (the request) validates cheaply, stores the upload in
-``walk_uploads`` and queues a ``walk`` job; nothing reaches the map yet.
-``run_walk_job`` samples the frames (``app.vision.video``), computes GIST and keeps
-a key frame whenever the distance to the last key frame exceeds
-``WAYFINDER_KEYFRAME_THRESHOLD`` (``app.vision.keyframes``). Then, by mode:
+This module is the request and the walks' records: ``create_walk`` validates cheaply,
+stores the upload in ``walk_uploads`` and queues a ``walk`` job; nothing reaches the map
+yet. The later stages each have a module:
 
-- ``map`` (a tagged walk): the key frames are stored as images through
-  ``services.images.ingest`` (features, duplicates) in one transaction together
-  with the walk's result and the deletion of its upload, so a failed job stores
-  no image at all.
-- ``propose`` (``learn=propose``, an untagged walk on a trained building): every
-  key frame is localized against the serving index, consecutive key frames with
-  the same answer form segments, and the proposal is kept with its key frames
-  (``walk_keyframes``) until ``confirm_walk`` stores the segments the mapper
-  confirms (creating new places in the graph if asked) or the walk is deleted.
+- ``walk_job``: ``run_walk_job`` selects the key frames; a ``map`` walk (tagged) has them
+  stored as images, all or none.
+- ``walk_proposal``: a ``propose`` walk (``learn=propose``, untagged, on a trained
+  building) has them localized into segments, with the odometry's proposed edges and
+  layout, and kept (``walk_keyframes``) until the walk is confirmed or deleted.
+- ``walk_confirm``: ``confirm_walk`` stores the segments the mapper confirms (creating
+  new places in the graph if asked).
 
 Times: a video frame's time is the decoder's presentation time; the i-th file of
 a ``files`` walk is at ``i / WAYFINDER_WALK_FRAMES_FPS`` seconds. ``segments``
@@ -26,36 +22,28 @@ frames are kept for the sequence test and calibration).
 from __future__ import annotations
 
 import json
-import logging
 import math
 import os
 import tempfile
-from collections.abc import Iterator, Sequence
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass
 from pathlib import PurePath
 from typing import Any
 
 import cv2
-import numpy as np
-from sqlalchemy import delete, select, update
+from sqlalchemy import delete, select
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
 from app.config import Settings
-from app.db import broken_reference, session_scope
-from app.errors import Conflict, InvalidImage, InvalidInput, NotFound, PayloadTooLarge, WayfinderError
-from app.models import Building, Job, Walk, WalkKeyframe, WalkUpload
-from app.navigation.graph import BuildingGraph
-from app.navigation.instructions import AROUND_DEGREES, STRAIGHT_DEGREES
+from app.db import broken_reference
+from app.errors import Conflict, InvalidInput, NotFound, PayloadTooLarge, WayfinderError
+from app.models import Job, Walk, WalkKeyframe, WalkUpload
 from app.services import graph as graph_service
 from app.services import images
-from app.services.buildings import get_building, hold_building
-from app.services.jobs import JobContext, JobRunner, JobSpec, Progress, active_job, create_job
-from app.services.localization import answer, describe, load_graph, parse_tests
+from app.services.buildings import get_building
+from app.services.jobs import JobRunner, active_job, create_job
 from app.services.serving import IndexRegistry
-from app.vision import decode, odometry, video
-from app.vision.gist import gist
-from app.vision.keyframes import KeyframeSelector
+from app.vision import decode, video
 
 __all__ = [
     "WALK",
@@ -63,33 +51,21 @@ __all__ = [
     "VIDEO_SUFFIXES",
     "Segment",
     "Upload",
-    "Decision",
-    "NewPlaceSpec",
-    "ConnectSpec",
-    "EdgeDecision",
-    "PlaceXY",
     "OdometryOptions",
     "WalkRequest",
     "parse_segments",
-    "proposal_lines",
-    "proposal_graph",
     "create_walk",
     "get_walk",
     "get_keyframe",
     "list_walks",
     "delete_walk",
-    "run_walk_job",
-    "confirm_walk",
 ]
-
-log = logging.getLogger(__name__)
 
 WALK = "walk"
 MODES = ("map", "propose")
 # The containers a phone produces; FFmpeg sniffs the content anyway, the suffix only
 # names the temporary file so the demuxer need not guess.
 VIDEO_SUFFIXES = (".mp4", ".mov", ".avi", ".m4v", ".mkv", ".webm")
-_JPEG_QUALITY = 90
 
 
 @dataclass(frozen=True)
@@ -106,50 +82,6 @@ class Segment:
 class Upload:
     filename: str
     data: bytes
-
-
-@dataclass(frozen=True)
-class ConnectSpec:
-    tag: str
-    steps: int
-    via: str = "walk"
-
-
-@dataclass(frozen=True)
-class NewPlaceSpec:
-    tag: str
-    name: str
-    floor: int | None = None
-    connect_to: tuple[ConnectSpec, ...] = ()
-
-
-@dataclass(frozen=True)
-class EdgeDecision:
-    """A confirmed edge (bidirectional) between two places: existing or new in this walk."""
-
-    from_tag: str
-    to_tag: str
-    steps: int
-    via: str = "walk"
-
-
-@dataclass(frozen=True)
-class PlaceXY:
-    """Confirmed coordinates of a place (the graph's planar x east, y north)."""
-
-    tag: str
-    x: float
-    y: float
-
-
-@dataclass(frozen=True)
-class Decision:
-    """What to do with proposed segment ``index``: exactly one of the three."""
-
-    index: int
-    tag: str | None = None
-    new_place: NewPlaceSpec | None = None
-    skip: bool = False
 
 
 # ---------------------------------------------------------------- request-time validation
@@ -213,7 +145,7 @@ def _check_tags(session: Session, building_id: int, tag: str | None, segments: l
             )
 
 
-def _video_config(settings: Settings) -> dict[str, Any]:
+def video_config(settings: Settings) -> dict[str, Any]:
     return {
         "sample_fps": settings.walk_sample_fps,
         "max_duration_s": settings.walk_max_duration_s,
@@ -222,7 +154,7 @@ def _video_config(settings: Settings) -> dict[str, Any]:
     }
 
 
-class _VideoFile:
+class VideoFile:
     """The upload in a NamedTemporaryFile (VideoCapture reads paths), removed on exit."""
 
     def __init__(self, upload: Upload) -> None:
@@ -253,10 +185,10 @@ def _probe_upload_video(settings: Settings, upload: Upload) -> float | None:
     metadata is over the duration or pixel limits; decodes one frame at most."""
     if not upload.data:
         raise InvalidInput("video: the file is empty")
-    with _VideoFile(upload) as path:
+    with VideoFile(upload) as path:
         try:
             info = video.probe_video(path)
-            frames = video.sample_frames(path, **_video_config(settings))
+            frames = video.sample_frames(path, **video_config(settings))
             try:
                 next(frames)
             finally:
@@ -484,661 +416,3 @@ def delete_walk(session: Session, building_id: int, walk_id: int) -> None:
     # A statement, so that of two deletes at once the second is told, as for images.
     if session.execute(delete(Walk).where(Walk.id == walk.id)).rowcount == 0:
         raise NotFound(f"walk {walk_id} does not exist in building {building_id}")
-
-
-# ---------------------------------------------------------------- the job
-
-
-@dataclass
-class _Kept:
-    frame: int
-    timestamp_s: float
-    filename: str
-    data: bytes
-    label: int | None  # index into the requested segments, -1 for the walk's tag, None (propose)
-
-
-class _Follow:
-    """The walk's odometry beside key-frame selection; a frame it cannot use (a still of
-    another size) stops it, with the reason, rather than failing the walk."""
-
-    def __init__(self, options: OdometryOptions) -> None:
-        config = odometry.OdometryConfig()
-        if options.fov_degrees is not None:
-            config = replace(config, fov_degrees=options.fov_degrees)
-        self.odometer: odometry.Odometer | None = odometry.Odometer(config)
-        self.stopped: str | None = None
-
-    def offer(self, timestamp: float, image: np.ndarray) -> None:
-        if self.odometer is None:
-            return
-        try:
-            self.odometer.feed(timestamp, image)
-        except InvalidInput as exc:
-            self.odometer, self.stopped = None, exc.detail
-
-
-@dataclass
-class _Selection:
-    kept: list[_Kept] = field(default_factory=list)
-    frames_seen: int = 0
-    seen_by_label: dict[int | None, int] = field(default_factory=dict)
-    last_timestamp_s: float = 0.0
-
-
-def _label_at(t: float, segments: list[Segment] | None, tag: str | None) -> int | None | str:
-    """Which request segment (index) a time falls in; -1 for the walk's ``tag``;
-    "skip" for a time outside every segment of a walk without ``tag``."""
-    for i, segment in enumerate(segments or []):
-        if segment.start_s <= t < segment.end_s:
-            return i
-    return -1 if tag is not None else "skip"
-
-
-def _frames(
-    settings: Settings, source: str, uploads: list[WalkUpload], path: str | None
-) -> Iterator[tuple[int, float, np.ndarray, str, bytes | None]]:
-    """(frame index, seconds, image, filename, original bytes or None) in walk order."""
-    if source == "video":
-        assert path is not None
-        for index, (timestamp, frame) in enumerate(video.sample_frames(path, **_video_config(settings))):
-            yield index, timestamp, frame, f"frame_{index:06d}.jpg", None
-        return
-    config = decode.DecodeConfig(max_long_side=settings.feature_long_side, max_pixels=settings.max_image_pixels)
-    for index, upload in enumerate(uploads):
-        try:
-            gray = decode.decode_gray(upload.content, config)
-        except WayfinderError as exc:
-            raise images.named_error(upload.filename, exc) from exc
-        except (cv2.error, ValueError) as exc:
-            raise InvalidImage(f"{upload.filename}: the image could not be decoded ({type(exc).__name__})") from exc
-        yield index, index / settings.walk_frames_fps, gray, upload.filename, upload.content
-
-
-def _select(
-    settings: Settings,
-    frames: Iterator,
-    segments: list[Segment] | None,
-    tag: str | None,
-    expected: int | None,
-    progress: Progress,
-    odometer: _Follow | None = None,
-) -> _Selection:
-    selection = _Selection()
-    selector: KeyframeSelector | None = None
-    current: Any = object()
-    for index, timestamp, image, filename, original in frames:
-        label = _label_at(timestamp, segments, tag) if (segments or tag is not None) else None
-        selection.frames_seen += 1
-        selection.last_timestamp_s = timestamp
-        if odometer is not None:
-            odometer.offer(timestamp, image)
-        if expected:
-            progress(min(0.7, 0.7 * selection.frames_seen / expected), f"key frames: {selection.frames_seen} frames")
-        if label == "skip":
-            current = label
-            continue
-        selection.seen_by_label[label] = selection.seen_by_label.get(label, 0) + 1
-        if label != current:
-            # A new place starts a new selection, so every segment keeps at least its first frame.
-            selector, current = KeyframeSelector(settings.keyframe_threshold), label
-        if selector.offer(gist(image)):
-            data = original
-            if data is None:
-                ok, buffer = cv2.imencode(".jpg", image, [cv2.IMWRITE_JPEG_QUALITY, _JPEG_QUALITY])
-                if not ok:
-                    raise InvalidInput(f"video frame {index} could not be encoded as JPEG")
-                data = buffer.tobytes()
-            selection.kept.append(_Kept(index, round(float(timestamp), 3), filename, data, label))
-    if selection.frames_seen == 0:
-        raise InvalidInput("the walk has no frames")
-    return selection
-
-
-def run_walk_job(context: JobContext, spec: JobSpec, progress: Progress) -> dict[str, Any]:
-    """Job handler (kind ``walk``). On any failure the walk is marked failed, its
-    upload is deleted and no image is stored; the error is re-raised for the job."""
-    walk_id = int(spec.params["walk_id"])
-    try:
-        return _run(context, walk_id, progress, spec.params.get("odometry"))
-    except BaseException as exc:
-        detail = exc.detail if isinstance(exc, WayfinderError) else f"{type(exc).__name__}: {exc}"
-        try:
-            with session_scope(context.session_factory) as session:
-                # Conditional: a walk another run stored or proposed meanwhile keeps its state.
-                failed = session.execute(
-                    update(Walk)
-                    .where(Walk.id == walk_id, Walk.state.in_(("queued", "processing")))
-                    .values(state="failed", error=detail)
-                ).rowcount
-                if failed:
-                    session.execute(delete(WalkUpload).where(WalkUpload.walk_id == walk_id))
-        except Exception:  # the job's own failure is the one to report
-            log.exception("walk %s: could not record the failure", walk_id)
-        raise
-
-
-def _run(context: JobContext, walk_id: int, progress: Progress, spec_odometry: dict[str, Any] | None) -> dict[str, Any]:
-    settings = context.settings
-    with session_scope(context.session_factory) as session:
-        walk = session.get(Walk, walk_id)
-        if walk is None:
-            raise NotFound(f"walk {walk_id} no longer exists")
-        if walk.state not in ("queued", "processing"):  # a replayed job: the walk is done already
-            raise Conflict(f"walk {walk_id} is {walk.state} already; its job has nothing left to do")
-        walk.state = "processing"
-        building_id, mode, source, tag, name = walk.building_id, walk.mode, walk.source, walk.tag, walk.name
-        options = OdometryOptions(**(spec_odometry or {}))
-        segments = [Segment(**s) for s in walk.segments] if walk.segments else None
-        uploads = list(
-            session.scalars(select(WalkUpload).where(WalkUpload.walk_id == walk_id).order_by(WalkUpload.position))
-        )
-    if not uploads:
-        raise InvalidInput(f"walk {walk_id} has no uploaded data left")
-    progress(0.01, "sampling frames")
-    follow = _Follow(options) if mode == "propose" else None
-    if source == "video":
-        upload = uploads[0]
-        with _VideoFile(Upload(upload.filename, upload.content)) as path:
-            info = video.probe_video(path)
-            expected = (math.ceil(info.duration_s * settings.walk_sample_fps) + 1) if info.duration_s else None
-            frames = _frames(settings, source, uploads, path)
-            selection = _select(settings, frames, segments, tag, expected, progress, follow)
-    else:
-        frames = _frames(settings, source, uploads, None)
-        selection = _select(settings, frames, segments, tag, len(uploads), progress, follow)
-    uploads.clear()  # the bytes are in the key frames now; let the rest go
-    summary = {
-        "walk_id": walk_id,
-        "mode": mode,
-        "source": source,
-        "threshold": settings.keyframe_threshold,
-        "sample_fps": settings.walk_sample_fps if source == "video" else settings.walk_frames_fps,
-        "frames_seen": selection.frames_seen,
-        "frames_kept": len(selection.kept),
-        "duration_s": round(selection.last_timestamp_s, 3),
-    }
-    if mode == "map":
-        return _store_mapped(context, walk_id, building_id, name, tag, segments, selection, summary, progress)
-    assert follow is not None
-    return _propose(context, walk_id, building_id, selection, summary, progress, follow, options)
-
-
-def _store_mapped(
-    context: JobContext,
-    walk_id: int,
-    building_id: int,
-    name: str,
-    tag: str | None,
-    segments: list[Segment] | None,
-    selection: _Selection,
-    summary: dict[str, Any],
-    progress: Progress,
-) -> dict[str, Any]:
-    def tag_of(label: int) -> str:
-        return tag if label == -1 else segments[label].tag  # type: ignore[index, return-value]
-
-    items = [images.IngestItem(k.filename, k.data, tag_of(k.label), name, k.frame) for k in selection.kept]
-    progress(0.75, f"extracting features of {len(items)} key frames")
-    with session_scope(context.session_factory) as session:
-        results = images.ingest(session, context.settings, building_id, items)
-        walk = session.get(Walk, walk_id)
-        if walk is None:
-            raise NotFound(f"walk {walk_id} was deleted while it was processed")
-        per_label: dict[int, dict[str, Any]] = {}
-        for kept, result in zip(selection.kept, results, strict=True):
-            entry = per_label.setdefault(kept.label, {"frames_kept": 0, "stored": 0, "duplicates": 0, "image_ids": []})
-            entry["frames_kept"] += 1
-            entry["duplicates" if result.duplicate else "stored"] += 1
-            entry["image_ids"].append(result.image.id)
-        empty = {"frames_kept": 0, "stored": 0, "duplicates": 0, "image_ids": []}
-        report = {
-            **summary,
-            "stored": sum(not r.duplicate for r in results),
-            "duplicates": sum(r.duplicate for r in results),
-            "image_ids": [r.image.id for r in results],
-            "segments": [
-                {"index": i, **s.to_dict(), "frames_seen": selection.seen_by_label.get(i, 0), **per_label.get(i, empty)}
-                for i, s in enumerate(segments or [])
-            ],
-        }
-        if tag is not None:
-            report["outside_segments" if segments else "tagged"] = {
-                "tag": tag,
-                "frames_seen": selection.seen_by_label.get(-1, 0),
-                **per_label.get(-1, empty),
-            }
-        walk.state, walk.result, walk.error = "stored", report, None
-        session.execute(delete(WalkUpload).where(WalkUpload.walk_id == walk_id))
-    return report
-
-
-def _propose(
-    context: JobContext,
-    walk_id: int,
-    building_id: int,
-    selection: _Selection,
-    summary: dict[str, Any],
-    progress: Progress,
-    follow: _Follow,
-    options: OdometryOptions,
-) -> dict[str, Any]:
-    settings = context.settings
-    serving = context.registry.get(building_id)
-    with context.session_factory() as session:
-        place_graph = load_graph(session, building_id)
-    chosen = parse_tests(None, 1)
-    answers: list[tuple[str | None, str | None, str, float]] = []
-    for i, kept in enumerate(selection.kept):
-        views = describe(serving, settings, [(kept.filename, kept.data)])
-        body = answer(serving, place_graph, settings, views, chosen)
-        # Only a "localized" answer names a known place; uncertain and not_found are "nothing known".
-        localized = body["status"] == "localized"
-        answers.append(
-            (
-                body["tag"] if localized else None,
-                body["name"] if localized else None,
-                body["status"],
-                float(body["confidence"]),
-            )
-        )
-        progress(0.7 + 0.25 * (i + 1) / len(selection.kept), f"localizing key frame {i + 1}/{len(selection.kept)}")
-
-    proposal_segments: list[dict[str, Any]] = []
-    for position, (kept, (label, place_name, status, confidence)) in enumerate(
-        zip(selection.kept, answers, strict=True)
-    ):
-        if not proposal_segments or proposal_segments[-1]["tag"] != label:
-            proposal_segments.append(
-                {
-                    "index": len(proposal_segments),
-                    "matched": label is not None,
-                    "tag": label,
-                    "name": place_name,
-                    "keyframes": [],
-                    "confidences": [],
-                    "statuses": {},
-                    "start_s": kept.timestamp_s,
-                }
-            )
-        segment = proposal_segments[-1]
-        segment["keyframes"].append(position)
-        segment["confidences"].append(confidence)
-        segment["statuses"][status] = segment["statuses"].get(status, 0) + 1
-        kept.label = segment["index"]
-    for i, segment in enumerate(proposal_segments):
-        following = proposal_segments[i + 1]["start_s"] if i + 1 < len(proposal_segments) else None
-        segment["end_s"] = following if following is not None else round(selection.last_timestamp_s, 3)
-        confidences = segment.pop("confidences")
-        segment["frames"] = len(segment["keyframes"])
-        segment["confidence"] = round(sum(confidences) / len(confidences), 4)
-    proposal = {
-        **summary,
-        "index_version": serving.version,
-        "segments": proposal_segments,
-        "matched": [s["index"] for s in proposal_segments if s["matched"]],
-        "unmatched": [s["index"] for s in proposal_segments if not s["matched"]],
-        **_walked(follow, options, place_graph, proposal_segments, selection.kept),
-    }
-    progress(0.97, "saving the proposal")
-    with session_scope(context.session_factory) as session:
-        walk = session.get(Walk, walk_id)
-        if walk is None:
-            raise NotFound(f"walk {walk_id} was deleted while it was processed")
-        for position, kept in enumerate(selection.kept):
-            session.add(
-                WalkKeyframe(
-                    walk_id=walk_id,
-                    position=position,
-                    frame=kept.frame,
-                    timestamp_s=kept.timestamp_s,
-                    segment=int(kept.label or 0),
-                    filename=kept.filename[:300],
-                    content=kept.data,
-                )
-            )
-        walk.state, walk.proposal, walk.error = "proposed", proposal, None
-        session.execute(delete(WalkUpload).where(WalkUpload.walk_id == walk_id))
-    return proposal
-
-
-def _walked(
-    follow: _Follow,
-    options: OdometryOptions,
-    place_graph: BuildingGraph,
-    segments: list[dict[str, Any]],
-    kept: list[_Kept],
-) -> dict[str, Any]:
-    """The proposal's ``path``, ``proposed_edges`` and ``proposed_layout`` (see ``confirm_walk``).
-
-    Edges join consecutive matched segments naming different places (an unmatched stretch
-    between them is walked as part of the edge); a pair of places met twice keeps its first
-    edge. The layout is the path's frame moved onto the places that have coordinates
-    (``odometry.fit_layout``), for every segment whose place has none.
-    """
-    if follow.odometer is None:
-        return {"path": {"error": follow.stopped}, "proposed_edges": [], "proposed_layout": []}
-    config = follow.odometer.config
-    track = follow.odometer.track()
-    visits = [odometry.Visit(s["start_s"], s["end_s"]) for s in segments]
-    walked = odometry.propose(track, visits, config, options.steps, options.step_length_m)
-    anchors = np.array([[p.x, p.y] for p in walked.places], np.float64).reshape(-1, 2)
-    known = {
-        i: (place.x, place.y)
-        for i, s in enumerate(segments)
-        if s["tag"] in place_graph and (place := place_graph.place(s["tag"])).has_position
-    }
-    frame = odometry.fit_layout(anchors, known)  # type: ignore[arg-type]
-    laid = frame.apply(anchors)
-    positions, headings = odometry.locate(track, [k.timestamp_s for k in kept])
-    keyframe_xy = frame.apply(positions * walked.metres_per_moving_s)
-
-    def heading(value: float) -> float:
-        return round((value + frame.rotation_degrees) % 360.0, 1)
-
-    matched = [i for i, s in enumerate(segments) if s["matched"]]
-    places = odometry.propose(track, [visits[i] for i in matched], config, options.steps, options.step_length_m)
-    edges: list[dict[str, Any]] = []
-    joined: set[frozenset[str]] = set()
-    for edge in places.edges:
-        a, b = segments[matched[edge.source]], segments[matched[edge.target]]
-        pair = frozenset((a["tag"], b["tag"]))
-        if len(pair) < 2 or pair in joined:
-            continue
-        joined.add(pair)
-        edges.append(
-            {
-                "from": a["tag"],
-                "to": b["tag"],
-                "from_segment": a["index"],
-                "to_segment": b["index"],
-                "steps": edge.steps,
-                "distance_m": edge.distance_m,
-                "turn": edge.turn_degrees,
-                "unsure": edge.unsure,
-            }
-        )
-    kinds = [p.kind for p in track.pairs]
-    return {
-        "path": {
-            "scale": walked.scale,
-            "total_steps": walked.total_steps,
-            "step_length_m": walked.metres_per_step,
-            "moving_s": walked.moving_s,
-            "frames": len(track),
-            "pairs": {kind: kinds.count(kind) for kind in odometry.MOTION_KINDS},
-            "unsure": [list(span) for span in walked.unsure_spans],
-            "bridged": [list(span) for span in walked.bridged_spans],
-            "keyframes": [
-                {
-                    "position": position,
-                    "time_s": k.timestamp_s,
-                    "x": round(float(xy[0]), 2),
-                    "y": round(float(xy[1]), 2),
-                    "heading": heading(float(h)),
-                }
-                for position, (k, xy, h) in enumerate(zip(kept, keyframe_xy, headings))
-            ],
-            "segments": [
-                {
-                    "index": s["index"],
-                    "tag": s["tag"],
-                    "time_s": fix.time_s,
-                    "x": round(float(xy[0]), 2),
-                    "y": round(float(xy[1]), 2),
-                    "heading": heading(fix.heading_degrees),
-                    "steps_at": round(fix.steps_at, 1),
-                }
-                for s, fix, xy in zip(segments, walked.places, laid)
-            ],
-        },
-        "proposed_edges": edges,
-        "proposed_layout": _layout(segments, laid, known),
-    }
-
-
-def _layout(segments: list[dict[str, Any]], laid: np.ndarray, known: dict[int, Any]) -> list[dict[str, Any]]:
-    """x/y for the segments whose place has none: a place's first segment, and every unmatched one."""
-    layout, placed = [], set()
-    for i, (segment, xy) in enumerate(zip(segments, laid)):
-        if i in known or (segment["tag"] is not None and segment["tag"] in placed):
-            continue
-        if segment["tag"] is not None:
-            placed.add(segment["tag"])
-        layout.append(
-            {
-                "segment": segment["index"],
-                "tag": segment["tag"],
-                "x": round(float(xy[0]), 2),
-                "y": round(float(xy[1]), 2),
-            }
-        )
-    return layout
-
-
-def _turn_words(turn: float | None) -> str:
-    if turn is None:
-        return "no turn known"
-    if abs(turn) < STRAIGHT_DEGREES:
-        return f"straight on ({turn:+.0f} deg)"
-    if abs(turn) > AROUND_DEGREES:
-        return f"turn around ({turn:+.0f} deg)"
-    return f"turn {'left' if turn > 0 else 'right'} {abs(turn):.0f} deg"
-
-
-def proposal_lines(proposal: dict[str, Any]) -> list[str]:
-    """A proposal for people: its segments, proposed edges (with turns) and coordinates."""
-    lines = []
-    path = proposal.get("path") or {}
-    where = {s["index"]: s for s in path.get("segments", [])}
-    for segment in proposal.get("segments", []):
-        place = where.get(segment["index"], {})
-        at = f" at ({place['x']:.1f}, {place['y']:.1f}) m" if place else ""
-        name = segment["tag"] if segment["matched"] else "unmatched (a new place?)"
-        lines.append(
-            f"segment {segment['index']}: {name}, {segment['start_s']:.1f}-{segment['end_s']:.1f} s, "
-            f"{segment['frames']} key frames{at}"
-        )
-    if path.get("error"):
-        lines.append(f"no path: {path['error']}")
-    for edge in proposal.get("proposed_edges", []):
-        unsure = " (unsure)" if edge["unsure"] else ""
-        lines.append(f"edge {edge['from']} -> {edge['to']}: {edge['steps']} steps, {_turn_words(edge['turn'])}{unsure}")
-    for point in proposal.get("proposed_layout", []):
-        lines.append(
-            f"layout: segment {point['segment']} ({point['tag'] or 'unmatched'}) at x={point['x']}, y={point['y']}"
-        )
-    if path.get("unsure"):
-        lines.append("unsure (frames lost): " + ", ".join(f"{a:.1f}-{b:.1f} s" for a, b in path["unsure"]))
-    return lines
-
-
-def proposal_graph(proposal: dict[str, Any]) -> dict[str, Any]:
-    """The proposal as a graph document to review: ``nodes`` (matched places and, as
-    ``segment-<i>``, the unmatched segments) with the proposed x/y, and ``edges``."""
-    layout = {p["segment"]: p for p in proposal.get("proposed_layout", [])}
-    nodes, seen = [], set()
-    for segment in proposal.get("segments", []):
-        tag = segment["tag"] if segment["matched"] else f"segment-{segment['index']}"
-        if tag in seen:
-            continue
-        seen.add(tag)
-        point = layout.get(segment["index"])
-        nodes.append(
-            {
-                "tag": tag,
-                "name": segment["name"] or f"unmatched segment {segment['index']}",
-                "x": point["x"] if point else None,
-                "y": point["y"] if point else None,
-            }
-        )
-    edges = [{"from": e["from"], "to": e["to"], "steps": e["steps"]} for e in proposal.get("proposed_edges", [])]
-    return {"nodes": nodes, "edges": edges}
-
-
-# ---------------------------------------------------------------- confirm
-
-
-def _check_edges_and_layout(
-    building_id: int, tags: set[str], edges: Sequence[EdgeDecision], layout: Sequence[PlaceXY]
-) -> None:
-    for i, edge in enumerate(edges):
-        for end in (edge.from_tag, edge.to_tag):
-            if end not in tags:
-                raise InvalidInput(
-                    f"edges[{i}]: {end!r} is not a node of building {building_id} nor a new place of this walk",
-                    extra={"tag": end},
-                )
-    seen: set[str] = set()
-    for i, point in enumerate(layout):
-        if point.tag not in tags:
-            raise InvalidInput(
-                f"layout[{i}].tag {point.tag!r} is not a node of building {building_id} nor a new place of this walk",
-                extra={"tag": point.tag},
-            )
-        if point.tag in seen:
-            raise InvalidInput(f"layout[{i}]: {point.tag!r} is placed twice", extra={"tag": point.tag})
-        seen.add(point.tag)
-
-
-def _change_graph(
-    session: Session,
-    building_id: int,
-    new_places: list[NewPlaceSpec],
-    edges: Sequence[EdgeDecision],
-    layout: Sequence[PlaceXY],
-) -> dict[str, Any]:
-    """New places, confirmed edges and coordinates in one graph replacement; what changed."""
-    # The building's row first: the graph read next is the one this replacement follows.
-    hold_building(session, building_id, graph_version=Building.graph_version)
-    current_nodes, current_edges = graph_service.get_graph(session, building_id)
-    xy = {p.tag: (p.x, p.y) for p in layout}
-    nodes = [
-        graph_service.NodeSpec(n.tag, n.name, n.floor, *xy.get(n.tag, (n.x, n.y)))  # type: ignore[arg-type]
-        for n in current_nodes
-    ]
-    nodes += [graph_service.NodeSpec(p.tag, p.name, p.floor, *xy.get(p.tag, (None, None))) for p in new_places]
-    specs = [graph_service.EdgeSpec(a, b, e.steps, e.via, e.bidirectional) for e, a, b in current_edges]
-    specs += [graph_service.EdgeSpec(p.tag, c.tag, c.steps, c.via) for p in new_places for c in p.connect_to]
-    report = []
-    for edge in edges:
-        pair = {edge.from_tag, edge.to_tag}
-        same = [i for i, e in enumerate(specs) if {e.from_tag, e.to_tag} == pair and e.via == edge.via]
-        if same:
-            for i in same:
-                specs[i] = replace(specs[i], steps=edge.steps)
-        else:
-            specs.append(graph_service.EdgeSpec(edge.from_tag, edge.to_tag, edge.steps, edge.via))
-        report.append(
-            {"from": edge.from_tag, "to": edge.to_tag, "steps": edge.steps, "action": "updated" if same else "added"}
-        )
-    graph_service.replace_graph(session, building_id, nodes, specs)
-    return {"edges": report, "layout": [{"tag": p.tag, "x": p.x, "y": p.y} for p in layout]}
-
-
-def confirm_walk(
-    session: Session,
-    settings: Settings,
-    building_id: int,
-    walk_id: int,
-    decisions: list[Decision],
-    edges: Sequence[EdgeDecision] = (),
-    layout: Sequence[PlaceXY] = (),
-) -> Walk:
-    """Store the confirmed segments of a proposal in the caller's transaction.
-
-    Segments not listed are skipped. New places, the confirmed ``edges`` (an edge
-    between two places already joined on foot replaces its steps) and ``layout`` (x/y
-    of existing or new places) change the graph in one replacement (validated as ``PUT
-    /graph`` validates, the graph's version counts up) before the key frames are stored.
-    Raises ``Conflict`` (the walk is not awaiting confirmation), ``InvalidInput`` /
-    ``InvalidGraph`` (422: bad index, unknown or taken tag, bad edge or coordinates).
-    """
-    # Claimed first, by the transaction's first statement (a write: it waits for any other
-    # writer rather than reading a snapshot that one could change): of two confirms at once,
-    # the second finds the walk stored and gets 409, where it used to store the same places
-    # again and fail on their unique tags with a 500. An error later rolls the claim back.
-    claimed = session.execute(
-        update(Walk)
-        .where(Walk.id == walk_id, Walk.building_id == building_id, Walk.state == "proposed")
-        .values(state="stored")
-    )
-    walk = get_walk(session, building_id, walk_id)
-    if claimed.rowcount != 1 or not walk.proposal:
-        raise Conflict(f"walk {walk_id} is {walk.state}, not awaiting confirmation")
-    proposed = walk.proposal["segments"]
-    seen: set[int] = set()
-    for i, decision in enumerate(decisions):
-        if not 0 <= decision.index < len(proposed):
-            raise InvalidInput(
-                f"segments[{i}].index {decision.index} is not a proposed segment (0..{len(proposed) - 1})"
-            )
-        if decision.index in seen:
-            raise InvalidInput(f"segments[{i}]: segment {decision.index} is listed twice")
-        seen.add(decision.index)
-
-    existing = set(graph_service.nodes_by_tag(session, building_id))
-    new_places = [d.new_place for d in decisions if d.new_place is not None]
-    new_tags: set[str] = set()
-    for place in new_places:
-        if place.tag in existing:
-            raise InvalidInput(
-                f"new place {place.tag!r} is already a node of building {building_id}; "
-                'confirm the segment with "tag" instead',
-                extra={"tag": place.tag},
-            )
-        if place.tag in new_tags:
-            raise InvalidInput(f"new place {place.tag!r} is given twice", extra={"tag": place.tag})
-        new_tags.add(place.tag)
-    for i, decision in enumerate(decisions):
-        if decision.tag is not None and decision.tag not in existing | new_tags:
-            raise InvalidInput(
-                f"segments[{i}].tag {decision.tag!r} is not a node of building {building_id}",
-                extra={"tag": decision.tag},
-            )
-    _check_edges_and_layout(building_id, existing | new_tags, edges, layout)
-    graph_report: dict[str, Any] = {"edges": [], "layout": []}
-    if new_places or edges or layout:
-        graph_report = _change_graph(session, building_id, new_places, edges, layout)
-
-    tag_for = {d.index: (d.tag or d.new_place.tag) for d in decisions if not d.skip}  # type: ignore[union-attr]
-    keyframes = list(
-        session.scalars(select(WalkKeyframe).where(WalkKeyframe.walk_id == walk_id).order_by(WalkKeyframe.position))
-    )
-    chosen = [k for k in keyframes if k.segment in tag_for]
-    items = [images.IngestItem(k.filename, k.content, tag_for[k.segment], walk.name, k.frame) for k in chosen]
-    results = images.ingest(session, settings, building_id, items) if items else []
-    by_segment: dict[int, dict[str, Any]] = {}
-    for kept, result in zip(chosen, results, strict=True):
-        entry = by_segment.setdefault(kept.segment, {"stored": 0, "duplicates": 0, "image_ids": []})
-        entry["duplicates" if result.duplicate else "stored"] += 1
-        entry["image_ids"].append(result.image.id)
-    decided = {d.index: d for d in decisions}
-    report_segments = []
-    for segment in proposed:
-        decision = decided.get(segment["index"])
-        action = "skip" if decision is None or decision.skip else "new_place" if decision.new_place else "tag"
-        report_segments.append(
-            {
-                "index": segment["index"],
-                "action": action,
-                "tag": tag_for.get(segment["index"]),
-                "frames": segment["frames"],
-                **by_segment.get(segment["index"], {"stored": 0, "duplicates": 0, "image_ids": []}),
-            }
-        )
-    walk.result = {
-        "walk_id": walk_id,
-        "mode": "propose",
-        "confirmed": True,
-        "stored": sum(not r.duplicate for r in results),
-        "duplicates": sum(r.duplicate for r in results),
-        "image_ids": [r.image.id for r in results],
-        "created_places": [p.tag for p in new_places],
-        "segments": report_segments,
-        **graph_report,
-    }
-    walk.state = "stored"
-    session.execute(delete(WalkKeyframe).where(WalkKeyframe.walk_id == walk_id))
-    session.flush()
-    return walk

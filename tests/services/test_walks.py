@@ -1,4 +1,4 @@
-"""services.walks without HTTP: segment parsing, the job on a real migrated database,
+"""The walk services (walks, walk_job, walk_proposal, walk_confirm) without HTTP: segment parsing, the job on a
 and the CLI's local mode (which runs the same request validation and job in-process)."""
 
 from __future__ import annotations
@@ -12,7 +12,7 @@ from app.cli import main as cli_main
 from app.db import create_engine_from_url, create_session_factory, session_scope
 from app.errors import Conflict, InvalidInput, NotTrained
 from app.models import Image, Job, Node, Walk, WalkKeyframe, WalkUpload
-from app.services import buildings, graph, jobs, walks
+from app.services import buildings, graph, jobs, walk_confirm, walk_job, walk_proposal, walks
 from app.services.serving import IndexRegistry
 from tests.utils import scenes
 from tests.vision.test_keyframes import synthetic_walk
@@ -68,7 +68,7 @@ def test_job_maps_a_frame_run_and_refuses_a_second_walk_meanwhile(database):
                 session, settings, registry, building_id, walks.WalkRequest(mode="propose", files=stills[:1])
             )
     context = jobs.JobContext(factory, settings, registry)
-    result = walks.run_walk_job(
+    result = walk_job.run_walk_job(
         context, jobs.JobSpec(job_id, walks.WALK, building_id, {"walk_id": walk_id}), lambda fraction, message: None
     )
     assert result["frames_seen"] == len(stills) and 1 <= result["frames_kept"] < len(stills)
@@ -79,7 +79,7 @@ def test_job_maps_a_frame_run_and_refuses_a_second_walk_meanwhile(database):
     # Running it again (e.g. a replayed job) finds the walk stored: it fails, stores nothing
     # more, and the walk stays stored.
     with pytest.raises(Conflict, match="is stored already"):
-        walks.run_walk_job(
+        walk_job.run_walk_job(
             context, jobs.JobSpec(job_id, walks.WALK, building_id, {"walk_id": walk_id}), lambda fraction, message: None
         )
     assert _count(factory, Image) == result["stored"]
@@ -208,7 +208,7 @@ def test_untagged_segments_skip_the_rest_and_each_keeps_its_first_frame(database
         )
         walk_id, job_id = walk.id, walk.job_id
     context = jobs.JobContext(factory, settings, registry)
-    result = walks.run_walk_job(
+    result = walk_job.run_walk_job(
         context, jobs.JobSpec(job_id, walks.WALK, building_id, {"walk_id": walk_id}), lambda fraction, message: None
     )
     assert result["frames_seen"] == 6 and result["frames_kept"] == 2
@@ -272,19 +272,26 @@ def test_confirm_refuses_bad_decisions_and_reports_skips(database) -> None:
     given twice is a 422 (nothing stored); an explicit skip is reported as "skip"."""
     settings, factory = database
     building_id, walk_id = _proposed_walk(factory)
-    place = walks.NewPlaceSpec("annex", "Annex")
+    place = walk_confirm.NewPlaceSpec("annex", "Annex")
     bad = [
-        ([walks.Decision(2, tag="hall")], r"segments\[0\]\.index 2 is not a proposed segment \(0\.\.1\)"),
-        ([walks.Decision(0, tag="hall"), walks.Decision(0, skip=True)], "segment 0 is listed twice"),
-        ([walks.Decision(0, new_place=place), walks.Decision(1, new_place=place)], "'annex' is given twice"),
+        ([walk_confirm.Decision(2, tag="hall")], r"segments\[0\]\.index 2 is not a proposed segment \(0\.\.1\)"),
+        ([walk_confirm.Decision(0, tag="hall"), walk_confirm.Decision(0, skip=True)], "segment 0 is listed twice"),
+        (
+            [walk_confirm.Decision(0, new_place=place), walk_confirm.Decision(1, new_place=place)],
+            "'annex' is given twice",
+        ),
     ]
     for decisions, words in bad:
         with pytest.raises(InvalidInput, match=words), session_scope(factory) as session:
-            walks.confirm_walk(session, settings, building_id, walk_id, decisions)
+            walk_confirm.confirm_walk(session, settings, building_id, walk_id, decisions)
     assert _count(factory, Image) == 0
     with session_scope(factory) as session:
-        walk = walks.confirm_walk(
-            session, settings, building_id, walk_id, [walks.Decision(0, tag="hall"), walks.Decision(1, skip=True)]
+        walk = walk_confirm.confirm_walk(
+            session,
+            settings,
+            building_id,
+            walk_id,
+            [walk_confirm.Decision(0, tag="hall"), walk_confirm.Decision(1, skip=True)],
         )
         assert [(s["action"], s["tag"], s["stored"]) for s in walk.result["segments"]] == [
             ("tag", "hall", 1),
@@ -306,22 +313,22 @@ def test_confirm_sets_edges_and_coordinates_in_one_graph_change(database) -> Non
         graph.extend_graph(session, building_id, [graph.NodeSpec("lift", "Lift", x=5.0, y=5.0)], [])
         graph.extend_graph(session, building_id, [], [graph.EdgeSpec("lift", "hall", 10)])
         version = session.get(Building, building_id).graph_version
-    annex = walks.NewPlaceSpec("annex", "Annex")
-    skip_both = [walks.Decision(0, new_place=annex), walks.Decision(1, skip=True)]
+    annex = walk_confirm.NewPlaceSpec("annex", "Annex")
+    skip_both = [walk_confirm.Decision(0, new_place=annex), walk_confirm.Decision(1, skip=True)]
     bad = [
-        ([walks.EdgeDecision("hall", "attic", 3)], [], InvalidInput, r"edges\[0\]: 'attic' is not a node"),
-        ([walks.EdgeDecision("hall", "hall", 3)], [], InvalidGraph, "two different nodes"),
-        ([walks.EdgeDecision("hall", "annex", 0)], [], InvalidGraph, "steps must be > 0"),
-        ([], [walks.PlaceXY("attic", 0, 0)], InvalidInput, r"layout\[0\]\.tag 'attic'"),
-        ([], [walks.PlaceXY("hall", 0, 0), walks.PlaceXY("hall", 1, 1)], InvalidInput, "placed twice"),
+        ([walk_confirm.EdgeDecision("hall", "attic", 3)], [], InvalidInput, r"edges\[0\]: 'attic' is not a node"),
+        ([walk_confirm.EdgeDecision("hall", "hall", 3)], [], InvalidGraph, "two different nodes"),
+        ([walk_confirm.EdgeDecision("hall", "annex", 0)], [], InvalidGraph, "steps must be > 0"),
+        ([], [walk_confirm.PlaceXY("attic", 0, 0)], InvalidInput, r"layout\[0\]\.tag 'attic'"),
+        ([], [walk_confirm.PlaceXY("hall", 0, 0), walk_confirm.PlaceXY("hall", 1, 1)], InvalidInput, "placed twice"),
     ]
     for edges, layout, error, words in bad:
         with pytest.raises(error, match=words), session_scope(factory) as session:
-            walks.confirm_walk(session, settings, building_id, walk_id, skip_both, edges, layout)
-    edges = [walks.EdgeDecision("hall", "lift", 14), walks.EdgeDecision("annex", "hall", 9)]
-    layout = [walks.PlaceXY("hall", 0.0, 0.0), walks.PlaceXY("annex", 0.0, 6.3)]
+            walk_confirm.confirm_walk(session, settings, building_id, walk_id, skip_both, edges, layout)
+    edges = [walk_confirm.EdgeDecision("hall", "lift", 14), walk_confirm.EdgeDecision("annex", "hall", 9)]
+    layout = [walk_confirm.PlaceXY("hall", 0.0, 0.0), walk_confirm.PlaceXY("annex", 0.0, 6.3)]
     with session_scope(factory) as session:
-        walk = walks.confirm_walk(session, settings, building_id, walk_id, skip_both, edges, layout)
+        walk = walk_confirm.confirm_walk(session, settings, building_id, walk_id, skip_both, edges, layout)
         assert [(e["from"], e["to"], e["action"]) for e in walk.result["edges"]] == [
             ("hall", "lift", "updated"),
             ("annex", "hall", "added"),
@@ -351,11 +358,11 @@ def test_the_proposal_reads_as_lines_and_as_a_graph_to_review() -> None:
             {"segment": 2, "tag": "lift", "x": 0.0, "y": 4.0},
         ],
     }
-    lines = walks.proposal_lines(proposal)
+    lines = walk_proposal.proposal_lines(proposal)
     assert "edge hall -> lift: 12 steps, turn left 88 deg (unsure)" in lines
     assert any(line.startswith("segment 1: unmatched") for line in lines)
     assert lines[-1] == "unsure (frames lost): 3.0-3.5 s"
-    document = walks.proposal_graph(proposal)
+    document = walk_proposal.proposal_graph(proposal)
     assert document == {
         "nodes": [
             {"tag": "hall", "name": "Hall", "x": None, "y": None},
