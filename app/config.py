@@ -7,12 +7,11 @@ validation error), rather than failing on the first request.
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Literal
 
 from pydantic import Field, field_validator, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
-from app.vision.features import LONG_SIDE_RANGE, MAX_KEYPOINTS
+from app.vision.features import MAX_KEYPOINTS
 
 __all__ = ["Settings", "MULTIPART_MAX_PARTS"]
 
@@ -36,25 +35,14 @@ class Settings(BaseSettings):
     max_files_per_request: int = Field(default=64, gt=0, le=MULTIPART_MAX_PARTS)
     max_image_pixels: int = Field(default=50_000_000, gt=0)
 
-    # Vision defaults; the chosen values are justified in the README.
-    feature_long_side: int = Field(default=640, ge=LONG_SIDE_RANGE[0], le=LONG_SIDE_RANGE[1])
+    # Fewer images than this: training is refused (409).
     min_training_images: int = Field(default=2, ge=1)
 
-    # A photo to localize keeps at most this many SIFT keypoints, strongest first (0 = as
-    # many as the map's images). The map's images keep up to 2000; a photo's weakest ones
-    # cost SIFT descriptor time and quantization on busy frames, and dropping them measured
-    # no loss on ie-tower-dev (README, "Localization speed").
+    # Tuned (700 measured no loss on ie-tower-dev; README, "Localization speed") but a setting:
+    # it bounds a photo's SIFT and quantization CPU, which an operator on a slow CPU may lower.
+    # A photo keeps at most this many SIFT keypoints, strongest first (0 = as many as the
+    # map's images, which keep up to 2000).
     query_max_keypoints: int = Field(default=700, ge=0, le=MAX_KEYPOINTS)
-    # A photo's descriptors are assigned to visual words through an HNSW graph over the
-    # vocabulary at this beam width (0 = exact search, as the map's own images). At 16 it
-    # agreed with exact search on 99.77 % of ie-tower-dev query descriptors for half the
-    # CPU (README, "Localization speed").
-    query_hnsw_ef_search: int = Field(default=16, ge=0, le=4096)
-    # FAB-MAP places at training time: one per mapped image (measured best) or one per tag.
-    fabmap_places: Literal["image", "tag"] = "image"
-    # FAB-MAP's detector model, p(z=1 | e=1) and p(z=1 | e=0) (the paper's values).
-    fabmap_p_z_given_e: float = Field(default=0.39, gt=0.0, lt=1.0)
-    fabmap_p_z_given_not_e: float = Field(default=0.005, gt=0.0, lt=1.0)
 
     # Concurrency: at most cpu_workers localize requests compute at once and
     # max_queue_depth more wait; past that the answer is 503 with Retry-After. One
@@ -71,13 +59,10 @@ class Settings(BaseSettings):
     localize_rate_per_minute: float = Field(default=0.0, ge=0.0)
     localize_rate_burst: int = Field(default=10, ge=1)
 
-    # Walk-through uploads (POST /v1/buildings/{id}/walks). A key frame is kept when its
-    # GIST distance to the last key frame exceeds keyframe_threshold (MICA's 0.25 on
-    # unit-length GIST, see app.vision.keyframes); videos are sampled at walk_sample_fps;
-    # a ``files`` sequence is taken to be filmed at walk_frames_fps, which turns segment
-    # times into frame indices (1: one still a second, as ie-tower-dev's frames).
-    keyframe_threshold: float = Field(default=0.25, ge=0.0, le=2.0)
-    walk_sample_fps: float = Field(default=2.0, gt=0.0, le=60.0)
+    # Walk-through uploads (POST /v1/buildings/{id}/walks); the key-frame threshold and
+    # video sampling rate are tuned constants (app.services.walks.KEYFRAMES).
+    # A setting, not tuned: how the operator's capture clients film a ``files`` sequence
+    # (1: one still a second, as ie-tower-dev's frames); it turns segment times into frame indices.
     walk_frames_fps: float = Field(default=1.0, gt=0.0, le=240.0)
     walk_max_duration_s: float = Field(default=600.0, gt=0.0, le=86_400.0)
     # Sampled video frames, or files of a sequence, per walk.
@@ -135,8 +120,6 @@ class Settings(BaseSettings):
 
     @model_validator(mode="after")
     def _consistent_thresholds(self) -> Settings:
-        if self.fabmap_p_z_given_not_e >= self.fabmap_p_z_given_e:
-            raise ValueError("WAYFINDER_FABMAP_P_Z_GIVEN_NOT_E must be below WAYFINDER_FABMAP_P_Z_GIVEN_E")
         if self.job_stale_s <= 2 * self.job_heartbeat_s:
             raise ValueError("WAYFINDER_JOB_STALE_S must exceed twice WAYFINDER_JOB_HEARTBEAT_S")
         return self

@@ -77,6 +77,7 @@ from threadpoolctl import ThreadpoolController
 
 from app.db import create_engine_from_settings, create_session_factory, current_revision, head_revision
 from app.services.jobs import JobContext, JobRunner, job_handlers, make_runner
+from app.services.localization import localizer_config
 from app.services.serving import IndexRegistry
 
 if TYPE_CHECKING:
@@ -228,6 +229,6 @@ def open_job_process(settings: Settings) -> JobProcess:
         session_factory,
         settings.max_loaded_indexes,
         settings.index_poll_s,
-        query_graph=settings.query_hnsw_ef_search > 0,
+        query_graph=localizer_config(settings).query_ef_search > 0,
     )
     return JobProcess(settings, engine, session_factory, registry)

@@ -48,6 +48,7 @@ def main(argv: list[str] | None = None) -> int:
     from app.evaluation.manifest import read_manifest
     from app.models import Image, ImageFeatures, MapIndexRecord, Vocabulary
     from app.runtime import limit_numpy_blas
+    from app.services.images import feature_config
     from app.services.training import train_building
 
     manifest = args.dataset / "manifest.csv"
@@ -99,7 +100,7 @@ def main(argv: list[str] | None = None) -> int:
 
     print(
         f"dataset: {args.dataset} ({len(rows)} manifest rows, {n} images stored, "
-        f"mean size {width:.0f}x{height:.0f}), feature_long_side={settings.feature_long_side}, "
+        f"mean size {width:.0f}x{height:.0f}), feature_long_side={feature_config().long_side}, "
         f"cpus={os.cpu_count()}"
     )
     if ingest_s is not None:
@@ -123,7 +124,7 @@ def main(argv: list[str] | None = None) -> int:
             "images": n,
             "mean_width": width,
             "mean_height": height,
-            "feature_long_side": settings.feature_long_side,
+            "feature_long_side": feature_config().long_side,
             "ingest_s": ingest_s,
             "ingest_images_per_s": n / ingest_s if ingest_s else None,
             "batch": args.batch,

@@ -55,7 +55,7 @@ from app.schemas.graph import GraphIn
 from app.services import localization
 from app.services.buildings import create_building
 from app.services.graph import replace_graph, specs_of
-from app.services.images import IngestItem, ingest, walk_batches
+from app.services.images import IngestItem, feature_config, ingest, walk_batches
 from app.services.training import train_building
 from app.vision.map_index import build_fabmap
 
@@ -486,7 +486,7 @@ def _settings_meta(backend: Any) -> dict[str, Any]:
     config = localization.localizer_config(settings)
     thresholds = config.status
     return {
-        "feature_long_side": settings.feature_long_side,
+        "feature_long_side": feature_config().long_side,
         "query_max_keypoints": settings.query_max_keypoints,
         "top_k": config.top_k,
         "verify_top_n": config.verify_top_n,

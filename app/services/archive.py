@@ -539,7 +539,9 @@ def _smoke_test(
     try:
         stored = localization.View(
             int(keypoints.shape[0]),
-            ranking.encode(serving.map_index, keypoints, descriptors, settings.query_hnsw_ef_search),
+            ranking.encode(
+                serving.map_index, keypoints, descriptors, localization.localizer_config(settings).query_ef_search
+            ),
             0.0,
             0.0,
         )

@@ -36,6 +36,7 @@ __all__ = [
     "IngestItem",
     "IngestResult",
     "Analysed",
+    "FEATURES",
     "feature_config",
     "analyse",
     "ingest",
@@ -49,6 +50,10 @@ __all__ = [
 ]
 
 MapFn = Callable[[Callable, Iterable], Iterator]
+
+#: The feature recipe every image is analysed with (long side 640, upright SIFT: chosen on
+#: ie-tower-dev, docs/decisions/0005). Each image's features and each index record it.
+FEATURES = features.FeatureConfig()
 
 
 @dataclass(frozen=True)
@@ -96,8 +101,9 @@ def walk_batches(rows: Sequence[T], size: int, position: Callable[[T], int | Non
         yield batch
 
 
-def feature_config(settings: Settings) -> features.FeatureConfig:
-    return features.FeatureConfig(long_side=settings.feature_long_side)
+def feature_config() -> features.FeatureConfig:
+    """``FEATURES``, read when called (tests replace it to act as a server with another recipe)."""
+    return FEATURES
 
 
 def sha256_hex(data: bytes) -> str:
@@ -109,7 +115,7 @@ def analyse(data: bytes, settings: Settings) -> Analysed:
     if len(data) > settings.max_upload_bytes:
         raise PayloadTooLarge(f"file is {len(data)} bytes; the limit is {settings.max_upload_bytes}")
     info = decode.probe(data)
-    return Analysed(info, describe_as(data, settings, feature_config(settings)))
+    return Analysed(info, describe_as(data, settings, feature_config()))
 
 
 def describe_as(
@@ -121,11 +127,10 @@ def describe_as(
     return features.extract(decode.decode_gray(data, decode_config), config, on_grid=on_grid)
 
 
-def stale_feature_ids(session: Session, settings: Settings, building_id: int) -> list[int]:
-    """Ids (ascending) of the building's images whose stored features were made with other
-    feature settings than ``feature_config(settings)`` (an older version, or another
-    ``WAYFINDER_FEATURE_LONG_SIDE``)."""
-    wanted = feature_config(settings)
+def stale_feature_ids(session: Session, building_id: int) -> list[int]:
+    """Ids (ascending) of the building's images whose stored features were made with another
+    feature recipe than ``feature_config()`` (an older version's)."""
+    wanted = feature_config()
     rows = session.execute(
         select(ImageFeatures.image_id, ImageFeatures.config)
         .join(Image, Image.id == ImageFeatures.image_id)
@@ -136,8 +141,8 @@ def stale_feature_ids(session: Session, settings: Settings, building_id: int) ->
 
 
 def reanalyse(session: Session, settings: Settings, image_ids: Sequence[int], map_fn: MapFn = map) -> int:
-    """Extract the features of ``image_ids`` again from their stored originals, with this
-    server's feature settings, and replace the stored ones (images without stored features
+    """Extract the features of ``image_ids`` again from their stored originals, with
+    ``feature_config()``, and replace the stored ones (images without stored features
     are skipped). Returns how many were redone."""
     pairs = list(
         session.execute(
@@ -147,7 +152,7 @@ def reanalyse(session: Session, settings: Settings, image_ids: Sequence[int], ma
             .order_by(Image.id)
         )
     )
-    config = asdict(feature_config(settings))
+    config = asdict(feature_config())
     analysed = map_fn(lambda pair: analyse(pair[0].content, settings), pairs)
     for (_, row), result in zip(pairs, analysed, strict=True):
         for name, value in _feature_columns(result.feats, config).items():
@@ -234,7 +239,7 @@ def ingest(
         if isinstance(analysed[i], WayfinderError):
             raise analysed[i]
 
-    config = asdict(feature_config(settings))
+    config = asdict(feature_config())
     results: list[IngestResult] = []
     created: dict[str, IngestResult] = {}
     tag_of_node = {node.id: tag for tag, node in nodes.items()}

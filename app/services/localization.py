@@ -29,7 +29,7 @@ from app.navigation.instructions import spoken_instructions
 from app.navigation.routing import Route, resolve_place, shortest_route
 from app.services.buildings import get_building
 from app.services.graph import get_graph, graph_spec
-from app.services.images import named_error
+from app.services.images import feature_config, named_error
 from app.services.serving import IndexRegistry, ServingIndex
 from app.vision import decode, features, graph_test, localizer, quality, ranking
 from app.vision import status as status_rule
@@ -183,8 +183,8 @@ class PhotoRecipe:
 def photo_recipe(serving: ServingIndex, settings: Settings, scorer: str = "tfidf") -> PhotoRecipe:
     """The recipe for a photo asked of ``serving`` with ``scorer``."""
     feature_cfg = dict(serving.map_index.config.get("features") or {})
-    long_side = int(feature_cfg.get("long_side") or settings.feature_long_side)
-    # The photo is described as the map's images were, whatever this server's settings say.
+    long_side = int(feature_cfg.get("long_side") or feature_config().long_side)
+    # The photo is described as the map's images were, whatever this server's recipe is now.
     config = replace(features.config_from_record(feature_cfg), long_side=long_side)
     ef_search = 0
     if scorer == "tfidf":
@@ -192,7 +192,7 @@ def photo_recipe(serving: ServingIndex, settings: Settings, scorer: str = "tfidf
         # keypoints as the map's images did, and get their words by the same exact search
         # (its README figures were measured so).
         config = replace(config, max_keypoints=query_keypoint_cap(config.max_keypoints, settings.query_max_keypoints))
-        ef_search = settings.query_hnsw_ef_search
+        ef_search = localizer_config(settings).query_ef_search
     # Not by the photo's own size: a 400 px phone photo asked of a map of phone photos
     # would go on the grid and match nothing (0 of 133 ie-tower-dev stride questions
     # right, against 113 at detections), and a 640 px corridor frame asked of Corridor's

@@ -55,6 +55,8 @@ __all__ = [
     "TRAIN",
     "MODES",
     "NO_INDEX_TO_EXTEND",
+    "TrainingConfig",
+    "TRAINING",
 ]
 
 log = logging.getLogger(__name__)
@@ -62,6 +64,24 @@ log = logging.getLogger(__name__)
 TRAIN = "train"
 MODES = ("full", "incremental")
 NO_INDEX_TO_EXTEND = "no trained index to extend; run a full training"
+
+
+@dataclass(frozen=True)
+class TrainingConfig:
+    """Training's tuned constants (not operator settings): FAB-MAP's detector model
+    (``fabmap``, the paper's p(z | e) values) and its places, one per mapped image
+    (``fabmap_places="image"``, measured best on ie-tower-dev) or one per tag ("tag")."""
+
+    fabmap: FabMapConfig = field(default_factory=FabMapConfig)
+    fabmap_places: str = "image"
+
+    def __post_init__(self) -> None:
+        if self.fabmap_places not in ("image", "tag"):
+            raise ValueError(f"fabmap_places must be 'image' or 'tag', not {self.fabmap_places!r}")
+
+
+#: What every training builds with.
+TRAINING = TrainingConfig()
 
 
 @dataclass(frozen=True)
@@ -343,7 +363,7 @@ def train_building(
         f"loaded {len(loaded.entries)} images, {n_descriptors} descriptors; vocabulary of {size} words"
         + "".join(f"; {note}" for note in notes),
     )
-    map_index = _build_index(loaded, config, settings, report)
+    map_index = _build_index(loaded, config, report)
     _check_words_tell_images_apart(map_index)
     # Before self-calibration: it localizes as serving will, and the order of verified
     # images follows the grid.
@@ -377,7 +397,7 @@ def _reanalyse_stale(
     with session_scope(session_factory) as session:
         get_building(session, building_id)
         check_trainable(session, settings, building_id)
-        stale = stale_feature_ids(session, settings, building_id)
+        stale = stale_feature_ids(session, building_id)
     if stale:
         _store_serving_index_whole(session_factory, building_id)
     _reanalyse_in_batches(session_factory, settings, stale, report)
@@ -431,9 +451,7 @@ def _vocabulary_notes(building_id: int, size: int, n_descriptors: int) -> list[s
     return [note]
 
 
-def _build_index(
-    loaded: _Loaded, config: vocabulary.VocabularyConfig, settings: Settings, report: Progress
-) -> MapIndex:
+def _build_index(loaded: _Loaded, config: vocabulary.VocabularyConfig, report: Progress) -> MapIndex:
     """k-means, word assignment, the inverted file and FAB-MAP (progress 0.05-0.75)."""
 
     def on_stage(stage: str, fraction: float) -> None:
@@ -444,14 +462,13 @@ def _build_index(
         else:
             report(0.75, "building the inverted index")
 
-    detector = FabMapConfig(p_z_given_e=settings.fabmap_p_z_given_e, p_z_given_not_e=settings.fabmap_p_z_given_not_e)
     return MapIndex.build(
         loaded.entries,
         config,
         progress=on_stage,
         extra_config={"features": loaded.feature_config},
-        fabmap_config=detector,
-        fabmap_places=settings.fabmap_places,
+        fabmap_config=TRAINING.fabmap,
+        fabmap_places=TRAINING.fabmap_places,
     )
 
 

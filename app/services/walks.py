@@ -4,7 +4,7 @@
 ``walk_uploads`` and queues a ``walk`` job; nothing reaches the map yet.
 ``run_walk_job`` samples the frames (``app.vision.video``), computes GIST and keeps
 a key frame whenever the distance to the last key frame exceeds
-``WAYFINDER_KEYFRAME_THRESHOLD`` (``app.vision.keyframes``). Then, by mode:
+``KEYFRAMES.threshold`` (``app.vision.keyframes``). Then, by mode:
 
 - ``map`` (a tagged walk): the key frames are stored as images through
   ``services.images.ingest`` (features, duplicates) in one transaction together
@@ -55,7 +55,7 @@ from app.services.localization import answer, describe, load_graph, parse_tests
 from app.services.serving import IndexRegistry
 from app.vision import decode, odometry, video
 from app.vision.gist import gist
-from app.vision.keyframes import KeyframeSelector
+from app.vision.keyframes import KeyframeConfig, KeyframeSelector
 
 __all__ = [
     "WALK",
@@ -80,6 +80,7 @@ __all__ = [
     "delete_walk",
     "run_walk_job",
     "confirm_walk",
+    "KEYFRAMES",
 ]
 
 log = logging.getLogger(__name__)
@@ -90,6 +91,8 @@ MODES = ("map", "propose")
 # names the temporary file so the demuxer need not guess.
 VIDEO_SUFFIXES = (".mp4", ".mov", ".avi", ".m4v", ".mkv", ".webm")
 _JPEG_QUALITY = 90
+#: The key-frame selection every walk uses: MICA's threshold on video sampled at 2 frames a second.
+KEYFRAMES = KeyframeConfig()
 
 
 @dataclass(frozen=True)
@@ -215,7 +218,7 @@ def _check_tags(session: Session, building_id: int, tag: str | None, segments: l
 
 def _video_config(settings: Settings) -> dict[str, Any]:
     return {
-        "sample_fps": settings.walk_sample_fps,
+        "sample_fps": KEYFRAMES.sample_fps,
         "max_duration_s": settings.walk_max_duration_s,
         "max_frames": settings.walk_max_frames,
         "max_pixels": settings.max_image_pixels,
@@ -544,7 +547,7 @@ def _frames(
         for index, (timestamp, frame) in enumerate(video.sample_frames(path, **_video_config(settings))):
             yield index, timestamp, frame, f"frame_{index:06d}.jpg", None
         return
-    config = decode.DecodeConfig(max_long_side=settings.feature_long_side, max_pixels=settings.max_image_pixels)
+    config = decode.DecodeConfig(max_long_side=images.feature_config().long_side, max_pixels=settings.max_image_pixels)
     for index, upload in enumerate(uploads):
         try:
             gray = decode.decode_gray(upload.content, config)
@@ -581,7 +584,7 @@ def _select(
         selection.seen_by_label[label] = selection.seen_by_label.get(label, 0) + 1
         if label != current:
             # A new place starts a new selection, so every segment keeps at least its first frame.
-            selector, current = KeyframeSelector(settings.keyframe_threshold), label
+            selector, current = KeyframeSelector(KEYFRAMES.threshold), label
         if selector.offer(gist(image)):
             data = original
             if data is None:
@@ -641,7 +644,7 @@ def _run(context: JobContext, walk_id: int, progress: Progress, spec_odometry: d
         upload = uploads[0]
         with _VideoFile(Upload(upload.filename, upload.content)) as path:
             info = video.probe_video(path)
-            expected = (math.ceil(info.duration_s * settings.walk_sample_fps) + 1) if info.duration_s else None
+            expected = (math.ceil(info.duration_s * KEYFRAMES.sample_fps) + 1) if info.duration_s else None
             frames = _frames(settings, source, uploads, path)
             selection = _select(settings, frames, segments, tag, expected, progress, follow)
     else:
@@ -652,8 +655,8 @@ def _run(context: JobContext, walk_id: int, progress: Progress, spec_odometry: d
         "walk_id": walk_id,
         "mode": mode,
         "source": source,
-        "threshold": settings.keyframe_threshold,
-        "sample_fps": settings.walk_sample_fps if source == "video" else settings.walk_frames_fps,
+        "threshold": KEYFRAMES.threshold,
+        "sample_fps": KEYFRAMES.sample_fps if source == "video" else settings.walk_frames_fps,
         "frames_seen": selection.frames_seen,
         "frames_kept": len(selection.kept),
         "duration_s": round(selection.last_timestamp_s, 3),

@@ -92,7 +92,7 @@ class FeatureConfig:
         _in_range("grid_size", self.grid_size, int, 1, 1024)
 
 
-#: Bounds of ``FeatureConfig.long_side`` (``Settings.feature_long_side`` has the same).
+#: Bounds of ``FeatureConfig.long_side``.
 LONG_SIDE_RANGE = (64, 4096)
 #: Upper bound of a keypoint cap (``FeatureConfig.max_keypoints``, ``Settings.query_max_keypoints``).
 MAX_KEYPOINTS = 100_000

@@ -37,6 +37,13 @@ class KeyframeConfig:
     threshold: float = 0.25
     sample_fps: float = 2.0
 
+    def __post_init__(self) -> None:
+        # GIST is unit length, so no two descriptors are more than 2 apart.
+        if not 0.0 <= self.threshold <= 2.0:
+            raise ValueError(f"threshold must be from 0 to 2, not {self.threshold!r}")
+        if not 0.0 < self.sample_fps <= 60.0:
+            raise ValueError(f"sample_fps must be over 0 and at most 60, not {self.sample_fps!r}")
+
 
 def _check_threshold(threshold: float) -> float:
     threshold = float(threshold)

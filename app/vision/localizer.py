@@ -101,6 +101,11 @@ class LocalizerConfig:
     # Applied to each answer, not to what the map's calibration learnt: left out of ``to_dict``,
     # the configuration an index records its calibration with.
     status: StatusConfig = field(default_factory=StatusConfig)
+    # A photo's descriptors get their visual words through an HNSW graph over the vocabulary at
+    # this beam width (0 = exact search, as the map's images). At 16 it agreed with exact search
+    # on 99.77 % of ie-tower-dev query descriptors for half the CPU (README, "Localization
+    # speed"). How photos are described, not calibrated: left out of ``to_dict`` too.
+    query_ef_search: int = 16
 
     def __post_init__(self) -> None:
         if self.expansion not in EXPANSIONS:
@@ -110,6 +115,8 @@ class LocalizerConfig:
             raise ValueError(f"graph_winner must be one of {GRAPH_WINNERS}, not {self.graph_winner!r}")
         if self.verified_order not in VERIFIED_ORDERS:
             raise ValueError(f"verified_order must be one of {VERIFIED_ORDERS}, not {self.verified_order!r}")
+        if not 0 <= self.query_ef_search <= 4096:
+            raise ValueError(f"query_ef_search must be from 0 to 4096, not {self.query_ef_search!r}")
         if self.early_exit_top < 1 or self.early_exit_inliers < 0:
             raise ValueError(
                 f"early_exit_top must be at least 1 and early_exit_inliers at least 0, not "
@@ -117,8 +124,11 @@ class LocalizerConfig:
             )
 
     def to_dict(self) -> dict:
-        return {k: v for k, v in asdict(self).items() if k != "status"}
+        return {k: v for k, v in asdict(self).items() if k not in _NOT_RECORDED}
 
+
+#: ``LocalizerConfig`` fields applied to each photo or answer, not recorded with a calibration.
+_NOT_RECORDED = ("status", "query_ef_search")
 
 PRESETS: dict[str, LocalizerConfig] = {
     "default": LocalizerConfig(),

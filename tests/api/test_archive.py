@@ -450,11 +450,14 @@ def _round_trip(settings: Settings, building_id: int, info: TrainedBuilding, tar
 
 
 def test_a_building_whose_index_its_stored_features_do_not_rebuild_exports_and_imports(
-    target, settings_factory, make_client
+    target, settings_factory, make_client, monkeypatch
 ):
     # Each of these exported an archive that no import accepted: an image deleted since the
     # training (still in the stored index); a tiny frame described again the map's way; the
     # features analysed again by a full training that has not finished.
+    from dataclasses import replace
+
+    from app.services import images
     from app.services.images import reanalyse
 
     settings = settings_factory()
@@ -465,9 +468,10 @@ def test_a_building_whose_index_its_stored_features_do_not_rebuild_exports_and_i
         mixed_id, mixed = build_trained(client, HEADERS, name="Mixed", sizes={"place-2": (160, 120)})
         assert client.app.state.registry.get(mixed_id).map_index.config["described_again"] == 2
         reanalysed_id, reanalysed = build_trained(client, HEADERS, name="Reanalysed")
-        changed = settings.model_copy(update={"feature_long_side": 480})
-        with client.app.state.session_factory() as session, session.begin():
-            assert reanalyse(session, changed, [i for ids in reanalysed.images.values() for i in ids]) == 6
+        # As a server analysing at long side 480 would.
+        with monkeypatch.context() as patched, client.app.state.session_factory() as session, session.begin():
+            patched.setattr(images, "FEATURES", replace(images.FEATURES, long_side=480))
+            assert reanalyse(session, settings, [i for ids in reanalysed.images.values() for i in ids]) == 6
     for building_id, info in ((deleted_id, deleted), (mixed_id, mixed), (reanalysed_id, reanalysed)):
         _round_trip(settings, building_id, info, target)
 

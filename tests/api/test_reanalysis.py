@@ -11,7 +11,7 @@ import numpy as np
 
 from app.models import Image, ImageFeatures
 from app.services import images, localization
-from app.vision import decode, features, ranking, vocabulary
+from app.vision import decode, features, localizer, ranking, vocabulary
 from tests.conftest import wait_for_job
 from tests.utils import scenes
 
@@ -32,18 +32,18 @@ def test_a_full_training_reanalyses_images_made_with_other_feature_settings(trai
     with client.app.state.session_factory() as session, session.begin():
         for image_id in legacy:
             row = session.get(ImageFeatures, image_id)
-            # As a server at WAYFINDER_FEATURE_LONG_SIDE=480 stored them, with descriptors to notice.
+            # As a server analysing at long side 480 stored them, with descriptors to notice.
             row.config = {**row.config, "long_side": 480}
             row.descriptors = bytes(len(row.descriptors))
-        assert images.stale_feature_ids(session, settings, building_id) == sorted(legacy)
+        assert images.stale_feature_ids(session, building_id) == sorted(legacy)
 
     assert _train(client, building_id, info.headers)["images_reanalysed"] == len(legacy)
     with client.app.state.session_factory() as session:
-        assert images.stale_feature_ids(session, settings, building_id) == []
+        assert images.stale_feature_ids(session, building_id) == []
         for image_id in legacy:
             row, image = session.get(ImageFeatures, image_id), session.get(Image, image_id)
             fresh = images.analyse(image.content, settings).feats
-            assert row.config == asdict(images.feature_config(settings))
+            assert row.config == asdict(images.feature_config())
             assert (row.keypoints, row.descriptors) == features.to_blobs(fresh)
             assert row.n_keypoints == len(fresh)
     assert _train(client, building_id, info.headers)["images_reanalysed"] == 0
@@ -82,10 +82,10 @@ def test_photos_are_described_as_the_serving_indexs_images_were(trained_building
     assert not np.allclose(current, older)
 
 
-def test_a_photos_words_come_through_the_vocabulary_graph_at_the_settings_width(trained_building):
+def test_a_photos_words_come_through_the_vocabulary_graph_at_the_presets_width(trained_building, monkeypatch):
     client, building_id, info = trained_building
     settings = client.app.state.settings
-    assert settings.query_hnsw_ef_search == 16
+    assert localization.localizer_config(settings).query_ef_search == 16
     serving = client.app.state.registry.get(building_id)
     # A fresh quantizer over the same words, so whether its graph was built shows which
     # search a photo went through.
@@ -94,7 +94,10 @@ def test_a_photos_words_come_through_the_vocabulary_graph_at_the_settings_width(
     query, _ = scenes.view(info.textures["place-1"], seed=5)
     data = scenes.encode_jpeg(query)
 
-    exact = localization.describe(probe, settings.model_copy(update={"query_hnsw_ef_search": 0}), [("q.jpg", data)])
+    with monkeypatch.context() as patched:
+        default = localizer.PRESETS["default"]
+        patched.setitem(localizer.PRESETS, "default", replace(default, query_ef_search=0))
+        exact = localization.describe(probe, settings, [("q.jpg", data)])
     assert fresh._graph is None
     approximate = localization.describe(probe, settings, [("q.jpg", data)])
     assert fresh._graph is not None

@@ -166,23 +166,29 @@ def test_queued_jobs_run_and_running_jobs_fail_after_restart(settings_factory, m
         assert done["state"] == "succeeded" and done["result"]["version"] == 2
 
 
-def test_fabmap_detector_and_places_come_from_the_settings(settings_factory, make_client, admin_headers):
-    settings = settings_factory(fabmap_p_z_given_e=0.5, fabmap_p_z_given_not_e=0.01, fabmap_places="tag")
-    with make_client(settings) as client:
+def test_fabmap_detector_and_places_come_from_the_training_config(
+    settings_factory, make_client, admin_headers, monkeypatch
+):
+    from app.services import training
+    from app.vision.fabmap import FabMapConfig
+
+    detector = FabMapConfig(p_z_given_e=0.5, p_z_given_not_e=0.01)
+    monkeypatch.setattr(training, "TRAINING", training.TrainingConfig(fabmap=detector, fabmap_places="tag"))
+    with make_client(settings_factory()) as client:
         building_id, _ = build_trained(client, admin_headers)
         index = client.app.state.registry.get(building_id).map_index
     assert index.fabmap.config.p_z_given_e == 0.5 and index.fabmap.config.p_z_given_not_e == 0.01
     assert index.config["fabmap"]["places"] == "tag" and index.fabmap_tags == ["place-0", "place-1", "place-2"]
 
 
-def test_an_inverted_detector_model_is_refused_at_start():
-    import pytest
-    from pydantic import ValidationError
+def test_an_inverted_detector_model_is_refused():
+    from app.services.training import TrainingConfig
+    from app.vision.fabmap import FabMapConfig
 
-    from app.config import Settings
-
-    with pytest.raises(ValidationError, match="FABMAP_P_Z_GIVEN_NOT_E"):
-        Settings(fabmap_p_z_given_e=0.01, fabmap_p_z_given_not_e=0.2)
+    with pytest.raises(ValueError, match="p_z_given_not_e < p_z_given_e"):
+        FabMapConfig(p_z_given_e=0.01, p_z_given_not_e=0.2)
+    with pytest.raises(ValueError, match="fabmap_places"):
+        TrainingConfig(fabmap_places="room")
 
 
 def test_two_runners_on_one_database_claim_each_job_once(settings_factory):

@@ -9,6 +9,7 @@ place followed by a texture the building has never seen.
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 from pathlib import Path
 
 import cv2
@@ -18,6 +19,7 @@ from sqlalchemy import func, select
 
 from app.cli import main as cli_main
 from app.models import Image, Job, Walk, WalkKeyframe, WalkUpload
+from app.services import walks
 from tests.conftest import ADMIN_TOKEN, build_trained, graph_for, wait_for_job
 from tests.utils import scenes
 from tests.utils.live import live_server
@@ -251,11 +253,12 @@ def test_failed_job_stores_nothing(app_client, admin_headers, walk_avi):
 
 
 @pytest.fixture
-def learning_building(settings_factory, make_client, admin_headers):
+def learning_building(settings_factory, make_client, admin_headers, monkeypatch):
     """conftest's trained building, on an app whose key-frame threshold (0.08) keeps every
     frame of the short learn video below, so each of its frames is localized and checked
     (at the default 0.25 these mild views of one texture give one key frame a place)."""
-    with make_client(settings_factory(keyframe_threshold=0.08)) as client:
+    monkeypatch.setattr(walks, "KEYFRAMES", replace(walks.KEYFRAMES, threshold=0.08))
+    with make_client(settings_factory()) as client:
         building_id, info = build_trained(client, admin_headers)
         yield client, building_id, info
 
@@ -526,7 +529,7 @@ def _corridor_building(client, headers, walk, places) -> int:
 
 
 def test_a_walk_round_a_corner_proposes_edges_and_a_layout_that_give_routes_their_turns(
-    settings_factory, make_client, admin_headers, tmp_path
+    settings_factory, make_client, admin_headers, tmp_path, monkeypatch
 ):
     """Filmed walk -> proposal -> confirm -> /route says which way to turn, with no step
     count or coordinate typed by hand: the mapper stands a moment at each place of an
@@ -539,7 +542,8 @@ def test_a_walk_round_a_corner_proposes_edges_and_a_layout_that_give_routes_thei
     _, frames = render_walk(walk, 4.0, (480, 360))
     video = write_video(tmp_path / "corner.avi", frames, fps=4.0).read_bytes()
     steps = round(corridor.length / 0.7)  # 21 steps of 0.7 m
-    with make_client(settings_factory(keyframe_threshold=0.1)) as client:
+    monkeypatch.setattr(walks, "KEYFRAMES", replace(walks.KEYFRAMES, threshold=0.1))
+    with make_client(settings_factory()) as client:
         building_id = _corridor_building(client, admin_headers, Walk(corridor, seed=9), places)
         version = _graph_version(client, building_id)
         job, proposed = _run(

@@ -77,12 +77,13 @@ def test_the_query_keypoint_cap_comes_from_the_environment(monkeypatch) -> None:
         Settings(admin_token="x", query_max_keypoints=-5)
 
 
-def test_the_query_quantizer_width_comes_from_the_environment(monkeypatch) -> None:
-    assert Settings(admin_token="x").query_hnsw_ef_search == 16
-    monkeypatch.setenv("WAYFINDER_QUERY_HNSW_EF_SEARCH", "0")
-    assert Settings(admin_token="x").query_hnsw_ef_search == 0
-    with pytest.raises(ValidationError, match="query_hnsw_ef_search"):
-        Settings(admin_token="x", query_hnsw_ef_search=-1)
+def test_the_query_quantizer_width_comes_from_the_localizer_preset(monkeypatch) -> None:
+    assert localizer_config(Settings(admin_token="x")).query_ef_search == 16
+    monkeypatch.setitem(PRESETS, "default", replace(PRESETS["default"], query_ef_search=0))
+    assert localizer_config(Settings(admin_token="x")).query_ef_search == 0
+    with pytest.raises(ValueError, match="query_ef_search"):
+        replace(PRESETS["default"], query_ef_search=-1)
+    assert "query_ef_search" not in PRESETS["default"].to_dict()  # not part of a calibration's record
 
 
 def test_the_status_floors_come_from_the_config() -> None:
@@ -294,11 +295,15 @@ def test_an_answer_lists_its_ten_best_matches_of_more(trained: _Trained) -> None
     assert len(hall_ids) == len(similarities) == 10 and similarities == sorted(similarities, reverse=True)
 
 
-def test_a_photo_is_described_as_the_maps_images_were_whatever_the_servers_settings(trained: _Trained) -> None:
+def test_a_photo_is_described_as_the_maps_images_were_whatever_the_servers_settings(
+    trained: _Trained, monkeypatch
+) -> None:
     """The index was trained at long side 640; a server started since with 800 must still
     describe photos at 640 (else they match nothing), and tf-idf photos get their words by
-    the server's HNSW width while FAB-MAP photos use the exact search (ef_search 0)."""
-    settings = Settings(admin_token="x", feature_long_side=800, query_hnsw_ef_search=24, query_max_keypoints=300)
+    the preset's HNSW width while FAB-MAP photos use the exact search (ef_search 0)."""
+    monkeypatch.setattr(images, "FEATURES", replace(images.FEATURES, long_side=800))
+    monkeypatch.setitem(PRESETS, "default", replace(PRESETS["default"], query_ef_search=24))
+    settings = Settings(admin_token="x", query_max_keypoints=300)
     assert trained.serving.map_index.config["features"]["long_side"] == 640
     tfidf = photo_recipe(trained.serving, settings)
     assert (tfidf.decode.max_long_side, tfidf.features.long_side) == (640, 640)

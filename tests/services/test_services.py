@@ -53,7 +53,7 @@ def test_train_building_synchronously_then_reload(database):
     )
     assert reports == sorted(reports) and reports[0] == 0.0 and reports[-1] >= 0.95
     assert (result.version, result.n_images, result.vocabulary_size) == (1, 4, 200)
-    assert serving.map_index.config["features"]["long_side"] == settings.feature_long_side
+    assert serving.map_index.config["features"]["long_side"] == images.FEATURES.long_side == 640
 
     registry = IndexRegistry()
     with pytest.raises(NotTrained):
@@ -241,7 +241,7 @@ def test_training_describes_the_tiny_frames_of_a_map_of_photos_at_detections(dat
 
     def at_detections(data: bytes) -> np.ndarray:
         gray = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_GRAYSCALE)
-        return features.extract(gray, images.feature_config(settings), on_grid=False).keypoints
+        return features.extract(gray, images.feature_config(), on_grid=False).keypoints
 
     row = serving.map_index.row_of()[tiny_id]
     np.testing.assert_array_equal(serving.map_index.keypoints[row], at_detections(_tiny_frame(0, 0)))

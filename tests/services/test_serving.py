@@ -109,12 +109,15 @@ def test_an_index_stored_without_match_codes_still_serves(settings_factory, make
 
 
 def test_a_format_1_index_still_loads_after_a_training_re_analysed_its_features(
-    settings_factory, make_client, admin_headers
+    settings_factory, make_client, admin_headers, monkeypatch
 ):
     """A format-1 index is rebuilt from the images' stored features, which a full training
     after a feature-settings change overwrites before its k-means: had that training
     failed, or had another process loaded the index meanwhile, the old version could no
     longer be loaded. The training stores it whole (format 2) first."""
+    from dataclasses import replace
+
+    from app.services import images
     from app.services.serving import load_serving_index
 
     settings = settings_factory()
@@ -122,8 +125,9 @@ def test_a_format_1_index_still_loads_after_a_training_re_analysed_its_features(
         building_id, info = build_trained(client, admin_headers)
         before = _localize(client, building_id, info)
     old_id = _store_as_format_1(settings.database_url, building_id)
-    changed = settings.model_copy(update={"feature_long_side": 480})  # every stored feature is now stale
-    with make_client(changed) as client:
+    # A server analysing at long side 480: every stored feature is now stale.
+    with monkeypatch.context() as patched, make_client(settings) as client:
+        patched.setattr(images, "FEATURES", replace(images.FEATURES, long_side=480))
         job = client.post(f"/v1/buildings/{building_id}/train", json={"vocabulary_size": 50}, headers=admin_headers)
         assert wait_for_job(client, job.json()["job_id"], admin_headers)["result"]["images_reanalysed"] == 6
         with client.app.state.session_factory() as session:
@@ -139,11 +143,12 @@ def test_a_format_1_index_still_loads_after_a_training_re_analysed_its_features(
 
 
 def test_an_index_that_starts_serving_has_its_photo_graph_built_before_the_first_photo(
-    settings_factory, make_client, admin_headers
+    settings_factory, make_client, admin_headers, monkeypatch
 ):
     from dataclasses import replace
 
     from app.services.serving import IndexRegistry
+    from app.vision.localizer import PRESETS
     from app.vision.vocabulary import Quantizer
 
     settings = settings_factory()
@@ -154,8 +159,9 @@ def test_an_index_that_starts_serving_has_its_photo_graph_built_before_the_first
     with make_client(settings) as client:  # a restart: loaded at start-up, no photo asked yet
         loaded, _ = client.app.state.registry.peek(building_id)
         assert loaded.map_index.quantizer._graph is not None
-    # Exact search for photos (WAYFINDER_QUERY_HNSW_EF_SEARCH=0) builds no graph.
-    with make_client(settings.model_copy(update={"query_hnsw_ef_search": 0})) as client:
+    # Exact search for photos (the preset's query_ef_search=0) builds no graph.
+    monkeypatch.setitem(PRESETS, "default", replace(PRESETS["default"], query_ef_search=0))
+    with make_client(settings) as client:
         loaded, _ = client.app.state.registry.peek(building_id)
         assert loaded.map_index.quantizer._graph is None
         assert _localize(client, building_id, info)["tag"] == info.tags[1]
