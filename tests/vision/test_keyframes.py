@@ -99,6 +99,11 @@ def test_config_defaults():
     assert config.threshold == 0.25 and config.sample_fps > 0
     with pytest.raises(AttributeError):
         config.threshold = 0.5  # frozen
+    assert config.sample_fps == 2.0
+    with pytest.raises(ValueError, match="threshold"):
+        keyframes.KeyframeConfig(threshold=2.5)
+    with pytest.raises(ValueError, match="sample_fps"):
+        keyframes.KeyframeConfig(sample_fps=0.0)
 
 
 def test_walk_keeps_few_frames_while_standing_still():
