@@ -1,7 +1,7 @@
 """The ``walk`` job: a stored walk upload becomes key frames (``walks`` has the request).
 
 ``run_walk_job`` samples the frames (``app.vision.video``), computes GIST and keeps a key
-frame whenever the distance to the last key frame exceeds ``WAYFINDER_KEYFRAME_THRESHOLD``
+frame whenever the distance to the last key frame exceeds ``walks.KEYFRAMES.threshold``
 (``app.vision.keyframes``). Then, by mode:
 
 - ``map`` (a tagged walk): the key frames are stored as images through
@@ -31,7 +31,7 @@ from app.errors import Conflict, InvalidImage, InvalidInput, NotFound, Wayfinder
 from app.models import Walk, WalkUpload
 from app.services import images, walk_proposal
 from app.services.jobs import JobContext, JobSpec, Progress
-from app.services.walks import OdometryOptions, Segment, Upload, VideoFile, video_config
+from app.services.walks import KEYFRAMES, OdometryOptions, Segment, Upload, VideoFile, video_config
 from app.vision import decode, odometry, video
 from app.vision.gist import gist
 from app.vision.keyframes import KeyframeSelector
@@ -102,7 +102,7 @@ def _frames(
         for index, (timestamp, frame) in enumerate(video.sample_frames(path, **video_config(settings))):
             yield index, timestamp, frame, f"frame_{index:06d}.jpg", None
         return
-    config = decode.DecodeConfig(max_long_side=settings.feature_long_side, max_pixels=settings.max_image_pixels)
+    config = decode.DecodeConfig(max_long_side=images.feature_config().long_side, max_pixels=settings.max_image_pixels)
     for index, upload in enumerate(uploads):
         try:
             gray = decode.decode_gray(upload.content, config)
@@ -139,7 +139,7 @@ def _select(
         selection.seen_by_label[label] = selection.seen_by_label.get(label, 0) + 1
         if label != current:
             # A new place starts a new selection, so every segment keeps at least its first frame.
-            selector, current = KeyframeSelector(settings.keyframe_threshold), label
+            selector, current = KeyframeSelector(KEYFRAMES.threshold), label
         if selector.offer(gist(image)):
             data = original
             if data is None:
@@ -199,7 +199,7 @@ def _run(context: JobContext, walk_id: int, progress: Progress, spec_odometry: d
         upload = uploads[0]
         with VideoFile(Upload(upload.filename, upload.content)) as path:
             info = video.probe_video(path)
-            expected = (math.ceil(info.duration_s * settings.walk_sample_fps) + 1) if info.duration_s else None
+            expected = (math.ceil(info.duration_s * KEYFRAMES.sample_fps) + 1) if info.duration_s else None
             frames = _frames(settings, source, uploads, path)
             selection = _select(settings, frames, segments, tag, expected, progress, follow)
     else:
@@ -210,8 +210,8 @@ def _run(context: JobContext, walk_id: int, progress: Progress, spec_odometry: d
         "walk_id": walk_id,
         "mode": mode,
         "source": source,
-        "threshold": settings.keyframe_threshold,
-        "sample_fps": settings.walk_sample_fps if source == "video" else settings.walk_frames_fps,
+        "threshold": KEYFRAMES.threshold,
+        "sample_fps": KEYFRAMES.sample_fps if source == "video" else settings.walk_frames_fps,
         "frames_seen": selection.frames_seen,
         "frames_kept": len(selection.kept),
         "duration_s": round(selection.last_timestamp_s, 3),

@@ -44,10 +44,12 @@ from app.services.buildings import get_building
 from app.services.jobs import JobRunner, active_job, create_job
 from app.services.serving import IndexRegistry
 from app.vision import decode, video
+from app.vision.keyframes import KeyframeConfig
 
 __all__ = [
     "WALK",
     "MODES",
+    "KEYFRAMES",
     "VIDEO_SUFFIXES",
     "Segment",
     "Upload",
@@ -66,6 +68,8 @@ MODES = ("map", "propose")
 # The containers a phone produces; FFmpeg sniffs the content anyway, the suffix only
 # names the temporary file so the demuxer need not guess.
 VIDEO_SUFFIXES = (".mp4", ".mov", ".avi", ".m4v", ".mkv", ".webm")
+#: The key-frame selection every walk uses: MICA's threshold on video sampled at 2 frames a second.
+KEYFRAMES = KeyframeConfig()
 
 
 @dataclass(frozen=True)
@@ -147,7 +151,7 @@ def _check_tags(session: Session, building_id: int, tag: str | None, segments: l
 
 def video_config(settings: Settings) -> dict[str, Any]:
     return {
-        "sample_fps": settings.walk_sample_fps,
+        "sample_fps": KEYFRAMES.sample_fps,
         "max_duration_s": settings.walk_max_duration_s,
         "max_frames": settings.walk_max_frames,
         "max_pixels": settings.max_image_pixels,
