@@ -6,7 +6,7 @@ lock hold is measured from outside on SQLite: a probe connection takes the write
 (``BEGIN IMMEDIATE``) back to back, and its longest wait is the longest hold by anyone
 else. Usage::
 
-    python -m bench.graph_lock [--runs 3] [--database-url URL]
+    python -m bench.graph_lock [--runs 3] [--database-url URL] [--json PATH]
 """
 
 from __future__ import annotations
@@ -23,6 +23,7 @@ import httpx
 
 from app.config import Settings
 from app.db import migrate_to_head
+from bench.common import add_json_argument, write_json
 from tests.utils.graphs import largest_graph
 from tests.utils.live import at_once_each, live_server
 
@@ -63,11 +64,12 @@ class LockProbe:
         return self._longest.value
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--runs", type=int, default=3)
     parser.add_argument("--database-url")
-    args = parser.parse_args()
+    add_json_argument(parser)
+    args = parser.parse_args(argv)
     folder = tempfile.mkdtemp(prefix="graph-lock-")
     url = args.database_url or f"sqlite:///{Path(folder) / 'bench.db'}"
     migrate_to_head(url)
@@ -114,6 +116,19 @@ def main() -> None:
             retry = response.headers.get("retry-after")
             print(f"  {label} {response.status_code} in {seconds:.2f} s" + (f" (Retry-After {retry})" if retry else ""))
         print(f"six replacements and a create at once: {total:.2f} s in all")
+    write_json(
+        args.json,
+        "graph_lock",
+        {
+            "replacement_ms": statistics.median(times) * 1000,
+            "lock_hold_ms": statistics.median(holds) * 1000 if holds else None,
+            "at_once": [
+                {"request": label, "status": response.status_code, "seconds": seconds}
+                for label, (response, seconds) in zip(["PUT"] * 6 + ["POST"], answers, strict=True)
+            ],
+            "at_once_total_s": total,
+        },
+    )
 
 
 if __name__ == "__main__":

@@ -20,7 +20,7 @@ ie-tower-dev (``--real``): each walk's frames (1 a second, ``frame`` order) are 
 a walk; the figures are the pairs' kinds and the total heading change, and the
 proposed turn at the walk's midpoint, for the hallway walks (which go straight).
 
-    python bench/odometry.py [--fps 1,2,5,10,30] [--quick] [--real | --real-only] [--real-limit N] [--dataset DIR]
+    python -m bench.odometry [--fps 1,2,5,10,30] [--quick] [--real | --real-only] [--real-limit N] [--dataset DIR]
 """
 
 from __future__ import annotations
@@ -29,17 +29,15 @@ import argparse
 import csv
 import math
 import statistics
-import sys
 import time
 from pathlib import Path
 
 import cv2
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from app.navigation.instructions import AROUND_DEGREES, STRAIGHT_DEGREES  # noqa: E402
-from app.vision import odometry  # noqa: E402
-from tests.utils.corridor_world import Corridor, Place, Stop, Walk, render_frame  # noqa: E402
+from app.navigation.instructions import AROUND_DEGREES, STRAIGHT_DEGREES
+from app.vision import odometry
+from bench.common import add_json_argument, write_json
+from tests.utils.corridor_world import Corridor, Place, Stop, Walk, render_frame
 
 STEP_M = 0.7
 # ../shared beside the checkout (a worktree one level deeper sees it at ../../shared).
@@ -143,7 +141,7 @@ def run_rendered(fps: float, scenario: dict, size: tuple[int, int]) -> dict:
     )
 
 
-def rendered(fps_list: list[float], quick: bool) -> None:
+def rendered(fps_list: list[float], quick: bool) -> dict:
     size = (480, 360)
     turn_errors, direction_right, direction_total, invented, length_errors = [], 0, 0, 0, []
     bridged = lost = pairs = 0
@@ -187,13 +185,27 @@ def rendered(fps_list: list[float], quick: bool) -> None:
         f"median error {100 * statistics.median(length_errors):.1f} %, worst {100 * max(length_errors):.1f} %"
     )
     print(f"pairs bridged by rotation: {bridged}/{pairs}, lost: {lost}/{pairs}")
+    return {
+        "turns_within_15_deg": within,
+        "turns": len(turn_errors),
+        "turn_error_median_deg": statistics.median(turn_errors),
+        "directions_right": direction_right,
+        "directions": direction_total,
+        "invented_turns": invented,
+        "edges_within_20_pct": short,
+        "edges": len(length_errors),
+        "edge_error_median": statistics.median(length_errors),
+        "pairs": pairs,
+        "pairs_bridged": bridged,
+        "pairs_lost": lost,
+    }
 
 
-def real(limit: int | None, dataset: Path) -> None:
+def real(limit: int | None, dataset: Path) -> dict:
     manifest = dataset / "manifest.csv"
     if not manifest.exists():
         print(f"no {manifest}: skipping the real walks")
-        return
+        return {}
     walks: dict[str, list[tuple[int, str, str]]] = {}
     with manifest.open() as handle:
         for row in csv.DictReader(handle):
@@ -231,9 +243,14 @@ def real(limit: int | None, dataset: Path) -> None:
     if hallway_turns:
         straight = sum(direction(t) == "straight" for t in hallway_turns)
         print(f"hallway walks proposed straight at their middle: {straight}/{len(hallway_turns)}")
+    return {
+        "pairs": summary,
+        "hallway_walks": len(hallway_turns),
+        "hallway_walks_straight": sum(direction(t) == "straight" for t in hallway_turns),
+    }
 
 
-def main() -> int:
+def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--fps", default="1,2,5,10,30")
     parser.add_argument("--quick", action="store_true", help="two turning walks, not four")
@@ -241,12 +258,15 @@ def main() -> int:
     parser.add_argument("--real-only", action="store_true")
     parser.add_argument("--real-limit", type=int, default=None)
     parser.add_argument("--dataset", type=Path, default=DATASET)
-    args = parser.parse_args()
+    add_json_argument(parser)
+    args = parser.parse_args(argv)
     cv2.setNumThreads(1)
+    figures: dict = {}
     if not args.real_only:
-        rendered([float(f) for f in args.fps.split(",")], args.quick)
+        figures["rendered"] = rendered([float(f) for f in args.fps.split(",")], args.quick)
     if args.real or args.real_only:
-        real(args.real_limit, args.dataset)
+        figures["real"] = real(args.real_limit, args.dataset)
+    write_json(args.json, "odometry", figures)
     return 0
 
 

@@ -15,7 +15,18 @@ import pytest
 from bench import common
 
 ROOT = Path(__file__).resolve().parents[1]
-BENCHMARKS = ["latency", "load", "ingest_train", "kmeans", "cold_load", "replicas", "coverage_contention", "fuzz"]
+BENCHMARKS = [
+    "latency",
+    "load",
+    "ingest_train",
+    "kmeans",
+    "cold_load",
+    "replicas",
+    "coverage_contention",
+    "fuzz",
+    "graph_lock",
+    "odometry",
+]
 
 
 @pytest.mark.parametrize("name", BENCHMARKS)
