@@ -23,8 +23,9 @@ import sqlite3
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
+from typing import Any, cast
 
-from sqlalchemy import Engine, Select, create_engine, event
+from sqlalchemy import CursorResult, Engine, Executable, Select, create_engine, event
 from sqlalchemy.exc import DBAPIError
 from sqlalchemy.orm import Session, sessionmaker
 
@@ -40,6 +41,7 @@ __all__ = [
     "storage_error",
     "unstorable_text",
     "read_large_binary",
+    "rowcount",
     "migrate_to_head",
     "current_revision",
     "head_revision",
@@ -164,6 +166,12 @@ def broken_reference(exc: BaseException) -> bool:
     return "FOREIGN KEY constraint failed" in str(orig)
 
 
+def rowcount(session: Session, statement: Executable) -> int:
+    """Execute an UPDATE or DELETE ``statement`` in the session; the number of rows it matched."""
+    # Session.execute is typed as returning Result; for these statements it is a CursorResult.
+    return cast(CursorResult[Any], session.execute(statement)).rowcount
+
+
 def read_large_binary(session: Session, statement: Select) -> bytes | None:
     """The one value of ``statement`` (a select of one binary column that finds at most
     one row), in the session's transaction; None when no row matches.
@@ -177,6 +185,7 @@ def read_large_binary(session: Session, statement: Select) -> bytes | None:
         return session.execute(statement).scalar_one_or_none()
     compiled = statement.compile(dialect=connection.dialect)
     driver = connection.connection.driver_connection
+    assert driver is not None  # None only once the connection is closed; session.connection() opened it
     with driver.cursor(binary=True) as cursor:
         cursor.execute(str(compiled), compiled.params)
         row = cursor.fetchone()

@@ -24,7 +24,7 @@ import math
 from collections import Counter
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field, replace
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 
@@ -301,15 +301,16 @@ def expected_calibration_error(
 ) -> float | None:
     """ECE = sum over bins of count/N * |accuracy - mean confidence|. Accepts answers (binned
     with ``bins``) or the output of ``reliability``. ``None`` without answers."""
-    table = answers_or_bins
-    if table and isinstance(table[0], Answer):
-        table = reliability(table, bins)  # type: ignore[arg-type]
-    total = sum(int(b["count"]) for b in table)  # type: ignore[index]
+    # The first item tells which of the two the whole sequence is; an empty one is an empty table.
+    table: Sequence[dict[str, Any]]
+    if answers_or_bins and isinstance(answers_or_bins[0], Answer):
+        table = reliability(cast(Sequence[Answer], answers_or_bins), bins)
+    else:
+        table = cast(Sequence[dict[str, Any]], answers_or_bins)
+    total = sum(int(b["count"]) for b in table)
     if total == 0:
         return None
-    return float(
-        sum(b["count"] / total * abs(b["accuracy"] - b["mean_confidence"]) for b in table if b["count"])  # type: ignore[index]
-    )
+    return float(sum(b["count"] / total * abs(b["accuracy"] - b["mean_confidence"]) for b in table if b["count"]))
 
 
 def precision_above(answers: Sequence[Answer], threshold: float = 0.9) -> dict[str, Any]:
@@ -405,7 +406,7 @@ def summarize(answers: Sequence[Answer], *, bins: int = 10, confident: float = 0
     if "total" in latency:
         values["latency_ms_p50"] = latency["total"]["p50"]
         values["latency_ms_p95"] = latency["total"]["p95"]
-    metrics = {key: float(values[key]) for key in METRIC_KEYS if values.get(key) is not None}
+    metrics = {key: float(value) for key in METRIC_KEYS if (value := values.get(key)) is not None}
     return {
         "metrics": metrics,
         "status_shares": status_shares(in_map),

@@ -50,12 +50,14 @@ from app.evaluation.manifest import ManifestRow, read_manifest
 from app.evaluation.metrics import METRIC_KEYS, Answer, summarize
 from app.evaluation.protocols import PROTOCOLS, Question, Split
 from app.evaluation.report import ablation_rows, markdown_table, write_report
+from app.navigation.graph import BuildingGraph
 from app.runtime import prepare_compute_process
 from app.schemas.graph import GraphIn
 from app.services import localization
 from app.services.buildings import create_building
 from app.services.graph import replace_graph, specs_of
 from app.services.images import IngestItem, ingest, walk_batches
+from app.services.serving import ServingIndex
 from app.services.training import train_building
 from app.vision.map_index import build_fabmap
 
@@ -172,8 +174,8 @@ def to_answer(
         status=status,
         predicted_tag=predicted,
         confidence=min(max(confidence, 0.0), 1.0) if math.isfinite(confidence) else 0.0,
-        ranked_tags=[c["tag"] for c in body.get("candidates") or [] if c.get("tag")],
-        ranked_image_tags=[m["tag"] for m in body.get("matches") or [] if m.get("tag")],
+        ranked_tags=tuple(c["tag"] for c in body.get("candidates") or [] if c.get("tag")),
+        ranked_image_tags=tuple(m["tag"] for m in body.get("matches") or [] if m.get("tag")),
         true_floor=(floor_of.get(row.tag, row.floor) if row is not None else None),
         latency_ms=timings,
     )
@@ -251,8 +253,8 @@ class InProcess:
         self.session_factory = create_session_factory(self.engine)
         self.progress, self.batch = progress, batch
         self.building_id: int | None = None
-        self.serving = None
-        self.graph = None
+        self.serving: ServingIndex | None = None
+        self.graph: BuildingGraph | None = None
         self.train_result: dict[str, Any] = {}
         self._views: OrderedDict[tuple[Path, str], Any] = OrderedDict()
 
@@ -288,20 +290,26 @@ class InProcess:
         with self.session_factory() as session:
             self.graph = localization.load_graph(session, self.building_id)
 
+    def _built(self) -> tuple[ServingIndex, BuildingGraph]:
+        """The serving index and graph that ``build`` made."""
+        if self.serving is None or self.graph is None:
+            raise RuntimeError("InProcess.build() must run first")
+        return self.serving, self.graph
+
     def index_config(self) -> dict[str, Any]:
+        serving, _ = self._built()
         return {
             "train": self.train_result,
-            "config": dict(self.serving.map_index.config),
-            "calibration_samples": (self.serving.map_index.calibration or {}).get("samples"),
+            "config": dict(serving.map_index.config),
+            "calibration_samples": (serving.map_index.calibration or {}).get("samples"),
         }
 
-    def _view(self, row: ManifestRow, scorer: str = "tfidf"):
+    def _view(self, row: ManifestRow, scorer: str = "tfidf") -> localization.View:
         key = (row.path, scorer)
         view = self._views.get(key)
         if view is None:
-            view = localization.describe(self.serving, self.settings, [(row.path.name, row.path.read_bytes())], scorer)[
-                0
-            ]
+            serving, _ = self._built()
+            view = localization.describe(serving, self.settings, [(row.path.name, row.path.read_bytes())], scorer)[0]
             self._views[key] = view
             while len(self._views) > 32:  # questions come walk by walk: a short memory suffices
                 self._views.popitem(last=False)
@@ -321,25 +329,28 @@ class InProcess:
             views = [self._view(row, engine) for row in rows]
             describe_ms = sum(v.decode_ms + v.features_ms for v in views)
             chosen = localization.parse_tests(_subset_name(tests), len(views))
-            serving = self._fabmap_serving(FABMAP_VARIANTS[scorer]) if scorer in FABMAP_VARIANTS else self.serving
+            serving, graph = self._built()
+            if scorer in FABMAP_VARIANTS:
+                serving = self._fabmap_serving(FABMAP_VARIANTS[scorer])
             started = time.perf_counter()
-            body = localization.answer(serving, self.graph, self.settings, views, chosen, scorer=engine)
+            body = localization.answer(serving, graph, self.settings, views, chosen, scorer=engine)
             body["timings_ms"]["total"] = round(describe_ms + (time.perf_counter() - started) * 1000, 2)
             bodies.append(body)
         return bodies
 
-    def _fabmap_serving(self, places: str):
+    def _fabmap_serving(self, places: str) -> ServingIndex:
         """The serving index with FAB-MAP places per image or per tag (same words, tree and samples)."""
-        index = self.serving.map_index
+        serving, _ = self._built()
+        index = serving.map_index
         if index.fabmap_places == places:
-            return self.serving
+            return serving
         cache = self.__dict__.setdefault("_fabmap_variants", {})
         if places not in cache:
+            if index.fabmap is None:
+                raise RuntimeError("the index was trained without FAB-MAP")
             model, labels = build_fabmap(index.words, index.tags, index.quantizer.size, index.fabmap.config, places)
             config = {**index.config, "fabmap": {**(index.config.get("fabmap") or {}), "places": places}}
-            cache[places] = replace(
-                self.serving, map_index=replace(index, fabmap=model, fabmap_tags=labels, config=config)
-            )
+            cache[places] = replace(serving, map_index=replace(index, fabmap=model, fabmap_tags=labels, config=config))
         return cache[places]
 
 

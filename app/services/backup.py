@@ -126,7 +126,7 @@ def _revision(path: Path) -> str | None:
     try:
         return current_revision(engine)
     except SQLAlchemyError as exc:
-        raise InvalidInput(f"{path} could not be read as a database: {exc.orig or exc}") from exc
+        raise InvalidInput(f"{path} could not be read as a database: {getattr(exc, 'orig', None) or exc}") from exc
     except CommandError as exc:  # alembic's own: e.g. two rows in alembic_version
         raise InvalidInput(f"{path} has no single migration revision: {exc}") from exc
     finally:

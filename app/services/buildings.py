@@ -10,6 +10,7 @@ from sqlalchemy import delete, func, select, update
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
+from app.db import rowcount
 from app.errors import Conflict, InvalidInput, NotFound
 from app.models import Building, Image, Node
 from app.services.names import control_character
@@ -118,7 +119,7 @@ def hold_building(session: Session, building_id: int, **values: Any) -> None:
     a time per building: the write takes SQLite's write lock (PostgreSQL's row lock) until
     the commit, so what the transaction reads next is what the one before it left.
     ``NotFound`` when the building is gone."""
-    held = session.execute(update(Building).where(Building.id == building_id).values(**values)).rowcount
+    held = rowcount(session, update(Building).where(Building.id == building_id).values(**values))
     if held != 1:
         raise NotFound(f"building {building_id} does not exist")
 
@@ -359,5 +360,5 @@ def delete_building(session: Session, building_id: int) -> None:
     get_building(session, building_id)
     session.execute(update(Building).where(Building.id == building_id).values(serving_index_id=None))
     session.execute(delete(Image).where(Image.building_id == building_id))
-    if session.execute(delete(Building).where(Building.id == building_id)).rowcount == 0:
+    if rowcount(session, delete(Building).where(Building.id == building_id)) == 0:
         raise NotFound(f"building {building_id} does not exist")

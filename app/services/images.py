@@ -19,7 +19,7 @@ from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session, defer
 
 from app.config import Settings
-from app.db import broken_reference
+from app.db import broken_reference, rowcount
 from app.errors import Conflict, InvalidImage, NotFound, PayloadTooLarge, WayfinderError
 from app.models import Image, ImageFeatures, Node
 from app.services.buildings import get_building
@@ -241,7 +241,7 @@ def ingest(
     for i, (item, digest) in enumerate(zip(items, hashes, strict=True)):
         if digest in stored:
             image = stored[digest]
-            tag = tag_of_node.get(image.node_id) or session.get(Node, image.node_id).tag
+            tag = tag_of_node.get(image.node_id) or session.get_one(Node, image.node_id).tag
             results.append(IngestResult(image, tag, _keypoint_count(session, image.id), True))
             continue
         if digest in created:
@@ -324,5 +324,5 @@ def delete_image(session: Session, registry: IndexRegistry, building_id: int, im
         raise Conflict(f"building {building_id} is training (job {training.id}); delete images after it finishes")
     # A statement, so that of two deletes at once the second is told (PostgreSQL answered
     # both 204, with only a warning that the ORM's delete had matched no row).
-    if session.execute(delete(Image).where(Image.id == image.id)).rowcount == 0:
+    if rowcount(session, delete(Image).where(Image.id == image.id)) == 0:
         raise NotFound(f"image {image_id} does not exist in building {building_id}")

@@ -24,7 +24,7 @@ from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session, sessionmaker
 
 from app.config import Settings
-from app.db import ON_COMMIT, session_scope
+from app.db import ON_COMMIT, rowcount, session_scope
 from app.errors import Conflict, NotFound, StorageUnavailable, WayfinderError
 from app.models import Job, utcnow
 from app.services.serving import IndexRegistry
@@ -271,12 +271,12 @@ class JobRunner:
         """
         try:
             with session_scope(self._session_factory) as session:
-                result = session.execute(
+                return rowcount(
+                    session,
                     update(Job)
                     .where(Job.state == "running")
-                    .values(state="failed", error=INTERRUPTED, message=INTERRUPTED, finished_at=utcnow())
+                    .values(state="failed", error=INTERRUPTED, message=INTERRUPTED, finished_at=utcnow()),
                 )
-                return int(result.rowcount or 0)
         except StorageUnavailable as exc:
             log.warning("could not mark interrupted jobs as failed: %s", exc.detail)
             return 0
@@ -350,12 +350,13 @@ class JobRunner:
                     }
                 # Only the run that went stale: its worker may come back and claim nothing.
                 changed += (
-                    session.execute(
+                    rowcount(
+                        session,
                         update(Job)
                         .where(Job.id == job_id, Job.state == "running", Job.started_at == started_at)
                         .values(**values)
-                        .execution_options(synchronize_session=False)
-                    ).rowcount
+                        .execution_options(synchronize_session=False),
+                    )
                     or 0
                 )
         if changed:
@@ -381,12 +382,13 @@ class JobRunner:
     def _claim(self, session: Session, job: Job) -> JobSpec | None:
         """``job``, now ``running`` for this runner, or None when another runner claimed it first."""
         now = utcnow()
-        claimed = session.execute(
+        claimed = rowcount(
+            session,
             update(Job)
             .where(Job.id == job.id, Job.state == "queued")
             .values(state="running", started_at=now, heartbeat_at=now, message="started")
-            .execution_options(synchronize_session=False)
-        ).rowcount
+            .execution_options(synchronize_session=False),
+        )
         return JobSpec(job.id, job.kind, job.building_id, dict(job.params or {}), now) if claimed == 1 else None
 
     def run_job(self, job_id: int) -> bool:
@@ -403,7 +405,7 @@ class JobRunner:
         stamp_heartbeat(self._session_factory, job_id, started_at, **values)
 
     def _progress_for(self, spec: JobSpec) -> Progress:
-        last = {"fraction": -1.0, "message": None, "at": 0.0}
+        last: dict[str, Any] = {"fraction": -1.0, "message": None, "at": 0.0}
 
         def report(fraction: float, message: str) -> None:
             fraction = min(1.0, max(0.0, float(fraction)))

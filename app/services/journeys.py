@@ -32,12 +32,13 @@ from sqlalchemy import delete, update
 from sqlalchemy.orm import Session
 
 from app.config import Settings
+from app.db import rowcount
 from app.errors import Conflict, InvalidInput, NotFound, UnknownDestination
 from app.models import Journey, utcnow
 from app.navigation import journey as belief_filter
 from app.navigation.graph import BuildingGraph
 from app.navigation.journey import UNMAPPED, PlaceSpace
-from app.navigation.routing import resolve_destination, shortest_route
+from app.navigation.routing import resolve_place, shortest_route
 from app.services import localization
 from app.services.buildings import get_building
 from app.services.serving import IndexRegistry
@@ -92,10 +93,9 @@ def _new_id() -> str:
 
 def delete_expired(session: Session) -> int:
     """Delete every journey past its ``expires_at``; returns how many."""
-    result = session.execute(
-        delete(Journey).where(Journey.expires_at < utcnow()).execution_options(synchronize_session=False)
+    return rowcount(
+        session, delete(Journey).where(Journey.expires_at < utcnow()).execution_options(synchronize_session=False)
     )
-    return int(result.rowcount or 0)
 
 
 def _journey(session: Session, building_id: int, journey_id: str) -> Journey:
@@ -116,7 +116,7 @@ def _graph(session: Session, graphs: localization.GraphCache, building_id: int) 
 
 def _resolve(graph: BuildingGraph, field: str, query: str) -> str:
     try:
-        return resolve_destination(graph, query)
+        return resolve_place(graph, query)
     except UnknownDestination as exc:
         raise UnknownDestination(f"{field}: {exc.detail}", extra=exc.extra) from exc
 
@@ -198,9 +198,10 @@ def _summary(
     top = belief_filter.ranked(space, belief, 1)[0]
     if top.tag == UNMAPPED:
         return "not_found", None, 0.0, photo_advice or OFF_MAP
-    if top.probability >= settings.localized_confidence:
+    thresholds = localization.localizer_config(settings).status
+    if top.probability >= thresholds.localized_confidence:
         return "localized", top.tag, top.probability, None
-    status = "uncertain" if top.probability >= settings.not_found_confidence else "not_found"
+    status = "uncertain" if top.probability >= thresholds.not_found_confidence else "not_found"
     if _floor_in_doubt(space, belief):
         advice = ASK_FLOOR
     else:
@@ -403,12 +404,13 @@ def observe_journey(
         "updated_at": utcnow(),
         "version": read_version + 1,
     }
-    written = session.execute(
+    written = rowcount(
+        session,
         update(Journey)
         .where(Journey.id == journey_id, Journey.version == read_version)
         .values(**values)
-        .execution_options(synchronize_session=False)
-    ).rowcount
+        .execution_options(synchronize_session=False),
+    )
     if not written:
         raise Conflict(
             f"journey {journey_id!r} was updated by another observation meanwhile; send this one again",

@@ -309,10 +309,15 @@ def describe(
     """Decode and describe each photo for ``scorer`` (in parallel on up to ``threads``,
     default ``settings.cpu_workers``, when there are several)."""
     threads = settings.cpu_workers if threads is None else threads
+
+    # A typed function, not a lambda: mypy takes a lambda's *item for any number of arguments.
+    def one(item: tuple[str, bytes]) -> View:
+        return _describe(serving, settings, *item, scorer)
+
     if len(images) == 1 or threads <= 1:
-        return [_describe(serving, settings, *item, scorer) for item in images]
+        return [one(item) for item in images]
     with ThreadPoolExecutor(max_workers=min(len(images), threads)) as pool:
-        return list(pool.map(lambda item: _describe(serving, settings, *item, scorer), images))
+        return list(pool.map(one, images))
 
 
 def decide(
@@ -454,9 +459,9 @@ def _status(
         # Without the sequence test the answer is the current view's alone, and so is its
         # probability: the other photos neither lower nor raise it.
         if place.combined:
-            probability = sum(r.place_scores.get(t, 0.0) for r, t in zip(results, place.path, strict=True)) / len(
-                results
-            )
+            probability = sum(
+                r.place_scores.get(t, 0.0) if t is not None else 0.0 for r, t in zip(results, place.path, strict=True)
+            ) / len(results)
         else:
             probability = current.place_scores.get(tag, 0.0) if tag is not None else 0.0
         status, confidence = status_rule.fabmap_decide(probability, tag is not None, config.status.fabmap_threshold)
@@ -610,9 +615,9 @@ def _described_and_localized(
                 if future.exception() is not None:
                     for earlier in in_order:
                         earlier.result()  # the first bad photo in the request's order raises
-                views[i] = future.result()
+                view = views[i] = future.result()
                 localizing[
-                    pool.submit(localizer.localize_view, index, views[i].query, tests, config, adjacent, scorer=scorer)
+                    pool.submit(localizer.localize_view, index, view.query, tests, config, adjacent, scorer=scorer)
                 ] = i
     except BaseException:
         # The photos still being described finish before the request gives up its slot.

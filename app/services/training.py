@@ -31,7 +31,7 @@ from sqlalchemy import func, select, update
 from sqlalchemy.orm import Session, sessionmaker
 
 from app.config import Settings
-from app.db import read_large_binary, session_scope
+from app.db import read_large_binary, rowcount, session_scope
 from app.errors import Conflict, TooFewImages
 from app.models import Building, Image, ImageFeatures, MapIndexRecord, Node, Vocabulary, utcnow
 from app.navigation.graph import BuildingGraph
@@ -253,12 +253,13 @@ def _claim_switch_over(session: Session, building_id: int, based_on: int) -> Non
     window in which a full training (the CLI beside a server, say) could commit, and the
     update built on the older index would have replaced it. The write also takes SQLite's
     write lock (PostgreSQL's lock on the row) until the commit."""
-    claimed = session.execute(
+    claimed = rowcount(
+        session,
         update(Building)
         .where(Building.id == building_id, Building.serving_index_id == based_on)
         .values(serving_index_id=based_on)
-        .execution_options(synchronize_session=False)
-    ).rowcount
+        .execution_options(synchronize_session=False),
+    )
     if claimed != 1:
         raise Conflict(f"the serving index of building {building_id} changed during the update; train again")
 

@@ -33,7 +33,7 @@ import tempfile
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import PurePath
-from typing import Any
+from typing import Any, Literal
 
 import cv2
 import numpy as np
@@ -42,7 +42,7 @@ from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
 from app.config import Settings
-from app.db import broken_reference, session_scope
+from app.db import broken_reference, rowcount, session_scope
 from app.errors import Conflict, InvalidImage, InvalidInput, NotFound, PayloadTooLarge, WayfinderError
 from app.models import Building, Job, Walk, WalkKeyframe, WalkUpload
 from app.navigation.graph import BuildingGraph
@@ -482,7 +482,7 @@ def delete_walk(session: Session, building_id: int, walk_id: int) -> None:
     if walk.state in ("queued", "processing") and job is not None and job.state in ("queued", "running"):
         raise Conflict(f"walk {walk_id} is {walk.state} (job {walk.job_id}); delete it after the job finishes")
     # A statement, so that of two deletes at once the second is told, as for images.
-    if session.execute(delete(Walk).where(Walk.id == walk.id)).rowcount == 0:
+    if rowcount(session, delete(Walk).where(Walk.id == walk.id)) == 0:
         raise NotFound(f"walk {walk_id} does not exist in building {building_id}")
 
 
@@ -526,7 +526,7 @@ class _Selection:
     last_timestamp_s: float = 0.0
 
 
-def _label_at(t: float, segments: list[Segment] | None, tag: str | None) -> int | None | str:
+def _label_at(t: float, segments: list[Segment] | None, tag: str | None) -> int | None | Literal["skip"]:
     """Which request segment (index) a time falls in; -1 for the walk's ``tag``;
     "skip" for a time outside every segment of a walk without ``tag``."""
     for i, segment in enumerate(segments or []):
@@ -565,7 +565,8 @@ def _select(
     odometer: _Follow | None = None,
 ) -> _Selection:
     selection = _Selection()
-    selector: KeyframeSelector | None = None
+    # Bound at the first frame not skipped: ``current`` starts as a label no frame has.
+    selector: KeyframeSelector
     current: Any = object()
     for index, timestamp, image, filename, original in frames:
         label = _label_at(timestamp, segments, tag) if (segments or tag is not None) else None
@@ -606,11 +607,12 @@ def run_walk_job(context: JobContext, spec: JobSpec, progress: Progress) -> dict
         try:
             with session_scope(context.session_factory) as session:
                 # Conditional: a walk another run stored or proposed meanwhile keeps its state.
-                failed = session.execute(
+                failed = rowcount(
+                    session,
                     update(Walk)
                     .where(Walk.id == walk_id, Walk.state.in_(("queued", "processing")))
-                    .values(state="failed", error=detail)
-                ).rowcount
+                    .values(state="failed", error=detail),
+                )
                 if failed:
                     session.execute(delete(WalkUpload).where(WalkUpload.walk_id == walk_id))
         except Exception:  # the job's own failure is the one to report
@@ -675,17 +677,18 @@ def _store_mapped(
     summary: dict[str, Any],
     progress: Progress,
 ) -> dict[str, Any]:
-    def tag_of(label: int) -> str:
-        return tag if label == -1 else segments[label].tag  # type: ignore[index, return-value]
-
-    items = [images.IngestItem(k.filename, k.data, tag_of(k.label), name, k.frame) for k in selection.kept]
+    # A map walk has a tag or segments, so each kept frame's label is one of these.
+    tag_of: dict[int | None, str] = {i: s.tag for i, s in enumerate(segments or [])}
+    if tag is not None:
+        tag_of[-1] = tag
+    items = [images.IngestItem(k.filename, k.data, tag_of[k.label], name, k.frame) for k in selection.kept]
     progress(0.75, f"extracting features of {len(items)} key frames")
     with session_scope(context.session_factory) as session:
         results = images.ingest(session, context.settings, building_id, items)
         walk = session.get(Walk, walk_id)
         if walk is None:
             raise NotFound(f"walk {walk_id} was deleted while it was processed")
-        per_label: dict[int, dict[str, Any]] = {}
+        per_label: dict[int | None, dict[str, Any]] = {}
         for kept, result in zip(selection.kept, results, strict=True):
             entry = per_label.setdefault(kept.label, {"frames_kept": 0, "stored": 0, "duplicates": 0, "image_ids": []})
             entry["frames_kept"] += 1
@@ -1013,10 +1016,7 @@ def _change_graph(
     hold_building(session, building_id, graph_version=Building.graph_version)
     current_nodes, current_edges = graph_service.get_graph(session, building_id)
     xy = {p.tag: (p.x, p.y) for p in layout}
-    nodes = [
-        graph_service.NodeSpec(n.tag, n.name, n.floor, *xy.get(n.tag, (n.x, n.y)))  # type: ignore[arg-type]
-        for n in current_nodes
-    ]
+    nodes = [graph_service.NodeSpec(n.tag, n.name, n.floor, *xy.get(n.tag, (n.x, n.y))) for n in current_nodes]
     nodes += [graph_service.NodeSpec(p.tag, p.name, p.floor, *xy.get(p.tag, (None, None))) for p in new_places]
     specs = [graph_service.EdgeSpec(a, b, e.steps, e.via, e.bidirectional) for e, a, b in current_edges]
     specs += [graph_service.EdgeSpec(p.tag, c.tag, c.steps, c.via) for p in new_places for c in p.connect_to]
@@ -1058,13 +1058,14 @@ def confirm_walk(
     # writer rather than reading a snapshot that one could change): of two confirms at once,
     # the second finds the walk stored and gets 409, where it used to store the same places
     # again and fail on their unique tags with a 500. An error later rolls the claim back.
-    claimed = session.execute(
+    claimed = rowcount(
+        session,
         update(Walk)
         .where(Walk.id == walk_id, Walk.building_id == building_id, Walk.state == "proposed")
-        .values(state="stored")
+        .values(state="stored"),
     )
     walk = get_walk(session, building_id, walk_id)
-    if claimed.rowcount != 1 or not walk.proposal:
+    if claimed != 1 or not walk.proposal:
         raise Conflict(f"walk {walk_id} is {walk.state}, not awaiting confirmation")
     proposed = walk.proposal["segments"]
     seen: set[int] = set()
@@ -1116,8 +1117,8 @@ def confirm_walk(
     decided = {d.index: d for d in decisions}
     report_segments = []
     for segment in proposed:
-        decision = decided.get(segment["index"])
-        action = "skip" if decision is None or decision.skip else "new_place" if decision.new_place else "tag"
+        choice = decided.get(segment["index"])
+        action = "skip" if choice is None or choice.skip else "new_place" if choice.new_place else "tag"
         report_segments.append(
             {
                 "index": segment["index"],

@@ -73,7 +73,8 @@ def combine_sequence(views: list[ViewResult], adjacent: Adjacency | None) -> Seq
         return path
 
     start = int(best.argmax())
-    view_tags = [tags[i] for i in path_from(start)]
+    view_tags: list[str | None] = [tags[i] for i in path_from(start)]
+    answer = tags[start]  # view_tags[0], as a str
     # Each path's total without the tie-break bonus.
     tag_scores = {tags[i]: float(sum(emission[k, t] for k, t in enumerate(path_from(i)))) for i in range(n_tags)}
     total = tag_scores[tags[start]]
@@ -82,9 +83,7 @@ def combine_sequence(views: list[ViewResult], adjacent: Adjacency | None) -> Seq
     n = len(views)
     current = views[0].evidence
     agreeing = sum(
-        1
-        for v in views
-        if v.tag is not None and (v.tag == view_tags[0] or (adjacent and adjacent(v.tag, view_tags[0])))
+        1 for v in views if v.tag is not None and (v.tag == answer or (adjacent and adjacent(v.tag, answer)))
     )
     evidence = confidence.Evidence(
         best_inliers=total / n if views[0].verified else 0.0,
@@ -97,4 +96,4 @@ def combine_sequence(views: list[ViewResult], adjacent: Adjacency | None) -> Seq
     if not views[0].verified:
         evidence.top_similarity = total / n
         evidence.second_similarity = second_total / n
-    return SequenceResult(view_tags[0], view_tags, evidence, agreeing, {t: v for t, v in tag_scores.items() if v > 0})
+    return SequenceResult(answer, view_tags, evidence, agreeing, {t: v for t, v in tag_scores.items() if v > 0})

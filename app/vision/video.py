@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import math
 import os
-from collections.abc import Iterator
+from collections.abc import Generator
 from dataclasses import dataclass
 from typing import Any
 
@@ -158,7 +158,7 @@ def sample_frames(
     max_duration_s: float = _DEFAULT.max_duration_s,
     max_frames: int = _DEFAULT.max_frames,
     max_pixels: int = _DEFAULT.max_pixels,
-) -> Iterator[tuple[float, np.ndarray]]:
+) -> Generator[tuple[float, np.ndarray], None, None]:
     """Frames of the video at ``path`` about every ``1 / sample_fps`` seconds, in order.
 
     Yields ``(timestamp_s, frame)``: float seconds from the first frame (which is
@@ -202,7 +202,7 @@ def sample_frames(
 
 def _frames(
     capture: Any, info: VideoInfo, sample_fps: float, max_duration_s: float, max_frames: int, max_pixels: int
-) -> Iterator[tuple[float, np.ndarray]]:
+) -> Generator[tuple[float, np.ndarray], None, None]:
     """The reading loop; ``capture`` has already grabbed frame 0."""
     step_s = 1.0 / (info.fps or _ASSUMED_FPS)
     # However the timestamps behave, never decode more frames than max_duration_s
