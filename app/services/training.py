@@ -310,7 +310,7 @@ def _store_serving_index_whole(session_factory: sessionmaker[Session], building_
         if blob is None or MapIndex.carries_matching(blob):
             return
         whole = load_serving_index(session, building_id, index_id).map_index.to_bytes()
-        session.get(MapIndexRecord, index_id).blob = whole
+        session.get_one(MapIndexRecord, index_id).blob = whole
         session.flush()
 
 
@@ -580,7 +580,7 @@ def update_building(
         index_id = check_extendable(session, building_id)
         if base is None or base.index_id != index_id or base.building_id != building_id:
             base = load_serving_index(session, building_id, index_id)
-        vocabulary_id = session.get(MapIndexRecord, index_id).vocabulary_id
+        vocabulary_id = session.get_one(MapIndexRecord, index_id).vocabulary_id
         present = set(session.scalars(select(Image.id).where(Image.building_id == building_id)))
         in_index = {int(i) for i in base.map_index.image_ids}
         entries, configs = _load_some_entries(session, building_id, sorted(present - in_index))

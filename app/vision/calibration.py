@@ -232,8 +232,9 @@ def _sequence_samples(
         walk = walks_with_room[int(rng.integers(len(walks_with_room)))]
         items = sorted(by_walk[walk])
         o, row = items[int(rng.integers(10, len(items)))]
-        views = [row] + [order_lookup[walk].get(o - 5 * k) for k in (1, 2)]
-        if any(v is None for v in views):
+        earlier = [order_lookup[walk].get(o - 5 * k) for k in (1, 2)]
+        views = [row] + [v for v in earlier if v is not None]
+        if len(views) < 3:
             continue
         hidden = _hidden_for(index, [int(v) for v in views], rng, True, sampling)
         results = [

@@ -61,6 +61,7 @@ import json
 import threading
 from collections.abc import Iterator, Sequence
 from dataclasses import asdict, dataclass, fields
+from typing import Any
 
 import numpy as np
 import scipy.sparse as sp
@@ -438,6 +439,7 @@ class _PlaceSet:
             return cache
         with self._lock:
             if self._cache is None:
+                assert self._owner is not None  # only append and rebuild drop the caches, and they set it
                 m = self._models(self._owner, self.counts, self.members)
                 log00 = self._log00(self._owner, m)
                 self._cache = (m, log00, log00.sum(axis=0, dtype=np.float64))
@@ -565,8 +567,7 @@ class FabMap:
         self._parent_or_self = np.where(self._has_parent, self._parent, 0)
         # The mean-field place: p(e_q | L) = p(e_q); one "member" whose Bayes update
         # would be wrong, so its model is written directly.
-        mf = self._mean_field
-        mf.__init__(tree.n_words, self._dtype)
+        mf = self._mean_field = _PlaceSet(tree.n_words, self._dtype)
         m = prior.astype(self._dtype)[:, None]
         mf.counts = sp.csr_matrix((1, tree.n_words), dtype=np.float64)
         mf.members = np.ones(1, np.int64)
@@ -797,7 +798,7 @@ class FabMap:
         blob grows with the places' word occurrences, not with places x words.
         """
         buffer = io.BytesIO()
-        arrays = {
+        arrays: dict[str, Any] = {
             "parent": self.tree.parent.astype(np.int32),
             "marginal": self.tree.marginal,
             "cond": self.tree.cond,

@@ -7,6 +7,7 @@ Zisserman 2012) in float32 whenever they are compared or quantized.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import cv2
@@ -189,7 +190,7 @@ def extract(gray: np.ndarray, config: FeatureConfig = FeatureConfig(), on_grid: 
         raise ValueError("on_grid=True needs a FeatureConfig with grid_step > 0")
     image = prepare(gray, config, on_grid)
     # Positional: the overload that takes descriptorType has no keyword form.
-    sift = cv2.SIFT_create(
+    sift = cv2.SIFT.create(
         config.max_keypoints, 3, config.contrast_threshold, config.edge_threshold, config.sigma, cv2.CV_8U
     )
     height, width = image.shape[:2]
@@ -201,7 +202,7 @@ def extract(gray: np.ndarray, config: FeatureConfig = FeatureConfig(), on_grid: 
             # A patch without any gradient describes nothing (its descriptor is all
             # zeros): a blank frame keeps no keypoints, as at detections.
             textured = np.flatnonzero(descriptors.astype(np.int64).sum(axis=1) > 0)
-            keypoints, descriptors = [keypoints[i] for i in textured], descriptors[textured]
+            keypoints, descriptors = [keypoints[i] for i in textured.tolist()], descriptors[textured]
     elif config.upright:
         keypoints = _upright(sift.detect(image, None))
         # Read before the re-labelling below: the octave the keypoint was found in.
@@ -224,6 +225,7 @@ def extract(gray: np.ndarray, config: FeatureConfig = FeatureConfig(), on_grid: 
     coords = np.array([kp.pt for kp in keypoints], dtype=np.float32).reshape(-1, 2)
     descriptors = np.ascontiguousarray(descriptors, dtype=np.uint8)
     if not config.upright and not on_grid:
+        assert octaves is not None  # read with these detections above
         strongest_first = np.argsort([-kp.response for kp in keypoints], kind="stable")
         coords, descriptors = coords[strongest_first], np.ascontiguousarray(descriptors[strongest_first])
         octaves = octaves[strongest_first]
@@ -244,7 +246,7 @@ def _grid(width: int, height: int, step: int, size: int) -> list:
     return keypoints
 
 
-def _upright(keypoints: tuple) -> list:
+def _upright(keypoints: Sequence[cv2.KeyPoint]) -> list[cv2.KeyPoint]:
     """Strongest first, one keypoint per (location, size), with the angle set to 0.
 
     SIFT emits several orientations for one location; upright they would be copies.
@@ -261,7 +263,7 @@ def _upright(keypoints: tuple) -> list:
     return kept
 
 
-def _octaves(keypoints: list | tuple) -> np.ndarray:
+def _octaves(keypoints: Sequence[cv2.KeyPoint]) -> np.ndarray:
     """(N,) int8 octaves of OpenCV SIFT keypoints: the low byte of ``octave``, signed."""
     return np.array([kp.octave & 0xFF for kp in keypoints], dtype=np.uint8).view(np.int8)
 

@@ -170,9 +170,9 @@ def _window(g: np.ndarray, n: int, support_tol: float, strides: tuple[int, ...])
     support = np.nonzero(g > support_tol * float(g.max()))
     peak = np.unravel_index(int(np.argmax(g)), g.shape)
     centres, spans = [], []
-    for k, p in zip(support, peak):
-        p = int(p) if p < n // 2 else int(p) - n
-        offsets = (k - p + n // 2) % n - n // 2  # signed distance from the peak, wrapped
+    for on_axis, at in zip(support, peak):
+        p = int(at) if at < n // 2 else int(at) - n
+        offsets = (on_axis - p + n // 2) % n - n // 2  # signed distance from the peak, wrapped
         lo, hi = int(offsets.min()), int(offsets.max())
         # Centre on the middle of the support, not the peak: the radial profile is skewed.
         mid = (lo + hi) // 2
@@ -312,6 +312,7 @@ def _gabor_block_means(filtered: np.ndarray, config: GistConfig) -> np.ndarray:
         if win.rows is None:
             product = cv2.multiply(spectrum, win.transfer)  # OpenCV's SIMD loop: ~3x numpy here
         else:
+            assert win.cols is not None  # a window has both rows and cols, the whole spectrum neither
             part = spectrum_c[win.rows[:, None], win.cols[None, :]] * win.transfer
             product = part.view(np.float32).reshape(*part.shape, 2)
         response = cv2.idft(product)  # unscaled: the 1/n^2 is in the transfer

@@ -54,7 +54,7 @@ def graph_test(
             )
     total = sum(supported.values()) or 1.0
     keep_tags = {t for t, v in supported.items() if v / total >= config.graph_min_share}
-    winner = max(supported, key=supported.get)
+    winner = max(supported, key=supported.__getitem__)
     keep_tags.add(winner)
     kept_rows = [r for r in rows if index.tags[r] in keep_tags]
     report["graph"] = {
@@ -73,4 +73,4 @@ def graph_answer(kept_tags_best_first: list[str], votes: dict[str, float], winne
     image that verifies best (stride split, ``bench/graph_variants.py``)."""
     if winner == "best_image" and kept_tags_best_first:
         return kept_tags_best_first[0]
-    return max(votes, key=votes.get)
+    return max(votes, key=votes.__getitem__)

@@ -33,6 +33,7 @@ from __future__ import annotations
 import time
 from collections.abc import Iterable
 from dataclasses import asdict, dataclass, field, replace
+from typing import Any
 
 import numpy as np
 
@@ -134,7 +135,7 @@ PRESETS: dict[str, LocalizerConfig] = {
 }
 
 
-def with_overrides(config: LocalizerConfig, **changes: object) -> LocalizerConfig:
+def with_overrides(config: LocalizerConfig, **changes: Any) -> LocalizerConfig:
     """A copy of ``config`` with some fields changed (settings, ablations)."""
     return replace(config, **changes)
 
@@ -355,8 +356,8 @@ def _localize_fabmap(index: MapIndex, query: QueryFeatures, tests: set[str], con
     tag_order = sorted(probability_of, key=lambda t: -probability_of[t])
     scores = index.inverted.score(query.vector)
     rows_of: dict[str, list[int]] = {}
-    for row, tag in enumerate(index.tags):
-        rows_of.setdefault(tag, []).append(row)
+    for row, row_tag in enumerate(index.tags):
+        rows_of.setdefault(row_tag, []).append(row)
     ranked: list[int] = []
     for place in tag_order:
         if len(ranked) >= config.top_k:
@@ -390,7 +391,11 @@ def _localize_fabmap(index: MapIndex, query: QueryFeatures, tests: set[str], con
         tag = tag_order[0] if tag_order else None
         candidates = ranked
     best = tag_order[0] if tag_order else None
-    fabmap_report = {"probability": probability_of.get(tag, 0.0) if tag else 0.0, "new_place": new_place, "best": best}
+    fabmap_report: dict[str, Any] = {
+        "probability": probability_of.get(tag, 0.0) if tag else 0.0,
+        "new_place": new_place,
+        "best": best,
+    }
     report["fabmap"] = {**fabmap_report, "places": len(index.fabmap_tags)}
     same = [r for r in candidates if index.tags[r] == tag]
     evidence = confidence.Evidence(

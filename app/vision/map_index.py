@@ -21,6 +21,7 @@ import io
 import json
 from collections.abc import Callable, Collection, Iterable, Sequence
 from dataclasses import dataclass, field, replace
+from typing import Any
 
 import numpy as np
 
@@ -465,7 +466,9 @@ class MapIndex:
             "calibration": self.calibration,
             "fabmap_tags": self.fabmap_tags,
         }
-        optional = {} if self.fabmap is None else {"fabmap": np.frombuffer(self.fabmap.to_bytes(), np.uint8)}
+        optional: dict[str, Any] = (
+            {} if self.fabmap is None else {"fabmap": np.frombuffer(self.fabmap.to_bytes(), np.uint8)}
+        )
         buffer = io.BytesIO()
         np.savez(
             buffer,

@@ -67,4 +67,4 @@ def majority_tag(index: MapIndex, rows: list[int], similarity: dict[int, float])
     for r in rows:
         # Ties between equally frequent tags go to the more similar images.
         votes[index.tags[r]] = votes.get(index.tags[r], 0.0) + 1.0 + 1e-3 * similarity.get(r, 0.0)
-    return max(votes, key=votes.get)
+    return max(votes, key=votes.__getitem__)

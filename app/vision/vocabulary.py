@@ -171,15 +171,16 @@ class Quantizer:
         self.size = int(self.centroids.shape[0])
         self._dim = int(self.centroids.shape[1]) if self.centroids.ndim == 2 else 128
         self._m = m
+        self._graph: faiss.IndexHNSWFlat | None = None
+        index: faiss.Index
         if hnsw:
-            index = self._hnsw_graph()
-            index.hnsw.efSearch = ef_search
+            index = self._graph = self._hnsw_graph()
+            self._graph.hnsw.efSearch = ef_search
         else:
             index = faiss.IndexFlatL2(self._dim)
             if self.size:
                 index.add(self.centroids)
         self._index = index
-        self._graph: faiss.IndexHNSWFlat | None = index if hnsw else None
         self._graph_lock = threading.Lock()
 
     def _hnsw_graph(self) -> faiss.IndexHNSWFlat:
@@ -223,7 +224,9 @@ class Quantizer:
             return np.zeros((0,), np.int32)
         if ef_search:
             # Per-call parameters: threads asking at different widths never race on the graph.
-            _, labels = self._approximate().search(x, 1, params=faiss.SearchParametersHNSW(efSearch=ef_search))
+            params = faiss.SearchParametersHNSW()
+            params.efSearch = ef_search
+            _, labels = self._approximate().search(x, 1, params=params)
         else:
             _, labels = self._index.search(x, 1)
         return labels[:, 0].astype(np.int32)
