@@ -70,6 +70,11 @@ class Place:
         """True when both coordinates are known."""
         return self.x is not None and self.y is not None
 
+    @property
+    def position(self) -> tuple[float, float] | None:
+        """``(x, y)`` when both coordinates are known, else ``None``."""
+        return (self.x, self.y) if self.x is not None and self.y is not None else None
+
 
 @dataclass(frozen=True, slots=True)
 class Link:

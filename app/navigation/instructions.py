@@ -51,10 +51,11 @@ def turn_phrase(before: Place, junction: Place, after: Place) -> str | None:
     ``None`` when a place lacks coordinates, two consecutive places coincide, or the
     coordinates are too large to compute the angle. Conventions as in the module docstring.
     """
-    if not (before.has_position and junction.has_position and after.has_position):
+    b, j, a = before.position, junction.position, after.position
+    if b is None or j is None or a is None:
         return None
-    in_x, in_y = junction.x - before.x, junction.y - before.y  # type: ignore[operator]
-    out_x, out_y = after.x - junction.x, after.y - junction.y  # type: ignore[operator]
+    in_x, in_y = j[0] - b[0], j[1] - b[1]
+    out_x, out_y = a[0] - j[0], a[1] - j[1]
     if (in_x == 0 and in_y == 0) or (out_x == 0 and out_y == 0):
         return None
     cross = in_x * out_y - in_y * out_x

@@ -11,7 +11,7 @@ from __future__ import annotations
 import hashlib
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import asdict, dataclass
-from typing import TypeVar
+from typing import Protocol, TypeVar
 
 import cv2
 from sqlalchemy import delete, select
@@ -28,7 +28,18 @@ from app.services.jobs import active_job
 from app.services.serving import IndexRegistry
 from app.vision import decode, features
 
-T = TypeVar("T")
+
+class _Walked(Protocol):
+    """A row of a walk: ``walk_batches`` keeps one tag and one walk per run."""
+
+    @property
+    def tag(self) -> object: ...
+
+    @property
+    def walk(self) -> object: ...
+
+
+T = TypeVar("T", bound=_Walked)
 
 __all__ = [
     "walk_batches",
@@ -88,7 +99,7 @@ def walk_batches(rows: Sequence[T], size: int, position: Callable[[T], int | Non
             follows = (here is None and before is None) or (
                 here is not None and before is not None and here == before + 1
             )
-            if len(batch) >= size or row.tag != last.tag or row.walk != last.walk or not follows:  # type: ignore[attr-defined]
+            if len(batch) >= size or row.tag != last.tag or row.walk != last.walk or not follows:
                 yield batch
                 batch = []
         batch.append(row)

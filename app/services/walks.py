@@ -827,11 +827,11 @@ def _walked(
     walked = odometry.propose(track, visits, config, options.steps, options.step_length_m)
     anchors = np.array([[p.x, p.y] for p in walked.places], np.float64).reshape(-1, 2)
     known = {
-        i: (place.x, place.y)
+        i: xy
         for i, s in enumerate(segments)
-        if s["tag"] in place_graph and (place := place_graph.place(s["tag"])).has_position
+        if s["tag"] in place_graph and (xy := place_graph.place(s["tag"]).position) is not None
     }
-    frame = odometry.fit_layout(anchors, known)  # type: ignore[arg-type]
+    frame = odometry.fit_layout(anchors, known)
     laid = frame.apply(anchors)
     positions, headings = odometry.locate(track, [k.timestamp_s for k in kept])
     keyframe_xy = frame.apply(positions * walked.metres_per_moving_s)
@@ -1102,6 +1102,7 @@ def confirm_walk(
     if new_places or edges or layout:
         graph_report = _change_graph(session, building_id, new_places, edges, layout)
 
+    # Not skipped: exactly one of tag and new_place is set (Decision), which mypy cannot see.
     tag_for = {d.index: (d.tag or d.new_place.tag) for d in decisions if not d.skip}  # type: ignore[union-attr]
     keyframes = list(
         session.scalars(select(WalkKeyframe).where(WalkKeyframe.walk_id == walk_id).order_by(WalkKeyframe.position))

@@ -366,15 +366,15 @@ class Odometer:
             if pair.kind == "lost" and self._anchor is None:
                 self._anchor = (len(self._times) - 1, self._last)
             elif self._anchor is not None:
-                self._close(current, timestamp_s)
+                self._close(self._anchor, current, timestamp_s)
         self._last = current
         self._times.append(float(timestamp_s))
         return True
 
-    def _close(self, current: feats.Features, timestamp_s: float) -> None:
+    def _close(self, anchor: tuple[int, feats.Features], current: feats.Features, timestamp_s: float) -> None:
         """After a loss, match the frame to the last one before it: once they overlap again
         (the walker looked back ahead), the lost pairs get the rotation that closes the gap."""
-        index, before = self._anchor  # type: ignore[misc]
+        index, before = anchor
         if len(self._times) - index > self.config.close_within:
             self._anchor = None
             return
