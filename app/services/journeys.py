@@ -115,9 +115,11 @@ def _graph(session: Session, graphs: localization.GraphCache, building_id: int) 
 
 
 def _resolve(graph: BuildingGraph, field: str, query: str) -> str:
+    """The one place ``query`` names; a 422 that names ``field`` otherwise (a destination's
+    is ``unknown_destination``, a start's or a confirmed place's ``unknown_place``)."""
     try:
-        return resolve_place(graph, query)
-    except UnknownDestination as exc:
+        return resolve_place(graph, query, role=field)
+    except UnknownDestination as exc:  # the resolver names every role but the destination
         raise UnknownDestination(f"{field}: {exc.detail}", extra=exc.extra) from exc
 
 
@@ -198,6 +200,7 @@ def _summary(
     top = belief_filter.ranked(space, belief, 1)[0]
     if top.tag == UNMAPPED:
         return "not_found", None, 0.0, photo_advice or OFF_MAP
+    # The single photo's thresholds: one calibrated confidence, one meaning of each status.
     thresholds = localization.localizer_config(settings).status
     if top.probability >= thresholds.localized_confidence:
         return "localized", top.tag, top.probability, None
