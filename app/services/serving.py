@@ -190,7 +190,7 @@ class IndexRegistry:
         """The serving index (loaded or refreshed from the database when due), or
         ``NotTrained`` / ``IndexUnavailable`` / ``NotFound`` (deleted); ``StorageUnavailable``
         when it had to be loaded and the database failed."""
-        refreshed = self._refresh(building_id, self._session_factory) if self._session_factory is not None else None
+        refreshed = self._refresh(building_id) if self._session_factory is not None else None
         with self._lock:
             serving = self._serving.get(building_id)
             if serving is not None:
@@ -207,7 +207,7 @@ class IndexRegistry:
             raise IndexUnavailable(f"building {building_id}: {reason}")
         raise NotTrained(f"building {building_id} has no trained index yet; POST /v1/buildings/{building_id}/train")
 
-    def _refresh(self, building_id: int, session_factory: sessionmaker[Session]) -> ServingIndex | None:
+    def _refresh(self, building_id: int) -> ServingIndex | None:
         """Load the building's stored serving index if it is not loaded, or newer; answer
         the index that serves after it (None when none does)."""
         now = self._clock()
@@ -220,7 +220,8 @@ class IndexRegistry:
                 return current
             self._checked[building_id] = now
             guard = self._loading.setdefault(building_id, threading.Lock())
-        with guard, session_factory() as session:
+        assert self._session_factory is not None  # get() refreshes only with a session factory
+        with guard, self._session_factory() as session:
             try:
                 row = session.execute(
                     select(Building.id, Building.serving_index_id, MapIndexRecord.version)
