@@ -24,7 +24,7 @@ import math
 from collections import deque
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, TypeGuard
 
 from app.errors import InvalidGraph, NotFound
 
@@ -70,6 +70,11 @@ class Place:
         """True when both coordinates are known."""
         return self.x is not None and self.y is not None
 
+    @property
+    def position(self) -> tuple[float, float] | None:
+        """``(x, y)`` when both coordinates are known, else ``None``."""
+        return (self.x, self.y) if self.x is not None and self.y is not None else None
+
 
 @dataclass(frozen=True, slots=True)
 class Link:
@@ -91,7 +96,7 @@ def _show(value: Any) -> str:
     return text if len(text) <= 60 else text[:57] + "..."
 
 
-def _is_int(value: Any) -> bool:
+def _is_int(value: Any) -> TypeGuard[int]:
     return isinstance(value, int) and not isinstance(value, bool)
 
 

@@ -11,7 +11,7 @@ from __future__ import annotations
 import hashlib
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import asdict, dataclass
-from typing import TypeVar
+from typing import Protocol, TypeVar
 
 import cv2
 from sqlalchemy import delete, select
@@ -19,7 +19,7 @@ from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session, defer
 
 from app.config import Settings
-from app.db import broken_reference
+from app.db import broken_reference, rowcount
 from app.errors import Conflict, InvalidImage, NotFound, PayloadTooLarge, WayfinderError
 from app.models import Image, ImageFeatures, Node
 from app.services.buildings import get_building
@@ -28,7 +28,18 @@ from app.services.jobs import active_job
 from app.services.serving import IndexRegistry
 from app.vision import decode, features
 
-T = TypeVar("T")
+
+class _Walked(Protocol):
+    """A row of a walk: ``walk_batches`` keeps one tag and one walk per run."""
+
+    @property
+    def tag(self) -> object: ...
+
+    @property
+    def walk(self) -> object: ...
+
+
+T = TypeVar("T", bound=_Walked)
 
 __all__ = [
     "walk_batches",
@@ -93,7 +104,7 @@ def walk_batches(rows: Sequence[T], size: int, position: Callable[[T], int | Non
             follows = (here is None and before is None) or (
                 here is not None and before is not None and here == before + 1
             )
-            if len(batch) >= size or row.tag != last.tag or row.walk != last.walk or not follows:  # type: ignore[attr-defined]
+            if len(batch) >= size or row.tag != last.tag or row.walk != last.walk or not follows:
                 yield batch
                 batch = []
         batch.append(row)
@@ -246,7 +257,7 @@ def ingest(
     for i, (item, digest) in enumerate(zip(items, hashes, strict=True)):
         if digest in stored:
             image = stored[digest]
-            tag = tag_of_node.get(image.node_id) or session.get(Node, image.node_id).tag
+            tag = tag_of_node.get(image.node_id) or session.get_one(Node, image.node_id).tag
             results.append(IngestResult(image, tag, _keypoint_count(session, image.id), True))
             continue
         if digest in created:
@@ -329,5 +340,5 @@ def delete_image(session: Session, registry: IndexRegistry, building_id: int, im
         raise Conflict(f"building {building_id} is training (job {training.id}); delete images after it finishes")
     # A statement, so that of two deletes at once the second is told (PostgreSQL answered
     # both 204, with only a warning that the ORM's delete had matched no row).
-    if session.execute(delete(Image).where(Image.id == image.id)).rowcount == 0:
+    if rowcount(session, delete(Image).where(Image.id == image.id)) == 0:
         raise NotFound(f"image {image_id} does not exist in building {building_id}")

@@ -32,6 +32,7 @@ from sqlalchemy import delete, update
 from sqlalchemy.orm import Session
 
 from app.config import Settings
+from app.db import rowcount
 from app.errors import Conflict, InvalidInput, NotFound, UnknownDestination
 from app.models import Journey, utcnow
 from app.navigation import journey as belief_filter
@@ -92,10 +93,9 @@ def _new_id() -> str:
 
 def delete_expired(session: Session) -> int:
     """Delete every journey past its ``expires_at``; returns how many."""
-    result = session.execute(
-        delete(Journey).where(Journey.expires_at < utcnow()).execution_options(synchronize_session=False)
+    return rowcount(
+        session, delete(Journey).where(Journey.expires_at < utcnow()).execution_options(synchronize_session=False)
     )
-    return int(result.rowcount or 0)
 
 
 def _journey(session: Session, building_id: int, journey_id: str) -> Journey:
@@ -407,12 +407,13 @@ def observe_journey(
         "updated_at": utcnow(),
         "version": read_version + 1,
     }
-    written = session.execute(
+    written = rowcount(
+        session,
         update(Journey)
         .where(Journey.id == journey_id, Journey.version == read_version)
         .values(**values)
-        .execution_options(synchronize_session=False)
-    ).rowcount
+        .execution_options(synchronize_session=False),
+    )
     if not written:
         raise Conflict(
             f"journey {journey_id!r} was updated by another observation meanwhile; send this one again",

@@ -149,6 +149,7 @@ class IndexRegistry:
             if self._max_loaded > 0:
                 query = query.limit(self._max_loaded)
             for building_id, index_id in session.execute(query).all():
+                assert index_id is not None  # the query keeps only buildings with an index
                 try:
                     self._load(session, building_id, index_id)
                 except StorageUnavailable:
@@ -219,6 +220,7 @@ class IndexRegistry:
                 return current
             self._checked[building_id] = now
             guard = self._loading.setdefault(building_id, threading.Lock())
+        assert self._session_factory is not None  # get() refreshes only with a session factory
         with guard, self._session_factory() as session:
             try:
                 row = session.execute(

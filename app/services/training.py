@@ -31,7 +31,7 @@ from sqlalchemy import func, select, update
 from sqlalchemy.orm import Session, sessionmaker
 
 from app.config import Settings
-from app.db import read_large_binary, session_scope
+from app.db import read_large_binary, rowcount, session_scope
 from app.errors import Conflict, TooFewImages
 from app.models import Building, Image, ImageFeatures, MapIndexRecord, Node, Vocabulary, utcnow
 from app.navigation.graph import BuildingGraph
@@ -273,12 +273,13 @@ def _claim_switch_over(session: Session, building_id: int, based_on: int) -> Non
     window in which a full training (the CLI beside a server, say) could commit, and the
     update built on the older index would have replaced it. The write also takes SQLite's
     write lock (PostgreSQL's lock on the row) until the commit."""
-    claimed = session.execute(
+    claimed = rowcount(
+        session,
         update(Building)
         .where(Building.id == building_id, Building.serving_index_id == based_on)
         .values(serving_index_id=based_on)
-        .execution_options(synchronize_session=False)
-    ).rowcount
+        .execution_options(synchronize_session=False),
+    )
     if claimed != 1:
         raise Conflict(f"the serving index of building {building_id} changed during the update; train again")
 
@@ -329,7 +330,7 @@ def _store_serving_index_whole(session_factory: sessionmaker[Session], building_
         if blob is None or MapIndex.carries_matching(blob):
             return
         whole = load_serving_index(session, building_id, index_id).map_index.to_bytes()
-        session.get(MapIndexRecord, index_id).blob = whole
+        session.get_one(MapIndexRecord, index_id).blob = whole
         session.flush()
 
 
@@ -596,7 +597,7 @@ def update_building(
         index_id = check_extendable(session, building_id)
         if base is None or base.index_id != index_id or base.building_id != building_id:
             base = load_serving_index(session, building_id, index_id)
-        vocabulary_id = session.get(MapIndexRecord, index_id).vocabulary_id
+        vocabulary_id = session.get_one(MapIndexRecord, index_id).vocabulary_id
         present = set(session.scalars(select(Image.id).where(Image.building_id == building_id)))
         in_index = {int(i) for i in base.map_index.image_ids}
         entries, configs = _load_some_entries(session, building_id, sorted(present - in_index))

@@ -15,6 +15,7 @@ from sqlalchemy import delete, select, update
 from sqlalchemy.orm import Session
 
 from app.config import Settings
+from app.db import rowcount
 from app.errors import Conflict, InvalidInput
 from app.models import Building, Walk, WalkKeyframe
 from app.services import graph as graph_service
@@ -88,6 +89,7 @@ def confirm_walk(
     ``InvalidGraph`` (422: bad index, unknown or taken tag, bad edge or coordinates).
     """
     walk = _claim(session, building_id, walk_id)
+    assert walk.proposal is not None  # _claim refuses a walk without a proposal
     proposed = walk.proposal["segments"]
     _check_indices(proposed, decisions)
     new_places, tags = _check_places(session, building_id, decisions)
@@ -96,6 +98,7 @@ def confirm_walk(
     if new_places or edges or layout:
         graph_report = _change_graph(session, building_id, new_places, edges, layout)
 
+    # Not skipped: exactly one of tag and new_place is set (Decision), which mypy cannot see.
     tag_for = {d.index: (d.tag or d.new_place.tag) for d in decisions if not d.skip}  # type: ignore[union-attr]
     results, by_segment = _store_keyframes(session, settings, building_id, walk, tag_for)
     walk.result = {
@@ -121,13 +124,14 @@ def _claim(session: Session, building_id: int, walk_id: int) -> Walk:
     # writer rather than reading a snapshot that one could change): of two confirms at once,
     # the second finds the walk stored and gets 409, where it used to store the same places
     # again and fail on their unique tags with a 500. An error later rolls the claim back.
-    claimed = session.execute(
+    claimed = rowcount(
+        session,
         update(Walk)
         .where(Walk.id == walk_id, Walk.building_id == building_id, Walk.state == "proposed")
-        .values(state="stored")
+        .values(state="stored"),
     )
     walk = get_walk(session, building_id, walk_id)
-    if claimed.rowcount != 1 or not walk.proposal:
+    if claimed != 1 or not walk.proposal:
         raise Conflict(f"walk {walk_id} is {walk.state}, not awaiting confirmation")
     return walk
 
@@ -197,8 +201,8 @@ def _segment_report(
     decided = {d.index: d for d in decisions}
     report_segments = []
     for segment in proposed:
-        decision = decided.get(segment["index"])
-        action = "skip" if decision is None or decision.skip else "new_place" if decision.new_place else "tag"
+        choice = decided.get(segment["index"])
+        action = "skip" if choice is None or choice.skip else "new_place" if choice.new_place else "tag"
         report_segments.append(
             {
                 "index": segment["index"],
@@ -246,10 +250,7 @@ def _change_graph(
     hold_building(session, building_id, graph_version=Building.graph_version)
     current_nodes, current_edges = graph_service.get_graph(session, building_id)
     xy = {p.tag: (p.x, p.y) for p in layout}
-    nodes = [
-        graph_service.NodeSpec(n.tag, n.name, n.floor, *xy.get(n.tag, (n.x, n.y)))  # type: ignore[arg-type]
-        for n in current_nodes
-    ]
+    nodes = [graph_service.NodeSpec(n.tag, n.name, n.floor, *xy.get(n.tag, (n.x, n.y))) for n in current_nodes]
     nodes += [graph_service.NodeSpec(p.tag, p.name, p.floor, *xy.get(p.tag, (None, None))) for p in new_places]
     specs = [graph_service.EdgeSpec(a, b, e.steps, e.via, e.bidirectional) for e, a, b in current_edges]
     specs += [graph_service.EdgeSpec(p.tag, c.tag, c.steps, c.via) for p in new_places for c in p.connect_to]

@@ -19,14 +19,14 @@ import logging
 import math
 from collections.abc import Iterator
 from dataclasses import dataclass, field, replace
-from typing import Any
+from typing import Any, Literal
 
 import cv2
 import numpy as np
 from sqlalchemy import delete, select, update
 
 from app.config import Settings
-from app.db import session_scope
+from app.db import rowcount, session_scope
 from app.errors import Conflict, InvalidImage, InvalidInput, NotFound, WayfinderError
 from app.models import Walk, WalkUpload
 from app.services import images, walk_proposal
@@ -84,7 +84,7 @@ class Selection:
     last_timestamp_s: float = 0.0
 
 
-def _label_at(t: float, segments: list[Segment] | None, tag: str | None) -> int | None | str:
+def _label_at(t: float, segments: list[Segment] | None, tag: str | None) -> int | None | Literal["skip"]:
     """Which request segment (index) a time falls in; -1 for the walk's ``tag``;
     "skip" for a time outside every segment of a walk without ``tag``."""
     for i, segment in enumerate(segments or []):
@@ -123,7 +123,8 @@ def _select(
     odometer: Follow | None = None,
 ) -> Selection:
     selection = Selection()
-    selector: KeyframeSelector | None = None
+    # Bound at the first frame not skipped: ``current`` starts as a label no frame has.
+    selector: KeyframeSelector
     current: Any = object()
     for index, timestamp, image, filename, original in frames:
         label = _label_at(timestamp, segments, tag) if (segments or tag is not None) else None
@@ -164,11 +165,12 @@ def run_walk_job(context: JobContext, spec: JobSpec, progress: Progress) -> dict
         try:
             with session_scope(context.session_factory) as session:
                 # Conditional: a walk another run stored or proposed meanwhile keeps its state.
-                failed = session.execute(
+                failed = rowcount(
+                    session,
                     update(Walk)
                     .where(Walk.id == walk_id, Walk.state.in_(("queued", "processing")))
-                    .values(state="failed", error=detail)
-                ).rowcount
+                    .values(state="failed", error=detail),
+                )
                 if failed:
                     session.execute(delete(WalkUpload).where(WalkUpload.walk_id == walk_id))
         except Exception:  # the job's own failure is the one to report
@@ -233,17 +235,18 @@ def _store_mapped(
     summary: dict[str, Any],
     progress: Progress,
 ) -> dict[str, Any]:
-    def tag_of(label: int) -> str:
-        return tag if label == -1 else segments[label].tag  # type: ignore[index, return-value]
-
-    items = [images.IngestItem(k.filename, k.data, tag_of(k.label), name, k.frame) for k in selection.kept]
+    # A map walk has a tag or segments, so each kept frame's label is one of these.
+    tag_of: dict[int | None, str] = {i: s.tag for i, s in enumerate(segments or [])}
+    if tag is not None:
+        tag_of[-1] = tag
+    items = [images.IngestItem(k.filename, k.data, tag_of[k.label], name, k.frame) for k in selection.kept]
     progress(0.75, f"extracting features of {len(items)} key frames")
     with session_scope(context.session_factory) as session:
         results = images.ingest(session, context.settings, building_id, items)
         walk = session.get(Walk, walk_id)
         if walk is None:
             raise NotFound(f"walk {walk_id} was deleted while it was processed")
-        per_label: dict[int, dict[str, Any]] = {}
+        per_label: dict[int | None, dict[str, Any]] = {}
         for kept, result in zip(selection.kept, results, strict=True):
             entry = per_label.setdefault(kept.label, {"frames_kept": 0, "stored": 0, "duplicates": 0, "image_ids": []})
             entry["frames_kept"] += 1

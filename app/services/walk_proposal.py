@@ -163,11 +163,11 @@ def _walked(
     walked = odometry.propose(track, visits, config, options.steps, options.step_length_m)
     anchors = np.array([[p.x, p.y] for p in walked.places], np.float64).reshape(-1, 2)
     known = {
-        i: (place.x, place.y)
+        i: xy
         for i, s in enumerate(segments)
-        if s["tag"] in place_graph and (place := place_graph.place(s["tag"])).has_position
+        if s["tag"] in place_graph and (xy := place_graph.place(s["tag"]).position) is not None
     }
-    frame = odometry.fit_layout(anchors, known)  # type: ignore[arg-type]
+    frame = odometry.fit_layout(anchors, known)
     laid = frame.apply(anchors)
     return {
         "path": _path(track, walked, frame, laid, segments, kept),

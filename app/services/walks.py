@@ -35,7 +35,7 @@ from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
 from app.config import Settings
-from app.db import broken_reference
+from app.db import broken_reference, rowcount
 from app.errors import Conflict, InvalidInput, NotFound, PayloadTooLarge, WayfinderError
 from app.models import Job, Walk, WalkKeyframe, WalkUpload
 from app.services import graph as graph_service
@@ -418,5 +418,5 @@ def delete_walk(session: Session, building_id: int, walk_id: int) -> None:
     if walk.state in ("queued", "processing") and job is not None and job.state in ("queued", "running"):
         raise Conflict(f"walk {walk_id} is {walk.state} (job {walk.job_id}); delete it after the job finishes")
     # A statement, so that of two deletes at once the second is told, as for images.
-    if session.execute(delete(Walk).where(Walk.id == walk.id)).rowcount == 0:
+    if rowcount(session, delete(Walk).where(Walk.id == walk.id)) == 0:
         raise NotFound(f"walk {walk_id} does not exist in building {building_id}")
