@@ -116,8 +116,8 @@ class LocalizeAnswer(BaseModel):
                     "confidence": 0.9913,
                     "candidates": [{"tag": "floor3/lift", "name": "Floor 3 lift", "score": 1.0}],
                     "matches": [
-                        {"image_id": 12, "tag": "floor3/lift", "similarity": 0.8765, "inliers": 257},
-                        {"image_id": 13, "tag": "floor3/lift", "similarity": 0.8661, "inliers": 242},
+                        {"image_id": 12, "tag": "floor3/lift", "similarity": 0.8765, "inliers": 257, "view": 0},
+                        {"image_id": 13, "tag": "floor3/lift", "similarity": 0.8661, "inliers": 242, "view": 0},
                     ],
                     "scorer": "tfidf",
                     "tests": {

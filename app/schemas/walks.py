@@ -124,11 +124,11 @@ class ConfirmEdge(BaseModel):
 
     model_config = ConfigDict(extra="ignore", populate_by_name=True)
 
-    from_: str = Field(alias="from", min_length=1, max_length=200)
-    to: str = Field(min_length=1, max_length=200)
+    from_: str = Field(alias="from", min_length=1, max_length=200, description="the tag of one end")
+    to: str = Field(min_length=1, max_length=200, description="the tag of the other end")
     # Checked by the graph service, so the 422 names the edge (as PUT /graph does).
-    steps: int
-    via: Literal["walk", "stairs", "elevator"] = "walk"
+    steps: int = Field(description="steps between the two places")
+    via: Literal["walk", "stairs", "elevator"] = Field("walk", description="how the edge is travelled")
 
 
 class LayoutPoint(BaseModel):
@@ -136,9 +136,9 @@ class LayoutPoint(BaseModel):
 
     model_config = ConfigDict(extra="ignore")
 
-    tag: str = Field(min_length=1, max_length=200)
-    x: float = Field(ge=-MAX_COORDINATE, le=MAX_COORDINATE, allow_inf_nan=False)
-    y: float = Field(ge=-MAX_COORDINATE, le=MAX_COORDINATE, allow_inf_nan=False)
+    tag: str = Field(min_length=1, max_length=200, description="the place's tag")
+    x: float = Field(ge=-MAX_COORDINATE, le=MAX_COORDINATE, allow_inf_nan=False, description="metres to the east")
+    y: float = Field(ge=-MAX_COORDINATE, le=MAX_COORDINATE, allow_inf_nan=False, description="metres to the north")
 
 
 class ConfirmRequest(BaseModel):
