@@ -174,9 +174,10 @@ def configure_eval(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--protocol",
         default="stride",
-        choices=["stride", "heldout-walk", "retrieval"],
+        choices=["stride", "heldout-walk", "retrieval", "journey"],
         help="stride: the manifest's gallery/query split; heldout-walk: each tag's longest walk asks, the rest "
-        "maps; retrieval: the split, each question judged by its matches",
+        "maps; retrieval: the split, each question judged by its matches; journey: frames replayed as "
+        "journeys between places of the graph (in process)",
     )
     parser.add_argument(
         "--tests",
@@ -197,6 +198,25 @@ def configure_eval(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--limit", type=int, default=None, help="ask at most N questions (evenly spaced)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
+    journey = parser.add_argument_group("journey protocol")
+    journey.add_argument("--journeys", type=int, default=60, help="journeys to replay (default: 60)")
+    journey.add_argument("--seed", type=int, default=0, help="the journey generator's seed (default: 0)")
+    journey.add_argument(
+        "--journey-variant",
+        choices=["stride", "heldout"],
+        default="stride",
+        help="stride: query frames against the gallery; heldout: each multi-walk place's held-out walk",
+    )
+    journey.add_argument(
+        "--known",
+        default="start",
+        help="what a journey is told at its start: start, floor, none, a comma-separated list, or all "
+        "(one map, each replayed; default: start)",
+    )
+    journey.add_argument(
+        "--off-route-share", type=float, default=0.25, help="share of journeys that leave their route (default: 0.25)"
+    )
+    journey.add_argument("--frames-per-place", type=int, default=3, help="consecutive frames per place (default: 3)")
     add_remote_options(parser)
 
 
@@ -221,6 +241,12 @@ def run_eval(args: argparse.Namespace) -> int:
                 limit=args.limit,
                 progress=not args.no_progress,
                 scorers=args.scorers,
+                journeys=args.journeys,
+                seed=args.seed,
+                journey_variant=args.journey_variant,
+                known=args.known,
+                off_route_share=args.off_route_share,
+                frames_per_place=args.frames_per_place,
             )
         )
     except (ValueError, FileNotFoundError, RuntimeError) as exc:

@@ -49,6 +49,8 @@ __all__ = [
     "latency_percentiles",
     "distractor_summary",
     "summarize",
+    "detection_delay",
+    "off_route_figures",
     "METRIC_KEYS",
 ]
 
@@ -415,4 +417,46 @@ def summarize(answers: Sequence[Answer], *, bins: int = 10, confident: float = 0
         "latency_ms": latency,
         "counts": {"questions": len(in_map), "distractors": len(answers) - len(in_map)},
         "distractors": distractor_summary(answers),
+    }
+
+
+def detection_delay(left: Sequence[bool], flagged: Sequence[bool]) -> int | None:
+    """How many observations it took to notice leaving the route: counted from the first
+    observation off the route (``left``), that one included (1: noticed at once), to the
+    first one ``flagged`` off route from then on. ``None`` when it never left or was never
+    flagged after leaving."""
+    if len(left) != len(flagged):
+        raise ValueError("left and flagged need one flag per observation")
+    start = next((i for i, off in enumerate(left) if off), None)
+    if start is None:
+        return None
+    return next((i - start + 1 for i in range(start, len(flagged)) if flagged[i]), None)
+
+
+def off_route_figures(journeys: Sequence[tuple[Sequence[bool], Sequence[bool]]], within: int = 2) -> dict[str, Any]:
+    """Over journeys given as (``left``, ``flagged``) flags per observation (see
+    ``detection_delay``): ``{off_route_journeys, noticed_within, share_noticed_within,
+    share_never_noticed, delays, on_route_observations, false_alarms, false_alarm_share}``.
+    ``delays`` maps a delay (``"never"`` for ``None``) to its journeys; a false alarm is an
+    observation flagged off route while still on it. Shares are ``None`` without journeys
+    that left (or observations on route)."""
+    delays: list[int | None] = []
+    on_route = alarms = 0
+    for left, flagged in journeys:
+        if any(left):
+            delays.append(detection_delay(left, flagged))
+        for off, flag in zip(left, flagged, strict=True):
+            if not off:
+                on_route += 1
+                alarms += bool(flag)
+    counted = Counter("never" if d is None else d for d in delays)
+    return {
+        "off_route_journeys": len(delays),
+        "noticed_within": within,
+        "share_noticed_within": _mean([d is not None and d <= within for d in delays]),
+        "share_never_noticed": _mean([d is None for d in delays]),
+        "delays": {str(k): counted[k] for k in sorted(counted, key=lambda k: (k == "never", str(k).zfill(6)))},
+        "on_route_observations": on_route,
+        "false_alarms": alarms,
+        "false_alarm_share": alarms / on_route if on_route else None,
     }

@@ -64,10 +64,16 @@ LABELS = {
     "share_not_found": "not found %",
     "share_uncertain": "uncertain %",
     "share_localized_distractor": "localized %",
+    "answers": "answers",
+    "share_at_90": "confidence >= 0.9 %",
+    "precision_at_90": "precision at >= 0.9 %",
+    "share_noticed_within": "off route noticed within 2 %",
+    "false_alarm_share": "false alarms %",
 }
 
 BASELINE = "baseline (ranking + majority vote)"
 _PLAIN = {"pr_auc", "ece"}
+_PERCENT = {"precision_at_90"}
 MISSING = "\u2013"
 
 
@@ -87,7 +93,13 @@ def format_value(key: str, value: Any) -> str:
             return f"{value:.0f}"
         if key in _PLAIN:
             return f"{value:.3f}"
-        if key in METRIC_KEYS or key.startswith("share") or key in ("localized", "uncertain", "not_found"):
+        if (
+            key in METRIC_KEYS
+            or key in _PERCENT
+            or key.startswith("share")
+            or key.endswith("_share")
+            or key in ("localized", "uncertain", "not_found")
+        ):
             return f"{100 * value:.1f}"
         return f"{value:.3g}"
     if isinstance(value, (list, tuple, set, frozenset)):

@@ -46,6 +46,7 @@ from typing import Any
 from app.client import connect, error_detail
 from app.config import Settings
 from app.db import create_engine_from_url, create_session_factory, migrate_to_head, session_scope
+from app.evaluation.journeys import JOURNEY
 from app.evaluation.manifest import ManifestRow, read_manifest
 from app.evaluation.metrics import METRIC_KEYS, Answer, summarize
 from app.evaluation.protocols import PROTOCOLS, Question, Split
@@ -106,6 +107,12 @@ class EvalOptions:
     settings: Any = None
     client: Any = None
     scorers: str = "tfidf"
+    journeys: int = 60
+    seed: int = 0
+    journey_variant: str = "stride"
+    known: str = "start"
+    off_route_share: float = 0.25
+    frames_per_place: int = 3
 
 
 @dataclass
@@ -568,8 +575,13 @@ def _extra_summaries(
 def run_eval(options: EvalOptions, out: Callable[[str], None] = print) -> EvalResult:
     """Build the map, ask every question (every subset), write the report; see the module
     docstring. Raises ``ValueError`` for a bad protocol, sequence or manifest."""
+    if options.protocol == JOURNEY:
+        from app.evaluation.replay import run_journey_eval  # it builds on this module
+
+        return run_journey_eval(options, out)
     if options.protocol not in PROTOCOLS:
-        raise ValueError(f"unknown protocol {options.protocol!r}; choose from {', '.join(PROTOCOLS)}")
+        choices = ", ".join([*PROTOCOLS, JOURNEY])
+        raise ValueError(f"unknown protocol {options.protocol!r}; choose from {choices}")
     started = time.perf_counter()
     commit = _git_commit()  # at the start: the code the run imports
     rows = read_manifest(options.manifest)

@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import secrets
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from datetime import timedelta
 from typing import Any
@@ -37,7 +38,7 @@ from app.models import Journey, utcnow
 from app.navigation import journey as belief_filter
 from app.navigation.graph import BuildingGraph
 from app.navigation.journey import UNMAPPED, PlaceSpace
-from app.navigation.routing import resolve_destination, shortest_route
+from app.navigation.routing import resolve_place, shortest_route
 from app.services import localization
 from app.services.buildings import get_building
 from app.services.serving import IndexRegistry
@@ -116,7 +117,7 @@ def _graph(session: Session, graphs: localization.GraphCache, building_id: int) 
 
 def _resolve(graph: BuildingGraph, field: str, query: str) -> str:
     try:
-        return resolve_destination(graph, query)
+        return resolve_place(graph, query)
     except UnknownDestination as exc:
         raise UnknownDestination(f"{field}: {exc.detail}", extra=exc.extra) from exc
 
@@ -323,9 +324,12 @@ def observe_journey(
     journey_id: str,
     observation: Observation,
     threads: int | None = None,
+    locate: Callable[..., dict[str, Any]] = localization.localize,
 ) -> dict[str, Any]:
     """Update the journey with ``observation`` and answer where the user now is. ``threads``:
-    how many the photos may compute on (as ``localization.localize``)."""
+    how many the photos may compute on (as ``localization.localize``). ``locate``: the photos'
+    localize use case, ``localization.localize`` or a caller's cache of its answers (the
+    evaluation replays one frame in several journeys)."""
     started = time.perf_counter()
     if observation.empty:
         raise InvalidInput("send at least one of images (or image), steps, heading, floor_change, floor or at")
@@ -364,7 +368,7 @@ def observe_journey(
     photo_evidence: dict[str, Any] | None = None
     timings: dict[str, float] = {}
     if observation.images:
-        photo_answer = localization.localize(
+        photo_answer = locate(
             session, settings, registry, building_id, list(observation.images), threads=threads, graphs=graphs
         )
         timings.update(photo_answer["timings_ms"])

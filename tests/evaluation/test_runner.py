@@ -18,11 +18,17 @@ N_PLACES = 3
 FRAMES = 6
 
 
-def write_dataset(folder: Path) -> tuple[Path, Path]:
-    """3 places, one walk of 6 frames each: odd frames gallery, even frames query."""
-    tags = [f"place-{p}" for p in range(N_PLACES)]
+def write_dataset(folder: Path, document: dict | None = None) -> tuple[Path, Path]:
+    """One walk of 6 frames per place, odd frames gallery, even frames query; the places are
+    ``document``'s nodes (a graph document, written as graph.json), by default 3 in a row,
+    each on its own floor."""
+    if document is None:
+        document = graph_for([f"place-{p}" for p in range(N_PLACES)])
+        for p, node in enumerate(document["nodes"]):
+            node["floor"] = p
     records = []
-    for p, tag in enumerate(tags):
+    for p, node in enumerate(document["nodes"]):
+        tag = node["tag"]
         texture = scenes.place_texture(100 + p)
         for frame, image in enumerate(scenes.sequence(texture, 1000 * (p + 1), FRAMES), start=1):
             path = folder / "images" / f"{tag}-{frame}.jpg"
@@ -32,7 +38,7 @@ def write_dataset(folder: Path) -> tuple[Path, Path]:
                 {
                     "path": f"images/{path.name}",
                     "tag": tag,
-                    "floor": p,
+                    "floor": node["floor"],
                     "walk": f"walk-{p}",
                     "frame": frame,
                     "split": "gallery" if frame % 2 else "query",
@@ -44,9 +50,6 @@ def write_dataset(folder: Path) -> tuple[Path, Path]:
         writer.writeheader()
         writer.writerows(records)
     graph = folder / "graph.json"
-    document = graph_for(tags)
-    for p, node in enumerate(document["nodes"]):
-        node["floor"] = p
     graph.write_text(json.dumps(document))
     return manifest, graph
 

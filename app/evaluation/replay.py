@@ -1,0 +1,306 @@
+"""``wayfinder eval --protocol journey``: replay recorded frames as journeys through the service.
+
+The map is built once, in process, as for the single-photo protocols (``runner.InProcess``,
+gallery from ``journeys.journey_split``); the seeded journeys of ``journeys.make_journeys``
+are then replayed once per ``--known`` value (``start``, ``floor``, ``none``: what
+``create_journey`` is told) through ``app.services.journeys``: ``create_journey``, one
+``observe_journey`` per frame (the photo, the steps and floor change since the previous
+one), ``delete_journey``. The journeys' photos go through the real ``localization.localize``;
+each frame's answer is kept and handed to later observations of the same frame (another
+journey or another ``--known`` value), which is the answer localize gives it anyway, so
+each frame costs one localize. That answer is also the single-photo answer reported beside
+the journey's.
+
+Per ``--known`` value: ``<out>/<known>/report.json`` and ``summary.md`` (``write_report``
+over the journey's answers, plus ``journey`` and ``photo`` figures), and one comparison
+table in ``<out>/summary.md`` and ``<out>/report.json``.
+"""
+
+from __future__ import annotations
+
+import copy
+import json
+import time
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
+
+from app.db import session_scope
+from app.errors import WayfinderError
+from app.evaluation.journeys import (
+    JOURNEY,
+    KNOWN,
+    Replayed,
+    ReplayJourney,
+    frame_pool,
+    journey_split,
+    make_journeys,
+)
+from app.evaluation.manifest import read_manifest
+from app.evaluation.metrics import Answer, off_route_figures, precision_above, summarize
+from app.evaluation.report import markdown_table, write_report
+from app.evaluation.runner import (
+    EvalOptions,
+    EvalResult,
+    InProcess,
+    _bar,
+    _floors,
+    _git_commit,
+    _settings_meta,
+    synthesize_graph,
+    to_answer,
+)
+from app.navigation.graph import BuildingGraph
+from app.schemas.graph import GraphIn
+from app.services import journeys as journey_service
+from app.services import localization
+from app.services.graph import graph_spec, specs_of
+from app.services.serving import IndexRegistry
+
+__all__ = ["run_journey_eval", "known_values", "journey_figures", "TABLE_COLUMNS"]
+
+#: The comparison table's columns.
+TABLE_COLUMNS = [
+    "answers",
+    "place_top1",
+    "share_localized",
+    "precision_when_localized",
+    "wrong_localized_share",
+    "ece",
+    "share_at_90",
+    "precision_at_90",
+    "share_noticed_within",
+    "false_alarm_share",
+]
+
+
+def known_values(raw: str) -> list[str]:
+    """``"start,floor"`` -> ``["start", "floor"]``; ``"all"`` -> every value of ``KNOWN``."""
+    if raw.strip().lower() == "all":
+        return list(KNOWN)
+    values = [part.strip().lower() for part in raw.split(",") if part.strip()]
+    unknown = [v for v in values if v not in KNOWN]
+    if unknown or not values:
+        raise ValueError(f"unknown --known value(s) {', '.join(unknown) or '(none)'}; choose from {', '.join(KNOWN)}")
+    return list(dict.fromkeys(values))
+
+
+def journey_figures(answers: Sequence[Answer]) -> dict[str, Any]:
+    """The per-observation figures of ``answers``: ``summarize``'s metrics plus the share of
+    answers at a confidence of 0.9 or more and their precision."""
+    confident = precision_above(answers, 0.9)
+    return {
+        "answers": len(answers),
+        **summarize(answers)["metrics"],
+        "share_at_90": confident["share"],
+        "precision_at_90": confident["precision"],
+    }
+
+
+class _Localize:
+    """``localization.localize``, each frame's answer kept for the frame's next observations."""
+
+    def __init__(self) -> None:
+        self.answers: dict[str, dict[str, Any]] = {}
+
+    def __call__(self, session, settings, registry, building_id, images, **kwargs) -> dict[str, Any]:
+        key = images[0][0]
+        if key not in self.answers:
+            self.answers[key] = localization.localize(session, settings, registry, building_id, images, **kwargs)
+        return copy.deepcopy(self.answers[key])
+
+
+def _replay(
+    backend: InProcess,
+    journeys: Sequence[ReplayJourney],
+    known: str,
+    floor_of: dict[str, int],
+    locate: _Localize,
+    progress: bool,
+) -> tuple[list[Replayed], list[str]]:
+    """Every journey through the journeys service, told ``known`` at its start: the records
+    of the photo observations, and the observations the service refused (as messages)."""
+    registry = IndexRegistry()
+    registry.swap(backend.building_id, backend.serving)
+    graphs = localization.GraphCache()
+    settings, factory, building = backend.settings, backend.session_factory, backend.building_id
+    records: list[Replayed] = []
+    errors: list[str] = []
+    total = sum(len(j.sightings) for j in journeys)
+    with _bar(total, "obs", f"journeys ({known} known)", progress) as bar:
+        for journey in journeys:
+            with session_scope(factory) as session:
+                journey_id = journey_service.create_journey(
+                    session,
+                    settings,
+                    graphs,
+                    building,
+                    destination=journey.destination,
+                    start=journey.start if known == "start" else None,
+                    floor=journey.start_floor if known == "floor" else None,
+                )["id"]
+            for sighting in journey.sightings:
+                row = sighting.row
+                name = str(row.path) if row is not None else ""
+                observation = journey_service.Observation(
+                    images=((name, row.path.read_bytes()),) if row is not None else (),
+                    steps=sighting.steps or None,
+                    floor_change=sighting.floor_change or None,
+                )
+                bar.update(1)
+                try:
+                    with session_scope(factory) as session:
+                        body = journey_service.observe_journey(
+                            session, settings, registry, graphs, building, journey_id, observation, locate=locate
+                        )
+                except WayfinderError as exc:  # counted and reported; one refusal must not end a long run
+                    errors.append(f"journey {journey.index}, {sighting.tag}: {exc.detail}")
+                    continue
+                if row is None:
+                    continue  # motion only: no photo to judge the answer against
+                records.append(
+                    Replayed(
+                        journey=journey.index,
+                        sighting=sighting,
+                        # The journey's own time is not comparable: a kept photo answer costs nothing.
+                        answer=to_answer(row, body, floor_of, latency_ms={}),
+                        photo=to_answer(row, locate.answers[name], floor_of),
+                        flagged_off_route=bool(body["off_route"]),
+                        arrived=bool(body["arrived"]),
+                    )
+                )
+            with session_scope(factory) as session:
+                journey_service.delete_journey(session, building, journey_id)
+    return records, errors
+
+
+def _off_route(records: Sequence[Replayed]) -> dict[str, Any]:
+    by_journey: dict[int, tuple[list[bool], list[bool]]] = {}
+    for record in records:
+        left, flagged = by_journey.setdefault(record.journey, ([], []))
+        left.append(record.sighting.off_route)
+        flagged.append(record.flagged_off_route)
+    return off_route_figures(list(by_journey.values()), within=2)
+
+
+def _graph(graph_doc: dict[str, Any]) -> BuildingGraph:
+    nodes, edges = specs_of(GraphIn.model_validate(graph_doc))
+    return BuildingGraph.from_spec(*graph_spec(nodes, [(e, e.from_tag, e.to_tag) for e in edges]))
+
+
+def run_journey_eval(options: EvalOptions, out: Callable[[str], None] = print) -> EvalResult:
+    """Build the map, replay the journeys once per ``options.known`` value, write the reports;
+    see the module docstring. ``ValueError`` for a bad variant, ``known`` value, manifest or graph."""
+    if options.url or options.client is not None:
+        raise ValueError("the journey protocol runs in process; drop --url")
+    knowns = known_values(options.known)
+    started = time.perf_counter()
+    commit = _git_commit()
+    rows = read_manifest(options.manifest)
+    gallery, frames = journey_split(rows, options.journey_variant)
+    if not gallery:
+        raise ValueError(f"{options.manifest}: the {options.journey_variant} journeys leave no gallery image")
+    graph_doc = json.loads(Path(options.graph).read_text(encoding="utf-8")) if options.graph else synthesize_graph(rows)
+    journeys = make_journeys(
+        _graph(graph_doc),
+        frame_pool(frames),
+        options.journeys,
+        options.seed,
+        options.frames_per_place,
+        options.off_route_share,
+    )
+    floor_of = _floors(graph_doc, rows)
+    locate = _Localize()
+    backend = InProcess(options.settings, options.progress, options.batch)
+    try:
+        build_started = time.perf_counter()
+        backend.build(graph_doc, gallery, options.vocabulary_size)
+        build_s = time.perf_counter() - build_started
+        replays: dict[str, list[Replayed]] = {}
+        refused: dict[str, list[str]] = {}
+        seconds: dict[str, float] = {}
+        for known in knowns:
+            replay_started = time.perf_counter()
+            replays[known], refused[known] = _replay(backend, journeys, known, floor_of, locate, options.progress)
+            seconds[known] = round(time.perf_counter() - replay_started, 1)
+        index_meta = backend.index_config()
+        settings_meta = _settings_meta(backend)
+    finally:
+        backend.close()
+
+    observations = sum(len(j.sightings) for j in journeys)
+    meta: dict[str, Any] = {
+        "manifest": str(Path(options.manifest).resolve()),
+        "protocol": JOURNEY,
+        "mode": "in-process",
+        "journey_variant": options.journey_variant,
+        "known": ",".join(knowns),
+        "journeys": len(journeys),
+        "seed": options.seed,
+        "frames_per_place": options.frames_per_place,
+        "off_route_share": options.off_route_share,
+        "counts": {
+            "gallery": len(gallery),
+            "frames_available": len(frames),
+            "observations_per_replay": observations,
+            "motion_only_observations": sum(s.row is None for j in journeys for s in j.sightings),
+            "distinct_frames": len(locate.answers),
+            "off_route_journeys": sum(j.left_at is not None for j in journeys),
+        },
+        "settings": settings_meta,
+        "index": index_meta,
+        "seconds": {
+            "build": round(build_s, 1),
+            "replays": seconds,
+            "total": round(time.perf_counter() - started, 1),
+        },
+        "git_commit": commit,
+    }
+    photo_answers = [r.photo for r in next(iter(replays.values())) if r.photo is not None]
+    photo = journey_figures(photo_answers)
+    table_rows: list[dict[str, Any]] = []
+    per_known: dict[str, Any] = {}
+    paths: dict[str, Path] = {}
+    for known, records in replays.items():
+        answers = [r.answer for r in records]
+        figures = {**journey_figures(answers), **_off_route(records), "refused": len(refused[known])}
+        folder = Path(options.out) / known
+        written = write_report(folder, summarize(answers)["metrics"], None, {**meta, "known": known}, answers)
+        report = json.loads(written["json"].read_text(encoding="utf-8"))
+        report["journey"] = figures
+        report["photo"] = photo
+        report["arrived_journeys"] = len({r.journey for r in records if r.arrived})
+        report["refused_observations"] = refused[known]
+        written["json"].write_text(json.dumps(report, indent=2, allow_nan=False) + "\n", encoding="utf-8")
+        paths[f"json_{known}"] = written["json"]
+        per_known[known] = figures
+        table_rows.append({"answers_of": f"journey, {known} known", **figures})
+    table_rows.append({"answers_of": "single photo (same frames)", **photo})
+    columns = [("answers_of", "answers of"), *TABLE_COLUMNS]
+    table = markdown_table(table_rows, columns)
+    Path(options.out).mkdir(parents=True, exist_ok=True)
+    summary = Path(options.out) / "summary.md"
+    summary.write_text(
+        f"# Journey evaluation ({options.journey_variant})\n\n{table}\n"
+        + "Per observation; off-route figures over the journeys that left their route.\n\n"
+        + markdown_table([{"key": k, "value": v} for k, v in meta.items()], [("key", "run"), ("value", "value")]),
+        encoding="utf-8",
+    )
+    top = Path(options.out) / "report.json"
+    top.write_text(
+        json.dumps({"meta": meta, "journey": per_known, "photo": photo}, indent=2, default=str, allow_nan=False) + "\n",
+        encoding="utf-8",
+    )
+    paths.update({"json": top, "summary": summary})
+    out(table)
+    out(f"report: {top}  summary: {summary}")
+    headline = per_known[knowns[0]]
+    return EvalResult(
+        metrics={k: v for k, v in headline.items() if isinstance(v, float)},
+        ablation=None,
+        answers={(known,): [r.answer for r in records] for known, records in replays.items()},
+        meta=meta,
+        paths=paths,
+        table=table,
+        extra={"journey": per_known, "photo": photo, "records": replays},
+    )

@@ -1,0 +1,107 @@
+"""``wayfinder eval --protocol journey`` end to end on a tiny synthetic building, in process."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from app.cli import build_parser
+from app.evaluation.runner import EvalOptions, run_eval
+from tests.evaluation.test_runner import FRAMES, write_dataset
+
+# A corridor a - b - c with a side room e off b, and d one floor up from c by elevator.
+NODES = [
+    {"tag": "a", "name": "Room A", "floor": 0},
+    {"tag": "b", "name": "Hall B", "floor": 0},
+    {"tag": "c", "name": "Hall C", "floor": 0},
+    {"tag": "e", "name": "Room E", "floor": 0},
+    {"tag": "d", "name": "Room D", "floor": 1},
+]
+EDGES = [
+    {"from": "a", "to": "b", "steps": 20},
+    {"from": "b", "to": "c", "steps": 30},
+    {"from": "b", "to": "e", "steps": 12},
+    {"from": "c", "to": "d", "steps": 4, "via": "elevator"},
+]
+
+
+def test_stride_journeys_replay_through_the_service(tmp_path, settings_factory):
+    manifest, graph = write_dataset(tmp_path / "data", {"nodes": NODES, "edges": EDGES})
+    out = tmp_path / "out"
+    result = run_eval(
+        EvalOptions(
+            manifest=manifest,
+            graph=graph,
+            protocol="journey",
+            out=out,
+            vocabulary_size=50,
+            progress=False,
+            settings=settings_factory(),
+            journeys=6,
+            seed=2,
+            known="start,none",
+            off_route_share=1.0,
+            frames_per_place=2,
+        ),
+        out=lambda _: None,
+    )
+    for known in ("start", "none"):
+        report = json.loads((out / known / "report.json").read_text())
+        assert report["meta"]["known"] == known and report["meta"]["protocol"] == "journey"
+        assert (out / known / "summary.md").exists() and (out / known / "reliability.png").exists()
+        journey, photo = report["journey"], report["photo"]
+        assert journey["answers"] == photo["answers"] == report["counts"]["questions"] > 0
+        for key in ("place_top1", "share_localized", "precision_when_localized", "wrong_localized_share", "ece"):
+            assert key in journey and key in photo
+    top = json.loads((out / "report.json").read_text())
+    assert set(top["journey"]) == {"start", "none"}
+    summary = (out / "summary.md").read_text()
+    assert "journey, start known" in summary and "single photo (same frames)" in summary
+
+    start = result.extra["journey"]["start"]
+    # Distinct synthetic places, the start known: every observation answers the right place.
+    assert start["place_top1"] == 1.0 and start["wrong_localized_share"] == 0.0
+    # Every journey that could leave its route did, and the service noticed at the first photo there.
+    assert start["off_route_journeys"] >= 1
+    assert start["share_noticed_within"] == 1.0 and start["delays"] == {"1": start["off_route_journeys"]}
+    assert start["false_alarms"] == 0
+    records = result.extra["records"]["start"]
+    assert any(r.flagged_off_route for r in records) and all(
+        r.flagged_off_route == r.sighting.off_route for r in records if r.answer.status == "localized"
+    )
+    # One localize per distinct frame, whatever the number of replays.
+    assert result.meta["counts"]["distinct_frames"] <= 2 * len(NODES) * FRAMES // 2
+
+
+def test_the_journey_protocol_refuses_http_and_bad_options(tmp_path):
+    manifest, graph = tmp_path / "m.csv", tmp_path / "g.json"
+    with pytest.raises(ValueError, match="in process"):
+        run_eval(EvalOptions(manifest=manifest, graph=graph, protocol="journey", url="http://localhost:1"))
+    with pytest.raises(ValueError, match="--known"):
+        run_eval(EvalOptions(manifest=manifest, graph=graph, protocol="journey", known="maybe"))
+
+
+def test_the_cli_takes_the_journey_options():
+    args = build_parser().parse_args(
+        [
+            "eval",
+            "m.csv",
+            "--protocol",
+            "journey",
+            "--journeys",
+            "12",
+            "--seed",
+            "7",
+            "--journey-variant",
+            "heldout",
+            "--known",
+            "all",
+            "--off-route-share",
+            "0.5",
+            "--frames-per-place",
+            "2",
+        ]
+    )
+    assert (args.protocol, args.journeys, args.seed, args.journey_variant) == ("journey", 12, 7, "heldout")
+    assert (args.known, args.off_route_share, args.frames_per_place) == ("all", 0.5, 2)
