@@ -71,6 +71,7 @@ TABLE_COLUMNS = [
     "precision_at_90",
     "share_noticed_within",
     "false_alarm_share",
+    "wrong_arrivals",
 ]
 
 
@@ -263,7 +264,13 @@ def run_journey_eval(options: EvalOptions, out: Callable[[str], None] = print) -
     paths: dict[str, Path] = {}
     for known, records in replays.items():
         answers = [r.answer for r in records]
-        figures = {**journey_figures(answers), **_off_route(records), "refused": len(refused[known])}
+        figures = {
+            **journey_figures(answers),
+            **_off_route(records),
+            # "You have arrived" said where the user was not: the journey's own dangerous answer.
+            "wrong_arrivals": sum(r.arrived and not r.answer.correct for r in records),
+            "refused": len(refused[known]),
+        }
         folder = Path(options.out) / known
         written = write_report(folder, summarize(answers)["metrics"], None, {**meta, "known": known}, answers)
         report = json.loads(written["json"].read_text(encoding="utf-8"))

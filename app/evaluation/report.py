@@ -69,6 +69,7 @@ LABELS = {
     "precision_at_90": "precision at >= 0.9 %",
     "share_noticed_within": "off route noticed within 2 %",
     "false_alarm_share": "false alarms %",
+    "wrong_arrivals": "wrong arrivals",
 }
 
 BASELINE = "baseline (ranking + majority vote)"
