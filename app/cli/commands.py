@@ -199,8 +199,8 @@ def configure_eval(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--limit", type=int, default=None, help="ask at most N questions (evenly spaced)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
     journey = parser.add_argument_group("journey protocol")
-    journey.add_argument("--journeys", type=int, default=60, help="journeys to replay (default: 60)")
-    journey.add_argument("--seed", type=int, default=0, help="the journey generator's seed (default: 0)")
+    journey.add_argument("--journeys", type=int, default=60, help="journeys to replay")
+    journey.add_argument("--seed", type=int, default=0, help="the journey generator's seed")
     journey.add_argument(
         "--journey-variant",
         choices=["stride", "heldout"],
@@ -211,12 +211,10 @@ def configure_eval(parser: argparse.ArgumentParser) -> None:
         "--known",
         default="start",
         help="what a journey is told at its start: start, floor, none, a comma-separated list, or all "
-        "(one map, each replayed; default: start)",
+        "(one map, each replayed)",
     )
-    journey.add_argument(
-        "--off-route-share", type=float, default=0.25, help="share of journeys that leave their route (default: 0.25)"
-    )
-    journey.add_argument("--frames-per-place", type=int, default=3, help="consecutive frames per place (default: 3)")
+    journey.add_argument("--off-route-share", type=float, default=0.25, help="share of journeys that leave their route")
+    journey.add_argument("--frames-per-place", type=int, default=3, help="consecutive frames per place")
     add_remote_options(parser)
 
 
