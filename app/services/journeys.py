@@ -199,9 +199,11 @@ def _summary(
     top = belief_filter.ranked(space, belief, 1)[0]
     if top.tag == UNMAPPED:
         return "not_found", None, 0.0, photo_advice or OFF_MAP
-    if top.probability >= settings.localized_confidence:
+    # The single photo's thresholds: a journey's first photo answers as localize does.
+    thresholds = localization.localizer_config(settings).status
+    if top.probability >= thresholds.localized_confidence:
         return "localized", top.tag, top.probability, None
-    status = "uncertain" if top.probability >= settings.not_found_confidence else "not_found"
+    status = "uncertain" if top.probability >= thresholds.not_found_confidence else "not_found"
     if _floor_in_doubt(space, belief):
         advice = ASK_FLOOR
     else:
