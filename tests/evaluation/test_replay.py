@@ -66,10 +66,13 @@ def test_stride_journeys_replay_through_the_service(tmp_path, settings_factory):
     assert start["off_route_journeys"] >= 1
     assert start["share_noticed_within"] == 1.0 and start["delays"] == {"1": start["off_route_journeys"]}
     assert start["false_alarms"] == 0
+    # Flagged exactly at the first photo off the route: the service then plans from there.
     records = result.extra["records"]["start"]
-    assert any(r.flagged_off_route for r in records) and all(
-        r.flagged_off_route == r.sighting.off_route for r in records if r.answer.status == "localized"
-    )
+    first_off = {}
+    for i, record in enumerate(records):
+        if record.sighting.off_route:
+            first_off.setdefault(record.journey, i)
+    assert {i for i, r in enumerate(records) if r.flagged_off_route} == set(first_off.values())
     # One localize per distinct frame, whatever the number of replays.
     assert result.meta["counts"]["distinct_frames"] <= 2 * len(NODES) * FRAMES // 2
 
