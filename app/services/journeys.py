@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import secrets
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from datetime import timedelta
 from typing import Any
@@ -327,9 +328,12 @@ def observe_journey(
     journey_id: str,
     observation: Observation,
     threads: int | None = None,
+    locate: Callable[..., dict[str, Any]] = localization.localize,
 ) -> dict[str, Any]:
     """Update the journey with ``observation`` and answer where the user now is. ``threads``:
-    how many the photos may compute on (as ``localization.localize``)."""
+    how many the photos may compute on (as ``localization.localize``). ``locate``: the photos'
+    localize use case, ``localization.localize`` or a caller's cache of its answers (the
+    evaluation replays one frame in several journeys)."""
     started = time.perf_counter()
     if observation.empty:
         raise InvalidInput("send at least one of images (or image), steps, heading, floor_change, floor or at")
@@ -368,7 +372,7 @@ def observe_journey(
     photo_evidence: dict[str, Any] | None = None
     timings: dict[str, float] = {}
     if observation.images:
-        photo_answer = localization.localize(
+        photo_answer = locate(
             session, settings, registry, building_id, list(observation.images), threads=threads, graphs=graphs
         )
         timings.update(photo_answer["timings_ms"])
