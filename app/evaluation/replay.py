@@ -214,22 +214,9 @@ def run_journey_eval(options: EvalOptions, out: Callable[[str], None] = print) -
     )
     floor_of = _floors(graph_doc, rows)
     locate = _Localize()
-    backend = InProcess(options.settings, options.progress, options.batch)
-    try:
-        build_started = time.perf_counter()
-        backend.build(graph_doc, gallery, options.vocabulary_size)
-        build_s = time.perf_counter() - build_started
-        replays: dict[str, list[Replayed]] = {}
-        refused: dict[str, list[str]] = {}
-        seconds: dict[str, float] = {}
-        for known in knowns:
-            replay_started = time.perf_counter()
-            replays[known], refused[known] = _replay(backend, journeys, known, floor_of, locate, options.progress)
-            seconds[known] = round(time.perf_counter() - replay_started, 1)
-        index_meta = backend.index_config()
-        settings_meta = _settings_meta(backend)
-    finally:
-        backend.close()
+    replays, refused, seconds, build_s, index_meta, settings_meta = _build_and_replay(
+        options, graph_doc, gallery, journeys, knowns, floor_of, locate
+    )
 
     observations = sum(len(j.sightings) for j in journeys)
     meta: dict[str, Any] = {
@@ -261,6 +248,59 @@ def run_journey_eval(options: EvalOptions, out: Callable[[str], None] = print) -
     }
     photo_answers = [r.photo for r in next(iter(replays.values())) if r.photo is not None]
     photo = journey_figures(photo_answers)
+    per_known, paths, table = _write_reports(options, meta, replays, refused, photo)
+    out(table)
+    out(f"report: {paths['json']}  summary: {paths['summary']}")
+    headline = per_known[knowns[0]]
+    return EvalResult(
+        metrics={k: v for k, v in headline.items() if isinstance(v, float)},
+        ablation=None,
+        answers={(known,): [r.answer for r in records] for known, records in replays.items()},
+        meta=meta,
+        paths=paths,
+        table=table,
+        extra={"journey": per_known, "photo": photo, "records": replays},
+    )
+
+
+def _build_and_replay(
+    options: EvalOptions,
+    graph_doc: dict[str, Any],
+    gallery: list[Any],
+    journeys: Sequence[ReplayJourney],
+    knowns: list[str],
+    floor_of: dict[str, int],
+    locate: _Localize,
+) -> tuple[dict[str, list[Replayed]], dict[str, list[str]], dict[str, float], float, Any, Any]:
+    """The map built once, then every journey replayed once per ``known`` value: the
+    records, the refused observations and the seconds of each, the build's seconds, and the
+    index's and the settings' metadata."""
+    backend = InProcess(options.settings, options.progress, options.batch)
+    try:
+        build_started = time.perf_counter()
+        backend.build(graph_doc, gallery, options.vocabulary_size)
+        build_s = time.perf_counter() - build_started
+        replays: dict[str, list[Replayed]] = {}
+        refused: dict[str, list[str]] = {}
+        seconds: dict[str, float] = {}
+        for known in knowns:
+            replay_started = time.perf_counter()
+            replays[known], refused[known] = _replay(backend, journeys, known, floor_of, locate, options.progress)
+            seconds[known] = round(time.perf_counter() - replay_started, 1)
+        return replays, refused, seconds, build_s, backend.index_config(), _settings_meta(backend)
+    finally:
+        backend.close()
+
+
+def _write_reports(
+    options: EvalOptions,
+    meta: dict[str, Any],
+    replays: dict[str, list[Replayed]],
+    refused: dict[str, list[str]],
+    photo: dict[str, Any],
+) -> tuple[dict[str, Any], dict[str, Path], str]:
+    """A report per ``known`` value, then the summary table and the top report: the
+    figures per ``known`` value, the paths written and the table."""
     table_rows: list[dict[str, Any]] = []
     per_known: dict[str, Any] = {}
     paths: dict[str, Path] = {}
@@ -301,15 +341,4 @@ def run_journey_eval(options: EvalOptions, out: Callable[[str], None] = print) -
         encoding="utf-8",
     )
     paths.update({"json": top, "summary": summary})
-    out(table)
-    out(f"report: {top}  summary: {summary}")
-    headline = per_known[knowns[0]]
-    return EvalResult(
-        metrics={k: v for k, v in headline.items() if isinstance(v, float)},
-        ablation=None,
-        answers={(known,): [r.answer for r in records] for known, records in replays.items()},
-        meta=meta,
-        paths=paths,
-        table=table,
-        extra={"journey": per_known, "photo": photo, "records": replays},
-    )
+    return per_known, paths, table

@@ -351,7 +351,32 @@ def observe_journey(
         _check_floor(graph, observation.floor)
     at = _resolve(graph, "at", observation.at) if observation.at is not None else None
 
-    belief = belief_filter.from_mapping(space, row.belief)
+    belief, motion = _moved(space, belief_filter.from_mapping(space, row.belief), observation)
+    photo_answer: dict[str, Any] | None = None
+    photo_evidence: dict[str, Any] | None = None
+    timings: dict[str, float] = {}
+    if observation.images:
+        photo_answer = locate(
+            session, settings, registry, building_id, list(observation.images), threads=threads, graphs=graphs
+        )
+        timings.update(photo_answer["timings_ms"])
+        belief, photo_evidence = _seen(space, belief, photo_answer)
+    if at is not None:
+        belief = belief_filter.at_place(space, at)
+
+    row.observations += 1
+    row.photos += 1 if observation.images else 0
+    row.steps += observation.steps or 0
+    body = _answer(settings, space, row, belief, photo_answer, {"motion": motion, "photo": photo_evidence, "at": at})
+    timings["filter"] = (time.perf_counter() - started) * 1000 - timings.get("total", 0.0)
+    timings["total"] = (time.perf_counter() - started) * 1000
+    body["timings_ms"] = {k: round(v, 2) for k, v in timings.items()}
+    _write(session, journey_id, read_version, row, space, belief, body)
+    return body
+
+
+def _moved(space: PlaceSpace, belief: np.ndarray, observation: Observation) -> tuple[np.ndarray, dict[str, Any]]:
+    """The belief after the observation's steps, floor change and floor; what the motion said."""
     if observation.steps:
         belief = belief_filter.predict_steps(space, belief, observation.steps, heading=observation.heading)
     if observation.floor_change:
@@ -367,39 +392,39 @@ def observe_journey(
         "top": None if moved.tag == UNMAPPED else moved.tag,
         "probability": round(moved.probability, 4),
     }
+    return belief, motion
 
-    photo_answer: dict[str, Any] | None = None
-    photo_evidence: dict[str, Any] | None = None
-    timings: dict[str, float] = {}
-    if observation.images:
-        photo_answer = locate(
-            session, settings, registry, building_id, list(observation.images), threads=threads, graphs=graphs
-        )
-        timings.update(photo_answer["timings_ms"])
-        likelihood = photo_likelihood(space, photo_answer)
-        before = float(belief[space.index[photo_answer["tag"]]]) if photo_answer["tag"] in space.index else None
-        if likelihood is not None:
-            belief = belief_filter.observe(belief, likelihood)
-        photo_evidence = {
-            "status": photo_answer["status"],
-            "tag": photo_answer["tag"],
-            "confidence": photo_answer["confidence"],
-            "used": likelihood is not None,
-            "probability_before": None if before is None else round(before, 4),
-            "probability_after": None
-            if photo_answer["tag"] not in space.index
-            else round(float(belief[space.index[photo_answer["tag"]]]), 4),
-        }
-    if at is not None:
-        belief = belief_filter.at_place(space, at)
 
-    row.observations += 1
-    row.photos += 1 if observation.images else 0
-    row.steps += observation.steps or 0
-    body = _answer(settings, space, row, belief, photo_answer, {"motion": motion, "photo": photo_evidence, "at": at})
-    timings["filter"] = (time.perf_counter() - started) * 1000 - timings.get("total", 0.0)
-    timings["total"] = (time.perf_counter() - started) * 1000
-    body["timings_ms"] = {k: round(v, 2) for k, v in timings.items()}
+def _seen(space: PlaceSpace, belief: np.ndarray, photo_answer: dict[str, Any]) -> tuple[np.ndarray, dict[str, Any]]:
+    """The belief after a photo's localize answer; what the photo said and did to its place."""
+    likelihood = photo_likelihood(space, photo_answer)
+    before = float(belief[space.index[photo_answer["tag"]]]) if photo_answer["tag"] in space.index else None
+    if likelihood is not None:
+        belief = belief_filter.observe(belief, likelihood)
+    photo_evidence = {
+        "status": photo_answer["status"],
+        "tag": photo_answer["tag"],
+        "confidence": photo_answer["confidence"],
+        "used": likelihood is not None,
+        "probability_before": None if before is None else round(before, 4),
+        "probability_after": None
+        if photo_answer["tag"] not in space.index
+        else round(float(belief[space.index[photo_answer["tag"]]]), 4),
+    }
+    return belief, photo_evidence
+
+
+def _write(
+    session: Session,
+    journey_id: str,
+    read_version: int,
+    row: Journey,
+    space: PlaceSpace,
+    belief: np.ndarray,
+    body: dict[str, Any],
+) -> None:
+    """The journey's new state in one UPDATE, only if no other observation wrote since it was
+    read (``version``); a 409 otherwise."""
     values = {
         "belief": belief_filter.to_mapping(space, belief),
         "state": row.state,
@@ -423,7 +448,6 @@ def observe_journey(
             f"journey {journey_id!r} was updated by another observation meanwhile; send this one again",
             extra={"journey_id": journey_id},
         )
-    return body
 
 
 def journey_state(session: Session, building_id: int, journey_id: str) -> dict[str, Any]:
