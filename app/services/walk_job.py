@@ -29,9 +29,9 @@ from app.config import Settings
 from app.db import rowcount, session_scope
 from app.errors import Conflict, InvalidImage, InvalidInput, NotFound, WayfinderError
 from app.models import Walk, WalkUpload
-from app.services import images, walk_proposal
+from app.services import images, walk_proposal, walks
 from app.services.jobs import JobContext, JobSpec, Progress
-from app.services.walks import KEYFRAMES, OdometryOptions, Segment, Upload, VideoFile, video_config
+from app.services.walks import OdometryOptions, Segment, Upload, VideoFile, video_config
 from app.vision import decode, odometry, video
 from app.vision.gist import gist
 from app.vision.keyframes import KeyframeSelector
@@ -140,7 +140,7 @@ def _select(
         selection.seen_by_label[label] = selection.seen_by_label.get(label, 0) + 1
         if label != current:
             # A new place starts a new selection, so every segment keeps at least its first frame.
-            selector, current = KeyframeSelector(KEYFRAMES.threshold), label
+            selector, current = KeyframeSelector(walks.KEYFRAMES.threshold), label
         if selector.offer(gist(image)):
             data = original
             if data is None:
@@ -201,7 +201,7 @@ def _run(context: JobContext, walk_id: int, progress: Progress, spec_odometry: d
         upload = uploads[0]
         with VideoFile(Upload(upload.filename, upload.content)) as path:
             info = video.probe_video(path)
-            expected = (math.ceil(info.duration_s * KEYFRAMES.sample_fps) + 1) if info.duration_s else None
+            expected = (math.ceil(info.duration_s * walks.KEYFRAMES.sample_fps) + 1) if info.duration_s else None
             frames = _frames(settings, source, uploads, path)
             selection = _select(settings, frames, segments, tag, expected, progress, follow)
     else:
@@ -212,8 +212,8 @@ def _run(context: JobContext, walk_id: int, progress: Progress, spec_odometry: d
         "walk_id": walk_id,
         "mode": mode,
         "source": source,
-        "threshold": KEYFRAMES.threshold,
-        "sample_fps": KEYFRAMES.sample_fps if source == "video" else settings.walk_frames_fps,
+        "threshold": walks.KEYFRAMES.threshold,
+        "sample_fps": walks.KEYFRAMES.sample_fps if source == "video" else settings.walk_frames_fps,
         "frames_seen": selection.frames_seen,
         "frames_kept": len(selection.kept),
         "duration_s": round(selection.last_timestamp_s, 3),
