@@ -29,6 +29,7 @@ from app.api import ROUTERS
 from app.api.admission import AdmissionGate, RateLimiter
 from app.api.audit import AUDIT_STATE, PendingAudit, RefusedWrites, add_audit_row
 from app.api.docs import install_docs
+from app.api.web import install_web
 from app.config import MULTIPART_MAX_PARTS, Settings
 from app.db import session_scope
 from app.deps import ADMIN_TOKEN_REQUIRED, CLIENT_TOKEN_REQUIRED, bearer_token, client_admitted, token_matches
@@ -314,4 +315,5 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     for router in ROUTERS:
         app.include_router(router)
     install_docs(app)
+    install_web(app)
     return app

@@ -3,10 +3,11 @@
 ``ROUTERS`` is the list ``app.main.create_app`` mounts, in this order.
 """
 
-from app.api import archive, buildings, coverage, health, images, jobs, journeys, localize, walks
+from app.api import archive, buildings, coverage, directory, health, images, jobs, journeys, localize, walks
 
 ROUTERS = [
     health.router,
+    directory.router,
     buildings.router,
     images.router,
     jobs.router,
