@@ -117,8 +117,9 @@ def browser(camera_photo: Path) -> Iterator[Any]:
                 "--disable-background-networking",
                 "--disable-component-update",
                 "--disable-sync",
+                # No --use-fake-ui-for-media-stream: it grants every camera request, so a context
+                # without the camera permission (new_page(camera=False)) would not be denied.
                 "--use-fake-device-for-media-stream",
-                "--use-fake-ui-for-media-stream",
                 f"--use-file-for-fake-video-capture={camera_photo}",
             ],
         )

@@ -1,0 +1,50 @@
+// How the page talks: every sentence is written into the aria-live region (a screen reader
+// reads it), spoken with the Web Speech API (for a user without one), and marked by a
+// vibration whose pattern says the kind of answer without words.
+
+export const PATTERNS = {
+  localized: [200],
+  uncertain: [100, 100, 100, 100, 100],
+  not_found: [500, 200, 500],
+  off_route: [100, 60, 100, 60, 100, 60, 100],
+  arrived: [200, 100, 200, 100, 600],
+  waiting: [60],
+  error: [800],
+};
+
+let answerBox = null;
+let problemBox = null;
+
+export function attach(answer, problem) {
+  answerBox = answer;
+  problemBox = problem;
+}
+
+export function speak(text) {
+  if (!window.speechSynthesis || !window.SpeechSynthesisUtterance) return;
+  // A new answer replaces what is still being read: the latest is what counts.
+  window.speechSynthesis.cancel();
+  const utterance = new SpeechSynthesisUtterance(text);
+  utterance.lang = document.documentElement.lang || 'en';
+  window.speechSynthesis.speak(utterance);
+}
+
+export function vibrate(kind) {
+  if (navigator.vibrate && PATTERNS[kind]) navigator.vibrate(PATTERNS[kind]);
+}
+
+// An answer (or progress): shown in the live region, spoken, and felt.
+export function say(text, kind) {
+  if (problemBox) problemBox.textContent = '';
+  if (answerBox) answerBox.textContent = text;
+  speak(text);
+  if (kind) vibrate(kind);
+}
+
+// A failure, in the service's own words: the alert region, spoken, and the error pattern.
+export function complain(text) {
+  if (answerBox) answerBox.textContent = '';
+  if (problemBox) problemBox.textContent = text;
+  speak(text);
+  vibrate('error');
+}
