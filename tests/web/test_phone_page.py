@@ -42,10 +42,11 @@ def walk(page: Any, steps: int, amplitude: float = 3.0) -> None:
     page.evaluate(WALK, [steps, amplitude])
 
 
-def wait_spoken(page: Any, text: str, timeout_ms: int = 20_000) -> None:
-    """Until the page has spoken a sentence that starts with ``text``."""
+def wait_spoken(page: Any, text: str, anywhere: bool = False, timeout_ms: int = 20_000) -> None:
+    """Until the page has spoken a sentence that starts with ``text`` (or holds it, ``anywhere``)."""
+    test = "s.includes(t)" if anywhere else "s.startsWith(t)"
     try:
-        page.wait_for_function("(t) => window.__spoken.some((s) => s.startsWith(t))", arg=text, timeout=timeout_ms)
+        page.wait_for_function(f"(t) => window.__spoken.some((s) => {test})", arg=text, timeout=timeout_ms)
     except Exception as exc:  # Playwright's TimeoutError: say what was spoken instead
         raise AssertionError(f"never spoke {text!r}; spoke {spoken(page)}; alert: {problem(page)!r}") from exc
 
@@ -173,6 +174,7 @@ def test_where_am_i_then_a_journey_off_the_route_and_to_arrival(served, new_page
 
 def test_every_flow_by_keyboard_alone(served, new_page, shots):
     page = new_page("desktop")
+    page.context.grant_permissions(["accelerometer", "gyroscope"])
     page.goto(f"{served.url}/app/")
     page.locator("#picker").wait_for(state="visible")
     page.locator("#buildings button").first.wait_for()
@@ -221,14 +223,82 @@ def test_every_flow_by_keyboard_alone(served, new_page, shots):
     page.wait_for_function("(n) => window.__spoken.length > n + 1", arg=before)
     assert spoken(page)[-1] == spoken(page)[-2]
 
-    focus_control(page, "End the journey")
+    # Steps alone leave Place 2 uncertain (from Place 1, 11 steps go either way on the line): the
+    # service's candidates become buttons, and confirming one by keyboard arrives.
+    walk(page, 10)
+    wait_spoken(page, "You are at Place 1. Walk about 11 steps to Place 2.")
+    walk(page, 11)
+    wait_spoken(page, "Perhaps Place 2.")
+    focus_control(page, "I am at Place 2")
     page.keyboard.press("Enter")
-    wait_spoken(page, "The journey has ended.")
-    assert page.locator("#home").is_visible()
+    wait_spoken(page, "You have arrived at Place 2.")
+    assert_accessible(page)
+    shots(page, "arrived")
+    focus_control(page, "Done")
+    page.keyboard.press("Enter")
+    page.locator("#home").wait_for(state="visible")
 
     focus_control(page, "Choose another building")
     page.keyboard.press("Enter")
     page.locator("#picker").wait_for(state="visible")
+
+
+def test_without_motion_the_page_says_so_and_photos_still_guide(served, new_page):
+    page = open_building(new_page, served, motion=False)
+    page.get_by_role("button", name="Take me to…").click()
+    page.locator("#matches button", has_text="Place 2").click()
+    page.locator("#motion-note").wait_for(state="visible")
+    assert "Steps are not counted on this device" in page.locator("#motion-note").text_content()
+    wait_spoken(page, "Take another photo", anywhere=True)  # no photo yet: the journey starts unsure
+    walk(page, 10)
+    page.wait_for_timeout(300)
+    assert page.locator("#steps").text_content() == "Steps since the last update: 0"
+
+    with page.expect_response(lambda r: r.url.endswith("/observations")) as observed:
+        page.get_by_role("button", name="Where am I now?").click()
+    assert observed.value.json()["photo"] is not None
+    wait_spoken(page, "You are at Place 0. Walk about 10 steps to Place 1.")
+    journey = observed.value.json()["id"]
+
+    with page.expect_response(lambda r: r.request.method == "DELETE") as deleted:
+        page.get_by_role("button", name="End the journey").click()
+    assert deleted.value.status == 204
+    wait_spoken(page, "The journey has ended.")
+    with served.client() as client:
+        assert client.get(f"/v1/buildings/{served.building_id}/journeys/{journey}").status_code == 404
+
+
+def test_a_photo_every_20_steps_when_asked(served, new_page):
+    page = open_building(new_page, served)
+    page.get_by_role("button", name="Take me to…").click()
+    page.locator("#matches button", has_text="Place 2").click()
+    page.locator("#journey").wait_for(state="visible")
+    page.get_by_label("Take a photo every 20 steps").check()
+    with page.expect_response(lambda r: r.url.endswith("/observations")) as observed:
+        walk(page, 20)
+    assert observed.value.json()["photo"] is not None
+    with served.client() as client:
+        journey = client.get(f"/v1/buildings/{served.building_id}/journeys/{observed.value.json()['id']}").json()
+    assert (journey["photos"], journey["steps"]) == (1, 20)
+
+
+def test_the_page_can_be_installed_and_caches_only_its_own_files(served, new_page):
+    page = open_building(new_page, served)
+    manifest = httpx.get(f"{served.url}/app/manifest.webmanifest")
+    assert manifest.headers["content-type"].startswith("application/manifest+json")
+    for icon in manifest.json()["icons"]:
+        assert httpx.get(f"{served.url}/app/{icon['src']}").status_code == 200
+    page.get_by_role("button", name="Where am I?").click()
+    wait_spoken(page, "You are at Place 0.")
+    cached = page.evaluate(
+        """async () => {
+          await navigator.serviceWorker.ready;
+          const cache = await caches.open((await caches.keys())[0]);
+          return (await cache.keys()).map((r) => new URL(r.url).pathname);
+        }"""
+    )
+    assert {"/app/", "/app/app.js", "/app/phone.css", "/web/common/api.js"} <= set(cached)
+    assert not [path for path in cached if path.startswith("/v1/")]
 
 
 def test_a_denied_camera_offers_the_camera_app_and_the_photo_is_used(served, new_page, shots):
@@ -273,7 +343,7 @@ def guarded(served) -> Iterator[tuple[str, Any]]:
         yield url, app
 
 
-def test_a_wrong_access_code_shows_the_services_refusal_and_the_right_one_works(served, guarded, new_page):
+def test_a_wrong_access_code_shows_the_services_refusal_and_the_right_one_works(served, guarded, new_page, shots):
     url, _ = guarded
     page = new_page("phone")
     page.goto(f"{url}/app/?building={served.building_id}")
@@ -286,6 +356,7 @@ def test_a_wrong_access_code_shows_the_services_refusal_and_the_right_one_works(
     page.wait_for_function("() => window.__spoken.length >= 2")
     assert page.locator("#access").is_visible() and problem(page) == refusal
     assert_accessible(page)
+    shots(page, "access-code")
 
     page.get_by_role("textbox", name="Access code").fill("open-sesame")
     page.get_by_role("button", name="Use this access code").click()
@@ -317,11 +388,11 @@ def test_a_busy_server_is_waited_for_and_the_page_says_so(served, guarded, new_p
     try:
         assert held.wait(10)
         page.get_by_role("button", name="Where am I?").click()
-        page.wait_for_function("() => window.__spoken.some((s) => s.startsWith('The server is busy; trying again in'))")
+        wait_spoken(page, "The server is busy; trying again in")
     finally:
         release.set()
         holder.join(10)
-    assert refused and refused[0] is not None and int(refused[0]) >= 1
+    assert refused and int(refused[0]) >= 1  # the service's own 503, with its Retry-After
+    unit = "second" if refused[0] == "1" else "seconds"
+    assert f"The server is busy; trying again in {refused[0]} {unit}." in spoken(page)
     wait_spoken(page, "You are at Place 0.")
-    busy = next(s for s in spoken(page) if s.startswith("The server is busy"))
-    assert busy in (f"The server is busy; trying again in {refused[0]} second{'s' if refused[0] != '1' else ''}.",)

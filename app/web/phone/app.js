@@ -5,7 +5,7 @@
 import { ApiError, describeError, request } from '../web/common/api.js';
 import { Camera, CameraUnavailable } from './camera.js';
 import { StepCounter } from './steps.js';
-import { attach, complain, say, speak, vibrate } from './voice.js';
+import { attach, complain, say, vibrate } from './voice.js';
 
 const BUILDING_KEY = 'wayfinder.building'; // the last building opened (an id, not a secret)
 const TOKEN_KEY = 'wayfinder.accessCode'; // the client token: this tab only, never in a URL
@@ -150,7 +150,6 @@ function offerFallback(reason) {
   const fallback = $('fallback');
   const here = state.journey ? $('update') : $('where');
   here.insertAdjacentElement('afterend', fallback);
-  $('fallback-reason').textContent = `${reason} You can take the photo with the phone's camera app instead.`;
   fallback.hidden = false;
   complain(`${reason} Use the button "Take a photo with the camera app" instead.`);
 }
@@ -317,11 +316,12 @@ function onJourneyAnswer(answer) {
   if (answer.arrived || answer.state === 'arrived') {
     text = answer.next_instruction || `You have arrived at ${answer.name}.`;
     finishWalking();
-    $('arrived-text').textContent = text;
     show('arrived');
     kind = 'arrived';
   } else if (answer.off_route || answer.rerouted) {
-    const route = instructions.length ? instructions.join(' ') : answer.next_instruction || answer.advice || '';
+    // The new route, without its last sentence: that one says "You have arrived", for the end.
+    const ahead = instructions.length > 1 ? instructions.slice(0, -1) : instructions;
+    const route = ahead.length ? ahead.join(' ') : answer.next_instruction || answer.advice || '';
     text = `You have left the route. ${route}`.trim();
     kind = 'off_route';
   } else if (answer.status === 'localized') {
@@ -330,7 +330,6 @@ function onJourneyAnswer(answer) {
   } else {
     ({ text, kind } = sentenceOf(answer));
   }
-  $('instruction').textContent = text;
   state.lastSentence = text;
   say(text, kind);
 }
@@ -460,7 +459,7 @@ function wire() {
   $('query').addEventListener('input', listMatches);
   $('search-back').addEventListener('click', () => show('home'));
   $('update').addEventListener('click', () => observe({}, true));
-  $('repeat').addEventListener('click', () => speak(state.lastSentence));
+  $('repeat').addEventListener('click', () => say(state.lastSentence));
   $('elevator').addEventListener('click', toggleFloorPicker);
   $('floor-confirm').addEventListener('click', confirmFloor);
   $('end').addEventListener('click', () => endJourney(true));
