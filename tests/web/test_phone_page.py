@@ -68,6 +68,11 @@ def shots(tmp_path: Path) -> Any:
         size = "phone" if page.viewport_size["width"] < 600 else "desktop"
         path = folder / f"phone-{name}-{size}.png"
         page.screenshot(path=str(path), scale="css", full_page=False, animations="disabled")
+        try:  # a palette of 32 colours keeps the committed pictures small (the page has few colours)
+            from PIL import Image
+        except ImportError:
+            return path
+        Image.open(path).convert("RGB").quantize(colors=32).save(path, optimize=True)
         return path
 
     return take
@@ -280,6 +285,27 @@ def test_a_photo_every_20_steps_when_asked(served, new_page):
     with served.client() as client:
         journey = client.get(f"/v1/buildings/{served.building_id}/journeys/{observed.value.json()['id']}").json()
     assert (journey["photos"], journey["steps"]) == (1, 20)
+
+
+def test_the_text_scales_to_twice_its_size_without_sideways_scrolling(served, new_page):
+    page = open_building(new_page, served)
+    before = page.get_by_role("button", name="Take me to…").bounding_box()["height"]
+    page.evaluate("() => { document.documentElement.style.fontSize = '200%'; }")
+    assert page.get_by_role("button", name="Take me to…").bounding_box()["height"] >= 1.8 * before
+    assert page.evaluate("() => document.documentElement.scrollWidth <= window.innerWidth")
+    for name in ("Where am I?", "Take me to…", "Choose another building"):
+        box = page.get_by_role("button", name=name).bounding_box()
+        assert box["height"] >= 48 and box["width"] >= 48
+
+
+def test_a_screen_reader_user_can_turn_the_speech_off(served, new_page):
+    page = open_building(new_page, served)
+    page.get_by_label("Speak the answers aloud").uncheck()
+    page.get_by_role("button", name="Where am I?").click()
+    page.locator("#answer", has_text="You are at Place 0.").wait_for()
+    assert spoken(page) == []
+    page.reload()
+    assert not page.get_by_label("Speak the answers aloud").is_checked()
 
 
 def test_the_page_can_be_installed_and_caches_only_its_own_files(served, new_page):

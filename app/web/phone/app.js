@@ -5,7 +5,7 @@
 import { ApiError, describeError, request } from '../web/common/api.js';
 import { Camera, CameraUnavailable } from './camera.js';
 import { StepCounter } from './steps.js';
-import { attach, complain, say, vibrate } from './voice.js';
+import { attach, complain, say, setSpeaksAloud, speaksAloud, vibrate } from './voice.js';
 
 const BUILDING_KEY = 'wayfinder.building'; // the last building opened (an id, not a secret)
 const TOKEN_KEY = 'wayfinder.accessCode'; // the client token: this tab only, never in a URL
@@ -456,6 +456,8 @@ function wire() {
   $('photo-file').addEventListener('change', onFileChosen);
   $('go').addEventListener('click', openSearch);
   $('change-building').addEventListener('click', showPicker);
+  $('speak-aloud').checked = speaksAloud();
+  $('speak-aloud').addEventListener('change', (event) => setSpeaksAloud(event.target.checked));
   $('query').addEventListener('input', listMatches);
   $('search-back').addEventListener('click', () => show('home'));
   $('update').addEventListener('click', () => observe({}, true));

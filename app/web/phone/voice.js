@@ -12,8 +12,19 @@ export const PATTERNS = {
   error: [800],
 };
 
+const ALOUD_KEY = 'wayfinder.speakAloud';
+
 let answerBox = null;
 let problemBox = null;
+
+// Off for a screen reader's user, who hears the live region already: a preference, kept.
+export function speaksAloud() {
+  return localStorage.getItem(ALOUD_KEY) !== 'off';
+}
+
+export function setSpeaksAloud(on) {
+  localStorage.setItem(ALOUD_KEY, on ? 'on' : 'off');
+}
 
 export function attach(answer, problem) {
   answerBox = answer;
@@ -21,7 +32,7 @@ export function attach(answer, problem) {
 }
 
 export function speak(text) {
-  if (!window.speechSynthesis || !window.SpeechSynthesisUtterance) return;
+  if (!speaksAloud() || !window.speechSynthesis || !window.SpeechSynthesisUtterance) return;
   // A new answer replaces what is still being read: the latest is what counts.
   window.speechSynthesis.cancel();
   const utterance = new SpeechSynthesisUtterance(text);
