@@ -336,12 +336,15 @@ def test_a_denied_camera_offers_the_camera_app_and_the_photo_is_used(served, new
     assert_accessible(page)
     shots(page, "camera-denied")
 
+    # By keyboard: the file input is reached with Tab and opened with Space, as a button would be.
+    focus_control(page, "Take a photo with the camera app")
+    with page.expect_file_chooser() as chooser:
+        page.keyboard.press("Space")
     with page.expect_response(lambda r: r.url.endswith("/localize")) as answer:
-        page.get_by_label("Take a photo with the camera app").set_input_files(
-            files=[{"name": "photo.jpg", "mimeType": "image/jpeg", "buffer": place0_jpeg()}]
-        )
+        chooser.value.set_files(files=[{"name": "photo.jpg", "mimeType": "image/jpeg", "buffer": place0_jpeg()}])
     assert answer.value.status == 200
     wait_spoken(page, "You are at Place 0.")
+    assert page.locator("#problem").is_hidden()
 
 
 def test_an_unknown_building_shows_the_services_message_and_the_list(served, new_page, shots):
@@ -384,8 +387,10 @@ def test_a_wrong_access_code_shows_the_services_refusal_and_the_right_one_works(
     assert_accessible(page)
     shots(page, "access-code")
 
-    page.get_by_role("textbox", name="Access code").fill("open-sesame")
-    page.get_by_role("button", name="Use this access code").click()
+    focus_control(page, "Access code")  # and by keyboard alone
+    page.keyboard.type("open-sesame")
+    focus_control(page, "Use this access code")
+    page.keyboard.press("Enter")
     page.locator("#home").wait_for(state="visible")
     assert page.locator("#access").is_hidden()
     assert page.evaluate("() => Object.values(localStorage).every((v) => !v.includes('open-sesame'))")
