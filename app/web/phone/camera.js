@@ -4,6 +4,8 @@
 
 const JPEG_QUALITY = 0.9;
 const LONG_SIDE = 1280; // the service analyses at 640 px at most: more is upload time, not accuracy
+const WARM_UP_FRAMES = 3; // a camera just opened gives dark frames while its exposure settles
+const IDLE_MS = 30000; // the camera is let go after this long without a photo
 
 export class CameraUnavailable extends Error {}
 
@@ -42,6 +44,15 @@ export class Camera {
     if (!this.video.videoWidth) {
       await new Promise((resolve) => this.video.addEventListener('loadeddata', resolve, { once: true }));
     }
+    await this.frames(WARM_UP_FRAMES);
+  }
+
+  frames(n) {
+    if (!this.video.requestVideoFrameCallback) return new Promise((resolve) => setTimeout(resolve, 100 * n));
+    return new Promise((resolve) => {
+      const next = (left) => (left ? this.video.requestVideoFrameCallback(() => next(left - 1)) : resolve());
+      next(n);
+    });
   }
 
   stop() {
@@ -51,7 +62,9 @@ export class Camera {
 
   // One JPEG of what the camera sees now.
   async capture() {
+    clearTimeout(this.idle);
     await this.open();
+    this.idle = setTimeout(() => this.stop(), IDLE_MS);
     const width = this.video.videoWidth;
     const height = this.video.videoHeight;
     const scale = Math.min(1, LONG_SIDE / Math.max(width, height));
