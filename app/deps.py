@@ -9,7 +9,7 @@ the database."""
 from __future__ import annotations
 
 import hmac
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from typing import Annotated
 
 from fastapi import Depends, Request
@@ -36,6 +36,7 @@ __all__ = [
     "ClientDep",
     "GateDep",
     "LocalizeRateDep",
+    "LocalizeBudgetDep",
     "get_session",
     "token_matches",
 ]
@@ -79,9 +80,20 @@ async def get_gate(request: Request) -> AdmissionGate:
 
 async def check_localize_rate(request: Request) -> None:
     """The optional per-client rate limit (``WAYFINDER_LOCALIZE_RATE_PER_MINUTE``)."""
+    (await get_localize_budget(request))()
+
+
+async def get_localize_budget(request: Request) -> Callable[[], None]:
+    """A call that takes one localize of the client's rate (``check_localize_rate``), for a
+    route that runs a localize only sometimes: a journey's observation with a photo."""
     limiter: RateLimiter | None = request.app.state.rate_limiter
-    if limiter is not None:
-        limiter.check(request.client.host if request.client else "unknown")
+    key = request.client.host if request.client else "unknown"
+
+    def take() -> None:
+        if limiter is not None:
+            limiter.check(key)
+
+    return take
 
 
 ADMIN_TOKEN_REQUIRED = "a valid admin bearer token is required (Authorization: Bearer $WAYFINDER_ADMIN_TOKEN)"
@@ -151,3 +163,4 @@ AdminDep = Annotated[None, Depends(require_admin)]
 ClientDep = Annotated[None, Depends(require_client)]
 GateDep = Annotated[AdmissionGate, Depends(get_gate)]
 LocalizeRateDep = Annotated[None, Depends(check_localize_rate)]
+LocalizeBudgetDep = Annotated[Callable[[], None], Depends(get_localize_budget)]

@@ -10,7 +10,7 @@ from fastapi.responses import JSONResponse
 
 from app.api.params import INVALID_REQUEST, BuildingId
 from app.api.uploads import PhotoPart, PhotosPart, photo_uploads, read_bounded
-from app.deps import ClientDep, GateDep, GraphsDep, RegistryDep, SessionDep, SettingsDep
+from app.deps import ClientDep, GateDep, GraphsDep, LocalizeBudgetDep, RegistryDep, SessionDep, SettingsDep
 from app.schemas.common import ErrorBody
 from app.schemas.journeys import JourneyAnswer, JourneyCreate, JourneyState
 from app.services import journeys, localization
@@ -53,6 +53,7 @@ def observe(
     building_id: BuildingId,
     journey_id: JourneyId,
     _: ClientDep,
+    localize_budget: LocalizeBudgetDep,
     gate: GateDep,
     session: SessionDep,
     settings: SettingsDep,
@@ -70,7 +71,12 @@ def observe(
     floor: Annotated[int | None, Form(ge=-200, le=500, description="the floor you are on")] = None,
     at: Annotated[str | None, Form(min_length=1, max_length=200, description="the tag or place you are at")] = None,
 ) -> JSONResponse:
-    """What happened since the last observation (any of these, at least one); answers where you now are."""
+    """What happened since the last observation (any of these, at least one); answers where you now are.
+
+    An observation with a photo runs a localize: it counts against the client's localize rate
+    (429 with `Retry-After`) and takes a slot of its compute queue (503). One without takes neither."""
+    if images or image is not None:
+        localize_budget()
     uploads = photo_uploads(images, image, settings.max_upload_bytes, _no_photo_or_a_localize_s)
     # Only photos compute: motion alone needs no slot of the localize gate.
     with gate.admit() if uploads else nullcontext(None) as threads:

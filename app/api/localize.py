@@ -51,6 +51,10 @@ def localize(
         Form(max_length=200, description="comma-separated subset of homography,query_expansion,graph,sequence"),
     ] = None,
     scorer: Annotated[str, Form(max_length=20, description="tfidf (default) or fabmap")] = "tfidf",
+    floor: Annotated[int | None, Form(ge=-200, le=500, description="the floor you are on, if you know it")] = None,
+    near: Annotated[
+        str | None, Form(min_length=1, max_length=200, description="a tag or place name you were at a moment ago")
+    ] = None,
 ) -> JSONResponse:
     """Where am I? Send 1 to 5 photos; the answer names the place and how sure it is.
 
@@ -61,7 +65,15 @@ def localize(
     last words misspelt by one letter (4 to 7 letters) or two (8 or more; numbers must be
     right). A destination that matches several places or none gets 422 `unknown_destination`
     listing `candidates`. 409 before the building is trained, 413 for a file over the size
-    limit, 429 or 503 with `Retry-After` when the server is busy: retry after that many seconds."""
+    limit, 429 or 503 with `Retry-After` when the server is busy: retry after that many seconds.
+
+    Hints, when you know them: `floor`, the floor you are on, and `near`, a place you were at
+    a moment ago (matched as `destination`). The answer is then one of the places they allow
+    (that floor's, those a short walk from `near`), and a place elsewhere that looks alike no
+    longer makes it uncertain. When the photo looks like a place the hints rule out, the
+    answer is not `localized` unless an allowed place matched about as well, and `advice`
+    says so. `hints` reports them and what the photo alone said. An unknown floor or place
+    gets 422 naming the field."""
     uploads = photo_uploads(images, image, settings.max_upload_bytes, localization.check_view_count)
     with gate.admit() as threads:
         # Read only once admitted: until then the parts stay in Starlette's spooled
@@ -71,7 +83,18 @@ def localize(
             (u.filename or f"images[{i}]", read_bounded(u, settings.max_upload_bytes)) for i, u in enumerate(uploads)
         ]
         body = localization.localize(
-            session, settings, registry, building_id, files, destination, tests, scorer, threads, graphs=graphs
+            session,
+            settings,
+            registry,
+            building_id,
+            files,
+            destination,
+            tests,
+            scorer,
+            threads,
+            graphs=graphs,
+            floor=floor,
+            near=near,
         )
     # Rendered here, on the request's worker thread: the body is plain JSON types already, and
     # FastAPI's validation and encoding of a dict cost a hop to the thread pool and 0.3 ms of

@@ -12,7 +12,17 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
-__all__ = ["RouteLeg", "RouteOut", "PlaceCandidate", "ImageMatch", "AnswerEvidence", "PhotoReport", "LocalizeAnswer"]
+__all__ = [
+    "RouteLeg",
+    "RouteOut",
+    "PlaceCandidate",
+    "ImageMatch",
+    "AnswerEvidence",
+    "PhotoReport",
+    "PhotoAlone",
+    "LocalizeHints",
+    "LocalizeAnswer",
+]
 
 
 #: A route as ``GET .../route`` answers it, for the documents' examples.
@@ -98,6 +108,23 @@ class PhotoReport(BaseModel):
     problems: list[Literal["dark", "blurred", "little_detail"]] = Field(
         description="what makes the photo hard to place; empty for a good photo"
     )
+
+
+class PhotoAlone(BaseModel):
+    status: Literal["localized", "uncertain", "not_found"] = Field(description="the photo's status without the hints")
+    tag: str | None = Field(description="the photo's place without the hints")
+    confidence: float = Field(ge=0, le=1, description="its confidence without the hints")
+
+
+class LocalizeHints(BaseModel):
+    """The hints a localize request gave, and what they did."""
+
+    floor: int | None = Field(description="the floor given")
+    near: str | None = Field(description="the tag of the place given as near")
+    places: int = Field(description="how many places the hints allow")
+    photo_alone: PhotoAlone = Field(description="the answer the photo alone gave")
+    excluded: bool = Field(description="whether the hints ruled out the photo alone's place")
+    restricted: bool = Field(description="whether the photo was localized again among the allowed places only")
 
 
 class LocalizeAnswer(BaseModel):
@@ -187,4 +214,5 @@ class LocalizeAnswer(BaseModel):
         "text-to-speech on how to take a better one"
     )
     route: RouteOut | None = Field(None, description="present when a destination was given and the user was localized")
+    hints: LocalizeHints | None = Field(None, description="present when floor or near was given")
     timings_ms: dict[str, float] = Field(description="milliseconds per stage of the answer, and total")

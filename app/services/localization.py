@@ -7,6 +7,18 @@ status, and adds spoken directions when a destination was asked for. With
 ``scorer="fabmap"`` the places are ranked by the FAB-MAP posterior instead, and the
 status follows FAB-MAP's own rule (``StatusConfig.fabmap_threshold``). A server keeps
 the buildings' graphs it read in a ``GraphCache`` until their ``graph_version`` moves.
+
+Hints (``floor``, ``near``) say where the user can be: the places of that floor (and those
+of no known floor), and the places within ``HintConfig.near_steps`` walking steps of the
+``near`` place. The photo is first localized as without them. When its answer is localized
+at a place the hints allow, it stands. Otherwise the views are localized again against the
+allowed places' images only (the other places' images are no competitors: a look-alike on
+another floor no longer lowers the confidence), and that answer is given, with one check:
+when the photo alone placed the user somewhere the hints rule out, the allowed answer
+keeps its confidence only if its best image has ``HintConfig.evidence_ratio`` of the
+excluded answer's inliers; else its confidence is at most what the photo alone left to
+the other places (``1 - c``), it is never ``localized``, and ``advice`` says the photo and
+the hint disagree.
 """
 
 from __future__ import annotations
@@ -22,10 +34,11 @@ import numpy as np
 from sqlalchemy.orm import Session
 
 from app.config import Settings
-from app.errors import Conflict, InvalidInput, NotFound, WayfinderError
+from app.errors import Conflict, InvalidInput, NotFound, UnknownPlace, WayfinderError
 from app.models import Building
 from app.navigation.graph import BuildingGraph
 from app.navigation.instructions import spoken_instructions
+from app.navigation.journey import PlaceSpace
 from app.navigation.routing import Route, resolve_place, shortest_route
 from app.services.buildings import get_building
 from app.services.graph import get_graph, graph_spec
@@ -45,6 +58,10 @@ __all__ = [
     "check_view_count",
     "load_graph",
     "GraphCache",
+    "HintConfig",
+    "HINTS",
+    "check_floor",
+    "hint_places",
     "adjacency",
     "localizer_config",
     "PhotoRecipe",
@@ -114,6 +131,9 @@ class GraphCache:
         self.max_buildings = max_buildings
         self._lock = threading.Lock()
         self._graphs: OrderedDict[int, tuple[tuple[Any, int], BuildingGraph]] = OrderedDict()
+        # Each kept graph's PlaceSpace, built on first use: its distance matrices cost a journey's
+        # observation more than its filter's arithmetic.
+        self._spaces: dict[int, tuple[BuildingGraph, PlaceSpace]] = {}
         self.reads = 0
 
     def graph(self, session: Session, building: Building) -> BuildingGraph:
@@ -135,8 +155,72 @@ class GraphCache:
             self._graphs[building.id] = (key, graph)
             self._graphs.move_to_end(building.id)
             while len(self._graphs) > self.max_buildings:
-                self._graphs.popitem(last=False)
+                dropped, _ = self._graphs.popitem(last=False)
+                self._spaces.pop(dropped, None)
         return graph
+
+    def space(self, session: Session, building: Building) -> PlaceSpace:
+        """The ``PlaceSpace`` of ``building``'s current graph (``graph``), kept with it."""
+        graph = self.graph(session, building)
+        with self._lock:
+            kept = self._spaces.get(building.id)
+            if kept is not None and kept[0] is graph:
+                return kept[1]
+        space = PlaceSpace(graph)
+        with self._lock:
+            if building.id in self._graphs:
+                self._spaces[building.id] = (graph, space)
+        return space
+
+
+@dataclass(frozen=True)
+class HintConfig:
+    """How ``localize``'s hints restrict and weigh its answer (module docstring); chosen by
+    reasoning, not yet tuned on recorded questions."""
+
+    #: How far on foot (elevators left out: after a ride, say the floor) "a moment ago" reaches.
+    near_steps: float = 60.0
+    #: The share of an excluded answer's inliers the allowed answer's best image needs to keep
+    #: its own confidence: a look-alike on another floor matches about as well.
+    evidence_ratio: float = 0.5
+
+
+HINTS = HintConfig()
+
+
+def check_floor(graph: BuildingGraph, floor: int) -> None:
+    """A 422 naming ``floor`` when no place of ``graph`` is on it."""
+    floors = sorted({place.floor for place in graph.places if place.floor is not None})
+    if floor not in floors:
+        known = ", ".join(map(str, floors)) if floors else "none (no place has a floor)"
+        raise InvalidInput(f"floor: the building has no floor {floor}; its floors are {known}")
+
+
+def hint_places(
+    space: PlaceSpace, floor: int | None, near: str | None, config: HintConfig = HINTS
+) -> tuple[frozenset[str] | None, str | None]:
+    """(the tags the hints allow, or None without hints; ``near`` resolved to its tag).
+    ``floor``: its places and those of no known floor. ``near``: a tag or place name
+    (``resolve_place``); the places within ``config.near_steps`` of it on foot. A 422 names
+    the field of an unknown floor or place, or both when no place satisfies them together."""
+    if floor is None and near is None:
+        return None, None
+    graph = space.graph
+    allowed = set(space.tags)
+    if floor is not None:
+        check_floor(graph, floor)
+        allowed = {p.tag for p in graph.places if p.floor is None or p.floor == floor}
+    near_tag = resolve_place(graph, near, role="near") if near is not None else None
+    if near_tag is not None:
+        reach = space.distances_from(space.index[near_tag], config.near_steps, walking=True)
+        allowed &= {space.tags[i] for i in reach}
+        if not allowed:
+            raise UnknownPlace(
+                f"near, floor: no place of floor {floor} is within {config.near_steps:g} steps of "
+                f"{graph.place(near_tag).name!r} on foot; after an elevator ride, send the floor alone",
+                extra={"candidates": []},
+            )
+    return frozenset(allowed), near_tag
 
 
 def adjacency(graph: BuildingGraph) -> graph_test.Adjacency:
@@ -266,11 +350,13 @@ def localize(
     threads: int | None = None,
     *,
     graphs: GraphCache,
+    floor: int | None = None,
+    near: str | None = None,
 ) -> dict[str, Any]:
     """The ``POST /localize`` use case. ``images``: (name, bytes), current view first.
     ``threads``: how many this request may compute on (default ``settings.cpu_workers``;
     the route passes its share from the admission gate). ``graphs``: the server's kept
-    graphs."""
+    graphs. ``floor``, ``near``: the hints (module docstring)."""
     started = time.perf_counter()
     check_view_count(len(images))
     if scorer not in SCORERS:
@@ -283,6 +369,13 @@ def localize(
         raise
     graph = graphs.graph(session, building)
     target = resolve_place(graph, destination) if destination else None
+    allowed, near_tag = (
+        hint_places(graphs.space(session, building), floor, near)
+        if floor is not None or near is not None
+        else (None, None)
+    )
+    if allowed is not None and scorer != "tfidf":
+        raise InvalidInput("floor, near: the hints work with scorer=tfidf only")
     serving = registry.get(building_id)
     if scorer == "fabmap" and serving.map_index.fabmap is None:
         raise Conflict(
@@ -294,9 +387,88 @@ def localize(
         views, localized = _described_and_localized(serving, settings, graph, images, chosen, scorer, threads)
     else:
         views, localized = describe(serving, settings, images, scorer, threads), None
-    body = answer(serving, graph, settings, views, chosen, target, scorer, threads=threads, localized=localized)
+    if allowed is None:
+        body = answer(serving, graph, settings, views, chosen, target, scorer, threads=threads, localized=localized)
+    else:
+        body = _hinted_answer(
+            serving,
+            graph,
+            settings,
+            views,
+            chosen,
+            target,
+            threads,
+            localized,
+            allowed,
+            {"floor": floor, "near": near_tag},
+        )
     body["timings_ms"]["total"] = round((time.perf_counter() - started) * 1000, 2)
     return body
+
+
+def _hinted_answer(
+    serving: ServingIndex,
+    graph: BuildingGraph,
+    settings: Settings,
+    views: list[View],
+    chosen: tuple[str, ...],
+    target: str | None,
+    threads: int,
+    localized: list[localizer.ViewResult] | None,
+    allowed: frozenset[str],
+    hints: dict[str, Any],
+    config: HintConfig = HINTS,
+) -> dict[str, Any]:
+    """``answer`` under hints that allow only the places ``allowed`` (module docstring); the
+    body's ``hints`` reports them and what the photo alone said."""
+    alone = answer(serving, graph, settings, views, chosen, None, threads=threads, localized=localized)
+    excluded = alone["tag"] is not None and alone["tag"] not in allowed
+    report = {
+        **hints,
+        "places": len(allowed),
+        "photo_alone": {k: alone[k] for k in ("status", "tag", "confidence")},
+        "excluded": excluded,
+        "restricted": False,
+    }
+    if alone["status"] == "localized" and not excluded:
+        body = alone
+    else:
+        started = time.perf_counter()
+        index = serving.map_index
+        outside = {r for r, tag in enumerate(index.tags) if tag not in allowed}
+        restricted = _localize_views(
+            index, views, _view_tests(chosen), localizer_config(settings), adjacency(graph), "tfidf", threads, outside
+        )
+        body = answer(serving, graph, settings, views, chosen, None, threads=threads, localized=restricted)
+        # The photo alone's stages, then the second localization's time as one stage.
+        body["timings_ms"] = {**alone["timings_ms"], "hints": round((time.perf_counter() - started) * 1000, 2)}
+        report["restricted"] = True
+        if excluded:
+            _doubt_the_hint(body, alone, graph, config)
+    body["hints"] = report
+    unreachable = _add_route(body, graph, body["tag"] if body["status"] == "localized" else None, target)
+    if unreachable is not None:
+        raise InvalidInput(unreachable.detail, extra={**unreachable.extra, "localization": body}) from unreachable
+    return body
+
+
+def _doubt_the_hint(body: dict[str, Any], alone: dict[str, Any], graph: BuildingGraph, config: HintConfig) -> None:
+    """Weigh the hinted answer ``body`` against the photo alone's, which the hints ruled out:
+    unless the allowed place matched about as well, its confidence is at most what the photo
+    alone left to the other places, it is not ``localized``, and the advice says why."""
+    as_good = body["evidence"]["best_inliers"] >= config.evidence_ratio * alone["evidence"]["best_inliers"]
+    if body["status"] == "localized" and as_good:
+        return
+    if not as_good:
+        body["confidence"] = round(min(body["confidence"], 1.0 - alone["confidence"]), 4)
+    if body["status"] == "localized":
+        body["status"] = "uncertain"
+    place = graph.place(alone["tag"])
+    where = f" on floor {place.floor}" if place.floor is not None else ""
+    body["advice"] = (
+        f"This looks like {place.name}{where}, which is not where you said you are. "
+        "Take another photo, or say where you are."
+    )
 
 
 def describe(
@@ -547,16 +719,17 @@ def _localize_views(
     adjacent: graph_test.Adjacency,
     scorer: str,
     workers: int,
+    exclude: set[int] | None = None,
 ) -> list[localizer.ViewResult]:
     """``localizer.localize_view`` for each view, current first; a sequence's views run
     in parallel (their matching and RANSAC release the GIL), as ``describe`` does. The
     threads left over verify each view's candidates (``VerifyConfig.workers``): all of
-    them for a single photo."""
+    them for a single photo. ``exclude``: map rows left out (the places hints rule out)."""
     parallel_views = 1 if workers <= 1 else min(len(views), workers)
     config = _sharing_threads(config, workers, parallel_views)
 
     def one(view: View) -> localizer.ViewResult:
-        return localizer.localize_view(index, view.query, tests, config, adjacent, scorer=scorer)
+        return localizer.localize_view(index, view.query, tests, config, adjacent, exclude, scorer=scorer)
 
     if parallel_views == 1:
         return [one(view) for view in views]

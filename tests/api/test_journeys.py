@@ -174,7 +174,13 @@ def test_an_ended_or_unknown_journey_is_gone(journey_building):
     [
         ({"steps": "-1"}, "steps"),
         ({"steps": "many"}, "steps"),
+        ({"steps": "1000000"}, "steps"),
         ({"floor_change": "1000"}, "floor_change"),
+        ({"floor_change": "-1000"}, "floor_change"),
+        ({"floor_change": "1.5"}, "floor_change"),
+        ({"heading": "NaN"}, "heading"),
+        ({"heading": "-inf"}, "heading"),
+        ({"floor": "nan"}, "floor"),
         ({"floor_change": "3"}, "floor_change"),  # the building spans one floor
         ({"heading": "nan"}, "heading"),
         ({"heading": "inf"}, "heading"),
@@ -241,3 +247,27 @@ def test_journeys_take_the_client_token_not_the_admin_one(settings_factory, make
         observed = client.post(f"{path}/{journey_id}/observations", data={"steps": "0"}, headers=phone)
         assert observed.status_code == 200, observed.text
         assert client.delete(f"{path}/{journey_id}", headers=phone).status_code == 204
+
+
+def test_an_observation_with_a_photo_costs_a_localize_of_the_rate_and_one_without_costs_nothing(
+    settings_factory, make_client, admin_headers
+):
+    # Two localizes a client may burst, and no refill worth speaking of during the test.
+    with make_client(settings_factory(localize_rate_per_minute=0.01, localize_rate_burst=2)) as client:
+        building_id, info = build_trained(client, admin_headers)
+        assert client.put(f"/v1/buildings/{building_id}/graph", json=_graph(), headers=admin_headers).status_code == 200
+        journey = _start(client, building_id, start="place-0")
+        for _ in range(5):  # motion alone never touches the photo budget
+            assert _observe(client, building_id, journey["id"], steps="1").status_code == 200
+        query, _ = scenes.view(info.textures["place-1"], seed=41)
+        assert _observe(client, building_id, journey["id"], files={"image": _jpeg(query)}).status_code == 200
+        localized = client.post(f"/v1/buildings/{building_id}/localize", files={"image": _jpeg(query)})
+        assert localized.status_code == 200, localized.text
+        # The budget is spent, by an observation and a localize alike.
+        refused = _observe(client, building_id, journey["id"], files={"image": _jpeg(query)}, steps="3")
+        assert refused.status_code == 429 and refused.json()["error"] == "rate_limited"
+        assert int(refused.headers["Retry-After"]) >= 1
+        assert client.post(f"/v1/buildings/{building_id}/localize", files={"image": _jpeg(query)}).status_code == 429
+        # The refused observation was not applied; one without a photo still is.
+        assert client.get(f"/v1/buildings/{building_id}/journeys/{journey['id']}").json()["observations"] == 6
+        assert _observe(client, building_id, journey["id"], steps="3").status_code == 200
