@@ -26,6 +26,7 @@ BENCHMARKS = [
     "fuzz",
     "graph_lock",
     "odometry",
+    "journey",
 ]
 
 

@@ -71,6 +71,9 @@ NEGLIGIBLE = 1e-15
 #: Places whose distances are found at once: a (block, n_places) float64 matrix, 40 MB
 #: on the largest graph (5,000 places).
 SOURCE_BLOCK = 1000
+#: Graphs of at most this many places keep all their distances once found (8 MB at 1,000):
+#: an observation's steps otherwise ran Dijkstra from every place the belief holds.
+KEEP_ALL_DISTANCES = 1000
 
 
 @dataclass(frozen=True, slots=True)
@@ -108,7 +111,7 @@ class Candidate:
 class PlaceSpace:
     """The states of a belief over ``graph``: its places in tag order, then the unmapped state."""
 
-    __slots__ = ("graph", "tags", "index", "floors", "positions", "_all", "_walking")
+    __slots__ = ("graph", "tags", "index", "floors", "positions", "_all", "_walking", "_kept")
 
     def __init__(self, graph: BuildingGraph) -> None:
         self.graph = graph
@@ -136,6 +139,8 @@ class PlaceSpace:
 
         self._all = matrix(links)
         self._walking = matrix([item for item in links if item[2].via != "elevator"])
+        #: {walking: (n_places, n_places) float64}, every shortest way, on small graphs.
+        self._kept: dict[bool, np.ndarray] = {}
 
     @property
     def size(self) -> int:
@@ -158,6 +163,12 @@ class PlaceSpace:
         foot only, without the elevators (a ride is no steps counted)."""
         if not len(sources):
             return np.zeros((0, len(self.tags)), dtype=np.float64)
+        if len(self.tags) <= KEEP_ALL_DISTANCES:
+            if walking not in self._kept:
+                # Threads may both fill it: each writes the same matrix.
+                self._kept[walking] = csgraph.dijkstra(self._walking if walking else self._all, directed=True)
+            found = self._kept[walking][sources]
+            return np.where(found <= limit, found, np.inf)
         found = csgraph.dijkstra(self._walking if walking else self._all, directed=True, indices=sources, limit=limit)
         return np.atleast_2d(found)
 

@@ -108,11 +108,13 @@ def _journey(session: Session, building_id: int, journey_id: str) -> Journey:
     return found
 
 
-def _graph(session: Session, graphs: localization.GraphCache, building_id: int) -> BuildingGraph:
-    graph = graphs.graph(session, get_building(session, building_id))
-    if not len(graph):
+def _space(session: Session, graphs: localization.GraphCache, building_id: int) -> PlaceSpace:
+    """The states of the building's current graph, kept by ``graphs`` until the graph changes:
+    building them each observation cost it more than the filter's arithmetic."""
+    space = graphs.space(session, get_building(session, building_id))
+    if not len(space.graph):
         raise Conflict(f"building {building_id} has no places yet; put its graph first")
-    return graph
+    return space
 
 
 def _resolve(graph: BuildingGraph, field: str, query: str) -> str:
@@ -286,8 +288,8 @@ def create_journey(
 ) -> dict[str, Any]:
     """Start a journey; ``destination`` and ``start`` are tags or place names."""
     delete_expired(session)
-    graph = _graph(session, graphs, building_id)
-    space = PlaceSpace(graph)
+    space = _space(session, graphs, building_id)
+    graph = space.graph
     target = _resolve(graph, "destination", destination) if destination is not None else None
     if start is not None:
         belief = belief_filter.at_place(space, _resolve(graph, "start", start))
@@ -342,8 +344,8 @@ def observe_journey(
     # are written by one conditional UPDATE at the end.
     session.expunge(row)
     read_version = row.version
-    graph = _graph(session, graphs, building_id)
-    space = PlaceSpace(graph)
+    space = _space(session, graphs, building_id)
+    graph = space.graph
     # Checked before any photo is computed: a bad value costs no CPU.
     if observation.floor_change is not None:
         _check_floor_change(graph, observation.floor_change)
