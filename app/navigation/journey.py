@@ -26,6 +26,18 @@ corridor the map does not hold). Each observation moves or reweighs it:
   the likelier (``exp(-d_ij / floor_change_scale)``); where no such place is within
   ``floor_change_reach`` steps, to the unmapped state (no elevator or stairs was near).
   Places of unknown floor keep their mass: nothing says where it went.
+* ``predict_floor_change`` (the user went ``delta`` floors and the pedometer counted ``s``
+  steps on the way, ``s`` 0 when none were sent): what a journey's observation with a
+  ``floor_change`` uses, instead of ``predict_steps`` then ``change_floor``. From a place ``i``
+  of floor ``f`` the user is at a place ``j`` of floor ``f + delta`` with probability
+  proportional to ``exp(-(c_ij - s)^2 / (2 w^2))``, ``w`` as for the steps and ``c_ij`` the
+  shortest way in counted steps: stairs count, an elevator ride counts none. The weights are
+  taken relative to the best of ``i``'s targets, so the mass goes to the places that best
+  fit the count however far they are; where no place of ``f + delta`` is within
+  ``floor_change_reach`` counted steps, to the unmapped state. With steps, ``leave_map`` and
+  ``rejoin_map`` apply as for the steps. A ride with no steps so lands at the elevator's
+  place on the new floor, and a climb of the stairs counted in steps is not moved one floor
+  by its steps and another by its floor change.
 * ``observe_floor`` (the user says which floor): places of another known floor get
   likelihood 0, places of unknown floor ``unknown_floor_likelihood``, the unmapped state 1.
 * ``observe`` (a photo, or any evidence as a likelihood vector over the states).
@@ -56,6 +68,7 @@ __all__ = [
     "at_place",
     "predict_steps",
     "change_floor",
+    "predict_floor_change",
     "observe_floor",
     "observe",
     "ranked",
@@ -71,6 +84,9 @@ NEGLIGIBLE = 1e-15
 #: Places whose distances are found at once: a (block, n_places) float64 matrix, 40 MB
 #: on the largest graph (5,000 places).
 SOURCE_BLOCK = 1000
+#: The weight of an elevator link in counted steps: a ride counts none, and a zero would
+#: be no link at all to scipy's sparse graphs.
+RIDE_STEPS = 1e-9
 #: Graphs of at most this many places keep all their distances once found (8 MB at 1,000):
 #: an observation's steps otherwise ran Dijkstra from every place the belief holds.
 KEEP_ALL_DISTANCES = 1000
@@ -111,7 +127,7 @@ class Candidate:
 class PlaceSpace:
     """The states of a belief over ``graph``: its places in tag order, then the unmapped state."""
 
-    __slots__ = ("graph", "tags", "index", "floors", "positions", "_all", "_walking", "_kept")
+    __slots__ = ("graph", "tags", "index", "floors", "positions", "_all", "_walking", "_counted", "_kept")
 
     def __init__(self, graph: BuildingGraph) -> None:
         self.graph = graph
@@ -131,16 +147,17 @@ class PlaceSpace:
             (self.index[link.source], self.index[link.target], link) for tag in self.tags for link in graph.links(tag)
         ]
 
-        def matrix(keep: list[tuple[int, int, Link]]) -> sp.csr_matrix:
+        def matrix(keep: list[tuple[int, int, Link]], rides_free: bool = False) -> sp.csr_matrix:
             rows = [i for i, _, _ in keep]
             cols = [j for _, j, _ in keep]
-            data = [float(link.steps) for _, _, link in keep]
+            data = [RIDE_STEPS if rides_free and link.via == "elevator" else float(link.steps) for _, _, link in keep]
             return sp.csr_matrix((data, (rows, cols)), shape=(n, n), dtype=np.float64)
 
         self._all = matrix(links)
         self._walking = matrix([item for item in links if item[2].via != "elevator"])
-        #: {walking: (n_places, n_places) float64}, every shortest way, on small graphs.
-        self._kept: dict[bool, np.ndarray] = {}
+        self._counted = matrix(links, rides_free=True)
+        #: {"all" | "walking" | "counted": (n_places, n_places) float64}, every shortest way, on small graphs.
+        self._kept: dict[str, np.ndarray] = {}
 
     @property
     def size(self) -> int:
@@ -157,19 +174,24 @@ class PlaceSpace:
             raise NotFound(f"unknown tag {tag!r}")
         return self.index[tag]
 
-    def distances(self, sources: np.ndarray, limit: float = np.inf, *, walking: bool = False) -> np.ndarray:
+    def distances(
+        self, sources: np.ndarray, limit: float = np.inf, *, walking: bool = False, counted: bool = False
+    ) -> np.ndarray:
         """(len(sources), n_places) float64: the shortest ways in steps from each of the places
         ``sources`` to every place, inf past ``limit`` or where there is none. ``walking``: on
-        foot only, without the elevators (a ride is no steps counted)."""
+        foot only, without the elevators (a ride is no steps counted). ``counted``: in the steps
+        a pedometer counts, an elevator ride counting none."""
         if not len(sources):
             return np.zeros((0, len(self.tags)), dtype=np.float64)
+        mode = "counted" if counted else "walking" if walking else "all"
+        links = {"counted": self._counted, "walking": self._walking, "all": self._all}[mode]
         if len(self.tags) <= KEEP_ALL_DISTANCES:
-            if walking not in self._kept:
+            if mode not in self._kept:
                 # Threads may both fill it: each writes the same matrix.
-                self._kept[walking] = csgraph.dijkstra(self._walking if walking else self._all, directed=True)
-            found = self._kept[walking][sources]
+                self._kept[mode] = csgraph.dijkstra(links, directed=True)
+            found = self._kept[mode][sources]
             return np.where(found <= limit, found, np.inf)
-        found = csgraph.dijkstra(self._walking if walking else self._all, directed=True, indices=sources, limit=limit)
+        found = csgraph.dijkstra(links, directed=True, indices=sources, limit=limit)
         return np.atleast_2d(found)
 
     def distances_from(self, source: int, limit: float = math.inf, *, walking: bool = False) -> dict[int, int]:
@@ -286,6 +308,46 @@ def change_floor(
         totals = np.bincount(rows, weights=weights, minlength=len(block))
         out[:n] += np.bincount(targets, weights=belief[block[rows]] * weights / totals[rows], minlength=n)
         out[space.unmapped] += float(belief[block[totals <= 0.0]].sum())
+    return _normalised(out)
+
+
+def predict_floor_change(
+    space: PlaceSpace, belief: np.ndarray, delta: int, steps: int = 0, config: JourneyConfig = JourneyConfig()
+) -> np.ndarray:
+    """The belief (n_places + 1,) float64 after the user went ``delta`` floors up (down if
+    negative) with ``steps`` counted on the way (module docstring)."""
+    if steps < 0:
+        raise InvalidInput(f"steps must be 0 or more, got {steps}")
+    if delta == 0:
+        return predict_steps(space, belief, steps, config)
+    n = len(space.tags)
+    width = config.step_error * steps + config.step_slack
+    moved = np.zeros(space.size, dtype=np.float64)
+    known = ~np.isnan(space.floors)
+    unknown = np.flatnonzero(~known & (belief[:n] > 0.0))
+    moved[unknown] += belief[unknown]
+    lost = 0.0
+    for block in _blocks(np.flatnonzero(known & (belief[:n] > NEGLIGIBLE))):
+        distances = space.distances(block, config.floor_change_reach, counted=True)
+        rows, targets = np.nonzero(np.isfinite(distances))
+        keep = space.floors[targets] == space.floors[block[rows]] + delta
+        rows, targets = rows[keep], targets[keep]
+        log_weights = -((distances[rows, targets] - steps) ** 2) / (2.0 * width * width)
+        best = np.full(len(block), -np.inf)
+        np.maximum.at(best, rows, log_weights)
+        weights = np.exp(log_weights - best[rows])
+        totals = np.bincount(rows, weights=weights, minlength=len(block))
+        moved[:n] += np.bincount(targets, weights=belief[block[rows]] * weights / totals[rows], minlength=n)
+        lost += float(belief[block[totals <= 0.0]].sum())
+    if not steps:
+        moved[space.unmapped] = belief[space.unmapped] + lost
+        return _normalised(moved)
+    on_map = float(belief[:n].sum()) - lost
+    off_map = float(belief[space.unmapped]) + lost
+    out = moved * (1.0 - config.leave_map)
+    if n:
+        out[:n] += config.rejoin_map * off_map / n
+    out[space.unmapped] = config.leave_map * on_map + (1.0 - config.rejoin_map) * off_map
     return _normalised(out)
 
 

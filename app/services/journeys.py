@@ -2,7 +2,8 @@
 
 A journey keeps a belief over the building's places (and "somewhere unmapped"), which
 each observation updates in this order: the steps walked, the floors ridden
-(``floor_change``), the floor said, the photos, and last the place confirmed (``at``).
+(``floor_change``; with steps, one move, ``predict_floor_change``), the floor said, the
+photos, and last the place confirmed (``at``).
 No photo is stored, only the belief, the counts and the last answer. A journey lives
 ``WAYFINDER_JOURNEY_TTL_S`` from its start, then is deleted: at each new journey and
 by ``delete_expired`` (an expired one is answered 404 meanwhile).
@@ -379,10 +380,11 @@ def observe_journey(
 
 def _moved(space: PlaceSpace, belief: np.ndarray, observation: Observation) -> tuple[np.ndarray, dict[str, Any]]:
     """The belief after the observation's steps, floor change and floor; what the motion said."""
-    if observation.steps:
-        belief = belief_filter.predict_steps(space, belief, observation.steps, heading=observation.heading)
     if observation.floor_change:
-        belief = belief_filter.change_floor(space, belief, observation.floor_change)
+        # One move: the steps counted on the stairs are the floor change, not a walk beside it.
+        belief = belief_filter.predict_floor_change(space, belief, observation.floor_change, observation.steps or 0)
+    elif observation.steps:
+        belief = belief_filter.predict_steps(space, belief, observation.steps, heading=observation.heading)
     if observation.floor is not None:
         belief = belief_filter.observe_floor(space, belief, observation.floor)
     moved = belief_filter.ranked(space, belief, 1)[0]

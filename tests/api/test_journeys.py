@@ -271,3 +271,34 @@ def test_an_observation_with_a_photo_costs_a_localize_of_the_rate_and_one_withou
         # The refused observation was not applied; one without a photo still is.
         assert client.get(f"/v1/buildings/{building_id}/journeys/{journey['id']}").json()["observations"] == 6
         assert _observe(client, building_id, journey["id"], steps="3").status_code == 200
+
+
+def test_a_ride_lands_at_the_lift_and_a_climb_counted_in_steps_moves_one_floor(app_client, admin_headers):
+    client = app_client
+    building_id = client.post("/v1/buildings", json={"name": "Lifts"}, headers=admin_headers).json()["id"]
+    nodes, edges = [], []
+    for f in range(10):
+        nodes += [
+            {"tag": f"{kind}-{f}", "name": f"Floor {f} {kind}", "floor": f} for kind in ("lift", "stairs", "hall")
+        ]
+        edges += [
+            {"from": f"hall-{f}", "to": f"lift-{f}", "steps": 9},
+            {"from": f"hall-{f}", "to": f"stairs-{f}", "steps": 14},
+        ]
+        if f:
+            edges += [
+                {"from": f"lift-{f - 1}", "to": f"lift-{f}", "steps": 4, "via": "elevator"},
+                {"from": f"stairs-{f - 1}", "to": f"stairs-{f}", "steps": 22, "via": "stairs"},
+            ]
+    graph = {"nodes": nodes, "edges": edges}
+    assert client.put(f"/v1/buildings/{building_id}/graph", json=graph, headers=admin_headers).status_code == 200
+    # Nine floors down: the ride's length must not spread the user over the floor below.
+    ride = _start(client, building_id, start="lift-9")
+    body = _observe(client, building_id, ride["id"], floor_change="-9").json()
+    assert (body["status"], body["tag"], body["floor"]) == ("localized", "lift-0", 0)
+    assert body["confidence"] >= 0.95 and body["evidence"]["motion"]["floor_change"] == -9
+    # Up one flight, the pedometer counting the flight's steps: floor 4, not floor 5.
+    climb = _start(client, building_id, start="stairs-3")
+    body = _observe(client, building_id, climb["id"], steps="22", floor_change="1").json()
+    assert body["floor"] == 4 and body["tag"] == "stairs-4"
+    assert all(c["tag"].endswith("-4") for c in body["candidates"])

@@ -19,6 +19,7 @@ from app.navigation.journey import (
     from_mapping,
     observe,
     observe_floor,
+    predict_floor_change,
     predict_steps,
     ranked,
     to_mapping,
@@ -50,9 +51,11 @@ def _graph() -> BuildingGraph:
     return BuildingGraph.from_spec(nodes, edges)
 
 
-def _paths(graph: BuildingGraph, source: str, target: str, walking: bool = False) -> list[int]:
+def _paths(
+    graph: BuildingGraph, source: str, target: str, walking: bool = False, rides_free: bool = False
+) -> list[int]:
     """The steps of every simple directed path from source to target, by depth-first
-    enumeration; ``walking``: without elevator links."""
+    enumeration; ``walking``: without elevator links; ``rides_free``: an elevator link counts 0."""
     found: list[int] = []
 
     def walk(tag: str, seen: set[str], steps: int) -> None:
@@ -61,7 +64,11 @@ def _paths(graph: BuildingGraph, source: str, target: str, walking: bool = False
             return
         for link in graph.links(tag):
             if link.target not in seen and not (walking and link.via == "elevator"):
-                walk(link.target, seen | {link.target}, steps + link.steps)
+                walk(
+                    link.target,
+                    seen | {link.target},
+                    steps + (0 if rides_free and link.via == "elevator" else link.steps),
+                )
 
     walk(source, {source}, 0)
     return found
@@ -380,3 +387,102 @@ def test_a_simulated_walk_is_followed_with_a_heading_and_lost_without_one():
     # Steps alone cannot tell forward from back on a corridor: the belief spreads both ways.
     assert _walk_along_a_corridor(use_heading=False) < 0.5
     assert _walk_along_a_corridor(use_heading=True) >= 0.9
+
+
+def _tower(floors: int = 3) -> BuildingGraph:
+    """``floors`` floors, each a lift, a stairwell and a hall between them (lift 15 steps from
+    the hall, stairs 8), the lifts linked by an elevator and the stairwells by 20-step flights;
+    ``u`` of no known floor hangs off hall-0, and hall-0 -> lift-0 is one way."""
+    nodes = [{"tag": "u", "name": "U"}]
+    edges = [{"from": "hall-0", "to": "u", "steps": 5}]
+    for f in range(floors):
+        nodes += [{"tag": f"{kind}-{f}", "name": f"{kind} {f}", "floor": f} for kind in ("lift", "stairs", "hall")]
+        edges += [
+            {"from": f"hall-{f}", "to": f"lift-{f}", "steps": 15, "bidirectional": f != 0},
+            {"from": f"hall-{f}", "to": f"stairs-{f}", "steps": 8},
+        ]
+        if f:
+            edges += [
+                {"from": f"lift-{f - 1}", "to": f"lift-{f}", "steps": 4, "via": "elevator"},
+                {"from": f"stairs-{f - 1}", "to": f"stairs-{f}", "steps": 20, "via": "stairs"},
+            ]
+    return BuildingGraph.from_spec(nodes, edges)
+
+
+def _brute_counted_floor_change(
+    graph: BuildingGraph, prior: dict[str, float], delta: int, steps: int
+) -> dict[str, float]:
+    """``predict_floor_change`` by enumeration: each place's targets on its floor plus
+    ``delta``, weighted by the step kernel relative to the best, then the map's leaving."""
+    config, tags = CONFIG, list(graph.tags)
+    width = config.step_error * steps + config.step_slack
+    moved = dict.fromkeys([*tags, UNMAPPED], 0.0)
+    lost = 0.0
+    for i in tags:
+        floor = graph.place(i).floor
+        if floor is None:
+            moved[i] += prior[i]
+            continue
+        targets = {j: min(_paths(graph, i, j, rides_free=True)) for j in tags if graph.place(j).floor == floor + delta}
+        targets = {j: d for j, d in targets.items() if d <= config.floor_change_reach}
+        if not targets:
+            lost += prior[i]
+            continue
+        logs = {j: -((d - steps) ** 2) / (2 * width * width) for j, d in targets.items()}
+        top = max(logs.values())
+        total = sum(math.exp(v - top) for v in logs.values())
+        for j, v in logs.items():
+            moved[j] += prior[i] * math.exp(v - top) / total
+    if not steps:
+        moved[UNMAPPED] = prior[UNMAPPED] + lost
+    else:
+        on_map, off_map = sum(prior[t] for t in tags) - lost, prior[UNMAPPED] + lost
+        moved = {t: p * (1 - config.leave_map) + config.rejoin_map * off_map / len(tags) for t, p in moved.items()}
+        moved[UNMAPPED] = config.leave_map * on_map + (1 - config.rejoin_map) * off_map
+    total = sum(moved.values())
+    return {tag: p / total for tag, p in moved.items()}
+
+
+@pytest.mark.parametrize("delta, steps", [(1, 0), (-1, 0), (2, 0), (1, 20), (1, 28), (-2, 45), (2, 5), (-1, 60)])
+@pytest.mark.parametrize("seed", [5, 6])
+def test_a_floor_change_with_its_steps_matches_the_enumeration(delta, steps, seed):
+    graph = _tower()
+    space = PlaceSpace(graph)
+    prior = _prior(seed, space)
+    got = predict_floor_change(space, prior, delta, steps)
+    expected = _brute_counted_floor_change(graph, dict(zip((*space.tags, UNMAPPED), prior, strict=True)), delta, steps)
+    np.testing.assert_allclose(got, _vector(space, expected), rtol=0, atol=1e-9)
+
+
+def test_a_long_elevator_ride_lands_at_the_lift_of_that_floor():
+    # Twelve floors down from the lift: the ride counts no steps, so the user is at the lift
+    # below, not spread over that floor's places by the ride's length.
+    space = PlaceSpace(_tower(13))
+    after = predict_floor_change(space, at_place(space, "lift-12"), -12)
+    assert after[space.state("lift-0")] > 0.99
+    # From the hall, the user walked to the lift first: the same lift below.
+    assert predict_floor_change(space, at_place(space, "hall-12"), -12)[space.state("lift-0")] > 0.99
+    # A floor the building does not have: off the map.
+    assert predict_floor_change(space, at_place(space, "lift-12"), 1)[space.unmapped] == pytest.approx(1.0)
+
+
+def test_stairs_counted_in_steps_and_as_a_floor_change_move_one_floor_not_two():
+    space = PlaceSpace(_tower(4))
+    after = predict_floor_change(space, at_place(space, "stairs-1"), 1, 20)
+    # The 20 steps fit the flight up best (walking to the lift and riding counts 23).
+    assert ranked(space, after, 1)[0].tag == "stairs-2"
+    floor_2, floor_3 = ([space.state(f"{kind}-{f}") for kind in ("lift", "stairs", "hall")] for f in (2, 3))
+    assert after[floor_2].sum() == pytest.approx(1 - CONFIG.leave_map)
+    assert after[floor_3].sum() < 1e-9
+    # The same climb sent as steps and then a floor change, one after the other, puts a third
+    # of the belief a floor too high.
+    twice = change_floor(space, predict_steps(space, at_place(space, "stairs-1"), 20), 1)
+    assert twice[floor_3].sum() > 0.25
+
+
+def test_a_floor_change_of_zero_is_the_steps_alone():
+    space = PlaceSpace(_tower())
+    prior = _prior(7, space)
+    np.testing.assert_allclose(predict_floor_change(space, prior, 0, 12), predict_steps(space, prior, 12))
+    with pytest.raises(InvalidInput):
+        predict_floor_change(space, prior, 1, -1)
