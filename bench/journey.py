@@ -18,7 +18,7 @@ time per request of each kind (from /proc, when the server is local: unlike the 
 hardly moves with the machine's load), and the servers' own ``timings_ms`` of the
 observations. Never asserts. Loopback only.
 
-    python -m bench.journey [--synthetic] [--rounds 40] [--url URL --token T --building ID]
+    python -m bench.journey [--synthetic] [--rounds 40] [--pause-ms 0] [--url URL --token T --building ID]
         [--db PATH] [--port 8766] [--json PATH]
 """
 
@@ -113,9 +113,18 @@ def synthetic_server(port: int, places: int, nodes: int) -> tuple[str, dict[str,
 KINDS = ("localize", "observation_photo", "observation_no_photo", "journey_state")
 
 
-def run(url: str, headers: dict[str, str], building_id: int, photos: list, rounds: int, pid: int | None) -> dict:
+def run(
+    url: str,
+    headers: dict[str, str],
+    building_id: int,
+    photos: list,
+    rounds: int,
+    pid: int | None,
+    pause_s: float = 0.0,
+) -> dict:
     """The rounds (module docstring); the latencies in ms of each kind, the server's CPU ms
-    spent on them (``pid``'s, None when not local), and the requests' own timings."""
+    spent on them (``pid``'s, None when not local), and the requests' own timings.
+    ``pause_s``: the wait before each request (a phone sends one every few seconds)."""
     import httpx
 
     kinds = KINDS
@@ -144,6 +153,7 @@ def run(url: str, headers: dict[str, str], building_id: int, photos: list, round
             )
             # Each round in another order, so that no kind always runs right after another.
             for kind, send in requests[i % 4 :] + requests[: i % 4]:
+                time.sleep(pause_s)
                 cpu_started = cpu_seconds(pid)
                 started = time.perf_counter()
                 response = send()
@@ -201,7 +211,7 @@ def report(out: dict, where: str) -> str:
     ]
     extra = out["photo_extra"]
     lines = [
-        f"{where}: {out['rounds']} rounds, {out['errors']} errors",
+        f"{where}: {out['rounds']} rounds, {out.get('pause_ms', 0):g} ms before each request, {out['errors']} errors",
         table(rows, ["request", "p50", "p90", "server CPU, mean", "n"]),
         "",
         f"photo observation - localize: p50 difference {fmt2(extra['difference_of_p50_ms'])}, "
@@ -228,6 +238,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--places", type=int, default=6, help="trained synthetic places (default 6)")
     parser.add_argument("--nodes", type=int, default=60, help="synthetic graph places (default 60)")
     parser.add_argument("--rounds", type=int, default=40, help="measured rounds (default 40)")
+    parser.add_argument(
+        "--pause-ms",
+        type=float,
+        default=0.0,
+        help="wait before each request (default 0: back to back; a phone sends one every few seconds)",
+    )
     add_json_argument(parser)
     args = parser.parse_args(argv)
     if args.synthetic:
@@ -241,7 +257,8 @@ def main(argv: list[str] | None = None) -> int:
             building_id = args.building or building_id_of(url, headers, args.name)
             photos = query_payloads(args.dataset / "manifest.csv", 1, limit=60)
         pid = server.pid if server is not None else find_server_pid(int(url.rsplit(":", 1)[1]))
-        out = figures(run(url, headers, building_id, photos, args.rounds, pid))
+        out = figures(run(url, headers, building_id, photos, args.rounds, pid, args.pause_ms / 1000))
+        out["pause_ms"] = args.pause_ms
     finally:
         stop_server(server)
     print(report(out, where))
