@@ -140,3 +140,16 @@ def test_bad_hints_get_a_422_naming_the_field(twin_floors, data, field, code):
     assert field in body["detail"] or any(field in str(e.get("loc")) for e in body.get("errors") or [])
     if code is not None:
         assert body["error"] == code
+
+
+def test_hints_apply_to_a_sequence_and_an_agreeing_answer_gets_its_route(twin_floors):
+    client, building_id, textures = twin_floors
+    views = [scenes.view(textures["hall-1"], seed=s)[0] for s in (36, 37)]
+    files = [("images", _jpeg(v)) for v in views]
+    body = client.post(f"/v1/buildings/{building_id}/localize", files=files, data={"floor": "1"}).json()
+    assert body["tag"] == "hall-1" and body["evidence"]["views"] == 2 and body["hints"]["restricted"]
+    assert {c["tag"] for c in body["candidates"]} <= {"hall-1", "room-1"}
+    query, _ = scenes.view(textures["room-0"], seed=38)
+    agreed = _localize(client, building_id, query, floor="0", destination="hall-0").json()
+    assert (agreed["status"], agreed["tag"]) == ("localized", "room-0") and not agreed["hints"]["restricted"]
+    assert (agreed["route"]["from"], agreed["route"]["to"]) == ("room-0", "hall-0")
