@@ -2,7 +2,8 @@
 
 A journey keeps a belief over the building's places (and "somewhere unmapped"), which
 each observation updates in this order: the steps walked, the floors ridden
-(``floor_change``), the floor said, the photos, and last the place confirmed (``at``).
+(``floor_change``; with steps, one move, ``predict_floor_change``), the floor said, the
+photos, and last the place confirmed (``at``).
 No photo is stored, only the belief, the counts and the last answer. A journey lives
 ``WAYFINDER_JOURNEY_TTL_S`` from its start, then is deleted: at each new journey and
 by ``delete_expired`` (an expired one is answered 404 meanwhile).
@@ -108,11 +109,13 @@ def _journey(session: Session, building_id: int, journey_id: str) -> Journey:
     return found
 
 
-def _graph(session: Session, graphs: localization.GraphCache, building_id: int) -> BuildingGraph:
-    graph = graphs.graph(session, get_building(session, building_id))
-    if not len(graph):
+def _space(session: Session, graphs: localization.GraphCache, building_id: int) -> PlaceSpace:
+    """The states of the building's current graph, kept by ``graphs`` until the graph changes:
+    building them each observation cost it more than the filter's arithmetic."""
+    space = graphs.space(session, get_building(session, building_id))
+    if not len(space.graph):
         raise Conflict(f"building {building_id} has no places yet; put its graph first")
-    return graph
+    return space
 
 
 def _resolve(graph: BuildingGraph, field: str, query: str) -> str:
@@ -286,8 +289,8 @@ def create_journey(
 ) -> dict[str, Any]:
     """Start a journey; ``destination`` and ``start`` are tags or place names."""
     delete_expired(session)
-    graph = _graph(session, graphs, building_id)
-    space = PlaceSpace(graph)
+    space = _space(session, graphs, building_id)
+    graph = space.graph
     target = _resolve(graph, "destination", destination) if destination is not None else None
     if start is not None:
         belief = belief_filter.at_place(space, _resolve(graph, "start", start))
@@ -342,8 +345,8 @@ def observe_journey(
     # are written by one conditional UPDATE at the end.
     session.expunge(row)
     read_version = row.version
-    graph = _graph(session, graphs, building_id)
-    space = PlaceSpace(graph)
+    space = _space(session, graphs, building_id)
+    graph = space.graph
     # Checked before any photo is computed: a bad value costs no CPU.
     if observation.floor_change is not None:
         _check_floor_change(graph, observation.floor_change)
@@ -377,10 +380,11 @@ def observe_journey(
 
 def _moved(space: PlaceSpace, belief: np.ndarray, observation: Observation) -> tuple[np.ndarray, dict[str, Any]]:
     """The belief after the observation's steps, floor change and floor; what the motion said."""
-    if observation.steps:
-        belief = belief_filter.predict_steps(space, belief, observation.steps, heading=observation.heading)
     if observation.floor_change:
-        belief = belief_filter.change_floor(space, belief, observation.floor_change)
+        # One move: the steps counted on the stairs are the floor change, not a walk beside it.
+        belief = belief_filter.predict_floor_change(space, belief, observation.floor_change, observation.steps or 0)
+    elif observation.steps:
+        belief = belief_filter.predict_steps(space, belief, observation.steps, heading=observation.heading)
     if observation.floor is not None:
         belief = belief_filter.observe_floor(space, belief, observation.floor)
     moved = belief_filter.ranked(space, belief, 1)[0]

@@ -174,7 +174,13 @@ def test_an_ended_or_unknown_journey_is_gone(journey_building):
     [
         ({"steps": "-1"}, "steps"),
         ({"steps": "many"}, "steps"),
+        ({"steps": "1000000"}, "steps"),
         ({"floor_change": "1000"}, "floor_change"),
+        ({"floor_change": "-1000"}, "floor_change"),
+        ({"floor_change": "1.5"}, "floor_change"),
+        ({"heading": "NaN"}, "heading"),
+        ({"heading": "-inf"}, "heading"),
+        ({"floor": "nan"}, "floor"),
         ({"floor_change": "3"}, "floor_change"),  # the building spans one floor
         ({"heading": "nan"}, "heading"),
         ({"heading": "inf"}, "heading"),
@@ -241,3 +247,58 @@ def test_journeys_take_the_client_token_not_the_admin_one(settings_factory, make
         observed = client.post(f"{path}/{journey_id}/observations", data={"steps": "0"}, headers=phone)
         assert observed.status_code == 200, observed.text
         assert client.delete(f"{path}/{journey_id}", headers=phone).status_code == 204
+
+
+def test_an_observation_with_a_photo_costs_a_localize_of_the_rate_and_one_without_costs_nothing(
+    settings_factory, make_client, admin_headers
+):
+    # Two localizes a client may burst, and no refill worth speaking of during the test.
+    with make_client(settings_factory(localize_rate_per_minute=0.01, localize_rate_burst=2)) as client:
+        building_id, info = build_trained(client, admin_headers)
+        assert client.put(f"/v1/buildings/{building_id}/graph", json=_graph(), headers=admin_headers).status_code == 200
+        journey = _start(client, building_id, start="place-0")
+        for _ in range(5):  # motion alone never touches the photo budget
+            assert _observe(client, building_id, journey["id"], steps="1").status_code == 200
+        query, _ = scenes.view(info.textures["place-1"], seed=41)
+        assert _observe(client, building_id, journey["id"], files={"image": _jpeg(query)}).status_code == 200
+        localized = client.post(f"/v1/buildings/{building_id}/localize", files={"image": _jpeg(query)})
+        assert localized.status_code == 200, localized.text
+        # The budget is spent, by an observation and a localize alike.
+        refused = _observe(client, building_id, journey["id"], files={"image": _jpeg(query)}, steps="3")
+        assert refused.status_code == 429 and refused.json()["error"] == "rate_limited"
+        assert int(refused.headers["Retry-After"]) >= 1
+        assert client.post(f"/v1/buildings/{building_id}/localize", files={"image": _jpeg(query)}).status_code == 429
+        # The refused observation was not applied; one without a photo still is.
+        assert client.get(f"/v1/buildings/{building_id}/journeys/{journey['id']}").json()["observations"] == 6
+        assert _observe(client, building_id, journey["id"], steps="3").status_code == 200
+
+
+def test_a_ride_lands_at_the_lift_and_a_climb_counted_in_steps_moves_one_floor(app_client, admin_headers):
+    client = app_client
+    building_id = client.post("/v1/buildings", json={"name": "Lifts"}, headers=admin_headers).json()["id"]
+    nodes, edges = [], []
+    for f in range(10):
+        nodes += [
+            {"tag": f"{kind}-{f}", "name": f"Floor {f} {kind}", "floor": f} for kind in ("lift", "stairs", "hall")
+        ]
+        edges += [
+            {"from": f"hall-{f}", "to": f"lift-{f}", "steps": 9},
+            {"from": f"hall-{f}", "to": f"stairs-{f}", "steps": 14},
+        ]
+        if f:
+            edges += [
+                {"from": f"lift-{f - 1}", "to": f"lift-{f}", "steps": 4, "via": "elevator"},
+                {"from": f"stairs-{f - 1}", "to": f"stairs-{f}", "steps": 22, "via": "stairs"},
+            ]
+    graph = {"nodes": nodes, "edges": edges}
+    assert client.put(f"/v1/buildings/{building_id}/graph", json=graph, headers=admin_headers).status_code == 200
+    # Nine floors down: the ride's length must not spread the user over the floor below.
+    ride = _start(client, building_id, start="lift-9")
+    body = _observe(client, building_id, ride["id"], floor_change="-9").json()
+    assert (body["status"], body["tag"], body["floor"]) == ("localized", "lift-0", 0)
+    assert body["confidence"] >= 0.95 and body["evidence"]["motion"]["floor_change"] == -9
+    # Up one flight, the pedometer counting the flight's steps: floor 4, not floor 5.
+    climb = _start(client, building_id, start="stairs-3")
+    body = _observe(client, building_id, climb["id"], steps="22", floor_change="1").json()
+    assert body["floor"] == 4 and body["tag"] == "stairs-4"
+    assert all(c["tag"].endswith("-4") for c in body["candidates"])
