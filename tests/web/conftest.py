@@ -8,7 +8,8 @@ server over HTTP.
   file (skipped on the PostgreSQL run), with a building trained from the tests' own images (``served.building_id``; its
   places ``place-0`` .. ``place-2`` on a line, 10 and 11 steps apart). The camera shows a
   view of ``place-0``.
-- ``new_page(size="phone"|"desktop", camera=True)``: a fresh context and page. Every page
+- ``new_page(size="phone"|"desktop", camera=True)``: a fresh context and page; with
+  ``camera=False`` the camera is refused (``getUserMedia`` rejects, NotAllowedError). Every page
   records what it was told to speak (``spoken(page)``: ``speechSynthesis.speak`` is
   wrapped, since headless Chromium has no voice), its vibrations (``vibrations(page)``)
   and any Content-Security-Policy violation, which fails the test at teardown.
@@ -73,6 +74,17 @@ RECORDER = """
     };
   }
   navigator.vibrate = (pattern) => { window.__vibrations.push(pattern); return true; };
+})();
+"""
+
+#: For ``new_page(camera=False)``: the fake-UI flag grants every camera request whatever the
+#: context's permissions, so a refusal is made as Chromium reports one (NotAllowedError).
+CAMERA_DENIED = """
+(() => {
+  if (navigator.mediaDevices) {
+    navigator.mediaDevices.getUserMedia = () =>
+      Promise.reject(new DOMException('Permission denied', 'NotAllowedError'));
+  }
 })();
 """
 
@@ -162,6 +174,8 @@ def new_page(browser: Any) -> Iterator[Callable[..., Any]]:
         options = dict(ON_PHONE if size == "phone" else ON_DESKTOP)
         context = browser.new_context(**options, permissions=["camera"] if camera else [])
         context.add_init_script(RECORDER)
+        if not camera:
+            context.add_init_script(CAMERA_DENIED)
         contexts.append(context)
         page = context.new_page()
         pages.append(page)
