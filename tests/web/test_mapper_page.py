@@ -13,7 +13,9 @@ import os
 from pathlib import Path
 from typing import Any
 
+import cv2
 import httpx
+import numpy as np
 import pytest
 
 from tests.conftest import ADMIN_TOKEN
@@ -210,8 +212,15 @@ def test_the_mapper_flow_from_a_new_building_to_a_localized_photo(served, new_pa
     assert any("add at least" in a for a in advice), advice  # 4 photos a place: the report asks for more
     link = page.get_by_role("link", name=f"/app/?building={building_id}")
     assert link.get_attribute("href") == f"{served.url}/app/?building={building_id}"
+    # The QR code beside it holds the same link (read back by OpenCV's QR decoder).
+    qr = page.get_by_role("img", name=f"QR code of {served.url}/app/?building={building_id}")
+    decoded, _, _ = cv2.QRCodeDetector().detectAndDecode(
+        cv2.imdecode(np.frombuffer(qr.screenshot(), np.uint8), cv2.IMREAD_GRAYSCALE)
+    )
+    assert decoded == f"{served.url}/app/?building={building_id}"
     assert_clean(page, "training done")
     shots(page, "trained-desktop")
+    shots(page.locator("#places-section"), "coverage-desktop")
 
     # From the phone's side: a new photo of the desk, sent from the page's origin without a token.
     photo = scenes.encode_jpeg(scenes.view(scenes.place_texture(NEW_PLACE_SEEDS["desk"]), 31337)[0])
@@ -236,6 +245,38 @@ def test_the_mapper_flow_from_a_new_building_to_a_localized_photo(served, new_pa
     phone.locator("#graph-section").scroll_into_view_if_needed()
     shots(phone, "graph-phone")
     assert_clean(phone, "a building on a phone")
+
+
+def test_the_qr_code_reads_back_at_every_size_it_draws(served, new_page):
+    """Texts of 1 to 200 bytes take QR versions 1 to 10 (7 and up carry version bits):
+    OpenCV's decoder reads each drawing back to its text; a longer text draws nothing."""
+    page = open_page(new_page, served, "desktop")
+    texts = [f"{served.url}/app/?building={served.building_id}", "a", "x" * 60, "y" * 150, "z" * 200]
+    for text in texts:
+        page.evaluate(
+            """async (text) => {
+                const { drawQr } = await import('/map/qr.js');
+                const box = document.createElement('div');
+                box.className = 'qr';
+                box.id = 'qr-under-test';
+                document.body.prepend(box);
+                drawQr(box, text);
+            }""",
+            text,
+        )
+        image = page.locator("#qr-under-test svg").screenshot()
+        decoded, _, _ = cv2.QRCodeDetector().detectAndDecode(cv2.imdecode(np.frombuffer(image, np.uint8), 0))
+        assert decoded == text, (len(text), decoded)
+        page.evaluate("() => document.getElementById('qr-under-test').remove()")
+    drawn = page.evaluate(
+        """async () => {
+            const { drawQr } = await import('/map/qr.js');
+            const box = document.createElement('div');
+            drawQr(box, 'w'.repeat(300));
+            return box.childElementCount;
+        }"""
+    )
+    assert drawn == 0
 
 
 def test_a_graph_the_service_refuses_shows_its_422_as_it_is(served, new_page):
@@ -317,8 +358,10 @@ def test_a_burst_from_the_camera_is_uploaded_at_the_chosen_place(served, new_pag
     )
     page.get_by_label("Place the photos show").select_option("place-2")
     page.get_by_role("button", name="Start the camera").click()
-    page.wait_for_function("() => document.getElementById('camera-view').videoWidth > 0")
-    assert page.evaluate("() => document.activeElement.id") == "take-burst"
+    # The preview shows the fake camera's frames, and the focus moves on to the burst button.
+    page.wait_for_function(
+        "() => document.getElementById('camera-view').videoWidth > 0 && document.activeElement.id === 'take-burst'"
+    )
     page.get_by_role("button", name="Take a burst of 5 photos").click()
     page.wait_for_function("() => document.querySelectorAll('#pending-list img').length === 5")
     assert_clean(page, "a burst waiting for upload")

@@ -3,7 +3,7 @@
 // an SVG draws the places that have x and y. The service's 422 is shown as it is.
 
 import { describeError } from '../web/common/api.js';
-import { $, el, numberOrNull, say, svg } from './dom.js';
+import { $, count, el, numberOrNull, say, svg } from './dom.js';
 
 const VIAS = ['walk', 'stairs', 'elevator'];
 const DRAWING = { width: 600, height: 360, margin: 40 };
@@ -144,7 +144,7 @@ export function setupGraph(ctx) {
       placesGroup.append(svg('circle', { cx: x, cy: y, r: 8, class: 'place' }));
       placesGroup.append(svg('text', { x: x + 12, y: y - 10, class: 'place-label' }, document.createTextNode(node.tag)));
     }
-    const described = `${placed.length} places drawn and ${drawnEdges} edges between them.`;
+    const described = `${count(placed.length, 'place')} drawn and ${count(drawnEdges, 'edge')} between them.`;
     const missing = unplaced.length ? ` Not drawn, without x and y: ${unplaced.join(', ')}.` : '';
     $('drawing-desc').textContent = described + missing;
     $('drawing-caption').textContent = placed.length
@@ -160,7 +160,7 @@ export function setupGraph(ctx) {
       const saved = await ctx.call(ctx.buildingPath('/graph'), { method: 'PUT', json: collect() });
       ctx.graphChanged(saved);
       await ctx.refreshBuilding();
-      say(message, `Graph saved: ${saved.nodes.length} places, ${saved.edges.length} edges.`);
+      say(message, `Graph saved: ${count(saved.nodes.length, 'place')}, ${count(saved.edges.length, 'edge')}.`);
     } catch (e) {
       say(message, '');
       say(error, describeError(e));
@@ -183,7 +183,7 @@ export function setupGraph(ctx) {
       return;
     }
     render({ nodes: graph.nodes, edges: Array.isArray(graph.edges) ? graph.edges : [] });
-    say(message, `${file.name} loaded: ${graph.nodes.length} places. Check them, then save the graph.`);
+    say(message, `${file.name} loaded: ${count(graph.nodes.length, 'place')}. Check them, then save the graph.`);
     $('graph-file').value = '';
   }
 

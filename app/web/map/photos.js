@@ -228,6 +228,8 @@ export function setupPhotos(ctx) {
     $('rejected-list').replaceChildren(
       ...rejected.map(({ file, reason }) => el('li', {}, reason.includes(file.name) ? reason : `${file.name}: ${reason}`)),
     );
+    $('duplicates-block').hidden = duplicates.length === 0;
+    $('rejected-block').hidden = rejected.length === 0;
     $('upload-results').hidden = duplicates.length + rejected.length === 0;
     try {
       await ctx.refreshBuilding();

@@ -3,7 +3,7 @@
 // and turns, coordinates; what it is unsure of is marked) and confirm it, or drop it.
 
 import { describeError } from '../web/common/api.js';
-import { $, el, percent, say, setProgress } from './dom.js';
+import { $, count, el, percent, say, setProgress } from './dom.js';
 
 function seconds(s) {
   return `${Number(s).toFixed(1)} s`;
@@ -162,7 +162,7 @@ export function setupWalks(ctx) {
       el(
         'div',
         {},
-        el('p', {}, `${seconds(segment.start_s)} to ${seconds(segment.end_s)}, ${segment.frames} key frames: ${what}.`),
+        el('p', {}, `${seconds(segment.start_s)} to ${seconds(segment.end_s)}, ${count(segment.frames, 'key frame')}: ${what}.`),
         unsure ? el('p', { class: 'badge' }, 'Unsure: the walk was lost for part of this stretch.') : null,
         el('div', { class: 'field' }, el('label', { for: choice.id }, `Stretch ${i + 1} is`), choice),
         newPlace,
@@ -228,8 +228,8 @@ export function setupWalks(ctx) {
     const unsureSpans = path.unsure || [];
     const matched = proposal.segments.filter((s) => s.matched).length;
     const parts = [
-      `${walk.name}: ${proposal.segments.length} stretches, ${matched} matched to places of the map`,
-      `${proposal.frames_kept} key frames kept of ${proposal.frames_seen} seen`,
+      `${walk.name}: ${count(proposal.segments.length, 'stretch', 'stretches')}, ${matched} matched to places of the map`,
+      `${count(proposal.frames_kept, 'key frame')} kept of ${proposal.frames_seen} seen`,
     ];
     if (path.total_steps !== undefined && path.total_steps !== null) parts.push(`about ${Math.round(path.total_steps)} steps (${path.scale})`);
     if (unsureSpans.length) parts.push(`lost for ${unsureSpans.map(([a, b]) => `${seconds(a)} to ${seconds(b)}`).join(', ')}`);
@@ -291,7 +291,7 @@ export function setupWalks(ctx) {
       const added = (result.edges || []).filter((e) => e.action === 'added').length;
       const updated = (result.edges || []).filter((e) => e.action === 'updated').length;
       const created = result.created_places && result.created_places.length ? ` New places: ${result.created_places.join(', ')}.` : '';
-      const text = `Confirmed: ${result.stored} key frames stored, ${result.duplicates} duplicates.${created} Edges: ${added} added, ${updated} updated; ${(result.layout || []).length} coordinates set. Train the map again to use them.`;
+      const text = `Confirmed: ${count(result.stored, 'key frame')} stored, ${count(result.duplicates, 'duplicate')}.${created} Edges: ${added} added, ${updated} updated; ${count((result.layout || []).length, 'place')} given coordinates. Train the map again to use them.`;
       hideProposal();
       say(message, text);
       ctx.graphChanged(await ctx.call(ctx.buildingPath('/graph')));
