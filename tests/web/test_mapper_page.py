@@ -9,6 +9,7 @@ Screenshots go to ``$WAYFINDER_SCREENSHOTS`` (``docs/screenshots``) when it is s
 from __future__ import annotations
 
 import base64
+import json
 import os
 from pathlib import Path
 from typing import Any
@@ -220,6 +221,8 @@ def test_the_mapper_flow_from_a_new_building_to_a_localized_photo(served, new_pa
     assert decoded == f"{served.url}/app/?building={building_id}"
     assert_clean(page, "training done")
     shots(page, "trained-desktop")
+    page.evaluate("() => window.scrollTo(0, 0)")
+    shots(page, "building-desktop")
     shots(page.locator("#places-section"), "coverage-desktop")
 
     # From the phone's side: a new photo of the desk, sent from the page's origin without a token.
@@ -279,20 +282,45 @@ def test_the_qr_code_reads_back_at_every_size_it_draws(served, new_page):
     assert drawn == 0
 
 
-def test_a_graph_the_service_refuses_shows_its_422_as_it_is(served, new_page):
+@pytest.mark.parametrize("size", ["phone", "desktop"])
+def test_every_control_is_a_target_of_44_pixels_or_more(served, new_page, size):
+    page = open_page(new_page, served, size)
+    sign_in(page)
+    open_building(page, served.building_name)
+    small = page.evaluate(
+        """() => Array.from(document.querySelectorAll('button, input, select, a[href]'))
+            .filter((el) => el.getClientRects().length > 0)
+            .map((el) => ({el, box: el.getBoundingClientRect()}))
+            .filter(({box}) => box.width < 44 || box.height < 44)
+            .map(({el, box}) => `${el.tagName} ${el.id || el.getAttribute('aria-label') || el.textContent}: `
+                + `${Math.round(box.width)}x${Math.round(box.height)}`)"""
+    )
+    assert small == []
+
+
+def test_a_graph_file_fills_the_tables_and_the_services_422_is_shown_as_it_is(served, new_page, tmp_path):
     page = open_page(new_page, served, "desktop")
     sign_in(page)
     open_building(page, served.building_name)
-    page.get_by_role("button", name="Add an edge").click()
+    not_json = tmp_path / "graph.json"
+    not_json.write_text("nodes: place-0")
+    page.get_by_label("Load a graph file (JSON)").set_input_files(str(not_json))
+    page.wait_for_function(
+        "() => document.getElementById('graph-error').textContent.startsWith('graph.json is not JSON')"
+    )
+    # The stored graph plus an edge to a place it does not have, loaded from a file.
+    graph = httpx.get(f"{served.url}/v1/buildings/{served.building_id}/graph", headers=served.admin_headers).json()
+    body = {"nodes": graph["nodes"], "edges": [*graph["edges"], {"from": "place-0", "to": "attic", "steps": 3}]}
+    graph_file = tmp_path / "tower.json"
+    graph_file.write_text(json.dumps(body))
+    page.get_by_label("Load a graph file (JSON)").set_input_files(str(graph_file))
+    page.wait_for_function("() => document.getElementById('graph-message').textContent.startsWith('tower.json loaded')")
     rows = page.locator("#edge-rows tr").count()
-    page.get_by_label(f"Edge {rows} from (a tag)").fill("place-0")
-    page.get_by_label(f"Edge {rows} to (a tag)").fill("attic")
-    page.get_by_label(f"Edge {rows} steps").fill("3")
+    assert rows == len(body["edges"])
+    assert page.get_by_label(f"Edge {rows} to (a tag)").input_value() == "attic"
     page.get_by_role("button", name="Save the graph").click()
     error = page.locator("#graph-error")
     page.wait_for_function("() => document.getElementById('graph-error').textContent !== ''")
-    graph = httpx.get(f"{served.url}/v1/buildings/{served.building_id}/graph", headers=served.admin_headers).json()
-    body = {"nodes": graph["nodes"], "edges": [*graph["edges"], {"from": "place-0", "to": "attic", "steps": 3}]}
     expected = httpx.put(
         f"{served.url}/v1/buildings/{served.building_id}/graph", json=body, headers=served.admin_headers
     )

@@ -185,7 +185,11 @@ async function signIn(event) {
     /* storage refused: the token lasts as long as this page */
   }
   $('token').value = '';
-  await showBuildings();
+  try {
+    await showBuildings();
+  } catch (error) {
+    say($('buildings-message'), describeError(error));
+  }
 }
 
 async function createBuilding(event) {
