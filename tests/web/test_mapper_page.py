@@ -9,6 +9,7 @@ Screenshots go to ``$WAYFINDER_SCREENSHOTS`` (``docs/screenshots``) when it is s
 from __future__ import annotations
 
 import base64
+import io
 import json
 import os
 from pathlib import Path
@@ -35,8 +36,15 @@ def shots(tmp_path: Path):
     directory.mkdir(parents=True, exist_ok=True)
 
     def shot(target: Any, name: str) -> Path:
+        from PIL import Image  # matplotlib's own dependency
+
+        # Kept small for the repository: CSS pixels (a phone's 2x halved) and 64 colours.
+        ratio = getattr(target, "page", target).evaluate("() => window.devicePixelRatio")
+        image = Image.open(io.BytesIO(target.screenshot())).convert("RGB")
+        if ratio > 1:
+            image = image.resize((round(image.width / ratio), round(image.height / ratio)), Image.LANCZOS)
         path = directory / f"map-{name}.png"
-        target.screenshot(path=str(path))
+        image.quantize(colors=64).save(path, optimize=True)
         return path
 
     return shot
