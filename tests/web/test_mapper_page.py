@@ -94,6 +94,10 @@ def stored_tokens(page: Any) -> dict[str, Any]:
 def test_a_wrong_token_shows_the_services_401_and_nothing_is_kept(served, new_page, shots):
     page = open_page(new_page, served, "phone")
     assert_clean(page, "signed out")
+    # The audit can fail: an unlabelled input is found, under this page's CSP.
+    page.evaluate("() => document.body.append(Object.assign(document.createElement('input'), {id: 'unlabelled'}))")
+    assert "label" in {v["id"] for v in axe_violations(page)}
+    page.evaluate("() => document.getElementById('unlabelled').remove()")
     shots(page, "sign-in-phone")
     sign_in(page, "not-the-token")
     expected = httpx.get(served.url + "/v1/buildings", headers={"Authorization": "Bearer not-the-token"})
@@ -154,6 +158,71 @@ def test_keyboard_only_sign_in_open_and_train(served, new_page):
     assert f"version {version_before + 1}" in page.locator("#train-message").text_content()
     assert focused_name(page) == "Train the map"  # the button kept the focus through the training
     assert page.locator("#train-error").text_content() == ""
+
+
+def focus_back(page: Any, name: str, max_tabs: int = 60) -> None:
+    """Press Shift+Tab until the focused element's accessible name contains ``name``."""
+    for _ in range(max_tabs):
+        page.keyboard.press("Shift+Tab")
+        if name.casefold() in focused_name(page).casefold():
+            return
+    raise AssertionError(f"no control named {name!r} within {max_tabs} Shift+Tabs")
+
+
+def choose_files_by_keyboard(page: Any, paths: list[str]) -> None:
+    """Space on the focused file input opens the file chooser, which gets ``paths``."""
+    with page.expect_file_chooser() as chooser:
+        page.keyboard.press("Space")
+    chooser.value.set_files(paths)
+
+
+def test_keyboard_only_mapping_a_new_building(served, new_page, tmp_path):
+    """Create a building, type its graph, upload photos of two places and train, with the
+    keyboard alone (the file chooser opened with Space)."""
+    page = open_page(new_page, served, "desktop")
+    focus_control(page, "Admin token")
+    page.keyboard.type(ADMIN_TOKEN)
+    page.keyboard.press("Enter")
+    page.get_by_role("button", name="Create building").wait_for()
+    focus_control(page, "Building's name")
+    page.keyboard.type("Keyboard Hall")
+    page.keyboard.press("Enter")
+    page.wait_for_selector("#building:not([hidden])")
+    assert focused_name(page) == "Keyboard Hall"
+    for i, (tag, name) in enumerate([("hall", "Hall"), ("lift", "Lift")]):
+        focus_control(page, "Add a place")
+        page.keyboard.press("Enter")
+        assert focused_name(page) == f"Place {i + 1} tag"  # the new row takes the focus
+        page.keyboard.type(tag)
+        page.keyboard.press("Tab")
+        page.keyboard.type(name)
+    focus_control(page, "Add an edge")
+    page.keyboard.press("Space")
+    for value in ("hall", "lift", "9"):
+        page.keyboard.type(value)
+        page.keyboard.press("Tab")
+    focus_control(page, "Save the graph")
+    page.keyboard.press("Enter")
+    page.wait_for_function("() => document.getElementById('graph-message').textContent.startsWith('Graph saved')")
+    for tag, seed in (("hall", 720), ("lift", 721)):
+        if tag == "hall":
+            focus_control(page, "Place the photos show")
+        else:  # back from the upload button to the place, and on to the next one
+            focus_back(page, "Place the photos show")
+            page.keyboard.press("ArrowDown")
+        assert page.locator("#photo-place").input_value() == tag
+        focus_control(page, "Or choose photo files")
+        choose_files_by_keyboard(page, write_photos(tmp_path / tag, tag, seed, 3))
+        focus_control(page, "Upload the photos")
+        page.keyboard.press("Enter")
+        page.wait_for_function(
+            "tag => document.getElementById('upload-message').textContent.startsWith('3 photos stored at ' + tag)",
+            arg=tag,
+        )
+    focus_control(page, "Train the map")
+    page.keyboard.press("Enter")
+    page.wait_for_function("() => document.getElementById('train-message').textContent.startsWith('Training done')")
+    assert "ready, version 1, with 6 photos" in page.locator("#train-message").text_content()
 
 
 def test_the_mapper_flow_from_a_new_building_to_a_localized_photo(served, new_page, shots, tmp_path):
@@ -453,6 +522,9 @@ def test_a_walk_video_is_proposed_marked_and_confirmed(served, new_page, shots, 
     assert page.locator("#edge-list > li[data-edge]").count() == len(walk["proposed_edges"])
     unsure = [e for e in walk["proposed_edges"] if e["unsure"]]
     assert page.locator("#edge-list > li.unsure").count() == len(unsure)
+    lost = walk["path"]["unsure"]
+    doubtful = [s for s in segments if not s["matched"] or any(a < s["end_s"] and b > s["start_s"] for a, b in lost)]
+    assert page.locator("#segment-list > li.unsure").count() == len(doubtful)
     assert_clean(page, "a walk's proposal")
     shots(page.locator("#walk-section"), "walk-proposal-desktop")
     page.get_by_role("button", name="Confirm the walk").click()

@@ -20,36 +20,43 @@ export function setupPhotos(ctx) {
 
   // ---- per place: photo counts and coverage advice ----
 
-  async function refreshCoverage() {
-    const run = ++coverageRun;
-    const rows = $('coverage-rows');
+  // The coverage report localizes up to 300 photos on the server, so it is asked for when a
+  // building opens, when its index changes and on request; photo counts are refreshed always.
+  let report = null;
+
+  async function fetchReport() {
     const note = $('coverage-note');
-    const graph = ctx.graph || { nodes: [] };
-    let counts = new Map();
-    let advice = new Map();
+    report = null;
+    if (!ctx.building.index || ctx.building.index.state !== 'ready') {
+      say(note, 'The coverage report comes once the building is trained; until then, the photo counts.');
+      return;
+    }
+    try {
+      report = await ctx.call(ctx.buildingPath('/coverage'), {
+        onWait: (s) => say(note, `The server is busy; the coverage report is asked again in ${s} s.`),
+      });
+      const needs = report.flagged_places === 1 ? 'needs' : 'need';
+      say(note, `Coverage of index version ${report.index_version}: ${count(report.flagged_places, 'place')} ${needs} more photos.`);
+    } catch (error) {
+      say(note, `Coverage report: ${describeError(error)}`);
+    }
+  }
+
+  async function refreshCoverage({ askReport = false } = {}) {
+    const run = ++coverageRun;
+    const counts = new Map();
     try {
       const listed = await ctx.call(ctx.buildingPath('/images'));
       for (const image of listed.images) counts.set(image.tag, (counts.get(image.tag) || 0) + 1);
     } catch (error) {
-      say(note, describeError(error));
+      say($('coverage-message'), describeError(error));
       return;
     }
-    if (ctx.building.index && ctx.building.index.state === 'ready') {
-      try {
-        const report = await ctx.call(ctx.buildingPath('/coverage'), {
-          onWait: (s) => say(note, `The server is busy; the coverage report is asked again in ${s} s.`),
-        });
-        advice = new Map(report.places.map((p) => [p.tag, p]));
-        say(note, `Coverage of index version ${report.index_version}: ${count(report.flagged_places, 'place')} ${report.flagged_places === 1 ? 'needs' : 'need'} more photos.`);
-      } catch (error) {
-        say(note, `Coverage report: ${describeError(error)}`);
-      }
-    } else {
-      say(note, 'The coverage report comes once the building is trained; until then, the photo counts.');
-    }
+    if (askReport) await fetchReport();
     if (run !== coverageRun) return;
-    rows.replaceChildren(
-      ...graph.nodes.map((node) => {
+    const advice = new Map(report ? report.places.map((p) => [p.tag, p]) : []);
+    $('coverage-rows').replaceChildren(
+      ...(ctx.graph ? ctx.graph.nodes : []).map((node) => {
         const place = advice.get(node.tag);
         let words = '';
         if (place) words = place.flags.length ? place.flags.join(' ') : 'No advice: its photos are enough.';
@@ -71,7 +78,6 @@ export function setupPhotos(ctx) {
     select.replaceChildren(...graph.nodes.map((n) => el('option', { value: n.tag }, `${n.name} (${n.tag})`)));
     if (graph.nodes.some((n) => n.tag === previous)) select.value = previous;
     select.disabled = graph.nodes.length === 0;
-    if (ctx.building) refreshCoverage();
   }
 
   // ---- camera ----
@@ -252,17 +258,26 @@ export function setupPhotos(ctx) {
   });
   $('upload-photos').addEventListener('click', upload);
   $('clear-photos').addEventListener('click', clearPending);
-  $('refresh-coverage').addEventListener('click', () => refreshCoverage());
+  $('refresh-coverage').addEventListener('click', () => refreshCoverage({ askReport: true }));
 
   return {
-    graphChanged,
-    buildingChanged: () => refreshCoverage(),
+    opened: () => refreshCoverage({ askReport: true }),
+    graphChanged: (graph) => {
+      graphChanged(graph);
+      if (ctx.building) refreshCoverage();
+    },
+    // A new index (a training) makes the last report stale.
+    buildingChanged: (building) => {
+      const version = building.index ? building.index.version : null;
+      refreshCoverage({ askReport: version !== (report ? report.index_version : null) });
+    },
     reset() {
       stopCamera();
       clearPending();
       setProgress($('upload-progress'), 0);
       for (const id of ['upload-message', 'upload-error', 'camera-error', 'coverage-message']) say($(id), '');
       $('upload-results').hidden = true;
+      report = null;
     },
   };
 }
