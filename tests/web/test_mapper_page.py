@@ -67,9 +67,21 @@ def assert_clean(page: Any, state: str) -> None:
     assert violations == [], f"axe-core, {state}: {violations}"
 
 
+#: Uncaught errors of the pages a test opened (an unhandled rejection too): each test ends with none.
+PAGE_ERRORS: list[str] = []
+
+
+@pytest.fixture(autouse=True)
+def no_page_errors():
+    PAGE_ERRORS.clear()
+    yield
+    assert PAGE_ERRORS == [], f"the page raised: {PAGE_ERRORS}"
+
+
 def open_page(new_page, served, size: str = "desktop", camera: bool = True) -> Any:
     page = new_page(size, camera=camera)
     page.set_default_timeout(TIMEOUT_MS)
+    page.on("pageerror", lambda error: PAGE_ERRORS.append(str(error)))
     page.goto(served.url + "/map/")
     return page
 
