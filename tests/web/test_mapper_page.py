@@ -130,7 +130,14 @@ def test_sign_in_keeps_the_token_in_the_session_only_and_sign_out_forgets_it(ser
     page.get_by_role("button", name=f"Open {served.building_name}").wait_for()
     kept = stored_tokens(page)
     assert kept["session"] == ADMIN_TOKEN and kept["local"] == 0 and ADMIN_TOKEN not in kept["url"]
-    assert_clean(page, "signed in: the building list")
+    # A taken name: the service's 409, as it is.
+    page.get_by_label("Building's name").fill(served.building_name)
+    page.get_by_role("button", name="Create building").click()
+    page.wait_for_function("() => document.getElementById('create-error').textContent !== ''")
+    taken = httpx.post(served.url + "/v1/buildings", json={"name": served.building_name}, headers=served.admin_headers)
+    assert taken.status_code == 409
+    assert page.locator("#create-error").text_content() == taken.json()["detail"]
+    assert_clean(page, "signed in: the building list, a name taken")
     shots(page, "buildings-phone")
     # A reload keeps the session (sessionStorage), and reopens the building named in the hash.
     open_building(page, served.building_name)
@@ -146,8 +153,9 @@ def test_sign_in_keeps_the_token_in_the_session_only_and_sign_out_forgets_it(ser
     assert page.evaluate("() => document.activeElement.id") == "token"
 
 
-def test_keyboard_only_sign_in_open_and_train(served, new_page):
+def test_keyboard_only_sign_in_open_and_train(served, new_page, shots):
     page = open_page(new_page, served, "desktop")
+    shots(page, "sign-in-desktop")
     focus_control(page, "Admin token")
     page.keyboard.type(ADMIN_TOKEN)
     page.keyboard.press("Enter")
@@ -336,6 +344,8 @@ def test_the_mapper_flow_from_a_new_building_to_a_localized_photo(served, new_pa
     shots(phone, "building-phone")
     phone.locator("#graph-section").scroll_into_view_if_needed()
     shots(phone, "graph-phone")
+    phone.locator("#link-section").scroll_into_view_if_needed()
+    shots(phone, "link-phone")
     assert_clean(phone, "a building on a phone")
 
 
