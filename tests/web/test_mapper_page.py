@@ -549,6 +549,11 @@ def test_a_walk_video_is_proposed_marked_and_confirmed(served, new_page, shots, 
     assert page.locator("#segment-list > li.unsure").count() == len(doubtful)
     assert_clean(page, "a walk's proposal")
     shots(page.locator("#walk-section"), "walk-proposal-desktop")
+    # A proposal waits on the server: after a reload it is listed, to review again.
+    page.reload()
+    page.get_by_role("button", name=f"Review {walk['name']}").click()
+    page.locator("#proposal").wait_for()
+    assert page.locator("#segment-list > li").count() == len(segments)
     page.get_by_role("button", name="Confirm the walk").click()
     page.wait_for_function("() => document.getElementById('walk-message').textContent.startsWith('Confirmed')")
     assert page.locator("#confirm-error").text_content() == ""

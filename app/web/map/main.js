@@ -41,9 +41,12 @@ const ctx = {
     return `../v1/buildings/${ctx.building.id}${suffix}`;
   },
 
-  // Poll GET /v1/jobs/{id} until it succeeds or fails, moving `bar`; returns the job.
+  // Poll GET /v1/jobs/{id} until it succeeds or fails, moving `bar`; returns the job, or null
+  // when the mapper has left the building meanwhile (the job goes on on the server).
   async waitForJob(jobId, bar, message) {
+    const buildingId = ctx.building.id;
     for (;;) {
+      if (!ctx.building || ctx.building.id !== buildingId) return null;
       const job = await ctx.call(`../v1/jobs/${jobId}`, { onWait: (s) => say(message, `The server is busy; asking again in ${s} s.`) });
       setProgress(bar, job.state === 'succeeded' ? 1 : job.progress);
       if (job.state === 'succeeded' || job.state === 'failed') return job;

@@ -28,6 +28,7 @@ export function setupTrain(ctx) {
         onWait: (s) => say(message, `The server is busy; asking again in ${s} s.`),
       });
       const job = await ctx.waitForJob(jobId, bar, message);
+      if (!job) return;
       if (job.state === 'failed') {
         say(message, '');
         say(error, `Training failed: ${job.error || job.message}`);

@@ -75,6 +75,7 @@ export function setupWalks(ctx) {
       setProgress($('walk-upload-progress'), 1);
       say(message, 'Uploaded; the service is looking at the walk…');
       const job = await ctx.waitForJob(created.job_id, $('walk-job-progress'), message);
+      if (!job) return;
       const found = await ctx.call(ctx.buildingPath(`/walks/${created.walk_id}`));
       if (job.state === 'failed' || found.state === 'failed') {
         say(message, '');
