@@ -1,6 +1,6 @@
 """The mapper's page at ``/map/`` in a real Chromium, against the real server over HTTP.
 
-Truth: the service's own answers (the 401's and 422's details, fetched again with httpx and
+Truth: the service's own answers (the details of its 401, 409 and 422, fetched again with httpx and
 compared word for word), the tests' own images (seeded textures: a photo of a place we
 uploaded localizes back to it), and axe-core's audit of each state the page reaches.
 Screenshots go to ``$WAYFINDER_SCREENSHOTS`` (``docs/screenshots``) when it is set.
@@ -31,7 +31,8 @@ TIMEOUT_MS = 60_000
 
 @pytest.fixture
 def shots(tmp_path: Path):
-    """``shot(page, name)``: a PNG of the page as it is, into ``$WAYFINDER_SCREENSHOTS`` or tmp."""
+    """``shot(page or locator, name)``: a PNG of the viewport (or of one element) as it is, into
+    ``$WAYFINDER_SCREENSHOTS`` or tmp."""
     directory = Path(os.environ.get("WAYFINDER_SCREENSHOTS") or tmp_path)
     directory.mkdir(parents=True, exist_ok=True)
 
@@ -115,7 +116,6 @@ def test_a_wrong_token_shows_the_services_401_and_nothing_is_kept(served, new_pa
     expected = httpx.get(served.url + "/v1/buildings", headers={"Authorization": "Bearer not-the-token"})
     assert expected.status_code == 401
     alert = page.locator("#sign-in-error")
-    alert.wait_for()
     page.wait_for_function("() => document.getElementById('sign-in-error').textContent !== ''")
     assert alert.text_content() == expected.json()["detail"]
     assert page.locator("#buildings").is_hidden()
@@ -200,6 +200,9 @@ def test_keyboard_only_mapping_a_new_building(served, new_page, tmp_path):
     """Create a building, type its graph, upload photos of two places and train, with the
     keyboard alone (the file chooser opened with Space)."""
     page = open_page(new_page, served, "desktop")
+    # A listener from the start turns Playwright's file-chooser interception on before any key
+    # opens one (set up only by expect_file_chooser, it sometimes came after the dialog).
+    page.on("filechooser", lambda chooser: None)
     focus_control(page, "Admin token")
     page.keyboard.type(ADMIN_TOKEN)
     page.keyboard.press("Enter")
