@@ -8,8 +8,7 @@ server over HTTP.
   file (skipped on the PostgreSQL run), with a building trained from the tests' own images (``served.building_id``; its
   places ``place-0`` .. ``place-2`` on a line, 10 and 11 steps apart). The camera shows a
   view of ``place-0``.
-- ``new_page(size="phone"|"desktop", camera=True)``: a fresh context and page; with
-  ``camera=False`` the camera is refused (``getUserMedia`` rejects, NotAllowedError). Every page
+- ``new_page(size="phone"|"desktop", camera=True)``: a fresh context and page. Every page
   records what it was told to speak (``spoken(page)``: ``speechSynthesis.speak`` is
   wrapped, since headless Chromium has no voice), its vibrations (``vibrations(page)``)
   and any Content-Security-Policy violation, which fails the test at teardown.
@@ -77,17 +76,6 @@ RECORDER = """
 })();
 """
 
-#: For ``new_page(camera=False)``: the fake-UI flag grants every camera request whatever the
-#: context's permissions, so a refusal is made as Chromium reports one (NotAllowedError).
-CAMERA_DENIED = """
-(() => {
-  if (navigator.mediaDevices) {
-    navigator.mediaDevices.getUserMedia = () =>
-      Promise.reject(new DOMException('Permission denied', 'NotAllowedError'));
-  }
-})();
-"""
-
 
 def write_y4m(path: Path, image_bgr: np.ndarray, frames: int = 2) -> Path:
     """A YUV4MPEG2 file of ``image_bgr`` ((H, W, 3) uint8, even H and W) repeated
@@ -129,8 +117,9 @@ def browser(camera_photo: Path) -> Iterator[Any]:
                 "--disable-background-networking",
                 "--disable-component-update",
                 "--disable-sync",
+                # No --use-fake-ui-for-media-stream: it grants every camera request, so a context
+                # without the camera permission (new_page(camera=False)) would not be denied.
                 "--use-fake-device-for-media-stream",
-                "--use-fake-ui-for-media-stream",
                 f"--use-file-for-fake-video-capture={camera_photo}",
             ],
         )
@@ -174,8 +163,6 @@ def new_page(browser: Any) -> Iterator[Callable[..., Any]]:
         options = dict(ON_PHONE if size == "phone" else ON_DESKTOP)
         context = browser.new_context(**options, permissions=["camera"] if camera else [])
         context.add_init_script(RECORDER)
-        if not camera:
-            context.add_init_script(CAMERA_DENIED)
         contexts.append(context)
         page = context.new_page()
         pages.append(page)

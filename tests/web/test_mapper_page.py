@@ -20,12 +20,14 @@ import httpx
 import numpy as np
 import pytest
 
+from app.api.web import WEB_ROOT
 from tests.conftest import ADMIN_TOKEN
 from tests.utils import scenes
-from tests.web.conftest import axe_violations, focus_control, focused_name
+from tests.web.conftest import CAMERA_PLACE_SEED, axe_violations, focus_control, focused_name
 
-#: The seeds of the new building's places in the mapper flow (the served building uses 100..102).
-NEW_PLACE_SEEDS = {"lobby": 700, "desk": 701}
+#: The seeds of the new building's places in the mapper flow: the lobby is the texture the
+#: fake camera shows (a view of it), so the phone page's camera finds the lobby.
+NEW_PLACE_SEEDS = {"lobby": CAMERA_PLACE_SEED, "desk": 701}
 TIMEOUT_MS = 60_000
 
 
@@ -340,6 +342,17 @@ def test_the_mapper_flow_from_a_new_building_to_a_localized_photo(served, new_pa
     assert answer["status"] == 200, answer
     assert answer["body"]["status"] == "localized" and answer["body"]["tag"] == "desk", answer["body"]
 
+    # The printed link opens the phone page on the building: its camera's view is the lobby.
+    if (WEB_ROOT / "phone" / "app.js").is_file():  # the phone page (wt/wphone), once both are merged
+        visitor = new_page("phone")
+        visitor.on("pageerror", lambda error: PAGE_ERRORS.append(str(error)))
+        visitor.goto(link.get_attribute("href"))
+        visitor.locator("#home").wait_for(state="visible")
+        with visitor.expect_response(lambda r: r.url.endswith(f"/v1/buildings/{building_id}/localize")) as sent:
+            visitor.get_by_role("button", name="Where am I?").click()
+        assert sent.value.status == 200 and sent.value.json()["tag"] == "lobby", sent.value.json()
+        visitor.wait_for_function("() => window.__spoken.some((s) => s.startsWith('You are at Main lobby.'))")
+
     # The same building on a phone's screen.
     phone = open_page(new_page, served, "phone")
     sign_in(phone)
@@ -483,10 +496,11 @@ def test_a_burst_from_the_camera_is_uploaded_at_the_chosen_place(served, new_pag
     open_building(page, served.building_name)
     count = len(
         httpx.get(
-            f"{served.url}/v1/buildings/{served.building_id}/images?tag=place-2", headers=served.admin_headers
+            f"{served.url}/v1/buildings/{served.building_id}/images?tag=place-0", headers=served.admin_headers
         ).json()["images"]
     )
-    page.get_by_label("Place the photos show").select_option("place-2")
+    # The fake camera shows place-0.
+    page.get_by_label("Place the photos show").select_option("place-0")
     page.get_by_role("button", name="Start the camera").click()
     # The preview shows the fake camera's frames, and the focus moves on to the burst button.
     page.wait_for_function(
@@ -497,10 +511,10 @@ def test_a_burst_from_the_camera_is_uploaded_at_the_chosen_place(served, new_pag
     assert_clean(page, "a burst waiting for upload")
     page.get_by_role("button", name="Upload the photos").click()
     page.wait_for_function(
-        "() => /^[1-5] photos? stored at place-2/.test(document.getElementById('upload-message').textContent)"
+        "() => /^[1-5] photos? stored at place-0/.test(document.getElementById('upload-message').textContent)"
     )
     images = httpx.get(
-        f"{served.url}/v1/buildings/{served.building_id}/images?tag=place-2", headers=served.admin_headers
+        f"{served.url}/v1/buildings/{served.building_id}/images?tag=place-0", headers=served.admin_headers
     ).json()["images"]
     # The fake camera plays one still frame: the burst's five JPEGs may be byte-identical duplicates.
     assert len(images) > count
