@@ -20,7 +20,6 @@ import httpx
 import numpy as np
 import pytest
 
-from app.api.web import WEB_ROOT
 from tests.conftest import ADMIN_TOKEN
 from tests.utils import scenes
 from tests.web.conftest import CAMERA_PLACE_SEED, axe_violations, focus_control, focused_name
@@ -343,15 +342,14 @@ def test_the_mapper_flow_from_a_new_building_to_a_localized_photo(served, new_pa
     assert answer["body"]["status"] == "localized" and answer["body"]["tag"] == "desk", answer["body"]
 
     # The printed link opens the phone page on the building: its camera's view is the lobby.
-    if (WEB_ROOT / "phone" / "app.js").is_file():  # the phone page (wt/wphone), once both are merged
-        visitor = new_page("phone")
-        visitor.on("pageerror", lambda error: PAGE_ERRORS.append(str(error)))
-        visitor.goto(link.get_attribute("href"))
-        visitor.locator("#home").wait_for(state="visible")
-        with visitor.expect_response(lambda r: r.url.endswith(f"/v1/buildings/{building_id}/localize")) as sent:
-            visitor.get_by_role("button", name="Where am I?").click()
-        assert sent.value.status == 200 and sent.value.json()["tag"] == "lobby", sent.value.json()
-        visitor.wait_for_function("() => window.__spoken.some((s) => s.startsWith('You are at Main lobby.'))")
+    visitor = new_page("phone")
+    visitor.on("pageerror", lambda error: PAGE_ERRORS.append(str(error)))
+    visitor.goto(link.get_attribute("href"))
+    visitor.locator("#home").wait_for(state="visible")
+    with visitor.expect_response(lambda r: r.url.endswith(f"/v1/buildings/{building_id}/localize")) as sent:
+        visitor.get_by_role("button", name="Where am I?").click()
+    assert sent.value.status == 200 and sent.value.json()["tag"] == "lobby", sent.value.json()
+    visitor.wait_for_function("() => window.__spoken.some((s) => s.startsWith('You are at Main lobby.'))")
 
     # The same building on a phone's screen.
     phone = open_page(new_page, served, "phone")
