@@ -22,9 +22,13 @@ import copy
 import json
 import time
 from collections.abc import Callable, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from sqlalchemy.orm import Session
+
+from app.config import Settings
 from app.db import session_scope
 from app.errors import WayfinderError
 from app.evaluation.journeys import (
@@ -51,13 +55,25 @@ from app.evaluation.runner import (
     to_answer,
 )
 from app.navigation.graph import BuildingGraph
+from app.navigation.journey import DEFAULT_CONFIG, JourneyConfig
 from app.schemas.graph import GraphIn
 from app.services import journeys as journey_service
 from app.services import localization
 from app.services.graph import graph_spec, specs_of
 from app.services.serving import IndexRegistry
 
-__all__ = ["run_journey_eval", "known_values", "journey_figures", "TABLE_COLUMNS"]
+__all__ = [
+    "run_journey_eval",
+    "known_values",
+    "journey_figures",
+    "TABLE_COLUMNS",
+    "KeptLocalize",
+    "Service",
+    "service_of",
+    "replay",
+    "off_route",
+    "journey_graph",
+]
 
 #: The comparison table's columns.
 TABLE_COLUMNS = [
@@ -98,11 +114,12 @@ def journey_figures(answers: Sequence[Answer]) -> dict[str, Any]:
     }
 
 
-class _Localize:
-    """``localization.localize``, each frame's answer kept for the frame's next observations."""
+class KeptLocalize:
+    """``localization.localize``, each frame's answer kept for the frame's next observations
+    (``answers``: {frame name: answer}, which may start filled from an earlier run)."""
 
-    def __init__(self) -> None:
-        self.answers: dict[str, dict[str, Any]] = {}
+    def __init__(self, answers: dict[str, dict[str, Any]] | None = None) -> None:
+        self.answers: dict[str, dict[str, Any]] = dict(answers or {})
 
     def __call__(self, session, settings, registry, building_id, images, **kwargs) -> dict[str, Any]:
         key = images[0][0]
@@ -111,22 +128,45 @@ class _Localize:
         return copy.deepcopy(self.answers[key])
 
 
-def _replay(
-    backend: InProcess,
-    journeys: Sequence[ReplayJourney],
-    known: str,
-    floor_of: dict[str, int],
-    locate: _Localize,
-    progress: bool,
-) -> tuple[list[Replayed], list[str]]:
-    """Every journey through the journeys service, told ``known`` at its start: the records
-    of the photo observations, and the observations the service refused (as messages)."""
+@dataclass(frozen=True)
+class Service:
+    """What a replay talks to: the settings, a session factory, the building (its graph put)
+    and the registry serving its map (unused when every photo's answer is kept)."""
+
+    settings: Settings
+    session_factory: Callable[[], Session]
+    building_id: int
+    registry: IndexRegistry
+
+
+def service_of(backend: InProcess) -> Service:
+    """The built ``backend``'s building, its map served."""
     # The map is built before any journey is replayed.
     assert backend.building_id is not None and backend.serving is not None
     registry = IndexRegistry()
     registry.swap(backend.building_id, backend.serving)
+    return Service(backend.settings, backend.session_factory, backend.building_id, registry)
+
+
+def replay(
+    service: Service,
+    journeys: Sequence[ReplayJourney],
+    known: str,
+    floor_of: dict[str, int],
+    locate: KeptLocalize,
+    progress: bool = False,
+    config: JourneyConfig = DEFAULT_CONFIG,
+) -> tuple[list[Replayed], list[str]]:
+    """Every journey through the journeys service, told ``known`` at its start, its filter
+    run with ``config``: the records of the photo observations, and the observations the
+    service refused (as messages)."""
     graphs = localization.GraphCache()
-    settings, factory, building = backend.settings, backend.session_factory, backend.building_id
+    settings, factory, building, registry = (
+        service.settings,
+        service.session_factory,
+        service.building_id,
+        service.registry,
+    )
     records: list[Replayed] = []
     errors: list[str] = []
     total = sum(len(j.sightings) for j in journeys)
@@ -141,6 +181,7 @@ def _replay(
                     destination=journey.destination,
                     start=journey.start if known == "start" else None,
                     floor=journey.start_floor if known == "floor" else None,
+                    config=config,
                 )["id"]
             for sighting in journey.sightings:
                 row = sighting.row
@@ -154,7 +195,15 @@ def _replay(
                 try:
                     with session_scope(factory) as session:
                         body = journey_service.observe_journey(
-                            session, settings, registry, graphs, building, journey_id, observation, locate=locate
+                            session,
+                            settings,
+                            registry,
+                            graphs,
+                            building,
+                            journey_id,
+                            observation,
+                            locate=locate,
+                            config=config,
                         )
                 except WayfinderError as exc:  # counted and reported; one refusal must not end a long run
                     errors.append(f"journey {journey.index}, {sighting.tag}: {exc.detail}")
@@ -177,7 +226,7 @@ def _replay(
     return records, errors
 
 
-def _off_route(records: Sequence[Replayed]) -> dict[str, Any]:
+def off_route(records: Sequence[Replayed]) -> dict[str, Any]:
     by_journey: dict[int, tuple[list[bool], list[bool]]] = {}
     for record in records:
         left, flagged = by_journey.setdefault(record.journey, ([], []))
@@ -186,7 +235,7 @@ def _off_route(records: Sequence[Replayed]) -> dict[str, Any]:
     return off_route_figures(list(by_journey.values()), within=2)
 
 
-def _graph(graph_doc: dict[str, Any]) -> BuildingGraph:
+def journey_graph(graph_doc: dict[str, Any]) -> BuildingGraph:
     nodes, edges = specs_of(GraphIn.model_validate(graph_doc))
     return BuildingGraph.from_spec(*graph_spec(nodes, [(e, e.from_tag, e.to_tag) for e in edges]))
 
@@ -205,7 +254,7 @@ def run_journey_eval(options: EvalOptions, out: Callable[[str], None] = print) -
         raise ValueError(f"{options.manifest}: the {options.journey_variant} journeys leave no gallery image")
     graph_doc = json.loads(Path(options.graph).read_text(encoding="utf-8")) if options.graph else synthesize_graph(rows)
     journeys = make_journeys(
-        _graph(graph_doc),
+        journey_graph(graph_doc),
         frame_pool(frames),
         options.journeys,
         options.seed,
@@ -213,7 +262,7 @@ def run_journey_eval(options: EvalOptions, out: Callable[[str], None] = print) -
         options.off_route_share,
     )
     floor_of = _floors(graph_doc, rows)
-    locate = _Localize()
+    locate = KeptLocalize()
     replays, refused, seconds, build_s, index_meta, settings_meta = _build_and_replay(
         options, graph_doc, gallery, journeys, knowns, floor_of, locate
     )
@@ -270,7 +319,7 @@ def _build_and_replay(
     journeys: Sequence[ReplayJourney],
     knowns: list[str],
     floor_of: dict[str, int],
-    locate: _Localize,
+    locate: KeptLocalize,
 ) -> tuple[dict[str, list[Replayed]], dict[str, list[str]], dict[str, float], float, Any, Any]:
     """The map built once, then every journey replayed once per ``known`` value: the
     records, the refused observations and the seconds of each, the build's seconds, and the
@@ -283,9 +332,10 @@ def _build_and_replay(
         replays: dict[str, list[Replayed]] = {}
         refused: dict[str, list[str]] = {}
         seconds: dict[str, float] = {}
+        service = service_of(backend)
         for known in knowns:
             replay_started = time.perf_counter()
-            replays[known], refused[known] = _replay(backend, journeys, known, floor_of, locate, options.progress)
+            replays[known], refused[known] = replay(service, journeys, known, floor_of, locate, options.progress)
             seconds[known] = round(time.perf_counter() - replay_started, 1)
         return replays, refused, seconds, build_s, backend.index_config(), _settings_meta(backend)
     finally:
@@ -308,7 +358,7 @@ def _write_reports(
         answers = [r.answer for r in records]
         figures = {
             **journey_figures(answers),
-            **_off_route(records),
+            **off_route(records),
             # "You have arrived" said where the user was not: the journey's own dangerous answer.
             "wrong_arrivals": sum(r.arrived and not r.answer.correct for r in records),
             "refused": len(refused[known]),

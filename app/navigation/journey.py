@@ -27,8 +27,23 @@ corridor the map does not hold). Each observation moves or reweighs it:
   ``floor_change_reach`` steps, to the unmapped state (no elevator or stairs was near).
   Places of unknown floor keep their mass: nothing says where it went.
 * ``observe_floor`` (the user says which floor): places of another known floor get
-  likelihood 0, places of unknown floor ``unknown_floor_likelihood``, the unmapped state 1.
+  likelihood 0, places of unknown floor ``unknown_floor_likelihood``, the unmapped state one
+  over the number of floors (the rooms the map does not hold are on any floor alike: told
+  the floor of a building of 25, the user is not off the map as often as on it).
 * ``observe`` (a photo, or any evidence as a likelihood vector over the states).
+  ``photo_likelihood`` turns a localize answer into one. Every state starts at 1 (the photo
+  says nothing of it); the answer's place gets the likelihood ratio ``r`` that its confidence
+  ``c`` would mean if it were calibrated (``c * (n - 1) / (1 - c)`` over ``n`` places: under an
+  even prior over the places the belief gives it ``c``), raised to ``photo_power`` and capped by the answer's status
+  (``localized_ratio``, ``uncertain_ratio``): the confidence is calibrated on the map's own
+  walks and is too high on a new user's (a held-out walk). The answer's look-alikes (the
+  places of the same tag suffix on other floors, e.g. ``floor9/hallway`` for
+  ``floor3/hallway``: a photo cannot tell identical floors apart) get ``r ** look_alike_share``,
+  its other candidates ``r ** (candidate_share * score / top score)``. A
+  good photo found nowhere makes the unmapped state ``not_found_ratio`` times likelier. The
+  ``k``-th photo of one standstill (no steps or floor change since the photo before) enters
+  with the power ``k ** -standstill_decay``: a user's photos from one spot repeat one view,
+  and with it one mistake, so they are not independent evidence.
 * ``at_place`` (the user confirms a place, or starts at a known one): the belief collapses.
 
 Everything is numpy on float64 vectors of shape (n_places + 1,), the unmapped state last.
@@ -37,7 +52,7 @@ Everything is numpy on float64 vectors of shape (n_places + 1,), the unmapped st
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -50,6 +65,7 @@ from app.navigation.graph import BuildingGraph, Link
 __all__ = [
     "UNMAPPED",
     "JourneyConfig",
+    "DEFAULT_CONFIG",
     "Candidate",
     "PlaceSpace",
     "uniform",
@@ -58,6 +74,9 @@ __all__ = [
     "change_floor",
     "observe_floor",
     "observe",
+    "photo_likelihood",
+    "standstill_weight",
+    "look_alike_key",
     "ranked",
     "to_mapping",
     "from_mapping",
@@ -95,6 +114,25 @@ class JourneyConfig:
     heading_floor: float = 0.1
     #: The unmapped state's prior share in ``uniform``.
     unmapped_prior: float = 0.05
+    #: The photo likelihood (``photo_likelihood``): the power on the ratio a confidence
+    #: means, its caps by the answer's status, what the look-alikes and the other
+    #: candidates get of it, the unmapped state's ratio after a photo found nowhere, and how
+    #: fast a standstill's later photos count less. The highest confidence a photo is taken
+    #: at: a certain photo would rule out every other place for good.
+    photo_power: float = 1.0
+    localized_ratio: float = 1e6
+    uncertain_ratio: float = 1e6
+    look_alike_share: float = 0.0
+    candidate_share: float = 0.0
+    not_found_ratio: float = 3.0
+    standstill_decay: float = 0.0
+    max_photo_confidence: float = 0.99
+    #: The belief's probability at its top place from which a journey says ``localized``.
+    localized_at: float = 0.5
+
+
+#: The filter's constants as chosen (docs/decisions/0039).
+DEFAULT_CONFIG = JourneyConfig()
 
 
 @dataclass(frozen=True, slots=True)
@@ -108,7 +146,7 @@ class Candidate:
 class PlaceSpace:
     """The states of a belief over ``graph``: its places in tag order, then the unmapped state."""
 
-    __slots__ = ("graph", "tags", "index", "floors", "positions", "_all", "_walking")
+    __slots__ = ("graph", "tags", "index", "floors", "positions", "look_alikes", "_all", "_walking")
 
     def __init__(self, graph: BuildingGraph) -> None:
         self.graph = graph
@@ -123,6 +161,14 @@ class PlaceSpace:
             [(np.nan, np.nan) if not place.has_position else (place.x, place.y) for place in graph.places],
             dtype=np.float64,
         ).reshape(-1, 2)
+        groups: dict[str, list[int]] = {}
+        for i, tag in enumerate(self.tags):
+            groups.setdefault(look_alike_key(tag), []).append(i)
+        #: Each place's look-alikes: the other places of its ``look_alike_key`` (int64 arrays).
+        self.look_alikes: tuple[np.ndarray, ...] = tuple(
+            np.array([j for j in groups[look_alike_key(tag)] if j != i], dtype=np.int64)
+            for i, tag in enumerate(self.tags)
+        )
         n = len(self.tags)
         links = [
             (self.index[link.source], self.index[link.target], link) for tag in self.tags for link in graph.links(tag)
@@ -165,6 +211,13 @@ class PlaceSpace:
         """{place: steps} of the places reachable from place ``source`` within ``limit``."""
         row = self.distances(np.array([source]), limit, walking=walking)[0]
         return {int(j): int(row[j]) for j in np.flatnonzero(np.isfinite(row))}
+
+
+def look_alike_key(tag: str) -> str:
+    """The part of a tag that look-alike places share: what follows its last ``/`` (the
+    floor's prefix dropped, as ``floor3/hallway`` -> ``hallway``); a tag without one is its
+    own key."""
+    return tag.rsplit("/", 1)[-1] if "/" in tag else tag
 
 
 def _normalised(vector: np.ndarray) -> np.ndarray:
@@ -281,8 +334,10 @@ def change_floor(
 def floor_likelihood(space: PlaceSpace, floor: int, config: JourneyConfig = JourneyConfig()) -> np.ndarray:
     """(n_places + 1,) float64: the likelihood of "I am on ``floor``" at each state."""
     likelihood = np.where(space.floors == floor, 1.0, 0.0)
+    known = space.floors[~np.isnan(space.floors)]
     likelihood[np.isnan(space.floors)] = config.unknown_floor_likelihood
-    return np.append(likelihood, 1.0)
+    # The rooms the map does not hold are on any of the building's floors alike.
+    return np.append(likelihood, 1.0 / max(len(np.unique(known)), 1))
 
 
 def observe_floor(
@@ -308,6 +363,46 @@ def observe(belief: np.ndarray, likelihood: np.ndarray) -> np.ndarray:
     if likelihood.shape != belief.shape or not np.all(np.isfinite(likelihood)) or np.any(likelihood < 0):
         raise ValueError("the likelihood must be finite, non-negative and one value per state")
     return _normalised(belief * likelihood)
+
+
+def standstill_weight(photos_here: int, config: JourneyConfig = JourneyConfig()) -> float:
+    """The power a photo's likelihood enters with when it is the ``photos_here``-th (1, 2, ...)
+    of one standstill."""
+    return float(max(photos_here, 1)) ** -config.standstill_decay
+
+
+def photo_likelihood(
+    space: PlaceSpace,
+    status: str,
+    tag: str | None,
+    confidence: float,
+    candidates: Sequence[tuple[str, float]] = (),
+    config: JourneyConfig = JourneyConfig(),
+    weight: float = 1.0,
+) -> np.ndarray:
+    """(n_places + 1,) float64: the likelihood of a localize answer (its ``status``, place
+    ``tag``, ``confidence`` and ranked ``candidates`` as (tag, score)) at each state, raised
+    to ``weight`` (``standstill_weight``); see the module docstring. A ``tag`` of None or
+    unknown to ``space`` is a photo found nowhere."""
+    n = len(space.tags)
+    likelihood = np.ones(space.size, dtype=np.float64)
+    if tag is None or tag not in space.index:
+        likelihood[space.unmapped] = config.not_found_ratio
+        return likelihood**weight
+    c = min(max(float(confidence), 0.0), config.max_photo_confidence)
+    cap = config.localized_ratio if status == "localized" else config.uncertain_ratio
+    ratio = max(1.0, min(cap, (c * (n - 1) / (1.0 - c)) ** config.photo_power))
+    state = space.index[tag]
+    alikes = space.look_alikes[state]
+    likelihood[alikes] = ratio**config.look_alike_share
+    top = max((score for _, score in candidates), default=0.0)
+    if config.candidate_share > 0.0 and top > 0.0:
+        for other, score in candidates:
+            j = space.index.get(other)
+            if j is not None:
+                likelihood[j] = max(likelihood[j], ratio ** (config.candidate_share * max(score, 0.0) / top))
+    likelihood[state] = ratio
+    return likelihood**weight
 
 
 def ranked(space: PlaceSpace, belief: np.ndarray, limit: int = 10) -> list[Candidate]:

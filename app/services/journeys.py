@@ -8,11 +8,13 @@ No photo is stored, only the belief, the counts and the last answer. A journey l
 by ``delete_expired`` (an expired one is answered 404 meanwhile).
 
 A photo's evidence is the answer of ``localization.localize`` turned into a likelihood
-over the states (``photo_likelihood``): the answer's place gets its calibrated confidence
-``c`` and the other states share ``1 - c``, half by the other candidates' scores and half
-evenly. Under an even prior the belief then gives the answer's place exactly ``c``, the
-single-photo confidence; a photo with a quality problem says nothing; one found nowhere
-on a good photo makes "unmapped" ``UNMAPPED_NOT_FOUND`` times likelier.
+over the states (``photo_likelihood``, ``app.navigation.journey.photo_likelihood``: a
+ratio from its confidence, tempered and capped by its status, shared with the answer's
+look-alikes on other floors); a photo with a quality problem says nothing. The photos of
+one standstill (no steps or floor change between them) count less and less: the answer
+keeps ``evidence.photos_here``, how many photos the user has sent from where they stand,
+which the next observation reads back. The journey says ``localized`` only from
+``JourneyConfig.localized_at`` (docs/decisions/0039).
 
 Two observations of one journey at once: each reads the journey's ``version`` and
 writes only if it is unchanged (``UPDATE ... WHERE version = :read``); the later one gets
@@ -38,7 +40,7 @@ from app.errors import Conflict, InvalidInput, NotFound, UnknownDestination
 from app.models import Journey, utcnow
 from app.navigation import journey as belief_filter
 from app.navigation.graph import BuildingGraph
-from app.navigation.journey import UNMAPPED, PlaceSpace
+from app.navigation.journey import DEFAULT_CONFIG, UNMAPPED, JourneyConfig, PlaceSpace
 from app.navigation.routing import resolve_place, shortest_route
 from app.services import localization
 from app.services.buildings import get_building
@@ -54,11 +56,6 @@ __all__ = [
     "photo_likelihood",
 ]
 
-#: How much likelier "unmapped" is than any place after a good photo found nowhere.
-UNMAPPED_NOT_FOUND = 3.0
-#: The highest confidence a photo's place is given: a certain photo would rule out every
-#: other place for good, and no later observation could bring them back.
-MAX_PHOTO_CONFIDENCE = 0.99
 #: A floor holding less than this share of the belief's places leaves the floor in doubt.
 FLOOR_SURE = 0.8
 #: The places a journey's answer lists.
@@ -142,31 +139,26 @@ def _check_floor_change(graph: BuildingGraph, delta: int) -> None:
         raise InvalidInput(f"floor_change: {delta} is more floors than the building spans ({span})")
 
 
-def photo_likelihood(space: PlaceSpace, answer: dict[str, Any]) -> np.ndarray | None:
-    """(n_places + 1,) float64: the likelihood of a localize ``answer`` at each state, or
-    None when the photo says nothing (see the module docstring)."""
+def photo_likelihood(
+    space: PlaceSpace, answer: dict[str, Any], config: JourneyConfig = DEFAULT_CONFIG, weight: float = 1.0
+) -> np.ndarray | None:
+    """(n_places + 1,) float64: the likelihood of a localize ``answer`` at each state
+    (``journey.photo_likelihood``, raised to ``weight``), or None when the photo says nothing
+    (a photo with a quality problem that found no place)."""
     tag = answer.get("tag")
     photo = answer.get("photo") or {}
-    if tag is None or tag not in space.index:
-        if photo.get("problems"):
-            return None
-        likelihood = np.ones(space.size, dtype=np.float64)
-        likelihood[space.unmapped] = UNMAPPED_NOT_FOUND
-        return likelihood
-    confidence = min(float(answer.get("confidence") or 0.0), MAX_PHOTO_CONFIDENCE)
-    answer_state = space.index[tag]
-    others = np.ones(space.size, dtype=np.float64)
-    others[answer_state] = 0.0
-    evenly = others / others.sum()
-    scored = np.zeros(space.size, dtype=np.float64)
-    for candidate in answer.get("candidates") or []:
-        state = space.index.get(candidate["tag"])
-        if state is not None and state != answer_state:
-            scored[state] = float(candidate["score"])
-    by_score = scored / scored.sum() if scored.sum() > 0 else evenly
-    likelihood = (1.0 - confidence) * (0.5 * evenly + 0.5 * by_score)
-    likelihood[answer_state] = confidence
-    return likelihood
+    if (tag is None or tag not in space.index) and photo.get("problems"):
+        return None
+    candidates = [(c["tag"], float(c.get("score") or 0.0)) for c in answer.get("candidates") or [] if c.get("tag")]
+    return belief_filter.photo_likelihood(
+        space,
+        str(answer.get("status")),
+        tag,
+        float(answer.get("confidence") or 0.0),
+        candidates,
+        config,
+        weight,
+    )
 
 
 def _place(graph: BuildingGraph, tag: str) -> dict[str, Any]:
@@ -195,15 +187,15 @@ def _floor_in_doubt(space: PlaceSpace, belief: np.ndarray) -> bool:
 
 
 def _summary(
-    settings: Settings, space: PlaceSpace, belief: np.ndarray, photo_advice: str | None
+    settings: Settings, space: PlaceSpace, belief: np.ndarray, photo_advice: str | None, config: JourneyConfig
 ) -> tuple[str, str | None, float, str | None]:
     """(status, tag or None, confidence, advice) of a belief."""
     top = belief_filter.ranked(space, belief, 1)[0]
     if top.tag == UNMAPPED:
         return "not_found", None, 0.0, photo_advice or OFF_MAP
-    # The single photo's thresholds: one calibrated confidence, one meaning of each status.
+    # The single photo's floor for "not found"; "localized" asks more of a belief (0039).
     thresholds = localization.localizer_config(settings).status
-    if top.probability >= thresholds.localized_confidence:
+    if top.probability >= config.localized_at:
         return "localized", top.tag, top.probability, None
     status = "uncertain" if top.probability >= thresholds.not_found_confidence else "not_found"
     if _floor_in_doubt(space, belief):
@@ -227,11 +219,12 @@ def _answer(
     belief: np.ndarray,
     photo_answer: dict[str, Any] | None,
     evidence: dict[str, Any],
+    config: JourneyConfig,
 ) -> dict[str, Any]:
     """The journey's answer for ``belief``; updates ``row``'s route and state to match."""
     graph = space.graph
     status, tag, confidence, advice = _summary(
-        settings, space, belief, photo_answer.get("advice") if photo_answer else None
+        settings, space, belief, photo_answer.get("advice") if photo_answer else None, config
     )
     route: dict[str, Any] | None = None
     off_route = rerouted = arrived = False
@@ -283,8 +276,10 @@ def create_journey(
     destination: str | None = None,
     start: str | None = None,
     floor: int | None = None,
+    config: JourneyConfig = DEFAULT_CONFIG,
 ) -> dict[str, Any]:
-    """Start a journey; ``destination`` and ``start`` are tags or place names."""
+    """Start a journey; ``destination`` and ``start`` are tags or place names. ``config``:
+    the filter's constants (the evaluation's sweeps try others)."""
     delete_expired(session)
     graph = _graph(session, graphs, building_id)
     space = PlaceSpace(graph)
@@ -292,10 +287,10 @@ def create_journey(
     if start is not None:
         belief = belief_filter.at_place(space, _resolve(graph, "start", start))
     else:
-        belief = belief_filter.uniform(space)
+        belief = belief_filter.uniform(space, config)
     if floor is not None:
         _check_floor(graph, floor)
-        belief = belief_filter.observe_floor(space, belief, floor)
+        belief = belief_filter.observe_floor(space, belief, floor, config)
     now = utcnow()
     row = Journey(
         id=_new_id(),
@@ -311,7 +306,8 @@ def create_journey(
         updated_at=now,
         expires_at=now + timedelta(seconds=settings.journey_ttl_s),
     )
-    body = _answer(settings, space, row, belief, None, {"motion": None, "photo": None, "at": start is not None})
+    evidence = {"motion": None, "photo": None, "at": start is not None, "photos_here": 0}
+    body = _answer(settings, space, row, belief, None, evidence, config)
     row.belief = belief_filter.to_mapping(space, belief)
     row.last_answer = body
     session.add(row)
@@ -329,11 +325,12 @@ def observe_journey(
     observation: Observation,
     threads: int | None = None,
     locate: Callable[..., dict[str, Any]] = localization.localize,
+    config: JourneyConfig = DEFAULT_CONFIG,
 ) -> dict[str, Any]:
     """Update the journey with ``observation`` and answer where the user now is. ``threads``:
     how many the photos may compute on (as ``localization.localize``). ``locate``: the photos'
     localize use case, ``localization.localize`` or a caller's cache of its answers (the
-    evaluation replays one frame in several journeys)."""
+    evaluation replays one frame in several journeys). ``config``: the filter's constants."""
     started = time.perf_counter()
     if observation.empty:
         raise InvalidInput("send at least one of images (or image), steps, heading, floor_change, floor or at")
@@ -351,7 +348,8 @@ def observe_journey(
         _check_floor(graph, observation.floor)
     at = _resolve(graph, "at", observation.at) if observation.at is not None else None
 
-    belief, motion = _moved(space, belief_filter.from_mapping(space, row.belief), observation)
+    belief, motion = _moved(space, belief_filter.from_mapping(space, row.belief, config), observation, config)
+    photos_here = 0 if observation.steps or observation.floor_change else _photos_here(row.last_answer)
     photo_answer: dict[str, Any] | None = None
     photo_evidence: dict[str, Any] | None = None
     timings: dict[str, float] = {}
@@ -360,14 +358,16 @@ def observe_journey(
             session, settings, registry, building_id, list(observation.images), threads=threads, graphs=graphs
         )
         timings.update(photo_answer["timings_ms"])
-        belief, photo_evidence = _seen(space, belief, photo_answer)
+        photos_here += 1
+        belief, photo_evidence = _seen(space, belief, photo_answer, config, photos_here)
     if at is not None:
         belief = belief_filter.at_place(space, at)
 
     row.observations += 1
     row.photos += 1 if observation.images else 0
     row.steps += observation.steps or 0
-    body = _answer(settings, space, row, belief, photo_answer, {"motion": motion, "photo": photo_evidence, "at": at})
+    evidence = {"motion": motion, "photo": photo_evidence, "at": at, "photos_here": photos_here}
+    body = _answer(settings, space, row, belief, photo_answer, evidence, config)
     timings["filter"] = (time.perf_counter() - started) * 1000 - timings.get("total", 0.0)
     timings["total"] = (time.perf_counter() - started) * 1000
     body["timings_ms"] = {k: round(v, 2) for k, v in timings.items()}
@@ -375,14 +375,23 @@ def observe_journey(
     return body
 
 
-def _moved(space: PlaceSpace, belief: np.ndarray, observation: Observation) -> tuple[np.ndarray, dict[str, Any]]:
+def _photos_here(last_answer: dict[str, Any] | None) -> int:
+    """How many photos the previous answer counted at the user's standstill (0 for none)."""
+    evidence = (last_answer or {}).get("evidence") or {}
+    count = evidence.get("photos_here")
+    return count if isinstance(count, int) and count > 0 else 0
+
+
+def _moved(
+    space: PlaceSpace, belief: np.ndarray, observation: Observation, config: JourneyConfig
+) -> tuple[np.ndarray, dict[str, Any]]:
     """The belief after the observation's steps, floor change and floor; what the motion said."""
     if observation.steps:
-        belief = belief_filter.predict_steps(space, belief, observation.steps, heading=observation.heading)
+        belief = belief_filter.predict_steps(space, belief, observation.steps, config, heading=observation.heading)
     if observation.floor_change:
-        belief = belief_filter.change_floor(space, belief, observation.floor_change)
+        belief = belief_filter.change_floor(space, belief, observation.floor_change, config)
     if observation.floor is not None:
-        belief = belief_filter.observe_floor(space, belief, observation.floor)
+        belief = belief_filter.observe_floor(space, belief, observation.floor, config)
     moved = belief_filter.ranked(space, belief, 1)[0]
     motion = {
         "steps": observation.steps,
@@ -395,9 +404,13 @@ def _moved(space: PlaceSpace, belief: np.ndarray, observation: Observation) -> t
     return belief, motion
 
 
-def _seen(space: PlaceSpace, belief: np.ndarray, photo_answer: dict[str, Any]) -> tuple[np.ndarray, dict[str, Any]]:
-    """The belief after a photo's localize answer; what the photo said and did to its place."""
-    likelihood = photo_likelihood(space, photo_answer)
+def _seen(
+    space: PlaceSpace, belief: np.ndarray, photo_answer: dict[str, Any], config: JourneyConfig, photos_here: int
+) -> tuple[np.ndarray, dict[str, Any]]:
+    """The belief after a photo's localize answer, the ``photos_here``-th of its standstill;
+    what the photo said and did to its place."""
+    weight = belief_filter.standstill_weight(photos_here, config)
+    likelihood = photo_likelihood(space, photo_answer, config, weight)
     before = float(belief[space.index[photo_answer["tag"]]]) if photo_answer["tag"] in space.index else None
     if likelihood is not None:
         belief = belief_filter.observe(belief, likelihood)
@@ -406,6 +419,7 @@ def _seen(space: PlaceSpace, belief: np.ndarray, photo_answer: dict[str, Any]) -
         "tag": photo_answer["tag"],
         "confidence": photo_answer["confidence"],
         "used": likelihood is not None,
+        "weight": round(weight, 4),
         "probability_before": None if before is None else round(before, 4),
         "probability_after": None
         if photo_answer["tag"] not in space.index

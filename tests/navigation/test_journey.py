@@ -11,16 +11,20 @@ import pytest
 from app.errors import InvalidInput, NotFound
 from app.navigation.graph import BuildingGraph
 from app.navigation.journey import (
+    DEFAULT_CONFIG,
     UNMAPPED,
     JourneyConfig,
     PlaceSpace,
     at_place,
     change_floor,
     from_mapping,
+    look_alike_key,
     observe,
     observe_floor,
+    photo_likelihood,
     predict_steps,
     ranked,
+    standstill_weight,
     to_mapping,
     uniform,
 )
@@ -256,8 +260,8 @@ def test_saying_the_floor_restricts_the_belief_to_it(seed):
     prior = _prior(seed, space)
     after = observe_floor(space, prior, 1)
     assert after[[space.state(t) for t in ("a", "b", "c")]].sum() == 0.0
-    # The enumeration: each state's prior times its likelihood (0, 1, 0.5 unknown, 1 unmapped).
-    likelihood = {"a": 0, "b": 0, "c": 0, "d": 1, "e": 1, "f": CONFIG.unknown_floor_likelihood, UNMAPPED: 1}
+    # The enumeration: each state's prior times its likelihood (0, 1, 0.5 unknown, unmapped 1 of 2 floors).
+    likelihood = {"a": 0, "b": 0, "c": 0, "d": 1, "e": 1, "f": CONFIG.unknown_floor_likelihood, UNMAPPED: 0.5}
     joint = {t: p * likelihood[t] for t, p in zip((*space.tags, UNMAPPED), prior, strict=True)}
     total = sum(joint.values())
     np.testing.assert_allclose(after, _vector(space, {t: p / total for t, p in joint.items()}), atol=1e-12)
@@ -380,3 +384,96 @@ def test_a_simulated_walk_is_followed_with_a_heading_and_lost_without_one():
     # Steps alone cannot tell forward from back on a corridor: the belief spreads both ways.
     assert _walk_along_a_corridor(use_heading=False) < 0.5
     assert _walk_along_a_corridor(use_heading=True) >= 0.9
+
+
+def _twin_floors() -> PlaceSpace:
+    """Two identical floors f1 and f2 (a hall and a room each, stairs between the halls) and a
+    lobby of its own."""
+    nodes = [{"tag": f"f{k}/{kind}", "name": f"{kind} {k}", "floor": k} for k in (1, 2) for kind in ("hall", "room")]
+    nodes.append({"tag": "lobby", "name": "Lobby", "floor": 1})
+    edges = [
+        {"from": "f1/hall", "to": "f1/room", "steps": 8},
+        {"from": "f2/hall", "to": "f2/room", "steps": 8},
+        {"from": "f1/hall", "to": "f2/hall", "steps": 20, "via": "stairs"},
+        {"from": "f1/hall", "to": "lobby", "steps": 15},
+    ]
+    return PlaceSpace(BuildingGraph.from_spec(nodes, edges))
+
+
+UNCAPPED = JourneyConfig(photo_power=1.0, localized_ratio=1e9, uncertain_ratio=1e9, look_alike_share=0.0)
+
+
+@pytest.mark.parametrize("confidence", [0.25, 0.6, 0.9])
+def test_an_uncapped_confidence_is_the_belief_it_gives_under_an_even_prior(confidence):
+    space = _twin_floors()
+    even = np.append(np.full(len(space.tags), 1.0 / len(space.tags)), 0.0)
+    likelihood = photo_likelihood(space, "localized", "f1/room", confidence, config=UNCAPPED)
+    after = observe(even, likelihood)
+    assert after[space.state("f1/room")] == pytest.approx(confidence, abs=1e-12)
+    # The other places stay alike: the answer says nothing among them.
+    others = [after[space.state(t)] for t in space.tags if t != "f1/room"]
+    assert max(others) == pytest.approx(min(others), abs=1e-12)
+
+
+def test_the_status_caps_the_ratio_and_the_power_tempers_it():
+    space = _twin_floors()
+    n = len(space.tags)
+    config = JourneyConfig(photo_power=0.5, localized_ratio=15.0, uncertain_ratio=3.0, look_alike_share=0.0)
+    # 0.999 is taken at 0.99: (0.99 * 4 / 0.01) ** 0.5 = 19.9, capped at 15.
+    sure = photo_likelihood(space, "localized", "f1/room", 0.999, config=config)
+    assert sure[space.state("f1/room")] == pytest.approx(15.0) and sure[space.state("lobby")] == 1.0
+    unsure = photo_likelihood(space, "uncertain", "f1/room", 0.999, config=config)
+    assert unsure[space.state("f1/room")] == pytest.approx(3.0)
+    low = photo_likelihood(space, "localized", "f1/room", 0.2, config=config)
+    assert low[space.state("f1/room")] == pytest.approx((0.2 * (n - 1) / 0.8) ** 0.5)
+    # Never below 1: a low confidence does not count against its own place.
+    assert photo_likelihood(space, "uncertain", "f1/room", 0.01, config=config)[space.state("f1/room")] == 1.0
+
+
+def test_a_photo_cannot_tell_identical_floors_apart():
+    space = _twin_floors()
+    assert look_alike_key("f2/hall") == "hall" and look_alike_key("lobby") == "lobby"
+    assert [space.tags[j] for j in space.look_alikes[space.state("f1/hall")]] == ["f2/hall"]
+    config = JourneyConfig(photo_power=1.0, uncertain_ratio=100.0, look_alike_share=0.5)
+    likelihood = photo_likelihood(space, "uncertain", "f1/hall", 0.99, config=config)
+    assert likelihood[space.state("f1/hall")] == pytest.approx(100.0)
+    assert likelihood[space.state("f2/hall")] == pytest.approx(10.0)
+    assert likelihood[space.state("f1/room")] == likelihood[space.state("lobby")] == 1.0
+    # Told the floor, the look-alike of the other floor is the answer.
+    belief = observe_floor(space, uniform(space), 2)
+    belief = observe(belief, photo_likelihood(space, "uncertain", "f1/hall", 0.99, config=config))
+    assert ranked(space, belief, 1)[0].tag == "f2/hall"
+
+
+def test_the_other_candidates_are_lifted_by_their_score():
+    space = _twin_floors()
+    config = JourneyConfig(photo_power=1.0, uncertain_ratio=100.0, candidate_share=0.5)
+    candidates = [("f1/hall", 0.6), ("lobby", 0.3), ("nowhere", 0.1)]
+    likelihood = photo_likelihood(space, "uncertain", "f1/hall", 0.99, candidates, config)
+    assert likelihood[space.state("lobby")] == pytest.approx(100.0 ** (0.5 * 0.3 / 0.6))
+    assert likelihood[space.state("f1/room")] == 1.0 and likelihood[space.state("f1/hall")] == pytest.approx(100.0)
+
+
+def test_a_photo_found_nowhere_makes_the_unmapped_state_likelier():
+    space = _twin_floors()
+    for tag in (None, "not-a-place"):
+        likelihood = photo_likelihood(space, "not_found", tag, 0.0)
+        assert likelihood[space.unmapped] == DEFAULT_CONFIG.not_found_ratio
+        assert np.all(likelihood[: space.unmapped] == 1.0)
+
+
+@pytest.mark.parametrize("decay", [0.0, 1.0, 2.0])
+def test_photos_of_one_standstill_count_as_one_photo_to_the_sum_of_their_weights(decay):
+    space = _twin_floors()
+    config = JourneyConfig(photo_power=1.0, uncertain_ratio=1e9, standstill_decay=decay)
+    assert [standstill_weight(k, config) for k in (1, 2, 3)] == pytest.approx([1.0, 2.0**-decay, 3.0**-decay])
+    belief = uniform(space, config)
+    for k in (1, 2, 3):
+        belief = observe(
+            belief,
+            photo_likelihood(space, "uncertain", "f1/room", 0.4, config=config, weight=standstill_weight(k, config)),
+        )
+    total = sum(standstill_weight(k, config) for k in (1, 2, 3))
+    once = photo_likelihood(space, "uncertain", "f1/room", 0.4, config=config)
+    expected = uniform(space, config) * once**total
+    np.testing.assert_allclose(belief, expected / expected.sum(), atol=1e-12)
