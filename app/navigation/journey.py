@@ -38,8 +38,8 @@ corridor the map does not hold). Each observation moves or reweighs it:
   (``localized_ratio``, ``uncertain_ratio``): the confidence is calibrated on the map's own
   walks and is too high on a new user's (a held-out walk). The answer's look-alikes (the
   places of the same tag suffix on other floors, e.g. ``floor9/hallway`` for
-  ``floor3/hallway``: a photo cannot tell identical floors apart) get ``r ** look_alike_share``,
-  its other candidates ``r ** (candidate_share * score / top score)``. A
+  ``floor3/hallway``: a photo cannot tell identical floors apart) get ``r ** look_alike_share``
+  (``localized_look_alike_share`` for a ``localized`` answer). A
   good photo found nowhere makes the unmapped state ``not_found_ratio`` times likelier. The
   ``k``-th photo of one standstill (no steps or floor change since the photo before) enters
   with the power ``k ** -standstill_decay``: a user's photos from one spot repeat one view,
@@ -52,7 +52,7 @@ Everything is numpy on float64 vectors of shape (n_places + 1,), the unmapped st
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping, Sequence
+from collections.abc import Mapping
 from dataclasses import dataclass
 
 import numpy as np
@@ -94,8 +94,8 @@ SOURCE_BLOCK = 1000
 
 @dataclass(frozen=True, slots=True)
 class JourneyConfig:
-    """The filter's constants (see the module docstring), chosen by reasoning and not yet
-    tuned on recorded journeys."""
+    """The filter's constants (see the module docstring): the motion's chosen by reasoning,
+    the photo's and the status's on replayed journeys (docs/decisions/0039)."""
 
     step_error: float = 0.2
     step_slack: float = 3.0
@@ -114,21 +114,25 @@ class JourneyConfig:
     heading_floor: float = 0.1
     #: The unmapped state's prior share in ``uniform``.
     unmapped_prior: float = 0.05
-    #: The photo likelihood (``photo_likelihood``): the power on the ratio a confidence
-    #: means, its caps by the answer's status, what the look-alikes and the other
-    #: candidates get of it, the unmapped state's ratio after a photo found nowhere, and how
-    #: fast a standstill's later photos count less. The highest confidence a photo is taken
-    #: at: a certain photo would rule out every other place for good.
+    #: The photo likelihood (``photo_likelihood``, docs/decisions/0039): the power on the
+    #: ratio a confidence means and its caps by the answer's status (measured, neither
+    #: helps: 1 and none); the share of it an answer's look-alikes get (an ``uncertain``
+    #: answer cannot tell identical floors apart at all, a ``localized`` one half in log
+    #: terms); the unmapped state's ratio after a good photo found nowhere; how fast a
+    #: standstill's later photos count less (measured: not at all once the look-alikes
+    #: share, 0); the highest confidence a photo is taken at (a certain photo would rule
+    #: out every other place for good).
     photo_power: float = 1.0
-    localized_ratio: float = 1e6
-    uncertain_ratio: float = 1e6
-    look_alike_share: float = 0.0
-    candidate_share: float = 0.0
+    localized_ratio: float = math.inf
+    uncertain_ratio: float = math.inf
+    look_alike_share: float = 1.0
+    localized_look_alike_share: float = 0.5
     not_found_ratio: float = 3.0
     standstill_decay: float = 0.0
     max_photo_confidence: float = 0.99
-    #: The belief's probability at its top place from which a journey says ``localized``.
-    localized_at: float = 0.5
+    #: The belief's probability at its top place from which a journey says ``localized``
+    #: (the single photo's 0.5 made a held-out journey wrong 8 % of the time).
+    localized_at: float = 0.9
 
 
 #: The filter's constants as chosen (docs/decisions/0039).
@@ -376,12 +380,11 @@ def photo_likelihood(
     status: str,
     tag: str | None,
     confidence: float,
-    candidates: Sequence[tuple[str, float]] = (),
     config: JourneyConfig = JourneyConfig(),
     weight: float = 1.0,
 ) -> np.ndarray:
     """(n_places + 1,) float64: the likelihood of a localize answer (its ``status``, place
-    ``tag``, ``confidence`` and ranked ``candidates`` as (tag, score)) at each state, raised
+    ``tag`` and ``confidence``) at each state, raised
     to ``weight`` (``standstill_weight``); see the module docstring. A ``tag`` of None or
     unknown to ``space`` is a photo found nowhere."""
     n = len(space.tags)
@@ -394,13 +397,8 @@ def photo_likelihood(
     ratio = max(1.0, min(cap, (c * (n - 1) / (1.0 - c)) ** config.photo_power))
     state = space.index[tag]
     alikes = space.look_alikes[state]
-    likelihood[alikes] = ratio**config.look_alike_share
-    top = max((score for _, score in candidates), default=0.0)
-    if config.candidate_share > 0.0 and top > 0.0:
-        for other, score in candidates:
-            j = space.index.get(other)
-            if j is not None:
-                likelihood[j] = max(likelihood[j], ratio ** (config.candidate_share * max(score, 0.0) / top))
+    share = config.localized_look_alike_share if status == "localized" else config.look_alike_share
+    likelihood[alikes] = ratio**share
     likelihood[state] = ratio
     return likelihood**weight
 

@@ -149,16 +149,8 @@ def photo_likelihood(
     photo = answer.get("photo") or {}
     if (tag is None or tag not in space.index) and photo.get("problems"):
         return None
-    candidates = [(c["tag"], float(c.get("score") or 0.0)) for c in answer.get("candidates") or [] if c.get("tag")]
-    return belief_filter.photo_likelihood(
-        space,
-        str(answer.get("status")),
-        tag,
-        float(answer.get("confidence") or 0.0),
-        candidates,
-        config,
-        weight,
-    )
+    confidence = float(answer.get("confidence") or 0.0)
+    return belief_filter.photo_likelihood(space, str(answer.get("status")), tag, confidence, config, weight)
 
 
 def _place(graph: BuildingGraph, tag: str) -> dict[str, Any]:

@@ -10,6 +10,7 @@ import pytest
 from sqlalchemy import text
 
 from app.db import create_engine_from_url
+from app.navigation.journey import DEFAULT_CONFIG, standstill_weight
 from app.services.journeys import ASK_FLOOR
 from tests.conftest import build_trained
 from tests.utils import scenes
@@ -109,6 +110,21 @@ def test_a_photo_places_the_user_with_the_confidence_of_localize(journey_buildin
     after = _observe(client, building_id, journey["id"], files={"image": _jpeg(elsewhere)}).json()
     assert after["evidence"]["photo"]["status"] == "not_found"
     assert after["candidates"][0]["tag"] == "place-1"
+
+
+def test_photos_from_one_spot_are_counted_until_the_user_walks_on(journey_building):
+    client, building_id, info = journey_building
+    journey = _start(client, building_id, start="place-1")
+    query, _ = scenes.view(info.textures["place-1"], seed=31)
+    seen = []
+    for data in ({}, {}, {"floor": "0"}, {"steps": "2"}):
+        body = _observe(client, building_id, journey["id"], files={"image": _jpeg(query)}, **data).json()
+        seen.append((body["evidence"]["photos_here"], body["evidence"]["photo"]["weight"]))
+    # Saying the floor is no move; two steps are, and the next photo counts in full again.
+    assert [k for k, _ in seen] == [1, 2, 3, 1]
+    assert [w for _, w in seen] == pytest.approx([standstill_weight(k, DEFAULT_CONFIG) for k in (1, 2, 3, 1)], abs=1e-4)
+    moved = _observe(client, building_id, journey["id"], steps="3").json()
+    assert moved["evidence"]["photos_here"] == 0 and moved["evidence"]["photo"] is None
 
 
 def test_leaving_the_route_says_so_and_gives_the_new_route(journey_building):

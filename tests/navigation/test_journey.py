@@ -400,7 +400,9 @@ def _twin_floors() -> PlaceSpace:
     return PlaceSpace(BuildingGraph.from_spec(nodes, edges))
 
 
-UNCAPPED = JourneyConfig(photo_power=1.0, localized_ratio=1e9, uncertain_ratio=1e9, look_alike_share=0.0)
+UNCAPPED = JourneyConfig(
+    photo_power=1.0, localized_ratio=1e9, uncertain_ratio=1e9, look_alike_share=0.0, localized_look_alike_share=0.0
+)
 
 
 @pytest.mark.parametrize("confidence", [0.25, 0.6, 0.9])
@@ -418,7 +420,9 @@ def test_an_uncapped_confidence_is_the_belief_it_gives_under_an_even_prior(confi
 def test_the_status_caps_the_ratio_and_the_power_tempers_it():
     space = _twin_floors()
     n = len(space.tags)
-    config = JourneyConfig(photo_power=0.5, localized_ratio=15.0, uncertain_ratio=3.0, look_alike_share=0.0)
+    config = JourneyConfig(
+        photo_power=0.5, localized_ratio=15.0, uncertain_ratio=3.0, look_alike_share=0.0, localized_look_alike_share=0.0
+    )
     # 0.999 is taken at 0.99: (0.99 * 4 / 0.01) ** 0.5 = 19.9, capped at 15.
     sure = photo_likelihood(space, "localized", "f1/room", 0.999, config=config)
     assert sure[space.state("f1/room")] == pytest.approx(15.0) and sure[space.state("lobby")] == 1.0
@@ -434,24 +438,28 @@ def test_a_photo_cannot_tell_identical_floors_apart():
     space = _twin_floors()
     assert look_alike_key("f2/hall") == "hall" and look_alike_key("lobby") == "lobby"
     assert [space.tags[j] for j in space.look_alikes[space.state("f1/hall")]] == ["f2/hall"]
-    config = JourneyConfig(photo_power=1.0, uncertain_ratio=100.0, look_alike_share=0.5)
+    config = JourneyConfig(
+        photo_power=1.0,
+        localized_ratio=100.0,
+        uncertain_ratio=100.0,
+        look_alike_share=0.5,
+        localized_look_alike_share=0.25,
+    )
     likelihood = photo_likelihood(space, "uncertain", "f1/hall", 0.99, config=config)
     assert likelihood[space.state("f1/hall")] == pytest.approx(100.0)
     assert likelihood[space.state("f2/hall")] == pytest.approx(10.0)
     assert likelihood[space.state("f1/room")] == likelihood[space.state("lobby")] == 1.0
+    # A localized answer keeps more of its floor: its look-alike gets a smaller share.
+    sure = photo_likelihood(space, "localized", "f1/hall", 0.99, config=config)
+    assert sure[space.state("f2/hall")] == pytest.approx(100.0**0.25)
+    # The defaults: an uncertain answer's look-alike is as likely as its place.
+    unsure = photo_likelihood(space, "uncertain", "f1/hall", 0.6)
+    assert unsure[space.state("f2/hall")] == pytest.approx(unsure[space.state("f1/hall")])
+    assert unsure[space.state("f1/hall")] > 1.0
     # Told the floor, the look-alike of the other floor is the answer.
     belief = observe_floor(space, uniform(space), 2)
     belief = observe(belief, photo_likelihood(space, "uncertain", "f1/hall", 0.99, config=config))
     assert ranked(space, belief, 1)[0].tag == "f2/hall"
-
-
-def test_the_other_candidates_are_lifted_by_their_score():
-    space = _twin_floors()
-    config = JourneyConfig(photo_power=1.0, uncertain_ratio=100.0, candidate_share=0.5)
-    candidates = [("f1/hall", 0.6), ("lobby", 0.3), ("nowhere", 0.1)]
-    likelihood = photo_likelihood(space, "uncertain", "f1/hall", 0.99, candidates, config)
-    assert likelihood[space.state("lobby")] == pytest.approx(100.0 ** (0.5 * 0.3 / 0.6))
-    assert likelihood[space.state("f1/room")] == 1.0 and likelihood[space.state("f1/hall")] == pytest.approx(100.0)
 
 
 def test_a_photo_found_nowhere_makes_the_unmapped_state_likelier():
