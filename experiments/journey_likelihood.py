@@ -24,7 +24,8 @@ from typing import Any
 
 from app.navigation.journey import JourneyConfig
 
-DATASET = Path("/work/shared/datasets/ie-tower-dev")
+#: As the README's commands: run from the repository root, the datasets beside it.
+DATASET = Path("../shared/datasets/ie-tower-dev")
 
 
 def _cache(args: argparse.Namespace) -> None:
