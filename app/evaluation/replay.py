@@ -11,6 +11,10 @@ journey or another ``--known`` value), which is the answer localize gives it any
 each frame costs one localize. That answer is also the single-photo answer reported beside
 the journey's.
 
+The pieces serve a sweep too (``experiments/journey_likelihood.py``): ``replay`` takes a
+``Service`` (a building with its graph; no map when every answer is kept), a ``KeptLocalize``
+filled from an earlier run, and the filter's ``JourneyConfig``.
+
 Per ``--known`` value: ``<out>/<known>/report.json`` and ``summary.md`` (``write_report``
 over the journey's answers, plus ``journey`` and ``photo`` figures), and one comparison
 table in ``<out>/summary.md`` and ``<out>/report.json``.

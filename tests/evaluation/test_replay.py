@@ -7,7 +7,16 @@ import json
 import pytest
 
 from app.cli import build_parser
-from app.evaluation.runner import EvalOptions, run_eval
+from app.db import session_scope
+from app.evaluation.journeys import frame_pool, make_journeys
+from app.evaluation.manifest import ManifestRow
+from app.evaluation.replay import KeptLocalize, Service, journey_graph, replay
+from app.evaluation.runner import EvalOptions, InProcess, run_eval
+from app.navigation.journey import JourneyConfig
+from app.schemas.graph import GraphIn
+from app.services.buildings import create_building
+from app.services.graph import replace_graph, specs_of
+from app.services.serving import IndexRegistry
 from tests.evaluation.test_runner import FRAMES, write_dataset
 
 # A corridor a - b - c with a side room e off b, and d one floor up from c by elevator.
@@ -108,3 +117,45 @@ def test_the_cli_takes_the_journey_options():
     )
     assert (args.protocol, args.journeys, args.seed, args.journey_variant) == ("journey", 12, 7, "heldout")
     assert (args.known, args.off_route_share, args.frames_per_place) == ("all", 0.5, 2)
+
+
+def test_a_replay_on_kept_answers_needs_no_map_and_takes_the_filter_config(tmp_path, settings_factory):
+    graph_doc = {"nodes": NODES, "edges": EDGES}
+    frames = []
+    for tag in ("a", "b", "c", "d"):
+        for frame in (1, 2):
+            path = tmp_path / f"{tag}-{frame}.jpg"
+            path.write_bytes(b"never decoded: its answer is kept")
+            frames.append(ManifestRow(path=path, tag=tag, walk=f"{tag}-w", frame=frame, line=len(frames) + 2))
+    kept = {
+        str(row.path): {
+            "status": "uncertain",
+            "tag": row.tag,
+            "confidence": 0.9,
+            "candidates": [{"tag": row.tag, "name": row.tag, "score": 1.0}],
+            "photo": {"problems": []},
+            "advice": None,
+            "timings_ms": {"total": 1.0},
+        }
+        for row in frames
+    }
+    journeys = make_journeys(journey_graph(graph_doc), frame_pool(frames), 4, seed=3, frames_per_place=2)
+    floor_of = {node["tag"]: node["floor"] for node in NODES}
+    backend = InProcess(settings_factory(), progress=False)
+    try:
+        with session_scope(backend.session_factory) as session:
+            building = create_building(session, "kept answers").id
+            replace_graph(session, building, *specs_of(GraphIn.model_validate(graph_doc)))
+        # No map is built or served: a photo whose answer were not kept would fail.
+        service = Service(backend.settings, backend.session_factory, building, IndexRegistry())
+        records, refused = replay(service, journeys, "none", floor_of, KeptLocalize(kept))
+        assert not refused and len(records) == sum(s.row is not None for j in journeys for s in j.sightings)
+        assert all(r.answer.correct for r in records if r.answer.status == "localized")
+        assert sum(r.answer.status == "localized" for r in records) > len(records) // 2
+        strict, _ = replay(
+            service, journeys, "none", floor_of, KeptLocalize(kept), config=JourneyConfig(localized_at=1.0)
+        )
+        assert [r.answer.predicted_tag for r in strict if r.answer.status != "not_found"]
+        assert not any(r.answer.status == "localized" for r in strict)
+    finally:
+        backend.close()
