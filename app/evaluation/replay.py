@@ -30,7 +30,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from sqlalchemy.orm import Session
+from sqlalchemy.orm import Session, sessionmaker
 
 from app.config import Settings
 from app.db import session_scope
@@ -138,7 +138,7 @@ class Service:
     and the registry serving its map (unused when every photo's answer is kept)."""
 
     settings: Settings
-    session_factory: Callable[[], Session]
+    session_factory: sessionmaker[Session]
     building_id: int
     registry: IndexRegistry
 
