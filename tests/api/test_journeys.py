@@ -58,7 +58,7 @@ def _observe(client, building_id, journey_id, files=None, **data):
 
 
 def test_a_journey_starts_with_its_route_and_follows_the_steps(journey_building):
-    client, building_id, _ = journey_building
+    client, building_id, info = journey_building
     started = _start(client, building_id, start="place-0", destination="Place 2")
     assert len(started["id"]) >= 32 and started["state"] == "active"
     assert (started["status"], started["tag"], started["confidence"]) == ("localized", "place-0", 1.0)
@@ -68,13 +68,20 @@ def test_a_journey_starts_with_its_route_and_follows_the_steps(journey_building)
 
     walked = _observe(client, building_id, started["id"], steps="10")
     assert walked.status_code == 200, walked.text
-    body = walked.json()
+    # Ten steps from place-0 most likely reach place-1, but not surely enough to say "localized" (0.9).
+    ahead = walked.json()
+    assert (ahead["status"], ahead["tag"]) == ("uncertain", "place-1") and ahead["route"] is None
+    assert 0.5 < ahead["confidence"] == ahead["candidates"][0]["probability"] < 0.9
+    # A photo there settles it.
+    query, _ = scenes.view(info.textures["place-1"], seed=5)
+    body = _observe(client, building_id, started["id"], files={"image": _jpeg(query)}).json()
     assert (body["status"], body["tag"]) == ("localized", "place-1")
-    assert body["confidence"] == body["candidates"][0]["probability"] > 0.5
+    assert body["confidence"] == body["candidates"][0]["probability"] >= 0.9
     assert body["route"]["from"] == "place-1" and body["route"]["total_steps"] == 11
     assert body["next_instruction"] == body["route"]["instructions"][0]
     assert not body["off_route"] and not body["rerouted"] and not body["arrived"]
-    assert body["evidence"]["motion"]["steps"] == 10 and body["evidence"]["photo"] is None
+    assert ahead["evidence"]["motion"]["steps"] == 10 and ahead["evidence"]["photo"] is None
+    assert body["evidence"]["photo"]["used"] and body["evidence"]["motion"]["steps"] is None
 
     # 11 steps on to place-2 counted 10 % over: place-0 is as far back, and steps alone cannot tell.
     either = _observe(client, building_id, started["id"], steps="12").json()
@@ -86,7 +93,7 @@ def test_a_journey_starts_with_its_route_and_follows_the_steps(journey_building)
     assert "arrived" in there["next_instruction"]
 
     state = client.get(f"/v1/buildings/{building_id}/journeys/{started['id']}").json()
-    assert state["observations"] == 3 and state["steps"] == 22 and state["photos"] == 0
+    assert state["observations"] == 4 and state["steps"] == 22 and state["photos"] == 1
     assert state["last_answer"]["tag"] == "place-2"
 
 

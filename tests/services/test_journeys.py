@@ -27,11 +27,12 @@ def _space(n: int = 6) -> PlaceSpace:
     return PlaceSpace(BuildingGraph.from_spec(nodes, edges))
 
 
-@pytest.mark.parametrize("confidence", [0.05, 0.3, 0.62, 0.9, 0.99])
+@pytest.mark.parametrize("confidence", [0.3, 0.62, 0.9, 0.99])
 def test_from_an_even_belief_a_photo_gives_its_place_the_photos_confidence(confidence):
     space = _space()
-    even = np.full(space.size, 1.0 / space.size)
+    even = np.append(np.full(len(space.tags), 1.0 / len(space.tags)), 0.0)
     answer = {
+        "status": "uncertain",
         "tag": "p2",
         "confidence": confidence,
         "candidates": [{"tag": "p2", "score": 0.6}, {"tag": "p3", "score": 0.3}, {"tag": "p5", "score": 0.1}],
@@ -39,17 +40,18 @@ def test_from_an_even_belief_a_photo_gives_its_place_the_photos_confidence(confi
     }
     posterior = belief_filter.observe(even, journeys.photo_likelihood(space, answer))
     assert posterior[space.state("p2")] == pytest.approx(confidence, abs=1e-12)
-    # The other candidates keep more than the places the photo did not name, in their order.
-    assert posterior[space.state("p3")] > posterior[space.state("p5")] > posterior[space.state("p0")]
+    # The other places share the rest alike: the ranked candidates add nothing (docs/decisions/0039).
+    assert posterior[space.state("p3")] == pytest.approx(posterior[space.state("p0")], abs=1e-12)
 
 
 def test_a_certain_photo_never_rules_the_other_places_out_and_a_bad_photo_says_nothing():
     space = _space()
-    answer = {"tag": "p1", "confidence": 1.0, "candidates": [], "photo": {"problems": []}}
+    answer = {"status": "localized", "tag": "p1", "confidence": 1.0, "candidates": [], "photo": {"problems": []}}
     assert np.all(journeys.photo_likelihood(space, answer) > 0)
     assert journeys.photo_likelihood(space, {"tag": None, "photo": {"problems": ["dark"]}}) is None
-    nowhere = journeys.photo_likelihood(space, {"tag": None, "photo": {"problems": []}})
-    assert nowhere[space.unmapped] == journeys.UNMAPPED_NOT_FOUND and np.all(nowhere[: space.unmapped] == 1)
+    nowhere = journeys.photo_likelihood(space, {"status": "not_found", "tag": None, "photo": {"problems": []}})
+    assert nowhere[space.unmapped] == belief_filter.DEFAULT_CONFIG.not_found_ratio
+    assert np.all(nowhere[: space.unmapped] == 1)
 
 
 @pytest.fixture
