@@ -129,6 +129,7 @@ class JourneyConfig:
     localized_look_alike_share: float = 0.5
     not_found_ratio: float = 3.0
     standstill_decay: float = 0.0
+    not_found_best_share: float = 0.5
     max_photo_confidence: float = 0.99
     #: The belief's probability at its top place from which a journey says ``localized``
     #: (the single photo's 0.5 made a held-out journey wrong 8 % of the time).
@@ -382,6 +383,7 @@ def photo_likelihood(
     confidence: float,
     config: JourneyConfig = JourneyConfig(),
     weight: float = 1.0,
+    best: str | None = None,
 ) -> np.ndarray:
     """(n_places + 1,) float64: the likelihood of a localize answer (its ``status``, place
     ``tag`` and ``confidence``) at each state, raised
@@ -389,12 +391,15 @@ def photo_likelihood(
     unknown to ``space`` is a photo found nowhere."""
     n = len(space.tags)
     likelihood = np.ones(space.size, dtype=np.float64)
+    power = 1.0
     if tag is None or tag not in space.index:
         likelihood[space.unmapped] = config.not_found_ratio
-        return likelihood**weight
+        if best is None or best not in space.index or config.not_found_best_share <= 0.0:
+            return likelihood**weight
+        tag, power = best, config.not_found_best_share
     c = min(max(float(confidence), 0.0), config.max_photo_confidence)
     cap = config.localized_ratio if status == "localized" else config.uncertain_ratio
-    ratio = max(1.0, min(cap, (c * (n - 1) / (1.0 - c)) ** config.photo_power))
+    ratio = max(1.0, min(cap, (c * (n - 1) / (1.0 - c)) ** config.photo_power)) ** power
     state = space.index[tag]
     alikes = space.look_alikes[state]
     share = config.localized_look_alike_share if status == "localized" else config.look_alike_share

@@ -150,7 +150,10 @@ def photo_likelihood(
     if (tag is None or tag not in space.index) and photo.get("problems"):
         return None
     confidence = float(answer.get("confidence") or 0.0)
-    return belief_filter.photo_likelihood(space, str(answer.get("status")), tag, confidence, config, weight)
+    ranked = [c["tag"] for c in answer.get("candidates") or [] if c.get("tag")]
+    status = str(answer.get("status"))
+    best = ranked[0] if ranked else None
+    return belief_filter.photo_likelihood(space, status, tag, confidence, config, weight, best)
 
 
 def _place(graph: BuildingGraph, tag: str) -> dict[str, Any]:
