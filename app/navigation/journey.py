@@ -33,17 +33,16 @@ corridor the map does not hold). Each observation moves or reweighs it:
 * ``observe`` (a photo, or any evidence as a likelihood vector over the states).
   ``photo_likelihood`` turns a localize answer into one. Every state starts at 1 (the photo
   says nothing of it); the answer's place gets the likelihood ratio ``r`` that its confidence
-  ``c`` would mean if it were calibrated (``c * (n - 1) / (1 - c)`` over ``n`` places: under an
-  even prior over the places the belief gives it ``c``), raised to ``photo_power`` and capped by the answer's status
-  (``localized_ratio``, ``uncertain_ratio``): the confidence is calibrated on the map's own
-  walks and is too high on a new user's (a held-out walk). The answer's look-alikes (the
-  places of the same tag suffix on other floors, e.g. ``floor9/hallway`` for
-  ``floor3/hallway``: a photo cannot tell identical floors apart) get ``r ** look_alike_share``
-  (``localized_look_alike_share`` for a ``localized`` answer). A
-  good photo found nowhere makes the unmapped state ``not_found_ratio`` times likelier. The
-  ``k``-th photo of one standstill (no steps or floor change since the photo before) enters
-  with the power ``k ** -standstill_decay``: a user's photos from one spot repeat one view,
-  and with it one mistake, so they are not independent evidence.
+  ``c`` would mean if it were calibrated (``c * (n - 1) / (1 - c)`` over ``n`` places: under
+  an even prior over the places the belief gives it ``c``), raised to ``photo_power`` and
+  capped by the answer's status (``localized_ratio``, ``uncertain_ratio``). The answer's
+  look-alikes (the places of the same tag suffix on other floors, e.g. ``floor9/hallway``
+  for ``floor3/hallway``) get ``r ** look_alike_share`` (``localized_look_alike_share`` for
+  a ``localized`` answer): a new user's photo tells the kind of place, not which of several
+  identical floors. A good photo found nowhere makes the unmapped state ``not_found_ratio``
+  times likelier, and its best candidate (and that one's look-alikes) gets ``r **
+  not_found_best_share``. The ``k``-th photo of one standstill (no steps or floor change
+  since the photo before) enters with the power ``k ** -standstill_decay``.
 * ``at_place`` (the user confirms a place, or starts at a known one): the belief collapses.
 
 Everything is numpy on float64 vectors of shape (n_places + 1,), the unmapped state last.
@@ -118,10 +117,10 @@ class JourneyConfig:
     #: ratio a confidence means and its caps by the answer's status (measured, neither
     #: helps: 1 and none); the share of it an answer's look-alikes get (an ``uncertain``
     #: answer cannot tell identical floors apart at all, a ``localized`` one half in log
-    #: terms); the unmapped state's ratio after a good photo found nowhere; how fast a
-    #: standstill's later photos count less (measured: not at all once the look-alikes
-    #: share, 0); the highest confidence a photo is taken at (a certain photo would rule
-    #: out every other place for good).
+    #: terms); the unmapped state's ratio after a good photo found nowhere, and the share of
+    #: the ratio its best candidate keeps; how fast a standstill's later photos count less
+    #: (measured: not at all once the look-alikes share, 0); the highest confidence a photo
+    #: is taken at (a certain photo would rule out every other place for good).
     photo_power: float = 1.0
     localized_ratio: float = math.inf
     uncertain_ratio: float = math.inf
@@ -386,9 +385,9 @@ def photo_likelihood(
     best: str | None = None,
 ) -> np.ndarray:
     """(n_places + 1,) float64: the likelihood of a localize answer (its ``status``, place
-    ``tag`` and ``confidence``) at each state, raised
-    to ``weight`` (``standstill_weight``); see the module docstring. A ``tag`` of None or
-    unknown to ``space`` is a photo found nowhere."""
+    ``tag``, ``confidence`` and, for a photo found nowhere, its ``best`` candidate) at each
+    state, raised to ``weight`` (``standstill_weight``); see the module docstring. A ``tag``
+    of None or unknown to ``space`` is a photo found nowhere."""
     n = len(space.tags)
     likelihood = np.ones(space.size, dtype=np.float64)
     power = 1.0

@@ -9,12 +9,13 @@ by ``delete_expired`` (an expired one is answered 404 meanwhile).
 
 A photo's evidence is the answer of ``localization.localize`` turned into a likelihood
 over the states (``photo_likelihood``, ``app.navigation.journey.photo_likelihood``: a
-ratio from its confidence, tempered and capped by its status, shared with the answer's
-look-alikes on other floors); a photo with a quality problem says nothing. The photos of
-one standstill (no steps or floor change between them) count less and less: the answer
-keeps ``evidence.photos_here``, how many photos the user has sent from where they stand,
-which the next observation reads back. The journey says ``localized`` only from
-``JourneyConfig.localized_at`` (docs/decisions/0039).
+ratio from its confidence, shared with the answer's look-alikes on other floors; a photo
+found nowhere still points at its best candidate, with the square root of that ratio); a
+photo with a quality problem that found nothing says nothing. The answer keeps
+``evidence.photos_here``, how many photos the user has sent from where they stand (no steps
+or floor change since), which the next observation reads back: the photos of one standstill
+may count less and less (``JourneyConfig.standstill_decay``; measured, they count in full).
+The journey says ``localized`` only from ``JourneyConfig.localized_at`` (docs/decisions/0039).
 
 Two observations of one journey at once: each reads the journey's ``version`` and
 writes only if it is unchanged (``UPDATE ... WHERE version = :read``); the later one gets

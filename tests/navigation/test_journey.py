@@ -470,6 +470,21 @@ def test_a_photo_found_nowhere_makes_the_unmapped_state_likelier():
         assert np.all(likelihood[: space.unmapped] == 1.0)
 
 
+def test_a_photo_found_nowhere_still_points_at_its_best_candidate_and_its_look_alikes():
+    space = _twin_floors()
+    config = JourneyConfig(not_found_best_share=0.5, look_alike_share=1.0)
+    n = len(space.tags)
+    likelihood = photo_likelihood(space, "not_found", None, 0.4, config=config, best="f1/hall")
+    half = (0.4 * (n - 1) / 0.6) ** 0.5
+    assert likelihood[space.state("f1/hall")] == pytest.approx(half)
+    assert likelihood[space.state("f2/hall")] == pytest.approx(half)
+    assert likelihood[space.state("lobby")] == 1.0 and likelihood[space.unmapped] == config.not_found_ratio
+    # Off (0), or no candidate known to the map: the unmapped state alone gains.
+    for off, best in ((JourneyConfig(not_found_best_share=0.0), "f1/hall"), (config, "not-a-place")):
+        flat = photo_likelihood(space, "not_found", None, 0.4, config=off, best=best)
+        assert np.all(flat[: space.unmapped] == 1.0)
+
+
 @pytest.mark.parametrize("decay", [0.0, 1.0, 2.0])
 def test_photos_of_one_standstill_count_as_one_photo_to_the_sum_of_their_weights(decay):
     space = _twin_floors()
