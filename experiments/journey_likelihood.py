@@ -3,13 +3,14 @@
 ``cache``: builds a variant's map once (``runner.InProcess``, as ``wayfinder eval --protocol
 journey``) and localizes every frame of the variant's pool, writing {frame path: localize
 answer} to a JSON file (outside the repository). ``sweep``: replays seeded journeys
-(``make_journeys``, as the CLI) through ``app.services.journeys`` with those answers and each
-photo model of ``--models``, in seconds, and prints the journey figures per model and
-``--known`` value. Constants are chosen on ``--seed 1`` (and the stride variant); the reported
-figures are the CLI's on seed 0 (docs/decisions/0039).
+(``make_journeys``, as the CLI) through ``app.services.journeys`` with those answers, once per
+``JourneyConfig`` of the grid (``--base field=value``, ``--grid field=v1,v2``), in seconds, and
+prints the journey figures per config and ``--known`` value. Constants are chosen on ``--seed 1``
+of both variants; the reported figures are the CLI's on seed 0 (docs/decisions/0039).
 
-    python -m experiments.journey_likelihood cache --variant heldout --out /work/scratch/jtune/heldout.json
-    python -m experiments.journey_likelihood sweep --cache /work/scratch/jtune/heldout.json --variant heldout --seed 1
+    python -m experiments.journey_likelihood cache --variant heldout --out /tmp/jtune/heldout.json
+    python -m experiments.journey_likelihood sweep --cache /tmp/jtune/heldout.json --variant heldout --seed 1 \
+        --grid look_alike_share=0.5,1 --localized-at 0.9
 """
 
 from __future__ import annotations
@@ -71,10 +72,6 @@ def _cache(args: argparse.Namespace) -> None:
     print(f"{out}: {meta}")
 
 
-def _value(raw: str) -> float:
-    return float(raw)
-
-
 def _models(base: list[str], grid: list[str]) -> list[dict[str, float]]:
     """Every combination of ``grid``'s ``key=v1,v2`` values over ``base``'s ``key=v``."""
     known = {f.name for f in fields(JourneyConfig)}
@@ -83,13 +80,13 @@ def _models(base: list[str], grid: list[str]) -> list[dict[str, float]]:
         key, raw = item.split("=", 1)
         if key not in known:
             raise SystemExit(f"unknown JourneyConfig field {key!r}")
-        fixed[key] = _value(raw)
+        fixed[key] = float(raw)
     axes: list[tuple[str, list[float]]] = []
     for item in grid:
         key, raw = item.split("=", 1)
         if key not in known:
             raise SystemExit(f"unknown JourneyConfig field {key!r}")
-        axes.append((key, [_value(v) for v in raw.split(",")]))
+        axes.append((key, [float(v) for v in raw.split(",")]))
     combos = itertools.product(*(values for _, values in axes)) if axes else [()]
     return [{**fixed, **dict(zip((k for k, _ in axes), combo, strict=True))} for combo in combos]
 
