@@ -1,6 +1,6 @@
 """Walk odometry on rendered corridors with a known path, and on ie-tower-dev's walks.
 
-Rendered (``tests.utils.corridor_world``): corridors with turns of 45 to 135 degrees
+Rendered (``bench.corridor_world``): corridors with turns of 45 to 135 degrees
 left and right, a straight one, and one where the walker stops and looks around;
 filmed at 1 to 30 frames a second with hand shake and exposure changes. Places sit at
 the start, at every corner and at the end (and, on the straight walk, along it); the
@@ -37,7 +37,7 @@ import cv2
 from app.navigation.instructions import AROUND_DEGREES, STRAIGHT_DEGREES
 from app.vision import odometry
 from bench.common import add_json_argument, write_json
-from tests.utils.corridor_world import Corridor, Place, Stop, Walk, render_frame
+from bench.corridor_world import Corridor, Place, Stop, Walk, render_frame
 
 STEP_M = 0.7
 # ../shared beside the checkout (a worktree one level deeper sees it at ../../shared).

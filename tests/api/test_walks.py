@@ -506,7 +506,7 @@ def _graph_version(client, building_id: int) -> int:
 def _corridor_building(client, headers, walk, places) -> int:
     """A building whose places (no coordinates, no edges) are mapped from rendered views of
     the corridor at each place, trained."""
-    from tests.utils.corridor_world import render_frame
+    from bench.corridor_world import render_frame
 
     building_id = client.post("/v1/buildings", json={"name": "Corridor Tower"}, headers=headers).json()["id"]
     nodes = [{"tag": p.tag, "name": p.tag.title(), "floor": 0} for p in places]
@@ -534,7 +534,7 @@ def test_a_walk_round_a_corner_proposes_edges_and_a_layout_that_give_routes_thei
     """Filmed walk -> proposal -> confirm -> /route says which way to turn, with no step
     count or coordinate typed by hand: the mapper stands a moment at each place of an
     L-shaped corridor (north 8 m, then west 7 m) and gives the pedometer's count."""
-    from tests.utils.corridor_world import Corridor, Place, Stop, Walk, render_walk
+    from bench.corridor_world import Corridor, Place, Stop, Walk, render_walk
 
     corridor = Corridor([(0.0, 0.0), (0.0, 8.0), (-7.0, 8.0)], seed=21)
     places = [Place("entrance", 0.0), Place("corner", 8.0), Place("office", corridor.length)]

@@ -1,4 +1,4 @@
-"""Walk odometry on rendered corridors (``tests.utils.corridor_world``), whose path we know.
+"""Walk odometry on rendered corridors (``bench.corridor_world``), whose path we know.
 
 Figures over many walks and frame rates are ``bench/odometry.py``'s; these tests check
 each part with tolerances: a pure rotation, a step forward, a blank wall, the turn and
@@ -16,7 +16,7 @@ import pytest
 from app.errors import InvalidInput
 from app.vision import features as feats
 from app.vision import odometry
-from tests.utils.corridor_world import Corridor, Place, Stop, Walk, render_frame, render_walk
+from bench.corridor_world import Corridor, Place, Stop, Walk, render_frame, render_walk
 
 SIZE = (400, 300)
 CONFIG = odometry.OdometryConfig()

@@ -2,7 +2,7 @@
 
 The corridor follows a polyline of waypoints on the ground (metres; x east, y north,
 as the building graph's coordinates), ``width`` wide, with textured walls on both
-sides and at both ends (``tests.utils.scenes.place_texture`` tiles, one seed per
+sides and at both ends (``bench.textures.place_texture`` tiles, one seed per
 metre-and-a-half), a plain floor and ceiling. A pinhole camera at eye height renders
 each frame by casting a ray per pixel onto every wall plane and keeping the nearest
 hit (a z-buffer), sampling the wall's texture there (``cv2.remap``).
@@ -23,7 +23,7 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
-from tests.utils import scenes
+from bench.textures import place_texture
 
 __all__ = ["Corridor", "Stop", "Walk", "Place", "render_walk"]
 
@@ -90,7 +90,7 @@ class Corridor:
         length = float(np.linalg.norm(b - a))
         tiles = max(1, math.ceil(length / TILE_M))
         tile_px = (int(TILE_M * PIXELS_PER_M), int(WALL_HEIGHT_M * PIXELS_PER_M))
-        texture = np.concatenate([scenes.place_texture(seed + t, tile_px) for t in range(tiles)], axis=1)
+        texture = np.concatenate([place_texture(seed + t, tile_px) for t in range(tiles)], axis=1)
         self.walls.append((np.asarray(a, np.float64), np.asarray(b, np.float64), length, texture))
 
     def point_at(self, s: float) -> tuple[np.ndarray, int]:
