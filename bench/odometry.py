@@ -111,28 +111,39 @@ def direction(angle: float | None) -> str:
     return "left" if angle > 0 else "right"
 
 
-def run_rendered(fps: float, scenario: dict, size: tuple[int, int]) -> dict:
+def run_rendered(
+    fps: float, scenario: dict, size: tuple[int, int], config: odometry.OdometryConfig | None = None
+) -> dict:
+    config = config or odometry.OdometryConfig()
     walk = Walk(scenario["corridor"], stops=scenario["stops"], speed_jitter=0.1, seed=scenario["seed"])
-    odometer = odometry.Odometer()
-    started = time.perf_counter()
+    odometer = odometry.Odometer(config)
+    seconds = 0.0  # the odometry's own time, not the rendering's
     frames = 0
     t = 0.0
     while t <= walk.duration_s + 1e-9:
         if odometer.wants(t):
             position, yaw, pitch, roll, height = walk.pose_at(t)
             gain = 1.0 + walk.exposure * math.sin(0.7 * t)
-            odometer.feed(t, render_frame(walk.corridor, position, yaw, pitch, roll, height, size, gain=gain))
+            frame = render_frame(walk.corridor, position, yaw, pitch, roll, height, size, gain=gain)
+            started = time.perf_counter()
+            odometer.feed(t, frame)
+            seconds += time.perf_counter() - started
             frames += 1
         t = round(t + 1.0 / fps, 6)
+    started = time.perf_counter()
     track = odometer.track()
     visits = [odometry.Visit(a, b) for a, b, _ in walk.segments(scenario["places"])]
     truth_m = [b.at_m - a.at_m for a, b in zip(scenario["places"], scenario["places"][1:])]
     steps = round(walk.corridor.length / STEP_M)
-    proposal = odometry.propose(track, visits, steps=steps, step_length_m=STEP_M)
+    proposal = odometry.propose(track, visits, config, steps=steps, step_length_m=STEP_M)
+    seconds += time.perf_counter() - started
     kinds = [p.kind for p in track.pairs]
+    unsure = [e.unsure for e in proposal.edges[1:]]
     return dict(
         frames=frames,
-        seconds=time.perf_counter() - started,
+        seconds=seconds,
+        unsure=unsure,
+        swept=kinds.count("swept"),
         turns=[(e.turn_degrees, truth) for e, truth in zip(proposal.edges[1:], scenario["turns"])],
         lengths=[(e.steps * STEP_M, truth) for e, truth in zip(proposal.edges, truth_m)],
         bridged=kinds.count("rotation"),
@@ -211,15 +222,21 @@ def real(limit: int | None, dataset: Path) -> dict:
         for row in csv.DictReader(handle):
             walks.setdefault(row["walk"], []).append((int(row["frame"]), row["path"], row["tag"]))
     names = sorted(walks, key=lambda n: (not n.count("hallway"), n))[: limit or None]
-    print(f"\n{'walk':<42} {'frames':>6} {'pose':>4} {'rot':>4} {'lost':>4} {'heading change':>14} {'mid turn':>8}")
+    print(
+        f"\n{'walk':<42} {'frames':>6} {'pose':>4} {'rot':>4} {'lost':>4} {'swept':>5} {'heading change':>14} "
+        f"{'mid turn':>8} {'odometry s':>10}"
+    )
     summary = dict.fromkeys(odometry.MOTION_KINDS, 0)
     hallway_turns = []
     for name in names:
         rows = sorted(walks[name])
         odometer = odometry.Odometer()
+        seconds = 0.0
         for frame, path, _ in rows:
             image = cv2.imread(str(dataset / path), cv2.IMREAD_GRAYSCALE)
+            started = time.perf_counter()
             odometer.feed(float(frame), image)
+            seconds += time.perf_counter() - started
         track = odometer.track()
         kinds = [p.kind for p in track.pairs]
         for kind in summary:
@@ -235,7 +252,8 @@ def real(limit: int | None, dataset: Path) -> dict:
             hallway_turns.append(mid)
         print(
             f"{name:<42} {len(rows):>6} {kinds.count('pose'):>4} {kinds.count('rotation'):>4} "
-            f"{kinds.count('lost'):>4} {change:>14.0f} {'-' if mid is None else f'{mid:.0f}':>8}",
+            f"{kinds.count('lost'):>4} {kinds.count('swept'):>5} {change:>14.0f} "
+            f"{'-' if mid is None else f'{mid:.0f}':>8} {seconds:>10.2f}",
             flush=True,
         )
     total = sum(summary.values())

@@ -53,6 +53,7 @@ __all__ = [
     "relative_motion",
     "Odometer",
     "track_of",
+    "swept",
     "propose",
     "Similarity",
     "fit_layout",
@@ -60,7 +61,9 @@ __all__ = [
     "angle_difference",
 ]
 
-MOTION_KINDS = ("pose", "rotation", "lost", "closed")
+MOTION_KINDS = ("pose", "rotation", "lost", "closed", "swept")
+# Pairs whose rotation was not measured: the edges across them are unsure.
+UNSURE_KINDS = ("lost", "swept")
 
 
 @dataclass(frozen=True)
@@ -88,7 +91,14 @@ class OdometryConfig:
     ``max_step_degrees``: a relative rotation larger than this between frames is a bad
     fit, not a turn (a person turns at most ~180 degrees a second).
     ``close_within``: after a lost pair, this many frames are also matched to the frame
-    before the loss; the first that overlaps it gives the lost pairs their rotation.
+    before the loss and to the one before that (the pair that spans the loss from one
+    frame further back shares more view); the first that overlaps gives the lost pairs
+    their rotation.
+    ``swept_keypoints``: a lost pair whose two frames both have at least this many
+    keypoints lost its overlap to motion, not to a blank wall or blur; inside a turn
+    (a neighbouring pair turns by ``swept_degrees`` or more, all such the same way) it
+    is ``swept``: the camera turned by at least its horizontal field of view, which is
+    the rotation it is given (unsure: a lower bound).
     ``cadence_hz``: steps a second when only the step length is known.
     ``step_length_m``: metres a step, to lay the places out when only steps are known.
     ``turn_window_s``: moving seconds before and after a place whose headings give the
@@ -114,6 +124,8 @@ class OdometryConfig:
     turn_window_s: float = 2.0
     turn_margin_s: float = 1.0
     close_within: int = 12
+    swept_keypoints: int = 300
+    swept_degrees: float = 10.0
 
     def __post_init__(self) -> None:
         if self.method not in ("magsac", "ransac"):
@@ -155,7 +167,8 @@ class PairMotion:
     ``kind``: "pose" (essential matrix: the walker moved), "rotation" (too little
     parallax or too few essential inliers: the rotation of a homography), "lost"
     (too few matches: no rotation known, taken as none), "closed" (lost, its rotation
-    found later by matching across the gap, ``Odometer``). ``yaw_degrees``: the heading
+    found later by matching across the gap, ``Odometer``), "swept" (lost inside a turn
+    between textured frames: turned by the field of view, a lower bound). ``yaw_degrees``: the heading
     change, left positive. ``parallax``: median residual under the rotation alone, as a
     fraction of the focal length. ``rotation``: (3, 3) float64, x_1 = R x_0 + t.
     """
@@ -322,7 +335,8 @@ class Odometer:
     """Streaming odometry: ``feed`` frames in walk order, then ``track()``.
 
     ``focal_px``: the camera's focal length in pixels of the frames fed (None: a
-    phone's, from ``config.fov_degrees``). One frame's features are kept at a time.
+    phone's, from ``config.fov_degrees``). The features of the last two frames are kept,
+    and those of the two before a loss until it is closed.
     """
 
     def __init__(self, config: OdometryConfig = OdometryConfig(), focal_px: float | None = None) -> None:
@@ -333,9 +347,11 @@ class Odometer:
         self._size: tuple[int, int] | None = None
         self._intrinsics: Intrinsics | None = None
         self._last: feats.Features | None = None
+        self._before_last: feats.Features | None = None
         self._times: list[float] = []
+        self._keypoints: list[int] = []
         self._pairs: list[PairMotion] = []
-        self._anchor: tuple[int, feats.Features] | None = None
+        self._anchors: list[tuple[int, feats.Features]] = []
 
     def wants(self, timestamp_s: float) -> bool:
         """Whether a frame at this time would be used (not too soon after the last one)."""
@@ -366,35 +382,87 @@ class Odometer:
         if self._last is not None:
             pair = relative_motion(self._last, current, self._intrinsics, self._times[-1], timestamp_s, self.config)
             self._pairs.append(pair)
-            if pair.kind == "lost" and self._anchor is None:
-                self._anchor = (len(self._times) - 1, self._last)
-            elif self._anchor is not None:
-                self._close(self._anchor, current, timestamp_s)
-        self._last = current
+            if pair.kind == "lost" and not self._anchors:
+                last = len(self._times) - 1
+                self._anchors = [(last, self._last)]
+                if self._before_last is not None and self._pairs[last - 1].kind != "lost":
+                    # The frame before spans the loss at once: it saw further ahead.
+                    self._anchors.append((last - 1, self._before_last))
+                    self._close([self._anchors[-1]], current, timestamp_s)
+            elif self._anchors:
+                self._close(self._anchors, current, timestamp_s)
+        self._before_last, self._last = self._last, current
         self._times.append(float(timestamp_s))
+        self._keypoints.append(len(current))
         return True
 
-    def _close(self, anchor: tuple[int, feats.Features], current: feats.Features, timestamp_s: float) -> None:
-        """After a loss, match the frame to the last one before it: once they overlap again
-        (the walker looked back ahead), the lost pairs get the rotation that closes the gap."""
-        index, before = anchor
-        if len(self._times) - index > self.config.close_within:
-            self._anchor = None
-            return
+    def _close(self, anchors: list[tuple[int, feats.Features]], current: feats.Features, timestamp_s: float) -> None:
+        """After a loss, match the frame to the frames before it: once one overlaps again
+        (the walker looked back ahead, or turned on), the lost pairs get the rotation that
+        closes the gap."""
         assert self._intrinsics is not None
-        motion = relative_motion(before, current, self._intrinsics, self._times[index], timestamp_s, self.config)
-        if motion.kind == "lost":
+        for index, before in anchors:
+            if len(self._times) - index > self.config.close_within:
+                continue
+            motion = relative_motion(before, current, self._intrinsics, self._times[index], timestamp_s, self.config)
+            if motion.kind == "lost":
+                continue
+            between = self._pairs[index:]
+            lost = [i for i, p in enumerate(between) if p.kind == "lost"]
+            rest = sum(p.yaw_degrees for p in between if p.kind != "lost")
+            for n, i in enumerate(lost):
+                yaw = angle_difference(motion.yaw_degrees, rest) if n == 0 else 0.0
+                self._pairs[index + i] = replace(between[i], kind="closed", yaw_degrees=yaw)
+            self._anchors = []
             return
-        between = self._pairs[index:]
-        lost = [i for i, p in enumerate(between) if p.kind == "lost"]
-        rest = sum(p.yaw_degrees for p in between if p.kind != "lost")
-        for n, i in enumerate(lost):
-            yaw = angle_difference(motion.yaw_degrees, rest) if n == 0 else 0.0
-            self._pairs[index + i] = replace(between[i], kind="closed", yaw_degrees=yaw)
-        self._anchor = None
+        if all(len(self._times) - index > self.config.close_within for index, _ in self._anchors):
+            self._anchors = []
 
     def track(self) -> Track:
-        return track_of(self._times, self._pairs)
+        assert self._intrinsics is not None or not self._pairs
+        hfov = (
+            0.0
+            if self._intrinsics is None
+            else 2 * math.degrees(math.atan(self._intrinsics.cx / self._intrinsics.focal_px))
+        )
+        return track_of(self._times, swept(self._pairs, self._keypoints, hfov, self.config))
+
+
+def swept(
+    pairs: Sequence[PairMotion],
+    keypoints: Sequence[int],
+    hfov_degrees: float,
+    config: OdometryConfig = OdometryConfig(),
+) -> list[PairMotion]:
+    """``pairs`` with each run of lost pairs inside a turn made ``swept``.
+
+    A run is inside a turn when the pairs either side of it that turn by
+    ``config.swept_degrees`` or more (at least one) all turn the same way, and every
+    frame of it has ``config.swept_keypoints`` keypoints (``keypoints``: per frame): the
+    frames lost each other by turning past the field of view, so each pair is given
+    ``hfov_degrees`` that way, or its neighbours' rate over its time if that is more.
+    """
+    out = list(pairs)
+    i = 0
+    while i < len(out):
+        if out[i].kind != "lost":
+            i += 1
+            continue
+        j = i
+        while j + 1 < len(out) and out[j + 1].kind == "lost":
+            j += 1
+        neighbours = [out[k] for k in (i - 1, j + 1) if 0 <= k < len(out)]
+        turning = [p for p in neighbours if abs(p.yaw_degrees) >= config.swept_degrees]
+        signs = {math.copysign(1.0, p.yaw_degrees) for p in turning}
+        textured = all(n >= config.swept_keypoints for n in keypoints[i : j + 2])
+        if len(signs) == 1 and textured and hfov_degrees > 0:
+            sign = signs.pop()
+            rate = max(abs(p.yaw_degrees) / (p.end_s - p.start_s) for p in turning if p.end_s > p.start_s)
+            for k in range(i, j + 1):
+                yaw = sign * max(hfov_degrees, rate * (out[k].end_s - out[k].start_s))
+                out[k] = replace(out[k], kind="swept", yaw_degrees=yaw)
+        i = j + 1
+    return out
 
 
 def track_of(times_s: Sequence[float], pairs: Sequence[PairMotion]) -> Track:
@@ -454,7 +522,7 @@ class EdgeProposal:
     """The walk from visit ``source`` to visit ``target``: ``steps``, ``distance_m``,
     and ``turn_degrees``, the heading change at ``source`` from arriving to leaving
     (left positive; None at the walk's first visit). ``unsure``: the span had frames
-    whose rotation is unknown (lost), or no movement at all was seen."""
+    whose rotation was not measured (lost or swept), or no movement at all was seen."""
 
     source: int
     target: int
@@ -467,7 +535,7 @@ class EdgeProposal:
 @dataclass(frozen=True)
 class Proposal:
     """``scale``: "steps" (the mapper's count) or "cadence" (time x cadence).
-    ``unsure_spans``: [(start_s, end_s)] of lost pairs; ``bridged_spans``: of pairs
+    ``unsure_spans``: [(start_s, end_s)] of lost and swept pairs; ``bridged_spans``: of pairs
     bridged by the rotation alone or closed across a loss."""
 
     places: tuple[PlaceFix, ...]
@@ -560,7 +628,7 @@ def propose(
         steps_at = float(_interp(track, track.moving_s, t)) * steps_per_moving_s
         places.append(PlaceFix(i, round(t, 3), round(float(x), 3), round(float(y), 3), round(heading, 2), steps_at))
 
-    lost = [p for p in track.pairs if p.kind == "lost"]
+    lost = [p for p in track.pairs if p.kind in UNSURE_KINDS]
     edges: list[EdgeProposal] = []
     for a, b in zip(places, places[1:]):
         moving = float(_interp(track, track.moving_s, b.time_s)) - float(_interp(track, track.moving_s, a.time_s))
@@ -595,7 +663,7 @@ def propose(
         metres_per_step,
         metres_per_moving_s,
         round(total_moving, 3),
-        _spans(track, "lost"),
+        _spans(track, *UNSURE_KINDS),
         _spans(track, "rotation", "closed"),
     )
 

@@ -2,13 +2,15 @@
 
 Figures over many walks and frame rates are ``bench/odometry.py``'s; these tests check
 each part with tolerances: a pure rotation, a step forward, a blank wall, the turn and
-the edge lengths of a walk round a corner, a walk that stops and looks around (no turn
-invented), and the proposal's arithmetic on a hand-made track.
+the edge lengths of a walk round a corner (at 2 frames a second, and at 1, where the
+turn outruns the overlap), a walk that stops and looks around (no turn invented), and
+the proposal's arithmetic on a hand-made track.
 """
 
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -143,6 +145,59 @@ def test_a_lost_pair_turns_at_its_neighbours_rate_and_is_unsure():
     assert track.headings_degrees[-1] == pytest.approx(180.0)
     proposal = odometry.propose(track, [odometry.Visit(0, 0), odometry.Visit(5, 5)])
     assert proposal.edges[0].unsure and proposal.unsure_spans == ((2.0, 3.0),)
+
+
+def test_a_lost_pair_inside_a_turn_between_textured_frames_is_swept_by_the_field_of_view():
+    pairs = [_pair(0.0, 1.0, "pose"), _pair(1.0, 2.0, "pose", 30.0), _pair(2.0, 3.0, "lost")]
+    pairs += [_pair(3.0, 4.0, "pose", 20.0), _pair(4.0, 5.0, "pose")]
+    textured = [800] * 6
+    out = odometry.swept(pairs, textured, 65.0)
+    assert [p.kind for p in out] == ["pose", "pose", "swept", "pose", "pose"]
+    assert out[2].yaw_degrees == pytest.approx(65.0)
+    track = odometry.track_of([0.0, 1.0, 2.0, 3.0, 4.0, 5.0], out)
+    assert track.headings_degrees[-1] == pytest.approx(90.0 + 30.0 + 65.0 + 20.0)
+    proposal = odometry.propose(track, [odometry.Visit(0, 0), odometry.Visit(5, 5)])
+    assert proposal.edges[0].unsure and proposal.unsure_spans == ((2.0, 3.0),)
+    # A right turn, over two lost pairs: each turned by the field of view.
+    right = [replace(p, yaw_degrees=-p.yaw_degrees) for p in pairs]
+    right.insert(3, _pair(2.5, 3.0, "lost"))
+    right[2] = replace(right[2], end_s=2.5)
+    kinds_yaws = [(p.kind, p.yaw_degrees) for p in odometry.swept(right, [800] * 7, 65.0)]
+    assert kinds_yaws[2:4] == [("swept", -65.0), ("swept", -65.0)]
+    # Not a turn past the field of view: a blank frame, neighbours turning both ways, or none turning.
+    assert odometry.swept(pairs, [800, 800, 800, 40, 800, 800], 65.0)[2].kind == "lost"
+    both_ways = [*pairs[:3], replace(pairs[3], yaw_degrees=-20.0), pairs[4]]
+    assert odometry.swept(both_ways, textured, 65.0)[2].kind == "lost"
+    straight = [replace(p, yaw_degrees=0.0) for p in pairs]
+    assert odometry.swept(straight, textured, 65.0)[2].kind == "lost"
+
+
+def test_a_corner_filmed_at_one_frame_a_second_is_closed_by_the_frame_before_the_loss(corridor):
+    # A quarter turn in about 1.3 s: the frames either side of its middle share no view, but
+    # the frame before them, further back, still sees the corridor ahead.
+    walk = Walk(corridor, seed=4)
+    track = _follow(walk, 1.0)
+    kinds = [p.kind for p in track.pairs]
+    assert "closed" in kinds and "lost" not in kinds and "swept" not in kinds
+    places = [Place("start", 0.0), Place("corner", 8.0), Place("end", corridor.length)]
+    visits = [odometry.Visit(a, b) for a, b, _ in walk.segments(places)]
+    proposal = odometry.propose(track, visits, steps=round(corridor.length / 0.7), step_length_m=0.7)
+    assert proposal.edges[1].turn_degrees == pytest.approx(90.0, abs=15.0)
+    assert not any(e.unsure for e in proposal.edges)
+
+
+def test_a_sharp_corner_filmed_at_one_frame_a_second_is_swept_and_unsure():
+    # 135 degrees to the right in 2 s: the middle second turns past the 65-degree view.
+    side = 6.0 / math.sqrt(2.0)
+    corridor = Corridor([(0.0, 0.0), (0.0, 9.0), (side, 9.0 - side)], seed=41)
+    walk = Walk(corridor, seed=1)
+    track = _follow(walk, 1.0)
+    assert [p.kind for p in track.pairs].count("swept") == 1
+    places = [Place("start", 0.0), Place("corner", 9.0), Place("end", corridor.length)]
+    visits = [odometry.Visit(a, b) for a, b, _ in walk.segments(places)]
+    proposal = odometry.propose(track, visits, steps=round(corridor.length / 0.7), step_length_m=0.7)
+    assert proposal.edges[1].turn_degrees == pytest.approx(-135.0, abs=15.0)
+    assert proposal.edges[1].unsure and len(proposal.unsure_spans) == 1
 
 
 def test_fit_layout_moves_the_walk_onto_known_places():
