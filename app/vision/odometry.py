@@ -91,9 +91,8 @@ class OdometryConfig:
     ``max_step_degrees``: a relative rotation larger than this between frames is a bad
     fit, not a turn (a person turns at most ~180 degrees a second).
     ``close_within``: after a lost pair, this many frames are also matched to the frame
-    before the loss and to the one before that (the pair that spans the loss from one
-    frame further back shares more view); the first that overlaps gives the lost pairs
-    their rotation.
+    before the loss (and the first of them to the one before that, which saw further
+    ahead); the first that overlaps gives the lost pairs their rotation.
     ``swept_keypoints``: a lost pair whose two frames both have at least this many
     keypoints lost its overlap to motion, not to a blank wall or blur; inside a turn
     (a neighbouring pair turns by ``swept_degrees`` or more, all such the same way) it
@@ -147,6 +146,11 @@ class Intrinsics:
     def matrix(self) -> np.ndarray:
         """(3, 3) float64 K."""
         return np.array([[self.focal_px, 0, self.cx], [0, self.focal_px, self.cy], [0, 0, 1]], np.float64)
+
+    @property
+    def horizontal_fov_degrees(self) -> float:
+        """The angle the frame's width spans: a camera that turns by more shares no view."""
+        return 2 * math.degrees(math.atan(self.width / 2 / self.focal_px))
 
     def scaled(self, width: int, height: int) -> Intrinsics:
         """The same camera for the frame resized to (width, height)."""
@@ -336,7 +340,7 @@ class Odometer:
 
     ``focal_px``: the camera's focal length in pixels of the frames fed (None: a
     phone's, from ``config.fov_degrees``). The features of the last two frames are kept,
-    and those of the two before a loss until it is closed.
+    and those of the frame before a loss until it is closed.
     """
 
     def __init__(self, config: OdometryConfig = OdometryConfig(), focal_px: float | None = None) -> None:
@@ -351,7 +355,7 @@ class Odometer:
         self._times: list[float] = []
         self._keypoints: list[int] = []
         self._pairs: list[PairMotion] = []
-        self._anchors: list[tuple[int, feats.Features]] = []
+        self._anchor: tuple[int, feats.Features] | None = None
 
     def wants(self, timestamp_s: float) -> bool:
         """Whether a frame at this time would be used (not too soon after the last one)."""
@@ -382,49 +386,41 @@ class Odometer:
         if self._last is not None:
             pair = relative_motion(self._last, current, self._intrinsics, self._times[-1], timestamp_s, self.config)
             self._pairs.append(pair)
-            if pair.kind == "lost" and not self._anchors:
+            if pair.kind == "lost" and self._anchor is None:
                 last = len(self._times) - 1
-                self._anchors = [(last, self._last)]
+                self._anchor = (last, self._last)
                 if self._before_last is not None and self._pairs[last - 1].kind != "lost":
-                    # The frame before spans the loss at once: it saw further ahead.
-                    self._anchors.append((last - 1, self._before_last))
-                    self._close([self._anchors[-1]], current, timestamp_s)
-            elif self._anchors:
-                self._close(self._anchors, current, timestamp_s)
+                    # Skip one: the frame before the loss saw further ahead, and may span it at once.
+                    self._close((last - 1, self._before_last), current, timestamp_s)
+            elif self._anchor is not None:
+                self._close(self._anchor, current, timestamp_s)
         self._before_last, self._last = self._last, current
         self._times.append(float(timestamp_s))
         self._keypoints.append(len(current))
         return True
 
-    def _close(self, anchors: list[tuple[int, feats.Features]], current: feats.Features, timestamp_s: float) -> None:
-        """After a loss, match the frame to the frames before it: once one overlaps again
-        (the walker looked back ahead, or turned on), the lost pairs get the rotation that
-        closes the gap."""
-        assert self._intrinsics is not None
-        for index, before in anchors:
-            if len(self._times) - index > self.config.close_within:
-                continue
-            motion = relative_motion(before, current, self._intrinsics, self._times[index], timestamp_s, self.config)
-            if motion.kind == "lost":
-                continue
-            between = self._pairs[index:]
-            lost = [i for i, p in enumerate(between) if p.kind == "lost"]
-            rest = sum(p.yaw_degrees for p in between if p.kind != "lost")
-            for n, i in enumerate(lost):
-                yaw = angle_difference(motion.yaw_degrees, rest) if n == 0 else 0.0
-                self._pairs[index + i] = replace(between[i], kind="closed", yaw_degrees=yaw)
-            self._anchors = []
+    def _close(self, anchor: tuple[int, feats.Features], current: feats.Features, timestamp_s: float) -> None:
+        """After a loss, match the frame to a frame before it: once they overlap again
+        (the walker looked back ahead, or turned on), the lost pairs get the rotation
+        that closes the gap."""
+        index, before = anchor
+        if len(self._times) - index > self.config.close_within:
+            self._anchor = None
             return
-        if all(len(self._times) - index > self.config.close_within for index, _ in self._anchors):
-            self._anchors = []
+        assert self._intrinsics is not None
+        motion = relative_motion(before, current, self._intrinsics, self._times[index], timestamp_s, self.config)
+        if motion.kind == "lost":
+            return
+        between = self._pairs[index:]
+        lost = [i for i, p in enumerate(between) if p.kind == "lost"]
+        rest = sum(p.yaw_degrees for p in between if p.kind != "lost")
+        for n, i in enumerate(lost):
+            yaw = angle_difference(motion.yaw_degrees, rest) if n == 0 else 0.0
+            self._pairs[index + i] = replace(between[i], kind="closed", yaw_degrees=yaw)
+        self._anchor = None
 
     def track(self) -> Track:
-        assert self._intrinsics is not None or not self._pairs
-        hfov = (
-            0.0
-            if self._intrinsics is None
-            else 2 * math.degrees(math.atan(self._intrinsics.cx / self._intrinsics.focal_px))
-        )
+        hfov = 0.0 if self._intrinsics is None else self._intrinsics.horizontal_fov_degrees
         return track_of(self._times, swept(self._pairs, self._keypoints, hfov, self.config))
 
 
