@@ -14,13 +14,19 @@ each place) and the walk's true step count (0.7 m a step), and proposes edges. F
   straight ones (target: 95 %); "invented turns" counts places without a turn that
   were proposed as one;
 - edge length relative error, with the scale from the step count (target: within 20 %);
-- the share of frame pairs bridged by the rotation alone or lost.
+- the share of frame pairs bridged by the rotation alone, lost, or swept (lost inside a
+  turn; those turns are marked unsure, ``?``), and the odometry's own time a walk
+  (frames fed, the track and the proposal; not the rendering).
+
+The walker turns a right angle over ``--turn-m`` metres (1.6 at 1.2 m/s: 1.3 s, a little
+quicker than the 1.5-3 s a person takes at a corner); the camera spans 65 degrees.
 
 ie-tower-dev (``--real``): each walk's frames (1 a second, ``frame`` order) are fed as
 a walk; the figures are the pairs' kinds and the total heading change, and the
 proposed turn at the walk's midpoint, for the hallway walks (which go straight).
 
-    python -m bench.odometry [--fps 1,2,5,10,30] [--quick] [--real | --real-only] [--real-limit N] [--dataset DIR]
+    python -m bench.odometry [--fps 1,2,5,10,30] [--quick] [--turn-m M] [--real | --real-only] [--real-limit N]
+        [--dataset DIR]
 """
 
 from __future__ import annotations
@@ -40,6 +46,8 @@ from bench.common import add_json_argument, write_json
 from bench.corridor_world import Corridor, Place, Stop, Walk, render_frame
 
 STEP_M = 0.7
+# The walker's heading eases through a right angle over this many metres (at 1.2 m/s: 1.3 s).
+TURN_M = Walk.turn_m
 # ../shared beside the checkout (a worktree one level deeper sees it at ../../shared).
 _ROOT = Path(__file__).resolve().parents[1]
 DATASET = (
@@ -112,10 +120,14 @@ def direction(angle: float | None) -> str:
 
 
 def run_rendered(
-    fps: float, scenario: dict, size: tuple[int, int], config: odometry.OdometryConfig | None = None
+    fps: float,
+    scenario: dict,
+    size: tuple[int, int],
+    config: odometry.OdometryConfig | None = None,
+    turn_m: float = TURN_M,
 ) -> dict:
     config = config or odometry.OdometryConfig()
-    walk = Walk(scenario["corridor"], stops=scenario["stops"], speed_jitter=0.1, seed=scenario["seed"])
+    walk = Walk(scenario["corridor"], turn_m=turn_m, stops=scenario["stops"], speed_jitter=0.1, seed=scenario["seed"])
     odometer = odometry.Odometer(config)
     seconds = 0.0  # the odometry's own time, not the rendering's
     frames = 0
@@ -152,17 +164,22 @@ def run_rendered(
     )
 
 
-def rendered(fps_list: list[float], quick: bool) -> dict:
+def rendered(fps_list: list[float], quick: bool, turn_m: float = TURN_M) -> dict:
     size = (480, 360)
     turn_errors, direction_right, direction_total, invented, length_errors = [], 0, 0, 0, []
-    bridged = lost = pairs = 0
+    bridged = lost = swept = pairs = 0
+    by_fps: dict[float, list[float]] = {}
+    unsure_turns = unsure_within = 0
+    seconds = []
     print(
-        f"{'walk':<20} {'fps':>4} {'frames':>6} {'turns (est/true)':<34} {'len err %':<24} {'bridged':>7} {'lost':>4}"
+        f"{'walk':<20} {'fps':>4} {'frames':>6} {'turns (est/true, ? unsure)':<34} {'len err %':<24} "
+        f"{'bridged':>7} {'lost':>4} {'swept':>5} {'odometry s':>10}"
     )
     for fps in fps_list:
         for scenario in scenarios(quick):
-            r = run_rendered(fps, scenario, size)
-            for estimate, truth in r["turns"]:
+            r = run_rendered(fps, scenario, size, turn_m=turn_m)
+            seconds.append(r["seconds"])
+            for (estimate, truth), unsure in zip(r["turns"], r["unsure"]):
                 truth_direction = direction(truth)
                 right = direction(estimate) == truth_direction
                 direction_right += right
@@ -170,22 +187,32 @@ def rendered(fps_list: list[float], quick: bool) -> dict:
                 if truth_direction == "straight" and not right:
                     invented += 1
                 if abs(truth) >= STRAIGHT_DEGREES:
-                    turn_errors.append(
-                        math.inf if estimate is None else abs(odometry.angle_difference(estimate, truth))
-                    )
+                    error = math.inf if estimate is None else abs(odometry.angle_difference(estimate, truth))
+                    turn_errors.append(error)
+                    by_fps.setdefault(fps, []).append(error)
+                    unsure_turns += unsure
+                    unsure_within += unsure and error <= 15.0
             errors = [abs(est - truth) / truth for est, truth in r["lengths"]]
             length_errors += errors
             bridged, lost, pairs = bridged + r["bridged"], lost + r["lost"], pairs + r["pairs"]
-            turns = " ".join(f"{'-' if e is None else round(e)}/{t:g}" for e, t in r["turns"])
+            swept += r["swept"]
+            turns = " ".join(
+                f"{'-' if e is None else round(e)}/{t:g}{'?' if u else ''}"
+                for (e, t), u in zip(r["turns"], r["unsure"])
+            )
             print(
                 f"{scenario['name']:<20} {fps:>4g} {r['frames']:>6} {turns:<34} "
-                f"{' '.join(f'{100 * e:.0f}' for e in errors):<24} {r['bridged']:>7} {r['lost']:>4}",
+                f"{' '.join(f'{100 * e:.0f}' for e in errors):<24} {r['bridged']:>7} {r['lost']:>4} "
+                f"{r['swept']:>5} {r['seconds']:>10.2f}",
                 flush=True,
             )
     within = sum(e <= 15.0 for e in turn_errors)
     print()
     print(f"turn angle within 15 deg: {within}/{len(turn_errors)} = {100 * within / max(1, len(turn_errors)):.1f} %")
     print(f"  median error {statistics.median(turn_errors):.1f} deg, worst {max(turn_errors):.1f} deg")
+    for fps, errors in by_fps.items():
+        print(f"  at {fps:g} fps: {sum(e <= 15.0 for e in errors)}/{len(errors)}, worst {max(errors):.1f} deg")
+    print(f"  turns marked unsure: {unsure_turns}, of which within 15 deg: {unsure_within}")
     print(
         f"turn direction right: {direction_right}/{direction_total} = {100 * direction_right / direction_total:.1f} %"
     )
@@ -195,11 +222,19 @@ def rendered(fps_list: list[float], quick: bool) -> dict:
         f"edge length within 20 %: {short}/{len(length_errors)} = {100 * short / len(length_errors):.1f} %; "
         f"median error {100 * statistics.median(length_errors):.1f} %, worst {100 * max(length_errors):.1f} %"
     )
-    print(f"pairs bridged by rotation: {bridged}/{pairs}, lost: {lost}/{pairs}")
+    print(f"pairs bridged by rotation: {bridged}/{pairs}, lost: {lost}/{pairs}, swept: {swept}/{pairs}")
+    print(
+        f"odometry time a walk: median {statistics.median(seconds):.2f} s, "
+        f"total {sum(seconds):.1f} s over {len(seconds)} walks"
+    )
     return {
+        "turn_m": turn_m,
         "turns_within_15_deg": within,
         "turns": len(turn_errors),
         "turn_error_median_deg": statistics.median(turn_errors),
+        "turns_within_15_deg_by_fps": {f"{fps:g}": sum(e <= 15.0 for e in errors) for fps, errors in by_fps.items()},
+        "turns_unsure": unsure_turns,
+        "turns_unsure_within_15_deg": unsure_within,
         "directions_right": direction_right,
         "directions": direction_total,
         "invented_turns": invented,
@@ -209,6 +244,9 @@ def rendered(fps_list: list[float], quick: bool) -> dict:
         "pairs": pairs,
         "pairs_bridged": bridged,
         "pairs_lost": lost,
+        "pairs_swept": swept,
+        "odometry_s_median": statistics.median(seconds),
+        "odometry_s_total": sum(seconds),
     }
 
 
@@ -272,6 +310,9 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--fps", default="1,2,5,10,30")
     parser.add_argument("--quick", action="store_true", help="two turning walks, not four")
+    parser.add_argument(
+        "--turn-m", type=float, default=TURN_M, help="metres a right-angle turn takes (1.2 m/s walking)"
+    )
     parser.add_argument("--real", action="store_true", help="also run ie-tower-dev's walks")
     parser.add_argument("--real-only", action="store_true")
     parser.add_argument("--real-limit", type=int, default=None)
@@ -281,7 +322,7 @@ def main(argv: list[str] | None = None) -> int:
     cv2.setNumThreads(1)
     figures: dict = {}
     if not args.real_only:
-        figures["rendered"] = rendered([float(f) for f in args.fps.split(",")], args.quick)
+        figures["rendered"] = rendered([float(f) for f in args.fps.split(",")], args.quick, args.turn_m)
     if args.real or args.real_only:
         figures["real"] = real(args.real_limit, args.dataset)
     write_json(args.json, "odometry", figures)

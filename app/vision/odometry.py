@@ -97,7 +97,8 @@ class OdometryConfig:
     keypoints lost its overlap to motion, not to a blank wall or blur; inside a turn
     (a neighbouring pair turns by ``swept_degrees`` or more, all such the same way) it
     is ``swept``: the camera turned by at least its horizontal field of view, which is
-    the rotation it is given (unsure: a lower bound).
+    the rotation it is given (unsure: a lower bound), unless that would be faster than
+    ``max_turn_rate`` degrees a second (a person turns at most about half a turn a second).
     ``cadence_hz``: steps a second when only the step length is known.
     ``step_length_m``: metres a step, to lay the places out when only steps are known.
     ``turn_window_s``: moving seconds before and after a place whose headings give the
@@ -125,6 +126,7 @@ class OdometryConfig:
     close_within: int = 12
     swept_keypoints: int = 300
     swept_degrees: float = 10.0
+    max_turn_rate: float = 180.0
 
     def __post_init__(self) -> None:
         if self.method not in ("magsac", "ransac"):
@@ -451,7 +453,9 @@ def swept(
         turning = [p for p in neighbours if abs(p.yaw_degrees) >= config.swept_degrees]
         signs = {math.copysign(1.0, p.yaw_degrees) for p in turning}
         textured = all(n >= config.swept_keypoints for n in keypoints[i : j + 2])
-        if len(signs) == 1 and textured and hfov_degrees > 0:
+        # Frames close in time that lost each other did not turn that far: blur, not a turn.
+        possible = all(hfov_degrees <= config.max_turn_rate * (p.end_s - p.start_s) for p in out[i : j + 1])
+        if len(signs) == 1 and textured and possible and hfov_degrees > 0:
             sign = signs.pop()
             rate = max(abs(p.yaw_degrees) / (p.end_s - p.start_s) for p in turning if p.end_s > p.start_s)
             for k in range(i, j + 1):

@@ -170,6 +170,8 @@ def test_a_lost_pair_inside_a_turn_between_textured_frames_is_swept_by_the_field
     assert odometry.swept(both_ways, textured, 65.0)[2].kind == "lost"
     straight = [replace(p, yaw_degrees=0.0) for p in pairs]
     assert odometry.swept(straight, textured, 65.0)[2].kind == "lost"
+    quick = [*pairs[:2], replace(pairs[2], end_s=2.2), *pairs[3:]]  # 65 degrees in 0.2 s: no person turns so fast
+    assert odometry.swept(quick, textured, 65.0)[2].kind == "lost"
 
 
 def test_a_corner_filmed_at_one_frame_a_second_is_closed_by_the_frame_before_the_loss(corridor):
