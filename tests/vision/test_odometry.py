@@ -138,6 +138,17 @@ def test_propose_shares_out_the_steps_and_lays_out_the_turn():
         odometry.propose(track, visits, steps=0)
 
 
+def test_a_slow_turn_is_measured_from_the_straight_walk_either_side_of_it():
+    # Ten seconds north, a quarter turn over three seconds of walking (as a person turns), ten west.
+    pairs = [_pair(float(i), i + 1.0, "pose") for i in range(10)]
+    pairs += [_pair(float(i), i + 1.0, "pose", 30.0) for i in range(10, 13)]
+    pairs += [_pair(float(i), i + 1.0, "pose") for i in range(13, 23)]
+    track = odometry.track_of([float(i) for i in range(24)], pairs)
+    visits = [odometry.Visit(0.0, 0.0), odometry.Visit(10.5, 12.5), odometry.Visit(23.0, 23.0)]
+    # Windows a fixed second from the place would take in part of the turn (about 82 degrees).
+    assert odometry.propose(track, visits).edges[1].turn_degrees == pytest.approx(90.0, abs=0.5)
+
+
 def test_a_lost_pair_turns_at_its_neighbours_rate_and_is_unsure():
     pairs = [_pair(0.0, 1.0, "pose"), _pair(1.0, 2.0, "pose", 30.0), _pair(2.0, 3.0, "lost")]
     pairs += [_pair(3.0, 4.0, "pose", 30.0), _pair(4.0, 5.0, "pose")]
