@@ -17,10 +17,12 @@ or from the mapper's cadence and step length.
 A pair with too little parallax for the essential matrix (standing, looking around)
 is bridged by the rotation alone, from the homography ``K R K^-1`` of a pure rotation;
 a pair with too few matches even for that (a blank wall, motion blur, a turn too fast
-for the frames to overlap) is lost: it turns at the rate of its neighbouring pairs
-(none when they are lost too), unless a later frame overlaps the one before the loss
-(the walker looked around and back ahead), which closes the gap; the proposal marks
-lost spans as unsure.
+for the frames to overlap) is lost. A later frame that overlaps the frame before the
+loss, or the one before that (which saw further ahead), closes the gap. A run of lost
+pairs left inside a turn, between textured frames, is swept: each pair turned by at
+least the camera's horizontal field of view, which it is given. Any other lost pair
+turns at the rate of its neighbouring pairs (none when they are lost too). The
+proposal marks lost and swept spans as unsure.
 
 Frames: camera x right, y down, z forward. The map is the ground plane seen from
 above with x to the east and y to the north, counter-clockwise angles positive (as
