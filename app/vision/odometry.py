@@ -17,10 +17,12 @@ or from the mapper's cadence and step length.
 A pair with too little parallax for the essential matrix (standing, looking around)
 is bridged by the rotation alone, from the homography ``K R K^-1`` of a pure rotation;
 a pair with too few matches even for that (a blank wall, motion blur, a turn too fast
-for the frames to overlap) is lost: it turns at the rate of its neighbouring pairs
-(none when they are lost too), unless a later frame overlaps the one before the loss
-(the walker looked around and back ahead), which closes the gap; the proposal marks
-lost spans as unsure.
+for the frames to overlap) is lost. A later frame that overlaps the frame before the
+loss, or the one before that (which saw further ahead), closes the gap. A run of lost
+pairs left inside a turn, between textured frames, is swept: each pair turned by at
+least the camera's horizontal field of view, which it is given. Any other lost pair
+turns at the rate of its neighbouring pairs (none when they are lost too). The
+proposal marks lost and swept spans as unsure.
 
 Frames: camera x right, y down, z forward. The map is the ground plane seen from
 above with x to the east and y to the north, counter-clockwise angles positive (as
@@ -53,6 +55,7 @@ __all__ = [
     "relative_motion",
     "Odometer",
     "track_of",
+    "swept",
     "propose",
     "Similarity",
     "fit_layout",
@@ -60,7 +63,9 @@ __all__ = [
     "angle_difference",
 ]
 
-MOTION_KINDS = ("pose", "rotation", "lost", "closed")
+MOTION_KINDS = ("pose", "rotation", "lost", "closed", "swept")
+# Pairs whose rotation was not measured: the edges across them are unsure.
+UNSURE_KINDS = ("lost", "swept")
 
 
 @dataclass(frozen=True)
@@ -88,13 +93,25 @@ class OdometryConfig:
     ``max_step_degrees``: a relative rotation larger than this between frames is a bad
     fit, not a turn (a person turns at most ~180 degrees a second).
     ``close_within``: after a lost pair, this many frames are also matched to the frame
-    before the loss; the first that overlaps it gives the lost pairs their rotation.
+    before the loss, and the first ``close_back_within`` of them to the one before that,
+    which saw further ahead; the first that overlaps gives the lost pairs their rotation
+    (on ie-tower-dev's walks the second anchor closes 142 lost pairs rather than 79, in
+    the same time: losses close sooner).
+    ``swept_keypoints``: a lost pair whose two frames both have at least this many
+    keypoints lost its overlap to motion, not to a blank wall or blur; inside a turn
+    (a neighbouring pair turns by ``swept_degrees`` or more, all such the same way) it
+    is ``swept``: the camera turned by at least its horizontal field of view, which is
+    the rotation it is given (unsure: a lower bound), unless that would be faster than
+    ``max_turn_rate`` degrees a second (a person turns at most about half a turn a second).
     ``cadence_hz``: steps a second when only the step length is known.
     ``step_length_m``: metres a step, to lay the places out when only steps are known.
     ``turn_window_s``: moving seconds before and after a place whose headings give the
     heading on arrival and on departure; they end (start) at the visit's start (end),
-    and at least ``turn_margin_s`` moving seconds from its middle, so that the turn
-    itself (a walker turns a corner in about a second) is in neither.
+    at least ``turn_margin_s`` moving seconds from its middle, and where the turn around
+    it begins (ends), so that the turn itself is in neither: the pairs next to the
+    middle and on from them while the heading turns at ``turn_rate`` degrees a second
+    or more, up to ``turn_extent_s`` away (a person takes 1.5-3 s over a right angle).
+    Pairs in a window that turn that fast (the next corner's) are left out of it.
     """
 
     fov_degrees: float = 65.0
@@ -113,7 +130,13 @@ class OdometryConfig:
     step_length_m: float = 0.7
     turn_window_s: float = 2.0
     turn_margin_s: float = 1.0
+    turn_rate: float = 15.0
+    turn_extent_s: float = 4.0
     close_within: int = 12
+    close_back_within: int = 12
+    swept_keypoints: int = 300
+    swept_degrees: float = 10.0
+    max_turn_rate: float = 180.0
 
     def __post_init__(self) -> None:
         if self.method not in ("magsac", "ransac"):
@@ -136,6 +159,11 @@ class Intrinsics:
         """(3, 3) float64 K."""
         return np.array([[self.focal_px, 0, self.cx], [0, self.focal_px, self.cy], [0, 0, 1]], np.float64)
 
+    @property
+    def horizontal_fov_degrees(self) -> float:
+        """The angle the frame's width spans: a camera that turns by more shares no view."""
+        return 2 * math.degrees(math.atan(self.width / 2 / self.focal_px))
+
     def scaled(self, width: int, height: int) -> Intrinsics:
         """The same camera for the frame resized to (width, height)."""
         sx, sy = width / self.width, height / self.height
@@ -155,7 +183,8 @@ class PairMotion:
     ``kind``: "pose" (essential matrix: the walker moved), "rotation" (too little
     parallax or too few essential inliers: the rotation of a homography), "lost"
     (too few matches: no rotation known, taken as none), "closed" (lost, its rotation
-    found later by matching across the gap, ``Odometer``). ``yaw_degrees``: the heading
+    found later by matching across the gap, ``Odometer``), "swept" (lost inside a turn
+    between textured frames: turned by the field of view, a lower bound). ``yaw_degrees``: the heading
     change, left positive. ``parallax``: median residual under the rotation alone, as a
     fraction of the focal length. ``rotation``: (3, 3) float64, x_1 = R x_0 + t.
     """
@@ -322,7 +351,8 @@ class Odometer:
     """Streaming odometry: ``feed`` frames in walk order, then ``track()``.
 
     ``focal_px``: the camera's focal length in pixels of the frames fed (None: a
-    phone's, from ``config.fov_degrees``). One frame's features are kept at a time.
+    phone's, from ``config.fov_degrees``). The features of the last two frames are kept,
+    and those of the frame before a loss until it is closed.
     """
 
     def __init__(self, config: OdometryConfig = OdometryConfig(), focal_px: float | None = None) -> None:
@@ -333,9 +363,12 @@ class Odometer:
         self._size: tuple[int, int] | None = None
         self._intrinsics: Intrinsics | None = None
         self._last: feats.Features | None = None
+        self._before_last: feats.Features | None = None
         self._times: list[float] = []
+        self._keypoints: list[int] = []
         self._pairs: list[PairMotion] = []
         self._anchor: tuple[int, feats.Features] | None = None
+        self._back: tuple[int, feats.Features] | None = None
 
     def wants(self, timestamp_s: float) -> bool:
         """Whether a frame at this time would be used (not too soon after the last one)."""
@@ -367,19 +400,33 @@ class Odometer:
             pair = relative_motion(self._last, current, self._intrinsics, self._times[-1], timestamp_s, self.config)
             self._pairs.append(pair)
             if pair.kind == "lost" and self._anchor is None:
-                self._anchor = (len(self._times) - 1, self._last)
-            elif self._anchor is not None:
-                self._close(self._anchor, current, timestamp_s)
-        self._last = current
+                last = len(self._times) - 1
+                self._anchor = (last, self._last)
+                # Skip one: the frame before the loss saw further ahead, and may span it.
+                back = self._before_last
+                self._back = (last - 1, back) if back is not None and self._pairs[last - 1].kind != "lost" else None
+                anchors = [self._back]
+            else:
+                anchors = [self._back, self._anchor]
+            for anchor in anchors:
+                if anchor is None or self._anchor is None:
+                    continue
+                if anchor is self._back and len(self._times) - self._anchor[0] > self.config.close_back_within:
+                    self._back = None
+                    continue
+                self._close(anchor, current, timestamp_s)
+        self._before_last, self._last = self._last, current
         self._times.append(float(timestamp_s))
+        self._keypoints.append(len(current))
         return True
 
     def _close(self, anchor: tuple[int, feats.Features], current: feats.Features, timestamp_s: float) -> None:
-        """After a loss, match the frame to the last one before it: once they overlap again
-        (the walker looked back ahead), the lost pairs get the rotation that closes the gap."""
+        """After a loss, match the frame to a frame before it: once they overlap again
+        (the walker looked back ahead, or turned on), the lost pairs get the rotation
+        that closes the gap."""
         index, before = anchor
         if len(self._times) - index > self.config.close_within:
-            self._anchor = None
+            self._anchor = self._back = None
             return
         assert self._intrinsics is not None
         motion = relative_motion(before, current, self._intrinsics, self._times[index], timestamp_s, self.config)
@@ -391,10 +438,50 @@ class Odometer:
         for n, i in enumerate(lost):
             yaw = angle_difference(motion.yaw_degrees, rest) if n == 0 else 0.0
             self._pairs[index + i] = replace(between[i], kind="closed", yaw_degrees=yaw)
-        self._anchor = None
+        self._anchor = self._back = None
 
     def track(self) -> Track:
-        return track_of(self._times, self._pairs)
+        hfov = 0.0 if self._intrinsics is None else self._intrinsics.horizontal_fov_degrees
+        return track_of(self._times, swept(self._pairs, self._keypoints, hfov, self.config))
+
+
+def swept(
+    pairs: Sequence[PairMotion],
+    keypoints: Sequence[int],
+    hfov_degrees: float,
+    config: OdometryConfig = OdometryConfig(),
+) -> list[PairMotion]:
+    """``pairs`` with each run of lost pairs inside a turn made ``swept``.
+
+    A run is inside a turn when the pairs either side of it that turn by
+    ``config.swept_degrees`` or more (at least one) all turn the same way, and every
+    frame of it has ``config.swept_keypoints`` keypoints (``keypoints``: per frame): the
+    frames lost each other by turning past the field of view, so each pair is given
+    ``hfov_degrees`` that way, or its neighbours' rate over its time if that is more.
+    """
+    out = list(pairs)
+    i = 0
+    while i < len(out):
+        if out[i].kind != "lost":
+            i += 1
+            continue
+        j = i
+        while j + 1 < len(out) and out[j + 1].kind == "lost":
+            j += 1
+        neighbours = [out[k] for k in (i - 1, j + 1) if 0 <= k < len(out)]
+        turning = [p for p in neighbours if abs(p.yaw_degrees) >= config.swept_degrees]
+        signs = {math.copysign(1.0, p.yaw_degrees) for p in turning}
+        textured = all(n >= config.swept_keypoints for n in keypoints[i : j + 2])
+        # Frames close in time that lost each other did not turn that far: blur, not a turn.
+        possible = all(hfov_degrees <= config.max_turn_rate * (p.end_s - p.start_s) for p in out[i : j + 1])
+        if len(signs) == 1 and textured and possible and hfov_degrees > 0:
+            sign = signs.pop()
+            rate = max(abs(p.yaw_degrees) / (p.end_s - p.start_s) for p in turning if p.end_s > p.start_s)
+            for k in range(i, j + 1):
+                yaw = sign * max(hfov_degrees, rate * (out[k].end_s - out[k].start_s))
+                out[k] = replace(out[k], kind="swept", yaw_degrees=yaw)
+        i = j + 1
+    return out
 
 
 def track_of(times_s: Sequence[float], pairs: Sequence[PairMotion]) -> Track:
@@ -454,7 +541,7 @@ class EdgeProposal:
     """The walk from visit ``source`` to visit ``target``: ``steps``, ``distance_m``,
     and ``turn_degrees``, the heading change at ``source`` from arriving to leaving
     (left positive; None at the walk's first visit). ``unsure``: the span had frames
-    whose rotation is unknown (lost), or no movement at all was seen."""
+    whose rotation was not measured (lost or swept), or no movement at all was seen."""
 
     source: int
     target: int
@@ -467,7 +554,7 @@ class EdgeProposal:
 @dataclass(frozen=True)
 class Proposal:
     """``scale``: "steps" (the mapper's count) or "cadence" (time x cadence).
-    ``unsure_spans``: [(start_s, end_s)] of lost pairs; ``bridged_spans``: of pairs
+    ``unsure_spans``: [(start_s, end_s)] of lost and swept pairs; ``bridged_spans``: of pairs
     bridged by the rotation alone or closed across a loss."""
 
     places: tuple[PlaceFix, ...]
@@ -496,21 +583,50 @@ def _interp(track: Track, values: np.ndarray, t: float) -> np.ndarray:
     return np.stack([np.interp(t, times, values[:, j]) for j in range(values.shape[1])], axis=-1)
 
 
-def _moving_heading(track: Track, start_moving: float, end_moving: float) -> float | None:
+def _moving_heading(track: Track, start_moving: float, end_moving: float, turn_rate: float) -> float | None:
     """Mean heading (degrees) of the moving intervals within moving seconds
-    ``[start_moving, end_moving]``, weighted by their overlap; None if none moved."""
-    total, sx, sy = 0.0, 0.0, 0.0
+    ``[start_moving, end_moving]``, weighted by their overlap, leaving out those that
+    turn at ``turn_rate`` degrees a second or more (the next corner's) unless all do;
+    None if none moved."""
+    sums = {True: [0.0, 0.0, 0.0], False: [0.0, 0.0, 0.0]}  # straight?: [weight, x, y]
     for i, pair in enumerate(track.pairs):
         if not pair.moving:
             continue
         lo, hi = max(track.moving_s[i], start_moving), min(track.moving_s[i + 1], end_moving)
         if hi <= lo:
             continue
-        mid = math.radians((track.headings_degrees[i] + track.headings_degrees[i + 1]) / 2)
-        sx, sy, total = sx + (hi - lo) * math.cos(mid), sy + (hi - lo) * math.sin(mid), total + hi - lo
+        a, b = track.headings_degrees[i], track.headings_degrees[i + 1]
+        mid = math.radians((a + b) / 2)
+        straight = abs(b - a) < turn_rate * (pair.end_s - pair.start_s)
+        for key in {straight, False}:
+            sums[key][0] += hi - lo
+            sums[key][1] += (hi - lo) * math.cos(mid)
+            sums[key][2] += (hi - lo) * math.sin(mid)
+    total, sx, sy = sums[True] if sums[True][0] > 0 else sums[False]
     if total <= 0:
         return None
     return math.degrees(math.atan2(sy, sx))
+
+
+def _turning(track: Track, t: float, config: OdometryConfig) -> tuple[float, float]:
+    """(start_s, end_s) of the turn around time ``t``: the pairs next to it, within
+    ``config.turn_margin_s``, and on from them while the heading turns at
+    ``config.turn_rate`` degrees a second or more, at most ``config.turn_extent_s`` away."""
+    times, headings = track.times_s, track.headings_degrees
+    n = len(times) - 1
+
+    def turning(i: int) -> bool:
+        dt = times[i + 1] - times[i]
+        return dt > 0 and abs(headings[i + 1] - headings[i]) >= config.turn_rate * dt
+
+    start = end = t
+    i = int(np.searchsorted(times, t - config.turn_margin_s, side="right")) - 1
+    while 0 <= i < n and turning(i) and t - times[i] <= config.turn_extent_s:
+        start, i = min(start, float(times[i])), i - 1
+    i = int(np.searchsorted(times, t + config.turn_margin_s, side="left"))
+    while 0 < i <= n and turning(i - 1) and times[i] - t <= config.turn_extent_s:
+        end, i = max(end, float(times[i])), i + 1
+    return start, end
 
 
 def _spans(track: Track, *kinds: str) -> tuple[tuple[float, float], ...]:
@@ -560,7 +676,7 @@ def propose(
         steps_at = float(_interp(track, track.moving_s, t)) * steps_per_moving_s
         places.append(PlaceFix(i, round(t, 3), round(float(x), 3), round(float(y), 3), round(heading, 2), steps_at))
 
-    lost = [p for p in track.pairs if p.kind == "lost"]
+    lost = [p for p in track.pairs if p.kind in UNSURE_KINDS]
     edges: list[EdgeProposal] = []
     for a, b in zip(places, places[1:]):
         moving = float(_interp(track, track.moving_s, b.time_s)) - float(_interp(track, track.moving_s, a.time_s))
@@ -569,10 +685,11 @@ def propose(
             # Headings before and after the visit, clear of the turn made at the place.
             visit = visits[a.index]
             at = float(_interp(track, track.moving_s, a.time_s))
-            before = min(float(_interp(track, track.moving_s, visit.start_s)), at - config.turn_margin_s)
-            after = max(float(_interp(track, track.moving_s, visit.end_s)), at + config.turn_margin_s)
-            arriving = _moving_heading(track, before - config.turn_window_s, before)
-            leaving = _moving_heading(track, after, after + config.turn_window_s)
+            first, last = _turning(track, a.time_s, config)
+            before = min(float(_interp(track, track.moving_s, min(visit.start_s, first))), at - config.turn_margin_s)
+            after = max(float(_interp(track, track.moving_s, max(visit.end_s, last))), at + config.turn_margin_s)
+            arriving = _moving_heading(track, before - config.turn_window_s, before, config.turn_rate)
+            leaving = _moving_heading(track, after, after + config.turn_window_s, config.turn_rate)
             if arriving is not None and leaving is not None:
                 turn = round(angle_difference(leaving, arriving), 1)
         earlier = places[a.index - 1].time_s if a.index > 0 else a.time_s
@@ -595,7 +712,7 @@ def propose(
         metres_per_step,
         metres_per_moving_s,
         round(total_moving, 3),
-        _spans(track, "lost"),
+        _spans(track, *UNSURE_KINDS),
         _spans(track, "rotation", "closed"),
     )
 
