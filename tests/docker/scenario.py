@@ -86,7 +86,11 @@ def default(url: str) -> None:
         assert response.status_code == 201, response.text
         building_id = response.json()["id"]
         assert http.get(f"/v1/buildings/{building_id}").json()["name"] == "Docker Default"
-    print(f"default: building {building_id} made on SQLite")
+        # The installed package carries the web pages (package data), not only the checkout.
+        for page in ("/app/", "/app/icons/icon-192.png", "/map/", "/web/common/api.js"):
+            response = http.get(page)
+            assert response.status_code == 200 and response.headers["content-security-policy"], (page, response)
+    print(f"default: building {building_id} made on SQLite; the web pages served")
 
 
 def default_check(url: str) -> None:
