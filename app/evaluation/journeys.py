@@ -9,10 +9,9 @@ observation. Between two observations:
 - the steps are the walked legs' step counts, each times a pedometer error of
   ``1 +- U(0.1, 0.3)`` (over- or under-counted by 10-30 %, either way as likely), rounded;
 - the floors changed on the elevator and stairs legs are sent as ``floor_change``, with the
-  steps walked before them (the service applies an observation's steps, then its floor
-  change); consecutive elevator legs are one ride (no photo of the halls passed). A stair
-  flight is sent as its floor change alone: the filter's walking distances include the
-  stairs, so its steps as well would move the belief twice;
+  steps counted on the way (the service takes them as one move to the new floor); a stair
+  flight's steps are counted as a pedometer counts them, an elevator ride adds none, and
+  consecutive elevator legs are one ride (no photo of the halls passed);
 - a floor change at a place without frames is sent at once, as an observation without a
   photo (``Sighting.row`` None), so that later steps come after it;
 - frames of the same place follow with no steps.
@@ -156,7 +155,8 @@ class _Replay:
             source, target = self.graph.place(link.source).floor, self.graph.place(link.target).floor
             if source is not None and target is not None:
                 self.floors += target - source
-        else:
+        if link.via != "elevator":
+            # A pedometer counts the steps of a stair flight too; a ride, none.
             self.steps += link.steps * pedometer_factor(self.rng)
 
     def _add(self, tag: str, row: ManifestRow | None, off_route: bool) -> None:

@@ -106,6 +106,28 @@ def test_a_floor_change_at_a_place_without_frames_is_sent_without_a_photo():
         assert after.tag == "g" and after.floor_change == 0 and after.steps > 0  # then the walk
 
 
+def test_a_stair_flight_sends_its_counted_steps_with_its_floor_change():
+    # a - b on floor 0, a flight of 24 steps up to c on floor 1: a pedometer counts the flight.
+    graph = BuildingGraph.from_spec(
+        [
+            {"tag": "a", "name": "A", "floor": 0},
+            {"tag": "b", "name": "B", "floor": 0},
+            {"tag": "c", "name": "C", "floor": 1},
+        ],
+        [{"from": "a", "to": "b", "steps": 10}, {"from": "b", "to": "c", "steps": 24, "via": "stairs"}],
+    )
+    pool = frame_pool(journey_split(rows(tags=("a", "c")), "stride")[1])
+    journeys = make_journeys(graph, pool, 10, seed=2)
+    assert {tuple(j.route) for j in journeys} == {("a", "b", "c"), ("c", "b", "a")}
+    for journey in journeys:
+        if journey.route[0] == "a":  # up: the walk and the flight come with the photo at c
+            moved = next(s for s in journey.sightings if s.tag == "c")
+            assert moved.floor_change == 1 and 0.7 * 34 - 1 <= moved.steps <= 1.3 * 34 + 1
+        else:  # down: the flight is sent at once at b, which has no frames; then the walk
+            moved = next(s for s in journey.sightings if s.tag == "b")
+            assert moved.row is None and moved.floor_change == -1 and 0.7 * 24 - 1 <= moved.steps <= 1.3 * 24 + 1
+
+
 def test_off_route_journeys_leave_for_a_neighbour_and_end_there():
     pool = frame_pool(journey_split(rows(), "stride")[1])
     journeys = make_journeys(GRAPH, pool, 40, seed=5, off_route_share=1.0)
