@@ -15,10 +15,12 @@ WRONG_TOKEN = "guess-0123456789-not-the-token"
 
 
 def _all_admin_routes(app) -> list[tuple[str, str]]:
-    """Every admin operation in the OpenAPI document, with ids filled in."""
+    """Every admin operation in the OpenAPI document, with ids filled in (not the phone app's
+    routes: localize, route, journeys and the directory, open unless a client token is set)."""
     routes = []
     for path, operations in app.openapi()["paths"].items():
-        if not path.startswith("/v1/") or path.endswith(("/localize", "/route")) or "/journeys" in path:
+        phone_route = path.endswith(("/localize", "/route", "/places")) or path == "/v1/directory"
+        if not path.startswith("/v1/") or phone_route or "/journeys" in path:
             continue
         for method in operations:
             routes.append(

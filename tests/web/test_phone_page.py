@@ -153,15 +153,21 @@ def test_where_am_i_then_a_journey_off_the_route_and_to_arrival(served, new_page
     assert_accessible(page)
     shots(page, "journey")
 
-    # Walking on past Place 1, 21 steps, then pausing: the steps go out, the server says off the route.
+    # Walking on past Place 1, 21 steps, then pausing: the steps go out. Steps alone leave the
+    # service unsure (a pedometer is off by 10-30 %), so it offers its candidates; the user
+    # confirms one (a tactile sign), and the server says off the route.
     walk(page, 21)
+    wait_spoken(page, "Perhaps Place 2.")
+    page.get_by_role("button", name="I am at Place 2").click()
     wait_spoken(page, "You have left the route. Walk about 11 steps to Place 1.")
     assert OFF_ROUTE in vibrations(page)
     assert_accessible(page)
     shots(page, "off-route")
 
-    # Back the 11 steps: arrived.
+    # Back the 11 steps, confirmed again: arrived.
     walk(page, 11)
+    wait_spoken(page, "Perhaps Place 1.")
+    page.get_by_role("button", name="I am at Place 1").click()
     wait_spoken(page, "You have arrived at Place 1.")
     assert page.locator("#arrived").is_visible()
     assert ARRIVED in vibrations(page)
@@ -228,9 +234,12 @@ def test_every_flow_by_keyboard_alone(served, new_page, shots):
     page.wait_for_function("(n) => window.__spoken.length > n + 1", arg=before)
     assert spoken(page)[-1] == spoken(page)[-2]
 
-    # Steps alone leave Place 2 uncertain (from Place 1, 11 steps go either way on the line): the
-    # service's candidates become buttons, and confirming one by keyboard arrives.
+    # Steps alone leave the place uncertain (a pedometer is off by 10-30 %): the service's
+    # candidates become buttons, and confirming one by keyboard places the user.
     walk(page, 10)
+    wait_spoken(page, "Perhaps Place 1.")
+    focus_control(page, "I am at Place 1")
+    page.keyboard.press("Enter")
     wait_spoken(page, "You are at Place 1. Walk about 11 steps to Place 2.")
     walk(page, 11)
     wait_spoken(page, "Perhaps Place 2.")
