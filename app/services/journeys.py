@@ -125,19 +125,8 @@ def _resolve(graph: BuildingGraph, field: str, query: str) -> str:
         raise UnknownDestination(f"{field}: {exc.detail}", extra=exc.extra) from exc
 
 
-def _floors(graph: BuildingGraph) -> list[int]:
-    return sorted({place.floor for place in graph.places if place.floor is not None})
-
-
-def _check_floor(graph: BuildingGraph, floor: int) -> None:
-    floors = _floors(graph)
-    if floor not in floors:
-        known = ", ".join(map(str, floors)) if floors else "none (no place has a floor)"
-        raise InvalidInput(f"floor: the building has no floor {floor}; its floors are {known}")
-
-
 def _check_floor_change(graph: BuildingGraph, delta: int) -> None:
-    floors = _floors(graph)
+    floors = localization.known_floors(graph)
     span = floors[-1] - floors[0] if floors else 0
     if abs(delta) > span:
         raise InvalidInput(f"floor_change: {delta} is more floors than the building spans ({span})")
@@ -288,7 +277,7 @@ def create_journey(
     else:
         belief = belief_filter.uniform(space, config)
     if floor is not None:
-        _check_floor(graph, floor)
+        localization.check_floor(graph, floor)
         belief = belief_filter.observe_floor(space, belief, floor, config)
     now = utcnow()
     row = Journey(
@@ -344,7 +333,7 @@ def observe_journey(
     if observation.floor_change is not None:
         _check_floor_change(graph, observation.floor_change)
     if observation.floor is not None:
-        _check_floor(graph, observation.floor)
+        localization.check_floor(graph, observation.floor)
     at = _resolve(graph, "at", observation.at) if observation.at is not None else None
 
     belief, motion = _moved(space, belief_filter.from_mapping(space, row.belief, config), observation, config)

@@ -61,6 +61,7 @@ __all__ = [
     "HintConfig",
     "HINTS",
     "check_floor",
+    "known_floors",
     "hint_places",
     "adjacency",
     "localizer_config",
@@ -188,9 +189,14 @@ class HintConfig:
 HINTS = HintConfig()
 
 
+def known_floors(graph: BuildingGraph) -> list[int]:
+    """The floors of ``graph``'s places, ascending (places of no known floor left out)."""
+    return sorted({place.floor for place in graph.places if place.floor is not None})
+
+
 def check_floor(graph: BuildingGraph, floor: int) -> None:
     """A 422 naming ``floor`` when no place of ``graph`` is on it."""
-    floors = sorted({place.floor for place in graph.places if place.floor is not None})
+    floors = known_floors(graph)
     if floor not in floors:
         known = ", ".join(map(str, floors)) if floors else "none (no place has a floor)"
         raise InvalidInput(f"floor: the building has no floor {floor}; its floors are {known}")
