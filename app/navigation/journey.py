@@ -120,7 +120,9 @@ class JourneyConfig:
     #: Kernel weights beyond this many widths past the counted steps are not computed
     #: (at 8, each is below 1e-13 of the largest).
     reach_widths: float = 8.0
-    leave_map: float = 0.02
+    #: The share of the belief that walks off the map in one move (0.02 kept a held-out
+    #: journey's belief off its place: decision 0041).
+    leave_map: float = 0.01
     rejoin_map: float = 0.1
     floor_change_scale: float = 30.0
     floor_change_reach: float = 300.0
@@ -132,23 +134,25 @@ class JourneyConfig:
     heading_floor: float = 0.1
     #: The unmapped state's prior share in ``uniform``.
     unmapped_prior: float = 0.05
-    #: The photo likelihood (``photo_likelihood``, docs/decisions/0039): the power on the
-    #: ratio a confidence means and its caps by the answer's status (measured, neither
+    #: The photo likelihood (``photo_likelihood``, docs/decisions/0039 and 0041): the power
+    #: on the ratio a confidence means and its caps by the answer's status (measured, neither
     #: helps: 1 and none); the share of it an answer's look-alikes get (an ``uncertain``
-    #: answer cannot tell identical floors apart at all, a ``localized`` one half in log
-    #: terms); the unmapped state's ratio after a good photo found nowhere, and the share of
-    #: the ratio its best candidate keeps; how fast a standstill's later photos count less
-    #: (measured: not at all once the look-alikes share, 0); the highest confidence a photo
-    #: is taken at (a certain photo would rule out every other place for good).
+    #: answer hardly tells identical floors apart, 0.95 so that the place it names wins a
+    #: tie; a ``localized`` one half in log terms); the unmapped state's ratio after a good
+    #: photo found nowhere (a held-out walk's photo of a mapped place is found nowhere half
+    #: the time, a photo from outside the map always: 2), and the share of the ratio its
+    #: best candidate keeps; how fast a standstill's later photos count less (measured: not
+    #: at all once the look-alikes share, 0); the highest confidence a photo is taken at (a
+    #: certain photo would rule out every other place for good).
     photo_power: float = 1.0
     localized_ratio: float = math.inf
     uncertain_ratio: float = math.inf
-    look_alike_share: float = 1.0
+    look_alike_share: float = 0.95
     localized_look_alike_share: float = 0.5
-    not_found_ratio: float = 3.0
+    not_found_ratio: float = 2.0
     standstill_decay: float = 0.0
-    not_found_best_share: float = 0.5
-    max_photo_confidence: float = 0.99
+    not_found_best_share: float = 0.75
+    max_photo_confidence: float = 0.995
     #: The belief's probability at its top place from which a journey says ``localized``
     #: (the single photo's 0.5 made a held-out journey wrong 8 % of the time).
     localized_at: float = 0.9

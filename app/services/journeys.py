@@ -11,7 +11,7 @@ by ``delete_expired`` (an expired one is answered 404 meanwhile).
 A photo's evidence is the answer of ``localization.localize`` turned into a likelihood
 over the states (``photo_likelihood``, ``app.navigation.journey.photo_likelihood``: a
 ratio from its confidence, shared with the answer's look-alikes on other floors; a photo
-found nowhere still points at its best candidate, with the square root of that ratio); a
+found nowhere still points at its best candidate, with that ratio to the power 0.75); a
 photo with a quality problem that found nothing says nothing. The answer keeps
 ``evidence.photos_here``, how many photos the user has sent from where they stand (no steps
 or floor change since), which the next observation reads back: the photos of one standstill

@@ -558,10 +558,12 @@ def test_a_photo_cannot_tell_identical_floors_apart():
     # A localized answer keeps more of its floor: its look-alike gets a smaller share.
     sure = photo_likelihood(space, "localized", "f1/hall", 0.99, config=config)
     assert sure[space.state("f2/hall")] == pytest.approx(100.0**0.25)
-    # The defaults: an uncertain answer's look-alike is as likely as its place.
+    # The defaults: an uncertain answer's look-alike is almost as likely as its place,
+    # which wins a tie.
     unsure = photo_likelihood(space, "uncertain", "f1/hall", 0.6)
-    assert unsure[space.state("f2/hall")] == pytest.approx(unsure[space.state("f1/hall")])
     assert unsure[space.state("f1/hall")] > 1.0
+    assert unsure[space.state("f2/hall")] == pytest.approx(unsure[space.state("f1/hall")] ** 0.95)
+    assert ranked(space, observe(uniform(space), unsure), 1)[0].tag == "f1/hall"
     # Told the floor, the look-alike of the other floor is the answer.
     belief = observe_floor(space, uniform(space), 2)
     belief = observe(belief, photo_likelihood(space, "uncertain", "f1/hall", 0.99, config=config))
