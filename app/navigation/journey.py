@@ -7,7 +7,7 @@ corridor the map does not hold). Each observation moves or reweighs it:
 * ``predict_steps`` (the pedometer counted ``s`` steps): from place ``i`` the user is now
   at place ``j`` with probability proportional to ``exp(-(d_ij - s)^2 / (2 w^2))``, where
   ``d_ij`` is the shortest walk from ``i`` to ``j`` in steps (one-way links honoured,
-  elevators left out: a ride counts no steps, it is a ``change_floor``) and
+  elevators left out: a ride counts no steps, it is a floor change) and
   ``w = step_error * s + step_slack``. The pedometer over- and under-counts by 10-30 %,
   which ``step_error`` (0.2) models; ``step_slack`` covers a place being a few steps wide
   and the count's own noise at a standstill. The kernel is normalised over the places
@@ -21,14 +21,9 @@ corridor the map does not hold). Each observation moves or reweighs it:
   between the heading and the straight line from ``i`` to ``j`` (x east, y north, as the
   graph's coordinates); where that line is unknown (no coordinates, or ``j == i``) by the
   factor's mean over all directions, so that such places neither gain nor lose.
-* ``change_floor`` (the user rode ``delta`` floors, e.g. +2 after an elevator): the mass at
-  a place of floor ``f`` moves to the places of floor ``f + delta``, the nearer by the graph
-  the likelier (``exp(-d_ij / floor_change_scale)``); where no such place is within
-  ``floor_change_reach`` steps, to the unmapped state (no elevator or stairs was near).
-  Places of unknown floor keep their mass: nothing says where it went.
 * ``predict_floor_change`` (the user went ``delta`` floors and the pedometer counted ``s``
   steps on the way, ``s`` 0 when none were sent): what a journey's observation with a
-  ``floor_change`` uses, instead of ``predict_steps`` then ``change_floor``. From a place ``i``
+  ``floor_change`` uses, instead of ``predict_steps`` then a move between floors. From a place ``i``
   of floor ``f`` the user is at a place ``j`` of floor ``f + delta`` with probability
   proportional to ``exp(-(c_ij - s)^2 / (2 w^2))``, ``w`` as for the steps and ``c_ij`` the
   shortest way in counted steps: stairs count, an elevator ride counts none. The weights are
@@ -82,7 +77,6 @@ __all__ = [
     "uniform",
     "at_place",
     "predict_steps",
-    "change_floor",
     "predict_floor_change",
     "observe_floor",
     "observe",
@@ -124,7 +118,6 @@ class JourneyConfig:
     #: journey's belief off its place: decision 0041).
     leave_map: float = 0.01
     rejoin_map: float = 0.1
-    floor_change_scale: float = 30.0
     floor_change_reach: float = 300.0
     unknown_floor_likelihood: float = 0.5
     #: How sharply a heading singles out a direction (von Mises concentration; 2 is about
@@ -356,30 +349,6 @@ def predict_steps(
     if n:
         out[:n] += config.rejoin_map * off_map / n
     out[space.unmapped] = config.leave_map * on_map + (1.0 - config.rejoin_map) * off_map
-    return _normalised(out)
-
-
-def change_floor(
-    space: PlaceSpace, belief: np.ndarray, delta: int, config: JourneyConfig = JourneyConfig()
-) -> np.ndarray:
-    """The belief (n_places + 1,) float64 after the user went ``delta`` floors up (down if negative)."""
-    if delta == 0:
-        return belief.copy()
-    n = len(space.tags)
-    out = np.zeros(space.size, dtype=np.float64)
-    out[space.unmapped] = belief[space.unmapped]
-    known = ~np.isnan(space.floors)
-    unknown = np.flatnonzero(~known & (belief[:n] > 0.0))
-    out[unknown] += belief[unknown]
-    for block in _blocks(np.flatnonzero(known & (belief[:n] > 0.0))):
-        distances = space.distances(block, config.floor_change_reach)
-        rows, targets = np.nonzero(np.isfinite(distances))
-        keep = space.floors[targets] == space.floors[block[rows]] + delta
-        rows, targets = rows[keep], targets[keep]
-        weights = np.exp(-distances[rows, targets] / config.floor_change_scale)
-        totals = np.bincount(rows, weights=weights, minlength=len(block))
-        out[:n] += np.bincount(targets, weights=belief[block[rows]] * weights / totals[rows], minlength=n)
-        out[space.unmapped] += float(belief[block[totals <= 0.0]].sum())
     return _normalised(out)
 
 

@@ -16,7 +16,6 @@ from app.navigation.journey import (
     JourneyConfig,
     PlaceSpace,
     at_place,
-    change_floor,
     from_mapping,
     look_alike_key,
     observe,
@@ -205,60 +204,17 @@ def test_halfway_down_a_long_edge_either_end_is_as_likely():
     assert after[space.state("x")] == pytest.approx(after[space.state("y")], abs=1e-12)
 
 
-def _brute_floor_change(
-    graph: BuildingGraph, prior: dict[str, float], delta: int, scale: float, reach: float
-) -> dict[str, float]:
-    posterior = dict.fromkeys([*graph.tags, UNMAPPED], 0.0)
-    posterior[UNMAPPED] += prior[UNMAPPED]
-    for i in graph.tags:
-        floor = graph.place(i).floor
-        if floor is None:
-            posterior[i] += prior[i]
-            continue
-        targets = {
-            j: min(_paths(graph, i, j))
-            for j in graph.tags
-            if graph.place(j).floor == floor + delta and _paths(graph, i, j)
-        }
-        targets = {j: d for j, d in targets.items() if d <= reach}
-        if not targets:
-            posterior[UNMAPPED] += prior[i]
-            continue
-        total = sum(math.exp(-d / scale) for d in targets.values())
-        for j, d in targets.items():
-            posterior[j] += prior[i] * math.exp(-d / scale) / total
-    total = sum(posterior.values())
-    return {tag: p / total for tag, p in posterior.items()}
-
-
-@pytest.mark.parametrize("delta", [-1, 1, 2])
-@pytest.mark.parametrize("seed", [3, 4])
-def test_floor_changes_match_the_enumeration(delta, seed):
-    graph = _graph()
-    space = PlaceSpace(graph)
-    prior = _prior(seed, space)
-    got = change_floor(space, prior, delta)
-    expected = _brute_floor_change(
-        graph,
-        dict(zip((*space.tags, UNMAPPED), prior, strict=True)),
-        delta,
-        CONFIG.floor_change_scale,
-        CONFIG.floor_change_reach,
-    )
-    np.testing.assert_allclose(got, _vector(space, expected), rtol=0, atol=1e-9)
-
-
 def test_an_elevator_up_one_floor_moves_the_belief_to_that_floor():
     space = PlaceSpace(_graph())
-    after = change_floor(space, at_place(space, "b"), 1)
-    assert after[space.state("e")] > after[space.state("d")] > 0
-    assert after[space.state("e")] + after[space.state("d")] == pytest.approx(1.0)
+    after = predict_floor_change(space, at_place(space, "b"), 1)
+    assert after[[space.state("d"), space.state("e")]].sum() == pytest.approx(1.0)
     # Two floors up there is nothing: the user is somewhere the map does not hold.
-    assert change_floor(space, at_place(space, "b"), 2)[space.unmapped] == pytest.approx(1.0)
+    assert predict_floor_change(space, at_place(space, "b"), 2)[space.unmapped] == pytest.approx(1.0)
     # Nor is there when the nearest place of the floor is further than any elevator ride.
-    near = JourneyConfig(floor_change_reach=12.0)
-    assert change_floor(space, at_place(space, "a"), 1, near)[space.unmapped] == pytest.approx(1.0)
-    assert change_floor(space, at_place(space, "b"), 1, near)[space.state("e")] == pytest.approx(1.0)
+    # (From a, the lift is 10 counted steps away and the ride counts none.)
+    near = JourneyConfig(floor_change_reach=8.0)
+    assert predict_floor_change(space, at_place(space, "a"), 1, config=near)[space.unmapped] == pytest.approx(1.0)
+    assert predict_floor_change(space, at_place(space, "b"), 1, config=near)[space.state("e")] == pytest.approx(1.0)
 
 
 @pytest.mark.parametrize("seed", range(5))
@@ -304,7 +260,7 @@ def test_every_update_keeps_a_distribution(seed):
         if kind == 0:
             belief = predict_steps(space, belief, int(rng.integers(0, 60)))
         elif kind == 1:
-            belief = change_floor(space, belief, int(rng.choice([-1, 1])))
+            belief = predict_floor_change(space, belief, int(rng.choice([-1, 1])), int(rng.integers(0, 30)))
         elif kind == 2:
             belief = observe_floor(space, belief, int(rng.integers(0, 2)))
         else:
@@ -325,7 +281,7 @@ def test_the_unmapped_state_leaks_in_while_walking_and_out_again():
     np.testing.assert_allclose(back[: space.unmapped], CONFIG.rejoin_map / len(space.tags))
     # Standing still moves nothing, and a floor change leaves the unmapped mass where it is.
     np.testing.assert_array_equal(predict_steps(space, off, 0), off)
-    assert change_floor(space, off, 1)[space.unmapped] == 1.0
+    assert predict_floor_change(space, off, 1)[space.unmapped] == 1.0
     # Saying the floor cannot rule the unmapped state out.
     assert observe_floor(space, off, 0)[space.unmapped] == 1.0
 
@@ -480,7 +436,7 @@ def test_stairs_counted_in_steps_and_as_a_floor_change_move_one_floor_not_two():
     assert after[floor_3].sum() < 1e-9
     # The same climb sent as steps and then a floor change, one after the other, puts a third
     # of the belief a floor too high.
-    twice = change_floor(space, predict_steps(space, at_place(space, "stairs-1"), 20), 1)
+    twice = predict_floor_change(space, predict_steps(space, at_place(space, "stairs-1"), 20), 1)
     assert twice[floor_3].sum() > 0.25
 
 
