@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import math
 from collections import Counter
-from collections.abc import Iterable, Mapping, Sequence
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field, replace
 from typing import Any, cast
 
@@ -51,6 +51,8 @@ __all__ = [
     "summarize",
     "detection_delay",
     "off_route_figures",
+    "bootstrap_intervals",
+    "INTERVAL_FIGURES",
     "METRIC_KEYS",
 ]
 
@@ -460,4 +462,44 @@ def off_route_figures(journeys: Sequence[tuple[Sequence[bool], Sequence[bool]]],
         "on_route_observations": on_route,
         "false_alarms": alarms,
         "false_alarm_share": alarms / on_route if on_route else None,
+    }
+
+
+#: The figures ``bootstrap_intervals`` gives an interval for by default.
+INTERVAL_FIGURES: dict[str, Callable[[Sequence[Answer]], float | None]] = {
+    "place_top1": lambda answers: place_top_k(answers, 1),
+    "share_localized": share_localized,
+    "wrong_localized_share": wrong_localized_share,
+    "ece": expected_calibration_error,
+    "precision_at_90": lambda answers: precision_above(answers, 0.9)["precision"],
+}
+
+
+def bootstrap_intervals(
+    groups: Sequence[Sequence[Answer]],
+    figures: Mapping[str, Callable[[Sequence[Answer]], float | None]] = INTERVAL_FIGURES,
+    rounds: int = 1000,
+    level: float = 0.95,
+    seed: int = 0,
+) -> dict[str, list[float] | None]:
+    """``{figure: [low, high]}``: the central ``level`` share of each figure's values over
+    ``rounds`` draws of ``len(groups)`` groups with replacement, their answers pooled (the
+    percentile bootstrap over groups: one journey's answers hang together, so whole journeys
+    are drawn). ``None`` for a figure no draw defines; ``{}`` without groups."""
+    if not 0.0 < level < 1.0:
+        raise ValueError(f"level must be between 0 and 1, got {level}")
+    if not groups:
+        return {}
+    rng = np.random.default_rng(seed)
+    values: dict[str, list[float]] = {name: [] for name in figures}
+    for _ in range(rounds):
+        drawn = [answer for k in rng.integers(len(groups), size=len(groups)) for answer in groups[k]]
+        for name, figure in figures.items():
+            value = figure(drawn)
+            if value is not None:
+                values[name].append(float(value))
+    tail = 100.0 * (1.0 - level) / 2.0
+    return {
+        name: [float(np.percentile(v, tail)), float(np.percentile(v, 100.0 - tail))] if v else None
+        for name, v in values.items()
     }

@@ -45,7 +45,7 @@ from app.evaluation.journeys import (
     make_journeys,
 )
 from app.evaluation.manifest import read_manifest
-from app.evaluation.metrics import Answer, off_route_figures, precision_above, summarize
+from app.evaluation.metrics import Answer, bootstrap_intervals, off_route_figures, precision_above, summarize
 from app.evaluation.report import markdown_table, write_report
 from app.evaluation.runner import (
     EvalOptions,
@@ -93,6 +93,38 @@ TABLE_COLUMNS = [
     "false_alarm_share",
     "wrong_arrivals",
 ]
+
+
+#: The columns of the intervals' table: (figure, header).
+INTERVAL_COLUMNS = [
+    ("place_top1", "place top-1 %"),
+    ("share_localized", "localized %"),
+    ("wrong_localized_share", "localized & wrong %"),
+    ("ece", "ECE"),
+    ("precision_at_90", "precision at >= 0.9 %"),
+]
+
+
+def _by_journey(records: Sequence[Replayed]) -> list[list[Answer]]:
+    """The answers of ``records``, one list per journey."""
+    groups: dict[int, list[Answer]] = {}
+    for record in records:
+        groups.setdefault(record.journey, []).append(record.answer)
+    return list(groups.values())
+
+
+def _interval_cells(intervals: dict[str, list[float] | None]) -> dict[str, str]:
+    """``bootstrap_intervals``' answer as table cells: ``"83.1-88.0"`` (shares in %), ``"-"``."""
+    cells = {}
+    for key, _ in INTERVAL_COLUMNS:
+        bounds = intervals.get(key)
+        if bounds is None:
+            cells[key] = "-"
+        elif key == "ece":
+            cells[key] = f"{bounds[0]:.3f}-{bounds[1]:.3f}"
+        else:
+            cells[key] = f"{100 * bounds[0]:.1f}-{100 * bounds[1]:.1f}"
+    return cells
 
 
 def known_values(raw: str) -> list[str]:
@@ -366,6 +398,7 @@ def _write_reports(
             # "You have arrived" said where the user was not: the journey's own dangerous answer.
             "wrong_arrivals": sum(r.arrived and not r.answer.correct for r in records),
             "refused": len(refused[known]),
+            "intervals": bootstrap_intervals(_by_journey(records)),
         }
         folder = Path(options.out) / known
         written = write_report(folder, summarize(answers)["metrics"], None, {**meta, "known": known}, answers)
@@ -381,11 +414,20 @@ def _write_reports(
     table_rows.append({"answers_of": "single photo (same frames)", **photo})
     columns: list[str | tuple[str, str]] = [("answers_of", "answers of"), *TABLE_COLUMNS]
     table = markdown_table(table_rows, columns)
+    intervals = markdown_table(
+        [
+            {"answers_of": f"journey, {known} known", **_interval_cells(f["intervals"])}
+            for known, f in per_known.items()
+        ],
+        [("answers_of", "answers of"), *INTERVAL_COLUMNS],
+    )
     Path(options.out).mkdir(parents=True, exist_ok=True)
     summary = Path(options.out) / "summary.md"
     summary.write_text(
         f"# Journey evaluation ({options.journey_variant})\n\n{table}\n"
         + "Per observation; off-route figures over the journeys that left their route.\n\n"
+        + "95 % intervals, whole journeys drawn again with replacement (1000 draws):\n\n"
+        + f"{intervals}\n"
         + markdown_table([{"key": k, "value": v} for k, v in meta.items()], [("key", "run"), ("value", "value")]),
         encoding="utf-8",
     )

@@ -2,12 +2,15 @@
 
 from __future__ import annotations
 
+import itertools
+
 import numpy as np
 import pytest
 
 from app.evaluation.metrics import (
     METRIC_KEYS,
     Answer,
+    bootstrap_intervals,
     distinct,
     distractor_summary,
     expected_calibration_error,
@@ -329,3 +332,61 @@ def test_summarize_keeps_figures_that_are_zero() -> None:
     assert wrong["place_top1"] == 0.0 and wrong["precision_when_localized"] == 0.0 and wrong["pr_auc"] == 0.0
     right = summarize([answer("A", "localized", "A", 0.9)])["metrics"]
     assert right["wrong_localized_share"] == 0.0
+
+
+def _exact_quantiles(groups: list[list[Answer]], figure, level: float) -> tuple[float, float]:
+    """The central ``level`` interval of ``figure`` over every draw of len(groups) groups with
+    replacement, enumerated (each equally likely): the inverse of its distribution function."""
+    values = sorted(
+        figure([a for k in draw for a in groups[k]])
+        for draw in itertools.product(range(len(groups)), repeat=len(groups))
+    )
+    tail = (1.0 - level) / 2.0
+
+    def inverse(q: float) -> float:
+        return values[min(int(np.ceil(q * len(values))) - 1, len(values) - 1)] if q > 0 else values[0]
+
+    return inverse(tail), inverse(1.0 - tail)
+
+
+def test_bootstrap_intervals_match_the_enumeration_of_every_draw() -> None:
+    # Three journeys: localized at 0 of 2, 1 of 2 and 2 of 2 observations.
+    groups = [
+        [answer("A", "uncertain", "A", 0.5), answer("A", "not_found", None, 0.1)],
+        [answer("B", "localized", "B", 0.9), answer("B", "uncertain", "B", 0.6)],
+        [answer("C", "localized", "C", 0.95), answer("C", "localized", "D", 0.7)],
+    ]
+    low, high = _exact_quantiles(groups, share_localized, 0.9)
+    got = bootstrap_intervals(groups, {"share_localized": share_localized}, rounds=4000, level=0.9, seed=3)
+    # The 27 draws give 1/6, 1/3, 1/2, 2/3, 5/6 and the ends 0 and 1 once each (1/27 < 5 %).
+    assert (low, high) == (pytest.approx(1 / 6), pytest.approx(5 / 6))
+    assert got["share_localized"] == [pytest.approx(low), pytest.approx(high)]
+
+
+def test_bootstrap_intervals_of_identical_journeys_are_the_figure_itself() -> None:
+    journey = [
+        answer("A", "localized", "A", 0.9),
+        answer("B", "localized", "C", 0.8),
+        answer("C", "uncertain", "C", 0.4),
+    ]
+    got = bootstrap_intervals([journey] * 5, rounds=50)
+    assert got["share_localized"] == [pytest.approx(2 / 3), pytest.approx(2 / 3)]
+    assert got["wrong_localized_share"] == [pytest.approx(1 / 3), pytest.approx(1 / 3)]
+    ece = expected_calibration_error(journey)
+    assert got["ece"] == [pytest.approx(ece), pytest.approx(ece)]
+    # Nothing at a confidence of 0.9 or more but the right answer: precision 1 in every draw.
+    assert got["precision_at_90"] == [1.0, 1.0]
+
+
+def test_bootstrap_intervals_are_seeded_and_refuse_a_bad_level() -> None:
+    groups = [
+        [answer("A", "localized", "A", 0.9)],
+        [answer("B", "uncertain", "C", 0.3)],
+        [answer("C", "not_found", None, 0.1)],
+    ]
+    assert bootstrap_intervals(groups, seed=1) == bootstrap_intervals(groups, seed=1)
+    assert bootstrap_intervals([]) == {}
+    # A figure no draw defines has no interval.
+    assert bootstrap_intervals(groups, {"never": lambda answers: None})["never"] is None
+    with pytest.raises(ValueError):
+        bootstrap_intervals(groups, level=1.0)

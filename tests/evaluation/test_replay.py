@@ -71,6 +71,9 @@ def test_stride_journeys_replay_through_the_service(tmp_path, settings_factory):
     start = result.extra["journey"]["start"]
     # Distinct synthetic places, the start known: every observation answers the right place.
     assert start["place_top1"] == 1.0 and start["wrong_localized_share"] == 0.0
+    # Every journey right at every photo: no draw of journeys can say otherwise.
+    assert start["intervals"]["place_top1"] == [1.0, 1.0]
+    assert "95 % intervals" in summary and "100.0-100.0" in summary
     # Every journey that could leave its route did, and the service noticed at the first photo there.
     assert start["off_route_journeys"] >= 1
     assert start["share_noticed_within"] == 1.0 and start["delays"] == {"1": start["off_route_journeys"]}
