@@ -63,7 +63,13 @@ def _cache(args: argparse.Namespace) -> None:
                             [(str(row.path), row.path.read_bytes())],
                             graphs=graphs,
                         )
-        meta = {"variant": args.variant, "gallery": len(gallery), "frames": len(answers), "build_s": round(built, 1)}
+        meta = {
+            "variant": args.variant,
+            "gallery": len(gallery),
+            "frames": len(answers),
+            "build_s": round(built, 1),
+            "probe_confusions": backend.serving.map_index.calibration.get("probe_confusions"),
+        }
     finally:
         backend.close()
     out = Path(args.out)
@@ -107,6 +113,8 @@ def _sweep(args: argparse.Namespace) -> None:
     from app.services.serving import IndexRegistry
 
     kept = json.loads(Path(args.cache).read_text(encoding="utf-8"))
+    # The map's walk-probe confusions, kept by ``cache`` (none in a cache made before they were).
+    confusions = None if args.names_only else kept["meta"].get("probe_confusions")
     rows = read_manifest(Path(args.manifest))
     _, frames = journey_split(rows, args.variant)
     graph_doc = json.loads(Path(args.graph).read_text(encoding="utf-8"))
@@ -128,7 +136,7 @@ def _sweep(args: argparse.Namespace) -> None:
             config = replace(JourneyConfig(), **model)
             for known in knowns:
                 records, refused = replay(
-                    service, journeys, known, floor_of, KeptLocalize(kept["answers"]), False, config
+                    service, journeys, known, floor_of, KeptLocalize(kept["answers"]), False, config, confusions
                 )
                 if refused:
                     print(f"refused: {refused[:3]}")
@@ -172,6 +180,9 @@ def main(argv: list[str] | None = None) -> None:
     sweep.add_argument("--base", action="append", default=[], help="JourneyConfig field=value, fixed")
     sweep.add_argument("--grid", action="append", default=[], help="JourneyConfig field=v1,v2,...: one axis")
     sweep.add_argument("--json", help="write every model's figures here")
+    sweep.add_argument(
+        "--names-only", action="store_true", help="look-alikes from the tag names alone, not the kept probe confusions"
+    )
     sweep.add_argument(
         "--localized-at", type=float, action="append", default=[], help="also the figures of localized from here"
     )

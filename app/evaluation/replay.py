@@ -192,10 +192,12 @@ def replay(
     locate: KeptLocalize,
     progress: bool = False,
     config: JourneyConfig = DEFAULT_CONFIG,
+    confusions: dict[str, dict[str, int]] | None = None,
 ) -> tuple[list[Replayed], list[str]]:
     """Every journey through the journeys service, told ``known`` at its start, its filter
-    run with ``config``: the records of the photo observations, and the observations the
-    service refused (as messages)."""
+    run with ``config`` (and the map's walk-probe ``confusions`` when the service has no
+    index to read them from): the records of the photo observations, and the observations
+    the service refused (as messages)."""
     graphs = localization.GraphCache()
     settings, factory, building, registry = (
         service.settings,
@@ -240,6 +242,7 @@ def replay(
                             observation,
                             locate=locate,
                             config=config,
+                            confusions=confusions,
                         )
                 except WayfinderError as exc:  # counted and reported; one refusal must not end a long run
                     errors.append(f"journey {journey.index}, {sighting.tag}: {exc.detail}")

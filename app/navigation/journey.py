@@ -44,9 +44,10 @@ corridor the map does not hold). Each observation moves or reweighs it:
   an even prior over the places the belief gives it ``c``), raised to ``photo_power`` and
   capped by the answer's status (``localized_ratio``, ``uncertain_ratio``). The answer's
   look-alikes (the places of the same tag suffix on other floors, e.g. ``floor9/hallway``
-  for ``floor3/hallway``) get ``r ** look_alike_share`` (``localized_look_alike_share`` for
-  a ``localized`` answer): a new user's photo tells the kind of place, not which of several
-  identical floors. A good photo found nowhere makes the unmapped state ``not_found_ratio``
+  for ``floor3/hallway``, and for an answer that is not ``localized`` also the places whose
+  new walks the training's walk probes took for the answer's place: ``learned_look_alikes``)
+  get ``r ** look_alike_share`` (``localized_look_alike_share`` for a ``localized`` answer):
+  a new user's photo tells the kind of place, not which of several identical floors. A good photo found nowhere makes the unmapped state ``not_found_ratio``
   times likelier, and its best candidate (and that one's look-alikes) gets ``r **
   not_found_best_share``. The ``k``-th photo of one standstill (no steps or floor change
   since the photo before) enters with the power ``k ** -standstill_decay``.
@@ -58,7 +59,7 @@ Everything is numpy on float64 vectors of shape (n_places + 1,), the unmapped st
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -83,6 +84,7 @@ __all__ = [
     "photo_likelihood",
     "standstill_weight",
     "look_alike_key",
+    "learned_look_alikes",
     "ranked",
     "to_mapping",
     "from_mapping",
@@ -146,6 +148,10 @@ class JourneyConfig:
     standstill_decay: float = 0.0
     not_found_best_share: float = 0.75
     max_photo_confidence: float = 0.995
+    #: A place a new walk's view of another was taken for at least this many times in the
+    #: training's walk probes has that other place as a look-alike (``learned_look_alikes``;
+    #: once is enough, docs/decisions/0042); ``math.inf`` keeps the tag names' alone.
+    probe_look_alike_count: float = 1.0
     #: The belief's probability at its top place from which a journey says ``localized``
     #: (the single photo's 0.5 made a held-out journey wrong 8 % of the time).
     localized_at: float = 0.9
@@ -263,6 +269,24 @@ def look_alike_key(tag: str) -> str:
     floor's prefix dropped, as ``floor3/hallway`` -> ``hallway``); a tag without one is its
     own key."""
     return tag.rsplit("/", 1)[-1] if "/" in tag else tag
+
+
+def learned_look_alikes(
+    space: PlaceSpace, confusions: Mapping[str, Mapping[str, int]] | None, config: JourneyConfig = JourneyConfig()
+) -> tuple[np.ndarray, ...]:
+    """Each state's look-alikes (int64 arrays, as ``space.look_alikes``): those of its tag's
+    name, and the places whose new walks' views were taken for it at least
+    ``probe_look_alike_count`` times. ``confusions``: {place named: {place shown: count}}
+    (``calibration.probe_confusions``, kept with the index); tags not in ``space`` are left out."""
+    out = [set(int(j) for j in alikes) for alikes in space.look_alikes]
+    for named, shown in (confusions or {}).items():
+        if named not in space.index:
+            continue
+        state = space.index[named]
+        for tag, count in shown.items():
+            if tag in space.index and tag != named and count >= config.probe_look_alike_count:
+                out[state].add(space.index[tag])
+    return tuple(np.array(sorted(alikes), dtype=np.int64) for alikes in out)
 
 
 def _normalised(vector: np.ndarray) -> np.ndarray:
@@ -440,11 +464,13 @@ def photo_likelihood(
     config: JourneyConfig = JourneyConfig(),
     weight: float = 1.0,
     best: str | None = None,
+    look_alikes: Sequence[np.ndarray] | None = None,
 ) -> np.ndarray:
     """(n_places + 1,) float64: the likelihood of a localize answer (its ``status``, place
     ``tag``, ``confidence`` and, for a photo found nowhere, its ``best`` candidate) at each
     state, raised to ``weight`` (``standstill_weight``); see the module docstring. A ``tag``
-    of None or unknown to ``space`` is a photo found nowhere."""
+    of None or unknown to ``space`` is a photo found nowhere. ``look_alikes``: each state's
+    look-alikes (``learned_look_alikes``), ``space.look_alikes`` when None."""
     n = len(space.tags)
     likelihood = np.ones(space.size, dtype=np.float64)
     power = 1.0
@@ -457,7 +483,9 @@ def photo_likelihood(
     cap = config.localized_ratio if status == "localized" else config.uncertain_ratio
     ratio = max(1.0, min(cap, (c * (n - 1) / (1.0 - c)) ** config.photo_power)) ** power
     state = space.index[tag]
-    alikes = space.look_alikes[state]
+    # A localized answer has cleared its place's look-alike inlier floor, which the same walk
+    # probes set (docs/decisions/0027): their look-alikes would count against it twice.
+    alikes = (space.look_alikes if look_alikes is None or status == "localized" else look_alikes)[state]
     share = config.localized_look_alike_share if status == "localized" else config.look_alike_share
     likelihood[alikes] = ratio**share
     likelihood[state] = ratio

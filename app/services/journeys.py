@@ -26,8 +26,10 @@ writes only if it is unchanged (``UPDATE ... WHERE version = :read``); the later
 from __future__ import annotations
 
 import secrets
+import threading
 import time
-from collections.abc import Callable
+from collections import OrderedDict
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from datetime import timedelta
 from typing import Any
@@ -133,11 +135,15 @@ def _check_floor_change(graph: BuildingGraph, delta: int) -> None:
 
 
 def photo_likelihood(
-    space: PlaceSpace, answer: dict[str, Any], config: JourneyConfig = DEFAULT_CONFIG, weight: float = 1.0
+    space: PlaceSpace,
+    answer: dict[str, Any],
+    config: JourneyConfig = DEFAULT_CONFIG,
+    weight: float = 1.0,
+    look_alikes: Sequence[np.ndarray] | None = None,
 ) -> np.ndarray | None:
     """(n_places + 1,) float64: the likelihood of a localize ``answer`` at each state
-    (``journey.photo_likelihood``, raised to ``weight``), or None when the photo says nothing
-    (a photo with a quality problem that found no place)."""
+    (``journey.photo_likelihood``, raised to ``weight``, with ``look_alikes`` when given), or
+    None when the photo says nothing (a photo with a quality problem that found no place)."""
     tag = answer.get("tag")
     photo = answer.get("photo") or {}
     if (tag is None or tag not in space.index) and photo.get("problems"):
@@ -146,7 +152,44 @@ def photo_likelihood(
     ranked = [c["tag"] for c in answer.get("candidates") or [] if c.get("tag")]
     status = str(answer.get("status"))
     best = ranked[0] if ranked else None
-    return belief_filter.photo_likelihood(space, status, tag, confidence, config, weight, best)
+    return belief_filter.photo_likelihood(space, status, tag, confidence, config, weight, best, look_alikes)
+
+
+#: The look-alikes learned for the last (space, confusions, count) pairs, the objects kept
+#: so that an id is not reused: at most ``KEPT_LOOK_ALIKES`` of them.
+_learned: OrderedDict[tuple[int, int, float], tuple[PlaceSpace, Any, tuple[np.ndarray, ...]]] = OrderedDict()
+_learned_lock = threading.Lock()
+KEPT_LOOK_ALIKES = 64
+
+
+def look_alikes_of(
+    space: PlaceSpace, confusions: Mapping[str, Mapping[str, int]] | None, config: JourneyConfig = DEFAULT_CONFIG
+) -> tuple[np.ndarray, ...] | None:
+    """``journey.learned_look_alikes`` of ``space`` and a map's probe ``confusions``, kept
+    while both stay the same objects; None without confusions (the tag names' alone)."""
+    if not confusions:
+        return None
+    key = (id(space), id(confusions), config.probe_look_alike_count)
+    with _learned_lock:
+        kept = _learned.get(key)
+        if kept is not None and kept[0] is space and kept[1] is confusions:
+            _learned.move_to_end(key)
+            return kept[2]
+    learned = belief_filter.learned_look_alikes(space, confusions, config)
+    with _learned_lock:
+        _learned[key] = (space, confusions, learned)
+        while len(_learned) > KEPT_LOOK_ALIKES:
+            _learned.popitem(last=False)
+    return learned
+
+
+def _probe_confusions(registry: IndexRegistry, building_id: int) -> Mapping[str, Mapping[str, int]] | None:
+    """The serving index's walk-probe confusions (``calibration.probe_confusions``), if any."""
+    serving, _ = registry.peek(building_id)
+    if serving is None:
+        return None
+    confusions = serving.map_index.calibration.get("probe_confusions")
+    return confusions if isinstance(confusions, dict) else None
 
 
 def _place(graph: BuildingGraph, tag: str) -> dict[str, Any]:
@@ -314,8 +357,11 @@ def observe_journey(
     threads: int | None = None,
     locate: Callable[..., dict[str, Any]] = localization.localize,
     config: JourneyConfig = DEFAULT_CONFIG,
+    confusions: Mapping[str, Mapping[str, int]] | None = None,
 ) -> dict[str, Any]:
-    """Update the journey with ``observation`` and answer where the user now is. ``threads``:
+    """Update the journey with ``observation`` and answer where the user now is. ``confusions``:
+    the map's walk-probe confusions for the photo's look-alikes, the serving index's when None
+    (a replay of kept answers has no index). ``threads``:
     how many the photos may compute on (as ``localization.localize``). ``locate``: the photos'
     localize use case, ``localization.localize`` or a caller's cache of its answers (the
     evaluation replays one frame in several journeys). ``config``: the filter's constants."""
@@ -347,7 +393,8 @@ def observe_journey(
         )
         timings.update(photo_answer["timings_ms"])
         photos_here += 1
-        belief, photo_evidence = _seen(space, belief, photo_answer, config, photos_here)
+        learned = look_alikes_of(space, confusions or _probe_confusions(registry, building_id), config)
+        belief, photo_evidence = _seen(space, belief, photo_answer, config, photos_here, learned)
     if at is not None:
         belief = belief_filter.at_place(space, at)
 
@@ -396,12 +443,17 @@ def _moved(
 
 
 def _seen(
-    space: PlaceSpace, belief: np.ndarray, photo_answer: dict[str, Any], config: JourneyConfig, photos_here: int
+    space: PlaceSpace,
+    belief: np.ndarray,
+    photo_answer: dict[str, Any],
+    config: JourneyConfig,
+    photos_here: int,
+    look_alikes: Sequence[np.ndarray] | None = None,
 ) -> tuple[np.ndarray, dict[str, Any]]:
     """The belief after a photo's localize answer, the ``photos_here``-th of its standstill;
     what the photo said and did to its place."""
     weight = belief_filter.standstill_weight(photos_here, config)
-    likelihood = photo_likelihood(space, photo_answer, config, weight)
+    likelihood = photo_likelihood(space, photo_answer, config, weight, look_alikes)
     before = float(belief[space.index[photo_answer["tag"]]]) if photo_answer["tag"] in space.index else None
     if likelihood is not None:
         belief = belief_filter.observe(belief, likelihood)

@@ -1,6 +1,7 @@
 """Self-calibration: the map's own images play queries, with themselves (and their walk
 neighbours, or their whole walk) hidden, to fit the confidence models (``self_calibrate``)
-and each place's look-alike inliers (``look_alike_inliers``). ``stored_query`` and
+and, from each walk hidden in turn (``probe_answers``), each place's look-alike inliers
+(``look_alike_inliers``) and which places it was taken for (``probe_confusions``). ``stored_query`` and
 ``neighbourhood`` make such a self-query; the coverage report uses them too.
 """
 
@@ -29,7 +30,10 @@ __all__ = [
     "self_calibrate",
     "calibration_samples",
     "walk_probes",
+    "ProbeAnswer",
+    "probe_answers",
     "look_alike_inliers",
+    "probe_confusions",
     "fit_with_reliability",
     "reliability_features",
 ]
@@ -119,7 +123,8 @@ def self_calibrate(
     right or all wrong), and the default is used instead. A map with one image of each
     place has no right answer: the image asked is hidden, and its place with it.
     With two walks or more and ``sampling.walk_probes``, ``"look_alikes"`` is
-    ``look_alike_inliers``'s answer.
+    ``look_alike_inliers``'s answer and ``"probe_confusions"`` ``probe_confusions``', both
+    from the same ``probe_answers``.
     """
     n = index.size
     if n < 4:
@@ -156,7 +161,9 @@ def self_calibrate(
             if k % 20 == 0:
                 done(first + k)
 
-        out["look_alikes"] = look_alike_inliers(index, adjacent, config, probes, tick)
+        answers = probe_answers(index, adjacent, config, probes, tick)
+        out["look_alikes"] = look_alike_inliers_of(index, answers)
+        out["probe_confusions"] = probe_confusions(answers)
     return out
 
 
@@ -265,6 +272,49 @@ def walk_probes(index: MapIndex, per_walk: int) -> list[tuple[str, list[int]]]:
     return probes
 
 
+@dataclass(frozen=True, slots=True)
+class ProbeAnswer:
+    """One probe's answer while its whole walk was hidden: the place the frame shows, the
+    place named (None when not found) and the best inliers of that answer."""
+
+    tag: str
+    named: str | None
+    best_inliers: int
+
+
+def probe_answers(
+    index: MapIndex,
+    adjacent: Adjacency | None,
+    config: LocalizerConfig,
+    probes: list[tuple[str, list[int]]],
+    tick: Callable[[int], None] | None = None,
+) -> list[ProbeAnswer]:
+    """Every probe of ``probes`` (``walk_probes``) asked of the map with its whole walk hidden
+    (homography, query expansion and the graph test): a new walk's views, as a new user's
+    photos are."""
+    answers: list[ProbeAnswer] = []
+    k = 0
+    for _, rows in probes:
+        hidden = neighbourhood(index, rows[0], None)  # the probe's whole walk
+        for row in rows:
+            result = localize_view(index, stored_query(index, row), CALIBRATION_TESTS, config, adjacent, hidden)
+            answers.append(ProbeAnswer(index.tags[row], result.tag, int(result.evidence.best_inliers)))
+            if tick:
+                tick(k)
+            k += 1
+    return answers
+
+
+def look_alike_inliers_of(index: MapIndex, answers: list[ProbeAnswer]) -> dict[str, list[int]]:
+    """For each place of the map, the best inliers of every wrong answer among ``answers``
+    that named it, sorted; places never named wrongly get an empty list."""
+    found: dict[str, list[int]] = {tag: [] for tag in index.tags}
+    for answer in answers:
+        if answer.named is not None and answer.named != answer.tag:
+            found[answer.named].append(answer.best_inliers)
+    return {tag: sorted(counts) for tag, counts in found.items()}
+
+
 def look_alike_inliers(
     index: MapIndex,
     adjacent: Adjacency | None,
@@ -273,26 +323,27 @@ def look_alike_inliers(
     tick: Callable[[int], None] | None = None,
 ) -> dict[str, list[int]]:
     """For each place of the map, the best inliers of every wrong answer that named it
-    while a probe's whole walk was hidden (homography, query expansion and the graph
-    test), sorted; places never named wrongly get an empty list.
+    while a probe's whole walk was hidden (``probe_answers``), sorted; places never named
+    wrongly get an empty list.
 
     A walk films places the rest of the map may not hold, and the identical wings of
     other floors then answer for them. On ie-tower-dev's held-out walks, most confident
     wrong answers named one such place (floor 9's hallway, for the hallways of other
     floors), which the sampled self-localization had found reliable.
     """
-    found: dict[str, list[int]] = {tag: [] for tag in index.tags}
-    k = 0
-    for _, rows in probes:
-        hidden = neighbourhood(index, rows[0], None)  # the probe's whole walk
-        for row in rows:
-            result = localize_view(index, stored_query(index, row), CALIBRATION_TESTS, config, adjacent, hidden)
-            if result.tag is not None and result.tag != index.tags[row]:
-                found[result.tag].append(int(result.evidence.best_inliers))
-            if tick:
-                tick(k)
-            k += 1
-    return {tag: sorted(counts) for tag, counts in found.items()}
+    return look_alike_inliers_of(index, probe_answers(index, adjacent, config, probes, tick))
+
+
+def probe_confusions(answers: list[ProbeAnswer]) -> dict[str, dict[str, int]]:
+    """{place named: {place the probe showed: count}} over the wrong answers among
+    ``answers``: which places a new walk's view of each place was taken for, read from the
+    side of the answer (the places a photo naming it may show)."""
+    out: dict[str, dict[str, int]] = {}
+    for answer in answers:
+        if answer.named is not None and answer.named != answer.tag:
+            shown = out.setdefault(answer.named, {})
+            shown[answer.tag] = shown.get(answer.tag, 0) + 1
+    return {named: dict(sorted(shown.items())) for named, shown in sorted(out.items())}
 
 
 def fit_with_reliability(samples: list[Sample], prior_weight: float = 5.0) -> dict:

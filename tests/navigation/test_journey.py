@@ -17,6 +17,7 @@ from app.navigation.journey import (
     PlaceSpace,
     at_place,
     from_mapping,
+    learned_look_alikes,
     look_alike_key,
     observe,
     observe_floor,
@@ -524,6 +525,33 @@ def test_a_photo_cannot_tell_identical_floors_apart():
     belief = observe_floor(space, uniform(space), 2)
     belief = observe(belief, photo_likelihood(space, "uncertain", "f1/hall", 0.99, config=config))
     assert ranked(space, belief, 1)[0].tag == "f2/hall"
+
+
+def test_look_alikes_are_learned_from_the_walks_the_map_took_for_a_place():
+    space = _twin_floors()
+    # New walks of the lobby were taken for f1/room twice, of f2/hall for f1/room once.
+    confusions = {"f1/room": {"lobby": 2, "f2/hall": 1}, "f1/hall": {"f2/hall": 5}, "gone": {"lobby": 9}}
+    learned = learned_look_alikes(space, confusions)
+    tags = [[space.tags[j] for j in alikes] for alikes in learned]
+    # Once makes a look-alike (the default), of the place named only; the tag names' stay.
+    assert tags[space.state("f1/room")] == ["f2/hall", "f2/room", "lobby"]
+    assert tags[space.state("lobby")] == [] and tags[space.state("f2/hall")] == ["f1/hall"]
+    assert tags[space.state("f1/hall")] == ["f2/hall"]
+    assert all(alikes.dtype == np.int64 for alikes in learned)
+    twice = learned_look_alikes(space, confusions, JourneyConfig(probe_look_alike_count=2))
+    assert [space.tags[j] for j in twice[space.state("f1/room")]] == ["f2/room", "lobby"]
+    # Off (infinite count) or no confusions: the tag names' look-alikes alone.
+    off = learned_look_alikes(space, confusions, JourneyConfig(probe_look_alike_count=math.inf))
+    assert [list(a) for a in off] == [list(a) for a in space.look_alikes]
+    assert [list(a) for a in learned_look_alikes(space, None)] == [list(a) for a in space.look_alikes]
+    # A photo that named f1/room now counts for the lobby as for a look-alike.
+    config = JourneyConfig(uncertain_ratio=100.0, look_alike_share=0.5)
+    likelihood = photo_likelihood(space, "uncertain", "f1/room", 0.99, config=config, look_alikes=learned)
+    assert likelihood[space.state("lobby")] == pytest.approx(10.0)
+    assert photo_likelihood(space, "uncertain", "f1/room", 0.99, config=config)[space.state("lobby")] == 1.0
+    # A localized answer cleared its place's look-alike inlier floor: the learned ones do not count.
+    sure = photo_likelihood(space, "localized", "f1/room", 0.99, config=config, look_alikes=learned)
+    assert sure[space.state("lobby")] == 1.0 and sure[space.state("f2/room")] > 1.0
 
 
 def test_a_photo_found_nowhere_makes_the_unmapped_state_likelier():

@@ -134,3 +134,19 @@ def test_a_floor_change_past_the_buildings_floors_and_an_empty_observation_are_r
             session, settings, registry, graphs, building_id, journey_id, journeys.Observation(floor_change=1)
         )
     assert (body["tag"], body["floor"], body["status"]) == ("c", 1, "localized")
+
+
+def test_the_maps_probe_confusions_are_learned_once_per_space_and_map():
+    space = _space()
+    confusions = {"p1": {"p4": 1}}
+    learned = journeys.look_alikes_of(space, confusions)
+    assert learned is not None and list(learned[space.state("p1")]) == [space.state("p4")]
+    # Kept while the space and the map's confusions are the same objects; none without them.
+    assert journeys.look_alikes_of(space, confusions) is learned
+    assert journeys.look_alikes_of(space, {"p1": {"p4": 1}}) is not learned
+    assert journeys.look_alikes_of(space, None) is None and journeys.look_alikes_of(space, {}) is None
+    # An uncertain photo naming p1 now counts for p4 too; an empty registry has no confusions.
+    answer = {"status": "uncertain", "tag": "p1", "confidence": 0.9, "candidates": [], "photo": {"problems": []}}
+    likelihood = journeys.photo_likelihood(space, answer, look_alikes=learned)
+    assert likelihood[space.state("p4")] > 1.0 and likelihood[space.state("p3")] == 1.0
+    assert journeys._probe_confusions(IndexRegistry(), 1) is None

@@ -20,6 +20,8 @@ from app.vision.calibration import (
     fit_with_reliability,
     look_alike_inliers,
     neighbourhood,
+    probe_answers,
+    probe_confusions,
     reliability_features,
     self_calibrate,
     walk_probes,
@@ -452,6 +454,14 @@ def test_look_alikes_name_the_place_a_hidden_walk_is_mistaken_for():
     # self_calibrate records them; with one walk there is nothing to hide, and no record.
     fitted = self_calibrate(twinned, None, sampling=CalibrationSampling(samples=4, sequences=0, walk_probes=2))
     assert fitted["look_alikes"] == look
+    # And which place each wrong answer showed, read from the answer's side: the twins, both ways.
+    answers = probe_answers(twinned, None, LocalizerConfig(), probes)
+    assert len(answers) == sum(len(rows) for _, rows in probes)
+    confusions = probe_confusions(answers)
+    assert confusions["place-0"]["place-4"] == 2 and confusions["place-4"]["place-0"] == 2
+    assert fitted["probe_confusions"] == confusions
+    wrong = [a for a in answers if a.named is not None and a.named != a.tag]
+    assert sum(sum(shown.values()) for shown in confusions.values()) == len(wrong)
     single = dataclasses.replace(twinned, walks=["one"] * twinned.size)
     assert "look_alikes" not in self_calibrate(
         single, None, sampling=CalibrationSampling(samples=4, sequences=0, walk_probes=2)
@@ -467,7 +477,16 @@ def test_self_calibrate_runs_on_the_small_map(index):
     result = self_calibrate(index, chain, sampling=sampling, progress=calls.append)
     assert isinstance(result, dict)
     assert result["samples"] <= 2 * 6
-    assert set(result) <= {"samples", "sampling", "answered", "right", "verified", "unverified", "look_alikes"}
+    assert set(result) <= {
+        "samples",
+        "sampling",
+        "answered",
+        "right",
+        "verified",
+        "unverified",
+        "look_alikes",
+        "probe_confusions",
+    }
     assert result["sampling"] == {
         "samples": 6,
         "sequences": 5,
