@@ -2,11 +2,12 @@
 
 ``cache``: builds a variant's map once (``runner.InProcess``, as ``wayfinder eval --protocol
 journey``) and localizes every frame of the variant's pool, writing {frame path: localize
-answer} to a JSON file (outside the repository). ``sweep``: replays seeded journeys
-(``make_journeys``, as the CLI) through ``app.services.journeys`` with those answers, once per
+answer} to a JSON file (outside the repository), with the map's walk-probe confusions in its
+``meta``. ``sweep``: replays seeded journeys (``make_journeys``, as the CLI) through
+``app.services.journeys`` with those answers and confusions (``--names-only``: none), once per
 ``JourneyConfig`` of the grid (``--base field=value``, ``--grid field=v1,v2``), in seconds, and
-prints the journey figures per config and ``--known`` value. Constants are chosen on ``--seed 1``
-of both variants; the reported figures are the CLI's on seed 0 (docs/decisions/0039).
+prints the journey figures per config and ``--known`` value. Constants are chosen on seeds 1 to 3
+of both variants; the reported figures are the CLI's on seed 0 (docs/decisions/0039, 0041, 0042).
 
     python -m experiments.journey_likelihood cache --variant heldout --out /tmp/jtune/heldout.json
     python -m experiments.journey_likelihood sweep --cache /tmp/jtune/heldout.json --variant heldout --seed 1 \
