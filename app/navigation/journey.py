@@ -47,9 +47,9 @@ corridor the map does not hold). Each observation moves or reweighs it:
   for ``floor3/hallway``, and for an answer that is not ``localized`` also the places whose
   new walks the training's walk probes took for the answer's place: ``learned_look_alikes``)
   get ``r ** look_alike_share`` (``localized_look_alike_share`` for a ``localized`` answer):
-  a new user's photo tells the kind of place, not which of several identical floors. A good photo found nowhere makes the unmapped state ``not_found_ratio``
-  times likelier, and its best candidate (and that one's look-alikes) gets ``r **
-  not_found_best_share``. The ``k``-th photo of one standstill (no steps or floor change
+  a new user's photo tells the kind of place, not which of several identical floors. A good
+  photo found nowhere makes the unmapped state ``not_found_ratio`` times likelier, and its
+  best candidate (and that one's look-alikes) gets ``r ** not_found_best_share``. The ``k``-th photo of one standstill (no steps or floor change
   since the photo before) enters with the power ``k ** -standstill_decay``.
 * ``at_place`` (the user confirms a place, or starts at a known one): the belief collapses.
 
