@@ -26,9 +26,7 @@ writes only if it is unchanged (``UPDATE ... WHERE version = :read``); the later
 from __future__ import annotations
 
 import secrets
-import threading
 import time
-from collections import OrderedDict
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from datetime import timedelta
@@ -153,34 +151,6 @@ def photo_likelihood(
     status = str(answer.get("status"))
     best = ranked[0] if ranked else None
     return belief_filter.photo_likelihood(space, status, tag, confidence, config, weight, best, look_alikes)
-
-
-#: The look-alikes learned for the last (space, confusions, count) pairs, the objects kept
-#: so that an id is not reused: at most ``KEPT_LOOK_ALIKES`` of them.
-_learned: OrderedDict[tuple[int, int, float], tuple[PlaceSpace, Any, tuple[np.ndarray, ...]]] = OrderedDict()
-_learned_lock = threading.Lock()
-KEPT_LOOK_ALIKES = 64
-
-
-def look_alikes_of(
-    space: PlaceSpace, confusions: Mapping[str, Mapping[str, int]] | None, config: JourneyConfig = DEFAULT_CONFIG
-) -> tuple[np.ndarray, ...] | None:
-    """``journey.learned_look_alikes`` of ``space`` and a map's probe ``confusions``, kept
-    while both stay the same objects; None without confusions (the tag names' alone)."""
-    if not confusions:
-        return None
-    key = (id(space), id(confusions), config.probe_look_alike_count)
-    with _learned_lock:
-        kept = _learned.get(key)
-        if kept is not None and kept[0] is space and kept[1] is confusions:
-            _learned.move_to_end(key)
-            return kept[2]
-    learned = belief_filter.learned_look_alikes(space, confusions, config)
-    with _learned_lock:
-        _learned[key] = (space, confusions, learned)
-        while len(_learned) > KEPT_LOOK_ALIKES:
-            _learned.popitem(last=False)
-    return learned
 
 
 def _probe_confusions(registry: IndexRegistry, building_id: int) -> Mapping[str, Mapping[str, int]] | None:
@@ -393,7 +363,7 @@ def observe_journey(
         )
         timings.update(photo_answer["timings_ms"])
         photos_here += 1
-        learned = look_alikes_of(space, confusions or _probe_confusions(registry, building_id), config)
+        learned = graphs.look_alikes(building_id, space, confusions or _probe_confusions(registry, building_id), config)
         belief, photo_evidence = _seen(space, belief, photo_answer, config, photos_here, learned)
     if at is not None:
         belief = belief_filter.at_place(space, at)

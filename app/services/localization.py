@@ -26,6 +26,7 @@ from __future__ import annotations
 import threading
 import time
 from collections import OrderedDict
+from collections.abc import Mapping
 from concurrent.futures import FIRST_COMPLETED, Future, ThreadPoolExecutor, wait
 from dataclasses import asdict, dataclass, replace
 from typing import Any
@@ -38,7 +39,7 @@ from app.errors import Conflict, InvalidInput, NotFound, UnknownPlace, Wayfinder
 from app.models import Building
 from app.navigation.graph import BuildingGraph
 from app.navigation.instructions import spoken_instructions
-from app.navigation.journey import PlaceSpace
+from app.navigation.journey import JourneyConfig, PlaceSpace, learned_look_alikes
 from app.navigation.routing import Route, resolve_place, shortest_route
 from app.services.buildings import get_building
 from app.services.graph import get_graph, graph_spec
@@ -135,6 +136,9 @@ class GraphCache:
         # Each kept graph's PlaceSpace, built on first use: its distance matrices cost a journey's
         # observation more than its filter's arithmetic.
         self._spaces: dict[int, tuple[BuildingGraph, PlaceSpace]] = {}
+        # Each kept space's look-alikes learned from a map's walk probes, with the objects they
+        # came from (an id alone may be reused).
+        self._learned: dict[int, tuple[PlaceSpace, Any, float, tuple[np.ndarray, ...]]] = {}
         self.reads = 0
 
     def graph(self, session: Session, building: Building) -> BuildingGraph:
@@ -158,6 +162,7 @@ class GraphCache:
             while len(self._graphs) > self.max_buildings:
                 dropped, _ = self._graphs.popitem(last=False)
                 self._spaces.pop(dropped, None)
+                self._learned.pop(dropped, None)
         return graph
 
     def space(self, session: Session, building: Building) -> PlaceSpace:
@@ -172,6 +177,29 @@ class GraphCache:
             if building.id in self._graphs:
                 self._spaces[building.id] = (graph, space)
         return space
+
+    def look_alikes(
+        self,
+        building_id: int,
+        space: PlaceSpace,
+        confusions: Mapping[str, Mapping[str, int]] | None,
+        config: JourneyConfig,
+    ) -> tuple[np.ndarray, ...] | None:
+        """``journey.learned_look_alikes`` of ``building_id``'s ``space`` and its map's walk-probe
+        ``confusions``, kept while both stay the same objects; None without confusions (the
+        tag names' look-alikes alone)."""
+        if not confusions:
+            return None
+        count = config.probe_look_alike_count
+        with self._lock:
+            kept = self._learned.get(building_id)
+            if kept is not None and kept[0] is space and kept[1] is confusions and kept[2] == count:
+                return kept[3]
+        learned = learned_look_alikes(space, confusions, config)
+        with self._lock:
+            if building_id in self._graphs:
+                self._learned[building_id] = (space, confusions, count, learned)
+        return learned
 
 
 @dataclass(frozen=True)

@@ -15,7 +15,7 @@ from app.navigation import journey as belief_filter
 from app.navigation.graph import BuildingGraph
 from app.navigation.journey import PlaceSpace
 from app.services import graph, journeys
-from app.services.buildings import create_building
+from app.services.buildings import create_building, get_building
 from app.services.jobs import JobContext, JobRunner, periodic_sweeps
 from app.services.localization import GraphCache
 from app.services.serving import IndexRegistry
@@ -136,17 +136,21 @@ def test_a_floor_change_past_the_buildings_floors_and_an_empty_observation_are_r
     assert (body["tag"], body["floor"], body["status"]) == ("c", 1, "localized")
 
 
-def test_the_maps_probe_confusions_are_learned_once_per_space_and_map():
-    space = _space()
-    confusions = {"p1": {"p4": 1}}
-    learned = journeys.look_alikes_of(space, confusions)
-    assert learned is not None and list(learned[space.state("p1")]) == [space.state("p4")]
+def test_the_maps_probe_confusions_are_learned_once_per_space_and_map(building):
+    settings, factory, building_id = building
+    graphs, config = GraphCache(), belief_filter.DEFAULT_CONFIG
+    with session_scope(factory) as session:
+        space = graphs.space(session, get_building(session, building_id))
+    confusions = {"a": {"c": 1}}
+    learned = graphs.look_alikes(building_id, space, confusions, config)
+    assert learned is not None and list(learned[space.state("a")]) == [space.state("c")]
     # Kept while the space and the map's confusions are the same objects; none without them.
-    assert journeys.look_alikes_of(space, confusions) is learned
-    assert journeys.look_alikes_of(space, {"p1": {"p4": 1}}) is not learned
-    assert journeys.look_alikes_of(space, None) is None and journeys.look_alikes_of(space, {}) is None
-    # An uncertain photo naming p1 now counts for p4 too; an empty registry has no confusions.
-    answer = {"status": "uncertain", "tag": "p1", "confidence": 0.9, "candidates": [], "photo": {"problems": []}}
+    assert graphs.look_alikes(building_id, space, confusions, config) is learned
+    assert graphs.look_alikes(building_id, space, {"a": {"c": 1}}, config) is not learned
+    assert graphs.look_alikes(building_id, space, None, config) is None
+    assert graphs.look_alikes(building_id, space, {}, config) is None
+    # An uncertain photo naming a now counts for c too; an empty registry has no confusions.
+    answer = {"status": "uncertain", "tag": "a", "confidence": 0.9, "candidates": [], "photo": {"problems": []}}
     likelihood = journeys.photo_likelihood(space, answer, look_alikes=learned)
-    assert likelihood[space.state("p4")] > 1.0 and likelihood[space.state("p3")] == 1.0
-    assert journeys._probe_confusions(IndexRegistry(), 1) is None
+    assert likelihood[space.state("c")] > 1.0 and likelihood[space.state("b")] == 1.0
+    assert journeys._probe_confusions(IndexRegistry(), building_id) is None
