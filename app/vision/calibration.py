@@ -162,7 +162,7 @@ def self_calibrate(
                 done(first + k)
 
         answers = probe_answers(index, adjacent, config, probes, tick)
-        out["look_alikes"] = look_alike_inliers_of(index, answers)
+        out["look_alikes"] = look_alike_inliers(index, answers)
         out["probe_confusions"] = probe_confusions(answers)
     return out
 
@@ -281,6 +281,11 @@ class ProbeAnswer:
     named: str | None
     best_inliers: int
 
+    @property
+    def wrongly_named(self) -> str | None:
+        """The place named when it is not the one the frame shows; None for a right answer or none."""
+        return self.named if self.named != self.tag else None
+
 
 def probe_answers(
     index: MapIndex,
@@ -305,25 +310,9 @@ def probe_answers(
     return answers
 
 
-def look_alike_inliers_of(index: MapIndex, answers: list[ProbeAnswer]) -> dict[str, list[int]]:
+def look_alike_inliers(index: MapIndex, answers: list[ProbeAnswer]) -> dict[str, list[int]]:
     """For each place of the map, the best inliers of every wrong answer among ``answers``
-    that named it, sorted; places never named wrongly get an empty list."""
-    found: dict[str, list[int]] = {tag: [] for tag in index.tags}
-    for answer in answers:
-        if answer.named is not None and answer.named != answer.tag:
-            found[answer.named].append(answer.best_inliers)
-    return {tag: sorted(counts) for tag, counts in found.items()}
-
-
-def look_alike_inliers(
-    index: MapIndex,
-    adjacent: Adjacency | None,
-    config: LocalizerConfig,
-    probes: list[tuple[str, list[int]]],
-    tick: Callable[[int], None] | None = None,
-) -> dict[str, list[int]]:
-    """For each place of the map, the best inliers of every wrong answer that named it
-    while a probe's whole walk was hidden (``probe_answers``), sorted; places never named
+    (``probe_answers``: a probe's whole walk hidden) that named it, sorted; places never named
     wrongly get an empty list.
 
     A walk films places the rest of the map may not hold, and the identical wings of
@@ -331,7 +320,11 @@ def look_alike_inliers(
     wrong answers named one such place (floor 9's hallway, for the hallways of other
     floors), which the sampled self-localization had found reliable.
     """
-    return look_alike_inliers_of(index, probe_answers(index, adjacent, config, probes, tick))
+    found: dict[str, list[int]] = {tag: [] for tag in index.tags}
+    for answer in answers:
+        if (named := answer.wrongly_named) is not None:
+            found[named].append(answer.best_inliers)
+    return {tag: sorted(counts) for tag, counts in found.items()}
 
 
 def probe_confusions(answers: list[ProbeAnswer]) -> dict[str, dict[str, int]]:
@@ -340,8 +333,8 @@ def probe_confusions(answers: list[ProbeAnswer]) -> dict[str, dict[str, int]]:
     side of the answer (the places a photo naming it may show)."""
     out: dict[str, dict[str, int]] = {}
     for answer in answers:
-        if answer.named is not None and answer.named != answer.tag:
-            shown = out.setdefault(answer.named, {})
+        if (named := answer.wrongly_named) is not None:
+            shown = out.setdefault(named, {})
             shown[answer.tag] = shown.get(answer.tag, 0) + 1
     return {named: dict(sorted(shown.items())) for named, shown in sorted(out.items())}
 

@@ -441,7 +441,8 @@ def test_look_alikes_name_the_place_a_hidden_walk_is_mistaken_for():
     probes = walk_probes(twinned, 2)
     assert sorted(w for w, _ in probes) == [f"walk-{p}" for p in range(5)]
     assert all(len(rows) == 2 for _, rows in probes)  # the first and the last frame of each walk
-    look = look_alike_inliers(twinned, None, LocalizerConfig(), probes)
+    answers = probe_answers(twinned, None, LocalizerConfig(), probes)
+    look = look_alike_inliers(twinned, answers)
     assert set(look) == set(twinned.tags)
     assert all(counts == sorted(counts) for counts in look.values())
     # Each twin answered for both probes of the other, with many inliers.
@@ -455,7 +456,6 @@ def test_look_alikes_name_the_place_a_hidden_walk_is_mistaken_for():
     fitted = self_calibrate(twinned, None, sampling=CalibrationSampling(samples=4, sequences=0, walk_probes=2))
     assert fitted["look_alikes"] == look
     # And which place each wrong answer showed, read from the answer's side: the twins, both ways.
-    answers = probe_answers(twinned, None, LocalizerConfig(), probes)
     assert len(answers) == sum(len(rows) for _, rows in probes)
     confusions = probe_confusions(answers)
     assert confusions["place-0"]["place-4"] == 2 and confusions["place-4"]["place-0"] == 2
