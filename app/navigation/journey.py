@@ -49,7 +49,10 @@ corridor the map does not hold). Each observation moves or reweighs it:
   get ``r ** look_alike_share`` (``localized_look_alike_share`` for a ``localized`` answer):
   a new user's photo tells the kind of place, not which of several identical floors. A good
   photo found nowhere makes the unmapped state ``not_found_ratio`` times likelier, and its
-  best candidate (and that one's look-alikes) gets ``r ** not_found_best_share``. The ``k``-th photo of one standstill (no steps or floor change
+  best candidate (and that one's look-alikes) gets ``r ** not_found_best_share``. An answer
+  that is not ``localized`` also says which places its verified shortlist voted for (the graph
+  test's kept and rejected tags): each of those gets at least ``vote_kept_ratio`` or
+  ``vote_rejected_ratio``. The ``k``-th photo of one standstill (no steps or floor change
   since the photo before) enters with the power ``k ** -standstill_decay``.
 * ``at_place`` (the user confirms a place, or starts at a known one): the belief collapses.
 
@@ -148,6 +151,12 @@ class JourneyConfig:
     standstill_decay: float = 0.0
     not_found_best_share: float = 0.75
     max_photo_confidence: float = 0.995
+    #: The ratio a place gets when the graph test's vote over a photo's verified shortlist
+    #: kept it, and when the vote counted it but rejected it, for an answer that is not
+    #: ``localized`` (docs/decisions/0043: a held-out walk's true place is among the kept
+    #: tags 18 % of the time, about 4 times chance; among the rejected 44 %, about 2 times).
+    vote_kept_ratio: float = 3.0
+    vote_rejected_ratio: float = 1.25
     #: A place a new walk's view of another was taken for at least this many times in the
     #: training's walk probes has that other place as a look-alike (``learned_look_alikes``;
     #: once is enough, docs/decisions/0042); ``math.inf`` keeps the tag names' alone.
@@ -465,14 +474,22 @@ def photo_likelihood(
     weight: float = 1.0,
     best: str | None = None,
     look_alikes: Sequence[np.ndarray] | None = None,
+    kept: Sequence[str] = (),
+    rejected: Sequence[str] = (),
 ) -> np.ndarray:
     """(n_places + 1,) float64: the likelihood of a localize answer (its ``status``, place
     ``tag``, ``confidence`` and, for a photo found nowhere, its ``best`` candidate) at each
     state, raised to ``weight`` (``standstill_weight``); see the module docstring. A ``tag``
     of None or unknown to ``space`` is a photo found nowhere. ``look_alikes``: each state's
-    look-alikes (``learned_look_alikes``), ``space.look_alikes`` when None."""
+    look-alikes (``learned_look_alikes``), ``space.look_alikes`` when None. ``kept`` and
+    ``rejected``: the tags the graph test's vote kept and rejected (the answer's
+    ``tests.graph``)."""
     n = len(space.tags)
     likelihood = np.ones(space.size, dtype=np.float64)
+    if status != "localized":
+        for places, vote_ratio in ((rejected, config.vote_rejected_ratio), (kept, config.vote_kept_ratio)):
+            states = [space.index[t] for t in places if t in space.index]
+            likelihood[states] = np.maximum(likelihood[states], vote_ratio)
     power = 1.0
     if tag is None or tag not in space.index:
         likelihood[space.unmapped] = config.not_found_ratio
@@ -487,8 +504,8 @@ def photo_likelihood(
     # probes set (docs/decisions/0027): their look-alikes would count against it twice.
     alikes = (space.look_alikes if look_alikes is None or status == "localized" else look_alikes)[state]
     share = config.localized_look_alike_share if status == "localized" else config.look_alike_share
-    likelihood[alikes] = ratio**share
-    likelihood[state] = ratio
+    likelihood[alikes] = np.maximum(likelihood[alikes], ratio**share)
+    likelihood[state] = max(likelihood[state], ratio)
     return likelihood**weight
 
 

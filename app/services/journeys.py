@@ -11,7 +11,8 @@ by ``delete_expired`` (an expired one is answered 404 meanwhile).
 A photo's evidence is the answer of ``localization.localize`` turned into a likelihood
 over the states (``photo_likelihood``, ``app.navigation.journey.photo_likelihood``: a
 ratio from its confidence, shared with the answer's look-alikes on other floors; a photo
-found nowhere still points at its best candidate, with that ratio to the power 0.75); a
+found nowhere still points at its best candidate, with that ratio to the power 0.75; the
+places the graph test's vote kept or rejected gain a little, decision 0043); a
 photo with a quality problem that found nothing says nothing. The answer keeps
 ``evidence.photos_here``, how many photos the user has sent from where they stand (no steps
 or floor change since), which the next observation reads back: the photos of one standstill
@@ -150,7 +151,19 @@ def photo_likelihood(
     ranked = [c["tag"] for c in answer.get("candidates") or [] if c.get("tag")]
     status = str(answer.get("status"))
     best = ranked[0] if ranked else None
-    return belief_filter.photo_likelihood(space, status, tag, confidence, config, weight, best, look_alikes)
+    vote = (answer.get("tests") or {}).get("graph") or {}
+    return belief_filter.photo_likelihood(
+        space,
+        status,
+        tag,
+        confidence,
+        config,
+        weight,
+        best,
+        look_alikes,
+        kept=vote.get("kept_tags") or (),
+        rejected=vote.get("rejected_tags") or (),
+    )
 
 
 def _probe_confusions(registry: IndexRegistry, building_id: int) -> Mapping[str, Mapping[str, int]] | None:

@@ -577,6 +577,27 @@ def test_a_photo_found_nowhere_still_points_at_its_best_candidate_and_its_look_a
         assert np.all(flat[: space.unmapped] == 1.0)
 
 
+def test_the_places_a_photos_vote_kept_or_rejected_gain_unless_the_photo_localized():
+    space = _twin_floors()
+    config = JourneyConfig(vote_kept_ratio=3.0, vote_rejected_ratio=1.5, look_alike_share=0.5)
+    n = len(space.tags)
+    ratio = 0.3 * (n - 1) / 0.7
+    kept, rejected = ["f1/room", "lobby", "gone"], ["f2/room", "f1/hall"]
+    unsure = photo_likelihood(space, "uncertain", "f1/hall", 0.3, config=config, kept=kept, rejected=rejected)
+    # The named place and its look-alike keep their ratios when larger; a kept tag wins over rejected.
+    assert unsure[space.state("f1/hall")] == pytest.approx(ratio)
+    assert unsure[space.state("f2/hall")] == pytest.approx(max(ratio**0.5, 1.0))
+    assert unsure[space.state("f1/room")] == 3.0 and unsure[space.state("lobby")] == 3.0
+    assert unsure[space.state("f2/room")] == 1.5 and unsure[space.unmapped] == 1.0
+    # A photo found nowhere: the vote counts beside the unmapped state's gain.
+    nowhere = photo_likelihood(space, "not_found", None, 0.0, config=config, kept=kept, rejected=rejected)
+    assert nowhere[space.state("f1/room")] == 3.0 and nowhere[space.state("f2/room")] == 1.5
+    assert nowhere[space.state("f2/hall")] == 1.0 and nowhere[space.unmapped] == config.not_found_ratio
+    # A localized answer's vote is already in its confidence.
+    sure = photo_likelihood(space, "localized", "f1/hall", 0.3, config=config, kept=kept, rejected=rejected)
+    assert sure[space.state("f1/room")] == 1.0 and sure[space.state("f2/room")] == 1.0
+
+
 @pytest.mark.parametrize("decay", [0.0, 1.0, 2.0])
 def test_photos_of_one_standstill_count_as_one_photo_to_the_sum_of_their_weights(decay):
     space = _twin_floors()

@@ -44,6 +44,26 @@ def test_from_an_even_belief_a_photo_gives_its_place_the_photos_confidence(confi
     assert posterior[space.state("p3")] == pytest.approx(posterior[space.state("p0")], abs=1e-12)
 
 
+def test_the_graph_tests_vote_in_the_answer_reaches_the_likelihood():
+    space = _space()
+    answer = {
+        "status": "not_found",
+        "tag": None,
+        "confidence": 0.05,
+        "candidates": [],
+        "photo": {"problems": []},
+        "tests": {"graph": {"kept_tags": ["p4"], "rejected_tags": ["p0", "p1", "elsewhere"]}},
+    }
+    config = belief_filter.DEFAULT_CONFIG
+    likelihood = journeys.photo_likelihood(space, answer)
+    assert likelihood[space.state("p4")] == config.vote_kept_ratio
+    assert likelihood[space.state("p0")] == likelihood[space.state("p1")] == config.vote_rejected_ratio
+    assert likelihood[space.state("p2")] == 1.0
+    # A vote the graph test skipped (no verified image) says nothing.
+    answer["tests"] = {"graph": {"skipped": "no verified image to vote"}}
+    assert np.all(journeys.photo_likelihood(space, answer)[: space.unmapped] == 1.0)
+
+
 def test_a_certain_photo_never_rules_the_other_places_out_and_a_bad_photo_says_nothing():
     space = _space()
     answer = {"status": "localized", "tag": "p1", "confidence": 1.0, "candidates": [], "photo": {"problems": []}}
