@@ -153,8 +153,9 @@ class JourneyConfig:
     max_photo_confidence: float = 0.995
     #: The ratio a place gets when the graph test's vote over a photo's verified shortlist
     #: kept it, and when the vote counted it but rejected it, for an answer that is not
-    #: ``localized`` (docs/decisions/0043: a held-out walk's true place is among the kept
-    #: tags 18 % of the time, about 4 times chance; among the rejected 44 %, about 2 times).
+    #: ``localized`` (docs/decisions/0043: a held-out walk's photo found nowhere has its true
+    #: place among the kept tags 18 % of the time, about 4 times chance; among the rejected
+    #: 44 %, about 2 times).
     vote_kept_ratio: float = 3.0
     vote_rejected_ratio: float = 1.25
     #: A place a new walk's view of another was taken for at least this many times in the
