@@ -1,8 +1,8 @@
 """What a new walk's photo can tell at best: every held-out frame verified against its floor.
 
 For the journey protocol's ``heldout`` variant (``journeys.journey_split``), each held-out frame
-is matched (ratio test, then the homography's inliers, as the localizer verifies) against every
-``--step``-th gallery image of every place on its own floor, not only the shortlist retrieval
+is verified (``verify.verify_candidates``: the localizer's ratio test and homography, every
+keypoint kept rather than the first 500 and 1000) against every ``--step``-th gallery image of every place on its own floor, not only the shortlist retrieval
 gives. Per place of the held-out frames it prints how often the true place has the most inliers
 (against chance, one over the floor's places), the mean best inliers of the true place and of the
 best other place, and how often the true place leads by ``--margin`` inliers or more. The localizer
@@ -28,6 +28,8 @@ from app.vision.decode import decode_gray
 
 #: As the README's commands: run from the repository root, the datasets beside it.
 DATASET = Path("../shared/datasets/ie-tower-dev")
+#: The localizer's verification with no keypoint cap: the best any photo can do here.
+UNCAPPED = verify.VerifyConfig(query_points=0, reference_points=0, workers=2)
 
 
 def _described(path: Path, cache: dict[Path, tuple[np.ndarray, np.ndarray]]) -> tuple[np.ndarray, np.ndarray]:
@@ -60,13 +62,11 @@ def main(argv: list[str] | None = None) -> None:
         for tag, paths in by_place.items():
             if floor_of.get(tag) != floor_of.get(row.tag):
                 continue
-            best[tag] = 0
-            for path in paths[:: args.step]:
-                points, descriptors = _described(path, cache)
-                matches = verify.ratio_matches(query_descriptors, descriptors)
-                if len(matches) >= 4:
-                    inliers, _ = verify.homography_inliers(query_points[matches[:, 0]], points[matches[:, 1]])
-                    best[tag] = max(best[tag], inliers)
+            candidates = [_described(path, cache) for path in paths[:: args.step]]
+            inliers = verify.verify_candidates(
+                query_points, query_descriptors, [c[0] for c in candidates], [c[1] for c in candidates], UNCAPPED
+            )
+            best[tag] = int(inliers.max(initial=0))
         kept.append({"path": str(row.path), "tag": row.tag, "best": best})
 
     print(
